@@ -162,11 +162,20 @@ class RecordSection:
 
 @dataclass(frozen=True)
 class ServicesSection:
-    """``[services]``: which zenoh services may change the calibration."""
+    """``[services]``: which zenoh services may run, and what ``identify`` keeps."""
 
     allow_tare: bool = False
     allow_calibration_set: bool = False
-    allow_identify: bool = True
+    allow_identify: bool = False
+    #: Seconds of raw input kept for ``srv/identify`` (kept only when it is allowed).
+    identify_history_s: float = 120.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.identify_history_s) and self.identify_history_s > 0.0):
+            raise ValueError(
+                f"identify_history_s must be a positive number of seconds, "
+                f"got {self.identify_history_s!r}"
+            )
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ import numpy as np
 
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.clock import ClockConfig, StreamClock
+from ftbridge.daemon.history import HistorySnapshot, SampleHistory
 from ftbridge.daemon.messages import (
     Flag,
     Message,
@@ -150,6 +151,8 @@ class Pipeline:
     settings : PipelineSettings
     on_turn : callable, optional
         Called once per turn of the loop (the systemd watchdog's kick).
+    history : SampleHistory, optional
+        Where the raw inputs are kept for the ``identify`` service.
     """
 
     def __init__(
@@ -163,8 +166,10 @@ class Pipeline:
         recorder: SampleRecorder | None = None,
         settings: PipelineSettings | None = None,
         on_turn: Callable[[], object] | None = None,
+        history: SampleHistory | None = None,
     ) -> None:
         self._ft = ft
+        self._history = history
         self._tracker = tracker
         self._robot = robot
         self._sink = sink
@@ -243,6 +248,13 @@ class Pipeline:
             wrench = state[:, 0].copy() if state is not None else self._last_raw.copy()
             return wrench, self._last_pose
 
+    def history_snapshot(self) -> tuple[HistorySnapshot, int] | None:
+        """The kept raw inputs and UTC minus the monotonic clock (ns); None without history."""
+        if self._history is None:
+            return None
+        with self._lock:
+            return self._history.snapshot(), self._utc_offset_ns
+
     # --- the loop ----------------------------------------------------------------------
 
     def run(self, stop: threading.Event) -> None:
@@ -318,6 +330,8 @@ class Pipeline:
             if s.device_time_ns is None
             else self._tracker_clock.update(s.device_time_ns, s.host_ns)
         )
+        if self._history is not None and s.payload.A_LT_T is not None:
+            self._history.add_tracker(t, s.payload.A_LT_T)
         if self._sync is not None and self._use_tracker:
             self._sync.add_tracker(t, s.payload.A_LT_T)
             self._newest_pose_host_ns = max(self._newest_pose_host_ns, s.host_ns)
@@ -329,6 +343,8 @@ class Pipeline:
             if r.device_time_ns is None
             else self._robot_clock.update(r.device_time_ns, r.host_ns)
         )
+        if self._history is not None:
+            self._history.add_robot(t, r.payload.A_B_F)
         if self._sync is not None and self._use_robot:
             self._sync.add_robot(t, r.payload.A_B_F)
             self._newest_pose_host_ns = max(self._newest_pose_host_ns, r.host_ns)
@@ -346,6 +362,8 @@ class Pipeline:
         utc_ns = t_ns + self._utc_offset_ns
         raw = stamped.payload.wrench
         self._last_raw = raw
+        if self._history is not None:
+            self._history.add_ft(t_ns, raw)
         seq = self._seq
         self._seq += 1
         self.counters.processed += 1

@@ -20,6 +20,7 @@ import can
 
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
 from ftbridge.daemon.config import Config
+from ftbridge.daemon.history import SampleHistory
 from ftbridge.daemon.outputs import ZenohOutputs
 from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
 from ftbridge.daemon.recorder import DAEMON_CHANNELS, Recorder, RecorderOptions
@@ -154,6 +155,14 @@ def _recording(config: Config) -> Iterator[Recorder | None]:
         yield recorder
 
 
+def identify_history(config: Config, settings: PipelineSettings) -> SampleHistory | None:
+    """The input history ``srv/identify`` works on; None when the service is off."""
+    services = config.services
+    if not services.allow_identify:
+        return None
+    return SampleHistory(services.identify_history_s, settings.kalman.rate_hz)
+
+
 @contextlib.contextmanager
 def _started(driver: DriverBase[Any, Any] | None) -> Iterator[None]:
     if driver is None:
@@ -205,6 +214,7 @@ def run_daemon(
                 _started(tracker),
                 _started(ft),
             ):
+                settings = pipeline_settings(config)
                 pipeline = Pipeline(
                     ft=ft,
                     tracker=tracker,
@@ -212,8 +222,9 @@ def run_daemon(
                     calibration=calibration,
                     sink=outputs,
                     recorder=recorder,
-                    settings=pipeline_settings(config),
+                    settings=settings,
                     on_turn=on_turn,
+                    history=identify_history(config, settings),
                 )
                 Services(pipeline, store, config.services).register(outputs)
                 worker = threading.Thread(target=pipeline.run, args=(stop,), name="pipeline")

@@ -9,6 +9,9 @@ reply. What changes the calibration is refused unless ``[services]`` allows it:
 - ``tare``: re-zero the offsets at the current pose -- the paper's "zero point" -- keeping
   weight and centre of gravity: ``F0 = F - F_G(R)``, ``M0 = M - x_cog x F_G(R)`` with the
   latest filtered raw wrench (``allow_tare``);
+- ``identify``: the payload identification on the last seconds of raw input
+  (:mod:`ftbridge.daemon.identify_service`); with ``"apply": true`` the result is stored as
+  the next calibration version (``allow_identify``);
 - ``status``: the status message as JSON.
 """
 
@@ -22,9 +25,10 @@ import numpy as np
 
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore, utc_now
 from ftbridge.daemon.config import ServicesSection
+from ftbridge.daemon.identify_service import IdentifyRequest, run_identify_request
 from ftbridge.daemon.outputs import ZenohOutputs
 from ftbridge.daemon.pipeline import Pipeline
-from ftbridge.errors import FtBridgeError
+from ftbridge.errors import EstimationError, FtBridgeError
 from ftbridge.estimator.payload import gravity_wrench
 
 
@@ -59,6 +63,7 @@ class Services:
         outputs.serve("status", self.status)
         outputs.serve("calibration", self.calibration)
         outputs.serve("tare", self.tare)
+        outputs.serve("identify", self.identify)
 
     def status(self, payload: bytes, parameters: str) -> dict[str, Any]:
         """The current status."""
@@ -107,3 +112,25 @@ class Services:
         )
         self._pipeline.set_calibration(stored)
         return {"calibration": stored.to_json(), "pose_source": pose.source}
+
+    def identify(self, payload: bytes, parameters: str) -> dict[str, Any]:
+        """Identify the payload (and frames) from the kept input; store it with ``apply``."""
+        if not self._allowed.allow_identify:
+            raise ServiceRefusedError("identify is disabled: [services] allow_identify = true")
+        request = IdentifyRequest.from_json(_document(payload))
+        kept = self._pipeline.history_snapshot()
+        if kept is None:
+            raise ServiceRefusedError("the pipeline keeps no input history to identify from")
+        current = self._pipeline.calibration
+        try:
+            report, made = run_identify_request(request, *kept, current)
+        except (EstimationError, np.linalg.LinAlgError) as err:
+            raise ServiceRefusedError(f"identification failed: {err}") from err
+        reply: dict[str, Any] = {"report": report, "applied": False}
+        if request.apply:
+            stored = self._store.replace(
+                made, expected_version=current.version if current is not None else 0
+            )
+            self._pipeline.set_calibration(stored)
+            reply.update(applied=True, calibration=stored.to_json())
+        return reply

@@ -307,12 +307,35 @@ def _average_windows(dataset: Dataset, windows: FloatArray) -> StaticPoseSet:
     )
 
 
+def _check_windows(windows: ArrayLike) -> FloatArray:
+    w = np.asarray(windows, dtype=np.float64)
+    if w.ndim != 2 or w.shape[1] != 2:
+        raise ValueError(f"windows must have shape (K, 2) of [start, end], got {w.shape}")
+    bad = np.flatnonzero(~np.isfinite(w).all(axis=1) | (w[:, 1] <= w[:, 0]))
+    if bad.size:
+        k = int(bad[0])
+        raise ValueError(f"window {k} is {w[k].tolist()}: it needs finite start < end")
+    return w
+
+
+def _given_windows(dataset: Dataset, windows: FloatArray, min_poses: int) -> StaticPoseSet:
+    found = _average_windows(dataset, windows)
+    if len(found) < min_poses:
+        discarded = "".join(f"; discarded {reason}" for reason in found.discarded)
+        raise EstimationError(
+            f"{len(found)} of the {len(windows)} given windows hold data of every stream, "
+            f"fewer than the {min_poses} poses needed{discarded}"
+        )
+    return found
+
+
 def static_poses(
     dataset: Dataset,
     criteria: DwellCriteria | None = None,
     *,
     min_poses: int = 3,
     layout: Layout = "auto",
+    windows: ArrayLike | None = None,
 ) -> StaticPoseSet:
     """The static poses of a dataset, averaged over every stream.
 
@@ -329,6 +352,10 @@ def static_poses(
         when there is no tracker. ``"auto"``: ``"table"`` when all the files have the same
         ``t`` column, else ``"stream"`` (streams resampled onto common time stamps look like
         a table: pass ``"stream"`` for them).
+    windows : array_like, shape (K, 2), optional
+        Known dwell windows ``[start, end]`` (s, the dataset's clock): every stream is
+        averaged over each of them and no search is made (``criteria`` and ``layout`` are
+        not used). Windows in which a stream has fewer than two samples are discarded.
 
     Returns
     -------
@@ -343,6 +370,8 @@ def static_poses(
         raise ValueError(f"min_poses must be >= 1, got {min_poses}")
     if layout not in ("auto", "stream", "table"):
         raise ValueError(f"layout must be 'auto', 'stream' or 'table', got {layout!r}")
+    if windows is not None:
+        return _given_windows(dataset, _check_windows(windows), min_poses)
     if layout == "table" or (layout == "auto" and _is_static_table(dataset)):
         result = _from_table(dataset)
         if len(result) < min_poses:

@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from ftbridge.errors import EstimationError
 from ftbridge.estimator.dataset import Dataset
@@ -109,12 +109,14 @@ class Identification:
         }
 
 
-def identify_dataset(dataset: Dataset) -> Identification:
+def identify_dataset(dataset: Dataset, *, windows: ArrayLike | None = None) -> Identification:
     """Run the global kinematic model and both payload identifications on a dataset.
 
     Parameters
     ----------
     dataset : Dataset
+    windows : array_like, shape (K, 2), optional
+        The dwell windows ``[start, end]`` (s) to use; by default they are searched for.
 
     Returns
     -------
@@ -126,7 +128,7 @@ def identify_dataset(dataset: Dataset) -> Identification:
         Too few dwell windows, or poses without the diversity the fits need; the message
         says what to record.
     """
-    poses = static_poses(dataset)
+    poses = static_poses(dataset, windows=windows)
     meta = dataset.meta
     assumptions: list[str] = []
     global_model: GlobalModelFit | None = None

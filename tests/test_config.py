@@ -67,6 +67,7 @@ def test_every_fault_is_reported_with_its_key() -> None:
         ("filter = 3", "filter: expected a table, got 3"),
         ("[state]\ndir = 5", "state.dir: expected a path string"),
         ("[nonsense]\n", "nonsense: unknown key"),
+        ("[services]\nidentify_history_s = 0", "services: identify_history_s must be a positive"),
         ("[cell\n", "not valid TOML"),
     ],
 )

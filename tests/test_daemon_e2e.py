@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -118,22 +119,38 @@ def subscribe(endpoint: str, seconds: float) -> list[dict[str, Any]]:
     return [json.loads(line) for line in result.stdout.splitlines()]
 
 
-def query_status(endpoint: str) -> dict[str, Any]:
-    """``srv/status`` of the cell, over a zenoh session of this process."""
+def query(
+    endpoint: str, service: str, request: dict[str, Any] | None = None, timeout_s: float = 5.0
+) -> dict[str, Any]:
+    """Call ``srv/<service>`` of the cell over a zenoh session of this process.
+
+    Returns the reply document; an error reply raises ``AssertionError`` with its text.
+    """
     from ftbridge.daemon.zenoh_session import open_session
 
     session = open_session({"connect": {"endpoints": [endpoint]}, "listen": {"endpoints": []}})
+    payload = json.dumps(request).encode() if request is not None else None
     try:
-        for reply in session.get("ftbridge/e2e/srv/status", timeout=5.0):
+        for reply in session.get(f"ftbridge/e2e/srv/{service}", payload=payload, timeout=timeout_s):
             if reply.ok is not None:
                 doc: dict[str, Any] = json.loads(reply.ok.payload.to_bytes())
                 return doc
+            raise AssertionError(reply.err.payload.to_bytes().decode())
     finally:
         session.close()  # type: ignore[no-untyped-call]
-    raise AssertionError("no status reply")
+    raise AssertionError(f"no {service} reply")
 
 
-@pytest.mark.timeout(150)
+def utc_minus_monotonic(status: dict[str, Any]) -> float:
+    """The daemon's UTC clock minus its monotonic clock (s), from a status message."""
+    return float(status["utc_ns"] - status["t_ns"]) * 1e-9
+
+
+def query_status(endpoint: str) -> dict[str, Any]:
+    """``srv/status`` of the cell."""
+    return query(endpoint, "status")
+
+
 def test_compensated_wrench_in_free_rotation_meets_the_papers_bounds(
     start_sim: Callable[..., SimProcess], tmp_path: Path
 ) -> None:
@@ -256,3 +273,48 @@ def test_readiness_watchdog_and_stopping_reach_a_fake_notify_socket(
     finally:
         notify.close()
     sim.stop()
+
+
+@pytest.mark.timeout(150)
+def test_the_identify_service_finds_the_payload_in_the_daemons_own_input(
+    start_sim: Callable[..., SimProcess], tmp_path: Path
+) -> None:
+    sim = start_sim("--start-at", "65.5")
+    # Five of the scenario's identification poses (3 s dwells) after the daemon has started.
+    dwells = [w for w in sim.world.dwell_windows if w[0] >= 66.5][:5]
+    config = write_config(tmp_path, sim, extra="[services]\nallow_identify = true\n")
+    state = CalibrationStore(tmp_path / "state")
+    truth = sim.world.truth
+    wrong = replace(state.load(), payload=replace(truth.payload, weight_N=150.0, cog_m=np.zeros(3)))
+    state.replace(wrong, expected_version=1)  # the daemon starts with a wrong payload
+    daemon = Daemon(config)
+    try:
+        time.sleep(max(0.0, sim.world.start_s + dwells[-1][1] + 0.3 - time.monotonic()))
+        applied = query(daemon.endpoint, "identify", {"apply": True}, timeout_s=20.0)
+        windows = applied["report"]["static_poses"]["windows_s"]
+        again = query(daemon.endpoint, "identify", {"windows_utc": windows}, timeout_s=20.0)
+        in_use = query(daemon.endpoint, "calibration")["calibration"]
+        status = query_status(daemon.endpoint)
+    finally:
+        daemon.stop()
+    sim.stop()
+
+    report = applied["report"]
+    offset_s = utc_minus_monotonic(status)
+    found_windows = [tuple(sim.world.to_world_time(t - offset_s) for t in w) for w in windows]
+    assert len(found_windows) == 5
+    for (start, end), (dwell_start, dwell_end) in zip(found_windows, dwells, strict=True):
+        assert dwell_start <= start < end <= dwell_end
+    found = report["payload"]
+    assert found["weight_N"] == pytest.approx(truth.payload.weight_N, abs=0.05)
+    assert np.linalg.norm(np.subtract(found["cog_m"], truth.payload.cog_m)) < 0.5e-3
+    np.testing.assert_allclose(found["F0_N"], truth.payload.F0_N, atol=0.1)
+    np.testing.assert_allclose(found["M0_Nm"], truth.payload.M0_Nm, atol=0.01)
+    # Applied: stored as the next version, and in use by the pipeline.
+    assert applied["applied"]
+    assert applied["calibration"]["version"] == 3
+    assert in_use["id"] == applied["calibration"]["id"] == status["calibration_id"]
+    assert state.load().source == "srv/identify"  # type: ignore[union-attr]
+    # The windows the report lists repeat the identification exactly; nothing was stored.
+    assert again["report"]["payload"] == found
+    assert not again["applied"]
