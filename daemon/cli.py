@@ -80,6 +80,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME",
         help="switch on a scenario effect with the file's parameters (repeatable)",
     )
+    sim.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="STREAM:KIND=P,...",
+        help="inject datagram faults below the device, e.g. netft:loss=0.01,duplicate=0.005 "
+        "(STREAM netft or egm; KIND loss, duplicate, reorder, corrupt, truncate; repeatable)",
+    )
     run = sub.add_parser("run", help="run the bridge daemon")
     run.add_argument("--config", type=Path, required=True, help="the TOML configuration")
     run.add_argument("--listen", help="zenoh listen endpoint (default tcp/127.0.0.1:7447)")
@@ -238,6 +246,7 @@ def _sim_options(args: argparse.Namespace) -> SimOptions:
         duration_s=args.duration,
         start_at_s=args.start_at,
         effects=tuple(args.effect),
+        faults=tuple(args.fault),
         addresses=addresses,
     )
 

@@ -12,6 +12,12 @@ from typing import TextIO
 
 from ftbridge.errors import ConfigError
 from ftbridge.sim_devices.cell import Address, CellAddresses, VirtualCell
+from ftbridge.sim_devices.faults import (
+    FAULT_STREAMS,
+    DatagramFaults,
+    FaultRates,
+    parse_fault_spec,
+)
 from ftbridge.sim_devices.scenario import load_scenario
 from ftbridge.sim_devices.world import World
 
@@ -43,7 +49,39 @@ class SimOptions:
     start_at_s: float = 0.0
     #: Effects to switch on, with the parameters the scenario file gives them.
     effects: tuple[str, ...] = ()
+    #: Datagram fault specs (:func:`~ftbridge.sim_devices.faults.parse_fault_spec`).
+    faults: tuple[str, ...] = ()
     addresses: CellAddresses = field(default_factory=CellAddresses)
+
+
+def _parse_faults(options: SimOptions) -> dict[str, FaultRates]:
+    faults: dict[str, FaultRates] = {}
+    for spec in options.faults:
+        try:
+            stream, rates = parse_fault_spec(spec)
+        except ValueError as err:
+            raise ConfigError(f"--fault: {err}") from err
+        if stream in faults:
+            raise ConfigError(f"--fault: {stream} is given twice; give all its faults in one")
+        if stream == "egm" and options.addresses.egm_to is None:
+            raise ConfigError("--fault egm:...: the robot sends nothing without --egm-to")
+        faults[stream] = rates
+    return faults
+
+
+def _inject_faults(
+    cell: VirtualCell, faults: dict[str, FaultRates], seed: int
+) -> dict[str, DatagramFaults]:
+    """Fault injectors on the cell's UDP emulators, each seeded from ``seed`` and its name."""
+    injectors: dict[str, DatagramFaults] = {}
+    for stream, rates in faults.items():
+        stream_seed = seed * len(FAULT_STREAMS) + FAULT_STREAMS.index(stream)
+        injector = DatagramFaults(rates, seed=stream_seed)
+        emulator = cell.netft if stream == "netft" else cell.egm
+        assert emulator is not None
+        emulator.inject_faults(injector)
+        injectors[stream] = injector
+    return injectors
 
 
 def run_sim(
@@ -62,6 +100,7 @@ def run_sim(
             scenario = scenario.with_effect(name)
     except ValueError as err:
         raise ConfigError(f"--effect: {err}") from err
+    faults = _parse_faults(options)
     if not 0.0 <= options.start_at_s < 1e6:
         raise ConfigError(f"--start-at: expected seconds >= 0, got {options.start_at_s!r}")
     world = World(scenario, seed=options.seed, start_s=time.monotonic() - options.start_at_s)
@@ -73,6 +112,7 @@ def run_sim(
         signal.signal(signal.SIGINT, on_signal)
         signal.signal(signal.SIGTERM, on_signal)
     with VirtualCell(world, options.addresses) as cell:
+        injectors = _inject_faults(cell, faults, options.seed)
         print(
             f"ftbridge sim: scenario {options.scenario!r}, seed {options.seed}, "
             f"world clock starts at monotonic {world.start_s!r} s"
@@ -90,4 +130,7 @@ def run_sim(
             stop.wait(1.0 if remaining is None else min(remaining, 1.0))
         for line in cell.stats_lines():
             print(f"  stats {line}", file=out)
+        for stream, injector in injectors.items():
+            counts = " ".join(f"{k}={v}" for k, v in vars(injector.counts()).items())
+            print(f"  stats faults-{stream} {counts}", file=out)
     print("ftbridge sim: stopped", file=out, flush=True)

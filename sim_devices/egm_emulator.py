@@ -71,6 +71,7 @@ from ftbridge.drivers.egm_codec import (
     encode_robot,
 )
 from ftbridge.estimator.frames import pose_from_xyz_quat, pose_to_xyz_quat
+from ftbridge.sim_devices.faults import DatagramFaults
 
 FloatArray = NDArray[np.float64]
 Address = tuple[str, int]
@@ -378,6 +379,7 @@ class EgmEmulator:
         self._thread: threading.Thread | None = None
         self._rejected_commands = 0
         self._send_errors = 0
+        self._faults: DatagramFaults | None = None
         self._closed = False
 
     # --- lifecycle ---------------------------------------------------------------------
@@ -480,6 +482,10 @@ class EgmEmulator:
         with self._lock:
             self.controller.drop_every(n)
 
+    def inject_faults(self, faults: DatagramFaults | None) -> None:
+        """Pass every ``EgmRobot`` datagram sent from now on through ``faults``."""
+        self._faults = faults
+
     def inject_datagram(self, payload: bytes) -> None:
         """Send ``payload`` as it is to the PC, from the controller's port."""
         if self._udp is None or self._pc is None:
@@ -496,6 +502,9 @@ class EgmEmulator:
             with self._lock:
                 datagrams = self.controller.due(time.monotonic())
                 next_due_s = self.controller.next_due_s()
+            faults = self._faults
+            if faults is not None:
+                datagrams = [out for d in datagrams for out in faults.apply(d)]
             for datagram in datagrams:
                 try:
                     udp.sendto(datagram, pc)

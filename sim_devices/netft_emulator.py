@@ -80,6 +80,7 @@ from ftbridge.drivers.netft_codec import (
     format_netftcalapi,
     si_to_counts,
 )
+from ftbridge.sim_devices.faults import DatagramFaults
 
 FloatArray = NDArray[np.float64]
 Address = tuple[str, int]
@@ -478,6 +479,7 @@ class NetFtEmulator:
         self._threads: list[threading.Thread] = []
         self._requests = 0
         self._malformed_requests = 0
+        self._faults: DatagramFaults | None = None
         self._closed = False
 
     # --- lifecycle ---------------------------------------------------------------------
@@ -619,6 +621,10 @@ class NetFtEmulator:
 
     # --- fault hooks -------------------------------------------------------------------
 
+    def inject_faults(self, faults: DatagramFaults | None) -> None:
+        """Pass every RDT datagram sent from now on through ``faults`` (None: no faults)."""
+        self._faults = faults
+
     def skip_next(self, count: int = 1) -> None:
         """The next ``count`` records are produced (sequences advance) but never sent."""
         with self._lock:
@@ -646,6 +652,9 @@ class NetFtEmulator:
                 client, datagrams = self.stream.due(time.monotonic())
                 next_due_s = self.stream.next_due_s()
             if client is not None:
+                faults = self._faults
+                if faults is not None:
+                    datagrams = [out for d in datagrams for out in faults.apply(d)]
                 for datagram in datagrams:
                     try:
                         udp.sendto(datagram, client)

@@ -135,6 +135,7 @@ def query(
             if reply.ok is not None:
                 doc: dict[str, Any] = json.loads(reply.ok.payload.to_bytes())
                 return doc
+            assert reply.err is not None
             raise AssertionError(reply.err.payload.to_bytes().decode())
     finally:
         session.close()  # type: ignore[no-untyped-call]
@@ -285,7 +286,9 @@ def test_the_identify_service_finds_the_payload_in_the_daemons_own_input(
     config = write_config(tmp_path, sim, extra="[services]\nallow_identify = true\n")
     state = CalibrationStore(tmp_path / "state")
     truth = sim.world.truth
-    wrong = replace(state.load(), payload=replace(truth.payload, weight_N=150.0, cog_m=np.zeros(3)))
+    stored = state.load()
+    assert stored is not None
+    wrong = replace(stored, payload=replace(truth.payload, weight_N=150.0, cog_m=np.zeros(3)))
     state.replace(wrong, expected_version=1)  # the daemon starts with a wrong payload
     daemon = Daemon(config)
     try:

@@ -122,7 +122,7 @@ def test_identify_on_the_history_recovers_the_payload_and_the_frames() -> None:
     angle, distance = transform_error(made.A_F_S, cell.A_F_S)
     assert float(np.degrees(angle)) < 0.02
     assert float(distance) < 0.3e-3
-    assert made.A_T_S is cell.A_T_S or np.array_equal(made.A_T_S, cell.A_T_S)
+    np.testing.assert_array_equal(made.A_T_S, cell.A_T_S)
     assert made.source == "srv/identify"
     assert made.version == 4
     start, _end = report["history"]["span_utc_s"]
