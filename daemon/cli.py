@@ -129,6 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--record", type=Path, metavar="DIR", help="where the daemon records")
     demo.add_argument("--out", type=Path, default=DEMO_OUT_DIR, metavar="DIR")
     demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument(
+        "--egm-port", type=int, default=0, metavar="P", help="UDP port the daemon's EGM binds"
+    )
     return parser
 
 
@@ -201,6 +204,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             out_dir=args.out,
             record_dir=args.record,
             seed=args.seed,
+            egm_port=args.egm_port,
         )
         return run_demo(options, out=sys.stdout)
     raise AssertionError(f"unhandled command {args.command!r}")

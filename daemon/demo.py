@@ -6,8 +6,9 @@ What runs, all on loopback, each in its own process:
   back from what it prints, with the scenario clock's origin;
 - ``ftbridge run`` on a configuration built in code (:func:`demo_config`) and written to a
   temporary state folder: Net F/T and tracker at the sim's ports, the robot's EGM stream
-  off (the daemon binds the EGM port, which the sim would need before it starts; the
-  tracker gives the pose, as in the paper), ``srv/calibration`` set allowed, recording on;
+  into a UDP port the daemon binds (``--egm-port``, else a free one chosen first and given
+  to the sim as ``--egm-to``; the tracker gives the pose, as in the paper),
+  ``srv/calibration`` set allowed, recording on;
 - this process: a zenoh subscriber to ``wrench/raw``, ``wrench/compensated`` and
   ``pose/sensor``, and the story told from them.
 
@@ -46,6 +47,7 @@ import os
 import queue
 import re
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -102,6 +104,7 @@ IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
 SCENARIO = "paper"
+LOOPBACK = "127.0.0.1"
 CELL = "demo"
 DEFAULT_OUT_DIR = Path("demo-out")
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
@@ -171,6 +174,9 @@ class DemoOptions:
         Where the daemon records (MCAP); default ``out_dir``.
     seed : int
         The sim's seed.
+    egm_port : int
+        The UDP port the daemon's EGM receiver binds on 127.0.0.1 (0: a free one), so
+        fault tests can aim at it from outside.
     """
 
     headless: bool = False
@@ -181,6 +187,7 @@ class DemoOptions:
     out_dir: Path = DEFAULT_OUT_DIR
     record_dir: Path | None = None
     seed: int = 0
+    egm_port: int = 0
 
     def __post_init__(self) -> None:
         if self.duration_s is not None and not (
@@ -195,6 +202,8 @@ class DemoOptions:
             raise ConfigError(f"--listen: expected tcp/HOST:PORT, got {self.listen!r}")
         if not 0 <= self.seed < 2**63:
             raise ConfigError(f"--seed: expected an integer >= 0, got {self.seed!r}")
+        if not 0 <= self.egm_port < 2**16:
+            raise ConfigError(f"--egm-port: expected a UDP port 0..65535, got {self.egm_port!r}")
 
     @property
     def recording_dir(self) -> Path:
@@ -294,12 +303,12 @@ def demo_config(
     state_dir: Path,
     record_dir: Path,
     encoding: PayloadEncoding,
+    egm_port: int,
 ) -> Config:
     """The daemon's configuration for the demo: the sim's devices, the services it uses.
 
-    The robot (EGM) is off: the daemon binds the EGM port and the sim must know it before
-    it starts, and the tracker gives the pose anyway. The filter is the default (the
-    paper's settings).
+    The daemon binds ``egm_port`` for the robot's EGM stream, from the sim on loopback; the
+    tracker gives the pose. The filter is the default (the paper's settings).
     """
     return Config(
         cell=CellConfig(CELL),
@@ -307,7 +316,7 @@ def demo_config(
         output=OutputConfig(encoding),
         netft=netft,
         tracker=tracker,
-        robot=RobotSection(enabled=False),
+        robot=RobotSection(host=LOOPBACK, port=egm_port, controller_host=LOOPBACK),
         record=RecordSection(dir=str(record_dir)),
         services=ServicesSection(allow_calibration_set=True),
     )
@@ -582,8 +591,17 @@ def parse_sim_lines(lines: list[str]) -> SimAddresses:
     )
 
 
-def sim_arguments(options: DemoOptions, run_s: float) -> list[str]:
-    """``ftbridge sim`` arguments: the paper scenario, OS-chosen ports, a bounded life."""
+def free_udp_port() -> int:
+    """A UDP port on loopback that nothing is bound to now (the OS's choice)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind((LOOPBACK, 0))
+        port: int = probe.getsockname()[1]
+        return port
+
+
+def sim_arguments(options: DemoOptions, run_s: float, egm_port: int) -> list[str]:
+    """``ftbridge sim`` arguments: the paper scenario, OS-chosen ports but the daemon's EGM
+    port, a bounded life."""
     return [
         "sim",
         "--scenario",
@@ -594,6 +612,8 @@ def sim_arguments(options: DemoOptions, run_s: float) -> list[str]:
         "127.0.0.1:0",
         "--emscon",
         "127.0.0.1:0",
+        "--egm-to",
+        f"{LOOPBACK}:{egm_port}",
         "--start-at",
         repr(options.start_at_s),
         "--duration",
@@ -1312,9 +1332,10 @@ def _start_children(
         The children, the scenario clock's origin and the daemon's zenoh endpoint; None
         when ``stop`` was set meanwhile.
     """
+    egm_port = options.egm_port or free_udp_port()
     sim = ChildProcess(
         "ftbridge sim",
-        sim_arguments(options, plan.stop_at_s - options.start_at_s),
+        sim_arguments(options, plan.stop_at_s - options.start_at_s, egm_port),
         watch="stdout",
         ready=lambda line: line == "ready",
         log_path=folder / "sim.log",
@@ -1336,6 +1357,7 @@ def _start_children(
         state_dir=state_dir,
         record_dir=options.recording_dir.resolve(),
         encoding=options.encoding,
+        egm_port=egm_port,
     )
     config_path = state_dir / CONFIG_FILE
     config_path.write_text(config_toml(config), encoding="utf-8")
@@ -1357,7 +1379,8 @@ def _start_children(
     assert listening is not None
     console.line(
         f"  ftbridge run (pid {daemon.process.pid}) on a configuration built in code: robot "
-        f"(EGM) off, the tracker gives the pose; {options.encoding} payloads; recording to "
+        f"(EGM) into udp://{LOOPBACK}:{egm_port}, the tracker gives the pose; "
+        f"{options.encoding} payloads; recording to "
         f"{options.recording_dir}"
     )
     return (sim, daemon), where.origin_s, listening.group(1)

@@ -321,3 +321,51 @@ def test_the_identify_service_finds_the_payload_in_the_daemons_own_input(
     # The windows the report lists repeat the identification exactly; nothing was stored.
     assert again["report"]["payload"] == found
     assert not again["applied"]
+
+
+GARBAGE_SENDER = """
+import random, socket, sys
+port, count = int(sys.argv[1]), int(sys.argv[2])
+rng = random.Random(11)
+with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as udp:
+    for k in range(count):
+        size = (0, 1, 7, 64, 300)[k % 5]
+        udp.sendto(bytes(rng.getrandbits(8) for _ in range(size)), ("127.0.0.1", port))
+"""
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port: int = probe.getsockname()[1]
+        return port
+
+
+def test_malformed_datagrams_from_another_process_are_counted_and_change_nothing(
+    start_sim: Callable[..., SimProcess], tmp_path: Path
+) -> None:
+    egm_port = free_udp_port()
+    sim = start_sim("--start-at", "96", "--egm-to", f"127.0.0.1:{egm_port}")
+    config = write_config(tmp_path, sim, robot=True, extra=f"port = {egm_port}\n")
+    daemon = Daemon(config)
+    try:
+        time.sleep(1.0)
+        before = query_status(daemon.endpoint)
+        subprocess.run(
+            [sys.executable, "-c", GARBAGE_SENDER, str(egm_port), "200"], check=True, timeout=30
+        )
+        messages = subscribe(daemon.endpoint, 2.0)
+        after = query_status(daemon.endpoint)
+    finally:
+        daemon.stop()
+    sim.stop()
+
+    def egm(status: dict[str, Any]) -> dict[str, Any]:
+        return next(s for s in status["streams"] if s["name"].startswith("egm"))
+
+    # Every garbage datagram is counted under "malformed"; the stream goes on around them.
+    assert egm(after)["malformed"] - egm(before)["malformed"] == 200
+    assert egm(after)["accepted"] - egm(before)["accepted"] > 250  # 250 Hz, > 1 s
+    assert egm(after)["state"] == "streaming"
+    assert len(messages) > 1500
+    assert max(abs(f) for m in messages for f in m["force"]) < 0.5

@@ -207,9 +207,11 @@ def test_the_written_configuration_reads_back_as_the_one_built(tmp_path: Path) -
         state_dir=tmp_path / 'st"ate',  # a quote must survive the TOML string
         record_dir=tmp_path / "rec",
         encoding="json",
+        egm_port=40005,
     )
     assert parse_config(config_toml(config)) == config
-    assert not config.robot.enabled
+    assert (config.robot.host, config.robot.port) == ("127.0.0.1", 40005)
+    assert config.robot.controller_host == "127.0.0.1"
     assert config.services.allow_calibration_set
 
 
