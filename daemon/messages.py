@@ -287,6 +287,29 @@ class RecorderStatus:
 
 
 @dataclass(frozen=True, slots=True)
+class PipelineCounts:
+    """What the pipeline did with the F/T samples since start (``proto/ftbridge.proto``).
+
+    Every sample is counted once in ``processed`` and then once in ``published``,
+    ``uncalibrated`` or ``no_pose_yet``; the others count published samples by flag or
+    pose source.
+    """
+
+    processed: int = 0
+    published: int = 0
+    uncalibrated: int = 0
+    no_pose_yet: int = 0
+    pose_stale: int = 0
+    robot_pose: int = 0
+    sensor_saturated: int = 0
+    sensor_fault: int = 0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            _check_unsigned(getattr(self, f.name), f.name)
+
+
+@dataclass(frozen=True, slots=True)
 class Status:
     """The daemon's status, published at 1 Hz and on change."""
 
@@ -298,6 +321,7 @@ class Status:
     filter_id: str
     streams: tuple[StreamStatus, ...] = ()
     recorder: RecorderStatus | None = None
+    pipeline: PipelineCounts | None = None
 
     def __post_init__(self) -> None:
         _check_time(self.t_ns, "t_ns")
@@ -781,7 +805,8 @@ _PROTO_TYPES: dict[type[Message], type[Any]] = {
 }
 #: Every generated message class by its name, nested ones included.
 _PROTO_CLASSES: dict[str, type[Any]] = {
-    cls.__name__: cls for cls in (*_PROTO_TYPES.values(), pb.StreamStatus, pb.RecorderStatus)
+    cls.__name__: cls
+    for cls in (*_PROTO_TYPES.values(), pb.StreamStatus, pb.RecorderStatus, pb.PipelineCounts)
 }
 _PACKAGE = "ftbridge"
 _TYPES_BY_SCHEMA = {f"{_PACKAGE}.{cls.__name__}": cls for cls in MESSAGE_TYPES}

@@ -35,6 +35,7 @@ from ftbridge.daemon.history import HistorySnapshot, SampleHistory
 from ftbridge.daemon.messages import (
     Flag,
     Message,
+    PipelineCounts,
     PoseSource,
     RecorderStatus,
     SensorPose,
@@ -107,12 +108,12 @@ class PipelineSettings:
 
 @dataclass
 class PipelineCounters:
-    """What the pipeline did, for the status.
+    """What the pipeline did, for the status (:class:`~ftbridge.daemon.messages.PipelineCounts`).
 
     Every F/T sample is counted once in ``processed`` and then once in ``published`` (a
     compensated wrench went out), ``uncalibrated`` (no calibration) or ``no_pose_yet`` (no
-    pose has arrived since start): the status shows ``processed`` as the pipeline stream's
-    ``received``, ``published`` as ``accepted`` and the other two as ``dropped``.
+    pose has arrived since start): the status also shows ``processed`` as the pipeline
+    stream's ``received``, ``published`` as ``accepted`` and the other two as ``dropped``.
     """
 
     processed: int = 0
@@ -121,6 +122,8 @@ class PipelineCounters:
     robot_pose: int = 0
     uncalibrated: int = 0
     no_pose_yet: int = 0
+    saturated: int = 0
+    sensor_fault: int = 0
     tracker_samples: int = 0
     robot_samples: int = 0
 
@@ -369,9 +372,12 @@ class Pipeline:
         self.counters.processed += 1
 
         flags: set[Flag] = set()
-        saturated = getattr(stamped.payload, "saturated", False)
-        if saturated:
+        if getattr(stamped.payload, "saturated", False):
             flags.add(Flag.SENSOR_SATURATED)
+            self.counters.saturated += 1
+        if not getattr(stamped.payload, "healthy", True):  # a non-zero status word
+            flags.add(Flag.SENSOR_FAULT)
+            self.counters.sensor_fault += 1
         if seq < self._settle:
             flags.add(Flag.FILTER_SETTLING)
         filtered = self._filter_raw.step(raw)
@@ -490,6 +496,16 @@ class Pipeline:
             filter_id=_filter_id(self._settings),
             streams=tuple(streams),
             recorder=self._recorder.status() if self._recorder is not None else None,
+            pipeline=PipelineCounts(
+                processed=c.processed,
+                published=c.published,
+                uncalibrated=c.uncalibrated,
+                no_pose_yet=c.no_pose_yet,
+                pose_stale=c.stale_pose,
+                robot_pose=c.robot_pose,
+                sensor_saturated=c.saturated,
+                sensor_fault=c.sensor_fault,
+            ),
         )
 
 

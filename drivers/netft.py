@@ -49,6 +49,7 @@ from ftbridge.drivers.netft_codec import (
     RdtRecord,
     RdtRequest,
     RdtScaling,
+    RdtStatus,
     TcpCommand,
     counts_to_si,
     decode_calinfo_response,
@@ -171,6 +172,11 @@ class NetFtReading:
     def healthy(self) -> bool:
         """True when the status word is 0 (any set bit is a latched fault)."""
         return self.record.status == 0
+
+    @property
+    def saturated(self) -> bool:
+        """True when the saturation bit is set (latched until the threshold latch is reset)."""
+        return bool(self.record.status & RdtStatus.SATURATION)
 
 
 def _http_get(host: str, port: int, path: str, timeout_s: float) -> bytes:

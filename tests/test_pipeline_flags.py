@@ -1,0 +1,85 @@
+"""Sensor faults reach the outputs as flags and the status as counts.
+
+A Net F/T emulator on loopback whose source saturates on demand; the production driver
+reads it; the pipeline (uncalibrated: raw and filtered outputs only) publishes into a list.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from ftbridge.daemon.messages import Flag, Message, WrenchSample
+from ftbridge.daemon.pipeline import TOPIC_RAW, Pipeline
+from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
+from ftbridge.sim_devices.netft_emulator import NetFtEmulator, NetFtEmulatorConfig
+
+
+class SaturatingSource:
+    """A constant wrench that saturates while ``saturated`` is set."""
+
+    def __init__(self) -> None:
+        self.saturated = threading.Event()
+
+    def wrench_at(self, t_s: float) -> tuple[NDArray[np.float64], bool]:
+        return np.array([1.0, 2.0, 3.0, 0.1, 0.2, 0.3]), self.saturated.is_set()
+
+
+class ListSink:
+    def __init__(self) -> None:
+        self.raw: list[WrenchSample] = []
+
+    def publish(self, topic: str, sample: Message) -> None:
+        if topic == TOPIC_RAW:
+            assert isinstance(sample, WrenchSample)
+            self.raw.append(sample)
+
+
+@pytest.fixture
+def rig() -> Iterator[tuple[SaturatingSource, NetFtDriver, NetFtEmulator]]:
+    source = SaturatingSource()
+    with NetFtEmulator(source, NetFtEmulatorConfig(host="127.0.0.1")) as emulator:
+        host, rdt_port = emulator.rdt_address
+        _, http_port = emulator.http_address
+        with NetFtDriver(NetFtConfig(host, rdt_port=rdt_port, http_port=http_port)) as driver:
+            yield source, driver, emulator
+
+
+def run_for(pipeline: Pipeline, seconds: float) -> None:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        pipeline.turn(timeout_s=0.02)
+
+
+def test_saturation_and_a_faulted_status_word_are_flagged_and_counted(
+    rig: tuple[SaturatingSource, NetFtDriver, NetFtEmulator],
+) -> None:
+    source, driver, _ = rig
+    sink = ListSink()
+    pipeline = Pipeline(ft=driver, tracker=None, robot=None, calibration=None, sink=sink)
+    run_for(pipeline, 0.3)
+    clean = len(sink.raw)
+    source.saturated.set()
+    run_for(pipeline, 0.3)
+    source.saturated.clear()
+    driver.reset_threshold_latch()  # the device latches saturation until told otherwise
+    time.sleep(0.1)
+    run_for(pipeline, 0.3)
+
+    flagged = [s for s in sink.raw if Flag.SENSOR_SATURATED in s.flags]
+    faulted = [s for s in sink.raw if Flag.SENSOR_FAULT in s.flags]
+    assert clean > 100
+    assert not any(s.flags & {Flag.SENSOR_SATURATED, Flag.SENSOR_FAULT} for s in sink.raw[:clean])
+    assert len(flagged) > 100
+    assert faulted == flagged  # the saturation bit comes with the error summary bit
+    assert not sink.raw[-1].flags & {Flag.SENSOR_SATURATED, Flag.SENSOR_FAULT}  # recovered
+    counts = pipeline.status().pipeline
+    assert counts is not None
+    assert counts.sensor_saturated == len(flagged)
+    assert counts.sensor_fault == len(faulted)
+    assert counts.processed == len(sink.raw) == counts.uncalibrated
