@@ -1,4 +1,5 @@
-"""Sensor faults reach the outputs as flags and the status as counts.
+"""Faults seen by the pipeline: sensor faults reach the outputs as flags and the status as
+counts; a stalled pipeline stops the watchdog's pings.
 
 A Net F/T emulator on loopback whose source saturates on demand; the production driver
 reads it; the pipeline (uncalibrated: raw and filtered outputs only) publishes into a list.
@@ -6,9 +7,12 @@ reads it; the pipeline (uncalibrated: raw and filtered outputs only) publishes i
 
 from __future__ import annotations
 
+import os
+import socket
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +20,7 @@ from numpy.typing import NDArray
 
 from ftbridge.daemon.messages import Flag, Message, WrenchSample
 from ftbridge.daemon.pipeline import TOPIC_RAW, Pipeline
+from ftbridge.daemon.sd_notify import SdNotifier, Watchdog
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.sim_devices.netft_emulator import NetFtEmulator, NetFtEmulatorConfig
 
@@ -83,3 +88,46 @@ def test_saturation_and_a_faulted_status_word_are_flagged_and_counted(
     assert counts.sensor_saturated == len(flagged)
     assert counts.sensor_fault == len(faulted)
     assert counts.processed == len(sink.raw) == counts.uncalibrated
+
+
+def test_a_stalled_pipeline_stops_the_watchdog_pings_and_a_recovered_one_resumes_them(
+    rig: tuple[SaturatingSource, NetFtDriver, NetFtEmulator], tmp_path: Path
+) -> None:
+    _, driver, _ = rig
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as manager:
+        manager.bind(str(tmp_path / "notify"))
+        manager.settimeout(0.0)
+        environ = {"WATCHDOG_USEC": "100000", "WATCHDOG_PID": str(os.getpid())}
+        notifier = SdNotifier.from_environment({"NOTIFY_SOCKET": str(tmp_path / "notify")})
+        watchdog = Watchdog.from_environment(notifier, environ)
+        pipeline = Pipeline(
+            ft=driver,
+            tracker=None,
+            robot=None,
+            calibration=None,
+            sink=ListSink(),
+            on_turn=watchdog.kick,
+        )
+        stop = threading.Event()
+        worker = threading.Thread(target=pipeline.run, args=(stop,))
+        worker.start()
+        try:
+
+            def pings_within(seconds: float) -> int:
+                time.sleep(seconds)
+                count = 0
+                while True:
+                    try:
+                        count += manager.recv(64) == b"WATCHDOG=1"
+                    except BlockingIOError:
+                        return count
+
+            assert pings_within(0.5) >= 4  # every 50 ms while the loop turns
+            # A stall inside the loop (here: its lock held elsewhere, as a hung call would).
+            with pipeline._lock:
+                pings_within(0.06)  # at most the ping of the turn already under way
+                assert pings_within(0.4) == 0
+            assert pings_within(0.5) >= 4
+        finally:
+            stop.set()
+            worker.join()
