@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.deps-stamp
 PYTEST_ARGS ?=
 
-.PHONY: all demo test check lint typecheck pytest install bench proto clean
+.PHONY: all demo test check lint typecheck pytest install bench fuzz proto clean
 
 all: test
 
@@ -45,6 +45,10 @@ test: check pytest
 
 demo: install
 	$(BIN)/ftbridge demo
+
+# The nightly fuzz run: every decoder and the dataset reader, 50000 cases each (CI: 1000).
+fuzz: install
+	FTBRIDGE_FUZZ_EXAMPLES=50000 $(BIN)/pytest tests/test_fuzz.py -p no:cacheprovider
 
 bench: install
 	$(BIN)/python bench/estimator_bench.py
