@@ -303,6 +303,7 @@ class PipelineCounts:
     robot_pose: int = 0
     sensor_saturated: int = 0
     sensor_fault: int = 0
+    clock_steps: int = 0
 
     def __post_init__(self) -> None:
         for f in fields(self):

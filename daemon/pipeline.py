@@ -124,9 +124,14 @@ class PipelineCounters:
     no_pose_yet: int = 0
     saturated: int = 0
     sensor_fault: int = 0
+    clock_steps: int = 0
     tracker_samples: int = 0
     robot_samples: int = 0
 
+
+#: A change of UTC minus the monotonic clock beyond this between two looks is a step of the
+#: host's wall clock (ns); smaller changes are NTP slewing. Both are followed.
+_CLOCK_STEP_NS = 1_000_000
 
 #: How often the loop looks again while F/T samples wait for a late pose stream, s.
 _PENDING_POLL_S = 0.002
@@ -156,6 +161,9 @@ class Pipeline:
         Called once per turn of the loop (the systemd watchdog's kick).
     history : SampleHistory, optional
         Where the raw inputs are kept for the ``identify`` service.
+    utc_clock_ns : callable
+        The host's wall clock (:func:`time.time_ns`). Everything is timed on the monotonic
+        clock; only ``utc_ns`` comes from this one, its offset looked at once per status.
     """
 
     def __init__(
@@ -170,9 +178,11 @@ class Pipeline:
         settings: PipelineSettings | None = None,
         on_turn: Callable[[], object] | None = None,
         history: SampleHistory | None = None,
+        utc_clock_ns: Callable[[], int] = time.time_ns,
     ) -> None:
         self._ft = ft
         self._history = history
+        self._utc_clock_ns = utc_clock_ns
         self._tracker = tracker
         self._robot = robot
         self._sink = sink
@@ -199,7 +209,7 @@ class Pipeline:
         self._pending: collections.deque[Stamped[Any]] = collections.deque()
         self._newest_pose_host_ns = 0
         self._pose_lead_ns = int(self._settings.sync.max_extrapolation_s * 1e9 / 2)
-        self._utc_offset_ns = time.time_ns() - time.monotonic_ns()
+        self._utc_offset_ns = utc_clock_ns() - time.monotonic_ns()
         self._next_status_ns = 0
         self._calibration: Calibration | None = None
         self._compensator: GravityCompensator | None = None
@@ -282,11 +292,20 @@ class Pipeline:
         now_ns = time.monotonic_ns()
         if now_ns >= self._next_status_ns:
             self._next_status_ns = now_ns + int(self._settings.status_period_s * 1e9)
+            self._follow_wall_clock()
             status = self.status()
             self._sink.publish(TOPIC_STATUS, status)
             if self._recorder is not None:
                 self._recorder.record(TOPIC_STATUS, status, log_time_ns=status.t_ns)
         return done
+
+    def _follow_wall_clock(self) -> None:
+        """Take up a change of the wall clock (a step is counted) for ``utc_ns``."""
+        offset_ns = self._utc_clock_ns() - time.monotonic_ns()
+        with self._lock:
+            if abs(offset_ns - self._utc_offset_ns) > _CLOCK_STEP_NS:
+                self.counters.clock_steps += 1
+            self._utc_offset_ns = offset_ns
 
     def _process_ready(self, now_ns: int) -> int:
         """Process the pending F/T samples the pose streams have caught up with.
@@ -505,6 +524,7 @@ class Pipeline:
                 robot_pose=c.robot_pose,
                 sensor_saturated=c.saturated,
                 sensor_fault=c.sensor_fault,
+                clock_steps=c.clock_steps,
             ),
         )
 

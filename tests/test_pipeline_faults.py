@@ -19,7 +19,7 @@ import pytest
 from numpy.typing import NDArray
 
 from ftbridge.daemon.messages import Flag, Message, WrenchSample
-from ftbridge.daemon.pipeline import TOPIC_RAW, Pipeline
+from ftbridge.daemon.pipeline import TOPIC_RAW, Pipeline, PipelineSettings
 from ftbridge.daemon.sd_notify import SdNotifier, Watchdog
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.sim_devices.netft_emulator import NetFtEmulator, NetFtEmulatorConfig
@@ -131,3 +131,37 @@ def test_a_stalled_pipeline_stops_the_watchdog_pings_and_a_recovered_one_resumes
         finally:
             stop.set()
             worker.join()
+
+
+def test_a_wall_clock_step_moves_utc_only_and_is_counted(
+    rig: tuple[SaturatingSource, NetFtDriver, NetFtEmulator],
+) -> None:
+    _, driver, _ = rig
+    step_ns = [0]
+
+    def wall_clock_ns() -> int:  # the host's wall clock, which NTP may step
+        return time.time_ns() + step_ns[0]
+
+    sink = ListSink()
+    pipeline = Pipeline(
+        ft=driver,
+        tracker=None,
+        robot=None,
+        calibration=None,
+        sink=sink,
+        settings=PipelineSettings(status_period_s=0.05),
+        utc_clock_ns=wall_clock_ns,
+    )
+    run_for(pipeline, 0.3)
+    step_ns[0] = 3600 * 10**9  # an hour forward
+    run_for(pipeline, 0.3)
+
+    t = np.array([s.t_ns for s in sink.raw])
+    offsets = np.array([s.utc_ns for s in sink.raw]) - t
+    assert np.all(np.diff(t) > 0)  # the time base never notices
+    jumps = np.flatnonzero(np.abs(np.diff(offsets)) > 1_000_000)
+    assert len(jumps) == 1
+    assert offsets[jumps[0] + 1] - offsets[jumps[0]] == pytest.approx(3600e9, abs=1e6)
+    counts = pipeline.status().pipeline
+    assert counts is not None
+    assert counts.clock_steps == 1
