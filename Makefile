@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.deps-stamp
 PYTEST_ARGS ?=
 
-.PHONY: all demo test check lint typecheck pytest install bench fuzz proto clean
+.PHONY: all demo test check lint typecheck pytest install bench fuzz soak proto clean
 
 all: test
 
@@ -49,6 +49,10 @@ demo: install
 # The nightly fuzz run: every decoder and the dataset reader, 50000 cases each (CI: 1000).
 fuzz: install
 	FTBRIDGE_FUZZ_EXAMPLES=50000 $(BIN)/pytest tests/test_fuzz.py -p no:cacheprovider
+
+# 30 minutes of the daemon at 1000 Hz with device faults every 4 s (bench/soak-results.json).
+soak: install
+	$(BIN)/python bench/soak.py --duration 1800
 
 bench: install
 	$(BIN)/python bench/estimator_bench.py

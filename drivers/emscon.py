@@ -46,7 +46,8 @@ counted in :meth:`EmsconDriver.stats`, never raised.
 
 ``Stamped.sequence`` is the driver's running count of samples: TCP neither loses nor
 reorders, and the tracker has no record counter. Records the tracker itself skipped show
-as steps of its clock larger than the time separation (``EmsconStats.record_gaps``).
+as steps of its clock larger than the time separation (``EmsconStats.record_gaps``); the
+health's ``gaps`` counts them.
 
 Malformed input
 ---------------
@@ -81,7 +82,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from ftbridge.drivers.base import Decoded, DriverBase, DriverError, DriverOptions
+from ftbridge.drivers.base import Decoded, DriverBase, DriverError, DriverHealth, DriverOptions
 from ftbridge.drivers.emscon_codec import (
     METRES_PER_LENGTH_UNIT,
     AngleUnit,
@@ -425,6 +426,12 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
         """A snapshot of the session counters."""
         with self._counts_lock:
             return dataclasses.replace(self._counts, beam_broken=self._beam_broken)
+
+    def health(self) -> DriverHealth:
+        """The base's health, with the records the tracker skipped counted as ``gaps``
+        (TCP itself loses nothing; the tracker's clock shows what it never sent)."""
+        health = super().health()
+        return dataclasses.replace(health, gaps=health.gaps + self.stats().record_gaps)
 
     def _count(self, **increments: int) -> None:
         with self._counts_lock:

@@ -412,7 +412,7 @@ def test_records_the_tracker_skipped_are_counted_as_gaps(stack: ExitStack) -> No
     assert sorted(set(steps.tolist())) == [PERIOD_NS, 6 * PERIOD_NS]
     assert driver.stats().record_gaps == 5
     assert emulator.stats().results_skipped == 5
-    assert driver.health().gaps == 0  # TCP loses nothing: the sequence has no gaps
+    assert driver.health().gaps == 5  # the status shows what the tracker never sent
 
 
 def test_out_of_place_packets_are_counted_and_streaming_goes_on(stack: ExitStack) -> None:
