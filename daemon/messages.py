@@ -74,6 +74,7 @@ class Flag(enum.StrEnum):
     SENSOR_FAULT = "sensor_fault"
     FILTER_SETTLING = "filter_settling"
     UNCALIBRATED = "uncalibrated"
+    INPUT_GAP = "input_gap"
 
 
 # --- validation ------------------------------------------------------------------------
@@ -304,6 +305,7 @@ class PipelineCounts:
     sensor_saturated: int = 0
     sensor_fault: int = 0
     clock_steps: int = 0
+    input_gaps: int = 0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -547,6 +549,7 @@ _ENUM_NUMBERS: dict[type[enum.Enum], dict[Any, int]] = {
         Flag.SENSOR_FAULT: pb.FLAG_SENSOR_FAULT,
         Flag.FILTER_SETTLING: pb.FLAG_FILTER_SETTLING,
         Flag.UNCALIBRATED: pb.FLAG_UNCALIBRATED,
+        Flag.INPUT_GAP: pb.FLAG_INPUT_GAP,
     },
     PoseStatus: {
         PoseStatus.OK: pb.TRACKER_POSE_STATUS_OK,

@@ -125,6 +125,7 @@ class PipelineCounters:
     saturated: int = 0
     sensor_fault: int = 0
     clock_steps: int = 0
+    input_gaps: int = 0
     tracker_samples: int = 0
     robot_samples: int = 0
 
@@ -205,6 +206,8 @@ class Pipeline:
         self._seq = 0
         self._last_pose: SyncedPose | None = None
         self._last_raw = np.zeros(6)
+        self._last_ft_device_ns: int | None = None
+        self._ft_period_ns: int | None = None
         self._last_compensated = np.zeros(6)
         self._pending: collections.deque[Stamped[Any]] = collections.deque()
         self._newest_pose_host_ns = 0
@@ -331,6 +334,25 @@ class Pipeline:
             done += 1
         return done
 
+    def _follow_device_clock(self, device_ns: int) -> bool:
+        """True when F/T samples are missing before the one at ``device_ns``.
+
+        The sample period is the shortest step of the device clock seen (its clock counts
+        samples, so steps are whole periods); a step beyond 1.5 periods lost samples. A
+        step back (the device restarted its counter) starts the estimate again.
+        """
+        last, period = self._last_ft_device_ns, self._ft_period_ns
+        self._last_ft_device_ns = device_ns
+        if last is None:
+            return False
+        step = device_ns - last
+        if step <= 0:
+            self._ft_period_ns = None
+            return False
+        self._ft_period_ns = step if period is None else min(period, step)
+        # missing  <=>  step > 1.5 period
+        return period is not None and 2 * step > 3 * period
+
     def _take_poses(self) -> None:
         if self._tracker is not None:
             for s in self._tracker.drain():
@@ -397,6 +419,9 @@ class Pipeline:
         if not getattr(stamped.payload, "healthy", True):  # a non-zero status word
             flags.add(Flag.SENSOR_FAULT)
             self.counters.sensor_fault += 1
+        if device is not None and self._follow_device_clock(device):
+            flags.add(Flag.INPUT_GAP)
+            self.counters.input_gaps += 1
         if seq < self._settle:
             flags.add(Flag.FILTER_SETTLING)
         filtered = self._filter_raw.step(raw)
@@ -525,6 +550,7 @@ class Pipeline:
                 sensor_saturated=c.saturated,
                 sensor_fault=c.sensor_fault,
                 clock_steps=c.clock_steps,
+                input_gaps=c.input_gaps,
             ),
         )
 

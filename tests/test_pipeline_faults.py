@@ -165,3 +165,22 @@ def test_a_wall_clock_step_moves_utc_only_and_is_counted(
     counts = pipeline.status().pipeline
     assert counts is not None
     assert counts.clock_steps == 1
+
+
+def test_lost_sensor_records_flag_the_next_sample_as_an_input_gap(
+    rig: tuple[SaturatingSource, NetFtDriver, NetFtEmulator],
+) -> None:
+    _, driver, emulator = rig
+    sink = ListSink()
+    pipeline = Pipeline(ft=driver, tracker=None, robot=None, calibration=None, sink=sink)
+    run_for(pipeline, 0.3)
+    before = len(sink.raw)
+    emulator.skip_next(5)
+    run_for(pipeline, 0.3)
+
+    flagged = [k for k, s in enumerate(sink.raw) if Flag.INPUT_GAP in s.flags]
+    counts = pipeline.status().pipeline
+    assert counts is not None
+    assert counts.input_gaps == len(flagged) >= 1
+    assert any(k >= before for k in flagged)  # the skipped records, at least
+    assert driver.health().gaps >= 5
