@@ -232,9 +232,11 @@ class Pipeline:
 
         The pose streams the calibration can turn into a sensor pose are used: the tracker
         with ``A_T_S``, the robot with ``A_F_S`` (and ``A_LT_B`` beside the tracker). Without
-        a calibration no pose is served and nothing is compensated.
+        a calibration no pose is served and nothing is compensated. When only the payload
+        changes (``tare``, ``identify`` on known frames) the synchroniser and its pose
+        history are kept, so the pose stays continuous.
         """
-        sync = None
+        frames: SyncFrames | None = None
         has_tracker = has_robot = False
         if calibration is not None:
             has_tracker = self._tracker is not None and calibration.A_T_S is not None
@@ -242,18 +244,18 @@ class Pipeline:
             if has_tracker and has_robot and calibration.A_LT_B is None:
                 has_robot = False  # without A_LT_B the robot cannot stand in for the tracker
             if has_tracker or has_robot:
-                sync = PoseSynchroniser(
-                    SyncFrames(
-                        A_T_S=calibration.A_T_S if has_tracker else None,
-                        A_F_S=calibration.A_F_S if has_robot else None,
-                        A_LT_B=calibration.A_LT_B if has_tracker and has_robot else None,
-                    ),
-                    self._settings.sync,
+                frames = SyncFrames(
+                    A_T_S=calibration.A_T_S if has_tracker else None,
+                    A_F_S=calibration.A_F_S if has_robot else None,
+                    A_LT_B=calibration.A_LT_B if has_tracker and has_robot else None,
                 )
         with self._lock:
+            if frames is None:
+                self._sync = None
+            elif self._sync is None or not _same_frames(self._sync.frames, frames):
+                self._sync = PoseSynchroniser(frames, self._settings.sync)
             self._calibration = calibration
             self._compensator = GravityCompensator(calibration.payload) if calibration else None
-            self._sync = sync
             self._use_tracker, self._use_robot = has_tracker, has_robot
             self._filter_ext.reset()
 
@@ -553,6 +555,15 @@ class Pipeline:
                 input_gaps=c.input_gaps,
             ),
         )
+
+
+def _same_frames(a: SyncFrames, b: SyncFrames) -> bool:
+    """True when both hold the same transforms (None where the other has None)."""
+    pairs = ((a.A_T_S, b.A_T_S), (a.A_F_S, b.A_F_S), (a.A_LT_B, b.A_LT_B))
+    return all(
+        (x is None and y is None) or (x is not None and y is not None and np.array_equal(x, y))
+        for x, y in pairs
+    )
 
 
 def _filter_id(settings: PipelineSettings) -> str:

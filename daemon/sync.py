@@ -465,6 +465,11 @@ class PoseSynchroniser:
         self._stale = 0
         self._extrapolated = 0
 
+    @property
+    def frames(self) -> SyncFrames:
+        """The transforms this synchroniser applies."""
+        return self._frames
+
     @classmethod
     def from_global_model(
         cls, model: GlobalModelFit, A_T_S: ArrayLike, config: SyncConfig | None = None

@@ -68,7 +68,7 @@ from ftbridge.drivers.emscon_codec import (
 from ftbridge.drivers.netft import NetFtReading
 from ftbridge.drivers.netft_codec import RdtRecord
 from ftbridge.estimator.dataset import Dataset, write_dataset
-from ftbridge.estimator.frames import pose_from_xyz_quat
+from ftbridge.estimator.frames import make_transform, pose_from_xyz_quat
 from ftbridge.sim_devices.scenario import load_scenario
 from ftbridge.sim_devices.world import World
 
@@ -420,3 +420,41 @@ def test_replay_never_overwrites_a_file(tmp_path: Path) -> None:
     with pytest.raises(RecordingWriteError, match=r"out\.mcap: cannot create"):
         run_replay(path, config=Config(), calibration=None, out_mcap=existing)
     assert existing.read_bytes() == b"keep me"
+
+
+@pytest.mark.parametrize("frames_change", [False, True])
+def test_a_new_payload_on_the_same_frames_keeps_the_pose_continuous(frames_change: bool) -> None:
+    world = paper_world(seed=3)
+    config = Config()
+    sink = ListSink()
+    tracker, robot = build_pose_drivers(config)
+    truth = truth_calibration(world)
+    samples = driver_samples(world.sample_dataset(end_s=1.0), np.random.default_rng(5))
+    pipeline = Pipeline(
+        ft=build_ft_driver(config),
+        tracker=tracker,
+        robot=robot,
+        calibration=truth,
+        sink=sink,
+        settings=pipeline_settings(config),
+    )
+    before = 0
+    for k, (rank, stamped) in enumerate(samples):
+        if k == len(samples) // 2:  # a tare or an identify result put into use
+            payload = dataclasses.replace(truth.payload, weight_N=truth.payload.weight_N + 1.0)
+            changed = dataclasses.replace(truth, payload=payload)
+            if frames_change:
+                assert truth.A_T_S is not None
+                moved = truth.A_T_S @ make_transform(np.eye(3), [0.0, 0.0, 1e-4])
+                changed = dataclasses.replace(changed, A_T_S=moved)
+            before = pipeline.counters.no_pose_yet
+            pipeline.set_calibration(changed)
+        if rank == 0:
+            pipeline.add_tracker_sample(stamped)
+        elif rank == 1:
+            pipeline.add_robot_sample(stamped)
+        else:
+            pipeline.process_ft_sample(stamped)
+    after = pipeline.counters.no_pose_yet - before
+    # New frames need a new pose history: the samples up to the next tracker pose have none.
+    assert (after > 0) == frames_change
