@@ -464,6 +464,14 @@ def _status_lines(cell: CellSnapshot) -> list[str]:
         )
         if stream.last_error:
             lines.append(f"    {stream.name} last error: {stream.last_error}")
+    counts = status.pipeline
+    if counts is not None:
+        lines.append(
+            f"  pipeline     processed {counts.processed}  published {counts.published}  "
+            f"stale {counts.pose_stale}  robot {counts.robot_pose}  input gaps "
+            f"{counts.input_gaps}  saturated {counts.sensor_saturated}  fault "
+            f"{counts.sensor_fault}  clock steps {counts.clock_steps}"
+        )
     recorder = status.recorder
     if recorder is None:
         lines.append("  recorder     not reported")

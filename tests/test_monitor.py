@@ -21,6 +21,7 @@ from ftbridge.daemon.messages import (
     Flag,
     MessageDecodeError,
     PayloadEncoding,
+    PipelineCounts,
     PoseSource,
     RecorderStatus,
     SensorPose,
@@ -86,6 +87,7 @@ STATUS = Status(
         stream("tracker", "reconnecting", 0.0, gaps=17, last_error="connection refused"),
     ),
     recorder=RecorderStatus("recording", "/var/lib/ftbridge/a.mcap", 1, 12345, 0, 4_500_000),
+    pipeline=PipelineCounts(processed=5000, published=4990, no_pose_yet=10, pose_stale=3),
 )
 
 
@@ -301,6 +303,8 @@ GOLDEN = [
     "  netft        running        1000.0    0.001        2        1          4",
     "  tracker      reconnecting      0.0    0.001       17        0          0",
     "    tracker last error: connection refused",
+    "  pipeline     processed 5000  published 4990  stale 3  robot 0  input gaps 0  saturated 0"
+    "  fault 0  clock steps 0",
     "  recorder     recording  written 12345  dropped 0  files 1  4.5 MB  /var/lib/ftbridge/a.mcap",
     "  received     compensated 999.8 Hz  raw 1000.1 Hz  pose 1000.0 Hz  status 1.0 Hz",
     "  compensated  |F|    12.305 N  (last 5 s: 11.002 .. 13.201 N)",
