@@ -14,9 +14,10 @@ from types import FrameType
 
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.config import Config, load_config
-from ftbridge.daemon.demo import DEFAULT_LISTEN as DEMO_LISTEN
-from ftbridge.daemon.demo import DEFAULT_OUT_DIR as DEMO_OUT_DIR
-from ftbridge.daemon.demo import DemoOptions, run_demo
+from ftbridge.daemon.demo import run_demo
+from ftbridge.daemon.demo_plan import DEFAULT_LISTEN as DEMO_LISTEN
+from ftbridge.daemon.demo_plan import DEFAULT_OUT_DIR as DEMO_OUT_DIR
+from ftbridge.daemon.demo_plan import DemoOptions
 from ftbridge.daemon.identify_command import run_identify
 from ftbridge.daemon.interchange import export_recording, import_dataset
 from ftbridge.daemon.monitor import DEFAULT_CONNECT, run_monitor

@@ -20,21 +20,20 @@ import numpy as np
 import pytest
 
 from ftbridge.daemon.config import NetFtSection, TrackerSection, parse_config
-from ftbridge.daemon.demo import (
+from ftbridge.daemon.console import Console
+from ftbridge.daemon.demo import run_demo
+from ftbridge.daemon.demo_children import parse_sim_lines
+from ftbridge.daemon.demo_figures import after_stale, stale_episodes
+from ftbridge.daemon.demo_plan import (
     QUICK_DURATION_S,
     QUICK_START_AT_S,
-    Console,
     DemoError,
     DemoOptions,
-    Stream,
-    after_stale,
     config_toml,
     demo_config,
-    parse_sim_lines,
     plan_demo,
-    run_demo,
-    stale_episodes,
 )
+from ftbridge.daemon.demo_streams import Stream
 from ftbridge.daemon.plot import WrenchTrace, plot_raw_vs_compensated
 from ftbridge.daemon.recording_reader import Recording
 from ftbridge.errors import ConfigError
