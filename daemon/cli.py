@@ -80,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME",
         help="switch on a scenario effect with the file's parameters (repeatable)",
     )
+    sim.add_argument(
+        "--send-log", type=Path, metavar="PATH", help="write each RDT record's send time (.npz)"
+    )
     run = sub.add_parser("run", help="run the bridge daemon")
     run.add_argument("--config", type=Path, required=True, help="the TOML configuration")
     run.add_argument("--listen", help="zenoh listen endpoint (default tcp/127.0.0.1:7447)")
@@ -239,6 +242,7 @@ def _sim_options(args: argparse.Namespace) -> SimOptions:
         start_at_s=args.start_at,
         effects=tuple(args.effect),
         addresses=addresses,
+        send_log=args.send_log,
     )
 
 

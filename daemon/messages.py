@@ -127,6 +127,10 @@ class WrenchSample:
     pose_source : PoseSource
         Source of the pose the gravity load was computed with.
     flags : frozenset of Flag
+    sensor_seq : int
+        The sensor's own counter of this sample as on the wire (Net F/T ``ft_sequence``,
+        CAN sample number, CANopen counter; it wraps), joining the output to the device's
+        record; 0 when unknown.
     """
 
     seq: int
@@ -137,9 +141,11 @@ class WrenchSample:
     torque: tuple[float, ...]
     pose_source: PoseSource
     flags: frozenset[Flag] = frozenset()
+    sensor_seq: int = 0
 
     def __post_init__(self) -> None:
         _check_unsigned(self.seq, "seq")
+        _check_unsigned(self.sensor_seq, "sensor_seq")
         _check_time(self.t_ns, "t_ns")
         _check_time(self.utc_ns, "utc_ns")
         _check_vector(self.force, (3,), "force")

@@ -185,6 +185,8 @@ class Pipeline:
         )
         self._settle = _settling_samples(self._settings.kalman)
         self._seq = 0
+        #: The device counter of the sample being processed, published as ``sensor_seq``.
+        self._sensor_seq = 0
         self._last_pose: SyncedPose | None = None
         self._last_raw = np.zeros(6)
         self._last_compensated = np.zeros(6)
@@ -346,6 +348,7 @@ class Pipeline:
         utc_ns = t_ns + self._utc_offset_ns
         raw = stamped.payload.wrench
         self._last_raw = raw
+        self._sensor_seq = stamped.sequence
         seq = self._seq
         self._seq += 1
         self.counters.processed += 1
@@ -423,7 +426,7 @@ class Pipeline:
     ) -> None:
         fx, fy, fz, tx, ty, tz = wrench.tolist()
         sample = WrenchSample(
-            seq, t_ns, utc_ns, "sensor", (fx, fy, fz), (tx, ty, tz), source, flags
+            seq, t_ns, utc_ns, "sensor", (fx, fy, fz), (tx, ty, tz), source, flags, self._sensor_seq
         )
         self._sink.publish(topic, sample)
         if self._recorder is not None:

@@ -7,6 +7,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from types import FrameType
 from typing import TextIO
 
@@ -44,6 +45,8 @@ class SimOptions:
     #: Effects to switch on, with the parameters the scenario file gives them.
     effects: tuple[str, ...] = ()
     addresses: CellAddresses = field(default_factory=CellAddresses)
+    #: Write the Net F/T send time of every RDT record here (``.npz``) when the sim stops.
+    send_log: Path | None = None
 
 
 def run_sim(
@@ -64,6 +67,8 @@ def run_sim(
         raise ConfigError(f"--effect: {err}") from err
     if not 0.0 <= options.start_at_s < 1e6:
         raise ConfigError(f"--start-at: expected seconds >= 0, got {options.start_at_s!r}")
+    if options.send_log is not None and not options.send_log.parent.is_dir():
+        raise ConfigError(f"--send-log: the folder {str(options.send_log.parent)!r} does not exist")
     world = World(scenario, seed=options.seed, start_s=time.monotonic() - options.start_at_s)
     if threading.current_thread() is threading.main_thread():
 
@@ -81,6 +86,7 @@ def run_sim(
         )
         for line in cell.describe():
             print(f"  {line}", file=out)
+        send_log = cell.netft.log_sends() if options.send_log is not None else None
         print("ready", file=out, flush=True)
         deadline = None if options.duration_s is None else time.monotonic() + options.duration_s
         while not stop.is_set():
@@ -90,4 +96,7 @@ def run_sim(
             stop.wait(1.0 if remaining is None else min(remaining, 1.0))
         for line in cell.stats_lines():
             print(f"  stats {line}", file=out)
+    if send_log is not None and options.send_log is not None:
+        records = send_log.write(options.send_log)
+        print(f"  send log: {records} records -> {options.send_log}", file=out)
     print("ftbridge sim: stopped", file=out, flush=True)

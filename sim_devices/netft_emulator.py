@@ -28,6 +28,9 @@ Device model
 - The wrench comes from a :class:`WrenchSource` in N and N*m; the box quantises it with its
   configured counts-per-unit and units.
 
+For latency measurements :meth:`NetFtEmulator.log_sends` notes when each datagram was sent
+(:mod:`ftbridge.sim_devices.send_log`); the wire format is unchanged.
+
 Fault hooks for tests: :meth:`NetFtEmulator.skip_next` (records produced but never sent:
 the driver sees an ``ft_sequence`` gap), :meth:`NetFtEmulator.duplicate_next` and
 :meth:`NetFtEmulator.inject_datagram` (any bytes to the current client).
@@ -80,6 +83,7 @@ from ftbridge.drivers.netft_codec import (
     format_netftcalapi,
     si_to_counts,
 )
+from ftbridge.sim_devices.send_log import RdtSendLog
 
 FloatArray = NDArray[np.float64]
 Address = tuple[str, int]
@@ -479,6 +483,7 @@ class NetFtEmulator:
         self._requests = 0
         self._malformed_requests = 0
         self._closed = False
+        self._send_log: RdtSendLog | None = None
 
     # --- lifecycle ---------------------------------------------------------------------
 
@@ -617,6 +622,12 @@ class NetFtEmulator:
                 calinfo_requests=self._tcp.calinfo_requests,
             )
 
+    def log_sends(self) -> RdtSendLog:
+        """Note the send time of every datagram from now on (see
+        :mod:`ftbridge.sim_devices.send_log`); returns the log being filled."""
+        log = self._send_log = RdtSendLog()
+        return log
+
     # --- fault hooks -------------------------------------------------------------------
 
     def skip_next(self, count: int = 1) -> None:
@@ -646,7 +657,10 @@ class NetFtEmulator:
                 client, datagrams = self.stream.due(time.monotonic())
                 next_due_s = self.stream.next_due_s()
             if client is not None:
+                send_log = self._send_log
                 for datagram in datagrams:
+                    if send_log is not None:
+                        send_log.stamp(datagram)
                     try:
                         udp.sendto(datagram, client)
                     except OSError as err:  # a full socket buffer or a vanished route

@@ -1,0 +1,313 @@
+"""The daemon end to end: throughput, per-sample latency, CPU and memory, and accuracy.
+
+Three processes on loopback, as in production: ``ftbridge sim`` (the virtual cell of the
+paper scenario, in its free rotation), ``ftbridge run`` (the daemon, with the scenario's
+true calibration) and ``bench/latency_subscriber.py`` (a zenoh subscriber of
+``wrench/compensated``). Per run:
+
+- the sim logs the CLOCK_MONOTONIC send time of every RDT record (``--send-log``; the wire
+  format is unchanged), the daemon publishes each wrench with the sensor's ``ft_sequence``
+  (``sensor_seq``), and the subscriber notes its receive time on the same host-wide clock:
+  the join on ``ft_sequence`` is the latency of each sample, sensor socket to subscriber
+  callback, through the daemon's receive thread, queue, pipeline and zenoh;
+- sent = the records the emulator sent between 1 s after the subscriber began listening
+  and 1 s before it stopped (so nothing in flight at either edge counts as lost);
+  received = those the subscriber got; dropped = sent - received;
+- CPU (share of one core) and RSS of the daemon from ``/proc`` once a second, next to the
+  sim's and the whole machine's busy share over the same seconds (the machine is shared);
+- accuracy (the 1000 Hz run): the compensated wrench against what an exact gravity
+  compensator leaves of the true load (the inertial load of the motion, which the paper's
+  model does not remove), averaged over 50 ms windows, after the filter's first 3 s;
+  samples flagged ``pose_stale`` are counted and left out.
+
+Usage::
+
+    python bench/e2e_bench.py [--duration S] [--modes 1000,7000,7000_buffered] [--json P]
+
+60 s per mode is the full setting of the issue; ``make bench`` uses a shorter one to stay
+within its time budget and says which in ``results.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from proc_stats import CpuSampler
+
+from ftbridge.daemon.calibration import Calibration, CalibrationStore
+from ftbridge.estimator.payload import gravity_wrench
+from ftbridge.sim_devices.scenario import load_scenario
+from ftbridge.sim_devices.send_log import join_latencies, read_send_log
+from ftbridge.sim_devices.world import World
+
+FTBRIDGE = str(Path(sys.executable).with_name("ftbridge"))
+SUBSCRIBER = Path(__file__).resolve().with_name("latency_subscriber.py")
+#: Seconds into the paper scenario where the runs start: the free rotation (its Fig. 7).
+START_AT_S = 93.0
+SEED = 0
+#: Records sent this close to either end of the listening window are not counted.
+EDGE_S = 1.0
+#: Leading seconds the accuracy leaves out: the paper's slow filter settling from zero.
+SETTLE_S = 3.0
+#: Window of the accuracy figures, s.
+WINDOW_S = 0.05
+
+
+@dataclass(frozen=True)
+class Mode:
+    name: str
+    rate_hz: int
+    rdt_mode: str  # "realtime" or "buffered"
+
+
+MODES = {
+    "1000": Mode("1000", 1000, "realtime"),
+    "7000": Mode("7000", 7000, "realtime"),
+    "7000_buffered": Mode("7000_buffered", 7000, "buffered"),
+}
+
+
+def _wait_for(stream: Any, pattern: str, what: str, seen: list[str]) -> re.Match[str]:
+    for line in stream:
+        seen.append(line.rstrip())
+        match = re.search(pattern, line)
+        if match:
+            return match
+    raise RuntimeError(f"{what} ended before printing {pattern!r}: {seen[-20:]}")
+
+
+def _stop(process: subprocess.Popen[str]) -> tuple[str, str]:
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+    try:
+        return process.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        return process.communicate()
+
+
+def _config(folder: Path, world: World, sim_lines: list[str], mode: Mode) -> Path:
+    """The daemon's configuration for the sim's ports, with the true calibration stored."""
+    text = "\n".join(sim_lines)
+    rdt = re.search(r"netft rdt udp://([\d.]+):(\d+)", text)
+    http = re.search(r"http://[\d.]+:(\d+)", text)
+    emscon = re.search(r"emscon tcp://[\d.]+:(\d+)", text)
+    if rdt is None or http is None or emscon is None:
+        raise RuntimeError(f"ftbridge sim did not print its addresses: {sim_lines}")
+    truth = world.truth
+    state = folder / "state"
+    CalibrationStore(state).replace(
+        Calibration(truth.payload, truth.A_F_S, truth.A_LT_B, truth.A_T_S, source="truth"),
+        expected_version=0,
+    )
+    path = folder / "ftbridge.toml"
+    path.write_text(
+        f"""
+[cell]
+name = "bench"
+[state]
+dir = "{state}"
+[filter]
+rate_hz = {float(mode.rate_hz)}
+[netft]
+host = "{rdt.group(1)}"
+rdt_port = {rdt.group(2)}
+http_port = {http.group(1)}
+mode = "{mode.rdt_mode}"
+[tracker]
+host = "{rdt.group(1)}"
+port = {emscon.group(1)}
+[robot]
+enabled = false
+"""
+    )
+    return path
+
+
+def _percentiles_ms(latency_ns: np.ndarray) -> dict[str, float]:
+    if latency_ns.size == 0:
+        return {"p50": float("nan"), "p99": float("nan"), "p999": float("nan"), "max": 0.0}
+    p50, p99, p999 = np.percentile(latency_ns / 1e6, [50.0, 99.0, 99.9]).tolist()
+    return {"p50": p50, "p99": p99, "p999": p999, "max": float(latency_ns.max() / 1e6)}
+
+
+def _summary(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {}
+    p50, p90 = np.percentile(values, [50.0, 90.0]).tolist()
+    return {"median": p50, "p90": p90, "max": max(values)}
+
+
+def accuracy(world: World, received: dict[str, np.ndarray], rate_hz: int) -> dict[str, Any]:
+    """Compensated wrench against what an exact gravity compensator leaves, 50 ms windows."""
+    t_ns = received["t_ns"]
+    order = np.argsort(t_ns)
+    t_ns = t_ns[order]
+    keep = (t_ns - t_ns[0] > SETTLE_S * 1e9) & ~received["stale"][order]
+    force = received["force"][order][keep]
+    torque = received["torque"][order][keep]
+    times = t_ns[keep]
+    stale = int(received["stale"][order][t_ns - t_ns[0] > SETTLE_S * 1e9].sum())
+    payload = world.truth.payload
+    expected = np.empty((times.size, 6))
+    for k, t in enumerate(times):
+        tw = world.to_world_time(t / 1e9)
+        expected[k] = world.true_load_wrench(tw) - gravity_wrench(
+            payload, world.true_sensor_pose(tw)[:3, :3]
+        )
+    error = np.hstack([force, torque]) - expected
+    per_window = max(1, round(WINDOW_S * rate_hz))
+    windows = error.shape[0] // per_window
+    means = error[: windows * per_window].reshape(windows, per_window, 6).mean(axis=1)
+    f_norm = np.linalg.norm(means[:, :3], axis=1)
+    t_norm = np.linalg.norm(means[:, 3:], axis=1)
+    return {
+        "force_rms": float(np.sqrt(np.mean(f_norm**2))),
+        "force_max": float(f_norm.max()),
+        "torque_rms": float(np.sqrt(np.mean(t_norm**2))),
+        "torque_max": float(t_norm.max()),
+        "units": "N and N*m, norm of the 3-vector error of each 50 ms window mean",
+        "windows": int(windows),
+        "samples": int(times.size),
+        "stale_samples_left_out": stale,
+    }
+
+
+def run_mode(mode: Mode, duration_s: float, folder: Path, with_accuracy: bool) -> dict[str, Any]:
+    """One three-process run; the measurements of :mod:`e2e_bench` for ``mode``."""
+    send_log = folder / "send.npz"
+    received_path = folder / "received.npz"
+    sim = subprocess.Popen(
+        [
+            FTBRIDGE, "sim", "--seed", str(SEED), "--start-at", str(START_AT_S),
+            "--netft-rate", str(mode.rate_hz), "--send-log", str(send_log),
+            "--duration", str(duration_s + 120),
+        ],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    daemon: subprocess.Popen[str] | None = None
+    try:
+        sim_lines: list[str] = []
+        _wait_for(sim.stdout, r"^ready$", "ftbridge sim", sim_lines)
+        origin = re.search(r"world clock starts at monotonic ([0-9.e+]+) s", sim_lines[0])
+        if origin is None:
+            raise RuntimeError(f"ftbridge sim did not print its clock: {sim_lines}")
+        world = World(load_scenario("paper"), seed=SEED, start_s=float(origin.group(1)))
+        config = _config(folder, world, sim_lines, mode)
+        daemon = subprocess.Popen(
+            [FTBRIDGE, "run", "--config", str(config), "--listen", "tcp/127.0.0.1:0"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        daemon_lines: list[str] = []
+        endpoint = _wait_for(
+            daemon.stderr, r"on (tcp/127\.0\.0\.1:\d+)", "ftbridge run", daemon_lines
+        ).group(1)
+        subscriber = subprocess.Popen(
+            [sys.executable, str(SUBSCRIBER), endpoint, str(duration_s), str(received_path)],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        _wait_for(subscriber.stdout, r"^listening", "the subscriber", [])
+        sampler = CpuSampler({"daemon": daemon.pid, "sim": sim.pid, "subscriber": subscriber.pid})
+        sampler.start()
+        began = time.monotonic()
+        _, err = subscriber.communicate(timeout=duration_s + 120)
+        sampled_s = time.monotonic() - began
+        sampler.stop()
+        if subscriber.returncode != 0:
+            raise RuntimeError(f"the subscriber failed: {err}")
+    finally:
+        if daemon is not None:
+            _stop(daemon)
+        sim_out, sim_err = _stop(sim)
+    if sim.returncode != 0:
+        raise RuntimeError(f"ftbridge sim failed: {sim_err}")
+    sent_log = read_send_log(send_log)
+    with np.load(received_path) as data:
+        received = {name: data[name] for name in data.files}
+    start_ns, end_ns = received["window_ns"].tolist()
+    in_window = (sent_log["send_ns"] >= start_ns + EDGE_S * 1e9) & (
+        sent_log["send_ns"] <= end_ns - EDGE_S * 1e9
+    )
+    got, latency = join_latencies(
+        sent_log["ft_sequence"][in_window],
+        sent_log["send_ns"][in_window],
+        received["sensor_seq"],
+        received["receive_ns"],
+    )
+    status = json.loads(str(received["status"]))
+    netft = next((s for s in status.get("streams", []) if s["name"].startswith("netft")), {})
+    emulator = next((line for line in sim_out.splitlines() if "stats netft" in line), "")
+    result: dict[str, Any] = {
+        "rate_hz": mode.rate_hz,
+        "rdt_mode": mode.rdt_mode,
+        "duration_s": duration_s,
+        "counted_s": (end_ns - start_ns) / 1e9 - 2 * EDGE_S,
+        "sent": int(in_window.sum()),
+        "received": int(got.sum()),
+        "dropped": int(in_window.sum() - got.sum()),
+        "latency_ms": _percentiles_ms(latency[got]),
+        "cpu_pct": _summary(sampler.cpu_pct.get("daemon", [])).get("median", float("nan")),
+        "rss_mb": _summary(sampler.rss.get("daemon", [])).get("max", float("nan")),
+        "cpu_pct_daemon": _summary(sampler.cpu_pct.get("daemon", [])),
+        "cpu_pct_daemon_threads": sampler.thread_pct(sampled_s),
+        "cpu_pct_sim": _summary(sampler.cpu_pct.get("sim", [])),
+        "cpu_pct_subscriber": _summary(sampler.cpu_pct.get("subscriber", [])),
+        "machine_busy_pct_all_cores": _summary(sampler.machine_pct),
+        "daemon_netft_counters": {
+            k: netft.get(k) for k in ("received", "accepted", "gaps", "dropped", "malformed")
+        },
+        "emulator": emulator.strip(),
+    }
+    if with_accuracy:
+        result["accuracy"] = accuracy(world, received, mode.rate_hz)
+    return result
+
+
+def run(duration_s: float, modes: list[str]) -> dict[str, Any]:
+    results: dict[str, Any] = {}
+    for name in modes:
+        print(f"e2e {name}: {duration_s:g} s ...", file=sys.stderr, flush=True)
+        with tempfile.TemporaryDirectory(prefix=f"ftbridge-bench-{name}-") as folder:
+            results[name] = run_mode(MODES[name], duration_s, Path(folder), name == "1000")
+        r = results[name]
+        print(
+            f"e2e {name}: sent {r['sent']} received {r['received']} dropped {r['dropped']}, "
+            f"latency p50 {r['latency_ms']['p50']:.3f} p99 {r['latency_ms']['p99']:.3f} ms, "
+            f"daemon CPU {r['cpu_pct']:.1f} %",
+            file=sys.stderr,
+            flush=True,
+        )
+    return results
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
+    parser.add_argument("--duration", type=float, default=60.0, help="seconds per mode")
+    parser.add_argument("--modes", default=",".join(MODES), help="comma-separated modes")
+    parser.add_argument("--json", type=Path, help="write the results here")
+    args = parser.parse_args()
+    modes = [m for m in args.modes.split(",") if m]
+    unknown = [m for m in modes if m not in MODES]
+    if unknown or args.duration < 3 * EDGE_S:
+        parser.error(f"modes are {', '.join(MODES)}; --duration must be >= {3 * EDGE_S} s")
+    results = run(args.duration, modes)
+    text = json.dumps(results, indent=2)
+    if args.json:
+        args.json.write_text(text + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,122 @@
+"""CPU time and resident memory of a process from ``/proc`` (Linux), without psutil.
+
+- CPU: fields 14 and 15 of ``/proc/PID/stat`` (``utime``, ``stime``, in clock ticks of
+  ``SC_CLK_TCK``); the share of one core over an interval is
+  ``100 * (ticks_1 - ticks_0) / CLK_TCK / (wall_1 - wall_0)``.
+- Memory: ``VmRSS`` of ``/proc/PID/status`` (kB).
+- Threads: the same CPU fields per thread in ``/proc/PID/task/TID/stat``, named by
+  ``/proc/PID/task/TID/comm``: which thread of the daemon spends the time.
+- The machine: the busy share of all cores from the first line of ``/proc/stat``, as the
+  reference of how loaded the shared machine was during the same interval.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_ticks(stat_line: str) -> int:
+    """``utime + stime`` from one ``/proc/.../stat`` line (the name may hold spaces)."""
+    fields = stat_line[stat_line.rindex(")") + 2 :].split()
+    # fields[0] is field 3 (state): utime and stime are fields 14 and 15
+    return int(fields[11]) + int(fields[12])
+
+
+def process_cpu_ticks(pid: int) -> int:
+    return cpu_ticks(Path(f"/proc/{pid}/stat").read_text())
+
+
+def rss_mb(pid: int) -> float:
+    """Resident set size of ``pid`` in MB (10^6 bytes)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024 / 1e6
+    raise ValueError(f"/proc/{pid}/status has no VmRSS line")
+
+
+def thread_cpu_ticks(pid: int) -> dict[str, int]:
+    """CPU ticks per thread name (threads of one name summed)."""
+    ticks: dict[str, int] = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            name = (task / "comm").read_text().strip()
+            ticks[name] = ticks.get(name, 0) + cpu_ticks((task / "stat").read_text())
+        except (FileNotFoundError, ProcessLookupError):  # the thread ended meanwhile
+            continue
+    return ticks
+
+
+def machine_busy_ticks() -> tuple[int, int]:
+    """(busy, total) ticks of all cores since boot, from ``/proc/stat``."""
+    values = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    idle = values[3] + values[4]  # idle + iowait
+    total = sum(values[:8])  # user nice system idle iowait irq softirq steal
+    return total - idle, total
+
+
+@dataclass
+class CpuSampler:
+    """Samples a set of processes once per ``period_s`` on a thread, between start and stop.
+
+    Per process it keeps the CPU share of one core of each interval and the RSS at each
+    sample; for the machine, the busy share of all its cores.
+    """
+
+    pids: dict[str, int]
+    period_s: float = 1.0
+    cpu_pct: dict[str, list[float]] = field(default_factory=dict)
+    rss: dict[str, list[float]] = field(default_factory=dict)
+    machine_pct: list[float] = field(default_factory=list)
+    threads_start: dict[str, int] = field(default_factory=dict)
+    threads_end: dict[str, int] = field(default_factory=dict)
+    _stop: threading.Event = field(default_factory=threading.Event)
+    _thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self.threads_start = thread_cpu_ticks(self.pids["daemon"]) if "daemon" in self.pids else {}
+        self._thread = threading.Thread(target=self._run, name="cpu-sampler", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        if "daemon" in self.pids:
+            try:
+                self.threads_end = thread_cpu_ticks(self.pids["daemon"])
+            except FileNotFoundError:
+                self.threads_end = {}
+
+    def _run(self) -> None:
+        last = {name: process_cpu_ticks(pid) for name, pid in self.pids.items()}
+        last_busy, last_total = machine_busy_ticks()
+        last_wall = time.monotonic()
+        while not self._stop.wait(self.period_s):
+            wall = time.monotonic()
+            try:
+                now = {name: process_cpu_ticks(pid) for name, pid in self.pids.items()}
+                sizes = {name: rss_mb(pid) for name, pid in self.pids.items()}
+            except FileNotFoundError:  # a process ended: the measurement is over
+                return
+            busy, total = machine_busy_ticks()
+            for name in self.pids:
+                share = 100.0 * (now[name] - last[name]) / CLK_TCK / (wall - last_wall)
+                self.cpu_pct.setdefault(name, []).append(share)
+                self.rss.setdefault(name, []).append(sizes[name])
+            if total > last_total:
+                self.machine_pct.append(100.0 * (busy - last_busy) / (total - last_total))
+            last, last_busy, last_total, last_wall = now, busy, total, wall
+
+    def thread_pct(self, seconds: float) -> dict[str, float]:
+        """CPU share of one core per daemon thread over ``seconds`` between start and stop."""
+        return {
+            name: 100.0 * (ticks - self.threads_start.get(name, 0)) / CLK_TCK / seconds
+            for name, ticks in sorted(self.threads_end.items())
+            if ticks > self.threads_start.get(name, 0)
+        }
