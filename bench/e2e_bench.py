@@ -97,14 +97,50 @@ def _stop(process: subprocess.Popen[str]) -> tuple[str, str]:
         return process.communicate()
 
 
-def _config(folder: Path, world: World, sim_lines: list[str], mode: Mode) -> Path:
-    """The daemon's configuration for the sim's ports, with the true calibration stored."""
+def start_sim(
+    rate_hz: int, send_log: Path | None, duration_s: float
+) -> tuple[subprocess.Popen[str], World, list[str]]:
+    """``ftbridge sim`` of the paper scenario's free rotation, once it is ready; the world
+    rebuilt here on the sim's clock origin; the lines it printed."""
+    log_args = ["--send-log", str(send_log)] if send_log is not None else []
+    sim = subprocess.Popen(
+        [
+            FTBRIDGE, "sim", "--seed", str(SEED), "--start-at", str(START_AT_S),
+            "--netft-rate", str(rate_hz), "--duration", str(duration_s), *log_args,
+        ],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        lines: list[str] = []
+        _wait_for(sim.stdout, r"^ready$", "ftbridge sim", lines)
+        origin = re.search(r"world clock starts at monotonic ([0-9.e+]+) s", lines[0])
+        if origin is None:
+            raise RuntimeError(f"ftbridge sim did not print its clock: {lines}")
+    except BaseException:
+        _stop(sim)
+        raise
+    return sim, World(load_scenario("paper"), seed=SEED, start_s=float(origin.group(1))), lines
+
+
+def sim_ports(sim_lines: list[str]) -> dict[str, Any]:
+    """Host, RDT, HTTP and emScon ports from what ``ftbridge sim`` printed."""
     text = "\n".join(sim_lines)
     rdt = re.search(r"netft rdt udp://([\d.]+):(\d+)", text)
     http = re.search(r"http://[\d.]+:(\d+)", text)
     emscon = re.search(r"emscon tcp://[\d.]+:(\d+)", text)
     if rdt is None or http is None or emscon is None:
         raise RuntimeError(f"ftbridge sim did not print its addresses: {sim_lines}")
+    return {
+        "host": rdt.group(1),
+        "rdt": int(rdt.group(2)),
+        "http": int(http.group(1)),
+        "emscon": int(emscon.group(1)),
+    }
+
+
+def _config(folder: Path, world: World, sim_lines: list[str], mode: Mode) -> Path:
+    """The daemon's configuration for the sim's ports, with the true calibration stored."""
+    ports = sim_ports(sim_lines)
     truth = world.truth
     state = folder / "state"
     CalibrationStore(state).replace(
@@ -121,13 +157,13 @@ dir = "{state}"
 [filter]
 rate_hz = {float(mode.rate_hz)}
 [netft]
-host = "{rdt.group(1)}"
-rdt_port = {rdt.group(2)}
-http_port = {http.group(1)}
+host = "{ports["host"]}"
+rdt_port = {ports["rdt"]}
+http_port = {ports["http"]}
 mode = "{mode.rdt_mode}"
 [tracker]
-host = "{rdt.group(1)}"
-port = {emscon.group(1)}
+host = "{ports["host"]}"
+port = {ports["emscon"]}
 [robot]
 enabled = false
 """
@@ -188,22 +224,9 @@ def run_mode(mode: Mode, duration_s: float, folder: Path, with_accuracy: bool) -
     """One three-process run; the measurements of :mod:`e2e_bench` for ``mode``."""
     send_log = folder / "send.npz"
     received_path = folder / "received.npz"
-    sim = subprocess.Popen(
-        [
-            FTBRIDGE, "sim", "--seed", str(SEED), "--start-at", str(START_AT_S),
-            "--netft-rate", str(mode.rate_hz), "--send-log", str(send_log),
-            "--duration", str(duration_s + 120),
-        ],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+    sim, world, sim_lines = start_sim(mode.rate_hz, send_log, duration_s + 120)
     daemon: subprocess.Popen[str] | None = None
     try:
-        sim_lines: list[str] = []
-        _wait_for(sim.stdout, r"^ready$", "ftbridge sim", sim_lines)
-        origin = re.search(r"world clock starts at monotonic ([0-9.e+]+) s", sim_lines[0])
-        if origin is None:
-            raise RuntimeError(f"ftbridge sim did not print its clock: {sim_lines}")
-        world = World(load_scenario("paper"), seed=SEED, start_s=float(origin.group(1)))
         config = _config(folder, world, sim_lines, mode)
         daemon = subprocess.Popen(
             [FTBRIDGE, "run", "--config", str(config), "--listen", "tcp/127.0.0.1:0"],

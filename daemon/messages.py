@@ -144,12 +144,37 @@ class WrenchSample:
     sensor_seq: int = 0
 
     def __post_init__(self) -> None:
-        _check_unsigned(self.seq, "seq")
-        _check_unsigned(self.sensor_seq, "sensor_seq")
-        _check_time(self.t_ns, "t_ns")
-        _check_time(self.utc_ns, "utc_ns")
-        _check_vector(self.force, (3,), "force")
-        _check_vector(self.torque, (3,), "torque")
+        # Up to 21000 of these a second at 7000 Hz: one expression accepts the usual case
+        # (exact types, in range; NaN and infinity survive a sum), and anything it does not
+        # accept goes through the field-by-field checks, which name what is wrong.
+        seq, sensor_seq, t_ns, utc_ns = self.seq, self.sensor_seq, self.t_ns, self.utc_ns
+        force, torque = self.force, self.torque
+        try:
+            usual = (
+                type(seq) is int
+                and type(sensor_seq) is int
+                and type(t_ns) is int
+                and type(utc_ns) is int
+                and 0 <= seq <= _UINT64_MAX
+                and 0 <= sensor_seq <= _UINT64_MAX
+                and _INT64_MIN <= t_ns <= _INT64_MAX
+                and _INT64_MIN <= utc_ns <= _INT64_MAX
+                and type(force) is tuple
+                and type(torque) is tuple
+                and len(force) == 3
+                and len(torque) == 3
+                and math.isfinite(sum(force) + sum(torque))
+            )
+        except TypeError:  # a vector of something else than numbers
+            usual = False
+        if usual:
+            return
+        _check_unsigned(seq, "seq")
+        _check_unsigned(sensor_seq, "sensor_seq")
+        _check_time(t_ns, "t_ns")
+        _check_time(utc_ns, "utc_ns")
+        _check_vector(force, (3,), "force")
+        _check_vector(torque, (3,), "torque")
 
 
 @dataclass(frozen=True, slots=True)

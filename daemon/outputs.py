@@ -11,9 +11,14 @@ Key expressions (ARCHITECTURE.md), under ``ftbridge/<cell>/``:
 | ``alive`` | liveliness token |
 
 Payloads are protobuf (``application/protobuf;ftbridge.<Message>``) or JSON by
-configuration; service replies are JSON documents (they are for people and scripts).
-Services that change the calibration answer with an error unless the configuration
-enables them (``[services]``).
+configuration. A sample for a key no subscriber matches is neither encoded nor put
+(zenoh's matching listener keeps one flag per publisher): at 7000 Hz the wrench topics
+nobody reads would otherwise cost two encodings and two puts per sample, each put a
+release and re-acquisition of the GIL that the receive thread may take in between
+(``bench/profile_pipeline.py``). The recorder is fed by the pipeline, not from here, so a
+recording holds every topic whoever subscribes. Service replies are JSON documents (they
+are for people and scripts). Services that change the calibration answer with an error
+unless the configuration enables them (``[services]``).
 """
 
 from __future__ import annotations
@@ -52,25 +57,27 @@ class ZenohOutputs:
         self._session = session
         self._prefix = cell_prefix(cell)
         self._encoding: PayloadEncoding = encoding
-        self._publishers: dict[str, Any] = {}
+        self._publishers: dict[str, _Publication] = {}
         self._queryables: list[Any] = []
         self._lock = threading.Lock()
         self._token = session.liveliness().declare_token(f"{self._prefix}/alive")
         self.publish_errors = 0
 
     def publish(self, topic: str, sample: Message) -> None:
-        """Encode ``sample`` and put it on ``ftbridge/<cell>/<topic>``."""
-        publisher = self._publishers.get(topic)
-        if publisher is None:
+        """Encode ``sample`` and put it on ``ftbridge/<cell>/<topic>`` if anyone subscribes."""
+        publication = self._publishers.get(topic)
+        if publication is None:
             publisher = self._session.declare_publisher(
                 f"{self._prefix}/{topic}",
                 encoding=zenoh.Encoding(zenoh_encoding(type(sample), self._encoding)),
                 congestion_control=zenoh.CongestionControl.DROP,
                 express=topic.startswith("wrench/"),
             )
-            self._publishers[topic] = publisher
+            publication = self._publishers[topic] = _Publication(publisher)
+        if not publication.matching:
+            return
         try:
-            publisher.put(encode(sample, self._encoding))
+            publication.publisher.put(encode(sample, self._encoding))
         except Exception:  # a closed session during shutdown: count, never crash the pipeline
             self.publish_errors += 1
 
@@ -97,7 +104,24 @@ class ZenohOutputs:
         for q in self._queryables:
             q.undeclare()
         for p in self._publishers.values():
-            p.undeclare()
+            p.close()
         self._token.undeclare()  # type: ignore[no-untyped-call]
         self._queryables.clear()
         self._publishers.clear()
+
+
+class _Publication:
+    """A publisher and whether any subscriber matches its key (kept by zenoh's matching
+    listener, so :meth:`ZenohOutputs.publish` reads one attribute per sample)."""
+
+    def __init__(self, publisher: Any) -> None:
+        self.publisher = publisher
+        self._listener = publisher.declare_matching_listener(self._on_matching)
+        self.matching: bool = publisher.matching_status.matching
+
+    def _on_matching(self, status: Any) -> None:
+        self.matching = bool(status.matching)
+
+    def close(self) -> None:
+        self._listener.undeclare()
+        self.publisher.undeclare()

@@ -10,6 +10,7 @@ on SIGINT/SIGTERM.
 from __future__ import annotations
 
 import contextlib
+import gc
 import sys
 import threading
 from collections.abc import Callable, Iterator
@@ -216,6 +217,10 @@ def run_daemon(
                     on_turn=on_turn,
                 )
                 Services(pipeline, store, config.services).register(outputs)
+                # Everything allocated so far (modules, drivers, sessions) lives as long as
+                # the daemon: keep it out of the collector's scans, so a full collection
+                # walks only what the running pipeline allocates (bench/README: GC pauses).
+                gc.freeze()
                 worker = threading.Thread(target=pipeline.run, args=(stop,), name="pipeline")
                 worker.start()
                 try:

@@ -268,10 +268,49 @@ def test_wrench_sample_json_golden_text() -> None:
     expected = (
         b'{"seq":1,"t_ns":2,"utc_ns":3,"frame":"sensor","force":[1.0,2.0,3.0],'
         b'"torque":[0.5,-0.25,0.125],"pose_source":"tracker",'
-        b'"flags":["pose_stale","sensor_saturated"]}'
+        b'"flags":["pose_stale","sensor_saturated"],"sensor_seq":0}'
     )
     assert encode_json(example_wrench()) == expected
     assert decode_json(WrenchSample, expected) == example_wrench()
+
+
+def test_sensor_seq_is_field_9_and_absent_in_older_messages_means_0() -> None:
+    sample = replace(example_wrench(), sensor_seq=300)
+    encoded = encode_protobuf(sample)
+    assert encoded.endswith(b"\x48\xac\x02")  # 9 sensor_seq varint 300
+    assert decode_protobuf(WrenchSample, encoded).sensor_seq == 300
+    # Bytes and JSON written before the field existed decode with sensor_seq 0.
+    older = encode_protobuf(example_wrench())
+    assert b"\x48" not in older[-3:]
+    assert decode_protobuf(WrenchSample, older) == example_wrench()
+    old_json = json.loads(encode_json(example_wrench()))
+    del old_json["sensor_seq"]
+    assert decode_json(WrenchSample, json.dumps(old_json).encode()).sensor_seq == 0
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("sensor_seq", -1, "sensor_seq must be an integer"),
+        ("sensor_seq", 2**64, "sensor_seq must be an integer"),
+        ("seq", True, "seq must be an integer"),
+        ("t_ns", 2**63, "t_ns must be an integer"),
+        ("force", (1.0, math.nan, 0.0), "force must be finite"),
+        ("torque", (math.inf, 0.0, 0.0), "torque must be finite"),
+        ("force", [1.0, 2.0, 3.0], "force must be a tuple"),
+        ("torque", (1.0, 2.0), "torque must be a tuple"),
+    ],
+)
+def test_wrench_sample_fast_check_refuses_what_the_field_checks_refuse(
+    field: str, value: object, message: str
+) -> None:
+    with pytest.raises(ValueError, match=message):
+        replace(example_wrench(), **{field: value})
+
+
+def test_wrench_sample_accepts_large_finite_values_whose_sum_overflows() -> None:
+    sample = replace(example_wrench(), force=(1e308, 1e308, 0.0))
+    assert sample.force == (1e308, 1e308, 0.0)
 
 
 def test_absent_optional_values_are_null_in_json_and_unset_in_protobuf() -> None:

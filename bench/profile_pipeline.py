@@ -1,0 +1,139 @@
+"""Profile the daemon's per-sample path: the pipeline thread and the Net F/T receive thread.
+
+``ftbridge sim`` (paper scenario, free rotation) runs as its own process, as in
+:mod:`e2e_bench`; the daemon's parts run in this process, as ``ftbridge run`` wires them: the
+real ``NetFtDriver`` and ``EmsconDriver``, the ``Pipeline`` with the scenario's true
+calibration, publishing through ``ZenohOutputs`` on a zenoh session (loopback, no
+subscriber). The pipeline loop runs on the main thread under pyinstrument; the Net F/T
+receive thread runs under cProfile (pyinstrument samples one thread only), by wrapping the
+driver base's receive loop in this script.
+
+Usage::
+
+    pip install pyinstrument     # not a dependency of the package
+    python bench/profile_pipeline.py [--rate 7000] [--seconds 10] [--html out.html]
+
+Runs the pipeline ``--seconds`` unprofiled (its thread's CPU time per sample: the figure
+the README's before/after table quotes), then as long again under the profilers; prints
+pyinstrument's tree of the pipeline thread, cProfile's top functions (by own time) of the
+receive thread, and both phases' throughput and CPU time per sample.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import pstats
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from e2e_bench import _stop, sim_ports, start_sim
+
+from ftbridge.daemon.calibration import Calibration
+from ftbridge.daemon.outputs import ZenohOutputs
+from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
+from ftbridge.daemon.zenoh_session import open_session
+from ftbridge.drivers import base
+from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
+from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
+from ftbridge.estimator.kalman import KalmanParams
+
+_receive_profiles: dict[str, cProfile.Profile] = {}
+_original_loop = base._receive_loop
+
+
+def _profiled_receive_loop(ref: Any, stop: threading.Event) -> None:
+    driver = ref()
+    name = driver.health().name if driver is not None else "?"
+    del driver
+    profile = _receive_profiles.setdefault(name, cProfile.Profile())
+    profile.enable()
+    try:
+        _original_loop(ref, stop)
+    finally:
+        profile.disable()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
+    parser.add_argument("--rate", type=int, default=7000, help="Net F/T RDT rate, Hz")
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--mode", choices=("realtime", "buffered"), default="realtime")
+    parser.add_argument("--html", type=Path, help="also write pyinstrument's HTML here")
+    args = parser.parse_args()
+    try:
+        from pyinstrument import Profiler
+    except ImportError:
+        sys.exit("pyinstrument is not installed: pip install pyinstrument")
+
+    base._receive_loop = _profiled_receive_loop  # before any driver starts its thread
+    sim, world, lines = start_sim(args.rate, None, args.seconds + 60)
+    ports = sim_ports(lines)
+    truth = world.truth
+    calibration = Calibration(truth.payload, truth.A_F_S, truth.A_LT_B, truth.A_T_S, "truth")
+    session = open_session({}, "tcp/127.0.0.1:0")
+    try:
+        host = ports["host"]
+        ft = NetFtDriver(
+            NetFtConfig(host, rdt_port=ports["rdt"], http_port=ports["http"], mode=args.mode)
+        )
+        tracker = EmsconDriver(EmsconConfig(host, port=ports["emscon"]))
+        outputs = ZenohOutputs(session, "profile", "protobuf")
+        settings = PipelineSettings(kalman=KalmanParams(rate_hz=float(args.rate)))
+        with tracker, ft:
+            pipeline = Pipeline(
+                ft=ft,
+                tracker=tracker,
+                robot=None,
+                calibration=calibration,
+                sink=outputs,
+                settings=settings,
+            )
+            deadline = time.monotonic() + 1.0
+            while time.monotonic() < deadline:  # warm up: first poses, filter start
+                pipeline.turn(timeout_s=0.05)
+            # Unprofiled first: the pipeline thread's own CPU time per sample.
+            plain_done = 0
+            plain_cpu0, plain_wall0 = time.thread_time(), time.monotonic()
+            while time.monotonic() < plain_wall0 + args.seconds:
+                plain_done += pipeline.turn(timeout_s=0.05)
+            plain_cpu_s = time.thread_time() - plain_cpu0
+            plain_wall_s = time.monotonic() - plain_wall0
+            profiler = Profiler(interval=0.0005)
+            done = 0
+            cpu0, wall0 = time.thread_time(), time.monotonic()
+            profiler.start()
+            deadline = wall0 + args.seconds
+            while time.monotonic() < deadline:
+                done += pipeline.turn(timeout_s=0.05)
+            profiler.stop()
+            cpu_s, wall_s = time.thread_time() - cpu0, time.monotonic() - wall0
+            health = ft.health()
+        outputs.close()
+    finally:
+        session.close()  # type: ignore[no-untyped-call]
+        _stop(sim)
+    print(profiler.output_text(unicode=False, color=False, show_all=False))
+    if args.html:
+        args.html.write_text(profiler.output_html())
+    for name, profile in _receive_profiles.items():
+        if name.startswith("netft"):
+            print(f"--- receive thread of {name} (cProfile, own time) ---")
+            pstats.Stats(profile).sort_stats("tottime").print_stats(15)
+    print(
+        f"unprofiled pipeline thread: {plain_done / plain_wall_s:.0f} samples/s, "
+        f"{plain_cpu_s / max(plain_done, 1) * 1e6:.1f} us CPU per sample"
+    )
+    print(
+        f"profiled pipeline thread: {done} samples in {wall_s:.1f} s ({done / wall_s:.0f}/s), "
+        f"{cpu_s / max(done, 1) * 1e6:.1f} us CPU per sample (profiler overhead included); "
+        f"driver gaps {health.gaps}, dropped {health.dropped}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
