@@ -46,8 +46,11 @@ test: check pytest
 demo: install
 	$(BIN)/ftbridge demo
 
+# Under 5 minutes on a 2-core machine: bench/results.json and bench/RESULTS.md.
+# BENCH_ARGS=--full runs the end-to-end modes 60 s each (the issue's full setting).
+BENCH_ARGS ?=
 bench: install
-	$(BIN)/python bench/estimator_bench.py
+	$(BIN)/python bench/run_all.py $(BENCH_ARGS)
 
 # Regenerate drivers/egm_pb2.py(i) from proto/egm.proto.
 proto: $(STAMP)

@@ -269,7 +269,8 @@ def run_mode(mode: Mode, duration_s: float, folder: Path, with_accuracy: bool) -
         received["receive_ns"],
     )
     status = json.loads(str(received["status"]))
-    netft = next((s for s in status.get("streams", []) if s["name"].startswith("netft")), {})
+    streams: list[dict[str, Any]] = status.get("streams", [])
+    netft = next((s for s in streams if s["name"].startswith("netft")), {})
     emulator = next((line for line in sim_out.splitlines() if "stats netft" in line), "")
     result: dict[str, Any] = {
         "rate_hz": mode.rate_hz,

@@ -1,4 +1,4 @@
-"""Per-sample cost of the estimator hot path (Kalman filter + gravity compensator).
+"""Per-sample cost of the estimator hot path (pose sync + gravity compensator + Kalman filter).
 
 Runs our :class:`WrenchKalmanFilter` (full-covariance and steady-state modes) and
 :class:`GravityCompensator` beside a reference loop built from six
@@ -7,7 +7,18 @@ a ``scipy.spatial.transform.Rotation`` per sample for the compensation, on the s
 data in the same run. Each sample is processed one at a time, as the daemon does; samples are
 timed in batches with ``time.perf_counter_ns`` and each batch gives one per-sample time
 (batch time / batch size). Reports median, p90 and p99 of those per-sample times and the
-ratio reference / ours of the medians. The "harness only" row is the cost of the timing loop
+ratio reference / ours of the medians.
+
+The full per-sample path, as the daemon's pipeline runs it ("sync + compensator + kalman"):
+tracker poses arrive at 250 Hz (every 4th F/T sample, one pose ahead of the F/T stream) and
+are pushed as they arrive; every F/T sample asks for the sensor pose at its own time
+(interpolation between the two tracker samples around it), removes the gravity load at that
+pose and filters the result. Ours is :class:`PoseSynchroniser` (SLERP on floats, segment
+cached), :class:`GravityCompensator` and :class:`WrenchKalmanFilter`; the reference is
+``scipy.spatial.transform.Slerp`` (built once per pair of tracker samples, evaluated per
+sample), a scipy ``Rotation`` per sample for the compensation and six filterpy filters.
+Both get the same poses and wrenches; their outputs agree to ``max_abs_difference_sync``.
+The "harness only" row is the cost of the timing loop
 itself (indexing the inputs, storing the output, one call), included in every other row.
 
 Usage::
@@ -29,10 +40,11 @@ from typing import Any
 import numpy as np
 from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
+from scipy.spatial.transform import Rotation, Slerp
 
+from ftbridge.daemon.sync import PoseSynchroniser, SyncFrames
 from ftbridge.estimator.compensator import GravityCompensator
-from ftbridge.estimator.frames import exp_so3
+from ftbridge.estimator.frames import exp_so3, make_transform
 from ftbridge.estimator.kalman import (
     MEASUREMENT_ROW,
     N_CHANNELS,
@@ -79,6 +91,8 @@ class BenchResult:
     ratios: dict[str, float]
     #: Largest difference between our full pipeline's outputs and the reference's.
     max_abs_difference: float
+    #: The same for the path with the pose sync (ours full covariance against filterpy).
+    max_abs_difference_sync: float
 
 
 @dataclass(frozen=True)
@@ -109,6 +123,76 @@ def synthetic_data(samples: int, seed: int) -> SyntheticData:
     offsets = np.concatenate([payload.F0_N, payload.M0_Nm])
     wrenches = gravity_wrench(payload, rotations) + offsets + external + noise
     return SyntheticData(payload, params, wrenches, rotations)
+
+
+#: F/T samples per tracker sample (1000 Hz against 250 Hz).
+POSE_DECIMATION = 4
+#: Sensor in the T-Mac frame of the synthetic cell.
+A_T_S_BENCH = make_transform(exp_so3(np.array([0.1, -0.2, 0.3])), np.array([0.05, 0.0, 0.1]))
+
+
+def tracker_poses(data: SyntheticData) -> tuple[np.ndarray, FloatArray]:
+    """Tracker samples: times (ns) and ``A_LT_T`` every :data:`POSE_DECIMATION` F/T samples,
+    such that ``A_LT_T @ A_T_S`` has the F/T sample's orientation at those times."""
+    n = data.rotations.shape[0]
+    period_ns = round(data.params.sample_period_s * 1e9)
+    index = np.arange(0, n + POSE_DECIMATION, POSE_DECIMATION)
+    rotations = data.rotations[np.minimum(index, n - 1)]
+    A_LT_S = make_transform(rotations, np.zeros((index.size, 3)))
+    return index * period_ns, A_LT_S @ np.linalg.inv(A_T_S_BENCH)
+
+
+IndexedFunction = Callable[[int], FloatArray]
+
+
+def synced_pipelines(data: SyntheticData) -> dict[str, IndexedFunction]:
+    """Sample index -> compensated, filtered wrench, with the pose from the tracker stream."""
+    times, A_LT_T = tracker_poses(data)
+    period_ns = round(data.params.sample_period_s * 1e9)
+    W = data.wrenches
+
+    def ours_synced(steady_state: bool) -> IndexedFunction:
+        sync = PoseSynchroniser(SyncFrames(A_T_S=A_T_S_BENCH))
+        sync.add_tracker(int(times[0]), A_LT_T[0])
+        sync.add_tracker(int(times[1]), A_LT_T[1])
+        compensate = GravityCompensator(data.payload).compensate
+        kf = WrenchKalmanFilter(data.params, steady_state=steady_state)
+        kf.step(compensate(W[0], data.rotations[0]))
+
+        def process(k: int) -> FloatArray:
+            if k % POSE_DECIMATION == 0:  # the next tracker sample arrives
+                i = k // POSE_DECIMATION + 1
+                sync.add_tracker(int(times[i]), A_LT_T[i])
+            pose = sync.pose_at(k * period_ns)
+            return kf.step(compensate(W[k], pose.R_P_S))
+
+        return process
+
+    reference = ReferencePipeline(
+        data.params, data.payload, W[0] - _reference_gravity_load(data, 0)
+    )
+    R_LT_S = Rotation.from_matrix(A_LT_T[:, :3, :3] @ A_T_S_BENCH[:3, :3])
+    slerps: dict[int, Slerp] = {}
+
+    def reference_synced(k: int) -> FloatArray:
+        i = k // POSE_DECIMATION
+        slerp = slerps.get(i)
+        if slerp is None:  # a new pair of tracker samples: one Slerp for the pair
+            slerps.clear()
+            slerp = slerps[i] = Slerp(times[i : i + 2].astype(float), R_LT_S[i : i + 2])
+        R = slerp([float(k * period_ns)]).as_matrix()[0]
+        return reference.filter(reference.compensate(W[k], R))
+
+    return {
+        "ours: sync + compensator + kalman steady-state": ours_synced(True),
+        "ours: sync + compensator + kalman full": ours_synced(False),
+        "reference: Slerp + Rotation + filterpy x6": reference_synced,
+    }
+
+
+def _reference_gravity_load(data: SyntheticData, k: int) -> FloatArray:
+    offsets = np.concatenate([data.payload.F0_N, data.payload.M0_Nm])
+    return np.asarray(gravity_wrench(data.payload, data.rotations[k]) + offsets)
 
 
 class ReferencePipeline:
@@ -196,6 +280,20 @@ def time_per_sample(
     return times
 
 
+def time_indexed(
+    process: IndexedFunction, samples: int, batch: int, out: FloatArray
+) -> list[float]:
+    """As :func:`time_per_sample` for a function of the sample index."""
+    times: list[float] = []
+    clock = time.perf_counter_ns
+    for start in range(1, samples - batch + 1, batch):
+        t0 = clock()
+        for k in range(start, start + batch):
+            out[k] = process(k)
+        times.append((clock() - t0) / batch)
+    return times
+
+
 def summarise(name: str, times_ns: Sequence[float]) -> Timing:
     us = np.asarray(times_ns) / 1e3
     median, p90, p99 = np.percentile(us, [50.0, 90.0, 99.0]).tolist()
@@ -205,13 +303,17 @@ def summarise(name: str, times_ns: Sequence[float]) -> Timing:
 def run_benchmark(config: BenchConfig) -> BenchResult:
     """Time every pipeline ``config.repeats`` times (interleaved) on the same data."""
     data = synthetic_data(config.samples, config.seed)
-    names = list(pipelines(data))
+    names = list(pipelines(data)) + list(synced_pipelines(data))
     times: dict[str, list[float]] = {name: [] for name in names}
     outputs: dict[str, FloatArray] = {}
     for _ in range(config.repeats):
         for name, process in pipelines(data).items():
             out = np.zeros_like(data.wrenches)
             times[name].extend(time_per_sample(process, data, config.batch, out))
+            outputs[name] = out
+        for name, indexed in synced_pipelines(data).items():
+            out = np.zeros_like(data.wrenches)
+            times[name].extend(time_indexed(indexed, config.samples, config.batch, out))
             outputs[name] = out
     timings = {name: summarise(name, times[name]) for name in names}
     ref = "reference: filterpy x6 + Rotation"
@@ -225,9 +327,20 @@ def run_benchmark(config: BenchConfig) -> BenchResult:
         "compensator": ratio("reference: scipy Rotation compensator", "ours: compensator"),
         "pipeline (full)": ratio(ref, "ours: kalman full + compensator"),
         "pipeline (steady-state)": ratio(ref, "ours: kalman steady-state + compensator"),
+        "sync + compensator + filter (steady-state)": ratio(
+            "reference: Slerp + Rotation + filterpy x6",
+            "ours: sync + compensator + kalman steady-state",
+        ),
+        "sync + compensator + filter (full)": ratio(
+            "reference: Slerp + Rotation + filterpy x6", "ours: sync + compensator + kalman full"
+        ),
     }
     # The reference is filterpy's full-covariance filter: our full pipeline must match it.
     agreement = float(np.abs(outputs[ref] - outputs["ours: kalman full + compensator"]).max())
+    synced = outputs["ours: sync + compensator + kalman full"]
+    agreement_sync = float(
+        np.abs(outputs["reference: Slerp + Rotation + filterpy x6"] - synced)[1:].max()
+    )
     return BenchResult(
         samples=config.samples,
         repeats=config.repeats,
@@ -238,25 +351,30 @@ def run_benchmark(config: BenchConfig) -> BenchResult:
         timings=list(timings.values()),
         ratios=ratios,
         max_abs_difference=agreement,
+        max_abs_difference_sync=agreement_sync,
     )
 
 
 def report(result: BenchResult) -> str:
     """The result as a table for the terminal."""
+    width = max(len(t.name) for t in result.timings) + 2
     lines = [
         f"{result.samples} samples x {result.repeats} repeats, batches of {result.batch}, "
         f"Python {result.python} on {result.machine}",
-        f"{'per-sample time (us)':<42}{'median':>10}{'p90':>10}{'p99':>10}",
+        f"{'per-sample time (us)':<{width}}{'median':>10}{'p90':>10}{'p99':>10}",
     ]
     lines += [
-        f"{t.name:<42}{t.median_us:>10.2f}{t.p90_us:>10.2f}{t.p99_us:>10.2f}"
+        f"{t.name:<{width}}{t.median_us:>10.2f}{t.p90_us:>10.2f}{t.p99_us:>10.2f}"
         for t in result.timings
     ]
     lines.append("")
     lines.append("reference / ours (medians, same run):")
-    lines += [f"  {name:<28}{value:>8.1f} x" for name, value in result.ratios.items()]
+    lines += [f"  {name:<44}{value:>8.1f} x" for name, value in result.ratios.items()]
     lines.append("")
     lines.append(f"max |ours full - reference| over all outputs: {result.max_abs_difference:.2e}")
+    lines.append(
+        f"max |ours full - reference| with the pose sync: {result.max_abs_difference_sync:.2e}"
+    )
     return "\n".join(lines)
 
 

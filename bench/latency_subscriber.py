@@ -54,8 +54,8 @@ def main(endpoint: str, seconds: float, out: Path) -> int:
         print("listening", flush=True)
         time.sleep(seconds)
         end = clock()
-        wrench.undeclare()
-        status.undeclare()
+        wrench.undeclare()  # type: ignore[no-untyped-call]
+        status.undeclare()  # type: ignore[no-untyped-call]
     finally:
         session.close()  # type: ignore[no-untyped-call]
     with lock:

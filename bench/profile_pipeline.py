@@ -4,9 +4,9 @@
 :mod:`e2e_bench`; the daemon's parts run in this process, as ``ftbridge run`` wires them: the
 real ``NetFtDriver`` and ``EmsconDriver``, the ``Pipeline`` with the scenario's true
 calibration, publishing through ``ZenohOutputs`` on a zenoh session (loopback, no
-subscriber). The pipeline loop runs on the main thread under pyinstrument; the Net F/T
-receive thread runs under cProfile (pyinstrument samples one thread only), by wrapping the
-driver base's receive loop in this script.
+subscriber). The pipeline loop runs on the main thread under pyinstrument; the receive
+threads (Net F/T and emScon) run under cProfile (pyinstrument samples one thread only), by
+wrapping the driver base's receive loop in this script.
 
 Usage::
 
@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from e2e_bench import _stop, sim_ports, start_sim
+from proc_stats import CLK_TCK, cpu_ticks
 
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.outputs import ZenohOutputs
@@ -42,6 +43,8 @@ from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.estimator.kalman import KalmanParams
 
 _receive_profiles: dict[str, cProfile.Profile] = {}
+#: Driver name -> native thread id of its receive thread (for its CPU time in /proc).
+_receive_threads: dict[str, int] = {}
 _original_loop = base._receive_loop
 
 
@@ -49,12 +52,27 @@ def _profiled_receive_loop(ref: Any, stop: threading.Event) -> None:
     driver = ref()
     name = driver.health().name if driver is not None else "?"
     del driver
+    _receive_threads[name] = threading.get_native_id()
     profile = _receive_profiles.setdefault(name, cProfile.Profile())
     profile.enable()
     try:
         _original_loop(ref, stop)
     finally:
         profile.disable()
+
+
+def _thread_ticks() -> dict[int, tuple[str, int]]:
+    """Thread id -> (name, CPU ticks) of every thread of this process."""
+    ticks = {}
+    for task in Path("/proc/self/task").iterdir():
+        try:
+            ticks[int(task.name)] = (
+                (task / "comm").read_text().strip(),
+                cpu_ticks((task / "stat").read_text()),
+            )
+        except FileNotFoundError:
+            continue
+    return ticks
 
 
 def main() -> int:
@@ -73,7 +91,7 @@ def main() -> int:
     sim, world, lines = start_sim(args.rate, None, args.seconds + 60)
     ports = sim_ports(lines)
     truth = world.truth
-    calibration = Calibration(truth.payload, truth.A_F_S, truth.A_LT_B, truth.A_T_S, "truth")
+    calibration = Calibration(truth.payload, truth.A_F_S, truth.A_LT_B, truth.A_T_S, source="truth")
     session = open_session({}, "tcp/127.0.0.1:0")
     try:
         host = ports["host"]
@@ -95,13 +113,16 @@ def main() -> int:
             deadline = time.monotonic() + 1.0
             while time.monotonic() < deadline:  # warm up: first poses, filter start
                 pipeline.turn(timeout_s=0.05)
-            # Unprofiled first: the pipeline thread's own CPU time per sample.
+            # Unprofiled first: the pipeline thread's own CPU time per sample, and every
+            # thread's CPU share over the same interval.
             plain_done = 0
+            threads0 = _thread_ticks()
             plain_cpu0, plain_wall0 = time.thread_time(), time.monotonic()
             while time.monotonic() < plain_wall0 + args.seconds:
                 plain_done += pipeline.turn(timeout_s=0.05)
             plain_cpu_s = time.thread_time() - plain_cpu0
             plain_wall_s = time.monotonic() - plain_wall0
+            threads1 = _thread_ticks()
             profiler = Profiler(interval=0.0005)
             done = 0
             cpu0, wall0 = time.thread_time(), time.monotonic()
@@ -120,9 +141,15 @@ def main() -> int:
     if args.html:
         args.html.write_text(profiler.output_html())
     for name, profile in _receive_profiles.items():
-        if name.startswith("netft"):
-            print(f"--- receive thread of {name} (cProfile, own time) ---")
-            pstats.Stats(profile).sort_stats("tottime").print_stats(15)
+        print(f"--- receive thread of {name} (cProfile, own time) ---")
+        pstats.Stats(profile).sort_stats("tottime").print_stats(12)
+    names = {tid: name for name, tid in _receive_threads.items()}
+    names[threading.get_native_id()] = "pipeline (main)"
+    print("unprofiled CPU per thread, % of one core:")
+    for tid, (comm, ticks) in sorted(threads1.items()):
+        share = 100.0 * (ticks - threads0.get(tid, (comm, 0))[1]) / CLK_TCK / plain_wall_s
+        if share >= 0.5:
+            print(f"  {names.get(tid, comm):<40}{share:6.1f}")
     print(
         f"unprofiled pipeline thread: {plain_done / plain_wall_s:.0f} samples/s, "
         f"{plain_cpu_s / max(plain_done, 1) * 1e6:.1f} us CPU per sample"

@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
+from ftbridge.daemon.bench_command import BenchOptions, run_bench
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.config import Config, load_config
 from ftbridge.daemon.demo import DEFAULT_LISTEN as DEMO_LISTEN
@@ -124,6 +125,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--record", type=Path, metavar="DIR", help="where the daemon records")
     demo.add_argument("--out", type=Path, default=DEMO_OUT_DIR, metavar="DIR")
     demo.add_argument("--seed", type=int, default=0)
+    bench = sub.add_parser(
+        "bench", help="run the benchmarks (from the repository root): bench/results.json"
+    )
+    bench.add_argument("--duration", type=float, metavar="S", help="seconds per e2e mode")
+    bench.add_argument("--full", action="store_true", help="60 s per e2e mode")
+    bench.add_argument("--repository", type=Path, default=Path(), help="the checkout")
     return parser
 
 
@@ -198,6 +205,8 @@ def _dispatch(args: argparse.Namespace) -> int:
             seed=args.seed,
         )
         return run_demo(options, out=sys.stdout)
+    if args.command == "bench":
+        return run_bench(BenchOptions(args.repository, args.duration, args.full))
     raise AssertionError(f"unhandled command {args.command!r}")
 
 

@@ -72,7 +72,12 @@ class RdtSendLog:
         """Write :meth:`records` to ``path`` (``.npz``); returns the number of records."""
         records = self.records()
         with path.open("wb") as file:
-            np.savez(file, **records)
+            np.savez(
+                file,
+                ft_sequence=records["ft_sequence"],
+                rdt_sequence=records["rdt_sequence"],
+                send_ns=records["send_ns"],
+            )
         return int(records["send_ns"].size)
 
 

@@ -304,8 +304,9 @@ def test_sensor_seq_is_field_9_and_absent_in_older_messages_means_0() -> None:
 def test_wrench_sample_fast_check_refuses_what_the_field_checks_refuse(
     field: str, value: object, message: str
 ) -> None:
+    changes: dict[str, Any] = {field: value}
     with pytest.raises(ValueError, match=message):
-        replace(example_wrench(), **{field: value})
+        replace(example_wrench(), **changes)
 
 
 def test_wrench_sample_accepts_large_finite_values_whose_sum_overflows() -> None:

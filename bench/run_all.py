@@ -1,0 +1,218 @@
+"""Every benchmark, one after the other: ``bench/results.json`` and ``bench/RESULTS.md``.
+
+What ``make bench`` and ``ftbridge bench`` run (from the repository root):
+
+1. ``e2e_bench``: the daemon end to end at Net F/T 1000 Hz and 7000 Hz (real-time and
+   buffered RDT), three processes; the accuracy figures come from the 1000 Hz run;
+2. ``estimator_bench``: per-sample cost of sync + compensation + filter against filterpy
+   and scipy, on the same data;
+3. ``scaling_bench``: identification, hand-eye (and ``analyze`` when present) against the
+   data size.
+
+The default settings keep the whole run under 5 minutes on a 2-core machine:
+``--e2e-duration 20`` s per mode (60 s is the issue's full setting: ``--full``). The
+settings used are written into ``results.json`` under ``settings``, with the machine's
+load, because the machines this runs on are shared.
+
+Usage::
+
+    python bench/run_all.py [--e2e-duration S | --full] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import e2e_bench
+import estimator_bench
+import scaling_bench
+
+#: The issue's targets, checked (not asserted) in the table.
+TARGETS = {
+    "7000 Hz: zero drops": "e2e.7000.dropped == 0 and e2e.7000_buffered.dropped == 0",
+    "1000 Hz: p99 latency < 1 ms": "e2e.1000.latency_ms.p99 < 1",
+    "1000 Hz: daemon CPU < 20 % of a core": "e2e.1000.cpu_pct < 20",
+    "estimator >= 10x cheaper than filterpy + scipy": "estimator.speedup_vs_filterpy >= 10",
+}
+
+
+def _estimator(samples: int) -> dict[str, Any]:
+    config = estimator_bench.BenchConfig(
+        samples=samples, repeats=3, batch=50, seed=0, json_path=None
+    )
+    result = estimator_bench.run_benchmark(config)
+    print(estimator_bench.report(result), file=sys.stderr, flush=True)
+    ratio = result.ratios["sync + compensator + filter (steady-state)"]
+    return {
+        "speedup_vs_filterpy": ratio,
+        "speedup_what": "reference (scipy Slerp + Rotation + filterpy x6) / ours (PoseSynchroniser"
+        " + GravityCompensator + steady-state WrenchKalmanFilter), medians, same run",
+        "ratios": result.ratios,
+        "per_sample_us": {t.name: {"median": t.median_us, "p99": t.p99_us} for t in result.timings},
+        "max_abs_difference_sync": result.max_abs_difference_sync,
+        "samples": samples,
+        "repeats": config.repeats,
+    }
+
+
+def _value(results: dict[str, Any], path: str) -> Any:
+    value: Any = results
+    for key in path.split("."):
+        value = value[key]
+    return value
+
+
+def _met(results: dict[str, Any], expression: str) -> bool:
+    """Evaluate one TARGETS line: ``a.b.c OP number`` clauses joined by ``and``."""
+    met = True
+    for clause in expression.split(" and "):
+        path, op, number = clause.split()
+        value = float(_value(results, path))
+        met &= (
+            value < float(number)
+            if op == "<"
+            else (value >= float(number) if op == ">=" else value == float(number))
+        )
+    return met
+
+
+def markdown(results: dict[str, Any]) -> str:
+    """The results as the tables of ``bench/RESULTS.md``."""
+    s = results["settings"]
+    lines = [
+        "# Benchmark results",
+        "",
+        f"Measured {s['finished_utc']} with `{s['command']}` on {s['machine']} "
+        f"({s['cpus']} CPUs, Python {s['python']}), in {s['wall_s']:.0f} s. The machine was "
+        f"shared with other work: its busy share of all cores during the end-to-end runs was "
+        f"{s['machine_busy_pct']}. End-to-end runs lasted {s['e2e_duration_s']:g} s per mode "
+        f"({'the full setting' if s['e2e_duration_s'] >= 60 else 'the full setting is 60 s'}).",
+        "",
+        "## Daemon end to end (sim, run and a subscriber: three processes)",
+        "",
+        "| mode | sent | received | dropped | latency p50 / p99 / p99.9 / max (ms) "
+        "| daemon CPU (% of a core, median) | daemon RSS (MB, max) | sim CPU (%) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in results["e2e"].items():
+        lat = r["latency_ms"]
+        lines.append(
+            f"| {name} | {r['sent']} | {r['received']} | {r['dropped']} | "
+            f"{lat['p50']:.3f} / {lat['p99']:.3f} / {lat['p999']:.3f} / {lat['max']:.3f} | "
+            f"{r['cpu_pct']:.1f} | {r['rss_mb']:.0f} | "
+            f"{r['cpu_pct_sim'].get('median', float('nan')):.1f} |"
+        )
+    a = results["accuracy"]
+    e = results["estimator"]
+    sc = results["scaling"]
+    analyze = (
+        f"{sc['analyze_exponent']:.2f}"
+        if sc.get("analyze_exponent") is not None
+        else f"not available: {sc['analyze']['reason']}"
+    )
+    lines += [
+        "",
+        "## Accuracy beside the speed (1000 Hz run, paper scenario, free rotation)",
+        "",
+        "Compensated wrench against what an exact gravity compensator leaves of the true load,"
+        " 50 ms window means, after the filter's first 3 s"
+        f" ({a['windows']} windows; {a['stale_samples_left_out']} samples flagged pose_stale"
+        " left out):",
+        "",
+        "| force RMS (N) | force max (N) | torque RMS (N*m) | torque max (N*m) |",
+        "|---|---|---|---|",
+        f"| {a['force_rms']:.4f} | {a['force_max']:.4f} | {a['torque_rms']:.5f} | "
+        f"{a['torque_max']:.5f} |",
+        "",
+        "## Estimator cost per sample (sync + compensation + filter)",
+        "",
+        "| per sample | median (us) | p99 (us) |",
+        "|---|---|---|",
+    ]
+    for name, t in e["per_sample_us"].items():
+        lines.append(f"| {name} | {t['median']:.2f} | {t['p99']:.2f} |")
+    lines += [
+        "",
+        f"Speed-up against filterpy + scipy (medians, same run): "
+        f"**{e['speedup_vs_filterpy']:.0f}x**; outputs agree to "
+        f"{e['max_abs_difference_sync']:.1e}.",
+        "",
+        "## Scaling",
+        "",
+        "| what | sizes | times (s) | exponent (all sizes) | exponent (two largest) |",
+        "|---|---|---|---|---|",
+        f"| identify (F/T samples) | {', '.join(sc['identify_s'])} | "
+        f"{', '.join(f'{v:.3f}' for v in sc['identify_s'].values())} | "
+        f"{sc['identify_exponent']:.2f} | {sc['identify_exponent_two_largest']:.2f} |",
+        f"| hand-eye (poses) | {', '.join(sc['handeye_s'])} | "
+        f"{', '.join(f'{v:.3f}' for v in sc['handeye_s'].values())} | "
+        f"{sc['handeye_exponent']:.2f} | {sc['handeye_exponent_two_largest']:.2f} |",
+        "",
+        f"`analyze`: {analyze}.",
+        "",
+        "## Targets of the issue",
+        "",
+        "| target | met |",
+        "|---|---|",
+    ]
+    lines += [f"| {name} | {'yes' if ok else 'no'} |" for name, ok in results["targets"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
+    parser.add_argument("--e2e-duration", type=float, default=20.0, help="seconds per mode")
+    parser.add_argument("--full", action="store_true", help="the issue's 60 s per mode")
+    parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent)
+    parser.add_argument("--estimator-samples", type=int, default=10_000)
+    args = parser.parse_args()
+    duration = 60.0 if args.full else args.e2e_duration
+    if duration < 3 * e2e_bench.EDGE_S:
+        parser.error(f"--e2e-duration must be >= {3 * e2e_bench.EDGE_S} s")
+    args.out.mkdir(parents=True, exist_ok=True)
+    began = time.monotonic()
+    e2e = e2e_bench.run(duration, list(e2e_bench.MODES))
+    print("estimator ...", file=sys.stderr, flush=True)
+    estimator = _estimator(args.estimator_samples)
+    print("scaling ...", file=sys.stderr, flush=True)
+    scaling = scaling_bench.run(1_000_000, 1000, repeats=2)
+    accuracy = e2e["1000"].pop("accuracy")
+    busy = [r["machine_busy_pct_all_cores"].get("median") for r in e2e.values()]
+    results: dict[str, Any] = {
+        "e2e": e2e,
+        "estimator": estimator,
+        "scaling": scaling,
+        "accuracy": accuracy,
+        "settings": {
+            "command": " ".join(["python", *sys.argv]),
+            "e2e_duration_s": duration,
+            "e2e_full_setting_s": 60.0,
+            "finished_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "wall_s": time.monotonic() - began,
+            "machine": platform.machine(),
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "load_average_at_end": os.getloadavg(),
+            "machine_busy_pct": ", ".join(
+                f"{name} {b:.0f} %" for name, b in zip(e2e, busy, strict=True) if b is not None
+            ),
+            "shared_machine": True,
+        },
+    }
+    results["targets"] = {name: _met(results, expr) for name, expr in TARGETS.items()}
+    (args.out / "results.json").write_text(json.dumps(results, indent=2, default=str) + "\n")
+    (args.out / "RESULTS.md").write_text(markdown(results))
+    print(markdown(results))
+    print(f"wrote {args.out / 'results.json'} and {args.out / 'RESULTS.md'}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
