@@ -81,6 +81,12 @@ class ZenohOutputs:
         except Exception:  # a closed session during shutdown: count, never crash the pipeline
             self.publish_errors += 1
 
+    def matched(self, topic: str) -> bool:
+        """Whether a subscriber matches ``ftbridge/<cell>/<topic>`` (False before the first
+        sample on it declared its publisher)."""
+        publication = self._publishers.get(topic)
+        return publication is not None and publication.matching
+
     def serve(self, name: str, handler: ServiceHandler) -> None:
         """Answer queries on ``ftbridge/<cell>/srv/<name>`` with ``handler``'s JSON."""
 

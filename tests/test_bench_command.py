@@ -1,0 +1,72 @@
+"""``ftbridge bench``: finds the repository's benchmark runner or says what to do; the
+``/proc`` readers the end-to-end benchmark samples the daemon with."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+from sim_process import FTBRIDGE
+
+from ftbridge.daemon.bench_command import BenchOptions, bench_command_line
+from ftbridge.errors import ConfigError
+
+REPOSITORY = Path(__file__).resolve().parent.parent
+
+
+def test_the_command_line_of_the_runner(tmp_path: Path) -> None:
+    (tmp_path / "bench").mkdir()
+    (tmp_path / "bench" / "run_all.py").write_text("")
+    runner = str(tmp_path / "bench" / "run_all.py")
+    assert bench_command_line(BenchOptions(tmp_path)) == [sys.executable, runner]
+    assert bench_command_line(BenchOptions(tmp_path, full=True))[2:] == ["--full"]
+    assert bench_command_line(BenchOptions(tmp_path, 12.5))[2:] == ["--e2e-duration", "12.5"]
+    with pytest.raises(ConfigError, match="--duration"):
+        bench_command_line(BenchOptions(tmp_path, 0.5))
+
+
+def test_outside_the_repository_it_says_where_to_run_it(tmp_path: Path) -> None:
+    result = subprocess.run(
+        [FTBRIDGE, "bench", "--repository", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert result.returncode == 1
+    assert "bench/run_all.py" in result.stderr
+    assert "repository root" in result.stderr
+
+
+def load_proc_stats() -> ModuleType:
+    spec = importlib.util.spec_from_file_location(
+        "proc_stats", REPOSITORY / "bench" / "proc_stats.py"
+    )
+    assert spec is not None
+    assert spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_cpu_ticks_are_read_past_a_process_name_with_spaces_and_parentheses() -> None:
+    proc_stats = load_proc_stats()
+    # pid (comm) state ppid pgrp session tty tpgid flags minflt cminflt majflt cmajflt utime stime
+    line = "42 (a (b) c) S 1 42 42 0 -1 4194560 100 0 0 0 17 5 0 0 20 0 3 0"
+    assert proc_stats.cpu_ticks(line) == 22
+
+
+def test_this_process_has_cpu_time_memory_and_threads() -> None:
+    proc_stats = load_proc_stats()
+    pid = os.getpid()
+    assert proc_stats.process_cpu_ticks(pid) >= 0
+    assert proc_stats.rss_mb(pid) > 1.0
+    assert sum(proc_stats.thread_cpu_ticks(pid).values()) >= 0
+    busy, total = proc_stats.machine_busy_ticks()
+    assert 0 <= busy <= total

@@ -1,0 +1,69 @@
+"""The zenoh outputs put a sample only for keys a subscriber matches (real sessions on
+loopback)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import pytest
+
+from ftbridge.daemon.messages import PoseSource, WrenchSample, decode_protobuf
+from ftbridge.daemon.outputs import ZenohOutputs
+from ftbridge.daemon.zenoh_session import listen_locators, open_session
+
+
+def wrench(seq: int) -> WrenchSample:
+    return WrenchSample(
+        seq, 10 + seq, 20 + seq, "sensor", (1.0, 2.0, 3.0), (0.1, 0.2, 0.3), PoseSource.NONE
+    )
+
+
+def wait_until(condition: Callable[[], bool], timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+@pytest.fixture
+def sessions() -> Iterator[tuple[Any, Any]]:
+    daemon = open_session({}, "tcp/127.0.0.1:0")
+    endpoint = listen_locators(daemon)[0]
+    client = open_session({"connect": {"endpoints": [endpoint]}, "listen": {"endpoints": []}})
+    yield daemon, client
+    client.close()  # type: ignore[no-untyped-call]
+    daemon.close()  # type: ignore[no-untyped-call]
+
+
+def test_samples_go_out_only_while_a_subscriber_matches(sessions: tuple[Any, Any]) -> None:
+    daemon, client = sessions
+    outputs = ZenohOutputs(daemon, "c1", "protobuf")
+    received: list[WrenchSample] = []
+    lock = threading.Lock()
+
+    def on_sample(sample: Any) -> None:
+        with lock:
+            received.append(decode_protobuf(WrenchSample, sample.payload.to_bytes()))
+
+    try:
+        outputs.publish("wrench/raw", wrench(0))  # nobody listens: not put
+        assert not outputs.matched("wrench/raw")
+        assert not outputs.matched("wrench/filtered")  # never published
+        subscriber = client.declare_subscriber("ftbridge/c1/wrench/raw", on_sample)
+        assert wait_until(lambda: outputs.matched("wrench/raw"))
+        for seq in range(1, 6):
+            outputs.publish("wrench/raw", wrench(seq))
+        assert wait_until(lambda: len(received) == 5)
+        assert [s.seq for s in received] == [1, 2, 3, 4, 5]
+        outputs.publish("wrench/filtered", wrench(9))  # another key: no subscriber
+        assert not outputs.matched("wrench/filtered")
+        subscriber.undeclare()
+        assert wait_until(lambda: not outputs.matched("wrench/raw"))
+        assert outputs.publish_errors == 0
+    finally:
+        outputs.close()
