@@ -151,6 +151,9 @@ def markdown(results: dict[str, Any]) -> str:
         f"| identify (F/T samples) | {', '.join(sc['identify_s'])} | "
         f"{', '.join(f'{v:.3f}' for v in sc['identify_s'].values())} | "
         f"{sc['identify_exponent']:.2f} | {sc['identify_exponent_two_largest']:.2f} |",
+        f"| of which dwell windows + averaging (F/T samples) | {', '.join(sc['static_poses_s'])} | "
+        f"{', '.join(f'{v:.3f}' for v in sc['static_poses_s'].values())} | "
+        f"{sc['static_poses_exponent']:.2f} | {sc['static_poses_exponent_two_largest']:.2f} |",
         f"| hand-eye (poses) | {', '.join(sc['handeye_s'])} | "
         f"{', '.join(f'{v:.3f}' for v in sc['handeye_s'].values())} | "
         f"{sc['handeye_exponent']:.2f} | {sc['handeye_exponent_two_largest']:.2f} |",

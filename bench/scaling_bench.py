@@ -3,8 +3,10 @@
 - Identification: :func:`~ftbridge.estimator.identification.identify_dataset` (dwell
   windows, averaging, global kinematic model, joint and paper payload fits) on the paper's
   case of ``tests/paper_case.py`` with 18 static poses, the F/T rate chosen so the session
-  holds 1e4 ... 1e6 F/T samples (the pose streams stay at 250 Hz). Time: the best of
-  ``--repeats`` runs, in this process, data generation excluded.
+  holds 1e4 ... 1e6 F/T samples (the pose streams, the same at every size, stay at
+  250 Hz). Beside it, the one stage whose work grows with the F/T samples:
+  :func:`~ftbridge.estimator.dwell.static_poses` (dwell windows and their averages). Time:
+  the best of ``--repeats`` runs, in this process, data generation excluded.
 - Hand-eye: :func:`~ftbridge.estimator.global_model.solve_global_model` on 10 ... 1000
   static poses (closed-form AX=XB and robot-world start, then the joint refinement).
 - ``analyze``: the ``ftbridge analyze DIR`` command on the same sessions written as DATASET.md
@@ -40,6 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from paper_case import identification_poses, paper_cell, sample_streams
 
 from ftbridge.estimator.dataset import Dataset, ForceTorqueTable, Meta, PoseTable, write_dataset
+from ftbridge.estimator.dwell import static_poses
 from ftbridge.estimator.frames import exp_so3, invert, make_transform, pose_to_xyz_quat
 from ftbridge.estimator.global_model import solve_global_model
 from ftbridge.estimator.identification import identify_dataset
@@ -56,18 +59,29 @@ def _table(t: np.ndarray, A: np.ndarray) -> PoseTable:
 
 
 def session(samples: int, seed: int = 0) -> Dataset:
-    """The paper's identification session holding about ``samples`` F/T samples."""
+    """The paper's identification session holding about ``samples`` F/T samples.
+
+    The poses and the pose streams are the same at every size (drawn from their own
+    generator); only the F/T stream's rate, and so its length, changes.
+    """
     cell = paper_cell()
-    rng = np.random.default_rng(seed)
-    poses = identification_poses(cell, rng, n_tilted=N_TILTED)
+    poses = identification_poses(cell, np.random.default_rng(seed), n_tilted=N_TILTED)
     span_s = poses.shape[0] * (DWELL_S + MOVE_S) - MOVE_S
-    s = sample_streams(
-        cell, poses, rng, dwell_s=DWELL_S, move_s=MOVE_S, ft_rate_hz=samples / span_s
+    pose_streams = sample_streams(
+        cell, poses, np.random.default_rng(seed + 1), dwell_s=DWELL_S, move_s=MOVE_S
+    )
+    ft_stream = sample_streams(
+        cell,
+        poses,
+        np.random.default_rng(seed + 2),
+        dwell_s=DWELL_S,
+        move_s=MOVE_S,
+        ft_rate_hz=samples / span_s,
     )
     return Dataset(
-        ForceTorqueTable(s.ft_t, s.wrench),
-        _table(s.tracker_t, s.A_LT_T),
-        _table(s.robot_t, s.A_B_F),
+        ForceTorqueTable(ft_stream.ft_t, ft_stream.wrench),
+        _table(pose_streams.tracker_t, pose_streams.A_LT_T),
+        _table(pose_streams.robot_t, pose_streams.A_B_F),
         Meta(tmac_to_sensor=cell.A_T_S),
     )
 
@@ -123,29 +137,39 @@ def run(max_samples: int, max_poses: int, repeats: int) -> dict[str, Any]:
     sample_sizes = [n for n in (10_000, 30_000, 100_000, 300_000, 1_000_000) if n <= max_samples]
     pose_sizes = [n for n in (10, 30, 100, 300, 1000) if n <= max_poses]
     identify: list[float] = []
+    averaging: list[float] = []
     analyze: list[float] = []
     reason = analyze_available()
     with tempfile.TemporaryDirectory(prefix="ftbridge-scaling-") as folder:
         for n in sample_sizes:
             dataset = session(n)
             identify.append(best_time(partial(identify_dataset, dataset), repeats))
+            averaging.append(best_time(partial(static_poses, dataset), repeats))
             if reason is None:
                 path = Path(folder) / f"session-{n}"
                 write_dataset(dataset, path)
                 command = [FTBRIDGE, "analyze", str(path)]
                 analyze.append(best_time(partial(_run_quietly, command), 1))
-            print(f"identify {n} samples: {identify[-1]:.3f} s", file=sys.stderr, flush=True)
+            print(
+                f"identify {n} samples: {identify[-1]:.3f} s (static poses {averaging[-1]:.3f} s)",
+                file=sys.stderr,
+                flush=True,
+            )
     handeye: list[float] = []
     for n in pose_sizes:
         A_B_F, A_LT_T, A_T_S = handeye_poses(n)
         handeye.append(best_time(partial(solve_global_model, A_B_F, A_LT_T, A_T_S), repeats))
         print(f"hand-eye {n} poses: {handeye[-1]:.3f} s", file=sys.stderr, flush=True)
     identify_fit = exponent(sample_sizes, identify)
+    averaging_fit = exponent(sample_sizes, averaging)
     handeye_fit = exponent(pose_sizes, handeye)
     result: dict[str, Any] = {
         "identify_exponent": identify_fit["all_sizes"],
         "identify_exponent_two_largest": identify_fit["two_largest"],
         "identify_s": dict(zip(map(str, sample_sizes), identify, strict=True)),
+        "static_poses_exponent": averaging_fit["all_sizes"],
+        "static_poses_exponent_two_largest": averaging_fit["two_largest"],
+        "static_poses_s": dict(zip(map(str, sample_sizes), averaging, strict=True)),
         "handeye_exponent": handeye_fit["all_sizes"],
         "handeye_exponent_two_largest": handeye_fit["two_largest"],
         "handeye_s": dict(zip(map(str, pose_sizes), handeye, strict=True)),
