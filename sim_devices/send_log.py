@@ -17,7 +17,9 @@ clock (CLOCK_MONOTONIC is host-wide on Linux), so joining on ``ft_sequence`` giv
 latency of every sample from the sensor's send to the subscriber's receive.
 
 Recording costs one clock read and one list append per datagram (the decoding happens in
-:meth:`RdtSendLog.write`), so logging does not slow the emulator at 7000 Hz.
+:meth:`RdtSendLog.write`), so logging does not slow the emulator at 7000 Hz. The log is
+held in memory until written, about 0.1 kB per datagram (some 50 MB a minute at 7000 Hz
+real-time): it is meant for benchmark runs of minutes, not for a sim left running.
 """
 
 from __future__ import annotations
