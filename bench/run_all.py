@@ -25,6 +25,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import sys
 import time
 from pathlib import Path
@@ -109,6 +110,17 @@ def markdown(results: dict[str, Any]) -> str:
             f"{r['cpu_pct']:.1f} | {r['rss_mb']:.0f} | "
             f"{r['cpu_pct_sim'].get('median', float('nan')):.1f} |"
         )
+    lines.append("")
+    for name, r in results["e2e"].items():
+        counters = r["daemon_netft_counters"]
+        late = re.search(r"late_records=(\d+)", r["emulator"])
+        lines.append(
+            f"- {name}, over each process's whole run (not only the counted window): the "
+            f"daemon's driver saw {counters['gaps']} sequence gaps (records it never got, "
+            f"the sim's late ones included: the sim, starved, skipped "
+            f"{late.group(1) if late else '?'} records it was too late to send) and dropped "
+            f"{counters['dropped']} from its full queue (its pipeline fell behind)."
+        )
     a = results["accuracy"]
     e = results["estimator"]
     sc = results["scaling"]
@@ -175,7 +187,14 @@ def main() -> int:
     parser.add_argument("--full", action="store_true", help="the issue's 60 s per mode")
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent)
     parser.add_argument("--estimator-samples", type=int, default=10_000)
+    parser.add_argument(
+        "--markdown-only", action="store_true", help="rewrite RESULTS.md from results.json"
+    )
     args = parser.parse_args()
+    if args.markdown_only:
+        stored = json.loads((args.out / "results.json").read_text())
+        (args.out / "RESULTS.md").write_text(markdown(stored))
+        return 0
     duration = 60.0 if args.full else args.e2e_duration
     if duration < 3 * e2e_bench.EDGE_S:
         parser.error(f"--e2e-duration must be >= {3 * e2e_bench.EDGE_S} s")
@@ -204,7 +223,7 @@ def main() -> int:
             "python": platform.python_version(),
             "load_average_at_end": os.getloadavg(),
             "machine_busy_pct": ", ".join(
-                f"{name} {b:.0f} %" for name, b in zip(e2e, busy, strict=True) if b is not None
+                f"{name}: {b:.0f} %" for name, b in zip(e2e, busy, strict=True) if b is not None
             ),
             "shared_machine": True,
         },
