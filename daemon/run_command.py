@@ -219,7 +219,7 @@ def run_daemon(
                 Services(pipeline, store, config.services).register(outputs)
                 # Everything allocated so far (modules, drivers, sessions) lives as long as
                 # the daemon: keep it out of the collector's scans, so a full collection
-                # walks only what the running pipeline allocates (bench/README: GC pauses).
+                # walks only what the running pipeline allocates (README: Performance).
                 gc.freeze()
                 worker = threading.Thread(target=pipeline.run, args=(stop,), name="pipeline")
                 worker.start()
