@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
+from ftbridge.daemon.bench_command import BenchOptions, run_bench
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.config import Config, load_config
 from ftbridge.daemon.demo import run_demo
@@ -89,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="inject datagram faults below the device, e.g. netft:loss=0.01,duplicate=0.005 "
         "(STREAM netft or egm; KIND loss, duplicate, reorder, corrupt, truncate; repeatable)",
     )
+    sim.add_argument(
+        "--send-log", type=Path, metavar="PATH", help="write each RDT record's send time (.npz)"
+    )
     run = sub.add_parser("run", help="run the bridge daemon")
     run.add_argument("--config", type=Path, required=True, help="the TOML configuration")
     run.add_argument("--listen", help="zenoh listen endpoint (default tcp/127.0.0.1:7447)")
@@ -133,6 +137,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--egm-port", type=int, default=0, metavar="P", help="UDP port the daemon's EGM binds"
     )
+    bench = sub.add_parser(
+        "bench", help="run the benchmarks (from the repository root): bench/results.json"
+    )
+    bench.add_argument("--duration", type=float, metavar="S", help="seconds per e2e mode")
+    bench.add_argument("--full", action="store_true", help="60 s per e2e mode")
+    bench.add_argument("--repository", type=Path, default=Path(), help="the checkout")
     return parser
 
 
@@ -208,6 +218,8 @@ def _dispatch(args: argparse.Namespace) -> int:
             egm_port=args.egm_port,
         )
         return run_demo(options, out=sys.stdout)
+    if args.command == "bench":
+        return run_bench(BenchOptions(args.repository, args.duration, args.full))
     raise AssertionError(f"unhandled command {args.command!r}")
 
 
@@ -253,6 +265,7 @@ def _sim_options(args: argparse.Namespace) -> SimOptions:
         effects=tuple(args.effect),
         faults=tuple(args.fault),
         addresses=addresses,
+        send_log=args.send_log,
     )
 
 

@@ -204,6 +204,8 @@ class Pipeline:
         )
         self._settle = _settling_samples(self._settings.kalman)
         self._seq = 0
+        #: The device counter of the sample being processed, published as ``sensor_seq``.
+        self._sensor_seq = 0
         self._last_pose: SyncedPose | None = None
         self._last_raw = np.zeros(6)
         self._last_ft_device_ns: int | None = None
@@ -408,6 +410,7 @@ class Pipeline:
         utc_ns = t_ns + self._utc_offset_ns
         raw = stamped.payload.wrench
         self._last_raw = raw
+        self._sensor_seq = stamped.sequence
         if self._history is not None:
             self._history.add_ft(t_ns, raw)
         seq = self._seq
@@ -493,7 +496,7 @@ class Pipeline:
     ) -> None:
         fx, fy, fz, tx, ty, tz = wrench.tolist()
         sample = WrenchSample(
-            seq, t_ns, utc_ns, "sensor", (fx, fy, fz), (tx, ty, tz), source, flags
+            seq, t_ns, utc_ns, "sensor", (fx, fy, fz), (tx, ty, tz), source, flags, self._sensor_seq
         )
         self._sink.publish(topic, sample)
         if self._recorder is not None:

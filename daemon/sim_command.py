@@ -7,6 +7,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from types import FrameType
 from typing import TextIO
 
@@ -52,6 +53,8 @@ class SimOptions:
     #: Datagram fault specs (:func:`~ftbridge.sim_devices.faults.parse_fault_spec`).
     faults: tuple[str, ...] = ()
     addresses: CellAddresses = field(default_factory=CellAddresses)
+    #: Write the Net F/T send time of every RDT record here (``.npz``) when the sim stops.
+    send_log: Path | None = None
 
 
 def _parse_faults(options: SimOptions) -> dict[str, FaultRates]:
@@ -103,6 +106,8 @@ def run_sim(
     faults = _parse_faults(options)
     if not 0.0 <= options.start_at_s < 1e6:
         raise ConfigError(f"--start-at: expected seconds >= 0, got {options.start_at_s!r}")
+    if options.send_log is not None and not options.send_log.parent.is_dir():
+        raise ConfigError(f"--send-log: the folder {str(options.send_log.parent)!r} does not exist")
     world = World(scenario, seed=options.seed, start_s=time.monotonic() - options.start_at_s)
     if threading.current_thread() is threading.main_thread():
 
@@ -121,6 +126,7 @@ def run_sim(
         )
         for line in cell.describe():
             print(f"  {line}", file=out)
+        send_log = cell.netft.log_sends() if options.send_log is not None else None
         print("ready", file=out, flush=True)
         deadline = None if options.duration_s is None else time.monotonic() + options.duration_s
         while not stop.is_set():
@@ -133,4 +139,7 @@ def run_sim(
         for stream, injector in injectors.items():
             counts = " ".join(f"{k}={v}" for k, v in vars(injector.counts()).items())
             print(f"  stats faults-{stream} {counts}", file=out)
+    if send_log is not None and options.send_log is not None:
+        records = send_log.write(options.send_log)
+        print(f"  send log: {records} records -> {options.send_log}", file=out)
     print("ftbridge sim: stopped", file=out, flush=True)

@@ -28,6 +28,9 @@ Device model
 - The wrench comes from a :class:`WrenchSource` in N and N*m; the box quantises it with its
   configured counts-per-unit and units.
 
+For latency measurements :meth:`NetFtEmulator.log_sends` notes when each datagram was sent
+(:mod:`ftbridge.sim_devices.send_log`); the wire format is unchanged.
+
 Fault hooks for tests: :meth:`NetFtEmulator.skip_next` (records produced but never sent:
 the driver sees an ``ft_sequence`` gap), :meth:`NetFtEmulator.duplicate_next` and
 :meth:`NetFtEmulator.inject_datagram` (any bytes to the current client).
@@ -81,6 +84,7 @@ from ftbridge.drivers.netft_codec import (
     si_to_counts,
 )
 from ftbridge.sim_devices.faults import DatagramFaults
+from ftbridge.sim_devices.send_log import RdtSendLog
 
 FloatArray = NDArray[np.float64]
 Address = tuple[str, int]
@@ -481,6 +485,7 @@ class NetFtEmulator:
         self._malformed_requests = 0
         self._faults: DatagramFaults | None = None
         self._closed = False
+        self._send_log: RdtSendLog | None = None
 
     # --- lifecycle ---------------------------------------------------------------------
 
@@ -619,6 +624,12 @@ class NetFtEmulator:
                 calinfo_requests=self._tcp.calinfo_requests,
             )
 
+    def log_sends(self) -> RdtSendLog:
+        """Note the send time of every datagram from now on (see
+        :mod:`ftbridge.sim_devices.send_log`); returns the log being filled."""
+        log = self._send_log = RdtSendLog()
+        return log
+
     # --- fault hooks -------------------------------------------------------------------
 
     def inject_faults(self, faults: DatagramFaults | None) -> None:
@@ -652,14 +663,16 @@ class NetFtEmulator:
                 client, datagrams = self.stream.due(time.monotonic())
                 next_due_s = self.stream.next_due_s()
             if client is not None:
-                faults = self._faults
-                if faults is not None:
-                    datagrams = [out for d in datagrams for out in faults.apply(d)]
+                send_log, faults = self._send_log, self._faults
                 for datagram in datagrams:
-                    try:
-                        udp.sendto(datagram, client)
-                    except OSError as err:  # a full socket buffer or a vanished route
-                        _log.debug("netft emulator: send to %s failed: %s", client, err)
+                    if send_log is not None:
+                        send_log.stamp(datagram)  # what the device sent, before the network
+                    wire = [datagram] if faults is None else faults.apply(datagram)
+                    for out in wire:
+                        try:
+                            udp.sendto(out, client)
+                        except OSError as err:  # a full socket buffer or a vanished route
+                            _log.debug("netft emulator: send to %s failed: %s", client, err)
             timeout_s = _POLL_S
             if next_due_s is not None:
                 timeout_s = min(_POLL_S, max(0.0, next_due_s - time.monotonic()))
