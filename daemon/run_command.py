@@ -165,11 +165,11 @@ def identify_history(config: Config, settings: PipelineSettings) -> SampleHistor
 
 
 @contextlib.contextmanager
-def _started(driver: DriverBase[Any, Any] | None) -> Iterator[None]:
+def _started(driver: DriverBase[Any, Any] | None, *, receive_thread: bool = True) -> Iterator[None]:
     if driver is None:
         yield
         return
-    driver.start()
+    driver.start(receive_thread=receive_thread)
     try:
         yield
     finally:
@@ -213,7 +213,8 @@ def run_daemon(
                 _recording(config) as recorder,
                 _started(robot),
                 _started(tracker),
-                _started(ft),
+                # The pipeline thread reads the F/T socket itself: no hand-off per sample.
+                _started(ft, receive_thread=False),
             ):
                 settings = pipeline_settings(config)
                 pipeline = Pipeline(

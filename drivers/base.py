@@ -448,6 +448,8 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
         self._lifecycle_lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        #: No receive thread: the consumer's recv/drain read the transport themselves.
+        self._pull = False
         self._started = False
         self._closed = False
         self._received = 0
@@ -505,8 +507,14 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
 
     # --- lifecycle ---------------------------------------------------------------------
 
-    def start(self) -> Self:
-        """Open the transport and start the receive thread (idempotent while open)."""
+    def start(self, *, receive_thread: bool = True) -> Self:
+        """Open the transport and start the receive thread (idempotent while open).
+
+        With ``receive_thread=False`` no thread is started: :meth:`recv` and :meth:`drain`
+        read, decode and account for the transport's input in the caller's thread (one
+        consumer only). That saves the hand-off of every sample from one thread to another,
+        which costs tens of microseconds of CPU per wake-up (the daemon's F/T stream).
+        """
         with self._lifecycle_lock:
             if self._closed:
                 raise DriverError(f"{self._name} is closed; create a new driver")
@@ -518,6 +526,9 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
                 self._close_transport()
                 raise
             self._last_progress_ns = time.monotonic_ns()
+            if not receive_thread:
+                self._pull = self._started = True
+                return self
             thread = threading.Thread(
                 target=_receive_loop,
                 args=(weakref.ref(self), self._stop),
@@ -569,11 +580,33 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
     def recv(self, timeout_s: float | None = None) -> Stamped[PayloadT] | None:
         """The oldest unread sample, waiting up to ``timeout_s`` (None: until one arrives or
         the driver closes); None on timeout."""
-        return self._queue.get(timeout_s)
+        if not self._pull:
+            return self._queue.get(timeout_s)
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            item = self._queue.get(0.0)
+            if item is not None or self._closed or self._failure is not None:
+                return item
+            wait_s = self._options.poll_interval_s
+            if deadline is not None:
+                wait_s = min(wait_s, deadline - time.monotonic())
+                if wait_s <= 0:
+                    return None
+            self._pull_step(wait_s)
 
     def drain(self) -> list[Stamped[PayloadT]]:
         """Every unread sample, oldest first, without waiting."""
+        if self._pull and self._started and not self._closed and self._failure is None:
+            self._pull_step(0.0)
         return self._queue.drain()
+
+    def _pull_step(self, timeout_s: float) -> None:
+        """One receive step in the consumer's thread; a failure ends the stream as a dying
+        receive thread would (state ``failed``)."""
+        try:
+            self._receive_step(timeout_s)
+        except Exception as err:
+            self._failure = f"{type(err).__name__}: {err}"
 
     def health(self) -> DriverHealth:
         """A consistent snapshot of the counters and the stream state."""
@@ -621,13 +654,14 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
 
     # --- receive thread ----------------------------------------------------------------
 
-    def _receive_step(self) -> None:
+    def _receive_step(self, timeout_s: float | None = None) -> None:
+        wait_s = self._options.poll_interval_s if timeout_s is None else timeout_s
         if self._reopen_at_ns is not None:
-            self._try_reopen()
+            self._try_reopen(wait_s)
             return
         batch: list[tuple[RawT, int]] = []
         try:
-            raw = self._read_raw(self._options.poll_interval_s)
+            raw = self._read_raw(wait_s)
             while raw is not None:
                 batch.append((raw, time.monotonic_ns()))
                 if len(batch) >= self._options.drain_batch:
@@ -705,11 +739,11 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
         delay_s = self._backoff.next_delay_s()
         self._reopen_at_ns = time.monotonic_ns() + int(delay_s * _NS_PER_S)
 
-    def _try_reopen(self) -> None:
+    def _try_reopen(self, wait_s: float) -> None:
         assert self._reopen_at_ns is not None
         wait_ns = self._reopen_at_ns - time.monotonic_ns()
         if wait_ns > 0:
-            self._stop.wait(min(wait_ns / _NS_PER_S, self._options.poll_interval_s))
+            self._stop.wait(min(wait_ns / _NS_PER_S, wait_s))
             return
         try:
             self._open_transport()

@@ -349,7 +349,7 @@ def test_malformed_datagrams_from_another_process_are_counted_and_change_nothing
     config = write_config(tmp_path, sim, robot=True, extra=f"port = {egm_port}\n")
     daemon = Daemon(config)
     try:
-        time.sleep(1.0)
+        time.sleep(3.0)  # the paper's slow filter settles (2.2 s) before anything is compared
         before = query_status(daemon.endpoint)
         subprocess.run(
             [sys.executable, "-c", GARBAGE_SENDER, str(egm_port), "200"], check=True, timeout=30

@@ -705,3 +705,16 @@ def test_an_unclosed_driver_warns_when_collected(stack: ExitStack) -> None:
         finalised = release_and_wait_for_finaliser(holder)
     assert finalised
     assert wait_until(lambda: emulator.client is None)  # the finaliser closed it
+
+
+def test_without_a_receive_thread_the_consumer_reads_every_record(stack: ExitStack) -> None:
+    emulator = start_emulator(stack, SineSource())
+    driver = NetFtDriver(driver_config(emulator)).start(receive_thread=False)
+    stack.callback(driver.close)
+    receive_thread = f"{driver.health().name}-rx"
+    assert all(t.name != receive_thread for t in threading.enumerate())
+    samples = [s for s in (driver.recv(timeout_s=0.05) for _ in range(300)) if s is not None]
+    samples += driver.drain()
+    assert len(samples) > 250  # read in this thread, as the daemon's pipeline does
+    samples += stop_and_collect_the_rest(driver, emulator)
+    assert_every_loss_is_counted(samples, driver, stride=7)
