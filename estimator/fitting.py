@@ -1,0 +1,185 @@
+"""Least squares of an :class:`~ftbridge.estimator.effects_model.EffectModel` on windows.
+
+Residuals are whitened per channel by the window noise ``sigma`` (N or N*m), so that a
+complete model leaves a residual of unit variance and forces and torques weigh alike::
+
+    r = (w_measured - w_model(theta)) / sigma          (K windows x 6 channels, flattened)
+
+The Jacobian is taken by forward differences (most parameters enter linearly, where the
+difference is exact); Gauss-Newton steps are halved until the cost falls. Blocked
+cross-validation over time works on the problem linearised at a fit: for a linear
+parameter it is exactly the refit on the training blocks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ftbridge.estimator.effects_model import EffectModel, Structure, WindowData
+
+FloatArray = NDArray[np.float64]
+
+#: Forward-difference step of each parameter block (its units).
+_STEPS = {
+    "weight_N": 1e-3,
+    "F0_N": 1e-3,
+    "cog_m": 1e-5,
+    "M0_Nm": 1e-4,
+    "offset_s": 1e-4,
+    "rate": 1e-4,
+    "mass_kg": 1e-3,
+    "inertia": 1e-4,
+    "tilt_rad": 1e-6,
+    "dK": 1e-5,
+    "fraction": 1e-4,
+    "log_tau_s": 1e-3,
+}
+#: Number of blocks of the blocked cross-validation.
+N_FOLDS = 5
+
+
+def noise_sigma(residual: FloatArray) -> FloatArray:
+    """Per-channel white-noise level of window residuals, from first differences.
+
+    ``sigma = 1.4826 median|r[k+1] - r[k]| / sqrt(2)``: slow structure hardly enters a
+    difference of neighbouring windows, outliers do not move a median.
+    """
+    diff = np.diff(residual, axis=0)
+    sigma = 1.4826 * np.median(np.abs(diff - np.median(diff, axis=0)), axis=0) / np.sqrt(2.0)
+    return np.asarray(np.maximum(sigma, 1e-9))
+
+
+def whitened_residual(model: EffectModel, data: WindowData, sigma: FloatArray) -> FloatArray:
+    """``(w - model) / sigma``, flattened window by window, shape (6 K,)."""
+    return np.asarray((model.compensate(data) / sigma).reshape(-1))
+
+
+def jacobian(
+    model: EffectModel, data: WindowData, sigma: FloatArray, blocks: set[str] | None = None
+) -> FloatArray:
+    """``d (w_model / sigma) / d theta``, shape (6 K, p); columns outside ``blocks``
+    (keys ``"effect.block"``, None: all) are zero."""
+    base = model.predict(data)
+    slices = model.structure.slices()
+    J = np.zeros((base.size, model.structure.size))
+    for key, sl in slices.items():
+        if blocks is not None and key not in blocks:
+            continue
+        h = _STEPS[key.split(".", 1)[1]]
+        for j in range(sl.start, sl.stop):
+            p = model.params.copy()
+            p[j] += h
+            shifted = EffectModel(model.structure, p).predict(data)
+            J[:, j] = ((shifted - base) / sigma).reshape(-1) / h
+    return J
+
+
+@dataclass(frozen=True)
+class Fit:
+    """A fitted model and its statistics.
+
+    Attributes
+    ----------
+    model : EffectModel
+    sse : float
+        Sum of squared whitened residuals.
+    n : int
+        Number of residuals.
+    rank : int
+        Numerical rank of the Jacobian (the parameters the data determine).
+    covariance : ndarray, shape (p, p)
+        Of the parameters, scaled by ``sse / (n - rank)``.
+    residual : ndarray, shape (n,)
+    jacobian : ndarray, shape (n, p)
+    """
+
+    model: EffectModel
+    sse: float
+    n: int
+    rank: int
+    covariance: FloatArray
+    residual: FloatArray
+    jacobian: FloatArray
+
+    @property
+    def bic(self) -> float:
+        """``n ln(sse / n) + rank ln n``."""
+        return float(self.n * np.log(self.sse / self.n) + self.rank * np.log(self.n))
+
+    def std(self, key: str) -> FloatArray:
+        """One-sigma standard errors of the parameter block ``key`` (``"effect.block"``)."""
+        sl = self.model.structure.slices()[key]
+        return np.asarray(np.sqrt(np.maximum(np.diag(self.covariance)[sl], 0.0)))
+
+
+def _statistics(model: EffectModel, data: WindowData, sigma: FloatArray) -> Fit:
+    r = whitened_residual(model, data, sigma)
+    J = jacobian(model, data, sigma)
+    sse = float(r @ r)
+    rank = int(np.linalg.matrix_rank(J))
+    dof = max(r.size - rank, 1)
+    cov = np.linalg.pinv(J.T @ J) * (sse / dof)
+    return Fit(model, sse, r.size, rank, np.asarray(cov), r, J)
+
+
+def gauss_newton(
+    model: EffectModel, data: WindowData, sigma: FloatArray, *, max_iter: int = 12
+) -> Fit:
+    """Refine all parameters of ``model`` on ``data``; returns the fit at the minimum."""
+    params = model.params.copy()
+    r = whitened_residual(model, data, sigma)
+    cost = float(r @ r)
+    for _ in range(max_iter):
+        current = EffectModel(model.structure, params)
+        J = jacobian(current, data, sigma)
+        step, *_ = np.linalg.lstsq(J, r, rcond=1e-10)
+        scale = 1.0
+        improved = False
+        while scale > 1e-3:
+            trial = EffectModel(model.structure, params + scale * step)
+            r_trial = whitened_residual(trial, data, sigma)
+            cost_trial = float(r_trial @ r_trial)
+            if cost_trial < cost:
+                improved = True
+                break
+            scale *= 0.5
+        if not improved:
+            break
+        params = params + scale * step
+        relative = (cost - cost_trial) / max(cost_trial, 1e-300)
+        cost, r = cost_trial, r_trial
+        if relative < 1e-9:
+            break
+    return _statistics(EffectModel(model.structure, params), data, sigma)
+
+
+def folds(n_windows: int, n_folds: int = N_FOLDS) -> list[NDArray[np.int64]]:
+    """Contiguous blocks of window indices: the folds of blocked cross-validation."""
+    return [np.asarray(b, dtype=np.int64) for b in np.array_split(np.arange(n_windows), n_folds)]
+
+
+def cv_sse(residual: FloatArray, J: FloatArray, n_windows: int) -> float:
+    """Blocked cross-validated sum of squares of the problem linearised at a fit.
+
+    For each block of windows, the parameter change is fitted on the other blocks,
+    ``dtheta = argmin |r_train - J_train dtheta|``, and the block's residual
+    ``r_test - J_test dtheta`` is summed.
+    """
+    rows = residual.size // n_windows
+    total = 0.0
+    for block in folds(n_windows):
+        test = np.zeros(n_windows, dtype=bool)
+        test[block] = True
+        test_rows = np.repeat(test, rows)
+        step, *_ = np.linalg.lstsq(J[~test_rows], residual[~test_rows], rcond=1e-10)
+        e = residual[test_rows] - J[test_rows] @ step
+        total += float(e @ e)
+    return total
+
+
+def structure_fit(structure: Structure, start: FloatArray, data: WindowData, sigma: FloatArray) -> Fit:
+    """Gauss-Newton fit of ``structure`` from parameters ``start``."""
+    return gauss_newton(EffectModel(structure, start), data, sigma)
