@@ -49,8 +49,6 @@ MAX_POSE_GAP_S = 0.2
 #: Savitzky-Golay span (s) and order of the pose derivatives used by ``inertial``.
 _DERIVATIVE_SPAN_S = 0.45
 _DERIVATIVE_ORDER = 3
-#: Windows over which the initial trend of the load is taken (creep's starting state).
-_TREND_WINDOWS = 10
 
 
 @dataclass(frozen=True)
@@ -376,19 +374,14 @@ def _inertia_matrix(v: FloatArray) -> FloatArray:
 
 
 def lowpass(load: FloatArray, tau_s: float, step_s: float = WINDOW_S) -> FloatArray:
-    """First-order low pass of consecutive windows, started in the steady state of the
-    session's initial trend.
+    """First-order low pass of consecutive windows, started settled (``y[0] = x[0]``).
 
-    ``y[k] = beta y[k-1] + (1 - beta) x[k]``, ``beta = exp(-step_s / tau_s)``. Before the
-    session the load is taken to follow its initial slope ``v``, whose steady-state lag is
-    ``y = x - tau v``; a session that starts at rest starts settled.
+    ``y[k] = beta y[k-1] + (1 - beta) x[k]``, ``beta = exp(-step_s / tau_s)``. Settled is
+    right for a session that starts after a rest of a few ``tau_s``; otherwise the first
+    few ``tau_s`` of it carry the unknown creep state of the load history before it.
     """
     beta = math.exp(-step_s / tau_s)
-    k = min(_TREND_WINDOWS, load.shape[0] - 1)
-    slope = (load[k] - load[0]) / (k * step_s) if k > 0 else np.zeros(load.shape[1])
-    y_before = load[0] - tau_s * slope
-    zi = beta * y_before[None, :]
-    y, _ = lfilter([1.0 - beta], [1.0, -beta], load, axis=0, zi=zi)
+    y, _ = lfilter([1.0 - beta], [1.0, -beta], load, axis=0, zi=beta * load[:1])
     return np.asarray(y, dtype=np.float64)
 
 

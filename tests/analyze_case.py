@@ -1,12 +1,13 @@
 """Sessions of the virtual cell for the ``analyze`` tests: a fit session and a later check.
 
-The cell is the paper's (``sim_devices/scenarios/paper.toml``) with a program made for
-continuous analysis: a slow wave that rolls the tool by up to 150 degrees about its X axis
-(from sensor Z-down towards Z-up), swings it by 30 degrees about Y and spins it slowly
-about Z. The motion is slow (angular rate below 0.2 rad/s, angular acceleration below
-0.02 rad/s^2), so that the payload's inertia stays well below the noise unless a test asks
-for a fast program. The fit session is the first 60 s, the check session 65..125 s of the
-same world (same clock, the effects continuing).
+The cell is the paper's (``sim_devices/scenarios/paper.toml``, with a smaller payload
+inertia) on a program made for continuous analysis: a wave that rolls the tool by up to
+120 degrees either way about its X axis (from sensor Z-down towards Z-up), swings it by 30
+degrees about Y and spins it slowly about Z, for 60 s at ``speed = 1`` (angular rate up
+to about 0.25 rad/s); the robot then returns to its start pose and rests, and runs the
+wave again. The fit session is the first wave, the check session the second, of the same
+world (same clock, the effects continuing). At ``speed = 1`` the payload's inertial loads
+are about at the noise level; slower programs make them negligible.
 """
 
 from __future__ import annotations
@@ -20,35 +21,52 @@ import numpy as np
 from ftbridge.estimator.analysis import ErrorMetric
 from ftbridge.estimator.dataset import Dataset
 from ftbridge.estimator.effects_model import WINDOW_S
-from ftbridge.sim_devices.scenario import Scenario, ScriptedTrajectory, WaveSegment, load_scenario
+from ftbridge.sim_devices.scenario import (
+    Scenario,
+    ScriptedTrajectory,
+    WaveSegment,
+    WaypointsSegment,
+    load_scenario,
+)
 from ftbridge.sim_devices.world import World
 
-FIT_S = (0.0, 60.0)
-CHECK_S = (65.0, 125.0)
 FT_RATE_HZ = 1000.0
 POSE_RATE_HZ = 100.0
+#: The robot returns to its start pose in 10 s and rests 25 s between the two waves.
+RETURN_S, REST_S = 10.0, 25.0
 
 
-def slow_wave(scale: float = 1.0) -> WaveSegment:
-    """The analysis program; ``scale`` multiplies every frequency (and so the rates)."""
+def wave_s(speed: float) -> float:
+    """Duration of one wave of the program (s): whole periods of every swing."""
+    return 60.0 / speed
+
+
+def slow_wave(speed: float) -> WaveSegment:
+    """One period of a 120 degree roll about X, two of a 30 degree swing about Y, a slow
+    spin about Z; ``speed`` scales every frequency and rate."""
+    duration = wave_s(speed)
     return WaveSegment(
-        duration_s=140.0,
-        ramp_s=2.0,
-        rotation_rate_deg_s=np.array([4.0, 0.0, 0.0]) * scale,
-        rotation_amplitude_deg=np.array([0.0, 30.0, 150.0]),
-        rotation_frequency_hz=np.array([0.0, 0.013, 0.008]) * scale,
+        duration_s=duration,
+        ramp_s=2.0 / speed,
+        rotation_rate_deg_s=np.array([4.0 * speed, 0.0, 0.0]),
+        rotation_amplitude_deg=np.array([0.0, 30.0, 120.0]),
+        rotation_frequency_hz=np.array([0.0, 2.0, 1.0]) / duration,
         rotation_phase_deg=np.zeros(3),
         translation_amplitude_m=np.array([0.02, 0.02, 0.01]),
-        translation_frequency_hz=np.array([0.01, 0.012, 0.015]) * scale,
+        translation_frequency_hz=np.array([1.0, 1.0, 2.0]) / duration,
     )
 
 
 def analysis_scenario(*, speed: float = 1.0, inertia_kgm2: float = 0.05) -> Scenario:
-    """The paper's cell on the analysis program."""
+    """The paper's cell on the analysis program: a wave, a return and rest, a second wave."""
     paper = load_scenario("paper")
     trajectory = ScriptedTrajectory(
         start=paper.trajectory.start,
-        segments=(slow_wave(speed),),
+        segments=(
+            slow_wave(speed),
+            WaypointsSegment(poses=(paper.trajectory.start,), dwell_s=REST_S, move_s=RETURN_S),
+            slow_wave(speed),
+        ),
         frame="sensor_in_tracker",
     )
     payload = dataclasses.replace(
@@ -74,13 +92,17 @@ class Sessions:
     world: World
 
 
-def sessions(scenario: Scenario, seed: int = 1) -> Sessions:
-    """Sample the fit and check sessions; the floor is the error of the sensor noise
-    alone on the check session (the same world without noise, subtracted), in 50 ms windows."""
+def sessions(scenario: Scenario, speed: float = 1.0, seed: int = 1) -> Sessions:
+    """Sample the fit session (the first wave) and the check session (the second); the
+    floor is the error of the sensor noise alone on the check session (the same world
+    without noise, subtracted), in 50 ms windows."""
+    fit_s = (0.0, wave_s(speed))
+    check_start = wave_s(speed) + RETURN_S + REST_S
+    check_s = (check_start, check_start + wave_s(speed))
     world = World(scenario, seed=seed, start_s=0.0)
     kwargs = {"ft_rate_hz": FT_RATE_HZ, "tracker_rate_hz": POSE_RATE_HZ, "robot_rate_hz": POSE_RATE_HZ}
-    fit = world.sample_dataset(FIT_S[1], start_s=FIT_S[0], **kwargs)
-    check = world.sample_dataset(CHECK_S[1], start_s=CHECK_S[0], **kwargs)
+    fit = world.sample_dataset(fit_s[1], start_s=fit_s[0], **kwargs)
+    check = world.sample_dataset(check_s[1], start_s=check_s[0], **kwargs)
     quiet = dataclasses.replace(
         scenario,
         sensor=dataclasses.replace(
@@ -88,7 +110,7 @@ def sessions(scenario: Scenario, seed: int = 1) -> Sessions:
         ),
     )
     clean = World(quiet, seed=seed, start_s=0.0).sample_dataset(
-        CHECK_S[1], start_s=CHECK_S[0], **kwargs
+        check_s[1], start_s=check_s[0], **kwargs
     )
     noise = check.ft.wrench - clean.ft.wrench
     index = np.floor((check.ft.t - check.ft.t[0]) / WINDOW_S).astype(np.int64)
