@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
+from ftbridge.daemon.analyze_command import run_analyze
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.config import Config, load_config
 from ftbridge.daemon.demo import DEFAULT_LISTEN as DEMO_LISTEN
@@ -43,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     identify.add_argument(
         "--lenient", action="store_true", help="skip and count bad rows instead of stopping"
     )
+    _add_analyze(sub)
     filt = sub.add_parser(
         "filter-info",
         help="what a Kalman filter setting trades: noise reduction against delay",
@@ -124,6 +126,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _add_analyze(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    analyze = sub.add_parser(
+        "analyze",
+        help="find effects beyond the paper's model in a session and report before/after",
+        description="Fit the paper's model to a session (dataset folder or MCAP recording), "
+        "trace what is left to effects of the library (time_offset, bias_drift, inertial, "
+        "gravity_tilt, sensor_gain, creep), refit, and report the error before and after.",
+    )
+    analyze.add_argument("fit", type=Path, help="the session to fit: dataset folder or MCAP")
+    analyze.add_argument(
+        "--apply", type=Path, metavar="CHECK", help="a later session to evaluate on"
+    )
+    analyze.add_argument("--report", type=Path, required=True, help="the JSON report to write")
+    analyze.add_argument(
+        "--compensated", type=Path, metavar="OUT.csv", help="write the final compensated wrench"
+    )
+    analyze.add_argument("--plots", type=Path, metavar="DIR", help="write PNG plots here")
+    analyze.add_argument(
+        "--markdown", type=Path, metavar="REPORT.md", help="default: the report's name with .md"
+    )
+    analyze.add_argument("--lenient", action="store_true", help="skip and count bad rows")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ftbridge`` console script; returns the process exit code."""
     args = build_parser().parse_args(argv)
@@ -137,6 +162,17 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "identify":
         run_identify(args.directory, args.json, lenient=args.lenient)
+        return 0
+    if args.command == "analyze":
+        run_analyze(
+            args.fit,
+            args.report,
+            apply_path=args.apply,
+            compensated_path=args.compensated,
+            plots_dir=args.plots,
+            markdown_path=args.markdown,
+            lenient=args.lenient,
+        )
         return 0
     if args.command == "filter-info":
         print(_filter_info(args))

@@ -171,6 +171,7 @@ class Analysis:
     pose_source: str
     assumptions: list[str] = field(default_factory=list)
     skipped_rows: dict[str, int] = field(default_factory=dict)
+    min_gain: float = MIN_GAIN
 
     @property
     def baseline(self) -> Stage:
@@ -220,7 +221,7 @@ class Analysis:
                 "evaluated": len(self.evaluation_data),
                 "evaluated_skipped": self.evaluation_data.skipped_windows,
             },
-            "min_gain": MIN_GAIN,
+            "min_gain": self.min_gain,
             "skipped_rows": self.skipped_rows,
             "assumptions": self.assumptions,
         }
@@ -308,7 +309,9 @@ class _Candidate:
     delta_bic: float
 
 
-def _candidate_structures(current: Structure, has_temperature: bool) -> list[tuple[str, str | None]]:
+def _candidate_structures(
+    current: Structure, has_temperature: bool
+) -> list[tuple[str, str | None]]:
     out: list[tuple[str, str | None]] = []
     for name in ("time_offset", "bias_drift", "inertial", "gravity_tilt", "sensor_gain", "creep"):
         if current.has(name):
@@ -337,7 +340,12 @@ def _score(
 
 
 def _evaluate_candidate(
-    fit: Fit, name: str, drift_per: str | None, data: WindowData, sigma: FloatArray, cv_current: float
+    fit: Fit,
+    name: str,
+    drift_per: str | None,
+    data: WindowData,
+    sigma: FloatArray,
+    cv_current: float,
 ) -> _Candidate:
     structure = fit.model.structure.with_effect(name, drift_per)
     start = extend_params(fit.model, structure)
@@ -414,7 +422,9 @@ def _held_out(fit: Fit, data: WindowData, sigma: FloatArray) -> FloatArray:
     return out
 
 
-def _signal_families(data: WindowData, model: EffectModel, residual: FloatArray) -> dict[str, FloatArray]:
+def _signal_families(
+    data: WindowData, model: EffectModel, residual: FloatArray
+) -> dict[str, FloatArray]:
     """Every signal the final residual is tested against."""
     tau = (data.t - data.t[0]) / max(float(data.t[-1] - data.t[0]), 1e-9)
     families: dict[str, FloatArray] = {
@@ -493,7 +503,10 @@ def analyze(
             fit, _generic_columns(pose_quadratic(data, fit.model), sigma), len(data), cv_current
         )
         for c in sorted(candidates, key=lambda c: -c.cv_gain):
-            say(f"  candidate {c.name:12s} cv gain {100 * c.cv_gain:6.2f} %  BIC {c.delta_bic:+10.1f}")
+            say(
+                f"  candidate {c.name:12s} cv gain {100 * c.cv_gain:6.2f} %"
+                f"  BIC {c.delta_bic:+10.1f}"
+            )
         if best.cv_gain < min_gain or best.delta_bic >= 0.0:
             break
         if generic_gain > best.cv_gain:
@@ -525,9 +538,7 @@ def analyze(
         evaluated_on = "held_out"
         evaluation = data
         comps = [_held_out(f, data, sigma) for _, f in fits]
-    stages = [
-        Stage(label, f, ErrorMetric.of(c)) for (label, f), c in zip(fits, comps, strict=True)
-    ]
+    stages = [Stage(label, f, ErrorMetric.of(c)) for (label, f), c in zip(fits, comps, strict=True)]
     effects: list[FoundEffect] = []
     for i, (name, gain, delta_bic) in enumerate(chosen, start=1):
         before, after = stages[i - 1].metric, stages[i].metric
@@ -556,5 +567,5 @@ def analyze(
         stream.name,
         notes,
         fit_dataset.skipped_by_file(),
+        min_gain,
     )
-

@@ -74,7 +74,9 @@ class PoseStream:
     def __post_init__(self) -> None:
         if self.t.size < 2:
             raise DatasetError(f"{self.name}.csv: the analysis needs at least two poses")
-        object.__setattr__(self, "_slerp", Slerp(self.t, Rotation.from_matrix(self.A_P_S[:, :3, :3])))
+        object.__setattr__(
+            self, "_slerp", Slerp(self.t, Rotation.from_matrix(self.A_P_S[:, :3, :3]))
+        )
 
     def covered(self, times: FloatArray) -> NDArray[np.bool_]:
         """Whether each time lies inside the stream and not in a gap over ``MAX_POSE_GAP_S``."""
@@ -143,12 +145,14 @@ class MotionSignals:
         if grid.size < 8:
             grid = np.linspace(stream.t[0], stream.t[-1], 8)
             step_s = float(grid[1] - grid[0])
-        n = max(int(round(_DERIVATIVE_SPAN_S / step_s)) | 1, _DERIVATIVE_ORDER + 2)
+        n = max(round(_DERIVATIVE_SPAN_S / step_s) | 1, _DERIVATIVE_ORDER + 2)
         n = min(n if n % 2 else n + 1, grid.size if grid.size % 2 else grid.size - 1)
         R = stream.orientation(grid)
         p = stream.position(grid)
         Rf = R.reshape(-1, 9)
-        dR = savgol_filter(Rf, n, _DERIVATIVE_ORDER, deriv=1, delta=step_s, axis=0).reshape(-1, 3, 3)
+        dR = savgol_filter(Rf, n, _DERIVATIVE_ORDER, deriv=1, delta=step_s, axis=0).reshape(
+            -1, 3, 3
+        )
         ddR = savgol_filter(Rf, n, _DERIVATIVE_ORDER, deriv=2, delta=step_s, axis=0).reshape(
             -1, 3, 3
         )
@@ -409,7 +413,11 @@ class EffectModel:
     @property
     def offset_s(self) -> float:
         """The pose stream's time-stamp delay (0 without ``time_offset``)."""
-        return float(self.block("time_offset", "offset_s")[0]) if self.structure.has("time_offset") else 0.0
+        return (
+            float(self.block("time_offset", "offset_s")[0])
+            if self.structure.has("time_offset")
+            else 0.0
+        )
 
     @property
     def gravity_dir(self) -> FloatArray:
@@ -420,7 +428,7 @@ class EffectModel:
         return tilted_gravity(u0, self.block("gravity_tilt", "tilt_rad"))
 
     @property
-    def gain_K(self) -> FloatArray:
+    def gain_response(self) -> FloatArray:
         """``dK``, shape (6, 3): the reading's extra response to the gravity force."""
         if not self.structure.has("sensor_gain"):
             return np.zeros((6, 3))
@@ -430,7 +438,7 @@ class EffectModel:
         """``C = I + dK B^+`` with ``B = [I; S(c)]``: the closest-to-identity 6x6 gain that
         produces ``dK`` (gravity loading cannot see the rest of ``C``)."""
         B = np.vstack([np.eye(3), skew(self.block("base", "cog_m"))])
-        return np.asarray(np.eye(6) + self.gain_K @ np.linalg.pinv(B))
+        return np.asarray(np.eye(6) + self.gain_response @ np.linalg.pinv(B))
 
     def predict_at(
         self, t: FloatArray, temp_c: FloatArray | None, motion: MotionSignals, creep_step_s: float
@@ -459,7 +467,7 @@ class EffectModel:
             tau = math.exp(float(self.block("creep", "log_tau_s")[0]))
             # w_read = L - fraction (L - lowpass(L))
             load = load - f * (load - lowpass(load, tau, creep_step_s))
-        load += F_G @ self.gain_K.T
+        load += F_G @ self.gain_response.T
         offsets = np.concatenate([self.block("base", "F0_N"), self.block("base", "M0_Nm")])
         reading = load + offsets
         if s.has("bias_drift"):
@@ -504,11 +512,7 @@ class EffectModel:
 
     def _params_without_creep(self) -> FloatArray:
         slices = self.structure.slices()
-        keep = [
-            self.params[sl]
-            for key, sl in slices.items()
-            if not key.startswith("creep.")
-        ]
+        keep = [self.params[sl] for key, sl in slices.items() if not key.startswith("creep.")]
         return np.concatenate(keep)
 
     # Reporting --------------------------------------------------------------------------
@@ -518,14 +522,20 @@ class EffectModel:
         if name == "time_offset":
             return {"offset_s": self.offset_s}
         if name == "bias_drift":
-            return {"rate": self.block("bias_drift", "rate").tolist(), "per": self.structure.drift_per}
+            return {
+                "rate": self.block("bias_drift", "rate").tolist(),
+                "per": self.structure.drift_per,
+            }
         if name == "inertial":
             J = _inertia_matrix(self.block("inertial", "inertia"))
-            return {"mass_kg": float(self.block("inertial", "mass_kg")[0]), "inertia_kgm2": J.tolist()}
+            return {
+                "mass_kg": float(self.block("inertial", "mass_kg")[0]),
+                "inertia_kgm2": J.tolist(),
+            }
         if name == "gravity_tilt":
             return {"deg": tilt_angles_deg(self.gravity_dir).tolist()}
         if name == "sensor_gain":
-            return {"matrix": self.gain_matrix().tolist(), "dK": self.gain_K.tolist()}
+            return {"matrix": self.gain_matrix().tolist(), "dK": self.gain_response.tolist()}
         if name == "creep":
             return {
                 "tau_s": math.exp(float(self.block("creep", "log_tau_s")[0])),

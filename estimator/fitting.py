@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from ftbridge.estimator.effects_model import EffectModel, Structure, WindowData
+from ftbridge.estimator.effects_model import EffectModel, WindowData
 
 FloatArray = NDArray[np.float64]
 
@@ -178,8 +178,3 @@ def cv_sse(residual: FloatArray, J: FloatArray, n_windows: int) -> float:
         e = residual[test_rows] - J[test_rows] @ step
         total += float(e @ e)
     return total
-
-
-def structure_fit(structure: Structure, start: FloatArray, data: WindowData, sigma: FloatArray) -> Fit:
-    """Gauss-Newton fit of ``structure`` from parameters ``start``."""
-    return gauss_newton(EffectModel(structure, start), data, sigma)

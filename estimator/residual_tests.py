@@ -68,9 +68,7 @@ def whiteness(residual: FloatArray) -> Whiteness:
     r = residual - residual.mean(axis=0)
     n = r.shape[0]
     var = np.sum(r * r, axis=0)
-    rho = np.array(
-        [np.sum(r[k:] * r[:-k], axis=0) / var for k in range(1, LJUNG_BOX_LAGS + 1)]
-    )
+    rho = np.array([np.sum(r[k:] * r[:-k], axis=0) / var for k in range(1, LJUNG_BOX_LAGS + 1)])
     lags = np.arange(1, LJUNG_BOX_LAGS + 1)[:, None]
     q = n * (n + 2) * np.sum(rho**2 / (n - lags), axis=0)
     return Whiteness(rho[0], q, np.sqrt(np.mean(residual**2, axis=0)))

@@ -100,7 +100,11 @@ def sessions(scenario: Scenario, speed: float = 1.0, seed: int = 1) -> Sessions:
     check_start = wave_s(speed) + RETURN_S + REST_S
     check_s = (check_start, check_start + wave_s(speed))
     world = World(scenario, seed=seed, start_s=0.0)
-    kwargs = {"ft_rate_hz": FT_RATE_HZ, "tracker_rate_hz": POSE_RATE_HZ, "robot_rate_hz": POSE_RATE_HZ}
+    kwargs = {
+        "ft_rate_hz": FT_RATE_HZ,
+        "tracker_rate_hz": POSE_RATE_HZ,
+        "robot_rate_hz": POSE_RATE_HZ,
+    }
     fit = world.sample_dataset(fit_s[1], start_s=fit_s[0], **kwargs)
     check = world.sample_dataset(check_s[1], start_s=check_s[0], **kwargs)
     quiet = dataclasses.replace(

@@ -1,0 +1,138 @@
+"""``ftbridge analyze FIT [--apply CHECK] --report report.json [--compensated out.csv]
+[--plots DIR] [--markdown report.md]``: the residual analysis of DATASET.md.
+
+FIT and CHECK are dataset folders (DATASET.md) or MCAP recordings (a file, or a folder of
+them); a recording is exported to a temporary dataset folder first, through the same
+code as ``ftbridge export``.
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+from pathlib import Path
+from typing import Literal, TextIO
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ftbridge.daemon.analysis_plots import write_plots
+from ftbridge.daemon.analysis_report import markdown_report
+from ftbridge.daemon.identify_command import write_json_atomically
+from ftbridge.daemon.interchange import export_recording
+from ftbridge.errors import DatasetError
+from ftbridge.estimator.analysis import Analysis, analyze
+from ftbridge.estimator.dataset import FT_FILE, Dataset, read_dataset
+
+FloatArray = NDArray[np.float64]
+
+_RECORDING_SUFFIX = ".mcap"
+
+
+def is_recording(path: Path) -> bool:
+    """Whether ``path`` is an MCAP recording (a file, or a folder of them without ft.csv)."""
+    if path.is_file():
+        return path.suffix == _RECORDING_SUFFIX
+    return (
+        path.is_dir() and not (path / FT_FILE).exists() and any(path.glob(f"*{_RECORDING_SUFFIX}"))
+    )
+
+
+def load_session(path: Path, *, lenient: bool = False, out: TextIO | None = None) -> Dataset:
+    """A session as a :class:`Dataset`, from a dataset folder or an MCAP recording.
+
+    Raises
+    ------
+    DatasetError
+        If the path is neither, or its content is malformed (the message says where).
+    """
+    if not path.exists():
+        raise DatasetError(f"{path}: no such dataset folder or recording")
+    on_bad_row: Literal["skip", "raise"] = "skip" if lenient else "raise"
+    if not is_recording(path):
+        return read_dataset(path, on_bad_row=on_bad_row)
+    with tempfile.TemporaryDirectory(prefix="ftbridge-analyze-") as tmp:
+        summary = export_recording(path, Path(tmp))
+        if out is not None:
+            print(f"{path}: {summary.describe()}", file=out)
+        return read_dataset(tmp, on_bad_row=on_bad_row)
+
+
+def write_compensated_csv(path: Path, t: FloatArray, wrench: FloatArray) -> None:
+    """``t,fx,fy,fz,tx,ty,tz``: one row per F/T row, full precision."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    table = np.column_stack([t, wrench])
+    np.savetxt(path, table, delimiter=",", header="t,fx,fy,fz,tx,ty,tz", comments="", fmt="%.17g")
+
+
+def summary(analysis: Analysis) -> str:
+    """A few lines for the terminal."""
+    b, f = analysis.baseline.metric, analysis.final.metric
+    lines = [
+        f"baseline: force {b.force_rms:.4f} N rms / {b.force_max:.4f} max, torque "
+        f"{b.torque_rms:.5f} N*m rms / {b.torque_max:.5f} max ({analysis.evaluated_on})",
+        f"final:    force {f.force_rms:.4f} N rms / {f.force_max:.4f} max, torque "
+        f"{f.torque_rms:.5f} N*m rms / {f.torque_max:.5f} max",
+    ]
+    for e in analysis.effects:
+        lines.append(f"effect {e.name}: {e.evidence}")
+    for u in analysis.unexplained:
+        lines.append(f"unexplained: correlates with {u.correlates_with} ({100 * u.strength:.0f} %)")
+    if not analysis.effects and not analysis.unexplained:
+        lines.append("no effect found: the paper's model explains the data")
+    return "\n".join(lines)
+
+
+def run_analyze(
+    fit_path: Path,
+    report_path: Path,
+    *,
+    apply_path: Path | None = None,
+    compensated_path: Path | None = None,
+    plots_dir: Path | None = None,
+    markdown_path: Path | None = None,
+    lenient: bool = False,
+    out: TextIO | None = None,
+) -> Analysis:
+    """Analyse FIT (and apply to CHECK), write the report(s), the CSV and the plots.
+
+    Raises
+    ------
+    DatasetError, EstimationError
+        For sessions the analysis cannot use (the CLI prints them).
+    PlotError
+        If plots are asked for and cannot be drawn.
+    """
+    out = sys.stdout if out is None else out
+    fit = load_session(fit_path, lenient=lenient, out=out)
+    check = load_session(apply_path, lenient=lenient, out=out) if apply_path is not None else None
+    for name, dataset in (("fit", fit), ("check", check)):
+        if dataset is not None:
+            for row in dataset.skipped:
+                print(f"{name}: skipped {row}", file=out)
+    analysis = analyze(fit, check, progress=lambda line: print(line, file=out, flush=True))
+    print(summary(analysis), file=out)
+    write_json_atomically(report_path, analysis.report())
+    print(f"report written to {report_path}", file=out)
+    md_path = markdown_path if markdown_path is not None else report_path.with_suffix(".md")
+    md_path.parent.mkdir(parents=True, exist_ok=True)
+    md_path.write_text(
+        markdown_report(
+            analysis,
+            fit_name=fit_path.name,
+            check_name=apply_path.name if apply_path is not None else None,
+        ),
+        encoding="utf-8",
+    )
+    print(f"markdown report written to {md_path}", file=out)
+    if compensated_path is not None:
+        session = check if check is not None else fit
+        rows = analysis.final_model.compensate_rows(session, analysis.evaluation_data)
+        write_compensated_csv(compensated_path, session.ft.t, rows)
+        print(
+            f"compensated wrench ({len(session.ft)} rows) written to {compensated_path}", file=out
+        )
+    if plots_dir is not None:
+        for path in write_plots(analysis, plots_dir):
+            print(f"plot written to {path}", file=out)
+    return analysis
