@@ -21,6 +21,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -445,6 +446,55 @@ def _signal_families(
     return families
 
 
+def _backward_elimination(
+    fit: Fit,
+    base_effects: tuple[str, ...],
+    data: WindowData,
+    sigma: FloatArray,
+    min_gain: float,
+    say: Callable[[str], None],
+) -> Fit:
+    """Drop, one at a time, the effect whose removal costs least, while that costs less than
+    ``min_gain`` of the cross-validated RMS (an effect taken early may be made redundant by
+    later ones)."""
+    while True:
+        cv_full = cv_sse(fit.residual, fit.jacobian, len(data))
+        weakest: tuple[float, str, Fit] | None = None
+        for name in fit.model.structure.effects:
+            if name in base_effects:
+                continue
+            reduced = fit.model.structure.without(name)
+            refit = gauss_newton(
+                EffectModel(reduced, extend_params(fit.model, reduced)), data, sigma
+            )
+            loss = 1.0 - math.sqrt(cv_full / cv_sse(refit.residual, refit.jacobian, len(data)))
+            if loss < min_gain and (weakest is None or loss < weakest[0]):
+                weakest = (loss, name, refit)
+        if weakest is None:
+            return fit
+        loss, name, fit = weakest
+        say(
+            f"dropped {name}: without it the cross-validated error rises by only {100 * loss:.1f} %"
+        )
+
+
+def _stage_fits(
+    final: Fit, base_effects: tuple[str, ...], data: WindowData, sigma: FloatArray
+) -> list[tuple[str, Fit]]:
+    """The baseline and the models with the final effects added one by one, in order."""
+    s = final.model.structure
+    added = [e for e in s.effects if e not in base_effects]
+    fits: list[tuple[str, Fit]] = []
+    for i in range(len(added)):
+        structure = s
+        for name in added[i:]:
+            structure = structure.without(name)
+        start = EffectModel(structure, extend_params(final.model, structure))
+        fits.append((added[i - 1] if i else "baseline", gauss_newton(start, data, sigma)))
+    fits.append((added[-1] if added else "baseline", final))
+    return fits
+
+
 def analyze(
     fit_dataset: Dataset,
     check_dataset: Dataset | None = None,
@@ -486,9 +536,7 @@ def analyze(
     )
     start = EffectModel(structure, _initial_baseline(data, structure))
     sigma = noise_sigma(start.compensate(data))
-    fit = gauss_newton(start, data, sigma)
-    fits: list[tuple[str, Fit]] = [("baseline", fit)]
-    chosen: list[tuple[str, float, float]] = []
+    fit = baseline = gauss_newton(start, data, sigma)
     say(f"baseline: whitened residual RMS {math.sqrt(fit.sse / fit.n):.2f} (1 = noise only)")
     while True:
         cv_current = cv_sse(fit.residual, fit.jacobian, len(data))
@@ -516,9 +564,14 @@ def analyze(
             )
             break
         fit = gauss_newton(EffectModel(best.structure, best.params), data, sigma)
-        fits.append((best.name, fit))
-        chosen.append((best.name, best.cv_gain, best.delta_bic))
         say(f"took {best.name}: whitened residual RMS {math.sqrt(fit.sse / fit.n):.2f}")
+    fit = _backward_elimination(fit, base_effects, data, sigma, min_gain, say)
+    fits = _stage_fits(fit, base_effects, data, sigma)
+    chosen: list[tuple[str, float, float]] = []
+    for (_, before), (name, after) in itertools.pairwise(fits):
+        cv_before = cv_sse(before.residual, before.jacobian, len(data))
+        cv_after = cv_sse(after.residual, after.jacobian, len(data))
+        chosen.append((name, 1.0 - math.sqrt(cv_after / cv_before), after.bic - before.bic))
 
     final = fit
     residual = final.residual.reshape(-1, 6)
@@ -557,7 +610,7 @@ def analyze(
         stages,
         effects,
         unexplained,
-        whiteness(fits[0][1].residual.reshape(-1, 6)),
+        whiteness(baseline.residual.reshape(-1, 6)),
         whiteness(residual),
         sigma,
         data,

@@ -313,6 +313,11 @@ class Structure:
             self.nominal_gravity,
         )
 
+    def without(self, name: str) -> Structure:
+        """This structure without effect ``name``."""
+        kept = tuple(e for e in self.effects if e != name)
+        return Structure(kept, self.drift_per, self.t_ref, self.temp_ref, self.nominal_gravity)
+
     def blocks(self) -> list[tuple[str, str, int]]:
         """``(effect, block, size)`` in parameter order: the base, then the effects."""
         return [
@@ -506,9 +511,7 @@ class EffectModel:
         return np.asarray(ft.wrench - predicted)
 
     def _without_creep(self) -> Structure:
-        s = self.structure
-        kept = tuple(e for e in s.effects if e != "creep")
-        return Structure(kept, s.drift_per, s.t_ref, s.temp_ref, s.nominal_gravity)
+        return self.structure.without("creep")
 
     def _params_without_creep(self) -> FloatArray:
         slices = self.structure.slices()
@@ -545,7 +548,8 @@ class EffectModel:
 
 
 def extend_params(model: EffectModel, structure: Structure) -> FloatArray:
-    """``model``'s parameters laid out for a larger ``structure``, new blocks switched off."""
+    """``model``'s parameters laid out for another ``structure``: blocks it lacks are
+    switched off, blocks ``structure`` lacks are left out."""
     old = model.structure.slices()
     parts: list[FloatArray] = []
     for effect, name, _ in structure.blocks():

@@ -24,6 +24,7 @@ from ftbridge.estimator.effects_model import WINDOW_S
 from ftbridge.sim_devices.scenario import (
     Scenario,
     ScriptedTrajectory,
+    TemperatureProfile,
     WaveSegment,
     WaypointsSegment,
     load_scenario,
@@ -72,7 +73,20 @@ def analysis_scenario(*, speed: float = 1.0, inertia_kgm2: float = 0.05) -> Scen
     payload = dataclasses.replace(
         paper.payload, inertia_kgm2=np.diag([inertia_kgm2, inertia_kgm2, 0.8 * inertia_kgm2])
     )
-    return dataclasses.replace(paper, trajectory=trajectory, payload=payload)
+    # A sensor at a steady temperature: bias_drift then depends on time alone, unless a
+    # test gives it a warm-up (warming()).
+    sensor = dataclasses.replace(paper.sensor, temperature=TemperatureProfile(22.0, 22.0))
+    return dataclasses.replace(paper, trajectory=trajectory, payload=payload, sensor=sensor)
+
+
+def warming(
+    scenario: Scenario, start_c: float = 22.0, end_c: float = 30.0, tau_s: float = 60.0
+) -> Scenario:
+    """``scenario`` with a sensor warming up from ``start_c`` to ``end_c``."""
+    profile = TemperatureProfile(start_c, end_c, tau_s)
+    return dataclasses.replace(
+        scenario, sensor=dataclasses.replace(scenario.sensor, temperature=profile)
+    )
 
 
 def with_effects(scenario: Scenario, effects: dict[str, dict[str, Any]]) -> Scenario:
