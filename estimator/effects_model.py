@@ -49,6 +49,8 @@ MAX_POSE_GAP_S = 0.2
 #: Savitzky-Golay span (s) and order of the pose derivatives used by ``inertial``.
 _DERIVATIVE_SPAN_S = 0.45
 _DERIVATIVE_ORDER = 3
+#: Motion evaluations a :class:`MotionSignals` keeps.
+_MOTION_CACHE = 8
 
 
 @dataclass(frozen=True)
@@ -164,9 +166,24 @@ class MotionSignals:
         self._w = _vee(0.5 * (W - np.swapaxes(W, 1, 2)))
         self._alpha = _vee(0.5 * (A2 - np.swapaxes(A2, 1, 2)))
         self._a = np.einsum("nji,nj->ni", R, ddp)
+        self._cache: dict[tuple[int, int], Motion] = {}
 
     def at(self, times: FloatArray) -> Motion:
-        """The motion at ``times`` (orientation by SLERP, derivatives interpolated)."""
+        """The motion at ``times`` (orientation by SLERP, derivatives interpolated).
+
+        The last few answers are kept: a fit asks for the same times again and again.
+        """
+        key = (times.size, hash(times.tobytes()))
+        cached = self._cache.get(key)
+        if cached is not None:
+            return cached
+        motion = self._evaluate(times)
+        if len(self._cache) >= _MOTION_CACHE:
+            self._cache.pop(next(iter(self._cache)))
+        self._cache[key] = motion
+        return motion
+
+    def _evaluate(self, times: FloatArray) -> Motion:
 
         def interp(x: FloatArray) -> FloatArray:
             return np.stack([np.interp(times, self._grid, x[:, k]) for k in range(3)], axis=1)

@@ -57,6 +57,40 @@ def whitened_residual(model: EffectModel, data: WindowData, sigma: FloatArray) -
     return np.asarray((model.compensate(data) / sigma).reshape(-1))
 
 
+def _additive_columns(model: EffectModel, data: WindowData, key: str) -> FloatArray | None:
+    """Exact columns ``d w_model / d theta`` (K, 6, m) of the blocks added to the reading
+    after everything else: offsets, drift and ``dK``; None for the others."""
+    k = len(data)
+    if key in ("base.F0_N", "base.M0_Nm"):
+        first = 0 if key == "base.F0_N" else 3
+        cols = np.zeros((k, 6, 3))
+        for i in range(3):
+            cols[:, first + i, i] = 1.0
+        return cols
+    if key == "bias_drift.rate":
+        s = model.structure
+        if s.drift_per == "K":
+            if data.temp_c is None:
+                return None
+            x = data.temp_c - s.temp_ref
+        else:
+            x = data.t - s.t_ref
+        cols = np.zeros((k, 6, 6))
+        for i in range(6):
+            cols[:, i, i] = x
+        return cols
+    if key == "sensor_gain.dK":
+        R = data.motion.at(data.t + model.offset_s).R
+        F_G = float(model.block("base", "weight_N")[0]) * np.einsum(
+            "nji,j->ni", R, model.gravity_dir
+        )
+        cols = np.zeros((k, 6, 18))
+        for i in range(6):
+            cols[:, i, 3 * i : 3 * i + 3] = F_G  # w_i += sum_j dK_ij F_G,j
+        return cols
+    return None
+
+
 def jacobian(
     model: EffectModel, data: WindowData, sigma: FloatArray, blocks: set[str] | None = None
 ) -> FloatArray:
@@ -67,6 +101,10 @@ def jacobian(
     J = np.zeros((base.size, model.structure.size))
     for key, sl in slices.items():
         if blocks is not None and key not in blocks:
+            continue
+        exact = _additive_columns(model, data, key)
+        if exact is not None:
+            J[:, sl] = (exact / sigma[None, :, None]).reshape(base.size, -1)
             continue
         h = _STEPS[key.split(".", 1)[1]]
         for j in range(sl.start, sl.stop):

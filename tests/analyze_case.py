@@ -13,6 +13,7 @@ are about at the noise level; slower programs make them negligible.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -106,33 +107,53 @@ class Sessions:
     world: World
 
 
-def sessions(scenario: Scenario, speed: float = 1.0, seed: int = 1) -> Sessions:
-    """Sample the fit session (the first wave) and the check session (the second); the
-    floor is the error of the sensor noise alone on the check session (the same world
-    without noise, subtracted), in 50 ms windows."""
-    fit_s = (0.0, wave_s(speed))
-    check_start = wave_s(speed) + RETURN_S + REST_S
-    check_s = (check_start, check_start + wave_s(speed))
-    world = World(scenario, seed=seed, start_s=0.0)
-    kwargs = {
+def _rates() -> dict[str, float]:
+    return {
         "ft_rate_hz": FT_RATE_HZ,
         "tracker_rate_hz": POSE_RATE_HZ,
         "robot_rate_hz": POSE_RATE_HZ,
     }
-    fit = world.sample_dataset(fit_s[1], start_s=fit_s[0], **kwargs)
-    check = world.sample_dataset(check_s[1], start_s=check_s[0], **kwargs)
+
+
+def session_times(speed: float) -> tuple[tuple[float, float], tuple[float, float]]:
+    """``(fit, check)`` spans (s): the first and the second wave."""
+    check_start = wave_s(speed) + RETURN_S + REST_S
+    return (0.0, wave_s(speed)), (check_start, check_start + wave_s(speed))
+
+
+@functools.cache
+def noise_floor(speed: float = 1.0, seed: int = 1) -> ErrorMetric:
+    """The error of the sensor noise alone on the check session, in 50 ms windows.
+
+    The noise is a function of the seed and the sample times only (counter-based), so the
+    floor is that of the measured check session minus the same world without noise.
+    """
+    scenario = analysis_scenario(speed=speed)
+    _, (start, end) = session_times(speed)
+    noisy = World(scenario, seed=seed, start_s=0.0).sample_dataset(end, start_s=start, **_rates())
     quiet = dataclasses.replace(
         scenario,
         sensor=dataclasses.replace(
             scenario.sensor, noise=np.zeros(6), counts_per_force=None, counts_per_torque=None
         ),
     )
-    clean = World(quiet, seed=seed, start_s=0.0).sample_dataset(
-        check_s[1], start_s=check_s[0], **kwargs
-    )
-    noise = check.ft.wrench - clean.ft.wrench
-    index = np.floor((check.ft.t - check.ft.t[0]) / WINDOW_S).astype(np.int64)
+    clean = World(quiet, seed=seed, start_s=0.0).sample_dataset(end, start_s=start, **_rates())
+    noise = noisy.ft.wrench - clean.ft.wrench
+    index = np.floor((noisy.ft.t - noisy.ft.t[0]) / WINDOW_S).astype(np.int64)
     counts = np.bincount(index)
     means = np.stack([np.bincount(index, noise[:, k]) for k in range(6)], axis=1)
-    floor = ErrorMetric.of(means[counts > 0] / counts[counts > 0, None])
-    return Sessions(fit, check, floor, world)
+    return ErrorMetric.of(means[counts > 0] / counts[counts > 0, None])
+
+
+def sessions(scenario: Scenario, speed: float = 1.0, seed: int = 1) -> Sessions:
+    """Sample the fit session (the first wave) and the check session (the second)."""
+    (fit_start, fit_end), (check_start, check_end) = session_times(speed)
+    world = World(scenario, seed=seed, start_s=0.0)
+    fit = world.sample_dataset(fit_end, start_s=fit_start, **_rates())
+    check = world.sample_dataset(check_end, start_s=check_start, **_rates())
+    return Sessions(fit, check, noise_floor(speed, seed), world)
+
+
+def fit_session(scenario: Scenario, duration_s: float, seed: int = 1) -> Dataset:
+    """The first ``duration_s`` of the program alone."""
+    return World(scenario, seed=seed, start_s=0.0).sample_dataset(duration_s, **_rates())

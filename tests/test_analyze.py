@@ -1,0 +1,330 @@
+"""``ftbridge analyze`` on sessions of the virtual cell with an undeclared effect in them.
+
+Each test switches on one effect of the world (or two, or none), samples a fit session and
+a later check session (``analyze_case``), runs the analysis without saying which effect,
+and checks that it names the effect, recovers its parameter, and that the final error on
+the check session is within 1.3x of the noise-only floor while the baseline's is several
+times larger.
+
+The analysis program moves the tool at up to about 0.25 rad/s, so the payload's inertia is
+physically there in every moving session, at about the noise level: ``inertial`` may then
+be found beside the switched-on effect. Its own test runs a faster program and checks the
+mass and inertia; a slower program (``test_clean_session``) makes it negligible.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from analyze_case import (
+    analysis_scenario,
+    fit_session,
+    noise_floor,
+    sessions,
+    warming,
+    with_effects,
+)
+
+from ftbridge.daemon.cli import main
+from ftbridge.daemon.interchange import import_dataset
+from ftbridge.errors import DatasetError
+from ftbridge.estimator.analysis import Analysis, ErrorMetric, analyze
+from ftbridge.estimator.dataset import write_dataset
+from ftbridge.estimator.effects_model import (
+    EFFECT_NAMES,
+    EffectModel,
+    Structure,
+    lowpass,
+    tilted_gravity,
+)
+from ftbridge.estimator.residual_tests import whiteness
+from ftbridge.sim_devices.effects import gravity_direction
+
+TRUE_MASS_KG = 176.032 / 9.80665
+DRIFT_PER_S = [0.01, -0.008, 0.012, 0.001, -0.0008, 0.0005]
+
+
+def names(analysis: Analysis) -> set[str]:
+    return {e.name for e in analysis.effects}
+
+
+def params(analysis: Analysis, name: str) -> dict[str, object]:
+    return next(e.params for e in analysis.effects if e.name == name)
+
+
+def check_found(analysis: Analysis, expected: set[str], floor: ErrorMetric) -> None:
+    """The expected effects and at most the (real) inertial one; final error near the floor,
+    the baseline's several times above it."""
+    found = names(analysis)
+    assert expected <= found, f"expected {expected}, found {found}"
+    assert found <= expected | {"inertial"}, f"false effects: {found - expected}"
+    final, base = analysis.final.metric, analysis.baseline.metric
+    assert analysis.evaluated_on == "check"
+    assert final.force_rms <= 1.3 * floor.force_rms
+    assert final.torque_rms <= 1.3 * floor.torque_rms
+    assert base.force_rms >= 3.0 * floor.force_rms
+    assert analysis.unexplained == []
+
+
+def test_clean_session_comes_back_without_effects() -> None:
+    scenario = analysis_scenario(speed=0.25)
+    analysis = analyze(fit_session(scenario, 60.0))
+    assert analysis.effects == []
+    assert analysis.unexplained == []
+    assert analysis.evaluated_on == "held_out"
+    assert len(analysis.stages) == 1
+    assert analysis.final.metric == analysis.baseline.metric
+    report = analysis.report()
+    assert report["effects"] == [] and report["unexplained"] == []
+    payload = report["payload"]
+    assert isinstance(payload, dict)
+    assert payload["weight_N"] == pytest.approx(176.032, abs=0.05)
+
+
+def test_time_offset_is_found_and_measured() -> None:
+    s = sessions(with_effects(analysis_scenario(), {"time_offset": {"tracker_s": 0.010}}))
+    analysis = analyze(s.fit, s.check)
+    check_found(analysis, {"time_offset"}, s.floor)
+    offset = float(params(analysis, "time_offset")["offset_s"])  # type: ignore[arg-type]
+    assert offset == pytest.approx(0.010, abs=0.001)
+
+
+def test_bias_drift_with_time() -> None:
+    s = sessions(with_effects(analysis_scenario(), {"bias_drift": {"per_s": DRIFT_PER_S}}))
+    analysis = analyze(s.fit, s.check)
+    check_found(analysis, {"bias_drift"}, s.floor)
+    p = params(analysis, "bias_drift")
+    assert p["per"] == "s"
+    np.testing.assert_allclose(p["rate"], DRIFT_PER_S, atol=0.001)  # type: ignore[arg-type]
+
+
+def test_bias_drift_with_temperature() -> None:
+    per_K = [0.05, -0.04, 0.08, 0.004, -0.003, 0.002]
+    scenario = warming(with_effects(analysis_scenario(), {"bias_drift": {"per_K": per_K}}))
+    s = sessions(scenario)
+    analysis = analyze(s.fit, s.check)
+    check_found(analysis, {"bias_drift"}, s.floor)
+    p = params(analysis, "bias_drift")
+    assert p["per"] == "K"
+    np.testing.assert_allclose(p["rate"], per_K, atol=0.01)  # type: ignore[arg-type]
+
+
+def test_gravity_tilt() -> None:
+    s = sessions(with_effects(analysis_scenario(), {"gravity_tilt": {"deg": [0.1, -0.06]}}))
+    analysis = analyze(s.fit, s.check)
+    check_found(analysis, {"gravity_tilt"}, s.floor)
+    deg = params(analysis, "gravity_tilt")["deg"]
+    np.testing.assert_allclose(deg, [0.1, -0.06], atol=0.01)  # type: ignore[arg-type]
+
+
+def test_sensor_gain() -> None:
+    scenario = analysis_scenario()
+    s = sessions(with_effects(scenario, {"sensor_gain": {}}))
+    analysis = analyze(s.fit, s.check)
+    check_found(analysis, {"sensor_gain"}, s.floor)
+    C = np.asarray(params(analysis, "sensor_gain")["matrix"])
+    truth = scenario.effects.sensor_gain.matrix
+    # Gravity loading fixes the gain up to one scale shared with the weight: compare the
+    # force block's ratios to its Fx gain.
+    np.testing.assert_allclose(C[:3, :3] / C[0, 0], truth[:3, :3] / truth[0, 0], atol=1e-3)
+
+
+def test_creep() -> None:
+    s = sessions(with_effects(analysis_scenario(), {"creep": {"tau_s": 8.0, "fraction": 0.004}}))
+    analysis = analyze(s.fit, s.check)
+    check_found(analysis, {"creep"}, s.floor)
+    p = params(analysis, "creep")
+    assert float(p["tau_s"]) == pytest.approx(8.0, rel=0.15)  # type: ignore[arg-type]
+    assert float(p["fraction"]) == pytest.approx(0.004, rel=0.1)  # type: ignore[arg-type]
+
+
+def test_inertial_loads_of_a_moving_payload() -> None:
+    # No switched effect: the payload's own inertia under the program's accelerations.
+    s = sessions(analysis_scenario(speed=1.5, inertia_kgm2=0.3), speed=1.5)
+    analysis = analyze(s.fit, s.check)
+    assert names(analysis) == {"inertial"}
+    p = params(analysis, "inertial")
+    # The smoothed pose derivatives are a little low at the ramps: the mass comes out high.
+    assert float(p["mass_kg"]) == pytest.approx(TRUE_MASS_KG, rel=0.1)  # type: ignore[arg-type]
+    J = np.asarray(p["inertia_kgm2"])
+    np.testing.assert_allclose(np.diag(J), [0.3, 0.3, 0.24], atol=0.08)
+    final, base = analysis.final.metric, analysis.baseline.metric
+    assert final.force_rms <= 1.3 * s.floor.force_rms
+    assert final.torque_rms <= 1.3 * s.floor.torque_rms
+    assert base.force_rms >= 2.0 * s.floor.force_rms
+
+
+def test_cable_force_is_unexplained_not_forced_into_an_effect() -> None:
+    s = sessions(with_effects(analysis_scenario(), {"cable": {}}))
+    analysis = analyze(s.fit, s.check)
+    assert names(analysis) <= {"inertial"}
+    assert analysis.unexplained, "the cable's pose-dependent wrench must be reported"
+    top = analysis.unexplained[0]
+    assert "quadratic terms of the gravity direction" in top.correlates_with
+    assert top.strength > 0.2
+
+
+def test_cli_two_effects_at_once_report_csv_markdown_plots(tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    effects = {"time_offset": {"tracker_s": 0.010}, "bias_drift": {"per_s": DRIFT_PER_S}}
+    s = sessions(with_effects(analysis_scenario(), effects))
+    write_dataset(s.fit, tmp_path / "fit")
+    write_dataset(s.check, tmp_path / "check")
+    report_path, csv_path, plots = tmp_path / "r.json", tmp_path / "out.csv", tmp_path / "plots"
+    argv = [
+        "analyze",
+        str(tmp_path / "fit"),
+        "--apply",
+        str(tmp_path / "check"),
+        "--report",
+        str(report_path),
+        "--compensated",
+        str(csv_path),
+        "--plots",
+        str(plots),
+    ]
+    assert main(argv) == 0
+    report = json.loads(report_path.read_text())
+    for key in ("baseline", "final", "evaluated_on", "payload", "frames", "effects", "unexplained"):
+        assert key in report
+    for key in ("force_rms", "force_max", "torque_rms", "torque_max"):
+        assert report["final"][key] < report["baseline"][key]
+    assert report["evaluated_on"] == "check"
+    assert set(report["payload"]) >= {"weight_N", "cog_m", "F0_N", "M0_Nm"}
+    assert set(report["frames"]) >= {"flange_to_sensor", "tracker_to_base"}
+    found = {e["name"] for e in report["effects"]}
+    assert {"time_offset", "bias_drift"} <= found <= {"time_offset", "bias_drift", "inertial"}
+    for e in report["effects"]:
+        assert e["name"] in EFFECT_NAMES
+        assert {"name", "params", "evidence", "error_drop"} <= set(e)
+    offset = next(e for e in report["effects"] if e["name"] == "time_offset")
+    assert offset["params"]["offset_s"] == pytest.approx(0.010, abs=0.001)
+    assert report["final"]["force_rms"] <= 1.3 * s.floor.force_rms
+
+    rows = np.loadtxt(csv_path, delimiter=",", skiprows=1)
+    assert csv_path.read_text().splitlines()[0] == "t,fx,fy,fz,tx,ty,tz"
+    assert rows.shape == (len(s.check.ft), 7)
+    np.testing.assert_array_equal(rows[:, 0], s.check.ft.t)
+    # The raw-rate output, averaged in windows, has the report's error.
+    index = np.floor((rows[:, 0] - rows[0, 0]) / 0.05).astype(int)
+    means = np.stack([np.bincount(index, rows[:, k]) for k in range(1, 7)], axis=1)
+    means /= np.bincount(index)[:, None]
+    assert ErrorMetric.of(means).force_rms == pytest.approx(report["final"]["force_rms"], rel=0.05)
+
+    markdown = (tmp_path / "r.md").read_text()
+    assert "## Effects found" in markdown and "What to do" in markdown
+    assert "Re-tare every" in markdown and "ms late" in markdown
+    for name in ("residual_before_after.png", "residual_vs_effects.png", "error_per_effect.png"):
+        assert (plots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_mcap_recording_analyses_like_its_dataset_folder(tmp_path: Path) -> None:
+    s = sessions(with_effects(analysis_scenario(), {"time_offset": {"tracker_s": 0.010}}))
+    write_dataset(s.fit, tmp_path / "fit")
+    import_dataset(tmp_path / "fit", tmp_path / "fit.mcap")
+    report_dir, report_mcap = tmp_path / "dir.json", tmp_path / "mcap.json"
+    assert main(["analyze", str(tmp_path / "fit"), "--report", str(report_dir)]) == 0
+    assert main(["analyze", str(tmp_path / "fit.mcap"), "--report", str(report_mcap)]) == 0
+    a, b = json.loads(report_dir.read_text()), json.loads(report_mcap.read_text())
+    assert a["evaluated_on"] == b["evaluated_on"] == "held_out"
+    assert [e["name"] for e in a["effects"]] == [e["name"] for e in b["effects"]]
+    for key in ("force_rms", "torque_rms"):
+        assert b["final"][key] == pytest.approx(a["final"][key], rel=1e-3)
+        assert b["final"][key] < 0.5 * b["baseline"][key]
+
+
+def test_bad_input_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    missing = tmp_path / "nothing"
+    assert main(["analyze", str(missing), "--report", str(tmp_path / "r.json")]) == 1
+    assert "no such dataset folder or recording" in capsys.readouterr().err
+    scenario = analysis_scenario()
+    short = fit_session(scenario, 1.0)
+    write_dataset(short, tmp_path / "short")
+    assert main(["analyze", str(tmp_path / "short"), "--report", str(tmp_path / "r.json")]) == 1
+    assert "windows" in capsys.readouterr().err
+    with pytest.raises(DatasetError):
+        analyze(short)
+
+
+# --------------------------------------------------------------------------------------------
+# The model's pieces
+# --------------------------------------------------------------------------------------------
+
+
+def test_tilt_convention_is_the_virtual_cells() -> None:
+    for deg in ([0.1, -0.05], [-0.3, 0.2], [0.0, 0.0]):
+        u = tilted_gravity(np.array([0.0, 0.0, -1.0]), np.radians(deg))
+        np.testing.assert_allclose(u, gravity_direction(deg), atol=1e-6)
+
+
+def test_model_with_the_truth_reproduces_the_noise_free_world() -> None:
+    # The library's inertial, creep, gain and drift terms against the world's own physics.
+    scenario = with_effects(
+        analysis_scenario(speed=1.5, inertia_kgm2=0.3),
+        {"creep": {"tau_s": 5.0, "fraction": 0.01}, "bias_drift": {"per_s": DRIFT_PER_S}},
+    )
+    from dataclasses import replace
+
+    quiet = replace(
+        scenario,
+        sensor=replace(scenario.sensor, noise=np.zeros(6), counts_per_force=None),
+        tracker=replace(scenario.tracker, position_noise_m=0.0, position_noise_per_m=0.0),
+        robot=replace(scenario.robot, model_error_m=0.0, model_error_deg=0.0),
+    )
+    quiet = replace(quiet, sensor=replace(quiet.sensor, counts_per_torque=None))
+    quiet = replace(quiet, tracker=replace(quiet.tracker, orientation_noise_deg=0.0))
+    dataset = fit_session(quiet, 30.0)
+    from ftbridge.estimator.effects_model import pose_stream, window_means
+
+    data = window_means(dataset, pose_stream(dataset))
+    structure = Structure(("inertial", "creep", "bias_drift"), "s", 0.0, 22.0)
+    p = quiet.payload
+    J = p.inertia_kgm2
+    truth = np.concatenate(
+        [
+            [p.weight_N],
+            quiet.sensor.offsets[:3],
+            p.cog_m,
+            quiet.sensor.offsets[3:],
+            [TRUE_MASS_KG, J[0, 0], J[1, 1], J[2, 2], J[0, 1], J[0, 2], J[1, 2]],
+            [0.01, np.log(5.0)],
+            DRIFT_PER_S,
+        ]
+    )
+    residual = EffectModel(structure, truth).compensate(data)
+    without = EffectModel(Structure((), "s", 0.0, 22.0), truth[:10]).compensate(data)
+    assert np.max(np.abs(residual[:, :3])) < 0.02 < np.max(np.abs(without[:, :3]))
+    assert np.max(np.abs(residual[:, 3:])) < 0.002
+
+
+def test_lowpass_starts_settled_and_follows_a_step() -> None:
+    x = np.zeros((200, 6))
+    x[100:] = 1.0
+    y = lowpass(x, tau_s=1.0, step_s=0.05)
+    assert np.all(y[:100] == 0.0)
+    assert y[120, 0] == pytest.approx(1.0 - np.exp(-21 * 0.05), rel=1e-9)
+
+
+def test_whiteness_tells_white_noise_from_a_random_walk() -> None:
+    rng = np.random.default_rng(3)
+    white = rng.standard_normal((1000, 6))
+    assert whiteness(white).white
+    assert not whiteness(np.cumsum(white, axis=0) * 0.1 + white).white
+
+
+def test_error_metric_uses_vector_norms() -> None:
+    comp = np.zeros((4, 6))
+    comp[:, 0], comp[:, 1] = 3.0, 4.0
+    comp[0, 5] = 2.0
+    m = ErrorMetric.of(comp)
+    assert (m.force_rms, m.force_max) == (5.0, 5.0)
+    assert (m.torque_rms, m.torque_max) == (1.0, 2.0)
+
+
+def test_noise_floor_is_the_sensor_noise() -> None:
+    floor = noise_floor()
+    # 0.3 N per channel at 1000 Hz, 50 samples a window: 0.3 / sqrt(50) per channel
+    assert floor.force_rms == pytest.approx(0.3 / np.sqrt(50) * np.sqrt(3), rel=0.1)
