@@ -1,5 +1,6 @@
 """``ftbridge analyze FIT [--apply CHECK] --report report.json [--compensated out.csv]
-[--plots DIR] [--markdown report.md]``: the residual analysis of DATASET.md.
+[--plots DIR] [--markdown report.md] [--calibration calibration.json]``: the residual
+analysis of DATASET.md, and a calibration file whose effects the daemon applies online.
 
 FIT and CHECK are dataset folders (DATASET.md) or MCAP recordings (a file, or a folder of
 them); a recording is exported to a temporary dataset folder first, through the same
@@ -18,11 +19,14 @@ from numpy.typing import NDArray
 
 from ftbridge.daemon.analysis_plots import write_plots
 from ftbridge.daemon.analysis_report import markdown_report
+from ftbridge.daemon.calibration import Calibration, utc_now
 from ftbridge.daemon.identify_command import write_json_atomically
 from ftbridge.daemon.interchange import export_recording
 from ftbridge.errors import DatasetError
 from ftbridge.estimator.analysis import Analysis, analyze
 from ftbridge.estimator.dataset import FT_FILE, Dataset, read_dataset
+from ftbridge.estimator.frames import pose_from_xyz_quat
+from ftbridge.estimator.payload import PayloadParams
 
 FloatArray = NDArray[np.float64]
 
@@ -65,6 +69,34 @@ def write_compensated_csv(path: Path, t: FloatArray, wrench: FloatArray) -> None
     np.savetxt(path, table, delimiter=",", header="t,fx,fy,fz,tx,ty,tz", comments="", fmt="%.17g")
 
 
+def calibration_of(analysis: Analysis, fit: Dataset, fit_path: Path) -> Calibration:
+    """A calibration document of the final model: the daemon applies its effects online.
+
+    ``flange_to_sensor`` and ``tracker_to_base`` come from the fit session's dwell windows
+    (or meta.toml), ``tmac_to_sensor`` from meta.toml.
+    """
+    p = analysis.report()["payload"]
+    assert isinstance(p, dict)
+    frames = analysis.frames
+    A_LT_B = frames.get("tracker_to_base_matrix")
+    flange = frames.get("flange_to_sensor")
+    return Calibration(
+        payload=PayloadParams.from_dict(p),
+        A_F_S=_transform(flange),
+        A_LT_B=np.asarray(A_LT_B, dtype=np.float64) if A_LT_B is not None else None,
+        A_T_S=fit.meta.tmac_to_sensor,
+        effects=analysis.calibration_effects(),
+        created_utc=utc_now(),
+        source=f"analyze {fit_path}",
+    )
+
+
+def _transform(value: object) -> FloatArray | None:
+    if not isinstance(value, dict):
+        return None
+    return pose_from_xyz_quat(value["xyz"], value["quat_wxyz"])
+
+
 def summary(analysis: Analysis) -> str:
     """A few lines for the terminal."""
     b, f = analysis.baseline.metric, analysis.final.metric
@@ -91,6 +123,7 @@ def run_analyze(
     compensated_path: Path | None = None,
     plots_dir: Path | None = None,
     markdown_path: Path | None = None,
+    calibration_path: Path | None = None,
     lenient: bool = False,
     out: TextIO | None = None,
 ) -> Analysis:
@@ -132,6 +165,9 @@ def run_analyze(
         print(
             f"compensated wrench ({len(session.ft)} rows) written to {compensated_path}", file=out
         )
+    if calibration_path is not None:
+        write_json_atomically(calibration_path, calibration_of(analysis, fit, fit_path).to_json())
+        print(f"calibration (payload, frames, effects) written to {calibration_path}", file=out)
     if plots_dir is not None:
         for path in write_plots(analysis, plots_dir):
             print(f"plot written to {path}", file=out)

@@ -13,7 +13,12 @@ Layout::
                  "gravity_dir": [...]},
      "frames": {"flange_to_sensor": {"xyz": [...], "quat_wxyz": [...]},
                 "tracker_to_base": {...} | null, "tmac_to_sensor": {...} | null},
-     "effects": {}}
+     "effects": {"time_offset": {"offset_s": 0.01}, "bias_drift": {"rate": [6 values],
+                 "per": "s"}, ...}}
+
+``effects`` holds what ``ftbridge analyze --calibration`` found (DATASET.md names and
+parameters, see :mod:`ftbridge.estimator.effect_compensator`); a file without it, or with
+an empty one, is the paper's model alone.
 
 ``version`` counts replacements; a writer that read version ``v`` may only replace it with
 ``v + 1`` (:meth:`CalibrationStore.replace` checks), so two clients cannot silently
@@ -35,6 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ftbridge.errors import FtBridgeError
+from ftbridge.estimator.effect_compensator import EffectParams
 from ftbridge.estimator.frames import check_transform, pose_from_xyz_quat, pose_to_xyz_quat
 from ftbridge.estimator.payload import PayloadParams
 
@@ -146,6 +152,10 @@ class Calibration:
         effects = doc.get("effects") or {}
         if not isinstance(effects, dict):
             raise CalibrationError("effects: expected an object")
+        try:
+            EffectParams.from_effects(effects)
+        except ValueError as err:
+            raise CalibrationError(f"effects.{err}") from err
         version = doc.get("version", 0)
         if not isinstance(version, int) or version < 0:
             raise CalibrationError(f"version: expected a non-negative integer, got {version!r}")

@@ -146,6 +146,12 @@ def _add_analyze(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     analyze.add_argument(
         "--markdown", type=Path, metavar="REPORT.md", help="default: the report's name with .md"
     )
+    analyze.add_argument(
+        "--calibration",
+        type=Path,
+        metavar="CAL.json",
+        help="write a calibration file (payload, frames, effects) for ftbridge run / replay",
+    )
     analyze.add_argument("--lenient", action="store_true", help="skip and count bad rows")
 
 
@@ -171,6 +177,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             compensated_path=args.compensated,
             plots_dir=args.plots,
             markdown_path=args.markdown,
+            calibration_path=args.calibration,
             lenient=args.lenient,
         )
         return 0

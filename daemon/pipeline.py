@@ -59,6 +59,7 @@ from ftbridge.drivers.base import DriverBase, DriverHealth, Stamped
 from ftbridge.drivers.egm import EgmSample
 from ftbridge.drivers.emscon import TrackerSample
 from ftbridge.estimator.compensator import GravityCompensator
+from ftbridge.estimator.effect_compensator import EffectCompensator, EffectParams
 from ftbridge.estimator.kalman import KalmanParams, WrenchKalmanFilter
 
 # Topics, relative to ``ftbridge/<cell>/`` on zenoh and as MCAP channel names.
@@ -195,6 +196,9 @@ class Pipeline:
         self._next_status_ns = 0
         self._calibration: Calibration | None = None
         self._compensator: GravityCompensator | None = None
+        # The calibration's effects (analyze), when it has any; the pose lookup's delay.
+        self._effects: EffectCompensator | None = None
+        self._pose_offset_ns = 0
         self._sync: PoseSynchroniser | None = None
         self._use_tracker = self._use_robot = False
         self.set_calibration(calibration)
@@ -232,6 +236,13 @@ class Pipeline:
         with self._lock:
             self._calibration = calibration
             self._compensator = GravityCompensator(calibration.payload) if calibration else None
+            effects = EffectParams.from_effects(calibration.effects if calibration else {})
+            self._effects = (
+                None
+                if calibration is None or effects.empty
+                else EffectCompensator(calibration.payload, effects)
+            )
+            self._pose_offset_ns = round(effects.offset_s * 1e9)
             self._sync = sync
             self._use_tracker, self._use_robot = has_tracker, has_robot
             self._filter_ext.reset()
@@ -364,7 +375,7 @@ class Pipeline:
             self._publish(TOPIC_RAW, seq, t_ns, utc_ns, raw, PoseSource.NONE, frozen)
             self._publish(TOPIC_FILTERED, seq, t_ns, utc_ns, filtered, PoseSource.NONE, frozen)
             return
-        pose = self._sync.pose_at(t_ns)
+        pose = self._sync.pose_at(t_ns + self._pose_offset_ns)  # time_offset: stamps late
         self._last_pose = pose
         source = PoseSource(pose.source)
         if pose.stale:
@@ -387,7 +398,11 @@ class Pipeline:
                 # would stay in its state for seconds after the pose is back.
                 compensated = self._last_compensated
             else:
-                external = self._compensator.compensate(raw, pose.R_P_S)
+                if self._effects is not None:
+                    temp_c = getattr(stamped.payload, "temp_c", None)
+                    external = self._effects.compensate(raw, pose.R_P_S, t_ns * 1e-9, temp_c)
+                else:
+                    external = self._compensator.compensate(raw, pose.R_P_S)
                 compensated = self._filter_ext.step(external)
                 self._last_compensated = compensated
             self._publish(TOPIC_COMPENSATED, seq, t_ns, utc_ns, compensated, source, frozen)

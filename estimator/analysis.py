@@ -193,6 +193,18 @@ class Analysis:
         """Window means of the compensated wrench of ``stage`` (default: evaluation data)."""
         return stage.fit.model.compensate(self.evaluation_data if data is None else data)
 
+    def calibration_effects(self) -> dict[str, dict[str, object]]:
+        """The effects as a calibration file's ``effects`` object (what the daemon applies
+        online, see :mod:`ftbridge.estimator.effect_compensator`)."""
+        model = self.final_model
+        out: dict[str, dict[str, object]] = {}
+        for e in self.effects:
+            params = dict(e.params)
+            if e.name == "bias_drift" and params.get("per") == "K":
+                params["temp_ref_c"] = model.structure.temp_ref
+            out[e.name] = params
+        return out
+
     def report(self) -> dict[str, object]:
         """The JSON report of DATASET.md, with more detail under extra keys."""
         model = self.final_model
@@ -205,6 +217,7 @@ class Analysis:
             "baseline_payload": _payload(base),
             "frames": self.frames,
             "effects": [e.to_dict() for e in self.effects],
+            "calibration_effects": self.calibration_effects(),
             "unexplained": [u.to_dict() for u in self.unexplained],
             "stages": [
                 {"model": s.label, **s.metric.to_dict(), "bic": s.fit.bic} for s in self.stages
@@ -292,6 +305,8 @@ def _frames(dataset: Dataset) -> tuple[dict[str, object], FloatArray | None, lis
     notes += list(ident.assumptions)
     report = ident.report(dataset)["frames"]
     assert isinstance(report, dict)
+    if ident.global_model is not None:
+        report["tracker_to_base_matrix"] = ident.global_model.A_LT_B.tolist()
     return report, ident.A_F_S, notes
 
 
@@ -568,10 +583,11 @@ def analyze(
     fit = _backward_elimination(fit, base_effects, data, sigma, min_gain, say)
     fits = _stage_fits(fit, base_effects, data, sigma)
     chosen: list[tuple[str, float, float]] = []
-    for (_, before), (name, after) in itertools.pairwise(fits):
-        cv_before = cv_sse(before.residual, before.jacobian, len(data))
-        cv_after = cv_sse(after.residual, after.jacobian, len(data))
-        chosen.append((name, 1.0 - math.sqrt(cv_after / cv_before), after.bic - before.bic))
+    for (_, fit_before), (name, fit_after) in itertools.pairwise(fits):
+        cv_before = cv_sse(fit_before.residual, fit_before.jacobian, len(data))
+        cv_after = cv_sse(fit_after.residual, fit_after.jacobian, len(data))
+        gain = 1.0 - math.sqrt(cv_after / cv_before)
+        chosen.append((name, gain, fit_after.bic - fit_before.bic))
 
     final = fit
     residual = final.residual.reshape(-1, 6)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -27,6 +28,7 @@ from analyze_case import (
     warming,
     with_effects,
 )
+from numpy.typing import NDArray
 
 from ftbridge.daemon.cli import main
 from ftbridge.daemon.interchange import import_dataset
@@ -55,6 +57,14 @@ def params(analysis: Analysis, name: str) -> dict[str, object]:
     return next(e.params for e in analysis.effects if e.name == name)
 
 
+def num(analysis: Analysis, name: str, key: str) -> float:
+    return float(np.asarray(params(analysis, name)[key], dtype=np.float64))
+
+
+def vec(analysis: Analysis, name: str, key: str) -> NDArray[np.float64]:
+    return np.asarray(params(analysis, name)[key], dtype=np.float64)
+
+
 def check_found(analysis: Analysis, expected: set[str], floor: ErrorMetric) -> None:
     """The expected effects and at most the (real) inertial one; final error near the floor,
     the baseline's several times above it."""
@@ -78,7 +88,8 @@ def test_clean_session_comes_back_without_effects() -> None:
     assert len(analysis.stages) == 1
     assert analysis.final.metric == analysis.baseline.metric
     report = analysis.report()
-    assert report["effects"] == [] and report["unexplained"] == []
+    assert report["effects"] == []
+    assert report["unexplained"] == []
     payload = report["payload"]
     assert isinstance(payload, dict)
     assert payload["weight_N"] == pytest.approx(176.032, abs=0.05)
@@ -88,7 +99,7 @@ def test_time_offset_is_found_and_measured() -> None:
     s = sessions(with_effects(analysis_scenario(), {"time_offset": {"tracker_s": 0.010}}))
     analysis = analyze(s.fit, s.check)
     check_found(analysis, {"time_offset"}, s.floor)
-    offset = float(params(analysis, "time_offset")["offset_s"])  # type: ignore[arg-type]
+    offset = num(analysis, "time_offset", "offset_s")
     assert offset == pytest.approx(0.010, abs=0.001)
 
 
@@ -98,7 +109,7 @@ def test_bias_drift_with_time() -> None:
     check_found(analysis, {"bias_drift"}, s.floor)
     p = params(analysis, "bias_drift")
     assert p["per"] == "s"
-    np.testing.assert_allclose(p["rate"], DRIFT_PER_S, atol=0.001)  # type: ignore[arg-type]
+    np.testing.assert_allclose(vec(analysis, "bias_drift", "rate"), DRIFT_PER_S, atol=0.001)
 
 
 def test_bias_drift_with_temperature() -> None:
@@ -109,15 +120,14 @@ def test_bias_drift_with_temperature() -> None:
     check_found(analysis, {"bias_drift"}, s.floor)
     p = params(analysis, "bias_drift")
     assert p["per"] == "K"
-    np.testing.assert_allclose(p["rate"], per_K, atol=0.01)  # type: ignore[arg-type]
+    np.testing.assert_allclose(vec(analysis, "bias_drift", "rate"), per_K, atol=0.01)
 
 
 def test_gravity_tilt() -> None:
     s = sessions(with_effects(analysis_scenario(), {"gravity_tilt": {"deg": [0.1, -0.06]}}))
     analysis = analyze(s.fit, s.check)
     check_found(analysis, {"gravity_tilt"}, s.floor)
-    deg = params(analysis, "gravity_tilt")["deg"]
-    np.testing.assert_allclose(deg, [0.1, -0.06], atol=0.01)  # type: ignore[arg-type]
+    np.testing.assert_allclose(vec(analysis, "gravity_tilt", "deg"), [0.1, -0.06], atol=0.01)
 
 
 def test_sensor_gain() -> None:
@@ -125,7 +135,7 @@ def test_sensor_gain() -> None:
     s = sessions(with_effects(scenario, {"sensor_gain": {}}))
     analysis = analyze(s.fit, s.check)
     check_found(analysis, {"sensor_gain"}, s.floor)
-    C = np.asarray(params(analysis, "sensor_gain")["matrix"])
+    C = vec(analysis, "sensor_gain", "matrix")
     truth = scenario.effects.sensor_gain.matrix
     # Gravity loading fixes the gain up to one scale shared with the weight: compare the
     # force block's ratios to its Fx gain.
@@ -136,9 +146,8 @@ def test_creep() -> None:
     s = sessions(with_effects(analysis_scenario(), {"creep": {"tau_s": 8.0, "fraction": 0.004}}))
     analysis = analyze(s.fit, s.check)
     check_found(analysis, {"creep"}, s.floor)
-    p = params(analysis, "creep")
-    assert float(p["tau_s"]) == pytest.approx(8.0, rel=0.15)  # type: ignore[arg-type]
-    assert float(p["fraction"]) == pytest.approx(0.004, rel=0.1)  # type: ignore[arg-type]
+    assert num(analysis, "creep", "tau_s") == pytest.approx(8.0, rel=0.15)
+    assert num(analysis, "creep", "fraction") == pytest.approx(0.004, rel=0.1)
 
 
 def test_inertial_loads_of_a_moving_payload() -> None:
@@ -146,10 +155,9 @@ def test_inertial_loads_of_a_moving_payload() -> None:
     s = sessions(analysis_scenario(speed=1.5, inertia_kgm2=0.3), speed=1.5)
     analysis = analyze(s.fit, s.check)
     assert names(analysis) == {"inertial"}
-    p = params(analysis, "inertial")
     # The smoothed pose derivatives are a little low at the ramps: the mass comes out high.
-    assert float(p["mass_kg"]) == pytest.approx(TRUE_MASS_KG, rel=0.1)  # type: ignore[arg-type]
-    J = np.asarray(p["inertia_kgm2"])
+    assert num(analysis, "inertial", "mass_kg") == pytest.approx(TRUE_MASS_KG, rel=0.1)
+    J = vec(analysis, "inertial", "inertia_kgm2")
     np.testing.assert_allclose(np.diag(J), [0.3, 0.3, 0.24], atol=0.08)
     final, base = analysis.final.metric, analysis.baseline.metric
     assert final.force_rms <= 1.3 * s.floor.force_rms
@@ -169,7 +177,10 @@ def test_cable_force_is_unexplained_not_forced_into_an_effect() -> None:
 
 def test_cli_two_effects_at_once_report_csv_markdown_plots(tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
-    effects = {"time_offset": {"tracker_s": 0.010}, "bias_drift": {"per_s": DRIFT_PER_S}}
+    effects: dict[str, dict[str, Any]] = {
+        "time_offset": {"tracker_s": 0.010},
+        "bias_drift": {"per_s": DRIFT_PER_S},
+    }
     s = sessions(with_effects(analysis_scenario(), effects))
     write_dataset(s.fit, tmp_path / "fit")
     write_dataset(s.check, tmp_path / "check")
@@ -210,13 +221,15 @@ def test_cli_two_effects_at_once_report_csv_markdown_plots(tmp_path: Path) -> No
     np.testing.assert_array_equal(rows[:, 0], s.check.ft.t)
     # The raw-rate output, averaged in windows, has the report's error.
     index = np.floor((rows[:, 0] - rows[0, 0]) / 0.05).astype(int)
-    means = np.stack([np.bincount(index, rows[:, k]) for k in range(1, 7)], axis=1)
-    means /= np.bincount(index)[:, None]
+    sums = np.stack([np.bincount(index, rows[:, k]) for k in range(1, 7)], axis=1)
+    means = np.asarray(sums / np.bincount(index)[:, None], dtype=np.float64)
     assert ErrorMetric.of(means).force_rms == pytest.approx(report["final"]["force_rms"], rel=0.05)
 
     markdown = (tmp_path / "r.md").read_text()
-    assert "## Effects found" in markdown and "What to do" in markdown
-    assert "Re-tare every" in markdown and "ms late" in markdown
+    assert "## Effects found" in markdown
+    assert "What to do" in markdown
+    assert "Re-tare every" in markdown
+    assert "ms late" in markdown
     for name in ("residual_before_after.png", "residual_vs_effects.png", "error_per_effect.png"):
         assert (plots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
