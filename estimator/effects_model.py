@@ -46,8 +46,11 @@ EFFECT_NAMES = ("time_offset", "bias_drift", "inertial", "gravity_tilt", "sensor
 _MIN_WINDOW_FILL = 0.5
 #: Pose streams with a gap longer than this (s) leave the windows in it out.
 MAX_POSE_GAP_S = 0.2
-#: Savitzky-Golay span (s) and order of the pose derivatives used by ``inertial``.
-_DERIVATIVE_SPAN_S = 0.45
+#: Savitzky-Golay spans (s) and order of the pose derivatives used by ``inertial``: short
+#: for the orientation (tracker orientation noise is small against its rates), long for
+#: the position (its noise, tens of micrometres, is large against a second derivative).
+_ROTATION_SPAN_S = 0.15
+_POSITION_SPAN_S = 0.45
 _DERIVATIVE_ORDER = 3
 #: Motion evaluations a :class:`MotionSignals` keeps.
 _MOTION_CACHE = 8
@@ -136,8 +139,8 @@ class Motion:
 class MotionSignals:
     """Smoothed pose derivatives of a pose stream on a uniform grid, interpolated on demand.
 
-    Poses are resampled every ``step_s`` and differentiated by a Savitzky-Golay filter over
-    ``_DERIVATIVE_SPAN_S``: with ``R' = R S(w)`` and ``R'' = R (S(w)^2 + S(alpha))``,
+    Poses are resampled every ``step_s`` and differentiated by Savitzky-Golay filters
+    (``_ROTATION_SPAN_S``, ``_POSITION_SPAN_S``): with ``R' = R S(w)`` and ``R'' = R (S(w)^2 + S(alpha))``,
     ``w = vee(R^T R')`` and ``alpha = vee(skew part of R^T R'')``; ``a_S = R^T p''``.
     """
 
@@ -147,18 +150,20 @@ class MotionSignals:
         if grid.size < 8:
             grid = np.linspace(stream.t[0], stream.t[-1], 8)
             step_s = float(grid[1] - grid[0])
-        n = max(round(_DERIVATIVE_SPAN_S / step_s) | 1, _DERIVATIVE_ORDER + 2)
-        n = min(n if n % 2 else n + 1, grid.size if grid.size % 2 else grid.size - 1)
         R = stream.orientation(grid)
         p = stream.position(grid)
+        n_rot = _savgol_length(_ROTATION_SPAN_S, step_s, grid.size)
+        n_pos = _savgol_length(_POSITION_SPAN_S, step_s, grid.size)
         Rf = R.reshape(-1, 9)
-        dR = savgol_filter(Rf, n, _DERIVATIVE_ORDER, deriv=1, delta=step_s, axis=0).reshape(
-            -1, 3, 3
-        )
-        ddR = savgol_filter(Rf, n, _DERIVATIVE_ORDER, deriv=2, delta=step_s, axis=0).reshape(
-            -1, 3, 3
-        )
-        ddp = savgol_filter(p, n, _DERIVATIVE_ORDER, deriv=2, delta=step_s, axis=0)
+
+        def derivative(x: FloatArray, n: int, order: int) -> FloatArray:
+            return np.asarray(
+                savgol_filter(x, n, _DERIVATIVE_ORDER, deriv=order, delta=step_s, axis=0)
+            )
+
+        dR = derivative(Rf, n_rot, 1).reshape(-1, 3, 3)
+        ddR = derivative(Rf, n_rot, 2).reshape(-1, 3, 3)
+        ddp = derivative(p, n_pos, 2)
         Rt = np.swapaxes(R, 1, 2)
         W = Rt @ dR
         A2 = Rt @ ddR
@@ -191,6 +196,12 @@ class MotionSignals:
         return Motion(
             self._stream.orientation(times), interp(self._w), interp(self._alpha), interp(self._a)
         )
+
+
+def _savgol_length(span_s: float, step_s: float, n_points: int) -> int:
+    """An odd Savitzky-Golay window of about ``span_s`` that fits in ``n_points``."""
+    n = max(round(span_s / step_s) | 1, _DERIVATIVE_ORDER + 2 | 1)
+    return min(n, n_points if n_points % 2 else n_points - 1)
 
 
 def _vee(S: FloatArray) -> FloatArray:

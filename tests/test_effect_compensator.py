@@ -1,0 +1,146 @@
+"""The effects found by ``analyze`` applied online: the calibration file and the pipeline.
+
+The end-to-end test fits a session with a 10 ms pose latency and sensor creep, writes the
+calibration ``analyze --calibration`` makes, and replays a later session through the
+daemon's pipeline (``ftbridge replay``) with it and with the same calibration stripped of
+its effects: the live compensated wrench must show the offline gain.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from analyze_case import analysis_scenario, sessions, with_effects
+
+from ftbridge.daemon.analyze_command import calibration_of
+from ftbridge.daemon.calibration import Calibration, CalibrationError
+from ftbridge.daemon.config import Config
+from ftbridge.daemon.interchange import import_dataset
+from ftbridge.daemon.messages import WrenchSample
+from ftbridge.daemon.recorder import TOPIC_WRENCH_COMPENSATED
+from ftbridge.daemon.recording_reader import Recording
+from ftbridge.daemon.replay import run_replay
+from ftbridge.estimator.analysis import analyze
+from ftbridge.estimator.compensator import GravityCompensator
+from ftbridge.estimator.dataset import write_dataset
+from ftbridge.estimator.effect_compensator import EffectCompensator, EffectParams
+from ftbridge.estimator.payload import PayloadParams
+
+PAYLOAD = PayloadParams(176.0, np.array([0.03, 0.01, 0.04]), np.array([1.0, 2.0, 3.0]))
+
+
+def test_no_effects_is_the_paper_compensator() -> None:
+    rng = np.random.default_rng(5)
+    plain = GravityCompensator(PAYLOAD)
+    online = EffectCompensator(PAYLOAD, EffectParams.from_effects({}))
+    for t in range(20):
+        w = rng.normal(0.0, 50.0, 6)
+        R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        R *= np.linalg.det(R)
+        np.testing.assert_allclose(online.compensate(w, R, 0.1 * t), plain.compensate(w, R))
+    assert EffectParams.from_effects({}).empty
+
+
+def test_drift_gain_and_creep_are_applied() -> None:
+    dK = np.zeros((6, 3))
+    dK[0, 0] = 0.01
+    effects = EffectParams.from_effects(
+        {
+            "bias_drift": {"rate": [0.1, 0, 0, 0, 0, 0], "per": "s"},
+            "sensor_gain": {"dK": dK.tolist()},
+            "creep": {"tau_s": 1.0, "fraction": 0.1},
+        }
+    )
+    online = EffectCompensator(PAYLOAD, effects)
+    plain = GravityCompensator(PAYLOAD)
+    R = np.eye(3)
+    F_G = R.T @ PAYLOAD.gravity_vector
+    w = np.zeros(6)
+    first = online.compensate(w, R, 10.0)
+    # at the first sample: no drift yet, creep settled, the gain's extra response
+    np.testing.assert_allclose(first - plain.compensate(w, R), -dK @ F_G)
+    later = online.compensate(w, R, 12.0)
+    np.testing.assert_allclose(later - first, [-0.2, 0, 0, 0, 0, 0], atol=1e-12)
+    # a flipped pose: the reading lags by fraction * (L - lp), lp moving with tau
+    flipped = np.diag([1.0, -1.0, -1.0])
+    step = online.compensate(w, flipped, 12.0 + 1.0)
+    plain_step = plain.compensate(w, flipped) - np.array([0.3, 0, 0, 0, 0, 0])
+    L_new = np.concatenate([flipped.T @ PAYLOAD.gravity_vector, np.zeros(3)])
+    B = np.vstack([np.eye(3), np.array([[0, -0.04, 0.01], [0.04, 0, -0.03], [-0.01, 0.03, 0]])])
+    L_old, L_new = B @ F_G, B @ L_new[:3]
+    lp = L_old + (1 - np.exp(-1.0)) * (L_new - L_old)
+    expected = plain_step - dK @ (flipped.T @ PAYLOAD.gravity_vector) + 0.1 * (L_new - lp)
+    np.testing.assert_allclose(step, expected, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("effects", "message"),
+    [
+        ({"time_offset": {}}, "time_offset: missing parameter 'offset_s'"),
+        ({"bias_drift": {"rate": [1, 2]}}, "bias_drift.rate"),
+        ({"bias_drift": {"rate": [0] * 6, "per": "K"}}, "temp_ref_c"),
+        ({"creep": {"tau_s": -1, "fraction": 0.1}}, "tau_s > 0"),
+        ({"wobble": {}}, "unknown effect 'wobble'"),
+    ],
+)
+def test_bad_effects_are_refused_naming_the_key(effects: dict[str, object], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        EffectParams.from_effects(effects)
+    doc = Calibration(payload=PAYLOAD).to_json()
+    doc["effects"] = effects
+    del doc["id"]
+    with pytest.raises(CalibrationError, match="effects"):
+        Calibration.from_json(doc)
+
+
+def test_old_calibration_files_without_effects_still_load() -> None:
+    doc = Calibration(payload=PAYLOAD).to_json()
+    del doc["effects"]
+    del doc["id"]
+    calibration = Calibration.from_json(doc)
+    assert calibration.effects == {}
+    assert EffectParams.from_effects(calibration.effects).empty
+
+
+def _compensated_error(path: Path, after_s: float) -> float:
+    """RMS of the compensated force norm in 50 ms window means, after ``after_s``."""
+    with Recording(path) as recording:
+        samples = [
+            r.sample
+            for r in recording.samples(topics={TOPIC_WRENCH_COMPENSATED})
+            if isinstance(r.sample, WrenchSample)
+        ]
+    t = np.array([s.t_ns for s in samples]) / 1e9
+    force = np.array([s.force for s in samples])
+    keep = t >= t[0] + after_s
+    index = np.floor((t[keep] - t[keep][0]) / 0.05).astype(int)
+    counts = np.bincount(index)
+    means = np.stack([np.bincount(index, force[keep, k]) for k in range(3)], axis=1)
+    means = means[counts > 0] / counts[counts > 0, None]
+    return float(np.sqrt(np.mean(np.sum(means**2, axis=1))))
+
+
+def test_the_gain_holds_live_through_the_pipeline(tmp_path: Path) -> None:
+    effects = {"time_offset": {"tracker_s": 0.010}, "creep": {"tau_s": 8.0, "fraction": 0.004}}
+    s = sessions(with_effects(analysis_scenario(), effects))
+    analysis = analyze(s.fit, s.check)
+    assert {"time_offset", "creep"} <= {e.name for e in analysis.effects}
+    calibration = calibration_of(analysis, s.fit, tmp_path / "fit")
+    stored = Calibration.from_json(json.loads(json.dumps(calibration.to_json())))
+    assert set(stored.effects) == {e.name for e in analysis.effects}
+    plain = Calibration(
+        payload=stored.payload, A_F_S=stored.A_F_S, A_LT_B=stored.A_LT_B, A_T_S=stored.A_T_S
+    )
+    write_dataset(s.check, tmp_path / "check")
+    import_dataset(tmp_path / "check", tmp_path / "check.mcap")
+    for name, cal in (("with.mcap", stored), ("without.mcap", plain)):
+        run_replay(tmp_path / "check.mcap", config=Config(), calibration=cal, out_mcap=tmp_path / name)
+    # after the Kalman filter's settling (the paper's filter rises in 0.4 s)
+    with_effects_rms = _compensated_error(tmp_path / "with.mcap", 2.0)
+    without_rms = _compensated_error(tmp_path / "without.mcap", 2.0)
+    offline = analysis.final.metric.force_rms
+    assert with_effects_rms < 0.5 * without_rms
+    assert with_effects_rms < 1.5 * offline
