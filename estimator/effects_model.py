@@ -140,8 +140,9 @@ class MotionSignals:
     """Smoothed pose derivatives of a pose stream on a uniform grid, interpolated on demand.
 
     Poses are resampled every ``step_s`` and differentiated by Savitzky-Golay filters
-    (``_ROTATION_SPAN_S``, ``_POSITION_SPAN_S``): with ``R' = R S(w)`` and ``R'' = R (S(w)^2 + S(alpha))``,
-    ``w = vee(R^T R')`` and ``alpha = vee(skew part of R^T R'')``; ``a_S = R^T p''``.
+    (``_ROTATION_SPAN_S``, ``_POSITION_SPAN_S``): with ``R' = R S(w)`` and
+    ``R'' = R (S(w)^2 + S(alpha))``, ``w = vee(R^T R')`` and
+    ``alpha = vee(skew part of R^T R'')``; ``a_S = R^T p''``.
     """
 
     def __init__(self, stream: PoseStream, step_s: float = 0.01) -> None:

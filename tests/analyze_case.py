@@ -32,7 +32,7 @@ from ftbridge.sim_devices.scenario import (
 )
 from ftbridge.sim_devices.world import World
 
-FT_RATE_HZ = 1000.0
+FT_RATE_HZ = 500.0
 POSE_RATE_HZ = 100.0
 #: The robot returns to its start pose in 10 s and rests 25 s between the two waves.
 RETURN_S, REST_S = 10.0, 25.0
@@ -146,7 +146,27 @@ def noise_floor(speed: float = 1.0, seed: int = 1) -> ErrorMetric:
 
 
 def sessions(scenario: Scenario, speed: float = 1.0, seed: int = 1) -> Sessions:
-    """Sample the fit session (the first wave) and the check session (the second)."""
+    """Sample the fit session (the first wave) and the check session (the second); the
+    sessions of a scenario are sampled once per test run (the world is deterministic)."""
+    return _sessions(_Key(scenario), speed, seed)
+
+
+@dataclass(frozen=True)
+class _Key:
+    """A scenario as a cache key (scenarios hold arrays, so hash their text)."""
+
+    scenario: Scenario
+
+    def __hash__(self) -> int:
+        return hash(repr(self.scenario))
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, _Key) and repr(self.scenario) == repr(other.scenario)
+
+
+@functools.cache
+def _sessions(key: _Key, speed: float, seed: int) -> Sessions:
+    scenario = key.scenario
     (fit_start, fit_end), (check_start, check_end) = session_times(speed)
     world = World(scenario, seed=seed, start_s=0.0)
     fit = world.sample_dataset(fit_end, start_s=fit_start, **_rates())

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import pytest
 from analyze_case import (
+    FT_RATE_HZ,
     analysis_scenario,
     fit_session,
     noise_floor,
@@ -30,6 +31,7 @@ from analyze_case import (
 )
 from numpy.typing import NDArray
 
+from ftbridge.daemon.analyze_command import load_session
 from ftbridge.daemon.cli import main
 from ftbridge.daemon.interchange import import_dataset
 from ftbridge.errors import DatasetError
@@ -234,19 +236,24 @@ def test_cli_two_effects_at_once_report_csv_markdown_plots(tmp_path: Path) -> No
         assert (plots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_mcap_recording_analyses_like_its_dataset_folder(tmp_path: Path) -> None:
+def test_mcap_recording_is_analysed_like_its_dataset_folder(tmp_path: Path) -> None:
     s = sessions(with_effects(analysis_scenario(), {"time_offset": {"tracker_s": 0.010}}))
     write_dataset(s.fit, tmp_path / "fit")
     import_dataset(tmp_path / "fit", tmp_path / "fit.mcap")
-    report_dir, report_mcap = tmp_path / "dir.json", tmp_path / "mcap.json"
-    assert main(["analyze", str(tmp_path / "fit"), "--report", str(report_dir)]) == 0
-    assert main(["analyze", str(tmp_path / "fit.mcap"), "--report", str(report_mcap)]) == 0
-    a, b = json.loads(report_dir.read_text()), json.loads(report_mcap.read_text())
-    assert a["evaluated_on"] == b["evaluated_on"] == "held_out"
-    assert [e["name"] for e in a["effects"]] == [e["name"] for e in b["effects"]]
+    from_mcap = load_session(tmp_path / "fit.mcap")
+    from_folder = load_session(tmp_path / "fit")
+    np.testing.assert_allclose(from_mcap.ft.t, from_folder.ft.t, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(from_mcap.ft.wrench, from_folder.ft.wrench)
+    assert from_mcap.tracker is not None
+    assert from_folder.tracker is not None
+    np.testing.assert_array_equal(from_mcap.tracker.xyz, from_folder.tracker.xyz)
+    report = tmp_path / "mcap.json"
+    assert main(["analyze", str(tmp_path / "fit.mcap"), "--report", str(report)]) == 0
+    doc = json.loads(report.read_text())
+    assert doc["evaluated_on"] == "held_out"
+    assert "time_offset" in {e["name"] for e in doc["effects"]}
     for key in ("force_rms", "torque_rms"):
-        assert b["final"][key] == pytest.approx(a["final"][key], rel=1e-3)
-        assert b["final"][key] < 0.5 * b["baseline"][key]
+        assert doc["final"][key] < 0.5 * doc["baseline"][key]
 
 
 def test_bad_input_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -345,5 +352,6 @@ def test_error_metric_uses_vector_norms() -> None:
 
 def test_noise_floor_is_the_sensor_noise() -> None:
     floor = noise_floor()
-    # 0.3 N per channel at 1000 Hz, 50 samples a window: 0.3 / sqrt(50) per channel
-    assert floor.force_rms == pytest.approx(0.3 / np.sqrt(50) * np.sqrt(3), rel=0.1)
+    # 0.3 N per channel, FT_RATE_HZ * 50 ms samples a window, three channels in the norm
+    per_window = FT_RATE_HZ * 0.05
+    assert floor.force_rms == pytest.approx(0.3 / np.sqrt(per_window) * np.sqrt(3), rel=0.1)

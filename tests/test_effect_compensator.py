@@ -137,7 +137,9 @@ def test_the_gain_holds_live_through_the_pipeline(tmp_path: Path) -> None:
     write_dataset(s.check, tmp_path / "check")
     import_dataset(tmp_path / "check", tmp_path / "check.mcap")
     for name, cal in (("with.mcap", stored), ("without.mcap", plain)):
-        run_replay(tmp_path / "check.mcap", config=Config(), calibration=cal, out_mcap=tmp_path / name)
+        run_replay(
+            tmp_path / "check.mcap", config=Config(), calibration=cal, out_mcap=tmp_path / name
+        )
     # after the Kalman filter's settling (the paper's filter rises in 0.4 s)
     with_effects_rms = _compensated_error(tmp_path / "with.mcap", 2.0)
     without_rms = _compensated_error(tmp_path / "without.mcap", 2.0)
