@@ -118,8 +118,8 @@ def _compensated_error(path: Path, after_s: float) -> float:
     keep = t >= t[0] + after_s
     index = np.floor((t[keep] - t[keep][0]) / 0.05).astype(int)
     counts = np.bincount(index)
-    means = np.stack([np.bincount(index, force[keep, k]) for k in range(3)], axis=1)
-    means = means[counts > 0] / counts[counts > 0, None]
+    sums = np.stack([np.bincount(index, force[keep, k]) for k in range(3)], axis=1)
+    means = np.asarray(sums[counts > 0] / counts[counts > 0, None], dtype=np.float64)
     return float(np.sqrt(np.mean(np.sum(means**2, axis=1))))
 
 
