@@ -4,11 +4,15 @@ One thread runs :meth:`Pipeline.run`. Each turn it takes the pose samples the tr
 robot drivers have queued into the synchroniser, then every queued F/T sample through::
 
     t_acq     = clock(device time, receipt)           per-stream clock model
-    pose      = sync.pose_at(t_acq)                   SLERP; robot fallback; stale flagged
+    pose      = sync.pose_at(t_acq + offset)          SLERP; robot fallback; stale flagged
     raw       = the sample's wrench                   -> wrench/raw
     filtered  = KF_raw(raw)                           -> wrench/filtered
     external  = raw - (F0, M0) - gravity(pose)        the compensator, on the raw sample
     compensated = KF_ext(external)                    -> wrench/compensated
+
+``offset`` and the effect terms of ``external`` (drift, gain, creep) are the calibration's
+``effects`` (``ftbridge analyze``, :mod:`ftbridge.estimator.effect_compensator`); without
+them it is the paper's model on the fast path.
 
 The external wrench is computed per raw sample, at that sample's own pose, and filtered
 afterwards: the filter's delay (hundreds of ms with the paper's settings) then never meets
