@@ -42,6 +42,7 @@ from ftbridge.estimator.effects_model import (
 )
 from ftbridge.estimator.fitting import (
     Fit,
+    Normal,
     cv_sse,
     folds,
     gauss_newton,
@@ -347,10 +348,9 @@ def _score(
     """(cv gain, delta BIC, in-sample SSE) of adding columns ``J_new`` to ``fit``."""
     J = np.hstack([fit.jacobian, J_new])
     cv = cv_sse(fit.residual, J, n_windows)
-    step, *_ = np.linalg.lstsq(J, fit.residual, rcond=1e-10)
-    e = fit.residual - J @ step
-    sse = float(e @ e)
-    rank = int(np.linalg.matrix_rank(J))
+    normal = Normal.of(J, fit.residual)
+    sse = normal.sse(normal.solve())
+    rank = normal.rank()
     delta_bic = fit.n * math.log(sse / fit.sse) + (rank - fit.rank) * math.log(fit.n)
     return 1.0 - math.sqrt(cv / cv_current), delta_bic, sse
 

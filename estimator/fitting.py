@@ -39,6 +39,54 @@ _STEPS = {
 }
 #: Number of blocks of the blocked cross-validation.
 N_FOLDS = 5
+#: Relative eigenvalue below which a direction of the (column-scaled) normal matrix is
+#: taken as undetermined by the data.
+_RANK_TOL = 1e-10
+
+
+@dataclass(frozen=True)
+class Normal:
+    """Normal equations of ``min |r - J x|``, columns scaled to unit norm.
+
+    ``G = Js^T Js``, ``b = Js^T r``, ``Js = J / scale``: solving the small ``p x p``
+    system is far cheaper than a factorisation of the tall ``J``, and the blocks of a
+    cross-validation are differences of such sums.
+    """
+
+    G: FloatArray
+    b: FloatArray
+    rr: float
+    scale: FloatArray
+
+    @classmethod
+    def of(cls, J: FloatArray, r: FloatArray, scale: FloatArray | None = None) -> Normal:
+        """The normal equations of rows ``J``, ``r`` (``scale``: that of a larger set)."""
+        if scale is None:
+            scale = np.linalg.norm(J, axis=0)
+            scale[scale == 0.0] = 1.0
+        Js = J / scale
+        return cls(Js.T @ Js, Js.T @ r, float(r @ r), scale)
+
+    def minus(self, other: Normal) -> Normal:
+        """The equations without the rows of ``other`` (same scale)."""
+        return Normal(self.G - other.G, self.b - other.b, self.rr - other.rr, self.scale)
+
+    def solve(self) -> FloatArray:
+        """The least-squares ``x`` (minimum norm in undetermined directions)."""
+        w, V = np.linalg.eigh(self.G)
+        keep = w > _RANK_TOL * max(float(w[-1]), 1e-300)
+        xs = V[:, keep] @ ((V[:, keep].T @ self.b) / w[keep])
+        return np.asarray(xs / self.scale)
+
+    def rank(self) -> int:
+        """The number of directions the rows determine."""
+        w = np.linalg.eigvalsh(self.G)
+        return int(np.count_nonzero(w > _RANK_TOL * max(float(w[-1]), 1e-300)))
+
+    def sse(self, x: FloatArray) -> float:
+        """``|r - J x|^2`` of these rows."""
+        xs = x * self.scale
+        return float(self.rr - 2.0 * xs @ self.b + xs @ self.G @ xs)
 
 
 def noise_sigma(residual: FloatArray) -> FloatArray:
@@ -157,7 +205,7 @@ def _statistics(model: EffectModel, data: WindowData, sigma: FloatArray) -> Fit:
     r = whitened_residual(model, data, sigma)
     J = jacobian(model, data, sigma)
     sse = float(r @ r)
-    rank = int(np.linalg.matrix_rank(J))
+    rank = Normal.of(J, r).rank()
     dof = max(r.size - rank, 1)
     cov = np.linalg.pinv(J.T @ J) * (sse / dof)
     return Fit(model, sse, r.size, rank, np.asarray(cov), r, J)
@@ -173,7 +221,7 @@ def gauss_newton(
     for _ in range(max_iter):
         current = EffectModel(model.structure, params)
         J = jacobian(current, data, sigma)
-        step, *_ = np.linalg.lstsq(J, r, rcond=1e-10)
+        step = Normal.of(J, r).solve()
         scale = 1.0
         improved = False
         while scale > 1e-3:
@@ -207,12 +255,15 @@ def cv_sse(residual: FloatArray, J: FloatArray, n_windows: int) -> float:
     ``r_test - J_test dtheta`` is summed.
     """
     rows = residual.size // n_windows
-    total = 0.0
-    for block in folds(n_windows):
-        test = np.zeros(n_windows, dtype=bool)
-        test[block] = True
-        test_rows = np.repeat(test, rows)
-        step, *_ = np.linalg.lstsq(J[~test_rows], residual[~test_rows], rcond=1e-10)
-        e = residual[test_rows] - J[test_rows] @ step
-        total += float(e @ e)
-    return total
+    scale = np.linalg.norm(J, axis=0)
+    scale[scale == 0.0] = 1.0
+    parts = [
+        Normal.of(
+            J[b[0] * rows : (b[-1] + 1) * rows], residual[b[0] * rows : (b[-1] + 1) * rows], scale
+        )
+        for b in folds(n_windows)
+    ]
+    total = Normal(
+        sum(p.G for p in parts), sum(p.b for p in parts), sum(p.rr for p in parts), scale
+    )
+    return sum(part.sse(total.minus(part).solve()) for part in parts)
