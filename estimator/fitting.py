@@ -264,6 +264,9 @@ def cv_sse(residual: FloatArray, J: FloatArray, n_windows: int) -> float:
         for b in folds(n_windows)
     ]
     total = Normal(
-        sum(p.G for p in parts), sum(p.b for p in parts), sum(p.rr for p in parts), scale
+        np.sum([p.G for p in parts], axis=0),
+        np.sum([p.b for p in parts], axis=0),
+        sum(p.rr for p in parts),
+        scale,
     )
     return sum(part.sse(total.minus(part).solve()) for part in parts)
