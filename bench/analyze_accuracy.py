@@ -70,30 +70,36 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
-    rows = []
+    rows: list[dict[str, object]] = []
     for name, (scenario, speed) in cases().items():
         began = time.perf_counter()
         s = sessions(scenario, speed, args.seed)
         analysis = analyze(s.fit, s.check)
         b, f, fl = analysis.baseline.metric, analysis.final.metric, s.floor
-        row = {
-            "case": name,
-            "found": [e.name for e in analysis.effects],
-            "params": {e.name: _short(e.params) for e in analysis.effects},
-            "unexplained": [u.correlates_with for u in analysis.unexplained],
-            "baseline_x_floor": [b.force_rms / fl.force_rms, b.torque_rms / fl.torque_rms],
-            "final_x_floor": [f.force_rms / fl.force_rms, f.torque_rms / fl.torque_rms],
-            "seconds": time.perf_counter() - began,
-        }
-        rows.append(row)
-        print(
-            f"{name:28s} found {', '.join(row['found']) or '-':32s} baseline "
-            f"{row['baseline_x_floor'][0]:5.2f}/{row['baseline_x_floor'][1]:5.2f}  final "
-            f"{row['final_x_floor'][0]:5.2f}/{row['final_x_floor'][1]:5.2f}  x floor (F/T)"
+        found = [e.name for e in analysis.effects]
+        base_x = [b.force_rms / fl.force_rms, b.torque_rms / fl.torque_rms]
+        final_x = [f.force_rms / fl.force_rms, f.torque_rms / fl.torque_rms]
+        params = {e.name: _short(e.params) for e in analysis.effects}
+        unexplained = [u.correlates_with for u in analysis.unexplained]
+        rows.append(
+            {
+                "case": name,
+                "found": found,
+                "params": params,
+                "unexplained": unexplained,
+                "baseline_x_floor": base_x,
+                "final_x_floor": final_x,
+                "seconds": time.perf_counter() - began,
+            }
         )
-        for effect, text in row["params"].items():
+        print(
+            f"{name:28s} found {', '.join(found) or '-':32s} baseline "
+            f"{base_x[0]:5.2f}/{base_x[1]:5.2f}  final {final_x[0]:5.2f}/{final_x[1]:5.2f}"
+            "  x floor (F/T)"
+        )
+        for effect, text in params.items():
             print(f"    {effect}: {text}")
-        for u in row["unexplained"]:
+        for u in unexplained:
             print(f"    unexplained: {u}")
     if args.json is not None:
         args.json.write_text(json.dumps(rows, indent=2))
