@@ -175,5 +175,11 @@ def _sessions(key: _Key, speed: float, seed: int) -> Sessions:
 
 
 def fit_session(scenario: Scenario, duration_s: float, seed: int = 1) -> Dataset:
-    """The first ``duration_s`` of the program alone."""
-    return World(scenario, seed=seed, start_s=0.0).sample_dataset(duration_s, **_rates())
+    """The first ``duration_s`` of the program alone (sampled once per test run)."""
+    return _fit_session(_Key(scenario), duration_s, seed)
+
+
+@functools.cache
+def _fit_session(key: _Key, duration_s: float, seed: int) -> Dataset:
+    world = World(key.scenario, seed=seed, start_s=0.0)
+    return world.sample_dataset(duration_s, **_rates())

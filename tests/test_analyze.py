@@ -15,6 +15,7 @@ mass and inertia; a slower program (``test_clean_session``) makes it negligible.
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -36,16 +37,20 @@ from ftbridge.daemon.cli import main
 from ftbridge.daemon.interchange import import_dataset
 from ftbridge.errors import DatasetError
 from ftbridge.estimator.analysis import Analysis, ErrorMetric, analyze
-from ftbridge.estimator.dataset import write_dataset
+from ftbridge.estimator.dataset import Dataset, Meta, write_dataset
 from ftbridge.estimator.effects_model import (
     EFFECT_NAMES,
     EffectModel,
     Structure,
     lowpass,
+    pose_stream,
     tilted_gravity,
+    window_means,
 )
+from ftbridge.estimator.gravity import tilt_angles_deg
 from ftbridge.estimator.residual_tests import whiteness
 from ftbridge.sim_devices.effects import gravity_direction
+from ftbridge.sim_devices.world import World
 
 TRUE_MASS_KG = 176.032 / 9.80665
 DRIFT_PER_S = [0.01, -0.008, 0.012, 0.001, -0.0008, 0.0005]
@@ -95,6 +100,20 @@ def test_clean_session_comes_back_without_effects() -> None:
     payload = report["payload"]
     assert isinstance(payload, dict)
     assert payload["weight_N"] == pytest.approx(176.032, abs=0.05)
+
+
+def test_robot_only_session_estimates_the_base_tilt_in_the_baseline() -> None:
+    scenario = analysis_scenario(speed=0.25)
+    world = World(scenario, seed=1, start_s=0.0)
+    session = fit_session(scenario, 60.0)
+    robot_only = Dataset(session.ft, None, session.robot, Meta(flange_to_sensor=world.truth.A_F_S))
+    analysis = analyze(robot_only)
+    assert analysis.pose_source == "robot"
+    assert analysis.effects == []
+    u_base = world.truth.A_LT_B[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+    np.testing.assert_allclose(
+        tilt_angles_deg(analysis.final_model.gravity_dir), tilt_angles_deg(u_base), atol=0.02
+    )
 
 
 def test_time_offset_is_found_and_measured() -> None:
@@ -286,8 +305,6 @@ def test_model_with_the_truth_reproduces_the_noise_free_world() -> None:
         analysis_scenario(speed=1.5, inertia_kgm2=0.3),
         {"creep": {"tau_s": 5.0, "fraction": 0.01}, "bias_drift": {"per_s": DRIFT_PER_S}},
     )
-    from dataclasses import replace
-
     quiet = replace(
         scenario,
         sensor=replace(scenario.sensor, noise=np.zeros(6), counts_per_force=None),
@@ -297,8 +314,6 @@ def test_model_with_the_truth_reproduces_the_noise_free_world() -> None:
     quiet = replace(quiet, sensor=replace(quiet.sensor, counts_per_torque=None))
     quiet = replace(quiet, tracker=replace(quiet.tracker, orientation_noise_deg=0.0))
     dataset = fit_session(quiet, 30.0)
-    from ftbridge.estimator.effects_model import pose_stream, window_means
-
     data = window_means(dataset, pose_stream(dataset))
     structure = Structure(("inertial", "creep", "bias_drift"), "s", 0.0, 22.0)
     p = quiet.payload
