@@ -10,7 +10,7 @@ robot drivers have queued into the synchroniser, then every queued F/T sample th
     external  = raw - (F0, M0) - gravity(pose)        the compensator, on the raw sample
     compensated = KF_ext(external)                    -> wrench/compensated
 
-``offset`` and the effect terms of ``external`` (drift, gain, creep) are the calibration's
+``offset`` and the effect terms of ``external`` (drift, gain, creep, inertia) are the calibration's
 ``effects`` (``ftbridge analyze``, :mod:`ftbridge.estimator.effect_compensator`); without
 them it is the paper's model on the fast path.
 
@@ -404,7 +404,9 @@ class Pipeline:
             else:
                 if self._effects is not None:
                     temp_c = getattr(stamped.payload, "temp_c", None)
-                    external = self._effects.compensate(raw, pose.R_P_S, t_ns * 1e-9, temp_c)
+                    external = self._effects.compensate(
+                        raw, pose.R_P_S, t_ns * 1e-9, temp_c, pose.position_m
+                    )
                 else:
                     external = self._compensator.compensate(raw, pose.R_P_S)
                 compensated = self._filter_ext.step(external)

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from analyze_case import analysis_scenario, sessions, with_effects
+from numpy.typing import NDArray
 
 from ftbridge.daemon.analyze_command import calibration_of
 from ftbridge.daemon.calibration import Calibration, CalibrationError
@@ -27,6 +28,7 @@ from ftbridge.estimator.analysis import analyze
 from ftbridge.estimator.compensator import GravityCompensator
 from ftbridge.estimator.dataset import write_dataset
 from ftbridge.estimator.effect_compensator import EffectCompensator, EffectParams
+from ftbridge.estimator.effects_model import pose_stream
 from ftbridge.estimator.payload import PayloadParams
 
 PAYLOAD = PayloadParams(176.0, np.array([0.03, 0.01, 0.04]), np.array([1.0, 2.0, 3.0]))
@@ -105,6 +107,17 @@ def test_old_calibration_files_without_effects_still_load() -> None:
     assert EffectParams.from_effects(calibration.effects).empty
 
 
+def _window_rms(t: NDArray[np.float64], wrench: NDArray[np.float64]) -> tuple[float, float]:
+    """RMS of the force and torque norms of 50 ms window means."""
+    index = np.floor((t - t[0]) / 0.05).astype(int)
+    counts = np.bincount(index)
+    sums = np.stack([np.bincount(index, wrench[:, k]) for k in range(6)], axis=1)
+    means = sums[counts > 0] / counts[counts > 0, None]
+    f = np.sqrt(np.mean(np.sum(means[:, :3] ** 2, axis=1)))
+    m = np.sqrt(np.mean(np.sum(means[:, 3:] ** 2, axis=1)))
+    return float(f), float(m)
+
+
 def _compensated_error(path: Path, after_s: float) -> float:
     """RMS of the compensated force norm in 50 ms window means, after ``after_s``."""
     with Recording(path) as recording:
@@ -146,3 +159,32 @@ def test_the_gain_holds_live_through_the_pipeline(tmp_path: Path) -> None:
     offline = analysis.final.metric.force_rms
     assert with_effects_rms < 0.5 * without_rms
     assert with_effects_rms < 1.5 * offline
+
+
+def test_inertial_terms_online_follow_the_offline_model() -> None:
+    # The payload's inertia on a fast program: the online compensator, fed sample by
+    # sample with the tracker's pose, removes most of the inertial wrench. Its causal
+    # derivatives lag the offline analysis's centred ones, so it is not as good offline.
+    s = sessions(analysis_scenario(speed=1.5, inertia_kgm2=0.3), speed=1.5)
+    analysis = analyze(s.fit, s.check)
+    assert "inertial" in {e.name for e in analysis.effects}
+    payload = PayloadParams.from_dict(analysis.report()["payload"])  # type: ignore[arg-type]
+    effects = EffectParams.from_effects(analysis.calibration_effects())
+    stream = pose_stream(s.check)
+    t = s.check.ft.t
+    R = stream.orientation(t)
+    p = stream.position(t)
+    results = {}
+    for name, compensator in (
+        ("with", EffectCompensator(payload, effects)),
+        ("without", EffectCompensator(payload, EffectParams())),
+    ):
+        out = np.array(
+            [
+                compensator.compensate(w, R[i], float(t[i]), None, p[i])
+                for i, w in enumerate(s.check.ft.wrench)
+            ]
+        )
+        results[name] = _window_rms(t, out)
+    assert results["with"][1] < 0.5 * results["without"][1]  # torque
+    assert results["with"][0] < 0.7 * results["without"][0]  # force
