@@ -59,11 +59,13 @@ def advice(effect: FoundEffect, tolerance_N: float) -> str:
                 f"less than {kelvin:.2f} K (typically 20 minutes or more after power-up), or "
                 "keep this calibration in use: the daemon corrects the offsets by temperature."
             )
-        minutes = tolerance_N / max(abs(rate), 1e-12) / 60.0
+        seconds = tolerance_N / max(abs(rate), 1e-12)
+        every = f"{seconds / 60.0:.1f} minutes" if seconds >= 60.0 else f"{seconds:.0f} s"
         return (
             f"The zero offsets drift with time, worst {channel} by {60 * rate:+.3f} N per "
-            f"minute. Re-tare every {max(minutes, 0.1):.1f} minutes to keep the drift under "
-            f"{tolerance_N:.2f} N (the error left after this analysis)."
+            f"minute. Re-tare every {every} to keep the drift under {tolerance_N:.2f} N (the "
+            "error left after this analysis), or keep this calibration in use: the daemon "
+            "corrects the drift, counted from when the calibration or a tare was put in use."
         )
     if effect.name == "inertial":
         return (

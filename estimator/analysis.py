@@ -233,6 +233,7 @@ class Analysis:
                 "length_s": WINDOW_S,
                 "fit": len(self.data),
                 "fit_skipped": self.data.skipped_windows,
+                "ft_rows_per_window_median": float(np.median(self.data.rows)),
                 "evaluated": len(self.evaluation_data),
                 "evaluated_skipped": self.evaluation_data.skipped_windows,
             },
