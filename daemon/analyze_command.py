@@ -161,6 +161,13 @@ def run_analyze(
     if compensated_path is not None:
         session = check if check is not None else fit
         rows = analysis.final_model.compensate_rows(session, analysis.evaluation_data)
+        posed = analysis.evaluation_data.stream.covered(session.ft.t)
+        if not np.all(posed):
+            print(
+                f"{np.count_nonzero(~posed)} F/T rows lie outside the pose stream or in a gap: "
+                "compensated with the nearest pose",
+                file=out,
+            )
         write_compensated_csv(compensated_path, session.ft.t, rows)
         print(
             f"compensated wrench ({len(session.ft)} rows) written to {compensated_path}", file=out
