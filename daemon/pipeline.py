@@ -4,11 +4,15 @@ One thread runs :meth:`Pipeline.run`. Each turn it takes the pose samples the tr
 robot drivers have queued into the synchroniser, then every queued F/T sample through::
 
     t_acq     = clock(device time, receipt)           per-stream clock model
-    pose      = sync.pose_at(t_acq)                   SLERP; robot fallback; stale flagged
+    pose      = sync.pose_at(t_acq + offset)          SLERP; robot fallback; stale flagged
     raw       = the sample's wrench                   -> wrench/raw
     filtered  = KF_raw(raw)                           -> wrench/filtered
     external  = raw - (F0, M0) - gravity(pose)        the compensator, on the raw sample
     compensated = KF_ext(external)                    -> wrench/compensated
+
+``offset`` and the effect terms of ``external`` (drift, gain, creep, inertia) are the calibration's
+``effects`` (``ftbridge analyze``, :mod:`ftbridge.estimator.effect_compensator`); without
+them it is the paper's model on the fast path.
 
 The external wrench is computed per raw sample, at that sample's own pose, and filtered
 afterwards: the filter's delay (hundreds of ms with the paper's settings) then never meets
@@ -61,6 +65,7 @@ from ftbridge.drivers.base import DriverBase, DriverHealth, Stamped
 from ftbridge.drivers.egm import EgmSample
 from ftbridge.drivers.emscon import TrackerSample
 from ftbridge.estimator.compensator import GravityCompensator
+from ftbridge.estimator.effect_compensator import EffectCompensator, EffectParams
 from ftbridge.estimator.kalman import KalmanParams, WrenchKalmanFilter
 
 # Topics, relative to ``ftbridge/<cell>/`` on zenoh and as MCAP channel names.
@@ -218,6 +223,9 @@ class Pipeline:
         self._next_status_ns = 0
         self._calibration: Calibration | None = None
         self._compensator: GravityCompensator | None = None
+        # The calibration's effects (analyze), when it has any; the pose lookup's delay.
+        self._effects: EffectCompensator | None = None
+        self._pose_offset_ns = 0
         self._sync: PoseSynchroniser | None = None
         self._use_tracker = self._use_robot = False
         self.set_calibration(calibration)
@@ -251,6 +259,7 @@ class Pipeline:
                     A_F_S=calibration.A_F_S if has_robot else None,
                     A_LT_B=calibration.A_LT_B if has_tracker and has_robot else None,
                 )
+        effects = EffectParams.from_effects(calibration.effects if calibration else {})
         with self._lock:
             if frames is None:
                 self._sync = None
@@ -258,6 +267,12 @@ class Pipeline:
                 self._sync = PoseSynchroniser(frames, self._settings.sync)
             self._calibration = calibration
             self._compensator = GravityCompensator(calibration.payload) if calibration else None
+            self._effects = (
+                None
+                if calibration is None or effects.empty
+                else EffectCompensator(calibration.payload, effects)
+            )
+            self._pose_offset_ns = round(effects.offset_s * 1e9)
             self._use_tracker, self._use_robot = has_tracker, has_robot
             self._filter_ext.reset()
 
@@ -437,7 +452,7 @@ class Pipeline:
             self._publish(TOPIC_RAW, seq, t_ns, utc_ns, raw, PoseSource.NONE, frozen)
             self._publish(TOPIC_FILTERED, seq, t_ns, utc_ns, filtered, PoseSource.NONE, frozen)
             return
-        pose = self._sync.pose_at(t_ns)
+        pose = self._sync.pose_at(t_ns + self._pose_offset_ns)  # time_offset: stamps late
         self._last_pose = pose
         source = PoseSource(pose.source)
         if pose.stale:
@@ -460,7 +475,13 @@ class Pipeline:
                 # would stay in its state for seconds after the pose is back.
                 compensated = self._last_compensated
             else:
-                external = self._compensator.compensate(raw, pose.R_P_S)
+                if self._effects is not None:
+                    temp_c = getattr(stamped.payload, "temp_c", None)
+                    external = self._effects.compensate(
+                        raw, pose.R_P_S, t_ns * 1e-9, temp_c, pose.position_m
+                    )
+                else:
+                    external = self._compensator.compensate(raw, pose.R_P_S)
                 compensated = self._filter_ext.step(external)
                 self._last_compensated = compensated
             self._publish(TOPIC_COMPENSATED, seq, t_ns, utc_ns, compensated, source, frozen)
