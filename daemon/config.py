@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 from ftbridge.errors import ConfigError
+from ftbridge.estimator.calibration_plan import PlanLimits
 from ftbridge.estimator.kalman import KalmanParams
 
 T = TypeVar("T")
@@ -170,6 +171,81 @@ class ServicesSection:
 
 
 @dataclass(frozen=True)
+class CalibrateSection:
+    """``[calibrate]``: calibration runs through the robot (``ftbridge calibrate``).
+
+    Limits of the planned poses (``max_*``, ``workspace_*``, base frame, m), motion limits
+    of the executor, settling and dwell times, abort thresholds, and the noise the predicted
+    standard errors assume. Nothing moves unless ``allow_motion`` is true.
+    """
+
+    allow_motion: bool = False
+    max_tilt_deg: float = 50.0
+    max_tool_rotation_deg: float = 90.0
+    max_translation_m: float = 0.05
+    workspace_min_m: tuple[float, float, float] = (-3.0, -3.0, -1.0)
+    workspace_max_m: tuple[float, float, float] = (3.0, 3.0, 3.0)
+    tilted_poses: int = 10
+    flip: bool = True
+    speed_m_s: float = 0.1
+    accel_m_s2: float = 0.3
+    angular_speed_deg_s: float = 30.0
+    angular_accel_deg_s2: float = 60.0
+    settle_window_s: float = 0.5
+    settle_timeout_s: float = 10.0
+    dwell_s: float = 2.0
+    stream_timeout_s: float = 0.25
+    contact_force_N: float = 25.0
+    force_noise_N: float = 0.3
+    torque_noise_Nm: float = 0.03
+    ft_rate_hz: float = 1000.0
+    tracker_rate_hz: float = 250.0
+    robot_position_std_mm: float = 0.05
+    robot_rotation_std_deg: float = 0.005
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        positive = (
+            "speed_m_s",
+            "accel_m_s2",
+            "angular_speed_deg_s",
+            "angular_accel_deg_s2",
+            "settle_window_s",
+            "settle_timeout_s",
+            "dwell_s",
+            "stream_timeout_s",
+            "contact_force_N",
+            "force_noise_N",
+            "torque_noise_Nm",
+            "ft_rate_hz",
+            "tracker_rate_hz",
+        )
+        for name in positive:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        for name in ("robot_position_std_mm", "robot_rotation_std_deg"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a non-negative number, got {value!r}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed!r}")
+        self.limits()  # its own checks name the key
+
+    def limits(self) -> PlanLimits:
+        """The planner's limits of these settings."""
+        return PlanLimits(
+            max_tilt_deg=self.max_tilt_deg,
+            max_tool_rotation_deg=self.max_tool_rotation_deg,
+            max_translation_m=self.max_translation_m,
+            workspace_min_m=self.workspace_min_m,
+            workspace_max_m=self.workspace_max_m,
+            tilted_poses=self.tilted_poses,
+            flip=self.flip,
+        )
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration file."""
 
@@ -185,6 +261,7 @@ class Config:
     sync: SyncSection = field(default_factory=SyncSection)
     record: RecordSection = field(default_factory=RecordSection)
     services: ServicesSection = field(default_factory=ServicesSection)
+    calibrate: CalibrateSection = field(default_factory=CalibrateSection)
     #: ``[zenoh]`` is passed through to zenoh's own configuration unchanged.
     zenoh: dict[str, Any] = field(default_factory=dict)
 
