@@ -27,7 +27,7 @@ import dataclasses
 import math
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ftbridge.daemon.calibrate_motion import (
-    CalibrationAborted,
+    CalibrationAbortedError,
     CellStreams,
     DwellRecord,
     GravityCheck,
@@ -96,6 +96,9 @@ class CalibrateOptions:
     source: Path | None = None
     json_path: Path | None = None
     plot: bool = True
+    #: Called with the virtual cell once it runs (``--sim`` only): the place for fault
+    #: injection below the devices (the emulators' fault hooks), as the abort tests do.
+    on_sim_cell: Callable[[VirtualCell], object] | None = None
 
 
 @dataclass
@@ -439,7 +442,13 @@ def _store_result(
     """Report, plot and store the calibration; returns it as stored."""
     R_LT_S = (A_LT_T @ A_T_S)[:, :3, :3]
     calibration = new_calibration(
-        options.mode, solution, previous, A_T_S, wrench, R_LT_S, f"calibrate {options.mode} {run_dir}"
+        options.mode,
+        solution,
+        previous,
+        A_T_S,
+        wrench,
+        R_LT_S,
+        f"calibrate {options.mode} {run_dir}",
     )
     report["solution"] = solution_document(solution, labels)
     for line in solution_lines(solution):
@@ -504,7 +513,7 @@ def run_calibrate(config: Config, options: CalibrateOptions, out: TextIO) -> dic
     ConfigError
         Moving a real robot without ``[calibrate] allow_motion = true``, or a missing
         T-Mac calibration.
-    CalibrationAborted
+    CalibrationAbortedError
         A fault during the run (the robot holds; the calibration file is unchanged; the
         report, with ``status = "aborted"``, is still written).
     EstimationError
@@ -528,6 +537,8 @@ def run_calibrate(config: Config, options: CalibrateOptions, out: TextIO) -> dic
     with cell_cm as cell:
         streams = cell.streams
         streams.wait_for_all(STREAM_START_TIMEOUT_S)
+        if cell.virtual is not None and options.on_sim_cell is not None:
+            options.on_sim_cell(cell.virtual)
         A_T_S = cell.A_T_S
         if A_T_S is None:
             if previous is None or previous.A_T_S is None:
@@ -560,7 +571,7 @@ def run_calibrate(config: Config, options: CalibrateOptions, out: TextIO) -> dic
         run_dir = config.state.dir / "calibrations" / f"{_stamp()}-{options.mode}"
         try:
             records, motion_s = _execute(plan, prior, streams, A_T_S, c, out)
-        except CalibrationAborted as err:
+        except CalibrationAbortedError as err:
             report["status"] = "aborted"
             report["abort"] = {"reason": err.reason, "pose": err.pose_index + 1, "detail": str(err)}
             print(f"ABORTED: {err}; the robot holds, the calibration file is unchanged", file=out)
@@ -576,8 +587,13 @@ def run_calibrate(config: Config, options: CalibrateOptions, out: TextIO) -> dic
     report["status"] = "ok"
     report["motion_s"] = motion_s
     report["dwells"] = [
-        {"label": r.label, "t_s": [r.t_start, r.t_end], "ft_samples": r.n_ft,
-         "tracker_samples": r.n_tracker, "robot_samples": r.n_robot}
+        {
+            "label": r.label,
+            "t_s": [r.t_start, r.t_end],
+            "ft_samples": r.n_ft,
+            "tracker_samples": r.n_tracker,
+            "robot_samples": r.n_robot,
+        }
         for r in records
     ]
     solution = solve_run(options.mode, A_B_F, A_LT_T, wrench, A_T_S, gravity_dir=prior.gravity_dir)
@@ -608,7 +624,12 @@ def _execute(
         print(line, file=out, flush=True)
 
     executor = MotionExecutor(
-        streams, motion_settings(c), c.limits(), A_T_S, GravityCheck.from_payload(prior.payload), progress
+        streams,
+        motion_settings(c),
+        c.limits(),
+        A_T_S,
+        GravityCheck.from_payload(prior.payload),
+        progress,
     )
     p_S_start = (streams.tracker.values[-1] @ A_T_S)[:3, 3]
     n = len(plan)
@@ -631,8 +652,10 @@ def _execute(
                 progress("zero point and flip levelled with the hand-eye solution")
             record = executor.visit(i, pose.label, targets[i], n)
             records.append(record)
-            progress(f"pose {i + 1}/{n} {pose.label}: {record.n_ft} F/T samples, "
-                     f"{_running_residual(records, A_T_S)}")
+            progress(
+                f"pose {i + 1}/{n} {pose.label}: {record.n_ft} F/T samples, "
+                f"{_running_residual(records, A_T_S)}"
+            )
     finally:
         executor.finish()
     progress(f"motion done: {executor.motion_s:.1f} s of moves, settling and dwells")
@@ -675,7 +698,11 @@ def _solve_source(
         raise ConfigError(f"{source}: no tmac_to_sensor in meta.toml and none stored")
     print(f"{source}: {len(poses)} static poses", file=out)
     solution = solve_run(
-        options.mode, poses.A_B_F, poses.A_LT_T, poses.wrench, A_T_S,
+        options.mode,
+        poses.A_B_F,
+        poses.A_LT_T,
+        poses.wrench,
+        A_T_S,
         gravity_dir=dataset.meta.gravity_in_tracker,
     )
     report: dict[str, Any] = {"status": "ok", "mode": options.mode, "source": str(source)}
@@ -683,8 +710,17 @@ def _solve_source(
     run_dir.mkdir(parents=True, exist_ok=True)
     labels = [f"pose-{i + 1}" for i in range(len(poses))]
     _store_result(
-        config, options, solution, labels, poses.wrench, poses.A_LT_T, A_T_S, previous,
-        run_dir, report, out,
+        config,
+        options,
+        solution,
+        labels,
+        poses.wrench,
+        poses.A_LT_T,
+        A_T_S,
+        previous,
+        run_dir,
+        report,
+        out,
     )
     report["run_dir"] = str(run_dir)
     _write_report(options, run_dir, report)

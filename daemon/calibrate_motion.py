@@ -9,7 +9,7 @@ window. Path, with ``s(x) = 10 x^3 - 15 x^4 + 6 x^5`` and ``x = t / T``::
     p(t) = p0 + s (p1 - p0),      R(t) = R0 exp(s log(R0^T R1))
 
 Every turn of the loop (every EGM cycle) checks, and on a failure holds the robot where it
-is (target = the measured pose) and raises :class:`CalibrationAborted`:
+is (target = the measured pose) and raises :class:`CalibrationAbortedError`:
 
 - a stream fault: no ``EgmRobot``, tracker or F/T sample for ``stream_timeout_s``, or the
   controller's MCI state not ``RUNNING`` (EGM stopped);
@@ -59,7 +59,7 @@ LIMIT_MARGIN_M = 0.02
 CONTACT_WINDOW_S = 0.2
 
 
-class CalibrationAborted(FtBridgeError):
+class CalibrationAbortedError(FtBridgeError):
     """A calibration run stopped: the robot holds, nothing was written.
 
     Attributes
@@ -196,13 +196,11 @@ class CellStreams:
                 return
             time.sleep(0.01)
         missing = [
-            name
-            for name, series in (("F/T", self.ft), ("tracker", self.tracker))
-            if not series.t
+            name for name, series in (("F/T", self.ft), ("tracker", self.tracker)) if not series.t
         ]
         if not self.robot_poses.t:
             missing.append("robot (EGM)")
-        raise CalibrationAborted(
+        raise CalibrationAbortedError(
             "stream", 0, f"no samples from {', '.join(missing)} within {timeout_s:g} s"
         )
 
@@ -253,7 +251,9 @@ class GravityCheck:
         self._F.append(force)
         if len(self._R) < 3:
             return
-        rows = [np.concatenate([(R.T @ self.gravity_dir)[:, None], np.eye(3)], axis=1) for R in self._R]
+        rows = [
+            np.concatenate([(R.T @ self.gravity_dir)[:, None], np.eye(3)], axis=1) for R in self._R
+        ]
         sol, *_ = np.linalg.lstsq(np.concatenate(rows), np.concatenate(self._F), rcond=None)
         if sol[0] > 0:
             self.weight_N, self.F0_N = float(sol[0]), sol[1:]
@@ -306,7 +306,7 @@ class MotionExecutor:
 
     # --- checks ------------------------------------------------------------------------
 
-    def _abort(self, reason: str, index: int, detail: str) -> CalibrationAborted:
+    def _abort(self, reason: str, index: int, detail: str) -> CalibrationAbortedError:
         """Hold where the robot is, then return the exception to raise."""
         s = self._s
         if s.robot_poses.values:
@@ -315,7 +315,7 @@ class MotionExecutor:
         while s.now() < end:
             time.sleep(self._settings.command_period_s)
             s.poll()
-        return CalibrationAborted(reason, index, detail)
+        return CalibrationAbortedError(reason, index, detail)
 
     def check(self, index: int) -> None:
         """Abort on a stream fault, beam break, contact or limit violation."""
@@ -394,7 +394,9 @@ class MotionExecutor:
             x = (s.now() - t0) / T
             sx = float(smoothstep(min(x, 1.0))[0])
             # p = p0 + s (p1 - p0),  R = R0 exp(s phi)
-            self._setpoint = make_transform(start[:3, :3] @ exp_so3(sx * phi), start[:3, 3] + sx * dp)
+            self._setpoint = make_transform(
+                start[:3, :3] @ exp_so3(sx * phi), start[:3, 3] + sx * dp
+            )
             s.robot.set_guidance_target(self._setpoint)
             self.check(index)
             if x >= 1.0:
@@ -407,7 +409,9 @@ class MotionExecutor:
         while not self._settled(target):
             if s.now() - settle_start > c.settle_timeout_s:
                 raise self._abort(
-                    "settle", index, f"pose and wrench not stationary after {c.settle_timeout_s:g} s"
+                    "settle",
+                    index,
+                    f"pose and wrench not stationary after {c.settle_timeout_s:g} s",
                 )
             time.sleep(c.command_period_s)
             self.check(index)

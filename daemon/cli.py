@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
+from ftbridge.daemon.calibrate_command import CalibrateOptions, commanded_scenario, run_calibrate
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.config import Config, load_config
 from ftbridge.daemon.demo import DEFAULT_LISTEN as DEMO_LISTEN
@@ -29,6 +30,7 @@ from ftbridge.daemon.zenoh_session import open_session
 from ftbridge.errors import ConfigError, FtBridgeError
 from ftbridge.estimator.kalman import filter_characteristics
 from ftbridge.sim_devices.cell import CellAddresses
+from ftbridge.sim_devices.scenario import load_scenario
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -121,7 +123,29 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--record", type=Path, metavar="DIR", help="where the daemon records")
     demo.add_argument("--out", type=Path, default=DEMO_OUT_DIR, metavar="DIR")
     demo.add_argument("--seed", type=int, default=0)
+    _add_calibrate(sub)
     return parser
+
+
+def _add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    cal = sub.add_parser(
+        "calibrate",
+        help="plan and drive a calibration run through the robot: hand-eye and/or payload",
+        description="Plan poses around the current pose within [calibrate]'s limits, print "
+        "them with the expected standard errors, and with --execute move the robot through "
+        "them over EGM, solve, and write the calibration file.",
+    )
+    cal.add_argument("mode", choices=("handeye", "payload", "all"))
+    cal.add_argument("--config", type=Path, help="the TOML configuration (default: built-in)")
+    what = cal.add_mutually_exclusive_group()
+    what.add_argument("--plan-only", action="store_true", help="plan and print (the default)")
+    what.add_argument("--execute", action="store_true", help="move the robot through the plan")
+    cal.add_argument("--sim", metavar="SCENARIO", help="a virtual cell started in-process")
+    cal.add_argument("--seed", type=int, default=0, help="the virtual cell's seed (--sim)")
+    cal.add_argument("--from", dest="source", type=Path, metavar="REC.mcap|DIR")
+    cal.add_argument("--json", type=Path, help="write the report to this JSON file")
+    cal.add_argument("--state", type=Path, help="state directory (overrides [state] dir)")
+    cal.add_argument("--no-plot", action="store_true", help="skip the residual plot")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -195,7 +219,40 @@ def _dispatch(args: argparse.Namespace) -> int:
             seed=args.seed,
         )
         return run_demo(options, out=sys.stdout)
+    if args.command == "calibrate":
+        return _calibrate(args)
     raise AssertionError(f"unhandled command {args.command!r}")
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    config = load_config(args.config) if args.config else Config()
+    if args.state is not None:
+        config = dataclasses.replace(
+            config, state=dataclasses.replace(config.state, dir=args.state)
+        )
+    elif args.sim and not args.config:
+        config = dataclasses.replace(
+            config, state=dataclasses.replace(config.state, dir=Path("calibrate-sim"))
+        )
+    if args.source is not None and (args.sim or args.execute):
+        raise ConfigError("--from solves recorded data: it goes without --sim and --execute")
+    scenario = None
+    if args.sim:
+        try:
+            scenario = commanded_scenario(load_scenario(args.sim), args.seed)
+        except (OSError, ValueError) as err:
+            raise ConfigError(f"--sim {args.sim}: {err}") from err
+    options = CalibrateOptions(
+        mode=args.mode,
+        execute=args.execute,
+        sim=scenario,
+        sim_seed=args.seed,
+        source=args.source,
+        json_path=args.json,
+        plot=not args.no_plot,
+    )
+    run_calibrate(config, options, sys.stdout)
+    return 0
 
 
 def _filter_info(args: argparse.Namespace) -> str:

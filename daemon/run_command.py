@@ -19,6 +19,7 @@ from typing import Any, TextIO
 import can
 
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
+from ftbridge.daemon.calibration_watch import CalibrationWatch
 from ftbridge.daemon.config import Config
 from ftbridge.daemon.outputs import ZenohOutputs
 from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
@@ -228,8 +229,18 @@ def run_daemon(
                     )
                     if on_ready is not None:
                         on_ready(locators)
+                    watch = CalibrationWatch(store, log)
                     while not stop.wait(1.0):  # a timeout, so the main thread runs signal handlers
-                        pass
+                        in_use = pipeline.calibration
+                        changed = watch.poll(in_use.id if in_use is not None else None)
+                        if changed is not None:
+                            pipeline.set_calibration(changed)
+                            print(
+                                f"ftbridge run: calibration {changed.id} (version "
+                                f"{changed.version}) from {store.path} in use",
+                                file=log,
+                                flush=True,
+                            )
                 finally:
                     stop.set()
                     worker.join()
