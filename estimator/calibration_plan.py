@@ -47,7 +47,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ftbridge.errors import EstimationError
-from ftbridge.estimator.frames import check_transform, exp_so3, invert, log_so3, make_transform, skew
+from ftbridge.estimator.frames import (
+    check_transform,
+    exp_so3,
+    invert,
+    log_so3,
+    make_transform,
+    skew,
+)
 from ftbridge.estimator.global_model import PoseNoise
 from ftbridge.estimator.handeye import measure_rotation_diversity, relative_motions
 from ftbridge.estimator.payload import NOMINAL_GRAVITY_DIRECTION, PayloadParams
@@ -106,9 +113,7 @@ class PlanLimits:
                 f"max_tool_rotation_deg must be in [0, 180], got {self.max_tool_rotation_deg!r}"
             )
         if not 0.0 <= self.max_translation_m <= 1.0:
-            raise ValueError(
-                f"max_translation_m must be in [0, 1], got {self.max_translation_m!r}"
-            )
+            raise ValueError(f"max_translation_m must be in [0, 1], got {self.max_translation_m!r}")
         lo, hi = np.asarray(self.workspace_min_m), np.asarray(self.workspace_max_m)
         if lo.shape != (3,) or hi.shape != (3,) or not np.all(lo < hi):
             raise ValueError(
@@ -382,7 +387,9 @@ def predict_global_model_std(
     }
 
 
-def predict_payload_std(R_P_S: ArrayLike, payload: PayloadParams, noise: PlanNoise) -> dict[str, Any]:
+def predict_payload_std(
+    R_P_S: ArrayLike, payload: PayloadParams, noise: PlanNoise
+) -> dict[str, Any]:
     """First-order standard errors of the joint payload fit for these sensor orientations.
 
     Jacobian per pose (``F_G = R^T g``)::

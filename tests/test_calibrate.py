@@ -1,0 +1,218 @@
+"""``ftbridge calibrate`` against a virtual cell started in-process: the same emulators as
+``ftbridge sim`` on loopback, the drivers over real sockets, the robot following EGM.
+
+These runs are real-time (the emulators pace themselves on the host clock), so they use a
+short plan (4 tilted poses, zero point and flip, 1.5 s dwells, faster moves): about 30 s of
+simulated motion instead of the default plan's ~100 s. The default plan's accuracy and its
+predicted errors are checked offline in ``test_calibrate_plan.py``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ftbridge.daemon.calibrate_command import (
+    CalibrateOptions,
+    commanded_scenario,
+    run_calibrate,
+)
+from ftbridge.daemon.calibrate_motion import CalibrationAbortedError
+from ftbridge.daemon.calibration import Calibration, CalibrationStore
+from ftbridge.daemon.cli import main
+from ftbridge.daemon.config import Config, parse_config
+from ftbridge.estimator.frames import exp_so3, make_transform
+from ftbridge.estimator.payload import PayloadParams
+from ftbridge.sim_devices.cell import VirtualCell
+from ftbridge.sim_devices.scenario import Scenario, load_scenario
+from ftbridge.sim_devices.world import World
+
+PAPER = load_scenario("paper")
+SEED = 3
+
+# Tolerances of the estimator (tests/test_identify.py, tests/test_gravity.py).
+TOLERANCES = {
+    "weight_N": 0.05,
+    "cog_mm": 0.3,
+    "F0_N": 0.05,
+    "M0_Nm": 0.01,
+    "A_F_S_rotation_deg": 0.02,
+    "A_F_S_translation_mm": 0.2,
+    "A_LT_B_rotation_deg": 0.02,
+    "A_LT_B_translation_mm": 0.5,
+}
+
+
+def _config(state: Path, extra: str = "") -> Config:
+    return parse_config(
+        f"""
+[state]
+dir = "{state}"
+[calibrate]
+tilted_poses = 4
+dwell_s = 1.5
+settle_window_s = 0.3
+speed_m_s = 0.2
+accel_m_s2 = 1.0
+angular_speed_deg_s = 60.0
+angular_accel_deg_s2 = 240.0
+{extra}
+"""
+    )
+
+
+def _old_calibration(state: Path) -> bytes:
+    """An earlier calibration in the store (slightly wrong), returned as its file's bytes."""
+    truth = World(PAPER, SEED, start_s=0.0).truth
+    p = truth.payload
+    wrong_X = make_transform(
+        truth.A_F_S[:3, :3] @ exp_so3(np.radians([0.5, -0.3, 2.0])), truth.A_F_S[:3, 3] + 0.002
+    )
+    old = Calibration(
+        PayloadParams(p.weight_N + 1.0, p.cog_m + 0.002, p.F0_N, p.M0_Nm, p.gravity_dir),
+        A_F_S=wrong_X,
+        A_T_S=truth.A_T_S,
+        source="an older calibration",
+    )
+    store = CalibrationStore(state)
+    store.replace(old, expected_version=0)
+    return store.path.read_bytes()
+
+
+def _scenario(**tracker: object) -> Scenario:
+    scenario = commanded_scenario(PAPER, SEED)
+    if tracker:
+        scenario = dataclasses.replace(
+            scenario, tracker=dataclasses.replace(scenario.tracker, **tracker)
+        )
+    return scenario
+
+
+@pytest.mark.multiprocess
+@pytest.mark.flaky(reruns=2, reruns_delay=2)  # real-time emulators on a shared machine
+@pytest.mark.timeout(180)
+def test_a_full_run_recovers_the_cell_and_replaces_the_calibration(tmp_path: Path) -> None:
+    old_bytes = _old_calibration(tmp_path)
+    out = io.StringIO()
+    report = run_calibrate(
+        _config(tmp_path),
+        CalibrateOptions(
+            "all", execute=True, sim=_scenario(), sim_seed=SEED, json_path=tmp_path / "out.json"
+        ),
+        out,
+    )
+    assert report["status"] == "ok"
+    errors = report["truth_errors"]
+    for key, tolerance in TOLERANCES.items():
+        assert errors[key] < tolerance, (key, errors[key])
+    assert report["motion_s"] < 180.0
+    # progress, the levelling step and the comparison with the previous calibration
+    text = out.getvalue()
+    assert "pose 6/6 flip: settling" in text and "levelled" in text and "against version 1" in text
+    stored = CalibrationStore(tmp_path).load()
+    assert stored is not None and stored.version == 2
+    assert CalibrationStore(tmp_path).path.read_bytes() != old_bytes
+    assert report["previous"]["changes"]["weight_N"] == pytest.approx(-1.0, abs=0.05)
+    run_dir = Path(report["run_dir"])
+    assert (run_dir / "residuals.png").stat().st_size > 0
+    assert json.loads((tmp_path / "out.json").read_text())["calibration"]["version"] == 2
+    assert len(report["solution"]["per_pose"]) == 6
+    # the same solve from the run's recorded data, a dataset folder
+    again = run_calibrate(
+        _config(tmp_path), CalibrateOptions("all", source=run_dir / "data", plot=False), out
+    )
+    payload = again["solution"]["payload"]
+    assert abs(payload["weight_N"] - 176.032) < TOLERANCES["weight_N"]
+    assert CalibrationStore(tmp_path).load().version == 3  # type: ignore[union-attr]
+
+
+def _aborted(tmp_path: Path, scenario: Scenario, hook: object = None) -> tuple[str, World]:
+    """Run until the abort; check the old calibration file is untouched and the robot
+    stopped. Returns the abort reason and the world."""
+    old_bytes = _old_calibration(tmp_path)
+    cells: list[VirtualCell] = []
+
+    def on_cell(cell: VirtualCell) -> None:
+        cells.append(cell)
+        if callable(hook):
+            hook(cell)
+
+    with pytest.raises(CalibrationAbortedError) as caught:
+        run_calibrate(
+            _config(tmp_path),
+            CalibrateOptions("all", execute=True, sim=scenario, sim_seed=SEED, on_sim_cell=on_cell),
+            io.StringIO(),
+        )
+    world = cells[0].world
+    # the abort held the robot: it stands still after the hold
+    t = world.now()
+    assert np.allclose(world.true_flange_pose(t), world.true_flange_pose(t + 0.5), atol=2e-3)
+    assert CalibrationStore(tmp_path).path.read_bytes() == old_bytes
+    return caught.value.reason, world
+
+
+@pytest.mark.multiprocess
+@pytest.mark.flaky(reruns=2, reruns_delay=2)
+def test_a_beam_break_stops_the_run_and_keeps_the_old_calibration(tmp_path: Path) -> None:
+    reason, _ = _aborted(tmp_path, _scenario(beam_breaks=((6.0, 9.0),)))
+    assert reason == "beam_break"
+
+
+@pytest.mark.multiprocess
+@pytest.mark.flaky(reruns=2, reruns_delay=2)
+def test_a_contact_stops_the_run_and_keeps_the_old_calibration(tmp_path: Path) -> None:
+    scenario = _scenario().with_effect(
+        "contact", start_s=6.0, end_s=12.0, ramp_s=0.2, wrench=[0.0, 0.0, -80.0, 0.0, 0.0, 0.0]
+    )
+    reason, _ = _aborted(tmp_path, scenario)
+    assert reason == "contact"
+
+
+@pytest.mark.multiprocess
+@pytest.mark.flaky(reruns=2, reruns_delay=2)
+def test_an_egm_stall_stops_the_run_and_keeps_the_old_calibration(tmp_path: Path) -> None:
+    def stall_later(cell: VirtualCell) -> None:
+        assert cell.egm is not None
+        threading.Timer(3.0, cell.egm.stop_session).start()
+
+    reason, _ = _aborted(tmp_path, _scenario(), stall_later)
+    assert reason == "stream"
+
+
+@pytest.mark.multiprocess
+def test_plan_only_is_the_default_and_moves_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(
+        [
+            "calibrate",
+            "all",
+            "--sim",
+            "paper",
+            "--state",
+            str(tmp_path),
+            "--json",
+            str(tmp_path / "plan.json"),
+        ]
+    )
+    assert code == 0
+    text = capsys.readouterr().out
+    assert "expected standard errors" in text and "nothing moved" in text
+    report = json.loads((tmp_path / "plan.json").read_text())
+    assert report["status"] == "planned" and len(report["plan"]["poses"]) == 12
+    assert not (tmp_path / "calibration.json").exists()
+
+
+def test_moving_a_real_robot_needs_allow_motion(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = tmp_path / "ftbridge.toml"
+    config.write_text(f'[state]\ndir = "{tmp_path}"\n')
+    assert main(["calibrate", "payload", "--config", str(config), "--execute"]) == 1
+    assert "allow_motion = true" in capsys.readouterr().err
