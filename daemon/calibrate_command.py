@@ -159,7 +159,7 @@ def motion_budget(c: CalibrateSection) -> MotionBudget:
 def commanded_scenario(scenario: Scenario, seed: int) -> Scenario:
     """The scenario with a robot that follows EGM commands from a seeded arbitrary start:
     its own start turned by up to :data:`SIM_START_TURN_DEG` about a random axis and moved
-    by up to :data:`SIM_START_OFFSET_M`."""
+    by up to :data:`SIM_START_OFFSET_M`; the world's grid is one EGM cycle."""
     rng = np.random.default_rng(seed)
     start = scenario.trajectory.start
     axis = rng.normal(size=3)
@@ -167,7 +167,10 @@ def commanded_scenario(scenario: Scenario, seed: int) -> Scenario:
     offset = rng.uniform(-1.0, 1.0, 3) * SIM_START_OFFSET_M / math.sqrt(3.0)
     moved = make_transform(start[:3, :3] @ turn, start[:3, 3] + offset)
     trajectory = CommandedTrajectory(start=moved, frame=scenario.trajectory.frame)
-    return dataclasses.replace(scenario, trajectory=trajectory)
+    # integrate the following robot in EGM cycles (4 ms): a quarter of the work of 1 ms steps
+    # for emulators that share this process with the run
+    world = dataclasses.replace(scenario.world, table_rate_hz=1.0 / trajectory.cycle_s)
+    return dataclasses.replace(scenario, trajectory=trajectory, world=world)
 
 
 @contextlib.contextmanager
@@ -188,6 +191,9 @@ def open_sim_cell(scenario: Scenario, seed: int) -> Iterator[_Cell]:
     world = World(scenario, seed)
     robot = EgmDriver(EgmConfig(host="127.0.0.1", port=0))
     robot.start()
+    # The virtual controller runs EGMRunPose from its start and stops after its CommTimeout
+    # without answers: answer from the first cycle on with the robot's own start pose.
+    robot.set_guidance_target(world.robot_measurement(0.0))
     try:
         with VirtualCell(world, CellAddresses(egm_to=robot.address)) as cell:
             ft = NetFtDriver(
@@ -330,7 +336,6 @@ def truth_errors(calibration: Calibration, world: World) -> dict[str, float]:
 
 
 def new_calibration(
-    mode: PlanMode,
     solution: CalibrationSolution,
     previous: Calibration | None,
     A_T_S: FloatArray,
@@ -442,7 +447,6 @@ def _store_result(
     """Report, plot and store the calibration; returns it as stored."""
     R_LT_S = (A_LT_T @ A_T_S)[:, :3, :3]
     calibration = new_calibration(
-        options.mode,
         solution,
         previous,
         A_T_S,
@@ -537,6 +541,11 @@ def run_calibrate(config: Config, options: CalibrateOptions, out: TextIO) -> dic
     with cell_cm as cell:
         streams = cell.streams
         streams.wait_for_all(STREAM_START_TIMEOUT_S)
+        if options.execute:
+            # EGMRunPose expects an answer every cycle: hold where the robot stands while the
+            # plan is made (the controller stops after its CommTimeout otherwise)
+            streams.robot.set_guidance_target(streams.robot_poses.values[-1])
+            streams.wait_for_guidance(STREAM_START_TIMEOUT_S, out)
         if cell.virtual is not None and options.on_sim_cell is not None:
             options.on_sim_cell(cell.virtual)
         A_T_S = cell.A_T_S

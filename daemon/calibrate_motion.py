@@ -34,7 +34,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 from numpy.typing import NDArray
@@ -48,12 +48,13 @@ from ftbridge.estimator.calibration_plan import PlanLimits, move_duration_s
 from ftbridge.estimator.dataset import Dataset, ForceTorqueTable, Meta, PoseTable
 from ftbridge.estimator.frames import exp_so3, log_so3, make_transform, pose_to_xyz_quat
 from ftbridge.estimator.payload import PayloadParams
-from ftbridge.sim_devices.trajectory import smoothstep
 
 FloatArray = NDArray[np.float64]
 
 #: Extra room (m) on the workspace box and the translation limit before it is a violation.
 LIMIT_MARGIN_M = 0.02
+#: How often the contact check runs (s): it averages a longer window anyway.
+CONTACT_CHECK_PERIOD_S = 0.05
 #: The contact check averages force and tracker pose over this newest window (s): long
 #: enough to average out the jerks of a robot following streamed setpoints.
 CONTACT_WINDOW_S = 0.2
@@ -89,9 +90,9 @@ class MotionSettings:
     settle_position_m: float = 2e-5
     settle_force_N: float = 0.3
     dwell_s: float = 2.0
-    stream_timeout_s: float = 0.25
+    stream_timeout_s: float = 0.5
     contact_force_N: float = 25.0
-    command_period_s: float = 0.004
+    command_period_s: float = 0.01
     hold_s: float = 0.3
 
 
@@ -204,6 +205,27 @@ class CellStreams:
             "stream", 0, f"no samples from {', '.join(missing)} within {timeout_s:g} s"
         )
 
+    def wait_for_guidance(self, timeout_s: float, out: TextIO) -> None:
+        """Wait until the controller runs position guidance (MCI ``RUNNING``: RAPID is in
+        ``EGMRunPose``), saying so once if it does not yet."""
+        deadline = self.now() + timeout_s
+        said = False
+        while self.now() < deadline:
+            self.poll()
+            if self.mci_state is MciState.RUNNING:
+                return
+            if not said:
+                print("waiting for EGM position guidance (start EGMRunPose in RAPID)", file=out)
+                said = True
+            time.sleep(0.01)
+        state = self.mci_state.name if self.mci_state is not None else "unknown"
+        raise CalibrationAbortedError(
+            "stream",
+            0,
+            f"EGM position guidance did not start within {timeout_s:g} s (MCI {state}); "
+            "run EGMRunPose in RAPID (a controller in ERROR needs its EGM session restarted)",
+        )
+
     def dataset(self, A_T_S: FloatArray) -> Dataset:
         """Everything received, as a DATASET.md session (times since the start)."""
         t_ft, w = _ascending(self.ft)
@@ -303,6 +325,7 @@ class MotionExecutor:
         self._setpoint = streams.robot_poses.values[-1].copy()
         self._p_S_start = (streams.tracker.values[-1] @ A_T_S)[:3, 3]
         self.motion_s = 0.0
+        self._last_contact_check_s = -math.inf
 
     # --- checks ------------------------------------------------------------------------
 
@@ -322,6 +345,10 @@ class MotionExecutor:
         s, c = self._s, self._settings
         s.poll()
         now = s.now()
+        if s.tracker_status is not PoseStatus.OK:  # a beam break ends the stream: say so first
+            raise self._abort(
+                "beam_break", index, f"tracker reports {s.tracker_status}: no valid T-Mac pose"
+            )
         for name, last in (
             ("EGM (robot)", s.last_robot_s),
             ("tracker", s.last_tracker_s),
@@ -334,20 +361,12 @@ class MotionExecutor:
         if s.mci_state is not MciState.RUNNING:
             state = s.mci_state.name if s.mci_state is not None else "unknown"
             raise self._abort("stream", index, f"EGM position guidance not running (MCI {state})")
-        if s.tracker_status is not PoseStatus.OK:
-            raise self._abort(
-                "beam_break", index, f"tracker reports {s.tracker_status}: no valid T-Mac pose"
-            )
         A_LT_S = s.tracker.values[-1] @ self._A_T_S
-        excess = self._excess_force()
-        if excess > c.contact_force_N:
-            raise self._abort(
-                "contact",
-                index,
-                f"unexpected force of {excess:.1f} N beyond the payload's gravity "
-                f"(limit {c.contact_force_N:g} N)",
-            )
+        if now - self._last_contact_check_s >= CONTACT_CHECK_PERIOD_S:
+            self._last_contact_check_s = now
+            self._check_contact(index)
         p_F = s.robot_poses.values[-1][:3, 3]
+
         lo = np.asarray(self._limits.workspace_min_m) - LIMIT_MARGIN_M
         hi = np.asarray(self._limits.workspace_max_m) + LIMIT_MARGIN_M
         if np.any(p_F < lo) or np.any(p_F > hi):
@@ -356,6 +375,17 @@ class MotionExecutor:
         if moved > 2.0 * self._limits.max_translation_m + LIMIT_MARGIN_M:
             raise self._abort(
                 "limit", index, f"sensor {moved * 1e3:.1f} mm from its start (limit exceeded)"
+            )
+
+    def _check_contact(self, index: int) -> None:
+        excess = self._excess_force()
+        limit = self._settings.contact_force_N
+        if excess > limit:
+            raise self._abort(
+                "contact",
+                index,
+                f"unexpected force of {excess:.1f} N beyond the payload's gravity "
+                f"(limit {limit:g} N)",
             )
 
     def _excess_force(self) -> float:
@@ -392,7 +422,8 @@ class MotionExecutor:
         t0 = s.now()
         while True:
             x = (s.now() - t0) / T
-            sx = float(smoothstep(min(x, 1.0))[0])
+            u = min(x, 1.0)
+            sx = u**3 * (10.0 + u * (-15.0 + 6.0 * u))  # s(x) = 10 x^3 - 15 x^4 + 6 x^5
             # p = p0 + s (p1 - p0),  R = R0 exp(s phi)
             self._setpoint = make_transform(
                 start[:3, :3] @ exp_so3(sx * phi), start[:3, 3] + sx * dp

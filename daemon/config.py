@@ -194,7 +194,7 @@ class CalibrateSection:
     settle_window_s: float = 0.5
     settle_timeout_s: float = 10.0
     dwell_s: float = 2.0
-    stream_timeout_s: float = 0.25
+    stream_timeout_s: float = 0.5
     contact_force_N: float = 25.0
     force_noise_N: float = 0.3
     torque_noise_Nm: float = 0.03

@@ -65,7 +65,7 @@ PlanMode = Literal["handeye", "payload", "all"]
 #: Minimum tilted poses (paper: k >= 4 besides the zero point and the flip).
 MIN_TILTED_POSES = 4
 #: Seeded candidate pose sets compared for conditioning.
-DEFAULT_CANDIDATES = 48
+DEFAULT_CANDIDATES = 24
 #: Scales the conditioning cost divides each predicted error by (the estimator tolerances).
 REFERENCE_ERRORS = {
     "A_F_S_rotation_deg": 0.02,

@@ -1,7 +1,9 @@
 """``ftbridge calibrate`` against a virtual cell started in-process: the same emulators as
 ``ftbridge sim`` on loopback, the drivers over real sockets, the robot following EGM.
 
-These runs are real-time (the emulators pace themselves on the host clock), so they use a
+These runs are real-time (the emulators pace themselves on the host clock, in this one
+process: a loaded machine can starve a stream for a few hundred ms, hence a stream timeout
+of 1 s instead of the default 0.5 s), so they use a
 short plan (4 tilted poses, zero point and flip, 1.5 s dwells, faster moves): about 30 s of
 simulated motion instead of the default plan's ~100 s. The default plan's accuracy and its
 predicted errors are checked offline in ``test_calibrate_plan.py``.
@@ -27,6 +29,7 @@ from ftbridge.daemon.calibrate_motion import CalibrationAbortedError
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.cli import main
 from ftbridge.daemon.config import Config, parse_config
+from ftbridge.daemon.interchange import import_dataset
 from ftbridge.estimator.frames import exp_so3, make_transform
 from ftbridge.estimator.payload import PayloadParams
 from ftbridge.sim_devices.cell import VirtualCell
@@ -62,6 +65,7 @@ speed_m_s = 0.2
 accel_m_s2 = 1.0
 angular_speed_deg_s = 60.0
 angular_accel_deg_s2 = 240.0
+stream_timeout_s = 1.0
 {extra}
 """
     )
@@ -114,9 +118,12 @@ def test_a_full_run_recovers_the_cell_and_replaces_the_calibration(tmp_path: Pat
     assert report["motion_s"] < 180.0
     # progress, the levelling step and the comparison with the previous calibration
     text = out.getvalue()
-    assert "pose 6/6 flip: settling" in text and "levelled" in text and "against version 1" in text
+    assert "pose 6/6 flip: settling" in text
+    assert "levelled" in text
+    assert "against version 1" in text
     stored = CalibrationStore(tmp_path).load()
-    assert stored is not None and stored.version == 2
+    assert stored is not None
+    assert stored.version == 2
     assert CalibrationStore(tmp_path).path.read_bytes() != old_bytes
     assert report["previous"]["changes"]["weight_N"] == pytest.approx(-1.0, abs=0.05)
     run_dir = Path(report["run_dir"])
@@ -130,6 +137,14 @@ def test_a_full_run_recovers_the_cell_and_replaces_the_calibration(tmp_path: Pat
     payload = again["solution"]["payload"]
     assert abs(payload["weight_N"] - 176.032) < TOLERANCES["weight_N"]
     assert CalibrationStore(tmp_path).load().version == 3  # type: ignore[union-attr]
+    # and from a recording of it (MCAP)
+    import_dataset(run_dir / "data", tmp_path / "run.mcap")
+    recorded = run_calibrate(
+        _config(tmp_path),
+        CalibrateOptions("payload", source=tmp_path / "run.mcap", plot=False),
+        out,
+    )
+    assert abs(recorded["solution"]["payload"]["weight_N"] - 176.032) < TOLERANCES["weight_N"]
 
 
 def _aborted(tmp_path: Path, scenario: Scenario, hook: object = None) -> tuple[str, World]:
@@ -203,9 +218,11 @@ def test_plan_only_is_the_default_and_moves_nothing(
     )
     assert code == 0
     text = capsys.readouterr().out
-    assert "expected standard errors" in text and "nothing moved" in text
+    assert "expected standard errors" in text
+    assert "nothing moved" in text
     report = json.loads((tmp_path / "plan.json").read_text())
-    assert report["status"] == "planned" and len(report["plan"]["poses"]) == 12
+    assert report["status"] == "planned"
+    assert len(report["plan"]["poses"]) == 12
     assert not (tmp_path / "calibration.json").exists()
 
 

@@ -133,9 +133,7 @@ def _offline_run(
 ) -> tuple[dict[str, float], dict[str, float], float]:
     """One ``all`` run on the world model, offline: predicted and observed error norms, and
     the scheduled motion time (s)."""
-    # the motion is integrated in the world's steps: 4 ms (one EGM cycle) keeps this quick
-    coarse = dataclasses.replace(PAPER, world=dataclasses.replace(PAPER.world, table_rate_hz=250.0))
-    world = World(commanded_scenario(coarse, seed), seed, start_s=0.0)
+    world = World(commanded_scenario(PAPER, seed), seed, start_s=0.0)  # 4 ms world steps
     truth = world.truth
     prior = _prior(world)
     S0 = world.true_sensor_pose(0.0)
@@ -161,7 +159,8 @@ def _offline_run(
         windows.append((start, start + section.dwell_s))
         t, current = start + section.dwell_s, target
     ds = world.sample_dataset(t, ft_rate_hz=section.ft_rate_hz, tracker_rate_hz=250.0)
-    assert ds.tracker is not None and ds.robot is not None
+    assert ds.tracker is not None
+    assert ds.robot is not None
     wrench = np.stack(
         [ds.ft.wrench[(ds.ft.t >= lo) & (ds.ft.t < hi)].mean(0) for lo, hi in windows]
     )
@@ -170,7 +169,8 @@ def _offline_run(
     )
     A_B_F = np.stack([_mean_pose(ds.robot.t, ds.robot.xyz, ds.robot.q_wxyz, *w) for w in windows])
     solution = solve_run("all", A_B_F, A_LT_T, wrench, truth.A_T_S)
-    assert solution.global_model is not None and solution.payload is not None
+    assert solution.global_model is not None
+    assert solution.payload is not None
     gm = predict_global_model_std(plan.A_B_F, prior, noise.averaged_pose_noise())["covariance"]
     pl = predict_payload_std(np.stack([p.R_LT_S for p in plan.poses]), truth.payload, noise)[
         "covariance"
