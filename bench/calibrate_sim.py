@@ -1,6 +1,6 @@
 """A full ``ftbridge calibrate all`` run against the virtual cell, live (a measurement).
 
-The default ``[calibrate]`` settings (10 tilted poses, the zero point and the flip, 2 s
+The default ``[calibrate]`` settings but a 2 s stream timeout (10 tilted poses, the zero point and the flip, 2 s
 dwells, 30 deg/s), the in-process virtual cell of the paper's scenario with the robot
 starting from a seeded arbitrary pose, every device over loopback sockets in real time.
 Prints, per seed, the simulated motion time (moves, settling, dwells) and the errors
@@ -30,7 +30,11 @@ def main() -> None:
     results = []
     for seed in range(args.seeds):
         with tempfile.TemporaryDirectory() as state:
-            config = parse_config(f'[state]\ndir = "{state}"\n')
+            # a stream timeout of 2 s: the emulators share this process, and a loaded
+            # machine starves them for longer than the default 0.5 s at times
+            config = parse_config(
+                f'[state]\ndir = "{state}"\n[calibrate]\nstream_timeout_s = 2.0\n'
+            )
             scenario = commanded_scenario(load_scenario("paper"), seed)
             options = CalibrateOptions("all", execute=True, sim=scenario, sim_seed=seed, plot=False)
             report = run_calibrate(config, options, io.StringIO())

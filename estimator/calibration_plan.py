@@ -40,7 +40,7 @@ Predicted standard errors (first order, at the prior values, noise-free poses):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
@@ -617,8 +617,3 @@ def plan_calibration(
             per_pose_s=budget.settle_s + budget.dwell_s,
         ),
     )
-
-
-def relevel(plan: CalibrationPlan, p_LT_S_start: ArrayLike, prior: Prior) -> CalibrationPlan:
-    """The plan's flange targets recomputed with better frames (after the hand-eye solve)."""
-    return replace(plan, A_B_F=flange_targets(plan.poses, p_LT_S_start, prior))

@@ -89,13 +89,10 @@ def _old_calibration(state: Path) -> bytes:
     return store.path.read_bytes()
 
 
-def _scenario(**tracker: object) -> Scenario:
+def _scenario(beam_breaks: tuple[tuple[float, float], ...] = ()) -> Scenario:
     scenario = commanded_scenario(PAPER, SEED)
-    if tracker:
-        scenario = dataclasses.replace(
-            scenario, tracker=dataclasses.replace(scenario.tracker, **tracker)
-        )
-    return scenario
+    tracker = dataclasses.replace(scenario.tracker, beam_breaks=beam_breaks)
+    return dataclasses.replace(scenario, tracker=tracker)
 
 
 @pytest.mark.multiprocess
