@@ -14,9 +14,10 @@ is (target = the measured pose) and raises :class:`CalibrationAbortedError`:
 - a stream fault: no ``EgmRobot``, tracker or F/T sample for ``stream_timeout_s``, or the
   controller's MCI state not ``RUNNING`` (EGM stopped);
 - a beam break: the tracker's newest sample is not a valid 6DoF pose;
-- an unexpected force (contact): the measured force differs from the gravity model's
-  prediction ``F = G R_LT_S^T u + F0`` by more than ``contact_force_N``; ``G`` and ``F0``
-  come from the prior and are refitted by least squares after every dwell;
+- an unexpected force (contact): at rest, the measured force differs from the gravity
+  model's prediction ``F = G R_LT_S^T u + F0`` by more than ``contact_force_N``; moving,
+  ``|F - F0|`` differs from ``G`` by more (:meth:`MotionExecutor._excess_force`); ``G`` and
+  ``F0`` come from the prior and are refitted by least squares after every dwell;
 - a limit violation: the measured flange leaves the workspace box (plus a margin), or the
   sensor moves further than twice ``max_translation_m`` (plus the margin) from its start:
   twice, because the prior frames the targets are computed with may be off by a lever
@@ -340,8 +341,11 @@ class MotionExecutor:
             s.poll()
         return CalibrationAbortedError(reason, index, detail)
 
-    def check(self, index: int) -> None:
-        """Abort on a stream fault, beam break, contact or limit violation."""
+    def check(self, index: int, moving: bool = False) -> None:
+        """Abort on a stream fault, beam break, contact or limit violation.
+
+        ``moving``: the robot is on its way (the contact check then ignores the orientation).
+        """
         s, c = self._s, self._settings
         s.poll()
         now = s.now()
@@ -364,7 +368,7 @@ class MotionExecutor:
         A_LT_S = s.tracker.values[-1] @ self._A_T_S
         if now - self._last_contact_check_s >= CONTACT_CHECK_PERIOD_S:
             self._last_contact_check_s = now
-            self._check_contact(index)
+            self._check_contact(index, moving)
         p_F = s.robot_poses.values[-1][:3, 3]
 
         lo = np.asarray(self._limits.workspace_min_m) - LIMIT_MARGIN_M
@@ -377,8 +381,8 @@ class MotionExecutor:
                 "limit", index, f"sensor {moved * 1e3:.1f} mm from its start (limit exceeded)"
             )
 
-    def _check_contact(self, index: int) -> None:
-        excess = self._excess_force()
+    def _check_contact(self, index: int, moving: bool) -> None:
+        excess = self._excess_force(moving)
         limit = self._settings.contact_force_N
         if excess > limit:
             raise self._abort(
@@ -388,19 +392,31 @@ class MotionExecutor:
                 f"(limit {limit:g} N)",
             )
 
-    def _excess_force(self) -> float:
-        """``|mean(F) - F_model(mean(R_LT_S))|`` over the newest :data:`CONTACT_WINDOW_S`
-        that both the F/T and the tracker stream cover (one window, so their times match)."""
-        s = self._s
+    def _excess_force(self, moving: bool) -> float:
+        """How far the force is from the gravity model, over the newest
+        :data:`CONTACT_WINDOW_S` (means of force and tracker pose over one window).
+
+        At rest: ``|F - (G R^T u + F0)|``. Moving: ``| |F - F0| - G |``, which needs no
+        orientation, so a pose stream delivered late (host receive stamps of a starved
+        process) cannot fake a contact; it sees a contact along gravity fully and one
+        across it only in second order, until the robot stops.
+        """
+        s, g = self._s, self._gravity
         t_end = min(s.ft.t[-1], s.tracker.t[-1])
         t0 = t_end - CONTACT_WINDOW_S
         t_ft, w = s.ft.since(t0)
+        w = w[t_ft <= t_end]
+        if w.shape[0] == 0:
+            w = s.ft.newest(1)
+        force = np.mean(w[:, :3], axis=0)
+        if moving:
+            return abs(float(np.linalg.norm(force - g.F0_N)) - g.weight_N)
         t_tr, A = s.tracker.since(t0)
-        w, A = w[t_ft <= t_end], A[t_tr <= t_end]
-        if w.shape[0] == 0 or A.shape[0] == 0:
-            w, A = s.ft.newest(1), s.tracker.newest(1)
+        A = A[t_tr <= t_end]
+        if A.shape[0] == 0:
+            A = s.tracker.newest(1)
         R = _mean_pose(A)[:3, :3] @ self._A_T_S[:3, :3]
-        return float(np.linalg.norm(np.mean(w[:, :3], axis=0) - self._gravity.predicted(R)))
+        return float(np.linalg.norm(force - g.predicted(R)))
 
     # --- one pose ----------------------------------------------------------------------
 
@@ -429,7 +445,7 @@ class MotionExecutor:
                 start[:3, :3] @ exp_so3(sx * phi), start[:3, 3] + sx * dp
             )
             s.robot.set_guidance_target(self._setpoint)
-            self.check(index)
+            self.check(index, moving=True)
             if x >= 1.0:
                 break
             time.sleep(c.command_period_s)
@@ -445,7 +461,7 @@ class MotionExecutor:
                     f"pose and wrench not stationary after {c.settle_timeout_s:g} s",
                 )
             time.sleep(c.command_period_s)
-            self.check(index)
+            self.check(index, moving=True)  # it may still be coming to rest
         dwell_start = s.now()
         self.motion_s += dwell_start - t0
         while s.now() - dwell_start < c.dwell_s:

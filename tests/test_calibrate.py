@@ -62,9 +62,9 @@ tilted_poses = 4
 dwell_s = 1.5
 settle_window_s = 0.3
 speed_m_s = 0.2
-accel_m_s2 = 1.0
+accel_m_s2 = 0.5
 angular_speed_deg_s = 60.0
-angular_accel_deg_s2 = 240.0
+angular_accel_deg_s2 = 110.0
 stream_timeout_s = 1.0
 {extra}
 """
