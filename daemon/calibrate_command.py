@@ -65,7 +65,7 @@ from ftbridge.estimator.calibration_plan import (
 )
 from ftbridge.estimator.calibration_solve import CalibrationSolution, solve_run
 from ftbridge.estimator.dataset import read_dataset, write_dataset
-from ftbridge.estimator.dwell import static_poses
+from ftbridge.estimator.dwell import DwellCriteria, static_poses
 from ftbridge.estimator.frames import exp_so3, invert, log_so3, make_transform
 from ftbridge.estimator.global_model import PoseNoise
 from ftbridge.estimator.gravity import identify_joint
@@ -83,6 +83,10 @@ STREAM_START_TIMEOUT_S = 10.0
 #: scenario's start, and an offset of up to this much.
 SIM_START_TURN_DEG = 20.0
 SIM_START_OFFSET_M = 0.03
+#: ``--from``: a gap in a pose stream of up to this many sample steps does not end a dwell
+#: window (a stalled host delivers late, not a moving robot: the stationarity test across
+#: the gap still compares the poses on both sides).
+FROM_GAP_FACTOR = 100.0
 #: The virtual robot's own limits (the executor's paths must stay within them).
 SIM_ROBOT_SPEED_M_S = 0.5
 SIM_ROBOT_ACCEL_M_S2 = 0.6
@@ -710,7 +714,7 @@ def _solve_source(
             folder = Path(tmp) / "session"
             export_recording(source, folder, calibration=previous)
         dataset = read_dataset(folder)
-    poses = static_poses(dataset)
+    poses = static_poses(dataset, DwellCriteria(gap_factor=FROM_GAP_FACTOR))
     if poses.A_B_F is None or poses.A_LT_T is None:
         raise EstimationError(
             f"{source}: a calibration needs both pose streams (tracker.csv and robot.csv)"

@@ -54,6 +54,11 @@ FloatArray = NDArray[np.float64]
 
 #: Extra room (m) on the workspace box and the translation limit before it is a violation.
 LIMIT_MARGIN_M = 0.02
+#: The robot has stopped after an abort when its pose over this window (s) stays within
+#: these bounds (its pose noise is a few micrometres and thousandths of a degree).
+STOPPED_WINDOW_S = 0.2
+STOPPED_POSITION_M = 1e-4
+STOPPED_ANGLE_DEG = 0.02
 #: How often the contact check runs (s): it averages a longer window anyway.
 CONTACT_CHECK_PERIOD_S = 0.05
 #: The contact check averages force and tracker pose over this newest window (s): long
@@ -172,18 +177,25 @@ class CellStreams:
         return (host_ns - self.t0_ns) / 1e9
 
     def poll(self) -> None:
-        """Take every sample the drivers have received since the last call."""
+        """Take every sample the drivers have received since the last call (those received
+        before the streams were opened are left out: times start at 0)."""
         for s in self.ft_driver.drain():
+            if s.host_ns < self.t0_ns:
+                continue
             t = self._t(s.host_ns)
             self.ft.add(t, np.asarray(s.payload.wrench, dtype=np.float64))
             self.last_ft_s = t
         for s in self.tracker_driver.drain():
+            if s.host_ns < self.t0_ns:
+                continue
             t = self._t(s.host_ns)
             self.tracker_status = s.payload.status
             self.last_tracker_s = t
             if s.payload.status is PoseStatus.OK and s.payload.A_LT_T is not None:
                 self.tracker.add(t, s.payload.A_LT_T)
         for s in self.robot.drain():
+            if s.host_ns < self.t0_ns:
+                continue
             t = self._t(s.host_ns)
             self.robot_poses.add(t, s.payload.A_B_F)
             self.mci_state = s.payload.message.mci_state
@@ -331,14 +343,32 @@ class MotionExecutor:
     # --- checks ------------------------------------------------------------------------
 
     def _abort(self, reason: str, index: int, detail: str) -> CalibrationAbortedError:
-        """Hold where the robot is, then return the exception to raise."""
-        s = self._s
+        """Hold where the robot is until it has stopped, then return the exception to raise.
+
+        The target becomes the newest measured pose; the robot brakes onto it. The hold
+        lasts at least ``hold_s`` and until the robot's pose over the last
+        :data:`STOPPED_WINDOW_S` stays within :data:`STOPPED_POSITION_M` and
+        :data:`STOPPED_ANGLE_DEG` (at most ``settle_timeout_s``; without robot samples,
+        as after an EGM stall, ``hold_s``).
+        """
+        s, c = self._s, self._settings
         if s.robot_poses.values:
             s.robot.set_guidance_target(s.robot_poses.values[-1])
-        end = s.now() + self._settings.hold_s
-        while s.now() < end:
-            time.sleep(self._settings.command_period_s)
+        start = s.now()
+        while s.now() - start < c.settle_timeout_s:
+            time.sleep(c.command_period_s)
             s.poll()
+            if s.now() - start < c.hold_s:
+                continue
+            t, A = s.robot_poses.since(s.now() - STOPPED_WINDOW_S)
+            if t.size < 2:
+                break  # no robot stream: nothing more to watch
+            spread_m = float(np.max(np.linalg.norm(A[:, :3, 3] - A[-1, :3, 3], axis=1)))
+            spread_rad = float(
+                np.max(np.linalg.norm(log_so3(A[-1, :3, :3].T @ A[:, :3, :3]), axis=1))
+            )
+            if spread_m < STOPPED_POSITION_M and math.degrees(spread_rad) < STOPPED_ANGLE_DEG:
+                break
         return CalibrationAbortedError(reason, index, detail)
 
     def check(self, index: int, moving: bool = False) -> None:

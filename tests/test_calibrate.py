@@ -4,7 +4,7 @@
 These runs are real-time (the emulators pace themselves on the host clock, in this one
 process: a loaded machine can starve a stream for a few hundred ms, hence a stream timeout
 of 1 s instead of the default 0.5 s), so they use a
-short plan (4 tilted poses, zero point and flip, 1.5 s dwells, faster moves): about 30 s of
+short plan (4 tilted poses, zero point and flip, 2 s dwells, faster moves): about 30 s of
 simulated motion instead of the default plan's ~100 s. The default plan's accuracy and its
 predicted errors are checked offline in ``test_calibrate_plan.py``.
 """
@@ -59,7 +59,7 @@ def _config(state: Path, extra: str = "") -> Config:
 dir = "{state}"
 [calibrate]
 tilted_poses = 4
-dwell_s = 1.5
+dwell_s = 2.0
 settle_window_s = 0.3
 speed_m_s = 0.2
 accel_m_s2 = 0.5
