@@ -1,8 +1,9 @@
 """A full ``ftbridge calibrate all`` run against the virtual cell, live (a measurement).
 
-The default ``[calibrate]`` settings but a 2 s stream timeout (10 tilted poses, the zero point and the flip, 2 s
-dwells, 30 deg/s), the in-process virtual cell of the paper's scenario with the robot
-starting from a seeded arbitrary pose, every device over loopback sockets in real time.
+The default ``[calibrate]`` settings (10 tilted poses, the zero point and the flip, 2 s
+dwells, 30 deg/s) but a 2 s stream timeout, the in-process virtual cell of the paper's
+scenario with the robot starting from a seeded arbitrary pose, every device over loopback
+sockets in real time.
 Prints, per seed, the simulated motion time (moves, settling, dwells) and the errors
 against the scenario's truth next to the plan's predicted standard errors.
 
