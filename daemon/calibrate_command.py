@@ -678,7 +678,10 @@ def _execute(
                 better = dataclasses.replace(prior, A_F_S=solved.A_F_S, A_LT_B=solved.A_LT_B)
                 targets[i:] = list(flange_targets(plan.poses[i:], p_S_start, better))
                 progress("zero point and flip levelled with the hand-eye solution")
-            record = executor.visit(i, pose.label, targets[i], n)
+            try:
+                record = executor.visit(i, pose.label, targets[i], n)
+            except KeyboardInterrupt as err:
+                raise executor.abort("interrupted", i, "stopped by the user (Ctrl-C)") from err
             records.append(record)
             progress(
                 f"pose {i + 1}/{n} {pose.label}: {record.n_ft} F/T samples, "

@@ -342,7 +342,7 @@ class MotionExecutor:
 
     # --- checks ------------------------------------------------------------------------
 
-    def _abort(self, reason: str, index: int, detail: str) -> CalibrationAbortedError:
+    def abort(self, reason: str, index: int, detail: str) -> CalibrationAbortedError:
         """Hold where the robot is until it has stopped, then return the exception to raise.
 
         The target becomes the newest measured pose; the robot brakes onto it. The hold
@@ -380,7 +380,7 @@ class MotionExecutor:
         s.poll()
         now = s.now()
         if s.tracker_status is not PoseStatus.OK:  # a beam break ends the stream: say so first
-            raise self._abort(
+            raise self.abort(
                 "beam_break", index, f"tracker reports {s.tracker_status}: no valid T-Mac pose"
             )
         for name, last in (
@@ -389,12 +389,12 @@ class MotionExecutor:
             ("F/T", s.last_ft_s),
         ):
             if now - last > c.stream_timeout_s:
-                raise self._abort(
+                raise self.abort(
                     "stream", index, f"no {name} sample for {now - last:.2f} s (stream stalled)"
                 )
         if s.mci_state is not MciState.RUNNING:
             state = s.mci_state.name if s.mci_state is not None else "unknown"
-            raise self._abort("stream", index, f"EGM position guidance not running (MCI {state})")
+            raise self.abort("stream", index, f"EGM position guidance not running (MCI {state})")
         A_LT_S = s.tracker.values[-1] @ self._A_T_S
         if now - self._last_contact_check_s >= CONTACT_CHECK_PERIOD_S:
             self._last_contact_check_s = now
@@ -404,10 +404,10 @@ class MotionExecutor:
         lo = np.asarray(self._limits.workspace_min_m) - LIMIT_MARGIN_M
         hi = np.asarray(self._limits.workspace_max_m) + LIMIT_MARGIN_M
         if np.any(p_F < lo) or np.any(p_F > hi):
-            raise self._abort("limit", index, f"flange at {p_F.round(4)} m left the workspace box")
+            raise self.abort("limit", index, f"flange at {p_F.round(4)} m left the workspace box")
         moved = float(np.linalg.norm(A_LT_S[:3, 3] - self._p_S_start))
         if moved > 2.0 * self._limits.max_translation_m + LIMIT_MARGIN_M:
-            raise self._abort(
+            raise self.abort(
                 "limit", index, f"sensor {moved * 1e3:.1f} mm from its start (limit exceeded)"
             )
 
@@ -415,7 +415,7 @@ class MotionExecutor:
         excess = self._excess_force(moving)
         limit = self._settings.contact_force_N
         if excess > limit:
-            raise self._abort(
+            raise self.abort(
                 "contact",
                 index,
                 f"unexpected force of {excess:.1f} N beyond the payload's gravity "
@@ -485,7 +485,7 @@ class MotionExecutor:
         settle_start = s.now()
         while not self._settled(target):
             if s.now() - settle_start > c.settle_timeout_s:
-                raise self._abort(
+                raise self.abort(
                     "settle",
                     index,
                     f"pose and wrench not stationary after {c.settle_timeout_s:g} s",
