@@ -20,6 +20,7 @@ from ftbridge.daemon.config import CalibrateSection, parse_config
 from ftbridge.errors import ConfigError, EstimationError
 from ftbridge.estimator.calibration_plan import (
     PlanLimits,
+    PlanMode,
     Prior,
     flange_targets,
     move_duration_s,
@@ -214,3 +215,27 @@ def test_predicted_standard_errors_are_within_a_factor_2_of_the_observed_over_20
 def test_limits_reject_a_tilt_beyond_a_quarter_turn() -> None:
     with pytest.raises(ValueError, match="max_tilt_deg"):
         dataclasses.replace(PlanLimits(), max_tilt_deg=95.0)
+
+
+@pytest.mark.parametrize(
+    ("mode", "labels", "keys"),
+    [
+        ("handeye", {"tilt"}, {"A_F_S_rotation_deg", "A_LT_B_translation_mm"}),
+        ("payload", {"tilt", "zero", "flip"}, {"weight_N", "cog_mm", "F0_N"}),
+    ],
+)
+def test_each_mode_plans_and_predicts_what_it_solves(
+    mode: PlanMode, labels: set[str], keys: set[str]
+) -> None:
+    world = World(commanded_scenario(PAPER, 0), 0, start_s=0.0)
+    plan = plan_calibration(
+        mode,
+        world.true_flange_pose(0.0),
+        world.true_sensor_pose(0.0),
+        _prior(world),
+        PlanLimits(tilted_poses=5),
+    )
+    assert {p.label.split("-")[0] for p in plan.poses} == labels
+    assert keys <= set(plan.predicted)
+    other = {"weight_N"} if mode == "handeye" else {"A_F_S_rotation_deg"}
+    assert not other & set(plan.predicted)
