@@ -14,6 +14,7 @@ from types import FrameType
 
 from ftbridge.daemon.analyze_command import run_analyze
 from ftbridge.daemon.bench_command import BenchOptions, run_bench
+from ftbridge.daemon.calibrate_command import CalibrateOptions, commanded_scenario, run_calibrate
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.config import Config, load_config
 from ftbridge.daemon.demo import run_demo
@@ -32,6 +33,7 @@ from ftbridge.daemon.zenoh_session import open_session
 from ftbridge.errors import ConfigError, FtBridgeError
 from ftbridge.estimator.kalman import filter_characteristics
 from ftbridge.sim_devices.cell import CellAddresses
+from ftbridge.sim_devices.scenario import load_scenario
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -145,6 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--duration", type=float, metavar="S", help="seconds per e2e mode")
     bench.add_argument("--full", action="store_true", help="60 s per e2e mode")
     bench.add_argument("--repository", type=Path, default=Path(), help="the checkout")
+    _add_calibrate(sub)
     return parser
 
 
@@ -175,6 +178,27 @@ def _add_analyze(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         help="write a calibration file (payload, frames, effects) for ftbridge run / replay",
     )
     analyze.add_argument("--lenient", action="store_true", help="skip and count bad rows")
+
+
+def _add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    cal = sub.add_parser(
+        "calibrate",
+        help="plan and drive a calibration run through the robot: hand-eye and/or payload",
+        description="Plan poses around the current pose within [calibrate]'s limits, print "
+        "them with the expected standard errors, and with --execute move the robot through "
+        "them over EGM, solve, and write the calibration file.",
+    )
+    cal.add_argument("mode", choices=("handeye", "payload", "all"))
+    cal.add_argument("--config", type=Path, help="the TOML configuration (default: built-in)")
+    what = cal.add_mutually_exclusive_group()
+    what.add_argument("--plan-only", action="store_true", help="plan and print (the default)")
+    what.add_argument("--execute", action="store_true", help="move the robot through the plan")
+    cal.add_argument("--sim", metavar="SCENARIO", help="a virtual cell started in-process")
+    cal.add_argument("--seed", type=int, default=0, help="the virtual cell's seed (--sim)")
+    cal.add_argument("--from", dest="source", type=Path, metavar="REC.mcap|DIR")
+    cal.add_argument("--json", type=Path, help="write the report to this JSON file")
+    cal.add_argument("--state", type=Path, help="state directory (overrides [state] dir)")
+    cal.add_argument("--no-plot", action="store_true", help="skip the residual plot")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -263,7 +287,40 @@ def _dispatch(args: argparse.Namespace) -> int:
         return run_demo(options, out=sys.stdout)
     if args.command == "bench":
         return run_bench(BenchOptions(args.repository, args.duration, args.full))
+    if args.command == "calibrate":
+        return _calibrate(args)
     raise AssertionError(f"unhandled command {args.command!r}")
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    config = load_config(args.config) if args.config else Config()
+    if args.state is not None:
+        config = dataclasses.replace(
+            config, state=dataclasses.replace(config.state, dir=args.state)
+        )
+    elif args.sim and not args.config:
+        config = dataclasses.replace(
+            config, state=dataclasses.replace(config.state, dir=Path("calibrate-sim"))
+        )
+    if args.source is not None and (args.sim or args.execute):
+        raise ConfigError("--from solves recorded data: it goes without --sim and --execute")
+    scenario = None
+    if args.sim:
+        try:
+            scenario = commanded_scenario(load_scenario(args.sim), args.seed)
+        except (OSError, ValueError) as err:
+            raise ConfigError(f"--sim {args.sim}: {err}") from err
+    options = CalibrateOptions(
+        mode=args.mode,
+        execute=args.execute,
+        sim=scenario,
+        sim_seed=args.seed,
+        source=args.source,
+        json_path=args.json,
+        plot=not args.no_plot,
+    )
+    run_calibrate(config, options, sys.stdout)
+    return 0
 
 
 def _filter_info(args: argparse.Namespace) -> str:
