@@ -148,7 +148,8 @@ def run(max_samples: int, max_poses: int, repeats: int) -> dict[str, Any]:
             if reason is None:
                 path = Path(folder) / f"session-{n}"
                 write_dataset(dataset, path)
-                command = [FTBRIDGE, "analyze", str(path)]
+                report = Path(folder) / f"report-{n}.json"
+                command = [FTBRIDGE, "analyze", str(path), "--report", str(report)]
                 analyze.append(best_time(partial(_run_quietly, command), 1))
             print(
                 f"identify {n} samples: {identify[-1]:.3f} s (static poses {averaging[-1]:.3f} s)",
