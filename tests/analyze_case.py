@@ -183,3 +183,10 @@ def fit_session(scenario: Scenario, duration_s: float, seed: int = 1) -> Dataset
 def _fit_session(key: _Key, duration_s: float, seed: int) -> Dataset:
     world = World(key.scenario, seed=seed, start_s=0.0)
     return world.sample_dataset(duration_s, **_rates())
+
+
+def clear_caches() -> None:
+    """Forget the sampled sessions (the worlds behind them hold many objects, which every
+    later garbage collection of the test run would otherwise walk)."""
+    for cached in (noise_floor, _sessions, _fit_session):
+        cached.cache_clear()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import gc
 import os
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -49,6 +50,16 @@ def _threads_still_alive(before: set[threading.Thread], grace_s: float) -> list[
         if thread.is_alive():
             alive.append(thread)
     return alive
+
+
+@pytest.fixture(autouse=True, scope="module")
+def release_cached_sessions() -> Iterator[None]:
+    """After each module, drop the virtual-cell sessions ``analyze_case`` caches for it:
+    kept, they would make every later test's ``gc.collect()`` walk them (seconds per test)."""
+    yield
+    cases = sys.modules.get("analyze_case")
+    if cases is not None:
+        cases.clear_caches()
 
 
 @pytest.fixture(autouse=True)
