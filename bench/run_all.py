@@ -124,11 +124,16 @@ def markdown(results: dict[str, Any]) -> str:
     a = results["accuracy"]
     e = results["estimator"]
     sc = results["scaling"]
-    analyze = (
-        f"{sc['analyze_exponent']:.2f}"
-        if sc.get("analyze_exponent") is not None
-        else f"not available: {sc['analyze']['reason']}"
-    )
+    if sc.get("analyze_exponent") is not None:
+        times = sc["analyze_s"]
+        analyze = (
+            f"`ftbridge analyze` on the same sessions took {min(times.values()):.2f} to "
+            f"{max(times.values()):.2f} s from {min(times, key=int)} to {max(times, key=int)} "
+            f"F/T samples: exponent {sc['analyze_exponent']:.2f} over all sizes, "
+            f"{sc['analyze_exponent_two_largest']:.2f} over the two largest"
+        )
+    else:
+        analyze = f"`analyze`: not available: {sc['analyze']['reason']}"
     lines += [
         "",
         "## Accuracy beside the speed (1000 Hz run, paper scenario, free rotation)",
@@ -170,7 +175,7 @@ def markdown(results: dict[str, Any]) -> str:
         f"{', '.join(f'{v:.3f}' for v in sc['handeye_s'].values())} | "
         f"{sc['handeye_exponent']:.2f} | {sc['handeye_exponent_two_largest']:.2f} |",
         "",
-        f"`analyze`: {analyze}.",
+        f"{analyze}.",
         "",
         "## Targets of the issue",
         "",
