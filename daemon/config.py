@@ -189,13 +189,14 @@ class CalibrateSection:
     """
 
     allow_motion: bool = False
-    max_tilt_deg: float = 50.0
-    max_tool_rotation_deg: float = 90.0
-    max_translation_m: float = 0.05
-    workspace_min_m: tuple[float, float, float] = (-3.0, -3.0, -1.0)
-    workspace_max_m: tuple[float, float, float] = (3.0, 3.0, 3.0)
-    tilted_poses: int = 10
-    flip: bool = True
+    # The planner's limits; their defaults are the planner's own.
+    max_tilt_deg: float = PlanLimits.max_tilt_deg
+    max_tool_rotation_deg: float = PlanLimits.max_tool_rotation_deg
+    max_translation_m: float = PlanLimits.max_translation_m
+    workspace_min_m: tuple[float, float, float] = PlanLimits.workspace_min_m
+    workspace_max_m: tuple[float, float, float] = PlanLimits.workspace_max_m
+    tilted_poses: int = PlanLimits.tilted_poses
+    flip: bool = PlanLimits.flip
     speed_m_s: float = 0.1
     accel_m_s2: float = 0.3
     angular_speed_deg_s: float = 30.0
