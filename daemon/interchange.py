@@ -48,28 +48,25 @@ from types import TracebackType
 from typing import BinaryIO, Self
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
 from ftbridge import __version__
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.messages import (
-    FILE_DESCRIPTOR_SET,
     ForceTorqueInput,
     Message,
     RobotInput,
     TrackerInput,
     encode_protobuf,
-    schema_name,
 )
 from ftbridge.daemon.recorder import (
     DAEMON_CHANNELS,
     METADATA_NAME,
-    PROTOBUF_ENCODING,
     TOPIC_INPUT_FT,
     TOPIC_INPUT_ROBOT,
     TOPIC_INPUT_TRACKER,
     Channel,
+    start_writer,
 )
 from ftbridge.daemon.recording_reader import Recording, RecordingError
 from ftbridge.drivers.emscon import PoseStatus
@@ -162,26 +159,9 @@ class RecordingWriter:
         self._types = {channel.topic: channel.message_type for channel in channels}
         self.counts: Counter[str] = Counter()
         try:
-            self._writer = Writer(
-                self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD
-            )
-            self._writer.start(profile="", library=f"ftbridge {__version__}")
-            schema_ids: dict[type[Message], int] = {}
-            for channel in channels:
-                if channel.message_type not in schema_ids:
-                    schema_ids[channel.message_type] = self._writer.register_schema(
-                        name=schema_name(channel.message_type),
-                        encoding=PROTOBUF_ENCODING,
-                        data=FILE_DESCRIPTOR_SET,
-                    )
+            self._writer, ids = start_writer(self._stream, channels, chunk_size)
             self._channel_ids = {
-                channel.topic: self._writer.register_channel(
-                    topic=channel.topic,
-                    message_encoding=PROTOBUF_ENCODING,
-                    schema_id=schema_ids[channel.message_type],
-                    metadata=dict(channel.metadata),
-                )
-                for channel in channels
+                channel.topic: channel_id for channel, channel_id in zip(channels, ids, strict=True)
             }
             self._sequences = {channel.topic: itertools.count() for channel in channels}
             self._writer.add_metadata(METADATA_NAME, {**(metadata or {}), "version": __version__})

@@ -215,6 +215,40 @@ def _log_time_ns(sample: Message) -> int:
     return sample.t_ns
 
 
+def start_writer(
+    stream: Any, channels: Sequence[Channel], chunk_size: int
+) -> tuple[Writer, list[int]]:
+    """An MCAP writer on ``stream`` (zstd chunks) with one protobuf schema per message type
+    (the whole FileDescriptorSet, as Foxglove reads it) and ``channels`` registered.
+
+    Returns
+    -------
+    writer : Writer
+    channel_ids : list of int
+        The id of each channel, in the order given.
+    """
+    writer = Writer(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+    writer.start(profile="", library=f"ftbridge {__version__}")
+    schema_ids: dict[type[Message], int] = {}
+    for channel in channels:
+        if channel.message_type not in schema_ids:
+            schema_ids[channel.message_type] = writer.register_schema(
+                name=schema_name(channel.message_type),
+                encoding=PROTOBUF_ENCODING,
+                data=FILE_DESCRIPTOR_SET,
+            )
+    channel_ids = [
+        writer.register_channel(
+            topic=channel.topic,
+            message_encoding=PROTOBUF_ENCODING,
+            schema_id=schema_ids[channel.message_type],
+            metadata=dict(channel.metadata),
+        )
+        for channel in channels
+    ]
+    return writer, channel_ids
+
+
 class _McapFile:
     """One open MCAP file with every schema and channel registered."""
 
@@ -229,25 +263,7 @@ class _McapFile:
         self._stream = stream
         # The mcap package types its output as IO[Any]; it uses write, tell and flush only.
         stream_any: Any = stream
-        self._writer = Writer(stream_any, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library=f"ftbridge {__version__}")
-        schema_ids: dict[type[Message], int] = {}
-        for channel in channels:
-            if channel.message_type not in schema_ids:
-                schema_ids[channel.message_type] = self._writer.register_schema(
-                    name=schema_name(channel.message_type),
-                    encoding=PROTOBUF_ENCODING,
-                    data=FILE_DESCRIPTOR_SET,
-                )
-        self._channel_ids = [
-            self._writer.register_channel(
-                topic=channel.topic,
-                message_encoding=PROTOBUF_ENCODING,
-                schema_id=schema_ids[channel.message_type],
-                metadata=dict(channel.metadata),
-            )
-            for channel in channels
-        ]
+        self._writer, self._channel_ids = start_writer(stream_any, channels, chunk_size)
         self._writer.add_metadata(METADATA_NAME, dict(metadata))
 
     def write(self, item: _Item) -> None:
