@@ -1,7 +1,8 @@
 """Opening the daemon's zenoh session: safe defaults, the user's ``[zenoh]`` passed through.
 
 Defaults (every config this project ships or tests with): peer mode, multicast scouting
-off, and one explicit loopback endpoint, ``tcp/127.0.0.1:7447``. The ``[zenoh]`` table of
+off, one explicit loopback endpoint, ``tcp/127.0.0.1:7447``, and a deeper transmission
+queue for data. The ``[zenoh]`` table of
 the configuration is applied on top, key by key, so a user can make the daemon a client of
 a ``zenohd`` router, add TLS or access control, or switch scouting back on -- but nothing
 reaches the network unless they say so.
@@ -28,6 +29,10 @@ SAFE_DEFAULTS: dict[str, Any] = {
     "mode": "peer",
     "scouting/multicast/enabled": False,
     "scouting/gossip/enabled": False,
+    # Room for 16 batches (zenoh's default is 2) in the data queue a wrench sample goes
+    # through: every express sample is a batch of its own, and with two the tx thread losing
+    # its core for about a millisecond dropped samples at 7000 Hz (bench/e2e_bench.py).
+    "transport/link/tx/queue/size/data": 16,
 }
 
 

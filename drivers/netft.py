@@ -152,6 +152,10 @@ class NetFtConfig:
             raise ConfigError(f"netft.options must be DriverOptions, got {self.options!r}")
 
 
+#: ``RdtStatus.SATURATION`` as a plain int: IntFlag arithmetic costs microseconds per sample.
+_SATURATION_BIT = int(RdtStatus.SATURATION)
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class NetFtReading:
     """One RDT record and its wrench.
@@ -176,7 +180,7 @@ class NetFtReading:
     @property
     def saturated(self) -> bool:
         """True when the saturation bit is set (latched until the threshold latch is reset)."""
-        return bool(self.record.status & RdtStatus.SATURATION)
+        return self.record.status & _SATURATION_BIT != 0
 
 
 def _http_get(host: str, port: int, path: str, timeout_s: float) -> bytes:
@@ -284,6 +288,7 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
     """
 
     malformed_input_errors = (NetFtCodecError,)
+    pollable = True
 
     def __init__(self, config: NetFtConfig) -> None:
         super().__init__(
@@ -374,6 +379,10 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
                 raise DriverError(f"{self._name}: sending a request failed: {err}") from err
 
     # --- DriverBase hooks ------------------------------------------------------------
+
+    def fileno(self) -> int | None:
+        sock = self._sock
+        return None if sock is None else sock.fileno()
 
     def _read_device_calibration(self) -> None:
         c = self._config

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Protocol, Self
@@ -62,12 +63,23 @@ class WorldTracker:
 
     def tracker_measurement(self, t_s: float) -> tuple[FloatArray | None, RotationStatus]:
         """The T-Mac pose at host time ``t_s``; with hidden LEDs the true pose, flagged."""
-        t = self._world.to_world_time(t_s)
-        A_LT_T, status = self._world.tracker_measurement(t)
-        if status is TrackerStatus.NOT_ENOUGH_LEDS:
-            # The tracker still sees the probe's position: report the pose, flagged invalid.
-            return self._world.true_sensor_pose(t) @ self._A_S_T, ROTATION_NOT_ENOUGH_LEDS
-        return A_LT_T, ROTATION_OK
+        return self.tracker_measurements([t_s])[0]
+
+    def tracker_measurements(
+        self, t_s: Sequence[float]
+    ) -> list[tuple[FloatArray | None, RotationStatus]]:
+        """:meth:`tracker_measurement` at several host times: as many of them, from the
+        first, as the world can tell in advance (:meth:`World.tracker_measurements`)."""
+        t = [self._world.to_world_time(s) for s in t_s]
+        answers: list[tuple[FloatArray | None, RotationStatus]] = []
+        for t_k, (A_LT_T, status) in zip(t, self._world.tracker_measurements(t), strict=False):
+            if status is TrackerStatus.NOT_ENOUGH_LEDS:
+                # The tracker still sees the probe's position: report the pose, flagged.
+                pose = self._world.true_sensor_pose(t_k) @ self._A_S_T
+                answers.append((pose, ROTATION_NOT_ENOUGH_LEDS))
+            else:
+                answers.append((A_LT_T, ROTATION_OK))
+        return answers
 
 
 class WorldRobot:

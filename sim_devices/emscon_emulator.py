@@ -59,9 +59,10 @@ import socket
 import struct
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Protocol, Self
+from typing import Protocol, Self, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -145,6 +146,22 @@ class TrackerMeasurementSource(Protocol):
             :data:`ROTATION_NOT_ENOUGH_LEDS`, ...); ignored while the beam is broken.
         """
         ...
+
+
+@runtime_checkable
+class TrackerLookahead(Protocol):
+    """A source that can also tell records ahead of time (the virtual cell's world does)."""
+
+    def tracker_measurements(
+        self, t_s: Sequence[float]
+    ) -> Sequence[tuple[FloatArray | None, RotationStatus]]:
+        """:meth:`TrackerMeasurementSource.tracker_measurement` at each of ``t_s``: at least
+        the first, and as many after it as the source can say now."""
+        ...
+
+
+#: Records measured at once when the source supports :class:`TrackerLookahead`.
+_LOOKAHEAD_RECORDS = 32
 
 
 @dataclass(frozen=True, slots=True)
@@ -257,6 +274,7 @@ class TrackerSession:
     def __init__(self, config: EmsconEmulatorConfig, source: TrackerMeasurementSource):
         self._config = config
         self._source = source
+        self._lookahead = source if isinstance(source, TrackerLookahead) else None
         self.length_unit: int = LengthUnit.METRE
         self.angle_unit: int = AngleUnit.RADIAN
         self.temperature_unit: int = TemperatureUnit.CELSIUS
@@ -267,6 +285,8 @@ class TrackerSession:
         self.rejections: dict[int, int] = {}
         self._beam_broken = False
         self._pending: list[ProbeMeasValue] = []
+        #: Records measured ahead (TrackerLookahead), by record number.
+        self._ahead: dict[int, tuple[FloatArray | None, RotationStatus]] = {}
         self._start_us = 0
         self._period_us = 0
         self._next_k = 1
@@ -360,12 +380,14 @@ class TrackerSession:
         self._remaining = self.number_of_points or None
         self._beam_broken = False
         self._pending = []
+        self._ahead = {}
         return ResultStatus.ALL_OK
 
     def disconnect(self) -> None:
         """The client went away: its measurement stops."""
         self.measuring = False
         self._pending = []
+        self._ahead = {}
 
     def skip_next(self, count: int) -> None:
         """Measure the next ``count`` records but do not send them."""
@@ -425,8 +447,7 @@ class TrackerSession:
 
     def _measure(self, k: int) -> list[ReplyMessage]:
         """Take record ``k``; return the beam-state packets it causes (flushing first)."""
-        t_s = self.record_time_s(k)
-        A_LT_T, rotation = self._source.tracker_measurement(t_s)
+        A_LT_T, rotation = self._measurement(k)
         if A_LT_T is None:
             if self._beam_broken:
                 return []
@@ -445,6 +466,18 @@ class TrackerSession:
             replies.append(SystemStatusChange(SystemStatusChangeCode.MEAS_STATUS_READY))
         self._pending.append(self._record(self._start_us + k * self._period_us, A_LT_T, rotation))
         return replies
+
+    def _measurement(self, k: int) -> tuple[FloatArray | None, RotationStatus]:
+        """What the source says for record ``k``, measured ahead when it can be."""
+        ahead = self._ahead.pop(k, None)
+        if ahead is not None:
+            return ahead
+        if self._lookahead is None:
+            return self._source.tracker_measurement(self.record_time_s(k))
+        numbers = range(k, k + _LOOKAHEAD_RECORDS)
+        answers = self._lookahead.tracker_measurements([self.record_time_s(j) for j in numbers])
+        self._ahead = dict(zip(numbers[1:], answers[1:], strict=False))
+        return answers[0]
 
     def _record(self, t_us: int, A_LT_T: FloatArray, rotation: RotationStatus) -> ProbeMeasValue:
         c = self._config

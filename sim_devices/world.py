@@ -69,6 +69,7 @@ import math
 import threading
 import time
 from array import array
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -524,11 +525,26 @@ class World:
             None unless the status is OK.
         status : TrackerStatus
         """
-        ts = np.array([float(t)])
-        status = self._tracker_status(ts)[0]
-        if status is not TrackerStatus.OK:
-            return None, status
-        return self._tracker_poses(ts)[0], status
+        return self.tracker_measurements([t])[0]
+
+    def tracker_measurements(
+        self, t: Sequence[float]
+    ) -> list[tuple[FloatArray | None, TrackerStatus]]:
+        """:meth:`tracker_measurement` at several stamps, in one vectorised evaluation.
+
+        With commanded motion only the first stamp is answered (the list has one item): a
+        later one may fall in a control cycle not committed yet, which an EGM command can
+        still change. The emScon emulator asks for the records ahead of the one due and
+        keeps what it gets (about 30 times cheaper per record than one at a time).
+        """
+        if isinstance(self._motion, CommandedMotion):
+            t = t[:1]
+        ts = np.asarray(t, dtype=np.float64)
+        statuses = self._tracker_status(ts)
+        ok = [s is TrackerStatus.OK for s in statuses]
+        poses = self._tracker_poses(ts[ok]) if any(ok) else np.empty((0, 4, 4))
+        found = iter(poses)
+        return [(next(found) if good else None, s) for good, s in zip(ok, statuses, strict=True)]
 
     def _robot_poses(self, t: FloatArray) -> FloatArray:
         nominal = self._motion.state(t - self._pose_stamp_offset("robot"))

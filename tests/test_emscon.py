@@ -70,6 +70,7 @@ from ftbridge.sim_devices.emscon_emulator import (
     EmsconEmulator,
     EmsconEmulatorConfig,
     TrackerMeasurementSource,
+    TrackerSession,
 )
 
 FloatArray = NDArray[np.float64]
@@ -853,3 +854,40 @@ def test_the_emulator_closes_a_connection_whose_framing_is_lost(stack: ExitStack
     assert client.sock.recv(16) == b""
     assert emulator.stats().malformed_commands == 1
     assert raw_client(stack, emulator).command(SetUnits())[0] == ResultStatus.ALL_OK
+
+
+class LookaheadProbe(TurningProbe):
+    """The turning probe, able to tell records ahead (as the virtual cell's world is)."""
+
+    def __init__(self, origin_s: float, **intervals: Sequence[Interval]) -> None:
+        super().__init__(origin_s, **intervals)
+        self.calls = 0
+
+    def tracker_measurements(
+        self, t_s: Sequence[float]
+    ) -> list[tuple[FloatArray | None, RotationStatus]]:
+        self.calls += 1
+        return [self.tracker_measurement(t) for t in t_s]
+
+
+def _session_packets(source: TrackerMeasurementSource, skip_at: int) -> list[Any]:
+    session = TrackerSession(EmsconEmulatorConfig(results_per_packet=4), source)
+    session.handle(SetMeasurementMode(MeasMode.SIX_D_CONTINUOUS_TIME), 0.0)
+    session.handle(SetContinuousTimeModeParams(1), 0.0)
+    session.handle(StartMeasurement(), 0.0)
+    packets: list[Any] = []
+    for step in range(1, 400):
+        if step == skip_at:
+            session.skip_next(5)
+        packets += session.due(step * 0.005)
+    return packets
+
+
+def test_records_measured_ahead_are_the_records_measured_one_by_one() -> None:
+    breaks = {"beam_breaks": [(0.6, 0.7)], "hidden_leds": [(1.2, 1.3)]}
+    ahead = LookaheadProbe(0.0, **breaks)
+    plain = _session_packets(TurningProbe(0.0, **breaks), skip_at=100)
+    packets = _session_packets(ahead, skip_at=100)
+    assert packets == plain
+    assert len(packets) > 400  # records, beam-state events and the skipped ones all in
+    assert 0 < ahead.calls < 2000 / 16  # asked for many records at a time, not one by one

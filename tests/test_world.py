@@ -601,3 +601,25 @@ def test_the_paper_scenario_identifies_its_payload() -> None:
     assert np.linalg.norm(fit.payload.cog_m - truth.cog_m) < 0.3e-3
     np.testing.assert_allclose(fit.payload.F0_N, truth.F0_N, atol=0.05)
     np.testing.assert_allclose(fit.payload.M0_Nm, truth.M0_Nm, atol=0.01)
+
+
+def test_tracker_records_at_many_stamps_are_the_records_at_each() -> None:
+    sc = clean_paper()
+    tracker = dataclasses.replace(
+        sc.tracker, beam_breaks=((10.0, 10.01),), not_enough_leds=((10.02, 10.03),)
+    )
+    world = World(dataclasses.replace(paper(), tracker=tracker), start_s=0.0)
+    stamps = [9.995 + 0.001 * k for k in range(40)]
+    batch = world.tracker_measurements(stamps)
+    one_by_one = [world.tracker_measurement(t) for t in stamps]
+    assert [s for _, s in batch] == [s for _, s in one_by_one]
+    assert {s for _, s in batch} == set(TrackerStatus)
+    for (A, _), (B, _) in zip(batch, one_by_one, strict=True):
+        assert (A is None) == (B is None)
+        if A is not None and B is not None:
+            np.testing.assert_allclose(A, B, rtol=0, atol=1e-12)
+
+
+def test_a_commanded_world_tells_only_the_first_of_several_tracker_stamps() -> None:
+    world = World(commanded_cell(), start_s=0.0)
+    assert len(world.tracker_measurements([1.0, 1.001, 1.002])) == 1

@@ -1,0 +1,137 @@
+"""CPU cost of the daemon's per-sample Python path, without sockets, threads or wake-ups.
+
+What one Net F/T sample costs the pipeline thread once its datagram is read: the driver's
+decode and accounting (``NetFtDriver._decode``, ``DriverBase._process``: sequence check,
+stamping, queue), then :meth:`Pipeline.process_ft_sample` (clock model, flags, two Kalman
+filters, pose sync, gravity compensation) and the outputs as the daemon publishes them when
+one subscriber reads ``wrench/compensated``: each message built and protobuf-encoded, no
+put (``bench/e2e_bench.py`` measures the put, the wake-ups and the wire). A tracker sample
+(pose in the synchroniser) comes with every F/T sample, as the paper cell's 1000 Hz
+tracker does at Net F/T 1000 Hz.
+
+Everything runs in this thread, so ``time.thread_time`` per sample is the work alone; the
+numbers are medians over batches (the machine is shared).
+
+Usage: ``python bench/pipeline_cost.py [--samples N] [--repeats K]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import numpy as np
+
+from ftbridge.daemon.calibration import Calibration
+from ftbridge.daemon.messages import Message, encode_protobuf
+from ftbridge.daemon.pipeline import TOPIC_COMPENSATED, Pipeline, PipelineSettings
+from ftbridge.drivers.base import DriverBase, Stamped
+from ftbridge.drivers.emscon import PoseStatus, TrackerSample
+from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
+from ftbridge.drivers.netft_codec import (
+    ForceUnit,
+    RdtRecord,
+    RdtScaling,
+    TorqueUnit,
+    encode_rdt_datagram,
+    si_to_counts,
+)
+from ftbridge.estimator.frames import exp_so3, make_transform
+from ftbridge.estimator.kalman import KalmanParams
+from ftbridge.estimator.payload import PayloadParams, gravity_wrench
+
+RATE_HZ = 1000
+PERIOD_NS = 1_000_000_000 // RATE_HZ
+
+
+class EncodingSink:
+    """Encodes what a subscriber of ``wrench/compensated`` gets (and the 1 Hz status)."""
+
+    def __init__(self) -> None:
+        self.encoded = 0
+
+    def wants(self, topic: str) -> bool:
+        return topic == TOPIC_COMPENSATED
+
+    def publish(self, topic: str, sample: Message) -> None:
+        if topic == TOPIC_COMPENSATED:
+            encode_protobuf(sample)
+            self.encoded += 1
+
+
+class _Idle(DriverBase[bytes, Any]):
+    """A driver that is never read (the pipeline is fed directly)."""
+
+    def _open_transport(self) -> None: ...
+    def _read_raw(self, timeout_s: float) -> bytes | None:
+        return None
+
+    def _decode(self, raw: bytes) -> list[Any]:
+        return []
+
+    def _close_transport(self) -> None: ...
+
+
+def inputs(samples: int) -> tuple[list[bytes], list[TrackerSample], Calibration]:
+    """Datagrams and tracker samples of a payload rotating at 15 deg/s."""
+    rng = np.random.default_rng(0)
+    payload = PayloadParams(176.0, np.array([0.03, 0.01, 0.04]), np.zeros(3), np.zeros(3))
+    A_T_S = make_transform(exp_so3(np.array([0.1, 0.2, 0.3])), np.array([0.1, 0.0, 0.05]))
+    calibration = Calibration(payload, A_T_S, None, A_T_S, source="bench")
+    scaling = RdtScaling(1_000_000, 1_000_000, ForceUnit.N, TorqueUnit.N_M)
+    datagrams, tracker = [], []
+    for k in range(samples):
+        angle = np.radians(15.0) * k / RATE_HZ
+        R = exp_so3(np.array([angle, 0.3 * angle, 0.0]))
+        A_LT_S = make_transform(R, np.array([4.0, 0.0, 0.2]))
+        A_LT_T = A_LT_S @ np.linalg.inv(A_T_S)
+        tracker.append(TrackerSample(PoseStatus.OK, A_LT_T, A_LT_T[:3, 3], None))
+        wrench = gravity_wrench(payload, R) + rng.normal(0, 0.3, 6)
+        record = RdtRecord(k + 1, 10 * k, 0, si_to_counts(wrench, scaling))
+        datagrams.append(encode_rdt_datagram([record]))
+    return datagrams, tracker, calibration
+
+
+def run(samples: int, repeats: int, batch: int = 100) -> list[float]:
+    """Per-sample CPU time (us) of each batch of ``batch`` samples, over ``repeats`` runs."""
+    datagrams, tracker, calibration = inputs(samples)
+    per_sample: list[float] = []
+    for _ in range(repeats):
+        ft = NetFtDriver(NetFtConfig("127.0.0.1", ft_sequence_stride=10, calibration_source="tcp"))
+        ft._scaling = RdtScaling(1_000_000, 1_000_000, ForceUnit.N, TorqueUnit.N_M)
+        ft._configure_sequence(stride=10, counter_rate_hz=RATE_HZ * 10)
+        pipeline = Pipeline(
+            ft=ft,
+            tracker=_Idle("tracker", options=ft.config.options),
+            robot=None,
+            calibration=calibration,
+            sink=EncodingSink(),
+            settings=PipelineSettings(kalman=KalmanParams(rate_hz=float(RATE_HZ))),
+        )
+        host_ns = time.monotonic_ns()
+        for start in range(0, samples, batch):
+            cpu0 = time.thread_time_ns()
+            for k in range(start, min(start + batch, samples)):
+                t_ns = host_ns + k * PERIOD_NS
+                pipeline.add_tracker_sample(Stamped(t_ns, k, None, tracker[k]))
+                ft._process([(datagrams[k], t_ns)])
+                for stamped in ft.drain():
+                    pipeline.process_ft_sample(stamped)
+            per_sample.append((time.thread_time_ns() - cpu0) / 1e3 / batch)
+    return per_sample
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
+    parser.add_argument("--samples", type=int, default=20000)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    costs = run(args.samples, args.repeats)
+    p50, p90 = np.percentile(costs, [50, 90])
+    print(f"pipeline per sample (decode .. encode): median {p50:.1f} us, p90 {p90:.1f} us CPU")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
