@@ -12,7 +12,15 @@ true calibration) and ``bench/latency_subscriber.py`` (a zenoh subscriber of
   callback, through the daemon's receive thread, queue, pipeline and zenoh;
 - sent = the records the emulator sent between 1 s after the subscriber began listening
   and 1 s before it stopped (so nothing in flight at either edge counts as lost);
-  received = those the subscriber got; dropped = sent - received;
+  received = those the subscriber got; dropped = sent - received; ``sim_skipped`` = the
+  records due in the same window that the emulator itself never sent (it fell behind),
+  from the gaps of ``ft_sequence`` in its send log;
+- scheduling: the modes without a suffix run as the systemd unit runs the daemon, under
+  ``SCHED_FIFO`` (``[realtime] priority = 30`` in its configuration), with the subscriber
+  (a control application) at 20 and the sim (standing in for devices, whose clocks do not
+  wait for this PC) at 10, all through ``chrt``; ``_normal`` modes run all three under the
+  normal scheduler. Without permission for ``SCHED_FIFO`` every mode runs normal and the
+  results say so (``realtime``);
 - CPU (share of one core) and RSS of the daemon from ``/proc`` once a second, next to the
   sim's and the whole machine's busy share over the same seconds (the machine is shared);
 - accuracy (the 1000 Hz run): the compensated wrench against what an exact gravity
@@ -31,8 +39,10 @@ within its time budget and says which in ``results.json``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -64,18 +74,39 @@ SETTLE_S = 3.0
 WINDOW_S = 0.05
 
 
+#: SCHED_FIFO priorities of the realtime modes: daemon above subscriber above sim.
+DAEMON_PRIORITY, SUBSCRIBER_PRIORITY, SIM_PRIORITY = 30, 20, 10
+
+
 @dataclass(frozen=True)
 class Mode:
     name: str
     rate_hz: int
     rdt_mode: str  # "realtime" or "buffered"
+    fifo: bool  # SCHED_FIFO for the three processes (when allowed)
 
 
 MODES = {
-    "1000": Mode("1000", 1000, "realtime"),
-    "7000": Mode("7000", 7000, "realtime"),
-    "7000_buffered": Mode("7000_buffered", 7000, "buffered"),
+    "1000": Mode("1000", 1000, "realtime", fifo=True),
+    "7000": Mode("7000", 7000, "realtime", fifo=True),
+    "7000_buffered": Mode("7000_buffered", 7000, "buffered", fifo=True),
+    "1000_normal": Mode("1000_normal", 1000, "realtime", fifo=False),
+    "7000_normal": Mode("7000_normal", 7000, "realtime", fifo=False),
 }
+
+
+def fifo_refused() -> str | None:
+    """Why this machine will not run a process under SCHED_FIFO (None: it will)."""
+    if shutil.which("chrt") is None:
+        return "chrt (util-linux) is not installed"
+    probe = subprocess.run(
+        ["chrt", "-f", str(DAEMON_PRIORITY), "true"], capture_output=True, text=True, check=False
+    )
+    return None if probe.returncode == 0 else probe.stderr.strip() or "chrt -f failed"
+
+
+def _chrt(priority: int, fifo: bool) -> list[str]:
+    return ["chrt", "-f", str(priority)] if fifo else []
 
 
 def _wait_for(stream: Any, pattern: str, what: str, seen: list[str]) -> re.Match[str]:
@@ -98,14 +129,15 @@ def _stop(process: subprocess.Popen[str]) -> tuple[str, str]:
 
 
 def start_sim(
-    rate_hz: int, send_log: Path | None, duration_s: float
+    rate_hz: int, send_log: Path | None, duration_s: float, *, fifo: bool = False
 ) -> tuple[subprocess.Popen[str], World, list[str]]:
     """``ftbridge sim`` of the paper scenario's free rotation, once it is ready; the world
     rebuilt here on the sim's clock origin; the lines it printed."""
     log_args = ["--send-log", str(send_log)] if send_log is not None else []
     sim = subprocess.Popen(
         [
-            FTBRIDGE, "sim", "--seed", str(SEED), "--start-at", str(START_AT_S),
+            *_chrt(SIM_PRIORITY, fifo), FTBRIDGE, "sim",
+            "--seed", str(SEED), "--start-at", str(START_AT_S),
             "--netft-rate", str(rate_hz), "--duration", str(duration_s), *log_args,
         ],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -166,6 +198,8 @@ host = "{ports["host"]}"
 port = {ports["emscon"]}
 [robot]
 enabled = false
+[realtime]
+priority = {DAEMON_PRIORITY if mode.fifo else 0}
 """
     )
     return path
@@ -220,11 +254,21 @@ def accuracy(world: World, received: dict[str, np.ndarray], rate_hz: int) -> dic
     }
 
 
+def sim_skipped(ft_sequence: np.ndarray) -> int:
+    """Records missing between the first and the last ``ft_sequence`` sent (the stride is
+    the most common step; the counter wraps at 2**32)."""
+    if ft_sequence.size < 2:
+        return 0
+    steps = np.diff(np.sort(ft_sequence.astype(np.int64))) % 2**32
+    stride = int(np.bincount(steps).argmax()) or 1
+    return int(steps.sum() // stride + 1 - ft_sequence.size)
+
+
 def run_mode(mode: Mode, duration_s: float, folder: Path, with_accuracy: bool) -> dict[str, Any]:
     """One three-process run; the measurements of :mod:`e2e_bench` for ``mode``."""
     send_log = folder / "send.npz"
     received_path = folder / "received.npz"
-    sim, world, sim_lines = start_sim(mode.rate_hz, send_log, duration_s + 120)
+    sim, world, sim_lines = start_sim(mode.rate_hz, send_log, duration_s + 120, fifo=mode.fifo)
     daemon: subprocess.Popen[str] | None = None
     try:
         config = _config(folder, world, sim_lines, mode)
@@ -237,7 +281,10 @@ def run_mode(mode: Mode, duration_s: float, folder: Path, with_accuracy: bool) -
             daemon.stderr, r"on (tcp/127\.0\.0\.1:\d+)", "ftbridge run", daemon_lines
         ).group(1)
         subscriber = subprocess.Popen(
-            [sys.executable, str(SUBSCRIBER), endpoint, str(duration_s), str(received_path)],
+            [
+                *_chrt(SUBSCRIBER_PRIORITY, mode.fifo), sys.executable, str(SUBSCRIBER),
+                endpoint, str(duration_s), str(received_path),
+            ],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
         _wait_for(subscriber.stdout, r"^listening", "the subscriber", [])
@@ -280,6 +327,8 @@ def run_mode(mode: Mode, duration_s: float, folder: Path, with_accuracy: bool) -
         "sent": int(in_window.sum()),
         "received": int(got.sum()),
         "dropped": int(in_window.sum() - got.sum()),
+        "sim_skipped": sim_skipped(sent_log["ft_sequence"][in_window]),
+        "realtime": mode.fifo,
         "latency_ms": _percentiles_ms(latency[got]),
         "cpu_pct": _summary(sampler.cpu_pct.get("daemon", [])).get("median", float("nan")),
         "rss_mb": _summary(sampler.rss.get("daemon", [])).get("max", float("nan")),
@@ -299,11 +348,20 @@ def run_mode(mode: Mode, duration_s: float, folder: Path, with_accuracy: bool) -
 
 
 def run(duration_s: float, modes: list[str]) -> dict[str, Any]:
+    """Every mode in ``modes``; the realtime ones run normal when SCHED_FIFO is refused."""
+    refused = fifo_refused()
+    if refused is not None:
+        print(f"e2e: SCHED_FIFO refused ({refused}): every mode runs normal", file=sys.stderr)
     results: dict[str, Any] = {}
     for name in modes:
+        mode = MODES[name]
+        if refused is not None:
+            mode = dataclasses.replace(mode, fifo=False)
         print(f"e2e {name}: {duration_s:g} s ...", file=sys.stderr, flush=True)
         with tempfile.TemporaryDirectory(prefix=f"ftbridge-bench-{name}-") as folder:
-            results[name] = run_mode(MODES[name], duration_s, Path(folder), name == "1000")
+            results[name] = run_mode(mode, duration_s, Path(folder), name == "1000")
+        if refused is not None:
+            results[name]["realtime_refused"] = refused
         r = results[name]
         print(
             f"e2e {name}: sent {r['sent']} received {r['received']} dropped {r['dropped']}, "

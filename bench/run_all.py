@@ -98,14 +98,22 @@ def markdown(results: dict[str, Any]) -> str:
         "",
         "## Daemon end to end (sim, run and a subscriber: three processes)",
         "",
-        "| mode | sent | received | dropped | latency p50 / p99 / p99.9 / max (ms) "
+        "Scheduler: *fifo* is how the systemd unit runs the daemon (`[realtime] priority = 30`,"
+        " SCHED_FIFO), with the subscriber at 20 and the sim at 10 (`chrt`); *normal* runs all"
+        " three under the normal scheduler. Sim skipped: records due in the counted window"
+        " that the sim itself never sent (it fell behind).",
+        "",
+        "| mode | scheduler | sent | received | dropped | sim skipped "
+        "| latency p50 / p99 / p99.9 / max (ms) "
         "| daemon CPU (% of a core, median) | daemon RSS (MB, max) | sim CPU (%) |",
-        "|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results["e2e"].items():
         lat = r["latency_ms"]
+        scheduler = "fifo" if r.get("realtime") else "normal"
         lines.append(
-            f"| {name} | {r['sent']} | {r['received']} | {r['dropped']} | "
+            f"| {name} | {scheduler} | {r['sent']} | {r['received']} | {r['dropped']} | "
+            f"{r.get('sim_skipped', '?')} | "
             f"{lat['p50']:.3f} / {lat['p99']:.3f} / {lat['p999']:.3f} / {lat['max']:.3f} | "
             f"{r['cpu_pct']:.1f} | {r['rss_mb']:.0f} | "
             f"{r['cpu_pct_sim'].get('median', float('nan')):.1f} |"
@@ -117,8 +125,9 @@ def markdown(results: dict[str, Any]) -> str:
         lines.append(
             f"- {name}, over each process's whole run (not only the counted window): the "
             f"daemon's driver saw {counters['gaps']} sequence gaps (records it never got, "
-            f"the sim's late ones included: the sim, starved, skipped "
-            f"{late.group(1) if late else '?'} records it was too late to send) and dropped "
+            f"the sim's late ones included: the sim skipped "
+            f"{late.group(1) if late else '?'} records it was too late to send, "
+            f"{r.get('sim_skipped', '?')} of them in the counted window) and dropped "
             f"{counters['dropped']} from its full queue (its pipeline fell behind)."
         )
     a = results["accuracy"]

@@ -153,6 +153,19 @@ class SyncSection:
 
 
 @dataclass(frozen=True)
+class RealtimeSection:
+    """``[realtime]``: how the pipeline thread is scheduled."""
+
+    #: ``SCHED_FIFO`` priority of the pipeline thread, 1 to 99; 0 keeps the normal
+    #: scheduler. The systemd units allow up to 50 (``LimitRTPRIO=50``).
+    priority: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.priority <= 99:
+            raise ValueError(f"priority must be 0 (off) to 99, got {self.priority}")
+
+
+@dataclass(frozen=True)
 class RecordSection:
     """``[record]``: MCAP recording of every input and output; off while ``dir`` is empty."""
 
@@ -269,6 +282,7 @@ class Config:
     tracker: TrackerSection = field(default_factory=TrackerSection)
     robot: RobotSection = field(default_factory=RobotSection)
     sync: SyncSection = field(default_factory=SyncSection)
+    realtime: RealtimeSection = field(default_factory=RealtimeSection)
     record: RecordSection = field(default_factory=RecordSection)
     services: ServicesSection = field(default_factory=ServicesSection)
     calibrate: CalibrateSection = field(default_factory=CalibrateSection)

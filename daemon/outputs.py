@@ -81,6 +81,12 @@ class ZenohOutputs:
         except Exception:  # a closed session during shutdown: count, never crash the pipeline
             self.publish_errors += 1
 
+    def wants(self, topic: str) -> bool:
+        """Whether :meth:`publish` would put a sample on ``topic``: a subscriber matches, or
+        the topic's publisher is not declared yet (the first sample declares it)."""
+        publication = self._publishers.get(topic)
+        return publication is None or publication.matching
+
     def matched(self, topic: str) -> bool:
         """Whether a subscriber matches ``ftbridge/<cell>/<topic>`` (False before the first
         sample on it declared its publisher)."""

@@ -83,6 +83,11 @@ class OutputSink(Protocol):
         """Send ``sample`` on ``topic`` (relative to the cell's key prefix)."""
         ...
 
+    def wants(self, topic: str) -> bool:
+        """Whether a sample on ``topic`` would go anywhere now (a subscriber matches); the
+        pipeline builds the message only then, or when it records."""
+        ...
+
 
 class SampleRecorder(Protocol):
     """The part of :class:`~ftbridge.daemon.recorder.Recorder` the pipeline uses."""
@@ -513,6 +518,8 @@ class Pipeline:
             )
 
     def _publish_pose(self, sample: SensorPose) -> None:
+        if self._recorder is None and not self._sink.wants(TOPIC_POSE):
+            return
         self._sink.publish(TOPIC_POSE, sample)
         if self._recorder is not None:
             self._recorder.record(TOPIC_POSE, sample, log_time_ns=sample.t_ns)
@@ -527,6 +534,8 @@ class Pipeline:
         source: PoseSource,
         flags: frozenset[Flag],
     ) -> None:
+        if self._recorder is None and not self._sink.wants(topic):
+            return
         fx, fy, fz, tx, ty, tz = wrench.tolist()
         sample = WrenchSample(
             seq, t_ns, utc_ns, "sensor", (fx, fy, fz), (tx, ty, tz), source, flags, self._sensor_seq

@@ -241,6 +241,9 @@ class _ReplayOutputs:
         self._sink = sink
         self.counts: dict[str, int] = {}
 
+    def wants(self, topic: str) -> bool:
+        return True  # the output recording holds every topic
+
     def publish(self, topic: str, sample: Message) -> None:
         if isinstance(sample, WrenchSample | SensorPose):
             # utc_ns = t_ns + the recording's offset (the pipeline's own comes from the clock)

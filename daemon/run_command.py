@@ -25,6 +25,7 @@ from ftbridge.daemon.config import Config
 from ftbridge.daemon.history import SampleHistory
 from ftbridge.daemon.outputs import ZenohOutputs
 from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
+from ftbridge.daemon.realtime import enter_fifo
 from ftbridge.daemon.recorder import DAEMON_CHANNELS, Recorder, RecorderOptions
 from ftbridge.daemon.services import Services
 from ftbridge.daemon.sync import SyncConfig
@@ -207,6 +208,10 @@ def run_daemon(
         Where one-line events go (stderr by default).
     """
     log = sys.stderr if log is None else log
+    # Before any thread starts, so that every thread of the daemon inherits it.
+    refused = enter_fifo(config.realtime.priority)
+    if refused is not None:
+        print(f"ftbridge run: {refused}", file=log, flush=True)
     store = CalibrationStore(config.state.dir)
     calibration = load_calibration(store, log)
     ft = build_ft_driver(config)

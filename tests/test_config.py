@@ -68,6 +68,8 @@ def test_every_fault_is_reported_with_its_key() -> None:
         ("[state]\ndir = 5", "state.dir: expected a path string"),
         ("[nonsense]\n", "nonsense: unknown key"),
         ("[services]\nidentify_history_s = 0", "services: identify_history_s must be a positive"),
+        ("[realtime]\npriority = 100", "realtime: priority must be 0 (off) to 99, got 100"),
+        ("[realtime]\npriority = 2.5", "realtime.priority: expected an integer"),
         ("[cell\n", "not valid TOML"),
     ],
 )

@@ -188,6 +188,9 @@ def test_without_a_calibration_the_assumed_frames_are_stored_with_the_payload() 
 
 
 class NoSink:
+    def wants(self, topic: str) -> bool:
+        return False
+
     def publish(self, topic: str, sample: Message) -> None:
         pass
 

@@ -39,6 +39,9 @@ class ListSink:
     def __init__(self) -> None:
         self.raw: list[WrenchSample] = []
 
+    def wants(self, topic: str) -> bool:
+        return True
+
     def publish(self, topic: str, sample: Message) -> None:
         if topic == TOPIC_RAW:
             assert isinstance(sample, WrenchSample)

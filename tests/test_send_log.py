@@ -154,6 +154,9 @@ class ListSink:
     def __init__(self) -> None:
         self.published: list[tuple[str, Message]] = []
 
+    def wants(self, topic: str) -> bool:
+        return True
+
     def publish(self, topic: str, sample: Message) -> None:
         self.published.append((topic, sample))
 

@@ -315,8 +315,14 @@ def with_zenoh_example(name: str) -> Config:
 def test_the_example_config_loads_with_the_defaults_spelled_out() -> None:
     config = load_config(EXAMPLE_CONFIG)
     defaults = Config()
-    for section in (f for f in vars(defaults) if f != "zenoh"):
+    for section in (f for f in vars(defaults) if f not in ("zenoh", "realtime")):
         assert getattr(config, section) == getattr(defaults, section), section
+    # The one deliberate difference: the service runs under SCHED_FIFO, within its units'
+    # LimitRTPRIO (the daemon alone, outside systemd, keeps the normal scheduler).
+    assert defaults.realtime.priority == 0
+    for name in UNIT_NAMES:
+        limit = int(value(read_unit(SYSTEMD / name), "Service", "LimitRTPRIO"))
+        assert 0 < config.realtime.priority <= limit, name
     # The active [zenoh] table is exactly the daemon's own defaults.
     expected = {**SAFE_DEFAULTS, "listen/endpoints": [DEFAULT_LISTEN]}
     assert zenoh_paths(config.zenoh) == expected

@@ -1,0 +1,39 @@
+"""Realtime scheduling of the daemon (``[realtime] priority``).
+
+Under ``SCHED_FIFO`` the daemon's threads run as soon as input wakes them, ahead of every
+thread of the normal scheduler, instead of waiting for a turn on a busy machine. The policy
+is set on the thread that starts the daemon before it starts any other, so every thread
+inherits it: the pipeline thread, and zenoh's, which take each sample on to the network
+(with the pipeline thread alone under ``SCHED_FIFO`` the p99 latency was about 0.2 ms
+higher: README, Performance). The daemon's threads sleep in ``poll`` and ``epoll`` between
+samples and never spin; the kernel's realtime throttling
+(``/proc/sys/kernel/sched_rt_runtime_us``, 95 % by default) bounds them all the same.
+"""
+
+from __future__ import annotations
+
+import os
+
+
+def enter_fifo(priority: int) -> str | None:
+    """Put the calling thread under ``SCHED_FIFO`` at ``priority`` (0: leave it as it is);
+    threads it starts afterwards inherit the policy.
+
+    Returns
+    -------
+    str or None
+        None when done (or nothing asked); otherwise why the kernel refused, as a line for
+        the log: the daemon then runs under the normal scheduler.
+    """
+    if priority == 0:
+        return None
+    try:
+        # pid 0 is the calling thread (a Linux task), not the whole process
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as err:
+        return (
+            f"[realtime] priority {priority} refused ({err.strerror}): running under the "
+            "normal scheduler; allow it with LimitRTPRIO (the systemd units do) or set "
+            "priority = 0"
+        )
+    return None
