@@ -255,12 +255,13 @@ def accuracy(world: World, received: dict[str, np.ndarray], rate_hz: int) -> dic
 
 
 def sim_skipped(ft_sequence: np.ndarray) -> int:
-    """Records missing between the first and the last ``ft_sequence`` sent (the stride is
-    the most common step; the counter wraps at 2**32)."""
+    """Records missing between the first and the last ``ft_sequence`` sent, in the order
+    sent (the stride is the most common step; the counter wraps at 2**32)."""
     if ft_sequence.size < 2:
         return 0
-    steps = np.diff(np.sort(ft_sequence.astype(np.int64))) % 2**32
-    stride = int(np.bincount(steps).argmax()) or 1
+    steps = np.mod(np.diff(ft_sequence.astype(np.int64)), 1 << 32)
+    values, counts = np.unique(steps, return_counts=True)
+    stride = int(values[counts.argmax()]) or 1
     return int(steps.sum() // stride + 1 - ft_sequence.size)
 
 
