@@ -25,7 +25,8 @@ true calibration) and ``bench/latency_subscriber.py`` (a zenoh subscriber of
   sim's and the whole machine's busy share over the same seconds (the machine is shared);
 - accuracy (the 1000 Hz run): the compensated wrench against what an exact gravity
   compensator leaves of the true load (the inertial load of the motion, which the paper's
-  model does not remove), averaged over 50 ms windows, after the filter's first 3 s;
+  model does not remove), averaged over 50 ms windows, after the filter's first 3 s and
+  before the scenario's end (a 60 s run outlasts its free rotation by a few seconds);
   samples flagged ``pose_stale`` are counted and left out.
 
 Usage::
@@ -224,7 +225,11 @@ def accuracy(world: World, received: dict[str, np.ndarray], rate_hz: int) -> dic
     t_ns = received["t_ns"]
     order = np.argsort(t_ns)
     t_ns = t_ns[order]
-    keep = (t_ns - t_ns[0] > SETTLE_S * 1e9) & ~received["stale"][order]
+    # The free rotation ends with the scenario (its last 60 s): a longer run's tail, where
+    # the tool stops, is left out (the filter's lag behind the stop is not the model's).
+    end_s = world.duration_s if world.duration_s is not None else np.inf
+    in_scenario = np.array([world.to_world_time(t / 1e9) < end_s for t in t_ns], dtype=bool)
+    keep = (t_ns - t_ns[0] > SETTLE_S * 1e9) & ~received["stale"][order] & in_scenario
     force = received["force"][order][keep]
     torque = received["torque"][order][keep]
     times = t_ns[keep]
@@ -251,6 +256,7 @@ def accuracy(world: World, received: dict[str, np.ndarray], rate_hz: int) -> dic
         "windows": int(windows),
         "samples": int(times.size),
         "stale_samples_left_out": stale,
+        "samples_after_the_scenario_left_out": int((~in_scenario).sum()),
     }
 
 

@@ -10,9 +10,11 @@ put (``bench/e2e_bench.py`` measures the put, the wake-ups and the wire). A trac
 tracker does at Net F/T 1000 Hz.
 
 Everything runs in this thread, so ``time.thread_time`` per sample is the work alone; the
-numbers are medians over batches (the machine is shared).
+numbers are medians over batches (the machine is shared). With ``--gap-ms`` the thread
+sleeps that long before each sample, as the daemon's does between datagrams at 1000 Hz,
+and each sample is timed alone: the same work on caches the sleep left cold.
 
-Usage: ``python bench/pipeline_cost.py [--samples N] [--repeats K]``
+Usage: ``python bench/pipeline_cost.py [--samples N] [--repeats K] [--gap-ms MS]``
 """
 
 from __future__ import annotations
@@ -93,8 +95,11 @@ def inputs(samples: int) -> tuple[list[bytes], list[TrackerSample], Calibration]
     return datagrams, tracker, calibration
 
 
-def run(samples: int, repeats: int, batch: int = 100) -> list[float]:
-    """Per-sample CPU time (us) of each batch of ``batch`` samples, over ``repeats`` runs."""
+def run(samples: int, repeats: int, batch: int = 100, gap_s: float = 0.0) -> list[float]:
+    """Per-sample CPU time (us) of each batch of ``batch`` samples, over ``repeats`` runs;
+    with ``gap_s`` a sleep before each sample, each timed alone (batches of one)."""
+    if gap_s > 0:
+        batch = 1
     datagrams, tracker, calibration = inputs(samples)
     per_sample: list[float] = []
     for _ in range(repeats):
@@ -111,6 +116,8 @@ def run(samples: int, repeats: int, batch: int = 100) -> list[float]:
         )
         host_ns = time.monotonic_ns()
         for start in range(0, samples, batch):
+            if gap_s > 0:
+                time.sleep(gap_s)
             cpu0 = time.thread_time_ns()
             for k in range(start, min(start + batch, samples)):
                 t_ns = host_ns + k * PERIOD_NS
@@ -126,11 +133,20 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
     parser.add_argument("--samples", type=int, default=20000)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--gap-ms", type=float, default=0.0, help="sleep before each sample")
     args = parser.parse_args()
-    costs = run(args.samples, args.repeats)
-    p50, p90 = np.percentile(costs, [50, 90])
-    print(f"pipeline per sample (decode .. encode): median {p50:.1f} us, p90 {p90:.1f} us CPU")
+    result = measure(args.samples, args.repeats, args.gap_ms / 1e3)
+    print(
+        f"pipeline per sample (decode .. encode): median {result['median_us']:.1f} us, "
+        f"p90 {result['p90_us']:.1f} us CPU"
+    )
     return 0
+
+
+def measure(samples: int, repeats: int, gap_s: float = 0.0) -> dict[str, float]:
+    """Median and p90 of :func:`run`, in microseconds of CPU per sample."""
+    p50, p90 = np.percentile(run(samples, repeats, gap_s=gap_s), [50, 90]).tolist()
+    return {"median_us": p50, "p90_us": p90, "samples": samples, "repeats": repeats}
 
 
 if __name__ == "__main__":

@@ -1,34 +1,30 @@
-"""Profile the daemon's per-sample path: the pipeline thread and the Net F/T receive thread.
+"""Profile the daemon's per-sample path: the pipeline thread, which reads every input.
 
 ``ftbridge sim`` (paper scenario, free rotation) runs as its own process, as in
 :mod:`e2e_bench`; the daemon's parts run in this process, as ``ftbridge run`` wires them: the
-real ``NetFtDriver`` and ``EmsconDriver``, the ``Pipeline`` with the scenario's true
-calibration, publishing through ``ZenohOutputs`` on a zenoh session (loopback, no
-subscriber). The pipeline loop runs on the main thread under pyinstrument; the receive
-threads (Net F/T and emScon) run under cProfile (pyinstrument samples one thread only), by
-wrapping the driver base's receive loop in this script.
+real ``NetFtDriver`` and ``EmsconDriver`` started without receive threads (the pipeline
+waits for both sockets at once, :mod:`ftbridge.daemon.input_wait`), the ``Pipeline`` with
+the scenario's true calibration, publishing through ``ZenohOutputs`` on a zenoh session
+(loopback; a subscriber of ``wrench/compensated`` in this process with ``--subscribe``).
+The pipeline loop runs on the main thread, first unprofiled (its CPU time per sample: the
+figure the README's before/after tables quote), then as long again under pyinstrument.
 
 Usage::
 
     pip install pyinstrument     # not a dependency of the package
-    python bench/profile_pipeline.py [--rate 7000] [--seconds 10] [--html out.html]
+    python bench/profile_pipeline.py [--rate 7000] [--seconds 10] [--subscribe] [--html out.html]
 
-Runs the pipeline ``--seconds`` unprofiled (its thread's CPU time per sample: the figure
-the README's before/after table quotes), then as long again under the profilers; prints
-pyinstrument's tree of the pipeline thread, cProfile's top functions (by own time) of the
-receive thread, and both phases' throughput and CPU time per sample.
+Prints pyinstrument's tree, every thread's CPU share over the unprofiled run, and both
+phases' throughput and CPU time per sample.
 """
 
 from __future__ import annotations
 
 import argparse
-import cProfile
-import pstats
 import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
 
 from e2e_bench import _stop, sim_ports, start_sim
 from proc_stats import CLK_TCK, cpu_ticks
@@ -36,29 +32,10 @@ from proc_stats import CLK_TCK, cpu_ticks
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.outputs import ZenohOutputs
 from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
-from ftbridge.daemon.zenoh_session import open_session
-from ftbridge.drivers import base
+from ftbridge.daemon.zenoh_session import listen_locators, open_session
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.estimator.kalman import KalmanParams
-
-_receive_profiles: dict[str, cProfile.Profile] = {}
-#: Driver name -> native thread id of its receive thread (for its CPU time in /proc).
-_receive_threads: dict[str, int] = {}
-_original_loop = base._receive_loop
-
-
-def _profiled_receive_loop(ref: Any, stop: threading.Event) -> None:
-    driver = ref()
-    name = driver.health().name if driver is not None else "?"
-    del driver
-    _receive_threads[name] = threading.get_native_id()
-    profile = _receive_profiles.setdefault(name, cProfile.Profile())
-    profile.enable()
-    try:
-        _original_loop(ref, stop)
-    finally:
-        profile.disable()
 
 
 def _thread_ticks() -> dict[int, tuple[str, int]]:
@@ -81,18 +58,25 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--mode", choices=("realtime", "buffered"), default="realtime")
     parser.add_argument("--html", type=Path, help="also write pyinstrument's HTML here")
+    parser.add_argument(
+        "--subscribe", action="store_true", help="a subscriber of wrench/compensated (its puts)"
+    )
     args = parser.parse_args()
     try:
         from pyinstrument import Profiler
     except ImportError:
         sys.exit('pyinstrument is not installed: pip install ".[dev]"')
 
-    base._receive_loop = _profiled_receive_loop  # before any driver starts its thread
     sim, world, lines = start_sim(args.rate, None, args.seconds + 60)
     ports = sim_ports(lines)
     truth = world.truth
     calibration = Calibration(truth.payload, truth.A_F_S, truth.A_LT_B, truth.A_T_S, source="truth")
     session = open_session({}, "tcp/127.0.0.1:0")
+    listener = None
+    if args.subscribe:  # a second session, as a subscriber process would have
+        endpoint = listen_locators(session)[0]
+        listener = open_session({"connect": {"endpoints": [endpoint]}, "listen": {"endpoints": []}})
+        listener.declare_subscriber("ftbridge/*/wrench/compensated", lambda sample: None)
     try:
         host = ports["host"]
         ft = NetFtDriver(
@@ -101,6 +85,8 @@ def main() -> int:
         tracker = EmsconDriver(EmsconConfig(host, port=ports["emscon"]))
         outputs = ZenohOutputs(session, "profile", "protobuf")
         settings = PipelineSettings(kalman=KalmanParams(rate_hz=float(args.rate)))
+        tracker.start(receive_thread=False)
+        ft.start(receive_thread=False)
         with tracker, ft:
             pipeline = Pipeline(
                 ft=ft,
@@ -135,16 +121,14 @@ def main() -> int:
             health = ft.health()
         outputs.close()
     finally:
+        if listener is not None:
+            listener.close()  # type: ignore[no-untyped-call]
         session.close()  # type: ignore[no-untyped-call]
         _stop(sim)
     print(profiler.output_text(unicode=False, color=False, show_all=False))
     if args.html:
         args.html.write_text(profiler.output_html())
-    for name, profile in _receive_profiles.items():
-        print(f"--- receive thread of {name} (cProfile, own time) ---")
-        pstats.Stats(profile).sort_stats("tottime").print_stats(12)
-    names = {tid: name for name, tid in _receive_threads.items()}
-    names[threading.get_native_id()] = "pipeline (main)"
+    names = {threading.get_native_id(): "pipeline (main)"}
     print("unprofiled CPU per thread, % of one core:")
     for tid, (comm, ticks) in sorted(threads1.items()):
         share = 100.0 * (ticks - threads0.get(tid, (comm, 0))[1]) / CLK_TCK / plain_wall_s

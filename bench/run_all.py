@@ -5,7 +5,8 @@ What ``make bench`` and ``ftbridge bench`` run (from the repository root):
 1. ``e2e_bench``: the daemon end to end at Net F/T 1000 Hz and 7000 Hz (real-time and
    buffered RDT), three processes; the accuracy figures come from the 1000 Hz run;
 2. ``estimator_bench``: per-sample cost of sync + compensation + filter against filterpy
-   and scipy, on the same data;
+   and scipy, on the same data; ``pipeline_cost``: the daemon's whole per-sample Python
+   path without sockets, back to back and after a 1 ms sleep;
 3. ``scaling_bench``: identification, hand-eye (and ``analyze`` when present) against the
    data size.
 
@@ -33,6 +34,7 @@ from typing import Any
 
 import e2e_bench
 import estimator_bench
+import pipeline_cost
 import scaling_bench
 
 #: The issue's targets, checked (not asserted) in the table.
@@ -150,6 +152,7 @@ def markdown(results: dict[str, Any]) -> str:
         "Compensated wrench against what an exact gravity compensator leaves of the true load,"
         " 50 ms window means, after the filter's first 3 s"
         f" ({a['windows']} windows; {a['stale_samples_left_out']} samples flagged pose_stale"
+        f" and {a.get('samples_after_the_scenario_left_out', 0)} after the scenario's end"
         " left out):",
         "",
         "| force RMS (N) | force max (N) | torque RMS (N*m) | torque max (N*m) |",
@@ -169,6 +172,19 @@ def markdown(results: dict[str, Any]) -> str:
         f"Speed-up against filterpy + scipy (medians, same run): "
         f"**{e['speedup_vs_filterpy']:.0f}x**; outputs agree to "
         f"{e['max_abs_difference_sync']:.1e}.",
+        "",
+        "## The daemon's per-sample Python path, without sockets (`bench/pipeline_cost.py`)",
+        "",
+        "Decode and accounting of one RDT datagram, the pipeline (clock, flags, two filters,"
+        " pose sync, compensation) with one tracker sample, and the encoding of the"
+        " compensated wrench; CPU time of this thread:",
+        "",
+        "| | median (us) | p90 (us) |",
+        "|---|---|---|",
+        *(
+            f"| {name.replace('_', ' ')} | {c['median_us']:.1f} | {c['p90_us']:.1f} |"
+            for name, c in results.get("pipeline_cost", {}).items()
+        ),
         "",
         "## Scaling",
         "",
@@ -217,6 +233,11 @@ def main() -> int:
     e2e = e2e_bench.run(duration, list(e2e_bench.MODES))
     print("estimator ...", file=sys.stderr, flush=True)
     estimator = _estimator(args.estimator_samples)
+    print("pipeline cost ...", file=sys.stderr, flush=True)
+    cost = {
+        "back_to_back": pipeline_cost.measure(10_000, 3),
+        "after_1ms_sleep": pipeline_cost.measure(3_000, 1, gap_s=0.001),
+    }
     print("scaling ...", file=sys.stderr, flush=True)
     scaling = scaling_bench.run(1_000_000, 1000, repeats=2)
     accuracy = e2e["1000"].pop("accuracy")
@@ -224,6 +245,7 @@ def main() -> int:
     results: dict[str, Any] = {
         "e2e": e2e,
         "estimator": estimator,
+        "pipeline_cost": cost,
         "scaling": scaling,
         "accuracy": accuracy,
         "settings": {
