@@ -26,7 +26,7 @@ true calibration) and ``bench/latency_subscriber.py`` (a zenoh subscriber of
 - accuracy (the 1000 Hz run): the compensated wrench against what an exact gravity
   compensator leaves of the true load (the inertial load of the motion, which the paper's
   model does not remove), averaged over 50 ms windows, after the filter's first 3 s and
-  before the scenario's end (a 60 s run outlasts its free rotation by a few seconds);
+  before the free rotation ramps down at the scenario's end (a 60 s run reaches it);
   samples flagged ``pose_stale`` are counted and left out.
 
 Usage::
@@ -58,7 +58,7 @@ from proc_stats import CpuSampler
 
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.estimator.payload import gravity_wrench
-from ftbridge.sim_devices.scenario import load_scenario
+from ftbridge.sim_devices.scenario import ScriptedTrajectory, WaveSegment, load_scenario
 from ftbridge.sim_devices.send_log import join_latencies, read_send_log
 from ftbridge.sim_devices.world import World
 
@@ -220,14 +220,25 @@ def _summary(values: list[float]) -> dict[str, float]:
     return {"median": p50, "p90": p90, "max": max(values)}
 
 
+def _steady_rotation_end_s(world: World) -> float:
+    """World time where the scenario's closing free rotation starts to ramp down."""
+    trajectory = world.scenario.trajectory
+    if world.duration_s is None or not isinstance(trajectory, ScriptedTrajectory):
+        return float("inf")
+    last = trajectory.segments[-1]
+    return world.duration_s - (last.ramp_s if isinstance(last, WaveSegment) else 0.0)
+
+
 def accuracy(world: World, received: dict[str, np.ndarray], rate_hz: int) -> dict[str, Any]:
     """Compensated wrench against what an exact gravity compensator leaves, 50 ms windows."""
     t_ns = received["t_ns"]
     order = np.argsort(t_ns)
     t_ns = t_ns[order]
-    # The free rotation ends with the scenario (its last 60 s): a longer run's tail, where
-    # the tool stops, is left out (the filter's lag behind the stop is not the model's).
-    end_s = world.duration_s if world.duration_s is not None else np.inf
+    # The free rotation is the scenario's last 60 s and ramps down over its last ramp_s:
+    # the tail of a 60 s run, where the tool slows to a stop, is left out -- the paper's
+    # slow filter lags the changing inertial load there by up to about 1 N, which is the
+    # filter's delay, not the gravity model's error.
+    end_s = _steady_rotation_end_s(world)
     in_scenario = np.array([world.to_world_time(t / 1e9) < end_s for t in t_ns], dtype=bool)
     keep = (t_ns - t_ns[0] > SETTLE_S * 1e9) & ~received["stale"][order] & in_scenario
     force = received["force"][order][keep]
@@ -256,7 +267,7 @@ def accuracy(world: World, received: dict[str, np.ndarray], rate_hz: int) -> dic
         "windows": int(windows),
         "samples": int(times.size),
         "stale_samples_left_out": stale,
-        "samples_after_the_scenario_left_out": int((~in_scenario).sum()),
+        "samples_after_the_steady_rotation_left_out": int((~in_scenario).sum()),
     }
 
 

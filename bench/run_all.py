@@ -152,8 +152,8 @@ def markdown(results: dict[str, Any]) -> str:
         "Compensated wrench against what an exact gravity compensator leaves of the true load,"
         " 50 ms window means, after the filter's first 3 s"
         f" ({a['windows']} windows; {a['stale_samples_left_out']} samples flagged pose_stale"
-        f" and {a.get('samples_after_the_scenario_left_out', 0)} after the scenario's end"
-        " left out):",
+        f" and {a.get('samples_after_the_steady_rotation_left_out', 0)} from where the free"
+        " rotation ramps down to a stop, left out):",
         "",
         "| force RMS (N) | force max (N) | torque RMS (N*m) | torque max (N*m) |",
         "|---|---|---|---|",
