@@ -4,9 +4,8 @@ Under ``SCHED_FIFO`` the daemon's threads run as soon as input wakes them, ahead
 thread of the normal scheduler, instead of waiting for a turn on a busy machine. The policy
 is set on the thread that starts the daemon before it starts any other, so every thread
 inherits it: the pipeline thread, and zenoh's, which take each sample on to the network
-(with the pipeline thread alone under ``SCHED_FIFO`` the p99 latency was about 0.2 ms
-higher: README, Performance). The daemon's threads sleep in ``poll`` and ``epoll`` between
-samples and never spin; the kernel's realtime throttling
+(README, Performance, has the measurements). The daemon's threads sleep in ``poll`` and
+``epoll`` between samples and never spin; the kernel's realtime throttling
 (``/proc/sys/kernel/sched_rt_runtime_us``, 95 % by default) bounds them all the same.
 """
 
