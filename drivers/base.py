@@ -435,10 +435,6 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
     malformed_input_errors: ClassVar[tuple[type[Exception], ...]] = ()
     #: Exceptions from the transport hooks that trigger a reconnect.
     transport_errors: ClassVar[tuple[type[Exception], ...]] = (OSError, DriverError)
-    #: Whether :meth:`fileno` names the descriptor input arrives on, so that one consumer
-    #: thread can read several drivers started without a receive thread and wait for all of
-    #: them in one ``poll`` (the daemon's pipeline thread does).
-    pollable: ClassVar[bool] = False
 
     def __init__(self, name: str, *, options: DriverOptions, sequence_modulus: int = 2**32) -> None:
         self._name = name
@@ -597,16 +593,6 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
                 if wait_s <= 0:
                     return None
             self._pull_step(wait_s)
-
-    @property
-    def pulled(self) -> bool:
-        """True when started without a receive thread: :meth:`recv` and :meth:`drain` read."""
-        return self._pull
-
-    def fileno(self) -> int | None:
-        """The descriptor that turns readable when input waits (:attr:`pollable` drivers);
-        None while the transport is not open, and always for the others."""
-        return None
 
     def drain(self) -> list[Stamped[PayloadT]]:
         """Every unread sample, oldest first, without waiting."""

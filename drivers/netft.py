@@ -288,7 +288,6 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
     """
 
     malformed_input_errors = (NetFtCodecError,)
-    pollable = True
 
     def __init__(self, config: NetFtConfig) -> None:
         super().__init__(
@@ -379,10 +378,6 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
                 raise DriverError(f"{self._name}: sending a request failed: {err}") from err
 
     # --- DriverBase hooks ------------------------------------------------------------
-
-    def fileno(self) -> int | None:
-        sock = self._sock
-        return None if sock is None else sock.fileno()
 
     def _read_device_calibration(self) -> None:
         c = self._config
