@@ -1,9 +1,9 @@
-"""Profile the daemon's per-sample path: the pipeline thread, which reads the F/T socket.
+"""Profile the daemon's per-sample path: the pipeline thread, which reads every input.
 
 ``ftbridge sim`` (paper scenario, free rotation) runs as its own process, as in
 :mod:`e2e_bench`; the daemon's parts run in this process, as ``ftbridge run`` wires them: the
-real ``NetFtDriver`` without a receive thread (the pipeline thread reads it) and the
-``EmsconDriver`` with its own, the ``Pipeline`` with
+real ``NetFtDriver`` and ``EmsconDriver`` started without receive threads (the pipeline
+waits for both sockets at once, :mod:`ftbridge.daemon.input_wait`), the ``Pipeline`` with
 the scenario's true calibration, publishing through ``ZenohOutputs`` on a zenoh session
 (loopback; a subscriber of ``wrench/compensated`` in this process with ``--subscribe``).
 The pipeline loop runs on the main thread, first unprofiled (its CPU time per sample: the
@@ -85,7 +85,7 @@ def main() -> int:
         tracker = EmsconDriver(EmsconConfig(host, port=ports["emscon"]))
         outputs = ZenohOutputs(session, "profile", "protobuf")
         settings = PipelineSettings(kalman=KalmanParams(rate_hz=float(args.rate)))
-        tracker.start()
+        tracker.start(receive_thread=False)
         ft.start(receive_thread=False)
         with tracker, ft:
             pipeline = Pipeline(

@@ -36,6 +36,7 @@ import numpy as np
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.clock import ClockConfig, StreamClock
 from ftbridge.daemon.history import HistorySnapshot, SampleHistory
+from ftbridge.daemon.input_wait import InputWait
 from ftbridge.daemon.messages import (
     Flag,
     Message,
@@ -233,6 +234,7 @@ class Pipeline:
         self._pose_offset_ns = 0
         self._sync: PoseSynchroniser | None = None
         self._use_tracker = self._use_robot = False
+        self._input_wait = _input_wait(ft, tracker, robot)
         self.set_calibration(calibration)
 
     # --- calibration -------------------------------------------------------------------
@@ -309,12 +311,10 @@ class Pipeline:
         """
         if self._on_turn is not None:
             self._on_turn()
-        first = self._ft.recv(min(timeout_s, _PENDING_POLL_S) if self._pending else timeout_s)
+        arrived = self._receive_ft(min(timeout_s, _PENDING_POLL_S) if self._pending else timeout_s)
         with self._lock:
             self._take_poses()
-            if first is not None:
-                self._pending.append(first)
-                self._pending.extend(self._ft.drain())
+            self._pending.extend(arrived)
             done = self._process_ready(time.monotonic_ns())
         now_ns = time.monotonic_ns()
         if now_ns >= self._next_status_ns:
@@ -325,6 +325,18 @@ class Pipeline:
             if self._recorder is not None:
                 self._recorder.record(TOPIC_STATUS, status, log_time_ns=status.t_ns)
         return done
+
+    def _receive_ft(self, wait_s: float) -> list[Stamped[Any]]:
+        """The F/T samples that arrived, waiting up to ``wait_s`` for input.
+
+        When this thread reads every input itself (:class:`InputWait`), it wakes for a
+        pose as for an F/T sample, and the poses are taken after this returns.
+        """
+        if self._input_wait is not None:
+            self._input_wait.wait(wait_s)
+            return self._ft.drain()
+        first = self._ft.recv(wait_s)
+        return [] if first is None else [first, *self._ft.drain()]
 
     def _follow_wall_clock(self) -> None:
         """Take up a change of the wall clock (a step is counted) for ``utc_ns``."""
@@ -588,6 +600,16 @@ class Pipeline:
                 input_gaps=c.input_gaps,
             ),
         )
+
+
+def _input_wait(ft: DriverBase[Any, Any], *poses: DriverBase[Any, Any] | None) -> InputWait | None:
+    """One wait for every driver this thread reads, when the F/T stream is one of them and
+    all of them can be polled; None: the F/T driver's own ``recv`` waits (and pose drivers
+    read here, if any, are drained once a turn)."""
+    pulled = [d for d in (ft, *poses) if d is not None and d.pulled]
+    if not ft.pulled or not all(d.pollable for d in pulled):
+        return None
+    return InputWait(pulled)
 
 
 def _same_frames(a: SyncFrames, b: SyncFrames) -> bool:

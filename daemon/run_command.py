@@ -166,6 +166,11 @@ def identify_history(config: Config, settings: PipelineSettings) -> SampleHistor
     return SampleHistory(services.identify_history_s, settings.kalman.rate_hz)
 
 
+def _pulled_with(driver: DriverBase[Any, Any] | None, ft: DriverBase[Any, Any]) -> bool:
+    """Whether the pipeline thread reads ``driver`` beside the F/T stream (both pollable)."""
+    return driver is not None and driver.pollable and ft.pollable
+
+
 @contextlib.contextmanager
 def _started(driver: DriverBase[Any, Any] | None, *, receive_thread: bool = True) -> Iterator[None]:
     if driver is None:
@@ -217,11 +222,11 @@ def run_daemon(
         try:
             with (
                 _recording(config) as recorder,
-                # The pose streams keep their receive threads: a tracker or robot that
-                # reconnects (a blocking connect and command exchange) must not stall the
-                # F/T stream, which the pipeline thread reads itself (no hand-off per sample).
-                _started(robot),
-                _started(tracker),
+                # The pipeline thread reads the F/T stream itself, and the pose streams
+                # too when it can wait for all of them at once (daemon/input_wait.py): no
+                # hand-off between threads per sample.
+                _started(robot, receive_thread=not _pulled_with(robot, ft)),
+                _started(tracker, receive_thread=not _pulled_with(tracker, ft)),
                 _started(ft, receive_thread=False),
             ):
                 settings = pipeline_settings(config)

@@ -39,6 +39,13 @@ The base gives:
 The receive loop drains what is already waiting (up to ``drain_batch`` raw units after each
 wake-up) and hands the batch to the queue under one lock, so a fast stream costs one lock
 round trip per wake-up rather than per sample.
+
+Started with ``receive_thread=False`` (pull mode), a driver is read by its consumer's
+``recv``/``drain``; a :attr:`DriverBase.pollable` one also gives its socket's
+:meth:`DriverBase.fileno`, so one thread can wait for several drivers at once. A reconnect
+(reopen or restart), which may block for the device's timeouts, then runs on a short-lived
+thread of its own: the consumer's other streams go on, and this driver gives no samples and
+no descriptor until it is done.
 """
 
 from __future__ import annotations
@@ -50,7 +57,7 @@ import threading
 import time
 import warnings
 import weakref
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, ClassVar, Generic, NamedTuple, Self, TypeVar
@@ -435,6 +442,10 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
     malformed_input_errors: ClassVar[tuple[type[Exception], ...]] = ()
     #: Exceptions from the transport hooks that trigger a reconnect.
     transport_errors: ClassVar[tuple[type[Exception], ...]] = (OSError, DriverError)
+    #: Whether :meth:`fileno` names the descriptor input arrives on, so that one consumer
+    #: thread can read several drivers started without a receive thread and wait for all of
+    #: them in one ``poll`` (the daemon's pipeline thread does).
+    pollable: ClassVar[bool] = False
 
     def __init__(self, name: str, *, options: DriverOptions, sequence_modulus: int = 2**32) -> None:
         self._name = name
@@ -450,6 +461,8 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
         self._thread: threading.Thread | None = None
         #: No receive thread: the consumer's recv/drain read the transport themselves.
         self._pull = False
+        #: Pull mode: the reconnect step running on its own thread (it may block).
+        self._repair: threading.Thread | None = None
         self._started = False
         self._closed = False
         self._received = 0
@@ -548,9 +561,9 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
                 return
             self._closed = True
         self._stop.set()
-        thread = self._thread
-        if thread is not None and thread is not threading.current_thread():
-            thread.join()
+        for thread in (self._thread, self._repair):
+            if thread is not None and thread is not threading.current_thread():
+                thread.join()
         self._close_transport()
         self._queue.close()
 
@@ -593,6 +606,24 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
                 if wait_s <= 0:
                     return None
             self._pull_step(wait_s)
+
+    @property
+    def pulled(self) -> bool:
+        """True when started without a receive thread: :meth:`recv` and :meth:`drain` read."""
+        return self._pull
+
+    def fileno(self) -> int | None:
+        """The descriptor that turns readable when input waits (:attr:`pollable` drivers);
+        None while the transport is not open or is being reopened, and always for the
+        others."""
+        if self._repair is not None:
+            return None
+        fd = self._transport_fileno()
+        return fd if fd is not None and fd >= 0 else None
+
+    def _transport_fileno(self) -> int | None:
+        """The open transport's descriptor (pollable drivers override this)."""
+        return None
 
     def drain(self) -> list[Stamped[PayloadT]]:
         """Every unread sample, oldest first, without waiting."""
@@ -656,6 +687,11 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
 
     def _receive_step(self, timeout_s: float | None = None) -> None:
         wait_s = self._options.poll_interval_s if timeout_s is None else timeout_s
+        if self._repair is not None:
+            if self._repair.is_alive():  # pull mode: a reconnect step is still running
+                self._stop.wait(wait_s)
+                return
+            self._repair = None
         if self._reopen_at_ns is not None:
             self._try_reopen(wait_s)
             return
@@ -725,6 +761,9 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
         ):
             return
         self._next_restart_ns = now_ns + int(self._backoff.next_delay_s() * _NS_PER_S)
+        self._blocking_step(self._restart_stream)
+
+    def _restart_stream(self) -> None:
         try:
             self._restart()
         except self.transport_errors as err:
@@ -745,6 +784,9 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
         if wait_ns > 0:
             self._stop.wait(min(wait_ns / _NS_PER_S, wait_s))
             return
+        self._blocking_step(self._reopen)
+
+    def _reopen(self) -> None:
         try:
             self._open_transport()
         except self.transport_errors as err:
@@ -754,3 +796,21 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
         self._last_progress_ns = time.monotonic_ns()
         with self._stats_lock:
             self._reconnects += 1
+
+    def _blocking_step(self, step: Callable[[], None]) -> None:
+        """Run a reconnect step, which may block for the device's I/O timeouts: here with a
+        receive thread; on a thread of its own in pull mode, so that the consumer, which
+        reads other streams too, goes on (this driver gives nothing, and no descriptor to
+        wait on, until the step is done)."""
+        if not self._pull:
+            step()
+            return
+
+        def run() -> None:
+            try:
+                step()
+            except Exception as err:  # as a dying receive thread would: the stream failed
+                self._failure = f"{type(err).__name__}: {err}"
+
+        self._repair = threading.Thread(target=run, name=f"{self._name}-reconnect", daemon=True)
+        self._repair.start()

@@ -276,6 +276,7 @@ class EgmDriver(DriverBase[bytes, EgmSample]):
     """
 
     malformed_input_errors = (EgmCodecError,)
+    pollable = True
 
     def __init__(self, config: EgmConfig) -> None:
         super().__init__(
@@ -422,6 +423,10 @@ class EgmDriver(DriverBase[bytes, EgmSample]):
                 self._command_errors += 1  # the next cycle's reply tries again
 
     # --- DriverBase hooks ------------------------------------------------------------
+
+    def _transport_fileno(self) -> int | None:
+        sock = self._sock
+        return None if sock is None else sock.fileno()
 
     def _open_transport(self) -> None:
         c = self._config

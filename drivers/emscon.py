@@ -380,6 +380,7 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
     """
 
     malformed_input_errors = (EmsconCodecError,)
+    pollable = True
 
     def __init__(self, config: EmsconConfig) -> None:
         super().__init__(
@@ -520,6 +521,10 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
         return chunk
 
     # --- DriverBase hooks ------------------------------------------------------------
+
+    def _transport_fileno(self) -> int | None:
+        sock = self._sock
+        return None if sock is None else sock.fileno()
 
     def _read_raw(self, timeout_s: float) -> bytes | None:
         if self._reset_reason is not None:

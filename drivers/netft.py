@@ -288,6 +288,7 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
     """
 
     malformed_input_errors = (NetFtCodecError,)
+    pollable = True
 
     def __init__(self, config: NetFtConfig) -> None:
         super().__init__(
@@ -378,6 +379,10 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
                 raise DriverError(f"{self._name}: sending a request failed: {err}") from err
 
     # --- DriverBase hooks ------------------------------------------------------------
+
+    def _transport_fileno(self) -> int | None:
+        sock = self._sock
+        return None if sock is None else sock.fileno()
 
     def _read_device_calibration(self) -> None:
         c = self._config

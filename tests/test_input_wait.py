@@ -1,0 +1,181 @@
+"""One wait for several drivers read by one thread (daemon/input_wait.py), over real sockets,
+and their reconnects, which run off that thread."""
+
+from __future__ import annotations
+
+import socket
+import threading
+from collections.abc import Iterator
+
+import pytest
+
+from ftbridge.daemon.input_wait import InputWait
+from ftbridge.drivers.base import Decoded, DriverBase, DriverOptions
+
+LOOPBACK = "127.0.0.1"
+
+
+class DatagramDriver(DriverBase[bytes, bytes]):
+    """A pollable driver of raw UDP datagrams on a loopback port the OS chooses."""
+
+    pollable = True
+
+    def __init__(self, options: DriverOptions | None = None) -> None:
+        super().__init__("datagrams", options=options or DriverOptions(silence_timeout_s=60.0))
+        self.sock: socket.socket | None = None
+        self.sequence = 0
+
+    @property
+    def address(self) -> tuple[str, int]:
+        assert self.sock is not None
+        host, port = self.sock.getsockname()[:2]
+        return str(host), int(port)
+
+    def _transport_fileno(self) -> int | None:
+        return None if self.sock is None else self.sock.fileno()
+
+    def reopen(self) -> None:
+        """What a reconnect does: a new socket (a new descriptor) instead of the old one."""
+        old = self.sock
+        self._open_transport()
+        assert old is not None
+        old.close()
+
+    def _open_transport(self) -> None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind((LOOPBACK, 0))
+        sock.setblocking(False)
+        self.sock = sock
+
+    def _read_raw(self, timeout_s: float) -> bytes | None:
+        assert self.sock is not None
+        try:
+            return self.sock.recv(2048)
+        except BlockingIOError:
+            return None
+
+    def _decode(self, raw: bytes) -> list[Decoded[bytes]]:
+        self.sequence += 1
+        return [Decoded(self.sequence, raw)]
+
+    def _close_transport(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+
+
+class SilentDriver(DatagramDriver):
+    pollable = False
+
+
+@pytest.fixture
+def drivers() -> Iterator[tuple[DatagramDriver, DatagramDriver]]:
+    first, second = DatagramDriver(), DatagramDriver()
+    first.start(receive_thread=False)
+    second.start(receive_thread=False)
+    try:
+        yield first, second
+    finally:
+        first.close()
+        second.close()
+
+
+@pytest.fixture
+def sender() -> Iterator[socket.socket]:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        yield sock
+
+
+def test_input_on_any_driver_ends_the_wait_and_is_read_by_its_driver(
+    drivers: tuple[DatagramDriver, DatagramDriver], sender: socket.socket
+) -> None:
+    first, second = drivers
+    wait = InputWait([first, second])
+    assert not wait.wait(0.01)
+    sender.sendto(b"pose", second.address)
+    assert wait.wait(5.0)
+    assert first.drain() == []
+    assert [s.payload for s in second.drain()] == [b"pose"]
+    assert first.pulled
+    assert second.pulled
+
+
+def test_a_reopened_driver_is_waited_for_on_its_new_descriptor(
+    drivers: tuple[DatagramDriver, DatagramDriver], sender: socket.socket
+) -> None:
+    first, second = drivers
+    wait = InputWait([first, second])
+    assert not wait.wait(0.0)
+    second.reopen()
+    sender.sendto(b"after the reconnect", second.address)
+    assert wait.wait(5.0)
+    assert [s.payload for s in second.drain()] == [b"after the reconnect"]
+
+
+def test_a_driver_without_a_descriptor_is_left_out_until_it_has_one(
+    drivers: tuple[DatagramDriver, DatagramDriver], sender: socket.socket
+) -> None:
+    first, second = drivers
+    wait = InputWait([first, second])
+    kept = second.sock
+    second.sock = None  # reconnecting: no transport
+    assert not wait.wait(0.0)
+    second.sock = kept
+    sender.sendto(b"back", second.address)
+    assert wait.wait(5.0)
+
+
+def test_a_driver_that_cannot_be_polled_is_refused() -> None:
+    with pytest.raises(ValueError, match="SilentDriver cannot be waited for"):
+        InputWait([SilentDriver()])
+
+
+class SlowToReopen(DatagramDriver):
+    """Fails once, then takes until ``release`` is set to reopen (a device whose connect and
+    set-up wait for their timeouts)."""
+
+    def __init__(self) -> None:
+        super().__init__(DriverOptions(silence_timeout_s=60.0, backoff_initial_s=0.001))
+        self.fail_next = False
+        self.opens = 0
+        self.reopening = threading.Event()
+        self.release = threading.Event()
+
+    def _read_raw(self, timeout_s: float) -> bytes | None:
+        if self.fail_next:
+            self.fail_next = False
+            raise OSError("the device went away")
+        return super()._read_raw(timeout_s)
+
+    def _open_transport(self) -> None:
+        self.opens += 1
+        if self.opens > 1:
+            self.reopening.set()
+            self.release.wait(30.0)
+        super()._open_transport()
+
+
+def test_a_reconnect_in_pull_mode_runs_off_the_reading_thread(sender: socket.socket) -> None:
+    driver = SlowToReopen()
+    driver.start(receive_thread=False)
+    try:
+        driver.fail_next = True
+        assert driver.drain() == []  # the failure: the transport is closed
+        assert driver.health().state == "reconnecting"
+        while not driver.reopening.is_set():  # the reopen starts on its own thread...
+            driver.drain()
+            driver.reopening.wait(0.01)
+        assert driver.drain() == []  # ...and drain returns while it waits
+        assert driver.fileno() is None  # nothing to wait on meanwhile
+        driver.release.set()
+        while driver.fileno() is None:
+            driver.drain()
+            driver.release.wait(0.01)
+        sender.sendto(b"back", driver.address)
+        wait = InputWait([driver])
+        assert wait.wait(5.0)
+        assert [s.payload for s in driver.drain()] == [b"back"]
+        assert driver.health().reconnects == 1
+    finally:
+        driver.release.set()
+        driver.close()
