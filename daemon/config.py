@@ -154,9 +154,9 @@ class SyncSection:
 
 @dataclass(frozen=True)
 class RealtimeSection:
-    """``[realtime]``: how the pipeline thread is scheduled."""
+    """``[realtime]``: how the daemon's threads are scheduled (:mod:`ftbridge.daemon.realtime`)."""
 
-    #: ``SCHED_FIFO`` priority of the pipeline thread, 1 to 99; 0 keeps the normal
+    #: ``SCHED_FIFO`` priority of every thread of the daemon, 1 to 99; 0 keeps the normal
     #: scheduler. The systemd units allow up to 50 (``LimitRTPRIO=50``).
     priority: int = 0
 
