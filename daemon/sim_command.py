@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import signal
 import sys
 import threading
@@ -127,6 +128,10 @@ def run_sim(
         for line in cell.describe():
             print(f"  {line}", file=out)
         send_log = cell.netft.log_sends() if options.send_log is not None else None
+        # As in the daemon: what start-up allocated stays out of the collector's scans. A
+        # full collection walked it for 28-48 ms every 10 s or so, with the interpreter
+        # lock held, and the emulators' senders fell behind (README: Performance).
+        gc.freeze()
         print("ready", file=out, flush=True)
         deadline = None if options.duration_s is None else time.monotonic() + options.duration_s
         while not stop.is_set():
