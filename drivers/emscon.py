@@ -114,7 +114,7 @@ from ftbridge.drivers.emscon_codec import (
     position_in_metres,
 )
 from ftbridge.errors import ConfigError
-from ftbridge.estimator.frames import pose_from_xyz_quat
+from ftbridge.estimator.frames import pose_from_xyz_quat_floats
 
 FloatArray = NDArray[np.float64]
 
@@ -271,12 +271,13 @@ def tracker_sample(
         ``A_LT_T = [R(q) p; 0 1]`` with ``p`` in metres and ``R(q)`` from the normalised
         scalar-first quaternion, only when every check passes.
     """
-    position = np.array(position_in_metres(value, length_unit), dtype=np.float64)
+    xyz = position_in_metres(value, length_unit)
+    position = np.array(xyz)
     flags = value.rotation_flags
     if (
         packet_status != ResultStatus.ALL_OK
         or value.status in _BAD_MEASUREMENT
-        or not np.all(np.isfinite(position))
+        or not all(map(math.isfinite, xyz))
     ):
         return TrackerSample(PoseStatus.INVALID, None, position, value)
     if flags.not_enough_leds:
@@ -284,7 +285,7 @@ def tracker_sample(
     if not flags.pose_usable:
         return TrackerSample(PoseStatus.INVALID, None, position, value)
     try:
-        pose = pose_from_xyz_quat(position, value.quaternion_wxyz)
+        pose = pose_from_xyz_quat_floats(xyz, value.quaternion_wxyz)
     except ValueError:  # not a unit quaternion (or NaN)
         return TrackerSample(PoseStatus.INVALID, None, position, value)
     return TrackerSample(PoseStatus.OK, pose, position, value)

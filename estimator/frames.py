@@ -165,6 +165,49 @@ def pose_from_xyz_quat(xyz: ArrayLike, q_wxyz: ArrayLike) -> FloatArray:
     return make_transform(quat_wxyz_to_matrix(q_wxyz), xyz)
 
 
+def pose_from_xyz_quat_floats(
+    xyz: tuple[float, float, float], q_wxyz: tuple[float, float, float, float]
+) -> FloatArray:
+    """One transform from a position and a scalar-first unit quaternion, on floats.
+
+    The single-pose form of :func:`pose_from_xyz_quat` for the per-record path of the
+    tracker driver, where scipy's ``Rotation`` and the array checks cost tens of
+    microseconds a record; same checks, same result.
+
+    Parameters
+    ----------
+    xyz : tuple of 3 floats
+    q_wxyz : tuple of 4 floats
+        Norm 1 within :data:`UNIT_QUATERNION_TOLERANCE` (it is then normalised).
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+
+    Raises
+    ------
+    ValueError
+        If the quaternion is not unit length (or not finite).
+    """
+    w, x, y, z = q_wxyz
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    if not abs(norm - 1.0) <= UNIT_QUATERNION_TOLERANCE:  # also False for NaN
+        raise ValueError(f"quaternion is not unit length (|norm - 1| = {abs(norm - 1.0):.3g})")
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
+    px, py, pz = xyz
+    #        [ 1 - 2(y^2 + z^2)   2(xy - wz)         2(xz + wy)       ]
+    # R(q) = [ 2(xy + wz)         1 - 2(x^2 + z^2)   2(yz - wx)       ]
+    #        [ 2(xz - wy)         2(yz + wx)         1 - 2(x^2 + y^2) ]
+    return np.array(
+        [
+            [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y), px],
+            [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x), py],
+            [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y), pz],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
+
+
 def pose_to_xyz_quat(A: ArrayLike) -> tuple[FloatArray, FloatArray]:
     """Positions and scalar-first quaternions (``w >= 0``) of transforms.
 

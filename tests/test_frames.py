@@ -15,6 +15,7 @@ from ftbridge.estimator.frames import (
     matrix_to_quat_wxyz,
     mean_rotation,
     pose_from_xyz_quat,
+    pose_from_xyz_quat_floats,
     pose_to_xyz_quat,
     project_to_so3,
     quat_wxyz_to_matrix,
@@ -69,6 +70,28 @@ def test_pose_round_trip(seed: int) -> None:
     A = _random_transform(seed, 3)
     xyz, q = pose_to_xyz_quat(A)
     np.testing.assert_allclose(pose_from_xyz_quat(xyz, q), A, atol=1e-12)
+
+
+@PROPERTY
+@given(seeds, st.floats(-9e-4, 9e-4))
+def test_pose_from_floats_equals_the_array_form(seed: int, norm_error: float) -> None:
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=4)
+    q *= (1.0 + norm_error) / np.linalg.norm(q)  # within the unit tolerance, not exactly 1
+    xyz = rng.normal(size=3)
+    np.testing.assert_allclose(
+        pose_from_xyz_quat_floats(tuple(xyz.tolist()), tuple(q.tolist())),
+        pose_from_xyz_quat(xyz, q),
+        atol=1e-14,
+    )
+
+
+@pytest.mark.parametrize("q", [(1.01, 0.0, 0.0, 0.0), (float("nan"), 0.0, 0.0, 0.0)])
+def test_pose_from_floats_rejects_what_the_array_form_rejects(q: tuple[float, ...]) -> None:
+    with pytest.raises(ValueError, match="not unit length"):
+        pose_from_xyz_quat(np.zeros(3), q)
+    with pytest.raises(ValueError, match="not unit length"):
+        pose_from_xyz_quat_floats((0.0, 0.0, 0.0), (q[0], q[1], q[2], q[3]))
 
 
 @PROPERTY
