@@ -2,20 +2,25 @@
 
 The daemon starts its drivers without receive threads when they are
 :attr:`~ftbridge.drivers.base.DriverBase.pollable` (Net F/T RDT, emScon, EGM): the pipeline
-thread then sleeps in a single ``poll`` on all their sockets and reads whichever turned
-readable. A datagram is read by the thread that processes it, with no hand-off between
-threads and no contention for the interpreter lock between a receive thread and the
-pipeline (``bench/e2e_bench.py``; README, Performance).
+thread then sleeps in a single ``poll`` on all their sockets and reads only the drivers
+that :meth:`InputWait.wait` names. A datagram is read by the thread that processes it, with
+no hand-off between threads and no contention for the interpreter lock between a receive
+thread and the pipeline; and a driver with nothing waiting is not read at all -- an empty
+non-blocking read costs an exception in Python, and the F/T stream wakes the thread four
+times for every tracker record (``bench/e2e_bench.py``; README, Performance).
 
 A driver's descriptor changes when it reconnects and is gone while it waits to reconnect;
-:meth:`InputWait.wait` follows that on every call (the pipeline also drains every driver
-each turn, which is what reconnects it).
+:meth:`InputWait.wait` follows that on every call, and names a driver without a descriptor
+every time, since reading it is what reconnects it. A driver with no input is still named
+once per its ``poll_interval_s``, as its receive thread would wake: its read checks for
+silence and restarts the stream.
 """
 
 from __future__ import annotations
 
 import math
 import select
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -23,7 +28,7 @@ from ftbridge.drivers.base import DriverBase
 
 
 class InputWait:
-    """Sleep until one of ``drivers`` has input waiting, or a timeout.
+    """Sleep until one of ``drivers`` has input waiting or is due for a read, or a timeout.
 
     Parameters
     ----------
@@ -43,14 +48,32 @@ class InputWait:
         self._drivers = tuple(drivers)
         self._poll = select.poll()
         self._registered: tuple[int | None, ...] = ()
+        self._service_ns = tuple(round(d.poll_interval_s * 1e9) for d in self._drivers)
+        now_ns = time.monotonic_ns()
+        self._due_ns = [now_ns + period for period in self._service_ns]
 
-    def wait(self, timeout_s: float) -> bool:
-        """Wait up to ``timeout_s``; True when some driver has input to read."""
+    def wait(self, timeout_s: float) -> tuple[DriverBase[Any, Any], ...]:
+        """Wait up to ``timeout_s``; the drivers to read now, in the order given.
+
+        Those are the drivers with input waiting (or an error to report), the drivers
+        without a descriptor, and those not named for their ``poll_interval_s``. The wait
+        ends early when one falls due.
+        """
         descriptors = tuple(d.fileno() for d in self._drivers)
         if descriptors != self._registered:
             self._register(descriptors)
+        now_ns = time.monotonic_ns()
+        until_due_s = (min(self._due_ns) - now_ns) / 1e9
+        wait_s = max(min(timeout_s, until_due_s), 0.0)
         # poll takes milliseconds: round up, so a short timeout still waits
-        return bool(self._poll.poll(math.ceil(max(timeout_s, 0.0) * 1000)))
+        ready = {fd for fd, _ in self._poll.poll(math.ceil(wait_s * 1000))}
+        now_ns = time.monotonic_ns()
+        named = []
+        for index, (driver, fd) in enumerate(zip(self._drivers, descriptors, strict=True)):
+            if fd is None or fd in ready or now_ns >= self._due_ns[index]:
+                named.append(driver)
+                self._due_ns[index] = now_ns + self._service_ns[index]
+        return tuple(named)
 
     def _register(self, descriptors: tuple[int | None, ...]) -> None:
         for fd in {fd for fd in self._registered if fd is not None}:

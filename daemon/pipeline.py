@@ -235,6 +235,8 @@ class Pipeline:
         self._sync: PoseSynchroniser | None = None
         self._use_tracker = self._use_robot = False
         self._input_wait = _input_wait(ft, tracker, robot)
+        #: The drivers the last wait named for reading (with :class:`InputWait`).
+        self._to_read: tuple[DriverBase[Any, Any], ...] = ()
         self.set_calibration(calibration)
 
     # --- calibration -------------------------------------------------------------------
@@ -330,11 +332,12 @@ class Pipeline:
         """The F/T samples that arrived, waiting up to ``wait_s`` for input.
 
         When this thread reads every input itself (:class:`InputWait`), it wakes for a
-        pose as for an F/T sample, and the poses are taken after this returns.
+        pose as for an F/T sample, and the poses are taken after this returns; only the
+        drivers the wait names are read.
         """
         if self._input_wait is not None:
-            self._input_wait.wait(wait_s)
-            return self._ft.drain()
+            self._to_read = self._input_wait.wait(wait_s)
+            return self._ft.drain() if self._ft in self._to_read else []
         first = self._ft.recv(wait_s)
         return [] if first is None else [first, *self._ft.drain()]
 
@@ -389,14 +392,19 @@ class Pipeline:
         # missing  <=>  step > 1.5 period
         return period is not None and 2 * step > 3 * period
 
+    def _to_drain(self, driver: DriverBase[Any, Any]) -> bool:
+        """Whether to drain a pose driver this turn: always, unless this thread reads it
+        and the wait did not name it."""
+        return self._input_wait is None or not driver.pulled or driver in self._to_read
+
     def _take_poses(self) -> None:
-        if self._tracker is not None:
+        if self._tracker is not None and self._to_drain(self._tracker):
             for s in self._tracker.drain():
                 self.counters.tracker_samples += 1
                 if self._recorder is not None:
                     self._recorder.record(TOPIC_INPUT_TRACKER, tracker_input(s))
                 self.add_tracker_sample(s)
-        if self._robot is not None:
+        if self._robot is not None and self._to_drain(self._robot):
             for r in self._robot.drain():
                 self.counters.robot_samples += 1
                 if self._recorder is not None:

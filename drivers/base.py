@@ -608,6 +608,12 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
             self._pull_step(wait_s)
 
     @property
+    def poll_interval_s(self) -> float:
+        """How long a read waits for input before it looks for silence
+        (:class:`DriverOptions`); a reader of a pulled driver reads it at least this often."""
+        return self._options.poll_interval_s
+
+    @property
     def pulled(self) -> bool:
         """True when started without a receive thread: :meth:`recv` and :meth:`drain` read."""
         return self._pull

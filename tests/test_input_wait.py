@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import socket
 import threading
+import time
 from collections.abc import Iterator
+from typing import Any
 
 import pytest
 
@@ -91,13 +93,40 @@ def test_input_on_any_driver_ends_the_wait_and_is_read_by_its_driver(
 ) -> None:
     first, second = drivers
     wait = InputWait([first, second])
-    assert not wait.wait(0.01)
+    assert wait.wait(0.01) == ()
     sender.sendto(b"pose", second.address)
-    assert wait.wait(5.0)
+    assert wait.wait(5.0) == (second,)  # only the driver with input is named
     assert first.drain() == []
     assert [s.payload for s in second.drain()] == [b"pose"]
     assert first.pulled
     assert second.pulled
+
+
+def test_a_driver_without_input_is_named_once_per_its_poll_interval(
+    sender: socket.socket,
+) -> None:
+    quiet = DatagramDriver(DriverOptions(silence_timeout_s=60.0, poll_interval_s=0.2))
+    busy = DatagramDriver(DriverOptions(silence_timeout_s=60.0, poll_interval_s=60.0))
+    quiet.start(receive_thread=False)
+    busy.start(receive_thread=False)
+    try:
+        wait = InputWait([quiet, busy])
+        named: list[tuple[DriverBase[Any, Any], ...]] = []
+        start = time.monotonic()
+        while time.monotonic() - start < 0.5:  # the busy stream keeps waking the wait
+            sender.sendto(b"ft", busy.address)
+            named.append(wait.wait(5.0))
+            busy.drain()
+        assert all(busy in n for n in named)
+        # the quiet one at 0.2 s and 0.4 s (once, if the machine stalled the loop), not on
+        # every wake-up
+        assert sum(quiet in n for n in named) in (1, 2)
+        assert len(named) > 10
+        # and a wait with nothing to read ends when the quiet one falls due
+        assert wait.wait(5.0) == (quiet,)
+    finally:
+        quiet.close()
+        busy.close()
 
 
 def test_a_reopened_driver_is_waited_for_on_its_new_descriptor(
@@ -105,24 +134,40 @@ def test_a_reopened_driver_is_waited_for_on_its_new_descriptor(
 ) -> None:
     first, second = drivers
     wait = InputWait([first, second])
-    assert not wait.wait(0.0)
+    assert wait.wait(0.0) == ()
     second.reopen()
     sender.sendto(b"after the reconnect", second.address)
-    assert wait.wait(5.0)
+    assert wait.wait(5.0) == (second,)
     assert [s.payload for s in second.drain()] == [b"after the reconnect"]
 
 
-def test_a_driver_without_a_descriptor_is_left_out_until_it_has_one(
-    drivers: tuple[DatagramDriver, DatagramDriver], sender: socket.socket
+def test_a_driver_without_a_descriptor_is_named_every_time_but_not_waited_on(
+    sender: socket.socket,
 ) -> None:
-    first, second = drivers
-    wait = InputWait([first, second])
+    options = DriverOptions(silence_timeout_s=60.0, poll_interval_s=60.0)
+    first, second = DatagramDriver(options), DatagramDriver(options)
+    first.start(receive_thread=False)
+    second.start(receive_thread=False)
     kept = second.sock
-    second.sock = None  # reconnecting: no transport
-    assert not wait.wait(0.0)
-    second.sock = kept
-    sender.sendto(b"back", second.address)
-    assert wait.wait(5.0)
+    try:
+        wait = InputWait([first, second])
+        second.sock = None  # reconnecting: no transport
+        # named on every call, since reading it is what reconnects it; the wait sleeps on
+        # the others meanwhile
+        start = time.monotonic()
+        assert wait.wait(0.2) == (second,)
+        assert time.monotonic() - start >= 0.19
+        sender.sendto(b"ft", first.address)
+        assert wait.wait(5.0) == (first, second)
+        assert first.drain() != []
+        second.sock = kept
+        assert wait.wait(0.0) == ()
+        sender.sendto(b"back", second.address)
+        assert wait.wait(5.0) == (second,)
+    finally:
+        second.sock = kept
+        first.close()
+        second.close()
 
 
 def test_a_driver_that_cannot_be_polled_is_refused() -> None:
@@ -173,7 +218,7 @@ def test_a_reconnect_in_pull_mode_runs_off_the_reading_thread(sender: socket.soc
             driver.release.wait(0.01)
         sender.sendto(b"back", driver.address)
         wait = InputWait([driver])
-        assert wait.wait(5.0)
+        assert wait.wait(5.0) == (driver,)
         assert [s.payload for s in driver.drain()] == [b"back"]
         assert driver.health().reconnects == 1
     finally:
