@@ -70,8 +70,8 @@ class ZenohOutputs:
             publisher = self._session.declare_publisher(
                 f"{self._prefix}/{topic}",
                 encoding=zenoh.Encoding(zenoh_encoding(type(sample), self._encoding)),
+                # Not express: see SAFE_DEFAULTS in ftbridge.daemon.zenoh_session.
                 congestion_control=zenoh.CongestionControl.DROP,
-                express=topic.startswith("wrench/"),
             )
             publication = self._publishers[topic] = _Publication(publisher)
         if not publication.matching:

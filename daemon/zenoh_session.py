@@ -1,8 +1,8 @@
 """Opening the daemon's zenoh session: safe defaults, the user's ``[zenoh]`` passed through.
 
 Defaults (every config this project ships or tests with): peer mode, multicast scouting
-off, one explicit loopback endpoint, ``tcp/127.0.0.1:7447``, and a deeper transmission
-queue for data. The ``[zenoh]`` table of
+off, one explicit loopback endpoint, ``tcp/127.0.0.1:7447``, a deeper transmission queue
+for data and batches sent without waiting to fill. The ``[zenoh]`` table of
 the configuration is applied on top, key by key, so a user can make the daemon a client of
 a ``zenohd`` router, add TLS or access control, or switch scouting back on -- but nothing
 reaches the network unless they say so.
@@ -30,9 +30,14 @@ SAFE_DEFAULTS: dict[str, Any] = {
     "scouting/multicast/enabled": False,
     "scouting/gossip/enabled": False,
     # Room for 16 batches (zenoh's default is 2) in the data queue a wrench sample goes
-    # through: every express sample is a batch of its own, and with two the tx thread losing
-    # its core for about a millisecond dropped samples at 7000 Hz (bench/e2e_bench.py).
+    # through: with two, the tx thread losing its core for about a millisecond dropped
+    # samples at 7000 Hz (bench/e2e_bench.py).
     "transport/link/tx/queue/size/data": 16,
+    # No sample is held back for others to join its batch (zenoh's default holds one up to
+    # 1 ms: p99 3.1 ms at 1000 Hz), yet the samples put while the tx thread was busy leave
+    # together. The wrench publishers are not "express" (a batch of their own each): at
+    # 7000 Hz a burst of them filled the queue, and each put then waited for room.
+    "transport/link/tx/queue/batching/time_limit": 0,
 }
 
 
