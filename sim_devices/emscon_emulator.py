@@ -287,6 +287,9 @@ class TrackerSession:
         self._pending: list[ProbeMeasValue] = []
         #: Records measured ahead (TrackerLookahead), by record number.
         self._ahead: dict[int, tuple[FloatArray | None, RotationStatus]] = {}
+        #: Records to ask for next time: twice what the source answered last time (it
+        #: answers one at a time while a commanded motion runs), at most _LOOKAHEAD_RECORDS.
+        self._ask = _LOOKAHEAD_RECORDS
         self._start_us = 0
         self._period_us = 0
         self._next_k = 1
@@ -474,9 +477,10 @@ class TrackerSession:
             return ahead
         if self._lookahead is None:
             return self._source.tracker_measurement(self.record_time_s(k))
-        numbers = range(k, k + _LOOKAHEAD_RECORDS)
+        numbers = range(k, k + self._ask)
         answers = self._lookahead.tracker_measurements([self.record_time_s(j) for j in numbers])
         self._ahead = dict(zip(numbers[1:], answers[1:], strict=False))
+        self._ask = min(_LOOKAHEAD_RECORDS, 2 * len(answers))
         return answers[0]
 
     def _record(self, t_us: int, A_LT_T: FloatArray, rotation: RotationStatus) -> ProbeMeasValue:

@@ -891,3 +891,27 @@ def test_records_measured_ahead_are_the_records_measured_one_by_one() -> None:
     assert packets == plain
     assert len(packets) > 400  # records, beam-state events and the skipped ones all in
     assert 0 < ahead.calls < 2000 / 16  # asked for many records at a time, not one by one
+
+
+class OneAtATimeProbe(LookaheadProbe):
+    """Answers only the first of the stamps asked for (as the world does while a commanded
+    motion runs: its future is not decided yet)."""
+
+    def __init__(self, origin_s: float) -> None:
+        super().__init__(origin_s)
+        self.stamps_asked = 0
+
+    def tracker_measurements(
+        self, t_s: Sequence[float]
+    ) -> list[tuple[FloatArray | None, RotationStatus]]:
+        self.calls += 1
+        self.stamps_asked += len(t_s)
+        return [self.tracker_measurement(t_s[0])]
+
+
+def test_a_source_answering_one_record_at_a_time_is_not_asked_for_many() -> None:
+    one = OneAtATimeProbe(0.0)
+    packets = _session_packets(one, skip_at=100)
+    assert packets == _session_packets(TurningProbe(0.0), skip_at=100)
+    # 32 the first time, then two at a time (not 32 each time) once it answered one
+    assert one.stamps_asked == 32 + 2 * (one.calls - 1)
