@@ -7,15 +7,20 @@ waits for both sockets at once, :mod:`ftbridge.daemon.input_wait`), the ``Pipeli
 the scenario's true calibration, publishing through ``ZenohOutputs`` on a zenoh session
 (loopback; a subscriber of ``wrench/compensated`` in this process with ``--subscribe``).
 The pipeline loop runs on the main thread, first unprofiled (its CPU time per sample: the
-figure the README's before/after tables quote), then as long again under pyinstrument.
+figure the README's before/after tables quote), then as long again under pyinstrument --
+or, with ``--stages``, with the CPU time of each stage of the turn measured on the thread
+(:mod:`stage_timer`: the wait, each driver's read, the pose intake, the sample's
+processing, the pose lookup, the filters, the puts), which is where the time goes once the
+caches are cold after every sleep.
 
 Usage::
 
-    pip install pyinstrument     # not a dependency of the package
+    pip install pyinstrument     # not a dependency of the package (not needed for --stages)
     python bench/profile_pipeline.py [--rate 7000] [--seconds 10] [--subscribe] [--html out.html]
+    python bench/profile_pipeline.py --rate 1000 --subscribe --stages
 
-Prints pyinstrument's tree, every thread's CPU share over the unprofiled run, and both
-phases' throughput and CPU time per sample.
+Prints pyinstrument's tree or the stages' table, every thread's CPU share over the
+unprofiled run, and both phases' throughput and CPU time per sample.
 """
 
 from __future__ import annotations
@@ -25,17 +30,21 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 from e2e_bench import _stop, sim_ports, start_sim
 from proc_stats import CLK_TCK, cpu_ticks
+from stage_timer import StageTimer
 
 from ftbridge.daemon.calibration import Calibration
+from ftbridge.daemon.input_wait import InputWait
 from ftbridge.daemon.outputs import ZenohOutputs
 from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
+from ftbridge.daemon.sync import PoseSynchroniser
 from ftbridge.daemon.zenoh_session import listen_locators, open_session
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
-from ftbridge.estimator.kalman import KalmanParams
+from ftbridge.estimator.kalman import KalmanParams, WrenchKalmanFilter
 
 
 def _thread_ticks() -> dict[int, tuple[str, int]]:
@@ -61,11 +70,11 @@ def main() -> int:
     parser.add_argument(
         "--subscribe", action="store_true", help="a subscriber of wrench/compensated (its puts)"
     )
+    parser.add_argument(
+        "--stages", action="store_true", help="CPU per stage of the turn instead of pyinstrument"
+    )
     args = parser.parse_args()
-    try:
-        from pyinstrument import Profiler
-    except ImportError:
-        sys.exit('pyinstrument is not installed: pip install ".[dev]"')
+    profiler = None if args.stages else _pyinstrument_profiler()
 
     sim, world, lines = start_sim(args.rate, None, args.seconds + 60)
     ports = sim_ports(lines)
@@ -109,15 +118,19 @@ def main() -> int:
             plain_cpu_s = time.thread_time() - plain_cpu0
             plain_wall_s = time.monotonic() - plain_wall0
             threads1 = _thread_ticks()
-            profiler = Profiler(interval=0.0005)
+            stages = None if profiler is not None else _stage_timer()
             done = 0
             cpu0, wall0 = time.thread_time(), time.monotonic()
-            profiler.start()
+            if profiler is not None:
+                profiler.start()
             deadline = wall0 + args.seconds
             while time.monotonic() < deadline:
                 done += pipeline.turn(timeout_s=0.05)
-            profiler.stop()
+            if profiler is not None:
+                profiler.stop()
             cpu_s, wall_s = time.thread_time() - cpu0, time.monotonic() - wall0
+            if stages is not None:
+                stages.remove()
             health = ft.health()
         outputs.close()
     finally:
@@ -125,9 +138,13 @@ def main() -> int:
             listener.close()  # type: ignore[no-untyped-call]
         session.close()  # type: ignore[no-untyped-call]
         _stop(sim)
-    print(profiler.output_text(unicode=False, color=False, show_all=False))
-    if args.html:
-        args.html.write_text(profiler.output_html())
+    if profiler is not None:
+        print(profiler.output_text(unicode=False, color=False, show_all=False))
+        if args.html:
+            args.html.write_text(profiler.output_html())
+    if stages is not None:
+        print("CPU of the pipeline thread by stage, each inclusive of what it calls:")
+        stages.report(done, "F/T sample")
     names = {threading.get_native_id(): "pipeline (main)"}
     print("unprofiled CPU per thread, % of one core:")
     for tid, (comm, ticks) in sorted(threads1.items()):
@@ -140,10 +157,35 @@ def main() -> int:
     )
     print(
         f"profiled pipeline thread: {done} samples in {wall_s:.1f} s ({done / wall_s:.0f}/s), "
-        f"{cpu_s / max(done, 1) * 1e6:.1f} us CPU per sample (profiler overhead included); "
+        f"{cpu_s / max(done, 1) * 1e6:.1f} us CPU per sample (the profiler's or the stage "
+        "timers' cost included); "
         f"driver gaps {health.gaps}, dropped {health.dropped}"
     )
     return 0
+
+
+def _pyinstrument_profiler() -> Any:
+    try:
+        from pyinstrument import Profiler
+    except ImportError:
+        sys.exit('pyinstrument is not installed: pip install ".[dev]" (or use --stages)')
+    return Profiler(interval=0.0005)
+
+
+def _stage_timer() -> StageTimer:
+    """Timers on the stages of :meth:`Pipeline.turn`, as the daemon runs it."""
+    stages = StageTimer()
+    stages.time(Pipeline, "turn", "turn (everything)")
+    stages.time(InputWait, "wait", "  wait for input (poll)")
+    stages.time(NetFtDriver, "drain", "  Net F/T read + decode")
+    stages.time(Pipeline, "_take_poses", "  poses in (read + sync)")
+    stages.time(EmsconDriver, "drain", "    emScon read + decode")
+    stages.time(Pipeline, "add_tracker_sample", "    tracker sample into sync")
+    stages.time(Pipeline, "_process", "  F/T sample processing")
+    stages.time(PoseSynchroniser, "pose_at", "    pose lookup")
+    stages.time(WrenchKalmanFilter, "step", "    Kalman steps (2 per sample)")
+    stages.time(ZenohOutputs, "publish", "    encode + put")
+    return stages
 
 
 if __name__ == "__main__":
