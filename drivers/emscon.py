@@ -222,6 +222,14 @@ class PoseStatus(enum.StrEnum):
     BEAM_BROKEN = "beam_broken"
 
 
+#: The counter of :class:`EmsconStats` each record's status adds to.
+_STATUS_COUNTER = {
+    PoseStatus.OK: "pose_ok",
+    PoseStatus.NOT_ENOUGH_LEDS: "not_enough_leds",
+    PoseStatus.INVALID: "pose_invalid",
+}
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class TrackerSample:
     """One record of the tracker, or a beam-break event.
@@ -400,7 +408,14 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
         self._last_record_ns: int | None = None
         self._period_ns = config.time_separation_ms * 1_000_000
         self._counts_lock = threading.Lock()
-        self._counts = EmsconStats()
+        #: The integer counters of :class:`EmsconStats`, by field name, updated in place
+        #: (a dataclass copied per record cost a quarter of the record's decoding).
+        self._counts: dict[str, int] = {
+            f.name: 0
+            for f in dataclasses.fields(EmsconStats)
+            if f.name not in ("beam_broken", "last_error_status")
+        }
+        self._last_error_status: int | None = None
         self._session: tuple[tuple[int, CommandMessage], ...] = (
             (
                 CommandCode.SET_UNITS,
@@ -427,7 +442,11 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
     def stats(self) -> EmsconStats:
         """A snapshot of the session counters."""
         with self._counts_lock:
-            return dataclasses.replace(self._counts, beam_broken=self._beam_broken)
+            return EmsconStats(
+                **self._counts,
+                beam_broken=self._beam_broken,
+                last_error_status=self._last_error_status,
+            )
 
     def health(self) -> DriverHealth:
         """The base's health, with the records the tracker skipped counted as ``gaps``
@@ -437,10 +456,8 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
 
     def _count(self, **increments: int) -> None:
         with self._counts_lock:
-            self._counts = dataclasses.replace(
-                self._counts,
-                **{name: getattr(self._counts, name) + n for name, n in increments.items()},
-            )
+            for name, n in increments.items():
+                self._counts[name] += n
 
     # --- session set-up ----------------------------------------------------------------
 
@@ -591,11 +608,8 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
                 return [self._on_record(value, message.status) for value in message.values]
             case ErrorResponse(command=command, status=status):
                 with self._counts_lock:
-                    self._counts = dataclasses.replace(
-                        self._counts,
-                        error_responses=self._counts.error_responses + 1,
-                        last_error_status=status,
-                    )
+                    self._counts["error_responses"] += 1
+                    self._last_error_status = status
                 if command == CommandCode.START_MEASUREMENT:
                     return self._on_beam_lost()
             case SystemStatusChange(code=code):
@@ -642,12 +656,10 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
                 gaps = max(0, (step_ns + self._period_ns // 2) // self._period_ns - 1)
         if regressions == 0:
             self._last_record_ns = device_ns
-        self._count(
-            records=1,
-            pose_ok=int(sample.status == PoseStatus.OK),
-            not_enough_leds=int(sample.status == PoseStatus.NOT_ENOUGH_LEDS),
-            pose_invalid=int(sample.status == PoseStatus.INVALID),
-            record_gaps=gaps,
-            time_regressions=regressions,
-        )
+        with self._counts_lock:
+            counts = self._counts
+            counts["records"] += 1
+            counts[_STATUS_COUNTER[sample.status]] += 1
+            counts["record_gaps"] += gaps
+            counts["time_regressions"] += regressions
         return self._emit(sample, device_ns)
