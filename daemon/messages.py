@@ -535,7 +535,7 @@ def force_torque_input(
 
 def tracker_input(stamped: Stamped[TrackerSample]) -> TrackerInput:
     """The record of one tracker sample; ``A_LT_T`` is rebuilt from position and quaternion
-    with :func:`ftbridge.estimator.frames.pose_from_xyz_quat`, as the driver does."""
+    with :func:`ftbridge.estimator.frames.pose_from_xyz_quat_floats`, as the driver does."""
     sample = stamped.payload
     record = sample.record
     return TrackerInput(

@@ -6,8 +6,9 @@ the daemon's loop takes queued poses first, and turned back into the drivers'
 :class:`~ftbridge.drivers.base.Stamped` samples: the inverses of
 :func:`~ftbridge.daemon.messages.force_torque_input`, ``tracker_input`` and ``robot_input``.
 Poses are rebuilt from the recorded position and quaternion exactly as the drivers build
-them (:func:`~ftbridge.estimator.frames.pose_from_xyz_quat`), so ``A_LT_T`` and ``A_B_F``
-come back bit for bit. They go through :class:`~ftbridge.daemon.pipeline.Pipeline`'s
+them (the tracker's with :func:`~ftbridge.estimator.frames.pose_from_xyz_quat_floats`, the
+robot's with :func:`~ftbridge.estimator.frames.pose_from_xyz_quat`), so ``A_LT_T`` and
+``A_B_F`` come back bit for bit. They go through :class:`~ftbridge.daemon.pipeline.Pipeline`'s
 offline methods with the configuration's settings and the calibration given, as fast as
 they can, and every output goes to a sink (zenoh) and/or a new MCAP file holding the
 inputs as recorded and every output, with log time = the output's ``t_ns``.
@@ -60,7 +61,7 @@ from ftbridge.drivers.egm import EgmSample
 from ftbridge.drivers.egm_codec import CartesianPose, EgmRobotMessage
 from ftbridge.drivers.emscon import PoseStatus, TrackerSample
 from ftbridge.drivers.emscon_codec import ProbeMeasValue
-from ftbridge.estimator.frames import pose_from_xyz_quat
+from ftbridge.estimator.frames import pose_from_xyz_quat, pose_from_xyz_quat_floats
 
 FloatArray = NDArray[np.float64]
 
@@ -114,13 +115,12 @@ def stamped_tracker(record: TrackerInput) -> Stamped[TrackerSample]:
     quaternion as received; its time stamp, deviations and angles are zero.
     """
     position = np.array(record.position, dtype=np.float64) if record.position else None
-    pose = None
-    if record.status is PoseStatus.OK and position is not None:
-        pose = pose_from_xyz_quat(position, record.quaternion_wxyz)
-    raw = None
+    pose = raw = None
     if len(record.position) == 3 and len(record.quaternion_wxyz) == 4:
         x, y, z = record.position
         w, qx, qy, qz = record.quaternion_wxyz
+        if record.status is PoseStatus.OK:
+            pose = pose_from_xyz_quat_floats((x, y, z), (w, qx, qy, qz))
         zero3 = (0.0, 0.0, 0.0)
         raw = ProbeMeasValue(
             status=record.measurement_status,

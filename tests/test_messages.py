@@ -68,7 +68,7 @@ from ftbridge.drivers.netft import NetFtReading
 from ftbridge.drivers.netft_can import NetFtCanReading
 from ftbridge.drivers.netft_can_codec import NetFtCanSample, ReplyKind
 from ftbridge.drivers.netft_codec import RdtRecord
-from ftbridge.estimator.frames import pose_from_xyz_quat
+from ftbridge.estimator.frames import pose_from_xyz_quat, pose_from_xyz_quat_floats
 
 # --- strategies: every message type with values from the whole allowed range ------------
 
@@ -601,7 +601,9 @@ def test_tracker_input_keeps_what_rebuilds_the_pose_exactly() -> None:
         value.rotation_status,
     )
     rebuilt = decode_protobuf(TrackerInput, encode_protobuf(record))
-    pose = pose_from_xyz_quat(np.array(rebuilt.position), rebuilt.quaternion_wxyz)
+    x, y, z = rebuilt.position
+    w, qx, qy, qz = rebuilt.quaternion_wxyz
+    pose = pose_from_xyz_quat_floats((x, y, z), (w, qx, qy, qz))
     np.testing.assert_array_equal(pose, sample.A_LT_T)
 
 
