@@ -7,6 +7,7 @@ import _thread
 import dataclasses
 import io
 import re
+import signal
 import socket
 import threading
 import time
@@ -462,6 +463,10 @@ def test_monitor_redraws_in_place_until_ctrl_c() -> None:
         if running.is_set():
             _thread.interrupt_main()  # KeyboardInterrupt in the main thread, as Ctrl-C
 
+    # Python turns SIGINT into KeyboardInterrupt only if it was not ignored when it started,
+    # and a shell starts background jobs with SIGINT ignored: interrupt_main() would then
+    # do nothing. Ctrl-C as in a terminal, however pytest was started:
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
     running.set()
     ctrl_c = threading.Thread(target=press_ctrl_c_after_three_redraws)
     ctrl_c.start()
@@ -470,6 +475,7 @@ def test_monitor_redraws_in_place_until_ctrl_c() -> None:
     finally:
         running.clear()
         ctrl_c.join()
+        signal.signal(signal.SIGINT, inherited)
     assert code == 1  # nothing heard
     assert out.getvalue().startswith("\x1b[2J")
     assert len(redraws()) in (3, 4)  # five a second: Ctrl-C came within 0.2 s of the third
