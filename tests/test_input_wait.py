@@ -3,6 +3,7 @@ and their reconnects, which run off that thread."""
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import threading
 import time
@@ -70,16 +71,23 @@ class SilentDriver(DatagramDriver):
     pollable = False
 
 
+@contextlib.contextmanager
+def started(*drivers: DatagramDriver) -> Iterator[None]:
+    """The drivers started without receive threads (pulled), closed afterwards."""
+    for driver in drivers:
+        driver.start(receive_thread=False)
+    try:
+        yield
+    finally:
+        for driver in drivers:
+            driver.close()
+
+
 @pytest.fixture
 def drivers() -> Iterator[tuple[DatagramDriver, DatagramDriver]]:
     first, second = DatagramDriver(), DatagramDriver()
-    first.start(receive_thread=False)
-    second.start(receive_thread=False)
-    try:
+    with started(first, second):
         yield first, second
-    finally:
-        first.close()
-        second.close()
 
 
 @pytest.fixture
@@ -107,9 +115,7 @@ def test_a_driver_without_input_is_named_once_per_its_poll_interval(
 ) -> None:
     quiet = DatagramDriver(DriverOptions(silence_timeout_s=60.0, poll_interval_s=0.2))
     busy = DatagramDriver(DriverOptions(silence_timeout_s=60.0, poll_interval_s=60.0))
-    quiet.start(receive_thread=False)
-    busy.start(receive_thread=False)
-    try:
+    with started(quiet, busy):
         wait = InputWait([quiet, busy])
         named: list[tuple[DriverBase[Any, Any], ...]] = []
         start = time.monotonic()
@@ -124,9 +130,6 @@ def test_a_driver_without_input_is_named_once_per_its_poll_interval(
         assert len(named) > 10
         # and a wait with nothing to read ends when the quiet one falls due
         assert wait.wait(5.0) == (quiet,)
-    finally:
-        quiet.close()
-        busy.close()
 
 
 def test_a_reopened_driver_is_waited_for_on_its_new_descriptor(
@@ -146,28 +149,24 @@ def test_a_driver_without_a_descriptor_is_named_every_time_but_not_waited_on(
 ) -> None:
     options = DriverOptions(silence_timeout_s=60.0, poll_interval_s=60.0)
     first, second = DatagramDriver(options), DatagramDriver(options)
-    first.start(receive_thread=False)
-    second.start(receive_thread=False)
-    kept = second.sock
-    try:
+    with started(first, second):
+        kept = second.sock
         wait = InputWait([first, second])
         second.sock = None  # reconnecting: no transport
-        # named on every call, since reading it is what reconnects it; the wait sleeps on
-        # the others meanwhile
-        start = time.monotonic()
-        assert wait.wait(0.2) == (second,)
-        assert time.monotonic() - start >= 0.19
-        sender.sendto(b"ft", first.address)
-        assert wait.wait(5.0) == (first, second)
-        assert first.drain() != []
-        second.sock = kept
+        try:
+            # named on every call, since reading it is what reconnects it; the wait sleeps
+            # on the others meanwhile
+            start = time.monotonic()
+            assert wait.wait(0.2) == (second,)
+            assert time.monotonic() - start >= 0.19
+            sender.sendto(b"ft", first.address)
+            assert wait.wait(5.0) == (first, second)
+            assert first.drain() != []
+        finally:
+            second.sock = kept
         assert wait.wait(0.0) == ()
         sender.sendto(b"back", second.address)
         assert wait.wait(5.0) == (second,)
-    finally:
-        second.sock = kept
-        first.close()
-        second.close()
 
 
 def test_a_driver_that_cannot_be_polled_is_refused() -> None:
