@@ -175,16 +175,16 @@ def _pyinstrument_profiler() -> Any:
 def _stage_timer() -> StageTimer:
     """Timers on the stages of :meth:`Pipeline.turn`, as the daemon runs it."""
     stages = StageTimer()
-    stages.time(Pipeline, "turn", "turn (everything)")
-    stages.time(InputWait, "wait", "  wait for input (poll)")
-    stages.time(NetFtDriver, "drain", "  Net F/T read + decode")
-    stages.time(Pipeline, "_take_poses", "  poses in (read + sync)")
-    stages.time(EmsconDriver, "drain", "    emScon read + decode")
-    stages.time(Pipeline, "add_tracker_sample", "    tracker sample into sync")
-    stages.time(Pipeline, "_process", "  F/T sample processing")
-    stages.time(PoseSynchroniser, "pose_at", "    pose lookup")
-    stages.time(WrenchKalmanFilter, "step", "    Kalman steps (2 per sample)")
-    stages.time(ZenohOutputs, "publish", "    encode + put")
+    stages.measure(Pipeline, "turn", "turn (everything)")
+    stages.measure(InputWait, "wait", "  wait for input (poll)")
+    stages.measure(NetFtDriver, "drain", "  Net F/T read + decode")
+    stages.measure(Pipeline, "_take_poses", "  poses in (read + sync)")
+    stages.measure(EmsconDriver, "drain", "    emScon read + decode")
+    stages.measure(Pipeline, "add_tracker_sample", "    tracker sample into sync")
+    stages.measure(Pipeline, "_process", "  F/T sample processing")
+    stages.measure(PoseSynchroniser, "pose_at", "    pose lookup")
+    stages.measure(WrenchKalmanFilter, "step", "    Kalman steps (2 per sample)")
+    stages.measure(ZenohOutputs, "publish", "    encode + put")
     return stages
 
 

@@ -30,7 +30,7 @@ class StageTotal:
 
 
 class StageTimer:
-    """Times methods of classes on the thread that creates the timer.
+    """Measures methods of classes on the thread that creates the timer.
 
     The wrappers stay installed until :meth:`remove`.
     """
@@ -40,7 +40,7 @@ class StageTimer:
         self._thread_id = threading.get_ident()
         self._installed: list[tuple[type, str, Any]] = []
 
-    def time(self, owner: type, name: str, label: str | None = None) -> None:
+    def measure(self, owner: type, name: str, label: str | None = None) -> None:
         """Time ``owner.name`` (looked up through the class's bases; the wrapper goes on
         ``owner`` itself, so a sibling class that inherits the same method is untouched)."""
         original = getattr(owner, name)
