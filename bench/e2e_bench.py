@@ -79,12 +79,20 @@ WINDOW_S = 0.05
 DAEMON_PRIORITY, SUBSCRIBER_PRIORITY, SIM_PRIORITY = 30, 20, 10
 
 
+#: zenoh's low-latency transport, on the daemon's and the subscriber's session (the
+#: ``[zenoh]`` table and ``open_session``): no transmission thread, each put written from the
+#: pipeline thread. Not a default -- a subscriber that stops reading blocks the put (README,
+#: "Performance"); measured beside the defaults so the trade shows in every run.
+LOW_LATENCY_ZENOH = {"transport": {"unicast": {"lowlatency": True, "qos": {"enabled": False}}}}
+
+
 @dataclass(frozen=True)
 class Mode:
     name: str
     rate_hz: int
     rdt_mode: str  # "realtime" or "buffered"
     fifo: bool  # SCHED_FIFO for the three processes (when allowed)
+    low_latency_zenoh: bool = False
 
 
 MODES = {
@@ -93,6 +101,7 @@ MODES = {
     "7000_buffered": Mode("7000_buffered", 7000, "buffered", fifo=True),
     "1000_normal": Mode("1000_normal", 1000, "realtime", fifo=False),
     "7000_normal": Mode("7000_normal", 7000, "realtime", fifo=False),
+    "1000_lowlatency": Mode("1000_lowlatency", 1000, "realtime", fifo=True, low_latency_zenoh=True),
 }
 
 
@@ -171,6 +180,14 @@ def sim_ports(sim_lines: list[str]) -> dict[str, Any]:
     }
 
 
+LOW_LATENCY_TOML = """
+[zenoh.transport.unicast]
+lowlatency = true
+[zenoh.transport.unicast.qos]
+enabled = false
+"""
+
+
 def _config(folder: Path, world: World, sim_lines: list[str], mode: Mode) -> Path:
     """The daemon's configuration for the sim's ports, with the true calibration stored."""
     ports = sim_ports(sim_lines)
@@ -202,6 +219,7 @@ enabled = false
 [realtime]
 priority = {DAEMON_PRIORITY if mode.fifo else 0}
 """
+        + (LOW_LATENCY_TOML if mode.low_latency_zenoh else "")
     )
     return path
 
@@ -302,6 +320,7 @@ def run_mode(mode: Mode, duration_s: float, folder: Path, with_accuracy: bool) -
             [
                 *_chrt(SUBSCRIBER_PRIORITY, mode.fifo), sys.executable, str(SUBSCRIBER),
                 endpoint, str(duration_s), str(received_path),
+                json.dumps(LOW_LATENCY_ZENOH if mode.low_latency_zenoh else {}),
             ],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip

@@ -2,7 +2,7 @@
 
 Usage::
 
-    python bench/latency_subscriber.py ENDPOINT SECONDS OUT.npz
+    python bench/latency_subscriber.py ENDPOINT SECONDS OUT.npz [ZENOH_JSON]
 
 The callback does the least it can -- one ``time.monotonic_ns()`` and one append of the
 payload bytes -- so the receive time is not delayed by decoding; the protobuf payloads are
@@ -10,7 +10,8 @@ decoded after ``SECONDS``. ``OUT.npz`` holds, one entry per sample received on
 ``ftbridge/*/wrench/compensated``: ``receive_ns`` (CLOCK_MONOTONIC), ``sensor_seq``,
 ``seq``, ``t_ns``, ``force`` (N, 3), ``torque`` (N, 3) and ``stale`` (the ``pose_stale``
 flag), plus ``window_ns`` (when listening began and ended) and ``status`` (the daemon's
-last ``status`` message as JSON, for its own counters).
+last ``status`` message as JSON, for its own counters). ``ZENOH_JSON`` is a table applied
+to the session's configuration as the daemon's ``[zenoh]`` table is (default ``{}``).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from ftbridge.daemon.messages import Flag, Status, WrenchSample, decode_protobuf
 from ftbridge.daemon.zenoh_session import open_session
 
 
-def main(endpoint: str, seconds: float, out: Path) -> int:
+def main(endpoint: str, seconds: float, out: Path, zenoh_table: dict[str, Any]) -> int:
     receive_ns: list[int] = []
     payloads: list[bytes] = []
     last_status: list[bytes] = []
@@ -46,7 +47,9 @@ def main(endpoint: str, seconds: float, out: Path) -> int:
     def on_status(sample: Any) -> None:
         last_status[:] = [sample.payload.to_bytes()]
 
-    session = open_session({"connect": {"endpoints": [endpoint]}, "listen": {"endpoints": []}})
+    session = open_session(
+        {"connect": {"endpoints": [endpoint]}, "listen": {"endpoints": []}, **zenoh_table}
+    )
     try:
         wrench = session.declare_subscriber("ftbridge/*/wrench/compensated", on_wrench)
         status = session.declare_subscriber("ftbridge/*/status", on_status)
@@ -79,6 +82,7 @@ def main(endpoint: str, seconds: float, out: Path) -> int:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 4:
+    if len(sys.argv) not in (4, 5):
         sys.exit(__doc__)
-    raise SystemExit(main(sys.argv[1], float(sys.argv[2]), Path(sys.argv[3])))
+    table = json.loads(sys.argv[4]) if len(sys.argv) == 5 else {}
+    raise SystemExit(main(sys.argv[1], float(sys.argv[2]), Path(sys.argv[3]), table))
