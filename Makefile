@@ -1,5 +1,9 @@
 # Two commands matter: `make demo` and `make test`. Both bootstrap .venv on their own.
-PYTHON ?= python3
+# The interpreter the cell PC runs the daemon on (systemd/README.md: Debian's python3, an
+# optimised build) when there is one of 3.11 or later, so that the tests and benchmarks run
+# what is deployed; any other python3 otherwise. `make PYTHON=...` chooses another.
+SYSTEM_PYTHON := /usr/bin/python3
+PYTHON ?= $(shell $(SYSTEM_PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null && echo $(SYSTEM_PYTHON) || echo python3)
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.deps-stamp

@@ -93,7 +93,8 @@ def markdown(results: dict[str, Any]) -> str:
         "# Benchmark results",
         "",
         f"Measured {s['finished_utc']} with `{s['command']}` on {s['machine']} "
-        f"({s['cpus']} CPUs, Python {s['python']}), in {s['wall_s']:.0f} s. The machine was "
+        f"({s['cpus']} CPUs, Python {s['python']} at {s['python_executable']}), "
+        f"in {s['wall_s']:.0f} s. The machine was "
         f"shared with other work: its busy share of all cores during the end-to-end runs was "
         f"{s['machine_busy_pct']}. End-to-end runs lasted {s['e2e_duration_s']:g} s per mode "
         f"({'the full setting' if s['e2e_duration_s'] >= 60 else 'the full setting is 60 s'}).",
@@ -257,6 +258,9 @@ def main() -> int:
             "machine": platform.machine(),
             "cpus": os.cpu_count(),
             "python": platform.python_version(),
+            # The benchmarks' own interpreter, which runs the daemon and the sim too: the
+            # CPU figures depend on how it was built (README, "Performance").
+            "python_executable": os.path.realpath(sys.executable),
             "load_average_at_end": os.getloadavg(),
             "machine_busy_pct": ", ".join(
                 f"{name}: {b:.0f} %" for name, b in zip(e2e, busy, strict=True) if b is not None
