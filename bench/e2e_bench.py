@@ -21,6 +21,8 @@ true calibration) and ``bench/latency_subscriber.py`` (a zenoh subscriber of
   wait for this PC) at 10, all through ``chrt``; ``_normal`` modes run all three under the
   normal scheduler. Without permission for ``SCHED_FIFO`` every mode runs normal and the
   results say so (``realtime``);
+- ``1000_lowlatency``: the 1000 Hz fifo run on zenoh's low-latency transport (both
+  sessions), which the daemon does not use by default (``LOW_LATENCY_TOML``);
 - CPU (share of one core) and RSS of the daemon from ``/proc`` once a second, next to the
   sim's and the whole machine's busy share over the same seconds (the machine is shared);
 - accuracy (the 1000 Hz run): the compensated wrench against what an exact gravity
@@ -79,11 +81,16 @@ WINDOW_S = 0.05
 DAEMON_PRIORITY, SUBSCRIBER_PRIORITY, SIM_PRIORITY = 30, 20, 10
 
 
-#: zenoh's low-latency transport, on the daemon's and the subscriber's session (the
-#: ``[zenoh]`` table and ``open_session``): no transmission thread, each put written from the
-#: pipeline thread. Not a default -- a subscriber that stops reading blocks the put (README,
-#: "Performance"); measured beside the defaults so the trade shows in every run.
-LOW_LATENCY_ZENOH = {"transport": {"unicast": {"lowlatency": True, "qos": {"enabled": False}}}}
+#: zenoh's low-latency transport, in the daemon's configuration and the subscriber's
+#: session: no transmission thread, each put written from the pipeline thread. Not a
+#: default -- a subscriber that stops reading blocks the put (README, "Performance");
+#: measured beside the defaults so the trade shows in every run.
+LOW_LATENCY_TOML = """
+[zenoh.transport.unicast]
+lowlatency = true
+[zenoh.transport.unicast.qos]
+enabled = false
+"""
 
 
 @dataclass(frozen=True)
@@ -180,12 +187,9 @@ def sim_ports(sim_lines: list[str]) -> dict[str, Any]:
     }
 
 
-LOW_LATENCY_TOML = """
-[zenoh.transport.unicast]
-lowlatency = true
-[zenoh.transport.unicast.qos]
-enabled = false
-"""
+def _zenoh_toml(mode: Mode) -> str:
+    """The ``[zenoh]`` table of the daemon's configuration, also given to the subscriber."""
+    return LOW_LATENCY_TOML if mode.low_latency_zenoh else ""
 
 
 def _config(folder: Path, world: World, sim_lines: list[str], mode: Mode) -> Path:
@@ -219,7 +223,7 @@ enabled = false
 [realtime]
 priority = {DAEMON_PRIORITY if mode.fifo else 0}
 """
-        + (LOW_LATENCY_TOML if mode.low_latency_zenoh else "")
+        + _zenoh_toml(mode)
     )
     return path
 
@@ -320,7 +324,7 @@ def run_mode(mode: Mode, duration_s: float, folder: Path, with_accuracy: bool) -
             [
                 *_chrt(SUBSCRIBER_PRIORITY, mode.fifo), sys.executable, str(SUBSCRIBER),
                 endpoint, str(duration_s), str(received_path),
-                json.dumps(LOW_LATENCY_ZENOH if mode.low_latency_zenoh else {}),
+                _zenoh_toml(mode),
             ],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip

@@ -2,7 +2,7 @@
 
 Usage::
 
-    python bench/latency_subscriber.py ENDPOINT SECONDS OUT.npz [ZENOH_JSON]
+    python bench/latency_subscriber.py ENDPOINT SECONDS OUT.npz [CONFIG_TOML]
 
 The callback does the least it can -- one ``time.monotonic_ns()`` and one append of the
 payload bytes -- so the receive time is not delayed by decoding; the protobuf payloads are
@@ -10,8 +10,8 @@ decoded after ``SECONDS``. ``OUT.npz`` holds, one entry per sample received on
 ``ftbridge/*/wrench/compensated``: ``receive_ns`` (CLOCK_MONOTONIC), ``sensor_seq``,
 ``seq``, ``t_ns``, ``force`` (N, 3), ``torque`` (N, 3) and ``stale`` (the ``pose_stale``
 flag), plus ``window_ns`` (when listening began and ended) and ``status`` (the daemon's
-last ``status`` message as JSON, for its own counters). ``ZENOH_JSON`` is a table applied
-to the session's configuration as the daemon's ``[zenoh]`` table is (default ``{}``).
+last ``status`` message as JSON, for its own counters). ``CONFIG_TOML``, text in the form
+of the daemon's configuration: its ``[zenoh]`` table, if any, applies to this session too.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import json
 import sys
 import threading
 import time
+import tomllib
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -84,5 +85,5 @@ def main(endpoint: str, seconds: float, out: Path, zenoh_table: dict[str, Any]) 
 if __name__ == "__main__":
     if len(sys.argv) not in (4, 5):
         sys.exit(__doc__)
-    table = json.loads(sys.argv[4]) if len(sys.argv) == 5 else {}
+    table = tomllib.loads(sys.argv[4]).get("zenoh", {}) if len(sys.argv) == 5 else {}
     raise SystemExit(main(sys.argv[1], float(sys.argv[2]), Path(sys.argv[3]), table))
