@@ -3,6 +3,8 @@ loopback)."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -67,3 +69,53 @@ def test_samples_go_out_only_while_a_subscriber_matches(sessions: tuple[Any, Any
         assert outputs.publish_errors == 0
     finally:
         outputs.close()
+
+
+#: A subscriber process whose callback never returns once the first sample arrived: its
+#: session stops reading the link, as a hung control application's would.
+STUCK_SUBSCRIBER = """
+import sys, threading
+from ftbridge.daemon.zenoh_session import open_session
+session = open_session({"connect": {"endpoints": [sys.argv[1]]}, "listen": {"endpoints": []}})
+def never_returns(sample):
+    print("stuck", flush=True)
+    threading.Event().wait()
+session.declare_subscriber("ftbridge/c1/wrench/raw", never_returns)
+print("subscribed", flush=True)
+threading.Event().wait()
+"""
+
+
+def test_a_subscriber_that_stops_reading_never_blocks_publishing(
+    sessions: tuple[Any, Any],
+) -> None:
+    # The pipeline thread publishes; if a put waited for a reader, one hung subscriber
+    # would stall the F/T stream. Enough samples to fill the kernel's socket buffers many
+    # times over (zenoh's low-latency transport blocks here; the defaults drop).
+    daemon, _ = sessions
+    outputs = ZenohOutputs(daemon, "c1", "protobuf")
+    endpoint = listen_locators(daemon)[0]
+    published = threading.Event()
+
+    def publish_many() -> None:
+        for seq in range(200_000):
+            outputs.publish("wrench/raw", wrench(seq))
+        published.set()
+
+    command = [sys.executable, "-c", STUCK_SUBSCRIBER, endpoint]
+    with subprocess.Popen(command, stdout=subprocess.PIPE, text=True) as subscriber:
+        assert subscriber.stdout is not None
+        try:
+            assert subscriber.stdout.readline().strip() == "subscribed"
+            outputs.publish("wrench/raw", wrench(0))  # declares the publisher
+            assert wait_until(lambda: outputs.matched("wrench/raw"))
+            outputs.publish("wrench/raw", wrench(1))
+            assert subscriber.stdout.readline().strip() == "stuck"
+            worker = threading.Thread(target=publish_many, daemon=True)
+            worker.start()
+            # A hang guard, not a timing: the puts take seconds when nothing blocks.
+            assert published.wait(90.0), "a put blocked behind a subscriber that stopped reading"
+            assert outputs.publish_errors == 0
+        finally:
+            subscriber.kill()
+            outputs.close()
