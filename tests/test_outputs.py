@@ -33,13 +33,19 @@ def wait_until(condition: Callable[[], bool], timeout_s: float = 10.0) -> bool:
 
 
 @pytest.fixture
-def sessions() -> Iterator[tuple[Any, Any]]:
-    daemon = open_session({}, "tcp/127.0.0.1:0")
+def daemon() -> Iterator[Any]:
+    """A session opened as the daemon opens its own, listening on a free loopback port."""
+    session = open_session({}, "tcp/127.0.0.1:0")
+    yield session
+    session.close()  # type: ignore[no-untyped-call]
+
+
+@pytest.fixture
+def sessions(daemon: Any) -> Iterator[tuple[Any, Any]]:
     endpoint = listen_locators(daemon)[0]
     client = open_session({"connect": {"endpoints": [endpoint]}, "listen": {"endpoints": []}})
     yield daemon, client
     client.close()  # type: ignore[no-untyped-call]
-    daemon.close()  # type: ignore[no-untyped-call]
 
 
 def test_samples_go_out_only_while_a_subscriber_matches(sessions: tuple[Any, Any]) -> None:
@@ -86,13 +92,10 @@ threading.Event().wait()
 """
 
 
-def test_a_subscriber_that_stops_reading_never_blocks_publishing(
-    sessions: tuple[Any, Any],
-) -> None:
+def test_a_subscriber_that_stops_reading_never_blocks_publishing(daemon: Any) -> None:
     # The pipeline thread publishes; if a put waited for a reader, one hung subscriber
     # would stall the F/T stream. Enough samples to fill the kernel's socket buffers many
     # times over (zenoh's low-latency transport blocks here; the defaults drop).
-    daemon, _ = sessions
     outputs = ZenohOutputs(daemon, "c1", "protobuf")
     endpoint = listen_locators(daemon)[0]
     published = threading.Event()
