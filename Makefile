@@ -7,23 +7,41 @@ PYTHON ?= $(shell $(SYSTEM_PYTHON) -c 'import sys; sys.exit(sys.version_info < (
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.deps-stamp
+LOCK := requirements/lock.txt
+PIP_TOOLS := pip-tools==7.6.2
 PYTEST_ARGS ?=
 
-.PHONY: all demo test check lint typecheck pytest install bench fuzz soak proto clean
+.PHONY: all demo test check lint typecheck pytest install bench fuzz soak proto lock clean
 
 all: test
 
-# Dependencies (runtime, test, dev, plot) go into .venv once per change of pyproject.toml.
-$(STAMP): pyproject.toml
+# Dependencies (runtime, test, dev, plot, and the tools that build the package) go into .venv
+# from the lock, exact versions with their hashes, once per change of the lock. The ranges in
+# pyproject.toml are for users; the build and the checks run what the lock names, so a new
+# release of a tool cannot break a clean clone's `make test`.
+$(STAMP): $(LOCK)
+	rm -rf $(VENV)
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade "pip>=23" "setuptools>=77" wheel
-	$(BIN)/pip install --quiet ".[test,dev,plot]"
+	$(BIN)/pip install --quiet --require-hashes --no-deps -r $(LOCK)
+	$(BIN)/pip check
 	touch $(STAMP)
+
+# Refresh the lock deliberately: resolve pyproject.toml's ranges (and requirements/build.in)
+# to today's newest versions, with hashes. Commit the result after `make test` passes on it.
+lock:
+	rm -rf build/lock-venv
+	$(PYTHON) -m venv build/lock-venv
+	build/lock-venv/bin/pip install --quiet "$(PIP_TOOLS)"
+	build/lock-venv/bin/pip-compile --quiet --upgrade --generate-hashes --allow-unsafe \
+		--strip-extras --no-emit-index-url --no-emit-find-links \
+		--extra test --extra dev --extra plot -o $(LOCK) pyproject.toml requirements/build.in
+	rm -rf build/lock-venv
 
 # Tests run against an installed (non-editable) copy of the package.
 install: $(STAMP)
 	rm -rf build
 	$(BIN)/pip install --quiet --no-deps --no-build-isolation --force-reinstall .
+	$(BIN)/pip check
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

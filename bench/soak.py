@@ -189,7 +189,8 @@ class Daemon:
 
 
 def _stream(status: dict[str, Any], prefix: str) -> dict[str, Any]:
-    return next(s for s in status["streams"] if s["name"].startswith(prefix))
+    stream: dict[str, Any] = next(s for s in status["streams"] if s["name"].startswith(prefix))
+    return stream
 
 
 def run_soak(duration_s: float, fault_every_s: float, seed: int) -> dict[str, Any]:

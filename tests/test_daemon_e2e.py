@@ -361,7 +361,8 @@ def test_malformed_datagrams_from_another_process_are_counted_and_change_nothing
     sim.stop()
 
     def egm(status: dict[str, Any]) -> dict[str, Any]:
-        return next(s for s in status["streams"] if s["name"].startswith("egm"))
+        stream: dict[str, Any] = next(s for s in status["streams"] if s["name"].startswith("egm"))
+        return stream
 
     # Every garbage datagram is counted under "malformed"; the stream goes on around them.
     assert egm(after)["malformed"] - egm(before)["malformed"] == 200

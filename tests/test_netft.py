@@ -140,7 +140,7 @@ def assert_every_loss_is_counted(
     rdt = np.array([s.payload.record.rdt_sequence for s in samples], dtype=np.int64)
     ft_steps = np.diff(ft) % SEQUENCE_MODULUS
     assert np.all(ft_steps % stride == 0)
-    steps = ft_steps // stride
+    steps: NDArray[np.int64] = ft_steps // stride
     assert np.all(steps >= 1)
     assert np.array_equal(np.diff(rdt) % SEQUENCE_MODULUS, steps)
     health = driver.health()
