@@ -43,28 +43,48 @@ A wrapping counter (``modulus`` set) is unwrapped with the host's help: of the s
 from the model is taken, so gaps longer than half the counter period unwrap correctly as long
 as the jitter stays below half of it.
 
-Clock steps and stalls
-----------------------
+Backlog, clock steps and stalls
+-------------------------------
+Receipts alone cannot tell a host that fell behind (samples waiting in a socket, a starved
+process) from a device clock that stepped back: both put samples above the envelope. Two
+observations tell them apart, and the model uses both:
+
+- *Paced and queued receipts.* When a sample is received less than half its device interval
+  after the one before it (``2 (h_k - h_(k-1)) < x_k - x_(k-1)``), the one before was
+  waiting in a queue with it: a burst of backlog, several records in one TCP read, a batch
+  drained after a late wake-up. Such a *queued* sample's receipt bounds its acquisition from
+  above (it may still lower the line) but says nothing about how late it was, so it never
+  becomes a block minimum. Of a burst only the last, the freshest, is *paced* and counts.
+- *A stable raised floor.* The floor of a block is the lowest height above the line of its
+  paced samples (a block of queued samples only has none). A floor more than
+  ``step_tolerance_s`` high is *raised*; a raised block is not fitted. A device clock that
+  stepped back or stood still for a while raises every later floor by the same amount; a
+  host that falls behind raises them by amounts that change from block to block, since
+  scheduling and backlog do not keep a constant delay. So the model re-acquires only when
+  the raised floors have stayed within ``step_tolerance_s`` of each other for
+  ``late_tolerance_s`` of device time; otherwise it keeps its mapping and the samples are
+  late, which is what they are: sustained lateness with a continuous device clock is
+  backlog, not a clock step.
+
+The other rules:
+
 - A sample more than ``step_tolerance_s`` below the envelope: the device clock stepped
-  forward (no jitter makes a sample early), so the model re-acquires: it forgets its minima
+  forward (no delay makes a sample early), so the model re-acquires: it forgets its minima
   and takes the sample as the new reference.
-- A sample more than ``late_tolerance_s`` above the envelope (a host stall, a burst of
-  backlog) is mapped through the model, which stays valid for it, but does not update it
-  (:attr:`ClockState.late` counts these). If samples stay that late for more than
-  ``late_tolerance_s`` of device time, the device clock stepped back: re-acquire.
-- A smaller backward step raises the floor of the jitter: when every sample of the blocks
-  spanning more than ``late_tolerance_s`` lies more than ``step_tolerance_s`` above the
-  envelope, re-acquire. (The tail of a stall, whose samples are less late the later they
-  were acquired, never spans that long: the samples up to ``late_tolerance_s`` late are the
-  last ``late_tolerance_s`` of it, and its last block holds an on-time sample.)
-- A device time that steps backward (a counter reset) and :meth:`StreamClock.restart` (call
-  it when a driver reports a new session, as EGM's ``session`` does) re-acquire too.
+- A sample more than ``late_tolerance_s`` above the envelope is counted
+  (:attr:`ClockState.late`); like every late sample it is mapped through the model.
+- The window keeps at least its two newest minima, so a backlog longer than ``window_s``
+  keeps the last line, slope included, rather than forgetting it.
+- A device time that steps backward (a counter reset) and :meth:`StreamClock.restart`
+  re-acquire too.
 
 :attr:`ClockState.restarts` counts the re-acquisitions of a settled model (phase
 ``"tracking"``) and the explicit restarts; while still acquiring, the model re-references
-without counting (a stream's first samples often arrive with backlog delays). Forward steps
-smaller than ``step_tolerance_s`` are not detected: they bend the fit by up to their own
-size until they leave the window.
+without counting (a stream's first samples often arrive with backlog delays). Backward steps
+of the device clock smaller than ``step_tolerance_s`` and forward ones smaller than the
+jitter are not detected: they bend the fit by up to their own size until they leave the
+window. :attr:`ClockState.lag_ns` is the newest sample's receipt minus its envelope: how far
+behind the host is reading this stream.
 """
 
 from __future__ import annotations
@@ -104,12 +124,12 @@ class ClockConfig:
     settle_s : float
         Span of block minima after which the model reports ``phase == "tracking"``.
     step_tolerance_s : float
-        Clock steps larger than this are detected: a sample this far below the envelope, or
-        blocks whose every sample lies this far above it for longer than
-        ``late_tolerance_s``, make the model re-acquire.
+        Clock steps larger than this are detected: a sample this far below the envelope
+        makes the model re-acquire, and so do block floors raised by more than this that
+        stay within it of each other for ``late_tolerance_s``.
     late_tolerance_s : float
-        A sample this far above the envelope does not update the model; late samples for
-        longer than this (device time) make it re-acquire.
+        A sample this far above the envelope is counted late; a raised floor must be stable
+        for this long (device time) before the model takes it for a clock step.
     """
 
     ticks_per_second: float = 1e9
@@ -171,9 +191,13 @@ class ClockState:
         The configured fixed latency.
     span_s : float
         Device time spanned by the block minima in the fit.
-    samples, late, restarts : int
-        Samples seen; samples too late to update the model; re-acquisitions (counter resets,
-        clock jumps, :meth:`StreamClock.restart`).
+    lag_ns : float
+        The newest sample's receipt minus its envelope (0 while empty): how far behind the
+        host reads the stream, a backlog included.
+    samples, late, queued, restarts : int
+        Samples seen; samples more than ``late_tolerance_s`` above the envelope; samples
+        that waited in a queue with the one after them (not fitted); re-acquisitions
+        (counter resets, clock jumps, :meth:`StreamClock.restart`).
     """
 
     phase: ClockPhase
@@ -183,8 +207,10 @@ class ClockState:
     jitter_max_ns: float
     latency_ns: int
     span_s: float
+    lag_ns: float
     samples: int
     late: int
+    queued: int
     restarts: int
 
 
@@ -244,6 +270,7 @@ class StreamClock:
         self._late_ns = c.late_tolerance_s * _NS_PER_S
         self._samples = 0
         self._late = 0
+        self._queued = 0
         self._restarts = 0
         self._acquire_state()
 
@@ -258,19 +285,29 @@ class StreamClock:
         self._last_raw = 0
         self._unwrapped = 0
         self._x = 0.0
+        self._host = 0  # receipt of the newest sample
+        # The newest sample (x, y), if it came paced; a block minimum once the next sample
+        # shows it was not queued.
+        self._candidate: tuple[float, float] | None = None
+        self._lag = 0.0
         self._a = 0.0
         self._b = 0.0
         self._minima: collections.deque[tuple[float, float]] = collections.deque()
-        self._block_start = 0.0
-        self._block_min: tuple[float, float] = (0.0, 0.0)
-        self._block_key = 0.0
+        self._open_block(0.0)
+        self._jitter_mean = 0.0
+        self._jitter_max = 0.0
+        # A run of blocks with a raised floor: where it started and its lowest/highest floor.
+        self._raised_since: float | None = None
+        self._raised_low = 0.0
+        self._raised_high = 0.0
+
+    def _open_block(self, x: float) -> None:
+        self._block_start = x
+        self._block_min: tuple[float, float] | None = None  # lowest paced sample (x, y)
+        self._block_key = math.inf  # its y - b x
         self._block_sum = 0.0
         self._block_max = 0.0
         self._block_count = 0
-        self._jitter_mean = 0.0
-        self._jitter_max = 0.0
-        self._late_since: float | None = None  # first of a run of late samples
-        self._raised_since: float | None = None  # start of a run of blocks with a raised floor
 
     def restart(self) -> None:
         """Forget the model; the next sample is the new reference (counted as a restart)."""
@@ -313,40 +350,41 @@ class StreamClock:
             return self._reacquire(device_ticks, host_ns)
         unwrapped = self._unwrapped + step
         x = (unwrapped - self._ref_ticks) * self._ns_per_tick
+        # the previous sample waited in a queue with this one <=> 2 (h_k - h_(k-1)) < x_k - x_(k-1)
+        behind = 2 * (host_ns - self._host) < x - self._x
         # y = h - h_ref - x;   residual = y - (a + b x) >= 0 for a consistent sample
         y = (host_ns - self._ref_host) - x
-        residual = y - (a + b * x)
-        if residual < -self._step_ns:
+        if y - (a + b * x) < -self._step_ns:
             return self._reacquire(device_ticks, host_ns)
+        candidate = self._candidate
+        if candidate is not None:
+            self._candidate = None
+            if behind:
+                self._queued += 1
+            elif candidate[1] - b * candidate[0] < self._block_key:
+                self._block_key = candidate[1] - b * candidate[0]
+                self._block_min = candidate
+        if x - self._block_start >= self._block_ns and not self._close_block(x):
+            return self._reacquire(device_ticks, host_ns)
+        a, b = self._a, self._b
+        residual = y - (a + b * x)
+        if residual < 0.0:
+            # Fast downward update: the line through this sample, with the same slope (any
+            # receipt bounds its acquisition from above, a queued one too).
+            a = self._a = y - b * x
+            residual = 0.0
         if residual > self._late_ns:
-            # Mapped through the model, which it does not update.
-            if self._late_since is None:
-                self._late_since = x
-            elif x - self._late_since > self._late_ns:
-                return self._reacquire(device_ticks, host_ns)
             self._late += 1
-        else:
-            self._late_since = None
-            if residual < 0.0:
-                # Fast downward update: the line through this sample, with the same slope.
-                a = self._a = y - b * x
-                residual = 0.0
-            if x - self._block_start >= self._block_ns:
-                if not self._close_block(x, y):
-                    return self._reacquire(device_ticks, host_ns)
-                a, b = self._a, self._b
-            else:
-                key = y - b * x
-                if key < self._block_key:
-                    self._block_key = key
-                    self._block_min = (x, y)
-                self._block_sum += residual
-                self._block_count += 1
-                if residual > self._block_max:
-                    self._block_max = residual
+        self._candidate = (x, y)  # paced, unless the next sample arrives right behind it
+        self._block_sum += residual
+        self._block_count += 1
+        if residual > self._block_max:
+            self._block_max = residual
         self._last_raw = device_ticks
         self._unwrapped = unwrapped
         self._x = x
+        self._host = host_ns
+        self._lag = residual
         # t_acq = h_ref + x + a + b x - latency
         return self._ref_host + round(x + a + b * x) - self._config.latency_ns
 
@@ -362,8 +400,10 @@ class StreamClock:
                 jitter_max_ns=0.0,
                 latency_ns=c.latency_ns,
                 span_s=0.0,
+                lag_ns=0.0,
                 samples=self._samples,
                 late=self._late,
+                queued=self._queued,
                 restarts=self._restarts,
             )
         span_ns = self._span_ns()
@@ -380,16 +420,21 @@ class StreamClock:
             jitter_max_ns=self._jitter_max,
             latency_ns=c.latency_ns,
             span_s=span_ns / _NS_PER_S,
+            lag_ns=self._lag,
             samples=self._samples,
             late=self._late,
+            queued=self._queued,
             restarts=self._restarts,
         )
 
     def _take_reference(self, device_ticks: int, host_ns: int) -> int:
         self._ref_ticks = device_ticks
         self._ref_host = host_ns
+        self._host = host_ns
         self._last_raw = device_ticks
         self._unwrapped = device_ticks
+        self._block_min = (0.0, 0.0)
+        self._block_key = 0.0
         self._block_count = 1
         return host_ns - self._config.latency_ns
 
@@ -402,35 +447,37 @@ class StreamClock:
         self._acquire_state()
         return self._take_reference(device_ticks, host_ns)
 
-    def _close_block(self, x: float, y: float) -> bool:
-        """Store the finished block's minimum, refit, and open a block at sample (x, y).
+    def _close_block(self, x: float) -> bool:
+        """Fit the finished block's minimum, unless its floor is raised, and open a block at
+        ``x``.
 
-        Returns False, changing nothing, when the floor of the jitter has been raised by more
-        than the step tolerance for longer than the late tolerance.
+        Returns False, changing nothing, when the floor has been raised, and stable, for
+        longer than the late tolerance: the device clock stepped back.
         """
-        # floor = min over the block of y - (a + b x)
-        if self._block_key - self._a > self._step_ns:
-            if self._raised_since is None:
-                self._raised_since = self._block_start
-            elif x - self._raised_since > self._late_ns:
-                return False
-        else:
-            self._raised_since = None
-        self._jitter_mean = self._block_sum / self._block_count
-        self._jitter_max = self._block_max
-        self._minima.append(self._block_min)
-        while x - self._minima[0][0] > self._window_ns:
-            self._minima.popleft()
-        self._a, self._b = lower_envelope_line(list(self._minima))
-        # The refit may raise the line above the sample that opens the new block.
-        residual = y - (self._a + self._b * x)
-        if residual < 0.0:
-            self._a = y - self._b * x
-            residual = 0.0
-        self._block_start = x
-        self._block_min = (x, y)
-        self._block_key = y - self._b * x
-        self._block_sum = residual
-        self._block_max = residual
-        self._block_count = 1
+        if self._block_min is not None:
+            # floor = min over the block's paced samples of y - (a + b x)
+            floor = self._block_key - self._a
+            if floor > self._step_ns:
+                if (
+                    self._raised_since is None
+                    or max(self._raised_high, floor) - min(self._raised_low, floor) > self._step_ns
+                ):
+                    # A new run, or an unstable one (backlog): start again from this block.
+                    self._raised_since = self._block_start
+                    self._raised_low = self._raised_high = floor
+                else:
+                    self._raised_low = min(self._raised_low, floor)
+                    self._raised_high = max(self._raised_high, floor)
+                    if x - self._raised_since > self._late_ns:
+                        return False
+            else:
+                self._raised_since = None
+                self._minima.append(self._block_min)
+                while len(self._minima) > 2 and x - self._minima[0][0] > self._window_ns:
+                    self._minima.popleft()
+                self._a, self._b = lower_envelope_line(list(self._minima))
+        if self._block_count:
+            self._jitter_mean = self._block_sum / self._block_count
+            self._jitter_max = self._block_max
+        self._open_block(x)
         return True

@@ -294,7 +294,8 @@ def test_host_stalls_are_mapped_through_the_model_and_not_learned() -> None:
 
 
 def test_a_device_clock_that_stays_late_is_reacquired() -> None:
-    """The device clock stops for 2 s and resumes: every later sample is 2 s late."""
+    """The device clock stops for 2 s and resumes: every later sample is 2 s late, at the
+    device's pace and with the same delay (a stable raised floor, unlike a backlog)."""
     rng = np.random.default_rng(11)
     before = simulate(rng, ticks_per_second=1e9, ticks_per_sample=4_000_000, duration_s=4.0, ppm=5)
     after = simulate(
@@ -310,9 +311,89 @@ def test_a_device_clock_that_stays_late_is_reacquired() -> None:
     estimate = run(clock, stream)
     state = clock.state()
     assert state.restarts == 1
-    assert 250 <= state.late <= 251  # 1 s of device time at 250 Hz before the re-acquisition
+    # 1 s of device time at 250 Hz before the re-acquisition, and up to one block (0.25 s)
+    # more: the floor is judged per block
+    assert 250 <= state.late <= 250 + 63
     resettled = np.arange(len(stream.ticks)) >= len(before.ticks) + (1.0 + SETTLE_S) * 250
     error = estimate[resettled] - stream.envelope_ns[resettled]
+    assert np.max(np.abs(error)) < SETTLED_TOLERANCE_NS
+
+
+def _backlogged(stream: Stream, start_s: float, duration_s: float, seed: int) -> Stream:
+    """``stream`` with the host behind for ``duration_s``: it wakes every 20-300 ms (a
+    starved process) and reads, 2 us apart, everything that arrived; its backlog grows and
+    shrinks but never drains."""
+    rng = np.random.default_rng(seed)
+    host = np.array(stream.host_ns)
+    end_s = start_s + duration_s
+    wake_ns = float(host[np.searchsorted(stream.time_s, start_s)])
+    while True:
+        wake_ns += rng.uniform(20e6, 300e6)
+        arrived = (stream.time_s >= start_s) & (host <= wake_ns) & (stream.time_s < end_s)
+        # the samples read at this wake-up: everything that arrived, oldest first
+        pending = np.flatnonzero(arrived & (host > 0))
+        if not pending.size:
+            if stream.time_s[np.searchsorted(host, wake_ns)] >= end_s:
+                break
+            continue
+        host[pending] = -(round(wake_ns) + 2_000 * np.arange(pending.size))
+        if stream.time_s[pending[-1]] >= end_s - 0.01:
+            break
+    read = host < 0
+    host[read] = -host[read]
+    # keep receipts in order: a sample read before its predecessor's read is read after it
+    host = np.maximum.accumulate(host)
+    return Stream(stream.ticks, host.tolist(), stream.envelope_ns, stream.time_s)
+
+
+@pytest.mark.parametrize("kind", ["egm_tm_ms", "tracker_ns"])
+def test_sustained_backlog_keeps_the_mapping(kind: str) -> None:
+    """For 6 s the host reads the stream only when a starved process wakes (every 20-300 ms),
+    a burst at a time, always behind: the lateness of the samples changes from read to read.
+    The device clock is continuous, so this is backlog and not a clock step: the model keeps
+    its mapping, every sample's acquisition time stays right, and nothing restarts."""
+    k = STREAM_KINDS[kind]
+    rng = np.random.default_rng(21)
+    stream = simulate(
+        rng,
+        ticks_per_second=k.ticks_per_second,
+        ticks_per_sample=k.ticks_per_sample,
+        duration_s=16.0,
+        ppm=30.0,
+        first_tick=k.first_tick,
+        modulus=k.modulus,
+    )
+    stream = _backlogged(stream, start_s=6.0, duration_s=6.0, seed=22)
+    lateness = np.array(stream.host_ns) - stream.envelope_ns
+    assert np.max(lateness) > 0.2e9  # the backlog is real
+    clock = StreamClock(ClockConfig(ticks_per_second=k.ticks_per_second, modulus=k.modulus))
+    estimate = run(clock, stream)
+    state = clock.state()
+    assert state.restarts == 0
+    assert state.queued > 0.5 * np.sum((stream.time_s >= 6.0) & (stream.time_s < 12.0))
+    settled = stream.time_s >= SETTLE_S
+    assert np.max(np.abs(estimate[settled] - stream.envelope_ns[settled])) < k.tolerance_ns
+
+
+def test_records_read_together_get_their_own_acquisition_times() -> None:
+    """A TCP read carries several tracker records (one receipt time for all of them): each
+    gets its own acquisition time, from its own device time, in order."""
+    rng = np.random.default_rng(23)
+    stream = simulate(rng, ticks_per_second=1e9, ticks_per_sample=4_000_000, duration_s=10.0, ppm=0)
+    host = np.array(stream.host_ns)
+    # from 5 s on, records arrive in reads of 1 to 8
+    i = int(np.searchsorted(stream.time_s, 5.0))
+    while i < len(host):
+        n = int(rng.integers(1, 9))
+        host[i : i + n] = host[min(i + n, len(host)) - 1]
+        i += n
+    stream = Stream(stream.ticks, host.tolist(), stream.envelope_ns, stream.time_s)
+    clock = StreamClock()
+    estimate = run(clock, stream)
+    assert clock.state().restarts == 0
+    assert np.all(np.diff(estimate) > 0)
+    settled = stream.time_s >= SETTLE_S
+    error = estimate[settled] - stream.envelope_ns[settled]
     assert np.max(np.abs(error)) < SETTLED_TOLERANCE_NS
 
 
