@@ -279,6 +279,12 @@ class StreamClock:
         """The configuration this model was built with."""
         return self._config
 
+    @property
+    def settled(self) -> bool:
+        """True once the model tracks (``state().phase == "tracking"``), cheaply: the
+        pipeline asks for every sample whether its time can be trusted."""
+        return self._span_ns() >= self._settle_ns
+
     def _acquire_state(self) -> None:
         self._ref_ticks: int | None = None
         self._ref_host = 0

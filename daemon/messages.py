@@ -75,6 +75,7 @@ class Flag(enum.StrEnum):
     FILTER_SETTLING = "filter_settling"
     UNCALIBRATED = "uncalibrated"
     INPUT_GAP = "input_gap"
+    TIME_UNCERTAIN = "time_uncertain"
 
 
 # --- validation ------------------------------------------------------------------------
@@ -132,6 +133,11 @@ class WrenchSample:
         The sensor's own counter of this sample as on the wire (Net F/T ``ft_sequence``,
         CAN sample number, CANopen counter; it wraps), joining the output to the device's
         record; 0 when unknown.
+    pose_age_ns : int or None
+        How far the pose lies from a pose measurement: 0 when interpolated between two
+        samples around ``t_ns``, ``t_ns`` minus the newest sample's acquisition when
+        extrapolated; when stale, that of the pose served last plus the time since; None
+        without a pose.
     """
 
     seq: int
@@ -143,6 +149,7 @@ class WrenchSample:
     pose_source: PoseSource
     flags: frozenset[Flag] = frozenset()
     sensor_seq: int = 0
+    pose_age_ns: int | None = None
 
     def __post_init__(self) -> None:
         # Up to 21000 of these a second at 7000 Hz: one expression accepts the usual case
@@ -165,6 +172,7 @@ class WrenchSample:
                 and len(force) == 3
                 and len(torque) == 3
                 and math.isfinite(sum(force) + sum(torque))
+                and (self.pose_age_ns is None or type(self.pose_age_ns) is int)
             )
         except TypeError:  # a vector of something else than numbers
             usual = False
@@ -176,6 +184,8 @@ class WrenchSample:
         _check_time(utc_ns, "utc_ns")
         _check_vector(force, (3,), "force")
         _check_vector(torque, (3,), "torque")
+        if self.pose_age_ns is not None:
+            _check_time(self.pose_age_ns, "pose_age_ns")
 
 
 @dataclass(frozen=True, slots=True)
@@ -337,6 +347,7 @@ class PipelineCounts:
     sensor_fault: int = 0
     clock_steps: int = 0
     input_gaps: int = 0
+    time_uncertain: int = 0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -581,6 +592,7 @@ _ENUM_NUMBERS: dict[type[enum.Enum], dict[Any, int]] = {
         Flag.FILTER_SETTLING: pb.FLAG_FILTER_SETTLING,
         Flag.UNCALIBRATED: pb.FLAG_UNCALIBRATED,
         Flag.INPUT_GAP: pb.FLAG_INPUT_GAP,
+        Flag.TIME_UNCERTAIN: pb.FLAG_TIME_UNCERTAIN,
     },
     PoseStatus: {
         PoseStatus.OK: pb.TRACKER_POSE_STATUS_OK,

@@ -137,6 +137,7 @@ class PipelineCounters:
     sensor_fault: int = 0
     clock_steps: int = 0
     input_gaps: int = 0
+    time_uncertain: int = 0
     tracker_samples: int = 0
     robot_samples: int = 0
 
@@ -207,6 +208,9 @@ class Pipeline:
         pose_clock = ClockConfig(latency_ns=self._settings.pose_latency_ns)
         self._tracker_clock = StreamClock(pose_clock)
         self._robot_clock = StreamClock(pose_clock)
+        # Whether the pose streams' clocks had settled at their newest sample (True for a
+        # stream without a device clock: its host times are all there is).
+        self._tracker_clock_settled = self._robot_clock_settled = True
         self._filter_raw = WrenchKalmanFilter(
             self._settings.kalman, steady_state=self._settings.steady_state
         )
@@ -413,11 +417,11 @@ class Pipeline:
 
     def add_tracker_sample(self, s: Stamped[TrackerSample]) -> None:
         """Feed one tracker sample to the synchroniser (also used by replay)."""
-        t = (
-            s.host_ns
-            if s.device_time_ns is None
-            else self._tracker_clock.update(s.device_time_ns, s.host_ns)
-        )
+        if s.device_time_ns is None:
+            t = s.host_ns
+        else:
+            t = self._tracker_clock.update(s.device_time_ns, s.host_ns)
+            self._tracker_clock_settled = self._tracker_clock.settled
         if self._history is not None and s.payload.A_LT_T is not None:
             self._history.add_tracker(t, s.payload.A_LT_T)
         if self._sync is not None and self._use_tracker:
@@ -426,11 +430,11 @@ class Pipeline:
 
     def add_robot_sample(self, r: Stamped[EgmSample]) -> None:
         """Feed one robot sample to the synchroniser (also used by replay)."""
-        t = (
-            r.host_ns
-            if r.device_time_ns is None
-            else self._robot_clock.update(r.device_time_ns, r.host_ns)
-        )
+        if r.device_time_ns is None:
+            t = r.host_ns
+        else:
+            t = self._robot_clock.update(r.device_time_ns, r.host_ns)
+            self._robot_clock_settled = self._robot_clock.settled
         if self._history is not None:
             self._history.add_robot(t, r.payload.A_B_F)
         if self._sync is not None and self._use_robot:
@@ -469,13 +473,17 @@ class Pipeline:
             self.counters.input_gaps += 1
         if seq < self._settle:
             flags.add(Flag.FILTER_SETTLING)
+        if device is not None and not self._ft_clock.settled:
+            flags.add(Flag.TIME_UNCERTAIN)
         filtered = self._filter_raw.step(raw)
 
         if self._sync is None or self._compensator is None:
             self.counters.uncalibrated += 1
             frozen = frozenset(flags | {Flag.UNCALIBRATED})
-            self._publish(TOPIC_RAW, seq, t_ns, utc_ns, raw, PoseSource.NONE, frozen)
-            self._publish(TOPIC_FILTERED, seq, t_ns, utc_ns, filtered, PoseSource.NONE, frozen)
+            self._publish(TOPIC_RAW, seq, t_ns, utc_ns, raw, PoseSource.NONE, frozen, None)
+            self._publish(
+                TOPIC_FILTERED, seq, t_ns, utc_ns, filtered, PoseSource.NONE, frozen, None
+            )
             return
         pose = self._sync.pose_at(t_ns + self._pose_offset_ns)  # time_offset: stamps late
         self._last_pose = pose
@@ -487,9 +495,16 @@ class Pipeline:
             flags.add(Flag.POSE_EXTRAPOLATED)
         if source is PoseSource.ROBOT:
             self.counters.robot_pose += 1
+            if not self._robot_clock_settled:
+                flags.add(Flag.TIME_UNCERTAIN)
+        elif source is PoseSource.TRACKER and not self._tracker_clock_settled:
+            flags.add(Flag.TIME_UNCERTAIN)
+        if Flag.TIME_UNCERTAIN in flags:
+            self.counters.time_uncertain += 1
         frozen = frozenset(flags)
-        self._publish(TOPIC_RAW, seq, t_ns, utc_ns, raw, source, frozen)
-        self._publish(TOPIC_FILTERED, seq, t_ns, utc_ns, filtered, source, frozen)
+        age = pose.age_ns
+        self._publish(TOPIC_RAW, seq, t_ns, utc_ns, raw, source, frozen, age)
+        self._publish(TOPIC_FILTERED, seq, t_ns, utc_ns, filtered, source, frozen, age)
 
         if np.isnan(pose.R_P_S[0, 0]):  # NaN until the first pose has been served
             self.counters.no_pose_yet += 1
@@ -509,7 +524,7 @@ class Pipeline:
                     external = self._compensator.compensate(raw, pose.R_P_S)
                 compensated = self._filter_ext.step(external)
                 self._last_compensated = compensated
-            self._publish(TOPIC_COMPENSATED, seq, t_ns, utc_ns, compensated, source, frozen)
+            self._publish(TOPIC_COMPENSATED, seq, t_ns, utc_ns, compensated, source, frozen, age)
             self.counters.published += 1
         if seq % self._settings.pose_decimation == 0 and not np.isnan(pose.R_P_S[0, 0]):
             self._publish_pose(
@@ -541,12 +556,22 @@ class Pipeline:
         wrench: np.ndarray,
         source: PoseSource,
         flags: frozenset[Flag],
+        pose_age_ns: int | None,
     ) -> None:
         if self._recorder is None and not self._sink.wants(topic):
             return
         fx, fy, fz, tx, ty, tz = wrench.tolist()
         sample = WrenchSample(
-            seq, t_ns, utc_ns, "sensor", (fx, fy, fz), (tx, ty, tz), source, flags, self._sensor_seq
+            seq,
+            t_ns,
+            utc_ns,
+            "sensor",
+            (fx, fy, fz),
+            (tx, ty, tz),
+            source,
+            flags,
+            self._sensor_seq,
+            pose_age_ns,
         )
         self._sink.publish(topic, sample)
         if self._recorder is not None:
@@ -606,6 +631,7 @@ class Pipeline:
                 sensor_fault=c.sensor_fault,
                 clock_steps=c.clock_steps,
                 input_gaps=c.input_gaps,
+                time_uncertain=c.time_uncertain,
             ),
         )
 

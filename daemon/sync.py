@@ -170,6 +170,12 @@ class SyncedPose(NamedTuple):
     pose_time_ns : int or None
         The time the pose is for: ``t_ns`` when fresh, that of the last served pose when
         stale, None when no pose was ever served.
+    age_ns : int or None
+        How far the pose lies from a measurement of its source: 0 when interpolated
+        between two samples around ``t_ns``; ``t_ns`` minus the newest sample's time when
+        extrapolated (at most ``max_extrapolation_s``); when stale, the age the pose had
+        when served plus ``t_ns`` minus :attr:`pose_time_ns`; None when no pose was ever
+        served.
     """
 
     t_ns: int
@@ -181,6 +187,7 @@ class SyncedPose(NamedTuple):
     stale: bool
     extrapolated: bool
     pose_time_ns: int | None
+    age_ns: int | None
 
     @property
     def position_m(self) -> FloatArray:
@@ -457,6 +464,7 @@ class PoseSynchroniser:
             True,
             False,
             None,
+            None,
         )
         self._source: PoseSource = "none"
         self._served_tracker = 0
@@ -552,7 +560,16 @@ class PoseSynchroniser:
                 return self._serve(segment, t_ns, "robot")
         self._stale += 1
         self._source = "none"
-        return self._last._replace(t_ns=t_ns, source="none", stale=True, extrapolated=False)
+        last = self._last
+        # age = the served pose's own age + the time since it was served for
+        age_ns = (
+            None
+            if last.age_ns is None or last.pose_time_ns is None
+            else last.age_ns + t_ns - last.pose_time_ns
+        )
+        return last._replace(
+            t_ns=t_ns, source="none", stale=True, extrapolated=False, age_ns=age_ns
+        )
 
     def counters(self) -> SyncCounters:
         """A snapshot of the counters."""
@@ -575,7 +592,11 @@ class PoseSynchroniser:
         if extrapolated:
             self._extrapolated += 1
         self._source = source
-        pose = SyncedPose(t_ns, A, A[:3, :3], quat, source, self._frame, False, extrapolated, t_ns)
+        # age = t - t_newest past the newest sample, 0 between two samples
+        age_ns = t_ns - segment.t1_ns if extrapolated else 0
+        pose = SyncedPose(
+            t_ns, A, A[:3, :3], quat, source, self._frame, False, extrapolated, t_ns, age_ns
+        )
         self._last = pose
         return pose
 

@@ -272,23 +272,32 @@ def test_without_a_fresh_source_the_last_pose_is_returned_marked_stale() -> None
     cell = Cell(rng)
     sync = PoseSynchroniser(SyncFrames(A_T_S=cell.A_T_S))
     never = sync.pose_at(ns(0.05))
-    assert (never.stale, never.source, never.pose_time_ns) == (True, "none", None)
+    assert (never.stale, never.source, never.pose_time_ns, never.age_ns) == (
+        True,
+        "none",
+        None,
+        None,
+    )
     assert np.all(np.isnan(never.A_P_S))
     assert np.all(np.isnan(never.quat_wxyz))
     tracker = grid(0.0, 0.1, 0.004)
     feed(sync, cell, tracker_s=tracker)
     newest_ns = ns(tracker[-1])
+    between = sync.pose_at(newest_ns - 2 * MS)
+    assert (between.extrapolated, between.age_ns) == (False, 0)
     last_fresh = sync.pose_at(newest_ns + 8 * MS)  # at the limit of the extrapolation
     assert last_fresh.extrapolated
     assert not last_fresh.stale
+    assert last_fresh.age_ns == 8 * MS  # t minus the newest sample's time
     stale = sync.pose_at(newest_ns + 8 * MS + 1)
     assert (stale.stale, stale.source, stale.extrapolated) == (True, "none", False)
+    assert stale.age_ns == 8 * MS + 1  # t minus the time of the pose served last
     assert stale.t_ns == newest_ns + 8 * MS + 1
     assert stale.pose_time_ns == last_fresh.t_ns
     np.testing.assert_array_equal(stale.A_P_S, last_fresh.A_P_S)
     assert sync.pose_at(ns(-0.001)).stale  # before the oldest buffered sample
     counters = sync.counters()
-    assert (counters.stale, counters.extrapolated, counters.served_tracker) == (3, 1, 1)
+    assert (counters.stale, counters.extrapolated, counters.served_tracker) == (3, 1, 2)
     assert counters.source == "none"
 
 
