@@ -7,18 +7,23 @@
     input/robot    -> robot.csv     t,x,y,z,qw,qx,qy,qz[,j1..j6]    every sample
     calibration    -> meta.toml     A_T_S, A_F_S, gravity direction (when one is given)
 
-with ``t = host_ns / 1e9``, the host receive time in seconds. :func:`import_dataset` does
-the reverse into the same topics, with ``host_ns`` the ``t`` of each row in whole
+with ``t`` the acquisition time of each sample on the host clock, in seconds, as the
+pipeline times it: a record with a device clock (every driver's: ``ft_sequence``, the
+tracker's own time, EGM ``tm``) through its stream's clock model
+(:class:`~ftbridge.daemon.clock.StreamClock`), so that records received together (several
+in one TCP read, a burst of backlog) keep the times they were measured at; a record without
+one at its receive time. Where ``t`` would not ascend (records without a device clock that
+share a receive time, a clock model re-acquiring) it is moved 1 ns past the row before and
+counted (``ExportSummary.retimed``): no row is dropped for its time. :func:`import_dataset`
+does the reverse into the same topics, with ``host_ns`` the ``t`` of each row in whole
 nanoseconds. A recording holds more than the layout: what the layout has no column for
 (device sequence numbers and clocks, raw counts, status words, ``tm_ms``, EGM sessions,
 tracker rows without a pose) is not exported, and import synthesises it: sequence numbers
 are the row indices, device times are absent (so the pipeline times samples by ``host_ns``
 alone), status words are 0 (tracker: ``ALL_OK`` with a valid 6D status), the EGM ``tm_ms``
 is the host time in ms modulo 2**32, the session 0. Nothing is dropped silently: rows and
-values the layout cannot hold (a tracker sample without a pose; a sample stamped with the
-same receive time as the one before, which a datagram or TCP read carrying several
-samples gives; an optional column present in only some rows) are counted in the returned
-summaries.
+values the layout cannot hold (a tracker sample without a pose; an optional column present
+in only some rows) are counted in the returned summaries.
 
 Round trips:
 
@@ -27,9 +32,10 @@ Round trips:
   whole number of nanoseconds (``ImportSummary.t_rounded`` counts the rows that are not,
   moved by less than 0.5 ns), and ``meta.toml`` byte for byte (import keeps its text in
   the recording's metadata). A folder that ``write_dataset`` wrote comes back byte for byte.
-- ``import(export(R))`` keeps every value the layout holds: ``host_ns`` (exactly while
-  ``host_ns < 2**52``, about 52 days of host uptime), wrenches, temperatures, positions,
-  joints, and quaternions (normalised if their norm was off 1 by more than 1e-12, counted).
+- ``import(export(R))`` keeps every value the layout holds: the acquisition times as
+  ``host_ns`` (exactly while they are below ``2**52`` ns, about 52 days of host uptime),
+  wrenches, temperatures, positions, joints, and quaternions (normalised if their norm was
+  off 1 by more than 1e-12, counted).
 
 :class:`RecordingWriter` writes a recording in one go, in the caller's thread, in the
 recorder's file layout but with nothing taken from a clock: equal messages give equal
@@ -52,6 +58,7 @@ from numpy.typing import NDArray
 
 from ftbridge import __version__
 from ftbridge.daemon.calibration import Calibration
+from ftbridge.daemon.clock import ClockConfig, StreamClock
 from ftbridge.daemon.messages import (
     ForceTorqueInput,
     Message,
@@ -104,7 +111,6 @@ _EXACTLY_UNIT = 1e-12
 #: ``lRotationStatus`` of an imported tracker row: a valid 6D measurement.
 _VALID_6D = encode_rotation_status(RotationStatus(status_6d_valid=True))
 
-_NOT_ASCENDING = "host time not after the previous row's (the layout needs t to ascend)"
 _NO_POSE = "no pose: tracker status {status}"
 _NOT_UNIT = "quaternion norm off 1 by more than 1e-3"
 
@@ -256,13 +262,16 @@ class ExportSummary:
     rows : mapping of str to int
         Data rows written per file (``ft.csv``, ``tracker.csv``, ``robot.csv``).
     skipped : mapping of str to mapping of str to int
-        Rows left out per file, by reason (tracker samples without a pose, host times that
-        do not ascend, robot quaternions far from unit length).
+        Rows left out per file, by reason (tracker samples without a pose, robot
+        quaternions far from unit length).
     values_left_out : mapping of str to int
         Optional columns present in only some rows are not written: ``"ft.csv temp_c"``,
         ``"robot.csv j1..j6"`` -> how many rows had the value.
     normalised : mapping of str to int
         Rows per file whose quaternion was normalised (norm off 1 by more than 1e-12).
+    retimed : mapping of str to int
+        Rows per file whose time was moved 1 ns past the row before, where it would not
+        have ascended.
     """
 
     directory: Path
@@ -270,6 +279,7 @@ class ExportSummary:
     skipped: Mapping[str, Mapping[str, int]]
     values_left_out: Mapping[str, int] = field(default_factory=dict)
     normalised: Mapping[str, int] = field(default_factory=dict)
+    retimed: Mapping[str, int] = field(default_factory=dict)
 
     def describe(self) -> str:
         """One line per file: rows written and everything left out."""
@@ -279,6 +289,8 @@ class ExportSummary:
             parts += [f"{n} skipped ({why})" for why, n in self.skipped.get(name, {}).items()]
             if self.normalised.get(name):
                 parts.append(f"{self.normalised[name]} quaternions normalised")
+            if self.retimed.get(name):
+                parts.append(f"{self.retimed[name]} moved 1 ns to ascend")
             lines.append(", ".join(parts))
         for what, n in self.values_left_out.items():
             lines.append(f"{what}: left out, present in only {n} rows")
@@ -286,26 +298,36 @@ class ExportSummary:
 
 
 class _StreamRows:
-    """One stream's rows as they arrive: host times, values, and an optional column."""
+    """One stream's rows as they arrive: acquisition times, values, an optional column."""
 
     def __init__(self, file_name: str, width: int, optional: str, optional_width: int) -> None:
         self.file_name = file_name
         self._width = width
         self._optional = optional
         self._optional_width = optional_width
+        self._clock = StreamClock(ClockConfig())  # as the pipeline times this stream
         self.host_ns = array("q")
         self.values = array("d")
         self.extra = array("d")
         self.with_extra = 0  # rows whose optional value fits the column
         self.offered_extra = 0  # rows that carried an optional value
+        self.retimed = 0  # rows moved 1 ns past the one before
         self.skipped: Counter[str] = Counter()
 
-    def add(self, host_ns: int, values: Iterable[float], extra: Sequence[float] = ()) -> bool:
-        """Append a row; False (and counted) when its host time does not ascend."""
-        if self.host_ns and host_ns <= self.host_ns[-1]:
-            self.skipped[_NOT_ASCENDING] += 1
-            return False
-        self.host_ns.append(host_ns)
+    def time(self, host_ns: int, device_time_ns: int | None) -> int:
+        """A record's acquisition time on the host clock (every record goes through here,
+        in order, so the clock model sees what the pipeline saw)."""
+        if device_time_ns is None:
+            return host_ns
+        return self._clock.update(device_time_ns, host_ns)
+
+    def add(self, t_ns: int, values: Iterable[float], extra: Sequence[float] = ()) -> None:
+        """Append a row at ``t_ns``, moved 1 ns past the row before (and counted) if it
+        would not ascend."""
+        if self.host_ns and t_ns <= self.host_ns[-1]:
+            t_ns = self.host_ns[-1] + 1
+            self.retimed += 1
+        self.host_ns.append(t_ns)
         self.values.extend(values)
         self.offered_extra += bool(extra)
         if extra and len(extra) == self._optional_width:
@@ -313,7 +335,6 @@ class _StreamRows:
             self.with_extra += 1
         else:
             self.extra.extend([np.nan] * self._optional_width)
-        return True
 
     def __len__(self) -> int:
         return len(self.host_ns)
@@ -395,22 +416,22 @@ def export_recording(
             sample = recorded.sample
             if isinstance(sample, ForceTorqueInput):
                 temp_c = () if sample.temp_c is None else (sample.temp_c,)
-                ft.add(sample.host_ns, sample.wrench, temp_c)
+                ft.add(ft.time(sample.host_ns, sample.device_time_ns), sample.wrench, temp_c)
             elif isinstance(sample, TrackerInput):
+                t_ns = tracker.time(sample.host_ns, sample.device_time_ns)
                 if sample.status is not PoseStatus.OK:
                     tracker.skipped[_NO_POSE.format(status=sample.status.value)] += 1
                     continue
-                pose = (*sample.position, *sample.quaternion_wxyz)
-                if tracker.add(sample.host_ns, pose):
-                    normalised[TRACKER_FILE] += _off_unit(sample.quaternion_wxyz) > _EXACTLY_UNIT
+                tracker.add(t_ns, (*sample.position, *sample.quaternion_wxyz))
+                normalised[TRACKER_FILE] += _off_unit(sample.quaternion_wxyz) > _EXACTLY_UNIT
             elif isinstance(sample, RobotInput):
+                t_ns = robot.time(sample.host_ns, sample.device_time_ns)
                 off = _off_unit(sample.quaternion_wxyz)
                 if off > UNIT_QUATERNION_TOLERANCE:
                     robot.skipped[_NOT_UNIT] += 1
                     continue
-                pose = (*sample.position, *sample.quaternion_wxyz)
-                if robot.add(sample.host_ns, pose, sample.joints_deg):
-                    normalised[ROBOT_FILE] += off > _EXACTLY_UNIT
+                robot.add(t_ns, (*sample.position, *sample.quaternion_wxyz), sample.joints_deg)
+                normalised[ROBOT_FILE] += off > _EXACTLY_UNIT
             else:
                 raise RecordingError(
                     f"{recorded.topic} holds {type(sample).__name__}, not an input record"
@@ -440,6 +461,7 @@ def export_recording(
         skipped={s.file_name: dict(s.skipped) for s in streams if s.skipped},
         values_left_out=left_out,
         normalised={name: n for name, n in normalised.items() if n},
+        retimed={s.file_name: s.retimed for s in streams if s.retimed},
     )
 
 

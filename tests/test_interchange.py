@@ -227,19 +227,24 @@ def test_import_of_an_export_keeps_every_value_the_layout_holds(tmp_path: Path) 
     import_dataset(tmp_path / "D", tmp_path / "R2.mcap")
 
     assert summary.skipped == {"tracker.csv": {"no pose: tracker status beam_broken": 1}}
+    assert summary.retimed == {}
     ft = recorded(tmp_path / "R2.mcap", TOPIC_INPUT_FT, ForceTorqueInput)
-    assert [(r.host_ns, r.wrench, r.temp_c) for r in ft] == [
-        (r.host_ns, r.wrench, r.temp_c) for r in of_type(messages, ForceTorqueInput)
-    ]
+    original_ft = of_type(messages, ForceTorqueInput)
+    assert [(r.wrench, r.temp_c) for r in ft] == [(r.wrench, r.temp_c) for r in original_ft]
+    # t is the acquisition time: never after the receipt, and here (receipts 0-0.3 ms after
+    # the device clock's tick) within 0.3 ms before it
+    lead = np.array([o.host_ns - r.host_ns for r, o in zip(ft, original_ft, strict=True)])
+    assert np.all(lead >= 0)
+    assert np.all(lead <= 300_000)
     tracker = recorded(tmp_path / "R2.mcap", TOPIC_INPUT_TRACKER, TrackerInput)
     with_pose = [r for r in of_type(messages, TrackerInput) if r.status is PoseStatus.OK]
-    assert [(r.host_ns, r.position, r.quaternion_wxyz) for r in tracker] == [
-        (r.host_ns, r.position, r.quaternion_wxyz) for r in with_pose
+    assert [(r.position, r.quaternion_wxyz) for r in tracker] == [
+        (r.position, r.quaternion_wxyz) for r in with_pose
     ]
+    assert all(r.host_ns <= o.host_ns for r, o in zip(tracker, with_pose, strict=True))
     robot = recorded(tmp_path / "R2.mcap", TOPIC_INPUT_ROBOT, RobotInput)
-    assert [(r.host_ns, r.position, r.quaternion_wxyz, r.joints_deg) for r in robot] == [
-        (r.host_ns, r.position, r.quaternion_wxyz, r.joints_deg)
-        for r in of_type(messages, RobotInput)
+    assert [(r.position, r.quaternion_wxyz, r.joints_deg) for r in robot] == [
+        (r.position, r.quaternion_wxyz, r.joints_deg) for r in of_type(messages, RobotInput)
     ]
     # What the layout has no column for is synthesised.
     assert [r.sequence for r in robot] == list(range(len(robot)))
@@ -263,20 +268,42 @@ def test_rows_the_layout_cannot_hold_are_skipped_and_counted(tmp_path: Path) -> 
 
     summary = export_recording(tmp_path / "R.mcap", tmp_path / "D")
 
-    assert summary.rows == {"ft.csv": 2, "robot.csv": 2}
-    assert summary.skipped == {
-        "ft.csv": {"host time not after the previous row's (the layout needs t to ascend)": 1},
-        "robot.csv": {"quaternion norm off 1 by more than 1e-3": 1},
-    }
+    assert summary.rows == {"ft.csv": 3, "robot.csv": 2}
+    assert summary.skipped == {"robot.csv": {"quaternion norm off 1 by more than 1e-3": 1}}
+    assert summary.retimed == {"ft.csv": 1}
     assert summary.values_left_out == {"ft.csv temp_c": 1, "robot.csv j1..j6": 2}
     assert summary.normalised == {"robot.csv": 1}
-    assert "ft.csv: 2 rows, 1 skipped" in summary.describe()
+    assert "ft.csv: 3 rows, 1 moved 1 ns to ascend" in summary.describe()
     dataset = read_dataset(tmp_path / "D")
     assert dataset.ft.temp_c is None
     assert dataset.robot is not None
     assert dataset.robot.joints_deg is None
-    assert dataset.ft.t.tolist() == [1e-8, 2e-8]
+    assert dataset.ft.t.tolist() == [1e-8, 1.1e-8, 2e-8]
     assert dataset.robot.q_wxyz[1].tolist() == [1.0, 0.0, 0.0, 0.0]
+
+
+def test_records_read_together_keep_their_own_times(tmp_path: Path) -> None:
+    """Tracker records that arrived in one TCP read (one receipt time for all of them) are
+    all exported, each at the time the tracker's clock gives it."""
+    messages: list[tuple[str, Message]] = []
+    q = (1.0, 0.0, 0.0, 0.0)
+    for i in range(400):
+        device_ns = 5_000_000_000 + 4_000_000 * i
+        # reads of 4 records from record 100 on; one record per read before
+        host_ns = UPTIME_NS + device_ns + 200_000 + (12_000_000 - 4_000_000 * (i % 4)) * (i >= 100)
+        messages.append((TOPIC_INPUT_FT, ForceTorqueInput(host_ns, i, device_ns, (0.0,) * 6)))
+        record = TrackerInput(host_ns, i, device_ns, PoseStatus.OK, (0.0, 0.0, 0.001 * i), q)
+        messages.append((TOPIC_INPUT_TRACKER, record))
+    write_recording(tmp_path / "R.mcap", messages)
+
+    summary = export_recording(tmp_path / "R.mcap", tmp_path / "D")
+
+    assert summary.rows == {"ft.csv": 400, "tracker.csv": 400}
+    assert (summary.skipped, summary.retimed) == ({}, {})
+    tracker = read_dataset(tmp_path / "D").tracker
+    assert tracker is not None
+    # every record 4 ms after the one before, as the tracker measured them
+    np.testing.assert_allclose(np.diff(tracker.t), 0.004, rtol=0.0, atol=1e-9)
 
 
 def test_export_writes_meta_from_a_calibration(tmp_path: Path) -> None:
