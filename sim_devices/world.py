@@ -70,7 +70,7 @@ import threading
 import time
 from array import array
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -107,6 +107,31 @@ class TrackerStatus(enum.Enum):
     OK = "ok"
     BEAM_BROKEN = "beam_broken"
     NOT_ENOUGH_LEDS = "not_enough_leds"
+
+
+@dataclass(frozen=True)
+class LoadTruth:
+    """The true load on the sensor at N instants, split by cause (sensor frame, N and N*m).
+
+    The sensor measures the sum (then its own errors: gain, creep, offsets, noise).
+
+    Attributes
+    ----------
+    gravity : ndarray, shape (N, 6)
+        The payload's weight: ``F = m g_S``, ``M = c x F`` (the paper's model).
+    inertial : ndarray, shape (N, 6)
+        The rest of the payload's Newton-Euler wrench (acceleration, rotation).
+    external : ndarray, shape (N, 6)
+        Everything that is not the payload: contact, cable.
+    angular_speed_rad_s : ndarray, shape (N,)
+        ``|w|`` of the sensor: how fast an error in the time of a pose turns into an error of
+        the gravity direction.
+    """
+
+    gravity: FloatArray
+    inertial: FloatArray
+    external: FloatArray
+    angular_speed_rad_s: FloatArray
 
 
 @dataclass(frozen=True)
@@ -315,6 +340,23 @@ class World:
         if fx.contact.enabled:
             load += effects.contact_wrench(fx.contact, t)
         return load
+
+    def load_truth(self, t: ArrayLike) -> LoadTruth:
+        """The true load at world times ``t`` (s), split into gravity, inertia and the rest:
+        what a perfect gravity compensation leaves is ``inertial + external``."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        motion = sensor_motion(self._true_flange(t), self._A_LT_B, self._A_F_S, self._g_LT)
+        p = self._scenario.payload
+        zero = np.zeros_like(motion.w_S)
+        at_rest = replace(motion, a_S=zero, w_S=zero, alpha_S=zero)
+        gravity = payload_wrench(self._mass_kg, p.cog_m, p.inertia_kgm2, at_rest)
+        payload = payload_wrench(self._mass_kg, p.cog_m, p.inertia_kgm2, motion)
+        return LoadTruth(
+            gravity=gravity,
+            inertial=payload - gravity,
+            external=self._loads(t) - payload,
+            angular_speed_rad_s=np.linalg.norm(motion.w_S, axis=1),
+        )
 
     def _clean_readings(self, t: FloatArray) -> FloatArray:
         """Noise-free readings at consecutive grid times, continuing the creep state."""

@@ -120,6 +120,20 @@ def test_a_steady_spin_adds_the_centrifugal_force_and_the_gyroscopic_torque() ->
         M = np.cross(c, F) - rate**2 * np.array([-inertia[1, 2], inertia[0, 2], 0.0])
         np.testing.assert_allclose(world.true_load_wrench(t), np.concatenate([F, M]), atol=1e-9)
     assert m * rate**2 * math.hypot(c[0], c[1]) > 1.0  # the effect is well above the tolerance
+    # The truth split by cause: gravity is the paper's model at the pose, the spin is
+    # inertial, nothing is external, and the parts add up to the load.
+    t = np.array([2.0, 3.1, 4.25])
+    parts = world.load_truth(t)
+    for i, ti in enumerate(t.tolist()):
+        R = world.true_sensor_pose(ti)[:3, :3]
+        np.testing.assert_allclose(
+            parts.gravity[i], gravity_wrench(world.truth.payload, R), atol=1e-9
+        )
+        total = parts.gravity[i] + parts.inertial[i] + parts.external[i]
+        np.testing.assert_allclose(total, world.true_load_wrench(ti), atol=1e-9)
+    np.testing.assert_allclose(parts.external, 0.0, atol=1e-12)
+    np.testing.assert_allclose(parts.angular_speed_rad_s, rate, rtol=1e-9)
+    assert np.all(np.linalg.norm(parts.inertial[:, :3], axis=1) > 1.0)
 
 
 def test_a_translational_sinusoid_loads_the_sensor_with_minus_m_a() -> None:
