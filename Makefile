@@ -11,7 +11,7 @@ LOCK := requirements/lock.txt
 PIP_TOOLS := pip-tools==7.6.2
 PYTEST_ARGS ?=
 
-.PHONY: all demo test check lint typecheck pytest install bench fuzz soak proto lock clean
+.PHONY: all demo test check lint typecheck pytest install bench fuzz soak stress proto lock clean
 
 all: test
 
@@ -75,6 +75,11 @@ fuzz: install
 # 30 minutes of the daemon at 1000 Hz with device faults every 4 s (bench/soak-results.json).
 soak: install
 	$(BIN)/python bench/soak.py --duration 1800
+
+# Every stress of the harness for 60 s each, every compensated sample judged against the
+# virtual cell's truth (bench/stress-results.json); `make test` runs them for seconds.
+stress: install
+	$(BIN)/python bench/stress.py
 
 # Under 5 minutes on a 2-core machine: bench/results.json and bench/RESULTS.md.
 # BENCH_ARGS=--full runs the end-to-end modes 60 s each (the issue's full setting).

@@ -57,10 +57,12 @@ observations tell them apart, and the model uses both:
   becomes a block minimum. Of a burst only the last, the freshest, is *paced* and counts.
 - *A stable raised floor.* The floor of a block is the lowest height above the line of its
   paced samples (a block of queued samples only has none). A floor more than
-  ``step_tolerance_s`` high is *raised*; a raised block is not fitted. A device clock that
-  stepped back or stood still for a while raises every later floor by the same amount; a
-  host that falls behind raises them by amounts that change from block to block, since
-  scheduling and backlog do not keep a constant delay. So the model re-acquires only when
+  ``step_tolerance_s`` high is *raised*; once the model has settled (until then every block
+  is fitted, so that a start on a busy machine settles), a raised block is not fitted. A
+  device clock that stepped back or stood still for a while raises every later floor by
+  the same amount; a host that falls behind raises them by amounts that change from block
+  to block, since scheduling and backlog do not keep a constant delay. So the model
+  re-acquires only when
   the raised floors have stayed within ``step_tolerance_s`` of each other for
   ``late_tolerance_s`` of device time; otherwise it keeps its mapping and the samples are
   late, which is what they are: sustained lateness with a continuous device clock is
@@ -463,7 +465,9 @@ class StreamClock:
         if self._block_min is not None:
             # floor = min over the block's paced samples of y - (a + b x)
             floor = self._block_key - self._a
-            if floor > self._step_ns:
+            # Until the model has settled there is no mapping to keep: every floor is fitted
+            # (the lower hull follows the lowest of them), so a busy start still settles.
+            if floor > self._step_ns and self.settled:
                 if (
                     self._raised_since is None
                     or max(self._raised_high, floor) - min(self._raised_low, floor) > self._step_ns

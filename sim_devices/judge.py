@@ -1,0 +1,221 @@
+"""Judge every published compensated wrench against the virtual cell's truth.
+
+The virtual cell knows, for each F/T record it sends, when the sensor sampled it and what
+loaded the sensor then (:meth:`~ftbridge.sim_devices.world.World.load_truth`). A perfect
+gravity compensation leaves the load that is not the payload's weight::
+
+    expected(t) = inertial(t) + external(t)
+
+A published compensated sample ``c`` (joined to its record by ``sensor_seq``, the Net F/T
+``ft_sequence``: ``t = power_up + ft_sequence / 7000 Hz``) is *within its error* when::
+
+    |c_F - expected_F(t)|  <=  noise_N + lag_N(t) + m g w(t) (pose_age + clock_tolerance)
+
+- ``noise_N``: what the filtered sensor noise and the quantisation may leave;
+- ``lag_N(t)``: the compensated output is Kalman-filtered, so it may still hold what the
+  expected load was over the filter's memory: the largest ``|expected_F|`` in the
+  ``lag_window_s`` before ``t`` (the inertial load is not removed online);
+- the last term: a pose ``pose_age`` away from a measurement, or timed ``clock_tolerance``
+  off, turns the gravity vector (``|m g|``) by at most ``w (age + tolerance)`` rad at the
+  angular speed ``w``.
+
+A sample that carries a flag saying it may be wrong (:data:`WARNING_FLAGS`) is *flagged*
+and not held to the bound; ``pose_stale`` ones are *held* (the pipeline holds its last
+estimate). The invariant of the stress harness (README: Faults) is that no unflagged sample
+lies outside its error. Records the daemon never published count as *dropped*.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ftbridge.daemon.messages import Flag, WrenchSample
+from ftbridge.drivers.netft_codec import SEQUENCE_MODULUS
+from ftbridge.sim_devices.world import World
+
+FloatArray = NDArray[np.float64]
+
+#: Flags that say a sample may be outside its usual error (the others -- extrapolated,
+#: input_gap -- describe a sample whose error the budget covers).
+WARNING_FLAGS = frozenset(
+    {
+        Flag.POSE_STALE,
+        Flag.TIME_UNCERTAIN,
+        Flag.FILTER_SETTLING,
+        Flag.UNCALIBRATED,
+        Flag.SENSOR_FAULT,
+        Flag.SENSOR_SATURATED,
+    }
+)
+
+
+@dataclass(frozen=True)
+class ErrorBudget:
+    """The error a compensated sample may have without a flag (see the module docstring).
+
+    Parameters
+    ----------
+    noise_N : float
+        Filtered sensor noise, quantisation and calibration rounding.
+    lag_window_s : float
+        How far back the filter may still hold the expected load.
+    clock_tolerance_s : float
+        How far a settled clock model may time a pose off.
+    window_s, window_limit_N : float
+        The coarse check beside the per-sample one: windows of ``window_s`` in which an
+        unflagged sample lies more than ``window_limit_N`` from the truth.
+    """
+
+    noise_N: float = 0.3
+    lag_window_s: float = 1.0
+    clock_tolerance_s: float = 0.002
+    window_s: float = 0.05
+    window_limit_N: float = 3.0
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """How the published samples of one run compare with the truth.
+
+    Attributes
+    ----------
+    expected : int
+        Records the sensor produced at the published rate between the first and the last
+        published sample.
+    unflagged, flagged, held, dropped : int
+        Published without a warning flag; with one (``held`` included); held at the last
+        estimate (``pose_stale``); never published.
+    outside : int
+        Unflagged samples outside their error: the invariant says 0.
+    bad_windows : int
+        Windows of ``ErrorBudget.window_s`` holding an unflagged sample more than
+        ``window_limit_N`` from the truth.
+    worst_excess_N : float
+        Largest ``|error| - budget`` over the unflagged samples (negative: all within).
+    worst_error_N : float
+        Largest ``|error|`` over the unflagged samples.
+    """
+
+    expected: int
+    unflagged: int
+    flagged: int
+    held: int
+    dropped: int
+    outside: int
+    bad_windows: int
+    worst_excess_N: float
+    worst_error_N: float
+
+    def shares(self) -> dict[str, float]:
+        """Unflagged, flagged, held and dropped as fractions of the expected records."""
+        n = max(self.expected, 1)
+        return {
+            "unflagged": self.unflagged / n,
+            "flagged": self.flagged / n,
+            "held": self.held / n,
+            "dropped": self.dropped / n,
+        }
+
+    def describe(self) -> str:
+        """One line: the counts, the shares and the worst case."""
+        shares = ", ".join(f"{k} {v:.1%}" for k, v in self.shares().items())
+        return (
+            f"{self.expected} records: {shares}; {self.outside} unflagged outside their error "
+            f"(worst error {self.worst_error_N:.3f} N, worst excess {self.worst_excess_N:+.3f} N), "
+            f"{self.bad_windows} windows with an unflagged sample off by more than the limit"
+        )
+
+
+def judge(
+    world: World,
+    power_up_s: float,
+    samples: Sequence[WrenchSample],
+    *,
+    internal_rate_hz: float = 7000.0,
+    budget: ErrorBudget | None = None,
+) -> Verdict:
+    """Compare compensated samples with the world's truth at their records' sample times.
+
+    Parameters
+    ----------
+    world : World
+        The virtual cell the sim serves (the same scenario, seed and clock origin).
+    power_up_s : float
+        Host monotonic time of the Net F/T's ``ft_sequence`` 0 (``ftbridge sim`` prints it).
+    samples : sequence of WrenchSample
+        The compensated samples a subscriber received, in any order.
+    internal_rate_hz : float
+        Rate at which ``ft_sequence`` advances.
+    budget : ErrorBudget, optional
+
+    Returns
+    -------
+    Verdict
+    """
+    b = ErrorBudget() if budget is None else budget
+    if not samples:
+        return Verdict(0, 0, 0, 0, 0, 0, 0, -np.inf, 0.0)
+    ordered = sorted(samples, key=lambda s: s.seq)
+    sequences = np.array([s.sensor_seq for s in ordered], dtype=np.int64)
+    # ft_sequence unwrapped along the published order (steps are positive and small)
+    unwrapped = sequences[0] + np.concatenate(
+        [[0], np.cumsum(np.diff(sequences) % SEQUENCE_MODULUS)]
+    )
+    t_world = power_up_s + unwrapped / internal_rate_hz - world.start_s
+    truth = world.load_truth(t_world)
+    expected = (truth.inertial + truth.external)[:, :3]
+    force = np.array([s.force for s in ordered], dtype=np.float64)
+    error = np.linalg.norm(force - expected, axis=1)
+    flags = [s.flags for s in ordered]
+    warned = np.array([bool(f & WARNING_FLAGS) for f in flags])
+    held = np.array([Flag.POSE_STALE in f for f in flags])
+    age_s = np.array([(s.pose_age_ns or 0) * 1e-9 for s in ordered])
+
+    # lag_N(t) = max |expected_F| over [t - lag_window, t]
+    magnitude = np.linalg.norm(expected, axis=1)
+    lag = _trailing_max(t_world, magnitude, b.lag_window_s)
+    weight_N = world.truth.payload.weight_N
+    allowed = b.noise_N + lag + weight_N * truth.angular_speed_rad_s * (age_s + b.clock_tolerance_s)
+    excess = error - allowed
+    plain = ~warned
+    windows = np.floor(t_world / b.window_s).astype(np.int64)
+    bad = plain & (error > b.window_limit_N)
+    steps = np.diff(unwrapped)
+    stride = int(np.min(steps[steps > 0])) if np.any(steps > 0) else 1
+    expected_count = int((unwrapped[-1] - unwrapped[0]) // stride) + 1
+    return Verdict(
+        expected=expected_count,
+        unflagged=int(np.sum(plain)),
+        flagged=int(np.sum(warned)),
+        held=int(np.sum(held)),
+        dropped=max(0, expected_count - len(ordered)),
+        outside=int(np.sum(plain & (excess > 0.0))),
+        bad_windows=len(np.unique(windows[bad])),
+        worst_excess_N=float(np.max(excess[plain])) if np.any(plain) else -np.inf,
+        worst_error_N=float(np.max(error[plain])) if np.any(plain) else 0.0,
+    )
+
+
+def _trailing_max(t: FloatArray, values: FloatArray, window_s: float) -> FloatArray:
+    """``max(values[j] for t[i] - window_s <= t[j] <= t[i])`` for every ``i`` (``t`` sorted)."""
+    order = np.argsort(t, kind="stable")
+    ts, vs = t[order], values[order]
+    start = np.searchsorted(ts, ts - window_s, side="left")
+    out = np.empty_like(vs)
+    # A monotonic deque over the sorted samples: O(N).
+    queue: list[int] = []
+    head = 0
+    for i in range(len(ts)):
+        while len(queue) > head and vs[queue[-1]] <= vs[i]:
+            queue.pop()
+        queue.append(i)
+        while queue[head] < start[i]:
+            head += 1
+        out[i] = vs[queue[head]]
+    result = np.empty_like(out)
+    result[order] = out
+    return result
