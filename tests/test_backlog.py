@@ -1,0 +1,122 @@
+"""The pipeline behind its inputs, deterministically: every compensated sample judged against
+the virtual cell's truth (:mod:`ftbridge.sim_devices.judge`).
+
+The drivers' samples of the paper scenario's free rotation are fed to the pipeline in the
+order a host that falls behind receives them: the tracker's stream held for 1.5 s and
+released in one burst (one receipt time for the whole burst, as one TCP read gives), and the
+F/T stream read in batches by a starved process. The device clocks run on, so every sample
+still carries its true time; a clock model that took the sustained lateness for a clock step
+would re-reference on late samples and serve poses seconds old as fresh (the failure this
+file guards against). Unlike tests/test_stress.py this does not depend on the machine's load.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from test_replay import ListSink, driver_samples, paper_world, truth_calibration
+
+from ftbridge.daemon.config import Config
+from ftbridge.daemon.messages import Flag, WrenchSample
+from ftbridge.daemon.pipeline import Pipeline
+from ftbridge.daemon.recorder import TOPIC_WRENCH_COMPENSATED
+from ftbridge.daemon.run_command import build_ft_driver, build_pose_drivers, pipeline_settings
+from ftbridge.drivers.base import Stamped
+from ftbridge.sim_devices.judge import judge
+
+#: The scenario's free rotation (15 deg/s spin with swings), 12 s of it.
+START_S, END_S = 96.0, 108.0
+#: The first F/T record's sequence (driver_samples numbers them from 5000, 1 ms apart).
+FIRST_SEQUENCE = 5000
+
+
+def _received_late(
+    samples: list[tuple[int, Stamped[Any]]], rank: int, hold_s: float, period_s: float
+) -> None:
+    """Hold stream ``rank`` for ``hold_s`` of every ``period_s`` (from 3 s on) and release
+    what was held at once: one receipt time, 2 us apart (in place)."""
+    t0 = min(s.host_ns for _, s in samples)
+    for k, (r, s) in enumerate(samples):
+        if r != rank:
+            continue
+        elapsed_s = (s.host_ns - t0) / 1e9 - 3.0
+        if elapsed_s < 0 or elapsed_s % period_s >= hold_s:
+            continue
+        release_ns = t0 + round((3.0 + (elapsed_s // period_s) * period_s + hold_s) * 1e9)
+        samples[k] = (r, Stamped(release_ns + k * 2, s.sequence, s.device_time_ns, s.payload))
+
+
+def _run(samples: list[tuple[int, Stamped[Any]]]) -> list[WrenchSample]:
+    world = paper_world(seed=3)
+    config = Config()
+    sink = ListSink()
+    tracker, robot = build_pose_drivers(config)
+    pipeline = Pipeline(
+        ft=build_ft_driver(config),
+        tracker=tracker,
+        robot=robot,
+        calibration=truth_calibration(world),
+        sink=sink,
+        settings=pipeline_settings(config),
+    )
+    # As the daemon receives them: by receipt, poses first on a tie.
+    for rank, stamped in sorted(samples, key=lambda e: (e[1].host_ns, e[0])):
+        if rank == 0:
+            pipeline.add_tracker_sample(stamped)
+        elif rank == 1:
+            pipeline.add_robot_sample(stamped)
+        else:
+            pipeline.process_ft_sample(stamped)
+    return [
+        s
+        for topic, s in sink.published
+        if topic == TOPIC_WRENCH_COMPENSATED and isinstance(s, WrenchSample)
+    ]
+
+
+def _streams() -> list[tuple[int, Stamped[Any]]]:
+    world = paper_world(seed=3)
+    data = world.sample_dataset(end_s=END_S, start_s=START_S)
+    return driver_samples(data, np.random.default_rng(5))
+
+
+def test_a_held_tracker_stream_is_late_not_wrong() -> None:
+    samples = _streams()
+    _received_late(samples, rank=0, hold_s=1.5, period_s=4.0)  # the tracker
+    _received_late(samples, rank=1, hold_s=1.5, period_s=4.0)  # and the robot with it
+    published = _run(samples)
+
+    world = paper_world(seed=3)
+    # sensor_seq counts F/T records 1 ms apart from START_S
+    verdict = judge(world, START_S - FIRST_SEQUENCE / 1000.0, published, internal_rate_hz=1000.0)
+    assert verdict.outside == 0, verdict.describe()
+    assert verdict.bad_windows == 0, verdict.describe()
+    # Outside the holds (which cover 37 % of the run) and the first 2 s (the clocks settle)
+    # the poses are there and the samples go out unflagged.
+    assert verdict.unflagged > 0.4 * verdict.expected, verdict.describe()
+    # In the holds the poses are missing: held (stale), never served as fresh.
+    assert verdict.held > 0.2 * verdict.expected, verdict.describe()
+    assert all(Flag.TIME_UNCERTAIN not in s.flags for s in published[3000:])
+
+
+def test_a_starved_reader_of_the_force_stream_is_late_not_wrong() -> None:
+    """From 3 s on the F/T stream is read by a process that wakes 20-300 ms late, a batch at a
+    time: every sample late, by amounts that change from read to read."""
+    samples = _streams()
+    rng = np.random.default_rng(6)
+    t0 = min(s.host_ns for _, s in samples)
+    wake_ns = t0 + 3 * 10**9
+    for k, (rank, s) in enumerate(samples):
+        if rank != 2 or s.host_ns < t0 + 3 * 10**9:
+            continue
+        while wake_ns < s.host_ns:
+            wake_ns += int(rng.uniform(20e6, 300e6))
+        samples[k] = (rank, Stamped(wake_ns + k * 2, s.sequence, s.device_time_ns, s.payload))
+    published = _run(samples)
+
+    world = paper_world(seed=3)
+    verdict = judge(world, START_S - FIRST_SEQUENCE / 1000.0, published, internal_rate_hz=1000.0)
+    assert verdict.outside == 0, verdict.describe()
+    assert verdict.bad_windows == 0, verdict.describe()
+    assert verdict.unflagged > 0.5 * verdict.expected, verdict.describe()
