@@ -97,6 +97,12 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument(
         "--send-log", type=Path, metavar="PATH", help="write each RDT record's send time (.npz)"
     )
+    sim.add_argument(
+        "--truth-log",
+        type=Path,
+        metavar="PATH",
+        help="write the true load (gravity, inertial, external) at each RDT record (.npz)",
+    )
     run = sub.add_parser("run", help="run the bridge daemon")
     run.add_argument("--config", type=Path, required=True, help="the TOML configuration")
     run.add_argument("--listen", help="zenoh listen endpoint (default tcp/127.0.0.1:7447)")
@@ -366,6 +372,7 @@ def _sim_options(args: argparse.Namespace) -> SimOptions:
         faults=tuple(args.fault),
         addresses=addresses,
         send_log=args.send_log,
+        truth_log=args.truth_log,
     )
 
 

@@ -21,6 +21,7 @@ from ftbridge.sim_devices.faults import (
     parse_fault_spec,
 )
 from ftbridge.sim_devices.scenario import load_scenario
+from ftbridge.sim_devices.send_log import write_truth_log
 from ftbridge.sim_devices.world import World
 
 
@@ -56,6 +57,8 @@ class SimOptions:
     addresses: CellAddresses = field(default_factory=CellAddresses)
     #: Write the Net F/T send time of every RDT record here (``.npz``) when the sim stops.
     send_log: Path | None = None
+    #: Write the true load at every RDT record here (``.npz``) when the sim stops.
+    truth_log: Path | None = None
 
 
 def _parse_faults(options: SimOptions) -> dict[str, FaultRates]:
@@ -107,8 +110,9 @@ def run_sim(
     faults = _parse_faults(options)
     if not 0.0 <= options.start_at_s < 1e6:
         raise ConfigError(f"--start-at: expected seconds >= 0, got {options.start_at_s!r}")
-    if options.send_log is not None and not options.send_log.parent.is_dir():
-        raise ConfigError(f"--send-log: the folder {str(options.send_log.parent)!r} does not exist")
+    for flag, path in (("--send-log", options.send_log), ("--truth-log", options.truth_log)):
+        if path is not None and not path.parent.is_dir():
+            raise ConfigError(f"{flag}: the folder {str(path.parent)!r} does not exist")
     world = World(scenario, seed=options.seed, start_s=time.monotonic() - options.start_at_s)
     if threading.current_thread() is threading.main_thread():
 
@@ -127,7 +131,8 @@ def run_sim(
         )
         for line in cell.describe():
             print(f"  {line}", file=out)
-        send_log = cell.netft.log_sends() if options.send_log is not None else None
+        logging = options.send_log is not None or options.truth_log is not None
+        send_log = cell.netft.log_sends() if logging else None
         # As in the daemon: what start-up allocated stays out of the collector's scans. A
         # full collection walked it for 28-48 ms every 10 s or so, with the interpreter
         # lock held, and the emulators' senders fell behind (README: Performance).
@@ -144,6 +149,12 @@ def run_sim(
         for stream, injector in injectors.items():
             counts = " ".join(f"{k}={v}" for k, v in vars(injector.counts()).items())
             print(f"  stats faults-{stream} {counts}", file=out)
+        if send_log is not None and options.truth_log is not None:
+            netft = cell.netft
+            records = write_truth_log(
+                send_log, world, netft.config, netft.power_up_s, options.truth_log
+            )
+            print(f"  truth log: {records} records -> {options.truth_log}", file=out)
     if send_log is not None and options.send_log is not None:
         records = send_log.write(options.send_log)
         print(f"  send log: {records} records -> {options.send_log}", file=out)

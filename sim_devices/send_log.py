@@ -27,10 +27,15 @@ from __future__ import annotations
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ftbridge.drivers.netft_codec import decode_rdt_datagram
+from ftbridge.drivers.netft_codec import SEQUENCE_MODULUS, decode_rdt_datagram
+from ftbridge.sim_devices.world import World
+
+if TYPE_CHECKING:
+    from ftbridge.sim_devices.netft_emulator import NetFtEmulatorConfig
 
 
 class RdtSendLog:
@@ -81,6 +86,55 @@ class RdtSendLog:
                 send_ns=records["send_ns"],
             )
         return int(records["send_ns"].size)
+
+
+def write_truth_log(
+    log: RdtSendLog, world: World, config: NetFtEmulatorConfig, power_up_s: float, path: Path
+) -> int:
+    """Write the true load at every RDT record sent to ``path`` (``.npz``).
+
+    One entry per record, in the order sent: ``ft_sequence`` (uint32, as on the wire),
+    ``t_ns`` (int64, when the sensor sampled it, CLOCK_MONOTONIC: what a daemon's ``t_ns``
+    estimates), and the load then in the sensor frame, split by cause
+    (:meth:`~ftbridge.sim_devices.world.World.load_truth`): ``gravity``, ``inertial``,
+    ``external`` (float64, (N, 6), N and N*m) and ``angular_speed_rad_s`` (N,). A perfect
+    compensation publishes ``inertial + external`` for the record of the same
+    ``ft_sequence``.
+
+    Parameters
+    ----------
+    log : RdtSendLog
+        The records the emulator sent.
+    world : World
+        The world it serves.
+    config : NetFtEmulatorConfig
+        The emulator's: its internal rate and first ``ft_sequence``.
+    power_up_s : float
+        Host monotonic time of the first ``ft_sequence`` (the emulator's ``power_up_s``).
+
+    Returns
+    -------
+    int
+        Records written.
+    """
+    ft = log.records()["ft_sequence"].astype(np.int64)
+    # unwrapped along the order sent: every step moves forward by less than half the wrap
+    steps = np.diff(ft) % SEQUENCE_MODULUS
+    unwrapped = ft[:1] + np.concatenate([np.zeros(min(ft.size, 1), np.int64), np.cumsum(steps)])
+    # t = t_power_up + (f - f0) / internal_rate
+    t_s = power_up_s + (unwrapped - config.initial_ft_sequence) / config.internal_rate_hz
+    truth = world.load_truth(t_s - world.start_s)
+    with path.open("wb") as file:
+        np.savez(
+            file,
+            ft_sequence=ft.astype(np.uint32),
+            t_ns=np.round(t_s * 1e9).astype(np.int64),
+            gravity=truth.gravity,
+            inertial=truth.inertial,
+            external=truth.external,
+            angular_speed_rad_s=truth.angular_speed_rad_s,
+        )
+    return int(ft.size)
 
 
 def read_send_log(path: Path) -> dict[str, np.ndarray]:

@@ -19,6 +19,7 @@ from ftbridge.daemon.run_command import build_ft_driver
 from ftbridge.drivers.base import DriverOptions, Stamped
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver, NetFtReading
 from ftbridge.drivers.netft_codec import RdtRecord, encode_rdt_datagram
+from ftbridge.estimator.payload import gravity_wrench
 from ftbridge.sim_devices.netft_emulator import NetFtEmulator, NetFtEmulatorConfig
 from ftbridge.sim_devices.send_log import RdtSendLog, join_latencies, read_send_log
 
@@ -135,6 +136,43 @@ def test_ftbridge_sim_writes_the_send_log_when_it_stops(tmp_path: Path) -> None:
     log = read_send_log(tmp_path / "send.npz")
     assert set(samples) <= set(log["ft_sequence"].tolist())
     assert (np.diff(log["send_ns"]) >= 0).all()
+
+
+@pytest.mark.multiprocess
+@pytest.mark.flaky(reruns=2, reruns_delay=2)
+def test_the_truth_log_is_the_load_the_sensor_reported(tmp_path: Path) -> None:
+    """What ``--truth-log`` says loaded the sensor at each record, plus the sensor's zero
+    offsets, is what the record the driver received carries, up to the sensor's noise (the
+    scenario's 0.3 N and 0.03 N*m standard deviation); its gravity part is the paper's model
+    at the world's pose of the record's time."""
+    launcher = SimLauncher()
+    try:
+        sim = launcher.start("--start-at", "96", "--truth-log", str(tmp_path / "truth.npz"))
+        host, rdt = sim.address(r"netft rdt udp://([\d.]+):(\d+)")
+        _, http = sim.address(r"http://([\d.]+):(\d+)")
+        received: dict[int, NDArray[np.float64]] = {}
+        with NetFtDriver(NetFtConfig(host, rdt_port=rdt, http_port=http)) as driver:
+            while len(received) < 2000:
+                sample = driver.recv(timeout_s=5.0)
+                assert sample is not None
+                received[sample.sequence] = sample.payload.wrench
+        sim.stop()
+    finally:
+        launcher.close()
+    with np.load(tmp_path / "truth.npz") as data:
+        truth = {name: data[name] for name in data.files}
+    index = {int(f): i for i, f in enumerate(truth["ft_sequence"].tolist())}
+    rows = [index[f] for f in received]
+    payload = sim.world.truth.payload
+    offsets = np.concatenate([payload.F0_N, payload.M0_Nm])
+    load = truth["gravity"][rows] + truth["inertial"][rows] + truth["external"][rows]
+    residual = np.array(list(received.values())) - load - offsets
+    np.testing.assert_allclose(np.mean(residual, axis=0), 0.0, atol=0.05)
+    np.testing.assert_allclose(np.std(residual, axis=0), [0.3] * 3 + [0.03] * 3, rtol=0.15)
+    i = rows[len(rows) // 2]
+    t_world = truth["t_ns"][i] / 1e9 - sim.world.start_s
+    R = sim.world.true_sensor_pose(t_world)[:3, :3]
+    np.testing.assert_allclose(truth["gravity"][i], gravity_wrench(payload, R), atol=1e-6)
 
 
 def test_ftbridge_sim_refuses_a_send_log_in_a_missing_folder(tmp_path: Path) -> None:
