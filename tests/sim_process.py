@@ -14,6 +14,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.sim_devices.scenario import load_scenario
 from ftbridge.sim_devices.world import World
 
@@ -54,6 +55,52 @@ class SimProcess:
         match = re.search(pattern, " ".join(self.lines))
         assert match, (pattern, self.lines)
         return float(match.group(1))
+
+
+def daemon_config(
+    directory: Path,
+    sim: SimProcess,
+    *,
+    cell: str,
+    robot: bool = False,
+    tracker_port: int | None = None,
+    rdt_port: int | None = None,
+    extra: str = "",
+) -> Path:
+    """A daemon configuration for the sim's ports, with the sim's true calibration stored
+    in ``directory/state``; ``tracker_port`` and ``rdt_port`` put something (a relay)
+    between the daemon and those emulators."""
+    truth = sim.world.truth
+    state = directory / "state"
+    CalibrationStore(state).replace(
+        Calibration(truth.payload, truth.A_F_S, truth.A_LT_B, truth.A_T_S, source="truth"),
+        expected_version=0,
+    )
+    host, rdt = sim.address(r"netft rdt udp://([\d.]+):(\d+)")
+    _, http = sim.address(r"http://([\d.]+):(\d+)")
+    _, emscon = sim.address(r"emscon tcp://([\d.]+):(\d+)")
+    path = directory / "ftbridge.toml"
+    path.write_text(
+        f"""
+[cell]
+name = "{cell}"
+[state]
+dir = "{state}"
+[output]
+encoding = "json"
+[netft]
+host = "{host}"
+rdt_port = {rdt if rdt_port is None else rdt_port}
+http_port = {http}
+[tracker]
+host = "{host}"
+port = {emscon if tracker_port is None else tracker_port}
+[robot]
+enabled = {"true" if robot else "false"}
+{extra}
+"""
+    )
+    return path
 
 
 class SimLauncher:

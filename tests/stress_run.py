@@ -20,9 +20,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from sim_process import SimLauncher, SimProcess
+from sim_process import SimLauncher, daemon_config
 
-from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.messages import WrenchSample, decode_json
 from ftbridge.daemon.zenoh_session import open_session
 from ftbridge.sim_devices.judge import Verdict, judge
@@ -90,40 +89,6 @@ STRESSES = {
         Stress("slow-subscriber", slow_subscriber=True),
     )
 }
-
-
-def _config(tmp: Path, sim: SimProcess, tracker_port: int, rdt_port: int, fifo: bool) -> Path:
-    truth = sim.world.truth
-    state = tmp / "state"
-    CalibrationStore(state).replace(
-        Calibration(truth.payload, truth.A_F_S, truth.A_LT_B, truth.A_T_S, source="truth"),
-        expected_version=0,
-    )
-    host, _ = sim.address(r"netft rdt udp://([\d.]+):(\d+)")
-    _, http = sim.address(r"http://([\d.]+):(\d+)")
-    path = tmp / "ftbridge.toml"
-    path.write_text(
-        f"""
-[cell]
-name = "{CELL}"
-[state]
-dir = "{state}"
-[output]
-encoding = "json"
-[netft]
-host = "{host}"
-rdt_port = {rdt_port}
-http_port = {http}
-[tracker]
-host = "{host}"
-port = {tracker_port}
-[robot]
-enabled = false
-[realtime]
-priority = {10 if fifo else 0}
-"""
-    )
-    return path
 
 
 @contextlib.contextmanager
@@ -219,7 +184,14 @@ def run_stress(stress: Stress, tmp: Path, seconds: float, seed: int = 4) -> Verd
         if stress.ft_hold is not None:
             relays.append(UdpHoldRelay((host, rdt), stress.ft_hold))
             rdt_port = relays[-1].port
-        config = _config(tmp, sim, tracker_port, rdt_port, stress.fifo)
+        config = daemon_config(
+            tmp,
+            sim,
+            cell=CELL,
+            tracker_port=tracker_port,
+            rdt_port=rdt_port,
+            extra=f"[realtime]\npriority = {10 if stress.fifo else 0}",
+        )
         with (
             cpu_hogs(stress.hogs, seconds + 30.0),
             _daemon(config) as endpoint,

@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-from sim_process import FTBRIDGE, SimLauncher, SimProcess
+from sim_process import FTBRIDGE, SimLauncher, SimProcess, daemon_config
 
-from ftbridge.daemon.calibration import Calibration, CalibrationStore
+from ftbridge.daemon.calibration import CalibrationStore
 from ftbridge.estimator.payload import gravity_wrench
 
 # Real-time streams between processes: a machine starved by foreign load can make a run
@@ -45,37 +45,7 @@ def start_sim() -> Iterator[Callable[..., SimProcess]]:
 
 def write_config(tmp_path: Path, sim: SimProcess, *, extra: str = "", robot: bool = False) -> Path:
     """A daemon configuration for the sim's ports, with its true calibration stored."""
-    truth = sim.world.truth
-    state = tmp_path / "state"
-    CalibrationStore(state).replace(
-        Calibration(truth.payload, truth.A_F_S, truth.A_LT_B, truth.A_T_S, source="truth"),
-        expected_version=0,
-    )
-    host, rdt = sim.address(r"netft rdt udp://([\d.]+):(\d+)")
-    _, http = sim.address(r"http://([\d.]+):(\d+)")
-    _, emscon = sim.address(r"emscon tcp://([\d.]+):(\d+)")
-    path = tmp_path / "ftbridge.toml"
-    path.write_text(
-        f"""
-[cell]
-name = "e2e"
-[state]
-dir = "{state}"
-[output]
-encoding = "json"
-[netft]
-host = "{host}"
-rdt_port = {rdt}
-http_port = {http}
-[tracker]
-host = "{host}"
-port = {emscon}
-[robot]
-enabled = {"true" if robot else "false"}
-{extra}
-"""
-    )
-    return path
+    return daemon_config(tmp_path, sim, cell="e2e", robot=robot, extra=extra)
 
 
 class Daemon:
