@@ -122,9 +122,9 @@ def test_a_steady_spin_adds_the_centrifugal_force_and_the_gyroscopic_torque() ->
     assert m * rate**2 * math.hypot(c[0], c[1]) > 1.0  # the effect is well above the tolerance
     # The truth split by cause: gravity is the paper's model at the pose, the spin is
     # inertial, nothing is external, and the parts add up to the load.
-    t = np.array([2.0, 3.1, 4.25])
-    parts = world.load_truth(t)
-    for i, ti in enumerate(t.tolist()):
+    times = [2.0, 3.1, 4.25]
+    parts = world.load_truth(times)
+    for i, ti in enumerate(times):
         R = world.true_sensor_pose(ti)[:3, :3]
         np.testing.assert_allclose(
             parts.gravity[i], gravity_wrench(world.truth.payload, R), atol=1e-9
