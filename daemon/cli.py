@@ -23,6 +23,7 @@ from ftbridge.daemon.demo_plan import DEFAULT_OUT_DIR as DEMO_OUT_DIR
 from ftbridge.daemon.demo_plan import DemoOptions
 from ftbridge.daemon.identify_command import run_identify
 from ftbridge.daemon.interchange import export_recording, import_dataset
+from ftbridge.daemon.lifeline import die_with_parent
 from ftbridge.daemon.monitor import DEFAULT_CONNECT, run_monitor
 from ftbridge.daemon.outputs import ZenohOutputs
 from ftbridge.daemon.replay import run_replay
@@ -203,6 +204,7 @@ def _add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ftbridge`` console script; returns the process exit code."""
+    die_with_parent()  # when another ftbridge command started this one
     args = build_parser().parse_args(argv)
     try:
         return _dispatch(args)

@@ -20,6 +20,7 @@ from typing import IO, Any
 
 from ftbridge.daemon.config import NetFtSection, TrackerSection
 from ftbridge.daemon.demo_plan import LOOPBACK, SCENARIO, DemoError, DemoOptions
+from ftbridge.daemon.lifeline import child_environment, signal_group
 
 CHILD_READY_TIMEOUT_S = 30.0
 CHILD_STOP_TIMEOUT_S = 15.0
@@ -69,7 +70,11 @@ class ChildProcess:
         self._on_line = on_line
         self._queue: queue.Queue[str | None] = queue.Queue()
         self._log = log_path.open("w+", encoding="utf-8")
-        environment = {k: v for k, v in os.environ.items() if k not in _PRIVATE_ENVIRONMENT}
+        # the child dies with this process (ftbridge.daemon.lifeline): start it from the
+        # thread that lives as long as the process, the main one
+        environment = child_environment(
+            {k: v for k, v in os.environ.items() if k not in _PRIVATE_ENVIRONMENT}
+        )
         streams: dict[str, Any] = {"stdout": self._log, "stderr": self._log}
         streams[watch] = subprocess.PIPE
         try:
@@ -152,7 +157,8 @@ class ChildProcess:
 
         SIGTERM is sent again every :data:`SIGTERM_REPEAT_S`: the kernel hands a process's
         signal to any of its threads, and a Python main thread blocked in a wait without
-        timeout only runs its handler once a signal reaches that thread itself.
+        timeout only runs its handler once a signal reaches that thread itself. Whatever
+        is left of the child's process group (anything it started) is killed after it.
         """
         deadline = time.monotonic() + CHILD_STOP_TIMEOUT_S
         while self.process.poll() is None and time.monotonic() < deadline:
@@ -162,6 +168,7 @@ class ChildProcess:
         if self.process.poll() is None:
             self.process.kill()
             self.process.wait(CHILD_STOP_TIMEOUT_S)
+        signal_group(self.process.pid, signal.SIGKILL)
         self._reader.join(CHILD_STOP_TIMEOUT_S)
         for stream in (self.process.stdout, self.process.stderr):
             if stream is not None:
