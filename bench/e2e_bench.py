@@ -59,6 +59,7 @@ import numpy as np
 from proc_stats import CpuSampler
 
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
+from ftbridge.daemon.lifeline import child_environment
 from ftbridge.estimator.payload import gravity_wrench
 from ftbridge.sim_devices.scenario import ScriptedTrajectory, WaveSegment, load_scenario
 from ftbridge.sim_devices.send_log import join_latencies, read_send_log
@@ -157,7 +158,7 @@ def start_sim(
             "--seed", str(SEED), "--start-at", str(START_AT_S),
             "--netft-rate", str(rate_hz), "--duration", str(duration_s), *log_args,
         ],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_environment(),
     )  # fmt: skip
     try:
         lines: list[str] = []
@@ -314,7 +315,7 @@ def run_mode(mode: Mode, duration_s: float, folder: Path, with_accuracy: bool) -
         config = _config(folder, world, sim_lines, mode)
         daemon = subprocess.Popen(
             [FTBRIDGE, "run", "--config", str(config), "--listen", "tcp/127.0.0.1:0"],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_environment(),
         )  # fmt: skip
         daemon_lines: list[str] = []
         endpoint = _wait_for(

@@ -37,6 +37,8 @@ import estimator_bench
 import pipeline_cost
 import scaling_bench
 
+from ftbridge.daemon.lifeline import die_with_parent
+
 #: The issue's targets, checked (not asserted) in the table.
 TARGETS = {
     "7000 Hz: zero drops": "e2e.7000.dropped == 0 and e2e.7000_buffered.dropped == 0",
@@ -213,6 +215,7 @@ def markdown(results: dict[str, Any]) -> str:
 
 
 def main() -> int:
+    die_with_parent()  # when `ftbridge bench` started this runner
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
     parser.add_argument("--e2e-duration", type=float, default=20.0, help="seconds per mode")
     parser.add_argument("--full", action="store_true", help="the issue's 60 s per mode")

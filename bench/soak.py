@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
+from ftbridge.daemon.lifeline import child_environment
 from ftbridge.daemon.zenoh_session import open_session
 from ftbridge.sim_devices.cell import CellAddresses, VirtualCell
 from ftbridge.sim_devices.scenario import load_scenario
@@ -153,6 +154,7 @@ class Daemon:
             ],
             stderr=subprocess.PIPE,
             text=True,
+            env=child_environment(),
         )
         assert self.process.stderr is not None
         for line in self.process.stderr:

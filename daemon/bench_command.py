@@ -14,6 +14,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from ftbridge.daemon.lifeline import child_environment
 from ftbridge.errors import ConfigError
 
 #: The script, relative to the repository root.
@@ -57,5 +58,10 @@ def bench_command_line(options: BenchOptions) -> list[str]:
 
 
 def run_bench(options: BenchOptions) -> int:
-    """Run the benchmarks; returns the runner's exit code."""
-    return subprocess.run(bench_command_line(options), check=False).returncode
+    """Run the benchmarks; returns the runner's exit code.
+
+    The runner, and the processes it starts, die with this command
+    (:mod:`ftbridge.daemon.lifeline`).
+    """
+    command = bench_command_line(options)
+    return subprocess.run(command, env=child_environment(), check=False).returncode

@@ -7,6 +7,7 @@ sleeping first.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import selectors
@@ -50,10 +51,8 @@ def wait_gone(pids: list[int], bound_s: float = EXIT_BOUND_S) -> list[int]:
 
 def kill_all(pids: list[int]) -> None:
     for pid in pids:
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
 
 
 def read_until(process: subprocess.Popen[str], pattern: str, timeout_s: float) -> list[str]:
