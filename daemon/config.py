@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
+from ftbridge.drivers.udp_socket import DEFAULT_RECEIVE_BUFFER_BYTES
 from ftbridge.errors import ConfigError
 from ftbridge.estimator.calibration_plan import PlanLimits
 from ftbridge.estimator.kalman import KalmanParams
@@ -94,6 +95,8 @@ class NetFtSection:
     tcp_port: int = 49151
     mode: Literal["realtime", "buffered"] = "realtime"
     calibration_source: Literal["http", "tcp"] = "http"
+    #: SO_RCVBUF of the RDT socket: the burst the kernel holds while the daemon is late.
+    receive_buffer_bytes: int = DEFAULT_RECEIVE_BUFFER_BYTES
 
 
 @dataclass(frozen=True)
@@ -139,6 +142,8 @@ class RobotSection:
     port: int = 6510
     controller_host: str = "127.0.0.1"
     measured_force_layout: Literal["legacy", "fc_active"] = "fc_active"
+    #: SO_RCVBUF of the EGM socket: the burst the kernel holds while the daemon is late.
+    receive_buffer_bytes: int = DEFAULT_RECEIVE_BUFFER_BYTES
 
 
 @dataclass(frozen=True)

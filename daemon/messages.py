@@ -220,7 +220,8 @@ class StreamStatus:
     """Health of one input stream: a driver's :class:`~ftbridge.drivers.base.DriverHealth`.
 
     ``age_s`` is the time since the last sample (None before the first); the counters are
-    those of ``DriverHealth``; ``last_error`` the latest transport error.
+    those of ``DriverHealth``; ``last_error`` the latest transport error; ``kernel_dropped``
+    the datagrams the operating system dropped before the driver read them.
     """
 
     name: str
@@ -238,6 +239,7 @@ class StreamStatus:
     queued: int
     reconnects: int
     last_error: str | None = None
+    kernel_dropped: int = 0
 
     def __post_init__(self) -> None:
         _check_finite(self.rate_hz, "rate_hz")
@@ -265,6 +267,7 @@ class StreamStatus:
             queued=health.queued,
             reconnects=health.reconnects,
             last_error=health.last_error,
+            kernel_dropped=health.kernel_dropped,
         )
 
 
@@ -279,6 +282,7 @@ _STREAM_COUNTERS = (
     "dropped",
     "queued",
     "reconnects",
+    "kernel_dropped",
 )
 
 

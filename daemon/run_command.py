@@ -56,6 +56,7 @@ def build_ft_driver(config: Config) -> DriverBase[Any, Any]:
                 tcp_port=n.tcp_port,
                 mode=n.mode,
                 calibration_source=n.calibration_source,
+                receive_buffer_bytes=n.receive_buffer_bytes,
             )
         )
     c = config.can
@@ -105,6 +106,7 @@ def build_pose_drivers(
                 port=r.port,
                 controller_host=r.controller_host,
                 measured_force_layout=r.measured_force_layout,
+                receive_buffer_bytes=r.receive_buffer_bytes,
             )
         )
         if r.enabled

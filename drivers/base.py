@@ -171,6 +171,8 @@ class DriverHealth:
     of them entered the queue, of which ``dropped`` were pushed out unread and ``queued``
     are waiting. ``reconnects`` counts restarts after silence and reopens after transport
     errors that went through; ``last_error`` is the latest transport error.
+    ``kernel_dropped`` counts datagrams the operating system dropped before the driver
+    could read them (a full socket receive buffer; UDP drivers on Linux, else 0).
     """
 
     name: str
@@ -188,6 +190,7 @@ class DriverHealth:
     queued: int
     reconnects: int
     last_error: str | None
+    kernel_dropped: int = 0
 
 
 class SequenceTracker:
@@ -671,7 +674,12 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
                 queued=len(self._queue),
                 reconnects=self._reconnects,
                 last_error=self._last_error,
+                kernel_dropped=self._kernel_dropped(),
             )
+
+    def _kernel_dropped(self) -> int:
+        """Datagrams the operating system dropped unread (drivers that can tell override)."""
+        return 0
 
     def _state(self, now_ns: int) -> str:
         if self._failure is not None:

@@ -75,6 +75,13 @@ from ftbridge.drivers.egm_codec import (
     decode_robot,
     encode_pose_command,
 )
+from ftbridge.drivers.udp_socket import (
+    DEFAULT_RECEIVE_BUFFER_BYTES,
+    KernelDrops,
+    check_receive_buffer,
+    configure_receive,
+    receive_into,
+)
 from ftbridge.errors import ConfigError
 from ftbridge.estimator.frames import check_transform, pose_from_xyz_quat, pose_to_xyz_quat
 
@@ -117,6 +124,11 @@ class EgmConfig:
     measured_force_layout : {"legacy", "fc_active"}
         Layout of ``EgmRobot.measuredForce`` in the controller's RobotWare
         (:class:`~ftbridge.drivers.egm_codec.MeasuredForceLayout`).
+    receive_buffer_bytes : int
+        ``SO_RCVBUF`` requested (default
+        :data:`~ftbridge.drivers.udp_socket.DEFAULT_RECEIVE_BUFFER_BYTES`): how long the
+        receive thread may be starved before the kernel drops datagrams, which
+        ``health().kernel_dropped`` counts.
     options : DriverOptions
         Queue, silence and backoff settings of the receive thread.
     """
@@ -126,6 +138,7 @@ class EgmConfig:
     controller_host: str = "127.0.0.1"
     controller_port: int | None = None
     measured_force_layout: MeasuredForceLayoutName = "fc_active"
+    receive_buffer_bytes: int = DEFAULT_RECEIVE_BUFFER_BYTES
     options: DriverOptions = field(default_factory=DriverOptions)
 
     def __post_init__(self) -> None:
@@ -142,6 +155,7 @@ class EgmConfig:
                 f"egm.measured_force_layout must be one of {layouts}, "
                 f"got {self.measured_force_layout!r}"
             )
+        check_receive_buffer("egm.receive_buffer_bytes", self.receive_buffer_bytes)
         if not isinstance(self.options, DriverOptions):
             raise ConfigError(f"egm.options must be DriverOptions, got {self.options!r}")
 
@@ -297,6 +311,7 @@ class EgmDriver(DriverBase[bytes, EgmSample]):
         self._allowed_hosts: frozenset[IpAddress] = frozenset()
         self._buffer = bytearray(_DATAGRAM_BUFFER_BYTES)
         self._view = memoryview(self._buffer)
+        self._kernel_drops = KernelDrops()
         self._epoch_ns = time.monotonic_ns()
         # Session and device-time state of _decode (receive thread only).
         self._last_seqno: int | None = None
@@ -445,6 +460,7 @@ class EgmDriver(DriverBase[bytes, EgmSample]):
             ) from err
         sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
+            configure_receive(sock, c.receive_buffer_bytes)
             sock.setblocking(False)
             sock.bind(address)
             poller = select.poll()
@@ -453,11 +469,15 @@ class EgmDriver(DriverBase[bytes, EgmSample]):
         except OSError as err:
             sock.close()
             raise DriverError(f"{self._name}: cannot bind UDP {c.host}:{port}: {err}") from err
+        self._kernel_drops.new_socket()
         with self._transport_lock:
             self._sock = sock
             self._poller = poller
             self._allowed_hosts = allowed
             self._bound = (str(host), int(bound_port))
+
+    def _kernel_dropped(self) -> int:
+        return self._kernel_drops.total
 
     def _allowed(self, sender: Address) -> bool:
         port = self._config.controller_port
@@ -472,7 +492,7 @@ class EgmDriver(DriverBase[bytes, EgmSample]):
         deadline = time.monotonic() + timeout_s
         while True:
             try:
-                size, raw_sender = sock.recvfrom_into(self._buffer)
+                size, raw_sender = receive_into(sock, self._buffer, self._kernel_drops)
             except BlockingIOError:
                 remaining_s = deadline - time.monotonic()
                 if remaining_s <= 0 or not poller.poll(math.ceil(remaining_s * 1000)):

@@ -59,6 +59,13 @@ from ftbridge.drivers.netft_codec import (
     parse_netftapi2,
     parse_netftcalapi,
 )
+from ftbridge.drivers.udp_socket import (
+    DEFAULT_RECEIVE_BUFFER_BYTES,
+    KernelDrops,
+    check_receive_buffer,
+    configure_receive,
+    receive_into,
+)
 from ftbridge.errors import ConfigError
 
 FloatArray = NDArray[np.float64]
@@ -99,8 +106,11 @@ class NetFtConfig:
         for a reconnect that is reading the calibration).
     receive_buffer_bytes : int
         ``SO_RCVBUF`` requested for the RDT socket: how long the receive thread may be
-        starved (by a busy machine) before the kernel drops datagrams. Linux caps it at
-        ``net.core.rmem_max``; the size granted is in :attr:`NetFtDriver.receive_buffer_bytes`.
+        starved (by a busy machine) before the kernel drops datagrams (default
+        :data:`~ftbridge.drivers.udp_socket.DEFAULT_RECEIVE_BUFFER_BYTES`, 4 MiB). Linux caps
+        it at ``net.core.rmem_max``; the size granted is in
+        :attr:`NetFtDriver.receive_buffer_bytes`, the datagrams the kernel dropped in
+        ``health().kernel_dropped``.
     options : DriverOptions
         Queue, silence and backoff settings of the receive thread.
     """
@@ -113,7 +123,7 @@ class NetFtConfig:
     mode: StreamMode = "realtime"
     ft_sequence_stride: int | None = None
     io_timeout_s: float = 2.0
-    receive_buffer_bytes: int = 4 * 1024 * 1024
+    receive_buffer_bytes: int = DEFAULT_RECEIVE_BUFFER_BYTES
     options: DriverOptions = field(default_factory=DriverOptions)
 
     def __post_init__(self) -> None:
@@ -143,11 +153,7 @@ class NetFtConfig:
             raise ConfigError(f"netft.io_timeout_s must be a positive number, got {timeout!r}")
         if not 0 < timeout < math.inf:
             raise ConfigError(f"netft.io_timeout_s must be a positive number, got {timeout!r}")
-        size = self.receive_buffer_bytes
-        if isinstance(size, bool) or not isinstance(size, int) or size < 4096:
-            raise ConfigError(
-                f"netft.receive_buffer_bytes must be an integer >= 4096, got {size!r}"
-            )
+        check_receive_buffer("netft.receive_buffer_bytes", self.receive_buffer_bytes)
         if not isinstance(self.options, DriverOptions):
             raise ConfigError(f"netft.options must be DriverOptions, got {self.options!r}")
 
@@ -300,6 +306,7 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         self._transport_lock = threading.Lock()
         self._sock: socket.socket | None = None
         self._receive_buffer_bytes = 0
+        self._kernel_drops = KernelDrops()
         self._poller: select.poll | None = None
         self._buffer = bytearray(_DATAGRAM_BUFFER_BYTES)
         self._view = memoryview(self._buffer)
@@ -406,8 +413,8 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         )[0]
         sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self._config.receive_buffer_bytes)
-            self._receive_buffer_bytes = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+            self._receive_buffer_bytes = configure_receive(sock, self._config.receive_buffer_bytes)
+            self._kernel_drops.new_socket()
             sock.setblocking(False)
             # A connected UDP socket only hears the box, and learns of ICMP "port
             # unreachable" as ConnectionRefusedError (a transport error: reopen).
@@ -428,15 +435,18 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         if sock is None or poller is None:
             raise DriverError(f"{self._name} has no open socket")
         try:
-            size = sock.recv_into(self._buffer)
+            size, _ = receive_into(sock, self._buffer, self._kernel_drops)
         except BlockingIOError:
             if timeout_s <= 0 or not poller.poll(math.ceil(timeout_s * 1000)):
                 return None
             try:
-                size = sock.recv_into(self._buffer)
+                size, _ = receive_into(sock, self._buffer, self._kernel_drops)
             except BlockingIOError:
                 return None
         return bytes(self._view[:size])
+
+    def _kernel_dropped(self) -> int:
+        return self._kernel_drops.total
 
     def _decode(self, raw: bytes) -> list[Decoded[NetFtReading]]:
         scaling = self.scaling

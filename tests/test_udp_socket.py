@@ -1,0 +1,161 @@
+"""The UDP drivers count what the kernel drops: nothing sent vanishes uncounted.
+
+A driver that is not reading (started without a receive thread, and not asked) lets a
+tiny receive buffer overflow under a burst from a sender on 127.0.0.1; once it reads
+again, every datagram sent is either received or in ``health().kernel_dropped``. The
+kernel tells the count with the next datagram it delivers, so a few more follow the burst,
+read one by one.
+"""
+
+from __future__ import annotations
+
+import socket
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack
+from typing import Any
+
+import numpy as np
+import pytest
+
+from ftbridge.drivers.base import DriverBase, DriverOptions
+from ftbridge.drivers.egm import EgmConfig, EgmDriver
+from ftbridge.drivers.egm_codec import (
+    CartesianPose,
+    EgmRobotMessage,
+    MeasuredForceLayout,
+    encode_robot,
+)
+from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
+from ftbridge.drivers.netft_codec import RdtRecord, encode_rdt_datagram
+from ftbridge.drivers.udp_socket import SO_RXQ_OVFL, KernelDrops, configure_receive
+from ftbridge.errors import ConfigError
+from ftbridge.sim_devices.netft_emulator import NetFtEmulator, NetFtEmulatorConfig
+
+LOOPBACK = "127.0.0.1"
+#: The smallest buffer the drivers accept; Linux grants twice that, a few datagrams.
+TINY_BUFFER = 4096
+BURST = 400
+AFTER = 5
+#: Long silence and poll timeouts: the paused driver must not restart or reopen meanwhile.
+PATIENT = DriverOptions(silence_timeout_s=30.0)
+
+
+class ConstantSource:
+    def wrench_at(self, t_s: float) -> tuple[Any, bool]:
+        return np.zeros(6), False
+
+
+def rdt_datagram(sequence: int) -> bytes:
+    return encode_rdt_datagram([RdtRecord(sequence, sequence, 0, (0, 0, 0, 0, 0, 0))])
+
+
+def egm_datagram(sequence: int) -> bytes:
+    message = EgmRobotMessage(
+        seqno=sequence, tm_ms=4 * sequence, flange_pose=CartesianPose((0.5, 0.0, 0.4), (1, 0, 0, 0))
+    )
+    return encode_robot(message, MeasuredForceLayout.FC_ACTIVE)
+
+
+def netft_case(stack: ExitStack) -> tuple[DriverBase[Any, Any], Callable[[bytes], None]]:
+    """A Net F/T driver whose RDT 'box' is a plain socket of the test (the emulator serves
+    only the calibration pages); sends go from that socket to the driver."""
+    emulator = stack.enter_context(
+        NetFtEmulator(ConstantSource(), NetFtEmulatorConfig(host=LOOPBACK))
+    )
+    box = stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
+    box.bind((LOOPBACK, 0))
+    box.settimeout(10.0)
+    driver = NetFtDriver(
+        NetFtConfig(
+            LOOPBACK,
+            rdt_port=box.getsockname()[1],
+            http_port=emulator.http_address[1],
+            tcp_port=emulator.tcp_address[1],
+            receive_buffer_bytes=TINY_BUFFER,
+            options=PATIENT,
+        )
+    )
+    stack.enter_context(driver.start(receive_thread=False))
+    _, address = box.recvfrom(64)  # the driver's start request: where it listens
+
+    def send(datagram: bytes) -> None:
+        box.sendto(datagram, address)
+
+    return driver, send
+
+
+def egm_case(stack: ExitStack) -> tuple[DriverBase[Any, Any], Callable[[bytes], None]]:
+    """An EGM driver and a 'controller' socket of the test on loopback."""
+    driver = EgmDriver(
+        EgmConfig(
+            host=LOOPBACK,
+            port=0,
+            controller_host=LOOPBACK,
+            receive_buffer_bytes=TINY_BUFFER,
+            options=PATIENT,
+        )
+    )
+    stack.enter_context(driver.start(receive_thread=False))
+    controller = stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
+    controller.bind((LOOPBACK, 0))
+
+    def send(datagram: bytes) -> None:
+        controller.sendto(datagram, driver.address)
+
+    return driver, send
+
+
+@pytest.fixture
+def stack() -> Iterator[ExitStack]:
+    with ExitStack() as resources:
+        yield resources
+
+
+@pytest.mark.parametrize(
+    ("case", "datagram"),
+    [(netft_case, rdt_datagram), (egm_case, egm_datagram)],
+    ids=["netft", "egm"],
+)
+def test_every_datagram_sent_is_received_or_counted_as_dropped_by_the_kernel(
+    stack: ExitStack,
+    case: Callable[[ExitStack], tuple[DriverBase[Any, Any], Callable[[bytes], None]]],
+    datagram: Callable[[int], bytes],
+) -> None:
+    driver, send = case(stack)
+    for sequence in range(1, BURST + 1):  # nobody reads: the tiny buffer overflows
+        send(datagram(sequence))
+    received = len(driver.drain())
+    while driver.recv(timeout_s=0.2) is not None:
+        received += 1
+    for sequence in range(BURST + 1, BURST + AFTER + 1):
+        send(datagram(sequence))
+        assert driver.recv(timeout_s=5.0) is not None, sequence
+        received += 1
+    health = driver.health()
+    assert health.received == received
+    assert health.malformed == 0
+    assert 0 < health.kernel_dropped < BURST
+    assert health.received + health.kernel_dropped == BURST + AFTER
+
+
+def test_the_drop_count_is_carried_over_a_reopen() -> None:
+    drops = KernelDrops()
+    drops.update([(socket.SOL_SOCKET, SO_RXQ_OVFL, (7).to_bytes(4, "little"))])
+    drops.new_socket()
+    assert drops.total == 7
+    drops.update([(socket.SOL_SOCKET, SO_RXQ_OVFL, (3).to_bytes(4, "little"))])
+    drops.update([(socket.SOL_SOCKET, SO_RXQ_OVFL + 1, (99).to_bytes(4, "little"))])  # not it
+    assert drops.total == 10
+
+
+def test_the_receive_buffer_is_sized_as_asked_within_the_kernels_cap() -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        granted = configure_receive(sock, 65536)
+        assert granted >= 65536  # Linux doubles the request for its bookkeeping
+        assert sock.getsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL) == 1
+
+
+@pytest.mark.parametrize("size", [0, 4095, 1.5, True, "4096"])
+def test_a_receive_buffer_below_a_page_is_refused(size: object) -> None:
+    with pytest.raises(ConfigError, match="receive_buffer_bytes"):
+        EgmConfig(receive_buffer_bytes=size)  # type: ignore[arg-type]
