@@ -1,8 +1,11 @@
 """``ftbridge calibrate handeye|payload|all``: plan, drive and solve a calibration run.
 
-1. Open the cell (the configured devices, or with ``--sim NAME`` a virtual cell started
-   in-process: the same emulators on loopback, its robot following EGM commands), wait for
-   every stream, and read the current flange, T-Mac and wrench.
+1. Open the cell (the configured devices, or with ``--sim NAME`` a virtual cell: ``ftbridge
+   sim --commanded`` as a child process, the same emulators on loopback, its robot following
+   EGM commands), wait for every stream, and read the current flange, T-Mac and wrench.
+   The virtual cell has a process of its own so that a busy machine slows its emulators
+   and this command alike instead of starving one stream behind the other's work (in one
+   interpreter they share one lock: EGM went silent for over 0.5 s and the run aborted).
 2. Plan the poses around the current pose within ``[calibrate]``'s limits
    (:func:`~ftbridge.estimator.calibration_plan.plan_calibration`) and print them with the
    predicted standard errors. ``--plan-only`` (the default) stops here.
@@ -26,6 +29,7 @@ import contextlib
 import dataclasses
 import math
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -46,6 +50,7 @@ from ftbridge.daemon.calibrate_motion import (
 from ftbridge.daemon.calibrate_plot import plot_residuals
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
 from ftbridge.daemon.config import CalibrateSection, Config
+from ftbridge.daemon.demo_children import ChildProcess, parse_sim_lines
 from ftbridge.daemon.identify_command import write_json_atomically
 from ftbridge.daemon.interchange import export_recording
 from ftbridge.daemon.plot import PlotError
@@ -72,7 +77,7 @@ from ftbridge.estimator.gravity import identify_joint
 from ftbridge.estimator.identification import transform_to_dict
 from ftbridge.estimator.payload import PayloadParams
 from ftbridge.sim_devices.cell import CellAddresses, VirtualCell
-from ftbridge.sim_devices.scenario import CommandedTrajectory, Scenario
+from ftbridge.sim_devices.scenario import CommandedTrajectory, Scenario, load_scenario
 from ftbridge.sim_devices.world import World
 
 FloatArray = NDArray[np.float64]
@@ -100,7 +105,11 @@ class CalibrateOptions:
 
     mode: PlanMode
     execute: bool = False
+    #: A virtual cell in this process (with :attr:`on_sim_cell`, the tests' fault hooks).
     sim: Scenario | None = None
+    #: A virtual cell as a child process: ``ftbridge sim --commanded`` of this scenario
+    #: (a packaged name or a path), what ``--sim`` runs.
+    sim_source: str | None = None
     sim_seed: int = 0
     source: Path | None = None
     json_path: Path | None = None
@@ -228,6 +237,56 @@ def open_sim_cell(scenario: Scenario, seed: int) -> Iterator[_Cell]:
                 yield _Cell(CellStreams(ft, tracker, robot), world.truth.A_T_S, world, cell)
     finally:
         robot.close()
+
+
+@contextlib.contextmanager
+def open_sim_process(source: str, seed: int, folder: Path) -> Iterator[_Cell]:
+    """A virtual cell as a child process (``ftbridge sim --commanded``), with the drivers
+    connected to it; the child dies with this process (:mod:`ftbridge.daemon.lifeline`).
+
+    The world is rebuilt here from the same scenario and seed for its truth and the robot's
+    start pose; its clock is not needed.
+
+    Raises
+    ------
+    ConfigError
+        When the scenario cannot be loaded.
+    DemoError
+        When ``ftbridge sim`` does not start.
+    """
+    try:
+        world = World(commanded_scenario(load_scenario(source), seed), seed)
+    except (OSError, ValueError) as err:
+        raise ConfigError(f"--sim {source}: {err}") from err
+    with contextlib.ExitStack() as stack:
+        robot = EgmDriver(EgmConfig(host="127.0.0.1", port=0))
+        robot.start()
+        stack.callback(robot.close)
+        # as in open_sim_cell: answer the controller from its first cycle on
+        robot.set_guidance_target(world.robot_measurement(0.0))
+        sim = ChildProcess(
+            "ftbridge sim",
+            [
+                "sim", "--commanded", "--scenario", source, "--seed", str(seed),
+                "--netft", "127.0.0.1:0", "--emscon", "127.0.0.1:0",
+                "--egm-to", f"{robot.address[0]}:{robot.address[1]}",
+            ],
+            watch="stdout",
+            ready=lambda line: line == "ready",
+            log_path=folder / "sim.log",
+        )  # fmt: skip
+        stack.callback(sim.close)
+        lines = sim.wait_ready(threading.Event())
+        assert lines is not None  # only a set event returns None
+        where = parse_sim_lines(lines)
+        n = where.netft
+        ft = NetFtDriver(
+            NetFtConfig(n.host, rdt_port=n.rdt_port, http_port=n.http_port, tcp_port=n.tcp_port)
+        )
+        tracker = EmsconDriver(EmsconConfig(where.tracker.host, port=where.tracker.port))
+        with _started_all(ft, tracker):
+            streams = CellStreams(ft, tracker, robot, cell_pid=sim.process.pid)
+            yield _Cell(streams, world.truth.A_T_S, world, None)
 
 
 @contextlib.contextmanager
@@ -546,18 +605,28 @@ def run_calibrate(config: Config, options: CalibrateOptions, out: TextIO) -> dic
     if options.source is not None:
         return _solve_source(config, options, previous, out)
     c = config.calibrate
-    if options.execute and options.sim is None and not c.allow_motion:
+    if options.sim_source is not None and (
+        options.sim is not None or options.on_sim_cell is not None
+    ):
+        raise ConfigError(
+            "a virtual cell runs in this process (sim, on_sim_cell) or as a child (sim_source)"
+        )
+    simulated = options.sim is not None or options.sim_source is not None
+    if options.execute and not simulated and not c.allow_motion:
         raise ConfigError(
             "moving the robot needs [calibrate] allow_motion = true in the configuration "
             "(or run with --plan-only, the default, to see the plan)"
         )
-    cell_cm = (
-        open_sim_cell(options.sim, options.sim_seed)
-        if options.sim is not None
-        else open_real_cell(config)
-    )
     report: dict[str, Any] = {"status": "planned", "mode": options.mode}
-    with cell_cm as cell:
+    with contextlib.ExitStack() as opened:
+        if options.sim_source is not None:
+            folder = opened.enter_context(tempfile.TemporaryDirectory(prefix="ftbridge-sim-"))
+            cell_cm = open_sim_process(options.sim_source, options.sim_seed, Path(folder))
+        elif options.sim is not None:
+            cell_cm = open_sim_cell(options.sim, options.sim_seed)
+        else:
+            cell_cm = open_real_cell(config)
+        cell = opened.enter_context(cell_cm)
         streams = cell.streams
         streams.wait_for_all(STREAM_START_TIMEOUT_S)
         if options.execute:

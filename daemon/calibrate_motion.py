@@ -11,8 +11,9 @@ window. Path, with ``s(x) = 10 x^3 - 15 x^4 + 6 x^5`` and ``x = t / T``::
 Every turn of the loop (every EGM cycle) checks, and on a failure holds the robot where it
 is (target = the measured pose) and raises :class:`CalibrationAbortedError`:
 
-- a stream fault: no ``EgmRobot``, tracker or F/T sample for ``stream_timeout_s``, or the
-  controller's MCI state not ``RUNNING`` (EGM stopped);
+- a stream fault: no ``EgmRobot``, tracker or F/T sample for ``stream_timeout_s`` with
+  nothing left unread in the driver's socket (:meth:`MotionExecutor.stalled_stream`), or
+  the controller's MCI state not ``RUNNING`` (EGM stopped);
 - a beam break: the tracker's newest sample is not a valid 6DoF pose;
 - an unexpected force (contact): at rest, the measured force differs from the gravity
   model's prediction ``F = G R_LT_S^T u + F0`` by more than ``contact_force_N``; moving,
@@ -32,6 +33,7 @@ of its target.
 from __future__ import annotations
 
 import math
+import select
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -40,6 +42,7 @@ from typing import Any, TextIO
 import numpy as np
 from numpy.typing import NDArray
 
+from ftbridge.daemon.run_queue import cpu_demand_s
 from ftbridge.drivers.base import DriverBase
 from ftbridge.drivers.egm import EgmDriver
 from ftbridge.drivers.egm_codec import MciState
@@ -61,6 +64,13 @@ STOPPED_POSITION_M = 1e-4
 STOPPED_ANGLE_DEG = 0.02
 #: How often the contact check runs (s): it averages a longer window anyway.
 CONTACT_CHECK_PERIOD_S = 0.05
+#: How long the receive threads get to catch up before a silent stream counts as stalled.
+STALL_GRACE_S = 0.1
+#: A virtual cell whose threads ran or waited to run at least this share of a grace (summed
+#: over its threads) is busy catching up on a machine that starves it, not stalled; it is
+#: waited for, up to :data:`STARVED_CELL_MAX_S` in all.
+BUSY_SHARE = 0.25
+STARVED_CELL_MAX_S = 10.0
 #: The contact check averages force and tracker pose over this newest window (s): long
 #: enough to average out the jerks of a robot following streamed setpoints.
 CONTACT_WINDOW_S = 0.2
@@ -122,15 +132,43 @@ class DwellRecord:
 
 
 class _Series:
-    """Time-stamped samples of one stream, all kept (they become the run's dataset)."""
+    """Time-stamped samples of one stream, all kept (they become the run's dataset).
+
+    ``t`` is the host's receive time; ``device_t`` the device's own clock where it has one
+    (else the receive time): a host that falls behind receives a burst late, but the
+    device's times stay as they were measured.
+    """
 
     def __init__(self) -> None:
         self.t: list[float] = []
+        self.device_t: list[float] = []
         self.values: list[FloatArray] = []
 
-    def add(self, t: float, value: FloatArray) -> None:
+    def add(self, t: float, value: FloatArray, device_ns: int | None = None) -> None:
         self.t.append(t)
+        self.device_t.append(t if device_ns is None else device_ns / 1e9)
         self.values.append(value)
+
+    def device_now(self) -> float:
+        """The newest sample's device time (-inf before the first)."""
+        return self.device_t[-1] if self.device_t else -math.inf
+
+    def device_window(self, t0: float, t1: float) -> FloatArray:
+        """The values with a device time in ``[t0, t1]``."""
+        t = np.asarray(self.device_t)
+        inside = np.flatnonzero((t >= t0) & (t <= t1))
+        return np.stack([self.values[i] for i in inside]) if inside.size else np.zeros((0,))
+
+    def newest_span(self, span_s: float) -> tuple[FloatArray, FloatArray]:
+        """Device times and values of the newest ``span_s`` of the stream, on its own
+        clock (searched from the end)."""
+        if not self.t:
+            return np.zeros(0), np.zeros((0,))
+        t0 = self.device_t[-1] - span_s
+        i = len(self.t)
+        while i > 0 and self.device_t[i - 1] >= t0:
+            i -= 1
+        return np.asarray(self.device_t[i:]), np.stack(self.values[i:])
 
     def since(self, t0: float) -> tuple[FloatArray, FloatArray]:
         """Times and values at or after ``t0`` (searched from the end)."""
@@ -145,6 +183,16 @@ class _Series:
         return np.stack(self.values[-n:])
 
 
+def _unread_input(driver: DriverBase[Any, Any]) -> bool:
+    """True when the driver's socket holds input it has not read yet."""
+    fd = driver.fileno()
+    if fd is None:
+        return False
+    poller = select.poll()
+    poller.register(fd, select.POLLIN)
+    return any(events & select.POLLIN for _, events in poller.poll(0))
+
+
 class CellStreams:
     """The three streams of the cell, drained from their drivers on every :meth:`poll`.
 
@@ -155,10 +203,20 @@ class CellStreams:
     tracker : DriverBase
         The emScon driver (:class:`~ftbridge.drivers.emscon.TrackerSample`).
     robot : EgmDriver
+    cell_pid : int, optional
+        The process of a virtual cell serving all three (``ftbridge sim``), whose demand for
+        a CPU tells a starved cell from a stalled stream (:meth:`MotionExecutor.stalled_stream`).
     """
 
-    def __init__(self, ft: DriverBase[Any, Any], tracker: DriverBase[Any, Any], robot: EgmDriver):
+    def __init__(
+        self,
+        ft: DriverBase[Any, Any],
+        tracker: DriverBase[Any, Any],
+        robot: EgmDriver,
+        cell_pid: int | None = None,
+    ):
         self.ft_driver, self.tracker_driver, self.robot = ft, tracker, robot
+        self.cell_pid = cell_pid
         self.t0_ns = time.monotonic_ns()
         self.ft = _Series()
         self.tracker = _Series()
@@ -183,7 +241,7 @@ class CellStreams:
             if s.host_ns < self.t0_ns:
                 continue
             t = self._t(s.host_ns)
-            self.ft.add(t, np.asarray(s.payload.wrench, dtype=np.float64))
+            self.ft.add(t, np.asarray(s.payload.wrench, dtype=np.float64), s.device_time_ns)
             self.last_ft_s = t
         for s in self.tracker_driver.drain():
             if s.host_ns < self.t0_ns:
@@ -192,12 +250,12 @@ class CellStreams:
             self.tracker_status = s.payload.status
             self.last_tracker_s = t
             if s.payload.status is PoseStatus.OK and s.payload.A_LT_T is not None:
-                self.tracker.add(t, s.payload.A_LT_T)
+                self.tracker.add(t, s.payload.A_LT_T, s.device_time_ns)
         for s in self.robot.drain():
             if s.host_ns < self.t0_ns:
                 continue
             t = self._t(s.host_ns)
-            self.robot_poses.add(t, s.payload.A_B_F)
+            self.robot_poses.add(t, s.payload.A_B_F, s.device_time_ns)
             self.mci_state = s.payload.message.mci_state
             self.last_robot_s = t
 
@@ -338,6 +396,8 @@ class MotionExecutor:
         self._setpoint = streams.robot_poses.values[-1].copy()
         self._p_S_start = (streams.tracker.values[-1] @ A_T_S)[:3, 3]
         self.motion_s = 0.0
+        #: Time spent waiting for a virtual cell the machine starved (s, over the run).
+        self.starved_s = 0.0
         self._last_contact_check_s = -math.inf
 
     # --- checks ------------------------------------------------------------------------
@@ -376,26 +436,23 @@ class MotionExecutor:
 
         ``moving``: the robot is on its way (the contact check then ignores the orientation).
         """
-        s, c = self._s, self._settings
+        s = self._s
         s.poll()
-        now = s.now()
         if s.tracker_status is not PoseStatus.OK:  # a beam break ends the stream: say so first
             raise self.abort(
                 "beam_break", index, f"tracker reports {s.tracker_status}: no valid T-Mac pose"
             )
-        for name, last in (
-            ("EGM (robot)", s.last_robot_s),
-            ("tracker", s.last_tracker_s),
-            ("F/T", s.last_ft_s),
-        ):
-            if now - last > c.stream_timeout_s:
-                raise self.abort(
-                    "stream", index, f"no {name} sample for {now - last:.2f} s (stream stalled)"
-                )
+        stalled = self.stalled_stream()
+        if stalled is not None:
+            name, silent_s = stalled
+            raise self.abort(
+                "stream", index, f"no {name} sample for {silent_s:.2f} s (stream stalled)"
+            )
         if s.mci_state is not MciState.RUNNING:
             state = s.mci_state.name if s.mci_state is not None else "unknown"
             raise self.abort("stream", index, f"EGM position guidance not running (MCI {state})")
         A_LT_S = s.tracker.values[-1] @ self._A_T_S
+        now = s.now()
         if now - self._last_contact_check_s >= CONTACT_CHECK_PERIOD_S:
             self._last_contact_check_s = now
             self._check_contact(index, moving)
@@ -410,6 +467,57 @@ class MotionExecutor:
             raise self.abort(
                 "limit", index, f"sensor {moved * 1e3:.1f} mm from its start (limit exceeded)"
             )
+
+    def stalled_stream(self) -> tuple[str, float] | None:
+        """The first stream silent for over ``stream_timeout_s`` that has stalled, and for
+        how long (s); None when every stream delivers.
+
+        Silence alone is not a stall: a process the busy machine did not run for a while
+        finds its samples waiting in the sockets when it runs again, and its main thread may
+        look before the receive threads have read them. A silent stream with input unread in
+        its socket is late, not stalled; one still silent with an empty socket after
+        :data:`STALL_GRACE_S` for the receive threads has stalled -- unless the virtual cell
+        sending it (``cell_pid``) spent the grace running or waiting to run
+        (:data:`BUSY_SHARE`, :func:`~ftbridge.daemon.run_queue.cpu_demand_s`): then it is
+        catching up on a machine too busy to run it in real time, and the run waits for it,
+        up to :data:`STARVED_CELL_MAX_S`. A cell that is stopped, or blocked, demands no
+        CPU: its silence is a stall at once. (A virtual cell that runs but stops one stream
+        is told only after the bound.)
+        """
+        s = self._s
+        give_up_s = s.now() + STARVED_CELL_MAX_S
+        while self._silent():
+            before_s = cpu_demand_s(s.cell_pid) if s.cell_pid is not None else None
+            time.sleep(STALL_GRACE_S)
+            silent = self._silent()
+            if not silent:
+                return None
+            after_s = cpu_demand_s(s.cell_pid) if s.cell_pid is not None else None
+            busy = (
+                before_s is not None
+                and after_s is not None
+                and after_s - before_s >= BUSY_SHARE * STALL_GRACE_S
+            )
+            if not busy or s.now() > give_up_s:
+                return silent[0]
+            self.starved_s += STALL_GRACE_S
+        return None
+
+    def _silent(self) -> list[tuple[str, float]]:
+        """The streams silent for over ``stream_timeout_s`` with nothing unread, and for
+        how long (s), after taking what the drivers hold."""
+        s, timeout_s = self._s, self._settings.stream_timeout_s
+        s.poll()
+        now = s.now()
+        return [
+            (name, now - last)
+            for name, last, driver in (
+                ("EGM (robot)", s.last_robot_s, s.robot),
+                ("tracker", s.last_tracker_s, s.tracker_driver),
+                ("F/T", s.last_ft_s, s.ft_driver),
+            )
+            if now - last > timeout_s and not _unread_input(driver)
+        ]
 
     def _check_contact(self, index: int, moving: bool) -> None:
         excess = self._excess_force(moving)
@@ -483,8 +591,10 @@ class MotionExecutor:
         s.robot.set_guidance_target(target)
         self._progress(f"pose {index + 1}/{n_poses} {label}: settling")
         settle_start = s.now()
+        starved_before_s = self.starved_s
         while not self._settled(target):
-            if s.now() - settle_start > c.settle_timeout_s:
+            # waits for a starved virtual cell do not count against the settling time
+            if s.now() - settle_start - (self.starved_s - starved_before_s) > c.settle_timeout_s:
                 raise self.abort(
                     "settle",
                     index,
@@ -494,26 +604,42 @@ class MotionExecutor:
             self.check(index, moving=True)  # it may still be coming to rest
         dwell_start = s.now()
         self.motion_s += dwell_start - t0
-        while s.now() - dwell_start < c.dwell_s:
+        # the dwell is dwell_s of every stream's own clock from its newest sample now: a
+        # host that falls behind makes it last longer, never hold fewer samples
+        streams = (s.ft, s.tracker, s.robot_poses)
+        starts = [series.device_now() for series in streams]
+        while any(
+            series.device_now() < start + c.dwell_s
+            for series, start in zip(streams, starts, strict=True)
+        ):
             time.sleep(c.command_period_s)
             self.check(index)
         dwell_end = s.now()
         self.motion_s += dwell_end - dwell_start
-        record = self._record(label, dwell_start, dwell_end)
+        ft, tracker, robot = (
+            series.device_window(start, start + c.dwell_s)
+            for series, start in zip(streams, starts, strict=True)
+        )
+        record = self._record(label, dwell_start, dwell_end, ft, tracker, robot)
         self._gravity.add_dwell((record.A_LT_T @ self._A_T_S)[:3, :3], record.wrench[:3])
         return record
 
     def _settled(self, target: FloatArray) -> bool:
+        """Whether the newest ``settle_window_s`` of every stream, each on its own clock,
+        is stationary (a host that fell behind judges the data as measured, not as it
+        arrived in bursts), and the robot at its target."""
         c, s = self._settings, self._s
-        t0 = s.now() - c.settle_window_s
-        mid = t0 + c.settle_window_s / 2.0
+        robot = np.zeros((0,))
         for series in (s.tracker, s.robot_poses, s.ft):
-            t, v = series.since(t0)
-            if t.size < 4 or t[0] > t0 + 0.1 * c.settle_window_s:
+            t, v = series.newest_span(c.settle_window_s)
+            if t.size < 4 or t[0] > t[-1] - 0.9 * c.settle_window_s:
                 return False
+            mid = t[-1] - c.settle_window_s / 2.0
             first, second = v[t < mid], v[t >= mid]
             if first.size == 0 or second.size == 0:
                 return False
+            if series is s.robot_poses:
+                robot = second
             if v.ndim == 3:
                 change = np.linalg.norm(second[:, :3, 3].mean(0) - first[:, :3, 3].mean(0))
                 if change > c.settle_position_m:
@@ -521,16 +647,19 @@ class MotionExecutor:
             elif np.linalg.norm(second[:, :3].mean(0) - first[:, :3].mean(0)) > c.settle_force_N:
                 return False
         # robot within its position tolerance of the target (its own pose noise averaged)
-        _, robot = s.robot_poses.since(mid)
         return bool(
             np.linalg.norm(robot[:, :3, 3].mean(0) - target[:3, 3]) < 10.0 * c.settle_position_m
         )
 
-    def _record(self, label: str, t_start: float, t_end: float) -> DwellRecord:
-        s = self._s
-        _, w = s.ft.since(t_start)
-        _, tracker = s.tracker.since(t_start)
-        _, robot = s.robot_poses.since(t_start)
+    def _record(
+        self,
+        label: str,
+        t_start: float,
+        t_end: float,
+        w: FloatArray,
+        tracker: FloatArray,
+        robot: FloatArray,
+    ) -> DwellRecord:
         return DwellRecord(
             label=label,
             t_start=t_start,

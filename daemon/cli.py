@@ -14,7 +14,7 @@ from types import FrameType
 
 from ftbridge.daemon.analyze_command import run_analyze
 from ftbridge.daemon.bench_command import BenchOptions, run_bench
-from ftbridge.daemon.calibrate_command import CalibrateOptions, commanded_scenario, run_calibrate
+from ftbridge.daemon.calibrate_command import CalibrateOptions, run_calibrate
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.config import Config, load_config
 from ftbridge.daemon.demo import run_demo
@@ -34,7 +34,6 @@ from ftbridge.daemon.zenoh_session import open_session
 from ftbridge.errors import ConfigError, FtBridgeError
 from ftbridge.estimator.kalman import filter_characteristics
 from ftbridge.sim_devices.cell import CellAddresses
-from ftbridge.sim_devices.scenario import load_scenario
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -97,6 +96,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sim.add_argument(
         "--send-log", type=Path, metavar="PATH", help="write each RDT record's send time (.npz)"
+    )
+    sim.add_argument(
+        "--commanded",
+        action="store_true",
+        help="the robot follows EGM guidance from a seeded start (the cell of calibrate --sim)",
     )
     run = sub.add_parser("run", help="run the bridge daemon")
     run.add_argument("--config", type=Path, required=True, help="the TOML configuration")
@@ -194,7 +198,9 @@ def _add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
     what = cal.add_mutually_exclusive_group()
     what.add_argument("--plan-only", action="store_true", help="plan and print (the default)")
     what.add_argument("--execute", action="store_true", help="move the robot through the plan")
-    cal.add_argument("--sim", metavar="SCENARIO", help="a virtual cell started in-process")
+    cal.add_argument(
+        "--sim", metavar="SCENARIO", help="a virtual cell, run as a child process (ftbridge sim)"
+    )
     cal.add_argument("--seed", type=int, default=0, help="the virtual cell's seed (--sim)")
     cal.add_argument("--from", dest="source", type=Path, metavar="REC.mcap|DIR")
     cal.add_argument("--json", type=Path, help="write the report to this JSON file")
@@ -306,16 +312,10 @@ def _calibrate(args: argparse.Namespace) -> int:
         )
     if args.source is not None and (args.sim or args.execute):
         raise ConfigError("--from solves recorded data: it goes without --sim and --execute")
-    scenario = None
-    if args.sim:
-        try:
-            scenario = commanded_scenario(load_scenario(args.sim), args.seed)
-        except (OSError, ValueError) as err:
-            raise ConfigError(f"--sim {args.sim}: {err}") from err
     options = CalibrateOptions(
         mode=args.mode,
         execute=args.execute,
-        sim=scenario,
+        sim_source=args.sim,
         sim_seed=args.seed,
         source=args.source,
         json_path=args.json,
@@ -368,6 +368,7 @@ def _sim_options(args: argparse.Namespace) -> SimOptions:
         faults=tuple(args.fault),
         addresses=addresses,
         send_log=args.send_log,
+        commanded=args.commanded,
     )
 
 

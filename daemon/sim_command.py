@@ -12,6 +12,7 @@ from pathlib import Path
 from types import FrameType
 from typing import TextIO
 
+from ftbridge.daemon.calibrate_command import commanded_scenario
 from ftbridge.errors import ConfigError
 from ftbridge.sim_devices.cell import Address, CellAddresses, VirtualCell
 from ftbridge.sim_devices.faults import (
@@ -56,6 +57,10 @@ class SimOptions:
     addresses: CellAddresses = field(default_factory=CellAddresses)
     #: Write the Net F/T send time of every RDT record here (``.npz``) when the sim stops.
     send_log: Path | None = None
+    #: The robot follows EGM position guidance from a seeded start instead of the scenario's
+    #: program (:func:`~ftbridge.daemon.calibrate_command.commanded_scenario`): the cell
+    #: ``ftbridge calibrate --sim`` drives.
+    commanded: bool = False
 
 
 def _parse_faults(options: SimOptions) -> dict[str, FaultRates]:
@@ -104,6 +109,10 @@ def run_sim(
             scenario = scenario.with_effect(name)
     except ValueError as err:
         raise ConfigError(f"--effect: {err}") from err
+    if options.commanded:
+        if options.addresses.egm_to is None:
+            raise ConfigError("--commanded: the robot follows EGM, so it needs --egm-to")
+        scenario = commanded_scenario(scenario, options.seed)
     faults = _parse_faults(options)
     if not 0.0 <= options.start_at_s < 1e6:
         raise ConfigError(f"--start-at: expected seconds >= 0, got {options.start_at_s!r}")

@@ -44,6 +44,10 @@ from ftbridge.sim_devices.scenario import CommandedTrajectory
 from ftbridge.sim_devices.socketcand_server import SocketcandServer
 from ftbridge.sim_devices.world import FloatArray, MonotonicWrenchSource, TrackerStatus, World
 
+#: ``\\CommTimeout`` of the virtual controller's position guidance (s): the PC side of a
+#: virtual cell shares its machine, which may leave it unscheduled for over the usual 1 s.
+GUIDANCE_COMM_TIMEOUT_S = 5.0
+
 Address = tuple[str, int]
 
 
@@ -143,7 +147,13 @@ class VirtualCell:
             mode: EmulatorMode = "guidance" if commanded else "stream"
             self.egm = EgmEmulator(
                 WorldRobot(world),
-                EgmEmulatorConfig(pc_host=a.egm_to[0], pc_port=a.egm_to[1], host=a.host, mode=mode),
+                EgmEmulatorConfig(
+                    pc_host=a.egm_to[0],
+                    pc_port=a.egm_to[1],
+                    host=a.host,
+                    mode=mode,
+                    comm_timeout_s=GUIDANCE_COMM_TIMEOUT_S,
+                ),
             )
         self._buses: list[can.BusABC] = []
         self.netft_can: NetFtCanEmulator | None = None

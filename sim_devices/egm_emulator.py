@@ -28,8 +28,9 @@ Controller model
   command for ``comm_timeout_s`` (counted from the session's start), the controller does
   what ``EGMRunPose`` does on ``ERR_UDPUC_COMM``: the robot holds where it is (the source is
   commanded to its current pose), the MCI state becomes ``ERROR`` and later commands are
-  ignored until a new session; feedback keeps streaming. In ``mode="stream"`` commands are
-  ignored (counted).
+  ignored until a new session; feedback keeps streaming. The time the emulator's own thread
+  was late (a backlog) does not count: it sent nothing to answer meanwhile. In
+  ``mode="stream"`` commands are ignored (counted).
 - Commands are read only from the address the controller sends to; others are counted and
   dropped.
 - ``measuredForce`` is sent only when ``send_measured_force`` is set: six zeros in the
@@ -294,6 +295,11 @@ class EgmController:
         count = latest - self._next_k + 1
         if count <= 0:
             return []
+        # While the controller itself was late (its thread not run: a busy host) it sent
+        # the PC nothing to answer; that time does not count towards the CommTimeout.
+        late_s = now_s - self.cycle_time_s(self._next_k) - self._config.period_s
+        if late_s > 0:
+            self._last_command_s += late_s
         if count > self._max_burst:
             late = count - self._max_burst
             self._next_k += late

@@ -14,6 +14,10 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import os
+import signal
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -30,6 +34,7 @@ from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.cli import main
 from ftbridge.daemon.config import Config, parse_config
 from ftbridge.daemon.interchange import import_dataset
+from ftbridge.daemon.lifeline import child_environment
 from ftbridge.estimator.frames import exp_so3, make_transform
 from ftbridge.estimator.payload import PayloadParams
 from ftbridge.sim_devices.cell import VirtualCell
@@ -65,8 +70,7 @@ speed_m_s = 0.2
 accel_m_s2 = 0.5
 angular_speed_deg_s = 60.0
 angular_accel_deg_s2 = 110.0
-stream_timeout_s = 1.0
-{extra}
+{extra or "stream_timeout_s = 1.0"}
 """
     )
 
@@ -230,3 +234,103 @@ def test_moving_a_real_robot_needs_allow_motion(
     config.write_text(f'[state]\ndir = "{tmp_path}"\n')
     assert main(["calibrate", "payload", "--config", str(config), "--execute"]) == 1
     assert "allow_motion = true" in capsys.readouterr().err
+
+
+#: CPU-bound processes beside the run: one per core of the 2-core machine.
+HOGS = 2
+HOG = "from ftbridge.daemon.lifeline import die_with_parent\ndie_with_parent()\nwhile True: pass"
+
+
+@pytest.mark.multiprocess
+@pytest.mark.timeout(240)
+def test_a_simulated_run_completes_on_a_busy_machine(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # --sim runs the virtual cell as a process of its own: CPU hogs slow the emulators and
+    # the run alike, and the default stream timeout (0.5 s) still holds
+    config = tmp_path / "ftbridge.toml"
+    config.write_text(
+        f"""
+[state]
+dir = "{tmp_path}"
+[calibrate]
+tilted_poses = 4
+flip = false
+dwell_s = 1.0
+settle_window_s = 0.3
+speed_m_s = 0.2
+accel_m_s2 = 0.5
+angular_speed_deg_s = 60.0
+angular_accel_deg_s2 = 110.0
+"""
+    )
+    hogs = [
+        subprocess.Popen([sys.executable, "-c", HOG], env=child_environment()) for _ in range(HOGS)
+    ]
+    try:
+        code = main(
+            [
+                "calibrate", "payload", "--sim", "paper", "--seed", str(SEED), "--execute",
+                "--config", str(config), "--no-plot", "--json", str(tmp_path / "report.json"),
+            ]
+        )  # fmt: skip
+        assert all(hog.poll() is None for hog in hogs)  # busy all along
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait(30)
+    captured = capsys.readouterr()
+    assert code == 0, captured.out + captured.err
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["status"] == "ok"
+    assert len(report["dwells"]) == 4
+    assert report["truth_errors"]["weight_N"] < TOLERANCES["weight_N"]
+
+
+def _sim_children() -> list[int]:
+    """Pids of this process's ``ftbridge sim --commanded`` children."""
+    pids = []
+    for task in Path("/proc/self/task").iterdir():
+        for pid in (task / "children").read_text().split():
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            if b"sim" in cmdline and b"--commanded" in cmdline:
+                pids.append(int(pid))
+    return pids
+
+
+class _StopTheCellWhenMoving(io.StringIO):
+    """Stops (SIGSTOP) the virtual cell's process when the first move begins, and lets it
+    go on (SIGCONT) ``hold_s`` later: a cell that sends nothing and waits for no CPU."""
+
+    def __init__(self, hold_s: float) -> None:
+        super().__init__()
+        self.hold_s = hold_s
+        self.resume: threading.Timer | None = None
+
+    def write(self, s: str) -> int:
+        if "moving (" in s and self.resume is None:
+            (pid,) = _sim_children()
+            os.kill(pid, signal.SIGSTOP)
+            self.resume = threading.Timer(self.hold_s, os.kill, (pid, signal.SIGCONT))
+            self.resume.start()
+        return super().write(s)
+
+
+@pytest.mark.multiprocess
+@pytest.mark.timeout(120)
+def test_a_stopped_cell_process_still_aborts_the_run_as_a_stall(tmp_path: Path) -> None:
+    old_bytes = _old_calibration(tmp_path)
+    out = _StopTheCellWhenMoving(hold_s=3.0)
+    try:
+        with pytest.raises(CalibrationAbortedError) as caught:
+            run_calibrate(
+                _config(tmp_path, "stream_timeout_s = 0.5"),
+                CalibrateOptions("all", execute=True, sim_source="paper", sim_seed=SEED),
+                out,
+            )
+    finally:
+        if out.resume is not None:
+            out.resume.join()
+    assert caught.value.reason == "stream"
+    assert "stream stalled" in str(caught.value)
+    assert CalibrationStore(tmp_path).path.read_bytes() == old_bytes
