@@ -17,8 +17,9 @@ implements four hooks; the base owns everything else::
                            or already closed, and must not raise
 
 and may override ``_restart()`` (what to do after ``silence_timeout_s`` without a sample;
-the default closes and reopens the transport) and ``_wants_input()`` (False while the device
-has been told to be quiet, so silence is not a fault).
+the default closes and reopens the transport), ``_wants_input()`` (False while the device
+has been told to be quiet, so silence is not a fault) and ``_last_arrival_ns()`` (when the
+unit just read reached the host, where the transport stamps it).
 
 The base gives:
 
@@ -26,7 +27,9 @@ The base gives:
   address or a dead device raises there), then starts one receive thread;
 - idempotent ``close()`` that stops and joins the thread and closes the transport, and a
   ``ResourceWarning`` when a started driver is garbage-collected without ``close()``;
-- a host time stamp ``time.monotonic_ns()`` taken right after each raw unit is read;
+- a host time stamp for each raw unit: when it reached the host, where the transport knows
+  (``_last_arrival_ns``: the kernel's receive stamp of a datagram), else
+  ``time.monotonic_ns()`` right after it was read;
 - sequence accounting (:class:`SequenceTracker`): gaps counted, duplicates and late
   (reordered) samples counted and dropped, with wrap-around;
 - malformed-input accounting: a decode error is counted and the unit skipped, never fatal;
@@ -82,7 +85,9 @@ class Stamped(Generic[PayloadT]):
     Attributes
     ----------
     host_ns : int
-        ``time.monotonic_ns()`` right after the raw unit carrying the sample was read.
+        When the raw unit carrying the sample reached the host, on ``time.monotonic_ns()``'s
+        clock: the kernel's receive stamp where the transport gives one (UDP), else the
+        time right after it was read.
     sequence : int
         The device's own sequence number, as on the wire (it wraps).
     device_time_ns : int or None
@@ -634,6 +639,12 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
         """The open transport's descriptor (pollable drivers override this)."""
         return None
 
+    def _last_arrival_ns(self) -> int | None:
+        """When the raw unit ``_read_raw`` returned last reached the host, on the monotonic
+        clock, where the transport knows (the UDP drivers: the kernel's receive stamp);
+        None: it is stamped when read."""
+        return None
+
     def drain(self) -> list[Stamped[PayloadT]]:
         """Every unread sample, oldest first, without waiting."""
         if self._pull and self._started and not self._closed and self._failure is None:
@@ -713,7 +724,8 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
         try:
             raw = self._read_raw(wait_s)
             while raw is not None:
-                batch.append((raw, time.monotonic_ns()))
+                arrival_ns = self._last_arrival_ns()
+                batch.append((raw, time.monotonic_ns() if arrival_ns is None else arrival_ns))
                 if len(batch) >= self._options.drain_batch:
                     break
                 raw = self._read_raw(0.0)

@@ -312,6 +312,7 @@ class EgmDriver(DriverBase[bytes, EgmSample]):
         self._buffer = bytearray(_DATAGRAM_BUFFER_BYTES)
         self._view = memoryview(self._buffer)
         self._kernel_drops = KernelDrops()
+        self._arrival: int | None = None  # the kernel's stamp of the datagram last read
         self._epoch_ns = time.monotonic_ns()
         # Session and device-time state of _decode (receive thread only).
         self._last_seqno: int | None = None
@@ -485,6 +486,9 @@ class EgmDriver(DriverBase[bytes, EgmSample]):
             return False
         return _normalise_ip(sender[0]) in self._allowed_hosts
 
+    def _last_arrival_ns(self) -> int | None:
+        return self._arrival
+
     def _read_raw(self, timeout_s: float) -> bytes | None:
         sock, poller = self._sock, self._poller
         if sock is None or poller is None:
@@ -492,7 +496,9 @@ class EgmDriver(DriverBase[bytes, EgmSample]):
         deadline = time.monotonic() + timeout_s
         while True:
             try:
-                size, raw_sender = receive_into(sock, self._buffer, self._kernel_drops)
+                size, raw_sender, self._arrival = receive_into(
+                    sock, self._buffer, self._kernel_drops
+                )
             except BlockingIOError:
                 remaining_s = deadline - time.monotonic()
                 if remaining_s <= 0 or not poller.poll(math.ceil(remaining_s * 1000)):

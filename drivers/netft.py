@@ -307,6 +307,7 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         self._sock: socket.socket | None = None
         self._receive_buffer_bytes = 0
         self._kernel_drops = KernelDrops()
+        self._arrival: int | None = None  # the kernel's stamp of the datagram last read
         self._poller: select.poll | None = None
         self._buffer = bytearray(_DATAGRAM_BUFFER_BYTES)
         self._view = memoryview(self._buffer)
@@ -435,15 +436,19 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         if sock is None or poller is None:
             raise DriverError(f"{self._name} has no open socket")
         try:
-            size, _ = receive_into(sock, self._buffer, self._kernel_drops)
+            received = receive_into(sock, self._buffer, self._kernel_drops)
         except BlockingIOError:
             if timeout_s <= 0 or not poller.poll(math.ceil(timeout_s * 1000)):
                 return None
             try:
-                size, _ = receive_into(sock, self._buffer, self._kernel_drops)
+                received = receive_into(sock, self._buffer, self._kernel_drops)
             except BlockingIOError:
                 return None
-        return bytes(self._view[:size])
+        self._arrival = received.arrival_ns
+        return bytes(self._view[: received.size])
+
+    def _last_arrival_ns(self) -> int | None:
+        return self._arrival
 
     def _kernel_dropped(self) -> int:
         return self._kernel_drops.total

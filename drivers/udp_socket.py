@@ -1,5 +1,6 @@
-"""The receive side of the UDP drivers (Net F/T RDT, EGM): a buffer sized for a burst, and
-the kernel's count of the datagrams it dropped because that buffer was full.
+"""The receive side of the UDP drivers (Net F/T RDT, EGM): a buffer sized for a burst, the
+kernel's count of the datagrams it dropped because that buffer was full, and the time each
+datagram reached the host.
 
 A datagram that arrives while the socket's receive buffer is full is dropped by the kernel
 before any driver code sees it: no sequence gap reveals it when it was the last of a burst,
@@ -10,6 +11,19 @@ count across the sockets of a driver's reconnects.
 
 The count rides on a datagram that is delivered: drops after the last one are counted once
 the next arrives.
+
+Arrival times: a datagram read late (the driver's thread was not scheduled, the host was
+behind) was still received by the kernel when it arrived, and with ``SO_TIMESTAMPNS`` the
+kernel attaches that time (``CLOCK_REALTIME``, as a ``struct timespec``) to it. It is moved
+onto the monotonic clock with the offset between the two clocks read at the same moment::
+
+    arrival_mono = arrival_real - (now_real - now_mono)
+
+so a burst of backlog keeps the times its datagrams arrived at, not the one time it was read
+(the clock models of :mod:`ftbridge.daemon.clock` then see the network's jitter, not the
+host's). A wall-clock step between the arrival and the read would move the stamp by the
+step: a stamp that comes out later than the read, or more than ``MAX_ARRIVAL_AGE_NS`` before
+it, is not used (the read time is, as without time stamps).
 """
 
 from __future__ import annotations
@@ -17,7 +31,8 @@ from __future__ import annotations
 import contextlib
 import socket
 import struct
-from typing import Any
+import time
+from typing import Any, NamedTuple
 
 from ftbridge.errors import ConfigError
 
@@ -25,7 +40,15 @@ from ftbridge.errors import ConfigError
 SO_RXQ_OVFL: int = getattr(socket, "SO_RXQ_OVFL", 40)
 #: The ancillary data of one datagram: the drop counter, a native ``__u32``.
 _DROPS = struct.Struct("=I")
-_ANCILLARY_BYTES = socket.CMSG_SPACE(_DROPS.size)
+#: ``<asm-generic/socket.h>``: SO_TIMESTAMPNS (SO_TIMESTAMPNS_OLD), whose control message
+#: (SCM_TIMESTAMPNS, the same number) carries a native ``struct timespec``.
+SO_TIMESTAMPNS: int = getattr(socket, "SO_TIMESTAMPNS", 35)
+_TIMESPEC = struct.Struct("@ll")
+_ANCILLARY_BYTES = socket.CMSG_SPACE(_DROPS.size) + socket.CMSG_SPACE(_TIMESPEC.size)
+#: A kernel stamp this much older than its read is taken for a wall-clock step (ns); no
+#: datagram waits that long in a buffer sized for a burst.
+MAX_ARRIVAL_AGE_NS = 10_000_000_000
+_NS_PER_S = 1_000_000_000
 #: The default receive buffer of the UDP drivers: 4 MiB holds over a second of RDT at
 #: 7000 Hz (36-byte records, about 600 bytes of kernel accounting each on Linux) and of EGM
 #: at 250 Hz; Linux grants at most ``net.core.rmem_max`` (see :func:`configure_receive`).
@@ -70,22 +93,35 @@ def configure_receive(sock: socket.socket, receive_buffer_bytes: int) -> int:
         accounting and caps it at twice ``net.core.rmem_max``).
     """
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, receive_buffer_bytes)
-    # not on every system: without it the drops go uncounted there, the stream still works
+    # not on every system: without them the drops go uncounted and datagrams are stamped
+    # when read, the stream still works
     with contextlib.suppress(OSError):
         sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+    with contextlib.suppress(OSError):
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
     granted: int = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
     return granted
 
 
+class Received(NamedTuple):
+    """One datagram read by :func:`receive_into`."""
+
+    size: int
+    sender: Any
+    #: When it reached the host (monotonic ns, from the kernel's stamp); None when the
+    #: kernel gave no usable stamp.
+    arrival_ns: int | None
+
+
 def receive_into(
     sock: socket.socket, buffer: bytearray | memoryview, drops: KernelDrops
-) -> tuple[int, Any]:
+) -> Received:
     """One datagram into ``buffer``; the kernel's drop count into ``drops``.
 
     Returns
     -------
-    tuple
-        The datagram's size and its sender's address.
+    Received
+        The datagram's size, its sender's address and its arrival time.
 
     Raises
     ------
@@ -93,9 +129,24 @@ def receive_into(
         On a non-blocking socket with nothing to read.
     """
     size, ancillary, _, sender = sock.recvmsg_into([buffer], _ANCILLARY_BYTES)
+    arrival_ns = None
     if ancillary:
         drops.update(ancillary)
-    return size, sender
+        arrival_ns = _arrival_ns(ancillary)
+    return Received(size, sender, arrival_ns)
+
+
+def _arrival_ns(ancillary: list[tuple[int, int, bytes]]) -> int | None:
+    """The kernel's receive stamp on the monotonic clock, if there is a plausible one."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            seconds, nanoseconds = _TIMESPEC.unpack_from(data)
+            now_mono = time.monotonic_ns()
+            # arrival_mono = arrival_real - (now_real - now_mono)
+            arrival = seconds * _NS_PER_S + nanoseconds - (time.time_ns() - now_mono)
+            if 0 <= now_mono - arrival <= MAX_ARRIVAL_AGE_NS:
+                return arrival
+    return None
 
 
 def check_receive_buffer(name: str, value: object) -> None:

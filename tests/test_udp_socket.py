@@ -10,6 +10,8 @@ read one by one.
 from __future__ import annotations
 
 import socket
+import struct
+import time
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack
 from typing import Any
@@ -27,7 +29,13 @@ from ftbridge.drivers.egm_codec import (
 )
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.drivers.netft_codec import RdtRecord, encode_rdt_datagram
-from ftbridge.drivers.udp_socket import SO_RXQ_OVFL, KernelDrops, configure_receive
+from ftbridge.drivers.udp_socket import (
+    SO_RXQ_OVFL,
+    SO_TIMESTAMPNS,
+    KernelDrops,
+    _arrival_ns,
+    configure_receive,
+)
 from ftbridge.errors import ConfigError
 from ftbridge.sim_devices.netft_emulator import NetFtEmulator, NetFtEmulatorConfig
 
@@ -159,3 +167,55 @@ def test_the_receive_buffer_is_sized_as_asked_within_the_kernels_cap() -> None:
 def test_a_receive_buffer_below_a_page_is_refused(size: object) -> None:
     with pytest.raises(ConfigError, match="receive_buffer_bytes"):
         EgmConfig(receive_buffer_bytes=size)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("case", "datagram"),
+    [(netft_case, rdt_datagram), (egm_case, egm_datagram)],
+    ids=["netft", "egm"],
+)
+def test_datagrams_read_late_keep_the_time_they_arrived(
+    stack: ExitStack,
+    case: Callable[[ExitStack], tuple[DriverBase[Any, Any], Callable[[bytes], None]]],
+    datagram: Callable[[int], bytes],
+) -> None:
+    """Datagrams sent 20 ms apart and read together half a second later: each sample is
+    stamped with when it reached the host (the kernel's stamp), not with the one time the
+    driver read them, so a backlog keeps its true spacing. (Six: the cases' tiny receive
+    buffer holds about eight.)"""
+    driver, send = case(stack)
+    # Linux turns arrival stamping on for the whole host shortly after the first socket asks
+    # (a deferred static key): a datagram in that moment is stamped when read. One goes first.
+    send(datagram(1))
+    time.sleep(0.05)
+    assert [s.sequence for s in driver.drain()] == [1]
+    sent_ns: list[int] = []
+    for k in range(2, 8):
+        sent_ns.append(time.monotonic_ns())
+        send(datagram(k))
+        time.sleep(0.02)
+    time.sleep(0.5)  # the driver is behind: nothing is read yet
+    read_ns = time.monotonic_ns()
+    samples = driver.drain()
+    assert [s.sequence for s in samples] == list(range(2, 8))
+    stamps = np.array([s.host_ns for s in samples])
+    # each arrived after it was sent and long before it was read, 20 ms or more apart
+    assert np.all(stamps >= np.array(sent_ns))
+    assert np.all(stamps < read_ns - 400_000_000)
+    assert np.all(np.diff(stamps) >= 19_000_000)
+
+
+def test_a_stamp_later_than_its_read_or_too_old_is_not_used() -> None:
+    """A wall-clock step between a datagram's arrival and its read would move the kernel's
+    stamp: such a stamp is dropped and the read time stands in for it."""
+    now_real = time.time_ns()
+
+    def stamped(real_ns: int) -> list[tuple[int, int, bytes]]:
+        timespec = struct.pack("@ll", real_ns // 1_000_000_000, real_ns % 1_000_000_000)
+        return [(socket.SOL_SOCKET, SO_TIMESTAMPNS, timespec)]
+
+    assert _arrival_ns(stamped(now_real + 5_000_000_000)) is None  # after the read
+    assert _arrival_ns(stamped(now_real - 20_000_000_000)) is None  # older than any backlog
+    recent = _arrival_ns(stamped(now_real - 1_000_000))
+    assert recent is not None
+    assert 0 < time.monotonic_ns() - recent < 1_000_000_000
