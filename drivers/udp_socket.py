@@ -143,7 +143,7 @@ def _arrival_ns(ancillary: list[tuple[int, int, bytes]]) -> int | None:
             seconds, nanoseconds = _TIMESPEC.unpack_from(data)
             now_mono = time.monotonic_ns()
             # arrival_mono = arrival_real - (now_real - now_mono)
-            arrival = seconds * _NS_PER_S + nanoseconds - (time.time_ns() - now_mono)
+            arrival: int = seconds * _NS_PER_S + nanoseconds - (time.time_ns() - now_mono)
             if 0 <= now_mono - arrival <= MAX_ARRIVAL_AGE_NS:
                 return arrival
     return None
