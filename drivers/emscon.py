@@ -3,9 +3,13 @@
 Session
 -------
 On every connect (in :meth:`~ftbridge.drivers.base.DriverBase.start`, in the caller's
-thread, and after every reconnect, in the receive thread) the driver sends four commands
+thread, and after every reconnect, in the receive thread) the driver sends these commands
 and waits for each answer:
 
+0. ``ES_C_GetSystemStatus``; when its ``trackerProcessorStatus`` is not
+   ``ES_TPS_Initialized`` (a tracker just powered up), ``ES_C_Initialize``, whose answer
+   may take ``initialize_timeout_s`` (the tracker drives its head through its
+   initialisation).
 1. ``ES_C_SetUnits``: ``EmsconConfig.length_unit`` (metres by default), radians, Celsius,
    mbar, %RH. Angles are radians so that nothing the tracker reports needs an angle
    conversion; a non-metre length unit is converted back to metres here.
@@ -13,11 +17,14 @@ and waits for each answer:
 3. ``ES_C_SetContinuousTimeModeParams``: ``time_separation_ms``, endless, no region.
 4. ``ES_C_StartMeasurement``.
 
-An answer whose status is not ``ES_RS_AllOK``, an ``ErrorResponse`` while a command waits,
-no answer within ``io_timeout_s`` or a closed connection raise :class:`DriverError` naming
-the command and the status. From :meth:`start` it reaches the caller; on a reconnect the
-base retries with backoff. Status changes that arrive while a command waits are counted and
-skipped. ``ES_C_StopMeasurement`` is sent (without waiting) when the connection is closed.
+An answer whose status is not ``ES_RS_AllOK``, an ``ErrorResponse`` naming the command
+that waits, no answer within ``io_timeout_s`` or a closed connection raise
+:class:`DriverError` naming the command and the status. From :meth:`start` it reaches the
+caller; on a reconnect the base retries with backoff. Whatever else arrives while a command
+waits is counted and skipped: status changes, ``ErrorResponse`` packets about other
+commands (``EmsconStats.error_responses``), answers to other commands and results
+(``unexpected_packets``), packets the driver does not use (``unhandled_packets``).
+``ES_C_StopMeasurement`` is sent (without waiting) when the connection is closed.
 
 Samples
 -------
@@ -59,7 +66,9 @@ counts the chunk as malformed (``health().malformed``; the samples of that chunk
 dropped), discards the buffered bytes and resets the connection: the reconnect reapplies
 the configuration and restarts at a packet boundary. Packets of a data type the codec does
 not model but that are properly framed are skipped in step and counted
-(``EmsconStats.unhandled_packets``). A status change saying that the units, the measurement
+(``EmsconStats.unhandled_packets``), as are the result packets of other modes (single
+points, continuous 3D, nivel, reflector and probe positions) that a tracker shared with
+another client may send. A status change saying that the units, the measurement
 mode or the continuous-time parameters changed while streaming (someone else reconfigured
 the tracker) also resets the session, because the records that follow may be in other units.
 
@@ -95,7 +104,9 @@ from ftbridge.drivers.emscon_codec import (
     HumidityUnit,
     LengthUnit,
     MeasMode,
+    MeasurementResult,
     MeasurementStatus,
+    OtherCommand,
     PressureUnit,
     ProbeMeasValue,
     ReplyMessage,
@@ -109,10 +120,12 @@ from ftbridge.drivers.emscon_codec import (
     SystemStatusChangeCode,
     TemperatureUnit,
     UnhandledPacket,
+    answer_fields,
     decode_reply,
     encode_command,
     position_in_metres,
 )
+from ftbridge.drivers.emscon_commands import command_name
 from ftbridge.errors import ConfigError
 from ftbridge.estimator.frames import pose_from_xyz_quat_floats
 
@@ -126,12 +139,8 @@ _NS_PER_S = 1_000_000_000
 _NS_PER_US = 1_000
 _SEQUENCE_MODULUS = 2**32
 
-_COMMAND_NAMES: dict[int, str] = {
-    CommandCode.SET_UNITS: "ES_C_SetUnits",
-    CommandCode.SET_MEASUREMENT_MODE: "ES_C_SetMeasurementMode",
-    CommandCode.SET_CONTINUOUS_TIME_MODE_PARAMS: "ES_C_SetContinuousTimeModeParams",
-    CommandCode.START_MEASUREMENT: "ES_C_StartMeasurement",
-}
+#: ``ES_TPS_Initialized`` of ``ES_TrackerProcessorStatus``.
+_TPS_INITIALIZED = 5
 
 #: Record statuses after which the position itself is unreliable.
 _BAD_MEASUREMENT = frozenset({MeasurementStatus.SPEED_EXCEEDED, MeasurementStatus.PRISM_ERROR})
@@ -171,6 +180,9 @@ class EmsconConfig:
         it is.
     io_timeout_s : float
         Timeout of the connect and of each command answer.
+    initialize_timeout_s : float
+        Timeout of the answer to ``ES_C_Initialize`` (sent only to a tracker that is not
+        initialised); 90 s, the time the CESAPI client allows.
     options : DriverOptions
         Queue, silence and backoff settings of the receive thread.
     """
@@ -180,6 +192,7 @@ class EmsconConfig:
     time_separation_ms: int = 4
     length_unit: LengthUnit = LengthUnit.METRE
     io_timeout_s: float = 2.0
+    initialize_timeout_s: float = 90.0
     options: DriverOptions = field(default_factory=DriverOptions)
 
     def __post_init__(self) -> None:
@@ -202,13 +215,14 @@ class EmsconConfig:
                 f"emscon.length_unit must be one of {[u.name for u in LengthUnit]}, "
                 f"got {self.length_unit!r}"
             )
-        timeout = self.io_timeout_s
-        if (
-            isinstance(timeout, bool)
-            or not isinstance(timeout, int | float)
-            or not 0 < timeout < math.inf
-        ):
-            raise ConfigError(f"emscon.io_timeout_s must be a positive number, got {timeout!r}")
+        for name in ("io_timeout_s", "initialize_timeout_s"):
+            timeout = getattr(self, name)
+            if (
+                isinstance(timeout, bool)
+                or not isinstance(timeout, int | float)
+                or not 0 < timeout < math.inf
+            ):
+                raise ConfigError(f"emscon.{name} must be a positive number, got {timeout!r}")
         if not isinstance(self.options, DriverOptions):
             raise ConfigError(f"emscon.options must be DriverOptions, got {self.options!r}")
 
@@ -354,8 +368,9 @@ class EmsconStats:
     transitions into the broken state; ``beam_broken`` is the state now. ``record_gaps``
     counts records missing from the tracker's own clock (steps longer than the time
     separation), ``time_regressions`` records whose time did not advance.
-    ``unexpected_packets`` are results before a measurement was started and answers nobody
-    waited for.
+    ``initializations`` counts the ``ES_C_Initialize`` commands sent to a tracker that was
+    not initialised. ``unexpected_packets`` are results before a measurement was started and
+    answers nobody waited for.
     """
 
     records: int = 0
@@ -369,6 +384,7 @@ class EmsconStats:
     status_changes: int = 0
     unhandled_packets: int = 0
     unexpected_packets: int = 0
+    initializations: int = 0
     record_gaps: int = 0
     time_regressions: int = 0
 
@@ -474,6 +490,7 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
         self._sock = sock  # from here on _close_transport closes it, whatever fails next
         try:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._initialize_if_needed(sock)
             for code, command in self._session:
                 self._execute(sock, code, command)
             self._measuring = True
@@ -484,14 +501,43 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
             raise DriverError(f"{self._name}: setting up the session failed: {err}") from err
         self._poller = poller
 
-    def _execute(self, sock: socket.socket, code: int, command: CommandMessage) -> None:
+    def _initialize_if_needed(self, sock: socket.socket) -> None:
+        """``ES_C_GetSystemStatus``, then ``ES_C_Initialize`` unless the tracker says it is
+        initialised."""
+        answer = self._execute(
+            sock, CommandCode.GET_SYSTEM_STATUS, OtherCommand(CommandCode.GET_SYSTEM_STATUS)
+        )
+        fields = answer_fields(answer)
+        if fields is None:
+            raise DriverError(
+                f"{self._name}: the answer to ES_C_GetSystemStatus has {len(answer.payload)} "
+                "bytes after the status, not the layout's"
+            )
+        if fields["trackerProcessorStatus"] == _TPS_INITIALIZED:
+            return
+        self._execute(
+            sock,
+            CommandCode.INITIALIZE,
+            OtherCommand(CommandCode.INITIALIZE),
+            timeout_s=self._config.initialize_timeout_s,
+        )
+        self._count(initializations=1)
+
+    def _execute(
+        self,
+        sock: socket.socket,
+        code: int,
+        command: CommandMessage,
+        timeout_s: float | None = None,
+    ) -> CommandAnswer:
         """Send one command and wait for its answer; raise DriverError unless it is AllOK."""
-        name = _COMMAND_NAMES[code]
+        name = command_name(code)
         try:
             sock.sendall(encode_command(command))
         except OSError as err:
             raise DriverError(f"{self._name}: sending {name} failed: {err}") from err
-        deadline = time.monotonic() + self._config.io_timeout_s
+        timeout_s = self._config.io_timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout_s
         while True:
             try:
                 reply = self._stream.next_message()
@@ -501,28 +547,33 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
                 ) from err
             match reply:
                 case None:
-                    self._stream.feed(self._recv_before(sock, deadline, name))
+                    self._stream.feed(self._recv_before(sock, deadline, name, timeout_s))
                 case CommandAnswer(command=answered, status=status) if answered == code:
                     if status != ResultStatus.ALL_OK:
                         raise DriverError(
                             f"{self._name}: {name} failed with status {status_text(status)}"
                         )
-                    return
-                case ErrorResponse(command=failed, status=status):
+                    return reply
+                case ErrorResponse(command=failed, status=status) if failed == code:
                     raise DriverError(
                         f"{self._name}: {name} failed: the tracker sent error status "
-                        f"{status_text(status)} for command {failed}"
+                        f"{status_text(status)}"
                     )
+                case ErrorResponse(status=status):  # about another command
+                    with self._counts_lock:
+                        self._counts["error_responses"] += 1
+                        self._last_error_status = status
                 case SystemStatusChange():
                     self._count(status_changes=1)
-                case UnhandledPacket():
+                case UnhandledPacket() | MeasurementResult():
                     self._count(unhandled_packets=1)
                 case _:  # results of an earlier measurement, answers nobody waits for
                     self._count(unexpected_packets=1)
 
-    def _recv_before(self, sock: socket.socket, deadline: float, name: str) -> bytes:
+    def _recv_before(
+        self, sock: socket.socket, deadline: float, name: str, timeout_s: float
+    ) -> bytes:
         remaining_s = deadline - time.monotonic()
-        timeout_s = self._config.io_timeout_s
         if remaining_s <= 0:
             raise DriverError(f"{self._name}: no answer to {name} within {timeout_s} s")
         sock.settimeout(remaining_s)
@@ -624,7 +675,7 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
                         f"the tracker reports {SystemStatusChangeCode(code).name} while "
                         "streaming: setting the session up again"
                     )
-            case UnhandledPacket():
+            case UnhandledPacket() | MeasurementResult():
                 self._count(unhandled_packets=1)
             case CommandAnswer():
                 self._count(unexpected_packets=1)

@@ -104,16 +104,19 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any
 
+from ftbridge.drivers.emscon_commands import COMMANDS, RESULTS, RETURN_DATA_SIZE, Value
 from ftbridge.errors import FtBridgeError
 
 # ---------------------------------------------------------------------------------------
 # Wire layouts: each written exactly once (see the module docstring for offsets).
 
 PACKET_HEADER = struct.Struct("<ii")
+RETURN_DATA_T = struct.Struct("<iii")
 BASIC_COMMAND_CT = struct.Struct("<iii")
 BASIC_COMMAND_RT = struct.Struct("<iiii")
 SET_UNITS_CT = struct.Struct("<iii5i")
@@ -156,16 +159,55 @@ class DataType(IntEnum):
 
 
 class CommandCode(IntEnum):
-    """``ES_Command``: the commands this codec encodes (a subset of the header's table)."""
+    """``ES_Command``: the commands named in code (every command and its layouts is in
+    :data:`ftbridge.drivers.emscon_commands.COMMANDS`)."""
 
+    EXIT_APPLICATION = 0
+    GET_SYSTEM_STATUS = 1
+    GET_TRACKER_STATUS = 2
     SET_UNITS = 5
     GET_UNITS = 6
+    INITIALIZE = 7
+    SET_ENVIRONMENT_PARAMS = 20
+    GET_ENVIRONMENT_PARAMS = 21
     SET_MEASUREMENT_MODE = 24
     GET_MEASUREMENT_MODE = 25
+    SET_COORDINATE_SYSTEM_TYPE = 26
+    SET_STATIONARY_MODE_PARAMS = 28
+    GET_STATIONARY_MODE_PARAMS = 29
     SET_CONTINUOUS_TIME_MODE_PARAMS = 30
     GET_CONTINUOUS_TIME_MODE_PARAMS = 31
+    SET_REFLECTOR = 40
+    GET_REFLECTOR = 41
+    GET_REFLECTORS = 42
+    SET_SYSTEM_SETTINGS = 47
     START_MEASUREMENT = 49
+    START_NIVEL_MEASUREMENT = 51
     STOP_MEASUREMENT = 52
+    CHANGE_FACE = 53
+    GO_BIRD_BATH = 54
+    POINT_LASER = 58
+    GO_LAST_MEASURED_POINT = 62
+    FIND_REFLECTOR = 63
+    GET_DIRECTION = 66
+    CALL_ORIENT_TO_GRAVITY = 67
+    SET_STATISTIC_MODE = 80
+    GET_STATISTIC_MODE = 81
+    GET_FACE = 98
+    GET_PROBES = 103
+    GET_PROBE = 104
+    GET_TIP_ADAPTERS = 105
+    GET_TIP_ADAPTER = 106
+    GET_MEASUREMENT_PROBE_INFO = 119
+    SET_LONG_SYSTEM_PARAMETER = 120
+    GET_LONG_SYSTEM_PARAMETER = 121
+    GET_MEASUREMENT_STATUS_INFO = 122
+    GET_CURRENT_PRISM_POSITION = 124
+    SET_DOUBLE_SYSTEM_PARAMETER = 125
+    GET_DOUBLE_SYSTEM_PARAMETER = 126
+    RESTORE_STARTUP_CONDITIONS = 134
+    SET_TIP_ADAPTER = 137
+    GET_SYSTEM_SOFTWARE_VERSION = 142
 
 
 class MeasMode(IntEnum):
@@ -198,6 +240,8 @@ class ResultStatus(IntEnum):
     WRONG_PARAMETER_4 = 7
     WRONG_PARAMETER_5 = 8
     NO_TP_FOUND = 26
+    NO_LAST_MEASURED_POINT = 28
+    NO_NIVEL = 31
     USAGE_CONFLICT = 35
     UNKNOWN = 36
     NO_TRACKER_CONNECTED = 38
@@ -209,7 +253,9 @@ class ResultStatus(IntEnum):
     BAD_6D_RESULT = 93
     SIX_D_MEASUREMENT_FACE_2_NOT_ALLOWED = 97
     MEASUREMENT_STATUS_NOT_READY = 10004
+    NO_STATIONARY_RESULT = 10009
     SENSOR_NOT_LEVELED = 10010
+    MULTI_CONNECTIONS_NOT_ALLOWED = 10011
     SENSOR_NOT_WARMED_UP = 10012
     SENSOR_NOT_STABLE = 10013
     SYSTEM_NOT_READY_FOR_MEASUREMENT = 10014
@@ -220,17 +266,43 @@ class SystemStatusChangeCode(IntEnum):
 
     DISTANCE_SET = 0
     LASER_WARMED_UP = 1
+    ENVIRONMENT_PARAMS_CHANGED = 2
+    REFRACTION_PARAMS_CHANGED = 3
+    SEARCH_PARAMS_CHANGED = 4
+    ADM_PARAMS_CHANGED = 5
     UNITS_CHANGED = 6
+    REFLECTOR_CHANGED = 7
+    SYSTEM_SETTINGS_CHANGED = 8
+    TEMPERATURE_RANGE_CHANGED = 9
+    CAMERA_PARAMS_CHANGED = 10
+    COMPENSATION_CHANGED = 11
+    COORDINATE_SYSTEM_TYPE_CHANGED = 12
+    BOX_REGION_PARAMS_CHANGED = 13
+    SPHERE_REGION_PARAMS_CHANGED = 14
+    STATION_ORIENTATION_PARAMS_CHANGED = 15
+    TRANSFORMATION_PARAMS_CHANGED = 16
     MEASUREMENT_MODE_CHANGED = 17
+    STATIONARY_MODE_PARAMS_CHANGED = 18
     CONTINUOUS_TIME_MODE_PARAMS_CHANGED = 19
+    CONTINUOUS_DISTANCE_MODE_PARAMS_CHANGED = 20
+    GRID_MODE_PARAMS_CHANGED = 21
+    CIRCLE_CENTER_MODE_PARAMS_CHANGED = 22
+    SPHERE_CENTER_MODE_PARAMS_CHANGED = 23
+    STATISTIC_MODE_CHANGED = 24
     MEAS_STATUS_NOT_READY = 25
     MEAS_STATUS_BUSY = 26
     MEAS_STATUS_READY = 27
     MEASUREMENT_COUNT_REACHED = 28
+    TRIGGER_SOURCE_CHANGED = 29
+    IS_FACE_1 = 30
+    IS_FACE_2 = 31
+    MEASUREMENT_CAMERA_MODE_CHANGED = 35
     PROBE_CHANGED = 36
     TIP_CHANGED = 37
+    EXTERN_TRIGGER_PARAMS_CHANGED = 41
     MEAS_STATUS_6D_STATUS_INVALID = 99
     LASER_NOT_STABILIZED = 146
+    INITIALIZATION_STATUS_CHANGED = 151
     TP_CONNECTION_CLOSING = 997
     SERVER_CLOSING = 998
     SERVER_STARTED = 999
@@ -587,6 +659,24 @@ class ContinuousProbeResult:
 
 
 @dataclass(frozen=True, slots=True)
+class MeasurementResult:
+    """A result packet other than the continuous 6DoF one: single point (data types 2, 9),
+    continuous 3D (3, 10), 6DoF stationary (4), nivel (6), reflector position (7) and probe
+    position (11).
+
+    ``fields`` are the named members after ``ReturnDataT`` (layouts in
+    :data:`ftbridge.drivers.emscon_commands.RESULTS`), ``records`` the ``MeasValueT`` /
+    ``MeasValue2T`` records of a continuous 3D packet (empty otherwise); values are in the
+    units set last.
+    """
+
+    packet_type: int
+    status: int
+    fields: Mapping[str, Value]
+    records: tuple[Mapping[str, Value], ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
 class UnhandledPacket:
     """A packet of a data type this codec does not model, kept whole.
 
@@ -604,12 +694,50 @@ MODELLED_DATA_TYPES = frozenset(
         DataType.ERROR,
         DataType.SYSTEM_STATUS_CHANGE,
         DataType.CONTINUOUS_PROBE_MEAS_RESULT,
+        *RESULTS,
     }
 )
 
 ReplyMessage = (
-    CommandAnswer | ErrorResponse | SystemStatusChange | ContinuousProbeResult | UnhandledPacket
+    CommandAnswer
+    | ErrorResponse
+    | SystemStatusChange
+    | ContinuousProbeResult
+    | MeasurementResult
+    | UnhandledPacket
 )
+
+
+def command_answer(
+    code: int, status: int, values: Mapping[str, Value] | None = None
+) -> CommandAnswer:
+    """The answer to command ``code`` with its full answer layout (fields not in ``values``
+    are zero). An unknown code gets a bare ``BasicCommandRT``.
+
+    Raises
+    ------
+    EmsconCodecError
+        If ``values`` names a field the answer does not have or a value does not fit.
+    """
+    spec = COMMANDS.get(code)
+    if spec is None:
+        if values:
+            raise EmsconCodecError(f"command {code} is unknown: its answer has no fields")
+        return CommandAnswer(code, status)
+    try:
+        return CommandAnswer(code, status, spec.answer.pack(values))
+    except (KeyError, struct.error) as err:
+        raise EmsconCodecError(f"cannot encode the answer to {spec.name}: {err}") from err
+
+
+def answer_fields(answer: CommandAnswer) -> dict[str, Value] | None:
+    """The named fields of an answer, or None when the command is unknown or the payload
+    is not the size of its layout (a tracker of another protocol version)."""
+    spec = COMMANDS.get(answer.command)
+    if spec is None or len(answer.payload) != spec.answer.size:
+        return None
+    return spec.answer.unpack(answer.payload)
+
 
 # ---------------------------------------------------------------------------------------
 # Encoding
@@ -721,6 +849,8 @@ def encode_reply(message: ReplyMessage) -> bytes:
                 )
             case ContinuousProbeResult():
                 return _encode_continuous_probe_result(message)
+            case MeasurementResult():
+                return _encode_measurement_result(message)
             case UnhandledPacket():
                 if message.packet_type in MODELLED_DATA_TYPES:
                     raise EmsconCodecError(
@@ -730,9 +860,27 @@ def encode_reply(message: ReplyMessage) -> bytes:
                 size = PACKET_HEADER.size + len(message.body)
                 _check_size_to_send(size)
                 return PACKET_HEADER.pack(size, message.packet_type) + message.body
-    except struct.error as err:
+    except (KeyError, struct.error) as err:
         raise EmsconCodecError(f"cannot encode {message!r}: {err}") from err
     raise EmsconCodecError(f"not a reply message: {message!r}")
+
+
+def _encode_measurement_result(message: MeasurementResult) -> bytes:
+    spec = RESULTS.get(message.packet_type)
+    if spec is None:
+        raise EmsconCodecError(f"data type {message.packet_type} is not a result packet")
+    body = spec.fixed.pack(message.fields)
+    if spec.record is None:
+        if message.records:
+            raise EmsconCodecError(f"{spec.name} carries no records")
+        records = b""
+    else:
+        if message.fields.get("lNumberOfResults", 0) != len(message.records):
+            raise EmsconCodecError(f"{spec.name}: lNumberOfResults must be the record count")
+        records = b"".join(spec.record.pack(record) for record in message.records)
+    size = RETURN_DATA_SIZE + len(body) + len(records)
+    _check_size_to_send(size)
+    return RETURN_DATA_T.pack(size, message.packet_type, message.status) + body + records
 
 
 def _encode_continuous_probe_result(message: ContinuousProbeResult) -> bytes:
@@ -839,6 +987,9 @@ def decode_reply(buffer: bytes | bytearray | memoryview) -> tuple[ReplyMessage |
             return SystemStatusChange(code=code), len(packet)
         case DataType.CONTINUOUS_PROBE_MEAS_RESULT:
             return _decode_continuous_probe_result(packet), len(packet)
+    result = _decode_measurement_result(packet_type, packet)
+    if result is not None:
+        return result, len(packet)
     body = bytes(packet[PACKET_HEADER.size :])
     return UnhandledPacket(packet_type=packet_type, body=body), len(packet)
 
@@ -898,6 +1049,27 @@ def decode_command(
         case _:
             message = OtherCommand(command, bytes(packet[BASIC_COMMAND_CT.size :]))
     return message, len(packet)
+
+
+def _decode_measurement_result(packet_type: int, packet: memoryview) -> MeasurementResult | None:
+    """The result packet, or None for a data type that is not one or a size that does not
+    match its layout (it is then passed on whole as an UnhandledPacket: the framing holds)."""
+    spec = RESULTS.get(packet_type)
+    if spec is None or len(packet) < RETURN_DATA_SIZE + spec.fixed.size:
+        return None
+    _, _, status = RETURN_DATA_T.unpack_from(packet)
+    end = RETURN_DATA_SIZE + spec.fixed.size
+    fields = spec.fixed.unpack(packet[RETURN_DATA_SIZE:end])
+    if spec.record is None:
+        return MeasurementResult(packet_type, status, fields) if len(packet) == end else None
+    count = fields["lNumberOfResults"]
+    step = spec.record.size
+    if not isinstance(count, int) or count < 0 or len(packet) != end + count * step:
+        return None
+    records = tuple(
+        spec.record.unpack(packet[end + k * step : end + (k + 1) * step]) for k in range(count)
+    )
+    return MeasurementResult(packet_type, status, fields, records)
 
 
 def _frame(buffer: bytes | bytearray | memoryview) -> tuple[int, memoryview] | None:

@@ -7,18 +7,36 @@ over TCP from one thread.
 
 Tracker model (*unverified* details are modelling choices, not facts of the protocol)
 ----------------------------------------------------------------------------------------
-- Commands: ``ES_C_SetUnits`` (any length and angle unit; Celsius or Fahrenheit; mbar/hPa
-  and %RH only), ``ES_C_SetMeasurementMode`` (``ES_MM_6DContinuousTime`` only),
-  ``ES_C_SetContinuousTimeModeParams`` (time separation >= 1 ms, ``lNumberOfPoints`` 0 =
-  endless or a count, no region), ``ES_C_StartMeasurement`` and ``ES_C_StopMeasurement``.
-  Each is answered with a ``BasicCommandRT`` echo and a status: ``ES_RS_AllOK``,
-  ``ES_RS_WrongParameterN`` for a value out of range, ``ES_RS_NotImplemented`` for what the
-  emulator does not model and for every other command, ``ES_RS_ServerBusy`` for a start
-  while measuring. An accepted Set command is followed by its system status change
-  (``UnitsChanged``, ``MeasurementModeChanged``, ``ContinuousTimeModeParamsChanged``).
-  The configuration outlives a connection (it is the tracker's); a measurement stops when
-  its client disconnects. The power-up mode is ``ES_MM_Stationary`` (not modelled), so a
-  client must select the 6D mode before it starts.
+- Commands: every ``ES_Command`` of the TPI 3.6 header is answered, with the full answer
+  layout of :data:`~ftbridge.drivers.emscon_commands.COMMANDS` whatever the status (fields
+  zero when the status is not ``ES_RS_AllOK``); docs/emscon.md has the table of what is
+  modelled and what is answered generically. Settings live in
+  :class:`~ftbridge.sim_devices.emscon_settings.TrackerSettings`; units: any length and
+  angle unit, Celsius or Fahrenheit, every pressure unit, %RH. A command outside the enum
+  gets a bare ``BasicCommandRT`` with ``ES_RS_NotImplemented``; one of the wrong length for
+  its layout ``ES_RS_WrongParameter``; a command of the enum the emulator does not model
+  (the transformation and compensation processes, diagnostics, still images, camera and
+  hardware information) the full answer with ``ES_RS_NotImplemented``.
+- Initialisation: ``initialized`` says whether the tracker was initialised before the
+  first client came (a tracker's state outlives connections). Until ``ES_C_Initialize``
+  measurements and motions answer ``ES_RS_TrackerNotInitialized`` and
+  ``ES_C_GetSystemStatus`` reports ``ES_TPS_CompensationSet``; ``ES_C_Initialize``
+  answers at once (a tracker takes tens of seconds) and is followed by
+  ``ES_SCC_InitializationStatusChanged``.
+- Modes: ``ES_MM_Stationary`` (the power-up mode), ``ES_MM_ContinuousTime``,
+  ``ES_MM_6DStationary`` and ``ES_MM_6DContinuousTime``; others answer
+  ``ES_RS_NotImplemented``. A stationary measurement is answered ``ES_RS_AllOK`` at once
+  and its result follows ``lMeasTime`` later: ``SingleMeasResultT`` (or
+  ``SingleMeasResult2T`` with extended stationary statistics) with the reflector position,
+  ``ProbeStationaryResultT`` with the T-Mac's pose in 6D. Without a lock at the start the
+  answer is ``ES_RS_MeasurementStatusNotReady``; a beam lost by the end gives an
+  ``ErrorResponse`` with ``ES_RS_NoStationaryResult``. Continuous 3D sends the reflector
+  positions as ``MultiMeasResultT`` (``MultiMeasResult2T`` extended) on the schedule below.
+  Motions (``ES_C_GoBirdBath``, ``ES_C_PointLaser``, ``ES_C_Park``, ...) are answered as
+  done and move nothing: the virtual tracker stays on the cell's reflector. The nivel
+  commands answer ``ES_RS_NoNivel`` (the cell's levelling error is not reported).
+- The configuration outlives a connection (it is the tracker's); a measurement stops when
+  its client disconnects.
 - Measurement: record ``k = 1, 2, ...`` is taken at ``t_k = t_start + k * T`` on the
   tracker's clock, which is the host's monotonic clock quantised to microseconds, and
   carries ``lTime1 = floor(t_k)`` s and ``lTime2`` = the microseconds. Records are paced
@@ -34,7 +52,9 @@ Tracker model (*unverified* details are modelling choices, not facts of the prot
   ``(0, 0, 0, 0)`` and the angles are 0 (*unverified*).
 - Beam break: while the source returns no pose, no records are sent. Entering the break
   sends an ``ErrorResponse`` (command ``ES_C_StartMeasurement``, status
-  ``ES_RS_MeasurementStatusNotReady``) and the status change ``MeasStatus_NotReady``;
+  ``ES_RS_MeasurementStatusNotReady``; only while the system settings'
+  ``bSendUnsolicitedMessages`` is on, as it is at power-up) and the status change
+  ``MeasStatus_NotReady``;
   re-locking sends ``MeasStatus_Ready`` and records resume on the same schedule; the
   measurement is not stopped (*unverified*: a real tracker may need a new start).
 - One client at a time: a second client is accepted, its first command is answered with
@@ -59,7 +79,7 @@ import socket
 import struct
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Protocol, Self, runtime_checkable
@@ -68,22 +88,18 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ftbridge.drivers.emscon_codec import (
-    METRES_PER_LENGTH_UNIT,
-    RADIANS_PER_ANGLE_UNIT,
-    AngleUnit,
     CommandAnswer,
     CommandCode,
     CommandMessage,
     ContinuousProbeResult,
+    DataType,
     EmsconCodecError,
     ErrorResponse,
-    HumidityUnit,
-    LengthUnit,
     MeasMode,
+    MeasurementResult,
     MeasurementStatus,
     MeasurementTipStatus,
     OtherCommand,
-    PressureUnit,
     ProbeMeasValue,
     ReplyMessage,
     ResultStatus,
@@ -95,24 +111,52 @@ from ftbridge.drivers.emscon_codec import (
     StopMeasurement,
     SystemStatusChange,
     SystemStatusChangeCode,
-    TemperatureUnit,
     TriggerStatus,
-    angle_scale_to_radians,
+    command_answer,
     decode_command,
     encode_reply,
     encode_rotation_status,
-    length_scale_to_metres,
 )
+from ftbridge.drivers.emscon_commands import COMMANDS, Value, encode_text
 from ftbridge.estimator.frames import matrix_to_quat_wxyz
+from ftbridge.sim_devices.emscon_settings import TrackerSettings
 
 FloatArray = NDArray[np.float64]
 Address = tuple[str, int]
 
 _log = logging.getLogger(__name__)
 
-#: ``ES_RS_MultiConnectionsNotAllowed`` (``ES_API_ERROR_OFFSET + 11``); not in the codec's
-#: ``ResultStatus`` subset.
-MULTI_CONNECTIONS_NOT_ALLOWED = 10011
+#: ``ES_RS_MultiConnectionsNotAllowed`` (``ES_API_ERROR_OFFSET + 11``).
+MULTI_CONNECTIONS_NOT_ALLOWED = ResultStatus.MULTI_CONNECTIONS_NOT_ALLOWED
+
+SSC = SystemStatusChangeCode
+#: ``ES_TrackerProcessorStatus``, ``ES_LaserProcessorStatus``, ``ES_ADMStatus``.
+TPS_COMPENSATION_SET, TPS_INITIALIZED = 4, 5
+LASER_READY = 3
+ADM_READY = 2
+#: ``ES_TrackerStatus``.
+TS_NOT_READY, TS_BUSY, TS_READY, TS_6D_STATUS_INVALID = 0, 1, 2, 3
+#: ``ES_TrackerFace``.
+TRACKER_FACE_1, TRACKER_FACE_2 = 1, 2
+#: ``ES_ProbeType`` of a T-Mac.
+PROBE_TYPE_MACHINE_CONTROL = 4
+#: ``ES_MeasurementStatusInfo`` bits: tracker, its compensation, ADM and its compensation,
+#: measurement camera, its parameters, camera-to-tracker parameters, probe and its
+#: parameters (1 + 2 + 4 + 8 + 16 + 32 + 64 + 128 + 256); and the state-dependent ones.
+_MSI_HARDWARE = 511
+MSI_REFLECTOR_FOUND, MSI_IN_FACE_1, MSI_INITIALIZED = 2048, 4096, 65536
+#: The ``esVersionNumber`` of ``ES_C_GetSystemStatus``: the TPI version emulated.
+SERVER_VERSION = (3, 6, 0)
+#: What the emulator calls its probe, and itself where the protocol has room for text.
+PROBE_NAME = "T-Mac"
+EMULATOR_COMMENT = "ftbridge emScon emulator"
+
+_SIX_D_MODES = frozenset({MeasMode.SIX_D_STATIONARY, MeasMode.SIX_D_CONTINUOUS_TIME})
+_STATIONARY_MODES = frozenset({MeasMode.STATIONARY, MeasMode.SIX_D_STATIONARY})
+#: Commands that move the head: answered as done (nothing moves), after initialisation.
+_MOTIONS = (8, 9, 10, 11, 54, 55, 56, 57, 58, 59, 60, 61, 63, 95, 130)
+#: Commands that need the nivel, which is not emulated.
+_NEED_A_NIVEL = (51, 67, 91, 133)
 
 #: The rotation status of a good 6D measurement, and of a T-Mac turned away from the camera.
 ROTATION_OK = RotationStatus(status_6d_valid=True)
@@ -187,6 +231,10 @@ class EmsconEmulatorConfig:
         Environment reported in every packet (in the units set).
     position_std_dev_m, rotation_std_dev_rad : float
         Standard deviation per axis reported in every record (in the units set).
+    initialized : bool
+        Whether the tracker was initialised before the first client came.
+    serial_number : int
+        ``lTrackerSerialNumber`` and the probe's serial number.
     """
 
     host: str = "127.0.0.1"
@@ -200,6 +248,8 @@ class EmsconEmulatorConfig:
     humidity_rh: float = 45.0
     position_std_dev_m: float = 10e-6
     rotation_std_dev_rad: float = 50e-6
+    initialized: bool = True
+    serial_number: int = 1
 
     def __post_init__(self) -> None:
         if not isinstance(self.port, int) or not 0 <= self.port < 65536:
@@ -222,6 +272,7 @@ class EmsconEmulatorStats:
     connections_refused: int
     commands: int
     unknown_commands: int
+    not_implemented: int
     rejected_commands: int
     malformed_commands: int
     results_sent: int
@@ -275,14 +326,16 @@ class TrackerSession:
         self._config = config
         self._source = source
         self._lookahead = source if isinstance(source, TrackerLookahead) else None
-        self.length_unit: int = LengthUnit.METRE
-        self.angle_unit: int = AngleUnit.RADIAN
-        self.temperature_unit: int = TemperatureUnit.CELSIUS
-        self.measurement_mode: int = MeasMode.STATIONARY
-        self.time_separation_ms = 100
-        self.number_of_points = 0
+        self.settings = TrackerSettings(
+            config.temperature_c, config.pressure_mbar, config.humidity_rh
+        )
+        self.initialized = config.initialized
+        self.face = TRACKER_FACE_1
         self.measuring = False
         self.rejections: dict[int, int] = {}
+        self._last_status: int = ResultStatus.ALL_OK
+        self._last_point: tuple[float, float, float] | None = None
+        self._stationary_at_s: float | None = None
         self._beam_broken = False
         self._pending: list[ProbeMeasValue] = []
         #: Records measured ahead (TrackerLookahead), by record number.
@@ -297,12 +350,37 @@ class TrackerSession:
         self._skip = 0
         self.commands = 0
         self.unknown_commands = 0
+        self.not_implemented = 0
         self.rejected_commands = 0
         self.results_sent = 0
         self.packets_sent = 0
         self.results_skipped = 0
         self.late_results = 0
         self.beam_breaks = 0
+        self._handlers: dict[int, Callable[[Mapping[str, Value], float], list[ReplyMessage]]] = {
+            CommandCode.EXIT_APPLICATION: self._exit_application,
+            CommandCode.GET_SYSTEM_STATUS: self._get_system_status,
+            CommandCode.GET_TRACKER_STATUS: self._get_tracker_status,
+            CommandCode.INITIALIZE: self._initialize,
+            CommandCode.CHANGE_FACE: self._change_face,
+            CommandCode.GET_FACE: self._get_face,
+            CommandCode.GO_LAST_MEASURED_POINT: self._go_last_measured_point,
+            CommandCode.GET_DIRECTION: self._get_direction,
+            CommandCode.GET_CURRENT_PRISM_POSITION: self._get_prism_position,
+            CommandCode.GET_MEASUREMENT_STATUS_INFO: self._get_measurement_status_info,
+            CommandCode.GET_PROBES: self._get_probes,
+            CommandCode.GET_PROBE: self._get_probe,
+            CommandCode.GET_TIP_ADAPTERS: self._get_tip_adapters,
+            CommandCode.GET_TIP_ADAPTER: self._get_tip_adapter,
+            CommandCode.SET_TIP_ADAPTER: self._set_tip_adapter,
+            CommandCode.GET_MEASUREMENT_PROBE_INFO: self._get_probe_info,
+            CommandCode.GET_SYSTEM_SOFTWARE_VERSION: self._get_software_version,
+            CommandCode.RESTORE_STARTUP_CONDITIONS: self._restore,
+        }
+        for code in _MOTIONS:
+            self._handlers[code] = self._motion(code)
+        for code in _NEED_A_NIVEL:
+            self._handlers[code] = self._no_nivel(code)
 
     # --- commands ----------------------------------------------------------------------
 
@@ -313,82 +391,259 @@ class TrackerSession:
         rejection = self.rejections.get(code)
         if rejection is not None:
             self.rejected_commands += 1
-            return [CommandAnswer(code, rejection)]
-        replies: list[ReplyMessage] = []
-        status: int
+            replies: list[ReplyMessage] = [command_answer(code, rejection)]
+        else:
+            replies = self._dispatch(command, code, now_s)
+        for reply in replies:
+            if isinstance(reply, CommandAnswer) and reply.command == code:
+                self._last_status = reply.status
+        return replies
+
+    def _dispatch(self, command: CommandMessage, code: int, now_s: float) -> list[ReplyMessage]:
+        s = self.settings
         match command:
             case SetUnits():
-                status = self._set_units(command)
-                changed = SystemStatusChangeCode.UNITS_CHANGED
+                return self._set(code, s.set_units(command), SSC.UNITS_CHANGED)
             case SetMeasurementMode(mode=mode):
-                status = ResultStatus.NOT_IMPLEMENTED
-                if mode == MeasMode.SIX_D_CONTINUOUS_TIME:
-                    self.measurement_mode = mode
-                    status = ResultStatus.ALL_OK
-                changed = SystemStatusChangeCode.MEASUREMENT_MODE_CHANGED
+                if self.measuring:
+                    return [command_answer(code, ResultStatus.SERVER_BUSY)]
+                status = s.set_measurement_mode(mode)
+                return self._set(code, status, SSC.MEASUREMENT_MODE_CHANGED)
             case SetContinuousTimeModeParams():
-                status = self._set_continuous_time(command)
-                changed = SystemStatusChangeCode.CONTINUOUS_TIME_MODE_PARAMS_CHANGED
+                status = s.set_continuous_time(command)
+                return self._set(code, status, SSC.CONTINUOUS_TIME_MODE_PARAMS_CHANGED)
             case StartMeasurement():
-                return [CommandAnswer(code, self._start(now_s))]
+                return self._start(now_s)
             case StopMeasurement():
                 replies = self._flush()
                 self.measuring = False
-                return [*replies, CommandAnswer(code, ResultStatus.ALL_OK)]
-            case OtherCommand():
-                self.unknown_commands += 1
-                return [CommandAnswer(code, ResultStatus.NOT_IMPLEMENTED)]
-        replies.append(CommandAnswer(code, status))
+                self._stationary_at_s = None
+                return [*replies, command_answer(code, ResultStatus.ALL_OK)]
+            case OtherCommand(parameters=raw):
+                spec = COMMANDS.get(code)
+                if spec is None:
+                    self.unknown_commands += 1
+                    return [CommandAnswer(code, ResultStatus.NOT_IMPLEMENTED)]
+                if len(raw) != spec.parameters.size:
+                    return [command_answer(code, ResultStatus.WRONG_PARAMETER)]
+                parameters = spec.parameters.unpack(raw)
+                if s.handles(code):
+                    return s.answer(code, parameters)
+                handler = self._handlers.get(code)
+                if handler is not None:
+                    return handler(parameters, now_s)
+                self.not_implemented += 1
+                return [command_answer(code, ResultStatus.NOT_IMPLEMENTED)]
+
+    @staticmethod
+    def _set(code: int, status: int, changed: int) -> list[ReplyMessage]:
+        replies: list[ReplyMessage] = [command_answer(code, status)]
         if status == ResultStatus.ALL_OK:
             replies.append(SystemStatusChange(changed))
         return replies
 
-    def _set_units(self, command: SetUnits) -> int:
-        if command.length_unit not in METRES_PER_LENGTH_UNIT:
-            return ResultStatus.WRONG_PARAMETER_1
-        if command.angle_unit not in RADIANS_PER_ANGLE_UNIT:
-            return ResultStatus.WRONG_PARAMETER_2
-        if command.temperature_unit not in (TemperatureUnit.CELSIUS, TemperatureUnit.FAHRENHEIT):
-            return ResultStatus.WRONG_PARAMETER_3
-        if (
-            command.pressure_unit not in (PressureUnit.MBAR, PressureUnit.HECTOPASCAL)
-            or command.humidity_unit != HumidityUnit.RELATIVE_HUMIDITY
-        ):
-            return ResultStatus.NOT_IMPLEMENTED
-        self.length_unit = command.length_unit
-        self.angle_unit = command.angle_unit
-        self.temperature_unit = command.temperature_unit
-        return ResultStatus.ALL_OK
+    def _exit_application(self, _: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
+        # The emulated server says it closes but goes on serving (there is no one to
+        # restart it in a test).
+        return [
+            command_answer(CommandCode.EXIT_APPLICATION, ResultStatus.ALL_OK),
+            SystemStatusChange(SSC.SERVER_CLOSING),
+        ]
 
-    def _set_continuous_time(self, command: SetContinuousTimeModeParams) -> int:
-        if command.time_separation_ms < 1:
-            return ResultStatus.WRONG_PARAMETER_1
-        if command.number_of_points < 0:
-            return ResultStatus.WRONG_PARAMETER_2
-        if command.use_region:
-            return ResultStatus.NOT_IMPLEMENTED
-        self.time_separation_ms = command.time_separation_ms
-        self.number_of_points = command.number_of_points
-        return ResultStatus.ALL_OK
-
-    def _start(self, now_s: float) -> int:
+    def _initialize(self, _: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
         if self.measuring:
-            return ResultStatus.SERVER_BUSY
-        if self.measurement_mode != MeasMode.SIX_D_CONTINUOUS_TIME:
-            return ResultStatus.NOT_IMPLEMENTED
+            return [command_answer(CommandCode.INITIALIZE, ResultStatus.SERVER_BUSY)]
+        self.initialized = True
+        return [
+            command_answer(CommandCode.INITIALIZE, ResultStatus.ALL_OK),
+            SystemStatusChange(SSC.INITIALIZATION_STATUS_CHANGED),
+        ]
+
+    def _restore(self, _: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
+        if self.measuring:
+            return [
+                command_answer(CommandCode.RESTORE_STARTUP_CONDITIONS, ResultStatus.SERVER_BUSY)
+            ]
+        self.settings.restore()
+        self.face = TRACKER_FACE_1
+        return [command_answer(CommandCode.RESTORE_STARTUP_CONDITIONS, ResultStatus.ALL_OK)]
+
+    def _get_system_status(self, _: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
+        major, minor, build = SERVER_VERSION
+        values: dict[str, Value] = {
+            "lastResultStatus": self._last_status,
+            "trackerProcessorStatus": TPS_INITIALIZED if self.initialized else TPS_COMPENSATION_SET,
+            "laserStatus": LASER_READY,
+            "admStatus": ADM_READY,
+            "iMajorVersionNumber": major,
+            "iMinorVersionNumber": minor,
+            "iBuildNumber": build,
+            "weatherMonitorStatus": self.settings.system_settings["weatherMonitorStatus"],
+            "lFlagsValue": 0,
+            "lTrackerSerialNumber": self._config.serial_number,
+        }
+        return [command_answer(CommandCode.GET_SYSTEM_STATUS, ResultStatus.ALL_OK, values)]
+
+    def _get_tracker_status(self, _: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
+        A_LT_T, rotation = self._source.tracker_measurement(now_s)
+        status = TS_READY
+        if not self.initialized or A_LT_T is None:
+            status = TS_NOT_READY
+        elif self.measuring:
+            status = TS_BUSY
+        elif self.settings.measurement_mode in _SIX_D_MODES and not rotation.pose_usable:
+            status = TS_6D_STATUS_INVALID
+        values = {"trackerStatus": status}
+        return [command_answer(CommandCode.GET_TRACKER_STATUS, ResultStatus.ALL_OK, values)]
+
+    def _get_measurement_status_info(
+        self, _: Mapping[str, Value], now_s: float
+    ) -> list[ReplyMessage]:
+        A_LT_T, _rotation = self._source.tracker_measurement(now_s)
+        info = _MSI_HARDWARE
+        if A_LT_T is not None:
+            info |= MSI_REFLECTOR_FOUND
+        if self.face == TRACKER_FACE_1:
+            info |= MSI_IN_FACE_1
+        if self.initialized:
+            info |= MSI_INITIALIZED
+        values = {"lastResultStatus": self._last_status, "lMeasurementStatusInfo": info}
+        code = CommandCode.GET_MEASUREMENT_STATUS_INFO
+        return [command_answer(code, ResultStatus.ALL_OK, values)]
+
+    def _change_face(self, _: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
+        code = CommandCode.CHANGE_FACE
+        if not self.initialized:
+            return [command_answer(code, ResultStatus.TRACKER_NOT_INITIALIZED)]
+        if self.measuring:
+            return [command_answer(code, ResultStatus.SERVER_BUSY)]
+        self.face = TRACKER_FACE_2 if self.face == TRACKER_FACE_1 else TRACKER_FACE_1
+        changed = SSC.IS_FACE_1 if self.face == TRACKER_FACE_1 else SSC.IS_FACE_2
+        return [command_answer(code, ResultStatus.ALL_OK), SystemStatusChange(changed)]
+
+    def _get_face(self, _: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
+        values = {"trackerFace": self.face}
+        return [command_answer(CommandCode.GET_FACE, ResultStatus.ALL_OK, values)]
+
+    def _motion(self, code: int) -> Callable[[Mapping[str, Value], float], list[ReplyMessage]]:
+        def move(_: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
+            if not self.initialized:
+                return [command_answer(code, ResultStatus.TRACKER_NOT_INITIALIZED)]
+            if self.measuring:
+                return [command_answer(code, ResultStatus.SERVER_BUSY)]
+            return [command_answer(code, ResultStatus.ALL_OK)]
+
+        return move
+
+    @staticmethod
+    def _no_nivel(code: int) -> Callable[[Mapping[str, Value], float], list[ReplyMessage]]:
+        def refuse(_: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
+            return [command_answer(code, ResultStatus.NO_NIVEL)]
+
+        return refuse
+
+    def _go_last_measured_point(self, p: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
+        code = CommandCode.GO_LAST_MEASURED_POINT
+        if self._last_point is None:
+            return [command_answer(code, ResultStatus.NO_LAST_MEASURED_POINT)]
+        return self._motion(code)(p, now_s)
+
+    def _position_in_units(self, now_s: float) -> tuple[float, float, float] | None:
+        A_LT_T, _rotation = self._source.tracker_measurement(now_s)
+        if A_LT_T is None:
+            return None
+        per_m = self.settings.units_per_metre
+        x, y, z = (float(v) * per_m for v in A_LT_T[:3, 3])
+        return x, y, z
+
+    def _get_prism_position(self, _: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
+        code = CommandCode.GET_CURRENT_PRISM_POSITION
+        position = self._position_in_units(now_s)
+        if position is None:
+            return [command_answer(code, ResultStatus.MEASUREMENT_STATUS_NOT_READY)]
+        values = dict(zip(("dVal1", "dVal2", "dVal3"), position, strict=True))
+        return [command_answer(code, ResultStatus.ALL_OK, values)]
+
+    def _get_direction(self, _: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
+        code = CommandCode.GET_DIRECTION
+        A_LT_T, _rotation = self._source.tracker_measurement(now_s)
+        if A_LT_T is None:
+            return [command_answer(code, ResultStatus.MEASUREMENT_STATUS_NOT_READY)]
+        hz, vt = direction_hz_vt(A_LT_T[:3, 3])
+        per_rad = self.settings.units_per_radian
+        values = {"dHzAngle": hz * per_rad, "dVtAngle": vt * per_rad}
+        return [command_answer(code, ResultStatus.ALL_OK, values)]
+
+    def _get_probes(self, _: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
+        values: dict[str, Value] = {
+            "iTotalProbes": 1,
+            "iInternalProbeId": self._config.probe_id,
+            "lSerialNumber": self._config.serial_number,
+            "probeType": PROBE_TYPE_MACHINE_CONTROL,
+            "iNumberOfFields": 1,
+            "cName": encode_text(PROBE_NAME),
+            "cComment": encode_text(EMULATOR_COMMENT, 128),
+        }
+        return [command_answer(CommandCode.GET_PROBES, ResultStatus.ALL_OK, values)]
+
+    def _get_probe(self, _: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
+        values = {"iInternalProbeId": self._config.probe_id}
+        return [command_answer(CommandCode.GET_PROBE, ResultStatus.ALL_OK, values)]
+
+    def _get_tip_adapters(self, _: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
+        # A T-Mac has no tip: one answer saying there are none.
+        values = {"iTotalTipAdapters": 0}
+        return [command_answer(CommandCode.GET_TIP_ADAPTERS, ResultStatus.ALL_OK, values)]
+
+    def _get_tip_adapter(self, _: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
+        return [command_answer(CommandCode.GET_TIP_ADAPTER, ResultStatus.ALL_OK)]
+
+    def _set_tip_adapter(self, _: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
+        return [command_answer(CommandCode.SET_TIP_ADAPTER, ResultStatus.WRONG_PARAMETER_1)]
+
+    def _get_probe_info(self, _: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
+        values = {
+            "lSerialNumber": self._config.serial_number,
+            "probeType": PROBE_TYPE_MACHINE_CONTROL,
+            "lNumberOfFields": 1,
+        }
+        code = CommandCode.GET_MEASUREMENT_PROBE_INFO
+        return [command_answer(code, ResultStatus.ALL_OK, values)]
+
+    def _get_software_version(self, _: Mapping[str, Value], now_s: float) -> list[ReplyMessage]:
+        values = {"cSoftwareVersion": encode_text(EMULATOR_COMMENT)}
+        code = CommandCode.GET_SYSTEM_SOFTWARE_VERSION
+        return [command_answer(code, ResultStatus.ALL_OK, values)]
+
+    def _start(self, now_s: float) -> list[ReplyMessage]:
+        code = CommandCode.START_MEASUREMENT
+        mode = self.settings.measurement_mode
+        if self.measuring:
+            return [command_answer(code, ResultStatus.SERVER_BUSY)]
+        if not self.initialized:
+            return [command_answer(code, ResultStatus.TRACKER_NOT_INITIALIZED)]
+        if mode in _SIX_D_MODES and self.face == TRACKER_FACE_2:
+            return [command_answer(code, ResultStatus.SIX_D_MEASUREMENT_FACE_2_NOT_ALLOWED)]
         self.measuring = True
-        self._start_us = round(now_s * _US_PER_S)
-        self._period_us = self.time_separation_ms * 1000
-        self._next_k = 1
-        self._remaining = self.number_of_points or None
         self._beam_broken = False
         self._pending = []
         self._ahead = {}
-        return ResultStatus.ALL_OK
+        if mode in _STATIONARY_MODES:
+            if self._source.tracker_measurement(now_s)[0] is None:
+                self.measuring = False
+                return [command_answer(code, ResultStatus.MEASUREMENT_STATUS_NOT_READY)]
+            self._stationary_at_s = now_s + self.settings.stationary_meas_time_ms / 1000.0
+            return [command_answer(code, ResultStatus.ALL_OK)]
+        self._start_us = round(now_s * _US_PER_S)
+        self._period_us = self.settings.time_separation_ms * 1000
+        self._next_k = 1
+        self._remaining = self.settings.number_of_points or None
+        return [command_answer(code, ResultStatus.ALL_OK)]
 
     def disconnect(self) -> None:
         """The client went away: its measurement stops."""
         self.measuring = False
+        self._stationary_at_s = None
         self._pending = []
         self._ahead = {}
 
@@ -406,6 +661,8 @@ class TrackerSession:
         """When the next packet is due (None while not measuring)."""
         if not self.measuring:
             return None
+        if self._stationary_at_s is not None:
+            return self._stationary_at_s
         last_k = self._next_k + self._config.results_per_packet - len(self._pending) - 1
         if self._remaining is not None:
             last_k = min(last_k, self._next_k + self._remaining - 1)
@@ -415,12 +672,15 @@ class TrackerSession:
         """Every packet due by ``now_s``, oldest first."""
         if not self.measuring:
             return []
+        if self._stationary_at_s is not None:
+            return self._stationary_due(now_s)
         # latest record taken by now: k = floor((t_now - t_start) / T)
         latest = (math.floor(now_s * _US_PER_S) - self._start_us) // self._period_us
         if latest < self._next_k:
             return []
         count = latest - self._next_k + 1
-        max_burst = max(1, math.floor(self._config.max_burst_s * 1000 / self.time_separation_ms))
+        separation_ms = self.settings.time_separation_ms
+        max_burst = max(1, math.floor(self._config.max_burst_s * 1000 / separation_ms))
         if count > max_burst:
             late = count - max_burst
             self._next_k += late
@@ -442,11 +702,72 @@ class TrackerSession:
                 if self._remaining == 0:
                     replies += self._flush()
                     self.measuring = False
-                    replies.append(
-                        SystemStatusChange(SystemStatusChangeCode.MEASUREMENT_COUNT_REACHED)
-                    )
+                    replies.append(SystemStatusChange(SSC.MEASUREMENT_COUNT_REACHED))
                     break
         return replies
+
+    def _stationary_due(self, now_s: float) -> list[ReplyMessage]:
+        """The single measurement, once its measuring time has passed."""
+        at_s = self._stationary_at_s
+        if at_s is None or now_s < at_s:
+            return []
+        self._stationary_at_s = None
+        self.measuring = False
+        A_LT_T, rotation = self._source.tracker_measurement(at_s)
+        if A_LT_T is None:
+            self.beam_breaks += 1
+            code = CommandCode.START_MEASUREMENT
+            return [ErrorResponse(code, ResultStatus.NO_STATIONARY_RESULT)]
+        record = self._record(round(at_s * _US_PER_S), A_LT_T, rotation)
+        self._last_point = record.position
+        self.results_sent += 1
+        self.packets_sent += 1
+        return [self._stationary_result(record)]
+
+    def _stationary_result(self, record: ProbeMeasValue) -> MeasurementResult:
+        s = self.settings
+        mode = s.measurement_mode
+        temperature, pressure, humidity = s.environment_in_units()
+        environment = {"dTemperature": temperature, "dPressure": pressure, "dHumidity": humidity}
+        (x, y, z), (sx, sy, sz) = record.position, record.position_std_dev
+        if mode == MeasMode.SIX_D_STATIONARY:
+            fields: dict[str, Value] = {
+                "measMode": mode,
+                "triggerStatus": record.trigger_status,
+                "lRotationStatus": record.rotation_status,
+                "iInternalProbeId": self._config.probe_id,
+                "tipStatus": MeasurementTipStatus.TIP_OK,
+                **_named("dPosition", (x, y, z)),
+                **_named("dStdDevPosition", (sx, sy, sz)),
+                "dStdDevPositionTotal": record.position_std_dev_total,
+                **_named("dAprioriStdDevPosition", (sx, sy, sz)),
+                "dAprioriStdDevPositionTotal": record.position_std_dev_total,
+                **_named("dQuaternion", record.quaternion_wxyz, first=0),
+                **_named("dRotationAngle", record.rotation_angles, suffixes="XYZ"),
+                **_named("dStdDevRotationAngle", record.rotation_angle_std_dev, suffixes="XYZ"),
+                "dStdDevRotationAngleTotal": record.rotation_angle_std_dev_total,
+                **_named(
+                    "dAprioriStdDevRotationAngle", record.rotation_angle_std_dev, suffixes="XYZ"
+                ),
+                "dAprioriStdDevRotationAngleTotal": record.rotation_angle_std_dev_total,
+                **environment,
+            }
+            return MeasurementResult(
+                DataType.STATIONARY_PROBE_MEAS_RESULT, ResultStatus.ALL_OK, fields
+            )
+        fields = {
+            "measMode": mode,
+            **_named("dVal", (x, y, z)),
+            **_named("dStd", (sx, sy, sz)),
+            "dStdTotal": record.position_std_dev_total,
+            **_named("dAprioriStd", (sx, sy, sz)),
+            "dAprioriStdTotal": record.position_std_dev_total,
+            **environment,
+        }
+        packet_type = DataType.SINGLE_MEAS_RESULT
+        if s.extended_statistics(stationary=True):
+            packet_type = DataType.SINGLE_MEAS_RESULT_2
+        return MeasurementResult(packet_type, ResultStatus.ALL_OK, fields)
 
     def _measure(self, k: int) -> list[ReplyMessage]:
         """Take record ``k``; return the beam-state packets it causes (flushing first)."""
@@ -456,17 +777,19 @@ class TrackerSession:
                 return []
             self._beam_broken = True
             self.beam_breaks += 1
-            return [
-                *self._flush(),
-                ErrorResponse(
-                    CommandCode.START_MEASUREMENT, ResultStatus.MEASUREMENT_STATUS_NOT_READY
-                ),
-                SystemStatusChange(SystemStatusChangeCode.MEAS_STATUS_NOT_READY),
-            ]
-        replies: list[ReplyMessage] = []
+            replies = self._flush()
+            if self.settings.send_unsolicited:
+                replies.append(
+                    ErrorResponse(
+                        CommandCode.START_MEASUREMENT, ResultStatus.MEASUREMENT_STATUS_NOT_READY
+                    )
+                )
+            replies.append(SystemStatusChange(SSC.MEAS_STATUS_NOT_READY))
+            return replies
+        replies = []
         if self._beam_broken:
             self._beam_broken = False
-            replies.append(SystemStatusChange(SystemStatusChangeCode.MEAS_STATUS_READY))
+            replies.append(SystemStatusChange(SSC.MEAS_STATUS_READY))
         self._pending.append(self._record(self._start_us + k * self._period_us, A_LT_T, rotation))
         return replies
 
@@ -485,9 +808,9 @@ class TrackerSession:
 
     def _record(self, t_us: int, A_LT_T: FloatArray, rotation: RotationStatus) -> ProbeMeasValue:
         c = self._config
-        # value in the unit set = value in SI / (SI per unit)
-        per_m = 1.0 / length_scale_to_metres(self.length_unit)
-        per_rad = 1.0 / angle_scale_to_radians(self.angle_unit)
+        # value in the unit set = value in SI * (units per SI unit)
+        per_m = self.settings.units_per_metre
+        per_rad = self.settings.units_per_radian
         x, y, z = (float(v) * per_m for v in A_LT_T[:3, 3])
         quaternion: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
         angles: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -520,27 +843,76 @@ class TrackerSession:
         if not self._pending:
             return []
         c = self._config
-        temperature = c.temperature_c
-        if self.temperature_unit == TemperatureUnit.FAHRENHEIT:
-            temperature = c.temperature_c * 9.0 / 5.0 + 32.0  # T_F = 9/5 T_C + 32
-        packet = ContinuousProbeResult(
-            status=ResultStatus.ALL_OK,
-            measurement_mode=self.measurement_mode,
-            is_try_mode=False,
-            internal_probe_id=c.probe_id,
-            field_number=0,
-            tip_status=MeasurementTipStatus.TIP_OK,
-            internal_tip_adapter_id=0,
-            tip_adapter_interface=0,
-            temperature=temperature,
-            pressure=c.pressure_mbar,
-            humidity=c.humidity_rh,
-            values=tuple(self._pending),
-        )
+        s = self.settings
+        temperature, pressure, humidity = s.environment_in_units()
+        packet: ReplyMessage
+        if s.measurement_mode == MeasMode.CONTINUOUS_TIME:
+            packet = self._continuous_3d(temperature, pressure, humidity)
+        else:
+            packet = ContinuousProbeResult(
+                status=ResultStatus.ALL_OK,
+                measurement_mode=s.measurement_mode,
+                is_try_mode=False,
+                internal_probe_id=c.probe_id,
+                field_number=0,
+                tip_status=MeasurementTipStatus.TIP_OK,
+                internal_tip_adapter_id=0,
+                tip_adapter_interface=0,
+                temperature=temperature,
+                pressure=pressure,
+                humidity=humidity,
+                values=tuple(self._pending),
+            )
         self.results_sent += len(self._pending)
         self.packets_sent += 1
         self._pending = []
         return [packet]
+
+    def _continuous_3d(
+        self, temperature: float, pressure: float, humidity: float
+    ) -> MeasurementResult:
+        """The pending records as the reflector positions of ``MultiMeasResultT`` (or
+        ``MultiMeasResult2T`` with extended statistics)."""
+        extended = self.settings.extended_statistics(stationary=False)
+        records: list[dict[str, Value]] = []
+        for value in self._pending:
+            record: dict[str, Value] = {
+                "status": value.status,
+                "lTime1": value.time_s,
+                "lTime2": value.time_us,
+                **_named("dVal", value.position),
+            }
+            if extended:
+                record |= _named("dAprioriStd", value.position_std_dev)
+                record["dAprioriStdTotal"] = value.position_std_dev_total
+            records.append(record)
+        fields: dict[str, Value] = {
+            "lNumberOfResults": len(records),
+            "measMode": MeasMode.CONTINUOUS_TIME,
+            "dTemperature": temperature,
+            "dPressure": pressure,
+            "dHumidity": humidity,
+        }
+        packet_type = DataType.MULTI_MEAS_RESULT_2 if extended else DataType.MULTI_MEAS_RESULT
+        return MeasurementResult(packet_type, ResultStatus.ALL_OK, fields, tuple(records))
+
+
+def _named(
+    prefix: str, values: Sequence[float], *, first: int = 1, suffixes: str | None = None
+) -> dict[str, Value]:
+    """``{prefix1: v0, prefix2: v1, ...}`` (or ``prefixX``, ``prefixY``, ... with suffixes)."""
+    keys = suffixes if suffixes is not None else [str(first + k) for k in range(len(values))]
+    return {prefix + key: float(v) for key, v in zip(keys, values, strict=True)}
+
+
+def direction_hz_vt(position: FloatArray) -> tuple[float, float]:
+    """Horizontal angle and zenith angle of a point, radians (*unverified* convention).
+
+    ``Hz = atan2(y, x)``, counter-clockwise from the tracker's x axis;
+    ``V = atan2(sqrt(x^2 + y^2), z)``, from the zenith (the tracker's z axis).
+    """
+    x, y, z = (float(v) for v in position[:3])
+    return math.atan2(y, x), math.atan2(math.hypot(x, y), z)
 
 
 @dataclass(slots=True)
@@ -659,6 +1031,7 @@ class EmsconEmulator:
                 connections_refused=self._connections_refused,
                 commands=s.commands,
                 unknown_commands=s.unknown_commands,
+                not_implemented=s.not_implemented,
                 rejected_commands=s.rejected_commands,
                 malformed_commands=self._malformed_commands,
                 results_sent=s.results_sent,
@@ -799,7 +1172,7 @@ class EmsconEmulator:
         if command is None:
             return
         refused.answered = True
-        answer = CommandAnswer(_command_code(command), MULTI_CONNECTIONS_NOT_ALLOWED)
+        answer = command_answer(_command_code(command), MULTI_CONNECTIONS_NOT_ALLOWED)
         try:
             refused.sock.sendall(encode_reply(answer))
             refused.sock.shutdown(socket.SHUT_WR)

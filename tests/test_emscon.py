@@ -251,7 +251,7 @@ def test_poses_are_in_metres_whatever_the_unit_and_however_packets_are_cut(
     assert_poses_match(samples, source)
     device_ns = np.array([s.device_time_ns for s in samples])
     assert np.all(np.diff(device_ns) == PERIOD_NS)
-    assert emulator.session.length_unit == length_unit
+    assert emulator.session.settings.length_unit == length_unit
     assert driver.health().malformed == 0
 
 
@@ -473,7 +473,7 @@ def test_no_answer_within_the_timeout_raises(stack: ExitStack) -> None:
     driver = EmsconDriver(driver_config(emulator, io_timeout_s=0.2))
     stack.callback(driver.close)
     began_s = time.monotonic()
-    with pytest.raises(DriverError, match=r"no answer to ES_C_SetUnits within 0.2 s"):
+    with pytest.raises(DriverError, match=r"no answer to ES_C_GetSystemStatus within 0.2 s"):
         driver.start()
     assert 0.2 <= time.monotonic() - began_s < 1.0
 
@@ -496,7 +496,9 @@ def test_a_second_client_is_refused_and_the_first_keeps_streaming(stack: ExitSta
     second = EmsconDriver(driver_config(emulator))
     stack.callback(second.close)
     refused_at_s = time.monotonic()
-    with pytest.raises(DriverError, match=r"ES_C_SetUnits failed with status 10011 \(not in"):
+    with pytest.raises(
+        DriverError, match=r"ES_C_GetSystemStatus failed with status 10011 \(MULTI_CONNECTIONS"
+    ):
         second.start()
     assert wait_until(lambda: resumed(first, refused_at_s))
     stats = emulator.stats()
@@ -795,12 +797,13 @@ def test_the_emulator_reports_in_the_units_set_and_its_angles_are_fixed_axis_xyz
 def test_the_emulator_answers_what_it_does_not_model_or_cannot_do(stack: ExitStack) -> None:
     emulator = start_emulator(stack, FixedProbe(np.eye(4)))
     client = raw_client(stack, emulator)
-    assert client.command(OtherCommand(CommandCode.GET_UNITS))[0] == ResultStatus.NOT_IMPLEMENTED
-    # power-up mode is stationary, which the emulator does not model
-    assert client.command(StartMeasurement())[0] == ResultStatus.NOT_IMPLEMENTED
+    assert client.command(OtherCommand(200))[0] == ResultStatus.NOT_IMPLEMENTED  # not a command
+    # ES_C_GetTrackerDiagnostics: in the header, not modelled
+    assert client.command(OtherCommand(88))[0] == ResultStatus.NOT_IMPLEMENTED
+    # ES_C_GetUnits with a parameter it does not take
+    assert client.command(OtherCommand(6, b"\0" * 4))[0] == ResultStatus.WRONG_PARAMETER
     assert (
-        client.command(SetMeasurementMode(MeasMode.SIX_D_STATIONARY))[0]
-        == ResultStatus.NOT_IMPLEMENTED
+        client.command(SetMeasurementMode(MeasMode.SIX_D_GRID))[0] == ResultStatus.NOT_IMPLEMENTED
     )
     assert client.command(SetUnits(length_unit=17))[0] == ResultStatus.WRONG_PARAMETER_1
     assert client.command(SetUnits(angle_unit=5))[0] == ResultStatus.WRONG_PARAMETER_2
@@ -812,7 +815,7 @@ def test_the_emulator_answers_what_it_does_not_model_or_cannot_do(stack: ExitSta
     start_6d(client)
     assert client.command(StartMeasurement())[0] == ResultStatus.SERVER_BUSY
     stats = emulator.stats()
-    assert (stats.commands, stats.unknown_commands) == (11, 1)
+    assert (stats.commands, stats.unknown_commands, stats.not_implemented) == (12, 1, 1)
 
 
 def test_the_emulator_stops_after_the_number_of_points(stack: ExitStack) -> None:

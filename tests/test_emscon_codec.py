@@ -22,6 +22,7 @@ from ftbridge.drivers.emscon_codec import (
     EmsconCodecError,
     ErrorResponse,
     LengthUnit,
+    MeasurementResult,
     OtherCommand,
     ProbeMeasValue,
     RegionType,
@@ -127,15 +128,22 @@ GOLDEN_REPLIES: list[tuple[ReplyMessage, str]] = [
         "0c000000 08000000 63000000",
     ),
     (
-        # ReflectorPosResultT (type 7): header, status, 3 doubles (1.0, -2.5, 0.5): not
-        # modelled, kept whole.
-        UnhandledPacket(
-            7,
-            bytes.fromhex("00000000 000000000000f03f 00000000000004c0 000000000000e03f"),
-        ),
+        # ReflectorPosResultT (type 7): header, status, 3 doubles (1.0, -2.5, 0.5).
+        MeasurementResult(7, 0, {"dVal1": 1.0, "dVal2": -2.5, "dVal3": 0.5}),
         "24000000 07000000 00000000 000000000000f03f 00000000000004c0 000000000000e03f",
     ),
+    (
+        # A data type outside ES_DataType (99): kept whole.
+        UnhandledPacket(99, bytes.fromhex("01020304")),
+        "0c000000 63000000 01020304",
+    ),
 ]
+
+
+def test_a_result_packet_of_another_size_than_its_layout_is_passed_on_whole() -> None:
+    # ReflectorPosResultT (type 7) with a body of 4 bytes, not 28: the framing holds
+    packet = bytes.fromhex("0c000000 07000000 00000000")
+    assert decode_reply(packet) == (UnhandledPacket(7, bytes(4)), 12)
 
 
 @pytest.mark.parametrize(("message", "hex_bytes"), GOLDEN_REPLIES)
@@ -409,7 +417,7 @@ int32 = st.integers(-(2**31), 2**31 - 1)
 real = st.floats(allow_nan=False)
 triple = st.tuples(real, real, real)
 MODELLED_COMMAND_CODES = {5, 24, 30, 49, 52}
-MODELLED_DATA_TYPES = {0, 1, 5, 8}
+MODELLED_DATA_TYPES = set(range(12))
 
 commands = st.one_of(
     st.builds(SetUnits, int32, int32, int32, int32, int32),
