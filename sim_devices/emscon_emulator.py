@@ -117,7 +117,7 @@ from ftbridge.drivers.emscon_codec import (
     encode_reply,
     encode_rotation_status,
 )
-from ftbridge.drivers.emscon_commands import COMMANDS, Value, encode_text
+from ftbridge.drivers.emscon_commands import COMMANDS, RESULTS, Value, encode_text
 from ftbridge.estimator.frames import matrix_to_quat_wxyz
 from ftbridge.sim_devices.emscon_settings import TrackerSettings
 
@@ -752,9 +752,7 @@ class TrackerSession:
                 "dAprioriStdDevRotationAngleTotal": record.rotation_angle_std_dev_total,
                 **environment,
             }
-            return MeasurementResult(
-                DataType.STATIONARY_PROBE_MEAS_RESULT, ResultStatus.ALL_OK, fields
-            )
+            return _result(DataType.STATIONARY_PROBE_MEAS_RESULT, fields)
         fields = {
             "measMode": mode,
             **_named("dVal", (x, y, z)),
@@ -767,7 +765,7 @@ class TrackerSession:
         packet_type = DataType.SINGLE_MEAS_RESULT
         if s.extended_statistics(stationary=True):
             packet_type = DataType.SINGLE_MEAS_RESULT_2
-        return MeasurementResult(packet_type, ResultStatus.ALL_OK, fields)
+        return _result(packet_type, fields)
 
     def _measure(self, k: int) -> list[ReplyMessage]:
         """Take record ``k``; return the beam-state packets it causes (flushing first)."""
@@ -894,7 +892,20 @@ class TrackerSession:
             "dHumidity": humidity,
         }
         packet_type = DataType.MULTI_MEAS_RESULT_2 if extended else DataType.MULTI_MEAS_RESULT
-        return MeasurementResult(packet_type, ResultStatus.ALL_OK, fields, tuple(records))
+        return _result(packet_type, fields, records)
+
+
+def _result(
+    packet_type: int, fields: Mapping[str, Value], records: Sequence[Mapping[str, Value]] = ()
+) -> MeasurementResult:
+    """An AllOK result packet with every field of its layout (those not given are zero)."""
+    spec = RESULTS[packet_type]
+    full_records = tuple(
+        {**spec.record.defaults(), **record} for record in records if spec.record is not None
+    )
+    return MeasurementResult(
+        packet_type, ResultStatus.ALL_OK, {**spec.fixed.defaults(), **fields}, full_records
+    )
 
 
 def _named(
