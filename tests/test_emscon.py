@@ -467,6 +467,18 @@ def test_a_failed_command_raises_a_driver_error_naming_the_command_and_status(
     assert wait_until(lambda: emulator.stats().rejected_commands == 1)
 
 
+def test_the_driver_initialises_a_tracker_that_is_not_and_only_then(stack: ExitStack) -> None:
+    emulator = start_emulator(stack, TurningProbe(time.monotonic()), initialized=False)
+    driver = start_driver(stack, emulator)
+    collect(driver, 0.1)
+    assert emulator.session.initialized
+    assert driver.stats().initializations == 1
+    driver.close()
+    again = start_driver(stack, emulator)
+    collect(again, 0.1)
+    assert again.stats().initializations == 0
+
+
 def test_no_answer_within_the_timeout_raises(stack: ExitStack) -> None:
     emulator = start_emulator(stack, TurningProbe(time.monotonic()))
     emulator.stall()

@@ -20,6 +20,7 @@ from collections.abc import Iterator
 from contextlib import ExitStack
 from typing import Any
 
+import CESAPI.packet as cesapi_packet  # type: ignore[import-untyped]
 import numpy as np
 import pytest
 from CESAPI.command import CommandSync  # type: ignore[import-untyped]
@@ -54,6 +55,7 @@ from numpy.typing import NDArray
 from ftbridge.drivers.base import DriverOptions
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver, PoseStatus
 from ftbridge.drivers.emscon_codec import RotationStatus
+from ftbridge.drivers.emscon_commands import COMMANDS, RESULTS
 from ftbridge.estimator.frames import exp_so3, make_transform, matrix_to_quat_wxyz
 from ftbridge.sim_devices.emscon_emulator import ROTATION_OK, EmsconEmulator, EmsconEmulatorConfig
 
@@ -403,3 +405,34 @@ def test_the_driver_streams_from_a_cesapi_tracker_side_and_skips_what_it_does_no
     assert stats.unhandled_packets == 4  # reflector position, nivel, single point, type 42
     assert stats.status_changes == 1
     assert stats.beam_breaks == 0
+
+
+# --- the layout table against CESAPI's classes ----------------------------------------------
+
+#: CESAPI names four classes without the "eter" of the header's command names.
+_CESAPI_NAMES = {
+    "SetLongSystemParameter": "SetLongSystemParam",
+    "GetLongSystemParameter": "GetLongSystemParam",
+    "SetDoubleSystemParameter": "SetDoubleSystemParam",
+    "GetDoubleSystemParameter": "GetDoubleSystemParam",
+}
+
+
+def test_every_layout_cesapi_has_agrees_with_the_table_in_size_and_code() -> None:
+    compared = 0
+    for code, spec in COMMANDS.items():
+        name = spec.name.removeprefix("ES_C_")
+        command_class = getattr(cesapi_packet, _CESAPI_NAMES.get(name, name) + "CT", None)
+        if command_class is None:
+            continue  # a 6DoF or older command the AT4xx header leaves out
+        answer_class = getattr(cesapi_packet, _CESAPI_NAMES.get(name, name) + "RT")
+        assert getattr(cesapi_packet, spec.name) == code, spec.name
+        assert len(command_class().pack()) == spec.command_size, spec.name
+        assert len(answer_class().pack()) == spec.answer_size, spec.name
+        compared += 1
+    assert compared == 76
+    for packet_type, result in RESULTS.items():
+        result_class = getattr(cesapi_packet, result.name, None)
+        if result_class is not None:
+            assert len(result_class().pack()) == 12 + result.fixed.size, result.name
+            assert getattr(cesapi_packet, "ES_DT_" + result.name[:-1]) == packet_type
