@@ -1,4 +1,12 @@
-"""Leica emScon TPI codec: the packets of a 6DoF continuous measurement, bytes <-> dataclasses.
+"""Leica emScon TPI codec: the packets of an emScon session, bytes <-> dataclasses.
+
+The commands of a 6DoF continuous session and its ``ProbeContinuousResultT`` have their own
+message classes; every other command travels as :class:`OtherCommand` (its code and raw
+parameters) and every answer as :class:`CommandAnswer` (its raw payload, unpacked with
+:func:`answer_fields` by the layout table of :mod:`ftbridge.drivers.emscon_commands`,
+packed with :func:`command_answer`); the other result packets (single point, continuous
+3D, 6D stationary, nivel, reflector and probe position) decode into
+:class:`MeasurementResult` by the same table.
 
 Pure functions over bytes: no sockets, no clocks. A driver (client side) sends commands
 with :func:`encode_command` and reads the tracker's packets with :func:`decode_reply`; an

@@ -1,5 +1,6 @@
-"""A Leica laser tracker's emScon TPI server on loopback, following a T-Mac in 6D continuous
-time mode; every packet is encoded and decoded with :mod:`ftbridge.drivers.emscon_codec`.
+"""A Leica laser tracker's emScon TPI server on loopback, following a T-Mac (6D stationary and
+continuous time) or its reflector (stationary and continuous time); every packet is encoded
+and decoded with :mod:`ftbridge.drivers.emscon_codec`.
 
 The tracker side is :class:`TrackerSession`, a state machine with no sockets: commands go
 in, answers and the results due at a given time come out. :class:`EmsconEmulator` serves it
