@@ -57,7 +57,10 @@ from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver, PoseStatus
 from ftbridge.drivers.emscon_codec import RotationStatus
 from ftbridge.drivers.emscon_commands import COMMANDS, RESULTS
 from ftbridge.estimator.frames import exp_so3, make_transform, matrix_to_quat_wxyz
+from ftbridge.sim_devices.cell import VirtualCell, WorldTracker
 from ftbridge.sim_devices.emscon_emulator import ROTATION_OK, EmsconEmulator, EmsconEmulatorConfig
+from ftbridge.sim_devices.scenario import load_scenario
+from ftbridge.sim_devices.world import World
 
 FloatArray = NDArray[np.float64]
 LOOPBACK = "127.0.0.1"
@@ -436,3 +439,31 @@ def test_every_layout_cesapi_has_agrees_with_the_table_in_size_and_code() -> Non
         if result_class is not None:
             assert len(result_class().pack()) == 12 + result.fixed.size, result.name
             assert getattr(cesapi_packet, "ES_DT_" + result.name[:-1]) == packet_type
+
+
+# --- CESAPI against the virtual cell -------------------------------------------------------
+
+
+def test_cesapi_measures_the_virtual_cells_reflector_in_stationary_mode(stack: ExitStack) -> None:
+    world = World(load_scenario("paper"), seed=7)
+    cell = stack.enter_context(VirtualCell(world))
+    connection = Connection()
+    connection.connect(host=LOOPBACK, port=cell.emscon.address[1])
+    stack.callback(connection.disconnect)
+    command = CommandSync(connection)
+    assert command.Initialize().packetInfo.status == ES_RS_AllOK
+    assert command.GetSystemStatus().trackerProcessorStatus == ES_TPS_Initialized
+    assert command.GetUnits().unitsSettings.lenUnitType == 0  # metres
+    params = StationaryModeDataT()
+    params.lMeasTime = 20
+    command.SetStationaryModeParams(params)
+
+    before_s = time.monotonic()
+    result = command.StartMeasurement()
+    after_s = time.monotonic()
+    measured = np.array([result.dVal1, result.dVal2, result.dVal3])
+    # the reflector the cell's tracker sees, at host times spanning the measurement
+    tracker = WorldTracker(world)
+    seen = [tracker.tracker_measurement(t) for t in np.linspace(before_s, after_s, 400)]
+    positions = np.array([A[:3, 3] for A, _ in seen if A is not None])
+    assert np.min(np.linalg.norm(positions - measured, axis=1)) < 1e-4
