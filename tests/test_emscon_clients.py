@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 from CESAPI.command import CommandSync  # type: ignore[import-untyped]
 from CESAPI.connection import Connection  # type: ignore[import-untyped]
-from CESAPI.packet import (  # type: ignore[import-untyped]
+from CESAPI.packet import (
     ErrorResponseT,
     ES_AU_Degree,
     ES_C_StartMeasurement,

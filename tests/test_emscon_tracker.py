@@ -71,9 +71,9 @@ class Source:
         return (pose if self.beam else None), self.rotation
 
 
-def session(**config: bool) -> tuple[TrackerSession, Source]:
+def session(*, initialized: bool = True) -> tuple[TrackerSession, Source]:
     source = Source()
-    return TrackerSession(EmsconEmulatorConfig(**config), source), source
+    return TrackerSession(EmsconEmulatorConfig(initialized=initialized), source), source
 
 
 def command_bytes(code: int, parameters: bytes) -> CommandMessage:
@@ -142,8 +142,8 @@ def test_an_uninitialized_tracker_neither_measures_nor_moves_until_initialized()
     replies = send(tracker, 7)
     assert answer(replies, 7).status == ResultStatus.ALL_OK
     assert SystemStatusChange(SystemStatusChangeCode.INITIALIZATION_STATUS_CHANGED) in replies
-    status = fields(send(tracker, 1), 1)
-    assert (status["trackerProcessorStatus"], status["lastResultStatus"]) == (5, 0)
+    system = fields(send(tracker, 1), 1)
+    assert (system["trackerProcessorStatus"], system["lastResultStatus"]) == (5, 0)
     assert answer(send(tracker, 54), 54).status == ResultStatus.ALL_OK
 
 
@@ -158,7 +158,7 @@ def test_a_stationary_measurement_follows_its_measuring_time_in_the_units_set() 
     [result] = tracker.due(10.2)
     assert isinstance(result, MeasurementResult)
     assert result.packet_type == DataType.SINGLE_MEAS_RESULT
-    values = [result.fields[f"dVal{k}"] for k in (1, 2, 3)]
+    values = [float(result.fields[f"dVal{k}"]) for k in (1, 2, 3)]
     np.testing.assert_allclose(values, [1250.0, -500.0, 2000.0], rtol=1e-15)
     assert not tracker.measuring
     assert answer(send(tracker, 62), 62).status == ResultStatus.ALL_OK
