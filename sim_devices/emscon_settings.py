@@ -31,7 +31,6 @@ from ftbridge.drivers.emscon_codec import (
     METRES_PER_LENGTH_UNIT,
     RADIANS_PER_ANGLE_UNIT,
     AngleUnit,
-    CommandAnswer,
     CommandCode,
     HumidityUnit,
     LengthUnit,
@@ -221,10 +220,6 @@ class TrackerSettings:
         }
 
     # --- what the measurement reads -----------------------------------------------------
-
-    def stored(self, get_code: int) -> Mapping[str, Value]:
-        """The values a Get command of a stored setting answers with."""
-        return self._stored[get_code]
 
     @property
     def stationary_meas_time_ms(self) -> int:
@@ -438,8 +433,3 @@ class TrackerSettings:
         values = {"systemParam": param, "dParameter": self._double_params.get(param, 0.0)}
         code = CommandCode.GET_DOUBLE_SYSTEM_PARAMETER
         return [command_answer(code, ResultStatus.ALL_OK, values)]
-
-
-def is_answer_to(reply: ReplyMessage, code: int) -> bool:
-    """True when ``reply`` is the answer to command ``code``."""
-    return isinstance(reply, CommandAnswer) and reply.command == code

@@ -52,7 +52,7 @@ from CESAPI.packet import (
 )
 from numpy.typing import NDArray
 
-from ftbridge.drivers.base import DriverOptions
+from ftbridge.drivers.base import DriverError, DriverOptions
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver, PoseStatus
 from ftbridge.drivers.emscon_codec import RotationStatus
 from ftbridge.drivers.emscon_commands import COMMANDS, RESULTS
@@ -302,10 +302,13 @@ class CesapiTracker:
     sending the packets a real tracker may mix in: an unsolicited error about another
     command, reflector-position, nivel and single-point results, an unknown data type."""
 
-    def __init__(self, stack: ExitStack, records: int, period_ms: int) -> None:
+    def __init__(
+        self, stack: ExitStack, records: int, period_ms: int, *, refuse_units: bool = False
+    ) -> None:
         self.listener = socket.create_server((LOOPBACK, 0))
         stack.callback(self.listener.close)
         self.records, self.period_ms = records, period_ms
+        self.refuse_units = refuse_units
         self.commands: list[int] = []
         self.failure: BaseException | None = None
         self.done = threading.Event()
@@ -335,7 +338,7 @@ class CesapiTracker:
             self.commands.append(code)
             for reply in self._replies(code):
                 sock.sendall(reply)
-            if code == ES_C_StartMeasurement:
+            if code == ES_C_StartMeasurement or (code == 5 and self.refuse_units):
                 return
 
     def _replies(self, code: int) -> list[bytes]:
@@ -359,6 +362,9 @@ class CesapiTracker:
             single.dVal3 = 2.0
             unknown = struct.pack("<ii", 12, 42) + b"\0" * 4
             extras = [packed(error), packed(reflector), packed(NivelResultT()), packed(single)]
+            if self.refuse_units:  # an error packet naming the command that waits
+                error.command = 5
+                return [packed(error)]
             return [*extras, unknown, packed(SetUnitsRT())]
         if code == 24:
             return [packed(SetMeasurementModeRT())]
@@ -467,3 +473,12 @@ def test_cesapi_measures_the_virtual_cells_reflector_in_stationary_mode(stack: E
     seen = [tracker.tracker_measurement(t) for t in np.linspace(before_s, after_s, 400)]
     positions = np.array([A[:3, 3] for A, _ in seen if A is not None])
     assert np.min(np.linalg.norm(positions - measured, axis=1)) < 1e-4
+
+
+def test_an_error_packet_naming_the_command_that_waits_fails_it(stack: ExitStack) -> None:
+    tracker = CesapiTracker(stack, records=0, period_ms=4, refuse_units=True)
+    driver = EmsconDriver(EmsconConfig(LOOPBACK, port=tracker.port))
+    stack.callback(driver.close)
+    with pytest.raises(DriverError, match=r"ES_C_SetUnits failed: the tracker sent error status"):
+        driver.start()
+    assert tracker.commands == [1, 7, 5]
