@@ -24,6 +24,7 @@ Modelling choices (*unverified* against a real tracker)
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
@@ -177,6 +178,7 @@ class TrackerSettings:
             CommandCode.SET_COORDINATE_SYSTEM_TYPE: self._set_coordinate_system,
             27: self._get_coordinate_system,
             CommandCode.GET_CONTINUOUS_TIME_MODE_PARAMS: self._get_continuous_time,
+            CommandCode.SET_STATIONARY_MODE_PARAMS: self._set_stationary,
             CommandCode.SET_REFLECTOR: self._set_reflector,
             CommandCode.GET_REFLECTOR: self._get_reflector,
             CommandCode.GET_REFLECTORS: self._get_reflectors,
@@ -188,7 +190,7 @@ class TrackerSettings:
             CommandCode.GET_DOUBLE_SYSTEM_PARAMETER: self._get_double,
         }
         for set_code, stored in _STORED.items():
-            self._handlers[set_code] = self._storer(set_code, stored)
+            self._handlers.setdefault(set_code, self._storer(set_code, stored))
             self._handlers[stored.get_code] = self._reader(stored.get_code)
         self.restore()
 
@@ -337,14 +339,13 @@ class TrackerSettings:
 
     def _set_environment(self, p: Mapping[str, Value]) -> list[ReplyMessage]:
         t, pressure, humidity = (float(p[k]) for k in ("dTemperature", "dPressure", "dHumidity"))
+        code = CommandCode.SET_ENVIRONMENT_PARAMS
+        if not math.isfinite(t):
+            return [command_answer(code, ResultStatus.WRONG_PARAMETER_1)]
+        if not 0.0 < pressure < math.inf:
+            return [command_answer(code, ResultStatus.WRONG_PARAMETER_2)]
         if not 0.0 <= humidity <= 100.0:
-            return [
-                command_answer(CommandCode.SET_ENVIRONMENT_PARAMS, ResultStatus.WRONG_PARAMETER_3)
-            ]
-        if pressure <= 0.0:
-            return [
-                command_answer(CommandCode.SET_ENVIRONMENT_PARAMS, ResultStatus.WRONG_PARAMETER_2)
-            ]
+            return [command_answer(code, ResultStatus.WRONG_PARAMETER_3)]
         p_mbar = pressure / PRESSURE_UNITS_PER_MBAR[self.pressure_unit]
         self.environment_c_mbar_rh = (_to_celsius(self.temperature_unit, t), p_mbar, humidity)
         return self._accepted(CommandCode.SET_ENVIRONMENT_PARAMS, _SSC.ENVIRONMENT_PARAMS_CHANGED)
@@ -375,6 +376,12 @@ class TrackerSettings:
         }
         code = CommandCode.GET_CONTINUOUS_TIME_MODE_PARAMS
         return [command_answer(code, ResultStatus.ALL_OK, values)]
+
+    def _set_stationary(self, p: Mapping[str, Value]) -> list[ReplyMessage]:
+        code = CommandCode.SET_STATIONARY_MODE_PARAMS
+        if int(p["lMeasTime"]) < 0:
+            return [command_answer(code, ResultStatus.WRONG_PARAMETER_1)]
+        return self._storer(code, _STORED[code])(p)
 
     def _set_reflector(self, p: Mapping[str, Value]) -> list[ReplyMessage]:
         wanted = p["iInternalReflectorId"]

@@ -12,6 +12,8 @@ import struct
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from numpy.typing import NDArray
 
 from ftbridge.drivers.emscon_codec import (
@@ -247,3 +249,37 @@ def test_change_face_forbids_6d_measurement_in_face_2() -> None:
     tracker.handle(SetMeasurementMode(MeasMode.SIX_D_STATIONARY), 0.0)
     status = answer(tracker.handle(StartMeasurement(), 0.0), 49).status
     assert status == ResultStatus.SIX_D_MEASUREMENT_FACE_2_NOT_ALLOWED
+
+
+@given(st.sampled_from(sorted(COMMANDS)), st.data())
+@settings(derandomize=True, max_examples=300, deadline=None)
+def test_any_parameters_of_any_command_are_answered_and_encodable(
+    code: int, data: st.DataObject
+) -> None:
+    tracker, _ = session()
+    raw = data.draw(
+        st.binary(min_size=COMMANDS[code].parameters.size, max_size=COMMANDS[code].parameters.size)
+    )
+    replies = tracker.handle(command_bytes(code, raw), 0.0)
+    packets = [encode_reply(reply) for reply in replies]
+    assert len(encode_reply(answer(replies, code))) == COMMANDS[code].answer_size
+    for packet in packets:
+        decoded, used = decode_reply(packet)
+        assert decoded is not None
+        assert (encode_reply(decoded), used) == (packet, len(packet))
+    replies = tracker.due(5.0)  # a measurement started with these parameters
+    for reply in replies:
+        encode_reply(reply)
+
+
+def test_a_setting_out_of_its_range_is_refused() -> None:
+    tracker, _ = session()
+    nan = float("nan")
+    for values, status in (
+        ({"dTemperature": nan, "dPressure": 1000.0, "dHumidity": 50.0}, 4),
+        ({"dTemperature": 20.0, "dPressure": nan, "dHumidity": 50.0}, 5),
+        ({"dTemperature": 20.0, "dPressure": 1000.0, "dHumidity": 101.0}, 6),
+    ):
+        assert answer(send(tracker, 20, values), 20).status == status
+    assert fields(send(tracker, 21), 21)["dPressure"] == 1013.25
+    assert answer(send(tracker, 28, {"lMeasTime": -1}), 28).status == 4
