@@ -9,6 +9,7 @@ checked against CESAPI's independent packet classes in test_emscon_clients.py.
 from __future__ import annotations
 
 import struct
+from collections.abc import Mapping
 
 import numpy as np
 import pytest
@@ -88,7 +89,10 @@ def command_bytes(code: int, parameters: bytes) -> CommandMessage:
 
 
 def send(
-    tracker: TrackerSession, code: int, values: dict[str, Value] | None = None, now_s: float = 0.0
+    tracker: TrackerSession,
+    code: int,
+    values: Mapping[str, Value] | None = None,
+    now_s: float = 0.0,
 ) -> list[ReplyMessage]:
     """Command ``code`` with its parameters packed by the layout table."""
     return tracker.handle(command_bytes(code, COMMANDS[code].parameters.pack(values)), now_s)
