@@ -2,8 +2,9 @@
 
 The driver reads the counts-per-unit and the units from the device when it opens (and
 again after every reconnect), never from constants: over HTTP (``/netftapi2.xml`` for the
-active configuration and RDT rates, ``/netftcalapi.xml`` for the calibration's identity) or
-over TCP 49151 (READCALINFO). It then streams RDT records over UDP, real-time (one record
+active configuration and RDT rates, ``/netftcalapi.xml?index=<cfgcalsel>`` for the identity
+of the calibration that configuration uses) or over TCP 49151 (READCALINFO). A box whose RDT
+interface is disabled (``comrdte``) is refused with a clear error rather than left silent. It then streams RDT records over UDP, real-time (one record
 per datagram) or buffered (N per datagram), and hands each record to the pipeline as a
 :class:`~ftbridge.drivers.base.Stamped` :class:`NetFtReading`.
 
@@ -152,8 +153,9 @@ class NetFtConfig:
             raise ConfigError(f"netft.options must be DriverOptions, got {self.options!r}")
 
 
-#: ``RdtStatus.SATURATION`` as a plain int: IntFlag arithmetic costs microseconds per sample.
+#: ``RdtStatus`` bits as plain ints: IntFlag arithmetic costs microseconds per sample.
 _SATURATION_BIT = int(RdtStatus.SATURATION)
+_MONITOR_CONDITION_BIT = int(RdtStatus.MONITOR_CONDITION)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -179,8 +181,14 @@ class NetFtReading:
 
     @property
     def saturated(self) -> bool:
-        """True when the saturation bit is set (latched until the threshold latch is reset)."""
+        """True when bit 17 is set: a transducer gauge saturated, or an A/D error."""
         return self.record.status & _SATURATION_BIT != 0
+
+    @property
+    def monitor_condition(self) -> bool:
+        """True when bit 16 is set: a monitor condition (threshold) tripped and is latched
+        until :meth:`NetFtDriver.reset_threshold_latch`."""
+        return self.record.status & _MONITOR_CONDITION_BIT != 0
 
 
 def _http_get(host: str, port: int, path: str, timeout_s: float) -> bytes:
@@ -200,34 +208,54 @@ def _http_get(host: str, port: int, path: str, timeout_s: float) -> bytes:
     return body
 
 
-def fetch_settings(host: str, port: int = HTTP_PORT, timeout_s: float = 2.0) -> NetFtSettings:
-    """Read ``/netftapi2.xml`` (active configuration, units, RDT rate and buffer size).
+def _indexed(page: str, index: int | None) -> str:
+    return page if index is None else f"{page}?index={index}"
+
+
+def fetch_settings(
+    host: str, port: int = HTTP_PORT, timeout_s: float = 2.0, index: int | None = None
+) -> NetFtSettings:
+    """Read ``/netftapi2.xml`` (configuration, units, RDT rate and buffer size).
+
+    Parameters
+    ----------
+    index : int or None
+        Configuration (0..15) whose ``cfg*`` elements the page describes; None: the active.
 
     Raises
     ------
     DriverError
         The page could not be read or is malformed.
     """
-    body = _http_get(host, port, SETTINGS_PAGE, timeout_s)
+    path = _indexed(SETTINGS_PAGE, index)
+    body = _http_get(host, port, path, timeout_s)
     try:
         return parse_netftapi2(body)
     except NetFtCodecError as err:
-        raise DriverError(f"{host}:{port}{SETTINGS_PAGE} is malformed: {err}") from err
+        raise DriverError(f"{host}:{port}{path} is malformed: {err}") from err
 
 
-def fetch_calibration(host: str, port: int = HTTP_PORT, timeout_s: float = 2.0) -> NetFtCalibration:
+def fetch_calibration(
+    host: str, port: int = HTTP_PORT, timeout_s: float = 2.0, index: int | None = None
+) -> NetFtCalibration:
     """Read ``/netftcalapi.xml`` (serial, part number, calibration counts and ranges).
+
+    Parameters
+    ----------
+    index : int or None
+        Calibration (0..15) to read (``cfgcalsel`` of a configuration); None: the active.
 
     Raises
     ------
     DriverError
         The page could not be read or is malformed.
     """
-    body = _http_get(host, port, CALIBRATION_PAGE, timeout_s)
+    path = _indexed(CALIBRATION_PAGE, index)
+    body = _http_get(host, port, path, timeout_s)
     try:
         return parse_netftcalapi(body)
     except NetFtCodecError as err:
-        raise DriverError(f"{host}:{port}{CALIBRATION_PAGE} is malformed: {err}") from err
+        raise DriverError(f"{host}:{port}{path} is malformed: {err}") from err
 
 
 def fetch_calinfo(host: str, port: int = TCP_COMMAND_PORT, timeout_s: float = 2.0) -> CalInfo:
@@ -388,7 +416,15 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         c = self._config
         if c.calibration_source == "http":
             settings = fetch_settings(c.host, c.http_port, c.io_timeout_s)
-            self._calibration = fetch_calibration(c.host, c.http_port, c.io_timeout_s)
+            if settings.rdt_enabled is False:
+                raise DriverError(
+                    f"{self._name}: RDT is disabled on the box (comrdte); enable it on the "
+                    "box's Communications page or with comm.cgi?comrdte=1"
+                )
+            # The calibration the active configuration uses, as ATI's own clients read it.
+            self._calibration = fetch_calibration(
+                c.host, c.http_port, c.io_timeout_s, index=settings.calibration_index
+            )
             self._settings = settings
             self._scaling = settings.scaling
             stride = c.ft_sequence_stride or stride_from_settings(settings)

@@ -58,9 +58,14 @@ COMMAND_HEADER = 0x1234
 RDT_PORT = 49152
 TCP_COMMAND_PORT = 49151
 HTTP_PORT = 80
-#: HTTP paths of the two configuration pages.
+#: HTTP paths of the two configuration pages; ``?index=N`` selects configuration or
+#: calibration N (0..15), no index the active one.
 SETTINGS_PAGE = "/netftapi2.xml"
 CALIBRATION_PAGE = "/netftcalapi.xml"
+#: Configuration and calibration slots of the box.
+SLOTS = 16
+#: How the pages spell a flag.
+ENABLED: Mapping[bool, str] = {True: "Enabled", False: "Disabled"}
 
 INT32_MIN = -(2**31)
 INT32_MAX = 2**31 - 1
@@ -90,14 +95,43 @@ class TcpCommand(IntEnum):
 
 
 class RdtStatus(IntFlag):
-    """Bits of the RDT status word (0 = healthy; bits stay latched on the device).
+    """Bits of the RDT status word, the box's system status code (0 = healthy).
 
-    Bit 31 is documented as the error summary. The saturation bit is this package's
-    assignment (the exact bit table is *unverified*, PROTOCOLS.md); the emulator sets both
-    when a reading saturates, and drivers should treat any non-zero status as unhealthy.
+    As in ATI's Net F/T manual (9620-05-NET FT, table 17.1 "system status code"). Bit 31
+    summarises the others; bit 16 is a tripped monitor condition (thresholding), latched
+    until an RDT reset-threshold-latch request; bit 17 is saturation of a transducer gauge
+    or an A/D error. Bits 0 and 15 are reserved.
     """
 
-    SATURATION = 1 << 16
+    HTTP_FAILURE = 1 << 1
+    TEMPERATURE = 1 << 2
+    VOLTAGE_MONITOR = 1 << 3
+    SERIAL_LINK_DATA_UNAVAILABLE = 1 << 4
+    ANALOG_SUPPLY_LOW = 1 << 5
+    ANALOG_SUPPLY_HIGH = 1 << 6
+    ANALOG_GROUND_RANGE = 1 << 7
+    EXCITATION_LOW = 1 << 8
+    EXCITATION_HIGH = 1 << 9
+    ANALOG_WATCHDOG = 1 << 10
+    SERIAL_FLASH = 1 << 11
+    SERIAL_EEPROM = 1 << 12
+    STACK_CHECK = 1 << 13
+    WATCHDOG = 1 << 14
+    MONITOR_CONDITION = 1 << 16
+    SATURATION = 1 << 17
+    DEVICENET_FAILURE = 1 << 18
+    ETHERNET_IP_FAILURE = 1 << 19
+    RDT_FAILURE = 1 << 20
+    CAN_FAILURE = 1 << 21
+    NETWORK_FAILURE = 1 << 22
+    CONFIGURATION_INCOMPATIBLE = 1 << 23
+    SETTINGS_INVALID = 1 << 24
+    HALTED_BY_CONFIGURATION = 1 << 25
+    PROGRAM_MEMORY = 1 << 26
+    SERIAL_LINK = 1 << 27
+    ANALOG_BOARD = 1 << 28
+    DIGITAL_BOARD = 1 << 29
+    CPU_OR_RAM = 1 << 30
     ERROR = 1 << 31
 
 
@@ -433,6 +467,17 @@ class NetFtSettings:
         ``runrate``: the box's internal sample rate, at which ``ft_sequence`` advances.
     calibration_serial : str or None
         ``cfgcalsn``.
+    active_configuration : int or None
+        ``setcfgsel``: index (0..15) of the configuration the box applies.
+    calibration_index : int or None
+        ``cfgcalsel``: index (0..15) of the calibration the page's configuration uses, the
+        ``?index=`` of its ``/netftcalapi.xml``.
+    configuration_name : str or None
+        ``cfgnam``.
+    rdt_enabled : bool or None
+        ``comrdte`` ("Enabled" or "Disabled"): whether the box answers RDT requests at all.
+    product_name : str or None
+        ``prodname``.
     """
 
     scaling: RdtScaling
@@ -441,6 +486,11 @@ class NetFtSettings:
     rdt_buffer_size: int | None = None
     internal_rate_hz: int | None = None
     calibration_serial: str | None = None
+    active_configuration: int | None = None
+    calibration_index: int | None = None
+    configuration_name: str | None = None
+    rdt_enabled: bool | None = None
+    product_name: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -517,18 +567,40 @@ def _join(values: Sequence[float]) -> str:
     return ";".join(repr(float(v)) for v in values)
 
 
+def _optional_int(root: ET.Element, tag: str) -> int | None:
+    text = _optional_text(root, tag)
+    return None if text is None else _int(root, tag, text)
+
+
+def _optional_enabled(root: ET.Element, tag: str) -> bool | None:
+    text = _optional_text(root, tag)
+    if text is None:
+        return None
+    # The box writes "Enabled"/"Disabled"; its CGIs take 1/0.
+    value = text.lower()
+    if value in ("enabled", "1"):
+        return True
+    if value in ("disabled", "0"):
+        return False
+    raise NetFtCodecError(f"<{tag}> must be Enabled or Disabled, got {text!r}")
+
+
 def parse_netftapi2(data: bytes | str) -> NetFtSettings:
-    """Parse ``/netftapi2.xml``; ``comrdtbsiz``, ``runrate`` and ``cfgcalsn`` are optional."""
+    """Parse ``/netftapi2.xml``; every element but the scaling, ``comrdtrate`` and ``cfgmr``
+    is optional, and elements this package does not use are ignored."""
     root = _parse_root(data, "netft")
-    buffer_size = _optional_text(root, "comrdtbsiz")
-    internal_rate = _optional_text(root, "runrate")
     return NetFtSettings(
         scaling=_scaling(root, "cfgcpf", "cfgcpt", "scfgfu", "scfgtu"),
         rdt_rate_hz=_int(root, "comrdtrate"),
         max_ranges=_ranges(root, "cfgmr"),
-        rdt_buffer_size=None if buffer_size is None else _int(root, "comrdtbsiz", buffer_size),
-        internal_rate_hz=None if internal_rate is None else _int(root, "runrate", internal_rate),
+        rdt_buffer_size=_optional_int(root, "comrdtbsiz"),
+        internal_rate_hz=_optional_int(root, "runrate"),
         calibration_serial=_optional_text(root, "cfgcalsn"),
+        active_configuration=_optional_int(root, "setcfgsel"),
+        calibration_index=_optional_int(root, "cfgcalsel"),
+        configuration_name=_optional_text(root, "cfgnam"),
+        rdt_enabled=_optional_enabled(root, "comrdte"),
+        product_name=_optional_text(root, "prodname"),
     )
 
 
@@ -547,8 +619,15 @@ def format_netftapi2(settings: NetFtSettings) -> bytes:
         elements.append(("comrdtbsiz", str(settings.rdt_buffer_size)))
     if settings.internal_rate_hz is not None:
         elements.append(("runrate", str(settings.internal_rate_hz)))
-    if settings.calibration_serial is not None:
-        elements.append(("cfgcalsn", settings.calibration_serial))
+    optional = (
+        ("cfgcalsn", settings.calibration_serial),
+        ("setcfgsel", settings.active_configuration),
+        ("cfgcalsel", settings.calibration_index),
+        ("cfgnam", settings.configuration_name),
+        ("comrdte", None if settings.rdt_enabled is None else ENABLED[settings.rdt_enabled]),
+        ("prodname", settings.product_name),
+    )
+    elements += [(tag, str(value)) for tag, value in optional if value is not None]
     return _document("netft", elements)
 
 

@@ -156,6 +156,9 @@ def test_settings_page_is_parsed_from_the_box_layout() -> None:
         rdt_buffer_size=4,
         internal_rate_hz=7000,
         calibration_serial="FT04321",
+        calibration_index=1,
+        configuration_name="bench",
+        rdt_enabled=True,
     )
 
 
@@ -294,9 +297,16 @@ def test_out_of_range_values_cannot_be_encoded() -> None:
         encode_rdt_datagram([])
 
 
-def test_status_bits() -> None:
+def test_status_bits_are_those_of_the_manual() -> None:
+    # ATI 9620-05-NET FT, table 17.1: bit 31 error summary, bit 17 transducer saturation or
+    # A/D error, bit 16 monitor condition latched; bits 0 and 15 reserved.
     assert int(RdtStatus.ERROR) == 0x80000000
-    assert RdtStatus.SATURATION & RdtStatus.ERROR == 0
+    assert int(RdtStatus.SATURATION) == 0x00020000
+    assert int(RdtStatus.MONITOR_CONDITION) == 0x00010000
+    assert int(RdtStatus.RDT_FAILURE) == 0x00100000
+    members = [int(flag) for flag in RdtStatus]
+    assert len(set(members)) == len(members) == 30
+    assert not sum(members) & (1 << 15 | 1 << 0)
 
 
 # --- round trips -----------------------------------------------------------------------------
