@@ -4,8 +4,9 @@ The driver reads the counts-per-unit and the units from the device when it opens
 again after every reconnect), never from constants: over HTTP (``/netftapi2.xml`` for the
 active configuration and RDT rates, ``/netftcalapi.xml?index=<cfgcalsel>`` for the identity
 of the calibration that configuration uses) or over TCP 49151 (READCALINFO). A box whose RDT
-interface is disabled (``comrdte``) is refused with a clear error rather than left silent. It then streams RDT records over UDP, real-time (one record
-per datagram) or buffered (N per datagram), and hands each record to the pipeline as a
+interface is disabled (``comrdte``) is refused with a clear error rather than left silent.
+It then streams RDT records over UDP, real-time (one record per datagram) or buffered (N
+per datagram), and hands each record to the pipeline as a
 :class:`~ftbridge.drivers.base.Stamped` :class:`NetFtReading`.
 
 - ``ft_sequence`` (the box's internal sample counter) drives gap, duplicate and reorder

@@ -1,9 +1,12 @@
-"""An ATI Net F/T box on loopback: RDT over UDP, the two XML pages over HTTP, READCALINFO over
-TCP, all formatted and parsed with :mod:`ftbridge.drivers.netft_codec`.
+"""An ATI Net F/T box on loopback: RDT over UDP, its XML pages and configuration CGIs over
+HTTP, READCALINFO over TCP; RDT and READCALINFO formatted and parsed with
+:mod:`ftbridge.drivers.netft_codec`.
 
 The device side is :class:`RdtStream`, a state machine with no sockets: requests go in,
-datagrams that are due at a given time come out. :class:`NetFtEmulator` serves it (and the
-pages) from three threads.
+datagrams that are due at a given time come out. The box's configuration, its pages and
+CGIs are :class:`~ftbridge.sim_devices.netft_web.NetFtWeb`. :class:`NetFtEmulator` serves
+both from three threads. docs/netft.md lists what is modelled and what is answered
+generically.
 
 Device model
 ------------
@@ -22,11 +25,14 @@ Device model
   (``rdt_buffer_size`` records per datagram) output; ``sample_count`` > 0 stops after that
   many records. Stop ends the stream. Bias stores the current (unbiased) counts and
   subtracts them from every later record. A saturated reading (the source says so, or a
-  count clips at the int32 limits) sets and latches ``SATURATION | ERROR`` in the status
-  word until a reset-threshold-latch request. Multi-unit requests are not modelled and are
-  ignored (counted).
-- The wrench comes from a :class:`WrenchSource` in N and N*m; the box quantises it with its
-  configured counts-per-unit and units.
+  count clips at the int32 limits) sets and latches ``SATURATION | ERROR`` (bits 17 and 31)
+  in the status word until a reset-threshold-latch request; so does a tripped monitor
+  condition (``moncon.cgi``) with ``MONITOR_CONDITION | ERROR`` (bits 16 and 31).
+  Multi-unit requests are not modelled and are ignored (counted); so are start requests
+  while RDT is disabled (``comrdte``).
+- The wrench comes from a :class:`WrenchSource` in N and N*m; the box quantises it with the
+  counts-per-unit and units of its active configuration. A change of configuration, rate or
+  buffer size through the CGIs takes effect at the next start request.
 
 For latency measurements :meth:`NetFtEmulator.log_sends` notes when each datagram was sent
 (:mod:`ftbridge.sim_devices.send_log`); the wire format is unchanged.
@@ -46,7 +52,7 @@ import socket
 import socketserver
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Protocol, Self, cast
@@ -56,11 +62,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ftbridge.drivers.netft_codec import (
-    CALIBRATION_PAGE,
     INT32_MAX,
     INT32_MIN,
     SEQUENCE_MODULUS,
-    SETTINGS_PAGE,
     TCP_REQUEST,
     CalInfo,
     Counts,
@@ -79,11 +83,17 @@ from ftbridge.drivers.netft_codec import (
     decode_tcp_request,
     encode_calinfo_response,
     encode_rdt_datagram,
-    format_netftapi2,
-    format_netftcalapi,
     si_to_counts,
 )
 from ftbridge.sim_devices.faults import DatagramFaults
+from ftbridge.sim_devices.netft_web import (
+    ABOVE,
+    CalibrationSlot,
+    Identity,
+    NetFtWeb,
+    RdtRuntime,
+    RdtSettings,
+)
 from ftbridge.sim_devices.send_log import RdtSendLog
 
 FloatArray = NDArray[np.float64]
@@ -140,6 +150,11 @@ class NetFtEmulatorConfig:
         ``ft_sequence`` at power-up (set near 2**32 to exercise the wrap).
     max_burst_s : float
         Largest backlog the sender catches up on at once; older due records are skipped.
+    configuration_name, product_name : str
+        ``cfgnam`` of configuration 0 (active at power-up) and ``prodname``.
+
+    These are the box's state at power-up; its CGIs change it afterwards
+    (:mod:`ftbridge.sim_devices.netft_web`).
     """
 
     host: str = "127.0.0.1"
@@ -157,6 +172,8 @@ class NetFtEmulatorConfig:
     part_number: str = "SI-1000-120"
     initial_ft_sequence: int = 0
     max_burst_s: float = 0.05
+    configuration_name: str = "ftbridge"
+    product_name: str = "Net F/T"
 
     def __post_init__(self) -> None:
         for name in ("rdt_port", "http_port", "tcp_port"):
@@ -188,7 +205,7 @@ class NetFtEmulatorConfig:
         return self.internal_rate_hz // self.rdt_rate_hz
 
     def settings(self) -> NetFtSettings:
-        """The ``/netftapi2.xml`` content."""
+        """What ``/netftapi2.xml`` says at power-up."""
         return NetFtSettings(
             scaling=self.scaling,
             rdt_rate_hz=self.rdt_rate_hz,
@@ -196,11 +213,38 @@ class NetFtEmulatorConfig:
             rdt_buffer_size=self.rdt_buffer_size,
             internal_rate_hz=self.internal_rate_hz,
             calibration_serial=self.serial,
+            active_configuration=0,
+            calibration_index=0,
+            configuration_name=self.configuration_name,
+            rdt_enabled=True,
+            product_name=self.product_name,
         )
 
     def calibration(self) -> NetFtCalibration:
-        """The ``/netftcalapi.xml`` content."""
+        """What ``/netftcalapi.xml`` says at power-up."""
         return NetFtCalibration(self.serial, self.part_number, self.scaling, self.max_ranges)
+
+    def web(self) -> NetFtWeb:
+        """The box's configuration state at power-up: calibration 0 is this one, used by
+        configuration 0, which is active."""
+        s = self.scaling
+        calibration = CalibrationSlot(
+            self.serial,
+            self.part_number,
+            s.counts_per_force,
+            s.counts_per_torque,
+            s.force_unit,
+            s.torque_unit,
+            self.max_ranges,
+        )
+        return NetFtWeb(
+            calibration,
+            self.internal_rate_hz,
+            self.stride,
+            self.rdt_buffer_size,
+            self.configuration_name,
+            Identity(product_name=self.product_name),
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -215,29 +259,44 @@ class EmulatorStats:
     records_skipped: int
     late_records: int
     calinfo_requests: int
+    cgi_requests: int
+    ignored_cgi_parameters: int
 
 
 _SATURATED = int(RdtStatus.SATURATION | RdtStatus.ERROR)
+_MONITOR_TRIPPED = int(RdtStatus.MONITOR_CONDITION | RdtStatus.ERROR)
 
 
 class RdtStream:
     """The box's RDT state machine, without sockets or a clock of its own.
 
     ``handle`` applies a request at time ``now_s``; ``due`` returns the client and the
-    datagrams due by ``now_s``; ``next_due_s`` says when the next one will be. Not
-    thread-safe: :class:`NetFtEmulator` calls it under one lock.
+    datagrams due by ``now_s``; ``next_due_s`` says when the next one will be;
+    ``configure`` takes the configuration the CGIs changed. Not thread-safe:
+    :class:`NetFtEmulator` calls it under one lock.
     """
 
-    def __init__(self, config: NetFtEmulatorConfig, source: WrenchSource, power_up_s: float):
+    def __init__(
+        self,
+        config: NetFtEmulatorConfig,
+        source: WrenchSource,
+        power_up_s: float,
+        settings: RdtSettings | None = None,
+    ):
         self._config = config
         self._source = source
         self._power_up_s = power_up_s
-        self._stride = config.stride
-        self._max_burst = max(1, int(config.max_burst_s * config.rdt_rate_hz))
+        self._next_settings = settings or config.web().rdt_settings()
+        self._settings = self._next_settings
+        self._monitor = self._settings.monitor
         self.client: Address | None = None
         self.command: RdtCommand = RdtCommand.STOP
         self.bias_counts: Counts = (0, 0, 0, 0, 0, 0)
         self.latched_status = 0
+        self.tripped_conditions = 0  # bit i: monitor condition i tripped since the reset
+        self.tripped_output = 0  # the output codes of the tripped conditions, or-ed
+        self.peak_max: list[int] = [0] * 6
+        self.peak_min: list[int] = [0] * 6
         self._next_f = 0  # internal sample index (unwrapped) of the next record
         self._rdt_sequence = 1
         self._remaining: int | None = None
@@ -249,6 +308,31 @@ class RdtStream:
         self.records_skipped = 0
         self.late_records = 0
         self.ignored_requests = 0
+
+    @property
+    def _stride(self) -> int:
+        return self._settings.stride
+
+    @property
+    def _max_burst(self) -> int:
+        # max_burst_s in records: t_max * internal_rate / stride
+        rate = self._config.internal_rate_hz / self._stride
+        return max(1, int(self._config.max_burst_s * rate))
+
+    def configure(self, settings: RdtSettings) -> None:
+        """Adopt the configuration: monitor conditions at once, the rest at the next start."""
+        self._next_settings = settings
+        self._monitor = settings.monitor
+
+    def runtime(self) -> RdtRuntime:
+        """What the pages report of the stream."""
+        return RdtRuntime(
+            self.latched_status,
+            tuple(self.peak_max),
+            tuple(self.peak_min),
+            self.tripped_conditions,
+            self.tripped_output,
+        )
 
     # --- device clock ------------------------------------------------------------------
 
@@ -279,6 +363,10 @@ class RdtStream:
         """Apply one request from ``sender`` at ``now_s``."""
         command = request.command
         if command in (RdtCommand.START_REALTIME, RdtCommand.START_BUFFERED):
+            self._settings = self._next_settings
+            if not self._settings.enabled:  # comrdte off: the box does not answer RDT
+                self.ignored_requests += 1
+                return
             self.client = sender
             self.command = command
             self._next_f = self.sample_index(now_s) + 1
@@ -293,6 +381,8 @@ class RdtStream:
             self.bias_counts = self._raw_counts(self.sample_index(now_s))[0]
         elif command == RdtCommand.RESET_THRESHOLD_LATCH:
             self.latched_status = 0
+            self.tripped_conditions = 0
+            self.tripped_output = 0
         else:
             self.ignored_requests += 1
 
@@ -312,7 +402,7 @@ class RdtStream:
             return None
         records_to_datagram = 1
         if self.command == RdtCommand.START_BUFFERED:
-            records_to_datagram = self._config.rdt_buffer_size - len(self._pending)
+            records_to_datagram = self._settings.buffer_size - len(self._pending)
             if self._remaining is not None:
                 records_to_datagram = min(records_to_datagram, self._remaining)
         return self.sample_time_s(self._next_f + (records_to_datagram - 1) * self._stride)
@@ -343,7 +433,7 @@ class RdtStream:
         for _ in range(count):
             for record in self._produce():
                 self._pending.append(record)
-                if not buffered or len(self._pending) == self._config.rdt_buffer_size:
+                if not buffered or len(self._pending) == self._settings.buffer_size:
                     datagrams.append(self._flush())
         if self._remaining is not None:
             self._remaining -= count
@@ -374,6 +464,7 @@ class RdtStream:
                 for c, b in zip(counts, self.bias_counts, strict=True)
             ),
         )
+        self._watch(biased)
         record = RdtRecord(
             self._rdt_sequence % SEQUENCE_MODULUS,
             index % SEQUENCE_MODULUS,
@@ -392,26 +483,40 @@ class RdtStream:
             copies = 2
         return (record,) * copies
 
+    def _watch(self, counts: Counts) -> None:
+        """Peaks, and the monitor conditions, which latch until the threshold latch reset."""
+        for axis, value in enumerate(counts):
+            self.peak_max[axis] = max(self.peak_max[axis], value)
+            self.peak_min[axis] = min(self.peak_min[axis], value)
+        for i, condition in self._monitor:
+            value = counts[condition.axis]
+            above = condition.comparison == ABOVE
+            if (value > condition.value) if above else (value < condition.value):
+                self.tripped_conditions |= 1 << i
+                self.tripped_output |= condition.output
+                self.latched_status |= _MONITOR_TRIPPED
+
     def _raw_counts(self, index: int) -> tuple[Counts, bool]:
         wrench, saturated = self._source.wrench_at(self.sample_time_s(index))
-        counts = si_to_counts(wrench, self._config.scaling)
+        counts = si_to_counts(wrench, self._settings.scaling)
         clipped = any(c in (INT32_MIN, INT32_MAX) for c in counts)
         return counts, bool(saturated) or clipped
 
 
 class _PageServer(http.server.HTTPServer):
-    pages: dict[str, bytes]
+    #: (path, query) -> (status, content type, body), taken under the emulator's lock.
+    answer: Callable[[str, str], tuple[int, str, bytes]]
 
 
 class _PageHandler(http.server.BaseHTTPRequestHandler):
     def do_GET(self) -> None:
-        pages = cast(_PageServer, self.server).pages
-        body = pages.get(urlsplit(self.path).path)
-        if body is None:
-            self.send_error(404)
+        url = urlsplit(self.path)
+        status, content_type, body = cast(_PageServer, self.server).answer(url.path, url.query)
+        if status != 200:
+            self.send_error(status)
             return
         self.send_response(200)
-        self.send_header("Content-Type", "text/xml")
+        self.send_header("Content-Type", content_type)
         self.send_header("Content-Length", str(len(body)))
         self.end_headers()
         self.wfile.write(body)
@@ -422,14 +527,17 @@ class _PageHandler(http.server.BaseHTTPRequestHandler):
 
 class _CommandServer(socketserver.TCPServer):
     allow_reuse_address = True  # a restarted box binds its port again at once
-    calinfo: bytes
+    #: The READCALINFO answer for the active configuration, taken under the emulator's lock.
+    calinfo: Callable[[], bytes]
     stopping: threading.Event
     calinfo_requests: int
     malformed_requests: int
+    ignored_requests: int
 
 
 class _CommandHandler(socketserver.BaseRequestHandler):
-    """READCALINFO over TCP: 20-byte requests in, 24-byte answers out, until EOF."""
+    """READCALINFO over TCP: 20-byte requests in, 24-byte answers out, until EOF. Other
+    commands of the interface are read and ignored (counted)."""
 
     def handle(self) -> None:
         server = cast(_CommandServer, self.server)
@@ -456,7 +564,9 @@ class _CommandHandler(socketserver.BaseRequestHandler):
                     continue
                 if command == TcpCommand.READCALINFO:
                     server.calinfo_requests += 1
-                    connection.sendall(server.calinfo)
+                    connection.sendall(server.calinfo())
+                else:
+                    server.ignored_requests += 1
 
 
 class NetFtEmulator:
@@ -486,6 +596,7 @@ class NetFtEmulator:
         self._faults: DatagramFaults | None = None
         self._closed = False
         self._send_log: RdtSendLog | None = None
+        self._web = self.config.web()
 
     # --- lifecycle ---------------------------------------------------------------------
 
@@ -499,19 +610,17 @@ class NetFtEmulator:
             self._udp.bind((c.host, c.rdt_port))
             self._udp.setblocking(False)
             self._http = _PageServer((c.host, c.http_port), _PageHandler)
-            self._http.pages = {
-                SETTINGS_PAGE: format_netftapi2(c.settings()),
-                CALIBRATION_PAGE: format_netftcalapi(c.calibration()),
-            }
+            self._http.answer = self._answer_page
             self._tcp = _CommandServer((c.host, c.tcp_port), _CommandHandler)
-            self._tcp.calinfo = encode_calinfo_response(CalInfo(c.scaling))
+            self._tcp.calinfo = self._calinfo
             self._tcp.stopping = self._stop
             self._tcp.calinfo_requests = 0
             self._tcp.malformed_requests = 0
+            self._tcp.ignored_requests = 0
         except OSError:
             self._close_sockets()
             raise
-        self._stream = RdtStream(c, self._source, time.monotonic())
+        self._stream = RdtStream(c, self._source, time.monotonic(), self._web.rdt_settings())
         http_server, tcp_server = self._http, self._tcp
         assert http_server is not None
         assert tcp_server is not None
@@ -524,6 +633,17 @@ class NetFtEmulator:
             self._threads.append(thread)
             thread.start()
         return self
+
+    def _answer_page(self, path: str, query: str) -> tuple[int, str, bytes]:
+        with self._lock:
+            stream = self.stream
+            answer = self._web.answer(path, query, stream.runtime())
+            stream.configure(self._web.rdt_settings())
+            return answer
+
+    def _calinfo(self) -> bytes:
+        with self._lock:
+            return encode_calinfo_response(CalInfo(self._web.scaling()))
 
     def close(self) -> None:
         """Stop every thread and close every socket (idempotent)."""
@@ -586,6 +706,11 @@ class NetFtEmulator:
         return self._stream
 
     @property
+    def web(self) -> NetFtWeb:
+        """The box's configuration state (read it under no lock only when idle)."""
+        return self._web
+
+    @property
     def client(self) -> Address | None:
         """The address being streamed to (None when stopped)."""
         with self._lock:
@@ -616,12 +741,14 @@ class NetFtEmulator:
             return EmulatorStats(
                 requests=self._requests,
                 malformed_requests=self._malformed_requests + self._tcp.malformed_requests,
-                ignored_requests=s.ignored_requests,
+                ignored_requests=s.ignored_requests + self._tcp.ignored_requests,
                 records_sent=s.records_sent,
                 datagrams_sent=s.datagrams_sent,
                 records_skipped=s.records_skipped,
                 late_records=s.late_records,
                 calinfo_requests=self._tcp.calinfo_requests,
+                cgi_requests=self._web.cgi_requests,
+                ignored_cgi_parameters=self._web.ignored_parameters,
             )
 
     def log_sends(self) -> RdtSendLog:

@@ -154,9 +154,7 @@ class ManualBox:
                 datagrams = records
             elif command == 0x0003:
                 size = self.buffer_size
-                datagrams = [
-                    b"".join(records[i : i + size]) for i in range(0, len(records), size)
-                ]
+                datagrams = [b"".join(records[i : i + size]) for i in range(0, len(records), size)]
             else:
                 continue
             for datagram in datagrams:

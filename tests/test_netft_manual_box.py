@@ -12,7 +12,7 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from netft_manual_box import LOOPBACK, ManualBox, Script
+from netft_manual_box import LOOPBACK, ManualBox
 
 from ftbridge.drivers.base import DriverError, DriverOptions, Stamped
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver, NetFtReading
@@ -67,7 +67,12 @@ def pages(**settings: object) -> dict[str, bytes]:
 
 
 COUNTS = (2000, -4000, 6000, 500, -1000, 1500)
-SCRIPT: Script = [(0, COUNTS), (SATURATED, COUNTS), (MONITOR_TRIPPED, COUNTS), (0, COUNTS)]
+SCRIPT: list[tuple[int, tuple[int, int, int, int, int, int]]] = [
+    (0, COUNTS),
+    (SATURATED, COUNTS),
+    (MONITOR_TRIPPED, COUNTS),
+    (0, COUNTS),
+]
 
 
 def receive(driver: NetFtDriver, count: int, timeout_s: float = 5.0) -> list[Stamped[NetFtReading]]:
@@ -117,11 +122,16 @@ def test_status_bits_are_read_as_the_manual_assigns_them(box: ManualBox) -> None
         samples = receive(driver, len(SCRIPT))
     assert [s.payload.record.status for s in samples] == [status for status, _ in SCRIPT]
     healthy, saturated, tripped, again = (s.payload for s in samples)
-    assert saturated.saturated and not saturated.healthy
-    assert not tripped.saturated and not tripped.healthy
-    assert not healthy.saturated and healthy.healthy and again.healthy
+    assert saturated.saturated
+    assert not saturated.healthy
+    assert not tripped.saturated
+    assert not tripped.healthy
+    assert not healthy.saturated
+    assert healthy.healthy
+    assert again.healthy
     assert tripped.monitor_condition
-    assert not saturated.monitor_condition and not healthy.monitor_condition
+    assert not saturated.monitor_condition
+    assert not healthy.monitor_condition
 
 
 def test_counts_are_scaled_with_the_box_units(box: ManualBox) -> None:
@@ -130,8 +140,7 @@ def test_counts_are_scaled_with_the_box_units(box: ManualBox) -> None:
         (sample,) = receive(driver, 1)
     # F = counts / cpf lbf, T = counts / cpt lbf-in
     expected = np.array(
-        [1.0 * lbf_n, -2.0 * lbf_n, 3.0 * lbf_n]
-        + [t * lbf_n * 0.0254 for t in (1.0, -2.0, 3.0)]
+        [1.0 * lbf_n, -2.0 * lbf_n, 3.0 * lbf_n] + [t * lbf_n * 0.0254 for t in (1.0, -2.0, 3.0)]
     )
     assert np.allclose(sample.payload.wrench, expected, rtol=1e-12)
 
