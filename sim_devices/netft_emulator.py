@@ -289,6 +289,7 @@ class RdtStream:
         self._next_settings = settings or config.web().rdt_settings()
         self._settings = self._next_settings
         self._monitor = self._settings.monitor
+        self._peak_logging = self._settings.peak_logging
         self.client: Address | None = None
         self.command: RdtCommand = RdtCommand.STOP
         self.bias_counts: Counts = (0, 0, 0, 0, 0, 0)
@@ -320,9 +321,11 @@ class RdtStream:
         return max(1, int(self._config.max_burst_s * rate))
 
     def configure(self, settings: RdtSettings) -> None:
-        """Adopt the configuration: monitor conditions at once, the rest at the next start."""
+        """Adopt the configuration: monitor conditions and peak logging at once, the rest at
+        the next start."""
         self._next_settings = settings
         self._monitor = settings.monitor
+        self._peak_logging = settings.peak_logging
 
     def runtime(self) -> RdtRuntime:
         """What the pages report of the stream."""
@@ -484,10 +487,12 @@ class RdtStream:
         return (record,) * copies
 
     def _watch(self, counts: Counts) -> None:
-        """Peaks, and the monitor conditions, which latch until the threshold latch reset."""
-        for axis, value in enumerate(counts):
-            self.peak_max[axis] = max(self.peak_max[axis], value)
-            self.peak_min[axis] = min(self.peak_min[axis], value)
+        """Peaks (while peak logging is on), and the monitor conditions, which latch until the
+        threshold latch reset."""
+        if self._peak_logging:
+            for axis, value in enumerate(counts):
+                self.peak_max[axis] = max(self.peak_max[axis], value)
+                self.peak_min[axis] = min(self.peak_min[axis], value)
         for i, condition in self._monitor:
             value = counts[condition.axis]
             above = condition.comparison == ABOVE

@@ -112,7 +112,8 @@ class RdtSettings:
 
     ``scaling`` (of the active configuration), ``stride`` (internal samples per record),
     ``buffer_size`` and ``enabled`` take effect at the next start request; ``monitor``
-    (index and condition of each armed one; empty while ``setmce`` is 0) at once.
+    (index and condition of each armed one; empty while ``setmce`` is 0) and
+    ``peak_logging`` at once.
     """
 
     scaling: RdtScaling
@@ -120,6 +121,7 @@ class RdtSettings:
     buffer_size: int
     enabled: bool
     monitor: tuple[tuple[int, MonitorCondition], ...]
+    peak_logging: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -256,7 +258,9 @@ class NetFtWeb:
             if self.monitor_enabled and c.enabled and c.axis != NO_AXIS
         )
         c = self.comm
-        return RdtSettings(self.scaling(), c.stride, c.buffer_size, c.rdt_enabled, armed)
+        return RdtSettings(
+            self.scaling(), c.stride, c.buffer_size, c.rdt_enabled, armed, self.peak_logging
+        )
 
     @property
     def rdt_rate_hz(self) -> int:

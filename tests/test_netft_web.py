@@ -313,7 +313,12 @@ def test_saturation_sets_bits_17_and_31_on_the_wire(
     assert tag(get(emulator, "netftapi2.xml"), "runstat") == "0x80020000"
 
 
-def test_peaks_are_reported_in_counts(emulator: NetFtEmulator, source: SwitchableSource) -> None:
+def test_peaks_are_logged_in_counts_while_peak_logging_is_on(
+    emulator: NetFtEmulator, source: SwitchableSource
+) -> None:
+    raw_records(emulator, 1)
+    assert tag(get(emulator, "netftapi2.xml"), "runpkmx") == "0;0;0;0;0;0"
+    get(emulator, "setting.cgi?setpke=1")
     (record,) = raw_records(emulator, 1)
     page = get(emulator, "netftapi2.xml")
     assert tag(page, "runpkmx") == ";".join(str(max(c, 0)) for c in record[3:])
