@@ -400,10 +400,10 @@ def test_device_latches_saturation_in_both_status_words() -> None:
     source = ConstantSource(W, saturated=True)
     device = make_device(source)
     device.handle(request(b"\x01"), 0.1)
-    assert decode_reply(BASE, device.due(0.1)).status == 0x8001_0000
+    assert decode_reply(BASE, device.due(0.1)).status == 0x8002_0000
     source.saturated = False
     device.handle(request(b"\x02"), 0.2)
-    assert decode_reply(BASE, device.due(0.2)).status == 0x8001  # latched, upper 16 bits
+    assert decode_reply(BASE, device.due(0.2)).status == 0x8002  # latched, upper 16 bits
 
 
 def test_device_clips_counts_out_of_range_and_flags_saturation() -> None:
@@ -411,7 +411,7 @@ def test_device_clips_counts_out_of_range_and_flags_saturation() -> None:
     device.handle(request(b"\x01"), 0.1)
     sample = decode_reply(BASE, device.due(0.1))
     assert sample.counts == (2**31 - 1, 0, 0, 0, 0, -(2**31))
-    assert sample.status == 0x8001_0000
+    assert sample.status == 0x8002_0000
 
 
 def test_device_counts_malformed_requests_and_ignores_other_ids() -> None:
