@@ -556,7 +556,9 @@ def _scaling(root: ET.Element, cpf: str, cpt: str, fu: str, tu: str) -> RdtScali
     )
 
 
-def _document(root_tag: str, elements: Sequence[tuple[str, str]]) -> bytes:
+def format_page(root_tag: str, elements: Sequence[tuple[str, str]]) -> bytes:
+    """A page as the box lays it out: ``<root_tag>`` holding one element per ``(tag, text)``,
+    in order (UTF-8, with an XML declaration)."""
     root = ET.Element(root_tag)
     for tag, text in elements:
         ET.SubElement(root, tag).text = text
@@ -628,7 +630,7 @@ def format_netftapi2(settings: NetFtSettings) -> bytes:
         ("prodname", settings.product_name),
     )
     elements += [(tag, str(value)) for tag, value in optional if value is not None]
-    return _document("netft", elements)
+    return format_page("netft", elements)
 
 
 def parse_netftcalapi(data: bytes | str) -> NetFtCalibration:
@@ -645,7 +647,7 @@ def parse_netftcalapi(data: bytes | str) -> NetFtCalibration:
 def format_netftcalapi(calibration: NetFtCalibration) -> bytes:
     """Write ``/netftcalapi.xml`` (UTF-8, with an XML declaration)."""
     s = calibration.scaling
-    return _document(
+    return format_page(
         "netftCalibration",
         [
             ("calsn", calibration.serial),

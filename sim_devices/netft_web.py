@@ -15,7 +15,9 @@ off, rate, buffer size, network). :class:`NetFtWeb` holds that state and answers
   counted (:attr:`NetFtWeb.ignored_parameters`), as the box ignores what it cannot use.
   The answer is a short HTML page with status 200.
 
-What the RDT side needs of this state is :meth:`NetFtWeb.rdt_settings`; what the pages
+The pages are written with the codec's :func:`~ftbridge.drivers.netft_codec.format_page` and
+unit names, which the driver's parser reads. What the RDT side needs of this state is
+:meth:`NetFtWeb.rdt_settings`; what the pages
 report of the RDT side (status word, peaks, tripped monitor conditions) is passed in as a
 :class:`RdtRuntime`. Not thread-safe: the emulator calls it under its lock.
 """
@@ -23,10 +25,8 @@ report of the RDT side (status word, peaks, tripped monitor conditions) is passe
 from __future__ import annotations
 
 import html
-import xml.etree.ElementTree as ET
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import cast
 from urllib.parse import parse_qsl
 
 from ftbridge.drivers.netft_codec import (
@@ -41,6 +41,7 @@ from ftbridge.drivers.netft_codec import (
     ForceUnit,
     RdtScaling,
     TorqueUnit,
+    format_page,
 )
 
 #: Tool transform units (``cfgtdu``, ``cfgtau``) as the pages spell them.
@@ -351,13 +352,13 @@ class NetFtWeb:
             ("mfgdigsn", self.identity.board_serial),
             ("mfgdigver", self.identity.firmware),
         ]
-        return _document("netft", elements)
+        return format_page("netft", elements)
 
     def calibration_page(self, index: int | None) -> bytes:
         """``/netftcalapi.xml`` of calibration ``index`` (None: the active one's)."""
         n = self.configurations[self.active].calibration if index is None else index
         cal = self.calibrations[n]
-        return _document(
+        return format_page(
             "netftCalibration",
             [
                 ("calsn", cal.serial),
@@ -526,10 +527,3 @@ def _float_setter(values: list[float], index: int) -> Setter:
         return True
 
     return setter
-
-
-def _document(root_tag: str, elements: Sequence[tuple[str, str]]) -> bytes:
-    root = ET.Element(root_tag)
-    for tag, text in elements:
-        ET.SubElement(root, tag).text = text
-    return cast(bytes, ET.tostring(root, encoding="utf-8", xml_declaration=True))
