@@ -12,6 +12,12 @@ Wire layouts (all big-endian, PROTOCOLS.md section 1)::
     RDT datagram   one record (real-time) or N records back to back (buffered, N = buffer size)
     TCP request    20 bytes: the command byte (READCALINFO = 0x01) then 19 zero bytes
     TCP response   >HBBII6H    0x1234, force unit, torque unit, cpf, cpt, scale_factors[6]
+    READFT         >B15xHH     0x00, MCEnable bitmap, sysCommands (bit 0 bias, bit 1 clear
+                               the monitor condition latch)
+    READFT answer  >HH6h       0x1234, upper 16 bits of the status word, six 16-bit counts
+                               (counts_16 * scale_factor = the 32-bit counts)
+    write answer   >HBB        0x1234, the command echoed, 0 for success (WRITETRANSFORM,
+                               WRITETHRESHOLD)
 
 Scaling: ``F = counts_F / cpf`` and ``T = counts_T / cpt`` in the configured units, which
 :data:`FORCE_UNIT_SI` and :data:`TORQUE_UNIT_SI` turn into N and N*m.
@@ -51,6 +57,15 @@ RDT_RECORD = struct.Struct(">IIIiiiiii")
 TCP_REQUEST = struct.Struct(">B19x")
 #: READCALINFO response: header, force unit, torque unit, cpf, cpt, six scale factors.
 CALINFO_RESPONSE = struct.Struct(">HBBII6H")
+#: READFT request: command, 15 reserved bytes, MCEnable, sysCommands.
+READFT_REQUEST = struct.Struct(">B15xHH")
+#: READFT response: header, upper 16 bits of the status word, six 16-bit counts.
+READFT_RESPONSE = struct.Struct(">HH6h")
+#: The answer to WRITETRANSFORM and WRITETHRESHOLD: header, command echo, status.
+WRITE_RESPONSE = struct.Struct(">HBB")
+#: READFT sysCommands bits.
+SYS_COMMAND_BIAS = 0x0001
+SYS_COMMAND_CLEAR_LATCH = 0x0002
 
 #: The header word that opens every RDT request and every READCALINFO response.
 COMMAND_HEADER = 0x1234
@@ -89,9 +104,12 @@ class RdtCommand(IntEnum):
 
 
 class TcpCommand(IntEnum):
-    """Commands of the TCP 49151 interface that this package speaks."""
+    """Commands of the TCP 49151 interface (every request is 20 bytes)."""
 
+    READFT = 0x00
     READCALINFO = 0x01
+    WRITETRANSFORM = 0x02
+    WRITETHRESHOLD = 0x03
 
 
 class RdtStatus(IntFlag):
@@ -412,6 +430,62 @@ def decode_tcp_request(data: bytes) -> int:
         raise NetFtCodecError(f"a TCP command request is {TCP_REQUEST.size} bytes, got {len(data)}")
     (command,) = TCP_REQUEST.unpack(data)
     return int(command)
+
+
+@dataclass(frozen=True, slots=True)
+class ReadFtRequest:
+    """A READFT request: ``mc_enable`` bitmap of monitor conditions, ``sys_commands``."""
+
+    mc_enable: int = 0
+    sys_commands: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class ReadFtResponse:
+    """A READFT answer: ``status_high`` (bits 31..16 of the status word) and six 16-bit counts
+    (times the READCALINFO scale factor of their axis: the 32-bit counts)."""
+
+    status_high: int
+    counts16: tuple[int, int, int, int, int, int]
+
+
+def encode_readft_request(request: ReadFtRequest) -> bytes:
+    """Pack a READFT request (20 bytes)."""
+    try:
+        return READFT_REQUEST.pack(TcpCommand.READFT, request.mc_enable, request.sys_commands)
+    except struct.error as err:
+        raise NetFtCodecError(f"cannot encode {request!r}: {err}") from err
+
+
+def decode_readft_request(data: bytes) -> ReadFtRequest:
+    """Unpack a 20-byte READFT request."""
+    if len(data) != READFT_REQUEST.size or data[0] != TcpCommand.READFT:
+        raise NetFtCodecError(f"not a READFT request: {data!r}")
+    _, mc_enable, sys_commands = READFT_REQUEST.unpack(data)
+    return ReadFtRequest(mc_enable, sys_commands)
+
+
+def encode_readft_response(response: ReadFtResponse) -> bytes:
+    """Pack a READFT answer (16 bytes)."""
+    try:
+        return READFT_RESPONSE.pack(COMMAND_HEADER, response.status_high, *response.counts16)
+    except struct.error as err:
+        raise NetFtCodecError(f"cannot encode {response!r}: {err}") from err
+
+
+def decode_readft_response(data: bytes) -> ReadFtResponse:
+    """Unpack a 16-byte READFT answer."""
+    if len(data) != READFT_RESPONSE.size:
+        raise NetFtCodecError(f"a READFT answer is {READFT_RESPONSE.size} bytes, got {len(data)}")
+    header, status_high, *counts = READFT_RESPONSE.unpack(data)
+    if header != COMMAND_HEADER:
+        raise NetFtCodecError(f"READFT header is 0x{header:04x}, expected 0x1234")
+    return ReadFtResponse(status_high, cast(tuple[int, int, int, int, int, int], tuple(counts)))
+
+
+def encode_write_response(command: int, status: int = 0) -> bytes:
+    """The answer to a write command (4 bytes): header, the command echoed, status."""
+    return WRITE_RESPONSE.pack(COMMAND_HEADER, command, status)
 
 
 def encode_calinfo_response(info: CalInfo) -> bytes:

@@ -1,5 +1,5 @@
 """An ATI Net F/T box on loopback: RDT over UDP, its XML pages and configuration CGIs over
-HTTP, READCALINFO over TCP; RDT and READCALINFO formatted and parsed with
+HTTP, READCALINFO and READFT over TCP; every wire format formatted and parsed with
 :mod:`ftbridge.drivers.netft_codec`.
 
 The device side is :class:`RdtStream`, a state machine with no sockets: requests go in,
@@ -65,6 +65,8 @@ from ftbridge.drivers.netft_codec import (
     INT32_MAX,
     INT32_MIN,
     SEQUENCE_MODULUS,
+    SYS_COMMAND_BIAS,
+    SYS_COMMAND_CLEAR_LATCH,
     TCP_REQUEST,
     CalInfo,
     Counts,
@@ -77,17 +79,22 @@ from ftbridge.drivers.netft_codec import (
     RdtRequest,
     RdtScaling,
     RdtStatus,
+    ReadFtResponse,
     TcpCommand,
     TorqueUnit,
     decode_rdt_request,
+    decode_readft_request,
     decode_tcp_request,
     encode_calinfo_response,
     encode_rdt_datagram,
+    encode_readft_response,
+    encode_write_response,
     si_to_counts,
 )
 from ftbridge.sim_devices.faults import DatagramFaults
 from ftbridge.sim_devices.netft_web import (
     ABOVE,
+    INT16_MAX,
     CalibrationSlot,
     Identity,
     NetFtWeb,
@@ -259,6 +266,7 @@ class EmulatorStats:
     records_skipped: int
     late_records: int
     calinfo_requests: int
+    readft_requests: int
     cgi_requests: int
     ignored_cgi_parameters: int
 
@@ -389,6 +397,21 @@ class RdtStream:
         else:
             self.ignored_requests += 1
 
+    def snapshot(self, now_s: float, sys_commands: int = 0) -> tuple[int, Counts]:
+        """Status word and biased counts of the latest internal sample, for READFT, after its
+        ``sys_commands`` (bias, clear the monitor condition latch)."""
+        index = self.sample_index(now_s)
+        if sys_commands & SYS_COMMAND_BIAS:
+            self.bias_counts = self._raw_counts(index)[0]
+        if sys_commands & SYS_COMMAND_CLEAR_LATCH:
+            self.handle(RdtRequest(RdtCommand.RESET_THRESHOLD_LATCH), ("", 0), now_s)
+        counts, saturated = self._raw_counts(index)
+        if saturated:
+            self.latched_status |= _SATURATED
+        biased = self._biased(counts)
+        self._watch(biased)
+        return self.latched_status, biased
+
     def skip_next(self, count: int) -> None:
         """Produce the next ``count`` records but do not send them."""
         self._skip += count
@@ -460,13 +483,7 @@ class RdtStream:
         counts, saturated = self._raw_counts(index)
         if saturated:
             self.latched_status |= _SATURATED
-        biased = cast(
-            Counts,
-            tuple(
-                min(max(c - b, INT32_MIN), INT32_MAX)
-                for c, b in zip(counts, self.bias_counts, strict=True)
-            ),
-        )
+        biased = self._biased(counts)
         self._watch(biased)
         record = RdtRecord(
             self._rdt_sequence % SEQUENCE_MODULUS,
@@ -485,6 +502,15 @@ class RdtStream:
             self._duplicate -= 1
             copies = 2
         return (record,) * copies
+
+    def _biased(self, counts: Counts) -> Counts:
+        return cast(
+            Counts,
+            tuple(
+                min(max(c - b, INT32_MIN), INT32_MAX)
+                for c, b in zip(counts, self.bias_counts, strict=True)
+            ),
+        )
 
     def _watch(self, counts: Counts) -> None:
         """Peaks (while peak logging is on), and the monitor conditions, which latch until the
@@ -532,17 +558,13 @@ class _PageHandler(http.server.BaseHTTPRequestHandler):
 
 class _CommandServer(socketserver.TCPServer):
     allow_reuse_address = True  # a restarted box binds its port again at once
-    #: The READCALINFO answer for the active configuration, taken under the emulator's lock.
-    calinfo: Callable[[], bytes]
+    #: The answer to one 20-byte request (None: none), taken under the emulator's lock.
+    answer: Callable[[bytes], bytes | None]
     stopping: threading.Event
-    calinfo_requests: int
-    malformed_requests: int
-    ignored_requests: int
 
 
 class _CommandHandler(socketserver.BaseRequestHandler):
-    """READCALINFO over TCP: 20-byte requests in, 24-byte answers out, until EOF. Other
-    commands of the interface are read and ignored (counted)."""
+    """The TCP command interface: 20-byte requests in, their answers out, until EOF."""
 
     def handle(self) -> None:
         server = cast(_CommandServer, self.server)
@@ -562,16 +584,9 @@ class _CommandHandler(socketserver.BaseRequestHandler):
             while len(pending) >= TCP_REQUEST.size:
                 request = bytes(pending[: TCP_REQUEST.size])
                 del pending[: TCP_REQUEST.size]
-                try:
-                    command = decode_tcp_request(request)
-                except NetFtCodecError:
-                    server.malformed_requests += 1
-                    continue
-                if command == TcpCommand.READCALINFO:
-                    server.calinfo_requests += 1
-                    connection.sendall(server.calinfo())
-                else:
-                    server.ignored_requests += 1
+                answer = server.answer(request)
+                if answer is not None:
+                    connection.sendall(answer)
 
 
 class NetFtEmulator:
@@ -602,6 +617,9 @@ class NetFtEmulator:
         self._closed = False
         self._send_log: RdtSendLog | None = None
         self._web = self.config.web()
+        self._calinfo_requests = 0
+        self._readft_requests = 0
+        self._tcp_ignored = 0
 
     # --- lifecycle ---------------------------------------------------------------------
 
@@ -617,11 +635,8 @@ class NetFtEmulator:
             self._http = _PageServer((c.host, c.http_port), _PageHandler)
             self._http.answer = self._answer_page
             self._tcp = _CommandServer((c.host, c.tcp_port), _CommandHandler)
-            self._tcp.calinfo = self._calinfo
+            self._tcp.answer = self._answer_command
             self._tcp.stopping = self._stop
-            self._tcp.calinfo_requests = 0
-            self._tcp.malformed_requests = 0
-            self._tcp.ignored_requests = 0
         except OSError:
             self._close_sockets()
             raise
@@ -646,9 +661,32 @@ class NetFtEmulator:
             stream.configure(self._web.rdt_settings())
             return answer
 
-    def _calinfo(self) -> bytes:
+    def _answer_command(self, request: bytes) -> bytes | None:
+        """READCALINFO and READFT answered as the box does; WRITETRANSFORM and WRITETHRESHOLD
+        acknowledged but not applied (their value scaling is not modelled), and counted as
+        ignored; other command bytes ignored and counted."""
         with self._lock:
-            return encode_calinfo_response(CalInfo(self._web.scaling()))
+            command = decode_tcp_request(request)
+            if command == TcpCommand.READCALINFO:
+                self._calinfo_requests += 1
+                web = self._web
+                return encode_calinfo_response(CalInfo(web.scaling(), web.scale_factors()))
+            if command == TcpCommand.READFT:
+                self._readft_requests += 1
+                read = decode_readft_request(request)
+                status, counts = self.stream.snapshot(time.monotonic(), read.sys_commands)
+                # counts_16 = round(counts_32 / scale_factor), within int16
+                counts16 = (
+                    min(max(round(c / f), -INT16_MAX - 1), INT16_MAX)
+                    for c, f in zip(counts, self._web.scale_factors(), strict=True)
+                )
+                return encode_readft_response(
+                    ReadFtResponse(status >> 16, cast(Counts, tuple(counts16)))
+                )
+            self._tcp_ignored += 1
+            if command in (TcpCommand.WRITETRANSFORM, TcpCommand.WRITETHRESHOLD):
+                return encode_write_response(command)
+            return None
 
     def close(self) -> None:
         """Stop every thread and close every socket (idempotent)."""
@@ -745,13 +783,14 @@ class NetFtEmulator:
             assert self._tcp is not None
             return EmulatorStats(
                 requests=self._requests,
-                malformed_requests=self._malformed_requests + self._tcp.malformed_requests,
-                ignored_requests=s.ignored_requests + self._tcp.ignored_requests,
+                malformed_requests=self._malformed_requests,
+                ignored_requests=s.ignored_requests + self._tcp_ignored,
                 records_sent=s.records_sent,
                 datagrams_sent=s.datagrams_sent,
                 records_skipped=s.records_skipped,
                 late_records=s.late_records,
-                calinfo_requests=self._tcp.calinfo_requests,
+                calinfo_requests=self._calinfo_requests,
+                readft_requests=self._readft_requests,
                 cgi_requests=self._web.cgi_requests,
                 ignored_cgi_parameters=self._web.ignored_parameters,
             )

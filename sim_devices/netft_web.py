@@ -25,8 +25,10 @@ report of the RDT side (status word, peaks, tripped monitor conditions) is passe
 from __future__ import annotations
 
 import html
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from typing import cast
 from urllib.parse import parse_qsl
 
 from ftbridge.drivers.netft_codec import (
@@ -57,6 +59,7 @@ NO_AXIS = -1
 CGI_PAGES = ("/setting.cgi", "/config.cgi", "/comm.cgi", "/moncon.cgi")
 
 _INT16 = range(-(2**15), 2**15)
+INT16_MAX = 2**15 - 1
 _INT32 = range(-(2**31), 2**31)
 
 
@@ -252,6 +255,27 @@ class NetFtWeb:
             cal.counts_per_force, cal.counts_per_torque, config.force_unit, config.torque_unit
         )
 
+    def ranges(self, configuration: int | None = None) -> list[float]:
+        """``cfgmr``: the calibrated ranges in the configuration's units."""
+        config = self.configurations[self.active if configuration is None else configuration]
+        cal = self.calibrations[config.calibration]
+        # r_cfg = r_cal u_cal / u_cfg
+        force = FORCE_UNIT_SI[cal.force_unit] / FORCE_UNIT_SI[config.force_unit]
+        torque = TORQUE_UNIT_SI[cal.torque_unit] / TORQUE_UNIT_SI[config.torque_unit]
+        return [r * force for r in cal.max_ranges[:3]] + [r * torque for r in cal.max_ranges[3:]]
+
+    def scale_factors(self) -> tuple[int, int, int, int, int, int]:
+        """READCALINFO's scale factors of the active configuration: per axis, the smallest
+        ``s`` with ``range * counts_per_unit / s`` within int16, so that READFT's 16-bit
+        counts span the calibrated range (``1 <= s <= 65535``)."""
+        scaling = self.scaling()
+        per_unit = [scaling.counts_per_force] * 3 + [scaling.counts_per_torque] * 3
+        factors = (
+            min(65535, max(1, math.ceil(abs(r) * c / INT16_MAX)))
+            for r, c in zip(self.ranges(), per_unit, strict=True)
+        )
+        return cast(tuple[int, int, int, int, int, int], tuple(factors))
+
     def rdt_settings(self) -> RdtSettings:
         armed = tuple(
             (i, replace(c))
@@ -296,10 +320,7 @@ class NetFtWeb:
         config = self.configurations[n]
         cal = self.calibrations[config.calibration]
         scaling = self.scaling(n)
-        # cfgmr: the calibrated ranges in the configuration's units, r_cfg = r_cal u_cal / u_cfg
-        force = FORCE_UNIT_SI[cal.force_unit] / FORCE_UNIT_SI[config.force_unit]
-        torque = TORQUE_UNIT_SI[cal.torque_unit] / TORQUE_UNIT_SI[config.torque_unit]
-        ranges = [r * force for r in cal.max_ranges[:3]] + [r * torque for r in cal.max_ranges[3:]]
+        ranges = self.ranges(n)
         c, m = self.comm, self.monitor
         elements = [
             ("runstat", f"0x{runtime.status:08X}"),

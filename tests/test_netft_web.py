@@ -323,3 +323,71 @@ def test_peaks_are_logged_in_counts_while_peak_logging_is_on(
     page = get(emulator, "netftapi2.xml")
     assert tag(page, "runpkmx") == ";".join(str(max(c, 0)) for c in record[3:])
     assert tag(page, "runpkmn") == ";".join(str(min(c, 0)) for c in record[3:])
+
+
+# --- TCP command interface -------------------------------------------------------------------
+
+
+def tcp_exchange(emulator: NetFtEmulator, request: bytes, answer_size: int) -> bytes:
+    """Send one 20-byte request and read ``answer_size`` bytes (b"" if none within 0.3 s)."""
+    with socket.create_connection(emulator.tcp_address, timeout=5.0) as connection:
+        connection.sendall(request)
+        connection.settimeout(0.3)
+        answer = b""
+        try:
+            while len(answer) < answer_size:
+                chunk = connection.recv(answer_size - len(answer))
+                if not chunk:
+                    break
+                answer += chunk
+        except TimeoutError:
+            pass
+        return answer
+
+
+def calinfo(emulator: NetFtEmulator) -> tuple[int, ...]:
+    return struct.unpack(">HBBII6H", tcp_exchange(emulator, b"\x01" + bytes(19), 24))
+
+
+def read_ft(emulator: NetFtEmulator, sys_commands: int = 0) -> tuple[int, ...]:
+    request = struct.pack(">B15xHH", 0x00, 0, sys_commands)
+    return struct.unpack(">HH6h", tcp_exchange(emulator, request, 16))
+
+
+def test_readft_answers_16_bit_counts_that_the_scale_factors_turn_into_the_wrench(
+    emulator: NetFtEmulator, source: SwitchableSource
+) -> None:
+    header, force_unit, torque_unit, cpf, cpt, *factors = calinfo(emulator)
+    assert (header, force_unit, torque_unit, cpf, cpt) == (0x1234, 2, 3, 1_000_000, 1_000_000)
+    # The smallest factor that fits the calibrated range (1000 N, 2500 N, 120 N*m) in int16;
+    # Fz's would be 76296, beyond uint16, and is capped.
+    assert factors == [30519, 30519, 65535, 3663, 3663, 3663]
+    header, status_high, *counts16 = read_ft(emulator)
+    assert (header, status_high) == (0x1234, 0)
+    per_unit = np.array([cpf] * 3 + [cpt] * 3)
+    # F = counts_16 * s / cpf, within half a 16-bit step
+    wrench = np.array(counts16) * np.array(factors) / per_unit
+    assert np.all(np.abs(wrench - source.wrench) <= 0.5 * np.array(factors) / per_unit)
+    assert emulator.stats().readft_requests == 1
+
+
+def test_readft_biases_and_reports_the_upper_status_bits(
+    emulator: NetFtEmulator, source: SwitchableSource
+) -> None:
+    assert read_ft(emulator, sys_commands=0x0001)[2:] == (0, 0, 0, 0, 0, 0)  # bit 0: bias
+    assert read_ft(emulator)[2:] == (0, 0, 0, 0, 0, 0)
+    source.saturated.set()
+    assert read_ft(emulator)[1] == 0x8002
+    source.saturated.clear()
+    assert read_ft(emulator)[1] == 0x8002  # latched
+    assert read_ft(emulator, sys_commands=0x0002)[1] == 0  # bit 1: clear the latch
+
+
+def test_write_commands_are_acknowledged_and_others_ignored(emulator: NetFtEmulator) -> None:
+    transform = struct.pack(">BBB6h5x", 0x02, 3, 1, 0, 0, 13271, 0, 0, 0)
+    assert tcp_exchange(emulator, transform, 4) == b"\x12\x34\x02\x00"
+    threshold = struct.pack(">BBBBbh13x", 0x03, 0, 2, 1, 1, 1000)
+    assert tcp_exchange(emulator, threshold, 4) == b"\x12\x34\x03\x00"
+    assert tcp_exchange(emulator, b"\x09" + bytes(19), 4) == b""
+    assert emulator.stats().ignored_requests == 3
+    assert calinfo(emulator)[0] == 0x1234  # the connection's server still answers
