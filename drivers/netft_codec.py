@@ -8,6 +8,8 @@ raises :class:`NetFtCodecError`, and nothing else, whatever the input.
 Wire layouts (all big-endian, PROTOCOLS.md section 1)::
 
     RDT request    >HHI        command_header = 0x1234, command, sample_count (0 = forever)
+    extended       >HHIIH      the same with the command's high bit set, then the IPv4 address
+                               and the port the records are to be sent to
     RDT record     >IIIiiiiii  rdt_sequence, ft_sequence, status, Fx Fy Fz Tx Ty Tz counts
     RDT datagram   one record (real-time) or N records back to back (buffered, N = buffer size)
     TCP request    20 bytes: the command byte (READCALINFO = 0x01) then 19 zero bytes
@@ -31,6 +33,7 @@ guard against amplification attacks).
 from __future__ import annotations
 
 import re
+import socket
 import struct
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
@@ -51,6 +54,10 @@ Counts = tuple[int, int, int, int, int, int]
 
 #: RDT request: command_header, command, sample_count.
 RDT_REQUEST = struct.Struct(">HHI")
+#: Extended RDT request: the same, then the IPv4 address and port to answer to.
+EXTENDED_RDT_REQUEST = struct.Struct(">HHIIH")
+#: The command bit that marks an extended RDT request.
+EXTENDED_COMMAND = 0x8000
 #: RDT record: rdt_sequence, ft_sequence, status, Fx, Fy, Fz, Tx, Ty, Tz.
 RDT_RECORD = struct.Struct(">IIIiiiiii")
 #: TCP command request: command byte and 19 reserved bytes.
@@ -338,10 +345,15 @@ def si_to_counts(wrench: ArrayLike, scaling: RdtScaling) -> Counts:
 
 @dataclass(frozen=True, slots=True)
 class RdtRequest:
-    """An 8-byte RDT request; ``sample_count`` 0 streams forever (counted in records)."""
+    """An RDT request; ``sample_count`` 0 streams forever (counted in records).
+
+    ``destination`` (IPv4 address, port) makes it an extended request (14 bytes): the box
+    sends the records there instead of to the request's sender.
+    """
 
     command: RdtCommand
     sample_count: int = 0
+    destination: tuple[str, int] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -359,22 +371,43 @@ class RdtRecord:
 
 
 def encode_rdt_request(request: RdtRequest) -> bytes:
-    """Pack an RDT request (8 bytes)."""
+    """Pack an RDT request (8 bytes, or 14 for an extended one)."""
+    command = int(request.command)
     try:
-        return RDT_REQUEST.pack(COMMAND_HEADER, int(request.command), request.sample_count)
-    except struct.error as err:
+        if request.destination is None:
+            return RDT_REQUEST.pack(COMMAND_HEADER, command, request.sample_count)
+        address, port = request.destination
+        packed = int.from_bytes(socket.inet_aton(address), "big")
+        return EXTENDED_RDT_REQUEST.pack(
+            COMMAND_HEADER, command | EXTENDED_COMMAND, request.sample_count, packed, port
+        )
+    except (struct.error, OSError) as err:
         raise NetFtCodecError(f"cannot encode {request!r}: {err}") from err
 
 
 def decode_rdt_request(data: bytes) -> RdtRequest:
-    """Unpack an 8-byte RDT request; the header must be 0x1234 and the command known."""
-    if len(data) != RDT_REQUEST.size:
-        raise NetFtCodecError(f"an RDT request is {RDT_REQUEST.size} bytes, got {len(data)}")
-    header, command, sample_count = RDT_REQUEST.unpack(data)
+    """Unpack an RDT request of 8 bytes, or an extended one of 14 (the command's high bit
+    set); the header must be 0x1234 and the command known."""
+    destination: tuple[str, int] | None = None
+    if len(data) == RDT_REQUEST.size:
+        header, command, sample_count = RDT_REQUEST.unpack(data)
+        if command & EXTENDED_COMMAND:
+            raise NetFtCodecError("an extended RDT request (high command bit) is 14 bytes")
+    elif len(data) == EXTENDED_RDT_REQUEST.size:
+        header, command, sample_count, address, port = EXTENDED_RDT_REQUEST.unpack(data)
+        if not command & EXTENDED_COMMAND:
+            raise NetFtCodecError("a 14-byte RDT request must set the command's high bit")
+        command &= ~EXTENDED_COMMAND
+        destination = (socket.inet_ntoa(address.to_bytes(4, "big")), port)
+    else:
+        raise NetFtCodecError(
+            f"an RDT request is {RDT_REQUEST.size} or {EXTENDED_RDT_REQUEST.size} bytes, "
+            f"got {len(data)}"
+        )
     if header != COMMAND_HEADER:
         raise NetFtCodecError(f"RDT request header is 0x{header:04x}, expected 0x1234")
     try:
-        return RdtRequest(RdtCommand(command), sample_count)
+        return RdtRequest(RdtCommand(command), sample_count, destination)
     except ValueError as err:
         raise NetFtCodecError(f"unknown RDT command 0x{command:04x}") from err
 

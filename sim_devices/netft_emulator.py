@@ -20,7 +20,8 @@ Device model
   long-run rate is exact whatever the sleep granularity. A sender that fell further behind
   than ``max_burst_s`` skips the excess (counted in ``late_records``), as a late box loses
   samples rather than bursting.
-- One client at a time: each start request makes its sender the client, restarts
+- One client at a time: each start request makes its sender (or the destination an extended
+  request names) the client, restarts
   ``rdt_sequence`` at 1 and starts real-time (one record per datagram) or buffered
   (``rdt_buffer_size`` records per datagram) output; ``sample_count`` > 0 stops after that
   many records. Stop ends the stream. Bias stores the current (unbiased) counts and
@@ -378,7 +379,7 @@ class RdtStream:
             if not self._settings.enabled:  # comrdte off: the box does not answer RDT
                 self.ignored_requests += 1
                 return
-            self.client = sender
+            self.client = request.destination or sender
             self.command = command
             self._next_f = self.sample_index(now_s) + 1
             self._rdt_sequence = 1

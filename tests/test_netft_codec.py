@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from ftbridge.drivers.netft_codec import (
     FORCE_UNIT_SI,
+    SYS_COMMAND_BIAS,
     TORQUE_UNIT_SI,
     CalInfo,
     ForceUnit,
@@ -23,18 +24,25 @@ from ftbridge.drivers.netft_codec import (
     RdtRequest,
     RdtScaling,
     RdtStatus,
+    ReadFtRequest,
+    ReadFtResponse,
     TcpCommand,
     TorqueUnit,
     counts_to_si,
     decode_calinfo_response,
     decode_rdt_datagram,
     decode_rdt_request,
+    decode_readft_request,
+    decode_readft_response,
     decode_tcp_request,
     encode_calinfo_response,
     encode_rdt_datagram,
     encode_rdt_record,
     encode_rdt_request,
+    encode_readft_request,
+    encode_readft_response,
     encode_tcp_request,
+    encode_write_response,
     format_netftapi2,
     format_netftcalapi,
     parse_force_unit,
@@ -57,6 +65,11 @@ GOLDEN_REQUESTS = [
     (RdtRequest(RdtCommand.RESET_THRESHOLD_LATCH, 0), b"\x12\x34\x00\x41\x00\x00\x00\x00"),
     (RdtRequest(RdtCommand.SET_SOFTWARE_BIAS, 0), b"\x12\x34\x00\x42\x00\x00\x00\x00"),
     (RdtRequest(RdtCommand.START_REALTIME, 0x01020304), b"\x12\x34\x00\x02\x01\x02\x03\x04"),
+    # Extended: the command's high bit, then 192.168.1.20 and port 49153 to answer to.
+    (
+        RdtRequest(RdtCommand.START_BUFFERED, 5, ("192.168.1.20", 49153)),
+        b"\x12\x34\x80\x03\x00\x00\x00\x05\xc0\xa8\x01\x14\xc0\x01",
+    ),
 ]
 
 GOLDEN_RECORD = RdtRecord(
@@ -118,6 +131,21 @@ CALIBRATION_XML = b"""<?xml version="1.0"?>
 <calcpf>1000000</calcpf><calcpt>1000000</calcpt>
 </netftCalibration>
 """
+
+
+# READFT with sysCommands bias; its answer: status 0x8002, counts 1, -2, 3, -4, 5, -32768.
+GOLDEN_READFT_REQUEST = b"\x00" + bytes(15) + b"\xff\xff\x00\x01"
+GOLDEN_READFT_RESPONSE = b"\x12\x34\x80\x02\x00\x01\xff\xfe\x00\x03\xff\xfc\x00\x05\x80\x00"
+
+
+def test_readft_golden_bytes() -> None:
+    request_ = ReadFtRequest(mc_enable=0xFFFF, sys_commands=SYS_COMMAND_BIAS)
+    assert encode_readft_request(request_) == GOLDEN_READFT_REQUEST
+    assert decode_readft_request(GOLDEN_READFT_REQUEST) == request_
+    response = ReadFtResponse(0x8002, (1, -2, 3, -4, 5, -32768))
+    assert encode_readft_response(response) == GOLDEN_READFT_RESPONSE
+    assert decode_readft_response(GOLDEN_READFT_RESPONSE) == response
+    assert encode_write_response(TcpCommand.WRITETRANSFORM) == b"\x12\x34\x02\x00"
 
 
 @pytest.mark.parametrize(("request_", "wire"), GOLDEN_REQUESTS)
@@ -329,7 +357,14 @@ ranges = st.tuples(*[st.floats(allow_nan=False, allow_infinity=False)] * 6)
 
 
 @deterministic
-@given(st.builds(RdtRequest, st.sampled_from(RdtCommand), uint32))
+@given(
+    st.builds(
+        RdtRequest,
+        st.sampled_from(RdtCommand),
+        uint32,
+        st.none() | st.tuples(st.ip_addresses(v=4).map(str), st.integers(0, 65535)),
+    )
+)
 def test_rdt_request_round_trip(request_: RdtRequest) -> None:
     assert decode_rdt_request(encode_rdt_request(request_)) == request_
 
@@ -402,6 +437,8 @@ DECODERS = [
     decode_rdt_datagram,
     decode_tcp_request,
     decode_calinfo_response,
+    decode_readft_request,
+    decode_readft_response,
     parse_netftapi2,
     parse_netftcalapi,
 ]
@@ -429,7 +466,9 @@ def test_random_bytes_inside_a_valid_page_raise_only_the_codec_error(data: bytes
     ("decode", "wire"),
     [
         (decode_rdt_request, GOLDEN_REQUESTS[1][1]),
+        (decode_rdt_request, GOLDEN_REQUESTS[-1][1]),  # extended
         (decode_tcp_request, GOLDEN_CALINFO_REQUEST),
+        (decode_readft_response, GOLDEN_READFT_RESPONSE),
         (decode_calinfo_response, GOLDEN_CALINFO_BYTES),
         (parse_netftapi2, SETTINGS_XML.strip()),
         (parse_netftcalapi, CALIBRATION_XML.strip()),
@@ -456,6 +495,8 @@ def test_truncated_datagrams_raise_unless_whole_records_remain() -> None:
     [
         b"\x43\x21" + GOLDEN_REQUESTS[1][1][2:],  # wrong header
         b"\x12\x34\x00\x07\x00\x00\x00\x00",  # unknown command
+        b"\x12\x34\x80\x02\x00\x00\x00\x00",  # extended bit in an 8-byte request
+        b"\x12\x34\x00\x02" + bytes(10),  # 14 bytes without the extended bit
     ],
 )
 def test_rdt_request_with_a_bad_header_or_command_is_rejected(wire: bytes) -> None:

@@ -391,3 +391,22 @@ def test_write_commands_are_acknowledged_and_others_ignored(emulator: NetFtEmula
     assert tcp_exchange(emulator, b"\x09" + bytes(19), 4) == b""
     assert emulator.stats().ignored_requests == 3
     assert calinfo(emulator)[0] == 0x1234  # the connection's server still answers
+
+
+def test_an_extended_rdt_request_streams_to_the_address_it_names(emulator: NetFtEmulator) -> None:
+    with (
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as requester,
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as listener,
+    ):
+        listener.bind((LOOPBACK, 0))
+        listener.settimeout(2.0)
+        port = listener.getsockname()[1]
+        # >HHIIH: 0x1234, start real-time with the high bit set, 3 records, 127.0.0.1, port
+        request = struct.pack(">HHIIH", 0x1234, 0x8002, 3, 0x7F000001, port)
+        requester.sendto(request, emulator.rdt_address)
+        records = [RECORD.unpack(listener.recv(2048)) for _ in range(3)]
+        assert [r[0] for r in records] == [1, 2, 3]
+        requester.settimeout(0.2)
+        with pytest.raises(TimeoutError):
+            requester.recv(2048)  # nothing to the requester itself
+    assert emulator.stats().malformed_requests == 0
