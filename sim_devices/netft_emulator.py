@@ -15,20 +15,20 @@ Device model
   at 2**32); the sample with index ``f`` is taken at the device time
   ``t = power_up_s + (f - initial_ft_sequence) / internal_rate_hz``, in host monotonic
   seconds, so several in-process emulators share one clock.
-- RDT output carries every ``stride = internal_rate_hz / rdt_rate_hz``-th internal sample.
+- RDT output carries every ``stride``-th internal sample (``internal_rate_hz / rdt_rate_hz``
+  at power-up, ``floor(internal_rate_hz / comrdtrate)`` after ``comm.cgi``).
   Records are paced from that schedule: each wake-up sends however many are due, so the
   long-run rate is exact whatever the sleep granularity. A sender that fell further behind
   than ``max_burst_s`` skips the excess (counted in ``late_records``), as a late box loses
   samples rather than bursting.
 - One client at a time: each start request makes its sender (or the destination an extended
-  request names) the client, restarts
-  ``rdt_sequence`` at 1 and starts real-time (one record per datagram) or buffered
-  (``rdt_buffer_size`` records per datagram) output; ``sample_count`` > 0 stops after that
-  many records. Stop ends the stream. Bias stores the current (unbiased) counts and
-  subtracts them from every later record. A saturated reading (the source says so, or a
-  count clips at the int32 limits) sets and latches ``SATURATION | ERROR`` (bits 17 and 31)
-  in the status word until a reset-threshold-latch request; so does a tripped monitor
-  condition (``moncon.cgi``) with ``MONITOR_CONDITION | ERROR`` (bits 16 and 31).
+  request names) the client, restarts ``rdt_sequence`` at 1 and starts real-time (one record
+  per datagram) or buffered (``comrdtbsiz`` records per datagram) output; ``sample_count`` >
+  0 stops after that many records. Stop ends the stream. Bias stores the current (unbiased)
+  counts and subtracts them from every later record. A saturated reading (the source says
+  so, or a count clips at the int32 limits) sets and latches ``SATURATION | ERROR`` (bits 17
+  and 31) in the status word until a reset-threshold-latch request; so does a tripped
+  monitor condition (``moncon.cgi``) with ``MONITOR_CONDITION | ERROR`` (bits 16 and 31).
   Multi-unit requests are not modelled and are ignored (counted); so are start requests
   while RDT is disabled (``comrdte``).
 - The wrench comes from a :class:`WrenchSource` in N and N*m; the box quantises it with the
@@ -392,11 +392,15 @@ class RdtStream:
         elif command == RdtCommand.SET_SOFTWARE_BIAS:
             self.bias_counts = self._raw_counts(self.sample_index(now_s))[0]
         elif command == RdtCommand.RESET_THRESHOLD_LATCH:
-            self.latched_status = 0
-            self.tripped_conditions = 0
-            self.tripped_output = 0
+            self.reset_latch()
         else:
             self.ignored_requests += 1
+
+    def reset_latch(self) -> None:
+        """Clear the latched status word and the tripped monitor conditions."""
+        self.latched_status = 0
+        self.tripped_conditions = 0
+        self.tripped_output = 0
 
     def snapshot(self, now_s: float, sys_commands: int = 0) -> tuple[int, Counts]:
         """Status word and biased counts of the latest internal sample, for READFT, after its
@@ -405,7 +409,7 @@ class RdtStream:
         if sys_commands & SYS_COMMAND_BIAS:
             self.bias_counts = self._raw_counts(index)[0]
         if sys_commands & SYS_COMMAND_CLEAR_LATCH:
-            self.handle(RdtRequest(RdtCommand.RESET_THRESHOLD_LATCH), ("", 0), now_s)
+            self.reset_latch()
         counts, saturated = self._raw_counts(index)
         if saturated:
             self.latched_status |= _SATURATED

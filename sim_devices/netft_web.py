@@ -12,14 +12,14 @@ off, rate, buffer size, network). :class:`NetFtWeb` holds that state and answers
 - ``setting.cgi``, ``config.cgi`` (which needs ``cfgid``), ``comm.cgi`` and ``moncon.cgi``,
   with the parameters of ATI's manual (9620-05-NET FT, section 7). A valid value is
   applied; a parameter the page does not know, or a value out of its range, is ignored and
-  counted (:attr:`NetFtWeb.ignored_parameters`), as the box ignores what it cannot use.
-  The answer is a short HTML page with status 200.
+  counted (:attr:`NetFtWeb.ignored_parameters`; what the box does with them is not
+  verified). The answer is a short HTML page with status 200.
 
 The pages are written with the codec's :func:`~ftbridge.drivers.netft_codec.format_page` and
 unit names, which the driver's parser reads. What the RDT side needs of this state is
-:meth:`NetFtWeb.rdt_settings`; what the pages
-report of the RDT side (status word, peaks, tripped monitor conditions) is passed in as a
-:class:`RdtRuntime`. Not thread-safe: the emulator calls it under its lock.
+:meth:`NetFtWeb.rdt_settings`; what the pages report of the RDT side (status word, peaks,
+tripped monitor conditions) is passed in as a :class:`RdtRuntime`. Not thread-safe: the
+emulator calls it under its lock.
 """
 
 from __future__ import annotations
@@ -55,8 +55,6 @@ FILTER_CODES = range(13)
 ABOVE, BELOW = 1, -1
 #: ``mcx`` axis codes: 0..5 Fx..Tz, -1 no axis.
 NO_AXIS = -1
-#: The CGIs, by path.
-CGI_PAGES = ("/setting.cgi", "/config.cgi", "/comm.cgi", "/moncon.cgi")
 
 _INT16 = range(-(2**15), 2**15)
 INT16_MAX = 2**15 - 1
@@ -426,14 +424,7 @@ class NetFtWeb:
             self.ignored_parameters += len(params)
             return
         config = self.configurations[ids[0]]
-
-        def text_field(name: str) -> Setter:
-            def setter(text: str) -> bool:
-                setattr(config, name, text)
-                return True
-
-            return setter
-
+        text_field = _text_setter(config)
         setters: dict[str, Setter] = {
             "cfgid": lambda text: True,
             "cfgnam": text_field("name"),
@@ -460,12 +451,7 @@ class NetFtWeb:
             # The box outputs every n-th internal sample: n = floor(internal / requested).
             c.stride = self.internal_rate_hz // value
 
-        def text_field(name: str) -> Setter:
-            def setter(text: str) -> bool:
-                setattr(c, name, text)
-                return True
-
-            return setter
+        text_field = _text_setter(c)
 
         self._apply(
             params,
@@ -537,6 +523,19 @@ def _attr_setter(target: object, name: str) -> Callable[[object], None]:
         setattr(target, name, value)
 
     return apply
+
+
+def _text_setter(target: object) -> Callable[[str], Setter]:
+    """Setters of ``target``'s text fields, which take any text."""
+
+    def field_setter(name: str) -> Setter:
+        def setter(text: str) -> bool:
+            setattr(target, name, text)
+            return True
+
+        return setter
+
+    return field_setter
 
 
 def _float_setter(values: list[float], index: int) -> Setter:
