@@ -69,6 +69,8 @@ class ManualBox:
         Records per datagram in buffered mode.
     calinfo : tuple
         ``(force unit, torque unit, cpf, cpt)`` of the READCALINFO answer.
+    ft_sequences : sequence of int, optional
+        The records' ``ft_sequence`` (default ``1000 + n * stride``), e.g. to leave out some.
     """
 
     def __init__(
@@ -79,9 +81,15 @@ class ManualBox:
         stride: int = 7,
         buffer_size: int = 4,
         calinfo: tuple[int, int, int, int] = (2, 3, 1_000_000, 1_000_000),
+        ft_sequences: Sequence[int] | None = None,
     ) -> None:
         self.script = list(script)
         self.stride = stride
+        self.ft_sequences = (
+            [1000 + n * stride for n in range(len(script))]
+            if ft_sequences is None
+            else list(ft_sequences)
+        )
         self.buffer_size = buffer_size
         self.requests: list[tuple[int, int, int]] = []
         self._udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -137,8 +145,10 @@ class ManualBox:
 
     def _records(self) -> list[bytes]:
         return [
-            RECORD.pack(n + 1, 1000 + n * self.stride, status, *counts)
-            for n, (status, counts) in enumerate(self.script)
+            RECORD.pack(n + 1, ft, status, *counts)
+            for n, (ft, (status, counts)) in enumerate(
+                zip(self.ft_sequences, self.script, strict=True)
+            )
         ]
 
     def _serve_rdt(self) -> None:

@@ -24,7 +24,9 @@ SATURATED = 0x80020000
 MONITOR_TRIPPED = 0x80010000
 
 
-def settings_page(*, config: int = 3, calibration: int = 1, rdt: str = "Enabled") -> bytes:
+def settings_page(
+    *, config: int = 3, calibration: int = 1, rdt: str = "Enabled", rate: int = 1000
+) -> bytes:
     """``netftapi2.xml`` of a box whose active configuration is ``config``."""
     return f"""<?xml version="1.0"?>
 <netft>
@@ -41,7 +43,7 @@ def settings_page(*, config: int = 3, calibration: int = 1, rdt: str = "Enabled"
 <setuserfilter>0</setuserfilter>
 <nethwaddr>00:16:BD:00:00:01</nethwaddr><netip>192.168.1.1</netip>
 <comnetip>192.168.1.1</comnetip><comnetdhcp>Disabled</comnetdhcp>
-<comrdte>{rdt}</comrdte><comrdtrate>1000</comrdtrate><comrdtbsiz>4</comrdtbsiz>
+<comrdte>{rdt}</comrdte><comrdtrate>{rate}</comrdtrate><comrdtbsiz>4</comrdtbsiz>
 <prodname>Net F/T</prodname><mfgdigsn>LOT0001</mfgdigsn><mfgdigver>2.2.59</mfgdigver>
 </netft>
 """.encode()
@@ -191,3 +193,21 @@ def test_readcalinfo_from_the_manual_layout() -> None:
             (sample,) = receive(driver, 1)
             assert driver.scaling.counts_per_force == 2000
     assert sample.payload.record.counts == COUNTS
+
+
+@pytest.mark.parametrize(("rate", "stride"), [(24, 291), (6, 1166), (1000, 7)])
+def test_losses_are_counted_at_a_rate_that_does_not_divide_the_internal_rate(
+    rate: int, stride: int
+) -> None:
+    # The box sends every floor(7000 / comrdtrate)-th internal sample: at 24 Hz every 291st
+    # (7000 / 24 = 291.7). Between the second and third record 200 are lost.
+    lost = 200
+    steps = [0, 1, 2 + lost, 3 + lost]
+    box = ManualBox(
+        pages(rate=rate), SCRIPT, stride=stride, ft_sequences=[1000 + n * stride for n in steps]
+    )
+    with box, NetFtDriver(config_for(box)) as driver:
+        samples = receive(driver, len(SCRIPT))
+        health = driver.health()
+    assert [s.payload.record.rdt_sequence for s in samples] == [1, 2, 3, 4]
+    assert (health.gaps, health.reordered, health.resyncs) == (lost, 0, 0)
