@@ -11,7 +11,7 @@ per datagram), and hands each record to the pipeline as a
 
 - ``ft_sequence`` (the box's internal sample counter) drives gap, duplicate and reorder
   accounting. It advances at the internal rate (``runrate``), so at an RDT rate below it
-  consecutive records differ by ``stride = runrate / comrdtrate``; the stride comes from
+  consecutive records differ by ``stride = floor(runrate / comrdtrate)``; the stride comes from
   ``/netftapi2.xml`` or, with the TCP calibration source, from the configuration.
 - The receive thread drains the socket into a bounded queue; a slow consumer loses the
   oldest samples, counted in ``health().dropped``, never seconds of silent lag.
@@ -288,7 +288,13 @@ def fetch_calinfo(host: str, port: int = TCP_COMMAND_PORT, timeout_s: float = 2.
 
 
 def stride_from_settings(settings: NetFtSettings) -> int:
-    """``ft_sequence`` increment per RDT record: ``round(runrate / comrdtrate)``."""
+    """``ft_sequence`` increment per RDT record: ``floor(runrate / comrdtrate)``.
+
+    The box sends every n-th internal sample with ``n = floor(runrate / rate)``. Whether
+    ``comrdtrate`` shows the rate asked for or ``floor(runrate / n)``, the floor gives ``n``
+    back for every integer rate (enumerated over 1..7000 Hz); rounding does not (292 for
+    291 at 24 Hz), and would miscount long losses.
+    """
     if settings.internal_rate_hz is None:
         raise DriverError(
             "netftapi2.xml has no <runrate>: set NetFtConfig.ft_sequence_stride "
@@ -299,7 +305,7 @@ def stride_from_settings(settings: NetFtSettings) -> int:
             f"netftapi2.xml rates are inconsistent: runrate {settings.internal_rate_hz} Hz, "
             f"comrdtrate {settings.rdt_rate_hz} Hz"
         )
-    return round(settings.internal_rate_hz / settings.rdt_rate_hz)
+    return settings.internal_rate_hz // settings.rdt_rate_hz
 
 
 class NetFtDriver(DriverBase[bytes, NetFtReading]):
