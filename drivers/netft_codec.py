@@ -8,10 +8,18 @@ raises :class:`NetFtCodecError`, and nothing else, whatever the input.
 Wire layouts (all big-endian, PROTOCOLS.md section 1)::
 
     RDT request    >HHI        command_header = 0x1234, command, sample_count (0 = forever)
+    extended       >HHIIH      the same with the command's high bit set, then the IPv4 address
+                               and the port the records are to be sent to
     RDT record     >IIIiiiiii  rdt_sequence, ft_sequence, status, Fx Fy Fz Tx Ty Tz counts
     RDT datagram   one record (real-time) or N records back to back (buffered, N = buffer size)
     TCP request    20 bytes: the command byte (READCALINFO = 0x01) then 19 zero bytes
     TCP response   >HBBII6H    0x1234, force unit, torque unit, cpf, cpt, scale_factors[6]
+    READFT         >B15xHH     0x00, MCEnable bitmap, sysCommands (bit 0 bias, bit 1 clear
+                               the monitor condition latch)
+    READFT answer  >HH6h       0x1234, upper 16 bits of the status word, six 16-bit counts
+                               (counts_16 * scale_factor = the 32-bit counts)
+    write answer   >HBB        0x1234, the command echoed, 0 for success (WRITETRANSFORM,
+                               WRITETHRESHOLD)
 
 Scaling: ``F = counts_F / cpf`` and ``T = counts_T / cpt`` in the configured units, which
 :data:`FORCE_UNIT_SI` and :data:`TORQUE_UNIT_SI` turn into N and N*m.
@@ -25,6 +33,7 @@ guard against amplification attacks).
 from __future__ import annotations
 
 import re
+import socket
 import struct
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
@@ -45,12 +54,25 @@ Counts = tuple[int, int, int, int, int, int]
 
 #: RDT request: command_header, command, sample_count.
 RDT_REQUEST = struct.Struct(">HHI")
+#: Extended RDT request: the same, then the IPv4 address and port to answer to.
+EXTENDED_RDT_REQUEST = struct.Struct(">HHIIH")
+#: The command bit that marks an extended RDT request.
+EXTENDED_COMMAND = 0x8000
 #: RDT record: rdt_sequence, ft_sequence, status, Fx, Fy, Fz, Tx, Ty, Tz.
 RDT_RECORD = struct.Struct(">IIIiiiiii")
 #: TCP command request: command byte and 19 reserved bytes.
 TCP_REQUEST = struct.Struct(">B19x")
 #: READCALINFO response: header, force unit, torque unit, cpf, cpt, six scale factors.
 CALINFO_RESPONSE = struct.Struct(">HBBII6H")
+#: READFT request: command, 15 reserved bytes, MCEnable, sysCommands.
+READFT_REQUEST = struct.Struct(">B15xHH")
+#: READFT response: header, upper 16 bits of the status word, six 16-bit counts.
+READFT_RESPONSE = struct.Struct(">HH6h")
+#: The answer to WRITETRANSFORM and WRITETHRESHOLD: header, command echo, status.
+WRITE_RESPONSE = struct.Struct(">HBB")
+#: READFT sysCommands bits.
+SYS_COMMAND_BIAS = 0x0001
+SYS_COMMAND_CLEAR_LATCH = 0x0002
 
 #: The header word that opens every RDT request and every READCALINFO response.
 COMMAND_HEADER = 0x1234
@@ -58,9 +80,14 @@ COMMAND_HEADER = 0x1234
 RDT_PORT = 49152
 TCP_COMMAND_PORT = 49151
 HTTP_PORT = 80
-#: HTTP paths of the two configuration pages.
+#: HTTP paths of the two configuration pages; ``?index=N`` selects configuration or
+#: calibration N (0..15), no index the active one.
 SETTINGS_PAGE = "/netftapi2.xml"
 CALIBRATION_PAGE = "/netftcalapi.xml"
+#: Configuration and calibration slots of the box.
+SLOTS = 16
+#: How the pages spell a flag.
+ENABLED: Mapping[bool, str] = {True: "Enabled", False: "Disabled"}
 
 INT32_MIN = -(2**31)
 INT32_MAX = 2**31 - 1
@@ -84,20 +111,52 @@ class RdtCommand(IntEnum):
 
 
 class TcpCommand(IntEnum):
-    """Commands of the TCP 49151 interface that this package speaks."""
+    """Commands of the TCP 49151 interface (every request is 20 bytes)."""
 
+    READFT = 0x00
     READCALINFO = 0x01
+    WRITETRANSFORM = 0x02
+    WRITETHRESHOLD = 0x03
 
 
 class RdtStatus(IntFlag):
-    """Bits of the RDT status word (0 = healthy; bits stay latched on the device).
+    """Bits of the RDT status word, the box's system status code (0 = healthy).
 
-    Bit 31 is documented as the error summary. The saturation bit is this package's
-    assignment (the exact bit table is *unverified*, PROTOCOLS.md); the emulator sets both
-    when a reading saturates, and drivers should treat any non-zero status as unhealthy.
+    As in ATI's Net F/T manual (9620-05-NET FT, table 17.1 "system status code"). Bit 31
+    summarises the others; bit 16 is a tripped monitor condition (thresholding), latched
+    until an RDT reset-threshold-latch request; bit 17 is saturation of a transducer gauge
+    or an A/D error. Bits 0 and 15 are reserved.
     """
 
-    SATURATION = 1 << 16
+    HTTP_FAILURE = 1 << 1
+    TEMPERATURE = 1 << 2
+    VOLTAGE_MONITOR = 1 << 3
+    SERIAL_LINK_DATA_UNAVAILABLE = 1 << 4
+    ANALOG_SUPPLY_LOW = 1 << 5
+    ANALOG_SUPPLY_HIGH = 1 << 6
+    ANALOG_GROUND_RANGE = 1 << 7
+    EXCITATION_LOW = 1 << 8
+    EXCITATION_HIGH = 1 << 9
+    ANALOG_WATCHDOG = 1 << 10
+    SERIAL_FLASH = 1 << 11
+    SERIAL_EEPROM = 1 << 12
+    STACK_CHECK = 1 << 13
+    WATCHDOG = 1 << 14
+    MONITOR_CONDITION = 1 << 16
+    SATURATION = 1 << 17
+    DEVICENET_FAILURE = 1 << 18
+    ETHERNET_IP_FAILURE = 1 << 19
+    RDT_FAILURE = 1 << 20
+    CAN_FAILURE = 1 << 21
+    NETWORK_FAILURE = 1 << 22
+    CONFIGURATION_INCOMPATIBLE = 1 << 23
+    SETTINGS_INVALID = 1 << 24
+    HALTED_BY_CONFIGURATION = 1 << 25
+    PROGRAM_MEMORY = 1 << 26
+    SERIAL_LINK = 1 << 27
+    ANALOG_BOARD = 1 << 28
+    DIGITAL_BOARD = 1 << 29
+    CPU_OR_RAM = 1 << 30
     ERROR = 1 << 31
 
 
@@ -286,10 +345,15 @@ def si_to_counts(wrench: ArrayLike, scaling: RdtScaling) -> Counts:
 
 @dataclass(frozen=True, slots=True)
 class RdtRequest:
-    """An 8-byte RDT request; ``sample_count`` 0 streams forever (counted in records)."""
+    """An RDT request; ``sample_count`` 0 streams forever (counted in records).
+
+    ``destination`` (IPv4 address, port) makes it an extended request (14 bytes): the box
+    sends the records there instead of to the request's sender.
+    """
 
     command: RdtCommand
     sample_count: int = 0
+    destination: tuple[str, int] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -307,22 +371,43 @@ class RdtRecord:
 
 
 def encode_rdt_request(request: RdtRequest) -> bytes:
-    """Pack an RDT request (8 bytes)."""
+    """Pack an RDT request (8 bytes, or 14 for an extended one)."""
+    command = int(request.command)
     try:
-        return RDT_REQUEST.pack(COMMAND_HEADER, int(request.command), request.sample_count)
-    except struct.error as err:
+        if request.destination is None:
+            return RDT_REQUEST.pack(COMMAND_HEADER, command, request.sample_count)
+        address, port = request.destination
+        packed = int.from_bytes(socket.inet_aton(address), "big")
+        return EXTENDED_RDT_REQUEST.pack(
+            COMMAND_HEADER, command | EXTENDED_COMMAND, request.sample_count, packed, port
+        )
+    except (struct.error, OSError) as err:
         raise NetFtCodecError(f"cannot encode {request!r}: {err}") from err
 
 
 def decode_rdt_request(data: bytes) -> RdtRequest:
-    """Unpack an 8-byte RDT request; the header must be 0x1234 and the command known."""
-    if len(data) != RDT_REQUEST.size:
-        raise NetFtCodecError(f"an RDT request is {RDT_REQUEST.size} bytes, got {len(data)}")
-    header, command, sample_count = RDT_REQUEST.unpack(data)
+    """Unpack an RDT request of 8 bytes, or an extended one of 14 (the command's high bit
+    set); the header must be 0x1234 and the command known."""
+    destination: tuple[str, int] | None = None
+    if len(data) == RDT_REQUEST.size:
+        header, command, sample_count = RDT_REQUEST.unpack(data)
+        if command & EXTENDED_COMMAND:
+            raise NetFtCodecError("an extended RDT request (high command bit) is 14 bytes")
+    elif len(data) == EXTENDED_RDT_REQUEST.size:
+        header, command, sample_count, address, port = EXTENDED_RDT_REQUEST.unpack(data)
+        if not command & EXTENDED_COMMAND:
+            raise NetFtCodecError("a 14-byte RDT request must set the command's high bit")
+        command &= ~EXTENDED_COMMAND
+        destination = (socket.inet_ntoa(address.to_bytes(4, "big")), port)
+    else:
+        raise NetFtCodecError(
+            f"an RDT request is {RDT_REQUEST.size} or {EXTENDED_RDT_REQUEST.size} bytes, "
+            f"got {len(data)}"
+        )
     if header != COMMAND_HEADER:
         raise NetFtCodecError(f"RDT request header is 0x{header:04x}, expected 0x1234")
     try:
-        return RdtRequest(RdtCommand(command), sample_count)
+        return RdtRequest(RdtCommand(command), sample_count, destination)
     except ValueError as err:
         raise NetFtCodecError(f"unknown RDT command 0x{command:04x}") from err
 
@@ -380,6 +465,62 @@ def decode_tcp_request(data: bytes) -> int:
     return int(command)
 
 
+@dataclass(frozen=True, slots=True)
+class ReadFtRequest:
+    """A READFT request: ``mc_enable`` bitmap of monitor conditions, ``sys_commands``."""
+
+    mc_enable: int = 0
+    sys_commands: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class ReadFtResponse:
+    """A READFT answer: ``status_high`` (bits 31..16 of the status word) and six 16-bit counts
+    (times the READCALINFO scale factor of their axis: the 32-bit counts)."""
+
+    status_high: int
+    counts16: tuple[int, int, int, int, int, int]
+
+
+def encode_readft_request(request: ReadFtRequest) -> bytes:
+    """Pack a READFT request (20 bytes)."""
+    try:
+        return READFT_REQUEST.pack(TcpCommand.READFT, request.mc_enable, request.sys_commands)
+    except struct.error as err:
+        raise NetFtCodecError(f"cannot encode {request!r}: {err}") from err
+
+
+def decode_readft_request(data: bytes) -> ReadFtRequest:
+    """Unpack a 20-byte READFT request."""
+    if len(data) != READFT_REQUEST.size or data[0] != TcpCommand.READFT:
+        raise NetFtCodecError(f"not a READFT request: {data!r}")
+    _, mc_enable, sys_commands = READFT_REQUEST.unpack(data)
+    return ReadFtRequest(mc_enable, sys_commands)
+
+
+def encode_readft_response(response: ReadFtResponse) -> bytes:
+    """Pack a READFT answer (16 bytes)."""
+    try:
+        return READFT_RESPONSE.pack(COMMAND_HEADER, response.status_high, *response.counts16)
+    except struct.error as err:
+        raise NetFtCodecError(f"cannot encode {response!r}: {err}") from err
+
+
+def decode_readft_response(data: bytes) -> ReadFtResponse:
+    """Unpack a 16-byte READFT answer."""
+    if len(data) != READFT_RESPONSE.size:
+        raise NetFtCodecError(f"a READFT answer is {READFT_RESPONSE.size} bytes, got {len(data)}")
+    header, status_high, *counts = READFT_RESPONSE.unpack(data)
+    if header != COMMAND_HEADER:
+        raise NetFtCodecError(f"READFT header is 0x{header:04x}, expected 0x1234")
+    return ReadFtResponse(status_high, cast(tuple[int, int, int, int, int, int], tuple(counts)))
+
+
+def encode_write_response(command: int, status: int = 0) -> bytes:
+    """The answer to a write command (4 bytes): header, the command echoed, status."""
+    return WRITE_RESPONSE.pack(COMMAND_HEADER, command, status)
+
+
 def encode_calinfo_response(info: CalInfo) -> bytes:
     """Pack a READCALINFO response (24 bytes)."""
     s = info.scaling
@@ -433,6 +574,17 @@ class NetFtSettings:
         ``runrate``: the box's internal sample rate, at which ``ft_sequence`` advances.
     calibration_serial : str or None
         ``cfgcalsn``.
+    active_configuration : int or None
+        ``setcfgsel``: index (0..15) of the configuration the box applies.
+    calibration_index : int or None
+        ``cfgcalsel``: index (0..15) of the calibration the page's configuration uses, the
+        ``?index=`` of its ``/netftcalapi.xml``.
+    configuration_name : str or None
+        ``cfgnam``.
+    rdt_enabled : bool or None
+        ``comrdte`` ("Enabled" or "Disabled"): whether the box answers RDT requests at all.
+    product_name : str or None
+        ``prodname``.
     """
 
     scaling: RdtScaling
@@ -441,6 +593,11 @@ class NetFtSettings:
     rdt_buffer_size: int | None = None
     internal_rate_hz: int | None = None
     calibration_serial: str | None = None
+    active_configuration: int | None = None
+    calibration_index: int | None = None
+    configuration_name: str | None = None
+    rdt_enabled: bool | None = None
+    product_name: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -506,7 +663,9 @@ def _scaling(root: ET.Element, cpf: str, cpt: str, fu: str, tu: str) -> RdtScali
     )
 
 
-def _document(root_tag: str, elements: Sequence[tuple[str, str]]) -> bytes:
+def format_page(root_tag: str, elements: Sequence[tuple[str, str]]) -> bytes:
+    """A page as the box lays it out: ``<root_tag>`` holding one element per ``(tag, text)``,
+    in order (UTF-8, with an XML declaration)."""
     root = ET.Element(root_tag)
     for tag, text in elements:
         ET.SubElement(root, tag).text = text
@@ -517,18 +676,40 @@ def _join(values: Sequence[float]) -> str:
     return ";".join(repr(float(v)) for v in values)
 
 
+def _optional_int(root: ET.Element, tag: str) -> int | None:
+    text = _optional_text(root, tag)
+    return None if text is None else _int(root, tag, text)
+
+
+def _optional_enabled(root: ET.Element, tag: str) -> bool | None:
+    text = _optional_text(root, tag)
+    if text is None:
+        return None
+    # The box writes "Enabled"/"Disabled"; its CGIs take 1/0.
+    value = text.lower()
+    if value in ("enabled", "1"):
+        return True
+    if value in ("disabled", "0"):
+        return False
+    raise NetFtCodecError(f"<{tag}> must be Enabled or Disabled, got {text!r}")
+
+
 def parse_netftapi2(data: bytes | str) -> NetFtSettings:
-    """Parse ``/netftapi2.xml``; ``comrdtbsiz``, ``runrate`` and ``cfgcalsn`` are optional."""
+    """Parse ``/netftapi2.xml``; every element but the scaling, ``comrdtrate`` and ``cfgmr``
+    is optional, and elements this package does not use are ignored."""
     root = _parse_root(data, "netft")
-    buffer_size = _optional_text(root, "comrdtbsiz")
-    internal_rate = _optional_text(root, "runrate")
     return NetFtSettings(
         scaling=_scaling(root, "cfgcpf", "cfgcpt", "scfgfu", "scfgtu"),
         rdt_rate_hz=_int(root, "comrdtrate"),
         max_ranges=_ranges(root, "cfgmr"),
-        rdt_buffer_size=None if buffer_size is None else _int(root, "comrdtbsiz", buffer_size),
-        internal_rate_hz=None if internal_rate is None else _int(root, "runrate", internal_rate),
+        rdt_buffer_size=_optional_int(root, "comrdtbsiz"),
+        internal_rate_hz=_optional_int(root, "runrate"),
         calibration_serial=_optional_text(root, "cfgcalsn"),
+        active_configuration=_optional_int(root, "setcfgsel"),
+        calibration_index=_optional_int(root, "cfgcalsel"),
+        configuration_name=_optional_text(root, "cfgnam"),
+        rdt_enabled=_optional_enabled(root, "comrdte"),
+        product_name=_optional_text(root, "prodname"),
     )
 
 
@@ -547,9 +728,16 @@ def format_netftapi2(settings: NetFtSettings) -> bytes:
         elements.append(("comrdtbsiz", str(settings.rdt_buffer_size)))
     if settings.internal_rate_hz is not None:
         elements.append(("runrate", str(settings.internal_rate_hz)))
-    if settings.calibration_serial is not None:
-        elements.append(("cfgcalsn", settings.calibration_serial))
-    return _document("netft", elements)
+    optional = (
+        ("cfgcalsn", settings.calibration_serial),
+        ("setcfgsel", settings.active_configuration),
+        ("cfgcalsel", settings.calibration_index),
+        ("cfgnam", settings.configuration_name),
+        ("comrdte", None if settings.rdt_enabled is None else ENABLED[settings.rdt_enabled]),
+        ("prodname", settings.product_name),
+    )
+    elements += [(tag, str(value)) for tag, value in optional if value is not None]
+    return format_page("netft", elements)
 
 
 def parse_netftcalapi(data: bytes | str) -> NetFtCalibration:
@@ -566,7 +754,7 @@ def parse_netftcalapi(data: bytes | str) -> NetFtCalibration:
 def format_netftcalapi(calibration: NetFtCalibration) -> bytes:
     """Write ``/netftcalapi.xml`` (UTF-8, with an XML declaration)."""
     s = calibration.scaling
-    return _document(
+    return format_page(
         "netftCalibration",
         [
             ("calsn", calibration.serial),
