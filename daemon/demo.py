@@ -92,6 +92,8 @@ from ftbridge.daemon.plot import PlotError, WrenchTrace, plot_raw_vs_compensated
 from ftbridge.daemon.zenoh_session import open_session
 from ftbridge.estimator.identification import Identification
 from ftbridge.estimator.kalman import filter_characteristics
+from ftbridge.sim_devices.judge import Verdict, judge
+from ftbridge.sim_devices.world import World
 
 CONFIG_FILE = "ftbridge-demo.toml"
 PLOT_FILE = "raw-vs-compensated.png"
@@ -137,8 +139,10 @@ class _Story:
         session: zenoh.Session,
         streams: Subscriptions,
         origin_s: float,
+        netft_power_up_s: float,
     ) -> None:
         self.options = options
+        self.netft_power_up_s = netft_power_up_s
         self.plan = plan
         self.console = console
         self.session = session
@@ -297,8 +301,8 @@ class _Story:
             episodes = stale_episodes(t, steady.stale)
             long = int(np.count_nonzero(np.diff(episodes, axis=1) >= STALE_EPISODE_MIN_S))
             self.console.line(
-                f"  {int(np.count_nonzero(steady.stale))} samples had a stale pose (tracker "
-                f"gaps beyond the sync's limit: a busy machine), {long} episodes of "
+                f"  {int(np.count_nonzero(steady.stale))} samples had a stale pose (flagged "
+                f"pose_stale: tracker gaps beyond the sync's limit), {long} episodes of "
                 f"{STALE_EPISODE_MIN_S * 1e3:.0f} ms or more; without them and the "
                 f"{self.settle_s:.1f} s after each:"
             )
@@ -308,6 +312,8 @@ class _Story:
             f"  for scale: the payload's inertial load in this motion (scenario truth; gravity "
             f"compensation leaves it in) reaches {inertial_N:.3f} N and {inertial_Nm:.4f} N*m"
         )
+        verdict = self._judged(start_s, end_s)
+        self.console.line(f"  judged against the virtual cell's truth: {verdict.describe()}")
         self._stream_lines()
         identification = self.identification
         return {
@@ -335,6 +341,13 @@ class _Story:
                 ),
                 "inertial_load_max_N": inertial_N,
                 "inertial_load_max_Nm": inertial_Nm,
+                "judged": {
+                    "records": verdict.expected,
+                    **verdict.shares(),
+                    "unflagged_outside_error": verdict.outside,
+                    "bad_windows": verdict.bad_windows,
+                    "worst_unflagged_error_N": verdict.worst_error_N,
+                },
             },
             "received": {
                 "raw": len(raw),
@@ -344,6 +357,19 @@ class _Story:
             },
             "daemon_status": self.status,
         }
+
+    def _judged(self, start_s: float, end_s: float) -> Verdict:
+        """Every compensated sample of the scenario's ``[start_s, end_s]`` judged against the
+        truth of the world the sim serves (:func:`~ftbridge.sim_devices.judge.judge`)."""
+        samples = [
+            w
+            for w in list(self.streams.compensated_samples)
+            if start_s <= w.t_ns * 1e-9 - self.origin_s <= end_s
+        ]
+        # the plan's world on the sim's clock (the same scenario and seed)
+        plan = self.plan.world
+        world = World(plan.scenario, seed=plan.seed, start_s=self.origin_s)
+        return judge(world, self.netft_power_up_s, samples)
 
     def _stream_lines(self) -> None:
         streams = (self.status or {}).get("streams", [])
@@ -432,12 +458,12 @@ def run_demo(options: DemoOptions, *, out: TextIO) -> int:
         if started is None:
             console.line(INTERRUPTED)
             return 130
-        children, origin_s, endpoint = started
+        children, origin_s, power_up_s, endpoint = started
         session = open_session({"connect": {"endpoints": [endpoint]}, "listen": {"endpoints": []}})
         stack.callback(session.close)
         streams = Subscriptions(session, CELL, options.encoding)
         stack.callback(streams.close)
-        story = _Story(options, plan, console, session, streams, origin_s)
+        story = _Story(options, plan, console, session, streams, origin_s, power_up_s)
         if not _wait_for_data(streams, children, stop):
             console.line(INTERRUPTED)
             return 130
@@ -480,14 +506,14 @@ def _start_children(
     console: Console,
     stack: contextlib.ExitStack,
     stop: threading.Event,
-) -> tuple[tuple[ChildProcess, ChildProcess], float, str] | None:
+) -> tuple[tuple[ChildProcess, ChildProcess], float, float, str] | None:
     """Start the sim, then the daemon on its devices; both are closed by ``stack``.
 
     Returns
     -------
     tuple or None
-        The children, the scenario clock's origin and the daemon's zenoh endpoint; None
-        when ``stop`` was set meanwhile.
+        The children, the scenario clock's origin, the Net F/T's power-up (its records'
+        sample times) and the daemon's zenoh endpoint; None when ``stop`` was set meanwhile.
     """
     egm_port = options.egm_port or free_udp_port()
     sim = ChildProcess(
@@ -540,7 +566,7 @@ def _start_children(
         f"{options.encoding} payloads; recording to "
         f"{options.recording_dir}"
     )
-    return (sim, daemon), where.origin_s, listening.group(1)
+    return (sim, daemon), where.origin_s, where.netft_power_up_s, listening.group(1)
 
 
 def _check_running(children: tuple[ChildProcess, ...]) -> None:

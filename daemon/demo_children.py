@@ -177,6 +177,7 @@ class ChildProcess:
 
 
 _ORIGIN = re.compile(r"world clock starts at monotonic ([0-9.e+-]+) s")
+_POWER_UP = re.compile(r"ft_sequence 0 at monotonic ([0-9.e+-]+) s")
 _NETFT = re.compile(r"netft rdt udp://([\d.]+):(\d+)\s+http://[\d.]+:(\d+)\s+tcp://[\d.]+:(\d+)")
 _EMSCON = re.compile(r"emscon tcp://([\d.]+):(\d+)")
 LISTENING = re.compile(r"ftbridge run: cell .* on (tcp/[^\s,;]+)")
@@ -184,11 +185,14 @@ LISTENING = re.compile(r"ftbridge run: cell .* on (tcp/[^\s,;]+)")
 
 @dataclass(frozen=True)
 class SimAddresses:
-    """What ``ftbridge sim`` printed: its clock origin and where the devices listen."""
+    """What ``ftbridge sim`` printed: its clock origin, where the devices listen, and when
+    the Net F/T's ``ft_sequence`` was 0 (its records' sample times, for judging against the
+    truth)."""
 
     origin_s: float
     netft: NetFtSection
     tracker: TrackerSection
+    netft_power_up_s: float
 
 
 def parse_sim_lines(lines: list[str]) -> SimAddresses:
@@ -201,13 +205,15 @@ def parse_sim_lines(lines: list[str]) -> SimAddresses:
     """
     text = "\n".join(lines)
     origin, netft, emscon = _ORIGIN.search(text), _NETFT.search(text), _EMSCON.search(text)
-    if origin is None or netft is None or emscon is None:
+    power_up = _POWER_UP.search(text)
+    if origin is None or netft is None or emscon is None or power_up is None:
         raise DemoError(f"ftbridge sim did not say where its devices listen: {lines}")
     host, rdt, http, tcp = netft.groups()
     return SimAddresses(
         float(origin.group(1)),
         NetFtSection(host=host, rdt_port=int(rdt), http_port=int(http), tcp_port=int(tcp)),
         TrackerSection(host=emscon.group(1), port=int(emscon.group(2))),
+        float(power_up.group(1)),
     )
 
 

@@ -130,17 +130,23 @@ class Subscriptions:
         self.raw = Stream(6)
         self.compensated = Stream(6)
         self.pose = Stream(7)
+        #: Every compensated sample as received, flags and pose age included (the summary
+        #: judges them against the virtual cell's truth).
+        self.compensated_samples: list[WrenchSample] = []
         self._encoding: PayloadEncoding = encoding
         prefix = cell_prefix(cell)
         self._subscribers = [
             session.declare_subscriber(f"{prefix}/wrench/raw", self._wrench_handler(self.raw)),
             session.declare_subscriber(
-                f"{prefix}/wrench/compensated", self._wrench_handler(self.compensated)
+                f"{prefix}/wrench/compensated",
+                self._wrench_handler(self.compensated, self.compensated_samples),
             ),
             session.declare_subscriber(f"{prefix}/pose/sensor", self._on_pose),
         ]
 
-    def _wrench_handler(self, stream: Stream) -> Callable[[zenoh.Sample], None]:
+    def _wrench_handler(
+        self, stream: Stream, keep: list[WrenchSample] | None = None
+    ) -> Callable[[zenoh.Sample], None]:
         def on_sample(sample: zenoh.Sample) -> None:
             try:
                 w = decode(WrenchSample, sample.payload.to_bytes(), self._encoding)
@@ -149,6 +155,8 @@ class Subscriptions:
                 return
             flags = STALE_POSE if Flag.POSE_STALE in w.flags else 0
             stream.append(w.seq, w.t_ns, (*w.force, *w.torque), flags)
+            if keep is not None:
+                keep.append(w)  # list.append is atomic: zenoh's threads may call at once
 
         return on_sample
 

@@ -89,6 +89,11 @@ def test_a_quick_demo_identifies_the_payload_and_compensates_the_free_rotation(
     assert fresh["torque_max_Nm"] < 0.1, report
     assert summary["received"]["decode_errors"] == 0
     assert text.count("compensated |F| max") >= 5  # one line a second in the rotation
+    # every compensated sample judged against the sim's truth: none wrong without a flag
+    judged = rotation["judged"]
+    assert judged["records"] > 1000, report
+    assert (judged["unflagged_outside_error"], judged["bad_windows"]) == (0, 0), report
+    assert "judged against the virtual cell's truth" in text
 
     png = Path(summary["plot"])
     data = png.read_bytes()
@@ -230,6 +235,7 @@ def test_the_sims_announcement_is_parsed() -> None:
         40003,
     )
     assert (parsed.tracker.host, parsed.tracker.port) == ("127.0.0.1", 40004)
+    assert parsed.netft_power_up_s == 1234.6
     with pytest.raises(DemoError, match="did not say where"):
         parse_sim_lines(lines[:1] + lines[2:])
 
