@@ -22,8 +22,9 @@ onto the monotonic clock with the offset between the two clocks read at the same
 so a burst of backlog keeps the times its datagrams arrived at, not the one time it was read
 (the clock models of :mod:`ftbridge.daemon.clock` then see the network's jitter, not the
 host's). A wall-clock step between the arrival and the read would move the stamp by the
-step: a stamp that comes out later than the read, or more than ``MAX_ARRIVAL_AGE_NS`` before
-it, is not used (the read time is, as without time stamps).
+step: reads while the offset moves (:class:`WallClockWatch`), and stamps that come out
+later than the read or more than ``MAX_ARRIVAL_AGE_NS`` before it, are not used (the read
+time is, as without time stamps).
 """
 
 from __future__ import annotations
@@ -132,21 +133,53 @@ def receive_into(
     arrival_ns = None
     if ancillary:
         drops.update(ancillary)
-        arrival_ns = _arrival_ns(ancillary)
+        now_mono = time.monotonic_ns()
+        arrival_ns = _WALL_CLOCK.arrival_ns(ancillary, time.time_ns(), now_mono)
     return Received(size, sender, arrival_ns)
 
 
-def _arrival_ns(ancillary: list[tuple[int, int, bytes]]) -> int | None:
-    """The kernel's receive stamp on the monotonic clock, if there is a plausible one."""
-    for level, kind, data in ancillary:
-        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
-            seconds, nanoseconds = _TIMESPEC.unpack_from(data)
-            now_mono = time.monotonic_ns()
-            # arrival_mono = arrival_real - (now_real - now_mono)
-            arrival: int = seconds * _NS_PER_S + nanoseconds - (time.time_ns() - now_mono)
-            if 0 <= now_mono - arrival <= MAX_ARRIVAL_AGE_NS:
-                return arrival
-    return None
+class WallClockWatch:
+    """Moves kernel stamps (``CLOCK_REALTIME``) onto the monotonic clock, and refuses them
+    around a step of the wall clock.
+
+    The offset ``real - mono`` moves only when the wall clock is stepped (or slewed, by
+    microseconds a second). A datagram that arrived before a step and is read after it
+    would be moved by the step, so while the offset read now differs from the one read last
+    by more than ``STEP_NS`` no stamp is used: those datagrams are stamped when read. One
+    watch serves the process (the wall clock is the host's).
+    """
+
+    #: A change of the offset between two reads taken for a step (ns).
+    STEP_NS = 1_000_000
+
+    def __init__(self) -> None:
+        self._offset_ns: int | None = None
+        self.steps = 0
+
+    def arrival_ns(
+        self, ancillary: list[tuple[int, int, bytes]], now_real_ns: int, now_mono_ns: int
+    ) -> int | None:
+        """The kernel's receive stamp in ``ancillary`` on the monotonic clock, if there is
+        a plausible one (read at ``now_real_ns`` / ``now_mono_ns``)."""
+        offset = now_real_ns - now_mono_ns
+        last, self._offset_ns = self._offset_ns, offset
+        if last is not None and abs(offset - last) > self.STEP_NS:
+            self.steps += 1
+            return None
+        for level, kind, data in ancillary:
+            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
+                if len(data) < _TIMESPEC.size:
+                    return None
+                seconds, nanoseconds = _TIMESPEC.unpack_from(data)
+                # arrival_mono = arrival_real - (now_real - now_mono)
+                arrival: int = seconds * _NS_PER_S + nanoseconds - offset
+                if 0 <= now_mono_ns - arrival <= MAX_ARRIVAL_AGE_NS:
+                    return arrival
+                return None
+        return None
+
+
+_WALL_CLOCK = WallClockWatch()
 
 
 def check_receive_buffer(name: str, value: object) -> None:

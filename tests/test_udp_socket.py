@@ -33,13 +33,14 @@ from ftbridge.drivers.udp_socket import (
     SO_RXQ_OVFL,
     SO_TIMESTAMPNS,
     KernelDrops,
-    _arrival_ns,
+    WallClockWatch,
     configure_receive,
 )
 from ftbridge.errors import ConfigError
 from ftbridge.sim_devices.netft_emulator import NetFtEmulator, NetFtEmulatorConfig
 
 LOOPBACK = "127.0.0.1"
+NS = 1_000_000_000
 #: The smallest buffer the drivers accept; Linux grants twice that, a few datagrams.
 TINY_BUFFER = 4096
 BURST = 400
@@ -205,17 +206,33 @@ def test_datagrams_read_late_keep_the_time_they_arrived(
     assert np.all(np.diff(stamps) >= 19_000_000)
 
 
-def test_a_stamp_later_than_its_read_or_too_old_is_not_used() -> None:
+def test_a_stamp_moved_by_a_wall_clock_step_is_not_used() -> None:
     """A wall-clock step between a datagram's arrival and its read would move the kernel's
-    stamp: such a stamp is dropped and the read time stands in for it."""
-    now_real = time.time_ns()
+    stamp: the read that sees the offset between the clocks move uses no stamp, and a stamp
+    later than its read or older than any backlog is dropped; the read time stands in."""
+    real0, mono0 = 1_700_000_000 * NS, 5_000 * NS
+    offset = real0 - mono0
 
     def stamped(real_ns: int) -> list[tuple[int, int, bytes]]:
-        timespec = struct.pack("@ll", real_ns // 1_000_000_000, real_ns % 1_000_000_000)
-        return [(socket.SOL_SOCKET, SO_TIMESTAMPNS, timespec)]
+        return [(socket.SOL_SOCKET, SO_TIMESTAMPNS, struct.pack("@ll", *divmod(real_ns, NS)))]
 
-    assert _arrival_ns(stamped(now_real + 5_000_000_000)) is None  # after the read
-    assert _arrival_ns(stamped(now_real - 20_000_000_000)) is None  # older than any backlog
-    recent = _arrival_ns(stamped(now_real - 1_000_000))
-    assert recent is not None
-    assert 0 < time.monotonic_ns() - recent < 1_000_000_000
+    watch = WallClockWatch()
+    # arrived 3 ms before the read, on a steady wall clock
+    assert watch.arrival_ns(stamped(real0 - 3_000_000), real0, mono0) == mono0 - 3_000_000
+    mono1 = mono0 + 10_000_000
+    assert watch.arrival_ns(stamped(offset + mono1 - 1_000), offset + mono1, mono1) == mono1 - 1_000
+    # the wall clock steps 2 s forward between an arrival and its read: no stamp
+    mono2 = mono1 + 10_000_000
+    stepped = offset + 2 * NS
+    assert watch.arrival_ns(stamped(offset + mono2 - 5_000_000), stepped + mono2, mono2) is None
+    assert watch.steps == 1
+    # after the step, stamps taken after it are used again
+    mono3 = mono2 + 10_000_000
+    assert (
+        watch.arrival_ns(stamped(stepped + mono3 - 2_000), stepped + mono3, mono3) == mono3 - 2_000
+    )
+    # a stamp after its read (a step back in between), one older than any backlog
+    mono4 = mono3 + 10_000_000
+    now4 = stepped + mono4
+    assert watch.arrival_ns(stamped(now4 + NS), now4, mono4) is None
+    assert watch.arrival_ns(stamped(now4 - 20 * NS), now4, mono4 + 1) is None
