@@ -56,8 +56,11 @@ def advice(effect: FoundEffect, tolerance_N: float) -> str:
             return (
                 f"The zero offsets move with the sensor temperature, worst {channel} by "
                 f"{rate:+.3f} N/K. Warm the sensor up before taring until temp_c changes by "
-                f"less than {kelvin:.2f} K (typically 20 minutes or more after power-up), or "
-                "keep this calibration in use: the daemon corrects the offsets by temperature."
+                f"less than {kelvin:.2f} K (typically 20 minutes or more after power-up). "
+                "The daemon corrects the offsets by temperature only with a sensor that "
+                "reports one: over CANopen (0x2080 sub 7) it does when this calibration is in "
+                "use; the Net F/T (RDT over Ethernet, and CAN) sends no temperature, so there "
+                "the drift stays in the compensated wrench: warm up and re-tare."
             )
         seconds = tolerance_N / max(abs(rate), 1e-12)
         every = f"{seconds / 60.0:.1f} minutes" if seconds >= 60.0 else f"{seconds:.0f} s"

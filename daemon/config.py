@@ -94,6 +94,19 @@ class NetFtSection:
     tcp_port: int = 49151
     mode: Literal["realtime", "buffered"] = "realtime"
     calibration_source: Literal["http", "tcp"] = "http"
+    #: ``ft_sequence`` step per RDT record (internal rate / RDT rate). Unset, it comes from
+    #: ``/netftapi2.xml``; READCALINFO carries no rates, so ``"tcp"`` needs it.
+    ft_sequence_stride: int | None = None
+
+    def __post_init__(self) -> None:
+        stride = self.ft_sequence_stride
+        if stride is not None and stride < 1:
+            raise ValueError(f"ft_sequence_stride must be >= 1, got {stride}")
+        if stride is None and self.calibration_source == "tcp":
+            raise ValueError(
+                "calibration_source = 'tcp' needs ft_sequence_stride (internal rate / RDT "
+                "rate, e.g. 7 for 1000 Hz on a 7000 Hz box): READCALINFO carries no rates"
+            )
 
 
 @dataclass(frozen=True)

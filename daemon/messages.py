@@ -38,12 +38,9 @@ from typing import Any, Literal, TypeVar
 from google.protobuf.message import DecodeError
 
 from ftbridge.daemon import ftbridge_pb2 as pb
-from ftbridge.drivers.base import DriverHealth, Stamped
-from ftbridge.drivers.canopen_ft import CanOpenFtReading
+from ftbridge.drivers.base import DriverHealth, FtReading, Stamped
 from ftbridge.drivers.egm import EgmSample
 from ftbridge.drivers.emscon import PoseStatus, TrackerSample
-from ftbridge.drivers.netft import NetFtReading
-from ftbridge.drivers.netft_can import NetFtCanReading
 from ftbridge.errors import FtBridgeError
 
 PayloadEncoding = Literal["protobuf", "json"]
@@ -514,22 +511,17 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
 # --- inputs from the drivers' samples --------------------------------------------------
 
 
-def force_torque_input(
-    stamped: Stamped[NetFtReading] | Stamped[NetFtCanReading] | Stamped[CanOpenFtReading],
-    *,
-    temp_c: float | None = None,
-) -> ForceTorqueInput:
-    """The record of one force/torque sample from any of the three F/T drivers."""
+def force_torque_input(stamped: Stamped[FtReading]) -> ForceTorqueInput:
+    """The record of one force/torque sample from any F/T driver."""
     payload = stamped.payload
-    raw = payload.record if isinstance(payload, NetFtReading) else payload.sample
     return ForceTorqueInput(
         host_ns=stamped.host_ns,
         sequence=stamped.sequence,
         device_time_ns=stamped.device_time_ns,
         wrench=tuple(payload.wrench.tolist()),
-        counts=tuple(raw.counts),
-        status=raw.status,
-        temp_c=temp_c,
+        counts=tuple(payload.counts),
+        status=payload.status,
+        temp_c=payload.temp_c,
     )
 
 

@@ -62,7 +62,7 @@ from ftbridge.daemon.recorder import (
     TOPIC_WRENCH_RAW,
 )
 from ftbridge.daemon.sync import PoseSynchroniser, SyncConfig, SyncedPose, SyncFrames
-from ftbridge.drivers.base import DriverBase, DriverHealth, Stamped
+from ftbridge.drivers.base import DriverBase, DriverHealth, FtReading, Stamped
 from ftbridge.drivers.egm import EgmSample
 from ftbridge.drivers.emscon import TrackerSample
 from ftbridge.estimator.compensator import GravityCompensator
@@ -160,7 +160,8 @@ class Pipeline:
     Parameters
     ----------
     ft : DriverBase
-        The F/T driver (Net F/T RDT, CAN or CANopen); its payloads have a ``wrench``.
+        The F/T driver (Net F/T RDT, CAN or CANopen); its payloads are
+        :class:`~ftbridge.drivers.base.FtReading`.
     tracker, robot : DriverBase or None
         emScon and EGM drivers.
     calibration : Calibration or None
@@ -457,11 +458,12 @@ class Pipeline:
         self._seq += 1
         self.counters.processed += 1
 
+        reading: FtReading = stamped.payload
         flags: set[Flag] = set()
-        if getattr(stamped.payload, "saturated", False):
+        if reading.saturated:
             flags.add(Flag.SENSOR_SATURATED)
             self.counters.saturated += 1
-        if not getattr(stamped.payload, "healthy", True):  # a non-zero status word
+        if not reading.healthy:  # a non-zero status word
             flags.add(Flag.SENSOR_FAULT)
             self.counters.sensor_fault += 1
         if device is not None and self._follow_device_clock(device):
@@ -501,9 +503,8 @@ class Pipeline:
                 compensated = self._last_compensated
             else:
                 if self._effects is not None:
-                    temp_c = getattr(stamped.payload, "temp_c", None)
                     external = self._effects.compensate(
-                        raw, pose.R_P_S, t_ns * 1e-9, temp_c, pose.position_m
+                        raw, pose.R_P_S, t_ns * 1e-9, reading.temp_c, pose.position_m
                     )
                 else:
                     external = self._compensator.compensate(raw, pose.R_P_S)

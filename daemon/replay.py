@@ -27,7 +27,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import time
-from collections.abc import Generator, Iterator, Sequence
+from collections.abc import Callable, Generator, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
@@ -56,11 +56,13 @@ from ftbridge.daemon.recorder import (
 from ftbridge.daemon.recording_reader import RecordedSample, Recording, RecordingError
 from ftbridge.daemon.run_command import build_ft_driver, build_pose_drivers, pipeline_settings
 from ftbridge.drivers.base import DriverBase, Stamped
-from ftbridge.drivers.canopen_ft import CanOpenFtConfig, CanOpenFtDriver, FtStatus
+from ftbridge.drivers.canopen_ft import canopen_saturated
 from ftbridge.drivers.egm import EgmSample
 from ftbridge.drivers.egm_codec import CartesianPose, EgmRobotMessage
 from ftbridge.drivers.emscon import PoseStatus, TrackerSample
 from ftbridge.drivers.emscon_codec import ProbeMeasValue
+from ftbridge.drivers.netft import rdt_saturated
+from ftbridge.drivers.netft_can import can_saturated
 from ftbridge.estimator.frames import pose_from_xyz_quat, pose_from_xyz_quat_floats
 
 FloatArray = NDArray[np.float64]
@@ -74,7 +76,7 @@ PROGRESS_STEP = 0.1
 
 @dataclass(frozen=True, slots=True, eq=False)
 class RecordedReading:
-    """An F/T sample rebuilt from its record: what the pipeline reads of a driver's reading.
+    """An F/T sample rebuilt from its record: a :class:`~ftbridge.drivers.base.FtReading`.
 
     Attributes
     ----------
@@ -82,13 +84,41 @@ class RecordedReading:
     wrench : ndarray, shape (6,)
         ``[fx, fy, fz, tx, ty, tz]``, N and N*m, as the driver scaled it.
     saturated : bool
-        The CANopen driver's saturation flag (``CanOpenFtReading.saturated``); the other
-        F/T drivers have none.
+        The driver's saturation flag, from the status word as the transport reads it.
     """
 
     record: ForceTorqueInput
     wrench: FloatArray
     saturated: bool
+
+    @property
+    def counts(self) -> tuple[int, ...]:
+        """The raw counts as recorded (empty when the device sent none)."""
+        return self.record.counts
+
+    @property
+    def status(self) -> int:
+        """The status word as recorded."""
+        return self.record.status
+
+    @property
+    def healthy(self) -> bool:
+        """True when the status word is 0."""
+        return self.record.status == 0
+
+    @property
+    def temp_c(self) -> float | None:
+        """The sensor temperature as recorded."""
+        return self.record.temp_c
+
+
+#: How each transport's driver reads saturation from the status word. A recorded Net F/T
+#: CAN status is read as long data's (the daemon polls long data).
+_SATURATED: dict[str, Callable[[int], bool]] = {
+    "netft": rdt_saturated,
+    "netft_can": can_saturated,
+    "canopen": canopen_saturated,
+}
 
 
 def stamped_force_torque(record: ForceTorqueInput, transport: str) -> Stamped[RecordedReading]:
@@ -100,8 +130,7 @@ def stamped_force_torque(record: ForceTorqueInput, transport: str) -> Stamped[Re
     transport : {"netft", "netft_can", "canopen"}
         ``[sensor] transport``: what the status word means.
     """
-    # As CanOpenFtReading.saturated: the sensing range bit of the CANopen status code.
-    saturated = transport == "canopen" and bool(record.status & FtStatus.SENSING_RANGE_EXCEEDED)
+    saturated = _SATURATED[transport](record.status)
     reading = RecordedReading(record, np.array(record.wrench, dtype=np.float64), saturated)
     return Stamped(record.host_ns, record.sequence, record.device_time_ns, reading)
 
@@ -319,23 +348,10 @@ def _unstarted_drivers(
 
     ``Pipeline`` takes driver objects: the pose drivers' presence decides which pose
     streams it uses, and the F/T driver's health goes into ``status()``; the offline
-    methods replay calls touch none of them. Building a driver opens nothing (the CANopen
-    driver is given its own bus configuration instead of the daemon's opened bus).
+    methods replay calls touch none of them. Building a driver opens nothing.
     """
     tracker, robot = build_pose_drivers(config)
-    if config.sensor.transport == "canopen":
-        c = config.can
-        ft: DriverBase[Any, Any] = CanOpenFtDriver(
-            CanOpenFtConfig(
-                node_id=c.node_id,
-                interface=c.interface,
-                channel=c.channel,
-                sync_period_s=c.sync_period_s,
-            )
-        )
-    else:
-        ft = build_ft_driver(config)
-    return ft, tracker, robot
+    return build_ft_driver(config), tracker, robot
 
 
 class _Feed:

@@ -17,8 +17,6 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TextIO
 
-import can
-
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
 from ftbridge.daemon.calibration_watch import CalibrationWatch
 from ftbridge.daemon.config import Config
@@ -56,6 +54,7 @@ def build_ft_driver(config: Config) -> DriverBase[Any, Any]:
                 tcp_port=n.tcp_port,
                 mode=n.mode,
                 calibration_source=n.calibration_source,
+                ft_sequence_stride=n.ft_sequence_stride,
             )
         )
     c = config.can
@@ -70,22 +69,17 @@ def build_ft_driver(config: Config) -> DriverBase[Any, Any]:
                 poll_rate_hz=c.poll_rate_hz,
             )
         )
-    bus_instance = can.Bus(interface=c.interface, channel=c.channel, **_can_kwargs(config))
-    return _OwningCanOpenDriver(
-        CanOpenFtConfig(node_id=c.node_id, sync_period_s=c.sync_period_s), bus_instance
+    # The driver opens the bus itself, echoing its own frames as SYNC-bounded assembly needs,
+    # and reopens it after a bus failure.
+    return CanOpenFtDriver(
+        CanOpenFtConfig(
+            node_id=c.node_id,
+            interface=c.interface,
+            channel=c.channel,
+            bus_kwargs=_can_kwargs(config),
+            sync_period_s=c.sync_period_s,
+        )
     )
-
-
-class _OwningCanOpenDriver(CanOpenFtDriver):
-    """A CANopen driver that shuts its bus down when it closes."""
-
-    def __init__(self, config: CanOpenFtConfig, bus: can.BusABC) -> None:
-        super().__init__(config, bus=bus)
-        self._owned_bus: can.BusABC = bus
-
-    def close(self) -> None:
-        super().close()
-        self._owned_bus.shutdown()
 
 
 def build_pose_drivers(

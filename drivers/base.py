@@ -40,6 +40,9 @@ The receive loop drains what is already waiting (up to ``drain_batch`` raw units
 wake-up) and hands the batch to the queue under one lock, so a fast stream costs one lock
 round trip per wake-up rather than per sample.
 
+What an F/T driver's samples carry is :class:`FtReading`, one protocol for every F/T driver:
+the pipeline reads wrench, counts, status, saturation and temperature of any of them alike.
+
 Started with ``receive_thread=False`` (pull mode), a driver is read by its consumer's
 ``recv``/``drain``; a :attr:`DriverBase.pollable` one also gives its socket's
 :meth:`DriverBase.fileno`, so one thread can wait for several drivers at once. A reconnect
@@ -60,12 +63,17 @@ import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, ClassVar, Generic, NamedTuple, Self, TypeVar
+from typing import Any, ClassVar, Generic, NamedTuple, Protocol, Self, TypeVar
+
+import numpy as np
+from numpy.typing import NDArray
 
 from ftbridge.errors import ConfigError, FtBridgeError
 
 RawT = TypeVar("RawT")
 PayloadT = TypeVar("PayloadT")
+#: A stamped sample is read-only: a Stamped[NetFtReading] is a Stamped[FtReading].
+PayloadT_co = TypeVar("PayloadT_co", covariant=True)
 ItemT = TypeVar("ItemT")
 
 _NS_PER_S = 1_000_000_000
@@ -75,8 +83,49 @@ class DriverError(FtBridgeError):
     """A device or its transport failed: unreachable, timed out, or an unexpected reply."""
 
 
+class FtReading(Protocol):
+    """What every force/torque driver's reading gives the pipeline (Net F/T RDT and CAN,
+    CANopen, a replayed record): the one contract between F/T drivers and their consumers.
+
+    A device that does not report a quantity says so with the neutral value (no
+    temperature: ``temp_c`` None), never by lacking the attribute, so that a consumer
+    reads every reading alike and a missing quantity is visible in the type.
+    """
+
+    @property
+    def wrench(self) -> NDArray[np.float64]:
+        """``[Fx, Fy, Fz]`` in N, ``[Tx, Ty, Tz]`` in N*m, shape (6,), as scaled by the driver."""
+        ...
+
+    @property
+    def counts(self) -> tuple[int, ...]:
+        """The same six values in the device's raw counts."""
+        ...
+
+    @property
+    def status(self) -> int:
+        """The device's status word as on the wire; 0 is healthy."""
+        ...
+
+    @property
+    def healthy(self) -> bool:
+        """False when the status word reports any fault (saturation included)."""
+        ...
+
+    @property
+    def saturated(self) -> bool:
+        """True when the device reports its measuring range exceeded for this reading."""
+        ...
+
+    @property
+    def temp_c(self) -> float | None:
+        """The sensor's temperature (deg C) near this reading, None when the device reports
+        none or the last reading of it failed."""
+        ...
+
+
 @dataclass(frozen=True, slots=True)
-class Stamped(Generic[PayloadT]):
+class Stamped(Generic[PayloadT_co]):
     """A sample as the pipeline receives it.
 
     Attributes
@@ -88,14 +137,14 @@ class Stamped(Generic[PayloadT]):
     device_time_ns : int or None
         The device's clock, when it has one: either decoded from the message or the
         unwrapped sequence divided by the counter rate (see ``_configure_sequence``).
-    payload : PayloadT
+    payload : PayloadT_co
         The decoded sample.
     """
 
     host_ns: int
     sequence: int
     device_time_ns: int | None
-    payload: PayloadT
+    payload: PayloadT_co
 
 
 class Decoded(NamedTuple, Generic[PayloadT]):

@@ -48,6 +48,13 @@ version, the tool transformation and the calibration by SDO, puts the node in
 PRE-OPERATIONAL, writes the TPDO layout above (or reads the node's own layout), sets the
 heartbeat, starts the node and, if configured, produces SYNC itself. A boot-up message
 while streaming (the node restarted and lost its PDO configuration) reopens everything.
+
+Temperature: the sensor's temperature 0x2080 sub 7 is not PDO-mappable in the profile, so
+the driver reads it by SDO at every open and then every ``temperature_period_s`` on a
+thread of its own (an SDO round trip must not stall the sample stream). Each reading
+carries the last value read as ``temp_c``, or None once a read failed (counted in
+``stats().temperature_failures``) until the next one succeeds. Per-kelvin drift moves
+over minutes; a value up to one period old is what the compensation needs.
 """
 
 from __future__ import annotations
@@ -58,11 +65,12 @@ import queue
 import struct
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+import types
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import IntFlag
 from importlib import resources
-from typing import NamedTuple, TypeVar, cast
+from typing import Any, NamedTuple, TypeVar, cast
 
 import can
 import canopen
@@ -105,6 +113,9 @@ COUNTS_PER_FORCE_SUB = 0x31
 COUNTS_PER_TORQUE_SUB = 0x32
 #: Sub-index of the control word in 0x7010 that carries :class:`ControlBits`.
 CONTROL_1_SUB = 1
+#: Sub-index of the temperature (0.01 deg C, int32) in the diagnostic readings 0x2080.
+TEMPERATURE_SUB = 7
+TEMPERATURE_KEY: ObjectKey = (DIAGNOSTICS_INDEX, TEMPERATURE_SUB)
 
 READING_KEYS: tuple[ObjectKey, ...] = tuple((READINGS_INDEX, sub) for sub in range(1, 7))
 STATUS_KEY: ObjectKey = (STATUS_INDEX, 0)
@@ -129,6 +140,10 @@ TPDO_COB_BASE = 0x180
 SEQUENCE_MODULUS = 2**32
 #: The SYNC COB-ID in 0x1005 is its low 11 bits (bit 30 = this node produces SYNC).
 _COB_ID_MASK = 0x7FF
+
+
+#: The bus arguments the driver sets itself (``bus_kwargs`` may not).
+_DRIVER_BUS_ARGUMENTS = frozenset({"interface", "channel", "bitrate", "receive_own_messages"})
 
 
 class ControlBits(IntFlag):
@@ -453,6 +468,9 @@ class CanOpenFtConfig:
         bus is injected).
     bitrate : int or None
         Bit rate of that bus (None: the interface's default or configuration).
+    bus_kwargs : mapping
+        Further keyword arguments of that interface (``host``, ``port`` of socketcand, ...),
+        copied into a read-only mapping.
     sync_period_s : float or None
         Period of the SYNC the driver produces; None expects another SYNC producer on the
         bus.
@@ -466,6 +484,9 @@ class CanOpenFtConfig:
     counter_rate_hz : int or None
         Rate of the sample counter if it is a clock (device time = counter / rate); None
         leaves ``device_time_ns`` unset.
+    temperature_period_s : float or None
+        Period of the SDO read of the temperature (0x2080 sub 7) that the readings carry;
+        None reads it never (readings then carry no temperature).
     options : DriverOptions
         Queue, silence and backoff settings of the receive thread.
     """
@@ -474,11 +495,13 @@ class CanOpenFtConfig:
     interface: str = "socketcan"
     channel: str = "can0"
     bitrate: int | None = None
+    bus_kwargs: Mapping[str, Any] = field(default_factory=dict)
     sync_period_s: float | None = 0.002
     configure_pdos: bool = True
     heartbeat_ms: int = 100
     sdo_timeout_s: float = 0.3
     counter_rate_hz: int | None = None
+    temperature_period_s: float | None = 1.0
     options: DriverOptions = field(default_factory=DriverOptions)
 
     def __post_init__(self) -> None:
@@ -489,6 +512,16 @@ class CanOpenFtConfig:
                 raise ConfigError(f"canopen_ft.{name} must be a non-empty string, got {value!r}")
         if self.bitrate is not None:
             _check_int("bitrate", self.bitrate, 1, 8_000_000)
+        if not isinstance(self.bus_kwargs, Mapping) or not all(
+            isinstance(k, str) for k in self.bus_kwargs
+        ):
+            raise ConfigError(
+                f"canopen_ft.bus_kwargs must map names to values, got {self.bus_kwargs!r}"
+            )
+        reserved = _DRIVER_BUS_ARGUMENTS & set(self.bus_kwargs)
+        if reserved:
+            raise ConfigError(f"canopen_ft.bus_kwargs may not set {', '.join(sorted(reserved))}")
+        object.__setattr__(self, "bus_kwargs", types.MappingProxyType(dict(self.bus_kwargs)))
         if self.sync_period_s is not None:
             _check_positive("sync_period_s", self.sync_period_s)
         if not isinstance(self.configure_pdos, bool):
@@ -499,6 +532,8 @@ class CanOpenFtConfig:
         _check_positive("sdo_timeout_s", self.sdo_timeout_s)
         if self.counter_rate_hz is not None:
             _check_int("counter_rate_hz", self.counter_rate_hz, 1, 10_000_000)
+        if self.temperature_period_s is not None:
+            _check_positive("temperature_period_s", self.temperature_period_s)
         if not isinstance(self.options, DriverOptions):
             raise ConfigError(f"canopen_ft.options must be DriverOptions, got {self.options!r}")
 
@@ -552,10 +587,24 @@ class CanOpenFtReading:
     wrench : ndarray, shape (6,)
         ``[Fx, Fy, Fz]`` in N, ``[Tx, Ty, Tz]`` in N*m, scaled with the node's own
         calibration (0x2040).
+    temp_c : float or None
+        The sensor temperature last read from 0x2080 sub 7 (deg C), None when it is not
+        read or the last read failed.
     """
 
     sample: FtSample
     wrench: FloatArray
+    temp_c: float | None = None
+
+    @property
+    def counts(self) -> tuple[int, ...]:
+        """Fx, Fy, Fz, Tx, Ty, Tz counts (0x6000 sub 1..6)."""
+        return self.sample.counts
+
+    @property
+    def status(self) -> int:
+        """The status code 0x6010."""
+        return self.sample.status
 
     @property
     def healthy(self) -> bool:
@@ -565,7 +614,12 @@ class CanOpenFtReading:
     @property
     def saturated(self) -> bool:
         """True when the sensing range was exceeded."""
-        return bool(self.sample.status & FtStatus.SENSING_RANGE_EXCEEDED)
+        return canopen_saturated(self.sample.status)
+
+
+def canopen_saturated(status: int) -> bool:
+    """Whether a status code 0x6010 has :attr:`FtStatus.SENSING_RANGE_EXCEEDED`."""
+    return bool(status & FtStatus.SENSING_RANGE_EXCEEDED)
 
 
 @dataclass(frozen=True, slots=True)
@@ -575,7 +629,9 @@ class CanOpenFtStats:
     ``complete_sets``, ``incomplete_sets``, ``stray_frames`` and ``syncs_seen`` count since
     the driver was created (over reconnects); ``nmt_state`` is the state of the last
     heartbeat (None before the first), ``heartbeat_age_s`` its age; ``boot_ups`` counts the
-    node's boot-up messages seen while open.
+    node's boot-up messages seen while open. ``temperature_c`` is what the readings carry
+    now (None: not read, or the last read failed); ``temperature_failures`` counts the
+    temperature reads that failed.
     """
 
     complete_sets: int
@@ -585,6 +641,8 @@ class CanOpenFtStats:
     nmt_state: str | None
     heartbeat_age_s: float | None
     boot_ups: int
+    temperature_c: float | None = None
+    temperature_failures: int = 0
 
 
 class _Frame(NamedTuple):
@@ -673,6 +731,11 @@ class CanOpenFtDriver(DriverBase[_Frame, CanOpenFtReading]):
         self._heartbeat_ns: int | None = None
         self._boot_ups = 0
         self._rebooted = False
+        #: The last temperature read (deg C), which every reading carries.
+        self._temp_c: float | None = None
+        self._temperature_failures = 0
+        self._temperature_stop = threading.Event()
+        self._temperature_thread: threading.Thread | None = None
 
     # --- what was read from the node ---------------------------------------------------
 
@@ -709,6 +772,8 @@ class CanOpenFtDriver(DriverBase[_Frame, CanOpenFtReading]):
             if heartbeat_ns is None
             else (time.monotonic_ns() - heartbeat_ns) / 1e9,
             boot_ups=self._boot_ups,
+            temperature_c=self._temp_c,
+            temperature_failures=self._temperature_failures,
         )
 
     # --- commands ----------------------------------------------------------------------
@@ -729,6 +794,41 @@ class CanOpenFtDriver(DriverBase[_Frame, CanOpenFtReading]):
         supply = self._read_int(DIAGNOSTICS_INDEX, 8)
         # T = 0x2080:07 * 0.01 degC, U = 0x2080:08 * 1 mV
         return DiagnosticReadings(gages, temperature / 100.0, supply / 1000.0)
+
+    def _read_temperature(self) -> None:
+        """Read 0x2080 sub 7 into what the readings carry; a failure leaves None."""
+        try:
+            centi_c = self._read_int(*TEMPERATURE_KEY)
+        except DriverError:
+            self._temp_c = None
+            self._temperature_failures += 1
+            return
+        self._temp_c = centi_c / 100.0  # T = 0x2080:07 * 0.01 degC
+
+    def _poll_temperature(self, stop: threading.Event, period_s: float) -> None:
+        while not stop.wait(period_s):
+            self._read_temperature()
+
+    def _start_temperature_polling(self) -> None:
+        period_s = self._config.temperature_period_s
+        if period_s is None:
+            return
+        self._read_temperature()
+        stop = threading.Event()
+        thread = threading.Thread(
+            target=self._poll_temperature,
+            args=(stop, period_s),
+            name=f"{self._name}-temperature",
+            daemon=True,
+        )
+        self._temperature_stop, self._temperature_thread = stop, thread
+        thread.start()
+
+    def _stop_temperature_polling(self) -> None:
+        self._temperature_stop.set()
+        thread, self._temperature_thread = self._temperature_thread, None
+        if thread is not None and thread is not threading.current_thread():
+            thread.join()
 
     # --- SDO -----------------------------------------------------------------------------
 
@@ -860,17 +960,15 @@ class CanOpenFtDriver(DriverBase[_Frame, CanOpenFtReading]):
         if bus is None:
             try:
                 # Own frames echoed: the driver sees the SYNCs it produces, in bus order.
-                if c.bitrate is None:
-                    bus = can.Bus(
-                        interface=c.interface, channel=c.channel, receive_own_messages=True
-                    )
-                else:
-                    bus = can.Bus(
-                        interface=c.interface,
-                        channel=c.channel,
-                        bitrate=c.bitrate,
-                        receive_own_messages=True,
-                    )
+                kwargs = dict(c.bus_kwargs)
+                if c.bitrate is not None:
+                    kwargs["bitrate"] = c.bitrate
+                bus = can.Bus(
+                    interface=c.interface,
+                    channel=c.channel,
+                    receive_own_messages=True,
+                    **kwargs,
+                )
             except (can.CanError, OSError) as err:
                 raise DriverError(f"{self._name}: cannot open the bus: {err}") from err
             self._owned_bus = bus
@@ -907,6 +1005,7 @@ class CanOpenFtDriver(DriverBase[_Frame, CanOpenFtReading]):
             sync = can.Message(arbitration_id=sync_cob_id, data=b"", is_extended_id=False)
             period_s = c.sync_period_s
             self._sync_task = self._request("SYNC start", lambda: bus.send_periodic(sync, period_s))
+        self._start_temperature_polling()
         self._expect_input_from_now()
 
     def _read_raw(self, timeout_s: float) -> _Frame | None:
@@ -937,9 +1036,11 @@ class CanOpenFtDriver(DriverBase[_Frame, CanOpenFtReading]):
         if sample is None:
             return ()
         wrench = counts_to_si(sample.counts, self.device_info.scaling)
-        return (Decoded(sample.sample_counter, CanOpenFtReading(sample, wrench)),)
+        return (Decoded(sample.sample_counter, CanOpenFtReading(sample, wrench, self._temp_c)),)
 
     def _close_transport(self) -> None:
+        # First, while the node is still there: a read in flight ends within the SDO timeout.
+        self._stop_temperature_polling()
         network, self._network = self._network, None
         node, self._node = self._node, None
         assembler, self._assembler = self._assembler, None

@@ -173,6 +173,16 @@ class NetFtReading:
     wrench: FloatArray
 
     @property
+    def counts(self) -> tuple[int, ...]:
+        """Fx, Fy, Fz, Tx, Ty, Tz counts as received."""
+        return self.record.counts
+
+    @property
+    def status(self) -> int:
+        """The RDT status word."""
+        return self.record.status
+
+    @property
     def healthy(self) -> bool:
         """True when the status word is 0 (any set bit is a latched fault)."""
         return self.record.status == 0
@@ -180,7 +190,17 @@ class NetFtReading:
     @property
     def saturated(self) -> bool:
         """True when the saturation bit is set (latched until the threshold latch is reset)."""
-        return self.record.status & _SATURATION_BIT != 0
+        return rdt_saturated(self.record.status)
+
+    @property
+    def temp_c(self) -> None:
+        """None: an RDT record carries no temperature."""
+        return None
+
+
+def rdt_saturated(status: int) -> bool:
+    """Whether an RDT status word has the saturation bit (:attr:`RdtStatus.SATURATION`)."""
+    return status & _SATURATION_BIT != 0
 
 
 def _http_get(host: str, port: int, path: str, timeout_s: float) -> bytes:

@@ -67,7 +67,7 @@ from ftbridge.drivers.netft_can_codec import (
     decode_request,
     encode_request,
 )
-from ftbridge.drivers.netft_codec import RdtScaling
+from ftbridge.drivers.netft_codec import RdtScaling, RdtStatus
 from ftbridge.errors import ConfigError
 
 FloatArray = NDArray[np.float64]
@@ -254,9 +254,43 @@ class NetFtCanReading:
     wrench: FloatArray
 
     @property
+    def counts(self) -> tuple[int, ...]:
+        """Fx, Fy, Fz, Tx, Ty, Tz counts as received."""
+        return self.sample.counts
+
+    @property
+    def status(self) -> int:
+        """The reply's status word (32 bits in long data, 16 in short data)."""
+        return self.sample.status
+
+    @property
     def healthy(self) -> bool:
         """True when the status word is 0."""
         return self.sample.status == 0
+
+    @property
+    def saturated(self) -> bool:
+        """True when the status word has the saturation bit (see :func:`can_saturated`)."""
+        return can_saturated(self.sample.status, self.sample.kind)
+
+    @property
+    def temp_c(self) -> None:
+        """None: neither data reply carries a temperature."""
+        return None
+
+
+#: The saturation bit of each reply's status word. The long reply carries the box's 32-bit
+#: status word, whose saturation bit is the RDT one (*unverified* on CAN); the short reply
+#: carries its upper 16 bits, so the same bit is 16 places lower.
+_CAN_SATURATION_BIT = {
+    ReplyKind.LONG: int(RdtStatus.SATURATION),
+    ReplyKind.SHORT: int(RdtStatus.SATURATION) >> 16,
+}
+
+
+def can_saturated(status: int, kind: ReplyKind = ReplyKind.LONG) -> bool:
+    """Whether the status word of a ``kind`` reply has the saturation bit."""
+    return status & _CAN_SATURATION_BIT[kind] != 0
 
 
 @dataclass(frozen=True, slots=True)

@@ -23,6 +23,8 @@ Device model
 - A write of 0x7010 sub 1 with :attr:`ControlBits.BIAS` set stores the current unbiased
   counts as the bias; with :attr:`ControlBits.CLEAR_BIAS` set (and no BIAS) it clears it.
 - Calibration (0x2040), identity (0x1018) and version (0x2090) come from the configuration.
+- The temperature 0x2080 sub 7 (0.01 deg C) is the :class:`TemperatureSource`'s at the
+  moment it is read, when one is given; otherwise the EDS default (25.00 deg C).
 
 Fault hooks for tests: :meth:`CanOpenFtEmulator.drop_next` (a TPDO produced but not sent:
 the driver sees an incomplete set), :meth:`CanOpenFtEmulator.fail_sdo` (SDO access to an
@@ -36,7 +38,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from types import TracebackType
-from typing import Self, cast
+from typing import Protocol, Self, cast
 
 import can
 import canopen
@@ -56,6 +58,7 @@ from ftbridge.drivers.canopen_ft import (
     STATUS_KEY,
     SYNC_COB_ID_INDEX,
     SYNCHRONOUS_TYPES,
+    TEMPERATURE_KEY,
     TORQUE_UNITS_SUB,
     VERSION_INDEX,
     ControlBits,
@@ -167,6 +170,14 @@ class _SensorNode(canopen.LocalNode):
         self._device.after_write(index, subindex, bytes(data))
 
 
+class TemperatureSource(Protocol):
+    """The emulated sensor's temperature (the virtual cell's world model implements it)."""
+
+    def temperature_at(self, t_s: float) -> float:
+        """The temperature (deg C) at host monotonic time ``t_s`` (s)."""
+        ...
+
+
 class CanOpenFtEmulator:
     """A CANopen F/T sensor on ``bus``: see the module docstring.
 
@@ -177,6 +188,8 @@ class CanOpenFtEmulator:
     bus : can.BusABC
         Owned by the caller (left open on close).
     config : CanOpenFtEmulatorConfig
+    temperature : TemperatureSource, optional
+        What 0x2080 sub 7 reports (by default the EDS's constant).
 
     Use as a context manager, or call :meth:`start` and :meth:`close`.
     """
@@ -186,9 +199,12 @@ class CanOpenFtEmulator:
         source: WrenchSource,
         bus: can.BusABC,
         config: CanOpenFtEmulatorConfig | None = None,
+        *,
+        temperature: TemperatureSource | None = None,
     ) -> None:
         self.config = config or CanOpenFtEmulatorConfig()
         self._source = source
+        self._temperature = temperature
         self._bus = bus
         # Re-entrant: a SYNC re-reads the PDO maps through the node, which asks live_value.
         self._lock = threading.RLock()
@@ -355,7 +371,10 @@ class CanOpenFtEmulator:
         raise canopen.SdoAbortedError(code)
 
     def live_value(self, key: ObjectKey) -> int | None:
-        """The last sample's value of a reading object, None for every other object."""
+        """The last sample's value of a reading object, the temperature now (0.01 deg C),
+        None for every other object."""
+        if key == TEMPERATURE_KEY and self._temperature is not None:
+            return round(100.0 * self._temperature.temperature_at(time.monotonic()))
         with self._lock:
             if key == STATUS_KEY:
                 return self._status

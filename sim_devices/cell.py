@@ -171,7 +171,9 @@ class VirtualCell:
         self.netft_can = NetFtCanEmulator(source, self._new_bus(channel), NetFtCanEmulatorConfig())
         self.netft_can.start()
         self._started.append(self.netft_can)
-        self.canopen = CanOpenFtEmulator(source, self._new_bus(channel), CanOpenFtEmulatorConfig())
+        self.canopen = CanOpenFtEmulator(
+            source, self._new_bus(channel), CanOpenFtEmulatorConfig(), temperature=source
+        )
         self.canopen.start()
         self._started.append(self.canopen)
         self.socketcand = SocketcandServer(

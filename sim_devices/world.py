@@ -658,3 +658,7 @@ class MonotonicWrenchSource:
     def wrench_at(self, t_s: float) -> tuple[FloatArray, bool]:
         """:meth:`World.measured_wrench` at the world time of host time ``t_s``."""
         return self._world.measured_wrench(self._world.to_world_time(t_s))
+
+    def temperature_at(self, t_s: float) -> float:
+        """:meth:`World.temperature_c` at the world time of host time ``t_s``."""
+        return self._world.temperature_c(self._world.to_world_time(t_s))

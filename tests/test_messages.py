@@ -555,19 +555,17 @@ WRENCH = np.array([1.5, -2.5, 3.5, 0.04, 0.05, -0.06])
     [
         NetFtReading(RdtRecord(7, 1234, 0x8000_0000, COUNTS), WRENCH),
         NetFtCanReading(NetFtCanSample(ReplyKind.LONG, COUNTS, 0x8000_0000, 1234), WRENCH),
-        CanOpenFtReading(FtSample(COUNTS, 0x8000_0000, 1234), WRENCH),
+        CanOpenFtReading(FtSample(COUNTS, 0x8000_0000, 1234), WRENCH, temp_c=31.5),
     ],
     ids=["netft", "netft_can", "canopen"],
 )
 def test_force_torque_input_from_each_ft_driver(
     payload: NetFtReading | NetFtCanReading | CanOpenFtReading,
 ) -> None:
-    stamped: Stamped[Any] = Stamped(
-        host_ns=10**12, sequence=1234, device_time_ns=5 * 10**9, payload=payload
-    )
-    record = force_torque_input(stamped, temp_c=31.5)
+    stamped = Stamped(host_ns=10**12, sequence=1234, device_time_ns=5 * 10**9, payload=payload)
+    record = force_torque_input(stamped)
     assert record == ForceTorqueInput(
-        10**12, 1234, 5 * 10**9, tuple(WRENCH.tolist()), COUNTS, 0x8000_0000, 31.5
+        10**12, 1234, 5 * 10**9, tuple(WRENCH.tolist()), COUNTS, 0x8000_0000, payload.temp_c
     )
 
 
