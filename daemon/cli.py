@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
+from ftbridge import __version__
 from ftbridge.daemon.analyze_command import run_analyze
 from ftbridge.daemon.bench_command import BenchOptions, run_bench
 from ftbridge.daemon.calibrate_command import CalibrateOptions, commanded_scenario, run_calibrate
@@ -38,10 +39,17 @@ from ftbridge.sim_devices.scenario import load_scenario
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every ``ftbridge`` sub-command."""
-    parser = argparse.ArgumentParser(prog="ftbridge", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="ftbridge",
+        description="A force/torque bridge for a robot cell: the daemon (run), the virtual "
+        "cell (sim), the demo, and the tools for recordings, datasets and calibration.",
+    )
+    parser.add_argument("--version", action="version", version=f"ftbridge {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     identify = sub.add_parser(
-        "identify", help="identify payload and frames from a dataset folder (DATASET.md)"
+        "identify",
+        help="identify payload and frames from a dataset folder (ft.csv, tracker.csv and/or "
+        "robot.csv, meta.toml)",
     )
     identify.add_argument("directory", type=Path, help="the session folder (ft.csv, ...)")
     identify.add_argument("--json", type=Path, help="write the report to this JSON file")
@@ -107,11 +115,13 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--out", type=Path, help="write inputs and outputs to this new MCAP")
     rep.add_argument("--publish", action="store_true", help="publish the outputs on zenoh")
     rep.add_argument("--listen", help="zenoh listen endpoint with --publish")
-    exp = sub.add_parser("export", help="a recording -> the DATASET.md folder layout")
+    exp = sub.add_parser("export", help="a recording -> a dataset folder (ft.csv, ...)")
     exp.add_argument("recording", type=Path)
     exp.add_argument("directory", type=Path)
     exp.add_argument("--calibration", type=Path, help="write meta.toml from this calibration")
-    imp = sub.add_parser("import", help="a DATASET.md folder -> a recording of its inputs")
+    imp = sub.add_parser(
+        "import", help="a dataset folder (ft.csv, ...) -> a recording of its inputs"
+    )
     imp.add_argument("directory", type=Path)
     imp.add_argument("recording", type=Path)
     imp.add_argument("--lenient", action="store_true", help="skip and count bad rows")

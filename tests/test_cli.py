@@ -1,11 +1,13 @@
 """The command line: each command is callable in-process and fails with a clear message."""
 
+import argparse
 import re
 from pathlib import Path
 
 import pytest
 
-from ftbridge.daemon.cli import main
+from ftbridge import __version__
+from ftbridge.daemon.cli import build_parser, main
 
 
 def test_filter_info_reports_the_trade_off(capsys: pytest.CaptureFixture[str]) -> None:
@@ -52,3 +54,20 @@ def test_demo_refuses_bad_options_before_starting_anything(
 ) -> None:
     assert main(["demo", "--duration", "-1"]) == 1
     assert "--duration: expected seconds > 0" in capsys.readouterr().err
+
+
+def test_version_answers(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exited:
+        main(["--version"])
+    assert exited.value.code == 0
+    assert capsys.readouterr().out == f"ftbridge {__version__}\n"
+
+
+def test_no_help_text_names_a_document_an_installed_package_lacks() -> None:
+    # The wheel holds neither the team's design notes nor the repository's docs/ folder.
+    documents = r"\b(?:DATASET|PROTOCOLS|ARCHITECTURE|STYLE)\.md|shared/design|docs/"
+    parser = build_parser()
+    (commands,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    texts = [parser.format_help(), *(p.format_help() for p in commands.choices.values())]
+    named = [m for text in texts for m in re.findall(documents, text)]
+    assert not named, named
