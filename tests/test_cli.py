@@ -64,8 +64,9 @@ def test_version_answers(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_no_help_text_names_a_document_an_installed_package_lacks() -> None:
-    # The wheel holds neither the team's design notes nor the repository's docs/ folder.
-    documents = r"\b(?:DATASET|PROTOCOLS|ARCHITECTURE|STYLE)\.md|shared/design|docs/"
+    # A wheel holds no documents: neither the repository's docs/ folder nor the files
+    # outside the repository that these names stood for before it had one.
+    documents = r"\b(?:DATASET|PROTOCOLS|ARCHITECTURE)\.md|\.\./|docs/"
     parser = build_parser()
     (commands,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
     texts = [parser.format_help(), *(p.format_help() for p in commands.choices.values())]
