@@ -9,7 +9,7 @@
   the best of ``--repeats`` runs, in this process, data generation excluded.
 - Hand-eye: :func:`~ftbridge.estimator.global_model.solve_global_model` on 10 ... 1000
   static poses (closed-form AX=XB and robot-world start, then the joint refinement).
-- ``analyze``: the ``ftbridge analyze DIR`` command on the same sessions written as DATASET.md
+- ``analyze``: the ``ftbridge analyze DIR`` command on the same sessions written as docs/dataset.md
   folders, timed as a process, when the installed ``ftbridge`` has that command; otherwise
   the result says it is not available (no number is made up).
 

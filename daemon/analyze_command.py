@@ -1,8 +1,8 @@
 """``ftbridge analyze FIT [--apply CHECK] --report report.json [--compensated out.csv]
 [--plots DIR] [--markdown report.md] [--calibration calibration.json]``: the residual
-analysis of DATASET.md, and a calibration file whose effects the daemon applies online.
+analysis of docs/dataset.md, and a calibration file whose effects the daemon applies online.
 
-FIT and CHECK are dataset folders (DATASET.md) or MCAP recordings (a file, or a folder of
+FIT and CHECK are dataset folders (docs/dataset.md) or MCAP recordings (a file, or a folder of
 them); a recording is exported to a temporary dataset folder first, through the same
 code as ``ftbridge export``.
 """

@@ -240,7 +240,7 @@ class CellStreams:
         )
 
     def dataset(self, A_T_S: FloatArray) -> Dataset:
-        """Everything received, as a DATASET.md session (times since the start)."""
+        """Everything received, as a docs/dataset.md session (times since the start)."""
         t_ft, w = _ascending(self.ft)
         ft = ForceTorqueTable(t_ft, w)
         tables = []
@@ -253,7 +253,7 @@ class CellStreams:
 
 def _ascending(series: _Series) -> tuple[FloatArray, FloatArray]:
     """A series with samples of a repeated host stamp left out (one read delivered
-    several; DATASET.md times must ascend strictly)."""
+    several; docs/dataset.md times must ascend strictly)."""
     t = np.asarray(series.t)
     keep = np.concatenate([[True], np.diff(t) > 0])
     return t[keep], np.stack(series.values)[keep]

@@ -16,7 +16,7 @@ Layout::
      "effects": {"time_offset": {"offset_s": 0.01}, "bias_drift": {"rate": [6 values],
                  "per": "s"}, ...}}
 
-``effects`` holds what ``ftbridge analyze --calibration`` found (DATASET.md names and
+``effects`` holds what ``ftbridge analyze --calibration`` found (docs/dataset.md names and
 parameters, see :mod:`ftbridge.estimator.effect_compensator`); a file without it, or with
 an empty one, is the paper's model alone.
 

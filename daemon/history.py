@@ -3,7 +3,7 @@
 The pipeline appends every raw F/T sample and every tracker and robot pose, each on its
 stream's clock model (the time base the pose sync uses), to bounded rings: appending is a
 tuple into a ``deque``, a fraction of a microsecond, and nothing is converted until the
-service asks. :func:`history_dataset` then turns a snapshot into a DATASET.md
+service asks. :func:`history_dataset` then turns a snapshot into a docs/dataset.md
 :class:`~ftbridge.estimator.dataset.Dataset` whose ``t`` is UTC seconds, the clock the
 published samples carry (``utc_ns``), so the windows a client names and the windows a
 report lists are on the clock the client sees.

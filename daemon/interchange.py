@@ -1,4 +1,4 @@
-"""Recordings to and from the DATASET.md layout: ``ftbridge export`` and ``ftbridge import``.
+"""Recordings to and from the docs/dataset.md layout: ``ftbridge export`` and ``ftbridge import``.
 
 :func:`export_recording` turns the input topics of an MCAP recording into a session folder::
 
@@ -361,7 +361,7 @@ def _pose_table(rows: _StreamRows, left_out: dict[str, int]) -> PoseTable | None
 def export_recording(
     recording: Path | Sequence[Path], directory: Path, *, calibration: Calibration | None = None
 ) -> ExportSummary:
-    """Write a recording's inputs as a DATASET.md session folder.
+    """Write a recording's inputs as a docs/dataset.md session folder.
 
     Parameters
     ----------
@@ -568,7 +568,7 @@ def _robot_stream(table: PoseTable, host_ns: IntArray) -> _ImportStream:
 def import_dataset(
     directory: Path, recording: Path, *, on_bad_row: OnBadRow = "raise"
 ) -> ImportSummary:
-    """Write a DATASET.md session folder as an MCAP recording of the daemon's input topics.
+    """Write a docs/dataset.md session folder as an MCAP recording of the daemon's input topics.
 
     Parameters
     ----------

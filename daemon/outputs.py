@@ -1,6 +1,6 @@
 """The daemon's zenoh interface: publishers, service queryables and the liveliness token.
 
-Key expressions (ARCHITECTURE.md), under ``ftbridge/<cell>/``:
+Key expressions (docs/architecture.md), under ``ftbridge/<cell>/``:
 
 | key | kind |
 |---|---|

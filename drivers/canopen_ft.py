@@ -2,7 +2,7 @@
 
 The object dictionary is shipped as ``ftsensor.eds`` next to this module (CiA 306, read
 with :func:`canopen.import_od`). It follows the CoE dictionary of ATI's EtherCAT F/T
-(PROTOCOLS.md section 3); what no vendor document fixes is marked *unverified* and kept
+(docs/protocols.md, CANopen); what no vendor document fixes is marked *unverified* and kept
 configurable:
 
 =========  ====================================================================

@@ -2,7 +2,7 @@
 
 Pure functions over bytes (no sockets, no clocks); the only module that touches the
 protobuf classes of :mod:`ftbridge.drivers.egm_pb2`, so the driver and the emulator above it
-see plain dataclasses. The schema is ``proto/egm.proto`` (PROTOCOLS.md section 5).
+see plain dataclasses. The schema is ``proto/egm.proto`` (docs/protocols.md, ABB EGM).
 
 Units, wire -> dataclass
 ------------------------

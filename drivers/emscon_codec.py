@@ -130,7 +130,7 @@ PROBE_MEAS_VALUE_T = struct.Struct("<5i24d")
 MAX_PACKET_SIZE = 4 * 1024 * 1024
 
 #: ``lTime2`` ticks per ``lTime1`` tick: *unverified* (the header leaves both fields
-#: undocumented; seconds and microseconds per the project's protocol notes).
+#: undocumented; seconds and microseconds per docs/protocols.md).
 TIME2_TICKS_PER_TIME1 = 1_000_000
 
 # ---------------------------------------------------------------------------------------

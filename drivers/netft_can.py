@@ -4,7 +4,7 @@ The driver polls the sensor: it sends the long-data (or short-data) request to t
 at ``poll_rate_hz``, puts the reply frames together with the codec's
 :class:`~ftbridge.drivers.netft_can_codec.Reassembler`, scales the counts and hands each
 sample to the pipeline as a :class:`~ftbridge.drivers.base.Stamped`
-:class:`NetFtCanReading` (PROTOCOLS.md section 2).
+:class:`NetFtCanReading` (docs/protocols.md, Net F/T over CAN).
 
 - Transport: any python-can interface (``socketcan``, ``pcan``, ``kvaser``, ``slcan``,
   ``socketcand``, ``virtual``, ...) opened from a :class:`CanBusConfig`, or a bus lent by

@@ -1,8 +1,8 @@
 """ATI Net F/T over CAN: request and reply frames, reply reassembly, count scaling.
 
 Pure code over ``(arbitration id, data bytes)`` pairs (:class:`CanFrame`), independent of
-python-can, shared by the driver and the emulator (PROTOCOLS.md section 2). All values are
-little-endian two's complement. With ``b`` the base ID set on the device:
+python-can, shared by the driver and the emulator (docs/protocols.md, Net F/T over CAN). All
+values are little-endian two's complement. With ``b`` the base ID set on the device:
 
 ==========  =====  ==================================================================
 ID          DLC    data

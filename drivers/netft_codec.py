@@ -5,7 +5,7 @@ socket or a clock: the driver (:mod:`ftbridge.drivers.netft`) and the device emu
 (:mod:`ftbridge.sim_devices.netft_emulator`) share this module. Every decoding failure
 raises :class:`NetFtCodecError`, and nothing else, whatever the input.
 
-Wire layouts (all big-endian, PROTOCOLS.md section 1)::
+Wire layouts (all big-endian, docs/protocols.md, Net F/T over Ethernet)::
 
     RDT request    >HHI        command_header = 0x1234, command, sample_count (0 = forever)
     RDT record     >IIIiiiiii  rdt_sequence, ft_sequence, status, Fx Fy Fz Tx Ty Tz counts
@@ -93,7 +93,7 @@ class RdtStatus(IntFlag):
     """Bits of the RDT status word (0 = healthy; bits stay latched on the device).
 
     Bit 31 is documented as the error summary. The saturation bit is this package's
-    assignment (the exact bit table is *unverified*, PROTOCOLS.md); the emulator sets both
+    assignment (the exact bit table is *unverified*, docs/protocols.md); the emulator sets both
     when a reading saturates, and drivers should treat any non-zero status as unhealthy.
     """
 

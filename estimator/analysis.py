@@ -72,7 +72,7 @@ POSE_QUADRATIC = "pose: quadratic terms of the gravity direction in the sensor f
 
 @dataclass(frozen=True)
 class ErrorMetric:
-    """DATASET.md's error: window means of the compensated wrench against zero."""
+    """docs/dataset.md's error: window means of the compensated wrench against zero."""
 
     force_rms: float
     force_max: float
@@ -109,7 +109,7 @@ class FoundEffect:
     ----------
     name : str
     params, std : dict
-        DATASET.md's parameters of the final joint fit, and their one-sigma errors.
+        docs/dataset.md's parameters of the final joint fit, and their one-sigma errors.
     cv_gain : float
         Relative drop of the blocked cross-validated RMS when it was added.
     delta_bic : float
@@ -134,7 +134,7 @@ class FoundEffect:
         )
 
     def to_dict(self) -> dict[str, object]:
-        """DATASET.md's ``effects`` item, with the standard errors and scores."""
+        """docs/dataset.md's ``effects`` item, with the standard errors and scores."""
         return {
             "name": self.name,
             "params": self.params,
@@ -158,7 +158,7 @@ class Stage:
 
 @dataclass(frozen=True)
 class Analysis:
-    """Everything ``analyze`` found; :meth:`report` is DATASET.md's ``report.json``."""
+    """Everything ``analyze`` found; :meth:`report` is docs/dataset.md's ``report.json``."""
 
     stages: list[Stage]
     effects: list[FoundEffect]
@@ -207,7 +207,7 @@ class Analysis:
         return out
 
     def report(self) -> dict[str, object]:
-        """The JSON report of DATASET.md, with more detail under extra keys."""
+        """The JSON report of docs/dataset.md, with more detail under extra keys."""
         model = self.final_model
         base = self.baseline.fit.model
         return {
@@ -518,7 +518,7 @@ def analyze(
     min_gain: float = MIN_GAIN,
     progress: Callable[[str], None] | None = None,
 ) -> Analysis:
-    """Baseline, residual diagnosis, refit and evaluation of one session (DATASET.md).
+    """Baseline, residual diagnosis, refit and evaluation of one session (docs/dataset.md).
 
     Parameters
     ----------

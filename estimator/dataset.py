@@ -1,4 +1,4 @@
-"""Read and write the dataset interchange layout of DATASET.md: one folder per session.
+"""Read and write the dataset interchange layout of docs/dataset.md: one folder per session.
 
 ========================  =====================================================================
 file                      columns
@@ -654,7 +654,7 @@ def _format_meta(meta: Meta) -> str:
 
 
 def read_dataset(path: str | os.PathLike[str], *, on_bad_row: OnBadRow = "raise") -> Dataset:
-    """Read a session folder in the DATASET.md layout.
+    """Read a session folder in the docs/dataset.md layout.
 
     Parameters
     ----------
@@ -720,7 +720,7 @@ def _write_pose(path: Path, table: PoseTable) -> None:
 
 
 def write_dataset(dataset: Dataset, path: str | os.PathLike[str]) -> None:
-    """Write ``dataset`` as a session folder in the DATASET.md layout.
+    """Write ``dataset`` as a session folder in the docs/dataset.md layout.
 
     The folder is created if needed. The layout's files in it (``ft.csv``, ``tracker.csv``,
     ``robot.csv``, ``meta.toml``) are replaced, and a pose file the dataset does not have is

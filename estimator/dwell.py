@@ -1,7 +1,7 @@
 """Static poses from a dataset: dwell windows in continuous streams, or a static-pose table.
 
 The gravity identification works on static poses: at each one, the mean wrench and the mean
-pose of every stream. Datasets come in two layouts (DATASET.md):
+pose of every stream. Datasets come in two layouts (docs/dataset.md):
 
 - continuous streams in which the robot dwells at each pose for a few seconds and then moves:
   :func:`find_dwell_windows` finds the stationary spans of a pose stream and

@@ -1,6 +1,6 @@
 """Online compensation with the effects ``ftbridge analyze`` found.
 
-The calibration file's ``effects`` object holds, by DATASET.md name, what the analysis
+The calibration file's ``effects`` object holds, by docs/dataset.md name, what the analysis
 fitted; :class:`EffectParams` validates it, :class:`EffectCompensator` applies it per sample
 on top of the paper's model (:mod:`ftbridge.estimator.compensator`)::
 

@@ -2,7 +2,7 @@
 
 Frames as in :mod:`ftbridge.estimator.frames`; P is the pose frame (tracker, or robot base
 for a robot-only session), S the sensor. The model of the reading at force time ``t`` is
-the paper's, extended by the effects of DATASET.md, each with its own parameters::
+the paper's, extended by the effects of docs/dataset.md, each with its own parameters::
 
     d(t)   = R_P_S(t + offset_s)^T u                     gravity direction in S
     F_L    = G d - m a_c,   a_c = a_S + alpha x c + w x (w x c)        (inertial)
@@ -17,7 +17,7 @@ can reveal, ``dK = dC [I; S(c)]`` (``sensor_gain``). Without an effect its terms
 the baseline is the paper's model ``F = G d + F0``, ``M = c x G d + M0``.
 
 Everything is evaluated on 50 ms window means of the F/T stream (:class:`WindowData`): the
-metric of DATASET.md, a thousand-fold less data than the raw rate, and a mean over a
+metric of docs/dataset.md, a thousand-fold less data than the raw rate, and a mean over a
 window is the model at the window's mean time to second order in the motion.
 """
 
@@ -40,7 +40,7 @@ FloatArray = NDArray[np.float64]
 
 #: The window of the error metric and of the analysis (s).
 WINDOW_S = 0.05
-#: The effects of the library, in DATASET.md's names.
+#: The effects of the library, in docs/dataset.md's names.
 EFFECT_NAMES = ("time_offset", "bias_drift", "inertial", "gravity_tilt", "sensor_gain", "creep")
 #: A window needs at least this fraction of the F/T rows its length implies.
 _MIN_WINDOW_FILL = 0.5
@@ -550,7 +550,7 @@ class EffectModel:
     # Reporting --------------------------------------------------------------------------
 
     def effect_params(self, name: str) -> dict[str, object]:
-        """DATASET.md's parameters of effect ``name`` (SI units)."""
+        """docs/dataset.md's parameters of effect ``name`` (SI units)."""
         if name == "time_offset":
             return {"offset_s": self.offset_s}
         if name == "bias_drift":

@@ -30,7 +30,7 @@ FloatArray = NDArray[np.float64]
 
 
 def transform_to_dict(A: FloatArray) -> dict[str, list[float]]:
-    """The DATASET.md form of a transform: ``{"xyz": [...], "quat_wxyz": [...]}``."""
+    """The docs/dataset.md form of a transform: ``{"xyz": [...], "quat_wxyz": [...]}``."""
     xyz, q = pose_to_xyz_quat(A)
     return {"xyz": xyz.tolist(), "quat_wxyz": q.tolist()}
 
@@ -69,7 +69,7 @@ class Identification:
     assumptions: tuple[str, ...]
 
     def report(self, dataset: Dataset) -> dict[str, object]:
-        """The JSON report: DATASET.md's ``payload`` and ``frames``, and the details."""
+        """The JSON report: docs/dataset.md's ``payload`` and ``frames``, and the details."""
         frames: dict[str, object] = {
             "flange_to_sensor": transform_to_dict(self.A_F_S),
             "tracker_to_base": None,

@@ -73,7 +73,7 @@ class PayloadParams:
         return self.weight_N * self.gravity_dir
 
     def to_dict(self) -> dict[str, object]:
-        """The DATASET.md report form: ``weight_N``, ``cog_m``, ``F0_N``, ``M0_Nm``, and
+        """The docs/dataset.md report form: ``weight_N``, ``cog_m``, ``F0_N``, ``M0_Nm``, and
         ``gravity_dir``."""
         return {
             "weight_N": self.weight_N,

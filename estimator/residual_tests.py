@@ -93,7 +93,7 @@ class Correlate:
     explained: FloatArray
 
     def to_dict(self) -> dict[str, object]:
-        """DATASET.md's ``unexplained`` item, with the explained RMS per channel."""
+        """docs/dataset.md's ``unexplained`` item, with the explained RMS per channel."""
         return {
             "correlates_with": self.correlates_with,
             "strength": self.strength,

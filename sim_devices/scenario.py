@@ -31,7 +31,7 @@ Sections (units in the key names; defaults in the dataclasses):
     switchable effects, each with ``enabled = false`` by default: ``time_offset``,
     ``bias_drift``, ``sensor_gain``, ``gravity_tilt`` (tracker levelling error), ``creep``,
     ``cable``, ``dropouts``, ``contact``. Their names and parameters follow the effect
-    library of DATASET.md where it has them.
+    library of docs/dataset.md where it has them.
 
 Poses are written as in :mod:`ftbridge.sim_devices.fields`. ``trajectory.frame`` says what
 the trajectory's poses are: ``"flange_in_base"`` (``A_B_F``, as a robot program gives them)
@@ -520,7 +520,7 @@ class TimeOffset:
     """``[effects.time_offset]``: pose time stamps late against the force stream.
 
     A pose stamped ``t`` was taken at ``t - tracker_s`` (tracker) or ``t - robot_s``
-    (robot). Positive: the pose stream's stamps are late, as DATASET.md's ``offset_s``.
+    (robot). Positive: the pose stream's stamps are late, as docs/dataset.md's ``offset_s``.
     """
 
     enabled: bool = False

@@ -569,7 +569,7 @@ class World:
         tracker_rate_hz: float | None = 250.0,
         robot_rate_hz: float | None = 250.0,
     ) -> Dataset:
-        """Sample the streams as the devices would, into a DATASET.md :class:`Dataset`.
+        """Sample the streams as the devices would, into a docs/dataset.md :class:`Dataset`.
 
         Stream ``s`` has rows at ``start_s + n / rate_s`` before ``end_s``, stamped on the
         world clock; F/T rows (with ``temp_c``) are left out during dropouts, tracker rows

@@ -413,7 +413,7 @@ def test_corrupted_datagrams_raise_only_the_codec_error(
 
 # --- the schema and its generated code -------------------------------------------------
 
-# Field numbers and types from PROTOCOLS.md section 5 (descriptor.proto type codes:
+# Field numbers and types from docs/protocols.md, ABB EGM (descriptor.proto type codes:
 # 1 double, 4 uint64, 8 bool, 11 message, 12 bytes, 13 uint32, 14 enum).
 EXPECTED_FIELDS = {
     "EgmHeader": {"seqno": (1, 13), "tm": (2, 13), "mtype": (3, 14)},

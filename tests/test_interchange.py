@@ -1,4 +1,4 @@
-"""Recordings to and from the DATASET.md layout, on real MCAP files and folders in tmp_path."""
+"""Recordings to and from the docs/dataset.md layout, on real MCAP files and folders in tmp_path."""
 
 from __future__ import annotations
 

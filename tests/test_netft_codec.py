@@ -47,7 +47,7 @@ from ftbridge.errors import FtBridgeError
 
 deterministic = settings(derandomize=True, deadline=None, max_examples=200)
 
-# --- golden bytes, written out from PROTOCOLS.md section 1 ---------------------------------
+# --- golden bytes, written out from docs/protocols.md, Net F/T over Ethernet --------------
 
 GOLDEN_REQUESTS = [
     (RdtRequest(RdtCommand.STOP, 0), b"\x12\x34\x00\x00\x00\x00\x00\x00"),
