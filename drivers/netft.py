@@ -190,7 +190,7 @@ class NetFtReading:
     @property
     def saturated(self) -> bool:
         """True when the saturation bit is set (latched until the threshold latch is reset)."""
-        return rdt_saturated(self.record.status)
+        return self.record.status & _SATURATION_BIT != 0  # as rdt_saturated, one call less
 
     @property
     def temp_c(self) -> None:
