@@ -182,6 +182,16 @@ class NetFtReading:
     wrench: FloatArray
 
     @property
+    def counts(self) -> tuple[int, ...]:
+        """Fx, Fy, Fz, Tx, Ty, Tz counts as received."""
+        return self.record.counts
+
+    @property
+    def status(self) -> int:
+        """The RDT status word."""
+        return self.record.status
+
+    @property
     def healthy(self) -> bool:
         """True when the status word is 0 (any set bit is a latched fault)."""
         return self.record.status == 0
@@ -189,7 +199,17 @@ class NetFtReading:
     @property
     def saturated(self) -> bool:
         """True when bit 17 is set: a transducer gauge saturated, or an A/D error."""
-        return self.record.status & _SATURATION_BIT != 0
+        return self.record.status & _SATURATION_BIT != 0  # as rdt_saturated, one call less
+
+    @property
+    def temp_c(self) -> None:
+        """None: an RDT record carries no temperature."""
+        return None
+
+
+def rdt_saturated(status: int) -> bool:
+    """Whether an RDT status word has the saturation bit (:attr:`RdtStatus.SATURATION`)."""
+    return status & _SATURATION_BIT != 0
 
     @property
     def monitor_condition(self) -> bool:

@@ -5,7 +5,7 @@ socket or a clock: the driver (:mod:`ftbridge.drivers.netft`) and the device emu
 (:mod:`ftbridge.sim_devices.netft_emulator`) share this module. Every decoding failure
 raises :class:`NetFtCodecError`, and nothing else, whatever the input.
 
-Wire layouts (all big-endian, PROTOCOLS.md section 1)::
+Wire layouts (all big-endian, docs/protocols.md, Net F/T over Ethernet)::
 
     RDT request    >HHI        command_header = 0x1234, command, sample_count (0 = forever)
     extended       >HHIIH      the same with the command's high bit set, then the IPv4 address

@@ -611,7 +611,7 @@ class World:
         tracker_rate_hz: float | None = 250.0,
         robot_rate_hz: float | None = 250.0,
     ) -> Dataset:
-        """Sample the streams as the devices would, into a DATASET.md :class:`Dataset`.
+        """Sample the streams as the devices would, into a docs/dataset.md :class:`Dataset`.
 
         Stream ``s`` has rows at ``start_s + n / rate_s`` before ``end_s``, stamped on the
         world clock; F/T rows (with ``temp_c``) are left out during dropouts, tracker rows
@@ -700,3 +700,7 @@ class MonotonicWrenchSource:
     def wrench_at(self, t_s: float) -> tuple[FloatArray, bool]:
         """:meth:`World.measured_wrench` at the world time of host time ``t_s``."""
         return self._world.measured_wrench(self._world.to_world_time(t_s))
+
+    def temperature_at(self, t_s: float) -> float:
+        """:meth:`World.temperature_c` at the world time of host time ``t_s``."""
+        return self._world.temperature_c(self._world.to_world_time(t_s))
