@@ -1,8 +1,24 @@
-"""ABB EGM codec: ``EgmRobot`` and ``EgmSensor`` datagrams to and from frozen dataclasses.
+"""ABB EGM codec: ``EgmRobot``, ``EgmSensor`` and ``EgmSensorPathCorr`` datagrams to and
+from frozen dataclasses.
 
 Pure functions over bytes (no sockets, no clocks); the only module that touches the
 protobuf classes of :mod:`ftbridge.drivers.egm_pb2`, so the driver and the emulator above it
-see plain dataclasses. The schema is ``proto/egm.proto`` (PROTOCOLS.md section 5).
+see plain dataclasses. The schema is ``proto/egm.proto``; docs/egm.md says what each side
+models.
+
+What is required
+----------------
+Every field of ABB's egm.proto outside ``EgmCartesian``, ``EgmQuaternion``, ``EgmEuler``,
+``EgmClock`` and ``EgmPathCorr`` is optional, and senders leave fields out:
+
+- ``EgmRobot`` (controller -> PC) must carry ``header.seqno``, ``header.tm`` and
+  ``feedBack.cartesian``: a controller always sends them, and the driver cannot place or
+  sequence a sample without them. Everything else may be absent, the newer fields
+  (``utilizationRate``, ``moveIndex``, ``CollisionInfo``, ``RAPIDfromRobot``) included.
+- ``EgmSensor`` and ``EgmSensorPathCorr`` (PC -> controller) need no header field at all
+  (third-party clients send ``seqno`` and ``mtype`` but no ``tm``): absent ones decode as
+  ``None`` / ``MessageType.UNDEFINED``. An ``EgmSensor`` may carry a pose, joints, both or
+  neither; what a controller makes of that is the emulator's business.
 
 Units, wire -> dataclass
 ------------------------
@@ -138,6 +154,45 @@ class MeasuredForce:
 
 
 @dataclass(frozen=True)
+class CollisionInfo:
+    """``EgmRobot.CollisionInfo`` (newer RobotWare).
+
+    Attributes
+    ----------
+    triggered : bool or None
+        ``collsionTriggered`` (ABB's spelling), None when not sent.
+    quota : tuple of float
+        ``collDetQuota``, one value per axis as the controller sends them.
+    """
+
+    triggered: bool | None
+    quota: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        _finite(self.quota, "CollisionInfo.collDetQuota")
+
+
+@dataclass(frozen=True)
+class RapidData:
+    """``EgmRAPIDdata``: what RAPID and the sensor exchange (``RAPIDfromRobot``,
+    ``RAPIDtoRobot``; newer RobotWare).
+
+    Attributes
+    ----------
+    digital : bool or None
+        ``digVal``, None when not sent.
+    numbers : tuple of float
+        ``dnum``.
+    """
+
+    digital: bool | None
+    numbers: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        _finite(self.numbers, "EgmRAPIDdata.dnum")
+
+
+@dataclass(frozen=True)
 class EgmRobotMessage:
     """One decoded ``EgmRobot`` datagram (controller -> PC).
 
@@ -164,6 +219,20 @@ class EgmRobotMessage:
         ``mciConvergenceMet``; ``False`` when not sent.
     measured_force : MeasuredForce or None
         ``measuredForce``, when sent.
+    planned_joints_deg : tuple of float
+        ``planned.joints``; empty when not sent.
+    external_joints_deg : tuple of float
+        ``feedBack.externalJoints`` (degrees, or mm for linear axes); empty when not sent.
+    test_signals : tuple of float
+        ``testSignals.signals``; empty when not sent.
+    utilization_rate : float or None
+        ``utilizationRate`` as the controller sends it, when sent.
+    move_index : int or None
+        ``moveIndex`` (uint32), when sent.
+    collision_info : CollisionInfo or None
+        ``CollisionInfo``, when sent.
+    rapid_from_robot : RapidData or None
+        ``RAPIDfromRobot``, when sent.
     """
 
     seqno: int
@@ -178,11 +247,23 @@ class EgmRobotMessage:
     rapid_exec_state: RapidExecState = RapidExecState.UNDEFINED
     mci_convergence_met: bool = False
     measured_force: MeasuredForce | None = None
+    planned_joints_deg: tuple[float, ...] = ()
+    external_joints_deg: tuple[float, ...] = ()
+    test_signals: tuple[float, ...] = ()
+    utilization_rate: float | None = None
+    move_index: int | None = None
+    collision_info: CollisionInfo | None = None
+    rapid_from_robot: RapidData | None = None
 
     def __post_init__(self) -> None:
         _check_uint32(self.seqno, "seqno")
         _check_uint32(self.tm_ms, "tm_ms")
-        _finite(self.joints_deg, "joints_deg")
+        for name in ("joints_deg", "planned_joints_deg", "external_joints_deg", "test_signals"):
+            _finite(getattr(self, name), name)
+        if self.utilization_rate is not None:
+            _finite((self.utilization_rate,), "utilization_rate")
+        if self.move_index is not None:
+            _check_uint32(self.move_index, "move_index")
         time_us = self.feedback_time_us
         if time_us is not None and not 0 <= time_us // _US_PER_S <= UINT64_MAX:
             raise EgmCodecError(f"feedback_time_us must fit EgmClock (uint64 s), got {time_us}")
@@ -209,6 +290,85 @@ class EgmPoseCommand:
     def __post_init__(self) -> None:
         _check_uint32(self.seqno, "seqno")
         _check_uint32(self.tm_ms, "tm_ms")
+
+
+@dataclass(frozen=True)
+class EgmSensorCommand:
+    """An ``EgmSensor`` datagram (PC -> controller) as any sender may write it.
+
+    Attributes
+    ----------
+    seqno, tm_ms : int or None
+        ``header.seqno`` and ``header.tm``, None when not sent.
+    message_type : MessageType
+        ``header.mtype``; ``UNDEFINED`` when not sent.
+    position_m : tuple of 3 float or None
+        ``planned.cartesian.pos``, m.
+    quaternion_wxyz : tuple of 4 float or None
+        ``planned.cartesian.orient``, scalar first.
+    euler_deg : tuple of 3 float or None
+        ``planned.cartesian.euler``, degrees; ABB gives it priority over the quaternion.
+    joints_deg : tuple of float
+        ``planned.joints``; empty when not sent.
+    external_joints_deg : tuple of float
+        ``planned.externalJoints``.
+    speed_joints_deg_s, speed_cartesian, speed_external : tuple of float
+        ``speedRef.joints`` (deg/s), ``speedRef.cartesians`` (mm/s and deg/s, as sent),
+        ``speedRef.externalJoints``.
+    rapid_to_robot : RapidData or None
+        ``RAPIDtoRobot``, when sent.
+    """
+
+    seqno: int | None = None
+    tm_ms: int | None = None
+    message_type: MessageType = MessageType.UNDEFINED
+    position_m: tuple[float, float, float] | None = None
+    quaternion_wxyz: tuple[float, float, float, float] | None = None
+    euler_deg: tuple[float, float, float] | None = None
+    joints_deg: tuple[float, ...] = ()
+    external_joints_deg: tuple[float, ...] = ()
+    speed_joints_deg_s: tuple[float, ...] = ()
+    speed_cartesian: tuple[float, ...] = ()
+    speed_external: tuple[float, ...] = ()
+    rapid_to_robot: RapidData | None = None
+
+    @property
+    def pose(self) -> CartesianPose | None:
+        """``planned.cartesian`` as a pose when it has a position and a quaternion."""
+        if self.position_m is None or self.quaternion_wxyz is None:
+            return None
+        return CartesianPose(self.position_m, self.quaternion_wxyz)
+
+
+@dataclass(frozen=True)
+class EgmPathCorrection:
+    """An ``EgmSensorPathCorr`` datagram (PC -> controller).
+
+    Attributes
+    ----------
+    seqno, tm_ms : int or None
+        ``header.seqno`` and ``header.tm``, None when not sent.
+    message_type : MessageType
+        ``header.mtype`` (``PATH_CORRECTION`` from a well-behaved sender).
+    offset_m : tuple of 3 float
+        ``pathCorr.pos``: the correction in the sensor frame of ``EGMActMove``, m.
+    age_ms : int
+        ``pathCorr.age``: the measurement's age, ms (uint32).
+    """
+
+    offset_m: tuple[float, float, float]
+    age_ms: int
+    seqno: int | None = None
+    tm_ms: int | None = None
+    message_type: MessageType = MessageType.PATH_CORRECTION
+
+    def __post_init__(self) -> None:
+        _check_length(_finite(self.offset_m, "offset_m"), 3, "offset_m")
+        _check_uint32(self.age_ms, "age_ms")
+        for name in ("seqno", "tm_ms"):
+            value = getattr(self, name)
+            if value is not None:
+                _check_uint32(value, name)
 
 
 def decode_robot(data: bytes, layout: MeasuredForceLayout) -> EgmRobotMessage:
@@ -245,6 +405,16 @@ def decode_robot(data: bytes, layout: MeasuredForceLayout) -> EgmRobotMessage:
     measured_force = None
     if robot.HasField("measuredForce"):
         measured_force = _measured_force_from_wire(robot.measuredForce, layout)
+    utilization_rate = None
+    if robot.HasField("utilizationRate"):
+        (utilization_rate,) = _finite((robot.utilizationRate,), "EgmRobot.utilizationRate")
+    collision_info = None
+    if robot.HasField("CollisionInfo"):
+        info = robot.CollisionInfo
+        collision_info = CollisionInfo(
+            info.collsionTriggered if info.HasField("collsionTriggered") else None,
+            _finite(info.collDetQuota, "EgmRobot.CollisionInfo.collDetQuota"),
+        )
     return EgmRobotMessage(
         seqno=header.seqno,
         tm_ms=header.tm,
@@ -258,6 +428,17 @@ def decode_robot(data: bytes, layout: MeasuredForceLayout) -> EgmRobotMessage:
         rapid_exec_state=RapidExecState(robot.rapidExecState.state),
         mci_convergence_met=robot.mciConvergenceMet,
         measured_force=measured_force,
+        planned_joints_deg=_finite(planned.joints.joints, "EgmRobot.planned.joints"),
+        external_joints_deg=_finite(
+            feedback.externalJoints.joints, "EgmRobot.feedBack.externalJoints"
+        ),
+        test_signals=_finite(robot.testSignals.signals, "EgmRobot.testSignals"),
+        utilization_rate=utilization_rate,
+        move_index=robot.moveIndex if robot.HasField("moveIndex") else None,
+        collision_info=collision_info,
+        rapid_from_robot=_rapid_from_wire(
+            robot.RAPIDfromRobot, robot.HasField("RAPIDfromRobot"), "EgmRobot.RAPIDfromRobot"
+        ),
     )
 
 
@@ -285,7 +466,8 @@ def encode_robot(message: EgmRobotMessage, layout: MeasuredForceLayout) -> bytes
     robot = egm_pb2.EgmRobot()
     _header_to_wire(robot.header, message.seqno, message.tm_ms, message.message_type)
     _pose_to_wire(robot.feedBack.cartesian, message.flange_pose)
-    robot.feedBack.joints.joints.extend(message.joints_deg)
+    if message.joints_deg:
+        robot.feedBack.joints.joints.extend(message.joints_deg)
     if message.feedback_time_us is not None:
         # t_us = 10^6 sec + usec
         seconds, microseconds = divmod(message.feedback_time_us, _US_PER_S)
@@ -302,6 +484,24 @@ def encode_robot(message: EgmRobotMessage, layout: MeasuredForceLayout) -> bytes
     robot.mciConvergenceMet = message.mci_convergence_met
     if message.measured_force is not None:
         robot.measuredForce = _measured_force_to_wire(message.measured_force, layout)
+    # extend() marks a message present even with nothing to add: only non-empty lists.
+    if message.planned_joints_deg:
+        robot.planned.joints.joints.extend(message.planned_joints_deg)
+    if message.external_joints_deg:
+        robot.feedBack.externalJoints.joints.extend(message.external_joints_deg)
+    if message.test_signals:
+        robot.testSignals.signals.extend(message.test_signals)
+    if message.utilization_rate is not None:
+        robot.utilizationRate = message.utilization_rate
+    if message.move_index is not None:
+        robot.moveIndex = message.move_index
+    if message.collision_info is not None:
+        info = message.collision_info
+        robot.CollisionInfo.CopyFrom(egm_pb2.EgmCollisionInfo(collDetQuota=info.quota))
+        if info.triggered is not None:
+            robot.CollisionInfo.collsionTriggered = info.triggered
+    if message.rapid_from_robot is not None:
+        _rapid_to_wire(robot.RAPIDfromRobot, message.rapid_from_robot)
     return robot.SerializeToString()
 
 
@@ -356,9 +556,181 @@ def decode_pose_command(data: bytes) -> EgmPoseCommand:
     )
 
 
+def sensor_message_type(data: bytes) -> MessageType:
+    """``header.mtype`` of a datagram from the PC, read without deciding its message.
+
+    ``EgmSensor`` and ``EgmSensorPathCorr`` share field 1 (the header), so this reads either;
+    what the rest is depends on this type and on the motion the controller runs.
+
+    Raises
+    ------
+    EgmCodecError
+        If ``data`` is not protobuf or the header is malformed.
+    """
+    probe = egm_pb2.EgmSensorPathCorr()
+    try:
+        probe.ParseFromString(data)
+    except DecodeError as err:
+        raise EgmCodecError(f"EgmSensor: not a valid protobuf message ({err})") from err
+    mtype = probe.header.mtype
+    return MessageType(mtype)
+
+
+def decode_sensor(data: bytes) -> EgmSensorCommand:
+    """Decode an ``EgmSensor`` datagram (position guidance) as any sender writes it.
+
+    Parameters
+    ----------
+    data : bytes
+        One UDP payload from the PC.
+
+    Returns
+    -------
+    EgmSensorCommand
+
+    Raises
+    ------
+    EgmCodecError
+        If ``data`` is not an ``EgmSensor``, a required field of a sub-message is missing,
+        ``planned.cartesian`` has a position but no orientation (or the reverse), or a
+        value is not finite.
+    """
+    sensor = egm_pb2.EgmSensor()
+    _parse(sensor, data, "EgmSensor")
+    header, planned, speed = sensor.header, sensor.planned, sensor.speedRef
+    name = "EgmSensor.planned.cartesian"
+    position = quaternion = euler = None
+    if planned.HasField("cartesian"):
+        pose = planned.cartesian
+        if pose.HasField("pos"):
+            pos = pose.pos
+            # p_m = p_mm / 1000
+            position = _triple(_finite((pos.x, pos.y, pos.z), f"{name}.pos"), _MM_PER_M)
+        if pose.HasField("orient"):
+            q = pose.orient
+            w, qx, qy, qz = _finite((q.u0, q.u1, q.u2, q.u3), f"{name}.orient")
+            quaternion = (w, qx, qy, qz)
+        if pose.HasField("euler"):
+            e = pose.euler
+            euler = _triple(_finite((e.x, e.y, e.z), f"{name}.euler"), 1.0)
+        if position is None:
+            raise EgmCodecError(f"{name} has an orientation but no pos")
+        if quaternion is None and euler is None:
+            raise EgmCodecError(f"{name} has a pos but no orientation (orient or euler)")
+    mtype = header.mtype
+    return EgmSensorCommand(
+        seqno=header.seqno if header.HasField("seqno") else None,
+        tm_ms=header.tm if header.HasField("tm") else None,
+        message_type=MessageType(mtype),
+        position_m=position,
+        quaternion_wxyz=quaternion,
+        euler_deg=euler,
+        joints_deg=_finite(planned.joints.joints, "EgmSensor.planned.joints"),
+        external_joints_deg=_finite(
+            planned.externalJoints.joints, "EgmSensor.planned.externalJoints"
+        ),
+        speed_joints_deg_s=_finite(speed.joints.joints, "EgmSensor.speedRef.joints"),
+        speed_cartesian=_finite(speed.cartesians.value, "EgmSensor.speedRef.cartesians"),
+        speed_external=_finite(speed.externalJoints.joints, "EgmSensor.speedRef.externalJoints"),
+        rapid_to_robot=_rapid_from_wire(
+            sensor.RAPIDtoRobot, sensor.HasField("RAPIDtoRobot"), "EgmSensor.RAPIDtoRobot"
+        ),
+    )
+
+
+def encode_sensor(command: EgmSensorCommand) -> bytes:
+    """Encode an ``EgmSensor`` datagram; fields that are None or empty are left out.
+
+    Parameters
+    ----------
+    command : EgmSensorCommand
+
+    Returns
+    -------
+    bytes
+    """
+    sensor = egm_pb2.EgmSensor()
+    header = sensor.header
+    if command.seqno is not None:
+        header.seqno = command.seqno
+    if command.tm_ms is not None:
+        header.tm = command.tm_ms
+    if command.message_type is not MessageType.UNDEFINED:
+        header.mtype = int(command.message_type)
+    planned, speed = sensor.planned, sensor.speedRef
+    if command.position_m is not None:
+        # p_mm = 1000 p_m
+        x, y, z = _finite(tuple(p * _MM_PER_M for p in command.position_m), "position in mm")
+        planned.cartesian.pos.x, planned.cartesian.pos.y, planned.cartesian.pos.z = x, y, z
+    if command.quaternion_wxyz is not None:
+        q = planned.cartesian.orient
+        q.u0, q.u1, q.u2, q.u3 = command.quaternion_wxyz
+    if command.euler_deg is not None:
+        e = planned.cartesian.euler
+        e.x, e.y, e.z = command.euler_deg
+    # extend() marks a message present even with nothing to add: only non-empty lists.
+    for values, target in (
+        (command.joints_deg, planned.joints.joints),
+        (command.external_joints_deg, planned.externalJoints.joints),
+        (command.speed_joints_deg_s, speed.joints.joints),
+        (command.speed_cartesian, speed.cartesians.value),
+        (command.speed_external, speed.externalJoints.joints),
+    ):
+        if values:
+            target.extend(values)
+    if command.rapid_to_robot is not None:
+        _rapid_to_wire(sensor.RAPIDtoRobot, command.rapid_to_robot)
+    return sensor.SerializeToString()
+
+
+def decode_path_correction(data: bytes) -> EgmPathCorrection:
+    """Decode an ``EgmSensorPathCorr`` datagram.
+
+    Raises
+    ------
+    EgmCodecError
+        If ``data`` is not an ``EgmSensorPathCorr``, lacks ``pathCorr`` (or its ``pos`` or
+        ``age``), or carries a non-finite value.
+    """
+    message = egm_pb2.EgmSensorPathCorr()
+    _parse(message, data, "EgmSensorPathCorr")
+    if not message.HasField("pathCorr"):
+        raise EgmCodecError("EgmSensorPathCorr lacks pathCorr")
+    header, correction = message.header, message.pathCorr
+    pos = correction.pos
+    mtype = header.mtype
+    return EgmPathCorrection(
+        # p_m = p_mm / 1000
+        offset_m=_triple(
+            _finite((pos.x, pos.y, pos.z), "EgmSensorPathCorr.pathCorr.pos"), _MM_PER_M
+        ),
+        age_ms=correction.age,
+        seqno=header.seqno if header.HasField("seqno") else None,
+        tm_ms=header.tm if header.HasField("tm") else None,
+        message_type=MessageType(mtype),
+    )
+
+
+def encode_path_correction(correction: EgmPathCorrection) -> bytes:
+    """Encode an ``EgmSensorPathCorr`` datagram (header fields that are None left out)."""
+    message = egm_pb2.EgmSensorPathCorr()
+    header = message.header
+    if correction.seqno is not None:
+        header.seqno = correction.seqno
+    if correction.tm_ms is not None:
+        header.tm = correction.tm_ms
+    header.mtype = int(correction.message_type)
+    # p_mm = 1000 p_m
+    x, y, z = _finite(tuple(p * _MM_PER_M for p in correction.offset_m), "offset in mm")
+    message.pathCorr.pos.x, message.pathCorr.pos.y, message.pathCorr.pos.z = x, y, z
+    message.pathCorr.age = correction.age_ms
+    return message.SerializeToString()
+
+
 _ProtobufMessage = (
     egm_pb2.EgmRobot
     | egm_pb2.EgmSensor
+    | egm_pb2.EgmSensorPathCorr
     | egm_pb2.EgmMeasuredForceLegacy
     | egm_pb2.EgmMeasuredForceFcActive
 )
@@ -448,6 +820,24 @@ def _measured_force_to_wire(value: MeasuredForce, layout: MeasuredForceLayout) -
     if value.fc_active is not None:
         newer.fcActive = value.fc_active
     return newer.SerializeToString()
+
+
+def _triple(values: tuple[float, ...], divisor: float) -> tuple[float, float, float]:
+    x, y, z = values
+    return (x / divisor, y / divisor, z / divisor)
+
+
+def _rapid_from_wire(data: egm_pb2.EgmRAPIDdata, present: bool, name: str) -> RapidData | None:
+    if not present:
+        return None
+    digital = data.digVal if data.HasField("digVal") else None
+    return RapidData(digital, _finite(data.dnum, f"{name}.dnum"))
+
+
+def _rapid_to_wire(target: egm_pb2.EgmRAPIDdata, value: RapidData) -> None:
+    target.CopyFrom(egm_pb2.EgmRAPIDdata(dnum=value.numbers))
+    if value.digital is not None:
+        target.digVal = value.digital
 
 
 def _finite(values: Iterable[float], name: str) -> tuple[float, ...]:

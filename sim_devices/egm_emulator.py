@@ -15,21 +15,44 @@ Controller model
   ``max_burst_s`` of it the older cycles are skipped (their seqnos are used, so the PC sees
   the gap) and counted in ``late_cycles``.
 - Each cycle's ``EgmRobot`` carries the flange pose and joints that the
-  :class:`RobotSource` reports at ``t_k``, ``tm = tm_offset + k * sample_rate_ms`` (ms,
-  wraps at 2^32), the wall-clock ``feedBack.time``, motors on, RAPID running and the MCI
-  state: ``STOPPED`` while only streaming, ``RUNNING`` while guiding, ``ERROR`` after a
-  communication timeout. In guidance, ``planned`` is the target being followed.
+  :class:`RobotSource` reports at ``t_k`` (six joints: a source that reports none gets
+  those of :mod:`ftbridge.sim_devices.egm_kinematics`, the inverse kinematics of the
+  reported pose, or none, counted in ``joints_unavailable``, where the pose is out of the
+  model's reach), ``tm = tm_offset + k * sample_rate_ms`` (ms, wraps at 2^32), the
+  wall-clock ``feedBack.time``, motors on, RAPID running, ``utilizationRate`` (the
+  configured value: no drives are modelled), ``CollisionInfo`` (never triggered),
+  ``RAPIDfromRobot`` (what :meth:`EgmEmulator.set_rapid_from_robot` set) and the MCI state:
+  ``STOPPED`` while only streaming, ``RUNNING`` while guiding, ``ERROR`` after a
+  communication timeout. While guiding, ``planned`` is the target being followed (pose and
+  joints) and ``mciConvergenceMet`` says whether the robot is within ``convergence_m`` and
+  ``convergence_deg`` of it; in path correction ``moveIndex`` is 1 (one ``EGMMoveL``).
 - A session (``EGMStreamStart`` / ``EGMRunPose`` in RAPID) numbers its messages from 0 (the
   first session from ``initial_seqno``, to exercise the wrap). :meth:`EgmController.stop_session`
   ends it; :meth:`EgmController.start_session` begins a new one, with ``tm`` running on or
   reset to 0.
-- Position guidance (``mode="guidance"``): an ``EgmSensor`` planned pose from the PC is
-  applied to the source at the next cycle, ``command_pose(A_B_F_target, t_k)``. With no
-  command for ``comm_timeout_s`` (counted from the session's start), the controller does
-  what ``EGMRunPose`` does on ``ERR_UDPUC_COMM``: the robot holds where it is (the source is
-  commanded to its current pose), the MCI state becomes ``ERROR`` and later commands are
-  ignored until a new session; feedback keeps streaming. In ``mode="stream"`` commands are
-  ignored (counted).
+- Commands: the header of a datagram from the PC is optional (absent ``seqno`` / ``tm`` are
+  fine). ``mtype = MSGTYPE_PATH_CORRECTION`` makes it an ``EgmSensorPathCorr``, any other
+  type an ``EgmSensor``, except that an untyped datagram is a path correction in
+  ``mode="path_correction"``. Undecodable ones are counted in ``malformed_commands``; those
+  the running motion has no use for (a path correction during ``EGMRunPose``, a pose
+  during ``EGMRunJoint``, anything while only streaming or after a timeout) in
+  ``commands_ignored``; poses given as Euler angles in ``unsupported_commands`` (ABB's
+  Euler convention is not modelled, and ABB gives Euler angles priority over a quaternion
+  sent with them). A command is applied at the next cycle; one that replaces another not
+  yet applied is counted in ``commands_overwritten``.
+- ``mode="guidance"`` (``EGMRunPose``): ``planned.cartesian`` is the target,
+  ``command_pose(A_B_F_target, t_k)``. ``mode="joint_guidance"`` (``EGMRunJoint``):
+  ``planned.joints`` (six) are mapped to a flange pose by the kinematic model.
+  ``mode="path_correction"`` (``EGMMoveL`` after ``EGMActMove``): the programmed path is
+  to hold the pose of the session's first cycle, ``A_0``; a correction ``c`` (mm in the
+  sensor frame, taken to be the flange frame) moves the target to
+  ``p = p_0 + R_0 c``, ``R = R_0``: corrections are absolute, not summed. ``speedRef``,
+  ``externalJoints``, ``RAPIDtoRobot`` and ``pathCorr.age`` are decoded and not acted on
+  (the latest ``RAPIDtoRobot`` is kept for :attr:`EgmEmulator.rapid_to_robot`).
+- With no command for ``comm_timeout_s`` (counted from the session's start) while
+  guiding, the controller does what ``EGMRunPose`` does on ``ERR_UDPUC_COMM``: the robot
+  holds where it is (the source is commanded to its current pose), the MCI state becomes
+  ``ERROR`` and later commands are ignored until a new session; feedback keeps streaming.
 - Commands are read only from the address the controller sends to; others are counted and
   dropped.
 - ``measuredForce`` is sent only when ``send_measured_force`` is set: six zeros in the
@@ -60,22 +83,37 @@ from numpy.typing import NDArray
 from ftbridge.drivers.egm_codec import (
     UINT32_MAX,
     CartesianPose,
+    CollisionInfo,
     EgmCodecError,
     EgmRobotMessage,
+    EgmSensorCommand,
     MciState,
     MeasuredForce,
     MeasuredForceLayout,
+    MessageType,
     MotorState,
+    RapidData,
     RapidExecState,
-    decode_pose_command,
+    decode_path_correction,
+    decode_sensor,
     encode_robot,
+    sensor_message_type,
 )
-from ftbridge.estimator.frames import pose_from_xyz_quat, pose_to_xyz_quat
+from ftbridge.estimator.frames import (
+    make_transform,
+    pose_from_xyz_quat,
+    pose_to_xyz_quat,
+    transform_error,
+)
+from ftbridge.sim_devices.egm_kinematics import IRB_6640, SixAxisArm
 from ftbridge.sim_devices.faults import DatagramFaults
 
 FloatArray = NDArray[np.float64]
 Address = tuple[str, int]
-EmulatorMode = Literal["stream", "guidance"]
+EmulatorMode = Literal["stream", "guidance", "joint_guidance", "path_correction"]
+_MODES = ("stream", "guidance", "joint_guidance", "path_correction")
+#: Joints of the robot arm (EgmJoints carries six for a six-axis robot).
+ROBOT_JOINTS = 6
 
 _log = logging.getLogger(__name__)
 
@@ -121,8 +159,9 @@ class EgmEmulatorConfig:
         The controller's own UDP address (IPv4); port 0 lets the OS choose (tests).
     sample_rate_ms : int
         EGM cycle (``\\SampleRate`` of ``EGMActPose``), a multiple of 4 ms.
-    mode : {"stream", "guidance"}
-        Feedback only, or position guidance that obeys ``EgmSensor``.
+    mode : {"stream", "guidance", "joint_guidance", "path_correction"}
+        Feedback only (``EGMStreamStart``), pose guidance (``EGMRunPose``), joint guidance
+        (``EGMRunJoint``) or path correction (``EGMMoveL``), see the module docstring.
     comm_timeout_s : float
         ``\\CommTimeout`` of ``EGMSetupUC``: guidance stops after this long without a command.
     measured_force_layout : MeasuredForceLayout
@@ -133,6 +172,14 @@ class EgmEmulatorConfig:
         seqno of the first session's first message (near 2^32 to exercise the wrap).
     max_burst_s : float
         Largest backlog the sender catches up on at once; older cycles are skipped.
+    kinematics : SixAxisArm or None
+        The arm that gives joints to a source reporting none, and poses to joint commands
+        (None: no joints are derived; joint guidance then needs a model).
+    utilization_rate : float
+        ``utilizationRate``, sent as it is (the emulator models no drives).
+    convergence_m, convergence_deg : float
+        ``mciConvergenceMet`` is true within this distance and angle of the target; the
+        defaults are the ``egm_minmax`` of ABB's RAPID examples (1 mm, 2 deg).
     """
 
     pc_host: str = "127.0.0.1"
@@ -146,6 +193,10 @@ class EgmEmulatorConfig:
     send_measured_force: bool = False
     initial_seqno: int = 0
     max_burst_s: float = 1.0
+    kinematics: SixAxisArm | None = IRB_6640
+    utilization_rate: float = 0.0
+    convergence_m: float = 0.001
+    convergence_deg: float = 2.0
 
     def __post_init__(self) -> None:
         if not 0 < self.pc_port < 65536:
@@ -154,8 +205,15 @@ class EgmEmulatorConfig:
             raise ValueError(f"port must be 0..65535, got {self.port!r}")
         if self.sample_rate_ms < 4 or self.sample_rate_ms % 4:
             raise ValueError(f"sample_rate_ms must be a multiple of 4, got {self.sample_rate_ms}")
-        if self.mode not in ("stream", "guidance"):
-            raise ValueError(f"mode must be 'stream' or 'guidance', got {self.mode!r}")
+        if self.mode not in _MODES:
+            raise ValueError(f"mode must be one of {_MODES}, got {self.mode!r}")
+        if self.mode == "joint_guidance" and self.kinematics is None:
+            raise ValueError("joint_guidance maps joints to poses: it needs kinematics")
+        if not math.isfinite(self.utilization_rate):
+            raise ValueError(f"utilization_rate must be finite, got {self.utilization_rate}")
+        for name in ("convergence_m", "convergence_deg"):
+            if not 0 < getattr(self, name) < math.inf:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not 0 < self.comm_timeout_s < math.inf:
             raise ValueError(f"comm_timeout_s must be positive, got {self.comm_timeout_s}")
         if not 0 <= self.initial_seqno <= UINT32_MAX:
@@ -178,9 +236,12 @@ class EgmEmulatorStats:
     sessions: int
     commands_applied: int
     commands_ignored: int
+    commands_overwritten: int
+    unsupported_commands: int
     malformed_commands: int
     rejected_commands: int
     comm_timeouts: int
+    joints_unavailable: int
     send_errors: int
 
 
@@ -212,16 +273,25 @@ class EgmController:
         self._drop_every: int | None = None
         self._mci_state = MciState.UNDEFINED
         self._target: FloatArray | None = None  # being followed
-        self._pending: FloatArray | None = None  # received, applied at the next cycle
+        # Received, applied at the next cycle: a pose, or a path correction (m).
+        self._pending: FloatArray | None = None
+        self._pending_offset: tuple[float, float, float] | None = None
+        self._path_origin: FloatArray | None = None  # A_0 of path correction
+        self._joints: tuple[float, ...] | None = None  # last derived, for continuity
         self._last_command_s = 0.0
+        self.rapid_from_robot = RapidData(False)
+        self.rapid_to_robot: RapidData | None = None
         self.sessions = 0
         self.messages_sent = 0
         self.messages_dropped = 0
         self.late_cycles = 0
         self.commands_applied = 0
         self.commands_ignored = 0
+        self.commands_overwritten = 0
+        self.unsupported_commands = 0
         self.malformed_commands = 0
         self.comm_timeouts = 0
+        self.joints_unavailable = 0
 
     @property
     def mci_state(self) -> MciState:
@@ -244,8 +314,10 @@ class EgmController:
         self._produced = 0
         self._target = None
         self._pending = None
+        self._pending_offset = None
+        self._path_origin = None
         self._last_command_s = now_s
-        guiding = self._config.mode == "guidance"
+        guiding = self._config.mode != "stream"
         self._mci_state = MciState.RUNNING if guiding else MciState.STOPPED
         self._running = True
         self.sessions += 1
@@ -256,6 +328,7 @@ class EgmController:
         self._mci_state = MciState.STOPPED
         self._target = None
         self._pending = None
+        self._pending_offset = None
 
     def drop_every(self, n: int | None) -> None:
         """Produce but do not send every ``n``-th message of the session (None: send all)."""
@@ -266,19 +339,69 @@ class EgmController:
     # --- commands ----------------------------------------------------------------------
 
     def handle_command(self, data: bytes, now_s: float) -> None:
-        """Take one ``EgmSensor`` datagram from the PC, received at ``now_s``."""
+        """Take one ``EgmSensor`` or ``EgmSensorPathCorr`` datagram from the PC, received at
+        ``now_s`` (see the module docstring for what is applied, ignored and counted)."""
+        mode = self._config.mode
         try:
-            command = decode_pose_command(data)
-            pose = command.pose
-            target = pose_from_xyz_quat(pose.position_m, pose.quaternion_wxyz)
-        except (EgmCodecError, ValueError):
+            mtype = sensor_message_type(data)
+            is_path = mtype is MessageType.PATH_CORRECTION or (
+                mtype is MessageType.UNDEFINED and mode == "path_correction"
+            )
+            if is_path:
+                offset = decode_path_correction(data).offset_m
+            else:
+                command = decode_sensor(data)
+        except EgmCodecError:
             self.malformed_commands += 1
             return
         if not self._running or self._mci_state is not MciState.RUNNING:
             self.commands_ignored += 1
             return
-        self._pending = target
+        if is_path != (mode == "path_correction"):
+            self.commands_ignored += 1
+            return
         self._last_command_s = now_s
+        if is_path:
+            self._replace_pending(None, offset)
+            return
+        if command.rapid_to_robot is not None:
+            self.rapid_to_robot = command.rapid_to_robot
+        target = self._guidance_target(command)
+        if target is not None:
+            self._replace_pending(target, None)
+
+    def _guidance_target(self, command: EgmSensorCommand) -> FloatArray | None:
+        """The flange pose an ``EgmSensor`` asks for in the running mode, or None (counted)."""
+        if self._config.mode == "joint_guidance":
+            kinematics = self._config.kinematics
+            assert kinematics is not None  # the configuration requires it
+            if not command.joints_deg:
+                self.commands_ignored += 1  # no planned joints: nothing for EGMRunJoint
+                return None
+            if len(command.joints_deg) != ROBOT_JOINTS:
+                self.malformed_commands += 1
+                return None
+            self._joints = command.joints_deg  # the wrist solution the PC asked for
+            return kinematics.forward(command.joints_deg)
+        if command.euler_deg is not None:
+            self.unsupported_commands += 1
+            return None
+        pose = command.pose
+        if pose is None:
+            self.commands_ignored += 1  # no planned pose: nothing for EGMRunPose
+            return None
+        try:
+            return pose_from_xyz_quat(pose.position_m, pose.quaternion_wxyz)
+        except ValueError:  # not a unit quaternion
+            self.malformed_commands += 1
+            return None
+
+    def _replace_pending(
+        self, pose: FloatArray | None, offset: tuple[float, float, float] | None
+    ) -> None:
+        if self._pending is not None or self._pending_offset is not None:
+            self.commands_overwritten += 1
+        self._pending, self._pending_offset = pose, offset
 
     # --- output ------------------------------------------------------------------------
 
@@ -313,33 +436,61 @@ class EgmController:
         c = self._config
         k = self._next_k
         t_s = self.cycle_time_s(k)
-        guiding = self._mci_state is MciState.RUNNING and c.mode == "guidance"
+        guiding = self._mci_state is MciState.RUNNING and c.mode != "stream"
+        if guiding and self._pending_offset is not None and self._path_origin is not None:
+            # p = p_0 + R_0 c, R = R_0
+            R_0, p_0 = self._path_origin[:3, :3], self._path_origin[:3, 3]
+            self._pending = make_transform(R_0, p_0 + R_0 @ np.array(self._pending_offset))
+            self._pending_offset = None
         if guiding and self._pending is not None:
             self._target, self._pending = self._pending, None
             self._source.command_pose(self._target, t_s)
             self.commands_applied += 1
-        A_B_F, joints_deg = self._source.robot_measurement(t_s)
+        A_B_F, source_joints = self._source.robot_measurement(t_s)
+        if c.mode == "path_correction" and self._path_origin is None:
+            self._path_origin = A_B_F
         if guiding and t_s - self._last_command_s > c.comm_timeout_s:
             # ERR_UDPUC_COMM: EGMRunPose stops, the robot holds where it is.
             self._source.command_pose(A_B_F, t_s)
             self._mci_state = MciState.ERROR
             self._target = None
             self.comm_timeouts += 1
+        if source_joints is not None:
+            joints: tuple[float, ...] = tuple(float(j) for j in source_joints)
+        else:
+            joints = self._derive_joints(A_B_F)
         measured_force = None
         if c.send_measured_force:
             fc_active = None if c.measured_force_layout is MeasuredForceLayout.LEGACY else False
             measured_force = MeasuredForce(fc_active, (0.0,) * 6)
+        target = self._target
+        planned_joints: tuple[float, ...] = ()
+        converged = False
+        if target is not None:
+            if c.kinematics is not None:
+                planned_joints = c.kinematics.inverse(target, joints or None) or ()
+            angle_rad, distance_m = transform_error(A_B_F, target)
+            converged = (
+                float(distance_m) <= c.convergence_m
+                and math.degrees(float(angle_rad)) <= c.convergence_deg
+            )
         message = EgmRobotMessage(
             seqno=self._seqno,
             tm_ms=(self._tm_offset_ms + k * c.sample_rate_ms) % _MODULUS,
             flange_pose=_pose_to_wire(A_B_F),
-            joints_deg=() if joints_deg is None else tuple(float(j) for j in joints_deg),
+            joints_deg=joints,
             feedback_time_us=time.time_ns() // 1000,
-            planned_pose=None if self._target is None else _pose_to_wire(self._target),
+            planned_pose=None if target is None else _pose_to_wire(target),
             motor_state=MotorState.ON,
             mci_state=self._mci_state,
             rapid_exec_state=RapidExecState.RUNNING,
+            mci_convergence_met=converged,
             measured_force=measured_force,
+            planned_joints_deg=planned_joints,
+            utilization_rate=c.utilization_rate,
+            move_index=1 if c.mode == "path_correction" else None,
+            collision_info=CollisionInfo(triggered=False),
+            rapid_from_robot=self.rapid_from_robot,
         )
         self._next_k += 1
         self._seqno = (self._seqno + 1) % _MODULUS
@@ -348,6 +499,19 @@ class EgmController:
             self.messages_dropped += 1
             return None
         return encode_robot(message, c.measured_force_layout)
+
+    def _derive_joints(self, A_B_F: FloatArray) -> tuple[float, ...]:
+        """Joints of the kinematic model at ``A_B_F``, near the previous ones; () when the
+        pose is out of reach (counted) or no model is configured."""
+        kinematics = self._config.kinematics
+        if kinematics is None:
+            return ()
+        joints = kinematics.inverse(A_B_F, self._joints)
+        if joints is None:
+            self.joints_unavailable += 1
+            return ()
+        self._joints = joints
+        return joints
 
 
 def _resolve_ip(host: str) -> str:
@@ -459,11 +623,25 @@ class EgmEmulator:
                 sessions=s.sessions,
                 commands_applied=s.commands_applied,
                 commands_ignored=s.commands_ignored,
+                commands_overwritten=s.commands_overwritten,
+                unsupported_commands=s.unsupported_commands,
                 malformed_commands=s.malformed_commands,
                 rejected_commands=self._rejected_commands,
                 comm_timeouts=s.comm_timeouts,
+                joints_unavailable=s.joints_unavailable,
                 send_errors=self._send_errors,
             )
+
+    @property
+    def rapid_to_robot(self) -> RapidData | None:
+        """The latest ``RAPIDtoRobot`` the PC sent (what RAPID would read), or None."""
+        with self._lock:
+            return self.controller.rapid_to_robot
+
+    def set_rapid_from_robot(self, data: RapidData) -> None:
+        """What RAPID sends from now on in ``RAPIDfromRobot``."""
+        with self._lock:
+            self.controller.rapid_from_robot = data
 
     # --- fault hooks -------------------------------------------------------------------
 

@@ -307,7 +307,7 @@ def _value_type(field: Any, package: str) -> str:
         raise NotImplementedError(f"{field.name}: groups are not supported")
     if field.type != _TYPE_MESSAGE:
         return _SCALAR_TYPES[field.type]
-    # ".abb.egm.Outer.Inner" -> "Outer.Inner": message types of this file only.
+    # ".ftbridge.egm.Outer.Inner" -> "Outer.Inner": message types of this file only.
     prefix = f".{package}." if package else "."
     if not field.type_name.startswith(prefix):
         raise NotImplementedError(f"{field.name}: type {field.type_name} from another file")
