@@ -28,19 +28,28 @@ from hypothesis import strategies as st
 from ftbridge.drivers import egm_pb2
 from ftbridge.drivers.egm_codec import (
     CartesianPose,
+    CollisionInfo,
     EgmCodecError,
+    EgmPathCorrection,
     EgmPoseCommand,
     EgmRobotMessage,
+    EgmSensorCommand,
     MciState,
     MeasuredForce,
     MeasuredForceLayout,
     MessageType,
     MotorState,
+    RapidData,
     RapidExecState,
+    decode_path_correction,
     decode_pose_command,
     decode_robot,
+    decode_sensor,
+    encode_path_correction,
     encode_pose_command,
     encode_robot,
+    encode_sensor,
+    sensor_message_type,
 )
 from ftbridge.errors import FtBridgeError
 
@@ -128,6 +137,8 @@ def full_expected(measured_force: MeasuredForce) -> EgmRobotMessage:
         rapid_exec_state=RapidExecState.RUNNING,
         mci_convergence_met=True,
         measured_force=measured_force,
+        test_signals=(7.0,),
+        utilization_rate=42.0,
     )
 
 
@@ -179,6 +190,143 @@ def test_fields_arriving_out_of_number_order_decode_the_same() -> None:
     assert decode_robot(swapped, LEGACY) == MINIMAL_EXPECTED
 
 
+# The newer fields: feedBack.externalJoints(3) = 0x1a, planned(3) = 0x1a {joints(1) = 0x0a},
+# moveIndex(11, varint) = 0x58, CollisionInfo(12) = 0x62 {collsionTriggered(1, varint),
+# collDetQuota(2, fixed64)}, RAPIDfromRobot(13) = 0x6a {digVal(1, varint), dnum(2, fixed64)}.
+NEWER_ROBOT = (
+    field(0x0A, HEADER_DATA)
+    + field(0x12, field(0x12, POSE) + field(0x1A, b"\x09" + f64(12.5)))
+    + field(0x1A, field(0x0A, JOINTS))
+    + b"\x58\x07"
+    + field(0x62, b"\x08\x00" + b"\x11" + f64(0.25) + b"\x11" + f64(0.5))
+    + field(0x6A, b"\x08\x01" + b"\x11" + f64(3.5))
+)
+NEWER_EXPECTED = dataclasses.replace(
+    MINIMAL_EXPECTED,
+    external_joints_deg=(12.5,),
+    planned_joints_deg=(10.0, -20.0, 30.0, -40.0, 50.0, -60.0),
+    move_index=7,
+    collision_info=CollisionInfo(False, (0.25, 0.5)),
+    rapid_from_robot=RapidData(True, (3.5,)),
+)
+
+
+def test_newer_robotware_fields_decode() -> None:
+    assert decode_robot(NEWER_ROBOT, FC_ACTIVE) == NEWER_EXPECTED
+    assert decode_robot(encode_robot(NEWER_EXPECTED, FC_ACTIVE), FC_ACTIVE) == NEWER_EXPECTED
+
+
+def test_empty_newer_messages_are_present_but_empty() -> None:
+    # CollisionInfo {} and RAPIDfromRobot {}: sent, with nothing in them.
+    data = MINIMAL_ROBOT + field(0x62, b"") + field(0x6A, b"")
+    decoded = decode_robot(data, FC_ACTIVE)
+    assert (decoded.collision_info, decoded.rapid_from_robot) == (
+        CollisionInfo(None),
+        RapidData(None),
+    )
+    encoded = encode_robot(decoded, FC_ACTIVE)
+    assert decode_robot(encoded, FC_ACTIVE) == decoded
+
+
+def test_encoding_leaves_out_what_is_not_there() -> None:
+    # No empty planned, externalJoints or testSignals messages: a reader's HasField must
+    # not see a planned position the controller does not send.
+    robot = egm_pb2.EgmRobot.FromString(encode_robot(MINIMAL_EXPECTED, FC_ACTIVE))
+    assert not robot.HasField("planned")
+    assert not robot.HasField("testSignals")
+    assert not robot.feedBack.HasField("joints")
+    assert not robot.feedBack.HasField("externalJoints")
+    for name in ("utilizationRate", "moveIndex", "CollisionInfo", "RAPIDfromRobot"):
+        assert not robot.HasField(name)  # type: ignore[arg-type]
+
+
+# EgmHeader as abb_robot_client writes it: {seqno(1) = 1, mtype(3) = CORRECTION}, no tm.
+HEADER_NO_TM = b"\x08\x01" + b"\x18\x03"
+
+
+@pytest.mark.parametrize(
+    ("data", "expected"),
+    [
+        (  # a pose with a header that has no tm
+            field(0x0A, HEADER_NO_TM) + field(0x12, field(0x12, POSE)),
+            EgmSensorCommand(
+                seqno=1,
+                message_type=MessageType.CORRECTION,
+                position_m=(0.1, -0.2005, 0.30025),
+                quaternion_wxyz=Q,
+            ),
+        ),
+        (  # no header at all: planned.joints only
+            field(0x12, field(0x0A, JOINTS)),
+            EgmSensorCommand(joints_deg=(10.0, -20.0, 30.0, -40.0, 50.0, -60.0)),
+        ),
+        (  # Euler angles instead of a quaternion: EgmPose.euler(3) = 0x1a
+            field(0x12, field(0x12, field(0x0A, POS_MM) + field(0x1A, POS_MM))),
+            EgmSensorCommand(position_m=(0.1, -0.2005, 0.30025), euler_deg=(100.0, -200.5, 300.25)),
+        ),
+        (  # speedRef(3) = 0x1a {cartesians(2) = 0x12 {value(1)}}, RAPIDtoRobot(4) = 0x22
+            field(0x1A, field(0x12, b"\x09" + f64(5.0)))
+            + field(0x22, b"\x08\x00" + b"\x11" + f64(1.5)),
+            EgmSensorCommand(speed_cartesian=(5.0,), rapid_to_robot=RapidData(False, (1.5,))),
+        ),
+        (b"", EgmSensorCommand()),  # nothing: a valid, empty EgmSensor
+    ],
+)
+def test_sensor_messages_decode_with_optional_fields_absent(
+    data: bytes, expected: EgmSensorCommand
+) -> None:
+    assert decode_sensor(data) == expected
+    assert decode_sensor(encode_sensor(expected)) == expected
+
+
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        (field(0x12, field(0x12, field(0x0A, POS_MM))), "no orientation"),
+        (field(0x12, field(0x12, field(0x12, ORIENT))), "no pos"),
+        (field(0x12, field(0x0A, b"\x09" + f64(math.inf))), "finite"),
+        (b"\x12\x7f", "valid protobuf"),
+    ],
+)
+def test_sensor_messages_without_a_usable_pose_are_errors(data: bytes, match: str) -> None:
+    with pytest.raises(EgmCodecError, match=match):
+        decode_sensor(data)
+
+
+# EgmSensorPathCorr {header(1) {seqno = 2, mtype = PATH_CORRECTION (4)}, pathCorr(2) = 0x12
+# {pos(1) = 0x0a (mm), age(2, varint) = 33}}
+PATH_CORRECTION = field(0x0A, b"\x08\x02\x18\x04") + field(0x12, field(0x0A, POS_MM) + b"\x10\x21")
+
+
+def test_path_correction_decodes_and_encodes_golden_bytes() -> None:
+    expected = EgmPathCorrection(offset_m=(0.1, -0.2005, 0.30025), age_ms=33, seqno=2)
+    assert sensor_message_type(PATH_CORRECTION) is MessageType.PATH_CORRECTION
+    assert decode_path_correction(PATH_CORRECTION) == expected
+    assert encode_path_correction(expected) == PATH_CORRECTION
+
+
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        (field(0x0A, b"\x18\x04"), "lacks pathCorr"),
+        (field(0x12, field(0x0A, POS_MM)), "required"),  # no age
+        (field(0x12, b"\x10\x21"), "required"),  # no pos
+    ],
+)
+def test_path_correction_needs_pos_and_age(data: bytes, match: str) -> None:
+    with pytest.raises(EgmCodecError, match=match):
+        decode_path_correction(data)
+
+
+def test_message_type_is_read_from_either_sensor_message() -> None:
+    assert sensor_message_type(field(0x0A, HEADER_NO_TM)) is MessageType.CORRECTION
+    assert sensor_message_type(b"") is MessageType.UNDEFINED
+    # A type outside the closed enum is an unknown field to proto2: undefined.
+    assert sensor_message_type(field(0x0A, b"\x18\x09")) is MessageType.UNDEFINED
+    with pytest.raises(EgmCodecError):
+        sensor_message_type(b"\x0a\x7f")
+
+
 # --- golden bytes: encoding ------------------------------------------------------------
 
 
@@ -206,8 +354,7 @@ def test_pose_command_encodes_to_golden_bytes() -> None:
 def test_robot_message_encodes_to_golden_bytes(
     layout: MeasuredForceLayout, force_bytes: bytes, fc_active: bool | None
 ) -> None:
-    # The emulator writes no testSignals and no utilizationRate.
-    expected = FULL_ROBOT_HEAD + field(0x42, b"\x08\x02") + field(0x4A, force_bytes)
+    expected = FULL_ROBOT_HEAD + TEST_SIGNALS_AND_RAPID + field(0x4A, force_bytes) + UTILIZATION
     assert encode_robot(full_expected(MeasuredForce(fc_active, FORCE_VALUES)), layout) == expected
 
 
@@ -326,6 +473,25 @@ robot_messages = st.builds(
     rapid_exec_state=st.sampled_from(RapidExecState),
     mci_convergence_met=st.booleans(),
     measured_force=st.one_of(st.none(), forces),
+    planned_joints_deg=st.lists(st.floats(-720.0, 720.0), max_size=7).map(tuple),
+    utilization_rate=st.one_of(st.none(), st.floats(0.0, 100.0)),
+    move_index=st.one_of(st.none(), uint32s),
+    collision_info=st.one_of(
+        st.none(),
+        st.builds(
+            CollisionInfo,
+            st.one_of(st.none(), st.booleans()),
+            st.lists(unit_floats, max_size=6).map(tuple),
+        ),
+    ),
+    rapid_from_robot=st.one_of(
+        st.none(),
+        st.builds(
+            RapidData,
+            st.one_of(st.none(), st.booleans()),
+            st.lists(coordinates, max_size=4).map(tuple),
+        ),
+    ),
 )
 
 
@@ -376,6 +542,10 @@ def test_random_bytes_raise_only_the_codec_error(data: bytes, layout: MeasuredFo
         decode_robot(data, layout)
     with contextlib.suppress(EgmCodecError):
         decode_pose_command(data)
+    with contextlib.suppress(EgmCodecError):
+        decode_sensor(data)
+    with contextlib.suppress(EgmCodecError):
+        decode_path_correction(data)
 
 
 def valid_robot_datagrams() -> Iterator[bytes]:
@@ -413,8 +583,9 @@ def test_corrupted_datagrams_raise_only_the_codec_error(
 
 # --- the schema and its generated code -------------------------------------------------
 
-# Field numbers and types from PROTOCOLS.md section 5 (descriptor.proto type codes:
-# 1 double, 4 uint64, 8 bool, 11 message, 12 bytes, 13 uint32, 14 enum).
+# Field numbers and types of ABB's egm.proto as public copies of it give it (RobotWare 6 and
+# 7; descriptor.proto type codes: 1 double, 4 uint64, 8 bool, 11 message, 12 bytes,
+# 13 uint32, 14 enum).
 EXPECTED_FIELDS = {
     "EgmHeader": {"seqno": (1, 13), "tm": (2, 13), "mtype": (3, 14)},
     "EgmCartesian": {"x": (1, 1), "y": (2, 1), "z": (3, 1)},
@@ -449,8 +620,21 @@ EXPECTED_FIELDS = {
         "rapidExecState": (8, 11),
         "measuredForce": (9, 12),  # an embedded message read as bytes: same wire type 2
         "utilizationRate": (10, 1),
+        "moveIndex": (11, 13),
+        "CollisionInfo": (12, 11),
+        "RAPIDfromRobot": (13, 11),
     },
-    "EgmSensor": {"header": (1, 11), "planned": (2, 11), "speedRef": (3, 11)},
+    "EgmSensor": {
+        "header": (1, 11),
+        "planned": (2, 11),
+        "speedRef": (3, 11),
+        "RAPIDtoRobot": (4, 11),
+    },
+    "EgmSensorPathCorr": {"header": (1, 11), "pathCorr": (2, 11)},
+    "EgmPathCorr": {"pos": (1, 11), "age": (2, 13)},
+    "EgmCollisionInfo": {"collsionTriggered": (1, 8), "collDetQuota": (2, 1)},
+    "EgmRAPIDdata": {"digVal": (1, 8), "dnum": (2, 1)},
+    "EgmExternalJoints": {"joints": (1, 1)},
     "EgmSpeedRef": {"joints": (1, 11), "cartesians": (2, 11), "externalJoints": (3, 11)},
     "EgmMeasuredForceLegacy": {"force": (1, 1)},
     "EgmMeasuredForceFcActive": {"fcActive": (1, 8), "force": (2, 1)},
@@ -464,7 +648,7 @@ def file_descriptor_proto() -> Any:
 
 def test_schema_reproduces_the_documented_field_numbers() -> None:
     proto = file_descriptor_proto()
-    assert proto.package == "abb.egm"
+    assert proto.package == "ftbridge.egm"  # not ABB's: see test_schema_coexists_...
     assert proto.syntax in ("", "proto2")  # descriptor.proto: empty means proto2
     actual = {
         m.name: {f.name: (f.number, f.type) for f in m.field}
@@ -479,7 +663,42 @@ def test_schema_reproduces_the_documented_field_numbers() -> None:
         ("EgmTestSignals", "signals"),
         ("EgmMeasuredForceLegacy", "force"),
         ("EgmMeasuredForceFcActive", "force"),
+        ("EgmCollisionInfo", "collDetQuota"),
+        ("EgmRAPIDdata", "dnum"),
+        ("EgmExternalJoints", "joints"),
     }
+
+
+# Wire types (0 varint, 1 fixed64, 2 length-delimited) of descriptor.proto's field types.
+_WIRE_TYPE = {1: 1, 4: 0, 8: 0, 9: 2, 11: 2, 12: 2, 13: 0, 14: 0}
+
+
+def test_schema_agrees_with_abb_robot_clients_egm_proto_on_the_wire() -> None:
+    """Every field the two schemas share has the same number and wire type; the client's
+    schema (compiled from ABB's egm.proto by others) has no field ours lacks."""
+    client_pb2 = importlib.import_module("abb_robot_client._egm_protobuf.egm_pb2")
+    descriptor_pb2 = importlib.import_module("google.protobuf.descriptor_pb2")
+    theirs = descriptor_pb2.FileDescriptorProto.FromString(client_pb2.DESCRIPTOR.serialized_pb)
+    ours = {m.name: {f.name: f for f in m.field} for m in file_descriptor_proto().message_type}
+    for message in theirs.message_type:
+        if message.name == "EgmMeasuredForce":  # ours: EgmMeasuredForceFcActive, same fields
+            assert {(f.name, f.number, f.type) for f in message.field} == {
+                (f.name, f.number, f.type) for f in ours["EgmMeasuredForceFcActive"].values()
+            }
+            continue
+        for f in message.field:
+            mine = ours[message.name][f.name]
+            assert (mine.number, _WIRE_TYPE[mine.type]) == (f.number, _WIRE_TYPE[f.type]), (
+                f"{message.name}.{f.name}"
+            )
+
+
+def test_schema_coexists_with_another_egm_pb2_in_one_process() -> None:
+    # protobuf refuses a second file that defines the same full names; ABB's package is
+    # abb.egm, ours ftbridge.egm.
+    client_pb2 = importlib.import_module("abb_robot_client._egm_protobuf.egm_pb2")
+    assert client_pb2.EgmRobot.DESCRIPTOR.full_name == "abb.egm.EgmRobot"
+    assert egm_pb2.EgmRobot.DESCRIPTOR.full_name == "ftbridge.egm.EgmRobot"
 
 
 @pytest.mark.parametrize(
