@@ -26,11 +26,10 @@ are not modelled.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
 
@@ -96,11 +95,17 @@ class SixAxisArm:
         if self.a2 <= 0.0 or math.hypot(self.a3, self.d4) <= 0.0:
             raise ValueError("the lower arm (a2) and the forearm (a3, d4) must have a length")
 
-    def forward(self, joints_deg: Sequence[float]) -> FloatArray:
-        """Flange pose ``A_B_F`` (shape (4, 4), m) of six joint angles in degrees."""
-        q = [math.radians(float(v)) for v in joints_deg]
+    def forward(self, joints_deg: ArrayLike) -> FloatArray:
+        """Flange pose ``A_B_F`` (shape (4, 4), m) of six joint angles in degrees.
+
+        Raises
+        ------
+        ValueError
+            Unless ``joints_deg`` holds six finite values.
+        """
+        q = [math.radians(float(v)) for v in np.asarray(joints_deg, dtype=np.float64).ravel()]
         if len(q) != 6 or not all(math.isfinite(v) for v in q):
-            raise ValueError(f"expected six finite joint angles, got {list(joints_deg)}")
+            raise ValueError(f"expected six finite joint angles, got {joints_deg!r}")
         R1 = _rz(q[0])
         R3 = R1 @ _ry(q[1] + q[2])
         # p_w = Rz(q1) ([a1, 0, d1] + Ry(q2) [0, 0, a2] + Ry(q2 + q3) [d4, 0, a3])
@@ -116,7 +121,7 @@ class SixAxisArm:
         return A
 
     def inverse(
-        self, A_B_F: FloatArray, previous_deg: Sequence[float] | None = None
+        self, A_B_F: FloatArray, previous_deg: ArrayLike | None = None
     ) -> tuple[float, ...] | None:
         """Six joint angles in degrees that put the flange at ``A_B_F``, or None when the
         wrist centre is out of the arm's reach (or on axis 1, where q1 is undefined).
@@ -125,7 +130,7 @@ class SixAxisArm:
         ----------
         A_B_F : ndarray, shape (4, 4)
             Flange pose in the base frame, m.
-        previous_deg : sequence of 6 float, optional
+        previous_deg : array_like, shape (6,), optional
             The joints of the previous pose: picks the nearer wrist solution.
         """
         R = np.asarray(A_B_F, dtype=np.float64)[:3, :3]
@@ -164,7 +169,7 @@ class SixAxisArm:
         solutions = [tuple(math.degrees(_wrap(a)) for a in (*arm, *w)) for w in wrists]
         if previous_deg is None or len(solutions) == 1:
             return solutions[0]
-        previous = [float(v) for v in previous_deg]
+        previous = [float(v) for v in np.asarray(previous_deg, dtype=np.float64).ravel()]
 
         def distance(joints: tuple[float, ...]) -> float:
             return sum(

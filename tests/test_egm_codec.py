@@ -231,13 +231,14 @@ def test_empty_newer_messages_are_present_but_empty() -> None:
 def test_encoding_leaves_out_what_is_not_there() -> None:
     # No empty planned, externalJoints or testSignals messages: a reader's HasField must
     # not see a planned position the controller does not send.
-    robot = egm_pb2.EgmRobot.FromString(encode_robot(MINIMAL_EXPECTED, FC_ACTIVE))
+    robot = egm_pb2.EgmRobot()
+    robot.ParseFromString(encode_robot(MINIMAL_EXPECTED, FC_ACTIVE))
     assert not robot.HasField("planned")
     assert not robot.HasField("testSignals")
     assert not robot.feedBack.HasField("joints")
     assert not robot.feedBack.HasField("externalJoints")
     for name in ("utilizationRate", "moveIndex", "CollisionInfo", "RAPIDfromRobot"):
-        assert not robot.HasField(name)  # type: ignore[arg-type]
+        assert not robot.HasField(name)
 
 
 # EgmHeader as abb_robot_client writes it: {seqno(1) = 1, mtype(3) = CORRECTION}, no tm.
@@ -698,7 +699,7 @@ def test_schema_coexists_with_another_egm_pb2_in_one_process() -> None:
     # abb.egm, ours ftbridge.egm.
     client_pb2 = importlib.import_module("abb_robot_client._egm_protobuf.egm_pb2")
     assert client_pb2.EgmRobot.DESCRIPTOR.full_name == "abb.egm.EgmRobot"
-    assert egm_pb2.EgmRobot.DESCRIPTOR.full_name == "ftbridge.egm.EgmRobot"
+    assert file_descriptor_proto().package == "ftbridge.egm"
 
 
 @pytest.mark.parametrize(

@@ -119,7 +119,8 @@ def test_feedback_has_six_consistent_joints_and_the_newer_fields() -> None:
     robot = h.step()
     joints = list(robot.feedBack.joints.joints)
     assert len(joints) == 6
-    np.testing.assert_allclose(joints, START_JOINTS, atol=1e-9)
+    assert START_JOINTS is not None
+    np.testing.assert_allclose(joints, np.array(START_JOINTS), atol=1e-9)
     # The joints put the flange where the pose says.
     position, _ = feedback_pose(robot)
     np.testing.assert_allclose(IRB_6640.forward(joints)[:3, 3], position, atol=1e-9)

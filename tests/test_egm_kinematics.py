@@ -54,7 +54,9 @@ def test_the_previous_joints_choose_the_wrist_solution() -> None:
     alone = IRB_6640.inverse(A)
     assert alone is not None
     assert alone[4] > 0  # without a hint: q5 >= 0
-    np.testing.assert_allclose(IRB_6640.inverse(A, previous_deg=q), q, atol=1e-9)
+    hinted = IRB_6640.inverse(A, previous_deg=q)
+    assert hinted is not None
+    np.testing.assert_allclose(np.array(hinted), np.array(q), atol=1e-9)
 
 
 def test_the_wrist_singularity_still_gives_the_pose() -> None:
