@@ -276,6 +276,9 @@ class EgmController:
         # Received, applied at the next cycle: a pose, or a path correction (m).
         self._pending: FloatArray | None = None
         self._pending_offset: tuple[float, float, float] | None = None
+        # The joints a joint command asked for, kept with its pose and its target.
+        self._pending_joints: tuple[float, ...] = ()
+        self._target_joints: tuple[float, ...] = ()
         self._path_origin: FloatArray | None = None  # A_0 of path correction
         self._joints: tuple[float, ...] | None = None  # last derived, for continuity
         self._last_command_s = 0.0
@@ -312,8 +315,8 @@ class EgmController:
             # tm_k = tm_offset + k * period_ms, 0 at the session's first cycle
             self._tm_offset_ms = -self._next_k * self._config.sample_rate_ms
         self._produced = 0
-        self._target = None
-        self._pending = None
+        self._target, self._target_joints = None, ()
+        self._pending, self._pending_joints = None, ()
         self._pending_offset = None
         self._path_origin = None
         self._last_command_s = now_s
@@ -326,8 +329,8 @@ class EgmController:
         """End the session: nothing more is sent until :meth:`start_session`."""
         self._running = False
         self._mci_state = MciState.STOPPED
-        self._target = None
-        self._pending = None
+        self._target, self._target_joints = None, ()
+        self._pending, self._pending_joints = None, ()
         self._pending_offset = None
 
     def drop_every(self, n: int | None) -> None:
@@ -368,7 +371,8 @@ class EgmController:
             self.rapid_to_robot = command.rapid_to_robot
         target = self._guidance_target(command)
         if target is not None:
-            self._replace_pending(target, None)
+            joints = command.joints_deg if mode == "joint_guidance" else ()
+            self._replace_pending(target, None, joints)
 
     def _guidance_target(self, command: EgmSensorCommand) -> FloatArray | None:
         """The flange pose an ``EgmSensor`` asks for in the running mode, or None (counted)."""
@@ -381,7 +385,6 @@ class EgmController:
             if len(command.joints_deg) != ROBOT_JOINTS:
                 self.malformed_commands += 1
                 return None
-            self._joints = command.joints_deg  # the wrist solution the PC asked for
             return kinematics.forward(command.joints_deg)
         if command.euler_deg is not None:
             self.unsupported_commands += 1
@@ -397,11 +400,14 @@ class EgmController:
             return None
 
     def _replace_pending(
-        self, pose: FloatArray | None, offset: tuple[float, float, float] | None
+        self,
+        pose: FloatArray | None,
+        offset: tuple[float, float, float] | None,
+        joints: tuple[float, ...] = (),
     ) -> None:
         if self._pending is not None or self._pending_offset is not None:
             self.commands_overwritten += 1
-        self._pending, self._pending_offset = pose, offset
+        self._pending, self._pending_offset, self._pending_joints = pose, offset, joints
 
     # --- output ------------------------------------------------------------------------
 
@@ -444,6 +450,9 @@ class EgmController:
             self._pending_offset = None
         if guiding and self._pending is not None:
             self._target, self._pending = self._pending, None
+            self._target_joints, self._pending_joints = self._pending_joints, ()
+            if self._target_joints:
+                self._joints = self._target_joints  # the wrist solution the PC asked for
             self._source.command_pose(self._target, t_s)
             self.commands_applied += 1
         A_B_F, source_joints = self._source.robot_measurement(t_s)
@@ -453,7 +462,7 @@ class EgmController:
             # ERR_UDPUC_COMM: EGMRunPose stops, the robot holds where it is.
             self._source.command_pose(A_B_F, t_s)
             self._mci_state = MciState.ERROR
-            self._target = None
+            self._target, self._target_joints = None, ()
             self.comm_timeouts += 1
         if source_joints is not None:
             joints: tuple[float, ...] = tuple(float(j) for j in source_joints)
@@ -467,8 +476,10 @@ class EgmController:
         planned_joints: tuple[float, ...] = ()
         converged = False
         if target is not None:
-            if c.kinematics is not None:
-                planned_joints = c.kinematics.inverse(target, joints or None) or ()
+            planned_joints = self._target_joints
+            if not planned_joints and c.kinematics is not None:
+                near = joints if len(joints) == ROBOT_JOINTS else None
+                planned_joints = c.kinematics.inverse(target, near) or ()
             angle_rad, distance_m = transform_error(A_B_F, target)
             converged = (
                 float(distance_m) <= c.convergence_m

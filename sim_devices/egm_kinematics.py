@@ -19,8 +19,9 @@ positive q3 lowers the forearm, as on ABB arms. The wrist centre is
 
 Of the up to eight solutions the model gives the one with the arm in front of the base
 (``q1 = atan2(y_w, x_w)``) and the elbow up; of the two wrist solutions the one nearer the
-previous joints (continuity along a path), ``q5 >= 0`` without a previous set. Joint limits
-are not modelled.
+previous joints, each angle on the turn nearest its previous value (continuity along a
+path; axes 4 and 6 turn beyond 180 deg); without previous joints ``q5 >= 0`` and every
+angle in (-180, 180]. Joint limits are not modelled.
 """
 
 from __future__ import annotations
@@ -167,16 +168,19 @@ class SixAxisArm:
             wrists = [(q4, q5, q6), (_wrap(q4 + math.pi), -q5, _wrap(q6 + math.pi))]
         arm = (q1, q2, q3)
         solutions = [tuple(math.degrees(_wrap(a)) for a in (*arm, *w)) for w in wrists]
-        if previous_deg is None or len(solutions) == 1:
+        if previous_deg is None:
             return solutions[0]
         previous = [float(v) for v in np.asarray(previous_deg, dtype=np.float64).ravel()]
 
-        def distance(joints: tuple[float, ...]) -> float:
-            return sum(
-                abs(_wrap(math.radians(j - p))) for j, p in zip(joints, previous, strict=True)
-            )
+        def steps(joints: tuple[float, ...]) -> list[float]:
+            return [
+                math.degrees(_wrap(math.radians(j - p)))
+                for j, p in zip(joints, previous, strict=True)
+            ]
 
-        return min(solutions, key=distance)
+        nearest = min(solutions, key=lambda joints: sum(abs(d) for d in steps(joints)))
+        # Each angle on the turn nearest the previous one (axes 4 and 6 turn beyond 180 deg).
+        return tuple(p + d for p, d in zip(previous, steps(nearest), strict=True))
 
 
 #: The nominal geometry of an ABB IRB 6640-180/2.55 (the paper cell's robot) as public robot

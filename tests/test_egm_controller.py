@@ -232,6 +232,20 @@ def test_joint_commands_move_the_robot_and_come_back_as_the_reported_joints() ->
     np.testing.assert_allclose(h.robot.commands[-1], IRB_6640.forward(target), atol=1e-12)
 
 
+def test_planned_joints_are_the_commanded_ones_even_where_the_model_would_choose_others() -> None:
+    h = Harness("joint_guidance")
+    assert START_JOINTS is not None
+    # The other wrist solution of the start pose: the same flange, q4 and q6 turned by
+    # 180 deg and q5 negated; the model alone reports q5 >= 0.
+    q1, q2, q3, q4, q5, q6 = START_JOINTS
+    flipped = [q1, q2, q3, q4 - 180.0, -q5, q6 - 180.0]
+    h.step()
+    h.send(joint_command(flipped))
+    robot = h.step()
+    assert list(robot.planned.joints.joints) == flipped
+    np.testing.assert_allclose(list(robot.feedBack.joints.joints), flipped, atol=1e-9)
+
+
 def test_joint_guidance_counts_wrong_joint_counts_and_pose_only_commands() -> None:
     h = Harness("joint_guidance")
     h.step()

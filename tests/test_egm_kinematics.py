@@ -59,6 +59,17 @@ def test_the_previous_joints_choose_the_wrist_solution() -> None:
     np.testing.assert_allclose(np.array(hinted), np.array(q), atol=1e-9)
 
 
+def test_the_previous_joints_keep_axes_beyond_half_a_turn() -> None:
+    q = (0.0, 10.0, 20.0, -250.0, 30.0, 270.0)  # axes 4 and 6 beyond 180 deg
+    A = IRB_6640.forward(q)
+    alone = IRB_6640.inverse(A)
+    assert alone is not None
+    assert all(-180.0 < j <= 180.0 for j in alone)
+    hinted = IRB_6640.inverse(A, previous_deg=[j + 1.0 for j in q])
+    assert hinted is not None
+    np.testing.assert_allclose(np.array(hinted), np.array(q), atol=1e-9)
+
+
 def test_the_wrist_singularity_still_gives_the_pose() -> None:
     A = IRB_6640.forward([5.0, 10.0, 15.0, 30.0, 0.0, 20.0])
     joints = IRB_6640.inverse(A)
