@@ -524,38 +524,6 @@ def encode_pose_command(command: EgmPoseCommand) -> bytes:
     return sensor.SerializeToString()
 
 
-def decode_pose_command(data: bytes) -> EgmPoseCommand:
-    """Decode an ``EgmSensor`` datagram that commands ``planned.cartesian``.
-
-    Parameters
-    ----------
-    data : bytes
-        One UDP payload from the PC.
-
-    Returns
-    -------
-    EgmPoseCommand
-
-    Raises
-    ------
-    EgmCodecError
-        If ``data`` is not an ``EgmSensor`` or lacks ``header.seqno``, ``header.tm`` or
-        ``planned.cartesian`` (position and quaternion).
-    """
-    sensor = egm_pb2.EgmSensor()
-    _parse(sensor, data, "EgmSensor")
-    header = sensor.header
-    if not (sensor.HasField("header") and header.HasField("seqno") and header.HasField("tm")):
-        raise EgmCodecError("EgmSensor.header lacks seqno or tm")
-    if not (sensor.HasField("planned") and sensor.planned.HasField("cartesian")):
-        raise EgmCodecError("EgmSensor lacks planned.cartesian")
-    return EgmPoseCommand(
-        seqno=header.seqno,
-        tm_ms=header.tm,
-        pose=_pose_from_wire(sensor.planned.cartesian, "EgmSensor.planned.cartesian"),
-    )
-
-
 def sensor_message_type(data: bytes) -> MessageType:
     """``header.mtype`` of a datagram from the PC, read without deciding its message.
 

@@ -40,7 +40,7 @@ from ftbridge.drivers.egm_codec import (
     MciState,
     MeasuredForceLayout,
     MotorState,
-    decode_pose_command,
+    decode_sensor,
     encode_pose_command,
     encode_robot,
 )
@@ -480,7 +480,7 @@ def test_only_the_configured_controller_is_read_and_answered(pin_port: bool) -> 
     assert [len(r) for r in replies] == [10 if s in readers else 0 for s in senders]
     assert driver.controller_address is not None
     for datagram in replies[0]:
-        assert decode_pose_command(datagram).pose.position_m == (0.5, 0.0, 0.3)
+        assert decode_sensor(datagram).position_m == (0.5, 0.0, 0.3)
 
 
 def _read_all(sock: socket.socket) -> list[bytes]:
@@ -591,8 +591,9 @@ def test_commands_need_a_controller_and_an_open_driver_and_close_is_idempotent()
         assert driver.recv(timeout_s=2.0) is not None
         driver.send_pose_command(START)
         controller.settimeout(1.0)
-        command = decode_pose_command(controller.recv(65536))
-        assert (command.seqno, command.pose.position_m) == (0, (0.5, 0.0, 0.4))
+        command = decode_sensor(controller.recv(65536))
+        assert (command.seqno, command.position_m) == (0, (0.5, 0.0, 0.4))
+        assert command.tm_ms is not None
         driver.close()
         driver.close()
         assert driver.health().state == "closed"

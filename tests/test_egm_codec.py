@@ -42,7 +42,6 @@ from ftbridge.drivers.egm_codec import (
     RapidData,
     RapidExecState,
     decode_path_correction,
-    decode_pose_command,
     decode_robot,
     decode_sensor,
     encode_path_correction,
@@ -345,7 +344,13 @@ def test_pose_command_encodes_to_golden_bytes() -> None:
     expected = field(0x0A, header) + field(0x12, field(0x12, pose))
     encoded = encode_pose_command(command)
     assert encoded == expected
-    assert decode_pose_command(encoded) == command
+    assert decode_sensor(encoded) == EgmSensorCommand(
+        seqno=7,
+        tm_ms=300,
+        message_type=MessageType.CORRECTION,
+        position_m=(0.125, -0.5, 0.0625),
+        quaternion_wxyz=Q,
+    )
 
 
 @pytest.mark.parametrize(
@@ -408,13 +413,6 @@ def test_legacy_layout_cannot_carry_fc_active() -> None:
 def test_robot_message_without_what_the_pipeline_needs_is_an_error(data: bytes, match: str) -> None:
     with pytest.raises(EgmCodecError, match=match):
         decode_robot(data, FC_ACTIVE)
-
-
-def test_pose_command_needs_header_and_planned_pose() -> None:
-    with pytest.raises(EgmCodecError, match="header"):
-        decode_pose_command(field(0x12, field(0x12, POSE)))
-    with pytest.raises(EgmCodecError, match="planned"):
-        decode_pose_command(field(0x0A, HEADER_DATA))
 
 
 def test_codec_error_belongs_to_the_package_tree() -> None:
@@ -528,8 +526,9 @@ def test_robot_message_round_trip(message: EgmRobotMessage, layout: MeasuredForc
 @DETERMINISTIC
 @given(uint32s, uint32s, poses)
 def test_pose_command_round_trip(seqno: int, tm_ms: int, pose: CartesianPose) -> None:
-    decoded = decode_pose_command(encode_pose_command(EgmPoseCommand(seqno, tm_ms, pose)))
+    decoded = decode_sensor(encode_pose_command(EgmPoseCommand(seqno, tm_ms, pose)))
     assert (decoded.seqno, decoded.tm_ms) == (seqno, tm_ms)
+    assert decoded.pose is not None
     assert_poses_close(decoded.pose, pose)
 
 
@@ -541,8 +540,6 @@ def test_pose_command_round_trip(seqno: int, tm_ms: int, pose: CartesianPose) ->
 def test_random_bytes_raise_only_the_codec_error(data: bytes, layout: MeasuredForceLayout) -> None:
     with contextlib.suppress(EgmCodecError):
         decode_robot(data, layout)
-    with contextlib.suppress(EgmCodecError):
-        decode_pose_command(data)
     with contextlib.suppress(EgmCodecError):
         decode_sensor(data)
     with contextlib.suppress(EgmCodecError):

@@ -23,8 +23,10 @@ from ftbridge.drivers.canopen_ft import CanOpenFtCodecError, SampleAssembler
 from ftbridge.drivers.egm_codec import (
     EgmCodecError,
     MeasuredForceLayout,
-    decode_pose_command,
+    decode_path_correction,
     decode_robot,
+    decode_sensor,
+    sensor_message_type,
 )
 from ftbridge.drivers.emscon_codec import EmsconCodecError, decode_command, decode_reply
 from ftbridge.drivers.netft_can_codec import (
@@ -65,7 +67,9 @@ BYTE_DECODERS: list[tuple[str, Callable[[bytes], object], type[Exception]]] = [
     ("netftcalapi page", parse_netftcalapi, NetFtCodecError),
     ("EgmRobot legacy", lambda b: decode_robot(b, MeasuredForceLayout.LEGACY), EgmCodecError),
     ("EgmRobot", lambda b: decode_robot(b, MeasuredForceLayout.FC_ACTIVE), EgmCodecError),
-    ("EgmSensor", decode_pose_command, EgmCodecError),
+    ("EgmSensor", decode_sensor, EgmCodecError),
+    ("EgmSensorPathCorr", decode_path_correction, EgmCodecError),
+    ("EgmSensor header", sensor_message_type, EgmCodecError),
     ("emScon reply", decode_reply, EmsconCodecError),
     ("emScon command", decode_command, EmsconCodecError),
 ]
