@@ -44,8 +44,11 @@ LOOPBACK = "127.0.0.1"
 SEED = 16
 PAPER = load_scenario("paper")
 #: The virtual robot's position noise is 5 um per axis (paper.toml): a mean of this many
-#: states is good to about 2 um.
-SETTLED_STATES = 10
+#: states is good to about 1 um.
+SETTLED_STATES = 25
+#: Within this of its target a state counts as settled: 4 sigma of the noise, and from there
+#: the robot, braking at 0.6 m/s^2 (commanded_scenario), stops within 2 cycles: t = sqrt(2 d / a).
+SETTLED_MM = 0.02
 #: Sanity bound on any loop below (a loaded 2-core host); nothing is asserted on time.
 DEADLINE_S = 30.0
 
@@ -139,7 +142,7 @@ def test_position_guidance_moves_the_virtual_robot_by_the_commanded_amount() -> 
             return bool(client.send_to_robot_cart(target_mm, orientation))
 
         def settled(state: Any) -> bool:
-            return bool(np.linalg.norm(state.cartesian[0] - target_mm) < 0.05)
+            return bool(np.linalg.norm(state.cartesian[0] - target_mm) < SETTLED_MM)
 
         states = run_until_settled(client, send, settled)
         stats = emulator.stats()
@@ -187,7 +190,7 @@ def test_path_correction_offsets_the_virtual_robot_in_the_flange_frame() -> None
             return bool(client.send_to_robot_path_corr(correction_mm, age=1))
 
         def settled(state: Any) -> bool:
-            return bool(np.linalg.norm(state.cartesian[0] - target_mm) < 0.05)
+            return bool(np.linalg.norm(state.cartesian[0] - target_mm) < SETTLED_MM)
 
         states = run_until_settled(client, send, settled)
         stats = emulator.stats()
