@@ -153,7 +153,8 @@ class EgmSample:
     Attributes
     ----------
     message : EgmRobotMessage
-        The decoded datagram (seqno, tm, joints, states, planned pose, measured force).
+        The decoded datagram (seqno, tm, joints, states, planned pose, measured force and
+        the newer RobotWare fields, each None or empty when the controller leaves it out).
     A_B_F : ndarray, shape (4, 4)
         ``message.flange_pose`` as a transform: the EGM tool frame (the flange ``F`` for
         ``tool0``) in the EGM correction frame (the base ``B`` for ``EGM_FRAME_BASE``), m.
