@@ -179,7 +179,7 @@ class EgmEmulatorConfig:
         ``utilizationRate``, sent as it is (the emulator models no drives).
     convergence_m, convergence_deg : float
         ``mciConvergenceMet`` is true within this distance and angle of the target; the
-        defaults are the ``egm_minmax`` of ABB's RAPID examples (1 mm, 2 deg).
+        defaults are the ``egm_minmax`` of public RAPID examples (1 mm, 2 deg).
     """
 
     pc_host: str = "127.0.0.1"
