@@ -199,7 +199,13 @@ class NetFtReading:
     @property
     def saturated(self) -> bool:
         """True when bit 17 is set: a transducer gauge saturated, or an A/D error."""
-        return self.record.status & _SATURATION_BIT != 0  # as rdt_saturated, one call less
+        return self.record.status & _SATURATION_BIT != 0
+
+    @property
+    def monitor_condition(self) -> bool:
+        """True when bit 16 is set: a monitor condition (threshold) tripped and is latched
+        until :meth:`NetFtDriver.reset_threshold_latch`."""
+        return self.record.status & _MONITOR_CONDITION_BIT != 0
 
     @property
     def temp_c(self) -> None:
@@ -208,14 +214,8 @@ class NetFtReading:
 
 
 def rdt_saturated(status: int) -> bool:
-    """Whether an RDT status word has the saturation bit (:attr:`RdtStatus.SATURATION`)."""
+    """Whether an RDT status word has the saturation bit (bit 17)."""
     return status & _SATURATION_BIT != 0
-
-    @property
-    def monitor_condition(self) -> bool:
-        """True when bit 16 is set: a monitor condition (threshold) tripped and is latched
-        until :meth:`NetFtDriver.reset_threshold_latch`."""
-        return self.record.status & _MONITOR_CONDITION_BIT != 0
 
 
 def _http_get(host: str, port: int, path: str, timeout_s: float) -> bytes:
