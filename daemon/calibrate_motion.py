@@ -438,11 +438,9 @@ class MotionExecutor:
         """
         s = self._s
         s.poll()
-        if s.tracker_status is not PoseStatus.OK:  # a beam break ends the stream: say so first
-            raise self.abort(
-                "beam_break", index, f"tracker reports {s.tracker_status}: no valid T-Mac pose"
-            )
+        self._check_beam(index)
         stalled = self.stalled_stream()
+        self._check_beam(index)  # it may have come while the streams were waited for
         if stalled is not None:
             name, silent_s = stalled
             raise self.abort(
@@ -467,6 +465,11 @@ class MotionExecutor:
             raise self.abort(
                 "limit", index, f"sensor {moved * 1e3:.1f} mm from its start (limit exceeded)"
             )
+
+    def _check_beam(self, index: int) -> None:
+        status = self._s.tracker_status
+        if status is not PoseStatus.OK:  # a beam break ends the stream: say so first
+            raise self.abort("beam_break", index, f"tracker reports {status}: no valid T-Mac pose")
 
     def stalled_stream(self) -> tuple[str, float] | None:
         """The first stream silent for over ``stream_timeout_s`` that has stalled, and for

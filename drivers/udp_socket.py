@@ -50,9 +50,10 @@ _ANCILLARY_BYTES = socket.CMSG_SPACE(_DROPS.size) + socket.CMSG_SPACE(_TIMESPEC.
 #: datagram waits that long in a buffer sized for a burst.
 MAX_ARRIVAL_AGE_NS = 10_000_000_000
 _NS_PER_S = 1_000_000_000
-#: The default receive buffer of the UDP drivers: 4 MiB holds over a second of RDT at
-#: 7000 Hz (36-byte records, about 600 bytes of kernel accounting each on Linux) and of EGM
-#: at 250 Hz; Linux grants at most ``net.core.rmem_max`` (see :func:`configure_receive`).
+#: The default receive buffer of the UDP drivers. Asked for 4 MiB, Linux 6.18 granted 8 MiB
+#: (``net.core.rmem_max`` 4 MiB, doubled) and held 10 082 loopback datagrams of 36 or 150
+#: bytes (about 830 bytes of kernel accounting each): 1.4 s of RDT at 7000 Hz, 10 s at
+#: 1000 Hz, 40 s of EGM at 250 Hz (measured by filling an unread socket on this machine).
 DEFAULT_RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
 
 
