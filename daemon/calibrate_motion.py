@@ -42,7 +42,7 @@ from typing import Any, TextIO
 import numpy as np
 from numpy.typing import NDArray
 
-from ftbridge.daemon.run_queue import cpu_demand_s
+from ftbridge.daemon.run_queue import cpu_demand_s, has_runnable_thread
 from ftbridge.drivers.base import DriverBase
 from ftbridge.drivers.egm import EgmDriver
 from ftbridge.drivers.egm_codec import MciState
@@ -481,7 +481,9 @@ class MotionExecutor:
         its socket is late, not stalled; one still silent with an empty socket after
         :data:`STALL_GRACE_S` for the receive threads has stalled -- unless the virtual cell
         sending it (``cell_pid``) spent the grace running or waiting to run
-        (:data:`BUSY_SHARE`, :func:`~ftbridge.daemon.run_queue.cpu_demand_s`): then it is
+        (:data:`BUSY_SHARE`, :func:`~ftbridge.daemon.run_queue.cpu_demand_s`), or has a
+        thread waiting for a CPU at its end
+        (:func:`~ftbridge.daemon.run_queue.has_runnable_thread`): then it is
         catching up on a machine too busy to run it in real time, and the run waits for it,
         up to :data:`STARVED_CELL_MAX_S`. A cell that is stopped, or blocked, demands no
         CPU: its silence is a stall at once. (A virtual cell that runs but stops one stream
@@ -500,7 +502,7 @@ class MotionExecutor:
                 before_s is not None
                 and after_s is not None
                 and after_s - before_s >= BUSY_SHARE * STALL_GRACE_S
-            )
+            ) or (s.cell_pid is not None and has_runnable_thread(s.cell_pid))
             if not busy or s.now() > give_up_s:
                 return silent[0]
             self.starved_s += STALL_GRACE_S
