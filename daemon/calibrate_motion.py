@@ -310,11 +310,15 @@ class CellStreams:
 
 
 def _ascending(series: _Series) -> tuple[FloatArray, FloatArray]:
-    """A series with samples of a repeated host stamp left out (one read delivered
-    several; docs/dataset.md times must ascend strictly)."""
+    """A series in the order of its host stamps, samples of a repeated stamp left out
+    (docs/dataset.md times must ascend strictly). The stamps need not come in order: a UDP
+    driver stamps a datagram with its kernel arrival time, or with its read time when the
+    kernel's stamp cannot be used, so a late read can precede an earlier arrival."""
     t = np.asarray(series.t)
+    order = np.argsort(t, kind="stable")
+    t = t[order]
     keep = np.concatenate([[True], np.diff(t) > 0])
-    return t[keep], np.stack(series.values)[keep]
+    return t[keep], np.stack(series.values)[order][keep]
 
 
 @dataclass
