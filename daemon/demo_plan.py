@@ -238,7 +238,8 @@ def _toml_value(value: Any) -> str:
 
 
 def config_toml(config: Config) -> str:
-    """``config`` as the TOML file ``ftbridge run --config`` reads (every key written).
+    """``config`` as the TOML file ``ftbridge run --config`` reads (every key written but
+    an optional one that is unset: TOML has no null, and left out it reads back unset).
 
     The ``[zenoh]`` pass-through table is not written: the demo leaves it empty.
     """
@@ -251,7 +252,9 @@ def config_toml(config: Config) -> str:
         table = getattr(config, section.name)
         lines.append(f"[{section.name}]")
         lines += [
-            f"{f.name} = {_toml_value(getattr(table, f.name))}" for f in dataclasses.fields(table)
+            f"{f.name} = {_toml_value(getattr(table, f.name))}"
+            for f in dataclasses.fields(table)
+            if getattr(table, f.name) is not None
         ]
         lines.append("")
     return "\n".join(lines)
