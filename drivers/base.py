@@ -527,6 +527,7 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
         self._malformed = 0
         self._reconnects = 0
         self._last_sample_ns: int | None = None
+        self._last_stamp_ns = 0  # the newest host stamp given to a raw unit
         self._last_progress_ns = 0
         self._next_restart_ns = 0
         self._reopen_at_ns: int | None = None
@@ -774,7 +775,12 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
             raw = self._read_raw(wait_s)
             while raw is not None:
                 arrival_ns = self._last_arrival_ns()
-                batch.append((raw, time.monotonic_ns() if arrival_ns is None else arrival_ns))
+                stamp = time.monotonic_ns() if arrival_ns is None else arrival_ns
+                # A unit without an arrival stamp is stamped when read, later than a unit
+                # queued behind it that has one: host stamps never go back (an upper bound
+                # of the arrival stays one).
+                stamp = self._last_stamp_ns = max(stamp, self._last_stamp_ns)
+                batch.append((raw, stamp))
                 if len(batch) >= self._options.drain_batch:
                     break
                 raw = self._read_raw(0.0)

@@ -134,9 +134,29 @@ def receive_into(
     arrival_ns = None
     if ancillary:
         drops.update(ancillary)
-        now_mono = time.monotonic_ns()
-        arrival_ns = _WALL_CLOCK.arrival_ns(ancillary, time.time_ns(), now_mono)
+        clocks = read_clocks()
+        if clocks is not None:
+            arrival_ns = _WALL_CLOCK.arrival_ns(ancillary, *clocks)
     return Received(size, sender, arrival_ns)
+
+
+#: Longest the two clock reads of :func:`read_clocks` may be apart (ns).
+_CLOCK_PAIR_NS = 50_000
+
+
+def read_clocks(tries: int = 3) -> tuple[int, int] | None:
+    """``(real, mono)`` read at one moment, within ``_CLOCK_PAIR_NS``: the monotonic clock
+    is read before and after the wall clock, and the pair is kept only when the thread was
+    not held up between them (on a busy host it may be, for milliseconds, which would look
+    like a wall-clock step); None when no try succeeds."""
+    for _ in range(tries):
+        before = time.monotonic_ns()
+        real = time.time_ns()
+        after = time.monotonic_ns()
+        if after - before <= _CLOCK_PAIR_NS:
+            # mono = the middle of the bracket
+            return real, (before + after) // 2
+    return None
 
 
 class WallClockWatch:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import socket
 import struct
+import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack
@@ -19,6 +20,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from ftbridge.drivers import udp_socket
 from ftbridge.drivers.base import DriverBase, DriverOptions
 from ftbridge.drivers.egm import EgmConfig, EgmDriver
 from ftbridge.drivers.egm_codec import (
@@ -236,3 +238,37 @@ def test_a_stamp_moved_by_a_wall_clock_step_is_not_used() -> None:
     now4 = stepped + mono4
     assert watch.arrival_ns(stamped(now4 + NS), now4, mono4) is None
     assert watch.arrival_ns(stamped(now4 - 20 * NS), now4, mono4 + 1) is None
+
+
+def test_host_stamps_never_go_back_when_a_stamp_is_missing(stack: ExitStack) -> None:
+    """A datagram without a usable kernel stamp is stamped when read, which is later than
+    the arrival of the datagrams queued behind it: theirs are raised to it, so a stream's
+    host stamps never go back (each stays an upper bound of its arrival)."""
+    driver, send = egm_case(stack)
+    assert isinstance(driver, EgmDriver)
+    send(egm_datagram(1))
+    time.sleep(0.05)  # the host's stamping is on (see above)
+    driver.drain()
+    for k in range(2, 6):
+        send(egm_datagram(k))
+        time.sleep(0.01)
+    time.sleep(0.2)
+    # the first of the backlog comes without a stamp, as across a wall-clock step
+    real_receive = udp_socket.receive_into
+    calls = 0
+
+    def first_unstamped(*args: Any) -> udp_socket.Received:
+        nonlocal calls
+        calls += 1
+        received = real_receive(*args)
+        return received._replace(arrival_ns=None) if calls == 1 else received
+
+    egm_module = sys.modules[EgmDriver.__module__]
+    stack.callback(setattr, egm_module, "receive_into", real_receive)
+    egm_module.receive_into = first_unstamped  # type: ignore[attr-defined]
+    read_ns = time.monotonic_ns()
+    samples = driver.drain()
+    stamps = [s.host_ns for s in samples]
+    assert [s.sequence for s in samples] == [2, 3, 4, 5]
+    assert stamps[0] >= read_ns  # stamped when read
+    assert stamps == sorted(stamps)  # the others raised to it, not before it
