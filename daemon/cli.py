@@ -66,8 +66,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     filt.add_argument("--config", type=Path, help="read [filter] from this file first")
     filt.add_argument("--rate-hz", type=float)
-    filt.add_argument("--process-noise", type=float, nargs=2, metavar=("S1", "S2"))
-    filt.add_argument("--measurement-noise", type=float, metavar="SM")
+    filt.add_argument("--model", choices=("per_sample", "continuous"))
+    for name, unit in (("variance", "per sample"), ("density", "spectral density")):
+        filt.add_argument(
+            f"--process-{name}", type=float, nargs=2, metavar=("VALUE", "RATE"), help=unit
+        )
+        filt.add_argument(
+            f"--torque-process-{name}", type=float, nargs=2, metavar=("VALUE", "RATE")
+        )
+        filt.add_argument(f"--measurement-{name}", type=float, metavar="R")
+    # Deprecated: standard deviations, read as the variances they meant (squared).
+    filt.add_argument("--process-noise", type=float, nargs=2, help=argparse.SUPPRESS)
+    filt.add_argument("--measurement-noise", type=float, help=argparse.SUPPRESS)
     sim = sub.add_parser(
         "sim",
         help="run the virtual cell: every device emulator serving one world",
@@ -343,18 +353,43 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 def _filter_info(args: argparse.Namespace) -> str:
     settings = (load_config(args.config) if args.config else Config()).filter
-    overrides = {
-        "rate_hz": args.rate_hz,
-        "process_noise": tuple(args.process_noise) if args.process_noise else None,
-        "measurement_noise": args.measurement_noise,
-    }
+    for old, new in (
+        ("process_noise", "process_variance"),
+        ("measurement_noise", "measurement_variance"),
+    ):
+        value = getattr(args, old)
+        if value is not None and getattr(args, new) is None:
+            squared = [v * v for v in value] if isinstance(value, list) else value * value
+            shown = " ".join(
+                f"{v:g}" for v in (squared if isinstance(squared, list) else [squared])
+            )
+            print(
+                f"ftbridge filter-info: --{old.replace('_', '-')} is deprecated (standard "
+                f"deviations): read as --{new.replace('_', '-')} {shown}",
+                file=sys.stderr,
+            )
+            setattr(args, new, squared)
+    keys = (
+        "rate_hz",
+        "model",
+        "process_variance",
+        "torque_process_variance",
+        "measurement_variance",
+        "process_density",
+        "torque_process_density",
+        "measurement_density",
+    )
+    overrides = {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
+    overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     try:
-        settings = dataclasses.replace(
-            settings, **{k: v for k, v in overrides.items() if v is not None}
-        )
+        settings = dataclasses.replace(settings, **overrides)
     except ValueError as err:
         raise ConfigError(f"filter: {err}") from err
-    return filter_characteristics(settings.kalman_params()).describe()
+    params = settings.kalman_params()
+    force, torque = (filter_characteristics(params, channel=j) for j in (0, 3))
+    if (force.value_gain, force.rate_gain) == (torque.value_gain, torque.rate_gain):
+        return force.describe()
+    return f"force channels (Fx, Fy, Fz):\n{force}\ntorque channels (Tx, Ty, Tz):\n{torque}"
 
 
 def _sim_options(args: argparse.Namespace) -> SimOptions:

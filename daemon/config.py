@@ -20,14 +20,26 @@ import math
 import tomllib
 import types
 import typing
+import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Any, ClassVar, Literal, TypeVar
 
 from ftbridge.drivers.udp_socket import DEFAULT_RECEIVE_BUFFER_BYTES
 from ftbridge.errors import ConfigError
 from ftbridge.estimator.calibration_plan import PlanLimits
-from ftbridge.estimator.kalman import KalmanParams
+from ftbridge.estimator.kalman import (
+    PAPER_DENSITY,
+    PAPER_MEASUREMENT_DENSITY,
+    PAPER_MEASUREMENT_VARIANCE,
+    PAPER_VARIANCE,
+    ContinuousKalmanParams,
+    FilterParams,
+    KalmanParams,
+    NoisePair,
+    ProcessNoise,
+)
 
 T = TypeVar("T")
 
@@ -45,23 +57,87 @@ class CellConfig:
             )
 
 
+def _squares(value: Any) -> Any:
+    """An old ``*_noise`` value (standard deviations) as the variances it meant."""
+    return tuple(v * v for v in value) if isinstance(value, tuple) else value * value
+
+
 @dataclass(frozen=True)
 class FilterConfig:
-    """``[filter]``: the Kalman filter of the six F/T channels (paper section 2)."""
+    """``[filter]``: the Kalman filter of the six F/T channels (paper section 2).
+
+    ``model = "per_sample"`` reads the variances per sample at ``rate_hz`` (the paper's
+    Eq. 9), ``"continuous"`` the spectral densities of the continuous-time model (the same
+    filter at any rate; :mod:`ftbridge.estimator.kalman`). A key left out is the paper's
+    value in that model; a key of the other model is an error. ``torque_*`` keys give the
+    torque channels their own pair (the force channels keep ``process_*``).
+    """
 
     rate_hz: float = 1000.0
-    process_noise: tuple[float, float] = (1e-4, 5e-4)
-    measurement_noise: float = 0.1
+    model: Literal["per_sample", "continuous"] = "per_sample"
+    #: ``(value, rate)`` variances per sample; default the paper's (1e-4, 5e-4).
+    process_variance: tuple[float, float] | None = None
+    torque_process_variance: tuple[float, float] | None = None
+    #: ``R`` per sample; default the paper's 0.1.
+    measurement_variance: float | None = None
+    #: ``(value, rate)`` densities; default the paper's at 1000 Hz, (0.1, 0.5).
+    process_density: tuple[float, float] | None = None
+    torque_process_density: tuple[float, float] | None = None
+    #: ``r``; default the paper's at 1000 Hz, 1e-4.
+    measurement_density: float | None = None
     steady_state: bool = True
 
-    def __post_init__(self) -> None:
-        values = (self.rate_hz, *self.process_noise, self.measurement_noise)
-        if not all(math.isfinite(v) and v > 0 for v in values):
-            raise ValueError("rate_hz, process_noise and measurement_noise must be positive")
+    #: Keys of earlier versions, still read with a warning: old key -> (new key, value map).
+    #: They held standard deviations (``Q = diag(s1^2, s2^2)``, ``R = sm^2``); read as the
+    #: variances they meant, they give the filter they always gave.
+    RENAMED: ClassVar[dict[str, tuple[str, Callable[[Any], Any]]]] = {
+        "process_noise": ("process_variance", _squares),
+        "measurement_noise": ("measurement_variance", _squares),
+    }
 
-    def kalman_params(self) -> KalmanParams:
+    def __post_init__(self) -> None:
+        per_sample = ("process_variance", "torque_process_variance", "measurement_variance")
+        continuous = ("process_density", "torque_process_density", "measurement_density")
+        other = continuous if self.model == "per_sample" else per_sample
+        wrong = [key for key in other if getattr(self, key) is not None]
+        if wrong:
+            raise ValueError(f"{', '.join(wrong)}: not read with model = {self.model!r}")
+        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise ValueError(f"rate_hz must be positive, got {self.rate_hz!r}")
+        for key in per_sample + continuous:
+            value = getattr(self, key)
+            if isinstance(value, tuple):
+                # the value's variance may be 0 (white-noise-acceleration model), the rate's not
+                ok = math.isfinite(sum(value)) and value[0] >= 0 and value[1] > 0
+                if not ok:
+                    raise ValueError(f"{key} must be [value >= 0, rate > 0], got {list(value)}")
+            elif value is not None and not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{key} must be positive, got {value!r}")
+
+    def kalman_params(self) -> FilterParams:
         """The estimator's parameter object for these settings."""
-        return KalmanParams(self.rate_hz, self.process_noise, self.measurement_noise)
+
+        def channels(
+            pair: tuple[float, float] | None, torque: tuple[float, float] | None, paper: NoisePair
+        ) -> ProcessNoise:
+            force = paper if pair is None else pair
+            return force if torque is None else (force,) * 3 + (torque,) * 3
+
+        if self.model == "continuous":
+            return ContinuousKalmanParams(
+                self.rate_hz,
+                channels(self.process_density, self.torque_process_density, PAPER_DENSITY),
+                PAPER_MEASUREMENT_DENSITY
+                if self.measurement_density is None
+                else self.measurement_density,
+            )
+        return KalmanParams(
+            self.rate_hz,
+            channels(self.process_variance, self.torque_process_variance, PAPER_VARIANCE),
+            PAPER_MEASUREMENT_VARIANCE
+            if self.measurement_variance is None
+            else self.measurement_variance,
+        )
 
 
 @dataclass(frozen=True)
@@ -359,13 +435,21 @@ def _convert(value: Any, tp: Any, key: str, errors: list[str]) -> Any:
 
 
 def _build(cls: type[T], table: dict[str, Any], prefix: str, errors: list[str]) -> T | None:
-    """The section ``cls`` from ``table``, or None when any of its values is invalid."""
+    """The section ``cls`` from ``table``, or None when any of its values is invalid.
+
+    A key of the class's ``RENAMED`` table is read as its new key, with a
+    :class:`FutureWarning` that names both and the value it was read as.
+    """
     n_errors = len(errors)
     hints = typing.get_type_hints(cls)
     fields = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    renamed: dict[str, tuple[str, Callable[[Any], Any]]] = getattr(cls, "RENAMED", {})
     kwargs: dict[str, Any] = {}
     for key, value in table.items():
         full = f"{prefix}.{key}" if prefix else key
+        if key in renamed:
+            _read_renamed(key, value, renamed[key], table, hints, prefix, kwargs, errors)
+            continue
         if key not in fields:
             close = difflib.get_close_matches(key, fields, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
@@ -379,6 +463,39 @@ def _build(cls: type[T], table: dict[str, Any], prefix: str, errors: list[str]) 
     except ValueError as err:
         errors.append(f"{prefix or 'config'}: {err}")
         return None
+
+
+def _read_renamed(
+    key: str,
+    value: Any,
+    rename: tuple[str, Callable[[Any], Any]],
+    table: dict[str, Any],
+    hints: dict[str, Any],
+    prefix: str,
+    kwargs: dict[str, Any],
+    errors: list[str],
+) -> None:
+    """Read the old ``key`` as its new key, warning; both keys at once are an error."""
+    new_key, convert = rename
+    full, new_full = (f"{prefix}.{k}" if prefix else k for k in (key, new_key))
+    if new_key in table:
+        errors.append(f"{full}: replaced by {new_full}; remove {key}")
+        return
+    n_errors = len(errors)
+    checked = _convert(value, hints[new_key], full, errors)
+    if len(errors) > n_errors:
+        return
+    kwargs[new_key] = convert(checked)
+    values = kwargs[new_key] if isinstance(kwargs[new_key], tuple) else (kwargs[new_key],)
+    shown = ", ".join(f"{v:.12g}" for v in values)
+    shown = f"[{shown}]" if isinstance(kwargs[new_key], tuple) else shown
+    warnings.warn(
+        f"{full} is deprecated: it held standard deviations and is read as "
+        f"{new_full} = {shown}, the same filter; write that instead, or remove the key "
+        "for the paper's value (README, Configuration)",
+        FutureWarning,
+        stacklevel=2,
+    )
 
 
 def build_section(cls: type[T], table: dict[str, Any], prefix: str) -> T:
@@ -404,6 +521,9 @@ def build_section(cls: type[T], table: dict[str, Any], prefix: str) -> T:
 def parse_config(text: str, source: str = "<string>") -> Config:
     """Parse and validate configuration text (TOML).
 
+    A deprecated key is read as its replacement with a :class:`FutureWarning` naming
+    ``source``, the key and the value it was read as.
+
     Raises
     ------
     ConfigError
@@ -414,9 +534,14 @@ def parse_config(text: str, source: str = "<string>") -> Config:
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{source}: not valid TOML: {err}") from err
     try:
-        return build_section(Config, table, "")
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            config = build_section(Config, table, "")
     except ConfigError as err:
         raise ConfigError(f"{source}: {err}") from None
+    for warning in caught:  # a deprecated key: say in which file
+        warnings.warn(f"{source}: {warning.message}", warning.category, stacklevel=2)
+    return config
 
 
 def load_config(path: Path) -> Config:

@@ -67,7 +67,7 @@ from ftbridge.drivers.egm import EgmSample
 from ftbridge.drivers.emscon import TrackerSample
 from ftbridge.estimator.compensator import GravityCompensator
 from ftbridge.estimator.effect_compensator import EffectCompensator, EffectParams
-from ftbridge.estimator.kalman import KalmanParams, WrenchKalmanFilter
+from ftbridge.estimator.kalman import FilterParams, KalmanParams, WrenchKalmanFilter
 
 # Topics, relative to ``ftbridge/<cell>/`` on zenoh and as MCAP channel names.
 TOPIC_RAW = TOPIC_WRENCH_RAW
@@ -105,7 +105,7 @@ class SampleRecorder(Protocol):
 class PipelineSettings:
     """Tuning of the pipeline (from the ``[filter]`` and ``[sync]`` configuration)."""
 
-    kalman: KalmanParams = field(default_factory=KalmanParams)
+    kalman: FilterParams = field(default_factory=KalmanParams)
     steady_state: bool = True
     sync: SyncConfig = field(default_factory=SyncConfig)
     #: Pose streams' latency against the force stream (the ``time_offset`` effect), ns.
@@ -150,7 +150,7 @@ _CLOCK_STEP_NS = 1_000_000
 _PENDING_POLL_S = 0.002
 
 
-def _settling_samples(params: KalmanParams) -> int:
+def _settling_samples(params: FilterParams) -> int:
     """Samples after (re)start during which the filter output is flagged as settling."""
     return int(params.rate_hz * 0.5)
 
@@ -477,7 +477,7 @@ class Pipeline:
             flags.add(Flag.FILTER_SETTLING)
         if device is not None and not self._ft_clock.settled:
             flags.add(Flag.TIME_UNCERTAIN)
-        filtered = self._filter_raw.step(raw)
+        filtered = self._filter_raw.step(raw, device)  # lost samples: predicted over
 
         if self._sync is None or self._compensator is None:
             self.counters.uncalibrated += 1
@@ -523,7 +523,7 @@ class Pipeline:
                     )
                 else:
                     external = self._compensator.compensate(raw, pose.R_P_S)
-                compensated = self._filter_ext.step(external)
+                compensated = self._filter_ext.step(external, device)
                 self._last_compensated = compensated
             self._publish(TOPIC_COMPENSATED, seq, t_ns, utc_ns, compensated, source, frozen, age)
             self.counters.published += 1
@@ -657,7 +657,5 @@ def _same_frames(a: SyncFrames, b: SyncFrames) -> bool:
 
 
 def _filter_id(settings: PipelineSettings) -> str:
-    k = settings.kalman
     mode = "ss" if settings.steady_state else "full"
-    q1, q2 = k.process_noise
-    return f"kf-{mode}-{k.rate_hz:g}Hz-q{q1:g},{q2:g}-r{k.measurement_noise}"
+    return f"kf-{mode}-{settings.kalman.label()}"

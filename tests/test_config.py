@@ -6,6 +6,7 @@ import pytest
 
 from ftbridge.daemon.config import Config, FilterConfig, load_config, parse_config
 from ftbridge.errors import ConfigError, FtBridgeError
+from ftbridge.estimator.kalman import ContinuousKalmanParams, KalmanParams
 
 
 def test_empty_file_gives_the_defaults() -> None:
@@ -19,7 +20,7 @@ def test_values_are_typed() -> None:
         name = "wing-3"
         [filter]
         rate_hz = 7000          # an integer is accepted where a number is expected
-        process_noise = [2e-4, 1e-3]
+        process_variance = [2e-4, 1e-3]
         steady_state = false
         [state]
         dir = "/tmp/ftb"
@@ -30,7 +31,7 @@ def test_values_are_typed() -> None:
         """
     )
     assert cfg.cell.name == "wing-3"
-    assert cfg.filter == FilterConfig(7000.0, (2e-4, 1e-3), 0.1, False)
+    assert cfg.filter == FilterConfig(7000.0, process_variance=(2e-4, 1e-3), steady_state=False)
     assert isinstance(cfg.filter.rate_hz, float)
     assert cfg.state.dir == Path("/tmp/ftb")
     assert cfg.output.encoding == "json"
@@ -41,7 +42,7 @@ def test_every_fault_is_reported_with_its_key() -> None:
     text = """
         [filter]
         rate_hz = "fast"
-        procss_noise = [1, 2]
+        procss_variance = [1, 2]
         [output]
         encoding = "xml"
         [cell]
@@ -52,7 +53,7 @@ def test_every_fault_is_reported_with_its_key() -> None:
     message = str(info.value)
     assert message.startswith("ftbridge.toml: invalid configuration")
     assert "filter.rate_hz: expected a number, got 'fast'" in message
-    assert "filter.procss_noise: unknown key (did you mean 'process_noise'?)" in message
+    assert "filter.procss_variance: unknown key (did you mean 'process_variance'?)" in message
     assert "output.encoding: expected one of 'protobuf', 'json', got 'xml'" in message
     assert "cell: name must be a non-empty zenoh key chunk" in message
 
@@ -60,9 +61,37 @@ def test_every_fault_is_reported_with_its_key() -> None:
 @pytest.mark.parametrize(
     ("text", "fragment"),
     [
-        ("[filter]\nprocess_noise = [1e-4]", "filter.process_noise: expected a list of 2 values"),
-        ("[filter]\nprocess_noise = [1e-4, true]", "filter.process_noise[1]: expected a number"),
-        ("[filter]\nmeasurement_noise = -0.1", "filter: rate_hz, process_noise and"),
+        (
+            "[filter]\nprocess_variance = [1e-4]",
+            "filter.process_variance: expected a list of 2 values",
+        ),
+        (
+            "[filter]\nprocess_variance = [1e-4, true]",
+            "filter.process_variance[1]: expected a number",
+        ),
+        ("[filter]\nmeasurement_variance = -0.1", "filter: measurement_variance must be positive"),
+        (
+            "[filter]\ntorque_process_density = [0.1, 0.0]\nmodel = 'continuous'",
+            "filter: torque_process_density must be [value >= 0, rate > 0], got [0.1, 0.0]",
+        ),
+        ("[filter]\nrate_hz = 0", "filter: rate_hz must be positive"),
+        (
+            "[filter]\nmodel = 'discrete'",
+            "filter.model: expected one of 'per_sample', 'continuous'",
+        ),
+        (
+            "[filter]\nprocess_density = [0.1, 0.5]",
+            "filter: process_density: not read with model = 'per_sample'",
+        ),
+        (
+            "[filter]\nmodel = 'continuous'\nmeasurement_variance = 0.1",
+            "filter: measurement_variance: not read with model = 'continuous'",
+        ),
+        (
+            "[filter]\nprocess_noise = [1e-2, 2e-2]\nprocess_variance = [1e-4, 5e-4]",
+            "filter.process_noise: replaced by filter.process_variance; remove process_noise",
+        ),
+        ("[filter]\nmeasurement_noise = 'x'", "filter.measurement_noise: expected a number"),
         ("[filter]\nsteady_state = 1", "filter.steady_state: expected true or false, got 1"),
         ("filter = 3", "filter: expected a table, got 3"),
         ("[state]\ndir = 5", "state.dir: expected a path string"),
@@ -98,8 +127,37 @@ def test_load_config_reads_a_file(tmp_path: Path) -> None:
 
 
 def test_filter_section_maps_onto_the_estimator_parameters() -> None:
-    params = parse_config("[filter]\nrate_hz = 7000\nmeasurement_noise = 0.2").filter
-    kalman = params.kalman_params()
-    assert kalman.rate_hz == 7000.0
-    assert kalman.measurement_noise == 0.2
-    assert kalman.process_noise == (1e-4, 5e-4)
+    params = parse_config("[filter]\nrate_hz = 7000\nmeasurement_variance = 0.2").filter
+    assert params.kalman_params() == KalmanParams(7000.0, (1e-4, 5e-4), 0.2)
+
+
+def test_the_default_filter_is_the_papers_variances() -> None:
+    # Q = diag(1e-4, 5e-4), R = 0.1 at 1000 Hz: the paper's numbers, as variances.
+    assert Config().filter.kalman_params() == KalmanParams(1000.0, (1e-4, 5e-4), 0.1)
+    cfg = parse_config("[filter]\nmodel = 'continuous'\nrate_hz = 7000").filter
+    assert cfg.kalman_params() == ContinuousKalmanParams(7000.0, (0.1, 0.5), 1e-4)
+
+
+def test_the_torque_channels_may_have_their_own_process_noise() -> None:
+    # The other reading of the paper: 1e-4 on the force channels, 5e-4 on the torque.
+    text = "[filter]\nprocess_variance = [1e-4, 1e-4]\ntorque_process_variance = [5e-4, 5e-4]"
+    params = parse_config(text).filter.kalman_params()
+    assert isinstance(params, KalmanParams)
+    assert params.channel_process_variance() == ((1e-4, 1e-4),) * 3 + ((5e-4, 5e-4),) * 3
+    text = "[filter]\nmodel = 'continuous'\ntorque_process_density = [0.5, 0.5]"
+    continuous = parse_config(text).filter.kalman_params()
+    assert isinstance(continuous, ContinuousKalmanParams)
+    assert continuous.channel_process_density() == ((0.1, 0.5),) * 3 + ((0.5, 0.5),) * 3
+
+
+def test_the_old_standard_deviation_keys_are_read_as_their_variances_with_a_warning() -> None:
+    # process_noise and measurement_noise held standard deviations: Q = diag(s1^2, s2^2).
+    text = "[filter]\nprocess_noise = [1e-4, 5e-4]\nmeasurement_noise = 0.1"
+    with pytest.warns(FutureWarning) as caught:
+        params = parse_config(text, "old.toml").filter.kalman_params()
+    assert params == KalmanParams(1000.0, (1e-4**2, 5e-4**2), 0.1**2)  # the filter it gave
+    messages = [str(w.message) for w in caught]
+    assert len(messages) == 2
+    assert messages[0].startswith("old.toml: filter.process_noise is deprecated")
+    assert "filter.process_variance = [1e-08, 2.5e-07]" in messages[0]
+    assert "filter.measurement_variance = 0.01," in messages[1]

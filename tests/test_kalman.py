@@ -7,12 +7,15 @@ import math
 
 import numpy as np
 import pytest
+from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
 from ftbridge.estimator.kalman import (
     MEASUREMENT_ROW,
     N_CHANNELS,
+    ContinuousKalmanParams,
+    FilterParams,
     KalmanParams,
     WrenchKalmanFilter,
     filter_characteristics,
@@ -26,10 +29,15 @@ FloatArray = NDArray[np.float64]
 
 PAPER = KalmanParams()
 #: A much faster filter (larger process noise), so statistics converge in few samples.
-FAST = KalmanParams(rate_hz=500.0, process_noise=(2e-2, 5.0), measurement_noise=0.2)
+FAST = KalmanParams(rate_hz=500.0, process_variance=(4e-4, 25.0), measurement_variance=0.04)
 PER_CHANNEL = KalmanParams(
-    process_noise=(1e-3, 2e-2), measurement_noise=(0.1, 0.2, 0.3, 0.01, 0.02, 0.05)
+    process_variance=(1e-6, 4e-4), measurement_variance=(0.01, 0.04, 0.09, 1e-4, 4e-4, 2.5e-3)
 )
+#: The other reading of the paper's text: 1e-4 on the force channels, 5e-4 on the torque.
+FORCE_TORQUE = KalmanParams(process_variance=((1e-4, 1e-4),) * 3 + ((5e-4, 5e-4),) * 3)
+#: The paper's values as densities, run at 1000 Hz and at 7000 Hz.
+CONTINUOUS = ContinuousKalmanParams()
+CONTINUOUS_7K = ContinuousKalmanParams(rate_hz=7000.0)
 
 
 def known(array: FloatArray | None) -> FloatArray:
@@ -38,7 +46,7 @@ def known(array: FloatArray | None) -> FloatArray:
     return array
 
 
-def steps_and_ramps(rng: np.random.Generator, n: int, params: KalmanParams) -> FloatArray:
+def steps_and_ramps(rng: np.random.Generator, n: int, params: FilterParams) -> FloatArray:
     """A wrench with random levels, two steps and one ramp per channel, plus white noise
     of the filter's measurement noise."""
     t = np.arange(n) * params.sample_period_s
@@ -53,13 +61,13 @@ def steps_and_ramps(rng: np.random.Generator, n: int, params: KalmanParams) -> F
         for step_time in step_times:
             signal[t >= step_time, j] += rng.uniform(-10.0, 10.0)
         signal[:, j] += slope * np.clip(t - ramp_start, 0.0, ramp_end - ramp_start)
-    sm = np.array(params.channel_measurement_noise(), dtype=np.float64)
+    sm = np.sqrt(params.measurement_variances())
     noisy: FloatArray = signal + rng.normal(size=(n, N_CHANNELS)) * sm
     return noisy
 
 
 def filterpy_reference(
-    params: KalmanParams, Z: FloatArray
+    params: FilterParams, Z: FloatArray
 ) -> tuple[FloatArray, list[KalmanFilter]]:
     """Six filterpy filters, one per channel, started as WrenchKalmanFilter starts."""
     filters = []
@@ -69,7 +77,7 @@ def filterpy_reference(
         kf.x = np.array([[Z[0, j]], [0.0]])
         kf.P = P0[j].copy()
         kf.F = params.transition_matrix()
-        kf.Q = params.process_covariance()
+        kf.Q = params.process_covariance()[j]
         kf.H = MEASUREMENT_ROW[None, :].copy()
         kf.R = np.array([[params.measurement_variances()[j]]])
         filters.append(kf)
@@ -83,8 +91,11 @@ def filterpy_reference(
     return out, filters
 
 
-@pytest.mark.parametrize(("params", "seed"), [(PAPER, 0), (PAPER, 1), (FAST, 2), (PER_CHANNEL, 3)])
-def test_full_filter_equals_filterpy_channel_by_channel(params: KalmanParams, seed: int) -> None:
+@pytest.mark.parametrize(
+    ("params", "seed"),
+    [(PAPER, 0), (PAPER, 1), (FAST, 2), (PER_CHANNEL, 3), (FORCE_TORQUE, 9), (CONTINUOUS_7K, 10)],
+)
+def test_full_filter_equals_filterpy_channel_by_channel(params: FilterParams, seed: int) -> None:
     Z = steps_and_ramps(np.random.default_rng(seed), 3000, params)
     expected, reference = filterpy_reference(params, Z)
     kf = WrenchKalmanFilter(params)
@@ -188,12 +199,16 @@ def test_first_measurement_initialises_and_reset_forgets(steady_state: bool) -> 
         ({"rate_hz": -1000.0}, "rate_hz"),
         ({"rate_hz": math.inf}, "rate_hz"),
         ({"rate_hz": "fast"}, "rate_hz"),
-        ({"process_noise": (1e-4,)}, "process_noise"),
-        ({"process_noise": (1e-4, -5e-4)}, r"process_noise\[1\]"),
-        ({"process_noise": (math.nan, 5e-4)}, r"process_noise\[0\]"),
-        ({"measurement_noise": 0.0}, "measurement_noise"),
-        ({"measurement_noise": (0.1,) * 5}, "measurement_noise"),
-        ({"measurement_noise": (0.1, 0.1, 0.1, math.inf, 0.1, 0.1)}, r"measurement_noise\[3\]"),
+        ({"process_variance": (1e-4,)}, "process_variance"),
+        ({"process_variance": (1e-4, -5e-4)}, r"process_variance\[1\]"),
+        ({"process_variance": (1e-4, 0.0)}, r"process_variance\[1\]"),
+        ({"process_variance": (-1e-4, 5e-4)}, r"process_variance\[0\]"),
+        ({"process_variance": (math.nan, 5e-4)}, r"process_variance\[0\]"),
+        ({"process_variance": ((1e-4, 5e-4),) * 5}, "process_variance"),
+        ({"process_variance": ((1e-4, 5e-4),) * 5 + ((1e-4, -1.0),)}, r"variance\[5\]\[1\]"),
+        ({"measurement_variance": 0.0}, "measurement_variance"),
+        ({"measurement_variance": (0.1,) * 5}, "measurement_variance"),
+        ({"measurement_variance": (0.1, 0.1, 0.1, math.inf, 0.1, 0.1)}, r"variance\[3\]"),
     ],
 )
 def test_bad_parameters_raise_value_error_naming_the_field(
@@ -201,6 +216,21 @@ def test_bad_parameters_raise_value_error_naming_the_field(
 ) -> None:
     with pytest.raises(ValueError, match=field):
         KalmanParams(**kwargs)  # type: ignore[arg-type]
+    renamed = {
+        k.replace("process_variance", "process_density").replace(
+            "measurement_variance", "measurement_density"
+        ): v
+        for k, v in kwargs.items()
+    }
+    with pytest.raises(ValueError, match=field.replace("variance", "density")):
+        ContinuousKalmanParams(**renamed)  # type: ignore[arg-type]
+
+
+def test_the_value_noise_may_be_zero() -> None:
+    # q_value = 0: the white-noise-acceleration model q [[dt^3/3, dt^2/2], [dt^2/2, dt]].
+    Q = ContinuousKalmanParams(process_density=(0.0, 3.0)).process_covariance(0.01)
+    np.testing.assert_allclose(Q[0], 3.0 * np.array([[1e-6 / 3, 1e-4 / 2], [1e-4 / 2, 1e-2]]))
+    assert filter_characteristics(KalmanParams(process_variance=(0.0, 5e-4))).rise_time_s > 0
 
 
 @pytest.mark.parametrize("steady_state", [False, True])
@@ -276,7 +306,7 @@ def test_noise_reduction_matches_a_long_white_noise_run(
     params: KalmanParams, samples: int, tolerance: float
 ) -> None:
     characteristics = filter_characteristics(params)
-    sm = params.channel_measurement_noise()[0]
+    sm = math.sqrt(characteristics.measurement_variance)
     noise = np.random.default_rng(8).normal(scale=sm, size=(samples, N_CHANNELS))
     out = WrenchKalmanFilter(params, steady_state=True).filter_batch(noise)
     settled = out[samples // 10 :]
@@ -328,7 +358,7 @@ def test_gain_convergence_time_matches_filterpy(params: KalmanParams) -> None:
     r = params.measurement_variances()[0]
     kf = KalmanFilter(dim_x=2, dim_z=1)
     kf.P = params.initial_covariance()[0]
-    kf.F, kf.Q = params.transition_matrix(), params.process_covariance()
+    kf.F, kf.Q = params.transition_matrix(), params.process_covariance()[0]
     kf.H, kf.R = MEASUREMENT_ROW[None, :].copy(), np.array([[r]])
     limit = steady_state_gain(params)[0]
     n = 4 * round(characteristics.gain_convergence_time_s * params.rate_hz) + 10
@@ -362,5 +392,171 @@ def test_characteristics_need_a_channel_when_noises_differ() -> None:
     with pytest.raises(ValueError, match="channel"):
         filter_characteristics(PER_CHANNEL, channel=6)
     quiet, noisy = (filter_characteristics(PER_CHANNEL, channel=j) for j in (3, 2))
-    assert (quiet.measurement_noise, noisy.measurement_noise) == (0.01, 0.3)
+    assert (quiet.measurement_variance, noisy.measurement_variance) == (1e-4, 0.09)
     assert quiet.bandwidth_hz > noisy.bandwidth_hz
+
+
+def test_the_papers_variances_give_the_papers_filter() -> None:
+    # Q = diag(1e-4, 5e-4), R = 0.1 at 1000 Hz (Eq. 9 and the experiment's numbers).
+    gain = steady_state_gain(PAPER)
+    np.testing.assert_allclose(gain, [[0.0332, 0.0695]] * N_CHANNELS, atol=5e-5)
+    characteristics = filter_characteristics(PAPER)
+    assert characteristics.rise_time_s == pytest.approx(0.056, abs=0.5e-3)
+    assert characteristics.bandwidth_hz == pytest.approx(5.7, abs=0.05)
+    # filterpy's filter run until its gain stops changing: the independent reference.
+    kf = KalmanFilter(dim_x=2, dim_z=1)
+    kf.P = PAPER.initial_covariance()[0]
+    kf.F, kf.Q = PAPER.transition_matrix(), np.diag([1e-4, 5e-4])
+    kf.H, kf.R = MEASUREMENT_ROW[None, :].copy(), np.array([[0.1]])
+    for _ in range(20_000):
+        kf.predict()
+        kf.update(0.0)
+    np.testing.assert_allclose(gain[0], kf.K[:, 0], rtol=1e-8)
+
+
+def test_the_papers_densities_are_its_1000_hz_filter() -> None:
+    # Q(1 ms) differs from diag(1e-4, 5e-4) by 2.5e-7 off the diagonal: the gains by less
+    # than 1e-4 of themselves.
+    assert ContinuousKalmanParams.equivalent_to(PAPER) == CONTINUOUS
+    np.testing.assert_allclose(steady_state_gain(CONTINUOUS), steady_state_gain(PAPER), rtol=1e-4)
+    np.testing.assert_allclose(CONTINUOUS.measurement_variances(), 0.1)
+    np.testing.assert_allclose(CONTINUOUS_7K.measurement_variances(), 0.7)
+
+
+def unit_step(params: FilterParams, duration_s: float) -> tuple[FloatArray, FloatArray]:
+    """Steady-state filter at rest on 0, then a unit step from t = 0: the sample times
+    ``k dT`` (k >= 1) and the Fx output at each."""
+    kf = WrenchKalmanFilter(params, steady_state=True)
+    kf.step(np.zeros(N_CHANNELS))
+    n = round(duration_s * params.rate_hz)
+    out = kf.filter_batch(np.ones((n, N_CHANNELS)))
+    t: FloatArray = np.arange(1, n + 1, dtype=np.float64) * params.sample_period_s
+    return t, out[:, 0]
+
+
+def test_the_continuous_model_gives_the_same_step_response_at_1000_and_7000_hz() -> None:
+    t1, y1 = unit_step(CONTINUOUS, 2.0)
+    t7, y7 = unit_step(CONTINUOUS_7K, 2.0)
+    # Both are discretisations of one Kalman-Bucy filter; they differ by O(dT) of it:
+    # 7.8e-4 of the step at most, measured. The tolerance is 2e-3 of the step.
+    assert np.max(np.abs(y1 - np.interp(t1, t7, y7))) < 2e-3
+    slow, fast = filter_characteristics(CONTINUOUS), filter_characteristics(CONTINUOUS_7K)
+    assert fast.rise_time_s == pytest.approx(slow.rise_time_s, rel=0.01)
+    assert fast.bandwidth_hz == pytest.approx(slow.bandwidth_hz, rel=0.01)
+    assert fast.overshoot == pytest.approx(slow.overshoot, abs=0.002)
+    # The per-sample variances do not: at 7000 Hz they are another, faster filter.
+    ts, ys = unit_step(KalmanParams(rate_hz=7000.0), 2.0)
+    assert np.max(np.abs(y1 - np.interp(t1, ts, ys))) > 0.3
+    assert filter_characteristics(KalmanParams(rate_hz=7000.0)).rise_time_s < 0.2 * slow.rise_time_s
+
+
+def device_times(n: int, rate_hz: float) -> NDArray[np.int64]:
+    """Sample times as a driver makes them from a counter: ``k * 1e9 // rate`` ns."""
+    return np.arange(n, dtype=np.int64) * 1_000_000_000 // round(rate_hz)
+
+
+#: Runs of lost samples (start, length) in the gap tests.
+LOST_RUNS = ((400, 1), (900, 2), (1500, 7), (2200, 40))
+
+
+def kept_samples(n: int) -> NDArray[np.bool_]:
+    keep = np.ones(n, dtype=bool)
+    for start, length in LOST_RUNS:
+        keep[start : start + length] = False
+    return keep
+
+
+def filterpy_with_gaps(params: FilterParams, Z: FloatArray, t_ns: NDArray[np.int64]) -> FloatArray:
+    """Six filterpy filters predicting across the gaps in ``t_ns``: per sample, one
+    ``predict()`` per sample period; continuous, one prediction with ``F(dt)`` and
+    ``Q(dt)`` from filterpy's ``Q_continuous_white_noise`` plus the value's diffusion."""
+    P0, R = params.initial_covariance(), params.measurement_variances()
+    filters = []
+    for j in range(N_CHANNELS):
+        kf = KalmanFilter(dim_x=2, dim_z=1)
+        kf.x = np.array([[Z[0, j]], [0.0]])
+        kf.P = P0[j].copy()
+        kf.F = params.transition_matrix()
+        kf.H = MEASUREMENT_ROW[None, :].copy()
+        kf.R = np.array([[R[j]]])
+        filters.append(kf)
+    out = np.empty_like(Z)
+    out[0] = Z[0]
+    dT = params.sample_period_s
+    for k in range(1, Z.shape[0]):
+        dt = (int(t_ns[k]) - int(t_ns[k - 1])) * 1e-9
+        periods = round(dt / dT)
+        for j, kf in enumerate(filters):
+            if isinstance(params, KalmanParams):
+                a, b = params.channel_process_variance()[j]
+                for _ in range(periods):
+                    kf.predict(Q=np.diag([a, b]))
+            else:
+                qv, qr = params.channel_process_density()[j]
+                step = dT if periods == 1 else dt  # a step within 1 ns of a period is one
+                F = np.array([[1.0, step], [0.0, 1.0]])
+                Q = Q_continuous_white_noise(dim=2, dt=step, spectral_density=qr)
+                kf.predict(F=F, Q=Q + np.diag([qv * step, 0.0]))
+            kf.update(Z[k, j])
+            out[k, j] = kf.x[0, 0]
+    return out
+
+
+@pytest.mark.parametrize(("params", "seed"), [(PAPER, 11), (FORCE_TORQUE, 12), (CONTINUOUS_7K, 13)])
+def test_lost_samples_are_predicted_over_as_filterpy_does(params: FilterParams, seed: int) -> None:
+    n = 3000
+    Z = steps_and_ramps(np.random.default_rng(seed), n, params)
+    keep = kept_samples(n)
+    t_ns = device_times(n, params.rate_hz)[keep]
+    expected = filterpy_with_gaps(params, Z[keep], t_ns)
+    got = WrenchKalmanFilter(params).filter_batch(Z[keep], t_ns)
+    np.testing.assert_allclose(got, expected, rtol=0.0, atol=1e-9)
+    # Without the times the filter takes every step for one period: another output.
+    assert np.abs(WrenchKalmanFilter(params).filter_batch(Z[keep]) - expected).max() > 0.1
+
+
+@pytest.mark.parametrize("params", [PAPER, CONTINUOUS_7K])
+@pytest.mark.parametrize("steady_state", [False, True])
+def test_a_ramp_is_tracked_across_lost_samples(params: FilterParams, steady_state: bool) -> None:
+    # The constant-velocity model follows a ramp without error once settled (its slow
+    # pole, 0.45 s, has decayed after 10 s); predicted over the lost samples it still does,
+    # taken for one period it lags.
+    n = round(10.0 * params.rate_hz)
+    t_ns = device_times(n, params.rate_hz)
+    Z = np.repeat(50.0 * t_ns[:, None] * 1e-9, N_CHANNELS, axis=1)  # 50 N/s
+    keep = np.ones(n, dtype=bool)
+    keep[n - 100 : n - 60] = False  # 40 samples lost
+    after = int(np.flatnonzero(~keep)[-1]) + 1 - int(np.count_nonzero(~keep))
+    got = WrenchKalmanFilter(params, steady_state=steady_state).filter_batch(Z[keep], t_ns[keep])
+    naive = WrenchKalmanFilter(params, steady_state=steady_state).filter_batch(Z[keep])
+    truth = Z[keep][after]
+    assert np.abs(got[after] - truth).max() < 1e-6
+    lag = 50.0 * 40 * params.sample_period_s  # the ramp's rise over the lost samples
+    assert np.abs(naive[after] - truth).min() > 0.9 * lag
+
+
+@pytest.mark.parametrize("steady_state", [False, True])
+def test_a_clock_that_steps_back_or_is_missing_means_one_period(steady_state: bool) -> None:
+    Z = steps_and_ramps(np.random.default_rng(14), 50, FAST)
+    t_ns = device_times(50, FAST.rate_hz)
+    t_ns[30:] -= 10**9  # the device restarted its counter
+    untimed = WrenchKalmanFilter(FAST, steady_state=steady_state).filter_batch(Z)
+    timed = WrenchKalmanFilter(FAST, steady_state=steady_state)
+    np.testing.assert_array_equal(timed.filter_batch(Z, t_ns), untimed)
+    with pytest.raises(ValueError, match="t_ns"):
+        timed.filter_batch(Z, t_ns[:-1])
+    with pytest.raises(ValueError, match="t_ns"):
+        timed.filter_batch(Z, t_ns * 1.0)
+
+
+def test_k_per_sample_predictions_in_one_step() -> None:
+    # Q_k of the closed form against k predictions of F P F^T + Q.
+    params = FORCE_TORQUE
+    P = np.zeros((N_CHANNELS, 2, 2))
+    x = np.zeros((N_CHANNELS, 2))
+    for _ in range(7):
+        x, P = predict(x, P, params.transition_matrix(), params.process_covariance())
+    np.testing.assert_allclose(params.process_covariance(7 * params.sample_period_s), P, rtol=1e-12)
+    np.testing.assert_allclose(
+        params.transition_matrix(6.6 * params.sample_period_s)[0, 1], 7 * params.sample_period_s
+    )
