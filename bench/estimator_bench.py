@@ -207,7 +207,7 @@ class ReferencePipeline:
             kf.x = np.array([[z0[j]], [0.0]])
             kf.P = P0[j].copy()
             kf.F = params.transition_matrix()
-            kf.Q = params.process_covariance()
+            kf.Q = params.process_covariance()[j]
             kf.H = MEASUREMENT_ROW[None, :].copy()
             kf.R = np.array([[r[j]]])
             self._filters.append(kf)

@@ -15,18 +15,62 @@ def test_filter_info_reports_the_trade_off(capsys: pytest.CaptureFixture[str]) -
     slow = capsys.readouterr().out
     assert "noise reduction" in slow
     assert "bandwidth -3 dB" in slow
-    assert main(["filter-info", "--process-noise", "1e-3", "5e-2"]) == 0
+    assert main(["filter-info", "--process-variance", "1e-3", "5e-3"]) == 0
     fast = capsys.readouterr().out
-
-    def value(text: str, label: str) -> float:
-        match = re.search(rf"^  {label}\s+([0-9.e+-]+)", text, re.MULTILINE)
-        assert match is not None, text
-        return float(match.group(1))
-
     # More process noise: a faster filter that removes less noise.
-    assert value(fast, "rise time 10-90 %") < value(slow, "rise time 10-90 %")
-    assert value(fast, "bandwidth -3 dB") > value(slow, "bandwidth -3 dB")
-    assert value(fast, "noise reduction") > value(slow, "noise reduction")
+    assert value_of(fast, "rise time 10-90 %") < value_of(slow, "rise time 10-90 %")
+    assert value_of(fast, "bandwidth -3 dB") > value_of(slow, "bandwidth -3 dB")
+    assert value_of(fast, "noise reduction") > value_of(slow, "noise reduction")
+
+
+def value_of(text: str, label: str) -> float:
+    match = re.search(rf"^  {label}\s+([0-9.e+-]+)", text, re.MULTILINE)
+    assert match is not None, text
+    return float(match.group(1))
+
+
+def test_filter_info_shows_the_papers_filter_by_default(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # Q = diag(1e-4, 5e-4), R = 0.1 at 1000 Hz: the paper's variances.
+    assert main(["filter-info"]) == 0
+    out = capsys.readouterr().out
+    assert "Q = diag(value, rate) = (0.0001, 0.0005)" in out
+    assert "steady-state gain   K = (0.03322, 0.06953 1/s)" in out
+    assert value_of(out, "rise time 10-90 %") == pytest.approx(56.1, abs=0.1)
+    assert value_of(out, "bandwidth -3 dB") == pytest.approx(5.70, abs=0.01)
+
+
+def test_filter_info_of_the_continuous_model_at_two_rates(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    rise = []
+    for rate in ("1000", "7000"):
+        assert main(["filter-info", "--model", "continuous", "--rate-hz", rate]) == 0
+        out = capsys.readouterr().out
+        assert f"continuous model at {rate} Hz" in out
+        rise.append(value_of(out, "rise time 10-90 %"))
+    assert rise[1] == pytest.approx(rise[0], rel=0.01)
+
+
+def test_filter_info_shows_force_and_torque_channels_when_they_differ(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    args = ["--process-variance", "1e-4", "1e-4", "--torque-process-variance", "5e-4", "5e-4"]
+    assert main(["filter-info", *args]) == 0
+    force, torque = capsys.readouterr().out.split("torque channels (Tx, Ty, Tz):")
+    assert force.startswith("force channels (Fx, Fy, Fz):")
+    assert value_of(torque, "rise time 10-90 %") < value_of(force, "rise time 10-90 %")
+
+
+def test_filter_info_reads_the_old_standard_deviation_options_as_their_squares(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["filter-info", "--process-noise", "1e-2", "2e-2"]) == 0
+    captured = capsys.readouterr()
+    assert "Q = diag(value, rate) = (0.0001, 0.0004)" in captured.out
+    assert "--process-noise is deprecated" in captured.err
+    assert "read as --process-variance 0.0001 0.0004" in captured.err
 
 
 def test_filter_info_reads_the_config_file(
@@ -41,7 +85,7 @@ def test_filter_info_reads_the_config_file(
 def test_bad_values_are_errors_not_tracebacks(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    assert main(["filter-info", "--measurement-noise", "-1"]) == 1
+    assert main(["filter-info", "--measurement-variance", "-1"]) == 1
     assert "ftbridge filter-info: error: filter:" in capsys.readouterr().err
     cfg = tmp_path / "bad.toml"
     cfg.write_text("[filter]\nrate = 1\n")

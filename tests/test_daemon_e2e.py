@@ -181,7 +181,8 @@ def test_a_contact_push_is_not_absorbed(
 ) -> None:
     # The scenario pushes 25 N along the sensor's -Z from 110 s to 114 s (0.2 s ramps).
     sim = start_sim("--start-at", "105", effects=("contact",))
-    fast_filter = "[filter]\nprocess_noise = [1e-3, 5e-2]\n"  # 38 ms rise: see filter-info
+    # 38 ms rise (filter-info), a little faster than the paper's 56 ms
+    fast_filter = "[filter]\nprocess_variance = [1e-6, 2.5e-3]\nmeasurement_variance = 0.01\n"
     daemon = Daemon(write_config(tmp_path, sim, extra=fast_filter))
     try:
         messages = subscribe(daemon.endpoint, 12.0)

@@ -19,7 +19,7 @@ import pytest
 from numpy.typing import NDArray
 
 from ftbridge.daemon.messages import Flag, Message, WrenchSample
-from ftbridge.daemon.pipeline import TOPIC_RAW, Pipeline, PipelineSettings
+from ftbridge.daemon.pipeline import TOPIC_FILTERED, TOPIC_RAW, Pipeline, PipelineSettings
 from ftbridge.daemon.sd_notify import SdNotifier, Watchdog
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.sim_devices.netft_emulator import NetFtEmulator, NetFtEmulatorConfig
@@ -187,3 +187,58 @@ def test_lost_sensor_records_flag_the_next_sample_as_an_input_gap(
     assert counts.input_gaps == len(flagged) >= 1
     assert any(k >= before for k in flagged)  # the skipped records, at least
     assert driver.health().gaps >= 5
+
+
+class RampSource:
+    """Every channel rises at ``SLOPE`` units per second of device time."""
+
+    SLOPE = 10.0
+
+    def __init__(self) -> None:
+        self._t0: float | None = None
+
+    def wrench_at(self, t_s: float) -> tuple[NDArray[np.float64], bool]:
+        if self._t0 is None:
+            self._t0 = t_s
+        return np.full(6, self.SLOPE * (t_s - self._t0)), False
+
+
+class RawAndFilteredSink:
+    def __init__(self) -> None:
+        self.samples: dict[str, dict[int, WrenchSample]] = {TOPIC_RAW: {}, TOPIC_FILTERED: {}}
+
+    def wants(self, topic: str) -> bool:
+        return topic in self.samples
+
+    def publish(self, topic: str, sample: Message) -> None:
+        if topic in self.samples:
+            assert isinstance(sample, WrenchSample)
+            self.samples[topic][sample.seq] = sample
+
+
+def test_the_filter_predicts_over_lost_sensor_records() -> None:
+    # The default (paper's) filter follows a ramp without error once settled: its slow pole
+    # (0.45 s) has decayed after 3 s. 40 lost records are 0.4 units of ramp: a filter that
+    # took them for one period would lag by 0.39; predicted over, it does not lag.
+    source = RampSource()
+    sink = RawAndFilteredSink()
+    with NetFtEmulator(source, NetFtEmulatorConfig(host="127.0.0.1")) as emulator:
+        host, rdt_port = emulator.rdt_address
+        _, http_port = emulator.http_address
+        with NetFtDriver(NetFtConfig(host, rdt_port=rdt_port, http_port=http_port)) as driver:
+            pipeline = Pipeline(ft=driver, tracker=None, robot=None, calibration=None, sink=sink)
+            run_for(pipeline, 3.0)
+            settled = len(sink.samples[TOPIC_RAW])
+            emulator.skip_next(40)
+            run_for(pipeline, 0.3)
+
+    raw, filtered = sink.samples[TOPIC_RAW], sink.samples[TOPIC_FILTERED]
+    gaps = [seq for seq, s in raw.items() if seq >= settled and Flag.INPUT_GAP in s.flags]
+    assert gaps
+    ours = [seq for seq in gaps if raw[seq].force[0] - raw[seq - 1].force[0] > 0.39]
+    assert ours  # the 40 skipped records, at least
+    for seq in gaps:
+        error = np.subtract(
+            filtered[seq].force + filtered[seq].torque, raw[seq].force + raw[seq].torque
+        )
+        assert np.abs(error).max() < 0.02, (seq, error)

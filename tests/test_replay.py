@@ -69,6 +69,7 @@ from ftbridge.drivers.netft import NetFtReading
 from ftbridge.drivers.netft_codec import RdtRecord
 from ftbridge.estimator.dataset import Dataset, write_dataset
 from ftbridge.estimator.frames import make_transform, pose_from_xyz_quat
+from ftbridge.estimator.kalman import filter_characteristics
 from ftbridge.sim_devices.scenario import load_scenario
 from ftbridge.sim_devices.world import World
 
@@ -339,7 +340,11 @@ def test_replay_is_deterministic_and_compensates_gravity(tmp_path: Path) -> None
     found = outputs(tmp_path / "a.mcap")
     t, force, torque = wrenches(found[TOPIC_WRENCH_COMPENSATED])
     settled = t >= 0.5  # the filter's settling time, then the first dwell pose
-    assert np.linalg.norm(force[settled], axis=1).max() < 0.15
+    # What the paper's filter leaves of the sensor's white noise (0.134 of 0.3 N, 0.04 N
+    # per axis): the norm of the three axes stays below 5 of those, 0.2 N.
+    reduction = filter_characteristics(Config().filter.kalman_params()).noise_reduction
+    sigma = reduction * float(world.scenario.sensor.noise[0])
+    assert np.linalg.norm(force[settled], axis=1).max() < 5.0 * sigma
     assert np.linalg.norm(torque[settled], axis=1).max() < 0.03
     _, raw_force, _ = wrenches(found[TOPIC_WRENCH_RAW])
     assert np.linalg.norm(raw_force, axis=1).min() > 150.0  # the payload's weight, removed

@@ -315,8 +315,11 @@ def with_zenoh_example(name: str) -> Config:
 def test_the_example_config_loads_with_the_defaults_spelled_out() -> None:
     config = load_config(EXAMPLE_CONFIG)
     defaults = Config()
-    for section in (f for f in vars(defaults) if f not in ("zenoh", "realtime")):
+    for section in (f for f in vars(defaults) if f not in ("zenoh", "realtime", "filter")):
         assert getattr(config, section) == getattr(defaults, section), section
+    # [filter] spells out the values its keys leave to the paper when omitted.
+    assert config.filter.kalman_params() == defaults.filter.kalman_params()
+    assert config.filter.steady_state == defaults.filter.steady_state
     # The one deliberate difference: the service runs under SCHED_FIFO, within its units'
     # LimitRTPRIO (the daemon alone, outside systemd, keeps the normal scheduler).
     assert defaults.realtime.priority == 0
