@@ -703,17 +703,23 @@ class WrenchKalmanFilter:
 
     def _advance(self, zl: list[float], t_ns: int | None) -> list[float]:
         """Initialise, or predict over the step since the last sample and update."""
-        last, self._last_t_ns = self._last_t_ns, t_ns
+        last = self._last_t_ns
+        self._last_t_ns = t_ns
         if not self._initialised:
             self._initialise(zl)
             return list(zl)
-        periods = 1.0 if t_ns is None or last is None else (t_ns - last) / self._period_ns
-        if periods <= 0.0 or abs(periods - 1.0) <= PERIOD_TOLERANCE:
-            # one period (or a clock that went back: nothing to predict over but one)
-            if self._steady_state:
-                return self._advance_steady(zl)
-            return self._advance_full(zl, self._dt, self._q00, self._q01, self._q11)
-        dt = self._params.prediction_step_s(periods * self._dt)
+        if t_ns is not None and last is not None:
+            periods = (t_ns - last) / self._period_ns
+            # not one period, and not a clock that went back (nothing to predict over)
+            if periods > 0.0 and abs(periods - 1.0) > PERIOD_TOLERANCE:
+                return self._advance_long(zl, periods * self._dt)
+        if self._steady_state:
+            return self._advance_steady(zl)
+        return self._advance_full(zl, self._dt, self._q00, self._q01, self._q11)
+
+    def _advance_long(self, zl: list[float], dt_s: float) -> list[float]:
+        """Predict over ``dt_s`` (lost samples) and update."""
+        dt = self._params.prediction_step_s(dt_s)
         Q = self._params.process_covariance(dt)
         q00, q01, q11 = Q[:, 0, 0].tolist(), Q[:, 0, 1].tolist(), Q[:, 1, 1].tolist()
         if self._steady_state:
