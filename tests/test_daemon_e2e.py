@@ -135,14 +135,25 @@ def test_compensated_wrench_in_free_rotation_meets_the_papers_bounds(
         daemon.stop()
     emulator = sim.stop()["netft"]
 
-    # Leave out the first 3 s: the paper's slow filter (2.2 s to settle) starts from zero.
+    # Leave out the first 3 s: the filter (0.6 s to settle) starts from zero.
     # Samples whose pose came too late (a starved machine) are flagged stale and hold the
     # last estimate; they are counted below, and the bounds apply to all the others.
     t0 = messages[0]["t_ns"]
     settled = [m for m in messages if m["t_ns"] - t0 > 3e9]
     steady = [m for m in settled if "pose_stale" not in m["flags"]]
-    force = np.array([m["force"] for m in steady])
-    torque = np.array([m["torque"] for m in steady])
+    # The paper's bounds (+-0.5 N, +-0.8 N*m) on what the compensation gets wrong: the
+    # compensated wrench less what an exact gravity compensator leaves, the inertial load
+    # of the motion, which the paper's model does not remove (up to 0.56 N here; the
+    # paper's filter, 5.7 Hz, passes most of it).
+    world, payload = sim.world, sim.world.truth.payload
+    error = []
+    for m in steady:
+        t = world.to_world_time(m["t_ns"] / 1e9)
+        left = world.true_load_wrench(t) - gravity_wrench(
+            payload, world.true_sensor_pose(t)[:3, :3]
+        )
+        error.append(np.subtract(m["force"] + m["torque"], left))
+    force, torque = np.array(error)[:, :3], np.array(error)[:, 3:]
     assert len(steady) > 15_000
     assert np.max(np.abs(force)) < 0.5, np.max(np.abs(force), axis=0)
     assert np.max(np.abs(torque)) < 0.8, np.max(np.abs(torque), axis=0)

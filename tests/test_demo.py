@@ -9,6 +9,7 @@ swings by the weight, a recording, a PNG, and no process left behind.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import os
@@ -19,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ftbridge.daemon.config import NetFtSection, TrackerSection, parse_config
+from ftbridge.daemon.config import FilterConfig, NetFtSection, TrackerSection, parse_config
 from ftbridge.daemon.console import Console
 from ftbridge.daemon.demo import run_demo
 from ftbridge.daemon.demo_children import parse_sim_lines
@@ -214,6 +215,10 @@ def test_the_written_configuration_reads_back_as_the_one_built(tmp_path: Path) -
         egm_port=40005,
     )
     assert parse_config(config_toml(config)) == config
+    # A [filter] key left to the paper's value is None, and not written.
+    continuous = FilterConfig(model="continuous", torque_process_density=(0.5, 0.5))
+    with_filter = dataclasses.replace(config, filter=continuous)
+    assert parse_config(config_toml(with_filter)) == with_filter
     assert (config.robot.host, config.robot.port) == ("127.0.0.1", 40005)
     assert config.robot.controller_host == "127.0.0.1"
     assert config.services.allow_calibration_set
