@@ -86,7 +86,10 @@ def test_a_quick_demo_identifies_the_payload_and_compensates_the_free_rotation(
     report = json.dumps(rotation, indent=1)
     assert fresh is not None, report
     assert fresh["samples"] > 1000, report
-    assert fresh["force_max_N"] < 0.5, report
+    # What stays is the payload's inertial load, which gravity compensation does not remove
+    # and the paper's filter (5.7 Hz) passes, and the noise the filter passes: 0.134 of
+    # 0.3 N, 0.04 N per axis, whose norm stays below 5 of those (0.2 N).
+    assert fresh["force_max_N"] < rotation["inertial_load_max_N"] + 0.2, report
     assert fresh["torque_max_Nm"] < 0.1, report
     assert summary["received"]["decode_errors"] == 0
     assert text.count("compensated |F| max") >= 5  # one line a second in the rotation
