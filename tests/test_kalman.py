@@ -415,10 +415,10 @@ def test_the_papers_variances_give_the_papers_filter() -> None:
 
 
 def test_the_papers_densities_are_its_1000_hz_filter() -> None:
-    # Q(1 ms) differs from diag(1e-4, 5e-4) by 2.5e-7 off the diagonal: the gains by less
-    # than 1e-4 of themselves.
+    # Q(1 ms) differs from diag(1e-4, 5e-4) by 2.5e-7 off the diagonal: the gains by
+    # 3.6e-7 of themselves (measured), within 1e-5.
     assert ContinuousKalmanParams.equivalent_to(PAPER) == CONTINUOUS
-    np.testing.assert_allclose(steady_state_gain(CONTINUOUS), steady_state_gain(PAPER), rtol=1e-4)
+    np.testing.assert_allclose(steady_state_gain(CONTINUOUS), steady_state_gain(PAPER), rtol=1e-5)
     np.testing.assert_allclose(CONTINUOUS.measurement_variances(), 0.1)
     np.testing.assert_allclose(CONTINUOUS_7K.measurement_variances(), 0.7)
 
