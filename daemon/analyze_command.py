@@ -23,7 +23,7 @@ from ftbridge.daemon.calibration import Calibration, utc_now
 from ftbridge.daemon.identify_command import write_json_atomically
 from ftbridge.daemon.interchange import export_recording
 from ftbridge.errors import DatasetError
-from ftbridge.estimator.analysis import Analysis, analyze
+from ftbridge.estimator.analysis import Analysis, analyze, refit_states
 from ftbridge.estimator.dataset import FT_FILE, Dataset, read_dataset
 from ftbridge.estimator.frames import pose_from_xyz_quat
 from ftbridge.estimator.payload import PayloadParams
@@ -108,6 +108,8 @@ def summary(analysis: Analysis) -> str:
     ]
     for e in analysis.effects:
         lines.append(f"effect {e.name}: {e.evidence}")
+    for i in analysis.implausible:
+        lines.append(f"implausible {i.name}: {i.verdict.why}; likelier: {i.verdict.likelier}")
     for u in analysis.unexplained:
         lines.append(f"unexplained: correlates with {u.correlates_with} ({100 * u.strength:.0f} %)")
     if not analysis.effects and not analysis.unexplained:
@@ -160,7 +162,10 @@ def run_analyze(
     print(f"markdown report written to {md_path}", file=out)
     if compensated_path is not None:
         session = check if check is not None else fit
-        rows = analysis.final_model.compensate_rows(session, analysis.evaluation_data)
+        model = analysis.final_model
+        if check is not None:
+            model = refit_states(model, analysis.evaluation_data, analysis.sigma)
+        rows = model.compensate_rows(session, analysis.evaluation_data)
         posed = analysis.evaluation_data.stream.covered(session.ft.t)
         if not np.all(posed):
             print(

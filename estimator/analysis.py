@@ -21,7 +21,6 @@
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -32,6 +31,7 @@ from numpy.typing import NDArray
 from ftbridge.errors import EstimationError
 from ftbridge.estimator.dataset import Dataset
 from ftbridge.estimator.effects_model import (
+    STATE_BLOCKS,
     WINDOW_S,
     EffectModel,
     Structure,
@@ -52,6 +52,7 @@ from ftbridge.estimator.fitting import (
 from ftbridge.estimator.frames import skew
 from ftbridge.estimator.gravity import tilt_angles_deg
 from ftbridge.estimator.identification import identify_dataset, transform_to_dict
+from ftbridge.estimator.plausibility import Context, Verdict, judge
 from ftbridge.estimator.residual_tests import (
     Correlate,
     Whiteness,
@@ -66,6 +67,15 @@ FloatArray = NDArray[np.float64]
 MIN_GAIN = 0.03
 #: Creep time constants (s) tried when the effect is first considered.
 _CREEP_TAUS_S = (1.0, 3.0, 10.0, 30.0, 100.0)
+#: Low-pass time constants (s) a signal filter's fit starts from.
+_FILTER_TAUS_S = (0.02, 0.2, 2.0)
+#: Huber threshold (whitened residual norm of a window) and iterations of a state fit.
+_HUBER_K = 3.0
+_HUBER_ITERATIONS = 8
+#: Correlations of parameter estimates at least this strong are reported.
+_REPORTED_CORRELATION = 0.5
+#: Effects that need motion or a time base: not tried on a static-pose table.
+_DYNAMIC_EFFECTS = ("time_offset", "inertial", "creep", "signal_filter")
 #: Human names of the generic pose family.
 POSE_QUADRATIC = "pose: quadratic terms of the gravity direction in the sensor frame"
 
@@ -124,6 +134,7 @@ class FoundEffect:
     delta_bic: float
     error_drop: float = 0.0
     torque_error_drop: float = 0.0
+    correlations: list[dict[str, object]] = field(default_factory=list)
 
     @property
     def evidence(self) -> str:
@@ -144,6 +155,38 @@ class FoundEffect:
             "torque_error_drop": self.torque_error_drop,
             "cv_gain": self.cv_gain,
             "delta_bic": self.delta_bic,
+            "correlations": self.correlations,
+        }
+
+
+@dataclass(frozen=True)
+class Implausible:
+    """An effect whose fit lies outside what real hardware produces: not a finding.
+
+    Attributes
+    ----------
+    name : str
+    params : dict
+        The fitted parameters (of the model with it added).
+    verdict : Verdict
+        Why it is implausible, and the likelier cause.
+    cv_gain : float
+        What it would have lowered the cross-validated RMS by.
+    """
+
+    name: str
+    params: dict[str, object]
+    verdict: Verdict
+    cv_gain: float
+
+    def to_dict(self) -> dict[str, object]:
+        """DATASET.md's ``implausible`` item."""
+        return {
+            "name": self.name,
+            "params": self.params,
+            "why": self.verdict.why,
+            "likelier": self.verdict.likelier,
+            "cv_gain": self.cv_gain,
         }
 
 
@@ -174,6 +217,7 @@ class Analysis:
     assumptions: list[str] = field(default_factory=list)
     skipped_rows: dict[str, int] = field(default_factory=dict)
     min_gain: float = MIN_GAIN
+    implausible: list[Implausible] = field(default_factory=list)
 
     @property
     def baseline(self) -> Stage:
@@ -220,6 +264,8 @@ class Analysis:
             "effects": [e.to_dict() for e in self.effects],
             "calibration_effects": self.calibration_effects(),
             "unexplained": [u.to_dict() for u in self.unexplained],
+            "implausible": [i.to_dict() for i in self.implausible],
+            "static_poses": self.data.static,
             "stages": [
                 {"model": s.label, **s.metric.to_dict(), "bic": s.fit.bic} for s in self.stages
             ],
@@ -320,27 +366,46 @@ def _frames(dataset: Dataset) -> tuple[dict[str, object], FloatArray | None, lis
 @dataclass(frozen=True)
 class _Candidate:
     name: str
+    variant: str | None
     structure: Structure
     params: FloatArray
-    J: FloatArray
     cv_gain: float
     delta_bic: float
 
 
 def _candidate_structures(
-    current: Structure, has_temperature: bool
+    current: Structure, has_temperature: bool, static: bool, refused: set[tuple[str, str | None]]
 ) -> list[tuple[str, str | None]]:
+    """``(effect, variant)`` pairs to try next: each effect not yet in the model (the
+    diagonal gain before the full one), none refused as implausible."""
     out: list[tuple[str, str | None]] = []
-    for name in ("time_offset", "bias_drift", "inertial", "gravity_tilt", "sensor_gain", "creep"):
+    for name in (
+        "time_offset",
+        "signal_filter",
+        "bias_drift",
+        "inertial",
+        "gravity_tilt",
+        "sensor_gain",
+        "creep",
+        "cable",
+    ):
+        if static and name in _DYNAMIC_EFFECTS:
+            continue
+        if name == "sensor_gain" and current.has(name):
+            if current.gain_form == "diagonal":
+                out.append((name, "full"))
+            continue
         if current.has(name):
             continue
         if name == "bias_drift":
             out.append((name, "s"))
             if has_temperature:
                 out.append((name, "K"))
+        elif name == "sensor_gain":
+            out.append((name, "diagonal"))
         else:
             out.append((name, None))
-    return out
+    return [c for c in out if c not in refused]
 
 
 def _score(
@@ -359,29 +424,58 @@ def _score(
 def _evaluate_candidate(
     fit: Fit,
     name: str,
-    drift_per: str | None,
+    variant: str | None,
     data: WindowData,
     sigma: FloatArray,
     cv_current: float,
 ) -> _Candidate:
-    structure = fit.model.structure.with_effect(name, drift_per)
+    """Score adding one effect: on the model linearised with the effect switched off, or,
+    for a filter (which has no "off" amplitude), by a short fit from a few time constants."""
+    structure = fit.model.structure.with_effect(name, variant)
     start = extend_params(fit.model, structure)
-    new_keys = {k for k in structure.slices() if k.startswith(f"{name}.")}
-    taus = _CREEP_TAUS_S if name == "creep" else (None,)
+    slices = structure.slices()
+    if name == "signal_filter":
+        best_fit: Fit | None = None
+        for tau_f in _FILTER_TAUS_S:
+            params = start.copy()
+            params[slices["signal_filter.log_tau_s"]] = math.log(tau_f)
+            trial = gauss_newton(EffectModel(structure, params), data, sigma, max_iter=4)
+            if best_fit is None or trial.sse < best_fit.sse:
+                best_fit = trial
+        assert best_fit is not None
+        cv = cv_sse(best_fit.residual, best_fit.jacobian, len(data))
+        return _Candidate(
+            name,
+            variant,
+            structure,
+            best_fit.model.params,
+            1.0 - math.sqrt(cv / cv_current),
+            best_fit.bic - fit.bic,
+        )
+    new_keys = {k for k in slices if k.startswith(f"{name}.")}
+    taus: tuple[float | None, ...] = _CREEP_TAUS_S if name == "creep" else (None,)
+    bic_shift = 0.0
+    if name == "sensor_gain" and variant == "full":
+        # The full form contains the diagonal: judge what it adds beyond it.
+        base = fit.model.structure.without("sensor_gain")
+        without = gauss_newton(EffectModel(base, extend_params(fit.model, base)), data, sigma)
+        bic_shift = fit.bic - without.bic
+        fit = without
     best: _Candidate | None = None
     best_sse = math.inf
     for tau in taus:
         params = start.copy()
         if tau is not None:
-            params[structure.slices()["creep.log_tau_s"]] = math.log(tau)
+            params[slices["creep.log_tau_s"]] = math.log(tau)
         model = EffectModel(structure, params)
         J_full = jacobian(model, data, sigma, blocks=new_keys)
-        J_new = J_full[:, fit.model.structure.size :]
+        columns = np.concatenate([np.arange(slices[k].start, slices[k].stop) for k in new_keys])
+        J_new = J_full[:, np.sort(columns)]
         J_new = J_new[:, np.linalg.norm(J_new, axis=0) > 0.0]
         gain, delta_bic, sse = _score(fit, J_new, len(data), cv_current)
         if sse < best_sse:
             best_sse = sse
-            best = _Candidate(name, structure, params, J_new, gain, delta_bic)
+            best = _Candidate(name, variant, structure, params, gain, delta_bic - bic_shift)
     assert best is not None
     return best
 
@@ -403,25 +497,78 @@ def _generic_columns(features: FloatArray, sigma: FloatArray) -> FloatArray:
 
 
 def _std_params(fit: Fit, name: str) -> dict[str, object]:
-    s = fit.model.structure
-    if name == "time_offset":
-        return {"offset_s": float(fit.std("time_offset.offset_s")[0])}
-    if name == "bias_drift":
-        return {"rate": fit.std("bias_drift.rate").tolist()}
-    if name == "inertial":
-        return {
-            "mass_kg": float(fit.std("inertial.mass_kg")[0]),
-            "inertia_xx_yy_zz_xy_xz_yz": fit.std("inertial.inertia").tolist(),
-        }
-    if name == "gravity_tilt":
-        return {"deg": np.degrees(fit.std("gravity_tilt.tilt_rad")).tolist()}
-    if name == "sensor_gain":
-        return {"dK": fit.std("sensor_gain.dK").reshape(6, 3).tolist()}
-    if name == "creep":
-        log_tau = float(fit.std("creep.log_tau_s")[0])
-        tau = math.exp(float(fit.model.block("creep", "log_tau_s")[0]))
-        return {"tau_s": tau * log_tau, "fraction": float(fit.std("creep.fraction")[0])}
-    raise ValueError(f"unknown effect {name!r} in {s.effects}")
+    """One-sigma errors of an effect's parameters, in the units of its report."""
+    out: dict[str, object] = {}
+    for block, _ in fit.model.structure.effect_blocks(name):
+        std = fit.std(f"{name}.{block}")
+        if block == "log_tau_s":
+            out["tau_s"] = fit.model.tau_s(name) * float(std[0])  # d tau = tau d ln tau
+        elif block == "tilt_rad":
+            out["deg"] = np.degrees(std).tolist()
+        elif std.size == 1:
+            out[block] = float(std[0])
+        else:
+            out[block] = std.tolist()
+    return out
+
+
+def _parameter_names(structure: Structure) -> list[str]:
+    names: list[str] = []
+    for effect, block, size in structure.blocks():
+        names += (
+            [f"{effect}.{block}"] if size == 1 else [f"{effect}.{block}[{i}]" for i in range(size)]
+        )
+    return names
+
+
+def _correlations(fit: Fit, name: str) -> list[dict[str, object]]:
+    """The strongest correlation of each of an effect's parameter estimates with one of
+    another effect (or of the baseline), where it reaches ``_REPORTED_CORRELATION``: the
+    parameters the data cannot tell apart."""
+    cov = fit.covariance
+    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    ok = std > 0.0
+    corr = np.zeros_like(cov)
+    corr[np.ix_(ok, ok)] = cov[np.ix_(ok, ok)] / np.outer(std[ok], std[ok])
+    names = _parameter_names(fit.model.structure)
+    own = np.array([n.startswith(f"{name}.") for n in names])
+    out: list[dict[str, object]] = []
+    for i in np.flatnonzero(own & ok):
+        others = np.where(own, 0.0, np.abs(corr[i]))
+        j = int(np.argmax(others))
+        if others[j] >= _REPORTED_CORRELATION:
+            out.append({"param": names[i], "with": names[j], "rho": float(corr[i, j])})
+    return out
+
+
+def refit_states(model: EffectModel, data: WindowData, sigma: FloatArray) -> EffectModel:
+    """``model`` with the initial states of creep and filter estimated on ``data``,
+    everything else held: a new session starts from its own state.
+
+    The states enter linearly; they are fitted by iteratively reweighted least squares
+    with Huber weights ``min(1, k / |r|)`` per window (``|r|`` the whitened residual's norm,
+    ``k = 3``), so that a contact during the session (tens of noise levels) does not pull
+    the states off.
+    """
+    slices = model.structure.slices()
+    keys = {k for k in STATE_BLOCKS if k in slices}
+    if not keys:
+        return model
+    columns = np.concatenate([np.arange(slices[k].start, slices[k].stop) for k in keys])
+    params = model.params.copy()
+    params[columns] = 0.0
+    start = EffectModel(model.structure, params)
+    r = (start.residual(data) / sigma).reshape(-1)
+    J = jacobian(start, data, sigma, blocks=keys)[:, columns]
+    weights = np.ones(len(data))
+    x = np.zeros(columns.size)
+    for _ in range(_HUBER_ITERATIONS):
+        w = np.repeat(np.sqrt(weights), 6)
+        x = Normal.of(J * w[:, None], r * w).solve()
+        norm = np.linalg.norm((r - J @ x).reshape(-1, 6), axis=1)
+        weights = np.minimum(1.0, _HUBER_K / np.maximum(norm, 1e-12))
+    params[columns] = x
+    return EffectModel(model.structure, params)
 
 
 # --------------------------------------------------------------------------------------------
@@ -430,12 +577,13 @@ def _std_params(fit: Fit, name: str) -> dict[str, object]:
 
 
 def _held_out(fit: Fit, data: WindowData, sigma: FloatArray) -> FloatArray:
-    """Compensated windows of each block, from the model refitted on the other blocks."""
+    """Compensated windows of each block, from the model refitted on the other blocks
+    (the creep and filter run over the whole session: they are the model's, not fitted)."""
     out = np.zeros_like(data.wrench)
     for block in folds(len(data)):
         train = np.setdiff1d(np.arange(len(data)), block)
         refit = gauss_newton(fit.model, data.subset(train), sigma, max_iter=6)
-        out[block] = refit.model.compensate(data.subset(block))
+        out[block] = refit.model.compensate(data)[block]
     return out
 
 
@@ -446,16 +594,24 @@ def _signal_families(
     tau = (data.t - data.t[0]) / max(float(data.t[-1] - data.t[0]), 1e-9)
     families: dict[str, FloatArray] = {
         "time (a cubic trend)": np.stack([tau, tau**2, tau**3], axis=1),
+        "time since the start (an unsettled initial state)": np.exp(-tau[:, None] / [0.02, 0.1]),
         POSE_QUADRATIC: pose_quadratic(data, model),
     }
     d = np.einsum("nji,j->ni", data.stream.orientation(data.t + model.offset_s), model.gravity_dir)
     families["pose: the gravity direction in the sensor frame"] = d
-    motion = data.motion.at(data.t + model.offset_s)
-    speed = np.linalg.norm(motion.w, axis=1)
-    families["angular rate of the sensor"] = np.hstack([motion.w, speed[:, None]])
+    p = data.stream.position(data.t + model.offset_s)
+    p = p - p.mean(axis=0)
+    families["position: where the sensor is (linear and quadratic)"] = np.hstack(
+        [p, p**2, p[:, [0]] * p[:, [1]], p[:, [0]] * p[:, [2]], p[:, [1]] * p[:, [2]]]
+    )
     if data.temp_c is not None:
         dT = data.temp_c - data.temp_c.mean()
         families["sensor temperature"] = np.stack([dT, dT**2], axis=1)
+    if data.static:
+        return families
+    motion = data.motion.at(data.t + model.offset_s)
+    speed = np.linalg.norm(motion.w, axis=1)
+    families["angular rate of the sensor"] = np.hstack([motion.w, speed[:, None]])
     f = strongest_frequency(residual, WINDOW_S)
     phase = 2.0 * np.pi * f * (data.t - data.t[0])
     families[f"a periodic signal at {f:.3g} Hz"] = np.stack([np.sin(phase), np.cos(phase)], axis=1)
@@ -511,6 +667,85 @@ def _stage_fits(
     return fits
 
 
+def _context(dataset: Dataset, data: WindowData) -> Context:
+    """The longest sample period of the F/T and the pose stream (median steps)."""
+    ft_step = float(np.median(np.diff(dataset.ft.t))) if len(dataset.ft) > 1 else 0.0
+    pose_step = float(np.median(np.diff(data.stream.t)))
+    return Context(0.0 if data.static else max(ft_step, pose_step))
+
+
+def _select(
+    fit: Fit,
+    data: WindowData,
+    sigma: FloatArray,
+    context: Context,
+    min_gain: float,
+    say: Callable[[str], None],
+) -> tuple[Fit, list[Implausible]]:
+    """Forward selection, one effect a round; a candidate whose joint fit is implausible
+    is set aside (with its likelier cause) and the next best one tried."""
+    implausible: list[Implausible] = []
+    refused: set[tuple[str, str | None]] = set()
+    while True:
+        cv_current = cv_sse(fit.residual, fit.jacobian, len(data))
+        candidates = [
+            _evaluate_candidate(fit, name, variant, data, sigma, cv_current)
+            for name, variant in _candidate_structures(
+                fit.model.structure, data.temp_c is not None, data.static, refused
+            )
+        ]
+        candidates.sort(key=lambda c: -c.cv_gain)
+        for c in candidates:
+            say(
+                f"  candidate {c.name:13s} {c.variant or '':8s} cv gain {100 * c.cv_gain:6.2f} %"
+                f"  BIC {c.delta_bic:+10.1f}"
+            )
+        generic_gain, _, _ = _score(
+            fit, _generic_columns(pose_quadratic(data, fit.model), sigma), len(data), cv_current
+        )
+        taken = False
+        for best in candidates:
+            if best.cv_gain < min_gain or best.delta_bic >= 0.0:
+                break
+            if generic_gain > best.cv_gain and best.name != "cable":
+                say(
+                    f"  a generic pose term explains more ({100 * generic_gain:.1f} %) than "
+                    f"{best.name}: stopping, the rest is reported as unexplained"
+                )
+                break
+            trial = gauss_newton(EffectModel(best.structure, best.params), data, sigma)
+            verdict = judge(best.name, trial.model, context)
+            if verdict is not None:
+                say(f"  {best.name} is implausible: {verdict.why}; likelier: {verdict.likelier}")
+                implausible.append(
+                    Implausible(
+                        best.name, trial.model.effect_params(best.name), verdict, best.cv_gain
+                    )
+                )
+                refused.add((best.name, best.variant))
+                continue
+            fit = trial
+            taken = True
+            say(f"took {best.name}: whitened residual RMS {math.sqrt(fit.sse / fit.n):.2f}")
+            break
+        if not taken:
+            return fit, implausible
+
+
+def _evaluate(
+    fits: list[tuple[str, Fit]],
+    data: WindowData,
+    sigma: FloatArray,
+    evaluation: WindowData | None,
+) -> list[Stage]:
+    """Each stage's error on the check session (states estimated there) or held out."""
+    if evaluation is not None:
+        comps = [refit_states(f.model, evaluation, sigma).compensate(evaluation) for _, f in fits]
+    else:
+        comps = [_held_out(f, data, sigma) for _, f in fits]
+    return [Stage(label, f, ErrorMetric.of(c)) for (label, f), c in zip(fits, comps, strict=True)]
+
+
 def analyze(
     fit_dataset: Dataset,
     check_dataset: Dataset | None = None,
@@ -524,7 +759,8 @@ def analyze(
     ----------
     fit_dataset : Dataset
     check_dataset : Dataset, optional
-        A later session of the same cell: the fitted models are applied to it unchanged.
+        A later session of the same cell: the fitted models are applied to it unchanged
+        (only the initial states of creep and filter are estimated on it).
     min_gain : float
         Relative drop of the out-of-sample RMS an effect must bring.
     progress : callable, optional
@@ -539,7 +775,15 @@ def analyze(
     frames, A_F_S, notes = _frames(fit_dataset)
     stream = pose_stream(fit_dataset, A_F_S)
     data = window_means(fit_dataset, stream)
-    say(f"{len(data)} windows of {WINDOW_S * 1e3:.0f} ms, poses from the {stream.name}")
+    if data.static:
+        say(f"a static-pose table of {len(data)} poses, poses from the {stream.name}")
+        notes.append(
+            "static-pose table: effects that need motion or a time base (time_offset, "
+            "inertial, creep, signal_filter) are not tried"
+        )
+    else:
+        say(f"{len(data)} windows of {WINDOW_S * 1e3:.0f} ms, poses from the {stream.name}")
+    context = _context(fit_dataset, data)
     base_effects: tuple[str, ...] = ("gravity_tilt",) if stream.name == "robot" else ()
     if base_effects:
         notes.append("robot-only poses: the base tilt against gravity is part of the baseline")
@@ -549,79 +793,81 @@ def analyze(
         float(data.t[0]),
         float(data.temp_c[0]) if data.temp_c is not None else 0.0,
         np.asarray(stream.nominal_gravity, dtype=np.float64),
+        position_ref=stream.position(data.t).mean(axis=0),
     )
     start = EffectModel(structure, _initial_baseline(data, structure))
-    sigma = noise_sigma(start.compensate(data))
+    sigma = noise_sigma(start.residual(data))
     fit = baseline = gauss_newton(start, data, sigma)
     say(f"baseline: whitened residual RMS {math.sqrt(fit.sse / fit.n):.2f} (1 = noise only)")
-    while True:
-        cv_current = cv_sse(fit.residual, fit.jacobian, len(data))
-        candidates = [
-            _evaluate_candidate(fit, name, per, data, sigma, cv_current)
-            for name, per in _candidate_structures(fit.model.structure, data.temp_c is not None)
-        ]
-        if not candidates:
-            break
-        best = max(candidates, key=lambda c: c.cv_gain)
-        generic_gain, _, _ = _score(
-            fit, _generic_columns(pose_quadratic(data, fit.model), sigma), len(data), cv_current
-        )
-        for c in sorted(candidates, key=lambda c: -c.cv_gain):
-            say(
-                f"  candidate {c.name:12s} cv gain {100 * c.cv_gain:6.2f} %"
-                f"  BIC {c.delta_bic:+10.1f}"
-            )
-        if best.cv_gain < min_gain or best.delta_bic >= 0.0:
-            break
-        if generic_gain > best.cv_gain:
-            say(
-                f"  a generic pose term explains more ({100 * generic_gain:.1f} %) than "
-                f"{best.name}: stopping, the rest is reported as unexplained"
-            )
-            break
-        fit = gauss_newton(EffectModel(best.structure, best.params), data, sigma)
-        say(f"took {best.name}: whitened residual RMS {math.sqrt(fit.sse / fit.n):.2f}")
+    fit, implausible = _select(fit, data, sigma, context, min_gain, say)
     fit = _backward_elimination(fit, base_effects, data, sigma, min_gain, say)
-    fits = _stage_fits(fit, base_effects, data, sigma)
-    chosen: list[tuple[str, float, float]] = []
-    for (_, fit_before), (name, fit_after) in itertools.pairwise(fits):
-        cv_before = cv_sse(fit_before.residual, fit_before.jacobian, len(data))
-        cv_after = cv_sse(fit_after.residual, fit_after.jacobian, len(data))
-        gain = 1.0 - math.sqrt(cv_after / cv_before)
-        chosen.append((name, gain, fit_after.bic - fit_before.bic))
 
-    final = fit
-    residual = final.residual.reshape(-1, 6)
-    families = _signal_families(data, final.model, residual)
-    unexplained = explaining_signals(residual, sigma, families, min_gain=min_gain)
-
+    evaluation: WindowData | None = None
     if check_dataset is not None:
-        evaluated_on = "check"
         evaluation = window_means(check_dataset, pose_stream(check_dataset, A_F_S))
         if evaluation.stream.name != stream.name:
             raise EstimationError(
                 f"the check session's poses come from the {evaluation.stream.name}, the fit "
                 f"session's from the {stream.name}: record both with the same pose stream"
             )
-        comps = [f.model.compensate(evaluation) for _, f in fits]
-    else:
-        evaluated_on = "held_out"
-        evaluation = data
-        comps = [_held_out(f, data, sigma) for _, f in fits]
-    stages = [Stage(label, f, ErrorMetric.of(c)) for (label, f), c in zip(fits, comps, strict=True)]
+    # Held-out validation: an effect whose addition does not lower the evaluated error
+    # (force or torque) is spurious, however well it fitted.
+    while True:
+        judged = [
+            (name, judge(name, fit.model, context))
+            for name in fit.model.structure.effects
+            if name not in base_effects
+        ]
+        wrong = [(name, v) for name, v in judged if v is not None]
+        if wrong:
+            name, verdict = wrong[0]
+            say(f"dropped {name}: in the joint fit it is implausible ({verdict.why})")
+            implausible.append(Implausible(name, fit.model.effect_params(name), verdict, 0.0))
+            reduced = fit.model.structure.without(name)
+            fit = gauss_newton(EffectModel(reduced, extend_params(fit.model, reduced)), data, sigma)
+            continue
+        fits = _stage_fits(fit, base_effects, data, sigma)
+        stages = _evaluate(fits, data, sigma, evaluation)
+        spurious = [
+            stages[i].label
+            for i in range(1, len(stages))
+            if stages[i].metric.force_rms >= stages[i - 1].metric.force_rms
+            and stages[i].metric.torque_rms >= stages[i - 1].metric.torque_rms
+        ]
+        if not spurious:
+            break
+        name = spurious[0]
+        say(f"dropped {name}: it does not lower the held-out error")
+        notes.append(f"{name} fitted but did not lower the held-out error: left out")
+        reduced = fit.model.structure.without(name)
+        fit = gauss_newton(EffectModel(reduced, extend_params(fit.model, reduced)), data, sigma)
+
+    final = fit
     effects: list[FoundEffect] = []
-    for i, (name, gain, delta_bic) in enumerate(chosen, start=1):
+    for i in range(1, len(fits)):
+        (_, fit_before), (name, fit_after) = fits[i - 1], fits[i]
+        cv_before = cv_sse(fit_before.residual, fit_before.jacobian, len(data))
+        cv_after = cv_sse(fit_after.residual, fit_after.jacobian, len(data))
         before, after = stages[i - 1].metric, stages[i].metric
         effects.append(
             FoundEffect(
                 name,
                 final.model.effect_params(name),
                 _std_params(final, name),
-                gain,
-                delta_bic,
+                1.0 - math.sqrt(cv_after / cv_before),
+                fit_after.bic - fit_before.bic,
                 before.force_rms - after.force_rms,
                 before.torque_rms - after.torque_rms,
+                _correlations(final, name),
             )
+        )
+    residual = final.residual.reshape(-1, 6)
+    families = _signal_families(data, final.model, residual)
+    unexplained = explaining_signals(residual, sigma, families, min_gain=min_gain)
+    if evaluation is not None:
+        notes.append(
+            "on the check session the initial states of creep and filter are estimated "
+            "(they are the session's, not the cell's); everything else is applied unchanged"
         )
     return Analysis(
         stages,
@@ -631,11 +877,12 @@ def analyze(
         whiteness(residual),
         sigma,
         data,
-        evaluated_on,
-        evaluation,
+        "check" if evaluation is not None else "held_out",
+        evaluation if evaluation is not None else data,
         frames,
         stream.name,
         notes,
         fit_dataset.skipped_by_file(),
         min_gain,
+        implausible,
     )

@@ -2,22 +2,30 @@
 
 The calibration file's ``effects`` object holds, by DATASET.md name, what the analysis
 fitted; :class:`EffectParams` validates it, :class:`EffectCompensator` applies it per sample
-on top of the paper's model (:mod:`ftbridge.estimator.compensator`)::
+on top of the paper's model (:mod:`ftbridge.estimator.compensator`). It inverts the signal
+chain of :mod:`ftbridge.estimator.effects_model` on the measurement, so that an external
+force comes out at its size::
 
     offsets(t) = (F0, M0) + rate (t - t_start)        bias_drift, per = "s"
                = (F0, M0) + rate (T - temp_ref_c)     bias_drift, per = "K" (needs temp_c)
-    L          = [I; S(c)] F_G,   F_G = R_P_S^T g_P   gravity load (tilt: in g_P's direction)
-    lp        += (1 - exp(-dt / tau_s)) (L - lp)      creep state, settled at the first sample
-    w_ext      = w - offsets - (L - fraction (L - lp)) - dK F_G
+    y          = C^-1 (w - offsets(t))                 sensor_gain: the calibration error
+    x          = (y - f beta lp) / (1 - f beta)        creep undone, beta = exp(-dt / tau)
+    lp        += (1 - beta) (x - lp)                   creep state, settled at the first sample
+    L          = [I; S(c)] F_G (+ inertial, + cable),  F_G = R_P_S^T g_P
+    Lf        += (1 - exp(-dt / tau_f)) (L - Lf)       signal_filter: the model load filtered
+    w_ext      = x - Lf                                (the filter is not inverted: that
+                                                        would amplify the noise)
 
 ``inertial`` adds ``F = -m a_c``, ``a_c = a_S + alpha x c + w x (w x c)``,
 ``M = c x F - J alpha - w x (J w)`` to ``L``, with the motion from :class:`MotionEstimator`:
 a causal local quadratic fit over the recent poses (so it lags the offline analysis's
-centred derivatives a little and is noisier). ``time_offset`` is applied where the pose is
-looked up (the pipeline asks the pose synchroniser for the pose at ``t + offset_s``);
-``gravity_tilt`` is the payload's ``gravity_dir``. ``t_start`` is the first sample
-compensated with this calibration: a time drift counts from when the calibration (or a
-tare) was put in use.
+centred derivatives a little and is noisier). ``cable`` adds the spring of
+:meth:`~ftbridge.estimator.effects_model.EffectModel` (needs the sensor position).
+``time_offset`` is applied where the pose is looked up (the pipeline asks the pose
+synchroniser for the pose at ``t + offset_s``); ``gravity_tilt`` is the payload's
+``gravity_dir``. ``t_start`` is the first sample compensated with this calibration: a time
+drift counts from when the calibration (or a tare) was put in use; the creep and filter
+states start settled there (online there is no later data to estimate them from).
 """
 
 from __future__ import annotations
@@ -35,7 +43,16 @@ from ftbridge.estimator.payload import PayloadParams
 FloatArray = NDArray[np.float64]
 
 #: Effects the online compensator applies.
-APPLIED = ("time_offset", "bias_drift", "gravity_tilt", "sensor_gain", "creep", "inertial")
+APPLIED = (
+    "time_offset",
+    "bias_drift",
+    "gravity_tilt",
+    "sensor_gain",
+    "creep",
+    "inertial",
+    "signal_filter",
+    "cable",
+)
 #: Spacing (s) of the poses the motion estimator keeps, and its fit spans for the
 #: orientation and the position (as the offline analysis's, see effects_model).
 MOTION_STEP_S = 0.01
@@ -73,6 +90,12 @@ class EffectParams:
     mass_kg : float
         ``inertial.mass_kg`` (0: no inertial terms).
     inertia_kgm2 : ndarray, shape (3, 3)
+    gain_matrix : ndarray, shape (6, 6) or None
+        ``sensor_gain.matrix``, the calibration error ``C`` (None: from ``dK``).
+    filter_tau_s : float
+        ``signal_filter.tau_s`` (0: no filter).
+    cable : tuple of ndarray or None
+        ``cable``'s pull (3,), stiffness (3, 3), attachment point (3,), reference (3,).
     """
 
     offset_s: float = 0.0
@@ -84,6 +107,9 @@ class EffectParams:
     creep_fraction: float = 0.0
     mass_kg: float = 0.0
     inertia_kgm2: FloatArray = field(default_factory=lambda: np.zeros((3, 3)))
+    gain_matrix: FloatArray | None = None
+    filter_tau_s: float = 0.0
+    cable: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None = None
 
     @classmethod
     def from_effects(cls, effects: Mapping[str, object]) -> EffectParams:
@@ -116,6 +142,23 @@ class EffectParams:
                         )
                 elif name == "sensor_gain":
                     out["dK"] = _numbers(p["dK"], (6, 3), f"{name}.dK")
+                    if "matrix" in p:
+                        C = _numbers(p["matrix"], (6, 6), f"{name}.matrix")
+                        if abs(np.linalg.det(C)) < 1e-6:
+                            raise ValueError(f"{name}.matrix: must be invertible")
+                        out["gain_matrix"] = C
+                elif name == "signal_filter":
+                    tau_f = float(_numbers(p["tau_s"], (), f"{name}.tau_s"))
+                    if tau_f <= 0.0:
+                        raise ValueError(f"{name}: need tau_s > 0")
+                    out["filter_tau_s"] = tau_f
+                elif name == "cable":
+                    out["cable"] = (
+                        _numbers(p["pull_N"], (3,), f"{name}.pull_N"),
+                        _numbers(p["stiffness_N_per_m"], (3, 3), f"{name}.stiffness_N_per_m"),
+                        _numbers(p["attach_m"], (3,), f"{name}.attach_m"),
+                        _numbers(p["position_ref_m"], (3,), f"{name}.position_ref_m"),
+                    )
                 elif name == "creep":
                     tau = float(_numbers(p["tau_s"], (), f"{name}.tau_s"))
                     fraction = float(_numbers(p["fraction"], (), f"{name}.fraction"))
@@ -145,6 +188,9 @@ class EffectParams:
             and not np.any(self.dK)
             and self.creep_fraction == 0.0
             and self.mass_kg == 0.0
+            and self.gain_matrix is None
+            and self.filter_tau_s == 0.0
+            and self.cable is None
         )
 
 
@@ -210,10 +256,15 @@ class EffectCompensator:
         self.effects = effects
         self._g = payload.gravity_vector
         self._B = np.vstack([np.eye(3), skew(payload.cog_m)])  # L = B F_G
+        C = effects.gain_matrix
+        if C is None:
+            C = np.eye(6) + effects.dK @ np.linalg.pinv(self._B)  # closest to identity
+        self._C_inv = np.linalg.inv(C)
         self._offsets = np.concatenate([payload.F0_N, payload.M0_Nm])
         self._t_start: float | None = None
         self._t_last = 0.0
         self._lp: FloatArray | None = None
+        self._lf: FloatArray | None = None
         self._motion = MotionEstimator() if effects.mass_kg != 0.0 else None
 
     @property
@@ -222,9 +273,10 @@ class EffectCompensator:
         return self._payload
 
     def reset(self) -> None:
-        """Start the drift clock and the creep state again at the next sample."""
+        """Start the drift clock and the creep and filter states again at the next sample."""
         self._t_start = None
         self._lp = None
+        self._lf = None
         if self._motion is not None:
             self._motion = MotionEstimator()
 
@@ -239,7 +291,8 @@ class EffectCompensator:
         """External wrench of one sample at time ``t_s`` (s, any clock, ascending).
 
         ``temp_c`` is the sensor temperature; a per-kelvin drift is not corrected without it.
-        ``position_m`` is the sensor origin in the pose frame, for the inertial terms.
+        ``position_m`` is the sensor origin in the pose frame, for the inertial and cable
+        terms.
         """
         w = np.asarray(wrench, dtype=np.float64)
         R = np.asarray(R_P_S, dtype=np.float64)
@@ -248,26 +301,40 @@ class EffectCompensator:
         offsets = self._offsets
         if self._t_start is None:
             self._t_start = self._t_last = t_s
+        dt = max(t_s - self._t_last, 0.0)
         if fx.drift_per == "s":
             offsets = offsets + fx.drift_rate * (t_s - self._t_start)
         elif temp_c is not None:
             offsets = offsets + fx.drift_rate * (temp_c - fx.temp_ref_c)
+        measured = self._C_inv @ (w - offsets)  # y = C^-1 (w - offsets)
+        if fx.creep_fraction > 0.0:
+            if self._lp is None:
+                self._lp = measured.copy()
+            # x = (y - f beta lp) / (1 - f beta);  lp += (1 - beta) (x - lp)
+            beta = math.exp(-dt / fx.creep_tau_s)
+            fb = fx.creep_fraction * beta
+            measured = (measured - fb * self._lp) / (1.0 - fb)
+            self._lp = beta * self._lp + (1.0 - beta) * measured
         load = self._B @ F_G
         if self._motion is not None and position_m is not None:
             self._motion.update(t_s, R, np.asarray(position_m, dtype=np.float64))
             load = load + self._inertial()
-        if fx.creep_fraction > 0.0:
-            if self._lp is None:
-                self._lp = load.copy()
-            else:
-                # lp += (1 - beta) (L - lp),  beta = exp(-dt / tau)
-                beta = math.exp(-max(t_s - self._t_last, 0.0) / fx.creep_tau_s)
-                self._lp += (1.0 - beta) * (load - self._lp)
-            reading = load + self.effects.dK @ F_G - fx.creep_fraction * (load - self._lp)
-        else:
-            reading = load + self.effects.dK @ F_G
+        if fx.cable is not None and position_m is not None:
+            load = load + self._cable(R, np.asarray(position_m, dtype=np.float64))
+        if fx.filter_tau_s > 0.0:
+            if self._lf is None:
+                self._lf = load.copy()
+            self._lf += (1.0 - math.exp(-dt / fx.filter_tau_s)) * (load - self._lf)
+            load = self._lf
         self._t_last = t_s
-        return np.asarray(w - offsets - reading)
+        return np.asarray(measured - load)
+
+    def _cable(self, R: FloatArray, p: FloatArray) -> FloatArray:
+        """``F_P = pull + K (p + R r - p_ref)``, ``F_S = R^T F_P``, ``M_S = r x F_S``."""
+        assert self.effects.cable is not None
+        pull, K, r, ref = self.effects.cable
+        F_S = R.T @ (pull + K @ (p + R @ r - ref))
+        return np.concatenate([F_S, np.cross(r, F_S)])
 
     def _inertial(self) -> FloatArray:
         """``(-m a_c, c x (-m a_c) - J alpha - w x (J w))`` at the estimated motion."""

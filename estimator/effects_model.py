@@ -1,24 +1,30 @@
 """The effect library of ``ftbridge analyze``: a parametric model of what a F/T cell reads.
 
 Frames as in :mod:`ftbridge.estimator.frames`; P is the pose frame (tracker, or robot base
-for a robot-only session), S the sensor. The model of the reading at force time ``t`` is
-the paper's, extended by the effects of DATASET.md, each with its own parameters::
+for a robot-only session), S the sensor. The model of the reading at force time ``t``
+follows the signal chain (:class:`EffectModel`): the load the sensor carries (gravity,
+inertial, a cable; an external contact is what is left), then creep, the calibration
+error and the signal chain's low-pass filter acting on that total, then the zero offsets
+and their drift added::
 
     d(t)   = R_P_S(t + offset_s)^T u                     gravity direction in S
     F_L    = G d - m a_c,   a_c = a_S + alpha x c + w x (w x c)        (inertial)
     M_L    = c x F_L - J alpha - w x (J w)                              (inertial)
-    L      = (F_L, M_L)
-    L_cr   = L - fraction (L - lowpass(L, tau_s))                       (creep)
-    w_read = L_cr + dK (G d) + (F0, M0) + rate (t - t_ref or T - T_ref) (gain, drift)
+    L      = (F_L, M_L) + cable(p, R)                                   (cable)
+    w_read = Hf[C Hc[L]] + (F0, M0) + rate (t - t_ref or T - T_ref) + initial states
 
-``u`` is the nominal gravity direction tilted by two small angles (``gravity_tilt``);
-``dK`` (6x3) is the part of a calibration-matrix error ``C = I + dC`` that gravity loading
-can reveal, ``dK = dC [I; S(c)]`` (``sensor_gain``). Without an effect its terms vanish:
-the baseline is the paper's model ``F = G d + F0``, ``M = c x G d + M0``.
+``u`` is the nominal gravity direction tilted by two small angles (``gravity_tilt``),
+``C`` the calibration error (``sensor_gain``), ``Hc`` the creep
+(``L - fraction (L - lowpass(L, tau))``), ``Hf`` a first-order low pass (``signal_filter``);
+``time_offset`` is a pure delay of the pose stream, kept apart from the filter. Without an
+effect its terms vanish: the baseline is the paper's model ``F = G d + F0``,
+``M = c x G d + M0``. The plausible range of every parameter is in
+:mod:`ftbridge.estimator.plausibility`.
 
-Everything is evaluated on 50 ms window means of the F/T stream (:class:`WindowData`): the
-metric of DATASET.md, a thousand-fold less data than the raw rate, and a mean over a
-window is the model at the window's mean time to second order in the motion.
+Continuous sessions are evaluated on 50 ms window means of the F/T stream
+(:class:`WindowData`): the metric of DATASET.md, far less data than the raw rate, and a
+mean over a window is the model at the window's mean time to second order in the motion.
+A static-pose table (one averaged row per pose) is used row by row, without motion.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.signal import lfilter, savgol_filter
+from scipy.signal import lfilter, lfilter_zi, savgol_filter
 from scipy.spatial.transform import Rotation, Slerp
 
 from ftbridge.errors import DatasetError
@@ -41,9 +47,20 @@ FloatArray = NDArray[np.float64]
 #: The window of the error metric and of the analysis (s).
 WINDOW_S = 0.05
 #: The effects of the library, in DATASET.md's names.
-EFFECT_NAMES = ("time_offset", "bias_drift", "inertial", "gravity_tilt", "sensor_gain", "creep")
+EFFECT_NAMES = (
+    "time_offset",
+    "bias_drift",
+    "inertial",
+    "gravity_tilt",
+    "sensor_gain",
+    "creep",
+    "signal_filter",
+    "cable",
+)
 #: A window needs at least this fraction of the F/T rows its length implies.
 _MIN_WINDOW_FILL = 0.5
+#: A static-pose table needs this many poses (the baseline has 10 parameters).
+MIN_STATIC_POSES = 12
 #: Pose streams with a gap longer than this (s) leave the windows in it out.
 MAX_POSE_GAP_S = 0.2
 #: Savitzky-Golay spans (s) and order of the pose derivatives used by ``inertial``: short
@@ -189,6 +206,10 @@ class MotionSignals:
         self._cache[key] = motion
         return motion
 
+    def position(self, times: FloatArray) -> FloatArray:
+        """The sensor origin in P at ``times``, shape (M, 3)."""
+        return self._stream.position(times)
+
     def _evaluate(self, times: FloatArray) -> Motion:
 
         def interp(x: FloatArray) -> FloatArray:
@@ -197,6 +218,19 @@ class MotionSignals:
         return Motion(
             self._stream.orientation(times), interp(self._w), interp(self._alpha), interp(self._a)
         )
+
+
+class StaticMotion(MotionSignals):
+    """The motion of a static-pose table: each row is a pose held still (no rates)."""
+
+    def __init__(self, stream: PoseStream) -> None:
+        """No grid of derivatives: a held pose has none."""
+        self._stream = stream
+
+    def at(self, times: FloatArray) -> Motion:
+        """The poses at ``times``, at rest."""
+        zeros = np.zeros((times.size, 3))
+        return Motion(self._stream.orientation(times), zeros, zeros, zeros)
 
 
 def _savgol_length(span_s: float, step_s: float, n_points: int) -> int:
@@ -228,6 +262,12 @@ class WindowData:
     skipped_windows : int
         Windows left out: too few F/T rows, or no pose (outside the pose stream or in a
         gap longer than ``MAX_POSE_GAP_S``).
+    static : bool
+        A static-pose table: one row per pose held still, no motion, ``t`` perhaps only
+        the recording order.
+    t0 : float or None
+        The session's first window time, where the initial states of creep and filter
+        are (None: ``t[0]``); a subset keeps its session's.
     """
 
     t: FloatArray
@@ -237,9 +277,16 @@ class WindowData:
     motion: MotionSignals
     rows: NDArray[np.int64]
     skipped_windows: int
+    static: bool = False
+    t0: float | None = None
 
     def __len__(self) -> int:
         return int(self.t.size)
+
+    @property
+    def start(self) -> float:
+        """The session's first window time."""
+        return float(self.t[0]) if self.t0 is None else self.t0
 
     def subset(self, index: NDArray[np.int64]) -> WindowData:
         """The windows ``index`` (ascending)."""
@@ -251,18 +298,48 @@ class WindowData:
             self.motion,
             self.rows[index],
             self.skipped_windows,
+            self.static,
+            self.start,
         )
+
+
+def is_static_table(dataset: Dataset, stream: PoseStream) -> bool:
+    """Whether a session is a static-pose table: the F/T rows and the poses carry the same
+    ``t`` row for row (DATASET.md), further apart than a continuous stream's samples."""
+    t = dataset.ft.t
+    if t.size != stream.t.size or t.size < 2:
+        return False
+    same = bool(np.allclose(t, stream.t, rtol=0.0, atol=1e-9 * max(1.0, float(np.abs(t).max()))))
+    return same and float(np.median(np.diff(t))) > MAX_POSE_GAP_S
 
 
 def window_means(dataset: Dataset, stream: PoseStream, window_s: float = WINDOW_S) -> WindowData:
     """Average the F/T stream over consecutive windows of ``window_s``.
 
+    A static-pose table (:func:`is_static_table`) gives one "window" per row instead.
+
     Raises
     ------
     DatasetError
-        If fewer than 50 windows have F/T rows and a pose.
+        If fewer than 50 windows (or 12 static poses) have F/T rows and a pose.
     """
     ft = dataset.ft
+    if is_static_table(dataset, stream):
+        if len(ft) < MIN_STATIC_POSES:
+            raise DatasetError(
+                f"a static-pose table of {len(ft)} poses: the analysis needs at least "
+                f"{MIN_STATIC_POSES} (the baseline alone has 10 parameters)"
+            )
+        return WindowData(
+            np.array(ft.t),
+            np.array(ft.wrench),
+            None if ft.temp_c is None else np.array(ft.temp_c),
+            stream,
+            StaticMotion(stream),
+            np.ones(len(ft), dtype=np.int64),
+            0,
+            static=True,
+        )
     t0 = float(ft.t[0])
     index = np.floor((ft.t - t0) / window_s).astype(np.int64)
     n_windows = int(index[-1]) + 1
@@ -299,16 +376,25 @@ def window_means(dataset: Dataset, stream: PoseStream, window_s: float = WINDOW_
 # The parametric model
 # --------------------------------------------------------------------------------------------
 
-#: Parameter blocks of each effect: (name, size). ``bias_drift`` is one of two variants.
+#: Parameter blocks of each effect: (name, size). ``sensor_gain`` has two forms (below).
 _BLOCKS: dict[str, tuple[tuple[str, int], ...]] = {
     "base": (("weight_N", 1), ("F0_N", 3), ("cog_m", 3), ("M0_Nm", 3)),
     "time_offset": (("offset_s", 1),),
     "bias_drift": (("rate", 6),),
     "inertial": (("mass_kg", 1), ("inertia", 6)),
     "gravity_tilt": (("tilt_rad", 2),),
-    "sensor_gain": (("dK", 18),),
-    "creep": (("fraction", 1), ("log_tau_s", 1)),
+    "sensor_gain": (("gain", 4),),
+    "creep": (("fraction", 1), ("log_tau_s", 1), ("initial", 6)),
+    "signal_filter": (("log_tau_s", 1), ("initial", 6)),
+    "cable": (("pull_N", 3), ("stiffness", 6), ("attach_m", 3)),
 }
+#: Bounds of a time constant's logarithm (1 ms, 1e5 s).
+_LOG_TAU_MIN, _LOG_TAU_MAX = math.log(1e-3), math.log(1e5)
+#: The full form of ``sensor_gain``: the 6x3 response ``dK`` gravity loading can reveal.
+_FULL_GAIN_BLOCKS = (("dK", 18),)
+#: Blocks that are initial states of a session, not properties of the cell: they are
+#: estimated again on every session the model is applied to.
+STATE_BLOCKS = ("creep.initial", "signal_filter.initial")
 
 
 @dataclass(frozen=True)
@@ -324,6 +410,11 @@ class Structure:
     t_ref, temp_ref : float
         Time and temperature at which the drift is zero (the fit session's start).
     nominal_gravity : ndarray, shape (3,)
+    gain_form : {"diagonal", "full"}
+        ``sensor_gain`` as four free diagonal gains, or as the full gravity-visible 6x3
+        response (cross-talk too). The diagonal comes first: 4 parameters, not 18.
+    position_ref : ndarray, shape (3,)
+        Where the cable's stiffness term is zero (the fit session's mean sensor position).
     """
 
     effects: tuple[str, ...]
@@ -331,28 +422,45 @@ class Structure:
     t_ref: float = 0.0
     temp_ref: float = 0.0
     nominal_gravity: FloatArray = field(default_factory=lambda: np.array([0.0, 0.0, -1.0]))
+    gain_form: str = "diagonal"
+    position_ref: FloatArray = field(default_factory=lambda: np.zeros(3))
 
-    def with_effect(self, name: str, drift_per: str | None = None) -> Structure:
-        """This structure with one more effect."""
+    def _replace(self, effects: tuple[str, ...], drift_per: str, gain_form: str) -> Structure:
         return Structure(
-            (*self.effects, name),
-            drift_per if drift_per is not None else self.drift_per,
+            effects,
+            drift_per,
             self.t_ref,
             self.temp_ref,
             self.nominal_gravity,
+            gain_form,
+            self.position_ref,
         )
+
+    def with_effect(self, name: str, variant: str | None = None) -> Structure:
+        """This structure with one more effect; ``variant`` is ``bias_drift``'s ``per`` or
+        ``sensor_gain``'s form (a gain already there is replaced by the new form)."""
+        drift_per = variant if name == "bias_drift" and variant is not None else self.drift_per
+        gain_form = variant if name == "sensor_gain" and variant is not None else self.gain_form
+        kept = tuple(e for e in self.effects if e != name)
+        return self._replace((*kept, name), drift_per, gain_form)
 
     def without(self, name: str) -> Structure:
         """This structure without effect ``name``."""
         kept = tuple(e for e in self.effects if e != name)
-        return Structure(kept, self.drift_per, self.t_ref, self.temp_ref, self.nominal_gravity)
+        return self._replace(kept, self.drift_per, self.gain_form)
+
+    def effect_blocks(self, effect: str) -> tuple[tuple[str, int], ...]:
+        """The ``(block, size)`` of one effect in this structure."""
+        if effect == "sensor_gain" and self.gain_form == "full":
+            return _FULL_GAIN_BLOCKS
+        return _BLOCKS[effect]
 
     def blocks(self) -> list[tuple[str, str, int]]:
         """``(effect, block, size)`` in parameter order: the base, then the effects."""
         return [
             (effect, name, size)
             for effect in ("base", *self.effects)
-            for name, size in _BLOCKS[effect]
+            for name, size in self.effect_blocks(effect)
         ]
 
     def slices(self) -> dict[str, slice]:
@@ -376,9 +484,10 @@ class Structure:
 
 def initial_block(effect: str, block: str) -> FloatArray:
     """The value a newly added block starts from (the effect switched off)."""
-    if (effect, block) == ("creep", "log_tau_s"):
-        return np.array([math.log(10.0)])
-    return np.zeros(dict(_BLOCKS[effect])[block])
+    if block == "log_tau_s":
+        return np.array([math.log(10.0 if effect == "creep" else 0.1)])
+    sizes = dict(_BLOCKS[effect]) | dict(_FULL_GAIN_BLOCKS)
+    return np.zeros(sizes[block])
 
 
 def tilted_gravity(nominal: FloatArray, tilt_rad: FloatArray) -> FloatArray:
@@ -411,20 +520,98 @@ def _inertia_matrix(v: FloatArray) -> FloatArray:
     return np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])
 
 
-def lowpass(load: FloatArray, tau_s: float, step_s: float = WINDOW_S) -> FloatArray:
-    """First-order low pass of consecutive windows, started settled (``y[0] = x[0]``).
+def _steps(t: FloatArray) -> FloatArray:
+    """Time steps between consecutive samples (the first one: the median step)."""
+    if t.size < 2:
+        return np.full(t.size, WINDOW_S)
+    dt = np.diff(t)
+    return np.concatenate([[float(np.median(dt))], dt])
 
-    ``y[k] = beta y[k-1] + (1 - beta) x[k]``, ``beta = exp(-step_s / tau_s)``. Settled is
-    right for a session that starts after a rest of a few ``tau_s``; otherwise the first
-    few ``tau_s`` of it carry the unknown creep state of the load history before it.
+
+def lowpass(load: FloatArray, tau_s: float, t: FloatArray | float = WINDOW_S) -> FloatArray:
+    """First-order low pass ``tau dy/dt = x - y`` of samples at times ``t`` (or a uniform
+    step), started settled (``y[0] = x[0]``).
+
+    Exact for a load that changes linearly between samples (first-order hold), which a
+    smooth motion's load does to second order; holding each sample over its step instead
+    would delay the output by half a step (50 ms at 10 Hz), which a fit would take into
+    ``tau``::
+
+        y[k] = beta y[k-1] + (1 - beta - c) x[k-1] + c x[k],
+        beta = exp(-h / tau),  c = 1 - tau (1 - beta) / h,  h = t_k - t_{k-1}
+
+    An unsettled start is a separate term of the model (the ``initial`` blocks).
     """
-    beta = math.exp(-step_s / tau_s)
-    y, _ = lfilter([1.0 - beta], [1.0, -beta], load, axis=0, zi=beta * load[:1])
-    return np.asarray(y, dtype=np.float64)
+    n = load.shape[0]
+    if isinstance(t, float):
+        step, steps = t, np.full(n, t)
+    else:
+        steps = _steps(t)
+        step = float(np.median(steps))
+    beta = math.exp(-step / tau_s)
+    c = 1.0 - tau_s * (1.0 - beta) / step
+    b, a = [c, 1.0 - beta - c], [1.0, -beta]
+    # Runs of (nearly, within 5 %) the median step go through lfilter; each other step
+    # (a gap, a held-out block) is one explicit step of the recursion.
+    odd = np.flatnonzero(np.abs(steps - step) > 0.05 * step)
+    out = np.empty_like(load)
+    out[0] = y = load[0]
+    start = 1
+    for stop in [*odd[odd > 0].tolist(), n]:
+        if stop > start:
+            zi = (b[1] * load[start - 1] + beta * y)[None, :]  # direct form II transposed
+            seg, _ = lfilter(b, a, load[start:stop], axis=0, zi=zi)
+            out[start:stop] = seg
+            y = seg[-1]
+        if stop < n:
+            h = float(steps[stop])
+            bh = math.exp(-h / tau_s)
+            ch = 1.0 - tau_s * (1.0 - bh) / h
+            y = bh * y + (1.0 - bh - ch) * load[stop - 1] + ch * load[stop]
+            out[stop] = y
+            start = stop + 1
+    return np.asarray(out, dtype=np.float64)
+
+
+def creep_response(load: FloatArray, fraction: float, tau_s: float, t: FloatArray) -> FloatArray:
+    """``L - fraction (L - lowpass(L, tau_s))``: the reading of a creeping sensor."""
+    return np.asarray(load - fraction * (load - lowpass(load, tau_s, t)))
+
+
+def invert_creep(reading: FloatArray, fraction: float, tau_s: float, t: FloatArray) -> FloatArray:
+    """The load whose creep response is ``reading``: the creep undone on a measurement.
+
+    With the low pass of :func:`lowpass` the creep is the filter
+    ``H(z) = ((1 - f + f c) + (f (1 - beta - c) - (1 - f) beta) z^-1) / (1 - beta z^-1)``;
+    its inverse is stable (its pole, about ``-beta (1 - f) / (1 - f)``, lies inside the
+    unit circle for a small ``f``), so unlike a filter's inverse it does not amplify
+    noise. Run at the median step, started settled.
+    """
+    step = float(np.median(_steps(t)))
+    beta = math.exp(-step / tau_s)
+    c = 1.0 - tau_s * (1.0 - beta) / step
+    f = fraction
+    b = [1.0, -beta]
+    a = [1.0 - f + f * c, f * (1.0 - beta - c) - (1.0 - f) * beta]
+    zi = lfilter_zi(b, a)[:, None] * reading[:1]
+    x, _ = lfilter(b, a, reading, axis=0, zi=zi)
+    return np.asarray(x, dtype=np.float64)
 
 
 class EffectModel:
     """The reading predicted by a :class:`Structure` and a parameter vector.
+
+    The signal chain, in the order physics puts it: the load on the sensor ``L`` (gravity,
+    inertial, cable, and any external contact) creeps (``creep``), is scaled by the
+    calibration error ``C`` (``sensor_gain``), is low-pass filtered by the electronics or
+    the driver (``signal_filter``), and the zero offsets and their drift add::
+
+        w = Hf[ C Hc[L] ] + (F0, M0) + rate x
+          + creep.initial exp(-(t - t0) / tau_c) + filter.initial exp(-(t - t0) / tau_f)
+
+    (``C`` is constant and ``Hc``, ``Hf`` act alike on every channel, so they commute.)
+    The two ``initial`` terms are the unknown states of the creep and of the filter at
+    the session's first sample ``t0``: estimated, not assumed settled.
 
     Parameters
     ----------
@@ -461,47 +648,121 @@ class EffectModel:
             return u0
         return tilted_gravity(u0, self.block("gravity_tilt", "tilt_rad"))
 
-    @property
-    def gain_response(self) -> FloatArray:
-        """``dK``, shape (6, 3): the reading's extra response to the gravity force."""
-        if not self.structure.has("sensor_gain"):
-            return np.zeros((6, 3))
-        return self.block("sensor_gain", "dK").reshape(6, 3)
+    def tau_s(self, effect: str) -> float:
+        """The time constant of ``creep`` or ``signal_filter`` (s), kept in [1 ms, 1e5 s]
+        (a fit's trial step may wander far; the plausible ranges are much narrower)."""
+        log_tau = float(np.clip(self.block(effect, "log_tau_s")[0], _LOG_TAU_MIN, _LOG_TAU_MAX))
+        return math.exp(log_tau)
+
+    def diagonal_gains(self) -> FloatArray:
+        """The six relative gain errors of the diagonal form, shape (6,).
+
+        Gravity loading cannot see a gain common to the three forces (it is the payload's
+        weight) nor one common to the three torques (the centre of gravity's distance):
+        each triple is fixed at zero mean, ``g = (a, b, -a - b, p, q, -p - q)``.
+        """
+        a, b, p, q = self.block("sensor_gain", "gain")
+        return np.array([a, b, -a - b, p, q, -p - q])
 
     def gain_matrix(self) -> FloatArray:
-        """``C = I + dK B^+`` with ``B = [I; S(c)]``: the closest-to-identity 6x6 gain that
-        produces ``dK`` (gravity loading cannot see the rest of ``C``)."""
-        B = np.vstack([np.eye(3), skew(self.block("base", "cog_m"))])
-        return np.asarray(np.eye(6) + self.gain_response @ np.linalg.pinv(B))
+        """``C``, the calibration error acting on the load, (6, 6); identity without gain.
 
-    def predict_at(
-        self, t: FloatArray, temp_c: FloatArray | None, motion: MotionSignals, creep_step_s: float
-    ) -> FloatArray:
-        """The predicted reading at times ``t`` (windows, or raw rows), shape (M, 6)."""
+        Diagonal form: ``C = I + diag(g)``. Full form: ``C = I + dK B^+`` with
+        ``B = [I; S(c)]``, the closest-to-identity matrix producing the gravity-visible
+        response ``dK`` (:meth:`gain_response`; gravity loading cannot see the rest of
+        ``C``).
+        """
+        if not self.structure.has("sensor_gain"):
+            return np.eye(6)
+        if self.structure.gain_form == "diagonal":
+            return np.asarray(np.eye(6) + np.diag(self.diagonal_gains()))
+        B = np.vstack([np.eye(3), skew(self.block("base", "cog_m"))])
+        return np.asarray(np.eye(6) + self.gain_response() @ np.linalg.pinv(B))
+
+    def gain_response(self) -> FloatArray:
+        """The full form's ``dK`` (6, 3) without the directions gravity loading cannot see:
+        a gain common to the forces (the weight's) and the skew part of the torque rows
+        (a shift of the centre of gravity, ``S(dc)``).
+
+        ``dK_F <- dK_F - tr(dK_F) / 3 I``, ``dK_M <- (dK_M + dK_M^T) / 2``.
+        """
+        dK = self.block("sensor_gain", "dK").reshape(6, 3).copy()
+        dK[:3] -= np.trace(dK[:3]) / 3.0 * np.eye(3)
+        dK[3:] = 0.5 * (dK[3:] + dK[3:].T)
+        return dK
+
+    def load(self, t: FloatArray, motion: MotionSignals) -> FloatArray:
+        """The load on the sensor the model explains (gravity, inertial, cable), (M, 6)."""
         s = self.structure
         m = motion.at(t + self.offset_s)
         d = np.einsum("nji,j->ni", m.R, self.gravity_dir)  # d = R^T u
         G = float(self.block("base", "weight_N")[0])
         c = self.block("base", "cog_m")
-        F_G = G * d
-        F = F_G.copy()
+        F = G * d
         if s.has("inertial"):
             mass = float(self.block("inertial", "mass_kg")[0])
             J = _inertia_matrix(self.block("inertial", "inertia"))
             # a_c = a_S + alpha x c + w x (w x c); F = G d - m a_c
             a_c = m.a + np.cross(m.alpha, c) + np.cross(m.w, np.cross(m.w, c))
-            F -= mass * a_c
+            F = F - mass * a_c
             # M = c x F - J alpha - w x (J w)
             M = np.cross(c, F) - m.alpha @ J.T - np.cross(m.w, m.w @ J.T)
         else:
             M = np.cross(c, F)  # M = c x F_G
         load = np.concatenate([F, M], axis=1)
-        if s.has("creep"):
-            f = float(self.block("creep", "fraction")[0])
-            tau = math.exp(float(self.block("creep", "log_tau_s")[0]))
-            # w_read = L - fraction (L - lowpass(L))
-            load = load - f * (load - lowpass(load, tau, creep_step_s))
-        load += F_G @ self.gain_response.T
+        if s.has("cable"):
+            load = load + self._cable(m.R, motion.position(t + self.offset_s))
+        return load
+
+    def _cable(self, R: FloatArray, p: FloatArray) -> FloatArray:
+        """A cable or hose as a spring between a fixed anchor and a point ``r`` on the tool.
+
+        ``F_P = pull + K (p + R r - p_ref)`` in the pose frame (``K`` symmetric, N/m),
+        ``F_S = R^T F_P``, ``M_S = r x F_S``: a force that depends on where the tool is
+        and, through ``R r``, on how it is turned.
+        """
+        pull = self.block("cable", "pull_N")
+        K = _inertia_matrix(self.block("cable", "stiffness"))
+        r = self.block("cable", "attach_m")
+        attach = p + np.einsum("nij,j->ni", R, r) - self.structure.position_ref
+        F_P = pull + attach @ K.T
+        F_S = np.einsum("nji,nj->ni", R, F_P)
+        return np.concatenate([F_S, np.cross(r, F_S)], axis=1)
+
+    def _states(self, t: FloatArray, t0: float) -> FloatArray:
+        """The decaying initial-state terms of creep and filter, (M, 6)."""
+        out = np.zeros((t.size, 6))
+        for effect in ("creep", "signal_filter"):
+            if self.structure.has(effect):
+                decay = np.exp(-np.maximum(t - t0, 0.0) / self.tau_s(effect))
+                out += decay[:, None] * self.block(effect, "initial")
+        return out
+
+    def predict_at(
+        self,
+        t: FloatArray,
+        temp_c: FloatArray | None,
+        motion: MotionSignals,
+        t0: float | None = None,
+        *,
+        dynamics: bool = True,
+    ) -> FloatArray:
+        """The predicted reading at times ``t`` (windows, or raw rows), shape (M, 6).
+
+        ``t0`` is the session's first sample (default ``t[0]``); ``dynamics=False`` leaves
+        creep and filtering out (the static part, to be evaluated at any rate).
+        """
+        s = self.structure
+        load = self.load(t, motion)
+        if dynamics and s.has("creep"):
+            load = creep_response(
+                load, float(self.block("creep", "fraction")[0]), self.tau_s("creep"), t
+            )
+        load = load @ self.gain_matrix().T
+        if dynamics and s.has("signal_filter"):
+            load = lowpass(load, self.tau_s("signal_filter"), t)
+        if dynamics:
+            load = load + self._states(t, float(t[0]) if t0 is None else t0)
         offsets = np.concatenate([self.block("base", "F0_N"), self.block("base", "M0_Nm")])
         reading = load + offsets
         if s.has("bias_drift"):
@@ -517,35 +778,47 @@ class EffectModel:
 
     def predict(self, data: WindowData) -> FloatArray:
         """The predicted window means, shape (K, 6)."""
-        return self.predict_at(data.t, data.temp_c, data.motion, WINDOW_S)
+        return self.predict_at(data.t, data.temp_c, data.motion, data.start)
+
+    def residual(self, data: WindowData) -> FloatArray:
+        """Measured minus predicted window means: what the fit minimises, shape (K, 6)."""
+        return np.asarray(data.wrench - self.predict(data))
+
+    def undo_chain(self, residual: FloatArray, t: FloatArray) -> FloatArray:
+        """The chain inverted on the part of a measurement the model does not explain.
+
+        ``residual = Hf[C Hc[L_ext]]``; returned is ``Hc^-1[C^-1 residual] = Hf[L_ext]``:
+        gain and creep undone, so an external force comes out at its size. The filter is
+        not inverted: its inverse, ``1 + tau s``, would amplify the noise at frequency
+        ``f`` by ``|1 + 2 pi i f tau|``; the external force comes out through the filter,
+        as the sensor's own output does.
+        """
+        out = np.asarray(np.linalg.solve(self.gain_matrix(), residual.T).T, dtype=np.float64)
+        if self.structure.has("creep"):
+            f = float(self.block("creep", "fraction")[0])
+            out = invert_creep(out, f, self.tau_s("creep"), t)
+        return np.asarray(out)
 
     def compensate(self, data: WindowData) -> FloatArray:
-        """Window means of the external wrench estimate: measured minus predicted."""
-        return np.asarray(data.wrench - self.predict(data))
+        """Window means of the external wrench estimate (the chain undone), shape (K, 6)."""
+        return self.undo_chain(self.residual(data), data.t)
 
     def compensate_rows(self, dataset: Dataset, data: WindowData) -> FloatArray:
         """The external wrench estimate at every F/T row of ``dataset``, shape (N, 6).
 
-        ``data`` are the same session's windows (they give the motion signals). Creep, a
-        slow state, is the windows' creep term interpolated to the rows.
+        ``data`` are the same session's windows (they give the motion signals). Creep and
+        filtering, slow against a window, are the windows' dynamic terms interpolated to
+        the rows; the chain is then undone at the rows' rate.
         """
         ft = dataset.ft
-        plain = EffectModel(self._without_creep(), self._params_without_creep())
-        predicted = plain.predict_at(ft.t, ft.temp_c, data.motion, WINDOW_S)
-        if self.structure.has("creep"):
-            creep_term = self.predict(data) - plain.predict(data)
-            predicted += np.stack(
-                [np.interp(ft.t, data.t, creep_term[:, k]) for k in range(6)], axis=1
-            )
-        return np.asarray(ft.wrench - predicted)
-
-    def _without_creep(self) -> Structure:
-        return self.structure.without("creep")
-
-    def _params_without_creep(self) -> FloatArray:
-        slices = self.structure.slices()
-        keep = [self.params[sl] for key, sl in slices.items() if not key.startswith("creep.")]
-        return np.concatenate(keep)
+        if data.static:
+            return self.compensate(data)
+        predicted = self.predict_at(ft.t, ft.temp_c, data.motion, data.start, dynamics=False)
+        dynamic = self.predict(data) - self.predict_at(
+            data.t, data.temp_c, data.motion, data.start, dynamics=False
+        )
+        predicted += np.stack([np.interp(ft.t, data.t, dynamic[:, k]) for k in range(6)], axis=1)
+        return self.undo_chain(np.asarray(ft.wrench - predicted), ft.t)
 
     # Reporting --------------------------------------------------------------------------
 
@@ -567,11 +840,30 @@ class EffectModel:
         if name == "gravity_tilt":
             return {"deg": tilt_angles_deg(self.gravity_dir).tolist()}
         if name == "sensor_gain":
-            return {"matrix": self.gain_matrix().tolist(), "dK": self.gain_response.tolist()}
+            C = self.gain_matrix()
+            B = np.vstack([np.eye(3), skew(self.block("base", "cog_m"))])
+            return {
+                "matrix": C.tolist(),
+                "form": self.structure.gain_form,
+                "dK": ((C - np.eye(6)) @ B).tolist(),
+            }
         if name == "creep":
             return {
-                "tau_s": math.exp(float(self.block("creep", "log_tau_s")[0])),
+                "tau_s": self.tau_s("creep"),
                 "fraction": float(self.block("creep", "fraction")[0]),
+                "initial": self.block("creep", "initial").tolist(),
+            }
+        if name == "signal_filter":
+            return {
+                "tau_s": self.tau_s("signal_filter"),
+                "initial": self.block("signal_filter", "initial").tolist(),
+            }
+        if name == "cable":
+            return {
+                "pull_N": self.block("cable", "pull_N").tolist(),
+                "stiffness_N_per_m": _inertia_matrix(self.block("cable", "stiffness")).tolist(),
+                "attach_m": self.block("cable", "attach_m").tolist(),
+                "position_ref_m": self.structure.position_ref.tolist(),
             }
         raise ValueError(f"unknown effect {name!r}")
 

@@ -36,7 +36,14 @@ _STEPS = {
     "dK": 1e-5,
     "fraction": 1e-4,
     "log_tau_s": 1e-3,
+    "gain": 1e-5,
+    "initial": 1e-3,
+    "pull_N": 1e-3,
+    "stiffness": 1e-2,
+    "attach_m": 1e-5,
 }
+#: An initial state whose decay has fallen below this is invisible in a window.
+_STATE_VISIBLE = 1e-6
 #: Number of blocks of the blocked cross-validation.
 N_FOLDS = 5
 #: Relative eigenvalue below which a direction of the (column-scaled) normal matrix is
@@ -102,12 +109,12 @@ def noise_sigma(residual: FloatArray) -> FloatArray:
 
 def whitened_residual(model: EffectModel, data: WindowData, sigma: FloatArray) -> FloatArray:
     """``(w - model) / sigma``, flattened window by window, shape (6 K,)."""
-    return np.asarray((model.compensate(data) / sigma).reshape(-1))
+    return np.asarray((model.residual(data) / sigma).reshape(-1))
 
 
 def _additive_columns(model: EffectModel, data: WindowData, key: str) -> FloatArray | None:
     """Exact columns ``d w_model / d theta`` (K, 6, m) of the blocks added to the reading
-    after everything else: offsets, drift and ``dK``; None for the others."""
+    after everything else: offsets, drift and the initial states; None for the others."""
     k = len(data)
     if key in ("base.F0_N", "base.M0_Nm"):
         first = 0 if key == "base.F0_N" else 3
@@ -127,14 +134,15 @@ def _additive_columns(model: EffectModel, data: WindowData, key: str) -> FloatAr
         for i in range(6):
             cols[:, i, i] = x
         return cols
-    if key == "sensor_gain.dK":
-        R = data.motion.at(data.t + model.offset_s).R
-        F_G = float(model.block("base", "weight_N")[0]) * np.einsum(
-            "nji,j->ni", R, model.gravity_dir
-        )
-        cols = np.zeros((k, 6, 18))
+    if key in ("creep.initial", "signal_filter.initial"):
+        effect = key.split(".", 1)[0]
+        decay = np.exp(-np.maximum(data.t - data.start, 0.0) / model.tau_s(effect))
+        # Windows long after the start do not see the state: a column of e-24s would be
+        # scaled up to unit norm and "determine" it (a held-out first block).
+        decay[decay < _STATE_VISIBLE] = 0.0
+        cols = np.zeros((k, 6, 6))
         for i in range(6):
-            cols[:, i, 3 * i : 3 * i + 3] = F_G  # w_i += sum_j dK_ij F_G,j
+            cols[:, i, i] = decay
         return cols
     return None
 

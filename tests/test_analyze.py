@@ -326,6 +326,7 @@ def test_model_with_the_truth_reproduces_the_noise_free_world() -> None:
             quiet.sensor.offsets[3:],
             [TRUE_MASS_KG, J[0, 0], J[1, 1], J[2, 2], J[0, 1], J[0, 2], J[1, 2]],
             [0.01, np.log(5.0)],
+            np.zeros(6),  # the creep state at the start: settled, as the world starts
             DRIFT_PER_S,
         ]
     )
@@ -341,12 +342,18 @@ def test_model_with_the_truth_reproduces_the_noise_free_world() -> None:
     assert rms(residual[:, :3]) < 0.03
 
 
-def test_lowpass_starts_settled_and_follows_a_step() -> None:
-    x = np.zeros((200, 6))
-    x[100:] = 1.0
-    y = lowpass(x, tau_s=1.0, step_s=0.05)
-    assert np.all(y[:100] == 0.0)
-    assert y[120, 0] == pytest.approx(1.0 - np.exp(-21 * 0.05), rel=1e-9)
+def test_lowpass_is_exact_for_a_ramp_on_uniform_and_uneven_steps() -> None:
+    # tau y' = x - y with x = t and y(0) = 0: y = t - tau (1 - exp(-t / tau)). A filter that
+    # held each sample over its step would lag by half a step (the tau of a fit 50 ms off
+    # at 10 Hz).
+    tau = 0.6
+    for t in (np.arange(0.0, 20.0, 0.1), np.cumsum(np.r_[0.0, np.tile([0.05, 0.1, 0.3], 60)])):
+        x = np.repeat(t[:, None], 6, axis=1)
+        y = lowpass(x, tau, t)
+        exact = t - tau * (1.0 - np.exp(-t / tau))
+        np.testing.assert_allclose(y[:, 0], exact, atol=1e-12)
+    steady = lowpass(np.ones((50, 6)), tau, 0.05)
+    np.testing.assert_allclose(steady, 1.0, atol=1e-12)
 
 
 def test_whiteness_tells_white_noise_from_a_random_walk() -> None:

@@ -46,36 +46,56 @@ def test_no_effects_is_the_paper_compensator() -> None:
     assert EffectParams.from_effects({}).empty
 
 
-def test_drift_gain_and_creep_are_applied() -> None:
-    dK = np.zeros((6, 3))
-    dK[0, 0] = 0.01
+def test_drift_gain_and_creep_are_undone_so_a_push_comes_out_right() -> None:
+    # The forward chain written out: w = C creep(L + push) + offsets + rate (t - t0), with
+    # creep lp += (1 - beta) (x - lp), read = x - f (x - lp); online it must be inverted
+    # on the measurement, the push coming out at its size (not scaled by C, not creeped).
+    C = np.eye(6) + np.diag([0.012, -0.008, -0.004, 0.006, -0.002, -0.004])
+    C[0, 1] = 0.003
+    rate = np.array([0.1, 0, 0, 0, 0, 0])
     effects = EffectParams.from_effects(
         {
-            "bias_drift": {"rate": [0.1, 0, 0, 0, 0, 0], "per": "s"},
-            "sensor_gain": {"dK": dK.tolist()},
-            "creep": {"tau_s": 1.0, "fraction": 0.1},
+            "bias_drift": {"rate": rate.tolist(), "per": "s"},
+            "sensor_gain": {"dK": np.zeros((6, 3)).tolist(), "matrix": C.tolist()},
+            "creep": {"tau_s": 1.0, "fraction": 0.01},
         }
     )
     online = EffectCompensator(PAYLOAD, effects)
-    plain = GravityCompensator(PAYLOAD)
-    R = np.eye(3)
-    F_G = R.T @ PAYLOAD.gravity_vector
-    w = np.zeros(6)
-    first = online.compensate(w, R, 10.0)
-    # at the first sample: no drift yet, creep settled, the gain's extra response
-    np.testing.assert_allclose(first - plain.compensate(w, R), -dK @ F_G)
-    later = online.compensate(w, R, 12.0)
-    np.testing.assert_allclose(later - first, [-0.2, 0, 0, 0, 0, 0], atol=1e-12)
-    # a flipped pose: the reading lags by fraction * (L - lp), lp moving with tau
-    flipped = np.diag([1.0, -1.0, -1.0])
-    step = online.compensate(w, flipped, 12.0 + 1.0)
-    plain_step = plain.compensate(w, flipped) - np.array([0.3, 0, 0, 0, 0, 0])
-    L_new = np.concatenate([flipped.T @ PAYLOAD.gravity_vector, np.zeros(3)])
     B = np.vstack([np.eye(3), np.array([[0, -0.04, 0.01], [0.04, 0, -0.03], [-0.01, 0.03, 0]])])
-    L_old, L_new = B @ F_G, B @ L_new[:3]
-    lp = L_old + (1 - np.exp(-1.0)) * (L_new - L_old)
-    expected = plain_step - dK @ (flipped.T @ PAYLOAD.gravity_vector) + 0.1 * (L_new - lp)
-    np.testing.assert_allclose(step, expected, atol=1e-9)
+    offsets = np.concatenate([PAYLOAD.F0_N, PAYLOAD.M0_Nm])
+    dt, f = 0.001, 0.01
+    beta = np.exp(-dt / 1.0)
+    lp: NDArray[np.float64] | None = None
+    worst = 0.0
+    for k in range(3000):
+        t = 10.0 + k * dt
+        angle = 1.5 * np.sin(2.0 * t)
+        R = np.array(
+            [[1, 0, 0], [0, np.cos(angle), -np.sin(angle)], [0, np.sin(angle), np.cos(angle)]]
+        )
+        push = np.array([7.8, -5.2, 24.2, 0.0, 0.0, 0.0]) if 1000 <= k < 2000 else np.zeros(6)
+        x = B @ (R.T @ PAYLOAD.gravity_vector) + push
+        lp = x.copy() if lp is None else beta * lp + (1 - beta) * x
+        w = C @ (x - f * (x - lp)) + offsets + rate * (t - 10.0)
+        worst = max(worst, float(np.max(np.abs(online.compensate(w, R, t) - push))))
+    assert worst < 1e-9
+
+
+def test_a_filter_on_the_wrench_stream_filters_the_model_load_online() -> None:
+    online = EffectCompensator(
+        PAYLOAD, EffectParams.from_effects({"signal_filter": {"tau_s": 0.5}})
+    )
+    plain = GravityCompensator(PAYLOAD)
+    flipped = np.diag([1.0, -1.0, -1.0])
+    online.compensate(plain.compensate(np.zeros(6), np.eye(3)) * 0.0, np.eye(3), 0.0)
+    # the reading held at the upright value: half a second after the flip the filtered
+    # model load has moved (1 - e^-1) of the way to the flipped one
+    w_upright = -plain.compensate(np.zeros(6), np.eye(3))
+    out = online.compensate(w_upright, flipped, 0.5)
+    L_up = w_upright - np.concatenate([PAYLOAD.F0_N, PAYLOAD.M0_Nm])
+    L_flip = -plain.compensate(np.zeros(6), flipped) - np.concatenate([PAYLOAD.F0_N, PAYLOAD.M0_Nm])
+    expected = L_up - (L_up + (1 - np.exp(-1.0)) * (L_flip - L_up))
+    np.testing.assert_allclose(out, expected, atol=1e-9)
 
 
 @pytest.mark.parametrize(
