@@ -97,6 +97,22 @@ def advice(effect: FoundEffect, tolerance_N: float) -> str:
             f"{3 * tau:.0f} s (3 tau) before taring or measuring, or keep this calibration in "
             "use (the daemon tracks the creep state)."
         )
+    if effect.name == "signal_filter":
+        tau = _num(p, "tau_s")
+        return (
+            f"The wrench stream passes a first-order low-pass filter (tau {1e3 * tau:.0f} ms, "
+            f"cut-off {1.0 / (2.0 * math.pi * tau):.2f} Hz) before it is recorded: check the "
+            "sensor's, interface box's or logger's filter setting. Forces faster than the "
+            "cut-off are attenuated; keep this calibration in use so that the model's load "
+            "is filtered alike, or record unfiltered."
+        )
+    if effect.name == "cable":
+        return (
+            "A cable or hose pulls on the tool with a force that depends on where the tool "
+            f"is (stiffness up to {float(np.max(np.abs(np.asarray(p['stiffness_N_per_m'])))):.0f}"
+            " N/m): dress it so that it hangs free, or keep this calibration in use (the "
+            "daemon subtracts the modelled pull, given the sensor position)."
+        )
     raise ValueError(f"unknown effect {effect.name!r}")
 
 
@@ -120,13 +136,33 @@ def _format_params(effect: FoundEffect) -> str:
         return f"tilt {a:+.4f} +- {sa:.4f} deg about X, {b:+.4f} +- {sb:.4f} deg about Y"
     if effect.name == "sensor_gain":
         C = np.asarray(p["matrix"])
-        return "gain diagonal (" + ", ".join(f"{v:.4f}" for v in np.diag(C)) + ")"
+        form = "full, cross-talk included" if p.get("form") == "full" else "diagonal"
+        return f"gain diagonal ({', '.join(f'{v:.4f}' for v in np.diag(C))}), {form} form"
+    if effect.name == "signal_filter":
+        return f"tau {1e3 * _num(p, 'tau_s'):.1f} +- {1e3 * _num(s, 'tau_s'):.1f} ms"
+    if effect.name == "cable":
+        K = np.asarray(p["stiffness_N_per_m"])
+        return (
+            f"pull ({', '.join(f'{v:+.2f}' for v in _vec(p, 'pull_N'))}) N, stiffness "
+            f"diagonal ({', '.join(f'{v:.1f}' for v in np.diag(K))}) N/m, attached at "
+            f"({', '.join(f'{1e3 * v:+.0f}' for v in _vec(p, 'attach_m'))}) mm"
+        )
     if effect.name == "creep":
         return (
             f"tau {_num(p, 'tau_s'):.2f} +- {_num(s, 'tau_s'):.2f} s, fraction "
             f"{_num(p, 'fraction'):.5f} +- {_num(s, 'fraction'):.5f}"
         )
     return str(p)
+
+
+def _correlation_note(effect: FoundEffect) -> str:
+    if not effect.correlations:
+        return ""
+    worst = max(effect.correlations, key=lambda c: abs(float(str(c["rho"]))))
+    return (
+        f"; the estimates are correlated, most {worst['param']} with {worst['with']} "
+        f"(rho {float(str(worst['rho'])):+.2f})"
+    )
 
 
 def markdown_report(analysis: Analysis, *, fit_name: str, check_name: str | None) -> str:
@@ -188,7 +224,9 @@ def markdown_report(analysis: Analysis, *, fit_name: str, check_name: str | None
             lines += [
                 f"### `{e.name}`",
                 "",
-                f"- Parameters: {_format_params(e)} (one-sigma errors of the joint fit).",
+                f"- Parameters: {_format_params(e)} (one-sigma errors of the joint fit)"
+                + _correlation_note(e)
+                + ".",
                 f"- How sure: {e.evidence}; on the evaluation data the force RMS fell by "
                 f"{e.error_drop:.4f} N and the torque RMS by {e.torque_error_drop:.5f} N*m "
                 "when it was added.",
@@ -213,6 +251,14 @@ def markdown_report(analysis: Analysis, *, fit_name: str, check_name: str | None
             "frequency), a contact -- and remove it, or record a session that isolates it.",
             "",
         ]
+    if analysis.implausible:
+        lines += ["## Implausible fits (not findings)", ""]
+        for i in analysis.implausible:
+            lines.append(
+                f"- `{i.name}` would have fitted, but {i.verdict.why}. Likelier: "
+                f"{i.verdict.likelier}."
+            )
+        lines.append("")
     white = analysis.whiteness_after
     lines += [
         "## How this was measured",

@@ -167,7 +167,7 @@ def run_analyze(
             model = refit_states(model, analysis.evaluation_data, analysis.sigma)
         rows = model.compensate_rows(session, analysis.evaluation_data)
         posed = analysis.evaluation_data.stream.covered(session.ft.t)
-        if not np.all(posed):
+        if not analysis.evaluation_data.static and not np.all(posed):
             print(
                 f"{np.count_nonzero(~posed)} F/T rows lie outside the pose stream or in a gap: "
                 "compensated with the nearest pose",

@@ -7,14 +7,25 @@ project's own simulator. Each session is analysed without saying what is in it.
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 from independent_cell import Motion, Physics, Session, simulate, static_poses
 
+from ftbridge.daemon.analysis_report import markdown_report
+from ftbridge.daemon.cli import main
 from ftbridge.estimator.analysis import Analysis, analyze, refit_states
-from ftbridge.estimator.effects_model import creep_response, invert_creep, lowpass
+from ftbridge.estimator.dataset import write_dataset
+from ftbridge.estimator.effects_model import (
+    EffectModel,
+    Structure,
+    creep_response,
+    invert_creep,
+    lowpass,
+)
 from ftbridge.estimator.plausibility import Context, judge
 
 #: A slow program: inertial loads of the small default tool stay under the noise.
@@ -65,6 +76,14 @@ def test_a_10hz_session_through_a_lowpass_is_named_signal_filter() -> None:
     base, final = analysis.baseline.metric, analysis.final.metric
     assert final.force_rms < 0.1 * base.force_rms
     assert final.force_rms < 1.5 * s.noise_floor_N
+    text = markdown_report(analysis, fit_name="tool-10hz", check_name=None)
+    assert "### `signal_filter`" in text
+    assert "cut-off" in text
+    implausible = analysis.report()["implausible"]
+    assert isinstance(implausible, list)
+    for item in implausible:  # what was set aside is not also a finding
+        assert {"name", "params", "why", "likelier"} <= set(item)
+        assert item["name"] not in names(analysis)
 
 
 def test_a_cable_is_named_cable_not_a_gravity_tilt() -> None:
@@ -179,3 +198,50 @@ def test_creep_is_undone_exactly_and_the_lowpass_is_the_generators() -> None:
     )
     y = lowpass(np.sin(w * t)[:, None], tau, t)[:, 0]
     assert float(np.max(np.abs(y - exact))) < 2e-3  # first-order hold of a sine at 20 Hz
+
+
+def _model(effects: tuple[str, ...], **blocks: list[float]) -> EffectModel:
+    structure = Structure(effects)
+    params = np.zeros(structure.size)
+    params[structure.slices()["base.weight_N"]] = 12.0
+    for key, value in blocks.items():
+        params[structure.slices()[key.replace("__", ".")]] = value
+    return EffectModel(structure, params)
+
+
+def test_the_real_recordings_three_effects_are_implausible_with_a_filter_likelier() -> None:
+    # What the loop assembled on a 10 Hz recording of a 12 N tool (issue 18).
+    at_10hz = Context(0.1)
+    creep = _model(("creep",), creep__fraction=[0.47], creep__log_tau_s=[np.log(0.37)])
+    verdict = judge("creep", creep, at_10hz)
+    assert verdict is not None
+    assert "signal_filter" in verdict.likelier
+    offset = judge("time_offset", _model(("time_offset",), time_offset__offset_s=[-0.232]), at_10hz)
+    assert offset is not None
+    assert "signal_filter" in offset.likelier
+    gain = _model(("sensor_gain",), sensor_gain__gain=[0.06, -0.02, 0.0, 0.0])
+    assert judge("sensor_gain", gain, at_10hz) is not None
+    # and what real hardware does produce is plausible
+    assert (
+        judge("time_offset", _model(("time_offset",), time_offset__offset_s=[0.01]), at_10hz)
+        is None
+    )
+    plausible = _model(("creep",), creep__fraction=[0.004], creep__log_tau_s=[np.log(8.0)])
+    assert judge("creep", plausible, at_10hz) is None
+    lowpass_06 = _model(("signal_filter",), signal_filter__log_tau_s=[np.log(0.6)])
+    assert judge("signal_filter", lowpass_06, at_10hz) is None
+
+
+def test_the_cli_analyses_a_static_pose_table_it_used_to_refuse(tmp_path: Path) -> None:
+    # Before: "only 0 windows of 50 ms have F/T rows and a pose".
+    write_dataset(static_poses(Physics(), 100, seed=11), tmp_path / "poses")
+    report, csv = tmp_path / "r.json", tmp_path / "out.csv"
+    argv = ["analyze", str(tmp_path / "poses"), "--report", str(report), "--compensated", str(csv)]
+    assert main(argv) == 0
+    doc = json.loads(report.read_text())
+    assert doc["static_poses"] is True
+    assert doc["effects"] == []
+    assert doc["payload"]["weight_N"] == pytest.approx(12.0, rel=0.01)
+    rows = np.loadtxt(csv, delimiter=",", skiprows=1)
+    assert rows.shape == (100, 7)
+    assert float(np.max(np.abs(rows[:, 1:4]))) < 0.1  # the 0.005 N noise of an averaged row
