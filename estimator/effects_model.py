@@ -388,6 +388,8 @@ _BLOCKS: dict[str, tuple[tuple[str, int], ...]] = {
     "signal_filter": (("log_tau_s", 1), ("initial", 6)),
     "cable": (("pull_N", 3), ("stiffness", 6), ("attach_m", 3)),
 }
+#: A step this much (relative) off the median is a gap, stepped explicitly by the filters.
+_ODD_STEP = 0.5
 #: Bounds of a time constant's logarithm (1 ms, 1e5 s).
 _LOG_TAU_MIN, _LOG_TAU_MAX = math.log(1e-3), math.log(1e5)
 #: The full form of ``sensor_gain``: the 6x3 response ``dK`` gravity loading can reveal.
@@ -551,9 +553,10 @@ def lowpass(load: FloatArray, tau_s: float, t: FloatArray | float = WINDOW_S) ->
     beta = math.exp(-step / tau_s)
     c = 1.0 - tau_s * (1.0 - beta) / step
     b, a = [c, 1.0 - beta - c], [1.0, -beta]
-    # Runs of (nearly, within 5 %) the median step go through lfilter; each other step
-    # (a gap, a held-out block) is one explicit step of the recursion.
-    odd = np.flatnonzero(np.abs(steps - step) > 0.05 * step)
+    # Runs of about the median step go through lfilter (window times jitter by a row's
+    # share, tens of per cent at 100 Hz: a few per cent of a tau of several steps); each
+    # other step (a gap, a held-out block) is one explicit step of the recursion.
+    odd = np.flatnonzero(np.abs(steps - step) > _ODD_STEP * step)
     out = np.empty_like(load)
     out[0] = y = load[0]
     start = 1

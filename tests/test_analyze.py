@@ -342,12 +342,12 @@ def test_model_with_the_truth_reproduces_the_noise_free_world() -> None:
     assert rms(residual[:, :3]) < 0.03
 
 
-def test_lowpass_is_exact_for_a_ramp_on_uniform_and_uneven_steps() -> None:
+def test_lowpass_is_exact_for_a_ramp_on_uniform_steps_and_across_gaps() -> None:
     # tau y' = x - y with x = t and y(0) = 0: y = t - tau (1 - exp(-t / tau)). A filter that
     # held each sample over its step would lag by half a step (the tau of a fit 50 ms off
     # at 10 Hz).
     tau = 0.6
-    for t in (np.arange(0.0, 20.0, 0.1), np.cumsum(np.r_[0.0, np.tile([0.05, 0.1, 0.3], 60)])):
+    for t in (np.arange(0.0, 20.0, 0.1), np.cumsum(np.r_[0.0, np.tile([0.1, 0.1, 0.1, 0.4], 40)])):
         x = np.repeat(t[:, None], 6, axis=1)
         y = lowpass(x, tau, t)
         exact = t - tau * (1.0 - np.exp(-t / tau))
