@@ -408,12 +408,34 @@ def _candidate_structures(
     return [c for c in out if c not in refused]
 
 
+def state_columns(structure: Structure) -> NDArray[np.bool_]:
+    """Which parameters are initial states of a session (see :func:`cv_sse`)."""
+    mask = np.zeros(structure.size, dtype=bool)
+    for key, sl in structure.slices().items():
+        if key in STATE_BLOCKS:
+            mask[sl] = True
+    return mask
+
+
+def _cv(fit: Fit, n_windows: int) -> float:
+    """Blocked cross-validated SSE of a fit, its states free."""
+    return cv_sse(fit.residual, fit.jacobian, n_windows, state_columns(fit.model.structure))
+
+
 def _score(
-    fit: Fit, J_new: FloatArray, n_windows: int, cv_current: float
+    fit: Fit,
+    J_new: FloatArray,
+    n_windows: int,
+    cv_current: float,
+    free_new: NDArray[np.bool_] | None = None,
 ) -> tuple[float, float, float]:
-    """(cv gain, delta BIC, in-sample SSE) of adding columns ``J_new`` to ``fit``."""
+    """(cv gain, delta BIC, in-sample SSE) of adding columns ``J_new`` to ``fit``
+    (``free_new``: which of them are initial states)."""
     J = np.hstack([fit.jacobian, J_new])
-    cv = cv_sse(fit.residual, J, n_windows)
+    if free_new is None:
+        free_new = np.zeros(J_new.shape[1], dtype=bool)
+    free = np.concatenate([state_columns(fit.model.structure), free_new])
+    cv = cv_sse(fit.residual, J, n_windows, free)
     normal = Normal.of(J, fit.residual)
     sse = normal.sse(normal.solve())
     rank = normal.rank()
@@ -443,7 +465,7 @@ def _evaluate_candidate(
             if best_fit is None or trial.sse < best_fit.sse:
                 best_fit = trial
         assert best_fit is not None
-        cv = cv_sse(best_fit.residual, best_fit.jacobian, len(data))
+        cv = _cv(best_fit, len(data))
         return _Candidate(
             name,
             variant,
@@ -469,10 +491,13 @@ def _evaluate_candidate(
             params[slices["creep.log_tau_s"]] = math.log(tau)
         model = EffectModel(structure, params)
         J_full = jacobian(model, data, sigma, blocks=new_keys)
-        columns = np.concatenate([np.arange(slices[k].start, slices[k].stop) for k in new_keys])
-        J_new = J_full[:, np.sort(columns)]
-        J_new = J_new[:, np.linalg.norm(J_new, axis=0) > 0.0]
-        gain, delta_bic, sse = _score(fit, J_new, len(data), cv_current)
+        columns = np.sort(
+            np.concatenate([np.arange(slices[k].start, slices[k].stop) for k in new_keys])
+        )
+        J_new = J_full[:, columns]
+        used = np.linalg.norm(J_new, axis=0) > 0.0
+        free_new = state_columns(structure)[columns][used]
+        gain, delta_bic, sse = _score(fit, J_new[:, used], len(data), cv_current, free_new)
         if sse < best_sse:
             best_sse = sse
             best = _Candidate(name, variant, structure, params, gain, delta_bic - bic_shift)
@@ -630,7 +655,7 @@ def _backward_elimination(
     ``min_gain`` of the cross-validated RMS (an effect taken early may be made redundant by
     later ones)."""
     while True:
-        cv_full = cv_sse(fit.residual, fit.jacobian, len(data))
+        cv_full = _cv(fit, len(data))
         weakest: tuple[float, str, Fit] | None = None
         for name in fit.model.structure.effects:
             if name in base_effects:
@@ -639,7 +664,7 @@ def _backward_elimination(
             refit = gauss_newton(
                 EffectModel(reduced, extend_params(fit.model, reduced)), data, sigma
             )
-            loss = 1.0 - math.sqrt(cv_full / cv_sse(refit.residual, refit.jacobian, len(data)))
+            loss = 1.0 - math.sqrt(cv_full / _cv(refit, len(data)))
             if loss < min_gain and (weakest is None or loss < weakest[0]):
                 weakest = (loss, name, refit)
         if weakest is None:
@@ -687,7 +712,7 @@ def _select(
     implausible: list[Implausible] = []
     refused: set[tuple[str, str | None]] = set()
     while True:
-        cv_current = cv_sse(fit.residual, fit.jacobian, len(data))
+        cv_current = _cv(fit, len(data))
         candidates = [
             _evaluate_candidate(fit, name, variant, data, sigma, cv_current)
             for name, variant in _candidate_structures(
@@ -846,8 +871,8 @@ def analyze(
     effects: list[FoundEffect] = []
     for i in range(1, len(fits)):
         (_, fit_before), (name, fit_after) = fits[i - 1], fits[i]
-        cv_before = cv_sse(fit_before.residual, fit_before.jacobian, len(data))
-        cv_after = cv_sse(fit_after.residual, fit_after.jacobian, len(data))
+        cv_before = _cv(fit_before, len(data))
+        cv_after = _cv(fit_after, len(data))
         before, after = stages[i - 1].metric, stages[i].metric
         effects.append(
             FoundEffect(

@@ -255,13 +255,26 @@ def folds(n_windows: int, n_folds: int = N_FOLDS) -> list[NDArray[np.int64]]:
     return [np.asarray(b, dtype=np.int64) for b in np.array_split(np.arange(n_windows), n_folds)]
 
 
-def cv_sse(residual: FloatArray, J: FloatArray, n_windows: int) -> float:
+def cv_sse(
+    residual: FloatArray,
+    J: FloatArray,
+    n_windows: int,
+    free: NDArray[np.bool_] | None = None,
+) -> float:
     """Blocked cross-validated sum of squares of the problem linearised at a fit.
 
     For each block of windows, the parameter change is fitted on the other blocks,
     ``dtheta = argmin |r_train - J_train dtheta|``, and the block's residual
     ``r_test - J_test dtheta`` is summed.
+
+    Columns ``free`` (a session's initial states) are projected out first, as if fitted
+    on every block too: a state is the session's, estimated on whatever data the model
+    is applied to, and the blocks after the first hardly see it.
     """
+    if free is not None and np.any(free):
+        Q, _ = np.linalg.qr(J[:, free])
+        residual = residual - Q @ (Q.T @ residual)
+        J = J[:, ~free] - Q @ (Q.T @ J[:, ~free])
     rows = residual.size // n_windows
     scale = np.linalg.norm(J, axis=0)
     scale[scale == 0.0] = 1.0

@@ -16,6 +16,7 @@ from ftbridge.sim_devices.scenario import (
     Cable,
     Contact,
     Creep,
+    SignalFilter,
     TemperatureProfile,
 )
 from ftbridge.sim_devices.trajectory import smoothstep
@@ -137,3 +138,29 @@ def creep_response(
         state = beta * state + (1.0 - beta) * load[k]
         lp[k] = state
     return load - creep.fraction * (load - lp), lp[-1].copy()
+
+
+def lowpass_response(
+    signal_filter: SignalFilter, step_s: float, load: FloatArray, state: FloatArray | None
+) -> tuple[FloatArray, FloatArray]:
+    """A first-order low pass of a load sampled every ``step_s``, continuing a state.
+
+    ``tau dy/dt = x - y``, exact for ``x`` held over each step (the world's grid is fine
+    against any ``tau`` a test uses)::
+
+        y[k] = beta y[k-1] + (1 - beta) x[k],     beta = exp(-step_s / tau_s)
+
+    ``state`` is ``y`` of the grid time before ``load[0]``; None starts settled.
+
+    Returns
+    -------
+    reading : ndarray, shape (N, 6)
+    state : ndarray, shape (6,)
+    """
+    beta = float(np.exp(-step_s / signal_filter.tau_s))
+    out = np.empty_like(load)
+    y = load[0] if state is None else state
+    for k in range(load.shape[0]):  # a loop, as creep_response (no scipy import here)
+        y = beta * y + (1.0 - beta) * load[k]
+        out[k] = y
+    return out, out[-1].copy()

@@ -30,8 +30,8 @@ Sections (units in the key names; defaults in the dataclasses):
 ``[effects.<name>]``
     switchable effects, each with ``enabled = false`` by default: ``time_offset``,
     ``bias_drift``, ``sensor_gain``, ``gravity_tilt`` (tracker levelling error), ``creep``,
-    ``cable``, ``dropouts``, ``contact``. Their names and parameters follow the effect
-    library of DATASET.md where it has them.
+    ``signal_filter``, ``cable``, ``dropouts``, ``contact``. Their names and parameters
+    follow the effect library of DATASET.md where it has them.
 
 Poses are written as in :mod:`ftbridge.sim_devices.fields`. ``trajectory.frame`` says what
 the trajectory's poses are: ``"flange_in_base"`` (``A_B_F``, as a robot program gives them)
@@ -604,6 +604,22 @@ class Creep:
 
 
 @dataclass(frozen=True)
+class SignalFilter:
+    """``[effects.signal_filter]``: a first-order low pass in the sensor's signal chain.
+
+    ``tau_s dy/dt = C w - y`` on the load after creep and gain, before the zero offsets
+    (constant offsets pass a low pass unchanged) and the read-out noise.
+    """
+
+    enabled: bool = False
+    tau_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        _set(self, "enabled", as_bool(self.enabled, "enabled"))
+        _set(self, "tau_s", as_float(self.tau_s, "tau_s", above=0.0))
+
+
+@dataclass(frozen=True)
 class Cable:
     """``[effects.cable]``: a pose-dependent cable wrench no other effect explains.
 
@@ -667,6 +683,7 @@ class Effects:
     sensor_gain: SensorGain = field(default_factory=SensorGain)
     gravity_tilt: GravityTilt = field(default_factory=GravityTilt)
     creep: Creep = field(default_factory=Creep)
+    signal_filter: SignalFilter = field(default_factory=SignalFilter)
     cable: Cable = field(default_factory=Cable)
     dropouts: Dropouts = field(default_factory=Dropouts)
     contact: Contact = field(default_factory=Contact)

@@ -18,7 +18,8 @@ What is modelled
 - Load on the sensor: the payload's Newton-Euler wrench under gravity and the motion's
   accelerations (:func:`ftbridge.sim_devices.physics.payload_wrench`), plus a cable wrench
   and an external contact when those effects are on.
-- Sensor reading, in this order: creep of the load, gain/crosstalk matrix, plus the zero
+- Sensor reading, in this order: creep of the load, gain/crosstalk matrix, the signal
+  chain's low pass (``signal_filter``), plus the zero
   offsets and their drift, plus white noise; clipped to the calibrated ranges (flagged as
   saturated) and quantised to the sensor's counts. The noise-free part is computed on a
   grid of ``world.table_rate_hz`` and interpolated linearly, which is what makes
@@ -213,6 +214,7 @@ class World:
         self._chunks: dict[int, array[float]] = {}
         self._n_rows = 0
         self._creep_settled: FloatArray | None = None
+        self._filter_state: FloatArray | None = None
         self._keep_chunks = math.ceil(scenario.world.history_s * self._rate_hz / _CHUNK) + 1
 
     # ----------------------------------------------------------------------------------------
@@ -326,6 +328,10 @@ class World:
             )
         if fx.sensor_gain.enabled:
             reading = reading @ fx.sensor_gain.matrix.T  # w_read = C w
+        if fx.signal_filter.enabled:
+            reading, self._filter_state = effects.lowpass_response(
+                fx.signal_filter, self._h, reading, self._filter_state
+            )
         reading = reading + self._offsets
         if fx.bias_drift.enabled:
             reading += effects.offset_drift(fx.bias_drift, self._scenario.sensor.temperature, t)

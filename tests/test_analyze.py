@@ -171,6 +171,13 @@ def test_creep() -> None:
     assert num(analysis, "creep", "fraction") == pytest.approx(0.004, rel=0.1)
 
 
+def test_signal_filter() -> None:
+    s = sessions(with_effects(analysis_scenario(), {"signal_filter": {"tau_s": 0.3}}))
+    analysis = analyze(s.fit, s.check)
+    check_found(analysis, {"signal_filter"}, s.floor)
+    assert num(analysis, "signal_filter", "tau_s") == pytest.approx(0.3, rel=0.1)
+
+
 def test_inertial_loads_of_a_moving_payload() -> None:
     # No switched effect: the payload's own inertia under the program's accelerations.
     s = sessions(analysis_scenario(speed=1.5, inertia_kgm2=0.3), speed=1.5)
