@@ -85,7 +85,7 @@ def write_plots(analysis: Analysis, directory: Path) -> list[Path]:
         term = after.predict(fit_data) - before.predict(fit_data)
         scale = np.array([1.0, 1.0, 1.0, 10.0, 10.0, 10.0])
         c = int(np.argmax(np.std(term * scale, axis=0)))
-        residual = before.compensate(fit_data)[:, c]
+        residual = before.residual(fit_data)[:, c]  # the measurement domain, as the term
         term_c = term[:, c] - term[:, c].mean()
         ax.plot(term_c, residual - residual.mean(), ".", ms=2, alpha=0.5)
         lim = float(np.max(np.abs(term_c))) or 1.0

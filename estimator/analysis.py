@@ -696,7 +696,8 @@ def _context(dataset: Dataset, data: WindowData) -> Context:
     """The longest sample period of the F/T and the pose stream (median steps)."""
     ft_step = float(np.median(np.diff(dataset.ft.t))) if len(dataset.ft) > 1 else 0.0
     pose_step = float(np.median(np.diff(data.stream.t)))
-    return Context(0.0 if data.static else max(ft_step, pose_step))
+    duration = float(data.t[-1] - data.t[0])
+    return Context(0.0 if data.static else max(ft_step, pose_step), duration)
 
 
 def _select(

@@ -15,7 +15,8 @@ The ranges and where they come from:
     manufacturers' datasheets of strain-gauge load cells quote 0.02-0.1 %/30 min. Range:
     ``fraction <= 1 %`` (generous: ten times the worst datasheet), ``1 s <= tau <= 3600 s``
     (creep is measured over minutes; a "creep" faster than a second is the signal chain's
-    filter).
+    filter), and at most a third of the session (a slower decay from an unknown start
+    state is a drift).
 ``sensor_gain``
     A calibrated six-axis sensor is accurate to 1-2 % of full scale (ATI Industrial
     Automation's F/T specifications give the measurement uncertainty at 95 % confidence as
@@ -64,6 +65,8 @@ G0 = 9.80665
 
 CREEP_MAX_FRACTION = 0.01
 CREEP_TAU_RANGE_S = (1.0, 3600.0)
+#: A creep is told from a drift only if it settles within the session.
+CREEP_MAX_TAU_OF_SESSION = 1.0 / 3.0
 GAIN_MAX_ERROR = 0.02
 TILT_MAX_DEG = 0.5
 TIME_OFFSET_MAX_S = 0.05
@@ -85,9 +88,12 @@ class Context:
     ----------
     sample_period_s : float
         The longest sample period of the F/T and the pose stream.
+    duration_s : float
+        The fit session's length: a decay much slower than it is a drift.
     """
 
     sample_period_s: float
+    duration_s: float = math.inf
 
 
 @dataclass(frozen=True)
@@ -125,6 +131,12 @@ def judge(name: str, model: EffectModel, context: Context) -> Verdict | None:
         if tau > hi:
             return Verdict(
                 f"creep with tau {tau:.0f} s, longer than an hour",
+                "bias_drift: a slow zero drift",
+            )
+        if tau > CREEP_MAX_TAU_OF_SESSION * context.duration_s:
+            return Verdict(
+                f"creep with tau {tau:.0f} s in a session of {context.duration_s:.0f} s: a "
+                "decay that slow, from an unknown start, cannot be told from a drift",
                 "bias_drift: a slow zero drift",
             )
         return None
