@@ -72,6 +72,8 @@ _FILTER_TAUS_S = (0.02, 0.2, 2.0)
 #: Huber threshold (whitened residual norm of a window) and iterations of a state fit.
 _HUBER_K = 3.0
 _HUBER_ITERATIONS = 8
+#: Starting time constants of the effects that have one.
+_TIME_CONSTANT_STARTS = {"creep": _CREEP_TAUS_S, "signal_filter": _FILTER_TAUS_S}
 #: Correlations of parameter estimates at least this strong are reported.
 _REPORTED_CORRELATION = 0.5
 #: Effects that need motion or a time base: not tried on a static-pose table.
@@ -707,9 +709,11 @@ def _select(
     context: Context,
     min_gain: float,
     say: Callable[[str], None],
+    banned: frozenset[str] = frozenset(),
 ) -> tuple[Fit, list[Implausible]]:
     """Forward selection, one effect a round; a candidate whose joint fit is implausible
-    is set aside (with its likelier cause) and the next best one tried."""
+    is set aside (with its likelier cause) and the next best one tried. ``banned``
+    effects (implausible in a final joint fit) are not tried."""
     implausible: list[Implausible] = []
     refused: set[tuple[str, str | None]] = set()
     while True:
@@ -719,6 +723,7 @@ def _select(
             for name, variant in _candidate_structures(
                 fit.model.structure, data.temp_c is not None, data.static, refused
             )
+            if name not in banned
         ]
         candidates.sort(key=lambda c: -c.cv_gain)
         for c in candidates:
@@ -741,6 +746,12 @@ def _select(
                 break
             trial = gauss_newton(EffectModel(best.structure, best.params), data, sigma)
             verdict = judge(best.name, trial.model, context)
+            if verdict is not None and best.name in _TIME_CONSTANT_STARTS:
+                # A time constant's fit has local minima: try the other starts before
+                # calling the effect implausible.
+                other = _plausible_restart(best, trial, data, sigma, context, cv_current)
+                if other is not None:
+                    trial, verdict = other, None
             if verdict is not None:
                 say(f"  {best.name} is implausible: {verdict.why}; likelier: {verdict.likelier}")
                 implausible.append(
@@ -752,10 +763,38 @@ def _select(
                 continue
             fit = trial
             taken = True
+            refused.clear()  # with another effect in, a refused one may fit plausibly
             say(f"took {best.name}: whitened residual RMS {math.sqrt(fit.sse / fit.n):.2f}")
             break
         if not taken:
             return fit, implausible
+
+
+def _plausible_restart(
+    candidate: _Candidate,
+    first: Fit,
+    data: WindowData,
+    sigma: FloatArray,
+    context: Context,
+    cv_current: float,
+) -> Fit | None:
+    """The best plausible fit of a time-constant effect from the other starting time
+    constants, if one still lowers the cross-validated error enough; else None."""
+    key = f"{candidate.name}.log_tau_s"
+    sl = candidate.structure.slices()[key]
+    best: Fit | None = None
+    for tau in _TIME_CONSTANT_STARTS[candidate.name]:
+        params = candidate.params.copy()
+        params[sl] = math.log(tau)
+        trial = gauss_newton(EffectModel(candidate.structure, params), data, sigma)
+        if judge(candidate.name, trial.model, context) is None and (
+            best is None or trial.sse < best.sse
+        ):
+            best = trial
+    if best is None or best.sse >= first.sse * 1.5:
+        return None
+    gain = 1.0 - math.sqrt(_cv(best, len(data)) / cv_current)
+    return best if gain >= MIN_GAIN else None
 
 
 def _evaluate(
@@ -825,8 +864,29 @@ def analyze(
     sigma = noise_sigma(start.residual(data))
     fit = baseline = gauss_newton(start, data, sigma)
     say(f"baseline: whitened residual RMS {math.sqrt(fit.sse / fit.n):.2f} (1 = noise only)")
-    fit, implausible = _select(fit, data, sigma, context, min_gain, say)
-    fit = _backward_elimination(fit, base_effects, data, sigma, min_gain, say)
+    # Selection judges each step's provisional fit leniently (a time constant may still
+    # move a lot as other effects come in); the final joint fit is judged in full, and
+    # selection runs again without what is implausible there.
+    lenient = Context(context.sample_period_s)
+    implausible: list[Implausible] = []
+    banned: set[str] = set()
+    while True:
+        fit, refused = _select(fit, data, sigma, lenient, min_gain, say, frozenset(banned))
+        implausible += refused
+        fit = _backward_elimination(fit, base_effects, data, sigma, min_gain, say)
+        wrong = [
+            (name, verdict)
+            for name in fit.model.structure.effects
+            if name not in base_effects and (verdict := judge(name, fit.model, context)) is not None
+        ]
+        if not wrong:
+            break
+        name, verdict = wrong[0]
+        say(f"dropped {name}: in the joint fit it is implausible ({verdict.why})")
+        implausible.append(Implausible(name, fit.model.effect_params(name), verdict, 0.0))
+        banned.add(name)
+        reduced = fit.model.structure.without(name)
+        fit = gauss_newton(EffectModel(reduced, extend_params(fit.model, reduced)), data, sigma)
 
     evaluation: WindowData | None = None
     if check_dataset is not None:
