@@ -25,6 +25,7 @@ to the recorder when one is configured.
 from __future__ import annotations
 
 import collections
+import math
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -67,7 +68,12 @@ from ftbridge.drivers.egm import EgmSample
 from ftbridge.drivers.emscon import TrackerSample
 from ftbridge.estimator.compensator import GravityCompensator
 from ftbridge.estimator.effect_compensator import EffectCompensator, EffectParams
-from ftbridge.estimator.kalman import FilterParams, KalmanParams, WrenchKalmanFilter
+from ftbridge.estimator.kalman import (
+    FilterParams,
+    KalmanParams,
+    WrenchKalmanFilter,
+    filter_characteristics,
+)
 
 # Topics, relative to ``ftbridge/<cell>/`` on zenoh and as MCAP channel names.
 TOPIC_RAW = TOPIC_WRENCH_RAW
@@ -151,8 +157,10 @@ _PENDING_POLL_S = 0.002
 
 
 def _settling_samples(params: FilterParams) -> int:
-    """Samples after (re)start during which the filter output is flagged as settling."""
-    return int(params.rate_hz * 0.5)
+    """Samples after (re)start, or after a suspect input, during which the filter output is
+    flagged as settling: the filter's settling time (to 2 % of a step), its slower channel."""
+    settling_s = max(filter_characteristics(params, c).settling_time_s for c in (0, 3))
+    return math.ceil(params.rate_hz * settling_s)
 
 
 class Pipeline:
@@ -219,6 +227,9 @@ class Pipeline:
             self._settings.kalman, steady_state=self._settings.steady_state
         )
         self._settle = _settling_samples(self._settings.kalman)
+        #: The compensated output is flagged settling through this sample (its filter was
+        #: reset, or fed a suspect input, less than a settling time ago).
+        self._ext_suspect_until = -1
         self._seq = 0
         #: The device counter of the sample being processed, published as ``sensor_seq``.
         self._sensor_seq = 0
@@ -289,6 +300,7 @@ class Pipeline:
             self._pose_offset_ns = round(effects.offset_s * 1e9)
             self._use_tracker, self._use_robot = has_tracker, has_robot
             self._filter_ext.reset()
+            self._ext_suspect_until = self._seq + self._settle
 
     def current_wrench_and_pose(self) -> tuple[np.ndarray, SyncedPose | None]:
         """The latest filtered raw wrench and the pose it was taken at (for ``tare``)."""
@@ -511,6 +523,10 @@ class Pipeline:
         if np.isnan(pose.R_P_S[0, 0]):  # NaN until the first pose has been served
             self.counters.no_pose_yet += 1
         else:
+            if Flag.POSE_STALE in flags or Flag.TIME_UNCERTAIN in flags:
+                # The filter's state carries a suspect input (a held estimate, a pose that
+                # may be timed off) for its settling time: flag its output as long.
+                self._ext_suspect_until = seq + self._settle
             if pose.stale and self._filter_ext.initialised:
                 # The pose is not this sample's: hold the last estimate (flagged) rather
                 # than feed the filter a wrench compensated with the wrong gravity, which
@@ -525,6 +541,8 @@ class Pipeline:
                     external = self._compensator.compensate(raw, pose.R_P_S)
                 compensated = self._filter_ext.step(external, device)
                 self._last_compensated = compensated
+            if seq <= self._ext_suspect_until:
+                frozen = frozen | {Flag.FILTER_SETTLING}
             self._publish(TOPIC_COMPENSATED, seq, t_ns, utc_ns, compensated, source, frozen, age)
             self.counters.published += 1
         if seq % self._settings.pose_decimation == 0 and not np.isnan(pose.R_P_S[0, 0]):

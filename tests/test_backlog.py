@@ -92,9 +92,10 @@ def test_a_held_tracker_stream_is_late_not_wrong() -> None:
     verdict = judge(world, START_S - FIRST_SEQUENCE / 1000.0, published, internal_rate_hz=1000.0)
     assert verdict.outside == 0, verdict.describe()
     assert verdict.bad_windows == 0, verdict.describe()
-    # Outside the holds (which cover 37 % of the run) and the first 2 s (the clocks settle)
-    # the poses are there and the samples go out unflagged.
-    assert verdict.unflagged > 0.4 * verdict.expected, verdict.describe()
+    # Outside the holds (37 % of the run), the filter's settling time after each (0.6 s:
+    # its state held an estimate from before) and the first 2.6 s (the clocks and the filter
+    # settle) the poses are there and the samples go out unflagged.
+    assert verdict.unflagged > 0.25 * verdict.expected, verdict.describe()
     # In the holds the poses are missing: held (stale), never served as fresh.
     assert verdict.held > 0.2 * verdict.expected, verdict.describe()
     assert all(Flag.TIME_UNCERTAIN not in s.flags for s in published[3000:])
