@@ -87,16 +87,20 @@ def test_a_quick_demo_identifies_the_payload_and_compensates_the_free_rotation(
     assert fresh is not None, report
     assert fresh["samples"] > 1000, report
     # What stays is the payload's inertial load, which gravity compensation does not remove
-    # and the paper's filter (5.7 Hz) passes, and the noise the filter passes: 0.134 of
-    # 0.3 N, 0.04 N per axis, whose norm stays below 5 of those (0.2 N).
-    assert fresh["force_max_N"] < rotation["inertial_load_max_N"] + 0.2, report
-    assert fresh["torque_max_Nm"] < 0.1, report
+    # and the paper's filter (5.7 Hz) passes, and the noise the filter passes (0.134 of the
+    # sensor's 0.03 N*m per axis). The force is judged against the truth below.
+    assert fresh["torque_max_Nm"] < rotation["inertial_load_max_Nm"] + 0.1, report
     assert summary["received"]["decode_errors"] == 0
     assert text.count("compensated |F| max") >= 5  # one line a second in the rotation
-    # every compensated sample judged against the sim's truth: none wrong without a flag
+    # Every compensated sample judged against the sim's truth (what gravity compensation
+    # leaves: the inertial load): none wrong without a flag, and the unflagged ones within
+    # the paper's +-0.5 N of it. (The "fresh" figures above leave out only stale poses;
+    # samples flagged filter_settling after a short stale episode are in them.)
     judged = rotation["judged"]
     assert judged["records"] > 1000, report
     assert (judged["unflagged_outside_error"], judged["bad_windows"]) == (0, 0), report
+    assert judged["unflagged"] > 0.5, report
+    assert judged["worst_unflagged_error_N"] < 0.5, report
     assert "judged against the virtual cell's truth" in text
 
     png = Path(summary["plot"])
