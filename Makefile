@@ -34,7 +34,7 @@ lock:
 	build/lock-venv/bin/pip install --quiet "$(PIP_TOOLS)"
 	build/lock-venv/bin/pip-compile --quiet --upgrade --generate-hashes --allow-unsafe \
 		--strip-extras --no-emit-index-url --no-emit-find-links \
-		--extra test --extra dev --extra plot -o $(LOCK) pyproject.toml requirements/build.in
+		--extra test --extra dev --extra plot --extra ros2 --extra foxglove -o $(LOCK) pyproject.toml requirements/build.in
 	rm -rf build/lock-venv
 
 # Tests run against an installed (non-editable) copy of the package.
