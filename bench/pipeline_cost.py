@@ -27,7 +27,8 @@ import numpy as np
 
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.messages import Message, encode_protobuf
-from ftbridge.daemon.pipeline import TOPIC_COMPENSATED, Pipeline, PipelineSettings
+from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
+from ftbridge.daemon.topics import TOPIC_WRENCH_COMPENSATED
 from ftbridge.drivers.base import DriverBase, Stamped
 from ftbridge.drivers.emscon import PoseStatus, TrackerSample
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
@@ -54,10 +55,10 @@ class EncodingSink:
         self.encoded = 0
 
     def wants(self, topic: str) -> bool:
-        return topic == TOPIC_COMPENSATED
+        return topic == TOPIC_WRENCH_COMPENSATED
 
     def publish(self, topic: str, sample: Message) -> None:
-        if topic == TOPIC_COMPENSATED:
+        if topic == TOPIC_WRENCH_COMPENSATED:
             encode_protobuf(sample)
             self.encoded += 1
 

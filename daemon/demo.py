@@ -87,8 +87,8 @@ from ftbridge.daemon.demo_plan import (
 )
 from ftbridge.daemon.demo_streams import Series, Subscriptions, put_calibration, query_json
 from ftbridge.daemon.identify_command import write_json_atomically
-from ftbridge.daemon.outputs import cell_prefix
 from ftbridge.daemon.plot import PlotError, WrenchTrace, plot_raw_vs_compensated
+from ftbridge.daemon.topics import SERVICE_STATUS, service_key
 from ftbridge.daemon.zenoh_session import open_session
 from ftbridge.estimator.identification import Identification
 from ftbridge.estimator.kalman import filter_characteristics
@@ -258,7 +258,7 @@ class _Story:
     def fetch_status(self) -> None:
         """Keep the daemon's status (streams and counters) for the summary."""
         try:
-            self.status = query_json(self.session, f"{cell_prefix(CELL)}/srv/status", None)
+            self.status = query_json(self.session, service_key(CELL, SERVICE_STATUS), None)
         except DemoError as err:
             self.console.line(f"no status from the daemon: {err}")
 

@@ -23,7 +23,7 @@ from ftbridge.daemon.messages import (
     WrenchSample,
     decode,
 )
-from ftbridge.daemon.outputs import cell_prefix
+from ftbridge.daemon.topics import SERVICE_CALIBRATION, cell_prefix, service_key
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -199,7 +199,7 @@ def query_json(session: zenoh.Session, key: str, request: dict[str, Any] | None)
 
 def put_calibration(session: zenoh.Session, cell: str, calibration: Calibration) -> Calibration:
     """Replace the daemon's calibration with ``srv/calibration`` (its version checked)."""
-    key = f"{cell_prefix(cell)}/srv/calibration"
+    key = service_key(cell, SERVICE_CALIBRATION)
     current = query_json(session, key, None).get("calibration")
     version = current["version"] if current else 0
     reply = query_json(session, key, {"set": calibration.content(), "expected_version": version})

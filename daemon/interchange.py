@@ -66,16 +66,9 @@ from ftbridge.daemon.messages import (
     TrackerInput,
     encode_protobuf,
 )
-from ftbridge.daemon.recorder import (
-    DAEMON_CHANNELS,
-    METADATA_NAME,
-    TOPIC_INPUT_FT,
-    TOPIC_INPUT_ROBOT,
-    TOPIC_INPUT_TRACKER,
-    Channel,
-    start_writer,
-)
+from ftbridge.daemon.recorder import DAEMON_CHANNELS, METADATA_NAME, Channel, start_writer
 from ftbridge.daemon.recording_reader import Recording, RecordingError
+from ftbridge.daemon.topics import TOPIC_INPUT_FT, TOPIC_INPUT_ROBOT, TOPIC_INPUT_TRACKER
 from ftbridge.drivers.emscon import PoseStatus
 from ftbridge.drivers.emscon_codec import MeasurementStatus, RotationStatus, encode_rotation_status
 from ftbridge.errors import DatasetError, FtBridgeError

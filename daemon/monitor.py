@@ -44,6 +44,15 @@ from ftbridge.daemon.messages import (
     decode,
     message_type_for_schema,
 )
+from ftbridge.daemon.topics import (
+    TOKEN_ALIVE,
+    TOPIC_POSE_SENSOR,
+    TOPIC_STATUS,
+    TOPIC_WRENCH_COMPENSATED,
+    TOPIC_WRENCH_RAW,
+    cell_key,
+    cell_prefix,
+)
 from ftbridge.daemon.zenoh_session import open_session
 from ftbridge.errors import ConfigError
 
@@ -67,10 +76,10 @@ SAMPLE_STALE_S = 1.0
 
 #: Key after ``ftbridge/<cell>/`` -> the topic's short name and its message type.
 TOPICS: dict[str, tuple[str, type[Message]]] = {
-    "wrench/compensated": ("compensated", WrenchSample),
-    "wrench/raw": ("raw", WrenchSample),
-    "pose/sensor": ("pose", SensorPose),
-    "status": ("status", Status),
+    TOPIC_WRENCH_COMPENSATED: ("compensated", WrenchSample),
+    TOPIC_WRENCH_RAW: ("raw", WrenchSample),
+    TOPIC_POSE_SENSOR: ("pose", SensorPose),
+    TOPIC_STATUS: ("status", Status),
 }
 _MEDIA_TYPES: dict[str, PayloadEncoding] = {
     "application/protobuf": "protobuf",
@@ -558,10 +567,10 @@ def _subscribe(session: Any, cell: str, model: MonitorModel) -> None:
         model.set_alive(str(sample.key_expr), alive, time.monotonic())
 
     for key in TOPICS:
-        session.declare_subscriber(f"ftbridge/{cell}/{key}", on_sample)
+        session.declare_subscriber(cell_key(cell, key), on_sample)
     # history=True delivers the tokens present now through the same callback, ahead of
     # later changes: the initial liveliness query, without a race against a withdrawal.
-    session.liveliness().declare_subscriber(f"ftbridge/{cell}/alive", on_token, history=True)
+    session.liveliness().declare_subscriber(cell_key(cell, TOKEN_ALIVE), on_token, history=True)
 
 
 def _write_frame(out: TextIO, lines: list[str], plain: bool) -> None:
@@ -664,7 +673,7 @@ def run_monitor(
         return 1  # Ctrl-C while connecting: nothing heard
     try:
         _subscribe(session, cell, model)
-        _draw_frames(model, f"ftbridge/{cell}", tuple(connect), interval_s, duration_s, plain, out)
+        _draw_frames(model, cell_prefix(cell), tuple(connect), interval_s, duration_s, plain, out)
     except KeyboardInterrupt:
         pass
     finally:

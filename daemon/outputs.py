@@ -31,15 +31,11 @@ from typing import Any
 import zenoh
 
 from ftbridge.daemon.messages import Message, PayloadEncoding, encode, zenoh_encoding
+from ftbridge.daemon.topics import TOKEN_ALIVE, cell_prefix
 from ftbridge.errors import FtBridgeError
 
 #: A service handler: the query's payload (may be empty) and parameters -> a JSON reply.
 ServiceHandler = Callable[[bytes, str], dict[str, Any]]
-
-
-def cell_prefix(cell: str) -> str:
-    """``ftbridge/<cell>``: the root of one cell's keys."""
-    return f"ftbridge/{cell}"
 
 
 class ZenohOutputs:
@@ -60,7 +56,7 @@ class ZenohOutputs:
         self._publishers: dict[str, _Publication] = {}
         self._queryables: list[Any] = []
         self._lock = threading.Lock()
-        self._token = session.liveliness().declare_token(f"{self._prefix}/alive")
+        self._token = session.liveliness().declare_token(f"{self._prefix}/{TOKEN_ALIVE}")
         self.publish_errors = 0
 
     def publish(self, topic: str, sample: Message) -> None:

@@ -52,7 +52,8 @@ from ftbridge.daemon.messages import (
     robot_input,
     tracker_input,
 )
-from ftbridge.daemon.recorder import (
+from ftbridge.daemon.sync import PoseSynchroniser, SyncConfig, SyncedPose, SyncFrames
+from ftbridge.daemon.topics import (
     TOPIC_INPUT_FT,
     TOPIC_INPUT_ROBOT,
     TOPIC_INPUT_TRACKER,
@@ -62,7 +63,6 @@ from ftbridge.daemon.recorder import (
     TOPIC_WRENCH_FILTERED,
     TOPIC_WRENCH_RAW,
 )
-from ftbridge.daemon.sync import PoseSynchroniser, SyncConfig, SyncedPose, SyncFrames
 from ftbridge.drivers.base import DriverBase, DriverHealth, FtReading, Stamped
 from ftbridge.drivers.egm import EgmSample
 from ftbridge.drivers.emscon import TrackerSample
@@ -74,12 +74,6 @@ from ftbridge.estimator.kalman import (
     WrenchKalmanFilter,
     filter_characteristics,
 )
-
-# Topics, relative to ``ftbridge/<cell>/`` on zenoh and as MCAP channel names.
-TOPIC_RAW = TOPIC_WRENCH_RAW
-TOPIC_FILTERED = TOPIC_WRENCH_FILTERED
-TOPIC_COMPENSATED = TOPIC_WRENCH_COMPENSATED
-TOPIC_POSE = TOPIC_POSE_SENSOR
 
 
 class OutputSink(Protocol):
@@ -494,9 +488,9 @@ class Pipeline:
         if self._sync is None or self._compensator is None:
             self.counters.uncalibrated += 1
             frozen = frozenset(flags | {Flag.UNCALIBRATED})
-            self._publish(TOPIC_RAW, seq, t_ns, utc_ns, raw, PoseSource.NONE, frozen, None)
+            self._publish(TOPIC_WRENCH_RAW, seq, t_ns, utc_ns, raw, PoseSource.NONE, frozen, None)
             self._publish(
-                TOPIC_FILTERED, seq, t_ns, utc_ns, filtered, PoseSource.NONE, frozen, None
+                TOPIC_WRENCH_FILTERED, seq, t_ns, utc_ns, filtered, PoseSource.NONE, frozen, None
             )
             return
         pose = self._sync.pose_at(t_ns + self._pose_offset_ns)  # time_offset: stamps late
@@ -517,8 +511,8 @@ class Pipeline:
             self.counters.time_uncertain += 1
         frozen = frozenset(flags)
         age = pose.age_ns
-        self._publish(TOPIC_RAW, seq, t_ns, utc_ns, raw, source, frozen, age)
-        self._publish(TOPIC_FILTERED, seq, t_ns, utc_ns, filtered, source, frozen, age)
+        self._publish(TOPIC_WRENCH_RAW, seq, t_ns, utc_ns, raw, source, frozen, age)
+        self._publish(TOPIC_WRENCH_FILTERED, seq, t_ns, utc_ns, filtered, source, frozen, age)
 
         if np.isnan(pose.R_P_S[0, 0]):  # NaN until the first pose has been served
             self.counters.no_pose_yet += 1
@@ -543,7 +537,9 @@ class Pipeline:
                 self._last_compensated = compensated
             if seq <= self._ext_suspect_until:
                 frozen = frozen | {Flag.FILTER_SETTLING}
-            self._publish(TOPIC_COMPENSATED, seq, t_ns, utc_ns, compensated, source, frozen, age)
+            self._publish(
+                TOPIC_WRENCH_COMPENSATED, seq, t_ns, utc_ns, compensated, source, frozen, age
+            )
             self.counters.published += 1
         if seq % self._settings.pose_decimation == 0 and not np.isnan(pose.R_P_S[0, 0]):
             self._publish_pose(
@@ -560,11 +556,11 @@ class Pipeline:
             )
 
     def _publish_pose(self, sample: SensorPose) -> None:
-        if self._recorder is None and not self._sink.wants(TOPIC_POSE):
+        if self._recorder is None and not self._sink.wants(TOPIC_POSE_SENSOR):
             return
-        self._sink.publish(TOPIC_POSE, sample)
+        self._sink.publish(TOPIC_POSE_SENSOR, sample)
         if self._recorder is not None:
-            self._recorder.record(TOPIC_POSE, sample, log_time_ns=sample.t_ns)
+            self._recorder.record(TOPIC_POSE_SENSOR, sample, log_time_ns=sample.t_ns)
 
     def _publish(
         self,

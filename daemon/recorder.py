@@ -55,6 +55,16 @@ from ftbridge.daemon.messages import (
     encode_protobuf,
     schema_name,
 )
+from ftbridge.daemon.topics import (
+    TOPIC_INPUT_FT,
+    TOPIC_INPUT_ROBOT,
+    TOPIC_INPUT_TRACKER,
+    TOPIC_POSE_SENSOR,
+    TOPIC_STATUS,
+    TOPIC_WRENCH_COMPENSATED,
+    TOPIC_WRENCH_FILTERED,
+    TOPIC_WRENCH_RAW,
+)
 from ftbridge.drivers.base import SampleQueue
 from ftbridge.errors import ConfigError, FtBridgeError
 
@@ -63,17 +73,6 @@ PROTOBUF_ENCODING = "protobuf"
 #: Name of the metadata record each file carries.
 METADATA_NAME = "ftbridge"
 FILE_SUFFIX = ".mcap"
-
-# Topics of the daemon's streams: inputs by stream, outputs as their zenoh key after
-# ``ftbridge/<cell>/``.
-TOPIC_INPUT_FT = "input/ft"
-TOPIC_INPUT_TRACKER = "input/tracker"
-TOPIC_INPUT_ROBOT = "input/robot"
-TOPIC_WRENCH_RAW = "wrench/raw"
-TOPIC_WRENCH_FILTERED = "wrench/filtered"
-TOPIC_WRENCH_COMPENSATED = "wrench/compensated"
-TOPIC_POSE_SENSOR = "pose/sensor"
-TOPIC_STATUS = "status"
 
 _NS_PER_S = 1_000_000_000
 

@@ -28,6 +28,12 @@ from ftbridge.daemon.config import ServicesSection
 from ftbridge.daemon.identify_service import IdentifyRequest, run_identify_request
 from ftbridge.daemon.outputs import ZenohOutputs
 from ftbridge.daemon.pipeline import Pipeline
+from ftbridge.daemon.topics import (
+    SERVICE_CALIBRATION,
+    SERVICE_IDENTIFY,
+    SERVICE_STATUS,
+    SERVICE_TARE,
+)
 from ftbridge.errors import EstimationError, FtBridgeError
 from ftbridge.estimator.payload import gravity_wrench
 
@@ -60,10 +66,10 @@ class Services:
 
     def register(self, outputs: ZenohOutputs) -> None:
         """Declare the queryables on ``outputs``."""
-        outputs.serve("status", self.status)
-        outputs.serve("calibration", self.calibration)
-        outputs.serve("tare", self.tare)
-        outputs.serve("identify", self.identify)
+        outputs.serve(SERVICE_STATUS, self.status)
+        outputs.serve(SERVICE_CALIBRATION, self.calibration)
+        outputs.serve(SERVICE_TARE, self.tare)
+        outputs.serve(SERVICE_IDENTIFY, self.identify)
 
     def status(self, payload: bytes, parameters: str) -> dict[str, Any]:
         """The current status."""

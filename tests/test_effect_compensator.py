@@ -21,9 +21,9 @@ from ftbridge.daemon.calibration import Calibration, CalibrationError
 from ftbridge.daemon.config import Config
 from ftbridge.daemon.interchange import import_dataset
 from ftbridge.daemon.messages import WrenchSample
-from ftbridge.daemon.recorder import TOPIC_WRENCH_COMPENSATED
 from ftbridge.daemon.recording_reader import Recording
 from ftbridge.daemon.replay import run_replay
+from ftbridge.daemon.topics import TOPIC_WRENCH_COMPENSATED
 from ftbridge.estimator.analysis import analyze
 from ftbridge.estimator.compensator import GravityCompensator
 from ftbridge.estimator.dataset import write_dataset

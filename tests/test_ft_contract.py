@@ -29,9 +29,10 @@ from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.config import Config, parse_config
 from ftbridge.daemon.interchange import import_dataset
 from ftbridge.daemon.messages import Flag, Message, WrenchSample, force_torque_input
-from ftbridge.daemon.pipeline import TOPIC_COMPENSATED, TOPIC_RAW, Pipeline
+from ftbridge.daemon.pipeline import Pipeline
 from ftbridge.daemon.replay import run_replay
 from ftbridge.daemon.run_command import build_ft_driver
+from ftbridge.daemon.topics import TOPIC_WRENCH_COMPENSATED, TOPIC_WRENCH_RAW
 from ftbridge.drivers.base import DriverOptions, FtReading, Stamped
 from ftbridge.drivers.canopen_ft import (
     TEMPERATURE_KEY,
@@ -175,8 +176,10 @@ def test_net_ft_can_saturation_reaches_the_outputs_as_a_flag(channel: str) -> No
     ):
         sink = ListSink()
         pipeline = Pipeline(ft=driver, tracker=None, robot=None, calibration=None, sink=sink)
-        assert wait_until(lambda: pipeline.turn(0.05) >= 0 and len(sink.samples[TOPIC_RAW]) >= 20)
-    raw = sink.samples[TOPIC_RAW]
+        assert wait_until(
+            lambda: pipeline.turn(0.05) >= 0 and len(sink.samples[TOPIC_WRENCH_RAW]) >= 20
+        )
+    raw = sink.samples[TOPIC_WRENCH_RAW]
     assert all(Flag.SENSOR_SATURATED in s.flags for s in raw)
     counts = pipeline.status().pipeline
     assert counts is not None
@@ -279,7 +282,7 @@ def test_the_pipeline_corrects_a_per_kelvin_drift_with_the_readings_temperature(
         out_mcap=tmp_path / "replayed.mcap",
         sink=sink,
     )
-    compensated = sink.samples[TOPIC_COMPENSATED]
+    compensated = sink.samples[TOPIC_WRENCH_COMPENSATED]
     t0 = compensated[0].t_ns
     settled = [s for s in compensated if s.t_ns - t0 >= 500_000_000]
     force = np.array([s.force for s in settled])

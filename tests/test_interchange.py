@@ -29,13 +29,13 @@ from ftbridge.daemon.messages import (
     TrackerInput,
     WrenchSample,
 )
-from ftbridge.daemon.recorder import (
+from ftbridge.daemon.recording_reader import Recording, RecordingError
+from ftbridge.daemon.topics import (
     TOPIC_INPUT_FT,
     TOPIC_INPUT_ROBOT,
     TOPIC_INPUT_TRACKER,
     TOPIC_WRENCH_RAW,
 )
-from ftbridge.daemon.recording_reader import Recording, RecordingError
 from ftbridge.drivers.emscon import PoseStatus
 from ftbridge.errors import DatasetError
 from ftbridge.estimator.dataset import read_dataset, write_dataset

@@ -19,8 +19,9 @@ import pytest
 from numpy.typing import NDArray
 
 from ftbridge.daemon.messages import Flag, Message, WrenchSample
-from ftbridge.daemon.pipeline import TOPIC_FILTERED, TOPIC_RAW, Pipeline, PipelineSettings
+from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
 from ftbridge.daemon.sd_notify import SdNotifier, Watchdog
+from ftbridge.daemon.topics import TOPIC_WRENCH_FILTERED, TOPIC_WRENCH_RAW
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.sim_devices.netft_emulator import NetFtEmulator, NetFtEmulatorConfig
 
@@ -43,7 +44,7 @@ class ListSink:
         return True
 
     def publish(self, topic: str, sample: Message) -> None:
-        if topic == TOPIC_RAW:
+        if topic == TOPIC_WRENCH_RAW:
             assert isinstance(sample, WrenchSample)
             self.raw.append(sample)
 
@@ -205,7 +206,10 @@ class RampSource:
 
 class RawAndFilteredSink:
     def __init__(self) -> None:
-        self.samples: dict[str, dict[int, WrenchSample]] = {TOPIC_RAW: {}, TOPIC_FILTERED: {}}
+        self.samples: dict[str, dict[int, WrenchSample]] = {
+            TOPIC_WRENCH_RAW: {},
+            TOPIC_WRENCH_FILTERED: {},
+        }
 
     def wants(self, topic: str) -> bool:
         return topic in self.samples
@@ -228,11 +232,11 @@ def test_the_filter_predicts_over_lost_sensor_records() -> None:
         with NetFtDriver(NetFtConfig(host, rdt_port=rdt_port, http_port=http_port)) as driver:
             pipeline = Pipeline(ft=driver, tracker=None, robot=None, calibration=None, sink=sink)
             run_for(pipeline, 3.0)
-            settled = len(sink.samples[TOPIC_RAW])
+            settled = len(sink.samples[TOPIC_WRENCH_RAW])
             emulator.skip_next(40)
             run_for(pipeline, 0.3)
 
-    raw, filtered = sink.samples[TOPIC_RAW], sink.samples[TOPIC_FILTERED]
+    raw, filtered = sink.samples[TOPIC_WRENCH_RAW], sink.samples[TOPIC_WRENCH_FILTERED]
     gaps = [seq for seq, s in raw.items() if seq >= settled and Flag.INPUT_GAP in s.flags]
     assert gaps
     ours = [seq for seq in gaps if raw[seq].force[0] - raw[seq - 1].force[0] > 0.39]

@@ -42,14 +42,6 @@ from ftbridge.daemon.messages import (
 )
 from ftbridge.daemon.recorder import (
     DAEMON_CHANNELS,
-    TOPIC_INPUT_FT,
-    TOPIC_INPUT_ROBOT,
-    TOPIC_INPUT_TRACKER,
-    TOPIC_POSE_SENSOR,
-    TOPIC_STATUS,
-    TOPIC_WRENCH_COMPENSATED,
-    TOPIC_WRENCH_FILTERED,
-    TOPIC_WRENCH_RAW,
     Channel,
     Recorder,
     RecorderError,
@@ -64,6 +56,16 @@ from ftbridge.daemon.recording_reader import (
     read_recording,
     recover,
     session_files,
+)
+from ftbridge.daemon.topics import (
+    TOPIC_INPUT_FT,
+    TOPIC_INPUT_ROBOT,
+    TOPIC_INPUT_TRACKER,
+    TOPIC_POSE_SENSOR,
+    TOPIC_STATUS,
+    TOPIC_WRENCH_COMPENSATED,
+    TOPIC_WRENCH_FILTERED,
+    TOPIC_WRENCH_RAW,
 )
 from ftbridge.drivers.emscon import PoseStatus
 from ftbridge.errors import ConfigError

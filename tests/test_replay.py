@@ -33,17 +33,7 @@ from ftbridge.daemon.messages import (
     tracker_input,
 )
 from ftbridge.daemon.pipeline import Pipeline
-from ftbridge.daemon.recorder import (
-    DAEMON_CHANNELS,
-    TOPIC_INPUT_ROBOT,
-    TOPIC_INPUT_TRACKER,
-    TOPIC_POSE_SENSOR,
-    TOPIC_WRENCH_COMPENSATED,
-    TOPIC_WRENCH_FILTERED,
-    TOPIC_WRENCH_RAW,
-    Recorder,
-    RecorderOptions,
-)
+from ftbridge.daemon.recorder import DAEMON_CHANNELS, Recorder, RecorderOptions
 from ftbridge.daemon.recording_reader import Recording, RecordingError
 from ftbridge.daemon.replay import (
     run_replay,
@@ -52,6 +42,14 @@ from ftbridge.daemon.replay import (
     stamped_tracker,
 )
 from ftbridge.daemon.run_command import build_ft_driver, build_pose_drivers, pipeline_settings
+from ftbridge.daemon.topics import (
+    TOPIC_INPUT_ROBOT,
+    TOPIC_INPUT_TRACKER,
+    TOPIC_POSE_SENSOR,
+    TOPIC_WRENCH_COMPENSATED,
+    TOPIC_WRENCH_FILTERED,
+    TOPIC_WRENCH_RAW,
+)
 from ftbridge.drivers.base import Stamped
 from ftbridge.drivers.canopen_ft import CanOpenFtReading, FtSample, FtStatus
 from ftbridge.drivers.egm import EgmSample
