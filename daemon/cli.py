@@ -1,4 +1,9 @@
-"""The ``ftbridge`` command line: argument parsing only; each command is a plain function."""
+"""The ``ftbridge`` command line: argument parsing only; each command is a plain function.
+
+A command's modules are imported when it runs, not before: the analysis and the demo pull in
+scipy.signal, scipy.stats and matplotlib, which ``ftbridge run`` and ``ftbridge sim`` do not
+need, and each of those starts seconds sooner without them (the tests start dozens).
+"""
 
 from __future__ import annotations
 
@@ -11,30 +16,15 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING
 
 from ftbridge import __version__
-from ftbridge.daemon.analyze_command import run_analyze
-from ftbridge.daemon.bench_command import BenchOptions, run_bench
-from ftbridge.daemon.calibrate_command import CalibrateOptions, run_calibrate
-from ftbridge.daemon.calibration import Calibration, CalibrationStore
-from ftbridge.daemon.config import Config, load_config
-from ftbridge.daemon.demo import run_demo
-from ftbridge.daemon.demo_plan import DEFAULT_LISTEN as DEMO_LISTEN
-from ftbridge.daemon.demo_plan import DEFAULT_OUT_DIR as DEMO_OUT_DIR
-from ftbridge.daemon.demo_plan import DemoOptions
-from ftbridge.daemon.identify_command import run_identify
-from ftbridge.daemon.interchange import export_recording, import_dataset
 from ftbridge.daemon.lifeline import die_with_parent
-from ftbridge.daemon.monitor import DEFAULT_CONNECT, run_monitor
-from ftbridge.daemon.outputs import ZenohOutputs
-from ftbridge.daemon.replay import run_replay
-from ftbridge.daemon.run_command import run_daemon
-from ftbridge.daemon.sd_notify import SdNotifier, Watchdog
-from ftbridge.daemon.sim_command import SimOptions, parse_address, parse_can, run_sim
-from ftbridge.daemon.zenoh_session import open_session
 from ftbridge.errors import ConfigError, FtBridgeError
-from ftbridge.estimator.kalman import filter_characteristics
-from ftbridge.sim_devices.cell import CellAddresses
+
+if TYPE_CHECKING:
+    from ftbridge.daemon.calibration import Calibration
+    from ftbridge.daemon.sim_command import SimOptions
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -152,7 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--connect",
         action="append",
         metavar="ENDPOINT",
-        help=f"zenoh endpoint to connect to (default {DEFAULT_CONNECT}); repeatable",
+        help="zenoh endpoint to connect to (default: the daemon's default listen endpoint "
+        "on this host); repeatable",
     )
     mon.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     mon.add_argument("--once", action="store_true", help="listen briefly, print one frame, exit")
@@ -164,10 +155,10 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--headless", action="store_true", help="plain lines, no live redraw")
     demo.add_argument("--duration", type=float, metavar="S", help="stop the scenario after S")
     demo.add_argument("--start-at", type=float, default=0.0, metavar="S")
-    demo.add_argument("--listen", default=DEMO_LISTEN, metavar="tcp/HOST:PORT")
+    demo.add_argument("--listen", metavar="tcp/HOST:PORT", help="default: a free port")
     demo.add_argument("--encoding", choices=("protobuf", "json"), default="protobuf")
     demo.add_argument("--record", type=Path, metavar="DIR", help="where the daemon records")
-    demo.add_argument("--out", type=Path, default=DEMO_OUT_DIR, metavar="DIR")
+    demo.add_argument("--out", type=Path, metavar="DIR", help="default: demo-out")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument(
         "--egm-port", type=int, default=0, metavar="P", help="UDP port the daemon's EGM binds"
@@ -247,9 +238,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "identify":
+        from ftbridge.daemon.identify_command import run_identify
+
         run_identify(args.directory, args.json, lenient=args.lenient)
         return 0
     if args.command == "analyze":
+        from ftbridge.daemon.analyze_command import run_analyze
+
         run_analyze(
             args.fit,
             args.report,
@@ -265,6 +260,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(_filter_info(args))
         return 0
     if args.command == "run":
+        from ftbridge.daemon.config import load_config
+        from ftbridge.daemon.run_command import run_daemon
+        from ftbridge.daemon.sd_notify import SdNotifier, Watchdog
+
         config = load_config(args.config)
         stop = _stop_on_signals()
         notifier = SdNotifier.from_environment()
@@ -283,18 +282,24 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "replay":
         return _replay(args)
     if args.command == "export":
+        from ftbridge.daemon.interchange import export_recording
+
         summary = export_recording(
             args.recording, args.directory, calibration=_calibration_file(args.calibration)
         )
         print(summary.describe())
         return 0
     if args.command == "import":
+        from ftbridge.daemon.interchange import import_dataset
+
         summary_in = import_dataset(
             args.directory, args.recording, on_bad_row="skip" if args.lenient else "raise"
         )
         print(summary_in.describe())
         return 0
     if args.command == "monitor":
+        from ftbridge.daemon.monitor import DEFAULT_CONNECT, run_monitor
+
         return run_monitor(
             cell=args.cell,
             connect=args.connect or [DEFAULT_CONNECT],
@@ -304,22 +309,29 @@ def _dispatch(args: argparse.Namespace) -> int:
             once=args.once,
         )
     if args.command == "sim":
+        from ftbridge.daemon.sim_command import run_sim
+
         run_sim(_sim_options(args))
         return 0
     if args.command == "demo":
+        from ftbridge.daemon.demo import run_demo
+        from ftbridge.daemon.demo_plan import DEFAULT_LISTEN, DEFAULT_OUT_DIR, DemoOptions
+
         options = DemoOptions(
             headless=args.headless or not sys.stdout.isatty(),
             duration_s=args.duration,
             start_at_s=args.start_at,
-            listen=args.listen,
+            listen=args.listen or DEFAULT_LISTEN,
             encoding=args.encoding,
-            out_dir=args.out,
+            out_dir=args.out or DEFAULT_OUT_DIR,
             record_dir=args.record,
             seed=args.seed,
             egm_port=args.egm_port,
         )
         return run_demo(options, out=sys.stdout)
     if args.command == "bench":
+        from ftbridge.daemon.bench_command import BenchOptions, run_bench
+
         return run_bench(BenchOptions(args.repository, args.duration, args.full))
     if args.command == "calibrate":
         return _calibrate(args)
@@ -327,6 +339,9 @@ def _dispatch(args: argparse.Namespace) -> int:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
+    from ftbridge.daemon.calibrate_command import CalibrateOptions, run_calibrate
+    from ftbridge.daemon.config import Config, load_config
+
     config = load_config(args.config) if args.config else Config()
     if args.state is not None:
         config = dataclasses.replace(
@@ -352,6 +367,9 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def _filter_info(args: argparse.Namespace) -> str:
+    from ftbridge.daemon.config import Config, load_config
+    from ftbridge.estimator.kalman import filter_characteristics
+
     settings = (load_config(args.config) if args.config else Config()).filter
     for old, new in (
         ("process_noise", "process_variance"),
@@ -393,6 +411,9 @@ def _filter_info(args: argparse.Namespace) -> str:
 
 
 def _sim_options(args: argparse.Namespace) -> SimOptions:
+    from ftbridge.daemon.sim_command import SimOptions, parse_address, parse_can
+    from ftbridge.sim_devices.cell import CellAddresses
+
     netft_host, netft_port = parse_address(args.netft, "--netft")
     emscon_host, emscon_port = parse_address(args.emscon, "--emscon")
     if emscon_host != netft_host:
@@ -437,6 +458,8 @@ def _stop_on_signals() -> threading.Event:
 
 
 def _calibration_file(path: Path | None) -> Calibration | None:
+    from ftbridge.daemon.calibration import Calibration
+
     if path is None:
         return None
     try:
@@ -446,6 +469,12 @@ def _calibration_file(path: Path | None) -> Calibration | None:
 
 
 def _replay(args: argparse.Namespace) -> int:
+    from ftbridge.daemon.calibration import CalibrationStore
+    from ftbridge.daemon.config import Config, load_config
+    from ftbridge.daemon.outputs import ZenohOutputs
+    from ftbridge.daemon.replay import run_replay
+    from ftbridge.daemon.zenoh_session import open_session
+
     config = load_config(args.config) if args.config else Config()
     calibration = _calibration_file(args.calibration)
     if calibration is None:

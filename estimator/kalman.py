@@ -66,7 +66,6 @@ from typing import NamedTuple, TypeAlias
 import numpy as np
 import scipy.linalg
 import scipy.optimize
-import scipy.signal
 from numpy.typing import ArrayLike, NDArray
 
 from ftbridge.errors import EstimationError
@@ -916,14 +915,82 @@ def _output_transfer_function(A: FloatArray, B: FloatArray) -> tuple[FloatArray,
     return num, den
 
 
+# The two functions below are numpy, not scipy.signal (freqz, lfilter): the daemon
+# characterises its filter at start, and scipy.signal's import alone costs it 0.5-3 s.
+
+
+def frequency_response(
+    num: FloatArray, den: FloatArray, freqs_hz: ArrayLike, rate_hz: float
+) -> NDArray[np.complex128]:
+    """Frequency response of a discrete transfer function in powers of ``z^-1``.
+
+    ``H(e^{jw}) = sum_k num[k] e^{-jwk} / sum_k den[k] e^{-jwk}``, ``w = 2 pi f / f_s``
+    (what ``scipy.signal.freqz(num, den, worN=freqs_hz, fs=rate_hz)`` returns).
+
+    Parameters
+    ----------
+    num, den : ndarray
+        Coefficients of ``z^0, z^-1, ...``.
+    freqs_hz : array_like
+    rate_hz : float
+        The sample rate.
+
+    Returns
+    -------
+    ndarray of complex
+    """
+    z_inv = np.exp(-2j * np.pi * np.asarray(freqs_hz, dtype=np.float64) / rate_hz)
+    response: NDArray[np.complex128] = np.polyval(num[::-1], z_inv) / np.polyval(den[::-1], z_inv)
+    return response
+
+
+#: Powers of the closed-loop matrix computed at once by :func:`closed_loop_step_response`.
+_STEP_CHUNK = 4096
+
+
+def closed_loop_step_response(A: FloatArray, B: FloatArray, n_samples: int) -> FloatArray:
+    """Output ``y_k = x_k[0]`` of ``x_k = A x_{k-1} + B`` from ``x_{-1} = 0``, k < n_samples.
+
+    With ``x_ss = (I - A)^-1 B`` the error obeys ``x_k - x_ss = A (x_{k-1} - x_ss)``, so
+    ``x_k = x_ss - A^{k+1} x_ss``: the powers ``A^1 .. A^L`` are formed once by doubling
+    and applied to ``A^{mL} x_ss`` chunk by chunk (a stable ``A``: all ``|eig| < 1``).
+
+    Parameters
+    ----------
+    A : ndarray, shape (2, 2)
+    B : ndarray, shape (2,)
+    n_samples : int
+
+    Returns
+    -------
+    ndarray, shape (n_samples,)
+    """
+    x_ss = np.linalg.solve(np.eye(2) - A, B)
+    chunk = min(n_samples, _STEP_CHUNK)
+    powers = np.empty((chunk, 2, 2))  # powers[i] = A^(i+1)
+    powers[0] = A
+    filled = 1
+    while filled < chunk:
+        take = min(filled, chunk - filled)
+        powers[filled : filled + take] = powers[:take] @ powers[filled - 1]
+        filled += take
+    out = np.empty(n_samples)
+    state = x_ss
+    for start in range(0, n_samples, chunk):
+        m = min(chunk, n_samples - start)
+        out[start : start + m] = x_ss[0] - (powers[:m] @ state)[:, 0]
+        state = powers[chunk - 1] @ state
+    return out
+
+
 def _bandwidth_hz(num: FloatArray, den: FloatArray, rate_hz: float) -> float:
     half_power = 1.0 / math.sqrt(2.0)
 
     def gain(f: float) -> float:
-        return float(np.abs(scipy.signal.freqz(num, den, worN=[f], fs=rate_hz)[1][0]))
+        return float(np.abs(frequency_response(num, den, [f], rate_hz)[0]))
 
     freqs = np.geomspace(rate_hz * 1e-9, rate_hz / 2.0, 4000)
-    magnitude = np.abs(scipy.signal.freqz(num, den, worN=freqs, fs=rate_hz)[1])
+    magnitude = np.abs(frequency_response(num, den, freqs, rate_hz))
     below = np.flatnonzero(magnitude < half_power)
     if below.size == 0:
         return math.inf
@@ -1013,7 +1080,7 @@ def filter_characteristics(
             "lower the measurement noise"
         )
     num, den = _output_transfer_function(A, B)
-    step = step_response_metrics(scipy.signal.lfilter(num, den, np.ones(horizon)), dt)
+    step = step_response_metrics(closed_loop_step_response(A, B, horizon), dt)
     return FilterCharacteristics(
         model=params.describe(),
         rate_hz=params.rate_hz,

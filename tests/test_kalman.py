@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+import scipy.signal
 from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
@@ -18,7 +19,11 @@ from ftbridge.estimator.kalman import (
     FilterParams,
     KalmanParams,
     WrenchKalmanFilter,
+    _closed_loop,
+    _output_transfer_function,
+    closed_loop_step_response,
     filter_characteristics,
+    frequency_response,
     predict,
     steady_state_gain,
     step_response_metrics,
@@ -560,3 +565,18 @@ def test_k_per_sample_predictions_in_one_step() -> None:
     np.testing.assert_allclose(
         params.transition_matrix(6.6 * params.sample_period_s)[0, 1], 7 * params.sample_period_s
     )
+
+
+@pytest.mark.parametrize(
+    ("K0", "K1"), [(0.0332, 0.0695), (0.5, 120.0), (0.002, 0.0005), (0.9, 400.0)]
+)
+def test_closed_loop_responses_match_scipy_signal(K0: float, K1: float) -> None:
+    """The numpy step and frequency responses equal scipy.signal's lfilter and freqz."""
+    A, B = _closed_loop(1e-3, K0, K1)
+    num, den = _output_transfer_function(A, B)
+    n = 10_000  # more than two chunks of powers
+    expected = scipy.signal.lfilter(num, den, np.ones(n))
+    np.testing.assert_allclose(closed_loop_step_response(A, B, n), expected, atol=1e-12)
+    freqs = np.geomspace(1e-3, 500.0, 300)
+    _, h = scipy.signal.freqz(num, den, worN=freqs, fs=1000.0)
+    np.testing.assert_allclose(frequency_response(num, den, freqs, 1000.0), h, rtol=1e-12)
