@@ -9,7 +9,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.deps-stamp
 LOCK := requirements/lock.txt
 PIP_TOOLS := pip-tools==7.6.2
-PYTEST_ARGS ?=
+PYTEST_ARGS ?= --durations=25
 
 .PHONY: all demo test check lint typecheck pytest install bench fuzz soak stress proto lock clean
 

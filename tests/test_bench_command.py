@@ -7,6 +7,7 @@ import importlib.util
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 from types import ModuleType
 
@@ -65,8 +66,14 @@ def test_cpu_ticks_are_read_past_a_process_name_with_spaces_and_parentheses() ->
 def test_this_process_has_cpu_time_memory_and_threads() -> None:
     proc_stats = load_proc_stats()
     pid = os.getpid()
-    assert proc_stats.process_cpu_ticks(pid) >= 0
+    process_before = proc_stats.process_cpu_ticks(pid)
+    threads_before = sum(proc_stats.thread_cpu_ticks(pid).values())
+    # 0.1 s of this process's own CPU time (not wall time): 10 ticks at USER_HZ = 100.
+    until = time.process_time() + 0.1
+    while time.process_time() < until:
+        pass
+    assert proc_stats.process_cpu_ticks(pid) >= process_before + 5
+    assert sum(proc_stats.thread_cpu_ticks(pid).values()) >= threads_before + 5
     assert proc_stats.rss_mb(pid) > 1.0
-    assert sum(proc_stats.thread_cpu_ticks(pid).values()) >= 0
     busy, total = proc_stats.machine_busy_ticks()
     assert 0 <= busy <= total

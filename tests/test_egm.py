@@ -320,7 +320,7 @@ def test_streams_at_250_hz_without_gaps_and_with_the_sources_poses() -> None:
 
 def test_seqno_wraps_at_32_bits_without_gaps() -> None:
     with running(TrajectorySource(), initial_seqno=SEQNO_MODULUS - 40) as (driver, emulator):
-        wait_until(lambda: emulator.stats().messages_sent >= 80)
+        assert wait_until(lambda: emulator.stats().messages_sent >= 80)
         emulator.close()
         samples = settle(driver)
         health = driver.health()
@@ -388,7 +388,7 @@ def test_measured_force_is_decoded_in_the_configured_layout(
         send_measured_force=True,
         measured_force_layout=sent_layout,
     ) as (driver, emulator):
-        wait_until(lambda: emulator.stats().messages_sent >= 20)
+        assert wait_until(lambda: emulator.stats().messages_sent >= 20)
         emulator.close()
         samples = settle(driver)
         health = driver.health()
@@ -415,7 +415,7 @@ def test_restart_with_a_new_seqno_rebases_without_gaps(
         emulator.stop_session()
         time.sleep(0.1)
         emulator.start_session(reset_clock=reset_clock)
-        wait_until(lambda: emulator.stats().messages_sent >= first_session_messages + 60)
+        assert wait_until(lambda: emulator.stats().messages_sent >= first_session_messages + 60)
         emulator.close()
         settle(driver)
         health = driver.health()
@@ -433,7 +433,7 @@ def test_restart_starts_a_new_session_in_the_samples() -> None:
         time.sleep(0.1)
         first += settle(driver)
         emulator.start_session(reset_clock=True)
-        wait_until(lambda: emulator.stats().messages_sent >= len(first) + 30)
+        assert wait_until(lambda: emulator.stats().messages_sent >= len(first) + 30)
         emulator.close()
         second = settle(driver)
     assert {s.payload.session for s in first} == {0}

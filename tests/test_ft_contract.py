@@ -176,9 +176,12 @@ def test_net_ft_can_saturation_reaches_the_outputs_as_a_flag(channel: str) -> No
     ):
         sink = ListSink()
         pipeline = Pipeline(ft=driver, tracker=None, robot=None, calibration=None, sink=sink)
-        assert wait_until(
-            lambda: pipeline.turn(0.05) >= 0 and len(sink.samples[TOPIC_WRENCH_RAW]) >= 20
-        )
+
+        def twenty_published() -> bool:
+            pipeline.turn(0.05)
+            return len(sink.samples[TOPIC_WRENCH_RAW]) >= 20
+
+        assert wait_until(twenty_published)
     raw = sink.samples[TOPIC_WRENCH_RAW]
     assert all(Flag.SENSOR_SATURATED in s.flags for s in raw)
     counts = pipeline.status().pipeline

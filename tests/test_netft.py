@@ -694,7 +694,12 @@ def release_and_wait_for_finaliser(holder: list[NetFtDriver]) -> bool:
     """
     (receiver,) = [t for t in threading.enumerate() if t.name.endswith("-rx")]
     holder.clear()
-    return wait_until(lambda: gc.collect() >= 0 and not receiver.is_alive(), timeout_s=2.0)
+
+    def finalised() -> bool:
+        gc.collect()
+        return not receiver.is_alive()
+
+    return wait_until(finalised, timeout_s=2.0)
 
 
 def test_an_unclosed_driver_warns_when_collected(stack: ExitStack) -> None:
