@@ -12,7 +12,7 @@ from __future__ import annotations
 import gc
 import time
 
-import ftbridge.daemon.cli  # noqa: F401  (everything the daemon's start-up imports)
+import ftbridge.daemon.run_command  # noqa: F401  (everything `ftbridge run` imports)
 from ftbridge.daemon.zenoh_session import open_session
 
 
