@@ -28,3 +28,7 @@ class EstimationError(FtBridgeError):
     Raised, for example, when the motion set of a hand-eye calibration has too little
     rotation diversity, or when too few static poses were supplied.
     """
+
+
+class PlotError(FtBridgeError):
+    """A plot cannot be drawn (matplotlib missing) or written."""

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ftbridge.daemon.plot import PlotError
+from ftbridge.errors import PlotError
 from ftbridge.estimator.analysis import Analysis
 
 if TYPE_CHECKING:

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from ftbridge.daemon.analysis_plots import write_plots
 from ftbridge.daemon.analysis_report import markdown_report
 from ftbridge.daemon.calibration import Calibration, utc_now
-from ftbridge.daemon.identify_command import write_json_atomically
+from ftbridge.daemon.files import write_json_atomically
 from ftbridge.daemon.interchange import export_recording
 from ftbridge.errors import DatasetError
 from ftbridge.estimator.analysis import Analysis, analyze, refit_states

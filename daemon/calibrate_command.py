@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import math
 import tempfile
 import threading
 import time
@@ -51,14 +50,13 @@ from ftbridge.daemon.calibrate_plot import plot_residuals
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
 from ftbridge.daemon.config import CalibrateSection, Config
 from ftbridge.daemon.demo_children import ChildProcess, parse_sim_lines
-from ftbridge.daemon.identify_command import write_json_atomically
+from ftbridge.daemon.files import write_json_atomically
 from ftbridge.daemon.interchange import export_recording
-from ftbridge.daemon.plot import PlotError
 from ftbridge.daemon.run_command import build_ft_driver, build_pose_drivers
 from ftbridge.drivers.egm import EgmConfig, EgmDriver
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
-from ftbridge.errors import ConfigError, EstimationError
+from ftbridge.errors import ConfigError, EstimationError, PlotError
 from ftbridge.estimator.calibration_plan import (
     CalibrationPlan,
     MotionBudget,
@@ -71,32 +69,24 @@ from ftbridge.estimator.calibration_plan import (
 from ftbridge.estimator.calibration_solve import CalibrationSolution, solve_run
 from ftbridge.estimator.dataset import read_dataset, write_dataset
 from ftbridge.estimator.dwell import DwellCriteria, static_poses
-from ftbridge.estimator.frames import exp_so3, invert, log_so3, make_transform
+from ftbridge.estimator.frames import invert, log_so3
 from ftbridge.estimator.global_model import PoseNoise
 from ftbridge.estimator.gravity import identify_joint
 from ftbridge.estimator.identification import transform_to_dict
 from ftbridge.estimator.payload import PayloadParams
 from ftbridge.sim_devices.cell import CellAddresses, VirtualCell
-from ftbridge.sim_devices.scenario import CommandedTrajectory, Scenario, load_scenario
+from ftbridge.sim_devices.commanded import commanded_scenario
+from ftbridge.sim_devices.scenario import Scenario, load_scenario
 from ftbridge.sim_devices.world import World
 
 FloatArray = NDArray[np.float64]
 
 #: How long the cell's streams get to deliver their first samples.
 STREAM_START_TIMEOUT_S = 10.0
-#: The arbitrary start of a simulated run: a seeded turn of up to this much from the
-#: scenario's start, and an offset of up to this much.
-SIM_START_TURN_DEG = 20.0
-SIM_START_OFFSET_M = 0.03
 #: ``--from``: a gap in a pose stream of up to this many sample steps does not end a dwell
 #: window (a stalled host delivers late, not a moving robot: the stationarity test across
 #: the gap still compares the poses on both sides).
 FROM_GAP_FACTOR = 100.0
-#: The virtual robot's own limits (the executor's paths must stay within them).
-SIM_ROBOT_SPEED_M_S = 0.5
-SIM_ROBOT_ACCEL_M_S2 = 0.6
-SIM_ROBOT_ANGULAR_SPEED_DEG_S = 90.0
-SIM_ROBOT_ANGULAR_ACCEL_DEG_S2 = 120.0
 
 
 @dataclass(frozen=True)
@@ -172,33 +162,6 @@ def motion_budget(c: CalibrateSection) -> MotionBudget:
 
 
 # --- the cell ----------------------------------------------------------------------------
-
-
-def commanded_scenario(scenario: Scenario, seed: int) -> Scenario:
-    """The scenario with a robot that follows EGM commands from a seeded arbitrary start:
-    its own start turned by up to :data:`SIM_START_TURN_DEG` about a random axis and moved
-    by up to :data:`SIM_START_OFFSET_M`; the world's grid is one EGM cycle."""
-    rng = np.random.default_rng(seed)
-    start = scenario.trajectory.start
-    axis = rng.normal(size=3)
-    turn = exp_so3(axis / np.linalg.norm(axis) * math.radians(rng.uniform(0, SIM_START_TURN_DEG)))
-    offset = rng.uniform(-1.0, 1.0, 3) * SIM_START_OFFSET_M / math.sqrt(3.0)
-    moved = make_transform(start[:3, :3] @ turn, start[:3, 3] + offset)
-    # The virtual robot follows its newest target with bang-bang accelerations; setpoints
-    # that arrive irregularly (a starved process) make it jerk at its limits, which the
-    # payload feels as m a: limits of about twice the default path's keep that near 10 N.
-    trajectory = CommandedTrajectory(
-        start=moved,
-        frame=scenario.trajectory.frame,
-        max_speed_m_s=SIM_ROBOT_SPEED_M_S,
-        max_accel_m_s2=SIM_ROBOT_ACCEL_M_S2,
-        max_angular_speed_deg_s=SIM_ROBOT_ANGULAR_SPEED_DEG_S,
-        max_angular_accel_deg_s2=SIM_ROBOT_ANGULAR_ACCEL_DEG_S2,
-    )
-    # integrate the following robot in EGM cycles (4 ms): a quarter of the work of 1 ms steps
-    # for emulators that share this process with the run
-    world = dataclasses.replace(scenario.world, table_rate_hz=1.0 / trajectory.cycle_s)
-    return dataclasses.replace(scenario, trajectory=trajectory, world=world)
 
 
 @contextlib.contextmanager

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from ftbridge.daemon.plot import PlotError
+from ftbridge.errors import PlotError
 
 FloatArray = NDArray[np.float64]
 

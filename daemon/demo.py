@@ -86,10 +86,11 @@ from ftbridge.daemon.demo_plan import (
     plan_demo,
 )
 from ftbridge.daemon.demo_streams import Series, Subscriptions, put_calibration, query_json
-from ftbridge.daemon.identify_command import write_json_atomically
-from ftbridge.daemon.plot import PlotError, WrenchTrace, plot_raw_vs_compensated
+from ftbridge.daemon.files import write_json_atomically
+from ftbridge.daemon.plot import WrenchTrace, plot_raw_vs_compensated
 from ftbridge.daemon.topics import SERVICE_STATUS, service_key
 from ftbridge.daemon.zenoh_session import open_session
+from ftbridge.errors import PlotError
 from ftbridge.estimator.identification import Identification
 from ftbridge.estimator.kalman import filter_characteristics
 from ftbridge.sim_devices.judge import Verdict, judge

@@ -2,32 +2,16 @@
 
 from __future__ import annotations
 
-import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import TextIO
 
 import numpy as np
 
+from ftbridge.daemon.files import write_json_atomically
 from ftbridge.estimator.dataset import read_dataset
 from ftbridge.estimator.gravity import PayloadFit, tilt_angles_deg
 from ftbridge.estimator.identification import Identification, identify_dataset
-
-
-def write_json_atomically(path: Path, document: object) -> None:
-    """Write ``document`` as JSON to ``path`` through a temporary file and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as out:
-            json.dump(document, out, indent=2)
-            out.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
 
 
 def _payload_lines(label: str, fit: PayloadFit) -> list[str]:

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from ftbridge.errors import FtBridgeError
+from ftbridge.errors import PlotError
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -25,10 +25,6 @@ FloatArray = NDArray[np.float64]
 #: Points drawn per line at most; longer traces are decimated (every k-th sample).
 MAX_POINTS = 5000
 _COMPONENT_COLOURS = ("tab:red", "tab:green", "tab:blue")
-
-
-class PlotError(FtBridgeError):
-    """The plot cannot be drawn (matplotlib missing) or written."""
 
 
 @dataclass(frozen=True)

@@ -12,9 +12,9 @@ from pathlib import Path
 from types import FrameType
 from typing import TextIO
 
-from ftbridge.daemon.calibrate_command import commanded_scenario
 from ftbridge.errors import ConfigError
 from ftbridge.sim_devices.cell import Address, CellAddresses, VirtualCell
+from ftbridge.sim_devices.commanded import commanded_scenario
 from ftbridge.sim_devices.faults import (
     FAULT_STREAMS,
     DatagramFaults,

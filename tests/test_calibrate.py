@@ -24,11 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ftbridge.daemon.calibrate_command import (
-    CalibrateOptions,
-    commanded_scenario,
-    run_calibrate,
-)
+from ftbridge.daemon.calibrate_command import CalibrateOptions, run_calibrate
 from ftbridge.daemon.calibrate_motion import CalibrationAbortedError
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.cli import main
@@ -38,6 +34,7 @@ from ftbridge.daemon.lifeline import child_environment
 from ftbridge.estimator.frames import exp_so3, make_transform
 from ftbridge.estimator.payload import PayloadParams
 from ftbridge.sim_devices.cell import VirtualCell
+from ftbridge.sim_devices.commanded import commanded_scenario
 from ftbridge.sim_devices.scenario import Scenario, load_scenario
 from ftbridge.sim_devices.world import World
 

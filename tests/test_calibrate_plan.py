@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from ftbridge.daemon.calibrate_command import commanded_scenario, plan_noise
+from ftbridge.daemon.calibrate_command import plan_noise
 from ftbridge.daemon.config import CalibrateSection, parse_config
 from ftbridge.errors import ConfigError, EstimationError
 from ftbridge.estimator.calibration_plan import (
@@ -30,6 +30,7 @@ from ftbridge.estimator.calibration_plan import (
 )
 from ftbridge.estimator.calibration_solve import solve_run
 from ftbridge.estimator.frames import exp_so3, log_so3, make_transform, pose_from_xyz_quat
+from ftbridge.sim_devices.commanded import commanded_scenario
 from ftbridge.sim_devices.scenario import load_scenario
 from ftbridge.sim_devices.world import World
 

@@ -21,7 +21,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-from ftbridge.daemon.calibrate_command import commanded_scenario
 from ftbridge.drivers.base import DriverOptions
 from ftbridge.drivers.egm import EgmConfig, EgmDriver
 from ftbridge.drivers.egm_codec import CollisionInfo, MciState, MeasuredForce, RapidData
@@ -32,6 +31,7 @@ from ftbridge.estimator.frames import (
     quat_wxyz_to_matrix,
 )
 from ftbridge.sim_devices.cell import WorldRobot
+from ftbridge.sim_devices.commanded import commanded_scenario
 from ftbridge.sim_devices.egm_emulator import EgmEmulator, EgmEmulatorConfig, EmulatorMode
 from ftbridge.sim_devices.egm_kinematics import IRB_6640
 from ftbridge.sim_devices.scenario import load_scenario
