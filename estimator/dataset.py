@@ -7,7 +7,7 @@ file                      columns
 ``tracker.csv``           ``t,x,y,z,qw,qx,qy,qz`` (T-Mac pose in the tracker frame)
 ``robot.csv``             ``t,x,y,z,qw,qx,qy,qz`` and optional ``j1..j6`` (deg) (flange in base)
 ``meta.toml``             ``[frames]``: ``tmac_to_sensor``, ``flange_to_sensor``,
-                          ``gravity_in_tracker``
+                          ``gravity_in_tracker``; ``[ft]``: ``frame``, ``moment_point``
 ========================  =====================================================================
 
 At least one of ``tracker.csv`` and ``robot.csv`` must exist. Columns may come in any order;
@@ -54,6 +54,12 @@ from ftbridge.estimator.frames import (
     check_transform,
     pose_from_xyz_quat,
     pose_to_xyz_quat,
+)
+from ftbridge.estimator.wrench_frames import (
+    WRENCH_FRAMES,
+    WrenchFrame,
+    sensor_rotations,
+    wrench_in_sensor_frame,
 )
 
 FloatArray = NDArray[np.float64]
@@ -267,6 +273,25 @@ class Meta:
         object.__setattr__(self, "gravity_in_tracker", g)
 
 
+@dataclass(frozen=True, eq=False)
+class RecordedWrench:
+    """How ``ft.csv`` gives the wrench (``[ft]`` of ``meta.toml``).
+
+    Parameters
+    ----------
+    frame : {"sensor", "base", "tracker"}
+        The axes the wrench is expressed in: the sensor's (the default), the robot base's
+        (turned with ``robot.csv`` and ``flange_to_sensor``) or the tracker's (with
+        ``tracker.csv`` and ``tmac_to_sensor``).
+    moment_point : array_like, shape (3,)
+        The point the moments are taken about, in the sensor frame (m); the sensor origin
+        by default.
+    """
+
+    frame: WrenchFrame = "sensor"
+    moment_point: FloatArray = field(default_factory=lambda: np.zeros(3))
+
+
 @dataclass(frozen=True)
 class SkippedRow:
     """A data row left out in lenient reading, or the first bad row of a strict read.
@@ -316,7 +341,11 @@ class Dataset:
         Flange poses ``A_B_F``.
     meta : Meta
     skipped : tuple of SkippedRow
-        Rows left out by a lenient read, in file order.
+        Rows left out by a lenient read, in file order; and the rows of ``ft.csv`` that lie
+        outside the pose stream when its wrench had to be turned into the sensor frame.
+    ft_recorded_frame : {"sensor", "base", "tracker"}
+        The frame ``ft.csv`` gave the wrench in (``[ft] frame``); ``ft`` holds it in S
+        about the sensor origin whatever that was.
     """
 
     ft: ForceTorqueTable
@@ -324,6 +353,7 @@ class Dataset:
     robot: PoseTable | None = None
     meta: Meta = field(default_factory=Meta)
     skipped: tuple[SkippedRow, ...] = ()
+    ft_recorded_frame: WrenchFrame = "sensor"
 
     def __post_init__(self) -> None:
         if self.tracker is None and self.robot is None:
@@ -601,15 +631,18 @@ def _meta_transform(value: object, where: str) -> FloatArray:
     return pose_from_xyz_quat(xyz, q)
 
 
-def _read_meta(path: Path) -> Meta:
+def _read_meta(path: Path) -> tuple[Meta, RecordedWrench]:
     text = _read_text(path)
     try:
         document = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise DatasetError(f"{path}: invalid TOML: {err}") from None
-    unknown = sorted(set(document) - {"frames"})
+    unknown = sorted(set(document) - {"frames", "ft"})
     if unknown:
-        raise DatasetError(f"{path}: unknown keys {', '.join(unknown)}; only [frames] is allowed")
+        raise DatasetError(
+            f"{path}: unknown keys {', '.join(unknown)}; only [frames] and [ft] are allowed"
+        )
+    recorded = _read_recorded_wrench(path, document.get("ft", {}))
     frames = document.get("frames", {})
     if not isinstance(frames, dict):
         raise DatasetError(f"{path}: frames must be a table, got {frames!r}")
@@ -629,7 +662,73 @@ def _read_meta(path: Path) -> Meta:
     if "gravity_in_tracker" in frames:
         where = f"{path}: frames.gravity_in_tracker"
         gravity = _unit(frames["gravity_in_tracker"], 3, where)
-    return Meta(transforms.get("tmac_to_sensor"), transforms.get("flange_to_sensor"), gravity)
+    meta = Meta(transforms.get("tmac_to_sensor"), transforms.get("flange_to_sensor"), gravity)
+    return meta, recorded
+
+
+def _read_recorded_wrench(path: Path, table: object) -> RecordedWrench:
+    if not isinstance(table, dict):
+        raise DatasetError(f"{path}: ft must be a table, got {table!r}")
+    unknown = sorted(set(table) - {"frame", "moment_point"})
+    if unknown:
+        raise DatasetError(
+            f"{path}: unknown keys ft.{', ft.'.join(unknown)}; allowed are frame, moment_point"
+        )
+    frame = table.get("frame", "sensor")
+    if frame not in WRENCH_FRAMES:
+        raise DatasetError(
+            f"{path}: ft.frame must be one of {', '.join(WRENCH_FRAMES)}, got {frame!r}"
+        )
+    point = np.zeros(3)
+    if "moment_point" in table:
+        point = _numbers(table["moment_point"], 3, f"{path}: ft.moment_point")
+    return RecordedWrench(frame, point)
+
+
+def _turned_to_sensor_frame(
+    folder: Path,
+    ft: ForceTorqueTable,
+    ft_skipped: list[SkippedRow],
+    recorded: RecordedWrench,
+    meta: Meta,
+    poses: dict[str, PoseTable],
+) -> tuple[ForceTorqueTable, list[SkippedRow]]:
+    """``ft.csv``'s wrench in S about the sensor origin (:mod:`.wrench_frames`), and the
+    rows outside the pose stream's span, which cannot be turned."""
+    if recorded.frame == "sensor":
+        R_X_S, inside = np.broadcast_to(np.eye(3), (len(ft), 3, 3)), np.ones(len(ft), bool)
+    else:
+        file, key = (ROBOT_FILE, "flange_to_sensor")
+        if recorded.frame == "tracker":
+            file, key = (TRACKER_FILE, "tmac_to_sensor")
+        table, A_P_S = poses.get(file), getattr(meta, key)
+        if table is None or A_P_S is None:
+            raise DatasetError(
+                f"{folder}: ft.frame = {recorded.frame!r} needs {file} and "
+                f"[frames] {key} in {META_FILE}, to turn the wrench into the sensor frame"
+            )
+        R_X_S, inside = sensor_rotations(
+            ft.t, table.t, table.transforms()[:, :3, :3], A_P_S[:3, :3]
+        )
+    wrench = wrench_in_sensor_frame(ft.wrench[inside], R_X_S, recorded.moment_point)
+    temp = None if ft.temp_c is None else ft.temp_c[inside]
+    # the file lines of the rows read (the skipped ones are not in the table)
+    bad = {row.row - 1 for row in ft_skipped}
+    lines = [i for i in range(len(ft) + len(ft_skipped)) if i not in bad]
+    outside = [
+        SkippedRow(
+            FT_FILE,
+            lines[k] + 2,
+            lines[k] + 1,
+            "t",
+            f"no {recorded.frame} pose at t = {float(ft.t[k])!r} to turn the wrench into "
+            "the sensor frame (outside the pose stream's span)",
+        )
+        for k in np.flatnonzero(~inside)
+    ]
+    if not inside.any():
+        raise DatasetError(f"{folder}: no row of {FT_FILE} lies within the pose stream's span")
+    return ForceTorqueTable(ft.t[inside], wrench, temp), outside
 
 
 def _toml_list(v: FloatArray) -> str:
@@ -689,14 +788,22 @@ def read_dataset(path: str | os.PathLike[str], *, on_bad_row: OnBadRow = "raise"
             skipped += more
     if not poses:
         raise DatasetError(f"{folder}: neither {TRACKER_FILE} nor {ROBOT_FILE} exists; need one")
-    meta = _read_meta(folder / META_FILE) if (folder / META_FILE).is_file() else Meta()
+    meta, recorded = (
+        _read_meta(folder / META_FILE)
+        if (folder / META_FILE).is_file()
+        else (Meta(), RecordedWrench())
+    )
     tracker, robot = poses.get(TRACKER_FILE), poses.get(ROBOT_FILE)
     spans = {FT_FILE: (float(ft.t[0]), float(ft.t[-1]))}
     spans |= {name: (float(table.t[0]), float(table.t[-1])) for name, table in poses.items()}
     problem = _time_span_problem(spans)
     if problem is not None:
         raise DatasetError(f"{folder}: {problem}")
-    return Dataset(ft, tracker, robot, meta, tuple(skipped))
+    if recorded.frame != "sensor" or np.any(recorded.moment_point != 0.0):
+        ft_skipped = [row for row in skipped if row.file == FT_FILE]
+        ft, outside = _turned_to_sensor_frame(folder, ft, ft_skipped, recorded, meta, poses)
+        skipped += outside
+    return Dataset(ft, tracker, robot, meta, tuple(skipped), recorded.frame)
 
 
 def _write_csv(path: Path, names: tuple[str, ...], columns: list[FloatArray]) -> None:

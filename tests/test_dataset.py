@@ -388,7 +388,6 @@ META_ERRORS = {
         "[frames]\ngravity_in_tracker = [0, 0, -1]\ntmac_to_sensor == 3\n",
         ["invalid TOML", "line 3, column"],
     ),
-    "unknown table": ("[frame]\n", ["unknown keys frame"]),
     "unknown key": ("[frames]\ntracker_to_base = [0, 0, 0]\n", ["frames.tracker_to_base"]),
     "frames not a table": ("frames = 3\n", ["frames must be a table"]),
     "xyz too short": (
@@ -411,6 +410,14 @@ META_ERRORS = {
     "string": ("[frames]\ngravity_in_tracker = '0 0 -1'\n", ["3 numbers"]),
     "gravity not unit": ("[frames]\ngravity_in_tracker = [0, 0, -9.81]\n", ["unit length"]),
     "gravity NaN": ("[frames]\ngravity_in_tracker = [0, 0, nan]\n", ["NaN or infinity"]),
+    "unknown table": ("[frame]\n", ["unknown keys frame; only [frames] and [ft] are allowed"]),
+    "unknown ft frame": ("[ft]\nframe = 'flange'\n", ["ft.frame must be one of sensor"]),
+    "unknown ft key": ("[ft]\nframe = 'base'\npoint = [0, 0, 0]\n", ["unknown keys ft.point"]),
+    "ft moment point": ("[ft]\nmoment_point = [0, 0]\n", ["ft.moment_point"]),
+    "base frame without flange_to_sensor": (
+        "[ft]\nframe = 'base'\n",
+        ["ft.frame = 'base' needs robot.csv and [frames] flange_to_sensor"],
+    ),
 }
 
 
@@ -623,3 +630,98 @@ def test_garbage_raises_only_dataset_error(content: bytes, file: str, on_bad_row
     # what was read is a valid dataset: every table strictly ascending and finite
     assert np.all(ds.ft.t[1:] > ds.ft.t[:-1])
     assert np.all(np.isfinite(ds.ft.wrench))
+
+
+# ---------------------------------------------------------------------------------------------
+# A wrench recorded in another frame ([ft] of meta.toml)
+# ---------------------------------------------------------------------------------------------
+
+#: The sensor turns at a constant rate about one fixed axis: its rotation between any two
+#: samples is exactly the interpolation on SO(3), so the truth at the wrench's own times is
+#: known in closed form whatever the pose stream's times.
+SPIN_AXIS = np.array([0.3, -0.5, 0.81]) / np.linalg.norm([0.3, -0.5, 0.81])
+SPIN_RATE = 0.7  # rad/s
+
+
+def spin(t: FloatArray) -> FloatArray:
+    """Rodrigues: R(t) = I + sin(a) K + (1 - cos(a)) K^2, a = rate t, K = [axis]x."""
+    K = np.array(
+        [
+            [0.0, -SPIN_AXIS[2], SPIN_AXIS[1]],
+            [SPIN_AXIS[2], 0.0, -SPIN_AXIS[0]],
+            [-SPIN_AXIS[1], SPIN_AXIS[0], 0.0],
+        ]
+    )
+    a = SPIN_RATE * np.asarray(t)[:, None, None]
+    R: FloatArray = np.eye(3) + np.sin(a) * K + (1.0 - np.cos(a)) * (K @ K)
+    return R
+
+
+def turned_session(
+    folder: Path, frame: str, moment_point: FloatArray
+) -> tuple[Path, FloatArray, FloatArray]:
+    """A session whose ft.csv holds a known sensor-frame wrench expressed in ``frame`` about
+    ``moment_point``; the pose stream is sampled at other times than the wrench."""
+    rng = np.random.default_rng(7)
+    t_ft = np.linspace(0.0, 4.0, 401)
+    wrench_S = rng.normal(size=(t_ft.size, 6)) * [20, 20, 20, 2, 2, 2]  # about the origin
+    R_P_S = random_rotation(rng)  # the sensor in the flange (or T-Mac) frame
+    R_X_S = spin(t_ft) @ R_P_S  # the sensor in base/tracker: the flange spins
+    force_X = np.einsum("nij,nj->ni", R_X_S, wrench_S[:, :3])
+    # the moment about p: M_p = M_o - p x F
+    moment_p_S = wrench_S[:, 3:] - np.cross(moment_point, wrench_S[:, :3])
+    moment_X = np.einsum("nij,nj->ni", R_X_S, moment_p_S)
+    t_pose = np.linspace(-0.013, 4.2, 97)  # other instants, beyond the wrench at both ends
+    q = matrix_to_quat_wxyz(spin(t_pose))
+    pose = PoseTable(t_pose, np.zeros((t_pose.size, 3)), q)
+    A_P_S = make_transform(R_P_S, [0.01, 0.02, 0.1])
+    meta = Meta(flange_to_sensor=A_P_S) if frame == "base" else Meta(tmac_to_sensor=A_P_S)
+    data = Dataset(
+        ForceTorqueTable(t_ft, np.hstack([force_X, moment_X])),
+        tracker=pose if frame == "tracker" else None,
+        robot=pose if frame == "base" else None,
+        meta=meta,
+    )
+    write_dataset(data, folder)
+    point = ", ".join(repr(float(v)) for v in moment_point)
+    with (folder / "meta.toml").open("a") as out:
+        out.write(f"[ft]\nframe = '{frame}'\nmoment_point = [{point}]\n")
+    return folder, t_ft, wrench_S
+
+
+@pytest.mark.parametrize("frame", ["base", "tracker"])
+def test_a_wrench_in_the_base_or_tracker_frame_is_read_in_the_sensor_frame(
+    tmp_path: Path, frame: str
+) -> None:
+    point = np.array([0.02, -0.01, 0.15])  # a tool point, m in S
+    folder, t_ft, wrench_S = turned_session(tmp_path, frame, point)
+    data = read_dataset(folder)
+    assert data.ft_recorded_frame == frame
+    np.testing.assert_array_equal(data.ft.t, t_ft)
+    np.testing.assert_allclose(data.ft.wrench, wrench_S, rtol=0, atol=1e-9)
+    assert data.skipped == ()
+
+
+def test_a_moment_point_alone_moves_the_moments_to_the_sensor_origin(tmp_path: Path) -> None:
+    # A pure force F at the point p, with no moment about p, is p x F about the origin.
+    p, F = np.array([0.0, 0.0, 0.2]), np.array([10.0, 0.0, 0.0])
+    ft = FT_HEADER + "".join(f"{t},{F[0]},{F[1]},{F[2]},0,0,0\n" for t in (0.0, 0.5))
+    data = read_dataset(valid(tmp_path, ft=ft, meta="[ft]\nmoment_point = [0, 0, 0.2]\n"))
+    np.testing.assert_allclose(data.ft.wrench[:, 3:], [np.cross(p, F)] * 2, atol=1e-15)
+    assert data.ft.wrench[0, 4] == pytest.approx(2.0)  # 0.2 m x 10 N along +y
+
+
+def test_wrench_rows_outside_the_pose_span_are_reported_not_extrapolated(
+    tmp_path: Path,
+) -> None:
+    folder, t_ft, wrench_S = turned_session(tmp_path, "base", np.zeros(3))
+    robot = (folder / "robot.csv").read_text().splitlines()
+    # the pose stream now starts at its 10th sample (t = 0.426 s)
+    (folder / "robot.csv").write_text("\n".join([robot[0], *robot[10:]]) + "\n")
+    data = read_dataset(folder)
+    start = float(robot[10].split(",")[0])
+    kept = t_ft >= start
+    np.testing.assert_allclose(data.ft.wrench, wrench_S[kept], rtol=0, atol=1e-9)
+    outside = [row for row in data.skipped if row.file == "ft.csv"]
+    assert [row.line for row in outside] == [k + 2 for k in np.flatnonzero(~kept)]
+    assert all("outside the pose stream" in row.reason for row in outside)
