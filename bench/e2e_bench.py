@@ -25,6 +25,10 @@ true calibration) and ``bench/latency_subscriber.py`` (a zenoh subscriber of
   sessions), which the daemon does not use by default (``LOW_LATENCY_TOML``);
 - CPU (share of one core) and RSS of the daemon from ``/proc`` once a second, next to the
   sim's and the whole machine's busy share over the same seconds (the machine is shared);
+- the floor (the 1000 and 7000 Hz modes): right after the daemon's run, the bare forwarder
+  of bench/floor_forwarder.py (receive, unpack, scale, one 56-byte put) against a new sim at
+  the same rate and priorities, with a subscriber; ``floor_cpu_pct`` is its CPU and
+  ``cpu_x_floor`` the daemon's as a multiple of it;
 - accuracy (the 1000 Hz run): the compensated wrench against what an exact gravity
   compensator leaves of the true load (the inertial load of the motion, which the paper's
   model does not remove), averaged over 50 ms windows, after the filter's first 3 s and
@@ -67,6 +71,7 @@ from ftbridge.sim_devices.world import World
 
 FTBRIDGE = str(Path(sys.executable).with_name("ftbridge"))
 SUBSCRIBER = Path(__file__).resolve().with_name("latency_subscriber.py")
+FLOOR = Path(__file__).resolve().with_name("floor_forwarder.py")
 #: Seconds into the paper scenario where the runs start: the free rotation (its Fig. 7).
 START_AT_S = 93.0
 SEED = 0
@@ -111,6 +116,10 @@ MODES = {
     "7000_normal": Mode("7000_normal", 7000, "realtime", fifo=False),
     "1000_lowlatency": Mode("1000_lowlatency", 1000, "realtime", fifo=True, low_latency_zenoh=True),
 }
+
+
+#: Modes whose daemon CPU is stated against the bare forwarder's, run right after them.
+FLOOR_MODES = ("1000", "7000")
 
 
 def fifo_refused() -> str | None:
@@ -389,6 +398,48 @@ def run_mode(mode: Mode, duration_s: float, folder: Path, with_accuracy: bool) -
     return result
 
 
+def run_floor(mode: Mode, duration_s: float) -> dict[str, Any]:
+    """The bare forwarder (bench/floor_forwarder.py) against the same sim, scheduled as the
+    daemon is in ``mode``, with a subscriber: its CPU is the floor of the daemon's stack."""
+    sim, _, sim_lines = start_sim(mode.rate_hz, None, duration_s + 120, fifo=mode.fifo)
+    forwarder: subprocess.Popen[str] | None = None
+    counter: subprocess.Popen[str] | None = None
+    try:
+        ports = sim_ports(sim_lines)
+        forwarder = subprocess.Popen(
+            [
+                *_chrt(DAEMON_PRIORITY, mode.fifo), sys.executable, str(FLOOR), "forward",
+                ports["host"], str(ports["rdt"]), "tcp/127.0.0.1:0", str(duration_s + 60),
+            ],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        locator = _wait_for(forwarder.stdout, r"on (tcp/\S+)", "the floor forwarder", []).group(1)
+        counter = subprocess.Popen(
+            [
+                *_chrt(SUBSCRIBER_PRIORITY, mode.fifo), sys.executable, str(FLOOR), "count",
+                locator, str(duration_s),
+            ],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        _wait_for(counter.stdout, r"^listening", "the floor subscriber", [])
+        sampler = CpuSampler({"floor": forwarder.pid})
+        sampler.start()
+        out, err = counter.communicate(timeout=duration_s + 120)
+        sampler.stop()
+        if counter.returncode != 0:
+            raise RuntimeError(f"the floor subscriber failed: {err}")
+    finally:
+        for process in (counter, forwarder):
+            if process is not None and process.poll() is None:
+                _stop(process)
+        _stop(sim)
+    received = re.search(r"received (\d+)", out)
+    return {
+        "floor_cpu_pct": _summary(sampler.cpu_pct.get("floor", [])).get("median", float("nan")),
+        "floor_received": int(received.group(1)) if received else 0,
+    }
+
+
 def run(duration_s: float, modes: list[str]) -> dict[str, Any]:
     """Every mode in ``modes``; the realtime ones run normal when SCHED_FIFO is refused."""
     refused = fifo_refused()
@@ -402,13 +453,18 @@ def run(duration_s: float, modes: list[str]) -> dict[str, Any]:
         print(f"e2e {name}: {duration_s:g} s ...", file=sys.stderr, flush=True)
         with tempfile.TemporaryDirectory(prefix=f"ftbridge-bench-{name}-") as folder:
             results[name] = run_mode(mode, duration_s, Path(folder), name == "1000")
+        if name in FLOOR_MODES:
+            floor = run_floor(mode, duration_s)
+            floor["cpu_x_floor"] = results[name]["cpu_pct"] / floor["floor_cpu_pct"]
+            results[name] |= floor
         if refused is not None:
             results[name]["realtime_refused"] = refused
         r = results[name]
         print(
             f"e2e {name}: sent {r['sent']} received {r['received']} dropped {r['dropped']}, "
             f"latency p50 {r['latency_ms']['p50']:.3f} p99 {r['latency_ms']['p99']:.3f} ms, "
-            f"daemon CPU {r['cpu_pct']:.1f} %",
+            f"daemon CPU {r['cpu_pct']:.1f} %"
+            + (f" ({r['cpu_x_floor']:.1f} x the floor)" if "cpu_x_floor" in r else ""),
             file=sys.stderr,
             flush=True,
         )

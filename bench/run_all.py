@@ -43,7 +43,9 @@ from ftbridge.daemon.lifeline import die_with_parent
 TARGETS = {
     "7000 Hz: zero drops": "e2e.7000.dropped == 0 and e2e.7000_buffered.dropped == 0",
     "1000 Hz: p99 latency < 1 ms": "e2e.1000.latency_ms.p99 < 1",
-    "1000 Hz: daemon CPU < 20 % of a core": "e2e.1000.cpu_pct < 20",
+    "1000 Hz: daemon CPU <= 2x the bare forwarder's (same run)": "e2e.1000.cpu_x_floor <= 2",
+    "1000 Hz: p99.9 latency < 5 ms": "e2e.1000.latency_ms.p999 < 5",
+    "7000 Hz: daemon CPU <= 50 % of a core": "e2e.7000.cpu_pct <= 50",
     "estimator >= 10x cheaper than filterpy + scipy": "estimator.speedup_vs_filterpy >= 10",
 }
 
@@ -110,8 +112,9 @@ def markdown(results: dict[str, Any]) -> str:
         "",
         "| mode | scheduler | sent | received | dropped | sim skipped "
         "| latency p50 / p99 / p99.9 / max (ms) "
-        "| daemon CPU (% of a core, median) | daemon RSS (MB, max) | sim CPU (%) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| daemon CPU (% of a core, median) | bare forwarder CPU (%, x) "
+        "| daemon RSS (MB, max) | sim CPU (%) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results["e2e"].items():
         lat = r["latency_ms"]
@@ -120,7 +123,13 @@ def markdown(results: dict[str, Any]) -> str:
             f"| {name} | {scheduler} | {r['sent']} | {r['received']} | {r['dropped']} | "
             f"{r.get('sim_skipped', '?')} | "
             f"{lat['p50']:.3f} / {lat['p99']:.3f} / {lat['p999']:.3f} / {lat['max']:.3f} | "
-            f"{r['cpu_pct']:.1f} | {r['rss_mb']:.0f} | "
+            f"{r['cpu_pct']:.1f} | "
+            + (
+                f"{r['floor_cpu_pct']:.1f} ({r['cpu_x_floor']:.1f} x) | "
+                if "floor_cpu_pct" in r
+                else "- | "
+            )
+            + f"{r['rss_mb']:.0f} | "
             f"{r['cpu_pct_sim'].get('median', float('nan')):.1f} |"
         )
     lines.append("")
