@@ -172,6 +172,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--egm-port", type=int, default=0, metavar="P", help="UDP port the daemon's EGM binds"
     )
+    demo.add_argument(
+        "--ros2-domain", type=int, metavar="D", help="also publish to ROS 2 (rmw_zenoh) domain D"
+    )
     bench = sub.add_parser(
         "bench", help="run the benchmarks (from the repository root): bench/results.json"
     )
@@ -317,6 +320,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             record_dir=args.record,
             seed=args.seed,
             egm_port=args.egm_port,
+            ros2_domain=args.ros2_domain,
         )
         return run_demo(options, out=sys.stdout)
     if args.command == "bench":

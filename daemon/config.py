@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal, TypeVar
 
+from ftbridge.daemon.ros2.graph import check_name, check_namespace
 from ftbridge.drivers.udp_socket import DEFAULT_RECEIVE_BUFFER_BYTES
 from ftbridge.errors import ConfigError
 from ftbridge.estimator.calibration_plan import PlanLimits
@@ -287,6 +288,31 @@ class ServicesSection:
 
 
 @dataclass(frozen=True)
+class Ros2Section:
+    """``[ros2]``: the wrenches as ROS 2 WrenchStamped through rmw_zenoh (docs/ros2.md)."""
+
+    enabled: bool = False
+    #: ``ROS_DOMAIN_ID`` of the ROS 2 hosts.
+    domain_id: int = 0
+    node: str = "ftbridge"
+    #: The node's namespace; empty: ``/<cell name>``.
+    namespace: str = ""
+    #: ``header.frame_id`` of wrenches in the sensor frame.
+    frame_id: str = "ft_sensor"
+    #: Publish flagged samples too (WrenchStamped cannot carry the flags).
+    publish_flagged: bool = False
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.domain_id <= 232:
+            raise ValueError(f"domain_id must be 0 to 232, got {self.domain_id}")
+        check_name("node", self.node)
+        if self.namespace:
+            check_namespace(self.namespace)
+        if not self.frame_id:
+            raise ValueError("frame_id must not be empty")
+
+
+@dataclass(frozen=True)
 class CalibrateSection:
     """``[calibrate]``: calibration runs through the robot (``ftbridge calibrate``).
 
@@ -380,6 +406,7 @@ class Config:
     record: RecordSection = field(default_factory=RecordSection)
     services: ServicesSection = field(default_factory=ServicesSection)
     calibrate: CalibrateSection = field(default_factory=CalibrateSection)
+    ros2: Ros2Section = field(default_factory=Ros2Section)
     #: ``[zenoh]`` is passed through to zenoh's own configuration unchanged.
     zenoh: dict[str, Any] = field(default_factory=dict)
 

@@ -541,6 +541,7 @@ def _start_children(
         record_dir=options.recording_dir.resolve(),
         encoding=options.encoding,
         egm_port=egm_port,
+        ros2_domain=options.ros2_domain,
     )
     config_path = state_dir / CONFIG_FILE
     config_path.write_text(config_toml(config), encoding="utf-8")

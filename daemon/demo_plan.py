@@ -21,6 +21,7 @@ from ftbridge.daemon.config import (
     OutputConfig,
     RecordSection,
     RobotSection,
+    Ros2Section,
     ServicesSection,
     StateConfig,
     TrackerSection,
@@ -83,6 +84,8 @@ class DemoOptions:
     egm_port : int
         The UDP port the daemon's EGM receiver binds on 127.0.0.1 (0: a free one), so
         fault tests can aim at it from outside.
+    ros2_domain : int, optional
+        Publish the wrenches to ROS 2 (rmw_zenoh) on this domain (``[ros2]``); off when None.
     """
 
     headless: bool = False
@@ -94,6 +97,7 @@ class DemoOptions:
     record_dir: Path | None = None
     seed: int = 0
     egm_port: int = 0
+    ros2_domain: int | None = None
 
     def __post_init__(self) -> None:
         if self.duration_s is not None and not (
@@ -110,6 +114,8 @@ class DemoOptions:
             raise ConfigError(f"--seed: expected an integer >= 0, got {self.seed!r}")
         if not 0 <= self.egm_port < 2**16:
             raise ConfigError(f"--egm-port: expected a UDP port 0..65535, got {self.egm_port!r}")
+        if self.ros2_domain is not None and not 0 <= self.ros2_domain <= 232:
+            raise ConfigError(f"--ros2-domain: expected 0..232, got {self.ros2_domain!r}")
 
     @property
     def recording_dir(self) -> Path:
@@ -207,11 +213,13 @@ def demo_config(
     record_dir: Path,
     encoding: PayloadEncoding,
     egm_port: int,
+    ros2_domain: int | None = None,
 ) -> Config:
     """The daemon's configuration for the demo: the sim's devices, the services it uses.
 
     The daemon binds ``egm_port`` for the robot's EGM stream, from the sim on loopback; the
-    tracker gives the pose. The filter is the default (the paper's settings).
+    tracker gives the pose. The filter is the default (the paper's settings). With
+    ``ros2_domain``, the wrenches also go to ROS 2 on that domain (node ``/demo/ftbridge``).
     """
     return Config(
         cell=CellConfig(CELL),
@@ -222,6 +230,7 @@ def demo_config(
         robot=RobotSection(host=LOOPBACK, port=egm_port, controller_host=LOOPBACK),
         record=RecordSection(dir=str(record_dir)),
         services=ServicesSection(allow_calibration_set=True),
+        ros2=Ros2Section() if ros2_domain is None else Ros2Section(True, ros2_domain),
     )
 
 

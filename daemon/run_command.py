@@ -15,16 +15,18 @@ import sys
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
 from ftbridge.daemon.calibration_watch import CalibrationWatch
 from ftbridge.daemon.config import Config
 from ftbridge.daemon.history import SampleHistory
+from ftbridge.daemon.output_fanout import FanOut
 from ftbridge.daemon.outputs import ZenohOutputs
-from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
+from ftbridge.daemon.pipeline import OutputSink, Pipeline, PipelineSettings
 from ftbridge.daemon.realtime import enter_fifo
 from ftbridge.daemon.recorder import DAEMON_CHANNELS, Recorder, RecorderOptions
+from ftbridge.daemon.ros2.settings import ros2_settings
 from ftbridge.daemon.services import Services
 from ftbridge.daemon.sync import SyncConfig
 from ftbridge.daemon.zenoh_session import listen_locators, open_session
@@ -34,6 +36,12 @@ from ftbridge.drivers.egm import EgmConfig, EgmDriver
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.drivers.netft_can import CanBusConfig, NetFtCanConfig, NetFtCanDriver
+from ftbridge.errors import ConfigError
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from ftbridge.daemon.ros2.publisher import Ros2Outputs
 
 
 def _can_kwargs(config: Config) -> dict[str, Any]:
@@ -162,6 +170,43 @@ def identify_history(config: Config, settings: PipelineSettings) -> SampleHistor
     return SampleHistory(services.identify_history_s, settings.kalman.rate_hz)
 
 
+@contextlib.contextmanager
+def _ros2_outputs(
+    session: zenoh.Session, config: Config, log: TextIO
+) -> Iterator[Ros2Outputs | None]:
+    """The ROS 2 node of ``[ros2]`` on ``session``, or None when it is off; at the end, what
+    a matched subscriber did not get is reported."""
+    settings = ros2_settings(config)
+    if settings is None:
+        yield None
+        return
+    try:  # rosbags is the optional [ros2] extra: imported only when the output is on
+        from ftbridge.daemon.ros2.publisher import Ros2Outputs
+    except ImportError as err:
+        raise ConfigError(
+            f"[ros2] enabled needs rosbags (pip install ftbridge[ros2]): {err}"
+        ) from err
+    ros2 = Ros2Outputs(session, settings)
+    print(
+        f"ftbridge run: ROS 2 node {ros2.node.namespace.rstrip('/')}/{ros2.node.name} "
+        f"on domain {settings.domain_id} (rmw_zenoh)",
+        file=log,
+        flush=True,
+    )
+    try:
+        yield ros2
+    finally:
+        ros2.close()
+        c = ros2.counters
+        if c.withheld_flagged or c.unencodable or c.publish_errors:
+            print(
+                f"ftbridge run: ROS 2: {c.withheld_flagged} flagged samples withheld, "
+                f"{c.unencodable} without a ROS 2 time, {c.publish_errors} failed puts",
+                file=log,
+                flush=True,
+            )
+
+
 def _pulled_with(driver: DriverBase[Any, Any] | None, ft: DriverBase[Any, Any]) -> bool:
     """Whether the pipeline thread reads ``driver`` beside the F/T stream (both pollable)."""
     return driver is not None and driver.pollable and ft.pollable
@@ -217,6 +262,7 @@ def run_daemon(
         outputs = ZenohOutputs(session, config.cell.name, config.output.encoding)
         try:
             with (
+                _ros2_outputs(session, config, log) as ros2,
                 _recording(config) as recorder,
                 # The pipeline thread reads the F/T stream itself, and the pose streams
                 # too when it can wait for all of them at once (daemon/input_wait.py): no
@@ -226,12 +272,13 @@ def run_daemon(
                 _started(ft, receive_thread=False),
             ):
                 settings = pipeline_settings(config)
+                sink: OutputSink = outputs if ros2 is None else FanOut([outputs, ros2])
                 pipeline = Pipeline(
                     ft=ft,
                     tracker=tracker,
                     robot=robot,
                     calibration=calibration,
-                    sink=outputs,
+                    sink=sink,
                     recorder=recorder,
                     settings=settings,
                     on_turn=on_turn,

@@ -1,0 +1,139 @@
+"""A ROS 2 node on the daemon's zenoh session: WrenchStamped publishers for rmw_zenoh hosts.
+
+:class:`Ros2Outputs` is an :class:`~ftbridge.daemon.pipeline.OutputSink` for the three wrench
+topics. At start it declares the node's liveliness token and, per topic, a zenoh publisher on
+the rmw_zenoh data key and the publisher's token, so ``ros2 topic list`` on a ROS 2 host of
+the same zenoh network lists the topics whether anyone subscribes or not. A sample is encoded
+only while a subscriber matches the key (zenoh's matching listener, as in
+:mod:`ftbridge.daemon.outputs`): nobody listening costs nothing.
+
+WrenchStamped has no place for the daemon's flags, so a flagged sample would reach ROS as
+a plain number: it is withheld and counted unless ``publish_flagged`` says otherwise.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from ftbridge.daemon.messages import Message, WrenchSample
+from ftbridge.daemon.ros2.attachment import encode_attachment
+from ftbridge.daemon.ros2.graph import Node, entity_gid, fully_qualified, topic_key
+from ftbridge.daemon.ros2.settings import SENSOR_FRAME, Ros2Settings
+from ftbridge.daemon.ros2.wrench_cdr import WRENCH_STAMPED, WrenchStampedCdr
+from ftbridge.daemon.topics import (
+    TOPIC_WRENCH_COMPENSATED,
+    TOPIC_WRENCH_FILTERED,
+    TOPIC_WRENCH_RAW,
+)
+
+#: The daemon's topics published to ROS 2, under the node's namespace with the same names.
+ROS2_TOPICS = (TOPIC_WRENCH_RAW, TOPIC_WRENCH_FILTERED, TOPIC_WRENCH_COMPENSATED)
+
+
+@dataclass
+class Ros2Counters:
+    """What did not reach ROS 2 although a subscriber matched, per reason."""
+
+    withheld_flagged: int = 0
+    unencodable: int = 0
+    publish_errors: int = 0
+
+
+class Ros2Outputs:
+    """The node, its publishers and their liveliness tokens on an open zenoh session.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        The daemon's session (not closed here).
+    settings : Ros2Settings
+    """
+
+    def __init__(self, session: zenoh.Session, settings: Ros2Settings) -> None:
+        self._settings = settings
+        self._cdr = WrenchStampedCdr()
+        self.counters = Ros2Counters()
+        liveliness = session.liveliness()
+        self.node = Node(
+            settings.domain_id, str(session.info.zid()), settings.node, settings.namespace
+        )
+        self._tokens: list[Any] = [liveliness.declare_token(self.node.token())]
+        self._publications: dict[str, _Publication] = {}
+        for entity_id, topic in enumerate(ROS2_TOPICS, start=self.node.node_id + 1):
+            name = fully_qualified(settings.namespace, topic)
+            token = self.node.publisher_token(
+                entity_id, name, WRENCH_STAMPED, self._cdr.type_hash, settings.qos
+            )
+            publisher = session.declare_publisher(
+                topic_key(settings.domain_id, name, WRENCH_STAMPED, self._cdr.type_hash),
+                # Not express, dropped under congestion: as the daemon's own wrench keys
+                # (ftbridge.daemon.zenoh_session).
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+            self._publications[topic] = _Publication(publisher, entity_gid(token))
+            self._tokens.append(liveliness.declare_token(token))
+
+    @property
+    def type_hash(self) -> str:
+        """The RIHS01 hash of WrenchStamped in the keys and tokens."""
+        return self._cdr.type_hash
+
+    def wants(self, topic: str) -> bool:
+        """Whether a ROS 2 subscriber matches ``topic``'s key now."""
+        publication = self._publications.get(topic)
+        return publication is not None and publication.matching
+
+    def publish(self, topic: str, sample: Message) -> None:
+        """Put ``sample`` as WrenchStamped on ``topic``'s key if a subscriber matches."""
+        publication = self._publications.get(topic)
+        if publication is None or not publication.matching:
+            return
+        assert isinstance(sample, WrenchSample)  # ROS2_TOPICS carry wrenches only
+        if sample.flags and not self._settings.publish_flagged:
+            self.counters.withheld_flagged += 1
+            return
+        frame = sample.frame
+        try:
+            payload = self._cdr.encode(
+                sample, self._settings.frame_id if frame == SENSOR_FRAME else frame
+            )
+        except ValueError:  # a UTC time ROS 2 cannot hold
+            self.counters.unencodable += 1
+            return
+        publication.sequence += 1
+        attachment = encode_attachment(publication.sequence, time.time_ns(), publication.gid)
+        try:
+            publication.publisher.put(payload, attachment=attachment)
+        except Exception:  # a closed session during shutdown: count, never crash the pipeline
+            self.counters.publish_errors += 1
+
+    def close(self) -> None:
+        """Undeclare the publishers and the tokens (the session stays open)."""
+        for publication in self._publications.values():
+            publication.close()
+        for token in self._tokens:
+            token.undeclare()
+        self._publications.clear()
+        self._tokens.clear()
+
+
+class _Publication:
+    """A publisher, its GID and sequence number, and whether a subscriber matches it."""
+
+    def __init__(self, publisher: Any, gid: bytes) -> None:
+        self.publisher = publisher
+        self.gid = gid
+        self.sequence = 0
+        self._listener = publisher.declare_matching_listener(self._on_matching)
+        self.matching: bool = publisher.matching_status.matching
+
+    def _on_matching(self, status: Any) -> None:
+        self.matching = bool(status.matching)
+
+    def close(self) -> None:
+        self._listener.undeclare()
+        self.publisher.undeclare()

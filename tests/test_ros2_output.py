@@ -1,0 +1,319 @@
+"""The ROS 2 output as a ROS 2 host running rmw_zenoh would see it, judged by independent
+means: the key expressions, liveliness tokens and attachment layout of rmw_zenoh's design
+document (ros2/rmw_zenoh, docs/design.md, the Jazzy 0.2.4+/Rolling 0.6+ format) written out
+here by hand, the WrenchStamped type hash as ROS's own code generator printed it, and the
+payload decoded by mcap_ros2 (Foxglove's CDR decoder, not rosbags that encoded it) from the
+message definition text.
+
+Real zenoh sessions on loopback: the daemon's side opened as the daemon opens its own, a
+"ROS host" session connected to it with explicit endpoints.
+"""
+
+from __future__ import annotations
+
+import struct
+import threading
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import pytest
+from mcap.records import Schema
+from mcap_ros2.decoder import DecoderFactory
+
+from ftbridge.daemon.config import parse_config
+from ftbridge.daemon.messages import Flag, Message, PoseSource, WrenchSample
+from ftbridge.daemon.output_fanout import FanOut
+from ftbridge.daemon.ros2.publisher import Ros2Outputs
+from ftbridge.daemon.ros2.settings import Ros2Settings, ros2_settings
+from ftbridge.daemon.ros2.wrench_cdr import WrenchStampedCdr
+from ftbridge.daemon.zenoh_session import listen_locators, open_session
+from ftbridge.errors import ConfigError
+
+#: geometry_msgs/msg/WrenchStamped's RIHS01 hash as rosidl_generator_c wrote it into
+#: geometry_msgs' generated wrench_stamped__description.c (ROS 2 Kilted; the definition and
+#: so the hash are the same in Jazzy and Rolling).
+ROS_WRENCH_STAMPED_HASH = "RIHS01_8dc3deaf06b2ab281f9f9a742a8961c328ca7cec16e3fd6586d3a5c83fa78f77"
+DDS_TYPE = "geometry_msgs::msg::dds_::WrenchStamped_"
+
+#: The message definitions of ROS 2's .msg files (comments left out), concatenated the way
+#: MCAP's ros2msg schemas are.
+WRENCH_STAMPED_DEFINITION = """std_msgs/Header header
+geometry_msgs/Wrench wrench
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+================================================================================
+MSG: geometry_msgs/Wrench
+Vector3 force
+Vector3 torque
+================================================================================
+MSG: geometry_msgs/Vector3
+float64 x
+float64 y
+float64 z
+"""
+
+SETTINGS = Ros2Settings(domain_id=7, node="bridge", namespace="/cell1", frame_id="ft_link")
+
+
+def data_key(topic: str) -> str:
+    """rmw_zenoh's ``<domain>/<fully qualified name>/<type name>/<type hash>`` for SETTINGS."""
+    return f"7/cell1/{topic}/{DDS_TYPE}/{ROS_WRENCH_STAMPED_HASH}"
+
+
+def decoder() -> Callable[[bytes], Any]:
+    schema = Schema(
+        id=1,
+        name="geometry_msgs/msg/WrenchStamped",
+        encoding="ros2msg",
+        data=WRENCH_STAMPED_DEFINITION.encode(),
+    )
+    decode = DecoderFactory().decoder_for("cdr", schema)
+    assert decode is not None
+    return decode
+
+
+def parse_attachment(raw: bytes) -> tuple[int, int, bytes]:
+    """The design document's layout: int64 sequence number, int64 ns since the epoch (both
+    little-endian), one byte of GID length, the GID."""
+    assert len(raw) == 8 + 8 + 1 + 16
+    sequence, stamp = struct.unpack_from("<qq", raw)
+    assert raw[16] == 16
+    return sequence, stamp, raw[17:]
+
+
+def wrench(
+    seq: int, *, utc_ns: int = 1_766_000_000_123_456_789, flags: frozenset[Flag] = frozenset()
+) -> WrenchSample:
+    return WrenchSample(
+        seq,
+        10 + seq,
+        utc_ns + seq,
+        "sensor",
+        (1.0 + seq, -2.0, 3.5),
+        (0.1, -0.2, 0.3 * seq),
+        PoseSource.TRACKER,
+        flags,
+    )
+
+
+def wait_until(condition: Callable[[], bool], timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+@pytest.fixture
+def sessions() -> Iterator[tuple[Any, Any]]:
+    """The daemon's session (listening on a free loopback port) and a ROS host's."""
+    daemon = open_session({}, "tcp/127.0.0.1:0")
+    endpoint = listen_locators(daemon)[0]
+    host = open_session({"connect": {"endpoints": [endpoint]}, "listen": {"endpoints": []}})
+    yield daemon, host
+    host.close()  # type: ignore[no-untyped-call]
+    daemon.close()  # type: ignore[no-untyped-call]
+
+
+class Received:
+    """Samples a subscriber got: (payload, attachment) pairs."""
+
+    def __init__(self) -> None:
+        self.samples: list[tuple[bytes, bytes]] = []
+        self._lock = threading.Lock()
+
+    def __call__(self, sample: Any) -> None:
+        attachment = sample.attachment.to_bytes() if sample.attachment is not None else b""
+        with self._lock:
+            self.samples.append((sample.payload.to_bytes(), attachment))
+
+    def count(self) -> int:
+        with self._lock:
+            return len(self.samples)
+
+
+def test_the_type_hash_is_the_one_ros_generates() -> None:
+    assert WrenchStampedCdr().type_hash == ROS_WRENCH_STAMPED_HASH
+
+
+def test_samples_on_the_rmw_zenoh_key_decode_as_wrench_stamped(
+    sessions: tuple[Any, Any],
+) -> None:
+    daemon, host = sessions
+    outputs = Ros2Outputs(daemon, SETTINGS)
+    received = Received()
+    try:
+        outputs.publish("wrench/raw", wrench(0))  # nobody subscribes: not encoded, not put
+        subscriber = host.declare_subscriber(data_key("wrench/raw"), received)
+        assert wait_until(lambda: outputs.wants("wrench/raw"))
+        assert not outputs.wants("wrench/filtered")
+        before_ns = time.time_ns()
+        for seq in range(1, 4):
+            outputs.publish("wrench/raw", wrench(seq))
+        outputs.publish("wrench/filtered", wrench(9))  # no subscriber on this one
+        assert wait_until(lambda: received.count() == 3)
+        after_ns = time.time_ns()
+        subscriber.undeclare()
+    finally:
+        outputs.close()
+    decode = decoder()
+    gids = set()
+    for index, (payload, attachment) in enumerate(received.samples):
+        seq = index + 1
+        sample = wrench(seq)
+        message = decode(payload)
+        assert payload[:4] == b"\x00\x01\x00\x00"  # CDR, little-endian
+        assert message.header.frame_id == "ft_link"
+        assert message.header.stamp.sec * 1_000_000_000 + message.header.stamp.nanosec == (
+            sample.utc_ns
+        )
+        w = message.wrench
+        assert (w.force.x, w.force.y, w.force.z) == sample.force
+        assert (w.torque.x, w.torque.y, w.torque.z) == sample.torque
+        sequence, stamp_ns, gid = parse_attachment(attachment)
+        # The first sample a subscriber saw is the publisher's first: the one put while
+        # nobody listened was never counted.
+        assert sequence == seq
+        assert before_ns <= stamp_ns <= after_ns
+        gids.add(gid)
+    assert len(gids) == 1
+    assert outputs.counters.publish_errors == 0
+
+
+def test_liveliness_tokens_announce_the_node_and_its_publishers(
+    sessions: tuple[Any, Any],
+) -> None:
+    daemon, host = sessions
+    outputs = Ros2Outputs(daemon, SETTINGS)
+    try:
+        tokens = [str(r.ok.key_expr) for r in host.liveliness().get("@ros2_lv/7/**", timeout=5)]
+    finally:
+        outputs.close()
+    zid = str(daemon.info.zid())
+    nodes = [t.split("/") for t in tokens if t.split("/")[5] == "NN"]
+    # @ros2_lv/<domain>/<zid>/<node_id>/<node_id>/NN/<enclave>/<namespace>/<node>
+    assert nodes == [["@ros2_lv", "7", zid, "0", "0", "NN", "%", "%cell1", "bridge"]]
+    publishers = sorted(t.split("/") for t in tokens if t.split("/")[5] == "MP")
+    assert len(publishers) == 3
+    topics = []
+    for parts in publishers:
+        # .../<node_id>/<entity_id>/MP/<enclave>/<namespace>/<node>/<topic>/<type>/<hash>/<qos>
+        assert len(parts) == 13
+        assert parts[:4] == ["@ros2_lv", "7", zid, "0"]
+        assert parts[6:9] == ["%", "%cell1", "bridge"]
+        assert parts[10:12] == [DDS_TYPE, ROS_WRENCH_STAMPED_HASH]
+        # reliability:durability:history,depth:deadline:lifespan:liveliness, empty = the
+        # rmw_zenoh default: best effort (2), volatile, keep last 5 -- the sensor-data profile
+        reliability, durability, history, deadline, lifespan, liveliness = parts[12].split(":")
+        assert (reliability, durability, history) == ("2", "", ",5")
+        assert (deadline, lifespan, liveliness) == (",", ",", ",,")
+        topics.append(parts[9].replace("%", "/"))
+    assert sorted(topics) == [
+        "/cell1/wrench/compensated",
+        "/cell1/wrench/filtered",
+        "/cell1/wrench/raw",
+    ]
+    entity_ids = [parts[4] for parts in publishers]
+    assert len(set(entity_ids)) == 3
+    assert "0" not in entity_ids  # the node's
+    # Gone with the outputs: a ROS host's graph forgets the node.
+    assert wait_until(lambda: not list(host.liveliness().get("@ros2_lv/7/**", timeout=1)))
+
+
+def test_flagged_samples_are_withheld_and_counted(sessions: tuple[Any, Any]) -> None:
+    daemon, host = sessions
+    outputs = Ros2Outputs(daemon, SETTINGS)
+    received = Received()
+    try:
+        subscriber = host.declare_subscriber(data_key("wrench/compensated"), received)
+        assert wait_until(lambda: outputs.wants("wrench/compensated"))
+        outputs.publish("wrench/compensated", wrench(1, flags=frozenset({Flag.POSE_STALE})))
+        after_2038 = 2**31 * 1_000_000_000
+        outputs.publish("wrench/compensated", wrench(2, utc_ns=after_2038))  # no ROS Time
+        outputs.publish("wrench/compensated", wrench(3))
+        assert wait_until(lambda: received.count() == 1)
+        subscriber.undeclare()
+    finally:
+        outputs.close()
+    assert outputs.counters.withheld_flagged == 1
+    assert outputs.counters.unencodable == 1
+    ((payload, attachment),) = received.samples
+    assert decoder()(payload).wrench.force.x == wrench(3).force[0]
+    assert parse_attachment(attachment)[0] == 1  # the withheld ones took no sequence number
+
+
+def test_flagged_samples_go_out_when_configured(sessions: tuple[Any, Any]) -> None:
+    daemon, host = sessions
+    settings = Ros2Settings(7, "bridge", "/cell1", "ft_link", publish_flagged=True)
+    outputs = Ros2Outputs(daemon, settings)
+    received = Received()
+    try:
+        subscriber = host.declare_subscriber(data_key("wrench/filtered"), received)
+        assert wait_until(lambda: outputs.wants("wrench/filtered"))
+        outputs.publish("wrench/filtered", wrench(1, flags=frozenset({Flag.UNCALIBRATED})))
+        assert wait_until(lambda: received.count() == 1)
+        subscriber.undeclare()
+    finally:
+        outputs.close()
+    assert outputs.counters.withheld_flagged == 0
+
+
+class ListSink:
+    """A sink that keeps what it is given, wanting only ``wanted``."""
+
+    def __init__(self, wanted: set[str]) -> None:
+        self.wanted = wanted
+        self.published: list[tuple[str, Message]] = []
+
+    def publish(self, topic: str, sample: Message) -> None:
+        self.published.append((topic, sample))
+
+    def wants(self, topic: str) -> bool:
+        return topic in self.wanted
+
+
+def test_the_fan_out_wants_what_any_sink_wants_and_hands_on_to_all() -> None:
+    a, b = ListSink({"wrench/raw"}), ListSink({"wrench/filtered"})
+    sink = FanOut([a, b])
+    assert sink.wants("wrench/raw")
+    assert sink.wants("wrench/filtered")
+    assert not sink.wants("wrench/compensated")
+    sample = wrench(1)
+    sink.publish("wrench/raw", sample)
+    assert a.published == b.published == [("wrench/raw", sample)]
+
+
+def test_ros2_configuration_defaults_to_the_cell_namespace() -> None:
+    config = parse_config('[cell]\nname = "press_3"\n[ros2]\nenabled = true\ndomain_id = 4\n')
+    settings = ros2_settings(config)
+    assert settings == Ros2Settings(4, "ftbridge", "/press_3", "ft_sensor")
+    assert ros2_settings(parse_config("")) is None  # off by default
+
+
+@pytest.mark.parametrize(
+    ("table", "message"),
+    [
+        ("domain_id = 233", "ros2: domain_id must be 0 to 232"),
+        ('node = "2fast"', "ros2: node must be a ROS 2 name"),
+        ('namespace = "cell1"', "ros2: namespace must start with '/'"),
+        ('namespace = "/a//b"', "ros2: each part of the namespace must be a ROS 2 name"),
+        ('frame_id = ""', "ros2: frame_id must not be empty"),
+    ],
+)
+def test_bad_ros2_keys_are_refused_by_name(table: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        parse_config(f"[ros2]\nenabled = true\n{table}\n")
+
+
+def test_a_cell_name_that_is_no_ros_name_needs_a_namespace() -> None:
+    config = parse_config('[cell]\nname = "cell-1"\n[ros2]\nenabled = true\n')
+    with pytest.raises(ConfigError, match=r"ros2\.namespace: the cell's name 'cell-1'"):
+        ros2_settings(config)
