@@ -27,4 +27,8 @@ class FanOut:
 
     def wants(self, topic: str) -> bool:
         """Whether any sink would put a sample on ``topic`` now."""
-        return any(sink.wants(topic) for sink in self._sinks)
+        # A loop, not any() over a generator: asked three times per F/T sample.
+        for sink in self._sinks:
+            if sink.wants(topic):
+                return True
+        return False

@@ -11,15 +11,21 @@ Real zenoh sessions on loopback: the daemon's side opened as the daemon opens it
 
 from __future__ import annotations
 
+import json
+import re
+import signal
 import struct
+import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
 from mcap.records import Schema
 from mcap_ros2.decoder import DecoderFactory
+from sim_process import FTBRIDGE, SimLauncher, daemon_config
 
 from ftbridge.daemon.config import parse_config
 from ftbridge.daemon.messages import Flag, Message, PoseSource, WrenchSample
@@ -317,3 +323,91 @@ def test_a_cell_name_that_is_no_ros_name_needs_a_namespace() -> None:
     config = parse_config('[cell]\nname = "cell-1"\n[ros2]\nenabled = true\n')
     with pytest.raises(ConfigError, match=r"ros2\.namespace: the cell's name 'cell-1'"):
         ros2_settings(config)
+
+
+@pytest.mark.multiprocess
+@pytest.mark.flaky(reruns=2, reruns_delay=2)
+def test_the_daemon_publishes_what_its_own_keys_carry(tmp_path: Path) -> None:
+    """``ftbridge run`` with ``[ros2]`` on the sim: the ROS 2 samples of wrench/raw are the
+    daemon's own ``ftbridge/<cell>/wrench/raw`` samples (matched by time stamp)."""
+    launcher = SimLauncher()
+    try:
+        sim = launcher.start("--start-at", "96")
+        extra = "[ros2]\nenabled = true\ndomain_id = 3\n"
+        config = daemon_config(tmp_path, sim, cell="rosy", extra=extra)
+        daemon = subprocess.Popen(
+            [FTBRIDGE, "run", "--config", str(config), "--listen", "tcp/127.0.0.1:0"],
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            assert daemon.stderr is not None
+            log = []
+            for line in daemon.stderr:
+                log.append(line)
+                found = re.search(r"on (tcp/127\.0\.0\.1:\d+)", line)
+                if found:
+                    break
+            else:
+                raise AssertionError(f"ftbridge run did not start: {log}")
+            assert any("ROS 2 node /rosy/ftbridge on domain 3" in line for line in log)
+            ros, native = _listen(found.group(1), "3/rosy/wrench/raw")
+        finally:
+            daemon.send_signal(signal.SIGTERM)
+            _, err = daemon.communicate(timeout=30)
+        assert daemon.returncode == 0, err
+    finally:
+        launcher.close()
+    decode = decoder()
+    by_stamp = {doc["utc_ns"]: doc for doc in native}
+    matched = 0
+    sequences = []
+    for payload, attachment in ros:
+        message = decode(payload)
+        assert message.header.frame_id == "ft_sensor"
+        stamp = message.header.stamp.sec * 1_000_000_000 + message.header.stamp.nanosec
+        sequences.append(parse_attachment(attachment)[0])
+        doc = by_stamp.get(stamp)
+        if doc is None:  # put while the other subscriber was not declared yet
+            continue
+        matched += 1
+        assert not doc["flags"]  # flagged samples are withheld
+        force = message.wrench.force
+        assert [force.x, force.y, force.z] == doc["force"]
+        torque = message.wrench.torque
+        assert [torque.x, torque.y, torque.z] == doc["torque"]
+    assert matched >= 100
+    assert sequences == sorted(sequences)
+    assert len(set(sequences)) == len(sequences)
+
+
+def _listen(endpoint: str, ros_key_prefix: str) -> tuple[list[tuple[bytes, bytes]], list[Any]]:
+    """Subscribe to the ROS 2 key and the daemon's own wrench/raw until 300 of each came."""
+    host = open_session({"connect": {"endpoints": [endpoint]}, "listen": {"endpoints": []}})
+    ros = Received()
+    native: list[Any] = []
+    lock = threading.Lock()
+
+    def on_native(sample: Any) -> None:
+        with lock:
+            native.append(json.loads(sample.payload.to_bytes()))
+
+    try:
+        tokens = [str(r.ok.key_expr) for r in host.liveliness().get("@ros2_lv/3/**", timeout=5)]
+        assert len([t for t in tokens if "/MP/" in t]) == 3
+        subscribers = [
+            host.declare_subscriber("ftbridge/rosy/wrench/raw", on_native),
+            host.declare_subscriber(f"{ros_key_prefix}/{DDS_TYPE}/{ROS_WRENCH_STAMPED_HASH}", ros),
+        ]
+
+        def enough() -> bool:
+            with lock:
+                return ros.count() >= 300 and len(native) >= 300
+
+        assert wait_until(enough, timeout_s=60)
+        for subscriber in subscribers:
+            subscriber.undeclare()
+    finally:
+        host.close()  # type: ignore[no-untyped-call]
+    with lock:
+        return list(ros.samples), list(native)
