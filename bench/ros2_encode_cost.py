@@ -102,7 +102,7 @@ def measure(n: int, repeats: int) -> dict[str, Any]:
         results["publish_matched_us"] = (
             median_cpu_ns(batch, lambda s: ros2.publish("wrench/raw", s), repeats) / 1e3
         )
-        subscriber.undeclare()
+        subscriber.undeclare()  # type: ignore[no-untyped-call]
     finally:
         ros2.close()
         outputs.close()

@@ -27,8 +27,9 @@ class FanOut:
 
     def wants(self, topic: str) -> bool:
         """Whether any sink would put a sample on ``topic`` now."""
-        # A loop, not any() over a generator: asked three times per F/T sample.
-        for sink in self._sinks:
+        # A loop, not any() over a generator (ruff's SIM110): asked three times per F/T
+        # sample, and the generator costs about 0.7 us more each time (timeit, two sinks).
+        for sink in self._sinks:  # noqa: SIM110
             if sink.wants(topic):
                 return True
         return False

@@ -27,7 +27,8 @@ from mcap.records import Schema
 from mcap_ros2.decoder import DecoderFactory
 from sim_process import FTBRIDGE, SimLauncher, daemon_config
 
-from ftbridge.daemon.config import parse_config
+from ftbridge.daemon.config import NetFtSection, TrackerSection, parse_config
+from ftbridge.daemon.demo_plan import DemoOptions, config_toml, demo_config
 from ftbridge.daemon.messages import Flag, Message, PoseSource, WrenchSample
 from ftbridge.daemon.output_fanout import FanOut
 from ftbridge.daemon.ros2.publisher import Ros2Outputs
@@ -319,6 +320,27 @@ def test_bad_ros2_keys_are_refused_by_name(table: str, message: str) -> None:
         parse_config(f"[ros2]\nenabled = true\n{table}\n")
 
 
+def test_the_demo_with_a_ros2_domain_writes_a_configuration_that_enables_it(
+    tmp_path: Path,
+) -> None:
+    def config(ros2_domain: int | None) -> Any:
+        return demo_config(
+            netft=NetFtSection(host="127.0.0.1"),
+            tracker=TrackerSection(host="127.0.0.1"),
+            state_dir=tmp_path,
+            record_dir=tmp_path,
+            encoding="protobuf",
+            egm_port=0,
+            ros2_domain=ros2_domain,
+        )
+
+    written = parse_config(config_toml(config(0)))
+    assert ros2_settings(written) == Ros2Settings(0, "ftbridge", "/demo", "ft_sensor")
+    assert ros2_settings(parse_config(config_toml(config(None)))) is None
+    with pytest.raises(ConfigError, match="--ros2-domain"):
+        DemoOptions(ros2_domain=233)
+
+
 def test_a_cell_name_that_is_no_ros_name_needs_a_namespace() -> None:
     config = parse_config('[cell]\nname = "cell-1"\n[ros2]\nenabled = true\n')
     with pytest.raises(ConfigError, match=r"ros2\.namespace: the cell's name 'cell-1'"):
@@ -393,7 +415,8 @@ def _listen(endpoint: str, ros_key_prefix: str) -> tuple[list[tuple[bytes, bytes
             native.append(json.loads(sample.payload.to_bytes()))
 
     try:
-        tokens = [str(r.ok.key_expr) for r in host.liveliness().get("@ros2_lv/3/**", timeout=5)]
+        replies = list(host.liveliness().get("@ros2_lv/3/**", timeout=5))
+        tokens = [str(r.ok.key_expr) for r in replies if r.ok is not None]
         assert len([t for t in tokens if "/MP/" in t]) == 3
         subscribers = [
             host.declare_subscriber("ftbridge/rosy/wrench/raw", on_native),
@@ -406,7 +429,7 @@ def _listen(endpoint: str, ros_key_prefix: str) -> tuple[list[tuple[bytes, bytes
 
         assert wait_until(enough, timeout_s=60)
         for subscriber in subscribers:
-            subscriber.undeclare()
+            subscriber.undeclare()  # type: ignore[no-untyped-call]
     finally:
         host.close()  # type: ignore[no-untyped-call]
     with lock:
