@@ -301,6 +301,9 @@ class Ros2Section:
     frame_id: str = "ft_sensor"
     #: Publish flagged samples too (WrenchStamped cannot carry the flags).
     publish_flagged: bool = False
+    #: Serve ``<namespace>/tare`` (std_srvs/srv/Trigger): srv/tare for ROS 2 clients, still
+    #: refused unless ``[services] allow_tare``; access control must name its key too.
+    tare_service: bool = False
 
     def __post_init__(self) -> None:
         if not 0 <= self.domain_id <= 232:

@@ -22,13 +22,14 @@ from ftbridge.daemon.calibration_watch import CalibrationWatch
 from ftbridge.daemon.config import Config
 from ftbridge.daemon.history import SampleHistory
 from ftbridge.daemon.output_fanout import FanOut
-from ftbridge.daemon.outputs import ZenohOutputs
+from ftbridge.daemon.outputs import ServiceHandler, ZenohOutputs
 from ftbridge.daemon.pipeline import OutputSink, Pipeline, PipelineSettings
 from ftbridge.daemon.realtime import enter_fifo
 from ftbridge.daemon.recorder import DAEMON_CHANNELS, Recorder, RecorderOptions
 from ftbridge.daemon.ros2.settings import ros2_settings
 from ftbridge.daemon.services import Services
 from ftbridge.daemon.sync import SyncConfig
+from ftbridge.daemon.topics import SERVICE_TARE
 from ftbridge.daemon.zenoh_session import listen_locators, open_session
 from ftbridge.drivers.base import DriverBase
 from ftbridge.drivers.canopen_ft import CanOpenFtConfig, CanOpenFtDriver
@@ -36,7 +37,7 @@ from ftbridge.drivers.egm import EgmConfig, EgmDriver
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.drivers.netft_can import CanBusConfig, NetFtCanConfig, NetFtCanDriver
-from ftbridge.errors import ConfigError
+from ftbridge.errors import ConfigError, FtBridgeError
 
 if TYPE_CHECKING:
     import zenoh
@@ -207,6 +208,21 @@ def _ros2_outputs(
             )
 
 
+def _as_trigger(service: ServiceHandler) -> Callable[[], tuple[bool, str]]:
+    """A zenoh service that stores a calibration as a ROS 2 Trigger: success and the stored
+    calibration, or failure and why it was refused."""
+
+    def trigger() -> tuple[bool, str]:
+        try:
+            reply = service(b"", "")
+        except (FtBridgeError, ValueError) as err:
+            return False, str(err)
+        stored = reply["calibration"]
+        return True, f"calibration {stored['id']} (version {stored['version']}) in use"
+
+    return trigger
+
+
 def _pulled_with(driver: DriverBase[Any, Any] | None, ft: DriverBase[Any, Any]) -> bool:
     """Whether the pipeline thread reads ``driver`` beside the F/T stream (both pollable)."""
     return driver is not None and driver.pollable and ft.pollable
@@ -284,7 +300,10 @@ def run_daemon(
                     on_turn=on_turn,
                     history=identify_history(config, settings),
                 )
-                Services(pipeline, store, config.services).register(outputs)
+                services = Services(pipeline, store, config.services)
+                services.register(outputs)
+                if ros2 is not None and config.ros2.tare_service:
+                    ros2.serve_trigger(SERVICE_TARE, _as_trigger(services.tare))
                 # Everything allocated so far (modules, drivers, sessions) lives as long as
                 # the daemon: keep it out of the collector's scans, so a full collection
                 # walks only what the running pipeline allocates (README: Performance).

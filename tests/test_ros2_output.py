@@ -33,6 +33,7 @@ from ftbridge.daemon.messages import Flag, Message, PoseSource, WrenchSample
 from ftbridge.daemon.output_fanout import FanOut
 from ftbridge.daemon.ros2.publisher import Ros2Outputs
 from ftbridge.daemon.ros2.settings import Ros2Settings, ros2_settings
+from ftbridge.daemon.ros2.trigger_cdr import TriggerCdr
 from ftbridge.daemon.ros2.wrench_cdr import WrenchStampedCdr
 from ftbridge.daemon.zenoh_session import listen_locators, open_session
 from ftbridge.errors import ConfigError
@@ -66,6 +67,14 @@ float64 y
 float64 z
 """
 
+#: std_srvs/srv/Trigger's RIHS01 hash as rosidl_generator_c wrote it into std_srvs'
+#: generated trigger__struct.h (``std_srvs__srv__Trigger__TYPE_HASH``).
+ROS_TRIGGER_HASH = "RIHS01_eeff2cd6fa5ad9d27cdf4dec64818317839b62f212a91e6b5304b634b2062c5f"
+#: CDR of an empty request: the encapsulation header, then the one uint8 member ROS gives an
+#: empty message.
+EMPTY_REQUEST = b"\x00\x01\x00\x00\x00"
+TRIGGER_RESPONSE_DEFINITION = "bool success\nstring message\n"
+
 SETTINGS = Ros2Settings(domain_id=7, node="bridge", namespace="/cell1", frame_id="ft_link")
 
 
@@ -74,13 +83,10 @@ def data_key(topic: str) -> str:
     return f"7/cell1/{topic}/{DDS_TYPE}/{ROS_WRENCH_STAMPED_HASH}"
 
 
-def decoder() -> Callable[[bytes], Any]:
-    schema = Schema(
-        id=1,
-        name="geometry_msgs/msg/WrenchStamped",
-        encoding="ros2msg",
-        data=WRENCH_STAMPED_DEFINITION.encode(),
-    )
+def decoder(
+    name: str = "geometry_msgs/msg/WrenchStamped", definition: str = WRENCH_STAMPED_DEFINITION
+) -> Callable[[bytes], Any]:
+    schema = Schema(id=1, name=name, encoding="ros2msg", data=definition.encode())
     decode = DecoderFactory().decoder_for("cdr", schema)
     assert decode is not None
     return decode
@@ -147,8 +153,72 @@ class Received:
             return len(self.samples)
 
 
-def test_the_type_hash_is_the_one_ros_generates() -> None:
+def test_the_type_hashes_are_the_ones_ros_generates() -> None:
     assert WrenchStampedCdr().type_hash == ROS_WRENCH_STAMPED_HASH
+    assert TriggerCdr().type_hash == ROS_TRIGGER_HASH
+
+
+def live_tokens(host: Any, domain: int, until: Callable[[list[str]], bool]) -> list[str]:
+    """The ``@ros2_lv`` tokens of ``domain`` once ``until`` holds for them (a token reaches
+    another session a moment after its declaration)."""
+    tokens: list[str] = []
+
+    def ready() -> bool:
+        replies = host.liveliness().get(f"@ros2_lv/{domain}/**", timeout=5)
+        tokens[:] = [str(r.ok.key_expr) for r in replies if r.ok is not None]
+        return until(tokens)
+
+    assert wait_until(ready)
+    return tokens
+
+
+def call_trigger(host: Any, key: str, attachment: bytes | None) -> tuple[Any, int, int]:
+    """Query a Trigger server as an rmw_zenoh client does; the reply and the time around."""
+    before_ns = time.time_ns()
+    replies = list(host.get(key, payload=EMPTY_REQUEST, attachment=attachment, timeout=5))
+    after_ns = time.time_ns()
+    assert len(replies) == 1
+    return replies[0], before_ns, after_ns
+
+
+def test_a_trigger_service_answers_as_rmw_zenoh_servers_do(sessions: tuple[Any, Any]) -> None:
+    daemon, host = sessions
+    outputs = Ros2Outputs(daemon, SETTINGS)
+    calls: list[int] = []
+
+    def handler() -> tuple[bool, str]:
+        calls.append(1)
+        return True, "tared"
+
+    key = f"7/cell1/tare/std_srvs::srv::dds_::Trigger_/{ROS_TRIGGER_HASH}"
+    client_gid = bytes(range(100, 116))
+    try:
+        server = outputs.serve_trigger("tare", handler)
+        # The token is declared after the queryable, so the queryable is known once it is.
+        tokens = live_tokens(host, 7, lambda found: any("/SS/" in t for t in found))
+        request = struct.pack("<qqB16s", 42, time.time_ns(), 16, client_gid)
+        reply, before_ns, after_ns = call_trigger(host, key, request)
+        refused, _, _ = call_trigger(host, key, None)  # no attachment: not a ROS client
+    finally:
+        outputs.close()
+    (service,) = [t.split("/") for t in tokens if t.split("/")[5] == "SS"]
+    assert service[6:] == [
+        "%", "%cell1", "bridge", "%cell1%tare", "std_srvs::srv::dds_::Trigger_", ROS_TRIGGER_HASH,
+        "::,10:,:,:,,",  # ROS 2's services default: reliable, volatile, keep last 10
+    ]  # fmt: skip
+    publisher_ids = {t.split("/")[4] for t in tokens if t.split("/")[5] == "MP"}
+    assert service[4] not in publisher_ids | {"0"}
+    assert reply.ok is not None
+    response = decoder("std_srvs/srv/Trigger_Response", TRIGGER_RESPONSE_DEFINITION)(
+        reply.ok.payload.to_bytes()
+    )
+    assert (response.success, response.message) == (True, "tared")
+    sequence, stamp_ns, gid = parse_attachment(reply.ok.attachment.to_bytes())
+    assert (sequence, gid) == (42, client_gid)
+    assert before_ns <= stamp_ns <= after_ns
+    assert refused.err is not None
+    assert server.bad_requests == 1
+    assert calls == [1]
 
 
 def test_samples_on_the_rmw_zenoh_key_decode_as_wrench_stamped(
@@ -201,7 +271,7 @@ def test_liveliness_tokens_announce_the_node_and_its_publishers(
     daemon, host = sessions
     outputs = Ros2Outputs(daemon, SETTINGS)
     try:
-        tokens = [str(r.ok.key_expr) for r in host.liveliness().get("@ros2_lv/7/**", timeout=5)]
+        tokens = live_tokens(host, 7, lambda found: len(found) >= 4)
     finally:
         outputs.close()
     zid = str(daemon.info.zid())
@@ -351,11 +421,15 @@ def test_a_cell_name_that_is_no_ros_name_needs_a_namespace() -> None:
 @pytest.mark.flaky(reruns=2, reruns_delay=2)
 def test_the_daemon_publishes_what_its_own_keys_carry(tmp_path: Path) -> None:
     """``ftbridge run`` with ``[ros2]`` on the sim: the ROS 2 samples of wrench/raw are the
-    daemon's own ``ftbridge/<cell>/wrench/raw`` samples (matched by time stamp)."""
+    daemon's own ``ftbridge/<cell>/wrench/raw`` samples (matched by time stamp), and the
+    ROS 2 tare stores the next calibration version."""
     launcher = SimLauncher()
     try:
         sim = launcher.start("--start-at", "96")
-        extra = "[ros2]\nenabled = true\ndomain_id = 3\n"
+        extra = (
+            "[ros2]\nenabled = true\ndomain_id = 3\ntare_service = true\n"
+            "[services]\nallow_tare = true\n"
+        )
         config = daemon_config(tmp_path, sim, cell="rosy", extra=extra)
         daemon = subprocess.Popen(
             [FTBRIDGE, "run", "--config", str(config), "--listen", "tcp/127.0.0.1:0"],
@@ -373,7 +447,7 @@ def test_the_daemon_publishes_what_its_own_keys_carry(tmp_path: Path) -> None:
             else:
                 raise AssertionError(f"ftbridge run did not start: {log}")
             assert any("ROS 2 node /rosy/ftbridge on domain 3" in line for line in log)
-            ros, native = _listen(found.group(1), "3/rosy/wrench/raw")
+            ros, native, tare = _listen(found.group(1))
         finally:
             daemon.send_signal(signal.SIGTERM)
             _, err = daemon.communicate(timeout=30)
@@ -401,10 +475,14 @@ def test_the_daemon_publishes_what_its_own_keys_carry(tmp_path: Path) -> None:
     assert matched >= 100
     assert sequences == sorted(sequences)
     assert len(set(sequences)) == len(sequences)
+    response = decoder("std_srvs/srv/Trigger_Response", TRIGGER_RESPONSE_DEFINITION)(tare)
+    assert response.success, response.message
+    assert "(version 2) in use" in response.message  # the truth was version 1
 
 
-def _listen(endpoint: str, ros_key_prefix: str) -> tuple[list[tuple[bytes, bytes]], list[Any]]:
-    """Subscribe to the ROS 2 key and the daemon's own wrench/raw until 300 of each came."""
+def _listen(endpoint: str) -> tuple[list[tuple[bytes, bytes]], list[Any], bytes]:
+    """Subscribe to the ROS 2 key and the daemon's own wrench/raw until 300 of each came,
+    then call the ROS 2 tare: the samples and the tare's response."""
     host = open_session({"connect": {"endpoints": [endpoint]}, "listen": {"endpoints": []}})
     ros = Received()
     native: list[Any] = []
@@ -415,12 +493,12 @@ def _listen(endpoint: str, ros_key_prefix: str) -> tuple[list[tuple[bytes, bytes
             native.append(json.loads(sample.payload.to_bytes()))
 
     try:
-        replies = list(host.liveliness().get("@ros2_lv/3/**", timeout=5))
-        tokens = [str(r.ok.key_expr) for r in replies if r.ok is not None]
+        tokens = live_tokens(host, 3, lambda found: len(found) >= 5)
         assert len([t for t in tokens if "/MP/" in t]) == 3
+        assert len([t for t in tokens if "/SS/" in t]) == 1
         subscribers = [
             host.declare_subscriber("ftbridge/rosy/wrench/raw", on_native),
-            host.declare_subscriber(f"{ros_key_prefix}/{DDS_TYPE}/{ROS_WRENCH_STAMPED_HASH}", ros),
+            host.declare_subscriber(f"3/rosy/wrench/raw/{DDS_TYPE}/{ROS_WRENCH_STAMPED_HASH}", ros),
         ]
 
         def enough() -> bool:
@@ -430,7 +508,12 @@ def _listen(endpoint: str, ros_key_prefix: str) -> tuple[list[tuple[bytes, bytes
         assert wait_until(enough, timeout_s=60)
         for subscriber in subscribers:
             subscriber.undeclare()  # type: ignore[no-untyped-call]
+        request = struct.pack("<qqB16s", 1, time.time_ns(), 16, bytes(16))
+        key = f"3/rosy/tare/std_srvs::srv::dds_::Trigger_/{ROS_TRIGGER_HASH}"
+        reply, _, _ = call_trigger(host, key, request)
+        assert reply.ok is not None, reply.err.payload.to_bytes()
+        tare = reply.ok.payload.to_bytes()
     finally:
         host.close()  # type: ignore[no-untyped-call]
     with lock:
-        return list(ros.samples), list(native)
+        return list(ros.samples), list(native), tare

@@ -7,10 +7,10 @@ Rolling), as its design document (``docs/design.md``, "Topic and Service name ma
 - data: ``<domain_id>/<fully qualified name without the leading '/'>/<DDS type name>/<type
   hash>``, e.g. ``0/cell1/wrench/raw/geometry_msgs::msg::dds_::WrenchStamped_/RIHS01_...``;
 - node token: ``@ros2_lv/<domain_id>/<zid>/<node_id>/<node_id>/NN/<enclave>/<namespace>/<node>``;
-- publisher token: ``@ros2_lv/<domain_id>/<zid>/<node_id>/<entity_id>/MP/<enclave>/<namespace>/
-  <node>/<topic>/<DDS type name>/<type hash>/<qos>``,
+- publisher (``MP``) and service server (``SS``) token: ``@ros2_lv/<domain_id>/<zid>/<node_id>/
+  <entity_id>/<kind>/<enclave>/<namespace>/<node>/<name>/<DDS type name>/<type hash>/<qos>``,
 
-where enclave, namespace and topic are *mangled* (every ``/`` replaced by ``%``, so the root
+where enclave, namespace and name are *mangled* (every ``/`` replaced by ``%``, so the root
 namespace is ``%``) and ``<qos>`` is rmw_zenoh's compact QoS form (:meth:`Qos.keyexpr`).
 """
 
@@ -27,6 +27,7 @@ ADMIN_SPACE = "@ros2_lv"
 #: rmw_zenoh's entity kinds.
 NODE = "NN"
 PUBLISHER = "MP"
+SERVICE_SERVER = "SS"
 
 #: A ROS 2 name token: a letter or underscore, then letters, digits and underscores.
 _TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
@@ -117,13 +118,13 @@ def mangle(name: str) -> str:
 
 
 def dds_type_name(ros_type: str) -> str:
-    """``pkg/msg/Type`` -> ``pkg::msg::dds_::Type_``, the type's name in DDS and CDR."""
+    """``pkg/msg/Type`` -> ``pkg::msg::dds_::Type_`` (``srv`` alike), the name in DDS and CDR."""
     package, kind, name = ros_type.split("/")
     return f"{package}::{kind}::dds_::{name}_"
 
 
 def topic_key(domain_id: int, topic: str, ros_type: str, type_hash: str) -> str:
-    """The zenoh key expression a fully qualified ``topic`` is published on."""
+    """The zenoh key expression of a fully qualified topic or service name."""
     return f"{domain_id}/{topic.strip('/')}/{dds_type_name(ros_type)}/{type_hash}"
 
 
@@ -163,12 +164,13 @@ class Node:
         """The node's liveliness token (kind ``NN``; its entity id is its node id)."""
         return self._prefix(self.node_id, NODE)
 
-    def publisher_token(
-        self, entity_id: int, topic: str, ros_type: str, type_hash: str, qos: Qos
+    def endpoint_token(
+        self, entity_id: int, kind: str, name: str, ros_type: str, type_hash: str, qos: Qos
     ) -> str:
-        """The liveliness token of this node's publisher on the fully qualified ``topic``."""
+        """The liveliness token of this node's publisher (``kind`` :data:`PUBLISHER`) or
+        service server (:data:`SERVICE_SERVER`) on the fully qualified ``name``."""
         return (
-            f"{self._prefix(entity_id, PUBLISHER)}/{mangle(topic)}/{dds_type_name(ros_type)}/"
+            f"{self._prefix(entity_id, kind)}/{mangle(name)}/{dds_type_name(ros_type)}/"
             f"{type_hash}/{qos.keyexpr()}"
         )
 

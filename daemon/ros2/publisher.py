@@ -1,4 +1,5 @@
-"""A ROS 2 node on the daemon's zenoh session: WrenchStamped publishers for rmw_zenoh hosts.
+"""A ROS 2 node on the daemon's zenoh session: WrenchStamped publishers for rmw_zenoh hosts,
+and the services it is asked to serve (:mod:`ftbridge.daemon.ros2.service`).
 
 :class:`Ros2Outputs` is an :class:`~ftbridge.daemon.pipeline.OutputSink` for the three wrench
 topics. At start it declares the node's liveliness token and, per topic, a zenoh publisher on
@@ -21,7 +22,8 @@ import zenoh
 
 from ftbridge.daemon.messages import Message, WrenchSample
 from ftbridge.daemon.ros2.attachment import encode_attachment
-from ftbridge.daemon.ros2.graph import Node, entity_gid, fully_qualified, topic_key
+from ftbridge.daemon.ros2.graph import PUBLISHER, Node, entity_gid, fully_qualified, topic_key
+from ftbridge.daemon.ros2.service import TriggerHandler, TriggerService
 from ftbridge.daemon.ros2.settings import SENSOR_FRAME, Ros2Settings
 from ftbridge.daemon.ros2.wrench_cdr import WRENCH_STAMPED, WrenchStampedCdr
 from ftbridge.daemon.topics import (
@@ -65,8 +67,8 @@ class Ros2Outputs:
         self._publications: dict[str, _Publication] = {}
         for entity_id, topic in enumerate(ROS2_TOPICS, start=self.node.node_id + 1):
             name = fully_qualified(settings.namespace, topic)
-            token = self.node.publisher_token(
-                entity_id, name, WRENCH_STAMPED, self._cdr.type_hash, settings.qos
+            token = self.node.endpoint_token(
+                entity_id, PUBLISHER, name, WRENCH_STAMPED, self._cdr.type_hash, settings.qos
             )
             publisher = session.declare_publisher(
                 topic_key(settings.domain_id, name, WRENCH_STAMPED, self._cdr.type_hash),
@@ -76,6 +78,9 @@ class Ros2Outputs:
             )
             self._publications[topic] = _Publication(publisher, entity_gid(token))
             self._tokens.append(liveliness.declare_token(token))
+        self._session = session
+        self._next_entity_id = self.node.node_id + len(ROS2_TOPICS) + 1
+        self._services: list[TriggerService] = []
 
     @property
     def type_hash(self) -> str:
@@ -111,8 +116,24 @@ class Ros2Outputs:
         except Exception:  # a closed session during shutdown: count, never crash the pipeline
             self.counters.publish_errors += 1
 
+    def serve_trigger(self, service: str, handler: TriggerHandler) -> TriggerService:
+        """Serve ``std_srvs/srv/Trigger`` on ``service`` (relative to the node's namespace)."""
+        server = TriggerService(
+            self._session,
+            self.node,
+            self._next_entity_id,
+            fully_qualified(self._settings.namespace, service),
+            handler,
+        )
+        self._next_entity_id += 1
+        self._services.append(server)
+        return server
+
     def close(self) -> None:
-        """Undeclare the publishers and the tokens (the session stays open)."""
+        """Undeclare the services, the publishers and the tokens (the session stays open)."""
+        for server in self._services:
+            server.close()
+        self._services.clear()
         for publication in self._publications.values():
             publication.close()
         for token in self._tokens:
