@@ -299,7 +299,7 @@ class Ros2Section:
     namespace: str = ""
     #: ``header.frame_id`` of wrenches in the sensor frame.
     frame_id: str = "ft_sensor"
-    #: Publish flagged samples too (WrenchStamped cannot carry the flags).
+    #: Publish samples flagged as possibly wrong too (WrenchStamped cannot carry flags).
     publish_flagged: bool = False
     #: Serve ``<namespace>/tare`` (std_srvs/srv/Trigger): srv/tare for ROS 2 clients, still
     #: refused unless ``[services] allow_tare``; access control must name its key too.

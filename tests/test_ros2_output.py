@@ -305,26 +305,47 @@ def test_liveliness_tokens_announce_the_node_and_its_publishers(
     assert wait_until(lambda: not list(host.liveliness().get("@ros2_lv/7/**", timeout=1)))
 
 
-def test_flagged_samples_are_withheld_and_counted(sessions: tuple[Any, Any]) -> None:
+def test_samples_whose_flags_make_them_wrong_are_withheld_and_counted(
+    sessions: tuple[Any, Any],
+) -> None:
     daemon, host = sessions
     outputs = Ros2Outputs(daemon, SETTINGS)
-    received = Received()
+    raw, compensated = Received(), Received()
+    stale = frozenset({Flag.POSE_STALE})
     try:
-        subscriber = host.declare_subscriber(data_key("wrench/compensated"), received)
+        subscribers = [
+            host.declare_subscriber(data_key("wrench/raw"), raw),
+            host.declare_subscriber(data_key("wrench/compensated"), compensated),
+        ]
+        assert wait_until(lambda: outputs.wants("wrench/raw"))
         assert wait_until(lambda: outputs.wants("wrench/compensated"))
-        outputs.publish("wrench/compensated", wrench(1, flags=frozenset({Flag.POSE_STALE})))
-        after_2038 = 2**31 * 1_000_000_000
-        outputs.publish("wrench/compensated", wrench(2, utc_ns=after_2038))  # no ROS Time
-        outputs.publish("wrench/compensated", wrench(3))
-        assert wait_until(lambda: received.count() == 1)
-        subscriber.undeclare()
+        # A held pose makes the compensated wrench wrong, not the raw one.
+        outputs.publish("wrench/compensated", wrench(1, flags=stale))
+        outputs.publish("wrench/raw", wrench(1, flags=stale))
+        # Within the extrapolation limit, after lost samples: valid samples.
+        valid = frozenset({Flag.POSE_EXTRAPOLATED, Flag.INPUT_GAP})
+        outputs.publish("wrench/compensated", wrench(2, flags=valid))
+        # A stamp that may be off, a reading at the sensor's range: wrong everywhere.
+        outputs.publish("wrench/raw", wrench(2, flags=frozenset({Flag.TIME_UNCERTAIN})))
+        outputs.publish("wrench/raw", wrench(3, flags=frozenset({Flag.SENSOR_SATURATED})))
+        outputs.publish("wrench/raw", wrench(4, utc_ns=2**31 * 1_000_000_000))  # no ROS Time
+        outputs.publish("wrench/raw", wrench(5))
+        assert wait_until(lambda: raw.count() == 2 and compensated.count() == 1)
+        for subscriber in subscribers:
+            subscriber.undeclare()
     finally:
         outputs.close()
-    assert outputs.counters.withheld_flagged == 1
+    assert outputs.counters.withheld_flagged == 3
     assert outputs.counters.unencodable == 1
-    ((payload, attachment),) = received.samples
-    assert decoder()(payload).wrench.force.x == wrench(3).force[0]
-    assert parse_attachment(attachment)[0] == 1  # the withheld ones took no sequence number
+    decode = decoder()
+    assert [decode(p).wrench.force.x for p, _ in raw.samples] == [
+        wrench(1).force[0],
+        wrench(5).force[0],
+    ]
+    # The withheld ones took no sequence number.
+    assert [parse_attachment(a)[0] for _, a in raw.samples] == [1, 2]
+    ((payload, _),) = compensated.samples
+    assert decode(payload).wrench.force.x == wrench(2).force[0]
 
 
 def test_flagged_samples_go_out_when_configured(sessions: tuple[Any, Any]) -> None:
@@ -335,7 +356,7 @@ def test_flagged_samples_go_out_when_configured(sessions: tuple[Any, Any]) -> No
     try:
         subscriber = host.declare_subscriber(data_key("wrench/filtered"), received)
         assert wait_until(lambda: outputs.wants("wrench/filtered"))
-        outputs.publish("wrench/filtered", wrench(1, flags=frozenset({Flag.UNCALIBRATED})))
+        outputs.publish("wrench/filtered", wrench(1, flags=frozenset({Flag.FILTER_SETTLING})))
         assert wait_until(lambda: received.count() == 1)
         subscriber.undeclare()
     finally:
@@ -467,7 +488,8 @@ def test_the_daemon_publishes_what_its_own_keys_carry(tmp_path: Path) -> None:
         if doc is None:  # put while the other subscriber was not declared yet
             continue
         matched += 1
-        assert not doc["flags"]  # flagged samples are withheld
+        # withheld: a wrong reading or an unsettled clock
+        assert not {"sensor_saturated", "sensor_fault", "time_uncertain"} & set(doc["flags"])
         force = message.wrench.force
         assert [force.x, force.y, force.z] == doc["force"]
         torque = message.wrench.torque

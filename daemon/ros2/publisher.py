@@ -8,8 +8,13 @@ the same zenoh network lists the topics whether anyone subscribes or not. A samp
 only while a subscriber matches the key (zenoh's matching listener, as in
 :mod:`ftbridge.daemon.outputs`): nobody listening costs nothing.
 
-WrenchStamped has no place for the daemon's flags, so a flagged sample would reach ROS as
-a plain number: it is withheld and counted unless ``publish_flagged`` says otherwise.
+WrenchStamped has no place for the daemon's flags, so a sample whose flags say that its
+number may be wrong would reach ROS as a plain number: it is withheld and counted unless
+``publish_flagged`` says otherwise. Which flags those are depends on the stream
+(:data:`WITHHELD_BY`): the raw wrench does not depend on the pose or the filter, the
+filtered one not on the pose. ``pose_extrapolated`` (within ``[sync] max_extrapolation_ms``)
+and ``input_gap`` (samples lost *before* this one) describe a valid sample and withhold
+nothing.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ from typing import Any
 
 import zenoh
 
-from ftbridge.daemon.messages import Message, WrenchSample
+from ftbridge.daemon.messages import Flag, Message, WrenchSample
 from ftbridge.daemon.ros2.attachment import encode_attachment
 from ftbridge.daemon.ros2.graph import PUBLISHER, Node, entity_gid, fully_qualified, topic_key
 from ftbridge.daemon.ros2.service import TriggerHandler, TriggerService
@@ -34,6 +39,17 @@ from ftbridge.daemon.topics import (
 
 #: The daemon's topics published to ROS 2, under the node's namespace with the same names.
 ROS2_TOPICS = (TOPIC_WRENCH_RAW, TOPIC_WRENCH_FILTERED, TOPIC_WRENCH_COMPENSATED)
+
+# A wrong reading or a time stamp that may be off by the stream's delay: wrong on any stream.
+_READING = frozenset({Flag.SENSOR_SATURATED, Flag.SENSOR_FAULT, Flag.TIME_UNCERTAIN})
+_FILTERED = _READING | {Flag.FILTER_SETTLING}
+
+#: Per topic, the flags that keep a sample from ROS 2 (unless ``publish_flagged``).
+WITHHELD_BY: dict[str, frozenset[Flag]] = {
+    TOPIC_WRENCH_RAW: _READING,
+    TOPIC_WRENCH_FILTERED: _FILTERED,
+    TOPIC_WRENCH_COMPENSATED: _FILTERED | {Flag.POSE_STALE, Flag.UNCALIBRATED},
+}
 
 
 @dataclass
@@ -76,7 +92,11 @@ class Ros2Outputs:
                 # (ftbridge.daemon.zenoh_session).
                 congestion_control=zenoh.CongestionControl.DROP,
             )
-            self._publications[topic] = _Publication(publisher, entity_gid(token))
+            self._publications[topic] = _Publication(
+                publisher,
+                entity_gid(token),
+                frozenset() if settings.publish_flagged else WITHHELD_BY[topic],
+            )
             self._tokens.append(liveliness.declare_token(token))
         self._session = session
         self._next_entity_id = self.node.node_id + len(ROS2_TOPICS) + 1
@@ -98,7 +118,7 @@ class Ros2Outputs:
         if publication is None or not publication.matching:
             return
         assert isinstance(sample, WrenchSample)  # ROS2_TOPICS carry wrenches only
-        if sample.flags and not self._settings.publish_flagged:
+        if sample.flags & publication.withheld_by:
             self.counters.withheld_flagged += 1
             return
         frame = sample.frame
@@ -143,11 +163,13 @@ class Ros2Outputs:
 
 
 class _Publication:
-    """A publisher, its GID and sequence number, and whether a subscriber matches it."""
+    """A publisher, its GID and sequence number, the flags that withhold a sample, and
+    whether a subscriber matches it."""
 
-    def __init__(self, publisher: Any, gid: bytes) -> None:
+    def __init__(self, publisher: Any, gid: bytes, withheld_by: frozenset[Flag]) -> None:
         self.publisher = publisher
         self.gid = gid
+        self.withheld_by = withheld_by
         self.sequence = 0
         self._listener = publisher.declare_matching_listener(self._on_matching)
         self.matching: bool = publisher.matching_status.matching

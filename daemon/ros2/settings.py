@@ -27,7 +27,7 @@ class Ros2Settings:
     frame_id : str
         ``header.frame_id`` of samples in the sensor frame.
     publish_flagged : bool
-        Publish flagged samples too (their flags are lost in WrenchStamped).
+        Publish samples flagged as possibly wrong too (WrenchStamped has no flags).
     qos : Qos
     """
 
