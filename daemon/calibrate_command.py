@@ -52,7 +52,7 @@ from ftbridge.daemon.config import CalibrateSection, Config
 from ftbridge.daemon.demo_children import ChildProcess, parse_sim_lines
 from ftbridge.daemon.files import write_json_atomically
 from ftbridge.daemon.interchange import export_recording
-from ftbridge.daemon.run_command import build_ft_driver, build_pose_drivers
+from ftbridge.daemon.transports import build_ft_driver, build_pose_drivers
 from ftbridge.drivers.egm import EgmConfig, EgmDriver
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver

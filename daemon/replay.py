@@ -48,13 +48,14 @@ from ftbridge.daemon.messages import (
 )
 from ftbridge.daemon.pipeline import OutputSink, Pipeline, PipelineCounters
 from ftbridge.daemon.recording_reader import RecordedSample, Recording, RecordingError
-from ftbridge.daemon.run_command import build_ft_driver, build_pose_drivers, pipeline_settings
+from ftbridge.daemon.run_command import pipeline_settings
 from ftbridge.daemon.topics import (
     TOPIC_INPUT_FT,
     TOPIC_INPUT_ROBOT,
     TOPIC_INPUT_TRACKER,
     TOPIC_WRENCH_RAW,
 )
+from ftbridge.daemon.transports import build_ft_driver, build_pose_drivers
 from ftbridge.drivers.base import DriverBase, Stamped
 from ftbridge.drivers.canopen_ft import canopen_saturated
 from ftbridge.drivers.egm import EgmSample

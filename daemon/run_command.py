@@ -30,92 +30,15 @@ from ftbridge.daemon.ros2.settings import ros2_settings
 from ftbridge.daemon.services import Services
 from ftbridge.daemon.sync import SyncConfig
 from ftbridge.daemon.topics import SERVICE_TARE
+from ftbridge.daemon.transports import build_ft_driver, build_pose_drivers
 from ftbridge.daemon.zenoh_session import listen_locators, open_session
 from ftbridge.drivers.base import DriverBase
-from ftbridge.drivers.canopen_ft import CanOpenFtConfig, CanOpenFtDriver
-from ftbridge.drivers.egm import EgmConfig, EgmDriver
-from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
-from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
-from ftbridge.drivers.netft_can import CanBusConfig, NetFtCanConfig, NetFtCanDriver
 from ftbridge.errors import ConfigError, FtBridgeError
 
 if TYPE_CHECKING:
     import zenoh
 
     from ftbridge.daemon.ros2.publisher import Ros2Outputs
-
-
-def _can_kwargs(config: Config) -> dict[str, Any]:
-    c = config.can
-    return {"host": c.host, "port": c.port} if c.host else {}
-
-
-def build_ft_driver(config: Config) -> DriverBase[Any, Any]:
-    """The F/T driver of ``[sensor] transport`` (not started)."""
-    transport = config.sensor.transport
-    if transport == "netft":
-        n = config.netft
-        return NetFtDriver(
-            NetFtConfig(
-                n.host,
-                rdt_port=n.rdt_port,
-                http_port=n.http_port,
-                tcp_port=n.tcp_port,
-                mode=n.mode,
-                calibration_source=n.calibration_source,
-                receive_buffer_bytes=n.receive_buffer_bytes,
-                ft_sequence_stride=n.ft_sequence_stride,
-            )
-        )
-    c = config.can
-    if transport == "netft_can":
-        bus = CanBusConfig(c.interface, c.channel, _can_kwargs(config))
-        return NetFtCanDriver(
-            NetFtCanConfig(
-                base_id=c.base_id,
-                counts_per_force=c.counts_per_force,
-                counts_per_torque=c.counts_per_torque,
-                bus=bus,
-                poll_rate_hz=c.poll_rate_hz,
-            )
-        )
-    # The driver opens the bus itself, echoing its own frames as SYNC-bounded assembly needs,
-    # and reopens it after a bus failure.
-    return CanOpenFtDriver(
-        CanOpenFtConfig(
-            node_id=c.node_id,
-            interface=c.interface,
-            channel=c.channel,
-            bus_kwargs=_can_kwargs(config),
-            sync_period_s=c.sync_period_s,
-        )
-    )
-
-
-def build_pose_drivers(
-    config: Config,
-) -> tuple[EmsconDriver | None, EgmDriver | None]:
-    """The tracker and robot drivers that ``[tracker]`` and ``[robot]`` enable."""
-    t, r = config.tracker, config.robot
-    tracker = (
-        EmsconDriver(EmsconConfig(t.host, port=t.port, time_separation_ms=t.time_separation_ms))
-        if t.enabled
-        else None
-    )
-    robot = (
-        EgmDriver(
-            EgmConfig(
-                host=r.host,
-                port=r.port,
-                controller_host=r.controller_host,
-                measured_force_layout=r.measured_force_layout,
-                receive_buffer_bytes=r.receive_buffer_bytes,
-            )
-        )
-        if r.enabled
-        else None
-    )
-    return tracker, robot
 
 
 def pipeline_settings(config: Config) -> PipelineSettings:

@@ -1,10 +1,12 @@
 """Configuration: typed sections, every fault reported with its key, before any I/O."""
 
 from pathlib import Path
+from typing import get_args, get_type_hints
 
 import pytest
 
-from ftbridge.daemon.config import Config, FilterConfig, load_config, parse_config
+from ftbridge.daemon.config import Config, FilterConfig, SensorConfig, load_config, parse_config
+from ftbridge.daemon.transports import FT_TRANSPORTS
 from ftbridge.errors import ConfigError, FtBridgeError
 from ftbridge.estimator.kalman import ContinuousKalmanParams, KalmanParams
 
@@ -161,3 +163,8 @@ def test_the_old_standard_deviation_keys_are_read_as_their_variances_with_a_warn
     assert messages[0].startswith("old.toml: filter.process_noise is deprecated")
     assert "filter.process_variance = [1e-08, 2.5e-07]" in messages[0]
     assert "filter.measurement_variance = 0.01," in messages[1]
+
+
+def test_every_sensor_transport_has_a_driver_factory() -> None:
+    """The registry and the configuration's choices name the same transports."""
+    assert set(FT_TRANSPORTS) == set(get_args(get_type_hints(SensorConfig)["transport"]))

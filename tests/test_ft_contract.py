@@ -31,8 +31,8 @@ from ftbridge.daemon.interchange import import_dataset
 from ftbridge.daemon.messages import Flag, Message, WrenchSample, force_torque_input
 from ftbridge.daemon.pipeline import Pipeline
 from ftbridge.daemon.replay import run_replay
-from ftbridge.daemon.run_command import build_ft_driver
 from ftbridge.daemon.topics import TOPIC_WRENCH_COMPENSATED, TOPIC_WRENCH_RAW
+from ftbridge.daemon.transports import build_ft_driver
 from ftbridge.drivers.base import DriverOptions, FtReading, Stamped
 from ftbridge.drivers.canopen_ft import (
     TEMPERATURE_KEY,

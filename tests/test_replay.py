@@ -41,7 +41,7 @@ from ftbridge.daemon.replay import (
     stamped_robot,
     stamped_tracker,
 )
-from ftbridge.daemon.run_command import build_ft_driver, build_pose_drivers, pipeline_settings
+from ftbridge.daemon.run_command import pipeline_settings
 from ftbridge.daemon.topics import (
     TOPIC_INPUT_ROBOT,
     TOPIC_INPUT_TRACKER,
@@ -50,6 +50,7 @@ from ftbridge.daemon.topics import (
     TOPIC_WRENCH_FILTERED,
     TOPIC_WRENCH_RAW,
 )
+from ftbridge.daemon.transports import build_ft_driver, build_pose_drivers
 from ftbridge.drivers.base import Stamped
 from ftbridge.drivers.canopen_ft import CanOpenFtReading, FtSample, FtStatus
 from ftbridge.drivers.egm import EgmSample
