@@ -37,8 +37,7 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
-from types import TracebackType
-from typing import Protocol, Self, cast
+from typing import Protocol, cast
 
 import can
 import canopen
@@ -77,6 +76,7 @@ from ftbridge.drivers.netft_codec import (
     TorqueUnit,
     si_to_counts,
 )
+from ftbridge.sim_devices.lifecycle import EmulatorBase, Worker
 from ftbridge.sim_devices.netft_emulator import WrenchSource
 
 _NMT_RESET_NODE = 0x81
@@ -178,7 +178,7 @@ class TemperatureSource(Protocol):
         ...
 
 
-class CanOpenFtEmulator:
+class CanOpenFtEmulator(EmulatorBase):
     """A CANopen F/T sensor on ``bus``: see the module docstring.
 
     Parameters
@@ -202,6 +202,7 @@ class CanOpenFtEmulator:
         *,
         temperature: TemperatureSource | None = None,
     ) -> None:
+        super().__init__()
         self.config = config or CanOpenFtEmulatorConfig()
         self._source = source
         self._temperature = temperature
@@ -211,7 +212,6 @@ class CanOpenFtEmulator:
         self._network: FtNetwork | None = None
         self._node: _SensorNode | None = None
         self._sync_cob_id: int | None = None
-        self._closed = False
         self._pdo_maps_stale = True
         self._bias: Counts = _ZERO_COUNTS
         self._counts: Counts = _ZERO_COUNTS
@@ -229,10 +229,9 @@ class CanOpenFtEmulator:
 
     # --- lifecycle ---------------------------------------------------------------------
 
-    def start(self) -> Self:
-        """Join the bus, boot (boot-up message, PRE-OPERATIONAL) and serve."""
-        if self._network is not None or self._closed:
-            raise RuntimeError("an emulator starts once")
+    def _open(self) -> list[Worker]:
+        """Join the bus and boot (boot-up message, PRE-OPERATIONAL); canopen's receive
+        thread serves from then on, so there are no workers of our own."""
         network = FtNetwork(self._bus)
         node = _SensorNode(self, self.config.node_id)
         network.add_node(node)
@@ -242,13 +241,10 @@ class CanOpenFtEmulator:
         self._sync_cob_id = int.from_bytes(node.get_data(SYNC_COB_ID_INDEX, 0), "little") & 0x7FF
         network.subscribe(self._sync_cob_id, self._on_sync)
         self.power_cycle()
-        return self
+        return []
 
-    def close(self) -> None:
-        """Stop serving and leave the bus (idempotent)."""
-        if self._closed:
-            return
-        self._closed = True
+    def _release(self) -> None:
+        """Stop serving and leave the bus."""
         network, node = self._network, self._node
         if network is None or node is None:
             return
@@ -258,24 +254,14 @@ class CanOpenFtEmulator:
         node.nmt.start_heartbeat(0)  # 0 stops it
         if self._sync_cob_id is not None:
             network.unsubscribe(self._sync_cob_id, self._on_sync)
+            self._sync_cob_id = None  # a start tried again must not unsubscribe it twice
         del network[self.config.node_id]
-
-    def __enter__(self) -> Self:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     # --- state ---------------------------------------------------------------------------
 
     def _require_node(self) -> _SensorNode:
         if self._node is None:
-            raise RuntimeError("the emulator is not started")
+            raise self._not_started()
         return self._node
 
     @property

@@ -76,8 +76,7 @@ import socket
 import threading
 import time
 from dataclasses import dataclass
-from types import TracebackType
-from typing import Literal, Protocol, Self
+from typing import Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -109,9 +108,9 @@ from ftbridge.estimator.frames import (
 )
 from ftbridge.sim_devices.egm_kinematics import IRB_6640, SixAxisArm
 from ftbridge.sim_devices.faults import DatagramFaults
+from ftbridge.sim_devices.lifecycle import Address, EmulatorBase, Worker
 
 FloatArray = NDArray[np.float64]
-Address = tuple[str, int]
 EmulatorMode = Literal["stream", "guidance", "joint_guidance", "path_correction"]
 _MODES = ("stream", "guidance", "joint_guidance", "path_correction")
 #: Joints of the robot arm (EgmJoints carries six for a six-axis robot).
@@ -537,7 +536,7 @@ def _resolve_ip(host: str) -> str:
     return str(ipaddress.ip_address(str(info[4][0])))
 
 
-class EgmEmulator:
+class EgmEmulator(EmulatorBase):
     """A robot controller serving :class:`EgmController` over UDP.
 
     Parameters
@@ -551,80 +550,48 @@ class EgmEmulator:
     """
 
     def __init__(self, source: RobotSource, config: EgmEmulatorConfig) -> None:
+        super().__init__()
         self.config = config
         self._source = source
         self._lock = threading.Lock()
-        self._stop = threading.Event()
         self._controller: EgmController | None = None
         self._udp: socket.socket | None = None
         self._pc: Address | None = None
-        self._thread: threading.Thread | None = None
         self._rejected_commands = 0
         self._send_errors = 0
         self._faults: DatagramFaults | None = None
-        self._closed = False
 
     # --- lifecycle ---------------------------------------------------------------------
 
-    def start(self) -> Self:
-        """Bind, start the first session and the server thread."""
-        if self._controller is not None or self._closed:
-            raise RuntimeError("an emulator starts once")
+    def _open(self) -> list[Worker]:
+        """Bind and start the first session; the server thread."""
         c = self.config
         self._pc = (_resolve_ip(c.pc_host), c.pc_port)
-        udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            udp.bind((c.host, c.port))
-            udp.setblocking(False)
-        except OSError:
-            udp.close()
-            raise
-        self._udp = udp
+        udp = self._udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        udp.bind((c.host, c.port))
+        udp.setblocking(False)
         now_s = time.monotonic()
         controller = EgmController(c, self._source, now_s)
         controller.start_session(now_s, first_seqno=c.initial_seqno)
         self._controller = controller
-        self._thread = threading.Thread(target=self._serve, name="egm-emulator", daemon=True)
-        self._thread.start()
-        return self
+        return [("egm-emulator", self._serve)]
 
-    def close(self) -> None:
-        """Stop the thread and close the socket (idempotent)."""
-        if self._closed:
-            return
-        self._closed = True
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join()
+    def _release(self) -> None:
         if self._udp is not None:
             self._udp.close()
-
-    def __enter__(self) -> Self:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     # --- state -------------------------------------------------------------------------
 
     @property
     def controller(self) -> EgmController:
         if self._controller is None:
-            raise RuntimeError("the emulator is not started")
+            raise self._not_started()
         return self._controller
 
     @property
     def address(self) -> Address:
         """The controller's own (host, port), where commands are read."""
-        if self._udp is None:
-            raise RuntimeError("the emulator is not started")
-        host, port = self._udp.getsockname()[:2]
-        return str(host), int(port)
+        return self._address_of(self._udp)
 
     @property
     def mci_state(self) -> MciState:
@@ -685,7 +652,7 @@ class EgmEmulator:
     def inject_datagram(self, payload: bytes) -> None:
         """Send ``payload`` as it is to the PC, from the controller's port."""
         if self._udp is None or self._pc is None:
-            raise RuntimeError("the emulator is not started")
+            raise self._not_started()
         self._udp.sendto(payload, self._pc)
 
     # --- server thread -----------------------------------------------------------------

@@ -82,8 +82,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from types import TracebackType
-from typing import Protocol, Self, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -121,6 +120,7 @@ from ftbridge.drivers.emscon_codec import (
 from ftbridge.drivers.emscon_commands import COMMANDS, RESULTS, Value, encode_text
 from ftbridge.estimator.frames import matrix_to_quat_wxyz
 from ftbridge.sim_devices.emscon_settings import TrackerSettings
+from ftbridge.sim_devices.lifecycle import EmulatorBase, Worker
 
 FloatArray = NDArray[np.float64]
 Address = tuple[str, int]
@@ -937,7 +937,7 @@ class _Refused:
     answered: bool = False
 
 
-class EmsconEmulator:
+class EmsconEmulator(EmulatorBase):
     """An emScon tracker serving :class:`TrackerSession` over TCP, one client at a time.
 
     Parameters
@@ -952,12 +952,11 @@ class EmsconEmulator:
     def __init__(
         self, source: TrackerMeasurementSource, config: EmsconEmulatorConfig | None = None
     ) -> None:
+        super().__init__()
         self.config = config or EmsconEmulatorConfig()
         self._session = TrackerSession(self.config, source)
         self._lock = threading.Lock()
-        self._stop = threading.Event()
         self._listener: socket.socket | None = None
-        self._thread: threading.Thread | None = None
         self._client: socket.socket | None = None
         self._received = b""
         self._refused: list[_Refused] = []
@@ -967,35 +966,18 @@ class EmsconEmulator:
         self._connections_accepted = 0
         self._connections_refused = 0
         self._malformed_commands = 0
-        self._closed = False
 
     # --- lifecycle ---------------------------------------------------------------------
 
-    def start(self) -> Self:
-        """Bind the server and start its thread."""
-        if self._listener is not None or self._closed:
-            raise RuntimeError("an emulator starts once")
-        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        try:
-            listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            listener.bind((self.config.host, self.config.port))
-            listener.listen(4)
-        except OSError:
-            listener.close()
-            raise
-        self._listener = listener
-        self._thread = threading.Thread(target=self._serve, name="emscon-emulator", daemon=True)
-        self._thread.start()
-        return self
+    def _open(self) -> list[Worker]:
+        """Bind the server; its thread."""
+        listener = self._listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind((self.config.host, self.config.port))
+        listener.listen(4)
+        return [("emscon-emulator", self._serve)]
 
-    def close(self) -> None:
-        """Stop the thread and close every socket (idempotent)."""
-        if self._closed:
-            return
-        self._closed = True
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join()
+    def _release(self) -> None:
         self._drop_client(reset=False)
         for refused in self._refused:
             refused.sock.close()
@@ -1003,26 +985,12 @@ class EmsconEmulator:
         if self._listener is not None:
             self._listener.close()
 
-    def __enter__(self) -> Self:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
-
     # --- state -------------------------------------------------------------------------
 
     @property
     def address(self) -> Address:
         """``(host, port)`` the server listens on."""
-        if self._listener is None:
-            raise RuntimeError("the emulator is not started")
-        host, port = self._listener.getsockname()[:2]
-        return str(host), int(port)
+        return self._address_of(self._listener)
 
     @property
     def session(self) -> TrackerSession:

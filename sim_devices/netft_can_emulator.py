@@ -30,8 +30,6 @@ import math
 import threading
 import time
 from dataclasses import dataclass
-from types import TracebackType
-from typing import Self
 
 import can
 import numpy as np
@@ -50,6 +48,7 @@ from ftbridge.drivers.netft_can_codec import (
     wrench_to_counts,
 )
 from ftbridge.drivers.netft_codec import RdtStatus
+from ftbridge.sim_devices.lifecycle import EmulatorBase, Worker
 from ftbridge.sim_devices.netft_emulator import WrenchSource
 
 FloatArray = NDArray[np.float64]
@@ -256,7 +255,7 @@ class NetFtCanDevice:
         return frames
 
 
-class NetFtCanEmulator:
+class NetFtCanEmulator(EmulatorBase):
     """Serves a :class:`NetFtCanDevice` on a python-can bus from one thread.
 
     Parameters
@@ -277,41 +276,15 @@ class NetFtCanEmulator:
         bus: can.BusABC,
         config: NetFtCanEmulatorConfig | None = None,
     ) -> None:
+        super().__init__()
         self.config = config or NetFtCanEmulatorConfig()
         self._bus = bus
         self._device = NetFtCanDevice(self.config, source, time.monotonic())
         self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._closed = False
 
-    def start(self) -> Self:
-        """Start answering requests."""
-        if self._thread is not None or self._closed:
-            raise RuntimeError("an emulator starts once")
-        self._thread = threading.Thread(target=self._serve, name="netft-can-emulator", daemon=True)
-        self._thread.start()
-        return self
-
-    def close(self) -> None:
-        """Stop and join the thread (idempotent)."""
-        if self._closed:
-            return
-        self._closed = True
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join()
-
-    def __enter__(self) -> Self:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
+    def _open(self) -> list[Worker]:
+        """The thread that answers requests (the bus is the caller's, open already)."""
+        return [("netft-can-emulator", self._serve)]
 
     @property
     def bias_wrench(self) -> FloatArray:

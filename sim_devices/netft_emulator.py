@@ -55,8 +55,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from types import TracebackType
-from typing import Protocol, Self, cast
+from typing import Protocol, cast
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -93,6 +92,7 @@ from ftbridge.drivers.netft_codec import (
     si_to_counts,
 )
 from ftbridge.sim_devices.faults import DatagramFaults
+from ftbridge.sim_devices.lifecycle import Address, EmulatorBase, Worker
 from ftbridge.sim_devices.netft_web import (
     ABOVE,
     INT16_MAX,
@@ -105,7 +105,6 @@ from ftbridge.sim_devices.netft_web import (
 from ftbridge.sim_devices.send_log import RdtSendLog
 
 FloatArray = NDArray[np.float64]
-Address = tuple[str, int]
 
 _log = logging.getLogger(__name__)
 
@@ -594,7 +593,7 @@ class _CommandHandler(socketserver.BaseRequestHandler):
                     connection.sendall(answer)
 
 
-class NetFtEmulator:
+class NetFtEmulator(EmulatorBase):
     """A Net F/T box serving :class:`RdtStream`, the XML pages and READCALINFO.
 
     Parameters
@@ -607,19 +606,17 @@ class NetFtEmulator:
     """
 
     def __init__(self, source: WrenchSource, config: NetFtEmulatorConfig | None = None) -> None:
+        super().__init__()
         self.config = config or NetFtEmulatorConfig()
         self._source = source
         self._lock = threading.Lock()
-        self._stop = threading.Event()
         self._stream: RdtStream | None = None
         self._udp: socket.socket | None = None
         self._http: _PageServer | None = None
         self._tcp: _CommandServer | None = None
-        self._threads: list[threading.Thread] = []
         self._requests = 0
         self._malformed_requests = 0
         self._faults: DatagramFaults | None = None
-        self._closed = False
         self._send_log: RdtSendLog | None = None
         self._web = self.config.web()
         self._calinfo_requests = 0
@@ -628,36 +625,37 @@ class NetFtEmulator:
 
     # --- lifecycle ---------------------------------------------------------------------
 
-    def start(self) -> Self:
-        """Bind the three servers and start their threads."""
-        if self._stream is not None or self._closed:
-            raise RuntimeError("an emulator starts once")
+    def _open(self) -> list[Worker]:
+        """Bind the three servers; their threads."""
         c = self.config
-        try:
-            self._udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            self._udp.bind((c.host, c.rdt_port))
-            self._udp.setblocking(False)
-            self._http = _PageServer((c.host, c.http_port), _PageHandler)
-            self._http.answer = self._answer_page
-            self._tcp = _CommandServer((c.host, c.tcp_port), _CommandHandler)
-            self._tcp.answer = self._answer_command
-            self._tcp.stopping = self._stop
-        except OSError:
-            self._close_sockets()
-            raise
+        self._udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._udp.bind((c.host, c.rdt_port))
+        self._udp.setblocking(False)
+        http_server = self._http = _PageServer((c.host, c.http_port), _PageHandler)
+        http_server.answer = self._answer_page
+        tcp_server = self._tcp = _CommandServer((c.host, c.tcp_port), _CommandHandler)
+        tcp_server.answer = self._answer_command
+        tcp_server.stopping = self._stop
         self._stream = RdtStream(c, self._source, time.monotonic(), self._web.rdt_settings())
-        http_server, tcp_server = self._http, self._tcp
-        assert http_server is not None
-        assert tcp_server is not None
-        for name, target in (
-            ("rdt", self._serve_rdt),
-            ("http", lambda: http_server.serve_forever(poll_interval=_POLL_S)),
-            ("tcp", lambda: tcp_server.serve_forever(poll_interval=_POLL_S)),
-        ):
-            thread = threading.Thread(target=target, name=f"netft-emulator-{name}", daemon=True)
-            self._threads.append(thread)
-            thread.start()
-        return self
+        return [
+            ("netft-emulator-rdt", self._serve_rdt),
+            ("netft-emulator-http", lambda: http_server.serve_forever(poll_interval=_POLL_S)),
+            ("netft-emulator-tcp", lambda: tcp_server.serve_forever(poll_interval=_POLL_S)),
+        ]
+
+    def _interrupt(self) -> None:
+        assert self._http is not None
+        assert self._tcp is not None
+        self._http.shutdown()
+        self._tcp.shutdown()
+
+    def _release(self) -> None:
+        if self._udp is not None:
+            self._udp.close()
+        if self._http is not None:
+            self._http.server_close()
+        if self._tcp is not None:
+            self._tcp.server_close()
 
     def _answer_page(self, path: str, query: str) -> tuple[int, str, bytes]:
         with self._lock:
@@ -693,64 +691,24 @@ class NetFtEmulator:
                 return encode_write_response(command)
             return None
 
-    def close(self) -> None:
-        """Stop every thread and close every socket (idempotent)."""
-        if self._closed:
-            return
-        self._closed = True
-        self._stop.set()
-        if self._threads:
-            assert self._http is not None
-            assert self._tcp is not None
-            self._http.shutdown()
-            self._tcp.shutdown()
-        for thread in self._threads:
-            thread.join()
-        self._close_sockets()
-
-    def _close_sockets(self) -> None:
-        if self._udp is not None:
-            self._udp.close()
-        if self._http is not None:
-            self._http.server_close()
-        if self._tcp is not None:
-            self._tcp.server_close()
-
-    def __enter__(self) -> Self:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
-
     # --- addresses and state -----------------------------------------------------------
-
-    def _bound(self, sock: socket.socket | None) -> Address:
-        if sock is None:
-            raise RuntimeError("the emulator is not started")
-        host, port = sock.getsockname()[:2]
-        return str(host), int(port)
 
     @property
     def rdt_address(self) -> Address:
-        return self._bound(self._udp)
+        return self._address_of(self._udp)
 
     @property
     def http_address(self) -> Address:
-        return self._bound(None if self._http is None else self._http.socket)
+        return self._address_of(None if self._http is None else self._http.socket)
 
     @property
     def tcp_address(self) -> Address:
-        return self._bound(None if self._tcp is None else self._tcp.socket)
+        return self._address_of(None if self._tcp is None else self._tcp.socket)
 
     @property
     def stream(self) -> RdtStream:
         if self._stream is None:
-            raise RuntimeError("the emulator is not started")
+            raise self._not_started()
         return self._stream
 
     @property

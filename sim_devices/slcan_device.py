@@ -40,12 +40,12 @@ import socket
 import threading
 import tty
 from dataclasses import dataclass
-from types import TracebackType
-from typing import Self
+from typing import ClassVar
 
 import can
 
 from ftbridge.errors import FtBridgeError
+from ftbridge.sim_devices.lifecycle import EmulatorBase, Worker
 
 _log = logging.getLogger(__name__)
 
@@ -342,24 +342,24 @@ class SlcanSession:
         self.status_flags |= STATUS_DATA_OVERRUN
 
 
-class _SlcanBridge(abc.ABC):
+class _SlcanBridge(EmulatorBase):
     """Moves bytes between a host link and a bus through a :class:`SlcanSession`.
 
     Subclasses provide the host link: :meth:`_open_host`, :meth:`_serve_host_once`
-    (wait up to a poll interval, then read and write) and :meth:`_close_host`, and hand
-    received bytes to :meth:`_from_host`.
+    (wait up to a poll interval, then read and write) and ``_release`` (close the host
+    side), and hand received bytes to :meth:`_from_host`.
     """
 
+    _noun: ClassVar[str] = "device"
+    _article: ClassVar[str] = "a"
+
     def __init__(self, bus: can.BusABC, session: SlcanSession | None) -> None:
+        super().__init__()
         self._bus = bus
         self._session = session or SlcanSession()
         self._lock = threading.Lock()  # session, output queue, host link
         self._output = bytearray()
         self._pending_input = b""
-        self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
-        self._started = False
-        self._closed = False
         self.malformed_commands = 0
 
     @abc.abstractmethod
@@ -372,41 +372,10 @@ class _SlcanBridge(abc.ABC):
     def _write_host(self, data: bytes) -> int | None:
         """Write without blocking; bytes written, or None when no host is connected."""
 
-    @abc.abstractmethod
-    def _close_host(self) -> None: ...
-
-    def start(self) -> Self:
-        """Open the host side and start both threads."""
-        if self._started or self._closed:
-            raise RuntimeError("a device starts once")
-        self._started = True
+    def _open(self) -> list[Worker]:
+        """Open the host side; the host and bus threads."""
         self._open_host()
-        for name, target in (("host", self._serve_host), ("bus", self._serve_bus)):
-            thread = threading.Thread(target=target, name=f"slcan-{name}", daemon=True)
-            self._threads.append(thread)
-            thread.start()
-        return self
-
-    def close(self) -> None:
-        """Stop and join both threads and close the host side (idempotent)."""
-        if self._closed:
-            return
-        self._closed = True
-        self._stop.set()
-        for thread in self._threads:
-            thread.join()
-        self._close_host()
-
-    def __enter__(self) -> Self:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
+        return [("slcan-host", self._serve_host), ("slcan-bus", self._serve_bus)]
 
     @property
     def session(self) -> SlcanSession:
@@ -496,16 +465,15 @@ class SlcanPtyDevice(_SlcanBridge):
     def path(self) -> str:
         """The terminal the host opens, e.g. ``/dev/pts/3``."""
         if self._path is None:
-            raise RuntimeError("the device is not started")
+            raise self._not_started()
         return self._path
 
     def _open_host(self) -> None:
-        master, slave = os.openpty()
+        master, slave = self._master, self._slave = os.openpty()
         # Raw from the start, so nothing the host has not configured yet is echoed back.
         # The device keeps the slave open: the pty then survives the host closing it.
         tty.setraw(slave)
         os.set_blocking(master, False)
-        self._master, self._slave = master, slave
         self._path = os.ttyname(slave)
 
     def _serve_host_once(self) -> None:
@@ -530,7 +498,7 @@ class SlcanPtyDevice(_SlcanBridge):
         except BlockingIOError:
             return 0
 
-    def _close_host(self) -> None:
+    def _release(self) -> None:
         for fd in (self._master, self._slave):
             if fd is not None:
                 os.close(fd)
@@ -567,9 +535,7 @@ class SlcanSocketDevice(_SlcanBridge):
     @property
     def url(self) -> str:
         """``socket://host:port`` for pyserial (python-can's slcan ``channel``)."""
-        if self._listener is None:
-            raise RuntimeError("the device is not started")
-        host, port = self._listener.getsockname()[:2]
+        host, port = self._address_of(self._listener)
         return f"socket://{host}:{port}"
 
     def _open_host(self) -> None:
@@ -628,7 +594,7 @@ class SlcanSocketDevice(_SlcanBridge):
         except OSError:  # the host went away; the host thread sees it on its next read
             return len(data)
 
-    def _close_host(self) -> None:
+    def _release(self) -> None:
         self._disconnect()
         if self._listener is not None:
             with contextlib.suppress(OSError):

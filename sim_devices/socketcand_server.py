@@ -36,12 +36,12 @@ import socketserver
 import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from types import TracebackType
-from typing import Self, cast
+from typing import ClassVar, cast
 
 import can
 
 from ftbridge.errors import FtBridgeError
+from ftbridge.sim_devices.lifecycle import EmulatorBase, Worker
 
 _log = logging.getLogger(__name__)
 
@@ -342,7 +342,7 @@ class _Client(socketserver.BaseRequestHandler):
             self.connection.sendall(element.encode("ascii"))
 
 
-class SocketcandServer:
+class SocketcandServer(EmulatorBase):
     """socketcand on ``host:port`` (loopback, port 0 = the OS chooses), serving the named
     buses.
 
@@ -359,69 +359,46 @@ class SocketcandServer:
     Use as a context manager, or call :meth:`start` and :meth:`close`.
     """
 
+    _noun: ClassVar[str] = "server"
+    _article: ClassVar[str] = "a"
+
     def __init__(
         self, buses: Mapping[str, BusFactory], host: str = "127.0.0.1", port: int = 0
     ) -> None:
         for name in buses:
             if not _BUS_NAME.fullmatch(name):
                 raise ValueError(f"bus names are 1 to {MAX_BUS_NAME_CHARS} printable, got {name!r}")
+        super().__init__()
         self._buses = dict(buses)
         self._host = host
         self._port = port
         self._server: _Server | None = None
-        self._thread: threading.Thread | None = None
-        self._closed = False
 
-    def start(self) -> Self:
-        """Bind and start accepting clients."""
-        if self._server is not None or self._closed:
-            raise RuntimeError("a server starts once")
-        server = _Server((self._host, self._port), _Client)
+    def _open(self) -> list[Worker]:
+        """Bind; the thread that accepts clients."""
+        server = self._server = _Server((self._host, self._port), _Client)
         server.buses = self._buses
-        server.stopping = threading.Event()
+        server.stopping = self._stop
         server.malformed_commands = 0
         server.counter_lock = threading.Lock()
-        self._server = server
-        self._thread = threading.Thread(
-            target=server.serve_forever,
-            kwargs={"poll_interval": _POLL_S},
-            name="socketcand-server",
-            daemon=True,
-        )
-        self._thread.start()
-        return self
+        return [("socketcand-server", lambda: server.serve_forever(poll_interval=_POLL_S))]
 
-    def close(self) -> None:
-        """Disconnect every client, stop accepting and join every thread (idempotent)."""
-        if self._closed:
-            return
-        self._closed = True
-        server = self._server
-        if server is None:
-            return
-        server.stopping.set()
-        server.shutdown()
-        if self._thread is not None:
-            self._thread.join()
-        with contextlib.suppress(OSError):
-            server.server_close()
+    def _interrupt(self) -> None:
+        """Stop accepting; every client's thread sees the stop event within a poll."""
+        assert self._server is not None
+        self._server.shutdown()
 
-    def __enter__(self) -> Self:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
+    def _release(self) -> None:
+        """Join every client's thread (``block_on_close``) and close the socket."""
+        if self._server is not None:
+            with contextlib.suppress(OSError):
+                self._server.server_close()
 
     @property
     def address(self) -> tuple[str, int]:
         """(host, port) the server listens on."""
         if self._server is None:
-            raise RuntimeError("the server is not started")
+            raise self._not_started()
         host, port = self._server.server_address[:2]
         return str(host), int(port)
 
