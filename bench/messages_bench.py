@@ -50,10 +50,12 @@ import tokenize
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 from google.protobuf import json_format
 from google.protobuf.internal import api_implementation
+from google.protobuf.message import Message
 
 from ftbridge.daemon import ftbridge_pb2 as pb
 from ftbridge.daemon import messages
@@ -100,8 +102,8 @@ def make_batch(size: int, seed: int = 7) -> list[Inputs]:
 
 
 # The schema's numbers, by the generated module's names for them.
-_SOURCE = {s: pb.PoseSource.Value(f"POSE_SOURCE_{s.name}") for s in PoseSource}
-_FLAG = {f: pb.Flag.Value(f"FLAG_{f.name}") for f in Flag}
+_SOURCE: dict[PoseSource, int] = {s: getattr(pb, f"POSE_SOURCE_{s.name}") for s in PoseSource}
+_FLAG: dict[Flag, int] = {f: getattr(pb, f"FLAG_{f.name}") for f in Flag}
 
 
 # --- building -----------------------------------------------------------------------------
@@ -146,23 +148,22 @@ def build_generated(x: Inputs) -> pb.WrenchSample:
 
 
 class Refill:
-    """One generated message refilled in place for every sample."""
+    """One generated message cleared and refilled in place for every sample."""
 
     def __init__(self) -> None:
-        self.message = pb.WrenchSample(frame="sensor")
+        self.message = pb.WrenchSample()
 
     def __call__(self, x: Inputs) -> pb.WrenchSample:
         m = self.message
+        m.Clear()
         fx, fy, fz, tx, ty, tz = x.wrench.tolist()
-        m.seq, m.t_ns, m.utc_ns = x.seq, x.t_ns, x.utc_ns
-        m.force[:] = (fx, fy, fz)
-        m.torque[:] = (tx, ty, tz)
+        m.seq, m.t_ns, m.utc_ns, m.frame = x.seq, x.t_ns, x.utc_ns, "sensor"
+        m.force.extend((fx, fy, fz))
+        m.torque.extend((tx, ty, tz))
         m.pose_source = _SOURCE[x.source]
-        m.flags[:] = pb_flags(x.flags)
+        m.flags.extend(pb_flags(x.flags))
         m.sensor_seq = x.sensor_seq
-        if x.pose_age_ns is None:
-            m.ClearField("pose_age_ns")
-        else:
+        if x.pose_age_ns is not None:
             m.pose_age_ns = x.pose_age_ns
         return m
 
@@ -243,7 +244,7 @@ def generated_from_json(data: bytes) -> pb.WrenchSample:
 
 def to_json_format(m: pb.WrenchSample) -> bytes:
     text: str = json_format.MessageToJson(
-        m,
+        cast(Message, m),
         preserving_proto_field_name=True,
         indent=None,
         always_print_fields_with_no_presence=True,
@@ -252,9 +253,20 @@ def to_json_format(m: pb.WrenchSample) -> bytes:
     return text.encode()
 
 
+def parse_json_format(data: bytes) -> pb.WrenchSample:
+    return cast(pb.WrenchSample, json_format.Parse(data, cast(Message, pb.WrenchSample())))
+
+
+def parse(data: bytes, message: pb.WrenchSample | None = None) -> pb.WrenchSample:
+    """The generated class's parse (``FromString``, or into a message kept for reuse)."""
+    message = pb.WrenchSample() if message is None else message
+    message.ParseFromString(data)
+    return message
+
+
 def to_dict_dumps(m: pb.WrenchSample) -> bytes:
     obj = json_format.MessageToDict(
-        m,
+        cast(Message, m),
         preserving_proto_field_name=True,
         always_print_fields_with_no_presence=True,
         unquote_int64_if_possible=True,
@@ -295,12 +307,12 @@ def encode_groups(batch: Sequence[Inputs]) -> dict[str, dict[str, Variant]]:
         },
         "decode protobuf bytes": {
             "mirror": lambda x: messages.decode_protobuf(WrenchSample, proto[x.seq]),
-            "generated": lambda x: pb.WrenchSample.FromString(proto[x.seq]),
-            "reused": lambda x: decoded.ParseFromString(proto[x.seq]),
+            "generated": lambda x: parse(proto[x.seq]),
+            "reused": lambda x: parse(proto[x.seq], decoded),
         },
         "decode JSON": {
             "mirror": lambda x: messages.decode_json(WrenchSample, text[x.seq]),
-            "generated (Parse)": lambda x: json_format.Parse(text_pb[x.seq], pb.WrenchSample()),
+            "generated (Parse)": lambda x: parse_json_format(text_pb[x.seq]),
             "generated from direct JSON": lambda x: generated_from_json(text[x.seq]),
         },
     }
@@ -320,9 +332,9 @@ def check(batch: Sequence[Inputs]) -> None:
         assert generated_json(build_generated(x)) == messages.encode_json(sample)
         assert generated_from_json(messages.encode_json(sample)).SerializeToString() == data
         assert messages.decode_json(WrenchSample, messages.encode_json(sample)) == sample
-        parsed = json_format.Parse(to_json_format(build_generated(x)), pb.WrenchSample())
-        assert parsed.SerializeToString() == data
-        assert json_format.Parse(to_dict_dumps(build_generated(x)), pb.WrenchSample()) == parsed
+        assert parse(data).SerializeToString() == data
+        assert parse_json_format(to_json_format(build_generated(x))).SerializeToString() == data
+        assert parse_json_format(to_dict_dumps(build_generated(x))).SerializeToString() == data
 
 
 def time_batch(variant: Variant, batch: Sequence[Inputs]) -> float:
