@@ -463,7 +463,7 @@ def main() -> int:
         for name, (ratio, ns) in measure(group, batch, args.repetitions).items():
             print(f"| {case} | {name} | {ratio:.2f} | {ns / 1000:.2f} |")
     print()
-    print("Payload sizes of the first sample: ", end="")
+    print("Payload sizes of one sample: ", end="")
     sample = build_mirror(batch[1])
     generated = build_generated(batch[1])
     print(
