@@ -13,6 +13,13 @@ import numpy as np
 
 from ftbridge.estimator.analysis import Analysis, FoundEffect
 from ftbridge.estimator.effects_model import WINDOW_S
+from ftbridge.estimator.static_drift import (
+    COLLINEAR_RHO,
+    SIGNIFICANT_SIGMA,
+    START_S,
+    HoldAnalysis,
+    LinearDrift,
+)
 
 _CHANNELS = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
 
@@ -281,4 +288,113 @@ def markdown_report(analysis: Analysis, *, fit_name: str, check_name: str | None
     ]
     for note in analysis.assumptions:
         lines.append(f"- Note: {note}.")
+    return "\n".join(lines) + "\n"
+
+
+def _rates(fit: LinearDrift, term: str) -> str:
+    unit = "h" if term == "time" else "K"
+    rate, std = fit.rate(term), fit.rate_std(term)
+    return ", ".join(
+        f"{c} {r:+.4g} +- {e:.2g} {_unit(c)}/{unit}"
+        for c, r, e in zip(_CHANNELS, rate, std, strict=True)
+    )
+
+
+def hold_markdown_report(analysis: HoldAnalysis, *, fit_name: str) -> str:
+    """The markdown report of a static hold: the drift, how sure, what to do."""
+    h, b, a = analysis.hold, analysis.before, analysis.after
+    lines = [
+        f"# Drift of the static hold `{fit_name}`",
+        "",
+        f"{analysis.duration_s / 3600.0:.2f} h of one pose ({h.ft_rows} F/T rows every "
+        f"{analysis.sample_period_s:.3g} s; the poses within {h.rotation_spread_deg:.3g} deg "
+        f"and {1e3 * h.translation_spread_m:.3g} mm of each other).",
+        "",
+        "## Payload",
+        "",
+        "Not identified: at one pose the payload's gravity load is a constant, which cannot "
+        "be told from the zero offsets. Weight and centre of gravity need several "
+        "orientations (`ftbridge calibrate`, or a moving session).",
+        "",
+        "## Drift",
+        "",
+    ]
+    fit = analysis.reported
+    if analysis.separable is False:
+        lines += [
+            f"Time and temperature cannot be separated here (their estimates correlate "
+            f"beyond {COLLINEAR_RHO}): the drift is either",
+            "",
+            f"- per hour: {_rates(analysis.alternatives['time'], 'time')}, or",
+            f"- per kelvin: {_rates(analysis.alternatives['temperature'], 'temperature')}.",
+            "",
+            "Record a hold in which the temperature rises and falls to tell them apart.",
+        ]
+    else:
+        for term in fit.terms:
+            lines.append(f"- per {'hour' if term == 'time' else 'kelvin'}: {_rates(fit, term)}")
+        if fit.term_correlation is not None:
+            lines.append(
+                f"- correlation of the time and temperature estimates: {fit.term_correlation:+.2f}"
+            )
+    lines += [
+        "",
+        "Standard errors from the residual, inflated by its autocorrelation time "
+        f"({', '.join(f'{v:.0f}' for v in fit.tau_int)} rows per channel): drift residuals "
+        f"are not white. A rate counts beyond {SIGNIFICANT_SIGMA:.0f} of them.",
+        "",
+        "| error | force RMS (N) | torque RMS (N*m) |",
+        "|---|---|---|",
+        f"| about the start value (mean of the first {START_S:.0f} s) | {b.force_rms:.4f} | "
+        f"{b.torque_rms:.5f} |",
+        f"| drift removed | {a.force_rms:.4f} | {a.torque_rms:.5f} |",
+    ]
+    if analysis.after_calibration is not None:
+        c = analysis.after_calibration
+        lines.append(
+            f"| with the calibration's single term | {c.force_rms:.4f} | {c.torque_rms:.5f} |"
+        )
+    held = analysis.held_out
+    hb, ha = held["before"], held["after"]
+    assert isinstance(hb, dict) and isinstance(ha, dict)
+    noise_f = math.sqrt(float(np.sum(analysis.sigma[:3] ** 2)))
+    noise_m = math.sqrt(float(np.sum(analysis.sigma[3:] ** 2)))
+    lines += [
+        f"| last fifth, predicted from the first four | {float(ha['force_rms']):.4f} | "
+        f"{float(ha['torque_rms']):.5f} |",
+        f"| last fifth, about the start value | {float(hb['force_rms']):.4f} | "
+        f"{float(hb['torque_rms']):.5f} |",
+        "",
+        f"The white noise alone (from successive differences) is {noise_f:.4f} N and "
+        f"{noise_m:.5f} N*m.",
+        "",
+        "## What to do",
+        "",
+    ]
+    effects = analysis.calibration_effects()
+    if effects:
+        per = effects["bias_drift"]["per"]
+        lines.append(
+            f"`--calibration cal.json` puts the drift as the `bias_drift` effect per {per} "
+            "into cal.json, a calibration written before from a multi-pose session (the "
+            "hold gives no payload); the daemon then corrects the drift, counted from when "
+            "the calibration or a tare is put in use."
+        )
+    elif analysis.implausible:
+        for i in analysis.implausible:
+            lines.append(f"- Implausible {i['term']} drift: {i['why']}. Likelier: {i['likelier']}.")
+    else:
+        lines.append("No drift beyond its errors: taring once is enough for this sensor.")
+    if analysis.unexplained:
+        lines += ["", "## Unexplained", ""]
+        for u in analysis.unexplained:
+            explained = ", ".join(
+                f"{c} {v:.3g} {_unit(c)}" for c, v in zip(_CHANNELS, u.explained, strict=True)
+            )
+            lines.append(
+                f"- **{u.correlates_with}**: lowers the residual RMS by {100 * u.strength:.0f} % "
+                f"(RMS explained: {explained})."
+            )
+    lines += ["", "## Notes", ""]
+    lines += [f"- {n}." for n in analysis.notes]
     return "\n".join(lines) + "\n"

@@ -9,8 +9,10 @@ code as ``ftbridge export``.
 
 from __future__ import annotations
 
+import json
 import sys
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 from typing import Literal, TextIO
 
@@ -18,15 +20,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ftbridge.daemon.analysis_plots import write_plots
-from ftbridge.daemon.analysis_report import markdown_report
+from ftbridge.daemon.analysis_report import hold_markdown_report, markdown_report
 from ftbridge.daemon.calibration import Calibration, utc_now
 from ftbridge.daemon.files import write_json_atomically
 from ftbridge.daemon.interchange import export_recording
 from ftbridge.errors import DatasetError
-from ftbridge.estimator.analysis import Analysis, analyze, refit_states
+from ftbridge.estimator.analysis import Analysis, analyze_session, refit_states
 from ftbridge.estimator.dataset import FT_FILE, Dataset, read_dataset
 from ftbridge.estimator.frames import pose_from_xyz_quat
 from ftbridge.estimator.payload import PayloadParams
+from ftbridge.estimator.static_drift import HoldAnalysis
 
 FloatArray = NDArray[np.float64]
 
@@ -91,6 +94,96 @@ def calibration_of(analysis: Analysis, fit: Dataset, fit_path: Path) -> Calibrat
     )
 
 
+def hold_calibration_of(analysis: HoldAnalysis, existing: Path, fit_path: Path) -> Calibration:
+    """The calibration ``existing`` (a multi-pose session's: one pose gives no payload)
+    with the hold's ``bias_drift`` put in, or taken out when the hold found none.
+
+    Raises
+    ------
+    DatasetError
+        If ``existing`` is missing or not a calibration file.
+    """
+    if not existing.is_file():
+        raise DatasetError(
+            f"{existing}: a static hold gives no payload (one pose), so it cannot make a "
+            "calibration on its own: write one from a multi-pose session first (ftbridge "
+            "analyze or calibrate --calibration), then analyse the hold with the same "
+            "--calibration to add its bias_drift"
+        )
+    try:
+        base = Calibration.from_json(json.loads(existing.read_text(encoding="utf-8")))
+    except (ValueError, OSError) as err:
+        raise DatasetError(f"{existing}: not a calibration file ({err})") from err
+    effects = {k: v for k, v in base.effects.items() if k != "bias_drift"}
+    effects.update(analysis.calibration_effects())
+    return replace(
+        base,
+        effects=effects,
+        created_utc=utc_now(),
+        source=f"{base.source}; bias_drift from analyze {fit_path} (static hold)",
+        version=0,
+        stored_id="",
+    )
+
+
+def hold_summary(analysis: HoldAnalysis) -> str:
+    """A few lines for the terminal about a static hold."""
+    b, a = analysis.before, analysis.after
+    lines = [
+        f"static hold of {analysis.duration_s / 3600.0:.2f} h: the payload cannot be "
+        "separated from the zero offsets at one pose; the drift is fitted",
+        f"about the start value: force {b.force_rms:.4f} N rms, torque {b.torque_rms:.5f} N*m",
+        f"drift removed:         force {a.force_rms:.4f} N rms, torque {a.torque_rms:.5f} N*m",
+    ]
+    if analysis.separable is False:
+        lines.append("time and temperature cannot be separated (nearly collinear)")
+    effects = analysis.calibration_effects()
+    if effects:
+        lines.append(f"bias_drift per {effects['bias_drift']['per']} for the calibration")
+    elif not analysis.significant:
+        lines.append("no drift beyond three standard errors")
+    for i in analysis.implausible:
+        lines.append(f"implausible {i['term']} drift: {i['why']}; likelier: {i['likelier']}")
+    for u in analysis.unexplained:
+        lines.append(f"unexplained: {u.correlates_with} ({100 * u.strength:.0f} %)")
+    return "\n".join(lines)
+
+
+def _run_hold(
+    analysis: HoldAnalysis,
+    fit: Dataset,
+    fit_path: Path,
+    report_path: Path,
+    *,
+    compensated_path: Path | None,
+    plots_dir: Path | None,
+    markdown_path: Path | None,
+    calibration_path: Path | None,
+    out: TextIO,
+) -> None:
+    """The report, markdown, CSV and calibration of a static hold."""
+    print(hold_summary(analysis), file=out)
+    write_json_atomically(report_path, analysis.report())
+    print(f"report written to {report_path}", file=out)
+    md_path = markdown_path if markdown_path is not None else report_path.with_suffix(".md")
+    md_path.parent.mkdir(parents=True, exist_ok=True)
+    md_path.write_text(hold_markdown_report(analysis, fit_name=fit_path.name), encoding="utf-8")
+    print(f"markdown report written to {md_path}", file=out)
+    if compensated_path is not None:
+        write_compensated_csv(compensated_path, fit.ft.t, analysis.compensated())
+        print(
+            f"wrench less its start value and drift ({len(fit.ft)} rows) written to "
+            f"{compensated_path}",
+            file=out,
+        )
+    if calibration_path is not None:
+        calibration = hold_calibration_of(analysis, calibration_path, fit_path)
+        write_json_atomically(calibration_path, calibration.to_json())
+        print(f"bias_drift of the hold written into {calibration_path}", file=out)
+    if plots_dir is not None:
+        print("no plots for a static hold: the report holds the drift", file=out)
+
+
 def _transform(value: object) -> FloatArray | None:
     if not isinstance(value, dict):
         return None
@@ -128,8 +221,9 @@ def run_analyze(
     calibration_path: Path | None = None,
     lenient: bool = False,
     out: TextIO | None = None,
-) -> Analysis:
-    """Analyse FIT (and apply to CHECK), write the report(s), the CSV and the plots.
+) -> Analysis | HoldAnalysis:
+    """Analyse FIT (and apply to CHECK), write the report(s), the CSV and the plots; a
+    static hold gets its drift analysed instead (:mod:`ftbridge.estimator.static_drift`).
 
     Raises
     ------
@@ -145,7 +239,21 @@ def run_analyze(
         if dataset is not None:
             for row in dataset.skipped:
                 print(f"{name}: skipped {row}", file=out)
-    analysis = analyze(fit, check, progress=lambda line: print(line, file=out, flush=True))
+    result = analyze_session(fit, check, progress=lambda line: print(line, file=out, flush=True))
+    if isinstance(result, HoldAnalysis):
+        _run_hold(
+            result,
+            fit,
+            fit_path,
+            report_path,
+            compensated_path=compensated_path,
+            plots_dir=plots_dir,
+            markdown_path=markdown_path,
+            calibration_path=calibration_path,
+            out=out,
+        )
+        return result
+    analysis = result
     print(summary(analysis), file=out)
     write_json_atomically(report_path, analysis.report())
     print(f"report written to {report_path}", file=out)

@@ -53,6 +53,7 @@ from ftbridge.estimator.frames import skew
 from ftbridge.estimator.gravity import tilt_angles_deg
 from ftbridge.estimator.identification import identify_dataset, transform_to_dict
 from ftbridge.estimator.plausibility import Context, Verdict, judge
+from ftbridge.estimator.static_drift import HoldAnalysis, analyze_hold, static_hold
 from ftbridge.estimator.residual_tests import (
     Correlate,
     Whiteness,
@@ -811,6 +812,38 @@ def _evaluate(
     return [Stage(label, f, ErrorMetric.of(c)) for (label, f), c in zip(fits, comps, strict=True)]
 
 
+def analyze_session(
+    fit_dataset: Dataset,
+    check_dataset: Dataset | None = None,
+    *,
+    min_gain: float = MIN_GAIN,
+    progress: Callable[[str], None] | None = None,
+) -> Analysis | HoldAnalysis:
+    """:func:`analyze`, or the drift of a static hold when the session holds one pose
+    (:mod:`ftbridge.estimator.static_drift`).
+
+    Raises
+    ------
+    DatasetError, EstimationError
+        As :func:`analyze`; and for a check session beside a hold (a hold's drift is its
+        own session's).
+    """
+    hold = static_hold(fit_dataset)
+    if not hold.static:
+        return analyze(fit_dataset, check_dataset, min_gain=min_gain, progress=progress)
+    if check_dataset is not None:
+        raise EstimationError(
+            "the fit session is a static hold: its drift is not applied to a check session "
+            "(analyze each hold on its own)"
+        )
+    if progress is not None:
+        progress(
+            f"a static hold of {len(fit_dataset.ft)} F/T rows (poses within "
+            f"{hold.rotation_spread_deg:.3g} deg and {1e3 * hold.translation_spread_m:.3g} mm)"
+        )
+    return analyze_hold(fit_dataset, hold, min_gain=min_gain)
+
+
 def analyze(
     fit_dataset: Dataset,
     check_dataset: Dataset | None = None,
@@ -837,6 +870,11 @@ def analyze(
         For sessions the analysis cannot use; the message says why.
     """
     say = progress if progress is not None else (lambda line: None)
+    if static_hold(fit_dataset).static:
+        raise EstimationError(
+            "the session holds one pose: its payload cannot be fitted, only its drift "
+            "(analyze_session, as ftbridge analyze does)"
+        )
     frames, A_F_S, notes = _frames(fit_dataset)
     stream = pose_stream(fit_dataset, A_F_S)
     data = window_means(fit_dataset, stream)

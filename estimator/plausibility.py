@@ -45,6 +45,14 @@ The ranges and where they come from:
     No datasheet bound is used: a warming sensor's zero drifts by per cents of its range.
     Range: at most 0.05 N/s and 0.005 N*m/s (3 N and 0.3 N*m a minute), or 0.5 N/K and
     0.05 N*m/K.
+``bias_drift`` of a static hold (hours, :func:`judge_hold_drift`)
+    An engineering bound, not a datasheet figure (no manufacturer's thermal or time drift
+    figure of a six-axis sensor was found to cite): a warmed-up strain-gauge bridge's zero
+    moves by hundredths to tenths of a per cent of full scale per hour, and six-axis
+    sensors of a robot's wrist have full scales of 100-2500 N and 5-250 N*m; ten times
+    0.1 % of 500 N / 25 N*m an hour is 5 N/h and 0.25 N*m/h. Per kelvin the short
+    session's bound above (0.5 N/K, 0.05 N*m/K) holds. A faster "drift" in a hold is a
+    load: a cable settling, a contact, the pose not held.
 ``cable``
     A cable or hose pulls with a few newtons and a stiffness of up to a few hundred N/m;
     its attachment point lies on the tool. Range: ``|pull| <= 50 N``,
@@ -57,6 +65,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ftbridge.estimator.effects_model import EffectModel
 
@@ -75,6 +84,7 @@ INERTIAL_MASS_TOLERANCE = 0.2
 INERTIAL_MAX_RADIUS_M = 0.5
 DRIFT_MAX_PER_S = (0.05, 0.005)
 DRIFT_MAX_PER_K = (0.5, 0.05)
+DRIFT_MAX_PER_H = (5.0, 0.25)
 CABLE_MAX_PULL_N = 50.0
 CABLE_MAX_STIFFNESS_N_PER_M = 2000.0
 CABLE_MAX_ATTACH_M = 0.5
@@ -212,6 +222,34 @@ def judge(name: str, model: EffectModel, context: Context) -> Verdict | None:
             )
         return None
     raise ValueError(f"unknown effect {name!r}")
+
+
+def judge_hold_drift(term: str, rates: ArrayLike) -> tuple[str, str] | None:
+    """Whether a static hold's drift rates lie in what a strain-gauge sensor produces.
+
+    Parameters
+    ----------
+    term : {"time", "temperature"}
+        Rates per hour or per kelvin.
+    rates : ndarray, shape (6,)
+        Force channels in N, torque channels in N*m, per hour or per kelvin.
+
+    Returns
+    -------
+    (why, likelier) or None
+        None when plausible.
+    """
+    f_max, m_max = DRIFT_MAX_PER_H if term == "time" else DRIFT_MAX_PER_K
+    unit = "h" if term == "time" else "K"
+    rate = np.abs(np.asarray(rates, dtype=np.float64))
+    f, m = float(rate[:3].max()), float(rate[3:].max())
+    if f > f_max or m > m_max:
+        return (
+            f"a zero drift of {f:.3g} N / {m:.3g} N*m per {unit}, beyond the "
+            f"{f_max} N / {m_max} N*m per {unit} a strain-gauge sensor drifts",
+            "a load that changed during the hold (a cable settling, a contact, the pose not held)",
+        )
+    return None
 
 
 def _inertial(model: EffectModel) -> Verdict | None:
