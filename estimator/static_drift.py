@@ -18,7 +18,8 @@ temperature (``temp_c``) when the sensor reports one, to learn how much the zero
    (N/K or N*m/K; only with ``temp_c``). Ordinary least squares; the residual of a drift
    is not white (a slow wander), so the covariance is the OLS one inflated by the
    integrated autocorrelation time of the residual, ``tau_int = 1 + 2 sum_k rho_k``,
-   summed up to Sokal's automatic window (the smallest ``M >= 5 tau_int(M)``):
+   summed up to Sokal's automatic window (the smallest ``M >= 10 tau_int(M)``; with 5
+   the sum missed a fifth of a Gauss-Markov wander's correlation in tests/test_static_drift):
    ``n_eff = n / tau_int``. This holds when the regressors are smooth over the
    residual's correlation time (a warm-up and a trend over hours against minutes).
 4. When the time and temperature estimates correlate by more than
@@ -70,7 +71,7 @@ SIGNIFICANT_SIGMA = 3.0
 LEFTOVER_MIN_STATISTIC = 25.0
 MIN_GAIN = 0.03
 #: Sokal's window constant for the integrated autocorrelation time.
-_SOKAL_C = 5.0
+_SOKAL_C = 10.0
 #: Candidate step positions (fractions of the session), none within 2 % of its ends.
 _STEP_POSITIONS = 400
 
@@ -302,11 +303,13 @@ class Leftover:
         }
 
 
-def _explained(residual: FloatArray, Z: FloatArray) -> FloatArray:
-    """The part of each channel of ``residual`` that ``Z`` (centred columns) explains."""
-    Zc = Z - Z.mean(axis=0)
-    coef, *_ = np.linalg.lstsq(Zc, residual, rcond=None)
-    return np.asarray(Zc @ coef)
+def _explained(residual: FloatArray, Z: FloatArray, X: FloatArray) -> FloatArray:
+    """The part of each channel of ``residual`` that family ``Z`` explains beside the
+    drift's own design ``X``: ``Z`` made orthogonal to ``X`` first (the drift terms are
+    refitted with it, so a step half absorbed by a rate still shows in full)."""
+    Zp = Z - X @ np.linalg.lstsq(X, Z, rcond=None)[0]
+    coef, *_ = np.linalg.lstsq(Zp, residual, rcond=None)
+    return np.asarray(Zp @ coef)
 
 
 def _judge_leftover(
@@ -364,9 +367,11 @@ def leftovers(
     """What still explains the residual of ``fit`` (module docstring, item 6), strongest
     first."""
     r = fit.residual
+    hours = (t - t[0]) / 3600.0
+    X = _design(hours, temp_c, fit.terms)
     out: list[Leftover] = []
     step_row, step = _best_step(r, sigma)
-    judged = _judge_leftover(r, part := _explained(r, step[:, None]), min_gain)
+    judged = _judge_leftover(r, part := _explained(r, step[:, None], X), min_gain)
     if judged is not None:
         size = part[step_row] - part[step_row - 1]
         out.append(
@@ -398,7 +403,7 @@ def leftovers(
         )
     )
     for kind, label, Z in families:
-        judged = _judge_leftover(r, _explained(r, Z), min_gain)
+        judged = _judge_leftover(r, _explained(r, Z, X), min_gain)
         if judged is not None:
             detail: dict[str, object] = {"frequency_hz": f} if kind == "periodic" else {}
             out.append(Leftover(kind, label, judged[0], judged[1], detail))

@@ -250,3 +250,82 @@ def static_poses(physics: Physics, n: int, *, seed: int = 0) -> Dataset:
     t = np.arange(n, dtype=np.float64)
     poses = PoseTable(t, np.tile([1.0, 0.2, 0.7], (n, 1)), quaternion_wxyz(R))
     return Dataset(ForceTorqueTable(t, reading), tracker=poses)
+
+
+@dataclass(frozen=True)
+class Hold:
+    """A static hold: one pose for hours, the zero drifting with time and temperature.
+
+    ``temp(t) = T0 + warm (1 - exp(-t / warm_tau_s)) + cycle sin(2 pi t / cycle_s)``
+    ``read(t) = offsets + gravity load + time_rate t/3600 + temp_rate (temp - temp(0))
+    + step [t >= step_s] + wander + white``, the wander a first-order Gauss-Markov process
+    (``tau_w dw/dt = -w + noise``, stationary from its start) -- drift residuals are not
+    white. ``temp_c`` is sampled with its own white noise.
+    """
+
+    duration_s: float = 7200.0
+    ft_hz: float = 1.0
+    T0_c: float = 24.0
+    warm_K: float = 4.0
+    warm_tau_s: float = 1500.0
+    cycle_K: float = 0.8
+    cycle_s: float = 1800.0
+    time_rate_per_h: tuple[float, ...] = (0.06, -0.03, 0.10, 0.002, -0.001, 0.003)
+    temp_rate_per_K: tuple[float, ...] = (0.02, 0.01, -0.04, 0.001, 0.0005, -0.001)
+    noise: tuple[float, ...] = (0.02, 0.02, 0.02, 0.002, 0.002, 0.002)
+    wander: tuple[float, ...] = (0.01, 0.01, 0.01, 0.001, 0.001, 0.001)
+    wander_tau_s: float = 60.0
+    temp_noise_K: float = 0.01
+    with_temperature: bool = True
+    step_s: float | None = None
+    step: tuple[float, ...] = (0.0,) * 6
+
+
+@dataclass(frozen=True)
+class HoldSession:
+    """A generated hold and its truth."""
+
+    dataset: Dataset
+    drift: FloatArray = field(repr=False)
+    wander: FloatArray = field(repr=False)
+    white: FloatArray = field(repr=False)
+
+
+def static_hold(physics: Physics, hold: Hold, *, seed: int = 0) -> HoldSession:
+    """A static hold of ``physics``' payload at one tilted pose, poses at 0.1 Hz."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, hold.duration_s + 1e-9, 1.0 / hold.ft_hz)
+    temp = (
+        hold.T0_c
+        + hold.warm_K * (1.0 - np.exp(-t / hold.warm_tau_s))
+        + hold.cycle_K * np.sin(2.0 * np.pi * t / hold.cycle_s)
+    )
+    R = rotation(np.radians(np.array([[10.0, -20.0, 30.0]])))
+    m = physics.weight_N / GRAVITY
+    F = m * (R[0].T @ np.array([0.0, 0.0, -GRAVITY]))
+    load = np.concatenate([F, np.cross(np.asarray(physics.cog_m), F)])
+    drift = np.outer(t / 3600.0, hold.time_rate_per_h)
+    if hold.with_temperature:
+        drift += np.outer(temp - temp[0], hold.temp_rate_per_K)
+    if hold.step_s is not None:
+        drift += np.outer(t >= hold.step_s, hold.step)
+    # Gauss-Markov wander: exact discretisation, started stationary
+    beta = np.exp(-1.0 / (hold.ft_hz * hold.wander_tau_s))
+    kick = rng.standard_normal((t.size, 6)) * np.asarray(hold.wander) * np.sqrt(1 - beta**2)
+    wander = np.empty_like(kick)
+    state = rng.standard_normal(6) * np.asarray(hold.wander)
+    for k in range(t.size):
+        state = beta * state + kick[k]
+        wander[k] = state
+    white = rng.standard_normal((t.size, 6)) * np.asarray(hold.noise)
+    reading = np.asarray(physics.offsets) + load + drift + wander + white
+    temp_read = temp + rng.standard_normal(t.size) * hold.temp_noise_K
+    ft = ForceTorqueTable(t, reading, temp_read if hold.with_temperature else None)
+    pose_t = np.arange(0.0, hold.duration_s + 1e-9, 10.0)
+    poses = PoseTable(
+        pose_t,
+        np.tile([1.0, 0.2, 1.0], (pose_t.size, 1)),
+        np.tile(quaternion_wxyz(R), (pose_t.size, 1)),
+    )
+    dataset = Dataset(ft, robot=poses, meta=Meta(flange_to_sensor=np.eye(4)))
+    return HoldSession(dataset, drift, wander, white)
