@@ -356,7 +356,8 @@ def hold_markdown_report(analysis: HoldAnalysis, *, fit_name: str) -> str:
         )
     held = analysis.held_out
     hb, ha = held["before"], held["after"]
-    assert isinstance(hb, dict) and isinstance(ha, dict)
+    assert isinstance(hb, dict)
+    assert isinstance(ha, dict)
     noise_f = math.sqrt(float(np.sum(analysis.sigma[:3] ** 2)))
     noise_m = math.sqrt(float(np.sum(analysis.sigma[3:] ** 2)))
     lines += [

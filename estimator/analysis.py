@@ -53,7 +53,6 @@ from ftbridge.estimator.frames import skew
 from ftbridge.estimator.gravity import tilt_angles_deg
 from ftbridge.estimator.identification import identify_dataset, transform_to_dict
 from ftbridge.estimator.plausibility import Context, Verdict, judge
-from ftbridge.estimator.static_drift import HoldAnalysis, analyze_hold, static_hold
 from ftbridge.estimator.residual_tests import (
     Correlate,
     Whiteness,
@@ -61,6 +60,7 @@ from ftbridge.estimator.residual_tests import (
     strongest_frequency,
     whiteness,
 )
+from ftbridge.estimator.static_drift import HoldAnalysis, analyze_hold, static_hold
 
 FloatArray = NDArray[np.float64]
 

@@ -33,7 +33,8 @@ temperature (``temp_c``) when the sensor reports one, to learn how much the zero
 6. Leftovers (:func:`leftovers`): a step in the offsets, curvature in time, the square and
    the rate of the temperature, the residual's strongest frequency; each counts when it
    lowers a channel's residual RMS by at least ``min_gain`` and is significant against the
-   residual's own autocorrelation (``R^2 n_eff >= 25``).
+   autocorrelation of what is left once all of them are out (``R^2 n_eff >= 25``). Each
+   is fitted beside the drift terms (made orthogonal to them).
 """
 
 from __future__ import annotations
@@ -253,7 +254,7 @@ def fit_linear(
     rho = None
     if len(terms) == 2:
         rho = float(xtx_inv[1, 2] / math.sqrt(xtx_inv[1, 1] * xtx_inv[2, 2]))
-    return LinearDrift(terms, coef, std, tau, residual, rho)
+    return LinearDrift(terms, np.asarray(coef, dtype=np.float64), std, tau, residual, rho)
 
 
 @dataclass(frozen=True)
@@ -313,14 +314,12 @@ def _explained(residual: FloatArray, Z: FloatArray, X: FloatArray) -> FloatArray
 
 
 def _judge_leftover(
-    residual: FloatArray, part: FloatArray, min_gain: float
+    residual: FloatArray, part: FloatArray, tau: FloatArray, min_gain: float
 ) -> tuple[float, FloatArray] | None:
     """``(strength, explained rms per channel)`` if some channel's RMS drops by
-    ``min_gain`` and ``R^2 n_eff`` reaches :data:`LEFTOVER_MIN_STATISTIC` there; ``n_eff``
-    from what is left once the family is out (the structure itself is not noise)."""
+    ``min_gain`` and ``R^2 n_eff`` reaches :data:`LEFTOVER_MIN_STATISTIC` there
+    (``n_eff = n / tau``)."""
     n = residual.shape[0]
-    rest = residual - part
-    tau = np.array([autocorrelation_time(rest[:, k]) for k in range(residual.shape[1])])
     ss = np.sum(residual**2, axis=0)
     r2 = np.sum(part**2, axis=0) / np.maximum(ss, 1e-300)
     gain = 1.0 - np.sqrt(np.clip(1.0 - r2, 0.0, 1.0))
@@ -371,21 +370,10 @@ def leftovers(
     X = _design(hours, temp_c, fit.terms)
     out: list[Leftover] = []
     step_row, step = _best_step(r, sigma)
-    judged = _judge_leftover(r, part := _explained(r, step[:, None], X), min_gain)
-    if judged is not None:
-        size = part[step_row] - part[step_row - 1]
-        out.append(
-            Leftover(
-                "step",
-                f"a step in the offsets at t = {t[step_row]:.1f} s",
-                judged[0],
-                judged[1],
-                {"t_s": float(t[step_row]), "size": size.tolist()},
-            )
-        )
     u = (t - t[0]) / max(float(t[-1] - t[0]), 1e-9) - 0.5
     families: list[tuple[str, str, FloatArray]] = [
-        ("time_curvature", "time: curvature the linear drift misses", np.stack([u**2, u**3], 1))
+        ("step", f"a step in the offsets at t = {t[step_row]:.1f} s", step[:, None]),
+        ("time_curvature", "time: curvature the linear drift misses", np.stack([u**2, u**3], 1)),
     ]
     if temp_c is not None and "temperature" in fit.terms:
         dT = temp_c - temp_c.mean()
@@ -402,11 +390,24 @@ def leftovers(
             np.stack([np.sin(phase), np.cos(phase)], axis=1),
         )
     )
+    # The noise a family is judged against: what is left once every family is out (one
+    # family's leftover structure is not the noise another is tested on).
+    rest = r - _explained(r, np.hstack([Z for _, _, Z in families]), X)
+    tau = np.array([autocorrelation_time(rest[:, k]) for k in range(r.shape[1])])
     for kind, label, Z in families:
-        judged = _judge_leftover(r, _explained(r, Z, X), min_gain)
-        if judged is not None:
-            detail: dict[str, object] = {"frequency_hz": f} if kind == "periodic" else {}
-            out.append(Leftover(kind, label, judged[0], judged[1], detail))
+        part = _explained(r, Z, X)
+        judged = _judge_leftover(r, part, tau, min_gain)
+        if judged is None:
+            continue
+        detail: dict[str, object] = {}
+        if kind == "step":
+            detail = {
+                "t_s": float(t[step_row]),
+                "size": (part[step_row] - part[step_row - 1]).tolist(),
+            }
+        elif kind == "periodic":
+            detail = {"frequency_hz": f}
+        out.append(Leftover(kind, label, judged[0], judged[1], detail))
     out.sort(key=lambda x: -x.strength)
     return out
 

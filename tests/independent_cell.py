@@ -260,7 +260,8 @@ class Hold:
     ``read(t) = offsets + gravity load + time_rate t/3600 + temp_rate (temp - temp(0))
     + step [t >= step_s] + wander + white``, the wander a first-order Gauss-Markov process
     (``tau_w dw/dt = -w + noise``, stationary from its start) -- drift residuals are not
-    white. ``temp_c`` is sampled with its own white noise.
+    white. ``temp_c`` is sampled with its own white noise, and left out of ``ft.csv`` with
+    ``record_temperature=False`` (a sensor that reports none: the drift stays).
     """
 
     duration_s: float = 7200.0
@@ -276,7 +277,7 @@ class Hold:
     wander: tuple[float, ...] = (0.01, 0.01, 0.01, 0.001, 0.001, 0.001)
     wander_tau_s: float = 60.0
     temp_noise_K: float = 0.01
-    with_temperature: bool = True
+    record_temperature: bool = True
     step_s: float | None = None
     step: tuple[float, ...] = (0.0,) * 6
 
@@ -305,8 +306,7 @@ def static_hold(physics: Physics, hold: Hold, *, seed: int = 0) -> HoldSession:
     F = m * (R[0].T @ np.array([0.0, 0.0, -GRAVITY]))
     load = np.concatenate([F, np.cross(np.asarray(physics.cog_m), F)])
     drift = np.outer(t / 3600.0, hold.time_rate_per_h)
-    if hold.with_temperature:
-        drift += np.outer(temp - temp[0], hold.temp_rate_per_K)
+    drift += np.outer(temp - temp[0], hold.temp_rate_per_K)
     if hold.step_s is not None:
         drift += np.outer(t >= hold.step_s, hold.step)
     # Gauss-Markov wander: exact discretisation, started stationary
@@ -320,7 +320,7 @@ def static_hold(physics: Physics, hold: Hold, *, seed: int = 0) -> HoldSession:
     white = rng.standard_normal((t.size, 6)) * np.asarray(hold.noise)
     reading = np.asarray(physics.offsets) + load + drift + wander + white
     temp_read = temp + rng.standard_normal(t.size) * hold.temp_noise_K
-    ft = ForceTorqueTable(t, reading, temp_read if hold.with_temperature else None)
+    ft = ForceTorqueTable(t, reading, temp_read if hold.record_temperature else None)
     pose_t = np.arange(0.0, hold.duration_s + 1e-9, 10.0)
     poses = PoseTable(
         pose_t,

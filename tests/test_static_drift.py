@@ -40,9 +40,10 @@ def _analyze(session_hold: Hold, seed: int) -> tuple[HoldAnalysis, object]:
 
 
 def test_the_rates_match_the_truth_within_their_stated_errors() -> None:
-    # Held-out seeds: 16 holds, 12 rates each. Without the autocorrelation correction the
-    # errors are about 4x too small (|z| > 3 for a third of the rates); with it the
-    # z-scores are near unit normal (measured: rms 1.17, 1.4 % beyond 3 over 30 other seeds).
+    # Held-out seeds: 16 holds, 12 rates each. Plain least-squares errors are about 5x too
+    # small (measured over 15 other holds: z rms 4.7, 52 % beyond 3); with the
+    # autocorrelation correction the z-scores are near unit normal (rms 1.17, 1.4 % beyond
+    # 3 over 30 other holds).
     z: list[np.ndarray] = []
     for seed in range(500, 516):
         s = static_hold(Physics(), HOLD, seed=seed)
@@ -63,14 +64,17 @@ def test_a_hold_is_recognised_and_its_drift_and_errors_come_out_right() -> None:
     report = analysis.report()
     assert report["session"] == "static_hold"
     payload = report["payload"]
-    assert isinstance(payload, dict) and payload["identifiable"] is False
+    assert isinstance(payload, dict)
+    assert payload["identifiable"] is False
     assert analysis.separable is True
     joint = analysis.joint
-    assert joint is not None and joint.term_correlation is not None
+    assert joint is not None
+    assert joint.term_correlation is not None
     assert abs(joint.term_correlation) < 0.95
     for term, truth in (("time", HOLD.time_rate_per_h), ("temperature", HOLD.temp_rate_per_K)):
         assert np.all(np.abs(joint.rate(term) - truth) < 4.0 * joint.rate_std(term))
-    assert analysis.significant and not analysis.implausible
+    assert analysis.significant
+    assert not analysis.implausible
     assert analysis.unexplained == []
     # after: what is left is the generator's wander and white noise
     noise = s.wander + s.white  # type: ignore[attr-defined]
@@ -100,7 +104,8 @@ def test_time_and_temperature_that_rise_together_are_reported_not_separable() ->
     assert analysis.separable is False
     assert analysis.joint is None
     drift = analysis.report()["drift"]
-    assert isinstance(drift, dict) and drift["joint"] is None
+    assert isinstance(drift, dict)
+    assert drift["joint"] is None
     assert set(drift["alternatives"]) == {"time", "temperature"}
     assert any("cannot be separated" in n for n in analysis.notes)
     # either alone explains the same drift: one term goes into the calibration
@@ -119,8 +124,27 @@ def test_a_step_in_the_offsets_comes_back_as_unexplained() -> None:
     assert np.all(np.abs(size[1:3]) < 0.05)
 
 
+def test_a_temperature_cycle_the_time_model_misses_comes_back_as_unexplained() -> None:
+    # The sensor reports no temperature: the linear time drift cannot follow the 30 min
+    # cycle of the room, which is left in the residual as a period.
+    unrecorded = replace(HOLD, record_temperature=False, cycle_K=2.0)
+    analysis, _ = _analyze(unrecorded, 607)
+    assert analysis.separable is None
+    periodic = [u for u in analysis.unexplained if u.kind == "periodic"]
+    assert periodic, [u.kind for u in analysis.unexplained]
+    f = float(str(periodic[0].detail["frequency_hz"]))
+    assert f == pytest.approx(1.0 / HOLD.cycle_s, rel=0.1)
+    # and it is the temperature's: Fz drifts most per kelvin (0.04 N/K)
+    assert int(np.argmax(periodic[0].explained[:3])) == 2
+
+
 def test_a_drift_no_strain_gauge_has_is_implausible_and_stays_out_of_the_calibration() -> None:
-    fast = replace(HOLD, time_rate_per_h=(20.0, 0.0, 0.0, 0.0, 0.0, 0.0), with_temperature=False)
+    fast = replace(
+        HOLD,
+        time_rate_per_h=(20.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+        temp_rate_per_K=(0.0,) * 6,
+        record_temperature=False,
+    )
     analysis, _ = _analyze(fast, 604)
     assert [i["term"] for i in analysis.implausible] == ["time"]
     assert analysis.calibration_effects() == {}
@@ -143,7 +167,8 @@ def test_the_cli_analyses_a_hold_and_adds_its_drift_to_a_calibration(tmp_path: P
     # no calibration to add the drift to: refused, the report still written
     assert main(argv) != 0
     doc = json.loads(report.read_text())
-    assert doc["session"] == "static_hold" and doc["payload"]["identifiable"] is False
+    assert doc["session"] == "static_hold"
+    assert doc["payload"]["identifiable"] is False
     assert "Payload" in report.with_suffix(".md").read_text()
     payload = PayloadParams(12.0, np.array([0.0, 0.0, 0.05]), np.zeros(3), np.zeros(3))
     earlier = Calibration(payload=payload, effects={"time_offset": {"offset_s": 0.01}})
