@@ -149,8 +149,10 @@ def autocorrelation_time(e: FloatArray) -> float:
     the error)."""
     n = e.size
     x = e - e.mean()
-    f = np.fft.rfft(x, 2 * n)
-    acov = np.fft.irfft(f * np.conj(f))[:n]
+    # zero-padded to a power of two >= 2n: no circular wrap, and a fast length
+    size = 1 << (2 * n - 1).bit_length()
+    f = np.fft.rfft(x, size)
+    acov = np.fft.irfft(f * np.conj(f), size)[:n]
     if acov[0] <= 0.0:
         return 1.0
     rho = acov / acov[0]
