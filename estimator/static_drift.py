@@ -143,16 +143,22 @@ def static_hold(dataset: Dataset) -> Hold:
 # --------------------------------------------------------------------------------------------
 
 
-def autocorrelation_time(e: FloatArray) -> float:
+def autocorrelation_time(e: FloatArray, fitted: int = 1) -> float:
     """Integrated autocorrelation time ``tau_int = 1 + 2 sum_{k=1..M} rho_k`` of a series,
     ``M`` Sokal's automatic window; at least 1 (a negative sum is not trusted to shrink
-    the error)."""
+    the error).
+
+    ``e`` is a residual of ``fitted`` smooth regressors (the mean among them): each pulls
+    every ``rho_k`` down by about ``tau_int / n``, so the sum is low by ``2 M fitted
+    tau_int / n``, which is undone, ``tau_int = tau_M / (1 - 2 M fitted / n)``; the
+    autocovariance is the unbiased one (over ``n - k`` pairs).
+    """
     n = e.size
     x = e - e.mean()
     # zero-padded to a power of two >= 2n: no circular wrap, and a fast length
     size = 1 << (2 * n - 1).bit_length()
     f = np.fft.rfft(x, size)
-    acov = np.fft.irfft(f * np.conj(f), size)[:n]
+    acov = np.fft.irfft(f * np.conj(f), size)[:n] / (n - np.arange(n))
     if acov[0] <= 0.0:
         return 1.0
     rho = acov / acov[0]
@@ -160,7 +166,8 @@ def autocorrelation_time(e: FloatArray) -> float:
     m = np.arange(n)
     window = np.flatnonzero(m >= _SOKAL_C * tau)
     M = int(window[0]) if window.size else n - 1
-    return max(1.0, float(tau[M]))
+    shrink = max(0.5, 1.0 - 2.0 * M * fitted / n)
+    return max(1.0, float(tau[M]) / shrink)
 
 
 def noise_floor(wrench: FloatArray) -> FloatArray:
@@ -251,7 +258,7 @@ def fit_linear(
     n, p = X.shape
     xtx_inv = np.linalg.inv(X.T @ X)
     s2 = np.sum(residual**2, axis=0) / max(n - p, 1)
-    tau = np.array([autocorrelation_time(residual[:, k]) for k in range(6)])
+    tau = np.array([autocorrelation_time(residual[:, k], p) for k in range(6)])
     std = np.sqrt(np.outer(np.diag(xtx_inv), s2 * tau))
     rho = None
     if len(terms) == 2:
@@ -394,8 +401,10 @@ def leftovers(
     )
     # The noise a family is judged against: what is left once every family is out (one
     # family's leftover structure is not the noise another is tested on).
-    rest = r - _explained(r, np.hstack([Z for _, _, Z in families]), X)
-    tau = np.array([autocorrelation_time(rest[:, k]) for k in range(r.shape[1])])
+    everything = np.hstack([Z for _, _, Z in families])
+    rest = r - _explained(r, everything, X)
+    fitted = X.shape[1] + everything.shape[1]
+    tau = np.array([autocorrelation_time(rest[:, k], fitted) for k in range(r.shape[1])])
     for kind, label, Z in families:
         part = _explained(r, Z, X)
         judged = _judge_leftover(r, part, tau, min_gain)

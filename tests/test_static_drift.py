@@ -42,7 +42,7 @@ def _analyze(session_hold: Hold, seed: int) -> tuple[HoldAnalysis, object]:
 def test_the_rates_match_the_truth_within_their_stated_errors() -> None:
     # Held-out seeds: 16 holds, 12 rates each. Plain least-squares errors are about 5x too
     # small (measured over 15 other holds: z rms 4.7, 52 % beyond 3); with the
-    # autocorrelation correction the z-scores are near unit normal (rms 1.17, 1.4 % beyond
+    # autocorrelation correction the z-scores are near unit normal (std 1.08, 0.6 % beyond
     # 3 over 30 other holds).
     z: list[np.ndarray] = []
     for seed in range(500, 516):
