@@ -14,14 +14,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 from independent_cell import Hold, Physics, static_hold
+from scipy.spatial.transform import Rotation
 
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.cli import main
 from ftbridge.errors import EstimationError
 from ftbridge.estimator.analysis import analyze, analyze_session
-from ftbridge.estimator.dataset import write_dataset
+from ftbridge.estimator.dataset import Dataset, PoseTable, write_dataset
 from ftbridge.estimator.payload import PayloadParams
 from ftbridge.estimator.static_drift import (
+    MAX_ROTATION_DEG,
     START_S,
     HoldAnalysis,
     analyze_hold,
@@ -178,3 +180,25 @@ def test_the_cli_analyses_a_hold_and_adds_its_drift_to_a_calibration(tmp_path: P
     assert merged.payload.weight_N == 12.0
     assert merged.effects["time_offset"] == {"offset_s": 0.01}
     assert merged.effects["bias_drift"] == doc["calibration_effects"]["bias_drift"]
+
+
+def test_a_single_pose_row_is_a_hold_and_a_pose_that_moves_is_not() -> None:
+    s = static_hold(Physics(), replace(HOLD, duration_s=1200.0), seed=608)
+    ds = s.dataset
+    robot = ds.robot
+    assert robot is not None
+    one = PoseTable(robot.t[:1], robot.xyz[:1], robot.q_wxyz[:1])
+    single = Dataset(ds.ft, robot=one, meta=ds.meta)
+    assert is_hold(single).static
+    assert isinstance(analyze_session(single), HoldAnalysis)
+    # every other pose turned by 0.2 deg about the sensor's X: 0.1 deg from the mean
+    # orientation, twice the threshold -- not a hold
+    R = Rotation.from_quat(robot.q_wxyz[:, [1, 2, 3, 0]])
+    turned = R * Rotation.from_rotvec([np.radians(0.2), 0.0, 0.0])
+    q = robot.q_wxyz.copy()
+    q[1::2] = turned.as_quat()[1::2][:, [3, 0, 1, 2]]
+    wobble = Dataset(ds.ft, robot=PoseTable(robot.t, robot.xyz, q), meta=ds.meta)
+    hold = is_hold(wobble)
+    assert hold.rotation_spread_deg == pytest.approx(0.1, rel=0.05)
+    assert not hold.static
+    assert hold.rotation_spread_deg > MAX_ROTATION_DEG
