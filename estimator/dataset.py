@@ -56,8 +56,10 @@ from ftbridge.estimator.frames import (
     pose_to_xyz_quat,
 )
 from ftbridge.estimator.wrench_frames import (
+    MAX_POSE_GAP_S,
     WRENCH_FRAMES,
     WrenchFrame,
+    pose_gap_s,
     sensor_rotations,
     wrench_in_sensor_frame,
 )
@@ -341,8 +343,9 @@ class Dataset:
         Flange poses ``A_B_F``.
     meta : Meta
     skipped : tuple of SkippedRow
-        Rows left out by a lenient read, in file order; and the rows of ``ft.csv`` that lie
-        outside the pose stream when its wrench had to be turned into the sensor frame.
+        Rows left out by a lenient read, in file order, file by file; then the rows of
+        ``ft.csv`` without a pose (outside the pose stream, or in a gap of it) when its
+        wrench had to be turned into the sensor frame.
     ft_recorded_frame : {"sensor", "base", "tracker"}
         The frame ``ft.csv`` gave the wrench in (``[ft] frame``); ``ft`` holds it in S
         about the sensor origin whatever that was.
@@ -695,6 +698,7 @@ def _turned_to_sensor_frame(
 ) -> tuple[ForceTorqueTable, list[SkippedRow]]:
     """``ft.csv``'s wrench in S about the sensor origin (:mod:`.wrench_frames`), and the
     rows outside the pose stream's span, which cannot be turned."""
+    gaps = np.zeros(len(ft))
     if recorded.frame == "sensor":
         R_X_S, inside = np.broadcast_to(np.eye(3), (len(ft), 3, 3)), np.ones(len(ft), bool)
     else:
@@ -710,6 +714,7 @@ def _turned_to_sensor_frame(
         R_X_S, inside = sensor_rotations(
             ft.t, table.t, table.transforms()[:, :3, :3], A_P_S[:3, :3]
         )
+        gaps = pose_gap_s(ft.t, table.t)
     wrench = wrench_in_sensor_frame(ft.wrench[inside], R_X_S, recorded.moment_point)
     temp = None if ft.temp_c is None else ft.temp_c[inside]
     # the file lines of the rows read (the skipped ones are not in the table)
@@ -722,7 +727,13 @@ def _turned_to_sensor_frame(
             lines[k] + 1,
             "t",
             f"no {recorded.frame} pose at t = {float(ft.t[k])!r} to turn the wrench into "
-            "the sensor frame (outside the pose stream's span)",
+            "the sensor frame ("
+            + (
+                "outside the pose stream's span"
+                if np.isinf(gaps[k])
+                else f"in a pose gap of {gaps[k]:.3g} s, longer than {MAX_POSE_GAP_S} s"
+            )
+            + ")",
         )
         for k in np.flatnonzero(~inside)
     ]

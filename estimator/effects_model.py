@@ -41,6 +41,7 @@ from ftbridge.errors import DatasetError
 from ftbridge.estimator.dataset import Dataset
 from ftbridge.estimator.frames import skew
 from ftbridge.estimator.gravity import tilt_angles_deg
+from ftbridge.estimator.wrench_frames import MAX_POSE_GAP_S, pose_gap_s
 
 FloatArray = NDArray[np.float64]
 
@@ -61,8 +62,6 @@ EFFECT_NAMES = (
 _MIN_WINDOW_FILL = 0.5
 #: A static-pose table needs this many poses (the baseline has 10 parameters).
 MIN_STATIC_POSES = 12
-#: Pose streams with a gap longer than this (s) leave the windows in it out.
-MAX_POSE_GAP_S = 0.2
 #: Savitzky-Golay spans (s) and order of the pose derivatives used by ``inertial``: short
 #: for the orientation (tracker orientation noise is small against its rates), long for
 #: the position (its noise, tens of micrometres, is large against a second derivative).
@@ -102,9 +101,7 @@ class PoseStream:
 
     def covered(self, times: FloatArray) -> NDArray[np.bool_]:
         """Whether each time lies inside the stream and not in a gap over ``MAX_POSE_GAP_S``."""
-        inside = (times >= self.t[0]) & (times <= self.t[-1])
-        i = np.clip(np.searchsorted(self.t, times), 1, self.t.size - 1)
-        return np.asarray(inside & (self.t[i] - self.t[i - 1] <= MAX_POSE_GAP_S))
+        return np.asarray(pose_gap_s(times, self.t) <= MAX_POSE_GAP_S)
 
     def orientation(self, times: FloatArray) -> FloatArray:
         """``R_P_S`` at ``times`` (SLERP between samples, clamped at the ends), (M, 3, 3)."""

@@ -9,8 +9,9 @@ at each sample, and the moment point ``p`` given in S:
     M_S(about the origin) = M_S(about p) + p x F_S
 
 (the moment of a force about the origin is its moment about ``p`` plus ``p x F``). The
-rotation between pose samples is interpolated on SO(3) (scipy's ``Slerp``); a wrench sample
-outside the pose stream's time span cannot be turned and is reported, never extrapolated.
+rotation between pose samples is interpolated on SO(3) (scipy's ``Slerp``) across at most
+:data:`MAX_POSE_GAP_S`; a wrench sample outside the pose stream's time span or in a longer
+gap cannot be turned and is reported, never extrapolated nor bridged.
 """
 
 from __future__ import annotations
@@ -23,9 +24,39 @@ from scipy.spatial.transform import Rotation, Slerp
 
 FloatArray = NDArray[np.float64]
 
+#: The longest gap between two pose samples a pose is interpolated across (s); a time in a
+#: longer gap has no pose (a tracker's beam was broken, a stream stalled).
+MAX_POSE_GAP_S = 0.2
+
 #: The frames a recorded wrench may be expressed in.
 WrenchFrame = Literal["sensor", "base", "tracker"]
 WRENCH_FRAMES: tuple[WrenchFrame, ...] = ("sensor", "base", "tracker")
+
+
+def pose_gap_s(times: ArrayLike, pose_t: ArrayLike) -> FloatArray:
+    """The length of the pose gap each time lies in: 0 at a pose sample, inf outside the span.
+
+    Parameters
+    ----------
+    times : array_like, shape (N,)
+    pose_t : array_like, shape (M,)
+        Strictly ascending.
+
+    Returns
+    -------
+    ndarray, shape (N,)
+    """
+    times = np.asarray(times, dtype=np.float64)
+    pose_t = np.asarray(pose_t, dtype=np.float64)
+    gap = np.full(times.shape, np.inf)
+    inside = (times >= pose_t[0]) & (times <= pose_t[-1])
+    if pose_t.size == 1:
+        gap[inside] = 0.0
+        return gap
+    i = np.clip(np.searchsorted(pose_t, times[inside]), 1, pose_t.size - 1)
+    at_sample = (pose_t[i] == times[inside]) | (pose_t[i - 1] == times[inside])
+    gap[inside] = np.where(at_sample, 0.0, pose_t[i] - pose_t[i - 1])
+    return gap
 
 
 def sensor_rotations(
@@ -47,14 +78,15 @@ def sensor_rotations(
     Returns
     -------
     R_X_S : ndarray, shape (K, 3, 3)
-        At the K times inside ``[pose_t[0], pose_t[-1]]``.
+        At the K times that have a pose: inside ``[pose_t[0], pose_t[-1]]`` and in no gap
+        longer than :data:`MAX_POSE_GAP_S` (:func:`pose_gap_s`).
     inside : ndarray of bool, shape (N,)
         Which of ``t`` those are.
     """
     t = np.asarray(t, dtype=np.float64)
     pose_t = np.asarray(pose_t, dtype=np.float64)
     R_X_P = np.asarray(R_X_P, dtype=np.float64)
-    inside = (t >= pose_t[0]) & (t <= pose_t[-1])
+    inside = pose_gap_s(t, pose_t) <= MAX_POSE_GAP_S
     if pose_t.size == 1:
         R_X_P_at = np.repeat(R_X_P[:1], int(inside.sum()), axis=0)
     else:

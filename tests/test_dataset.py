@@ -716,7 +716,7 @@ def test_wrench_rows_outside_the_pose_span_are_reported_not_extrapolated(
 ) -> None:
     folder, t_ft, wrench_S = turned_session(tmp_path, "base", np.zeros(3))
     robot = (folder / "robot.csv").read_text().splitlines()
-    # the pose stream now starts at its 10th sample (t = 0.426 s)
+    # the pose stream now starts at its 10th sample
     (folder / "robot.csv").write_text("\n".join([robot[0], *robot[10:]]) + "\n")
     data = read_dataset(folder)
     start = float(robot[10].split(",")[0])
@@ -725,3 +725,30 @@ def test_wrench_rows_outside_the_pose_span_are_reported_not_extrapolated(
     outside = [row for row in data.skipped if row.file == "ft.csv"]
     assert [row.line for row in outside] == [k + 2 for k in np.flatnonzero(~kept)]
     assert all("outside the pose stream" in row.reason for row in outside)
+
+
+def test_wrench_rows_in_a_pose_gap_are_reported_not_bridged(tmp_path: Path) -> None:
+    # Poses to t = 1 s, then from 3 s turned by 180 deg: across the gap an interpolation
+    # would turn the wrench by 90 deg at 2 s, a wrong number unflagged.
+    t_pose = np.r_[np.linspace(0.0, 1.0, 11), np.linspace(3.0, 4.0, 11)]
+    angle = np.where(t_pose < 2.0, 0.0, np.pi)
+    q = np.stack([np.cos(angle / 2), 0 * angle, 0 * angle, np.sin(angle / 2)], axis=1)
+    t_ft = np.linspace(0.0, 4.0, 81)
+    force_B = np.where((t_ft < 2.0)[:, None], [10.0, 0, 0], [-10.0, 0, 0])
+    data = Dataset(
+        ForceTorqueTable(t_ft, np.hstack([force_B, np.zeros((t_ft.size, 3))])),
+        robot=PoseTable(t_pose, np.zeros((t_pose.size, 3)), q),
+        meta=Meta(flange_to_sensor=np.eye(4)),
+    )
+    write_dataset(data, tmp_path)
+    with (tmp_path / "meta.toml").open("a") as out:
+        out.write("[ft]\nframe = 'base'\n")
+    read = read_dataset(tmp_path)
+    in_gap = (t_ft > 1.0) & (t_ft < 3.0)
+    np.testing.assert_array_equal(read.ft.t, t_ft[~in_gap])
+    np.testing.assert_allclose(
+        read.ft.wrench[:, :3], [[10.0, 0, 0]] * int((~in_gap).sum()), atol=1e-9
+    )
+    reasons = [row.reason for row in read.skipped]
+    assert len(reasons) == int(in_gap.sum())
+    assert all("in a pose gap of 2 s" in r for r in reasons)
