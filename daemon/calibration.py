@@ -13,12 +13,17 @@ Layout::
                  "gravity_dir": [...]},
      "frames": {"flange_to_sensor": {"xyz": [...], "quat_wxyz": [...]},
                 "tracker_to_base": {...} | null, "tmac_to_sensor": {...} | null},
+     "tool": "gripper",
      "effects": {"time_offset": {"offset_s": 0.01}, "bias_drift": {"rate": [6 values],
                  "per": "s"}, ...}}
 
 ``effects`` holds what ``ftbridge analyze --calibration`` found (docs/dataset.md names and
 parameters, see :mod:`ftbridge.estimator.effect_compensator`); a file without it, or with
 an empty one, is the paper's model alone.
+
+``tool`` (absent when empty) names the entry of the tool library
+(:mod:`ftbridge.daemon.tools`) whose payload ``payload`` holds; a file without it has an
+unnamed payload.
 
 ``version`` counts replacements; a writer that read version ``v`` may only replace it with
 ``v + 1`` (:meth:`CalibrationStore.replace` checks), so two clients cannot silently
@@ -87,6 +92,8 @@ class Calibration:
         Number of replacements so far (0 for a calibration not yet stored).
     created_utc, source : str
         When and from what it was made.
+    tool : str
+        The tool library's name of the payload (empty: an unnamed payload).
     """
 
     payload: PayloadParams
@@ -97,12 +104,16 @@ class Calibration:
     version: int = 0
     created_utc: str = ""
     source: str = ""
+    tool: str = ""
     #: The id the file stated (verified on load); empty for a calibration made in memory.
     stored_id: str = ""
 
     def content(self) -> dict[str, Any]:
         """The document without ``version`` and ``id`` (what the id is computed from)."""
+        # ``tool`` only when set, so the ids of files without one stay what they were
+        named = {"tool": self.tool} if self.tool else {}
         return {
+            **named,
             "format": FORMAT,
             "created_utc": self.created_utc,
             "source": self.source,
@@ -168,6 +179,7 @@ class Calibration:
             version=version,
             created_utc=str(doc.get("created_utc", "")),
             source=str(doc.get("source", "")),
+            tool=_tool_name(doc.get("tool", "")),
         )
         stated = doc.get("id")
         if stated is None:
@@ -179,6 +191,12 @@ class Calibration:
                 "it was edited by hand or damaged"
             )
         return replace(calibration, stored_id=stated)
+
+
+def _tool_name(value: Any) -> str:
+    if not isinstance(value, str):
+        raise CalibrationError(f"tool: expected a name (a string), got {value!r}")
+    return value
 
 
 def content_id(content: dict[str, Any]) -> str:

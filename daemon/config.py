@@ -275,6 +275,8 @@ class ServicesSection:
     allow_tare: bool = False
     allow_calibration_set: bool = False
     allow_identify: bool = False
+    #: ``srv/tool``: switch to a named payload of the tool library, or store one.
+    allow_tool: bool = False
     #: Seconds of raw input kept for ``srv/identify`` (kept only when it is allowed).
     identify_history_s: float = 120.0
 
@@ -284,6 +286,21 @@ class ServicesSection:
                 f"identify_history_s must be a positive number of seconds, "
                 f"got {self.identify_history_s!r}"
             )
+
+
+@dataclass(frozen=True)
+class ToolSection:
+    """``[tool]``: the named payload of the tool library (``tools.json``) to start with.
+
+    Empty: the payload the calibration file holds, named or not. A name the library does
+    not hold leaves the daemon uncalibrated, saying so (never another tool's payload).
+    """
+
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        if self.name and (not self.name.isprintable() or "/" in self.name):
+            raise ValueError(f"name must be printable, without '/', got {self.name!r}")
 
 
 @dataclass(frozen=True)
@@ -379,6 +396,7 @@ class Config:
     realtime: RealtimeSection = field(default_factory=RealtimeSection)
     record: RecordSection = field(default_factory=RecordSection)
     services: ServicesSection = field(default_factory=ServicesSection)
+    tool: ToolSection = field(default_factory=ToolSection)
     calibrate: CalibrateSection = field(default_factory=CalibrateSection)
     #: ``[zenoh]`` is passed through to zenoh's own configuration unchanged.
     zenoh: dict[str, Any] = field(default_factory=dict)

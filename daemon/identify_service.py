@@ -4,7 +4,8 @@ A request (JSON, every key optional)::
 
     {"last_s": 90,                       # only the last 90 s of the kept history
      "windows_utc": [[t0, t1], ...],     # these dwell windows (UTC s) instead of a search
-     "apply": true}                      # store the result as the next calibration version
+     "apply": true,                      # store the result as the next calibration version
+     "tool": "gripper"}                  # store the payload under this name (tool library)
 
 runs what ``ftbridge identify DIR`` runs (:func:`~ftbridge.estimator.identification.
 identify_dataset`) on the raw wrench and pose streams the pipeline kept, with the
@@ -31,7 +32,7 @@ from ftbridge.estimator.identification import Identification, identify_dataset
 
 FloatArray = NDArray[np.float64]
 
-_KEYS = ("last_s", "windows_utc", "apply")
+_KEYS = ("last_s", "windows_utc", "apply", "tool")
 
 
 class IdentifyRequestError(FtBridgeError, ValueError):
@@ -45,6 +46,8 @@ class IdentifyRequest:
     last_s: float | None = None
     windows_utc: FloatArray | None = None
     apply: bool = False
+    #: The tool library name to store the identified payload under ("" : none).
+    tool: str = ""
 
     @classmethod
     def from_json(cls, doc: dict[str, Any]) -> IdentifyRequest:
@@ -74,7 +77,10 @@ class IdentifyRequest:
         apply = doc.get("apply", False)
         if not isinstance(apply, bool):
             raise IdentifyRequestError(f"apply: expected true or false, got {apply!r}")
-        return cls(None if last_s is None else float(last_s), parsed, apply)
+        tool = doc.get("tool", "")
+        if tool != "" and (not isinstance(tool, str) or not tool.isprintable() or "/" in tool):
+            raise IdentifyRequestError(f"tool: expected a tool name, got {tool!r}")
+        return cls(None if last_s is None else float(last_s), parsed, apply, tool)
 
 
 def known_frames(calibration: Calibration | None) -> Meta:

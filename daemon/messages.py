@@ -135,6 +135,9 @@ class WrenchSample:
         samples around ``t_ns``, ``t_ns`` minus the newest sample's acquisition when
         extrapolated; when stale, that of the pose served last plus the time since; None
         without a pose.
+    tool : str
+        The named payload whose gravity load a compensated wrench had removed; empty on raw
+        and filtered wrenches and without a named tool.
     """
 
     seq: int
@@ -147,6 +150,7 @@ class WrenchSample:
     flags: frozenset[Flag] = frozenset()
     sensor_seq: int = 0
     pose_age_ns: int | None = None
+    tool: str = ""
 
     def __post_init__(self) -> None:
         # Up to 21000 of these a second at 7000 Hz: one expression accepts the usual case
@@ -170,6 +174,7 @@ class WrenchSample:
                 and len(torque) == 3
                 and math.isfinite(sum(force) + sum(torque))
                 and (self.pose_age_ns is None or type(self.pose_age_ns) is int)
+                and type(self.tool) is str
             )
         except TypeError:  # a vector of something else than numbers
             usual = False
@@ -183,6 +188,8 @@ class WrenchSample:
         _check_vector(torque, (3,), "torque")
         if self.pose_age_ns is not None:
             _check_time(self.pose_age_ns, "pose_age_ns")
+        if type(self.tool) is not str:
+            raise ValueError(f"tool must be a string, got {self.tool!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -357,7 +364,12 @@ class PipelineCounts:
 
 @dataclass(frozen=True, slots=True)
 class Status:
-    """The daemon's status, published at 1 Hz and on change."""
+    """The daemon's status, published at 1 Hz and on change.
+
+    ``tool`` is the active named payload (empty without one); ``pose_warning`` is non-empty
+    while a configured pose stream goes unused for want of a frame (the tracker without the
+    calibration's ``tmac_to_sensor``).
+    """
 
     t_ns: int
     utc_ns: int
@@ -368,6 +380,8 @@ class Status:
     streams: tuple[StreamStatus, ...] = ()
     recorder: RecorderStatus | None = None
     pipeline: PipelineCounts | None = None
+    tool: str = ""
+    pose_warning: str = ""
 
     def __post_init__(self) -> None:
         _check_time(self.t_ns, "t_ns")

@@ -293,6 +293,8 @@ class Pipeline:
             )
             self._pose_offset_ns = round(effects.offset_s * 1e9)
             self._use_tracker, self._use_robot = has_tracker, has_robot
+            self._tool = calibration.tool if calibration else ""
+            self._pose_warning = _pose_warning(self._tracker is not None, calibration)
             self._filter_ext.reset()
             self._ext_suspect_until = self._seq + self._settle
 
@@ -538,7 +540,8 @@ class Pipeline:
             if seq <= self._ext_suspect_until:
                 frozen = frozen | {Flag.FILTER_SETTLING}
             self._publish(
-                TOPIC_WRENCH_COMPENSATED, seq, t_ns, utc_ns, compensated, source, frozen, age
+                TOPIC_WRENCH_COMPENSATED, seq, t_ns, utc_ns, compensated, source, frozen, age,
+                self._tool,
             )
             self.counters.published += 1
         if seq % self._settings.pose_decimation == 0 and not np.isnan(pose.R_P_S[0, 0]):
@@ -572,6 +575,7 @@ class Pipeline:
         source: PoseSource,
         flags: frozenset[Flag],
         pose_age_ns: int | None,
+        tool: str = "",
     ) -> None:
         if self._recorder is None and not self._sink.wants(topic):
             return
@@ -587,6 +591,7 @@ class Pipeline:
             flags,
             self._sensor_seq,
             pose_age_ns,
+            tool,
         )
         self._sink.publish(topic, sample)
         if self._recorder is not None:
@@ -648,6 +653,8 @@ class Pipeline:
                 input_gaps=c.input_gaps,
                 time_uncertain=c.time_uncertain,
             ),
+            tool=self._tool,
+            pose_warning=self._pose_warning,
         )
 
 
@@ -659,6 +666,17 @@ def _input_wait(ft: DriverBase[Any, Any], *poses: DriverBase[Any, Any] | None) -
     if not ft.pulled or not all(d.pollable for d in pulled):
         return None
     return InputWait(pulled)
+
+
+def _pose_warning(has_tracker: bool, calibration: Calibration | None) -> str:
+    """What the status says while the tracker runs but its poses cannot be used: an
+    absent ``A_T_S`` is never taken as the identity (a wrong gravity direction unflagged)."""
+    if not has_tracker or calibration is None or calibration.A_T_S is not None:
+        return ""
+    return (
+        "tracker poses unused: the calibration has no tmac_to_sensor "
+        "(measure it with ftbridge calibrate tmac-sensor)"
+    )
 
 
 def _same_frames(a: SyncFrames, b: SyncFrames) -> bool:

@@ -27,6 +27,7 @@ from ftbridge.daemon.realtime import enter_fifo
 from ftbridge.daemon.recorder import DAEMON_CHANNELS, Recorder, RecorderOptions
 from ftbridge.daemon.services import Services
 from ftbridge.daemon.sync import SyncConfig
+from ftbridge.daemon.tools import ToolLibrary, with_tool
 from ftbridge.daemon.zenoh_session import listen_locators, open_session
 from ftbridge.drivers.base import DriverBase
 from ftbridge.drivers.canopen_ft import CanOpenFtConfig, CanOpenFtDriver
@@ -137,6 +138,30 @@ def load_calibration(store: CalibrationStore, log: TextIO) -> Calibration | None
     return calibration
 
 
+def apply_configured_tool(
+    config: Config, store: CalibrationStore, calibration: Calibration | None, log: TextIO
+) -> Calibration | None:
+    """The calibration with ``[tool] name``'s payload, stored as the next version when it
+    was another tool's; an unknown name is reported and yields None (uncalibrated: never
+    another tool's payload)."""
+    name = config.tool.name
+    if not name or calibration is None or calibration.tool == name:
+        if name and calibration is None:
+            print(f"ftbridge run: [tool] name = {name!r} needs a calibration", file=log)
+        return calibration
+    try:
+        tool = ToolLibrary(store.path.parent).load().get(name)
+        stored = store.replace(
+            with_tool(calibration, tool, f"[tool] name = {name}"),
+            expected_version=calibration.version,
+        )
+    except CalibrationError as err:
+        print(f"ftbridge run: [tool] name: {err}; running uncalibrated", file=log)
+        return None
+    print(f"ftbridge run: tool {name!r} in use (calibration {stored.id})", file=log)
+    return stored
+
+
 @contextlib.contextmanager
 def _recording(config: Config) -> Iterator[Recorder | None]:
     """The MCAP recorder of ``[record]``, started, or None when recording is off."""
@@ -209,7 +234,7 @@ def run_daemon(
     if refused is not None:
         print(f"ftbridge run: {refused}", file=log, flush=True)
     store = CalibrationStore(config.state.dir)
-    calibration = load_calibration(store, log)
+    calibration = apply_configured_tool(config, store, load_calibration(store, log), log)
     ft = build_ft_driver(config)
     tracker, robot = build_pose_drivers(config)
     session = open_session(config.zenoh, listen)
@@ -252,6 +277,9 @@ def run_daemon(
                         file=log,
                         flush=True,
                     )
+                    warning = pipeline.status().pose_warning
+                    if warning:
+                        print(f"ftbridge run: WARNING: {warning}", file=log, flush=True)
                     if on_ready is not None:
                         on_ready(locators)
                     watch = CalibrationWatch(store, log)

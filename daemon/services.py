@@ -1,4 +1,4 @@
-"""The cell's zenoh services: ``status``, ``calibration``, ``tare`` and ``identify``.
+"""The cell's zenoh services: ``status``, ``calibration``, ``tare``, ``identify`` and ``tool``.
 
 Each handler takes the query's payload (JSON, possibly empty) and returns a JSON-ready
 dict, or raises an :class:`~ftbridge.errors.FtBridgeError` that becomes the query's error
@@ -11,7 +11,12 @@ reply. What changes the calibration is refused unless ``[services]`` allows it:
   latest filtered raw wrench (``allow_tare``);
 - ``identify``: the payload identification on the last seconds of raw input
   (:mod:`ftbridge.daemon.identify_service`); with ``"apply": true`` the result is stored as
-  the next calibration version (``allow_identify``);
+  the next calibration version (``allow_identify``); with ``"tool": name`` the payload is
+  also stored under that name in the tool library;
+- ``tool``: without a payload, the active tool and the library's names; ``{"select": name}``
+  switches to a stored tool (the next calibration version, named; an unknown name is
+  refused), ``{"store": name, "payload": {...}, "inertia_kgm2": [6] | null}`` adds or
+  replaces an entry (``allow_tool``);
 - ``status``: the status message as JSON.
 """
 
@@ -28,11 +33,13 @@ from ftbridge.daemon.config import ServicesSection
 from ftbridge.daemon.identify_service import IdentifyRequest, run_identify_request
 from ftbridge.daemon.outputs import ZenohOutputs
 from ftbridge.daemon.pipeline import Pipeline
+from ftbridge.daemon.tools import Tool, ToolLibrary, check_tool_name, tool_of, with_tool
 from ftbridge.daemon.topics import (
     SERVICE_CALIBRATION,
     SERVICE_IDENTIFY,
     SERVICE_STATUS,
     SERVICE_TARE,
+    SERVICE_TOOL,
 )
 from ftbridge.errors import EstimationError, FtBridgeError
 from ftbridge.estimator.payload import gravity_wrench
@@ -63,6 +70,7 @@ class Services:
         self._pipeline = pipeline
         self._store = store
         self._allowed = allowed
+        self._tools = ToolLibrary(store.path.parent)
 
     def register(self, outputs: ZenohOutputs) -> None:
         """Declare the queryables on ``outputs``."""
@@ -70,6 +78,7 @@ class Services:
         outputs.serve(SERVICE_CALIBRATION, self.calibration)
         outputs.serve(SERVICE_TARE, self.tare)
         outputs.serve(SERVICE_IDENTIFY, self.identify)
+        outputs.serve(SERVICE_TOOL, self.tool)
 
     def status(self, payload: bytes, parameters: str) -> dict[str, Any]:
         """The current status."""
@@ -132,11 +141,69 @@ class Services:
             report, made = run_identify_request(request, *kept, current)
         except (EstimationError, np.linalg.LinAlgError) as err:
             raise ServiceRefusedError(f"identification failed: {err}") from err
+        # the identified payload is the named tool's, or no tool's
+        made = replace(made, tool=request.tool)
         reply: dict[str, Any] = {"report": report, "applied": False}
+        if request.tool:
+            stored_tools = self._tools.store(tool_of(made, request.tool, "srv/identify"))
+            reply["tool"] = {"name": request.tool, "library_version": stored_tools.version}
         if request.apply:
             stored = self._store.replace(
                 made, expected_version=current.version if current is not None else 0
             )
             self._pipeline.set_calibration(stored)
             reply.update(applied=True, calibration=stored.to_json())
+        return reply
+
+    def tool(self, payload: bytes, parameters: str) -> dict[str, Any]:
+        """List the tools, switch to one (``select``), or store one (``store``)."""
+        doc = _document(payload)
+        current = self._pipeline.calibration
+        if not doc:
+            library = self._tools.load()
+            return {
+                "active": current.tool if current is not None else "",
+                "library_version": library.version,
+                "tools": {n: t.to_json() for n, t in sorted(library.tools.items())},
+            }
+        if not self._allowed.allow_tool:
+            raise ServiceRefusedError("srv/tool is disabled: [services] allow_tool = true")
+        if "select" in doc:
+            return self._select(doc["select"], current)
+        if "store" in doc:
+            return self._store_tool(doc)
+        raise ServiceRefusedError('expected {"select": name} or {"store": name, "payload": ...}')
+
+    def _select(self, name: Any, current: Calibration | None) -> dict[str, Any]:
+        try:
+            tool = self._tools.load().get(check_tool_name(name))
+        except CalibrationError as err:
+            raise ServiceRefusedError(f"tool not selected: {err}") from err
+        if current is None:
+            raise ServiceRefusedError(
+                "a tool needs a calibration to go into (the frames): store one first"
+            )
+        stored = self._store.replace(
+            with_tool(current, tool, f"srv/tool {tool.name}"), expected_version=current.version
+        )
+        # from the next sample on; the compensated output is flagged filter_settling for
+        # the filter's settling time, as after any calibration change
+        self._pipeline.set_calibration(stored)
+        return {"active": tool.name, "calibration": stored.to_json()}
+
+    def _store_tool(self, doc: dict[str, Any]) -> dict[str, Any]:
+        try:
+            name = check_tool_name(doc["store"])
+            tool = Tool.from_json(name, {**doc, "source": "srv/tool"})
+        except (CalibrationError, KeyError, TypeError, ValueError) as err:
+            raise ServiceRefusedError(f"tool not stored: {err}") from err
+        expected = doc.get("expected_version")
+        if expected is not None and not isinstance(expected, int):
+            raise ServiceRefusedError("expected_version must be an integer")
+        library = self._tools.store(tool, expected_version=expected)
+        current = self._pipeline.calibration
+        reply: dict[str, Any] = {"stored": name, "library_version": library.version}
+        if current is not None and current.tool == name:
+            # the active tool changed: use the new entry at once
+            reply.update(self._select(name, current))
         return reply

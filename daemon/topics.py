@@ -31,6 +31,7 @@ SERVICE_STATUS = "status"
 SERVICE_CALIBRATION = "calibration"
 SERVICE_TARE = "tare"
 SERVICE_IDENTIFY = "identify"
+SERVICE_TOOL = "tool"
 
 
 def cell_prefix(cell: str) -> str:

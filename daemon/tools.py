@@ -1,0 +1,229 @@
+"""The tool library: named payloads of a tool changer, ``tools.json`` in the state directory.
+
+A tool changer swaps end-effectors; each has its own weight, centre of gravity, sensor zero
+offsets with it mounted (``F0``, ``M0``: the mounting preload differs per tool) and,
+optionally, inertia. They are kept here by name, beside ``calibration.json``; the
+calibration in use holds a copy of the active tool's payload and its name (``tool``), so a
+switch is one new calibration version (:func:`with_tool`) and the calibration id changes
+with it. Layout::
+
+    {"format": 1, "version": 3,
+     "tools": {"gripper": {"payload": {"weight_N": ..., "cog_m": [...], "F0_N": [...],
+                                       "M0_Nm": [...], "gravity_dir": [...]},
+                           "inertia_kgm2": [Ixx, Iyy, Izz, Ixy, Ixz, Iyz] | null,
+                           "created_utc": "...", "source": "identify ..."}}}
+
+Written atomically and versioned as the calibration is (a replacement based on version
+``v`` is refused unless ``v`` is stored), and validated whole on load.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from ftbridge.daemon.calibration import Calibration, CalibrationError, utc_now
+from ftbridge.daemon.identify_command import write_json_atomically
+from ftbridge.estimator.payload import PayloadParams
+
+FORMAT = 1
+FILE_NAME = "tools.json"
+
+
+class UnknownToolError(CalibrationError):
+    """A tool name the library does not hold."""
+
+
+def check_tool_name(name: object) -> str:
+    """``name`` if it is a usable tool name (non-empty, printable, no ``/``), else raise.
+
+    Raises
+    ------
+    CalibrationError
+    """
+    if not isinstance(name, str) or not name or not name.isprintable() or "/" in name:
+        raise CalibrationError(f"a tool name must be a non-empty printable string, got {name!r}")
+    return name
+
+
+def _inertia(value: Any, name: str) -> tuple[float, ...] | None:
+    if value is None:
+        return None
+    ok = isinstance(value, list | tuple) and len(value) == 6
+    numbers = tuple(float(v) for v in value) if ok else ()
+    if not ok or not all(math.isfinite(v) for v in numbers) or min(numbers[:3]) < 0:
+        raise CalibrationError(
+            f"tools.{name}.inertia_kgm2: expected [Ixx, Iyy, Izz, Ixy, Ixz, Iyz] "
+            f"(kg m^2, diagonal >= 0) or null, got {value!r}"
+        )
+    return numbers
+
+
+@dataclass(frozen=True)
+class Tool:
+    """One named payload.
+
+    Attributes
+    ----------
+    name : str
+    payload : PayloadParams
+        Weight, centre of gravity (sensor frame) and the zero offsets with this tool on.
+    inertia_kgm2 : tuple of 6 float or None
+        ``(Ixx, Iyy, Izz, Ixy, Ixz, Iyz)`` about the centre of gravity, sensor axes, when
+        known (kept for inertial compensation; gravity compensation does not use it).
+    created_utc, source : str
+        When and from what the entry was made.
+    """
+
+    name: str
+    payload: PayloadParams
+    inertia_kgm2: tuple[float, ...] | None = None
+    created_utc: str = ""
+    source: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        """The entry as stored (without its name, the key)."""
+        return {
+            "payload": self.payload.to_dict(),
+            "inertia_kgm2": list(self.inertia_kgm2) if self.inertia_kgm2 is not None else None,
+            "created_utc": self.created_utc,
+            "source": self.source,
+        }
+
+    @classmethod
+    def from_json(cls, name: str, doc: Any) -> Tool:
+        """Validate one entry.
+
+        Raises
+        ------
+        CalibrationError
+            Naming the tool and the key that is wrong.
+        """
+        check_tool_name(name)
+        if not isinstance(doc, dict):
+            raise CalibrationError(f"tools.{name}: expected an object")
+        try:
+            payload = PayloadParams.from_dict(doc["payload"])
+        except (KeyError, TypeError, ValueError) as err:
+            raise CalibrationError(f"tools.{name}.payload: {err}") from err
+        return cls(
+            name,
+            payload,
+            _inertia(doc.get("inertia_kgm2"), name),
+            str(doc.get("created_utc", "")),
+            str(doc.get("source", "")),
+        )
+
+
+@dataclass(frozen=True)
+class ToolSet:
+    """The library's content at one version."""
+
+    tools: dict[str, Tool]
+    version: int = 0
+
+    def get(self, name: str) -> Tool:
+        """The tool ``name``.
+
+        Raises
+        ------
+        UnknownToolError
+            Naming the tools there are.
+        """
+        tool = self.tools.get(name)
+        if tool is None:
+            known = ", ".join(sorted(self.tools)) or "none yet"
+            raise UnknownToolError(f"unknown tool {name!r}; the library holds: {known}")
+        return tool
+
+
+class ToolLibrary:
+    """``tools.json`` in a state directory: load, and store one tool atomically.
+
+    Parameters
+    ----------
+    directory : Path
+        The state directory (the calibration's).
+    """
+
+    def __init__(self, directory: Path) -> None:
+        self._path = directory / FILE_NAME
+
+    @property
+    def path(self) -> Path:
+        """Where the library is."""
+        return self._path
+
+    def load(self) -> ToolSet:
+        """The stored tools (none at version 0 when there is no file yet).
+
+        Raises
+        ------
+        CalibrationError
+            The file exists but cannot be read or is not a valid library.
+        """
+        try:
+            text = self._path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            return ToolSet({})
+        except OSError as err:
+            raise CalibrationError(f"{self._path}: cannot read: {err.strerror}") from err
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise CalibrationError(f"{self._path}: not valid JSON: {err}") from err
+        if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+            raise CalibrationError(f"{self._path}: format: expected {FORMAT}")
+        version, tools = doc.get("version"), doc.get("tools")
+        if not isinstance(version, int) or version < 0 or not isinstance(tools, dict):
+            raise CalibrationError(f"{self._path}: expected a version and a tools object")
+        try:
+            return ToolSet({n: Tool.from_json(n, t) for n, t in tools.items()}, version)
+        except CalibrationError as err:
+            raise CalibrationError(f"{self._path}: {err}") from None
+
+    def store(self, tool: Tool, *, expected_version: int | None = None) -> ToolSet:
+        """Add ``tool`` or replace the entry of its name, as the next version.
+
+        Raises
+        ------
+        CalibrationError
+            When the stored version is not ``expected_version``, or the write fails.
+        """
+        current = self.load()
+        if expected_version is not None and expected_version != current.version:
+            raise CalibrationError(
+                f"tool library changed meanwhile: stored version is {current.version}, the "
+                f"update was based on {expected_version}; read it again and retry"
+            )
+        stamped = replace(tool, created_utc=tool.created_utc or utc_now())
+        updated = ToolSet({**current.tools, tool.name: stamped}, current.version + 1)
+        document = {
+            "format": FORMAT,
+            "version": updated.version,
+            "tools": {n: t.to_json() for n, t in sorted(updated.tools.items())},
+        }
+        try:
+            write_json_atomically(self._path, document)
+        except OSError as err:
+            raise CalibrationError(f"{self._path}: cannot write: {err.strerror}") from err
+        return updated
+
+
+def with_tool(calibration: Calibration, tool: Tool, source: str) -> Calibration:
+    """``calibration`` with ``tool``'s payload and name: what a switch stores.
+
+    Frames and effects are the cell's (the sensor stays on the flange, the T-Mac on the
+    sensor) and are kept.
+    """
+    return replace(
+        calibration, payload=tool.payload, tool=tool.name, created_utc=utc_now(), source=source
+    )
+
+
+def tool_of(calibration: Calibration, name: str, source: str) -> Tool:
+    """The library entry ``name`` made from a calibration's payload (an identification)."""
+    return Tool(check_tool_name(name), calibration.payload, None, utc_now(), source)
