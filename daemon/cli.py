@@ -15,14 +15,19 @@ from types import FrameType
 from ftbridge import __version__
 from ftbridge.daemon.analyze_command import run_analyze
 from ftbridge.daemon.bench_command import BenchOptions, run_bench
-from ftbridge.daemon.calibrate_command import CalibrateOptions, run_calibrate
+from ftbridge.daemon.calibrate_command import (
+    CalibrateOptions,
+    commanded_scenario,
+    run_calibrate,
+)
+from ftbridge.daemon.calibrate_tmac import run_tmac_calibration
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.config import Config, load_config
 from ftbridge.daemon.demo import run_demo
 from ftbridge.daemon.demo_plan import DEFAULT_LISTEN as DEMO_LISTEN
 from ftbridge.daemon.demo_plan import DEFAULT_OUT_DIR as DEMO_OUT_DIR
 from ftbridge.daemon.demo_plan import DemoOptions
-from ftbridge.daemon.identify_command import run_identify
+from ftbridge.daemon.identify_command import run_identify, write_json_atomically
 from ftbridge.daemon.interchange import export_recording, import_dataset
 from ftbridge.daemon.lifeline import die_with_parent
 from ftbridge.daemon.monitor import DEFAULT_CONNECT, run_monitor
@@ -35,6 +40,8 @@ from ftbridge.daemon.zenoh_session import open_session
 from ftbridge.errors import ConfigError, FtBridgeError
 from ftbridge.estimator.kalman import filter_characteristics
 from ftbridge.sim_devices.cell import CellAddresses
+from ftbridge.sim_devices.scenario import load_scenario
+from ftbridge.sim_devices.world import World
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -219,7 +226,7 @@ def _add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
         "them with the expected standard errors, and with --execute move the robot through "
         "them over EGM, solve, and write the calibration file.",
     )
-    cal.add_argument("mode", choices=("handeye", "payload", "all"))
+    cal.add_argument("mode", choices=("handeye", "payload", "all", "tmac-sensor"))
     cal.add_argument("--config", type=Path, help="the TOML configuration (default: built-in)")
     what = cal.add_mutually_exclusive_group()
     what.add_argument("--plan-only", action="store_true", help="plan and print (the default)")
@@ -338,6 +345,8 @@ def _calibrate(args: argparse.Namespace) -> int:
         )
     if args.source is not None and (args.sim or args.execute):
         raise ConfigError("--from solves recorded data: it goes without --sim and --execute")
+    if args.mode == "tmac-sensor":
+        return _calibrate_tmac(args, config)
     options = CalibrateOptions(
         mode=args.mode,
         execute=args.execute,
@@ -348,6 +357,23 @@ def _calibrate(args: argparse.Namespace) -> int:
         plot=not args.no_plot,
     )
     run_calibrate(config, options, sys.stdout)
+    return 0
+
+
+def _calibrate_tmac(args: argparse.Namespace, config: Config) -> int:
+    """``calibrate tmac-sensor``: A_T_S from the housing's reference points."""
+    if args.source is not None or args.execute:
+        raise ConfigError("tmac-sensor measures with the robot holding: no --from, no --execute")
+    world = None
+    if args.sim:
+        try:
+            scenario = commanded_scenario(load_scenario(args.sim), args.seed)
+        except (OSError, ValueError) as err:
+            raise ConfigError(f"--sim {args.sim}: {err}") from err
+        world = World(scenario, args.seed)
+    report = run_tmac_calibration(config, sys.stdout, sim_world=world)
+    if args.json is not None:
+        write_json_atomically(args.json, report)
     return 0
 
 

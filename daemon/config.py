@@ -337,6 +337,12 @@ class CalibrateSection:
     robot_position_std_mm: float = 0.05
     robot_rotation_std_deg: float = 0.005
     seed: int = 0
+    #: ``calibrate tmac-sensor``: the housing's reference geometry (ftbridge.estimator.housing;
+    #: the Omega160's catalogue diameter and height, unverified against ATI's drawing).
+    housing_diameter_mm: float = 156.5
+    housing_height_mm: float = 55.9
+    housing_nest_height_mm: float = 19.05
+    housing_face_point_radius_mm: float = 60.0
 
     def __post_init__(self) -> None:
         positive = (
@@ -353,6 +359,10 @@ class CalibrateSection:
             "torque_noise_Nm",
             "ft_rate_hz",
             "tracker_rate_hz",
+            "housing_diameter_mm",
+            "housing_height_mm",
+            "housing_nest_height_mm",
+            "housing_face_point_radius_mm",
         )
         for name in positive:
             value = getattr(self, name)

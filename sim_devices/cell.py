@@ -85,6 +85,11 @@ class WorldTracker:
                 answers.append((A_LT_T, ROTATION_OK))
         return answers
 
+    def reflector_position(self, t_s: float) -> FloatArray | None:
+        """The loose reflector seated on the housing (:meth:`World.place_reflector`) at host
+        time ``t_s``, or None."""
+        return self._world.reflector_position(self._world.to_world_time(t_s))
+
 
 class WorldRobot:
     """The world as the EGM emulator's ``RobotSource``."""

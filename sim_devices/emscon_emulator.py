@@ -29,7 +29,9 @@ Tracker model (*unverified* details are modelling choices, not facts of the prot
   ``ES_RS_NotImplemented``. A stationary measurement is answered ``ES_RS_AllOK`` at once
   and its result follows ``lMeasTime`` later: ``SingleMeasResultT`` (or
   ``SingleMeasResult2T`` with extended stationary statistics) with the reflector position,
-  ``ProbeStationaryResultT`` with the T-Mac's pose in 6D. Without a lock at the start the
+  ``ProbeStationaryResultT`` with the T-Mac's pose in 6D; while the source has a loose
+  reflector seated (:class:`ReflectorSource`) the stationary 3D result is that ball's
+  centre. Without a lock at the start the
   answer is ``ES_RS_MeasurementStatusNotReady``; a beam lost by the end gives an
   ``ErrorResponse`` with ``ES_RS_NoStationaryResult``. Continuous 3D sends the reflector
   positions as ``MultiMeasResultT`` (``MultiMeasResult2T`` extended) on the schedule below.
@@ -202,6 +204,17 @@ class TrackerLookahead(Protocol):
     ) -> Sequence[tuple[FloatArray | None, RotationStatus]]:
         """:meth:`TrackerMeasurementSource.tracker_measurement` at each of ``t_s``: at least
         the first, and as many after it as the source can say now."""
+        ...
+
+
+@runtime_checkable
+class ReflectorSource(Protocol):
+    """A source with a loose reflector (a target ball seated on the sensor housing) that
+    stationary 3D measurements read instead of the T-Mac's own reflector while it is
+    seated (the virtual cell's world does, for the T-Mac pre-calibration)."""
+
+    def reflector_position(self, t_s: float) -> FloatArray | None:
+        """The seated ball's centre in the tracker frame at ``t_s`` (m), or None."""
         ...
 
 
@@ -719,6 +732,13 @@ class TrackerSession:
             self.beam_breaks += 1
             code = CommandCode.START_MEASUREMENT
             return [ErrorResponse(code, ResultStatus.NO_STATIONARY_RESULT)]
+        if self.settings.measurement_mode == MeasMode.STATIONARY and isinstance(
+            self._source, ReflectorSource
+        ):
+            ball = self._source.reflector_position(at_s)
+            if ball is not None:  # a seated ball: the point measured is its centre
+                A_LT_T = np.eye(4)
+                A_LT_T[:3, 3] = ball
         record = self._record(round(at_s * _US_PER_S), A_LT_T, rotation)
         self._last_point = record.position
         self.results_sent += 1

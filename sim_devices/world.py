@@ -93,6 +93,8 @@ _FORCE_STREAM = 1
 _TRACKER_STREAM = 2
 _ROBOT_STREAM = 3
 _ROBOT_ERROR_STREAM = 4
+#: The loose reflector's measurement noise (T-Mac pre-calibration).
+_REFLECTOR_STREAM = 5
 
 _CHUNK_BITS = 10
 _CHUNK = 1 << _CHUNK_BITS
@@ -200,6 +202,11 @@ class World:
             self._u_LT.copy(),
             PayloadParams(p.weight_N, p.cog_m, offsets[:3], offsets[3:], self._u_LT),
             self._mass_kg,
+        )
+        self._reflector_lock = threading.Lock()
+        self._reflector_S: FloatArray | None = None
+        self._reflector_rng = np.random.default_rng(
+            np.random.SeedSequence(seed, spawn_key=(_REFLECTOR_STREAM,))
         )
         self._rate_hz = scenario.world.table_rate_hz
         self._h = 1.0 / self._rate_hz
@@ -563,6 +570,31 @@ class World:
         return make_transform(
             exp_so3(n[:, 3:] * sigma_r) @ A[:, :3, :3], A[:, :3, 3] + n[:, :3] * sigma_p[:, None]
         )
+
+    def place_reflector(self, p_S: ArrayLike | None) -> None:
+        """Seat the tracker's loose reflector (a target ball) with its centre at ``p_S``
+        (sensor frame, m), e.g. in a nest on the housing; None takes it off, and stationary
+        3D measurements follow the T-Mac's own reflector again."""
+        with self._reflector_lock:
+            self._reflector_S = None if p_S is None else np.asarray(p_S, dtype=np.float64)
+
+    def reflector_position(self, t: float) -> FloatArray | None:
+        """The seated ball's centre as the tracker measures it at stamp ``t`` (tracker frame,
+        m), with the tracker's position noise; None while no ball is seated.
+
+        ``p_LT = A_LT_B A_B_F(t) A_F_S p_S`` on the true flange pose.
+        """
+        with self._reflector_lock:
+            p_S = self._reflector_S
+            if p_S is None:
+                return None
+            n = self._reflector_rng.standard_normal(3)
+        flange = self._true_flange(np.array([float(t)]) - self._pose_stamp_offset("tracker"))
+        A_LT_S = self._A_LT_B @ flange.poses()[0] @ self._A_F_S
+        p = A_LT_S[:3, :3] @ p_S + A_LT_S[:3, 3]
+        tracker = self._scenario.tracker
+        sigma = tracker.position_noise_m + tracker.position_noise_per_m * float(np.linalg.norm(p))
+        return np.asarray(p + sigma * n)
 
     def tracker_measurement(self, t: float) -> tuple[FloatArray | None, TrackerStatus]:
         """What the tracker reports with stamp ``t``: the T-Mac pose ``A_LT_T`` or None.

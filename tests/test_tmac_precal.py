@@ -1,0 +1,99 @@
+"""The T-Mac pre-calibration (``calibrate tmac-sensor``) against the virtual cell's truth.
+
+The independent truth is the scenario's ``A_T_S``; the measurements are the world's (a ball
+seated at the housing's reference points, the tracker's noise) -- offline for many seeds,
+and once through the emScon emulator and the stationary client on loopback, the command's
+own path, which also stores the result.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ftbridge.daemon.calibrate_command import commanded_scenario
+from ftbridge.daemon.calibrate_tmac import run_tmac_calibration
+from ftbridge.daemon.calibration import Calibration, CalibrationStore
+from ftbridge.daemon.config import Config, StateConfig
+from ftbridge.errors import EstimationError
+from ftbridge.estimator.frames import log_so3, transform_error
+from ftbridge.estimator.housing import HousingGeometry, fit_tmac_to_sensor, points_in_tmac
+from ftbridge.sim_devices.scenario import load_scenario
+from ftbridge.sim_devices.world import World
+
+#: Seeds of the offline consistency check.
+SEEDS = range(40)
+
+
+def offline_fit(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The fit on the world's own measurements at a still pose: (A_T_S, covariance, truth)."""
+    world = World(load_scenario("paper"), seed, start_s=0.0)
+    s, p, A = [], [], []
+    for k, (_label, point) in enumerate(HousingGeometry().points()):
+        t = 1.0 + 0.01 * k  # the scenario holds its start pose for its first seconds
+        pose, _ = world.tracker_measurement(t)
+        assert pose is not None
+        world.place_reflector(point)
+        ball = world.reflector_position(t)
+        assert ball is not None
+        s.append(point)
+        p.append(ball)
+        A.append(pose)
+    fit = fit_tmac_to_sensor(np.stack(s), points_in_tmac(np.stack(p), np.stack(A)))
+    return fit.A_T_S, fit.covariance, world.truth.A_T_S
+
+
+def error_vector(A: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    return np.concatenate([log_so3(truth[:3, :3] @ A[:3, :3].T), A[:3, 3] - truth[:3, 3]])
+
+
+def test_the_fit_recovers_the_true_tmac_to_sensor_within_the_trackers_noise() -> None:
+    A, covariance, truth = offline_fit(seed=1)
+    angle, distance = transform_error(A, truth)
+    # The paper cell's tracker: 10 um + 5 um/m position, 0.002 deg orientation noise per
+    # record; over 16 cm of housing a few thousandths of a degree and some 10 um.
+    assert math.degrees(float(angle)) < 0.05
+    assert float(distance) * 1e3 < 0.1
+    assert np.all(np.sqrt(np.diag(covariance)[3:]) * 1e3 < 0.1)
+
+
+def test_the_uncertainty_is_consistent_with_the_actual_error_over_seeds() -> None:
+    # NEES = e^T C^-1 e is chi-square with 6 degrees of freedom when C is right: its mean
+    # over 40 seeds lies within about 6 +- 1.2 (sd sqrt(12/40)~0.55, a bit more for the
+    # residual-estimated C); a covariance off by a factor of 2 moves the mean to 3 or 12.
+    nees = []
+    for seed in SEEDS:
+        A, covariance, truth = offline_fit(seed)
+        e = error_vector(A, truth)
+        nees.append(float(e @ np.linalg.solve(covariance, e)))
+    assert 4.0 < float(np.mean(nees)) < 9.0, nees
+
+
+def test_points_on_a_line_are_refused() -> None:
+    s = np.array([[0.0, 0.0, k * 0.01] for k in range(5)])
+    with pytest.raises(EstimationError, match="line"):
+        fit_tmac_to_sensor(s, s)
+
+
+def test_the_command_measures_over_emscon_and_stores_tmac_to_sensor(tmp_path: Path) -> None:
+    seed = 3
+    world = World(commanded_scenario(load_scenario("paper"), seed), seed)
+    store = CalibrationStore(tmp_path)
+    # a calibration without tmac_to_sensor, as configs had it before
+    store.replace(Calibration(world.truth.payload, world.truth.A_F_S), expected_version=0)
+    out = io.StringIO()
+    report = run_tmac_calibration(Config(state=StateConfig(tmp_path)), out, sim_world=world)
+    stored = store.load()
+    assert stored is not None
+    assert stored.version == 2
+    assert stored.source == "calibrate tmac-sensor"
+    assert stored.A_T_S is not None
+    angle, distance = transform_error(stored.A_T_S, world.truth.A_T_S)
+    assert math.degrees(float(angle)) < 0.05, out.getvalue()
+    assert float(distance) * 1e3 < 0.1, out.getvalue()
+    assert report["truth_errors"]["nees"] < 22.5  # chi-square(6) 99.9 % point
+    assert len(report["fit"]["residuals_mm"]) == 8
