@@ -540,7 +540,14 @@ class Pipeline:
             if seq <= self._ext_suspect_until:
                 frozen = frozen | {Flag.FILTER_SETTLING}
             self._publish(
-                TOPIC_WRENCH_COMPENSATED, seq, t_ns, utc_ns, compensated, source, frozen, age,
+                TOPIC_WRENCH_COMPENSATED,
+                seq,
+                t_ns,
+                utc_ns,
+                compensated,
+                source,
+                frozen,
+                age,
                 self._tool,
             )
             self.counters.published += 1

@@ -21,6 +21,7 @@ from typing import Self
 import numpy as np
 from numpy.typing import NDArray
 
+from ftbridge.drivers.base import DriverError
 from ftbridge.drivers.emscon import ReplyStream, status_text
 from ftbridge.drivers.emscon_codec import (
     CommandAnswer,
@@ -40,7 +41,6 @@ from ftbridge.drivers.emscon_codec import (
     encode_command,
 )
 from ftbridge.drivers.emscon_commands import command_name
-from ftbridge.drivers.base import DriverError
 from ftbridge.estimator.frames import make_transform, quat_wxyz_to_matrix
 
 FloatArray = NDArray[np.float64]
@@ -81,7 +81,10 @@ class StationaryClient:
         return self
 
     def __exit__(
-        self, kind: type[BaseException] | None, error: BaseException | None, tb: TracebackType | None
+        self,
+        kind: type[BaseException] | None,
+        error: BaseException | None,
+        tb: TracebackType | None,
     ) -> None:
         self.close()
 
@@ -113,8 +116,8 @@ class StationaryClient:
         self._execute(SetMeasurementMode(MeasMode.STATIONARY))
         result = self._start_and_wait((DataType.SINGLE_MEAS_RESULT, DataType.SINGLE_MEAS_RESULT_2))
         f = result.fields
-        position = np.array([float(f[f"dVal{k}"]) for k in (1, 2, 3)])  # type: ignore[arg-type]
-        std = np.array([float(f[f"dStd{k}"]) for k in (1, 2, 3)])  # type: ignore[arg-type]
+        position = np.array([float(f[f"dVal{k}"]) for k in (1, 2, 3)])
+        std = np.array([float(f[f"dStd{k}"]) for k in (1, 2, 3)])
         return PointResult(position, std)
 
     def measure_tmac(self) -> FloatArray:
@@ -128,8 +131,8 @@ class StationaryClient:
         self._execute(SetMeasurementMode(MeasMode.SIX_D_STATIONARY))
         result = self._start_and_wait((DataType.STATIONARY_PROBE_MEAS_RESULT,))
         f = result.fields
-        p = np.array([float(f[f"dPosition{k}"]) for k in (1, 2, 3)])  # type: ignore[arg-type]
-        q = np.array([float(f[f"dQuaternion{k}"]) for k in (0, 1, 2, 3)])  # type: ignore[arg-type]
+        p = np.array([float(f[f"dPosition{k}"]) for k in (1, 2, 3)])
+        q = np.array([float(f[f"dQuaternion{k}"]) for k in (0, 1, 2, 3)])
         norm = float(np.linalg.norm(q))
         if norm < 0.5:
             raise DriverError("emscon: the 6D stationary result has no usable orientation")

@@ -268,7 +268,7 @@ def test_wrench_sample_json_golden_text() -> None:
     expected = (
         b'{"seq":1,"t_ns":2,"utc_ns":3,"frame":"sensor","force":[1.0,2.0,3.0],'
         b'"torque":[0.5,-0.25,0.125],"pose_source":"tracker",'
-        b'"flags":["pose_stale","sensor_saturated"],"sensor_seq":0,"pose_age_ns":null}'
+        b'"flags":["pose_stale","sensor_saturated"],"sensor_seq":0,"pose_age_ns":null,"tool":""}'
     )
     assert encode_json(example_wrench()) == expected
     assert decode_json(WrenchSample, expected) == example_wrench()

@@ -10,6 +10,7 @@ unknown name is refused, and a restart keeps the tool last selected.
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -24,6 +25,7 @@ from test_daemon_e2e import Daemon, query, query_status
 
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
 from ftbridge.daemon.tools import Tool, ToolLibrary, UnknownToolError, with_tool
+from ftbridge.estimator.kalman import KalmanParams, filter_characteristics
 from ftbridge.estimator.payload import PayloadParams
 
 
@@ -59,14 +61,15 @@ def test_an_unknown_tool_is_refused_naming_the_known_ones(tmp_path: Path) -> Non
     [
         "not json",
         '{"format": 2, "version": 1, "tools": {}}',
-        '{"format": 1, "version": 1, "tools": {"g": {"payload": {"weight_N": -1, "cog_m": [0,0,0]}}}}',
+        '{"format": 1, "version": 1, "tools": {"g": {"payload": {"weight_N": -1,'
+        ' "cog_m": [0,0,0]}}}}',
         '{"format": 1, "version": 1, "tools": {"g": {"payload": {"weight_N": 1, "cog_m": [0,0,0]},'
         ' "inertia_kgm2": [1, 2]}}}',
     ],
 )
 def test_a_damaged_library_is_refused(tmp_path: Path, text: str) -> None:
     (tmp_path / "tools.json").write_text(text)
-    with pytest.raises(CalibrationError, match="tools.json"):
+    with pytest.raises(CalibrationError, match=r"tools\.json"):
         ToolLibrary(tmp_path).load()
 
 
@@ -98,6 +101,27 @@ def start_sim() -> Iterator[Callable[..., SimProcess]]:
     launcher.close()
 
 
+#: The compensated output's settling flag after a calibration change, in samples: the
+#: default filter's settling time (to 2 %) at 1000 Hz.
+SETTLE = math.ceil(
+    1000.0 * max(filter_characteristics(KalmanParams(), c).settling_time_s for c in (0, 3))
+)
+
+
+def _suspect(sample: dict[str, Any]) -> bool:
+    """A flag that says the compensated value is not to be trusted yet."""
+    return bool({"filter_settling", "time_uncertain", "pose_stale"} & set(sample["flags"]))
+
+
+def settled(got: list[dict[str, Any]]) -> bool:
+    """The newest sample is past the switch's settling time, and 300 samples more."""
+    tools = [s["tool"] for s in got]
+    if "heavier" not in tools:
+        return False
+    seq0 = got[tools.index("heavier")]["seq"]
+    return bool(got[-1]["seq"] - seq0 > SETTLE + 300)
+
+
 class Compensated:
     """A zenoh subscriber of this process on ``wrench/compensated`` (JSON)."""
 
@@ -117,14 +141,17 @@ class Compensated:
         with self._lock:
             self.samples.append(json.loads(sample.payload.to_bytes()))
 
-    def wait_for(self, count: int, timeout_s: float = 20.0) -> None:
+    def wait_for(
+        self, done: Callable[[list[dict[str, Any]]], bool], timeout_s: float = 30.0
+    ) -> None:
+        """Until ``done(samples so far)``; polled, the samples come at 1 kHz."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             with self._lock:
-                if len(self.samples) >= count:
+                if done(self.samples):
                     return
             time.sleep(0.05)
-        raise AssertionError(f"{len(self.samples)} compensated samples, wanted {count}")
+        raise AssertionError(f"not done after {len(self.samples)} compensated samples")
 
     def close(self) -> list[dict[str, Any]]:
         self._sub.undeclare()  # type: ignore[no-untyped-call]
@@ -153,12 +180,14 @@ def test_a_tool_switch_is_visible_flagged_refused_when_unknown_and_kept_over_a_r
         assert before["tool"] == "truth"
         compensated = Compensated(daemon.endpoint)
         try:
-            compensated.wait_for(300)
-            with pytest.raises(AssertionError, match="unknown tool 'drill'.*heavier, truth"):
+            # after start-up: the clocks settle in 2 s, the filter in its settling time
+            compensated.wait_for(
+                lambda got: len(got) > 100 and not any(_suspect(x) for x in got[-100:])
+            )
+            with pytest.raises(AssertionError, match=r"unknown tool 'drill'.*heavier, truth"):
                 query(daemon.endpoint, "tool", {"select": "drill"})
             reply = query(daemon.endpoint, "tool", {"select": "heavier"})
-            switched_at = len(compensated.samples)
-            compensated.wait_for(switched_at + 1500)
+            compensated.wait_for(lambda got: got[-1]["tool"] == "heavier" and settled(got))
         finally:
             samples = compensated.close()
         after = query_status(daemon.endpoint)
@@ -174,18 +203,22 @@ def test_a_tool_switch_is_visible_flagged_refused_when_unknown_and_kept_over_a_r
     tools = [s["tool"] for s in samples]
     assert set(tools) == {"truth", "heavier"}
     first = tools.index("heavier")
-    assert all(t == "truth" for t in tools[:first]) and all(t == "heavier" for t in tools[first:])
-    # The filter restarts at the switch: the first samples of the new tool are flagged
-    # settling (its settling time, 1 s of samples with the paper's filter, is flagged whole).
-    settling = ["filter_settling" in s["flags"] for s in samples[first:]]
-    assert all(settling[:200])
-    assert not all(settling)  # and the flag ends
-    # Unflagged samples of the new tool: compensated with the heavier payload, the force
-    # along gravity is off by the 20 N the payload says more -- one tool's payload, no mix.
-    clean = [s for s in samples[first:] if not s["flags"]]
+    assert all(t == "truth" for t in tools[:first])
+    assert all(t == "heavier" for t in tools[first:])
+    # Settled before the switch; the filter restarts at it: the new tool's samples are
+    # flagged settling for the filter's settling time (SETTLE samples by seq), then not.
+    assert not _suspect(samples[first - 1])
+    seq0 = samples[first]["seq"]
+    within = [s for s in samples[first:] if s["seq"] - seq0 < SETTLE]
+    assert within
+    assert all("filter_settling" in s["flags"] for s in within)
+    # After it, compensated with the heavier payload: the force along gravity is off by
+    # the 20 N the payload says more -- one tool's payload, no mix of the two.
+    clean = [s for s in samples[first:] if s["seq"] - seq0 >= SETTLE and not _suspect(s)]
     assert clean
     magnitudes = [float(np.linalg.norm(s["force"])) for s in clean]
-    assert min(magnitudes) > 18.0 and max(magnitudes) < 22.0
+    assert min(magnitudes) > 18.0
+    assert max(magnitudes) < 22.0
 
     # A restart without [tool] name keeps the tool selected last (the calibration file).
     config.write_text(config.read_text().replace('name = "truth"', ""))
