@@ -5,7 +5,14 @@ A request (JSON, every key optional)::
     {"last_s": 90,                       # only the last 90 s of the kept history
      "windows_utc": [[t0, t1], ...],     # these dwell windows (UTC s) instead of a search
      "apply": true,                      # store the result as the next calibration version
-     "tool": "gripper"}                  # store the payload under this name (tool library)
+     "tool": "gripper",                  # store the payload under this name (tool library)
+     "tmac_to_sensor": "identity"}       # take the T-Mac frame as the sensor frame (below)
+
+A calibration without ``tmac_to_sensor`` makes the identification on tracker data take the
+T-Mac frame as the sensor frame; the result is then stored (``apply``, ``tool``) only when
+the request chooses that explicitly with ``"tmac_to_sensor": "identity"`` -- otherwise the
+centre of gravity would be stored in the wrong frame unflagged
+(``ftbridge calibrate tmac-sensor`` measures the transform).
 
 runs what ``ftbridge identify DIR`` runs (:func:`~ftbridge.estimator.identification.
 identify_dataset`) on the raw wrench and pose streams the pipeline kept, with the
@@ -32,7 +39,7 @@ from ftbridge.estimator.identification import Identification, identify_dataset
 
 FloatArray = NDArray[np.float64]
 
-_KEYS = ("last_s", "windows_utc", "apply", "tool")
+_KEYS = ("last_s", "windows_utc", "apply", "tool", "tmac_to_sensor")
 
 
 class IdentifyRequestError(FtBridgeError, ValueError):
@@ -48,6 +55,8 @@ class IdentifyRequest:
     apply: bool = False
     #: The tool library name to store the identified payload under ("" : none).
     tool: str = ""
+    #: Whether an absent ``A_T_S`` may be taken as the identity for what is stored.
+    tmac_identity: bool = False
 
     @classmethod
     def from_json(cls, doc: dict[str, Any]) -> IdentifyRequest:
@@ -80,7 +89,12 @@ class IdentifyRequest:
         tool = doc.get("tool", "")
         if tool != "" and (not isinstance(tool, str) or not tool.isprintable() or "/" in tool):
             raise IdentifyRequestError(f"tool: expected a tool name, got {tool!r}")
-        return cls(None if last_s is None else float(last_s), parsed, apply, tool)
+        tmac = doc.get("tmac_to_sensor")
+        if tmac not in (None, "identity"):
+            raise IdentifyRequestError(f"tmac_to_sensor: only 'identity' is read, got {tmac!r}")
+        return cls(
+            None if last_s is None else float(last_s), parsed, apply, tool, tmac == "identity"
+        )
 
 
 def known_frames(calibration: Calibration | None) -> Meta:

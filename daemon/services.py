@@ -141,6 +141,13 @@ class Services:
             report, made = run_identify_request(request, *kept, current)
         except (EstimationError, np.linalg.LinAlgError) as err:
             raise ServiceRefusedError(f"identification failed: {err}") from err
+        assumed = report["pose_source"] == "tracker" and (current is None or current.A_T_S is None)
+        if assumed and (request.apply or request.tool) and not request.tmac_identity:
+            raise ServiceRefusedError(
+                "the calibration has no tmac_to_sensor: the identification took the T-Mac "
+                "frame as the sensor frame, so nothing is stored; measure it (ftbridge "
+                'calibrate tmac-sensor), or choose that with "tmac_to_sensor": "identity"'
+            )
         # the identified payload is the named tool's, or no tool's
         made = replace(made, tool=request.tool)
         reply: dict[str, Any] = {"report": report, "applied": False}

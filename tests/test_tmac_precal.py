@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,10 @@ from ftbridge.daemon.calibrate_command import commanded_scenario
 from ftbridge.daemon.calibrate_tmac import run_tmac_calibration
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.config import Config, StateConfig
+from ftbridge.daemon.messages import Message
+from ftbridge.daemon.pipeline import Pipeline
+from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
+from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.errors import EstimationError
 from ftbridge.estimator.frames import log_so3, transform_error
 from ftbridge.estimator.housing import HousingGeometry, fit_tmac_to_sensor, points_in_tmac
@@ -97,3 +102,26 @@ def test_the_command_measures_over_emscon_and_stores_tmac_to_sensor(tmp_path: Pa
     assert float(distance) * 1e3 < 0.1, out.getvalue()
     assert report["truth_errors"]["nees"] < 22.5  # chi-square(6) 99.9 % point
     assert len(report["fit"]["residuals_mm"]) == 8
+
+
+class NoSink:
+    def wants(self, topic: str) -> bool:
+        return False
+
+    def publish(self, topic: str, sample: Message) -> None:
+        pass
+
+
+def test_a_tracker_without_tmac_to_sensor_is_a_loud_status_never_the_identity() -> None:
+    world = World(load_scenario("paper"), 0, start_s=0.0)
+    without = Calibration(world.truth.payload, world.truth.A_F_S)
+    pipeline = Pipeline(
+        ft=NetFtDriver(NetFtConfig(host="127.0.0.1")),  # never started: no I/O
+        tracker=EmsconDriver(EmsconConfig("127.0.0.1", port=1)),
+        robot=None,
+        calibration=without,
+        sink=NoSink(),
+    )
+    assert "no tmac_to_sensor" in pipeline.status().pose_warning
+    pipeline.set_calibration(replace(without, A_T_S=world.truth.A_T_S))
+    assert pipeline.status().pose_warning == ""

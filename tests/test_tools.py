@@ -20,11 +20,17 @@ from typing import Any
 
 import numpy as np
 import pytest
+from paper_case import paper_cell
 from sim_process import SimLauncher, SimProcess, daemon_config
 from test_daemon_e2e import Daemon, query, query_status
+from test_identify_service import NoSink, fill_history
 
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
+from ftbridge.daemon.config import ServicesSection
+from ftbridge.daemon.pipeline import Pipeline
+from ftbridge.daemon.services import ServiceRefusedError, Services
 from ftbridge.daemon.tools import Tool, ToolLibrary, UnknownToolError, with_tool
+from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.estimator.kalman import KalmanParams, filter_characteristics
 from ftbridge.estimator.payload import PayloadParams
 
@@ -89,6 +95,53 @@ def test_a_named_tool_changes_the_calibration_id_and_an_unnamed_one_keeps_old_id
     assert loaded.payload.weight_N == 5.0
     assert loaded.id == switched.id != base.id
     np.testing.assert_array_equal(loaded.A_F_S, base.A_F_S)  # the cell's frames are kept
+
+
+def identify_services(
+    tmp_path: Path, calibration: Calibration | None
+) -> tuple[Services, CalibrationStore]:
+    """The services over a pipeline (driver never started) holding the paper cell's input."""
+    cell = paper_cell()
+    store = CalibrationStore(tmp_path)
+    if calibration is not None:
+        calibration = store.replace(calibration, expected_version=0)
+    pipeline = Pipeline(
+        ft=NetFtDriver(NetFtConfig(host="127.0.0.1")),
+        tracker=None,
+        robot=None,
+        calibration=calibration,
+        sink=NoSink(),
+        history=fill_history(cell, seed=3),
+    )
+    return Services(pipeline, store, ServicesSection(allow_identify=True)), store
+
+
+def test_an_identification_is_stored_under_a_tool_name(tmp_path: Path) -> None:
+    cell = paper_cell()
+    start = Calibration(payload(150.0), None, None, cell.A_T_S)
+    srv, store = identify_services(tmp_path, start)
+    reply = srv.identify(json.dumps({"tool": "gripper", "apply": True}).encode(), "")
+    assert reply["tool"] == {"name": "gripper", "library_version": 1}
+    entry = ToolLibrary(tmp_path).load().get("gripper")
+    assert abs(entry.payload.weight_N - cell.payload.weight_N) < 0.02
+    assert entry.source == "srv/identify"
+    stored = store.load()
+    assert stored is not None
+    assert stored.tool == "gripper"  # applied: the calibration names the tool it holds
+    assert stored.payload.weight_N == entry.payload.weight_N
+
+
+def test_without_tmac_to_sensor_nothing_is_stored_unless_identity_is_chosen(
+    tmp_path: Path,
+) -> None:
+    srv, store = identify_services(tmp_path, Calibration(payload(150.0)))
+    for request in ({"apply": True}, {"tool": "gripper"}):
+        with pytest.raises(ServiceRefusedError, match="calibrate tmac-sensor"):
+            srv.identify(json.dumps(request).encode(), "")
+    assert store.load().A_T_S is None  # type: ignore[union-attr]
+    assert ToolLibrary(tmp_path).load().version == 0
+    srv.identify(json.dumps({"apply": True, "tmac_to_sensor": "identity"}).encode(), "")
+    np.testing.assert_array_equal(store.load().A_T_S, np.eye(4))  # type: ignore[union-attr]
 
 
 # --- end to end ---------------------------------------------------------------------------
