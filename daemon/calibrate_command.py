@@ -55,6 +55,7 @@ from ftbridge.daemon.identify_command import write_json_atomically
 from ftbridge.daemon.interchange import export_recording
 from ftbridge.daemon.plot import PlotError
 from ftbridge.daemon.run_command import build_ft_driver, build_pose_drivers
+from ftbridge.daemon.tools import ToolLibrary, check_tool_name, tool_of
 from ftbridge.drivers.egm import EgmConfig, EgmDriver
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
@@ -117,6 +118,8 @@ class CalibrateOptions:
     #: Called with the virtual cell once it runs (``--sim`` only): the place for fault
     #: injection below the devices (the emulators' fault hooks), as the abort tests do.
     on_sim_cell: Callable[[VirtualCell], object] | None = None
+    #: Store the solved payload under this name in the tool library too (payload, all).
+    tool: str = ""
 
 
 @dataclass
@@ -425,10 +428,11 @@ def new_calibration(
 
     A hand-eye run without a previous payload identifies the payload from its own poses.
     """
+    tool = ""
     if solution.payload is not None:
         payload = solution.payload.payload
     elif previous is not None:
-        payload = previous.payload
+        payload, tool = previous.payload, previous.tool  # still the previous tool's
     else:
         payload = identify_joint(wrench, R_LT_S).payload
     gm = solution.global_model
@@ -439,6 +443,7 @@ def new_calibration(
         A_T_S=A_T_S,
         effects=dict(previous.effects) if previous is not None else {},
         source=source,
+        tool=tool,
     )
 
 
@@ -563,8 +568,14 @@ def _store_result(
             )
         except PlotError as err:
             print(f"no plot: {err}", file=out)
+    if options.tool and solution.payload is not None:
+        calibration = dataclasses.replace(calibration, tool=check_tool_name(options.tool))
     store = CalibrationStore(config.state.dir)
     stored = store.replace(calibration, expected_version=previous.version if previous else 0)
+    if stored.tool and solution.payload is not None:
+        library = ToolLibrary(config.state.dir).store(tool_of(stored, stored.tool, stored.source))
+        report["tool"] = {"name": stored.tool, "library_version": library.version}
+        print(f"payload stored as tool {stored.tool!r} in {config.state.dir}", file=out)
     report["calibration"] = {"version": stored.version, "id": stored.id, "path": str(store.path)}
     print(f"calibration version {stored.version} ({stored.id}) written to {store.path}", file=out)
     return stored

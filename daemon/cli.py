@@ -239,6 +239,9 @@ def _add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
     cal.add_argument("--json", type=Path, help="write the report to this JSON file")
     cal.add_argument("--state", type=Path, help="state directory (overrides [state] dir)")
     cal.add_argument("--no-plot", action="store_true", help="skip the residual plot")
+    cal.add_argument(
+        "--tool", default="", metavar="NAME", help="store the solved payload as this named tool"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -355,7 +358,10 @@ def _calibrate(args: argparse.Namespace) -> int:
         source=args.source,
         json_path=args.json,
         plot=not args.no_plot,
+        tool=args.tool,
     )
+    if args.tool and args.mode == "handeye":
+        raise ConfigError("--tool names a solved payload: calibrate payload or all")
     run_calibrate(config, options, sys.stdout)
     return 0
 

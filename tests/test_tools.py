@@ -9,6 +9,7 @@ unknown name is refused, and a restart keeps the tool last selected.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import threading
@@ -25,14 +26,18 @@ from sim_process import SimLauncher, SimProcess, daemon_config
 from test_daemon_e2e import Daemon, query, query_status
 from test_identify_service import NoSink, fill_history
 
+from ftbridge.daemon.calibrate_command import CalibrateOptions, run_calibrate
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
-from ftbridge.daemon.config import ServicesSection
+from ftbridge.daemon.config import Config, ServicesSection, StateConfig
 from ftbridge.daemon.pipeline import Pipeline
 from ftbridge.daemon.services import ServiceRefusedError, Services
 from ftbridge.daemon.tools import Tool, ToolLibrary, UnknownToolError, with_tool
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
+from ftbridge.estimator.dataset import write_dataset
 from ftbridge.estimator.kalman import KalmanParams, filter_characteristics
 from ftbridge.estimator.payload import PayloadParams
+from ftbridge.sim_devices.scenario import load_scenario
+from ftbridge.sim_devices.world import World
 
 
 def payload(weight_N: float, cog_z_m: float = 0.05) -> PayloadParams:
@@ -283,3 +288,20 @@ def test_a_tool_switch_is_visible_flagged_refused_when_unknown_and_kept_over_a_r
     sim.stop()
     assert restarted["tool"] == "heavier"
     assert restarted["calibration_id"] == after["calibration_id"]
+
+
+def test_calibrate_payload_stores_the_solved_payload_under_a_tool_name(tmp_path: Path) -> None:
+    world = World(load_scenario("paper"), 2, start_s=0.0)
+    write_dataset(world.sample_dataset(end_s=41.0, start_s=1.5), tmp_path / "data")
+    state = tmp_path / "state"
+    config = Config(state=StateConfig(state))
+    out = io.StringIO()
+    options = CalibrateOptions("payload", source=tmp_path / "data", plot=False, tool="probe")
+    report = run_calibrate(config, options, out)
+    assert report["tool"] == {"name": "probe", "library_version": 1}
+    entry = ToolLibrary(state).load().get("probe")
+    assert abs(entry.payload.weight_N - world.truth.payload.weight_N) < 0.1
+    stored = CalibrationStore(state).load()
+    assert stored is not None
+    assert stored.tool == "probe"
+    assert stored.payload.weight_N == entry.payload.weight_N
