@@ -242,8 +242,12 @@ def test_a_tool_switch_is_visible_flagged_refused_when_unknown_and_kept_over_a_r
             compensated.wait_for(
                 lambda got: len(got) > 100 and not any(_suspect(x) for x in got[-100:])
             )
-            with pytest.raises(AssertionError, match=r"unknown tool 'drill'.*heavier, truth"):
+            with pytest.raises(
+                AssertionError, match=r"unknown tool 'drill'; the library holds: heavier, truth"
+            ):
                 query(daemon.endpoint, "tool", {"select": "drill"})
+            probe = {"weight_N": 5.0, "cog_m": [0.0, 0.0, 0.04]}
+            added = query(daemon.endpoint, "tool", {"store": "probe", "payload": probe})
             reply = query(daemon.endpoint, "tool", {"select": "heavier"})
             compensated.wait_for(lambda got: got[-1]["tool"] == "heavier" and settled(got))
         finally:
@@ -256,7 +260,9 @@ def test_a_tool_switch_is_visible_flagged_refused_when_unknown_and_kept_over_a_r
     assert reply["active"] == "heavier"
     assert after["tool"] == "heavier" == listing["active"]
     assert after["calibration_id"] == reply["calibration"]["id"] != before["calibration_id"]
-    assert sorted(listing["tools"]) == ["heavier", "truth"]
+    assert added == {"stored": "probe", "library_version": 3}
+    assert sorted(listing["tools"]) == ["heavier", "probe", "truth"]
+    assert listing["tools"]["probe"]["source"] == "srv/tool"
     # Every sample names one tool; the switch happens once, at one sample.
     tools = [s["tool"] for s in samples]
     assert set(tools) == {"truth", "heavier"}
