@@ -2,9 +2,9 @@
 
 For each reference point of the housing (:class:`~ftbridge.estimator.housing.HousingGeometry`)
 with the robot holding still: a 6D stationary measurement of the T-Mac, the ball seated in
-the point's nest and measured in stationary mode, and the T-Mac again. The two T-Mac poses
-must agree (the sensor did not move in between, within ``MOVED_MM``/``MOVED_DEG``); the
-first is the pose at the point's instant. Then the fit with its covariance
+the point's nest and measured in stationary mode, the ball off, and the T-Mac again. The
+two T-Mac poses must agree (the sensor did not move in between, within ``MOVED_MM`` and
+``MOVED_DEG``); the first is the pose at the point's instant. Then the fit with its covariance
 (:func:`~ftbridge.estimator.housing.fit_tmac_to_sensor`) is reported, and stored as the
 calibration's ``tmac_to_sensor`` (the next version) when a calibration exists.
 
@@ -46,6 +46,8 @@ MOVED_DEG = 0.02
 
 #: Seat the ball at a reference point: ``(label, s_i in the sensor frame)``.
 Seat = Callable[[str, FloatArray], object]
+#: Take it off again and have the tracker on the T-Mac: ``(label)``.
+Release = Callable[[str], object]
 
 
 def housing_geometry(config: Config) -> HousingGeometry:
@@ -59,22 +61,27 @@ def housing_geometry(config: Config) -> HousingGeometry:
     )
 
 
-def prompt_operator(out: TextIO, read_line: Callable[[], str]) -> Seat:
-    """A person seats the ball: a prompt per point, Enter when the tracker is locked on it."""
+def prompt_operator(out: TextIO, read_line: Callable[[], str]) -> tuple[Seat, Release]:
+    """A person seats the ball and points the tracker at it, then back at the T-Mac: a
+    prompt each, Enter when done."""
 
     def seat(label: str, s: FloatArray) -> None:
         mm = " ".join(f"{v * 1e3:.1f}" for v in s)
         print(f"seat the ball in nest {label} (sensor frame {mm} mm), lock on it, Enter", file=out)
         read_line()
 
-    return seat
+    def release(label: str) -> None:
+        print(f"{label} measured: take the ball off, lock on the T-Mac again, Enter", file=out)
+        read_line()
+
+    return seat, release
 
 
 @dataclass
 class _Tracker:
     client: StationaryClient
     seat: Seat
-    world: World | None
+    release: Release
 
 
 @contextlib.contextmanager
@@ -87,8 +94,11 @@ def open_sim_tracker(world: World) -> Iterator[_Tracker]:
         with VirtualCell(world, CellAddresses(egm_to=robot.address)) as cell:
             host, port = cell.emscon.address
             with StationaryClient(host, port) as client:
-                yield _Tracker(client, lambda _label, s: world.place_reflector(s), world)
-            world.place_reflector(None)
+                yield _Tracker(
+                    client,
+                    lambda _label, s: world.place_reflector(s),
+                    lambda _label: world.place_reflector(None),
+                )
     finally:
         robot.close()
 
@@ -100,6 +110,7 @@ def measure_points(tracker: _Tracker, geometry: HousingGeometry, out: TextIO) ->
         before = tracker.client.measure_tmac()
         tracker.seat(label, s)
         point = tracker.client.measure_point()
+        tracker.release(label)
         after = tracker.client.measure_tmac()
         angle, distance = transform_error(before, after)
         if distance * 1e3 > MOVED_MM or math.degrees(angle) > MOVED_DEG:
@@ -151,7 +162,7 @@ def run_tmac_calibration(
         opened = open_sim_tracker(sim_world)
     else:
         t = config.tracker
-        opened = _real_tracker(t.host, t.port, prompt_operator(out, read_line))
+        opened = _real_tracker(t.host, t.port, *prompt_operator(out, read_line))
     with opened as tracker:
         print(f"measuring {len(geometry.points())} reference points on the housing", file=out)
         measured = measure_points(tracker, geometry, out)
@@ -198,6 +209,6 @@ def run_tmac_calibration(
 
 
 @contextlib.contextmanager
-def _real_tracker(host: str, port: int, seat: Seat) -> Iterator[_Tracker]:
+def _real_tracker(host: str, port: int, seat: Seat, release: Release) -> Iterator[_Tracker]:
     with StationaryClient(host, port) as client:
-        yield _Tracker(client, seat, None)
+        yield _Tracker(client, seat, release)
