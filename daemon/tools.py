@@ -52,8 +52,11 @@ def check_tool_name(name: object) -> str:
 def _inertia(value: Any, name: str) -> tuple[float, ...] | None:
     if value is None:
         return None
-    ok = isinstance(value, list | tuple) and len(value) == 6
-    numbers = tuple(float(v) for v in value) if ok else ()
+    try:
+        ok = isinstance(value, list | tuple) and len(value) == 6
+        numbers = tuple(float(v) for v in value) if ok else ()
+    except (TypeError, ValueError):
+        ok = False
     if not ok or not all(math.isfinite(v) for v in numbers) or min(numbers[:3]) < 0:
         raise CalibrationError(
             f"tools.{name}.inertia_kgm2: expected [Ixx, Iyy, Izz, Ixy, Ixz, Iyz] "

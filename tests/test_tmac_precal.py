@@ -19,14 +19,16 @@ import pytest
 from ftbridge.daemon.calibrate_command import commanded_scenario
 from ftbridge.daemon.calibrate_tmac import run_tmac_calibration
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
-from ftbridge.daemon.config import Config, StateConfig
+from ftbridge.daemon.config import Config, StateConfig, TrackerSection
 from ftbridge.daemon.messages import Message
 from ftbridge.daemon.pipeline import Pipeline
+from ftbridge.drivers.egm import EgmConfig, EgmDriver
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.errors import EstimationError
 from ftbridge.estimator.frames import log_so3, transform_error
 from ftbridge.estimator.housing import HousingGeometry, fit_tmac_to_sensor, points_in_tmac
+from ftbridge.sim_devices.cell import CellAddresses, VirtualCell
 from ftbridge.sim_devices.scenario import load_scenario
 from ftbridge.sim_devices.world import World
 
@@ -125,3 +127,44 @@ def test_a_tracker_without_tmac_to_sensor_is_a_loud_status_never_the_identity() 
     assert "no tmac_to_sensor" in pipeline.status().pose_warning
     pipeline.set_calibration(replace(without, A_T_S=world.truth.A_T_S))
     assert pipeline.status().pose_warning == ""
+
+
+def test_on_a_real_cell_the_operator_is_prompted_to_seat_and_take_off_the_ball(
+    tmp_path: Path,
+) -> None:
+    """The configured tracker (here the emulator on loopback) and a person answering the
+    prompts: the person seats the ball where the prompt says, and takes it off again."""
+    seed = 5
+    world = World(commanded_scenario(load_scenario("paper"), seed), seed)
+    points = dict(HousingGeometry().points())
+    out = io.StringIO()
+    answered: list[str] = []
+
+    def operator() -> str:
+        prompt = out.getvalue().splitlines()[-1]
+        answered.append("seat" if prompt.startswith("seat") else "take")
+        if prompt.startswith("seat the ball in nest "):
+            world.place_reflector(points[prompt.split()[5]])
+        else:
+            assert "take the ball off" in prompt
+            world.place_reflector(None)
+        return ""
+
+    robot = EgmDriver(EgmConfig(host="127.0.0.1", port=0))
+    robot.start()
+    robot.set_guidance_target(world.robot_measurement(0.0))
+    try:
+        with VirtualCell(world, CellAddresses(egm_to=robot.address)) as cell:
+            host, port = cell.emscon.address
+            config = Config(
+                state=StateConfig(tmp_path), tracker=TrackerSection(host=host, port=port)
+            )
+            report = run_tmac_calibration(config, out, read_line=operator)
+    finally:
+        robot.close()
+    assert answered == ["seat", "take"] * 8
+    A = np.array(report["fit"]["tmac_to_sensor"])
+    angle, distance = transform_error(A, world.truth.A_T_S)
+    assert math.degrees(float(angle)) < 0.05
+    assert float(distance) * 1e3 < 0.1
+    assert "no calibration" in out.getvalue()  # nothing to store it in: reported only

@@ -76,6 +76,8 @@ def test_an_unknown_tool_is_refused_naming_the_known_ones(tmp_path: Path) -> Non
         ' "cog_m": [0,0,0]}}}}',
         '{"format": 1, "version": 1, "tools": {"g": {"payload": {"weight_N": 1, "cog_m": [0,0,0]},'
         ' "inertia_kgm2": [1, 2]}}}',
+        '{"format": 1, "version": 1, "tools": {"g": {"payload": {"weight_N": 1, "cog_m": [0,0,0]},'
+        ' "inertia_kgm2": ["a", 0, 0, 0, 0, 0]}}}',
     ],
 )
 def test_a_damaged_library_is_refused(tmp_path: Path, text: str) -> None:
