@@ -221,7 +221,8 @@ def _add_analyze(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
 def _add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     cal = sub.add_parser(
         "calibrate",
-        help="plan and drive a calibration run through the robot: hand-eye and/or payload",
+        help="plan and drive a calibration run through the robot: hand-eye and/or payload; "
+        "or measure the T-Mac -> sensor transform on the housing (tmac-sensor)",
         description="Plan poses around the current pose within [calibrate]'s limits, print "
         "them with the expected standard errors, and with --execute move the robot through "
         "them over EGM, solve, and write the calibration file.",
