@@ -651,8 +651,8 @@ def run_calibrate(config: Config, options: CalibrateOptions, out: TextIO) -> dic
         if A_T_S is None:
             if previous is None or previous.A_T_S is None:
                 raise ConfigError(
-                    "the T-Mac calibration (frames.tmac_to_sensor) is needed: store a "
-                    "calibration with it first (ftbridge identify / srv/calibration)"
+                    "the T-Mac calibration (frames.tmac_to_sensor) is needed: measure it "
+                    "with ftbridge calibrate tmac-sensor (or store it through srv/calibration)"
                 )
             A_T_S = previous.A_T_S
         A_B_F0 = streams.robot_poses.values[-1]
