@@ -48,6 +48,7 @@ from ftbridge.daemon.calibrate_motion import (
     MotionSettings,
 )
 from ftbridge.daemon.calibrate_plot import plot_residuals
+from ftbridge.daemon.calibrate_tmac import latest_measured
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
 from ftbridge.daemon.config import CalibrateSection, Config
 from ftbridge.daemon.demo_children import ChildProcess, parse_sim_lines
@@ -648,6 +649,10 @@ def run_calibrate(config: Config, options: CalibrateOptions, out: TextIO) -> dic
         if cell.virtual is not None and options.on_sim_cell is not None:
             options.on_sim_cell(cell.virtual)
         A_T_S = cell.A_T_S
+        measured = latest_measured(config.state.dir) if A_T_S is None else None
+        if A_T_S is None and (previous is None or previous.A_T_S is None) and measured:
+            A_T_S = measured[0]
+            print(f"tmac_to_sensor from {measured[1]}", file=out)
         if A_T_S is None:
             if previous is None or previous.A_T_S is None:
                 raise ConfigError(

@@ -16,9 +16,12 @@ emulator serves the same measurements over emScon on loopback.
 from __future__ import annotations
 
 import contextlib
+import json
 import math
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
@@ -26,9 +29,10 @@ from numpy.typing import NDArray
 
 from ftbridge.daemon.calibration import CalibrationError, CalibrationStore, utc_now
 from ftbridge.daemon.config import Config
+from ftbridge.daemon.identify_command import write_json_atomically
 from ftbridge.drivers.egm import EgmConfig, EgmDriver
 from ftbridge.drivers.emscon_stationary import StationaryClient
-from ftbridge.estimator.frames import log_so3, transform_error
+from ftbridge.estimator.frames import check_transform, log_so3, transform_error
 from ftbridge.estimator.housing import (
     HousingFit,
     HousingGeometry,
@@ -39,6 +43,10 @@ from ftbridge.sim_devices.cell import CellAddresses, VirtualCell
 from ftbridge.sim_devices.world import World
 
 FloatArray = NDArray[np.float64]
+
+#: Where a run's report goes: ``<state>/calibrations/<STAMP>-tmac/REPORT``.
+STAMP = "%Y%m%dT%H%M%SZ"
+REPORT = "report.json"
 
 #: The two T-Mac poses around a point farther apart than this: the sensor moved.
 MOVED_MM = 0.2
@@ -192,10 +200,13 @@ def run_tmac_calibration(
             "translation_mm": float(distance) * 1e3,
             "nees": float(error @ np.linalg.solve(fit.covariance, error)),
         }
+    run_dir = config.state.dir / "calibrations" / f"{time.strftime(STAMP, time.gmtime())}-tmac"
+    write_json_atomically(run_dir / REPORT, report)
+    print(f"report written to {run_dir / REPORT}", file=out)
     if previous is None:
         print(
-            f"no calibration at {store.path} to put it in: store one with this "
-            "tmac_to_sensor (report) through srv/calibration or ftbridge identify",
+            f"no calibration at {store.path} to put it in: ftbridge calibrate handeye|payload|"
+            "all takes it from this report",
             file=out,
         )
         return report
@@ -212,3 +223,13 @@ def run_tmac_calibration(
 def _real_tracker(host: str, port: int, seat: Seat, release: Release) -> Iterator[_Tracker]:
     with StationaryClient(host, port) as client:
         yield _Tracker(client, seat, release)
+
+
+def latest_measured(state_dir: Path) -> tuple[FloatArray, Path] | None:
+    """The newest ``tmac-sensor`` run's ``A_T_S`` in ``state_dir`` and its report, if any
+    (for a cell whose calibration does not exist yet)."""
+    runs = sorted((state_dir / "calibrations").glob(f"*-tmac/{REPORT}"))
+    if not runs:
+        return None
+    doc = json.loads(runs[-1].read_text(encoding="utf-8"))
+    return check_transform(np.asarray(doc["fit"]["tmac_to_sensor"]), "tmac_to_sensor"), runs[-1]

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from ftbridge.daemon.calibrate_command import commanded_scenario
-from ftbridge.daemon.calibrate_tmac import run_tmac_calibration
+from ftbridge.daemon.calibrate_tmac import latest_measured, run_tmac_calibration
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.config import Config, StateConfig, TrackerSection
 from ftbridge.daemon.messages import Message
@@ -167,4 +167,8 @@ def test_on_a_real_cell_the_operator_is_prompted_to_seat_and_take_off_the_ball(
     angle, distance = transform_error(A, world.truth.A_T_S)
     assert math.degrees(float(angle)) < 0.05
     assert float(distance) * 1e3 < 0.1
-    assert "no calibration" in out.getvalue()  # nothing to store it in: reported only
+    # nothing to store it in: the run's report, which calibrate handeye|payload|all reads
+    assert "no calibration" in out.getvalue()
+    found = latest_measured(tmp_path)
+    assert found is not None
+    np.testing.assert_allclose(found[0], A, atol=1e-12)
