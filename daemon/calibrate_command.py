@@ -47,11 +47,13 @@ from ftbridge.daemon.calibrate_motion import (
     MotionSettings,
 )
 from ftbridge.daemon.calibrate_plot import plot_residuals
+from ftbridge.daemon.calibrate_tmac import latest_measured
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
 from ftbridge.daemon.config import CalibrateSection, Config
 from ftbridge.daemon.demo_children import ChildProcess, parse_sim_lines
 from ftbridge.daemon.files import write_json_atomically
 from ftbridge.daemon.interchange import export_recording
+from ftbridge.daemon.tools import ToolLibrary, check_tool_name, tool_of
 from ftbridge.daemon.transports import build_ft_driver, build_pose_drivers
 from ftbridge.drivers.egm import EgmConfig, EgmDriver
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
@@ -107,6 +109,8 @@ class CalibrateOptions:
     #: Called with the virtual cell once it runs (``--sim`` only): the place for fault
     #: injection below the devices (the emulators' fault hooks), as the abort tests do.
     on_sim_cell: Callable[[VirtualCell], object] | None = None
+    #: Store the solved payload under this name in the tool library too (payload, all).
+    tool: str = ""
 
 
 @dataclass
@@ -388,10 +392,11 @@ def new_calibration(
 
     A hand-eye run without a previous payload identifies the payload from its own poses.
     """
+    tool = ""
     if solution.payload is not None:
         payload = solution.payload.payload
     elif previous is not None:
-        payload = previous.payload
+        payload, tool = previous.payload, previous.tool  # still the previous tool's
     else:
         payload = identify_joint(wrench, R_LT_S).payload
     gm = solution.global_model
@@ -402,6 +407,7 @@ def new_calibration(
         A_T_S=A_T_S,
         effects=dict(previous.effects) if previous is not None else {},
         source=source,
+        tool=tool,
     )
 
 
@@ -526,8 +532,14 @@ def _store_result(
             )
         except PlotError as err:
             print(f"no plot: {err}", file=out)
+    if options.tool and solution.payload is not None:
+        calibration = dataclasses.replace(calibration, tool=check_tool_name(options.tool))
     store = CalibrationStore(config.state.dir)
     stored = store.replace(calibration, expected_version=previous.version if previous else 0)
+    if stored.tool and solution.payload is not None:
+        library = ToolLibrary(config.state.dir).store(tool_of(stored, stored.tool, stored.source))
+        report["tool"] = {"name": stored.tool, "library_version": library.version}
+        print(f"payload stored as tool {stored.tool!r} in {config.state.dir}", file=out)
     report["calibration"] = {"version": stored.version, "id": stored.id, "path": str(store.path)}
     print(f"calibration version {stored.version} ({stored.id}) written to {store.path}", file=out)
     return stored
@@ -600,11 +612,15 @@ def run_calibrate(config: Config, options: CalibrateOptions, out: TextIO) -> dic
         if cell.virtual is not None and options.on_sim_cell is not None:
             options.on_sim_cell(cell.virtual)
         A_T_S = cell.A_T_S
+        measured = latest_measured(config.state.dir) if A_T_S is None else None
+        if A_T_S is None and (previous is None or previous.A_T_S is None) and measured:
+            A_T_S = measured[0]
+            print(f"tmac_to_sensor from {measured[1]}", file=out)
         if A_T_S is None:
             if previous is None or previous.A_T_S is None:
                 raise ConfigError(
-                    "the T-Mac calibration (frames.tmac_to_sensor) is needed: store a "
-                    "calibration with it first (ftbridge identify / srv/calibration)"
+                    "the T-Mac calibration (frames.tmac_to_sensor) is needed: measure it "
+                    "with ftbridge calibrate tmac-sensor (or store it through srv/calibration)"
                 )
             A_T_S = previous.A_T_S
         A_B_F0 = streams.robot_poses.values[-1]

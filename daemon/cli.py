@@ -24,6 +24,7 @@ from ftbridge.errors import ConfigError, FtBridgeError
 
 if TYPE_CHECKING:
     from ftbridge.daemon.calibration import Calibration
+    from ftbridge.daemon.config import Config
     from ftbridge.daemon.sim_command import SimOptions
 
 
@@ -208,12 +209,13 @@ def _add_analyze(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
 def _add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     cal = sub.add_parser(
         "calibrate",
-        help="plan and drive a calibration run through the robot: hand-eye and/or payload",
+        help="plan and drive a calibration run through the robot: hand-eye and/or payload; "
+        "or measure the T-Mac -> sensor transform on the housing (tmac-sensor)",
         description="Plan poses around the current pose within [calibrate]'s limits, print "
         "them with the expected standard errors, and with --execute move the robot through "
         "them over EGM, solve, and write the calibration file.",
     )
-    cal.add_argument("mode", choices=("handeye", "payload", "all"))
+    cal.add_argument("mode", choices=("handeye", "payload", "all", "tmac-sensor"))
     cal.add_argument("--config", type=Path, help="the TOML configuration (default: built-in)")
     what = cal.add_mutually_exclusive_group()
     what.add_argument("--plan-only", action="store_true", help="plan and print (the default)")
@@ -226,6 +228,9 @@ def _add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
     cal.add_argument("--json", type=Path, help="write the report to this JSON file")
     cal.add_argument("--state", type=Path, help="state directory (overrides [state] dir)")
     cal.add_argument("--no-plot", action="store_true", help="skip the residual plot")
+    cal.add_argument(
+        "--tool", default="", metavar="NAME", help="store the solved payload as this named tool"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -357,6 +362,8 @@ def _calibrate(args: argparse.Namespace) -> int:
         )
     if args.source is not None and (args.sim or args.execute):
         raise ConfigError("--from solves recorded data: it goes without --sim and --execute")
+    if args.mode == "tmac-sensor":
+        return _calibrate_tmac(args, config)
     options = CalibrateOptions(
         mode=args.mode,
         execute=args.execute,
@@ -365,8 +372,34 @@ def _calibrate(args: argparse.Namespace) -> int:
         source=args.source,
         json_path=args.json,
         plot=not args.no_plot,
+        tool=args.tool,
     )
+    if args.tool and args.mode == "handeye":
+        raise ConfigError("--tool names a solved payload: calibrate payload or all")
     run_calibrate(config, options, sys.stdout)
+    return 0
+
+
+def _calibrate_tmac(args: argparse.Namespace, config: Config) -> int:
+    """``calibrate tmac-sensor``: A_T_S from the housing's reference points."""
+    from ftbridge.daemon.calibrate_tmac import run_tmac_calibration
+    from ftbridge.daemon.files import write_json_atomically
+    from ftbridge.sim_devices.commanded import commanded_scenario
+    from ftbridge.sim_devices.scenario import load_scenario
+    from ftbridge.sim_devices.world import World
+
+    if args.source is not None or args.execute:
+        raise ConfigError("tmac-sensor measures with the robot holding: no --from, no --execute")
+    world = None
+    if args.sim:
+        try:
+            scenario = commanded_scenario(load_scenario(args.sim), args.seed)
+        except (OSError, ValueError) as err:
+            raise ConfigError(f"--sim {args.sim}: {err}") from err
+        world = World(scenario, args.seed)
+    report = run_tmac_calibration(config, sys.stdout, sim_world=world)
+    if args.json is not None:
+        write_json_atomically(args.json, report)
     return 0
 
 

@@ -276,6 +276,8 @@ class ServicesSection:
     allow_tare: bool = False
     allow_calibration_set: bool = False
     allow_identify: bool = False
+    #: ``srv/tool``: switch to a named payload of the tool library, or store one.
+    allow_tool: bool = False
     #: Seconds of raw input kept for ``srv/identify`` (kept only when it is allowed).
     identify_history_s: float = 120.0
 
@@ -316,6 +318,21 @@ class Ros2Section:
 
 
 @dataclass(frozen=True)
+class ToolSection:
+    """``[tool]``: the named payload of the tool library (``tools.json``) to start with.
+
+    Empty: the payload the calibration file holds, named or not. A name the library does
+    not hold leaves the daemon uncalibrated, saying so (never another tool's payload).
+    """
+
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        if self.name and (not self.name.isprintable() or "/" in self.name):
+            raise ValueError(f"name must be printable, without '/', got {self.name!r}")
+
+
+@dataclass(frozen=True)
 class CalibrateSection:
     """``[calibrate]``: calibration runs through the robot (``ftbridge calibrate``).
 
@@ -349,6 +366,12 @@ class CalibrateSection:
     robot_position_std_mm: float = 0.05
     robot_rotation_std_deg: float = 0.005
     seed: int = 0
+    #: ``calibrate tmac-sensor``: the housing's reference geometry (ftbridge.estimator.housing;
+    #: the Omega160's catalogue diameter and height, unverified against ATI's drawing).
+    housing_diameter_mm: float = 156.5
+    housing_height_mm: float = 55.9
+    housing_nest_height_mm: float = 19.05
+    housing_face_point_radius_mm: float = 60.0
 
     def __post_init__(self) -> None:
         positive = (
@@ -365,6 +388,10 @@ class CalibrateSection:
             "torque_noise_Nm",
             "ft_rate_hz",
             "tracker_rate_hz",
+            "housing_diameter_mm",
+            "housing_height_mm",
+            "housing_nest_height_mm",
+            "housing_face_point_radius_mm",
         )
         for name in positive:
             value = getattr(self, name)
@@ -408,6 +435,7 @@ class Config:
     realtime: RealtimeSection = field(default_factory=RealtimeSection)
     record: RecordSection = field(default_factory=RecordSection)
     services: ServicesSection = field(default_factory=ServicesSection)
+    tool: ToolSection = field(default_factory=ToolSection)
     calibrate: CalibrateSection = field(default_factory=CalibrateSection)
     ros2: Ros2Section = field(default_factory=Ros2Section)
     #: ``[zenoh]`` is passed through to zenoh's own configuration unchanged.
