@@ -116,10 +116,12 @@ class EmulatorBase(abc.ABC):
         self._stop.set()
         if not self._started:
             return
-        self._interrupt()
-        for thread in self._workers:
-            thread.join()
-        self._release()
+        try:
+            self._interrupt()
+            for thread in self._workers:
+                thread.join()
+        finally:
+            self._release()  # even when a server refused to be woken
 
     def __enter__(self) -> Self:
         return self.start()
@@ -149,9 +151,9 @@ class EmulatorBase(abc.ABC):
         Raises
         ------
         RuntimeError
-            If ``sock`` is None.
+            If ``sock`` is None or closed (a start that failed released it).
         """
-        if sock is None:
+        if sock is None or sock.fileno() == -1:
             raise self._not_started()
         host, port = sock.getsockname()[:2]
         return str(host), int(port)

@@ -182,6 +182,8 @@ def test_a_failed_open_releases_what_it_opened_and_may_be_tried_again() -> None:
         assert open_sockets() == sockets  # the RDT and HTTP sockets are closed again
         with pytest.raises(RuntimeError, match=r"^the emulator is not started$"):
             _ = emulator.stream
+        with pytest.raises(RuntimeError, match=r"^the emulator is not started$"):
+            _ = emulator.rdt_address  # its socket was bound, then released
     # The port is free again: the same emulator starts now, and serves on it.
     with emulator:
         assert emulator.tcp_address == (LOOPBACK, config.tcp_port)
@@ -227,3 +229,19 @@ def test_a_failed_open_is_released_once_and_never_interrupted() -> None:
         emulator.start()
     emulator.close()
     assert emulator.calls == ["open", "release"]
+
+
+class _Unwakeable(_Recorder):
+    def _interrupt(self) -> None:
+        super()._interrupt()  # the worker is woken, then the hook fails
+        raise OSError("shutdown failed")
+
+
+def test_a_failing_interrupt_still_releases() -> None:
+    emulator = _Unwakeable().start()
+    with pytest.raises(OSError, match="shutdown failed"):
+        emulator.close()
+    emulator.close()  # nothing left to do
+    assert emulator.calls[0] == "open"
+    assert emulator.calls[-1] == "release"
+    assert emulator.calls.count("release") == 1
