@@ -31,7 +31,7 @@ from typing import Any
 import zenoh
 
 from ftbridge.daemon.messages import Message, PayloadEncoding, encode, zenoh_encoding
-from ftbridge.daemon.topics import TOKEN_ALIVE, cell_prefix
+from ftbridge.daemon.topics import TOKEN_ALIVE, cell_prefix, service_key
 from ftbridge.errors import FtBridgeError
 
 #: A service handler: the query's payload (may be empty) and parameters -> a JSON reply.
@@ -51,9 +51,10 @@ class ZenohOutputs:
 
     def __init__(self, session: zenoh.Session, cell: str, encoding: PayloadEncoding) -> None:
         self._session = session
+        self._cell = cell
         self._prefix = cell_prefix(cell)
         self._encoding: PayloadEncoding = encoding
-        self._publishers: dict[str, _Publication] = {}
+        self._publishers: dict[str, MatchedPublisher] = {}
         self._queryables: list[Any] = []
         self._lock = threading.Lock()
         self._token = session.liveliness().declare_token(f"{self._prefix}/{TOKEN_ALIVE}")
@@ -69,7 +70,7 @@ class ZenohOutputs:
                 # Not express: see SAFE_DEFAULTS in ftbridge.daemon.zenoh_session.
                 congestion_control=zenoh.CongestionControl.DROP,
             )
-            publication = self._publishers[topic] = _Publication(publisher)
+            publication = self._publishers[topic] = MatchedPublisher(publisher)
         if not publication.matching:
             return
         try:
@@ -104,7 +105,7 @@ class ZenohOutputs:
             )
 
         self._queryables.append(
-            self._session.declare_queryable(f"{self._prefix}/srv/{name}", on_query)
+            self._session.declare_queryable(service_key(self._cell, name), on_query)
         )
 
     def close(self) -> None:
@@ -118,9 +119,15 @@ class ZenohOutputs:
         self._publishers.clear()
 
 
-class _Publication:
+class MatchedPublisher:
     """A publisher and whether any subscriber matches its key (kept by zenoh's matching
-    listener, so :meth:`ZenohOutputs.publish` reads one attribute per sample)."""
+    listener, so a publish reads one attribute per sample).
+
+    Parameters
+    ----------
+    publisher : zenoh.Publisher
+        Undeclared by :meth:`close`.
+    """
 
     def __init__(self, publisher: Any) -> None:
         self.publisher = publisher

@@ -145,12 +145,15 @@ def _ros2_outputs(
     try:
         yield ros2
     finally:
+        bad = sum(server.bad_requests for server in ros2.services)
+        failed = sum(server.failed_requests for server in ros2.services)
         ros2.close()
         c = ros2.counters
-        if c.withheld_flagged or c.unencodable or c.publish_errors:
+        if c.withheld_flagged or c.unencodable or c.publish_errors or bad or failed:
             print(
                 f"ftbridge run: ROS 2: {c.withheld_flagged} flagged samples withheld, "
-                f"{c.unencodable} without a ROS 2 time, {c.publish_errors} failed puts",
+                f"{c.unencodable} without a ROS 2 time, {c.publish_errors} failed puts, "
+                f"{bad} service queries that were no ROS 2 request, {failed} failed requests",
                 file=log,
                 flush=True,
             )

@@ -916,7 +916,8 @@ def _output_transfer_function(A: FloatArray, B: FloatArray) -> tuple[FloatArray,
 
 
 # The two functions below are numpy, not scipy.signal (freqz, lfilter): the daemon
-# characterises its filter at start, and scipy.signal's import alone costs it 0.5-3 s.
+# characterises its filter at start, and importing scipy.signal took 0.5 s on an idle
+# 2-core machine and 3 s under load (python -X importtime).
 
 
 def frequency_response(

@@ -188,6 +188,8 @@ def test_a_trigger_service_answers_as_rmw_zenoh_servers_do(sessions: tuple[Any, 
 
     def handler() -> tuple[bool, str]:
         calls.append(1)
+        if len(calls) > 1:
+            raise RuntimeError("the store is gone")
         return True, "tared"
 
     key = f"7/cell1/tare/std_srvs::srv::dds_::Trigger_/{ROS_TRIGGER_HASH}"
@@ -199,6 +201,7 @@ def test_a_trigger_service_answers_as_rmw_zenoh_servers_do(sessions: tuple[Any, 
         request = struct.pack("<qqB16s", 42, time.time_ns(), 16, client_gid)
         reply, before_ns, after_ns = call_trigger(host, key, request)
         refused, _, _ = call_trigger(host, key, None)  # no attachment: not a ROS client
+        failed, _, _ = call_trigger(host, key, request)  # the handler raises: still answered
     finally:
         outputs.close()
     (service,) = [t.split("/") for t in tokens if t.split("/")[5] == "SS"]
@@ -218,7 +221,14 @@ def test_a_trigger_service_answers_as_rmw_zenoh_servers_do(sessions: tuple[Any, 
     assert before_ns <= stamp_ns <= after_ns
     assert refused.err is not None
     assert server.bad_requests == 1
-    assert calls == [1]
+    assert failed.ok is not None
+    failure = decoder("std_srvs/srv/Trigger_Response", TRIGGER_RESPONSE_DEFINITION)(
+        failed.ok.payload.to_bytes()
+    )
+    assert not failure.success
+    assert "RuntimeError: the store is gone" in failure.message
+    assert server.failed_requests == 1
+    assert calls == [1, 1]
 
 
 def test_samples_on_the_rmw_zenoh_key_decode_as_wrench_stamped(

@@ -26,6 +26,7 @@ from typing import Any
 import zenoh
 
 from ftbridge.daemon.messages import Flag, Message, WrenchSample
+from ftbridge.daemon.outputs import MatchedPublisher
 from ftbridge.daemon.ros2.attachment import encode_attachment
 from ftbridge.daemon.ros2.graph import PUBLISHER, Node, entity_gid, fully_qualified, topic_key
 from ftbridge.daemon.ros2.service import TriggerHandler, TriggerService
@@ -136,6 +137,11 @@ class Ros2Outputs:
         except Exception:  # a closed session during shutdown: count, never crash the pipeline
             self.counters.publish_errors += 1
 
+    @property
+    def services(self) -> tuple[TriggerService, ...]:
+        """The services served (their request counters)."""
+        return tuple(self._services)
+
     def serve_trigger(self, service: str, handler: TriggerHandler) -> TriggerService:
         """Serve ``std_srvs/srv/Trigger`` on ``service`` (relative to the node's namespace)."""
         server = TriggerService(
@@ -162,21 +168,12 @@ class Ros2Outputs:
         self._tokens.clear()
 
 
-class _Publication:
-    """A publisher, its GID and sequence number, the flags that withhold a sample, and
-    whether a subscriber matches it."""
+class _Publication(MatchedPublisher):
+    """A matched publisher with its GID and sequence number, and the flags that withhold a
+    sample."""
 
     def __init__(self, publisher: Any, gid: bytes, withheld_by: frozenset[Flag]) -> None:
-        self.publisher = publisher
+        super().__init__(publisher)
         self.gid = gid
         self.withheld_by = withheld_by
         self.sequence = 0
-        self._listener = publisher.declare_matching_listener(self._on_matching)
-        self.matching: bool = publisher.matching_status.matching
-
-    def _on_matching(self, status: Any) -> None:
-        self.matching = bool(status.matching)
-
-    def close(self) -> None:
-        self._listener.undeclare()
-        self.publisher.undeclare()

@@ -62,7 +62,10 @@ class TriggerService:
     ) -> None:
         self._cdr = TriggerCdr()
         self._handler = handler
+        #: Queries that were no ROS 2 request (answered with an error).
         self.bad_requests = 0
+        #: Requests whose handler raised (answered ``success: false`` with the reason).
+        self.failed_requests = 0
         token = node.endpoint_token(
             entity_id, SERVICE_SERVER, name, TRIGGER, self._cdr.type_hash, SERVICES_QOS
         )
@@ -89,7 +92,11 @@ class TriggerService:
             self.bad_requests += 1
             query.reply_err(str(err).encode())
             return
-        success, message = self._handler()
+        try:
+            success, message = self._handler()
+        except Exception as err:
+            self.failed_requests += 1
+            success, message = False, f"the service failed: {type(err).__name__}: {err}"
         query.reply(
             query.key_expr,
             self._cdr.encode_response(success, message),
