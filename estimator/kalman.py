@@ -916,8 +916,8 @@ def _output_transfer_function(A: FloatArray, B: FloatArray) -> tuple[FloatArray,
 
 
 # The two functions below are numpy, not scipy.signal (freqz, lfilter): the daemon
-# characterises its filter at start, and importing scipy.signal took 0.5 s on an idle
-# 2-core machine and 3 s under load (python -X importtime).
+# characterises its filter at start, and importing scipy.signal took it 2.9 s on this
+# 2-core machine at a load average of 4 (python -X importtime).
 
 
 def frequency_response(
