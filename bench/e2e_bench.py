@@ -120,6 +120,9 @@ MODES = {
 
 #: Modes whose daemon CPU is stated against the bare forwarder's, run right after them.
 FLOOR_MODES = ("1000", "7000")
+#: The share of the records due that the floor's subscriber must get for the ratio to count
+#: (a forwarder that fell behind did less work than the daemon: no ratio then).
+FLOOR_COMPLETE = 0.95
 
 
 def fifo_refused() -> str | None:
@@ -424,8 +427,10 @@ def run_floor(mode: Mode, duration_s: float) -> dict[str, Any]:
         _wait_for(counter.stdout, r"^listening", "the floor subscriber", [])
         sampler = CpuSampler({"floor": forwarder.pid})
         sampler.start()
-        out, err = counter.communicate(timeout=duration_s + 120)
-        sampler.stop()
+        try:
+            out, err = counter.communicate(timeout=duration_s + 120)
+        finally:
+            sampler.stop()
         if counter.returncode != 0:
             raise RuntimeError(f"the floor subscriber failed: {err}")
     finally:
@@ -434,9 +439,12 @@ def run_floor(mode: Mode, duration_s: float) -> dict[str, Any]:
                 _stop(process)
         _stop(sim)
     received = re.search(r"received (\d+)", out)
+    got = int(received.group(1)) if received else 0
     return {
         "floor_cpu_pct": _summary(sampler.cpu_pct.get("floor", [])).get("median", float("nan")),
-        "floor_received": int(received.group(1)) if received else 0,
+        "floor_received": got,
+        # the floor did the daemon's work only if it forwarded (nearly) every record
+        "floor_complete": got >= FLOOR_COMPLETE * mode.rate_hz * duration_s,
     }
 
 
@@ -455,7 +463,8 @@ def run(duration_s: float, modes: list[str]) -> dict[str, Any]:
             results[name] = run_mode(mode, duration_s, Path(folder), name == "1000")
         if name in FLOOR_MODES:
             floor = run_floor(mode, duration_s)
-            floor["cpu_x_floor"] = results[name]["cpu_pct"] / floor["floor_cpu_pct"]
+            if floor["floor_complete"]:
+                floor["cpu_x_floor"] = results[name]["cpu_pct"] / floor["floor_cpu_pct"]
             results[name] |= floor
         if refused is not None:
             results[name]["realtime_refused"] = refused

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import operator
 import os
 import platform
 import re
@@ -76,17 +77,26 @@ def _value(results: dict[str, Any], path: str) -> Any:
     return value
 
 
+#: The comparisons a TARGETS clause may use.
+_COMPARISONS = {
+    "<": operator.lt,
+    "<=": operator.le,
+    ">=": operator.ge,
+    "==": operator.eq,
+}
+
+
 def _met(results: dict[str, Any], expression: str) -> bool:
-    """Evaluate one TARGETS line: ``a.b.c OP number`` clauses joined by ``and``."""
+    """Evaluate one TARGETS line: ``a.b.c OP number`` clauses joined by ``and``; a value
+    the run did not produce (a mode not run, a floor that fell behind) is not met."""
     met = True
     for clause in expression.split(" and "):
         path, op, number = clause.split()
-        value = float(_value(results, path))
-        met &= (
-            value < float(number)
-            if op == "<"
-            else (value >= float(number) if op == ">=" else value == float(number))
-        )
+        try:
+            value = float(_value(results, path))
+        except KeyError:
+            return False
+        met &= _COMPARISONS[op](value, float(number))
     return met
 
 
@@ -126,6 +136,8 @@ def markdown(results: dict[str, Any]) -> str:
             f"{r['cpu_pct']:.1f} | "
             + (
                 f"{r['floor_cpu_pct']:.1f} ({r['cpu_x_floor']:.1f} x) | "
+                if "cpu_x_floor" in r
+                else f"{r['floor_cpu_pct']:.1f} (fell behind: no ratio) | "
                 if "floor_cpu_pct" in r
                 else "- | "
             )
