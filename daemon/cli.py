@@ -172,6 +172,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--egm-port", type=int, default=0, metavar="P", help="UDP port the daemon's EGM binds"
     )
+    demo.add_argument(
+        "--foxglove-port", type=int, metavar="P", help="serve Foxglove on ws://127.0.0.1:P"
+    )
     bench = sub.add_parser(
         "bench", help="run the benchmarks (from the repository root): bench/results.json"
     )
@@ -317,6 +320,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             record_dir=args.record,
             seed=args.seed,
             egm_port=args.egm_port,
+            foxglove_port=args.foxglove_port,
         )
         return run_demo(options, out=sys.stdout)
     if args.command == "bench":

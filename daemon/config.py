@@ -269,6 +269,25 @@ class RecordSection:
 
 
 @dataclass(frozen=True)
+class FoxgloveSection:
+    """``[foxglove]``: the live streams over the Foxglove WebSocket protocol; off by default.
+
+    Loopback unless ``host`` says otherwise: the server has no authentication.
+    """
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    #: TCP port of the WebSocket server (0: the OS chooses; the daemon logs the one bound).
+    port: int = 8765
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.port < 2**16:
+            raise ValueError(f"port must be 0..65535, got {self.port!r}")
+        if not self.host:
+            raise ValueError("host must be an address to bind, e.g. 127.0.0.1")
+
+
+@dataclass(frozen=True)
 class ServicesSection:
     """``[services]``: which zenoh services may run, and what ``identify`` keeps."""
 
@@ -379,6 +398,7 @@ class Config:
     realtime: RealtimeSection = field(default_factory=RealtimeSection)
     record: RecordSection = field(default_factory=RecordSection)
     services: ServicesSection = field(default_factory=ServicesSection)
+    foxglove: FoxgloveSection = field(default_factory=FoxgloveSection)
     calibrate: CalibrateSection = field(default_factory=CalibrateSection)
     #: ``[zenoh]`` is passed through to zenoh's own configuration unchanged.
     zenoh: dict[str, Any] = field(default_factory=dict)

@@ -541,6 +541,7 @@ def _start_children(
         record_dir=options.recording_dir.resolve(),
         encoding=options.encoding,
         egm_port=egm_port,
+        foxglove_port=options.foxglove_port,
     )
     config_path = state_dir / CONFIG_FILE
     config_path.write_text(config_toml(config), encoding="utf-8")

@@ -16,6 +16,7 @@ import numpy as np
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.config import (
     CellConfig,
+    FoxgloveSection,
     Config,
     NetFtSection,
     OutputConfig,
@@ -83,6 +84,8 @@ class DemoOptions:
     egm_port : int
         The UDP port the daemon's EGM receiver binds on 127.0.0.1 (0: a free one), so
         fault tests can aim at it from outside.
+    foxglove_port : int, optional
+        Serve the live streams to Foxglove on this port of 127.0.0.1 (0: a free one).
     """
 
     headless: bool = False
@@ -94,6 +97,7 @@ class DemoOptions:
     record_dir: Path | None = None
     seed: int = 0
     egm_port: int = 0
+    foxglove_port: int | None = None
 
     def __post_init__(self) -> None:
         if self.duration_s is not None and not (
@@ -110,6 +114,8 @@ class DemoOptions:
             raise ConfigError(f"--seed: expected an integer >= 0, got {self.seed!r}")
         if not 0 <= self.egm_port < 2**16:
             raise ConfigError(f"--egm-port: expected a UDP port 0..65535, got {self.egm_port!r}")
+        if self.foxglove_port is not None and not 0 <= self.foxglove_port < 2**16:
+            raise ConfigError(f"--foxglove-port: expected 0..65535, got {self.foxglove_port!r}")
 
     @property
     def recording_dir(self) -> Path:
@@ -207,11 +213,13 @@ def demo_config(
     record_dir: Path,
     encoding: PayloadEncoding,
     egm_port: int,
+    foxglove_port: int | None = None,
 ) -> Config:
     """The daemon's configuration for the demo: the sim's devices, the services it uses.
 
     The daemon binds ``egm_port`` for the robot's EGM stream, from the sim on loopback; the
-    tracker gives the pose. The filter is the default (the paper's settings).
+    tracker gives the pose. The filter is the default (the paper's settings). With
+    ``foxglove_port`` it serves Foxglove on that port of loopback.
     """
     return Config(
         cell=CellConfig(CELL),
@@ -222,6 +230,9 @@ def demo_config(
         robot=RobotSection(host=LOOPBACK, port=egm_port, controller_host=LOOPBACK),
         record=RecordSection(dir=str(record_dir)),
         services=ServicesSection(allow_calibration_set=True),
+        foxglove=FoxgloveSection()
+        if foxglove_port is None
+        else FoxgloveSection(enabled=True, port=foxglove_port),
     )
 
 

@@ -20,12 +20,14 @@ from typing import Any, TextIO
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
 from ftbridge.daemon.calibration_watch import CalibrationWatch
 from ftbridge.daemon.config import Config
+from ftbridge.daemon.foxglove_output import foxglove_outputs
 from ftbridge.daemon.history import SampleHistory
 from ftbridge.daemon.outputs import ZenohOutputs
 from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
 from ftbridge.daemon.realtime import enter_fifo
 from ftbridge.daemon.recorder import DAEMON_CHANNELS, Recorder, RecorderOptions
 from ftbridge.daemon.services import Services
+from ftbridge.daemon.sinks import compose
 from ftbridge.daemon.sync import SyncConfig
 from ftbridge.daemon.zenoh_session import listen_locators, open_session
 from ftbridge.drivers.base import DriverBase
@@ -218,6 +220,7 @@ def run_daemon(
         try:
             with (
                 _recording(config) as recorder,
+                foxglove_outputs(config.foxglove, config.cell.name, log) as foxglove,
                 # The pipeline thread reads the F/T stream itself, and the pose streams
                 # too when it can wait for all of them at once (daemon/input_wait.py): no
                 # hand-off between threads per sample.
@@ -231,7 +234,7 @@ def run_daemon(
                     tracker=tracker,
                     robot=robot,
                     calibration=calibration,
-                    sink=outputs,
+                    sink=compose(outputs, foxglove),
                     recorder=recorder,
                     settings=settings,
                     on_turn=on_turn,

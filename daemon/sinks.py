@@ -1,0 +1,42 @@
+"""Several output sinks behind the pipeline's one (:class:`~ftbridge.daemon.pipeline.OutputSink`).
+
+The daemon composes its sinks where it is assembled (:mod:`ftbridge.daemon.run_command`):
+zenoh always, Foxglove (and others) when configured. The pipeline builds a message when
+:meth:`FanOut.wants` says any sink wants it; each sink then decides on its own whether it
+encodes and sends it, so a sink nobody listens to costs one check per sample.
+"""
+
+from __future__ import annotations
+
+from ftbridge.daemon.messages import Message
+from ftbridge.daemon.pipeline import OutputSink
+
+
+class FanOut:
+    """An output sink that hands every sample to each of ``sinks`` in turn.
+
+    Parameters
+    ----------
+    sinks : OutputSink
+        At least one.
+    """
+
+    def __init__(self, *sinks: OutputSink) -> None:
+        if not sinks:
+            raise ValueError("FanOut needs at least one sink")
+        self._sinks = sinks
+
+    def wants(self, topic: str) -> bool:
+        """Whether any of the sinks wants ``topic`` now."""
+        return any(sink.wants(topic) for sink in self._sinks)
+
+    def publish(self, topic: str, sample: Message) -> None:
+        """Give ``sample`` to every sink (each skips it when it has no listener)."""
+        for sink in self._sinks:
+            sink.publish(topic, sample)
+
+
+def compose(*sinks: OutputSink | None) -> OutputSink:
+    """One sink for the configured ``sinks`` (None: not configured); the only one as is."""
+    present = [sink for sink in sinks if sink is not None]
+    return present[0] if len(present) == 1 else FanOut(*present)

@@ -1,0 +1,277 @@
+"""The Foxglove output: the WebSocket server of ``[foxglove]``, its schemas, the layout, and
+recordings that Foxglove opens with the same schemas.
+
+Every check reads what a Foxglove app would: frames from a client written from the
+protocol's specification (``tests/foxglove_client.py``), and MCAP files through the ``mcap``
+library's reader with message classes built from the stored schema alone.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import subprocess
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from foxglove_client import FoxgloveClient
+from google.protobuf.descriptor import Descriptor
+from mcap.reader import make_reader
+from sim_process import FTBRIDGE, SimLauncher, SimProcess, daemon_config
+from test_messages import example_wrench, fresh_message_class, plain_from_descriptor
+
+from ftbridge.daemon.config import FoxgloveSection, parse_config
+from ftbridge.daemon.foxglove_output import FOXGLOVE_TOPICS, FoxgloveOutputs, start_foxglove
+from ftbridge.daemon.messages import (
+    FILE_DESCRIPTOR_SET,
+    Message,
+    encode_json,
+    schema_name,
+)
+from ftbridge.daemon.sinks import FanOut, compose
+from ftbridge.daemon.topics import TOPIC_WRENCH_COMPENSATED, TOPIC_WRENCH_RAW
+from ftbridge.errors import ConfigError
+
+LAYOUT = Path(__file__).resolve().parents[1] / "examples" / "foxglove-layout.json"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def foxglove_runtime() -> None:
+    """Start the SDK's runtime before the per-test leak check looks: the first server of a
+    process opens a few sockets of the SDK's own (its async runtime) that live as long as
+    the process, whatever is stopped; each server's listening socket closes with it."""
+    start_foxglove(FoxgloveSection(enabled=True, port=0), "warm-up").close()
+
+
+@pytest.fixture
+def server() -> Iterator[FoxgloveOutputs]:
+    outputs = start_foxglove(FoxgloveSection(enabled=True, port=0), "cell7")
+    yield outputs
+    outputs.close()
+
+
+def eventually(condition: Callable[[], bool], timeout_s: float = 5.0) -> bool:
+    """Poll ``condition`` until it holds or ``timeout_s`` passed (a state, not a rate)."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def test_the_server_advertises_each_output_with_its_protobuf_schema(
+    server: FoxgloveOutputs,
+) -> None:
+    assert server.port > 0  # port 0 asked: the OS chose one, and the SDK reports it
+    client = FoxgloveClient(f"ws://127.0.0.1:{server.port}")
+    try:
+        client.read_hello(set(FOXGLOVE_TOPICS))
+    finally:
+        client.close()
+    assert client.server_info["name"] == "ftbridge cell7"
+    for topic, message_type in FOXGLOVE_TOPICS.items():
+        channel = client.channels[topic]
+        assert (channel.encoding, channel.schema_encoding) == ("protobuf", "protobuf")
+        assert channel.schema_name == schema_name(message_type)
+        assert channel.schema == FILE_DESCRIPTOR_SET
+        # A viewer builds the class from the advertised bytes alone.
+        fresh_message_class(channel.schema, channel.schema_name)
+
+
+def test_a_sample_is_encoded_only_for_a_subscribed_channel_and_decodes_from_the_schema(
+    server: FoxgloveOutputs,
+) -> None:
+    client = FoxgloveClient(f"ws://127.0.0.1:{server.port}")
+    try:
+        client.read_hello({TOPIC_WRENCH_RAW})
+        assert not server.wants(TOPIC_WRENCH_RAW)  # connected, but not subscribed
+        client.subscribe(TOPIC_WRENCH_RAW)
+        assert eventually(lambda: server.wants(TOPIC_WRENCH_RAW))
+        assert not server.wants(TOPIC_WRENCH_COMPENSATED)
+        sample = example_wrench()
+        server.publish(TOPIC_WRENCH_COMPENSATED, sample)  # nobody listens: dropped unencoded
+        server.publish(TOPIC_WRENCH_RAW, sample)
+        [(topic, log_time, decoded)] = client.messages(1)
+    finally:
+        client.close()
+    assert topic == TOPIC_WRENCH_RAW
+    assert log_time == sample.t_ns
+    assert decoded == json.loads(encode_json(sample))
+    # A client gone: nothing wants the topic any more.
+    assert eventually(lambda: not server.wants(TOPIC_WRENCH_RAW))
+    assert server.publish_errors == 0
+
+
+def test_the_port_taken_is_a_config_error(server: FoxgloveOutputs) -> None:
+    with pytest.raises(ConfigError, match="foxglove: cannot serve"):
+        start_foxglove(FoxgloveSection(enabled=True, port=server.port), "cell8")
+
+
+def test_the_section_is_validated_and_off_by_default() -> None:
+    assert not parse_config("", "test").foxglove.enabled
+    with pytest.raises(ConfigError, match=r"foxglove: port must be 0..65535"):
+        parse_config("[foxglove]\nenabled = true\nport = 70000\n", "test")
+    assert parse_config("[foxglove]\nenabled = true\nport = 0\n", "test").foxglove.port == 0
+
+
+class ListSink:
+    """An output sink that keeps what it gets, wanting only ``topics``."""
+
+    def __init__(self, *topics: str) -> None:
+        self.topics = set(topics)
+        self.got: list[tuple[str, Message]] = []
+
+    def wants(self, topic: str) -> bool:
+        return topic in self.topics
+
+    def publish(self, topic: str, sample: Message) -> None:
+        if topic in self.topics:
+            self.got.append((topic, sample))
+
+
+def test_fan_out_wants_what_any_sink_wants_and_gives_each_its_own() -> None:
+    zenoh_like, foxglove_like = ListSink(TOPIC_WRENCH_RAW), ListSink(TOPIC_WRENCH_COMPENSATED)
+    sink = compose(zenoh_like, None, foxglove_like)
+    assert isinstance(sink, FanOut)
+    assert sink.wants(TOPIC_WRENCH_RAW) and sink.wants(TOPIC_WRENCH_COMPENSATED)
+    assert not sink.wants("status")
+    sample = example_wrench()
+    sink.publish(TOPIC_WRENCH_RAW, sample)
+    sink.publish(TOPIC_WRENCH_COMPENSATED, sample)
+    assert zenoh_like.got == [(TOPIC_WRENCH_RAW, sample)]
+    assert foxglove_like.got == [(TOPIC_WRENCH_COMPENSATED, sample)]
+    assert compose(zenoh_like, None) is zenoh_like  # one sink: no fan-out in the hot path
+
+
+# --- the layout ------------------------------------------------------------------------
+
+
+def _field_exists(descriptor: Descriptor, path: str) -> bool:
+    """Whether ``force[0]``-style ``path`` names a field chain of ``descriptor``."""
+    for part in path.split("."):
+        name = re.sub(r"\[\d+\]$", "", part)
+        field = descriptor.fields_by_name.get(name)
+        if field is None:
+            return False
+        if field.message_type is not None:
+            descriptor = field.message_type
+    return True
+
+
+def _layout_paths(node: Any) -> Iterator[str]:
+    if isinstance(node, dict):
+        for key, value in node.items():
+            if key in ("value", "topicPath") and isinstance(value, str):
+                yield value
+            else:
+                yield from _layout_paths(value)
+    elif isinstance(node, list):
+        for item in node:
+            yield from _layout_paths(item)
+
+
+def test_the_layout_plots_raw_against_compensated_on_the_served_topics() -> None:
+    layout = json.loads(LAYOUT.read_text(encoding="utf-8"))
+    paths = list(_layout_paths(layout["configById"]))
+    plotted = {p for p in paths if "." in p}
+    for axis in range(3):
+        for quantity in ("force", "torque"):
+            assert f"wrench/raw.{quantity}[{axis}]" in plotted
+            assert f"wrench/compensated.{quantity}[{axis}]" in plotted
+    for path in paths:
+        topic, _, field_path = path.partition(".")
+        assert topic in FOXGLOVE_TOPICS, path
+        message_class = fresh_message_class(
+            FILE_DESCRIPTOR_SET, schema_name(FOXGLOVE_TOPICS[topic])
+        )
+        assert not field_path or _field_exists(message_class.DESCRIPTOR, field_path), path
+    # Every panel of the tree has its configuration.
+    panels = re.findall(r'"([A-Za-z]+![A-Za-z0-9]+)"', json.dumps(layout["layout"]))
+    assert set(panels) == set(layout["configById"])
+
+
+# --- the daemon, live and recorded -----------------------------------------------------
+
+
+@pytest.fixture
+def start_sim() -> Iterator[Callable[..., SimProcess]]:
+    launcher = SimLauncher()
+    yield launcher.start
+    launcher.close()
+
+
+@pytest.mark.multiprocess
+@pytest.mark.flaky(reruns=2, reruns_delay=2)
+def test_the_daemon_serves_foxglove_live_and_its_recording_has_the_same_schemas(
+    start_sim: Callable[..., SimProcess], tmp_path: Path
+) -> None:
+    sim = start_sim("--start-at", "96")
+    record = tmp_path / "rec"
+    config = daemon_config(
+        tmp_path,
+        sim,
+        cell="fox",
+        extra=f'[foxglove]\nenabled = true\nport = 0\n[record]\ndir = "{record}"\n',
+    )
+    process = subprocess.Popen(
+        [FTBRIDGE, "run", "--config", str(config), "--listen", "tcp/127.0.0.1:0"],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert process.stderr is not None
+        log = []
+        for line in process.stderr:
+            log.append(line)
+            match = re.search(r"foxglove on (ws://127\.0\.0\.1:\d+)", line)
+            if match:
+                break
+        else:
+            raise AssertionError(f"no foxglove server: {log}")
+        client = FoxgloveClient(match.group(1))
+        try:
+            client.read_hello(set(FOXGLOVE_TOPICS))
+            client.subscribe(TOPIC_WRENCH_RAW, TOPIC_WRENCH_COMPENSATED)
+            received = client.messages(400)
+        finally:
+            client.close()
+    finally:
+        process.send_signal(signal.SIGTERM)
+        _, err = process.communicate(timeout=30)
+    assert process.returncode == 0, err
+    by_topic: dict[str, list[dict[str, Any]]] = {}
+    for topic, log_time, message in received:
+        assert log_time == message["t_ns"]
+        by_topic.setdefault(topic, []).append(message)
+    assert set(by_topic) == {TOPIC_WRENCH_RAW, TOPIC_WRENCH_COMPENSATED}
+    assert all(m["frame"] for m in by_topic[TOPIC_WRENCH_COMPENSATED])
+
+    # The recording: every served topic is a channel with the schema advertised live, and
+    # its messages decode from the file's schema alone.
+    (path,) = record.iterdir()
+    with path.open("rb") as file:
+        reader = make_reader(file)
+        summary = reader.get_summary()
+        assert summary is not None
+        schemas = summary.schemas
+        recorded = {c.topic: schemas[c.schema_id] for c in summary.channels.values()}
+        for topic, advertised in client.channels.items():
+            schema = recorded[topic]
+            assert (schema.name, schema.encoding, schema.data) == (
+                advertised.schema_name,
+                advertised.schema_encoding,
+                advertised.schema,
+            )
+        decoded = 0
+        for schema, channel, message in reader.iter_messages(topics=[TOPIC_WRENCH_COMPENSATED]):
+            assert schema is not None
+            parsed = fresh_message_class(schema.data, schema.name).FromString(message.data)
+            assert plain_from_descriptor(parsed)["t_ns"] == message.log_time
+            decoded += 1
+        # It holds at least what went out live (recording began before the first client).
+        assert decoded >= len(by_topic[TOPIC_WRENCH_COMPENSATED]) > 0
