@@ -16,8 +16,8 @@ import numpy as np
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.config import (
     CellConfig,
-    FoxgloveSection,
     Config,
+    FoxgloveSection,
     NetFtSection,
     OutputConfig,
     RecordSection,

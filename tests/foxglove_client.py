@@ -105,7 +105,8 @@ class FoxgloveClient:
             opcode, sub_id, log_time = _HEADER.unpack_from(frame)
             assert opcode == MESSAGE_DATA, opcode
             channel = self._subscriptions[sub_id]
-            assert channel.encoding == "protobuf" and channel.schema_encoding == "protobuf"
+            assert channel.encoding == "protobuf"
+            assert channel.schema_encoding == "protobuf"
             parsed = fresh_message_class(channel.schema, channel.schema_name).FromString(
                 frame[_HEADER.size :]
             )

@@ -138,7 +138,8 @@ def test_fan_out_wants_what_any_sink_wants_and_gives_each_its_own() -> None:
     zenoh_like, foxglove_like = ListSink(TOPIC_WRENCH_RAW), ListSink(TOPIC_WRENCH_COMPENSATED)
     sink = compose(zenoh_like, None, foxglove_like)
     assert isinstance(sink, FanOut)
-    assert sink.wants(TOPIC_WRENCH_RAW) and sink.wants(TOPIC_WRENCH_COMPENSATED)
+    assert sink.wants(TOPIC_WRENCH_RAW)
+    assert sink.wants(TOPIC_WRENCH_COMPENSATED)
     assert not sink.wants("status")
     sample = example_wrench()
     sink.publish(TOPIC_WRENCH_RAW, sample)
@@ -268,7 +269,7 @@ def test_the_daemon_serves_foxglove_live_and_its_recording_has_the_same_schemas(
                 advertised.schema,
             )
         decoded = 0
-        for schema, channel, message in reader.iter_messages(topics=[TOPIC_WRENCH_COMPENSATED]):
+        for schema, _channel, message in reader.iter_messages(topics=[TOPIC_WRENCH_COMPENSATED]):
             assert schema is not None
             parsed = fresh_message_class(schema.data, schema.name).FromString(message.data)
             assert plain_from_descriptor(parsed)["t_ns"] == message.log_time
