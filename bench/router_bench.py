@@ -116,7 +116,7 @@ def run_publisher(endpoint: str, seconds: float, rate_hz: float) -> None:
             publisher.put(PAYLOAD)
         sent += 100
     print(sent, flush=True)
-    publisher.undeclare()  # type: ignore[no-untyped-call]
+    publisher.undeclare()
     session.close()  # type: ignore[no-untyped-call]
 
 
