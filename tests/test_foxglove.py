@@ -24,7 +24,9 @@ from mcap.reader import make_reader
 from sim_process import FTBRIDGE, SimLauncher, SimProcess, daemon_config
 from test_messages import example_wrench, fresh_message_class, plain_from_descriptor
 
-from ftbridge.daemon.config import FoxgloveSection, parse_config
+from ftbridge.daemon.cli import build_parser
+from ftbridge.daemon.config import FoxgloveSection, NetFtSection, TrackerSection, parse_config
+from ftbridge.daemon.demo_plan import DemoOptions, config_toml, demo_config
 from ftbridge.daemon.foxglove_output import FOXGLOVE_TOPICS, FoxgloveOutputs, start_foxglove
 from ftbridge.daemon.messages import (
     FILE_DESCRIPTOR_SET,
@@ -117,6 +119,25 @@ def test_the_section_is_validated_and_off_by_default() -> None:
     with pytest.raises(ConfigError, match=r"foxglove: port must be 0..65535"):
         parse_config("[foxglove]\nenabled = true\nport = 70000\n", "test")
     assert parse_config("[foxglove]\nenabled = true\nport = 0\n", "test").foxglove.port == 0
+
+
+def test_the_demo_flag_turns_the_server_on_in_the_daemons_configuration(tmp_path: Path) -> None:
+    assert build_parser().parse_args(["demo", "--foxglove-port", "0"]).foxglove_port == 0
+    assert build_parser().parse_args(["demo"]).foxglove_port is None
+    with pytest.raises(ConfigError, match="--foxglove-port"):
+        DemoOptions(foxglove_port=70000)
+    common: dict[str, Any] = {
+        "netft": NetFtSection(host="127.0.0.1", rdt_port=40001, http_port=40002),
+        "tracker": TrackerSection(host="127.0.0.1", port=40004),
+        "state_dir": tmp_path,
+        "record_dir": tmp_path / "rec",
+        "encoding": "protobuf",
+        "egm_port": 40005,
+    }
+    assert not demo_config(**common).foxglove.enabled
+    config = demo_config(**common, foxglove_port=0)
+    assert config.foxglove == FoxgloveSection(enabled=True, host="127.0.0.1", port=0)
+    assert parse_config(config_toml(config)) == config  # as `ftbridge run` will read it
 
 
 class ListSink:
