@@ -19,7 +19,6 @@ from typing import Any
 
 import pytest
 from foxglove_client import FoxgloveClient
-from google.protobuf.descriptor import Descriptor
 from mcap.reader import make_reader
 from sim_process import FTBRIDGE, SimLauncher, SimProcess, daemon_config
 from test_messages import example_wrench, fresh_message_class, plain_from_descriptor
@@ -173,7 +172,7 @@ def test_fan_out_wants_what_any_sink_wants_and_gives_each_its_own() -> None:
 # --- the layout ------------------------------------------------------------------------
 
 
-def _field_exists(descriptor: Descriptor, path: str) -> bool:
+def _field_exists(descriptor: Any, path: str) -> bool:
     """Whether ``force[0]``-style ``path`` names a field chain of ``descriptor``."""
     for part in path.split("."):
         name = re.sub(r"\[\d+\]$", "", part)
@@ -283,17 +282,17 @@ def test_the_daemon_serves_foxglove_live_and_its_recording_has_the_same_schemas(
         schemas = summary.schemas
         recorded = {c.topic: schemas[c.schema_id] for c in summary.channels.values()}
         for topic, advertised in client.channels.items():
-            schema = recorded[topic]
-            assert (schema.name, schema.encoding, schema.data) == (
+            stored = recorded[topic]
+            assert (stored.name, stored.encoding, stored.data) == (
                 advertised.schema_name,
                 advertised.schema_encoding,
                 advertised.schema,
             )
         decoded = 0
-        for schema, _channel, message in reader.iter_messages(topics=[TOPIC_WRENCH_COMPENSATED]):
+        for schema, _channel, entry in reader.iter_messages(topics=[TOPIC_WRENCH_COMPENSATED]):
             assert schema is not None
-            parsed = fresh_message_class(schema.data, schema.name).FromString(message.data)
-            assert plain_from_descriptor(parsed)["t_ns"] == message.log_time
+            parsed = fresh_message_class(schema.data, schema.name).FromString(entry.data)
+            assert plain_from_descriptor(parsed)["t_ns"] == entry.log_time
             decoded += 1
         # It holds at least what went out live (recording began before the first client).
         assert decoded >= len(by_topic[TOPIC_WRENCH_COMPENSATED]) > 0
