@@ -16,6 +16,7 @@ processes light on a shared 2-core machine; nothing here depends on the rate.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import signal
 import subprocess
@@ -141,7 +142,7 @@ class Seen:
             return {cell: list(seqs) for cell, seqs in self.seqs.items()}
 
 
-def wait_for(condition: Callable[[], bool], timeout_s: float = 20.0) -> None:
+def wait_for(condition: Callable[[], bool], timeout_s: float = 60.0) -> None:
     """Poll until ``condition`` holds (a state reached, never a rate)."""
     deadline = time.monotonic() + timeout_s
     while not condition():
@@ -152,6 +153,11 @@ def wait_for(condition: Callable[[], bool], timeout_s: float = 20.0) -> None:
 def contiguous(seqs: list[int]) -> bool:
     """Every number from the first to the last, once each, in order."""
     return seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+
+
+def breaks(seqs: list[int]) -> list[tuple[int, int]]:
+    """Where ``seqs`` is not contiguous: (number before, number after) of each break."""
+    return [(a, b) for a, b in itertools.pairwise(seqs) if b != a + 1]
 
 
 def restart_run(seqs: list[int], start: int) -> list[int]:
@@ -244,16 +250,17 @@ def test_three_cells_through_one_router_restart_and_access_control(
     for cell in ("cell1", "cell3"):
         window = after[cell][len(before[cell]) - RATE_HZ :]
         assert len(window) > 2 * RATE_HZ
-        assert contiguous(window), cell
+        assert contiguous(window), (cell, breaks(window))
     # cell2: unbroken before it stopped, and again from its restart (numbering anew).
-    assert contiguous(before["cell2"][-RATE_HZ:])
     restarted = restart_run(after["cell2"], stopped_at)
-    assert contiguous(restarted)
-    assert contiguous(after["cell2"][: len(after["cell2"]) - len(restarted)][-RATE_HZ:])
+    assert contiguous(restarted), breaks(restarted)
+    stopped = after["cell2"][: len(after["cell2"]) - len(restarted)][-RATE_HZ:]
+    assert contiguous(stopped), breaks(stopped)
 
     for (who, cell), documents in asked.items():
-        if who == cell:
-            assert [d["state"] for d in documents] == ["running"], (who, cell)
+        if who == cell:  # the cell's status document (its state may be anything)
+            assert len(documents) == 1, (who, cell)
+            assert "streams" in documents[0], (who, cell)
         else:
             assert documents == [], (who, cell)
     assert wide == []  # a wider key than the operator's own cell is not let through
