@@ -25,12 +25,12 @@ from collections.abc import Callable
 from typing import Any
 
 from ftbridge.daemon.messages import PoseSource, WrenchSample
-from ftbridge.daemon.output_fanout import FanOut
 from ftbridge.daemon.outputs import ZenohOutputs
 from ftbridge.daemon.ros2.graph import topic_key
 from ftbridge.daemon.ros2.publisher import Ros2Outputs
 from ftbridge.daemon.ros2.settings import Ros2Settings
 from ftbridge.daemon.ros2.wrench_cdr import WRENCH_STAMPED, WrenchStampedCdr
+from ftbridge.daemon.sinks import FanOut
 from ftbridge.daemon.zenoh_session import listen_locators, open_session
 
 SETTINGS = Ros2Settings(0, "ftbridge", "/bench", "ft_sensor")
@@ -87,7 +87,7 @@ def measure(n: int, repeats: int) -> dict[str, Any]:
     )
     outputs = ZenohOutputs(daemon, "bench", "protobuf")
     ros2 = Ros2Outputs(daemon, SETTINGS)
-    sink = FanOut([outputs, ros2])
+    sink = FanOut(outputs, ros2)
     try:
         outputs.publish("wrench/raw", batch[0])  # declares its publisher; nobody subscribes
         results["unmatched_us"] = (

@@ -167,6 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--ros2-domain", type=int, metavar="D", help="also publish to ROS 2 (rmw_zenoh) domain D"
     )
+    demo.add_argument(
+        "--foxglove-port", type=int, metavar="P", help="serve Foxglove on ws://127.0.0.1:P"
+    )
     bench = sub.add_parser(
         "bench", help="run the benchmarks (from the repository root): bench/results.json"
     )
@@ -336,6 +339,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             seed=args.seed,
             egm_port=args.egm_port,
             ros2_domain=args.ros2_domain,
+            foxglove_port=args.foxglove_port,
         )
         return run_demo(options, out=sys.stdout)
     if args.command == "bench":

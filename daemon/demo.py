@@ -543,6 +543,7 @@ def _start_children(
         encoding=options.encoding,
         egm_port=egm_port,
         ros2_domain=options.ros2_domain,
+        foxglove_port=options.foxglove_port,
     )
     config_path = state_dir / CONFIG_FILE
     config_path.write_text(config_toml(config), encoding="utf-8")

@@ -17,6 +17,7 @@ from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.config import (
     CellConfig,
     Config,
+    FoxgloveSection,
     NetFtSection,
     OutputConfig,
     RecordSection,
@@ -86,6 +87,8 @@ class DemoOptions:
         fault tests can aim at it from outside.
     ros2_domain : int, optional
         Publish the wrenches to ROS 2 (rmw_zenoh) on this domain (``[ros2]``); off when None.
+    foxglove_port : int, optional
+        Serve the live streams to Foxglove on this port of 127.0.0.1 (0: a free one).
     """
 
     headless: bool = False
@@ -98,6 +101,7 @@ class DemoOptions:
     seed: int = 0
     egm_port: int = 0
     ros2_domain: int | None = None
+    foxglove_port: int | None = None
 
     def __post_init__(self) -> None:
         if self.duration_s is not None and not (
@@ -116,6 +120,8 @@ class DemoOptions:
             raise ConfigError(f"--egm-port: expected a UDP port 0..65535, got {self.egm_port!r}")
         if self.ros2_domain is not None and not 0 <= self.ros2_domain <= 232:
             raise ConfigError(f"--ros2-domain: expected 0..232, got {self.ros2_domain!r}")
+        if self.foxglove_port is not None and not 0 <= self.foxglove_port < 2**16:
+            raise ConfigError(f"--foxglove-port: expected 0..65535, got {self.foxglove_port!r}")
 
     @property
     def recording_dir(self) -> Path:
@@ -214,12 +220,14 @@ def demo_config(
     encoding: PayloadEncoding,
     egm_port: int,
     ros2_domain: int | None = None,
+    foxglove_port: int | None = None,
 ) -> Config:
     """The daemon's configuration for the demo: the sim's devices, the services it uses.
 
     The daemon binds ``egm_port`` for the robot's EGM stream, from the sim on loopback; the
     tracker gives the pose. The filter is the default (the paper's settings). With
     ``ros2_domain``, the wrenches also go to ROS 2 on that domain (node ``/demo/ftbridge``).
+    ``foxglove_port`` it serves Foxglove on that port of loopback.
     """
     return Config(
         cell=CellConfig(CELL),
@@ -231,6 +239,9 @@ def demo_config(
         record=RecordSection(dir=str(record_dir)),
         services=ServicesSection(allow_calibration_set=True),
         ros2=Ros2Section() if ros2_domain is None else Ros2Section(True, ros2_domain),
+        foxglove=FoxgloveSection()
+        if foxglove_port is None
+        else FoxgloveSection(enabled=True, port=foxglove_port),
     )
 
 

@@ -20,14 +20,15 @@ from typing import TYPE_CHECKING, Any, TextIO
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
 from ftbridge.daemon.calibration_watch import CalibrationWatch
 from ftbridge.daemon.config import Config
+from ftbridge.daemon.foxglove_output import foxglove_outputs
 from ftbridge.daemon.history import SampleHistory
-from ftbridge.daemon.output_fanout import FanOut
 from ftbridge.daemon.outputs import ServiceHandler, ZenohOutputs
-from ftbridge.daemon.pipeline import OutputSink, Pipeline, PipelineSettings
+from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
 from ftbridge.daemon.realtime import enter_fifo
 from ftbridge.daemon.recorder import DAEMON_CHANNELS, Recorder, RecorderOptions
 from ftbridge.daemon.ros2.settings import ros2_settings
 from ftbridge.daemon.services import Services
+from ftbridge.daemon.sinks import compose
 from ftbridge.daemon.sync import SyncConfig
 from ftbridge.daemon.tools import ToolLibrary, with_tool
 from ftbridge.daemon.topics import SERVICE_TARE
@@ -231,6 +232,7 @@ def run_daemon(
             with (
                 _ros2_outputs(session, config, log) as ros2,
                 _recording(config) as recorder,
+                foxglove_outputs(config.foxglove, config.cell.name, log) as foxglove,
                 # The pipeline thread reads the F/T stream itself, and the pose streams
                 # too when it can wait for all of them at once (daemon/input_wait.py): no
                 # hand-off between threads per sample.
@@ -239,13 +241,12 @@ def run_daemon(
                 _started(ft, receive_thread=False),
             ):
                 settings = pipeline_settings(config)
-                sink: OutputSink = outputs if ros2 is None else FanOut([outputs, ros2])
                 pipeline = Pipeline(
                     ft=ft,
                     tracker=tracker,
                     robot=robot,
                     calibration=calibration,
-                    sink=sink,
+                    sink=compose(outputs, ros2, foxglove),
                     recorder=recorder,
                     settings=settings,
                     on_turn=on_turn,

@@ -30,11 +30,11 @@ from sim_process import FTBRIDGE, SimLauncher, daemon_config
 from ftbridge.daemon.config import NetFtSection, TrackerSection, parse_config
 from ftbridge.daemon.demo_plan import DemoOptions, config_toml, demo_config
 from ftbridge.daemon.messages import Flag, Message, PoseSource, WrenchSample
-from ftbridge.daemon.output_fanout import FanOut
 from ftbridge.daemon.ros2.publisher import Ros2Outputs
 from ftbridge.daemon.ros2.settings import Ros2Settings, ros2_settings
 from ftbridge.daemon.ros2.trigger_cdr import TriggerCdr
 from ftbridge.daemon.ros2.wrench_cdr import WrenchStampedCdr
+from ftbridge.daemon.sinks import FanOut
 from ftbridge.daemon.zenoh_session import listen_locators, open_session
 from ftbridge.errors import ConfigError
 
@@ -390,7 +390,7 @@ class ListSink:
 
 def test_the_fan_out_wants_what_any_sink_wants_and_hands_on_to_all() -> None:
     a, b = ListSink({"wrench/raw"}), ListSink({"wrench/filtered"})
-    sink = FanOut([a, b])
+    sink = FanOut(a, b)
     assert sink.wants("wrench/raw")
     assert sink.wants("wrench/filtered")
     assert not sink.wants("wrench/compensated")
