@@ -17,9 +17,10 @@ force comes out at its size::
                                                         would amplify the noise)
 
 ``inertial`` adds ``F = -m a_c``, ``a_c = a_S + alpha x c + w x (w x c)``,
-``M = c x F - J alpha - w x (J w)`` to ``L``, with the motion from :class:`MotionEstimator`:
-a causal local quadratic fit over the recent poses (so it lags the offline analysis's
-centred derivatives a little and is noisier). ``cable`` adds the spring of
+``M = c x F - J alpha - w x (J w)`` to ``L`` (:func:`~ftbridge.estimator.inertial.inertial_wrench`),
+with the motion from :class:`~ftbridge.estimator.motion.MotionEstimator`: a causal local
+quadratic fit over the recent poses (its accelerations lag by half the fit's span, and it
+is noisier than the offline analysis's centred derivatives). ``cable`` adds the spring of
 :meth:`~ftbridge.estimator.effects_model.EffectModel` (needs the sensor position).
 ``time_offset`` is applied where the pose is looked up (the pipeline asks the pose
 synchroniser for the pose at ``t + offset_s``); ``gravity_tilt`` is the payload's
@@ -37,7 +38,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ftbridge.estimator.frames import log_so3, skew
+from ftbridge.estimator.frames import skew
+from ftbridge.estimator.inertial import inertial_wrench
+from ftbridge.estimator.motion import MotionEstimator, MotionSpans
 from ftbridge.estimator.payload import PayloadParams
 
 FloatArray = NDArray[np.float64]
@@ -53,11 +56,6 @@ APPLIED = (
     "signal_filter",
     "cable",
 )
-#: Spacing (s) of the poses the motion estimator keeps, and its fit spans for the
-#: orientation and the position (as the offline analysis's, see effects_model).
-MOTION_STEP_S = 0.01
-ROTATION_SPAN_S = 0.1
-POSITION_SPAN_S = 0.45
 
 
 def _numbers(value: object, shape: tuple[int, ...], key: str) -> FloatArray:
@@ -194,54 +192,6 @@ class EffectParams:
         )
 
 
-class MotionEstimator:
-    """Angular rate, angular and linear acceleration of the sensor from recent poses.
-
-    Keeps a pose every :data:`MOTION_STEP_S` and fits, at each new one, quadratics in
-    time ending at it (least squares, causal)::
-
-        phi_k = log(R_new^T R_k) = w tau_k + alpha tau_k^2 / 2     (sensor axes)
-        p_k   = p0 + v tau_k + a_P tau_k^2 / 2,    a_S = R_new^T a_P
-
-    with ``tau_k = t_k - t_new``. Until enough poses are in, the motion is zero.
-    """
-
-    def __init__(self) -> None:
-        self._t: list[float] = []
-        self._R: list[FloatArray] = []
-        self._p: list[FloatArray] = []
-        self.w = np.zeros(3)
-        self.alpha = np.zeros(3)
-        self.a = np.zeros(3)
-
-    def update(self, t_s: float, R: FloatArray, p: FloatArray) -> None:
-        """Take the pose at ``t_s`` (only one every ``MOTION_STEP_S`` is kept)."""
-        if self._t and t_s - self._t[-1] < MOTION_STEP_S:
-            return
-        self._t.append(t_s)
-        self._R.append(np.array(R, dtype=np.float64))
-        self._p.append(np.array(p, dtype=np.float64))
-        while self._t[-1] - self._t[0] > POSITION_SPAN_S + 1e-9:
-            del self._t[0], self._R[0], self._p[0]
-        tau = np.asarray(self._t) - t_s
-        rot = tau >= -ROTATION_SPAN_S - 1e-9
-        if np.count_nonzero(rot) >= 4:
-            R_new_T = self._R[-1].T
-            phi = log_so3(np.stack([R_new_T @ Rk for Rk, k in zip(self._R, rot, strict=True) if k]))
-            c = _quadratic(tau[rot], phi)
-            self.w, self.alpha = c[1], 2.0 * c[2]
-        if tau.size >= 8:
-            c = _quadratic(tau, np.stack(self._p))
-            self.a = self._R[-1].T @ (2.0 * c[2])
-
-
-def _quadratic(tau: FloatArray, y: FloatArray) -> FloatArray:
-    """Least-squares ``y = c0 + c1 tau + c2 tau^2``; returns ``c`` of shape (3, m)."""
-    A = np.stack([np.ones_like(tau), tau, tau * tau], axis=1)
-    c, *_ = np.linalg.lstsq(A, y, rcond=None)
-    return np.asarray(c)
-
-
 class EffectCompensator:
     """The paper's compensation plus the online effects, one sample at a time.
 
@@ -251,7 +201,9 @@ class EffectCompensator:
     effects : EffectParams
     """
 
-    def __init__(self, payload: PayloadParams, effects: EffectParams) -> None:
+    def __init__(
+        self, payload: PayloadParams, effects: EffectParams, spans: MotionSpans | None = None
+    ) -> None:
         self._payload = payload
         self.effects = effects
         self._g = payload.gravity_vector
@@ -265,7 +217,7 @@ class EffectCompensator:
         self._t_last = 0.0
         self._lp: FloatArray | None = None
         self._lf: FloatArray | None = None
-        self._motion = MotionEstimator() if effects.mass_kg != 0.0 else None
+        self._motion = MotionEstimator(spans) if effects.mass_kg != 0.0 else None
 
     @property
     def payload(self) -> PayloadParams:
@@ -278,7 +230,7 @@ class EffectCompensator:
         self._lp = None
         self._lf = None
         if self._motion is not None:
-            self._motion = MotionEstimator()
+            self._motion.reset()
 
     def compensate(
         self,
@@ -336,12 +288,17 @@ class EffectCompensator:
         F_S = R.T @ (pull + K @ (p + R @ r - ref))
         return np.concatenate([F_S, np.cross(r, F_S)])
 
+    @property
+    def motion_valid(self) -> bool:
+        """False while the inertial terms' motion estimate is filling its fits (after the
+        start or a pose gap): the inertial wrench is then zero or from a short fit."""
+        return self._motion is None or self._motion.valid
+
     def _inertial(self) -> FloatArray:
-        """``(-m a_c, c x (-m a_c) - J alpha - w x (J w))`` at the estimated motion."""
+        """The payload's inertial wrench at the estimated motion."""
         assert self._motion is not None
-        w, alpha, a = self._motion.w, self._motion.alpha, self._motion.a
-        c = self._payload.cog_m
-        J = self.effects.inertia_kgm2
-        F = -self.effects.mass_kg * (a + np.cross(alpha, c) + np.cross(w, np.cross(w, c)))
-        M = np.cross(c, F) - J @ alpha - np.cross(w, J @ w)
-        return np.concatenate([F, M])
+        m = self._motion
+        fx = self.effects
+        return inertial_wrench(
+            fx.mass_kg, self._payload.cog_m, fx.inertia_kgm2, m.w, m.alpha, m.a
+        )

@@ -1,0 +1,207 @@
+"""The payload's inertial wrench on the sensor (Newton-Euler), and its inertia from motion.
+
+Sign convention: the sensor reads the wrench the payload exerts on it (the reaction to what
+it exerts on the payload). The payload (mass ``m``, centre of gravity ``c`` and inertia
+``I_c`` about ``c``, sensor axes) moves rigidly with the sensor, whose origin accelerates by
+``a`` and turns at ``w``, ``alpha`` (sensor axes, against an inertial frame). Newton and
+Euler on the payload, with ``(F, M)`` the reading at the sensor origin::
+
+    m a_c = m g - F,                    a_c = a + alpha x c + w x (w x c)
+    I_c alpha + w x (I_c w) = -(M - c x F)        (moment about c of the sensor on it)
+
+so the reading is the gravity load of :mod:`ftbridge.estimator.payload` plus::
+
+    F_in = -m a_c
+    M_in = c x F_in - I_c alpha - w x (I_c w)
+
+(:func:`inertial_wrench`): the negative of the payload's rate of change of momentum and of
+angular momentum about the sensor origin. Online compensation subtracts it with the gravity
+load. ``M_in`` is linear in the six parameters of ``I_c`` (:func:`inertia_regressor`), which
+:func:`fit_inertia` solves for by least squares from motion data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+#: Order of the six inertia parameters: ``(Ixx, Iyy, Izz, Ixy, Ixz, Iyz)``.
+INERTIA_PARAMETERS = ("Ixx", "Iyy", "Izz", "Ixy", "Ixz", "Iyz")
+
+
+def inertia_matrix(theta: ArrayLike) -> FloatArray:
+    """The symmetric tensor of ``(Ixx, Iyy, Izz, Ixy, Ixz, Iyz)``."""
+    xx, yy, zz, xy, xz, yz = np.asarray(theta, dtype=np.float64).tolist()
+    return np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])
+
+
+def inertial_wrench(
+    mass_kg: float,
+    cog_m: ArrayLike,
+    inertia_kgm2: ArrayLike,
+    w: ArrayLike,
+    alpha: ArrayLike,
+    a: ArrayLike,
+) -> FloatArray:
+    """The inertial part of the sensor's reading (module docstring), sensor frame.
+
+    Parameters
+    ----------
+    mass_kg : float
+    cog_m : array_like, shape (3,)
+        Centre of gravity in sensor axes (m).
+    inertia_kgm2 : array_like, shape (3, 3)
+        Inertia about the centre of gravity, sensor axes.
+    w, alpha, a : array_like, shape (..., 3)
+        Angular rate, angular acceleration, acceleration of the sensor origin (sensor axes).
+
+    Returns
+    -------
+    ndarray, shape (..., 6)
+        ``(F_in, M_in)``: ``-m a_c`` and ``c x F_in - I_c alpha - w x (I_c w)``.
+    """
+    c = np.asarray(cog_m, dtype=np.float64)
+    J = np.asarray(inertia_kgm2, dtype=np.float64)
+    w, alpha, a = (np.asarray(x, dtype=np.float64) for x in (w, alpha, a))
+    a_c = a + np.cross(alpha, c) + np.cross(w, np.cross(w, c))
+    F = -mass_kg * a_c
+    M = np.cross(c, F) - alpha @ J.T - np.cross(w, w @ J.T)
+    return np.asarray(np.concatenate([F, M], axis=-1))
+
+
+def inertia_regressor(w: ArrayLike, alpha: ArrayLike) -> FloatArray:
+    """``Y`` (N, 3, 6) with ``I_c alpha + w x (I_c w) = Y theta`` for the parameters
+    :data:`INERTIA_PARAMETERS`: column ``j`` is the expression at the tensor of parameter
+    ``j`` alone."""
+    w = np.atleast_2d(np.asarray(w, dtype=np.float64))
+    alpha = np.atleast_2d(np.asarray(alpha, dtype=np.float64))
+    columns = []
+    for j in range(6):
+        E = inertia_matrix(np.eye(6)[j])
+        columns.append(alpha @ E.T + np.cross(w, w @ E.T))
+    return np.stack(columns, axis=2)
+
+
+@dataclass(frozen=True)
+class InertiaFit:
+    """The inertia from motion data, with what says whether to trust it.
+
+    Attributes
+    ----------
+    inertia_kgm2 : ndarray, shape (3, 3)
+        About the centre of gravity, sensor axes.
+    std_errors : ndarray, shape (6,)
+        One-sigma errors of :data:`INERTIA_PARAMETERS` (from the residual's scatter).
+    principal_kgm2 : ndarray, shape (3,)
+        Principal moments, ascending.
+    torque_rms_before, torque_rms_after : float
+        RMS of the torque residual without and with the inertia's terms (N*m).
+    samples : int
+    implausible : str or None
+        Why the tensor is not a rigid body's (not positive definite, or a principal moment
+        above the sum of the other two), or None.
+    """
+
+    inertia_kgm2: FloatArray
+    std_errors: FloatArray
+    principal_kgm2: FloatArray
+    torque_rms_before: float
+    torque_rms_after: float
+    samples: int
+    implausible: str | None
+
+    def to_dict(self) -> dict[str, object]:
+        """JSON form for reports."""
+        return {
+            "inertia_kgm2": self.inertia_kgm2.tolist(),
+            "std_errors": dict(zip(INERTIA_PARAMETERS, self.std_errors.tolist(), strict=True)),
+            "principal_kgm2": self.principal_kgm2.tolist(),
+            "torque_rms_before_Nm": self.torque_rms_before,
+            "torque_rms_after_Nm": self.torque_rms_after,
+            "samples": self.samples,
+            "implausible": self.implausible,
+        }
+
+
+def plausibility(J: FloatArray, tolerance: float = 0.0) -> str | None:
+    """Why ``J`` cannot be a rigid body's inertia about its centre of gravity, or None.
+
+    A rigid body's principal moments are positive and each at most the sum of the other
+    two, the triangle inequalities: in principal axes
+    ``I_yy + I_zz = integral (2 x^2 + y^2 + z^2) dm >= integral (y^2 + z^2) dm = I_xx``. ``tolerance`` (kg*m^2) allows for the fit's error.
+    """
+    moments = np.linalg.eigvalsh(0.5 * (J + J.T))
+    if moments[0] + tolerance <= 0.0:
+        return f"not positive definite: principal moments {np.round(moments, 4).tolist()} kg*m^2"
+    if moments[2] > moments[0] + moments[1] + tolerance:
+        return (
+            f"principal moments {np.round(moments, 4).tolist()} kg*m^2 break the triangle "
+            "inequality (the largest exceeds the sum of the other two)"
+        )
+    return None
+
+
+def fit_inertia(
+    residual: ArrayLike,
+    mass_kg: float,
+    cog_m: ArrayLike,
+    w: ArrayLike,
+    alpha: ArrayLike,
+    a: ArrayLike,
+) -> InertiaFit:
+    """Least squares of the inertia from the wrench gravity compensation left in.
+
+    With ``r = (r_F, r_M)`` the gravity-compensated wrench of a free motion (no contact)::
+
+        r_M - c x F_in = -(I_c alpha + w x (I_c w)) = -Y theta,   F_in = -m a_c
+
+    stacked over the samples and solved for ``theta`` (the force carries no inertia).
+
+    Parameters
+    ----------
+    residual : array_like, shape (N, 6)
+    mass_kg, cog_m
+        From the static identification (``weight / g``, ``x_cog``).
+    w, alpha, a : array_like, shape (N, 3)
+        The sensor's motion at the samples (sensor axes).
+
+    Raises
+    ------
+    ValueError
+        For fewer than 6 samples or a motion that does not excite every parameter.
+    """
+    r = np.asarray(residual, dtype=np.float64)
+    if r.ndim != 2 or r.shape[1] != 6 or r.shape[0] < 6:
+        raise ValueError(f"need a residual of shape (N >= 6, 6), got {r.shape}")
+    zero = np.zeros((3, 3))
+    F_in = inertial_wrench(mass_kg, cog_m, zero, w, alpha, a)
+    target = -(r[:, 3:] - F_in[:, 3:])  # = Y theta
+    Y = inertia_regressor(w, alpha).reshape(-1, 6)
+    y = target.reshape(-1)
+    scale = np.linalg.norm(Y, axis=0)
+    if np.any(scale == 0.0):
+        raise ValueError("the motion does not excite every inertia parameter")
+    Yn = Y / scale
+    if np.linalg.cond(Yn) > 1e6:
+        raise ValueError("the motion does not excite every inertia parameter independently")
+    theta_n, *_ = np.linalg.lstsq(Yn, y, rcond=None)
+    theta = theta_n / scale
+    e = y - Y @ theta
+    dof = max(y.size - 6, 1)
+    sigma2 = float(e @ e) / dof
+    cov = sigma2 * np.linalg.inv(Yn.T @ Yn) / np.outer(scale, scale)
+    J = inertia_matrix(theta)
+    std = np.sqrt(np.diag(cov))
+    return InertiaFit(
+        inertia_kgm2=J,
+        std_errors=std,
+        principal_kgm2=np.linalg.eigvalsh(J),
+        torque_rms_before=float(np.sqrt(np.mean(np.sum(r[:, 3:] ** 2, axis=1)))),
+        torque_rms_after=float(np.sqrt(np.mean(np.sum(e.reshape(-1, 3) ** 2, axis=1)))),
+        samples=r.shape[0],
+        implausible=plausibility(J, tolerance=3.0 * float(np.max(std))),
+    )
