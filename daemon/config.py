@@ -28,6 +28,7 @@ from typing import Any, ClassVar, Literal, TypeVar
 
 from ftbridge.drivers.udp_socket import DEFAULT_RECEIVE_BUFFER_BYTES
 from ftbridge.errors import ConfigError
+from ftbridge.estimator.motion import MotionSpans
 from ftbridge.estimator.calibration_plan import PlanLimits
 from ftbridge.estimator.kalman import (
     PAPER_DENSITY,
@@ -247,6 +248,23 @@ class SyncSection:
 
 
 @dataclass(frozen=True)
+class InertialSection:
+    """``[inertial]``: online removal of the payload's inertial wrench
+    (:mod:`ftbridge.estimator.inertial`), when the calibration has the payload's inertia."""
+
+    enabled: bool = True
+    #: Spans of the causal fits of the orientation and the position (ms): the angular
+    #: acceleration lags by half the first; the position's cubic fit does not lag.
+    rotation_span_ms: float = 300.0
+    position_span_ms: float = 800.0
+
+    def __post_init__(self) -> None:
+        MotionSpans(  # raises ValueError for spans too short for their fits
+            rotation_span_s=self.rotation_span_ms / 1e3, position_span_s=self.position_span_ms / 1e3
+        )
+
+
+@dataclass(frozen=True)
 class RealtimeSection:
     """``[realtime]``: how the daemon's threads are scheduled (:mod:`ftbridge.daemon.realtime`)."""
 
@@ -376,6 +394,7 @@ class Config:
     tracker: TrackerSection = field(default_factory=TrackerSection)
     robot: RobotSection = field(default_factory=RobotSection)
     sync: SyncSection = field(default_factory=SyncSection)
+    inertial: InertialSection = field(default_factory=InertialSection)
     realtime: RealtimeSection = field(default_factory=RealtimeSection)
     record: RecordSection = field(default_factory=RecordSection)
     services: ServicesSection = field(default_factory=ServicesSection)

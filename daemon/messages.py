@@ -73,6 +73,7 @@ class Flag(enum.StrEnum):
     UNCALIBRATED = "uncalibrated"
     INPUT_GAP = "input_gap"
     TIME_UNCERTAIN = "time_uncertain"
+    MOTION_SETTLING = "motion_settling"
 
 
 # --- validation ------------------------------------------------------------------------
@@ -589,6 +590,7 @@ _ENUM_NUMBERS: dict[type[enum.Enum], dict[Any, int]] = {
         Flag.UNCALIBRATED: pb.FLAG_UNCALIBRATED,
         Flag.INPUT_GAP: pb.FLAG_INPUT_GAP,
         Flag.TIME_UNCERTAIN: pb.FLAG_TIME_UNCERTAIN,
+        Flag.MOTION_SETTLING: pb.FLAG_MOTION_SETTLING,
     },
     PoseStatus: {
         PoseStatus.OK: pb.TRACKER_POSE_STATUS_OK,

@@ -68,12 +68,14 @@ from ftbridge.drivers.egm import EgmSample
 from ftbridge.drivers.emscon import TrackerSample
 from ftbridge.estimator.compensator import GravityCompensator
 from ftbridge.estimator.effect_compensator import EffectCompensator, EffectParams
+from ftbridge.estimator.inertial import InertialCompensator
 from ftbridge.estimator.kalman import (
     FilterParams,
     KalmanParams,
     WrenchKalmanFilter,
     filter_characteristics,
 )
+from ftbridge.estimator.motion import MotionSpans
 
 
 class OutputSink(Protocol):
@@ -115,6 +117,10 @@ class PipelineSettings:
     #: Publish ``pose/sensor`` for every n-th F/T sample.
     pose_decimation: int = 10
     status_period_s: float = 1.0
+    #: Remove the payload's inertial wrench when the calibration has its inertia
+    #: (``[inertial]``), with the motion estimated over these spans.
+    inertial: bool = True
+    motion: MotionSpans = field(default_factory=MotionSpans)
 
 
 @dataclass
@@ -241,6 +247,8 @@ class Pipeline:
         self._compensator: GravityCompensator | None = None
         # The calibration's effects (analyze), when it has any; the pose lookup's delay.
         self._effects: EffectCompensator | None = None
+        # The inertial wrench when the calibration's only effect is the inertia.
+        self._inertial: InertialCompensator | None = None
         self._pose_offset_ns = 0
         self._sync: PoseSynchroniser | None = None
         self._use_tracker = self._use_robot = False
@@ -279,6 +287,9 @@ class Pipeline:
                     A_LT_B=calibration.A_LT_B if has_tracker and has_robot else None,
                 )
         effects = EffectParams.from_effects(calibration.effects if calibration else {})
+        if not self._settings.inertial:
+            effects = replace(effects, mass_kg=0.0)
+        others = replace(effects, mass_kg=0.0)
         with self._lock:
             if frames is None:
                 self._sync = None
@@ -288,8 +299,18 @@ class Pipeline:
             self._compensator = GravityCompensator(calibration.payload) if calibration else None
             self._effects = (
                 None
-                if calibration is None or effects.empty
-                else EffectCompensator(calibration.payload, effects)
+                if calibration is None or others.empty
+                else EffectCompensator(calibration.payload, effects, self._settings.motion)
+            )
+            self._inertial = (
+                InertialCompensator(
+                    effects.mass_kg,
+                    calibration.payload.cog_m,
+                    effects.inertia_kgm2,
+                    self._settings.motion,
+                )
+                if calibration is not None and others.empty and effects.mass_kg != 0.0
+                else None
             )
             self._pose_offset_ns = round(effects.offset_s * 1e9)
             self._use_tracker, self._use_robot = has_tracker, has_robot
@@ -521,6 +542,7 @@ class Pipeline:
                 # The filter's state carries a suspect input (a held estimate, a pose that
                 # may be timed off) for its settling time: flag its output as long.
                 self._ext_suspect_until = seq + self._settle
+            motion_valid = True
             if pose.stale and self._filter_ext.initialised:
                 # The pose is not this sample's: hold the last estimate (flagged) rather
                 # than feed the filter a wrench compensated with the wrong gravity, which
@@ -531,8 +553,17 @@ class Pipeline:
                     external = self._effects.compensate(
                         raw, pose.R_P_S, t_ns * 1e-9, reading.temp_c, pose.position_m
                     )
+                    motion_valid = self._effects.motion_valid
                 else:
                     external = self._compensator.compensate(raw, pose.R_P_S)
+                    if self._inertial is not None:
+                        # the payload's inertial wrench (estimator/inertial.py), causal
+                        external -= self._inertial.wrench(
+                            t_ns * 1e-9, pose.R_P_S, pose.position_m
+                        )
+                        motion_valid = self._inertial.valid
+                if not motion_valid:
+                    frozen = frozen | {Flag.MOTION_SETTLING}
                 compensated = self._filter_ext.step(external, device)
                 self._last_compensated = compensated
             if seq <= self._ext_suspect_until:

@@ -34,6 +34,7 @@ from ftbridge.drivers.egm import EgmConfig, EgmDriver
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.drivers.netft_can import CanBusConfig, NetFtCanConfig, NetFtCanDriver
+from ftbridge.estimator.motion import MotionSpans
 
 
 def _can_kwargs(config: Config) -> dict[str, Any]:
@@ -122,6 +123,11 @@ def pipeline_settings(config: Config) -> PipelineSettings:
         ),
         pose_latency_ns=int(s.pose_latency_ms * 1e6),
         max_pose_wait_ns=int(s.max_pose_wait_ms * 1e6),
+        inertial=config.inertial.enabled,
+        motion=MotionSpans(
+            rotation_span_s=config.inertial.rotation_span_ms / 1e3,
+            position_span_s=config.inertial.position_span_ms / 1e3,
+        ),
     )
 
 

@@ -39,8 +39,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ftbridge.estimator.frames import skew
-from ftbridge.estimator.inertial import inertial_wrench
-from ftbridge.estimator.motion import MotionEstimator, MotionSpans
+from ftbridge.estimator.inertial import InertialCompensator
+from ftbridge.estimator.motion import MotionSpans
 from ftbridge.estimator.payload import PayloadParams
 
 FloatArray = NDArray[np.float64]
@@ -217,7 +217,11 @@ class EffectCompensator:
         self._t_last = 0.0
         self._lp: FloatArray | None = None
         self._lf: FloatArray | None = None
-        self._motion = MotionEstimator(spans) if effects.mass_kg != 0.0 else None
+        self._inertial = (
+            InertialCompensator(effects.mass_kg, payload.cog_m, effects.inertia_kgm2, spans)
+            if effects.mass_kg != 0.0
+            else None
+        )
 
     @property
     def payload(self) -> PayloadParams:
@@ -229,8 +233,8 @@ class EffectCompensator:
         self._t_start = None
         self._lp = None
         self._lf = None
-        if self._motion is not None:
-            self._motion.reset()
+        if self._inertial is not None:
+            self._inertial.reset()
 
     def compensate(
         self,
@@ -268,9 +272,8 @@ class EffectCompensator:
             measured = (measured - fb * self._lp) / (1.0 - fb)
             self._lp = beta * self._lp + (1.0 - beta) * measured
         load = self._B @ F_G
-        if self._motion is not None and position_m is not None:
-            self._motion.update(t_s, R, np.asarray(position_m, dtype=np.float64))
-            load = load + self._inertial()
+        if self._inertial is not None and position_m is not None:
+            load = load + self._inertial.wrench(t_s, R, np.asarray(position_m, dtype=np.float64))
         if fx.cable is not None and position_m is not None:
             load = load + self._cable(R, np.asarray(position_m, dtype=np.float64))
         if fx.filter_tau_s > 0.0:
@@ -292,13 +295,4 @@ class EffectCompensator:
     def motion_valid(self) -> bool:
         """False while the inertial terms' motion estimate is filling its fits (after the
         start or a pose gap): the inertial wrench is then zero or from a short fit."""
-        return self._motion is None or self._motion.valid
-
-    def _inertial(self) -> FloatArray:
-        """The payload's inertial wrench at the estimated motion."""
-        assert self._motion is not None
-        m = self._motion
-        fx = self.effects
-        return inertial_wrench(
-            fx.mass_kg, self._payload.cog_m, fx.inertia_kgm2, m.w, m.alpha, m.a
-        )
+        return self._inertial is None or self._inertial.valid

@@ -27,6 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ftbridge.estimator.motion import MotionEstimator, MotionSpans
+
 FloatArray = NDArray[np.float64]
 
 #: Order of the six inertia parameters: ``(Ixx, Iyy, Izz, Ixy, Ixz, Iyz)``.
@@ -205,3 +207,52 @@ def fit_inertia(
         samples=r.shape[0],
         implausible=plausibility(J, tolerance=3.0 * float(np.max(std))),
     )
+
+
+class InertialCompensator:
+    """The payload's inertial wrench online, from the pose stream (causal).
+
+    Each sample's pose goes to a :class:`~ftbridge.estimator.motion.MotionEstimator`; the
+    wrench of :func:`inertial_wrench` is recomputed when the estimator refits (every
+    ``fit_interval_s``) and held in between, so a sample costs a comparison of times.
+
+    Parameters
+    ----------
+    mass_kg : float
+    cog_m : array_like, shape (3,)
+    inertia_kgm2 : array_like, shape (3, 3)
+        About the centre of gravity, sensor axes.
+    spans : MotionSpans, optional
+    """
+
+    def __init__(
+        self,
+        mass_kg: float,
+        cog_m: ArrayLike,
+        inertia_kgm2: ArrayLike,
+        spans: MotionSpans | None = None,
+    ) -> None:
+        self._mass = float(mass_kg)
+        self._c = np.asarray(cog_m, dtype=np.float64)
+        self._J = np.asarray(inertia_kgm2, dtype=np.float64)
+        self.motion = MotionEstimator(spans)
+        self._fits = -1
+        self._wrench = np.zeros(6)
+
+    @property
+    def valid(self) -> bool:
+        """The motion estimate has its full fits (see ``MotionEstimator.valid``)."""
+        return self.motion.valid
+
+    def reset(self) -> None:
+        """Forget the motion (after a calibration change)."""
+        self.motion.reset()
+
+    def wrench(self, t_s: float, R_P_S: FloatArray, p_P_S: FloatArray) -> FloatArray:
+        """The inertial wrench to subtract at the sample of time ``t_s`` with this pose."""
+        m = self.motion
+        m.update(t_s, R_P_S, p_P_S)
+        if m.fits != self._fits:
+            self._fits = m.fits
+            self._wrench = inertial_wrench(self._mass, self._c, self._J, m.w, m.alpha, m.a)
+        return self._wrench

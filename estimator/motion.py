@@ -12,21 +12,37 @@ with ``tau_k = t_k - t_new <= 0``. The rotation term is exact to second order: w
 alpha tau^2 / 2)) + O(tau^3)``. The pose frame must be inertial (the tracker frame, or a
 robot base that does not move).
 
+The fits run every ``fit_interval_s`` (20 ms) and their result is held in between.
+
 Lag. Each estimate is a fixed linear combination ``sum_k h_k y_k`` of the kept samples
 (:func:`fit_weights`). The rate estimate is exact for a constant acceleration, so it has
-no lag to first order; the acceleration estimates are exact for a constant acceleration
-and, under a constant jerk ``j``, return ``j (-d)`` instead of 0: they lag by
-``d = -sum_k h_k tau_k^3 / 3`` (:func:`acceleration_lag_s`): half the span, 50 ms and
-0.225 s for the default spans (10 ms step, 0.1 s for the orientation, 0.45 s for the
-position). At the paper cell's free-rotation frequencies (0.05-0.1 Hz) a lag ``d`` leaves
-``2 pi f d`` of the acceleration terms out of phase: at most 3 % (angular) and 14 % of the
-small linear-acceleration term.
+no lag to first order. A quadratic's acceleration is exact for a constant acceleration and,
+under a constant jerk ``j``, returns ``j (-d)`` instead of 0: it lags by
+``d = -sum_k h_k tau_k^3 / 3`` (:func:`acceleration_lag_s`), half the span; a cubic's
+does not lag to first order, and its delay at a frequency ``f`` grows as ``f^2``
+(:func:`acceleration_response`). Defaults (4 ms step; orientation: quadratic over 0.3 s;
+position: cubic over 0.8 s), from these functions and measured on sinusoids in
+``tests/test_inertial.py``, each plus on average half the 20 ms hold:
 
-Noise. Shorter spans lag less but amplify the pose noise as ``span^-2.5``: the acceleration
-estimate's noise gain ``2 |h_2|`` is 683 s^-2 for the default orientation fit and 18.7 s^-2
-for the position fit, so a tracker orientation noise of 3.5e-5 rad (0.002 deg) gives
-0.024 rad/s^2 (7e-3 N*m through an inertia of 0.3 kg*m^2) and a position noise of 33 um
-6e-4 m/s^2 (0.011 N through 18 kg).
+=============================  ==========  =========  =========  =========
+acceleration estimate          0.05 Hz     0.1 Hz     0.2 Hz     0.5 Hz
+=============================  ==========  =========  =========  =========
+angular (quadratic, 0.3 s)     150 ms      150 ms     150 ms     150 ms
+linear (cubic, 0.8 s)          2 ms        8 ms       28 ms      110 ms
+linear, gain                   1.007       1.027      1.100      1.454
+=============================  ==========  =========  =========  =========
+
+The paper cell's free rotation swings at 0.05-0.1 Hz: a delay ``d`` leaves ``2 pi f d``
+(at most 9 %) of the angular-acceleration terms out of phase.
+
+Noise. Shorter spans lag less but amplify the pose noise as ``span^-2.5``, a cubic six
+times more than a quadratic over the same span: the acceleration estimate's noise gain
+``2 |h_2|`` (:func:`acceleration_noise_gain`) is 33 s^-2 for the default orientation fit
+and 17 s^-2 for the position fit, so a tracker orientation noise of 3.5e-5 rad (0.002 deg)
+gives 1.2e-3 rad/s^2 (3.5e-4 N*m through an inertia of 0.3 kg*m^2) and a position noise
+of 33 um 6e-4 m/s^2 (0.01 N through 18 kg). On the paper cell's free rotation
+(tracker at 1 kHz) the estimated inertial wrench is within 0.040 N and 0.0051 N*m of the
+truth (a 0.1 s / 0.45 s pair of quadratics: 0.112 N and 0.033 N*m).
 """
 
 from __future__ import annotations
@@ -118,6 +134,20 @@ def acceleration_lag_s(n: int, step_s: float, degree: int) -> float:
     return float(-np.dot(fit_weights(n, step_s, degree)[2], tau**3) / 3.0)
 
 
+def acceleration_response(n: int, step_s: float, degree: int, f_hz: float) -> tuple[float, float]:
+    """Gain and delay (s) of the acceleration estimate for a sinusoid of ``f_hz``.
+
+    The estimate of ``y = sin(omega t)`` is ``sum_k 2 h2_k exp(i omega tau_k)`` against the
+    true ``-omega^2``::
+
+        H(omega) = sum_k 2 h2_k exp(i omega tau_k) / (-omega^2),   delay = -arg(H) / omega
+    """
+    tau = -step_s * np.arange(n - 1, -1, -1, dtype=np.float64)
+    omega = 2.0 * math.pi * f_hz
+    H = np.sum(2.0 * fit_weights(n, step_s, degree)[2] * np.exp(1j * omega * tau)) / -(omega**2)
+    return float(abs(H)), float(-np.angle(H) / omega)
+
+
 def acceleration_noise_gain(n: int, step_s: float, degree: int) -> float:
     """``2 |h_2|`` (s^-2): the acceleration estimate's noise per unit of white pose noise."""
     return float(2.0 * np.linalg.norm(fit_weights(n, step_s, degree)[2]))
@@ -160,6 +190,8 @@ class MotionEstimator:
     a : ndarray, shape (3,)
         Linear acceleration of the sensor origin in sensor axes (m/s^2); zero until the
         position fit has its poses.
+    t_s : float
+        Time of the pose the estimates are for (the last fit's newest pose); NaN before.
     """
 
     def __init__(self, spans: MotionSpans | None = None) -> None:
@@ -178,9 +210,12 @@ class MotionEstimator:
 
     def reset(self) -> None:
         """Forget every pose (the motion is zero and not valid until the fits refill)."""
+        #: Fits run so far (a consumer's cue that the estimates changed).
+        self.fits = 0
         self._n = 0  # poses kept
         self._head = 0  # next slot of the ring
         self._next_fit_s = -math.inf
+        self.t_s = math.nan
         self.w = np.zeros(3)
         self.alpha = np.zeros(3)
         self.a = np.zeros(3)
@@ -217,18 +252,20 @@ class MotionEstimator:
 
     def _fit(self, t_s: float) -> None:
         s = self.spans
+        self.fits += 1
+        self.t_s = t_s
         R_new = self._R[(self._head - 1) % self._capacity]
         rot = self._recent(s.rotation_span_s, t_s)
         if rot.size >= MIN_ROTATION_POSES:
             phi = _log_small(R_new.T @ self._R[rot])  # R_new^T R_k, stacked
             c = _polynomial(self._t[rot] - t_s, phi, s.rotation_degree)
             self.w, self.alpha = c[1], 2.0 * c[2]
-            self._rotation_ok = rot.size >= s.poses(s.rotation_span_s)
+            self._rotation_ok = t_s - self._t[rot[0]] >= s.rotation_span_s - s.step_s
         pos = self._recent(s.position_span_s, t_s)
         if pos.size >= MIN_POSITION_POSES:
             c = _polynomial(self._t[pos] - t_s, self._p[pos], s.position_degree)
             self.a = R_new.T @ (2.0 * c[2])
-            self._position_ok = pos.size >= s.poses(s.position_span_s)
+            self._position_ok = t_s - self._t[pos[0]] >= s.position_span_s - s.step_s
 
 
 def _log_small(R: FloatArray) -> FloatArray:

@@ -45,6 +45,7 @@ WARNING_FLAGS = frozenset(
     {
         Flag.POSE_STALE,
         Flag.TIME_UNCERTAIN,
+        Flag.MOTION_SETTLING,
         Flag.FILTER_SETTLING,
         Flag.UNCALIBRATED,
         Flag.SENSOR_FAULT,

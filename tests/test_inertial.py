@@ -1,0 +1,297 @@
+"""Online inertial compensation: the kinematics against closed-form motion, the Newton-Euler
+wrench against hand-built cases, the inertia's identification, and the pipeline on the
+paper cell's free rotation judged against the virtual cell's truth."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+from test_replay import ListSink, driver_samples, paper_world, truth_calibration
+
+from ftbridge.daemon.calibration import Calibration
+from ftbridge.daemon.config import Config, parse_config
+from ftbridge.daemon.messages import Flag, WrenchSample
+from ftbridge.daemon.pipeline import Pipeline
+from ftbridge.daemon.run_command import build_ft_driver, build_pose_drivers, pipeline_settings
+from ftbridge.daemon.topics import TOPIC_WRENCH_COMPENSATED
+from ftbridge.drivers.base import Stamped
+from ftbridge.errors import ConfigError
+from ftbridge.estimator.frames import exp_so3, random_rotation
+from ftbridge.estimator.inertial import (
+    fit_inertia,
+    inertia_matrix,
+    inertial_wrench,
+    plausibility,
+)
+from ftbridge.estimator.motion import (
+    MotionEstimator,
+    MotionLag,
+    MotionSpans,
+    acceleration_response,
+)
+from ftbridge.sim_devices.physics import SensorMotion, payload_wrench
+
+FloatArray = NDArray[np.float64]
+G0 = 9.80665
+
+
+# --- Newton-Euler, from first principles ---------------------------------------------------
+
+
+def test_a_spinning_point_mass_pulls_the_sensor_outward() -> None:
+    # 2 kg at c = (0.1, 0, 0.05) m, the sensor spinning at 3 rad/s about its z axis. The
+    # mass runs on a circle of radius 0.1 m: the sensor must pull it inward with m w^2 r,
+    # so the mass pulls the sensor outward (+x) with 2 * 9 * 0.1 = 1.8 N. That force acts
+    # at c: moment c x F = (0, 0.05 * 1.8, 0) about the sensor origin.
+    W = inertial_wrench(2.0, [0.1, 0.0, 0.05], np.zeros((3, 3)), [0, 0, 3.0], [0, 0, 0], [0] * 3)
+    np.testing.assert_allclose(W, [1.8, 0.0, 0.0, 0.0, 0.09, 0.0], atol=1e-12)
+
+
+def test_an_accelerated_disc_twists_the_sensor_back() -> None:
+    # A disc centred on the sensor axis, Izz = 0.2 kg m^2, spun up at 5 rad/s^2: the
+    # sensor applies +1 N*m to it, so it reads -1 N*m. A linear acceleration of the
+    # sensor of 2 m/s^2 along x needs 3 kg * 2 m/s^2 from the sensor: it reads -6 N.
+    J = np.diag([0.1, 0.1, 0.2])
+    W = inertial_wrench(3.0, np.zeros(3), J, [0, 0, 0], [0, 0, 5.0], [2.0, 0, 0])
+    np.testing.assert_allclose(W, [-6.0, 0, 0, 0, 0, -1.0], atol=1e-12)
+
+
+def test_a_tumbling_body_needs_the_gyroscopic_torque() -> None:
+    # Spinning about a non-principal axis at a constant rate: w x (I w) != 0, which the
+    # sensor supplies; it reads the negative.
+    J = np.diag([0.1, 0.2, 0.3])
+    w = np.array([1.0, 1.0, 0.0])
+    W = inertial_wrench(1.0, np.zeros(3), J, w, np.zeros(3), np.zeros(3))
+    np.testing.assert_allclose(W[3:], -np.cross(w, J @ w), atol=1e-12)
+    assert abs(W[5]) > 0.09  # (1, 1, 0) x (0.1, 0.2, 0) = (0, 0, 0.1)
+
+
+def test_the_wrench_is_what_the_virtual_cell_adds_beyond_gravity() -> None:
+    # The sim's payload model, written separately, at random motions: its load minus its
+    # load at rest (gravity alone) is the inertial wrench.
+    rng = np.random.default_rng(7)
+    n = 50
+    R = random_rotation(rng, n)
+    g_S = np.einsum("nji,j->ni", R, [0.0, 0.0, -G0])
+    w, alpha, a = (rng.normal(0, s, (n, 3)) for s in (0.8, 2.0, 1.5))
+    J = inertia_matrix([0.3, 0.28, 0.22, 0.01, -0.02, 0.015])
+    c = np.array([0.032, 0.013, 0.043])
+    moving = SensorMotion(R, np.zeros((n, 3)), g_S, a, w, alpha)
+    at_rest = SensorMotion(R, np.zeros((n, 3)), g_S, *(np.zeros((n, 3)),) * 3)
+    expected = payload_wrench(17.95, c, J, moving) - payload_wrench(17.95, c, J, at_rest)
+    np.testing.assert_allclose(inertial_wrench(17.95, c, J, w, alpha, a), expected, atol=1e-12)
+
+
+# --- kinematics against closed-form motion ---------------------------------------------------
+
+
+def _run(est: MotionEstimator, t: FloatArray, R: FloatArray, p: FloatArray) -> FloatArray:
+    """(w, alpha, a) after every pose, shape (N, 9)."""
+    out = []
+    for k in range(t.size):
+        est.update(float(t[k]), R[k], p[k])
+        out.append(np.concatenate([est.w, est.alpha, est.a]))
+    return np.array(out)
+
+
+def test_constant_rate_and_spin_up_about_a_known_axis_come_out_exact() -> None:
+    # R(t) = R0 exp(S(u) theta(t)), theta = w0 t + alpha0 t^2 / 2: in sensor axes the rate
+    # is u theta' and the angular acceleration u alpha0 (the axis is fixed in the body).
+    # The origin accelerates steadily, p = a_P t^2 / 2: in sensor axes a_S = R^T a_P.
+    u = np.array([1.0, 2.0, -2.0]) / 3.0
+    R0 = exp_so3([0.3, -0.2, 1.0])
+    w0, alpha0 = 0.4, 0.25
+    a_P = np.array([0.3, -0.1, 0.2])
+    t = np.arange(0.0, 2.0, 0.001)
+    theta = w0 * t + 0.5 * alpha0 * t**2
+    R = R0 @ exp_so3(theta[:, None] * u)
+    p = 0.5 * t[:, None] ** 2 * a_P
+    est = MotionEstimator()
+    out = _run(est, t, R, p)
+    assert est.valid
+    k = int(np.argmin(np.abs(t - est.t_s)))  # the pose of the last fit
+    assert t[-1] - est.t_s <= MotionSpans().fit_interval_s
+    np.testing.assert_allclose(out[-1, :3], u * (w0 + alpha0 * t[k]), atol=1e-9)
+    np.testing.assert_allclose(out[-1, 3:6], u * alpha0, atol=1e-7)
+    np.testing.assert_allclose(out[-1, 6:], R[k].T @ a_P, atol=1e-7)
+
+
+def test_the_stated_lag_is_the_measured_one() -> None:
+    # A swing about a fixed axis, theta = A sin(2 pi f t), and a sway along x: each
+    # acceleration estimate matches the truth delayed by its stated lag (the quadratic's
+    # half span; the cubic's frequency response), plus on average half the hold.
+    spans = MotionSpans()
+    lag = MotionLag.of(spans)
+    assert lag.angular_acceleration_s == pytest.approx(spans.rotation_span_s / 2)
+    assert lag.linear_acceleration_s == pytest.approx(0.0, abs=1e-9)  # the cubic fit
+    f, A = 0.2, 0.5
+    t = np.arange(0.0, 8.0, 0.001)
+    theta = A * np.sin(2 * np.pi * f * t)
+    u = np.array([0.0, 0.0, 1.0])
+    R = exp_so3(theta[:, None] * u)
+    p = 0.1 * np.stack([np.sin(2 * np.pi * f * t), np.zeros_like(t), np.zeros_like(t)], axis=1)
+    out = _run(MotionEstimator(spans), t, R, p)[2000:]
+    t = t[2000:]
+
+    def measured_delay(estimate: FloatArray, truth_of: Any) -> float:
+        delays = np.arange(0.0, 0.3, 0.001)
+        errors = [np.sqrt(np.mean((estimate - truth_of(t - d)) ** 2)) for d in delays]
+        return float(delays[int(np.argmin(errors))])
+
+    def alpha_true(s: FloatArray) -> FloatArray:
+        return -A * (2 * np.pi * f) ** 2 * np.sin(2 * np.pi * f * s)
+
+    def a_true(s: FloatArray) -> FloatArray:
+        return -0.1 * (2 * np.pi * f) ** 2 * np.sin(2 * np.pi * f * s)
+
+    expected = lag.angular_acceleration_s + spans.fit_interval_s / 2
+    assert measured_delay(out[:, 5], alpha_true) == pytest.approx(expected, abs=0.005)
+    # The position's acceleration, in the world x axis (the sensor turns about z).
+    a_P = np.einsum("nij,nj->ni", R[2000:], out[:, 6:])
+    n = spans.poses(spans.position_span_s)
+    gain, delay = acceleration_response(n, spans.step_s, spans.position_degree, f)
+    assert delay > 0.02  # at 0.2 Hz the cubic's second-order delay shows
+    assert measured_delay(a_P[:, 0], a_true) == pytest.approx(
+        delay + spans.fit_interval_s / 2, abs=0.004
+    )
+
+
+def test_a_pose_gap_restarts_the_fits() -> None:
+    est = MotionEstimator()
+    t = np.arange(0.0, 1.0, 0.001)
+    R = exp_so3(0.3 * t[:, None] * np.array([0.0, 1.0, 0.0]))
+    _run(est, t, R, np.zeros((t.size, 3)))
+    assert est.valid
+    est.update(1.2, R[-1], np.zeros(3))  # 0.2 s later: a gap
+    assert not est.valid
+    assert not np.any(est.w)
+
+
+def test_spans_too_short_for_their_fits_are_refused() -> None:
+    with pytest.raises(ValueError, match="rotation_span_s"):
+        MotionSpans(rotation_span_s=0.01)
+    with pytest.raises(ConfigError, match="inertial"):
+        parse_config("[inertial]\nposition_span_ms = 5.0\n")
+    assert parse_config("[inertial]\nenabled = false\n").inertial.enabled is False
+
+
+# --- the inertia from motion data ----------------------------------------------------------------
+
+
+def test_the_inertia_is_identified_from_a_rotation_and_checked() -> None:
+    rng = np.random.default_rng(3)
+    n = 3000
+    J = inertia_matrix([0.30, 0.28, 0.22, 0.01, -0.02, 0.015])
+    c = np.array([0.032, 0.013, 0.043])
+    w, alpha, a = rng.normal(0, 0.5, (n, 3)), rng.normal(0, 1.0, (n, 3)), rng.normal(0, 0.2, (n, 3))
+    residual = inertial_wrench(17.95, c, J, w, alpha, a)
+    residual[:, :3] += rng.normal(0, 0.3, (n, 3))
+    residual[:, 3:] += rng.normal(0, 0.03, (n, 3))
+    fit = fit_inertia(residual, 17.95, c, w, alpha, a)
+    np.testing.assert_allclose(fit.inertia_kgm2, J, atol=5 * float(fit.std_errors.max()))
+    assert fit.std_errors.max() < 2e-3
+    assert fit.implausible is None
+    assert fit.torque_rms_after < 0.2 * fit.torque_rms_before
+
+
+def test_tensors_no_rigid_body_has_are_named() -> None:
+    assert plausibility(np.diag([0.3, 0.28, 0.22])) is None
+    assert "positive definite" in str(plausibility(np.diag([0.3, -0.01, 0.22])))
+    assert "triangle" in str(plausibility(np.diag([0.6, 0.2, 0.3])))
+    # a thin rod is the limit: I_1 = I_2 + I_3 with I_3 -> 0
+    assert plausibility(np.diag([0.2, 0.2, 1e-6])) is None
+
+
+def test_a_motion_that_does_not_excite_the_inertia_is_refused() -> None:
+    n = 100
+    w = np.tile([0.0, 0.0, 0.5], (n, 1))  # one steady spin: Ixx, Iyy never show
+    with pytest.raises(ValueError, match="excite"):
+        fit_inertia(np.zeros((n, 6)), 1.0, np.zeros(3), w, np.zeros((n, 3)), np.zeros((n, 3)))
+
+
+# --- the pipeline on the paper cell's free rotation ---------------------------------------------
+
+#: 8 s of the scenario's free rotation (after its 2 s ramp in at 96 s).
+START_S, END_S = 99.0, 107.0
+#: The first F/T record's sequence (driver_samples numbers them from 5000, 1 ms apart).
+FIRST_SEQUENCE = 5000
+#: What is judged: 50 ms windows from 1.5 s in (the clocks, the filter and the motion
+#: estimate's 0.8 s position fit have settled).
+WINDOW_S, SETTLED_S = 0.05, 1.5
+
+
+def _with_inertia(calibration: Calibration, mass_kg: float, J: FloatArray) -> Calibration:
+    return replace(
+        calibration, effects={"inertial": {"mass_kg": mass_kg, "inertia_kgm2": J.tolist()}}
+    )
+
+
+def _compensated(calibration: Calibration, config: Config) -> list[WrenchSample]:
+    world = paper_world(seed=3)
+    data = world.sample_dataset(end_s=END_S, start_s=START_S, tracker_rate_hz=1000.0)
+    samples: list[tuple[int, Stamped[Any]]] = driver_samples(data, np.random.default_rng(5))
+    sink = ListSink()
+    tracker, robot = build_pose_drivers(config)
+    pipeline = Pipeline(
+        ft=build_ft_driver(config),
+        tracker=tracker,
+        robot=robot,
+        calibration=calibration,
+        sink=sink,
+        settings=pipeline_settings(config),
+    )
+    for rank, stamped in samples:
+        if rank == 0:
+            pipeline.add_tracker_sample(stamped)
+        elif rank == 1:
+            pipeline.add_robot_sample(stamped)
+        else:
+            pipeline.process_ft_sample(stamped)
+    return [
+        s
+        for topic, s in sink.published
+        if topic == TOPIC_WRENCH_COMPENSATED and isinstance(s, WrenchSample)
+    ]
+
+
+def _window_errors(published: list[WrenchSample]) -> tuple[FloatArray, FloatArray]:
+    """Largest |F| and |T| error of the 50 ms window means against the truth's external
+    wrench (zero in the free rotation) after ``SETTLED_S``."""
+    world = paper_world(seed=3)
+    t = START_S + (np.array([s.sensor_seq for s in published]) - FIRST_SEQUENCE) / 1000.0
+    error = np.array([s.force + s.torque for s in published]) - world.load_truth(t).external
+    keep = t >= START_S + SETTLED_S
+    t, error = t[keep], error[keep]
+    index = np.floor((t - t[0]) / WINDOW_S).astype(int)
+    counts = np.bincount(index)
+    means = np.stack([np.bincount(index, error[:, k]) for k in range(6)], axis=1) / counts[:, None]
+    return np.linalg.norm(means[:, :3], axis=1), np.linalg.norm(means[:, 3:], axis=1)
+
+
+def test_the_free_rotation_comes_out_within_the_goal_with_the_inertia_removed() -> None:
+    world = paper_world(seed=3)
+    truth = truth_calibration(world)
+    mass = truth.payload.weight_N / G0
+    J = np.asarray(world.scenario.payload.inertia_kgm2)
+    config = Config()
+
+    F_off, T_off = _window_errors(_compensated(truth, config))
+    published = _compensated(_with_inertia(truth, mass, J), config)
+    F_on, T_on = _window_errors(published)
+    # Gravity alone leaves the payload's inertial load in (up to 0.31 N and 0.048 N*m in
+    # this stretch); with its removal every 50 ms window is within the goal.
+    assert F_off.max() > 0.25 and T_off.max() > 0.03
+    assert F_on.max() < 0.15, F_on.max()
+    assert T_on.max() < 0.02, T_on.max()
+    # The motion estimate is flagged while its fits fill, then never again.
+    settling = [Flag.MOTION_SETTLING in s.flags for s in published]
+    assert settling[0] and not any(settling[1000:])
+
+    # [inertial] enabled = false: the calibration's inertia is not used.
+    off = replace(config, inertial=replace(config.inertial, enabled=False))
+    F_cfg, _ = _window_errors(_compensated(_with_inertia(truth, mass, J), off))
+    np.testing.assert_allclose(F_cfg, F_off)
