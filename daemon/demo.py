@@ -215,6 +215,7 @@ class _Story:
             result.joint.payload,
             A_F_S=self.plan.truth.A_F_S,
             A_T_S=self.plan.truth.A_T_S,
+            effects=result.calibration_effects(),
             source=f"ftbridge demo: joint identification from {result.joint.n_poses} poses",
         )
         stored = put_calibration(self.session, CELL, calibration)

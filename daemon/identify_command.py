@@ -64,6 +64,16 @@ def summary(result: Identification) -> str:
             f"{np.max(gm.A_F_S_rotation_std_deg):.4f} deg / "
             f"{np.max(gm.A_F_S_translation_std_mm):.3f} mm"
         )
+    if result.inertia is not None:
+        fit = result.inertia
+        lines.append(
+            f"inertia about the centre of gravity from {fit.samples} moving samples: principal "
+            f"{np.round(fit.principal_kgm2, 4).tolist()} kg*m^2 (torque residual "
+            f"{fit.torque_rms_before:.4f} -> {fit.torque_rms_after:.4f} N*m rms)"
+            + (f"; not used: {fit.implausible}" if fit.implausible else "")
+        )
+    else:
+        lines.append(f"inertia: not identified: {result.inertia_unavailable}")
     lines += [f"assumed: {a}" for a in result.assumptions]
     return "\n".join(lines)
 

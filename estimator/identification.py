@@ -9,7 +9,9 @@ This is what ``ftbridge identify DIR`` runs (paper sections 1 and 3):
 3. the sensor's orientation in the gravity frame at each pose: from the tracker
    (``R_LT_T R_T_S``), or from the robot alone (``R_B_F R_F_S``, in the base frame, whose
    tilt against gravity is then estimated);
-4. the payload by the joint least squares, and by the paper's own procedure beside it.
+4. the payload by the joint least squares, and by the paper's own procedure beside it;
+5. the payload's inertia from the moves between the static poses
+   (:mod:`ftbridge.estimator.inertia_identification`), when the session has them.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ from ftbridge.estimator.dwell import StaticPoseSet, static_poses
 from ftbridge.estimator.frames import pose_to_xyz_quat
 from ftbridge.estimator.global_model import GlobalModelFit, solve_global_model
 from ftbridge.estimator.gravity import PayloadFit, identify_joint, identify_paper, tilt_angles_deg
+from ftbridge.estimator.inertia_identification import identify_inertia, inertial_effect
+from ftbridge.estimator.inertial import InertiaFit
 
 FloatArray = NDArray[np.float64]
 
@@ -57,6 +61,8 @@ class Identification:
         The flange -> sensor transform in use (solved, from meta.toml, or identity).
     assumptions : tuple of str
         Defaults that stood in for missing information, for the report.
+    inertia : InertiaFit or None
+        The payload's inertia from the moves, or None (``inertia_unavailable`` says why).
     """
 
     poses: StaticPoseSet
@@ -67,6 +73,14 @@ class Identification:
     global_model: GlobalModelFit | None
     A_F_S: FloatArray
     assumptions: tuple[str, ...]
+    inertia: InertiaFit | None = None
+    inertia_unavailable: str | None = None
+
+    def calibration_effects(self) -> dict[str, object]:
+        """The calibration's ``effects``: ``inertial`` when the inertia is plausible."""
+        if self.inertia is None or self.inertia.implausible is not None:
+            return {}
+        return {"inertial": inertial_effect(self.joint.payload, self.inertia)}
 
     def report(self, dataset: Dataset) -> dict[str, object]:
         """The JSON report: docs/dataset.md's ``payload`` and ``frames``, and the details."""
@@ -97,6 +111,11 @@ class Identification:
                 else {"unavailable": self.paper_unavailable}
             ),
             "joint": self.joint.to_dict(),
+            "inertia": (
+                self.inertia.to_dict()
+                if self.inertia is not None
+                else {"unavailable": self.inertia_unavailable}
+            ),
             "pose_source": self.pose_source,
             "static_poses": {
                 "count": len(self.poses),
@@ -171,6 +190,21 @@ def identify_dataset(dataset: Dataset, *, windows: ArrayLike | None = None) -> I
         paper = identify_paper(poses.wrench, R_P_S, gravity_dir=nominal)
     except EstimationError as err:
         paper_unavailable = str(err)
+    inertia: InertiaFit | None = None
+    inertia_unavailable: str | None = None
+    try:
+        inertia = identify_inertia(dataset, joint.payload, A_F_S)
+    except EstimationError as err:
+        inertia_unavailable = str(err)
     return Identification(
-        poses, pose_source, joint, paper, paper_unavailable, global_model, A_F_S, tuple(assumptions)
+        poses,
+        pose_source,
+        joint,
+        paper,
+        paper_unavailable,
+        global_model,
+        A_F_S,
+        tuple(assumptions),
+        inertia,
+        inertia_unavailable,
     )

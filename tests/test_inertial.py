@@ -19,7 +19,10 @@ from ftbridge.daemon.pipeline import Pipeline
 from ftbridge.daemon.run_command import build_ft_driver, build_pose_drivers, pipeline_settings
 from ftbridge.daemon.topics import TOPIC_WRENCH_COMPENSATED
 from ftbridge.drivers.base import Stamped
-from ftbridge.errors import ConfigError
+from ftbridge.errors import ConfigError, EstimationError
+from ftbridge.estimator.dataset import ForceTorqueTable
+from ftbridge.estimator.identification import identify_dataset
+from ftbridge.estimator.inertia_identification import identify_inertia
 from ftbridge.estimator.frames import exp_so3, random_rotation
 from ftbridge.estimator.inertial import (
     fit_inertia,
@@ -295,3 +298,35 @@ def test_the_free_rotation_comes_out_within_the_goal_with_the_inertia_removed() 
     off = replace(config, inertial=replace(config.inertial, enabled=False))
     F_cfg, _ = _window_errors(_compensated(_with_inertia(truth, mass, J), off))
     np.testing.assert_allclose(F_cfg, F_off)
+
+
+def test_identify_finds_the_inertia_in_the_moves_and_the_pipeline_uses_it() -> None:
+    # The paper's identification program (0-94 s: dwells and 2 s moves between them): the
+    # static fit gives the payload, the moves its inertia; the calibration built from both
+    # (as srv/identify and the demo build it) compensates the free rotation within the goal.
+    world = paper_world(seed=3)
+    data = world.sample_dataset(end_s=94.0)
+    result = identify_dataset(data)
+    fit = result.inertia
+    assert fit is not None, result.inertia_unavailable
+    J_true = np.asarray(world.scenario.payload.inertia_kgm2)
+    np.testing.assert_allclose(fit.inertia_kgm2, J_true, atol=0.03 * float(np.max(J_true)))
+    assert fit.implausible is None
+    assert fit.torque_rms_after < 0.1 * fit.torque_rms_before
+    effects = result.calibration_effects()
+    assert set(effects) == {"inertial"}
+
+    truth = truth_calibration(world)
+    identified = replace(truth, payload=result.joint.payload, effects=effects)
+    F, T = _window_errors(_compensated(identified, Config()))
+    assert F.max() < 0.15, F.max()
+    assert T.max() < 0.02, T.max()
+
+
+def test_a_session_without_moves_leaves_the_inertia_out_saying_why() -> None:
+    world = paper_world(seed=3)
+    data = world.sample_dataset(end_s=94.0)
+    # the first 2 s: the program's first dwell
+    still = replace(data, ft=ForceTorqueTable(data.ft.t[:2000], data.ft.wrench[:2000]))
+    with pytest.raises(EstimationError, match="moves"):
+        identify_inertia(still, world.truth.payload)
