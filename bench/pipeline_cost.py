@@ -14,7 +14,10 @@ numbers are medians over batches (the machine is shared). With ``--gap-ms`` the 
 sleeps that long before each sample, as the daemon's does between datagrams at 1000 Hz,
 and each sample is timed alone: the same work on caches the sleep left cold.
 
-Usage: ``python bench/pipeline_cost.py [--samples N] [--repeats K] [--gap-ms MS]``
+With ``--inertia`` the calibration carries the payload's inertia, so the pipeline also
+removes its inertial wrench (the motion estimator's fits, every 20 ms, included).
+
+Usage: ``python bench/pipeline_cost.py [--samples N] [--repeats K] [--gap-ms MS] [--inertia]``
 """
 
 from __future__ import annotations
@@ -76,12 +79,18 @@ class _Idle(DriverBase[bytes, Any]):
     def _close_transport(self) -> None: ...
 
 
-def inputs(samples: int) -> tuple[list[bytes], list[TrackerSample], Calibration]:
-    """Datagrams and tracker samples of a payload rotating at 15 deg/s."""
+def inputs(
+    samples: int, inertia: bool = False
+) -> tuple[list[bytes], list[TrackerSample], Calibration]:
+    """Datagrams and tracker samples of a payload rotating at 15 deg/s (with ``inertia``,
+    a calibration that knows the payload's inertia)."""
     rng = np.random.default_rng(0)
     payload = PayloadParams(176.0, np.array([0.03, 0.01, 0.04]), np.zeros(3), np.zeros(3))
     A_T_S = make_transform(exp_so3(np.array([0.1, 0.2, 0.3])), np.array([0.1, 0.0, 0.05]))
-    calibration = Calibration(payload, A_T_S, None, A_T_S, source="bench")
+    effects = {"inertial": {"mass_kg": 17.95, "inertia_kgm2": np.diag([0.3, 0.28, 0.22]).tolist()}}
+    calibration = Calibration(
+        payload, A_T_S, None, A_T_S, source="bench", effects=effects if inertia else {}
+    )
     scaling = RdtScaling(1_000_000, 1_000_000, ForceUnit.N, TorqueUnit.N_M)
     datagrams, tracker = [], []
     for k in range(samples):
@@ -96,12 +105,14 @@ def inputs(samples: int) -> tuple[list[bytes], list[TrackerSample], Calibration]
     return datagrams, tracker, calibration
 
 
-def run(samples: int, repeats: int, batch: int = 100, gap_s: float = 0.0) -> list[float]:
+def run(
+    samples: int, repeats: int, batch: int = 100, gap_s: float = 0.0, inertia: bool = False
+) -> list[float]:
     """Per-sample CPU time (us) of each batch of ``batch`` samples, over ``repeats`` runs;
     with ``gap_s`` a sleep before each sample, each timed alone (batches of one)."""
     if gap_s > 0:
         batch = 1
-    datagrams, tracker, calibration = inputs(samples)
+    datagrams, tracker, calibration = inputs(samples, inertia)
     per_sample: list[float] = []
     for _ in range(repeats):
         ft = NetFtDriver(NetFtConfig("127.0.0.1", ft_sequence_stride=10, calibration_source="tcp"))
@@ -135,8 +146,9 @@ def main() -> int:
     parser.add_argument("--samples", type=int, default=20000)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--gap-ms", type=float, default=0.0, help="sleep before each sample")
+    parser.add_argument("--inertia", action="store_true", help="remove the inertial wrench too")
     args = parser.parse_args()
-    result = measure(args.samples, args.repeats, args.gap_ms / 1e3)
+    result = measure(args.samples, args.repeats, args.gap_ms / 1e3, args.inertia)
     print(
         f"pipeline per sample (decode .. encode): median {result['median_us']:.1f} us, "
         f"p90 {result['p90_us']:.1f} us CPU"
@@ -144,9 +156,12 @@ def main() -> int:
     return 0
 
 
-def measure(samples: int, repeats: int, gap_s: float = 0.0) -> dict[str, float]:
+def measure(
+    samples: int, repeats: int, gap_s: float = 0.0, inertia: bool = False
+) -> dict[str, float]:
     """Median and p90 of :func:`run`, in microseconds of CPU per sample."""
-    p50, p90 = np.percentile(run(samples, repeats, gap_s=gap_s), [50, 90]).tolist()
+    per_sample = run(samples, repeats, gap_s=gap_s, inertia=inertia)
+    p50, p90 = np.percentile(per_sample, [50, 90]).tolist()
     return {"median_us": p50, "p90_us": p90, "samples": samples, "repeats": repeats}
 
 

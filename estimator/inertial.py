@@ -69,10 +69,18 @@ def inertial_wrench(
     c = np.asarray(cog_m, dtype=np.float64)
     J = np.asarray(inertia_kgm2, dtype=np.float64)
     w, alpha, a = (np.asarray(x, dtype=np.float64) for x in (w, alpha, a))
-    a_c = a + np.cross(alpha, c) + np.cross(w, np.cross(w, c))
+    a_c = a + _cross(alpha, c) + _cross(w, _cross(w, c))
     F = -mass_kg * a_c
-    M = np.cross(c, F) - alpha @ J.T - np.cross(w, w @ J.T)
+    M = _cross(c, F) - alpha @ J.T - _cross(w, w @ J.T)
     return np.asarray(np.concatenate([F, M], axis=-1))
+
+
+def _cross(u: FloatArray, v: FloatArray) -> FloatArray:
+    """``u x v`` over the last axis, broadcast (``np.cross`` costs several microseconds
+    more per call on 3-vectors, and this runs online)."""
+    u0, u1, u2 = u[..., 0], u[..., 1], u[..., 2]
+    v0, v1, v2 = v[..., 0], v[..., 1], v[..., 2]
+    return np.stack([u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0], axis=-1)
 
 
 def inertia_regressor(w: ArrayLike, alpha: ArrayLike) -> FloatArray:
@@ -84,7 +92,7 @@ def inertia_regressor(w: ArrayLike, alpha: ArrayLike) -> FloatArray:
     columns = []
     for j in range(6):
         E = inertia_matrix(np.eye(6)[j])
-        columns.append(alpha @ E.T + np.cross(w, w @ E.T))
+        columns.append(alpha @ E.T + _cross(w, w @ E.T))
     return np.stack(columns, axis=2)
 
 

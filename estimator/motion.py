@@ -12,7 +12,7 @@ with ``tau_k = t_k - t_new <= 0``. The rotation term is exact to second order: w
 alpha tau^2 / 2)) + O(tau^3)``. The pose frame must be inertial (the tracker frame, or a
 robot base that does not move).
 
-The fits run every ``fit_interval_s`` (20 ms) and their result is held in between.
+The fits run every ``fit_interval_s`` (50 ms) and their result is held in between.
 
 Lag. Each estimate is a fixed linear combination ``sum_k h_k y_k`` of the kept samples
 (:func:`fit_weights`). The rate estimate is exact for a constant acceleration, so it has
@@ -22,7 +22,7 @@ under a constant jerk ``j``, returns ``j (-d)`` instead of 0: it lags by
 does not lag to first order, and its delay at a frequency ``f`` grows as ``f^2``
 (:func:`acceleration_response`). Defaults (4 ms step; orientation: quadratic over 0.3 s;
 position: cubic over 0.8 s), from these functions and measured on sinusoids in
-``tests/test_inertial.py``, each plus on average half the 20 ms hold:
+``tests/test_inertial.py``, each plus on average half the 50 ms hold:
 
 =============================  ==========  =========  =========  =========
 acceleration estimate          0.05 Hz     0.1 Hz     0.2 Hz     0.5 Hz
@@ -86,7 +86,7 @@ class MotionSpans:
     position_span_s: float = 0.8
     rotation_degree: int = 2
     position_degree: int = 3
-    fit_interval_s: float = 0.02
+    fit_interval_s: float = 0.05
 
     def __post_init__(self) -> None:
         for name, value in (("step_s", self.step_s), ("fit_interval_s", self.fit_interval_s)):
@@ -260,12 +260,12 @@ class MotionEstimator:
             phi = _log_small(R_new.T @ self._R[rot])  # R_new^T R_k, stacked
             c = _polynomial(self._t[rot] - t_s, phi, s.rotation_degree)
             self.w, self.alpha = c[1], 2.0 * c[2]
-            self._rotation_ok = t_s - self._t[rot[0]] >= s.rotation_span_s - s.step_s
+            self._rotation_ok = t_s - self._t[rot[0]] >= s.rotation_span_s - 2.0 * s.step_s
         pos = self._recent(s.position_span_s, t_s)
         if pos.size >= MIN_POSITION_POSES:
             c = _polynomial(self._t[pos] - t_s, self._p[pos], s.position_degree)
             self.a = R_new.T @ (2.0 * c[2])
-            self._position_ok = t_s - self._t[pos[0]] >= s.position_span_s - s.step_s
+            self._position_ok = t_s - self._t[pos[0]] >= s.position_span_s - 2.0 * s.step_s
 
 
 def _log_small(R: FloatArray) -> FloatArray:
@@ -290,6 +290,6 @@ def _polynomial(tau: FloatArray, y: FloatArray, degree: int) -> FloatArray:
     By the normal equations on ``tau`` scaled to its span (well conditioned for the
     degrees used)."""
     scale = max(float(-tau[0]), 1e-9)
-    A = (tau / scale)[:, None] ** np.arange(degree + 1)
+    A = np.vander(tau / scale, degree + 1, increasing=True)
     c = np.linalg.solve(A.T @ A, A.T @ y)
-    return np.asarray(c / (scale ** np.arange(degree + 1))[:, None])
+    return np.asarray(c / np.vander([scale], degree + 1, increasing=True).T)
