@@ -20,29 +20,30 @@ no lag to first order. A quadratic's acceleration is exact for a constant accele
 under a constant jerk ``j``, returns ``j (-d)`` instead of 0: it lags by
 ``d = -sum_k h_k tau_k^3 / 3`` (:func:`acceleration_lag_s`), half the span; a cubic's
 does not lag to first order, and its delay at a frequency ``f`` grows as ``f^2``
-(:func:`acceleration_response`). Defaults (4 ms step; orientation: quadratic over 0.3 s;
-position: cubic over 0.8 s), from these functions and measured on sinusoids in
+(:func:`acceleration_response`). Defaults: 4 ms step, cubics over 0.6 s (orientation) and
+1.0 s (position); from these functions, and measured on sinusoids in
 ``tests/test_inertial.py``, each plus on average half the 50 ms hold:
 
-=============================  ==========  =========  =========  =========
-acceleration estimate          0.05 Hz     0.1 Hz     0.2 Hz     0.5 Hz
-=============================  ==========  =========  =========  =========
-angular (quadratic, 0.3 s)     150 ms      150 ms     150 ms     150 ms
-linear (cubic, 0.8 s)          2 ms        8 ms       28 ms      110 ms
-linear, gain                   1.007       1.027      1.100      1.454
-=============================  ==========  =========  =========  =========
+===============================  =========  =========  =========  =========
+acceleration estimate            0.05 Hz    0.1 Hz     0.2 Hz     0.5 Hz
+===============================  =========  =========  =========  =========
+angular (0.6 s): delay, gain     1 ms 1.004  3 ms 1.015 13 ms 1.058 57 ms 1.297
+linear (1.0 s): delay, gain      4 ms 1.011 15 ms 1.041 51 ms 1.150 175 ms 1.600
+===============================  =========  =========  =========  =========
 
-The paper cell's free rotation swings at 0.05-0.1 Hz: a delay ``d`` leaves ``2 pi f d``
-(at most 9 %) of the angular-acceleration terms out of phase.
+The paper cell's free rotation swings at 0.05-0.1 Hz; faster motion wants shorter spans
+(``[inertial]``), at the price of noise.
 
 Noise. Shorter spans lag less but amplify the pose noise as ``span^-2.5``, a cubic six
 times more than a quadratic over the same span: the acceleration estimate's noise gain
-``2 |h_2|`` (:func:`acceleration_noise_gain`) is 33 s^-2 for the default orientation fit
-and 17 s^-2 for the position fit, so a tracker orientation noise of 3.5e-5 rad (0.002 deg)
-gives 1.2e-3 rad/s^2 (3.5e-4 N*m through an inertia of 0.3 kg*m^2) and a position noise
-of 33 um 6e-4 m/s^2 (0.01 N through 18 kg). On the paper cell's free rotation
-(tracker at 1 kHz) the estimated inertial wrench is within 0.040 N and 0.0051 N*m of the
-truth (a 0.1 s / 0.45 s pair of quadratics: 0.112 N and 0.033 N*m).
+``2 |h_2|`` (:func:`acceleration_noise_gain`) is 36 s^-2 for the default orientation fit
+and 10 s^-2 for the position fit, so a tracker orientation noise of 3.5e-5 rad (0.002 deg)
+gives 1.2e-3 rad/s^2 (3.8e-4 N*m through an inertia of 0.3 kg*m^2, 1.2e-3 N through
+``m alpha x c`` with 18 kg at 55 mm) and a position noise of 33 um 3.3e-4 m/s^2 (6e-3 N
+through 18 kg). Over the paper cell's free rotation (98-152 s, seed 1, tracker at 1 kHz)
+the estimated inertial wrench stays within 0.039 N and 0.0039 N*m of the truth, against
+0.076 N and 0.0095 N*m with a quadratic over 0.3 s for the orientation and a cubic over
+0.8 s for the position.
 """
 
 from __future__ import annotations
@@ -82,9 +83,9 @@ class MotionSpans:
     """
 
     step_s: float = 0.004
-    rotation_span_s: float = 0.3
-    position_span_s: float = 0.8
-    rotation_degree: int = 2
+    rotation_span_s: float = 0.6
+    position_span_s: float = 1.0
+    rotation_degree: int = 3
     position_degree: int = 3
     fit_interval_s: float = 0.05
 

@@ -123,13 +123,20 @@ def test_constant_rate_and_spin_up_about_a_known_axis_come_out_exact() -> None:
     np.testing.assert_allclose(out[-1, 6:], R[k].T @ a_P, atol=1e-7)
 
 
-def test_the_stated_lag_is_the_measured_one() -> None:
-    # A swing about a fixed axis, theta = A sin(2 pi f t), and a sway along x: each
-    # acceleration estimate matches the truth delayed by its stated lag (the quadratic's
-    # half span; the cubic's frequency response), plus on average half the hold.
-    spans = MotionSpans()
+@pytest.mark.parametrize(
+    "spans",
+    [MotionSpans(), MotionSpans(rotation_span_s=0.3, rotation_degree=2)],
+    ids=["default cubics", "quadratic orientation"],
+)
+def test_the_stated_lag_is_the_measured_one(spans: MotionSpans) -> None:
+    # A swing about a fixed axis, theta = A sin(2 pi f t), and a sway along x at 0.2 Hz:
+    # each acceleration estimate matches the truth delayed by its stated delay (the fit's
+    # frequency response; half the span for a quadratic), plus on average half the hold.
     lag = MotionLag.of(spans)
-    assert lag.angular_acceleration_s == pytest.approx(spans.rotation_span_s / 2)
+    if spans.rotation_degree == 2:
+        assert lag.angular_acceleration_s == pytest.approx(spans.rotation_span_s / 2)
+    else:
+        assert lag.angular_acceleration_s == pytest.approx(0.0, abs=1e-9)
     assert lag.linear_acceleration_s == pytest.approx(0.0, abs=1e-9)  # the cubic fit
     f, A = 0.2, 0.5
     t = np.arange(0.0, 8.0, 0.001)
@@ -140,36 +147,34 @@ def test_the_stated_lag_is_the_measured_one() -> None:
     out = _run(MotionEstimator(spans), t, R, p)[2000:]
     t = t[2000:]
 
-    def measured_delay(estimate: FloatArray, truth_of: Any) -> float:
+    def measured_delay(estimate: FloatArray, amplitude: float) -> float:
+        omega = 2 * np.pi * f
         delays = np.arange(0.0, 0.3, 0.001)
-        errors = [np.sqrt(np.mean((estimate - truth_of(t - d)) ** 2)) for d in delays]
+        errors = [
+            np.sqrt(np.mean((estimate + amplitude * omega**2 * np.sin(omega * (t - d))) ** 2))
+            for d in delays
+        ]
         return float(delays[int(np.argmin(errors))])
 
-    def alpha_true(s: FloatArray) -> FloatArray:
-        return -A * (2 * np.pi * f) ** 2 * np.sin(2 * np.pi * f * s)
-
-    def a_true(s: FloatArray) -> FloatArray:
-        return -0.1 * (2 * np.pi * f) ** 2 * np.sin(2 * np.pi * f * s)
-
-    expected = lag.angular_acceleration_s + spans.fit_interval_s / 2
-    assert measured_delay(out[:, 5], alpha_true) == pytest.approx(expected, abs=0.005)
+    hold = spans.fit_interval_s / 2
+    n = spans.poses(spans.rotation_span_s)
+    _, delay = acceleration_response(n, spans.step_s, spans.rotation_degree, f)
+    assert measured_delay(out[:, 5], A) == pytest.approx(delay + hold, abs=0.004)
     # The position's acceleration, in the world x axis (the sensor turns about z).
     a_P = np.einsum("nij,nj->ni", R[2000:], out[:, 6:])
     n = spans.poses(spans.position_span_s)
-    gain, delay = acceleration_response(n, spans.step_s, spans.position_degree, f)
+    _, delay = acceleration_response(n, spans.step_s, spans.position_degree, f)
     assert delay > 0.02  # at 0.2 Hz the cubic's second-order delay shows
-    assert measured_delay(a_P[:, 0], a_true) == pytest.approx(
-        delay + spans.fit_interval_s / 2, abs=0.004
-    )
+    assert measured_delay(a_P[:, 0], 0.1) == pytest.approx(delay + hold, abs=0.004)
 
 
 def test_a_pose_gap_restarts_the_fits() -> None:
     est = MotionEstimator()
-    t = np.arange(0.0, 1.0, 0.001)
+    t = np.arange(0.0, 2.0, 0.001)
     R = exp_so3(0.3 * t[:, None] * np.array([0.0, 1.0, 0.0]))
     _run(est, t, R, np.zeros((t.size, 3)))
     assert est.valid
-    est.update(1.2, R[-1], np.zeros(3))  # 0.2 s later: a gap
+    est.update(2.2, R[-1], np.zeros(3))  # 0.2 s later: a gap
     assert not est.valid
     assert not np.any(est.w)
 
@@ -223,7 +228,7 @@ START_S, END_S = 99.0, 107.0
 #: The first F/T record's sequence (driver_samples numbers them from 5000, 1 ms apart).
 FIRST_SEQUENCE = 5000
 #: What is judged: 50 ms windows from 1.5 s in (the clocks, the filter and the motion
-#: estimate's 0.8 s position fit have settled).
+#: estimate's 1 s position fit have settled).
 WINDOW_S, SETTLED_S = 0.05, 1.5
 
 
@@ -292,7 +297,7 @@ def test_the_free_rotation_comes_out_within_the_goal_with_the_inertia_removed() 
     assert T_on.max() < 0.02, T_on.max()
     # The motion estimate is flagged while its fits fill, then never again.
     settling = [Flag.MOTION_SETTLING in s.flags for s in published]
-    assert settling[0] and not any(settling[1000:])
+    assert settling[0] and not any(settling[1100:])
 
     # [inertial] enabled = false: the calibration's inertia is not used.
     off = replace(config, inertial=replace(config.inertial, enabled=False))
