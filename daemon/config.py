@@ -28,7 +28,6 @@ from typing import Any, ClassVar, Literal, TypeVar
 
 from ftbridge.drivers.udp_socket import DEFAULT_RECEIVE_BUFFER_BYTES
 from ftbridge.errors import ConfigError
-from ftbridge.estimator.motion import MotionSpans
 from ftbridge.estimator.calibration_plan import PlanLimits
 from ftbridge.estimator.kalman import (
     PAPER_DENSITY,
@@ -41,6 +40,7 @@ from ftbridge.estimator.kalman import (
     NoisePair,
     ProcessNoise,
 )
+from ftbridge.estimator.motion import MotionSpans
 
 T = TypeVar("T")
 

@@ -558,9 +558,7 @@ class Pipeline:
                     external = self._compensator.compensate(raw, pose.R_P_S)
                     if self._inertial is not None:
                         # the payload's inertial wrench (estimator/inertial.py), causal
-                        external -= self._inertial.wrench(
-                            t_ns * 1e-9, pose.R_P_S, pose.position_m
-                        )
+                        external -= self._inertial.wrench(t_ns * 1e-9, pose.R_P_S, pose.position_m)
                         motion_valid = self._inertial.valid
                 if not motion_valid:
                     frozen = frozen | {Flag.MOTION_SETTLING}

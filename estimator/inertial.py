@@ -142,7 +142,8 @@ def plausibility(J: FloatArray, tolerance: float = 0.0) -> str | None:
 
     A rigid body's principal moments are positive and each at most the sum of the other
     two, the triangle inequalities: in principal axes
-    ``I_yy + I_zz = integral (2 x^2 + y^2 + z^2) dm >= integral (y^2 + z^2) dm = I_xx``. ``tolerance`` (kg*m^2) allows for the fit's error.
+    ``I_yy + I_zz = integral (2 x^2 + y^2 + z^2) dm >= integral (y^2 + z^2) dm = I_xx``.
+    ``tolerance`` (kg*m^2) allows for the fit's error.
     """
     moments = np.linalg.eigvalsh(0.5 * (J + J.T))
     if moments[0] + tolerance <= 0.0:
@@ -209,7 +210,7 @@ def fit_inertia(
     return InertiaFit(
         inertia_kgm2=J,
         std_errors=std,
-        principal_kgm2=np.linalg.eigvalsh(J),
+        principal_kgm2=np.asarray(np.linalg.eigvalsh(J), dtype=np.float64),
         torque_rms_before=float(np.sqrt(np.mean(np.sum(r[:, 3:] ** 2, axis=1)))),
         torque_rms_after=float(np.sqrt(np.mean(np.sum(e.reshape(-1, 3) ** 2, axis=1)))),
         samples=r.shape[0],

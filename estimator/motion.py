@@ -54,7 +54,6 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-
 FloatArray = NDArray[np.float64]
 
 #: Fewest kept poses a fit takes (a cubic needs four; more for a residual).
@@ -107,7 +106,7 @@ class MotionSpans:
 
     def poses(self, span_s: float) -> int:
         """Number of kept poses a fit over ``span_s`` holds."""
-        return int(math.floor(span_s / self.step_s + 1e-9)) + 1
+        return math.floor(span_s / self.step_s + 1e-9) + 1
 
 
 def fit_weights(n: int, step_s: float, degree: int) -> FloatArray:

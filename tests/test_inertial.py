@@ -21,9 +21,9 @@ from ftbridge.daemon.topics import TOPIC_WRENCH_COMPENSATED
 from ftbridge.drivers.base import Stamped
 from ftbridge.errors import ConfigError, EstimationError
 from ftbridge.estimator.dataset import ForceTorqueTable
+from ftbridge.estimator.frames import exp_so3, random_rotation
 from ftbridge.estimator.identification import identify_dataset
 from ftbridge.estimator.inertia_identification import identify_inertia
-from ftbridge.estimator.frames import exp_so3, random_rotation
 from ftbridge.estimator.inertial import (
     fit_inertia,
     inertia_matrix,
@@ -173,9 +173,11 @@ def test_a_pose_gap_restarts_the_fits() -> None:
     t = np.arange(0.0, 2.0, 0.001)
     R = exp_so3(0.3 * t[:, None] * np.array([0.0, 1.0, 0.0]))
     _run(est, t, R, np.zeros((t.size, 3)))
-    assert est.valid
+    before = est.valid
     est.update(2.2, R[-1], np.zeros(3))  # 0.2 s later: a gap
-    assert not est.valid
+    after = est.valid
+    assert before
+    assert not after
     assert not np.any(est.w)
 
 
@@ -292,12 +294,14 @@ def test_the_free_rotation_comes_out_within_the_goal_with_the_inertia_removed() 
     F_on, T_on = _window_errors(published)
     # Gravity alone leaves the payload's inertial load in (up to 0.31 N and 0.048 N*m in
     # this stretch); with its removal every 50 ms window is within the goal.
-    assert F_off.max() > 0.25 and T_off.max() > 0.03
+    assert F_off.max() > 0.25
+    assert T_off.max() > 0.03
     assert F_on.max() < 0.15, F_on.max()
     assert T_on.max() < 0.02, T_on.max()
     # The motion estimate is flagged while its fits fill, then never again.
     settling = [Flag.MOTION_SETTLING in s.flags for s in published]
-    assert settling[0] and not any(settling[1100:])
+    assert settling[0]
+    assert not any(settling[1100:])
 
     # [inertial] enabled = false: the calibration's inertia is not used.
     off = replace(config, inertial=replace(config.inertial, enabled=False))
