@@ -253,10 +253,11 @@ class InertialSection:
     (:mod:`ftbridge.estimator.inertial`), when the calibration has the payload's inertia."""
 
     enabled: bool = True
-    #: Spans of the causal cubic fits of the orientation and the position (ms): longer is
-    #: less noisy, shorter follows faster motion (estimator/motion.py gives the delays).
-    rotation_span_ms: float = 600.0
-    position_span_ms: float = 1000.0
+    #: Spans of the causal quadratic fits of the orientation and the position (ms): the
+    #: accelerations lag by half of each; longer is less noisy, shorter follows faster
+    #: motion (estimator/motion.py).
+    rotation_span_ms: float = 140.0
+    position_span_ms: float = 450.0
 
     def __post_init__(self) -> None:
         MotionSpans(  # raises ValueError for spans too short for their fits

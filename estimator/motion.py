@@ -12,38 +12,45 @@ with ``tau_k = t_k - t_new <= 0``. The rotation term is exact to second order: w
 alpha tau^2 / 2)) + O(tau^3)``. The pose frame must be inertial (the tracker frame, or a
 robot base that does not move).
 
-The fits run every ``fit_interval_s`` (50 ms) and their result is held in between.
+The fits run every ``fit_interval_s`` (10 ms) and their result is held in between.
 
 Lag. Each estimate is a fixed linear combination ``sum_k h_k y_k`` of the kept samples
 (:func:`fit_weights`). The rate estimate is exact for a constant acceleration, so it has
 no lag to first order. A quadratic's acceleration is exact for a constant acceleration and,
 under a constant jerk ``j``, returns ``j (-d)`` instead of 0: it lags by
-``d = -sum_k h_k tau_k^3 / 3`` (:func:`acceleration_lag_s`), half the span; a cubic's
-does not lag to first order, and its delay at a frequency ``f`` grows as ``f^2``
-(:func:`acceleration_response`). Defaults: 4 ms step, cubics over 0.6 s (orientation) and
-1.0 s (position); from these functions, and measured on sinusoids in
-``tests/test_inertial.py``, each plus on average half the 50 ms hold:
+``d = -sum_k h_k tau_k^3 / 3`` (:func:`acceleration_lag_s`), half the span, at every
+frequency of interest (:func:`acceleration_response`). A cubic does not lag to first order,
+but its delay grows as ``f^2`` and its gain rises above 1 (1.15 at 0.2 Hz over 1 s): it
+overshoots the start and end of a move. Defaults: 4 ms step, quadratics over 0.14 s
+(orientation) and 0.45 s (position): the angular acceleration lags by 70 ms, the linear by
+224 ms, plus on average half the 10 ms hold (measured on sinusoids in
+``tests/test_inertial.py``). At the paper cell's 0.05-0.1 Hz swings a delay ``d`` leaves
+``2 pi f d`` of a term out of phase: 4 % of the angular, 14 % of the linear terms.
 
-===============================  =========  =========  =========  =========
-acceleration estimate            0.05 Hz    0.1 Hz     0.2 Hz     0.5 Hz
-===============================  =========  =========  =========  =========
-angular (0.6 s): delay, gain     1 ms 1.004  3 ms 1.015 13 ms 1.058 57 ms 1.297
-linear (1.0 s): delay, gain      4 ms 1.011 15 ms 1.041 51 ms 1.150 175 ms 1.600
-===============================  =========  =========  =========  =========
+Noise. Shorter spans lag less but amplify the pose noise as ``span^-2.5`` (a cubic six
+times more than a quadratic over the same span): the acceleration estimate's noise gain
+``2 |h_2|`` (:func:`acceleration_noise_gain`) is 216 s^-2 for the default orientation fit
+and 12.4 s^-2 for the position fit, so a tracker orientation noise of 3.5e-5 rad
+(0.002 deg) gives 7.6e-3 rad/s^2 (2.3e-3 N*m through an inertia of 0.3 kg*m^2, 7.5e-3 N
+through ``m alpha x c`` with 18 kg at 55 mm) and a position noise of 33 um 4e-4 m/s^2
+(7.4e-3 N through 18 kg).
 
-The paper cell's free rotation swings at 0.05-0.1 Hz; faster motion wants shorter spans
-(``[inertial]``), at the price of noise.
+Measured against the virtual cell's truth (the estimated inertial wrench, 50 ms window
+means; fits of the orientation / position):
 
-Noise. Shorter spans lag less but amplify the pose noise as ``span^-2.5``, a cubic six
-times more than a quadratic over the same span: the acceleration estimate's noise gain
-``2 |h_2|`` (:func:`acceleration_noise_gain`) is 36 s^-2 for the default orientation fit
-and 10 s^-2 for the position fit, so a tracker orientation noise of 3.5e-5 rad (0.002 deg)
-gives 1.2e-3 rad/s^2 (3.8e-4 N*m through an inertia of 0.3 kg*m^2, 1.2e-3 N through
-``m alpha x c`` with 18 kg at 55 mm) and a position noise of 33 um 3.3e-4 m/s^2 (6e-3 N
-through 18 kg). Over the paper cell's free rotation (98-152 s, seed 1, tracker at 1 kHz)
-the estimated inertial wrench stays within 0.039 N and 0.0039 N*m of the truth, against
-0.076 N and 0.0095 N*m with a quadratic over 0.3 s for the orientation and a cubic over
-0.8 s for the position.
+=================================  ============================  ===========================
+fits                               paper free rotation, 98-152   analysis program at 1.5x
+                                   s, tracker 1 kHz: largest     speed, tracker 100 Hz: the
+                                   error F / T                   compensated RMS F / T
+=================================  ============================  ===========================
+none (gravity only)                0.62 N / 0.072 N*m            0.396 N / 0.081 N*m
+quadratics 0.14 s / 0.45 s         0.066 N / 0.0093 N*m          0.264 N / 0.034 N*m
+quadratics 0.1 s / 0.45 s          0.068 N / 0.0153 N*m          0.254 N / 0.029 N*m
+cubics 0.6 s / 1.0 s, 50 ms fits   0.036 N / 0.0029 N*m          0.644 N / 0.077 N*m
+=================================  ============================  ===========================
+
+Long cubic fits suit slow, smooth motion (the paper's free rotation) and fail on a program
+with ramps, whose transients they lag and overshoot; the defaults serve both.
 """
 
 from __future__ import annotations
@@ -82,11 +89,11 @@ class MotionSpans:
     """
 
     step_s: float = 0.004
-    rotation_span_s: float = 0.6
-    position_span_s: float = 1.0
-    rotation_degree: int = 3
-    position_degree: int = 3
-    fit_interval_s: float = 0.05
+    rotation_span_s: float = 0.14
+    position_span_s: float = 0.45
+    rotation_degree: int = 2
+    position_degree: int = 2
+    fit_interval_s: float = 0.01
 
     def __post_init__(self) -> None:
         for name, value in (("step_s", self.step_s), ("fit_interval_s", self.fit_interval_s)):

@@ -40,7 +40,9 @@ The ranges and where they come from:
 ``inertial``
     The mass is the payload's weight over g: the inertial fit must agree with the
     gravity fit within 20 % (the smoothed pose derivatives make it a little high, see
-    ``test_analyze``); each principal moment at most ``m (0.5 m)^2`` and at least zero.
+    ``test_analyze``); each principal moment at most ``m (0.5 m)^2`` and at least zero,
+    and none above the sum of the other two (a rigid body's triangle inequalities,
+    :func:`ftbridge.estimator.inertial.plausibility`).
 ``bias_drift``
     No datasheet bound is used: a warming sensor's zero drifts by per cents of its range.
     Range: at most 0.05 N/s and 0.005 N*m/s (3 N and 0.3 N*m a minute), or 0.5 N/K and
@@ -59,6 +61,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ftbridge.estimator.effects_model import EffectModel
+from ftbridge.estimator.inertial import plausibility as inertia_plausibility
 
 #: Standard gravity (m/s^2).
 G0 = 9.80665
@@ -233,6 +236,12 @@ def _inertial(model: EffectModel) -> Verdict | None:
             f"principal moments of inertia {np.round(moments, 3).tolist()} kg*m^2: a payload "
             f"of {expected:.2f} kg within {INERTIAL_MAX_RADIUS_M} m has them in "
             f"[0, {limit:.2f}]",
+            "time_offset or signal_filter: a lag that correlates with the motion",
+        )
+    why = inertia_plausibility(J, tolerance)
+    if why is not None:
+        return Verdict(
+            f"an inertia tensor no rigid body has: {why}",
             "time_offset or signal_filter: a lag that correlates with the motion",
         )
     return None

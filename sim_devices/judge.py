@@ -14,7 +14,8 @@ A published compensated sample ``c`` (joined to its record by ``sensor_seq``, th
 - ``noise_N``: what the filtered sensor noise and the quantisation may leave;
 - ``lag_N(t)``: the compensated output is Kalman-filtered, so it may still hold what the
   expected load was over the filter's memory: the largest ``|expected_F|`` in the
-  ``lag_window_s`` before ``t`` (the inertial load is not removed online);
+  ``lag_window_s`` before ``t`` (the inertial load, unless the calibration has the
+  payload's inertia and the daemon removes it online);
 - the last term: a pose ``pose_age`` away from a measurement, or timed ``clock_tolerance``
   off, turns the gravity vector (``|m g|``) by at most ``w (age + tolerance)`` rad at the
   angular speed ``w``.

@@ -125,8 +125,11 @@ def test_constant_rate_and_spin_up_about_a_known_axis_come_out_exact() -> None:
 
 @pytest.mark.parametrize(
     "spans",
-    [MotionSpans(), MotionSpans(rotation_span_s=0.3, rotation_degree=2)],
-    ids=["default cubics", "quadratic orientation"],
+    [
+        MotionSpans(),
+        MotionSpans(rotation_span_s=0.6, rotation_degree=3, position_span_s=1.0, position_degree=3),
+    ],
+    ids=["default quadratics", "cubics"],
 )
 def test_the_stated_lag_is_the_measured_one(spans: MotionSpans) -> None:
     # A swing about a fixed axis, theta = A sin(2 pi f t), and a sway along x at 0.2 Hz:
@@ -137,7 +140,10 @@ def test_the_stated_lag_is_the_measured_one(spans: MotionSpans) -> None:
         assert lag.angular_acceleration_s == pytest.approx(spans.rotation_span_s / 2)
     else:
         assert lag.angular_acceleration_s == pytest.approx(0.0, abs=1e-9)
-    assert lag.linear_acceleration_s == pytest.approx(0.0, abs=1e-9)  # the cubic fit
+    if spans.position_degree == 2:
+        assert lag.linear_acceleration_s == pytest.approx(spans.position_span_s / 2, abs=0.002)
+    else:
+        assert lag.linear_acceleration_s == pytest.approx(0.0, abs=1e-9)
     f, A = 0.2, 0.5
     t = np.arange(0.0, 8.0, 0.001)
     theta = A * np.sin(2 * np.pi * f * t)
@@ -164,7 +170,7 @@ def test_the_stated_lag_is_the_measured_one(spans: MotionSpans) -> None:
     a_P = np.einsum("nij,nj->ni", R[2000:], out[:, 6:])
     n = spans.poses(spans.position_span_s)
     _, delay = acceleration_response(n, spans.step_s, spans.position_degree, f)
-    assert delay > 0.02  # at 0.2 Hz the cubic's second-order delay shows
+    assert delay > 0.02  # half the span for a quadratic; a cubic's second-order delay
     assert measured_delay(a_P[:, 0], 0.1) == pytest.approx(delay + hold, abs=0.004)
 
 
@@ -230,7 +236,7 @@ START_S, END_S = 99.0, 107.0
 #: The first F/T record's sequence (driver_samples numbers them from 5000, 1 ms apart).
 FIRST_SEQUENCE = 5000
 #: What is judged: 50 ms windows from 1.5 s in (the clocks, the filter and the motion
-#: estimate's 1 s position fit have settled).
+#: estimate's 0.45 s position fit have settled).
 WINDOW_S, SETTLED_S = 0.05, 1.5
 
 
@@ -301,7 +307,7 @@ def test_the_free_rotation_comes_out_within_the_goal_with_the_inertia_removed() 
     # The motion estimate is flagged while its fits fill, then never again.
     settling = [Flag.MOTION_SETTLING in s.flags for s in published]
     assert settling[0]
-    assert not any(settling[1100:])
+    assert not any(settling[600:])
 
     # [inertial] enabled = false: the calibration's inertia is not used.
     off = replace(config, inertial=replace(config.inertial, enabled=False))
