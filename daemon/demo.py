@@ -30,7 +30,8 @@ The story, on the scenario's clock (seconds into its program):
    into use with ``srv/calibration``.
 2. free rotation (94-154 s, the paper's Fig. 7): one line a second -- the raw force, its
    swing so far, the largest compensated force and torque of that second, and for scale
-   the payload's inertial load then (scenario truth: what gravity compensation leaves in).
+   the payload's inertial load then (scenario truth: what gravity compensation alone leaves
+   in; the identification's inertia, from the moves between the static poses, removes it).
 3. the summary over the rotation between its ramps in and out (raw swing; compensated
    RMS and maximum, over all samples and without the stale-pose episodes a busy machine
    causes), ``summary.json``, the recording and a PNG of raw against compensated wrench,
@@ -207,6 +208,16 @@ class _Story:
             self.console.line(
                 f"  the paper's procedure: not with these poses: {result.paper_unavailable}"
             )
+        if result.inertia is not None:
+            inertia = result.inertia
+            self.console.line(
+                f"  inertia from the moves ({inertia.samples} samples): diagonal "
+                f"{vector_text(np.diag(inertia.inertia_kgm2), fmt='.3f')} kg*m^2, truth "
+                f"{vector_text(np.diag(self.plan.world.scenario.payload.inertia_kgm2), fmt='.3f')}"
+                + (f"; not used: {inertia.implausible}" if inertia.implausible else "")
+            )
+        else:
+            self.console.line(f"  inertia: not identified: {result.inertia_unavailable}")
         self.console.line(
             "  frames: tmac_to_sensor and flange_to_sensor are the scenario's mounts "
             "(identifying them through the robot, hand-eye, is for a later version)"
@@ -310,8 +321,13 @@ class _Story:
             if fresh_figures is not None:
                 self.console.line(_figures_line("compensated, fresh poses  ", fresh_figures))
         self.console.line(
-            f"  for scale: the payload's inertial load in this motion (scenario truth; gravity "
-            f"compensation leaves it in) reaches {inertial_N:.3f} N and {inertial_Nm:.4f} N*m"
+            "  for scale: the payload's inertial load in this motion (scenario truth; "
+            + (
+                "removed online with the identified inertia"
+                if self.calibration is not None and "inertial" in self.calibration.effects
+                else "gravity compensation leaves it in"
+            )
+            + f") reaches {inertial_N:.3f} N and {inertial_Nm:.4f} N*m"
         )
         verdict = self._judged(start_s, end_s)
         self.console.line(f"  judged against the virtual cell's truth: {verdict.describe()}")
@@ -370,7 +386,8 @@ class _Story:
         # the plan's world on the sim's clock (the same scenario and seed)
         plan = self.plan.world
         world = World(plan.scenario, seed=plan.seed, start_s=self.origin_s)
-        return judge(world, self.netft_power_up_s, samples)
+        inertia_removed = self.calibration is not None and "inertial" in self.calibration.effects
+        return judge(world, self.netft_power_up_s, samples, inertia_removed=inertia_removed)
 
     def _stream_lines(self) -> None:
         streams = (self.status or {}).get("streams", [])

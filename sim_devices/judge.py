@@ -4,7 +4,8 @@ The virtual cell knows, for each F/T record it sends, when the sensor sampled it
 loaded the sensor then (:meth:`~ftbridge.sim_devices.world.World.load_truth`). A perfect
 gravity compensation leaves the load that is not the payload's weight::
 
-    expected(t) = inertial(t) + external(t)
+    expected(t) = inertial(t) + external(t)     (external(t) alone when the daemon
+                                                 removes the inertial wrench online)
 
 A published compensated sample ``c`` (joined to its record by ``sensor_seq``, the Net F/T
 ``ft_sequence``: ``t = power_up + ft_sequence / 7000 Hz``) is *within its error* when::
@@ -139,6 +140,7 @@ def judge(
     *,
     internal_rate_hz: float = 7000.0,
     budget: ErrorBudget | None = None,
+    inertia_removed: bool = False,
 ) -> Verdict:
     """Compare compensated samples with the world's truth at their records' sample times.
 
@@ -153,6 +155,9 @@ def judge(
     internal_rate_hz : float
         Rate at which ``ft_sequence`` advances.
     budget : ErrorBudget, optional
+    inertia_removed : bool
+        The calibration had the payload's inertia and the daemon removed its inertial
+        wrench online: the expected wrench is then the external one alone.
 
     Returns
     -------
@@ -169,7 +174,7 @@ def judge(
     )
     t_world = power_up_s + unwrapped / internal_rate_hz - world.start_s
     truth = world.load_truth(t_world)
-    expected = (truth.inertial + truth.external)[:, :3]
+    expected = (truth.external if inertia_removed else truth.inertial + truth.external)[:, :3]
     force = np.array([s.force for s in ordered], dtype=np.float64)
     error = np.linalg.norm(force - expected, axis=1)
     flags = [s.flags for s in ordered]
