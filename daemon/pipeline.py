@@ -8,11 +8,15 @@ robot drivers have queued into the synchroniser, then every queued F/T sample th
     raw       = the sample's wrench                   -> wrench/raw
     filtered  = KF_raw(raw)                           -> wrench/filtered
     external  = raw - (F0, M0) - gravity(pose)        the compensator, on the raw sample
+                - inertial(motion)                    with the calibration's inertia
     compensated = KF_ext(external)                    -> wrench/compensated
 
 ``offset`` and the effect terms of ``external`` (drift, gain, creep, inertia) are the calibration's
 ``effects`` (``ftbridge analyze``, :mod:`ftbridge.estimator.effect_compensator`); without
-them it is the paper's model on the fast path.
+them it is the paper's model on the fast path. ``inertial`` is the payload's Newton-Euler
+wrench at the sensor's motion, estimated causally from the poses
+(:mod:`ftbridge.estimator.inertial`, ``[inertial]``); samples carry ``motion_settling``
+while that estimate fills its fits.
 
 The external wrench is computed per raw sample, at that sample's own pose, and filtered
 afterwards: the filter's delay (hundreds of ms with the paper's settings) then never meets
