@@ -41,6 +41,7 @@ from ftbridge.estimator.kalman import (
     NoisePair,
     ProcessNoise,
 )
+from ftbridge.estimator.motion import MotionSpans
 
 T = TypeVar("T")
 
@@ -248,6 +249,24 @@ class SyncSection:
 
 
 @dataclass(frozen=True)
+class InertialSection:
+    """``[inertial]``: online removal of the payload's inertial wrench
+    (:mod:`ftbridge.estimator.inertial`), when the calibration has the payload's inertia."""
+
+    enabled: bool = True
+    #: Spans of the causal quadratic fits of the orientation and the position (ms): the
+    #: accelerations lag by half of each; longer is less noisy, shorter follows faster
+    #: motion (estimator/motion.py).
+    rotation_span_ms: float = 140.0
+    position_span_ms: float = 450.0
+
+    def __post_init__(self) -> None:
+        MotionSpans(  # raises ValueError for spans too short for their fits
+            rotation_span_s=self.rotation_span_ms / 1e3, position_span_s=self.position_span_ms / 1e3
+        )
+
+
+@dataclass(frozen=True)
 class RealtimeSection:
     """``[realtime]``: how the daemon's threads are scheduled (:mod:`ftbridge.daemon.realtime`)."""
 
@@ -451,6 +470,7 @@ class Config:
     tracker: TrackerSection = field(default_factory=TrackerSection)
     robot: RobotSection = field(default_factory=RobotSection)
     sync: SyncSection = field(default_factory=SyncSection)
+    inertial: InertialSection = field(default_factory=InertialSection)
     realtime: RealtimeSection = field(default_factory=RealtimeSection)
     record: RecordSection = field(default_factory=RecordSection)
     services: ServicesSection = field(default_factory=ServicesSection)

@@ -36,6 +36,7 @@ from ftbridge.daemon.transports import build_ft_driver, build_pose_drivers
 from ftbridge.daemon.zenoh_session import listen_locators, open_session
 from ftbridge.drivers.base import DriverBase
 from ftbridge.errors import ConfigError, FtBridgeError
+from ftbridge.estimator.motion import MotionSpans
 
 if TYPE_CHECKING:
     import zenoh
@@ -56,6 +57,11 @@ def pipeline_settings(config: Config) -> PipelineSettings:
         ),
         pose_latency_ns=int(s.pose_latency_ms * 1e6),
         max_pose_wait_ns=int(s.max_pose_wait_ms * 1e6),
+        inertial=config.inertial.enabled,
+        motion=MotionSpans(
+            rotation_span_s=config.inertial.rotation_span_ms / 1e3,
+            position_span_s=config.inertial.position_span_ms / 1e3,
+        ),
     )
 
 
