@@ -568,6 +568,9 @@ class Pipeline:
                         motion_valid = self._inertial.valid
                 if not motion_valid:
                     frozen = frozen | {Flag.MOTION_SETTLING}
+                    # the filter keeps this input's error for its settling time, as it does
+                    # a suspect pose's: its output is flagged as long
+                    self._ext_suspect_until = seq + self._settle
                 compensated = self._filter_ext.step(external, device)
                 self._last_compensated = compensated
             if seq <= self._ext_suspect_until:
