@@ -426,14 +426,16 @@ def new_calibration(
     A hand-eye run without a previous payload identifies the payload from its own poses.
     """
     if solution.payload is not None:
-        payload = solution.payload.payload
+        payload, covariance = solution.payload.payload, solution.payload.covariance
     elif previous is not None:
-        payload = previous.payload
+        payload, covariance = previous.payload, previous.payload_covariance
     else:
-        payload = identify_joint(wrench, R_LT_S).payload
+        fit = identify_joint(wrench, R_LT_S)
+        payload, covariance = fit.payload, fit.covariance
     gm = solution.global_model
     return Calibration(
         payload=payload,
+        payload_covariance=covariance,
         A_F_S=gm.A_F_S if gm is not None else (previous.A_F_S if previous else None),
         A_LT_B=gm.A_LT_B if gm is not None else (previous.A_LT_B if previous else None),
         A_T_S=A_T_S,

@@ -14,7 +14,14 @@ Layout::
      "frames": {"flange_to_sensor": {"xyz": [...], "quat_wxyz": [...]},
                 "tracker_to_base": {...} | null, "tmac_to_sensor": {...} | null},
      "effects": {"time_offset": {"offset_s": 0.01}, "bias_drift": {"rate": [6 values],
-                 "per": "s"}, ...}}
+                 "per": "s"}, ...},
+     "payload_covariance": {"parameters": ["g_N", "F0_N", "cog_m", "M0_Nm"],
+                            "matrix": [[12 values] x 12]}}
+
+``payload_covariance`` (optional) is the identification's covariance of the gravity vector
+in the pose frame, the offsets and the centre of gravity, three components each in that
+order (:mod:`ftbridge.estimator.uncertainty`); the daemon turns it into a one-sigma bound of
+the compensated wrench. Without it the outputs carry no bound.
 
 ``effects`` holds what ``ftbridge analyze --calibration`` found (docs/dataset.md names and
 parameters, see :mod:`ftbridge.estimator.effect_compensator`); a file without it, or with
@@ -43,6 +50,7 @@ from ftbridge.errors import FtBridgeError
 from ftbridge.estimator.effect_compensator import EffectParams
 from ftbridge.estimator.frames import check_transform, pose_from_xyz_quat, pose_to_xyz_quat
 from ftbridge.estimator.payload import PayloadParams
+from ftbridge.estimator.uncertainty import PARAMETERS, check_covariance
 
 FloatArray = NDArray[np.float64]
 
@@ -99,6 +107,8 @@ class Calibration:
     source: str = ""
     #: The id the file stated (verified on load); empty for a calibration made in memory.
     stored_id: str = ""
+    #: Covariance (12, 12) of the payload's ``(g, F0, x, M0)``, when the identification gave one.
+    payload_covariance: FloatArray | None = None
 
     def content(self) -> dict[str, Any]:
         """The document without ``version`` and ``id`` (what the id is computed from)."""
@@ -113,6 +123,7 @@ class Calibration:
                 "tmac_to_sensor": _transform_to_json(self.A_T_S),
             },
             "effects": self.effects,
+            **_covariance_to_json(self.payload_covariance),
         }
 
     @property
@@ -168,6 +179,7 @@ class Calibration:
             version=version,
             created_utc=str(doc.get("created_utc", "")),
             source=str(doc.get("source", "")),
+            payload_covariance=_covariance_from_json(doc.get("payload_covariance")),
         )
         stated = doc.get("id")
         if stated is None:
@@ -179,6 +191,28 @@ class Calibration:
                 "it was edited by hand or damaged"
             )
         return replace(calibration, stored_id=stated)
+
+
+def _covariance_to_json(cov: FloatArray | None) -> dict[str, Any]:
+    """The ``payload_covariance`` entry; none without a covariance (the id stays that of a
+    document written before the key existed)."""
+    if cov is None:
+        return {}
+    return {"payload_covariance": {"parameters": list(PARAMETERS), "matrix": cov.tolist()}}
+
+
+def _covariance_from_json(value: Any) -> FloatArray | None:
+    if value is None:
+        return None
+    try:
+        if list(value["parameters"]) != list(PARAMETERS):
+            raise ValueError(f"parameters must be {list(PARAMETERS)}")
+        return check_covariance(value["matrix"], "matrix")
+    except (KeyError, TypeError, ValueError) as err:
+        raise CalibrationError(
+            f"payload_covariance: expected {{parameters: {list(PARAMETERS)}, matrix: 12 x 12}}: "
+            f"{err}"
+        ) from err
 
 
 def content_id(content: dict[str, Any]) -> str:

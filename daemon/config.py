@@ -247,6 +247,27 @@ class SyncSection:
 
 
 @dataclass(frozen=True)
+class ControlSection:
+    """``[control]``: the tool point of ``wrench/tcp*`` and the per-sample uncertainty."""
+
+    #: The tool centre point in the sensor frame, m.
+    tcp_position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: The TCP axes' orientation in the sensor frame, unit quaternion scalar first.
+    tcp_quat_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    #: The axes ``wrench/tcp*`` are expressed in.
+    tcp_axes: Literal["tool", "sensor", "tracker", "base"] = "tool"
+    #: Put the calibration's one-sigma bound on every compensated sample.
+    uncertainty_per_sample: bool = False
+
+    def __post_init__(self) -> None:
+        values = (*self.tcp_position_m, *self.tcp_quat_wxyz)
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError("tcp_position_m and tcp_quat_wxyz must be finite")
+        if abs(math.hypot(*self.tcp_quat_wxyz) - 1.0) > 1e-3:
+            raise ValueError(f"tcp_quat_wxyz must be a unit quaternion, got {self.tcp_quat_wxyz}")
+
+
+@dataclass(frozen=True)
 class RealtimeSection:
     """``[realtime]``: how the daemon's threads are scheduled (:mod:`ftbridge.daemon.realtime`)."""
 
@@ -376,6 +397,7 @@ class Config:
     tracker: TrackerSection = field(default_factory=TrackerSection)
     robot: RobotSection = field(default_factory=RobotSection)
     sync: SyncSection = field(default_factory=SyncSection)
+    control: ControlSection = field(default_factory=ControlSection)
     realtime: RealtimeSection = field(default_factory=RealtimeSection)
     record: RecordSection = field(default_factory=RecordSection)
     services: ServicesSection = field(default_factory=ServicesSection)

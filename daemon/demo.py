@@ -213,6 +213,7 @@ class _Story:
         )
         calibration = Calibration(
             result.joint.payload,
+            payload_covariance=result.joint.covariance,
             A_F_S=self.plan.truth.A_F_S,
             A_T_S=self.plan.truth.A_T_S,
             source=f"ftbridge demo: joint identification from {result.joint.n_poses} poses",

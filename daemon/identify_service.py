@@ -107,6 +107,7 @@ def identified_calibration(
     return replace(
         base,
         payload=result.joint.payload,
+        payload_covariance=result.joint.covariance,
         A_F_S=A_F_S,
         A_LT_B=A_LT_B,
         A_T_S=A_T_S,

@@ -118,7 +118,8 @@ class WrenchSample:
     t_ns, utc_ns : int
         Acquisition time on the host's monotonic clock and in UTC.
     frame : str
-        The frame the wrench is expressed in (``"sensor"``).
+        Reference point and axes (:data:`ftbridge.daemon.topics.FRAMES`): ``"sensor"``,
+        ``"tcp"``, ``"tcp@sensor"``, ``"tcp@tracker"``, ``"tcp@base"``.
     force : tuple of 3 float
         ``[fx, fy, fz]``, N.
     torque : tuple of 3 float
@@ -135,6 +136,9 @@ class WrenchSample:
         samples around ``t_ns``, ``t_ns`` minus the newest sample's acquisition when
         extrapolated; when stale, that of the pose served last plus the time since; None
         without a pose.
+    sigma_force, sigma_torque : tuple of 3 float, or empty
+        One-sigma bound from the calibration's parameter covariance, same frame and point;
+        empty unless asked for per sample (``[control] uncertainty_per_sample``).
     """
 
     seq: int
@@ -147,6 +151,8 @@ class WrenchSample:
     flags: frozenset[Flag] = frozenset()
     sensor_seq: int = 0
     pose_age_ns: int | None = None
+    sigma_force: tuple[float, ...] = ()
+    sigma_torque: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         # Up to 21000 of these a second at 7000 Hz: one expression accepts the usual case
@@ -170,6 +176,8 @@ class WrenchSample:
                 and len(torque) == 3
                 and math.isfinite(sum(force) + sum(torque))
                 and (self.pose_age_ns is None or type(self.pose_age_ns) is int)
+                and not self.sigma_force
+                and not self.sigma_torque
             )
         except TypeError:  # a vector of something else than numbers
             usual = False
@@ -183,6 +191,8 @@ class WrenchSample:
         _check_vector(torque, (3,), "torque")
         if self.pose_age_ns is not None:
             _check_time(self.pose_age_ns, "pose_age_ns")
+        _check_vector(self.sigma_force, (0, 3), "sigma_force")
+        _check_vector(self.sigma_torque, (0, 3), "sigma_torque")
 
 
 @dataclass(frozen=True, slots=True)
@@ -349,6 +359,7 @@ class PipelineCounts:
     clock_steps: int = 0
     input_gaps: int = 0
     time_uncertain: int = 0
+    tcp_unserved: int = 0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -357,7 +368,12 @@ class PipelineCounts:
 
 @dataclass(frozen=True, slots=True)
 class Status:
-    """The daemon's status, published at 1 Hz and on change."""
+    """The daemon's status, published at 1 Hz and on change.
+
+    ``sigma_force`` and ``sigma_torque`` are the one-sigma bound of the compensated wrench
+    (sensor origin, sensor axes) at the latest pose, empty without a parameter covariance;
+    ``tcp_frame`` is the frame ``wrench/tcp`` is published in, empty when it cannot be.
+    """
 
     t_ns: int
     utc_ns: int
@@ -368,10 +384,15 @@ class Status:
     streams: tuple[StreamStatus, ...] = ()
     recorder: RecorderStatus | None = None
     pipeline: PipelineCounts | None = None
+    sigma_force: tuple[float, ...] = ()
+    sigma_torque: tuple[float, ...] = ()
+    tcp_frame: str = ""
 
     def __post_init__(self) -> None:
         _check_time(self.t_ns, "t_ns")
         _check_time(self.utc_ns, "utc_ns")
+        _check_vector(self.sigma_force, (0, 3), "sigma_force")
+        _check_vector(self.sigma_torque, (0, 3), "sigma_torque")
 
 
 # --- inputs ----------------------------------------------------------------------------

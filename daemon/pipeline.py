@@ -9,10 +9,13 @@ robot drivers have queued into the synchroniser, then every queued F/T sample th
     filtered  = KF_raw(raw)                           -> wrench/filtered
     external  = raw - (F0, M0) - gravity(pose)        the compensator, on the raw sample
     compensated = KF_ext(external)                    -> wrench/compensated
+    external, compensated about the TCP; the pose     -> wrench/compensated_unfiltered,
+                                                         wrench/tcp*, pose/sensor_full
 
 ``offset`` and the effect terms of ``external`` (drift, gain, creep, inertia) are the calibration's
 ``effects`` (``ftbridge analyze``, :mod:`ftbridge.estimator.effect_compensator`); without
-them it is the paper's model on the fast path.
+them it is the paper's model on the fast path. The outputs for control and the calibration's
+bound on the compensation are :mod:`ftbridge.daemon.control_outputs`.
 
 The external wrench is computed per raw sample, at that sample's own pose, and filtered
 afterwards: the filter's delay (hundreds of ms with the paper's settings) then never meets
@@ -36,6 +39,7 @@ import numpy as np
 
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.clock import ClockConfig, StreamClock
+from ftbridge.daemon.control_outputs import ControlOutputs, ControlSettings
 from ftbridge.daemon.history import HistorySnapshot, SampleHistory
 from ftbridge.daemon.input_wait import InputWait
 from ftbridge.daemon.messages import (
@@ -115,6 +119,8 @@ class PipelineSettings:
     #: Publish ``pose/sensor`` for every n-th F/T sample.
     pose_decimation: int = 10
     status_period_s: float = 1.0
+    #: The control outputs' tool point and bound (``[control]``).
+    control: ControlSettings = field(default_factory=ControlSettings)
 
 
 @dataclass
@@ -247,6 +253,7 @@ class Pipeline:
         self._input_wait = _input_wait(ft, tracker, robot)
         #: The drivers the last wait named for reading (with :class:`InputWait`).
         self._to_read: tuple[DriverBase[Any, Any], ...] = ()
+        self._control = ControlOutputs(sink, self._settings.control)
         self.set_calibration(calibration)
 
     # --- calibration -------------------------------------------------------------------
@@ -293,6 +300,7 @@ class Pipeline:
             )
             self._pose_offset_ns = round(effects.offset_s * 1e9)
             self._use_tracker, self._use_robot = has_tracker, has_robot
+            self._control.set_calibration(calibration, frames.frame if frames else None)
             self._filter_ext.reset()
             self._ext_suspect_until = self._seq + self._settle
 
@@ -521,6 +529,7 @@ class Pipeline:
                 # The filter's state carries a suspect input (a held estimate, a pose that
                 # may be timed off) for its settling time: flag its output as long.
                 self._ext_suspect_until = seq + self._settle
+            external: np.ndarray | None = None  # None: held (the control outputs hold too)
             if pose.stale and self._filter_ext.initialised:
                 # The pose is not this sample's: hold the last estimate (flagged) rather
                 # than feed the filter a wrench compensated with the wrong gravity, which
@@ -537,9 +546,24 @@ class Pipeline:
                 self._last_compensated = compensated
             if seq <= self._ext_suspect_until:
                 frozen = frozen | {Flag.FILTER_SETTLING}
+            sigma = self._control.sample_sigma(pose)
             self._publish(
-                TOPIC_WRENCH_COMPENSATED, seq, t_ns, utc_ns, compensated, source, frozen, age
+                TOPIC_WRENCH_COMPENSATED, seq, t_ns, utc_ns, compensated, source, frozen, age, sigma
             )
+            self._control.publish(
+                seq,
+                t_ns,
+                utc_ns,
+                self._sensor_seq,
+                pose,
+                source,
+                frozen,
+                age,
+                external,
+                compensated,
+                sigma,
+            )
+            self._control.publish_pose(seq, t_ns, utc_ns, pose, source, frozen)
             self.counters.published += 1
         if seq % self._settings.pose_decimation == 0 and not np.isnan(pose.R_P_S[0, 0]):
             self._publish_pose(
@@ -572,10 +596,12 @@ class Pipeline:
         source: PoseSource,
         flags: frozenset[Flag],
         pose_age_ns: int | None,
+        sigma: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
     ) -> None:
         if self._recorder is None and not self._sink.wants(topic):
             return
         fx, fy, fz, tx, ty, tz = wrench.tolist()
+        sigma_f, sigma_t = sigma if sigma is not None else ((), ())
         sample = WrenchSample(
             seq,
             t_ns,
@@ -587,6 +613,8 @@ class Pipeline:
             flags,
             self._sensor_seq,
             pose_age_ns,
+            sigma_f,
+            sigma_t,
         )
         self._sink.publish(topic, sample)
         if self._recorder is not None:
@@ -626,6 +654,7 @@ class Pipeline:
             )
         )
         pose = self._last_pose
+        sigma_force, sigma_torque = self._control.status_sigma(pose)
         return Status(
             t_ns=now,
             utc_ns=now + self._utc_offset_ns,
@@ -647,7 +676,11 @@ class Pipeline:
                 clock_steps=c.clock_steps,
                 input_gaps=c.input_gaps,
                 time_uncertain=c.time_uncertain,
+                tcp_unserved=self._control.tcp_unserved,
             ),
+            sigma_force=sigma_force,
+            sigma_torque=sigma_torque,
+            tcp_frame=self._control.tcp_frame,
         )
 
 

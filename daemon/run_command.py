@@ -20,6 +20,7 @@ from typing import Any, TextIO
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
 from ftbridge.daemon.calibration_watch import CalibrationWatch
 from ftbridge.daemon.config import Config
+from ftbridge.daemon.control_outputs import ControlSettings
 from ftbridge.daemon.history import SampleHistory
 from ftbridge.daemon.outputs import ZenohOutputs
 from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
@@ -122,6 +123,7 @@ def pipeline_settings(config: Config) -> PipelineSettings:
         ),
         pose_latency_ns=int(s.pose_latency_ms * 1e6),
         max_pose_wait_ns=int(s.max_pose_wait_ms * 1e6),
+        control=ControlSettings.from_section(config.control),
     )
 
 

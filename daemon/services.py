@@ -36,6 +36,7 @@ from ftbridge.daemon.topics import (
 )
 from ftbridge.errors import EstimationError, FtBridgeError
 from ftbridge.estimator.payload import gravity_wrench
+from ftbridge.estimator.uncertainty import tared_covariance
 
 
 class ServiceRefusedError(FtBridgeError):
@@ -112,8 +113,17 @@ class Services:
         load = gravity_wrench(current.payload, np.asarray(pose.R_P_S))
         offsets = wrench - load
         payload_new = replace(current.payload, F0_N=offsets[:3], M0_Nm=offsets[3:])
+        cov = current.payload_covariance
+        if cov is not None:  # the new offsets inherit the errors of weight and cog
+            cov = tared_covariance(current.payload, cov, np.asarray(pose.R_P_S))
         stored = self._store.replace(
-            replace(current, payload=payload_new, created_utc=utc_now(), source="srv/tare"),
+            replace(
+                current,
+                payload=payload_new,
+                payload_covariance=cov,
+                created_utc=utc_now(),
+                source="srv/tare",
+            ),
             expected_version=current.version,
         )
         self._pipeline.set_calibration(stored)

@@ -23,6 +23,23 @@ TOPIC_WRENCH_COMPENSATED = "wrench/compensated"
 TOPIC_POSE_SENSOR = "pose/sensor"
 TOPIC_STATUS = "status"
 
+# Outputs for control (:mod:`ftbridge.daemon.control_outputs`): built and published only
+# while a subscriber matches, never recorded (a replay of the inputs makes them again).
+#: The compensated wrench of each raw sample, before the Kalman filter (no filter lag).
+TOPIC_WRENCH_COMPENSATED_UNFILTERED = "wrench/compensated_unfiltered"
+#: The compensated (filtered) wrench about the tool point, in ``[control] tcp_axes``.
+TOPIC_WRENCH_TCP = "wrench/tcp"
+#: The unfiltered compensated wrench about the tool point, in ``[control] tcp_axes``.
+TOPIC_WRENCH_TCP_UNFILTERED = "wrench/tcp_unfiltered"
+#: The sensor pose at every F/T sample (``pose/sensor`` has every ``pose_decimation``-th).
+TOPIC_POSE_SENSOR_FULL = "pose/sensor_full"
+
+#: ``WrenchSample.frame`` values: the reference point, then ``@`` and the axes when they are
+#: not the point's own. ``sensor``: sensor origin, sensor axes; ``tcp``: the tool point,
+#: its axes; ``tcp@sensor`` / ``tcp@tracker`` / ``tcp@base``: the tool point, the axes of the
+#: sensor, the tracker or the robot base.
+FRAMES = ("sensor", "tcp", "tcp@sensor", "tcp@tracker", "tcp@base")
+
 #: The liveliness token a running daemon holds.
 TOKEN_ALIVE = "alive"
 
