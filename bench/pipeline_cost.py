@@ -14,21 +14,35 @@ numbers are medians over batches (the machine is shared). With ``--gap-ms`` the 
 sleeps that long before each sample, as the daemon's does between datagrams at 1000 Hz,
 and each sample is timed alone: the same work on caches the sleep left cold.
 
-Usage: ``python bench/pipeline_cost.py [--samples N] [--repeats K] [--gap-ms MS]``
+With ``--control`` the subscriber also reads the outputs for control
+(``wrench/compensated_unfiltered``, ``wrench/tcp``, ``wrench/tcp_unfiltered`` in tracker
+axes, ``pose/sensor_full``); with ``--uncertainty`` every compensated sample carries the
+calibration's one-sigma bound (``[control] uncertainty_per_sample``).
+
+Usage: ``python bench/pipeline_cost.py [--samples N] [--repeats K] [--gap-ms MS]
+[--control] [--uncertainty]``
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from typing import Any
 
 import numpy as np
 
 from ftbridge.daemon.calibration import Calibration
+from ftbridge.daemon.control_outputs import ControlSettings
 from ftbridge.daemon.messages import Message, encode_protobuf
 from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
-from ftbridge.daemon.topics import TOPIC_WRENCH_COMPENSATED
+from ftbridge.daemon.topics import (
+    TOPIC_POSE_SENSOR_FULL,
+    TOPIC_WRENCH_COMPENSATED,
+    TOPIC_WRENCH_COMPENSATED_UNFILTERED,
+    TOPIC_WRENCH_TCP,
+    TOPIC_WRENCH_TCP_UNFILTERED,
+)
 from ftbridge.drivers.base import DriverBase, Stamped
 from ftbridge.drivers.emscon import PoseStatus, TrackerSample
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
@@ -43,22 +57,35 @@ from ftbridge.drivers.netft_codec import (
 from ftbridge.estimator.frames import exp_so3, make_transform
 from ftbridge.estimator.kalman import KalmanParams
 from ftbridge.estimator.payload import PayloadParams, gravity_wrench
+from ftbridge.estimator.tool_point import ToolPoint
 
 RATE_HZ = 1000
 PERIOD_NS = 1_000_000_000 // RATE_HZ
 
 
-class EncodingSink:
-    """Encodes what a subscriber of ``wrench/compensated`` gets (and the 1 Hz status)."""
+CONTROL_TOPICS = frozenset(
+    {
+        TOPIC_WRENCH_COMPENSATED_UNFILTERED,
+        TOPIC_WRENCH_TCP,
+        TOPIC_WRENCH_TCP_UNFILTERED,
+        TOPIC_POSE_SENSOR_FULL,
+    }
+)
 
-    def __init__(self) -> None:
+
+class EncodingSink:
+    """Encodes what a subscriber of ``wrench/compensated`` (and, with ``control``, of the
+    outputs for control) gets; the 1 Hz status is not encoded."""
+
+    def __init__(self, control: bool = False) -> None:
         self.encoded = 0
+        self._topics = {TOPIC_WRENCH_COMPENSATED} | (CONTROL_TOPICS if control else set())
 
     def wants(self, topic: str) -> bool:
-        return topic == TOPIC_WRENCH_COMPENSATED
+        return topic in self._topics
 
     def publish(self, topic: str, sample: Message) -> None:
-        if topic == TOPIC_WRENCH_COMPENSATED:
+        if topic in self._topics:
             encode_protobuf(sample)
             self.encoded += 1
 
@@ -96,12 +123,29 @@ def inputs(samples: int) -> tuple[list[bytes], list[TrackerSample], Calibration]
     return datagrams, tracker, calibration
 
 
-def run(samples: int, repeats: int, batch: int = 100, gap_s: float = 0.0) -> list[float]:
+def run(
+    samples: int,
+    repeats: int,
+    batch: int = 100,
+    gap_s: float = 0.0,
+    *,
+    control: bool = False,
+    uncertainty: bool = False,
+) -> list[float]:
     """Per-sample CPU time (us) of each batch of ``batch`` samples, over ``repeats`` runs;
     with ``gap_s`` a sleep before each sample, each timed alone (batches of one)."""
     if gap_s > 0:
         batch = 1
     datagrams, tracker, calibration = inputs(samples)
+    if uncertainty:  # a diagonal covariance of the size a joint fit gives
+        sigmas = np.repeat([0.05, 0.02, 2e-4, 0.005], 3)
+        calibration = dataclasses.replace(calibration, payload_covariance=np.diag(sigmas**2))
+    settings = PipelineSettings(
+        kalman=KalmanParams(rate_hz=float(RATE_HZ)),
+        control=ControlSettings(
+            ToolPoint(np.array([0.0, 0.0, 0.2])), "tracker", uncertainty_per_sample=uncertainty
+        ),
+    )
     per_sample: list[float] = []
     for _ in range(repeats):
         ft = NetFtDriver(NetFtConfig("127.0.0.1", ft_sequence_stride=10, calibration_source="tcp"))
@@ -112,8 +156,8 @@ def run(samples: int, repeats: int, batch: int = 100, gap_s: float = 0.0) -> lis
             tracker=_Idle("tracker", options=ft.config.options),
             robot=None,
             calibration=calibration,
-            sink=EncodingSink(),
-            settings=PipelineSettings(kalman=KalmanParams(rate_hz=float(RATE_HZ))),
+            sink=EncodingSink(control),
+            settings=settings,
         )
         host_ns = time.monotonic_ns()
         for start in range(0, samples, batch):
@@ -135,8 +179,16 @@ def main() -> int:
     parser.add_argument("--samples", type=int, default=20000)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--gap-ms", type=float, default=0.0, help="sleep before each sample")
+    parser.add_argument("--control", action="store_true", help="subscribe to the control topics")
+    parser.add_argument("--uncertainty", action="store_true", help="per-sample bound on")
     args = parser.parse_args()
-    result = measure(args.samples, args.repeats, args.gap_ms / 1e3)
+    result = measure(
+        args.samples,
+        args.repeats,
+        args.gap_ms / 1e3,
+        control=args.control,
+        uncertainty=args.uncertainty,
+    )
     print(
         f"pipeline per sample (decode .. encode): median {result['median_us']:.1f} us, "
         f"p90 {result['p90_us']:.1f} us CPU"
@@ -144,9 +196,17 @@ def main() -> int:
     return 0
 
 
-def measure(samples: int, repeats: int, gap_s: float = 0.0) -> dict[str, float]:
+def measure(
+    samples: int,
+    repeats: int,
+    gap_s: float = 0.0,
+    *,
+    control: bool = False,
+    uncertainty: bool = False,
+) -> dict[str, float]:
     """Median and p90 of :func:`run`, in microseconds of CPU per sample."""
-    p50, p90 = np.percentile(run(samples, repeats, gap_s=gap_s), [50, 90]).tolist()
+    per_sample = run(samples, repeats, gap_s=gap_s, control=control, uncertainty=uncertainty)
+    p50, p90 = np.percentile(per_sample, [50, 90]).tolist()
     return {"median_us": p50, "p90_us": p90, "samples": samples, "repeats": repeats}
 
 

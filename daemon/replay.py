@@ -47,6 +47,7 @@ from ftbridge.daemon.messages import (
     WrenchSample,
 )
 from ftbridge.daemon.pipeline import OutputSink, Pipeline, PipelineCounters
+from ftbridge.daemon.recorder import DAEMON_CHANNELS
 from ftbridge.daemon.recording_reader import RecordedSample, Recording, RecordingError
 from ftbridge.daemon.run_command import build_ft_driver, build_pose_drivers, pipeline_settings
 from ftbridge.daemon.topics import (
@@ -259,6 +260,9 @@ class ReplaySummary:
         return "\n".join(lines)
 
 
+_RECORDED_TOPICS = frozenset(channel.topic for channel in DAEMON_CHANNELS)
+
+
 class _ReplayOutputs:
     """The pipeline's sink during a replay: re-stamps UTC, counts, writes and forwards."""
 
@@ -271,13 +275,15 @@ class _ReplayOutputs:
         self.counts: dict[str, int] = {}
 
     def wants(self, topic: str) -> bool:
-        return True  # the output recording holds every topic
+        # The output recording holds every recorded topic; the outputs for control (never
+        # recorded) only go to a sink that asks for them.
+        return topic in _RECORDED_TOPICS or (self._sink is not None and self._sink.wants(topic))
 
     def publish(self, topic: str, sample: Message) -> None:
         if isinstance(sample, WrenchSample | SensorPose):
             # utc_ns = t_ns + the recording's offset (the pipeline's own comes from the clock)
             sample = dataclasses.replace(sample, utc_ns=sample.t_ns + self._utc_offset_ns)
-        if self._writer is not None:
+        if self._writer is not None and topic in _RECORDED_TOPICS:
             self._writer.write(topic, sample)  # log time = the output's t_ns
         self.counts[topic] = self.counts.get(topic, 0) + 1
         if self._sink is not None:

@@ -1,0 +1,323 @@
+"""Outputs for control: the unfiltered compensated wrench, the wrench about the tool point in
+the axes asked for, the sensor pose at every sample.
+
+The pipeline is the daemon's, fed as replay feeds it (``process_ft_sample`` with recorded
+readings, tracker samples into the synchroniser) with the daemon's unstarted drivers; its
+outputs go into a list. The tool-point tests build the sensor's reading from first
+principles: a rigid tool of known weight and centre of gravity, a point force of known
+direction at a known point, the sensor taking the sum.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from ftbridge.daemon.calibration import Calibration
+from ftbridge.daemon.config import parse_config
+from ftbridge.daemon.control_outputs import ControlSettings
+from ftbridge.daemon.messages import (
+    Flag,
+    ForceTorqueInput,
+    Message,
+    PoseSource,
+    SensorPose,
+    WrenchSample,
+    decode_json,
+    decode_protobuf,
+    encode_json,
+    encode_protobuf,
+)
+from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
+from ftbridge.daemon.replay import RecordedReading
+from ftbridge.daemon.run_command import build_ft_driver, build_pose_drivers
+from ftbridge.daemon.topics import (
+    TOPIC_POSE_SENSOR,
+    TOPIC_POSE_SENSOR_FULL,
+    TOPIC_WRENCH_COMPENSATED,
+    TOPIC_WRENCH_COMPENSATED_UNFILTERED,
+    TOPIC_WRENCH_TCP,
+    TOPIC_WRENCH_TCP_UNFILTERED,
+)
+from ftbridge.drivers.base import Stamped
+from ftbridge.drivers.emscon import PoseStatus, TrackerSample
+from ftbridge.estimator.compensator import GravityCompensator
+from ftbridge.estimator.frames import exp_so3, invert, make_transform
+from ftbridge.estimator.kalman import KalmanParams
+from ftbridge.estimator.payload import PayloadParams, gravity_wrench
+from ftbridge.estimator.tool_point import ToolPoint, moment_about, transport_matrix, wrench_at_tool
+
+FloatArray = NDArray[np.float64]
+PERIOD_NS = 1_000_000  # 1000 Hz
+
+
+class ListSink:
+    """Every output by topic; ``wanted`` topics only (None: all)."""
+
+    def __init__(self, wanted: set[str] | None = None) -> None:
+        self.wanted = wanted
+        self.by_topic: dict[str, list[Message]] = {}
+
+    def wants(self, topic: str) -> bool:
+        return self.wanted is None or topic in self.wanted
+
+    def publish(self, topic: str, sample: Message) -> None:
+        assert self.wants(topic), f"{topic} published though nobody asked"
+        self.by_topic.setdefault(topic, []).append(sample)
+
+    def wrenches(self, topic: str) -> list[WrenchSample]:
+        out = [s for s in self.by_topic.get(topic, []) if isinstance(s, WrenchSample)]
+        return out
+
+
+PAYLOAD = PayloadParams(
+    weight_N=40.0,
+    cog_m=np.array([0.01, -0.02, 0.08]),
+    F0_N=np.array([1.5, -0.7, 2.0]),
+    M0_Nm=np.array([0.05, 0.02, -0.03]),
+)
+A_T_S = make_transform(exp_so3(np.array([0.2, -0.1, 0.4])), np.array([0.05, 0.02, -0.1]))
+A_LT_B = make_transform(exp_so3(np.array([0.0, 0.0, 0.7])), np.array([2.0, -1.0, 0.3]))
+
+
+def make_pipeline(
+    sink: ListSink, control: ControlSettings, calibration: Calibration | None = None
+) -> Pipeline:
+    config = parse_config("[robot]\nenabled = false\n")
+    tracker, robot = build_pose_drivers(config)
+    return Pipeline(
+        ft=build_ft_driver(config),
+        tracker=tracker,
+        robot=robot,
+        calibration=calibration or Calibration(PAYLOAD, A_T_S=A_T_S, A_LT_B=A_LT_B),
+        sink=sink,
+        settings=PipelineSettings(kalman=KalmanParams(rate_hz=1000.0), control=control),
+    )
+
+
+def feed(pipeline: Pipeline, R_LT_S: list[FloatArray], wrenches: list[FloatArray]) -> None:
+    """One tracker sample and one F/T sample per step, on one clock (device time 1 ms)."""
+    t0 = 10_000_000_000
+    for k, (R, w) in enumerate(zip(R_LT_S, wrenches, strict=True)):
+        t = t0 + k * PERIOD_NS
+        A_LT_T = make_transform(R, np.array([3.0, 0.5, 1.0])) @ invert(A_T_S)
+        pipeline.add_tracker_sample(
+            Stamped(t, k, None, TrackerSample(PoseStatus.OK, A_LT_T, A_LT_T[:3, 3], None))
+        )
+        record = ForceTorqueInput(t, k, k * PERIOD_NS, tuple(w.tolist()), (), 0, None)
+        pipeline.process_ft_sample(Stamped(t, k, k * PERIOD_NS, RecordedReading(record, w, False)))
+
+
+def sensor_reading(R_LT_S: FloatArray, F_env_LT: FloatArray, point_S: FloatArray) -> FloatArray:
+    """What the sensor reads with the tool pushed by ``F_env_LT`` (tracker axes) at
+    ``point_S`` (sensor frame): weight at the centre of gravity, the push at its point, the
+    offsets on top. The sensor takes the load the tool puts on it, the sum of the forces
+    on the tool other than the sensor's own (statics of the tool)."""
+    R_S_LT = R_LT_S.T
+    F_env = R_S_LT @ F_env_LT
+    weight = R_S_LT @ (PAYLOAD.weight_N * PAYLOAD.gravity_dir)
+    F = weight + F_env + PAYLOAD.F0_N
+    M = np.cross(PAYLOAD.cog_m, weight) + np.cross(point_S, F_env) + PAYLOAD.M0_Nm
+    return np.concatenate([F, M])
+
+
+def rotations(n: int) -> list[FloatArray]:
+    """A slow rotation (30 deg/s about a tilted axis) from an upside-down start."""
+    start = exp_so3(np.array([np.pi, 0.0, 0.0]))
+    axis = np.array([0.3, 0.8, 0.5]) / np.linalg.norm([0.3, 0.8, 0.5])
+    return [exp_so3(np.radians(30.0) * k / 1000 * axis) @ start for k in range(n)]
+
+
+# --- the transport, by hand ---------------------------------------------------------------
+
+
+def test_moment_about_the_tool_point_by_hand() -> None:
+    # 10 N along x at (0, 0, 0.1): M = r x F = (0, 1, 0) about the origin, none about r.
+    w = np.array([10.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+    np.testing.assert_allclose(moment_about(w, [0.0, 0.0, 0.1]), [10, 0, 0, 0, 0, 0], atol=1e-15)
+    # 20 N down at the origin, seen from (0.05, 0, 0): (p - r) x F = (-0.05, 0, 0) x (0, 0, -20)
+    # = (0, -1, 0).
+    w = np.array([0.0, 0.0, -20.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(moment_about(w, [0.05, 0.0, 0.0]), [0, 0, -20, 0, -1, 0], atol=1e-15)
+
+
+def test_wrench_at_tool_is_the_transport_matrix_and_rotates_into_the_tool_axes() -> None:
+    rng = np.random.default_rng(1)
+    R_S_TCP = exp_so3(rng.normal(size=3))
+    tool = ToolPoint(rng.normal(size=3) * 0.1, R_S_TCP)
+    w = rng.normal(size=6)
+    R_X_S = exp_so3(rng.normal(size=3))
+    T = transport_matrix(R_X_S, tool.position_m)
+    np.testing.assert_allclose(wrench_at_tool(w, tool, R_X_S), T @ w, atol=1e-14)
+    # The tool's own axes: a force along the TCP's z axis reads (0, 0, |F|).
+    F = 5.0 * R_S_TCP[:, 2]
+    at_tool = wrench_at_tool(np.r_[F, np.cross(tool.position_m, F)], tool, R_S_TCP.T)
+    np.testing.assert_allclose(at_tool, [0, 0, 5, 0, 0, 0], atol=1e-14)
+
+
+def test_a_tool_point_must_be_a_proper_rotation_and_finite() -> None:
+    with pytest.raises(ValueError, match="rotation"):
+        ToolPoint(np.zeros(3), np.diag([1.0, 1.0, -1.0]))
+    with pytest.raises(ValueError, match="finite"):
+        ToolPoint(np.array([0.0, np.nan, 0.0]), np.eye(3))
+
+
+# --- through the pipeline ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("axes", ["tracker", "base", "tool", "sensor"])
+def test_a_point_force_at_the_tcp_reads_as_that_force_and_no_moment(axes: str) -> None:
+    point = np.array([0.03, -0.01, 0.25])  # the push acts at the TCP
+    R_S_TCP = exp_so3(np.array([0.0, 0.4, 0.2]))
+    sink = ListSink({TOPIC_WRENCH_TCP_UNFILTERED, TOPIC_WRENCH_TCP, TOPIC_WRENCH_COMPENSATED})
+    control = ControlSettings(ToolPoint(point, R_S_TCP), axes)  # type: ignore[arg-type]
+    pipeline = make_pipeline(sink, control)
+    F_env_LT = np.array([3.0, -4.0, 12.0])
+    R = rotations(400)
+    feed(pipeline, R, [sensor_reading(Rk, F_env_LT, point) for Rk in R])
+
+    out = sink.wrenches(TOPIC_WRENCH_TCP_UNFILTERED)
+    assert len(out) == 400
+    expected_frame = "tcp" if axes == "tool" else f"tcp@{axes}"
+    assert {s.frame for s in out} == {expected_frame}
+    assert pipeline.status().tcp_frame == expected_frame
+    for s, Rk in zip(out, R, strict=True):
+        F_S = Rk.T @ F_env_LT
+        expected = {
+            "tracker": F_env_LT,
+            "base": A_LT_B[:3, :3].T @ F_env_LT,
+            "tool": R_S_TCP.T @ F_S,
+            "sensor": F_S,
+        }[axes]
+        np.testing.assert_allclose(s.force, expected, atol=1e-9)
+        np.testing.assert_allclose(s.torque, np.zeros(3), atol=1e-9)
+        assert Flag.FILTER_SETTLING not in s.flags  # not filtered
+    # The filtered one is the compensated (sensor-frame, filtered) wrench moved the same way.
+    filtered = sink.wrenches(TOPIC_WRENCH_TCP)
+    compensated = sink.wrenches(TOPIC_WRENCH_COMPENSATED)
+    assert len(filtered) == len(compensated) == 400
+    for s, c, Rk in zip(filtered[::37], compensated[::37], R[::37], strict=True):
+        R_X_S = {
+            "tracker": Rk,
+            "base": A_LT_B[:3, :3].T @ Rk,
+            "tool": R_S_TCP.T,
+            "sensor": np.eye(3),
+        }[axes]
+        moved = wrench_at_tool(np.r_[c.force, c.torque], control.tool, R_X_S)
+        np.testing.assert_allclose(np.r_[s.force, s.torque], moved, atol=1e-9)
+
+
+def test_the_moment_about_a_tcp_away_from_the_push_is_the_lever_arm_cross_the_force() -> None:
+    push_at = np.array([0.0, 0.0, 0.3])
+    tcp = np.array([0.05, 0.0, 0.1])
+    sink = ListSink({TOPIC_WRENCH_TCP_UNFILTERED})
+    pipeline = make_pipeline(sink, ControlSettings(ToolPoint(tcp), "sensor"))
+    F_env_LT = np.array([0.0, 8.0, -2.0])
+    R = rotations(50)
+    feed(pipeline, R, [sensor_reading(Rk, F_env_LT, push_at) for Rk in R])
+    for s, Rk in zip(sink.wrenches(TOPIC_WRENCH_TCP_UNFILTERED), R, strict=True):
+        F_S = Rk.T @ F_env_LT
+        np.testing.assert_allclose(s.torque, np.cross(push_at - tcp, F_S), atol=1e-9)
+
+
+def test_the_unfiltered_wrench_is_each_raw_sample_compensated_without_lag() -> None:
+    sink = ListSink({TOPIC_WRENCH_COMPENSATED, TOPIC_WRENCH_COMPENSATED_UNFILTERED})
+    pipeline = make_pipeline(sink, ControlSettings())
+    R = rotations(300)
+    step = [np.zeros(3) if k < 150 else np.array([0.0, 0.0, -10.0]) for k in range(300)]
+    raw = [sensor_reading(Rk, F, np.zeros(3)) for Rk, F in zip(R, step, strict=True)]
+    feed(pipeline, R, raw)
+    unfiltered = sink.wrenches(TOPIC_WRENCH_COMPENSATED_UNFILTERED)
+    filtered = sink.wrenches(TOPIC_WRENCH_COMPENSATED)
+    assert len(unfiltered) == len(filtered) == 300
+    compensator = GravityCompensator(PAYLOAD)
+    for s, w, Rk in zip(unfiltered, raw, R, strict=True):
+        assert s.frame == "sensor"
+        np.testing.assert_allclose(s.force + s.torque, compensator.compensate(w, Rk), atol=1e-9)
+    # One sample after the step the unfiltered force has it whole; the filtered lags.
+    F_after = R[150].T @ step[150]
+    np.testing.assert_allclose(unfiltered[150].force, F_after, atol=1e-9)
+    assert np.linalg.norm(np.subtract(filtered[150].force, F_after)) > 5.0
+
+
+def test_the_sensor_pose_goes_out_at_every_sample_only_while_someone_asks() -> None:
+    sink = ListSink({TOPIC_POSE_SENSOR_FULL, TOPIC_POSE_SENSOR})
+    pipeline = make_pipeline(sink, ControlSettings())
+    R = rotations(100)
+    feed(pipeline, R, [sensor_reading(Rk, np.zeros(3), np.zeros(3)) for Rk in R])
+    full = [p for p in sink.by_topic[TOPIC_POSE_SENSOR_FULL] if isinstance(p, SensorPose)]
+    assert [p.seq for p in full] == list(range(100))
+    assert len(sink.by_topic[TOPIC_POSE_SENSOR]) == 10  # the decimated one is as before
+    for p, Rk in zip(full, R, strict=True):
+        w, x, y, z = p.quaternion_wxyz
+        # the rotation of the quaternion, against the pose fed in
+        Rq = np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+            ]
+        )
+        np.testing.assert_allclose(Rq, Rk, atol=1e-9)
+    quiet = ListSink(set())  # nobody subscribes: nothing is built (ListSink asserts it)
+    feed(make_pipeline(quiet, ControlSettings()), R, [np.zeros(6)] * 100)
+    assert quiet.by_topic == {}
+
+
+def test_axes_the_calibration_cannot_reach_are_not_served_and_are_counted() -> None:
+    sink = ListSink({TOPIC_WRENCH_TCP, TOPIC_WRENCH_TCP_UNFILTERED})
+    no_base = Calibration(PAYLOAD, A_T_S=A_T_S)  # no tracker_to_base
+    pipeline = make_pipeline(sink, ControlSettings(axes="base"), no_base)
+    R = rotations(20)
+    feed(pipeline, R, [sensor_reading(Rk, np.zeros(3), np.zeros(3)) for Rk in R])
+    assert sink.wrenches(TOPIC_WRENCH_TCP) == []
+    status = pipeline.status()
+    assert status.tcp_frame == ""
+    assert status.pipeline is not None and status.pipeline.tcp_unserved == 20
+
+
+def test_the_control_section_configures_the_tool_point() -> None:
+    config = parse_config(
+        "[control]\ntcp_position_m = [0.0, 0.0, 0.2]\n"
+        'tcp_quat_wxyz = [0.0, 1.0, 0.0, 0.0]\ntcp_axes = "base"\n'
+        "uncertainty_per_sample = true\n"
+    )
+    settings = ControlSettings.from_section(config.control)
+    np.testing.assert_allclose(settings.tool.position_m, [0, 0, 0.2])
+    np.testing.assert_allclose(settings.tool.R_S_TCP, np.diag([1.0, -1.0, -1.0]), atol=1e-12)
+    assert settings.axes == "base" and settings.uncertainty_per_sample
+    with pytest.raises(Exception, match="unit quaternion"):
+        parse_config("[control]\ntcp_quat_wxyz = [2.0, 0.0, 0.0, 0.0]\n")
+
+
+def test_the_new_fields_survive_both_encodings() -> None:
+    force, torque = (1.0, 2.0, 3.0), (0.1, 0.2, 0.3)
+    sample = WrenchSample(
+        1,
+        2,
+        3,
+        "tcp@base",
+        force,
+        torque,
+        PoseSource.TRACKER,
+        frozenset(),
+        4,
+        0,
+        (0.01, 0.02, 0.03),
+        (0.001, 0.002, 0.003),
+    )
+    assert decode_json(WrenchSample, encode_json(sample)) == sample
+    assert decode_protobuf(WrenchSample, encode_protobuf(sample)) == sample
+    with pytest.raises(ValueError, match="sigma_force"):
+        WrenchSample(1, 2, 3, "sensor", force, torque, PoseSource.TRACKER, sigma_force=(1.0,))
+
+
+def test_gravity_reading_helper_matches_the_payload_model() -> None:
+    # The first-principles reading without a push is the paper's model with offsets.
+    R = rotations(5)[3]
+    np.testing.assert_allclose(
+        sensor_reading(R, np.zeros(3), np.zeros(3)),
+        gravity_wrench(PAYLOAD, R) + np.r_[PAYLOAD.F0_N, PAYLOAD.M0_Nm],
+        atol=1e-12,
+    )
