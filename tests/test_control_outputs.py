@@ -67,8 +67,7 @@ class ListSink:
         self.by_topic.setdefault(topic, []).append(sample)
 
     def wrenches(self, topic: str) -> list[WrenchSample]:
-        out = [s for s in self.by_topic.get(topic, []) if isinstance(s, WrenchSample)]
-        return out
+        return [s for s in self.by_topic.get(topic, []) if isinstance(s, WrenchSample)]
 
 
 PAYLOAD = PayloadParams(
@@ -274,7 +273,8 @@ def test_axes_the_calibration_cannot_reach_are_not_served_and_are_counted() -> N
     assert sink.wrenches(TOPIC_WRENCH_TCP) == []
     status = pipeline.status()
     assert status.tcp_frame == ""
-    assert status.pipeline is not None and status.pipeline.tcp_unserved == 20
+    assert status.pipeline is not None
+    assert status.pipeline.tcp_unserved == 20
 
 
 def test_the_control_section_configures_the_tool_point() -> None:
@@ -286,7 +286,8 @@ def test_the_control_section_configures_the_tool_point() -> None:
     settings = ControlSettings.from_section(config.control)
     np.testing.assert_allclose(settings.tool.position_m, [0, 0, 0.2])
     np.testing.assert_allclose(settings.tool.R_S_TCP, np.diag([1.0, -1.0, -1.0]), atol=1e-12)
-    assert settings.axes == "base" and settings.uncertainty_per_sample
+    assert settings.axes == "base"
+    assert settings.uncertainty_per_sample
     with pytest.raises(Exception, match="unit quaternion"):
         parse_config("[control]\ntcp_quat_wxyz = [2.0, 0.0, 0.0, 0.0]\n")
 
