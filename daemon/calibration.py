@@ -110,6 +110,11 @@ class Calibration:
     #: Covariance (12, 12) of the payload's ``(g, F0, x, M0)``, when the identification gave one.
     payload_covariance: FloatArray | None = None
 
+    def __post_init__(self) -> None:
+        if self.payload_covariance is not None:  # symmetric as stored, so a round trip is exact
+            cov = check_covariance(self.payload_covariance, "payload_covariance")
+            object.__setattr__(self, "payload_covariance", cov)
+
     def content(self) -> dict[str, Any]:
         """The document without ``version`` and ``id`` (what the id is computed from)."""
         return {

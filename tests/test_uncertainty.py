@@ -1,0 +1,183 @@
+"""The calibration's uncertainty carried to the compensated wrench, checked against
+independent truths.
+
+- Monte Carlo: parameters drawn from the identification's covariance, the compensation
+  recomputed with each draw by the production compensator; the spread of the result
+  against the linearised bound ``sqrt(diag(J_w Sigma J_w^T))``.
+- The virtual paper cell: the payload identified from a sampled session of the simulator,
+  whose own physics gives the true gravity load; the compensation's error against it,
+  in units of the bound, over the session's poses and several seeds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from ftbridge.daemon.calibration import Calibration, CalibrationError
+from ftbridge.estimator.compensator import GravityCompensator
+from ftbridge.estimator.frames import exp_so3, random_rotation
+from ftbridge.estimator.gravity import identify_joint
+from ftbridge.estimator.identification import identify_dataset
+from ftbridge.estimator.payload import PayloadParams, gravity_wrench
+from ftbridge.estimator.uncertainty import (
+    CompensationUncertainty,
+    compensation_jacobian,
+    covariance_from_std_errors,
+    tared_covariance,
+)
+from ftbridge.sim_devices.scenario import load_scenario
+from ftbridge.sim_devices.world import World
+
+FloatArray = NDArray[np.float64]
+
+TRUE = PayloadParams(
+    weight_N=176.032,
+    cog_m=np.array([0.032, 0.013, 0.043]),
+    F0_N=np.array([3.1, -2.4, 5.6]),
+    M0_Nm=np.array([0.21, -0.35, 0.12]),
+)
+
+
+def identified(seed: int, n_poses: int = 12) -> tuple[PayloadParams, FloatArray]:
+    """A joint fit on ``n_poses`` static poses with the mean noise of 1 s at 1000 Hz of a
+    0.3 N / 0.03 N*m sensor."""
+    rng = np.random.default_rng(seed)
+    R = random_rotation(rng, n_poses)
+    W = gravity_wrench(TRUE, R) + np.r_[TRUE.F0_N, TRUE.M0_Nm]
+    W = W + rng.normal(0.0, 1.0, W.shape) * np.array([0.3] * 3 + [0.03] * 3) / np.sqrt(1000)
+    fit = identify_joint(W, R)
+    assert fit.covariance is not None
+    return fit.payload, fit.covariance
+
+
+def draw_payloads(
+    payload: PayloadParams, cov: FloatArray, rng: np.random.Generator, n: int
+) -> list[PayloadParams]:
+    p0 = np.concatenate([payload.gravity_vector, payload.F0_N, payload.cog_m, payload.M0_Nm])
+    out = []
+    for p in rng.multivariate_normal(p0, cov, size=n):
+        g = p[0:3]
+        out.append(PayloadParams(float(np.linalg.norm(g)), p[6:9], p[3:6], p[9:12], g))
+    return out
+
+
+def test_the_jacobian_is_the_compensations_derivative() -> None:
+    payload, _ = identified(0)
+    R = exp_so3(np.array([0.4, -1.1, 0.3]))
+    w = np.arange(6.0)
+    p0 = np.concatenate([payload.gravity_vector, payload.F0_N, payload.cog_m, payload.M0_Nm])
+
+    def comp(p: FloatArray) -> FloatArray:
+        g = p[0:3]
+        q = PayloadParams(float(np.linalg.norm(g)), p[6:9], p[3:6], p[9:12], g)
+        return GravityCompensator(q).compensate(w, R)
+
+    numeric = np.zeros((6, 12))
+    for i in range(12):
+        h = np.zeros(12)
+        h[i] = 1e-6
+        numeric[:, i] = (comp(p0 + h) - comp(p0 - h)) / 2e-6
+    np.testing.assert_allclose(compensation_jacobian(payload, R), numeric, atol=1e-6)
+
+
+def test_monte_carlo_spread_agrees_with_the_linearised_bound() -> None:
+    payload, cov = identified(3)
+    bound = CompensationUncertainty(payload, cov)
+    rng = np.random.default_rng(7)
+    draws = draw_payloads(payload, cov, rng, 20000)
+    w = np.array([10.0, -20.0, 150.0, 1.0, -2.0, 0.5])
+    for R in random_rotation(np.random.default_rng(11), 3):
+        out = np.array([GravityCompensator(p).compensate(w, R) for p in draws])
+        spread = out.std(axis=0)
+        sigma = bound.sigma(R)
+        # 20000 draws: the spread's own sampling error is 1/sqrt(2 n) = 0.5 %
+        np.testing.assert_allclose(spread, sigma, rtol=0.03)
+
+
+def test_after_a_tare_the_bound_vanishes_at_the_tare_pose_and_matches_monte_carlo() -> None:
+    payload, cov = identified(5)
+    R0, R1 = random_rotation(np.random.default_rng(2), 2)
+    tared = tared_covariance(payload, cov, R0)
+    bound = CompensationUncertainty(payload, tared)
+    assert np.max(bound.sigma(R0)) < 1e-9 * np.max(CompensationUncertainty(payload, cov).sigma(R0))
+    # Monte Carlo: each drawn payload tared at R0 on the exact wrench there, then used at R1.
+    w0 = gravity_wrench(TRUE, R0) + np.r_[TRUE.F0_N, TRUE.M0_Nm]
+    w1 = gravity_wrench(TRUE, R1) + np.r_[TRUE.F0_N, TRUE.M0_Nm]
+    out = []
+    for p in draw_payloads(payload, cov, np.random.default_rng(8), 20000):
+        offsets = w0 - gravity_wrench(p, R0)  # what srv/tare computes
+        q = PayloadParams(p.weight_N, p.cog_m, offsets[:3], offsets[3:], p.gravity_dir)
+        out.append(GravityCompensator(q).compensate(w1, R1))
+    np.testing.assert_allclose(np.std(out, axis=0), bound.sigma(R1), rtol=0.03)
+
+
+def test_std_errors_alone_give_a_diagonal_covariance() -> None:
+    payload, cov = identified(4)
+    std = {
+        "weight_N": np.array(2.0),
+        "F0_N": np.full(3, 0.1),
+        "cog_m": np.full(3, 1e-3),
+        "M0_Nm": np.full(3, 0.01),
+    }
+    C = covariance_from_std_errors(std, payload)
+    u = payload.gravity_dir
+    assert float(u @ C[0:3, 0:3] @ u) == pytest.approx(4.0)
+    np.testing.assert_allclose(np.diag(C)[3:], np.repeat([0.01, 1e-6, 1e-4], 3))
+
+
+def test_the_covariance_round_trips_through_the_calibration_file_and_is_validated() -> None:
+    payload, cov = identified(1)
+    plain = Calibration(payload, source="test")
+    with_cov = Calibration(payload, source="test", payload_covariance=cov)
+    assert "payload_covariance" not in plain.to_json()
+    back = Calibration.from_json(with_cov.to_json())
+    assert back.payload_covariance is not None
+    assert with_cov.payload_covariance is not None
+    np.testing.assert_array_equal(back.payload_covariance, with_cov.payload_covariance)
+    np.testing.assert_allclose(back.payload_covariance, cov, rtol=1e-8)  # symmetrised
+    assert back.id == with_cov.id != plain.id
+    doc = with_cov.to_json()
+    doc.pop("id")
+    doc["payload_covariance"]["matrix"][0][0] = -1.0
+    with pytest.raises(CalibrationError, match="payload_covariance"):
+        Calibration.from_json(doc)
+
+
+@pytest.fixture(scope="module")
+def paper_sessions() -> list[tuple[World, PayloadParams, FloatArray]]:
+    """Three seeds of the paper scenario, each sampled as the devices would (tracker at
+    250 Hz) and identified on its dwell windows."""
+    out = []
+    for seed in (1, 2, 3):
+        world = World(load_scenario("paper"), seed=seed, start_s=0.0)
+        dataset = world.sample_dataset(tracker_rate_hz=250.0, robot_rate_hz=None)
+        fit = identify_dataset(dataset, windows=np.array(world.dwell_windows)).joint
+        assert fit.covariance is not None
+        out.append((world, fit.payload, fit.covariance))
+    return out
+
+
+def test_on_the_virtual_cell_the_compensation_error_stays_within_three_sigma(
+    paper_sessions: list[tuple[World, PayloadParams, FloatArray]],
+) -> None:
+    z_all = []
+    for world, payload, cov in paper_sessions:
+        t = np.linspace(0.0, float(world.duration_s or 0.0), 600, endpoint=False)
+        R = np.array([world.true_sensor_pose(ti)[:3, :3] for ti in t])
+        truth = world.load_truth(t)
+        offsets = np.r_[world.truth.payload.F0_N, world.truth.payload.M0_Nm]
+        # the sensor's noise-free reading; what a perfect compensation leaves of it
+        clean = truth.gravity + truth.inertial + truth.external + offsets
+        error = GravityCompensator(payload).compensate_batch(clean, R) - (
+            truth.inertial + truth.external
+        )
+        bound = CompensationUncertainty(payload, cov)
+        sigma = np.array([bound.sigma(Ri) for Ri in R])
+        z_all.append(error / sigma)
+    z = np.concatenate(z_all)
+    within = np.mean(np.abs(z) <= 3.0, axis=0)
+    assert np.all(within >= 0.9), within
+    # and the bound is not vacuous: the errors use a good part of it
+    assert np.median(np.abs(z)) > 0.1
