@@ -92,9 +92,8 @@ def main() -> int:
     within = np.mean(np.abs(z) <= 3.0, axis=0)
     print(f"virtual cell, {args.seeds} seeds x 600 instants:")
     print(f"  share within 3 sigma per channel: {np.round(within, 4).tolist()}")
-    print(
-        f"  share within 1 sigma per channel: {np.round(np.mean(np.abs(z) <= 1.0, axis=0), 4).tolist()}"
-    )
+    within_1 = np.mean(np.abs(z) <= 1.0, axis=0)
+    print(f"  share within 1 sigma per channel: {np.round(within_1, 4).tolist()}")
     print(f"  rms z per channel: {np.round(np.sqrt(np.mean(z**2, axis=0)), 3).tolist()}")
     return 0
 

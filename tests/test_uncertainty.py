@@ -114,7 +114,7 @@ def test_after_a_tare_the_bound_vanishes_at_the_tare_pose_and_matches_monte_carl
 
 
 def test_std_errors_alone_give_a_diagonal_covariance() -> None:
-    payload, cov = identified(4)
+    payload, _ = identified(4)
     std = {
         "weight_N": np.array(2.0),
         "F0_N": np.full(3, 0.1),
