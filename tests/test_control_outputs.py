@@ -10,12 +10,14 @@ direction at a known point, the sensor taking the sum.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from ftbridge.daemon.calibration import Calibration
-from ftbridge.daemon.config import parse_config
+from ftbridge.daemon.calibration import Calibration, CalibrationStore
+from ftbridge.daemon.config import ServicesSection, parse_config
 from ftbridge.daemon.control_outputs import ControlSettings
 from ftbridge.daemon.messages import (
     Flag,
@@ -32,6 +34,7 @@ from ftbridge.daemon.messages import (
 from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
 from ftbridge.daemon.replay import RecordedReading
 from ftbridge.daemon.run_command import build_ft_driver, build_pose_drivers
+from ftbridge.daemon.services import Services
 from ftbridge.daemon.topics import (
     TOPIC_POSE_SENSOR,
     TOPIC_POSE_SENSOR_FULL,
@@ -47,6 +50,7 @@ from ftbridge.estimator.frames import exp_so3, invert, make_transform
 from ftbridge.estimator.kalman import KalmanParams
 from ftbridge.estimator.payload import PayloadParams, gravity_wrench
 from ftbridge.estimator.tool_point import ToolPoint, moment_about, transport_matrix, wrench_at_tool
+from ftbridge.estimator.uncertainty import CompensationUncertainty, tared_covariance
 
 FloatArray = NDArray[np.float64]
 PERIOD_NS = 1_000_000  # 1000 Hz
@@ -322,3 +326,66 @@ def test_gravity_reading_helper_matches_the_payload_model() -> None:
         gravity_wrench(PAYLOAD, R) + np.r_[PAYLOAD.F0_N, PAYLOAD.M0_Nm],
         atol=1e-12,
     )
+
+
+# --- the calibration's bound on the outputs ------------------------------------------------
+
+#: A parameter covariance of the size a joint fit gives (g, F0, cog, M0), with correlations.
+_L = np.random.default_rng(4).normal(size=(12, 12)) * np.repeat([0.02, 0.01, 1e-4, 0.002], 3)
+COVARIANCE = _L @ _L.T
+
+
+def test_per_sample_bounds_are_the_linearised_covariance_in_each_outputs_frame() -> None:
+    tool = ToolPoint(np.array([0.0, 0.05, 0.2]), exp_so3(np.array([0.3, 0.0, 0.0])))
+    topics = {TOPIC_WRENCH_COMPENSATED, TOPIC_WRENCH_COMPENSATED_UNFILTERED, TOPIC_WRENCH_TCP}
+    sink = ListSink(topics)
+    calibration = Calibration(PAYLOAD, A_T_S=A_T_S, A_LT_B=A_LT_B, payload_covariance=COVARIANCE)
+    control = ControlSettings(tool, "base", uncertainty_per_sample=True)
+    pipeline = make_pipeline(sink, control, calibration)
+    R = rotations(60)
+    feed(pipeline, R, [sensor_reading(Rk, np.zeros(3), np.zeros(3)) for Rk in R])
+    bound = CompensationUncertainty(PAYLOAD, COVARIANCE)
+    compensated = sink.wrenches(TOPIC_WRENCH_COMPENSATED)
+    unfiltered = sink.wrenches(TOPIC_WRENCH_COMPENSATED_UNFILTERED)
+    tcp = sink.wrenches(TOPIC_WRENCH_TCP)
+    assert len(compensated) == len(unfiltered) == len(tcp) == 60
+    for c, u, s, Rk in zip(compensated, unfiltered, tcp, R, strict=True):
+        np.testing.assert_allclose(c.sigma_force + c.sigma_torque, bound.sigma(Rk), rtol=1e-9)
+        assert (u.sigma_force, u.sigma_torque) == (c.sigma_force, c.sigma_torque)
+        T = transport_matrix(A_LT_B[:3, :3].T @ Rk, tool.position_m)
+        C = T @ bound.wrench_covariance(Rk) @ T.T
+        np.testing.assert_allclose(s.sigma_force + s.sigma_torque, np.sqrt(np.diag(C)), rtol=1e-9)
+    status = pipeline.status()
+    np.testing.assert_allclose(status.sigma_force + status.sigma_torque, bound.sigma(R[-1]))
+
+
+def test_without_per_sample_bounds_only_the_status_has_one_and_without_covariance_none() -> None:
+    sink = ListSink({TOPIC_WRENCH_COMPENSATED})
+    calibration = Calibration(PAYLOAD, A_T_S=A_T_S, payload_covariance=COVARIANCE)
+    pipeline = make_pipeline(sink, ControlSettings(), calibration)
+    R = rotations(10)
+    feed(pipeline, R, [np.zeros(6)] * 10)
+    assert all(s.sigma_force == () for s in sink.wrenches(TOPIC_WRENCH_COMPENSATED))
+    assert len(pipeline.status().sigma_force) == 3
+    bare = make_pipeline(ListSink(set()), ControlSettings(uncertainty_per_sample=True))
+    feed(bare, R, [np.zeros(6)] * 10)
+    assert bare.status().sigma_force == ()
+
+
+def test_a_tare_hands_the_offsets_the_errors_of_weight_and_cog(tmp_path: Path) -> None:
+    calibration = Calibration(PAYLOAD, A_T_S=A_T_S, payload_covariance=COVARIANCE)
+    pipeline = make_pipeline(ListSink(set()), ControlSettings(), calibration)
+    R0 = rotations(1)[0]
+    feed(pipeline, [R0] * 50, [sensor_reading(R0, np.zeros(3), np.zeros(3))] * 50)
+    services = Services(pipeline, CalibrationStore(tmp_path), ServicesSection(allow_tare=True))
+    services.tare(b"", "")
+    stored = pipeline.calibration
+    assert stored is not None
+    assert stored.source == "srv/tare"
+    assert stored.payload_covariance is not None
+    np.testing.assert_allclose(
+        stored.payload_covariance, tared_covariance(PAYLOAD, COVARIANCE, R0), atol=1e-18
+    )
+    # At the tare pose the calibration leaves no error (the offsets absorb it).
+    sigma = CompensationUncertainty(stored.payload, stored.payload_covariance).sigma(R0)
+    assert np.max(sigma) < 1e-9
