@@ -268,7 +268,8 @@ def test_wrench_sample_json_golden_text() -> None:
     expected = (
         b'{"seq":1,"t_ns":2,"utc_ns":3,"frame":"sensor","force":[1.0,2.0,3.0],'
         b'"torque":[0.5,-0.25,0.125],"pose_source":"tracker",'
-        b'"flags":["pose_stale","sensor_saturated"],"sensor_seq":0,"pose_age_ns":null}'
+        b'"flags":["pose_stale","sensor_saturated"],"sensor_seq":0,"pose_age_ns":null,'
+        b'"sigma_force":[],"sigma_torque":[]}'
     )
     assert encode_json(example_wrench()) == expected
     assert decode_json(WrenchSample, expected) == example_wrench()
@@ -286,6 +287,23 @@ def test_sensor_seq_is_field_9_and_absent_in_older_messages_means_0() -> None:
     old_json = json.loads(encode_json(example_wrench()))
     del old_json["sensor_seq"]
     assert decode_json(WrenchSample, json.dumps(old_json).encode()).sensor_seq == 0
+
+
+def test_the_bound_is_fields_11_and_12_and_absent_when_empty() -> None:
+    sample = replace(example_wrench(), sigma_force=(0.1, 0.2, 0.3), sigma_torque=(1e-3,) * 3)
+    encoded = encode_protobuf(sample)
+    expected_tail = (
+        b"\x5a\x18"  # 11 sigma_force, packed, 24 bytes
+        + struct.pack("<3d", 0.1, 0.2, 0.3)
+        + b"\x62\x18"  # 12 sigma_torque
+        + struct.pack("<3d", 1e-3, 1e-3, 1e-3)
+    )
+    assert encoded.endswith(expected_tail)
+    assert decode_protobuf(WrenchSample, encoded) == sample
+    assert encode_protobuf(example_wrench()) == encoded[: -len(expected_tail)]
+    old_json = json.loads(encode_json(example_wrench()))
+    del old_json["sigma_force"], old_json["sigma_torque"]
+    assert decode_json(WrenchSample, json.dumps(old_json).encode()) == example_wrench()
 
 
 @pytest.mark.parametrize(
