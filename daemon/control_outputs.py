@@ -58,7 +58,7 @@ from ftbridge.daemon.topics import (
 )
 from ftbridge.estimator.frames import quat_wxyz_to_matrix
 from ftbridge.estimator.tool_point import ToolPoint, transport_matrix, wrench_at_tool
-from ftbridge.estimator.uncertainty import CompensationUncertainty
+from ftbridge.estimator.uncertainty import CompensationUncertainty, sigma_of
 
 FloatArray = NDArray[np.float64]
 
@@ -139,8 +139,10 @@ class ControlOutputs:
         self._frame = ""
         self._uncertainty: CompensationUncertainty | None = None
         self._last_external: FloatArray | None = None
-        #: The wrench covariance of the sample in hand (per-sample bound only).
-        self._cov_w: FloatArray | None = None
+        #: The orientation of the sample in hand, when it gets a per-sample bound.
+        self._R_bound: FloatArray | None = None
+        # [[I, 0], [-S(r), I]]: the moment about the TCP, M - r x F, of a sensor-frame wrench
+        self._to_tcp = transport_matrix(np.eye(3), settings.tool.position_m)
         #: Samples whose TCP wrench could not be given in the configured axes.
         self.tcp_unserved = 0
 
@@ -175,13 +177,13 @@ class ControlOutputs:
 
     def sample_sigma(self, pose: SyncedPose) -> Sigma | None:
         """The per-sample bound of the compensated wrench (sensor origin, sensor axes), or
-        None when not configured or without a covariance; keeps the wrench covariance for
-        the TCP topics of the same sample."""
+        None when not configured or without a covariance; keeps the orientation for the TCP
+        topics' bound of the same sample."""
         if not self._settings.uncertainty_per_sample or self._uncertainty is None:
-            self._cov_w = None
+            self._R_bound = None
             return None
-        self._cov_w = self._uncertainty.wrench_covariance(pose.R_P_S)
-        s = np.sqrt(np.maximum(np.diag(self._cov_w), 0.0)).tolist()
+        self._R_bound = pose.R_P_S
+        s = self._uncertainty.sigma(pose.R_P_S).tolist()
         return tuple(s[:3]), tuple(s[3:])
 
     def publish(
@@ -235,9 +237,11 @@ class ControlOutputs:
             return
         R_X_S = self._R @ pose.R_P_S if self._per_pose else self._R
         tcp_sigma = None
-        if self._cov_w is not None:
-            T = transport_matrix(R_X_S, self._settings.tool.position_m)
-            s = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", T, self._cov_w, T), 0.0)).tolist()
+        if self._R_bound is not None and self._uncertainty is not None:
+            # J_tcp = blockdiag(R_X_S, R_X_S) [[I, 0], [-S(r), I]] J_w
+            J = self._to_tcp @ self._uncertainty.jacobian(self._R_bound)
+            J = np.concatenate((R_X_S @ J[:3], R_X_S @ J[3:]))
+            s = sigma_of(J, self._uncertainty.covariance).tolist()
             tcp_sigma = (tuple(s[:3]), tuple(s[3:]))
         tool = self._settings.tool
         if want_tcp:

@@ -159,7 +159,7 @@ class WrenchSample:
         # (exact types, in range; NaN and infinity survive a sum), and anything it does not
         # accept goes through the field-by-field checks, which name what is wrong.
         seq, sensor_seq, t_ns, utc_ns = self.seq, self.sensor_seq, self.t_ns, self.utc_ns
-        force, torque = self.force, self.torque
+        force, torque, sf, st = self.force, self.torque, self.sigma_force, self.sigma_torque
         try:
             usual = (
                 type(seq) is int
@@ -174,10 +174,12 @@ class WrenchSample:
                 and type(torque) is tuple
                 and len(force) == 3
                 and len(torque) == 3
-                and math.isfinite(sum(force) + sum(torque))
+                and type(sf) is tuple
+                and type(st) is tuple
+                and len(sf) in (0, 3)
+                and len(st) in (0, 3)
+                and math.isfinite(sum(force) + sum(torque) + sum(sf) + sum(st))
                 and (self.pose_age_ns is None or type(self.pose_age_ns) is int)
-                and not self.sigma_force
-                and not self.sigma_torque
             )
         except TypeError:  # a vector of something else than numbers
             usual = False

@@ -75,17 +75,40 @@ def covariance_from_std_errors(
 
 
 def compensation_jacobian(payload: PayloadParams, R_P_S: ArrayLike) -> FloatArray:
-    """``J_w`` (6, 12): the compensated wrench's derivative w.r.t. ``(g, F0, x, M0)``."""
-    R = np.asarray(R_P_S, dtype=np.float64)
-    Rt = R.T
-    F_G = Rt @ payload.gravity_vector
-    J = np.zeros((6, 12))
-    J[:3, 0:3] = -Rt
-    J[:3, 3:6] = -np.eye(3)
-    J[3:, 0:3] = -skew(payload.cog_m) @ Rt
-    J[3:, 6:9] = skew(F_G)
-    J[3:, 9:12] = -np.eye(3)
-    return J
+    """``J_w`` (6, 12): the compensated wrench's derivative w.r.t. ``(g, F0, x, M0)``.
+
+    Built from Python floats (it runs per sample with the per-sample bound): column k of
+    ``R^T`` is row k of R, and column k of ``S(x) R^T`` is ``x x r_k``.
+    """
+    r0, r1, r2 = np.asarray(R_P_S, dtype=np.float64).tolist()
+    x0, x1, x2 = payload.cog_m.tolist()
+    g0, g1, g2 = payload.gravity_vector.tolist()
+    # F_G = R^T g
+    f0 = r0[0] * g0 + r1[0] * g1 + r2[0] * g2
+    f1 = r0[1] * g0 + r1[1] * g1 + r2[1] * g2
+    f2 = r0[2] * g0 + r1[2] * g1 + r2[2] * g2
+    # -(x x r_k) for k = 0, 1, 2: the columns of -S(x) R^T
+    c = [
+        (x2 * r[1] - x1 * r[2], x0 * r[2] - x2 * r[0], x1 * r[0] - x0 * r[1]) for r in (r0, r1, r2)
+    ]
+    return np.array(
+        (
+            # d F / d g = -R^T, d F / d F0 = -I
+            (-r0[0], -r1[0], -r2[0], -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+            (-r0[1], -r1[1], -r2[1], 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+            (-r0[2], -r1[2], -r2[2], 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+            # d M / d g = -S(x) R^T, d M / d x = S(F_G), d M / d M0 = -I
+            (c[0][0], c[1][0], c[2][0], 0.0, 0.0, 0.0, 0.0, -f2, f1, -1.0, 0.0, 0.0),
+            (c[0][1], c[1][1], c[2][1], 0.0, 0.0, 0.0, f2, 0.0, -f0, 0.0, -1.0, 0.0),
+            (c[0][2], c[1][2], c[2][2], 0.0, 0.0, 0.0, -f1, f0, 0.0, 0.0, 0.0, -1.0),
+        )
+    )
+
+
+def sigma_of(J: FloatArray, covariance: FloatArray) -> FloatArray:
+    """``sqrt(diag(J Sigma J^T))`` without the full product."""
+    variance = np.einsum("ij,ij->i", J @ covariance, J)
+    return np.asarray(np.sqrt(np.maximum(variance, 0.0)), dtype=np.float64)
 
 
 class CompensationUncertainty:
@@ -102,11 +125,25 @@ class CompensationUncertainty:
     def __init__(self, payload: PayloadParams, covariance: ArrayLike) -> None:
         self._payload = payload
         self._cov = check_covariance(covariance)
+        # J_w is affine in the nine entries of R: J(R) = sum_k h_k A_k with h = (1, vec R),
+        # A_0 = J(0), A_k = J(E_k) - J(0). So each variance is a quadratic form in h,
+        # var_i = h^T Q_i h with Q_i = A[:, i] Sigma A[:, i]^T (10 x 10), and the bound at a
+        # pose costs one product with h (x) h instead of building J.
+        basis = np.zeros((10, 3, 3))
+        basis[1:].reshape(9, 9)[:] = np.eye(9)
+        J = np.array([compensation_jacobian(payload, E) for E in basis])
+        A = np.concatenate([J[:1], J[1:] - J[0]])  # (10, 6, 12)
+        Q = np.einsum("kij,jl,mil->ikm", A, self._cov, A)  # (6, 10, 10)
+        self._Q = np.ascontiguousarray(Q.reshape(6, 100))
 
     @property
     def covariance(self) -> FloatArray:
         """The parameter covariance (12, 12)."""
         return self._cov
+
+    def jacobian(self, R_P_S: ArrayLike) -> FloatArray:
+        """``J_w`` (6, 12) at the orientation ``R_P_S`` (:func:`compensation_jacobian`)."""
+        return compensation_jacobian(self._payload, R_P_S)
 
     def wrench_covariance(self, R_P_S: ArrayLike) -> FloatArray:
         """``C_w = J_w Sigma J_w^T`` (6, 6) at the orientation ``R_P_S``."""
@@ -115,10 +152,12 @@ class CompensationUncertainty:
 
     def sigma(self, R_P_S: ArrayLike) -> FloatArray:
         """``sigma_w`` (6,): force (N) then torque (N*m), sensor frame, sensor origin."""
-        J = compensation_jacobian(self._payload, R_P_S)
-        # diag(J S J^T) without the full product
-        variance = np.einsum("ij,ij->i", J @ self._cov, J)
+        h = np.concatenate((_ONE, np.asarray(R_P_S, dtype=np.float64).ravel()))
+        variance = self._Q @ np.outer(h, h).ravel()
         return np.asarray(np.sqrt(np.maximum(variance, 0.0)), dtype=np.float64)
+
+
+_ONE = np.ones(1)
 
 
 def tared_covariance(payload: PayloadParams, covariance: ArrayLike, R_P_S: ArrayLike) -> FloatArray:

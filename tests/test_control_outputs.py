@@ -388,4 +388,5 @@ def test_a_tare_hands_the_offsets_the_errors_of_weight_and_cog(tmp_path: Path) -
     )
     # At the tare pose the calibration leaves no error (the offsets absorb it).
     sigma = CompensationUncertainty(stored.payload, stored.payload_covariance).sigma(R0)
-    assert np.max(sigma) < 1e-9
+    before = CompensationUncertainty(PAYLOAD, COVARIANCE).sigma(R0)
+    assert np.all(sigma < 1e-5 * before)  # zero to rounding

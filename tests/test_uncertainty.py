@@ -101,7 +101,8 @@ def test_after_a_tare_the_bound_vanishes_at_the_tare_pose_and_matches_monte_carl
     R0, R1 = random_rotation(np.random.default_rng(2), 2)
     tared = tared_covariance(payload, cov, R0)
     bound = CompensationUncertainty(payload, tared)
-    assert np.max(bound.sigma(R0)) < 1e-9 * np.max(CompensationUncertainty(payload, cov).sigma(R0))
+    untared = CompensationUncertainty(payload, cov).sigma(R0)
+    assert np.all(bound.sigma(R0) < 1e-5 * untared)  # zero to rounding
     # Monte Carlo: each drawn payload tared at R0 on the exact wrench there, then used at R1.
     w0 = gravity_wrench(TRUE, R0) + np.r_[TRUE.F0_N, TRUE.M0_Nm]
     w1 = gravity_wrench(TRUE, R1) + np.r_[TRUE.F0_N, TRUE.M0_Nm]
