@@ -76,6 +76,7 @@ from ftbridge.estimator.global_model import PoseNoise
 from ftbridge.estimator.gravity import identify_joint
 from ftbridge.estimator.identification import transform_to_dict
 from ftbridge.estimator.payload import PayloadParams
+from ftbridge.estimator.uncertainty import fit_covariance
 from ftbridge.sim_devices.cell import CellAddresses, VirtualCell
 from ftbridge.sim_devices.scenario import CommandedTrajectory, Scenario, load_scenario
 from ftbridge.sim_devices.world import World
@@ -425,13 +426,14 @@ def new_calibration(
 
     A hand-eye run without a previous payload identifies the payload from its own poses.
     """
+    covariance: FloatArray | None
     if solution.payload is not None:
-        payload, covariance = solution.payload.payload, solution.payload.covariance
+        payload, covariance = solution.payload.payload, fit_covariance(solution.payload)
     elif previous is not None:
         payload, covariance = previous.payload, previous.payload_covariance
     else:
         fit = identify_joint(wrench, R_LT_S)
-        payload, covariance = fit.payload, fit.covariance
+        payload, covariance = fit.payload, fit_covariance(fit)
     gm = solution.global_model
     return Calibration(
         payload=payload,

@@ -92,6 +92,7 @@ from ftbridge.daemon.topics import SERVICE_STATUS, service_key
 from ftbridge.daemon.zenoh_session import open_session
 from ftbridge.estimator.identification import Identification
 from ftbridge.estimator.kalman import filter_characteristics
+from ftbridge.estimator.uncertainty import fit_covariance
 from ftbridge.sim_devices.judge import Verdict, judge
 from ftbridge.sim_devices.world import World
 
@@ -213,7 +214,7 @@ class _Story:
         )
         calibration = Calibration(
             result.joint.payload,
-            payload_covariance=result.joint.covariance,
+            payload_covariance=fit_covariance(result.joint),
             A_F_S=self.plan.truth.A_F_S,
             A_T_S=self.plan.truth.A_T_S,
             source=f"ftbridge demo: joint identification from {result.joint.n_poses} poses",

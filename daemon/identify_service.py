@@ -28,6 +28,7 @@ from ftbridge.daemon.history import HistorySnapshot, history_dataset
 from ftbridge.errors import FtBridgeError
 from ftbridge.estimator.dataset import Meta
 from ftbridge.estimator.identification import Identification, identify_dataset
+from ftbridge.estimator.uncertainty import fit_covariance
 
 FloatArray = NDArray[np.float64]
 
@@ -107,7 +108,7 @@ def identified_calibration(
     return replace(
         base,
         payload=result.joint.payload,
-        payload_covariance=result.joint.covariance,
+        payload_covariance=fit_covariance(result.joint),
         A_F_S=A_F_S,
         A_LT_B=A_LT_B,
         A_T_S=A_T_S,

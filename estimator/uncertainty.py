@@ -25,10 +25,13 @@ own noise (and what a filter does to it) comes on top. Effects beyond the paper'
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ftbridge.estimator.frames import skew
+from ftbridge.estimator.gravity import PayloadFit
 from ftbridge.estimator.payload import PayloadParams
 
 FloatArray = NDArray[np.float64]
@@ -57,7 +60,7 @@ def check_covariance(cov: ArrayLike, name: str = "covariance") -> FloatArray:
 
 
 def covariance_from_std_errors(
-    std_errors: dict[str, ArrayLike], payload: PayloadParams
+    std_errors: Mapping[str, ArrayLike], payload: PayloadParams
 ) -> FloatArray:
     """A diagonal parameter covariance from standard errors alone (no correlations known).
 
@@ -72,6 +75,14 @@ def covariance_from_std_errors(
         s = np.asarray(std_errors[key], dtype=np.float64)
         C[3 * block : 3 * block + 3, 3 * block : 3 * block + 3] = np.diag(s**2)
     return C
+
+
+def fit_covariance(fit: PayloadFit) -> FloatArray:
+    """The covariance of a payload fit: its own (the joint fit's, from ``J^T J``), or a
+    diagonal one from its standard errors (the paper's procedure gives only those)."""
+    if fit.covariance is not None:
+        return fit.covariance
+    return covariance_from_std_errors(fit.std_errors, fit.payload)
 
 
 def compensation_jacobian(payload: PayloadParams, R_P_S: ArrayLike) -> FloatArray:

@@ -18,13 +18,14 @@ from numpy.typing import NDArray
 from ftbridge.daemon.calibration import Calibration, CalibrationError
 from ftbridge.estimator.compensator import GravityCompensator
 from ftbridge.estimator.frames import exp_so3, random_rotation
-from ftbridge.estimator.gravity import identify_joint
+from ftbridge.estimator.gravity import identify_joint, identify_paper
 from ftbridge.estimator.identification import identify_dataset
 from ftbridge.estimator.payload import PayloadParams, gravity_wrench
 from ftbridge.estimator.uncertainty import (
     CompensationUncertainty,
     compensation_jacobian,
     covariance_from_std_errors,
+    fit_covariance,
     tared_covariance,
 )
 from ftbridge.sim_devices.scenario import load_scenario
@@ -126,6 +127,18 @@ def test_std_errors_alone_give_a_diagonal_covariance() -> None:
     u = payload.gravity_dir
     assert float(u @ C[0:3, 0:3] @ u) == pytest.approx(4.0)
     np.testing.assert_allclose(np.diag(C)[3:], np.repeat([0.01, 1e-6, 1e-4], 3))
+
+
+def test_a_fit_gives_its_own_covariance_or_one_from_its_standard_errors() -> None:
+    rng = np.random.default_rng(9)
+    R = np.concatenate([[np.diag([1.0, -1.0, -1.0]), np.eye(3)], random_rotation(rng, 8)])
+    W = gravity_wrench(TRUE, R) + np.r_[TRUE.F0_N, TRUE.M0_Nm] + rng.normal(0, 0.01, (10, 6))
+    joint, paper = identify_joint(W, R), identify_paper(W, R)
+    assert joint.covariance is not None
+    np.testing.assert_array_equal(fit_covariance(joint), joint.covariance)
+    assert paper.covariance is None  # the paper's procedure gives standard errors only
+    C = fit_covariance(paper)
+    np.testing.assert_allclose(np.sqrt(np.diag(C)[6:9]), paper.std_errors["cog_m"])
 
 
 def test_the_covariance_round_trips_through_the_calibration_file_and_is_validated() -> None:
