@@ -390,3 +390,27 @@ def test_a_tare_hands_the_offsets_the_errors_of_weight_and_cog(tmp_path: Path) -
     sigma = CompensationUncertainty(stored.payload, stored.payload_covariance).sigma(R0)
     before = CompensationUncertainty(PAYLOAD, COVARIANCE).sigma(R0)
     assert np.all(sigma < 1e-5 * before)  # zero to rounding
+
+
+def test_while_the_pose_is_stale_the_unfiltered_wrench_is_held_and_flagged() -> None:
+    sink = ListSink({TOPIC_WRENCH_COMPENSATED_UNFILTERED, TOPIC_WRENCH_TCP_UNFILTERED})
+    pipeline = make_pipeline(sink, ControlSettings(axes="tracker"))
+    R = rotations(200)
+    raw = [sensor_reading(Rk, np.array([0.0, 0.0, 5.0]), np.zeros(3)) for Rk in R]
+    feed(pipeline, R[:100], raw[:100])
+    t0 = 10_000_000_000
+    for k in range(100, 200):  # the tracker falls silent; F/T samples go on
+        t = t0 + k * PERIOD_NS
+        record = ForceTorqueInput(t, k, k * PERIOD_NS, tuple(raw[k].tolist()), (), 0, None)
+        reading = RecordedReading(record, raw[k], False)
+        pipeline.process_ft_sample(Stamped(t, k, k * PERIOD_NS, reading))
+    out = sink.wrenches(TOPIC_WRENCH_COMPENSATED_UNFILTERED)
+    assert len(out) == 200
+    stale = [s for s in out if Flag.POSE_STALE in s.flags]
+    assert len(stale) > 50
+    first = out.index(stale[0])
+    assert all(Flag.POSE_STALE in s.flags for s in out[first:])
+    held = out[first - 1]
+    assert all((s.force, s.torque) == (held.force, held.torque) for s in stale)
+    tcp = sink.wrenches(TOPIC_WRENCH_TCP_UNFILTERED)
+    assert all(Flag.POSE_STALE in s.flags for s in tcp[first:])
