@@ -58,7 +58,7 @@ from ftbridge.daemon.topics import (
 )
 from ftbridge.estimator.frames import quat_wxyz_to_matrix
 from ftbridge.estimator.tool_point import ToolPoint, transport_matrix, wrench_at_tool
-from ftbridge.estimator.uncertainty import CompensationUncertainty, sigma_of
+from ftbridge.estimator.uncertainty import CompensationUncertainty
 
 FloatArray = NDArray[np.float64]
 
@@ -143,6 +143,8 @@ class ControlOutputs:
         self._R_bound: FloatArray | None = None
         # [[I, 0], [-S(r), I]]: the moment about the TCP, M - r x F, of a sensor-frame wrench
         self._to_tcp = transport_matrix(np.eye(3), settings.tool.position_m)
+        #: ``T`` of the configured axes when they do not depend on the pose (tool, sensor).
+        self._T: FloatArray | None = None
         #: Samples whose TCP wrench could not be given in the configured axes.
         self.tcp_unserved = 0
 
@@ -158,6 +160,8 @@ class ControlOutputs:
         s = self._settings
         A_LT_B = calibration.A_LT_B if calibration is not None else None
         self._R, self._per_pose = tcp_axes_rotation(s.axes, s.tool, pose_frame, A_LT_B)
+        fixed = self._R is not None and not self._per_pose
+        self._T = transport_matrix(self._R, s.tool.position_m) if fixed else None
         self._frame = "" if self._R is None else ("tcp" if s.axes == "tool" else f"tcp@{s.axes}")
         cov = calibration.payload_covariance if calibration is not None else None
         self._uncertainty = (
@@ -238,10 +242,14 @@ class ControlOutputs:
         R_X_S = self._R @ pose.R_P_S if self._per_pose else self._R
         tcp_sigma = None
         if self._R_bound is not None and self._uncertainty is not None:
-            # J_tcp = blockdiag(R_X_S, R_X_S) [[I, 0], [-S(r), I]] J_w
-            J = self._to_tcp @ self._uncertainty.jacobian(self._R_bound)
-            J = np.concatenate((R_X_S @ J[:3], R_X_S @ J[3:]))
-            s = sigma_of(J, self._uncertainty.covariance).tolist()
+            # C_tcp = T C_w T^T, T = blockdiag(R_X_S, R_X_S) [[I, 0], [-S(r), I]]
+            T = self._T
+            if T is None:
+                T = np.zeros((6, 6))
+                T[:3, :3] = T[3:, 3:] = R_X_S
+                T = T @ self._to_tcp
+            C = self._uncertainty.wrench_covariance(self._R_bound)
+            s = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", T, C, T), 0.0)).tolist()
             tcp_sigma = (tuple(s[:3]), tuple(s[3:]))
         tool = self._settings.tool
         if want_tcp:

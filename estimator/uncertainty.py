@@ -88,8 +88,7 @@ def fit_covariance(fit: PayloadFit) -> FloatArray:
 def compensation_jacobian(payload: PayloadParams, R_P_S: ArrayLike) -> FloatArray:
     """``J_w`` (6, 12): the compensated wrench's derivative w.r.t. ``(g, F0, x, M0)``.
 
-    Built from Python floats (it runs per sample with the per-sample bound): column k of
-    ``R^T`` is row k of R, and column k of ``S(x) R^T`` is ``x x r_k``.
+    Column k of ``R^T`` is row k of R, and column k of ``S(x) R^T`` is ``x x r_k``.
     """
     r0, r1, r2 = np.asarray(R_P_S, dtype=np.float64).tolist()
     x0, x1, x2 = payload.cog_m.tolist()
@@ -116,12 +115,6 @@ def compensation_jacobian(payload: PayloadParams, R_P_S: ArrayLike) -> FloatArra
     )
 
 
-def sigma_of(J: FloatArray, covariance: FloatArray) -> FloatArray:
-    """``sqrt(diag(J Sigma J^T))`` without the full product."""
-    variance = np.einsum("ij,ij->i", J @ covariance, J)
-    return np.asarray(np.sqrt(np.maximum(variance, 0.0)), dtype=np.float64)
-
-
 class CompensationUncertainty:
     """One-sigma bound of the compensated wrench from the payload's parameter covariance.
 
@@ -137,35 +130,37 @@ class CompensationUncertainty:
         self._payload = payload
         self._cov = check_covariance(covariance)
         # J_w is affine in the nine entries of R: J(R) = sum_k h_k A_k with h = (1, vec R),
-        # A_0 = J(0), A_k = J(E_k) - J(0). So each variance is a quadratic form in h,
-        # var_i = h^T Q_i h with Q_i = A[:, i] Sigma A[:, i]^T (10 x 10), and the bound at a
-        # pose costs one product with h (x) h instead of building J.
+        # A_0 = J(0), A_k = J(E_k) - J(0). So each entry of C_w is a quadratic form in h,
+        # C_w[i, j] = h^T Q_ij h, and the bound at a pose costs one product with h (x) h
+        # instead of building J.
         basis = np.zeros((10, 3, 3))
         basis[1:].reshape(9, 9)[:] = np.eye(9)
         J = np.array([compensation_jacobian(payload, E) for E in basis])
         A = np.concatenate([J[:1], J[1:] - J[0]])  # (10, 6, 12)
-        Q = np.einsum("kij,jl,mil->ikm", A, self._cov, A)  # (6, 10, 10)
-        self._Q = np.ascontiguousarray(Q.reshape(6, 100))
+        # Q_ij[k, m] = A[k, i] Sigma A[m, j]^T
+        Q = np.einsum("kia,ab,mjb->ijkm", A, self._cov, A)  # (6, 6, 10, 10)
+        self._Q_full = np.ascontiguousarray(Q.reshape(36, 100))
+        self._Q = np.ascontiguousarray(self._Q_full[::7])  # the diagonal's rows
 
     @property
     def covariance(self) -> FloatArray:
         """The parameter covariance (12, 12)."""
         return self._cov
 
-    def jacobian(self, R_P_S: ArrayLike) -> FloatArray:
-        """``J_w`` (6, 12) at the orientation ``R_P_S`` (:func:`compensation_jacobian`)."""
-        return compensation_jacobian(self._payload, R_P_S)
-
     def wrench_covariance(self, R_P_S: ArrayLike) -> FloatArray:
         """``C_w = J_w Sigma J_w^T`` (6, 6) at the orientation ``R_P_S``."""
-        J = compensation_jacobian(self._payload, R_P_S)
-        return np.asarray(J @ self._cov @ J.T, dtype=np.float64)
+        return np.asarray((self._Q_full @ _hh(R_P_S)).reshape(6, 6), dtype=np.float64)
 
     def sigma(self, R_P_S: ArrayLike) -> FloatArray:
         """``sigma_w`` (6,): force (N) then torque (N*m), sensor frame, sensor origin."""
-        h = np.concatenate((_ONE, np.asarray(R_P_S, dtype=np.float64).ravel()))
-        variance = self._Q @ np.outer(h, h).ravel()
+        variance = self._Q @ _hh(R_P_S)
         return np.asarray(np.sqrt(np.maximum(variance, 0.0)), dtype=np.float64)
+
+
+def _hh(R_P_S: ArrayLike) -> FloatArray:
+    """``h (x) h`` (100,) with ``h = (1, vec R)``."""
+    h = np.concatenate((_ONE, np.asarray(R_P_S, dtype=np.float64).ravel()))
+    return np.outer(h, h).ravel()
 
 
 _ONE = np.ones(1)
