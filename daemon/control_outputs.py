@@ -160,8 +160,11 @@ class ControlOutputs:
         s = self._settings
         A_LT_B = calibration.A_LT_B if calibration is not None else None
         self._R, self._per_pose = tcp_axes_rotation(s.axes, s.tool, pose_frame, A_LT_B)
-        fixed = self._R is not None and not self._per_pose
-        self._T = transport_matrix(self._R, s.tool.position_m) if fixed else None
+        self._T = (
+            transport_matrix(self._R, s.tool.position_m)
+            if self._R is not None and not self._per_pose
+            else None
+        )
         self._frame = "" if self._R is None else ("tcp" if s.axes == "tool" else f"tcp@{s.axes}")
         cov = calibration.payload_covariance if calibration is not None else None
         self._uncertainty = (
