@@ -15,7 +15,9 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
+from ftbridge.daemon.calibrate_command import new_calibration
 from ftbridge.daemon.calibration import Calibration, CalibrationError
+from ftbridge.estimator.calibration_solve import CalibrationSolution
 from ftbridge.estimator.compensator import GravityCompensator
 from ftbridge.estimator.frames import exp_so3, random_rotation
 from ftbridge.estimator.gravity import identify_joint, identify_paper
@@ -195,3 +197,19 @@ def test_on_the_virtual_cell_the_compensation_error_stays_within_three_sigma(
     assert np.all(within >= 0.9), within
     # and the bound is not vacuous: the errors use a good part of it
     assert np.median(np.abs(z)) > 0.1
+
+
+def test_the_stored_calibrations_carry_the_fits_covariance() -> None:
+    rng = np.random.default_rng(12)
+    R = random_rotation(rng, 10)
+    W = gravity_wrench(TRUE, R) + np.r_[TRUE.F0_N, TRUE.M0_Nm] + rng.normal(0, 0.01, (10, 6))
+    fit = identify_joint(W, R)
+    assert fit.covariance is not None
+    A_T_S = np.eye(4)
+    solved = new_calibration(CalibrationSolution(None, fit, None, None), None, A_T_S, W, R, "t")
+    assert solved.payload_covariance is not None
+    np.testing.assert_allclose(solved.payload_covariance, fit.covariance, rtol=1e-8)
+    # A hand-eye run keeps the previous payload and its covariance.
+    kept = new_calibration(CalibrationSolution(None, None, None, None), solved, A_T_S, W, R, "t")
+    assert kept.payload_covariance is not None
+    np.testing.assert_array_equal(kept.payload_covariance, solved.payload_covariance)
