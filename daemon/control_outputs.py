@@ -141,10 +141,10 @@ class ControlOutputs:
         self._last_external: FloatArray | None = None
         #: The orientation of the sample in hand, when it gets a per-sample bound.
         self._R_bound: FloatArray | None = None
-        # [[I, 0], [-S(r), I]]: the moment about the TCP, M - r x F, of a sensor-frame wrench
-        self._to_tcp = transport_matrix(np.eye(3), settings.tool.position_m)
-        #: ``T`` of the configured axes when they do not depend on the pose (tool, sensor).
-        self._T: FloatArray | None = None
+        #: The bound about the TCP: of ``T w`` with ``T`` the whole transport for axes that
+        #: do not depend on the pose (tool, sensor), else ``[[I, 0], [-S(r), I]]`` alone (the
+        #: moment about the TCP in sensor axes), rotated per sample.
+        self._tcp_uncertainty: CompensationUncertainty | None = None
         #: Samples whose TCP wrench could not be given in the configured axes.
         self.tcp_unserved = 0
 
@@ -160,18 +160,14 @@ class ControlOutputs:
         s = self._settings
         A_LT_B = calibration.A_LT_B if calibration is not None else None
         self._R, self._per_pose = tcp_axes_rotation(s.axes, s.tool, pose_frame, A_LT_B)
-        self._T = (
-            transport_matrix(self._R, s.tool.position_m)
-            if self._R is not None and not self._per_pose
-            else None
-        )
         self._frame = "" if self._R is None else ("tcp" if s.axes == "tool" else f"tcp@{s.axes}")
         cov = calibration.payload_covariance if calibration is not None else None
-        self._uncertainty = (
-            None
-            if calibration is None or cov is None
-            else CompensationUncertainty(calibration.payload, cov)
-        )
+        self._uncertainty = self._tcp_uncertainty = None
+        if calibration is not None and cov is not None:
+            self._uncertainty = CompensationUncertainty(calibration.payload, cov)
+            fixed = self._R if self._R is not None and not self._per_pose else np.eye(3)
+            T = transport_matrix(fixed, s.tool.position_m)
+            self._tcp_uncertainty = CompensationUncertainty(calibration.payload, cov, T)
         self._last_external = None
 
     def status_sigma(self, pose: SyncedPose | None) -> Sigma:
@@ -244,16 +240,19 @@ class ControlOutputs:
             return
         R_X_S = self._R @ pose.R_P_S if self._per_pose else self._R
         tcp_sigma = None
-        if self._R_bound is not None and self._uncertainty is not None:
-            # C_tcp = T C_w T^T, T = blockdiag(R_X_S, R_X_S) [[I, 0], [-S(r), I]]
-            T = self._T
-            if T is None:
-                T = np.zeros((6, 6))
-                T[:3, :3] = T[3:, 3:] = R_X_S
-                T = T @ self._to_tcp
-            C = self._uncertainty.wrench_covariance(self._R_bound)
-            s = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", T, C, T), 0.0)).tolist()
-            tcp_sigma = (tuple(s[:3]), tuple(s[3:]))
+        unc = self._tcp_uncertainty
+        if self._R_bound is not None and unc is not None:
+            if self._per_pose:
+                # C_tcp = blockdiag(R_X_S) C' blockdiag(R_X_S)^T, C' about the TCP in S
+                C = unc.wrench_covariance(self._R_bound)
+                f = ((R_X_S @ C[:3, :3]) * R_X_S).sum(axis=1)
+                m = ((R_X_S @ C[3:, 3:]) * R_X_S).sum(axis=1)
+                sf = np.sqrt(np.maximum(f, 0.0)).tolist()
+                sm = np.sqrt(np.maximum(m, 0.0)).tolist()
+                tcp_sigma = (tuple(sf), tuple(sm))
+            else:
+                s = unc.sigma(self._R_bound).tolist()
+                tcp_sigma = (tuple(s[:3]), tuple(s[3:]))
         tool = self._settings.tool
         if want_tcp:
             w = wrench_at_tool(compensated, tool, R_X_S)

@@ -124,9 +124,14 @@ class CompensationUncertainty:
         The parameters the compensation uses (the linearisation point).
     covariance : array_like, shape (12, 12)
         Covariance of ``(g, F0, x, M0)``.
+    transform : array_like, shape (6, 6), optional
+        A fixed linear map ``T`` of the wrench (:func:`~ftbridge.estimator.tool_point.
+        transport_matrix`): the bound is then that of ``T w``, ``T C_w T^T``.
     """
 
-    def __init__(self, payload: PayloadParams, covariance: ArrayLike) -> None:
+    def __init__(
+        self, payload: PayloadParams, covariance: ArrayLike, transform: ArrayLike | None = None
+    ) -> None:
         self._payload = payload
         self._cov = check_covariance(covariance)
         # J_w is affine in the nine entries of R: J(R) = sum_k h_k A_k with h = (1, vec R),
@@ -137,6 +142,8 @@ class CompensationUncertainty:
         basis[1:].reshape(9, 9)[:] = np.eye(9)
         J = np.array([compensation_jacobian(payload, E) for E in basis])
         A = np.concatenate([J[:1], J[1:] - J[0]])  # (10, 6, 12)
+        if transform is not None:  # T J(R) = sum_k h_k T A_k
+            A = np.einsum("ij,kjl->kil", np.asarray(transform, dtype=np.float64), A)
         # Q_ij[k, m] = A[k, i] Sigma A[m, j]^T
         Q = np.einsum("kia,ab,mjb->ijkm", A, self._cov, A)  # (6, 6, 10, 10)
         self._Q_full = np.ascontiguousarray(Q.reshape(36, 100))

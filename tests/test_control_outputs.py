@@ -335,12 +335,13 @@ _L = np.random.default_rng(4).normal(size=(12, 12)) * np.repeat([0.02, 0.01, 1e-
 COVARIANCE = _L @ _L.T
 
 
-def test_per_sample_bounds_are_the_linearised_covariance_in_each_outputs_frame() -> None:
+@pytest.mark.parametrize("axes", ["base", "tool"])
+def test_per_sample_bounds_are_the_linearised_covariance_in_each_outputs_frame(axes: str) -> None:
     tool = ToolPoint(np.array([0.0, 0.05, 0.2]), exp_so3(np.array([0.3, 0.0, 0.0])))
     topics = {TOPIC_WRENCH_COMPENSATED, TOPIC_WRENCH_COMPENSATED_UNFILTERED, TOPIC_WRENCH_TCP}
     sink = ListSink(topics)
     calibration = Calibration(PAYLOAD, A_T_S=A_T_S, A_LT_B=A_LT_B, payload_covariance=COVARIANCE)
-    control = ControlSettings(tool, "base", uncertainty_per_sample=True)
+    control = ControlSettings(tool, axes, uncertainty_per_sample=True)  # type: ignore[arg-type]
     pipeline = make_pipeline(sink, control, calibration)
     R = rotations(60)
     feed(pipeline, R, [sensor_reading(Rk, np.zeros(3), np.zeros(3)) for Rk in R])
@@ -352,7 +353,8 @@ def test_per_sample_bounds_are_the_linearised_covariance_in_each_outputs_frame()
     for c, u, s, Rk in zip(compensated, unfiltered, tcp, R, strict=True):
         np.testing.assert_allclose(c.sigma_force + c.sigma_torque, bound.sigma(Rk), rtol=1e-9)
         assert (u.sigma_force, u.sigma_torque) == (c.sigma_force, c.sigma_torque)
-        T = transport_matrix(A_LT_B[:3, :3].T @ Rk, tool.position_m)
+        R_X_S = A_LT_B[:3, :3].T @ Rk if axes == "base" else tool.R_S_TCP.T
+        T = transport_matrix(R_X_S, tool.position_m)
         C = T @ bound.wrench_covariance(Rk) @ T.T
         np.testing.assert_allclose(s.sigma_force + s.sigma_torque, np.sqrt(np.diag(C)), rtol=1e-9)
     status = pipeline.status()
