@@ -76,6 +76,7 @@ from ftbridge.estimator.global_model import PoseNoise
 from ftbridge.estimator.gravity import identify_joint
 from ftbridge.estimator.identification import transform_to_dict
 from ftbridge.estimator.payload import PayloadParams
+from ftbridge.estimator.uncertainty import fit_covariance
 from ftbridge.sim_devices.cell import CellAddresses, VirtualCell
 from ftbridge.sim_devices.commanded import commanded_scenario
 from ftbridge.sim_devices.scenario import Scenario, load_scenario
@@ -393,15 +394,19 @@ def new_calibration(
     A hand-eye run without a previous payload identifies the payload from its own poses.
     """
     tool = ""
+    covariance: FloatArray | None
     if solution.payload is not None:
-        payload = solution.payload.payload
+        payload, covariance = solution.payload.payload, fit_covariance(solution.payload)
     elif previous is not None:
         payload, tool = previous.payload, previous.tool  # still the previous tool's
+        covariance = previous.payload_covariance
     else:
-        payload = identify_joint(wrench, R_LT_S).payload
+        fit = identify_joint(wrench, R_LT_S)
+        payload, covariance = fit.payload, fit_covariance(fit)
     gm = solution.global_model
     return Calibration(
         payload=payload,
+        payload_covariance=covariance,
         A_F_S=gm.A_F_S if gm is not None else (previous.A_F_S if previous else None),
         A_LT_B=gm.A_LT_B if gm is not None else (previous.A_LT_B if previous else None),
         A_T_S=A_T_S,

@@ -94,6 +94,7 @@ from ftbridge.daemon.zenoh_session import open_session
 from ftbridge.errors import PlotError
 from ftbridge.estimator.identification import Identification
 from ftbridge.estimator.kalman import filter_characteristics
+from ftbridge.estimator.uncertainty import fit_covariance
 from ftbridge.sim_devices.judge import Verdict, judge
 from ftbridge.sim_devices.world import World
 
@@ -225,6 +226,7 @@ class _Story:
         )
         calibration = Calibration(
             result.joint.payload,
+            payload_covariance=fit_covariance(result.joint),
             A_F_S=self.plan.truth.A_F_S,
             A_T_S=self.plan.truth.A_T_S,
             effects=result.calibration_effects(),

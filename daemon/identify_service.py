@@ -36,6 +36,7 @@ from ftbridge.daemon.history import HistorySnapshot, history_dataset
 from ftbridge.errors import FtBridgeError
 from ftbridge.estimator.dataset import Meta
 from ftbridge.estimator.identification import Identification, identify_dataset
+from ftbridge.estimator.uncertainty import fit_covariance
 
 FloatArray = NDArray[np.float64]
 
@@ -128,6 +129,7 @@ def identified_calibration(
         base,
         payload=result.joint.payload,
         effects={**base.effects, **result.calibration_effects()},
+        payload_covariance=fit_covariance(result.joint),
         A_F_S=A_F_S,
         A_LT_B=A_LT_B,
         A_T_S=A_T_S,

@@ -119,7 +119,8 @@ class WrenchSample:
     t_ns, utc_ns : int
         Acquisition time on the host's monotonic clock and in UTC.
     frame : str
-        The frame the wrench is expressed in (``"sensor"``).
+        Reference point and axes (:data:`ftbridge.daemon.topics.FRAMES`): ``"sensor"``,
+        ``"tcp"``, ``"tcp@sensor"``, ``"tcp@tracker"``, ``"tcp@base"``.
     force : tuple of 3 float
         ``[fx, fy, fz]``, N.
     torque : tuple of 3 float
@@ -136,6 +137,9 @@ class WrenchSample:
         samples around ``t_ns``, ``t_ns`` minus the newest sample's acquisition when
         extrapolated; when stale, that of the pose served last plus the time since; None
         without a pose.
+    sigma_force, sigma_torque : tuple of 3 float, or empty
+        One-sigma bound from the calibration's parameter covariance, same frame and point;
+        empty unless asked for per sample (``[control] uncertainty_per_sample``).
     tool : str
         The named payload whose gravity load a compensated wrench had removed; empty on raw
         and filtered wrenches and without a named tool.
@@ -151,6 +155,8 @@ class WrenchSample:
     flags: frozenset[Flag] = frozenset()
     sensor_seq: int = 0
     pose_age_ns: int | None = None
+    sigma_force: tuple[float, ...] = ()
+    sigma_torque: tuple[float, ...] = ()
     tool: str = ""
 
     def __post_init__(self) -> None:
@@ -158,7 +164,7 @@ class WrenchSample:
         # (exact types, in range; NaN and infinity survive a sum), and anything it does not
         # accept goes through the field-by-field checks, which name what is wrong.
         seq, sensor_seq, t_ns, utc_ns = self.seq, self.sensor_seq, self.t_ns, self.utc_ns
-        force, torque = self.force, self.torque
+        force, torque, sf, st = self.force, self.torque, self.sigma_force, self.sigma_torque
         try:
             usual = (
                 type(seq) is int
@@ -173,7 +179,11 @@ class WrenchSample:
                 and type(torque) is tuple
                 and len(force) == 3
                 and len(torque) == 3
-                and math.isfinite(sum(force) + sum(torque))
+                and type(sf) is tuple
+                and type(st) is tuple
+                and len(sf) in (0, 3)
+                and len(st) in (0, 3)
+                and math.isfinite(sum(force) + sum(torque) + sum(sf) + sum(st))
                 and (self.pose_age_ns is None or type(self.pose_age_ns) is int)
                 and type(self.tool) is str
             )
@@ -191,6 +201,8 @@ class WrenchSample:
             _check_time(self.pose_age_ns, "pose_age_ns")
         if type(self.tool) is not str:
             raise ValueError(f"tool must be a string, got {self.tool!r}")
+        _check_vector(self.sigma_force, (0, 3), "sigma_force")
+        _check_vector(self.sigma_torque, (0, 3), "sigma_torque")
 
 
 @dataclass(frozen=True, slots=True)
@@ -357,6 +369,7 @@ class PipelineCounts:
     clock_steps: int = 0
     input_gaps: int = 0
     time_uncertain: int = 0
+    tcp_unserved: int = 0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -370,6 +383,9 @@ class Status:
     ``tool`` is the active named payload (empty without one); ``pose_warning`` is non-empty
     while a configured pose stream goes unused for want of a frame (the tracker without the
     calibration's ``tmac_to_sensor``).
+    ``sigma_force`` and ``sigma_torque`` are the one-sigma bound of the compensated wrench
+    (sensor origin, sensor axes) at the latest pose, empty without a parameter covariance;
+    ``tcp_frame`` is the frame ``wrench/tcp`` is published in, empty when it cannot be.
     """
 
     t_ns: int
@@ -381,12 +397,17 @@ class Status:
     streams: tuple[StreamStatus, ...] = ()
     recorder: RecorderStatus | None = None
     pipeline: PipelineCounts | None = None
+    sigma_force: tuple[float, ...] = ()
+    sigma_torque: tuple[float, ...] = ()
+    tcp_frame: str = ""
     tool: str = ""
     pose_warning: str = ""
 
     def __post_init__(self) -> None:
         _check_time(self.t_ns, "t_ns")
         _check_time(self.utc_ns, "utc_ns")
+        _check_vector(self.sigma_force, (0, 3), "sigma_force")
+        _check_vector(self.sigma_torque, (0, 3), "sigma_torque")
 
 
 # --- inputs ----------------------------------------------------------------------------

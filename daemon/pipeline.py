@@ -10,6 +10,8 @@ robot drivers have queued into the synchroniser, then every queued F/T sample th
     external  = raw - (F0, M0) - gravity(pose)        the compensator, on the raw sample
                 - inertial(motion)                    with the calibration's inertia
     compensated = KF_ext(external)                    -> wrench/compensated
+    external, compensated about the TCP; the pose     -> wrench/compensated_unfiltered,
+                                                         wrench/tcp*, pose/sensor_full
 
 ``offset`` and the effect terms of ``external`` (drift, gain, creep, inertia) are the calibration's
 ``effects`` (``ftbridge analyze``, :mod:`ftbridge.estimator.effect_compensator`); without
@@ -17,6 +19,8 @@ them it is the paper's model on the fast path. ``inertial`` is the payload's New
 wrench at the sensor's motion, estimated causally from the poses
 (:mod:`ftbridge.estimator.inertial`, ``[inertial]``); samples carry ``motion_settling``
 while that estimate fills its fits.
+them it is the paper's model on the fast path. The outputs for control and the calibration's
+bound on the compensation are :mod:`ftbridge.daemon.control_outputs`.
 
 The external wrench is computed per raw sample, at that sample's own pose, and filtered
 afterwards: the filter's delay (hundreds of ms with the paper's settings) then never meets
@@ -40,6 +44,7 @@ import numpy as np
 
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.clock import ClockConfig, StreamClock
+from ftbridge.daemon.control_outputs import ControlOutputs, ControlSettings
 from ftbridge.daemon.history import HistorySnapshot, SampleHistory
 from ftbridge.daemon.input_wait import InputWait
 from ftbridge.daemon.messages import (
@@ -125,6 +130,8 @@ class PipelineSettings:
     #: (``[inertial]``), with the motion estimated over these spans.
     inertial: bool = True
     motion: MotionSpans = field(default_factory=MotionSpans)
+    #: The control outputs' tool point and bound (``[control]``).
+    control: ControlSettings = field(default_factory=ControlSettings)
 
 
 @dataclass
@@ -259,6 +266,7 @@ class Pipeline:
         self._input_wait = _input_wait(ft, tracker, robot)
         #: The drivers the last wait named for reading (with :class:`InputWait`).
         self._to_read: tuple[DriverBase[Any, Any], ...] = ()
+        self._control = ControlOutputs(sink, self._settings.control)
         self.set_calibration(calibration)
 
     # --- calibration -------------------------------------------------------------------
@@ -320,6 +328,7 @@ class Pipeline:
             self._use_tracker, self._use_robot = has_tracker, has_robot
             self._tool = calibration.tool if calibration else ""
             self._pose_warning = _pose_warning(self._tracker is not None, calibration)
+            self._control.set_calibration(calibration, frames.frame if frames else None)
             self._filter_ext.reset()
             self._ext_suspect_until = self._seq + self._settle
 
@@ -549,6 +558,7 @@ class Pipeline:
                 # may be timed off) for its settling time: flag its output as long.
                 self._ext_suspect_until = seq + self._settle
             motion_valid = True
+            external: np.ndarray | None = None  # None: held (the control outputs hold too)
             if pose.stale and self._filter_ext.initialised:
                 # The pose is not this sample's: hold the last estimate (flagged) rather
                 # than feed the filter a wrench compensated with the wrong gravity, which
@@ -575,6 +585,7 @@ class Pipeline:
                 self._last_compensated = compensated
             if seq <= self._ext_suspect_until:
                 frozen = frozen | {Flag.FILTER_SETTLING}
+            sigma = self._control.sample_sigma(pose)
             self._publish(
                 TOPIC_WRENCH_COMPENSATED,
                 seq,
@@ -584,8 +595,23 @@ class Pipeline:
                 source,
                 frozen,
                 age,
+                sigma,
                 self._tool,
             )
+            self._control.publish(
+                seq,
+                t_ns,
+                utc_ns,
+                self._sensor_seq,
+                pose,
+                source,
+                frozen,
+                age,
+                external,
+                compensated,
+                sigma,
+            )
+            self._control.publish_pose(seq, t_ns, utc_ns, pose, source, frozen)
             self.counters.published += 1
         if seq % self._settings.pose_decimation == 0 and not np.isnan(pose.R_P_S[0, 0]):
             self._publish_pose(
@@ -618,11 +644,13 @@ class Pipeline:
         source: PoseSource,
         flags: frozenset[Flag],
         pose_age_ns: int | None,
+        sigma: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
         tool: str = "",
     ) -> None:
         if self._recorder is None and not self._sink.wants(topic):
             return
         fx, fy, fz, tx, ty, tz = wrench.tolist()
+        sigma_f, sigma_t = sigma if sigma is not None else ((), ())
         sample = WrenchSample(
             seq,
             t_ns,
@@ -634,6 +662,8 @@ class Pipeline:
             flags,
             self._sensor_seq,
             pose_age_ns,
+            sigma_f,
+            sigma_t,
             tool,
         )
         self._sink.publish(topic, sample)
@@ -674,6 +704,7 @@ class Pipeline:
             )
         )
         pose = self._last_pose
+        sigma_force, sigma_torque = self._control.status_sigma(pose)
         return Status(
             t_ns=now,
             utc_ns=now + self._utc_offset_ns,
@@ -695,7 +726,11 @@ class Pipeline:
                 clock_steps=c.clock_steps,
                 input_gaps=c.input_gaps,
                 time_uncertain=c.time_uncertain,
+                tcp_unserved=self._control.tcp_unserved,
             ),
+            sigma_force=sigma_force,
+            sigma_torque=sigma_torque,
+            tcp_frame=self._control.tcp_frame,
             tool=self._tool,
             pose_warning=self._pose_warning,
         )

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any, TextIO
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
 from ftbridge.daemon.calibration_watch import CalibrationWatch
 from ftbridge.daemon.config import Config
+from ftbridge.daemon.control_outputs import ControlSettings
 from ftbridge.daemon.foxglove_output import foxglove_outputs
 from ftbridge.daemon.history import SampleHistory
 from ftbridge.daemon.outputs import ServiceHandler, ZenohOutputs
@@ -62,6 +63,7 @@ def pipeline_settings(config: Config) -> PipelineSettings:
             rotation_span_s=config.inertial.rotation_span_ms / 1e3,
             position_span_s=config.inertial.position_span_ms / 1e3,
         ),
+        control=ControlSettings.from_section(config.control),
     )
 
 
