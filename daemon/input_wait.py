@@ -59,20 +59,22 @@ class InputWait:
         without a descriptor, and those not named for their ``poll_interval_s``. The wait
         ends early when one falls due.
         """
-        descriptors = tuple(d.fileno() for d in self._drivers)
+        descriptors = tuple([d.fileno() for d in self._drivers])
         if descriptors != self._registered:
             self._register(descriptors)
+        due = self._due_ns
         now_ns = time.monotonic_ns()
-        until_due_s = (min(self._due_ns) - now_ns) / 1e9
+        until_due_s = (min(due) - now_ns) / 1e9
         wait_s = max(min(timeout_s, until_due_s), 0.0)
         # poll takes milliseconds: round up, so a short timeout still waits
-        ready = {fd for fd, _ in self._poll.poll(math.ceil(wait_s * 1000))}
+        ready = self._poll.poll(math.ceil(wait_s * 1000))
         now_ns = time.monotonic_ns()
+        ready_fds = [fd for fd, _ in ready]
         named = []
-        for index, (driver, fd) in enumerate(zip(self._drivers, descriptors, strict=True)):
-            if fd is None or fd in ready or now_ns >= self._due_ns[index]:
-                named.append(driver)
-                self._due_ns[index] = now_ns + self._service_ns[index]
+        for index, fd in enumerate(descriptors):
+            if fd is None or fd in ready_fds or now_ns >= due[index]:
+                named.append(self._drivers[index])
+                due[index] = now_ns + self._service_ns[index]
         return tuple(named)
 
     def _register(self, descriptors: tuple[int | None, ...]) -> None:

@@ -514,7 +514,7 @@ class Pipeline:
         self._publish(TOPIC_WRENCH_RAW, seq, t_ns, utc_ns, raw, source, frozen, age)
         self._publish(TOPIC_WRENCH_FILTERED, seq, t_ns, utc_ns, filtered, source, frozen, age)
 
-        if np.isnan(pose.R_P_S[0, 0]):  # NaN until the first pose has been served
+        if math.isnan(pose.R_P_S[0, 0]):  # NaN until the first pose has been served
             self.counters.no_pose_yet += 1
         else:
             if Flag.POSE_STALE in flags or Flag.TIME_UNCERTAIN in flags:
@@ -541,7 +541,7 @@ class Pipeline:
                 TOPIC_WRENCH_COMPENSATED, seq, t_ns, utc_ns, compensated, source, frozen, age
             )
             self.counters.published += 1
-        if seq % self._settings.pose_decimation == 0 and not np.isnan(pose.R_P_S[0, 0]):
+        if seq % self._settings.pose_decimation == 0 and not math.isnan(pose.R_P_S[0, 0]):
             self._publish_pose(
                 SensorPose(
                     seq=seq,

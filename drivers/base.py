@@ -795,21 +795,23 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
         """Decode, classify, stamp and queue a batch; True if any sample was accepted."""
         if not batch:
             return False
-        decoded: list[tuple[int, Sequence[Decoded[PayloadT]]]] = []
-        malformed = 0
-        for raw, host_ns in batch:
-            try:
-                decoded.append((host_ns, self._decode(raw)))
-            except self.malformed_input_errors:
-                malformed += 1
         accepted: list[Stamped[PayloadT]] = []
-        received = 0
+        received = malformed = 0
         rate_hz = self._counter_rate_hz
+        decode, accept = self._decode, self._tracker.accept
+        # One pass, decoding under the lock: the lock is only contended by ``health()``
+        # (once a second), and a second pass over an intermediate list cost more per
+        # sample than holding it (bench/pipeline_cost.py).
         with self._stats_lock:
-            for host_ns, samples in decoded:
+            for raw, host_ns in batch:
+                try:
+                    samples = decode(raw)
+                except self.malformed_input_errors:
+                    malformed += 1
+                    continue
                 received += len(samples)
                 for sample in samples:
-                    unwrapped = self._tracker.accept(sample.sequence)
+                    unwrapped = accept(sample.sequence)
                     if unwrapped is None:
                         continue
                     device_ns = sample.device_time_ns

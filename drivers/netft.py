@@ -40,10 +40,12 @@ from ftbridge.drivers.netft_codec import (
     CALINFO_RESPONSE,
     HTTP_PORT,
     RDT_PORT,
+    RDT_RECORD,
     SEQUENCE_MODULUS,
     SETTINGS_PAGE,
     TCP_COMMAND_PORT,
     CalInfo,
+    Counts,
     NetFtCalibration,
     NetFtCodecError,
     NetFtSettings,
@@ -518,6 +520,13 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
 
     def _decode(self, raw: bytes) -> list[Decoded[NetFtReading]]:
         scaling = self.scaling
+        if len(raw) == RDT_RECORD.size:  # real-time mode: one record a datagram
+            v = RDT_RECORD.unpack(raw)
+            counts: Counts = v[3:]  # type: ignore[assignment]
+            # F = counts_F / cpf * u_F,  T = counts_T / cpt * u_T (as counts_to_si)
+            wrench = np.array(counts, dtype=np.float64)
+            wrench *= scaling.si_per_count
+            return [Decoded(v[1], NetFtReading(RdtRecord(v[0], v[1], v[2], counts), wrench))]
         return [
             Decoded(record.ft_sequence, NetFtReading(record, counts_to_si(record.counts, scaling)))
             for record in decode_rdt_datagram(raw)
