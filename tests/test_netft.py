@@ -189,6 +189,38 @@ def assert_matches_source(
         assert np.all(error <= 0.5 * scaling.si_per_count * (1 + 1e-9) + 1e-12), (t_s, error)
 
 
+# --- decoding ----------------------------------------------------------------------------
+
+
+_INT32 = st.integers(-(2**31), 2**31 - 1)
+_UINT32 = st.integers(0, 2**32 - 1)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    records=st.lists(
+        st.tuples(_UINT32, _UINT32, _UINT32, st.tuples(*[_INT32] * 6)), min_size=1, max_size=3
+    ),
+    cpf=st.integers(1, 10**7),
+    cpt=st.integers(1, 10**7),
+)
+def test_a_datagram_decodes_to_its_records_and_their_scaled_counts(
+    records: list[tuple[int, int, int, tuple[int, ...]]], cpf: int, cpt: int
+) -> None:
+    """The one-record path of real-time mode and the general one both give each record and
+    counts * si_per_count, bit for bit (replays stay byte-identical)."""
+    driver = NetFtDriver(NetFtConfig("127.0.0.1", ft_sequence_stride=1, calibration_source="tcp"))
+    scaling = RdtScaling(cpf, cpt, ForceUnit.N, TorqueUnit.N_M)
+    driver._scaling = scaling
+    expected = [RdtRecord(a, b, c, d) for a, b, c, d in records]  # type: ignore[arg-type]
+    decoded = driver._decode(encode_rdt_datagram(expected))
+    assert [d.sequence for d in decoded] == [r.ft_sequence for r in expected]
+    assert [d.payload.record for d in decoded] == expected
+    for d, record in zip(decoded, expected, strict=True):
+        want = np.array(record.counts, dtype=np.float64) * scaling.si_per_count
+        assert d.payload.wrench.tobytes() == want.tobytes()
+
+
 # --- SequenceTracker, SampleQueue, Backoff ---------------------------------------------------
 
 
