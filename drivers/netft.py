@@ -522,7 +522,7 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         scaling = self.scaling
         if len(raw) == RDT_RECORD.size:  # real-time mode: one record a datagram
             v = RDT_RECORD.unpack(raw)
-            counts: Counts = v[3:]  # type: ignore[assignment]
+            counts: Counts = v[3:]
             # F = counts_F / cpf * u_F,  T = counts_T / cpt * u_T (as counts_to_si)
             wrench = np.array(counts, dtype=np.float64)
             wrench *= scaling.si_per_count
