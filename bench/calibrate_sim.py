@@ -18,7 +18,7 @@ import json
 import tempfile
 from pathlib import Path
 
-from ftbridge.daemon.calibrate_command import CalibrateOptions, run_calibrate
+from ftbridge.daemon.calibrate.command import CalibrateOptions, run_calibrate
 from ftbridge.daemon.config import parse_config
 from ftbridge.sim_devices.commanded import commanded_scenario
 from ftbridge.sim_devices.scenario import load_scenario

@@ -1,4 +1,4 @@
-"""CPU cost of the outputs for control alone (:mod:`ftbridge.daemon.control_outputs`).
+"""CPU cost of the outputs for control alone (:mod:`ftbridge.daemon.runtime.control_outputs`).
 
 What the pipeline adds per sample once the compensation is done: the per-sample bound,
 the unfiltered and TCP wrenches and the full-rate pose, each message built and
@@ -17,10 +17,10 @@ import time
 import numpy as np
 
 from ftbridge.daemon.calibration import Calibration
-from ftbridge.daemon.control_outputs import ControlOutputs, ControlSettings, TcpAxes
-from ftbridge.daemon.messages import Message, PoseSource, encode_protobuf
-from ftbridge.daemon.sync import SyncedPose
-from ftbridge.daemon.topics import (
+from ftbridge.daemon.runtime.control_outputs import ControlOutputs, ControlSettings, TcpAxes
+from ftbridge.daemon.runtime.sync import SyncedPose
+from ftbridge.daemon.wire.messages import Message, PoseSource, encode_protobuf
+from ftbridge.daemon.wire.topics import (
     TOPIC_POSE_SENSOR_FULL,
     TOPIC_WRENCH_COMPENSATED_UNFILTERED,
     TOPIC_WRENCH_TCP,

@@ -42,7 +42,7 @@ from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
-from ftbridge.daemon.sync import PoseSynchroniser, SyncFrames
+from ftbridge.daemon.runtime.sync import PoseSynchroniser, SyncFrames
 from ftbridge.estimator.compensator import GravityCompensator
 from ftbridge.estimator.frames import exp_so3, make_transform
 from ftbridge.estimator.kalman import (

@@ -22,7 +22,7 @@ import sys
 import time
 from typing import Any
 
-from ftbridge.daemon.zenoh_session import listen_locators, open_session
+from ftbridge.daemon.runtime.zenoh_session import listen_locators, open_session
 from ftbridge.drivers.netft_codec import COMMAND_HEADER, RDT_RECORD, RDT_REQUEST
 
 KEY = "ftbridge-floor/wrench"

@@ -12,8 +12,8 @@ from __future__ import annotations
 import gc
 import time
 
-import ftbridge.daemon.run_command  # noqa: F401  (everything `ftbridge run` imports)
-from ftbridge.daemon.zenoh_session import open_session
+import ftbridge.daemon.runtime.run_command  # noqa: F401  (everything `ftbridge run` imports)
+from ftbridge.daemon.runtime.zenoh_session import open_session
 
 
 def full_collection_ms() -> tuple[float, float]:

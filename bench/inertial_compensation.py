@@ -5,7 +5,7 @@ The paper scenario's world (``--seed``) is sampled as the devices would (F/T and
 1000 Hz, robot at 250 Hz, ``World.sample_dataset``). The identification program (0-94 s)
 is identified as ``srv/identify`` does it (``identify_dataset``: the payload from the dwells,
 the inertia from the moves); the free rotation between its ramps (98-152 s) is then fed to
-a :class:`~ftbridge.daemon.pipeline.Pipeline` with the default configuration and the
+a :class:`~ftbridge.daemon.runtime.pipeline.Pipeline` with the default configuration and the
 scenario's frames, sample by sample with their device clocks, three times: gravity only
 (the identified payload), with the identified inertia, and with the scenario's true
 inertia. Each compensated sample is compared with the true external wrench at its record
@@ -28,11 +28,11 @@ from numpy.typing import NDArray
 
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.config import Config
-from ftbridge.daemon.messages import Message, WrenchSample
-from ftbridge.daemon.pipeline import Pipeline
-from ftbridge.daemon.run_command import pipeline_settings
-from ftbridge.daemon.topics import TOPIC_WRENCH_COMPENSATED
-from ftbridge.daemon.transports import build_ft_driver, build_pose_drivers
+from ftbridge.daemon.runtime.pipeline import Pipeline
+from ftbridge.daemon.runtime.run_command import pipeline_settings
+from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
+from ftbridge.daemon.wire.messages import Message, WrenchSample
+from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED
 from ftbridge.drivers.base import Stamped
 from ftbridge.drivers.emscon import PoseStatus, TrackerSample
 from ftbridge.drivers.netft import NetFtReading

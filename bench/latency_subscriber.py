@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from ftbridge.daemon.messages import Flag, Status, WrenchSample, decode_protobuf
-from ftbridge.daemon.zenoh_session import open_session
+from ftbridge.daemon.runtime.zenoh_session import open_session
+from ftbridge.daemon.wire.messages import Flag, Status, WrenchSample, decode_protobuf
 
 
 def main(endpoint: str, seconds: float, out: Path, zenoh_table: dict[str, Any]) -> int:

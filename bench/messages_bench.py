@@ -1,5 +1,5 @@
-"""What the hand-written message mirror (``ftbridge.daemon.messages``) costs against the
-generated protobuf classes (``ftbridge.daemon.ftbridge_pb2``) and ``json_format``.
+"""What the hand-written message mirror (``ftbridge.daemon.wire.messages``) costs against the
+generated protobuf classes (``ftbridge.daemon.wire.ftbridge_pb2``) and ``json_format``.
 
 The case is the pipeline's hottest message: one :class:`WrenchSample` built the way
 ``Pipeline._publish`` builds it (the wrench row split with ``tolist()``, up to three per
@@ -7,8 +7,8 @@ force/torque sample) and then encoded to protobuf bytes (what the recorder and a
 subscriber need) or to JSON (``[output] encoding = "json"``); and the reverse, a payload
 decoded (replay, monitor, analysis). Variants:
 
-- ``mirror``: the frozen dataclass and :func:`~ftbridge.daemon.messages.encode_protobuf` /
-  :func:`~ftbridge.daemon.messages.encode_json`, as today;
+- ``mirror``: the frozen dataclass and :func:`~ftbridge.daemon.wire.messages.encode_protobuf` /
+  :func:`~ftbridge.daemon.wire.messages.encode_json`, as today;
 - ``generated``: ``ftbridge_pb2.WrenchSample(...)`` built directly, ``SerializeToString``,
   ``json_format.MessageToJson`` (with the options that come closest to today's JSON:
   field names as in the schema, defaults written, int64 unquoted, no indent) and
@@ -31,7 +31,7 @@ processes, which moves all variants of a repetition alike, cancels), and the med
 per message for scale only. Before timing, the variants' protobuf bytes are checked to be
 equal and every payload to decode back to the sample.
 
-It also counts the hand-written lines of ``daemon/messages.py`` (code lines: no blanks,
+It also counts the hand-written lines of ``daemon/wire/messages.py`` (code lines: no blanks,
 comments or docstrings) by role.
 
 Usage: ``python bench/messages_bench.py [--batch N] [--repetitions N]``
@@ -57,9 +57,9 @@ from google.protobuf import json_format
 from google.protobuf.internal import api_implementation
 from google.protobuf.message import Message
 
-from ftbridge.daemon import ftbridge_pb2 as pb
-from ftbridge.daemon import messages
-from ftbridge.daemon.messages import Flag, PoseSource, WrenchSample
+from ftbridge.daemon.wire import ftbridge_pb2 as pb
+from ftbridge.daemon.wire import messages
+from ftbridge.daemon.wire.messages import Flag, PoseSource, WrenchSample
 
 MESSAGES_PY = Path(messages.__file__)
 
@@ -375,7 +375,7 @@ def measure(
 
 # --- the mirror's size --------------------------------------------------------------------
 
-#: Roles of the top-level definitions of daemon/messages.py.
+#: Roles of the top-level definitions of daemon/wire/messages.py.
 _ROLES = {
     "message dataclasses and their validation": (
         "WrenchSample SensorPose StreamStatus RecorderStatus PipelineCounts Status "
@@ -425,7 +425,7 @@ def code_lines(source: str) -> set[int]:
 
 
 def mirror_size(path: Path = MESSAGES_PY) -> dict[str, int]:
-    """Code lines of ``daemon/messages.py`` by role (the rest: imports, the public
+    """Code lines of ``daemon/wire/messages.py`` by role (the rest: imports, the public
     encode/decode functions and schema helpers, which any design keeps in some form)."""
     source = path.read_text()
     code = code_lines(source)

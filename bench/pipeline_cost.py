@@ -35,10 +35,10 @@ from typing import Any
 import numpy as np
 
 from ftbridge.daemon.calibration import Calibration
-from ftbridge.daemon.control_outputs import ControlSettings
-from ftbridge.daemon.messages import Message, encode_protobuf
-from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
-from ftbridge.daemon.topics import (
+from ftbridge.daemon.runtime.control_outputs import ControlSettings
+from ftbridge.daemon.runtime.pipeline import Pipeline, PipelineSettings
+from ftbridge.daemon.wire.messages import Message, encode_protobuf
+from ftbridge.daemon.wire.topics import (
     TOPIC_POSE_SENSOR_FULL,
     TOPIC_WRENCH_COMPENSATED,
     TOPIC_WRENCH_COMPENSATED_UNFILTERED,

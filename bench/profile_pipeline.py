@@ -3,7 +3,7 @@
 ``ftbridge sim`` (paper scenario, free rotation) runs as its own process, as in
 :mod:`e2e_bench`; the daemon's parts run in this process, as ``ftbridge run`` wires them: the
 real ``NetFtDriver`` and ``EmsconDriver`` started without receive threads (the pipeline
-waits for both sockets at once, :mod:`ftbridge.daemon.input_wait`), the ``Pipeline`` with
+waits for both sockets at once, :mod:`ftbridge.daemon.runtime.input_wait`), the ``Pipeline`` with
 the scenario's true calibration, publishing through ``ZenohOutputs`` on a zenoh session
 (loopback; a subscriber of ``wrench/compensated`` in this process with ``--subscribe``).
 The pipeline loop runs on the main thread, first unprofiled (its CPU time per sample: the
@@ -37,11 +37,11 @@ from proc_stats import CLK_TCK, cpu_ticks
 from stage_timer import StageTimer
 
 from ftbridge.daemon.calibration import Calibration
-from ftbridge.daemon.input_wait import InputWait
-from ftbridge.daemon.outputs import ZenohOutputs
-from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
-from ftbridge.daemon.sync import PoseSynchroniser
-from ftbridge.daemon.zenoh_session import listen_locators, open_session
+from ftbridge.daemon.runtime.input_wait import InputWait
+from ftbridge.daemon.runtime.outputs import ZenohOutputs
+from ftbridge.daemon.runtime.pipeline import Pipeline, PipelineSettings
+from ftbridge.daemon.runtime.sync import PoseSynchroniser
+from ftbridge.daemon.runtime.zenoh_session import listen_locators, open_session
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.estimator.kalman import KalmanParams, WrenchKalmanFilter

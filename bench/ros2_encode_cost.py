@@ -24,14 +24,14 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from ftbridge.daemon.messages import PoseSource, WrenchSample
-from ftbridge.daemon.outputs import ZenohOutputs
 from ftbridge.daemon.ros2.graph import topic_key
 from ftbridge.daemon.ros2.publisher import Ros2Outputs
 from ftbridge.daemon.ros2.settings import Ros2Settings
 from ftbridge.daemon.ros2.wrench_cdr import WRENCH_STAMPED, WrenchStampedCdr
-from ftbridge.daemon.sinks import FanOut
-from ftbridge.daemon.zenoh_session import listen_locators, open_session
+from ftbridge.daemon.runtime.outputs import ZenohOutputs
+from ftbridge.daemon.runtime.sinks import FanOut
+from ftbridge.daemon.runtime.zenoh_session import listen_locators, open_session
+from ftbridge.daemon.wire.messages import PoseSource, WrenchSample
 
 SETTINGS = Ros2Settings(0, "ftbridge", "/bench", "ft_sensor")
 

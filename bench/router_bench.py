@@ -45,7 +45,7 @@ def _session(mode: str, endpoint: str, *, paced: bool = False) -> zenoh.Session:
         "scouting/multicast/enabled": False,
         "scouting/gossip/enabled": False,
     }
-    if paced:  # as the daemon sends (ftbridge.daemon.zenoh_session.SAFE_DEFAULTS)
+    if paced:  # as the daemon sends (ftbridge.daemon.runtime.zenoh_session.SAFE_DEFAULTS)
         entries["transport/link/tx/queue/batching/time_limit"] = 0
     if mode == "router":
         entries.update(
@@ -64,7 +64,7 @@ def _session(mode: str, endpoint: str, *, paced: bool = False) -> zenoh.Session:
 
 def run_router() -> None:
     """Serve until stdin closes; print the bound endpoint first."""
-    from ftbridge.daemon.zenoh_session import listen_locators
+    from ftbridge.daemon.runtime.zenoh_session import listen_locators
 
     session = _session("router", "tcp/127.0.0.1:0")
     print(listen_locators(session)[0], flush=True)

@@ -32,7 +32,7 @@ import numpy as np
 
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.lifeline import child_environment
-from ftbridge.daemon.zenoh_session import open_session
+from ftbridge.daemon.runtime.zenoh_session import open_session
 from ftbridge.sim_devices.cell import CellAddresses, VirtualCell
 from ftbridge.sim_devices.scenario import load_scenario
 from ftbridge.sim_devices.world import World

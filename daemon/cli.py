@@ -25,7 +25,7 @@ from ftbridge.errors import ConfigError, FtBridgeError
 if TYPE_CHECKING:
     from ftbridge.daemon.calibration import Calibration
     from ftbridge.daemon.config import Config
-    from ftbridge.daemon.sim_command import SimOptions
+    from ftbridge.daemon.demo.sim_command import SimOptions
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -249,12 +249,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "identify":
-        from ftbridge.daemon.identify_command import run_identify
+        from ftbridge.daemon.offline.identify_command import run_identify
 
         run_identify(args.directory, args.json, lenient=args.lenient)
         return 0
     if args.command == "analyze":
-        from ftbridge.daemon.analyze_command import run_analyze
+        from ftbridge.daemon.offline.analyze_command import run_analyze
 
         run_analyze(
             args.fit,
@@ -272,8 +272,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         return 0
     if args.command == "run":
         from ftbridge.daemon.config import load_config
-        from ftbridge.daemon.run_command import run_daemon
-        from ftbridge.daemon.sd_notify import SdNotifier, Watchdog
+        from ftbridge.daemon.runtime.run_command import run_daemon
+        from ftbridge.daemon.runtime.sd_notify import SdNotifier, Watchdog
 
         config = load_config(args.config)
         stop = _stop_on_signals()
@@ -293,7 +293,7 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "replay":
         return _replay(args)
     if args.command == "export":
-        from ftbridge.daemon.interchange import export_recording
+        from ftbridge.daemon.offline.interchange import export_recording
 
         summary = export_recording(
             args.recording, args.directory, calibration=_calibration_file(args.calibration)
@@ -301,7 +301,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(summary.describe())
         return 0
     if args.command == "import":
-        from ftbridge.daemon.interchange import import_dataset
+        from ftbridge.daemon.offline.interchange import import_dataset
 
         summary_in = import_dataset(
             args.directory, args.recording, on_bad_row="skip" if args.lenient else "raise"
@@ -309,7 +309,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(summary_in.describe())
         return 0
     if args.command == "monitor":
-        from ftbridge.daemon.monitor import DEFAULT_CONNECT, run_monitor
+        from ftbridge.daemon.offline.monitor import DEFAULT_CONNECT, run_monitor
 
         return run_monitor(
             cell=args.cell,
@@ -320,13 +320,13 @@ def _dispatch(args: argparse.Namespace) -> int:
             once=args.once,
         )
     if args.command == "sim":
-        from ftbridge.daemon.sim_command import run_sim
+        from ftbridge.daemon.demo.sim_command import run_sim
 
         run_sim(_sim_options(args))
         return 0
     if args.command == "demo":
-        from ftbridge.daemon.demo import run_demo
-        from ftbridge.daemon.demo_plan import DEFAULT_LISTEN, DEFAULT_OUT_DIR, DemoOptions
+        from ftbridge.daemon.demo.command import run_demo
+        from ftbridge.daemon.demo.plan import DEFAULT_LISTEN, DEFAULT_OUT_DIR, DemoOptions
 
         options = DemoOptions(
             headless=args.headless or not sys.stdout.isatty(),
@@ -343,7 +343,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         )
         return run_demo(options, out=sys.stdout)
     if args.command == "bench":
-        from ftbridge.daemon.bench_command import BenchOptions, run_bench
+        from ftbridge.daemon.demo.bench_command import BenchOptions, run_bench
 
         return run_bench(BenchOptions(args.repository, args.duration, args.full))
     if args.command == "calibrate":
@@ -352,7 +352,7 @@ def _dispatch(args: argparse.Namespace) -> int:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    from ftbridge.daemon.calibrate_command import CalibrateOptions, run_calibrate
+    from ftbridge.daemon.calibrate.command import CalibrateOptions, run_calibrate
     from ftbridge.daemon.config import Config, load_config
 
     config = load_config(args.config) if args.config else Config()
@@ -386,7 +386,7 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 def _calibrate_tmac(args: argparse.Namespace, config: Config) -> int:
     """``calibrate tmac-sensor``: A_T_S from the housing's reference points."""
-    from ftbridge.daemon.calibrate_tmac import run_tmac_calibration
+    from ftbridge.daemon.calibrate.tmac import run_tmac_calibration
     from ftbridge.daemon.files import write_json_atomically
     from ftbridge.sim_devices.commanded import commanded_scenario
     from ftbridge.sim_devices.scenario import load_scenario
@@ -452,7 +452,7 @@ def _filter_info(args: argparse.Namespace) -> str:
 
 
 def _sim_options(args: argparse.Namespace) -> SimOptions:
-    from ftbridge.daemon.sim_command import SimOptions, parse_address, parse_can
+    from ftbridge.daemon.demo.sim_command import SimOptions, parse_address, parse_can
     from ftbridge.sim_devices.cell import CellAddresses
 
     netft_host, netft_port = parse_address(args.netft, "--netft")
@@ -512,9 +512,9 @@ def _calibration_file(path: Path | None) -> Calibration | None:
 def _replay(args: argparse.Namespace) -> int:
     from ftbridge.daemon.calibration import CalibrationStore
     from ftbridge.daemon.config import Config, load_config
-    from ftbridge.daemon.outputs import ZenohOutputs
-    from ftbridge.daemon.replay import run_replay
-    from ftbridge.daemon.zenoh_session import open_session
+    from ftbridge.daemon.offline.replay import run_replay
+    from ftbridge.daemon.runtime.outputs import ZenohOutputs
+    from ftbridge.daemon.runtime.zenoh_session import open_session
 
     config = load_config(args.config) if args.config else Config()
     calibration = _calibration_file(args.calibration)

@@ -289,7 +289,8 @@ class ControlSection:
 
 @dataclass(frozen=True)
 class RealtimeSection:
-    """``[realtime]``: how the daemon's threads are scheduled (:mod:`ftbridge.daemon.realtime`)."""
+    """``[realtime]``: how the daemon's threads are scheduled
+    (:mod:`ftbridge.daemon.runtime.realtime`)."""
 
     #: ``SCHED_FIFO`` priority of every thread of the daemon, 1 to 99; 0 keeps the normal
     #: scheduler. The systemd units allow up to 50 (``LimitRTPRIO=50``).

@@ -20,7 +20,7 @@ onto the monotonic clock with the offset between the two clocks read at the same
     arrival_mono = arrival_real - (now_real - now_mono)
 
 so a burst of backlog keeps the times its datagrams arrived at, not the one time it was read
-(the clock models of :mod:`ftbridge.daemon.clock` then see the network's jitter, not the
+(the clock models of :mod:`ftbridge.daemon.runtime.clock` then see the network's jitter, not the
 host's). A wall-clock step between the arrival and the read would move the stamp by the
 step: reads while the offset moves (:class:`WallClockWatch`), and stamps that come out
 later than the read or more than ``MAX_ARRIVAL_AGE_NS`` before it, are not used (the read

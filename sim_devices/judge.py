@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from ftbridge.daemon.messages import Flag, WrenchSample
+from ftbridge.daemon.wire.messages import Flag, WrenchSample
 from ftbridge.drivers.netft_codec import SEQUENCE_MODULUS
 from ftbridge.sim_devices.world import World
 

@@ -22,8 +22,8 @@ from pathlib import Path
 
 from sim_process import SimLauncher, daemon_config
 
-from ftbridge.daemon.messages import WrenchSample, decode_json
-from ftbridge.daemon.zenoh_session import open_session
+from ftbridge.daemon.runtime.zenoh_session import open_session
+from ftbridge.daemon.wire.messages import WrenchSample, decode_json
 from ftbridge.sim_devices.judge import Verdict, judge
 from ftbridge.sim_devices.stress import HoldSchedule, TcpHoldRelay, UdpHoldRelay, cpu_hogs
 

@@ -32,9 +32,9 @@ from analyze_case import (
 )
 from numpy.typing import NDArray
 
-from ftbridge.daemon.analyze_command import load_session
 from ftbridge.daemon.cli import main
-from ftbridge.daemon.interchange import import_dataset
+from ftbridge.daemon.offline.analyze_command import load_session
+from ftbridge.daemon.offline.interchange import import_dataset
 from ftbridge.errors import DatasetError
 from ftbridge.estimator.analysis import Analysis, ErrorMetric, analyze
 from ftbridge.estimator.dataset import Dataset, Meta, write_dataset

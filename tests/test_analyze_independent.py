@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from independent_cell import Motion, Physics, Session, simulate, static_poses
 
-from ftbridge.daemon.analysis_report import markdown_report
 from ftbridge.daemon.cli import main
+from ftbridge.daemon.offline.analysis_report import markdown_report
 from ftbridge.estimator.analysis import Analysis, analyze, refit_states
 from ftbridge.estimator.dataset import write_dataset
 from ftbridge.estimator.effects_model import (

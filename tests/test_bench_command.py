@@ -14,7 +14,7 @@ from types import ModuleType
 import pytest
 from sim_process import FTBRIDGE
 
-from ftbridge.daemon.bench_command import BenchOptions, bench_command_line
+from ftbridge.daemon.demo.bench_command import BenchOptions, bench_command_line
 from ftbridge.errors import ConfigError
 
 REPOSITORY = Path(__file__).resolve().parent.parent

@@ -24,13 +24,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ftbridge.daemon.calibrate_command import CalibrateOptions, run_calibrate
-from ftbridge.daemon.calibrate_motion import CalibrationAbortedError
+from ftbridge.daemon.calibrate.command import CalibrateOptions, run_calibrate
+from ftbridge.daemon.calibrate.motion import CalibrationAbortedError
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.cli import main
 from ftbridge.daemon.config import Config, parse_config
-from ftbridge.daemon.interchange import import_dataset
 from ftbridge.daemon.lifeline import child_environment
+from ftbridge.daemon.offline.interchange import import_dataset
 from ftbridge.estimator.frames import exp_so3, make_transform
 from ftbridge.estimator.payload import PayloadParams
 from ftbridge.sim_devices.cell import VirtualCell

@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from ftbridge.daemon.calibrate_command import plan_noise
+from ftbridge.daemon.calibrate.command import plan_noise
 from ftbridge.daemon.config import CalibrateSection, parse_config
 from ftbridge.errors import ConfigError, EstimationError
 from ftbridge.estimator.calibration_plan import (

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
-from ftbridge.daemon.calibration_watch import CalibrationWatch
+from ftbridge.daemon.runtime.calibration_watch import CalibrationWatch
 from ftbridge.estimator.payload import PayloadParams
 
 

@@ -32,8 +32,8 @@ import pytest
 import zenoh
 from sim_process import FTBRIDGE, SimLauncher, SimProcess, daemon_config
 
-from ftbridge.daemon.topics import SERVICE_STATUS, service_key
-from ftbridge.daemon.zenoh_session import listen_locators, open_session
+from ftbridge.daemon.runtime.zenoh_session import listen_locators, open_session
+from ftbridge.daemon.wire.topics import SERVICE_STATUS, service_key
 from ftbridge.errors import ConfigError
 
 pytestmark = [pytest.mark.multiprocess, pytest.mark.flaky(reruns=2, reruns_delay=2)]

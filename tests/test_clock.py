@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 from scipy.optimize import linprog
 
-from ftbridge.daemon.clock import ClockConfig, StreamClock, lower_envelope_line
+from ftbridge.daemon.runtime.clock import ClockConfig, StreamClock, lower_envelope_line
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]

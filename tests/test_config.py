@@ -6,7 +6,7 @@ from typing import get_args, get_type_hints
 import pytest
 
 from ftbridge.daemon.config import Config, FilterConfig, SensorConfig, load_config, parse_config
-from ftbridge.daemon.transports import FT_TRANSPORTS
+from ftbridge.daemon.runtime.transports import FT_TRANSPORTS
 from ftbridge.errors import ConfigError, FtBridgeError
 from ftbridge.estimator.kalman import ContinuousKalmanParams, KalmanParams
 

@@ -18,8 +18,12 @@ from numpy.typing import NDArray
 
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.config import ServicesSection, parse_config
-from ftbridge.daemon.control_outputs import ControlSettings
-from ftbridge.daemon.messages import (
+from ftbridge.daemon.offline.replay import RecordedReading
+from ftbridge.daemon.runtime.control_outputs import ControlSettings
+from ftbridge.daemon.runtime.pipeline import Pipeline, PipelineSettings
+from ftbridge.daemon.runtime.services import Services
+from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
+from ftbridge.daemon.wire.messages import (
     Flag,
     ForceTorqueInput,
     Message,
@@ -31,10 +35,7 @@ from ftbridge.daemon.messages import (
     encode_json,
     encode_protobuf,
 )
-from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
-from ftbridge.daemon.replay import RecordedReading
-from ftbridge.daemon.services import Services
-from ftbridge.daemon.topics import (
+from ftbridge.daemon.wire.topics import (
     TOPIC_POSE_SENSOR,
     TOPIC_POSE_SENSOR_FULL,
     TOPIC_WRENCH_COMPENSATED,
@@ -42,7 +43,6 @@ from ftbridge.daemon.topics import (
     TOPIC_WRENCH_TCP,
     TOPIC_WRENCH_TCP_UNFILTERED,
 )
-from ftbridge.daemon.transports import build_ft_driver, build_pose_drivers
 from ftbridge.drivers.base import Stamped
 from ftbridge.drivers.emscon import PoseStatus, TrackerSample
 from ftbridge.estimator.compensator import GravityCompensator

@@ -96,7 +96,7 @@ def query(
 
     Returns the reply document; an error reply raises ``AssertionError`` with its text.
     """
-    from ftbridge.daemon.zenoh_session import open_session
+    from ftbridge.daemon.runtime.zenoh_session import open_session
 
     session = open_session({"connect": {"endpoints": [endpoint]}, "listen": {"endpoints": []}})
     payload = json.dumps(request).encode() if request is not None else None

@@ -20,12 +20,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ftbridge.daemon.children import parse_sim_lines
 from ftbridge.daemon.config import FilterConfig, NetFtSection, TrackerSection, parse_config
 from ftbridge.daemon.console import Console
-from ftbridge.daemon.demo import run_demo
-from ftbridge.daemon.demo_children import parse_sim_lines
-from ftbridge.daemon.demo_figures import after_stale, stale_episodes
-from ftbridge.daemon.demo_plan import (
+from ftbridge.daemon.demo.command import run_demo
+from ftbridge.daemon.demo.figures import after_stale, stale_episodes
+from ftbridge.daemon.demo.plan import (
     QUICK_DURATION_S,
     QUICK_START_AT_S,
     DemoError,
@@ -34,9 +34,9 @@ from ftbridge.daemon.demo_plan import (
     demo_config,
     plan_demo,
 )
-from ftbridge.daemon.demo_streams import Stream
-from ftbridge.daemon.plot import WrenchTrace, plot_raw_vs_compensated
-from ftbridge.daemon.recording_reader import Recording
+from ftbridge.daemon.demo.plot import WrenchTrace, plot_raw_vs_compensated
+from ftbridge.daemon.demo.streams import Stream
+from ftbridge.daemon.offline.recording_reader import Recording
 from ftbridge.errors import ConfigError
 
 TRUE_WEIGHT_N = 176.032  # the paper's end-effector (sim_devices/scenarios/paper.toml)

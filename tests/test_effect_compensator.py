@@ -16,14 +16,14 @@ import pytest
 from analyze_case import analysis_scenario, sessions, with_effects
 from numpy.typing import NDArray
 
-from ftbridge.daemon.analyze_command import calibration_of
 from ftbridge.daemon.calibration import Calibration, CalibrationError
 from ftbridge.daemon.config import Config
-from ftbridge.daemon.interchange import import_dataset
-from ftbridge.daemon.messages import WrenchSample
-from ftbridge.daemon.recording_reader import Recording
-from ftbridge.daemon.replay import run_replay
-from ftbridge.daemon.topics import TOPIC_WRENCH_COMPENSATED
+from ftbridge.daemon.offline.analyze_command import calibration_of
+from ftbridge.daemon.offline.interchange import import_dataset
+from ftbridge.daemon.offline.recording_reader import Recording
+from ftbridge.daemon.offline.replay import run_replay
+from ftbridge.daemon.wire.messages import WrenchSample
+from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED
 from ftbridge.estimator.analysis import analyze
 from ftbridge.estimator.compensator import GravityCompensator
 from ftbridge.estimator.dataset import write_dataset

@@ -25,16 +25,16 @@ from test_messages import example_wrench, fresh_message_class, plain_from_descri
 
 from ftbridge.daemon.cli import build_parser
 from ftbridge.daemon.config import FoxgloveSection, NetFtSection, TrackerSection, parse_config
-from ftbridge.daemon.demo_plan import DemoOptions, config_toml, demo_config
-from ftbridge.daemon.foxglove_output import FOXGLOVE_TOPICS, FoxgloveOutputs, start_foxglove
-from ftbridge.daemon.messages import (
+from ftbridge.daemon.demo.plan import DemoOptions, config_toml, demo_config
+from ftbridge.daemon.runtime.foxglove_output import FOXGLOVE_TOPICS, FoxgloveOutputs, start_foxglove
+from ftbridge.daemon.runtime.sinks import FanOut, compose
+from ftbridge.daemon.wire.messages import (
     FILE_DESCRIPTOR_SET,
     Message,
     encode_json,
     schema_name,
 )
-from ftbridge.daemon.sinks import FanOut, compose
-from ftbridge.daemon.topics import TOPIC_WRENCH_COMPENSATED, TOPIC_WRENCH_RAW
+from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED, TOPIC_WRENCH_RAW
 from ftbridge.errors import ConfigError
 
 LAYOUT = Path(__file__).resolve().parents[1] / "examples" / "foxglove-layout.json"

@@ -24,15 +24,15 @@ from analyze_case import warming, with_effects
 from can.interfaces import virtual
 from numpy.typing import NDArray
 
-from ftbridge.daemon.analysis_report import advice
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.config import Config, parse_config
-from ftbridge.daemon.interchange import import_dataset
-from ftbridge.daemon.messages import Flag, Message, WrenchSample, force_torque_input
-from ftbridge.daemon.pipeline import Pipeline
-from ftbridge.daemon.replay import run_replay
-from ftbridge.daemon.topics import TOPIC_WRENCH_COMPENSATED, TOPIC_WRENCH_RAW
-from ftbridge.daemon.transports import build_ft_driver
+from ftbridge.daemon.offline.analysis_report import advice
+from ftbridge.daemon.offline.interchange import import_dataset
+from ftbridge.daemon.offline.replay import run_replay
+from ftbridge.daemon.runtime.pipeline import Pipeline
+from ftbridge.daemon.runtime.transports import build_ft_driver
+from ftbridge.daemon.wire.messages import Flag, Message, WrenchSample, force_torque_input
+from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED, TOPIC_WRENCH_RAW
 from ftbridge.drivers.base import DriverOptions, FtReading, Stamped
 from ftbridge.drivers.canopen_ft import (
     TEMPERATURE_KEY,

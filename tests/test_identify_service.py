@@ -16,15 +16,15 @@ from paper_case import PaperCell, identification_poses, paper_cell, sample_strea
 
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.config import ServicesSection
-from ftbridge.daemon.history import HistorySnapshot, SampleHistory, history_dataset
-from ftbridge.daemon.identify_service import (
+from ftbridge.daemon.runtime.history import HistorySnapshot, SampleHistory, history_dataset
+from ftbridge.daemon.runtime.identify_service import (
     IdentifyRequest,
     IdentifyRequestError,
     run_identify_request,
 )
-from ftbridge.daemon.messages import Message
-from ftbridge.daemon.pipeline import Pipeline
-from ftbridge.daemon.services import ServiceRefusedError, Services
+from ftbridge.daemon.runtime.pipeline import Pipeline
+from ftbridge.daemon.runtime.services import ServiceRefusedError, Services
+from ftbridge.daemon.wire.messages import Message
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.errors import EstimationError
 from ftbridge.estimator.dataset import Meta

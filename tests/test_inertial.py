@@ -14,11 +14,11 @@ from test_replay import ListSink, driver_samples, paper_world, truth_calibration
 
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.config import Config, parse_config
-from ftbridge.daemon.messages import Flag, WrenchSample
-from ftbridge.daemon.pipeline import Pipeline
-from ftbridge.daemon.run_command import pipeline_settings
-from ftbridge.daemon.topics import TOPIC_WRENCH_COMPENSATED
-from ftbridge.daemon.transports import build_ft_driver, build_pose_drivers
+from ftbridge.daemon.runtime.pipeline import Pipeline
+from ftbridge.daemon.runtime.run_command import pipeline_settings
+from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
+from ftbridge.daemon.wire.messages import Flag, WrenchSample
+from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED
 from ftbridge.drivers.base import Stamped
 from ftbridge.errors import ConfigError, EstimationError
 from ftbridge.estimator.dataset import ForceTorqueTable

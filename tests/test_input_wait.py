@@ -1,5 +1,5 @@
-"""One wait for several drivers read by one thread (daemon/input_wait.py), over real sockets,
-and their reconnects, which run off that thread."""
+"""One wait for several drivers read by one thread (daemon/runtime/input_wait.py), over real
+sockets, and their reconnects, which run off that thread."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 
-from ftbridge.daemon.input_wait import InputWait
+from ftbridge.daemon.runtime.input_wait import InputWait
 from ftbridge.drivers.base import Decoded, DriverBase, DriverOptions
 
 LOOPBACK = "127.0.0.1"

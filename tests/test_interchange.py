@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ftbridge.daemon.calibration import Calibration
-from ftbridge.daemon.interchange import (
+from ftbridge.daemon.offline.interchange import (
     META_TOML_KEY,
     RecordingWriteError,
     RecordingWriter,
@@ -20,7 +20,8 @@ from ftbridge.daemon.interchange import (
     host_ns_from_seconds,
     import_dataset,
 )
-from ftbridge.daemon.messages import (
+from ftbridge.daemon.offline.recording_reader import Recording, RecordingError
+from ftbridge.daemon.wire.messages import (
     ForceTorqueInput,
     Message,
     MessageT,
@@ -29,8 +30,7 @@ from ftbridge.daemon.messages import (
     TrackerInput,
     WrenchSample,
 )
-from ftbridge.daemon.recording_reader import Recording, RecordingError
-from ftbridge.daemon.topics import (
+from ftbridge.daemon.wire.topics import (
     TOPIC_INPUT_FT,
     TOPIC_INPUT_ROBOT,
     TOPIC_INPUT_TRACKER,

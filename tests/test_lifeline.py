@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from ftbridge.daemon.demo_plan import QUICK_START_AT_S
+from ftbridge.daemon.demo.plan import QUICK_START_AT_S
 from ftbridge.daemon.lifeline import PARENT_PID_VARIABLE, child_environment
 
 FTBRIDGE = str(Path(sys.executable).with_name("ftbridge"))

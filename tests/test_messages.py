@@ -23,8 +23,8 @@ from google.protobuf.message import Message as ProtoMessage
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ftbridge.daemon import ftbridge_pb2
-from ftbridge.daemon.messages import (
+from ftbridge.daemon.wire import ftbridge_pb2
+from ftbridge.daemon.wire.messages import (
     FILE_DESCRIPTOR_SET,
     MESSAGE_TYPES,
     Flag,
@@ -439,7 +439,7 @@ def test_a_viewer_with_only_the_descriptor_set_reads_the_same_content(sample: Me
 def test_the_descriptor_set_is_one_self_contained_file() -> None:
     files = descriptor_pb2.FileDescriptorSet.FromString(FILE_DESCRIPTOR_SET).file
     assert [(f.name, f.package, list(f.dependency)) for f in files] == [
-        ("ftbridge/daemon/ftbridge.proto", "ftbridge", [])
+        ("ftbridge/daemon/wire/ftbridge.proto", "ftbridge", [])
     ]
     assert {m.name for m in files[0].message_type} >= {t.__name__ for t in MESSAGE_TYPES}
 
@@ -680,7 +680,7 @@ def ftbridge_schema() -> Iterator[tuple[ModuleType, Any]]:
 def test_generated_files_record_the_current_schema_digest() -> None:
     digest = hashlib.sha256((REPO / "proto" / "ftbridge.proto").read_bytes()).hexdigest()
     for name in ("ftbridge_pb2.py", "ftbridge_pb2.pyi"):
-        text = (REPO / "daemon" / name).read_text()
+        text = (REPO / "daemon" / "wire" / name).read_text()
         assert f"# schema sha256: {digest}\n" in text, f"{name} is stale: run tools/gen_proto.py"
 
 

@@ -18,7 +18,17 @@ from typing import Any
 
 import pytest
 
-from ftbridge.daemon.messages import (
+from ftbridge.daemon.offline.monitor import (
+    ArrivalWindow,
+    CellSnapshot,
+    MonitorModel,
+    MonitorSnapshot,
+    decode_sample,
+    render,
+    run_monitor,
+)
+from ftbridge.daemon.runtime.zenoh_session import listen_locators, open_session
+from ftbridge.daemon.wire.messages import (
     Flag,
     MessageDecodeError,
     PayloadEncoding,
@@ -32,16 +42,6 @@ from ftbridge.daemon.messages import (
     encode,
     zenoh_encoding,
 )
-from ftbridge.daemon.monitor import (
-    ArrivalWindow,
-    CellSnapshot,
-    MonitorModel,
-    MonitorSnapshot,
-    decode_sample,
-    render,
-    run_monitor,
-)
-from ftbridge.daemon.zenoh_session import listen_locators, open_session
 from ftbridge.errors import ConfigError
 
 # --- fixtures: messages and a fake daemon ----------------------------------------------

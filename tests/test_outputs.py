@@ -12,9 +12,9 @@ from typing import Any
 
 import pytest
 
-from ftbridge.daemon.messages import PoseSource, WrenchSample, decode_protobuf
-from ftbridge.daemon.outputs import ZenohOutputs
-from ftbridge.daemon.zenoh_session import listen_locators, open_session
+from ftbridge.daemon.runtime.outputs import ZenohOutputs
+from ftbridge.daemon.runtime.zenoh_session import listen_locators, open_session
+from ftbridge.daemon.wire.messages import PoseSource, WrenchSample, decode_protobuf
 
 
 def wrench(seq: int) -> WrenchSample:
@@ -81,7 +81,7 @@ def test_samples_go_out_only_while_a_subscriber_matches(sessions: tuple[Any, Any
 #: session stops reading the link, as a hung control application's would.
 STUCK_SUBSCRIBER = """
 import sys, threading
-from ftbridge.daemon.zenoh_session import open_session
+from ftbridge.daemon.runtime.zenoh_session import open_session
 session = open_session({"connect": {"endpoints": [sys.argv[1]]}, "listen": {"endpoints": []}})
 def never_returns(sample):
     print("stuck", flush=True)

@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from ftbridge.daemon.messages import Flag, Message, WrenchSample
-from ftbridge.daemon.pipeline import Pipeline, PipelineSettings
-from ftbridge.daemon.sd_notify import SdNotifier, Watchdog
-from ftbridge.daemon.topics import TOPIC_WRENCH_FILTERED, TOPIC_WRENCH_RAW
+from ftbridge.daemon.runtime.pipeline import Pipeline, PipelineSettings
+from ftbridge.daemon.runtime.sd_notify import SdNotifier, Watchdog
+from ftbridge.daemon.wire.messages import Flag, Message, WrenchSample
+from ftbridge.daemon.wire.topics import TOPIC_WRENCH_FILTERED, TOPIC_WRENCH_RAW
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.sim_devices.netft_emulator import NetFtEmulator, NetFtEmulatorConfig
 

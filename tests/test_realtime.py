@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import threading
 
-from ftbridge.daemon.realtime import enter_fifo
+from ftbridge.daemon.runtime.realtime import enter_fifo
 
 
 def _in_a_thread(priority: int) -> tuple[str | None, int, int]:

@@ -25,7 +25,24 @@ import pytest
 from mcap.reader import make_reader
 from test_messages import fresh_message_class, plain_from_descriptor
 
-from ftbridge.daemon.messages import (
+from ftbridge.daemon.offline.recording_reader import (
+    RecordedSample,
+    Recording,
+    RecordingError,
+    is_finished,
+    read_recording,
+    recover,
+    session_files,
+)
+from ftbridge.daemon.runtime.recorder import (
+    DAEMON_CHANNELS,
+    Channel,
+    Recorder,
+    RecorderError,
+    RecorderOptions,
+    WritableFile,
+)
+from ftbridge.daemon.wire.messages import (
     FILE_DESCRIPTOR_SET,
     Flag,
     ForceTorqueInput,
@@ -40,24 +57,7 @@ from ftbridge.daemon.messages import (
     WrenchSample,
     encode_json,
 )
-from ftbridge.daemon.recorder import (
-    DAEMON_CHANNELS,
-    Channel,
-    Recorder,
-    RecorderError,
-    RecorderOptions,
-    WritableFile,
-)
-from ftbridge.daemon.recording_reader import (
-    RecordedSample,
-    Recording,
-    RecordingError,
-    is_finished,
-    read_recording,
-    recover,
-    session_files,
-)
-from ftbridge.daemon.topics import (
+from ftbridge.daemon.wire.topics import (
     TOPIC_INPUT_FT,
     TOPIC_INPUT_ROBOT,
     TOPIC_INPUT_TRACKER,
@@ -332,8 +332,8 @@ CHILD = textwrap.dedent(
     import sys, time
     from pathlib import Path
 
-    from ftbridge.daemon.messages import ForceTorqueInput, RobotInput, TrackerInput
-    from ftbridge.daemon.recorder import DAEMON_CHANNELS, Recorder, RecorderOptions
+    from ftbridge.daemon.wire.messages import ForceTorqueInput, RobotInput, TrackerInput
+    from ftbridge.daemon.runtime.recorder import DAEMON_CHANNELS, Recorder, RecorderOptions
     from ftbridge.drivers.emscon import PoseStatus
 
     recorder = Recorder(RecorderOptions(Path(sys.argv[1])), DAEMON_CHANNELS).start()

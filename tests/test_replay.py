@@ -19,8 +19,19 @@ import pytest
 
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.config import Config, TrackerSection
-from ftbridge.daemon.interchange import RecordingWriteError, RecordingWriter, import_dataset
-from ftbridge.daemon.messages import (
+from ftbridge.daemon.offline.interchange import RecordingWriteError, RecordingWriter, import_dataset
+from ftbridge.daemon.offline.recording_reader import Recording, RecordingError
+from ftbridge.daemon.offline.replay import (
+    run_replay,
+    stamped_force_torque,
+    stamped_robot,
+    stamped_tracker,
+)
+from ftbridge.daemon.runtime.pipeline import Pipeline
+from ftbridge.daemon.runtime.recorder import DAEMON_CHANNELS, Recorder, RecorderOptions
+from ftbridge.daemon.runtime.run_command import pipeline_settings
+from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
+from ftbridge.daemon.wire.messages import (
     Flag,
     ForceTorqueInput,
     Message,
@@ -32,17 +43,7 @@ from ftbridge.daemon.messages import (
     robot_input,
     tracker_input,
 )
-from ftbridge.daemon.pipeline import Pipeline
-from ftbridge.daemon.recorder import DAEMON_CHANNELS, Recorder, RecorderOptions
-from ftbridge.daemon.recording_reader import Recording, RecordingError
-from ftbridge.daemon.replay import (
-    run_replay,
-    stamped_force_torque,
-    stamped_robot,
-    stamped_tracker,
-)
-from ftbridge.daemon.run_command import pipeline_settings
-from ftbridge.daemon.topics import (
+from ftbridge.daemon.wire.topics import (
     TOPIC_INPUT_ROBOT,
     TOPIC_INPUT_TRACKER,
     TOPIC_POSE_SENSOR,
@@ -50,7 +51,6 @@ from ftbridge.daemon.topics import (
     TOPIC_WRENCH_FILTERED,
     TOPIC_WRENCH_RAW,
 )
-from ftbridge.daemon.transports import build_ft_driver, build_pose_drivers
 from ftbridge.drivers.base import Stamped
 from ftbridge.drivers.canopen_ft import CanOpenFtReading, FtSample, FtStatus
 from ftbridge.drivers.egm import EgmSample

@@ -28,14 +28,14 @@ from mcap_ros2.decoder import DecoderFactory
 from sim_process import FTBRIDGE, SimLauncher, daemon_config
 
 from ftbridge.daemon.config import NetFtSection, TrackerSection, parse_config
-from ftbridge.daemon.demo_plan import DemoOptions, config_toml, demo_config
-from ftbridge.daemon.messages import Flag, Message, PoseSource, WrenchSample
+from ftbridge.daemon.demo.plan import DemoOptions, config_toml, demo_config
 from ftbridge.daemon.ros2.publisher import Ros2Outputs
 from ftbridge.daemon.ros2.settings import Ros2Settings, ros2_settings
 from ftbridge.daemon.ros2.trigger_cdr import TriggerCdr
 from ftbridge.daemon.ros2.wrench_cdr import WrenchStampedCdr
-from ftbridge.daemon.sinks import FanOut
-from ftbridge.daemon.zenoh_session import listen_locators, open_session
+from ftbridge.daemon.runtime.sinks import FanOut
+from ftbridge.daemon.runtime.zenoh_session import listen_locators, open_session
+from ftbridge.daemon.wire.messages import Flag, Message, PoseSource, WrenchSample
 from ftbridge.errors import ConfigError
 
 #: geometry_msgs/msg/WrenchStamped's RIHS01 hash as rosidl_generator_c wrote it into

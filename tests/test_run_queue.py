@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from ftbridge.daemon.run_queue import cpu_demand_s, has_runnable_thread
+from ftbridge.daemon.runtime.run_queue import cpu_demand_s, has_runnable_thread
 
 
 def test_a_working_process_demands_cpu_and_a_stopped_one_none() -> None:

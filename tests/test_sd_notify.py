@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from ftbridge.daemon.sd_notify import (
+from ftbridge.daemon.runtime.sd_notify import (
     SdNotifier,
     Watchdog,
     notify_address,

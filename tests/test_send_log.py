@@ -13,9 +13,9 @@ from numpy.typing import NDArray
 from sim_process import FTBRIDGE, SimLauncher
 
 from ftbridge.daemon.config import Config
-from ftbridge.daemon.messages import Message, WrenchSample
-from ftbridge.daemon.pipeline import Pipeline
-from ftbridge.daemon.transports import build_ft_driver
+from ftbridge.daemon.runtime.pipeline import Pipeline
+from ftbridge.daemon.runtime.transports import build_ft_driver
+from ftbridge.daemon.wire.messages import Message, WrenchSample
 from ftbridge.drivers.base import DriverOptions, Stamped
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver, NetFtReading
 from ftbridge.drivers.netft_codec import RdtRecord, encode_rdt_datagram

@@ -12,8 +12,8 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
-from ftbridge.daemon.clock import ClockConfig, StreamClock
-from ftbridge.daemon.sync import (
+from ftbridge.daemon.runtime.clock import ClockConfig, StreamClock
+from ftbridge.daemon.runtime.sync import (
     PoseSynchroniser,
     SyncConfig,
     SyncFrames,

@@ -27,7 +27,7 @@ import pytest
 import zenoh
 
 from ftbridge.daemon.config import Config, build_section, load_config
-from ftbridge.daemon.zenoh_session import (
+from ftbridge.daemon.runtime.zenoh_session import (
     DEFAULT_LISTEN,
     SAFE_DEFAULTS,
     build_config,
@@ -607,7 +607,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 from mcap.writer import CompressionType, Writer
-from ftbridge.daemon.zenoh_session import listen_locators, open_session
+from ftbridge.daemon.runtime.zenoh_session import listen_locators, open_session
 rng = np.random.default_rng(7)
 np.linalg.svd(rng.normal(size=(50, 6)))
 least_squares(lambda x: x - 1.0, np.zeros(3))

@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ftbridge.daemon.calibrate_tmac import latest_measured, run_tmac_calibration
+from ftbridge.daemon.calibrate.tmac import latest_measured, run_tmac_calibration
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.config import Config, StateConfig, TrackerSection
-from ftbridge.daemon.messages import Message
-from ftbridge.daemon.pipeline import Pipeline
+from ftbridge.daemon.runtime.pipeline import Pipeline
+from ftbridge.daemon.wire.messages import Message
 from ftbridge.drivers.egm import EgmConfig, EgmDriver
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver

@@ -26,11 +26,11 @@ from sim_process import SimLauncher, SimProcess, daemon_config
 from test_daemon_e2e import Daemon, query, query_status
 from test_identify_service import NoSink, fill_history
 
-from ftbridge.daemon.calibrate_command import CalibrateOptions, run_calibrate
+from ftbridge.daemon.calibrate.command import CalibrateOptions, run_calibrate
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
 from ftbridge.daemon.config import Config, ServicesSection, StateConfig
-from ftbridge.daemon.pipeline import Pipeline
-from ftbridge.daemon.services import ServiceRefusedError, Services
+from ftbridge.daemon.runtime.pipeline import Pipeline
+from ftbridge.daemon.runtime.services import ServiceRefusedError, Services
 from ftbridge.daemon.tools import Tool, ToolLibrary, UnknownToolError, with_tool
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.estimator.dataset import write_dataset
@@ -186,7 +186,7 @@ class Compensated:
     """A zenoh subscriber of this process on ``wrench/compensated`` (JSON)."""
 
     def __init__(self, endpoint: str) -> None:
-        from ftbridge.daemon.zenoh_session import open_session
+        from ftbridge.daemon.runtime.zenoh_session import open_session
 
         self.samples: list[dict[str, Any]] = []
         self._lock = threading.Lock()

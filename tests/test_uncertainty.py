@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from ftbridge.daemon.calibrate_command import new_calibration
+from ftbridge.daemon.calibrate.command import new_calibration
 from ftbridge.daemon.calibration import Calibration, CalibrationError
 from ftbridge.estimator.calibration_solve import CalibrationSolution
 from ftbridge.estimator.compensator import GravityCompensator

@@ -76,8 +76,8 @@ SCHEMAS = (
     ),
     Schema(
         proto=Path("proto/ftbridge.proto"),
-        package_dir=Path("daemon"),
-        module="ftbridge.daemon.ftbridge_pb2",
+        package_dir=Path("daemon/wire"),
+        module="ftbridge.daemon.wire.ftbridge_pb2",
     ),
 )
 
@@ -227,7 +227,7 @@ def render_stub(schema: Schema, file_descriptor: bytes, digest: str) -> str:
     lines = [
         header(schema, digest).rstrip("\n"),
         "# ruff: noqa: N802 -- method and field names are protobuf's and the schema's",
-        f'"""Typed interface of :mod:`{schema.module}` (protoc\'s output) for type checkers."""',
+        f'"""Typed interface of :mod:`{schema.module}`\n(protoc\'s output) for type checkers."""',
         "",
         prelude.format(typing_import=f"from typing import {', '.join(used)}"),
         *body,

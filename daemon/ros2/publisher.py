@@ -1,12 +1,13 @@
 """A ROS 2 node on the daemon's zenoh session: WrenchStamped publishers for rmw_zenoh hosts,
 and the services it is asked to serve (:mod:`ftbridge.daemon.ros2.service`).
 
-:class:`Ros2Outputs` is an :class:`~ftbridge.daemon.pipeline.OutputSink` for the three wrench
+:class:`Ros2Outputs` is an :class:`~ftbridge.daemon.runtime.pipeline.OutputSink` for the
+three wrench
 topics. At start it declares the node's liveliness token and, per topic, a zenoh publisher on
 the rmw_zenoh data key and the publisher's token, so ``ros2 topic list`` on a ROS 2 host of
 the same zenoh network lists the topics whether anyone subscribes or not. A sample is encoded
 only while a subscriber matches the key (zenoh's matching listener, as in
-:mod:`ftbridge.daemon.outputs`): nobody listening costs nothing.
+:mod:`ftbridge.daemon.runtime.outputs`): nobody listening costs nothing.
 
 WrenchStamped has no place for the daemon's flags, so a sample whose flags say that its
 number may be wrong would reach ROS as a plain number: it is withheld and counted unless
@@ -25,14 +26,14 @@ from typing import Any
 
 import zenoh
 
-from ftbridge.daemon.messages import Flag, Message, WrenchSample
-from ftbridge.daemon.outputs import MatchedPublisher
 from ftbridge.daemon.ros2.attachment import encode_attachment
 from ftbridge.daemon.ros2.graph import PUBLISHER, Node, entity_gid, fully_qualified, topic_key
 from ftbridge.daemon.ros2.service import TriggerHandler, TriggerService
 from ftbridge.daemon.ros2.settings import SENSOR_FRAME, Ros2Settings
 from ftbridge.daemon.ros2.wrench_cdr import WRENCH_STAMPED, WrenchStampedCdr
-from ftbridge.daemon.topics import (
+from ftbridge.daemon.runtime.outputs import MatchedPublisher
+from ftbridge.daemon.wire.messages import Flag, Message, WrenchSample
+from ftbridge.daemon.wire.topics import (
     TOPIC_WRENCH_COMPENSATED,
     TOPIC_WRENCH_FILTERED,
     TOPIC_WRENCH_RAW,
@@ -90,7 +91,7 @@ class Ros2Outputs:
             publisher = session.declare_publisher(
                 topic_key(settings.domain_id, name, WRENCH_STAMPED, self._cdr.type_hash),
                 # Not express, dropped under congestion: as the daemon's own wrench keys
-                # (ftbridge.daemon.zenoh_session).
+                # (ftbridge.daemon.runtime.zenoh_session).
                 congestion_control=zenoh.CongestionControl.DROP,
             )
             self._publications[topic] = _Publication(

@@ -1,6 +1,6 @@
 """``geometry_msgs/msg/WrenchStamped`` in CDR, encoded by rosbags' typestore.
 
-One message per :class:`~ftbridge.daemon.messages.WrenchSample`::
+One message per :class:`~ftbridge.daemon.wire.messages.WrenchSample`::
 
     header.stamp     = utc_ns as (sec, nanosec): sec = floor(utc_ns / 1e9), nanosec = the rest
     header.frame_id  = the ROS frame of the sample's frame
@@ -18,7 +18,7 @@ from typing import Any
 
 from rosbags.typesys import Stores, get_typestore
 
-from ftbridge.daemon.messages import WrenchSample
+from ftbridge.daemon.wire.messages import WrenchSample
 
 #: The ROS 2 type published.
 WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"

@@ -1,0 +1,1 @@
+"""``ftbridge calibrate``: plan, drive (over EGM) and solve a calibration run."""

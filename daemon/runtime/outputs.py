@@ -1,0 +1,142 @@
+"""The daemon's zenoh interface: publishers, service queryables and the liveliness token.
+
+Key expressions (docs/architecture.md), under ``ftbridge/<cell>/``:
+
+| key | kind |
+|---|---|
+| ``wrench/raw``, ``wrench/filtered``, ``wrench/compensated`` | publisher (WrenchSample) |
+| ``pose/sensor`` | publisher (SensorPose) |
+| ``status`` | publisher (Status), 1 Hz |
+| ``srv/status``, ``srv/calibration``, ``srv/tare``, ``srv/identify`` | queryables |
+| ``alive`` | liveliness token |
+
+Payloads are protobuf (``application/protobuf;ftbridge.<Message>``) or JSON by
+configuration. A sample for a key no subscriber matches is neither encoded nor put
+(zenoh's matching listener keeps one flag per publisher): at 7000 Hz the wrench topics
+nobody reads would otherwise cost two encodings and two puts per sample, each put a
+release and re-acquisition of the GIL that the receive thread may take in between
+(``bench/profile_pipeline.py``). The recorder is fed by the pipeline, not from here, so a
+recording holds every topic whoever subscribes. Service replies are JSON documents (they
+are for people and scripts). Services that change the calibration answer with an error
+unless the configuration enables them (``[services]``).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from ftbridge.daemon.wire.messages import Message, PayloadEncoding, encode, zenoh_encoding
+from ftbridge.daemon.wire.topics import TOKEN_ALIVE, cell_prefix, service_key
+from ftbridge.errors import FtBridgeError
+
+#: A service handler: the query's payload (may be empty) and parameters -> a JSON reply.
+ServiceHandler = Callable[[bytes, str], dict[str, Any]]
+
+
+class ZenohOutputs:
+    """Publishes pipeline outputs on a zenoh session and serves the cell's queryables.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        An open session (see :mod:`ftbridge.daemon.runtime.zenoh_session`); not closed here.
+    cell : str
+    encoding : {"protobuf", "json"}
+    """
+
+    def __init__(self, session: zenoh.Session, cell: str, encoding: PayloadEncoding) -> None:
+        self._session = session
+        self._cell = cell
+        self._prefix = cell_prefix(cell)
+        self._encoding: PayloadEncoding = encoding
+        self._publishers: dict[str, MatchedPublisher] = {}
+        self._queryables: list[Any] = []
+        self._lock = threading.Lock()
+        self._token = session.liveliness().declare_token(f"{self._prefix}/{TOKEN_ALIVE}")
+        self.publish_errors = 0
+
+    def publish(self, topic: str, sample: Message) -> None:
+        """Encode ``sample`` and put it on ``ftbridge/<cell>/<topic>`` if anyone subscribes."""
+        publication = self._publishers.get(topic)
+        if publication is None:
+            publisher = self._session.declare_publisher(
+                f"{self._prefix}/{topic}",
+                encoding=zenoh.Encoding(zenoh_encoding(type(sample), self._encoding)),
+                # Not express: see SAFE_DEFAULTS in ftbridge.daemon.runtime.zenoh_session.
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+            publication = self._publishers[topic] = MatchedPublisher(publisher)
+        if not publication.matching:
+            return
+        try:
+            publication.publisher.put(encode(sample, self._encoding))
+        except Exception:  # a closed session during shutdown: count, never crash the pipeline
+            self.publish_errors += 1
+
+    def wants(self, topic: str) -> bool:
+        """Whether :meth:`publish` would put a sample on ``topic``: a subscriber matches, or
+        the topic's publisher is not declared yet (the first sample declares it)."""
+        publication = self._publishers.get(topic)
+        return publication is None or publication.matching
+
+    def matched(self, topic: str) -> bool:
+        """Whether a subscriber matches ``ftbridge/<cell>/<topic>`` (False before the first
+        sample on it declared its publisher)."""
+        publication = self._publishers.get(topic)
+        return publication is not None and publication.matching
+
+    def serve(self, name: str, handler: ServiceHandler) -> None:
+        """Answer queries on ``ftbridge/<cell>/srv/<name>`` with ``handler``'s JSON."""
+
+        def on_query(query: zenoh.Query) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            try:
+                reply = handler(payload, str(query.parameters))
+            except (FtBridgeError, ValueError) as err:
+                query.reply_err(json.dumps({"error": str(err)}).encode())
+                return
+            query.reply(
+                query.key_expr, json.dumps(reply).encode(), encoding=zenoh.Encoding.APPLICATION_JSON
+            )
+
+        self._queryables.append(
+            self._session.declare_queryable(service_key(self._cell, name), on_query)
+        )
+
+    def close(self) -> None:
+        """Undeclare everything (the session stays open)."""
+        for q in self._queryables:
+            q.undeclare()
+        for p in self._publishers.values():
+            p.close()
+        self._token.undeclare()  # type: ignore[no-untyped-call]
+        self._queryables.clear()
+        self._publishers.clear()
+
+
+class MatchedPublisher:
+    """A publisher and whether any subscriber matches its key (kept by zenoh's matching
+    listener, so a publish reads one attribute per sample).
+
+    Parameters
+    ----------
+    publisher : zenoh.Publisher
+        Undeclared by :meth:`close`.
+    """
+
+    def __init__(self, publisher: Any) -> None:
+        self.publisher = publisher
+        self._listener = publisher.declare_matching_listener(self._on_matching)
+        self.matching: bool = publisher.matching_status.matching
+
+    def _on_matching(self, status: Any) -> None:
+        self.matching = bool(status.matching)
+
+    def close(self) -> None:
+        self._listener.undeclare()
+        self.publisher.undeclare()

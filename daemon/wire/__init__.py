@@ -1,0 +1,1 @@
+"""The wire schema of the zenoh interface and of recordings: messages, topics."""
