@@ -219,14 +219,25 @@ class ToolLibrary:
 def with_tool(calibration: Calibration, tool: Tool, source: str) -> Calibration:
     """``calibration`` with ``tool``'s payload and name: what a switch stores.
 
-    Frames and effects are the cell's (the sensor stays on the flange, the T-Mac on the
-    sensor) and are kept.
+    Frames and effects are kept (the sensor stays on the flange, the T-Mac on the sensor).
+    The parameter covariance goes: it was another payload's identification, and no bound is
+    published rather than a wrong one.
     """
     return replace(
-        calibration, payload=tool.payload, tool=tool.name, created_utc=utc_now(), source=source
+        calibration,
+        payload=tool.payload,
+        tool=tool.name,
+        payload_covariance=None,
+        created_utc=utc_now(),
+        source=source,
     )
 
 
 def tool_of(calibration: Calibration, name: str, source: str) -> Tool:
-    """The library entry ``name`` made from a calibration's payload (an identification)."""
-    return Tool(check_tool_name(name), calibration.payload, None, utc_now(), source)
+    """The library entry ``name`` made from a calibration's payload (an identification), with
+    the inertia of its ``effects.inertial`` when it has one."""
+    inertial = calibration.effects.get("inertial")
+    inertia = None
+    if isinstance(inertial, dict) and inertial.get("inertia_kgm2") is not None:
+        inertia = tuple(float(v) for v in inertial["inertia_kgm2"])
+    return Tool(check_tool_name(name), calibration.payload, inertia, utc_now(), source)

@@ -31,7 +31,7 @@ from ftbridge.daemon.calibration import Calibration, CalibrationError, Calibrati
 from ftbridge.daemon.config import Config, ServicesSection, StateConfig
 from ftbridge.daemon.runtime.pipeline import Pipeline
 from ftbridge.daemon.runtime.services import ServiceRefusedError, Services
-from ftbridge.daemon.tools import Tool, ToolLibrary, UnknownToolError, with_tool
+from ftbridge.daemon.tools import Tool, ToolLibrary, UnknownToolError, tool_of, with_tool
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.estimator.dataset import write_dataset
 from ftbridge.estimator.kalman import KalmanParams, filter_characteristics
@@ -278,13 +278,17 @@ def test_a_tool_switch_is_visible_flagged_refused_when_unknown_and_kept_over_a_r
     within = [s for s in samples[first:] if s["seq"] - seq0 < SETTLE]
     assert within
     assert all("filter_settling" in s["flags"] for s in within)
-    # After it, compensated with the heavier payload: the force along gravity is off by
-    # the 20 N the payload says more -- one tool's payload, no mix of the two.
+    # After it, compensated with the heavier payload: what the sim's truth says that leaves
+    # -- the 20 N the payload says more, along the true gravity, plus the payload's inertial
+    # load (no inertia is removed here) -- one tool's payload, no mix of the two. The
+    # tolerance is the filter's lag (56 ms) on a gravity term turning at up to 3 rad/s.
     clean = [s for s in samples[first:] if s["seq"] - seq0 >= SETTLE and not _suspect(s)]
     assert clean
-    magnitudes = [float(np.linalg.norm(s["force"])) for s in clean]
-    assert min(magnitudes) > 18.0
-    assert max(magnitudes) < 22.0
+    t_world = np.array([s["t_ns"] for s in clean]) / 1e9 - sim.world.start_s
+    true_load = sim.world.load_truth(t_world)
+    expected = -20.0 / truth.payload.weight_N * true_load.gravity[:, :3] + true_load.inertial[:, :3]
+    error = np.linalg.norm(np.array([s["force"] for s in clean]) - expected, axis=1)
+    assert error.max() < 3.0, error.max()
 
     # A restart without [tool] name keeps the tool selected last (the calibration file).
     config.write_text(config.read_text().replace('name = "truth"', ""))
@@ -313,3 +317,15 @@ def test_calibrate_payload_stores_the_solved_payload_under_a_tool_name(tmp_path:
     assert stored is not None
     assert stored.tool == "probe"
     assert stored.payload.weight_N == entry.payload.weight_N
+
+
+def test_a_switch_drops_the_old_payloads_covariance_and_the_library_keeps_inertia() -> None:
+    heavy = Calibration(
+        payload(176.0),
+        np.eye(4),
+        effects={"inertial": {"mass_kg": 176.0 / 9.80665, "inertia_kgm2": [0.3] * 3 + [0.0] * 3}},
+        payload_covariance=np.eye(12) * 1e-6,
+    )
+    light = with_tool(heavy, Tool("probe", payload(19.6)), "test")
+    assert light.payload_covariance is None  # no bound rather than the other payload's
+    assert tool_of(heavy, "heavy", "test").inertia_kgm2 == (0.3, 0.3, 0.3, 0.0, 0.0, 0.0)
