@@ -162,3 +162,9 @@ def foxglove_outputs(
         yield outputs
     finally:
         outputs.close()
+        if outputs.publish_errors:
+            print(
+                f"ftbridge run: foxglove: {outputs.publish_errors} samples could not be logged",
+                file=log,
+                flush=True,
+            )
