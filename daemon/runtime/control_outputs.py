@@ -214,8 +214,13 @@ class ControlOutputs:
         else:
             self._last_external = external
         sink = self._sink
+        want_unfiltered = external is not None and sink.wants(TOPIC_WRENCH_COMPENSATED_UNFILTERED)
+        want_tcp = sink.wants(TOPIC_WRENCH_TCP)
+        want_tcp_unfiltered = external is not None and sink.wants(TOPIC_WRENCH_TCP_UNFILTERED)
+        if not (want_unfiltered or want_tcp or want_tcp_unfiltered):
+            return  # nobody reads them: nothing built (three questions per sample)
         unfiltered_flags = flags - _NOT_FILTERED
-        if external is not None and sink.wants(TOPIC_WRENCH_COMPENSATED_UNFILTERED):
+        if want_unfiltered and external is not None:
             sink.publish(
                 TOPIC_WRENCH_COMPENSATED_UNFILTERED,
                 _sample(
@@ -231,8 +236,6 @@ class ControlOutputs:
                     sigma,
                 ),
             )
-        want_tcp = sink.wants(TOPIC_WRENCH_TCP)
-        want_tcp_unfiltered = external is not None and sink.wants(TOPIC_WRENCH_TCP_UNFILTERED)
         if not (want_tcp or want_tcp_unfiltered):
             return
         if self._R is None:
