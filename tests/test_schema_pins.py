@@ -1,0 +1,297 @@
+"""What the configuration and scenario readers produce, pinned: the shipped files load to
+the objects of the golden files, and each bad file gives exactly the error lines below."""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+import warnings
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import pytest
+from schema_plain import golden, plain
+
+from ftbridge.daemon.config import load_config, parse_config
+from ftbridge.errors import ConfigError
+from ftbridge.sim_devices.scenario import load_scenario, scenario_from_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+SYSTEMD_CONFIG = ROOT / "systemd" / "ftbridge.toml"
+
+
+def example_block(name: str) -> str:
+    """The commented-out example ``name`` of systemd/ftbridge.toml, uncommented."""
+    lines = SYSTEMD_CONFIG.read_text(encoding="utf-8").splitlines()
+    start = lines.index(f"# >>> example: {name}")
+    end = lines.index(f"# <<< example: {name}", start)
+    return "\n".join(line[1:] for line in lines[start + 1 : end]) + "\n"
+
+
+def paper_document() -> dict[str, Any]:
+    text = (resources.files("ftbridge.sim_devices") / "scenarios" / "paper.toml").read_text()
+    return tomllib.loads(text)
+
+
+def test_the_shipped_configuration_loads_to_its_golden_objects() -> None:
+    assert plain(load_config(SYSTEMD_CONFIG)) == golden("config_systemd")
+
+
+def test_the_device_example_loads_to_its_golden_objects() -> None:
+    text = SYSTEMD_CONFIG.read_text(encoding="utf-8") + "\n" + example_block("devices")
+    table = tomllib.loads(example_block("devices"))
+    # the example's sections replace the file's own ones (none of them is set there)
+    assert not set(table) & set(tomllib.loads(SYSTEMD_CONFIG.read_text(encoding="utf-8")))
+    assert plain(parse_config(text)) == golden("config_devices")
+
+
+def test_the_paper_scenario_loads_to_its_golden_objects() -> None:
+    assert plain(load_scenario("paper")) == golden("scenario_paper")
+
+
+def busy_document() -> dict[str, Any]:
+    """The paper cell, commanded, with every effect on and every kind of value set."""
+    document = paper_document()
+    document["trajectory"] = {
+        "kind": "commanded",
+        "frame": "flange_in_base",
+        "start": {"xyz": [1.5, 0.0, 1.0], "euler_seq": "ZYX", "euler_deg": [10.0, 170.0, 5.0]},
+        "max_speed_m_s": 0.25,
+        "cycle_s": 0.004,
+    }
+    for effect in document["effects"].values():
+        effect["enabled"] = True
+    document["effects"]["dropouts"]["intervals"] = [[1, 2.5], [3.0, 4]]
+    document["tracker"]["beam_breaks"] = [[0.5, 0.75]]
+    document["sensor"]["counts_per_force"] = 1000000
+    document["payload"]["inertia_kgm2"] = [0.1, 0.2, 0.3]
+    return document
+
+
+def test_a_commanded_scenario_with_every_effect_loads_to_its_golden_objects() -> None:
+    document = busy_document()
+    assert plain(scenario_from_dict(document, name="busy")) == golden("scenario_commanded")
+
+
+BAD_CONFIGS = [
+    (
+        '[filter]\nrate_hz = "fast"\nprocss_variance = [1, 2]\n[output]\nencoding = "xml"\n'
+        '[cell]\nname = "a/b"\n',
+        [
+            "filter.rate_hz: expected a number, got 'fast'",
+            "filter.procss_variance: unknown key (did you mean 'process_variance'?); known keys: "
+            "measurement_density, measurement_variance, model, process_density, "
+            "process_variance, rate_hz, steady_state, torque_process_density, "
+            "torque_process_variance",
+            "output.encoding: expected one of 'protobuf', 'json', got 'xml'",
+            "cell: name must be a non-empty zenoh key chunk without '/', '*', '$', '?', '#' "
+            "or spaces",
+        ],
+    ),
+    (
+        "[filter]\nprocess_variance = [1e-4]",
+        ["filter.process_variance: expected a list of 2 values, got [0.0001]"],
+    ),
+    (
+        "[filter]\nprocess_variance = [1e-4, 2e-4, 3e-4]",
+        ["filter.process_variance: expected a list of 2 values, got [0.0001, 0.0002, 0.0003]"],
+    ),
+    (
+        "[filter]\nprocess_variance = 0.1",
+        ["filter.process_variance: expected a list of 2 values, got 0.1"],
+    ),
+    (
+        "[filter]\nprocess_variance = [1e-4, true]",
+        ["filter.process_variance[1]: expected a number, got True"],
+    ),
+    (
+        "[filter]\nmeasurement_variance = -0.1",
+        ["filter: measurement_variance must be positive, got -0.1"],
+    ),
+    (
+        "[filter]\nmeasurement_variance = nan",
+        ["filter: measurement_variance must be positive, got nan"],
+    ),
+    ("[filter]\nrate_hz = 0", ["filter: rate_hz must be positive, got 0.0"]),
+    (
+        "[filter]\nmodel = 'discrete'",
+        ["filter.model: expected one of 'per_sample', 'continuous', got 'discrete'"],
+    ),
+    (
+        "[filter]\nprocess_density = [0.1, 0.5]",
+        ["filter: process_density: not read with model = 'per_sample'"],
+    ),
+    (
+        "[filter]\nprocess_noise = [1e-2, 2e-2]\nprocess_variance = [1e-4, 5e-4]",
+        ["filter.process_noise: replaced by filter.process_variance; remove process_noise"],
+    ),
+    ("[filter]\nmeasurement_noise = 'x'", ["filter.measurement_noise: expected a number, got 'x'"]),
+    ("[filter]\nsteady_state = 1", ["filter.steady_state: expected true or false, got 1"]),
+    ("filter = 3", ["filter: expected a table, got 3"]),
+    ("[state]\ndir = 5", ["state.dir: expected a path string, got 5"]),
+    ("[state]\ndir = ''", ["state.dir: expected a path string, got ''"]),
+    ("[cell]\nname = 7", ["cell.name: expected a string, got 7"]),
+    ("[realtime]\npriority = 100", ["realtime: priority must be 0 (off) to 99, got 100"]),
+    ("[realtime]\npriority = 2.5", ["realtime.priority: expected an integer, got 2.5"]),
+    ("[realtime]\npriority = '2'", ["realtime.priority: expected an integer, got '2'"]),
+    (
+        "[netft]\ncalibration_source = 'tcp'",
+        [
+            "netft: calibration_source = 'tcp' needs ft_sequence_stride (internal rate / RDT "
+            "rate, e.g. 7 for 1000 Hz on a 7000 Hz box): READCALINFO carries no rates"
+        ],
+    ),
+    ("[netft]\nft_sequence_stride = 0", ["netft: ft_sequence_stride must be >= 1, got 0"]),
+    (
+        "[control]\ntcp_quat_wxyz = [1.0, 0.0, 0.0]",
+        ["control.tcp_quat_wxyz: expected a list of 4 values, got [1.0, 0.0, 0.0]"],
+    ),
+    (
+        "[control]\ntcp_quat_wxyz = [1.0, 1.0, 0.0, 0.0]",
+        ["control: tcp_quat_wxyz must be a unit quaternion, got (1.0, 1.0, 0.0, 0.0)"],
+    ),
+    (
+        "[calibrate]\nworkspace_min_m = [0, 0, 'x']\nspeed_m_s = -1",
+        ["calibrate.workspace_min_m[2]: expected a number, got 'x'"],
+    ),
+    ("[calibrate]\nspeed_m_s = -1", ["calibrate: speed_m_s must be a positive number, got -1.0"]),
+    ("[foxglove]\nport = 70000", ["foxglove: port must be 0..65535, got 70000"]),
+    ("[zenoh]\nmode = 'peer'\n[zenoh.listen]\nendpoints = 3", None),
+    ("zenoh = 'peer'", ["zenoh: expected a table, got 'peer'"]),
+    (
+        "[nonsense]\n",
+        [
+            "nonsense: unknown key; known keys: calibrate, can, cell, control, filter, foxglove, "
+            "inertial, netft, output, realtime, record, robot, ros2, sensor, services, state, "
+            "sync, tool, tracker, zenoh"
+        ],
+    ),
+    (
+        "[robot]\nenabeld = true\nport = 'x'\n[tracker]\nport = 1.5\n",
+        [
+            "robot.enabeld: unknown key (did you mean 'enabled'?); known keys: controller_host, "
+            "enabled, host, measured_force_layout, port, receive_buffer_bytes",
+            "robot.port: expected an integer, got 'x'",
+            "tracker.port: expected an integer, got 1.5",
+        ],
+    ),
+]
+
+
+@pytest.mark.parametrize(("text", "lines"), BAD_CONFIGS)
+def test_a_bad_configuration_gives_exactly_these_lines(text: str, lines: list[str] | None) -> None:
+    if lines is None:  # [zenoh] is zenoh's to check: passed through
+        parse_config(text, "f.toml")
+        return
+    with pytest.raises(ConfigError) as info:
+        parse_config(text, "f.toml")
+    head, *found = str(info.value).split("\n  ")
+    assert head == "f.toml: invalid configuration:"
+    assert sorted(found) == sorted(lines)
+
+
+def test_a_deprecated_key_warns_with_the_value_it_is_read_as() -> None:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        parse_config("[filter]\nprocess_noise = [1e-2, 2e-2]", "old.toml")
+    assert [str(w.message) for w in caught] == [
+        "old.toml: filter.process_noise is deprecated: it held standard deviations and is read "
+        "as filter.process_variance = [0.0001, 0.0004], the same filter; write that instead, or "
+        "remove the key for the paper's value (README, Configuration)"
+    ]
+
+
+def _edited(path: str, value: object) -> dict[str, Any]:
+    document = copy.deepcopy(paper_document())
+    node: Any = document
+    parts = path.replace("[", ".[").split(".")
+    for part in parts[:-1]:
+        node = node[int(part[1:-1])] if part.startswith("[") else node[part]
+    last = parts[-1]
+    if value is DELETE:
+        del node[last]
+    elif last.startswith("["):
+        node[int(last[1:-1])] = value
+    else:
+        node[last] = value
+    return document
+
+
+DELETE = object()
+
+BAD_SCENARIOS = [
+    ("sensor.noise", [0.3, 0.3], "sensor.noise: expected a list of 6 numbers, got [0.3, 0.3]"),
+    (
+        "sensor.nosie",
+        [0.3] * 6,
+        "sensor.nosie: unknown key; allowed are model, rate_hz, offsets, noise, "
+        "counts_per_force, counts_per_torque, ranges",
+    ),
+    ("payload.weight_N", "heavy", "payload.weight_N: expected a number, got 'heavy'"),
+    ("payload.weight_N", True, "payload.weight_N: expected a number, got True"),
+    ("payload.weight_N", -1.0, "payload.weight_N: must be > 0, got -1.0"),
+    ("payload.weight_N", DELETE, "payload.weight_N: missing; it is required"),
+    ("payload", DELETE, "payload: missing; the section is required"),
+    ("payload", 3, "payload: expected a table, got 3"),
+    ("robot.model", 3, "robot.model: expected a string, got 3"),
+    (
+        "robot.base_in_tracker",
+        {"xyz": [0, 0, 0], "rpy": [0, 0, 0]},
+        "robot.base_in_tracker: expected { xyz, quat_wxyz } or { xyz, euler_seq, euler_deg }, "
+        "got the keys ['rpy', 'xyz']",
+    ),
+    (
+        "trajectory.kind",
+        "dance",
+        "trajectory.kind: expected one of 'scripted', 'commanded', got 'dance'",
+    ),
+    (
+        "trajectory.segments[1].type",
+        "jump",
+        "trajectory.segments[1].type: expected one of 'waypoints', 'wave', got 'jump'",
+    ),
+    (
+        "trajectory.segments[1].type",
+        DELETE,
+        "trajectory.segments[1].type: expected a string, got None",
+    ),
+    ("trajectory.segments[1].move_s", 0.0, "trajectory.segments[1].move_s: must be > 0, got 0.0"),
+    (
+        "trajectory.segments",
+        3,
+        "trajectory.segments: expected a list of tables, got 3",
+    ),
+    (
+        "trajectory.max_speed_m_s",
+        1.0,
+        "trajectory.max_speed_m_s: unknown key; allowed are start, frame",
+    ),
+    (
+        "effects.warp",
+        {"enabled": True},
+        "effects.warp: unknown effect; the effects are time_offset, bias_drift, sensor_gain, "
+        "gravity_tilt, creep, signal_filter, cable, dropouts, contact",
+    ),
+    ("effects.creep.enabled", "yes", "effects.creep.enabled: expected true or false, got 'yes'"),
+    ("effects.creep.fraction", 2.0, "effects.creep.fraction: must be in [0, 0.5], got 2.0"),
+    (
+        "effects.contact.end_s",
+        100.0,
+        "effects.contact.end_s: must exceed start_s by at least twice ramp_s (and by more than 0)",
+    ),
+    (
+        "colour",
+        "red",
+        "colour: unknown key; allowed are name, description, world, robot, mounts, payload, "
+        "sensor, tracker, trajectory, effects",
+    ),
+    ("name", 5, "name: expected a string, got 5"),
+]
+
+
+@pytest.mark.parametrize(("path", "value", "message"), BAD_SCENARIOS)
+def test_a_bad_scenario_gives_exactly_this_message(path: str, value: object, message: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        scenario_from_dict(_edited(path, value))
+    assert str(info.value) == message
