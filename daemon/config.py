@@ -1,11 +1,10 @@
 """Typed, validated configuration from TOML, checked whole before any I/O happens.
 
-Each section of the file is a frozen dataclass; :func:`build_section` turns a TOML table
-into one by reading the dataclass's type hints, so a section is declared once, as a
-dataclass, and validated by the same code as every other. Every problem (unknown key,
-wrong type, value out of range) is collected and reported together in one
-:class:`~ftbridge.errors.ConfigError` whose lines each name the key, e.g.
-``filter.rate_hz: expected a number, got 'fast'``.
+Each section of the file is a frozen dataclass, its type hints the schema that
+:mod:`ftbridge.schema` validates the TOML table against (pydantic), its ``__post_init__``
+the section's own rules. Every problem (unknown key, wrong type, value out of range) is
+collected and reported together in one :class:`~ftbridge.errors.ConfigError` whose lines
+each name the key, e.g. ``filter.rate_hz: expected a number, got 'fast'``.
 
 Precedence, as in python-can: explicit arguments > environment > file > defaults; the CLI
 applies its own overrides on top of :func:`load_config`'s result with
@@ -14,17 +13,14 @@ applies its own overrides on top of :func:`load_config`'s result with
 
 from __future__ import annotations
 
-import dataclasses
-import difflib
 import math
 import tomllib
-import types
 import typing
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, Literal, TypeVar
+from typing import Annotated, Any, ClassVar, Literal
 
 from ftbridge.daemon.ros2.graph import check_name, check_namespace
 from ftbridge.drivers.udp_socket import DEFAULT_RECEIVE_BUFFER_BYTES
@@ -42,12 +38,11 @@ from ftbridge.estimator.kalman import (
     ProcessNoise,
 )
 from ftbridge.estimator.motion import MotionSpans
-
-T = TypeVar("T")
+from ftbridge.schema import PathText, Problem, SchemaError, Table, join, validate
 
 
 @dataclass(frozen=True)
-class CellConfig:
+class CellConfig(Table):
     """``[cell]``: which cell this daemon serves."""
 
     name: str = "cell1"
@@ -65,7 +60,7 @@ def _squares(value: Any) -> Any:
 
 
 @dataclass(frozen=True)
-class FilterConfig:
+class FilterConfig(Table):
     """``[filter]``: the Kalman filter of the six F/T channels (paper section 2).
 
     ``model = "per_sample"`` reads the variances per sample at ``rate_hz`` (the paper's
@@ -143,28 +138,28 @@ class FilterConfig:
 
 
 @dataclass(frozen=True)
-class StateConfig:
+class StateConfig(Table):
     """``[state]``: where the calibration file and recordings live."""
 
-    dir: Path = Path("/var/lib/ftbridge")
+    dir: Annotated[Path, PathText()] = Path("/var/lib/ftbridge")
 
 
 @dataclass(frozen=True)
-class OutputConfig:
+class OutputConfig(Table):
     """``[output]``: payload encoding of the zenoh outputs."""
 
     encoding: Literal["protobuf", "json"] = "protobuf"
 
 
 @dataclass(frozen=True)
-class SensorConfig:
+class SensorConfig(Table):
     """``[sensor]``: which transport reads the F/T sensor."""
 
     transport: Literal["netft", "netft_can", "canopen"] = "netft"
 
 
 @dataclass(frozen=True)
-class NetFtSection:
+class NetFtSection(Table):
     """``[netft]``: the Net F/T box over Ethernet (RDT over UDP, calibration over HTTP/TCP)."""
 
     host: str = "127.0.0.1"
@@ -191,7 +186,7 @@ class NetFtSection:
 
 
 @dataclass(frozen=True)
-class CanSection:
+class CanSection(Table):
     """``[can]``: the CAN bus of the Net F/T CAN and CANopen transports (python-can).
 
     ``interface`` is any python-can interface name; ``host``/``port`` are passed to it when
@@ -215,7 +210,7 @@ class CanSection:
 
 
 @dataclass(frozen=True)
-class TrackerSection:
+class TrackerSection(Table):
     """``[tracker]``: the Leica tracker over emScon."""
 
     enabled: bool = True
@@ -225,7 +220,7 @@ class TrackerSection:
 
 
 @dataclass(frozen=True)
-class RobotSection:
+class RobotSection(Table):
     """``[robot]``: the ABB controller's EGM stream (the daemon binds ``host:port``)."""
 
     enabled: bool = True
@@ -238,7 +233,7 @@ class RobotSection:
 
 
 @dataclass(frozen=True)
-class SyncSection:
+class SyncSection(Table):
     """``[sync]``: pose synchronisation (milliseconds)."""
 
     pose_latency_ms: float = 0.0
@@ -249,7 +244,7 @@ class SyncSection:
 
 
 @dataclass(frozen=True)
-class InertialSection:
+class InertialSection(Table):
     """``[inertial]``: online removal of the payload's inertial wrench
     (:mod:`ftbridge.estimator.inertial`), when the calibration has the payload's inertia."""
 
@@ -267,7 +262,7 @@ class InertialSection:
 
 
 @dataclass(frozen=True)
-class ControlSection:
+class ControlSection(Table):
     """``[control]``: the tool point of ``wrench/tcp*`` and the per-sample uncertainty."""
 
     #: The tool centre point in the sensor frame, m.
@@ -288,7 +283,7 @@ class ControlSection:
 
 
 @dataclass(frozen=True)
-class RealtimeSection:
+class RealtimeSection(Table):
     """``[realtime]``: how the daemon's threads are scheduled
     (:mod:`ftbridge.daemon.runtime.realtime`)."""
 
@@ -302,7 +297,7 @@ class RealtimeSection:
 
 
 @dataclass(frozen=True)
-class RecordSection:
+class RecordSection(Table):
     """``[record]``: MCAP recording of every input and output; off while ``dir`` is empty."""
 
     dir: str = ""
@@ -311,7 +306,7 @@ class RecordSection:
 
 
 @dataclass(frozen=True)
-class FoxgloveSection:
+class FoxgloveSection(Table):
     """``[foxglove]``: the live streams over the Foxglove WebSocket protocol; off by default.
 
     Loopback unless ``host`` says otherwise: the server has no authentication.
@@ -330,7 +325,7 @@ class FoxgloveSection:
 
 
 @dataclass(frozen=True)
-class ServicesSection:
+class ServicesSection(Table):
     """``[services]``: which zenoh services may run, and what ``identify`` keeps."""
 
     allow_tare: bool = False
@@ -350,7 +345,7 @@ class ServicesSection:
 
 
 @dataclass(frozen=True)
-class Ros2Section:
+class Ros2Section(Table):
     """``[ros2]``: the wrenches as ROS 2 WrenchStamped through rmw_zenoh (docs/ros2.md)."""
 
     enabled: bool = False
@@ -378,7 +373,7 @@ class Ros2Section:
 
 
 @dataclass(frozen=True)
-class ToolSection:
+class ToolSection(Table):
     """``[tool]``: the named payload of the tool library (``tools.json``) to start with.
 
     Empty: the payload the calibration file holds, named or not. A name the library does
@@ -393,7 +388,7 @@ class ToolSection:
 
 
 @dataclass(frozen=True)
-class CalibrateSection:
+class CalibrateSection(Table):
     """``[calibrate]``: calibration runs through the robot (``ftbridge calibrate``).
 
     Limits of the planned poses (``max_*``, ``workspace_*``, base frame, m), motion limits
@@ -479,7 +474,7 @@ class CalibrateSection:
 
 
 @dataclass(frozen=True)
-class Config:
+class Config(Table):
     """The whole configuration file."""
 
     cell: CellConfig = field(default_factory=CellConfig)
@@ -505,138 +500,64 @@ class Config:
     zenoh: dict[str, Any] = field(default_factory=dict)
 
 
-def _type_name(tp: Any) -> str:
-    names = {float: "a number", int: "an integer", str: "a string", bool: "true or false"}
-    return names.get(tp, getattr(tp, "__name__", str(tp)))
+def _read_renamed(table: dict[str, Any], source: str) -> tuple[dict[str, Any], list[Problem]]:
+    """``table`` with each key of a section's ``RENAMED`` table read as its new key.
 
-
-def _convert(value: Any, tp: Any, key: str, errors: list[str]) -> Any:
-    """Check ``value`` against the type hint ``tp``; append a message to ``errors`` if bad."""
-    origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
-        if not isinstance(value, dict):
-            errors.append(f"{key}: expected a table, got {value!r}")
-            return None
-        return _build(tp, value, key, errors)
-    if origin is Literal:
-        allowed = typing.get_args(tp)
-        if value not in allowed:
-            errors.append(f"{key}: expected one of {', '.join(map(repr, allowed))}, got {value!r}")
-        return value
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, list | tuple) or len(value) != len(args):
-            errors.append(f"{key}: expected a list of {len(args)} values, got {value!r}")
-            return None
-        items = enumerate(zip(value, args, strict=True))
-        return tuple(_convert(v, a, f"{key}[{i}]", errors) for i, (v, a) in items)
-    if origin is dict or tp is dict:
-        if not isinstance(value, dict):
-            errors.append(f"{key}: expected a table, got {value!r}")
-        return value
-    if origin in (typing.Union, types.UnionType):
-        (inner,) = [a for a in typing.get_args(tp) if a is not type(None)]
-        return _convert(value, inner, key, errors)
-    if tp is Path:
-        if not isinstance(value, str) or not value:
-            errors.append(f"{key}: expected a path string, got {value!r}")
-            return None
-        return Path(value)
-    if tp is float:
-        # TOML integers are accepted where a number is expected; booleans are not numbers.
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            errors.append(f"{key}: expected a number, got {value!r}")
-            return None
-        return float(value)
-    if tp in (int, str, bool):
-        if type(value) is not tp:
-            errors.append(f"{key}: expected {_type_name(tp)}, got {value!r}")
-        return value
-    raise TypeError(f"config field {key} has an unsupported type hint {tp!r}")
-
-
-def _build(cls: type[T], table: dict[str, Any], prefix: str, errors: list[str]) -> T | None:
-    """The section ``cls`` from ``table``, or None when any of its values is invalid.
-
-    A key of the class's ``RENAMED`` table is read as its new key, with a
-    :class:`FutureWarning` that names both and the value it was read as.
+    The old key's value is checked against the new key's type, converted, and announced
+    with a :class:`FutureWarning` naming ``source``, both keys and the value it was read as;
+    both keys at once are a problem.
     """
-    n_errors = len(errors)
-    hints = typing.get_type_hints(cls)
-    fields = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    renamed: dict[str, tuple[str, Callable[[Any], Any]]] = getattr(cls, "RENAMED", {})
-    kwargs: dict[str, Any] = {}
-    for key, value in table.items():
-        full = f"{prefix}.{key}" if prefix else key
-        if key in renamed:
-            _read_renamed(key, value, renamed[key], table, hints, prefix, kwargs, errors)
+    table = dict(table)
+    problems: list[Problem] = []
+    for name, hint in typing.get_type_hints(Config).items():
+        renamed: dict[str, tuple[str, Callable[[Any], Any]]] = getattr(hint, "RENAMED", {})
+        section = table.get(name)
+        if not renamed or not isinstance(section, dict):
             continue
-        if key not in fields:
-            close = difflib.get_close_matches(key, fields, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            errors.append(f"{full}: unknown key{hint}; known keys: {', '.join(sorted(fields))}")
-            continue
-        kwargs[key] = _convert(value, hints[key], full, errors)
-    if len(errors) > n_errors:
-        return None  # a value failed its own check; the section's checks would only add noise
+        section = table[name] = dict(section)
+        hints = typing.get_type_hints(hint)
+        for key, (new_key, convert) in renamed.items():
+            if key not in section:
+                continue
+            value = section.pop(key)
+            full, new_full = f"{name}.{key}", f"{name}.{new_key}"
+            if new_key in section:
+                problems.append(Problem(full, f"replaced by {new_full}; remove {key}"))
+                continue
+            try:
+                read = section[new_key] = convert(validate(hints[new_key], value))
+            except SchemaError as err:
+                problems += [Problem(join(full, p.key), p.reason) for p in err.problems]
+                continue
+            shown = ", ".join(f"{v:.12g}" for v in (read if isinstance(read, tuple) else (read,)))
+            warnings.warn(
+                f"{source}: {full} is deprecated: it held standard deviations and is read as "
+                f"{new_full} = {f'[{shown}]' if isinstance(read, tuple) else shown}, the same "
+                "filter; write that instead, or remove the key for the paper's value (README, "
+                "Configuration)",
+                FutureWarning,
+                stacklevel=3,
+            )
+    return table, problems
+
+
+def config_from_dict(table: dict[str, Any], source: str = "<table>") -> Config:
+    """The configuration of a parsed TOML document, validated whole.
+
+    Raises
+    ------
+    ConfigError
+        With every problem found, each on its own line naming its key.
+    """
+    table, problems = _read_renamed(table, source)
     try:
-        return cls(**kwargs)
-    except ValueError as err:
-        errors.append(f"{prefix or 'config'}: {err}")
-        return None
-
-
-def _read_renamed(
-    key: str,
-    value: Any,
-    rename: tuple[str, Callable[[Any], Any]],
-    table: dict[str, Any],
-    hints: dict[str, Any],
-    prefix: str,
-    kwargs: dict[str, Any],
-    errors: list[str],
-) -> None:
-    """Read the old ``key`` as its new key, warning; both keys at once are an error."""
-    new_key, convert = rename
-    full, new_full = (f"{prefix}.{k}" if prefix else k for k in (key, new_key))
-    if new_key in table:
-        errors.append(f"{full}: replaced by {new_full}; remove {key}")
-        return
-    n_errors = len(errors)
-    checked = _convert(value, hints[new_key], full, errors)
-    if len(errors) > n_errors:
-        return
-    kwargs[new_key] = convert(checked)
-    values = kwargs[new_key] if isinstance(kwargs[new_key], tuple) else (kwargs[new_key],)
-    shown = ", ".join(f"{v:.12g}" for v in values)
-    shown = f"[{shown}]" if isinstance(kwargs[new_key], tuple) else shown
-    warnings.warn(
-        f"{full} is deprecated: it held standard deviations and is read as "
-        f"{new_full} = {shown}, the same filter; write that instead, or remove the key "
-        "for the paper's value (README, Configuration)",
-        FutureWarning,
-        stacklevel=2,
-    )
-
-
-def build_section(cls: type[T], table: dict[str, Any], prefix: str) -> T:
-    """Build the dataclass ``cls`` from a TOML table, raising one ConfigError for all faults.
-
-    Parameters
-    ----------
-    cls : type
-        A dataclass whose fields all have defaults and supported type hints (float, int,
-        str, bool, Path, Literal, fixed-length tuples, dicts, nested dataclasses, optionals).
-    table : dict
-        The parsed TOML table.
-    prefix : str
-        Dotted key of the table, used in messages ("" for the file's top level).
-    """
-    errors: list[str] = []
-    result = _build(cls, table, prefix, errors)
-    if result is None:
-        raise ConfigError("invalid configuration:\n  " + "\n  ".join(errors))
-    return result
+        config = validate(Config, table)
+    except SchemaError as err:
+        problems += err.problems
+    if problems:
+        lines = (f"{p.key or 'config'}: {p.reason}" for p in problems)
+        raise ConfigError(f"{source}: invalid configuration:\n  " + "\n  ".join(lines))
+    return config
 
 
 def parse_config(text: str, source: str = "<string>") -> Config:
@@ -654,15 +575,7 @@ def parse_config(text: str, source: str = "<string>") -> Config:
         table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{source}: not valid TOML: {err}") from err
-    try:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            config = build_section(Config, table, "")
-    except ConfigError as err:
-        raise ConfigError(f"{source}: {err}") from None
-    for warning in caught:  # a deprecated key: say in which file
-        warnings.warn(f"{source}: {warning.message}", warning.category, stacklevel=2)
-    return config
+    return config_from_dict(table, source)
 
 
 def load_config(path: Path) -> Config:

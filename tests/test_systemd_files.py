@@ -26,7 +26,7 @@ from typing import Any
 import pytest
 import zenoh
 
-from ftbridge.daemon.config import Config, build_section, load_config
+from ftbridge.daemon.config import Config, config_from_dict, load_config
 from ftbridge.daemon.runtime.zenoh_session import (
     DEFAULT_LISTEN,
     SAFE_DEFAULTS,
@@ -309,7 +309,7 @@ def with_zenoh_example(name: str) -> Config:
     replacement = tomllib.loads(EXAMPLES[name])
     assert set(replacement) == {"zenoh"}, f"example {name} must be one [zenoh] table"
     table["zenoh"] = replacement["zenoh"]
-    return build_section(Config, table, "")
+    return config_from_dict(table)
 
 
 def test_the_example_config_loads_with_the_defaults_spelled_out() -> None:
@@ -340,7 +340,7 @@ def test_the_example_config_has_its_examples() -> None:
 
 def test_the_device_example_loads_with_every_value_it_shows() -> None:
     shown = tomllib.loads(EXAMPLES["devices"])
-    config = build_section(Config, {**tomllib.loads(EXAMPLE_TEXT), **shown}, "")
+    config = config_from_dict({**tomllib.loads(EXAMPLE_TEXT), **shown})
     for section, table in shown.items():
         for key, expected in table.items():
             assert getattr(getattr(config, section), key) == expected, f"{section}.{key}"
