@@ -87,7 +87,8 @@ class Choice:
     Parameters
     ----------
     key : str
-        The key that names the choice (``kind``, ``type``); it is not passed on.
+        The key that names the choice (``kind``, ``type``): a ``Literal`` field of each
+        dataclass, its name there as default.
     choices : mapping of str to type
         The dataclass of each name.
     default : str, optional
@@ -106,21 +107,11 @@ class Choice:
     def _tag(self, value: Any) -> Any:
         return value.get(self.key, self.default) if isinstance(value, dict) else None
 
-    def _without_key(self, value: Any) -> Any:
-        return {k: v for k, v in value.items() if k != self.key}
-
     def __get_pydantic_core_schema__(self, source: Any, handler: Any) -> Any:
         from pydantic_core import core_schema
 
-        return core_schema.tagged_union_schema(
-            {
-                name: core_schema.no_info_before_validator_function(
-                    self._without_key, handler.generate_schema(cls)
-                )
-                for name, cls in self.choices.items()
-            },
-            discriminator=self._tag,
-        )
+        choices = {name: handler.generate_schema(cls) for name, cls in self.choices.items()}
+        return core_schema.tagged_union_schema(choices, discriminator=self._tag)
 
 
 @functools.cache

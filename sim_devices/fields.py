@@ -3,7 +3,7 @@
 The scenario dataclasses (:mod:`ftbridge.sim_devices.scenario`) convert and check every
 field with these functions in ``__post_init__``, so a scenario built in code is validated
 exactly like one read from TOML. A field's key is relative to its dataclass (``noise``);
-the TOML reader prefixes the section (``sensor.noise``) with :meth:`ScenarioError.within`.
+the schema (:mod:`ftbridge.schema`) puts the section in front (``sensor.noise``).
 
 A pose is written either as a ``(4, 4)`` transform or, in a file, as a table::
 
@@ -33,19 +33,29 @@ Interval = tuple[float, float]
 
 
 class ScenarioError(ConfigError):
-    """A scenario value is missing, of the wrong type or out of range.
+    """Scenario values are missing, of the wrong type or out of range.
 
-    ``str(error)`` is ``"<key>: <reason>"``; :attr:`key` is the dotted key of the value.
+    ``str(error)`` is ``"<key>: <reason>"`` for one problem, one such line per problem
+    after ``invalid scenario:`` for several; :attr:`key` and :attr:`reason` are the first
+    one's, :attr:`problems` all of them (dotted key, reason).
     """
 
-    def __init__(self, key: str, reason: str) -> None:
-        super().__init__(f"{key}: {reason}")
+    def __init__(self, key: str, reason: str, *more: tuple[str, str]) -> None:
+        self.problems = ((key, reason), *more)
+        lines = [f"{k}: {r}" for k, r in self.problems]
+        super().__init__(lines[0] if not more else "invalid scenario:\n  " + "\n  ".join(lines))
         self.key = key
         self.reason = reason
 
+    @classmethod
+    def of(cls, problems: Sequence[tuple[str, str]]) -> ScenarioError:
+        """One error for the (key, reason) ``problems`` (at least one)."""
+        first, *more = problems
+        return cls(*first, *more)
+
     def within(self, prefix: str) -> ScenarioError:
-        """The same error with ``prefix`` in front of the key (``sensor`` + ``noise``)."""
-        return ScenarioError(f"{prefix}.{self.key}" if prefix else self.key, self.reason)
+        """The same error with ``prefix`` in front of each key (``sensor`` + ``noise``)."""
+        return self.of([(f"{prefix}.{k}" if prefix else k, r) for k, r in self.problems])
 
 
 def _shown(value: object) -> str:

@@ -2,10 +2,13 @@
 
 A scenario is a TOML file (``sim_devices/scenarios/<name>.toml`` in the package, or any
 path) read into the frozen dataclasses below; :func:`load_scenario` takes a packaged name
-(``"paper"``) or a path. Every field is converted and checked on construction, in code as
-from a file, and a bad value raises :class:`~ftbridge.sim_devices.fields.ScenarioError`
-(a ``ConfigError``, hence a ``ValueError``) naming its key, e.g.
-``sensor.noise: expected a list of 6 numbers, got [0.3, 0.3]``. Unknown keys are errors.
+(``"paper"``) or a path. The dataclasses' type hints are the file's schema
+(:mod:`ftbridge.schema`: unknown keys are errors, ``kind`` and ``type`` choose a class);
+every field is converted and checked on construction (``__post_init__``), in code as from
+a file. Every bad value of a file is reported in one
+:class:`~ftbridge.sim_devices.fields.ScenarioError` (a ``ConfigError``, hence a
+``ValueError``) naming its key, e.g.
+``sensor.noise: expected a list of 6 numbers, got [0.3, 0.3]``.
 
 Sections (units in the key names; defaults in the dataclasses):
 
@@ -49,13 +52,14 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, ClassVar, TypeVar
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ftbridge.errors import ConfigError
 from ftbridge.estimator.frames import invert
+from ftbridge.schema import Choice, SchemaError, Table, Unchecked, validate
 from ftbridge.sim_devices.fields import (
     Interval,
     ScenarioError,
@@ -71,6 +75,12 @@ from ftbridge.sim_devices.fields import (
 )
 
 FloatArray = NDArray[np.float64]
+
+# Fields the schema passes through to ``__post_init__``, which converts and checks them (an
+# array of a shape, a pose, intervals) for a scenario built in code as for one read from TOML.
+Array = Annotated[FloatArray, Unchecked()]
+Poses = Annotated[tuple[FloatArray, ...], Unchecked()]
+Intervals = Annotated[tuple[Interval, ...], Unchecked()]
 
 #: Standard gravity (m/s^2), the default local gravity.
 STANDARD_GRAVITY = 9.80665
@@ -90,7 +100,7 @@ def _no_limit() -> FloatArray:
 
 
 @dataclass(frozen=True)
-class WorldSettings:
+class WorldSettings(Table):
     """``[world]``.
 
     Parameters
@@ -121,7 +131,7 @@ class WorldSettings:
 
 
 @dataclass(frozen=True)
-class RobotSpec:
+class RobotSpec(Table):
     """``[robot]``: where the robot stands and how well it knows its own pose.
 
     Parameters
@@ -140,7 +150,7 @@ class RobotSpec:
         error: a smooth function of the pose, so a repeated pose repeats its error.
     """
 
-    base_in_tracker: FloatArray
+    base_in_tracker: Array
     model: str = ""
     rate_hz: float = 250.0
     position_noise_m: float = 0.0
@@ -162,7 +172,7 @@ class RobotSpec:
 
 
 @dataclass(frozen=True)
-class MountSpec:
+class MountSpec(Table):
     """``[mounts]``: the sensor and the T-Mac on the flange.
 
     Exactly one of ``tmac_to_sensor`` and ``flange_to_tmac`` is given; the other follows
@@ -179,12 +189,12 @@ class MountSpec:
         ``A_F_T``.
     """
 
-    flange_to_sensor: FloatArray
-    tmac_to_sensor: FloatArray | None = None
-    flange_to_tmac: FloatArray | None = None
-    A_F_S: FloatArray = field(init=False, repr=False)
-    A_T_S: FloatArray = field(init=False, repr=False)
-    A_F_T: FloatArray = field(init=False, repr=False)
+    flange_to_sensor: Array
+    tmac_to_sensor: Array | None = None
+    flange_to_tmac: Array | None = None
+    A_F_S: Array = field(init=False, repr=False)
+    A_T_S: Array = field(init=False, repr=False)
+    A_F_T: Array = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         A_F_S = as_pose(self.flange_to_sensor, "flange_to_sensor")
@@ -209,7 +219,7 @@ class MountSpec:
 
 
 @dataclass(frozen=True)
-class PayloadSpec:
+class PayloadSpec(Table):
     """``[payload]``: the end-effector behind the sensor.
 
     Parameters
@@ -224,8 +234,8 @@ class PayloadSpec:
     """
 
     weight_N: float
-    cog_m: FloatArray
-    inertia_kgm2: FloatArray = field(default_factory=lambda: np.zeros((3, 3)))
+    cog_m: Array
+    inertia_kgm2: Array = field(default_factory=lambda: np.zeros((3, 3)))
 
     def __post_init__(self) -> None:
         _set(self, "weight_N", as_float(self.weight_N, "weight_N", above=0.0))
@@ -243,7 +253,7 @@ class PayloadSpec:
 
 
 @dataclass(frozen=True)
-class TemperatureProfile:
+class TemperatureProfile(Table):
     """``[sensor.temperature]``: ``T(t) = end + (start - end) exp(-t / tau) + ripple``.
 
     ``ripple = ripple_c * sin(2 pi t / ripple_period_s)``. The sensor reports ``T(t)``
@@ -266,7 +276,7 @@ class TemperatureProfile:
 
 
 @dataclass(frozen=True)
-class SensorSpec:
+class SensorSpec(Table):
     """``[sensor]``: the six-axis force/torque sensor.
 
     Parameters
@@ -290,11 +300,11 @@ class SensorSpec:
 
     model: str = ""
     rate_hz: float = 7000.0
-    offsets: FloatArray = field(default_factory=lambda: np.zeros(6))
-    noise: FloatArray = field(default_factory=lambda: np.zeros(6))
+    offsets: Array = field(default_factory=lambda: np.zeros(6))
+    noise: Array = field(default_factory=lambda: np.zeros(6))
     counts_per_force: float | None = None
     counts_per_torque: float | None = None
-    ranges: FloatArray = field(default_factory=_no_limit)
+    ranges: Array = field(default_factory=_no_limit)
     temperature: TemperatureProfile = field(default_factory=TemperatureProfile)
 
     def __post_init__(self) -> None:
@@ -313,7 +323,7 @@ class SensorSpec:
 
 
 @dataclass(frozen=True)
-class TrackerSpec:
+class TrackerSpec(Table):
     """``[tracker]``: the laser tracker following the T-Mac.
 
     Parameters
@@ -338,8 +348,8 @@ class TrackerSpec:
     position_noise_m: float = 0.0
     position_noise_per_m: float = 0.0
     orientation_noise_deg: float = 0.0
-    beam_breaks: tuple[Interval, ...] = ()
-    not_enough_leds: tuple[Interval, ...] = ()
+    beam_breaks: Intervals = ()
+    not_enough_leds: Intervals = ()
 
     def __post_init__(self) -> None:
         _set(self, "model", as_text(self.model, "model"))
@@ -358,7 +368,7 @@ FRAMES = ("flange_in_base", "sensor_in_tracker")
 
 
 @dataclass(frozen=True)
-class WaypointsSegment:
+class WaypointsSegment(Table):
     """``type = "waypoints"``: for each pose, a smooth move to it, then a dwell.
 
     Each move takes ``move_s`` with a quintic (minimum-jerk) time law: zero velocity and
@@ -372,9 +382,11 @@ class WaypointsSegment:
     dwell_s, move_s : float
     """
 
-    poses: tuple[FloatArray, ...]
+    poses: Poses
     dwell_s: float = 2.0
     move_s: float = 2.0
+    #: The segment's ``type`` in a file.
+    type: Literal["waypoints"] = "waypoints"
 
     def __post_init__(self) -> None:
         if not isinstance(self.poses, list | tuple) or not self.poses:
@@ -385,7 +397,7 @@ class WaypointsSegment:
 
 
 @dataclass(frozen=True)
-class WaveSegment:
+class WaveSegment(Table):
     """``type = "wave"``: continuous motion from the pose where the segment starts.
 
     With ``A_s = (R_s, p_s)`` that start pose (flange in base) and ``tau`` the time since
@@ -404,13 +416,15 @@ class WaveSegment:
 
     duration_s: float
     ramp_s: float = 1.0
-    rotation_rate_deg_s: FloatArray = field(default_factory=lambda: np.zeros(3))
-    rotation_amplitude_deg: FloatArray = field(default_factory=lambda: np.zeros(3))
-    rotation_frequency_hz: FloatArray = field(default_factory=lambda: np.zeros(3))
-    rotation_phase_deg: FloatArray = field(default_factory=lambda: np.zeros(3))
-    translation_amplitude_m: FloatArray = field(default_factory=lambda: np.zeros(3))
-    translation_frequency_hz: FloatArray = field(default_factory=lambda: np.zeros(3))
-    translation_phase_deg: FloatArray = field(default_factory=lambda: np.zeros(3))
+    rotation_rate_deg_s: Array = field(default_factory=lambda: np.zeros(3))
+    rotation_amplitude_deg: Array = field(default_factory=lambda: np.zeros(3))
+    rotation_frequency_hz: Array = field(default_factory=lambda: np.zeros(3))
+    rotation_phase_deg: Array = field(default_factory=lambda: np.zeros(3))
+    translation_amplitude_m: Array = field(default_factory=lambda: np.zeros(3))
+    translation_frequency_hz: Array = field(default_factory=lambda: np.zeros(3))
+    translation_phase_deg: Array = field(default_factory=lambda: np.zeros(3))
+    #: The segment's ``type`` in a file.
+    type: Literal["wave"] = "wave"
 
     _VECTORS: ClassVar[tuple[str, ...]] = (
         "rotation_rate_deg_s",
@@ -436,10 +450,14 @@ class WaveSegment:
 
 
 Segment = WaypointsSegment | WaveSegment
+#: A segment in a file: its ``type`` names its class.
+SegmentTable = Annotated[
+    Segment, Choice("type", {"waypoints": WaypointsSegment, "wave": WaveSegment})
+]
 
 
 @dataclass(frozen=True)
-class ScriptedTrajectory:
+class ScriptedTrajectory(Table):
     """``kind = "scripted"``: the robot runs a program of segments from ``start``.
 
     After the last segment the robot holds its final pose.
@@ -452,9 +470,11 @@ class ScriptedTrajectory:
     frame : {"flange_in_base", "sensor_in_tracker"}
     """
 
-    start: FloatArray
-    segments: tuple[Segment, ...] = ()
+    start: Array
+    segments: tuple[SegmentTable, ...] = ()
     frame: str = "flange_in_base"
+    #: The trajectory's ``kind`` in a file.
+    kind: Literal["scripted"] = "scripted"
 
     def __post_init__(self) -> None:
         _set(self, "frame", as_choice(self.frame, "frame", FRAMES))
@@ -467,7 +487,7 @@ class ScriptedTrajectory:
 
 
 @dataclass(frozen=True)
-class CommandedTrajectory:
+class CommandedTrajectory(Table):
     """``kind = "commanded"``: the robot follows ``World.command_pose`` targets (EGM).
 
     The robot reads the newest target at the start of each control cycle and moves its
@@ -486,13 +506,15 @@ class CommandedTrajectory:
         Frame of ``start``; commanded targets are always ``A_B_F``.
     """
 
-    start: FloatArray
+    start: Array
     max_speed_m_s: float = 0.5
     max_accel_m_s2: float = 2.0
     max_angular_speed_deg_s: float = 60.0
     max_angular_accel_deg_s2: float = 240.0
     cycle_s: float = 0.004
     frame: str = "flange_in_base"
+    #: The trajectory's ``kind`` in a file.
+    kind: Literal["commanded"] = "commanded"
 
     def __post_init__(self) -> None:
         _set(self, "frame", as_choice(self.frame, "frame", FRAMES))
@@ -508,6 +530,11 @@ class CommandedTrajectory:
 
 
 Trajectory = ScriptedTrajectory | CommandedTrajectory
+#: A trajectory in a file: its ``kind`` (``"scripted"`` when absent) names its class.
+TrajectoryTable = Annotated[
+    Trajectory,
+    Choice("kind", {"scripted": ScriptedTrajectory, "commanded": CommandedTrajectory}, "scripted"),
+]
 
 
 # --------------------------------------------------------------------------------------------
@@ -516,7 +543,7 @@ Trajectory = ScriptedTrajectory | CommandedTrajectory
 
 
 @dataclass(frozen=True)
-class TimeOffset:
+class TimeOffset(Table):
     """``[effects.time_offset]``: pose time stamps late against the force stream.
 
     A pose stamped ``t`` was taken at ``t - tracker_s`` (tracker) or ``t - robot_s``
@@ -534,15 +561,15 @@ class TimeOffset:
 
 
 @dataclass(frozen=True)
-class BiasDrift:
+class BiasDrift(Table):
     """``[effects.bias_drift]``: zero offsets drifting with temperature and time.
 
     ``offsets(t) = offsets + per_K (T(t) - temperature.start_c) + per_s t``.
     """
 
     enabled: bool = False
-    per_K: FloatArray = field(default_factory=lambda: np.zeros(6))
-    per_s: FloatArray = field(default_factory=lambda: np.zeros(6))
+    per_K: Array = field(default_factory=lambda: np.zeros(6))
+    per_s: Array = field(default_factory=lambda: np.zeros(6))
 
     def __post_init__(self) -> None:
         _set(self, "enabled", as_bool(self.enabled, "enabled"))
@@ -551,14 +578,14 @@ class BiasDrift:
 
 
 @dataclass(frozen=True)
-class SensorGain:
+class SensorGain(Table):
     """``[effects.sensor_gain]``: a calibration-matrix error, ``w_read = matrix @ w_true``.
 
     Applied to the load on the sensor (not to the zero offsets); identity is no error.
     """
 
     enabled: bool = False
-    matrix: FloatArray = field(default_factory=lambda: np.eye(6))
+    matrix: Array = field(default_factory=lambda: np.eye(6))
 
     def __post_init__(self) -> None:
         _set(self, "enabled", as_bool(self.enabled, "enabled"))
@@ -566,7 +593,7 @@ class SensorGain:
 
 
 @dataclass(frozen=True)
-class GravityTilt:
+class GravityTilt(Table):
     """``[effects.gravity_tilt]``: the tracker's levelling error.
 
     Gravity in the tracker frame is ``Rx(a) Ry(b) (0, 0, -1)`` with ``deg = (a, b)``, the
@@ -574,7 +601,7 @@ class GravityTilt:
     """
 
     enabled: bool = False
-    deg: FloatArray = field(default_factory=lambda: np.zeros(2))
+    deg: Array = field(default_factory=lambda: np.zeros(2))
 
     def __post_init__(self) -> None:
         _set(self, "enabled", as_bool(self.enabled, "enabled"))
@@ -585,7 +612,7 @@ class GravityTilt:
 
 
 @dataclass(frozen=True)
-class Creep:
+class Creep(Table):
     """``[effects.creep]``: first-order viscoelastic settling after load changes.
 
     ``w_read = w - fraction (w - w_lp)`` with ``tau_s dw_lp/dt = w - w_lp``: after a step
@@ -604,7 +631,7 @@ class Creep:
 
 
 @dataclass(frozen=True)
-class SignalFilter:
+class SignalFilter(Table):
     """``[effects.signal_filter]``: a first-order low pass in the sensor's signal chain.
 
     ``tau_s dy/dt = C w - y`` on the load after creep and gain, before the zero offsets
@@ -620,7 +647,7 @@ class SignalFilter:
 
 
 @dataclass(frozen=True)
-class Cable:
+class Cable(Table):
     """``[effects.cable]``: a pose-dependent cable wrench no other effect explains.
 
     ``w_cable = wrench (d_x^2 - d_y^2)`` with ``d`` the unit direction of gravity in the
@@ -629,7 +656,7 @@ class Cable:
     """
 
     enabled: bool = False
-    wrench: FloatArray = field(default_factory=lambda: np.zeros(6))
+    wrench: Array = field(default_factory=lambda: np.zeros(6))
 
     def __post_init__(self) -> None:
         _set(self, "enabled", as_bool(self.enabled, "enabled"))
@@ -637,11 +664,11 @@ class Cable:
 
 
 @dataclass(frozen=True)
-class Dropouts:
+class Dropouts(Table):
     """``[effects.dropouts]``: intervals in which the sensor stream stops."""
 
     enabled: bool = False
-    intervals: tuple[Interval, ...] = ()
+    intervals: Intervals = ()
 
     def __post_init__(self) -> None:
         _set(self, "enabled", as_bool(self.enabled, "enabled"))
@@ -649,7 +676,7 @@ class Dropouts:
 
 
 @dataclass(frozen=True)
-class Contact:
+class Contact(Table):
     """``[effects.contact]``: a known external push on the tool in a time window.
 
     ``wrench`` (sensor frame, N and N*m) ramps in over ``ramp_s`` from ``start_s`` and out
@@ -660,7 +687,7 @@ class Contact:
     start_s: float = 0.0
     end_s: float = 1.0
     ramp_s: float = 0.05
-    wrench: FloatArray = field(default_factory=lambda: np.zeros(6))
+    wrench: Array = field(default_factory=lambda: np.zeros(6))
 
     def __post_init__(self) -> None:
         _set(self, "enabled", as_bool(self.enabled, "enabled"))
@@ -675,7 +702,7 @@ class Contact:
 
 
 @dataclass(frozen=True)
-class Effects:
+class Effects(Table):
     """``[effects]``: every switchable effect; each is off unless ``enabled = true``."""
 
     time_offset: TimeOffset = field(default_factory=TimeOffset)
@@ -701,7 +728,7 @@ class Effects:
 
 
 @dataclass(frozen=True)
-class Scenario:
+class Scenario(Table):
     """One virtual cell: every true parameter the world model needs.
 
     Build one with :func:`load_scenario` (or :func:`parse_scenario`), or in code; modify a
@@ -711,7 +738,7 @@ class Scenario:
     robot: RobotSpec
     mounts: MountSpec
     payload: PayloadSpec
-    trajectory: Trajectory
+    trajectory: TrajectoryTable
     sensor: SensorSpec = field(default_factory=SensorSpec)
     tracker: TrackerSpec = field(default_factory=TrackerSpec)
     effects: Effects = field(default_factory=Effects)
@@ -775,76 +802,6 @@ class Scenario:
 # Reading TOML
 # --------------------------------------------------------------------------------------------
 
-D = TypeVar("D")
-
-
-def _table(value: object, key: str) -> dict[str, Any]:
-    if not isinstance(value, dict):
-        raise ScenarioError(key, f"expected a table, got {value!r}")
-    return value
-
-
-def _build(cls: type[D], value: object, key: str, **built: Any) -> D:
-    """``cls(**table)`` with unknown and missing keys reported under ``key``."""
-    table = _table(value, key)
-    init = [f for f in dataclasses.fields(cls) if f.init]  # type: ignore[arg-type]
-    names = [f.name for f in init]
-    for name in table:
-        if name not in names or name in built:
-            allowed = ", ".join(n for n in names if n not in built)
-            raise ScenarioError(f"{key}.{name}", f"unknown key; allowed are {allowed}")
-    for f in init:
-        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-        if required and f.name not in table and f.name not in built:
-            raise ScenarioError(f"{key}.{f.name}", "missing; it is required")
-    try:
-        return cls(**table, **built)
-    except ScenarioError as err:
-        raise err.within(key) from None
-
-
-def _pop_table(table: dict[str, Any], name: str, key: str) -> dict[str, Any]:
-    return _table(table.pop(name, {}), f"{key}.{name}")
-
-
-def _sensor(value: object) -> SensorSpec:
-    table = dict(_table(value, "sensor"))
-    temperature = _build(
-        TemperatureProfile, _pop_table(table, "temperature", "sensor"), "sensor.temperature"
-    )
-    return _build(SensorSpec, table, "sensor", temperature=temperature)
-
-
-def _trajectory(value: object) -> Trajectory:
-    table = dict(_table(value, "trajectory"))
-    kind = as_choice(table.pop("kind", "scripted"), "trajectory.kind", ("scripted", "commanded"))
-    if kind == "commanded":
-        return _build(CommandedTrajectory, table, "trajectory")
-    raw = table.pop("segments", [])
-    if not isinstance(raw, list):
-        raise ScenarioError("trajectory.segments", f"expected a list of tables, got {raw!r}")
-    segments: list[Segment] = []
-    for i, item in enumerate(raw):
-        key = f"trajectory.segments[{i}]"
-        spec = dict(_table(item, key))
-        kind_of = as_choice(spec.pop("type", None), f"{key}.type", ("waypoints", "wave"))
-        cls: type[Segment] = WaypointsSegment if kind_of == "waypoints" else WaveSegment
-        segments.append(_build(cls, spec, key))
-    return _build(ScriptedTrajectory, table, "trajectory", segments=tuple(segments))
-
-
-def _effects(value: object) -> Effects:
-    table = _table(value, "effects")
-    classes = {f.name: f.default_factory for f in dataclasses.fields(Effects)}
-    built: dict[str, Any] = {}
-    for name, spec in table.items():
-        if name not in classes:
-            raise ScenarioError(
-                f"effects.{name}", f"unknown effect; the effects are {', '.join(classes)}"
-            )
-        built[name] = _build(classes[name], spec, f"effects.{name}")  # type: ignore[arg-type]
-    return Effects(**built)
-
 
 def scenario_from_dict(document: Mapping[str, Any], *, name: str = "unnamed") -> Scenario:
     """A scenario from a parsed TOML document (``name`` unless the document has one).
@@ -852,33 +809,12 @@ def scenario_from_dict(document: Mapping[str, Any], *, name: str = "unnamed") ->
     Raises
     ------
     ScenarioError
-        Naming the key of the first bad or unknown value.
+        Naming the key of every bad, missing or unknown value.
     """
-    doc = dict(document)
-    sections = {
-        "world": lambda v: _build(WorldSettings, v, "world"),
-        "robot": lambda v: _build(RobotSpec, v, "robot"),
-        "mounts": lambda v: _build(MountSpec, v, "mounts"),
-        "payload": lambda v: _build(PayloadSpec, v, "payload"),
-        "sensor": _sensor,
-        "tracker": lambda v: _build(TrackerSpec, v, "tracker"),
-        "trajectory": _trajectory,
-        "effects": _effects,
-    }
-    built: dict[str, Any] = {
-        "name": as_text(doc.pop("name", name), "name"),
-        "description": as_text(doc.pop("description", ""), "description"),
-    }
-    for key in doc:
-        if key not in sections:
-            allowed = ", ".join(["name", "description", *sections])
-            raise ScenarioError(key, f"unknown key; allowed are {allowed}")
-    for key in ("robot", "mounts", "payload", "trajectory"):
-        if key not in doc:
-            raise ScenarioError(key, "missing; the section is required")
-    for key, value in doc.items():
-        built[key] = sections[key](value)
-    return Scenario(**built)
+    try:
+        return validate(Scenario, {"name": name, **document})
+    except SchemaError as err:
+        raise ScenarioError.of([(p.key, p.reason) for p in err.problems]) from None
 
 
 def parse_scenario(text: str, *, name: str = "unnamed", source: str = "<string>") -> Scenario:

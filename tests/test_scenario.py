@@ -242,7 +242,7 @@ BAD_VALUES = [
     (_set("trajectory.max_speed_m_s", 1.0), "trajectory.max_speed_m_s", "unknown key"),
     (_set("effects.creep.fraction", 2.0), "effects.creep.fraction", "must be in"),
     (_set("effects.creep.enabled", "yes"), "effects.creep.enabled", "true or false"),
-    (_set("effects.warp", {"enabled": True}), "effects.warp", "unknown effect"),
+    (_set("effects.warp", {"enabled": True}), "effects.warp", "unknown key"),
     (_set("effects.gravity_tilt.deg", [0.1, 45.0]), "effects.gravity_tilt.deg", "small"),
     (_set("effects.sensor_gain.matrix", [[1.0] * 6] * 5), "effects.sensor_gain.matrix", "6 x 6"),
     (_set("effects.contact.end_s", 100.0), "effects.contact.end_s", "must exceed start_s"),

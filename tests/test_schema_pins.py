@@ -15,6 +15,7 @@ from schema_plain import golden, plain
 
 from ftbridge.daemon.config import load_config, parse_config
 from ftbridge.errors import ConfigError
+from ftbridge.sim_devices.fields import ScenarioError
 from ftbridge.sim_devices.scenario import load_scenario, scenario_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -225,14 +226,14 @@ BAD_SCENARIOS = [
     (
         "sensor.nosie",
         [0.3] * 6,
-        "sensor.nosie: unknown key; allowed are model, rate_hz, offsets, noise, "
-        "counts_per_force, counts_per_torque, ranges",
+        "sensor.nosie: unknown key (did you mean 'noise'?); known keys: counts_per_force, "
+        "counts_per_torque, model, noise, offsets, ranges, rate_hz, temperature",
     ),
     ("payload.weight_N", "heavy", "payload.weight_N: expected a number, got 'heavy'"),
     ("payload.weight_N", True, "payload.weight_N: expected a number, got True"),
     ("payload.weight_N", -1.0, "payload.weight_N: must be > 0, got -1.0"),
     ("payload.weight_N", DELETE, "payload.weight_N: missing; it is required"),
-    ("payload", DELETE, "payload: missing; the section is required"),
+    ("payload", DELETE, "payload: missing; it is required"),
     ("payload", 3, "payload: expected a table, got 3"),
     ("robot.model", 3, "robot.model: expected a string, got 3"),
     (
@@ -254,7 +255,7 @@ BAD_SCENARIOS = [
     (
         "trajectory.segments[1].type",
         DELETE,
-        "trajectory.segments[1].type: expected a string, got None",
+        "trajectory.segments[1].type: missing; expected one of 'waypoints', 'wave'",
     ),
     ("trajectory.segments[1].move_s", 0.0, "trajectory.segments[1].move_s: must be > 0, got 0.0"),
     (
@@ -265,13 +266,13 @@ BAD_SCENARIOS = [
     (
         "trajectory.max_speed_m_s",
         1.0,
-        "trajectory.max_speed_m_s: unknown key; allowed are start, frame",
+        "trajectory.max_speed_m_s: unknown key; known keys: frame, kind, segments, start",
     ),
     (
         "effects.warp",
         {"enabled": True},
-        "effects.warp: unknown effect; the effects are time_offset, bias_drift, sensor_gain, "
-        "gravity_tilt, creep, signal_filter, cable, dropouts, contact",
+        "effects.warp: unknown key; known keys: bias_drift, cable, contact, creep, dropouts, "
+        "gravity_tilt, sensor_gain, signal_filter, time_offset",
     ),
     ("effects.creep.enabled", "yes", "effects.creep.enabled: expected true or false, got 'yes'"),
     ("effects.creep.fraction", 2.0, "effects.creep.fraction: must be in [0, 0.5], got 2.0"),
@@ -283,8 +284,8 @@ BAD_SCENARIOS = [
     (
         "colour",
         "red",
-        "colour: unknown key; allowed are name, description, world, robot, mounts, payload, "
-        "sensor, tracker, trajectory, effects",
+        "colour: unknown key; known keys: description, effects, mounts, name, payload, robot, "
+        "sensor, tracker, trajectory, world",
     ),
     ("name", 5, "name: expected a string, got 5"),
 ]
@@ -295,3 +296,21 @@ def test_a_bad_scenario_gives_exactly_this_message(path: str, value: object, mes
     with pytest.raises(ConfigError) as info:
         scenario_from_dict(_edited(path, value))
     assert str(info.value) == message
+
+
+def test_every_bad_value_of_a_scenario_is_reported_at_once() -> None:
+    document = _edited("payload.weight_N", "heavy")
+    document["sensor"]["nosie"] = [0.3] * 6
+    document["trajectory"]["segments"][1]["move_s"] = 0.0
+    document["effects"]["creep"]["fraction"] = 2.0
+    with pytest.raises(ScenarioError) as info:
+        scenario_from_dict(document)
+    assert info.value.key == "payload.weight_N"  # the first, in the order of Scenario's fields
+    assert str(info.value).split("\n  ") == [
+        "invalid scenario:",
+        "payload.weight_N: expected a number, got 'heavy'",
+        "trajectory.segments[1].move_s: must be > 0, got 0.0",
+        "sensor.nosie: unknown key (did you mean 'noise'?); known keys: counts_per_force, "
+        "counts_per_torque, model, noise, offsets, ranges, rate_hz, temperature",
+        "effects.creep.fraction: must be in [0, 0.5], got 2.0",
+    ]
