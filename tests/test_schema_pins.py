@@ -14,7 +14,8 @@ import pytest
 from schema_plain import golden, plain
 
 from ftbridge.daemon.config import load_config, parse_config
-from ftbridge.errors import ConfigError
+from ftbridge.errors import ConfigError, DatasetError
+from ftbridge.estimator.dataset import read_dataset
 from ftbridge.sim_devices.fields import ScenarioError
 from ftbridge.sim_devices.scenario import load_scenario, scenario_from_dict
 
@@ -28,6 +29,15 @@ def example_block(name: str) -> str:
     start = lines.index(f"# >>> example: {name}")
     end = lines.index(f"# <<< example: {name}", start)
     return "\n".join(line[1:] for line in lines[start + 1 : end]) + "\n"
+
+
+def dataset_folder(folder: Path, meta: str) -> Path:
+    """A valid two-row session in ``folder`` with ``meta`` as its meta.toml."""
+    (folder / "ft.csv").write_text("t,fx,fy,fz,tx,ty,tz\n0,1,2,3,4,5,6\n1,1,2,3,4,5,6\n")
+    pose = "t,x,y,z,qw,qx,qy,qz\n0,0,0,0,1,0,0,0\n1,0,0,0,1,0,0,0\n"
+    (folder / "tracker.csv").write_text(pose)
+    (folder / "meta.toml").write_text(meta)
+    return folder
 
 
 def paper_document() -> dict[str, Any]:
@@ -314,3 +324,88 @@ def test_every_bad_value_of_a_scenario_is_reported_at_once() -> None:
         "counts_per_torque, model, noise, offsets, ranges, rate_hz, temperature",
         "effects.creep.fraction: must be in [0, 0.5], got 2.0",
     ]
+
+
+META_FILES = [
+    (
+        "[frames]\ntracker_to_base = [0, 0, 0]\n",
+        "unknown keys frames.tracker_to_base; allowed are tmac_to_sensor, flange_to_sensor, "
+        "gravity_in_tracker",
+    ),
+    ("frames = 3\n", "frames must be a table, got 3"),
+    (
+        "[frames]\ntmac_to_sensor = { xyz = [0, 0], quat_wxyz = [1, 0, 0, 0] }\n",
+        "frames.tmac_to_sensor.xyz: expected a list of 3 numbers, got [0, 0]",
+    ),
+    (
+        "[frames]\nflange_to_sensor = { xyz = [0, 0, 0], quat_wxyz = [1, 0.1, 0, 0] }\n",
+        "frames.flange_to_sensor.quat_wxyz is not of unit length (|norm - 1| = 0.00499 > 1e-3)",
+    ),
+    (
+        "[frames]\nflange_to_sensor = { xyz = [0, 0, 0] }\n",
+        "frames.flange_to_sensor: expected { xyz = [3 numbers], quat_wxyz = [4] }, got ['xyz']",
+    ),
+    (
+        "[frames]\ntmac_to_sensor = [1, 0, 0, 0]\n",
+        "frames.tmac_to_sensor: expected { xyz = [3 numbers], quat_wxyz = [4] }, got [1, 0, 0, 0]",
+    ),
+    (
+        "[frames]\ngravity_in_tracker = [0, 0, true]\n",
+        "frames.gravity_in_tracker: expected a list of 3 numbers, got [0, 0, True]",
+    ),
+    (
+        "[frames]\ngravity_in_tracker = '0 0 -1'\n",
+        "frames.gravity_in_tracker: expected a list of 3 numbers, got '0 0 -1'",
+    ),
+    (
+        "[frames]\ngravity_in_tracker = [0, 0, -9.81]\n",
+        "frames.gravity_in_tracker is not of unit length (|norm - 1| = 8.81 > 1e-3)",
+    ),
+    (
+        "[frames]\ngravity_in_tracker = [0, 0, nan]\n",
+        "frames.gravity_in_tracker: NaN or infinity is not allowed, got [0, 0, nan]",
+    ),
+    ("[frame]\n", "unknown keys frame; only [frames] and [ft] are allowed"),
+    ("[ft]\nframe = 'flange'\n", "ft.frame must be one of sensor, base, tracker, got 'flange'"),
+    (
+        "[ft]\nframe = 'base'\npoint = [0, 0, 0]\n",
+        "unknown keys ft.point; allowed are frame, moment_point",
+    ),
+    ("[ft]\nmoment_point = [0, 0]\n", "ft.moment_point: expected a list of 3 numbers, got [0, 0]"),
+    (
+        "[frames]\ngravity_in_tracker = [0, 0]\n[ft]\nframe = 'flange'\n",
+        "ft.frame must be one of sensor, base, tracker, got 'flange'",
+    ),
+    (
+        "[frames]\ntmac_to_sensor = { xyz = [0, nan, 0], quat_wxyz = [1, 0, 0, 0] }\n",
+        "frames.tmac_to_sensor.xyz: NaN or infinity is not allowed, got [0, nan, 0]",
+    ),
+    (
+        "[frames]\ntmac_to_sensor = { xyz = [0, 0, 0], quat_wxyz = 'x' }\n",
+        "frames.tmac_to_sensor.quat_wxyz: expected a list of 4 numbers, got 'x'",
+    ),
+]
+
+
+@pytest.mark.parametrize(("text", "message"), META_FILES)
+def test_a_bad_meta_toml_gives_exactly_this_message(
+    tmp_path: Path, text: str, message: str
+) -> None:
+    folder = dataset_folder(tmp_path, text)
+    with pytest.raises(DatasetError) as info:
+        read_dataset(folder)
+    assert str(info.value) == f"{folder / 'meta.toml'}: {message}"
+
+
+GOOD_META = (
+    "[frames]\n"
+    "tmac_to_sensor = { xyz = [0.1, -0.02, 0.3], quat_wxyz = [0.5, 0.5, -0.5, 0.5] }\n"
+    "flange_to_sensor = { xyz = [0, 0, 0.045], quat_wxyz = [1, 0, 0, 0] }\n"
+    "gravity_in_tracker = [0.0, 0.6, -0.8]\n"
+    "[ft]\nframe = 'sensor'\nmoment_point = [0, 0, 0.2]\n"
+)
+
+
+def test_a_good_meta_toml_loads_to_its_golden_objects(tmp_path: Path) -> None:
+    dataset = read_dataset(dataset_folder(tmp_path, GOOD_META))
+    assert plain(dataset.meta) == golden("meta")
