@@ -41,6 +41,12 @@ class Table:
     __pydantic_config__: ClassVar[dict[str, Any]] = {"extra": "forbid"}
 
 
+class FiniteTable(Table):
+    """Base of a section whose numbers are all finite: NaN and infinity are errors."""
+
+    __pydantic_config__: ClassVar[dict[str, Any]] = {"extra": "forbid", "allow_inf_nan": False}
+
+
 @dataclass(frozen=True)
 class Problem:
     """One fault of a table: its dotted key (empty: the table itself) and what is wrong."""
@@ -202,23 +208,34 @@ def _walk(tp: Any, loc: tuple[int | str, ...]) -> tuple[str, Any]:
             tp = args[0] if variadic else (args[item] if item < len(args) else None)
             continue
         key = join(key, item)
-        is_class = dataclasses.is_dataclass(tp) and isinstance(tp, type)
-        tp = _hints(tp).get(item) if is_class else None
+        tp = _hints(tp).get(item) if _is_class(tp) else None
     return key, tp
+
+
+def _is_class(tp: Any) -> bool:
+    return dataclasses.is_dataclass(tp) and isinstance(tp, type)
+
+
+def _required(f: dataclasses.Field[Any]) -> bool:
+    no_default = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    return f.init and no_default
 
 
 def _list_of(tp: Any) -> str:
     args = typing.get_args(tp) if typing.get_origin(tp) is tuple else ()
     if len(args) == 2 and args[1] is Ellipsis:
         item, choice = _unwrap(args[0])
-        tables = choice is not None or dataclasses.is_dataclass(item)
+        tables = choice is not None or _is_class(item)
         return "a list of tables" if tables else "a list"
-    return f"a list of {len(args)} values" if args else "a list"
+    if not args:
+        return "a list"
+    numbers = all(_unwrap(a)[0] in (float, int) for a in args)
+    return f"a list of {len(args)} {'numbers' if numbers else 'values'}"
 
 
 def _unknown(tp: Any, loc: tuple[int | str, ...]) -> str:
     parent = _unwrap(_walk(tp, loc[:-1])[1])[0]
-    if not (dataclasses.is_dataclass(parent) and isinstance(parent, type)):
+    if not _is_class(parent):
         return "unknown key"
     known = sorted(_fields(parent))
     close = difflib.get_close_matches(str(loc[-1]), known, n=1)
@@ -229,6 +246,7 @@ def _unknown(tp: Any, loc: tuple[int | str, ...]) -> str:
 _EXPECTED = {
     "float_type": "a number",
     "float_parsing": "a number",
+    "finite_number": "a finite number",
     "int_type": "an integer",
     "int_parsing": "an integer",
     "int_from_float": "an integer",
@@ -252,6 +270,10 @@ def _problem(root: Any, error: Any) -> Problem:
     if kind == "missing" and loc and isinstance(loc[-1], int):  # a tuple's item: too short
         key, tp = _walk(root, loc[:-1])
         return Problem(key, f"expected {_list_of(_unwrap(tp)[0])}{got}")
+    if kind in ("dataclass_type", "dataclass_args_type") and _is_class(plain):
+        required = [f.name for f in dataclasses.fields(plain) if _required(f)]
+        shape = f" {{ {', '.join(required)} }}" if required else ""
+        return Problem(key, f"expected a table{shape}{got}")
     if kind == "missing":
         return Problem(key, "missing; it is required")
     if kind in ("tuple_type", "list_type", "too_short", "too_long"):

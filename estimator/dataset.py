@@ -57,12 +57,12 @@ from ftbridge.estimator.frames import (
 )
 from ftbridge.estimator.wrench_frames import (
     MAX_POSE_GAP_S,
-    WRENCH_FRAMES,
     WrenchFrame,
     pose_gap_s,
     sensor_rotations,
     wrench_in_sensor_frame,
 )
+from ftbridge.schema import FiniteTable, SchemaError, Table, validate
 
 FloatArray = NDArray[np.float64]
 
@@ -275,9 +275,9 @@ class Meta:
         object.__setattr__(self, "gravity_in_tracker", g)
 
 
-@dataclass(frozen=True, eq=False)
-class RecordedWrench:
-    """How ``ft.csv`` gives the wrench (``[ft]`` of ``meta.toml``).
+@dataclass(frozen=True)
+class RecordedWrench(FiniteTable):
+    """How ``ft.csv`` gives the wrench: the ``[ft]`` section of ``meta.toml``.
 
     Parameters
     ----------
@@ -285,13 +285,13 @@ class RecordedWrench:
         The axes the wrench is expressed in: the sensor's (the default), the robot base's
         (turned with ``robot.csv`` and ``flange_to_sensor``) or the tracker's (with
         ``tracker.csv`` and ``tmac_to_sensor``).
-    moment_point : array_like, shape (3,)
+    moment_point : tuple of 3 float
         The point the moments are taken about, in the sensor frame (m); the sensor origin
         by default.
     """
 
     frame: WrenchFrame = "sensor"
-    moment_point: FloatArray = field(default_factory=lambda: np.zeros(3))
+    moment_point: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -603,35 +603,48 @@ def _read_pose(
 _TRANSFORM_KEYS = ("tmac_to_sensor", "flange_to_sensor")
 
 
-def _numbers(value: object, n: int, where: str) -> FloatArray:
-    ok = (
-        isinstance(value, list)
-        and len(value) == n
-        and all(isinstance(x, int | float) and not isinstance(x, bool) for x in value)
-    )
-    if not ok:
-        raise DatasetError(f"{where}: expected a list of {n} numbers, got {value!r}")
-    a = np.array(value, dtype=np.float64)
-    if not np.all(np.isfinite(a)):
-        raise DatasetError(f"{where}: NaN or infinity is not allowed, got {value!r}")
-    return a
+@dataclass(frozen=True)
+class _PoseEntry(FiniteTable):
+    """A transform of ``[frames]``: ``{ xyz = [3 numbers], quat_wxyz = [4] }``."""
+
+    xyz: tuple[float, float, float]
+    quat_wxyz: tuple[float, float, float, float]
+
+    def __post_init__(self) -> None:
+        q = _normalised(np.array(self.quat_wxyz), "quat_wxyz")  # raises unless unit
+        object.__setattr__(self, "quat_wxyz", tuple(q.tolist()))
+
+    def transform(self) -> FloatArray:
+        """The transform ``(4, 4)``."""
+        return pose_from_xyz_quat(self.xyz, self.quat_wxyz)
 
 
-def _unit(value: object, n: int, where: str) -> FloatArray:
-    v = _numbers(value, n, where)
-    try:
-        return _normalised(v, where)
-    except ValueError as err:
-        raise DatasetError(str(err)) from None
+@dataclass(frozen=True)
+class _FramesSection(FiniteTable):
+    """``[frames]`` of ``meta.toml``: the file's form of :class:`Meta`."""
+
+    tmac_to_sensor: _PoseEntry | None = None
+    flange_to_sensor: _PoseEntry | None = None
+    gravity_in_tracker: tuple[float, float, float] = DEFAULT_GRAVITY_IN_TRACKER
+
+    def __post_init__(self) -> None:
+        _normalised(np.array(self.gravity_in_tracker), "gravity_in_tracker")  # unit or raise
+
+    def meta(self) -> Meta:
+        """The frames as :class:`Meta` (transforms as matrices)."""
+        A_T_S, A_F_S = (
+            None if entry is None else entry.transform()
+            for entry in (self.tmac_to_sensor, self.flange_to_sensor)
+        )
+        return Meta(A_T_S, A_F_S, np.array(self.gravity_in_tracker))
 
 
-def _meta_transform(value: object, where: str) -> FloatArray:
-    if not isinstance(value, dict) or set(value) != {"xyz", "quat_wxyz"}:
-        got = sorted(value) if isinstance(value, dict) else value
-        raise DatasetError(f"{where}: expected {{ xyz = [3 numbers], quat_wxyz = [4] }}, got {got}")
-    xyz = _numbers(value["xyz"], 3, f"{where}.xyz")
-    q = _unit(value["quat_wxyz"], 4, f"{where}.quat_wxyz")
-    return pose_from_xyz_quat(xyz, q)
+@dataclass(frozen=True)
+class _MetaFile(Table):
+    """``meta.toml``: ``[frames]`` and ``[ft]``."""
+
+    frames: _FramesSection = field(default_factory=_FramesSection)
+    ft: RecordedWrench = field(default_factory=RecordedWrench)
 
 
 def _read_meta(path: Path) -> tuple[Meta, RecordedWrench]:
@@ -640,52 +653,13 @@ def _read_meta(path: Path) -> tuple[Meta, RecordedWrench]:
         document = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise DatasetError(f"{path}: invalid TOML: {err}") from None
-    unknown = sorted(set(document) - {"frames", "ft"})
-    if unknown:
-        raise DatasetError(
-            f"{path}: unknown keys {', '.join(unknown)}; only [frames] and [ft] are allowed"
-        )
-    recorded = _read_recorded_wrench(path, document.get("ft", {}))
-    frames = document.get("frames", {})
-    if not isinstance(frames, dict):
-        raise DatasetError(f"{path}: frames must be a table, got {frames!r}")
-    allowed = (*_TRANSFORM_KEYS, "gravity_in_tracker")
-    unknown = sorted(set(frames) - set(allowed))
-    if unknown:
-        raise DatasetError(
-            f"{path}: unknown keys frames.{', frames.'.join(unknown)}; "
-            f"allowed are {', '.join(allowed)}"
-        )
-    transforms = {
-        key: _meta_transform(frames[key], f"{path}: frames.{key}")
-        for key in _TRANSFORM_KEYS
-        if key in frames
-    }
-    gravity = np.array(DEFAULT_GRAVITY_IN_TRACKER)
-    if "gravity_in_tracker" in frames:
-        where = f"{path}: frames.gravity_in_tracker"
-        gravity = _unit(frames["gravity_in_tracker"], 3, where)
-    meta = Meta(transforms.get("tmac_to_sensor"), transforms.get("flange_to_sensor"), gravity)
-    return meta, recorded
-
-
-def _read_recorded_wrench(path: Path, table: object) -> RecordedWrench:
-    if not isinstance(table, dict):
-        raise DatasetError(f"{path}: ft must be a table, got {table!r}")
-    unknown = sorted(set(table) - {"frame", "moment_point"})
-    if unknown:
-        raise DatasetError(
-            f"{path}: unknown keys ft.{', ft.'.join(unknown)}; allowed are frame, moment_point"
-        )
-    frame = table.get("frame", "sensor")
-    if frame not in WRENCH_FRAMES:
-        raise DatasetError(
-            f"{path}: ft.frame must be one of {', '.join(WRENCH_FRAMES)}, got {frame!r}"
-        )
-    point = np.zeros(3)
-    if "moment_point" in table:
-        point = _numbers(table["moment_point"], 3, f"{path}: ft.moment_point")
-    return RecordedWrench(frame, point)
+    try:
+        file = validate(_MetaFile, document)
+    except SchemaError as err:
+        lines = [str(p) for p in err.problems]
+        shown = lines[0] if len(lines) == 1 else "invalid meta.toml:\n  " + "\n  ".join(lines)
+        raise DatasetError(f"{path}: {shown}") from None
+    return file.frames.meta(), file.ft
 
 
 def _turned_to_sensor_frame(
@@ -810,7 +784,7 @@ def read_dataset(path: str | os.PathLike[str], *, on_bad_row: OnBadRow = "raise"
     problem = _time_span_problem(spans)
     if problem is not None:
         raise DatasetError(f"{folder}: {problem}")
-    if recorded.frame != "sensor" or np.any(recorded.moment_point != 0.0):
+    if recorded.frame != "sensor" or any(v != 0.0 for v in recorded.moment_point):
         ft_skipped = [row for row in skipped if row.file == FT_FILE]
         ft, outside = _turned_to_sensor_frame(folder, ft, ft_skipped, recorded, meta, poses)
         skipped += outside

@@ -102,15 +102,15 @@ BAD_CONFIGS = [
     ),
     (
         "[filter]\nprocess_variance = [1e-4]",
-        ["filter.process_variance: expected a list of 2 values, got [0.0001]"],
+        ["filter.process_variance: expected a list of 2 numbers, got [0.0001]"],
     ),
     (
         "[filter]\nprocess_variance = [1e-4, 2e-4, 3e-4]",
-        ["filter.process_variance: expected a list of 2 values, got [0.0001, 0.0002, 0.0003]"],
+        ["filter.process_variance: expected a list of 2 numbers, got [0.0001, 0.0002, 0.0003]"],
     ),
     (
         "[filter]\nprocess_variance = 0.1",
-        ["filter.process_variance: expected a list of 2 values, got 0.1"],
+        ["filter.process_variance: expected a list of 2 numbers, got 0.1"],
     ),
     (
         "[filter]\nprocess_variance = [1e-4, true]",
@@ -156,7 +156,7 @@ BAD_CONFIGS = [
     ("[netft]\nft_sequence_stride = 0", ["netft: ft_sequence_stride must be >= 1, got 0"]),
     (
         "[control]\ntcp_quat_wxyz = [1.0, 0.0, 0.0]",
-        ["control.tcp_quat_wxyz: expected a list of 4 values, got [1.0, 0.0, 0.0]"],
+        ["control.tcp_quat_wxyz: expected a list of 4 numbers, got [1.0, 0.0, 0.0]"],
     ),
     (
         "[control]\ntcp_quat_wxyz = [1.0, 1.0, 0.0, 0.0]",
@@ -244,7 +244,7 @@ BAD_SCENARIOS = [
     ("payload.weight_N", -1.0, "payload.weight_N: must be > 0, got -1.0"),
     ("payload.weight_N", DELETE, "payload.weight_N: missing; it is required"),
     ("payload", DELETE, "payload: missing; it is required"),
-    ("payload", 3, "payload: expected a table, got 3"),
+    ("payload", 3, "payload: expected a table { weight_N, cog_m }, got 3"),
     ("robot.model", 3, "robot.model: expected a string, got 3"),
     (
         "robot.base_in_tracker",
@@ -329,29 +329,29 @@ def test_every_bad_value_of_a_scenario_is_reported_at_once() -> None:
 META_FILES = [
     (
         "[frames]\ntracker_to_base = [0, 0, 0]\n",
-        "unknown keys frames.tracker_to_base; allowed are tmac_to_sensor, flange_to_sensor, "
-        "gravity_in_tracker",
+        "frames.tracker_to_base: unknown key (did you mean 'tmac_to_sensor'?); known keys: "
+        "flange_to_sensor, gravity_in_tracker, tmac_to_sensor",
     ),
-    ("frames = 3\n", "frames must be a table, got 3"),
+    ("frames = 3\n", "frames: expected a table, got 3"),
     (
         "[frames]\ntmac_to_sensor = { xyz = [0, 0], quat_wxyz = [1, 0, 0, 0] }\n",
         "frames.tmac_to_sensor.xyz: expected a list of 3 numbers, got [0, 0]",
     ),
     (
         "[frames]\nflange_to_sensor = { xyz = [0, 0, 0], quat_wxyz = [1, 0.1, 0, 0] }\n",
-        "frames.flange_to_sensor.quat_wxyz is not of unit length (|norm - 1| = 0.00499 > 1e-3)",
+        "frames.flange_to_sensor: quat_wxyz is not of unit length (|norm - 1| = 0.00499 > 1e-3)",
     ),
     (
         "[frames]\nflange_to_sensor = { xyz = [0, 0, 0] }\n",
-        "frames.flange_to_sensor: expected { xyz = [3 numbers], quat_wxyz = [4] }, got ['xyz']",
+        "frames.flange_to_sensor.quat_wxyz: missing; it is required",
     ),
     (
         "[frames]\ntmac_to_sensor = [1, 0, 0, 0]\n",
-        "frames.tmac_to_sensor: expected { xyz = [3 numbers], quat_wxyz = [4] }, got [1, 0, 0, 0]",
+        "frames.tmac_to_sensor: expected a table { xyz, quat_wxyz }, got [1, 0, 0, 0]",
     ),
     (
         "[frames]\ngravity_in_tracker = [0, 0, true]\n",
-        "frames.gravity_in_tracker: expected a list of 3 numbers, got [0, 0, True]",
+        "frames.gravity_in_tracker[2]: expected a number, got True",
     ),
     (
         "[frames]\ngravity_in_tracker = '0 0 -1'\n",
@@ -359,26 +359,30 @@ META_FILES = [
     ),
     (
         "[frames]\ngravity_in_tracker = [0, 0, -9.81]\n",
-        "frames.gravity_in_tracker is not of unit length (|norm - 1| = 8.81 > 1e-3)",
+        "frames: gravity_in_tracker is not of unit length (|norm - 1| = 8.81 > 1e-3)",
     ),
     (
         "[frames]\ngravity_in_tracker = [0, 0, nan]\n",
-        "frames.gravity_in_tracker: NaN or infinity is not allowed, got [0, 0, nan]",
+        "frames.gravity_in_tracker[2]: expected a finite number, got nan",
     ),
-    ("[frame]\n", "unknown keys frame; only [frames] and [ft] are allowed"),
-    ("[ft]\nframe = 'flange'\n", "ft.frame must be one of sensor, base, tracker, got 'flange'"),
+    ("[frame]\n", "frame: unknown key (did you mean 'frames'?); known keys: frames, ft"),
+    (
+        "[ft]\nframe = 'flange'\n",
+        "ft.frame: expected one of 'sensor', 'base', 'tracker', got 'flange'",
+    ),
     (
         "[ft]\nframe = 'base'\npoint = [0, 0, 0]\n",
-        "unknown keys ft.point; allowed are frame, moment_point",
+        "ft.point: unknown key; known keys: frame, moment_point",
     ),
     ("[ft]\nmoment_point = [0, 0]\n", "ft.moment_point: expected a list of 3 numbers, got [0, 0]"),
     (
         "[frames]\ngravity_in_tracker = [0, 0]\n[ft]\nframe = 'flange'\n",
-        "ft.frame must be one of sensor, base, tracker, got 'flange'",
+        "invalid meta.toml:\n  frames.gravity_in_tracker: expected a list of 3 numbers, got [0, 0]"
+        "\n  ft.frame: expected one of 'sensor', 'base', 'tracker', got 'flange'",
     ),
     (
         "[frames]\ntmac_to_sensor = { xyz = [0, nan, 0], quat_wxyz = [1, 0, 0, 0] }\n",
-        "frames.tmac_to_sensor.xyz: NaN or infinity is not allowed, got [0, nan, 0]",
+        "frames.tmac_to_sensor.xyz[1]: expected a finite number, got nan",
     ),
     (
         "[frames]\ntmac_to_sensor = { xyz = [0, 0, 0], quat_wxyz = 'x' }\n",
