@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import functools
 import json
 import types
 import typing
@@ -120,11 +119,17 @@ class Choice:
         return core_schema.tagged_union_schema(choices, discriminator=self._tag)
 
 
-@functools.cache
-def _adapter(tp: Any) -> Any:
-    from pydantic import TypeAdapter
+#: One adapter per type, built on first use (building one costs more than validating).
+_ADAPTERS: dict[Any, Any] = {}
 
-    return TypeAdapter(tp)
+
+def _adapter(tp: Any) -> Any:
+    adapter = _ADAPTERS.get(tp)
+    if adapter is None:
+        from pydantic import TypeAdapter
+
+        adapter = _ADAPTERS[tp] = TypeAdapter(tp)
+    return adapter
 
 
 def _jsonable(value: Any) -> Any:
@@ -189,7 +194,7 @@ def _hints(cls: type) -> dict[str, Any]:
 
 
 def _fields(cls: type) -> list[str]:
-    return [f.name for f in dataclasses.fields(cls) if f.init]  # type: ignore[arg-type]
+    return [f.name for f in dataclasses.fields(cls) if f.init]
 
 
 def _walk(tp: Any, loc: tuple[int | str, ...]) -> tuple[str, Any]:
