@@ -60,8 +60,12 @@ typecheck: $(STAMP)
 
 check: lint typecheck
 
+# The offline modules (pure computation) run in two processes, the real-time tests after
+# them in one, so no real-time test ever shares the machine with another test.
+PYTEST_WORKERS ?= 2
 pytest: install
-	$(BIN)/pytest $(PYTEST_ARGS)
+	$(BIN)/pytest -m offline -n $(PYTEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
+	$(BIN)/pytest -m "not offline" $(PYTEST_ARGS)
 
 test: check pytest
 

@@ -52,6 +52,8 @@ from ftbridge.estimator.residual_tests import whiteness
 from ftbridge.sim_devices.effects import gravity_direction
 from ftbridge.sim_devices.world import World
 
+pytestmark = pytest.mark.offline
+
 TRUE_MASS_KG = 176.032 / 9.80665
 DRIFT_PER_S = [0.01, -0.008, 0.012, 0.001, -0.0008, 0.0005]
 

@@ -28,6 +28,8 @@ from ftbridge.estimator.effects_model import (
 )
 from ftbridge.estimator.plausibility import Context, judge
 
+pytestmark = pytest.mark.offline
+
 #: A slow program: inertial loads of the small default tool stay under the noise.
 SLOW = Motion(rpy_amp_deg=(90.0, 35.0, 50.0), rpy_hz=(0.021, 0.033, 0.013))
 

@@ -34,6 +34,8 @@ from ftbridge.sim_devices.commanded import commanded_scenario
 from ftbridge.sim_devices.scenario import load_scenario
 from ftbridge.sim_devices.world import World
 
+pytestmark = pytest.mark.offline
+
 PAPER = load_scenario("paper")
 
 

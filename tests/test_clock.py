@@ -15,6 +15,8 @@ from scipy.optimize import linprog
 
 from ftbridge.daemon.runtime.clock import ClockConfig, StreamClock, lower_envelope_line
 
+pytestmark = pytest.mark.offline
+
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 

@@ -13,6 +13,8 @@ from ftbridge.estimator.compensator import GravityCompensator
 from ftbridge.estimator.frames import exp_so3, random_rotation
 from ftbridge.estimator.payload import PayloadParams, gravity_wrench
 
+pytestmark = pytest.mark.offline
+
 FloatArray = NDArray[np.float64]
 
 

@@ -10,6 +10,8 @@ from ftbridge.daemon.runtime.transports import FT_TRANSPORTS
 from ftbridge.errors import ConfigError, FtBridgeError
 from ftbridge.estimator.kalman import ContinuousKalmanParams, KalmanParams
 
+pytestmark = pytest.mark.offline
+
 
 def test_empty_file_gives_the_defaults() -> None:
     assert parse_config("") == Config()

@@ -29,6 +29,8 @@ from ftbridge.estimator.frames import (
     random_rotation,
 )
 
+pytestmark = pytest.mark.offline
+
 FT_HEADER = "t,fx,fy,fz,tx,ty,tz\n"
 POSE_HEADER = "t,x,y,z,qw,qx,qy,qz\n"
 FT_ROWS = "0.0,1,2,3,0.1,0.2,0.3\n0.5,1,2,3,0.1,0.2,0.3\n1.0,1,2,3,0.1,0.2,0.3\n"

@@ -29,6 +29,8 @@ from ftbridge.estimator.frames import (
 )
 from ftbridge.estimator.payload import PayloadParams, gravity_wrench
 
+pytestmark = pytest.mark.offline
+
 FloatArray = NDArray[np.float64]
 
 FT_RATE_HZ = 1000.0

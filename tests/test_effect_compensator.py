@@ -31,6 +31,8 @@ from ftbridge.estimator.effect_compensator import EffectCompensator, EffectParam
 from ftbridge.estimator.effects_model import pose_stream
 from ftbridge.estimator.payload import PayloadParams
 
+pytestmark = pytest.mark.offline
+
 PAYLOAD = PayloadParams(176.0, np.array([0.03, 0.01, 0.04]), np.array([1.0, 2.0, 3.0]))
 
 

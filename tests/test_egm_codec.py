@@ -52,6 +52,8 @@ from ftbridge.drivers.egm_codec import (
 )
 from ftbridge.errors import FtBridgeError
 
+pytestmark = pytest.mark.offline
+
 REPO = Path(__file__).resolve().parents[1]
 DETERMINISTIC = settings(derandomize=True, deadline=None, max_examples=150)
 LEGACY, FC_ACTIVE = MeasuredForceLayout.LEGACY, MeasuredForceLayout.FC_ACTIVE

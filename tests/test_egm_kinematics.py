@@ -10,6 +10,8 @@ import pytest
 from ftbridge.estimator.frames import transform_error
 from ftbridge.sim_devices.egm_kinematics import IRB_6640, SixAxisArm
 
+pytestmark = pytest.mark.offline
+
 SEED = 20261220
 
 

@@ -47,6 +47,8 @@ from ftbridge.drivers.emscon_codec import (
 )
 from ftbridge.errors import FtBridgeError
 
+pytestmark = pytest.mark.offline
+
 PROPERTY = settings(derandomize=True, deadline=None, max_examples=200)
 
 

@@ -25,6 +25,8 @@ from ftbridge.estimator.frames import (
     transform_error,
 )
 
+pytestmark = pytest.mark.offline
+
 PROPERTY = settings(derandomize=True, deadline=None, max_examples=200)
 seeds = st.integers(min_value=0, max_value=2**32 - 1)
 

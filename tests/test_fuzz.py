@@ -47,6 +47,8 @@ from ftbridge.drivers.netft_codec import (
 from ftbridge.errors import DatasetError
 from ftbridge.estimator.dataset import read_dataset
 
+pytestmark = pytest.mark.offline
+
 EXAMPLES = int(os.environ.get("FTBRIDGE_FUZZ_EXAMPLES", "1000"))
 FUZZ = settings(
     max_examples=EXAMPLES,

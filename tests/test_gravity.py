@@ -15,6 +15,8 @@ from ftbridge.estimator.gravity import (
 )
 from ftbridge.estimator.payload import FloatArray, PayloadParams, gravity_wrench
 
+pytestmark = pytest.mark.offline
+
 CELL = paper_cell()
 
 

@@ -35,6 +35,8 @@ from ftbridge.estimator.handeye import (
     solve_robot_world,
 )
 
+pytestmark = pytest.mark.offline
+
 FloatArray = NDArray[np.float64]
 
 EXACT = 1e-9

@@ -19,6 +19,8 @@ from ftbridge.estimator.dataset import (
 )
 from ftbridge.estimator.frames import pose_from_xyz_quat, pose_to_xyz_quat, transform_error
 
+pytestmark = pytest.mark.offline
+
 CELL = paper_cell()
 
 

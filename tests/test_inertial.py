@@ -39,6 +39,8 @@ from ftbridge.estimator.motion import (
 )
 from ftbridge.sim_devices.physics import SensorMotion, payload_wrench
 
+pytestmark = pytest.mark.offline
+
 FloatArray = NDArray[np.float64]
 G0 = 9.80665
 

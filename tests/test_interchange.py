@@ -44,6 +44,8 @@ from ftbridge.estimator.payload import PayloadParams
 from ftbridge.sim_devices.scenario import load_scenario
 from ftbridge.sim_devices.world import World
 
+pytestmark = pytest.mark.offline
+
 LAYOUT_FILES = ("ft.csv", "tracker.csv", "robot.csv", "meta.toml")
 #: 30 days of host uptime, in ns: recorded host times are large numbers.
 UPTIME_NS = 30 * 86_400 * 10**9

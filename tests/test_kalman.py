@@ -30,6 +30,8 @@ from ftbridge.estimator.kalman import (
     update,
 )
 
+pytestmark = pytest.mark.offline
+
 FloatArray = NDArray[np.float64]
 
 PAPER = KalmanParams()

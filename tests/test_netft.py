@@ -135,15 +135,23 @@ def assert_every_loss_is_counted(
     """Every record the driver accepted is in ``samples``; the records missing between them
     (a loaded machine may lose some) are exactly the gaps the driver counted, and
     ``rdt_sequence`` agrees with ``ft_sequence`` about them. Returns the step, in records,
-    between consecutive samples (1 where none is missing)."""
+    between consecutive samples (1 where none is missing).
+
+    A starved test process may leave the stream silent for the driver's silence timeout; the
+    driver then asks the box to start again, which restarts ``rdt_sequence`` at 1 while
+    ``ft_sequence`` runs on. Such a restart (``rdt_sequence`` going down) must be one the
+    driver counted in ``reconnects``; between restarts the two counters agree."""
     ft = np.array([s.sequence for s in samples], dtype=np.int64)
     rdt = np.array([s.payload.record.rdt_sequence for s in samples], dtype=np.int64)
     ft_steps = np.diff(ft) % SEQUENCE_MODULUS
     assert np.all(ft_steps % stride == 0)
     steps: NDArray[np.int64] = ft_steps // stride
     assert np.all(steps >= 1)
-    assert np.array_equal(np.diff(rdt) % SEQUENCE_MODULUS, steps)
+    rdt_steps = np.diff(rdt)
+    restarted = rdt_steps < 1
     health = driver.health()
+    assert int(np.sum(restarted)) <= health.reconnects
+    assert np.array_equal(rdt_steps[~restarted], steps[~restarted])
     assert health.dropped == 0
     assert health.accepted == len(samples)
     assert health.gaps == int(np.sum(steps - 1))

@@ -25,6 +25,8 @@ from ftbridge.drivers.netft_can_codec import (
 )
 from ftbridge.errors import FtBridgeError
 
+pytestmark = pytest.mark.offline
+
 BASE = 0x100
 DETERMINISTIC = settings(derandomize=True, deadline=None, max_examples=200)
 

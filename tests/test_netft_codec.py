@@ -53,6 +53,8 @@ from ftbridge.drivers.netft_codec import (
 )
 from ftbridge.errors import FtBridgeError
 
+pytestmark = pytest.mark.offline
+
 deterministic = settings(derandomize=True, deadline=None, max_examples=200)
 
 # --- golden bytes, written out from docs/protocols.md, Net F/T over Ethernet --------------

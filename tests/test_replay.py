@@ -72,6 +72,8 @@ from ftbridge.estimator.kalman import filter_characteristics
 from ftbridge.sim_devices.scenario import load_scenario
 from ftbridge.sim_devices.world import World
 
+pytestmark = pytest.mark.offline
+
 OUTPUT_TOPICS = (
     TOPIC_WRENCH_RAW,
     TOPIC_WRENCH_FILTERED,

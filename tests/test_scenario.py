@@ -30,6 +30,8 @@ from ftbridge.sim_devices.scenario import (
     scenario_from_dict,
 )
 
+pytestmark = pytest.mark.offline
+
 Document = dict[str, Any]
 
 

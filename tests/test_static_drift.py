@@ -31,6 +31,8 @@ from ftbridge.estimator.static_drift import (
 )
 from ftbridge.estimator.static_drift import static_hold as is_hold
 
+pytestmark = pytest.mark.offline
+
 HOLD = Hold()
 
 

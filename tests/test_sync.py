@@ -30,6 +30,8 @@ from ftbridge.estimator.frames import (
 )
 from ftbridge.estimator.global_model import sensor_pose_from_robot, solve_global_model
 
+pytestmark = pytest.mark.offline
+
 FloatArray = NDArray[np.float64]
 Trajectory = Callable[[float], FloatArray]
 

@@ -33,6 +33,8 @@ from ftbridge.estimator.uncertainty import (
 from ftbridge.sim_devices.scenario import load_scenario
 from ftbridge.sim_devices.world import World
 
+pytestmark = pytest.mark.offline
+
 FloatArray = NDArray[np.float64]
 
 TRUE = PayloadParams(

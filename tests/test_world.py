@@ -37,6 +37,8 @@ from ftbridge.sim_devices.scenario import (
 from ftbridge.sim_devices.trajectory import CommandedMotion, ScriptedMotion
 from ftbridge.sim_devices.world import MonotonicWrenchSource, TrackerStatus, World
 
+pytestmark = pytest.mark.offline
+
 FloatArray = np.typing.NDArray[np.float64]
 
 
