@@ -1,8 +1,10 @@
-"""``ftbridge sim`` as a child process, for the tests that need the virtual cell elsewhere.
+"""``ftbridge sim`` and ``ftbridge run`` as child processes, for the end-to-end tests.
 
 :class:`SimLauncher` starts ``ftbridge sim`` with the given flags, reads where its emulators
 listen from what it prints, and rebuilds the same world in the test process (same
 scenario, seed, effects and clock origin) so samples can be compared with the truth.
+:class:`Daemon` starts ``ftbridge run`` on a configuration (:func:`daemon_config`) and waits
+for the lines that say where it serves.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import re
 import signal
 import subprocess
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -141,3 +144,62 @@ class SimLauncher:
             if process.poll() is None:
                 process.kill()
             process.communicate(timeout=30)
+
+
+#: The line ``ftbridge run`` prints when its zenoh session listens.
+ENDPOINT_LINE = r"on (tcp/127\.0\.0\.1:\d+)"
+
+
+class Daemon:
+    """``ftbridge run --config CONFIG`` as a child process, listening on a free loopback port.
+
+    Parameters
+    ----------
+    config : Path
+        The daemon's configuration.
+    env : mapping of str to str, optional
+        The child's environment (default: this process's).
+    wait_for : tuple of str
+        Regular expressions the daemon's log must have matched, in any order, before the
+        constructor returns; :attr:`found` holds each one's first group. The endpoint line
+        is always among them (:attr:`endpoint`).
+    """
+
+    def __init__(
+        self,
+        config: Path,
+        env: Mapping[str, str] | None = None,
+        wait_for: tuple[str, ...] = (),
+    ) -> None:
+        self.process = subprocess.Popen(
+            [FTBRIDGE, "run", "--config", str(config), "--listen", "tcp/127.0.0.1:0"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        assert self.process.stderr is not None
+        patterns = {ENDPOINT_LINE, *wait_for}
+        self.log: list[str] = []
+        self.found: dict[str, str] = {}
+        for line in self.process.stderr:
+            self.log.append(line.strip())
+            for pattern in patterns - set(self.found):
+                match = re.search(pattern, line)
+                if match:
+                    self.found[pattern] = match.group(1)
+            if set(self.found) == patterns:
+                break
+        else:
+            self.process.kill()
+            self.process.communicate()
+            missing = sorted(patterns - set(self.found))
+            raise AssertionError(f"ftbridge run did not print {missing}: {self.log}")
+        self.endpoint = self.found[ENDPOINT_LINE]
+
+    def stop(self) -> str:
+        """Stop the daemon with SIGTERM; its remaining log (it must exit with 0)."""
+        self.process.send_signal(signal.SIGTERM)
+        _, err = self.process.communicate(timeout=30)
+        assert self.process.returncode == 0, err
+        return err

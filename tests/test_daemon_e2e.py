@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
-import signal
 import socket
 import subprocess
 import sys
@@ -24,7 +22,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from sim_process import FTBRIDGE, SimLauncher, SimProcess, daemon_config
+from sim_process import Daemon, SimLauncher, SimProcess, daemon_config
 
 from ftbridge.daemon.calibration import CalibrationStore
 from ftbridge.estimator.payload import gravity_wrench
@@ -46,35 +44,6 @@ def start_sim() -> Iterator[Callable[..., SimProcess]]:
 def write_config(tmp_path: Path, sim: SimProcess, *, extra: str = "", robot: bool = False) -> Path:
     """A daemon configuration for the sim's ports, with its true calibration stored."""
     return daemon_config(tmp_path, sim, cell="e2e", robot=robot, extra=extra)
-
-
-class Daemon:
-    """``ftbridge run`` as a child process."""
-
-    def __init__(self, config: Path, env: dict[str, str] | None = None) -> None:
-        self.process = subprocess.Popen(
-            [FTBRIDGE, "run", "--config", str(config), "--listen", "tcp/127.0.0.1:0"],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=env,
-        )
-        assert self.process.stderr is not None
-        self.log: list[str] = []
-        for line in self.process.stderr:
-            self.log.append(line.strip())
-            match = re.search(r"on (tcp/127\.0\.0\.1:\d+)", line)
-            if match:
-                self.endpoint = match.group(1)
-                break
-        else:
-            raise AssertionError(f"ftbridge run did not start: {self.log}")
-
-    def stop(self) -> str:
-        self.process.send_signal(signal.SIGTERM)
-        _, err = self.process.communicate(timeout=30)
-        assert self.process.returncode == 0, err
-        return err
 
 
 def subscribe(endpoint: str, seconds: float) -> list[dict[str, Any]]:

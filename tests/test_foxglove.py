@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import json
 import re
-import signal
-import subprocess
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -20,7 +18,7 @@ from typing import Any
 import pytest
 from foxglove_client import FoxgloveClient
 from mcap.reader import make_reader
-from sim_process import FTBRIDGE, SimLauncher, SimProcess, daemon_config
+from sim_process import Daemon, SimLauncher, SimProcess, daemon_config
 from test_messages import example_wrench, fresh_message_class, plain_from_descriptor
 
 from ftbridge.daemon.cli import build_parser
@@ -226,6 +224,10 @@ def start_sim() -> Iterator[Callable[..., SimProcess]]:
     launcher.close()
 
 
+#: The line ``ftbridge run`` prints when its Foxglove server listens.
+FOXGLOVE_LINE = r"foxglove on (ws://127\.0\.0\.1:\d+)"
+
+
 @pytest.mark.multiprocess
 @pytest.mark.flaky(reruns=2, reruns_delay=2)
 def test_the_daemon_serves_foxglove_live_and_its_recording_has_the_same_schemas(
@@ -239,22 +241,9 @@ def test_the_daemon_serves_foxglove_live_and_its_recording_has_the_same_schemas(
         cell="fox",
         extra=f'[foxglove]\nenabled = true\nport = 0\n[record]\ndir = "{record}"\n',
     )
-    process = subprocess.Popen(
-        [FTBRIDGE, "run", "--config", str(config), "--listen", "tcp/127.0.0.1:0"],
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    daemon = Daemon(config, wait_for=(FOXGLOVE_LINE,))
     try:
-        assert process.stderr is not None
-        log = []
-        for line in process.stderr:
-            log.append(line)
-            match = re.search(r"foxglove on (ws://127\.0\.0\.1:\d+)", line)
-            if match:
-                break
-        else:
-            raise AssertionError(f"no foxglove server: {log}")
-        client = FoxgloveClient(match.group(1))
+        client = FoxgloveClient(daemon.found[FOXGLOVE_LINE])
         try:
             client.read_hello(set(FOXGLOVE_TOPICS))
             client.subscribe(TOPIC_WRENCH_RAW, TOPIC_WRENCH_COMPENSATED)
@@ -262,9 +251,7 @@ def test_the_daemon_serves_foxglove_live_and_its_recording_has_the_same_schemas(
         finally:
             client.close()
     finally:
-        process.send_signal(signal.SIGTERM)
-        _, err = process.communicate(timeout=30)
-    assert process.returncode == 0, err
+        daemon.stop()
     by_topic: dict[str, list[dict[str, Any]]] = {}
     for topic, log_time, message in received:
         assert log_time == message["t_ns"]

@@ -12,10 +12,7 @@ Real zenoh sessions on loopback: the daemon's side opened as the daemon opens it
 from __future__ import annotations
 
 import json
-import re
-import signal
 import struct
-import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -25,7 +22,7 @@ from typing import Any
 import pytest
 from mcap.records import Schema
 from mcap_ros2.decoder import DecoderFactory
-from sim_process import FTBRIDGE, SimLauncher, daemon_config
+from sim_process import Daemon, SimLauncher, daemon_config
 
 from ftbridge.daemon.config import NetFtSection, TrackerSection, parse_config
 from ftbridge.daemon.demo.plan import DemoOptions, config_toml, demo_config
@@ -462,27 +459,12 @@ def test_the_daemon_publishes_what_its_own_keys_carry(tmp_path: Path) -> None:
             "[services]\nallow_tare = true\n"
         )
         config = daemon_config(tmp_path, sim, cell="rosy", extra=extra)
-        daemon = subprocess.Popen(
-            [FTBRIDGE, "run", "--config", str(config), "--listen", "tcp/127.0.0.1:0"],
-            stderr=subprocess.PIPE,
-            text=True,
-        )
+        # Started only once the node is announced on the domain the configuration names.
+        daemon = Daemon(config, wait_for=(r"(ROS 2 node /rosy/ftbridge on domain 3)",))
         try:
-            assert daemon.stderr is not None
-            log = []
-            for line in daemon.stderr:
-                log.append(line)
-                found = re.search(r"on (tcp/127\.0\.0\.1:\d+)", line)
-                if found:
-                    break
-            else:
-                raise AssertionError(f"ftbridge run did not start: {log}")
-            assert any("ROS 2 node /rosy/ftbridge on domain 3" in line for line in log)
-            ros, native, tare = _listen(found.group(1))
+            ros, native, tare = _listen(daemon.endpoint)
         finally:
-            daemon.send_signal(signal.SIGTERM)
-            _, err = daemon.communicate(timeout=30)
-        assert daemon.returncode == 0, err
+            daemon.stop()
     finally:
         launcher.close()
     decode = decoder()

@@ -22,8 +22,8 @@ from typing import Any
 import numpy as np
 import pytest
 from paper_case import paper_cell
-from sim_process import SimLauncher, SimProcess, daemon_config
-from test_daemon_e2e import Daemon, query, query_status
+from sim_process import Daemon, SimLauncher, SimProcess, daemon_config
+from test_daemon_e2e import query, query_status
 from test_identify_service import NoSink, fill_history
 
 from ftbridge.daemon.calibrate.command import CalibrateOptions, run_calibrate
