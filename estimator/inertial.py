@@ -22,11 +22,13 @@ load. ``M_in`` is linear in the six parameters of ``I_c`` (:func:`inertia_regres
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ftbridge.estimator.autocorrelation import autocorrelation_time
+from ftbridge.estimator.frames import skew
 from ftbridge.estimator.motion import MotionEstimator, MotionSpans
 
 FloatArray = NDArray[np.float64]
@@ -105,7 +107,8 @@ class InertiaFit:
     inertia_kgm2 : ndarray, shape (3, 3)
         About the centre of gravity, sensor axes.
     std_errors : ndarray, shape (6,)
-        One-sigma errors of :data:`INERTIA_PARAMETERS` (from the residual's scatter).
+        One-sigma errors of :data:`INERTIA_PARAMETERS` (from the residual's scatter and
+        its autocorrelation, see :func:`fit_inertia`).
     principal_kgm2 : ndarray, shape (3,)
         Principal moments, ascending.
     torque_rms_before, torque_rms_after : float
@@ -114,6 +117,10 @@ class InertiaFit:
     implausible : str or None
         Why the tensor is not a rigid body's (not positive definite, or a principal moment
         above the sum of the other two), or None.
+    covariance : ndarray, shape (6, 6)
+        Of :data:`INERTIA_PARAMETERS`.
+    autocorrelation_time : ndarray, shape (3,)
+        Integrated autocorrelation time of each torque channel's residual (samples).
     """
 
     inertia_kgm2: FloatArray
@@ -123,6 +130,8 @@ class InertiaFit:
     torque_rms_after: float
     samples: int
     implausible: str | None
+    covariance: FloatArray = field(default_factory=lambda: np.zeros((6, 6)))
+    autocorrelation_time: FloatArray = field(default_factory=lambda: np.ones(3))
 
     def to_dict(self) -> dict[str, object]:
         """JSON form for reports."""
@@ -134,6 +143,7 @@ class InertiaFit:
             "torque_rms_after_Nm": self.torque_rms_after,
             "samples": self.samples,
             "implausible": self.implausible,
+            "autocorrelation_time_samples": self.autocorrelation_time.tolist(),
         }
 
 
@@ -163,6 +173,7 @@ def fit_inertia(
     w: ArrayLike,
     alpha: ArrayLike,
     a: ArrayLike,
+    gravity_force_N: ArrayLike | None = None,
 ) -> InertiaFit:
     """Least squares of the inertia from the wrench gravity compensation left in.
 
@@ -172,6 +183,26 @@ def fit_inertia(
 
     stacked over the samples and solved for ``theta`` (the force carries no inertia).
 
+    With ``gravity_force_N`` (the gravity load ``F_G = R^T g`` at each sample) the static
+    fit's errors of the centre of gravity and the torque offsets are fitted beside the
+    inertia: they leave ``dc x F_G + dM0`` in ``r_M``, which follows the orientation, and a
+    swing's angular acceleration follows its orientation too (``alpha = -omega^2 theta``
+    for a sine), so without them a 0.05 mm error of ``c`` under 176 N moves the inertia by
+    ``|dc| G / omega^2``, 2e-3 kg*m^2 at 2 rad/s. The columns are ``[Y, S(F_G), -I]`` for
+    ``(theta, dc, dM0)`` (``dc x F = -S(F) dc``, with the target's sign flipped).
+
+    Standard errors. The residual is not white: the sensor's noise is filtered (the
+    Kalman filter, the sensor's own) and the pose derivatives are smoothed, so successive
+    samples share their errors, and the white formula is several times too small. Each
+    torque channel's residual gets its integrated autocorrelation time ``tau_c``
+    (:func:`~ftbridge.estimator.autocorrelation.autocorrelation_time`, the drift fit's) and its variance
+    ``s_c^2``; the covariance is the least-squares sandwich with those::
+
+        cov = (X^T X)^-1 (sum_c s_c^2 tau_c X_c^T X_c) (X^T X)^-1
+
+    (``X_c`` the rows of channel ``c``), exact when the regressors are smooth over the
+    residual's correlation time (the motion against tens of milliseconds).
+
     Parameters
     ----------
     residual : array_like, shape (N, 6)
@@ -179,6 +210,8 @@ def fit_inertia(
         From the static identification (``weight / g``, ``x_cog``).
     w, alpha, a : array_like, shape (N, 3)
         The sensor's motion at the samples (sensor axes).
+    gravity_force_N : array_like, shape (N, 3), optional
+        ``F_G`` at the samples: fit the centre of gravity's and the offsets' errors too.
 
     Raises
     ------
@@ -188,23 +221,33 @@ def fit_inertia(
     r = np.asarray(residual, dtype=np.float64)
     if r.ndim != 2 or r.shape[1] != 6 or r.shape[0] < 6:
         raise ValueError(f"need a residual of shape (N >= 6, 6), got {r.shape}")
+    n = r.shape[0]
     zero = np.zeros((3, 3))
     F_in = inertial_wrench(mass_kg, cog_m, zero, w, alpha, a)
-    target = -(r[:, 3:] - F_in[:, 3:])  # = Y theta
-    Y = inertia_regressor(w, alpha).reshape(-1, 6)
+    target = -(r[:, 3:] - F_in[:, 3:])  # = Y theta (+ S(F_G) dc - dM0)
+    X = inertia_regressor(w, alpha)
+    if gravity_force_N is not None:
+        F_G = np.asarray(gravity_force_N, dtype=np.float64).reshape(n, 3)
+        X = np.concatenate([X, skew(F_G), np.broadcast_to(-np.eye(3), (n, 3, 3))], axis=2)
+    p = X.shape[2]
+    Y = X.reshape(-1, p)
     y = target.reshape(-1)
     scale = np.linalg.norm(Y, axis=0)
-    if np.any(scale == 0.0):
+    if np.any(scale[:6] == 0.0):
         raise ValueError("the motion does not excite every inertia parameter")
     Yn = Y / scale
     if np.linalg.cond(Yn) > 1e6:
         raise ValueError("the motion does not excite every inertia parameter independently")
-    theta_n, *_ = np.linalg.lstsq(Yn, y, rcond=None)
-    theta = theta_n / scale
-    e = y - Y @ theta
-    dof = max(y.size - 6, 1)
-    sigma2 = float(e @ e) / dof
-    cov = sigma2 * np.linalg.inv(Yn.T @ Yn) / np.outer(scale, scale)
+    beta_n, *_ = np.linalg.lstsq(Yn, y, rcond=None)
+    e = (y - Yn @ beta_n).reshape(n, 3)
+    tau = np.array([autocorrelation_time(e[:, c], fitted=p) for c in range(3)])
+    dof = max(n - p, 1)
+    s2 = np.sum(e**2, axis=0) / dof  # per channel
+    Xn = X / scale
+    inner = np.einsum("c,nci,ncj->ij", s2 * tau, Xn, Xn)
+    bread = np.linalg.inv(Yn.T @ Yn)
+    cov = (bread @ inner @ bread / np.outer(scale, scale))[:6, :6]
+    theta = beta_n[:6] / scale[:6]
     J = inertia_matrix(theta)
     std = np.sqrt(np.diag(cov))
     return InertiaFit(
@@ -212,9 +255,11 @@ def fit_inertia(
         std_errors=std,
         principal_kgm2=np.asarray(np.linalg.eigvalsh(J), dtype=np.float64),
         torque_rms_before=float(np.sqrt(np.mean(np.sum(r[:, 3:] ** 2, axis=1)))),
-        torque_rms_after=float(np.sqrt(np.mean(np.sum(e.reshape(-1, 3) ** 2, axis=1)))),
-        samples=r.shape[0],
+        torque_rms_after=float(np.sqrt(np.mean(np.sum(e**2, axis=1)))),
+        samples=n,
         implausible=plausibility(J, tolerance=3.0 * float(np.max(std))),
+        covariance=cov,
+        autocorrelation_time=tau,
     )
 
 

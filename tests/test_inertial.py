@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 from numpy.typing import NDArray
+from scipy.signal import lfilter
 from test_replay import ListSink, driver_samples, paper_world, truth_calibration
 
 from ftbridge.daemon.calibration import Calibration
@@ -213,6 +214,73 @@ def test_the_inertia_is_identified_from_a_rotation_and_checked() -> None:
     assert fit.std_errors.max() < 2e-3
     assert fit.implausible is None
     assert fit.torque_rms_after < 0.2 * fit.torque_rms_before
+
+
+def _swing(rng: np.random.Generator, t: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Rate and angular acceleration of a sine swing about each axis (0.2-0.6 Hz)."""
+    f, phase, A = rng.uniform(0.2, 0.6, 3), rng.uniform(0, 2 * np.pi, 3), rng.uniform(0.2, 0.5, 3)
+    arg = 2 * np.pi * f * t[:, None] + phase
+    return A * 2 * np.pi * f * np.cos(arg), -A * (2 * np.pi * f) ** 2 * np.sin(arg)
+
+
+def _ar1(rng: np.random.Generator, n: int, phi: float, std: float) -> FloatArray:
+    """AR(1) noise of stationary standard deviation ``std`` on 3 channels."""
+    drive = rng.normal(0.0, std * np.sqrt(1.0 - phi**2), (n, 3))
+    start = rng.normal(0.0, std, (1, 3))
+    # x_k = phi x_(k-1) + d_k, started in its stationary distribution
+    out, _ = lfilter([1.0], [1.0, -phi], drive, axis=0, zi=phi * start)
+    return np.asarray(out)
+
+
+@pytest.mark.parametrize("phi", [0.0, 0.9])
+def test_the_inertia_standard_errors_hold_for_correlated_noise(phi: float) -> None:
+    # Monte Carlo: the torque noise an AR(1) (phi = 0.9: tau_int = 19 samples, what a
+    # filter's output looks like); the fraction of parameters within two of their stated
+    # standard errors of the truth is about 95 %. With the white formula (tau = 1) it was
+    # about 36 % at phi = 0.9: the errors were sqrt(19) = 4.4 times too small.
+    J = inertia_matrix([0.30, 0.28, 0.22, 0.01, -0.02, 0.015])
+    true = np.array([0.30, 0.28, 0.22, 0.01, -0.02, 0.015])
+    c = np.array([0.032, 0.013, 0.043])
+    t = np.arange(0.0, 5.0, 0.001)
+    z = []
+    for k in range(100):
+        rng = np.random.default_rng(100 + k)
+        w, alpha = _swing(rng, t)
+        a = np.zeros_like(w)
+        residual = inertial_wrench(17.95, c, J, w, alpha, a)
+        residual[:, 3:] += _ar1(rng, t.size, phi, 0.03)
+        fit = fit_inertia(residual, 17.95, c, w, alpha, a)
+        est = fit.inertia_kgm2[[0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]]
+        z.append((est - true) / fit.std_errors)
+    covered = float(np.mean(np.abs(np.array(z)) < 2.0))
+    assert 0.91 < covered < 0.98, covered
+
+
+def test_the_static_fits_errors_are_fitted_beside_the_inertia() -> None:
+    # A swing at one frequency per axis: its angular acceleration follows its orientation,
+    # so a centre of gravity 0.2 mm off (under the gravity load, which turns with it)
+    # passes for inertia unless fitted beside it.
+    rng = np.random.default_rng(11)
+    t = np.arange(0.0, 10.0, 0.001)
+    J = inertia_matrix([0.30, 0.28, 0.22, 0.01, -0.02, 0.015])
+    c = np.array([0.032, 0.013, 0.043])
+    w, alpha = _swing(rng, t)
+    # the orientation of the swing: R = exp(theta), theta the integral of w (small turns)
+    theta = np.cumsum(w, axis=0) * 1e-3
+    R = exp_so3(theta)
+    F_G = 176.0 * np.einsum("nji,j->ni", R, [0.0, 0.0, -1.0])
+    a = np.zeros_like(w)
+    dc = np.array([2e-4, -2e-4, 1e-4])
+    residual = inertial_wrench(17.95, c, J, w, alpha, a)
+    residual[:, 3:] += np.cross(dc, F_G) + [0.004, -0.002, 0.001]
+    residual[:, 3:] += rng.normal(0.0, 0.03, (t.size, 3))
+    plain = fit_inertia(residual, 17.95, c, w, alpha, a)
+    joint = fit_inertia(residual, 17.95, c, w, alpha, a, gravity_force_N=F_G)
+    # the plain fit is off by over 3 % of the largest moment (its residual, the gravity
+    # error, is slow: its standard errors grow with it, to 0.0097 kg*m^2)
+    assert np.max(np.abs(plain.inertia_kgm2 - J)) > 0.01
+    assert float(np.max(joint.std_errors)) < 2e-3
+    np.testing.assert_allclose(joint.inertia_kgm2, J, atol=3 * float(np.max(joint.std_errors)))
 
 
 def test_tensors_no_rigid_body_has_are_named() -> None:
