@@ -410,6 +410,9 @@ class CalibrateSection:
     workspace_max_m: tuple[float, float, float] = PlanLimits.workspace_max_m
     tilted_poses: int = PlanLimits.tilted_poses
     flip: bool = PlanLimits.flip
+    #: Swing the wrist about each sensor axis at the zero point for the payload's inertia
+    #: (modes payload and all), within the angular speed and acceleration limits.
+    excitation: bool = True
     speed_m_s: float = 0.1
     accel_m_s2: float = 0.3
     angular_speed_deg_s: float = 30.0

@@ -25,6 +25,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ftbridge.daemon.calibration import Calibration, CalibrationError, utc_now
 from ftbridge.daemon.files import write_json_atomically
 from ftbridge.estimator.payload import PayloadParams
@@ -239,5 +241,8 @@ def tool_of(calibration: Calibration, name: str, source: str) -> Tool:
     inertial = calibration.effects.get("inertial")
     inertia = None
     if isinstance(inertial, dict) and inertial.get("inertia_kgm2") is not None:
-        inertia = tuple(float(v) for v in inertial["inertia_kgm2"])
+        J = np.asarray(inertial["inertia_kgm2"], dtype=np.float64)
+        # a calibration holds the 3x3 tensor (docs/dataset.md), the library its six numbers
+        six = J[[0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]] if J.shape == (3, 3) else J.ravel()
+        inertia = tuple(float(v) for v in six)
     return Tool(check_tool_name(name), calibration.payload, inertia, utc_now(), source)

@@ -38,6 +38,7 @@ from ftbridge.estimator.effects_model import (
     WindowData,
     extend_params,
     pose_stream,
+    tilted_gravity,
     window_means,
 )
 from ftbridge.estimator.fitting import (
@@ -290,6 +291,37 @@ class Analysis:
             "skipped_rows": self.skipped_rows,
             "assumptions": self.assumptions,
         }
+
+
+def payload_covariance(fit: Fit) -> FloatArray:
+    """The covariance of the fit's payload as a calibration stores it: ``(g, F0, x, M0)``
+    (:data:`ftbridge.estimator.uncertainty.PARAMETERS`), from the joint fit's covariance of
+    all its parameters (the effects' correlations with the payload included).
+
+    The fit has the weight ``G`` and, with ``gravity_tilt``, two tilt angles ``a`` of the
+    direction ``u(a)``; ``g = G u``, so ``dg = u dG + G (du/da) da`` (``du/da`` by central
+    differences, step 1e-7 rad) and the others map one to one: ``Sigma_12 = M Sigma M^T``.
+    Without the tilt the direction is held and ``g`` varies along ``u`` only.
+    """
+    model = fit.model
+    slices = model.structure.slices()
+    M = np.zeros((12, model.structure.size))
+    u = model.gravity_dir
+    M[0:3, slices["base.weight_N"]] = u[:, None]
+    for row, key in ((3, "base.F0_N"), (6, "base.cog_m"), (9, "base.M0_Nm")):
+        M[row : row + 3, slices[key]] = np.eye(3)
+    if "gravity_tilt.tilt_rad" in slices:
+        G = float(model.block("base", "weight_N")[0])
+        u0, a = model.structure.nominal_gravity, model.block("gravity_tilt", "tilt_rad")
+        h = 1e-7
+        for j, column in enumerate(
+            range(slices["gravity_tilt.tilt_rad"].start, slices["gravity_tilt.tilt_rad"].stop)
+        ):
+            d = np.zeros(2)
+            d[j] = h
+            M[0:3, column] = G * (tilted_gravity(u0, a + d) - tilted_gravity(u0, a - d)) / (2 * h)
+    C = M @ fit.covariance @ M.T
+    return np.asarray(0.5 * (C + C.T), dtype=np.float64)
 
 
 def _payload(model: EffectModel) -> dict[str, object]:

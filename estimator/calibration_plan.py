@@ -18,6 +18,17 @@ tracker frame, nominally ``(0, 0, -1)``):
   motions rotate about many axes (hand-eye, ``AX = XB``) and they spread the gravity
   direction over the sensor frame (payload).
 
+The excitation (modes ``payload`` and ``all``, :func:`plan_excitation`): at the zero point,
+swings about the sensor's X, Y and Z axes in turn, for the payload's inertia (its torque
+``I_c alpha + w x (I_c w)`` needs angular acceleration about every axis). Each swing is one
+period of ``theta(t) = +-A (1 - cos(omega t)) / 2``: it starts and ends at rest where it
+started, peaks at the rate ``A omega / 2`` and the angular acceleration ``A omega^2 / 2``
+(within ``EXCITATION_MARGIN`` of the move limits) and turns by at most ``A`` (the tilt limit
+about X and Y, the tool-rotation limit about Z). Per axis: ``+A`` and ``-A`` at ``omega``,
+then ``+A/4`` and ``-A/4`` at ``2 omega`` (the same acceleration at a quarter of the turn):
+at one frequency a swing's angular acceleration follows its orientation, as the gravity
+torque of an error in the centre of gravity does, and the second frequency tells them apart.
+
 The sensor origin of each pose is the start's plus an offset of at most
 ``max_translation_m``; the flange position must lie in the workspace box (base frame).
 
@@ -64,6 +75,8 @@ PlanMode = Literal["handeye", "payload", "all"]
 
 #: Minimum tilted poses (paper: k >= 4 besides the zero point and the flip).
 MIN_TILTED_POSES = 4
+#: The excitation's swings peak at this share of the angular speed and acceleration limits.
+EXCITATION_MARGIN = 0.9
 #: Seeded candidate pose sets compared for conditioning.
 DEFAULT_CANDIDATES = 24
 #: Scales the conditioning cost divides each predicted error by (the estimator tolerances).
@@ -209,6 +222,90 @@ class PlannedPose:
 
 
 @dataclass(frozen=True)
+class Swing:
+    """One swing of the excitation: ``theta(t) = sign A (1 - cos(omega t)) / 2`` about a
+    sensor axis for one period ``2 pi / omega``.
+
+    Attributes
+    ----------
+    axis : int
+        0, 1, 2: the sensor's X, Y, Z axis.
+    amplitude_rad : float
+        ``sign A``: the largest turn, signed.
+    omega_rad_s : float
+    """
+
+    axis: int
+    amplitude_rad: float
+    omega_rad_s: float
+
+    @property
+    def duration_s(self) -> float:
+        return 2.0 * math.pi / self.omega_rad_s
+
+    @property
+    def peak_rate_rad_s(self) -> float:
+        """``A omega / 2``."""
+        return abs(self.amplitude_rad) * self.omega_rad_s / 2.0
+
+    @property
+    def peak_acceleration_rad_s2(self) -> float:
+        """``A omega^2 / 2``."""
+        return abs(self.amplitude_rad) * self.omega_rad_s**2 / 2.0
+
+
+@dataclass(frozen=True)
+class Excitation:
+    """Swings about the sensor axes at the zero point, one after the other (module
+    docstring), for the payload's inertia."""
+
+    swings: tuple[Swing, ...]
+
+    @property
+    def duration_s(self) -> float:
+        return sum(s.duration_s for s in self.swings)
+
+    def rotation_vector(self, t_s: float) -> FloatArray:
+        """The turn from the zero point at ``t_s`` since the start, sensor axes (rad)."""
+        out = np.zeros(3)
+        for swing in self.swings:
+            if t_s < swing.duration_s:
+                cosine = math.cos(swing.omega_rad_s * t_s)
+                out[swing.axis] = swing.amplitude_rad * (1.0 - cosine) / 2.0
+                return out
+            t_s -= swing.duration_s
+        return out
+
+
+def plan_excitation(
+    limits: PlanLimits, angular_speed_deg_s: float, angular_accel_deg_s2: float
+) -> Excitation:
+    """The excitation within the limits (module docstring).
+
+    The first swing about an axis is at both the rate and the acceleration limit (times
+    :data:`EXCITATION_MARGIN`): ``A omega / 2 = v``, ``A omega^2 / 2 = a``, so
+    ``omega = a / v``, ``A = 2 v^2 / a``; where that ``A`` exceeds the axis's turn limit,
+    ``A`` is the limit and ``omega = sqrt(2 a / A)`` (the acceleration still at its limit).
+    """
+    v = EXCITATION_MARGIN * math.radians(angular_speed_deg_s)
+    a = EXCITATION_MARGIN * math.radians(angular_accel_deg_s2)
+    swings: list[Swing] = []
+    for axis in range(3):
+        limit_deg = limits.max_tool_rotation_deg if axis == 2 else limits.max_tilt_deg
+        A = min(2.0 * v * v / a, math.radians(limit_deg))
+        if A <= 0.0:
+            continue  # no turn allowed about this axis
+        omega = math.sqrt(2.0 * a / A)
+        swings += [
+            Swing(axis, A, omega),
+            Swing(axis, -A, omega),
+            Swing(axis, A / 4.0, 2.0 * omega),
+            Swing(axis, -A / 4.0, 2.0 * omega),
+        ]
+    return Excitation(tuple(swings))
+
+
+@dataclass(frozen=True)
 class CalibrationPlan:
     """A pose set with its flange targets, conditioning and predicted standard errors.
 
@@ -227,7 +324,9 @@ class CalibrationPlan:
     predicted : dict of str to float
         Predicted standard errors (keys of :data:`REFERENCE_ERRORS` plus ``F0_N``).
     motion_time_s : float
-        Estimated time of moves, settling and dwells.
+        Estimated time of moves, settling and dwells (and the excitation).
+    excitation : Excitation or None
+        The swings at the zero point for the inertia (None: no excitation).
     """
 
     mode: PlanMode
@@ -237,6 +336,7 @@ class CalibrationPlan:
     gravity_spread: float
     predicted: dict[str, float]
     motion_time_s: float
+    excitation: Excitation | None = None
 
     def __len__(self) -> int:
         return len(self.poses)
@@ -542,6 +642,7 @@ def plan_calibration(
     budget: MotionBudget | None = None,
     seed: int = 0,
     candidates: int = DEFAULT_CANDIDATES,
+    excitation: bool = False,
 ) -> CalibrationPlan:
     """Plan the pose set of a calibration run around the current pose.
 
@@ -562,6 +663,9 @@ def plan_calibration(
     budget : MotionBudget, optional
     seed : int
     candidates : int
+    excitation : bool
+        Add the excitation for the inertia at the zero point (modes with the flip only:
+        ``payload`` and ``all``).
 
     Raises
     ------
@@ -600,6 +704,11 @@ def plan_calibration(
     _, poses, A, predicted = best
     R = np.stack([p.R_LT_S for p in poses])
     diversity = measure_rotation_diversity(relative_motions(A, A @ prior.A_F_S)[0])
+    swings = (
+        plan_excitation(limits, budget.angular_speed_deg_s, budget.angular_accel_deg_s2)
+        if excitation and any(p.label == "zero" for p in poses)
+        else None
+    )
     return CalibrationPlan(
         mode=mode,
         poses=poses,
@@ -615,5 +724,7 @@ def plan_calibration(
             angular_speed_deg_s=budget.angular_speed_deg_s,
             angular_accel_deg_s2=budget.angular_accel_deg_s2,
             per_pose_s=budget.settle_s + budget.dwell_s,
-        ),
+        )
+        + (swings.duration_s + budget.settle_s if swings is not None else 0.0),
+        excitation=swings,
     )

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.signal import lfilter, lfilter_zi, savgol_filter
+from scipy.signal import lfilter, lfilter_zi, savgol_coeffs, savgol_filter
 from scipy.spatial.transform import Rotation, Slerp
 
 from ftbridge.errors import DatasetError
@@ -183,6 +183,7 @@ class MotionSignals:
         W = Rt @ dR
         A2 = Rt @ ddR
         self._grid = grid
+        self._n_rot = n_rot
         self._w = _vee(0.5 * (W - np.swapaxes(W, 1, 2)))
         self._alpha = _vee(0.5 * (A2 - np.swapaxes(A2, 1, 2)))
         self._a = np.einsum("nji,nj->ni", R, ddp)
@@ -202,6 +203,27 @@ class MotionSignals:
             self._cache.pop(next(iter(self._cache)))
         self._cache[key] = motion
         return motion
+
+    @property
+    def grid(self) -> FloatArray:
+        """The uniform times the derivatives are taken on (s)."""
+        return self._grid
+
+    def acceleration_kernel(self) -> FloatArray:
+        """The smoothing the angular acceleration has undergone, as a kernel on the grid.
+
+        The estimate is ``h * theta`` with ``h`` the Savitzky-Golay second-derivative
+        filter; as a filter of the true acceleration it is ``g * theta''`` with ``g`` the
+        second antiderivative of ``h`` (``h`` annihilates constants and ramps, so ``g``
+        has finite support and ``sum g = 1``): ``g = step^2 cumsum(cumsum(h))``, its last
+        two (zero) taps dropped so that it is centred. Applying ``g`` to a signal that is
+        linear in the true acceleration (the inertial torque) makes it comparable with
+        the estimate: a fit of one on the other is not biased by the smoothing, which
+        lowers a 1 Hz acceleration by 1.5 % over the default 0.15 s.
+        """
+        step = float(self._grid[1] - self._grid[0])
+        h = savgol_coeffs(self._n_rot, _DERIVATIVE_ORDER, deriv=2, delta=step, use="conv")
+        return np.asarray((np.cumsum(np.cumsum(h)) * step * step)[:-2], dtype=np.float64)
 
     def position(self, times: FloatArray) -> FloatArray:
         """The sensor origin in P at ``times``, shape (M, 3)."""

@@ -10,7 +10,8 @@ samples, with the sensor's motion from the offline, centred pose derivatives of
     r = (F_m, M_m) - (F0, M0) - [I; S(c)] R^T g      at each F/T sample while moving
     r_M - c x F_in = -(I_c alpha + w x (I_c w)),     F_in = -(G / g0) a_c
 
-The mass is the weight over standard gravity: the force's own inertial term is known then,
+Both sides are averaged onto the motion's grid and smoothed alike (see
+:func:`identify_inertia`). The mass is the weight over standard gravity: the force's own inertial term is known then,
 and the torque carries the six inertia parameters.
 """
 
@@ -18,12 +19,13 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.signal import savgol_filter
 
 from ftbridge.errors import EstimationError
 from ftbridge.estimator.compensator import GravityCompensator
 from ftbridge.estimator.dataset import Dataset
 from ftbridge.estimator.effects_model import MotionSignals, pose_stream
-from ftbridge.estimator.inertial import InertiaFit, fit_inertia
+from ftbridge.estimator.inertial import INERTIA_PARAMETERS, InertiaFit, fit_inertia
 from ftbridge.estimator.payload import PayloadParams
 
 FloatArray = NDArray[np.float64]
@@ -33,14 +35,30 @@ G0 = 9.80665
 #: A sample is moving when its angular rate or acceleration exceeds these (rad/s, rad/s^2).
 MIN_RATE = 0.05
 MIN_ANGULAR_ACCELERATION = 0.2
-#: Fewest moving samples the fit takes.
+#: Fewest F/T samples in the pose stream's span, and fewest moving grid times (2 s at the
+#: motion's 10 ms grid) the fit takes.
 MIN_MOVING_SAMPLES = 200
+MIN_MOVING_GRID_POINTS = 200
 
 
 def identify_inertia(
-    dataset: Dataset, payload: PayloadParams, A_F_S: FloatArray | None = None
+    dataset: Dataset,
+    payload: PayloadParams,
+    A_F_S: FloatArray | None = None,
+    *,
+    fit_payload_errors: bool = False,
 ) -> InertiaFit:
     """The inertia about the centre of gravity (sensor axes) from a session's moves.
+
+    The gravity-compensated wrench of every F/T sample is averaged onto the motion's grid
+    (the F/T rows within half a step of each grid time) and smoothed with the kernel the
+    angular acceleration estimate has undergone (:meth:`MotionSignals.acceleration_kernel`),
+    so that both sides of the fit see the same smoothing; grid times whose kernel reaches
+    a step without F/T rows, or the ends, are left out. Without it the fit's torque holds
+    the acceleration at its full bandwidth and the regressor a smoothed one, which biased
+    the inertia high (by 1.5 % on the paper program's moves, by 5 % on a robot that
+    follows EGM setpoints with bang-bang accelerations, whose fast part the smoothing
+    halves).
 
     Parameters
     ----------
@@ -50,6 +68,11 @@ def identify_inertia(
         The static identification's result.
     A_F_S : ndarray, shape (4, 4), optional
         Flange -> sensor for a robot pose stream (see ``pose_stream``).
+    fit_payload_errors : bool
+        Fit the static identification's errors of the centre of gravity and the torque
+        offsets beside the inertia (``gravity_force_N`` of
+        :func:`~ftbridge.estimator.inertial.fit_inertia`): for swings whose angular
+        acceleration follows their orientation (``calibrate``'s excitation).
 
     Raises
     ------
@@ -62,33 +85,88 @@ def identify_inertia(
     if np.count_nonzero(inside) < MIN_MOVING_SAMPLES:
         raise EstimationError("the pose stream does not cover the F/T samples")
     t = t[inside]
-    motion = MotionSignals(stream).at(t)
-    moving = (np.linalg.norm(motion.w, axis=1) > MIN_RATE) | (
-        np.linalg.norm(motion.alpha, axis=1) > MIN_ANGULAR_ACCELERATION
+    signals = MotionSignals(stream)
+    R = signals.at(t).R
+    residual = GravityCompensator(payload).compensate_batch(dataset.ft.wrench[inside], R)
+    # F_G = R^T g: the gravity load at each sample, sensor axes
+    F_G = np.einsum("nji,j->ni", R, payload.gravity_vector)
+    grid = signals.grid
+    smoothed, usable = _onto_grid(t, np.concatenate([residual, F_G], axis=1), grid, signals)
+    motion = signals.at(grid)
+    # the linear acceleration smoothed as the angular one is (its moment c x F_in is in
+    # the torque, smoothed with the same kernel): the rotation's span on the positions
+    a_P = savgol_filter(
+        signals.position(grid),
+        signals.acceleration_kernel().size + 2,
+        3,
+        deriv=2,
+        delta=float(grid[1] - grid[0]),
+        axis=0,
     )
-    if np.count_nonzero(moving) < MIN_MOVING_SAMPLES:
+    a_S = np.einsum("nji,nj->ni", motion.R, a_P)
+    moving = usable & (
+        (np.linalg.norm(motion.w, axis=1) > MIN_RATE)
+        | (np.linalg.norm(motion.alpha, axis=1) > MIN_ANGULAR_ACCELERATION)
+    )
+    if np.count_nonzero(moving) < MIN_MOVING_GRID_POINTS:
         raise EstimationError(
-            f"{np.count_nonzero(moving)} F/T samples while the sensor turns (need "
-            f"{MIN_MOVING_SAMPLES}): record moves between the static poses"
+            f"{np.count_nonzero(moving) * (grid[1] - grid[0]):.1f} s of F/T samples while the "
+            f"sensor turns (need {MIN_MOVING_GRID_POINTS * (grid[1] - grid[0]):.1f} s): record "
+            "moves between the static poses"
         )
-    wrench = dataset.ft.wrench[inside][moving]
-    residual = GravityCompensator(payload).compensate_batch(wrench, motion.R[moving])
     try:
         return fit_inertia(
-            residual,
+            smoothed[moving, :6],
             payload.weight_N / G0,
             payload.cog_m,
             motion.w[moving],
             motion.alpha[moving],
-            motion.a[moving],
+            a_S[moving],
+            gravity_force_N=smoothed[moving, 6:] if fit_payload_errors else None,
         )
     except ValueError as err:
         raise EstimationError(f"{err}: record moves about several axes") from err
 
 
+def _smoothed(x: FloatArray, g: FloatArray) -> FloatArray:
+    """``x`` (N, ...) convolved with the kernel ``g`` along its first axis."""
+    flat = x.reshape(x.shape[0], -1)
+    out = np.stack([np.convolve(flat[:, k], g, mode="same") for k in range(flat.shape[1])], 1)
+    return out.reshape(x.shape)
+
+
+def _onto_grid(
+    t: FloatArray, values: FloatArray, grid: FloatArray, signals: MotionSignals
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """``values`` at times ``t`` averaged per grid step and smoothed with the acceleration
+    kernel; and which grid times have every step of their kernel filled."""
+    step = float(grid[1] - grid[0])
+    index = np.rint((t - grid[0]) / step).astype(np.int64)
+    keep = (index >= 0) & (index < grid.size)
+    index = index[keep]
+    counts = np.bincount(index, minlength=grid.size).astype(np.float64)
+    sums = np.stack(
+        [np.bincount(index, values[keep, k], minlength=grid.size) for k in range(values.shape[1])],
+        axis=1,
+    )
+    filled = counts > 0
+    means = np.where(filled[:, None], sums / np.maximum(counts, 1.0)[:, None], 0.0)
+    g = signals.acceleration_kernel()
+    smoothed = _smoothed(means, g)
+    # a grid time is usable when its whole kernel lies on filled steps inside the grid
+    empty = np.convolve((~filled).astype(np.float64), np.ones(g.size), mode="same")
+    usable = empty < 0.5
+    half = g.size // 2
+    usable[:half] = False
+    usable[grid.size - half :] = False
+    return smoothed, usable
+
+
 def inertial_effect(payload: PayloadParams, fit: InertiaFit) -> dict[str, object]:
-    """The calibration's ``effects.inertial`` entry (docs/dataset.md) of a fit."""
+    """The calibration's ``effects.inertial`` entry (docs/dataset.md) of a fit, with the
+    one-sigma errors of its six parameters (``std_errors_kgm2``)."""
     return {
         "mass_kg": payload.weight_N / G0,
         "inertia_kgm2": fit.inertia_kgm2.tolist(),
+        "std_errors_kgm2": dict(zip(INERTIA_PARAMETERS, fit.std_errors.tolist(), strict=True)),
     }

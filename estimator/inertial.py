@@ -195,8 +195,8 @@ def fit_inertia(
     Kalman filter, the sensor's own) and the pose derivatives are smoothed, so successive
     samples share their errors, and the white formula is several times too small. Each
     torque channel's residual gets its integrated autocorrelation time ``tau_c``
-    (:func:`~ftbridge.estimator.autocorrelation.autocorrelation_time`, the drift fit's) and its variance
-    ``s_c^2``; the covariance is the least-squares sandwich with those::
+    (:func:`~ftbridge.estimator.autocorrelation.autocorrelation_time`, the drift fit's) and
+    its variance ``s_c^2``; the covariance is the least-squares sandwich with those::
 
         cov = (X^T X)^-1 (sum_c s_c^2 tau_c X_c^T X_c) (X^T X)^-1
 

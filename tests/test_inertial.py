@@ -272,7 +272,7 @@ def test_the_static_fits_errors_are_fitted_beside_the_inertia() -> None:
     a = np.zeros_like(w)
     dc = np.array([2e-4, -2e-4, 1e-4])
     residual = inertial_wrench(17.95, c, J, w, alpha, a)
-    residual[:, 3:] += np.cross(dc, F_G) + [0.004, -0.002, 0.001]
+    residual[:, 3:] += np.cross(dc, F_G) + np.array([0.004, -0.002, 0.001])
     residual[:, 3:] += rng.normal(0.0, 0.03, (t.size, 3))
     plain = fit_inertia(residual, 17.95, c, w, alpha, a)
     joint = fit_inertia(residual, 17.95, c, w, alpha, a, gravity_force_N=F_G)

@@ -329,3 +329,7 @@ def test_a_switch_drops_the_old_payloads_covariance_and_the_library_keeps_inerti
     light = with_tool(heavy, Tool("probe", payload(19.6)), "test")
     assert light.payload_covariance is None  # no bound rather than the other payload's
     assert tool_of(heavy, "heavy", "test").inertia_kgm2 == (0.3, 0.3, 0.3, 0.0, 0.0, 0.0)
+    # a calibration's own form (identify, calibrate): the 3x3 tensor
+    J = [[0.3, 0.01, -0.02], [0.01, 0.28, 0.015], [-0.02, 0.015, 0.22]]
+    tensor = replace(heavy, effects={"inertial": {"mass_kg": 17.95, "inertia_kgm2": J}})
+    assert tool_of(tensor, "heavy", "test").inertia_kgm2 == (0.3, 0.28, 0.22, 0.01, -0.02, 0.015)

@@ -12,8 +12,13 @@
 3. With ``--execute`` (and ``[calibrate] allow_motion = true`` for a real robot) move
    through them (:class:`~ftbridge.daemon.calibrate.motion.MotionExecutor`). In ``all``
    the tilted poses come first; the hand-eye solution from them levels the zero point and
-   the flip in the tracker frame before the robot goes there.
-4. Solve (:func:`~ftbridge.estimator.calibration_solve.solve_run`), report (standard errors,
+   the flip in the tracker frame before the robot goes there. At the zero point (modes
+   ``payload`` and ``all``, ``[calibrate] excitation``) the wrist swings about each sensor
+   axis (:func:`~ftbridge.estimator.calibration_plan.plan_excitation`), every stream
+   recorded at its full rate, for the payload's inertia.
+4. Solve (:func:`~ftbridge.estimator.calibration_solve.solve_run`; the inertia from the
+   excitation with the solved payload, :func:`excitation_inertia`, stored as
+   ``effects.inertial`` with its standard errors), report (standard errors,
    per-pose residuals, a PNG, the comparison with the previous calibration), write the run's
    data and report into ``<state>/calibrations/<stamp>-<mode>/`` and the calibration file
    through :class:`~ftbridge.daemon.calibration.CalibrationStore` (atomic, versioned). A
@@ -27,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import tempfile
 import threading
 import time
@@ -42,6 +48,7 @@ from ftbridge.daemon.calibrate.motion import (
     CalibrationAbortedError,
     CellStreams,
     DwellRecord,
+    ExcitationRecord,
     GravityCheck,
     MotionExecutor,
     MotionSettings,
@@ -69,12 +76,14 @@ from ftbridge.estimator.calibration_plan import (
     plan_calibration,
 )
 from ftbridge.estimator.calibration_solve import CalibrationSolution, solve_run
-from ftbridge.estimator.dataset import read_dataset, write_dataset
+from ftbridge.estimator.dataset import Dataset, read_dataset, write_dataset
 from ftbridge.estimator.dwell import DwellCriteria, static_poses
 from ftbridge.estimator.frames import invert, log_so3
 from ftbridge.estimator.global_model import PoseNoise
 from ftbridge.estimator.gravity import identify_joint
 from ftbridge.estimator.identification import transform_to_dict
+from ftbridge.estimator.inertia_identification import identify_inertia, inertial_effect
+from ftbridge.estimator.inertial import INERTIA_PARAMETERS, InertiaFit
 from ftbridge.estimator.payload import PayloadParams
 from ftbridge.estimator.uncertainty import fit_covariance
 from ftbridge.sim_devices.cell import CellAddresses, VirtualCell
@@ -314,6 +323,18 @@ def plan_lines(plan: CalibrationPlan) -> list[str]:
             f"  {i + 1:2d} {pose.label:8s} tilt {pose.tilt_deg:6.1f} deg  tool "
             f"{pose.tool_rotation_deg:+6.1f} deg  flange ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m"
         )
+    if plan.excitation is not None:
+        e = plan.excitation
+        first = {s.axis: s for s in reversed(e.swings)}  # each axis's first swing
+        first = dict(sorted(first.items()))
+        lines.append(
+            f"  excitation at the zero point for the inertia: {e.duration_s:.1f} s of swings "
+            "about the sensor X, Y, Z by "
+            + ", ".join(f"{math.degrees(abs(s.amplitude_rad)):.0f}" for s in first.values())
+            + " deg, peak "
+            + f"{max(math.degrees(s.peak_rate_rad_s) for s in e.swings):.0f} deg/s and "
+            + f"{max(math.degrees(s.peak_acceleration_rad_s2) for s in e.swings):.0f} deg/s^2"
+        )
     lines.append("expected standard errors (largest axis):")
     lines += [f"  {key:22s} {value:.4g}" for key, value in plan.predicted.items()]
     return lines
@@ -335,6 +356,23 @@ def plan_document(plan: CalibrationPlan) -> dict[str, Any]:
         "axis_spread": plan.axis_spread,
         "gravity_spread": plan.gravity_spread,
         "estimated_motion_s": plan.motion_time_s,
+        "excitation": (
+            None
+            if plan.excitation is None
+            else {
+                "duration_s": plan.excitation.duration_s,
+                "swings": [
+                    {
+                        "axis": "xyz"[s.axis],
+                        "amplitude_deg": math.degrees(s.amplitude_rad),
+                        "frequency_hz": s.omega_rad_s / (2.0 * math.pi),
+                        "peak_rate_deg_s": math.degrees(s.peak_rate_rad_s),
+                        "peak_acceleration_deg_s2": math.degrees(s.peak_acceleration_rad_s2),
+                    }
+                    for s in plan.excitation.swings
+                ],
+            }
+        ),
     }
 
 
@@ -378,7 +416,35 @@ def truth_errors(calibration: Calibration, world: World) -> dict[str, float]:
         if value is not None:
             out[f"{name}_rotation_deg"] = _rotation_deg(value, true)
             out[f"{name}_translation_mm"] = _translation_mm(value, true)
+    inertial = calibration.effects.get("inertial")
+    if isinstance(inertial, dict) and "std_errors_kgm2" in inertial:
+        J_true = np.asarray(world.scenario.payload.inertia_kgm2)
+        error = np.asarray(inertial["inertia_kgm2"]) - J_true
+        six = error[[0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]]
+        std = np.array([inertial["std_errors_kgm2"][k] for k in INERTIA_PARAMETERS])
+        out["inertia_kgm2"] = float(np.max(np.abs(six)))
+        # the largest error in its own standard errors (about 2 or less when they are right)
+        out["inertia_error_in_std"] = float(np.max(np.abs(six) / std))
     return out
+
+
+def excitation_inertia(
+    dataset: Dataset, solution: CalibrationSolution, A_F_S: FloatArray | None
+) -> tuple[InertiaFit | None, str | None]:
+    """The inertia from the excitation's samples with the solved payload, or why not.
+
+    The static fit's errors of the centre of gravity and the offsets are fitted beside it
+    (``fit_payload_errors``): the swings' angular acceleration follows their orientation.
+    """
+    if solution.payload is None:
+        return None, "no payload solved in this mode"
+    try:
+        fit = identify_inertia(dataset, solution.payload.payload, A_F_S, fit_payload_errors=True)
+    except EstimationError as err:
+        return None, str(err)
+    if fit.implausible is not None:
+        return fit, f"not stored: {fit.implausible}"
+    return fit, None
 
 
 def new_calibration(
@@ -388,10 +454,12 @@ def new_calibration(
     wrench: FloatArray,
     R_LT_S: FloatArray,
     source: str,
+    inertia: InertiaFit | None = None,
 ) -> Calibration:
     """The calibration to store: what was solved, the rest from the previous one.
 
     A hand-eye run without a previous payload identifies the payload from its own poses.
+    A plausible ``inertia`` (the excitation's) becomes ``effects.inertial``.
     """
     tool = ""
     covariance: FloatArray | None
@@ -404,13 +472,16 @@ def new_calibration(
         fit = identify_joint(wrench, R_LT_S)
         payload, covariance = fit.payload, fit_covariance(fit)
     gm = solution.global_model
+    effects = dict(previous.effects) if previous is not None else {}
+    if inertia is not None and inertia.implausible is None:
+        effects["inertial"] = inertial_effect(payload, inertia)
     return Calibration(
         payload=payload,
         payload_covariance=covariance,
         A_F_S=gm.A_F_S if gm is not None else (previous.A_F_S if previous else None),
         A_LT_B=gm.A_LT_B if gm is not None else (previous.A_LT_B if previous else None),
         A_T_S=A_T_S,
-        effects=dict(previous.effects) if previous is not None else {},
+        effects=effects,
         source=source,
         tool=tool,
     )
@@ -495,6 +566,7 @@ def _store_result(
     run_dir: Path,
     report: dict[str, Any],
     out: TextIO,
+    inertia: InertiaFit | None = None,
 ) -> Calibration:
     """Report, plot and store the calibration; returns it as stored."""
     R_LT_S = (A_LT_T @ A_T_S)[:, :3, :3]
@@ -505,10 +577,24 @@ def _store_result(
         wrench,
         R_LT_S,
         f"calibrate {options.mode} {run_dir}",
+        inertia,
     )
     report["solution"] = solution_document(solution, labels)
+    if inertia is not None:
+        report["solution"]["inertia"] = inertia.to_dict()
     for line in solution_lines(solution):
         print(line, file=out)
+    if inertia is not None:
+        J, se = inertia.inertia_kgm2, inertia.std_errors
+        print(
+            "inertia about the cog (Ixx Iyy Izz Ixy Ixz Iyz) "
+            + " ".join(f"{v:.4f}" for v in J[[0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]])
+            + " kg*m^2 +- "
+            + " ".join(f"{v:.4f}" for v in se)
+            + f"; torque residual {inertia.torque_rms_before:.3f} -> "
+            f"{inertia.torque_rms_after:.3f} N*m rms",
+            file=out,
+        )
     if previous is not None:
         changes = compare(calibration, previous)
         report["previous"] = {"version": previous.version, "id": previous.id, "changes": changes}
@@ -641,6 +727,7 @@ def run_calibrate(config: Config, options: CalibrateOptions, out: TextIO) -> dic
             noise=plan_noise(c),
             budget=motion_budget(c),
             seed=c.seed,
+            excitation=c.excitation,
         )
         report["plan"] = plan_document(plan)
         for line in plan_lines(plan):
@@ -651,7 +738,7 @@ def run_calibrate(config: Config, options: CalibrateOptions, out: TextIO) -> dic
             return report
         run_dir = config.state.dir / "calibrations" / f"{_stamp()}-{options.mode}"
         try:
-            records, motion_s = _execute(plan, prior, streams, A_T_S, c, out)
+            records, motion_s, excited, A_F_S_used = _execute(plan, prior, streams, A_T_S, c, out)
         except CalibrationAbortedError as err:
             report["status"] = "aborted"
             report["abort"] = {"reason": err.reason, "pose": err.pose_index + 1, "detail": str(err)}
@@ -661,6 +748,7 @@ def run_calibrate(config: Config, options: CalibrateOptions, out: TextIO) -> dic
             _write_report(options, run_dir, report)
             raise
         write_dataset(streams.dataset(A_T_S), run_dir / "data")
+        excitation = streams.excitation_dataset(excited, A_T_S) if excited is not None else None
     labels = [r.label for r in records]
     wrench = np.stack([r.wrench for r in records])
     A_B_F = np.stack([r.A_B_F for r in records])
@@ -678,8 +766,34 @@ def run_calibrate(config: Config, options: CalibrateOptions, out: TextIO) -> dic
         for r in records
     ]
     solution = solve_run(options.mode, A_B_F, A_LT_T, wrench, A_T_S, gravity_dir=prior.gravity_dir)
+    inertia: InertiaFit | None = None
+    if excitation is not None:
+        assert excited is not None
+        gm = solution.global_model
+        inertia, why = excitation_inertia(
+            excitation, solution, gm.A_F_S if gm is not None else A_F_S_used
+        )
+        report["excitation"] = {
+            "t_s": [excited.t_start, excited.t_end],
+            "ft_samples": len(excitation.ft),
+            "tracker_samples": len(excitation.tracker) if excitation.tracker else 0,
+        }
+        if why is not None:
+            report["excitation"]["inertia_unavailable"] = why
+            print(f"inertia from the excitation: {why}", file=out)
     stored = _store_result(
-        config, options, solution, labels, wrench, A_LT_T, A_T_S, previous, run_dir, report, out
+        config,
+        options,
+        solution,
+        labels,
+        wrench,
+        A_LT_T,
+        A_T_S,
+        previous,
+        run_dir,
+        report,
+        out,
+        inertia,
     )
     if cell.truth is not None:
         report["truth_errors"] = truth_errors(stored, cell.truth)
@@ -695,10 +809,12 @@ def _execute(
     A_T_S: FloatArray,
     c: CalibrateSection,
     out: TextIO,
-) -> tuple[list[DwellRecord], float]:
-    """Visit the plan's poses; in ``all`` level the zero point and flip after the tilts.
+) -> tuple[list[DwellRecord], float, ExcitationRecord | None, FloatArray]:
+    """Visit the plan's poses; in ``all`` level the zero point and flip after the tilts;
+    run the excitation after the zero point's dwell.
 
-    Returns the dwells and the time spent moving, settling and dwelling (s).
+    Returns the dwells, the time spent moving, settling and dwelling (s), the excitation
+    (None without one) and the ``A_F_S`` the targets were made with last.
     """
 
     def progress(line: str) -> None:
@@ -716,6 +832,8 @@ def _execute(
     n = len(plan)
     records: list[DwellRecord] = []
     targets = list(plan.A_B_F)
+    A_F_S = prior.A_F_S
+    excited: ExcitationRecord | None = None
     try:
         for i, pose in enumerate(plan.poses):
             if plan.mode == "all" and pose.label == "zero" and len(records) >= 3:
@@ -729,6 +847,7 @@ def _execute(
                 ).global_model
                 assert solved is not None
                 better = dataclasses.replace(prior, A_F_S=solved.A_F_S, A_LT_B=solved.A_LT_B)
+                A_F_S = solved.A_F_S
                 targets[i:] = list(flange_targets(plan.poses[i:], p_S_start, better))
                 progress("zero point and flip levelled with the hand-eye solution")
             try:
@@ -740,10 +859,15 @@ def _execute(
                 f"pose {i + 1}/{n} {pose.label}: {record.n_ft} F/T samples, "
                 f"{_running_residual(records, A_T_S)}"
             )
+            if pose.label == "zero" and plan.excitation is not None:
+                try:
+                    excited = executor.excite(i, pose.label, targets[i], plan.excitation, A_F_S)
+                except KeyboardInterrupt as err:
+                    raise executor.abort("interrupted", i, "stopped by the user (Ctrl-C)") from err
     finally:
         executor.finish()
     progress(f"motion done: {executor.motion_s:.1f} s of moves, settling and dwells")
-    return records, executor.motion_s
+    return records, executor.motion_s, excited, A_F_S
 
 
 def _running_residual(records: list[DwellRecord], A_T_S: FloatArray) -> str:

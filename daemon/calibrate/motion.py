@@ -24,6 +24,12 @@ is (target = the measured pose) and raises :class:`CalibrationAbortedError`:
   twice, because the prior frames the targets are computed with may be off by a lever
   arm before the hand-eye solve.
 
+The excitation for the inertia (:meth:`MotionExecutor.excite`) streams the swings of an
+:class:`~ftbridge.estimator.calibration_plan.Excitation` about the sensor axes at a flange
+target ``A_B_F0``: ``A_B_F(t) = A_B_F0 A_F_S exp(S(theta(t))) A_F_S^-1`` (the sensor origin
+stays where it is, through the prior ``A_F_S``), with the same checks; every sample is kept
+at the full rate of its stream (:meth:`CellStreams.excitation_dataset`).
+
 Stationary (settled), over the last ``settle_window_s``, split in two halves ``a``, ``b``:
 ``|mean_b(p) - mean_a(p)| < settle_position_m`` for the tracker position and the robot's,
 ``|mean_b(F) - mean_a(F)| < settle_force_N``, and the robot within ``settle_position_m``
@@ -48,9 +54,15 @@ from ftbridge.drivers.egm import EgmDriver
 from ftbridge.drivers.egm_codec import MciState
 from ftbridge.drivers.emscon import PoseStatus
 from ftbridge.errors import FtBridgeError
-from ftbridge.estimator.calibration_plan import PlanLimits, move_duration_s
+from ftbridge.estimator.calibration_plan import Excitation, PlanLimits, move_duration_s
 from ftbridge.estimator.dataset import Dataset, ForceTorqueTable, Meta, PoseTable
-from ftbridge.estimator.frames import exp_so3, log_so3, make_transform, pose_to_xyz_quat
+from ftbridge.estimator.frames import (
+    exp_so3,
+    invert,
+    log_so3,
+    make_transform,
+    pose_to_xyz_quat,
+)
 from ftbridge.estimator.payload import PayloadParams
 
 FloatArray = NDArray[np.float64]
@@ -131,6 +143,15 @@ class DwellRecord:
     n_robot: int
 
 
+@dataclass(frozen=True)
+class ExcitationRecord:
+    """The excitation as run: its span (seconds since the run started, host clock)."""
+
+    t_start: float
+    t_end: float
+    duration_s: float
+
+
 class _Series:
     """Time-stamped samples of one stream, all kept (they become the run's dataset).
 
@@ -181,6 +202,29 @@ class _Series:
 
     def newest(self, n: int) -> FloatArray:
         return np.stack(self.values[-n:])
+
+    def on_device_clock(self, t0: float, t1: float) -> tuple[FloatArray, FloatArray]:
+        """The samples received in ``[t0, t1]`` (host), stamped with their device times
+        moved onto the host clock, in order.
+
+        A receive stamp carries the host's scheduling (a loaded machine delivers in bursts,
+        milliseconds late), which the pose derivatives of an inertia fit turn into noise;
+        the device's clock does not. Its offset is the smallest ``host - device`` in the
+        span (the latency floor: loopback or a switch, well under a millisecond), so
+        the streams share one timeline; over a span of seconds their rates agree to ppm.
+        """
+        host = np.asarray(self.t)
+        inside = np.flatnonzero((host >= t0) & (host <= t1))
+        if inside.size == 0:
+            return np.zeros(0), np.zeros((0,))
+        device = np.asarray(self.device_t)[inside]
+        offset = float(np.min(host[inside] - device))
+        t = device + offset
+        order = np.argsort(t, kind="stable")
+        t = t[order]
+        keep = np.concatenate([[True], np.diff(t) > 0])
+        values = np.stack([self.values[i] for i in inside[order][keep]])
+        return t[keep], values
 
 
 def _unread_input(driver: DriverBase[Any, Any]) -> bool:
@@ -307,6 +351,25 @@ class CellStreams:
             xyz, q = pose_to_xyz_quat(A)
             tables.append(PoseTable(t, xyz, q))
         return Dataset(ft, tables[0], tables[1], Meta(tmac_to_sensor=A_T_S))
+
+    def excitation_dataset(self, record: ExcitationRecord, A_T_S: FloatArray) -> Dataset:
+        """The excitation's samples, every stream on its device clock
+        (:meth:`_Series.on_device_clock`), as a docs/dataset.md session."""
+        t0, t1 = record.t_start, record.t_end
+        t_ft, w = self.ft.on_device_clock(t0, t1)
+        t_tr, A_tr = self.tracker.on_device_clock(t0, t1)
+        t_rb, A_rb = self.robot_poses.on_device_clock(t0, t1)
+        return Dataset(
+            ForceTorqueTable(t_ft, w),
+            _pose_table(t_tr, A_tr),
+            _pose_table(t_rb, A_rb),
+            Meta(tmac_to_sensor=A_T_S),
+        )
+
+
+def _pose_table(t: FloatArray, A: FloatArray) -> PoseTable:
+    xyz, q = pose_to_xyz_quat(A)
+    return PoseTable(t, xyz, q)
 
 
 def _ascending(series: _Series) -> tuple[FloatArray, FloatArray]:
@@ -632,6 +695,47 @@ class MotionExecutor:
         record = self._record(label, dwell_start, dwell_end, ft, tracker, robot)
         self._gravity.add_dwell((record.A_LT_T @ self._A_T_S)[:3, :3], record.wrench[:3])
         return record
+
+    def excite(
+        self,
+        index: int,
+        label: str,
+        target: FloatArray,
+        excitation: Excitation,
+        A_F_S: FloatArray,
+    ) -> ExcitationRecord:
+        """Run the excitation's swings about the sensor axes at ``target`` (where the robot
+        stands, settled), then settle there again (module docstring)."""
+        c, s = self._settings, self._s
+        X, X_inv = A_F_S, invert(A_F_S)
+        self._progress(
+            f"pose {index + 1} {label}: excitation for the inertia ({excitation.duration_s:.1f} s)"
+        )
+        t0 = s.now()
+        while True:
+            tau = s.now() - t0
+            turn = make_transform(exp_so3(excitation.rotation_vector(tau)), np.zeros(3))
+            # A_B_F = A_B_F0 A_F_S exp(S(theta)) A_F_S^-1: a turn about the sensor origin
+            self._setpoint = target @ X @ turn @ X_inv
+            s.robot.set_guidance_target(self._setpoint)
+            self.check(index, moving=True)
+            if tau >= excitation.duration_s:
+                break
+            time.sleep(c.command_period_s)
+        self._setpoint = target
+        s.robot.set_guidance_target(target)
+        settle_start = s.now()
+        starved_before_s = self.starved_s
+        while not self._settled(target):
+            if s.now() - settle_start - (self.starved_s - starved_before_s) > c.settle_timeout_s:
+                raise self.abort(
+                    "settle", index, f"not stationary {c.settle_timeout_s:g} s after the excitation"
+                )
+            time.sleep(c.command_period_s)
+            self.check(index, moving=True)
+        t1 = s.now()
+        self.motion_s += t1 - t0
+        return ExcitationRecord(t0, t1, t1 - t0)
 
     def _settled(self, target: FloatArray) -> bool:
         """Whether the newest ``settle_window_s`` of every stream, each on its own clock,

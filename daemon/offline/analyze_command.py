@@ -25,7 +25,12 @@ from ftbridge.daemon.offline.analysis_plots import write_plots
 from ftbridge.daemon.offline.analysis_report import hold_markdown_report, markdown_report
 from ftbridge.daemon.offline.interchange import export_recording
 from ftbridge.errors import DatasetError
-from ftbridge.estimator.analysis import Analysis, analyze_session, refit_states
+from ftbridge.estimator.analysis import (
+    Analysis,
+    analyze_session,
+    payload_covariance,
+    refit_states,
+)
 from ftbridge.estimator.dataset import FT_FILE, Dataset, read_dataset
 from ftbridge.estimator.frames import pose_from_xyz_quat
 from ftbridge.estimator.payload import PayloadParams
@@ -76,7 +81,9 @@ def calibration_of(analysis: Analysis, fit: Dataset, fit_path: Path) -> Calibrat
     """A calibration document of the final model: the daemon applies its effects online.
 
     ``flange_to_sensor`` and ``tracker_to_base`` come from the fit session's dwell windows
-    (or meta.toml), ``tmac_to_sensor`` from meta.toml.
+    (or meta.toml), ``tmac_to_sensor`` from meta.toml; ``payload_covariance`` is the final
+    joint fit's (:func:`~ftbridge.estimator.analysis.payload_covariance`), so the daemon
+    publishes the calibration's one-sigma bound as it does for ``calibrate``'s.
     """
     p = analysis.report()["payload"]
     assert isinstance(p, dict)
@@ -91,6 +98,7 @@ def calibration_of(analysis: Analysis, fit: Dataset, fit_path: Path) -> Calibrat
         effects=analysis.calibration_effects(),
         created_utc=utc_now(),
         source=f"analyze {fit_path}",
+        payload_covariance=payload_covariance(analysis.final.fit),
     )
 
 
