@@ -11,8 +11,8 @@ samples, with the sensor's motion from the offline, centred pose derivatives of
     r_M - c x F_in = -(I_c alpha + w x (I_c w)),     F_in = -(G / g0) a_c
 
 Both sides are averaged onto the motion's grid and smoothed alike (see
-:func:`identify_inertia`). The mass is the weight over standard gravity: the force's own inertial term is known then,
-and the torque carries the six inertia parameters.
+:func:`identify_inertia`). The mass is the weight over standard gravity: the force's own
+inertial term is known then, and the torque carries the six inertia parameters.
 """
 
 from __future__ import annotations

@@ -114,6 +114,10 @@ def test_a_full_run_recovers_the_cell_and_replaces_the_calibration(tmp_path: Pat
     for key, tolerance in TOLERANCES.items():
         assert errors[key] < tolerance, (key, errors[key])
     assert report["motion_s"] < 180.0
+    # the excitation at the zero point gives the inertia, stored with its standard errors
+    assert "excitation for the inertia" in out.getvalue()
+    assert errors["inertia_kgm2"] < 0.03 * 0.30, errors
+    assert report["excitation"]["ft_samples"] > 10_000
     # progress, the levelling step and the comparison with the previous calibration
     text = out.getvalue()
     assert "pose 6/6 flip: settling" in text
@@ -122,6 +126,14 @@ def test_a_full_run_recovers_the_cell_and_replaces_the_calibration(tmp_path: Pat
     stored = CalibrationStore(tmp_path).load()
     assert stored is not None
     assert stored.version == 2
+    assert set(stored.effects["inertial"]["std_errors_kgm2"]) == {
+        "Ixx",
+        "Iyy",
+        "Izz",
+        "Ixy",
+        "Ixz",
+        "Iyz",
+    }
     assert CalibrationStore(tmp_path).path.read_bytes() != old_bytes
     assert report["previous"]["changes"]["weight_N"] == pytest.approx(-1.0, abs=0.05)
     run_dir = Path(report["run_dir"])

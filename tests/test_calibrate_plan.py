@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 import pytest
+from excitation_case import measure
 
 from ftbridge.daemon.calibrate.command import plan_noise
 from ftbridge.daemon.config import CalibrateSection, parse_config
@@ -25,6 +26,7 @@ from ftbridge.estimator.calibration_plan import (
     flange_targets,
     move_duration_s,
     plan_calibration,
+    plan_excitation,
     predict_global_model_std,
     predict_payload_std,
 )
@@ -240,3 +242,63 @@ def test_each_mode_plans_and_predicts_what_it_solves(
     assert keys <= set(plan.predicted)
     other = {"weight_N"} if mode == "handeye" else {"A_F_S_rotation_deg"}
     assert not other & set(plan.predicted)
+
+
+# --- the excitation for the inertia ----------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("speed", "accel", "tilt", "tool"), [(30.0, 60.0, 50.0, 90.0), (60.0, 110.0, 20.0, 10.0)]
+)
+def test_the_excitation_keeps_within_the_move_and_turn_limits(
+    speed: float, accel: float, tilt: float, tool: float
+) -> None:
+    limits = PlanLimits(max_tilt_deg=tilt, max_tool_rotation_deg=tool)
+    excitation = plan_excitation(limits, speed, accel)
+    assert {s.axis for s in excitation.swings} == {0, 1, 2}
+    # sampled finely: the turn, its rate and acceleration by differences
+    dt = 1e-3
+    t = np.arange(0.0, excitation.duration_s + dt, dt)
+    theta = np.array([excitation.rotation_vector(ti) for ti in t])
+    rate = np.diff(theta, axis=0) / dt
+    acceleration = np.diff(rate, axis=0) / dt
+    assert np.degrees(np.max(np.abs(theta[:, :2]))) <= tilt + 1e-9
+    assert np.degrees(np.max(np.abs(theta[:, 2]))) <= tool + 1e-9
+    assert np.degrees(np.max(np.abs(rate))) <= speed * 1.001
+    assert np.degrees(np.max(np.abs(acceleration))) <= accel * 1.001
+    # it starts and ends where it started, at rest
+    np.testing.assert_allclose(theta[[0, -1]], 0.0, atol=1e-6)
+    np.testing.assert_allclose(rate[[0, -1]], 0.0, atol=1e-2)
+    # each axis is swung at two frequencies with the same peak acceleration
+    for axis in range(3):
+        swings = [s for s in excitation.swings if s.axis == axis]
+        assert len({round(s.omega_rad_s, 9) for s in swings}) == 2
+        assert len({round(s.peak_acceleration_rad_s2, 9) for s in swings}) == 1
+
+
+def test_the_plan_has_an_excitation_where_it_has_a_zero_point() -> None:
+    world = World(commanded_scenario(PAPER, 0), 0, start_s=0.0)
+    prior = _prior(world)
+    args = (world.true_flange_pose(0.0), world.true_sensor_pose(0.0), prior, PlanLimits())
+    without = plan_calibration("payload", *args)
+    plan = plan_calibration("payload", *args, excitation=True)
+    assert without.excitation is None
+    assert plan.excitation is not None
+    # the time estimate includes it (and a settling after it)
+    assert plan.motion_time_s > without.motion_time_s + plan.excitation.duration_s
+    assert plan_calibration("handeye", *args, excitation=True).excitation is None
+    assert parse_config("[calibrate]\nexcitation = false\n").calibrate.excitation is False
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_excitation_identifies_the_inertia_on_the_virtual_cell(seed: int) -> None:
+    # The commanded cell offline (as bench/excitation_accuracy.py runs it): the default
+    # limits' swings streamed at 10 ms to the robot, the inertia fitted with a centre of
+    # gravity 0.05 mm off on every axis (fitted beside it). Within 3 % of the largest
+    # moment; the stated errors of the right size (the follower's bang-bang accelerations
+    # leave about 0.007 kg*m^2 of bias, bench/excitation_accuracy.py over 20 seeds).
+    fit, error = measure(seed, 5e-5)
+    J = np.asarray(PAPER.payload.inertia_kgm2)
+    assert np.max(np.abs(error)) < 0.03 * np.max(J)
+    assert fit.implausible is None
+    assert 1e-4 < float(np.max(fit.std_errors)) < 0.01
