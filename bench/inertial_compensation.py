@@ -13,6 +13,12 @@ inertia. Each compensated sample is compared with the true external wrench at it
 fits settle); reported per 50 ms window: the largest window mean and the largest single
 sample, of ``|F|`` and ``|T|``.
 
+Two more runs with the true payload and inertia tell the filter's noise from the
+compensation's residual: ``noise_free_sensor`` (the same rotation, the sensor's noise
+switched off: what the compensation leaves) and ``static_hold`` (the same seed, the
+rotation replaced by a rest at its start pose for as long: the filtered noise alone, the
+floor of the window statistic).
+
 Usage: ``python bench/inertial_compensation.py [--seed N]``
 """
 
@@ -39,7 +45,7 @@ from ftbridge.drivers.netft import NetFtReading
 from ftbridge.drivers.netft_codec import RdtRecord
 from ftbridge.estimator.frames import pose_from_xyz_quat
 from ftbridge.estimator.identification import identify_dataset
-from ftbridge.sim_devices.scenario import load_scenario
+from ftbridge.sim_devices.scenario import ScriptedTrajectory, WaveSegment, load_scenario
 from ftbridge.sim_devices.world import World
 
 FloatArray = NDArray[np.float64]
@@ -135,10 +141,11 @@ def main() -> int:
     true_inertia = {
         "inertial": {"mass_kg": truth.payload.weight_N / G0, "inertia_kgm2": J_true.tolist()}
     }
+    true_calibration = replace(frames, payload=truth.payload, effects=true_inertia)
     runs = {
         "gravity_only": frames,
         "identified_inertia": replace(frames, effects=identification.calibration_effects()),
-        "true_inertia": replace(frames, payload=truth.payload, effects=true_inertia),
+        "true_inertia": true_calibration,
     }
     result: dict[str, Any] = {
         "seed": args.seed,
@@ -150,6 +157,16 @@ def main() -> int:
     }
     for name, calibration in runs.items():
         result[name] = _figures(world, *_run(world, calibration))
+    paper = world.scenario
+    quiet = replace(paper, sensor=replace(paper.sensor, noise=np.zeros(6)))
+    program = paper.trajectory
+    assert isinstance(program, ScriptedTrajectory)
+    # the last segment is the free rotation: a wave without motion rests as long
+    segments = (*program.segments[:-1], WaveSegment(duration_s=60.0, ramp_s=2.0))
+    hold = replace(paper, trajectory=replace(program, segments=segments))
+    for name, scenario in (("noise_free_sensor", quiet), ("static_hold", hold)):
+        other = World(scenario, seed=args.seed, start_s=0.0)
+        result[name] = _figures(other, *_run(other, true_calibration))
     print(json.dumps(result, indent=2))
     return 0
 

@@ -236,8 +236,9 @@ def _ar1(rng: np.random.Generator, n: int, phi: float, std: float) -> FloatArray
 def test_the_inertia_standard_errors_hold_for_correlated_noise(phi: float) -> None:
     # Monte Carlo: the torque noise an AR(1) (phi = 0.9: tau_int = 19 samples, what a
     # filter's output looks like); the fraction of parameters within two of their stated
-    # standard errors of the truth is about 95 %. With the white formula (tau = 1) it was
-    # about 36 % at phi = 0.9: the errors were sqrt(19) = 4.4 times too small.
+    # standard errors of the truth is about 95 % (97 % on these 100 seeds at phi = 0.9).
+    # With the white formula (tau = 1) it was 39 % at phi = 0.9: the errors were 4.4 =
+    # sqrt(19) times too small (the rms of error / stated error, measured).
     J = inertia_matrix([0.30, 0.28, 0.22, 0.01, -0.02, 0.015])
     true = np.array([0.30, 0.28, 0.22, 0.01, -0.02, 0.015])
     c = np.array([0.032, 0.013, 0.043])

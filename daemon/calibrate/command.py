@@ -749,6 +749,8 @@ def run_calibrate(config: Config, options: CalibrateOptions, out: TextIO) -> dic
             raise
         write_dataset(streams.dataset(A_T_S), run_dir / "data")
         excitation = streams.excitation_dataset(excited, A_T_S) if excited is not None else None
+        if excitation is not None:  # on the device clocks, as the inertia is fitted
+            write_dataset(excitation, run_dir / "excitation")
     labels = [r.label for r in records]
     wrench = np.stack([r.wrench for r in records])
     A_B_F = np.stack([r.A_B_F for r in records])
