@@ -11,7 +11,13 @@ Each schema gives two files in its package folder:
   one bundled with grpcio-tools; its gencode version must not be newer than the protobuf
   runtime the package requires (the module checks that when it is imported).
 - ``<name>_pb2.pyi``: a stub rendered here from the schema's ``FileDescriptorProto``, so that
-  the package type-checks under ``mypy --strict`` without protobuf's untyped internals.
+  the package type-checks under ``mypy --strict`` without protobuf's untyped internals; its
+  messages derive from ``google.protobuf.message.Message``, so protobuf's own API (the
+  descriptors, ``json_format``) type-checks on them too.
+
+A schema may also name an enums module (``ftbridge_enums.py``): its top-level enums as
+``enum.IntEnum`` classes, each member the schema's number under the schema's name without the
+enum's prefix (``Flag.POSE_STALE == FLAG_POSE_STALE``), for code that names enum values.
 
 A schema is compiled under the path of its Python module (``ftbridge/drivers/egm.proto``), so
 the generated classes report their real module and the file name registered in protobuf's
@@ -48,11 +54,14 @@ class Schema:
         The folder, relative to the repository root, that holds the package of ``module``.
     module : str
         Dotted import name of the generated module, ending in ``_pb2``.
+    enums_module : str or None
+        Dotted import name of the enums module to generate beside it, if any.
     """
 
     proto: Path
     package_dir: Path
     module: str
+    enums_module: str | None = None
 
     @property
     def compiled_name(self) -> str:
@@ -67,6 +76,12 @@ class Schema:
     def stub_path(self) -> Path:
         return self.module_path.with_suffix(".pyi")
 
+    @property
+    def enums_path(self) -> Path | None:
+        if self.enums_module is None:
+            return None
+        return self.package_dir / f"{self.enums_module.rsplit('.', 1)[1]}.py"
+
 
 SCHEMAS = (
     Schema(
@@ -78,6 +93,7 @@ SCHEMAS = (
         proto=Path("proto/ftbridge.proto"),
         package_dir=Path("daemon/wire"),
         module="ftbridge.daemon.wire.ftbridge_pb2",
+        enums_module="ftbridge.daemon.wire.ftbridge_enums",
     ),
 )
 
@@ -100,7 +116,7 @@ _SCALAR_TYPES = {
     17: "int",  # sint32
     18: "int",  # sint64
 }
-_TYPING_NAMES = ("ClassVar", "Literal", "Protocol", "Self", "TypeVar")
+_TYPING_NAMES = ("ClassVar", "Literal", "Protocol", "TypeVar")
 _TYPE_GROUP = 10
 _TYPE_MESSAGE = 11
 _LABEL_REPEATED = 3
@@ -108,6 +124,8 @@ _LABEL_REPEATED = 3
 _STUB_PRELUDE = """\
 from collections.abc import Iterable, Iterator
 {typing_import}
+
+from google.protobuf.message import Message as _Message
 
 _T = TypeVar("_T")
 _T_co = TypeVar("_T_co", covariant=True)
@@ -130,16 +148,6 @@ class _RepeatedComposite(Protocol[_T_co]):
     def __iter__(self) -> Iterator[_T_co]: ...
     def __getitem__(self, index: int, /) -> _T_co: ...
     def add(self) -> _T_co: ...
-
-class _Message:
-    def SerializeToString(self, *, deterministic: bool = ...) -> bytes: ...
-    def SerializePartialToString(self, *, deterministic: bool = ...) -> bytes: ...
-    def ParseFromString(self, serialized: bytes, /) -> int: ...
-    def IsInitialized(self) -> bool: ...
-    def FindInitializationErrors(self) -> list[str]: ...
-    def ByteSize(self) -> int: ...
-    def Clear(self) -> None: ...
-    def CopyFrom(self, other_msg: Self, /) -> None: ...
 
 DESCRIPTOR: _FileDescriptor
 """
@@ -235,6 +243,41 @@ def render_stub(schema: Schema, file_descriptor: bytes, digest: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def enum_prefix(enum_name: str) -> str:
+    """The prefix the style guide puts on an enum's values: its name in upper snake case
+    (``TrackerPoseStatus`` -> ``TRACKER_POSE_STATUS_``)."""
+    return re.sub(r"(?<!^)(?=[A-Z])", "_", enum_name).upper() + "_"
+
+
+def render_enums(schema: Schema, file_descriptor: bytes, digest: str) -> str:
+    """Render the enums module: each top-level enum of the schema as an ``enum.IntEnum``
+    whose members are its values under their names without the enum's prefix."""
+    from google.protobuf import descriptor_pb2
+
+    proto = descriptor_pb2.FileDescriptorProto.FromString(file_descriptor)
+    lines = [
+        header(schema, digest).rstrip("\n"),
+        f'"""The enums of ``{schema.proto.as_posix()}`` as Python enums.',
+        "",
+        "Each member's value is the schema's number, its name the schema's without the enum's",
+        "prefix (``Flag.POSE_STALE == ftbridge_pb2.FLAG_POSE_STALE``); the members are ints, so",
+        'the generated messages take and compare them as they are."""',
+        "",
+        "import enum",
+    ]
+    for enum in proto.enum_type:
+        prefix = enum_prefix(enum.name)
+        lines += ["", "", f"class {enum.name}(enum.IntEnum):"]
+        lines.append(f'    """``{proto.package}.{enum.name}``."""')
+        lines.append("")
+        for value in enum.value:
+            member = value.name.removeprefix(prefix)
+            if member == value.name or not member.isidentifier() or member[0].isdigit():
+                raise NotImplementedError(f"{value.name}: not prefixed with {prefix}")
+            lines.append(f"    {member} = {value.number}")
+    return "\n".join(lines) + "\n"
+
+
 def _render_message(message: Any, package: str, proto3: bool, indent: str) -> Iterator[str]:
     # A proto3 ``optional`` field sits alone in a synthetic oneof; only real oneofs are refused.
     real_oneofs = {
@@ -319,10 +362,13 @@ def generate(schema: Schema, root: Path = REPO_ROOT) -> dict[Path, str]:
     relative to the repository root."""
     digest = schema_digest((root / schema.proto).read_bytes())
     protoc_text, file_descriptor = compile_schema(schema, root)
-    return {
+    files = {
         schema.module_path: render_module(schema, protoc_text, digest),
         schema.stub_path: render_stub(schema, file_descriptor, digest),
     }
+    if schema.enums_path is not None:
+        files[schema.enums_path] = render_enums(schema, file_descriptor, digest)
+    return files
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,236 @@
+"""ftbridge's JSON form of a protobuf message, worked out from the message's descriptor.
+
+One JSON object per message, keyed by the schema's field names in the schema's order, every
+field written:
+
+- scalars as JSON numbers and strings (64-bit integers as numbers, never quoted);
+- repeated fields as lists, nested messages as objects;
+- enum values as their names in lower case without the enum's prefix (``POSE_SOURCE_TRACKER``
+  -> ``"tracker"``, ``FLAG_POSE_STALE`` -> ``"pose_stale"``);
+- a field that tracks presence (``optional``, a message) and is absent as ``null``.
+
+Reading takes the same form back: a missing key leaves the field at its default (absent,
+for a field that tracks presence), as a protobuf payload without the field does, and
+``null`` is read as absent where a field tracks presence; keys the message does not have
+are ignored, as protobuf ignores unknown fields.
+``google.protobuf.json_format`` writes another form (enum names with their prefix, 64-bit
+integers as strings, absent fields left out), hence this module.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+from google.protobuf import message_factory
+from google.protobuf.descriptor import Descriptor, EnumDescriptor, FieldDescriptor
+from google.protobuf.message import Message
+
+M = TypeVar("M", bound=Message)
+
+# How a field is written and read; plain strings, compared by identity in the encoder.
+_SCALAR = "scalar"
+_OPTIONAL = "optional"  # a scalar that tracks presence
+_ENUM = "enum"
+_ENUMS = "enums"  # repeated enum
+_VECTOR = "vector"  # repeated scalar
+_MESSAGE = "message"
+_MESSAGES = "messages"  # repeated message
+
+_INT_RANGES = {
+    FieldDescriptor.TYPE_INT64: (-(2**63), 2**63 - 1),
+    FieldDescriptor.TYPE_SINT64: (-(2**63), 2**63 - 1),
+    FieldDescriptor.TYPE_SFIXED64: (-(2**63), 2**63 - 1),
+    FieldDescriptor.TYPE_UINT64: (0, 2**64 - 1),
+    FieldDescriptor.TYPE_FIXED64: (0, 2**64 - 1),
+    FieldDescriptor.TYPE_INT32: (-(2**31), 2**31 - 1),
+    FieldDescriptor.TYPE_SINT32: (-(2**31), 2**31 - 1),
+    FieldDescriptor.TYPE_SFIXED32: (-(2**31), 2**31 - 1),
+    FieldDescriptor.TYPE_UINT32: (0, 2**32 - 1),
+    FieldDescriptor.TYPE_FIXED32: (0, 2**32 - 1),
+}
+_FLOATS = (FieldDescriptor.TYPE_DOUBLE, FieldDescriptor.TYPE_FLOAT)
+
+
+def enum_prefix(enum_name: str) -> str:
+    """The prefix of an enum's value names: the enum's name in upper snake case
+    (``TrackerPoseStatus`` -> ``TRACKER_POSE_STATUS_``), as tools/gen_proto.py strips it."""
+    return re.sub(r"(?<!^)(?=[A-Z])", "_", enum_name).upper() + "_"
+
+
+def enum_names(enum: EnumDescriptor) -> dict[int, str]:
+    """Each value number of an enum and its JSON name (``"pose_stale"``)."""
+    names = _ENUM_NAMES.get(enum.full_name)
+    if names is None:
+        prefix = enum_prefix(enum.name)
+        names = {value.number: value.name.removeprefix(prefix).lower() for value in enum.values}
+        _ENUM_NAMES[enum.full_name] = names
+        _ENUM_NUMBERS[enum.full_name] = {name: number for number, name in names.items()}
+    return names
+
+
+_ENUM_NAMES: dict[str, dict[int, str]] = {}
+_ENUM_NUMBERS: dict[str, dict[str, int]] = {}
+
+
+def _kind(field: FieldDescriptor) -> str:
+    if field.message_type is not None:
+        return _MESSAGES if field.is_repeated else _MESSAGE
+    if field.enum_type is not None:
+        return _ENUMS if field.is_repeated else _ENUM
+    if field.is_repeated:
+        return _VECTOR
+    return _OPTIONAL if field.has_presence else _SCALAR
+
+
+# --- writing ---------------------------------------------------------------------------
+
+_Encoder = Callable[[Any], dict[str, Any]]
+_ENCODERS: dict[str, _Encoder] = {}
+
+
+def to_object(message: Message) -> dict[str, Any]:
+    """A message as its JSON object (for ``json.dumps``).
+
+    Raises
+    ------
+    ValueError
+        If an enum field holds a number the schema does not name.
+    """
+    return _encoder(message.DESCRIPTOR)(message)
+
+
+def _encoder(descriptor: Descriptor) -> _Encoder:
+    """The writer of one message type, worked out once per type."""
+    encoder = _ENCODERS.get(descriptor.full_name)
+    if encoder is not None:
+        return encoder
+    plan: list[tuple[str, str, Any]] = []
+    for field in descriptor.fields:
+        kind = _kind(field)
+        aux: Any = None
+        if kind in (_ENUM, _ENUMS):
+            aux = enum_names(field.enum_type)
+        elif kind in (_MESSAGE, _MESSAGES):
+            aux = field.message_type  # its encoder is looked up at the first use
+        plan.append((field.name, kind, aux))
+
+    def encode(message: Any) -> dict[str, Any]:
+        obj: dict[str, Any] = {}
+        for name, kind, aux in plan:
+            value = getattr(message, name)
+            if kind is _SCALAR:
+                obj[name] = value
+            elif kind is _VECTOR:
+                obj[name] = list(value)
+            elif kind is _ENUMS:
+                obj[name] = [_enum_name(aux, number, name) for number in value]
+            elif kind is _ENUM:
+                obj[name] = _enum_name(aux, value, name)
+            elif kind is _OPTIONAL:
+                obj[name] = value if message.HasField(name) else None
+            elif kind is _MESSAGE:
+                obj[name] = _encoder(aux)(value) if message.HasField(name) else None
+            else:
+                nested = _encoder(aux)
+                obj[name] = [nested(item) for item in value]
+        return obj
+
+    _ENCODERS[descriptor.full_name] = encode
+    return encode
+
+
+def _enum_name(names: dict[int, str], number: int, field: str) -> str:
+    try:
+        return names[number]
+    except KeyError:
+        raise ValueError(f"{field}: no enum value is numbered {number}") from None
+
+
+# --- reading ---------------------------------------------------------------------------
+
+
+def from_object(message_type: type[M], obj: object) -> M:
+    """The message of ``message_type`` a JSON object describes.
+
+    Raises
+    ------
+    ValueError
+        Naming the field, if a value has the wrong type, is out of its field's range or is
+        not a name of the field's enum, or if ``obj`` is not an object.
+    """
+    message = _read(message_type.DESCRIPTOR, obj, "")
+    assert isinstance(message, message_type)
+    return message
+
+
+def _read(descriptor: Descriptor, obj: object, path: str) -> Message:
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path or 'message'}: expected an object, got {obj!r}")
+    arguments: dict[str, Any] = {}
+    for field in descriptor.fields:
+        name = field.name
+        if name not in obj:
+            continue
+        value = obj[name]
+        key = f"{path}.{name}" if path else name
+        kind = _kind(field)
+        if value is None and kind in (_OPTIONAL, _MESSAGE):
+            continue
+        if kind in (_SCALAR, _OPTIONAL):
+            arguments[name] = _scalar(field, value, key)
+        elif kind == _ENUM:
+            arguments[name] = _enum_number(field.enum_type, value, key)
+        elif kind == _VECTOR:
+            arguments[name] = [
+                _scalar(field, item, f"{key}[{i}]") for i, item in enumerate(_list(value, key))
+            ]
+        elif kind == _ENUMS:
+            arguments[name] = [
+                _enum_number(field.enum_type, item, f"{key}[{i}]")
+                for i, item in enumerate(_list(value, key))
+            ]
+        elif kind == _MESSAGE:
+            arguments[name] = _read(field.message_type, value, key)
+        else:
+            arguments[name] = [
+                _read(field.message_type, item, f"{key}[{i}]")
+                for i, item in enumerate(_list(value, key))
+            ]
+    message: Message = message_factory.GetMessageClass(descriptor)(**arguments)
+    return message
+
+
+def _scalar(field: FieldDescriptor, value: object, path: str) -> Any:
+    numeric = isinstance(value, int | float) and not isinstance(value, bool)
+    if field.type in _FLOATS and numeric:
+        return float(value)  # type: ignore[arg-type]  # int or float, checked above
+    limits = _INT_RANGES.get(field.type)
+    if limits is not None and isinstance(value, int) and not isinstance(value, bool):
+        if not limits[0] <= value <= limits[1]:
+            raise ValueError(f"{path}: {value} is outside [{limits[0]}, {limits[1]}]")
+        return value
+    if field.type == FieldDescriptor.TYPE_STRING and isinstance(value, str):
+        return value
+    if field.type == FieldDescriptor.TYPE_BOOL and isinstance(value, bool):
+        return value
+    expected = "a number" if field.type in _FLOATS else "an integer" if limits else "a string"
+    if field.type == FieldDescriptor.TYPE_BOOL:
+        expected = "true or false"
+    raise ValueError(f"{path}: expected {expected}, got {value!r}")
+
+
+def _enum_number(enum: EnumDescriptor, value: object, path: str) -> int:
+    names = enum_names(enum)
+    number = _ENUM_NUMBERS[enum.full_name].get(value) if isinstance(value, str) else None
+    if number is None:
+        expected = ", ".join(repr(name) for name in names.values())
+        raise ValueError(f"{path}: expected one of {expected}, got {value!r}")
+    return number
+
+
+def _list(value: object, path: str) -> list[Any]:
+    if not isinstance(value, list):
+        raise ValueError(f"{path}: expected a list, got {value!r}")
+    return value

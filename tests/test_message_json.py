@@ -1,0 +1,268 @@
+"""The JSON form of the messages: what the hand-written mirror wrote, byte for byte, and a
+round trip over every message type.
+
+``tests/data/message_fixtures.jsonl`` holds 240 messages (40 of each type published or
+recorded, every optional field absent in some and present in others, values over each
+field's range, text with escapes and characters outside ASCII) with their protobuf bytes
+and the JSON the dataclass mirror that the generated classes replaced wrote for them; it was
+written by ``tests/data/make_message_fixtures.py`` at commit c6c7c8b, before the mirror went.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ftbridge.daemon.wire import messages
+from ftbridge.daemon.wire.json_codec import enum_names, from_object, to_object
+from ftbridge.daemon.wire.messages import (
+    MESSAGE_TYPES,
+    Flag,
+    ForceTorqueInput,
+    Message,
+    PipelineCounts,
+    PoseSource,
+    RecorderStatus,
+    RobotInput,
+    SensorPose,
+    Status,
+    StreamStatus,
+    TrackerInput,
+    TrackerPoseStatus,
+    WrenchSample,
+    decode_json,
+    decode_protobuf,
+    encode_json,
+    encode_protobuf,
+)
+
+FIXTURES = Path(__file__).with_name("data") / "message_fixtures.jsonl"
+
+
+def _fixtures() -> list[dict[str, str]]:
+    return [json.loads(line) for line in FIXTURES.read_text().splitlines()]
+
+
+def test_the_fixtures_cover_every_message_type_and_both_states_of_every_optional_field() -> None:
+    fixtures = _fixtures()
+    assert {f["type"] for f in fixtures} == {t.__name__ for t in MESSAGE_TYPES}
+    seen: dict[str, set[bool]] = {}
+
+    def visit(obj: dict[str, Any], prefix: str) -> None:
+        for key, value in obj.items():
+            if isinstance(value, dict):
+                visit(value, f"{prefix}.{key}")
+            if isinstance(value, list) and value and isinstance(value[0], dict):
+                for item in value:
+                    visit(item, f"{prefix}.{key}[]")
+            seen.setdefault(f"{prefix}.{key}", set()).add(value is None)
+
+    for fixture in fixtures:
+        visit(json.loads(fixture["json"]), fixture["type"])
+    optional = {key for key, states in seen.items() if True in states}
+    assert all(seen[key] == {True, False} for key in optional)
+    assert {
+        "WrenchSample.pose_age_ns",
+        "Status.recorder",
+        "Status.pipeline",
+        "Status.streams[].age_s",
+        "Status.streams[].last_error",
+        "Status.recorder.file",
+        "ForceTorqueInput.temp_c",
+        "RobotInput.device_time_ns",
+    } <= optional
+
+
+@pytest.mark.parametrize("fixture", _fixtures(), ids=lambda f: f["type"])
+def test_json_is_byte_identical_to_the_mirrors(fixture: dict[str, str]) -> None:
+    message_type = getattr(messages, fixture["type"])
+    data = bytes.fromhex(fixture["protobuf"])
+    sample = decode_protobuf(message_type, data)
+    assert encode_json(sample).decode() == fixture["json"]
+    assert encode_protobuf(decode_json(message_type, fixture["json"].encode())) == data
+
+
+# --- round trip ----------------------------------------------------------------------------
+
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+times = st.integers(-(2**63), 2**63 - 1)
+uint64 = st.integers(0, 2**64 - 1)
+uint32 = st.integers(0, 2**32 - 1)
+int32 = st.integers(-(2**31), 2**31 - 1)
+text = st.text(max_size=12)
+flags = st.lists(st.sampled_from(Flag), unique=True).map(sorted)
+sources = st.sampled_from(PoseSource)
+
+
+def vectors(*lengths: int) -> st.SearchStrategy[list[float]]:
+    return st.one_of(*(st.lists(finite, min_size=n, max_size=n) for n in lengths))
+
+
+def maybe(strategy: st.SearchStrategy[Any]) -> st.SearchStrategy[Any]:
+    return st.none() | strategy
+
+
+wrench_samples = st.builds(
+    WrenchSample,
+    seq=uint64,
+    t_ns=times,
+    utc_ns=times,
+    frame=text,
+    force=vectors(3),
+    torque=vectors(3),
+    pose_source=sources,
+    flags=flags,
+    sensor_seq=uint64,
+    pose_age_ns=maybe(times),
+    sigma_force=vectors(0, 3),
+    sigma_torque=vectors(0, 3),
+    tool=text,
+)
+sensor_poses = st.builds(
+    SensorPose,
+    seq=uint64,
+    t_ns=times,
+    utc_ns=times,
+    frame=text,
+    position=vectors(3),
+    quaternion_wxyz=vectors(4),
+    source=sources,
+    flags=flags,
+)
+stream_statuses = st.builds(
+    StreamStatus,
+    name=text,
+    state=text,
+    rate_hz=finite,
+    age_s=maybe(finite),
+    received=uint64,
+    accepted=uint64,
+    gaps=uint64,
+    duplicates=uint64,
+    reordered=uint64,
+    resyncs=uint64,
+    malformed=uint64,
+    dropped=uint64,
+    queued=uint64,
+    reconnects=uint64,
+    last_error=maybe(text),
+    kernel_dropped=uint64,
+)
+recorder_statuses = st.builds(
+    RecorderStatus,
+    state=text,
+    file=maybe(text),
+    files=uint64,
+    written=uint64,
+    dropped=uint64,
+    bytes_written=uint64,
+    error=maybe(text),
+)
+pipeline_counts = st.builds(
+    PipelineCounts, **{f.name: uint64 for f in PipelineCounts.DESCRIPTOR.fields}
+)
+statuses = st.builds(
+    Status,
+    t_ns=times,
+    utc_ns=times,
+    state=text,
+    pose_source=sources,
+    calibration_id=text,
+    filter_id=text,
+    streams=st.lists(stream_statuses, max_size=3),
+    recorder=maybe(recorder_statuses),
+    pipeline=maybe(pipeline_counts),
+    sigma_force=vectors(0, 3),
+    sigma_torque=vectors(0, 3),
+    tcp_frame=text,
+    tool=text,
+    pose_warning=text,
+)
+force_torque_inputs = st.builds(
+    ForceTorqueInput,
+    host_ns=times,
+    sequence=uint64,
+    device_time_ns=maybe(times),
+    wrench=vectors(6),
+    counts=st.just([]) | st.lists(int32, min_size=6, max_size=6),
+    status=uint32,
+    temp_c=maybe(finite),
+)
+tracker_inputs = st.builds(
+    TrackerInput,
+    host_ns=times,
+    sequence=uint64,
+    device_time_ns=maybe(times),
+    status=st.just(TrackerPoseStatus.OK),
+    position=vectors(3),
+    quaternion_wxyz=vectors(4),
+    measurement_status=int32,
+    rotation_status=int32,
+) | st.builds(
+    TrackerInput,
+    host_ns=times,
+    sequence=uint64,
+    device_time_ns=maybe(times),
+    status=st.sampled_from([s for s in TrackerPoseStatus if s != TrackerPoseStatus.OK]),
+    position=vectors(0, 3),
+    quaternion_wxyz=vectors(0, 4),
+)
+robot_inputs = st.builds(
+    RobotInput,
+    host_ns=times,
+    sequence=uint64,
+    tm_ms=uint32,
+    device_time_ns=maybe(times),
+    position=vectors(3),
+    quaternion_wxyz=vectors(4),
+    joints_deg=st.lists(finite, max_size=7),
+    session=uint32,
+)
+any_message = st.one_of(
+    wrench_samples, sensor_poses, statuses, force_torque_inputs, tracker_inputs, robot_inputs
+)
+
+
+@settings(derandomize=True, deadline=None, max_examples=400)
+@given(any_message)
+def test_every_message_round_trips_through_json_and_protobuf(sample: Message) -> None:
+    message_type = type(sample)
+    text = encode_json(sample)
+    from_json = decode_json(message_type, text)
+    assert from_json == sample
+    assert encode_json(from_json) == text
+    assert decode_protobuf(message_type, encode_protobuf(sample)) == sample
+    obj = json.loads(text)
+    assert list(obj) == [f.name for f in message_type.DESCRIPTOR.fields]
+
+
+@settings(derandomize=True, deadline=None, max_examples=100)
+@given(wrench_samples)
+def test_json_numbers_are_the_messages_values(sample: WrenchSample) -> None:
+    obj = json.loads(encode_json(sample))
+    assert obj["seq"] == sample.seq  # 64 bits as a number, not a string
+    assert obj["t_ns"] == sample.t_ns
+    assert obj["force"] == list(sample.force)
+    assert obj["pose_source"] == PoseSource(sample.pose_source).name.lower()
+    assert obj["flags"] == [Flag(f).name.lower() for f in sample.flags]
+    assert obj["pose_age_ns"] == (sample.pose_age_ns if sample.HasField("pose_age_ns") else None)
+
+
+@pytest.mark.parametrize("enum", [PoseSource, Flag, TrackerPoseStatus], ids=lambda e: e.__name__)
+def test_json_enum_names_are_the_generated_enum_members_in_lower_case(
+    enum: type[PoseSource] | type[Flag] | type[TrackerPoseStatus],
+) -> None:
+    descriptor = messages.pb.DESCRIPTOR.enum_types_by_name[enum.__name__]
+    assert enum_names(descriptor) == {m.value: m.name.lower() for m in enum}
+
+
+def test_a_float_field_given_an_integer_in_json_reads_as_that_float() -> None:
+    sample = from_object(StreamStatus, {"name": "ft", "rate_hz": 5, "age_s": None})
+    assert sample.rate_hz == 5.0
+    assert not sample.HasField("age_s")
+    assert json.dumps(to_object(sample)["rate_hz"]) == "5.0"  # a float field holds a float
