@@ -178,7 +178,7 @@ def judge(
     force = np.array([s.force for s in ordered], dtype=np.float64)
     error = np.linalg.norm(force - expected, axis=1)
     flags = [s.flags for s in ordered]
-    warned = np.array([bool(f & WARNING_FLAGS) for f in flags])
+    warned = np.array([not WARNING_FLAGS.isdisjoint(f) for f in flags])
     held = np.array([Flag.POSE_STALE in f for f in flags])
     age_s = np.array([(s.pose_age_ns or 0) * 1e-9 for s in ordered])
 

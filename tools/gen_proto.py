@@ -116,40 +116,24 @@ _SCALAR_TYPES = {
     17: "int",  # sint32
     18: "int",  # sint64
 }
-_TYPING_NAMES = ("ClassVar", "Literal", "Protocol", "TypeVar")
+_TYPING_NAMES = ("ClassVar", "Literal")
+_CONTAINER_NAMES = ("RepeatedCompositeFieldContainer", "RepeatedScalarFieldContainer")
 _TYPE_GROUP = 10
 _TYPE_MESSAGE = 11
 _LABEL_REPEATED = 3
 
 _STUB_PRELUDE = """\
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 {typing_import}
 
-from google.protobuf.message import Message as _Message
+from google.protobuf.descriptor import FileDescriptor
+{containers_import}
+from google.protobuf.message import Message
 
-_T = TypeVar("_T")
-_T_co = TypeVar("_T_co", covariant=True)
+class _Message(Message):
+    def FindInitializationErrors(self) -> list[str]: ...
 
-class _FileDescriptor(Protocol):
-    @property
-    def name(self) -> str: ...
-    @property
-    def serialized_pb(self) -> bytes: ...
-
-class _RepeatedScalar(Protocol[_T]):
-    def __len__(self) -> int: ...
-    def __iter__(self) -> Iterator[_T]: ...
-    def __getitem__(self, index: int, /) -> _T: ...
-    def append(self, value: _T, /) -> None: ...
-    def extend(self, values: Iterable[_T], /) -> None: ...
-
-class _RepeatedComposite(Protocol[_T_co]):
-    def __len__(self) -> int: ...
-    def __iter__(self) -> Iterator[_T_co]: ...
-    def __getitem__(self, index: int, /) -> _T_co: ...
-    def add(self) -> _T_co: ...
-
-DESCRIPTOR: _FileDescriptor
+DESCRIPTOR: FileDescriptor
 """
 
 
@@ -232,12 +216,23 @@ def render_stub(schema: Schema, file_descriptor: bytes, digest: str) -> str:
     # Import from typing only what the stub uses (a schema without nested enums needs no
     # ClassVar), so the stub passes the linter as generated.
     used = [name for name in _TYPING_NAMES if re.search(rf"\b{name}\b", prelude + "\n".join(body))]
+    typing_import = f"from typing import {', '.join(used)}" if used else ""
+    containers = [name for name in _CONTAINER_NAMES if re.search(rf"\b{name}\b", "\n".join(body))]
+    containers_import = f"from google.protobuf.internal.containers import {', '.join(containers)}"
+    if len(containers_import) > 100:
+        containers_import = "\n".join(
+            [
+                "from google.protobuf.internal.containers import (",
+                *(f"    {c}," for c in containers),
+                ")",
+            ]
+        )
     lines = [
         header(schema, digest).rstrip("\n"),
         "# ruff: noqa: N802 -- method and field names are protobuf's and the schema's",
         f'"""Typed interface of :mod:`{schema.module}`\n(protoc\'s output) for type checkers."""',
         "",
-        prelude.format(typing_import=f"from typing import {', '.join(used)}"),
+        prelude.format(typing_import=typing_import, containers_import=containers_import),
         *body,
     ]
     return "\n".join(lines) + "\n"
@@ -297,7 +292,11 @@ def _render_message(message: Any, package: str, proto3: bool, indent: str) -> It
     for field in message.field:
         value_type = _value_type(field, package)
         if field.label == _LABEL_REPEATED:
-            container = "_RepeatedComposite" if field.type == _TYPE_MESSAGE else "_RepeatedScalar"
+            container = (
+                "RepeatedCompositeFieldContainer"
+                if field.type == _TYPE_MESSAGE
+                else "RepeatedScalarFieldContainer"
+            )
             yield f"{inner}@property"
             yield f"{inner}def {field.name}(self) -> {container}[{value_type}]: ..."
             arguments.append(f"{field.name}: Iterable[{value_type}] | None = ...")

@@ -66,10 +66,10 @@ from ftbridge.daemon.wire.messages import (
     Message,
     RobotInput,
     TrackerInput,
+    TrackerPoseStatus,
     encode_protobuf,
 )
 from ftbridge.daemon.wire.topics import TOPIC_INPUT_FT, TOPIC_INPUT_ROBOT, TOPIC_INPUT_TRACKER
-from ftbridge.drivers.emscon import PoseStatus
 from ftbridge.drivers.emscon_codec import MeasurementStatus, RotationStatus, encode_rotation_status
 from ftbridge.errors import DatasetError, FtBridgeError
 from ftbridge.estimator.dataset import (
@@ -407,18 +407,21 @@ def export_recording(
         meta_text = _recorded_meta_text(opened)
         for recorded in opened.samples(topics=INPUT_TOPICS):
             sample = recorded.sample
+            if isinstance(sample, ForceTorqueInput | TrackerInput | RobotInput):
+                device_ns = _device_time_ns(sample)
             if isinstance(sample, ForceTorqueInput):
-                temp_c = () if sample.temp_c is None else (sample.temp_c,)
-                ft.add(ft.time(sample.host_ns, sample.device_time_ns), sample.wrench, temp_c)
+                temp_c = (sample.temp_c,) if sample.HasField("temp_c") else ()
+                ft.add(ft.time(sample.host_ns, device_ns), sample.wrench, temp_c)
             elif isinstance(sample, TrackerInput):
-                t_ns = tracker.time(sample.host_ns, sample.device_time_ns)
-                if sample.status is not PoseStatus.OK:
-                    tracker.skipped[_NO_POSE.format(status=sample.status.value)] += 1
+                t_ns = tracker.time(sample.host_ns, device_ns)
+                if sample.status != TrackerPoseStatus.OK:
+                    status = TrackerPoseStatus(sample.status).name.lower()
+                    tracker.skipped[_NO_POSE.format(status=status)] += 1
                     continue
                 tracker.add(t_ns, (*sample.position, *sample.quaternion_wxyz))
                 normalised[TRACKER_FILE] += _off_unit(sample.quaternion_wxyz) > _EXACTLY_UNIT
             elif isinstance(sample, RobotInput):
-                t_ns = robot.time(sample.host_ns, sample.device_time_ns)
+                t_ns = robot.time(sample.host_ns, device_ns)
                 off = _off_unit(sample.quaternion_wxyz)
                 if off > UNIT_QUATERNION_TOLERANCE:
                     robot.skipped[_NOT_UNIT] += 1
@@ -530,6 +533,10 @@ class _ImportStream:
     record: Callable[[int, int], Message]  # (row, host_ns) -> input record
 
 
+def _device_time_ns(record: ForceTorqueInput | TrackerInput | RobotInput) -> int | None:
+    return record.device_time_ns if record.HasField("device_time_ns") else None
+
+
 def _ft_stream(table: ForceTorqueTable, host_ns: IntArray) -> _ImportStream:
     wrench, temp_c = table.wrench, table.temp_c
 
@@ -553,7 +560,7 @@ def _tracker_stream(table: PoseTable, host_ns: IntArray) -> _ImportStream:
             host_ns=ns,
             sequence=i,
             device_time_ns=None,
-            status=PoseStatus.OK,
+            status=TrackerPoseStatus.OK,
             position=tuple(xyz[i].tolist()),
             quaternion_wxyz=tuple(q_wxyz[i].tolist()),
             measurement_status=MeasurementStatus.ALL_OK,

@@ -25,7 +25,7 @@ import shutil
 import threading
 import time
 from collections import deque
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any, TextIO
@@ -35,10 +35,12 @@ import zenoh
 from ftbridge.daemon.config import CellConfig
 from ftbridge.daemon.runtime.zenoh_session import open_session
 from ftbridge.daemon.wire.messages import (
+    Flag,
     Message,
     MessageDecodeError,
     MessageT,
     PayloadEncoding,
+    PoseSource,
     SensorPose,
     Status,
     WrenchSample,
@@ -420,8 +422,12 @@ def _vector(values: Sequence[float], spec: str) -> str:
     return "[" + " ".join(format(v, spec) for v in values) + " ]"
 
 
-def _flags(flags: frozenset[Any]) -> str:
-    return ", ".join(sorted(str(flag) for flag in flags)) or "none"
+def _flags(flags: Iterable[int]) -> str:
+    return ", ".join(sorted(Flag(flag).name.lower() for flag in flags)) or "none"
+
+
+def _source(source: int) -> str:
+    return PoseSource(source).name.lower()
 
 
 def _age_note(age_s: float | None) -> str:
@@ -468,23 +474,24 @@ def _status_lines(cell: CellSnapshot) -> list[str]:
     for stream in status.streams:
         lines.append(
             f"  {stream.name:<12} {stream.state:<12} {stream.rate_hz:8.1f} "
-            f"{_number(stream.age_s, '8.3f')} {stream.gaps:8d} {stream.dropped:8d} "
+            f"{_number(stream.age_s if stream.HasField('age_s') else None, '8.3f')} "
+            f"{stream.gaps:8d} {stream.dropped:8d} "
             f"{stream.malformed:10d}"
         )
-        if stream.last_error:
+        if stream.HasField("last_error") and stream.last_error:
             lines.append(f"    {stream.name} last error: {stream.last_error}")
-    counts = status.pipeline
-    if counts is not None:
+    if status.HasField("pipeline"):
+        counts = status.pipeline
         lines.append(
             f"  pipeline     processed {counts.processed}  published {counts.published}  "
             f"stale {counts.pose_stale}  robot {counts.robot_pose}  input gaps "
             f"{counts.input_gaps}  saturated {counts.sensor_saturated}  fault "
             f"{counts.sensor_fault}  clock steps {counts.clock_steps}"
         )
-    recorder = status.recorder
-    if recorder is None:
+    if not status.HasField("recorder"):
         lines.append("  recorder     not reported")
     else:
+        recorder = status.recorder
         lines.append(
             f"  recorder     {recorder.state}  written {recorder.written}  dropped "
             f"{recorder.dropped}  files {recorder.files}  {recorder.bytes_written / 1e6:.1f} MB"
@@ -510,7 +517,7 @@ def _wrench_lines(cell: CellSnapshot) -> list[str]:
             f"               F {_vector(compensated.force, '+9.3f')} N",
             f"               T {_vector(compensated.torque, '+9.4f')} N*m",
             f"               seq {compensated.seq}, {cell.missed} missed, "
-            f"pose source {compensated.pose_source}",
+            f"pose source {_source(compensated.pose_source)}",
             f"               flags {_flags(compensated.flags)}",
         ]
     raw = cell.raw
@@ -523,7 +530,7 @@ def _wrench_lines(cell: CellSnapshot) -> list[str]:
     lines.append(
         "  pose         none received yet"
         if pose is None
-        else f"  pose         {pose.source} {_vector(pose.position, '+7.3f')} m, "
+        else f"  pose         {_source(pose.source)} {_vector(pose.position, '+7.3f')} m, "
         f"flags {_flags(pose.flags)}{_age_note(cell.pose_age_s)}"
     )
     return lines

@@ -26,6 +26,7 @@ metadata names the input files but not when the replay ran, and the file is writ
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import time
 from collections.abc import Callable, Generator, Iterator, Sequence
@@ -50,6 +51,7 @@ from ftbridge.daemon.wire.messages import (
     RobotInput,
     SensorPose,
     TrackerInput,
+    TrackerPoseStatus,
     WrenchSample,
 )
 from ftbridge.daemon.wire.topics import (
@@ -97,7 +99,7 @@ class RecordedReading:
     @property
     def counts(self) -> tuple[int, ...]:
         """The raw counts as recorded (empty when the device sent none)."""
-        return self.record.counts
+        return tuple(self.record.counts)
 
     @property
     def status(self) -> int:
@@ -112,7 +114,8 @@ class RecordedReading:
     @property
     def temp_c(self) -> float | None:
         """The sensor temperature as recorded."""
-        return self.record.temp_c
+        record = self.record
+        return record.temp_c if record.HasField("temp_c") else None
 
 
 #: How each transport's driver reads saturation from the status word. A recorded Net F/T
@@ -135,7 +138,7 @@ def stamped_force_torque(record: ForceTorqueInput, transport: str) -> Stamped[Re
     """
     saturated = _SATURATED[transport](record.status)
     reading = RecordedReading(record, np.array(record.wrench, dtype=np.float64), saturated)
-    return Stamped(record.host_ns, record.sequence, record.device_time_ns, reading)
+    return Stamped(record.host_ns, record.sequence, _device_time_ns(record), reading)
 
 
 def stamped_tracker(record: TrackerInput) -> Stamped[TrackerSample]:
@@ -151,7 +154,7 @@ def stamped_tracker(record: TrackerInput) -> Stamped[TrackerSample]:
     if len(record.position) == 3 and len(record.quaternion_wxyz) == 4:
         x, y, z = record.position
         w, qx, qy, qz = record.quaternion_wxyz
-        if record.status is PoseStatus.OK:
+        if record.status == TrackerPoseStatus.OK:
             pose = pose_from_xyz_quat_floats((x, y, z), (w, qx, qy, qz))
         zero3 = (0.0, 0.0, 0.0)
         raw = ProbeMeasValue(
@@ -170,8 +173,9 @@ def stamped_tracker(record: TrackerInput) -> Stamped[TrackerSample]:
             rotation_angle_std_dev_total=0.0,
             rotation_angle_covariance=zero3,
         )
-    sample = TrackerSample(record.status, pose, position, raw)
-    return Stamped(record.host_ns, record.sequence, record.device_time_ns, sample)
+    status = PoseStatus[TrackerPoseStatus(record.status).name]
+    sample = TrackerSample(status, pose, position, raw)
+    return Stamped(record.host_ns, record.sequence, _device_time_ns(record), sample)
 
 
 def stamped_robot(record: RobotInput) -> Stamped[EgmSample]:
@@ -186,11 +190,15 @@ def stamped_robot(record: RobotInput) -> Stamped[EgmSample]:
         seqno=record.sequence,
         tm_ms=record.tm_ms,
         flange_pose=CartesianPose((x, y, z), (w, qx, qy, qz)),
-        joints_deg=record.joints_deg,
+        joints_deg=tuple(record.joints_deg),
     )
-    A_B_F = pose_from_xyz_quat(record.position, record.quaternion_wxyz)
+    A_B_F = pose_from_xyz_quat((x, y, z), (w, qx, qy, qz))
     sample = EgmSample(message, A_B_F, record.session)
-    return Stamped(record.host_ns, record.sequence, record.device_time_ns, sample)
+    return Stamped(record.host_ns, record.sequence, _device_time_ns(record), sample)
+
+
+def _device_time_ns(record: ForceTorqueInput | TrackerInput | RobotInput) -> int | None:
+    return record.device_time_ns if record.HasField("device_time_ns") else None
 
 
 # --- the replay ------------------------------------------------------------------------
@@ -284,7 +292,9 @@ class _ReplayOutputs:
     def publish(self, topic: str, sample: Message) -> None:
         if isinstance(sample, WrenchSample | SensorPose):
             # utc_ns = t_ns + the recording's offset (the pipeline's own comes from the clock)
-            sample = dataclasses.replace(sample, utc_ns=sample.t_ns + self._utc_offset_ns)
+            restamped = copy.deepcopy(sample)  # the pipeline's message is left as it is
+            restamped.utc_ns = sample.t_ns + self._utc_offset_ns
+            sample = restamped
         if self._writer is not None and topic in _RECORDED_TOPICS:
             self._writer.write(topic, sample)  # log time = the output's t_ns
         self.counts[topic] = self.counts.get(topic, 0) + 1

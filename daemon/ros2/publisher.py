@@ -120,7 +120,7 @@ class Ros2Outputs:
         if publication is None or not publication.matching:
             return
         assert isinstance(sample, WrenchSample)  # ROS2_TOPICS carry wrenches only
-        if sample.flags & publication.withheld_by:
+        if not publication.withheld_by.isdisjoint(sample.flags):
             self.counters.withheld_flagged += 1
             return
         frame = sample.frame

@@ -40,6 +40,7 @@ unfiltered wrench; the sensor noise is not in it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
@@ -49,7 +50,14 @@ from numpy.typing import NDArray
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.config import ControlSection
 from ftbridge.daemon.runtime.sync import PoseFrame, SyncedPose
-from ftbridge.daemon.wire.messages import Flag, Message, PoseSource, SensorPose, WrenchSample
+from ftbridge.daemon.wire.messages import (
+    Flag,
+    Message,
+    PoseSource,
+    SensorPose,
+    WrenchSample,
+    require_finite,
+)
 from ftbridge.daemon.wire.topics import (
     TOPIC_POSE_SENSOR_FULL,
     TOPIC_WRENCH_COMPENSATED_UNFILTERED,
@@ -314,7 +322,7 @@ class ControlOutputs:
                 position=tuple(pose.position_m.tolist()),
                 quaternion_wxyz=tuple(pose.quat_wxyz),
                 source=source,
-                flags=flags & _POSE_FLAGS,
+                flags=sorted(flags & _POSE_FLAGS),
             ),
         )
 
@@ -332,18 +340,20 @@ def _sample(
     sigma: Sigma | None,
 ) -> WrenchSample:
     fx, fy, fz, tx, ty, tz = wrench.tolist()
+    if not math.isfinite(fx + fy + fz + tx + ty + tz):  # protobuf would carry NaN
+        require_finite(frame, (fx, fy, fz, tx, ty, tz))
     sf, st = sigma if sigma is not None else ((), ())
     return WrenchSample(
-        seq,
-        t_ns,
-        utc_ns,
-        frame,
-        (fx, fy, fz),
-        (tx, ty, tz),
-        source,
-        flags,
-        sensor_seq,
-        pose_age_ns,
-        sf,
-        st,
+        seq=seq,
+        t_ns=t_ns,
+        utc_ns=utc_ns,
+        frame=frame,
+        force=(fx, fy, fz),
+        torque=(tx, ty, tz),
+        pose_source=source,
+        flags=sorted(flags),  # in the schema's order, so equal samples encode alike
+        sensor_seq=sensor_seq,
+        pose_age_ns=pose_age_ns,
+        sigma_force=sf,
+        sigma_torque=st,
     )

@@ -56,10 +56,11 @@ from ftbridge.daemon.wire.messages import (
     RecorderStatus,
     SensorPose,
     Status,
-    StreamStatus,
     WrenchSample,
     force_torque_input,
+    require_finite,
     robot_input,
+    stream_status,
     tracker_input,
 )
 from ftbridge.daemon.wire.topics import (
@@ -532,7 +533,7 @@ class Pipeline:
             return
         pose = self._sync.pose_at(t_ns + self._pose_offset_ns)  # time_offset: stamps late
         self._last_pose = pose
-        source = PoseSource(pose.source)
+        source = PoseSource[pose.source.upper()]
         if pose.stale:
             flags.add(Flag.POSE_STALE)
             self.counters.stale_pose += 1
@@ -624,7 +625,7 @@ class Pipeline:
                     position=tuple(pose.position_m.tolist()),
                     quaternion_wxyz=tuple(pose.quat_wxyz),
                     source=source,
-                    flags=frozen & {Flag.POSE_STALE, Flag.POSE_EXTRAPOLATED},
+                    flags=sorted(frozen & {Flag.POSE_STALE, Flag.POSE_EXTRAPOLATED}),
                 ),
             )
 
@@ -651,21 +652,23 @@ class Pipeline:
         if self._recorder is None and not self._sink.wants(topic):
             return
         fx, fy, fz, tx, ty, tz = wrench.tolist()
+        if not math.isfinite(fx + fy + fz + tx + ty + tz):  # protobuf would carry NaN
+            require_finite(topic, (fx, fy, fz, tx, ty, tz))
         sigma_f, sigma_t = sigma if sigma is not None else ((), ())
         sample = WrenchSample(
-            seq,
-            t_ns,
-            utc_ns,
-            "sensor",
-            (fx, fy, fz),
-            (tx, ty, tz),
-            source,
-            flags,
-            self._sensor_seq,
-            pose_age_ns,
-            sigma_f,
-            sigma_t,
-            tool,
+            seq=seq,
+            t_ns=t_ns,
+            utc_ns=utc_ns,
+            frame="sensor",
+            force=(fx, fy, fz),
+            torque=(tx, ty, tz),
+            pose_source=source,
+            flags=sorted(flags),  # in the schema's order, so equal samples encode alike
+            sensor_seq=self._sensor_seq,
+            pose_age_ns=pose_age_ns,
+            sigma_force=sigma_f,
+            sigma_torque=sigma_t,
+            tool=tool,
         )
         self._sink.publish(topic, sample)
         if self._recorder is not None:
@@ -682,9 +685,9 @@ class Pipeline:
         now = time.monotonic_ns()
         with self._lock:  # one consistent snapshot of the counters
             c = replace(self.counters)
-        streams = [StreamStatus.from_health(d.health()) for d in self.drivers()]
+        streams = [stream_status(d.health()) for d in self.drivers()]
         streams.append(
-            StreamStatus.from_health(
+            stream_status(
                 DriverHealth(
                     name="pipeline",
                     state="running",
@@ -710,10 +713,10 @@ class Pipeline:
             t_ns=now,
             utc_ns=now + self._utc_offset_ns,
             state="running",
-            pose_source=PoseSource(pose.source) if pose is not None else PoseSource.NONE,
+            pose_source=PoseSource[pose.source.upper()] if pose is not None else PoseSource.NONE,
             calibration_id=self._calibration.id if self._calibration else "",
             filter_id=_filter_id(self._settings),
-            streams=tuple(streams),
+            streams=streams,
             recorder=self._recorder.status() if self._recorder is not None else None,
             pipeline=PipelineCounts(
                 processed=c.processed,

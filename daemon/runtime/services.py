@@ -23,7 +23,7 @@ reply. What changes the calibration is refused unless ``[services]`` allows it:
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, replace
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -34,6 +34,7 @@ from ftbridge.daemon.runtime.identify_service import IdentifyRequest, run_identi
 from ftbridge.daemon.runtime.outputs import ZenohOutputs
 from ftbridge.daemon.runtime.pipeline import Pipeline
 from ftbridge.daemon.tools import Tool, ToolLibrary, check_tool_name, tool_of, with_tool
+from ftbridge.daemon.wire.json_codec import to_object
 from ftbridge.daemon.wire.topics import (
     SERVICE_CALIBRATION,
     SERVICE_IDENTIFY,
@@ -83,7 +84,7 @@ class Services:
 
     def status(self, payload: bytes, parameters: str) -> dict[str, Any]:
         """The current status."""
-        return asdict(self._pipeline.status())
+        return to_object(self._pipeline.status())  # the status's JSON form
 
     def calibration(self, payload: bytes, parameters: str) -> dict[str, Any]:
         """Get the calibration, or set it with a version check."""

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 from google.protobuf import message_factory
 from google.protobuf.descriptor import Descriptor, EnumDescriptor, FieldDescriptor
@@ -98,7 +98,7 @@ def to_object(message: Message) -> dict[str, Any]:
     ValueError
         If an enum field holds a number the schema does not name.
     """
-    return _encoder(message.DESCRIPTOR)(message)
+    return _encoder(cast(Descriptor, message.DESCRIPTOR))(message)
 
 
 def _encoder(descriptor: Descriptor) -> _Encoder:
@@ -110,9 +110,9 @@ def _encoder(descriptor: Descriptor) -> _Encoder:
     for field in descriptor.fields:
         kind = _kind(field)
         aux: Any = None
-        if kind in (_ENUM, _ENUMS):
+        if field.enum_type is not None:
             aux = enum_names(field.enum_type)
-        elif kind in (_MESSAGE, _MESSAGES):
+        elif field.message_type is not None:
             aux = field.message_type  # its encoder is looked up at the first use
         plan.append((field.name, kind, aux))
 
@@ -160,7 +160,7 @@ def from_object(message_type: type[M], obj: object) -> M:
         Naming the field, if a value has the wrong type, is out of its field's range or is
         not a name of the field's enum, or if ``obj`` is not an object.
     """
-    message = _read(message_type.DESCRIPTOR, obj, "")
+    message = _read(cast(Descriptor, message_type.DESCRIPTOR), obj, "")
     assert isinstance(message, message_type)
     return message
 
@@ -178,26 +178,22 @@ def _read(descriptor: Descriptor, obj: object, path: str) -> Message:
         kind = _kind(field)
         if value is None and kind in (_OPTIONAL, _MESSAGE):
             continue
+        enum, nested = field.enum_type, field.message_type
         if kind in (_SCALAR, _OPTIONAL):
             arguments[name] = _scalar(field, value, key)
-        elif kind == _ENUM:
-            arguments[name] = _enum_number(field.enum_type, value, key)
         elif kind == _VECTOR:
-            arguments[name] = [
-                _scalar(field, item, f"{key}[{i}]") for i, item in enumerate(_list(value, key))
-            ]
-        elif kind == _ENUMS:
-            arguments[name] = [
-                _enum_number(field.enum_type, item, f"{key}[{i}]")
-                for i, item in enumerate(_list(value, key))
-            ]
-        elif kind == _MESSAGE:
-            arguments[name] = _read(field.message_type, value, key)
-        else:
-            arguments[name] = [
-                _read(field.message_type, item, f"{key}[{i}]")
-                for i, item in enumerate(_list(value, key))
-            ]
+            items = enumerate(_list(value, key))
+            arguments[name] = [_scalar(field, item, f"{key}[{i}]") for i, item in items]
+        elif enum is not None and kind == _ENUM:
+            arguments[name] = _enum_number(enum, value, key)
+        elif enum is not None:
+            items = enumerate(_list(value, key))
+            arguments[name] = [_enum_number(enum, item, f"{key}[{i}]") for i, item in items]
+        elif nested is not None and kind == _MESSAGE:
+            arguments[name] = _read(nested, value, key)
+        elif nested is not None:
+            items = enumerate(_list(value, key))
+            arguments[name] = [_read(nested, item, f"{key}[{i}]") for i, item in items]
     message: Message = message_factory.GetMessageClass(descriptor)(**arguments)
     return message
 

@@ -35,7 +35,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Iterable
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal, TypeVar, cast
 
 from google.protobuf.descriptor import Descriptor, FieldDescriptor
 from google.protobuf.message import DecodeError
@@ -211,7 +211,8 @@ _DOUBLE = FieldDescriptor.TYPE_DOUBLE
 
 def check(message: Message | StreamStatus | RecorderStatus | PipelineCounts) -> None:
     """Check what the schema says and protobuf does not: every enum value is one the
-    schema names, every vector has its length and every float is finite -- except in a
+    schema names (other than an ``*_UNSPECIFIED`` zero), every vector has its length and
+    every float is finite -- except in a
     tracker record that is not ``OK``, which may hold NaN, as the tracker sent it.
 
     Raises
@@ -219,7 +220,7 @@ def check(message: Message | StreamStatus | RecorderStatus | PipelineCounts) -> 
     ValueError
         Naming the field.
     """
-    _check(message, message.DESCRIPTOR, "")
+    _check(message, cast(Descriptor, message.DESCRIPTOR), "")
 
 
 def _check(message: Any, descriptor: Descriptor, path: str) -> None:
@@ -242,8 +243,10 @@ def _check(message: Any, descriptor: Descriptor, path: str) -> None:
             raise ValueError(f"{key} must hold {expected} values, got {list(values)!r}")
         if field.enum_type is not None:
             for number in values:
-                if field.enum_type.values_by_number.get(number) is None:
-                    raise ValueError(f"{key}: unknown {field.enum_type.name} value {number}")
+                value_descriptor = field.enum_type.values_by_number.get(number)
+                # an *_UNSPECIFIED zero is what an unset field reads as, never a value
+                if value_descriptor is None or value_descriptor.name.endswith("_UNSPECIFIED"):
+                    raise ValueError(f"{key}: no {field.enum_type.name} value {number}")
         elif field.type == _DOUBLE and not may_be_nan:
             require_finite(key, values)
     ok_record = descriptor.name == "TrackerInput" and not may_be_nan
@@ -253,7 +256,6 @@ def _check(message: Any, descriptor: Descriptor, path: str) -> None:
 
 # --- public interface ------------------------------------------------------------------
 
-_PACKAGE = pb.DESCRIPTOR.package
 _TYPES_BY_SCHEMA = {cls.DESCRIPTOR.full_name: cls for cls in MESSAGE_TYPES}
 
 
@@ -270,7 +272,7 @@ def _file_descriptor_set() -> bytes:
 FILE_DESCRIPTOR_SET: bytes = _file_descriptor_set()
 
 
-def schema_name(message_type: type[Message]) -> str:
+def schema_name(message_type: type[Message] | type[MessageT]) -> str:
     """The message's full protobuf name, e.g. ``"ftbridge.WrenchSample"``.
 
     Raises
@@ -320,7 +322,8 @@ def decode_protobuf(message_type: type[MessageT], data: bytes) -> MessageT:
     """
     schema_name(message_type)
     try:
-        sample = message_type.FromString(data)
+        sample = message_type()
+        sample.ParseFromString(data)
         check(sample)
     except (DecodeError, ValueError) as err:
         raise MessageDecodeError(f"not a valid {message_type.__name__}: {err}") from err
