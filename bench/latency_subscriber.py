@@ -21,13 +21,13 @@ import sys
 import threading
 import time
 import tomllib
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ftbridge.daemon.runtime.zenoh_session import open_session
+from ftbridge.daemon.wire.json_codec import to_object
 from ftbridge.daemon.wire.messages import Flag, Status, WrenchSample, decode_protobuf
 
 
@@ -65,7 +65,7 @@ def main(endpoint: str, seconds: float, out: Path, zenoh_table: dict[str, Any]) 
     with lock:
         samples = [decode_protobuf(WrenchSample, p) for p in payloads]
         times = np.asarray(receive_ns, dtype=np.int64)
-    status_doc = asdict(decode_protobuf(Status, last_status[0])) if last_status else {}
+    status_doc = to_object(decode_protobuf(Status, last_status[0])) if last_status else {}
     np.savez(
         out,
         receive_ns=times,

@@ -1,40 +1,38 @@
-"""What the hand-written message mirror (``ftbridge.daemon.wire.messages``) costs against the
-generated protobuf classes (``ftbridge.daemon.wire.ftbridge_pb2``) and ``json_format``.
+"""What ftbridge's messages cost: the generated protobuf classes as the pipeline builds them,
+their protobuf bytes and ftbridge's JSON form (``ftbridge.daemon.wire.json_codec``), against
+``google.protobuf.json_format`` and, optionally, the hand-written dataclass mirror they
+replaced.
 
-The case is the pipeline's hottest message: one :class:`WrenchSample` built the way
-``Pipeline._publish`` builds it (the wrench row split with ``tolist()``, up to three per
-force/torque sample) and then encoded to protobuf bytes (what the recorder and a protobuf
-subscriber need) or to JSON (``[output] encoding = "json"``); and the reverse, a payload
-decoded (replay, monitor, analysis). Variants:
+The case is the pipeline's hottest message: one ``WrenchSample`` built the way
+``Pipeline._publish`` builds it (the wrench row split with ``tolist()``, checked finite,
+flags in the schema's order; up to three per force/torque sample) and then encoded to
+protobuf bytes (what the recorder and a protobuf subscriber need) or to JSON (``[output]
+encoding = "json"``); and the reverse, a payload decoded and checked (replay, monitor,
+analysis). Variants:
 
-- ``mirror``: the frozen dataclass and :func:`~ftbridge.daemon.wire.messages.encode_protobuf` /
-  :func:`~ftbridge.daemon.wire.messages.encode_json`, as today;
-- ``generated``: ``ftbridge_pb2.WrenchSample(...)`` built directly, ``SerializeToString``,
-  ``json_format.MessageToJson`` (with the options that come closest to today's JSON:
-  field names as in the schema, defaults written, int64 unquoted, no indent) and
-  ``json_format.MessageToDict`` + ``json.dumps``;
-- ``reused``: one generated message kept and refilled in place for every sample;
-- ``direct``: the dataclass kept, but encoded by a constructor call or a JSON object
-  written out for this one type instead of the generic per-field walk (what a specialised
-  mirror would cost);
-- ``generated + direct JSON`` / ``generated from direct JSON``: the generated class with
-  today's JSON form written out for this type (what a migration that keeps the JSON
-  interface would need, for every message).
+- ``ftbridge``: :func:`~ftbridge.daemon.wire.messages.encode_protobuf` /
+  :func:`~ftbridge.daemon.wire.messages.encode_json` / ``decode_*`` on the generated class;
+- ``reused``: one generated message kept and refilled in place for every sample (no option
+  for the pipeline, whose recorder queues the message itself to its writer thread);
+- ``unchecked``: the generated class's own parse, without ftbridge's checks;
+- ``json_format``: ``MessageToJson`` / ``Parse`` with the options closest to ftbridge's JSON
+  (field names as in the schema, defaults written, int64 unquoted, no indent), which still
+  writes another form (enum names with their prefix, absent fields left out);
+- ``mirror`` (with ``--mirror-from REV``): the frozen dataclasses of
+  ``daemon/wire/messages.py`` as of git revision ``REV`` (``bb5c9ac``, the last with the
+  mirror), loaded from the repository's history into a module of their own.
 
 Method: a seeded batch of ``--batch`` wrenches; every repetition runs every variant of a
 group once over the whole batch, in an order rotated per repetition, with the garbage
 collector off (as ``timeit`` does); the time per message is the thread CPU time
 (``time.thread_time_ns``) of the pass over its size, so that what the scheduler gives the
-other processes of a loaded machine is not counted. The table gives, per variant, the median over
-``--repetitions`` of its ratio to ``mirror`` *in the same repetition* (so load from other
-processes, which moves all variants of a repetition alike, cancels), and the median time
-per message for scale only. Before timing, the variants' protobuf bytes are checked to be
-equal and every payload to decode back to the sample.
+other processes of a loaded machine is not counted. The table gives, per variant, the median
+over ``--repetitions`` of its ratio to the group's baseline *in the same repetition* (the
+mirror when loaded, else ``ftbridge``; load from other processes moves all variants of a
+repetition alike and cancels), and the median time per message for scale only. Before
+timing, every variant's bytes are checked to be equal and every payload to decode back.
 
-It also counts the hand-written lines of ``daemon/wire/messages.py`` (code lines: no blanks,
-comments or docstrings) by role.
-
-Usage: ``python bench/messages_bench.py [--batch N] [--repetitions N]``
+Usage: ``python bench/messages_bench.py [--batch N] [--repetitions N] [--mirror-from REV]``
 """
 
 from __future__ import annotations
@@ -42,26 +40,29 @@ from __future__ import annotations
 import argparse
 import ast
 import gc
+import importlib.util
 import io
-import json
+import math
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 import tokenize
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import cast
+from types import ModuleType
+from typing import Any
 
 import numpy as np
 from google.protobuf import json_format
 from google.protobuf.internal import api_implementation
-from google.protobuf.message import Message
 
-from ftbridge.daemon.wire import ftbridge_pb2 as pb
-from ftbridge.daemon.wire import messages
+from ftbridge.daemon.wire import json_codec, messages
 from ftbridge.daemon.wire.messages import Flag, PoseSource, WrenchSample
 
-MESSAGES_PY = Path(messages.__file__)
+REPO = Path(__file__).resolve().parents[1]
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,49 +102,28 @@ def make_batch(size: int, seed: int = 7) -> list[Inputs]:
     return batch
 
 
-# The schema's numbers, by the generated module's names for them.
-_SOURCE: dict[PoseSource, int] = {s: getattr(pb, f"POSE_SOURCE_{s.name}") for s in PoseSource}
-_FLAG: dict[Flag, int] = {f: getattr(pb, f"FLAG_{f.name}") for f in Flag}
-
-
 # --- building -----------------------------------------------------------------------------
 
 
-def build_mirror(x: Inputs) -> WrenchSample:
+def build(x: Inputs) -> WrenchSample:
+    """As ``Pipeline._publish`` builds a sample (no sigma, no tool)."""
     fx, fy, fz, tx, ty, tz = x.wrench.tolist()
+    if not math.isfinite(fx + fy + fz + tx + ty + tz):
+        messages.require_finite("wrench", (fx, fy, fz, tx, ty, tz))
     return WrenchSample(
-        x.seq,
-        x.t_ns,
-        x.utc_ns,
-        "sensor",
-        (fx, fy, fz),
-        (tx, ty, tz),
-        x.source,
-        x.flags,
-        x.sensor_seq,
-        x.pose_age_ns,
-    )
-
-
-def pb_flags(flags: frozenset[Flag]) -> list[int]:
-    """The flags as the generated class holds them (a migrated pipeline would set these
-    numbers directly; the conversion is part of what it would do per sample)."""
-    return [_FLAG[f] for f in Flag if f in flags] if flags else []
-
-
-def build_generated(x: Inputs) -> pb.WrenchSample:
-    fx, fy, fz, tx, ty, tz = x.wrench.tolist()
-    return pb.WrenchSample(
         seq=x.seq,
         t_ns=x.t_ns,
         utc_ns=x.utc_ns,
         frame="sensor",
         force=(fx, fy, fz),
         torque=(tx, ty, tz),
-        pose_source=_SOURCE[x.source],
-        flags=pb_flags(x.flags),
+        pose_source=x.source,
+        flags=sorted(x.flags),
         sensor_seq=x.sensor_seq,
         pose_age_ns=x.pose_age_ns,
+        sigma_force=(),
+        sigma_torque=(),
+        tool="",
     )
 
 
@@ -151,100 +131,26 @@ class Refill:
     """One generated message cleared and refilled in place for every sample."""
 
     def __init__(self) -> None:
-        self.message = pb.WrenchSample()
+        self.message = WrenchSample()
 
-    def __call__(self, x: Inputs) -> pb.WrenchSample:
+    def __call__(self, x: Inputs) -> WrenchSample:
         m = self.message
         m.Clear()
         fx, fy, fz, tx, ty, tz = x.wrench.tolist()
         m.seq, m.t_ns, m.utc_ns, m.frame = x.seq, x.t_ns, x.utc_ns, "sensor"
         m.force.extend((fx, fy, fz))
         m.torque.extend((tx, ty, tz))
-        m.pose_source = _SOURCE[x.source]
-        m.flags.extend(pb_flags(x.flags))
+        m.pose_source = x.source
+        m.flags.extend(sorted(x.flags))
         m.sensor_seq = x.sensor_seq
         if x.pose_age_ns is not None:
             m.pose_age_ns = x.pose_age_ns
         return m
 
 
-def direct_pb(s: WrenchSample) -> pb.WrenchSample:
-    """The dataclass to the generated class, written out for this type."""
-    return pb.WrenchSample(
-        seq=s.seq,
-        t_ns=s.t_ns,
-        utc_ns=s.utc_ns,
-        frame=s.frame,
-        force=s.force,
-        torque=s.torque,
-        pose_source=_SOURCE[s.pose_source],
-        flags=pb_flags(s.flags),
-        sensor_seq=s.sensor_seq,
-        pose_age_ns=s.pose_age_ns,
-    )
-
-
-def direct_json(s: WrenchSample) -> bytes:
-    """The dataclass to today's JSON, written out for this type."""
-    obj = {
-        "seq": s.seq,
-        "t_ns": s.t_ns,
-        "utc_ns": s.utc_ns,
-        "frame": s.frame,
-        "force": list(s.force),
-        "torque": list(s.torque),
-        "pose_source": s.pose_source.value,
-        "flags": [f.value for f in Flag if f in s.flags] if s.flags else [],
-        "sensor_seq": s.sensor_seq,
-        "pose_age_ns": s.pose_age_ns,
-    }
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
-
-
-_SOURCE_NAMES = {number: s.value for s, number in _SOURCE.items()}
-_FLAG_NAMES = {number: f.value for f, number in _FLAG.items()}
-_SOURCE_NUMBERS = {s.value: number for s, number in _SOURCE.items()}
-_FLAG_NUMBERS = {f.value: number for f, number in _FLAG.items()}
-
-
-def generated_json(m: pb.WrenchSample) -> bytes:
-    """The generated message to today's JSON, written out for this type."""
-    obj = {
-        "seq": m.seq,
-        "t_ns": m.t_ns,
-        "utc_ns": m.utc_ns,
-        "frame": m.frame,
-        "force": list(m.force),
-        "torque": list(m.torque),
-        "pose_source": _SOURCE_NAMES[m.pose_source],
-        "flags": [_FLAG_NAMES[f] for f in m.flags],
-        "sensor_seq": m.sensor_seq,
-        "pose_age_ns": m.pose_age_ns if m.HasField("pose_age_ns") else None,
-    }
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
-
-
-def generated_from_json(data: bytes) -> pb.WrenchSample:
-    """Today's JSON to the generated message, written out for this type (the generated
-    class checks types and ranges; finiteness is not checked)."""
-    obj = json.loads(data)
-    return pb.WrenchSample(
-        seq=obj["seq"],
-        t_ns=obj["t_ns"],
-        utc_ns=obj["utc_ns"],
-        frame=obj["frame"],
-        force=obj["force"],
-        torque=obj["torque"],
-        pose_source=_SOURCE_NUMBERS[obj["pose_source"]],
-        flags=[_FLAG_NUMBERS[f] for f in obj.get("flags", ())],
-        sensor_seq=obj.get("sensor_seq", 0),
-        pose_age_ns=obj.get("pose_age_ns"),
-    )
-
-
-def to_json_format(m: pb.WrenchSample) -> bytes:
+def to_json_format(m: WrenchSample) -> bytes:
     text: str = json_format.MessageToJson(
-        cast(Message, m),
+        m,
         preserving_proto_field_name=True,
         indent=None,
         always_print_fields_with_no_presence=True,
@@ -253,25 +159,59 @@ def to_json_format(m: pb.WrenchSample) -> bytes:
     return text.encode()
 
 
-def parse_json_format(data: bytes) -> pb.WrenchSample:
-    return cast(pb.WrenchSample, json_format.Parse(data, cast(Message, pb.WrenchSample())))
-
-
-def parse(data: bytes, message: pb.WrenchSample | None = None) -> pb.WrenchSample:
-    """The generated class's parse (``FromString``, or into a message kept for reuse)."""
-    message = pb.WrenchSample() if message is None else message
-    message.ParseFromString(data)
+def parse_json_format(data: bytes) -> WrenchSample:
+    message = WrenchSample()
+    json_format.Parse(data, message)
     return message
 
 
-def to_dict_dumps(m: pb.WrenchSample) -> bytes:
-    obj = json_format.MessageToDict(
-        cast(Message, m),
-        preserving_proto_field_name=True,
-        always_print_fields_with_no_presence=True,
-        unquote_int64_if_possible=True,
-    )
-    return json.dumps(obj, separators=(",", ":")).encode()
+# --- the mirror, from the repository's history -------------------------------------------
+
+
+def load_mirror(revision: str) -> ModuleType:
+    """``daemon/wire/messages.py`` as of ``revision``, imported as a module of its own (it
+    imports only what the package still has: the generated classes, the drivers' types)."""
+    source = subprocess.run(
+        ["git", "-C", str(REPO), "show", f"{revision}:daemon/wire/messages.py"],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
+    path = Path(tempfile.mkdtemp(prefix="ftbridge-mirror-")) / "ftbridge_mirror_messages.py"
+    path.write_text(source)
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    assert spec is not None
+    assert spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[path.stem] = module  # dataclasses resolve their annotations through it
+    spec.loader.exec_module(module)
+    return module
+
+
+def mirror_variants(mirror: ModuleType) -> dict[str, Callable[[Inputs], Any]]:
+    flag_of = {int(f): getattr(mirror.Flag, f.name) for f in Flag if f != Flag.UNSPECIFIED}
+    source_of = {int(s): getattr(mirror.PoseSource, s.name) for s in PoseSource}
+
+    def build_mirror(x: Inputs) -> Any:
+        fx, fy, fz, tx, ty, tz = x.wrench.tolist()
+        return mirror.WrenchSample(
+            x.seq,
+            x.t_ns,
+            x.utc_ns,
+            "sensor",
+            (fx, fy, fz),
+            (tx, ty, tz),
+            source_of[x.source],
+            frozenset(flag_of[f] for f in x.flags),
+            x.sensor_seq,
+            x.pose_age_ns,
+        )
+
+    return {
+        "build": build_mirror,
+        "protobuf": lambda x: mirror.encode_protobuf(build_mirror(x)),
+        "json": lambda x: mirror.encode_json(build_mirror(x)),
+    }
 
 
 # --- the groups timed ---------------------------------------------------------------------
@@ -279,62 +219,66 @@ def to_dict_dumps(m: pb.WrenchSample) -> bytes:
 Variant = Callable[[Inputs], object]
 
 
-def encode_groups(batch: Sequence[Inputs]) -> dict[str, dict[str, Variant]]:
+def groups(batch: Sequence[Inputs], mirror: ModuleType | None) -> dict[str, dict[str, Variant]]:
     refill = Refill()
-    proto = {x.seq: messages.encode_protobuf(build_mirror(x)) for x in batch}
-    text = {x.seq: messages.encode_json(build_mirror(x)) for x in batch}
-    text_pb = {x.seq: to_json_format(build_generated(x)) for x in batch}
-    decoded = pb.WrenchSample()
-    return {
-        "build": {
-            "mirror": build_mirror,
-            "generated": build_generated,
-            "reused": refill,
-        },
+    proto = {x.seq: build(x).SerializeToString() for x in batch}
+    text = {x.seq: messages.encode_json(build(x)) for x in batch}
+    text_pb = {x.seq: to_json_format(build(x)) for x in batch}
+    decoded = WrenchSample()
+
+    def parse_into(data: bytes) -> WrenchSample:
+        decoded.ParseFromString(data)
+        return decoded
+
+    found: dict[str, dict[str, Variant]] = {
         "build + protobuf bytes": {
-            "mirror": lambda x: messages.encode_protobuf(build_mirror(x)),
-            "generated": lambda x: build_generated(x).SerializeToString(),
+            "ftbridge": lambda x: messages.encode_protobuf(build(x)),
             "reused": lambda x: refill(x).SerializeToString(),
-            "direct": lambda x: direct_pb(build_mirror(x)).SerializeToString(),
         },
         "build + JSON": {
-            "mirror": lambda x: messages.encode_json(build_mirror(x)),
-            "generated (MessageToJson)": lambda x: to_json_format(build_generated(x)),
-            "generated (MessageToDict + json.dumps)": lambda x: to_dict_dumps(build_generated(x)),
-            "reused (MessageToJson)": lambda x: to_json_format(refill(x)),
-            "direct": lambda x: direct_json(build_mirror(x)),
-            "generated + direct JSON": lambda x: generated_json(build_generated(x)),
+            "ftbridge": lambda x: messages.encode_json(build(x)),
+            "json_format": lambda x: to_json_format(build(x)),
         },
         "decode protobuf bytes": {
-            "mirror": lambda x: messages.decode_protobuf(WrenchSample, proto[x.seq]),
-            "generated": lambda x: parse(proto[x.seq]),
-            "reused": lambda x: parse(proto[x.seq], decoded),
+            "ftbridge": lambda x: messages.decode_protobuf(WrenchSample, proto[x.seq]),
+            "unchecked": lambda x: WrenchSample.FromString(proto[x.seq]),
+            "unchecked, reused": lambda x: parse_into(proto[x.seq]),
         },
         "decode JSON": {
-            "mirror": lambda x: messages.decode_json(WrenchSample, text[x.seq]),
-            "generated (Parse)": lambda x: parse_json_format(text_pb[x.seq]),
-            "generated from direct JSON": lambda x: generated_from_json(text[x.seq]),
+            "ftbridge": lambda x: messages.decode_json(WrenchSample, text[x.seq]),
+            "json_format": lambda x: parse_json_format(text_pb[x.seq]),
         },
     }
+    if mirror is not None:
+        old = mirror_variants(mirror)
+        found["build + protobuf bytes"]["mirror"] = old["protobuf"]
+        found["build + JSON"]["mirror"] = old["json"]
+        found["decode protobuf bytes"]["mirror"] = lambda x: mirror.decode_protobuf(
+            mirror.WrenchSample, proto[x.seq]
+        )
+        found["decode JSON"]["mirror"] = lambda x: mirror.decode_json(
+            mirror.WrenchSample, text[x.seq]
+        )
+    return found
 
 
-def check(batch: Sequence[Inputs]) -> None:
-    """Every variant says the same thing: equal protobuf bytes, payloads that decode back."""
+def check(batch: Sequence[Inputs], mirror: ModuleType | None) -> None:
+    """Every variant says the same thing: equal bytes, payloads that decode back."""
     refill = Refill()
     for x in batch:
-        sample = build_mirror(x)
+        sample = build(x)
         data = messages.encode_protobuf(sample)
-        assert build_generated(x).SerializeToString() == data
+        text = messages.encode_json(sample)
         assert refill(x).SerializeToString() == data
-        assert direct_pb(sample).SerializeToString() == data
         assert messages.decode_protobuf(WrenchSample, data) == sample
-        assert direct_json(sample) == messages.encode_json(sample)
-        assert generated_json(build_generated(x)) == messages.encode_json(sample)
-        assert generated_from_json(messages.encode_json(sample)).SerializeToString() == data
-        assert messages.decode_json(WrenchSample, messages.encode_json(sample)) == sample
-        assert parse(data).SerializeToString() == data
-        assert parse_json_format(to_json_format(build_generated(x))).SerializeToString() == data
-        assert parse_json_format(to_dict_dumps(build_generated(x))).SerializeToString() == data
+        assert messages.decode_json(WrenchSample, text) == sample
+        assert parse_json_format(to_json_format(sample)) == sample
+        if mirror is not None:
+            old = mirror_variants(mirror)
+            assert old["protobuf"](x) == data
+            assert old["json"](x) == text
+            assert mirror.decode_protobuf(mirror.WrenchSample, data) == old["build"](x)
+            assert mirror.decode_json(mirror.WrenchSample, text) == old["build"](x)
 
 
 def time_batch(variant: Variant, batch: Sequence[Inputs]) -> float:
@@ -349,7 +293,7 @@ def time_batch(variant: Variant, batch: Sequence[Inputs]) -> float:
 def measure(
     group: dict[str, Variant], batch: Sequence[Inputs], repetitions: int
 ) -> dict[str, tuple[float, float]]:
-    """Per variant: (median ratio to ``mirror`` within a repetition, median ns/message)."""
+    """Per variant: (median ratio to the baseline within a repetition, median ns/message)."""
     names = list(group)
     times: dict[str, list[float]] = {name: [] for name in names}
     for variant in group.values():  # warm caches and the per-type plans once
@@ -363,7 +307,7 @@ def measure(
     finally:
         if gc_was_enabled:
             gc.enable()
-    base = times["mirror"]
+    base = times["mirror" if "mirror" in times else "ftbridge"]
     return {
         name: (
             statistics.median(t / b for t, b in zip(times[name], base, strict=True)),
@@ -373,39 +317,8 @@ def measure(
     }
 
 
-# --- the mirror's size --------------------------------------------------------------------
-
-#: Roles of the top-level definitions of daemon/wire/messages.py.
-_ROLES = {
-    "message dataclasses and their validation": (
-        "WrenchSample SensorPose StreamStatus RecorderStatus PipelineCounts Status "
-        "ForceTorqueInput TrackerInput RobotInput Message MessageT MESSAGE_TYPES "
-        "_check_vector _check_int _check_time _check_unsigned _check_finite "
-        "_INT64_MIN _INT64_MAX _UINT32_MAX _UINT64_MAX _INT32_MIN _INT32_MAX"
-    ),
-    "enums mirrored from the schema": "PoseSource Flag _ENUM_NUMBERS _ENUM_MEMBERS",
-    "the generic protobuf / JSON walk": (
-        "_SCALAR _ENUM _VECTOR _FLAGS _MESSAGE _MESSAGES _Field _PLANS _fields _plan _ordered "
-        "_enum_member _pb_encoder _PB_ENCODERS _pb_converter _from_pb _to_json _json_scalar "
-        "_json_enum _json_list _from_json"
-    ),
-    "builders from the drivers' samples": "force_torque_input tracker_input robot_input",
-}
-
-
-def _names(node: ast.stmt) -> list[str]:
-    if isinstance(node, ast.FunctionDef | ast.ClassDef):
-        return [node.name]
-    targets: list[ast.expr] = []
-    if isinstance(node, ast.Assign):
-        targets = node.targets
-    elif isinstance(node, ast.AnnAssign):
-        targets = [node.target]
-    return [t.id for t in targets if isinstance(t, ast.Name)]
-
-
-def code_lines(source: str) -> set[int]:
-    """Line numbers holding code: not blank, not only a comment, not a docstring."""
+def code_lines(source: str) -> int:
+    """Lines holding code: not blank, not only a comment, not a docstring."""
     lines: set[int] = set()
     skip = {tokenize.COMMENT, tokenize.NL, tokenize.NEWLINE, tokenize.INDENT, tokenize.DEDENT}
     for token in tokenize.generate_tokens(io.StringIO(source).readline):
@@ -421,61 +334,50 @@ def code_lines(source: str) -> set[int]:
             )
             if docstring:
                 lines.difference_update(range(first.lineno, (first.end_lineno or 0) + 1))
-    return lines
-
-
-def mirror_size(path: Path = MESSAGES_PY) -> dict[str, int]:
-    """Code lines of ``daemon/wire/messages.py`` by role (the rest: imports, the public
-    encode/decode functions and schema helpers, which any design keeps in some form)."""
-    source = path.read_text()
-    code = code_lines(source)
-    role_of = {name: role for role, names in _ROLES.items() for name in names.split()}
-    counts = dict.fromkeys([*_ROLES, "imports, public encode/decode, schema helpers"], 0)
-    counted: set[int] = set()
-    for node in ast.parse(source).body:
-        decorators = getattr(node, "decorator_list", [])
-        start = min([node.lineno, *(d.lineno for d in decorators)])
-        span = {n for n in range(start, (node.end_lineno or node.lineno) + 1) if n in code}
-        roles = {role_of.get(name) for name in _names(node)}
-        role = roles.pop() if len(roles) == 1 else None
-        counts[role or "imports, public encode/decode, schema helpers"] += len(span)
-        counted |= span
-    counts["total"] = len(code)
-    assert counted == code, "every code line belongs to a top-level statement"
-    return counts
+    return len(lines)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
     parser.add_argument("--batch", type=int, default=500, help="messages per timed pass")
     parser.add_argument("--repetitions", type=int, default=41, help="timed passes per variant")
+    parser.add_argument(
+        "--mirror-from", metavar="REV", help="git revision whose dataclass mirror to compare"
+    )
     args = parser.parse_args()
+    mirror = load_mirror(args.mirror_from) if args.mirror_from else None
     batch = make_batch(args.batch)
-    check(batch)
+    check(batch, mirror)
+    base = "mirror" if mirror is not None else "ftbridge"
     print(
         f"protobuf {api_implementation.Type()} backend; batch {args.batch}, "
-        f"{args.repetitions} repetitions; ratio = median of (variant / mirror) per repetition"
+        f"{args.repetitions} repetitions; ratio = median of (variant / {base}) per repetition"
     )
     print()
-    print("| case | variant | ratio to mirror | median CPU us/message |")
+    print(f"| case | variant | ratio to {base} | median CPU us/message |")
     print("| --- | --- | ---: | ---: |")
-    for case, group in encode_groups(batch).items():
+    for case, group in groups(batch, mirror).items():
         for name, (ratio, ns) in measure(group, batch, args.repetitions).items():
             print(f"| {case} | {name} | {ratio:.2f} | {ns / 1000:.2f} |")
     print()
-    print("Payload sizes of one sample: ", end="")
-    sample = build_mirror(batch[1])
-    generated = build_generated(batch[1])
+    sample = build(batch[1])
     print(
-        f"protobuf {len(messages.encode_protobuf(sample))} B; JSON mirror "
-        f"{len(messages.encode_json(sample))} B, json_format {len(to_json_format(generated))} B"
+        f"Payload sizes of one sample: protobuf {len(messages.encode_protobuf(sample))} B; "
+        f"JSON {len(messages.encode_json(sample))} B, json_format {len(to_json_format(sample))} B"
     )
-    print(f"  mirror JSON:      {messages.encode_json(sample).decode()}")
-    print(f"  json_format JSON: {to_json_format(generated).decode()}")
+    print(f"  ftbridge JSON:    {messages.encode_json(sample).decode()}")
+    print(f"  json_format JSON: {to_json_format(sample).decode()}")
     print()
-    print(f"Code lines of {MESSAGES_PY.name} (no blanks, comments, docstrings):")
-    for role, count in mirror_size().items():
-        print(f"  {role}: {count}")
+    wire = {m.__name__: Path(m.__file__ or "") for m in (messages, json_codec)}
+    counts = {name: code_lines(path.read_text()) for name, path in wire.items()}
+    print(
+        "Code lines (no blanks, comments, docstrings): "
+        + ", ".join(f"{name} {n}" for name, n in counts.items())
+        + f", together {sum(counts.values())}"
+    )
+    if mirror is not None:
+        mirror_lines = code_lines(Path(mirror.__file__ or "").read_text())
+        print(f"  the mirror at {args.mirror_from}: {mirror_lines}")
     return 0
 
 

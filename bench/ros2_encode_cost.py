@@ -40,13 +40,13 @@ def samples(n: int) -> list[WrenchSample]:
     t0 = 1_766_000_000_000_000_000
     return [
         WrenchSample(
-            i,
-            i,
-            t0 + i * 1_000_000,
-            "sensor",
-            (1.0, 2.0, 3.0 + i),
-            (0.1, 0.2, 0.3),
-            PoseSource.NONE,
+            seq=i,
+            t_ns=i,
+            utc_ns=t0 + i * 1_000_000,
+            frame="sensor",
+            force=(1.0, 2.0, 3.0 + i),
+            torque=(0.1, 0.2, 0.3),
+            pose_source=PoseSource.NONE,
         )
         for i in range(n)
     ]

@@ -95,7 +95,10 @@ uint64 = st.integers(0, 2**64 - 1)
 uint32 = st.integers(0, 2**32 - 1)
 int32 = st.integers(-(2**31), 2**31 - 1)
 text = st.text(max_size=12)
-flags = st.lists(st.sampled_from(Flag), unique=True).map(sorted)
+# the *_UNSPECIFIED zeros are what an unset field reads as, never a value
+flags = st.lists(st.sampled_from([f for f in Flag if f != Flag.UNSPECIFIED]), unique=True).map(
+    sorted
+)
 sources = st.sampled_from(PoseSource)
 
 
@@ -208,7 +211,7 @@ tracker_inputs = st.builds(
     host_ns=times,
     sequence=uint64,
     device_time_ns=maybe(times),
-    status=st.sampled_from([s for s in TrackerPoseStatus if s != TrackerPoseStatus.OK]),
+    status=st.sampled_from(list(TrackerPoseStatus)[2:]),  # not UNSPECIFIED, not OK
     position=vectors(0, 3),
     quaternion_wxyz=vectors(0, 4),
 )

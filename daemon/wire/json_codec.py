@@ -123,9 +123,9 @@ def _encoder(descriptor: Descriptor) -> _Encoder:
             if kind is _SCALAR:
                 obj[name] = value
             elif kind is _VECTOR:
-                obj[name] = list(value)
+                obj[name] = value[:]  # a list; slicing beats iterating a protobuf container
             elif kind is _ENUMS:
-                obj[name] = [_enum_name(aux, number, name) for number in value]
+                obj[name] = [_enum_name(aux, number, name) for number in value[:]]
             elif kind is _ENUM:
                 obj[name] = _enum_name(aux, value, name)
             elif kind is _OPTIONAL:
@@ -160,73 +160,135 @@ def from_object(message_type: type[M], obj: object) -> M:
         Naming the field, if a value has the wrong type, is out of its field's range or is
         not a name of the field's enum, or if ``obj`` is not an object.
     """
-    message = _read(cast(Descriptor, message_type.DESCRIPTOR), obj, "")
+    message = _reader(cast(Descriptor, message_type.DESCRIPTOR))(obj, "")
     assert isinstance(message, message_type)
     return message
 
 
-def _read(descriptor: Descriptor, obj: object, path: str) -> Message:
-    if not isinstance(obj, dict):
-        raise ValueError(f"{path or 'message'}: expected an object, got {obj!r}")
-    arguments: dict[str, Any] = {}
+_Reader = Callable[[object, str], Message]
+_READERS: dict[str, _Reader] = {}
+
+
+def _reader(descriptor: Descriptor) -> _Reader:
+    """The reader of one message type, worked out once per type."""
+    reader = _READERS.get(descriptor.full_name)
+    if reader is not None:
+        return reader
+    message_class = message_factory.GetMessageClass(descriptor)
+    plan: list[tuple[str, str, Callable[[object], Any] | None, Any]] = []
     for field in descriptor.fields:
-        name = field.name
-        if name not in obj:
-            continue
-        value = obj[name]
-        key = f"{path}.{name}" if path else name
         kind = _kind(field)
-        if value is None and kind in (_OPTIONAL, _MESSAGE):
-            continue
-        enum, nested = field.enum_type, field.message_type
-        if kind in (_SCALAR, _OPTIONAL):
-            arguments[name] = _scalar(field, value, key)
-        elif kind == _VECTOR:
-            items = enumerate(_list(value, key))
-            arguments[name] = [_scalar(field, item, f"{key}[{i}]") for i, item in items]
-        elif enum is not None and kind == _ENUM:
-            arguments[name] = _enum_number(enum, value, key)
-        elif enum is not None:
-            items = enumerate(_list(value, key))
-            arguments[name] = [_enum_number(enum, item, f"{key}[{i}]") for i, item in items]
-        elif nested is not None and kind == _MESSAGE:
-            arguments[name] = _read(nested, value, key)
-        elif nested is not None:
-            items = enumerate(_list(value, key))
-            arguments[name] = [_read(nested, item, f"{key}[{i}]") for i, item in items]
-    message: Message = message_factory.GetMessageClass(descriptor)(**arguments)
-    return message
+        if field.enum_type is not None:
+            enum_names(field.enum_type)
+            plan.append((field.name, kind, None, _ENUM_NUMBERS[field.enum_type.full_name]))
+        elif field.message_type is not None:
+            plan.append((field.name, kind, None, field.message_type))
+        else:
+            plan.append((field.name, kind, _scalar_reader(field), None))
+
+    def read(obj: object, path: str) -> Message:
+        if type(obj) is not dict:
+            raise ValueError(f"{path.rstrip('.') or 'message'}: expected an object, got {obj!r}")
+        arguments: dict[str, Any] = {}
+        for name, kind, convert, aux in plan:
+            if name not in obj:
+                continue
+            value = obj[name]
+            if value is None and (kind is _OPTIONAL or kind is _MESSAGE):
+                continue
+            if kind is _SCALAR or kind is _OPTIONAL:
+                arguments[name] = _one(convert, value, path, name)
+            elif kind is _VECTOR:
+                arguments[name] = _each(convert, value, path, name)
+            elif kind is _ENUM:
+                arguments[name] = _one(aux.__getitem__, value, path, name, aux)
+            elif kind is _ENUMS:
+                arguments[name] = _each(aux.__getitem__, value, path, name, aux)
+            elif kind is _MESSAGE:
+                arguments[name] = _reader(aux)(value, f"{path}{name}.")
+            else:
+                items = enumerate(_list(value, f"{path}{name}"))
+                arguments[name] = [_reader(aux)(v, f"{path}{name}[{i}].") for i, v in items]
+        message: Message = message_class(**arguments)
+        return message
+
+    _READERS[descriptor.full_name] = read
+    return read
 
 
-def _scalar(field: FieldDescriptor, value: object, path: str) -> Any:
-    numeric = isinstance(value, int | float) and not isinstance(value, bool)
-    if field.type in _FLOATS and numeric:
-        return float(value)  # type: ignore[arg-type]  # int or float, checked above
+# The paths that name a field in an error (``recorder.file``, ``force[1]``) are put together
+# only when there is an error: a message has a dozen fields, and most payloads are good.
+
+
+def _one(
+    convert: Callable[[Any], Any], value: object, path: str, name: str, names: Any = None
+) -> Any:
+    try:
+        return convert(value)
+    except (KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"{path}{name}: {_what(err, names)}, got {value!r}") from None
+
+
+def _each(
+    convert: Callable[[Any], Any], value: object, path: str, name: str, names: Any = None
+) -> list[Any]:
+    items = value if type(value) is list else _list(value, f"{path}{name}")
+    try:
+        return [convert(item) for item in items]
+    except (KeyError, TypeError, ValueError):  # find the item, to name it
+        for i, item in enumerate(items):
+            _one(convert, item, path, f"{name}[{i}]", names)
+        raise  # pragma: no cover -- an item above fails again
+
+
+def _what(err: Exception, names: Any) -> str:
+    if names is not None:
+        return "expected one of " + ", ".join(repr(name) for name in names)
+    return str(err)
+
+
+def _scalar_reader(field: FieldDescriptor) -> Callable[[object], Any]:
+    """A check and conversion of one JSON value to the field's type (an int where a
+    float is wanted becomes that float; ``true`` is not a number)."""
+    if field.type in _FLOATS:
+
+        def read_float(value: object) -> float:
+            if type(value) is float:
+                return value
+            if type(value) is int:
+                return float(value)
+            raise TypeError("expected a number")
+
+        return read_float
     limits = _INT_RANGES.get(field.type)
-    if limits is not None and isinstance(value, int) and not isinstance(value, bool):
-        if not limits[0] <= value <= limits[1]:
-            raise ValueError(f"{path}: {value} is outside [{limits[0]}, {limits[1]}]")
-        return value
-    if field.type == FieldDescriptor.TYPE_STRING and isinstance(value, str):
-        return value
-    if field.type == FieldDescriptor.TYPE_BOOL and isinstance(value, bool):
-        return value
-    expected = "a number" if field.type in _FLOATS else "an integer" if limits else "a string"
-    if field.type == FieldDescriptor.TYPE_BOOL:
-        expected = "true or false"
-    raise ValueError(f"{path}: expected {expected}, got {value!r}")
+    if limits is not None:
+        low, high = limits
 
+        def read_int(value: object) -> int:
+            if type(value) is not int:
+                raise TypeError("expected an integer")
+            if not low <= value <= high:
+                raise ValueError(f"outside [{low}, {high}]")
+            return value
 
-def _enum_number(enum: EnumDescriptor, value: object, path: str) -> int:
-    names = enum_names(enum)
-    number = _ENUM_NUMBERS[enum.full_name].get(value) if isinstance(value, str) else None
-    if number is None:
-        expected = ", ".join(repr(name) for name in names.values())
-        raise ValueError(f"{path}: expected one of {expected}, got {value!r}")
-    return number
+        return read_int
+    expected_type: type[Any]
+    if field.type == FieldDescriptor.TYPE_STRING:
+        expected_type, expected = str, "a string"
+    elif field.type == FieldDescriptor.TYPE_BOOL:
+        expected_type, expected = bool, "true or false"
+    else:
+        raise NotImplementedError(f"{field.full_name}: bytes and groups have no JSON form here")
+
+    def read_other(value: object) -> Any:
+        if type(value) is not expected_type:
+            raise TypeError(f"expected {expected}")
+        return value
+
+    return read_other
 
 
 def _list(value: object, path: str) -> list[Any]:
-    if not isinstance(value, list):
+    if type(value) is not list:
         raise ValueError(f"{path}: expected a list, got {value!r}")
     return value

@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any, Literal, TypeVar, cast
 
 from google.protobuf.descriptor import Descriptor, FieldDescriptor
@@ -211,47 +211,81 @@ _DOUBLE = FieldDescriptor.TYPE_DOUBLE
 
 def check(message: Message | StreamStatus | RecorderStatus | PipelineCounts) -> None:
     """Check what the schema says and protobuf does not: every enum value is one the
-    schema names (other than an ``*_UNSPECIFIED`` zero), every vector has its length and
-    every float is finite -- except in a
-    tracker record that is not ``OK``, which may hold NaN, as the tracker sent it.
+    schema names (other than an ``*_UNSPECIFIED`` zero, what an unset field reads as), every
+    vector has its length and every float is finite -- except in a tracker record that is
+    not ``OK``, which may hold NaN, as the tracker sent it.
 
     Raises
     ------
     ValueError
         Naming the field.
     """
-    _check(message, cast(Descriptor, message.DESCRIPTOR), "")
+    _checker(cast(Descriptor, message.DESCRIPTOR))(message, "")
 
 
-def _check(message: Any, descriptor: Descriptor, path: str) -> None:
+_Checker = Callable[[Any, str], None]
+_CHECKERS: dict[str, _Checker] = {}
+# what a field's values are checked for
+_FINITE, _KNOWN, _NESTED, _EACH_NESTED, _LENGTH_ONLY = "finite", "known", "nested", "each", "len"
+
+
+def _checker(descriptor: Descriptor) -> _Checker:
+    """The check of one message type, worked out once per type: the fields that need one,
+    each with its allowed lengths (None: any) and what its values must be."""
+    checker = _CHECKERS.get(descriptor.full_name)
+    if checker is not None:
+        return checker
     lengths = _LENGTHS.get(descriptor.name, {})
-    may_be_nan = descriptor.name == "TrackerInput" and message.status != TrackerPoseStatus.OK
+    plan: list[tuple[str, bool, tuple[int, ...] | None, str, Any]] = []
     for field in descriptor.fields:
-        key = f"{path}.{field.name}" if path else field.name
-        value = getattr(message, field.name)
-        if field.message_type is not None:
-            if field.is_repeated:
-                for i, item in enumerate(value):
-                    _check(item, field.message_type, f"{key}[{i}]")
-            elif message.HasField(field.name):
-                _check(value, field.message_type, key)
-            continue
-        values = value if field.is_repeated else (value,)
         allowed = lengths.get(field.name)
-        if allowed is not None and len(values) not in allowed:
-            expected = " or ".join(str(n) for n in allowed)
-            raise ValueError(f"{key} must hold {expected} values, got {list(values)!r}")
-        if field.enum_type is not None:
-            for number in values:
-                value_descriptor = field.enum_type.values_by_number.get(number)
-                # an *_UNSPECIFIED zero is what an unset field reads as, never a value
-                if value_descriptor is None or value_descriptor.name.endswith("_UNSPECIFIED"):
-                    raise ValueError(f"{key}: no {field.enum_type.name} value {number}")
-        elif field.type == _DOUBLE and not may_be_nan:
-            require_finite(key, values)
-    ok_record = descriptor.name == "TrackerInput" and not may_be_nan
-    if ok_record and (len(message.position) != 3 or len(message.quaternion_wxyz) != 4):
-        raise ValueError(f"{path or 'message'}: an OK tracker record holds a pose")
+        if field.message_type is not None:
+            kind, aux = (_EACH_NESTED if field.is_repeated else _NESTED), field.message_type
+        elif field.enum_type is not None:
+            kind = _KNOWN
+            aux = frozenset(
+                v.number for v in field.enum_type.values if not v.name.endswith("_UNSPECIFIED")
+            )
+        elif field.type == _DOUBLE:
+            kind, aux = _FINITE, None
+        elif allowed is not None:
+            kind, aux = _LENGTH_ONLY, None
+        else:
+            continue
+        plan.append((field.name, field.is_repeated, allowed, kind, aux))
+    tracker = descriptor.name == "TrackerInput"
+
+    def check_message(message: Any, path: str) -> None:
+        may_be_nan = tracker and message.status != TrackerPoseStatus.OK
+        for name, repeated, allowed, kind, aux in plan:
+            value = getattr(message, name)
+            if kind is _NESTED:
+                if message.HasField(name):
+                    _checker(aux)(value, f"{path}{name}.")
+                continue
+            if kind is _EACH_NESTED:
+                for i, item in enumerate(value):
+                    _checker(aux)(item, f"{path}{name}[{i}].")
+                continue
+            values = value[:] if repeated else (value,)  # slicing beats iterating it
+            if allowed is not None and len(values) not in allowed:
+                expected = " or ".join(str(n) for n in allowed)
+                raise ValueError(f"{path}{name} must hold {expected} values, got {list(values)}")
+            if kind is _KNOWN:
+                if not aux.issuperset(values):
+                    raise ValueError(f"{path}{name}: not a {name} the schema names: {list(values)}")
+            # a sum of finite values is finite unless it overflows: then each is looked at
+            elif kind is _FINITE and not may_be_nan and not math.isfinite(sum(values)):
+                require_finite(f"{path}{name}", values)
+        if (
+            tracker
+            and not may_be_nan
+            and (len(message.position), len(message.quaternion_wxyz)) != (3, 4)
+        ):
+            raise ValueError(f"{path}position: an OK tracker record holds a pose")
+
+    _CHECKERS[descriptor.full_name] = check_message
+    return check_message
 
 
 # --- public interface ------------------------------------------------------------------
