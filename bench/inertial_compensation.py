@@ -94,7 +94,7 @@ def _run(world: World, calibration: Calibration) -> tuple[FloatArray, FloatArray
         else:
             pipeline.process_ft_sample(stamped)
     seq = np.array([s.sensor_seq for s in sink.compensated])
-    wrench = np.array([s.force + s.torque for s in sink.compensated])
+    wrench = np.array([[*s.force, *s.torque] for s in sink.compensated])
     return data.ft.t[seq], wrench
 
 

@@ -1,4 +1,5 @@
-"""ftbridge's messages: protobuf and JSON forms, golden bytes, schema and driver inputs."""
+"""ftbridge's messages: protobuf and JSON forms, golden bytes, checks, schema and driver
+inputs (the JSON form against the mirror's and the round trip: tests/test_message_json.py)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,6 @@ import math
 import struct
 import sys
 from collections.abc import Iterator
-from dataclasses import fields, replace
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 import zenoh
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-from google.protobuf.descriptor import Descriptor, EnumDescriptor
+from google.protobuf.descriptor import Descriptor
 from google.protobuf.message import Message as ProtoMessage
 from hypothesis import given, settings
-from hypothesis import strategies as st
+from message_strategies import any_message
 
 from ftbridge.daemon.wire import ftbridge_pb2
 from ftbridge.daemon.wire.messages import (
@@ -38,7 +38,9 @@ from ftbridge.daemon.wire.messages import (
     Status,
     StreamStatus,
     TrackerInput,
+    TrackerPoseStatus,
     WrenchSample,
+    check,
     decode,
     decode_json,
     decode_protobuf,
@@ -47,8 +49,10 @@ from ftbridge.daemon.wire.messages import (
     encode_protobuf,
     force_torque_input,
     message_type_for_schema,
+    require_finite,
     robot_input,
     schema_name,
+    stream_status,
     tracker_input,
     zenoh_encoding,
 )
@@ -70,178 +74,64 @@ from ftbridge.drivers.netft_can_codec import NetFtCanSample, ReplyKind
 from ftbridge.drivers.netft_codec import RdtRecord
 from ftbridge.estimator.frames import pose_from_xyz_quat, pose_from_xyz_quat_floats
 
-# --- strategies: every message type with values from the whole allowed range ------------
-
-finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
-times = st.integers(-(2**63), 2**63 - 1)
-uint64 = st.integers(0, 2**64 - 1)
-uint32 = st.integers(0, 2**32 - 1)
-int32 = st.integers(-(2**31), 2**31 - 1)
-text = st.text(max_size=12)
-flags = st.frozensets(st.sampled_from(Flag))
-
-
-def vectors(length: int) -> st.SearchStrategy[tuple[float, ...]]:
-    return st.tuples(*[finite] * length)
-
-
-wrench_samples = st.builds(
-    WrenchSample,
-    seq=uint64,
-    t_ns=times,
-    utc_ns=times,
-    frame=text,
-    force=vectors(3),
-    torque=vectors(3),
-    pose_source=st.sampled_from(PoseSource),
-    flags=flags,
-)
-sensor_poses = st.builds(
-    SensorPose,
-    seq=uint64,
-    t_ns=times,
-    utc_ns=times,
-    frame=text,
-    position=vectors(3),
-    quaternion_wxyz=vectors(4),
-    source=st.sampled_from(PoseSource),
-    flags=flags,
-)
-stream_statuses = st.builds(
-    StreamStatus,
-    name=text,
-    state=text,
-    rate_hz=finite,
-    age_s=st.none() | finite,
-    received=uint64,
-    accepted=uint64,
-    gaps=uint64,
-    duplicates=uint64,
-    reordered=uint64,
-    resyncs=uint64,
-    malformed=uint64,
-    dropped=uint64,
-    queued=uint64,
-    reconnects=uint64,
-    last_error=st.none() | text,
-)
-recorder_statuses = st.builds(
-    RecorderStatus,
-    state=text,
-    file=st.none() | text,
-    files=uint64,
-    written=uint64,
-    dropped=uint64,
-    bytes_written=uint64,
-    error=st.none() | text,
-)
-statuses = st.builds(
-    Status,
-    t_ns=times,
-    utc_ns=times,
-    state=text,
-    pose_source=st.sampled_from(PoseSource),
-    calibration_id=text,
-    filter_id=text,
-    streams=st.lists(stream_statuses, max_size=3).map(tuple),
-    recorder=st.none() | recorder_statuses,
-)
-force_torque_inputs = st.builds(
-    ForceTorqueInput,
-    host_ns=times,
-    sequence=uint64,
-    device_time_ns=st.none() | times,
-    wrench=vectors(6),
-    counts=st.just(()) | st.tuples(*[int32] * 6),
-    status=uint32,
-    temp_c=st.none() | finite,
-)
-tracker_inputs = st.builds(
-    TrackerInput,
-    host_ns=times,
-    sequence=uint64,
-    device_time_ns=st.none() | times,
-    status=st.just(PoseStatus.OK),
-    position=vectors(3),
-    quaternion_wxyz=vectors(4),
-    measurement_status=int32,
-    rotation_status=int32,
-) | st.builds(
-    TrackerInput,
-    host_ns=times,
-    sequence=uint64,
-    device_time_ns=st.none(),
-    status=st.just(PoseStatus.BEAM_BROKEN),
-)
-robot_inputs = st.builds(
-    RobotInput,
-    host_ns=times,
-    sequence=uint64,
-    tm_ms=uint32,
-    device_time_ns=st.none() | times,
-    position=vectors(3),
-    quaternion_wxyz=vectors(4),
-    joints_deg=st.lists(finite, max_size=7).map(tuple),
-    session=uint32,
-)
-messages = st.one_of(
-    wrench_samples, sensor_poses, statuses, force_torque_inputs, tracker_inputs, robot_inputs
-)
-
 
 def example_status() -> Status:
-    stream = StreamStatus("ft", "streaming", 1000.0, 0.001, 10, 9, 1, 0, 1, 0, 2, 0, 3, 1)
-    recorder = RecorderStatus("recording", "/rec/a.mcap", 1, 500, 2, 12345)
-    return Status(1, 2, "running", PoseSource.TRACKER, "cal-7", "kf-1", (stream,), recorder)
-
-
-def example_wrench() -> WrenchSample:
-    return WrenchSample(
-        seq=1,
-        t_ns=2,
-        utc_ns=3,
-        frame="sensor",
-        force=(1.0, 2.0, 3.0),
-        torque=(0.5, -0.25, 0.125),
+    health = DriverHealth("ft", "streaming", 1000.0, 0.001, 10, 9, 1, 0, 1, 0, 2, 0, 3, 1, None)
+    recorder = RecorderStatus(
+        state="recording",
+        file="/rec/a.mcap",
+        files=1,
+        written=500,
+        dropped=2,
+        bytes_written=12345,
+    )
+    return Status(
+        t_ns=1,
+        utc_ns=2,
+        state="running",
         pose_source=PoseSource.TRACKER,
-        flags=frozenset({Flag.SENSOR_SATURATED, Flag.POSE_STALE}),
+        calibration_id="cal-7",
+        filter_id="kf-1",
+        streams=[stream_status(health)],
+        recorder=recorder,
     )
 
 
+def example_wrench(**changes: Any) -> WrenchSample:
+    fields: dict[str, Any] = {
+        "seq": 1,
+        "t_ns": 2,
+        "utc_ns": 3,
+        "frame": "sensor",
+        "force": (1.0, 2.0, 3.0),
+        "torque": (0.5, -0.25, 0.125),
+        "pose_source": PoseSource.TRACKER,
+        "flags": [Flag.POSE_STALE, Flag.SENSOR_SATURATED],
+    }
+    fields.update(changes)
+    return WrenchSample(**fields)
+
+
 # --- round trips -----------------------------------------------------------------------
-
-
-@settings(derandomize=True, deadline=None, max_examples=300)
-@given(messages)
-def test_every_message_round_trips_through_protobuf_and_json_with_equal_content(
-    sample: Message,
-) -> None:
-    message_type = type(sample)
-    from_protobuf = decode_protobuf(message_type, encode_protobuf(sample))
-    from_json = decode_json(message_type, encode_json(sample))
-    assert from_protobuf == sample
-    assert from_json == sample
-    assert decode(message_type, encode(sample, "json"), "json") == from_protobuf
-
-
-@settings(derandomize=True, deadline=None)
-@given(st.permutations(list(Flag)), st.integers(0, len(Flag)))
-def test_flags_travel_in_declaration_order_whatever_order_the_set_was_built_in(
-    order: list[Flag], count: int
-) -> None:
-    chosen = order[:count]
-    sample = replace(example_wrench(), flags=frozenset(chosen))
-    expected = [flag for flag in Flag if flag in chosen]
-    assert json.loads(encode_json(sample))["flags"] == [flag.value for flag in expected]
-    assert encode_protobuf(sample) == encode_protobuf(replace(sample, flags=frozenset(expected)))
 
 
 def test_status_with_nested_streams_and_recorder_round_trips() -> None:
     status = example_status()
     assert decode_protobuf(Status, encode_protobuf(status)) == status
     assert decode_json(Status, encode_json(status)) == status
-    bare = replace(status, streams=(), recorder=None)
-    assert decode_protobuf(Status, encode_protobuf(bare)).recorder is None
+    assert decode(Status, encode(status, "json"), "json") == status
+    bare = Status(t_ns=1, utc_ns=2, state="running")
+    decoded = decode_protobuf(Status, encode_protobuf(bare))
+    assert not decoded.HasField("recorder")
+    assert json.loads(encode_json(decoded))["recorder"] is None
+
+
+def test_the_order_of_the_flags_is_the_messages() -> None:
+    """The generated class keeps the flags as given (the pipeline gives them in the schema's
+    order), and both forms carry that order."""
+    sample = example_wrench(flags=[Flag.SENSOR_SATURATED, Flag.POSE_STALE])
+    assert json.loads(encode_json(sample))["flags"] == ["sensor_saturated", "pose_stale"]
+    assert list(decode_protobuf(WrenchSample, encode_protobuf(sample)).flags) == [3, 1]
 
 
 # --- golden bytes ----------------------------------------------------------------------
@@ -276,7 +166,7 @@ def test_wrench_sample_json_golden_text() -> None:
 
 
 def test_sensor_seq_is_field_9_and_absent_in_older_messages_means_0() -> None:
-    sample = replace(example_wrench(), sensor_seq=300)
+    sample = example_wrench(sensor_seq=300)
     encoded = encode_protobuf(sample)
     assert encoded.endswith(b"\x48\xac\x02")  # 9 sensor_seq varint 300
     assert decode_protobuf(WrenchSample, encoded).sensor_seq == 300
@@ -290,7 +180,7 @@ def test_sensor_seq_is_field_9_and_absent_in_older_messages_means_0() -> None:
 
 
 def test_the_bound_is_fields_11_and_12_and_absent_when_empty() -> None:
-    sample = replace(example_wrench(), sigma_force=(0.1, 0.2, 0.3), sigma_torque=(1e-3,) * 3)
+    sample = example_wrench(sigma_force=(0.1, 0.2, 0.3), sigma_torque=(1e-3,) * 3)
     encoded = encode_protobuf(sample)
     expected_tail = (
         b"\x5a\x18"  # 11 sigma_force, packed, 24 bytes
@@ -307,34 +197,47 @@ def test_the_bound_is_fields_11_and_12_and_absent_when_empty() -> None:
 
 
 @pytest.mark.parametrize(
-    ("field", "value", "message"),
+    ("field", "value", "error"),
     [
-        ("sensor_seq", -1, "sensor_seq must be an integer"),
-        ("sensor_seq", 2**64, "sensor_seq must be an integer"),
-        ("seq", True, "seq must be an integer"),
-        ("t_ns", 2**63, "t_ns must be an integer"),
-        ("force", (1.0, math.nan, 0.0), "force must be finite"),
-        ("torque", (math.inf, 0.0, 0.0), "torque must be finite"),
-        ("force", [1.0, 2.0, 3.0], "force must be a tuple"),
-        ("torque", (1.0, 2.0), "torque must be a tuple"),
+        ("sensor_seq", -1, ValueError),
+        ("sensor_seq", 2**64, ValueError),
+        ("seq", True, TypeError),
+        ("t_ns", 2**63, ValueError),
+        ("force", ["1.0", 2.0, 3.0], TypeError),
+        ("pose_source", "tracker", ValueError),  # a label must be the schema's full name
     ],
 )
-def test_wrench_sample_fast_check_refuses_what_the_field_checks_refuse(
-    field: str, value: object, message: str
+def test_the_generated_class_refuses_values_of_the_wrong_type_or_out_of_range(
+    field: str, value: object, error: type[Exception]
 ) -> None:
-    changes: dict[str, Any] = {field: value}
-    with pytest.raises(ValueError, match=message):
-        replace(example_wrench(), **changes)
+    with pytest.raises(error):
+        example_wrench(**{field: value})
 
 
-def test_wrench_sample_accepts_large_finite_values_whose_sum_overflows() -> None:
-    sample = replace(example_wrench(), force=(1e308, 1e308, 0.0))
-    assert sample.force == (1e308, 1e308, 0.0)
+@pytest.mark.parametrize(
+    "values",
+    [(1.0, math.nan, 0.0), (math.inf, 0.0, 0.0), (0.0, 0.0, -math.inf)],
+)
+def test_outputs_must_be_finite_where_protobuf_takes_anything(values: tuple[float, ...]) -> None:
+    sample = example_wrench(torque=values)  # protobuf takes it
+    with pytest.raises(ValueError, match="torque must be finite"):
+        check(sample)
+    with pytest.raises(ValueError, match="wrench/raw must be finite"):
+        require_finite("wrench/raw", values)
+    with pytest.raises(MessageDecodeError, match="torque must be finite"):
+        decode_protobuf(WrenchSample, encode_protobuf(sample))
+
+
+def test_large_finite_values_whose_sum_overflows_are_finite() -> None:
+    sample = example_wrench(force=(1e308, 1e308, 0.0))
+    check(sample)
+    assert list(decode_protobuf(WrenchSample, encode_protobuf(sample)).force) == [1e308, 1e308, 0]
 
 
 def test_absent_optional_values_are_null_in_json_and_unset_in_protobuf() -> None:
-    sample = ForceTorqueInput(5, 6, None, (0.0,) * 6)
+    sample = ForceTorqueInput(host_ns=5, sequence=6, device_time_ns=None, wrench=(0.0,) * 6)
     assert json.loads(encode_json(sample))["device_time_ns"] is None
+    assert not decode_json(ForceTorqueInput, encode_json(sample)).HasField("temp_c")
     # host_ns, sequence, packed wrench (6 doubles): nothing for device_time_ns or temp_c
     assert encode_protobuf(sample) == b"\x08\x05\x10\x06\x22\x30" + bytes(48)
 
@@ -361,37 +264,59 @@ def test_json_keys_are_the_protobuf_field_names(message_type: type[Message]) -> 
     filled: dict[type[Message], Message] = {  # one of each, every optional field set
         WrenchSample: example_wrench(),
         SensorPose: SensorPose(
-            1, 2, 3, "tracker", (0.0,) * 3, (1.0, 0.0, 0.0, 0.0), PoseSource.ROBOT
+            seq=1,
+            t_ns=2,
+            utc_ns=3,
+            frame="tracker",
+            position=(0.0,) * 3,
+            quaternion_wxyz=(1.0, 0.0, 0.0, 0.0),
+            source=PoseSource.ROBOT,
         ),
         Status: example_status(),
-        ForceTorqueInput: ForceTorqueInput(1, 2, 3, (0.0,) * 6, (1,) * 6, 0, 25.0),
-        TrackerInput: TrackerInput(1, 2, 3, PoseStatus.OK, (0.0,) * 3, (1.0, 0.0, 0.0, 0.0)),
-        RobotInput: RobotInput(1, 2, 3, 4, (0.0,) * 3, (1.0, 0.0, 0.0, 0.0), (10.0,) * 6),
+        ForceTorqueInput: ForceTorqueInput(
+            host_ns=1,
+            sequence=2,
+            device_time_ns=3,
+            wrench=(0.0,) * 6,
+            counts=(1,) * 6,
+            status=0,
+            temp_c=25.0,
+        ),
+        TrackerInput: TrackerInput(
+            host_ns=1,
+            sequence=2,
+            device_time_ns=3,
+            status=TrackerPoseStatus.OK,
+            position=(0.0,) * 3,
+            quaternion_wxyz=(1.0, 0.0, 0.0, 0.0),
+        ),
+        RobotInput: RobotInput(
+            host_ns=1,
+            sequence=2,
+            tm_ms=3,
+            device_time_ns=4,
+            position=(0.0,) * 3,
+            quaternion_wxyz=(1.0, 0.0, 0.0, 0.0),
+            joints_deg=(10.0,) * 6,
+        ),
     }
     sample = filled[message_type]
     _json_keys_match_fields(json.loads(encode_json(sample)), _descriptor(message_type))
-    assert [f.name for f in fields(sample)] == [f.name for f in _descriptor(message_type).fields]
 
 
-@pytest.mark.parametrize(
-    ("enum_name", "python_enum"),
-    [("PoseSource", PoseSource), ("Flag", Flag), ("TrackerPoseStatus", PoseStatus)],
-)
-def test_protobuf_enum_values_are_the_python_enum_values_in_upper_case(
-    enum_name: str, python_enum: type[PoseSource] | type[Flag] | type[PoseStatus]
-) -> None:
-    descriptor: EnumDescriptor = descriptor_pool.Default().FindEnumTypeByName(
-        f"ftbridge.{enum_name}"
-    )
-    prefix = "".join(f"_{c}" if c.isupper() else c.upper() for c in enum_name).lstrip("_") + "_"
-    names = {value.name for value in descriptor.values if not value.name.endswith("UNSPECIFIED")}
-    assert names == {prefix + member.value.upper() for member in python_enum}
+def test_the_drivers_tracker_statuses_are_the_schemas() -> None:
+    """``tracker_input`` and the replay map the emScon driver's PoseStatus by name."""
+    named = {s.name for s in TrackerPoseStatus if s != TrackerPoseStatus.UNSPECIFIED}
+    assert named == {s.name for s in PoseStatus}
+    assert all(TrackerPoseStatus[s.name].name.lower() == s.value for s in PoseStatus)
 
 
 def test_unknown_enum_numbers_are_rejected() -> None:
     data = encode_protobuf(example_wrench()).replace(b"\x38\x01", b"\x38\x09")
     with pytest.raises(MessageDecodeError, match="pose_source"):
         decode_protobuf(WrenchSample, data)
+    with pytest.raises(MessageDecodeError, match="flags"):  # the zero is no flag
+        decode_protobuf(WrenchSample, encode_protobuf(example_wrench(flags=[0])))
 
 
 def fresh_message_class(descriptor_set: bytes, schema: str) -> type[ProtoMessage]:
@@ -429,7 +354,7 @@ def plain_from_descriptor(message: ProtoMessage) -> dict[str, Any]:
 
 
 @settings(derandomize=True, deadline=None, max_examples=100)
-@given(messages)
+@given(any_message)
 def test_a_viewer_with_only_the_descriptor_set_reads_the_same_content(sample: Message) -> None:
     message_class = fresh_message_class(FILE_DESCRIPTOR_SET, schema_name(type(sample)))
     parsed = message_class.FromString(encode_protobuf(sample))
@@ -455,7 +380,7 @@ def test_schema_names_and_zenoh_encodings() -> None:
     with pytest.raises(MessageDecodeError, match=r"ftbridge\.Nothing"):
         message_type_for_schema("ftbridge.Nothing")
     with pytest.raises(ValueError, match="not an ftbridge message type"):
-        schema_name(StreamStatus)  # type: ignore[arg-type]
+        schema_name(StreamStatus)  # type: ignore[type-var]
 
 
 # --- bad payloads and bad values -------------------------------------------------------
@@ -485,15 +410,17 @@ def _wrench_json(**changes: Any) -> bytes:
     [
         (b"{not json", "WrenchSample"),
         (b"[1, 2]", "expected an object"),
-        (_wrench_json(force="<drop>"), "force: missing"),
-        (_wrench_json(force=[1.0, 2.0]), "force"),
-        (_wrench_json(force=[1.0, "x", 3.0]), r"force\[1\]: expected float"),
-        (_wrench_json(seq=True), "seq: expected int"),
-        (_wrench_json(seq=1.5), "seq: expected int"),
+        (_wrench_json(force="<drop>"), "force must hold 3 values"),  # read as empty
+        (_wrench_json(force=[1.0, 2.0]), "force must hold 3 values"),
+        (_wrench_json(force=[1.0, "x", 3.0]), r"force\[1\]: expected a number"),
+        (_wrench_json(seq=True), "seq: expected an integer"),
+        (_wrench_json(seq=1.5), "seq: expected an integer"),
+        (_wrench_json(seq=None), "seq: expected an integer"),  # null only where optional
         (_wrench_json(pose_source="laser"), "pose_source: expected one of"),
-        (_wrench_json(flags=["pose_stale", "bogus"]), r"flags\[1\]"),
+        (_wrench_json(flags=["pose_stale", "bogus"]), r"flags\[1\]: expected one of"),
         (_wrench_json(flags="pose_stale"), "flags: expected a list"),
-        (_wrench_json(seq=-1), "seq must be an integer"),
+        (_wrench_json(seq=-1), r"seq: outside \[0, 18446744073709551615\]"),
+        (_wrench_json(force=[1.0, 1e999, 0.0]), "force must be finite"),
     ],
 )
 def test_bad_json_payloads_name_the_field(data: bytes, match: str) -> None:
@@ -506,36 +433,30 @@ def test_json_ignores_unknown_keys_and_accepts_integers_for_floats() -> None:
     assert decode_json(WrenchSample, data) == example_wrench()
 
 
-@pytest.mark.parametrize(
-    "changes",
-    [
-        {"force": (1.0, 2.0)},
-        {"torque": (0.0, math.nan, 0.0)},
-        {"force": [1.0, 2.0, 3.0]},
-        {"seq": -1},
-        {"seq": 2**64},
-        {"t_ns": 2**63},
-        {"seq": True},
-    ],
-)
-def test_wrench_sample_rejects_bad_values(changes: dict[str, Any]) -> None:
-    with pytest.raises(ValueError, match=next(iter(changes))):
-        replace(example_wrench(), **changes)
-
-
 def test_inputs_reject_bad_values() -> None:
-    with pytest.raises(ValueError, match="wrench"):
-        ForceTorqueInput(0, 0, None, (0.0,) * 5)
-    with pytest.raises(ValueError, match="counts"):
-        ForceTorqueInput(0, 0, None, (0.0,) * 6, (1, 2))
-    with pytest.raises(ValueError, match="status"):
-        ForceTorqueInput(0, 0, None, (0.0,) * 6, status=2**32)
-    with pytest.raises(ValueError, match="position"):
-        TrackerInput(0, 0, None, PoseStatus.OK)
-    with pytest.raises(ValueError, match="tm_ms"):
-        RobotInput(0, 0, 2**32, None, (0.0,) * 3, (1.0, 0.0, 0.0, 0.0))
+    def ft(**changes: Any) -> ForceTorqueInput:
+        return ForceTorqueInput(**{"host_ns": 0, "sequence": 0, "wrench": (0.0,) * 6, **changes})
+
+    with pytest.raises(ValueError, match="wrench must hold 6 values"):
+        check(ft(wrench=(0.0,) * 5))
+    with pytest.raises(ValueError, match="counts must hold 0 or 6 values"):
+        check(ft(counts=(1, 2)))
+    with pytest.raises(ValueError, match="out of range"):  # uint32
+        ft(status=2**32)
+    with pytest.raises(ValueError, match="an OK tracker record holds a pose"):
+        check(TrackerInput(host_ns=0, sequence=0, status=TrackerPoseStatus.OK))
+    with pytest.raises(ValueError, match="status"):  # no status: the unspecified zero
+        check(TrackerInput(host_ns=0, sequence=0))
+    with pytest.raises(ValueError, match="out of range"):
+        RobotInput(tm_ms=2**32)
     # an invalid tracker record may carry NaN: it is recorded as it came
-    invalid = TrackerInput(0, 0, None, PoseStatus.INVALID, (math.nan,) * 3, (math.nan,) * 4)
+    invalid = TrackerInput(
+        host_ns=0,
+        sequence=0,
+        status=TrackerPoseStatus.INVALID,
+        position=(math.nan,) * 3,
+        quaternion_wxyz=(math.nan,) * 4,
+    )
     assert math.isnan(decode_protobuf(TrackerInput, encode_protobuf(invalid)).position[0])
     with pytest.raises(ValueError, match="JSON compliant"):
         encode_json(invalid)
@@ -548,7 +469,7 @@ def test_stream_status_from_driver_health() -> None:
     health = DriverHealth(
         "tracker", "silent", 249.5, 0.75, 100, 98, 1, 1, 1, 0, 3, 4, 5, 2, "OSError: gone"
     )
-    status = StreamStatus.from_health(health)
+    status = stream_status(health)
     assert (status.name, status.state, status.rate_hz, status.age_s) == (
         "tracker",
         "silent",
@@ -562,6 +483,11 @@ def test_stream_status_from_driver_health() -> None:
         2,
     ]
     assert status.last_error == "OSError: gone"
+    before_the_first = stream_status(
+        DriverHealth("ft", "idle", 0.0, None, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, None)
+    )
+    assert not before_the_first.HasField("age_s")
+    assert not before_the_first.HasField("last_error")
 
 
 COUNTS = (100, -200, 300, -4, 5, -6)
@@ -583,8 +509,15 @@ def test_force_torque_input_from_each_ft_driver(
     stamped = Stamped(host_ns=10**12, sequence=1234, device_time_ns=5 * 10**9, payload=payload)
     record = force_torque_input(stamped)
     assert record == ForceTorqueInput(
-        10**12, 1234, 5 * 10**9, tuple(WRENCH.tolist()), COUNTS, 0x8000_0000, payload.temp_c
+        host_ns=10**12,
+        sequence=1234,
+        device_time_ns=5 * 10**9,
+        wrench=WRENCH.tolist(),
+        counts=COUNTS,
+        status=0x8000_0000,
+        temp_c=payload.temp_c,
     )
+    assert record.HasField("temp_c") == (payload.temp_c is not None)
 
 
 def _probe_value(status: int, rotation: RotationStatus) -> ProbeMeasValue:
@@ -612,7 +545,7 @@ def test_tracker_input_keeps_what_rebuilds_the_pose_exactly() -> None:
     assert sample.A_LT_T is not None
     record = tracker_input(Stamped(10**9, 42, 10**8, sample))
     assert (record.status, record.sequence, record.rotation_status) == (
-        PoseStatus.OK,
+        TrackerPoseStatus.OK,
         42,
         value.rotation_status,
     )
@@ -627,13 +560,13 @@ def test_tracker_input_of_a_record_without_a_pose_and_of_a_beam_break() -> None:
     value = _probe_value(MeasurementStatus.ALL_OK, RotationStatus(not_enough_leds=True))
     sample = tracker_sample(value, length_unit=LengthUnit.METRE)
     record = tracker_input(Stamped(1, 2, None, sample))
-    assert record.status is PoseStatus.NOT_ENOUGH_LEDS
-    assert record.position == (1.0, -2.0, 0.5)
+    assert record.status == TrackerPoseStatus.NOT_ENOUGH_LEDS
+    assert list(record.position) == [1.0, -2.0, 0.5]
     broken = tracker_input(Stamped(3, 4, None, BEAM_BROKEN_EVENT))
-    assert (broken.status, broken.position, broken.quaternion_wxyz) == (
-        PoseStatus.BEAM_BROKEN,
-        (),
-        (),
+    assert (broken.status, len(broken.position), len(broken.quaternion_wxyz)) == (
+        TrackerPoseStatus.BEAM_BROKEN,
+        0,
+        0,
     )
 
 
@@ -642,15 +575,15 @@ def test_robot_input_keeps_what_rebuilds_the_flange_pose_exactly() -> None:
     message = EgmRobotMessage(seqno=9, tm_ms=2**32 - 5, flange_pose=pose, joints_deg=(1.0,) * 6)
     A_B_F = pose_from_xyz_quat(pose.position_m, pose.quaternion_wxyz)
     record = robot_input(Stamped(10**9, 9, 77 * 10**6, EgmSample(message, A_B_F, session=3)))
-    assert (record.sequence, record.tm_ms, record.session, record.joints_deg) == (
+    assert (record.sequence, record.tm_ms, record.session, list(record.joints_deg)) == (
         9,
         2**32 - 5,
         3,
-        (1.0,) * 6,
+        [1.0] * 6,
     )
     rebuilt = decode_protobuf(RobotInput, encode_protobuf(record))
     np.testing.assert_array_equal(
-        pose_from_xyz_quat(rebuilt.position, rebuilt.quaternion_wxyz), A_B_F
+        pose_from_xyz_quat(list(rebuilt.position), list(rebuilt.quaternion_wxyz)), A_B_F
     )
 
 
@@ -679,7 +612,7 @@ def ftbridge_schema() -> Iterator[tuple[ModuleType, Any]]:
 
 def test_generated_files_record_the_current_schema_digest() -> None:
     digest = hashlib.sha256((REPO / "proto" / "ftbridge.proto").read_bytes()).hexdigest()
-    for name in ("ftbridge_pb2.py", "ftbridge_pb2.pyi"):
+    for name in ("ftbridge_pb2.py", "ftbridge_pb2.pyi", "ftbridge_enums.py"):
         text = (REPO / "daemon" / "wire" / name).read_text()
         assert f"# schema sha256: {digest}\n" in text, f"{name} is stale: run tools/gen_proto.py"
 

@@ -175,14 +175,17 @@ def _reader(descriptor: Descriptor) -> _Reader:
     if reader is not None:
         return reader
     message_class = message_factory.GetMessageClass(descriptor)
-    plan: list[tuple[str, str, Callable[[object], Any] | None, Any]] = []
+    # (name, kind, how a value converts -- a nested message is read by its own reader --,
+    # the enum's numbers by name or the nested message's descriptor)
+    plan: list[tuple[str, str, Callable[[Any], Any], Any]] = []
     for field in descriptor.fields:
         kind = _kind(field)
         if field.enum_type is not None:
             enum_names(field.enum_type)
-            plan.append((field.name, kind, None, _ENUM_NUMBERS[field.enum_type.full_name]))
+            numbers = _ENUM_NUMBERS[field.enum_type.full_name]
+            plan.append((field.name, kind, numbers.__getitem__, numbers))
         elif field.message_type is not None:
-            plan.append((field.name, kind, None, field.message_type))
+            plan.append((field.name, kind, _read_nested, field.message_type))
         else:
             plan.append((field.name, kind, _scalar_reader(field), None))
 
@@ -201,9 +204,9 @@ def _reader(descriptor: Descriptor) -> _Reader:
             elif kind is _VECTOR:
                 arguments[name] = _each(convert, value, path, name)
             elif kind is _ENUM:
-                arguments[name] = _one(aux.__getitem__, value, path, name, aux)
+                arguments[name] = _one(convert, value, path, name, aux)
             elif kind is _ENUMS:
-                arguments[name] = _each(aux.__getitem__, value, path, name, aux)
+                arguments[name] = _each(convert, value, path, name, aux)
             elif kind is _MESSAGE:
                 arguments[name] = _reader(aux)(value, f"{path}{name}.")
             else:
@@ -214,6 +217,10 @@ def _reader(descriptor: Descriptor) -> _Reader:
 
     _READERS[descriptor.full_name] = read
     return read
+
+
+def _read_nested(value: object) -> Any:
+    raise AssertionError("a nested message is read with its path")
 
 
 # The paths that name a field in an error (``recorder.file``, ``force[1]``) are put together

@@ -239,6 +239,7 @@ def _checker(descriptor: Descriptor) -> _Checker:
     plan: list[tuple[str, bool, tuple[int, ...] | None, str, Any]] = []
     for field in descriptor.fields:
         allowed = lengths.get(field.name)
+        aux: Any
         if field.message_type is not None:
             kind, aux = (_EACH_NESTED if field.is_repeated else _NESTED), field.message_type
         elif field.enum_type is not None:
