@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from message_builders import make
 from numpy.typing import NDArray
 
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
@@ -108,7 +109,7 @@ def feed(pipeline: Pipeline, R_LT_S: list[FloatArray], wrenches: list[FloatArray
         pipeline.add_tracker_sample(
             Stamped(t, k, None, TrackerSample(PoseStatus.OK, A_LT_T, A_LT_T[:3, 3], None))
         )
-        record = ForceTorqueInput(t, k, k * PERIOD_NS, tuple(w.tolist()), (), 0, None)
+        record = make(ForceTorqueInput, t, k, k * PERIOD_NS, tuple(w.tolist()), (), 0, None)
         pipeline.process_ft_sample(Stamped(t, k, k * PERIOD_NS, RecordedReading(record, w, False)))
 
 
@@ -298,7 +299,8 @@ def test_the_control_section_configures_the_tool_point() -> None:
 
 def test_the_new_fields_survive_both_encodings() -> None:
     force, torque = (1.0, 2.0, 3.0), (0.1, 0.2, 0.3)
-    sample = WrenchSample(
+    sample = make(
+        WrenchSample,
         1,
         2,
         3,
@@ -315,7 +317,7 @@ def test_the_new_fields_survive_both_encodings() -> None:
     assert decode_json(WrenchSample, encode_json(sample)) == sample
     assert decode_protobuf(WrenchSample, encode_protobuf(sample)) == sample
     with pytest.raises(ValueError, match="sigma_force"):
-        WrenchSample(1, 2, 3, "sensor", force, torque, PoseSource.TRACKER, sigma_force=(1.0,))
+        make(WrenchSample, 1, 2, 3, "sensor", force, torque, PoseSource.TRACKER, sigma_force=(1.0,))
 
 
 def test_gravity_reading_helper_matches_the_payload_model() -> None:
@@ -403,7 +405,7 @@ def test_while_the_pose_is_stale_the_unfiltered_wrench_is_held_and_flagged() -> 
     t0 = 10_000_000_000
     for k in range(100, 200):  # the tracker falls silent; F/T samples go on
         t = t0 + k * PERIOD_NS
-        record = ForceTorqueInput(t, k, k * PERIOD_NS, tuple(raw[k].tolist()), (), 0, None)
+        record = make(ForceTorqueInput, t, k, k * PERIOD_NS, tuple(raw[k].tolist()), (), 0, None)
         reading = RecordedReading(record, raw[k], False)
         pipeline.process_ft_sample(Stamped(t, k, k * PERIOD_NS, reading))
     out = sink.wrenches(TOPIC_WRENCH_COMPENSATED_UNFILTERED)

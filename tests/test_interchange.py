@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from message_builders import make
 
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.offline.interchange import (
@@ -28,6 +29,7 @@ from ftbridge.daemon.wire.messages import (
     PoseSource,
     RobotInput,
     TrackerInput,
+    TrackerPoseStatus,
     WrenchSample,
 )
 from ftbridge.daemon.wire.topics import (
@@ -36,7 +38,6 @@ from ftbridge.daemon.wire.topics import (
     TOPIC_INPUT_TRACKER,
     TOPIC_WRENCH_RAW,
 )
-from ftbridge.drivers.emscon import PoseStatus
 from ftbridge.errors import DatasetError
 from ftbridge.estimator.dataset import read_dataset, write_dataset
 from ftbridge.estimator.frames import matrix_to_quat_wxyz, pose_from_xyz_quat, random_rotation
@@ -89,8 +90,8 @@ def synthetic_inputs(rng: np.random.Generator, n_ft: int = 40) -> list[tuple[str
         )
         if i % 4 == 0:
             k = i // 4
-            pose_status = PoseStatus.OK if k != 3 else PoseStatus.BEAM_BROKEN
-            ok = pose_status is PoseStatus.OK
+            pose_status = TrackerPoseStatus.OK if k != 3 else TrackerPoseStatus.BEAM_BROKEN
+            ok = pose_status == TrackerPoseStatus.OK
             messages.append(
                 (
                     TOPIC_INPUT_TRACKER,
@@ -174,16 +175,16 @@ def test_import_writes_the_daemon_input_records_in_time_order(tmp_path: Path) ->
     assert order[:3] == [(0, TOPIC_INPUT_TRACKER), (0, TOPIC_INPUT_ROBOT), (0, TOPIC_INPUT_FT)]
     ft = [s.sample for s in samples if isinstance(s.sample, ForceTorqueInput)]
     assert [r.sequence for r in ft] == list(range(len(dataset.ft)))
-    assert all(r.device_time_ns is None and r.counts == () and r.status == 0 for r in ft)
-    assert ft[7].wrench == tuple(dataset.ft.wrench[7].tolist())
+    assert all(not r.HasField("device_time_ns") and not r.counts and r.status == 0 for r in ft)
+    assert ft[7].wrench == dataset.ft.wrench[7].tolist()
     assert dataset.ft.temp_c is not None
     assert ft[7].temp_c == dataset.ft.temp_c[7]
     assert ft[7].host_ns == 7_000_000
     tracker = [s.sample for s in samples if isinstance(s.sample, TrackerInput)]
-    assert all(r.status is PoseStatus.OK for r in tracker)
+    assert all(r.status == TrackerPoseStatus.OK for r in tracker)
     robot = [s.sample for s in samples if isinstance(s.sample, RobotInput)]
     assert robot[3].tm_ms == 12
-    assert robot[3].joints_deg == ()
+    assert not robot[3].joints_deg
     assert robot[3].session == 0
 
 
@@ -237,7 +238,7 @@ def test_import_of_an_export_keeps_every_value_the_layout_holds(tmp_path: Path) 
     assert np.all(lead >= 0)
     assert np.all(lead <= 300_000)
     tracker = recorded(tmp_path / "R2.mcap", TOPIC_INPUT_TRACKER, TrackerInput)
-    with_pose = [r for r in of_type(messages, TrackerInput) if r.status is PoseStatus.OK]
+    with_pose = [r for r in of_type(messages, TrackerInput) if r.status == TrackerPoseStatus.OK]
     assert [(r.position, r.quaternion_wxyz) for r in tracker] == [
         (r.position, r.quaternion_wxyz) for r in with_pose
     ]
@@ -248,8 +249,8 @@ def test_import_of_an_export_keeps_every_value_the_layout_holds(tmp_path: Path) 
     ]
     # What the layout has no column for is synthesised.
     assert [r.sequence for r in robot] == list(range(len(robot)))
-    assert {r.device_time_ns for r in ft} == {None}
-    assert {(r.counts, r.status) for r in ft} == {((), 0)}
+    assert not any(r.HasField("device_time_ns") for r in ft)
+    assert {(len(r.counts), r.status) for r in ft} == {(0, 0)}
 
 
 def test_rows_the_layout_cannot_hold_are_skipped_and_counted(tmp_path: Path) -> None:
@@ -257,12 +258,12 @@ def test_rows_the_layout_cannot_hold_are_skipped_and_counted(tmp_path: Path) -> 
     far = (1.01, 0.0, 0.0, 0.0)
     slightly = (1.0 + 1e-6, 0.0, 0.0, 0.0)
     messages: list[tuple[str, Message]] = [
-        (TOPIC_INPUT_FT, ForceTorqueInput(10, 0, None, (1.0,) * 6, temp_c=21.0)),
-        (TOPIC_INPUT_FT, ForceTorqueInput(10, 1, None, (2.0,) * 6)),  # same host time
-        (TOPIC_INPUT_FT, ForceTorqueInput(20, 2, None, (3.0,) * 6)),  # no temperature
-        (TOPIC_INPUT_ROBOT, RobotInput(10, 0, 0, None, (0.0,) * 3, q, (1.0,) * 6)),
-        (TOPIC_INPUT_ROBOT, RobotInput(15, 1, 0, None, (0.0,) * 3, far)),
-        (TOPIC_INPUT_ROBOT, RobotInput(20, 2, 0, None, (0.0,) * 3, slightly, (1.0,) * 7)),
+        (TOPIC_INPUT_FT, make(ForceTorqueInput, 10, 0, None, (1.0,) * 6, temp_c=21.0)),
+        (TOPIC_INPUT_FT, make(ForceTorqueInput, 10, 1, None, (2.0,) * 6)),  # same host time
+        (TOPIC_INPUT_FT, make(ForceTorqueInput, 20, 2, None, (3.0,) * 6)),  # no temperature
+        (TOPIC_INPUT_ROBOT, make(RobotInput, 10, 0, 0, None, (0.0,) * 3, q, (1.0,) * 6)),
+        (TOPIC_INPUT_ROBOT, make(RobotInput, 15, 1, 0, None, (0.0,) * 3, far)),
+        (TOPIC_INPUT_ROBOT, make(RobotInput, 20, 2, 0, None, (0.0,) * 3, slightly, (1.0,) * 7)),
     ]
     write_recording(tmp_path / "R.mcap", messages)
 
@@ -291,8 +292,10 @@ def test_records_read_together_keep_their_own_times(tmp_path: Path) -> None:
         device_ns = 5_000_000_000 + 4_000_000 * i
         # reads of 4 records from record 100 on; one record per read before
         host_ns = UPTIME_NS + device_ns + 200_000 + (12_000_000 - 4_000_000 * (i % 4)) * (i >= 100)
-        messages.append((TOPIC_INPUT_FT, ForceTorqueInput(host_ns, i, device_ns, (0.0,) * 6)))
-        record = TrackerInput(host_ns, i, device_ns, PoseStatus.OK, (0.0, 0.0, 0.001 * i), q)
+        messages.append((TOPIC_INPUT_FT, make(ForceTorqueInput, host_ns, i, device_ns, (0.0,) * 6)))
+        record = make(
+            TrackerInput, host_ns, i, device_ns, TrackerPoseStatus.OK, (0.0, 0.0, 0.001 * i), q
+        )
         messages.append((TOPIC_INPUT_TRACKER, record))
     write_recording(tmp_path / "R.mcap", messages)
 
@@ -328,8 +331,8 @@ def test_export_writes_meta_from_a_calibration(tmp_path: Path) -> None:
 
 
 def test_export_needs_force_torque_inputs(tmp_path: Path) -> None:
-    output = WrenchSample(0, 5, 5, "sensor", (0.0,) * 3, (0.0,) * 3, PoseSource.NONE)
-    robot = RobotInput(5, 0, 0, None, (0.0,) * 3, (1.0, 0.0, 0.0, 0.0))
+    output = make(WrenchSample, 0, 5, 5, "sensor", (0.0,) * 3, (0.0,) * 3, PoseSource.NONE)
+    robot = make(RobotInput, 5, 0, 0, None, (0.0,) * 3, (1.0, 0.0, 0.0, 0.0))
     write_recording(tmp_path / "R.mcap", [(TOPIC_INPUT_ROBOT, robot), (TOPIC_WRENCH_RAW, output)])
 
     with pytest.raises(RecordingError, match="no input/ft samples"):
@@ -338,7 +341,7 @@ def test_export_needs_force_torque_inputs(tmp_path: Path) -> None:
 
 
 def test_export_needs_a_pose_stream(tmp_path: Path) -> None:
-    ft = ForceTorqueInput(5, 0, None, (0.0,) * 6)
+    ft = make(ForceTorqueInput, 5, 0, None, (0.0,) * 6)
     write_recording(tmp_path / "R.mcap", [(TOPIC_INPUT_FT, ft)])
 
     with pytest.raises(DatasetError, match="tracker or a robot pose stream"):
@@ -381,7 +384,7 @@ def test_the_writer_gives_equal_bytes_for_equal_calls(tmp_path: Path) -> None:
 
 def test_the_writer_checks_topics_and_leaves_nothing_behind_on_failure(tmp_path: Path) -> None:
     path = tmp_path / "a.mcap"
-    ft = ForceTorqueInput(5, 0, None, (0.0,) * 6)
+    ft = make(ForceTorqueInput, 5, 0, None, (0.0,) * 6)
     wrong = [(TOPIC_INPUT_FT, ft), (TOPIC_INPUT_ROBOT, ft)]
     with pytest.raises(ValueError, match="input/robot holds RobotInput, got ForceTorqueInput"):
         write_recording(path, wrong)

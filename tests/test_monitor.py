@@ -17,6 +17,7 @@ from datetime import UTC, datetime
 from typing import Any
 
 import pytest
+from message_builders import make
 
 from ftbridge.daemon.offline.monitor import (
     ArrivalWindow,
@@ -87,7 +88,7 @@ STATUS = Status(
         stream("netft", gaps=2, dropped=1, malformed=4),
         stream("tracker", "reconnecting", 0.0, gaps=17, last_error="connection refused"),
     ),
-    recorder=RecorderStatus("recording", "/var/lib/ftbridge/a.mcap", 1, 12345, 0, 4_500_000),
+    recorder=make(RecorderStatus, "recording", "/var/lib/ftbridge/a.mcap", 1, 12345, 0, 4_500_000),
     pipeline=PipelineCounts(processed=5000, published=4990, no_pose_yet=10, pose_stale=3),
 )
 
@@ -95,14 +96,29 @@ STATUS = Status(
 def wrench(
     seq: int, force: tuple[float, ...], flags: frozenset[Flag] = frozenset()
 ) -> WrenchSample:
-    return WrenchSample(
-        seq, 10 * seq, 20 * seq, "sensor", force, (0.25, -0.5, 0.0), PoseSource.TRACKER, flags
+    return make(
+        WrenchSample,
+        seq,
+        10 * seq,
+        20 * seq,
+        "sensor",
+        force,
+        (0.25, -0.5, 0.0),
+        PoseSource.TRACKER,
+        flags,
     )
 
 
 def pose(seq: int) -> SensorPose:
-    return SensorPose(
-        seq, 0, 0, "tracker", (0.5, -0.125, 1.25), (1.0, 0.0, 0.0, 0.0), PoseSource.TRACKER
+    return make(
+        SensorPose,
+        seq,
+        0,
+        0,
+        "tracker",
+        (0.5, -0.125, 1.25),
+        (1.0, 0.0, 0.0, 0.0),
+        PoseSource.TRACKER,
     )
 
 

@@ -11,6 +11,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
+from message_builders import make
 
 from ftbridge.daemon.runtime.outputs import ZenohOutputs
 from ftbridge.daemon.runtime.zenoh_session import listen_locators, open_session
@@ -18,8 +19,15 @@ from ftbridge.daemon.wire.messages import PoseSource, WrenchSample, decode_proto
 
 
 def wrench(seq: int) -> WrenchSample:
-    return WrenchSample(
-        seq, 10 + seq, 20 + seq, "sensor", (1.0, 2.0, 3.0), (0.1, 0.2, 0.3), PoseSource.NONE
+    return make(
+        WrenchSample,
+        seq,
+        10 + seq,
+        20 + seq,
+        "sensor",
+        (1.0, 2.0, 3.0),
+        (0.1, 0.2, 0.3),
+        PoseSource.NONE,
     )
 
 

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from message_builders import make
 from test_messages import fresh_message_class, plain_from_descriptor
 
 from ftbridge.daemon.offline.recording_reader import (
@@ -54,6 +55,7 @@ from ftbridge.daemon.wire.messages import (
     Status,
     StreamStatus,
     TrackerInput,
+    TrackerPoseStatus,
     WrenchSample,
     encode_json,
 )
@@ -67,7 +69,6 @@ from ftbridge.daemon.wire.topics import (
     TOPIC_WRENCH_FILTERED,
     TOPIC_WRENCH_RAW,
 )
-from ftbridge.drivers.emscon import PoseStatus
 from ftbridge.errors import ConfigError
 
 MS = 1_000_000
@@ -86,19 +87,29 @@ def stream_of_messages(
         raw = gravity + rng.normal(0.0, [0.05, 0.05, 0.05, 0.003, 0.003, 0.003])
         counts = tuple(int(c) for c in np.round(raw * 1e6))  # 1e6 counts per N or N*m
         wrench = tuple(raw.tolist())
-        yield TOPIC_INPUT_FT, ForceTorqueInput(t, i, i * MS, wrench, counts), t
+        yield TOPIC_INPUT_FT, make(ForceTorqueInput, t, i, i * MS, wrench, counts), t
         if i % 4 == 0:
             position = tuple((np.array([1.2, 0.3, 0.8]) + rng.normal(0, 1e-5, 3)).tolist())
             quaternion = (0.9238795, 0.0, 0.3826834, rng.normal(0, 1e-6))
             yield (
                 TOPIC_INPUT_TRACKER,
-                TrackerInput(t + 1, i // 4, t, PoseStatus.OK, position, quaternion, 0, 0x41),
+                make(
+                    TrackerInput,
+                    t + 1,
+                    i // 4,
+                    t,
+                    TrackerPoseStatus.OK,
+                    position,
+                    quaternion,
+                    0,
+                    0x41,
+                ),
                 t + 1,
             )
             joints = tuple(rng.normal(0, 30, 6).tolist())
             yield (
                 TOPIC_INPUT_ROBOT,
-                RobotInput(t + 2, i // 4, i, i * MS, position, quaternion, joints),
+                make(RobotInput, t + 2, i // 4, i, i * MS, position, quaternion, joints),
                 t + 2,
             )
         for topic, offset in (
@@ -109,12 +120,14 @@ def stream_of_messages(
             force = tuple((raw[:3] + np.array([0.0, 0.0, offset])).tolist())
             yield (
                 topic,
-                WrenchSample(i, t, t + 10**18, "sensor", force, wrench[3:], PoseSource.TRACKER),
+                make(
+                    WrenchSample, i, t, t + 10**18, "sensor", force, wrench[3:], PoseSource.TRACKER
+                ),
                 t + 3,
             )
         yield (
             TOPIC_POSE_SENSOR,
-            SensorPose(i, t, t + 10**18, "tracker", position, quaternion, PoseSource.TRACKER),
+            make(SensorPose, i, t, t + 10**18, "tracker", position, quaternion, PoseSource.TRACKER),
             t + 4,
         )
         if i % 1000 == 0:
@@ -122,38 +135,57 @@ def stream_of_messages(
 
 
 def status_message(t: int) -> Status:
-    stream = StreamStatus("ft", "streaming", 1000.0, 0.0005, 9, 9, 0, 0, 0, 0, 0, 0, 1, 0)
-    recorder = RecorderStatus("recording", "/rec/f.mcap", 1, 100, 0, 4096)
-    return Status(
-        t, t + 10**18, "running", PoseSource.TRACKER, "cal-1", "kf-1", (stream,), recorder
+    stream = make(StreamStatus, "ft", "streaming", 1000.0, 0.0005, 9, 9, 0, 0, 0, 0, 0, 0, 1, 0)
+    recorder = make(RecorderStatus, "recording", "/rec/f.mcap", 1, 100, 0, 4096)
+    return make(
+        Status, t, t + 10**18, "running", PoseSource.TRACKER, "cal-1", "kf-1", (stream,), recorder
     )
+
+
+def bare_status(t: int) -> Status:
+    """A status without streams or recorder."""
+    status = status_message(t)
+    status.ClearField("streams")
+    status.ClearField("recorder")
+    return status
 
 
 def every_kind_of_message() -> list[tuple[str, Message, int]]:
     """One message of every kind, with optional fields both set and unset."""
     q = (1.0, 0.0, 0.0, 0.0)
     return [
-        (TOPIC_INPUT_FT, ForceTorqueInput(T0, 1, None, (1.0, 2.0, 3.0, 0.1, 0.2, 0.3)), T0),
+        (TOPIC_INPUT_FT, make(ForceTorqueInput, T0, 1, None, (1.0, 2.0, 3.0, 0.1, 0.2, 0.3)), T0),
         (
             TOPIC_INPUT_FT,
-            ForceTorqueInput(T0 + 1, 2, 7, (0.0,) * 6, (1, -2, 3, -4, 5, -6), 0x40, 31.5),
+            make(ForceTorqueInput, T0 + 1, 2, 7, (0.0,) * 6, (1, -2, 3, -4, 5, -6), 0x40, 31.5),
             T0 + 1,
         ),
         (
             TOPIC_INPUT_TRACKER,
-            TrackerInput(T0 + 2, 3, 9, PoseStatus.OK, (1.0, 2.0, 3.0), q),
+            make(TrackerInput, T0 + 2, 3, 9, TrackerPoseStatus.OK, (1.0, 2.0, 3.0), q),
             T0 + 20,
         ),
-        (TOPIC_INPUT_TRACKER, TrackerInput(T0 + 3, 4, None, PoseStatus.BEAM_BROKEN), T0 + 3),
-        (TOPIC_INPUT_ROBOT, RobotInput(T0 + 4, 5, 6, 6 * MS, (0.1, 0.2, 0.3), q, (9.0,) * 6), 0),
+        (
+            TOPIC_INPUT_TRACKER,
+            make(TrackerInput, T0 + 3, 4, None, TrackerPoseStatus.BEAM_BROKEN),
+            T0 + 3,
+        ),
+        (
+            TOPIC_INPUT_ROBOT,
+            make(RobotInput, T0 + 4, 5, 6, 6 * MS, (0.1, 0.2, 0.3), q, (9.0,) * 6),
+            0,
+        ),
         (
             TOPIC_WRENCH_RAW,
-            WrenchSample(1, T0, 1, "sensor", (1.0, 2.0, 3.0), (4.0, 5.0, 6.0), PoseSource.NONE),
+            make(
+                WrenchSample, 1, T0, 1, "sensor", (1.0, 2.0, 3.0), (4.0, 5.0, 6.0), PoseSource.NONE
+            ),
             T0 + 5,
         ),
         (
             TOPIC_WRENCH_FILTERED,
-            WrenchSample(
+            make(
+                WrenchSample,
                 1,
                 T0,
                 1,
@@ -167,16 +199,16 @@ def every_kind_of_message() -> list[tuple[str, Message, int]]:
         ),
         (
             TOPIC_WRENCH_COMPENSATED,
-            WrenchSample(1, T0, 1, "sensor", (0.0,) * 3, (0.0,) * 3, PoseSource.TRACKER),
+            make(WrenchSample, 1, T0, 1, "sensor", (0.0,) * 3, (0.0,) * 3, PoseSource.TRACKER),
             T0 + 7,
         ),
         (
             TOPIC_POSE_SENSOR,
-            SensorPose(1, T0, 1, "tracker", (1.0, 2.0, 3.0), q, PoseSource.TRACKER),
+            make(SensorPose, 1, T0, 1, "tracker", (1.0, 2.0, 3.0), q, PoseSource.TRACKER),
             T0 + 8,
         ),
         (TOPIC_STATUS, status_message(T0), T0 + 9),
-        (TOPIC_STATUS, replace(status_message(T0), streams=(), recorder=None), T0 + 10),
+        (TOPIC_STATUS, bare_status(T0), T0 + 10),
     ]
 
 
@@ -228,11 +260,11 @@ def test_every_message_kind_round_trips_through_a_file_in_log_time_order(tmp_pat
 def test_default_log_time_is_the_samples_own_time_and_sequences_count_per_channel(
     tmp_path: Path,
 ) -> None:
-    wrench = WrenchSample(0, T0 + 50, 0, "sensor", (0.0,) * 3, (0.0,) * 3, PoseSource.NONE)
+    wrench = make(WrenchSample, 0, T0 + 50, 0, "sensor", (0.0,) * 3, (0.0,) * 3, PoseSource.NONE)
     with Recorder(options(tmp_path), DAEMON_CHANNELS) as recorder:
         before = time.monotonic_ns()
         for i in range(3):
-            recorder.record(TOPIC_INPUT_FT, ForceTorqueInput(T0 + i, i, None, (0.0,) * 6))
+            recorder.record(TOPIC_INPUT_FT, make(ForceTorqueInput, T0 + i, i, None, (0.0,) * 6))
         recorder.record(TOPIC_WRENCH_RAW, wrench)
         after = time.monotonic_ns()
     recorded = list(read_recording(tmp_path / "rec"))
@@ -313,7 +345,9 @@ def test_rotation_by_duration(tmp_path: Path) -> None:
     with Recorder(opts, DAEMON_CHANNELS) as recorder:
         deadline = time.monotonic() + 0.7
         while time.monotonic() < deadline:
-            recorder.record(TOPIC_INPUT_FT, ForceTorqueInput(T0 + sent, sent, None, (0.0,) * 6))
+            recorder.record(
+                TOPIC_INPUT_FT, make(ForceTorqueInput, T0 + sent, sent, None, (0.0,) * 6)
+            )
             sent += 1
             time.sleep(0.002)
     files = sorted((tmp_path / "rec").iterdir())
@@ -332,10 +366,14 @@ CHILD = textwrap.dedent(
     import sys, time
     from pathlib import Path
 
-    from ftbridge.daemon.wire.messages import ForceTorqueInput, RobotInput, TrackerInput
+    from ftbridge.daemon.wire.messages import (
+        ForceTorqueInput,
+        RobotInput,
+        TrackerInput,
+        TrackerPoseStatus,
+    )
     from ftbridge.daemon.runtime.recorder import DAEMON_CHANNELS, Recorder, RecorderOptions
-    from ftbridge.drivers.emscon import PoseStatus
-
+    
     recorder = Recorder(RecorderOptions(Path(sys.argv[1])), DAEMON_CHANNELS).start()
     print("ready", flush=True)
     start, q, i = time.monotonic_ns(), (1.0, 0.0, 0.0, 0.0), 0
@@ -343,11 +381,17 @@ CHILD = textwrap.dedent(
         while time.monotonic_ns() < start + i * 1_000_000:
             time.sleep(0.0002)
         now = time.monotonic_ns()
-        recorder.record("input/ft", ForceTorqueInput(now, i, None, (0.0, 0.0, 9.8, 0, 0, 0)))
+        wrench = (0.0, 0.0, 9.8, 0.0, 0.0, 0.0)
+        recorder.record("input/ft", ForceTorqueInput(host_ns=now, sequence=i, wrench=wrench))
         if i % 4 == 0:
             p, j = (1.0, 2.0, 3.0), i // 4
-            recorder.record("input/tracker", TrackerInput(now, j, None, PoseStatus.OK, p, q))
-            recorder.record("input/robot", RobotInput(now, j, i, None, p, q))
+            ok = TrackerPoseStatus.OK
+            record = TrackerInput(host_ns=now, sequence=j, status=ok, position=p, quaternion_wxyz=q)
+            recorder.record("input/tracker", record)
+            recorder.record(
+                "input/robot",
+                RobotInput(host_ns=now, sequence=j, tm_ms=i, position=p, quaternion_wxyz=q),
+            )
         i += 1
     """
 )
@@ -491,13 +535,13 @@ def test_a_full_disk_stops_recording_with_an_error_and_the_caller_carries_on(
     sent, accepted_after_failure = 0, 0
     deadline = time.monotonic() + 10.0
     while recorder.status().state == "recording" and time.monotonic() < deadline:
-        recorder.record(TOPIC_INPUT_FT, ForceTorqueInput(T0 + sent, sent, None, (1.0,) * 6))
+        recorder.record(TOPIC_INPUT_FT, make(ForceTorqueInput, T0 + sent, sent, None, (1.0,) * 6))
         sent += 1
         if sent % 10 == 0:  # about 10 kHz, so that flushes happen before the disk is full
             time.sleep(0.001)
     for _ in range(100):  # the caller keeps going: nothing raises, messages are refused
         accepted_after_failure += recorder.record(
-            TOPIC_INPUT_FT, ForceTorqueInput(T0 + sent, sent, None, (1.0,) * 6)
+            TOPIC_INPUT_FT, make(ForceTorqueInput, T0 + sent, sent, None, (1.0,) * 6)
         )
         sent += 1
     recorder.close()
@@ -525,7 +569,7 @@ def test_a_stalled_disk_never_blocks_the_caller_and_overflow_is_counted(tmp_path
     sent, slowest_s = 3000, 0.0
     for i in range(sent):
         started = time.perf_counter()
-        recorder.record(TOPIC_INPUT_FT, ForceTorqueInput(T0 + i, i, None, (1.0,) * 6))
+        recorder.record(TOPIC_INPUT_FT, make(ForceTorqueInput, T0 + i, i, None, (1.0,) * 6))
         slowest_s = max(slowest_s, time.perf_counter() - started)
     recorder.close()
     status = recorder.status()
@@ -550,7 +594,7 @@ def test_start_fails_in_the_callers_thread_when_the_folder_cannot_be_made(
 
 def test_record_checks_its_arguments_and_refuses_when_not_recording(tmp_path: Path) -> None:
     recorder = Recorder(options(tmp_path), [Channel(TOPIC_INPUT_FT, ForceTorqueInput)])
-    sample = ForceTorqueInput(T0, 0, None, (0.0,) * 6)
+    sample = make(ForceTorqueInput, T0, 0, None, (0.0,) * 6)
     assert not recorder.record(TOPIC_INPUT_FT, sample)  # not started
     assert recorder.status().state == "off"
     with recorder:
@@ -561,7 +605,8 @@ def test_record_checks_its_arguments_and_refuses_when_not_recording(tmp_path: Pa
         assert recorder.record(TOPIC_INPUT_FT, sample)
     assert not recorder.record(TOPIC_INPUT_FT, sample)  # closed
     status = recorder.status()
-    assert (status.state, status.written, status.dropped, status.file) == ("closed", 1, 2, None)
+    assert (status.state, status.written, status.dropped) == ("closed", 1, 2)
+    assert not status.HasField("file")
     with pytest.raises(RecorderError, match="closed"):
         recorder.start()
 

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from message_builders import make
 
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.config import Config, TrackerSection
@@ -410,7 +411,9 @@ def test_replay_without_calibration_and_without_the_tracker(tmp_path: Path) -> N
 def test_a_recording_without_force_torque_inputs_is_refused(tmp_path: Path) -> None:
     path = tmp_path / "poses.mcap"
     with RecordingWriter(path) as writer:
-        writer.write(TOPIC_INPUT_ROBOT, RobotInput(5, 0, 0, None, (0.0,) * 3, (1.0, 0.0, 0.0, 0.0)))
+        writer.write(
+            TOPIC_INPUT_ROBOT, make(RobotInput, 5, 0, 0, None, (0.0,) * 3, (1.0, 0.0, 0.0, 0.0))
+        )
 
     with pytest.raises(RecordingError, match=r"poses\.mcap: no input/ft samples"):
         run_replay(path, config=Config(), calibration=None, out_mcap=tmp_path / "out.mcap")
@@ -420,7 +423,7 @@ def test_a_recording_without_force_torque_inputs_is_refused(tmp_path: Path) -> N
 def test_replay_never_overwrites_a_file(tmp_path: Path) -> None:
     path = tmp_path / "in.mcap"
     with RecordingWriter(path) as writer:
-        writer.write("input/ft", ForceTorqueInput(5, 0, None, (0.0,) * 6))
+        writer.write("input/ft", make(ForceTorqueInput, 5, 0, None, (0.0,) * 6))
     existing = tmp_path / "out.mcap"
     existing.write_bytes(b"keep me")
 

@@ -25,6 +25,7 @@ from typing import Any
 import pytest
 from mcap.records import Schema
 from mcap_ros2.decoder import DecoderFactory
+from message_builders import make
 from sim_process import FTBRIDGE, SimLauncher, daemon_config
 
 from ftbridge.daemon.config import NetFtSection, TrackerSection, parse_config
@@ -104,7 +105,8 @@ def parse_attachment(raw: bytes) -> tuple[int, int, bytes]:
 def wrench(
     seq: int, *, utc_ns: int = 1_766_000_000_123_456_789, flags: frozenset[Flag] = frozenset()
 ) -> WrenchSample:
-    return WrenchSample(
+    return make(
+        WrenchSample,
         seq,
         10 + seq,
         utc_ns + seq,
