@@ -28,6 +28,7 @@ from ftbridge.daemon.wire.messages import (
     Flag,
     ForceTorqueInput,
     Message,
+    MessageDecodeError,
     PoseSource,
     SensorPose,
     WrenchSample,
@@ -238,7 +239,7 @@ def test_the_unfiltered_wrench_is_each_raw_sample_compensated_without_lag() -> N
     compensator = GravityCompensator(PAYLOAD)
     for s, w, Rk in zip(unfiltered, raw, R, strict=True):
         assert s.frame == "sensor"
-        np.testing.assert_allclose(s.force + s.torque, compensator.compensate(w, Rk), atol=1e-9)
+        np.testing.assert_allclose([*s.force, *s.torque], compensator.compensate(w, Rk), atol=1e-9)
     # One sample after the step the unfiltered force has it whole; the filtered lags.
     F_after = R[150].T @ step[150]
     np.testing.assert_allclose(unfiltered[150].force, F_after, atol=1e-9)
@@ -316,8 +317,11 @@ def test_the_new_fields_survive_both_encodings() -> None:
     )
     assert decode_json(WrenchSample, encode_json(sample)) == sample
     assert decode_protobuf(WrenchSample, encode_protobuf(sample)) == sample
-    with pytest.raises(ValueError, match="sigma_force"):
-        make(WrenchSample, 1, 2, 3, "sensor", force, torque, PoseSource.TRACKER, sigma_force=(1.0,))
+    short = make(
+        WrenchSample, 1, 2, 3, "sensor", force, torque, PoseSource.TRACKER, sigma_force=(1.0,)
+    )
+    with pytest.raises(MessageDecodeError, match="sigma_force must hold 0 or 3 values"):
+        decode_protobuf(WrenchSample, encode_protobuf(short))
 
 
 def test_gravity_reading_helper_matches_the_payload_model() -> None:
@@ -353,14 +357,16 @@ def test_per_sample_bounds_are_the_linearised_covariance_in_each_outputs_frame(a
     tcp = sink.wrenches(TOPIC_WRENCH_TCP)
     assert len(compensated) == len(unfiltered) == len(tcp) == 60
     for c, u, s, Rk in zip(compensated, unfiltered, tcp, R, strict=True):
-        np.testing.assert_allclose(c.sigma_force + c.sigma_torque, bound.sigma(Rk), rtol=1e-9)
+        np.testing.assert_allclose([*c.sigma_force, *c.sigma_torque], bound.sigma(Rk), rtol=1e-9)
         assert (u.sigma_force, u.sigma_torque) == (c.sigma_force, c.sigma_torque)
         R_X_S = A_LT_B[:3, :3].T @ Rk if axes == "base" else tool.R_S_TCP.T
         T = transport_matrix(R_X_S, tool.position_m)
         C = T @ bound.wrench_covariance(Rk) @ T.T
-        np.testing.assert_allclose(s.sigma_force + s.sigma_torque, np.sqrt(np.diag(C)), rtol=1e-9)
+        np.testing.assert_allclose(
+            [*s.sigma_force, *s.sigma_torque], np.sqrt(np.diag(C)), rtol=1e-9
+        )
     status = pipeline.status()
-    np.testing.assert_allclose(status.sigma_force + status.sigma_torque, bound.sigma(R[-1]))
+    np.testing.assert_allclose([*status.sigma_force, *status.sigma_torque], bound.sigma(R[-1]))
 
 
 def test_without_per_sample_bounds_only_the_status_has_one_and_without_covariance_none() -> None:
@@ -369,11 +375,11 @@ def test_without_per_sample_bounds_only_the_status_has_one_and_without_covarianc
     pipeline = make_pipeline(sink, ControlSettings(), calibration)
     R = rotations(10)
     feed(pipeline, R, [np.zeros(6)] * 10)
-    assert all(s.sigma_force == () for s in sink.wrenches(TOPIC_WRENCH_COMPENSATED))
+    assert not any(s.sigma_force for s in sink.wrenches(TOPIC_WRENCH_COMPENSATED))
     assert len(pipeline.status().sigma_force) == 3
     bare = make_pipeline(ListSink(set()), ControlSettings(uncertainty_per_sample=True))
     feed(bare, R, [np.zeros(6)] * 10)
-    assert bare.status().sigma_force == ()
+    assert not bare.status().sigma_force
 
 
 def test_a_tare_hands_the_offsets_the_errors_of_weight_and_cog(tmp_path: Path) -> None:

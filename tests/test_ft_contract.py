@@ -149,7 +149,7 @@ def test_the_record_of_a_reading_keeps_its_temperature() -> None:
     reading = CanOpenFtReading(FtSample(COUNTS, 0, 1234), WRENCH, temp_c=31.5)
     record = force_torque_input(Stamped(10**12, 1234, None, reading))
     assert record.temp_c == 31.5
-    assert record.counts == COUNTS
+    assert tuple(record.counts) == COUNTS
 
 
 # --- defect 1: Net F/T CAN saturation ----------------------------------------------------

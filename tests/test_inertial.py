@@ -280,7 +280,7 @@ def _window_errors(published: list[WrenchSample]) -> tuple[FloatArray, FloatArra
     wrench (zero in the free rotation) after ``SETTLED_S``."""
     world = paper_world(seed=3)
     t = START_S + (np.array([s.sensor_seq for s in published]) - FIRST_SEQUENCE) / 1000.0
-    error = np.array([s.force + s.torque for s in published]) - world.load_truth(t).external
+    error = np.array([[*s.force, *s.torque] for s in published]) - world.load_truth(t).external
     keep = t >= START_S + SETTLED_S
     t, error = t[keep], error[keep]
     index = np.floor((t - t[0]) / WINDOW_S).astype(int)

@@ -83,10 +83,11 @@ def test_saturation_and_a_faulted_status_word_are_flagged_and_counted(
     flagged = [s for s in sink.raw if Flag.SENSOR_SATURATED in s.flags]
     faulted = [s for s in sink.raw if Flag.SENSOR_FAULT in s.flags]
     assert clean > 100
-    assert not any(s.flags & {Flag.SENSOR_SATURATED, Flag.SENSOR_FAULT} for s in sink.raw[:clean])
+    saturated_or_fault = {Flag.SENSOR_SATURATED, Flag.SENSOR_FAULT}
+    assert not any(saturated_or_fault.intersection(s.flags) for s in sink.raw[:clean])
     assert len(flagged) > 100
     assert faulted == flagged  # the saturation bit comes with the error summary bit
-    assert not sink.raw[-1].flags & {Flag.SENSOR_SATURATED, Flag.SENSOR_FAULT}  # recovered
+    assert not saturated_or_fault.intersection(sink.raw[-1].flags)  # recovered
     counts = pipeline.status().pipeline
     assert counts is not None
     assert counts.sensor_saturated == len(flagged)
@@ -243,6 +244,6 @@ def test_the_filter_predicts_over_lost_sensor_records() -> None:
     assert ours  # the 40 skipped records, at least
     for seq in gaps:
         error = np.subtract(
-            filtered[seq].force + filtered[seq].torque, raw[seq].force + raw[seq].torque
+            [*filtered[seq].force, *filtered[seq].torque], [*raw[seq].force, *raw[seq].torque]
         )
         assert np.abs(error).max() < 0.02, (seq, error)

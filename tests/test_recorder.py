@@ -373,7 +373,7 @@ CHILD = textwrap.dedent(
         TrackerPoseStatus,
     )
     from ftbridge.daemon.runtime.recorder import DAEMON_CHANNELS, Recorder, RecorderOptions
-    
+
     recorder = Recorder(RecorderOptions(Path(sys.argv[1])), DAEMON_CHANNELS).start()
     print("ready", flush=True)
     start, q, i = time.monotonic_ns(), (1.0, 0.0, 0.0, 0.0), 0
