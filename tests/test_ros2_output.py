@@ -265,8 +265,8 @@ def test_samples_on_the_rmw_zenoh_key_decode_as_wrench_stamped(
             sample.utc_ns
         )
         w = message.wrench
-        assert (w.force.x, w.force.y, w.force.z) == sample.force
-        assert (w.torque.x, w.torque.y, w.torque.z) == sample.torque
+        assert (w.force.x, w.force.y, w.force.z) == tuple(sample.force)
+        assert (w.torque.x, w.torque.y, w.torque.z) == tuple(sample.torque)
         sequence, stamp_ns, gid = parse_attachment(attachment)
         # The first sample a subscriber saw is the publisher's first: the one put while
         # nobody listened was never counted.

@@ -445,7 +445,7 @@ def _cell_lines(cell: CellSnapshot) -> list[str]:
     head = f"{cell.name}  {presence}"
     if status is not None:
         head += (
-            f"  daemon {status.state}  pose {status.pose_source}  "
+            f"  daemon {status.state}  pose {_source(status.pose_source)}  "
             f"calibration {status.calibration_id or '-'}  filter {status.filter_id or '-'}"
         )
     lines = [head]
