@@ -337,30 +337,62 @@ def code_lines(source: str) -> int:
     return len(lines)
 
 
+#: The last revision with the hand-written mirror (``--mirror-from``'s usual value).
+MIRROR_REVISION = "bb5c9ac"
+
+
+def run(batch_size: int, repetitions: int, mirror_from: str | None) -> dict[str, Any]:
+    """Every case and variant: ``{"cases": {case: {variant: {"ratio", "us"}}}, ...}``, the
+    baseline's name, the backend and what was run (for ``bench/run_all.py``)."""
+    mirror = load_mirror(mirror_from) if mirror_from else None
+    batch = make_batch(batch_size)
+    check(batch, mirror)
+    cases = {
+        case: {
+            name: {"ratio": ratio, "us": ns / 1000}
+            for name, (ratio, ns) in measure(group, batch, repetitions).items()
+        }
+        for case, group in groups(batch, mirror).items()
+    }
+    wire = {m.__name__.rsplit(".", 1)[1]: Path(m.__file__ or "") for m in (messages, json_codec)}
+    lines = {name: code_lines(path.read_text()) for name, path in wire.items()}
+    if mirror is not None:
+        lines["mirror"] = code_lines(Path(mirror.__file__ or "").read_text())
+    return {
+        "cases": cases,
+        "baseline": "mirror" if mirror is not None else "ftbridge",
+        "backend": api_implementation.Type(),
+        "batch": batch_size,
+        "repetitions": repetitions,
+        "mirror_from": mirror_from,
+        "code_lines": lines,
+    }
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
     parser.add_argument("--batch", type=int, default=500, help="messages per timed pass")
     parser.add_argument("--repetitions", type=int, default=41, help="timed passes per variant")
     parser.add_argument(
-        "--mirror-from", metavar="REV", help="git revision whose dataclass mirror to compare"
+        "--mirror-from",
+        metavar="REV",
+        help=f"git revision whose dataclass mirror to compare ({MIRROR_REVISION}: the last)",
     )
     args = parser.parse_args()
-    mirror = load_mirror(args.mirror_from) if args.mirror_from else None
-    batch = make_batch(args.batch)
-    check(batch, mirror)
-    base = "mirror" if mirror is not None else "ftbridge"
+    result = run(args.batch, args.repetitions, args.mirror_from)
+    base = result["baseline"]
     print(
-        f"protobuf {api_implementation.Type()} backend; batch {args.batch}, "
+        f"protobuf {result['backend']} backend; batch {args.batch}, "
         f"{args.repetitions} repetitions; ratio = median of (variant / {base}) per repetition"
     )
     print()
     print(f"| case | variant | ratio to {base} | median CPU us/message |")
     print("| --- | --- | ---: | ---: |")
-    for case, group in groups(batch, mirror).items():
-        for name, (ratio, ns) in measure(group, batch, args.repetitions).items():
-            print(f"| {case} | {name} | {ratio:.2f} | {ns / 1000:.2f} |")
+    for case, variants in result["cases"].items():
+        for name, v in variants.items():
+            print(f"| {case} | {name} | {v['ratio']:.2f} | {v['us']:.2f} |")
     print()
-    sample = build(batch[1])
+    sample = build(make_batch(2)[1])
     print(
         f"Payload sizes of one sample: protobuf {len(messages.encode_protobuf(sample))} B; "
         f"JSON {len(messages.encode_json(sample))} B, json_format {len(to_json_format(sample))} B"
@@ -368,16 +400,8 @@ def main() -> int:
     print(f"  ftbridge JSON:    {messages.encode_json(sample).decode()}")
     print(f"  json_format JSON: {to_json_format(sample).decode()}")
     print()
-    wire = {m.__name__: Path(m.__file__ or "") for m in (messages, json_codec)}
-    counts = {name: code_lines(path.read_text()) for name, path in wire.items()}
-    print(
-        "Code lines (no blanks, comments, docstrings): "
-        + ", ".join(f"{name} {n}" for name, n in counts.items())
-        + f", together {sum(counts.values())}"
-    )
-    if mirror is not None:
-        mirror_lines = code_lines(Path(mirror.__file__ or "").read_text())
-        print(f"  the mirror at {args.mirror_from}: {mirror_lines}")
+    counts = ", ".join(f"{name} {n}" for name, n in result["code_lines"].items())
+    print(f"Code lines (no blanks, comments, docstrings): {counts}")
     return 0
 
 

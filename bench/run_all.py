@@ -8,7 +8,9 @@ What ``make bench`` and ``ftbridge bench`` run (from the repository root):
    and scipy, on the same data; ``pipeline_cost``: the daemon's whole per-sample Python
    path without sockets, back to back and after a 1 ms sleep;
 3. ``scaling_bench``: identification, hand-eye (and ``analyze`` when present) against the
-   data size.
+   data size;
+4. ``messages_bench``: building, encoding and decoding a wrench sample with the generated
+   protobuf classes, against the dataclass mirror they replaced when git can show it.
 
 The default settings keep the whole run under 5 minutes on a 2-core machine:
 ``--e2e-duration 20`` s per mode (60 s is the issue's full setting: ``--full``). The
@@ -28,6 +30,7 @@ import operator
 import os
 import platform
 import re
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -35,6 +38,7 @@ from typing import Any
 
 import e2e_bench
 import estimator_bench
+import messages_bench
 import pipeline_cost
 import scaling_bench
 
@@ -98,6 +102,36 @@ def _met(results: dict[str, Any], expression: str) -> bool:
             return False
         met &= _COMPARISONS[op](value, float(number))
     return met
+
+
+def _messages(batch: int, repetitions: int) -> dict[str, Any]:
+    try:
+        return messages_bench.run(batch, repetitions, messages_bench.MIRROR_REVISION)
+    except (OSError, subprocess.CalledProcessError):  # no git, or a clone without history
+        return messages_bench.run(batch, repetitions, None)
+
+
+def _messages_lines(m: dict[str, Any] | None) -> list[str]:
+    if m is None:
+        return []
+    base = m["baseline"]
+    against = f"the mirror at {m['mirror_from']}" if base == "mirror" else "`ftbridge`"
+    lines = [
+        "## Message classes (`bench/messages_bench.py`)",
+        "",
+        f"A `WrenchSample` built as the pipeline builds it, over {m['batch']} messages;"
+        f" median over {m['repetitions']} repetitions of the ratio to {against} in the same"
+        f" repetition (protobuf {m['backend']}); CPU time of this thread:",
+        "",
+        f"| case | variant | ratio to {base} | median (us) |",
+        "|---|---|---|---|",
+    ]
+    for case, variants in m["cases"].items():
+        lines += [
+            f"| {case} | {n} | {v['ratio']:.2f} | {v['us']:.2f} |" for n, v in variants.items()
+        ]
+    code = ", ".join(f"{name} {n}" for name, n in m["code_lines"].items())
+    return [*lines, "", f"Code lines (no blanks, comments, docstrings): {code}.", ""]
 
 
 def markdown(results: dict[str, Any]) -> str:
@@ -210,6 +244,7 @@ def markdown(results: dict[str, Any]) -> str:
             for name, c in results.get("pipeline_cost", {}).items()
         ),
         "",
+        *_messages_lines(results.get("messages")),
         "## Scaling",
         "",
         "| what | sizes | times (s) | exponent (all sizes) | exponent (two largest) |",
@@ -263,6 +298,8 @@ def main() -> int:
         "back_to_back": pipeline_cost.measure(10_000, 3),
         "after_1ms_sleep": pipeline_cost.measure(3_000, 1, gap_s=0.001),
     }
+    print("messages ...", file=sys.stderr, flush=True)
+    messages = _messages(500, 41)
     print("scaling ...", file=sys.stderr, flush=True)
     scaling = scaling_bench.run(1_000_000, 1000, repeats=2)
     accuracy = e2e["1000"].pop("accuracy")
@@ -271,6 +308,7 @@ def main() -> int:
         "e2e": e2e,
         "estimator": estimator,
         "pipeline_cost": cost,
+        "messages": messages,
         "scaling": scaling,
         "accuracy": accuracy,
         "settings": {
