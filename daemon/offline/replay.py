@@ -26,7 +26,6 @@ metadata names the input files but not when the replay ran, and the file is writ
 from __future__ import annotations
 
 import contextlib
-import copy
 import dataclasses
 import time
 from collections.abc import Callable, Generator, Iterator, Sequence
@@ -292,7 +291,7 @@ class _ReplayOutputs:
     def publish(self, topic: str, sample: Message) -> None:
         if isinstance(sample, WrenchSample | SensorPose):
             # utc_ns = t_ns + the recording's offset (the pipeline's own comes from the clock)
-            restamped = copy.deepcopy(sample)  # the pipeline's message is left as it is
+            restamped = sample.__deepcopy__()  # the pipeline's message is left as it is
             restamped.utc_ns = sample.t_ns + self._utc_offset_ns
             sample = restamped
         if self._writer is not None and topic in _RECORDED_TOPICS:
