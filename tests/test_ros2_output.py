@@ -22,6 +22,7 @@ from typing import Any
 import pytest
 from mcap.records import Schema
 from mcap_ros2.decoder import DecoderFactory
+from message_builders import make
 from sim_process import Daemon, SimLauncher, daemon_config
 
 from ftbridge.daemon.config import NetFtSection, TrackerSection, parse_config
@@ -101,7 +102,8 @@ def parse_attachment(raw: bytes) -> tuple[int, int, bytes]:
 def wrench(
     seq: int, *, utc_ns: int = 1_766_000_000_123_456_789, flags: frozenset[Flag] = frozenset()
 ) -> WrenchSample:
-    return WrenchSample(
+    return make(
+        WrenchSample,
         seq,
         10 + seq,
         utc_ns + seq,
@@ -260,8 +262,8 @@ def test_samples_on_the_rmw_zenoh_key_decode_as_wrench_stamped(
             sample.utc_ns
         )
         w = message.wrench
-        assert (w.force.x, w.force.y, w.force.z) == sample.force
-        assert (w.torque.x, w.torque.y, w.torque.z) == sample.torque
+        assert (w.force.x, w.force.y, w.force.z) == tuple(sample.force)
+        assert (w.torque.x, w.torque.y, w.torque.z) == tuple(sample.torque)
         sequence, stamp_ns, gid = parse_attachment(attachment)
         # The first sample a subscriber saw is the publisher's first: the one put while
         # nobody listened was never counted.
