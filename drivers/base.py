@@ -698,16 +698,26 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
     def drain(self) -> list[Stamped[PayloadT]]:
         """Every unread sample, oldest first, without waiting."""
         if self._pull and self._started and not self._closed and self._failure is None:
-            self._pull_step(0.0)
+            if not self._queue:
+                # Nothing left unread by recv: what this step reads goes to the caller as
+                # is, without the queue's lock and notification (the same samples, and the
+                # same drops when a step brings more than the queue holds).
+                handed = self._pull_step(0.0, queue=False)
+                if handed or not self._queue:
+                    return handed
+            else:
+                self._pull_step(0.0)
         return self._queue.drain()
 
-    def _pull_step(self, timeout_s: float) -> None:
+    def _pull_step(self, timeout_s: float, *, queue: bool = True) -> list[Stamped[PayloadT]]:
         """One receive step in the consumer's thread; a failure ends the stream as a dying
-        receive thread would (state ``failed``)."""
+        receive thread would (state ``failed``). The samples accepted that were not queued
+        (``queue`` False and they fit in the queue's size)."""
         try:
-            self._receive_step(timeout_s)
+            return self._receive_step(timeout_s, queue=queue)
         except Exception as err:
             self._failure = f"{type(err).__name__}: {err}"
+            return []
 
     def health(self) -> DriverHealth:
         """A consistent snapshot of the counters and the stream state."""
@@ -760,16 +770,20 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
 
     # --- receive thread ----------------------------------------------------------------
 
-    def _receive_step(self, timeout_s: float | None = None) -> None:
+    def _receive_step(
+        self, timeout_s: float | None = None, *, queue: bool = True
+    ) -> list[Stamped[PayloadT]]:
+        """Read, decode and account for what arrives within ``timeout_s``; the samples
+        accepted and not queued (see :meth:`_process`)."""
         wait_s = self._options.poll_interval_s if timeout_s is None else timeout_s
         if self._repair is not None:
             if self._repair.is_alive():  # pull mode: a reconnect step is still running
                 self._stop.wait(wait_s)
-                return
+                return []
             self._repair = None
         if self._reopen_at_ns is not None:
             self._try_reopen(wait_s)
-            return
+            return []
         batch: list[tuple[RawT, int]] = []
         try:
             raw = self._read_raw(wait_s)
@@ -785,16 +799,23 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
                     break
                 raw = self._read_raw(0.0)
         except self.transport_errors as err:
-            self._process(batch)
+            handed = self._process(batch, queue=queue)[1]
             self._transport_failed(err)
-            return
-        if not self._process(batch):
+            return handed
+        progress, handed = self._process(batch, queue=queue)
+        if not progress:
             self._check_silence()
+        return handed
 
-    def _process(self, batch: list[tuple[RawT, int]]) -> bool:
-        """Decode, classify, stamp and queue a batch; True if any sample was accepted."""
+    def _process(
+        self, batch: list[tuple[RawT, int]], *, queue: bool = True
+    ) -> tuple[bool, list[Stamped[PayloadT]]]:
+        """Decode, classify and stamp a batch, and queue the accepted samples -- or, with
+        ``queue`` False, return them instead, unless they are more than the queue holds
+        (it then drops the oldest and counts them, as always). Returns whether any sample
+        was accepted, and those not queued."""
         if not batch:
-            return False
+            return False, []
         accepted: list[Stamped[PayloadT]] = []
         received = malformed = 0
         rate_hz = self._counter_rate_hz
@@ -827,10 +848,12 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
                 self._last_sample_ns = last_ns
                 self._last_progress_ns = last_ns
                 self._rate.record(last_ns, len(accepted))
-                self._queue.put_many(accepted)
+                if queue or len(accepted) > self._queue.maxsize:
+                    self._queue.put_many(accepted)
+                    queue = True
         if accepted:
             self._backoff.reset()
-        return bool(accepted)
+        return bool(accepted), [] if queue else accepted
 
     def _check_silence(self) -> None:
         now_ns = time.monotonic_ns()

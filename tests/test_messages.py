@@ -236,6 +236,32 @@ def test_flags_travel_in_declaration_order_whatever_order_the_set_was_built_in(
     assert encode_protobuf(sample) == encode_protobuf(replace(sample, flags=frozenset(expected)))
 
 
+@settings(derandomize=True, deadline=None, max_examples=300)
+@given(wrench_samples)
+def test_a_wrench_sample_encodes_to_the_bytes_of_every_field_given_to_protobuf(
+    sample: WrenchSample,
+) -> None:
+    """The encoder leaves empty repeated fields out and keeps each flag set's numbers: the
+    bytes are those of the protobuf message built with every field given."""
+    reference = ftbridge_pb2.WrenchSample(
+        seq=sample.seq,
+        t_ns=sample.t_ns,
+        utc_ns=sample.utc_ns,
+        frame=sample.frame,
+        force=sample.force,
+        torque=sample.torque,
+        pose_source=ftbridge_pb2.PoseSource.Value(f"POSE_SOURCE_{sample.pose_source.name}"),
+        flags=[ftbridge_pb2.Flag.Value(f"FLAG_{f.name}") for f in Flag if f in sample.flags],
+        sensor_seq=sample.sensor_seq,
+        pose_age_ns=sample.pose_age_ns,
+        sigma_force=sample.sigma_force,
+        sigma_torque=sample.sigma_torque,
+        tool=sample.tool,
+    )
+    assert encode_protobuf(sample) == reference.SerializeToString()
+    assert encode_protobuf(sample) == encode_protobuf(replace(sample))  # a kept flag set
+
+
 def test_status_with_nested_streams_and_recorder_round_trips() -> None:
     status = example_status()
     assert decode_protobuf(Status, encode_protobuf(status)) == status

@@ -755,3 +755,28 @@ def test_without_a_receive_thread_the_consumer_reads_every_record(stack: ExitSta
     assert len(samples) > 250  # read in this thread, as the daemon's pipeline does
     samples += stop_and_collect_the_rest(driver, emulator)
     assert_every_loss_is_counted(samples, driver, stride=7)
+
+
+def test_a_pull_mode_drain_of_more_than_the_queue_holds_drops_and_counts_the_oldest(
+    stack: ExitStack,
+) -> None:
+    """A drain hands the samples it reads straight to its caller (no queue between them),
+    but a step that brings more than ``queue_size`` still keeps only the newest and counts
+    the others as dropped, as the queue always did."""
+    emulator = start_emulator(stack, SineSource())
+    options = replace(FAST, queue_size=4, drain_batch=64)
+    driver = NetFtDriver(driver_config(emulator, options=options)).start(receive_thread=False)
+    stack.callback(driver.close)
+    samples: list[Stamped[NetFtReading]] = []
+    deadline = time.monotonic() + 10.0
+    while driver.health().dropped == 0 and time.monotonic() < deadline:
+        time.sleep(0.05)  # a backlog of datagrams for the next drain to read at once
+        batch = driver.drain()
+        assert len(batch) <= options.queue_size
+        samples += batch
+    health = driver.health()
+    assert health.dropped > 0
+    assert health.queued == 0
+    assert health.accepted == len(samples) + health.dropped
+    sequences = [s.sequence for s in samples]
+    assert sequences == sorted(sequences)  # oldest first, the newest kept

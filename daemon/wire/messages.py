@@ -716,21 +716,31 @@ def _pb_encoder(message_type: type[Any], proto_type: type[Any]) -> Callable[[Any
     encoder = _PB_ENCODERS.get(message_type)
     if encoder is not None:
         return encoder
-    plan = [(spec.name, _pb_converter(spec, proto_type)) for spec in _fields(message_type)]
+    plan = [
+        (spec.name, _pb_converter(spec, proto_type), spec.kind in _REPEATED)
+        for spec in _fields(message_type)
+    ]
 
     def encode(sample: Any) -> Any:
-        return proto_type(
-            **{
-                name: getattr(sample, name) if convert is None else convert(getattr(sample, name))
-                for name, convert in plan
-            }
-        )
+        arguments = {}
+        for name, convert, repeated in plan:
+            value = getattr(sample, name)
+            # An empty repeated field is absent on the wire whether given or not, and giving
+            # one costs the constructor about 1 us (timeit; two empty sigmas per wrench).
+            if repeated and not value:
+                continue
+            arguments[name] = value if convert is None else convert(value)
+        return proto_type(**arguments)
 
     _PB_ENCODERS[message_type] = encode
     return encode
 
 
 _PB_ENCODERS: dict[type[Any], Callable[[Any], Any]] = {}
+#: Field kinds that are repeated in protobuf.
+_REPEATED = frozenset({_VECTOR, _FLAGS, _MESSAGES})
+#: Flag sets whose encoding is kept, per field (more than a stream ever combines).
+_MAX_FLAG_SETS = 1024
 
 
 def _pb_converter(spec: _Field, proto_type: type[Any]) -> Callable[[Any], Any] | None:
@@ -743,9 +753,16 @@ def _pb_converter(spec: _Field, proto_type: type[Any]) -> Callable[[Any], Any] |
         convert = _ENUM_NUMBERS[spec.inner].__getitem__
     elif spec.kind == _FLAGS:
         numbers, enum_type = _ENUM_NUMBERS[spec.inner], spec.inner
+        # A sample's flags are one of few sets: each set's numbers are worked out once.
+        known: dict[frozenset[Any], tuple[int, ...]] = {}
 
-        def convert(members: frozenset[Any]) -> list[int]:
-            return [numbers[member] for member in _ordered(members, enum_type)]
+        def convert(members: frozenset[Any]) -> tuple[int, ...]:
+            encoded = known.get(members)
+            if encoded is None:
+                encoded = tuple([numbers[member] for member in _ordered(members, enum_type)])
+                if len(known) < _MAX_FLAG_SETS:
+                    known[members] = encoded
+            return encoded
 
     else:
         field_descriptor = proto_type.DESCRIPTOR.fields_by_name[spec.name]
