@@ -20,12 +20,15 @@ Usage::
     python bench/profile_pipeline.py --rate 1000 --subscribe --stages
 
 Prints pyinstrument's tree or the stages' table, every thread's CPU share over the
-unprofiled run, and both phases' throughput and CPU time per sample.
+unprofiled run, and both phases' throughput and CPU time per sample, and how many F/T
+samples the unprofiled turns found waiting (how much a batched processing of them could
+share).
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import sys
 import threading
 import time
@@ -111,10 +114,13 @@ def main() -> int:
             # Unprofiled first: the pipeline thread's own CPU time per sample, and every
             # thread's CPU share over the same interval.
             plain_done = 0
+            per_turn: collections.Counter[int] = collections.Counter()
             threads0 = _thread_ticks()
             plain_cpu0, plain_wall0 = time.thread_time(), time.monotonic()
             while time.monotonic() < plain_wall0 + args.seconds:
-                plain_done += pipeline.turn(timeout_s=0.05)
+                done_now = pipeline.turn(timeout_s=0.05)
+                per_turn[done_now] += 1
+                plain_done += done_now
             plain_cpu_s = time.thread_time() - plain_cpu0
             plain_wall_s = time.monotonic() - plain_wall0
             threads1 = _thread_ticks()
@@ -151,6 +157,13 @@ def main() -> int:
         share = 100.0 * (ticks - threads0.get(tid, (comm, 0))[1]) / CLK_TCK / plain_wall_s
         if share >= 0.5:
             print(f"  {names.get(tid, comm):<40}{share:6.1f}")
+    turns = sum(per_turn.values())
+    print(f"unprofiled turns: {turns}; F/T samples processed per turn, share of the turns:")
+    for size in sorted(per_turn):
+        print(f"  {size:>4}: {100.0 * per_turn[size] / turns:6.2f} %")
+    in_batches = sum(size * n for size, n in per_turn.items() if size > 1)
+    shared = 100.0 * in_batches / max(plain_done, 1)
+    print(f"  F/T samples processed in a turn with others: {shared:.1f} %")
     print(
         f"unprofiled pipeline thread: {plain_done / plain_wall_s:.0f} samples/s, "
         f"{plain_cpu_s / max(plain_done, 1) * 1e6:.1f} us CPU per sample"
