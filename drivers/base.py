@@ -51,7 +51,8 @@ Started with ``receive_thread=False`` (pull mode), a driver is read by its consu
 :meth:`DriverBase.fileno`, so one thread can wait for several drivers at once. A reconnect
 (reopen or restart), which may block for the device's timeouts, then runs on a short-lived
 thread of its own: the consumer's other streams go on, and this driver gives no samples and
-no descriptor until it is done.
+no descriptor until it is done. A pull-mode ``drain`` hands what it reads to its caller
+without the queue in between (the queue still bounds a read of more than it holds).
 """
 
 from __future__ import annotations
