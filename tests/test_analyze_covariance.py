@@ -79,7 +79,7 @@ def test_the_daemon_publishes_the_bound_of_an_analyze_calibration(
     published = sink.wrenches(TOPIC_WRENCH_COMPENSATED)
     assert len(published) == 20
     for sample, Rk in zip(published, R, strict=True):
-        np.testing.assert_allclose(sample.sigma_force + sample.sigma_torque, bound.sigma(Rk))
+        np.testing.assert_allclose([*sample.sigma_force, *sample.sigma_torque], bound.sigma(Rk))
     status = pipeline.status()
-    np.testing.assert_allclose(status.sigma_force + status.sigma_torque, bound.sigma(R[-1]))
+    np.testing.assert_allclose([*status.sigma_force, *status.sigma_torque], bound.sigma(R[-1]))
     assert min(status.sigma_force) > 0.0

@@ -67,7 +67,7 @@ def test_every_fault_is_reported_with_its_key() -> None:
     [
         (
             "[filter]\nprocess_variance = [1e-4]",
-            "filter.process_variance: expected a list of 2 values",
+            "filter.process_variance: expected a list of 2 numbers",
         ),
         (
             "[filter]\nprocess_variance = [1e-4, true]",
