@@ -27,6 +27,9 @@ from typing import Any
 
 from ftbridge.daemon.calibration import Calibration, CalibrationError, utc_now
 from ftbridge.daemon.files import write_json_atomically
+from ftbridge.estimator.effect_compensator import EffectParams
+from ftbridge.estimator.inertia_identification import G0  # a tool's mass is weight / G0
+from ftbridge.estimator.inertial import inertia_matrix
 from ftbridge.estimator.payload import PayloadParams
 
 FORMAT = 1
@@ -219,25 +222,47 @@ class ToolLibrary:
 def with_tool(calibration: Calibration, tool: Tool, source: str) -> Calibration:
     """``calibration`` with ``tool``'s payload and name: what a switch stores.
 
-    Frames and effects are kept (the sensor stays on the flange, the T-Mac on the sensor).
-    The parameter covariance goes: it was another payload's identification, and no bound is
-    published rather than a wrong one.
+    Frames and the effects of the cell are kept (the sensor stays on the flange, the T-Mac
+    on the sensor). What belonged to the old payload goes: its parameter covariance (no
+    bound is published rather than a wrong one) and its ``effects.inertial``, which is
+    replaced by the tool's (``mass_kg = weight_N / g``, its inertia) or, for a tool the
+    library holds no inertia for, dropped -- no inertial compensation rather than another
+    payload's mass and inertia (:func:`inertial_note` says which).
     """
+    effects = {k: v for k, v in calibration.effects.items() if k != "inertial"}
+    if tool.inertia_kgm2 is not None:
+        effects["inertial"] = {
+            "mass_kg": tool.payload.weight_N / G0,
+            "inertia_kgm2": inertia_matrix(tool.inertia_kgm2).tolist(),
+        }
     return replace(
         calibration,
         payload=tool.payload,
         tool=tool.name,
+        effects=effects,
         payload_covariance=None,
         created_utc=utc_now(),
         source=source,
     )
 
 
+def inertial_note(tool: Tool) -> str:
+    """What a switch to ``tool`` does with the inertial compensation, for the operator."""
+    if tool.inertia_kgm2 is None:
+        return (
+            f"inertial compensation off: the library holds no inertia for tool {tool.name!r} "
+            "(identify it with moves: srv/identify with the tool's name)"
+        )
+    return f"inertial compensation with tool {tool.name!r}'s mass and inertia"
+
+
 def tool_of(calibration: Calibration, name: str, source: str) -> Tool:
     """The library entry ``name`` made from a calibration's payload (an identification), with
-    the inertia of its ``effects.inertial`` when it has one."""
-    inertial = calibration.effects.get("inertial")
+    the inertia of its ``effects.inertial`` when it has one (a 3x3 tensor there,
+    ``(Ixx, Iyy, Izz, Ixy, Ixz, Iyz)`` here)."""
+    effects = EffectParams.from_effects(calibration.effects)
     inertia = None
-    if isinstance(inertial, dict) and inertial.get("inertia_kgm2") is not None:
-        inertia = tuple(float(v) for v in inertial["inertia_kgm2"])
+    if effects.mass_kg != 0.0:
+        J = effects.inertia_kgm2
+        inertia = tuple(float(v) for v in (J[0, 0], J[1, 1], J[2, 2], J[0, 1], J[0, 2], J[1, 2]))
     return Tool(check_tool_name(name), calibration.payload, inertia, utc_now(), source)

@@ -25,13 +25,23 @@ from paper_case import paper_cell
 from sim_process import SimLauncher, SimProcess, daemon_config
 from test_daemon_e2e import Daemon, query, query_status
 from test_identify_service import NoSink, fill_history
+from test_inertial import _compensated as compensated_free_rotation
+from test_inertial import _window_errors as window_errors
+from test_replay import paper_world, truth_calibration
 
 from ftbridge.daemon.calibrate.command import CalibrateOptions, run_calibrate
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
 from ftbridge.daemon.config import Config, ServicesSection, StateConfig
 from ftbridge.daemon.runtime.pipeline import Pipeline
 from ftbridge.daemon.runtime.services import ServiceRefusedError, Services
-from ftbridge.daemon.tools import Tool, ToolLibrary, UnknownToolError, tool_of, with_tool
+from ftbridge.daemon.tools import (
+    Tool,
+    ToolLibrary,
+    UnknownToolError,
+    inertial_note,
+    tool_of,
+    with_tool,
+)
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.estimator.dataset import write_dataset
 from ftbridge.estimator.kalman import KalmanParams, filter_characteristics
@@ -320,12 +330,38 @@ def test_calibrate_payload_stores_the_solved_payload_under_a_tool_name(tmp_path:
 
 
 def test_a_switch_drops_the_old_payloads_covariance_and_the_library_keeps_inertia() -> None:
+    J = [[0.3, 0.01, 0.0], [0.01, 0.28, 0.0], [0.0, 0.0, 0.22]]  # as identification stores it
     heavy = Calibration(
         payload(176.0),
         np.eye(4),
-        effects={"inertial": {"mass_kg": 176.0 / 9.80665, "inertia_kgm2": [0.3] * 3 + [0.0] * 3}},
+        effects={"inertial": {"mass_kg": 176.0 / 9.80665, "inertia_kgm2": J}},
         payload_covariance=np.eye(12) * 1e-6,
     )
     light = with_tool(heavy, Tool("probe", payload(19.6)), "test")
     assert light.payload_covariance is None  # no bound rather than the other payload's
-    assert tool_of(heavy, "heavy", "test").inertia_kgm2 == (0.3, 0.3, 0.3, 0.0, 0.0, 0.0)
+    assert tool_of(heavy, "heavy", "test").inertia_kgm2 == (0.3, 0.28, 0.22, 0.01, 0.0, 0.0)
+
+
+def test_a_switch_compensates_the_new_tools_inertia_or_none_never_the_old_ones() -> None:
+    # The calibration in use holds a heavy tool's inertial terms (twice the paper payload's
+    # mass, three times its inertia); a switch to the paper payload -- the virtual cell's
+    # true one -- must compensate the free rotation with that payload's mass and inertia,
+    # judged against the sim's truth at the free rotation's goal (test_inertial).
+    world = paper_world(seed=3)
+    truth = truth_calibration(world)
+    J = np.asarray(world.scenario.payload.inertia_kgm2)
+    mass = truth.payload.weight_N / 9.80665
+    heavy = replace(
+        truth,
+        payload=replace(truth.payload, weight_N=2.0 * truth.payload.weight_N),
+        effects={"inertial": {"mass_kg": 2.0 * mass, "inertia_kgm2": (3.0 * J).tolist()}},
+    )
+    six = (J[0, 0], J[1, 1], J[2, 2], J[0, 1], J[0, 2], J[1, 2])
+    switched = with_tool(heavy, Tool("paper", truth.payload, tuple(float(v) for v in six)), "t")
+    F, T = window_errors(compensated_free_rotation(switched, Config()))
+    assert F.max() < 0.15, F.max()
+    assert T.max() < 0.02, T.max()
+    # A tool without inertia in the library: no inertial terms (not the heavy tool's), said so.
+    bare = Tool("bare", truth.payload)
+    assert "inertial" not in with_tool(heavy, bare, "t").effects
+    assert "inertial compensation off" in inertial_note(bare)

@@ -33,7 +33,7 @@ from ftbridge.daemon.runtime.sinks import compose
 from ftbridge.daemon.runtime.sync import SyncConfig
 from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
 from ftbridge.daemon.runtime.zenoh_session import listen_locators, open_session
-from ftbridge.daemon.tools import ToolLibrary, with_tool
+from ftbridge.daemon.tools import ToolLibrary, inertial_note, with_tool
 from ftbridge.daemon.wire.topics import SERVICE_TARE
 from ftbridge.drivers.base import DriverBase
 from ftbridge.errors import ConfigError, FtBridgeError
@@ -99,7 +99,10 @@ def apply_configured_tool(
     except CalibrationError as err:
         print(f"ftbridge run: [tool] name: {err}; running uncalibrated", file=log)
         return None
-    print(f"ftbridge run: tool {name!r} in use (calibration {stored.id})", file=log)
+    print(
+        f"ftbridge run: tool {name!r} in use (calibration {stored.id}); {inertial_note(tool)}",
+        file=log,
+    )
     return stored
 
 

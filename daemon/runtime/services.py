@@ -33,7 +33,14 @@ from ftbridge.daemon.config import ServicesSection
 from ftbridge.daemon.runtime.identify_service import IdentifyRequest, run_identify_request
 from ftbridge.daemon.runtime.outputs import ZenohOutputs
 from ftbridge.daemon.runtime.pipeline import Pipeline
-from ftbridge.daemon.tools import Tool, ToolLibrary, check_tool_name, tool_of, with_tool
+from ftbridge.daemon.tools import (
+    Tool,
+    ToolLibrary,
+    check_tool_name,
+    inertial_note,
+    tool_of,
+    with_tool,
+)
 from ftbridge.daemon.wire.topics import (
     SERVICE_CALIBRATION,
     SERVICE_IDENTIFY,
@@ -206,7 +213,11 @@ class Services:
         # from the next sample on; the compensated output is flagged filter_settling for
         # the filter's settling time, as after any calibration change
         self._pipeline.set_calibration(stored)
-        return {"active": tool.name, "calibration": stored.to_json()}
+        return {
+            "active": tool.name,
+            "inertial": inertial_note(tool),
+            "calibration": stored.to_json(),
+        }
 
     def _store_tool(self, doc: dict[str, Any]) -> dict[str, Any]:
         try:
