@@ -32,6 +32,11 @@ an empty one, is the paper's model alone.
 (:mod:`ftbridge.daemon.tools`) whose payload ``payload`` holds; a file without it has an
 unnamed payload.
 
+``payload_invalid`` (absent when empty) says why the payload is not to be used: it was
+identified under another ``tmac_to_sensor`` than the file's (:func:`with_tmac_to_sensor`).
+The daemon then compensates nothing, as without a calibration, until an identification
+stores a new payload.
+
 ``version`` counts replacements; a writer that read version ``v`` may only replace it with
 ``v + 1`` (:meth:`CalibrationStore.replace` checks), so two clients cannot silently
 overwrite each other.
@@ -53,7 +58,12 @@ from numpy.typing import NDArray
 
 from ftbridge.errors import FtBridgeError
 from ftbridge.estimator.effect_compensator import EffectParams
-from ftbridge.estimator.frames import check_transform, pose_from_xyz_quat, pose_to_xyz_quat
+from ftbridge.estimator.frames import (
+    check_transform,
+    pose_from_xyz_quat,
+    pose_to_xyz_quat,
+    transform_error,
+)
 from ftbridge.estimator.payload import PayloadParams
 from ftbridge.estimator.uncertainty import PARAMETERS, check_covariance
 
@@ -102,6 +112,9 @@ class Calibration:
         When and from what it was made.
     tool : str
         The tool library's name of the payload (empty: an unnamed payload).
+    payload_invalid : str
+        Why ``payload`` must not be used (empty: it may), e.g. it was identified under
+        another ``A_T_S``.
     """
 
     payload: PayloadParams
@@ -117,6 +130,7 @@ class Calibration:
     stored_id: str = ""
     #: Covariance (12, 12) of the payload's ``(g, F0, x, M0)``, when the identification gave one.
     payload_covariance: FloatArray | None = None
+    payload_invalid: str = ""
 
     def __post_init__(self) -> None:
         if self.payload_covariance is not None:  # symmetric as stored, so a round trip is exact
@@ -127,6 +141,8 @@ class Calibration:
         """The document without ``version`` and ``id`` (what the id is computed from)."""
         # ``tool`` only when set, so the ids of files without one stay what they were
         named = {"tool": self.tool} if self.tool else {}
+        if self.payload_invalid:
+            named["payload_invalid"] = self.payload_invalid
         return {
             **named,
             "format": FORMAT,
@@ -197,6 +213,7 @@ class Calibration:
             source=str(doc.get("source", "")),
             tool=_tool_name(doc.get("tool", "")),
             payload_covariance=_covariance_from_json(doc.get("payload_covariance")),
+            payload_invalid=_text(doc.get("payload_invalid", ""), "payload_invalid"),
         )
         stated = doc.get("id")
         if stated is None:
@@ -208,6 +225,39 @@ class Calibration:
                 "it was edited by hand or damaged"
             )
         return replace(calibration, stored_id=stated)
+
+
+def _text(value: Any, key: str) -> str:
+    if not isinstance(value, str):
+        raise CalibrationError(f"{key}: expected a string, got {value!r}")
+    return value
+
+
+def with_tmac_to_sensor(calibration: Calibration, A_T_S: FloatArray, source: str) -> Calibration:
+    """``calibration`` with a new T-Mac -> sensor transform.
+
+    The payload's gravity direction was fitted to sensor orientations ``R_LT_T R_T_S``: under
+    another ``R_T_S`` it is off by the change (about ``W`` times the angle: 0.15 N for
+    0.05 deg of a 176 N payload), so unless the transform is the one it was identified
+    under, the payload is marked invalid (``payload_invalid``) until it is identified again.
+    """
+    old = calibration.A_T_S
+    invalid = calibration.payload_invalid
+    if not invalid and (old is None or not np.array_equal(old, A_T_S)):
+        change = ""
+        if old is not None:
+            angle, distance = transform_error(old, A_T_S)
+            change = (
+                f" (it changed by {np.degrees(float(angle)):.4f} deg / "
+                f"{float(distance) * 1e3:.3f} mm)"
+            )
+        invalid = (
+            f"the payload was identified under another tmac_to_sensor{change}: identify it "
+            "again (srv/identify, ftbridge calibrate payload); nothing is compensated until then"
+        )
+    return replace(
+        calibration, A_T_S=A_T_S, payload_invalid=invalid, created_utc=utc_now(), source=source
+    )
 
 
 def _tool_name(value: Any) -> str:

@@ -12,21 +12,28 @@ import io
 import math
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+from test_replay import ListSink, driver_samples
 
 from ftbridge.daemon.calibrate.tmac import latest_measured, run_tmac_calibration
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.config import Config, StateConfig, TrackerSection
+from ftbridge.daemon.runtime.identify_service import identified_calibration, known_frames
 from ftbridge.daemon.runtime.pipeline import Pipeline
-from ftbridge.daemon.wire.messages import Message
+from ftbridge.daemon.runtime.run_command import pipeline_settings
+from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
+from ftbridge.daemon.wire.messages import Flag, Message, WrenchSample
+from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED, TOPIC_WRENCH_RAW
 from ftbridge.drivers.egm import EgmConfig, EgmDriver
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.errors import EstimationError
-from ftbridge.estimator.frames import log_so3, transform_error
+from ftbridge.estimator.frames import exp_so3, log_so3, transform_error
 from ftbridge.estimator.housing import HousingGeometry, fit_tmac_to_sensor, points_in_tmac
+from ftbridge.estimator.identification import identify_dataset
 from ftbridge.sim_devices.cell import CellAddresses, VirtualCell
 from ftbridge.sim_devices.commanded import commanded_scenario
 from ftbridge.sim_devices.scenario import load_scenario
@@ -172,3 +179,84 @@ def test_on_a_real_cell_the_operator_is_prompted_to_seat_and_take_off_the_ball(
     found = latest_measured(tmp_path)
     assert found is not None
     np.testing.assert_allclose(found[0], A, atol=1e-12)
+
+
+def _compensate(world: World, calibration: Calibration, start_s: float, end_s: float) -> Any:
+    """The pipeline (real drivers, never started) over the world's streams: what it
+    published, by topic, and its status at the end."""
+    data = world.sample_dataset(end_s=end_s, start_s=start_s)
+    sink = ListSink()
+    config = Config()
+    tracker, robot = build_pose_drivers(config)
+    pipeline = Pipeline(
+        ft=build_ft_driver(config),
+        tracker=tracker,
+        robot=robot,
+        calibration=calibration,
+        sink=sink,
+        settings=pipeline_settings(config),
+    )
+    for rank, stamped in driver_samples(data, np.random.default_rng(5)):
+        if rank == 0:
+            pipeline.add_tracker_sample(stamped)
+        elif rank == 1:
+            pipeline.add_robot_sample(stamped)
+        else:
+            pipeline.process_ft_sample(stamped)
+    published: dict[str, list[WrenchSample]] = {}
+    for topic, sample in sink.published:
+        if isinstance(sample, WrenchSample):
+            published.setdefault(topic, []).append(sample)
+    return published, pipeline.status()
+
+
+def test_a_new_tmac_to_sensor_invalidates_the_payload_identified_under_the_old_one(
+    tmp_path: Path,
+) -> None:
+    # The payload was identified (the paper program's dwells) under an A_T_S 0.05 deg off;
+    # calibrate tmac-sensor then measures the true one. The old payload under the new
+    # A_T_S is off by about W * 0.05 deg (0.15 N): no compensated number may come out of
+    # it unflagged -- the calibration marks the payload invalid, the daemon compensates
+    # nothing (raw and filtered flagged uncalibrated) and says why, until it is identified
+    # again.
+    seed = 3
+    world = World(commanded_scenario(load_scenario("paper"), seed), seed)
+    recorded = World(load_scenario("paper"), seed, start_s=0.0)
+    np.testing.assert_array_equal(recorded.truth.A_T_S, world.truth.A_T_S)
+    old = world.truth.A_T_S.copy()
+    old[:3, :3] = old[:3, :3] @ exp_so3(np.radians([0.05, 0.0, 0.0]))
+    data = recorded.sample_dataset(end_s=94.0)
+    identified = identify_dataset(replace(data, meta=replace(data.meta, tmac_to_sensor=old)))
+    truth = world.truth
+    store = CalibrationStore(tmp_path)
+    store.replace(
+        Calibration(identified.joint.payload, truth.A_F_S, truth.A_LT_B, old), expected_version=0
+    )
+    out = io.StringIO()
+    report = run_tmac_calibration(Config(state=StateConfig(tmp_path)), out, sim_world=world)
+    stored = store.load()
+    assert stored is not None
+    assert "identified under another tmac_to_sensor" in stored.payload_invalid
+    assert report["calibration"]["payload_invalid"] == stored.payload_invalid
+    assert "warning: the payload was identified under another" in out.getvalue()
+
+    # The daemon with it, over dwells of the program: before, it published the old payload's
+    # compensation unflagged, 0.12 N off in the median where the truth had been at rest 1 s.
+    published, status = _compensate(recorded, stored, 20.0, 40.0)
+    routine = {Flag.POSE_EXTRAPOLATED}  # a pose 0-4 ms past its 250 Hz stream's newest
+    unflagged = [s for s in published.get(TOPIC_WRENCH_COMPENSATED, []) if s.flags <= routine]
+    assert not unflagged
+    assert all(Flag.UNCALIBRATED in s.flags for s in published[TOPIC_WRENCH_RAW])
+    assert status.calibration_warning == stored.payload_invalid
+    assert status.pipeline is not None
+    assert status.pipeline.published == 0
+
+    # Identified again under the new A_T_S (as srv/identify stores it): in use again.
+    meta = replace(data.meta, tmac_to_sensor=stored.A_T_S)
+    again = identified_calibration(
+        identify_dataset(replace(data, meta=meta)), known_frames(stored), stored
+    )
+    assert again.payload_invalid == ""
+    published, status = _compensate(recorded, again, 20.0, 23.0)
+    assert status.calibration_warning == ""
+    assert any(s.flags <= routine for s in published[TOPIC_WRENCH_COMPENSATED])

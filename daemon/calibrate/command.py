@@ -48,7 +48,12 @@ from ftbridge.daemon.calibrate.motion import (
 )
 from ftbridge.daemon.calibrate.plot import plot_residuals
 from ftbridge.daemon.calibrate.tmac import latest_measured
-from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
+from ftbridge.daemon.calibration import (
+    Calibration,
+    CalibrationError,
+    CalibrationStore,
+    with_tmac_to_sensor,
+)
 from ftbridge.daemon.children import ChildProcess, parse_sim_lines
 from ftbridge.daemon.config import CalibrateSection, Config
 from ftbridge.daemon.files import write_json_atomically
@@ -393,13 +398,15 @@ def new_calibration(
 
     A hand-eye run without a previous payload identifies the payload from its own poses.
     """
-    tool = ""
+    tool = invalid = ""
     covariance: FloatArray | None
     if solution.payload is not None:
         payload, covariance = solution.payload.payload, fit_covariance(solution.payload)
     elif previous is not None:
         payload, tool = previous.payload, previous.tool  # still the previous tool's
         covariance = previous.payload_covariance
+        # identified under the previous A_T_S: invalid under another one
+        invalid = with_tmac_to_sensor(previous, A_T_S, source).payload_invalid
     else:
         fit = identify_joint(wrench, R_LT_S)
         payload, covariance = fit.payload, fit_covariance(fit)
@@ -413,6 +420,7 @@ def new_calibration(
         effects=dict(previous.effects) if previous is not None else {},
         source=source,
         tool=tool,
+        payload_invalid=invalid,
     )
 
 

@@ -6,7 +6,9 @@ the point's nest and measured in stationary mode, the ball off, and the T-Mac ag
 two T-Mac poses must agree (the sensor did not move in between, within ``MOVED_MM`` and
 ``MOVED_DEG``); the first is the pose at the point's instant. Then the fit with its covariance
 (:func:`~ftbridge.estimator.housing.fit_tmac_to_sensor`) is reported, and stored as the
-calibration's ``tmac_to_sensor`` (the next version) when a calibration exists.
+calibration's ``tmac_to_sensor`` (the next version) when a calibration exists; a payload
+identified under another ``tmac_to_sensor`` is marked invalid there (``payload_invalid``:
+nothing is compensated until it is identified again), and the run says so.
 
 On a real cell an operator seats the ball and points the tracker at it (a prompt per point);
 with ``--sim`` the virtual cell's world seats it (:meth:`World.place_reflector`) and the
@@ -20,14 +22,14 @@ import json
 import math
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
 from numpy.typing import NDArray
 
-from ftbridge.daemon.calibration import CalibrationError, CalibrationStore, utc_now
+from ftbridge.daemon.calibration import CalibrationError, CalibrationStore, with_tmac_to_sensor
 from ftbridge.daemon.config import Config
 from ftbridge.daemon.files import write_json_atomically
 from ftbridge.drivers.egm import EgmConfig, EgmDriver
@@ -211,11 +213,18 @@ def run_tmac_calibration(
         )
         return report
     stored = store.replace(
-        replace(previous, A_T_S=fit.A_T_S, created_utc=utc_now(), source="calibrate tmac-sensor"),
+        with_tmac_to_sensor(previous, fit.A_T_S, "calibrate tmac-sensor"),
         expected_version=previous.version,
     )
-    report["calibration"] = {"version": stored.version, "id": stored.id, "path": str(store.path)}
+    report["calibration"] = {
+        "version": stored.version,
+        "id": stored.id,
+        "path": str(store.path),
+        "payload_invalid": stored.payload_invalid,
+    }
     print(f"calibration version {stored.version} ({stored.id}) written to {store.path}", file=out)
+    if stored.payload_invalid:
+        print(f"warning: {stored.payload_invalid}", file=out)
     return report
 
 

@@ -130,6 +130,7 @@ def identified_calibration(
         payload=result.joint.payload,
         effects={**base.effects, **result.calibration_effects()},
         payload_covariance=fit_covariance(result.joint),
+        payload_invalid="",  # identified now, under the frames stored with it
         A_F_S=A_F_S,
         A_LT_B=A_LT_B,
         A_T_S=A_T_S,

@@ -309,7 +309,9 @@ class Pipeline:
             elif self._sync is None or not _same_frames(self._sync.frames, frames):
                 self._sync = PoseSynchroniser(frames, self._settings.sync)
             self._calibration = calibration
-            self._compensator = GravityCompensator(calibration.payload) if calibration else None
+            # a payload identified under other frames (payload_invalid): as uncalibrated
+            usable = calibration is not None and not calibration.payload_invalid
+            self._compensator = GravityCompensator(calibration.payload) if usable else None
             self._effects = (
                 None
                 if calibration is None or others.empty
@@ -734,6 +736,7 @@ class Pipeline:
             tcp_frame=self._control.tcp_frame,
             tool=self._tool,
             pose_warning=self._pose_warning,
+            calibration_warning=self._calibration.payload_invalid if self._calibration else "",
         )
 
 

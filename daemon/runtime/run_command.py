@@ -281,9 +281,10 @@ def run_daemon(
                         file=log,
                         flush=True,
                     )
-                    warning = pipeline.status().pose_warning
-                    if warning:
-                        print(f"ftbridge run: WARNING: {warning}", file=log, flush=True)
+                    status = pipeline.status()
+                    for warning in (status.pose_warning, status.calibration_warning):
+                        if warning:
+                            print(f"ftbridge run: WARNING: {warning}", file=log, flush=True)
                     if on_ready is not None:
                         on_ready(locators)
                     watch = CalibrationWatch(store, log)
@@ -298,6 +299,12 @@ def run_daemon(
                                 file=log,
                                 flush=True,
                             )
+                            if changed.payload_invalid:
+                                print(
+                                    f"ftbridge run: WARNING: {changed.payload_invalid}",
+                                    file=log,
+                                    flush=True,
+                                )
                 finally:
                     stop.set()
                     worker.join()

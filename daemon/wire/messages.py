@@ -382,7 +382,8 @@ class Status:
 
     ``tool`` is the active named payload (empty without one); ``pose_warning`` is non-empty
     while a configured pose stream goes unused for want of a frame (the tracker without the
-    calibration's ``tmac_to_sensor``).
+    calibration's ``tmac_to_sensor``); ``calibration_warning`` is non-empty while the
+    calibration's payload must not be used (``payload_invalid``: nothing is compensated).
     ``sigma_force`` and ``sigma_torque`` are the one-sigma bound of the compensated wrench
     (sensor origin, sensor axes) at the latest pose, empty without a parameter covariance;
     ``tcp_frame`` is the frame ``wrench/tcp`` is published in, empty when it cannot be.
@@ -402,6 +403,7 @@ class Status:
     tcp_frame: str = ""
     tool: str = ""
     pose_warning: str = ""
+    calibration_warning: str = ""
 
     def __post_init__(self) -> None:
         _check_time(self.t_ns, "t_ns")
