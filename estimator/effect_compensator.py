@@ -236,6 +236,12 @@ class EffectCompensator:
         if self._inertial is not None:
             self._inertial.reset()
 
+    def restart_motion(self) -> None:
+        """Forget the motion the inertial terms are estimated from (the pose source changed),
+        keeping the drift clock and the creep and filter states."""
+        if self._inertial is not None:
+            self._inertial.reset()
+
     def compensate(
         self,
         wrench: ArrayLike,

@@ -254,8 +254,12 @@ class InertialCompensator:
         return self.motion.valid
 
     def reset(self) -> None:
-        """Forget the motion (after a calibration change)."""
+        """Forget the motion (after a calibration change, or a change of pose source)."""
         self.motion.reset()
+        # the estimator counts its fits from 0 again: recompute at its next fit, not when
+        # the count reaches the old one
+        self._fits = -1
+        self._wrench = np.zeros(6)
 
     def wrench(self, t_s: float, R_P_S: FloatArray, p_P_S: FloatArray) -> FloatArray:
         """The inertial wrench to subtract at the sample of time ``t_s`` with this pose."""

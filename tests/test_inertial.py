@@ -10,14 +10,14 @@ from typing import Any
 import numpy as np
 import pytest
 from numpy.typing import NDArray
-from test_replay import ListSink, driver_samples, paper_world, truth_calibration
+from test_replay import BOOT_NS, ListSink, driver_samples, paper_world, truth_calibration
 
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.config import Config, parse_config
 from ftbridge.daemon.runtime.pipeline import Pipeline
 from ftbridge.daemon.runtime.run_command import pipeline_settings
 from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
-from ftbridge.daemon.wire.messages import Flag, WrenchSample
+from ftbridge.daemon.wire.messages import Flag, PoseSource, WrenchSample
 from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED
 from ftbridge.drivers.base import Stamped
 from ftbridge.errors import ConfigError, EstimationError
@@ -247,10 +247,22 @@ def _with_inertia(calibration: Calibration, mass_kg: float, J: FloatArray) -> Ca
     )
 
 
-def _compensated(calibration: Calibration, config: Config) -> list[WrenchSample]:
+def _compensated(
+    calibration: Calibration,
+    config: Config,
+    tracker_gap_s: tuple[float, float] | None = None,
+    tracker_rate_hz: float = 1000.0,
+) -> list[WrenchSample]:
+    """The pipeline's compensated output over the free rotation; ``tracker_gap_s``: world
+    times between which the tracker sends nothing (the robot stands in). ``driver_samples``
+    stamps tracker records 4 ms apart on the device clock: at another rate than 250 Hz the
+    tracker's clock model does not settle (samples flagged time_uncertain)."""
     world = paper_world(seed=3)
-    data = world.sample_dataset(end_s=END_S, start_s=START_S, tracker_rate_hz=1000.0)
+    data = world.sample_dataset(end_s=END_S, start_s=START_S, tracker_rate_hz=tracker_rate_hz)
     samples: list[tuple[int, Stamped[Any]]] = driver_samples(data, np.random.default_rng(5))
+    if tracker_gap_s is not None:
+        first, last = (BOOT_NS + round(t * 1e9) for t in tracker_gap_s)
+        samples = [(r, s) for r, s in samples if r != 0 or not first <= s.host_ns < last]
     sink = ListSink()
     tracker, robot = build_pose_drivers(config)
     pipeline = Pipeline(
@@ -346,3 +358,34 @@ def test_a_session_without_moves_leaves_the_inertia_out_saying_why() -> None:
     still = replace(data, ft=ForceTorqueTable(data.ft.t[:2000], data.ft.wrench[:2000]))
     with pytest.raises(EstimationError, match="moves"):
         identify_inertia(still, world.truth.payload)
+
+
+def test_a_switch_of_pose_source_restarts_the_motion_estimate() -> None:
+    # The tracker drops out for 1 s of the free rotation: the robot stands in, then the
+    # tracker comes back. Each source's poses are the same sensor pose only up to the
+    # frames' calibration (here A_LT_B 0.5 mm off, which gravity compensation does not
+    # see), so a motion fit across the switch sees a jump: up to 0.33 N off in the 0.45 s
+    # after the switch, unflagged (0.12 N with the tracker throughout). Its samples must be
+    # flagged motion_settling until the fit has refilled from the new source alone.
+    world = paper_world(seed=3)
+    truth = truth_calibration(world)
+    J = np.asarray(world.scenario.payload.inertia_kgm2)
+    A_LT_B = truth.A_LT_B.copy()
+    A_LT_B[0, 3] += 0.5e-3
+    calibration = _with_inertia(replace(truth, A_LT_B=A_LT_B), truth.payload.weight_N / G0, J)
+    published = _compensated(calibration, Config(), (102.0, 103.0), tracker_rate_hz=250.0)
+    sources = [s.pose_source for s in published]
+    switches = [i for i in range(1, len(sources)) if sources[i] != sources[i - 1]]
+    # (driver_samples breaks the beam once at the start: a first fallback there)
+    assert [sources[i] for i in switches][-2:] == [PoseSource.ROBOT, PoseSource.TRACKER]
+    t = START_S + (np.array([s.sensor_seq for s in published]) - FIRST_SEQUENCE) / 1000.0
+    error = np.array([s.force for s in published]) - world.load_truth(t).external[:, :3]
+    suspect = {Flag.MOTION_SETTLING, Flag.FILTER_SETTLING, Flag.POSE_STALE, Flag.TIME_UNCERTAIN}
+    clean = np.array([not (s.flags & suspect) for s in published]) & (t >= START_S + SETTLED_S)
+    after = np.zeros(len(published), dtype=bool)
+    for i in switches:
+        after[i : i + 450] = True  # the 0.45 s the position fit spans
+    assert all(Flag.MOTION_SETTLING in published[i].flags for i in switches)
+    worst = float(np.linalg.norm(error[clean & after], axis=1).max(initial=0.0))
+    elsewhere = float(np.linalg.norm(error[clean & ~after], axis=1).max())
+    assert worst < 0.2, (worst, elsewhere)

@@ -262,6 +262,8 @@ class Pipeline:
         # The inertial wrench when the calibration's only effect is the inertia.
         self._inertial: InertialCompensator | None = None
         self._pose_offset_ns = 0
+        #: The pose source the motion estimate's fits hold poses of.
+        self._motion_source = PoseSource.NONE
         self._sync: PoseSynchroniser | None = None
         self._use_tracker = self._use_robot = False
         self._input_wait = _input_wait(ft, tracker, robot)
@@ -334,6 +336,12 @@ class Pipeline:
             self._control.set_calibration(calibration, frames.frame if frames else None)
             self._filter_ext.reset()
             self._ext_suspect_until = self._seq + self._settle
+
+    def _restart_motion(self) -> None:
+        if self._inertial is not None:
+            self._inertial.reset()
+        if self._effects is not None:
+            self._effects.restart_motion()
 
     def current_wrench_and_pose(self) -> tuple[np.ndarray, SyncedPose | None]:
         """The latest filtered raw wrench and the pose it was taken at (for ``tare``)."""
@@ -535,6 +543,11 @@ class Pipeline:
         pose = self._sync.pose_at(t_ns + self._pose_offset_ns)  # time_offset: stamps late
         self._last_pose = pose
         source = PoseSource(pose.source)
+        if source is not self._motion_source:
+            # one fit over two sources' poses takes their disagreement for motion: start
+            # the motion estimate again (flagged motion_settling until it has refilled)
+            self._motion_source = source
+            self._restart_motion()
         if pose.stale:
             flags.add(Flag.POSE_STALE)
             self.counters.stale_pose += 1
