@@ -343,14 +343,21 @@ def test_per_sample_bounds_are_the_linearised_covariance_in_each_outputs_frame(a
     calibration = Calibration(PAYLOAD, A_T_S=A_T_S, A_LT_B=A_LT_B, payload_covariance=COVARIANCE)
     control = ControlSettings(tool, axes, uncertainty_per_sample=True)  # type: ignore[arg-type]
     pipeline = make_pipeline(sink, control, calibration)
-    R = rotations(60)
+    # three orientations 27 deg apart, each held 0.7 s: the bound is published at rest only
+    # (estimator/rest.py), from 0.6 s after each stop
+    R = [Rk for Rk in rotations(2000)[::900] for _ in range(700)]
     feed(pipeline, R, [sensor_reading(Rk, np.zeros(3), np.zeros(3)) for Rk in R])
     bound = CompensationUncertainty(PAYLOAD, COVARIANCE)
     compensated = sink.wrenches(TOPIC_WRENCH_COMPENSATED)
     unfiltered = sink.wrenches(TOPIC_WRENCH_COMPENSATED_UNFILTERED)
     tcp = sink.wrenches(TOPIC_WRENCH_TCP)
-    assert len(compensated) == len(unfiltered) == len(tcp) == 60
-    for c, u, s, Rk in zip(compensated, unfiltered, tcp, R, strict=True):
+    assert len(compensated) == len(unfiltered) == len(tcp) == len(R)
+    held = [k for k, c in enumerate(compensated) if c.sigma_force]
+    assert len(held) > 200
+    assert {k // 700 for k in held} == {0, 1, 2}
+    assert all(tcp[k].sigma_force == () for k, c in enumerate(compensated) if not c.sigma_force)
+    for k in held:
+        c, u, s, Rk = compensated[k], unfiltered[k], tcp[k], R[k]
         np.testing.assert_allclose(c.sigma_force + c.sigma_torque, bound.sigma(Rk), rtol=1e-9)
         assert (u.sigma_force, u.sigma_torque) == (c.sigma_force, c.sigma_torque)
         R_X_S = A_LT_B[:3, :3].T @ Rk if axes == "base" else tool.R_S_TCP.T

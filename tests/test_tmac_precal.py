@@ -181,12 +181,18 @@ def test_on_a_real_cell_the_operator_is_prompted_to_seat_and_take_off_the_ball(
     np.testing.assert_allclose(found[0], A, atol=1e-12)
 
 
-def _compensate(world: World, calibration: Calibration, start_s: float, end_s: float) -> Any:
+def _compensate(
+    world: World,
+    calibration: Calibration,
+    start_s: float,
+    end_s: float,
+    config: Config | None = None,
+) -> Any:
     """The pipeline (real drivers, never started) over the world's streams: what it
     published, by topic, and its status at the end."""
     data = world.sample_dataset(end_s=end_s, start_s=start_s)
     sink = ListSink()
-    config = Config()
+    config = config or Config()
     tracker, robot = build_pose_drivers(config)
     pipeline = Pipeline(
         ft=build_ft_driver(config),

@@ -11,12 +11,18 @@ independent truths.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from numpy.typing import NDArray
+from test_tmac_precal import _compensate
 
 from ftbridge.daemon.calibrate.command import new_calibration
 from ftbridge.daemon.calibration import Calibration, CalibrationError
+from ftbridge.daemon.config import Config, ControlSection
+from ftbridge.daemon.runtime.identify_service import identified_calibration, known_frames
+from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED
 from ftbridge.estimator.calibration_solve import CalibrationSolution
 from ftbridge.estimator.compensator import GravityCompensator
 from ftbridge.estimator.frames import exp_so3, random_rotation
@@ -213,3 +219,30 @@ def test_the_stored_calibrations_carry_the_fits_covariance() -> None:
     kept = new_calibration(CalibrationSolution(None, None, None, None), solved, A_T_S, W, R, "t")
     assert kept.payload_covariance is not None
     np.testing.assert_array_equal(kept.payload_covariance, solved.payload_covariance)
+
+
+def test_the_per_sample_bound_is_published_at_rest_only() -> None:
+    # The bound is the gravity calibration's part of the error (0.002 N here); while the
+    # sensor moves, the inertial compensation's error comes on top (the paper program's
+    # moves: 2.7 N in the median) and the bound does not hold: the live pipeline on the
+    # program's dwells and moves, judged by the sim's true inertial load, publishes it on
+    # samples at rest and on no more than the first 60-80 ms of each move (3 % of the
+    # moving samples: the pose must leave the tracker's noise first, estimator/rest.py).
+    world = World(load_scenario("paper"), seed=3, start_s=0.0)
+    truth = world.truth
+    base = Calibration(truth.payload, truth.A_F_S, truth.A_LT_B, truth.A_T_S)
+    identified = identify_dataset(world.sample_dataset(end_s=94.0))
+    calibration = identified_calibration(identified, known_frames(base), base)
+    assert calibration.payload_covariance is not None
+    config = replace(Config(), control=replace(ControlSection(), uncertainty_per_sample=True))
+    published, _ = _compensate(world, calibration, 40.0, 94.0, config)
+    samples = published[TOPIC_WRENCH_COMPENSATED]
+    t = 40.0 + (np.array([s.sensor_seq for s in samples], dtype=float) - 5000) / 1000.0
+    inertial = np.linalg.norm(world.load_truth(t).inertial[:, :3], axis=1)
+    bounded = np.array([len(s.sigma_force) == 3 for s in samples])
+    moving = inertial > 0.02
+    at_rest = np.convolve(moving, np.ones(1000), mode="full")[: len(moving)] == 0
+    assert moving.sum() > 10_000
+    assert at_rest.sum() > 10_000
+    assert np.mean(bounded[moving]) < 0.05, np.mean(bounded[moving])
+    assert np.mean(bounded[at_rest]) > 0.9, np.mean(bounded[at_rest])

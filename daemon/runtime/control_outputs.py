@@ -178,11 +178,12 @@ class ControlOutputs:
         s = self._uncertainty.sigma(pose.R_P_S).tolist()
         return tuple(s[:3]), tuple(s[3:])
 
-    def sample_sigma(self, pose: SyncedPose) -> Sigma | None:
+    def sample_sigma(self, pose: SyncedPose, at_rest: bool = True) -> Sigma | None:
         """The per-sample bound of the compensated wrench (sensor origin, sensor axes), or
-        None when not configured or without a covariance; keeps the orientation for the TCP
-        topics' bound of the same sample."""
-        if not self._settings.uncertainty_per_sample or self._uncertainty is None:
+        None when not configured, without a covariance, or not ``at_rest`` (the bound does
+        not cover the inertial wrench: :mod:`ftbridge.estimator.rest`); keeps the
+        orientation for the TCP topics' bound of the same sample."""
+        if not (self._settings.uncertainty_per_sample and at_rest) or self._uncertainty is None:
             self._R_bound = None
             return None
         self._R_bound = pose.R_P_S

@@ -85,6 +85,7 @@ from ftbridge.estimator.kalman import (
     filter_characteristics,
 )
 from ftbridge.estimator.motion import MotionSpans
+from ftbridge.estimator.rest import RestDetector
 
 
 class OutputSink(Protocol):
@@ -264,6 +265,7 @@ class Pipeline:
         self._pose_offset_ns = 0
         #: The pose source the motion estimate's fits hold poses of.
         self._motion_source = PoseSource.NONE
+        self._rest = RestDetector(self._settle / self._settings.kalman.rate_hz)
         self._sync: PoseSynchroniser | None = None
         self._use_tracker = self._use_robot = False
         self._input_wait = _input_wait(ft, tracker, robot)
@@ -338,6 +340,7 @@ class Pipeline:
             self._ext_suspect_until = self._seq + self._settle
 
     def _restart_motion(self) -> None:
+        self._rest.reset()
         if self._inertial is not None:
             self._inertial.reset()
         if self._effects is not None:
@@ -601,7 +604,9 @@ class Pipeline:
                 self._last_compensated = compensated
             if seq <= self._ext_suspect_until:
                 frozen = frozen | {Flag.FILTER_SETTLING}
-            sigma = self._control.sample_sigma(pose)
+            # the bound covers the gravity calibration's error: published at rest only
+            at_rest = self._rest.update(t_ns * 1e-9, pose.R_P_S, pose.position_m)
+            sigma = self._control.sample_sigma(pose, at_rest)
             self._publish(
                 TOPIC_WRENCH_COMPENSATED,
                 seq,
