@@ -370,6 +370,7 @@ def test_a_switch_of_pose_source_restarts_the_motion_estimate() -> None:
     world = paper_world(seed=3)
     truth = truth_calibration(world)
     J = np.asarray(world.scenario.payload.inertia_kgm2)
+    assert truth.A_LT_B is not None
     A_LT_B = truth.A_LT_B.copy()
     A_LT_B[0, 3] += 0.5e-3
     calibration = _with_inertia(replace(truth, A_LT_B=A_LT_B), truth.payload.weight_N / G0, J)

@@ -314,8 +314,11 @@ class Pipeline:
                 self._sync = PoseSynchroniser(frames, self._settings.sync)
             self._calibration = calibration
             # a payload identified under other frames (payload_invalid): as uncalibrated
-            usable = calibration is not None and not calibration.payload_invalid
-            self._compensator = GravityCompensator(calibration.payload) if usable else None
+            self._compensator = (
+                GravityCompensator(calibration.payload)
+                if calibration is not None and not calibration.payload_invalid
+                else None
+            )
             self._effects = (
                 None
                 if calibration is None or others.empty
