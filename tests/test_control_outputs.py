@@ -40,6 +40,8 @@ from ftbridge.daemon.wire.topics import (
     TOPIC_POSE_SENSOR_FULL,
     TOPIC_WRENCH_COMPENSATED,
     TOPIC_WRENCH_COMPENSATED_UNFILTERED,
+    TOPIC_WRENCH_FILTERED,
+    TOPIC_WRENCH_RAW,
     TOPIC_WRENCH_TCP,
     TOPIC_WRENCH_TCP_UNFILTERED,
 )
@@ -423,3 +425,36 @@ def test_while_the_pose_is_stale_the_unfiltered_wrench_is_held_and_flagged() -> 
     assert all((s.force, s.torque) == (held.force, held.torque) for s in stale)
     tcp = sink.wrenches(TOPIC_WRENCH_TCP_UNFILTERED)
     assert all(Flag.POSE_STALE in s.flags for s in tcp[first:])
+
+
+def test_a_settling_pose_clock_flags_the_compensated_wrench_not_the_raw_or_filtered() -> None:
+    # The F/T clock has settled (3 s of records); then the tracker starts, its clock model
+    # settling over its first 2 s. The pose's timing touches only what uses the pose: raw
+    # and filtered wrenches carry the F/T clock's uncertainty alone (a ROS 2 subscriber
+    # would otherwise lose them while a pose clock settles), the compensated ones the pose's.
+    topics = {TOPIC_WRENCH_RAW, TOPIC_WRENCH_FILTERED, TOPIC_WRENCH_COMPENSATED}
+    sink = ListSink(topics)
+    pipeline = make_pipeline(sink, ControlSettings())
+    R = rotations(1)[0]
+    A_LT_T = make_transform(R, np.array([3.0, 0.5, 1.0])) @ invert(A_T_S)
+    w = sensor_reading(R, np.zeros(3), np.zeros(3))
+    t0, start = 10_000_000_000, 3000
+    for k in range(start + 1000):
+        t = t0 + k * PERIOD_NS
+        if k >= start:
+            pipeline.add_tracker_sample(
+                Stamped(
+                    t,
+                    k,
+                    (k - start) * PERIOD_NS,
+                    TrackerSample(PoseStatus.OK, A_LT_T, A_LT_T[:3, 3], None),
+                )
+            )
+        record = ForceTorqueInput(t, k, k * PERIOD_NS, tuple(w.tolist()), (), 0, None)
+        pipeline.process_ft_sample(Stamped(t, k, k * PERIOD_NS, RecordedReading(record, w, False)))
+    compensated = sink.wrenches(TOPIC_WRENCH_COMPENSATED)
+    assert compensated
+    assert all(Flag.TIME_UNCERTAIN in s.flags for s in compensated)  # the pose clock's
+    for topic in (TOPIC_WRENCH_RAW, TOPIC_WRENCH_FILTERED):
+        late = sink.wrenches(topic)[start:]
+        assert not any(Flag.TIME_UNCERTAIN in s.flags for s in late), topic

@@ -534,7 +534,8 @@ class Pipeline:
             self.counters.input_gaps += 1
         if seq < self._settle:
             flags.add(Flag.FILTER_SETTLING)
-        if device is not None and not self._ft_clock.settled:
+        ft_time_uncertain = device is not None and not self._ft_clock.settled
+        if ft_time_uncertain:
             flags.add(Flag.TIME_UNCERTAIN)
         filtered = self._filter_raw.step(raw, device)  # lost samples: predicted over
 
@@ -569,8 +570,10 @@ class Pipeline:
             self.counters.time_uncertain += 1
         frozen = frozenset(flags)
         age = pose.age_ns
-        self._publish(TOPIC_WRENCH_RAW, seq, t_ns, utc_ns, raw, source, frozen, age)
-        self._publish(TOPIC_WRENCH_FILTERED, seq, t_ns, utc_ns, filtered, source, frozen, age)
+        # raw and filtered do not use the pose: only the F/T clock's uncertainty is theirs
+        own = frozen if ft_time_uncertain else frozen - {Flag.TIME_UNCERTAIN}
+        self._publish(TOPIC_WRENCH_RAW, seq, t_ns, utc_ns, raw, source, own, age)
+        self._publish(TOPIC_WRENCH_FILTERED, seq, t_ns, utc_ns, filtered, source, own, age)
 
         if math.isnan(pose.R_P_S[0, 0]):  # NaN until the first pose has been served
             self.counters.no_pose_yet += 1
