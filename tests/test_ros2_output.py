@@ -347,6 +347,11 @@ def test_samples_whose_flags_make_them_wrong_are_withheld_and_counted(
         outputs.close()
     assert outputs.counters.withheld_flagged == 3
     assert outputs.counters.unencodable == 1
+    # reported while running (the daemon logs it at the status rate), once per change
+    line = outputs.report_if_changed()
+    assert line is not None
+    assert line.startswith("ROS 2: 3 flagged samples withheld, 1 without a ROS 2 time")
+    assert outputs.report_if_changed() is None
     decode = decoder()
     assert [decode(p).wrench.force.x for p, _ in raw.samples] == [
         wrench(1).force[0],

@@ -103,6 +103,7 @@ class Ros2Outputs:
         self._session = session
         self._next_entity_id = self.node.node_id + len(ROS2_TOPICS) + 1
         self._services: list[TriggerService] = []
+        self._reported = ""
 
     @property
     def type_hash(self) -> str:
@@ -137,6 +138,28 @@ class Ros2Outputs:
             publication.publisher.put(payload, attachment=attachment)
         except Exception:  # a closed session during shutdown: count, never crash the pipeline
             self.counters.publish_errors += 1
+
+    def report(self) -> str:
+        """What matched subscribers did not get so far, per reason; empty when nothing."""
+        c = self.counters
+        bad = sum(server.bad_requests for server in self._services)
+        failed = sum(server.failed_requests for server in self._services)
+        if not (c.withheld_flagged or c.unencodable or c.publish_errors or bad or failed):
+            return ""
+        return (
+            f"ROS 2: {c.withheld_flagged} flagged samples withheld, {c.unencodable} without "
+            f"a ROS 2 time, {c.publish_errors} failed puts, {bad} service queries that were "
+            f"no ROS 2 request, {failed} failed requests"
+        )
+
+    def report_if_changed(self) -> str | None:
+        """:meth:`report` when it differs from the last one this returned, else None (the
+        daemon logs it at the status rate)."""
+        line = self.report()
+        if line == self._reported:
+            return None
+        self._reported = line
+        return line
 
     @property
     def services(self) -> tuple[TriggerService, ...]:

@@ -157,18 +157,10 @@ def _ros2_outputs(
     try:
         yield ros2
     finally:
-        bad = sum(server.bad_requests for server in ros2.services)
-        failed = sum(server.failed_requests for server in ros2.services)
+        line = ros2.report()
         ros2.close()
-        c = ros2.counters
-        if c.withheld_flagged or c.unencodable or c.publish_errors or bad or failed:
-            print(
-                f"ftbridge run: ROS 2: {c.withheld_flagged} flagged samples withheld, "
-                f"{c.unencodable} without a ROS 2 time, {c.publish_errors} failed puts, "
-                f"{bad} service queries that were no ROS 2 request, {failed} failed requests",
-                file=log,
-                flush=True,
-            )
+        if line:
+            print(f"ftbridge run: {line}", file=log, flush=True)
 
 
 def _as_trigger(service: ServiceHandler) -> Callable[[], tuple[bool, str]]:
@@ -289,6 +281,10 @@ def run_daemon(
                         on_ready(locators)
                     watch = CalibrationWatch(store, log)
                     while not stop.wait(1.0):  # a timeout, so the main thread runs signal handlers
+                        # what ROS 2 subscribers miss, at the status rate when it changes
+                        ros2_line = ros2.report_if_changed() if ros2 is not None else None
+                        if ros2_line:
+                            print(f"ftbridge run: {ros2_line}", file=log, flush=True)
                         in_use = pipeline.calibration
                         changed = watch.poll(in_use.id if in_use is not None else None)
                         if changed is not None:
