@@ -42,6 +42,8 @@ from ftbridge.daemon.wire.topics import (
     TOPIC_POSE_SENSOR_FULL,
     TOPIC_WRENCH_COMPENSATED,
     TOPIC_WRENCH_COMPENSATED_UNFILTERED,
+    TOPIC_WRENCH_FILTERED,
+    TOPIC_WRENCH_RAW,
     TOPIC_WRENCH_TCP,
     TOPIC_WRENCH_TCP_UNFILTERED,
 )
@@ -349,14 +351,21 @@ def test_per_sample_bounds_are_the_linearised_covariance_in_each_outputs_frame(a
     calibration = Calibration(PAYLOAD, A_T_S=A_T_S, A_LT_B=A_LT_B, payload_covariance=COVARIANCE)
     control = ControlSettings(tool, axes, uncertainty_per_sample=True)  # type: ignore[arg-type]
     pipeline = make_pipeline(sink, control, calibration)
-    R = rotations(60)
+    # three orientations 27 deg apart, each held 0.7 s: the bound is published at rest only
+    # (estimator/rest.py), from 0.6 s after each stop
+    R = [Rk for Rk in rotations(2000)[::900] for _ in range(700)]
     feed(pipeline, R, [sensor_reading(Rk, np.zeros(3), np.zeros(3)) for Rk in R])
     bound = CompensationUncertainty(PAYLOAD, COVARIANCE)
     compensated = sink.wrenches(TOPIC_WRENCH_COMPENSATED)
     unfiltered = sink.wrenches(TOPIC_WRENCH_COMPENSATED_UNFILTERED)
     tcp = sink.wrenches(TOPIC_WRENCH_TCP)
-    assert len(compensated) == len(unfiltered) == len(tcp) == 60
-    for c, u, s, Rk in zip(compensated, unfiltered, tcp, R, strict=True):
+    assert len(compensated) == len(unfiltered) == len(tcp) == len(R)
+    held = [k for k, c in enumerate(compensated) if c.sigma_force]
+    assert len(held) > 200
+    assert {k // 700 for k in held} == {0, 1, 2}
+    assert all(not tcp[k].sigma_force for k, c in enumerate(compensated) if not c.sigma_force)
+    for k in held:
+        c, u, s, Rk = compensated[k], unfiltered[k], tcp[k], R[k]
         np.testing.assert_allclose([*c.sigma_force, *c.sigma_torque], bound.sigma(Rk), rtol=1e-9)
         assert (u.sigma_force, u.sigma_torque) == (c.sigma_force, c.sigma_torque)
         R_X_S = A_LT_B[:3, :3].T @ Rk if axes == "base" else tool.R_S_TCP.T
@@ -424,3 +433,36 @@ def test_while_the_pose_is_stale_the_unfiltered_wrench_is_held_and_flagged() -> 
     assert all((s.force, s.torque) == (held.force, held.torque) for s in stale)
     tcp = sink.wrenches(TOPIC_WRENCH_TCP_UNFILTERED)
     assert all(Flag.POSE_STALE in s.flags for s in tcp[first:])
+
+
+def test_a_settling_pose_clock_flags_the_compensated_wrench_not_the_raw_or_filtered() -> None:
+    # The F/T clock has settled (3 s of records); then the tracker starts, its clock model
+    # settling over its first 2 s. The pose's timing touches only what uses the pose: raw
+    # and filtered wrenches carry the F/T clock's uncertainty alone (a ROS 2 subscriber
+    # would otherwise lose them while a pose clock settles), the compensated ones the pose's.
+    topics = {TOPIC_WRENCH_RAW, TOPIC_WRENCH_FILTERED, TOPIC_WRENCH_COMPENSATED}
+    sink = ListSink(topics)
+    pipeline = make_pipeline(sink, ControlSettings())
+    R = rotations(1)[0]
+    A_LT_T = make_transform(R, np.array([3.0, 0.5, 1.0])) @ invert(A_T_S)
+    w = sensor_reading(R, np.zeros(3), np.zeros(3))
+    t0, start = 10_000_000_000, 3000
+    for k in range(start + 1000):
+        t = t0 + k * PERIOD_NS
+        if k >= start:
+            pipeline.add_tracker_sample(
+                Stamped(
+                    t,
+                    k,
+                    (k - start) * PERIOD_NS,
+                    TrackerSample(PoseStatus.OK, A_LT_T, A_LT_T[:3, 3], None),
+                )
+            )
+        record = make(ForceTorqueInput, t, k, k * PERIOD_NS, tuple(w.tolist()), (), 0, None)
+        pipeline.process_ft_sample(Stamped(t, k, k * PERIOD_NS, RecordedReading(record, w, False)))
+    compensated = sink.wrenches(TOPIC_WRENCH_COMPENSATED)
+    assert compensated
+    assert all(Flag.TIME_UNCERTAIN in s.flags for s in compensated)  # the pose clock's
+    for topic in (TOPIC_WRENCH_RAW, TOPIC_WRENCH_FILTERED):
+        late = sink.wrenches(topic)[start:]
+        assert not any(Flag.TIME_UNCERTAIN in s.flags for s in late), topic

@@ -6,6 +6,8 @@ recorded, every optional field absent in some and present in others, values over
 field's range, text with escapes and characters outside ASCII) with their protobuf bytes
 and the JSON the dataclass mirror that the generated classes replaced wrote for them; it was
 written by ``tests/data/make_message_fixtures.py`` at commit c6c7c8b, before the mirror went.
+A field added to the schema since then is in the fixtures' JSON at its default and absent
+from their bytes (``Status.calibration_warning``).
 """
 
 from __future__ import annotations

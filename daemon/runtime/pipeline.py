@@ -86,6 +86,7 @@ from ftbridge.estimator.kalman import (
     filter_characteristics,
 )
 from ftbridge.estimator.motion import MotionSpans
+from ftbridge.estimator.rest import RestDetector
 
 
 class OutputSink(Protocol):
@@ -263,6 +264,9 @@ class Pipeline:
         # The inertial wrench when the calibration's only effect is the inertia.
         self._inertial: InertialCompensator | None = None
         self._pose_offset_ns = 0
+        #: The pose source the motion estimate's fits hold poses of.
+        self._motion_source = PoseSource.NONE
+        self._rest = RestDetector(self._settle / self._settings.kalman.rate_hz)
         self._sync: PoseSynchroniser | None = None
         self._use_tracker = self._use_robot = False
         self._input_wait = _input_wait(ft, tracker, robot)
@@ -310,7 +314,12 @@ class Pipeline:
             elif self._sync is None or not _same_frames(self._sync.frames, frames):
                 self._sync = PoseSynchroniser(frames, self._settings.sync)
             self._calibration = calibration
-            self._compensator = GravityCompensator(calibration.payload) if calibration else None
+            # a payload identified under other frames (payload_invalid): as uncalibrated
+            self._compensator = (
+                GravityCompensator(calibration.payload)
+                if calibration is not None and not calibration.payload_invalid
+                else None
+            )
             self._effects = (
                 None
                 if calibration is None or others.empty
@@ -333,6 +342,13 @@ class Pipeline:
             self._control.set_calibration(calibration, frames.frame if frames else None)
             self._filter_ext.reset()
             self._ext_suspect_until = self._seq + self._settle
+
+    def _restart_motion(self) -> None:
+        self._rest.reset()
+        if self._inertial is not None:
+            self._inertial.reset()
+        if self._effects is not None:
+            self._effects.restart_motion()
 
     def current_wrench_and_pose(self) -> tuple[np.ndarray, SyncedPose | None]:
         """The latest filtered raw wrench and the pose it was taken at (for ``tare``)."""
@@ -519,7 +535,8 @@ class Pipeline:
             self.counters.input_gaps += 1
         if seq < self._settle:
             flags.add(Flag.FILTER_SETTLING)
-        if device is not None and not self._ft_clock.settled:
+        ft_time_uncertain = device is not None and not self._ft_clock.settled
+        if ft_time_uncertain:
             flags.add(Flag.TIME_UNCERTAIN)
         filtered = self._filter_raw.step(raw, device)  # lost samples: predicted over
 
@@ -534,6 +551,11 @@ class Pipeline:
         pose = self._sync.pose_at(t_ns + self._pose_offset_ns)  # time_offset: stamps late
         self._last_pose = pose
         source = PoseSource[pose.source.upper()]
+        if source is not self._motion_source:
+            # one fit over two sources' poses takes their disagreement for motion: start
+            # the motion estimate again (flagged motion_settling until it has refilled)
+            self._motion_source = source
+            self._restart_motion()
         if pose.stale:
             flags.add(Flag.POSE_STALE)
             self.counters.stale_pose += 1
@@ -549,8 +571,10 @@ class Pipeline:
             self.counters.time_uncertain += 1
         frozen = frozenset(flags)
         age = pose.age_ns
-        self._publish(TOPIC_WRENCH_RAW, seq, t_ns, utc_ns, raw, source, frozen, age)
-        self._publish(TOPIC_WRENCH_FILTERED, seq, t_ns, utc_ns, filtered, source, frozen, age)
+        # raw and filtered do not use the pose: only the F/T clock's uncertainty is theirs
+        own = frozen if ft_time_uncertain else frozen - {Flag.TIME_UNCERTAIN}
+        self._publish(TOPIC_WRENCH_RAW, seq, t_ns, utc_ns, raw, source, own, age)
+        self._publish(TOPIC_WRENCH_FILTERED, seq, t_ns, utc_ns, filtered, source, own, age)
 
         if math.isnan(pose.R_P_S[0, 0]):  # NaN until the first pose has been served
             self.counters.no_pose_yet += 1
@@ -587,7 +611,9 @@ class Pipeline:
                 self._last_compensated = compensated
             if seq <= self._ext_suspect_until:
                 frozen = frozen | {Flag.FILTER_SETTLING}
-            sigma = self._control.sample_sigma(pose)
+            # the bound covers the gravity calibration's error: published at rest only
+            at_rest = self._rest.update(t_ns * 1e-9, pose.R_P_S, pose.position_m)
+            sigma = self._control.sample_sigma(pose, at_rest)
             self._publish(
                 TOPIC_WRENCH_COMPENSATED,
                 seq,
@@ -737,6 +763,7 @@ class Pipeline:
             tcp_frame=self._control.tcp_frame,
             tool=self._tool,
             pose_warning=self._pose_warning,
+            calibration_warning=self._calibration.payload_invalid if self._calibration else "",
         )
 
 

@@ -33,7 +33,7 @@ from ftbridge.daemon.runtime.sinks import compose
 from ftbridge.daemon.runtime.sync import SyncConfig
 from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
 from ftbridge.daemon.runtime.zenoh_session import listen_locators, open_session
-from ftbridge.daemon.tools import ToolLibrary, with_tool
+from ftbridge.daemon.tools import ToolLibrary, inertial_note, with_tool
 from ftbridge.daemon.wire.topics import SERVICE_TARE
 from ftbridge.drivers.base import DriverBase
 from ftbridge.errors import ConfigError, FtBridgeError
@@ -99,7 +99,10 @@ def apply_configured_tool(
     except CalibrationError as err:
         print(f"ftbridge run: [tool] name: {err}; running uncalibrated", file=log)
         return None
-    print(f"ftbridge run: tool {name!r} in use (calibration {stored.id})", file=log)
+    print(
+        f"ftbridge run: tool {name!r} in use (calibration {stored.id}); {inertial_note(tool)}",
+        file=log,
+    )
     return stored
 
 
@@ -154,18 +157,10 @@ def _ros2_outputs(
     try:
         yield ros2
     finally:
-        bad = sum(server.bad_requests for server in ros2.services)
-        failed = sum(server.failed_requests for server in ros2.services)
+        line = ros2.report()
         ros2.close()
-        c = ros2.counters
-        if c.withheld_flagged or c.unencodable or c.publish_errors or bad or failed:
-            print(
-                f"ftbridge run: ROS 2: {c.withheld_flagged} flagged samples withheld, "
-                f"{c.unencodable} without a ROS 2 time, {c.publish_errors} failed puts, "
-                f"{bad} service queries that were no ROS 2 request, {failed} failed requests",
-                file=log,
-                flush=True,
-            )
+        if line:
+            print(f"ftbridge run: {line}", file=log, flush=True)
 
 
 def _as_trigger(service: ServiceHandler) -> Callable[[], tuple[bool, str]]:
@@ -278,13 +273,18 @@ def run_daemon(
                         file=log,
                         flush=True,
                     )
-                    warning = pipeline.status().pose_warning
-                    if warning:
-                        print(f"ftbridge run: WARNING: {warning}", file=log, flush=True)
+                    status = pipeline.status()
+                    for warning in (status.pose_warning, status.calibration_warning):
+                        if warning:
+                            print(f"ftbridge run: WARNING: {warning}", file=log, flush=True)
                     if on_ready is not None:
                         on_ready(locators)
                     watch = CalibrationWatch(store, log)
                     while not stop.wait(1.0):  # a timeout, so the main thread runs signal handlers
+                        # what ROS 2 subscribers miss, at the status rate when it changes
+                        ros2_line = ros2.report_if_changed() if ros2 is not None else None
+                        if ros2_line:
+                            print(f"ftbridge run: {ros2_line}", file=log, flush=True)
                         in_use = pipeline.calibration
                         changed = watch.poll(in_use.id if in_use is not None else None)
                         if changed is not None:
@@ -295,6 +295,12 @@ def run_daemon(
                                 file=log,
                                 flush=True,
                             )
+                            if changed.payload_invalid:
+                                print(
+                                    f"ftbridge run: WARNING: {changed.payload_invalid}",
+                                    file=log,
+                                    flush=True,
+                                )
                 finally:
                     stop.set()
                     worker.join()
