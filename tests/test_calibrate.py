@@ -118,9 +118,9 @@ def test_a_full_run_recovers_the_cell_and_replaces_the_calibration(tmp_path: Pat
     # or the report says why not. Its accuracy is judged offline over 20 seeds
     # (bench/excitation_accuracy.py: within 2.5 %). Here the emulators, the drivers and the
     # command share one process on a 2-core machine and lose 20-40 % of the F/T samples
-    # during the swings; 10 runs gave errors of 0.0004-0.031 kg*m^2 (one measured failure
-    # of the earlier 3 % bound among several) and one too few usable samples to fit, so the
-    # bound here says the excitation was used and gave a plausible inertia, not how well.
+    # during the swings: of 12 runs, 7 recorded errors of 0.0004-0.031 kg*m^2, one had too
+    # few usable samples to fit, 4 failed an earlier 3 % bound unrecorded. The bound here
+    # says the excitation was used and gave a plausible inertia, not how well.
     assert "excitation for the inertia" in out.getvalue()
     if "inertia_unavailable" in report["excitation"]:
         assert "need" in report["excitation"]["inertia_unavailable"]
