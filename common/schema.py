@@ -242,10 +242,35 @@ def _unknown(tp: Any, loc: tuple[int | str, ...]) -> str:
     parent = _unwrap(_walk(tp, loc[:-1])[1])[0]
     if not _is_class(parent):
         return "unknown key"
-    known = sorted(_fields(parent))
-    close = difflib.get_close_matches(str(loc[-1]), known, n=1)
+    return unknown_key(str(loc[-1]), _fields(parent))
+
+
+def unknown_key(key: str, known: typing.Iterable[str]) -> str:
+    """What is wrong with ``key`` among ``known`` ones, in the schema's words: "unknown key
+    (did you mean 'inertia_kgm2'?); known keys: ..."."""
+    names = sorted(known)
+    close = difflib.get_close_matches(key, names, n=1)
     hint = f" (did you mean {close[0]!r}?)" if close else ""
-    return f"unknown key{hint}; known keys: {', '.join(known)}"
+    return f"unknown key{hint}; known keys: {', '.join(names)}"
+
+
+def check_keys(doc: Mapping[str, Any], known: typing.Iterable[str], where: str) -> None:
+    """Refuse a JSON object with a key outside ``known`` (a misspelt key would otherwise be
+    dropped and its default used without a word).
+
+    Raises
+    ------
+    SchemaError
+        One problem per unknown key, each named ``where.key``.
+    """
+    names = frozenset(known)
+    problems = [
+        Problem(join(where, str(key)), unknown_key(str(key), names))
+        for key in doc
+        if key not in names
+    ]
+    if problems:
+        raise SchemaError(problems)
 
 
 _EXPECTED = {

@@ -288,6 +288,23 @@ def _covariance_from_json(value: Any) -> FloatArray | None:
         ) from err
 
 
+#: The keys of a calibration document (:meth:`Calibration.to_json`) and of its ``frames``.
+DOCUMENT_KEYS = (
+    "version",
+    "id",
+    "tool",
+    "payload_invalid",
+    "format",
+    "created_utc",
+    "source",
+    "payload",
+    "frames",
+    "effects",
+    "payload_covariance",
+)
+FRAME_KEYS = ("flange_to_sensor", "tracker_to_base", "tmac_to_sensor")
+
+
 def content_id(content: dict[str, Any]) -> str:
     """The id of a calibration document's content (everything but ``version`` and ``id``)."""
     text = json.dumps(content, sort_keys=True, separators=(",", ":"))

@@ -23,7 +23,7 @@ import json
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from ftbridge.daemon.calibration import Calibration, CalibrationError, utc_now
 from ftbridge.daemon.files import write_json_atomically
@@ -89,6 +89,9 @@ class Tool:
     inertia_kgm2: tuple[float, ...] | None = None
     created_utc: str = ""
     source: str = ""
+
+    #: The keys of :meth:`to_json`'s form.
+    KEYS: ClassVar[tuple[str, ...]] = ("payload", "inertia_kgm2", "created_utc", "source")
 
     def to_json(self) -> dict[str, Any]:
         """The entry as stored (without its name, the key)."""

@@ -15,6 +15,7 @@ tracker levelling error moves it).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -71,6 +72,9 @@ class PayloadParams:
     def gravity_vector(self) -> FloatArray:
         """``g_P = G * u_P``: the payload's weight as a vector in the pose frame (N)."""
         return self.weight_N * self.gravity_dir
+
+    #: The keys of :meth:`to_dict`'s form.
+    KEYS: ClassVar[tuple[str, ...]] = ("weight_N", "cog_m", "F0_N", "M0_Nm", "gravity_dir")
 
     def to_dict(self) -> dict[str, object]:
         """The docs/dataset.md report form: ``weight_N``, ``cog_m``, ``F0_N``, ``M0_Nm``, and

@@ -369,3 +369,42 @@ def test_a_switch_compensates_the_new_tools_inertia_or_none_never_the_old_ones()
     bare = Tool("bare", truth.payload)
     assert "inertial" not in with_tool(heavy, bare, "t").effects
     assert "inertial compensation off" in inertial_note(bare)
+
+
+def test_a_request_with_a_key_the_service_does_not_read_is_refused_and_stores_nothing(
+    tmp_path: Path,
+) -> None:
+    # A misspelt "inertia_kgm2" would store the tool without its inertia, and a misspelt
+    # "F0_N" zero offsets: each is refused with the key it should have been.
+    store = CalibrationStore(tmp_path)
+    current = store.replace(Calibration(payload(150.0), np.eye(4)), expected_version=0)
+    pipeline = Pipeline(
+        ft=NetFtDriver(NetFtConfig(host="127.0.0.1")),
+        tracker=None,
+        robot=None,
+        calibration=current,
+        sink=NoSink(),
+    )
+    srv = Services(pipeline, store, ServicesSection(allow_tool=True, allow_calibration_set=True))
+    good = payload(20.0).to_dict()
+    misspelt = [
+        ({"store": "probe", "payload": good, "inertia": [0.1] * 6}, "did you mean 'inertia_kgm2'"),
+        ({"store": "probe", "payload": {**good, "F0": [1.0, 0, 0]}}, "did you mean 'F0_N'"),
+    ]
+    for request, hint in misspelt:
+        with pytest.raises(ServiceRefusedError, match=hint):
+            srv.tool(json.dumps(request).encode(), "")
+    assert ToolLibrary(tmp_path).load().tools == {}
+    document = current.to_json()
+    frames = {**document["frames"], "tracker_to_bas": document["frames"]["tracker_to_base"]}
+    del frames["tracker_to_base"]
+    request = {"set": {**document, "frames": frames}, "expected_version": current.version}
+    before = store.path.read_bytes()
+    with pytest.raises(ServiceRefusedError, match="did you mean 'tracker_to_base'"):
+        srv.calibration(json.dumps(request).encode(), "")
+    assert store.path.read_bytes() == before
+    # the same requests spelt right are taken
+    srv.tool(
+        json.dumps({"store": "probe", "payload": good, "inertia_kgm2": [0.1] * 6}).encode(), ""
+    )
+    assert ToolLibrary(tmp_path).load().get("probe").inertia_kgm2 == (0.1,) * 6

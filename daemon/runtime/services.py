@@ -28,7 +28,14 @@ from typing import Any
 
 import numpy as np
 
-from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore, utc_now
+from ftbridge.daemon.calibration import (
+    DOCUMENT_KEYS,
+    FRAME_KEYS,
+    Calibration,
+    CalibrationError,
+    CalibrationStore,
+    utc_now,
+)
 from ftbridge.daemon.config import ServicesSection
 from ftbridge.daemon.runtime.identify_service import IdentifyRequest, run_identify_request
 from ftbridge.daemon.runtime.outputs import ZenohOutputs
@@ -50,8 +57,9 @@ from ftbridge.daemon.wire.topics import (
     SERVICE_TOOL,
 )
 from ftbridge.errors import EstimationError, FtBridgeError
-from ftbridge.estimator.payload import gravity_wrench
+from ftbridge.estimator.payload import PayloadParams, gravity_wrench
 from ftbridge.estimator.uncertainty import tared_covariance
+from ftbridge.schema import SchemaError, check_keys
 
 
 class ServiceRefusedError(FtBridgeError):
@@ -68,6 +76,21 @@ def _document(payload: bytes) -> dict[str, Any]:
     if not isinstance(doc, dict):
         raise ServiceRefusedError("the request must be a JSON object")
     return doc
+
+
+def _check_request(doc: dict[str, Any], known: tuple[str, ...], where: str) -> None:
+    """Refuse a request with a key the service does not read (a misspelt ``inertia_kgm2``
+    would otherwise store a tool without its inertia, and say nothing)."""
+    try:
+        check_keys(doc, known, where)
+    except SchemaError as err:
+        raise ServiceRefusedError(f"{where} refused: {err}") from err
+
+
+def _check_payload(doc: dict[str, Any], where: str) -> None:
+    payload = doc.get("payload")
+    if isinstance(payload, dict):
+        _check_request(payload, PayloadParams.KEYS, f"{where}.payload")
 
 
 class Services:
@@ -103,6 +126,13 @@ class Services:
             raise ServiceRefusedError(
                 "setting the calibration is disabled: [services] allow_calibration_set = true"
             )
+        _check_request(doc, ("set", "expected_version"), "calibration")
+        if isinstance(doc["set"], dict):
+            _check_request(doc["set"], DOCUMENT_KEYS, "set")
+            _check_payload(doc["set"], "set")
+            frames = doc["set"].get("frames")
+            if isinstance(frames, dict):
+                _check_request(frames, FRAME_KEYS, "set.frames")
         try:
             new = Calibration.from_json({"format": 1, **doc["set"], "id": None})
         except CalibrationError as err:
@@ -221,9 +251,12 @@ class Services:
         }
 
     def _store_tool(self, doc: dict[str, Any]) -> dict[str, Any]:
+        _check_request(doc, ("store", "expected_version", "payload", "inertia_kgm2"), "tool")
+        _check_payload(doc, "tool")
+        entry = {key: doc[key] for key in ("payload", "inertia_kgm2") if key in doc}
         try:
             name = check_tool_name(doc["store"])
-            tool = Tool.from_json(name, {**doc, "source": "srv/tool"})
+            tool = Tool.from_json(name, {**entry, "source": "srv/tool"})
         except (CalibrationError, KeyError, TypeError, ValueError) as err:
             raise ServiceRefusedError(f"tool not stored: {err}") from err
         expected = doc.get("expected_version")
