@@ -61,11 +61,12 @@ typecheck: $(STAMP)
 check: lint typecheck
 
 # The offline modules (pure computation) run in two processes, the real-time tests after
-# them in one, so no real-time test ever shares the machine with another test.
+# them in one, so no real-time test ever shares the machine with another test. pytest exits
+# with 5 when it selects nothing (PYTEST_ARGS naming tests of one kind only): not a failure.
 PYTEST_WORKERS ?= 2
 pytest: install
-	$(BIN)/pytest -m offline -n $(PYTEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
-	$(BIN)/pytest -m "not offline" $(PYTEST_ARGS)
+	$(BIN)/pytest -m offline -n $(PYTEST_WORKERS) --dist loadfile $(PYTEST_ARGS) || [ $$? -eq 5 ]
+	$(BIN)/pytest -m "not offline" $(PYTEST_ARGS) || [ $$? -eq 5 ]
 
 test: check pytest
 

@@ -135,14 +135,17 @@ def test_a_full_run_recovers_the_cell_and_replaces_the_calibration(tmp_path: Pat
     stored = CalibrationStore(tmp_path).load()
     assert stored is not None
     assert stored.version == 2
-    assert set(stored.effects["inertial"]["std_errors_kgm2"]) == {
-        "Ixx",
-        "Iyy",
-        "Izz",
-        "Ixy",
-        "Ixz",
-        "Iyz",
-    }
+    if "inertia_unavailable" in report["excitation"]:
+        assert "inertial" not in stored.effects  # no inertia rather than a guessed one
+    else:
+        assert set(stored.effects["inertial"]["std_errors_kgm2"]) == {
+            "Ixx",
+            "Iyy",
+            "Izz",
+            "Ixy",
+            "Ixz",
+            "Iyz",
+        }
     assert CalibrationStore(tmp_path).path.read_bytes() != old_bytes
     assert report["previous"]["changes"]["weight_N"] == pytest.approx(-1.0, abs=0.05)
     run_dir = Path(report["run_dir"])

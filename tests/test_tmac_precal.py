@@ -25,7 +25,7 @@ from ftbridge.daemon.runtime.identify_service import identified_calibration, kno
 from ftbridge.daemon.runtime.pipeline import Pipeline
 from ftbridge.daemon.runtime.run_command import pipeline_settings
 from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
-from ftbridge.daemon.wire.messages import Flag, Message, WrenchSample
+from ftbridge.daemon.wire.messages import Flag, Message, PoseSource, WrenchSample
 from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED, TOPIC_WRENCH_RAW
 from ftbridge.drivers.egm import EgmConfig, EgmDriver
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
@@ -187,9 +187,10 @@ def _compensate(
     start_s: float,
     end_s: float,
     config: Config | None = None,
+    then: Calibration | None = None,
 ) -> Any:
     """The pipeline (real drivers, never started) over the world's streams: what it
-    published, by topic, and its status at the end."""
+    published, by topic, and its status at the end (after switching to ``then``, if given)."""
     data = world.sample_dataset(end_s=end_s, start_s=start_s)
     sink = ListSink()
     config = config or Config()
@@ -209,6 +210,8 @@ def _compensate(
             pipeline.add_robot_sample(stamped)
         else:
             pipeline.process_ft_sample(stamped)
+    if then is not None:
+        pipeline.set_calibration(then)
     published: dict[str, list[WrenchSample]] = {}
     for topic, sample in sink.published:
         if isinstance(sample, WrenchSample):
@@ -248,6 +251,14 @@ def test_a_new_tmac_to_sensor_invalidates_the_payload_identified_under_the_old_o
 
     # The daemon with it, over dwells of the program: before, it published the old payload's
     # compensation unflagged, 0.12 N off in the median where the truth had been at rest 1 s.
+    # Switched to at run time from a payload in use, with a covariance as identification
+    # stores one: the status states no bound for a payload it does not use, nor a pose
+    # source it does not compensate with.
+    covariance = np.eye(12) * 1e-6
+    valid = replace(stored, payload_invalid="", payload_covariance=covariance)
+    invalid = replace(stored, payload_covariance=covariance)
+    _, switched = _compensate(recorded, valid, 20.0, 22.0, then=invalid)
+    assert (list(switched.sigma_force), switched.pose_source) == ([], PoseSource.NONE)
     published, status = _compensate(recorded, stored, 20.0, 40.0)
     routine = {Flag.POSE_EXTRAPOLATED}  # a pose 0-4 ms past its 250 Hz stream's newest
     unflagged = [s for s in published.get(TOPIC_WRENCH_COMPENSATED, []) if set(s.flags) <= routine]

@@ -395,6 +395,8 @@ def test_a_request_with_a_key_the_service_does_not_read_is_refused_and_stores_no
         with pytest.raises(ServiceRefusedError, match=hint):
             srv.tool(json.dumps(request).encode(), "")
     assert ToolLibrary(tmp_path).load().tools == {}
+    with pytest.raises(ServiceRefusedError, match=r"tool\.store: unknown key"):
+        srv.tool(json.dumps({"select": "probe", "store": "probe", "payload": good}).encode(), "")
     document = current.to_json()
     frames = {**document["frames"], "tracker_to_bas": document["frames"]["tracker_to_base"]}
     del frames["tracker_to_base"]

@@ -320,6 +320,8 @@ class Pipeline:
                 if calibration is not None and not calibration.payload_invalid
                 else None
             )
+            if self._compensator is None:
+                self._last_pose = None  # nothing is compensated: no pose source, no tare pose
             self._effects = (
                 None
                 if calibration is None or others.empty

@@ -224,6 +224,7 @@ class Services:
         if not self._allowed.allow_tool:
             raise ServiceRefusedError("srv/tool is disabled: [services] allow_tool = true")
         if "select" in doc:
+            _check_request(doc, ("select",), "tool")  # not a store beside it, dropped
             return self._select(doc["select"], current)
         if "store" in doc:
             return self._store_tool(doc)
