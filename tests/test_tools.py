@@ -44,6 +44,7 @@ from ftbridge.daemon.tools import (
 )
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.estimator.dataset import write_dataset
+from ftbridge.estimator.frames import make_transform
 from ftbridge.estimator.kalman import KalmanParams, filter_characteristics
 from ftbridge.estimator.payload import PayloadParams
 from ftbridge.sim_devices.scenario import load_scenario
@@ -405,6 +406,16 @@ def test_a_request_with_a_key_the_service_does_not_read_is_refused_and_stores_no
     with pytest.raises(ServiceRefusedError, match="did you mean 'tracker_to_base'"):
         srv.calibration(json.dumps(request).encode(), "")
     assert store.path.read_bytes() == before
+    # The same payload under another tmac_to_sensor was identified under the old one: set,
+    # it is marked invalid, and a document that leaves the mark out does not clear it.
+    moved = replace(current, A_T_S=make_transform(np.eye(3), np.array([0.0, 0.0, 0.01])))
+    request = {"set": moved.to_json(), "expected_version": current.version}
+    reply = srv.calibration(json.dumps(request).encode(), "")
+    assert "another tmac_to_sensor" in reply["calibration"]["payload_invalid"]
+    document = {k: v for k, v in reply["calibration"].items() if k != "payload_invalid"}
+    request = {"set": document, "expected_version": reply["calibration"]["version"]}
+    again = srv.calibration(json.dumps(request).encode(), "")
+    assert again["calibration"]["payload_invalid"] == reply["calibration"]["payload_invalid"]
     # the same requests spelt right are taken
     srv.tool(
         json.dumps({"store": "probe", "payload": good, "inertia_kgm2": [0.1] * 6}).encode(), ""

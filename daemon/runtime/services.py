@@ -35,6 +35,7 @@ from ftbridge.daemon.calibration import (
     CalibrationError,
     CalibrationStore,
     utc_now,
+    with_tmac_to_sensor,
 )
 from ftbridge.daemon.config import ServicesSection
 from ftbridge.daemon.runtime.identify_service import IdentifyRequest, run_identify_request
@@ -93,6 +94,22 @@ def _check_payload(doc: dict[str, Any], where: str) -> None:
         _check_request(payload, PayloadParams.KEYS, f"{where}.payload")
 
 
+def _keep_payload_validity(new: Calibration, current: Calibration | None) -> Calibration:
+    """``new`` as set over ``current``: the same payload under another ``tmac_to_sensor`` is
+    marked invalid (it was identified under the old one), and an invalid payload stays so
+    unless the document brings another payload."""
+    if current is None or new.payload.to_dict() != current.payload.to_dict():
+        return new
+    if new.A_T_S is not None and (
+        current.A_T_S is None or not np.array_equal(new.A_T_S, current.A_T_S)
+    ):
+        as_before = replace(new, A_T_S=current.A_T_S, payload_invalid=current.payload_invalid)
+        return with_tmac_to_sensor(as_before, new.A_T_S, new.source)
+    if current.payload_invalid and not new.payload_invalid:
+        return replace(new, payload_invalid=current.payload_invalid)
+    return new
+
+
 class Services:
     """Handlers bound to one pipeline and calibration store."""
 
@@ -140,6 +157,7 @@ class Services:
         expected = doc.get("expected_version")
         if not isinstance(expected, int):
             raise ServiceRefusedError("expected_version (an integer) is required with set")
+        new = _keep_payload_validity(new, self._pipeline.calibration)
         stored = self._store.replace(
             replace(new, source=new.source or "srv/calibration"), expected_version=expected
         )
