@@ -25,6 +25,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, ClassVar
 
+import numpy as np
+from numpy.typing import NDArray
+
 from ftbridge.daemon.calibration import Calibration, CalibrationError, utc_now
 from ftbridge.daemon.files import write_json_atomically
 from ftbridge.estimator.effect_compensator import EffectParams
@@ -68,6 +71,25 @@ def _inertia(value: Any, name: str) -> tuple[float, ...] | None:
     return numbers
 
 
+def _transform(value: Any, name: str) -> tuple[float, ...] | None:
+    if value is None:
+        return None
+    try:
+        matrix = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        matrix = np.empty(0)
+    if matrix.shape != (4, 4) or not np.all(np.isfinite(matrix)):
+        raise CalibrationError(
+            f"tools.{name}.tmac_to_sensor: expected a 4x4 transform or null, got {value!r}"
+        )
+    return tuple(float(v) for v in matrix.ravel())
+
+
+def transform_of(A_T_S: NDArray[np.float64] | None) -> tuple[float, ...] | None:
+    """A transform as a library entry records it (row-major 16 numbers)."""
+    return None if A_T_S is None else tuple(float(v) for v in np.asarray(A_T_S).ravel())
+
+
 @dataclass(frozen=True)
 class Tool:
     """One named payload.
@@ -82,6 +104,9 @@ class Tool:
         known (kept for inertial compensation; gravity compensation does not use it).
     created_utc, source : str
         When and from what the entry was made.
+    tmac_to_sensor : tuple of 16 float or None
+        The T-Mac -> sensor transform (row-major 4x4) the payload was identified under, when
+        recorded: the payload's gravity direction holds under that one only.
     """
 
     name: str
@@ -89,17 +114,26 @@ class Tool:
     inertia_kgm2: tuple[float, ...] | None = None
     created_utc: str = ""
     source: str = ""
+    tmac_to_sensor: tuple[float, ...] | None = None
 
     #: The keys of :meth:`to_json`'s form.
-    KEYS: ClassVar[tuple[str, ...]] = ("payload", "inertia_kgm2", "created_utc", "source")
+    KEYS: ClassVar[tuple[str, ...]] = (
+        "payload",
+        "inertia_kgm2",
+        "created_utc",
+        "source",
+        "tmac_to_sensor",
+    )
 
     def to_json(self) -> dict[str, Any]:
         """The entry as stored (without its name, the key)."""
+        A_T_S = self.tmac_to_sensor
         return {
             "payload": self.payload.to_dict(),
             "inertia_kgm2": list(self.inertia_kgm2) if self.inertia_kgm2 is not None else None,
             "created_utc": self.created_utc,
             "source": self.source,
+            "tmac_to_sensor": np.reshape(A_T_S, (4, 4)).tolist() if A_T_S is not None else None,
         }
 
     @classmethod
@@ -124,6 +158,7 @@ class Tool:
             _inertia(doc.get("inertia_kgm2"), name),
             str(doc.get("created_utc", "")),
             str(doc.get("source", "")),
+            _transform(doc.get("tmac_to_sensor"), name),
         )
 
 
@@ -233,6 +268,20 @@ def with_tool(calibration: Calibration, tool: Tool, source: str) -> Calibration:
     payload's mass and inertia (:func:`inertial_note` says which).
     """
     effects = {k: v for k, v in calibration.effects.items() if k != "inertial"}
+    # The tool's payload holds under the transform it was identified under: recorded and
+    # the calibration's, it is valid; recorded and another, it is not (its gravity direction
+    # is off by the change); not recorded (stored by hand), the calibration's mark stays.
+    invalid = calibration.payload_invalid
+    if tool.tmac_to_sensor is not None:
+        same = tool.tmac_to_sensor == transform_of(calibration.A_T_S)
+        invalid = (
+            ""
+            if same
+            else (
+                f"tool {tool.name!r} was identified under another tmac_to_sensor: identify it "
+                "again (srv/identify with its name); nothing is compensated until then"
+            )
+        )
     if tool.inertia_kgm2 is not None:
         effects["inertial"] = {
             "mass_kg": tool.payload.weight_N / G0,
@@ -244,6 +293,7 @@ def with_tool(calibration: Calibration, tool: Tool, source: str) -> Calibration:
         tool=tool.name,
         effects=effects,
         payload_covariance=None,
+        payload_invalid=invalid,
         created_utc=utc_now(),
         source=source,
     )
@@ -262,10 +312,11 @@ def inertial_note(tool: Tool) -> str:
 def tool_of(calibration: Calibration, name: str, source: str) -> Tool:
     """The library entry ``name`` made from a calibration's payload (an identification), with
     the inertia of its ``effects.inertial`` when it has one (a 3x3 tensor there,
-    ``(Ixx, Iyy, Izz, Ixy, Ixz, Iyz)`` here)."""
+    ``(Ixx, Iyy, Izz, Ixy, Ixz, Iyz)`` here), and the ``tmac_to_sensor`` it holds under."""
     effects = EffectParams.from_effects(calibration.effects)
     inertia = None
     if effects.mass_kg != 0.0:
         J = effects.inertia_kgm2
         inertia = tuple(float(v) for v in (J[0, 0], J[1, 1], J[2, 2], J[0, 1], J[0, 2], J[1, 2]))
-    return Tool(check_tool_name(name), calibration.payload, inertia, utc_now(), source)
+    A_T_S = None if calibration.payload_invalid else transform_of(calibration.A_T_S)
+    return Tool(check_tool_name(name), calibration.payload, inertia, utc_now(), source, A_T_S)

@@ -421,3 +421,25 @@ def test_a_request_with_a_key_the_service_does_not_read_is_refused_and_stores_no
         json.dumps({"store": "probe", "payload": good, "inertia_kgm2": [0.1] * 6}).encode(), ""
     )
     assert ToolLibrary(tmp_path).load().get("probe").inertia_kgm2 == (0.1,) * 6
+
+
+def test_a_tool_identified_under_another_tmac_to_sensor_is_not_compensated() -> None:
+    # calibrate tmac-sensor moved A_T_S; the current tool was identified again (the mark
+    # cleared), but a library entry identified before the move would be compensated with a
+    # gravity direction off by the change: it comes in marked invalid.
+    old_A_T_S = make_transform(np.eye(3), np.array([0.0, 0.0, 0.05]))
+    new_A_T_S = make_transform(np.eye(3), np.array([0.0, 0.0, 0.06]))
+    before = Calibration(payload(150.0), np.eye(4), A_T_S=old_A_T_S)
+    entry = tool_of(before, "gripper", "srv/identify")
+    stored = Tool.from_json("gripper", json.loads(json.dumps(entry.to_json())))
+    assert stored.tmac_to_sensor == entry.tmac_to_sensor == tuple(old_A_T_S.ravel())
+    now = Calibration(payload(120.0), np.eye(4), A_T_S=new_A_T_S, tool="probe")
+    switched = with_tool(now, entry, "test")
+    assert "identified under another tmac_to_sensor" in switched.payload_invalid
+    # identified under the transform in use: valid, and it clears a mark the old payload had
+    again = tool_of(replace(before, A_T_S=new_A_T_S), "gripper", "srv/identify")
+    marked = replace(now, payload_invalid="the payload was identified under another one")
+    assert with_tool(marked, again, "test").payload_invalid == ""
+    # an entry stored by hand records none: the calibration's mark stays as it was
+    assert with_tool(marked, Tool("bare", payload(20.0)), "test").payload_invalid
+    assert with_tool(now, Tool("bare", payload(20.0)), "test").payload_invalid == ""

@@ -270,9 +270,10 @@ class Services:
         }
 
     def _store_tool(self, doc: dict[str, Any]) -> dict[str, Any]:
-        _check_request(doc, ("store", "expected_version", "payload", "inertia_kgm2"), "tool")
+        entry_keys = ("payload", "inertia_kgm2", "tmac_to_sensor")
+        _check_request(doc, ("store", "expected_version", *entry_keys), "tool")
         _check_payload(doc, "tool")
-        entry = {key: doc[key] for key in ("payload", "inertia_kgm2") if key in doc}
+        entry = {key: doc[key] for key in entry_keys if key in doc}
         try:
             name = check_tool_name(doc["store"])
             tool = Tool.from_json(name, {**entry, "source": "srv/tool"})
