@@ -553,11 +553,13 @@ class Pipeline:
         pose = self._sync.pose_at(t_ns + self._pose_offset_ns)  # time_offset: stamps late
         self._last_pose = pose
         source = PoseSource[pose.source.upper()]
-        if source is not self._motion_source:
+        if source is not PoseSource.NONE and source is not self._motion_source:
             # one fit over two sources' poses takes their disagreement for motion: start
-            # the motion estimate again (flagged motion_settling until it has refilled)
+            # the motion estimate again (flagged motion_settling until it has refilled). A
+            # stale pose (no source) is held, not another source's: no restart for it.
+            if self._motion_source is not PoseSource.NONE:
+                self._restart_motion()
             self._motion_source = source
-            self._restart_motion()
         if pose.stale:
             flags.add(Flag.POSE_STALE)
             self.counters.stale_pose += 1
