@@ -73,13 +73,16 @@ def test_the_daemon_publishes_the_bound_of_an_analyze_calibration(
     calibration = Calibration(analysed_calibration.payload, A_T_S=A_T_S, payload_covariance=cov)
     sink = ListSink({TOPIC_WRENCH_COMPENSATED})
     pipeline = make_pipeline(sink, ControlSettings(uncertainty_per_sample=True), calibration)
-    R = rotations(20)
-    feed(pipeline, R, [np.zeros(6)] * 20)
+    # one pose held for a second: the per-sample bound is published at rest only (0.6 s)
+    R = [rotations(20)[7]] * 1000
+    feed(pipeline, R, [np.zeros(6)] * len(R))
     bound = CompensationUncertainty(calibration.payload, cov)
     published = sink.wrenches(TOPIC_WRENCH_COMPENSATED)
-    assert len(published) == 20
-    for sample, Rk in zip(published, R, strict=True):
-        np.testing.assert_allclose([*sample.sigma_force, *sample.sigma_torque], bound.sigma(Rk))
+    assert len(published) == len(R)
+    held = [sample for sample in published if sample.sigma_force]
+    assert len(held) > 300
+    for sample in held:
+        np.testing.assert_allclose([*sample.sigma_force, *sample.sigma_torque], bound.sigma(R[0]))
     status = pipeline.status()
     np.testing.assert_allclose([*status.sigma_force, *status.sigma_torque], bound.sigma(R[-1]))
     assert min(status.sigma_force) > 0.0
