@@ -67,6 +67,7 @@ from ftbridge.daemon.wire.messages import (
     RobotInput,
     TrackerInput,
     TrackerPoseStatus,
+    device_time_ns,
     encode_protobuf,
 )
 from ftbridge.daemon.wire.topics import TOPIC_INPUT_FT, TOPIC_INPUT_ROBOT, TOPIC_INPUT_TRACKER
@@ -408,7 +409,7 @@ def export_recording(
         for recorded in opened.samples(topics=INPUT_TOPICS):
             sample = recorded.sample
             if isinstance(sample, ForceTorqueInput | TrackerInput | RobotInput):
-                device_ns = _device_time_ns(sample)
+                device_ns = device_time_ns(sample)
             if isinstance(sample, ForceTorqueInput):
                 temp_c = (sample.temp_c,) if sample.HasField("temp_c") else ()
                 ft.add(ft.time(sample.host_ns, device_ns), sample.wrench, temp_c)
@@ -531,10 +532,6 @@ class _ImportStream:
     topic: str
     host_ns: IntArray
     record: Callable[[int, int], Message]  # (row, host_ns) -> input record
-
-
-def _device_time_ns(record: ForceTorqueInput | TrackerInput | RobotInput) -> int | None:
-    return record.device_time_ns if record.HasField("device_time_ns") else None
 
 
 def _ft_stream(table: ForceTorqueTable, host_ns: IntArray) -> _ImportStream:

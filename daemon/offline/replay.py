@@ -52,6 +52,7 @@ from ftbridge.daemon.wire.messages import (
     TrackerInput,
     TrackerPoseStatus,
     WrenchSample,
+    device_time_ns,
 )
 from ftbridge.daemon.wire.topics import (
     TOPIC_INPUT_FT,
@@ -137,7 +138,7 @@ def stamped_force_torque(record: ForceTorqueInput, transport: str) -> Stamped[Re
     """
     saturated = _SATURATED[transport](record.status)
     reading = RecordedReading(record, np.array(record.wrench, dtype=np.float64), saturated)
-    return Stamped(record.host_ns, record.sequence, _device_time_ns(record), reading)
+    return Stamped(record.host_ns, record.sequence, device_time_ns(record), reading)
 
 
 def stamped_tracker(record: TrackerInput) -> Stamped[TrackerSample]:
@@ -174,7 +175,7 @@ def stamped_tracker(record: TrackerInput) -> Stamped[TrackerSample]:
         )
     status = PoseStatus[TrackerPoseStatus(record.status).name]
     sample = TrackerSample(status, pose, position, raw)
-    return Stamped(record.host_ns, record.sequence, _device_time_ns(record), sample)
+    return Stamped(record.host_ns, record.sequence, device_time_ns(record), sample)
 
 
 def stamped_robot(record: RobotInput) -> Stamped[EgmSample]:
@@ -193,11 +194,7 @@ def stamped_robot(record: RobotInput) -> Stamped[EgmSample]:
     )
     A_B_F = pose_from_xyz_quat((x, y, z), (w, qx, qy, qz))
     sample = EgmSample(message, A_B_F, record.session)
-    return Stamped(record.host_ns, record.sequence, _device_time_ns(record), sample)
-
-
-def _device_time_ns(record: ForceTorqueInput | TrackerInput | RobotInput) -> int | None:
-    return record.device_time_ns if record.HasField("device_time_ns") else None
+    return Stamped(record.host_ns, record.sequence, device_time_ns(record), sample)
 
 
 # --- the replay ------------------------------------------------------------------------

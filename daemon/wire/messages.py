@@ -82,6 +82,7 @@ __all__ = [
     "decode",
     "decode_json",
     "decode_protobuf",
+    "device_time_ns",
     "encode",
     "encode_json",
     "encode_protobuf",
@@ -403,3 +404,8 @@ def decode(message_type: type[MessageT], data: bytes, encoding: PayloadEncoding)
     if encoding == "protobuf":
         return decode_protobuf(message_type, data)
     return decode_json(message_type, data)
+
+
+def device_time_ns(record: ForceTorqueInput | TrackerInput | RobotInput) -> int | None:
+    """An input record's device clock (ns), or None where the device gave none."""
+    return record.device_time_ns if record.HasField("device_time_ns") else None
