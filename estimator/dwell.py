@@ -71,6 +71,11 @@ class DwellCriteria:
     gap_factor : float
         A step in ``t`` longer than this many median steps is a gap in the stream; no window
         reaches across one.
+    wrench_step_N, wrench_step_Nm : float
+        Largest change of the mean force (N) and torque (N*m) between a window's halves,
+        beyond what the sensor's noise explains (the wrench's own stationarity test: a pose
+        stream that was held or resampled while the robot moved looks still, the wrench of
+        a moving payload does not).
     """
 
     window_s: float = 0.5
@@ -80,9 +85,20 @@ class DwellCriteria:
     end_margin_s: float = 0.25
     min_duration_s: float = 1.0
     gap_factor: float = 10.0
+    # 1 N is five times what the pose tolerances let gravity change on a 175 N payload
+    # (176 N * 1 mrad = 0.18 N); a move of 1 deg changes its force by about 3 N.
+    wrench_step_N: float = 1.0
+    wrench_step_Nm: float = 0.1
 
     def __post_init__(self) -> None:
-        positive = ("window_s", "position_tol_m", "angle_tol_rad", "min_duration_s")
+        positive = (
+            "window_s",
+            "position_tol_m",
+            "angle_tol_rad",
+            "min_duration_s",
+            "wrench_step_N",
+            "wrench_step_Nm",
+        )
         for name in positive:
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0.0:
@@ -269,9 +285,48 @@ def _detection_stream(dataset: Dataset) -> tuple[str, PoseTable]:
     return ROBOT_FILE, dataset.robot
 
 
-def _average_windows(dataset: Dataset, windows: FloatArray) -> StaticPoseSet:
+#: Changes of a window's halves beyond this many standard errors of the noise are a step.
+WRENCH_STEP_SIGMAS = 5.0
+
+
+def wrench_step(wrench: FloatArray) -> tuple[float, float]:
+    """How far the mean force and torque of a window's halves differ beyond the noise.
+
+    With ``a``, ``b`` the halves (``h`` and ``n - h`` samples) and the per-axis noise from
+    successive differences, which a slow change or a step leaves nearly untouched
+    (``sigma_k = 1.4826 median|w_k[i+1] - w_k[i]| / sqrt(2)``)::
+
+        step_F = max(0, |mean(a_F) - mean(b_F)| - k |sigma_F| sqrt(1/h + 1/(n - h)))
+
+    and ``step_T`` likewise, with ``k`` = :data:`WRENCH_STEP_SIGMAS`.
+
+    Parameters
+    ----------
+    wrench : ndarray, shape (n, 6)
+        The window's samples, ``n >= 4``.
+
+    Returns
+    -------
+    tuple of float
+        ``(step_F, step_T)`` in N and N*m.
+    """
+    n = len(wrench)
+    h = n // 2
+    sigma = 1.4826 * np.median(np.abs(np.diff(wrench, axis=0)), axis=0) / math.sqrt(2.0)
+    change = np.abs(wrench[:h].mean(axis=0) - wrench[h:].mean(axis=0))
+    spread = WRENCH_STEP_SIGMAS * math.sqrt(1.0 / h + 1.0 / (n - h))
+    return (
+        max(0.0, float(np.linalg.norm(change[:3]) - spread * np.linalg.norm(sigma[:3]))),
+        max(0.0, float(np.linalg.norm(change[3:]) - spread * np.linalg.norm(sigma[3:]))),
+    )
+
+
+def _average_windows(
+    dataset: Dataset, windows: FloatArray, criteria: DwellCriteria | None = None
+) -> StaticPoseSet:
     """Average every stream over each window; windows where a stream has fewer than two
-    samples are discarded (and listed)."""
+    samples, or where the wrench steps (:func:`wrench_step`), are discarded (and listed)."""
+    c = DwellCriteria() if criteria is None else criteria
     ft = dataset.ft
     tables = {TRACKER_FILE: dataset.tracker, ROBOT_FILE: dataset.robot}
     pose_tables = {name: table for name, table in tables.items() if table is not None}
@@ -285,8 +340,17 @@ def _average_windows(dataset: Dataset, windows: FloatArray) -> StaticPoseSet:
         ]
         if short:
             discarded.append(f"[{start:.3f}, {end:.3f}] s: {', '.join(short)} samples (need 2)")
-        else:
-            kept.append(k)
+            continue
+        in_window = ft.wrench[counts["ft.csv"]]
+        step_N, step_Nm = wrench_step(in_window) if len(in_window) >= 4 else (0.0, 0.0)
+        if step_N > c.wrench_step_N or step_Nm > c.wrench_step_Nm:
+            discarded.append(
+                f"[{start:.3f}, {end:.3f}] s: the wrench changed between its halves by "
+                f"{step_N:.2f} N / {step_Nm:.3f} N*m beyond the noise (limits "
+                f"{c.wrench_step_N:g} N / {c.wrench_step_Nm:g} N*m): not static"
+            )
+            continue
+        kept.append(k)
     mean_poses: dict[str, FloatArray] = {}
     for name, table in pose_tables.items():
         A = table.transforms()
@@ -384,7 +448,7 @@ def static_poses(
     stream, source = _detection_stream(dataset)
     spans = _stationary_spans(source.t, source.transforms(), c) if len(source) > 1 else None
     windows = np.zeros((0, 2)) if spans is None else _trim(spans, c)
-    found = _average_windows(dataset, windows)
+    found = _average_windows(dataset, windows, c)
     if len(found) < min_poses:
         listed = [] if spans is None else [f"{b - a:.2f}" for a, b in spans]
         durations = ", ".join(listed) or "none"

@@ -116,7 +116,8 @@ class InertiaFit:
     samples : int
     implausible : str or None
         Why the tensor is not a rigid body's (not positive definite, or a principal moment
-        above the sum of the other two), or None.
+        above the sum of the other two), or too uncertain to use (:func:`too_uncertain`),
+        or None.
     covariance : ndarray, shape (6, 6)
         Of :data:`INERTIA_PARAMETERS`.
     autocorrelation_time : ndarray, shape (3,)
@@ -162,6 +163,28 @@ def plausibility(J: FloatArray, tolerance: float = 0.0) -> str | None:
         return (
             f"principal moments {np.round(moments, 4).tolist()} kg*m^2 break the triangle "
             "inequality (the largest exceeds the sum of the other two)"
+        )
+    return None
+
+
+#: Largest standard error of an inertia parameter, as a fraction of the mean principal
+#: moment, for the fit to be used: beyond it the motion did not excite the inertia enough
+#: to tell it from the noise (a fit of 0.03 kg*m^2 +- 0.007 on a 0.25 kg*m^2 payload).
+MAX_RELATIVE_STD = 0.2
+
+
+def too_uncertain(J: FloatArray, std: FloatArray) -> str | None:
+    """Why the fit ``J`` with standard errors ``std`` is too uncertain to use, or None.
+
+    Used when ``max(std) <= MAX_RELATIVE_STD * trace(J) / 3`` (the mean principal moment).
+    """
+    mean_moment = float(np.trace(J)) / 3.0
+    largest = float(np.max(std))
+    if mean_moment <= 0.0 or largest > MAX_RELATIVE_STD * mean_moment:
+        return (
+            f"too uncertain: a standard error of {largest:.4f} kg*m^2 against a mean principal "
+            f"moment of {mean_moment:.4f} kg*m^2 (at most {MAX_RELATIVE_STD:.0%}); the moves "
+            "did not excite the inertia enough (calibrate's excitation does)"
         )
     return None
 
@@ -257,7 +280,7 @@ def fit_inertia(
         torque_rms_before=float(np.sqrt(np.mean(np.sum(r[:, 3:] ** 2, axis=1)))),
         torque_rms_after=float(np.sqrt(np.mean(np.sum(e**2, axis=1)))),
         samples=n,
-        implausible=plausibility(J, tolerance=3.0 * float(np.max(std))),
+        implausible=(plausibility(J, tolerance=3.0 * float(np.max(std))) or too_uncertain(J, std)),
         covariance=cov,
         autocorrelation_time=tau,
     )

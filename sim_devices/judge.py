@@ -167,11 +167,7 @@ def judge(
     if not samples:
         return Verdict(0, 0, 0, 0, 0, 0, 0, -np.inf, 0.0)
     ordered = sorted(samples, key=lambda s: s.seq)
-    sequences = np.array([s.sensor_seq for s in ordered], dtype=np.int64)
-    # ft_sequence unwrapped along the published order (steps are positive and small)
-    unwrapped = sequences[0] + np.concatenate(
-        [[0], np.cumsum(np.diff(sequences) % SEQUENCE_MODULUS)]
-    )
+    unwrapped = _unwrapped_sequence(ordered)
     t_world = power_up_s + unwrapped / internal_rate_hz - world.start_s
     truth = world.load_truth(t_world)
     expected = (truth.external if inertia_removed else truth.inertial + truth.external)[:, :3]
@@ -205,6 +201,95 @@ def judge(
         worst_excess_N=float(np.max(excess[plain])) if np.any(plain) else -np.inf,
         worst_error_N=float(np.max(error[plain])) if np.any(plain) else 0.0,
     )
+
+
+@dataclass(frozen=True)
+class WindowMeans:
+    """The compensated error averaged over fixed windows of the unflagged samples.
+
+    Attributes
+    ----------
+    window_s : float
+        Window length (s); windows are aligned to the world's clock.
+    windows : int
+        Windows holding at least one unflagged sample.
+    max_force_N, max_torque_Nm : float
+        Largest ``|mean(c - expected)|`` of a window, force and torque.
+    over_force, over_torque : int
+        Windows whose mean error exceeds the limits asked for.
+    """
+
+    window_s: float
+    windows: int
+    max_force_N: float
+    max_torque_Nm: float
+    over_force: int
+    over_torque: int
+
+
+def window_means(
+    world: World,
+    power_up_s: float,
+    samples: Sequence[WrenchSample],
+    *,
+    limits: tuple[float, float],
+    window_s: float = 0.05,
+    internal_rate_hz: float = 7000.0,
+    inertia_removed: bool = False,
+) -> WindowMeans:
+    """The error of the unflagged compensated samples against the truth, in window means.
+
+    In window ``k`` (``floor(t / window_s) = k``) of the unflagged samples::
+
+        e_k = |(1/n_k) sum_i (c_i - expected(t_i))|      (force and torque separately)
+
+    with ``expected`` as in :func:`judge`, the torque about the sensor origin likewise.
+    What a consumer averaging over ``window_s`` sees; the sensor's noise averages down in it
+    as ``sigma / sqrt(samples in the filter's memory)``, a bias does not.
+
+    Parameters
+    ----------
+    world, power_up_s, samples, internal_rate_hz, inertia_removed
+        As for :func:`judge`.
+    limits : tuple of float
+        Force (N) and torque (N*m) limits a window's mean error is counted against.
+    window_s : float
+        Window length (s).
+
+    Returns
+    -------
+    WindowMeans
+    """
+    plain = [s for s in samples if WARNING_FLAGS.isdisjoint(s.flags)]
+    if not plain:
+        return WindowMeans(window_s, 0, 0.0, 0.0, 0, 0)
+    ordered = sorted(plain, key=lambda s: s.seq)
+    t_world = power_up_s + _unwrapped_sequence(ordered) / internal_rate_hz - world.start_s
+    truth = world.load_truth(t_world)
+    expected = truth.external if inertia_removed else truth.inertial + truth.external
+    measured = np.array([[*s.force, *s.torque] for s in ordered], dtype=np.float64)
+    error = measured - expected
+    _, index = np.unique(np.floor(t_world / window_s).astype(np.int64), return_inverse=True)
+    counts = np.bincount(index)
+    sums = np.stack([np.bincount(index, error[:, k]) for k in range(6)], axis=1)
+    means = sums / counts[:, None]
+    force = np.linalg.norm(means[:, :3], axis=1)
+    torque = np.linalg.norm(means[:, 3:], axis=1)
+    return WindowMeans(
+        window_s=window_s,
+        windows=int(counts.size),
+        max_force_N=float(force.max()),
+        max_torque_Nm=float(torque.max()),
+        over_force=int(np.count_nonzero(force > limits[0])),
+        over_torque=int(np.count_nonzero(torque > limits[1])),
+    )
+
+
+def _unwrapped_sequence(ordered: Sequence[WrenchSample]) -> NDArray[np.int64]:
+    """``ft_sequence`` unwrapped along the published order (steps are positive and small)."""
+    sequences = np.array([s.sensor_seq for s in ordered], dtype=np.int64)
+    steps = np.concatenate([[0], np.cumsum(np.diff(sequences) % SEQUENCE_MODULUS)])
+    return np.asarray(sequences[0] + steps, dtype=np.int64)
 
 
 def _trailing_max(t: FloatArray, values: FloatArray, window_s: float) -> FloatArray:

@@ -102,10 +102,18 @@ def _scenario(beam_breaks: tuple[tuple[float, float], ...] = ()) -> Scenario:
 def test_a_full_run_recovers_the_cell_and_replaces_the_calibration(tmp_path: Path) -> None:
     old_bytes = _old_calibration(tmp_path)
     out = io.StringIO()
+    # The virtual cell as `ftbridge calibrate --sim paper` runs it: a child process, so the
+    # emulators never wait for this process's interpreter, and a cell starved by a busy
+    # machine is told from a stalled stream (in this process it stalled the EGM stream for
+    # 1.1 s in 3 of 3 runs at load 3).
     report = run_calibrate(
         _config(tmp_path),
         CalibrateOptions(
-            "all", execute=True, sim=_scenario(), sim_seed=SEED, json_path=tmp_path / "out.json"
+            "all",
+            execute=True,
+            sim_source="paper",
+            sim_seed=SEED,
+            json_path=tmp_path / "out.json",
         ),
         out,
     )
@@ -116,16 +124,14 @@ def test_a_full_run_recovers_the_cell_and_replaces_the_calibration(tmp_path: Pat
     assert report["motion_s"] < 180.0
     # The excitation at the zero point gives the inertia, stored with its standard errors,
     # or the report says why not. Its accuracy is judged offline over 20 seeds
-    # (bench/excitation_accuracy.py: within 2.5 %). Here the emulators, the drivers and the
-    # command share one process on a 2-core machine and lose 20-40 % of the F/T samples
-    # during the swings: of 12 runs, 7 recorded errors of 0.0004-0.031 kg*m^2, one had too
-    # few usable samples to fit, 4 failed an earlier 3 % bound unrecorded. The bound here
-    # says the excitation was used and gave a plausible inertia, not how well.
+    # (bench/excitation_accuracy.py: within 2.5 %); with the cell in its own process, three
+    # runs of this one (`ftbridge calibrate all --sim paper --seed 3`, load average 3-4, 0-16 %
+    # of the F/T samples lost in the swings) were 0.0004-0.0018 kg*m^2 off (0.6 %).
     assert "excitation for the inertia" in out.getvalue()
     if "inertia_unavailable" in report["excitation"]:
         assert "need" in report["excitation"]["inertia_unavailable"]
     else:
-        assert errors["inertia_kgm2"] < 0.15 * 0.30, errors
+        assert errors["inertia_kgm2"] < 0.05 * 0.30, errors
     assert report["excitation"]["ft_samples"] > 10_000
     # progress, the levelling step and the comparison with the previous calibration
     text = out.getvalue()

@@ -17,6 +17,7 @@ from ftbridge.estimator.dwell import (
     StaticPoseSet,
     find_dwell_windows,
     static_poses,
+    wrench_step,
 )
 from ftbridge.estimator.frames import (
     exp_so3,
@@ -312,6 +313,47 @@ def test_a_window_without_samples_of_a_stream_is_discarded() -> None:
     assert len(poses) == 3
     assert len(poses.discarded) == 2
     assert "robot.csv has 0 samples (need 2)" in poses.discarded[0]
+
+
+def test_a_held_pose_over_a_move_is_not_static_by_the_wrench() -> None:
+    # A pose stream held at its last value while the robot moved (a publisher that repeats
+    # a stale pose) looks still across the move; the wrench tells it is not.
+    session = smooth_session(np.random.default_rng(12), n_poses=4)
+    ds = session.dataset
+    assert ds.tracker is not None
+    t = ds.tracker.t
+    held = (t > session.dwell[1, 1]) & (t < session.dwell[2, 0] + 1.0)
+    last = int(np.flatnonzero(t <= session.dwell[1, 1])[-1])
+    xyz, q = ds.tracker.xyz.copy(), ds.tracker.q_wxyz.copy()
+    xyz[held], q[held] = xyz[last], q[last]
+    tracker = PoseTable(t, xyz, q)
+    poses = static_poses(Dataset(ds.ft, tracker, None))
+    assert len(poses) == 3
+    assert any("not static" in reason for reason in poses.discarded), poses.discarded
+    sigma = np.array([FORCE_NOISE_N] * 3 + [TORQUE_NOISE_NM] * 3)
+    kept = [0, 2, 3]
+    error = (poses.wrench - session.wrench[kept]) / (sigma / np.sqrt(poses.n_samples[:, None]))
+    assert np.max(np.abs(error)) < 4.5
+    # without the wrench's test the window over the move is kept, and its mean is off
+    blind = static_poses(
+        Dataset(ds.ft, tracker, None), DwellCriteria(wrench_step_N=1e9, wrench_step_Nm=1e9)
+    )
+    assert len(blind) == 4
+    assert np.max(np.abs(blind.wrench[1, :3] - session.wrench[1, :3])) > 1.0
+
+
+def test_the_wrench_step_is_beyond_the_noise() -> None:
+    rng = np.random.default_rng(4)
+    sigma = np.array([FORCE_NOISE_N] * 3 + [TORQUE_NOISE_NM] * 3)
+    still = rng.normal(0.0, 1.0, (2000, 6)) * sigma
+    assert wrench_step(still) == (0.0, 0.0)
+    stepped = still.copy()
+    stepped[1000:, 0] += 2.0
+    stepped[1000:, 4] += 0.3
+    step_N, step_Nm = wrench_step(stepped)
+    # 2 N less five standard errors of the halves' difference (5 * 0.52 * 0.045 = 0.12 N)
+    assert step_N == pytest.approx(2.0 - 5 * np.sqrt(3) * 0.3 * np.sqrt(2 / 1000), abs=0.06)
+    assert step_Nm == pytest.approx(0.3 - 5 * np.sqrt(3) * 0.03 * np.sqrt(2 / 1000), abs=0.006)
 
 
 def test_too_few_windows_raise_saying_what_was_found() -> None:

@@ -31,6 +31,7 @@ from ftbridge.estimator.inertial import (
     inertia_matrix,
     inertial_wrench,
     plausibility,
+    too_uncertain,
 )
 from ftbridge.estimator.motion import (
     MotionEstimator,
@@ -429,6 +430,34 @@ def test_a_session_without_moves_leaves_the_inertia_out_saying_why() -> None:
     still = replace(data, ft=ForceTorqueTable(data.ft.t[:2000], data.ft.wrench[:2000]))
     with pytest.raises(EstimationError, match="moves"):
         identify_inertia(still, world.truth.payload)
+
+
+def test_a_fit_too_uncertain_to_use_is_left_out_saying_why() -> None:
+    # Gentle swings (2 mrad/s about each axis in turn) under the sensor's torque noise:
+    # the fit's errors are as large as its values. Used, it would add its error to every
+    # moving sample; it is left out, saying why. The same swings at 1 rad/s are used.
+    rng = np.random.default_rng(7)
+    J_true = np.diag([0.30, 0.28, 0.22])
+    t = np.arange(0.0, 6.0, 1e-3)
+    fits = {}
+    for amplitude in (0.002, 1.0):
+        axis = np.eye(3)[np.minimum((t // 2.0).astype(int), 2)]
+        phase = 2.0 * np.pi * 0.5 * t
+        w = amplitude * np.sin(phase)[:, None] * axis
+        alpha = amplitude * np.pi * np.cos(phase)[:, None] * axis
+        torque = inertial_wrench(1e-9, np.zeros(3), J_true, w, alpha, np.zeros((t.size, 3)))[:, 3:]
+        residual = np.zeros((t.size, 6))
+        residual[:, 3:] = torque + rng.normal(0.0, 0.03, (t.size, 3))
+        fits[amplitude] = fit_inertia(residual, 1e-9, np.zeros(3), w, alpha, np.zeros((t.size, 3)))
+    assert fits[1.0].implausible is None, fits[1.0].to_dict()
+    np.testing.assert_allclose(fits[1.0].inertia_kgm2, J_true, atol=0.01)
+    weak = fits[0.002].implausible
+    assert weak is not None, fits[0.002].to_dict()
+    assert "too uncertain" in weak
+    # the rule on its own
+    assert too_uncertain(J_true, np.full(6, 0.004)) is None
+    assert "too uncertain" in str(too_uncertain(J_true, np.full(6, 0.06)))
+    assert "too uncertain" in str(too_uncertain(np.diag([0.01, -0.02, 0.005]), np.full(6, 1e-4)))
 
 
 def test_a_switch_of_pose_source_restarts_the_motion_estimate() -> None:

@@ -41,6 +41,7 @@ The story, on the scenario's clock (seconds into its program):
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import signal
 import tempfile
 import threading
@@ -95,7 +96,7 @@ from ftbridge.errors import PlotError
 from ftbridge.estimator.identification import Identification
 from ftbridge.estimator.kalman import filter_characteristics
 from ftbridge.estimator.uncertainty import fit_covariance
-from ftbridge.sim_devices.judge import Verdict, judge
+from ftbridge.sim_devices.judge import Verdict, WindowMeans, judge, window_means
 from ftbridge.sim_devices.world import World
 
 CONFIG_FILE = "ftbridge-demo.toml"
@@ -108,6 +109,9 @@ FIRST_DATA_TIMEOUT_S = 10.0
 LIVE_INTERVAL_S = 0.2
 INTERRUPTED = "ftbridge demo: interrupted; stopping the daemon and the sim"
 LINE_INTERVAL_S = 1.0
+#: The free rotation's goal for the window means of the compensated error (issue: 0.15 N
+#: and 0.02 N*m in every 50 ms window, with the payload's inertial wrench removed online).
+GOAL_WINDOW_N, GOAL_WINDOW_NM = 0.15, 0.02
 
 
 # --- the run -------------------------------------------------------------------------------
@@ -327,13 +331,19 @@ class _Story:
             "  for scale: the payload's inertial load in this motion (scenario truth; "
             + (
                 "removed online with the identified inertia"
-                if self.calibration is not None and "inertial" in self.calibration.effects
+                if self._inertia_removed()
                 else "gravity compensation leaves it in"
             )
             + f") reaches {inertial_N:.3f} N and {inertial_Nm:.4f} N*m"
         )
-        verdict = self._judged(start_s, end_s)
+        verdict, means = self._judged(start_s, end_s)
         self.console.line(f"  judged against the virtual cell's truth: {verdict.describe()}")
+        self.console.line(
+            f"  in {means.window_s * 1e3:.0f} ms window means of the unflagged samples: "
+            f"largest error {means.max_force_N:.3f} N and {means.max_torque_Nm:.4f} N*m; "
+            f"{means.over_force} of {means.windows} windows over {GOAL_WINDOW_N:g} N, "
+            f"{means.over_torque} over {GOAL_WINDOW_NM:g} N*m"
+        )
         self._stream_lines()
         identification = self.identification
         return {
@@ -368,6 +378,8 @@ class _Story:
                     "bad_windows": verdict.bad_windows,
                     "worst_unflagged_error_N": verdict.worst_error_N,
                 },
+                "window_means": dataclasses.asdict(means),
+                "inertia_removed": self._inertia_removed(),
             },
             "received": {
                 "raw": len(raw),
@@ -378,9 +390,13 @@ class _Story:
             "daemon_status": self.status,
         }
 
-    def _judged(self, start_s: float, end_s: float) -> Verdict:
+    def _inertia_removed(self) -> bool:
+        return self.calibration is not None and "inertial" in self.calibration.effects
+
+    def _judged(self, start_s: float, end_s: float) -> tuple[Verdict, WindowMeans]:
         """Every compensated sample of the scenario's ``[start_s, end_s]`` judged against the
-        truth of the world the sim serves (:func:`~ftbridge.sim_devices.judge.judge`)."""
+        truth of the world the sim serves (:func:`~ftbridge.sim_devices.judge.judge`), and
+        the unflagged ones' window means against the goal's limits."""
         samples = [
             w
             for w in list(self.streams.compensated_samples)
@@ -389,8 +405,17 @@ class _Story:
         # the plan's world on the sim's clock (the same scenario and seed)
         plan = self.plan.world
         world = World(plan.scenario, seed=plan.seed, start_s=self.origin_s)
-        inertia_removed = self.calibration is not None and "inertial" in self.calibration.effects
-        return judge(world, self.netft_power_up_s, samples, inertia_removed=inertia_removed)
+        removed = self._inertia_removed()
+        power_up_s = self.netft_power_up_s
+        verdict = judge(world, power_up_s, samples, inertia_removed=removed)
+        means = window_means(
+            world,
+            power_up_s,
+            samples,
+            limits=(GOAL_WINDOW_N, GOAL_WINDOW_NM),
+            inertia_removed=removed,
+        )
+        return verdict, means
 
     def _stream_lines(self) -> None:
         streams = (self.status or {}).get("streams", [])

@@ -41,18 +41,28 @@ def identify_received(raw: Series, poses: Series, origin_s: float) -> Identifica
 
     ``pose/sensor`` is the sensor's pose already (the daemon applied ``tmac_to_sensor``),
     so it stands in as the tracker stream with an identity T-Mac -> sensor transform.
+    The dwell windows are searched in every received pose; the identification then uses
+    the measured ones only: a pose flagged ``pose_stale`` repeats the last measured pose
+    while the robot may move, so the motion (the inertia's fit) would hold still and jump.
+    (A window that a held pose stretched across a move is refused by the wrench's own
+    stationarity test, :func:`~ftbridge.estimator.dwell.wrench_step`.)
 
     Raises
     ------
     EstimationError
         Too few dwell windows, or poses that do not spread gravity's direction.
     """
+    t_all = poses.t_s(origin_s)
+    windows = find_dwell_windows(
+        t_all, pose_from_xyz_quat(poses.values[:, :3], poses.values[:, 3:])
+    )
+    measured = poses.where(~poses.stale)
     dataset = Dataset(
         ft=ForceTorqueTable(raw.t_s(origin_s), raw.values),
-        tracker=PoseTable(poses.t_s(origin_s), poses.values[:, :3], poses.values[:, 3:]),
+        tracker=PoseTable(measured.t_s(origin_s), measured.values[:, :3], measured.values[:, 3:]),
         meta=Meta(tmac_to_sensor=np.eye(4)),
     )
-    return identify_dataset(dataset)
+    return identify_dataset(dataset, windows=windows)
 
 
 def vector_text(v: FloatArray | tuple[float, ...], scale: float = 1.0, fmt: str = "8.3f") -> str:
