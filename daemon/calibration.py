@@ -65,7 +65,7 @@ from ftbridge.estimator.frames import (
     transform_error,
 )
 from ftbridge.estimator.payload import PayloadParams
-from ftbridge.estimator.uncertainty import PARAMETERS, check_covariance
+from ftbridge.estimator.uncertainty import PARAMETERS, check_covariance, worst_force_sigma
 
 FloatArray = NDArray[np.float64]
 
@@ -231,6 +231,35 @@ def _text(value: Any, key: str) -> str:
     if not isinstance(value, str):
         raise CalibrationError(f"{key}: expected a string, got {value!r}")
     return value
+
+
+#: The compensated force's one-sigma error, from the payload's covariance, above which the
+#: payload is not used (N): the paper's accuracy. A fit this uncertain did not come from
+#: static poses (a window over a move, a held pose); identified ones stay near 0.005 N.
+PAYLOAD_SIGMA_LIMIT_N = 0.5
+
+
+def with_payload_precision(calibration: Calibration) -> Calibration:
+    """``calibration``, its payload marked invalid when its covariance says the compensated
+    force may be off by more than :data:`PAYLOAD_SIGMA_LIMIT_N` (one sigma) at some
+    orientation (:func:`~ftbridge.estimator.uncertainty.worst_force_sigma`).
+
+    A payload without a covariance (typed in, or from an older file) is taken as it is.
+    """
+    cov = calibration.payload_covariance
+    if cov is None or calibration.payload_invalid:
+        return calibration
+    sigma_N = worst_force_sigma(cov)
+    if sigma_N <= PAYLOAD_SIGMA_LIMIT_N:
+        return calibration
+    return replace(
+        calibration,
+        payload_invalid=(
+            f"the payload's own covariance allows a compensated force error of {sigma_N:.3g} N "
+            f"(one sigma, limit {PAYLOAD_SIGMA_LIMIT_N:g} N): its identification did not come "
+            "from static poses; identify it again. Nothing is compensated until then"
+        ),
+    )
 
 
 def with_tmac_to_sensor(calibration: Calibration, A_T_S: FloatArray, source: str) -> Calibration:

@@ -25,6 +25,7 @@ own noise (and what a filter does to it) comes on top. Effects beyond the paper'
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 
 import numpy as np
@@ -83,6 +84,22 @@ def fit_covariance(fit: PayloadFit) -> FloatArray:
     if fit.covariance is not None:
         return fit.covariance
     return covariance_from_std_errors(fit.std_errors, fit.payload)
+
+
+def worst_force_sigma(covariance: ArrayLike) -> float:
+    """An upper bound of the compensated force's one-sigma error on any axis, over every
+    orientation (N).
+
+    The force part of :func:`compensation_jacobian` is ``dF = -R^T dg - dF0``; along a unit
+    vector ``e``, ``var(e^T dF) <= (sqrt(var(u^T dg)) + sqrt(var(e^T dF0)))^2`` with
+    ``u = R e`` a unit vector, and ``var(u^T dg) <= lambda_max(Sigma_gg)``, so::
+
+        sigma_F <= sqrt(lambda_max(Sigma_gg)) + sqrt(lambda_max(Sigma_F0F0))
+    """
+    C = check_covariance(covariance)
+    g = float(np.linalg.eigvalsh(C[0:3, 0:3])[-1])
+    f0 = float(np.linalg.eigvalsh(C[3:6, 3:6])[-1])
+    return math.sqrt(max(g, 0.0)) + math.sqrt(max(f0, 0.0))
 
 
 def compensation_jacobian(payload: PayloadParams, R_P_S: ArrayLike) -> FloatArray:

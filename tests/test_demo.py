@@ -101,6 +101,17 @@ def test_a_quick_demo_identifies_the_payload_and_compensates_the_free_rotation(
     assert (judged["unflagged_outside_error"], judged["bad_windows"]) == (0, 0), report
     assert judged["unflagged"] > 0.5, report
     assert judged["worst_unflagged_error_N"] < 0.5, report
+    # The goal of the free rotation, with the payload's inertia identified from the moves
+    # and removed online: the unflagged samples' 50 ms window means within 0.15 N of the
+    # truth. The sensor's noise through the paper's filter alone leaves 0.035 N per axis in
+    # a window mean (README: a static hold's windows reach 0.13-0.18 N over 1050 windows):
+    # a few windows of the ~150 here may pass 0.15 N on noise, none 0.3 N.
+    assert rotation["inertia_removed"], text
+    means = rotation["window_means"]
+    assert means["windows"] > 50, report
+    assert means["over_force"] <= 0.03 * means["windows"], report
+    assert means["max_force_N"] < 0.3, report
+    assert means["over_torque"] <= 0.03 * means["windows"], report
     assert "judged against the virtual cell's truth" in text
 
     png = Path(summary["plot"])

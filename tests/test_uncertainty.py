@@ -19,9 +19,12 @@ from numpy.typing import NDArray
 from test_tmac_precal import _compensate
 
 from ftbridge.daemon.calibrate.command import new_calibration
-from ftbridge.daemon.calibration import Calibration, CalibrationError
+from ftbridge.daemon.calibration import Calibration, CalibrationError, with_payload_precision
 from ftbridge.daemon.config import Config, ControlSection
 from ftbridge.daemon.runtime.identify_service import identified_calibration, known_frames
+from ftbridge.daemon.runtime.pipeline import Pipeline
+from ftbridge.daemon.runtime.run_command import pipeline_settings
+from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
 from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED
 from ftbridge.estimator.calibration_solve import CalibrationSolution
 from ftbridge.estimator.compensator import GravityCompensator
@@ -35,6 +38,7 @@ from ftbridge.estimator.uncertainty import (
     covariance_from_std_errors,
     fit_covariance,
     tared_covariance,
+    worst_force_sigma,
 )
 from ftbridge.sim_devices.scenario import load_scenario
 from ftbridge.sim_devices.world import World
@@ -248,3 +252,49 @@ def test_the_per_sample_bound_is_published_at_rest_only() -> None:
     assert at_rest.sum() > 10_000
     assert np.mean(bounded[moving]) < 0.05, np.mean(bounded[moving])
     assert np.mean(bounded[at_rest]) > 0.9, np.mean(bounded[at_rest])
+
+
+def test_the_worst_force_bound_covers_every_orientation_tightly() -> None:
+    # The bound against the largest per-axis sigma over 2000 random orientations: never
+    # below it, and within the triangle inequality's slack (at most twice it).
+    rng = np.random.default_rng(8)
+    for seed in range(3):
+        payload, cov = identified(seed, n_poses=6)
+        bound = CompensationUncertainty(payload, cov)
+        largest = max(float(np.max(bound.sigma(R)[:3])) for R in random_rotation(rng, 2000))
+        worst = worst_force_sigma(cov)
+        assert largest <= worst <= 2.0 * largest, (largest, worst)
+
+
+def test_a_payload_too_uncertain_to_compensate_with_is_marked_not_used() -> None:
+    # A fit whose covariance allows more than the paper's 0.5 N (a window over a move gave
+    # 154 N +- 23 N): the pipeline takes it as invalid -- nothing compensated, the status
+    # says why -- while an identified one (0.005 N) is used.
+    payload, cov = identified(1)
+    good = Calibration(payload, np.eye(4), payload_covariance=cov)
+    assert worst_force_sigma(cov) < 0.02
+    assert with_payload_precision(good) is good
+    wide = replace(good, payload_covariance=cov * (1.0 / worst_force_sigma(cov)) ** 2)
+    marked = with_payload_precision(wide)
+    assert "covariance allows a compensated force error of 1 N" in marked.payload_invalid
+    config = Config()
+    tracker, robot = build_pose_drivers(config)
+    for calibration, warned in ((good, False), (wide, True)):
+        pipeline = Pipeline(
+            ft=build_ft_driver(config),
+            tracker=tracker,
+            robot=robot,
+            calibration=calibration,
+            sink=_NoSink(),
+            settings=pipeline_settings(config),
+        )
+        assert bool(pipeline.status().calibration_warning) is warned
+        assert bool(pipeline.calibration and pipeline.calibration.payload_invalid) is warned
+
+
+class _NoSink:
+    def wants(self, topic: str) -> bool:
+        return False
+
+    def publish(self, topic: str, sample: object) -> None:
+        raise AssertionError("nothing asked for")

@@ -239,6 +239,12 @@ class _Story:
         stored = put_calibration(self.session, CELL, calibration)
         self.calibrated_ns = time.monotonic_ns()
         self.identification, self.calibration = result, stored
+        status = query_json(self.session, service_key(CELL, SERVICE_STATUS), None) or {}
+        if status.get("calibration_warning"):
+            # the daemon refused the payload (too uncertain to compensate with): say why
+            raise DemoError(
+                f"the daemon does not use the identified payload: {status['calibration_warning']}"
+            )
         self.console.line(
             f"calibration {stored.id} (version {stored.version}) in use through "
             f"srv/calibration at {self.now_s():.1f} s"

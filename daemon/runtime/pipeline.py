@@ -42,7 +42,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ftbridge.daemon.calibration import Calibration
+from ftbridge.daemon.calibration import Calibration, with_payload_precision
 from ftbridge.daemon.runtime.clock import ClockConfig, StreamClock
 from ftbridge.daemon.runtime.control_outputs import ControlOutputs, ControlSettings
 from ftbridge.daemon.runtime.history import HistorySnapshot, SampleHistory
@@ -289,8 +289,11 @@ class Pipeline:
         with ``A_T_S``, the robot with ``A_F_S`` (and ``A_LT_B`` beside the tracker). Without
         a calibration no pose is served and nothing is compensated. When only the payload
         changes (``tare``, ``identify`` on known frames) the synchroniser and its pose
-        history are kept, so the pose stays continuous.
+        history are kept, so the pose stays continuous. A payload too uncertain to use
+        (:func:`~ftbridge.daemon.calibration.with_payload_precision`) is marked invalid.
         """
+        if calibration is not None:
+            calibration = with_payload_precision(calibration)
         frames: SyncFrames | None = None
         has_tracker = has_robot = False
         if calibration is not None:
