@@ -10,7 +10,8 @@ gravity compensation leaves the load that is not the payload's weight::
 A published compensated sample ``c`` (joined to its record by ``sensor_seq``, the Net F/T
 ``ft_sequence``: ``t = power_up + ft_sequence / 7000 Hz``) is *within its error* when::
 
-    |c_F - expected_F(t)|  <=  noise_N + lag_N(t) + m g w(t) (pose_age + clock_tolerance)
+    |c_F - expected_F(t)|  <=  noise_N  + lag_N(t)  + m g w(t) (pose_age + clock_tolerance)
+    |c_T - expected_T(t)|  <=  noise_Nm + lag_Nm(t) + m g |x| w(t) (pose_age + clock_tolerance)
 
 - ``noise_N``: what the filtered sensor noise and the quantisation may leave;
 - ``lag_N(t)``: the compensated output is Kalman-filtered, so it may still hold what the
@@ -19,7 +20,11 @@ A published compensated sample ``c`` (joined to its record by ``sensor_seq``, th
   payload's inertia and the daemon removes it online);
 - the last term: a pose ``pose_age`` away from a measurement, or timed ``clock_tolerance``
   off, turns the gravity vector (``|m g|``) by at most ``w (age + tolerance)`` rad at the
-  angular speed ``w``.
+  angular speed ``w``; its moment about the sensor, ``x x F_G`` with ``x`` the centre of
+  gravity, by at most ``|x|`` times that.
+
+The torque is judged as the force is, about the sensor origin; a sample outside either
+bound is outside its error.
 
 A sample that carries a flag saying it may be wrong (:data:`WARNING_FLAGS`) is *flagged*
 and not held to the bound; ``pose_stale`` ones are *held* (the pipeline holds its last
@@ -62,8 +67,8 @@ class ErrorBudget:
 
     Parameters
     ----------
-    noise_N : float
-        Filtered sensor noise, quantisation and calibration rounding.
+    noise_N, noise_Nm : float
+        Filtered sensor noise, quantisation and calibration rounding, force and torque.
     lag_window_s : float
         How far back the filter may still hold the expected load.
     clock_tolerance_s : float
@@ -74,6 +79,7 @@ class ErrorBudget:
     """
 
     noise_N: float = 0.3
+    noise_Nm: float = 0.03
     lag_window_s: float = 1.0
     clock_tolerance_s: float = 0.002
     window_s: float = 0.05
@@ -101,6 +107,8 @@ class Verdict:
         Largest ``|error| - budget`` over the unflagged samples (negative: all within).
     worst_error_N : float
         Largest ``|error|`` over the unflagged samples.
+    worst_excess_Nm, worst_error_Nm : float
+        The same for the torque (N*m).
     """
 
     expected: int
@@ -112,6 +120,8 @@ class Verdict:
     bad_windows: int
     worst_excess_N: float
     worst_error_N: float
+    worst_excess_Nm: float = -np.inf
+    worst_error_Nm: float = 0.0
 
     def shares(self) -> dict[str, float]:
         """Unflagged, flagged, held and dropped as fractions of the expected records."""
@@ -128,7 +138,8 @@ class Verdict:
         shares = ", ".join(f"{k} {v:.1%}" for k, v in self.shares().items())
         return (
             f"{self.expected} records: {shares}; {self.outside} unflagged outside their error "
-            f"(worst error {self.worst_error_N:.3f} N, worst excess {self.worst_excess_N:+.3f} N), "
+            f"(worst error {self.worst_error_N:.3f} N / {self.worst_error_Nm:.4f} N*m, worst "
+            f"excess {self.worst_excess_N:+.3f} N / {self.worst_excess_Nm:+.4f} N*m), "
             f"{self.bad_windows} windows with an unflagged sample off by more than the limit"
         )
 
@@ -170,36 +181,42 @@ def judge(
     unwrapped = _unwrapped_sequence(ordered)
     t_world = power_up_s + unwrapped / internal_rate_hz - world.start_s
     truth = world.load_truth(t_world)
-    expected = (truth.external if inertia_removed else truth.inertial + truth.external)[:, :3]
-    force = np.array([s.force for s in ordered], dtype=np.float64)
-    error = np.linalg.norm(force - expected, axis=1)
+    expected = truth.external if inertia_removed else truth.inertial + truth.external
+    measured = np.array([[*s.force, *s.torque] for s in ordered], dtype=np.float64)
+    error_F = np.linalg.norm(measured[:, :3] - expected[:, :3], axis=1)
+    error_T = np.linalg.norm(measured[:, 3:] - expected[:, 3:], axis=1)
     flags = [s.flags for s in ordered]
     warned = np.array([not WARNING_FLAGS.isdisjoint(f) for f in flags])
     held = np.array([Flag.POSE_STALE in f for f in flags])
     age_s = np.array([(s.pose_age_ns or 0) * 1e-9 for s in ordered])
 
-    # lag_N(t) = max |expected_F| over [t - lag_window, t]
-    magnitude = np.linalg.norm(expected, axis=1)
-    lag = _trailing_max(t_world, magnitude, b.lag_window_s)
-    weight_N = world.truth.payload.weight_N
-    allowed = b.noise_N + lag + weight_N * truth.angular_speed_rad_s * (age_s + b.clock_tolerance_s)
-    excess = error - allowed
+    # lag(t) = max |expected| over [t - lag_window, t]
+    lag_F = _trailing_max(t_world, np.linalg.norm(expected[:, :3], axis=1), b.lag_window_s)
+    lag_T = _trailing_max(t_world, np.linalg.norm(expected[:, 3:], axis=1), b.lag_window_s)
+    payload = world.truth.payload
+    turned_rad = truth.angular_speed_rad_s * (age_s + b.clock_tolerance_s)
+    excess_F = error_F - (b.noise_N + lag_F + payload.weight_N * turned_rad)
+    lever_m = float(np.linalg.norm(payload.cog_m))
+    excess_T = error_T - (b.noise_Nm + lag_T + payload.weight_N * lever_m * turned_rad)
     plain = ~warned
     windows = np.floor(t_world / b.window_s).astype(np.int64)
-    bad = plain & (error > b.window_limit_N)
+    bad = plain & (error_F > b.window_limit_N)
     steps = np.diff(unwrapped)
     stride = int(np.min(steps[steps > 0])) if np.any(steps > 0) else 1
     expected_count = int((unwrapped[-1] - unwrapped[0]) // stride) + 1
+    any_plain = bool(np.any(plain))
     return Verdict(
         expected=expected_count,
         unflagged=int(np.sum(plain)),
         flagged=int(np.sum(warned)),
         held=int(np.sum(held)),
         dropped=max(0, expected_count - len(ordered)),
-        outside=int(np.sum(plain & (excess > 0.0))),
+        outside=int(np.sum(plain & ((excess_F > 0.0) | (excess_T > 0.0)))),
         bad_windows=len(np.unique(windows[bad])),
-        worst_excess_N=float(np.max(excess[plain])) if np.any(plain) else -np.inf,
-        worst_error_N=float(np.max(error[plain])) if np.any(plain) else 0.0,
+        worst_excess_N=float(np.max(excess_F[plain])) if any_plain else -np.inf,
+        worst_error_N=float(np.max(error_F[plain])) if any_plain else 0.0,
+        worst_excess_Nm=float(np.max(excess_T[plain])) if any_plain else -np.inf,
+        worst_error_Nm=float(np.max(error_T[plain])) if any_plain else 0.0,
     )
 
 

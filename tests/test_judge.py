@@ -1,4 +1,5 @@
-"""The judge's window means against samples built from the virtual cell's truth."""
+"""The judge against samples built from the virtual cell's truth: its per-sample bounds and
+its window means."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import pytest
 from numpy.typing import NDArray
 
 from ftbridge.daemon.wire.messages import Flag, WrenchSample
-from ftbridge.sim_devices.judge import WindowMeans, window_means
+from ftbridge.sim_devices.judge import WindowMeans, judge, window_means
 from ftbridge.sim_devices.scenario import load_scenario
 from ftbridge.sim_devices.world import World
 
@@ -57,3 +58,16 @@ def test_noise_averages_down_and_flagged_samples_are_left_out() -> None:
     for s in samples[::7]:
         s.force[0] += 100.0
     assert _means(samples).max_force_N == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_torque_off_by_more_than_its_budget_is_outside_its_error() -> None:
+    world = World(load_scenario("paper"), seed=2, start_s=0.0)
+    within = judge(world, START_S, _samples(np.zeros(6), noise=0.0), internal_rate_hz=RATE_HZ)
+    assert within.outside == 0
+    assert within.worst_error_Nm == pytest.approx(0.0, abs=1e-9)
+    # 0.1 N*m about x, nothing on the force: every sample outside, by the torque alone
+    twisted = _samples(np.array([0.0, 0.0, 0.0, 0.1, 0.0, 0.0]), noise=0.0)
+    verdict = judge(world, START_S, twisted, internal_rate_hz=RATE_HZ)
+    assert verdict.outside == len(twisted)
+    assert verdict.worst_error_N == pytest.approx(0.0, abs=1e-9)
+    assert verdict.worst_error_Nm == pytest.approx(0.1, abs=1e-9)
