@@ -38,7 +38,7 @@ from ftbridge.estimator.kalman import (
     ProcessNoise,
 )
 from ftbridge.estimator.motion import MotionSpans
-from ftbridge.schema import PathText, Problem, SchemaError, Table, join, validate
+from ftbridge.schema import FiniteTable, PathText, Problem, SchemaError, Table, join, validate
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,7 @@ def _squares(value: Any) -> Any:
 
 
 @dataclass(frozen=True)
-class FilterConfig(Table):
+class FilterConfig(FiniteTable):
     """``[filter]``: the Kalman filter of the six F/T channels (paper section 2).
 
     ``model = "per_sample"`` reads the variances per sample at ``rate_hz`` (the paper's
@@ -159,7 +159,7 @@ class SensorConfig(Table):
 
 
 @dataclass(frozen=True)
-class NetFtSection(Table):
+class NetFtSection(FiniteTable):
     """``[netft]``: the Net F/T box over Ethernet (RDT over UDP, calibration over HTTP/TCP)."""
 
     host: str = "127.0.0.1"
@@ -186,7 +186,7 @@ class NetFtSection(Table):
 
 
 @dataclass(frozen=True)
-class CanSection(Table):
+class CanSection(FiniteTable):
     """``[can]``: the CAN bus of the Net F/T CAN and CANopen transports (python-can).
 
     ``interface`` is any python-can interface name; ``host``/``port`` are passed to it when
@@ -210,7 +210,7 @@ class CanSection(Table):
 
 
 @dataclass(frozen=True)
-class TrackerSection(Table):
+class TrackerSection(FiniteTable):
     """``[tracker]``: the Leica tracker over emScon."""
 
     enabled: bool = True
@@ -220,7 +220,7 @@ class TrackerSection(Table):
 
 
 @dataclass(frozen=True)
-class RobotSection(Table):
+class RobotSection(FiniteTable):
     """``[robot]``: the ABB controller's EGM stream (the daemon binds ``host:port``)."""
 
     enabled: bool = True
@@ -233,7 +233,7 @@ class RobotSection(Table):
 
 
 @dataclass(frozen=True)
-class SyncSection(Table):
+class SyncSection(FiniteTable):
     """``[sync]``: pose synchronisation (milliseconds)."""
 
     pose_latency_ms: float = 0.0
@@ -244,7 +244,7 @@ class SyncSection(Table):
 
 
 @dataclass(frozen=True)
-class InertialSection(Table):
+class InertialSection(FiniteTable):
     """``[inertial]``: online removal of the payload's inertial wrench
     (:mod:`ftbridge.estimator.inertial`), when the calibration has the payload's inertia."""
 
@@ -262,7 +262,7 @@ class InertialSection(Table):
 
 
 @dataclass(frozen=True)
-class ControlSection(Table):
+class ControlSection(FiniteTable):
     """``[control]``: the tool point of ``wrench/tcp*`` and the per-sample uncertainty."""
 
     #: The tool centre point in the sensor frame, m.
@@ -283,7 +283,7 @@ class ControlSection(Table):
 
 
 @dataclass(frozen=True)
-class RealtimeSection(Table):
+class RealtimeSection(FiniteTable):
     """``[realtime]``: how the daemon's threads are scheduled
     (:mod:`ftbridge.daemon.runtime.realtime`)."""
 
@@ -297,7 +297,7 @@ class RealtimeSection(Table):
 
 
 @dataclass(frozen=True)
-class RecordSection(Table):
+class RecordSection(FiniteTable):
     """``[record]``: MCAP recording of every input and output; off while ``dir`` is empty."""
 
     dir: str = ""
@@ -306,7 +306,7 @@ class RecordSection(Table):
 
 
 @dataclass(frozen=True)
-class FoxgloveSection(Table):
+class FoxgloveSection(FiniteTable):
     """``[foxglove]``: the live streams over the Foxglove WebSocket protocol; off by default.
 
     Loopback unless ``host`` says otherwise: the server has no authentication.
@@ -325,7 +325,7 @@ class FoxgloveSection(Table):
 
 
 @dataclass(frozen=True)
-class ServicesSection(Table):
+class ServicesSection(FiniteTable):
     """``[services]``: which zenoh services may run, and what ``identify`` keeps."""
 
     allow_tare: bool = False
@@ -345,7 +345,7 @@ class ServicesSection(Table):
 
 
 @dataclass(frozen=True)
-class Ros2Section(Table):
+class Ros2Section(FiniteTable):
     """``[ros2]``: the wrenches as ROS 2 WrenchStamped through rmw_zenoh (docs/ros2.md)."""
 
     enabled: bool = False
@@ -388,7 +388,7 @@ class ToolSection(Table):
 
 
 @dataclass(frozen=True)
-class CalibrateSection(Table):
+class CalibrateSection(FiniteTable):
     """``[calibrate]``: calibration runs through the robot (``ftbridge calibrate``).
 
     Limits of the planned poses (``max_*``, ``workspace_*``, base frame, m), motion limits

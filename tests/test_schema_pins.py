@@ -122,9 +122,33 @@ BAD_CONFIGS = [
     ),
     (
         "[filter]\nmeasurement_variance = nan",
-        ["filter: measurement_variance must be positive, got nan"],
+        ["filter.measurement_variance: expected a finite number, got nan"],
     ),
     ("[filter]\nrate_hz = 0", ["filter: rate_hz must be positive, got 0.0"]),
+    # every numeric section refuses NaN and infinity by its key, before its own checks
+    ("[filter]\nrate_hz = inf", ["filter.rate_hz: expected a finite number, got inf"]),
+    (
+        "[sync]\nmax_extrapolation_ms = inf",
+        ["sync.max_extrapolation_ms: expected a finite number, got inf"],
+    ),
+    ("[can]\npoll_rate_hz = nan", ["can.poll_rate_hz: expected a finite number, got nan"]),
+    ("[record]\nrotate_mb = inf", ["record.rotate_mb: expected a finite number, got inf"]),
+    (
+        "[inertial]\nrotation_span_ms = nan",
+        ["inertial.rotation_span_ms: expected a finite number, got nan"],
+    ),
+    (
+        "[control]\ntcp_position_m = [0, nan, 0]",
+        ["control.tcp_position_m[1]: expected a finite number, got nan"],
+    ),
+    (
+        "[services]\nidentify_history_s = -inf",
+        ["services.identify_history_s: expected a finite number, got -inf"],
+    ),
+    (
+        "[calibrate]\nworkspace_min_m = [0, 0, -inf]",
+        ["calibrate.workspace_min_m[2]: expected a finite number, got -inf"],
+    ),
     (
         "[filter]\nmodel = 'discrete'",
         ["filter.model: expected one of 'per_sample', 'continuous', got 'discrete'"],
