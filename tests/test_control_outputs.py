@@ -466,3 +466,33 @@ def test_a_settling_pose_clock_flags_the_compensated_wrench_not_the_raw_or_filte
     for topic in (TOPIC_WRENCH_RAW, TOPIC_WRENCH_FILTERED):
         late = sink.wrenches(topic)[start:]
         assert not any(Flag.TIME_UNCERTAIN in s.flags for s in late), topic
+
+
+def test_every_sample_flagged_time_uncertain_is_counted_also_uncalibrated() -> None:
+    # Without a calibration the raw and filtered wrenches still go out, flagged
+    # time_uncertain while the F/T clock settles: the status counts each such sample,
+    # whichever path it took through the pipeline.
+    config = parse_config("[robot]\nenabled = false\n")
+    tracker, robot = build_pose_drivers(config)
+    sink = ListSink({TOPIC_WRENCH_RAW})
+    pipeline = Pipeline(
+        ft=build_ft_driver(config),
+        tracker=tracker,
+        robot=robot,
+        calibration=None,
+        sink=sink,
+        settings=PipelineSettings(kalman=KalmanParams(rate_hz=1000.0)),
+    )
+    w = np.zeros(6)
+    t0 = 10_000_000_000
+    for k in range(3000):
+        t = t0 + k * PERIOD_NS
+        record = make(ForceTorqueInput, t, k, k * PERIOD_NS, tuple(w.tolist()), (), 0, None)
+        pipeline.process_ft_sample(Stamped(t, k, k * PERIOD_NS, RecordedReading(record, w, False)))
+    raw = sink.wrenches(TOPIC_WRENCH_RAW)
+    flagged = sum(Flag.TIME_UNCERTAIN in s.flags for s in raw)
+    assert 0 < flagged < len(raw)
+    counts = pipeline.status().pipeline
+    assert counts is not None
+    assert counts.uncalibrated == len(raw)
+    assert counts.time_uncertain == flagged

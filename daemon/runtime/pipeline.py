@@ -544,6 +544,8 @@ class Pipeline:
 
         if self._sync is None or self._compensator is None:
             self.counters.uncalibrated += 1
+            if ft_time_uncertain:  # flagged: counted on this path too
+                self.counters.time_uncertain += 1
             frozen = frozenset(flags | {Flag.UNCALIBRATED})
             self._publish(TOPIC_WRENCH_RAW, seq, t_ns, utc_ns, raw, PoseSource.NONE, frozen, None)
             self._publish(
