@@ -11,6 +11,7 @@ direction at a known point, the sensor taking the sum.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -496,3 +497,61 @@ def test_every_sample_flagged_time_uncertain_is_counted_also_uncalibrated() -> N
     assert counts is not None
     assert counts.uncalibrated == len(raw)
     assert counts.time_uncertain == flagged
+
+
+def _pipeline_stream(pipeline: Pipeline) -> Any:
+    return next(s for s in pipeline.status().streams if s.name == "pipeline")
+
+
+@pytest.mark.parametrize("axes", ["base", "tool"])
+def test_a_bound_that_is_not_finite_is_dropped_and_counted_never_published(axes: str) -> None:
+    # A stored covariance is checked finite, but one of 1e307 overflows in the bound
+    # (sigma_torque comes out NaN): no sample may carry it as a number; the bound is left
+    # out, and every sample it was left out of is counted in the pipeline stream's
+    # ``malformed`` (the status's own bound is left out too).
+    topics = {TOPIC_WRENCH_COMPENSATED, TOPIC_WRENCH_TCP, TOPIC_WRENCH_COMPENSATED_UNFILTERED}
+    sink = ListSink(topics)
+    huge = Calibration(PAYLOAD, A_T_S=A_T_S, A_LT_B=A_LT_B, payload_covariance=1e307 * np.eye(12))
+    control = ControlSettings(axes=axes, uncertainty_per_sample=True)  # type: ignore[arg-type]
+    pipeline = make_pipeline(sink, control, huge)
+    R = rotations(1) * 1500  # held still: at rest from 0.6 s on
+    feed(pipeline, R, [sensor_reading(R[0], np.zeros(3), np.zeros(3))] * len(R))
+    published = [s for topic in topics for s in sink.wrenches(topic)]
+    assert published
+    for s in published:
+        assert all(np.isfinite(s.sigma_force))
+        assert all(np.isfinite(s.sigma_torque))
+    assert not any(s.sigma_force for s in published)
+    assert not pipeline.status().sigma_force
+    assert _pipeline_stream(pipeline).malformed >= 800  # the samples at rest
+
+
+def test_a_pose_that_is_not_finite_is_not_published_and_is_counted() -> None:
+    # Tracker records at +-1.5e308 m (finite, the rotation fine): the interpolation between
+    # two of them overflows to a position of inf or NaN. pose/sensor and pose/sensor_full
+    # must not carry it; each pose left out is counted (``malformed``). (A NaN in a record
+    # spreads into the rotation, A_LT_S = A_LT_T A_T_S, and is served as no pose at all.)
+    topics = {TOPIC_POSE_SENSOR, TOPIC_POSE_SENSOR_FULL}
+    sink = ListSink(topics)
+    pipeline = make_pipeline(sink, ControlSettings())
+    R = rotations(1)[0]
+    good = make_transform(R, np.array([3.0, 0.5, 1.0])) @ invert(A_T_S)
+    w = sensor_reading(R, np.zeros(3), np.zeros(3))
+    t0 = 10_000_000_000
+    for k in range(400):
+        t = t0 + k * PERIOD_NS
+        A_LT_T = good.copy()
+        if 100 <= k < 200:
+            A_LT_T[0, 3] = (-1) ** k * 1.5e308
+        pipeline.add_tracker_sample(
+            Stamped(t, k, None, TrackerSample(PoseStatus.OK, A_LT_T, A_LT_T[:3, 3], None))
+        )
+        record = make(ForceTorqueInput, t, k, k * PERIOD_NS, tuple(w.tolist()), (), 0, None)
+        pipeline.process_ft_sample(Stamped(t, k, k * PERIOD_NS, RecordedReading(record, w, False)))
+    poses = [s for topic in topics for s in sink.by_topic.get(topic, [])]
+    assert poses
+    for p in poses:
+        assert isinstance(p, SensorPose)
+        assert np.all(np.isfinite(p.position))
+        assert np.all(np.isfinite(p.quaternion_wxyz))
+    assert _pipeline_stream(pipeline).malformed >= 50  # the poses left out

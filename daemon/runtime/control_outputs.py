@@ -41,6 +41,7 @@ unfiltered wrench; the sensor noise is not in it.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
@@ -155,6 +156,9 @@ class ControlOutputs:
         self._tcp_uncertainty: CompensationUncertainty | None = None
         #: Samples whose TCP wrench could not be given in the configured axes.
         self.tcp_unserved = 0
+        #: Bounds and poses that came out NaN or infinite (a covariance so large its bound
+        #: overflows, a pose stream's NaN): left out of the sample, never sent as numbers.
+        self.nonfinite = 0
 
     @property
     def tcp_frame(self) -> str:
@@ -186,6 +190,8 @@ class ControlOutputs:
         if self._uncertainty is None or pose is None or np.isnan(pose.R_P_S[0, 0]):
             return (), ()
         s = self._uncertainty.sigma(pose.R_P_S).tolist()
+        if not _finite(s):
+            return (), ()
         return tuple(s[:3]), tuple(s[3:])
 
     def sample_sigma(self, pose: SyncedPose, at_rest: bool = True) -> Sigma | None:
@@ -196,8 +202,12 @@ class ControlOutputs:
         if not (self._settings.uncertainty_per_sample and at_rest) or self._uncertainty is None:
             self._R_bound = None
             return None
-        self._R_bound = pose.R_P_S
         s = self._uncertainty.sigma(pose.R_P_S).tolist()
+        if not _finite(s):
+            self.nonfinite += 1
+            self._R_bound = None
+            return None
+        self._R_bound = pose.R_P_S
         return tuple(s[:3]), tuple(s[3:])
 
     def publish(
@@ -261,12 +271,13 @@ class ControlOutputs:
                 C = unc.wrench_covariance(self._R_bound)
                 f = ((R_X_S @ C[:3, :3]) * R_X_S).sum(axis=1)
                 m = ((R_X_S @ C[3:, 3:]) * R_X_S).sum(axis=1)
-                sf = np.sqrt(np.maximum(f, 0.0)).tolist()
-                sm = np.sqrt(np.maximum(m, 0.0)).tolist()
-                tcp_sigma = (tuple(sf), tuple(sm))
+                s = np.sqrt(np.maximum(np.r_[f, m], 0.0)).tolist()
             else:
                 s = unc.sigma(self._R_bound).tolist()
+            if _finite(s):
                 tcp_sigma = (tuple(s[:3]), tuple(s[3:]))
+            else:
+                self.nonfinite += 1
         tool = self._settings.tool
         if want_tcp:
             w = wrench_at_tool(compensated, tool, R_X_S)
@@ -315,6 +326,9 @@ class ControlOutputs:
         """``pose/sensor_full``: the sensor pose of this sample, if a subscriber wants it."""
         if not self._sink.wants(TOPIC_POSE_SENSOR_FULL):
             return
+        if not (_finite(pose.position_m.tolist()) and _finite(pose.quat_wxyz)):
+            self.nonfinite += 1
+            return
         self._sink.publish(
             TOPIC_POSE_SENSOR_FULL,
             SensorPose(
@@ -328,6 +342,11 @@ class ControlOutputs:
                 flags=sorted(flags & _POSE_FLAGS),
             ),
         )
+
+
+def _finite(values: Sequence[float]) -> bool:
+    """Whether every value is finite (NaN or infinity is not sent as a number)."""
+    return all(map(math.isfinite, values))
 
 
 def _sample(

@@ -160,6 +160,9 @@ class PipelineCounters:
     time_uncertain: int = 0
     tracker_samples: int = 0
     robot_samples: int = 0
+    #: Poses not published for a NaN or infinity (the status's ``malformed``, beside the
+    #: control outputs' bounds and poses left out for the same).
+    nonfinite: int = 0
 
 
 #: A change of UTC minus the monotonic clock beyond this between two looks is a step of the
@@ -664,6 +667,9 @@ class Pipeline:
     def _publish_pose(self, sample: SensorPose) -> None:
         if self._recorder is None and not self._sink.wants(TOPIC_POSE_SENSOR):
             return
+        if not math.isfinite(sum(sample.position) + sum(sample.quaternion_wxyz)):
+            self.counters.nonfinite += 1  # a pose stream's NaN: not sent as a number
+            return
         self._sink.publish(TOPIC_POSE_SENSOR, sample)
         if self._recorder is not None:
             self._recorder.record(TOPIC_POSE_SENSOR, sample, log_time_ns=sample.t_ns)
@@ -731,7 +737,7 @@ class Pipeline:
                     duplicates=0,
                     reordered=0,
                     resyncs=0,
-                    malformed=0,
+                    malformed=c.nonfinite + self._control.nonfinite,
                     dropped=c.uncalibrated + c.no_pose_yet,
                     queued=0,
                     reconnects=0,
