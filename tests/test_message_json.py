@@ -13,6 +13,7 @@ from their bytes (``Status.calibration_warning``).
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +27,9 @@ from ftbridge.daemon.wire.messages import (
     MESSAGE_TYPES,
     Flag,
     Message,
+    MessageDecodeError,
     PoseSource,
+    Status,
     StreamStatus,
     TrackerPoseStatus,
     WrenchSample,
@@ -41,6 +44,20 @@ FIXTURES = Path(__file__).with_name("data") / "message_fixtures.jsonl"
 
 def _fixtures() -> list[dict[str, str]]:
     return [json.loads(line) for line in FIXTURES.read_text().splitlines()]
+
+
+def _fixture_messages() -> list[Message]:
+    return [
+        decode_protobuf(getattr(messages, f["type"]), bytes.fromhex(f["protobuf"]))
+        for f in _fixtures()
+    ]
+
+
+def _nested(message: Message) -> bool:
+    """A message whose nested fields are there (a status with streams and counts)."""
+    return not isinstance(message, Status) or (
+        bool(message.streams) and message.HasField("pipeline")
+    )
 
 
 def test_the_fixtures_cover_every_message_type_and_both_states_of_every_optional_field() -> None:
@@ -123,3 +140,50 @@ def test_a_float_field_given_an_integer_in_json_reads_as_that_float() -> None:
     assert sample.rate_hz == 5.0
     assert not sample.HasField("age_s")
     assert json.dumps(to_object(sample)["rate_hz"]) == "5.0"  # a float field holds a float
+
+
+@settings(derandomize=True, deadline=None, max_examples=60)
+@given(any_message)
+def test_a_strict_reader_reads_everything_ftbridge_writes(sample: Message) -> None:
+    assert decode_json(type(sample), encode_json(sample), strict=True) == sample
+
+
+def _without(obj: dict[str, Any], path: list[str | int]) -> dict[str, Any]:
+    out = json.loads(json.dumps(obj))
+    inner: Any = out
+    for step in path[:-1]:
+        inner = inner[step]
+    del inner[path[-1]]
+    return out
+
+
+@pytest.mark.parametrize(
+    ("message_type", "path", "named"),
+    [
+        (WrenchSample, ["seq"], "seq"),
+        (WrenchSample, ["force"], "force"),
+        (WrenchSample, ["pose_source"], "pose_source"),
+        (WrenchSample, ["flags"], "flags"),
+        (Status, ["streams", 0, "received"], "streams[0].received"),
+        (Status, ["pipeline", "processed"], "pipeline.processed"),
+    ],
+)
+def test_a_strict_reader_refuses_a_missing_key_without_presence(
+    message_type: type[Message], path: list[str | int], named: str
+) -> None:
+    # Read as its default, a lost key is a zero (an empty list, the first enum value) that
+    # no one sent; protobuf semantics allow it, a strict reader of ftbridge's own payloads,
+    # which carry every field, refuses it and names the field.
+    sample = next(m for m in _fixture_messages() if isinstance(m, message_type) and _nested(m))
+    data = json.dumps(_without(json.loads(encode_json(sample)), path)).encode()
+    with pytest.raises(MessageDecodeError, match=rf"{re.escape(named)}: missing"):
+        decode_json(message_type, data, strict=True)
+
+
+def test_a_strict_reader_takes_a_missing_key_with_presence_as_absent() -> None:
+    sample = WrenchSample(seq=3, frame="sensor", force=(1.0, 2.0, 3.0), torque=(0.0,) * 3)
+    obj = json.loads(encode_json(sample))
+    del obj["pose_age_ns"]  # optional: absent is a state of its own
+    read = decode_json(WrenchSample, json.dumps(obj).encode(), strict=True)
+    assert read == sample
+    assert not read.HasField("pose_age_ns")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import _thread
 import dataclasses
 import io
+import json
 import re
 import signal
 import socket
@@ -247,6 +248,21 @@ def test_decode_sample_by_encoding(form: PayloadEncoding) -> None:
         decode_sample(Status, zenoh_encoding(WrenchSample, form), data)
     with pytest.raises(MessageDecodeError, match="unsupported encoding"):
         decode_sample(WrenchSample, "text/plain", data)
+
+
+def test_a_json_payload_missing_a_field_without_presence_is_undecodable() -> None:
+    # The daemon writes every field; a payload without ``seq`` is not its own, and read as
+    # seq 0 it would count a loss that did not happen: it is counted undecodable instead.
+    model = MonitorModel()
+    key, form = "ftbridge/c1/wrench/compensated", zenoh_encoding(WrenchSample, "json")
+    obj = json.loads(encode(wrench(5, (1.0, 2.0, 3.0)), "json"))
+    del obj["seq"]
+    model.receive(key, form, json.dumps(obj).encode(), 10.0)
+    (c1,) = model.cells(10.5)
+    assert c1.compensated is None
+    assert c1.undecodable == 1
+    assert c1.last_error is not None
+    assert "seq: missing" in c1.last_error
 
 
 def test_model_tracks_cells_losses_and_liveliness() -> None:

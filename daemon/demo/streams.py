@@ -149,7 +149,7 @@ class Subscriptions:
     ) -> Callable[[zenoh.Sample], None]:
         def on_sample(sample: zenoh.Sample) -> None:
             try:
-                w = decode(WrenchSample, sample.payload.to_bytes(), self._encoding)
+                w = decode(WrenchSample, sample.payload.to_bytes(), self._encoding, strict=True)
             except MessageDecodeError:
                 stream.decode_errors += 1
                 return
@@ -162,7 +162,7 @@ class Subscriptions:
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         try:
-            p = decode(SensorPose, sample.payload.to_bytes(), self._encoding)
+            p = decode(SensorPose, sample.payload.to_bytes(), self._encoding, strict=True)
         except MessageDecodeError:
             self.pose.decode_errors += 1
             return

@@ -120,7 +120,7 @@ def decode_sample(message_type: type[MessageT], encoding: str, data: bytes) -> M
         raise MessageDecodeError(f"unsupported encoding {encoding!r}")
     if schema and message_type_for_schema(schema) is not message_type:
         raise MessageDecodeError(f"expected a {message_type.__name__}, got a {schema}")
-    return decode(message_type, data, form)
+    return decode(message_type, data, form, strict=True)  # the daemon writes every field
 
 
 def force_norm(force: Sequence[float]) -> float:

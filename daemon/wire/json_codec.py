@@ -12,7 +12,10 @@ field written:
 Reading takes the same form back: a missing key leaves the field at its default (absent,
 for a field that tracks presence), as a protobuf payload without the field does, and
 ``null`` is read as absent where a field tracks presence; keys the message does not have
-are ignored, as protobuf ignores unknown fields.
+are ignored, as protobuf ignores unknown fields. A strict reader (``strict=True``, for
+payloads of ftbridge's own writer, which writes every field) refuses a missing key of a
+field without presence: read as its default, a lost ``seq`` or ``force`` would be a zero
+no one sent.
 ``google.protobuf.json_format`` writes another form (enum names with their prefix, 64-bit
 integers as strings, absent fields left out), hence this module.
 """
@@ -151,21 +154,31 @@ def _enum_name(names: dict[int, str], number: int, field: str) -> str:
 # --- reading ---------------------------------------------------------------------------
 
 
-def from_object(message_type: type[M], obj: object) -> M:
+def from_object(message_type: type[M], obj: object, *, strict: bool = False) -> M:
     """The message of ``message_type`` a JSON object describes.
+
+    Parameters
+    ----------
+    message_type : type
+    obj : object
+        The parsed JSON.
+    strict : bool
+        Refuse a missing key of a field without presence (a scalar, an enum, a repeated
+        field), in nested messages too; otherwise it reads as the field's default.
 
     Raises
     ------
     ValueError
         Naming the field, if a value has the wrong type, is out of its field's range or is
-        not a name of the field's enum, or if ``obj`` is not an object.
+        not a name of the field's enum, if a key is missing while ``strict``, or if ``obj``
+        is not an object.
     """
-    message = _reader(cast(Descriptor, message_type.DESCRIPTOR))(obj, "")
+    message = _reader(cast(Descriptor, message_type.DESCRIPTOR))(obj, "", strict)
     assert isinstance(message, message_type)
     return message
 
 
-_Reader = Callable[[object, str], Message]
+_Reader = Callable[[object, str, bool], Message]
 _READERS: dict[str, _Reader] = {}
 
 
@@ -175,9 +188,10 @@ def _reader(descriptor: Descriptor) -> _Reader:
     if reader is not None:
         return reader
     message_class = message_factory.GetMessageClass(descriptor)
-    # (name, kind, how a value converts -- a nested message is read by its own reader --,
-    # the enum's numbers by name or the nested message's descriptor)
+    # (name, kind, how a value converts, the enum's numbers by name); a nested message
+    # (name, kind, its descriptor) is read by its own reader, with its path
     plan: list[tuple[str, str, Callable[[Any], Any], Any]] = []
+    nested: list[tuple[str, str, Descriptor]] = []
     for field in descriptor.fields:
         kind = _kind(field)
         if field.enum_type is not None:
@@ -185,19 +199,25 @@ def _reader(descriptor: Descriptor) -> _Reader:
             numbers = _ENUM_NUMBERS[field.enum_type.full_name]
             plan.append((field.name, kind, numbers.__getitem__, numbers))
         elif field.message_type is not None:
-            plan.append((field.name, kind, _read_nested, field.message_type))
+            nested.append((field.name, kind, field.message_type))
         else:
             plan.append((field.name, kind, _scalar_reader(field), None))
+    # the fields without presence: what a strict reader wants a key of
+    required = [f.name for f in descriptor.fields if _kind(f) not in (_OPTIONAL, _MESSAGE)]
 
-    def read(obj: object, path: str) -> Message:
+    def read(obj: object, path: str, strict: bool) -> Message:
         if type(obj) is not dict:
             raise ValueError(f"{path.rstrip('.') or 'message'}: expected an object, got {obj!r}")
+        if strict:
+            for name in required:
+                if name not in obj:
+                    raise ValueError(f"{path}{name}: missing (it has no presence to be absent)")
         arguments: dict[str, Any] = {}
         for name, kind, convert, aux in plan:
             if name not in obj:
                 continue
             value = obj[name]
-            if value is None and (kind is _OPTIONAL or kind is _MESSAGE):
+            if value is None and kind is _OPTIONAL:
                 continue
             if kind is _SCALAR or kind is _OPTIONAL:
                 arguments[name] = _one(convert, value, path, name)
@@ -205,22 +225,24 @@ def _reader(descriptor: Descriptor) -> _Reader:
                 arguments[name] = _each(convert, value, path, name)
             elif kind is _ENUM:
                 arguments[name] = _one(convert, value, path, name, aux)
-            elif kind is _ENUMS:
+            else:
                 arguments[name] = _each(convert, value, path, name, aux)
-            elif kind is _MESSAGE:
-                arguments[name] = _reader(aux)(value, f"{path}{name}.")
+        for name, kind, descriptor_of in nested:
+            if name not in obj:
+                continue
+            value = obj[name]
+            read_item = _reader(descriptor_of)
+            if kind is _MESSAGE:
+                if value is not None:  # null: absent
+                    arguments[name] = read_item(value, f"{path}{name}.", strict)
             else:
                 items = enumerate(_list(value, f"{path}{name}"))
-                arguments[name] = [_reader(aux)(v, f"{path}{name}[{i}].") for i, v in items]
+                arguments[name] = [read_item(v, f"{path}{name}[{i}].", strict) for i, v in items]
         message: Message = message_class(**arguments)
         return message
 
     _READERS[descriptor.full_name] = read
     return read
-
-
-def _read_nested(value: object) -> Any:
-    raise AssertionError("a nested message is read with its path")
 
 
 # The paths that name a field in an error (``recorder.file``, ``force[1]``) are put together

@@ -377,8 +377,11 @@ def encode_json(sample: Message) -> bytes:
     return json.dumps(to_object(sample), separators=(",", ":"), allow_nan=False).encode()
 
 
-def decode_json(message_type: type[MessageT], data: bytes) -> MessageT:
+def decode_json(message_type: type[MessageT], data: bytes, *, strict: bool = False) -> MessageT:
     """A message of ``message_type`` from its JSON bytes, checked (:func:`check`).
+
+    ``strict`` refuses a missing key of a field without presence (:mod:`json_codec`): for
+    ftbridge's own payloads, which carry every field.
 
     Raises
     ------
@@ -387,7 +390,7 @@ def decode_json(message_type: type[MessageT], data: bytes) -> MessageT:
     """
     schema_name(message_type)
     try:
-        sample = from_object(message_type, json.loads(data))
+        sample = from_object(message_type, json.loads(data), strict=strict)
         check(sample)
     except ValueError as err:  # json.JSONDecodeError and UnicodeDecodeError included
         raise MessageDecodeError(f"not a valid {message_type.__name__}: {err}") from err
@@ -399,11 +402,15 @@ def encode(sample: Message, encoding: PayloadEncoding) -> bytes:
     return sample.SerializeToString() if encoding == "protobuf" else encode_json(sample)
 
 
-def decode(message_type: type[MessageT], data: bytes, encoding: PayloadEncoding) -> MessageT:
-    """The inverse of :func:`encode`; raises :class:`MessageDecodeError` on a bad payload."""
+def decode(
+    message_type: type[MessageT], data: bytes, encoding: PayloadEncoding, *, strict: bool = False
+) -> MessageT:
+    """The inverse of :func:`encode`; raises :class:`MessageDecodeError` on a bad payload
+    (``strict``: :func:`decode_json`'s; protobuf has no presence to tell a zero from a
+    missing field)."""
     if encoding == "protobuf":
         return decode_protobuf(message_type, data)
-    return decode_json(message_type, data)
+    return decode_json(message_type, data, strict=strict)
 
 
 def device_time_ns(record: ForceTorqueInput | TrackerInput | RobotInput) -> int | None:
