@@ -173,11 +173,10 @@ class ControlOutputs:
         A_LT_B = calibration.A_LT_B if calibration is not None else None
         self._R, self._per_pose = tcp_axes_rotation(s.axes, s.tool, pose_frame, A_LT_B)
         self._frame = "" if self._R is None else ("tcp" if s.axes == "tool" else f"tcp@{s.axes}")
-        # no bound for a payload the pipeline does not use (payload_invalid)
-        usable = calibration is not None and not calibration.payload_invalid
-        cov = calibration.payload_covariance if usable and calibration is not None else None
         self._uncertainty = self._tcp_uncertainty = None
-        if calibration is not None and cov is not None:
+        cov = calibration.payload_covariance if calibration is not None else None
+        # no bound for a payload the pipeline does not use (payload_invalid)
+        if calibration is not None and cov is not None and not calibration.payload_invalid:
             self._uncertainty = CompensationUncertainty(calibration.payload, cov)
             fixed = self._R if self._R is not None and not self._per_pose else np.eye(3)
             T = transport_matrix(fixed, s.tool.position_m)
