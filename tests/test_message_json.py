@@ -149,7 +149,8 @@ def test_a_strict_reader_reads_everything_ftbridge_writes(sample: Message) -> No
 
 
 def _without(obj: dict[str, Any], path: list[str | int]) -> dict[str, Any]:
-    out = json.loads(json.dumps(obj))
+    """A copy of ``obj`` without the key at ``path``."""
+    out: dict[str, Any] = json.loads(json.dumps(obj))
     inner: Any = out
     for step in path[:-1]:
         inner = inner[step]
