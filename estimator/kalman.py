@@ -984,6 +984,35 @@ def closed_loop_step_response(A: FloatArray, B: FloatArray, n_samples: int) -> F
     return out
 
 
+def settling_time_within(params: FilterParams, band: float) -> float:
+    """Time after a step from which every channel's output stays within ``band`` (relative)
+    of the step, the slowest channel's (s): how long the filter's state carries an input's
+    error down to ``band`` of it (the 2 % of :attr:`StepResponse.settling_time_s` is
+    ``band = 0.02``).
+
+    Raises
+    ------
+    ValueError
+        If ``band`` is not in (0, 1).
+    EstimationError
+        If a channel does not settle within :data:`MAX_CHARACTERISATION_SAMPLES` samples.
+    """
+    if not 0.0 < band < 1.0:
+        raise ValueError(f"band must be in (0, 1), got {band}")
+    dt = params.sample_period_s
+    settled = 0.0
+    for gain in steady_state_gain(params):
+        A, B = _closed_loop(dt, float(gain[0]), float(gain[1]))
+        rho = float(np.max(np.abs(np.linalg.eigvals(A))))
+        # the error decays as rho^k (times a polynomial in k): 1e-3 of band is well past it
+        horizon = max(math.ceil(math.log(band * 1e-3) / math.log(rho)), 100)
+        if horizon > MAX_CHARACTERISATION_SAMPLES:
+            raise EstimationError(f"the filter needs {horizon} samples to settle")
+        outside = np.flatnonzero(np.abs(closed_loop_step_response(A, B, horizon) - 1.0) > band)
+        settled = max(settled, (int(outside[-1]) + 1) * dt if outside.size else 0.0)
+    return settled
+
+
 def _bandwidth_hz(num: FloatArray, den: FloatArray, rate_hz: float) -> float:
     half_power = 1.0 / math.sqrt(2.0)
 

@@ -25,6 +25,7 @@ from ftbridge.estimator.kalman import (
     filter_characteristics,
     frequency_response,
     predict,
+    settling_time_within,
     steady_state_gain,
     step_response_metrics,
     update,
@@ -582,3 +583,19 @@ def test_closed_loop_responses_match_scipy_signal(K0: float, K1: float) -> None:
     freqs = np.geomspace(1e-3, 500.0, 300)
     _, h = scipy.signal.freqz(num, den, worN=freqs, fs=1000.0)
     np.testing.assert_allclose(frequency_response(num, den, freqs, 1000.0), h, rtol=1e-12)
+
+
+def test_the_settling_time_within_a_band_is_the_step_responses() -> None:
+    # Within 2 % it is the characteristics' settling time; within 0.1 % (the at-rest span,
+    # estimator/rest.py) the slow mode, |eig| = 0.99776 per sample, takes longer: the
+    # response by hand stays outside 1e-3 until 1.927 s with the paper's filter.
+    params = KalmanParams(rate_hz=1000.0)
+    assert settling_time_within(params, 0.02) == filter_characteristics(params, 0).settling_time_s
+    gain = np.asarray(steady_state_gain(params))[0]
+    A, B = _closed_loop(params.sample_period_s, float(gain[0]), float(gain[1]))
+    y = closed_loop_step_response(A, B, 5000)
+    last_out = int(np.flatnonzero(np.abs(y - 1.0) > 1e-3)[-1])
+    assert settling_time_within(params, 1e-3) == pytest.approx((last_out + 1) / 1000.0)
+    assert settling_time_within(params, 1e-3) == pytest.approx(1.927)
+    with pytest.raises(ValueError, match="band"):
+        settling_time_within(params, 0.0)
