@@ -38,6 +38,7 @@ from ftbridge.estimator.kalman import (
     ProcessNoise,
 )
 from ftbridge.estimator.motion import MotionSpans
+from ftbridge.estimator.rest import RestSettings
 from ftbridge.schema import FiniteTable, PathText, Problem, SchemaError, Table, join, validate
 
 
@@ -273,8 +274,27 @@ class ControlSection(FiniteTable):
     tcp_axes: Literal["tool", "sensor", "tracker", "base"] = "tool"
     #: Put the calibration's one-sigma bound on every compensated sample.
     uncertainty_per_sample: bool = False
+    #: The bound goes out at rest only (estimator/rest.py): pose and F/T stream quiet for
+    #: ``rest_span_s`` (unset: the filter's settling time within 0.1 %), the pose within
+    #: the angle and distance, the compensated wrench's residual within force and torque.
+    rest_span_s: float | None = None
+    rest_rotation_deg: float = RestSettings.rotation_deg
+    rest_translation_m: float = RestSettings.translation_m
+    rest_force_N: float = RestSettings.force_N
+    rest_torque_Nm: float = RestSettings.torque_Nm
+
+    def rest(self) -> RestSettings:
+        """The at-rest test's settings (ValueError for a threshold not positive)."""
+        return RestSettings(
+            self.rest_span_s,
+            self.rest_rotation_deg,
+            self.rest_translation_m,
+            self.rest_force_N,
+            self.rest_torque_Nm,
+        )
 
     def __post_init__(self) -> None:
+        self.rest()
         values = (*self.tcp_position_m, *self.tcp_quat_wxyz)
         if not all(math.isfinite(v) for v in values):
             raise ValueError("tcp_position_m and tcp_quat_wxyz must be finite")

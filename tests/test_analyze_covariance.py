@@ -73,8 +73,9 @@ def test_the_daemon_publishes_the_bound_of_an_analyze_calibration(
     calibration = Calibration(analysed_calibration.payload, A_T_S=A_T_S, payload_covariance=cov)
     sink = ListSink({TOPIC_WRENCH_COMPENSATED})
     pipeline = make_pipeline(sink, ControlSettings(uncertainty_per_sample=True), calibration)
-    # one pose held for a second: the per-sample bound is published at rest only (0.6 s)
-    R = [rotations(20)[7]] * 1000
+    # one pose held for 2.5 s: the per-sample bound is published at rest only (from 1.93 s,
+    # the filter's settling within 0.1 %: estimator/rest.py)
+    R = [rotations(20)[7]] * 2500
     feed(pipeline, R, [np.zeros(6)] * len(R))
     bound = CompensationUncertainty(calibration.payload, cov)
     published = sink.wrenches(TOPIC_WRENCH_COMPENSATED)

@@ -54,6 +54,7 @@ from ftbridge.estimator.compensator import GravityCompensator
 from ftbridge.estimator.frames import exp_so3, invert, make_transform
 from ftbridge.estimator.kalman import KalmanParams
 from ftbridge.estimator.payload import PayloadParams, gravity_wrench
+from ftbridge.estimator.rest import RestSettings
 from ftbridge.estimator.tool_point import ToolPoint, moment_about, transport_matrix, wrench_at_tool
 from ftbridge.estimator.uncertainty import CompensationUncertainty, tared_covariance
 
@@ -350,10 +351,12 @@ def test_per_sample_bounds_are_the_linearised_covariance_in_each_outputs_frame(a
     topics = {TOPIC_WRENCH_COMPENSATED, TOPIC_WRENCH_COMPENSATED_UNFILTERED, TOPIC_WRENCH_TCP}
     sink = ListSink(topics)
     calibration = Calibration(PAYLOAD, A_T_S=A_T_S, A_LT_B=A_LT_B, payload_covariance=COVARIANCE)
-    control = ControlSettings(tool, axes, uncertainty_per_sample=True)  # type: ignore[arg-type]
+    # the bound goes out at rest only (estimator/rest.py): with a 0.6 s span (the readings
+    # are exact, no filter error to wait out) from 0.6 s after each stop
+    rest = RestSettings(span_s=0.6)
+    control = ControlSettings(tool, axes, uncertainty_per_sample=True, rest=rest)  # type: ignore[arg-type]
     pipeline = make_pipeline(sink, control, calibration)
-    # three orientations 27 deg apart, each held 0.7 s: the bound is published at rest only
-    # (estimator/rest.py), from 0.6 s after each stop
+    # three orientations 27 deg apart, each held 0.7 s
     R = [Rk for Rk in rotations(2000)[::900] for _ in range(700)]
     feed(pipeline, R, [sensor_reading(Rk, np.zeros(3), np.zeros(3)) for Rk in R])
     bound = CompensationUncertainty(PAYLOAD, COVARIANCE)
@@ -514,7 +517,7 @@ def test_a_bound_that_is_not_finite_is_dropped_and_counted_never_published(axes:
     huge = Calibration(PAYLOAD, A_T_S=A_T_S, A_LT_B=A_LT_B, payload_covariance=1e307 * np.eye(12))
     control = ControlSettings(axes=axes, uncertainty_per_sample=True)  # type: ignore[arg-type]
     pipeline = make_pipeline(sink, control, huge)
-    R = rotations(1) * 1500  # held still: at rest from 0.6 s on
+    R = rotations(1) * 2500  # held still: at rest from 1.93 s on (estimator/rest.py)
     feed(pipeline, R, [sensor_reading(R[0], np.zeros(3), np.zeros(3))] * len(R))
     published = [s for topic in topics for s in sink.wrenches(topic)]
     assert published
@@ -523,7 +526,7 @@ def test_a_bound_that_is_not_finite_is_dropped_and_counted_never_published(axes:
         assert all(np.isfinite(s.sigma_torque))
     assert not any(s.sigma_force for s in published)
     assert not pipeline.status().sigma_force
-    assert _pipeline_stream(pipeline).malformed >= 800  # the samples at rest
+    assert _pipeline_stream(pipeline).malformed >= 500  # the samples at rest
 
 
 def test_a_pose_that_is_not_finite_is_not_published_and_is_counted() -> None:
@@ -555,3 +558,35 @@ def test_a_pose_that_is_not_finite_is_not_published_and_is_counted() -> None:
         assert np.all(np.isfinite(p.position))
         assert np.all(np.isfinite(p.quaternion_wxyz))
     assert _pipeline_stream(pipeline).malformed >= 50  # the poses left out
+
+
+def test_a_held_pose_is_no_rest_and_the_bound_comes_back_a_span_after_the_pose() -> None:
+    # At rest for 2.5 s, then the tracker goes silent for 0.3 s (the pose is held, flagged
+    # pose_stale: not measured, so not known to be still), then it is back. No held sample
+    # may carry the bound (they did: the held pose looked perfectly still), and it comes
+    # back only once measured poses have been still for the span again.
+    sink = ListSink({TOPIC_WRENCH_COMPENSATED})
+    calibration = Calibration(PAYLOAD, A_T_S=A_T_S, A_LT_B=A_LT_B, payload_covariance=COVARIANCE)
+    pipeline = make_pipeline(sink, ControlSettings(uncertainty_per_sample=True), calibration)
+    R = rotations(1)[0]
+    A_LT_T = make_transform(R, np.array([3.0, 0.5, 1.0])) @ invert(A_T_S)
+    w = sensor_reading(R, np.zeros(3), np.zeros(3))
+    t0, silent = 10_000_000_000, range(2500, 2800)
+    for k in range(5500):
+        t = t0 + k * PERIOD_NS
+        if k not in silent:
+            pipeline.add_tracker_sample(
+                Stamped(t, k, None, TrackerSample(PoseStatus.OK, A_LT_T, A_LT_T[:3, 3], None))
+            )
+        record = make(ForceTorqueInput, t, k, k * PERIOD_NS, tuple(w.tolist()), (), 0, None)
+        pipeline.process_ft_sample(Stamped(t, k, k * PERIOD_NS, RecordedReading(record, w, False)))
+    compensated = sink.wrenches(TOPIC_WRENCH_COMPENSATED)
+    bounded = np.array([bool(s.sigma_force) for s in compensated])
+    stale = np.array([Flag.POSE_STALE in s.flags for s in compensated])
+    assert stale.sum() > 200
+    assert bounded[2000:2500].all()  # at rest before the silence
+    assert not bounded[stale].any()
+    back = int(np.flatnonzero(stale)[-1]) + 1  # the first sample at a measured pose again
+    span_ms = 1927  # the paper filter's settling time within 0.1 % (estimator/rest.py)
+    assert not bounded[back : back + span_ms - 10].any()
+    assert bounded[back + span_ms + 20 :].all()

@@ -186,6 +186,16 @@ BAD_CONFIGS = [
         "[control]\ntcp_quat_wxyz = [1.0, 1.0, 0.0, 0.0]",
         ["control: tcp_quat_wxyz must be a unit quaternion, got (1.0, 1.0, 0.0, 0.0)"],
     ),
+    ("[control]\nrest_force_N = 0", ["control: rest_force_N must be a positive number, got 0.0"]),
+    (
+        "[control]\nrest_rotation_deg = -0.1",
+        ["control: rest_rotation_deg must be a positive number, got -0.1"],
+    ),
+    ("[control]\nrest_span_s = nan", ["control.rest_span_s: expected a finite number, got nan"]),
+    (
+        "[control]\nrest_torque_Nm = inf",
+        ["control.rest_torque_Nm: expected a finite number, got inf"],
+    ),
     (
         "[calibrate]\nworkspace_min_m = [0, 0, 'x']\nspeed_m_s = -1",
         ["calibrate.workspace_min_m[2]: expected a number, got 'x'"],

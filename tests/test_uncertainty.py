@@ -223,28 +223,80 @@ def test_the_stored_calibrations_carry_the_fits_covariance() -> None:
     np.testing.assert_array_equal(kept.payload_covariance, solved.payload_covariance)
 
 
-def test_the_per_sample_bound_is_published_at_rest_only() -> None:
-    # The bound is the gravity calibration's part of the error (0.002 N here); while the
-    # sensor moves, the inertial compensation's error comes on top (the paper program's
-    # moves: 2.7 N in the median) and the bound does not hold: the live pipeline on the
-    # program's dwells and moves, judged by the sim's true inertial load, publishes it on
-    # samples at rest and on no more than the first 60-80 ms of each move (3 % of the
-    # moving samples: the pose must leave the tracker's noise first, estimator/rest.py).
-    world = World(load_scenario("paper"), seed=3, start_s=0.0)
+def _published(
+    world: World, calibration: Calibration, config: Config
+) -> tuple[NDArray[np.int64], FloatArray, FloatArray]:
+    """The compensated samples of the pipeline over 40-75 s (seven dwells and moves):
+    sensor_seq, wrench, bound (NaN where none was published)."""
+    published, _ = _compensate(world, calibration, 40.0, 75.0, config)
+    samples = published[TOPIC_WRENCH_COMPENSATED]
+    seq = np.array([s.sensor_seq for s in samples])
+    wrench = np.array([(*s.force, *s.torque) for s in samples])
+    sigma = np.array(
+        [(*s.sigma_force, *s.sigma_torque) if s.sigma_force else (np.nan,) * 6 for s in samples]
+    )
+    return seq, wrench, sigma
+
+
+@pytest.mark.timeout(400)  # two pipelines over 35 s at 1 kHz: 40 s of CPU, 130 s loaded
+def test_the_per_sample_bound_is_published_at_rest_only_and_holds_there() -> None:
+    # The bound is the gravity calibration's part of the error (2 mN here); while the sensor
+    # moves, the inertial compensation's error comes on top (the paper program's moves:
+    # 2.7 N in the median), and the compensated filter carries it for about 2 s after the
+    # stop. The live pipeline on the program's dwells and moves is judged by the truth: the
+    # error of its compensated wrench less the part the sensor's and the tracker's noise put
+    # in, i.e. the same pipeline on a twin world without noise (the pipeline is linear in
+    # its inputs). Failing before: 2.9 % of the moving samples carried a bound their error
+    # exceeded by more than 3 sigma, up to 60-80 ms into each move (the pose had to leave
+    # the tracker's noise first), and the bound went out from 0.6 s after each stop while
+    # the error exceeded it 5-30 times (10453 samples). Now the F/T residual stops it within
+    # 10-20 ms of a start (the rest of the first 2 ms-52 ms of each move: its error exceeds
+    # 6 mN at once, the sensor's noise is 0.3 N), and it comes back 2.2 s after the stop.
+    scenario = load_scenario("paper")
+    world = World(scenario, seed=3, start_s=0.0)
     truth = world.truth
     base = Calibration(truth.payload, truth.A_F_S, truth.A_LT_B, truth.A_T_S)
     identified = identify_dataset(world.sample_dataset(end_s=94.0))
     calibration = identified_calibration(identified, known_frames(base), base)
     assert calibration.payload_covariance is not None
     config = replace(Config(), control=replace(ControlSection(), uncertainty_per_sample=True))
-    published, _ = _compensate(world, calibration, 40.0, 94.0, config)
-    samples = published[TOPIC_WRENCH_COMPENSATED]
-    t = 40.0 + (np.array([s.sensor_seq for s in samples], dtype=float) - 5000) / 1000.0
-    inertial = np.linalg.norm(world.load_truth(t).inertial[:, :3], axis=1)
-    bounded = np.array([len(s.sigma_force) == 3 for s in samples])
-    moving = inertial > 0.02
-    at_rest = np.convolve(moving, np.ones(1000), mode="full")[: len(moving)] == 0
+    seq, _, sigma = _published(world, calibration, config)
+    quiet = replace(
+        scenario,
+        sensor=replace(
+            scenario.sensor, noise=np.zeros(6), counts_per_force=None, counts_per_torque=None
+        ),
+        tracker=replace(
+            scenario.tracker,
+            position_noise_m=0.0,
+            position_noise_per_m=0.0,
+            orientation_noise_deg=0.0,
+        ),
+    )
+    twin_seq, twin_wrench, _ = _published(World(quiet, seed=3, start_s=0.0), calibration, config)
+    np.testing.assert_array_equal(twin_seq, seq)  # the same samples (the same losses)
+    t = 40.0 + (seq - 5000) / 1000.0
+    load = world.load_truth(t)
+    error = twin_wrench - load.external
+    bounded = ~np.isnan(sigma[:, 0])
+    with np.errstate(invalid="ignore"):
+        z = np.max(np.abs(error) / np.where(bounded[:, None], sigma, np.inf), axis=1)
+    exceeded = bounded & (z > 3.0)
+    moving = np.linalg.norm(load.inertial[:, :3], axis=1) > 0.02
+    start = moving & ~np.r_[False, moving[:-1]]
+    into_move = np.arange(len(t)) - _last_true(start)  # samples (ms) since a move began
     assert moving.sum() > 10_000
-    assert at_rest.sum() > 10_000
-    assert np.mean(bounded[moving]) < 0.05, np.mean(bounded[moving])
-    assert np.mean(bounded[at_rest]) > 0.9, np.mean(bounded[at_rest])
+    assert start.sum() >= 6
+    assert not exceeded[~moving].any(), np.flatnonzero(exceeded[~moving])[:10]
+    assert exceeded[moving].mean() < 0.01, exceeded[moving].mean()  # 0.69 % measured
+    assert into_move[exceeded].max() < 60, into_move[exceeded].max()
+    # at rest, settled (from 2.5 s after a move), the bound is published
+    settled = np.arange(len(t)) - _last_true(moving) >= 2500
+    assert settled.sum() > 2000
+    assert bounded[settled].mean() > 0.9, bounded[settled].mean()
+
+
+def _last_true(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
+    """For each index, the last index up to it where ``mask`` holds (-10**9: none yet)."""
+    idx = np.where(mask, np.arange(len(mask)), -(10**9))
+    return np.maximum.accumulate(idx)

@@ -66,6 +66,7 @@ from ftbridge.daemon.wire.topics import (
     TOPIC_WRENCH_TCP_UNFILTERED,
 )
 from ftbridge.estimator.frames import quat_wxyz_to_matrix
+from ftbridge.estimator.rest import RestSettings
 from ftbridge.estimator.tool_point import ToolPoint, transport_matrix, wrench_at_tool
 from ftbridge.estimator.uncertainty import CompensationUncertainty
 
@@ -93,6 +94,8 @@ class ControlSettings:
     tool: ToolPoint = field(default_factory=ToolPoint)
     axes: TcpAxes = "tool"
     uncertainty_per_sample: bool = False
+    #: When the per-sample bound goes out (at rest only).
+    rest: RestSettings = field(default_factory=RestSettings)
 
     @classmethod
     def from_section(cls, section: ControlSection) -> ControlSettings:
@@ -101,7 +104,7 @@ class ControlSettings:
         tool = ToolPoint(
             np.asarray(section.tcp_position_m), quat_wxyz_to_matrix(q / np.linalg.norm(q))
         )
-        return cls(tool, section.tcp_axes, section.uncertainty_per_sample)
+        return cls(tool, section.tcp_axes, section.uncertainty_per_sample, section.rest())
 
 
 def tcp_axes_rotation(

@@ -269,7 +269,7 @@ class Pipeline:
         self._pose_offset_ns = 0
         #: The pose source the motion estimate's fits hold poses of.
         self._motion_source = PoseSource.NONE
-        self._rest = RestDetector(self._settle / self._settings.kalman.rate_hz)
+        self._rest = RestDetector(self._settings.control.rest, self._settings.kalman)
         self._sync: PoseSynchroniser | None = None
         self._use_tracker = self._use_robot = False
         self._input_wait = _input_wait(ft, tracker, robot)
@@ -620,8 +620,12 @@ class Pipeline:
                 self._last_compensated = compensated
             if seq <= self._ext_suspect_until:
                 frozen = frozen | {Flag.FILTER_SETTLING}
-            # the bound covers the gravity calibration's error: published at rest only
-            at_rest = self._rest.update(t_ns * 1e-9, pose.R_P_S, pose.position_m)
+            # the bound covers the gravity calibration's error: published at rest only; a
+            # held pose is not measured, and the F/T residual sees a move start at once
+            at_rest = False
+            if self._settings.control.uncertainty_per_sample:
+                residual = None if pose.stale or external is None else external - compensated
+                at_rest = self._rest.update(t_ns * 1e-9, pose.R_P_S, pose.position_m, residual)
             sigma = self._control.sample_sigma(pose, at_rest)
             self._publish(
                 TOPIC_WRENCH_COMPENSATED,
