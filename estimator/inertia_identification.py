@@ -51,14 +51,19 @@ def identify_inertia(
     """The inertia about the centre of gravity (sensor axes) from a session's moves.
 
     The gravity-compensated wrench of every F/T sample is averaged onto the motion's grid
-    (the F/T rows within half a step of each grid time) and smoothed with the kernel the
-    angular acceleration estimate has undergone (:meth:`MotionSignals.acceleration_kernel`),
-    so that both sides of the fit see the same smoothing; grid times whose kernel reaches
-    a step without F/T rows, or the ends, are left out. Without it the fit's torque holds
-    the acceleration at its full bandwidth and the regressor a smoothed one, which biased
-    the inertia high (by 1.5 % on the paper program's moves, by 5 % on a robot that
-    follows EGM setpoints with bang-bang accelerations, whose fast part the smoothing
-    halves).
+    and smoothed with the kernel the angular acceleration estimate has undergone
+    (:meth:`MotionSignals.acceleration_kernel`), so that both sides of the fit see the same
+    smoothing; grid times whose kernel reaches a step without F/T rows, or the ends, are
+    left out. The average weighs each row by the hat of half-width one step (linear
+    interpolation's weights), as the estimate weighs the true acceleration: a second
+    difference of poses sampled at the grid times is ``(x(t+h) - 2 x(t) + x(t-h)) / h^2 =
+    integral x''(t+s) (h - |s|) / h^2 ds``. Without the kernel the fit's torque holds the
+    acceleration at its full bandwidth and the regressor a smoothed one, which biased the
+    inertia high (by 1.5 % on the paper program's moves, by 5 % on a robot that follows
+    EGM setpoints with bang-bang accelerations, whose fast part the smoothing halves); with
+    a plain mean of the rows within half a step instead of the hat, the bang-bang
+    accelerations biased it low, by 0.0059-0.0065 kg*m^2 (2-3 %) on ``calibrate``'s
+    excitation of the virtual cell, 0.0056 without any noise (0.0001 with the hat).
 
     Parameters
     ----------
@@ -138,15 +143,26 @@ def _smoothed(x: FloatArray, g: FloatArray) -> FloatArray:
 def _onto_grid(
     t: FloatArray, values: FloatArray, grid: FloatArray, signals: MotionSignals
 ) -> tuple[FloatArray, NDArray[np.bool_]]:
-    """``values`` at times ``t`` averaged per grid step and smoothed with the acceleration
-    kernel; and which grid times have every step of their kernel filled."""
+    """``values`` at times ``t`` averaged onto the grid with hat weights (see
+    :func:`identify_inertia`) and smoothed with the acceleration kernel; and which grid
+    times have every step of their kernel filled."""
     step = float(grid[1] - grid[0])
-    index = np.rint((t - grid[0]) / step).astype(np.int64)
+    # each row shares itself between the two grid times around it, by linear
+    # interpolation's weights: the hat of half-width one step
+    x = (t - grid[0]) / step
+    low = np.floor(x).astype(np.int64)
+    frac = x - low
+    index = np.concatenate([low, low + 1])
+    weight = np.concatenate([1.0 - frac, frac])
+    rows = np.concatenate([values, values])
     keep = (index >= 0) & (index < grid.size)
-    index = index[keep]
-    counts = np.bincount(index, minlength=grid.size).astype(np.float64)
+    index, weight, rows = index[keep], weight[keep], rows[keep]
+    counts = np.bincount(index, weight, minlength=grid.size)
     sums = np.stack(
-        [np.bincount(index, values[keep, k], minlength=grid.size) for k in range(values.shape[1])],
+        [
+            np.bincount(index, weight * rows[:, k], minlength=grid.size)
+            for k in range(rows.shape[1])
+        ],
         axis=1,
     )
     filled = counts > 0

@@ -37,6 +37,10 @@ FloatArray = NDArray[np.float64]
 INERTIA_PARAMETERS = ("Ixx", "Iyy", "Izz", "Ixy", "Ixz", "Iyz")
 
 
+#: The inertia's systematic error, relative, beside the residual's scatter (fit_inertia).
+SYSTEMATIC_FRACTION = 0.003
+
+
 def inertia_matrix(theta: ArrayLike) -> FloatArray:
     """The symmetric tensor of ``(Ixx, Iyy, Izz, Ixy, Ixz, Iyz)``."""
     xx, yy, zz, xy, xz, yz = np.asarray(theta, dtype=np.float64).tolist()
@@ -201,7 +205,12 @@ def fit_inertia(
         cov = (X^T X)^-1 (sum_c s_c^2 tau_c X_c^T X_c) (X^T X)^-1
 
     (``X_c`` the rows of channel ``c``), exact when the regressors are smooth over the
-    residual's correlation time (the motion against tens of milliseconds).
+    residual's correlation time (the motion against tens of milliseconds). A systematic
+    part the scatter does not show is added, ``(k theta_j)^2`` on the diagonal with ``k =``
+    :data:`SYSTEMATIC_FRACTION`: on ``calibrate``'s excitation of the virtual cell the
+    moments came out low by 0.12-0.27 % in the mean of 20 seeds (0.6-1.2 of the errors
+    without it; ``bench/excitation_accuracy.py``), of which the regressor's own noise,
+    which shrinks a least-squares slope by ``var(noise) / var(alpha)``, explains 0.06 %.
 
     Parameters
     ----------
@@ -248,6 +257,7 @@ def fit_inertia(
     bread = np.linalg.inv(Yn.T @ Yn)
     cov = (bread @ inner @ bread / np.outer(scale, scale))[:6, :6]
     theta = beta_n[:6] / scale[:6]
+    cov = cov + np.diag((SYSTEMATIC_FRACTION * theta) ** 2)
     J = inertia_matrix(theta)
     std = np.sqrt(np.diag(cov))
     return InertiaFit(

@@ -296,11 +296,14 @@ def test_the_plan_has_an_excitation_where_it_has_a_zero_point() -> None:
 def test_the_excitation_identifies_the_inertia_on_the_virtual_cell(seed: int) -> None:
     # The commanded cell offline (as bench/excitation_accuracy.py runs it): the default
     # limits' swings streamed at 10 ms to the robot, the inertia fitted with a centre of
-    # gravity 0.05 mm off on every axis (fitted beside it). Within 3 % of the largest
-    # moment; the stated errors of the right size (the follower's bang-bang accelerations
-    # leave about 0.007 kg*m^2 of bias, bench/excitation_accuracy.py over 20 seeds).
+    # gravity 0.05 mm off on every axis (fitted beside it). Within 1 % of the largest
+    # moment, every parameter within 3 of its stated errors (bench/excitation_accuracy.py
+    # over 20 seeds: largest error 0.0020 kg*m^2, all within 3, 97.5 % within 2). Before
+    # the F/T rows were averaged with the estimate's hat weights the bang-bang accelerations
+    # of the follower left 0.006 kg*m^2 of bias on every moment, 2-3 times the errors.
     fit, error = measure(seed, 5e-5)
     J = np.asarray(PAPER.payload.inertia_kgm2)
-    assert np.max(np.abs(error)) < 0.03 * np.max(J)
+    assert np.max(np.abs(error)) < 0.01 * np.max(J)
+    assert np.all(np.abs(error) < 3.0 * fit.std_errors), error / fit.std_errors
     assert fit.implausible is None
     assert 1e-4 < float(np.max(fit.std_errors)) < 0.01
