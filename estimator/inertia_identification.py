@@ -133,6 +133,19 @@ def identify_inertia(
         raise EstimationError(f"{err}: record moves about several axes") from err
 
 
+def lost_fraction(t: FloatArray) -> float:
+    """The share of a stream's samples missing between its first and last, from its times
+    ``t`` (ascending): the span over the typical period (the median step) is how many it
+    should hold. Bursts of loss leave the median step the period."""
+    if t.size < 2:
+        return 0.0
+    period = float(np.median(np.diff(t)))
+    if not period > 0.0:
+        return 0.0
+    expected = round(float(t[-1] - t[0]) / period) + 1
+    return max(0.0, 1.0 - t.size / expected)
+
+
 def _smoothed(x: FloatArray, g: FloatArray) -> FloatArray:
     """``x`` (N, ...) convolved with the kernel ``g`` along its first axis."""
     flat = x.reshape(x.shape[0], -1)
@@ -165,7 +178,10 @@ def _onto_grid(
         ],
         axis=1,
     )
-    filled = counts > 0
+    # a grid time whose hat lacks rows weighs the rest unevenly (its mean is shifted): only
+    # full hats are used, by the weight a full one holds (the median over the grid)
+    full = float(np.median(counts[counts > 0])) if np.any(counts > 0) else 0.0
+    filled = counts > 0.95 * full
     means = np.where(filled[:, None], sums / np.maximum(counts, 1.0)[:, None], 0.0)
     g = signals.acceleration_kernel()
     smoothed = _smoothed(means, g)

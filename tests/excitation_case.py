@@ -12,6 +12,7 @@ from numpy.typing import NDArray
 
 from ftbridge.daemon.config import CalibrateSection
 from ftbridge.estimator.calibration_plan import Excitation, plan_excitation
+from ftbridge.estimator.dataset import Dataset
 from ftbridge.estimator.frames import exp_so3, invert, make_transform
 from ftbridge.estimator.inertia_identification import identify_inertia
 from ftbridge.estimator.inertial import InertiaFit
@@ -41,14 +42,21 @@ def excite(world: World, excitation: Excitation, t0: float) -> float:
     return t0 + n * COMMAND_PERIOD_S
 
 
-def measure(seed: int, cog_error_m: float) -> tuple[InertiaFit, FloatArray]:
-    """The fit of one seed, and its six errors against the truth."""
+def excitation_session(seed: int) -> tuple[World, Dataset]:
+    """The commanded cell of one seed and its samples through the swings (F/T and tracker
+    at 1000 Hz, from the rest before them to 1 s after)."""
     scenario = commanded_scenario(load_scenario("paper"), seed)
     world = World(scenario, seed, start_s=0.0)
     c = CalibrateSection()
     excitation = plan_excitation(c.limits(), c.angular_speed_deg_s, c.angular_accel_deg_s2)
     end = excite(world, excitation, REST_S)
-    data = world.sample_dataset(end_s=end + 1.0, start_s=0.0, tracker_rate_hz=1000.0)
+    return world, world.sample_dataset(end_s=end + 1.0, start_s=0.0, tracker_rate_hz=1000.0)
+
+
+def measure(seed: int, cog_error_m: float) -> tuple[InertiaFit, FloatArray]:
+    """The fit of one seed, and its six errors against the truth."""
+    world, data = excitation_session(seed)
+    scenario = world.scenario
     payload = dataclasses.replace(
         world.truth.payload, cog_m=world.truth.payload.cog_m + cog_error_m
     )

@@ -14,9 +14,9 @@ import math
 
 import numpy as np
 import pytest
-from excitation_case import measure
+from excitation_case import SIX, excitation_session, measure
 
-from ftbridge.daemon.calibrate.command import plan_noise
+from ftbridge.daemon.calibrate.command import excitation_inertia, plan_noise
 from ftbridge.daemon.config import CalibrateSection, parse_config
 from ftbridge.errors import ConfigError, EstimationError
 from ftbridge.estimator.calibration_plan import (
@@ -30,8 +30,18 @@ from ftbridge.estimator.calibration_plan import (
     predict_global_model_std,
     predict_payload_std,
 )
-from ftbridge.estimator.calibration_solve import solve_run
-from ftbridge.estimator.frames import exp_so3, log_so3, make_transform, pose_from_xyz_quat
+from ftbridge.estimator.calibration_solve import CalibrationSolution, solve_run
+from ftbridge.estimator.dataset import Dataset
+from ftbridge.estimator.frames import (
+    exp_so3,
+    log_so3,
+    make_transform,
+    pose_from_xyz_quat,
+    random_rotation,
+)
+from ftbridge.estimator.gravity import identify_joint
+from ftbridge.estimator.inertia_identification import lost_fraction
+from ftbridge.estimator.payload import gravity_wrench
 from ftbridge.sim_devices.commanded import commanded_scenario
 from ftbridge.sim_devices.scenario import load_scenario
 from ftbridge.sim_devices.world import World
@@ -307,3 +317,54 @@ def test_the_excitation_identifies_the_inertia_on_the_virtual_cell(seed: int) ->
     assert np.all(np.abs(error) < 3.0 * fit.std_errors), error / fit.std_errors
     assert fit.implausible is None
     assert 1e-4 < float(np.max(fit.std_errors)) < 0.01
+
+
+def _burst_losses(data: Dataset, loss: float, seed: int) -> Dataset:
+    """``data`` with bursts of 10-60 ms of its F/T samples lost, ``loss`` of them in all
+    (what a starved process loses)."""
+    rng = np.random.default_rng(seed)
+    n = len(data.ft.t)
+    keep = np.ones(n, dtype=bool)
+    while 1.0 - keep.mean() < loss:
+        start = int(rng.integers(0, n))
+        keep[start : start + int(rng.integers(10, 60))] = False
+    ft = data.ft
+    temp_c = None if ft.temp_c is None else ft.temp_c[keep]
+    return dataclasses.replace(
+        data, ft=dataclasses.replace(ft, t=ft.t[keep], wrench=ft.wrench[keep], temp_c=temp_c)
+    )
+
+
+def _solution(world: World) -> CalibrationSolution:
+    """The static fit of the cell's payload, as calibrate's solve hands it on (exact data)."""
+    rng = np.random.default_rng(4)
+    R = random_rotation(rng, 12)
+    payload = world.truth.payload
+    W = gravity_wrench(payload, R) + np.r_[payload.F0_N, payload.M0_Nm]
+    return CalibrationSolution(None, identify_joint(W, R), None, None)
+
+
+def test_swings_that_lost_too_many_ft_samples_give_no_inertia_and_say_why() -> None:
+    # 40 % of the F/T samples lost in bursts (an in-process run on a loaded machine loses
+    # 20-40 %): beyond what was measured to leave the errors covered (30 %), the inertia
+    # is not fitted and the reason names the loss (it was fitted and stored).
+    world, data = excitation_session(0)
+    fit, why = excitation_inertia(_burst_losses(data, 0.4, 1), _solution(world), None)
+    assert fit is None
+    assert why is not None
+    assert "of the F/T samples were lost" in why
+    assert "need at most 30 %" in why
+    assert lost_fraction(_burst_losses(data, 0.4, 1).ft.t) == pytest.approx(0.4, abs=0.01)
+
+
+def test_swings_that_lost_some_ft_samples_still_give_a_covered_inertia() -> None:
+    # 20 % lost in bursts, below the limit: fitted, within 3 stated errors. (A grid time
+    # whose averaging hat lacks rows is left out: its mean is shifted; with partial hats
+    # the moments came out 1.1-1.7 errors low in the mean of 8 seeds at 5-30 % lost, with
+    # full hats 0.4-0.9, the no-loss figure. One seed here does not tell them apart.)
+    world, data = excitation_session(1)
+    fit, why = excitation_inertia(_burst_losses(data, 0.2, 2), _solution(world), None)
+    assert why is None
+    assert fit is not None
+    error = (fit.inertia_kgm2 - np.asarray(PAPER.payload.inertia_kgm2))[SIX]
+    assert np.all(np.abs(error) < 3.0 * fit.std_errors), error / fit.std_errors

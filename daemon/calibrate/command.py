@@ -87,7 +87,11 @@ from ftbridge.estimator.frames import invert, log_so3
 from ftbridge.estimator.global_model import PoseNoise
 from ftbridge.estimator.gravity import identify_joint
 from ftbridge.estimator.identification import transform_to_dict
-from ftbridge.estimator.inertia_identification import identify_inertia, inertial_effect
+from ftbridge.estimator.inertia_identification import (
+    identify_inertia,
+    inertial_effect,
+    lost_fraction,
+)
 from ftbridge.estimator.inertial import INERTIA_PARAMETERS, InertiaFit
 from ftbridge.estimator.payload import PayloadParams
 from ftbridge.estimator.uncertainty import fit_covariance
@@ -433,6 +437,12 @@ def truth_errors(calibration: Calibration, world: World) -> dict[str, float]:
     return out
 
 
+#: The largest share of F/T samples the swings may lose for the inertia to be fitted: the
+#: largest measured with the errors still covered (bursts of 10-60 ms lost, 8 seeds of the
+#: virtual cell: within two stated errors 94-100 % at 5-30 % lost).
+MAX_LOST_FT_FRACTION = 0.3
+
+
 def excitation_inertia(
     dataset: Dataset, solution: CalibrationSolution, A_F_S: FloatArray | None
 ) -> tuple[InertiaFit | None, str | None]:
@@ -440,9 +450,18 @@ def excitation_inertia(
 
     The static fit's errors of the centre of gravity and the offsets are fitted beside it
     (``fit_payload_errors``): the swings' angular acceleration follows their orientation.
+    Swings that lost more than :data:`MAX_LOST_FT_FRACTION` of their F/T samples are not
+    fitted.
     """
     if solution.payload is None:
         return None, "no payload solved in this mode"
+    lost = lost_fraction(dataset.ft.t)
+    if lost > MAX_LOST_FT_FRACTION:
+        return None, (
+            f"{100 * lost:.0f} % of the F/T samples were lost in the swings (need at most "
+            f"{100 * MAX_LOST_FT_FRACTION:.0f} %): run the excitation again with the daemon "
+            "alone on the machine"
+        )
     try:
         fit = identify_inertia(dataset, solution.payload.payload, A_F_S, fit_payload_errors=True)
     except EstimationError as err:
