@@ -33,8 +33,9 @@ without sensor or tracker noise, judged against 3 sigma of the bound):
 - The pose thresholds sit above the pose's noise at rest: the largest deviation over 0.6 s
   of a still sensor (tracker at 250 Hz, sensor pose through ``A_T_S``) is 0.016 deg /
   0.26 mm in the median, 0.024 deg / 0.40 mm at the 99th percentile.
-- The F/T thresholds: ``r`` at rest has 0.30 N / 0.030 N*m per sample, its 10 ms mean
-  0.069 N / 0.0069 N*m; 0.3 N / 0.03 N*m is 4.4 of those.
+- The F/T thresholds: ``r`` at rest (from 2.5 s after a stop) has 0.29-0.30 N / 0.029-0.030
+  N*m per sample, its 10 ms mean 0.056-0.064 N / 0.0060-0.0067 N*m; 0.3 N / 0.03 N*m is
+  4.5-5 of those, and the mean reached 0.8 of them at most over the 17 s at rest.
 """
 
 from __future__ import annotations
