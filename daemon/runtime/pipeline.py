@@ -160,6 +160,9 @@ class PipelineCounters:
     time_uncertain: int = 0
     tracker_samples: int = 0
     robot_samples: int = 0
+    #: Poses not published for a NaN or infinity (the status's ``malformed``, beside the
+    #: control outputs' bounds and poses left out for the same).
+    nonfinite: int = 0
 
 
 #: A change of UTC minus the monotonic clock beyond this between two looks is a step of the
@@ -266,7 +269,7 @@ class Pipeline:
         self._pose_offset_ns = 0
         #: The pose source the motion estimate's fits hold poses of.
         self._motion_source = PoseSource.NONE
-        self._rest = RestDetector(self._settle / self._settings.kalman.rate_hz)
+        self._rest = RestDetector(self._settings.control.rest, self._settings.kalman)
         self._sync: PoseSynchroniser | None = None
         self._use_tracker = self._use_robot = False
         self._input_wait = _input_wait(ft, tracker, robot)
@@ -547,6 +550,8 @@ class Pipeline:
 
         if self._sync is None or self._compensator is None:
             self.counters.uncalibrated += 1
+            if ft_time_uncertain:  # flagged: counted on this path too
+                self.counters.time_uncertain += 1
             frozen = frozenset(flags | {Flag.UNCALIBRATED})
             self._publish(TOPIC_WRENCH_RAW, seq, t_ns, utc_ns, raw, PoseSource.NONE, frozen, None)
             self._publish(
@@ -618,8 +623,12 @@ class Pipeline:
                 self._last_compensated = compensated
             if seq <= self._ext_suspect_until:
                 frozen = frozen | {Flag.FILTER_SETTLING}
-            # the bound covers the gravity calibration's error: published at rest only
-            at_rest = self._rest.update(t_ns * 1e-9, pose.R_P_S, pose.position_m)
+            # the bound covers the gravity calibration's error: published at rest only; a
+            # held pose is not measured, and the F/T residual sees a move start at once
+            at_rest = False
+            if self._settings.control.uncertainty_per_sample:
+                residual = None if pose.stale or external is None else external - compensated
+                at_rest = self._rest.update(t_ns * 1e-9, pose.R_P_S, pose.position_m, residual)
             sigma = self._control.sample_sigma(pose, at_rest)
             self._publish(
                 TOPIC_WRENCH_COMPENSATED,
@@ -664,6 +673,9 @@ class Pipeline:
 
     def _publish_pose(self, sample: SensorPose) -> None:
         if self._recorder is None and not self._sink.wants(TOPIC_POSE_SENSOR):
+            return
+        if not math.isfinite(sum(sample.position) + sum(sample.quaternion_wxyz)):
+            self.counters.nonfinite += 1  # a pose stream's NaN: not sent as a number
             return
         self._sink.publish(TOPIC_POSE_SENSOR, sample)
         if self._recorder is not None:
@@ -732,7 +744,7 @@ class Pipeline:
                     duplicates=0,
                     reordered=0,
                     resyncs=0,
-                    malformed=0,
+                    malformed=c.nonfinite + self._control.nonfinite,
                     dropped=c.uncalibrated + c.no_pose_yet,
                     queued=0,
                     reconnects=0,
