@@ -26,18 +26,19 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+
+from driver_streams import FT, TRACKER, run_pipeline
+
 from ftbridge.daemon.calibration import Calibration
-from ftbridge.daemon.config import Config
-from ftbridge.daemon.runtime.pipeline import Pipeline
-from ftbridge.daemon.runtime.run_command import pipeline_settings
-from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
-from ftbridge.daemon.wire.messages import Message, WrenchSample
 from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED
 from ftbridge.drivers.base import Stamped
 from ftbridge.drivers.emscon import PoseStatus, TrackerSample
@@ -54,53 +55,28 @@ SETTLED_S, WINDOW_S = 1.5, 0.05
 G0 = 9.80665
 
 
-class _Sink:
-    def __init__(self) -> None:
-        self.compensated: list[WrenchSample] = []
-
-    def wants(self, topic: str) -> bool:
-        return topic == TOPIC_WRENCH_COMPENSATED
-
-    def publish(self, topic: str, sample: Message) -> None:
-        if topic == TOPIC_WRENCH_COMPENSATED and isinstance(sample, WrenchSample):
-            self.compensated.append(sample)
-
-
 def _run(world: World, calibration: Calibration) -> tuple[FloatArray, FloatArray]:
     """Times (world s) and compensated wrenches of the free rotation."""
     start, end = ROTATION_S
     data = world.sample_dataset(end_s=end, start_s=start, tracker_rate_hz=1000.0)
     assert data.tracker is not None
-    config = Config()
-    tracker, robot = build_pose_drivers(config)
-    sink = _Sink()
-    pipeline = Pipeline(
-        ft=build_ft_driver(config),
-        tracker=tracker,
-        robot=robot,
-        calibration=calibration,
-        sink=sink,
-        settings=pipeline_settings(config),
-    )
     boot = 10**12
     events: list[tuple[int, int, Stamped[Any]]] = []
     A = pose_from_xyz_quat(data.tracker.xyz, data.tracker.q_wxyz)
     for i, t in enumerate(data.tracker.t):
         host = boot + round(t * 1e9) + 300_000
         sample = TrackerSample(PoseStatus.OK, A[i], A[i, :3, 3], None)
-        events.append((host, 0, Stamped(host, i, round(t * 1e9), sample)))
+        events.append((host, TRACKER, Stamped(host, i, round(t * 1e9), sample)))
     for i, (t, wrench) in enumerate(zip(data.ft.t, data.ft.wrench, strict=True)):
         host = boot + round(t * 1e9) + 200_000
         record = RdtRecord(i + 1, i, 0, tuple(round(v * 1000.0) for v in wrench.tolist()))
         reading = NetFtReading(record, wrench.copy())
-        events.append((host, 1, Stamped(host, i, round(t * 1e9), reading)))
-    for _, rank, stamped in sorted(events, key=lambda e: (e[0], e[1])):
-        if rank == 0:
-            pipeline.add_tracker_sample(stamped)
-        else:
-            pipeline.process_ft_sample(stamped)
-    seq = np.array([s.sensor_seq for s in sink.compensated])
-    wrench = np.array([[*s.force, *s.torque] for s in sink.compensated])
+        events.append((host, FT, Stamped(host, i, round(t * 1e9), reading)))
+    ordered = [(rank, stamped) for _, rank, stamped in sorted(events, key=lambda e: e[:2])]
+    _, sink = run_pipeline(ordered, calibration, topics=(TOPIC_WRENCH_COMPENSATED,))
+    compensated = sink.wrench_samples(TOPIC_WRENCH_COMPENSATED)
+    seq = np.array([s.sensor_seq for s in compensated])
+    wrench = np.array([[*s.force, *s.torque] for s in compensated])
     return data.ft.t[seq], wrench
 
 

@@ -15,12 +15,8 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from test_replay import ListSink, driver_samples, paper_world, truth_calibration
+from driver_streams import driver_samples, paper_world, run_pipeline, truth_calibration
 
-from ftbridge.daemon.config import Config
-from ftbridge.daemon.runtime.pipeline import Pipeline
-from ftbridge.daemon.runtime.run_command import pipeline_settings
-from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
 from ftbridge.daemon.wire.messages import Flag, WrenchSample
 from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED
 from ftbridge.drivers.base import Stamped
@@ -50,30 +46,10 @@ def _received_late(
 
 def _run(samples: list[tuple[int, Stamped[Any]]]) -> list[WrenchSample]:
     world = paper_world(seed=3)
-    config = Config()
-    sink = ListSink()
-    tracker, robot = build_pose_drivers(config)
-    pipeline = Pipeline(
-        ft=build_ft_driver(config),
-        tracker=tracker,
-        robot=robot,
-        calibration=truth_calibration(world),
-        sink=sink,
-        settings=pipeline_settings(config),
-    )
     # As the daemon receives them: by receipt, poses first on a tie.
-    for rank, stamped in sorted(samples, key=lambda e: (e[1].host_ns, e[0])):
-        if rank == 0:
-            pipeline.add_tracker_sample(stamped)
-        elif rank == 1:
-            pipeline.add_robot_sample(stamped)
-        else:
-            pipeline.process_ft_sample(stamped)
-    return [
-        s
-        for topic, s in sink.published
-        if topic == TOPIC_WRENCH_COMPENSATED and isinstance(s, WrenchSample)
-    ]
+    received = sorted(samples, key=lambda e: (e[1].host_ns, e[0]))
+    _, sink = run_pipeline(received, truth_calibration(world))
+    return sink.wrench_samples(TOPIC_WRENCH_COMPENSATED)
 
 
 def _streams() -> list[tuple[int, Stamped[Any]]]:

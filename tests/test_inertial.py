@@ -9,15 +9,12 @@ from typing import Any
 
 import numpy as np
 import pytest
+from driver_streams import BOOT_NS, driver_samples, paper_world, run_pipeline, truth_calibration
 from numpy.typing import NDArray
 from scipy.signal import lfilter
-from test_replay import BOOT_NS, ListSink, driver_samples, paper_world, truth_calibration
 
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.config import Config, parse_config
-from ftbridge.daemon.runtime.pipeline import Pipeline
-from ftbridge.daemon.runtime.run_command import pipeline_settings
-from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
 from ftbridge.daemon.wire.messages import Flag, PoseSource, WrenchSample
 from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED
 from ftbridge.drivers.base import Stamped
@@ -334,28 +331,8 @@ def _compensated(
     if tracker_gap_s is not None:
         first, last = (BOOT_NS + round(t * 1e9) for t in tracker_gap_s)
         samples = [(r, s) for r, s in samples if r != 0 or not first <= s.host_ns < last]
-    sink = ListSink()
-    tracker, robot = build_pose_drivers(config)
-    pipeline = Pipeline(
-        ft=build_ft_driver(config),
-        tracker=tracker,
-        robot=robot,
-        calibration=calibration,
-        sink=sink,
-        settings=pipeline_settings(config),
-    )
-    for rank, stamped in samples:
-        if rank == 0:
-            pipeline.add_tracker_sample(stamped)
-        elif rank == 1:
-            pipeline.add_robot_sample(stamped)
-        else:
-            pipeline.process_ft_sample(stamped)
-    return [
-        s
-        for topic, s in sink.published
-        if topic == TOPIC_WRENCH_COMPENSATED and isinstance(s, WrenchSample)
-    ]
+    _, sink = run_pipeline(samples, calibration, config, topics=(TOPIC_WRENCH_COMPENSATED,))
+    return sink.wrench_samples(TOPIC_WRENCH_COMPENSATED)
 
 
 def _window_errors(published: list[WrenchSample]) -> tuple[FloatArray, FloatArray]:

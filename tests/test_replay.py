@@ -12,13 +12,22 @@ import dataclasses
 import filecmp
 import io
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
+from driver_streams import (
+    BOOT_NS,
+    ListSink,
+    driver_samples,
+    egm_sample,
+    feed,
+    offline_pipeline,
+    paper_world,
+    probe_value,
+    truth_calibration,
+)
 from message_builders import make
 
-from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.config import Config, TrackerSection
 from ftbridge.daemon.offline.interchange import RecordingWriteError, RecordingWriter, import_dataset
 from ftbridge.daemon.offline.recording_reader import Recording, RecordingError
@@ -28,10 +37,7 @@ from ftbridge.daemon.offline.replay import (
     stamped_robot,
     stamped_tracker,
 )
-from ftbridge.daemon.runtime.pipeline import Pipeline
 from ftbridge.daemon.runtime.recorder import DAEMON_CHANNELS, Recorder, RecorderOptions
-from ftbridge.daemon.runtime.run_command import pipeline_settings
-from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
 from ftbridge.daemon.wire.messages import (
     Flag,
     ForceTorqueInput,
@@ -46,7 +52,6 @@ from ftbridge.daemon.wire.messages import (
 )
 from ftbridge.daemon.wire.topics import (
     TOPIC_INPUT_ROBOT,
-    TOPIC_INPUT_TRACKER,
     TOPIC_POSE_SENSOR,
     TOPIC_WRENCH_COMPENSATED,
     TOPIC_WRENCH_FILTERED,
@@ -54,23 +59,16 @@ from ftbridge.daemon.wire.topics import (
 )
 from ftbridge.drivers.base import Stamped
 from ftbridge.drivers.canopen_ft import CanOpenFtReading, FtSample, FtStatus
-from ftbridge.drivers.egm import EgmSample
-from ftbridge.drivers.egm_codec import CartesianPose, EgmRobotMessage
 from ftbridge.drivers.emscon import BEAM_BROKEN_EVENT, PoseStatus, TrackerSample, tracker_sample
 from ftbridge.drivers.emscon_codec import (
     LengthUnit,
-    MeasurementStatus,
-    ProbeMeasValue,
     RotationStatus,
-    TriggerStatus,
-    encode_rotation_status,
 )
 from ftbridge.drivers.netft import NetFtReading
 from ftbridge.drivers.netft_codec import RdtRecord
-from ftbridge.estimator.dataset import Dataset, write_dataset
-from ftbridge.estimator.frames import make_transform, pose_from_xyz_quat
+from ftbridge.estimator.dataset import write_dataset
+from ftbridge.estimator.frames import make_transform
 from ftbridge.estimator.kalman import filter_characteristics
-from ftbridge.sim_devices.scenario import load_scenario
 from ftbridge.sim_devices.world import World
 
 pytestmark = pytest.mark.offline
@@ -81,32 +79,6 @@ OUTPUT_TOPICS = (
     TOPIC_WRENCH_COMPENSATED,
     TOPIC_POSE_SENSOR,
 )
-#: Host monotonic clock at world time 0 (a host up for 3 days).
-BOOT_NS = 3 * 86_400 * 10**9
-
-
-class ListSink:
-    """Collects what a pipeline publishes."""
-
-    def __init__(self) -> None:
-        self.published: list[tuple[str, Message]] = []
-
-    def wants(self, topic: str) -> bool:
-        return True
-
-    def publish(self, topic: str, sample: Message) -> None:
-        self.published.append((topic, sample))
-
-
-def paper_world(seed: int) -> World:
-    return World(load_scenario("paper"), seed=seed, start_s=0.0)
-
-
-def truth_calibration(world: World) -> Calibration:
-    truth = world.truth
-    return Calibration(
-        payload=truth.payload, A_F_S=truth.A_F_S, A_LT_B=truth.A_LT_B, A_T_S=truth.A_T_S
-    )
 
 
 def imported_session(tmp_path: Path, world: World, end_s: float) -> Path:
@@ -135,103 +107,14 @@ def wrenches(samples: list[Message]) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return t, np.array([s.force for s in ws]), np.array([s.torque for s in ws])
 
 
-# --- the drivers' samples, as a live daemon gets them -----------------------------------
-
-
-def probe_value(xyz: np.ndarray, q: np.ndarray, rotation: RotationStatus) -> ProbeMeasValue:
-    return ProbeMeasValue(
-        status=MeasurementStatus.ALL_OK,
-        trigger_status=TriggerStatus.NOT_PRESSED,
-        rotation_status=encode_rotation_status(rotation),
-        time_s=0,
-        time_us=0,
-        position=(float(xyz[0]), float(xyz[1]), float(xyz[2])),
-        position_std_dev=(1e-5, 1e-5, 1e-5),
-        position_std_dev_total=1.7e-5,
-        position_covariance=(0.0, 0.0, 0.0),
-        quaternion_wxyz=(float(q[0]), float(q[1]), float(q[2]), float(q[3])),
-        rotation_angles=(0.0, 0.0, 0.0),
-        rotation_angle_std_dev=(1e-5, 1e-5, 1e-5),
-        rotation_angle_std_dev_total=1.7e-5,
-        rotation_angle_covariance=(0.0, 0.0, 0.0),
-    )
-
-
-def egm_sample(seqno: int, xyz: np.ndarray, q: np.ndarray) -> EgmSample:
-    message = EgmRobotMessage(
-        seqno=seqno,
-        tm_ms=4 * seqno,
-        flange_pose=CartesianPose(
-            (float(xyz[0]), float(xyz[1]), float(xyz[2])),
-            (float(q[0]), float(q[1]), float(q[2]), float(q[3])),
-        ),
-        joints_deg=(10.0, -20.0, 30.0, 0.0, 45.0, 90.0),
-    )
-    return EgmSample(message, pose_from_xyz_quat(xyz, q), session=0)
-
-
-def driver_samples(data: Dataset, rng: np.random.Generator) -> list[tuple[int, Stamped[Any]]]:
-    """(stream rank, sample) of every stream in host-time order, poses first on a tie.
-
-    Host stamps are the acquisition times plus receive jitter; device clocks count samples.
-    The tracker loses the beam once.
-    """
-    events: list[tuple[int, int, int, Stamped[Any]]] = []
-    assert data.tracker is not None
-    assert data.robot is not None
-    valid = RotationStatus(status_6d_valid=True)
-    for i, (t, xyz, q) in enumerate(
-        zip(data.tracker.t, data.tracker.xyz, data.tracker.q_wxyz, strict=True)
-    ):
-        host = BOOT_NS + round(t * 1e9) + int(rng.integers(100_000, 900_000))
-        sample = (
-            BEAM_BROKEN_EVENT
-            if i == 40
-            else tracker_sample(probe_value(xyz, q, valid), length_unit=LengthUnit.METRE)
-        )
-        events.append((host, 0, i, Stamped(host, i, i * 4_000_000, sample)))
-    for i, (t, xyz, q) in enumerate(
-        zip(data.robot.t, data.robot.xyz, data.robot.q_wxyz, strict=True)
-    ):
-        host = BOOT_NS + round(t * 1e9) + int(rng.integers(200_000, 1_500_000))
-        events.append((host, 1, i, Stamped(host, i, i * 4_000_000, egm_sample(i, xyz, q))))
-    for i, (t, wrench) in enumerate(zip(data.ft.t, data.ft.wrench, strict=True)):
-        host = BOOT_NS + round(t * 1e9) + int(rng.integers(50_000, 400_000))
-        counts = tuple(round(v * 1000.0) for v in wrench.tolist())
-        record = RdtRecord(i + 1, 5000 + i, 0, counts)
-        reading = NetFtReading(record, wrench.copy())
-        events.append((host, 2, i, Stamped(host, 5000 + i, (5000 + i) * 1_000_000, reading)))
-    return [(rank, stamped) for _, rank, _, stamped in sorted(events, key=lambda e: e[:3])]
-
-
 def live_session(directory: Path, world: World, end_s: float) -> ListSink:
     """Run a pipeline on the drivers' samples, recording as the daemon does; return what it
     published."""
-    config = Config()
     sink = ListSink()
-    tracker, robot = build_pose_drivers(config)
     samples = driver_samples(world.sample_dataset(end_s=end_s), np.random.default_rng(4))
     with Recorder(RecorderOptions(directory), DAEMON_CHANNELS) as recorder:
-        pipeline = Pipeline(
-            ft=build_ft_driver(config),
-            tracker=tracker,
-            robot=robot,
-            calibration=truth_calibration(world),
-            sink=sink,
-            recorder=recorder,
-            settings=pipeline_settings(config),
-        )
-        for rank, stamped in samples:
-            # As the daemon's loop: pose inputs are recorded when taken, F/T ones by the
-            # pipeline itself.
-            if rank == 0:
-                recorder.record(TOPIC_INPUT_TRACKER, tracker_input(stamped))
-                pipeline.add_tracker_sample(stamped)
-            elif rank == 1:
-                recorder.record(TOPIC_INPUT_ROBOT, robot_input(stamped))
-                pipeline.add_robot_sample(stamped)
-            else:
-                pipeline.process_ft_sample(stamped)
+        pipeline = offline_pipeline(truth_calibration(world), sink, recorder=recorder)
+        feed(pipeline, samples, recorder)
         assert recorder.status().dropped == 0
     return sink
 
@@ -437,36 +320,22 @@ def test_replay_never_overwrites_a_file(tmp_path: Path) -> None:
 @pytest.mark.parametrize("frames_change", [False, True])
 def test_a_new_payload_on_the_same_frames_keeps_the_pose_continuous(frames_change: bool) -> None:
     world = paper_world(seed=3)
-    config = Config()
     sink = ListSink()
-    tracker, robot = build_pose_drivers(config)
     truth = truth_calibration(world)
     samples = driver_samples(world.sample_dataset(end_s=1.0), np.random.default_rng(5))
-    pipeline = Pipeline(
-        ft=build_ft_driver(config),
-        tracker=tracker,
-        robot=robot,
-        calibration=truth,
-        sink=sink,
-        settings=pipeline_settings(config),
-    )
-    before = 0
-    for k, (rank, stamped) in enumerate(samples):
-        if k == len(samples) // 2:  # a tare or an identify result put into use
-            payload = dataclasses.replace(truth.payload, weight_N=truth.payload.weight_N + 1.0)
-            changed = dataclasses.replace(truth, payload=payload)
-            if frames_change:
-                assert truth.A_T_S is not None
-                moved = truth.A_T_S @ make_transform(np.eye(3), [0.0, 0.0, 1e-4])
-                changed = dataclasses.replace(changed, A_T_S=moved)
-            before = pipeline.counters.no_pose_yet
-            pipeline.set_calibration(changed)
-        if rank == 0:
-            pipeline.add_tracker_sample(stamped)
-        elif rank == 1:
-            pipeline.add_robot_sample(stamped)
-        else:
-            pipeline.process_ft_sample(stamped)
+    pipeline = offline_pipeline(truth, sink)
+    half = len(samples) // 2
+    feed(pipeline, samples[:half])
+    # a tare or an identify result put into use
+    payload = dataclasses.replace(truth.payload, weight_N=truth.payload.weight_N + 1.0)
+    changed = dataclasses.replace(truth, payload=payload)
+    if frames_change:
+        assert truth.A_T_S is not None
+        moved = truth.A_T_S @ make_transform(np.eye(3), [0.0, 0.0, 1e-4])
+        changed = dataclasses.replace(changed, A_T_S=moved)
+    before = pipeline.counters.no_pose_yet
+    pipeline.set_calibration(changed)
+    feed(pipeline, samples[half:])
     after = pipeline.counters.no_pose_yet - before
     # New frames need a new pose history: the samples up to the next tracker pose have none.
     assert (after > 0) == frames_change

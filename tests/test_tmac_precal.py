@@ -16,15 +16,13 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_replay import ListSink, driver_samples
+from driver_streams import driver_samples, run_pipeline
 
 from ftbridge.daemon.calibrate.tmac import latest_measured, run_tmac_calibration
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.config import Config, StateConfig, TrackerSection
 from ftbridge.daemon.runtime.identify_service import identified_calibration, known_frames
 from ftbridge.daemon.runtime.pipeline import Pipeline
-from ftbridge.daemon.runtime.run_command import pipeline_settings
-from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
 from ftbridge.daemon.wire.messages import Flag, Message, PoseSource, WrenchSample
 from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED, TOPIC_WRENCH_RAW
 from ftbridge.drivers.egm import EgmConfig, EgmDriver
@@ -192,24 +190,8 @@ def _compensate(
     """The pipeline (real drivers, never started) over the world's streams: what it
     published, by topic, and its status at the end (after switching to ``then``, if given)."""
     data = world.sample_dataset(end_s=end_s, start_s=start_s)
-    sink = ListSink()
-    config = config or Config()
-    tracker, robot = build_pose_drivers(config)
-    pipeline = Pipeline(
-        ft=build_ft_driver(config),
-        tracker=tracker,
-        robot=robot,
-        calibration=calibration,
-        sink=sink,
-        settings=pipeline_settings(config),
-    )
-    for rank, stamped in driver_samples(data, np.random.default_rng(5)):
-        if rank == 0:
-            pipeline.add_tracker_sample(stamped)
-        elif rank == 1:
-            pipeline.add_robot_sample(stamped)
-        else:
-            pipeline.process_ft_sample(stamped)
+    samples = driver_samples(data, np.random.default_rng(5))
+    pipeline, sink = run_pipeline(samples, calibration, config)
     if then is not None:
         pipeline.set_calibration(then)
     published: dict[str, list[WrenchSample]] = {}
