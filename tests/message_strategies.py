@@ -1,164 +1,105 @@
-"""Hypothesis strategies for every message published or recorded, over each field's whole
-range, every optional field absent or present (the *_UNSPECIFIED zeros are what an unset
-field reads as, so never drawn as a value)."""
+"""Hypothesis strategies for every message published or recorded, worked out from the
+protobuf descriptors (``daemon/wire/ftbridge_pb2``), so that a new message type or field
+needs no strategy of its own.
+
+Each field is drawn over its type's whole range with what :func:`check` adds: a vector one
+of the lengths ``proto/ftbridge.proto`` gives it (:data:`VECTOR_LENGTHS`), finite floats,
+enum values the schema names (the ``*_UNSPECIFIED`` zeros are what an unset field reads as,
+so never drawn as a value); a field with presence (``optional``, a nested message) absent or
+present. Rules that tie one field to another are below, by type (:data:`CROSS_FIELD`).
+"""
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Callable
+from typing import Any, cast
 
+from google.protobuf.descriptor import Descriptor, FieldDescriptor
+from google.protobuf.message_factory import GetMessageClass
 from hypothesis import strategies as st
 
 from ftbridge.daemon.wire.messages import (
-    Flag,
-    ForceTorqueInput,
-    PipelineCounts,
-    PoseSource,
-    RecorderStatus,
-    RobotInput,
-    SensorPose,
-    Status,
-    StreamStatus,
-    TrackerInput,
+    MESSAGE_TYPES,
+    VECTOR_LENGTHS,
+    Message,
     TrackerPoseStatus,
     WrenchSample,
 )
 
-finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
-times = st.integers(-(2**63), 2**63 - 1)
-uint64 = st.integers(0, 2**64 - 1)
-uint32 = st.integers(0, 2**32 - 1)
-int32 = st.integers(-(2**31), 2**31 - 1)
-text = st.text(max_size=12)
-flags = st.lists(st.sampled_from([f for f in Flag if f != Flag.UNSPECIFIED]), unique=True).map(
-    sorted
-)
-sources = st.sampled_from(PoseSource)
+#: How many items a repeated field without a given length holds at the most.
+MAX_ITEMS = 7
+#: How many items a repeated nested message holds at the most.
+MAX_NESTED = 3
+
+_F = FieldDescriptor
+# (bits, signed) of each integer C++ type: the range a field of it holds
+_INTEGERS = {
+    _F.CPPTYPE_INT32: (32, True),
+    _F.CPPTYPE_INT64: (64, True),
+    _F.CPPTYPE_UINT32: (32, False),
+    _F.CPPTYPE_UINT64: (64, False),
+}
+_SCALARS: dict[int, st.SearchStrategy[Any]] = {
+    **{
+        cpp: st.integers(-(2 ** (bits - 1)), 2 ** (bits - 1) - 1)
+        if signed
+        else st.integers(0, 2**bits - 1)
+        for cpp, (bits, signed) in _INTEGERS.items()
+    },
+    _F.CPPTYPE_DOUBLE: st.floats(allow_nan=False, allow_infinity=False, width=64),
+    _F.CPPTYPE_FLOAT: st.floats(allow_nan=False, allow_infinity=False, width=32),
+    _F.CPPTYPE_BOOL: st.booleans(),
+    _F.CPPTYPE_STRING: st.text(max_size=12),
+}
+
+#: Rules of one field by another, by message name: a message is drawn until it keeps them.
+CROSS_FIELD: dict[str, Callable[[Any], bool]] = {
+    # an OK tracker record holds a pose; any other may hold one, a position only, or none
+    "TrackerInput": lambda m: (
+        m.status != TrackerPoseStatus.OK or (len(m.position), len(m.quaternion_wxyz)) == (3, 4)
+    ),
+}
 
 
-def vectors(*lengths: int) -> st.SearchStrategy[list[float]]:
-    return st.one_of(*(st.lists(finite, min_size=n, max_size=n) for n in lengths))
+def _values(field: FieldDescriptor) -> st.SearchStrategy[Any]:
+    """One value of the field's type."""
+    if field.message_type is not None:
+        return _message(field.message_type)
+    if field.enum_type is not None:
+        known = [v.number for v in field.enum_type.values if not v.name.endswith("_UNSPECIFIED")]
+        return st.sampled_from(known)
+    if field.type == _F.TYPE_BYTES:
+        return st.binary(max_size=12)
+    return _SCALARS[field.cpp_type]
 
 
-def maybe(strategy: st.SearchStrategy[Any]) -> st.SearchStrategy[Any]:
-    return st.none() | strategy
+def _field(descriptor: Descriptor, field: FieldDescriptor) -> st.SearchStrategy[Any]:
+    values = _values(field)
+    if field.is_repeated:
+        lengths = VECTOR_LENGTHS.get(descriptor.name, {}).get(field.name)
+        if lengths is not None:
+            return st.one_of(*(st.lists(values, min_size=n, max_size=n) for n in lengths))
+        if field.enum_type is not None:  # a set of flags: each once, in order
+            return st.lists(values, unique=True).map(sorted)
+        most = MAX_NESTED if field.message_type is not None else MAX_ITEMS
+        return st.lists(values, max_size=most)
+    if field.has_presence:
+        return st.none() | values
+    return values
 
 
-wrench_samples = st.builds(
-    WrenchSample,
-    seq=uint64,
-    t_ns=times,
-    utc_ns=times,
-    frame=text,
-    force=vectors(3),
-    torque=vectors(3),
-    pose_source=sources,
-    flags=flags,
-    sensor_seq=uint64,
-    pose_age_ns=maybe(times),
-    sigma_force=vectors(0, 3),
-    sigma_torque=vectors(0, 3),
-    tool=text,
-)
-sensor_poses = st.builds(
-    SensorPose,
-    seq=uint64,
-    t_ns=times,
-    utc_ns=times,
-    frame=text,
-    position=vectors(3),
-    quaternion_wxyz=vectors(4),
-    source=sources,
-    flags=flags,
-)
-stream_statuses = st.builds(
-    StreamStatus,
-    name=text,
-    state=text,
-    rate_hz=finite,
-    age_s=maybe(finite),
-    received=uint64,
-    accepted=uint64,
-    gaps=uint64,
-    duplicates=uint64,
-    reordered=uint64,
-    resyncs=uint64,
-    malformed=uint64,
-    dropped=uint64,
-    queued=uint64,
-    reconnects=uint64,
-    last_error=maybe(text),
-    kernel_dropped=uint64,
-)
-recorder_statuses = st.builds(
-    RecorderStatus,
-    state=text,
-    file=maybe(text),
-    files=uint64,
-    written=uint64,
-    dropped=uint64,
-    bytes_written=uint64,
-    error=maybe(text),
-)
-pipeline_counts = st.builds(
-    PipelineCounts, **{f.name: uint64 for f in PipelineCounts.DESCRIPTOR.fields}
-)
-statuses = st.builds(
-    Status,
-    t_ns=times,
-    utc_ns=times,
-    state=text,
-    pose_source=sources,
-    calibration_id=text,
-    filter_id=text,
-    streams=st.lists(stream_statuses, max_size=3),
-    recorder=maybe(recorder_statuses),
-    pipeline=maybe(pipeline_counts),
-    sigma_force=vectors(0, 3),
-    sigma_torque=vectors(0, 3),
-    tcp_frame=text,
-    tool=text,
-    pose_warning=text,
-)
-force_torque_inputs = st.builds(
-    ForceTorqueInput,
-    host_ns=times,
-    sequence=uint64,
-    device_time_ns=maybe(times),
-    wrench=vectors(6),
-    counts=st.just([]) | st.lists(int32, min_size=6, max_size=6),
-    status=uint32,
-    temp_c=maybe(finite),
-)
-tracker_inputs = st.builds(
-    TrackerInput,
-    host_ns=times,
-    sequence=uint64,
-    device_time_ns=maybe(times),
-    status=st.just(TrackerPoseStatus.OK),
-    position=vectors(3),
-    quaternion_wxyz=vectors(4),
-    measurement_status=int32,
-    rotation_status=int32,
-) | st.builds(
-    TrackerInput,
-    host_ns=times,
-    sequence=uint64,
-    device_time_ns=maybe(times),
-    status=st.sampled_from(list(TrackerPoseStatus)[2:]),  # not UNSPECIFIED, not OK
-    position=vectors(0, 3),
-    quaternion_wxyz=vectors(0, 4),
-)
-robot_inputs = st.builds(
-    RobotInput,
-    host_ns=times,
-    sequence=uint64,
-    tm_ms=uint32,
-    device_time_ns=maybe(times),
-    position=vectors(3),
-    quaternion_wxyz=vectors(4),
-    joints_deg=st.lists(finite, max_size=7),
-    session=uint32,
-)
-any_message = st.one_of(
-    wrench_samples, sensor_poses, statuses, force_torque_inputs, tracker_inputs, robot_inputs
-)
+def _message(descriptor: Descriptor) -> st.SearchStrategy[Any]:
+    message_class = GetMessageClass(descriptor)
+    fields = {f.name: _field(descriptor, f) for f in descriptor.fields}
+    drawn = st.builds(message_class, **fields)
+    rule = CROSS_FIELD.get(descriptor.name)
+    return drawn if rule is None else drawn.filter(rule)
+
+
+def messages(message_type: type[Message]) -> st.SearchStrategy[Any]:
+    """Messages of ``message_type``: every field drawn as the module docstring says."""
+    return _message(cast(Descriptor, message_type.DESCRIPTOR))
+
+
+wrench_samples: st.SearchStrategy[WrenchSample] = messages(WrenchSample)
+any_message: st.SearchStrategy[Message] = st.one_of(*(messages(t) for t in MESSAGE_TYPES))

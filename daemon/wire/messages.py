@@ -62,6 +62,7 @@ from ftbridge.errors import FtBridgeError
 __all__ = [
     "FILE_DESCRIPTOR_SET",
     "MESSAGE_TYPES",
+    "VECTOR_LENGTHS",
     "Flag",
     "ForceTorqueInput",
     "Message",
@@ -198,8 +199,9 @@ def require_finite(name: str, values: Iterable[float]) -> None:
         raise ValueError(f"{name} must be finite, got {list(values)!r}")
 
 
-#: The lengths ``proto/ftbridge.proto`` gives its vectors (a repeated field has none).
-_LENGTHS: dict[str, dict[str, tuple[int, ...]]] = {
+#: The lengths ``proto/ftbridge.proto`` gives its vectors, by message and field name (a
+#: repeated field not named holds any number of values); :func:`check` enforces them.
+VECTOR_LENGTHS: dict[str, dict[str, tuple[int, ...]]] = {
     "WrenchSample": {"force": (3,), "torque": (3,), "sigma_force": (0, 3), "sigma_torque": (0, 3)},
     "SensorPose": {"position": (3,), "quaternion_wxyz": (4,)},
     "Status": {"sigma_force": (0, 3), "sigma_torque": (0, 3)},
@@ -236,7 +238,7 @@ def _checker(descriptor: Descriptor) -> _Checker:
     checker = _CHECKERS.get(descriptor.full_name)
     if checker is not None:
         return checker
-    lengths = _LENGTHS.get(descriptor.name, {})
+    lengths = VECTOR_LENGTHS.get(descriptor.name, {})
     plan: list[tuple[str, bool, tuple[int, ...] | None, str, Any]] = []
     for field in descriptor.fields:
         allowed = lengths.get(field.name)
