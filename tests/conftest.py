@@ -60,11 +60,20 @@ def release_cached_sessions() -> Iterator[None]:
     cases = sys.modules.get("analyze_case")
     if cases is not None:
         cases.clear_caches()
+    # what the module's tests froze (below) is collected once, here
+    gc.unfreeze()
+    gc.collect()
 
 
 @pytest.fixture(autouse=True)
 def no_leaked_threads_or_sockets() -> Iterator[None]:
     """Fail a test that leaves threads running or sockets open."""
+    # What exists before the test is moved out of the collector's sight, so that the
+    # collection after it walks only what the test made (a full one walks the whole heap:
+    # 0.11 s a test in tests/test_netft.py, 0.4 ms frozen). A cycle of the test's own
+    # objects is collected as before; one through an older object stays, and a socket in it
+    # fails the test as open (loud, never a pass).
+    gc.freeze()
     threads_before = set(threading.enumerate())
     sockets_before = open_sockets()
     yield
