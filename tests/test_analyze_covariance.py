@@ -23,6 +23,8 @@ from ftbridge.estimator.compensator import GravityCompensator
 from ftbridge.estimator.uncertainty import CompensationUncertainty
 from ftbridge.sim_devices.world import World
 
+pytestmark = pytest.mark.offline
+
 FloatArray = NDArray[np.float64]
 SEEDS = (1, 2, 3)
 

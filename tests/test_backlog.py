@@ -15,12 +15,15 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import pytest
 from driver_streams import driver_samples, paper_world, run_pipeline, truth_calibration
 
 from ftbridge.daemon.wire.messages import Flag, WrenchSample
 from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED
 from ftbridge.drivers.base import Stamped
 from ftbridge.sim_devices.judge import judge
+
+pytestmark = pytest.mark.offline
 
 #: The scenario's free rotation (15 deg/s spin with swings), 12 s of it.
 START_S, END_S = 96.0, 108.0

@@ -12,6 +12,8 @@ from ftbridge.daemon.calibration import Calibration, CalibrationError, Calibrati
 from ftbridge.estimator.frames import exp_so3, make_transform
 from ftbridge.estimator.payload import PayloadParams
 
+pytestmark = pytest.mark.offline
+
 PAYLOAD = PayloadParams(176.032, np.array([0.032, 0.013, 0.043]), np.array([1.0, 2, 3]))
 A_F_S = make_transform(exp_so3([0.0, 0.0, 0.3]), [0.001, 0.0, 0.045])
 

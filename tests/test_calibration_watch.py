@@ -7,10 +7,13 @@ import os
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.runtime.calibration_watch import CalibrationWatch
 from ftbridge.estimator.payload import PayloadParams
+
+pytestmark = pytest.mark.offline
 
 
 def _calibration(weight_N: float) -> Calibration:

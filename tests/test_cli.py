@@ -9,6 +9,8 @@ import pytest
 from ftbridge import __version__
 from ftbridge.daemon.cli import build_parser, main
 
+pytestmark = pytest.mark.offline
+
 
 def test_filter_info_reports_the_trade_off(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["filter-info"]) == 0

@@ -56,6 +56,8 @@ from ftbridge.estimator.payload import PayloadParams, gravity_wrench
 from ftbridge.estimator.tool_point import ToolPoint, moment_about, transport_matrix, wrench_at_tool
 from ftbridge.estimator.uncertainty import CompensationUncertainty, tared_covariance
 
+pytestmark = pytest.mark.offline
+
 FloatArray = NDArray[np.float64]
 PERIOD_NS = 1_000_000  # 1000 Hz
 

@@ -169,6 +169,7 @@ def test_a_daemon_that_cannot_start_stops_the_sim_and_says_why(tmp_path: Path) -
     assert_no_children()
 
 
+@pytest.mark.offline
 @pytest.mark.parametrize(
     ("start_at_s", "duration_s", "message"),
     [
@@ -187,6 +188,7 @@ def test_a_run_that_cannot_show_the_story_is_refused_before_anything_starts(
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.offline
 @pytest.mark.parametrize(
     "changes",
     [
@@ -201,6 +203,7 @@ def test_bad_options_are_refused(changes: dict[str, object]) -> None:
         DemoOptions(**changes)  # type: ignore[arg-type]
 
 
+@pytest.mark.offline
 def test_the_plan_follows_the_scenario_timeline() -> None:
     plan = plan_demo(DemoOptions())
     # 18 identification poses and the return to Z-down, 3 s dwells after 2 s moves:
@@ -212,6 +215,7 @@ def test_the_plan_follows_the_scenario_timeline() -> None:
     assert quick.stop_at_s == pytest.approx(QUICK_START_AT_S + QUICK_DURATION_S)
 
 
+@pytest.mark.offline
 def test_the_written_configuration_reads_back_as_the_one_built(tmp_path: Path) -> None:
     config = demo_config(
         netft=NetFtSection(host="127.0.0.1", rdt_port=40001, http_port=40002, tcp_port=40003),
@@ -231,6 +235,7 @@ def test_the_written_configuration_reads_back_as_the_one_built(tmp_path: Path) -
     assert config.services.allow_calibration_set
 
 
+@pytest.mark.offline
 def test_the_sims_announcement_is_parsed() -> None:
     lines = [
         "ftbridge sim: scenario 'paper', seed 0, world clock starts at monotonic 1234.5 s",
@@ -252,6 +257,7 @@ def test_the_sims_announcement_is_parsed() -> None:
         parse_sim_lines(lines[:1] + lines[2:])
 
 
+@pytest.mark.offline
 def test_a_stream_sorts_by_seq_and_drops_repeats() -> None:
     stream = Stream(2)
     for seq, t_ns in [(2, 20), (0, 0), (1, 10), (1, 10), (3, 5), (4, 40)]:
@@ -266,6 +272,7 @@ def test_a_stream_sorts_by_seq_and_drops_repeats() -> None:
     assert stream.latest() == (40, (4.0, -4.0))
 
 
+@pytest.mark.offline
 def test_samples_during_and_after_a_long_stale_episode_are_marked() -> None:
     t = np.arange(0.0, 1.5, 0.1)
     stale = np.zeros(t.size, dtype=bool)
@@ -277,6 +284,7 @@ def test_samples_during_and_after_a_long_stale_episode_are_marked() -> None:
     assert not after_stale(t, np.zeros(t.size, dtype=bool), hold_s=1.0, min_s=0.0).any()
 
 
+@pytest.mark.offline
 def test_the_console_redraws_only_when_live() -> None:
     plain, live = io.StringIO(), io.StringIO()
     for out, is_live in ((plain, False), (live, True)):
@@ -288,6 +296,7 @@ def test_the_console_redraws_only_when_live() -> None:
     assert live.getvalue() == "\r\x1b[Kt = 1 s\r\x1b[Kstatic pose 1\nt = 1 s\r\x1b[K"
 
 
+@pytest.mark.offline
 def test_the_plot_is_a_png_and_checks_its_traces(tmp_path: Path) -> None:
     rng = np.random.default_rng(7)
     t = np.linspace(0.0, 10.0, 2000)

@@ -36,6 +36,8 @@ from ftbridge.daemon.wire.messages import (
     encode_protobuf,
 )
 
+pytestmark = pytest.mark.offline
+
 FIXTURES = Path(__file__).with_name("data") / "message_fixtures.jsonl"
 
 

@@ -74,6 +74,8 @@ from ftbridge.drivers.netft_can_codec import NetFtCanSample, ReplyKind
 from ftbridge.drivers.netft_codec import RdtRecord
 from ftbridge.estimator.frames import pose_from_xyz_quat, pose_from_xyz_quat_floats
 
+pytestmark = pytest.mark.offline
+
 
 def example_status() -> Status:
     health = DriverHealth("ft", "streaming", 1000.0, 0.001, 10, 9, 1, 0, 1, 0, 2, 0, 3, 1, None)

@@ -7,6 +7,8 @@ import pytest
 
 import ftbridge
 
+pytestmark = pytest.mark.offline
+
 
 def test_installed_version_matches_package() -> None:
     assert importlib.metadata.version("ftbridge") == ftbridge.__version__

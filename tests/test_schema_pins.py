@@ -19,6 +19,8 @@ from ftbridge.estimator.dataset import read_dataset
 from ftbridge.sim_devices.fields import ScenarioError
 from ftbridge.sim_devices.scenario import load_scenario, scenario_from_dict
 
+pytestmark = pytest.mark.offline
+
 ROOT = Path(__file__).resolve().parents[1]
 SYSTEMD_CONFIG = ROOT / "systemd" / "ftbridge.toml"
 

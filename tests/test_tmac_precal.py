@@ -63,6 +63,7 @@ def error_vector(A: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.concatenate([log_so3(truth[:3, :3] @ A[:3, :3].T), A[:3, 3] - truth[:3, 3]])
 
 
+@pytest.mark.offline
 def test_the_fit_recovers_the_true_tmac_to_sensor_within_the_trackers_noise() -> None:
     A, covariance, truth = offline_fit(seed=1)
     angle, distance = transform_error(A, truth)
@@ -73,6 +74,7 @@ def test_the_fit_recovers_the_true_tmac_to_sensor_within_the_trackers_noise() ->
     assert np.all(np.sqrt(np.diag(covariance)[3:]) * 1e3 < 0.1)
 
 
+@pytest.mark.offline
 def test_the_uncertainty_is_consistent_with_the_actual_error_over_seeds() -> None:
     # NEES = e^T C^-1 e is chi-square with 6 degrees of freedom when C is right: its mean
     # over 40 seeds lies within about 6 +- 1.2 (sd sqrt(12/40)~0.55, a bit more for the
@@ -85,6 +87,7 @@ def test_the_uncertainty_is_consistent_with_the_actual_error_over_seeds() -> Non
     assert 4.0 < float(np.mean(nees)) < 9.0, nees
 
 
+@pytest.mark.offline
 def test_points_on_a_line_are_refused() -> None:
     s = np.array([[0.0, 0.0, k * 0.01] for k in range(5)])
     with pytest.raises(EstimationError, match="line"):
@@ -119,6 +122,7 @@ class NoSink:
         pass
 
 
+@pytest.mark.offline
 def test_a_tracker_without_tmac_to_sensor_is_a_loud_status_never_the_identity() -> None:
     world = World(load_scenario("paper"), 0, start_s=0.0)
     without = Calibration(world.truth.payload, world.truth.A_F_S)
