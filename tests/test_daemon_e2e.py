@@ -25,7 +25,8 @@ import pytest
 from sim_process import Daemon, SimLauncher, SimProcess, daemon_config
 
 from ftbridge.daemon.calibration import CalibrationStore
-from ftbridge.estimator.payload import gravity_wrench
+from ftbridge.estimator.frames import FloatArray
+from ftbridge.sim_devices.world import World
 
 # Real-time streams between processes: a machine starved by foreign load can make a run
 # miss its rates; such a run is repeated, at most twice, before it counts as failed.
@@ -86,6 +87,14 @@ def utc_minus_monotonic(status: dict[str, Any]) -> float:
     return float(status["utc_ns"] - status["t_ns"]) * 1e-9
 
 
+def left_by_gravity(world: World, t: FloatArray) -> FloatArray:
+    """What an exact gravity compensator leaves of the sensor's load at world times ``t``:
+    the inertial load of the motion and any contact, (N, 6) (:meth:`World.load_truth`, all
+    times at once)."""
+    truth = world.load_truth(t)
+    return np.asarray(truth.inertial + truth.external)
+
+
 def query_status(endpoint: str) -> dict[str, Any]:
     """``srv/status`` of the cell."""
     return query(endpoint, "status")
@@ -114,15 +123,10 @@ def test_compensated_wrench_in_free_rotation_meets_the_papers_bounds(
     # compensated wrench less what an exact gravity compensator leaves, the inertial load
     # of the motion, which the paper's model does not remove (up to 0.56 N here; the
     # paper's filter, 5.7 Hz, passes most of it).
-    world, payload = sim.world, sim.world.truth.payload
-    error = []
-    for m in steady:
-        t = world.to_world_time(m["t_ns"] / 1e9)
-        left = world.true_load_wrench(t) - gravity_wrench(
-            payload, world.true_sensor_pose(t)[:3, :3]
-        )
-        error.append(np.subtract(m["force"] + m["torque"], left))
-    force, torque = np.array(error)[:, :3], np.array(error)[:, 3:]
+    world = sim.world
+    t = np.array([world.to_world_time(m["t_ns"] / 1e9) for m in steady])
+    error = np.array([m["force"] + m["torque"] for m in steady]) - left_by_gravity(world, t)
+    force, torque = error[:, :3], error[:, 3:]
     assert len(steady) > 15_000
     assert np.max(np.abs(force)) < 0.5, np.max(np.abs(force), axis=0)
     assert np.max(np.abs(torque)) < 0.8, np.max(np.abs(torque), axis=0)
@@ -170,27 +174,18 @@ def test_a_contact_push_is_not_absorbed(
         daemon.stop()
     sim.stop()
     world = sim.world
-    payload = world.truth.payload
-    during, outside = [], []
     t_first = messages[0]["t_ns"]
-    stale = 0
-    for m in messages:
-        if m["t_ns"] - t_first < 1e9:  # the filter's start
-            continue
-        if "pose_stale" in m["flags"]:  # held, flagged: counted, not compared
-            stale += 1
-            continue
-        t = world.to_world_time(m["t_ns"] / 1e9)
-        # What a gravity compensator must leave of the sensor's load: the push, and the
-        # inertial load of the motion, which the paper's model does not remove (up to 0.4 N
-        # in this scenario).
-        expected = world.true_load_wrench(t) - gravity_wrench(
-            payload, world.true_sensor_pose(t)[:3, :3]
-        )
-        if 111.0 <= t <= 113.8:
-            during.append(np.subtract(m["force"], expected[:3]))
-        elif t < 109.8 or t > 114.6:
-            outside.append(np.subtract(m["force"], expected[:3]))
+    started = [m for m in messages if m["t_ns"] - t_first >= 1e9]  # after the filter's start
+    # held, flagged: counted, not compared
+    kept = [m for m in started if "pose_stale" not in m["flags"]]
+    stale = len(started) - len(kept)
+    t = np.array([world.to_world_time(m["t_ns"] / 1e9) for m in kept])
+    # What a gravity compensator must leave of the sensor's load: the push, and the
+    # inertial load of the motion, which the paper's model does not remove (up to 0.4 N
+    # in this scenario).
+    error = np.array([m["force"] for m in kept]) - left_by_gravity(world, t)[:, :3]
+    during = error[(t >= 111.0) & (t <= 113.8)]
+    outside = error[(t < 109.8) | (t > 114.6)]
     assert len(during) > 2000
     assert len(outside) > 1000
     assert stale < 0.1 * len(messages)  # none on a quiet machine
