@@ -1,7 +1,7 @@
 """``ftbridge sim`` in its own process, the drivers in this one, over loopback.
 
 Each test runs the paper scenario's virtual cell as a separate ``ftbridge sim`` process,
-reads where its emulators listen from its output, and streams 10 s from it with the
+reads where its emulators listen from its output, and streams 5 s from it with the
 production drivers: rates within 1 % of nominal, no gaps, and values that match the world
 model -- the test rebuilds the same world (same scenario, seed and clock origin) and
 compares every sample with it.
@@ -33,7 +33,9 @@ pytestmark = [pytest.mark.multiprocess, pytest.mark.flaky(reruns=2, reruns_delay
 
 P = TypeVar("P")
 CanReading = (NetFtCanReading, CanOpenFtReading)
-STREAM_S = 10.0
+#: Streaming time per test (s): any 5 s of the scenario's program holds 2.6 s of dwell (its
+#: 3 s dwells every 5 s, less 0.2 s margins), over 500 samples of a 250 Hz stream.
+STREAM_S = 5.0
 
 
 @pytest.fixture

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 from stress_run import STRESSES, run_stress
 
-#: Streaming time per stress (s).
-SECONDS = 8.0
+#: Streaming time per stress (s): each schedule's hold or stop comes twice or more in it.
+SECONDS = 6.0
 
 
 @pytest.mark.timeout(120)
