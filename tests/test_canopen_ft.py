@@ -70,6 +70,7 @@ UINT32 = struct.Struct("<L")
 # --- the shipped EDS -----------------------------------------------------------------------
 
 
+@pytest.mark.offline
 def test_shipped_eds_holds_the_profile_objects() -> None:
     od = load_object_dictionary(NODE)
     for key in READING_KEYS:
@@ -99,6 +100,7 @@ def test_shipped_eds_holds_the_profile_objects() -> None:
     assert od.device_information.nr_of_TXPDO == 4
 
 
+@pytest.mark.offline
 def test_eds_default_tpdos_are_the_profile_layout_every_sync() -> None:
     od = load_object_dictionary(NODE)
     for number, keys in enumerate(TPDO_LAYOUT, 1):
@@ -112,6 +114,7 @@ def test_eds_default_tpdos_are_the_profile_layout_every_sync() -> None:
             assert od_variable(od, mapping, sub).default == index << 16 | subindex << 8 | 32
 
 
+@pytest.mark.offline
 def test_eds_defaults_decode_to_a_valid_sample_layout() -> None:
     network = canopen.Network()  # no bus: reading maps from the dictionary only subscribes
     node = canopen.RemoteNode(NODE, load_object_dictionary(NODE))
@@ -173,6 +176,7 @@ def encode_set(sample: FtSample) -> list[tuple[int, bytes]]:
     ]
 
 
+@pytest.mark.offline
 def test_golden_frames_assemble_into_one_sample() -> None:
     assembler = SampleAssembler(profile_layout(), sync_cob_id=0x80, set_window_s=WINDOW_S)
     results = [assembler.push(cob_id, data) for cob_id, data in GOLDEN_SET]
@@ -183,6 +187,7 @@ def test_golden_frames_assemble_into_one_sample() -> None:
     assert (assembler.complete_sets, assembler.incomplete_sets) == (1, 0)
 
 
+@pytest.mark.offline
 def test_a_lost_frame_makes_the_set_incomplete_not_mixed() -> None:
     assembler = SampleAssembler(profile_layout(), sync_cob_id=0x80, set_window_s=WINDOW_S)
     first = FtSample((1, 2, 3, 4, 5, 6), 0, 10)
@@ -194,6 +199,7 @@ def test_a_lost_frame_makes_the_set_incomplete_not_mixed() -> None:
     assert (assembler.complete_sets, assembler.incomplete_sets) == (1, 1)
 
 
+@pytest.mark.offline
 def test_a_set_without_its_first_frame_never_completes_with_the_next() -> None:
     assembler = SampleAssembler(profile_layout(), sync_cob_id=0x80, set_window_s=WINDOW_S)
     first = encode_set(FtSample((1, 1, 1, 1, 1, 1), 0, 1))[1:]  # TPDO1 lost
@@ -203,6 +209,7 @@ def test_a_set_without_its_first_frame_never_completes_with_the_next() -> None:
     assert assembler.incomplete_sets == 1
 
 
+@pytest.mark.offline
 def test_repeated_or_reordered_frames_make_the_set_incomplete() -> None:
     assembler = SampleAssembler(profile_layout(), sync_cob_id=0x80, set_window_s=WINDOW_S)
     frames = encode_set(FtSample((1, 2, 3, 4, 5, 6), 0, 1))
@@ -217,6 +224,7 @@ def test_repeated_or_reordered_frames_make_the_set_incomplete() -> None:
     assert (assembler.complete_sets, assembler.incomplete_sets) == (0, 3)
 
 
+@pytest.mark.offline
 def test_a_sync_closes_the_open_set_and_stray_frames_are_counted() -> None:
     assembler = SampleAssembler(profile_layout(), sync_cob_id=0x80)
     frames = encode_set(FtSample((1, 2, 3, 4, 5, 6), 0, 1))
@@ -230,6 +238,7 @@ def test_a_sync_closes_the_open_set_and_stray_frames_are_counted() -> None:
     assert (assembler.syncs, assembler.incomplete_sets, assembler.stray_frames) == (3, 2, 1)
 
 
+@pytest.mark.offline
 def test_a_short_frame_is_malformed_and_breaks_its_set() -> None:
     assembler = SampleAssembler(profile_layout(), sync_cob_id=0x80, set_window_s=WINDOW_S)
     frames = encode_set(FtSample((1, 2, 3, 4, 5, 6), 0, 1))
@@ -242,6 +251,7 @@ def test_a_short_frame_is_malformed_and_breaks_its_set() -> None:
     assert assembler.incomplete_sets == 1
 
 
+@pytest.mark.offline
 def test_sample_layout_rejects_missing_repeated_or_asynchronous_objects() -> None:
     frames = profile_layout().frames
     with pytest.raises(CanOpenFtCodecError, match=r"missing \[0x6010:00, 0x6020:00\]"):
@@ -281,6 +291,7 @@ def feed(
 lossy_sets = st.lists(st.tuples(samples, st.sets(st.integers(0, 3))), max_size=12)
 
 
+@pytest.mark.offline
 @deterministic
 @given(lossy_sets)
 def test_sync_frames_separate_sets_exactly(sets: list[tuple[FtSample, set[int]]]) -> None:
@@ -291,6 +302,7 @@ def test_sync_frames_separate_sets_exactly(sets: list[tuple[FtSample, set[int]]]
     assert assembler.incomplete_sets == sum(1 for _, lost in sets if 0 < len(lost) < 4)
 
 
+@pytest.mark.offline
 @deterministic
 @given(lossy_sets)
 def test_the_time_window_separates_sets_exactly(sets: list[tuple[FtSample, set[int]]]) -> None:
@@ -301,6 +313,7 @@ def test_the_time_window_separates_sets_exactly(sets: list[tuple[FtSample, set[i
     assert assembler.incomplete_sets == sum(1 for _, lost in sets if 0 < len(lost) < 4)
 
 
+@pytest.mark.offline
 def test_the_tail_of_one_set_never_completes_the_head_of_the_next() -> None:
     # TPDO3, TPDO4 of the first SYNC and TPDO1, TPDO2 of the second are lost: the frames
     # left are in order, but a period apart.
@@ -311,6 +324,7 @@ def test_the_tail_of_one_set_never_completes_the_head_of_the_next() -> None:
     assert assembler.incomplete_sets == 2
 
 
+@pytest.mark.offline
 def test_once_a_sync_is_seen_the_time_window_no_longer_splits_sets() -> None:
     assembler = SampleAssembler(profile_layout(), sync_cob_id=0x80, set_window_s=WINDOW_S)
     slow = [(cob_id, data, 0.01 * k) for k, (cob_id, data) in enumerate(GOLDEN_SET)]
@@ -321,6 +335,7 @@ def test_once_a_sync_is_seen_the_time_window_no_longer_splits_sets() -> None:
         SampleAssembler(profile_layout(), sync_cob_id=0x80, set_window_s=0.0)
 
 
+@pytest.mark.offline
 @deterministic
 @given(
     st.lists(
@@ -347,6 +362,7 @@ def test_garbage_frames_are_counted_never_crash(frames: list[tuple[int, bytes]])
 # --- configuration -------------------------------------------------------------------------
 
 
+@pytest.mark.offline
 @pytest.mark.parametrize(
     ("field", "value"),
     [

@@ -539,6 +539,7 @@ def test_close_is_idempotent_and_stops_the_measurement(stack: ExitStack) -> None
         driver.start()
 
 
+@pytest.mark.offline
 @pytest.mark.parametrize(
     ("field", "value"),
     [
@@ -586,6 +587,7 @@ def probe_value(
     )
 
 
+@pytest.mark.offline
 def test_a_good_record_gives_the_pose_from_position_and_quaternion() -> None:
     # q = (w, x, y, z) = (1, 1, -1, 1) / 2 in
     # R = [[1 - 2(y2 + z2), 2(xy - wz), 2(xz + wy)],
@@ -600,6 +602,7 @@ def test_a_good_record_gives_the_pose_from_position_and_quaternion() -> None:
     np.testing.assert_allclose(sample.A_LT_T, expected, atol=1e-15)
 
 
+@pytest.mark.offline
 def test_a_record_in_millimetres_gives_metres() -> None:
     value = probe_value(position=(1000.0, -2000.0, 500.0))
     sample = tracker_sample(value, length_unit=LengthUnit.MILLIMETRE)
@@ -609,6 +612,7 @@ def test_a_record_in_millimetres_gives_metres() -> None:
     np.testing.assert_allclose(sample.A_LT_T[:3, 3], [1.0, -2.0, 0.5], rtol=1e-15)
 
 
+@pytest.mark.offline
 @pytest.mark.parametrize(
     ("value", "packet_status", "expected"),
     [
@@ -647,6 +651,7 @@ def test_a_record_without_a_usable_orientation_gives_no_pose(
     assert sample.position_m is not None
 
 
+@pytest.mark.offline
 def test_a_speed_warning_still_gives_the_pose() -> None:
     sample = tracker_sample(
         probe_value(status=MeasurementStatus.SPEED_WARNING), length_unit=LengthUnit.METRE
@@ -687,6 +692,7 @@ def drain_stream(stream: ReplyStream) -> list[ReplyMessage]:
     return messages
 
 
+@pytest.mark.offline
 @settings(derandomize=True, deadline=None, max_examples=200)
 @given(st.lists(st.integers(0, len(STREAM_BYTES)), max_size=12))
 def test_the_reply_stream_decodes_the_same_packets_however_the_bytes_are_cut(
@@ -702,6 +708,7 @@ def test_the_reply_stream_decodes_the_same_packets_however_the_bytes_are_cut(
     assert stream.pending_bytes == 0
 
 
+@pytest.mark.offline
 def test_the_reply_stream_keeps_what_follows_the_packet_it_was_asked_for() -> None:
     stream = ReplyStream()
     stream.feed(STREAM_BYTES[:-3])
@@ -712,6 +719,7 @@ def test_the_reply_stream_keeps_what_follows_the_packet_it_was_asked_for() -> No
     assert drain_stream(stream) == STREAM_MESSAGES[-1:]
 
 
+@pytest.mark.offline
 def test_the_reply_stream_drops_its_buffer_when_the_framing_is_lost() -> None:
     stream = ReplyStream()
     stream.feed(encode_reply(STREAM_MESSAGES[0]) + struct.pack("<ii", 3, 0) + STREAM_BYTES)
@@ -907,6 +915,7 @@ def _session_packets(source: TrackerMeasurementSource, skip_at: int) -> list[Any
     return packets
 
 
+@pytest.mark.offline
 def test_records_measured_ahead_are_the_records_measured_one_by_one() -> None:
     breaks = {"beam_breaks": [(0.6, 0.7)], "hidden_leds": [(1.2, 1.3)]}
     ahead = LookaheadProbe(0.0, **breaks)
@@ -933,6 +942,7 @@ class OneAtATimeProbe(LookaheadProbe):
         return [self.tracker_measurement(t_s[0])]
 
 
+@pytest.mark.offline
 def test_a_source_answering_one_record_at_a_time_is_not_asked_for_many() -> None:
     one = OneAtATimeProbe(0.0)
     packets = _session_packets(one, skip_at=100)

@@ -119,6 +119,7 @@ def channel(request: pytest.FixtureRequest) -> Iterator[str]:
 # --- the contract ------------------------------------------------------------------------
 
 
+@pytest.mark.offline
 def test_every_ft_reading_gives_wrench_counts_status_saturation_and_temperature() -> None:
     # Typed as the protocol: mypy checks that each reading type provides all of it.
     clean: list[FtReading] = [
@@ -145,6 +146,7 @@ def test_every_ft_reading_gives_wrench_counts_status_saturation_and_temperature(
     assert [r.temp_c for r in clean] == [None, None, None, 31.5]
 
 
+@pytest.mark.offline
 def test_the_record_of_a_reading_keeps_its_temperature() -> None:
     reading = CanOpenFtReading(FtSample(COUNTS, 0, 1234), WRENCH, temp_c=31.5)
     record = force_torque_input(Stamped(10**12, 1234, None, reading))
@@ -263,6 +265,7 @@ def _per_kelvin_session(tmp_path: Path, per_K: FloatArray) -> tuple[World, Path]
     return world, tmp_path / "session.mcap"
 
 
+@pytest.mark.offline
 def test_the_pipeline_corrects_a_per_kelvin_drift_with_the_readings_temperature(
     tmp_path: Path,
 ) -> None:
@@ -293,6 +296,7 @@ def test_the_pipeline_corrects_a_per_kelvin_drift_with_the_readings_temperature(
     assert np.linalg.norm(force, axis=1).max() < 0.3
 
 
+@pytest.mark.offline
 def test_the_report_promises_a_temperature_correction_only_where_a_sensor_reports_one() -> None:
     per_kelvin = FoundEffect(
         name="bias_drift",
@@ -335,6 +339,7 @@ def test_the_tcp_calibration_source_starts_from_the_daemon_configuration() -> No
             np.testing.assert_allclose(sample.payload.wrench, W0, atol=1e-5)
 
 
+@pytest.mark.offline
 def test_the_tcp_calibration_source_without_a_stride_is_refused_at_load() -> None:
     with pytest.raises(ConfigError, match=r"netft: .*ft_sequence_stride"):
         parse_config('[netft]\ncalibration_source = "tcp"\n')

@@ -53,6 +53,7 @@ def wrong_payload() -> PayloadParams:
     return PayloadParams(150.0, np.zeros(3), np.zeros(3), np.zeros(3))
 
 
+@pytest.mark.offline
 def test_the_history_keeps_only_the_last_seconds_of_each_stream() -> None:
     history = SampleHistory(seconds=0.01, ft_rate_hz=1000.0)
     for k in range(25):
@@ -63,6 +64,7 @@ def test_the_history_keeps_only_the_last_seconds_of_each_stream() -> None:
     assert len(kept.tracker) == 10  # 0.01 s at the 1000 Hz pose rate the rings allow
 
 
+@pytest.mark.offline
 def test_history_dataset_is_on_the_utc_clock_and_counts_what_it_leaves_out() -> None:
     pairs = [(t, np.arange(6.0) + t) for t in (0, 1_000_000, 2_000_000, 2_000_000, 3_000_000)]
     poses = [(t, np.eye(4)) for t in (0, 1_500_000, 3_000_000)]
@@ -75,6 +77,7 @@ def test_history_dataset_is_on_the_utc_clock_and_counts_what_it_leaves_out() -> 
     assert len(last.dataset.ft) == 2  # 2 ms and 3 ms; the repeated stamp is counted
 
 
+@pytest.mark.offline
 @pytest.mark.parametrize(
     ("snapshot", "message"),
     [
@@ -87,6 +90,7 @@ def test_history_dataset_says_what_is_missing(snapshot: HistorySnapshot, message
         history_dataset(snapshot, utc_offset_ns=0, meta=Meta())
 
 
+@pytest.mark.offline
 @pytest.mark.parametrize(
     ("doc", "key"),
     [
@@ -105,6 +109,7 @@ def test_a_bad_request_is_refused_naming_its_key(doc: dict[str, Any], key: str) 
         IdentifyRequest.from_json(doc)
 
 
+@pytest.mark.offline
 def test_identify_on_the_history_recovers_the_payload_and_the_frames() -> None:
     cell = paper_cell()
     history = fill_history(cell, seed=3)
@@ -130,6 +135,7 @@ def test_identify_on_the_history_recovers_the_payload_and_the_frames() -> None:
     assert report["history"]["out_of_order"] == {"ft": 0, "tracker": 0, "robot": 0}
 
 
+@pytest.mark.offline
 def test_the_reported_windows_repeat_the_identification_exactly() -> None:
     cell = paper_cell()
     snapshot = fill_history(cell, seed=5).snapshot()
@@ -147,6 +153,7 @@ def test_the_reported_windows_repeat_the_identification_exactly() -> None:
     assert fewer["static_poses"]["count"] == 5
 
 
+@pytest.mark.offline
 def test_windows_outside_the_history_are_refused_with_what_was_found() -> None:
     cell = paper_cell()
     snapshot = fill_history(cell, seed=6).snapshot()
@@ -159,6 +166,7 @@ def test_windows_outside_the_history_are_refused_with_what_was_found() -> None:
         )
 
 
+@pytest.mark.offline
 def test_robot_only_identification_keeps_the_known_flange_to_sensor() -> None:
     cell = paper_cell()
     history = fill_history(cell, seed=7)
@@ -174,6 +182,7 @@ def test_robot_only_identification_keeps_the_known_flange_to_sensor() -> None:
     np.testing.assert_allclose(made.payload.gravity_dir, cell.base_tilt_gravity_dir, atol=2e-4)
 
 
+@pytest.mark.offline
 def test_without_a_calibration_the_assumed_frames_are_stored_with_the_payload() -> None:
     cell = paper_cell()
     snapshot = fill_history(cell, seed=8, robot=False).snapshot()
@@ -204,6 +213,7 @@ def services(tmp_path: Path, history: SampleHistory | None, **allowed: bool) -> 
     return Services(pipeline, CalibrationStore(tmp_path), ServicesSection(**allowed))
 
 
+@pytest.mark.offline
 def test_identify_is_refused_unless_the_configuration_allows_it(tmp_path: Path) -> None:
     history = SampleHistory(10.0, 1000.0)
     with pytest.raises(ServiceRefusedError, match=r"\[services\] allow_identify = true"):

@@ -55,6 +55,7 @@ def payload(weight_N: float, cog_z_m: float = 0.05) -> PayloadParams:
     return PayloadParams(weight_N, np.array([0.0, 0.0, cog_z_m]), np.ones(3), np.zeros(3))
 
 
+@pytest.mark.offline
 def test_the_library_persists_across_instances_and_counts_versions(tmp_path: Path) -> None:
     library = ToolLibrary(tmp_path)
     assert library.load().version == 0
@@ -71,6 +72,7 @@ def test_the_library_persists_across_instances_and_counts_versions(tmp_path: Pat
         library.store(Tool("probe", payload(6.0)), expected_version=1)
 
 
+@pytest.mark.offline
 def test_an_unknown_tool_is_refused_naming_the_known_ones(tmp_path: Path) -> None:
     library = ToolLibrary(tmp_path)
     library.store(Tool("gripper", payload(40.0)))
@@ -78,6 +80,7 @@ def test_an_unknown_tool_is_refused_naming_the_known_ones(tmp_path: Path) -> Non
         library.load().get("drill")
 
 
+@pytest.mark.offline
 @pytest.mark.parametrize(
     "text",
     [
@@ -97,6 +100,7 @@ def test_a_damaged_library_is_refused(tmp_path: Path, text: str) -> None:
         ToolLibrary(tmp_path).load()
 
 
+@pytest.mark.offline
 def test_a_named_tool_changes_the_calibration_id_and_an_unnamed_one_keeps_old_ids(
     tmp_path: Path,
 ) -> None:
@@ -134,6 +138,7 @@ def identify_services(
     return Services(pipeline, store, ServicesSection(allow_identify=True)), store
 
 
+@pytest.mark.offline
 def test_an_identification_is_stored_under_a_tool_name(tmp_path: Path) -> None:
     cell = paper_cell()
     start = Calibration(payload(150.0), None, None, cell.A_T_S)
@@ -149,6 +154,7 @@ def test_an_identification_is_stored_under_a_tool_name(tmp_path: Path) -> None:
     assert stored.payload.weight_N == entry.payload.weight_N
 
 
+@pytest.mark.offline
 def test_without_tmac_to_sensor_nothing_is_stored_unless_identity_is_chosen(
     tmp_path: Path,
 ) -> None:
@@ -313,6 +319,7 @@ def test_a_tool_switch_is_visible_flagged_refused_when_unknown_and_kept_over_a_r
     assert restarted["calibration_id"] == after["calibration_id"]
 
 
+@pytest.mark.offline
 def test_calibrate_payload_stores_the_solved_payload_under_a_tool_name(tmp_path: Path) -> None:
     world = World(load_scenario("paper"), 2, start_s=0.0)
     write_dataset(world.sample_dataset(end_s=41.0, start_s=1.5), tmp_path / "data")
@@ -330,6 +337,7 @@ def test_calibrate_payload_stores_the_solved_payload_under_a_tool_name(tmp_path:
     assert stored.payload.weight_N == entry.payload.weight_N
 
 
+@pytest.mark.offline
 def test_a_switch_drops_the_old_payloads_covariance_and_the_library_keeps_inertia() -> None:
     J = [[0.3, 0.01, 0.0], [0.01, 0.28, 0.0], [0.0, 0.0, 0.22]]  # as identification stores it
     heavy = Calibration(
@@ -347,6 +355,7 @@ def test_a_switch_drops_the_old_payloads_covariance_and_the_library_keeps_inerti
     assert tool_of(tensor, "heavy", "test").inertia_kgm2 == (0.3, 0.28, 0.22, 0.01, -0.02, 0.015)
 
 
+@pytest.mark.offline
 def test_a_switch_compensates_the_new_tools_inertia_or_none_never_the_old_ones() -> None:
     # The calibration in use holds a heavy tool's inertial terms (twice the paper payload's
     # mass, three times its inertia); a switch to the paper payload -- the virtual cell's
@@ -372,6 +381,7 @@ def test_a_switch_compensates_the_new_tools_inertia_or_none_never_the_old_ones()
     assert "inertial compensation off" in inertial_note(bare)
 
 
+@pytest.mark.offline
 def test_a_request_with_a_key_the_service_does_not_read_is_refused_and_stores_nothing(
     tmp_path: Path,
 ) -> None:
@@ -423,6 +433,7 @@ def test_a_request_with_a_key_the_service_does_not_read_is_refused_and_stores_no
     assert ToolLibrary(tmp_path).load().get("probe").inertia_kgm2 == (0.1,) * 6
 
 
+@pytest.mark.offline
 def test_a_tool_identified_under_another_tmac_to_sensor_is_not_compensated() -> None:
     # calibrate tmac-sensor moved A_T_S; the current tool was identified again (the mark
     # cleared), but a library entry identified before the move would be compensated with a
