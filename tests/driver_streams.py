@@ -73,10 +73,12 @@ class ListSink:
 
 
 def paper_world(seed: int) -> World:
+    """The paper scenario's world for ``seed``, its clock at 0."""
     return World(load_scenario("paper"), seed=seed, start_s=0.0)
 
 
 def truth_calibration(world: World) -> Calibration:
+    """The world's true payload and frames as a calibration."""
     truth = world.truth
     return Calibration(
         payload=truth.payload, A_F_S=truth.A_F_S, A_LT_B=truth.A_LT_B, A_T_S=truth.A_T_S
@@ -84,6 +86,7 @@ def truth_calibration(world: World) -> Calibration:
 
 
 def probe_value(xyz: np.ndarray, q: np.ndarray, rotation: RotationStatus) -> ProbeMeasValue:
+    """An emScon probe record of position ``xyz`` (m) and quaternion ``q`` (wxyz)."""
     return ProbeMeasValue(
         status=MeasurementStatus.ALL_OK,
         trigger_status=TriggerStatus.NOT_PRESSED,
@@ -103,6 +106,7 @@ def probe_value(xyz: np.ndarray, q: np.ndarray, rotation: RotationStatus) -> Pro
 
 
 def egm_sample(seqno: int, xyz: np.ndarray, q: np.ndarray) -> EgmSample:
+    """The EGM driver's sample of flange pose ``xyz`` (m), ``q`` (wxyz), number ``seqno``."""
     message = EgmRobotMessage(
         seqno=seqno,
         tm_ms=4 * seqno,
