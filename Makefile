@@ -60,9 +60,10 @@ typecheck: $(STAMP)
 
 check: lint typecheck
 
-# The offline modules (pure computation) run in two processes, the real-time tests after
-# them in one, so no real-time test ever shares the machine with another test. pytest exits
-# with 5 when it selects nothing (PYTEST_ARGS naming tests of one kind only): not a failure.
+# The offline tests (pure computation: whole modules or single tests marked) run in two
+# processes, each module's in one, the real-time tests after them in one, so no real-time
+# test ever shares the machine with another test. pytest exits with 5 when it selects
+# nothing (PYTEST_ARGS naming tests of one kind only): not a failure.
 PYTEST_WORKERS ?= 2
 pytest: install
 	$(BIN)/pytest -m offline -n $(PYTEST_WORKERS) --dist loadfile $(PYTEST_ARGS) || [ $$? -eq 5 ]
