@@ -16,15 +16,13 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_replay import ListSink, driver_samples
+from driver_streams import driver_samples, run_pipeline
 
 from ftbridge.daemon.calibrate.tmac import latest_measured, run_tmac_calibration
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.config import Config, StateConfig, TrackerSection
 from ftbridge.daemon.runtime.identify_service import identified_calibration, known_frames
 from ftbridge.daemon.runtime.pipeline import Pipeline
-from ftbridge.daemon.runtime.run_command import pipeline_settings
-from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
 from ftbridge.daemon.wire.messages import Flag, Message, PoseSource, WrenchSample
 from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED, TOPIC_WRENCH_RAW
 from ftbridge.drivers.egm import EgmConfig, EgmDriver
@@ -65,6 +63,7 @@ def error_vector(A: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.concatenate([log_so3(truth[:3, :3] @ A[:3, :3].T), A[:3, 3] - truth[:3, 3]])
 
 
+@pytest.mark.offline
 def test_the_fit_recovers_the_true_tmac_to_sensor_within_the_trackers_noise() -> None:
     A, covariance, truth = offline_fit(seed=1)
     angle, distance = transform_error(A, truth)
@@ -75,6 +74,7 @@ def test_the_fit_recovers_the_true_tmac_to_sensor_within_the_trackers_noise() ->
     assert np.all(np.sqrt(np.diag(covariance)[3:]) * 1e3 < 0.1)
 
 
+@pytest.mark.offline
 def test_the_uncertainty_is_consistent_with_the_actual_error_over_seeds() -> None:
     # NEES = e^T C^-1 e is chi-square with 6 degrees of freedom when C is right: its mean
     # over 40 seeds lies within about 6 +- 1.2 (sd sqrt(12/40)~0.55, a bit more for the
@@ -87,6 +87,7 @@ def test_the_uncertainty_is_consistent_with_the_actual_error_over_seeds() -> Non
     assert 4.0 < float(np.mean(nees)) < 9.0, nees
 
 
+@pytest.mark.offline
 def test_points_on_a_line_are_refused() -> None:
     s = np.array([[0.0, 0.0, k * 0.01] for k in range(5)])
     with pytest.raises(EstimationError, match="line"):
@@ -121,6 +122,7 @@ class NoSink:
         pass
 
 
+@pytest.mark.offline
 def test_a_tracker_without_tmac_to_sensor_is_a_loud_status_never_the_identity() -> None:
     world = World(load_scenario("paper"), 0, start_s=0.0)
     without = Calibration(world.truth.payload, world.truth.A_F_S)
@@ -192,24 +194,8 @@ def _compensate(
     """The pipeline (real drivers, never started) over the world's streams: what it
     published, by topic, and its status at the end (after switching to ``then``, if given)."""
     data = world.sample_dataset(end_s=end_s, start_s=start_s)
-    sink = ListSink()
-    config = config or Config()
-    tracker, robot = build_pose_drivers(config)
-    pipeline = Pipeline(
-        ft=build_ft_driver(config),
-        tracker=tracker,
-        robot=robot,
-        calibration=calibration,
-        sink=sink,
-        settings=pipeline_settings(config),
-    )
-    for rank, stamped in driver_samples(data, np.random.default_rng(5)):
-        if rank == 0:
-            pipeline.add_tracker_sample(stamped)
-        elif rank == 1:
-            pipeline.add_robot_sample(stamped)
-        else:
-            pipeline.process_ft_sample(stamped)
+    samples = driver_samples(data, np.random.default_rng(5))
+    pipeline, sink = run_pipeline(samples, calibration, config)
     if then is not None:
         pipeline.set_calibration(then)
     published: dict[str, list[WrenchSample]] = {}
