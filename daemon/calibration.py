@@ -65,7 +65,12 @@ from ftbridge.estimator.frames import (
     transform_error,
 )
 from ftbridge.estimator.payload import PayloadParams
-from ftbridge.estimator.uncertainty import PARAMETERS, check_covariance, worst_force_sigma
+from ftbridge.estimator.uncertainty import (
+    PARAMETERS,
+    check_covariance,
+    worst_force_sigma,
+    worst_torque_sigma,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -233,16 +238,18 @@ def _text(value: Any, key: str) -> str:
     return value
 
 
-#: The compensated force's one-sigma error, from the payload's covariance, above which the
-#: payload is not used (N): the paper's accuracy. A fit this uncertain did not come from
-#: static poses (a window over a move, a held pose); identified ones stay near 0.005 N.
-PAYLOAD_SIGMA_LIMIT_N = 0.5
+#: The compensated force's (N) and torque's (N*m) one-sigma errors, from the payload's
+#: covariance, above which the payload is not used: the paper's accuracy. A fit this
+#: uncertain did not come from static poses (a window over a move, a held pose);
+#: identified ones stay near 0.01 N and 0.001 N*m.
+PAYLOAD_SIGMA_LIMIT_N, PAYLOAD_SIGMA_LIMIT_NM = 0.5, 0.8
 
 
 def with_payload_precision(calibration: Calibration) -> Calibration:
     """``calibration``, its payload marked invalid when its covariance says the compensated
-    force may be off by more than :data:`PAYLOAD_SIGMA_LIMIT_N` (one sigma) at some
-    orientation (:func:`~ftbridge.estimator.uncertainty.worst_force_sigma`).
+    force or torque may be off by more than :data:`PAYLOAD_SIGMA_LIMIT_N` or
+    :data:`PAYLOAD_SIGMA_LIMIT_NM` (one sigma) at some orientation
+    (:func:`~ftbridge.estimator.uncertainty.worst_force_sigma`, ``worst_torque_sigma``).
 
     A payload without a covariance (typed in, or from an older file) is taken as it is.
     """
@@ -250,14 +257,16 @@ def with_payload_precision(calibration: Calibration) -> Calibration:
     if cov is None or calibration.payload_invalid:
         return calibration
     sigma_N = worst_force_sigma(cov)
-    if sigma_N <= PAYLOAD_SIGMA_LIMIT_N:
+    sigma_Nm = worst_torque_sigma(calibration.payload, cov)
+    if sigma_N <= PAYLOAD_SIGMA_LIMIT_N and sigma_Nm <= PAYLOAD_SIGMA_LIMIT_NM:
         return calibration
     return replace(
         calibration,
         payload_invalid=(
-            f"the payload's own covariance allows a compensated force error of {sigma_N:.3g} N "
-            f"(one sigma, limit {PAYLOAD_SIGMA_LIMIT_N:g} N): its identification did not come "
-            "from static poses; identify it again. Nothing is compensated until then"
+            f"the payload's own covariance allows a compensated error of {sigma_N:.3g} N and "
+            f"{sigma_Nm:.3g} N*m (one sigma; limits {PAYLOAD_SIGMA_LIMIT_N:g} N, "
+            f"{PAYLOAD_SIGMA_LIMIT_NM:g} N*m): its identification did not come from static "
+            "poses; identify it again. Nothing is compensated until then"
         ),
     )
 

@@ -102,6 +102,28 @@ def worst_force_sigma(covariance: ArrayLike) -> float:
     return math.sqrt(max(g, 0.0)) + math.sqrt(max(f0, 0.0))
 
 
+def worst_torque_sigma(payload: PayloadParams, covariance: ArrayLike) -> float:
+    """An upper bound of the compensated torque's one-sigma error on any axis, over every
+    orientation (N*m).
+
+    The torque part of :func:`compensation_jacobian` is
+    ``dM = -S(x) R^T dg + S(F_G) dx - dM0`` with ``|F_G| = W``; along a unit vector ``e``
+    the three terms are projections of ``dg`` on a vector of length at most ``|x|``, of
+    ``dx`` on one of length at most ``W``, and of ``dM0`` on ``e``, so as for the force::
+
+        sigma_T <= |x| sqrt(lambda_max(Sigma_gg)) + W sqrt(lambda_max(Sigma_xx))
+                   + sqrt(lambda_max(Sigma_M0M0))
+    """
+    C = check_covariance(covariance)
+    g, x, m0 = (float(np.linalg.eigvalsh(C[k : k + 3, k : k + 3])[-1]) for k in (0, 6, 9))
+    lever_m = float(np.linalg.norm(payload.cog_m))
+    return (
+        lever_m * math.sqrt(max(g, 0.0))
+        + payload.weight_N * math.sqrt(max(x, 0.0))
+        + math.sqrt(max(m0, 0.0))
+    )
+
+
 def compensation_jacobian(payload: PayloadParams, R_P_S: ArrayLike) -> FloatArray:
     """``J_w`` (6, 12): the compensated wrench's derivative w.r.t. ``(g, F0, x, M0)``.
 

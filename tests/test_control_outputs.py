@@ -343,7 +343,9 @@ def test_gravity_reading_helper_matches_the_payload_model() -> None:
 # --- the calibration's bound on the outputs ------------------------------------------------
 
 #: A parameter covariance of the size a joint fit gives (g, F0, cog, M0), with correlations.
-_L = np.random.default_rng(4).normal(size=(12, 12)) * np.repeat([0.02, 0.01, 1e-4, 0.002], 3)
+_L = np.repeat([0.02, 0.01, 1e-4, 0.002], 3)[:, None] * np.random.default_rng(4).normal(
+    size=(12, 12)
+)
 COVARIANCE = _L @ _L.T
 
 
@@ -510,13 +512,17 @@ def _pipeline_stream(pipeline: Pipeline) -> Any:
 
 @pytest.mark.parametrize("axes", ["base", "tool"])
 def test_a_bound_that_is_not_finite_is_dropped_and_counted_never_published(axes: str) -> None:
-    # A stored covariance is checked finite, but one of 1e307 overflows in the bound
+    # A stored covariance is checked finite and symmetric with non-negative variances, and
+    # its blocks small enough to compensate with (daemon/calibration.py), but one with a
+    # cross term of 1e307 (not positive semi-definite) overflows in the bound
     # (sigma_torque comes out NaN): no sample may carry it as a number; the bound is left
     # out, and every sample it was left out of is counted in the pipeline stream's
     # ``malformed`` (the status's own bound is left out too).
     topics = {TOPIC_WRENCH_COMPENSATED, TOPIC_WRENCH_TCP, TOPIC_WRENCH_COMPENSATED_UNFILTERED}
     sink = ListSink(topics)
-    huge = Calibration(PAYLOAD, A_T_S=A_T_S, A_LT_B=A_LT_B, payload_covariance=1e307 * np.eye(12))
+    overflowing = 1e-6 * np.eye(12)
+    overflowing[6:9, 9:12] = overflowing[9:12, 6:9] = 1e307 * np.eye(3)
+    huge = Calibration(PAYLOAD, A_T_S=A_T_S, A_LT_B=A_LT_B, payload_covariance=overflowing)
     control = ControlSettings(axes=axes, uncertainty_per_sample=True)  # type: ignore[arg-type]
     pipeline = make_pipeline(sink, control, huge)
     R = rotations(1) * 2500  # held still: at rest from 1.93 s on (estimator/rest.py)

@@ -39,6 +39,7 @@ from ftbridge.estimator.uncertainty import (
     fit_covariance,
     tared_covariance,
     worst_force_sigma,
+    worst_torque_sigma,
 )
 from ftbridge.sim_devices.scenario import load_scenario
 from ftbridge.sim_devices.world import World
@@ -306,16 +307,18 @@ def _last_true(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
     return np.maximum.accumulate(idx)
 
 
-def test_the_worst_force_bound_covers_every_orientation_tightly() -> None:
-    # The bound against the largest per-axis sigma over 2000 random orientations: never
-    # below it, and within the triangle inequality's slack (at most twice it).
+def test_the_worst_bounds_cover_every_orientation_tightly() -> None:
+    # The bounds against the largest per-axis sigma over 2000 random orientations: never
+    # below it, and within the triangle inequality's slack (at most three times it).
     rng = np.random.default_rng(8)
     for seed in range(3):
         payload, cov = identified(seed, n_poses=6)
         bound = CompensationUncertainty(payload, cov)
-        largest = max(float(np.max(bound.sigma(R)[:3])) for R in random_rotation(rng, 2000))
-        worst = worst_force_sigma(cov)
-        assert largest <= worst <= 2.0 * largest, (largest, worst)
+        sigmas = np.array([bound.sigma(R) for R in random_rotation(rng, 2000)])
+        largest_F, largest_T = float(sigmas[:, :3].max()), float(sigmas[:, 3:].max())
+        worst_F, worst_T = worst_force_sigma(cov), worst_torque_sigma(payload, cov)
+        assert largest_F <= worst_F <= 2.0 * largest_F, (largest_F, worst_F)
+        assert largest_T <= worst_T <= 3.0 * largest_T, (largest_T, worst_T)
 
 
 def test_a_payload_too_uncertain_to_compensate_with_is_marked_not_used() -> None:
@@ -328,7 +331,13 @@ def test_a_payload_too_uncertain_to_compensate_with_is_marked_not_used() -> None
     assert with_payload_precision(good) is good
     wide = replace(good, payload_covariance=cov * (1.0 / worst_force_sigma(cov)) ** 2)
     marked = with_payload_precision(wide)
-    assert "covariance allows a compensated force error of 1 N" in marked.payload_invalid
+    assert "covariance allows a compensated error of 1 N" in marked.payload_invalid
+    # the centre of gravity uncertain by 5 mm: 0.88 N*m at some orientation
+    cog_only = np.zeros((12, 12))
+    cog_only[6:9, 6:9] = np.eye(3) * 0.005**2
+    loose = replace(good, payload_covariance=cov + cog_only)
+    assert worst_torque_sigma(payload, cov + cog_only) > 0.8
+    assert "N and 0.8" in with_payload_precision(loose).payload_invalid
     config = Config()
     tracker, robot = build_pose_drivers(config)
     for calibration, warned in ((good, False), (wide, True)):
