@@ -34,6 +34,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from ftbridge import sample_core
 from ftbridge.drivers.base import Decoded, DriverBase, DriverError, DriverOptions
 from ftbridge.drivers.netft_codec import (
     CALIBRATION_PAGE,
@@ -377,6 +378,9 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
             RdtCommand.START_REALTIME if config.mode == "realtime" else RdtCommand.START_BUFFERED
         )
         self._start_request = encode_rdt_request(RdtRequest(start, 0))
+        core = sample_core.compiled()
+        # The compiled twin of the real-time record's decode (ftbridge.sample_core), or None.
+        self._core_record = None if core is None else core.rdt_record
 
     # --- what was read from the device -----------------------------------------------
 
@@ -520,6 +524,16 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
 
     def _decode(self, raw: bytes) -> list[Decoded[NetFtReading]]:
         scaling = self.scaling
+        if self._core_record is not None:
+            record = self._core_record(raw, scaling.si_per_count)
+            if record is not None:  # None: not one record (the general decode below)
+                rdt_seq, ft_seq, status, core_counts, core_wrench = record
+                return [
+                    Decoded(
+                        ft_seq,
+                        NetFtReading(RdtRecord(rdt_seq, ft_seq, status, core_counts), core_wrench),
+                    )
+                ]
         if len(raw) == RDT_RECORD.size:  # real-time mode: one record a datagram
             v = RDT_RECORD.unpack(raw)
             counts: Counts = v[3:]

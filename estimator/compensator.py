@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ftbridge import sample_core
 from ftbridge.estimator.frames import skew
 from ftbridge.estimator.payload import PayloadParams
 
@@ -42,6 +43,16 @@ class GravityCompensator:
         # (F_G, M_G) = J F_G with J = [I; S(x_cog)], shape (6, 3)
         self._gravity_to_wrench = np.vstack([np.eye(3), skew(payload.cog_m)])
         self._offsets = np.concatenate([payload.F0_N, payload.M0_Nm])
+        core = sample_core.compiled()
+        # The compiled twin of compensate (ftbridge.sample_core), or None; its constants in
+        # the order it reads them.
+        self._core_compensate = None if core is None else core.gravity_compensate
+        self._constants = (
+            *payload.gravity_vector.tolist(),
+            *payload.cog_m.tolist(),
+            *payload.F0_N.tolist(),
+            *payload.M0_Nm.tolist(),
+        )
 
     @property
     def payload(self) -> PayloadParams:
@@ -63,6 +74,10 @@ class GravityCompensator:
         ndarray, shape (6,)
             ``(F_ext, M_ext)`` in the sensor frame.
         """
+        if self._core_compensate is not None:
+            out: FloatArray | None = self._core_compensate(self._constants, wrench, R_P_S)
+            if out is not None:  # None: not the shapes below (refused there)
+                return out
         w = np.asarray(wrench, dtype=np.float64)
         R = np.asarray(R_P_S, dtype=np.float64)
         if w.shape != (6,) or R.shape != (3, 3):

@@ -68,6 +68,7 @@ import scipy.linalg
 import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
 
+from ftbridge import sample_core
 from ftbridge.errors import EstimationError
 
 FloatArray = NDArray[np.float64]
@@ -580,6 +581,9 @@ class WrenchKalmanFilter:
         self._K0 = [0.0] * N_CHANNELS
         self._K1 = [0.0] * N_CHANNELS
         self._steady_posterior = np.zeros((N_CHANNELS, 2, 2))
+        core = sample_core.compiled()
+        # The compiled twin of the steady one-period step (ftbridge.sample_core), or None.
+        self._core_step = core.kalman_steady_step if core is not None and steady_state else None
         if steady_state:
             gains, priors = _steady_state(p)
             self._K0[:] = gains[:, 0].tolist()
@@ -655,6 +659,25 @@ class WrenchKalmanFilter:
         ValueError
             If ``z`` has the wrong shape or holds NaN or infinity; the state is unchanged.
         """
+        core_step = self._core_step
+        if core_step is not None and self._initialised:
+            # None: not the steady one-period step of six finite numbers; the path below
+            # handles (or refuses) it
+            out: FloatArray | None = core_step(
+                self._x0,
+                self._x1,
+                self._K0,
+                self._K1,
+                self._dt,
+                self._period_ns,
+                PERIOD_TOLERANCE,
+                z,
+                t_ns,
+                self._last_t_ns,
+            )
+            if out is not None:
+                self._last_t_ns = t_ns
+                return out
         za = np.asarray(z, dtype=np.float64)
         if za.shape != (N_CHANNELS,):
             raise ValueError(f"z must have shape ({N_CHANNELS},), got {za.shape}")

@@ -60,21 +60,39 @@ class ZenohOutputs:
         self._token = session.liveliness().declare_token(f"{self._prefix}/{TOKEN_ALIVE}")
         self.publish_errors = 0
 
+    @property
+    def protobuf(self) -> bool:
+        """Whether samples go out as protobuf (then :meth:`put_protobuf` takes their bytes)."""
+        return self._encoding == "protobuf"
+
     def publish(self, topic: str, sample: Message) -> None:
         """Encode ``sample`` and put it on ``ftbridge/<cell>/<topic>`` if anyone subscribes."""
+        publication = self._publication(topic, type(sample))
+        if publication.matching:
+            self._put(publication, encode(sample, self._encoding))
+
+    def put_protobuf(self, topic: str, message_type: type[Message], data: bytes) -> None:
+        """Put a sample already encoded as protobuf (``data``, a ``message_type``) as
+        :meth:`publish` would (with the protobuf encoding only)."""
+        publication = self._publication(topic, message_type)
+        if publication.matching:
+            self._put(publication, data)
+
+    def _publication(self, topic: str, message_type: type[Message]) -> MatchedPublisher:
         publication = self._publishers.get(topic)
         if publication is None:
             publisher = self._session.declare_publisher(
                 f"{self._prefix}/{topic}",
-                encoding=zenoh.Encoding(zenoh_encoding(type(sample), self._encoding)),
+                encoding=zenoh.Encoding(zenoh_encoding(message_type, self._encoding)),
                 # Not express: see SAFE_DEFAULTS in ftbridge.daemon.runtime.zenoh_session.
                 congestion_control=zenoh.CongestionControl.DROP,
             )
             publication = self._publishers[topic] = MatchedPublisher(publisher)
-        if not publication.matching:
-            return
+        return publication
+
+    def _put(self, publication: MatchedPublisher, data: bytes) -> None:
         try:
-            publication.publisher.put(encode(sample, self._encoding))
+            publication.publisher.put(data)
         except Exception:  # a closed session during shutdown: count, never crash the pipeline
             self.publish_errors += 1
 

@@ -38,10 +38,11 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from ftbridge import sample_core
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.runtime.clock import ClockConfig, StreamClock
 from ftbridge.daemon.runtime.control_outputs import ControlOutputs, ControlSettings
@@ -99,6 +100,21 @@ class OutputSink(Protocol):
     def wants(self, topic: str) -> bool:
         """Whether a sample on ``topic`` would go anywhere now (a subscriber matches); the
         pipeline builds the message only then, or when it records."""
+        ...
+
+
+@runtime_checkable
+class ProtobufSink(Protocol):
+    """A sink that also takes a sample's protobuf bytes (the zenoh outputs), which the
+    compiled core (:mod:`ftbridge.sample_core`) writes without building the message."""
+
+    @property
+    def protobuf(self) -> bool:
+        """Whether :meth:`put_protobuf` may be used (the sink's encoding is protobuf)."""
+        ...
+
+    def put_protobuf(self, topic: str, message_type: type[Message], data: bytes) -> None:
+        """Send a sample of ``message_type`` given as its protobuf bytes."""
         ...
 
 
@@ -273,6 +289,12 @@ class Pipeline:
         #: The drivers the last wait named for reading (with :class:`InputWait`).
         self._to_read: tuple[DriverBase[Any, Any], ...] = ()
         self._control = ControlOutputs(sink, self._settings.control)
+        core = sample_core.compiled()
+        # The compiled encoder of the wrench samples when the sink takes bytes, else None.
+        self._encoded_sink = (
+            sink if core is not None and isinstance(sink, ProtobufSink) and sink.protobuf else None
+        )
+        self._encode_wrench = None if self._encoded_sink is None else core.encode_wrench_sample
         self.set_calibration(calibration)
 
     # --- calibration -------------------------------------------------------------------
@@ -681,6 +703,26 @@ class Pipeline:
     ) -> None:
         if self._recorder is None and not self._sink.wants(topic):
             return
+        if self._encode_wrench is not None and self._recorder is None:
+            # the compiled core writes the message's bytes; None: a number the message
+            # below refuses (NaN, out of range), which it then raises for
+            data: bytes | None = self._encode_wrench(
+                seq,
+                t_ns,
+                utc_ns,
+                "sensor",
+                wrench,
+                source,
+                flags,
+                self._sensor_seq,
+                pose_age_ns,
+                () if sigma is None else sigma[0],
+                () if sigma is None else sigma[1],
+                tool,
+            )
+            if data is not None and self._encoded_sink is not None:
+                self._encoded_sink.put_protobuf(topic, WrenchSample, data)
+                return
         fx, fy, fz, tx, ty, tz = wrench.tolist()
         if not math.isfinite(fx + fy + fz + tx + ty + tz):  # protobuf would carry NaN
             require_finite(topic, (fx, fy, fz, tx, ty, tz))

@@ -1,0 +1,570 @@
+/* The compiled per-sample core: the hottest per-sample arithmetic and the published bytes.
+ *
+ * Each function is the twin of a Python reference (named in its comment) that stays the
+ * behaviour: ftbridge.sample_core chooses between the two, and the tests run both on the
+ * same inputs and require equal results. The arithmetic is the reference's, operation for
+ * operation in the same order, on IEEE doubles (built with -ffp-contract=off: no fused
+ * multiply-add), so the results are bit for bit the reference's. Whatever the fast case
+ * does not cover (a long filter step, an input of another shape, a non-finite number, an
+ * out-of-range integer) returns None, and the caller runs the reference, which raises or
+ * handles it as it always did: this code never decides a fault on its own.
+ *
+ * Plain CPython C API, no numpy headers: output arrays come from numpy.empty and are
+ * filled through the buffer protocol.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+static PyObject *numpy_empty;  /* numpy.empty */
+static PyObject *shape_six;    /* (6,) */
+
+/* ---- reading numbers ----------------------------------------------------------------- */
+
+static int is_float64_format(const char *format)
+{
+    return format != NULL && (strcmp(format, "d") == 0 || strcmp(format, "<d") == 0 ||
+                              strcmp(format, "=d") == 0);
+}
+
+/* Read a float64 array of shape (rows,) (cols == 0) or (rows, cols) from a buffer, any
+ * strides. 0 on success, -1 (error cleared) when obj is not such a buffer. */
+static int read_buffer(PyObject *obj, double *out, Py_ssize_t rows, Py_ssize_t cols)
+{
+    Py_buffer view;
+    if (!PyObject_CheckBuffer(obj)) {
+        return -1;
+    }
+    if (PyObject_GetBuffer(obj, &view, PyBUF_STRIDES | PyBUF_FORMAT) != 0) {
+        PyErr_Clear();
+        return -1;
+    }
+    int ok = is_float64_format(view.format) && view.itemsize == 8 &&
+             view.ndim == (cols == 0 ? 1 : 2) && view.shape[0] == rows &&
+             (cols == 0 || view.shape[1] == cols);
+    if (ok) {
+        const char *base = (const char *)view.buf;
+        for (Py_ssize_t i = 0; i < rows; i++) {
+            if (cols == 0) {
+                memcpy(&out[i], base + i * view.strides[0], sizeof(double));
+            } else {
+                for (Py_ssize_t j = 0; j < cols; j++) {
+                    memcpy(&out[i * cols + j], base + i * view.strides[0] + j * view.strides[1],
+                           sizeof(double));
+                }
+            }
+        }
+    }
+    PyBuffer_Release(&view);
+    return ok ? 0 : -1;
+}
+
+/* n numbers from a list or tuple of Python floats or ints (exactly as float(x) converts
+ * them); -1 (error cleared) otherwise. */
+static int read_sequence(PyObject *obj, double *out, Py_ssize_t n)
+{
+    if (!(PyList_Check(obj) || PyTuple_Check(obj)) || PySequence_Fast_GET_SIZE(obj) != n) {
+        return -1;
+    }
+    PyObject **items = PySequence_Fast_ITEMS(obj);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *item = items[i];
+        if (PyFloat_CheckExact(item)) {
+            out[i] = PyFloat_AS_DOUBLE(item);
+        } else if (PyLong_CheckExact(item)) {
+            out[i] = PyLong_AsDouble(item);
+            if (out[i] == -1.0 && PyErr_Occurred()) {
+                PyErr_Clear();
+                return -1;
+            }
+        } else {
+            return -1;
+        }
+    }
+    return 0;
+}
+
+static int read_vector(PyObject *obj, double *out, Py_ssize_t n)
+{
+    if (read_buffer(obj, out, n, 0) == 0) {
+        return 0;
+    }
+    return read_sequence(obj, out, n);
+}
+
+/* A 3x3 matrix: a float64 buffer of shape (3, 3), or three rows of three numbers. */
+static int read_matrix3(PyObject *obj, double *out)
+{
+    if (read_buffer(obj, out, 3, 3) == 0) {
+        return 0;
+    }
+    if (!(PyList_Check(obj) || PyTuple_Check(obj)) || PySequence_Fast_GET_SIZE(obj) != 3) {
+        return -1;
+    }
+    for (Py_ssize_t i = 0; i < 3; i++) {
+        if (read_sequence(PySequence_Fast_GET_ITEM(obj, i), out + 3 * i, 3) != 0) {
+            return -1;
+        }
+    }
+    return 0;
+}
+
+/* A fresh float64 ndarray of shape (6,) holding values. */
+static PyObject *new_array6(const double *values)
+{
+    PyObject *array = PyObject_CallOneArg(numpy_empty, shape_six);
+    if (array == NULL) {
+        return NULL;
+    }
+    Py_buffer view;
+    if (PyObject_GetBuffer(array, &view, PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS) != 0) {
+        Py_DECREF(array);
+        return NULL;
+    }
+    memcpy(view.buf, values, 6 * sizeof(double));
+    PyBuffer_Release(&view);
+    return array;
+}
+
+/* ---- RDT record ---------------------------------------------------------------------- */
+
+static uint32_t be32(const unsigned char *p)
+{
+    return ((uint32_t)p[0] << 24) | ((uint32_t)p[1] << 16) | ((uint32_t)p[2] << 8) | p[3];
+}
+
+/* rdt_record(raw, si_per_count) -> (rdt_sequence, ft_sequence, status, counts, wrench)
+ *
+ * Reference: NetFtDriver._decode's real-time branch -- RDT_RECORD (">IIIiiiiii") unpacked,
+ * wrench = float64(counts) * si_per_count. None unless raw is one 36-byte record and
+ * si_per_count six float64. */
+static PyObject *rdt_record(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "rdt_record(raw, si_per_count)");
+        return NULL;
+    }
+    Py_buffer raw;
+    if (PyObject_GetBuffer(args[0], &raw, PyBUF_SIMPLE) != 0) {
+        PyErr_Clear();
+        Py_RETURN_NONE;
+    }
+    double scale[6];
+    if (raw.len != 36 || read_vector(args[1], scale, 6) != 0) {
+        PyBuffer_Release(&raw);
+        Py_RETURN_NONE;
+    }
+    const unsigned char *p = (const unsigned char *)raw.buf;
+    uint32_t header[3];
+    int32_t counts[6];
+    for (int i = 0; i < 3; i++) {
+        header[i] = be32(p + 4 * i);
+    }
+    for (int i = 0; i < 6; i++) {
+        counts[i] = (int32_t)be32(p + 12 + 4 * i);
+    }
+    PyBuffer_Release(&raw);
+    double wrench[6];
+    for (int i = 0; i < 6; i++) {
+        wrench[i] = (double)counts[i] * scale[i];  /* F = counts_F / cpf * u_F (per count) */
+    }
+    PyObject *count_tuple = PyTuple_New(6);
+    if (count_tuple == NULL) {
+        return NULL;
+    }
+    for (int i = 0; i < 6; i++) {
+        PyObject *value = PyLong_FromLong(counts[i]);
+        if (value == NULL) {
+            Py_DECREF(count_tuple);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(count_tuple, i, value);
+    }
+    PyObject *array = new_array6(wrench);
+    if (array == NULL) {
+        Py_DECREF(count_tuple);
+        return NULL;
+    }
+    return Py_BuildValue("(kkkNN)", (unsigned long)header[0], (unsigned long)header[1],
+                         (unsigned long)header[2], count_tuple, array);
+}
+
+/* ---- the steady-state Kalman step ---------------------------------------------------- */
+
+static int read_list6(PyObject *list, double *out)
+{
+    if (!PyList_CheckExact(list) || PyList_GET_SIZE(list) != 6) {
+        return -1;
+    }
+    return read_sequence(list, out, 6);
+}
+
+static int write_list6(PyObject *list, const double *values)
+{
+    for (Py_ssize_t i = 0; i < 6; i++) {
+        PyObject *value = PyFloat_FromDouble(values[i]);
+        if (value == NULL) {
+            return -1;
+        }
+        PyList_SetItem(list, i, value);  /* steals value, drops the old item */
+    }
+    return 0;
+}
+
+/* kalman_steady_step(x0, x1, K0, K1, dt, period_ns, tolerance, z, t_ns, last_t_ns)
+ *   -> ndarray (6,) or None
+ *
+ * Reference: WrenchKalmanFilter.step on an initialised steady-state filter -- the
+ * finiteness check, _advance's one-period test and _advance_steady:
+ *     x0- = x0 + dt x1,  y = z - x0-,  x0 = x0- + K0 y,  x1 = x1 + K1 y
+ * x0 and x1 (lists of six floats) are updated in place. None (nothing changed) when the
+ * step is not one period (lost samples: the reference's _advance_long), z is not six
+ * finite numbers, or a time is not an int64: the reference then runs. */
+static PyObject *kalman_steady_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 10) {
+        PyErr_SetString(PyExc_TypeError,
+                        "kalman_steady_step(x0, x1, K0, K1, dt, period_ns, tolerance, z, t_ns, "
+                        "last_t_ns)");
+        return NULL;
+    }
+    PyObject *x0s = args[0], *x1s = args[1], *t_obj = args[8], *last_obj = args[9];
+    double dt = PyFloat_AsDouble(args[4]);
+    double period_ns = PyFloat_AsDouble(args[5]);
+    double tolerance = PyFloat_AsDouble(args[6]);
+    if (PyErr_Occurred()) {
+        return NULL;
+    }
+    if (t_obj != Py_None && last_obj != Py_None) {
+        int overflow_t = 0, overflow_last = 0;
+        long long t = PyLong_AsLongLongAndOverflow(t_obj, &overflow_t);
+        long long last = PyLong_AsLongLongAndOverflow(last_obj, &overflow_last);
+        long long step;
+        if (PyErr_Occurred()) {
+            PyErr_Clear();
+            Py_RETURN_NONE;
+        }
+        if (overflow_t || overflow_last || __builtin_sub_overflow(t, last, &step)) {
+            Py_RETURN_NONE;
+        }
+        /* periods = (t_ns - last) / period_ns: the int converted to the nearest double */
+        double periods = (double)step / period_ns;
+        if (periods > 0.0 && fabs(periods - 1.0) > tolerance) {
+            Py_RETURN_NONE;
+        }
+    }
+    double z[6], x0[6], x1[6], K0[6], K1[6];
+    if (read_vector(args[7], z, 6) != 0 || read_list6(x0s, x0) != 0 ||
+        read_list6(x1s, x1) != 0 || read_list6(args[2], K0) != 0 ||
+        read_list6(args[3], K1) != 0) {
+        Py_RETURN_NONE;
+    }
+    /* the reference's check: math.isfinite(sum(z)) (a sum that overflows fails it too) */
+    double total = 0.0;
+    for (int j = 0; j < 6; j++) {
+        total += z[j];
+    }
+    if (!isfinite(total)) {
+        Py_RETURN_NONE;
+    }
+    for (int j = 0; j < 6; j++) {
+        double x1j = x1[j];
+        double prior = x0[j] + dt * x1j;  /* x- = F x */
+        double y = z[j] - prior;          /* x+ = x- + K (z - x-_0) */
+        x0[j] = prior + K0[j] * y;
+        x1[j] = x1j + K1[j] * y;
+    }
+    if (write_list6(x0s, x0) != 0 || write_list6(x1s, x1) != 0) {
+        return NULL;
+    }
+    return new_array6(x0);
+}
+
+/* ---- gravity compensation ------------------------------------------------------------ */
+
+/* gravity_compensate(constants, wrench, R_P_S) -> ndarray (6,) or None
+ *
+ * Reference: GravityCompensator.compensate. constants = (gx, gy, gz, cx, cy, cz, F0x, F0y,
+ * F0z, M0x, M0y, M0z):
+ *     F_G = R_P_S^T g_P,  F_ext = F_m - F0 - F_G,  M_ext = M_m - M0 - x_cog x F_G
+ * None when an input is not of the expected shape (the reference raises). */
+static PyObject *gravity_compensate(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "gravity_compensate(constants, wrench, R_P_S)");
+        return NULL;
+    }
+    double c[12], w[6], R[9];
+    if (read_sequence(args[0], c, 12) != 0 || read_vector(args[1], w, 6) != 0 ||
+        read_matrix3(args[2], R) != 0) {
+        Py_RETURN_NONE;
+    }
+    double gx = c[0], gy = c[1], gz = c[2], cx = c[3], cy = c[4], cz = c[5];
+    double Gx = R[0] * gx + R[3] * gy + R[6] * gz;
+    double Gy = R[1] * gx + R[4] * gy + R[7] * gz;
+    double Gz = R[2] * gx + R[5] * gy + R[8] * gz;
+    double out[6] = {
+        w[0] - c[6] - Gx,
+        w[1] - c[7] - Gy,
+        w[2] - c[8] - Gz,
+        w[3] - c[9] - (cy * Gz - cz * Gy),
+        w[4] - c[10] - (cz * Gx - cx * Gz),
+        w[5] - c[11] - (cx * Gy - cy * Gx),
+    };
+    return new_array6(out);
+}
+
+/* ---- WrenchSample's protobuf bytes --------------------------------------------------- */
+
+typedef struct {
+    unsigned char *data;
+    Py_ssize_t size;
+    Py_ssize_t capacity;
+} Writer;
+
+static int reserve(Writer *w, Py_ssize_t more)
+{
+    if (w->size + more <= w->capacity) {
+        return 0;
+    }
+    Py_ssize_t capacity = 2 * (w->size + more);
+    unsigned char *data = PyMem_Realloc(w->data, (size_t)capacity);
+    if (data == NULL) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    w->data = data;
+    w->capacity = capacity;
+    return 0;
+}
+
+static void put_varint_unchecked(Writer *w, uint64_t value)
+{
+    while (value >= 0x80) {
+        w->data[w->size++] = (unsigned char)(value | 0x80);
+        value >>= 7;
+    }
+    w->data[w->size++] = (unsigned char)value;
+}
+
+static int put_varint(Writer *w, uint64_t value)
+{
+    if (reserve(w, 10) != 0) {
+        return -1;
+    }
+    put_varint_unchecked(w, value);
+    return 0;
+}
+
+static int put_bytes(Writer *w, uint64_t tag, const char *bytes, Py_ssize_t size)
+{
+    if (reserve(w, 20 + size) != 0) {
+        return -1;
+    }
+    put_varint_unchecked(w, tag);
+    put_varint_unchecked(w, (uint64_t)size);
+    memcpy(w->data + w->size, bytes, (size_t)size);
+    w->size += size;
+    return 0;
+}
+
+static int put_packed_doubles(Writer *w, uint64_t tag, const double *values, Py_ssize_t n)
+{
+    if (n == 0) {
+        return 0;  /* proto3: an empty repeated field is not written */
+    }
+    if (reserve(w, 20 + 8 * n) != 0) {
+        return -1;
+    }
+    put_varint_unchecked(w, tag);
+    put_varint_unchecked(w, (uint64_t)(8 * n));
+    for (Py_ssize_t i = 0; i < n; i++) {
+        uint64_t bits;
+        memcpy(&bits, &values[i], 8);
+        for (int b = 0; b < 8; b++) {  /* little-endian on the wire */
+            w->data[w->size++] = (unsigned char)(bits >> (8 * b));
+        }
+    }
+    return 0;
+}
+
+/* An optional 0..3 sigma vector: a tuple or list of numbers. -1 when not that. */
+static int read_sigma(PyObject *obj, double *out, Py_ssize_t *n)
+{
+    if (!(PyList_Check(obj) || PyTuple_Check(obj))) {
+        return -1;
+    }
+    *n = PySequence_Fast_GET_SIZE(obj);
+    if (*n > 3) {
+        return -1;
+    }
+    return read_sequence(obj, out, *n);
+}
+
+enum { TAG_VARINT = 0, TAG_I64 = 1, TAG_LEN = 2 };
+#define TAG(field, kind) ((uint64_t)(((field) << 3) | (kind)))
+
+/* encode_wrench_sample(seq, t_ns, utc_ns, frame, wrench, pose_source, flags, sensor_seq,
+ *                      pose_age_ns, sigma_force, sigma_torque, tool) -> bytes or None
+ *
+ * Reference: WrenchSample(...).SerializeToString() as Pipeline._publish builds it
+ * (proto/ftbridge.proto: fields in number order, zero scalars and empty strings and
+ * repeated fields left out, repeated numbers packed, pose_age_ns written whenever given).
+ * wrench is (fx, fy, fz, tx, ty, tz); flags any collection of Flag numbers (written in
+ * ascending order, as sorted() gives them). None when a number is not finite (the
+ * reference raises through require_finite) or an argument is outside what the message
+ * holds: the caller then builds the message, which refuses it as it always did. */
+static PyObject *encode_wrench_sample(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 12) {
+        PyErr_SetString(PyExc_TypeError,
+                        "encode_wrench_sample(seq, t_ns, utc_ns, frame, wrench, pose_source, "
+                        "flags, sensor_seq, pose_age_ns, sigma_force, sigma_torque, tool)");
+        return NULL;
+    }
+    unsigned long long seq = PyLong_AsUnsignedLongLong(args[0]);
+    long long t_ns = PyLong_AsLongLong(args[1]);
+    long long utc_ns = PyLong_AsLongLong(args[2]);
+    long pose_source = PyLong_AsLong(args[5]);
+    unsigned long long sensor_seq = PyLong_AsUnsignedLongLong(args[7]);
+    int has_age = args[8] != Py_None;
+    long long age = has_age ? PyLong_AsLongLong(args[8]) : 0;
+    if (PyErr_Occurred()) {
+        PyErr_Clear();
+        Py_RETURN_NONE;
+    }
+    double wrench[6], sigma_f[3], sigma_t[3];
+    Py_ssize_t n_sigma_f, n_sigma_t;
+    if (read_vector(args[4], wrench, 6) != 0 || read_sigma(args[9], sigma_f, &n_sigma_f) != 0 ||
+        read_sigma(args[10], sigma_t, &n_sigma_t) != 0 || pose_source < 0 ||
+        pose_source > 127) {
+        Py_RETURN_NONE;
+    }
+    double total = 0.0;  /* as _publish: one sum carries any NaN or infinity */
+    for (int i = 0; i < 6; i++) {
+        total += wrench[i];
+    }
+    if (!isfinite(total)) {
+        Py_RETURN_NONE;
+    }
+    uint64_t flag_bits = 0;
+    PyObject *iterator = PyObject_GetIter(args[6]);
+    if (iterator == NULL) {
+        PyErr_Clear();
+        Py_RETURN_NONE;
+    }
+    PyObject *item;
+    while ((item = PyIter_Next(iterator)) != NULL) {
+        long flag = PyLong_AsLong(item);
+        Py_DECREF(item);
+        if (flag < 0 || flag > 63) {  /* also -1 on error */
+            Py_DECREF(iterator);
+            PyErr_Clear();
+            Py_RETURN_NONE;
+        }
+        flag_bits |= (uint64_t)1 << flag;
+    }
+    Py_DECREF(iterator);
+    if (PyErr_Occurred()) {
+        PyErr_Clear();
+        Py_RETURN_NONE;
+    }
+    Py_ssize_t frame_size, tool_size;
+    const char *frame = PyUnicode_Check(args[3]) ? PyUnicode_AsUTF8AndSize(args[3], &frame_size)
+                                                 : NULL;
+    const char *tool = PyUnicode_Check(args[11]) ? PyUnicode_AsUTF8AndSize(args[11], &tool_size)
+                                                 : NULL;
+    if (frame == NULL || tool == NULL) {
+        PyErr_Clear();
+        Py_RETURN_NONE;
+    }
+
+    Writer w = {NULL, 0, 0};
+    int failed = reserve(&w, 256 + frame_size + tool_size);
+    if (!failed && seq != 0) {
+        failed = put_varint(&w, TAG(1, TAG_VARINT)) || put_varint(&w, seq);
+    }
+    if (!failed && t_ns != 0) {
+        failed = put_varint(&w, TAG(2, TAG_VARINT)) || put_varint(&w, (uint64_t)t_ns);
+    }
+    if (!failed && utc_ns != 0) {
+        failed = put_varint(&w, TAG(3, TAG_VARINT)) || put_varint(&w, (uint64_t)utc_ns);
+    }
+    if (!failed && frame_size > 0) {
+        failed = put_bytes(&w, TAG(4, TAG_LEN), frame, frame_size);
+    }
+    if (!failed) {
+        failed = put_packed_doubles(&w, TAG(5, TAG_LEN), wrench, 3) ||
+                 put_packed_doubles(&w, TAG(6, TAG_LEN), wrench + 3, 3);
+    }
+    if (!failed && pose_source != 0) {
+        failed = put_varint(&w, TAG(7, TAG_VARINT)) || put_varint(&w, (uint64_t)pose_source);
+    }
+    if (!failed && flag_bits != 0) {
+        /* every flag number is below 64: one byte each */
+        failed = put_varint(&w, TAG(8, TAG_LEN)) ||
+                 put_varint(&w, (uint64_t)__builtin_popcountll(flag_bits));
+        for (int flag = 0; !failed && flag < 64; flag++) {
+            if (flag_bits >> flag & 1) {
+                failed = put_varint(&w, (uint64_t)flag);
+            }
+        }
+    }
+    if (!failed && sensor_seq != 0) {
+        failed = put_varint(&w, TAG(9, TAG_VARINT)) || put_varint(&w, sensor_seq);
+    }
+    if (!failed && has_age) {
+        failed = put_varint(&w, TAG(10, TAG_VARINT)) || put_varint(&w, (uint64_t)age);
+    }
+    if (!failed) {
+        failed = put_packed_doubles(&w, TAG(11, TAG_LEN), sigma_f, n_sigma_f) ||
+                 put_packed_doubles(&w, TAG(12, TAG_LEN), sigma_t, n_sigma_t);
+    }
+    if (!failed && tool_size > 0) {
+        failed = put_bytes(&w, TAG(23, TAG_LEN), tool, tool_size);
+    }
+    PyObject *result = failed ? NULL : PyBytes_FromStringAndSize((const char *)w.data, w.size);
+    PyMem_Free(w.data);
+    return result;
+}
+
+/* ---- the module ---------------------------------------------------------------------- */
+
+static PyMethodDef methods[] = {
+    {"rdt_record", (PyCFunction)(void (*)(void))rdt_record, METH_FASTCALL,
+     "One real-time RDT record and its scaled wrench, or None (see the C source)."},
+    {"kalman_steady_step", (PyCFunction)(void (*)(void))kalman_steady_step, METH_FASTCALL,
+     "One steady-state Kalman step of six channels in place, or None (see the C source)."},
+    {"gravity_compensate", (PyCFunction)(void (*)(void))gravity_compensate, METH_FASTCALL,
+     "The external wrench at a pose, or None (see the C source)."},
+    {"encode_wrench_sample", (PyCFunction)(void (*)(void))encode_wrench_sample, METH_FASTCALL,
+     "WrenchSample's protobuf bytes, or None (see the C source)."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "ftbridge._sample_core",
+    "The compiled per-sample core (ftbridge.sample_core chooses it or the Python path).", -1,
+    methods,
+};
+
+PyMODINIT_FUNC PyInit__sample_core(void)
+{
+    PyObject *numpy = PyImport_ImportModule("numpy");
+    if (numpy == NULL) {
+        return NULL;
+    }
+    numpy_empty = PyObject_GetAttrString(numpy, "empty");
+    Py_DECREF(numpy);
+    if (numpy_empty == NULL) {
+        return NULL;
+    }
+    shape_six = Py_BuildValue("(i)", 6);
+    if (shape_six == NULL) {
+        return NULL;
+    }
+    return PyModule_Create(&module);
+}
