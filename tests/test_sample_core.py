@@ -1,0 +1,382 @@
+"""The compiled per-sample core against the Python path it twins (``ftbridge.sample_core``).
+
+Both cores run on the same inputs -- seeded random ones with the edge values, and the
+virtual cell's streams through the whole pipeline with saturated and faulted status words,
+lost samples, a tracker that stops (stale poses) and a NaN -- and must give the same
+results: every published message byte for byte, every float bit for bit. Equal bits, not a
+tolerance: the C code does the reference's operations in its order on IEEE doubles, built
+without fused multiply-add (``pyproject.toml``), so there is no rounding to allow for.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pytest
+from test_replay import BOOT_NS, driver_samples, truth_calibration
+
+from ftbridge import sample_core
+from ftbridge.daemon.config import Config
+from ftbridge.daemon.runtime.pipeline import Pipeline
+from ftbridge.daemon.runtime.run_command import pipeline_settings
+from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
+from ftbridge.daemon.wire.messages import Flag, Message, PoseSource, WrenchSample
+from ftbridge.drivers.base import Stamped
+from ftbridge.drivers.netft import NetFtReading
+from ftbridge.drivers.netft_codec import (
+    RDT_RECORD,
+    ForceUnit,
+    RdtRecord,
+    RdtScaling,
+    TorqueUnit,
+    counts_to_si,
+    decode_rdt_datagram,
+)
+from ftbridge.estimator.compensator import GravityCompensator
+from ftbridge.estimator.kalman import KalmanParams, WrenchKalmanFilter
+from ftbridge.estimator.payload import PayloadParams
+from ftbridge.sim_devices.scenario import load_scenario
+from ftbridge.sim_devices.world import World
+
+pytestmark = [
+    pytest.mark.offline,
+    pytest.mark.skipif(not sample_core.available(), reason=sample_core.UNAVAILABLE_REASON),
+]
+
+CORES = ("python", "compiled")
+
+
+def _built(name: sample_core.CoreName, build: Callable[[], Any]) -> Any:
+    with sample_core.using(name):
+        return build()
+
+
+def _core() -> Any:
+    with sample_core.using("compiled"):
+        core = sample_core.compiled()
+    assert core is not None
+    return core
+
+
+def test_the_choice_is_made_when_an_object_is_built() -> None:
+    with sample_core.using("python"):
+        assert sample_core.compiled() is None
+        assert sample_core.active() == "python"
+        python_filter = WrenchKalmanFilter(KalmanParams(), steady_state=True)
+    with sample_core.using("compiled"):
+        compiled_filter = WrenchKalmanFilter(KalmanParams(), steady_state=True)
+    assert python_filter._core_step is None
+    assert compiled_filter._core_step is not None
+
+
+# --- the Kalman step --------------------------------------------------------------------
+
+
+def _stream(rng: np.random.Generator, n: int) -> list[tuple[Any, int | None]]:
+    """Wrenches with device times: mostly one period apart, some lost samples, a clock that
+    goes back, samples without a time, and inputs of other kinds (lists, ints, float32)."""
+    t = 10_000_000_000
+    out: list[tuple[Any, int | None]] = []
+    for k in range(n):
+        roll = rng.random()
+        t += 1_000_000 if roll < 0.85 else int(rng.integers(2, 40)) * 1_000_000
+        if roll > 0.98:
+            t -= 5_000_000  # back: the reference predicts one period
+        z: Any = rng.normal(0.0, 5.0, 6)
+        if k % 17 == 3:
+            z = z.tolist()
+        elif k % 23 == 5:
+            z = [int(v) for v in rng.integers(-9, 9, 6)]
+        elif k % 29 == 7:
+            z = z.astype(np.float32)
+        out.append((z, None if k % 31 == 11 else t))
+    return out
+
+
+@pytest.mark.parametrize("steady_state", [True, False])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_kalman_steps_are_bit_for_bit_those_of_the_python_path(
+    seed: int, steady_state: bool
+) -> None:
+    filters = [
+        _built(name, lambda: WrenchKalmanFilter(KalmanParams(), steady_state=steady_state))
+        for name in CORES
+    ]
+    for z, t_ns in _stream(np.random.default_rng(seed), 3000):
+        a, b = (f.step(z, t_ns) for f in filters)
+        assert a.tobytes() == b.tobytes()
+    assert filters[0].state.tobytes() == filters[1].state.tobytes()  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        [1.0, 2.0, math.nan, 4.0, 5.0, 6.0],
+        np.array([1.0, 2.0, 3.0, math.inf, 5.0, 6.0]),
+        np.full(6, 1e308),  # each finite, their sum not: refused as by the reference
+        np.zeros(5),
+        np.zeros((2, 3)),
+    ],
+)
+def test_a_refused_input_raises_the_same_error_and_leaves_the_state(bad: Any) -> None:
+    filters = [
+        _built(name, lambda: WrenchKalmanFilter(KalmanParams(), steady_state=True))
+        for name in CORES
+    ]
+    errors = []
+    for f in filters:
+        f.step(np.arange(6.0), 1_000_000)
+        f.step(np.arange(6.0) + 1.0, 2_000_000)
+        before = f.state.tobytes()  # type: ignore[union-attr]
+        with pytest.raises(ValueError, match="z must") as caught:
+            f.step(bad, 3_000_000)
+        errors.append(str(caught.value))
+        assert f.state.tobytes() == before  # type: ignore[union-attr]
+        f.step(np.arange(6.0), 3_000_000)
+    assert errors[0] == errors[1]
+    assert filters[0].state.tobytes() == filters[1].state.tobytes()  # type: ignore[union-attr]
+
+
+# --- the gravity compensation -----------------------------------------------------------
+
+
+def test_compensation_is_bit_for_bit_that_of_the_python_path() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(40):
+        payload = PayloadParams(
+            weight_N=float(rng.uniform(1.0, 80.0)),
+            cog_m=rng.normal(0.0, 0.1, 3),
+            F0_N=rng.normal(0.0, 3.0, 3),
+            M0_Nm=rng.normal(0.0, 0.3, 3),
+            gravity_dir=np.array([0.0, 0.0, -1.0]) + rng.normal(0.0, 0.01, 3),
+        )
+        python, compiled = (_built(name, lambda: GravityCompensator(payload)) for name in CORES)
+        for _ in range(50):
+            q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+            pose = np.eye(4)
+            pose[:3, :3] = q
+            w = rng.normal(0.0, 20.0, 6)
+            for R in (q, pose[:3, :3], q.T, q.tolist()):  # strided views and lists too
+                assert python.compensate(w, R).tobytes() == compiled.compensate(w, R).tobytes()
+        with pytest.raises(ValueError, match="expected wrench"):
+            compiled.compensate(np.zeros(5), np.eye(3))
+
+
+# --- the RDT record ---------------------------------------------------------------------
+
+
+def test_an_rdt_record_decodes_and_scales_as_the_general_decoder() -> None:
+    core = _core()
+    rng = np.random.default_rng(4)
+    scaling = RdtScaling(1_000_000, 999_983, ForceUnit.LBF, TorqueUnit.N_M)
+    extremes = [0, 1, -1, 2**31 - 1, -(2**31)]
+    for k in range(2000):
+        header = [int(v) for v in rng.integers(0, 2**32, 3, dtype=np.uint64)]
+        counts = (
+            [extremes[(k + i) % 5] for i in range(6)]
+            if k < 50
+            else [int(v) for v in rng.integers(-(2**31), 2**31, 6)]
+        )
+        raw = RDT_RECORD.pack(*header, *counts)
+        (reference,) = decode_rdt_datagram(raw)
+        rdt_seq, ft_seq, status, got_counts, wrench = core.rdt_record(raw, scaling.si_per_count)
+        assert RdtRecord(rdt_seq, ft_seq, status, got_counts) == reference
+        expected = counts_to_si(reference.counts, scaling)
+        assert wrench.tobytes() == expected.tobytes()
+    buffered = RDT_RECORD.pack(1, 2, 0, *range(6)) * 2
+    assert core.rdt_record(buffered, scaling.si_per_count) is None  # the general decode's
+    assert core.rdt_record(b"\x00" * 35, scaling.si_per_count) is None
+
+
+# --- WrenchSample's bytes ---------------------------------------------------------------
+
+
+def _fields(rng: np.random.Generator, k: int) -> dict[str, Any]:
+    flag_numbers = [f for f in Flag if f is not Flag.UNSPECIFIED]
+    chosen = frozenset(f for f in flag_numbers if rng.random() < 0.3)
+    sigma = rng.random() < 0.5
+    big = k % 7 == 0
+    return {
+        "seq": 0 if k % 11 == 0 else int(rng.integers(0, 2**63)) if big else k,
+        "t_ns": int(rng.integers(-(2**62), 2**62)) if big else 0 if k % 13 == 0 else k * 1000,
+        "utc_ns": int(rng.integers(-(2**62), 2**62)),
+        "frame": ["sensor", "", "tcp@base", "werkzeugspitze-ü"][k % 4],
+        "wrench": np.array([0.0, -0.0, 1e-310, -1e300, *rng.normal(0, 10, 2)])
+        if k % 5 == 0
+        else rng.normal(0.0, 10.0, 6),
+        "source": PoseSource(k % 3),
+        "flags": chosen,
+        "sensor_seq": int(rng.integers(0, 2**32)) if k % 3 else 0,
+        "pose_age_ns": [None, 0, -5, int(rng.integers(0, 2**40))][k % 4],
+        "sigma_force": tuple(rng.random(3).tolist()) if sigma else (),
+        "sigma_torque": tuple(rng.random(3).tolist()) if sigma else (),
+        "tool": ["", "gripper", "Zange ø12"][k % 3],
+    }
+
+
+def test_wrench_sample_bytes_are_those_protobuf_writes() -> None:
+    core = _core()
+    rng = np.random.default_rng(6)
+    for k in range(3000):
+        f = _fields(rng, k)
+        fx, fy, fz, tx, ty, tz = f["wrench"].tolist()
+        message = WrenchSample(
+            seq=f["seq"],
+            t_ns=f["t_ns"],
+            utc_ns=f["utc_ns"],
+            frame=f["frame"],
+            force=(fx, fy, fz),
+            torque=(tx, ty, tz),
+            pose_source=f["source"],
+            flags=sorted(f["flags"]),
+            sensor_seq=f["sensor_seq"],
+            pose_age_ns=f["pose_age_ns"],
+            sigma_force=f["sigma_force"],
+            sigma_torque=f["sigma_torque"],
+            tool=f["tool"],
+        )
+        data = core.encode_wrench_sample(
+            f["seq"],
+            f["t_ns"],
+            f["utc_ns"],
+            f["frame"],
+            f["wrench"],
+            f["source"],
+            f["flags"],
+            f["sensor_seq"],
+            f["pose_age_ns"],
+            f["sigma_force"],
+            f["sigma_torque"],
+            f["tool"],
+        )
+        assert data == message.SerializeToString()
+
+
+@pytest.mark.parametrize(
+    ("index", "value"),
+    [
+        (4, np.array([1.0, math.nan, 0.0, 0.0, 0.0, 0.0])),
+        (4, np.array([1.0, 0.0, 0.0, 0.0, 0.0, -math.inf])),
+        (0, -1),  # seq is unsigned
+        (1, 2**63),  # t_ns is an int64
+        (7, 2**64),
+        (3, "\udcff"),  # not UTF-8
+        (6, frozenset({64})),
+        (9, (1.0, 2.0, 3.0, 4.0)),
+    ],
+)
+def test_what_the_message_refuses_is_left_to_it(index: int, value: Any) -> None:
+    args: list[Any] = [1, 2, 3, "sensor", np.zeros(6), 1, frozenset(), 4, None, (), (), ""]
+    args[index] = value
+    assert _core().encode_wrench_sample(*args) is None
+
+
+# --- the pipeline over the virtual cell's streams ---------------------------------------
+
+
+class BytesSink:
+    """What a pipeline publishes, as the bytes a protobuf subscriber would get."""
+
+    protobuf = True
+
+    def __init__(self) -> None:
+        self.published: list[tuple[str, bytes]] = []
+        self.encoded = 0  # of them written by the compiled core
+
+    def wants(self, topic: str) -> bool:
+        return True
+
+    def publish(self, topic: str, sample: Message) -> None:
+        self.published.append((topic, sample.SerializeToString()))
+
+    def put_protobuf(self, topic: str, message_type: type[Message], data: bytes) -> None:
+        assert message_type is WrenchSample
+        self.published.append((topic, data))
+        self.encoded += 1
+
+
+def _faulty(samples: list[tuple[int, Stamped[Any]]]) -> list[tuple[int, Stamped[Any]]]:
+    """The streams with faults: saturated and faulted status words, lost F/T samples, the
+    tracker silent for 0.3 s (stale poses, then the robot), and one NaN wrench."""
+    out: list[tuple[int, Stamped[Any]]] = []
+    ft_index = 0
+    for rank, stamped in samples:
+        if rank != 2:
+            seconds = (stamped.host_ns - BOOT_NS) / 1e9
+            if rank == 0 and 2.0 < seconds < 2.3:
+                continue
+            out.append((rank, stamped))
+            continue
+        ft_index += 1
+        if 500 <= ft_index % 1500 < 520:
+            continue  # lost: an input gap, the filters predict over it
+        reading: NetFtReading = stamped.payload
+        status = 0
+        if 800 <= ft_index < 830:
+            status = 0x00020000 | 0x80000000  # saturation with the error summary bit
+        elif 900 <= ft_index < 905:
+            status = 0x00010000  # a monitor condition
+        wrench = reading.wrench
+        if ft_index == 1234:
+            wrench = wrench.copy()
+            wrench[2] = math.nan
+        record = RdtRecord(reading.record.rdt_sequence, reading.record.ft_sequence, status, reading.counts)
+        payload = NetFtReading(record, wrench)
+        out.append((rank, Stamped(stamped.host_ns, stamped.sequence, stamped.device_time_ns, payload)))
+    return out
+
+
+def _run(name: sample_core.CoreName, samples: list[tuple[int, Stamped[Any]]], world: World) -> Any:
+    config = Config()
+    sink = BytesSink()
+    with sample_core.using(name):
+        tracker, robot = build_pose_drivers(config)
+        pipeline = Pipeline(
+            ft=build_ft_driver(config),
+            tracker=tracker,
+            robot=robot,
+            calibration=truth_calibration(world),
+            sink=sink,
+            settings=pipeline_settings(config),
+        )
+    # UTC = t + (wall clock - monotonic clock at start): the same offset for both runs
+    pipeline._utc_offset_ns = 1_700_000_000 * 10**9
+    refused: list[str] = []
+    for rank, stamped in samples:
+        if rank == 0:
+            pipeline.add_tracker_sample(stamped)
+        elif rank == 1:
+            pipeline.add_robot_sample(stamped)
+        else:
+            try:
+                pipeline.process_ft_sample(stamped)
+            except ValueError as err:
+                refused.append(str(err))
+    return sink.published, refused, pipeline.status().pipeline, sink.encoded
+
+
+def test_the_pipeline_publishes_the_same_bytes_with_either_core() -> None:
+    world = World(load_scenario("paper"), 2, start_s=0.0)
+    samples = _faulty(driver_samples(world.sample_dataset(end_s=4.0), np.random.default_rng(7)))
+    python, compiled = (_run(name, samples, world) for name in CORES)
+    assert python[1] == compiled[1]
+    assert len(python[1]) == 1  # the NaN, refused by both
+    assert python[2] == compiled[2]
+    assert len(python[0]) == len(compiled[0])
+    for a, b in zip(python[0], compiled[0], strict=True):
+        assert a == b
+    # the streams held what the comparison is for
+    flags = set()
+    for topic, data in compiled[0]:
+        if topic.startswith("wrench/"):
+            flags.update(WrenchSample.FromString(data).flags)
+    assert {Flag.SENSOR_SATURATED, Flag.SENSOR_FAULT, Flag.INPUT_GAP, Flag.POSE_STALE} <= flags
+    counts = compiled[2]
+    assert counts.published > 3000
+    assert counts.sensor_saturated == 30
+    assert python[3] == 0
+    assert compiled[3] > 3 * 3000  # raw, filtered and compensated of every sample
+
