@@ -10,6 +10,7 @@ without fused multiply-add (``pyproject.toml``), so there is no rounding to allo
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from typing import Any
@@ -46,7 +47,7 @@ pytestmark = [
     pytest.mark.skipif(not sample_core.available(), reason=sample_core.UNAVAILABLE_REASON),
 ]
 
-CORES = ("python", "compiled")
+CORES: tuple[sample_core.CoreName, ...] = ("python", "compiled")
 
 
 def _built(name: sample_core.CoreName, build: Callable[[], Any]) -> Any:
@@ -108,7 +109,7 @@ def test_kalman_steps_are_bit_for_bit_those_of_the_python_path(
     for z, t_ns in _stream(np.random.default_rng(seed), 3000):
         a, b = (f.step(z, t_ns) for f in filters)
         assert a.tobytes() == b.tobytes()
-    assert filters[0].state.tobytes() == filters[1].state.tobytes()  # type: ignore[union-attr]
+    assert filters[0].state.tobytes() == filters[1].state.tobytes()
 
 
 @pytest.mark.parametrize(
@@ -130,14 +131,14 @@ def test_a_refused_input_raises_the_same_error_and_leaves_the_state(bad: Any) ->
     for f in filters:
         f.step(np.arange(6.0), 1_000_000)
         f.step(np.arange(6.0) + 1.0, 2_000_000)
-        before = f.state.tobytes()  # type: ignore[union-attr]
+        before = f.state.tobytes()
         with pytest.raises(ValueError, match="z must") as caught:
             f.step(bad, 3_000_000)
         errors.append(str(caught.value))
-        assert f.state.tobytes() == before  # type: ignore[union-attr]
+        assert f.state.tobytes() == before
         f.step(np.arange(6.0), 3_000_000)
     assert errors[0] == errors[1]
-    assert filters[0].state.tobytes() == filters[1].state.tobytes()  # type: ignore[union-attr]
+    assert filters[0].state.tobytes() == filters[1].state.tobytes()
 
 
 # --- the gravity compensation -----------------------------------------------------------
@@ -153,7 +154,9 @@ def test_compensation_is_bit_for_bit_that_of_the_python_path() -> None:
             M0_Nm=rng.normal(0.0, 0.3, 3),
             gravity_dir=np.array([0.0, 0.0, -1.0]) + rng.normal(0.0, 0.01, 3),
         )
-        python, compiled = (_built(name, lambda: GravityCompensator(payload)) for name in CORES)
+        python, compiled = (
+            _built(name, functools.partial(GravityCompensator, payload)) for name in CORES
+        )
         for _ in range(50):
             q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
             pose = np.eye(4)
@@ -323,9 +326,13 @@ def _faulty(samples: list[tuple[int, Stamped[Any]]]) -> list[tuple[int, Stamped[
         if ft_index == 1234:
             wrench = wrench.copy()
             wrench[2] = math.nan
-        record = RdtRecord(reading.record.rdt_sequence, reading.record.ft_sequence, status, reading.counts)
-        payload = NetFtReading(record, wrench)
-        out.append((rank, Stamped(stamped.host_ns, stamped.sequence, stamped.device_time_ns, payload)))
+        old = reading.record
+        payload = NetFtReading(
+            RdtRecord(old.rdt_sequence, old.ft_sequence, status, old.counts), wrench
+        )
+        out.append(
+            (rank, Stamped(stamped.host_ns, stamped.sequence, stamped.device_time_ns, payload))
+        )
     return out
 
 
@@ -369,7 +376,7 @@ def test_the_pipeline_publishes_the_same_bytes_with_either_core() -> None:
     for a, b in zip(python[0], compiled[0], strict=True):
         assert a == b
     # the streams held what the comparison is for
-    flags = set()
+    flags: set[int] = set()
     for topic, data in compiled[0]:
         if topic.startswith("wrench/"):
             flags.update(WrenchSample.FromString(data).flags)
@@ -379,4 +386,3 @@ def test_the_pipeline_publishes_the_same_bytes_with_either_core() -> None:
     assert counts.sensor_saturated == 30
     assert python[3] == 0
     assert compiled[3] > 3 * 3000  # raw, filtered and compensated of every sample
-

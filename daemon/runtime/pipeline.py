@@ -291,10 +291,9 @@ class Pipeline:
         self._control = ControlOutputs(sink, self._settings.control)
         core = sample_core.compiled()
         # The compiled encoder of the wrench samples when the sink takes bytes, else None.
-        self._encoded_sink = (
-            sink if core is not None and isinstance(sink, ProtobufSink) and sink.protobuf else None
-        )
-        self._encode_wrench = None if self._encoded_sink is None else core.encode_wrench_sample
+        use_bytes = core is not None and isinstance(sink, ProtobufSink) and sink.protobuf
+        self._encoded_sink = sink if use_bytes and isinstance(sink, ProtobufSink) else None
+        self._encode_wrench = core.encode_wrench_sample if use_bytes and core is not None else None
         self.set_calibration(calibration)
 
     # --- calibration -------------------------------------------------------------------
