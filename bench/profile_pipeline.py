@@ -39,6 +39,7 @@ from e2e_bench import _stop, sim_ports, start_sim
 from proc_stats import CLK_TCK, cpu_ticks
 from stage_timer import StageTimer
 
+from ftbridge import sample_core
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.runtime.input_wait import InputWait
 from ftbridge.daemon.runtime.outputs import ZenohOutputs
@@ -148,6 +149,7 @@ def main() -> int:
         print(profiler.output_text(unicode=False, color=False, show_all=False))
         if args.html:
             args.html.write_text(profiler.output_html())
+    print(sample_core.describe())
     if stages is not None:
         print("CPU of the pipeline thread by stage, each inclusive of what it calls:")
         stages.report(done, "F/T sample")
@@ -198,6 +200,8 @@ def _stage_timer() -> StageTimer:
     stages.measure(PoseSynchroniser, "pose_at", "    pose lookup")
     stages.measure(WrenchKalmanFilter, "step", "    Kalman steps (2 per sample)")
     stages.measure(ZenohOutputs, "publish", "    encode + put")
+    # the compiled core's bytes (ftbridge.sample_core): its encoding is timed in _process
+    stages.measure(ZenohOutputs, "put_protobuf", "    encode + put")
     return stages
 
 

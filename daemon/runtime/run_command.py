@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
+from ftbridge import sample_core
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
 from ftbridge.daemon.config import Config
 from ftbridge.daemon.ros2.settings import ros2_settings
@@ -224,6 +225,7 @@ def run_daemon(
     refused = enter_fifo(config.realtime.priority)
     if refused is not None:
         print(f"ftbridge run: {refused}", file=log, flush=True)
+    print(f"ftbridge run: {sample_core.describe()}", file=log, flush=True)
     store = CalibrationStore(config.state.dir)
     calibration = apply_configured_tool(config, store, load_calibration(store, log), log)
     ft = build_ft_driver(config)
