@@ -15,9 +15,12 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
+#include <errno.h>
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
+#include <sys/socket.h>
+#include <time.h>
 
 static PyObject *numpy_empty;  /* numpy.empty */
 static PyObject *shape_six;    /* (6,) */
@@ -317,6 +320,104 @@ static PyObject *gravity_compensate(PyObject *self, PyObject *const *args, Py_ss
     return new_array6(out);
 }
 
+/* ---- the pose between two samples ---------------------------------------------------- */
+
+static PyObject *shape_four_by_four, *str_flags, *str_writeable;
+
+/* segment_pose(params, t_ns) -> (A, (w, x, y, z)) or None
+ *
+ * Reference: sync._Segment.evaluate. params = (t0_ns, inv_dt, small, theta, inv_sin, w0,
+ * x0, y0, z0, w1, x1, y1, z1, p0x, p0y, p0z, dpx, dpy, dpz), as the segment holds them:
+ *     u = (t - t0) / (t1 - t0);  q = SLERP(q0, q1; u)  (normalised lerp below 1 urad);
+ *     p = p0 + u (p1 - p0);      A = [[R(q), p], [0, 1]]  (read-only (4, 4) float64)
+ * None when t_ns - t0_ns is not an int64 (the reference then runs). */
+static PyObject *segment_pose(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "segment_pose(params, t_ns)");
+        return NULL;
+    }
+    PyObject *params = args[0];
+    if (!PyTuple_CheckExact(params) || PyTuple_GET_SIZE(params) != 19) {
+        Py_RETURN_NONE;
+    }
+    int overflow_t = 0, overflow_t0 = 0;
+    long long t = PyLong_AsLongLongAndOverflow(args[1], &overflow_t);
+    long long t0 = PyLong_AsLongLongAndOverflow(PyTuple_GET_ITEM(params, 0), &overflow_t0);
+    long long elapsed;
+    if (PyErr_Occurred()) {
+        PyErr_Clear();
+        Py_RETURN_NONE;
+    }
+    if (overflow_t || overflow_t0 || __builtin_sub_overflow(t, t0, &elapsed)) {
+        Py_RETURN_NONE;
+    }
+    int small = PyObject_IsTrue(PyTuple_GET_ITEM(params, 2));
+    double v[19];
+    for (int i = 1; i < 19; i++) {
+        if (i == 2) {
+            continue;
+        }
+        PyObject *item = PyTuple_GET_ITEM(params, i);
+        if (!PyFloat_CheckExact(item)) {
+            Py_RETURN_NONE;
+        }
+        v[i] = PyFloat_AS_DOUBLE(item);
+    }
+    if (small < 0) {
+        return NULL;
+    }
+    double u = (double)elapsed * v[1];
+    double s0, s1;
+    if (small) {
+        s0 = 1.0 - u;
+        s1 = u;
+    } else {
+        double theta = v[3];
+        s0 = sin((1.0 - u) * theta) * v[4];
+        s1 = sin(u * theta) * v[4];
+    }
+    double w = s0 * v[5] + s1 * v[9];
+    double x = s0 * v[6] + s1 * v[10];
+    double y = s0 * v[7] + s1 * v[11];
+    double z = s0 * v[8] + s1 * v[12];
+    if (small) {
+        double n = 1.0 / sqrt(w * w + x * x + y * y + z * z);
+        w = w * n;
+        x = x * n;
+        y = y * n;
+        z = z * n;
+    }
+    double xx = x * x, yy = y * y, zz = z * z;
+    double xy = x * y, xz = x * z, yz = y * z;
+    double wx = w * x, wy = w * y, wz = w * z;
+    double A[16] = {
+        1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy), v[13] + u * v[16],
+        2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx), v[14] + u * v[17],
+        2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy), v[15] + u * v[18],
+        0.0, 0.0, 0.0, 1.0,
+    };
+    PyObject *array = PyObject_CallOneArg(numpy_empty, shape_four_by_four);
+    if (array == NULL) {
+        return NULL;
+    }
+    Py_buffer view;
+    if (PyObject_GetBuffer(array, &view, PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS) != 0) {
+        Py_DECREF(array);
+        return NULL;
+    }
+    memcpy(view.buf, A, sizeof(A));
+    PyBuffer_Release(&view);
+    PyObject *flags = PyObject_GetAttr(array, str_flags);
+    if (flags == NULL || PyObject_SetAttr(flags, str_writeable, Py_False) != 0) {
+        Py_XDECREF(flags);
+        Py_DECREF(array);
+        return NULL;
+    }
+    Py_DECREF(flags);
+    return Py_BuildValue("(N(dddd))", array, w, x, y, z);
+}
+
 /* ---- WrenchSample's protobuf bytes --------------------------------------------------- */
 
 typedef struct {
@@ -531,6 +632,181 @@ static PyObject *encode_wrench_sample(PyObject *self, PyObject *const *args, Py_
     return result;
 }
 
+/* ---- one UDP datagram with the kernel's drop count and arrival stamp ----------------- */
+
+#ifndef SO_RXQ_OVFL
+#define SO_RXQ_OVFL 40
+#endif
+#ifndef SO_TIMESTAMPNS
+#define SO_TIMESTAMPNS 35
+#endif
+
+static PyObject *str_current, *str_offset_ns, *str_steps, *one;
+
+static long long clock_ns(clockid_t clock)
+{
+    struct timespec now;
+    clock_gettime(clock, &now);
+    return (long long)now.tv_sec * 1000000000LL + now.tv_nsec;
+}
+
+/* receive_datagram(watch, pair_ns, step_ns, max_age_ns, fd, buffer, drops)
+ *   -> (size, arrival_ns or None), or None when nothing is waiting
+ *
+ * Reference: udp_socket.receive_into (and read_clocks, KernelDrops.update,
+ * WallClockWatch.arrival_ns, whose state it reads and writes: drops._current,
+ * watch._offset_ns, watch.steps). One non-blocking recvmsg into buffer; when the datagram
+ * has ancillary data, the drop count taken from it, the clocks read as a pair (the
+ * monotonic clock before and after the wall clock, at most pair_ns apart, three tries),
+ * and the kernel's stamp moved onto the monotonic clock:
+ *     arrival_mono = arrival_real - (now_real - now_mono)
+ * refused after a step of the offset beyond step_ns, or when later than the read or more
+ * than max_age_ns before it. A receive error raises OSError as socket.recvmsg_into does. */
+static PyObject *receive_datagram(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError,
+                        "receive_datagram(watch, pair_ns, step_ns, max_age_ns, fd, buffer, drops)");
+        return NULL;
+    }
+    PyObject *watch = args[0], *drops = args[6];
+    long long pair_ns = PyLong_AsLongLong(args[1]);
+    long long step_ns = PyLong_AsLongLong(args[2]);
+    long long max_age_ns = PyLong_AsLongLong(args[3]);
+    long fd = PyLong_AsLong(args[4]);
+    if (PyErr_Occurred()) {
+        return NULL;
+    }
+    if (fd < 0 || fd > INT32_MAX) {  /* a closed socket's -1: as recvmsg_into on it */
+        errno = EBADF;
+        return PyErr_SetFromErrno(PyExc_OSError);
+    }
+    Py_buffer view;
+    if (PyObject_GetBuffer(args[5], &view, PyBUF_WRITABLE) != 0) {
+        return NULL;
+    }
+    union {
+        char bytes[CMSG_SPACE(sizeof(uint32_t)) + CMSG_SPACE(sizeof(struct timespec))];
+        struct cmsghdr align;
+    } control;
+    struct iovec io = {view.buf, (size_t)view.len};
+    struct msghdr message;
+    ssize_t size;
+    for (;;) {
+        memset(&message, 0, sizeof(message));
+        message.msg_iov = &io;
+        message.msg_iovlen = 1;
+        message.msg_control = control.bytes;
+        message.msg_controllen = sizeof(control.bytes);
+        Py_BEGIN_ALLOW_THREADS
+        size = recvmsg((int)fd, &message, MSG_DONTWAIT);
+        Py_END_ALLOW_THREADS
+        if (size >= 0) {
+            break;
+        }
+        if (errno == EINTR) {  /* as Python does (PEP 475): signal handlers, then again */
+            if (PyErr_CheckSignals() != 0) {
+                PyBuffer_Release(&view);
+                return NULL;
+            }
+            continue;
+        }
+        PyBuffer_Release(&view);
+        if (errno == EAGAIN || errno == EWOULDBLOCK) {
+            Py_RETURN_NONE;
+        }
+        return PyErr_SetFromErrno(PyExc_OSError);
+    }
+    PyBuffer_Release(&view);
+    if (message.msg_controllen == 0) {
+        return Py_BuildValue("(nO)", (Py_ssize_t)size, Py_None);
+    }
+    const struct timespec *stamp = NULL;
+    int stamp_seen = 0;
+    for (struct cmsghdr *c = CMSG_FIRSTHDR(&message); c != NULL; c = CMSG_NXTHDR(&message, c)) {
+        size_t data = c->cmsg_len - CMSG_LEN(0);
+        if (c->cmsg_level != SOL_SOCKET) {
+            continue;
+        }
+        if (c->cmsg_type == SO_RXQ_OVFL && data >= sizeof(uint32_t)) {
+            uint32_t count;
+            memcpy(&count, CMSG_DATA(c), sizeof(count));
+            PyObject *value = PyLong_FromUnsignedLong(count);
+            if (value == NULL || PyObject_SetAttr(drops, str_current, value) != 0) {
+                Py_XDECREF(value);
+                return NULL;
+            }
+            Py_DECREF(value);
+        } else if (c->cmsg_type == SO_TIMESTAMPNS && !stamp_seen) {
+            stamp_seen = 1;  /* the first one is the one used */
+            stamp = data >= sizeof(struct timespec) ? (const struct timespec *)CMSG_DATA(c) : NULL;
+        }
+    }
+    /* read_clocks: (real, mono) within pair_ns, mono the middle of the bracket */
+    long long real = 0, mono = 0;
+    int paired = 0;
+    for (int attempt = 0; attempt < 3 && !paired; attempt++) {
+        long long before = clock_ns(CLOCK_MONOTONIC);
+        real = clock_ns(CLOCK_REALTIME);
+        long long after = clock_ns(CLOCK_MONOTONIC);
+        if (after - before <= pair_ns) {
+            /* (before + after) // 2, floored as Python's // */
+            long long sum = before + after;
+            mono = sum >= 0 ? sum / 2 : -((-sum + 1) / 2);
+            paired = 1;
+        }
+    }
+    if (!paired) {
+        return Py_BuildValue("(nO)", (Py_ssize_t)size, Py_None);
+    }
+    /* WallClockWatch.arrival_ns */
+    long long offset = real - mono;
+    PyObject *last = PyObject_GetAttr(watch, str_offset_ns);
+    if (last == NULL) {
+        return NULL;
+    }
+    PyObject *offset_value = PyLong_FromLongLong(offset);
+    if (offset_value == NULL || PyObject_SetAttr(watch, str_offset_ns, offset_value) != 0) {
+        Py_XDECREF(offset_value);
+        Py_DECREF(last);
+        return NULL;
+    }
+    Py_DECREF(offset_value);
+    if (last != Py_None) {
+        long long previous = PyLong_AsLongLong(last);
+        Py_DECREF(last);
+        if (previous == -1 && PyErr_Occurred()) {
+            return NULL;
+        }
+        long long change = offset - previous;
+        if (change > step_ns || -change > step_ns) {
+            PyObject *steps = PyObject_GetAttr(watch, str_steps);
+            if (steps == NULL) {
+                return NULL;
+            }
+            PyObject *more = PyNumber_Add(steps, one);
+            Py_DECREF(steps);
+            if (more == NULL || PyObject_SetAttr(watch, str_steps, more) != 0) {
+                Py_XDECREF(more);
+                return NULL;
+            }
+            Py_DECREF(more);
+            return Py_BuildValue("(nO)", (Py_ssize_t)size, Py_None);
+        }
+    } else {
+        Py_DECREF(last);
+    }
+    if (stamp == NULL) {
+        return Py_BuildValue("(nO)", (Py_ssize_t)size, Py_None);
+    }
+    long long arrival = (long long)stamp->tv_sec * 1000000000LL + stamp->tv_nsec - offset;
+    long long age = mono - arrival;
+    if (age < 0 || age > max_age_ns) {
+        return Py_BuildValue("(nO)", (Py_ssize_t)size, Py_None);
+    }
+    return Py_BuildValue("(nL)", (Py_ssize_t)size, arrival);
+}
+
 /* ---- the module ---------------------------------------------------------------------- */
 
 static PyMethodDef methods[] = {
@@ -542,6 +818,10 @@ static PyMethodDef methods[] = {
      "The external wrench at a pose, or None (see the C source)."},
     {"encode_wrench_sample", (PyCFunction)(void (*)(void))encode_wrench_sample, METH_FASTCALL,
      "WrenchSample's protobuf bytes, or None (see the C source)."},
+    {"segment_pose", (PyCFunction)(void (*)(void))segment_pose, METH_FASTCALL,
+     "The interpolated pose of a segment at a time, or None (see the C source)."},
+    {"receive_datagram", (PyCFunction)(void (*)(void))receive_datagram, METH_FASTCALL,
+     "One UDP datagram, its drop count and arrival stamp, or None (see the C source)."},
     {NULL, NULL, 0, NULL},
 };
 
@@ -563,7 +843,18 @@ PyMODINIT_FUNC PyInit__sample_core(void)
         return NULL;
     }
     shape_six = Py_BuildValue("(i)", 6);
-    if (shape_six == NULL) {
+    str_current = PyUnicode_InternFromString("_current");
+    str_offset_ns = PyUnicode_InternFromString("_offset_ns");
+    str_steps = PyUnicode_InternFromString("steps");
+    one = PyLong_FromLong(1);
+    shape_four_by_four = Py_BuildValue("(ii)", 4, 4);
+    str_flags = PyUnicode_InternFromString("flags");
+    str_writeable = PyUnicode_InternFromString("writeable");
+    if (shape_four_by_four == NULL || str_flags == NULL || str_writeable == NULL) {
+        return NULL;
+    }
+    if (shape_six == NULL || str_current == NULL || str_offset_ns == NULL || str_steps == NULL ||
+        one == NULL) {
         return NULL;
     }
     return PyModule_Create(&module);

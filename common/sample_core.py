@@ -1,13 +1,15 @@
 """Which per-sample core runs: the compiled one (``ftbridge._sample_core``) or the Python path.
 
-The compiled core is four C functions, each the twin of a Python reference that stays the
-behaviour (``common/_sample_core.c``): the real-time RDT record's decode and scaling
-(``NetFtDriver._decode``), the steady-state Kalman step
-(``WrenchKalmanFilter.step``), the gravity compensation at a pose
-(``GravityCompensator.compensate``) and a ``WrenchSample``'s protobuf bytes (as
-``Pipeline._publish`` builds the message). Each returns None for whatever its fast case does
-not cover, and the caller then runs the reference. The tests run both cores on the same
-inputs and require equal results (``tests/test_sample_core.py``).
+The compiled core is six C functions, each the twin of a Python reference that stays the
+behaviour (``common/_sample_core.c``): one UDP datagram read with the kernel's drop count
+and arrival stamp (``udp_socket.receive_into``, for the Net F/T driver), the real-time RDT
+record's decode and scaling (``NetFtDriver._decode``), the pose between two samples
+(``sync._Segment.evaluate``), the steady-state Kalman step (``WrenchKalmanFilter.step``),
+the gravity compensation at a pose (``GravityCompensator.compensate``) and a
+``WrenchSample``'s protobuf bytes (as ``Pipeline._publish`` builds the message). Each
+returns None for whatever its fast case does not cover, and the caller then runs the
+reference. The tests run both cores on the same inputs and require equal results
+(``tests/test_sample_core.py``).
 
 ``make install`` compiles the extension when a C compiler and the Python headers are there;
 without them the package installs and runs the Python path. ``FTBRIDGE_CORE=python`` makes

@@ -68,6 +68,7 @@ from ftbridge.drivers.udp_socket import (
     DEFAULT_RECEIVE_BUFFER_BYTES,
     KernelDrops,
     check_receive_buffer,
+    compiled_receive,
     configure_receive,
     receive_into,
 )
@@ -381,6 +382,7 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         core = sample_core.compiled()
         # The compiled twin of the real-time record's decode (ftbridge.sample_core), or None.
         self._core_record = None if core is None else core.rdt_record
+        self._core_receive = None if core is None else compiled_receive(core)
 
     # --- what was read from the device -----------------------------------------------
 
@@ -504,6 +506,17 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         sock, poller = self._sock, self._poller
         if sock is None or poller is None:
             raise DriverError(f"{self._name} has no open socket")
+        receive = self._core_receive
+        if receive is not None:  # the compiled twin of receive_into: None, not an exception
+            got = receive(sock.fileno(), self._buffer, self._kernel_drops)
+            if got is None:
+                if timeout_s <= 0 or not poller.poll(math.ceil(timeout_s * 1000)):
+                    return None
+                got = receive(sock.fileno(), self._buffer, self._kernel_drops)
+                if got is None:
+                    return None
+            size, self._arrival = got
+            return bytes(self._view[:size])
         try:
             received = receive_into(sock, self._buffer, self._kernel_drops)
         except BlockingIOError:

@@ -30,9 +30,11 @@ time is, as without time stamps).
 from __future__ import annotations
 
 import contextlib
+import functools
 import socket
 import struct
 import time
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 from ftbridge.errors import ConfigError
@@ -201,6 +203,21 @@ class WallClockWatch:
 
 
 _WALL_CLOCK = WallClockWatch()
+
+
+def compiled_receive(
+    core: Any,
+) -> Callable[[int, bytearray, KernelDrops], tuple[int, int | None] | None]:
+    """:func:`receive_into` by the compiled core (``core``, :mod:`ftbridge.sample_core`) on a
+    socket's descriptor: ``(size, arrival_ns)``, or None when nothing is waiting (no
+    exception); the same drop count, clock pair and wall-clock watch (this module's)."""
+    return functools.partial(
+        core.receive_datagram,
+        _WALL_CLOCK,
+        _CLOCK_PAIR_NS,
+        WallClockWatch.STEP_NS,
+        MAX_ARRIVAL_AGE_NS,
+    )
 
 
 def check_receive_buffer(name: str, value: object) -> None:

@@ -10,9 +10,14 @@ without fused multiply-add (``pyproject.toml``), so there is no rounding to allo
 
 from __future__ import annotations
 
+import errno
 import functools
 import math
-from collections.abc import Callable
+import select
+import socket
+import struct
+import time
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -21,10 +26,12 @@ from test_replay import BOOT_NS, driver_samples, truth_calibration
 
 from ftbridge import sample_core
 from ftbridge.daemon.config import Config
+from ftbridge.daemon.runtime import sync
 from ftbridge.daemon.runtime.pipeline import Pipeline
 from ftbridge.daemon.runtime.run_command import pipeline_settings
 from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
 from ftbridge.daemon.wire.messages import Flag, Message, PoseSource, WrenchSample
+from ftbridge.drivers import udp_socket
 from ftbridge.drivers.base import Stamped
 from ftbridge.drivers.netft import NetFtReading
 from ftbridge.drivers.netft_codec import (
@@ -47,6 +54,7 @@ pytestmark = [
     pytest.mark.skipif(not sample_core.available(), reason=sample_core.UNAVAILABLE_REASON),
 ]
 
+NS_PER_S = 1_000_000_000
 CORES: tuple[sample_core.CoreName, ...] = ("python", "compiled")
 
 
@@ -386,3 +394,139 @@ def test_the_pipeline_publishes_the_same_bytes_with_either_core() -> None:
     assert counts.sensor_saturated == 30
     assert python[3] == 0
     assert compiled[3] > 3 * 3000  # raw, filtered and compensated of every sample
+
+
+# --- one UDP datagram with its drop count and arrival stamp -----------------------------
+
+
+@pytest.fixture
+def udp_pair() -> Iterator[tuple[socket.socket, socket.socket]]:
+    """A receiving socket as the UDP drivers configure it (the smallest buffer they take)
+    and a sender connected to it, on loopback."""
+    with (
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as receiver,
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender,
+    ):
+        udp_socket.configure_receive(receiver, 4096)
+        receiver.bind(("127.0.0.1", 0))
+        receiver.setblocking(False)
+        sender.connect(receiver.getsockname())
+        yield receiver, sender
+
+
+def _wait_readable(sock: socket.socket) -> None:
+    assert select.select([sock], [], [], 5.0)[0], "nothing arrived on loopback within 5 s"
+
+
+def test_a_datagram_is_read_stamped_and_counted_as_by_the_python_path(
+    udp_pair: tuple[socket.socket, socket.socket],
+) -> None:
+    receiver, sender = udp_pair
+    receive = udp_socket.compiled_receive(_core())
+    buffer = bytearray(65536)
+    drops = [udp_socket.KernelDrops(), udp_socket.KernelDrops()]
+    with pytest.raises(BlockingIOError):
+        udp_socket.receive_into(receiver, buffer, drops[0])
+    assert receive(receiver.fileno(), buffer, drops[1]) is None  # nothing waiting: no error
+    rng = np.random.default_rng(8)
+    for k in range(200):
+        datagram = rng.bytes(int(rng.integers(1, 1500)))
+        sent_ns = time.monotonic_ns()
+        sender.send(datagram)
+        _wait_readable(receiver)
+        if k % 2:
+            size, arrival = receive(receiver.fileno(), buffer, drops[1])
+        else:
+            size, _, arrival = udp_socket.receive_into(receiver, buffer, drops[0])
+        read_ns = time.monotonic_ns()
+        assert bytes(buffer[:size]) == datagram
+        # both stamp the kernel's arrival, between the send and the read (each clock pair
+        # read within 50 us)
+        assert arrival is not None
+        assert sent_ns - 50_000 <= arrival <= read_ns + 50_000
+    assert drops[0].total == drops[1].total == 0
+
+
+def test_the_kernels_drop_count_and_a_wall_clock_step_are_taken_as_by_the_python_path(
+    udp_pair: tuple[socket.socket, socket.socket],
+) -> None:
+    receiver, sender = udp_pair
+    receive = udp_socket.compiled_receive(_core())
+    buffer = bytearray(65536)
+    dropped = 0  # the socket's count so far
+    for compiled in (False, True):
+        drops = udp_socket.KernelDrops()
+        for k in range(400):  # a burst into a buffer of a few datagrams
+            sender.send(struct.pack(">I", k))
+        received = 0
+        while select.select([receiver], [], [], 0.2)[0]:
+            if compiled:
+                assert receive(receiver.fileno(), buffer, drops) is not None
+            else:
+                udp_socket.receive_into(receiver, buffer, drops)
+            received += 1
+        # the count rides on the next datagram delivered
+        sender.send(b"after")
+        _wait_readable(receiver)
+        if compiled:
+            receive(receiver.fileno(), buffer, drops)
+        else:
+            udp_socket.receive_into(receiver, buffer, drops)
+        assert received < 400
+        dropped += 400 - received
+        assert drops.total == dropped
+    watch = udp_socket._WALL_CLOCK
+    for compiled in (False, True):
+        steps = watch.steps
+        watch._offset_ns = (watch._offset_ns or 0) + 2 * NS_PER_S  # as if the clock stepped
+        sender.send(b"x")
+        _wait_readable(receiver)
+        if compiled:
+            got = receive(receiver.fileno(), buffer, udp_socket.KernelDrops())
+            assert got is not None
+            arrival = got[1]
+        else:
+            arrival = udp_socket.receive_into(receiver, buffer, udp_socket.KernelDrops())[2]
+        assert arrival is None  # the stamp is not used across the step
+        assert watch.steps == steps + 1
+
+
+def test_a_closed_socket_raises_as_the_python_path() -> None:
+    receive = udp_socket.compiled_receive(_core())
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.close()
+    with pytest.raises(OSError, match="Bad file descriptor") as python:
+        udp_socket.receive_into(sock, bytearray(64), udp_socket.KernelDrops())
+    with pytest.raises(OSError, match="Bad file descriptor") as compiled:
+        receive(sock.fileno(), bytearray(64), udp_socket.KernelDrops())
+    assert python.value.errno == compiled.value.errno == errno.EBADF
+
+
+# --- the pose between two samples -------------------------------------------------------
+
+
+def test_an_interpolated_pose_is_bit_for_bit_that_of_the_python_path() -> None:
+    core = _core()
+    rng = np.random.default_rng(9)
+    for k in range(400):
+        q0 = rng.normal(size=4)
+        q0 /= np.linalg.norm(q0)
+        # far apart, close, below the small-angle limit (normalised lerp), and identical
+        spread = [1.0, 1e-3, 1e-8, 0.0][k % 4]
+        q1 = q0 + spread * rng.normal(size=4)
+        q1 /= np.linalg.norm(q1)
+        if k % 8 == 1:
+            q1 = -q1  # the shorter arc
+        a = (*q0.tolist(), *rng.normal(0.0, 2.0, 3).tolist())
+        b = (*q1.tolist(), *rng.normal(0.0, 2.0, 3).tolist())
+        t0 = int(rng.integers(0, 2**50))
+        t1 = t0 + (0 if k % 9 == 0 else int(rng.integers(1, 10**7)))
+        python = sync._Segment(t0, t1, a, b, t0, t1 + 10**7)
+        compiled = sync._Segment(t0, t1, a, b, t0, t1 + 10**7, core.segment_pose)
+        for t in (t0, t1, (t0 + t1) // 2, t1 + 5 * 10**6, int(rng.integers(t0, t1 + 1))):
+            A, q = python.evaluate(t)
+            B, r = compiled.evaluate(t)
+            assert A.tobytes() == B.tobytes()
+            assert q == r
+            assert not B.flags.writeable
+            assert B.shape == (4, 4)

@@ -49,11 +49,12 @@ import bisect
 import collections
 import math
 from dataclasses import dataclass
-from typing import Literal, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ftbridge import sample_core
 from ftbridge.estimator.frames import check_transform
 from ftbridge.estimator.global_model import GlobalModelFit
 
@@ -270,6 +271,8 @@ class _Segment:
     """The part of the interpolation between two samples that does not depend on ``t``."""
 
     __slots__ = (
+        "core_params",
+        "core_pose",
         "dpx",
         "dpy",
         "dpz",
@@ -295,7 +298,14 @@ class _Segment:
     )
 
     def __init__(
-        self, t0_ns: int, t1_ns: int, a: PoseFloats, b: PoseFloats, lo_ns: int, hi_ns: int
+        self,
+        t0_ns: int,
+        t1_ns: int,
+        a: PoseFloats,
+        b: PoseFloats,
+        lo_ns: int,
+        hi_ns: int,
+        core_pose: Any = None,
     ) -> None:
         self.lo_ns, self.hi_ns = lo_ns, hi_ns
         self.t0_ns, self.t1_ns = t0_ns, t1_ns
@@ -315,9 +325,38 @@ class _Segment:
         self.w1, self.x1, self.y1, self.z1 = w1, x1, y1, z1
         self.p0x, self.p0y, self.p0z = p0x, p0y, p0z
         self.dpx, self.dpy, self.dpz = p1x - p0x, p1y - p0y, p1z - p0z
+        #: The compiled twin of evaluate (ftbridge.sample_core) and what it reads, in order.
+        self.core_pose = core_pose
+        self.core_params = (
+            t0_ns,
+            self.inv_dt,
+            self.small,
+            self.theta,
+            self.inv_sin,
+            w0,
+            x0,
+            y0,
+            z0,
+            w1,
+            x1,
+            y1,
+            z1,
+            p0x,
+            p0y,
+            p0z,
+            self.dpx,
+            self.dpy,
+            self.dpz,
+        )
 
     def evaluate(self, t_ns: int) -> tuple[FloatArray, tuple[float, float, float, float]]:
         """Pose at ``t_ns``: the (4, 4) transform (read-only) and its quaternion."""
+        if self.core_pose is not None:
+            pose: tuple[FloatArray, tuple[float, float, float, float]] | None = self.core_pose(
+                self.core_params, t_ns
+            )
+            if pose is not None:  # None: a time beyond int64 (computed below)
+                return pose
         u = (t_ns - self.t0_ns) * self.inv_dt
         if self.small:
             s0, s1 = 1.0 - u, u
@@ -374,6 +413,8 @@ class _PoseTrack:
         self._max_extrapolation_ns = round(max_extrapolation_s * _NS_PER_S)
         self._segment: _Segment | None = None
         self.out_of_order = 0
+        core = sample_core.compiled()
+        self._core_pose = None if core is None else core.segment_pose
 
     def push(self, t_ns: int, pose: PoseFloats | None) -> None:
         if self._times and t_ns <= self._times[-1]:
@@ -419,7 +460,7 @@ class _PoseTrack:
         a, b = self._poses[i0], self._poses[i1]
         if a is None or b is None:
             return None
-        return _Segment(self._times[i0], self._times[i1], a, b, lo_ns, hi_ns)
+        return _Segment(self._times[i0], self._times[i1], a, b, lo_ns, hi_ns, self._core_pose)
 
 
 def _nan_pose() -> FloatArray:
