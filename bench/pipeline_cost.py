@@ -77,7 +77,11 @@ CONTROL_TOPICS = frozenset(
 
 class EncodingSink:
     """Encodes what a subscriber of ``wrench/compensated`` (and, with ``control``, of the
-    outputs for control) gets; the 1 Hz status is not encoded."""
+    outputs for control) gets; the 1 Hz status is not encoded. As the zenoh outputs, it
+    takes the bytes the compiled core writes (:mod:`ftbridge.sample_core`), already
+    encoded."""
+
+    protobuf = True
 
     def __init__(self, control: bool = False) -> None:
         self.encoded = 0
@@ -89,6 +93,10 @@ class EncodingSink:
     def publish(self, topic: str, sample: Message) -> None:
         if topic in self._topics:
             encode_protobuf(sample)
+            self.encoded += 1
+
+    def put_protobuf(self, topic: str, message_type: type[Message], data: bytes) -> None:
+        if topic in self._topics:
             self.encoded += 1
 
 

@@ -435,7 +435,9 @@ def test_a_datagram_is_read_stamped_and_counted_as_by_the_python_path(
         sender.send(datagram)
         _wait_readable(receiver)
         if k % 2:
-            size, arrival = receive(receiver.fileno(), buffer, drops[1])
+            got = receive(receiver.fileno(), buffer, drops[1])
+            assert got is not None
+            size, arrival = got
         else:
             size, _, arrival = udp_socket.receive_into(receiver, buffer, drops[0])
         read_ns = time.monotonic_ns()
