@@ -16,6 +16,8 @@ import math
 import select
 import socket
 import struct
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -68,6 +70,30 @@ def _core() -> Any:
         core = sample_core.compiled()
     assert core is not None
     return core
+
+
+def test_without_the_extension_the_python_path_runs_and_says_why() -> None:
+    # a process in which the compiled module cannot be imported, as on a machine without
+    # a C compiler (the build leaves it out)
+    script = (
+        "import sys; sys.modules['ftbridge._sample_core'] = None\n"
+        "from ftbridge import sample_core\n"
+        "from ftbridge.estimator.kalman import KalmanParams, WrenchKalmanFilter\n"
+        "assert sample_core.compiled() is None and not sample_core.available()\n"
+        "f = WrenchKalmanFilter(KalmanParams(), steady_state=True)\n"
+        "f.step([1.0] * 6, 0); print(f.step([2.0] * 6, 1_000_000).tolist())\n"
+        "print(sample_core.describe())\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, check=True, timeout=60
+    )
+    values, line = done.stdout.splitlines()
+    assert line.startswith("compiled core unavailable: ModuleNotFoundError")
+    assert line.endswith("the Python path runs")
+    with sample_core.using("compiled"):
+        compiled = WrenchKalmanFilter(KalmanParams(), steady_state=True)
+    compiled.step([1.0] * 6, 0)
+    assert values == str(compiled.step([2.0] * 6, 1_000_000).tolist())
 
 
 def test_the_choice_is_made_when_an_object_is_built() -> None:
