@@ -34,6 +34,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from ftbridge import sample_core
 from ftbridge.drivers.base import Decoded, DriverBase, DriverError, DriverOptions
 from ftbridge.drivers.netft_codec import (
     CALIBRATION_PAGE,
@@ -67,6 +68,7 @@ from ftbridge.drivers.udp_socket import (
     DEFAULT_RECEIVE_BUFFER_BYTES,
     KernelDrops,
     check_receive_buffer,
+    compiled_receive,
     configure_receive,
     receive_into,
 )
@@ -377,6 +379,10 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
             RdtCommand.START_REALTIME if config.mode == "realtime" else RdtCommand.START_BUFFERED
         )
         self._start_request = encode_rdt_request(RdtRequest(start, 0))
+        core = sample_core.compiled()
+        # The compiled twin of the real-time record's decode (ftbridge.sample_core), or None.
+        self._core_record = None if core is None else core.rdt_record
+        self._core_receive = None if core is None else compiled_receive(core)
 
     # --- what was read from the device -----------------------------------------------
 
@@ -500,6 +506,17 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         sock, poller = self._sock, self._poller
         if sock is None or poller is None:
             raise DriverError(f"{self._name} has no open socket")
+        receive = self._core_receive
+        if receive is not None:  # the compiled twin of receive_into: None, not an exception
+            got = receive(sock.fileno(), self._buffer, self._kernel_drops)
+            if got is None:
+                if timeout_s <= 0 or not poller.poll(math.ceil(timeout_s * 1000)):
+                    return None
+                got = receive(sock.fileno(), self._buffer, self._kernel_drops)
+                if got is None:
+                    return None
+            size, self._arrival = got
+            return bytes(self._view[:size])
         try:
             received = receive_into(sock, self._buffer, self._kernel_drops)
         except BlockingIOError:
@@ -520,6 +537,16 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
 
     def _decode(self, raw: bytes) -> list[Decoded[NetFtReading]]:
         scaling = self.scaling
+        if self._core_record is not None:
+            record = self._core_record(raw, scaling.si_per_count)
+            if record is not None:  # None: not one record (the general decode below)
+                rdt_seq, ft_seq, status, core_counts, core_wrench = record
+                return [
+                    Decoded(
+                        ft_seq,
+                        NetFtReading(RdtRecord(rdt_seq, ft_seq, status, core_counts), core_wrench),
+                    )
+                ]
         if len(raw) == RDT_RECORD.size:  # real-time mode: one record a datagram
             v = RDT_RECORD.unpack(raw)
             counts: Counts = v[3:]
