@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_replay import BOOT_NS, driver_samples, truth_calibration
+from driver_streams import BOOT_NS, driver_samples, truth_calibration
 
 from ftbridge import sample_core
 from ftbridge.daemon.config import Config
