@@ -59,7 +59,7 @@ def outputs(control: bool, bound: bool, axes: TcpAxes = "tracker") -> ControlOut
     calibration = Calibration(payload, A_T_S=np.eye(4), payload_covariance=np.diag(sigmas**2))
     settings = ControlSettings(ToolPoint(np.array([0.0, 0.0, 0.2])), axes, bound)
     out = ControlOutputs(EncodingSink(CONTROL_TOPICS if control else frozenset()), settings)
-    out.set_calibration(calibration, "tracker")
+    out.set_calibration(calibration, "tracker", payload_used=True)
     return out
 
 

@@ -240,34 +240,34 @@ def _text(value: Any, key: str) -> str:
 
 #: The compensated force's (N) and torque's (N*m) one-sigma errors, from the payload's
 #: covariance, above which the payload is not used: the paper's accuracy. A fit this
-#: uncertain did not come from static poses (a window over a move, a held pose);
-#: identified ones stay near 0.01 N and 0.001 N*m.
+#: uncertain did not come from good static poses (a window over a move, a held pose, poses
+#: too alike); the identified fits of tests/test_uncertainty.py give under 0.02 N.
 PAYLOAD_SIGMA_LIMIT_N, PAYLOAD_SIGMA_LIMIT_NM = 0.5, 0.8
 
 
-def with_payload_precision(calibration: Calibration) -> Calibration:
-    """``calibration``, its payload marked invalid when its covariance says the compensated
+def payload_unusable(calibration: Calibration) -> str:
+    """Why the payload of ``calibration`` must not be compensated with, or ``""``.
+
+    Its ``payload_invalid`` mark, or its precision: the covariance says the compensated
     force or torque may be off by more than :data:`PAYLOAD_SIGMA_LIMIT_N` or
     :data:`PAYLOAD_SIGMA_LIMIT_NM` (one sigma) at some orientation
     (:func:`~ftbridge.estimator.uncertainty.worst_force_sigma`, ``worst_torque_sigma``).
-
-    A payload without a covariance (typed in, or from an older file) is taken as it is.
+    The precision is judged whenever the calibration is put into use, never stored in it
+    (a later covariance of the same payload is judged afresh). A payload without a
+    covariance (typed in, or from an older file) is taken as it is.
     """
     cov = calibration.payload_covariance
-    if cov is None or calibration.payload_invalid:
-        return calibration
+    if calibration.payload_invalid or cov is None:
+        return calibration.payload_invalid
     sigma_N = worst_force_sigma(cov)
     sigma_Nm = worst_torque_sigma(calibration.payload, cov)
     if sigma_N <= PAYLOAD_SIGMA_LIMIT_N and sigma_Nm <= PAYLOAD_SIGMA_LIMIT_NM:
-        return calibration
-    return replace(
-        calibration,
-        payload_invalid=(
-            f"the payload's own covariance allows a compensated error of {sigma_N:.3g} N and "
-            f"{sigma_Nm:.3g} N*m (one sigma; limits {PAYLOAD_SIGMA_LIMIT_N:g} N, "
-            f"{PAYLOAD_SIGMA_LIMIT_NM:g} N*m): its identification did not come from static "
-            "poses; identify it again. Nothing is compensated until then"
-        ),
+        return ""
+    return (
+        f"the payload's own covariance allows a compensated error of {sigma_N:.3g} N and "
+        f"{sigma_Nm:.3g} N*m (one sigma; limits {PAYLOAD_SIGMA_LIMIT_N:g} N, "
+        f"{PAYLOAD_SIGMA_LIMIT_NM:g} N*m): its poses were not static or did not spread "
+        "gravity's direction; identify it again. Nothing is compensated until then"
     )
 
 

@@ -182,7 +182,7 @@ def _onto_grid(
     # full hats are used, by the weight a full one holds (the median over the grid)
     full = float(np.median(counts[counts > 0])) if np.any(counts > 0) else 0.0
     filled = counts > 0.95 * full
-    means = np.where(filled[:, None], sums / np.maximum(counts, 1.0)[:, None], 0.0)
+    means = np.where(filled[:, None], sums / np.where(filled, counts, 1.0)[:, None], 0.0)
     g = signals.acceleration_kernel()
     smoothed = _smoothed(means, g)
     # a grid time is usable when its whole kernel lies on filled steps inside the grid

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from test_tmac_precal import _compensate
 
 from ftbridge.daemon.calibrate.command import new_calibration
-from ftbridge.daemon.calibration import Calibration, CalibrationError, with_payload_precision
+from ftbridge.daemon.calibration import Calibration, CalibrationError, payload_unusable
 from ftbridge.daemon.config import Config, ControlSection
 from ftbridge.daemon.runtime.identify_service import identified_calibration, known_frames
 from ftbridge.daemon.runtime.pipeline import Pipeline
@@ -328,19 +328,18 @@ def test_a_payload_too_uncertain_to_compensate_with_is_marked_not_used() -> None
     payload, cov = identified(1)
     good = Calibration(payload, np.eye(4), payload_covariance=cov)
     assert worst_force_sigma(cov) < 0.02
-    assert with_payload_precision(good) is good
+    assert payload_unusable(good) == ""
     wide = replace(good, payload_covariance=cov * (1.0 / worst_force_sigma(cov)) ** 2)
-    marked = with_payload_precision(wide)
-    assert "covariance allows a compensated error of 1 N" in marked.payload_invalid
+    assert "covariance allows a compensated error of 1 N" in payload_unusable(wide)
     # the centre of gravity uncertain by 5 mm: 0.88 N*m at some orientation
     cog_only = np.zeros((12, 12))
     cog_only[6:9, 6:9] = np.eye(3) * 0.005**2
     loose = replace(good, payload_covariance=cov + cog_only)
-    assert worst_torque_sigma(payload, cov + cog_only) > 0.8
-    assert "N and 0.8" in with_payload_precision(loose).payload_invalid
+    assert 0.85 < worst_torque_sigma(payload, cov + cog_only) < 0.9
+    assert "N and 0.881 N*m" in payload_unusable(loose)
     config = Config()
     tracker, robot = build_pose_drivers(config)
-    for calibration, warned in ((good, False), (wide, True)):
+    for calibration, warned in ((good, False), (wide, True), (loose, True)):
         pipeline = Pipeline(
             ft=build_ft_driver(config),
             tracker=tracker,
@@ -350,7 +349,12 @@ def test_a_payload_too_uncertain_to_compensate_with_is_marked_not_used() -> None
             settings=pipeline_settings(config),
         )
         assert bool(pipeline.status().calibration_warning) is warned
-        assert bool(pipeline.calibration and pipeline.calibration.payload_invalid) is warned
+        # the verdict is the pipeline's, never written into the calibration (its id and
+        # file stay as stored; a new covariance of the same payload is judged afresh)
+        assert pipeline.calibration is calibration
+    # a later, tighter covariance of the same payload is used again
+    pipeline.set_calibration(good)
+    assert pipeline.status().calibration_warning == ""
 
 
 class _NoSink:

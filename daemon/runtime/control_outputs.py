@@ -169,17 +169,17 @@ class ControlOutputs:
         return self._frame
 
     def set_calibration(
-        self, calibration: Calibration | None, pose_frame: PoseFrame | None
+        self, calibration: Calibration | None, pose_frame: PoseFrame | None, *, payload_used: bool
     ) -> None:
-        """Take up a new calibration (its pose frame, ``A_LT_B`` and covariance)."""
+        """Take up a new calibration (its pose frame, ``A_LT_B`` and covariance); no bound
+        when the pipeline does not compensate with its payload (``payload_used`` false)."""
         s = self._settings
         A_LT_B = calibration.A_LT_B if calibration is not None else None
         self._R, self._per_pose = tcp_axes_rotation(s.axes, s.tool, pose_frame, A_LT_B)
         self._frame = "" if self._R is None else ("tcp" if s.axes == "tool" else f"tcp@{s.axes}")
         self._uncertainty = self._tcp_uncertainty = None
         cov = calibration.payload_covariance if calibration is not None else None
-        # no bound for a payload the pipeline does not use (payload_invalid)
-        if calibration is not None and cov is not None and not calibration.payload_invalid:
+        if calibration is not None and cov is not None and payload_used:
             self._uncertainty = CompensationUncertainty(calibration.payload, cov)
             fixed = self._R if self._R is not None and not self._per_pose else np.eye(3)
             T = transport_matrix(fixed, s.tool.position_m)

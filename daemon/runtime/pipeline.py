@@ -43,7 +43,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from ftbridge import sample_core
-from ftbridge.daemon.calibration import Calibration, with_payload_precision
+from ftbridge.daemon.calibration import Calibration, payload_unusable
 from ftbridge.daemon.runtime.clock import ClockConfig, StreamClock
 from ftbridge.daemon.runtime.control_outputs import ControlOutputs, ControlSettings
 from ftbridge.daemon.runtime.history import HistorySnapshot, SampleHistory
@@ -277,6 +277,7 @@ class Pipeline:
         self._utc_offset_ns = utc_clock_ns() - time.monotonic_ns()
         self._next_status_ns = 0
         self._calibration: Calibration | None = None
+        self._unusable = ""  # why the payload is not compensated with (payload_unusable)
         self._compensator: GravityCompensator | None = None
         # The calibration's effects (analyze), when it has any; the pose lookup's delay.
         self._effects: EffectCompensator | None = None
@@ -313,11 +314,11 @@ class Pipeline:
         with ``A_T_S``, the robot with ``A_F_S`` (and ``A_LT_B`` beside the tracker). Without
         a calibration no pose is served and nothing is compensated. When only the payload
         changes (``tare``, ``identify`` on known frames) the synchroniser and its pose
-        history are kept, so the pose stays continuous. A payload too uncertain to use
-        (:func:`~ftbridge.daemon.calibration.with_payload_precision`) is marked invalid.
+        history are kept, so the pose stays continuous. A payload marked invalid or too
+        uncertain to use (:func:`~ftbridge.daemon.calibration.payload_unusable`) is not
+        compensated with, and the status says why.
         """
-        if calibration is not None:
-            calibration = with_payload_precision(calibration)
+        unusable = payload_unusable(calibration) if calibration is not None else ""
         frames: SyncFrames | None = None
         has_tracker = has_robot = False
         if calibration is not None:
@@ -341,10 +342,11 @@ class Pipeline:
             elif self._sync is None or not _same_frames(self._sync.frames, frames):
                 self._sync = PoseSynchroniser(frames, self._settings.sync)
             self._calibration = calibration
-            # a payload identified under other frames (payload_invalid): as uncalibrated
+            self._unusable = unusable
+            # a payload not to be used (payload_unusable): as uncalibrated
             self._compensator = (
                 GravityCompensator(calibration.payload)
-                if calibration is not None and not calibration.payload_invalid
+                if calibration is not None and not unusable
                 else None
             )
             if self._compensator is None:
@@ -368,7 +370,9 @@ class Pipeline:
             self._use_tracker, self._use_robot = has_tracker, has_robot
             self._tool = calibration.tool if calibration else ""
             self._pose_warning = _pose_warning(self._tracker is not None, calibration)
-            self._control.set_calibration(calibration, frames.frame if frames else None)
+            self._control.set_calibration(
+                calibration, frames.frame if frames else None, payload_used=not unusable
+            )
             self._filter_ext.reset()
             self._ext_suspect_until = self._seq + self._settle
 
@@ -823,7 +827,7 @@ class Pipeline:
             tcp_frame=self._control.tcp_frame,
             tool=self._tool,
             pose_warning=self._pose_warning,
-            calibration_warning=self._calibration.payload_invalid if self._calibration else "",
+            calibration_warning=self._unusable,
         )
 
 

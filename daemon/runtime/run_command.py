@@ -18,7 +18,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
 from ftbridge import sample_core
-from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore
+from ftbridge.daemon.calibration import (
+    Calibration,
+    CalibrationError,
+    CalibrationStore,
+    payload_unusable,
+)
 from ftbridge.daemon.config import Config
 from ftbridge.daemon.ros2.settings import ros2_settings
 from ftbridge.daemon.runtime.calibration_watch import CalibrationWatch
@@ -297,9 +302,10 @@ def run_daemon(
                                 file=log,
                                 flush=True,
                             )
-                            if changed.payload_invalid:
+                            unusable = payload_unusable(changed)
+                            if unusable:
                                 print(
-                                    f"ftbridge run: WARNING: {changed.payload_invalid}",
+                                    f"ftbridge run: WARNING: {unusable}",
                                     file=log,
                                     flush=True,
                                 )
