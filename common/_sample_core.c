@@ -4,10 +4,13 @@
  * behaviour: ftbridge.sample_core chooses between the two, and the tests run both on the
  * same inputs and require equal results. The arithmetic is the reference's, operation for
  * operation in the same order, on IEEE doubles (built with -ffp-contract=off: no fused
- * multiply-add), so the results are bit for bit the reference's. Whatever the fast case
- * does not cover (a long filter step, an input of another shape, a non-finite number, an
+ * multiply-add), so the results are bit for bit the reference's (on Python 3.11, whose
+ * sum() adds in order as this code does). Whatever the fast case does not cover (a long
+ * filter step, an input of another shape, a non-finite filter input or wrench, an
  * out-of-range integer) returns None, and the caller runs the reference, which raises or
- * handles it as it always did: this code never decides a fault on its own.
+ * handles it as it always did: this code never decides a fault on its own. Where the
+ * reference lets a NaN through (the compensation, the pose, the bounds, which the
+ * pipeline checks after), so does its twin.
  *
  * Plain CPython C API, no numpy headers: output arrays come from numpy.empty and are
  * filled through the buffer protocol.
@@ -29,8 +32,9 @@ static PyObject *shape_six;    /* (6,) */
 
 static int is_float64_format(const char *format)
 {
-    return format != NULL && (strcmp(format, "d") == 0 || strcmp(format, "<d") == 0 ||
-                              strcmp(format, "=d") == 0);
+    /* native doubles; "<d" (little-endian) is native only on a little-endian host */
+    return format != NULL && (strcmp(format, "d") == 0 || strcmp(format, "=d") == 0 ||
+                              (PY_LITTLE_ENDIAN && strcmp(format, "<d") == 0));
 }
 
 /* Read a float64 array of shape (rows,) (cols == 0) or (rows, cols) from a buffer, any
@@ -235,11 +239,21 @@ static PyObject *kalman_steady_step(PyObject *self, PyObject *const *args, Py_ss
         return NULL;
     }
     PyObject *x0s = args[0], *x1s = args[1], *t_obj = args[8], *last_obj = args[9];
+    /* each conversion checked at once: no C-API call runs with an exception set */
     double dt = PyFloat_AsDouble(args[4]);
+    if (dt == -1.0 && PyErr_Occurred()) {
+        PyErr_Clear();
+        Py_RETURN_NONE;
+    }
     double period_ns = PyFloat_AsDouble(args[5]);
+    if (period_ns == -1.0 && PyErr_Occurred()) {
+        PyErr_Clear();
+        Py_RETURN_NONE;
+    }
     double tolerance = PyFloat_AsDouble(args[6]);
-    if (PyErr_Occurred()) {
-        return NULL;
+    if (tolerance == -1.0 && PyErr_Occurred()) {
+        PyErr_Clear();
+        Py_RETURN_NONE;
     }
     if (t_obj != Py_None && last_obj != Py_None) {
         int overflow_t = 0, overflow_last = 0;
@@ -353,6 +367,10 @@ static PyObject *segment_pose(PyObject *self, PyObject *const *args, Py_ssize_t 
         Py_RETURN_NONE;
     }
     int small = PyObject_IsTrue(PyTuple_GET_ITEM(params, 2));
+    if (small < 0) {
+        PyErr_Clear();
+        Py_RETURN_NONE;
+    }
     double v[19];
     for (int i = 1; i < 19; i++) {
         if (i == 2) {
@@ -363,9 +381,6 @@ static PyObject *segment_pose(PyObject *self, PyObject *const *args, Py_ssize_t 
             Py_RETURN_NONE;
         }
         v[i] = PyFloat_AS_DOUBLE(item);
-    }
-    if (small < 0) {
-        return NULL;
     }
     double u = (double)elapsed * v[1];
     double s0, s1;
@@ -515,9 +530,10 @@ enum { TAG_VARINT = 0, TAG_I64 = 1, TAG_LEN = 2 };
  * (proto/ftbridge.proto: fields in number order, zero scalars and empty strings and
  * repeated fields left out, repeated numbers packed, pose_age_ns written whenever given).
  * wrench is (fx, fy, fz, tx, ty, tz); flags any collection of Flag numbers (written in
- * ascending order, as sorted() gives them). None when a number is not finite (the
+ * ascending order, as sorted() gives them). None when the wrench is not finite (the
  * reference raises through require_finite) or an argument is outside what the message
- * holds: the caller then builds the message, which refuses it as it always did. */
+ * holds: the caller then builds the message, which refuses it as it always did. The
+ * bounds are written as given (the pipeline leaves a non-finite one out before). */
 static PyObject *encode_wrench_sample(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     if (nargs != 12) {
@@ -526,17 +542,26 @@ static PyObject *encode_wrench_sample(PyObject *self, PyObject *const *args, Py_
                         "flags, sensor_seq, pose_age_ns, sigma_force, sigma_torque, tool)");
         return NULL;
     }
-    unsigned long long seq = PyLong_AsUnsignedLongLong(args[0]);
-    long long t_ns = PyLong_AsLongLong(args[1]);
-    long long utc_ns = PyLong_AsLongLong(args[2]);
-    long pose_source = PyLong_AsLong(args[5]);
-    unsigned long long sensor_seq = PyLong_AsUnsignedLongLong(args[7]);
-    int has_age = args[8] != Py_None;
-    long long age = has_age ? PyLong_AsLongLong(args[8]) : 0;
-    if (PyErr_Occurred()) {
-        PyErr_Clear();
-        Py_RETURN_NONE;
+    /* each conversion checked at once: no C-API call runs with an exception set */
+#define CONVERTED_OR_NONE(expression, variable)                                            \
+    variable = (expression);                                                               \
+    if (PyErr_Occurred()) {                                                                \
+        PyErr_Clear();                                                                     \
+        Py_RETURN_NONE;                                                                    \
     }
+    unsigned long long seq, sensor_seq;
+    long long t_ns, utc_ns, age = 0;
+    long pose_source;
+    CONVERTED_OR_NONE(PyLong_AsUnsignedLongLong(args[0]), seq)
+    CONVERTED_OR_NONE(PyLong_AsLongLong(args[1]), t_ns)
+    CONVERTED_OR_NONE(PyLong_AsLongLong(args[2]), utc_ns)
+    CONVERTED_OR_NONE(PyLong_AsLong(args[5]), pose_source)
+    CONVERTED_OR_NONE(PyLong_AsUnsignedLongLong(args[7]), sensor_seq)
+    int has_age = args[8] != Py_None;
+    if (has_age) {
+        CONVERTED_OR_NONE(PyLong_AsLongLong(args[8]), age)
+    }
+#undef CONVERTED_OR_NONE
     double wrench[6], sigma_f[3], sigma_t[3];
     Py_ssize_t n_sigma_f, n_sigma_t;
     if (read_vector(args[4], wrench, 6) != 0 || read_sigma(args[9], sigma_f, &n_sigma_f) != 0 ||
@@ -711,10 +736,12 @@ static PyObject *receive_datagram(PyObject *self, PyObject *const *args, Py_ssiz
             }
             continue;
         }
+        int failure = errno;  /* before the release, which may change errno */
         PyBuffer_Release(&view);
-        if (errno == EAGAIN || errno == EWOULDBLOCK) {
+        if (failure == EAGAIN || failure == EWOULDBLOCK) {
             Py_RETURN_NONE;
         }
+        errno = failure;
         return PyErr_SetFromErrno(PyExc_OSError);
     }
     PyBuffer_Release(&view);
