@@ -1018,7 +1018,8 @@ def settling_time_within(params: FilterParams, band: float) -> float:
     ValueError
         If ``band`` is not in (0, 1).
     EstimationError
-        If a channel does not settle within :data:`MAX_CHARACTERISATION_SAMPLES` samples.
+        If a channel does not settle within :data:`MAX_CHARACTERISATION_SAMPLES` samples,
+        or its loop does not decay at all.
     """
     if not 0.0 < band < 1.0:
         raise ValueError(f"band must be in (0, 1), got {band}")
@@ -1027,6 +1028,8 @@ def settling_time_within(params: FilterParams, band: float) -> float:
     for gain in steady_state_gain(params):
         A, B = _closed_loop(dt, float(gain[0]), float(gain[1]))
         rho = float(np.max(np.abs(np.linalg.eigvals(A))))
+        if rho >= 1.0:  # a steady-state Kalman loop is stable; this one never settles
+            raise EstimationError(f"the filter's loop does not decay (spectral radius {rho})")
         # the error decays as rho^k (times a polynomial in k): 1e-3 of band is well past it
         horizon = max(math.ceil(math.log(band * 1e-3) / math.log(rho)), 100)
         if horizon > MAX_CHARACTERISATION_SAMPLES:
