@@ -238,19 +238,20 @@ def _text(value: Any, key: str) -> str:
     return value
 
 
-#: The compensated force's (N) and torque's (N*m) one-sigma errors, from the payload's
-#: covariance, above which the payload is not used: the paper's accuracy. A fit this
-#: uncertain did not come from good static poses (a window over a move, a held pose, poses
-#: too alike); the identified fits of tests/test_uncertainty.py give under 0.02 N.
-PAYLOAD_SIGMA_LIMIT_N, PAYLOAD_SIGMA_LIMIT_NM = 0.5, 0.8
+#: The paper's accuracy, +-0.5 N and +-0.8 N*m, taken as three sigma: a payload whose
+#: covariance allows more of the compensated force (N) or torque (N*m) at some orientation
+#: is not used. A fit this uncertain did not come from good static poses (a window over a
+#: move, a held pose, poses too alike); the identified fits of tests/test_uncertainty.py
+#: give under 0.02 N at one sigma.
+PAYLOAD_LIMIT_N, PAYLOAD_LIMIT_NM, PAYLOAD_LIMIT_SIGMAS = 0.5, 0.8, 3.0
 
 
 def payload_unusable(calibration: Calibration) -> str:
     """Why the payload of ``calibration`` must not be compensated with, or ``""``.
 
     Its ``payload_invalid`` mark, or its precision: the covariance says the compensated
-    force or torque may be off by more than :data:`PAYLOAD_SIGMA_LIMIT_N` or
-    :data:`PAYLOAD_SIGMA_LIMIT_NM` (one sigma) at some orientation
+    force or torque may be off by more than :data:`PAYLOAD_LIMIT_N` or
+    :data:`PAYLOAD_LIMIT_NM` at :data:`PAYLOAD_LIMIT_SIGMAS` sigma at some orientation
     (:func:`~ftbridge.estimator.uncertainty.worst_force_sigma`, ``worst_torque_sigma``).
     The precision is judged whenever the calibration is put into use, never stored in it
     (a later covariance of the same payload is judged afresh). A payload without a
@@ -259,14 +260,15 @@ def payload_unusable(calibration: Calibration) -> str:
     cov = calibration.payload_covariance
     if calibration.payload_invalid or cov is None:
         return calibration.payload_invalid
-    sigma_N = worst_force_sigma(cov)
-    sigma_Nm = worst_torque_sigma(calibration.payload, cov)
-    if sigma_N <= PAYLOAD_SIGMA_LIMIT_N and sigma_Nm <= PAYLOAD_SIGMA_LIMIT_NM:
+    k = PAYLOAD_LIMIT_SIGMAS
+    error_N = k * worst_force_sigma(cov)
+    error_Nm = k * worst_torque_sigma(calibration.payload, cov)
+    if error_N <= PAYLOAD_LIMIT_N and error_Nm <= PAYLOAD_LIMIT_NM:
         return ""
     return (
-        f"the payload's own covariance allows a compensated error of {sigma_N:.3g} N and "
-        f"{sigma_Nm:.3g} N*m (one sigma; limits {PAYLOAD_SIGMA_LIMIT_N:g} N, "
-        f"{PAYLOAD_SIGMA_LIMIT_NM:g} N*m): its poses were not static or did not spread "
+        f"the payload's own covariance allows a compensated error of {error_N:.3g} N and "
+        f"{error_Nm:.3g} N*m ({k:g} sigma; limits {PAYLOAD_LIMIT_N:g} N, "
+        f"{PAYLOAD_LIMIT_NM:g} N*m): its poses were not static or did not spread "
         "gravity's direction; identify it again. Nothing is compensated until then"
     )
 

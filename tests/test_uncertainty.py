@@ -329,14 +329,18 @@ def test_a_payload_too_uncertain_to_compensate_with_is_marked_not_used() -> None
     good = Calibration(payload, np.eye(4), payload_covariance=cov)
     assert worst_force_sigma(cov) < 0.02
     assert payload_unusable(good) == ""
-    wide = replace(good, payload_covariance=cov * (1.0 / worst_force_sigma(cov)) ** 2)
-    assert "covariance allows a compensated error of 1 N" in payload_unusable(wide)
-    # the centre of gravity uncertain by 5 mm: 0.88 N*m at some orientation
+    # one sigma of 0.2 N on the force at some orientation: 0.6 N at three, over 0.5 N
+    wide = replace(good, payload_covariance=cov * (0.2 / worst_force_sigma(cov)) ** 2)
+    assert "covariance allows a compensated error of 0.6 N" in payload_unusable(wide)
+    # the centre of gravity uncertain by 2 mm: 0.35 N*m at some orientation, 1.06 at three
     cog_only = np.zeros((12, 12))
-    cog_only[6:9, 6:9] = np.eye(3) * 0.005**2
+    cog_only[6:9, 6:9] = np.eye(3) * 0.002**2
     loose = replace(good, payload_covariance=cov + cog_only)
-    assert 0.85 < worst_torque_sigma(payload, cov + cog_only) < 0.9
-    assert "N and 0.881 N*m" in payload_unusable(loose)
+    assert 0.34 < worst_torque_sigma(payload, cov + cog_only) < 0.36
+    assert "N and 1.06 N*m" in payload_unusable(loose)
+    # 1 mm: 0.53 N*m at three sigma, within the 0.8 N*m
+    cog_only[6:9, 6:9] = np.eye(3) * 0.001**2
+    assert payload_unusable(replace(good, payload_covariance=cov + cog_only)) == ""
     config = Config()
     tracker, robot = build_pose_drivers(config)
     for calibration, warned in ((good, False), (wide, True), (loose, True)):
