@@ -155,7 +155,10 @@ def test_compensated_wrench_in_free_rotation_meets_the_papers_bounds(
     assert pipeline["dropped"] < 200  # the samples before the first tracker pose arrived
     # Records the emulator skipped (it was starved) or the kernel dropped (the daemon was):
     # counted as gaps, and rare.
-    assert netft["gaps"] <= int(emulator["records_skipped"]) + 0.02 * netft["accepted"]
+    assert netft["gaps"] <= int(emulator["records_skipped"]) + 0.02 * netft["accepted"], (
+        netft,
+        emulator,
+    )
     assert netft["dropped"] == 0
 
 
