@@ -109,8 +109,8 @@ FIRST_DATA_TIMEOUT_S = 10.0
 LIVE_INTERVAL_S = 0.2
 INTERRUPTED = "ftbridge demo: interrupted; stopping the daemon and the sim"
 LINE_INTERVAL_S = 1.0
-#: The free rotation's goal for the window means of the compensated error (issue: 0.15 N
-#: and 0.02 N*m in every 50 ms window, with the payload's inertial wrench removed online).
+#: The free rotation's goal (README, Accuracy): the unflagged samples' 50 ms window means
+#: within 0.15 N and 0.02 N*m of the truth, the payload's inertial wrench removed online.
 GOAL_WINDOW_N, GOAL_WINDOW_NM = 0.15, 0.02
 
 
