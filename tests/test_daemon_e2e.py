@@ -153,12 +153,12 @@ def test_compensated_wrench_in_free_rotation_meets_the_papers_bounds(
     assert 0 <= netft["accepted"] - pipeline["received"] <= netft["queued"] + 50
     assert pipeline["received"] == pipeline["accepted"] + pipeline["dropped"]
     assert pipeline["dropped"] < 200  # the samples before the first tracker pose arrived
-    # Records the emulator skipped (it was starved) or the kernel dropped (the daemon was):
+    # Records the emulator skipped or lost (it was starved: records later than its burst
+    # limit are lost, as on a late box, counted in late_records; on this machine 1.4 % and
+    # 1.9 % in two runs, equal to the gaps) or the kernel dropped (the daemon was):
     # counted as gaps, and rare.
-    assert netft["gaps"] <= int(emulator["records_skipped"]) + 0.02 * netft["accepted"], (
-        netft,
-        emulator,
-    )
+    lost_by_sim = int(emulator["records_skipped"]) + int(emulator["late_records"])
+    assert netft["gaps"] <= lost_by_sim + 0.02 * netft["accepted"], (netft, emulator)
     assert netft["dropped"] == 0
 
 
