@@ -206,3 +206,26 @@ def run_pipeline(
     pipeline = offline_pipeline(calibration, sink, config)
     feed(pipeline, samples)
     return pipeline, sink
+
+
+def compensate_world(
+    world: World,
+    calibration: Calibration,
+    start_s: float,
+    end_s: float,
+    config: Config | None = None,
+    then: Calibration | None = None,
+) -> Any:
+    """The pipeline (real drivers, never started) over the world's streams from ``start_s``
+    to ``end_s``: what it published (wrenches, by topic), and its status at the end (after
+    switching to ``then``, if given)."""
+    data = world.sample_dataset(end_s=end_s, start_s=start_s)
+    samples = driver_samples(data, np.random.default_rng(5))
+    pipeline, sink = run_pipeline(samples, calibration, config)
+    if then is not None:
+        pipeline.set_calibration(then)
+    published: dict[str, list[WrenchSample]] = {}
+    for topic, sample in sink.published:
+        if isinstance(sample, WrenchSample):
+            published.setdefault(topic, []).append(sample)
+    return published, pipeline.status()

@@ -316,7 +316,7 @@ def _with_inertia(calibration: Calibration, mass_kg: float, J: FloatArray) -> Ca
     )
 
 
-def _compensated(
+def compensated_free_rotation(
     calibration: Calibration,
     config: Config,
     tracker_gap_s: tuple[float, float] | None = None,
@@ -336,7 +336,7 @@ def _compensated(
     return sink.wrench_samples(TOPIC_WRENCH_COMPENSATED)
 
 
-def _window_errors(published: list[WrenchSample]) -> tuple[FloatArray, FloatArray]:
+def window_errors(published: list[WrenchSample]) -> tuple[FloatArray, FloatArray]:
     """Largest |F| and |T| error of the 50 ms window means against the truth's external
     wrench (zero in the free rotation) after ``SETTLED_S``."""
     world = paper_world(seed=3)
@@ -357,9 +357,9 @@ def test_the_free_rotation_comes_out_within_the_goal_with_the_inertia_removed() 
     J = np.asarray(world.scenario.payload.inertia_kgm2)
     config = Config()
 
-    F_off, T_off = _window_errors(_compensated(truth, config))
-    published = _compensated(_with_inertia(truth, mass, J), config)
-    F_on, T_on = _window_errors(published)
+    F_off, T_off = window_errors(compensated_free_rotation(truth, config))
+    published = compensated_free_rotation(_with_inertia(truth, mass, J), config)
+    F_on, T_on = window_errors(published)
     # Gravity alone leaves the payload's inertial load in (up to 0.31 N and 0.048 N*m in
     # this stretch); with its removal every 50 ms window is within the goal.
     assert F_off.max() > 0.25
@@ -373,7 +373,7 @@ def test_the_free_rotation_comes_out_within_the_goal_with_the_inertia_removed() 
 
     # [inertial] enabled = false: the calibration's inertia is not used.
     off = replace(config, inertial=replace(config.inertial, enabled=False))
-    F_cfg, _ = _window_errors(_compensated(_with_inertia(truth, mass, J), off))
+    F_cfg, _ = window_errors(compensated_free_rotation(_with_inertia(truth, mass, J), off))
     np.testing.assert_allclose(F_cfg, F_off)
 
 
@@ -395,7 +395,7 @@ def test_identify_finds_the_inertia_in_the_moves_and_the_pipeline_uses_it() -> N
 
     truth = truth_calibration(world)
     identified = replace(truth, payload=result.joint.payload, effects=effects)
-    F, T = _window_errors(_compensated(identified, Config()))
+    F, T = window_errors(compensated_free_rotation(identified, Config()))
     assert F.max() < 0.15, F.max()
     assert T.max() < 0.02, T.max()
 
@@ -451,7 +451,9 @@ def test_a_switch_of_pose_source_restarts_the_motion_estimate() -> None:
     A_LT_B = truth.A_LT_B.copy()
     A_LT_B[0, 3] += 0.5e-3
     calibration = _with_inertia(replace(truth, A_LT_B=A_LT_B), truth.payload.weight_N / G0, J)
-    published = _compensated(calibration, Config(), (102.0, 103.0), tracker_rate_hz=250.0)
+    published = compensated_free_rotation(
+        calibration, Config(), (102.0, 103.0), tracker_rate_hz=250.0
+    )
     sources = [s.pose_source for s in published]
     switches = [i for i in range(1, len(sources)) if sources[i] != sources[i - 1]]
     # (driver_samples breaks the beam once at the start: a first fallback there)

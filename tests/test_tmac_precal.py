@@ -12,18 +12,17 @@ import io
 import math
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
-from driver_streams import driver_samples, run_pipeline
+from driver_streams import compensate_world
 
 from ftbridge.daemon.calibrate.tmac import latest_measured, run_tmac_calibration
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.config import Config, StateConfig, TrackerSection
 from ftbridge.daemon.runtime.identify_service import identified_calibration, known_frames
 from ftbridge.daemon.runtime.pipeline import Pipeline
-from ftbridge.daemon.wire.messages import Flag, Message, PoseSource, WrenchSample
+from ftbridge.daemon.wire.messages import Flag, Message, PoseSource
 from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED, TOPIC_WRENCH_RAW
 from ftbridge.drivers.egm import EgmConfig, EgmDriver
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
@@ -183,28 +182,6 @@ def test_on_a_real_cell_the_operator_is_prompted_to_seat_and_take_off_the_ball(
     np.testing.assert_allclose(found[0], A, atol=1e-12)
 
 
-def _compensate(
-    world: World,
-    calibration: Calibration,
-    start_s: float,
-    end_s: float,
-    config: Config | None = None,
-    then: Calibration | None = None,
-) -> Any:
-    """The pipeline (real drivers, never started) over the world's streams: what it
-    published, by topic, and its status at the end (after switching to ``then``, if given)."""
-    data = world.sample_dataset(end_s=end_s, start_s=start_s)
-    samples = driver_samples(data, np.random.default_rng(5))
-    pipeline, sink = run_pipeline(samples, calibration, config)
-    if then is not None:
-        pipeline.set_calibration(then)
-    published: dict[str, list[WrenchSample]] = {}
-    for topic, sample in sink.published:
-        if isinstance(sample, WrenchSample):
-            published.setdefault(topic, []).append(sample)
-    return published, pipeline.status()
-
-
 def test_a_new_tmac_to_sensor_invalidates_the_payload_identified_under_the_old_one(
     tmp_path: Path,
 ) -> None:
@@ -243,9 +220,9 @@ def test_a_new_tmac_to_sensor_invalidates_the_payload_identified_under_the_old_o
     covariance = np.eye(12) * 1e-6
     valid = replace(stored, payload_invalid="", payload_covariance=covariance)
     invalid = replace(stored, payload_covariance=covariance)
-    _, switched = _compensate(recorded, valid, 20.0, 22.0, then=invalid)
+    _, switched = compensate_world(recorded, valid, 20.0, 22.0, then=invalid)
     assert (list(switched.sigma_force), switched.pose_source) == ([], PoseSource.NONE)
-    published, status = _compensate(recorded, stored, 20.0, 40.0)
+    published, status = compensate_world(recorded, stored, 20.0, 40.0)
     routine = {Flag.POSE_EXTRAPOLATED}  # a pose 0-4 ms past its 250 Hz stream's newest
     unflagged = [s for s in published.get(TOPIC_WRENCH_COMPENSATED, []) if set(s.flags) <= routine]
     assert not unflagged
@@ -260,6 +237,6 @@ def test_a_new_tmac_to_sensor_invalidates_the_payload_identified_under_the_old_o
         identify_dataset(replace(data, meta=meta)), known_frames(stored), stored
     )
     assert again.payload_invalid == ""
-    published, status = _compensate(recorded, again, 20.0, 23.0)
+    published, status = compensate_world(recorded, again, 20.0, 23.0)
     assert status.calibration_warning == ""
     assert any(set(s.flags) <= routine for s in published[TOPIC_WRENCH_COMPENSATED])

@@ -26,8 +26,7 @@ from paper_case import paper_cell
 from sim_process import Daemon, SimLauncher, SimProcess, daemon_config
 from test_daemon_e2e import query, query_status
 from test_identify_service import NoSink, fill_history
-from test_inertial import _compensated as compensated_free_rotation
-from test_inertial import _window_errors as window_errors
+from test_inertial import compensated_free_rotation, window_errors
 
 from ftbridge.daemon.calibrate.command import CalibrateOptions, run_calibrate
 from ftbridge.daemon.calibration import Calibration, CalibrationError, CalibrationStore

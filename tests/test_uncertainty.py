@@ -15,8 +15,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from driver_streams import compensate_world
 from numpy.typing import NDArray
-from test_tmac_precal import _compensate
 
 from ftbridge.daemon.calibrate.command import new_calibration
 from ftbridge.daemon.calibration import Calibration, CalibrationError, payload_unusable
@@ -233,7 +233,7 @@ def _published(
 ) -> tuple[NDArray[np.int64], FloatArray, FloatArray]:
     """The compensated samples of the pipeline over 40-75 s (seven dwells and moves):
     sensor_seq, wrench, bound (NaN where none was published)."""
-    published, _ = _compensate(world, calibration, 40.0, 75.0, config)
+    published, _ = compensate_world(world, calibration, 40.0, 75.0, config)
     samples = published[TOPIC_WRENCH_COMPENSATED]
     seq = np.array([s.sensor_seq for s in samples])
     wrench = np.array([(*s.force, *s.torque) for s in samples])
