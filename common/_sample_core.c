@@ -119,10 +119,10 @@ static int read_matrix3(PyObject *obj, double *out)
     return 0;
 }
 
-/* A fresh float64 ndarray of shape (6,) holding values. */
-static PyObject *new_array6(const double *values)
+/* A fresh float64 ndarray of the given shape (a tuple) holding the count values. */
+static PyObject *new_array(PyObject *shape, const double *values, size_t count)
 {
-    PyObject *array = PyObject_CallOneArg(numpy_empty, shape_six);
+    PyObject *array = PyObject_CallOneArg(numpy_empty, shape);
     if (array == NULL) {
         return NULL;
     }
@@ -131,9 +131,15 @@ static PyObject *new_array6(const double *values)
         Py_DECREF(array);
         return NULL;
     }
-    memcpy(view.buf, values, 6 * sizeof(double));
+    memcpy(view.buf, values, count * sizeof(double));
     PyBuffer_Release(&view);
     return array;
+}
+
+/* A fresh float64 ndarray of shape (6,) holding values. */
+static PyObject *new_array6(const double *values)
+{
+    return new_array(shape_six, values, 6);
 }
 
 /* ---- RDT record ---------------------------------------------------------------------- */
@@ -412,17 +418,10 @@ static PyObject *segment_pose(PyObject *self, PyObject *const *args, Py_ssize_t 
         2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy), v[15] + u * v[18],
         0.0, 0.0, 0.0, 1.0,
     };
-    PyObject *array = PyObject_CallOneArg(numpy_empty, shape_four_by_four);
+    PyObject *array = new_array(shape_four_by_four, A, 16);
     if (array == NULL) {
         return NULL;
     }
-    Py_buffer view;
-    if (PyObject_GetBuffer(array, &view, PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS) != 0) {
-        Py_DECREF(array);
-        return NULL;
-    }
-    memcpy(view.buf, A, sizeof(A));
-    PyBuffer_Release(&view);
     PyObject *flags = PyObject_GetAttr(array, str_flags);
     if (flags == NULL || PyObject_SetAttr(flags, str_writeable, Py_False) != 0) {
         Py_XDECREF(flags);
