@@ -168,9 +168,14 @@ def test_on_a_real_cell_the_operator_is_prompted_to_seat_and_take_off_the_ball(
                 state=StateConfig(tmp_path), tracker=TrackerSection(host=host, port=port)
             )
             report = run_tmac_calibration(config, out, read_line=operator)
+            commands = cell.emscon.stats().commands
     finally:
         robot.close()
     assert answered == ["seat", "take"] * 8
+    # a T-Mac measurement, then per point the ball and the T-Mac again (the second also the
+    # next point's first): 2 * 8 + 1 stationary measurements of two commands each (mode,
+    # start), after at most three to set the session up (status, initialise, units)
+    assert commands <= 3 + 2 * (2 * 8 + 1), commands
     A = np.array(report["fit"]["tmac_to_sensor"])
     angle, distance = transform_error(A, world.truth.A_T_S)
     assert math.degrees(float(angle)) < 0.05

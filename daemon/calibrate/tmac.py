@@ -2,9 +2,10 @@
 
 For each reference point of the housing (:class:`~ftbridge.estimator.housing.HousingGeometry`)
 with the robot holding still: a 6D stationary measurement of the T-Mac, the ball seated in
-the point's nest and measured in stationary mode, the ball off, and the T-Mac again. The
-two T-Mac poses must agree (the sensor did not move in between, within ``MOVED_MM`` and
-``MOVED_DEG``); the first is the pose at the point's instant. Then the fit with its covariance
+the point's nest and measured in stationary mode, the ball off, and the T-Mac again (which
+is also the next point's first T-Mac measurement). The two T-Mac poses around a point must
+agree (the sensor did not move in between, within ``MOVED_MM`` and ``MOVED_DEG``); the first
+is the pose at the point's instant. Then the fit with its covariance
 (:func:`~ftbridge.estimator.housing.fit_tmac_to_sensor`) is reported, and stored as the
 calibration's ``tmac_to_sensor`` (the next version) when a calibration exists; a payload
 identified under another ``tmac_to_sensor`` is marked invalid there (``payload_invalid``:
@@ -116,8 +117,10 @@ def open_sim_tracker(world: World) -> Iterator[_Tracker]:
 def measure_points(tracker: _Tracker, geometry: HousingGeometry, out: TextIO) -> dict[str, Any]:
     """Measure every reference point; returns ``s``, ``p`` and ``A_LT_T`` stacked."""
     labels, s_all, p_all, A_all = [], [], [], []
+    # nothing moves the T-Mac between one point's second measurement and the next point's
+    # first: the one measurement serves both (2N + 1 of them for N points, not 3N)
+    before = tracker.client.measure_tmac()
     for label, s in geometry.points():
-        before = tracker.client.measure_tmac()
         tracker.seat(label, s)
         point = tracker.client.measure_point()
         tracker.release(label)
@@ -133,6 +136,7 @@ def measure_points(tracker: _Tracker, geometry: HousingGeometry, out: TextIO) ->
         p_all.append(point.position_m)
         A_all.append(before)
         print(f"  {label}: point at " + " ".join(f"{v:.5f}" for v in point.position_m), file=out)
+        before = after
     return {"labels": labels, "s": np.stack(s_all), "p": np.stack(p_all), "A": np.stack(A_all)}
 
 
