@@ -73,9 +73,10 @@ class ErrorBudget:
         How far back the filter may still hold the expected load.
     clock_tolerance_s : float
         How far a settled clock model may time a pose off.
-    window_s, window_limit_N : float
+    window_s, window_limit_N, window_limit_Nm : float
         The coarse check beside the per-sample one: windows of ``window_s`` in which an
-        unflagged sample lies more than ``window_limit_N`` from the truth.
+        unflagged sample lies more than ``window_limit_N`` (force) or ``window_limit_Nm``
+        (torque) from the truth; ten times the noise each.
     """
 
     noise_N: float = 0.3
@@ -84,6 +85,7 @@ class ErrorBudget:
     clock_tolerance_s: float = 0.002
     window_s: float = 0.05
     window_limit_N: float = 3.0
+    window_limit_Nm: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -102,7 +104,7 @@ class Verdict:
         Unflagged samples outside their error: the invariant says 0.
     bad_windows : int
         Windows of ``ErrorBudget.window_s`` holding an unflagged sample more than
-        ``window_limit_N`` from the truth.
+        ``window_limit_N`` or ``window_limit_Nm`` from the truth.
     worst_excess_N : float
         Largest ``|error| - budget`` over the unflagged samples (negative: all within).
     worst_error_N : float
@@ -200,7 +202,7 @@ def judge(
     excess_T = error_T - (b.noise_Nm + lag_T + payload.weight_N * lever_m * turned_rad)
     plain = ~warned
     windows = np.floor(t_world / b.window_s).astype(np.int64)
-    bad = plain & (error_F > b.window_limit_N)
+    bad = plain & ((error_F > b.window_limit_N) | (error_T > b.window_limit_Nm))
     steps = np.diff(unwrapped)
     stride = int(np.min(steps[steps > 0])) if np.any(steps > 0) else 1
     expected_count = int((unwrapped[-1] - unwrapped[0]) // stride) + 1

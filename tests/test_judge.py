@@ -71,3 +71,15 @@ def test_a_torque_off_by_more_than_its_budget_is_outside_its_error() -> None:
     assert verdict.outside == len(twisted)
     assert verdict.worst_error_N == pytest.approx(0.0, abs=1e-9)
     assert verdict.worst_error_Nm == pytest.approx(0.1, abs=1e-9)
+
+
+def test_a_window_off_in_torque_alone_is_a_bad_window() -> None:
+    world = World(load_scenario("paper"), seed=2, start_s=0.0)
+    samples = _samples(np.zeros(6), noise=0.0)
+    assert judge(world, START_S, samples, internal_rate_hz=RATE_HZ).bad_windows == 0
+    # one sample 0.5 N*m off about y in each of three windows of 50 ms; the force exact
+    for k in (10, 60, 1990):
+        samples[k].torque[1] += 0.5
+    verdict = judge(world, START_S, samples, internal_rate_hz=RATE_HZ)
+    assert verdict.bad_windows == 3
+    assert verdict.worst_error_N == pytest.approx(0.0, abs=1e-9)
