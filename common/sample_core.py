@@ -14,8 +14,10 @@ reference. The tests run both cores on the same inputs and require equal results
 ``make install`` compiles the extension when a C compiler and the Python headers are there;
 without them the package installs and runs the Python path. ``FTBRIDGE_CORE=python`` makes
 a process run the Python path although the compiled core is installed (for comparison and
-the benchmarks); objects choose the core when they are built (:func:`compiled`), and
-:func:`using` changes the choice for the objects built inside it (the tests).
+the benchmarks); ``compiled`` or unset, the compiled core where it is installed; any other
+value every command refuses (:func:`check_environment`). Objects choose the core when they
+are built (:func:`compiled`), and :func:`using` changes the choice for the objects built
+inside it (the tests).
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ import os
 from collections.abc import Iterator
 from types import ModuleType
 from typing import Literal
+
+from ftbridge.errors import ConfigError
 
 CoreName = Literal["compiled", "python"]
 
@@ -42,9 +46,20 @@ def _load() -> tuple[ModuleType | None, str]:
 
 
 _COMPILED, UNAVAILABLE_REASON = _load()
-_choice: CoreName = (
-    "python" if _COMPILED is None or os.environ.get(CORE_ENV) == "python" else "compiled"
-)
+_asked = os.environ.get(CORE_ENV, "")
+_choice: CoreName = "python" if _COMPILED is None or _asked == "python" else "compiled"
+
+
+def check_environment() -> None:
+    """Refuse a ``FTBRIDGE_CORE`` that names no core (a typo would run the other one).
+
+    Raises
+    ------
+    ConfigError
+        The variable is set to anything but ``python``, ``compiled`` or nothing.
+    """
+    if _asked not in ("", "python", "compiled"):
+        raise ConfigError(f"{CORE_ENV}={_asked!r}: use python, compiled, or leave it unset")
 
 
 def compiled() -> ModuleType | None:

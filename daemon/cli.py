@@ -18,7 +18,7 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING
 
-from ftbridge import __version__
+from ftbridge import __version__, sample_core
 from ftbridge.daemon.lifeline import die_with_parent
 from ftbridge.errors import ConfigError, FtBridgeError
 
@@ -241,6 +241,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     die_with_parent()  # when another ftbridge command started this one
     args = build_parser().parse_args(argv)
     try:
+        sample_core.check_environment()
         return _dispatch(args)
     except FtBridgeError as err:
         print(f"ftbridge {args.command}: error: {err}", file=sys.stderr)

@@ -2,12 +2,15 @@
 
 import argparse
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 from ftbridge import __version__
 from ftbridge.daemon.cli import build_parser, main
+from ftbridge.daemon.lifeline import child_environment
 
 pytestmark = pytest.mark.offline
 
@@ -118,3 +121,23 @@ def test_no_help_text_names_a_document_an_installed_package_lacks() -> None:
     texts = [parser.format_help(), *(p.format_help() for p in commands.choices.values())]
     named = [m for text in texts for m in re.findall(documents, text)]
     assert not named, named
+
+
+def test_a_core_the_environment_misnames_is_refused_by_every_command() -> None:
+    # read when the package is imported: a process of its own for each value
+    ftbridge = str(Path(sys.executable).with_name("ftbridge"))
+    done = {
+        value: subprocess.run(
+            [ftbridge, "filter-info"],
+            env={**child_environment(), "FTBRIDGE_CORE": value},
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        for value in ("Python", "compiled", "python")
+    }
+    assert done["Python"].returncode == 1
+    assert "FTBRIDGE_CORE='Python': use python, compiled, or leave it unset" in (
+        done["Python"].stderr
+    )
+    assert done["compiled"].returncode == done["python"].returncode == 0
