@@ -226,7 +226,8 @@ class ControlOutputs:
         compensated: FloatArray,
         sigma: Sigma | None,
     ) -> None:
-        """Publish one sample's control outputs, each only if a subscriber wants it.
+        """Publish one sample's control outputs (``pose/sensor_full`` included), each only
+        if a subscriber wants it.
 
         ``external`` is the unfiltered compensated wrench, None when the pipeline held its
         estimate (stale pose): the last one is held then. ``flags`` are those of the
@@ -236,12 +237,47 @@ class ControlOutputs:
             external = self._last_external
         else:
             self._last_external = external
+        wants = self._sink.wants
+        want_unfiltered = external is not None and wants(TOPIC_WRENCH_COMPENSATED_UNFILTERED)
+        want_tcp = wants(TOPIC_WRENCH_TCP)
+        want_tcp_unfiltered = external is not None and wants(TOPIC_WRENCH_TCP_UNFILTERED)
+        if want_unfiltered or want_tcp or want_tcp_unfiltered:
+            self._publish_wrenches(
+                seq,
+                t_ns,
+                utc_ns,
+                sensor_seq,
+                pose,
+                source,
+                flags,
+                pose_age_ns,
+                external,
+                compensated,
+                sigma,
+                (want_unfiltered, want_tcp, want_tcp_unfiltered),
+            )
+        if wants(TOPIC_POSE_SENSOR_FULL):
+            self._publish_pose(seq, t_ns, utc_ns, pose, source, flags)
+
+    def _publish_wrenches(
+        self,
+        seq: int,
+        t_ns: int,
+        utc_ns: int,
+        sensor_seq: int,
+        pose: SyncedPose,
+        source: PoseSource,
+        flags: frozenset[Flag],
+        pose_age_ns: int | None,
+        external: FloatArray | None,
+        compensated: FloatArray,
+        sigma: Sigma | None,
+        wanted: tuple[bool, bool, bool],
+    ) -> None:
+        """The wrench topics of :meth:`publish` that ``wanted`` names (unfiltered, TCP,
+        TCP unfiltered), ``external`` already the held one where the pose was stale."""
         sink = self._sink
-        want_unfiltered = external is not None and sink.wants(TOPIC_WRENCH_COMPENSATED_UNFILTERED)
-        want_tcp = sink.wants(TOPIC_WRENCH_TCP)
-        want_tcp_unfiltered = external is not None and sink.wants(TOPIC_WRENCH_TCP_UNFILTERED)
-        if not (want_unfiltered or want_tcp or want_tcp_unfiltered):
-            return  # nobody reads them: nothing built (three questions per sample)
+        want_unfiltered, want_tcp, want_tcp_unfiltered = wanted
         unfiltered_flags = flags - _NOT_FILTERED
         if want_unfiltered and external is not None:
             sink.publish(
@@ -316,7 +352,7 @@ class ControlOutputs:
                 ),
             )
 
-    def publish_pose(
+    def _publish_pose(
         self,
         seq: int,
         t_ns: int,
@@ -325,9 +361,7 @@ class ControlOutputs:
         source: PoseSource,
         flags: frozenset[Flag],
     ) -> None:
-        """``pose/sensor_full``: the sensor pose of this sample, if a subscriber wants it."""
-        if not self._sink.wants(TOPIC_POSE_SENSOR_FULL):
-            return
+        """``pose/sensor_full``: the sensor pose of this sample (a subscriber wants it)."""
         if not (_finite(pose.position_m.tolist()) and _finite(pose.quat_wxyz)):
             self.nonfinite += 1
             return

@@ -188,6 +188,25 @@ _CLOCK_STEP_NS = 1_000_000
 #: How often the loop looks again while F/T samples wait for a late pose stream, s.
 _PENDING_POLL_S = 0.002
 
+# A sample's flags as the bits of an int while it is processed (bit n: Flag n), and every
+# combination's frozenset, built once: the published flags are a lookup, not a set built
+# per sample.
+_STALE = 1 << Flag.POSE_STALE
+_EXTRAPOLATED = 1 << Flag.POSE_EXTRAPOLATED
+_SATURATED = 1 << Flag.SENSOR_SATURATED
+_FAULT = 1 << Flag.SENSOR_FAULT
+_SETTLING = 1 << Flag.FILTER_SETTLING
+_UNCALIBRATED = 1 << Flag.UNCALIBRATED
+_GAP = 1 << Flag.INPUT_GAP
+_TIME_UNCERTAIN = 1 << Flag.TIME_UNCERTAIN
+_MOTION_SETTLING = 1 << Flag.MOTION_SETTLING
+_FLAG_SETS: tuple[frozenset[Flag], ...] = tuple(
+    frozenset(f for f in Flag if bits >> f & 1) for bits in range(1 << (max(Flag) + 1))
+)
+
+#: The synchroniser's source names as the messages' enum.
+_POSE_SOURCES = {"tracker": PoseSource.TRACKER, "robot": PoseSource.ROBOT, "none": PoseSource.NONE}
+
 
 def _settling_samples(params: FilterParams) -> int:
     """Samples after (re)start, or after a suspect input, during which the filter output is
@@ -293,6 +312,8 @@ class Pipeline:
         #: The drivers the last wait named for reading (with :class:`InputWait`).
         self._to_read: tuple[DriverBase[Any, Any], ...] = ()
         self._control = ControlOutputs(sink, self._settings.control)
+        self._bound_per_sample = self._settings.control.uncertainty_per_sample
+        self._pose_decimation = self._settings.pose_decimation
         core = sample_core.compiled()
         # The compiled encoder of the wrench samples when the sink takes bytes, else None.
         use_bytes = core is not None and isinstance(sink, ProtobufSink) and sink.protobuf
@@ -541,51 +562,61 @@ class Pipeline:
             self._process(stamped)
 
     def _process(self, stamped: Stamped[Any]) -> None:
-        if self._recorder is not None:
-            self._recorder.record(TOPIC_INPUT_FT, force_torque_input(stamped))
+        # the flags are bits (_STALE ...) until published, their set one lookup (_FLAG_SETS)
+        recorder = self._recorder
+        if recorder is not None:
+            recorder.record(TOPIC_INPUT_FT, force_torque_input(stamped))
         device = stamped.device_time_ns
         t_ns = stamped.host_ns if device is None else self._ft_clock.update(device, stamped.host_ns)
         utc_ns = t_ns + self._utc_offset_ns
-        raw = stamped.payload.wrench
+        reading: FtReading = stamped.payload
+        raw = reading.wrench
         self._last_raw = raw
         self._sensor_seq = stamped.sequence
         if self._history is not None:
             self._history.add_ft(t_ns, raw)
         seq = self._seq
-        self._seq += 1
-        self.counters.processed += 1
+        self._seq = seq + 1
+        counters = self.counters
+        counters.processed += 1
 
-        reading: FtReading = stamped.payload
-        flags: set[Flag] = set()
+        bits = 0
         if reading.saturated:
-            flags.add(Flag.SENSOR_SATURATED)
-            self.counters.saturated += 1
+            bits = _SATURATED
+            counters.saturated += 1
         if not reading.healthy:  # a non-zero status word
-            flags.add(Flag.SENSOR_FAULT)
-            self.counters.sensor_fault += 1
-        if device is not None and self._follow_device_clock(device):
-            flags.add(Flag.INPUT_GAP)
-            self.counters.input_gaps += 1
+            bits |= _FAULT
+            counters.sensor_fault += 1
+        ft_time_uncertain = False
+        if device is not None:
+            if self._follow_device_clock(device):
+                bits |= _GAP
+                counters.input_gaps += 1
+            ft_time_uncertain = not self._ft_clock.settled
         if seq < self._settle:
-            flags.add(Flag.FILTER_SETTLING)
-        ft_time_uncertain = device is not None and not self._ft_clock.settled
+            bits |= _SETTLING
         if ft_time_uncertain:
-            flags.add(Flag.TIME_UNCERTAIN)
+            bits |= _TIME_UNCERTAIN
         filtered = self._filter_raw.step(raw, device)  # lost samples: predicted over
+        wants = self._sink.wants
 
-        if self._sync is None or self._compensator is None:
-            self.counters.uncalibrated += 1
+        sync = self._sync
+        if sync is None or self._compensator is None:
+            counters.uncalibrated += 1
             if ft_time_uncertain:  # flagged: counted on this path too
-                self.counters.time_uncertain += 1
-            frozen = frozenset(flags | {Flag.UNCALIBRATED})
-            self._publish(TOPIC_WRENCH_RAW, seq, t_ns, utc_ns, raw, PoseSource.NONE, frozen, None)
-            self._publish(
-                TOPIC_WRENCH_FILTERED, seq, t_ns, utc_ns, filtered, PoseSource.NONE, frozen, None
-            )
+                counters.time_uncertain += 1
+            frozen = _FLAG_SETS[bits | _UNCALIBRATED]
+            none = PoseSource.NONE
+            if recorder is not None or wants(TOPIC_WRENCH_RAW):
+                self._publish(TOPIC_WRENCH_RAW, seq, t_ns, utc_ns, raw, none, frozen, None)
+            if recorder is not None or wants(TOPIC_WRENCH_FILTERED):
+                self._publish(
+                    TOPIC_WRENCH_FILTERED, seq, t_ns, utc_ns, filtered, none, frozen, None
+                )
             return
-        pose = self._sync.pose_at(t_ns + self._pose_offset_ns)  # time_offset: stamps late
+        pose = sync.pose_at(t_ns + self._pose_offset_ns)  # time_offset: stamps late
         self._last_pose = pose
-        source = PoseSource[pose.source.upper()]
+        source = _POSE_SOURCES[pose.source]
         if source is not PoseSource.NONE and source is not self._motion_source:
             # one fit over two sources' poses takes their disagreement for motion: start
             # the motion estimate again (flagged motion_settling until it has refilled). A
@@ -593,80 +624,86 @@ class Pipeline:
             if self._motion_source is not PoseSource.NONE:
                 self._restart_motion()
             self._motion_source = source
-        if pose.stale:
-            flags.add(Flag.POSE_STALE)
-            self.counters.stale_pose += 1
+        stale = pose.stale
+        if stale:
+            bits |= _STALE
+            counters.stale_pose += 1
         if pose.extrapolated:
-            flags.add(Flag.POSE_EXTRAPOLATED)
+            bits |= _EXTRAPOLATED
         if source is PoseSource.ROBOT:
-            self.counters.robot_pose += 1
+            counters.robot_pose += 1
             if not self._robot_clock_settled:
-                flags.add(Flag.TIME_UNCERTAIN)
+                bits |= _TIME_UNCERTAIN
         elif source is PoseSource.TRACKER and not self._tracker_clock_settled:
-            flags.add(Flag.TIME_UNCERTAIN)
-        if Flag.TIME_UNCERTAIN in flags:
-            self.counters.time_uncertain += 1
-        frozen = frozenset(flags)
+            bits |= _TIME_UNCERTAIN
+        if bits & _TIME_UNCERTAIN:
+            counters.time_uncertain += 1
         age = pose.age_ns
         # raw and filtered do not use the pose: only the F/T clock's uncertainty is theirs
-        own = frozen if ft_time_uncertain else frozen - {Flag.TIME_UNCERTAIN}
-        self._publish(TOPIC_WRENCH_RAW, seq, t_ns, utc_ns, raw, source, own, age)
-        self._publish(TOPIC_WRENCH_FILTERED, seq, t_ns, utc_ns, filtered, source, own, age)
+        own = _FLAG_SETS[bits if ft_time_uncertain else bits & ~_TIME_UNCERTAIN]
+        if recorder is not None or wants(TOPIC_WRENCH_RAW):
+            self._publish(TOPIC_WRENCH_RAW, seq, t_ns, utc_ns, raw, source, own, age)
+        if recorder is not None or wants(TOPIC_WRENCH_FILTERED):
+            self._publish(TOPIC_WRENCH_FILTERED, seq, t_ns, utc_ns, filtered, source, own, age)
 
-        if math.isnan(pose.R_P_S[0, 0]):  # NaN until the first pose has been served
-            self.counters.no_pose_yet += 1
+        R_P_S = pose.R_P_S
+        served = not math.isnan(R_P_S[0, 0])  # NaN until the first pose has been served
+        if not served:
+            counters.no_pose_yet += 1
         else:
-            if Flag.POSE_STALE in flags or Flag.TIME_UNCERTAIN in flags:
+            if bits & (_STALE | _TIME_UNCERTAIN):
                 # The filter's state carries a suspect input (a held estimate, a pose that
                 # may be timed off) for its settling time: flag its output as long.
                 self._ext_suspect_until = seq + self._settle
-            motion_valid = True
             external: np.ndarray | None = None  # None: held (the control outputs hold too)
-            if pose.stale and self._filter_ext.initialised:
+            if stale and self._filter_ext.initialised:
                 # The pose is not this sample's: hold the last estimate (flagged) rather
                 # than feed the filter a wrench compensated with the wrong gravity, which
                 # would stay in its state for seconds after the pose is back.
                 compensated = self._last_compensated
             else:
+                motion_valid = True
                 if self._effects is not None:
                     external = self._effects.compensate(
-                        raw, pose.R_P_S, t_ns * 1e-9, reading.temp_c, pose.position_m
+                        raw, R_P_S, t_ns * 1e-9, reading.temp_c, pose.position_m
                     )
                     motion_valid = self._effects.motion_valid
                 else:
-                    external = self._compensator.compensate(raw, pose.R_P_S)
+                    external = self._compensator.compensate(raw, R_P_S)
                     if self._inertial is not None:
                         # the payload's inertial wrench (estimator/inertial.py), causal
-                        external -= self._inertial.wrench(t_ns * 1e-9, pose.R_P_S, pose.position_m)
+                        external -= self._inertial.wrench(t_ns * 1e-9, R_P_S, pose.position_m)
                         motion_valid = self._inertial.valid
                 if not motion_valid:
-                    frozen = frozen | {Flag.MOTION_SETTLING}
+                    bits |= _MOTION_SETTLING
                     # the filter keeps this input's error for its settling time, as it does
                     # a suspect pose's: its output is flagged as long
                     self._ext_suspect_until = seq + self._settle
                 compensated = self._filter_ext.step(external, device)
                 self._last_compensated = compensated
             if seq <= self._ext_suspect_until:
-                frozen = frozen | {Flag.FILTER_SETTLING}
-            # the bound covers the gravity calibration's error: published at rest only; a
-            # held pose is not measured, and the F/T residual sees a move start at once
-            at_rest = False
-            if self._settings.control.uncertainty_per_sample:
-                residual = None if pose.stale or external is None else external - compensated
-                at_rest = self._rest.update(t_ns * 1e-9, pose.R_P_S, pose.position_m, residual)
-            sigma = self._control.sample_sigma(pose, at_rest)
-            self._publish(
-                TOPIC_WRENCH_COMPENSATED,
-                seq,
-                t_ns,
-                utc_ns,
-                compensated,
-                source,
-                frozen,
-                age,
-                sigma,
-                self._tool,
-            )
+                bits |= _SETTLING
+            frozen = _FLAG_SETS[bits]
+            sigma = None
+            if self._bound_per_sample:
+                # the bound covers the gravity calibration's error: published at rest only;
+                # a held pose is not measured, and the F/T residual sees a move start at once
+                residual = None if stale or external is None else external - compensated
+                at_rest = self._rest.update(t_ns * 1e-9, R_P_S, pose.position_m, residual)
+                sigma = self._control.sample_sigma(pose, at_rest)
+            if recorder is not None or wants(TOPIC_WRENCH_COMPENSATED):
+                self._publish(
+                    TOPIC_WRENCH_COMPENSATED,
+                    seq,
+                    t_ns,
+                    utc_ns,
+                    compensated,
+                    source,
+                    frozen,
+                    age,
+                    sigma,
+                    self._tool,
+                )
             self._control.publish(
                 seq,
                 t_ns,
@@ -680,9 +717,12 @@ class Pipeline:
                 compensated,
                 sigma,
             )
-            self._control.publish_pose(seq, t_ns, utc_ns, pose, source, frozen)
-            self.counters.published += 1
-        if seq % self._settings.pose_decimation == 0 and not math.isnan(pose.R_P_S[0, 0]):
+            counters.published += 1
+        if (
+            served
+            and seq % self._pose_decimation == 0
+            and (recorder is not None or wants(TOPIC_POSE_SENSOR))
+        ):
             self._publish_pose(
                 SensorPose(
                     seq=seq,
@@ -692,13 +732,12 @@ class Pipeline:
                     position=tuple(pose.position_m.tolist()),
                     quaternion_wxyz=tuple(pose.quat_wxyz),
                     source=source,
-                    flags=sorted(frozen & {Flag.POSE_STALE, Flag.POSE_EXTRAPOLATED}),
+                    flags=sorted(_FLAG_SETS[bits & (_STALE | _EXTRAPOLATED)]),
                 ),
             )
 
     def _publish_pose(self, sample: SensorPose) -> None:
-        if self._recorder is None and not self._sink.wants(TOPIC_POSE_SENSOR):
-            return
+        """Send ``pose/sensor`` (the caller asked whether anyone wants it)."""
         if not math.isfinite(sum(sample.position) + sum(sample.quaternion_wxyz)):
             self.counters.nonfinite += 1  # a pose stream's NaN: not sent as a number
             return
@@ -719,8 +758,8 @@ class Pipeline:
         sigma: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
         tool: str = "",
     ) -> None:
-        if self._recorder is None and not self._sink.wants(topic):
-            return
+        """Send one wrench sample: the caller asked whether anyone wants ``topic`` (or a
+        recorder takes it)."""
         if self._encode_wrench is not None and self._recorder is None:
             # the compiled core writes the message's bytes; None: a number the message
             # below refuses (NaN, out of range), which it then raises for
