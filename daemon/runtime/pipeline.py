@@ -492,25 +492,6 @@ class Pipeline:
             done += 1
         return done
 
-    def _follow_device_clock(self, device_ns: int) -> bool:
-        """True when F/T samples are missing before the one at ``device_ns``.
-
-        The sample period is the shortest step of the device clock seen (its clock counts
-        samples, so steps are whole periods); a step beyond 1.5 periods lost samples. A
-        step back (the device restarted its counter) starts the estimate again.
-        """
-        last, period = self._last_ft_device_ns, self._ft_period_ns
-        self._last_ft_device_ns = device_ns
-        if last is None:
-            return False
-        step = device_ns - last
-        if step <= 0:
-            self._ft_period_ns = None
-            return False
-        self._ft_period_ns = step if period is None else min(period, step)
-        # missing  <=>  step > 1.5 period
-        return period is not None and 2 * step > 3 * period
-
     def _to_drain(self, driver: DriverBase[Any, Any]) -> bool:
         """Whether to drain a pose driver this turn: always, unless this thread reads it
         and the wait did not name it."""
@@ -567,7 +548,8 @@ class Pipeline:
         if recorder is not None:
             recorder.record(TOPIC_INPUT_FT, force_torque_input(stamped))
         device = stamped.device_time_ns
-        t_ns = stamped.host_ns if device is None else self._ft_clock.update(device, stamped.host_ns)
+        clock = self._ft_clock
+        t_ns = stamped.host_ns if device is None else clock.update(device, stamped.host_ns)
         utc_ns = t_ns + self._utc_offset_ns
         reading: FtReading = stamped.payload
         raw = reading.wrench
@@ -581,18 +563,33 @@ class Pipeline:
         counters.processed += 1
 
         bits = 0
-        if reading.saturated:
-            bits = _SATURATED
-            counters.saturated += 1
-        if not reading.healthy:  # a non-zero status word
-            bits |= _FAULT
+        if not reading.healthy:  # a non-zero status word (saturation is one)
+            bits = _FAULT
             counters.sensor_fault += 1
+            if reading.saturated:
+                bits |= _SATURATED
+                counters.saturated += 1
         ft_time_uncertain = False
         if device is not None:
-            if self._follow_device_clock(device):
-                bits |= _GAP
-                counters.input_gaps += 1
-            ft_time_uncertain = not self._ft_clock.settled
+            # Samples lost before this one: the period is the shortest step of the device
+            # clock seen (it counts samples, so steps are whole periods), and a step beyond
+            # 1.5 periods (2 step > 3 period) lost some. A step back (the device restarted
+            # its counter) starts the estimate again.
+            last, period = self._last_ft_device_ns, self._ft_period_ns
+            self._last_ft_device_ns = device
+            if last is not None:
+                step = device - last
+                if step <= 0:
+                    self._ft_period_ns = None
+                elif period is None:
+                    self._ft_period_ns = step
+                else:
+                    if step < period:
+                        self._ft_period_ns = step
+                    if 2 * step > 3 * period:
+                        bits |= _GAP
+                        counters.input_gaps += 1
+            ft_time_uncertain = not clock.settled
         if seq < self._settle:
             bits |= _SETTLING
         if ft_time_uncertain:
