@@ -68,8 +68,8 @@ def per_sample_us(out: ControlOutputs, pose: SyncedPose, n: int = 2000) -> float
     cpu0 = time.thread_time_ns()
     for k in range(n):
         sigma = out.sample_sigma(pose)
+        # pose/sensor_full included
         out.publish(k, 0, 0, 0, pose, PoseSource.TRACKER, frozenset(), 0, wrench, wrench, sigma)
-        out.publish_pose(k, 0, 0, pose, PoseSource.TRACKER, frozenset())
     return (time.thread_time_ns() - cpu0) / n / 1e3
 
 
