@@ -9,14 +9,21 @@ or one that must not be used, the per-sample bound, the inertia, a recorder -- i
 that wants every topic. What is compared is each published message's protobuf bytes (taken
 from the compiled core's encoder when the sink takes bytes, else encoded from the message),
 every recorded message, every counter, and where processing refused a sample: any change to
-any output, flag, counter or byte shows as a different digest. Both cores run each case.
+any output, flag or counter shows as a different digest. The digest takes every field but
+the floating-point ones exactly; those are summed into two checksums compared to 1e-12 of
+their scale, because the streams come from the virtual cell through numpy, whose
+transcendental functions and dot products may round the last bit differently on another
+CPU. (That the two cores give identical bytes is ``test_sample_core``'s.) Each case runs
+once with the compiled core's bytes and once with the Python path's messages.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -32,6 +39,7 @@ from driver_streams import (
     paper_world,
     truth_calibration,
 )
+from google.protobuf.descriptor import FieldDescriptor
 
 from ftbridge import sample_core
 from ftbridge.daemon.calibration import Calibration
@@ -40,7 +48,13 @@ from ftbridge.daemon.wire.messages import Message, RecorderStatus, encode_protob
 from ftbridge.drivers.base import Stamped
 from ftbridge.drivers.netft import NetFtReading
 
+pytestmark = pytest.mark.offline
+
 GOLDEN = Path(__file__).parent / "golden" / "pipeline_bytes.json"
+#: The floating-point checksums agree to this share of their scale (a last bit rounded
+#: otherwise in each of 2e5 values moves them by about 1e-14 of it).
+FLOAT_RTOL = 1e-12
+_FLOATING = (FieldDescriptor.CPPTYPE_DOUBLE, FieldDescriptor.CPPTYPE_FLOAT)
 
 Events = list[tuple[int, Stamped[Any]]]
 
@@ -51,37 +65,80 @@ class BytesSink:
 
     def __init__(self, protobuf: bool) -> None:
         self.protobuf = protobuf
-        self.out: list[tuple[str, bytes]] = []
+        self.out: list[tuple[str, type[Message], bytes]] = []
 
     def wants(self, topic: str) -> bool:
         return True
 
     def publish(self, topic: str, sample: Message) -> None:
         if type(sample).__name__ != "Status":  # the status carries the wall time
-            self.out.append((topic, encode_protobuf(sample)))
+            self.out.append((topic, type(sample), encode_protobuf(sample)))
 
     def put_protobuf(self, topic: str, message_type: type[Message], data: bytes) -> None:
-        self.out.append((topic, data))
+        self.out.append((topic, message_type, data))
 
 
 class ListRecorder:
     """The pipeline's recorder interface, keeping each record's bytes and log time."""
 
     def __init__(self) -> None:
-        self.out: list[tuple[str, bytes, int | None]] = []
+        self.out: list[tuple[str, type[Message], bytes, int | None]] = []
 
     def record(self, topic: str, sample: Message, *, log_time_ns: int | None = None) -> bool:
-        self.out.append((topic, encode_protobuf(sample), log_time_ns))
+        self.out.append((topic, type(sample), encode_protobuf(sample), log_time_ns))
         return True
 
     def status(self) -> RecorderStatus:
         return RecorderStatus()
 
 
-def _streams() -> tuple[Events, Calibration]:
+@functools.cache
+def _cell_streams() -> tuple[tuple[tuple[int, Stamped[Any]], ...], Calibration]:
     world = paper_world(11)
     data = world.sample_dataset(start_s=2.0, end_s=5.2)
-    return driver_samples(data, np.random.default_rng(3)), truth_calibration(world)
+    return tuple(driver_samples(data, np.random.default_rng(3))), truth_calibration(world)
+
+
+def _streams() -> tuple[Events, Calibration]:
+    """The cell's streams (samples are frozen: the cases replace, never change, them)."""
+    events, calibration = _cell_streams()
+    return list(events), calibration
+
+
+class Digest:
+    """Every field of a message stream: exact ones hashed, floating-point ones summed."""
+
+    def __init__(self) -> None:
+        self.exact = hashlib.sha256()
+        self.floats: list[float] = []
+
+    def add(self, label: str, message_type: type[Message], data: bytes) -> None:
+        message = message_type.FromString(data)
+        self._take_floats(message)
+        self.exact.update(label.encode() + b"\0" + message.SerializeToString(deterministic=True))
+
+    def _take_floats(self, message: Any) -> None:
+        """Move the finite floating-point fields out of ``message`` into ``floats`` (a field
+        holding a NaN or infinity stays, to be hashed exactly)."""
+        for field, value in message.ListFields():
+            if field.cpp_type == FieldDescriptor.CPPTYPE_MESSAGE:
+                for inner in value if field.is_repeated else [value]:
+                    self._take_floats(inner)
+            elif field.cpp_type in _FLOATING:
+                values = list(value) if field.is_repeated else [value]
+                if all(map(math.isfinite, values)):
+                    self.floats.extend(values)
+                    message.ClearField(field.name)
+
+    def result(self) -> dict[str, Any]:
+        x = np.asarray(self.floats)
+        w = 1.0 + (np.arange(x.size) % 97) / 97.0  # weights: the order shows
+        return {
+            "sha256": self.exact.hexdigest(),
+            "floats": int(x.size),
+            "checksum": float(w @ x),
+            "scale": float(w @ np.abs(x)),
+        }
 
 
 def _with_reading(stamped: Stamped[Any], status: int = 0, scale: float = 1.0) -> Stamped[Any]:
@@ -223,17 +280,17 @@ def _run(case: str, protobuf: bool) -> dict[str, Any]:
                 pipeline.process_ft_sample(stamped)
             except ValueError:
                 refused.append(k)
-    digest = hashlib.sha256()
-    for topic, data in sink.out:
-        digest.update(topic.encode() + b"\0" + len(data).to_bytes(4, "little") + data)
-    for topic, data, log_ns in recorder.out if recorder is not None else ():
-        digest.update(f"{topic}@{log_ns}".encode() + b"\0" + data)
+    digest = Digest()
+    for topic, message_type, data in sink.out:
+        digest.add(topic, message_type, data)
+    for topic, message_type, data, log_ns in recorder.out if recorder is not None else ():
+        digest.add(f"{topic}@{log_ns}", message_type, data)
     control = pipeline._control
     counters = dataclasses.asdict(pipeline.counters)
     counters.update(tcp_unserved=control.tcp_unserved, control_nonfinite=control.nonfinite)
     return {
         "messages": len(sink.out),
-        "sha256": digest.hexdigest(),
+        **digest.result(),
         "counters": counters,
         "refused": refused,
     }
@@ -243,17 +300,24 @@ def _golden() -> dict[str, Any]:
     return json.loads(GOLDEN.read_text())  # type: ignore[no-any-return]
 
 
-@pytest.mark.parametrize("core", ["compiled", "python"])
-@pytest.mark.parametrize("protobuf", [True, False], ids=["bytes", "messages"])
+@pytest.mark.parametrize(
+    ("core", "protobuf"), [("compiled", True), ("python", False)], ids=["bytes", "messages"]
+)
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_published_bytes_and_counters_match_the_golden_digest(
-    case: str, protobuf: bool, core: sample_core.CoreName
+    case: str, core: sample_core.CoreName, protobuf: bool
 ) -> None:
     if core == "compiled" and not sample_core.available():
         pytest.skip(sample_core.UNAVAILABLE_REASON)
     with sample_core.using(core):
         got = _run(case, protobuf)
-    assert got == _golden()[case]
+    want = _golden()[case]
+    floating = ("checksum", "scale")
+    assert {k: v for k, v in got.items() if k not in floating} == {
+        k: v for k, v in want.items() if k not in floating
+    }
+    for key in floating:
+        assert got[key] == pytest.approx(want[key], rel=0.0, abs=FLOAT_RTOL * want["scale"]), key
 
 
 def test_every_case_exercises_its_edge() -> None:
