@@ -833,6 +833,280 @@ static PyObject *receive_datagram(PyObject *self, PyObject *const *args, Py_ssiz
     return Py_BuildValue("(nL)", (Py_ssize_t)size, arrival);
 }
 
+/* ---- every pending RDT datagram in one call ------------------------------------------- */
+
+/* The ancillary data of one datagram, as receive_datagram reads it, on watch state held in
+ * C for the batch: the drop count (*drops_seen set when the datagram carried one), and the
+ * arrival on the monotonic clock or -1 (no usable stamp: the caller stamps it when read). */
+static long long batch_arrival(struct msghdr *message, long long pair_ns, long long step_ns,
+                               long long max_age_ns, int *offset_known, long long *offset_ns,
+                               long long *steps, uint32_t *drops, int *drops_seen)
+{
+    if (message->msg_controllen == 0) {
+        return -1;
+    }
+    const struct timespec *stamp = NULL;
+    int stamp_seen = 0;
+    for (struct cmsghdr *c = CMSG_FIRSTHDR(message); c != NULL; c = CMSG_NXTHDR(message, c)) {
+        size_t data = c->cmsg_len - CMSG_LEN(0);
+        if (c->cmsg_level != SOL_SOCKET) {
+            continue;
+        }
+        if (c->cmsg_type == SO_RXQ_OVFL && data >= sizeof(uint32_t)) {
+            memcpy(drops, CMSG_DATA(c), sizeof(*drops));
+            *drops_seen = 1;
+        } else if (c->cmsg_type == SO_TIMESTAMPNS && !stamp_seen) {
+            stamp_seen = 1;
+            stamp = data >= sizeof(struct timespec) ? (const struct timespec *)CMSG_DATA(c) : NULL;
+        }
+    }
+    long long real = 0, mono = 0;
+    int paired = 0;
+    for (int attempt = 0; attempt < 3 && !paired; attempt++) {
+        long long before = clock_ns(CLOCK_MONOTONIC);
+        real = clock_ns(CLOCK_REALTIME);
+        long long after = clock_ns(CLOCK_MONOTONIC);
+        if (after - before <= pair_ns) {
+            long long sum = before + after;
+            mono = sum >= 0 ? sum / 2 : -((-sum + 1) / 2);
+            paired = 1;
+        }
+    }
+    if (!paired) {
+        return -1;
+    }
+    long long offset = real - mono;
+    int had = *offset_known;
+    long long previous = *offset_ns;
+    *offset_known = 1;
+    *offset_ns = offset;
+    if (had) {
+        long long change = offset - previous;
+        if (change > step_ns || -change > step_ns) {
+            *steps += 1;
+            return -1;
+        }
+    }
+    if (stamp == NULL) {
+        return -1;
+    }
+    long long arrival = (long long)stamp->tv_sec * 1000000000LL + stamp->tv_nsec - offset;
+    long long age = mono - arrival;
+    return age < 0 || age > max_age_ns ? -1 : arrival;
+}
+
+/* A real-time record's reading: reading_type(record_type(rdt_sequence, ft_sequence, status,
+ * counts), wrench), as NetFtDriver._decode builds it; its ft_sequence in *sequence. */
+static PyObject *batch_reading(const unsigned char *p, const double *scale, PyObject *record_type,
+                               PyObject *reading_type, uint32_t *sequence)
+{
+    uint32_t header[3];
+    int32_t counts[6];
+    double wrench[6];
+    for (int i = 0; i < 3; i++) {
+        header[i] = be32(p + 4 * i);
+    }
+    for (int i = 0; i < 6; i++) {
+        counts[i] = (int32_t)be32(p + 12 + 4 * i);
+        wrench[i] = (double)counts[i] * scale[i];  /* F = counts_F / cpf * u_F (per count) */
+    }
+    PyObject *fields[4] = {NULL, NULL, NULL, NULL};
+    PyObject *record, *reading = NULL;
+    PyObject *count_tuple = PyTuple_New(6);
+    if (count_tuple == NULL) {
+        return NULL;
+    }
+    for (int i = 0; i < 6; i++) {
+        PyObject *value = PyLong_FromLong(counts[i]);
+        if (value == NULL) {
+            goto done;
+        }
+        PyTuple_SET_ITEM(count_tuple, i, value);
+    }
+    for (int i = 0; i < 3; i++) {
+        fields[i] = PyLong_FromUnsignedLong(header[i]);
+        if (fields[i] == NULL) {
+            goto done;
+        }
+    }
+    fields[3] = count_tuple;
+    *sequence = header[1];
+    record = PyObject_Vectorcall(record_type, fields, 4, NULL);
+    if (record != NULL) {
+        PyObject *parts[2] = {record, new_array6(wrench)};
+        reading = parts[1] == NULL ? NULL : PyObject_Vectorcall(reading_type, parts, 2, NULL);
+        Py_XDECREF(parts[1]);
+        Py_DECREF(record);
+    }
+done:
+    for (int i = 0; i < 3; i++) {
+        Py_XDECREF(fields[i]);
+    }
+    Py_DECREF(count_tuple);
+    return reading;
+}
+
+/* rdt_receive_batch(watch, pair_ns, step_ns, max_age_ns, fd, buffer, drops, si_per_count,
+ *                   record_type, reading_type, last_stamp_ns, limit) -> (items, error), or None
+ *
+ * Reference: DriverBase._receive_step's read loop over NetFtDriver._read_raw (receive_into
+ * and its clocks, drop count and wall-clock watch, as receive_datagram) and the real-time
+ * branch of NetFtDriver._decode. Up to limit datagrams are read without waiting, oldest
+ * first, each stamped with its arrival (else the monotonic clock right after its read) and
+ * never before the one before it (last_stamp_ns: the newest stamp given so far):
+ *     host_ns = max(arrival or now, previous host_ns)
+ * items holds (host_ns, ft_sequence, reading) for a 36-byte datagram, the reading built as
+ * the decode builds it (reading_type(record_type(...), wrench)), and (host_ns, None, bytes)
+ * for any other, which the Python decode then judges. error is None, or the OSError that
+ * ended the reads (the datagrams read before it are in items): the caller decides what a
+ * transport error does. The watch's _offset_ns and steps and drops._current are written
+ * once, after the reads. The reads do not release the GIL: they never wait
+ * (MSG_DONTWAIT). None, with nothing read, unless si_per_count is six float64. */
+static PyObject *rdt_receive_batch(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 12) {
+        PyErr_SetString(PyExc_TypeError,
+                        "rdt_receive_batch(watch, pair_ns, step_ns, max_age_ns, fd, buffer, "
+                        "drops, si_per_count, record_type, reading_type, last_stamp_ns, limit)");
+        return NULL;
+    }
+    PyObject *watch = args[0], *drops = args[6], *record_type = args[8], *reading_type = args[9];
+    long long pair_ns = PyLong_AsLongLong(args[1]);
+    long long step_ns = PyLong_AsLongLong(args[2]);
+    long long max_age_ns = PyLong_AsLongLong(args[3]);
+    long fd = PyLong_AsLong(args[4]);
+    long long last_stamp = PyLong_AsLongLong(args[10]);
+    Py_ssize_t limit = PyLong_AsSsize_t(args[11]);
+    if (PyErr_Occurred()) {
+        return NULL;
+    }
+    double scale[6];
+    if (read_vector(args[7], scale, 6) != 0) {
+        Py_RETURN_NONE;
+    }
+    /* the watch's state for the batch (WallClockWatch._offset_ns, steps) */
+    PyObject *last = PyObject_GetAttr(watch, str_offset_ns);
+    if (last == NULL) {
+        return NULL;
+    }
+    int offset_known = last != Py_None;
+    long long offset_ns = offset_known ? PyLong_AsLongLong(last) : 0;
+    Py_DECREF(last);
+    if (offset_ns == -1 && PyErr_Occurred()) {
+        return NULL;
+    }
+    Py_buffer view;
+    if (PyObject_GetBuffer(args[5], &view, PyBUF_WRITABLE) != 0) {
+        return NULL;
+    }
+    PyObject *items = PyList_New(0);
+    if (items == NULL) {
+        PyBuffer_Release(&view);
+        return NULL;
+    }
+    long long steps = 0;
+    uint32_t drop_count = 0;
+    int drops_seen = 0, failure = 0, failed = 0;
+    union {
+        char bytes[CMSG_SPACE(sizeof(uint32_t)) + CMSG_SPACE(sizeof(struct timespec))];
+        struct cmsghdr align;
+    } control;
+    struct iovec io = {view.buf, (size_t)view.len};
+    struct msghdr message;
+    if (fd < 0 || fd > INT32_MAX) { /* a closed socket's -1: as recvmsg_into on it */
+        failure = EBADF;
+    }
+    while (failure == 0 && PyList_GET_SIZE(items) < limit) {
+        memset(&message, 0, sizeof(message));
+        message.msg_iov = &io;
+        message.msg_iovlen = 1;
+        message.msg_control = control.bytes;
+        message.msg_controllen = sizeof(control.bytes);
+        ssize_t size = recvmsg((int)fd, &message, MSG_DONTWAIT);
+        if (size < 0) {
+            if (errno == EINTR) { /* as Python does (PEP 475): signal handlers, then again */
+                if (PyErr_CheckSignals() != 0) {
+                    failed = 1;
+                    break;
+                }
+                continue;
+            }
+            if (errno != EAGAIN && errno != EWOULDBLOCK) {
+                failure = errno;
+            }
+            break;
+        }
+        long long arrival = batch_arrival(&message, pair_ns, step_ns, max_age_ns, &offset_known,
+                                          &offset_ns, &steps, &drop_count, &drops_seen);
+        long long stamp = arrival >= 0 ? arrival : clock_ns(CLOCK_MONOTONIC);
+        if (stamp < last_stamp) {
+            stamp = last_stamp;
+        }
+        last_stamp = stamp;
+        PyObject *item;
+        if (size == 36) {
+            uint32_t sequence;
+            PyObject *reading = batch_reading((const unsigned char *)view.buf, scale, record_type,
+                                              reading_type, &sequence);
+            item = reading == NULL ? NULL
+                                   : Py_BuildValue("(LkN)", stamp, (unsigned long)sequence, reading);
+        } else {
+            PyObject *raw = PyBytes_FromStringAndSize((const char *)view.buf, size);
+            item = raw == NULL ? NULL : Py_BuildValue("(LON)", stamp, Py_None, raw);
+        }
+        if (item == NULL || PyList_Append(items, item) != 0) {
+            Py_XDECREF(item);
+            failed = 1;
+            break;
+        }
+        Py_DECREF(item);
+    }
+    PyBuffer_Release(&view);
+    /* the state the reads moved, written even when a Python error ends them */
+    PyObject *type, *value, *traceback;
+    PyErr_Fetch(&type, &value, &traceback);
+    int written = 0;
+    if (offset_known) {
+        PyObject *offset = PyLong_FromLongLong(offset_ns);
+        written |= offset == NULL || PyObject_SetAttr(watch, str_offset_ns, offset) != 0;
+        Py_XDECREF(offset);
+    }
+    if (steps > 0) {
+        PyObject *before = PyObject_GetAttr(watch, str_steps);
+        PyObject *more = PyLong_FromLongLong(steps);
+        PyObject *after = before == NULL || more == NULL ? NULL : PyNumber_Add(before, more);
+        written |= after == NULL || PyObject_SetAttr(watch, str_steps, after) != 0;
+        Py_XDECREF(before);
+        Py_XDECREF(more);
+        Py_XDECREF(after);
+    }
+    if (drops_seen) {
+        PyObject *count = PyLong_FromUnsignedLong(drop_count);
+        written |= count == NULL || PyObject_SetAttr(drops, str_current, count) != 0;
+        Py_XDECREF(count);
+    }
+    if (type != NULL) {
+        PyErr_Restore(type, value, traceback);
+    }
+    if (failed || written) {
+        Py_DECREF(items);
+        return NULL;
+    }
+    PyObject *error = Py_None;
+    if (failure != 0) {
+        errno = failure;
+        PyErr_SetFromErrno(PyExc_OSError);
+        PyObject *exc_type, *exc_value, *exc_tb;
+        PyErr_Fetch(&exc_type, &exc_value, &exc_tb);
+        PyErr_NormalizeException(&exc_type, &exc_value, &exc_tb);
+        Py_XDECREF(exc_type);
+        Py_XDECREF(exc_tb);
+        error = exc_value;
+        return Py_BuildValue("(NN)", items, error);
+    }
+    return Py_BuildValue("(NO)", items, error);
+}
+
 /* ---- the module ---------------------------------------------------------------------- */
 
 static PyMethodDef methods[] = {
@@ -848,6 +1122,8 @@ static PyMethodDef methods[] = {
      "The interpolated pose of a segment at a time, or None (see the C source)."},
     {"receive_datagram", (PyCFunction)(void (*)(void))receive_datagram, METH_FASTCALL,
      "One UDP datagram, its drop count and arrival stamp, or None (see the C source)."},
+    {"rdt_receive_batch", (PyCFunction)(void (*)(void))rdt_receive_batch, METH_FASTCALL,
+     "Every pending RDT datagram, stamped and decoded, or None (see the C source)."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -841,20 +841,131 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
                         # t_device = unwrapped counter / counter rate
                         device_ns = unwrapped * _NS_PER_S // rate_hz
                     accepted.append(Stamped(host_ns, sample.sequence, device_ns, sample.payload))
-            self._received += received
-            self._malformed += malformed
-            self._accepted += len(accepted)
-            if accepted:
-                last_ns = accepted[-1].host_ns
-                self._last_sample_ns = last_ns
-                self._last_progress_ns = last_ns
-                self._rate.record(last_ns, len(accepted))
-                if queue or len(accepted) > self._queue.maxsize:
-                    self._queue.put_many(accepted)
-                    queue = True
+            handed = self._account(accepted, received, malformed, queue=queue)
         if accepted:
             self._backoff.reset()
-        return bool(accepted), [] if queue else accepted
+        return bool(accepted), handed
+
+    def _account(
+        self,
+        accepted: list[Stamped[PayloadT]],
+        received: int,
+        malformed: int,
+        *,
+        queue: bool,
+    ) -> list[Stamped[PayloadT]]:
+        """Count a batch's samples and queue the accepted ones (or hand them back, as
+        :meth:`_process` says), once per batch; the caller holds ``_stats_lock``."""
+        self._received += received
+        self._malformed += malformed
+        self._accepted += len(accepted)
+        if not accepted:
+            return []
+        last_ns = accepted[-1].host_ns
+        self._last_sample_ns = last_ns
+        self._last_progress_ns = last_ns
+        self._rate.record(last_ns, len(accepted))
+        if queue or len(accepted) > self._queue.maxsize:
+            self._queue.put_many(accepted)
+            return []
+        return accepted
+
+    # --- pulled reads of a whole batch at once --------------------------------------------
+
+    def _reads_directly(self) -> bool:
+        """Whether a :meth:`drain` now may read the transport and hand what it reads to its
+        caller at once (:meth:`_hand_over`): pulled, open, nothing left queued by
+        :meth:`recv`, no reconnect running or due. Otherwise the receive step decides."""
+        return (
+            self._pull
+            and not self._closed
+            and self._failure is None
+            and self._repair is None
+            and self._reopen_at_ns is None
+            and not self._queue
+        )
+
+    def _hand_over(
+        self, items: list[tuple[int, int | None, Any]], error: BaseException | None
+    ) -> list[Stamped[PayloadT]]:
+        """What :meth:`drain` returns for a batch the transport read and decoded at once --
+        the same samples, counters and faults as a receive step reading it unit by unit.
+
+        ``items`` are the units in arrival order, each ``(host_ns, sequence, payload)``: one
+        decoded sample, or ``(host_ns, None, raw)`` for a unit :meth:`_decode` decides (a
+        stream in another mode, or malformed). Their host stamps never go back. ``error`` is
+        the transport error that ended the reads, if one did.
+        """
+        try:
+            progress, handed = self._take_items(items)
+            if error is not None:
+                self._transport_failed(error)
+            elif not progress:
+                self._check_silence()
+        except Exception as err:  # as _pull_step: the stream failed
+            self._failure = f"{type(err).__name__}: {err}"
+            handed = []
+        if handed or not self._queue:
+            return handed
+        return self._queue.drain()
+
+    def _take_items(
+        self, items: list[tuple[int, int | None, Any]]
+    ) -> tuple[bool, list[Stamped[PayloadT]]]:
+        """:meth:`_process` for decoded units (see :meth:`_hand_over`), never queueing
+        what fits in the queue. The sequence check's common case -- the next number, one
+        stride on, ``d == stride`` below: one sample forward, no gap -- is taken here with
+        the tracker's own arithmetic; every other number goes to
+        :meth:`SequenceTracker.accept`."""
+        if not items:
+            return False, []
+        self._last_stamp_ns = items[-1][0]
+        accepted: list[Stamped[PayloadT]] = []
+        received = malformed = 0
+        rate_hz = self._counter_rate_hz
+        tracker = self._tracker
+        accept, stride, modulus = tracker.accept, tracker.stride, tracker.modulus
+        window_mask = (1 << tracker.WINDOW) - 1
+        next_in_order = stride <= tracker.max_jump  # else even one stride is a resync
+        with self._stats_lock:
+            for host_ns, sequence, payload in items:
+                if sequence is None:
+                    try:
+                        samples = self._decode(payload)
+                    except self.malformed_input_errors:
+                        malformed += 1
+                        continue
+                    received += len(samples)
+                    for sample in samples:
+                        unwrapped = accept(sample.sequence)
+                        if unwrapped is None:
+                            continue
+                        device_ns = sample.device_time_ns
+                        if device_ns is None and rate_hz is not None:
+                            device_ns = unwrapped * _NS_PER_S // rate_hz
+                        accepted.append(
+                            Stamped(host_ns, sample.sequence, device_ns, sample.payload)
+                        )
+                    continue
+                received += 1
+                last = tracker._last
+                # d = (q - p) mod M == stride: as accept's forward branch with n = 1
+                if next_in_order and last is not None and (sequence - last) % modulus == stride:
+                    tracker._seen = ((tracker._seen << 1) | 1) & window_mask
+                    tracker._last = sequence
+                    tracker._late_in_a_row = 0
+                    unwrapped = tracker._unwrapped = tracker._unwrapped + stride
+                else:
+                    unwrapped = accept(sequence)
+                    if unwrapped is None:
+                        continue
+                # t_device = unwrapped counter / counter rate
+                device_ns = None if rate_hz is None else unwrapped * _NS_PER_S // rate_hz
+                accepted.append(Stamped(host_ns, sequence, device_ns, payload))
+            handed = self._account(accepted, received, malformed, queue=False)
+        if accepted:
+            self._backoff.reset()
+        return bool(accepted), handed
 
     def _check_silence(self) -> None:
         now_ns = time.monotonic_ns()

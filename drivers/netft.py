@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ftbridge import sample_core
-from ftbridge.drivers.base import Decoded, DriverBase, DriverError, DriverOptions
+from ftbridge.drivers.base import Decoded, DriverBase, DriverError, DriverOptions, Stamped
 from ftbridge.drivers.netft_codec import (
     CALIBRATION_PAGE,
     CALINFO_RESPONSE,
@@ -69,6 +69,7 @@ from ftbridge.drivers.udp_socket import (
     KernelDrops,
     check_receive_buffer,
     compiled_receive,
+    compiled_receive_batch,
     configure_receive,
     receive_into,
 )
@@ -383,6 +384,8 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         # The compiled twin of the real-time record's decode (ftbridge.sample_core), or None.
         self._core_record = None if core is None else core.rdt_record
         self._core_receive = None if core is None else compiled_receive(core)
+        # Every pending datagram read, stamped and decoded in one compiled call (pulled).
+        self._core_batch = None if core is None else compiled_receive_batch(core)
 
     # --- what was read from the device -----------------------------------------------
 
@@ -531,6 +534,30 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
 
     def _last_arrival_ns(self) -> int | None:
         return self._arrival
+
+    def drain(self) -> list[Stamped[NetFtReading]]:
+        """Every unread sample, oldest first, without waiting.
+
+        Pulled, with the compiled core: every datagram waiting (up to ``drain_batch``) is
+        read, stamped and decoded in one call, and the batch is accounted for at once
+        (:meth:`DriverBase._hand_over`); the same samples and counters as the receive step.
+        """
+        batch, sock, scaling = self._core_batch, self._sock, self._scaling
+        if batch is None or sock is None or scaling is None or not self._reads_directly():
+            return super().drain()
+        got = batch(
+            sock.fileno(),
+            self._buffer,
+            self._kernel_drops,
+            scaling.si_per_count,
+            RdtRecord,
+            NetFtReading,
+            self._last_stamp_ns,
+            self._options.drain_batch,
+        )
+        if got is None:  # not its fast case (the scaling's type): the receive step reads
+            return super().drain()
+        return self._hand_over(*got)
 
     def _kernel_dropped(self) -> int:
         return self._kernel_drops.total

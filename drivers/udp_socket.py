@@ -220,6 +220,20 @@ def compiled_receive(
     )
 
 
+def compiled_receive_batch(core: Any) -> Callable[..., tuple[list[Any], OSError | None] | None]:
+    """Every pending datagram by the compiled core (``core.rdt_receive_batch``), each read as
+    :func:`receive_into` reads one: the same drop count, clock pair and wall-clock watch
+    (this module's); the caller passes the rest (``fd, buffer, drops, si_per_count,
+    record_type, reading_type, last_stamp_ns, limit``)."""
+    return functools.partial(
+        core.rdt_receive_batch,
+        _WALL_CLOCK,
+        _CLOCK_PAIR_NS,
+        WallClockWatch.STEP_NS,
+        MAX_ARRIVAL_AGE_NS,
+    )
+
+
 def check_receive_buffer(name: str, value: object) -> None:
     """Refuse a receive buffer size that is not an integer of at least 4096 bytes.
 
