@@ -895,10 +895,49 @@ static long long batch_arrival(struct msghdr *message, long long pair_ns, long l
     return age < 0 || age > max_age_ns ? -1 : arrival;
 }
 
-/* A real-time record's reading: reading_type(record_type(rdt_sequence, ft_sequence, status,
- * counts), wrench), as NetFtDriver._decode builds it; its ft_sequence in *sequence. */
-static PyObject *batch_reading(const unsigned char *p, const double *scale, PyObject *record_type,
-                               PyObject *reading_type, uint32_t *sequence)
+/* A frozen slotted dataclass as its __init__ builds it (which only sets its fields, in
+ * order): builder is (type, (the slot descriptor of each field)); NULL with an error. */
+static PyObject *batch_build(PyObject *builder, PyObject *const *values)
+{
+    PyTypeObject *type = (PyTypeObject *)PyTuple_GET_ITEM(builder, 0);
+    PyObject *slots = PyTuple_GET_ITEM(builder, 1);
+    PyObject *built = type->tp_alloc(type, 0);
+    if (built == NULL) {
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < PyTuple_GET_SIZE(slots); i++) {
+        PyObject *slot = PyTuple_GET_ITEM(slots, i);
+        if (Py_TYPE(slot)->tp_descr_set(slot, built, values[i]) != 0) {
+            Py_DECREF(built);
+            return NULL;
+        }
+    }
+    return built;
+}
+
+/* Whether builder is (type, (n member descriptors)) as batch_build takes it. */
+static int batch_builder_ok(PyObject *builder, Py_ssize_t n)
+{
+    if (!PyTuple_Check(builder) || PyTuple_GET_SIZE(builder) != 2 ||
+        !PyType_Check(PyTuple_GET_ITEM(builder, 0))) {
+        return 0;
+    }
+    PyObject *slots = PyTuple_GET_ITEM(builder, 1);
+    if (!PyTuple_Check(slots) || PyTuple_GET_SIZE(slots) != n) {
+        return 0;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        if (!PyObject_TypeCheck(PyTuple_GET_ITEM(slots, i), &PyMemberDescr_Type)) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
+/* A real-time record's NetFtReading(RdtRecord(rdt_sequence, ft_sequence, status, counts),
+ * wrench), as NetFtDriver._decode builds it; its ft_sequence in *sequence. */
+static PyObject *batch_reading(const unsigned char *p, const double *scale, PyObject *record,
+                               PyObject *reading, uint32_t *sequence)
 {
     uint32_t header[3];
     int32_t counts[6];
@@ -910,8 +949,9 @@ static PyObject *batch_reading(const unsigned char *p, const double *scale, PyOb
         counts[i] = (int32_t)be32(p + 12 + 4 * i);
         wrench[i] = (double)counts[i] * scale[i];  /* F = counts_F / cpf * u_F (per count) */
     }
+    *sequence = header[1];
     PyObject *fields[4] = {NULL, NULL, NULL, NULL};
-    PyObject *record, *reading = NULL;
+    PyObject *built = NULL;
     PyObject *count_tuple = PyTuple_New(6);
     if (count_tuple == NULL) {
         return NULL;
@@ -930,60 +970,205 @@ static PyObject *batch_reading(const unsigned char *p, const double *scale, PyOb
         }
     }
     fields[3] = count_tuple;
-    *sequence = header[1];
-    record = PyObject_Vectorcall(record_type, fields, 4, NULL);
-    if (record != NULL) {
-        PyObject *parts[2] = {record, new_array6(wrench)};
-        reading = parts[1] == NULL ? NULL : PyObject_Vectorcall(reading_type, parts, 2, NULL);
+    PyObject *parts[2] = {batch_build(record, fields), NULL};
+    if (parts[0] != NULL) {
+        parts[1] = new_array6(wrench);
+        built = parts[1] == NULL ? NULL : batch_build(reading, parts);
         Py_XDECREF(parts[1]);
-        Py_DECREF(record);
+        Py_DECREF(parts[0]);
     }
 done:
     for (int i = 0; i < 3; i++) {
         Py_XDECREF(fields[i]);
     }
     Py_DECREF(count_tuple);
-    return reading;
+    return built;
+}
+
+/* The sequence check's common case, SequenceTracker.accept's forward branch with d equal to
+ * one stride (one sample on, no gap), on the tracker's state held in C for the batch. */
+typedef struct {
+    int on;  /* the batch is still in order and the state fits in C */
+    long long last, stride, modulus, unwrapped, rate_hz;
+    uint64_t seen;  /* WINDOW = 64 bits */
+    int has_rate;
+} BatchOrder;
+
+/* The attribute names this section reads and writes, interned on first use. */
+enum { BATCH_LAST, BATCH_STRIDE, BATCH_MODULUS, BATCH_MAX_JUMP, BATCH_UNWRAPPED, BATCH_WINDOW,
+       BATCH_SEEN, BATCH_LATE, BATCH_NAMES };
+static PyObject *batch_names[BATCH_NAMES];
+
+static int batch_intern(void)
+{
+    static const char *const spelled[BATCH_NAMES] = {
+        "_last", "stride", "modulus", "max_jump", "_unwrapped", "WINDOW", "_seen",
+        "_late_in_a_row"};
+    for (int i = 0; i < BATCH_NAMES; i++) {
+        if (batch_names[i] == NULL) {
+            batch_names[i] = PyUnicode_InternFromString(spelled[i]);
+            if (batch_names[i] == NULL) {
+                return -1;
+            }
+        }
+    }
+    return 0;
+}
+
+static int batch_attr_ll(PyObject *owner, int name, long long *out)
+{
+    PyObject *value = PyObject_GetAttr(owner, batch_names[name]);
+    if (value == NULL) {
+        return -1;
+    }
+    int overflow = 0;
+    *out = PyLong_Check(value) ? PyLong_AsLongLongAndOverflow(value, &overflow) : -1;
+    int ok = PyLong_Check(value) && !overflow && !PyErr_Occurred();
+    Py_DECREF(value);
+    PyErr_Clear();
+    return ok ? 0 : -1;
+}
+
+/* The tracker's state, or order->on = 0 when it does not fit the fast case (no reference
+ * yet, a window other than 64, a stride that is a jump, numbers beyond 64 bits). */
+static void batch_order_read(BatchOrder *order, PyObject *tracker, PyObject *rate_hz)
+{
+    long long window, max_jump;
+    order->on = 0;
+    PyObject *last = PyObject_GetAttr(tracker, batch_names[BATCH_LAST]);
+    if (last == NULL) {
+        PyErr_Clear();
+        return;
+    }
+    int known = last != Py_None;
+    Py_DECREF(last);
+    if (!known || batch_attr_ll(tracker, BATCH_LAST, &order->last) != 0 ||
+        batch_attr_ll(tracker, BATCH_STRIDE, &order->stride) != 0 ||
+        batch_attr_ll(tracker, BATCH_MODULUS, &order->modulus) != 0 ||
+        batch_attr_ll(tracker, BATCH_MAX_JUMP, &max_jump) != 0 ||
+        batch_attr_ll(tracker, BATCH_UNWRAPPED, &order->unwrapped) != 0 ||
+        batch_attr_ll(tracker, BATCH_WINDOW, &window) != 0 || window != 64 ||
+        order->stride < 1 || order->stride > max_jump || order->modulus < 2 ||
+        order->modulus > ((long long)1 << 40)) {
+        return;
+    }
+    PyObject *seen = PyObject_GetAttr(tracker, batch_names[BATCH_SEEN]);
+    if (seen == NULL || !PyLong_Check(seen)) {
+        Py_XDECREF(seen);
+        PyErr_Clear();
+        return;
+    }
+    order->seen = PyLong_AsUnsignedLongLong(seen);
+    Py_DECREF(seen);
+    if (PyErr_Occurred()) {
+        PyErr_Clear();
+        return;
+    }
+    order->has_rate = rate_hz != Py_None;
+    if (order->has_rate) {
+        int overflow = 0;
+        order->rate_hz = PyLong_Check(rate_hz) ? PyLong_AsLongLongAndOverflow(rate_hz, &overflow) : 0;
+        if (overflow || PyErr_Occurred() || order->rate_hz <= 0) {
+            PyErr_Clear();
+            return;
+        }
+    }
+    order->on = 1;
+}
+
+/* Take sequence when it is the next in order: the unwrapped counter, and the device time
+ * in *device_ns (-1: none); 0 (and the batch leaves the fast case) when it is not. */
+static int batch_order_next(BatchOrder *order, long long sequence, long long *device_ns)
+{
+    if (!order->on) {
+        return 0;
+    }
+    long long d = ((sequence - order->last) % order->modulus + order->modulus) % order->modulus;
+    if (d != order->stride || order->unwrapped > INT64_MAX - order->stride) {
+        order->on = 0;
+        return 0;
+    }
+    long long unwrapped = order->unwrapped + order->stride;
+    *device_ns = -1;
+    if (order->has_rate) {
+        /* t_device = unwrapped counter / counter rate (floored, as //; both positive) */
+        unsigned __int128 scaled = (unsigned __int128)(uint64_t)unwrapped * 1000000000u;
+        unsigned __int128 t = scaled / (uint64_t)order->rate_hz;
+        if (unwrapped < 0 || t > INT64_MAX) {
+            order->on = 0;
+            return 0;
+        }
+        *device_ns = (long long)t;
+    }
+    order->seen = (order->seen << 1) | 1;
+    order->last = sequence;
+    order->unwrapped = unwrapped;
+    return 1;
+}
+
+static int batch_set(PyObject *owner, PyObject *name, PyObject *value)
+{
+    int failed = value == NULL || PyObject_SetAttr(owner, name, value) != 0;
+    Py_XDECREF(value);
+    return failed;
 }
 
 /* rdt_receive_batch(watch, pair_ns, step_ns, max_age_ns, fd, buffer, drops, si_per_count,
- *                   record_type, reading_type, last_stamp_ns, limit) -> (items, error), or None
+ *                   builders, tracker, counter_rate_hz, last_stamp_ns, limit)
+ *   -> (items, error, in_order, last_stamp_ns), or None
  *
  * Reference: DriverBase._receive_step's read loop over NetFtDriver._read_raw (receive_into
- * and its clocks, drop count and wall-clock watch, as receive_datagram) and the real-time
- * branch of NetFtDriver._decode. Up to limit datagrams are read without waiting, oldest
- * first, each stamped with its arrival (else the monotonic clock right after its read) and
- * never before the one before it (last_stamp_ns: the newest stamp given so far):
+ * and its clocks, drop count and wall-clock watch, as receive_datagram), the real-time
+ * branch of NetFtDriver._decode, and DriverBase._process's stamping and sequence check in
+ * their common case. Up to limit datagrams are read without waiting, oldest first, each
+ * stamped with its arrival (else the monotonic clock right after its read), never before
+ * the one before it (last_stamp_ns: the newest stamp given so far):
  *     host_ns = max(arrival or now, previous host_ns)
- * items holds (host_ns, ft_sequence, reading) for a 36-byte datagram, the reading built as
- * the decode builds it (reading_type(record_type(...), wrench)), and (host_ns, None, bytes)
- * for any other, which the Python decode then judges. error is None, or the OSError that
- * ended the reads (the datagrams read before it are in items): the caller decides what a
- * transport error does. The watch's _offset_ns and steps and drops._current are written
- * once, after the reads. The reads do not release the GIL: they never wait
- * (MSG_DONTWAIT). None, with nothing read, unless si_per_count is six float64. */
+ * The first in_order items are accepted samples, Stamped(host_ns, ft_sequence, device_ns,
+ * NetFtReading(RdtRecord(...), wrench)): one-record datagrams each one stride after the
+ * one before (the tracker's state moved on for them, device_ns = unwrapped * 1e9 //
+ * counter_rate_hz or None). From the first datagram that is not, the rest are left to the
+ * Python path as they arrived: (host_ns, ft_sequence, reading) for a one-record datagram,
+ * (host_ns, None, bytes) for any other (a buffered or a malformed one). builders are the
+ * (type, slot descriptors) of RdtRecord, NetFtReading and Stamped, built as their __init__
+ * builds them. error is None, or the OSError that ended the reads (the datagrams read
+ * before it are in items): the caller decides what a transport error does. The watch's
+ * _offset_ns and steps, drops._current and the tracker are written once, after the reads.
+ * The reads do not release the GIL: they never wait (MSG_DONTWAIT). None, with nothing
+ * read, unless si_per_count is six float64 and builders are as said. */
 static PyObject *rdt_receive_batch(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    if (nargs != 12) {
+    if (nargs != 13) {
         PyErr_SetString(PyExc_TypeError,
                         "rdt_receive_batch(watch, pair_ns, step_ns, max_age_ns, fd, buffer, "
-                        "drops, si_per_count, record_type, reading_type, last_stamp_ns, limit)");
+                        "drops, si_per_count, builders, tracker, counter_rate_hz, "
+                        "last_stamp_ns, limit)");
         return NULL;
     }
-    PyObject *watch = args[0], *drops = args[6], *record_type = args[8], *reading_type = args[9];
+    PyObject *watch = args[0], *drops = args[6], *builders = args[8], *tracker = args[9];
     long long pair_ns = PyLong_AsLongLong(args[1]);
     long long step_ns = PyLong_AsLongLong(args[2]);
     long long max_age_ns = PyLong_AsLongLong(args[3]);
     long fd = PyLong_AsLong(args[4]);
-    long long last_stamp = PyLong_AsLongLong(args[10]);
-    Py_ssize_t limit = PyLong_AsSsize_t(args[11]);
+    long long last_stamp = PyLong_AsLongLong(args[11]);
+    Py_ssize_t limit = PyLong_AsSsize_t(args[12]);
     if (PyErr_Occurred()) {
         return NULL;
     }
+    if (batch_intern() != 0) {
+        return NULL;
+    }
     double scale[6];
-    if (read_vector(args[7], scale, 6) != 0) {
+    if (read_vector(args[7], scale, 6) != 0 || !PyTuple_Check(builders) ||
+        PyTuple_GET_SIZE(builders) != 3 || !batch_builder_ok(PyTuple_GET_ITEM(builders, 0), 4) ||
+        !batch_builder_ok(PyTuple_GET_ITEM(builders, 1), 2) ||
+        !batch_builder_ok(PyTuple_GET_ITEM(builders, 2), 4)) {
         Py_RETURN_NONE;
     }
+    PyObject *record = PyTuple_GET_ITEM(builders, 0), *reading = PyTuple_GET_ITEM(builders, 1);
+    PyObject *stamped = PyTuple_GET_ITEM(builders, 2);
+    BatchOrder order;
+    batch_order_read(&order, tracker, args[10]);
     /* the watch's state for the batch (WallClockWatch._offset_ns, steps) */
     PyObject *last = PyObject_GetAttr(watch, str_offset_ns);
     if (last == NULL) {
@@ -1005,6 +1190,7 @@ static PyObject *rdt_receive_batch(PyObject *self, PyObject *const *args, Py_ssi
         return NULL;
     }
     long long steps = 0;
+    Py_ssize_t in_order = 0;
     uint32_t drop_count = 0;
     int drops_seen = 0, failure = 0, failed = 0;
     union {
@@ -1043,14 +1229,30 @@ static PyObject *rdt_receive_batch(PyObject *self, PyObject *const *args, Py_ssi
             stamp = last_stamp;
         }
         last_stamp = stamp;
-        PyObject *item;
+        PyObject *item = NULL;
         if (size == 36) {
             uint32_t sequence;
-            PyObject *reading = batch_reading((const unsigned char *)view.buf, scale, record_type,
-                                              reading_type, &sequence);
-            item = reading == NULL ? NULL
-                                   : Py_BuildValue("(LkN)", stamp, (unsigned long)sequence, reading);
+            long long device_ns;
+            PyObject *built = batch_reading((const unsigned char *)view.buf, scale, record, reading,
+                                            &sequence);
+            if (built != NULL && batch_order_next(&order, sequence, &device_ns)) {
+                PyObject *fields[4] = {PyLong_FromLongLong(stamp),
+                                       PyLong_FromUnsignedLong(sequence),
+                                       device_ns < 0 ? Py_NewRef(Py_None)
+                                                     : PyLong_FromLongLong(device_ns),
+                                       built};
+                if (fields[0] != NULL && fields[1] != NULL && fields[2] != NULL) {
+                    item = batch_build(stamped, fields);
+                }
+                for (int i = 0; i < 4; i++) {
+                    Py_XDECREF(fields[i]);
+                }
+                in_order += item != NULL;
+            } else if (built != NULL) {
+                item = Py_BuildValue("(LkN)", stamp, (unsigned long)sequence, built);
+            }
         } else {
+            order.on = 0;
             PyObject *raw = PyBytes_FromStringAndSize((const char *)view.buf, size);
             item = raw == NULL ? NULL : Py_BuildValue("(LON)", stamp, Py_None, raw);
         }
@@ -1067,23 +1269,26 @@ static PyObject *rdt_receive_batch(PyObject *self, PyObject *const *args, Py_ssi
     PyErr_Fetch(&type, &value, &traceback);
     int written = 0;
     if (offset_known) {
-        PyObject *offset = PyLong_FromLongLong(offset_ns);
-        written |= offset == NULL || PyObject_SetAttr(watch, str_offset_ns, offset) != 0;
-        Py_XDECREF(offset);
+        written |= batch_set(watch, str_offset_ns, PyLong_FromLongLong(offset_ns));
     }
     if (steps > 0) {
         PyObject *before = PyObject_GetAttr(watch, str_steps);
         PyObject *more = PyLong_FromLongLong(steps);
         PyObject *after = before == NULL || more == NULL ? NULL : PyNumber_Add(before, more);
-        written |= after == NULL || PyObject_SetAttr(watch, str_steps, after) != 0;
+        written |= batch_set(watch, str_steps, after);
         Py_XDECREF(before);
         Py_XDECREF(more);
-        Py_XDECREF(after);
     }
     if (drops_seen) {
-        PyObject *count = PyLong_FromUnsignedLong(drop_count);
-        written |= count == NULL || PyObject_SetAttr(drops, str_current, count) != 0;
-        Py_XDECREF(count);
+        written |= batch_set(drops, str_current, PyLong_FromUnsignedLong(drop_count));
+    }
+    if (in_order > 0) {
+        written |= batch_set(tracker, batch_names[BATCH_LAST], PyLong_FromLongLong(order.last));
+        written |= batch_set(tracker, batch_names[BATCH_SEEN],
+                             PyLong_FromUnsignedLongLong(order.seen));
+        written |= batch_set(tracker, batch_names[BATCH_UNWRAPPED],
+                             PyLong_FromLongLong(order.unwrapped));
+        written |= batch_set(tracker, batch_names[BATCH_LATE], PyLong_FromLong(0));
     }
     if (type != NULL) {
         PyErr_Restore(type, value, traceback);
@@ -1096,15 +1301,14 @@ static PyObject *rdt_receive_batch(PyObject *self, PyObject *const *args, Py_ssi
     if (failure != 0) {
         errno = failure;
         PyErr_SetFromErrno(PyExc_OSError);
-        PyObject *exc_type, *exc_value, *exc_tb;
-        PyErr_Fetch(&exc_type, &exc_value, &exc_tb);
-        PyErr_NormalizeException(&exc_type, &exc_value, &exc_tb);
+        PyObject *exc_type, *exc_tb;
+        PyErr_Fetch(&exc_type, &error, &exc_tb);
+        PyErr_NormalizeException(&exc_type, &error, &exc_tb);
         Py_XDECREF(exc_type);
         Py_XDECREF(exc_tb);
-        error = exc_value;
-        return Py_BuildValue("(NN)", items, error);
+        return Py_BuildValue("(NNnL)", items, error, in_order, last_stamp);
     }
-    return Py_BuildValue("(NO)", items, error);
+    return Py_BuildValue("(NOnL)", items, error, in_order, last_stamp);
 }
 
 /* ---- the module ---------------------------------------------------------------------- */

@@ -59,6 +59,7 @@ from __future__ import annotations
 
 import abc
 import collections
+import dataclasses
 import math
 import threading
 import time
@@ -151,6 +152,16 @@ class Stamped(Generic[PayloadT_co]):
     sequence: int
     device_time_ns: int | None
     payload: PayloadT_co
+
+
+def slot_builder(cls: type) -> tuple[type, tuple[Any, ...]]:
+    """A frozen slotted dataclass and the slot descriptors of its fields, in their order:
+    how the compiled core builds one as its generated ``__init__`` does (which only sets
+    the fields; none of these classes has a ``__post_init__``)."""
+    fields = dataclasses.fields(cls)
+    if hasattr(cls, "__post_init__") or not all(f.init for f in fields):
+        raise TypeError(f"{cls.__name__} is not built by setting its fields alone")
+    return cls, tuple(vars(cls)[f.name] for f in fields)
 
 
 class Decoded(NamedTuple, Generic[PayloadT]):
@@ -882,22 +893,56 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
             and self._failure is None
             and self._repair is None
             and self._reopen_at_ns is None
-            and not self._queue
+            and not self._queue._items
         )
 
     def _hand_over(
-        self, items: list[tuple[int, int | None, Any]], error: BaseException | None
+        self,
+        items: list[Any],
+        error: BaseException | None,
+        in_order: int,
+        last_stamp_ns: int,
     ) -> list[Stamped[PayloadT]]:
-        """What :meth:`drain` returns for a batch the transport read and decoded at once --
-        the same samples, counters and faults as a receive step reading it unit by unit.
+        """What :meth:`drain` returns for a batch the transport read, decoded and stamped at
+        once -- the same samples, counters and faults as a receive step reading it unit by
+        unit (:meth:`_receive_step`, :meth:`_process`).
 
-        ``items`` are the units in arrival order, each ``(host_ns, sequence, payload)``: one
-        decoded sample, or ``(host_ns, None, raw)`` for a unit :meth:`_decode` decides (a
-        stream in another mode, or malformed). Their host stamps never go back. ``error`` is
-        the transport error that ended the reads, if one did.
+        ``items`` are the units in arrival order: first ``in_order`` accepted samples (each
+        one stride after the one before, the tracker already moved on for them), then, as
+        they arrived, ``(host_ns, sequence, payload)`` for one decoded sample and
+        ``(host_ns, None, raw)`` for a unit :meth:`_decode` decides (a stream in another
+        mode, or malformed). ``last_stamp_ns`` is the newest host stamp among them (they
+        never go back), ``error`` the transport error that ended the reads, if one did.
         """
+        if in_order == len(items) and items and error is None:
+            # the common case: every unit one sample, each the next in order
+            count = in_order
+            with self._stats_lock:
+                self._received += count
+                self._accepted += count
+                self._last_sample_ns = self._last_progress_ns = last_stamp_ns
+                self._rate.record(last_stamp_ns, count)
+                if count > self._queue.maxsize:
+                    self._queue.put_many(items)
+                    items = []
+            self._last_stamp_ns = last_stamp_ns
+            self._backoff.reset()
+            return items or self._queue.drain()
         try:
-            progress, handed = self._take_items(items)
+            if items:
+                self._last_stamp_ns = last_stamp_ns
+                accepted = items if in_order == len(items) else items[:in_order]
+                received = in_order
+                malformed = 0
+                if in_order < len(items):
+                    received, malformed = self._take_items(items, in_order, accepted)
+                with self._stats_lock:
+                    handed = self._account(accepted, received, malformed, queue=False)
+                if accepted:
+                    self._backoff.reset()
+                progress = bool(accepted)
+            else:
+                handed, progress = [], False
             if error is not None:
                 self._transport_failed(error)
             elif not progress:
@@ -910,62 +955,36 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
         return self._queue.drain()
 
     def _take_items(
-        self, items: list[tuple[int, int | None, Any]]
-    ) -> tuple[bool, list[Stamped[PayloadT]]]:
-        """:meth:`_process` for decoded units (see :meth:`_hand_over`), never queueing
-        what fits in the queue. The sequence check's common case -- the next number, one
-        stride on, ``d == stride`` below: one sample forward, no gap -- is taken here with
-        the tracker's own arithmetic; every other number goes to
-        :meth:`SequenceTracker.accept`."""
-        if not items:
-            return False, []
-        self._last_stamp_ns = items[-1][0]
-        accepted: list[Stamped[PayloadT]] = []
-        received = malformed = 0
+        self, items: list[Any], start: int, accepted: list[Stamped[PayloadT]]
+    ) -> tuple[int, int]:
+        """Decode, check and stamp ``items[start:]`` (see :meth:`_hand_over`) as
+        :meth:`_process` does, appending the samples accepted to ``accepted``; the samples
+        received and the units malformed, ``start`` in order before them included."""
+        received, malformed = start, 0
         rate_hz = self._counter_rate_hz
-        tracker = self._tracker
-        accept, stride, modulus = tracker.accept, tracker.stride, tracker.modulus
-        window_mask = (1 << tracker.WINDOW) - 1
-        next_in_order = stride <= tracker.max_jump  # else even one stride is a resync
-        with self._stats_lock:
-            for host_ns, sequence, payload in items:
-                if sequence is None:
+        accept = self._tracker.accept
+        with self._stats_lock:  # as _process: the tracker's counters change under it
+            for index in range(start, len(items)):
+                host_ns, sequence, payload = items[index]
+                if sequence is not None:
+                    samples: Sequence[Decoded[PayloadT]] = (Decoded(sequence, payload),)
+                else:
                     try:
                         samples = self._decode(payload)
                     except self.malformed_input_errors:
                         malformed += 1
                         continue
-                    received += len(samples)
-                    for sample in samples:
-                        unwrapped = accept(sample.sequence)
-                        if unwrapped is None:
-                            continue
-                        device_ns = sample.device_time_ns
-                        if device_ns is None and rate_hz is not None:
-                            device_ns = unwrapped * _NS_PER_S // rate_hz
-                        accepted.append(
-                            Stamped(host_ns, sample.sequence, device_ns, sample.payload)
-                        )
-                    continue
-                received += 1
-                last = tracker._last
-                # d = (q - p) mod M == stride: as accept's forward branch with n = 1
-                if next_in_order and last is not None and (sequence - last) % modulus == stride:
-                    tracker._seen = ((tracker._seen << 1) | 1) & window_mask
-                    tracker._last = sequence
-                    tracker._late_in_a_row = 0
-                    unwrapped = tracker._unwrapped = tracker._unwrapped + stride
-                else:
-                    unwrapped = accept(sequence)
+                received += len(samples)
+                for sample in samples:
+                    unwrapped = accept(sample.sequence)
                     if unwrapped is None:
                         continue
-                # t_device = unwrapped counter / counter rate
-                device_ns = None if rate_hz is None else unwrapped * _NS_PER_S // rate_hz
-                accepted.append(Stamped(host_ns, sequence, device_ns, payload))
-            handed = self._account(accepted, received, malformed, queue=False)
-        if accepted:
-            self._backoff.reset()
-        return bool(accepted), handed
+                    device_ns = sample.device_time_ns
+                    if device_ns is None and rate_hz is not None:
+                        # t_device = unwrapped counter / counter rate
+                        device_ns = unwrapped * _NS_PER_S // rate_hz
+                    accepted.append(Stamped(host_ns, sample.sequence, device_ns, sample.payload))
+        return received, malformed
 
     def _check_silence(self) -> None:
         now_ns = time.monotonic_ns()

@@ -35,7 +35,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ftbridge import sample_core
-from ftbridge.drivers.base import Decoded, DriverBase, DriverError, DriverOptions, Stamped
+from ftbridge.drivers.base import (
+    Decoded,
+    DriverBase,
+    DriverError,
+    DriverOptions,
+    Stamped,
+    slot_builder,
+)
 from ftbridge.drivers.netft_codec import (
     CALIBRATION_PAGE,
     CALINFO_RESPONSE,
@@ -216,6 +223,10 @@ class NetFtReading:
     def temp_c(self) -> None:
         """None: an RDT record carries no temperature."""
         return None
+
+
+#: How the compiled batch read builds the samples (``DriverBase._hand_over``).
+_BUILDERS = (slot_builder(RdtRecord), slot_builder(NetFtReading), slot_builder(Stamped))
 
 
 def rdt_saturated(status: int) -> bool:
@@ -539,7 +550,8 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         """Every unread sample, oldest first, without waiting.
 
         Pulled, with the compiled core: every datagram waiting (up to ``drain_batch``) is
-        read, stamped and decoded in one call, and the batch is accounted for at once
+        read, stamped and decoded in one call, which also takes the sequence check's common
+        case (the next record in order), and the batch is counted once
         (:meth:`DriverBase._hand_over`); the same samples and counters as the receive step.
         """
         batch, sock, scaling = self._core_batch, self._sock, self._scaling
@@ -550,8 +562,9 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
             self._buffer,
             self._kernel_drops,
             scaling.si_per_count,
-            RdtRecord,
-            NetFtReading,
+            _BUILDERS,
+            self._tracker,
+            self._counter_rate_hz,
             self._last_stamp_ns,
             self._options.drain_batch,
         )

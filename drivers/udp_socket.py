@@ -220,11 +220,13 @@ def compiled_receive(
     )
 
 
-def compiled_receive_batch(core: Any) -> Callable[..., tuple[list[Any], OSError | None] | None]:
+def compiled_receive_batch(
+    core: Any,
+) -> Callable[..., tuple[list[Any], OSError | None, int, int] | None]:
     """Every pending datagram by the compiled core (``core.rdt_receive_batch``), each read as
     :func:`receive_into` reads one: the same drop count, clock pair and wall-clock watch
     (this module's); the caller passes the rest (``fd, buffer, drops, si_per_count,
-    record_type, reading_type, last_stamp_ns, limit``)."""
+    builders, tracker, counter_rate_hz, last_stamp_ns, limit``)."""
     return functools.partial(
         core.rdt_receive_batch,
         _WALL_CLOCK,

@@ -25,8 +25,8 @@ import pytest
 
 from ftbridge import sample_core
 from ftbridge.drivers import udp_socket
-from ftbridge.drivers.base import DriverHealth, DriverOptions, Stamped
-from ftbridge.drivers.netft import NetFtConfig, NetFtDriver, NetFtReading
+from ftbridge.drivers.base import DriverHealth, DriverOptions, SequenceTracker, Stamped
+from ftbridge.drivers.netft import _BUILDERS, NetFtConfig, NetFtDriver, NetFtReading
 from ftbridge.drivers.netft_codec import (
     SEQUENCE_MODULUS,
     RdtRecord,
@@ -34,9 +34,7 @@ from ftbridge.drivers.netft_codec import (
 )
 from ftbridge.sim_devices.netft_emulator import NetFtEmulator, NetFtEmulatorConfig
 
-pytestmark = pytest.mark.skipif(
-    not sample_core.available(), reason=sample_core.UNAVAILABLE_REASON
-)
+pytestmark = pytest.mark.skipif(not sample_core.available(), reason=sample_core.UNAVAILABLE_REASON)
 
 LOOPBACK = "127.0.0.1"
 STRIDE = 7  # the emulator's 7000 Hz internal rate over its 1000 Hz RDT rate
@@ -92,8 +90,13 @@ def one(ft_sequence: int) -> bytes:
     return encode_rdt_datagram([record(ft_sequence)])
 
 
-def start(stack: ExitStack, emulator: NetFtEmulator, box: Box, core: sample_core.CoreName,
-          options: DriverOptions = OPTIONS) -> NetFtDriver:
+def start(
+    stack: ExitStack,
+    emulator: NetFtEmulator,
+    box: Box,
+    core: sample_core.CoreName,
+    options: DriverOptions = OPTIONS,
+) -> NetFtDriver:
     config = NetFtConfig(
         host=LOOPBACK, rdt_port=box.port, http_port=emulator.http_address[1], options=options
     )
@@ -143,9 +146,20 @@ def counters(health: DriverHealth) -> tuple[int, ...]:
     )
 
 
+TOP = SEQUENCE_MODULUS - 3 * STRIDE  # the script wraps after three records
+
+
+def run_script(driver: NetFtDriver, box: Box) -> list[Stamped[NetFtReading]]:
+    """The first record alone (the sequence check's reference), then the script at once."""
+    box.send([one(TOP - STRIDE)])
+    samples = drain_until(driver, lambda h: h.received == 1)
+    box.send(script())
+    return samples + drain_until(driver, lambda h: h.received + h.malformed >= 18)
+
+
 def script() -> list[bytes]:
     """Every case of the sequence check and the decode, in one stream."""
-    top = SEQUENCE_MODULUS - 3 * STRIDE  # wraps after three records
+    top = TOP
     datagrams = [one(top + STRIDE * k) for k in range(6)]  # in order across the wrap
     last = (top + 5 * STRIDE) % SEQUENCE_MODULUS
     datagrams += [one(last + 3 * STRIDE)]  # a gap of two records
@@ -169,20 +183,20 @@ def test_every_case_of_the_stream_is_counted(
         stack.callback(box.close)
         driver = start(stack, emulator, box, core)
         sent_ns = time.monotonic_ns()
-        box.send(script())
-        samples = drain_until(driver, lambda h: h.received + h.malformed >= 17)
+        samples = run_script(driver, box)
         read_ns = time.monotonic_ns()
         health = driver.health()
     stamps = [s.host_ns for s in samples]
     assert stamps == sorted(stamps)
-    assert sent_ns - 50_000 <= stamps[0] and stamps[-1] <= read_ns + 50_000
+    assert sent_ns - 50_000 <= stamps[0]
+    assert stamps[-1] <= read_ns + 50_000
     # received, accepted, gaps, duplicates, reordered, resyncs, malformed, dropped, kernel
-    assert counters(health) == (14, 12, 2, 1, 1, 1, 3, 0, 0)
-    assert health.last_sample_age_s is not None and health.rate_hz > 0
-    top = SEQUENCE_MODULUS - 3 * STRIDE
+    assert counters(health) == (15, 13, 2, 1, 1, 1, 3, 0, 0)
+    assert health.last_sample_age_s is not None
+    assert health.rate_hz > 0
     # t_device = unwrapped counter / 7000 Hz, the first number its own unwrapped value
-    unwrapped = [top + STRIDE * k for k in range(6)] + [top + STRIDE * k for k in range(8, 12)]
-    assert [s.device_time_ns for s in samples[:10]] == [u * 10**9 // 7000 for u in unwrapped]
+    unwrapped = [TOP + STRIDE * k for k in range(-1, 6)] + [TOP + STRIDE * k for k in range(8, 12)]
+    assert [s.device_time_ns for s in samples[:11]] == [u * 10**9 // 7000 for u in unwrapped]
 
 
 def test_both_cores_give_the_same_samples_from_the_same_datagrams(
@@ -194,13 +208,10 @@ def test_both_cores_give_the_same_samples_from_the_same_datagrams(
             box = Box()
             stack.callback(box.close)
             driver = start(stack, emulator, box, core)
-            box.send(script())
-            samples = drain_until(driver, lambda h: h.received + h.malformed >= 17)
+            samples = run_script(driver, box)
             got[core] = (seen(samples), counters(driver.health()))
     assert got["compiled"] == got["python"]
-    assert [s[0] for s in got["python"][0]][:3] == [
-        (SEQUENCE_MODULUS - 3 * STRIDE + STRIDE * k) for k in range(3)
-    ]
+    assert [s[0] for s in got["python"][0]][:4] == [TOP + STRIDE * k for k in range(-1, 3)]
 
 
 def test_a_backlog_larger_than_the_queue_keeps_the_newest_with_either_core(
@@ -239,27 +250,29 @@ def test_a_batch_stops_at_drain_batch_and_the_next_drain_reads_on(
             assert driver.health().gaps == 0
 
 
-def test_a_refused_port_makes_either_core_reconnect(emulator: NetFtEmulator) -> None:
-    for core in CORES:
-        with ExitStack() as stack:
-            box = Box()
-            port = box.port
-            driver = start(stack, emulator, box, core)
-            box.send([one(STRIDE * k) for k in range(3)])
-            assert len(drain_until(driver, lambda h: h.accepted >= 3)) == 3
-            box.close()
-            driver.bias()  # a request to a closed port: the kernel answers "refused"
-            drain_until(driver, lambda h: h.state == "reconnecting" or h.reconnects > 0)
-            assert "ConnectionRefusedError" in str(driver.health().last_error), core
-            box = Box(port)  # the box is back
-            stack.callback(box.close)
-            # the driver reopens (with backoff) until its start request is heard
-            drain_until(driver, lambda h: bool(select.select([box.sock], [], [], 0)[0]))
-            box.await_request()
-            drain_until(driver, lambda h: h.reconnects >= 1 and h.state == "streaming")
-            box.send([one(STRIDE * (k + 100)) for k in range(3)])
-            samples = drain_until(driver, lambda h: h.accepted >= 6)
-            assert [s.sequence for s in samples] == [STRIDE * (k + 100) for k in range(3)]
+@pytest.mark.parametrize("core", CORES)
+def test_a_refused_port_makes_either_core_reconnect(
+    emulator: NetFtEmulator, core: sample_core.CoreName
+) -> None:
+    with ExitStack() as stack:
+        box = Box()
+        port = box.port
+        driver = start(stack, emulator, box, core)
+        box.send([one(STRIDE * k) for k in range(3)])
+        assert len(drain_until(driver, lambda h: h.accepted >= 3)) == 3
+        box.close()
+        driver.bias()  # a request to a closed port: the kernel answers "refused"
+        drain_until(driver, lambda h: h.state == "reconnecting" or h.reconnects > 0)
+        assert "ConnectionRefusedError" in str(driver.health().last_error), core
+        back = Box(port)  # the box is back
+        stack.callback(back.close)
+        # the driver reopens (with backoff) until its start request is heard
+        drain_until(driver, lambda h: bool(select.select([back.sock], [], [], 0)[0]))
+        back.await_request()
+        drain_until(driver, lambda h: h.reconnects >= 1 and h.state == "streaming")
+        back.send([one(STRIDE * (k + 100)) for k in range(3)])
+        samples = drain_until(driver, lambda h: h.accepted >= 6)
+        assert [s.sequence for s in samples] == [STRIDE * (k + 100) for k in range(3)]
 
 
 # --- the compiled read itself -----------------------------------------------------------
@@ -297,26 +310,31 @@ def test_the_batch_decodes_as_the_reference_and_keeps_other_datagrams_raw(
     batch = _batch()
     buffer = bytearray(65536)
     drops = udp_socket.KernelDrops()
-    args = (buffer, drops, SCALE, RdtRecord, NetFtReading)
-    assert batch(receiver.fileno(), *args, 0, 64) == ([], None)  # nothing waiting
-    assert batch(receiver.fileno(), buffer, drops, [1.0] * 5, RdtRecord, NetFtReading, 0, 64) is None
+    tracker = SequenceTracker(SEQUENCE_MODULUS)  # no reference yet: nothing is in order
+    args = (buffer, drops, SCALE, _BUILDERS, tracker, None)
+    assert batch(receiver.fileno(), *args, 0, 64) == ([], None, 0, 0)  # nothing waiting
+    assert batch(receiver.fileno(), buffer, drops, [1.0] * 5, *args[3:], 0, 64) is None
     rng = np.random.default_rng(3)
     datagrams = [one(int(q)) for q in rng.integers(0, 2**32, 5)] + [b"x" * 35, b"y" * 72]
     sent_ns = time.monotonic_ns()
     for datagram in datagrams:
         sender.send(datagram)
     select.select([receiver], [], [], 5.0)
-    items, error = batch(receiver.fileno(), *args, 0, 64)
+    items, error, in_order, newest = batch(receiver.fileno(), *args, 0, 64)
     read_ns = time.monotonic_ns()
     assert error is None
+    assert in_order == 0
+    assert newest == items[-1][0]
     assert len(items) == len(datagrams)
     for (host_ns, sequence, payload), datagram in zip(items, datagrams, strict=True):
         assert sent_ns - 50_000 <= host_ns <= read_ns + 50_000
         if len(datagram) != 36:
-            assert sequence is None and payload == datagram
+            assert sequence is None
+            assert payload == datagram
             continue
         (expected,) = struct.iter_unpack(">IIIiiiiii", datagram)
-        assert payload.record == RdtRecord(*expected[:3], tuple(expected[3:]))
+        rdt_sequence, ft_sequence, status, *counts = expected
+        assert payload.record == RdtRecord(rdt_sequence, ft_sequence, status, tuple(counts))
         assert sequence == expected[1]
         reference = np.array(expected[3:], dtype=np.float64) * SCALE
         assert payload.wrench.tobytes() == reference.tobytes()
@@ -326,7 +344,7 @@ def test_the_batch_decodes_as_the_reference_and_keeps_other_datagrams_raw(
     sender.send(one(1))
     select.select([receiver], [], [], 5.0)
     later = read_ns + 10**9
-    (item,), _ = batch(receiver.fileno(), *args, later, 64)
+    (item,), *_ = batch(receiver.fileno(), *args, later, 64)
     assert item[0] == later
 
 
@@ -337,14 +355,14 @@ def test_the_kernels_drops_are_counted_as_by_the_reference(
     batch = _batch()
     buffer = bytearray(65536)
     drops = udp_socket.KernelDrops()
-    args = (buffer, drops, SCALE, RdtRecord, NetFtReading, 0)
+    args = (buffer, drops, SCALE, _BUILDERS, SequenceTracker(SEQUENCE_MODULUS), None, 0)
     for k in range(400):  # a burst into a buffer of a few datagrams
         sender.send(one(k))
-    items, _ = batch(receiver.fileno(), *args, 1000)
+    items, *_ = batch(receiver.fileno(), *args, 1000)
     assert 0 < len(items) < 400
     sender.send(b"after")  # the count rides on the next datagram delivered
     select.select([receiver], [], [], 5.0)
-    (last,), _ = batch(receiver.fileno(), *args, 1000)
+    (last,), *_ = batch(receiver.fileno(), *args, 1000)
     assert last[2] == b"after"
     assert drops.total == 400 - len(items)
 
@@ -360,9 +378,16 @@ def test_a_wall_clock_step_refuses_the_stamp_as_the_reference(
     sender.send(one(5))
     select.select([receiver], [], [], 5.0)
     before_ns = time.monotonic_ns()
-    (item,), _ = batch(
-        receiver.fileno(), bytearray(65536), udp_socket.KernelDrops(), SCALE, RdtRecord,
-        NetFtReading, 0, 64,
+    (item,), *_ = batch(
+        receiver.fileno(),
+        bytearray(65536),
+        udp_socket.KernelDrops(),
+        SCALE,
+        _BUILDERS,
+        SequenceTracker(SEQUENCE_MODULUS),
+        None,
+        0,
+        64,
     )
     assert item[0] >= before_ns  # stamped when read, not by the kernel
     assert watch.steps == steps + 1
@@ -372,9 +397,51 @@ def test_a_closed_socket_is_an_error_returned_not_raised() -> None:
     batch = _batch()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.close()
-    items, error = batch(
-        sock.fileno(), bytearray(64), udp_socket.KernelDrops(), SCALE, RdtRecord, NetFtReading,
-        0, 64,
+    items, error, _, _ = batch(
+        sock.fileno(),
+        bytearray(64),
+        udp_socket.KernelDrops(),
+        SCALE,
+        _BUILDERS,
+        SequenceTracker(SEQUENCE_MODULUS),
+        None,
+        0,
+        64,
     )
     assert items == []
-    assert isinstance(error, OSError) and error.errno == errno.EBADF
+    assert isinstance(error, OSError)
+    assert error.errno == errno.EBADF
+
+
+def test_the_records_in_order_are_taken_as_the_tracker_takes_them(
+    udp_pair: tuple[socket.socket, socket.socket],
+) -> None:
+    receiver, sender = udp_pair
+    batch = _batch()
+    compiled, python = (
+        SequenceTracker(SEQUENCE_MODULUS, stride=3),
+        SequenceTracker(SEQUENCE_MODULUS, stride=3),
+    )
+    first = SEQUENCE_MODULUS - 6
+    for tracker in (compiled, python):
+        tracker.accept(first)
+    # in order across the wrap, then a gap: the gap and what follows are left to Python
+    sequences = [(first + 3 * k) % SEQUENCE_MODULUS for k in range(1, 6)] + [30, 33]
+    for q in sequences:
+        sender.send(one(q))
+    select.select([receiver], [], [], 5.0)
+    buffer, drops = bytearray(65536), udp_socket.KernelDrops()
+    items, error, in_order, _ = batch(
+        receiver.fileno(), buffer, drops, SCALE, _BUILDERS, compiled, 7000, 0, 64
+    )
+    assert error is None
+    assert in_order == 5
+    assert len(items) == 7
+    unwrapped = [python.accept(q) for q in sequences[:5]]
+    for sample, q, u in zip(items[:5], sequences, unwrapped, strict=False):
+        assert isinstance(sample, Stamped)
+        assert u is not None
+        assert (sample.sequence, sample.device_time_ns) == (q, u * 10**9 // 7000)
+        assert sample.payload.record == record(q)
+    assert [item[1] for item in items[5:]] == [30, 33]
+    assert vars(compiled) == vars(python)

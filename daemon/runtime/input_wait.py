@@ -46,11 +46,16 @@ class InputWait:
             if not driver.pollable:
                 raise ValueError(f"{type(driver).__name__} cannot be waited for with poll")
         self._drivers = tuple(drivers)
+        self._filenos = tuple(d.fileno for d in self._drivers)
         self._poll = select.poll()
         self._registered: tuple[int | None, ...] = ()
+        #: Every driver has a descriptor (none is named for the lack of one).
+        self._complete = False
+        self._index_of: dict[int, int] = {}
         self._service_ns = tuple(round(d.poll_interval_s * 1e9) for d in self._drivers)
         now_ns = time.monotonic_ns()
         self._due_ns = [now_ns + period for period in self._service_ns]
+        self._first_due_ns = min(self._due_ns, default=now_ns)
 
     def wait(self, timeout_s: float) -> tuple[DriverBase[Any, Any], ...]:
         """Wait up to ``timeout_s``; the drivers to read now, in the order given.
@@ -59,22 +64,28 @@ class InputWait:
         without a descriptor, and those not named for their ``poll_interval_s``. The wait
         ends early when one falls due.
         """
-        descriptors = tuple([d.fileno() for d in self._drivers])
+        descriptors = tuple([fileno() for fileno in self._filenos])
         if descriptors != self._registered:
             self._register(descriptors)
         due = self._due_ns
         now_ns = time.monotonic_ns()
-        until_due_s = (min(due) - now_ns) / 1e9
-        wait_s = max(min(timeout_s, until_due_s), 0.0)
+        wait_s = min(timeout_s, (self._first_due_ns - now_ns) / 1e9)
         # poll takes milliseconds: round up, so a short timeout still waits
-        ready = self._poll.poll(math.ceil(wait_s * 1000))
+        ready = self._poll.poll(math.ceil(wait_s * 1000) if wait_s > 0 else 0)
         now_ns = time.monotonic_ns()
+        if len(ready) == 1 and self._complete and now_ns < self._first_due_ns:
+            # the common case: one driver's input, none without a descriptor, none due
+            index = self._index_of[ready[0][0]]
+            due[index] = now_ns + self._service_ns[index]
+            self._first_due_ns = min(due)
+            return (self._drivers[index],)
         ready_fds = [fd for fd, _ in ready]
         named = []
         for index, fd in enumerate(descriptors):
             if fd is None or fd in ready_fds or now_ns >= due[index]:
                 named.append(self._drivers[index])
                 due[index] = now_ns + self._service_ns[index]
+        self._first_due_ns = min(due, default=now_ns)
         return tuple(named)
 
     def _register(self, descriptors: tuple[int | None, ...]) -> None:
@@ -83,3 +94,9 @@ class InputWait:
         for fd in {fd for fd in descriptors if fd is not None}:
             self._poll.register(fd, select.POLLIN)
         self._registered = descriptors
+        self._complete = None not in descriptors
+        # the first driver of a descriptor, as the loop over them names it
+        self._index_of = {}
+        for index, descriptor in enumerate(descriptors):
+            if descriptor is not None:
+                self._index_of.setdefault(descriptor, index)
