@@ -52,7 +52,10 @@ Started with ``receive_thread=False`` (pull mode), a driver is read by its consu
 (reopen or restart), which may block for the device's timeouts, then runs on a short-lived
 thread of its own: the consumer's other streams go on, and this driver gives no samples and
 no descriptor until it is done. A pull-mode ``drain`` hands what it reads to its caller
-without the queue in between (the queue still bounds a read of more than it holds).
+without the queue in between (the queue still bounds a read of more than it holds). A
+driver whose transport reads, decodes and stamps a whole batch at once (the Net F/T driver
+with the compiled core) hands it to :meth:`DriverBase._hand_over`, which counts it as a
+receive step would.
 """
 
 from __future__ import annotations

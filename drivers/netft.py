@@ -23,13 +23,15 @@ per datagram), and hands each record to the pipeline as a
 from __future__ import annotations
 
 import contextlib
+import functools
 import http.client
 import math
 import select
 import socket
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -397,6 +399,8 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         self._core_receive = None if core is None else compiled_receive(core)
         # Every pending datagram read, stamped and decoded in one compiled call (pulled).
         self._core_batch = None if core is None else compiled_receive_batch(core)
+        #: ``_core_batch`` bound to the open socket (None while there is none).
+        self._batch_read: Callable[..., Any] | None = None
 
     # --- what was read from the device -----------------------------------------------
 
@@ -510,9 +514,22 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         except OSError:
             sock.close()
             raise
+        batch = self._core_batch
         with self._transport_lock:
             self._sock = sock
             self._poller = poller
+            if batch is not None and self._scaling is not None:
+                # what stays the same until the next reopen, bound once
+                self._batch_read = functools.partial(
+                    batch,
+                    sock.fileno(),
+                    self._buffer,
+                    self._kernel_drops,
+                    self._scaling.si_per_count,
+                    _BUILDERS,
+                    self._tracker,
+                    self._counter_rate_hz,
+                )
         if self._streaming:
             self._send(self._start_request)
 
@@ -554,20 +571,10 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         case (the next record in order), and the batch is counted once
         (:meth:`DriverBase._hand_over`); the same samples and counters as the receive step.
         """
-        batch, sock, scaling = self._core_batch, self._sock, self._scaling
-        if batch is None or sock is None or scaling is None or not self._reads_directly():
+        read = self._batch_read
+        if read is None or not self._reads_directly():
             return super().drain()
-        got = batch(
-            sock.fileno(),
-            self._buffer,
-            self._kernel_drops,
-            scaling.si_per_count,
-            _BUILDERS,
-            self._tracker,
-            self._counter_rate_hz,
-            self._last_stamp_ns,
-            self._options.drain_batch,
-        )
+        got = read(self._last_stamp_ns, self._options.drain_batch)
         if got is None:  # not its fast case (the scaling's type): the receive step reads
             return super().drain()
         return self._hand_over(*got)
@@ -602,6 +609,7 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
     def _close_transport(self) -> None:
         with self._transport_lock:
             sock, self._sock, self._poller = self._sock, None, None
+            self._batch_read = None
         if sock is None:
             return
         with contextlib.suppress(OSError):  # the box is gone or unreachable: nothing to stop
