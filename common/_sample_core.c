@@ -833,6 +833,484 @@ static PyObject *receive_datagram(PyObject *self, PyObject *const *args, Py_ssiz
     return Py_BuildValue("(nL)", (Py_ssize_t)size, arrival);
 }
 
+/* ---- every pending RDT datagram in one call ------------------------------------------- */
+
+/* The ancillary data of one datagram, as receive_datagram reads it, on watch state held in
+ * C for the batch: the drop count (*drops_seen set when the datagram carried one), and the
+ * arrival on the monotonic clock or -1 (no usable stamp: the caller stamps it when read). */
+static long long batch_arrival(struct msghdr *message, long long pair_ns, long long step_ns,
+                               long long max_age_ns, int *offset_known, long long *offset_ns,
+                               long long *steps, uint32_t *drops, int *drops_seen)
+{
+    if (message->msg_controllen == 0) {
+        return -1;
+    }
+    const struct timespec *stamp = NULL;
+    int stamp_seen = 0;
+    for (struct cmsghdr *c = CMSG_FIRSTHDR(message); c != NULL; c = CMSG_NXTHDR(message, c)) {
+        size_t data = c->cmsg_len - CMSG_LEN(0);
+        if (c->cmsg_level != SOL_SOCKET) {
+            continue;
+        }
+        if (c->cmsg_type == SO_RXQ_OVFL && data >= sizeof(uint32_t)) {
+            memcpy(drops, CMSG_DATA(c), sizeof(*drops));
+            *drops_seen = 1;
+        } else if (c->cmsg_type == SO_TIMESTAMPNS && !stamp_seen) {
+            stamp_seen = 1;
+            stamp = data >= sizeof(struct timespec) ? (const struct timespec *)CMSG_DATA(c) : NULL;
+        }
+    }
+    long long real = 0, mono = 0;
+    int paired = 0;
+    for (int attempt = 0; attempt < 3 && !paired; attempt++) {
+        long long before = clock_ns(CLOCK_MONOTONIC);
+        real = clock_ns(CLOCK_REALTIME);
+        long long after = clock_ns(CLOCK_MONOTONIC);
+        if (after - before <= pair_ns) {
+            long long sum = before + after;
+            mono = sum >= 0 ? sum / 2 : -((-sum + 1) / 2);
+            paired = 1;
+        }
+    }
+    if (!paired) {
+        return -1;
+    }
+    long long offset = real - mono;
+    int had = *offset_known;
+    long long previous = *offset_ns;
+    *offset_known = 1;
+    *offset_ns = offset;
+    if (had) {
+        long long change = offset - previous;
+        if (change > step_ns || -change > step_ns) {
+            *steps += 1;
+            return -1;
+        }
+    }
+    if (stamp == NULL) {
+        return -1;
+    }
+    long long arrival = (long long)stamp->tv_sec * 1000000000LL + stamp->tv_nsec - offset;
+    long long age = mono - arrival;
+    return age < 0 || age > max_age_ns ? -1 : arrival;
+}
+
+/* A frozen slotted dataclass as its __init__ builds it (which only sets its fields, in
+ * order): builder is (type, (the slot descriptor of each field)); NULL with an error. */
+static PyObject *batch_build(PyObject *builder, PyObject *const *values)
+{
+    PyTypeObject *type = (PyTypeObject *)PyTuple_GET_ITEM(builder, 0);
+    PyObject *slots = PyTuple_GET_ITEM(builder, 1);
+    PyObject *built = type->tp_alloc(type, 0);
+    if (built == NULL) {
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < PyTuple_GET_SIZE(slots); i++) {
+        PyObject *slot = PyTuple_GET_ITEM(slots, i);
+        if (Py_TYPE(slot)->tp_descr_set(slot, built, values[i]) != 0) {
+            Py_DECREF(built);
+            return NULL;
+        }
+    }
+    return built;
+}
+
+/* Whether builder is (type, (n member descriptors)) as batch_build takes it. */
+static int batch_builder_ok(PyObject *builder, Py_ssize_t n)
+{
+    if (!PyTuple_Check(builder) || PyTuple_GET_SIZE(builder) != 2 ||
+        !PyType_Check(PyTuple_GET_ITEM(builder, 0))) {
+        return 0;
+    }
+    PyObject *slots = PyTuple_GET_ITEM(builder, 1);
+    if (!PyTuple_Check(slots) || PyTuple_GET_SIZE(slots) != n) {
+        return 0;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        if (!PyObject_TypeCheck(PyTuple_GET_ITEM(slots, i), &PyMemberDescr_Type)) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
+/* A real-time record's NetFtReading(RdtRecord(rdt_sequence, ft_sequence, status, counts),
+ * wrench), as NetFtDriver._decode builds it; its ft_sequence in *sequence. */
+static PyObject *batch_reading(const unsigned char *p, const double *scale, PyObject *record,
+                               PyObject *reading, uint32_t *sequence)
+{
+    uint32_t header[3];
+    int32_t counts[6];
+    double wrench[6];
+    for (int i = 0; i < 3; i++) {
+        header[i] = be32(p + 4 * i);
+    }
+    for (int i = 0; i < 6; i++) {
+        counts[i] = (int32_t)be32(p + 12 + 4 * i);
+        wrench[i] = (double)counts[i] * scale[i];  /* F = counts_F / cpf * u_F (per count) */
+    }
+    *sequence = header[1];
+    PyObject *fields[4] = {NULL, NULL, NULL, NULL};
+    PyObject *built = NULL;
+    PyObject *count_tuple = PyTuple_New(6);
+    if (count_tuple == NULL) {
+        return NULL;
+    }
+    for (int i = 0; i < 6; i++) {
+        PyObject *value = PyLong_FromLong(counts[i]);
+        if (value == NULL) {
+            goto done;
+        }
+        PyTuple_SET_ITEM(count_tuple, i, value);
+    }
+    for (int i = 0; i < 3; i++) {
+        fields[i] = PyLong_FromUnsignedLong(header[i]);
+        if (fields[i] == NULL) {
+            goto done;
+        }
+    }
+    fields[3] = count_tuple;
+    PyObject *parts[2] = {batch_build(record, fields), NULL};
+    if (parts[0] != NULL) {
+        parts[1] = new_array6(wrench);
+        built = parts[1] == NULL ? NULL : batch_build(reading, parts);
+        Py_XDECREF(parts[1]);
+        Py_DECREF(parts[0]);
+    }
+done:
+    for (int i = 0; i < 3; i++) {
+        Py_XDECREF(fields[i]);
+    }
+    Py_DECREF(count_tuple);
+    return built;
+}
+
+/* The sequence check's common case, SequenceTracker.accept's forward branch with d equal to
+ * one stride (one sample on, no gap), on the tracker's state held in C for the batch. */
+typedef struct {
+    int on;  /* the batch is still in order and the state fits in C */
+    long long last, stride, modulus, unwrapped, rate_hz;
+    uint64_t seen;  /* WINDOW = 64 bits */
+    int has_rate;
+} BatchOrder;
+
+/* The attribute names this section reads and writes, interned on first use. */
+enum { BATCH_LAST, BATCH_STRIDE, BATCH_MODULUS, BATCH_MAX_JUMP, BATCH_UNWRAPPED, BATCH_WINDOW,
+       BATCH_SEEN, BATCH_LATE, BATCH_NAMES };
+static PyObject *batch_names[BATCH_NAMES];
+
+static int batch_intern(void)
+{
+    static const char *const spelled[BATCH_NAMES] = {
+        "_last", "stride", "modulus", "max_jump", "_unwrapped", "WINDOW", "_seen",
+        "_late_in_a_row"};
+    for (int i = 0; i < BATCH_NAMES; i++) {
+        if (batch_names[i] == NULL) {
+            batch_names[i] = PyUnicode_InternFromString(spelled[i]);
+            if (batch_names[i] == NULL) {
+                return -1;
+            }
+        }
+    }
+    return 0;
+}
+
+static int batch_attr_ll(PyObject *owner, int name, long long *out)
+{
+    PyObject *value = PyObject_GetAttr(owner, batch_names[name]);
+    if (value == NULL) {
+        return -1;
+    }
+    int overflow = 0;
+    *out = PyLong_Check(value) ? PyLong_AsLongLongAndOverflow(value, &overflow) : -1;
+    int ok = PyLong_Check(value) && !overflow && !PyErr_Occurred();
+    Py_DECREF(value);
+    PyErr_Clear();
+    return ok ? 0 : -1;
+}
+
+/* The tracker's state, or order->on = 0 when it does not fit the fast case (no reference
+ * yet, a window other than 64, a stride that is a jump, numbers beyond 64 bits). */
+static void batch_order_read(BatchOrder *order, PyObject *tracker, PyObject *rate_hz)
+{
+    long long window, max_jump;
+    order->on = 0;
+    PyObject *last = PyObject_GetAttr(tracker, batch_names[BATCH_LAST]);
+    if (last == NULL) {
+        PyErr_Clear();
+        return;
+    }
+    int known = last != Py_None;
+    Py_DECREF(last);
+    if (!known || batch_attr_ll(tracker, BATCH_LAST, &order->last) != 0 ||
+        batch_attr_ll(tracker, BATCH_STRIDE, &order->stride) != 0 ||
+        batch_attr_ll(tracker, BATCH_MODULUS, &order->modulus) != 0 ||
+        batch_attr_ll(tracker, BATCH_MAX_JUMP, &max_jump) != 0 ||
+        batch_attr_ll(tracker, BATCH_UNWRAPPED, &order->unwrapped) != 0 ||
+        batch_attr_ll(tracker, BATCH_WINDOW, &window) != 0 || window != 64 ||
+        order->stride < 1 || order->stride > max_jump || order->modulus < 2 ||
+        order->modulus > ((long long)1 << 40)) {
+        return;
+    }
+    PyObject *seen = PyObject_GetAttr(tracker, batch_names[BATCH_SEEN]);
+    if (seen == NULL || !PyLong_Check(seen)) {
+        Py_XDECREF(seen);
+        PyErr_Clear();
+        return;
+    }
+    order->seen = PyLong_AsUnsignedLongLong(seen);
+    Py_DECREF(seen);
+    if (PyErr_Occurred()) {
+        PyErr_Clear();
+        return;
+    }
+    order->has_rate = rate_hz != Py_None;
+    if (order->has_rate) {
+        int overflow = 0;
+        order->rate_hz = PyLong_Check(rate_hz) ? PyLong_AsLongLongAndOverflow(rate_hz, &overflow) : 0;
+        if (overflow || PyErr_Occurred() || order->rate_hz <= 0) {
+            PyErr_Clear();
+            return;
+        }
+    }
+    order->on = 1;
+}
+
+/* Take sequence when it is the next in order: the unwrapped counter, and the device time
+ * in *device_ns (-1: none); 0 (and the batch leaves the fast case) when it is not. */
+static int batch_order_next(BatchOrder *order, long long sequence, long long *device_ns)
+{
+    if (!order->on) {
+        return 0;
+    }
+    long long d = ((sequence - order->last) % order->modulus + order->modulus) % order->modulus;
+    if (d != order->stride || order->unwrapped > INT64_MAX - order->stride) {
+        order->on = 0;
+        return 0;
+    }
+    long long unwrapped = order->unwrapped + order->stride;
+    *device_ns = -1;
+    if (order->has_rate) {
+        /* t_device = unwrapped counter / counter rate (floored, as //; both positive) */
+        unsigned __int128 scaled = (unsigned __int128)(uint64_t)unwrapped * 1000000000u;
+        unsigned __int128 t = scaled / (uint64_t)order->rate_hz;
+        if (unwrapped < 0 || t > INT64_MAX) {
+            order->on = 0;
+            return 0;
+        }
+        *device_ns = (long long)t;
+    }
+    order->seen = (order->seen << 1) | 1;
+    order->last = sequence;
+    order->unwrapped = unwrapped;
+    return 1;
+}
+
+static int batch_set(PyObject *owner, PyObject *name, PyObject *value)
+{
+    int failed = value == NULL || PyObject_SetAttr(owner, name, value) != 0;
+    Py_XDECREF(value);
+    return failed;
+}
+
+/* rdt_receive_batch(watch, pair_ns, step_ns, max_age_ns, fd, buffer, drops, si_per_count,
+ *                   builders, tracker, counter_rate_hz, last_stamp_ns, limit)
+ *   -> (items, error, in_order, last_stamp_ns), or None
+ *
+ * Reference: DriverBase._receive_step's read loop over NetFtDriver._read_raw (receive_into
+ * and its clocks, drop count and wall-clock watch, as receive_datagram), the real-time
+ * branch of NetFtDriver._decode, and DriverBase._process's stamping and sequence check in
+ * their common case. Up to limit datagrams are read without waiting, oldest first, each
+ * stamped with its arrival (else the monotonic clock right after its read), never before
+ * the one before it (last_stamp_ns: the newest stamp given so far):
+ *     host_ns = max(arrival or now, previous host_ns)
+ * The first in_order items are accepted samples, Stamped(host_ns, ft_sequence, device_ns,
+ * NetFtReading(RdtRecord(...), wrench)): one-record datagrams each one stride after the
+ * one before (the tracker's state moved on for them, device_ns = unwrapped * 1e9 //
+ * counter_rate_hz or None). From the first datagram that is not, the rest are left to the
+ * Python path as they arrived: (host_ns, ft_sequence, reading) for a one-record datagram,
+ * (host_ns, None, bytes) for any other (a buffered or a malformed one). builders are the
+ * (type, slot descriptors) of RdtRecord, NetFtReading and Stamped, built as their __init__
+ * builds them. error is None, or the OSError that ended the reads (the datagrams read
+ * before it are in items): the caller decides what a transport error does. The watch's
+ * _offset_ns and steps, drops._current and the tracker are written once, after the reads.
+ * The reads do not release the GIL: they never wait (MSG_DONTWAIT). None, with nothing
+ * read, unless si_per_count is six float64 and builders are as said. */
+static PyObject *rdt_receive_batch(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 13) {
+        PyErr_SetString(PyExc_TypeError,
+                        "rdt_receive_batch(watch, pair_ns, step_ns, max_age_ns, fd, buffer, "
+                        "drops, si_per_count, builders, tracker, counter_rate_hz, "
+                        "last_stamp_ns, limit)");
+        return NULL;
+    }
+    PyObject *watch = args[0], *drops = args[6], *builders = args[8], *tracker = args[9];
+    long long pair_ns = PyLong_AsLongLong(args[1]);
+    long long step_ns = PyLong_AsLongLong(args[2]);
+    long long max_age_ns = PyLong_AsLongLong(args[3]);
+    long fd = PyLong_AsLong(args[4]);
+    long long last_stamp = PyLong_AsLongLong(args[11]);
+    Py_ssize_t limit = PyLong_AsSsize_t(args[12]);
+    if (PyErr_Occurred()) {
+        return NULL;
+    }
+    if (batch_intern() != 0) {
+        return NULL;
+    }
+    double scale[6];
+    if (read_vector(args[7], scale, 6) != 0 || !PyTuple_Check(builders) ||
+        PyTuple_GET_SIZE(builders) != 3 || !batch_builder_ok(PyTuple_GET_ITEM(builders, 0), 4) ||
+        !batch_builder_ok(PyTuple_GET_ITEM(builders, 1), 2) ||
+        !batch_builder_ok(PyTuple_GET_ITEM(builders, 2), 4)) {
+        Py_RETURN_NONE;
+    }
+    PyObject *record = PyTuple_GET_ITEM(builders, 0), *reading = PyTuple_GET_ITEM(builders, 1);
+    PyObject *stamped = PyTuple_GET_ITEM(builders, 2);
+    BatchOrder order;
+    batch_order_read(&order, tracker, args[10]);
+    /* the watch's state for the batch (WallClockWatch._offset_ns, steps) */
+    PyObject *last = PyObject_GetAttr(watch, str_offset_ns);
+    if (last == NULL) {
+        return NULL;
+    }
+    int offset_known = last != Py_None;
+    long long offset_ns = offset_known ? PyLong_AsLongLong(last) : 0;
+    Py_DECREF(last);
+    if (offset_ns == -1 && PyErr_Occurred()) {
+        return NULL;
+    }
+    Py_buffer view;
+    if (PyObject_GetBuffer(args[5], &view, PyBUF_WRITABLE) != 0) {
+        return NULL;
+    }
+    PyObject *items = PyList_New(0);
+    if (items == NULL) {
+        PyBuffer_Release(&view);
+        return NULL;
+    }
+    long long steps = 0;
+    Py_ssize_t in_order = 0;
+    uint32_t drop_count = 0;
+    int drops_seen = 0, failure = 0, failed = 0;
+    union {
+        char bytes[CMSG_SPACE(sizeof(uint32_t)) + CMSG_SPACE(sizeof(struct timespec))];
+        struct cmsghdr align;
+    } control;
+    struct iovec io = {view.buf, (size_t)view.len};
+    struct msghdr message;
+    if (fd < 0 || fd > INT32_MAX) { /* a closed socket's -1: as recvmsg_into on it */
+        failure = EBADF;
+    }
+    while (failure == 0 && PyList_GET_SIZE(items) < limit) {
+        memset(&message, 0, sizeof(message));
+        message.msg_iov = &io;
+        message.msg_iovlen = 1;
+        message.msg_control = control.bytes;
+        message.msg_controllen = sizeof(control.bytes);
+        ssize_t size = recvmsg((int)fd, &message, MSG_DONTWAIT);
+        if (size < 0) {
+            if (errno == EINTR) { /* as Python does (PEP 475): signal handlers, then again */
+                if (PyErr_CheckSignals() != 0) {
+                    failed = 1;
+                    break;
+                }
+                continue;
+            }
+            if (errno != EAGAIN && errno != EWOULDBLOCK) {
+                failure = errno;
+            }
+            break;
+        }
+        long long arrival = batch_arrival(&message, pair_ns, step_ns, max_age_ns, &offset_known,
+                                          &offset_ns, &steps, &drop_count, &drops_seen);
+        long long stamp = arrival >= 0 ? arrival : clock_ns(CLOCK_MONOTONIC);
+        if (stamp < last_stamp) {
+            stamp = last_stamp;
+        }
+        last_stamp = stamp;
+        PyObject *item = NULL;
+        if (size == 36) {
+            uint32_t sequence;
+            long long device_ns;
+            PyObject *built = batch_reading((const unsigned char *)view.buf, scale, record, reading,
+                                            &sequence);
+            if (built != NULL && batch_order_next(&order, sequence, &device_ns)) {
+                PyObject *fields[4] = {PyLong_FromLongLong(stamp),
+                                       PyLong_FromUnsignedLong(sequence),
+                                       device_ns < 0 ? Py_NewRef(Py_None)
+                                                     : PyLong_FromLongLong(device_ns),
+                                       built};
+                if (fields[0] != NULL && fields[1] != NULL && fields[2] != NULL) {
+                    item = batch_build(stamped, fields);
+                }
+                for (int i = 0; i < 4; i++) {
+                    Py_XDECREF(fields[i]);
+                }
+                in_order += item != NULL;
+            } else if (built != NULL) {
+                item = Py_BuildValue("(LkN)", stamp, (unsigned long)sequence, built);
+            }
+        } else {
+            order.on = 0;
+            PyObject *raw = PyBytes_FromStringAndSize((const char *)view.buf, size);
+            item = raw == NULL ? NULL : Py_BuildValue("(LON)", stamp, Py_None, raw);
+        }
+        if (item == NULL || PyList_Append(items, item) != 0) {
+            Py_XDECREF(item);
+            failed = 1;
+            break;
+        }
+        Py_DECREF(item);
+    }
+    PyBuffer_Release(&view);
+    /* the state the reads moved, written even when a Python error ends them */
+    PyObject *type, *value, *traceback;
+    PyErr_Fetch(&type, &value, &traceback);
+    int written = 0;
+    if (offset_known) {
+        written |= batch_set(watch, str_offset_ns, PyLong_FromLongLong(offset_ns));
+    }
+    if (steps > 0) {
+        PyObject *before = PyObject_GetAttr(watch, str_steps);
+        PyObject *more = PyLong_FromLongLong(steps);
+        PyObject *after = before == NULL || more == NULL ? NULL : PyNumber_Add(before, more);
+        written |= batch_set(watch, str_steps, after);
+        Py_XDECREF(before);
+        Py_XDECREF(more);
+    }
+    if (drops_seen) {
+        written |= batch_set(drops, str_current, PyLong_FromUnsignedLong(drop_count));
+    }
+    if (in_order > 0) {
+        written |= batch_set(tracker, batch_names[BATCH_LAST], PyLong_FromLongLong(order.last));
+        written |= batch_set(tracker, batch_names[BATCH_SEEN],
+                             PyLong_FromUnsignedLongLong(order.seen));
+        written |= batch_set(tracker, batch_names[BATCH_UNWRAPPED],
+                             PyLong_FromLongLong(order.unwrapped));
+        written |= batch_set(tracker, batch_names[BATCH_LATE], PyLong_FromLong(0));
+    }
+    if (type != NULL) {
+        PyErr_Restore(type, value, traceback);
+    }
+    if (failed || written) {
+        Py_DECREF(items);
+        return NULL;
+    }
+    PyObject *error = Py_None;
+    if (failure != 0) {
+        errno = failure;
+        PyErr_SetFromErrno(PyExc_OSError);
+        PyObject *exc_type, *exc_tb;
+        PyErr_Fetch(&exc_type, &error, &exc_tb);
+        PyErr_NormalizeException(&exc_type, &error, &exc_tb);
+        Py_XDECREF(exc_type);
+        Py_XDECREF(exc_tb);
+        return Py_BuildValue("(NNnL)", items, error, in_order, last_stamp);
+    }
+    return Py_BuildValue("(NOnL)", items, error, in_order, last_stamp);
+}
+
 /* ---- the module ---------------------------------------------------------------------- */
 
 static PyMethodDef methods[] = {
@@ -848,6 +1326,8 @@ static PyMethodDef methods[] = {
      "The interpolated pose of a segment at a time, or None (see the C source)."},
     {"receive_datagram", (PyCFunction)(void (*)(void))receive_datagram, METH_FASTCALL,
      "One UDP datagram, its drop count and arrival stamp, or None (see the C source)."},
+    {"rdt_receive_batch", (PyCFunction)(void (*)(void))rdt_receive_batch, METH_FASTCALL,
+     "Every pending RDT datagram, stamped and decoded, or None (see the C source)."},
     {NULL, NULL, 0, NULL},
 };
 

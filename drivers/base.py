@@ -52,13 +52,17 @@ Started with ``receive_thread=False`` (pull mode), a driver is read by its consu
 (reopen or restart), which may block for the device's timeouts, then runs on a short-lived
 thread of its own: the consumer's other streams go on, and this driver gives no samples and
 no descriptor until it is done. A pull-mode ``drain`` hands what it reads to its caller
-without the queue in between (the queue still bounds a read of more than it holds).
+without the queue in between (the queue still bounds a read of more than it holds). A
+driver whose transport reads, decodes and stamps a whole batch at once (the Net F/T driver
+with the compiled core) hands it to :meth:`DriverBase._hand_over`, which counts it as a
+receive step would.
 """
 
 from __future__ import annotations
 
 import abc
 import collections
+import dataclasses
 import math
 import threading
 import time
@@ -151,6 +155,16 @@ class Stamped(Generic[PayloadT_co]):
     sequence: int
     device_time_ns: int | None
     payload: PayloadT_co
+
+
+def slot_builder(cls: type) -> tuple[type, tuple[Any, ...]]:
+    """A frozen slotted dataclass and the slot descriptors of its fields, in their order:
+    how the compiled core builds one as its generated ``__init__`` does (which only sets
+    the fields; none of these classes has a ``__post_init__``)."""
+    fields = dataclasses.fields(cls)
+    if hasattr(cls, "__post_init__") or not all(f.init for f in fields):
+        raise TypeError(f"{cls.__name__} is not built by setting its fields alone")
+    return cls, tuple(vars(cls)[f.name] for f in fields)
 
 
 class Decoded(NamedTuple, Generic[PayloadT]):
@@ -841,20 +855,139 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
                         # t_device = unwrapped counter / counter rate
                         device_ns = unwrapped * _NS_PER_S // rate_hz
                     accepted.append(Stamped(host_ns, sample.sequence, device_ns, sample.payload))
-            self._received += received
-            self._malformed += malformed
-            self._accepted += len(accepted)
-            if accepted:
-                last_ns = accepted[-1].host_ns
-                self._last_sample_ns = last_ns
-                self._last_progress_ns = last_ns
-                self._rate.record(last_ns, len(accepted))
-                if queue or len(accepted) > self._queue.maxsize:
-                    self._queue.put_many(accepted)
-                    queue = True
+            handed = self._account(accepted, received, malformed, queue=queue)
         if accepted:
             self._backoff.reset()
-        return bool(accepted), [] if queue else accepted
+        return bool(accepted), handed
+
+    def _account(
+        self,
+        accepted: list[Stamped[PayloadT]],
+        received: int,
+        malformed: int,
+        *,
+        queue: bool,
+    ) -> list[Stamped[PayloadT]]:
+        """Count a batch's samples and queue the accepted ones (or hand them back, as
+        :meth:`_process` says), once per batch; the caller holds ``_stats_lock``."""
+        self._received += received
+        self._malformed += malformed
+        self._accepted += len(accepted)
+        if not accepted:
+            return []
+        last_ns = accepted[-1].host_ns
+        self._last_sample_ns = last_ns
+        self._last_progress_ns = last_ns
+        self._rate.record(last_ns, len(accepted))
+        if queue or len(accepted) > self._queue.maxsize:
+            self._queue.put_many(accepted)
+            return []
+        return accepted
+
+    # --- pulled reads of a whole batch at once --------------------------------------------
+
+    def _reads_directly(self) -> bool:
+        """Whether a :meth:`drain` now may read the transport and hand what it reads to its
+        caller at once (:meth:`_hand_over`): pulled, open, nothing left queued by
+        :meth:`recv`, no reconnect running or due. Otherwise the receive step decides."""
+        return (
+            self._pull
+            and not self._closed
+            and self._failure is None
+            and self._repair is None
+            and self._reopen_at_ns is None
+            and not self._queue._items
+        )
+
+    def _hand_over(
+        self,
+        items: list[Any],
+        error: BaseException | None,
+        in_order: int,
+        last_stamp_ns: int,
+    ) -> list[Stamped[PayloadT]]:
+        """What :meth:`drain` returns for a batch the transport read, decoded and stamped at
+        once -- the same samples, counters and faults as a receive step reading it unit by
+        unit (:meth:`_receive_step`, :meth:`_process`).
+
+        ``items`` are the units in arrival order: first ``in_order`` accepted samples (each
+        one stride after the one before, the tracker already moved on for them), then, as
+        they arrived, ``(host_ns, sequence, payload)`` for one decoded sample and
+        ``(host_ns, None, raw)`` for a unit :meth:`_decode` decides (a stream in another
+        mode, or malformed). ``last_stamp_ns`` is the newest host stamp among them (they
+        never go back), ``error`` the transport error that ended the reads, if one did.
+        """
+        if in_order == len(items) and items and error is None:
+            # the common case: every unit one sample, each the next in order
+            count = in_order
+            with self._stats_lock:
+                self._received += count
+                self._accepted += count
+                self._last_sample_ns = self._last_progress_ns = last_stamp_ns
+                self._rate.record(last_stamp_ns, count)
+                if count > self._queue.maxsize:
+                    self._queue.put_many(items)
+                    items = []
+            self._last_stamp_ns = last_stamp_ns
+            self._backoff.reset()
+            return items or self._queue.drain()
+        try:
+            if items:
+                self._last_stamp_ns = last_stamp_ns
+                accepted = items if in_order == len(items) else items[:in_order]
+                received = in_order
+                malformed = 0
+                if in_order < len(items):
+                    received, malformed = self._take_items(items, in_order, accepted)
+                with self._stats_lock:
+                    handed = self._account(accepted, received, malformed, queue=False)
+                if accepted:
+                    self._backoff.reset()
+                progress = bool(accepted)
+            else:
+                handed, progress = [], False
+            if error is not None:
+                self._transport_failed(error)
+            elif not progress:
+                self._check_silence()
+        except Exception as err:  # as _pull_step: the stream failed
+            self._failure = f"{type(err).__name__}: {err}"
+            handed = []
+        if handed or not self._queue:
+            return handed
+        return self._queue.drain()
+
+    def _take_items(
+        self, items: list[Any], start: int, accepted: list[Stamped[PayloadT]]
+    ) -> tuple[int, int]:
+        """Decode, check and stamp ``items[start:]`` (see :meth:`_hand_over`) as
+        :meth:`_process` does, appending the samples accepted to ``accepted``; the samples
+        received and the units malformed, ``start`` in order before them included."""
+        received, malformed = start, 0
+        rate_hz = self._counter_rate_hz
+        accept = self._tracker.accept
+        with self._stats_lock:  # as _process: the tracker's counters change under it
+            for index in range(start, len(items)):
+                host_ns, sequence, payload = items[index]
+                if sequence is not None:
+                    samples: Sequence[Decoded[PayloadT]] = (Decoded(sequence, payload),)
+                else:
+                    try:
+                        samples = self._decode(payload)
+                    except self.malformed_input_errors:
+                        malformed += 1
+                        continue
+                received += len(samples)
+                for sample in samples:
+                    unwrapped = accept(sample.sequence)
+                    if unwrapped is None:
+                        continue
+                    device_ns = sample.device_time_ns
+                    if device_ns is None and rate_hz is not None:
+                        # t_device = unwrapped counter / counter rate
+                        device_ns = unwrapped * _NS_PER_S // rate_hz
+                    accepted.append(Stamped(host_ns, sample.sequence, device_ns, sample.payload))
+        return received, malformed
 
     def _check_silence(self) -> None:
         now_ns = time.monotonic_ns()

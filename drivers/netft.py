@@ -23,19 +23,28 @@ per datagram), and hands each record to the pipeline as a
 from __future__ import annotations
 
 import contextlib
+import functools
 import http.client
 import math
 import select
 import socket
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ftbridge import sample_core
-from ftbridge.drivers.base import Decoded, DriverBase, DriverError, DriverOptions
+from ftbridge.drivers.base import (
+    Decoded,
+    DriverBase,
+    DriverError,
+    DriverOptions,
+    Stamped,
+    slot_builder,
+)
 from ftbridge.drivers.netft_codec import (
     CALIBRATION_PAGE,
     CALINFO_RESPONSE,
@@ -69,6 +78,7 @@ from ftbridge.drivers.udp_socket import (
     KernelDrops,
     check_receive_buffer,
     compiled_receive,
+    compiled_receive_batch,
     configure_receive,
     receive_into,
 )
@@ -215,6 +225,10 @@ class NetFtReading:
     def temp_c(self) -> None:
         """None: an RDT record carries no temperature."""
         return None
+
+
+#: How the compiled batch read builds the samples (``DriverBase._hand_over``).
+_BUILDERS = (slot_builder(RdtRecord), slot_builder(NetFtReading), slot_builder(Stamped))
 
 
 def rdt_saturated(status: int) -> bool:
@@ -383,6 +397,10 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         # The compiled twin of the real-time record's decode (ftbridge.sample_core), or None.
         self._core_record = None if core is None else core.rdt_record
         self._core_receive = None if core is None else compiled_receive(core)
+        # Every pending datagram read, stamped and decoded in one compiled call (pulled).
+        self._core_batch = None if core is None else compiled_receive_batch(core)
+        #: ``_core_batch`` bound to the open socket (None while there is none).
+        self._batch_read: Callable[..., Any] | None = None
 
     # --- what was read from the device -----------------------------------------------
 
@@ -496,9 +514,22 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         except OSError:
             sock.close()
             raise
+        batch = self._core_batch
         with self._transport_lock:
             self._sock = sock
             self._poller = poller
+            if batch is not None and self._scaling is not None:
+                # what stays the same until the next reopen, bound once
+                self._batch_read = functools.partial(
+                    batch,
+                    sock.fileno(),
+                    self._buffer,
+                    self._kernel_drops,
+                    self._scaling.si_per_count,
+                    _BUILDERS,
+                    self._tracker,
+                    self._counter_rate_hz,
+                )
         if self._streaming:
             self._send(self._start_request)
 
@@ -532,6 +563,22 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
     def _last_arrival_ns(self) -> int | None:
         return self._arrival
 
+    def drain(self) -> list[Stamped[NetFtReading]]:
+        """Every unread sample, oldest first, without waiting.
+
+        Pulled, with the compiled core: every datagram waiting (up to ``drain_batch``) is
+        read, stamped and decoded in one call, which also takes the sequence check's common
+        case (the next record in order), and the batch is counted once
+        (:meth:`DriverBase._hand_over`); the same samples and counters as the receive step.
+        """
+        read = self._batch_read
+        if read is None or not self._reads_directly():
+            return super().drain()
+        got = read(self._last_stamp_ns, self._options.drain_batch)
+        if got is None:  # not its fast case (the scaling's type): the receive step reads
+            return super().drain()
+        return self._hand_over(*got)
+
     def _kernel_dropped(self) -> int:
         return self._kernel_drops.total
 
@@ -562,6 +609,7 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
     def _close_transport(self) -> None:
         with self._transport_lock:
             sock, self._sock, self._poller = self._sock, None, None
+            self._batch_read = None
         if sock is None:
             return
         with contextlib.suppress(OSError):  # the box is gone or unreachable: nothing to stop
