@@ -833,6 +833,191 @@ static PyObject *receive_datagram(PyObject *self, PyObject *const *args, Py_ssiz
     return Py_BuildValue("(nL)", (Py_ssize_t)size, arrival);
 }
 
+/* ---- tracker: the samples of a continuous probe result ------------------------------- */
+
+static PyObject *tracker_shape_three, *tracker_shape_four_by_four;
+
+/* A little-endian int32 and float64 of the packet (the wire's byte order on any host). */
+static long read_le_int32(const unsigned char *p)
+{
+    uint32_t u = (uint32_t)p[0] | (uint32_t)p[1] << 8 | (uint32_t)p[2] << 16 |
+                 (uint32_t)p[3] << 24;
+    return (long)(int32_t)u;
+}
+
+static double read_le_double(const unsigned char *p)
+{
+    uint64_t u = 0;
+    for (int i = 7; i >= 0; i--) {
+        u = u << 8 | p[i];
+    }
+    double d;
+    memcpy(&d, &u, sizeof d);
+    return d;
+}
+
+/* A tuple of n floats. */
+static PyObject *float_tuple(const double *values, Py_ssize_t n)
+{
+    PyObject *tuple = PyTuple_New(n);
+    if (tuple == NULL) {
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *item = PyFloat_FromDouble(values[i]);
+        if (item == NULL) {
+            Py_DECREF(tuple);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(tuple, i, item);
+    }
+    return tuple;
+}
+
+/* The ProbeMeasValue of one record: value_type(status, trigger, rotation, time_s, time_us,
+ * position, position_std_dev, position_std_dev_total, position_covariance, quaternion_wxyz,
+ * rotation_angles, rotation_angle_std_dev, rotation_angle_std_dev_total,
+ * rotation_angle_covariance), as emscon_codec.probe_meas_value builds it. */
+static PyObject *probe_value(PyObject *value_type, const long *ints, const double *d)
+{
+    PyObject *args[14] = {NULL};
+    PyObject *value = NULL;
+    int k = 0;
+    for (; k < 5; k++) {
+        if ((args[k] = PyLong_FromLong(ints[k])) == NULL) {
+            goto done;
+        }
+    }
+    /* (first double, count) of each field after the five integers */
+    static const int spans[9][2] = {{0, 3}, {3, 3}, {6, 1}, {7, 3}, {10, 4},
+                                    {14, 3}, {17, 3}, {20, 1}, {21, 3}};
+    for (int s = 0; s < 9; s++, k++) {
+        args[k] = spans[s][1] == 1 ? PyFloat_FromDouble(d[spans[s][0]])
+                                   : float_tuple(&d[spans[s][0]], spans[s][1]);
+        if (args[k] == NULL) {
+            goto done;
+        }
+    }
+    value = PyObject_Vectorcall(value_type, args, 14, NULL);
+done:
+    for (int i = 0; i < 14; i++) {
+        Py_XDECREF(args[i]);
+    }
+    return value;
+}
+
+/* probe_samples(buffer, offset, count, packet_status, length_scale, tolerance, value_type,
+ *               sample_type, ok_status) -> [(sample, device_ns), ...] or None
+ *
+ * Reference: emscon.fast_tracker_sample on each record of emscon_codec.probe_meas_value
+ * (PROBE_MEAS_VALUE_T.unpack_from(buffer, offset + 212 k), k < count), and the device
+ * time of EmsconDriver._on_record:
+ *     t_device = lTime1 * 1e9 + lTime2 * 1e3  [ns];   p = p_unit * length_scale
+ *     |q| = sqrt(w^2 + x^2 + y^2 + z^2), |(|q| - 1)| <= tolerance;  q <- q / |q|
+ *     A_LT_T = [[R(q), p], [0, 1]]  ((4, 4) float64);  position_m = p  ((3,) float64)
+ * sample = sample_type(ok_status, A_LT_T, position_m, value). None (the Python path then
+ * decides every record) unless the packet status is ALL_OK (0) and every record is the
+ * common one: 6D valid without an error flag (lRotationStatus & 0x7f == 1), a measurement
+ * status other than SPEED_EXCEEDED (2) and PRISM_ERROR (3), a finite position and a unit
+ * quaternion; also None when buffer is not bytes or too short. */
+static PyObject *probe_samples(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    enum { RECORD_SIZE = 212, INTS = 5, DOUBLES = 24 };
+    if (nargs != 9) {
+        PyErr_SetString(PyExc_TypeError,
+                        "probe_samples(buffer, offset, count, packet_status, length_scale, "
+                        "tolerance, value_type, sample_type, ok_status)");
+        return NULL;
+    }
+    PyObject *buffer = args[0], *value_type = args[6], *sample_type = args[7];
+    PyObject *ok_status = args[8];
+    Py_ssize_t offset = PyLong_AsSsize_t(args[1]);
+    Py_ssize_t count = PyLong_AsSsize_t(args[2]);
+    long packet_status = PyLong_AsLong(args[3]);
+    double scale = PyFloat_AsDouble(args[4]);
+    double tolerance = PyFloat_AsDouble(args[5]);
+    if (PyErr_Occurred()) {
+        PyErr_Clear();
+        Py_RETURN_NONE;
+    }
+    if (!PyBytes_CheckExact(buffer) || packet_status != 0 || offset < 0 || count < 0 ||
+        count > (PyBytes_GET_SIZE(buffer) - offset) / RECORD_SIZE) {
+        Py_RETURN_NONE;
+    }
+    if (tracker_shape_three == NULL) {
+        tracker_shape_three = Py_BuildValue("(i)", 3);
+        tracker_shape_four_by_four = Py_BuildValue("(ii)", 4, 4);
+        if (tracker_shape_three == NULL || tracker_shape_four_by_four == NULL) {
+            Py_CLEAR(tracker_shape_three);
+            return NULL;
+        }
+    }
+    const unsigned char *base = (const unsigned char *)PyBytes_AS_STRING(buffer) + offset;
+    /* every record is checked before any object is built */
+    for (Py_ssize_t k = 0; k < count; k++) {
+        const unsigned char *p = base + k * RECORD_SIZE;
+        long status = read_le_int32(p), rotation = read_le_int32(p + 8);
+        const unsigned char *d = p + 4 * INTS;
+        double px = read_le_double(d) * scale, py = read_le_double(d + 8) * scale;
+        double pz = read_le_double(d + 16) * scale;
+        double w = read_le_double(d + 80), x = read_le_double(d + 88);
+        double y = read_le_double(d + 96), z = read_le_double(d + 104);
+        double norm = sqrt(w * w + x * x + y * y + z * z);
+        if ((rotation & 0x7f) != 1 || status == 2 || status == 3 || !isfinite(px) ||
+            !isfinite(py) || !isfinite(pz) || !(fabs(norm - 1.0) <= tolerance)) {
+            Py_RETURN_NONE;
+        }
+    }
+    PyObject *out = PyList_New(count);
+    if (out == NULL) {
+        return NULL;
+    }
+    for (Py_ssize_t k = 0; k < count; k++) {
+        const unsigned char *p = base + k * RECORD_SIZE;
+        long ints[INTS];
+        double d[DOUBLES];
+        for (int i = 0; i < INTS; i++) {
+            ints[i] = read_le_int32(p + 4 * i);
+        }
+        for (int i = 0; i < DOUBLES; i++) {
+            d[i] = read_le_double(p + 4 * INTS + 8 * i);
+        }
+        double xyz[3] = {d[0] * scale, d[1] * scale, d[2] * scale};
+        double w = d[10], x = d[11], y = d[12], z = d[13];
+        double norm = sqrt(w * w + x * x + y * y + z * z);
+        w = w / norm;
+        x = x / norm;
+        y = y / norm;
+        z = z / norm;
+        double A[16] = {
+            1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y), xyz[0],
+            2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x), xyz[1],
+            2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y), xyz[2],
+            0.0, 0.0, 0.0, 1.0,
+        };
+        /* lTime1, lTime2 are int32: the product fits an int64 */
+        long long device_ns = (long long)ints[3] * 1000000000LL + (long long)ints[4] * 1000LL;
+        PyObject *value = probe_value(value_type, ints, d);
+        PyObject *pose = value == NULL ? NULL : new_array(tracker_shape_four_by_four, A, 16);
+        PyObject *position = pose == NULL ? NULL : new_array(tracker_shape_three, xyz, 3);
+        PyObject *sample = NULL;
+        if (position != NULL) {
+            PyObject *sample_args[4] = {ok_status, pose, position, value};
+            sample = PyObject_Vectorcall(sample_type, sample_args, 4, NULL);
+        }
+        Py_XDECREF(value);
+        Py_XDECREF(pose);
+        Py_XDECREF(position);
+        PyObject *item = sample == NULL ? NULL : Py_BuildValue("(NL)", sample, device_ns);
+        if (item == NULL) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyList_SET_ITEM(out, k, item);
+    }
+    return out;
+}
+
 /* ---- the module ---------------------------------------------------------------------- */
 
 static PyMethodDef methods[] = {
@@ -848,6 +1033,9 @@ static PyMethodDef methods[] = {
      "The interpolated pose of a segment at a time, or None (see the C source)."},
     {"receive_datagram", (PyCFunction)(void (*)(void))receive_datagram, METH_FASTCALL,
      "One UDP datagram, its drop count and arrival stamp, or None (see the C source)."},
+    /* tracker */
+    {"probe_samples", (PyCFunction)(void (*)(void))probe_samples, METH_FASTCALL,
+     "The tracker samples of a continuous probe result's records, or None (see the C source)."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -91,9 +91,19 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from ftbridge import sample_core
 from ftbridge.drivers.base import Decoded, DriverBase, DriverError, DriverHealth, DriverOptions
 from ftbridge.drivers.emscon_codec import (
     METRES_PER_LENGTH_UNIT,
+    PROBE_CONTINUOUS_RESULT_HEADER,
+    PROBE_MEAS_VALUE_T,
+    ROTATION_ANGLE_OUT_OF_RANGE_BIT,
+    ROTATION_DISTANCE_OUT_OF_RANGE_BIT,
+    ROTATION_ERROR_6D_BIT,
+    ROTATION_FROZEN_6D_VALUES_BIT,
+    ROTATION_NOT_ENOUGH_LEDS_BIT,
+    ROTATION_RMS_TOO_HIGH_BIT,
+    ROTATION_STATUS_6D_VALID_BIT,
     AngleUnit,
     CommandAnswer,
     CommandCode,
@@ -124,10 +134,12 @@ from ftbridge.drivers.emscon_codec import (
     decode_reply,
     encode_command,
     position_in_metres,
+    probe_meas_value,
+    probe_records_at,
 )
 from ftbridge.drivers.emscon_commands import command_name
 from ftbridge.errors import ConfigError
-from ftbridge.estimator.frames import pose_from_xyz_quat_floats
+from ftbridge.estimator.frames import UNIT_QUATERNION_TOLERANCE, pose_from_xyz_quat_floats
 
 FloatArray = NDArray[np.float64]
 
@@ -313,6 +325,48 @@ def tracker_sample(
     return TrackerSample(PoseStatus.OK, pose, position, value)
 
 
+#: ``lRotationStatus`` bits that decide a pose: the 6D-valid flag and the six error flags.
+_ROTATION_DECIDING = sum(
+    1 << bit
+    for bit in (
+        ROTATION_STATUS_6D_VALID_BIT,
+        ROTATION_ERROR_6D_BIT,
+        ROTATION_NOT_ENOUGH_LEDS_BIT,
+        ROTATION_RMS_TOO_HIGH_BIT,
+        ROTATION_ANGLE_OUT_OF_RANGE_BIT,
+        ROTATION_FROZEN_6D_VALUES_BIT,
+        ROTATION_DISTANCE_OUT_OF_RANGE_BIT,
+    )
+)
+#: Their value when the pose is usable: 6D valid, no error flag.
+_ROTATION_USABLE = 1 << ROTATION_STATUS_6D_VALID_BIT
+_isfinite = math.isfinite
+
+
+def fast_tracker_sample(
+    value: ProbeMeasValue, length_scale: float, packet_status: int
+) -> TrackerSample | None:
+    """:func:`tracker_sample` for the common record (every check passes, ``PoseStatus.OK``),
+    without its per-record lookups; None for any other record (``tracker_sample`` then
+    decides). ``length_scale`` is metres per length unit (``length_scale_to_metres``).
+    """
+    if (
+        packet_status != ResultStatus.ALL_OK
+        or value.rotation_status & _ROTATION_DECIDING != _ROTATION_USABLE
+        or value.status in _BAD_MEASUREMENT
+    ):
+        return None
+    px, py, pz = value.position
+    xyz = (px * length_scale, py * length_scale, pz * length_scale)
+    if not (_isfinite(xyz[0]) and _isfinite(xyz[1]) and _isfinite(xyz[2])):
+        return None
+    try:
+        pose = pose_from_xyz_quat_floats(xyz, value.quaternion_wxyz)
+    except ValueError:  # not a unit quaternion (or NaN)
+        return None
+    return TrackerSample(PoseStatus.OK, pose, np.array(xyz), value)
+
+
 class ReplyStream:
     """Cut the tracker's TCP byte stream into packets; a partial packet waits for more bytes.
 
@@ -331,7 +385,10 @@ class ReplyStream:
 
     def feed(self, chunk: bytes) -> None:
         """Append received bytes."""
-        if self._offset:
+        if self._offset == len(self._data):  # everything decoded: no copy of bytes
+            self._data = bytes(chunk)
+            self._offset = 0
+        elif self._offset:
             self._data = self._data[self._offset :] + chunk
             self._offset = 0
         else:
@@ -353,6 +410,22 @@ class ReplyStream:
             raise
         self._offset += used
         return message
+
+    def next_probe_packet(self) -> tuple[bytes, int, int, int] | None:
+        """The front packet when it is a whole continuous probe result, consumed, as
+        ``(buffer, offset of its first record, number of records, packet status)``; None
+        otherwise (nothing is consumed: :meth:`next_message` decodes or rejects it).
+
+        The records are read in place (``PROBE_MEAS_VALUE_T.unpack_from``), without the
+        packet's message object.
+        """
+        data, offset = self._data, self._offset
+        found = probe_records_at(data, offset)
+        if found is None:
+            return None
+        size, status, count = found
+        self._offset = offset + size
+        return data, offset + PROBE_CONTINUOUS_RESULT_HEADER.size, count, status
 
     def clear(self) -> None:
         """Discard everything buffered (a new connection)."""
@@ -423,6 +496,10 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
         self._emitted = 0
         self._last_record_ns: int | None = None
         self._period_ns = config.time_separation_ms * 1_000_000
+        self._length_scale = METRES_PER_LENGTH_UNIT[config.length_unit]
+        core = sample_core.compiled()
+        #: The compiled twin of the records' decoding (``_on_records``), or None.
+        self._core_samples = None if core is None else core.probe_samples
         self._counts_lock = threading.Lock()
         #: The integer counters of :class:`EmsconStats`, by field name, updated in place
         #: (a dataclass copied per record cost a quarter of the record's decoding).
@@ -617,11 +694,16 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
     def _decode(self, raw: bytes) -> list[Decoded[TrackerSample]]:
         if self._reset_reason is not None:  # the session is being reset: ignore the rest
             return []
-        self._stream.feed(raw)
+        stream = self._stream
+        stream.feed(raw)
         samples: list[Decoded[TrackerSample]] = []
-        while self._reset_reason is None:
+        while self._reset_reason is None and stream.pending_bytes:
+            probe = stream.next_probe_packet()
+            if probe is not None:
+                self._on_records(samples, *probe)
+                continue
             try:
-                message = self._stream.next_message()
+                message = stream.next_message()
             except EmsconCodecError as err:
                 self._reset_reason = f"framing lost ({err})"
                 raise
@@ -689,12 +771,49 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
         self._count(beam_breaks=1)
         return [self._emit(BEAM_BROKEN_EVENT, None)]
 
+    def _on_records(
+        self,
+        samples: list[Decoded[TrackerSample]],
+        buffer: bytes,
+        offset: int,
+        count: int,
+        packet_status: int,
+    ) -> None:
+        """Append the samples of the ``count`` records at ``buffer[offset:]`` (one packet)."""
+        core = self._core_samples
+        if core is not None:
+            fast = core(
+                buffer,
+                offset,
+                count,
+                packet_status,
+                self._length_scale,
+                UNIT_QUATERNION_TOLERANCE,
+                ProbeMeasValue,
+                TrackerSample,
+                PoseStatus.OK,
+            )
+            if fast is not None:  # None: a record the Python path decides
+                for sample, device_ns in fast:
+                    samples.append(self._account(sample, device_ns))
+                return
+        unpack_from, size = PROBE_MEAS_VALUE_T.unpack_from, PROBE_MEAS_VALUE_T.size
+        for k in range(count):
+            fields = unpack_from(buffer, offset + k * size)
+            samples.append(self._on_record(probe_meas_value(fields), packet_status))
+
     def _on_record(self, value: ProbeMeasValue, packet_status: int) -> Decoded[TrackerSample]:
+        sample = fast_tracker_sample(value, self._length_scale, packet_status)
+        if sample is None:
+            sample = tracker_sample(
+                value, length_unit=self._config.length_unit, packet_status=packet_status
+            )
         # t_device = lTime1 * 1e9 + lTime2 * 1e3  [ns]
-        device_ns = value.time_s * _NS_PER_S + value.time_us * _NS_PER_US
-        sample = tracker_sample(
-            value, length_unit=self._config.length_unit, packet_status=packet_status
-        )
+        return self._account(sample, value.time_s * _NS_PER_S + value.time_us * _NS_PER_US)
+
+    def _account(self, sample: TrackerSample, device_ns: int) -> Decoded[TrackerSample]:
+        """Count a record's sample (its status, the gaps and regressions of the tracker's
+        clock) and number it."""
         self._beam_broken = False
         gaps = regressions = 0
         last_ns = self._last_record_ns

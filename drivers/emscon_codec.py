@@ -135,6 +135,8 @@ ERROR_RESPONSE_T = struct.Struct("<iiii")
 SYSTEM_STATUS_CHANGE_T = struct.Struct("<iii")
 PROBE_CONTINUOUS_RESULT_HEADER = struct.Struct("<11i3d")
 PROBE_MEAS_VALUE_T = struct.Struct("<5i24d")
+#: The first members of ``ProbeContinuousResultT``: size, type, status, lNumberOfResults.
+PROBE_CONTINUOUS_RESULT_PREFIX = struct.Struct("<iiii")
 
 #: Largest ``lPacketSize`` this decoder accepts. A project limit, *unverified* against the
 #: protocol: the biggest packets the SDK defines (still images) are not used here, and a
@@ -1138,7 +1140,7 @@ def _decode_continuous_probe_result(packet: memoryview) -> ContinuousProbeResult
             f"got {len(packet)}"
         )
     values = tuple(
-        _probe_meas_value(fields)
+        probe_meas_value(fields)
         for fields in PROBE_MEAS_VALUE_T.iter_unpack(packet[PROBE_CONTINUOUS_RESULT_HEADER.size :])
     )
     return ContinuousProbeResult(
@@ -1157,25 +1159,48 @@ def _decode_continuous_probe_result(packet: memoryview) -> ContinuousProbeResult
     )
 
 
-def _probe_meas_value(fields: tuple[Any, ...]) -> ProbeMeasValue:
-    status, trigger, rotation, time_1, time_2 = fields[:5]
-    d = fields[5:]
+def probe_meas_value(fields: tuple[Any, ...]) -> ProbeMeasValue:
+    """The record of the 29 fields of one ``PROBE_MEAS_VALUE_T.unpack``, in layout order."""
+    f = fields
     return ProbeMeasValue(
-        status=status,
-        trigger_status=trigger,
-        rotation_status=rotation,
-        time_s=time_1,
-        time_us=time_2,
-        position=(d[0], d[1], d[2]),
-        position_std_dev=(d[3], d[4], d[5]),
-        position_std_dev_total=d[6],
-        position_covariance=(d[7], d[8], d[9]),
-        quaternion_wxyz=(d[10], d[11], d[12], d[13]),
-        rotation_angles=(d[14], d[15], d[16]),
-        rotation_angle_std_dev=(d[17], d[18], d[19]),
-        rotation_angle_std_dev_total=d[20],
-        rotation_angle_covariance=(d[21], d[22], d[23]),
+        f[0],
+        f[1],
+        f[2],
+        f[3],
+        f[4],
+        f[5:8],
+        f[8:11],
+        f[11],
+        f[12:15],
+        f[15:19],
+        f[19:22],
+        f[22:25],
+        f[25],
+        f[26:29],
     )
+
+
+def probe_records_at(buffer: bytes, offset: int) -> tuple[int, int, int] | None:
+    """``(packet size, packet status, number of records)`` of the continuous probe result
+    starting at ``buffer[offset]`` when it is whole and sized as its layout says, else None.
+
+    The per-record path of the tracker driver: its records are then read in place with
+    ``PROBE_MEAS_VALUE_T.unpack_from(buffer, offset + PROBE_CONTINUOUS_RESULT_HEADER.size
+    + k * PROBE_MEAS_VALUE_T.size)``. None says nothing about the packet (another type, a
+    partial or a malformed one): :func:`decode_reply` then decodes or rejects it.
+    """
+    if len(buffer) - offset < PROBE_CONTINUOUS_RESULT_HEADER.size:
+        return None
+    size, packet_type, status, count = PROBE_CONTINUOUS_RESULT_PREFIX.unpack_from(buffer, offset)
+    # lPacketSize = 68 + 212 N
+    if (
+        packet_type != DataType.CONTINUOUS_PROBE_MEAS_RESULT
+        or size != PROBE_CONTINUOUS_RESULT_HEADER.size + count * PROBE_MEAS_VALUE_T.size
+        or size > MAX_PACKET_SIZE
+        or len(buffer) - offset < size
+    ):
+        return None
+    return size, status, count
 
 
 # ---------------------------------------------------------------------------------------

@@ -198,14 +198,29 @@ def pose_from_xyz_quat_floats(
     #        [ 1 - 2(y^2 + z^2)   2(xy - wz)         2(xz + wy)       ]
     # R(q) = [ 2(xy + wz)         1 - 2(x^2 + z^2)   2(yz - wx)       ]
     #        [ 2(xz - wy)         2(yz + wx)         1 - 2(x^2 + y^2) ]
-    return np.array(
-        [
-            [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y), px],
-            [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x), py],
-            [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y), pz],
-            [0.0, 0.0, 0.0, 1.0],
-        ]
+    # one flat tuple, then the shape: a nested list costs numpy a pass per row
+    A = np.array(
+        (
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y - w * z),
+            2.0 * (x * z + w * y),
+            px,
+            2.0 * (x * y + w * z),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z - w * x),
+            py,
+            2.0 * (x * z - w * y),
+            2.0 * (y * z + w * x),
+            1.0 - 2.0 * (x * x + y * y),
+            pz,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+        )
     )
+    A.shape = (4, 4)
+    return A
 
 
 def pose_to_xyz_quat(A: ArrayLike) -> tuple[FloatArray, FloatArray]:
