@@ -489,6 +489,8 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
         self._config = config
         self._sock: socket.socket | None = None
         self._poller: select.poll | None = None
+        #: The last recv returned less than _RECV_BYTES (see _read_raw).
+        self._drained = False
         self._stream = ReplyStream()
         self._measuring = False
         self._reset_reason: str | None = None
@@ -557,6 +559,7 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
     def _open_transport(self) -> None:
         c = self._config
         self._stream.clear()
+        self._drained = False
         self._reset_reason = None
         self._beam_broken = False
         self._last_record_ns = None
@@ -678,6 +681,12 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
         sock, poller = self._sock, self._poller
         if sock is None or poller is None:
             raise DriverError(f"{self._name} has no open connection")
+        if self._drained:
+            # The last recv returned less than it asked for: the socket was empty then.
+            # Whether anything came since, a poll says without recv's BlockingIOError.
+            self._drained = False
+            if timeout_s <= 0 and not poller.poll(0):
+                return None
         try:
             chunk = sock.recv(_RECV_BYTES)
         except BlockingIOError:
@@ -689,6 +698,7 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
                 return None
         if not chunk:
             raise DriverError(f"{self._name}: the tracker closed the connection")
+        self._drained = len(chunk) < _RECV_BYTES
         return chunk
 
     def _decode(self, raw: bytes) -> list[Decoded[TrackerSample]]:

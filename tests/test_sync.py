@@ -17,6 +17,7 @@ from ftbridge.daemon.runtime.sync import (
     PoseSynchroniser,
     SyncConfig,
     SyncFrames,
+    _pose_floats,
     quaternion_from_matrix_floats,
 )
 from ftbridge.estimator.frames import (
@@ -451,3 +452,19 @@ def test_bad_frames_are_refused() -> None:
 def test_bad_sync_configuration_is_refused(bad: dict[str, object]) -> None:
     with pytest.raises(ValueError, match=next(iter(bad))):
         SyncConfig(**bad)  # type: ignore[arg-type]
+
+
+def test_the_tracker_product_has_the_bits_of_the_matrix_product() -> None:
+    # add_tracker multiplies with ndarray.dot where both are C-contiguous; the pose it keeps
+    # must be that of A_LT_T @ A_T_S exactly, whatever layout A_LT_T comes in
+    rng = np.random.default_rng(11)
+    A_T_S = make_transform(exp_so3(rng.normal(size=3)), rng.normal(size=3))
+    sync = PoseSynchroniser(SyncFrames(A_T_S=A_T_S), SyncConfig(buffer_size=3000))
+    expected = []
+    for k in range(3000):
+        A = make_transform(exp_so3(rng.normal(size=3) * 2.0), rng.normal(size=3) * 3.0)
+        layouts = (A, np.asfortranarray(A), np.stack([A, A], axis=-1)[..., 0], A.tolist())
+        given_A = layouts[k % 4]
+        sync.add_tracker(1000 * (k + 1), given_A)
+        expected.append(_pose_floats(np.asarray(given_A) @ A_T_S))
+    assert list(sync._tracker._poses) == expected  # type: ignore[union-attr]

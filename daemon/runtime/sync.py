@@ -494,6 +494,7 @@ class PoseSynchroniser:
             else _PoseTrack(c.buffer_size, c.robot_max_gap_s, c.max_extrapolation_s)
         )
         self._frame = frames.frame
+        self._A_T_S_contiguous = frames.A_T_S is not None and frames.A_T_S.flags.c_contiguous
         nan_pose = _nan_pose()
         self._last = SyncedPose(
             0,
@@ -551,8 +552,13 @@ class PoseSynchroniser:
         if A_LT_T is None:
             self._tracker.push(t_ns, None)
             return
-        # A_LT_S = A_LT_T A_T_S
-        self._tracker.push(t_ns, _pose_floats(_transform(A_LT_T, "A_LT_T") @ A_T_S))
+        # A_LT_S = A_LT_T A_T_S. On C-contiguous operands ndarray.dot makes the BLAS call
+        # of @ (the same bits, tests/test_sync.py) without the ufunc's dispatch.
+        A = _transform(A_LT_T, "A_LT_T")
+        if self._A_T_S_contiguous and A.flags.c_contiguous:
+            self._tracker.push(t_ns, _pose_floats(A.dot(A_T_S)))
+        else:
+            self._tracker.push(t_ns, _pose_floats(A @ A_T_S))
 
     def add_robot(self, t_ns: int, A_B_F: ArrayLike) -> None:
         """Buffer a robot sample.
