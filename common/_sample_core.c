@@ -856,58 +856,8 @@ static double read_le_double(const unsigned char *p)
     return d;
 }
 
-/* A tuple of n floats. */
-static PyObject *float_tuple(const double *values, Py_ssize_t n)
-{
-    PyObject *tuple = PyTuple_New(n);
-    if (tuple == NULL) {
-        return NULL;
-    }
-    for (Py_ssize_t i = 0; i < n; i++) {
-        PyObject *item = PyFloat_FromDouble(values[i]);
-        if (item == NULL) {
-            Py_DECREF(tuple);
-            return NULL;
-        }
-        PyTuple_SET_ITEM(tuple, i, item);
-    }
-    return tuple;
-}
-
-/* The ProbeMeasValue of one record: value_type(status, trigger, rotation, time_s, time_us,
- * position, position_std_dev, position_std_dev_total, position_covariance, quaternion_wxyz,
- * rotation_angles, rotation_angle_std_dev, rotation_angle_std_dev_total,
- * rotation_angle_covariance), as emscon_codec.probe_meas_value builds it. */
-static PyObject *probe_value(PyObject *value_type, const long *ints, const double *d)
-{
-    PyObject *args[14] = {NULL};
-    PyObject *value = NULL;
-    int k = 0;
-    for (; k < 5; k++) {
-        if ((args[k] = PyLong_FromLong(ints[k])) == NULL) {
-            goto done;
-        }
-    }
-    /* (first double, count) of each field after the five integers */
-    static const int spans[9][2] = {{0, 3}, {3, 3}, {6, 1}, {7, 3}, {10, 4},
-                                    {14, 3}, {17, 3}, {20, 1}, {21, 3}};
-    for (int s = 0; s < 9; s++, k++) {
-        args[k] = spans[s][1] == 1 ? PyFloat_FromDouble(d[spans[s][0]])
-                                   : float_tuple(&d[spans[s][0]], spans[s][1]);
-        if (args[k] == NULL) {
-            goto done;
-        }
-    }
-    value = PyObject_Vectorcall(value_type, args, 14, NULL);
-done:
-    for (int i = 0; i < 14; i++) {
-        Py_XDECREF(args[i]);
-    }
-    return value;
-}
-
-/* probe_samples(buffer, offset, count, packet_status, length_scale, tolerance, value_type,
- *               sample_type, ok_status) -> [(sample, device_ns), ...] or None
+/* probe_samples(buffer, offset, count, packet_status, length_scale, tolerance, sample_type,
+ *               ok_status) -> [(sample, device_ns), ...] or None
  *
  * Reference: emscon.fast_tracker_sample on each record of emscon_codec.probe_meas_value
  * (PROBE_MEAS_VALUE_T.unpack_from(buffer, offset + 212 k), k < count), and the device
@@ -915,22 +865,22 @@ done:
  *     t_device = lTime1 * 1e9 + lTime2 * 1e3  [ns];   p = p_unit * length_scale
  *     |q| = sqrt(w^2 + x^2 + y^2 + z^2), |(|q| - 1)| <= tolerance;  q <- q / |q|
  *     A_LT_T = [[R(q), p], [0, 1]]  ((4, 4) float64);  position_m = p  ((3,) float64)
- * sample = sample_type(ok_status, A_LT_T, position_m, value). None (the Python path then
- * decides every record) unless the packet status is ALL_OK (0) and every record is the
- * common one: 6D valid without an error flag (lRotationStatus & 0x7f == 1), a measurement
- * status other than SPEED_EXCEEDED (2) and PRISM_ERROR (3), a finite position and a unit
- * quaternion; also None when buffer is not bytes or too short. */
+ * sample = sample_type(ok_status, A_LT_T, position_m, None, the record's 212 bytes): the
+ * record itself is decoded from its bytes when read (emscon.ReceivedTrackerSample). None
+ * (the Python path then decides every record) unless the packet status is ALL_OK (0) and
+ * every record is the common one: 6D valid without an error flag (lRotationStatus & 0x7f
+ * == 1), a measurement status other than SPEED_EXCEEDED (2) and PRISM_ERROR (3), a finite
+ * position and a unit quaternion; also None when buffer is not bytes or too short. */
 static PyObject *probe_samples(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    enum { RECORD_SIZE = 212, INTS = 5, DOUBLES = 24 };
-    if (nargs != 9) {
+    enum { RECORD_SIZE = 212, INTS = 5 };
+    if (nargs != 8) {
         PyErr_SetString(PyExc_TypeError,
                         "probe_samples(buffer, offset, count, packet_status, length_scale, "
-                        "tolerance, value_type, sample_type, ok_status)");
+                        "tolerance, sample_type, ok_status)");
         return NULL;
     }
-    PyObject *buffer = args[0], *value_type = args[6], *sample_type = args[7];
-    PyObject *ok_status = args[8];
+    PyObject *buffer = args[0], *sample_type = args[6], *ok_status = args[7];
     Py_ssize_t offset = PyLong_AsSsize_t(args[1]);
     Py_ssize_t count = PyLong_AsSsize_t(args[2]);
     long packet_status = PyLong_AsLong(args[3]);
@@ -974,16 +924,12 @@ static PyObject *probe_samples(PyObject *self, PyObject *const *args, Py_ssize_t
     }
     for (Py_ssize_t k = 0; k < count; k++) {
         const unsigned char *p = base + k * RECORD_SIZE;
-        long ints[INTS];
-        double d[DOUBLES];
-        for (int i = 0; i < INTS; i++) {
-            ints[i] = read_le_int32(p + 4 * i);
-        }
-        for (int i = 0; i < DOUBLES; i++) {
-            d[i] = read_le_double(p + 4 * INTS + 8 * i);
-        }
-        double xyz[3] = {d[0] * scale, d[1] * scale, d[2] * scale};
-        double w = d[10], x = d[11], y = d[12], z = d[13];
+        double xyz[3] = {read_le_double(p + 4 * INTS) * scale,
+                         read_le_double(p + 4 * INTS + 8) * scale,
+                         read_le_double(p + 4 * INTS + 16) * scale};
+        const unsigned char *q = p + 4 * INTS + 80;
+        double w = read_le_double(q), x = read_le_double(q + 8);
+        double y = read_le_double(q + 16), z = read_le_double(q + 24);
         double norm = sqrt(w * w + x * x + y * y + z * z);
         w = w / norm;
         x = x / norm;
@@ -996,16 +942,17 @@ static PyObject *probe_samples(PyObject *self, PyObject *const *args, Py_ssize_t
             0.0, 0.0, 0.0, 1.0,
         };
         /* lTime1, lTime2 are int32: the product fits an int64 */
-        long long device_ns = (long long)ints[3] * 1000000000LL + (long long)ints[4] * 1000LL;
-        PyObject *value = probe_value(value_type, ints, d);
-        PyObject *pose = value == NULL ? NULL : new_array(tracker_shape_four_by_four, A, 16);
+        long long device_ns =
+            (long long)read_le_int32(p + 12) * 1000000000LL + (long long)read_le_int32(p + 16) * 1000LL;
+        PyObject *raw = PyBytes_FromStringAndSize((const char *)p, RECORD_SIZE);
+        PyObject *pose = raw == NULL ? NULL : new_array(tracker_shape_four_by_four, A, 16);
         PyObject *position = pose == NULL ? NULL : new_array(tracker_shape_three, xyz, 3);
         PyObject *sample = NULL;
         if (position != NULL) {
-            PyObject *sample_args[4] = {ok_status, pose, position, value};
-            sample = PyObject_Vectorcall(sample_type, sample_args, 4, NULL);
+            PyObject *sample_args[5] = {ok_status, pose, position, Py_None, raw};
+            sample = PyObject_Vectorcall(sample_type, sample_args, 5, NULL);
         }
-        Py_XDECREF(value);
+        Py_XDECREF(raw);
         Py_XDECREF(pose);
         Py_XDECREF(position);
         PyObject *item = sample == NULL ? NULL : Py_BuildValue("(NL)", sample, device_ns);

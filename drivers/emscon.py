@@ -87,6 +87,7 @@ import socket
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -283,6 +284,46 @@ class TrackerSample:
 
 
 BEAM_BROKEN_EVENT = TrackerSample(PoseStatus.BEAM_BROKEN, None, None, None)
+
+
+class ReceivedTrackerSample(TrackerSample):
+    """A :class:`TrackerSample` whose ``record`` is decoded from the record's bytes when
+    first read (then kept): the driver's compiled path builds its samples so, since most
+    samples are never asked for their record (only the recorder does).
+
+    Parameters
+    ----------
+    status, A_LT_T, position_m, record
+        As :class:`TrackerSample` (``record`` is ignored with ``raw``).
+    raw : bytes, optional
+        The record's ``PROBE_MEAS_VALUE_T`` bytes.
+    """
+
+    __slots__ = ("_raw",)
+
+    def __init__(
+        self,
+        status: PoseStatus,
+        A_LT_T: FloatArray | None,
+        position_m: FloatArray | None,
+        record: ProbeMeasValue | None = None,
+        raw: bytes | None = None,
+    ) -> None:
+        set_attribute = object.__setattr__  # the fields are frozen
+        set_attribute(self, "status", status)
+        set_attribute(self, "A_LT_T", A_LT_T)
+        set_attribute(self, "position_m", position_m)
+        if raw is None:  # a copy (dataclasses.replace, copy), with the record
+            set_attribute(self, "record", record)
+        set_attribute(self, "_raw", raw)
+
+    def __getattr__(self, name: str) -> Any:
+        # only called for an attribute not set: the record before its first read
+        if name != "record":
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        record = probe_meas_value(PROBE_MEAS_VALUE_T.unpack(self._raw))
+        object.__setattr__(self, "record", record)
+        return record
 
 
 def tracker_sample(
@@ -799,8 +840,7 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
                 packet_status,
                 self._length_scale,
                 UNIT_QUATERNION_TOLERANCE,
-                ProbeMeasValue,
-                TrackerSample,
+                ReceivedTrackerSample,
                 PoseStatus.OK,
             )
             if fast is not None:  # None: a record the Python path decides

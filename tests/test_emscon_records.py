@@ -14,6 +14,8 @@ time regression and a gap, other packets between, each length unit, and a malfor
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
 import struct
 from typing import Any
@@ -28,6 +30,7 @@ from ftbridge.drivers.emscon import (
     EmsconDriver,
     EmsconStats,
     PoseStatus,
+    ReceivedTrackerSample,
     TrackerSample,
     fast_tracker_sample,
     tracker_sample,
@@ -338,7 +341,7 @@ def test_the_compiled_twin_gives_the_python_samples_or_none() -> None:
             status = ResultStatus.ALL_OK if i % 10 else ResultStatus.SERVER_BUSY
             data = b"\x07" * 3 + packet(values, status)
             args = (3 + 68, len(values), status, scale, UNIT_QUATERNION_TOLERANCE)
-            got = core.probe_samples(data, *args, ProbeMeasValue, TrackerSample, PoseStatus.OK)
+            got = core.probe_samples(data, *args, ReceivedTrackerSample, PoseStatus.OK)
             python = [fast_tracker_sample(v, scale, status) for v in values]
             if status != ResultStatus.ALL_OK or any(s is None for s in python):
                 assert got is None
@@ -352,7 +355,7 @@ def test_the_compiled_twin_gives_the_python_samples_or_none() -> None:
             assert all(s.record == v for (s, _), v in zip(got, values, strict=True))
         # what it does not read is left to the Python path
         data = packet((record(rng, 0),))
-        other = (scale, UNIT_QUATERNION_TOLERANCE, ProbeMeasValue, TrackerSample, PoseStatus.OK)
+        other = (scale, UNIT_QUATERNION_TOLERANCE, ReceivedTrackerSample, PoseStatus.OK)
         assert core.probe_samples(bytearray(data), 68, 1, 0, *other) is None
         assert core.probe_samples(data, 69, 1, 0, *other) is None  # runs past the end
         assert core.probe_samples(data, 68, 2, 0, *other) is None
@@ -377,3 +380,26 @@ def test_the_fast_python_path_agrees_with_tracker_sample_where_it_answers() -> N
             assert sample_bits(fast) == sample_bits(reference)
             assert fast.record is value
     assert answered > 200
+
+
+def test_a_received_sample_decodes_its_record_when_read_and_behaves_as_a_tracker_sample() -> None:
+    rng = np.random.default_rng(9)
+    value = record(rng, 0, status=0)  # an int, as decoded (its repr is compared)
+    raw = packet((value,))[68:]
+    pose, position = np.eye(4), np.zeros(3)
+    sample = ReceivedTrackerSample(PoseStatus.OK, pose, position, None, raw)
+    assert isinstance(sample, TrackerSample)
+    assert sample.record == value
+    assert sample.record is sample.record  # decoded once, then kept
+    assert sample.pose_available
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        sample.status = PoseStatus.INVALID  # type: ignore[misc]
+    with pytest.raises(AttributeError):
+        _ = sample.no_such_field
+    fresh = ReceivedTrackerSample(PoseStatus.OK, pose, position, None, raw)
+    changed = dataclasses.replace(fresh, status=PoseStatus.INVALID)
+    assert changed.status == PoseStatus.INVALID
+    assert changed.record == value
+    assert changed.A_LT_T is pose
+    assert copy.copy(fresh).record == value
+    assert repr(fresh).endswith(f"record={value!r})")
