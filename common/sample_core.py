@@ -6,7 +6,8 @@ and arrival stamp (``udp_socket.receive_into``, for the Net F/T driver), the rea
 record's decode and scaling (``NetFtDriver._decode``), the pose between two samples
 (``sync._Segment.evaluate``), the steady-state Kalman step (``WrenchKalmanFilter.step``),
 the gravity compensation at a pose (``GravityCompensator.compensate``) and a
-``WrenchSample``'s protobuf bytes (as ``Pipeline._publish`` builds the message). Each
+``WrenchSample``'s protobuf bytes (as ``Pipeline._publish`` builds the message); and the
+tracker samples of a continuous probe result (``EmsconDriver._on_records``). Each
 returns None for whatever its fast case does not cover, and the caller then runs the
 reference. The tests run both cores on the same inputs and require equal results
 (``tests/test_sample_core.py``).

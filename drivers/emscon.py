@@ -269,7 +269,8 @@ class TrackerSample:
     position_m : ndarray, shape (3,), or None
         The measured position in metres (None only for a beam-break event).
     record : ProbeMeasValue or None
-        The record as received, in the units set with ``ES_C_SetUnits``.
+        The record as received, in the units set with ``ES_C_SetUnits`` (the driver's
+        compiled path decodes it when first read: :class:`ReceivedTrackerSample`).
     """
 
     status: PoseStatus
