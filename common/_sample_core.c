@@ -965,6 +965,58 @@ static PyObject *probe_samples(PyObject *self, PyObject *const *args, Py_ssize_t
     return out;
 }
 
+/* pose_floats(A_P_S) -> (w, x, y, z, px, py, pz) or None
+ *
+ * Reference: sync._pose_floats (quaternion_from_matrix_floats, Shepperd's method, on the
+ * rotation block; the translation column). A_P_S a (4, 4) float64 buffer, any strides.
+ * None for anything else, and where the reference raises (a negative square root's
+ * argument, a division by zero: not a rotation), so that it does. */
+static PyObject *pose_floats(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 1) {
+        PyErr_SetString(PyExc_TypeError, "pose_floats(A_P_S)");
+        return NULL;
+    }
+    double m[16];
+    if (read_buffer(args[0], m, 4, 4) != 0) {
+        Py_RETURN_NONE;
+    }
+    double r00 = m[0], r01 = m[1], r02 = m[2], r10 = m[4], r11 = m[5], r12 = m[6];
+    double r20 = m[8], r21 = m[9], r22 = m[10];
+    double trace = r00 + r11 + r22, root, s, w, x, y, z;
+    if (trace > 0.0) {
+        root = 1.0 + trace;
+    } else if (r00 > r11 && r00 > r22) {
+        root = 1.0 + r00 - r11 - r22;
+    } else if (r11 > r22) {
+        root = 1.0 + r11 - r00 - r22;
+    } else {
+        root = 1.0 + r22 - r00 - r11;
+    }
+    if (root < 0.0) {
+        Py_RETURN_NONE; /* math.sqrt raises */
+    }
+    s = 2.0 * sqrt(root);
+    if (s == 0.0) {
+        Py_RETURN_NONE; /* ZeroDivisionError */
+    }
+    if (trace > 0.0) { /* s = 4 w */
+        w = 0.25 * s, x = (r21 - r12) / s, y = (r02 - r20) / s, z = (r10 - r01) / s;
+    } else if (r00 > r11 && r00 > r22) { /* s = 4 x */
+        w = (r21 - r12) / s, x = 0.25 * s, y = (r01 + r10) / s, z = (r02 + r20) / s;
+    } else if (r11 > r22) { /* s = 4 y */
+        w = (r02 - r20) / s, x = (r01 + r10) / s, y = 0.25 * s, z = (r12 + r21) / s;
+    } else { /* s = 4 z */
+        w = (r10 - r01) / s, x = (r02 + r20) / s, y = (r12 + r21) / s, z = 0.25 * s;
+    }
+    double norm = sqrt(w * w + x * x + y * y + z * z);
+    if (norm == 0.0) {
+        Py_RETURN_NONE; /* ZeroDivisionError */
+    }
+    double n = 1.0 / norm;
+    return Py_BuildValue("(ddddddd)", w * n, x * n, y * n, z * n, m[3], m[7], m[11]);
+}
+
 /* ---- the module ---------------------------------------------------------------------- */
 
 static PyMethodDef methods[] = {
@@ -983,6 +1035,8 @@ static PyMethodDef methods[] = {
     /* tracker */
     {"probe_samples", (PyCFunction)(void (*)(void))probe_samples, METH_FASTCALL,
      "The tracker samples of a continuous probe result's records, or None (see the C source)."},
+    {"pose_floats", (PyCFunction)(void (*)(void))pose_floats, METH_FASTCALL,
+     "A pose's quaternion and position as floats, or None (see the C source)."},
     {NULL, NULL, 0, NULL},
 };
 

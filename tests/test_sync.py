@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
+from ftbridge import sample_core
 from ftbridge.daemon.runtime.clock import ClockConfig, StreamClock
 from ftbridge.daemon.runtime.sync import (
     PoseSynchroniser,
@@ -454,12 +455,21 @@ def test_bad_sync_configuration_is_refused(bad: dict[str, object]) -> None:
         SyncConfig(**bad)  # type: ignore[arg-type]
 
 
-def test_the_tracker_product_has_the_bits_of_the_matrix_product() -> None:
+CORES: tuple[sample_core.CoreName, ...] = (
+    ("python", "compiled") if sample_core.available() else ("python",)
+)
+
+
+@pytest.mark.parametrize("core", CORES)
+def test_the_tracker_product_has_the_bits_of_the_matrix_product(
+    core: sample_core.CoreName,
+) -> None:
     # add_tracker multiplies with ndarray.dot where both are C-contiguous; the pose it keeps
-    # must be that of A_LT_T @ A_T_S exactly, whatever layout A_LT_T comes in
+    # must be that of A_LT_T @ A_T_S exactly, whatever layout A_LT_T comes in, either core
     rng = np.random.default_rng(11)
     A_T_S = make_transform(exp_so3(rng.normal(size=3)), rng.normal(size=3))
-    sync = PoseSynchroniser(SyncFrames(A_T_S=A_T_S), SyncConfig(buffer_size=3000))
+    with sample_core.using(core):
+        sync = PoseSynchroniser(SyncFrames(A_T_S=A_T_S), SyncConfig(buffer_size=3000))
     expected = []
     for k in range(3000):
         A = make_transform(exp_so3(rng.normal(size=3) * 2.0), rng.normal(size=3) * 3.0)
@@ -468,3 +478,35 @@ def test_the_tracker_product_has_the_bits_of_the_matrix_product() -> None:
         sync.add_tracker(1000 * (k + 1), given_A)
         expected.append(_pose_floats(np.asarray(given_A) @ A_T_S))
     assert list(sync._tracker._poses) == expected  # type: ignore[union-attr]
+
+
+@pytest.mark.skipif(not sample_core.available(), reason=sample_core.UNAVAILABLE_REASON)
+def test_the_compiled_pose_floats_are_the_python_ones_or_none_where_it_raises() -> None:
+    with sample_core.using("compiled"):
+        core = sample_core.compiled()
+    assert core is not None
+    rng = np.random.default_rng(12)
+    matrices = [np.eye(4)]
+    for axis in np.eye(3):  # half turns: each of Shepperd's branches
+        matrices.append(make_transform(exp_so3(np.pi * axis), rng.normal(size=3)))
+        matrices.append(make_transform(exp_so3((np.pi - 1e-3) * axis), rng.normal(size=3)))
+    matrices += [make_transform(random_rotation(rng), rng.normal(size=3)) for _ in range(2000)]
+    matrices += [
+        np.zeros((4, 4)),  # the reference divides by zero
+        np.diag([-1.0, -1.0, -1.0, 1.0]) * 2.0,  # the square root of a negative number
+        np.full((4, 4), np.nan),
+        rng.normal(size=(4, 4)),  # not a rotation: whatever the reference makes of it
+    ]
+    for A in matrices:
+        for given_A in (A, np.asfortranarray(A)):
+            try:
+                expected = _pose_floats(given_A)
+            except (ValueError, ZeroDivisionError):
+                assert core.pose_floats(given_A) is None
+                continue
+            got = core.pose_floats(given_A)
+            assert got is not None
+            assert np.array(got).tobytes() == np.array(expected).tobytes()
+    assert core.pose_floats(np.eye(3)) is None
+    assert core.pose_floats(np.eye(4, dtype=np.float32)) is None
+    assert core.pose_floats([[1.0] * 4] * 4) is None

@@ -65,6 +65,9 @@ PoseFrame = Literal["tracker", "base"]
 PoseFloats = tuple[float, float, float, float, float, float, float]
 
 _NS_PER_S = 1_000_000_000
+_FLOAT64 = np.dtype(np.float64)
+#: Strides of a C-contiguous (4, 4) float64 array.
+_C_STRIDES = (32, 8)
 #: Below this angle (rad) between two samples SLERP is replaced by the normalised blend.
 SMALL_ANGLE_RAD = 1e-6
 
@@ -495,6 +498,9 @@ class PoseSynchroniser:
         )
         self._frame = frames.frame
         self._A_T_S_contiguous = frames.A_T_S is not None and frames.A_T_S.flags.c_contiguous
+        core = sample_core.compiled()
+        #: The compiled twin of _pose_floats for the tracker's samples, or None.
+        self._core_pose_floats = None if core is None else core.pose_floats
         nan_pose = _nan_pose()
         self._last = SyncedPose(
             0,
@@ -552,13 +558,17 @@ class PoseSynchroniser:
         if A_LT_T is None:
             self._tracker.push(t_ns, None)
             return
-        # A_LT_S = A_LT_T A_T_S. On C-contiguous operands ndarray.dot makes the BLAS call
-        # of @ (the same bits, tests/test_sync.py) without the ufunc's dispatch.
-        A = _transform(A_LT_T, "A_LT_T")
-        if self._A_T_S_contiguous and A.flags.c_contiguous:
-            self._tracker.push(t_ns, _pose_floats(A.dot(A_T_S)))
-        else:
-            self._tracker.push(t_ns, _pose_floats(A @ A_T_S))
+        A = A_LT_T  # a float64 (4, 4) ndarray as is: what _transform would return
+        if not (type(A) is np.ndarray and A.dtype is _FLOAT64 and A.shape == (4, 4)):
+            A = _transform(A_LT_T, "A_LT_T")
+        # A_LT_S = A_LT_T A_T_S. On C-contiguous operands (strides (32, 8) for a (4, 4)
+        # float64) ndarray.dot makes the BLAS call of @ (the same bits, tests/test_sync.py)
+        # without the ufunc's dispatch.
+        contiguous = self._A_T_S_contiguous and A.strides == _C_STRIDES
+        A_LT_S = A.dot(A_T_S) if contiguous else A @ A_T_S
+        core = self._core_pose_floats
+        pose = None if core is None else core(A_LT_S)
+        self._tracker.push(t_ns, _pose_floats(A_LT_S) if pose is None else pose)
 
     def add_robot(self, t_ns: int, A_B_F: ArrayLike) -> None:
         """Buffer a robot sample.
