@@ -833,7 +833,7 @@ static PyObject *receive_datagram(PyObject *self, PyObject *const *args, Py_ssiz
     return Py_BuildValue("(nL)", (Py_ssize_t)size, arrival);
 }
 
-/* ---- tracker: the samples of a continuous probe result ------------------------------- */
+/* ---- tracker: a continuous probe result's samples, a pose's floats for the sync ------ */
 
 static PyObject *tracker_shape_three, *tracker_shape_four_by_four;
 

@@ -7,7 +7,8 @@ record's decode and scaling (``NetFtDriver._decode``), the pose between two samp
 (``sync._Segment.evaluate``), the steady-state Kalman step (``WrenchKalmanFilter.step``),
 the gravity compensation at a pose (``GravityCompensator.compensate``) and a
 ``WrenchSample``'s protobuf bytes (as ``Pipeline._publish`` builds the message); and the
-tracker samples of a continuous probe result (``EmsconDriver._on_records``). Each
+tracker samples of a continuous probe result (``EmsconDriver._on_records``) and a tracker
+pose's floats in the synchroniser (``sync._pose_floats``). Each
 returns None for whatever its fast case does not cover, and the caller then runs the
 reference. The tests run both cores on the same inputs and require equal results
 (``tests/test_sample_core.py``).
