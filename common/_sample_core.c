@@ -1309,6 +1309,188 @@ static PyObject *rdt_receive_batch(PyObject *self, PyObject *const *args, Py_ssi
         return Py_BuildValue("(NNnL)", items, error, in_order, last_stamp);
     }
     return Py_BuildValue("(NOnL)", items, error, in_order, last_stamp);
+/* ---- tracker: a continuous probe result's samples, a pose's floats for the sync ------ */
+
+static PyObject *tracker_shape_three, *tracker_shape_four_by_four;
+
+/* A little-endian int32 and float64 of the packet (the wire's byte order on any host). */
+static long read_le_int32(const unsigned char *p)
+{
+    uint32_t u = (uint32_t)p[0] | (uint32_t)p[1] << 8 | (uint32_t)p[2] << 16 |
+                 (uint32_t)p[3] << 24;
+    return (long)(int32_t)u;
+}
+
+static double read_le_double(const unsigned char *p)
+{
+    uint64_t u = 0;
+    for (int i = 7; i >= 0; i--) {
+        u = u << 8 | p[i];
+    }
+    double d;
+    memcpy(&d, &u, sizeof d);
+    return d;
+}
+
+/* probe_samples(buffer, offset, count, packet_status, length_scale, tolerance, sample_type,
+ *               ok_status) -> [(sample, device_ns), ...] or None
+ *
+ * Reference: emscon.fast_tracker_sample on each record of emscon_codec.probe_meas_value
+ * (PROBE_MEAS_VALUE_T.unpack_from(buffer, offset + 212 k), k < count), and the device
+ * time of EmsconDriver._on_record:
+ *     t_device = lTime1 * 1e9 + lTime2 * 1e3  [ns];   p = p_unit * length_scale
+ *     |q| = sqrt(w^2 + x^2 + y^2 + z^2), |(|q| - 1)| <= tolerance;  q <- q / |q|
+ *     A_LT_T = [[R(q), p], [0, 1]]  ((4, 4) float64);  position_m = p  ((3,) float64)
+ * sample = sample_type(ok_status, A_LT_T, position_m, None, the record's 212 bytes): the
+ * record itself is decoded from its bytes when read (emscon.ReceivedTrackerSample). None
+ * (the Python path then decides every record) unless the packet status is ALL_OK (0) and
+ * every record is the common one: 6D valid without an error flag (lRotationStatus & 0x7f
+ * == 1), a measurement status other than SPEED_EXCEEDED (2) and PRISM_ERROR (3), a finite
+ * position and a unit quaternion; also None when buffer is not bytes or too short. */
+static PyObject *probe_samples(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    enum { RECORD_SIZE = 212, INTS = 5 };
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError,
+                        "probe_samples(buffer, offset, count, packet_status, length_scale, "
+                        "tolerance, sample_type, ok_status)");
+        return NULL;
+    }
+    PyObject *buffer = args[0], *sample_type = args[6], *ok_status = args[7];
+    Py_ssize_t offset = PyLong_AsSsize_t(args[1]);
+    Py_ssize_t count = PyLong_AsSsize_t(args[2]);
+    long packet_status = PyLong_AsLong(args[3]);
+    double scale = PyFloat_AsDouble(args[4]);
+    double tolerance = PyFloat_AsDouble(args[5]);
+    if (PyErr_Occurred()) {
+        PyErr_Clear();
+        Py_RETURN_NONE;
+    }
+    if (!PyBytes_CheckExact(buffer) || packet_status != 0 || offset < 0 || count < 0 ||
+        count > (PyBytes_GET_SIZE(buffer) - offset) / RECORD_SIZE) {
+        Py_RETURN_NONE;
+    }
+    if (tracker_shape_three == NULL) {
+        tracker_shape_three = Py_BuildValue("(i)", 3);
+        tracker_shape_four_by_four = Py_BuildValue("(ii)", 4, 4);
+        if (tracker_shape_three == NULL || tracker_shape_four_by_four == NULL) {
+            Py_CLEAR(tracker_shape_three);
+            return NULL;
+        }
+    }
+    const unsigned char *base = (const unsigned char *)PyBytes_AS_STRING(buffer) + offset;
+    /* every record is checked before any object is built */
+    for (Py_ssize_t k = 0; k < count; k++) {
+        const unsigned char *p = base + k * RECORD_SIZE;
+        long status = read_le_int32(p), rotation = read_le_int32(p + 8);
+        const unsigned char *d = p + 4 * INTS;
+        double px = read_le_double(d) * scale, py = read_le_double(d + 8) * scale;
+        double pz = read_le_double(d + 16) * scale;
+        double w = read_le_double(d + 80), x = read_le_double(d + 88);
+        double y = read_le_double(d + 96), z = read_le_double(d + 104);
+        double norm = sqrt(w * w + x * x + y * y + z * z);
+        if ((rotation & 0x7f) != 1 || status == 2 || status == 3 || !isfinite(px) ||
+            !isfinite(py) || !isfinite(pz) || !(fabs(norm - 1.0) <= tolerance)) {
+            Py_RETURN_NONE;
+        }
+    }
+    PyObject *out = PyList_New(count);
+    if (out == NULL) {
+        return NULL;
+    }
+    for (Py_ssize_t k = 0; k < count; k++) {
+        const unsigned char *p = base + k * RECORD_SIZE;
+        double xyz[3] = {read_le_double(p + 4 * INTS) * scale,
+                         read_le_double(p + 4 * INTS + 8) * scale,
+                         read_le_double(p + 4 * INTS + 16) * scale};
+        const unsigned char *q = p + 4 * INTS + 80;
+        double w = read_le_double(q), x = read_le_double(q + 8);
+        double y = read_le_double(q + 16), z = read_le_double(q + 24);
+        double norm = sqrt(w * w + x * x + y * y + z * z);
+        w = w / norm;
+        x = x / norm;
+        y = y / norm;
+        z = z / norm;
+        double A[16] = {
+            1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y), xyz[0],
+            2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x), xyz[1],
+            2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y), xyz[2],
+            0.0, 0.0, 0.0, 1.0,
+        };
+        /* lTime1, lTime2 are int32: the product fits an int64 */
+        long long device_ns =
+            (long long)read_le_int32(p + 12) * 1000000000LL + (long long)read_le_int32(p + 16) * 1000LL;
+        PyObject *raw = PyBytes_FromStringAndSize((const char *)p, RECORD_SIZE);
+        PyObject *pose = raw == NULL ? NULL : new_array(tracker_shape_four_by_four, A, 16);
+        PyObject *position = pose == NULL ? NULL : new_array(tracker_shape_three, xyz, 3);
+        PyObject *sample = NULL;
+        if (position != NULL) {
+            PyObject *sample_args[5] = {ok_status, pose, position, Py_None, raw};
+            sample = PyObject_Vectorcall(sample_type, sample_args, 5, NULL);
+        }
+        Py_XDECREF(raw);
+        Py_XDECREF(pose);
+        Py_XDECREF(position);
+        PyObject *item = sample == NULL ? NULL : Py_BuildValue("(NL)", sample, device_ns);
+        if (item == NULL) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyList_SET_ITEM(out, k, item);
+    }
+    return out;
+}
+
+/* pose_floats(A_P_S) -> (w, x, y, z, px, py, pz) or None
+ *
+ * Reference: sync._pose_floats (quaternion_from_matrix_floats, Shepperd's method, on the
+ * rotation block; the translation column). A_P_S a (4, 4) float64 buffer, any strides.
+ * None for anything else, and where the reference raises (a negative square root's
+ * argument, a division by zero: not a rotation), so that it does. */
+static PyObject *pose_floats(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 1) {
+        PyErr_SetString(PyExc_TypeError, "pose_floats(A_P_S)");
+        return NULL;
+    }
+    double m[16];
+    if (read_buffer(args[0], m, 4, 4) != 0) {
+        Py_RETURN_NONE;
+    }
+    double r00 = m[0], r01 = m[1], r02 = m[2], r10 = m[4], r11 = m[5], r12 = m[6];
+    double r20 = m[8], r21 = m[9], r22 = m[10];
+    double trace = r00 + r11 + r22, root, s, w, x, y, z;
+    if (trace > 0.0) {
+        root = 1.0 + trace;
+    } else if (r00 > r11 && r00 > r22) {
+        root = 1.0 + r00 - r11 - r22;
+    } else if (r11 > r22) {
+        root = 1.0 + r11 - r00 - r22;
+    } else {
+        root = 1.0 + r22 - r00 - r11;
+    }
+    if (root < 0.0) {
+        Py_RETURN_NONE; /* math.sqrt raises */
+    }
+    s = 2.0 * sqrt(root);
+    if (s == 0.0) {
+        Py_RETURN_NONE; /* ZeroDivisionError */
+    }
+    if (trace > 0.0) { /* s = 4 w */
+        w = 0.25 * s, x = (r21 - r12) / s, y = (r02 - r20) / s, z = (r10 - r01) / s;
+    } else if (r00 > r11 && r00 > r22) { /* s = 4 x */
+        w = (r21 - r12) / s, x = 0.25 * s, y = (r01 + r10) / s, z = (r02 + r20) / s;
+    } else if (r11 > r22) { /* s = 4 y */
+        w = (r02 - r20) / s, x = (r01 + r10) / s, y = 0.25 * s, z = (r12 + r21) / s;
+    } else { /* s = 4 z */
+        w = (r10 - r01) / s, x = (r02 + r20) / s, y = (r12 + r21) / s, z = 0.25 * s;
+    }
+    double norm = sqrt(w * w + x * x + y * y + z * z);
+    if (norm == 0.0) {
+        Py_RETURN_NONE; /* ZeroDivisionError */
+    }
+    double n = 1.0 / norm;
+    return Py_BuildValue("(ddddddd)", w * n, x * n, y * n, z * n, m[3], m[7], m[11]);
 }
 
 /* ---- the module ---------------------------------------------------------------------- */
@@ -1328,6 +1510,10 @@ static PyMethodDef methods[] = {
      "One UDP datagram, its drop count and arrival stamp, or None (see the C source)."},
     {"rdt_receive_batch", (PyCFunction)(void (*)(void))rdt_receive_batch, METH_FASTCALL,
      "Every pending RDT datagram, stamped and decoded, or None (see the C source)."},
+    {"probe_samples", (PyCFunction)(void (*)(void))probe_samples, METH_FASTCALL,
+     "The tracker samples of a continuous probe result's records, or None (see the C source)."},
+    {"pose_floats", (PyCFunction)(void (*)(void))pose_floats, METH_FASTCALL,
+     "A pose's quaternion and position as floats, or None (see the C source)."},
     {NULL, NULL, 0, NULL},
 };
 
