@@ -846,7 +846,7 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
             )
             if fast is not None:  # None: a record the Python path decides
                 for sample, device_ns in fast:
-                    samples.append(self._account(sample, device_ns))
+                    samples.append(self._count_record(sample, device_ns))
                 return
         unpack_from, size = PROBE_MEAS_VALUE_T.unpack_from, PROBE_MEAS_VALUE_T.size
         for k in range(count):
@@ -860,9 +860,9 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
                 value, length_unit=self._config.length_unit, packet_status=packet_status
             )
         # t_device = lTime1 * 1e9 + lTime2 * 1e3  [ns]
-        return self._account(sample, value.time_s * _NS_PER_S + value.time_us * _NS_PER_US)
+        return self._count_record(sample, value.time_s * _NS_PER_S + value.time_us * _NS_PER_US)
 
-    def _account(self, sample: TrackerSample, device_ns: int) -> Decoded[TrackerSample]:
+    def _count_record(self, sample: TrackerSample, device_ns: int) -> Decoded[TrackerSample]:
         """Count a record's sample (its status, the gaps and regressions of the tracker's
         clock) and number it."""
         self._beam_broken = False
