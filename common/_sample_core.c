@@ -1309,6 +1309,8 @@ static PyObject *rdt_receive_batch(PyObject *self, PyObject *const *args, Py_ssi
         return Py_BuildValue("(NNnL)", items, error, in_order, last_stamp);
     }
     return Py_BuildValue("(NOnL)", items, error, in_order, last_stamp);
+}
+
 /* ---- tracker: a continuous probe result's samples, a pose's floats for the sync ------ */
 
 static PyObject *tracker_shape_three, *tracker_shape_four_by_four;
