@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from proc_stats import CLK_TCK, machine_busy_ticks, process_cpu_ticks
+from proc_stats import CLK_TCK, machine_busy_ticks
 
 from ftbridge.daemon.lifeline import child_environment
 from ftbridge.daemon.runtime.zenoh_session import open_session
@@ -83,13 +83,18 @@ def descendants(root: int) -> list[int]:
     return found
 
 
-def tree_ticks(pids: list[int]) -> dict[int, int]:
-    """CPU ticks of each process still there."""
-    ticks = {}
+def tree_ticks(pids: list[int], own: int) -> int:
+    """CPU ticks of the processes still there, each with its reaped children's (cutime and
+    cstime: a process that ended between two looks is then counted in its parent); of
+    ``own`` (this process, which reaps the demo) its own time only."""
+    total = 0
     for pid in pids:
         with contextlib.suppress(FileNotFoundError, ProcessLookupError):  # it ended
-            ticks[pid] = process_cpu_ticks(pid)
-    return ticks
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            # fields 14-17 of proc(5): utime stime cutime cstime (here from field 3 on)
+            ticks = [int(v) for v in fields[11:15]]
+            total += sum(ticks[:2]) if pid == own else sum(ticks)
+    return total
 
 
 class Subscriber:
@@ -162,7 +167,7 @@ def run(start_at_s: float, duration_s: float, warmup_s: float) -> dict[str, Any]
         me = os.getpid()
         try:
             t0 = time.monotonic()
-            last = tree_ticks([*descendants(demo.pid), me])
+            last = tree_ticks([*descendants(demo.pid), me], me)
             last_busy, last_total = machine_busy_ticks()
             last_wall = t0
             while demo.poll() is None:
@@ -170,12 +175,12 @@ def run(start_at_s: float, duration_s: float, warmup_s: float) -> dict[str, Any]
                 if subscriber is None and any("phase 1" in line for line in lines):
                     subscriber = Subscriber(endpoint)  # the daemon listens by then
                 wall = time.monotonic()
-                now = tree_ticks([*descendants(demo.pid), me])
+                now = tree_ticks([*descendants(demo.pid), me], me)
                 busy, total = machine_busy_ticks()
                 if wall - t0 > warmup_s and subscriber is not None:
-                    # a process new in this interval counts from its start
-                    used = sum(t - last.get(pid, 0) for pid, t in now.items())
-                    tree_pct.append(100.0 * used / CLK_TCK / (wall - last_wall))
+                    # a process new in this interval counts from its start, one that
+                    # ended in it in its parent's cutime
+                    tree_pct.append(100.0 * (now - last) / CLK_TCK / (wall - last_wall))
                     if total > last_total:
                         machine_pct.append(
                             100.0 * cores * (busy - last_busy) / (total - last_total)

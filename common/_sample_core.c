@@ -1108,7 +1108,9 @@ static int batch_order_next(BatchOrder *order, long long sequence, long long *de
 
 static int batch_set(PyObject *owner, PyObject *name, PyObject *value)
 {
-    int failed = value == NULL || PyObject_SetAttr(owner, name, value) != 0;
+    /* after a write that failed (its exception pending) the rest are not tried */
+    int failed = value == NULL || PyErr_Occurred() != NULL ||
+                 PyObject_SetAttr(owner, name, value) != 0;
     Py_XDECREF(value);
     return failed;
 }
@@ -1282,7 +1284,9 @@ static PyObject *rdt_receive_batch(PyObject *self, PyObject *const *args, Py_ssi
     if (drops_seen) {
         written |= batch_set(drops, str_current, PyLong_FromUnsignedLong(drop_count));
     }
-    if (in_order > 0) {
+    if (in_order > 0 && !failed) {
+        /* not after a failure: its items are dropped, and the tracker, left behind them,
+         * counts them as a gap when the next sample comes */
         written |= batch_set(tracker, batch_names[BATCH_LAST], PyLong_FromLongLong(order.last));
         written |= batch_set(tracker, batch_names[BATCH_SEEN],
                              PyLong_FromUnsignedLongLong(order.seen));
@@ -1446,9 +1450,8 @@ static PyObject *probe_samples(PyObject *self, PyObject *const *args, Py_ssize_t
 /* pose_floats(A_P_S) -> (w, x, y, z, px, py, pz) or None
  *
  * Reference: sync._pose_floats (quaternion_from_matrix_floats, Shepperd's method, on the
- * rotation block; the translation column). A_P_S a (4, 4) float64 buffer, any strides.
- * None for anything else, and where the reference raises (a negative square root's
- * argument, a division by zero: not a rotation), so that it does. */
+ * rotation block; the translation column). A_P_S a (4, 4) float64 buffer, any strides;
+ * None for anything else. The reference raises for no such matrix (see below). */
 static PyObject *pose_floats(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     if (nargs != 1) {
@@ -1471,13 +1474,9 @@ static PyObject *pose_floats(PyObject *self, PyObject *const *args, Py_ssize_t n
     } else {
         root = 1.0 + r22 - r00 - r11;
     }
-    if (root < 0.0) {
-        Py_RETURN_NONE; /* math.sqrt raises */
-    }
+    /* root >= 1 for finite entries (the largest diagonal term is at least a third of the
+     * trace), so s >= 2 and the norm >= s / 4: nothing here divides by zero */
     s = 2.0 * sqrt(root);
-    if (s == 0.0) {
-        Py_RETURN_NONE; /* ZeroDivisionError */
-    }
     if (trace > 0.0) { /* s = 4 w */
         w = 0.25 * s, x = (r21 - r12) / s, y = (r02 - r20) / s, z = (r10 - r01) / s;
     } else if (r00 > r11 && r00 > r22) { /* s = 4 x */
@@ -1487,11 +1486,7 @@ static PyObject *pose_floats(PyObject *self, PyObject *const *args, Py_ssize_t n
     } else { /* s = 4 z */
         w = (r10 - r01) / s, x = (r02 + r20) / s, y = (r12 + r21) / s, z = 0.25 * s;
     }
-    double norm = sqrt(w * w + x * x + y * y + z * z);
-    if (norm == 0.0) {
-        Py_RETURN_NONE; /* ZeroDivisionError */
-    }
-    double n = 1.0 / norm;
+    double n = 1.0 / sqrt(w * w + x * x + y * y + z * z);
     return Py_BuildValue("(ddddddd)", w * n, x * n, y * n, z * n, m[3], m[7], m[11]);
 }
 

@@ -896,7 +896,7 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
             and self._failure is None
             and self._repair is None
             and self._reopen_at_ns is None
-            and not self._queue._items
+            and not self._queue
         )
 
     def _hand_over(
@@ -935,11 +935,8 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
             if items:
                 self._last_stamp_ns = last_stamp_ns
                 accepted = items if in_order == len(items) else items[:in_order]
-                received = in_order
-                malformed = 0
-                if in_order < len(items):
+                with self._stats_lock:  # one hold, as _process: health() sees it whole
                     received, malformed = self._take_items(items, in_order, accepted)
-                with self._stats_lock:
                     handed = self._account(accepted, received, malformed, queue=False)
                 if accepted:
                     self._backoff.reset()
@@ -962,31 +959,31 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
     ) -> tuple[int, int]:
         """Decode, check and stamp ``items[start:]`` (see :meth:`_hand_over`) as
         :meth:`_process` does, appending the samples accepted to ``accepted``; the samples
-        received and the units malformed, ``start`` in order before them included."""
+        received and the units malformed, ``start`` in order before them included. The
+        caller holds ``_stats_lock`` (the tracker's counters change under it)."""
         received, malformed = start, 0
         rate_hz = self._counter_rate_hz
         accept = self._tracker.accept
-        with self._stats_lock:  # as _process: the tracker's counters change under it
-            for index in range(start, len(items)):
-                host_ns, sequence, payload = items[index]
-                if sequence is not None:
-                    samples: Sequence[Decoded[PayloadT]] = (Decoded(sequence, payload),)
-                else:
-                    try:
-                        samples = self._decode(payload)
-                    except self.malformed_input_errors:
-                        malformed += 1
-                        continue
-                received += len(samples)
-                for sample in samples:
-                    unwrapped = accept(sample.sequence)
-                    if unwrapped is None:
-                        continue
-                    device_ns = sample.device_time_ns
-                    if device_ns is None and rate_hz is not None:
-                        # t_device = unwrapped counter / counter rate
-                        device_ns = unwrapped * _NS_PER_S // rate_hz
-                    accepted.append(Stamped(host_ns, sample.sequence, device_ns, sample.payload))
+        for index in range(start, len(items)):
+            host_ns, sequence, payload = items[index]
+            if sequence is not None:
+                samples: Sequence[Decoded[PayloadT]] = (Decoded(sequence, payload),)
+            else:
+                try:
+                    samples = self._decode(payload)
+                except self.malformed_input_errors:
+                    malformed += 1
+                    continue
+            received += len(samples)
+            for sample in samples:
+                unwrapped = accept(sample.sequence)
+                if unwrapped is None:
+                    continue
+                device_ns = sample.device_time_ns
+                if device_ns is None and rate_hz is not None:
+                    # t_device = unwrapped counter / counter rate
+                    device_ns = unwrapped * _NS_PER_S // rate_hz
+                accepted.append(Stamped(host_ns, sample.sequence, device_ns, sample.payload))
         return received, malformed
 
     def _check_silence(self) -> None:

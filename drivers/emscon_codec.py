@@ -1195,6 +1195,7 @@ def probe_records_at(buffer: bytes, offset: int) -> tuple[int, int, int] | None:
     # lPacketSize = 68 + 212 N
     if (
         packet_type != DataType.CONTINUOUS_PROBE_MEAS_RESULT
+        or count < 0  # with a size to match, it would move the reader back: decode_reply's
         or size != PROBE_CONTINUOUS_RESULT_HEADER.size + count * PROBE_MEAS_VALUE_T.size
         or size > MAX_PACKET_SIZE
         or len(buffer) - offset < size

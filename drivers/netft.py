@@ -574,7 +574,11 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         read = self._batch_read
         if read is None or not self._reads_directly():
             return super().drain()
-        got = read(self._last_stamp_ns, self._options.drain_batch)
+        try:
+            got = read(self._last_stamp_ns, self._options.drain_batch)
+        except Exception as err:  # as the receive step in the caller's thread: it failed
+            self._failure = f"{type(err).__name__}: {err}"
+            return []
         if got is None:  # not its fast case (the scaling's type): the receive step reads
             return super().drain()
         return self._hand_over(*got)

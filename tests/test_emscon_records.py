@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 from ftbridge import sample_core
+from ftbridge.drivers import emscon
 from ftbridge.drivers.base import Stamped
 from ftbridge.drivers.emscon import (
     EmsconConfig,
@@ -313,6 +314,27 @@ def test_a_malformed_packet_is_counted_and_its_chunk_dropped_with_either_core(
     assert stats.records == 2
 
 
+@pytest.mark.parametrize("core", CORES)
+def test_a_negative_record_count_with_a_size_to_match_is_malformed_not_a_step_back(
+    core: sample_core.CoreName,
+) -> None:
+    # lNumberOfResults -17 and lPacketSize 68 - 17 * 212 agree with the layout, and the
+    # size is negative: read as a packet, it would send the reader 3536 bytes back (over
+    # and over, or before the buffer's start)
+    rng = np.random.default_rng(8)
+    empty = packet(())
+    bad = bytearray(empty)
+    struct.pack_into("<i", bad, 0, len(empty) - 17 * PROBE_MEAS_VALUE_T.size)
+    struct.pack_into("<i", bad, 12, -17)
+    assert probe_records_at(bytes(bad), 0) is None
+    good = packet((record(rng, 0), record(rng, 1)))
+    # (after it the session is set up again: nothing more of this connection is read)
+    samples, stats, malformed = driver_run(core, [good, empty * 52 + bytes(bad)], LengthUnit.METRE)
+    assert malformed == 1
+    assert len(samples) == 2
+    assert stats.records == 2
+
+
 def test_probe_records_at_finds_only_whole_well_sized_packets() -> None:
     rng = np.random.default_rng(6)
     data = packet((record(rng, 0), record(rng, 1)))
@@ -403,3 +425,12 @@ def test_a_received_sample_decodes_its_record_when_read_and_behaves_as_a_tracker
     assert changed.A_LT_T is pose
     assert copy.copy(fresh).record == value
     assert repr(fresh).endswith(f"record={value!r})")
+
+
+def test_the_compiled_twin_decides_a_record_by_the_python_path_s_constants() -> None:
+    # probe_samples has them as numbers (rotation & 0x7f == 1; statuses 2 and 3 bad): a
+    # change on either side must show here, not as two paths that drift apart
+    assert emscon._ROTATION_DECIDING == 0x7F
+    assert emscon._ROTATION_USABLE == 1
+    assert {int(s) for s in emscon._BAD_MEASUREMENT} == {2, 3}
+    assert int(ResultStatus.ALL_OK) == 0

@@ -102,10 +102,30 @@ def start(
     )
     with sample_core.using(core):
         driver = NetFtDriver(config)
+    if core == "compiled":
+        # else a batch read that quietly fell back to the receive step would pass as one
+        stack.callback(_check_batches_taken, _count_batches(driver))
     driver.start(receive_thread=False)
     stack.callback(driver.close)
     box.await_request()
     return driver
+
+
+def _count_batches(driver: NetFtDriver) -> list[int]:
+    """Count the batches the driver hands over (the compiled read's path) in the list."""
+    taken = [0]
+    hand_over = driver._hand_over
+
+    def counted(*args: Any) -> list[Stamped[NetFtReading]]:
+        taken[0] += 1
+        return hand_over(*args)
+
+    driver._hand_over = counted  # type: ignore[method-assign,assignment]
+    return taken
+
+
+def _check_batches_taken(taken: list[int]) -> None:
+    assert taken[0] > 0, "the compiled core's batch read never ran"
 
 
 def drain_until(
@@ -372,25 +392,28 @@ def test_a_wall_clock_step_refuses_the_stamp_as_the_reference(
 ) -> None:
     receiver, sender = udp_pair
     batch = _batch()
-    watch = udp_socket._WALL_CLOCK
-    steps = watch.steps
-    watch._offset_ns = (watch._offset_ns or 0) + 2 * 10**9  # as if the clock stepped
-    sender.send(one(5))
-    select.select([receiver], [], [], 5.0)
-    before_ns = time.monotonic_ns()
-    (item,), *_ = batch(
-        receiver.fileno(),
-        bytearray(65536),
-        udp_socket.KernelDrops(),
-        SCALE,
-        _BUILDERS,
-        SequenceTracker(SEQUENCE_MODULUS),
-        None,
-        0,
-        64,
-    )
-    assert item[0] >= before_ns  # stamped when read, not by the kernel
-    assert watch.steps == steps + 1
+    watch = udp_socket._WALL_CLOCK  # the process's: put back as found afterwards
+    offset, steps = watch._offset_ns, watch.steps
+    try:
+        watch._offset_ns = (offset or 0) + 2 * 10**9  # as if the clock stepped
+        sender.send(one(5))
+        select.select([receiver], [], [], 5.0)
+        before_ns = time.monotonic_ns()
+        (item,), *_ = batch(
+            receiver.fileno(),
+            bytearray(65536),
+            udp_socket.KernelDrops(),
+            SCALE,
+            _BUILDERS,
+            SequenceTracker(SEQUENCE_MODULUS),
+            None,
+            0,
+            64,
+        )
+        assert item[0] >= before_ns  # stamped when read, not by the kernel
+        assert watch.steps == steps + 1
+    finally:
+        watch._offset_ns, watch.steps = offset, steps
 
 
 def test_a_closed_socket_is_an_error_returned_not_raised() -> None:

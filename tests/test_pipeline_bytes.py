@@ -1,5 +1,5 @@
 """The pipeline's published bytes over the virtual cell's streams with their edge cases,
-against a golden digest recorded from the pipeline before its per-sample path was made lean.
+against a golden digest of what it published when the digest was recorded.
 
 Every case runs the daemon's pipeline (real drivers, never started: ``driver_streams``) over
 the paper cell's streams with one edge made to happen -- saturated and faulted status words,
@@ -63,12 +63,13 @@ class BytesSink:
     """Every topic wanted; each sample kept as its protobuf bytes (with ``protobuf``, the
     compiled encoder's bytes are taken as the zenoh outputs take them)."""
 
-    def __init__(self, protobuf: bool) -> None:
+    def __init__(self, protobuf: bool, topics: frozenset[str] | None = None) -> None:
         self.protobuf = protobuf
+        self.topics = topics  # the topics subscribed to; None: every one
         self.out: list[tuple[str, type[Message], bytes]] = []
 
     def wants(self, topic: str) -> bool:
-        return True
+        return self.topics is None or topic in self.topics
 
     def publish(self, topic: str, sample: Message) -> None:
         if type(sample).__name__ != "Status":  # the status carries the wall time
@@ -260,10 +261,25 @@ CASES: dict[str, Case] = {
 
 
 def _run(case: str, protobuf: bool) -> dict[str, Any]:
+    """The case's digest, message count, counters and refused samples."""
+    sink, recorder, result = _published(case, protobuf)
+    digest = Digest()
+    for topic, message_type, data in sink.out:
+        digest.add(topic, message_type, data)
+    for topic, message_type, data, log_ns in recorder.out if recorder is not None else ():
+        digest.add(f"{topic}@{log_ns}", message_type, data)
+    return {"messages": len(sink.out), **digest.result(), **result}
+
+
+def _published(
+    case: str, protobuf: bool, topics: frozenset[str] | None = None
+) -> tuple[BytesSink, ListRecorder | None, dict[str, Any]]:
+    """Run the case into a sink of ``topics`` (None: all): the sink, the recorder, and the
+    counters and refused samples."""
     transform, calibrate, config, record = CASES[case]
     events, calibration = _streams()
     events = transform(events)
-    sink = BytesSink(protobuf)
+    sink = BytesSink(protobuf, topics)
     recorder = ListRecorder() if record else None
     pipeline = offline_pipeline(calibrate(calibration), sink, config, recorder)  # type: ignore[arg-type]
     # UTC is the monotonic clock plus the host's offset, looked at when the pipeline starts:
@@ -280,20 +296,10 @@ def _run(case: str, protobuf: bool) -> dict[str, Any]:
                 pipeline.process_ft_sample(stamped)
             except ValueError:
                 refused.append(k)
-    digest = Digest()
-    for topic, message_type, data in sink.out:
-        digest.add(topic, message_type, data)
-    for topic, message_type, data, log_ns in recorder.out if recorder is not None else ():
-        digest.add(f"{topic}@{log_ns}", message_type, data)
     control = pipeline._control
     counters = dataclasses.asdict(pipeline.counters)
     counters.update(tcp_unserved=control.tcp_unserved, control_nonfinite=control.nonfinite)
-    return {
-        "messages": len(sink.out),
-        **digest.result(),
-        "counters": counters,
-        "refused": refused,
-    }
+    return sink, recorder, {"counters": counters, "refused": refused}
 
 
 def _golden() -> dict[str, Any]:
@@ -318,6 +324,18 @@ def test_published_bytes_and_counters_match_the_golden_digest(
     }
     for key in floating:
         assert got[key] == pytest.approx(want[key], rel=0.0, abs=FLOAT_RTOL * want["scale"]), key
+
+
+@pytest.mark.parametrize("case", ["control", "faults"])
+def test_what_is_published_does_not_depend_on_what_else_is_subscribed(case: str) -> None:
+    # nothing is built for a topic nobody wants: the wanted topic's bytes and every
+    # counter are the same as with every topic wanted
+    topic = "wrench/compensated"
+    every, _, counted = _published(case, True)
+    one, _, counted_with_one = _published(case, True, frozenset({topic}))
+    assert counted_with_one == counted
+    assert one.out == [item for item in every.out if item[0] == topic]
+    assert 0 < len(one.out) < len(every.out)
 
 
 def test_every_case_exercises_its_edge() -> None:

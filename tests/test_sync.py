@@ -481,7 +481,7 @@ def test_the_tracker_product_has_the_bits_of_the_matrix_product(
 
 
 @pytest.mark.skipif(not sample_core.available(), reason=sample_core.UNAVAILABLE_REASON)
-def test_the_compiled_pose_floats_are_the_python_ones_or_none_where_it_raises() -> None:
+def test_the_compiled_pose_floats_are_the_python_ones() -> None:
     with sample_core.using("compiled"):
         core = sample_core.compiled()
     assert core is not None
@@ -491,19 +491,18 @@ def test_the_compiled_pose_floats_are_the_python_ones_or_none_where_it_raises() 
         matrices.append(make_transform(exp_so3(np.pi * axis), rng.normal(size=3)))
         matrices.append(make_transform(exp_so3((np.pi - 1e-3) * axis), rng.normal(size=3)))
     matrices += [make_transform(random_rotation(rng), rng.normal(size=3)) for _ in range(2000)]
+    # not rotations: whatever the reference makes of them (Shepperd's largest diagonal term
+    # keeps its square root's argument at 1 or more: it never raises for these)
     matrices += [
-        np.zeros((4, 4)),  # the reference divides by zero
-        np.diag([-1.0, -1.0, -1.0, 1.0]) * 2.0,  # the square root of a negative number
+        np.zeros((4, 4)),
+        np.diag([-1.0, -1.0, -1.0, 1.0]) * 2.0,
         np.full((4, 4), np.nan),
-        rng.normal(size=(4, 4)),  # not a rotation: whatever the reference makes of it
+        np.full((4, 4), np.inf),
+        rng.normal(size=(4, 4)),
     ]
     for A in matrices:
         for given_A in (A, np.asfortranarray(A)):
-            try:
-                expected = _pose_floats(given_A)
-            except (ValueError, ZeroDivisionError):
-                assert core.pose_floats(given_A) is None
-                continue
+            expected = _pose_floats(given_A)
             got = core.pose_floats(given_A)
             assert got is not None
             assert np.array(got).tobytes() == np.array(expected).tobytes()

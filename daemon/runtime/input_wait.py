@@ -94,9 +94,8 @@ class InputWait:
         for fd in {fd for fd in descriptors if fd is not None}:
             self._poll.register(fd, select.POLLIN)
         self._registered = descriptors
-        self._complete = None not in descriptors
-        # the first driver of a descriptor, as the loop over them names it
-        self._index_of = {}
-        for index, descriptor in enumerate(descriptors):
-            if descriptor is not None:
-                self._index_of.setdefault(descriptor, index)
+        # the shortcut of wait() names one driver per ready descriptor: only when no two
+        # drivers share one (each has its own socket; the loop names every driver of it)
+        known = [fd for fd in descriptors if fd is not None]
+        self._complete = len(known) == len(descriptors) == len(set(known))
+        self._index_of = {fd: index for index, fd in enumerate(descriptors) if fd is not None}

@@ -188,9 +188,9 @@ _CLOCK_STEP_NS = 1_000_000
 #: How often the loop looks again while F/T samples wait for a late pose stream, s.
 _PENDING_POLL_S = 0.002
 
-# A sample's flags as the bits of an int while it is processed (bit n: Flag n), and every
-# combination's frozenset, built once: the published flags are a lookup, not a set built
-# per sample.
+# A sample's flags as the bits of an int while it is processed (bit n: Flag n), and each
+# combination's frozenset, built the first time it occurs: the published flags are a
+# lookup, not a set built per sample.
 _STALE = 1 << Flag.POSE_STALE
 _EXTRAPOLATED = 1 << Flag.POSE_EXTRAPOLATED
 _SATURATED = 1 << Flag.SENSOR_SATURATED
@@ -200,9 +200,18 @@ _UNCALIBRATED = 1 << Flag.UNCALIBRATED
 _GAP = 1 << Flag.INPUT_GAP
 _TIME_UNCERTAIN = 1 << Flag.TIME_UNCERTAIN
 _MOTION_SETTLING = 1 << Flag.MOTION_SETTLING
-_FLAG_SETS: tuple[frozenset[Flag], ...] = tuple(
-    frozenset(f for f in Flag if bits >> f & 1) for bits in range(1 << (max(Flag) + 1))
-)
+
+
+class _FlagSets(dict[int, frozenset[Flag]]):
+    """The flags of each combination of bits, each set built when first asked for (a full
+    table would grow as 2^flags)."""
+
+    def __missing__(self, bits: int) -> frozenset[Flag]:
+        flags = self[bits] = frozenset(f for f in Flag if bits >> f & 1)
+        return flags
+
+
+_FLAG_SETS = _FlagSets()
 
 #: The synchroniser's source names as the messages' enum.
 _POSE_SOURCES = {"tracker": PoseSource.TRACKER, "robot": PoseSource.ROBOT, "none": PoseSource.NONE}
@@ -563,12 +572,12 @@ class Pipeline:
         counters.processed += 1
 
         bits = 0
-        if not reading.healthy:  # a non-zero status word (saturation is one)
+        if not reading.healthy:  # a non-zero status word
             bits = _FAULT
             counters.sensor_fault += 1
-            if reading.saturated:
-                bits |= _SATURATED
-                counters.saturated += 1
+        if reading.saturated:  # asked apart: no reading's contract may hide it
+            bits |= _SATURATED
+            counters.saturated += 1
         ft_time_uncertain = False
         if device is not None:
             # Samples lost before this one: the period is the shortest step of the device
