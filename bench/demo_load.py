@@ -97,6 +97,31 @@ def tree_ticks(pids: list[int], own: int) -> int:
     return total
 
 
+def role(pid: int, own: int) -> str:
+    """Which part of the demo a process is: its ``ftbridge`` sub-command, or this one."""
+    if pid == own:
+        return "subscriber (this process)"
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return "ended"
+    names = [a.decode(errors="replace") for a in argv]
+    for command in ("sim", "run", "demo"):
+        if command in names:
+            return f"ftbridge {command}"
+    return Path(names[0]).name if names and names[0] else "?"
+
+
+def own_ticks(pids: list[int]) -> dict[int, int]:
+    """utime + stime of each process still there."""
+    ticks = {}
+    for pid in pids:
+        with contextlib.suppress(FileNotFoundError, ProcessLookupError):
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            ticks[pid] = int(fields[11]) + int(fields[12])
+    return ticks
+
+
 class Subscriber:
     """The control application: every sample of the three wrench topics, decoded."""
 
@@ -165,6 +190,9 @@ def run(start_at_s: float, duration_s: float, warmup_s: float) -> dict[str, Any]
         machine_pct: list[float] = []
         cores = os.cpu_count() or 1
         me = os.getpid()
+        first: tuple[float, dict[int, int]] | None = None  # per process, after the warm-up
+        final: tuple[float, dict[int, int]] = (0.0, {})
+        roles: dict[int, str] = {}
         try:
             t0 = time.monotonic()
             last = tree_ticks([*descendants(demo.pid), me], me)
@@ -178,6 +206,13 @@ def run(start_at_s: float, duration_s: float, warmup_s: float) -> dict[str, Any]
                 now = tree_ticks([*descendants(demo.pid), me], me)
                 busy, total = machine_busy_ticks()
                 if wall - t0 > warmup_s and subscriber is not None:
+                    pids = [*descendants(demo.pid), me]
+                    for pid in pids:
+                        roles.setdefault(pid, role(pid, me))
+                    if first is None:
+                        first = (wall, own_ticks(pids))
+                    # a process that ends keeps its last look's ticks
+                    final = (wall, {**final[1], **own_ticks(pids)})
                     # a process new in this interval counts from its start, one that
                     # ended in it in its parent's cutime
                     tree_pct.append(100.0 * (now - last) / CLK_TCK / (wall - last_wall))
@@ -196,12 +231,21 @@ def run(start_at_s: float, duration_s: float, warmup_s: float) -> dict[str, Any]
     if demo.returncode != 0 or not tree_pct:
         raise SystemExit(f"the demo ended with {demo.returncode}:\n" + "".join(lines[-30:]))
     counts = {} if subscriber is None else subscriber.counts
+    # each part's share of a core between the first and the last look after the warm-up
+    # (one that ended before the last: its time until then, over the whole span)
+    by_role: dict[str, float] = {}
+    if first is not None and final[0] > first[0]:
+        for pid, ticks in final[1].items():
+            used = (ticks - first[1].get(pid, 0)) / CLK_TCK / (final[0] - first[0])
+            name = roles.get(pid, "?")
+            by_role[name] = by_role.get(name, 0.0) + 100.0 * used
     return {
         "start_at_s": start_at_s,
         "duration_s": duration_s,
         "warmup_s": warmup_s,
         "cores": cores,
         "tree_pct_of_a_core": _summary(tree_pct),
+        "pct_of_a_core_by_process": {k: round(v, 1) for k, v in sorted(by_role.items())},
         "machine_busy_pct_of_a_core": _summary(machine_pct),
         "goal_tree_pct": GOAL_TREE_PCT,
         "goal_met": bool(np.mean(tree_pct) <= GOAL_TREE_PCT),
