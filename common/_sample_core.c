@@ -674,6 +674,81 @@ static long long clock_ns(clockid_t clock)
     return (long long)now.tv_sec * 1000000000LL + now.tv_nsec;
 }
 
+/* The ancillary data of one datagram (udp_socket.receive_into's reading of it) on the
+ * watch's state held in C (*offset_known, *offset_ns, *steps): the drop count (*drops_seen
+ * set when the datagram carried one), the clocks read as a pair (the monotonic clock before
+ * and after the wall clock, at most pair_ns apart, three tries), and the kernel's stamp
+ * moved onto the monotonic clock:
+ *     arrival_mono = arrival_real - (now_real - now_mono)
+ * refused (-1: the caller stamps it when read) after a step of the offset beyond step_ns,
+ * or when later than the read or more than max_age_ns before it. */
+static long long datagram_arrival(struct msghdr *message, long long pair_ns, long long step_ns,
+                               long long max_age_ns, int *offset_known, long long *offset_ns,
+                               long long *steps, uint32_t *drops, int *drops_seen)
+{
+    if (message->msg_controllen == 0) {
+        return -1;
+    }
+    const struct timespec *stamp = NULL;
+    int stamp_seen = 0;
+    for (struct cmsghdr *c = CMSG_FIRSTHDR(message); c != NULL; c = CMSG_NXTHDR(message, c)) {
+        size_t data = c->cmsg_len - CMSG_LEN(0);
+        if (c->cmsg_level != SOL_SOCKET) {
+            continue;
+        }
+        if (c->cmsg_type == SO_RXQ_OVFL && data >= sizeof(uint32_t)) {
+            memcpy(drops, CMSG_DATA(c), sizeof(*drops));
+            *drops_seen = 1;
+        } else if (c->cmsg_type == SO_TIMESTAMPNS && !stamp_seen) {
+            stamp_seen = 1;
+            stamp = data >= sizeof(struct timespec) ? (const struct timespec *)CMSG_DATA(c) : NULL;
+        }
+    }
+    long long real = 0, mono = 0;
+    int paired = 0;
+    for (int attempt = 0; attempt < 3 && !paired; attempt++) {
+        long long before = clock_ns(CLOCK_MONOTONIC);
+        real = clock_ns(CLOCK_REALTIME);
+        long long after = clock_ns(CLOCK_MONOTONIC);
+        if (after - before <= pair_ns) {
+            long long sum = before + after;
+            mono = sum >= 0 ? sum / 2 : -((-sum + 1) / 2);
+            paired = 1;
+        }
+    }
+    if (!paired) {
+        return -1;
+    }
+    long long offset = real - mono;
+    int had = *offset_known;
+    long long previous = *offset_ns;
+    *offset_known = 1;
+    *offset_ns = offset;
+    if (had) {
+        long long change = offset - previous;
+        if (change > step_ns || -change > step_ns) {
+            *steps += 1;
+            return -1;
+        }
+    }
+    if (stamp == NULL) {
+        return -1;
+    }
+    long long arrival = (long long)stamp->tv_sec * 1000000000LL + stamp->tv_nsec - offset;
+    long long age = mono - arrival;
+    return age < 0 || age > max_age_ns ? -1 : arrival;
+}
+
+/* owner.name = value, taking the reference to value (NULL: its making failed); nonzero when
+ * it fails. After a write that failed (its exception pending) the next is not tried. */
+static int set_taken(PyObject *owner, PyObject *name, PyObject *value)
+{
+    int failed = value == NULL || PyErr_Occurred() != NULL ||
+                 PyObject_SetAttr(owner, name, value) != 0;
+    Py_XDECREF(value);
+    return failed;
+}
+
 /* receive_datagram(watch, pair_ns, step_ns, max_age_ns, fd, buffer, drops)
  *   -> (size, arrival_ns or None), or None when nothing is waiting
  *
@@ -747,153 +822,43 @@ static PyObject *receive_datagram(PyObject *self, PyObject *const *args, Py_ssiz
     if (message.msg_controllen == 0) {
         return Py_BuildValue("(nO)", (Py_ssize_t)size, Py_None);
     }
-    const struct timespec *stamp = NULL;
-    int stamp_seen = 0;
-    for (struct cmsghdr *c = CMSG_FIRSTHDR(&message); c != NULL; c = CMSG_NXTHDR(&message, c)) {
-        size_t data = c->cmsg_len - CMSG_LEN(0);
-        if (c->cmsg_level != SOL_SOCKET) {
-            continue;
-        }
-        if (c->cmsg_type == SO_RXQ_OVFL && data >= sizeof(uint32_t)) {
-            uint32_t count;
-            memcpy(&count, CMSG_DATA(c), sizeof(count));
-            PyObject *value = PyLong_FromUnsignedLong(count);
-            if (value == NULL || PyObject_SetAttr(drops, str_current, value) != 0) {
-                Py_XDECREF(value);
-                return NULL;
-            }
-            Py_DECREF(value);
-        } else if (c->cmsg_type == SO_TIMESTAMPNS && !stamp_seen) {
-            stamp_seen = 1;  /* the first one is the one used */
-            stamp = data >= sizeof(struct timespec) ? (const struct timespec *)CMSG_DATA(c) : NULL;
-        }
-    }
-    /* read_clocks: (real, mono) within pair_ns, mono the middle of the bracket */
-    long long real = 0, mono = 0;
-    int paired = 0;
-    for (int attempt = 0; attempt < 3 && !paired; attempt++) {
-        long long before = clock_ns(CLOCK_MONOTONIC);
-        real = clock_ns(CLOCK_REALTIME);
-        long long after = clock_ns(CLOCK_MONOTONIC);
-        if (after - before <= pair_ns) {
-            /* (before + after) // 2, floored as Python's // */
-            long long sum = before + after;
-            mono = sum >= 0 ? sum / 2 : -((-sum + 1) / 2);
-            paired = 1;
-        }
-    }
-    if (!paired) {
-        return Py_BuildValue("(nO)", (Py_ssize_t)size, Py_None);
-    }
-    /* WallClockWatch.arrival_ns */
-    long long offset = real - mono;
+    /* the watch's state into C and, as the reads moved it, back */
     PyObject *last = PyObject_GetAttr(watch, str_offset_ns);
     if (last == NULL) {
         return NULL;
     }
-    PyObject *offset_value = PyLong_FromLongLong(offset);
-    if (offset_value == NULL || PyObject_SetAttr(watch, str_offset_ns, offset_value) != 0) {
-        Py_XDECREF(offset_value);
-        Py_DECREF(last);
+    int offset_known = last != Py_None;
+    long long offset_ns = offset_known ? PyLong_AsLongLong(last) : 0;
+    Py_DECREF(last);
+    if (offset_ns == -1 && PyErr_Occurred()) {
         return NULL;
     }
-    Py_DECREF(offset_value);
-    if (last != Py_None) {
-        long long previous = PyLong_AsLongLong(last);
-        Py_DECREF(last);
-        if (previous == -1 && PyErr_Occurred()) {
+    long long steps = 0;
+    uint32_t drop_count = 0;
+    int drops_seen = 0;
+    long long arrival = datagram_arrival(&message, pair_ns, step_ns, max_age_ns, &offset_known,
+                                         &offset_ns, &steps, &drop_count, &drops_seen);
+    if (drops_seen && set_taken(drops, str_current, PyLong_FromUnsignedLong(drop_count)) != 0) {
+        return NULL;
+    }
+    if (offset_known && set_taken(watch, str_offset_ns, PyLong_FromLongLong(offset_ns)) != 0) {
+        return NULL;
+    }
+    if (steps > 0) {
+        PyObject *before = PyObject_GetAttr(watch, str_steps);
+        PyObject *after = before == NULL ? NULL : PyNumber_Add(before, one);
+        Py_XDECREF(before);
+        if (set_taken(watch, str_steps, after) != 0) {
             return NULL;
         }
-        long long change = offset - previous;
-        if (change > step_ns || -change > step_ns) {
-            PyObject *steps = PyObject_GetAttr(watch, str_steps);
-            if (steps == NULL) {
-                return NULL;
-            }
-            PyObject *more = PyNumber_Add(steps, one);
-            Py_DECREF(steps);
-            if (more == NULL || PyObject_SetAttr(watch, str_steps, more) != 0) {
-                Py_XDECREF(more);
-                return NULL;
-            }
-            Py_DECREF(more);
-            return Py_BuildValue("(nO)", (Py_ssize_t)size, Py_None);
-        }
-    } else {
-        Py_DECREF(last);
     }
-    if (stamp == NULL) {
-        return Py_BuildValue("(nO)", (Py_ssize_t)size, Py_None);
-    }
-    long long arrival = (long long)stamp->tv_sec * 1000000000LL + stamp->tv_nsec - offset;
-    long long age = mono - arrival;
-    if (age < 0 || age > max_age_ns) {
+    if (arrival < 0) {
         return Py_BuildValue("(nO)", (Py_ssize_t)size, Py_None);
     }
     return Py_BuildValue("(nL)", (Py_ssize_t)size, arrival);
 }
 
 /* ---- every pending RDT datagram in one call ------------------------------------------- */
-
-/* The ancillary data of one datagram, as receive_datagram reads it, on watch state held in
- * C for the batch: the drop count (*drops_seen set when the datagram carried one), and the
- * arrival on the monotonic clock or -1 (no usable stamp: the caller stamps it when read). */
-static long long batch_arrival(struct msghdr *message, long long pair_ns, long long step_ns,
-                               long long max_age_ns, int *offset_known, long long *offset_ns,
-                               long long *steps, uint32_t *drops, int *drops_seen)
-{
-    if (message->msg_controllen == 0) {
-        return -1;
-    }
-    const struct timespec *stamp = NULL;
-    int stamp_seen = 0;
-    for (struct cmsghdr *c = CMSG_FIRSTHDR(message); c != NULL; c = CMSG_NXTHDR(message, c)) {
-        size_t data = c->cmsg_len - CMSG_LEN(0);
-        if (c->cmsg_level != SOL_SOCKET) {
-            continue;
-        }
-        if (c->cmsg_type == SO_RXQ_OVFL && data >= sizeof(uint32_t)) {
-            memcpy(drops, CMSG_DATA(c), sizeof(*drops));
-            *drops_seen = 1;
-        } else if (c->cmsg_type == SO_TIMESTAMPNS && !stamp_seen) {
-            stamp_seen = 1;
-            stamp = data >= sizeof(struct timespec) ? (const struct timespec *)CMSG_DATA(c) : NULL;
-        }
-    }
-    long long real = 0, mono = 0;
-    int paired = 0;
-    for (int attempt = 0; attempt < 3 && !paired; attempt++) {
-        long long before = clock_ns(CLOCK_MONOTONIC);
-        real = clock_ns(CLOCK_REALTIME);
-        long long after = clock_ns(CLOCK_MONOTONIC);
-        if (after - before <= pair_ns) {
-            long long sum = before + after;
-            mono = sum >= 0 ? sum / 2 : -((-sum + 1) / 2);
-            paired = 1;
-        }
-    }
-    if (!paired) {
-        return -1;
-    }
-    long long offset = real - mono;
-    int had = *offset_known;
-    long long previous = *offset_ns;
-    *offset_known = 1;
-    *offset_ns = offset;
-    if (had) {
-        long long change = offset - previous;
-        if (change > step_ns || -change > step_ns) {
-            *steps += 1;
-            return -1;
-        }
-    }
-    if (stamp == NULL) {
-        return -1;
-    }
-    long long arrival = (long long)stamp->tv_sec * 1000000000LL + stamp->tv_nsec - offset;
-    long long age = mono - arrival;
-    return age < 0 || age > max_age_ns ? -1 : arrival;
-}
 
 /* A frozen slotted dataclass as its __init__ builds it (which only sets its fields, in
  * order): builder is (type, (the slot descriptor of each field)); NULL with an error. */
@@ -1106,14 +1071,6 @@ static int batch_order_next(BatchOrder *order, long long sequence, long long *de
     return 1;
 }
 
-static int batch_set(PyObject *owner, PyObject *name, PyObject *value)
-{
-    /* after a write that failed (its exception pending) the rest are not tried */
-    int failed = value == NULL || PyErr_Occurred() != NULL ||
-                 PyObject_SetAttr(owner, name, value) != 0;
-    Py_XDECREF(value);
-    return failed;
-}
 
 /* rdt_receive_batch(watch, pair_ns, step_ns, max_age_ns, fd, buffer, drops, si_per_count,
  *                   builders, tracker, counter_rate_hz, last_stamp_ns, limit)
@@ -1224,7 +1181,7 @@ static PyObject *rdt_receive_batch(PyObject *self, PyObject *const *args, Py_ssi
             }
             break;
         }
-        long long arrival = batch_arrival(&message, pair_ns, step_ns, max_age_ns, &offset_known,
+        long long arrival = datagram_arrival(&message, pair_ns, step_ns, max_age_ns, &offset_known,
                                           &offset_ns, &steps, &drop_count, &drops_seen);
         long long stamp = arrival >= 0 ? arrival : clock_ns(CLOCK_MONOTONIC);
         if (stamp < last_stamp) {
@@ -1271,28 +1228,28 @@ static PyObject *rdt_receive_batch(PyObject *self, PyObject *const *args, Py_ssi
     PyErr_Fetch(&type, &value, &traceback);
     int written = 0;
     if (offset_known) {
-        written |= batch_set(watch, str_offset_ns, PyLong_FromLongLong(offset_ns));
+        written |= set_taken(watch, str_offset_ns, PyLong_FromLongLong(offset_ns));
     }
     if (steps > 0) {
         PyObject *before = PyObject_GetAttr(watch, str_steps);
         PyObject *more = PyLong_FromLongLong(steps);
         PyObject *after = before == NULL || more == NULL ? NULL : PyNumber_Add(before, more);
-        written |= batch_set(watch, str_steps, after);
+        written |= set_taken(watch, str_steps, after);
         Py_XDECREF(before);
         Py_XDECREF(more);
     }
     if (drops_seen) {
-        written |= batch_set(drops, str_current, PyLong_FromUnsignedLong(drop_count));
+        written |= set_taken(drops, str_current, PyLong_FromUnsignedLong(drop_count));
     }
     if (in_order > 0 && !failed) {
         /* not after a failure: its items are dropped, and the tracker, left behind them,
          * counts them as a gap when the next sample comes */
-        written |= batch_set(tracker, batch_names[BATCH_LAST], PyLong_FromLongLong(order.last));
-        written |= batch_set(tracker, batch_names[BATCH_SEEN],
+        written |= set_taken(tracker, batch_names[BATCH_LAST], PyLong_FromLongLong(order.last));
+        written |= set_taken(tracker, batch_names[BATCH_SEEN],
                              PyLong_FromUnsignedLongLong(order.seen));
-        written |= batch_set(tracker, batch_names[BATCH_UNWRAPPED],
+        written |= set_taken(tracker, batch_names[BATCH_UNWRAPPED],
                              PyLong_FromLongLong(order.unwrapped));
-        written |= batch_set(tracker, batch_names[BATCH_LATE], PyLong_FromLong(0));
+        written |= set_taken(tracker, batch_names[BATCH_LATE], PyLong_FromLong(0));
     }
     if (type != NULL) {
         PyErr_Restore(type, value, traceback);

@@ -833,8 +833,7 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
             return False, []
         accepted: list[Stamped[PayloadT]] = []
         received = malformed = 0
-        rate_hz = self._counter_rate_hz
-        decode, accept = self._decode, self._tracker.accept
+        decode, stamp = self._decode, self._stamp_accepted
         # One pass, decoding under the lock: the lock is only contended by ``health()``
         # (once a second), and a second pass over an intermediate list cost more per
         # sample than holding it (bench/pipeline_cost.py).
@@ -846,15 +845,7 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
                     malformed += 1
                     continue
                 received += len(samples)
-                for sample in samples:
-                    unwrapped = accept(sample.sequence)
-                    if unwrapped is None:
-                        continue
-                    device_ns = sample.device_time_ns
-                    if device_ns is None and rate_hz is not None:
-                        # t_device = unwrapped counter / counter rate
-                        device_ns = unwrapped * _NS_PER_S // rate_hz
-                    accepted.append(Stamped(host_ns, sample.sequence, device_ns, sample.payload))
+                stamp(samples, host_ns, accepted)
             handed = self._account(accepted, received, malformed, queue=queue)
         if accepted:
             self._backoff.reset()
@@ -962,8 +953,6 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
         received and the units malformed, ``start`` in order before them included. The
         caller holds ``_stats_lock`` (the tracker's counters change under it)."""
         received, malformed = start, 0
-        rate_hz = self._counter_rate_hz
-        accept = self._tracker.accept
         for index in range(start, len(items)):
             host_ns, sequence, payload = items[index]
             if sequence is not None:
@@ -975,16 +964,24 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
                     malformed += 1
                     continue
             received += len(samples)
-            for sample in samples:
-                unwrapped = accept(sample.sequence)
-                if unwrapped is None:
-                    continue
-                device_ns = sample.device_time_ns
-                if device_ns is None and rate_hz is not None:
-                    # t_device = unwrapped counter / counter rate
-                    device_ns = unwrapped * _NS_PER_S // rate_hz
-                accepted.append(Stamped(host_ns, sample.sequence, device_ns, sample.payload))
+            self._stamp_accepted(samples, host_ns, accepted)
         return received, malformed
+
+    def _stamp_accepted(
+        self, samples: Sequence[Decoded[PayloadT]], host_ns: int, accepted: list[Stamped[PayloadT]]
+    ) -> None:
+        """The sequence check of one unit's samples; those accepted, stamped, appended to
+        ``accepted``. The caller holds ``_stats_lock``."""
+        accept, rate_hz = self._tracker.accept, self._counter_rate_hz
+        for sample in samples:
+            unwrapped = accept(sample.sequence)
+            if unwrapped is None:
+                continue
+            device_ns = sample.device_time_ns
+            if device_ns is None and rate_hz is not None:
+                # t_device = unwrapped counter / counter rate
+                device_ns = unwrapped * _NS_PER_S // rate_hz
+            accepted.append(Stamped(host_ns, sample.sequence, device_ns, sample.payload))
 
     def _check_silence(self) -> None:
         now_ns = time.monotonic_ns()
