@@ -665,7 +665,7 @@ static PyObject *encode_wrench_sample(PyObject *self, PyObject *const *args, Py_
 #define SO_TIMESTAMPNS 35
 #endif
 
-static PyObject *str_current, *str_offset_ns, *str_steps, *one;
+static PyObject *str_current, *str_offset_ns, *str_steps;
 
 static long long clock_ns(clockid_t clock)
 {
@@ -674,17 +674,50 @@ static long long clock_ns(clockid_t clock)
     return (long long)now.tv_sec * 1000000000LL + now.tv_nsec;
 }
 
+/* udp_socket's per-process state of the datagram reads, held in C for a read: the
+ * WallClockWatch's offset (offset_known, offset_ns) and the steps it saw, and the kernel's
+ * drop count (drops, when drops_seen). */
+typedef struct {
+    int offset_known;
+    long long offset_ns;
+    long long steps;
+    uint32_t drops;
+    int drops_seen;
+} WatchState;
+
+/* One non-blocking recvmsg into io with room for the drop count and the stamp: its size, or
+ * -1 with errno (EAGAIN: nothing waiting), or -2 when a signal handler raised (EINTR is
+ * tried again after the handlers, as Python does: PEP 475). It never waits, so the GIL is
+ * kept. */
+static ssize_t receive_one(int fd, struct iovec *io, char *control, size_t control_size,
+                           struct msghdr *message)
+{
+    for (;;) {
+        memset(message, 0, sizeof(*message));
+        message->msg_iov = io;
+        message->msg_iovlen = 1;
+        message->msg_control = control;
+        message->msg_controllen = control_size;
+        ssize_t size = recvmsg(fd, message, MSG_DONTWAIT);
+        if (size >= 0 || errno != EINTR) {
+            return size;
+        }
+        if (PyErr_CheckSignals() != 0) {
+            return -2;
+        }
+    }
+}
+
 /* The ancillary data of one datagram (udp_socket.receive_into's reading of it) on the
- * watch's state held in C (*offset_known, *offset_ns, *steps): the drop count (*drops_seen
- * set when the datagram carried one), the clocks read as a pair (the monotonic clock before
+ * watch's state held in C (state: the offset, the steps; the drop count, drops_seen set
+ * when the datagram carried one), the clocks read as a pair (the monotonic clock before
  * and after the wall clock, at most pair_ns apart, three tries), and the kernel's stamp
  * moved onto the monotonic clock:
  *     arrival_mono = arrival_real - (now_real - now_mono)
  * refused (-1: the caller stamps it when read) after a step of the offset beyond step_ns,
  * or when later than the read or more than max_age_ns before it. */
 static long long datagram_arrival(struct msghdr *message, long long pair_ns, long long step_ns,
-                               long long max_age_ns, int *offset_known, long long *offset_ns,
-                               long long *steps, uint32_t *drops, int *drops_seen)
+                                  long long max_age_ns, WatchState *state)
 {
     if (message->msg_controllen == 0) {
         return -1;
@@ -697,8 +730,8 @@ static long long datagram_arrival(struct msghdr *message, long long pair_ns, lon
             continue;
         }
         if (c->cmsg_type == SO_RXQ_OVFL && data >= sizeof(uint32_t)) {
-            memcpy(drops, CMSG_DATA(c), sizeof(*drops));
-            *drops_seen = 1;
+            memcpy(&state->drops, CMSG_DATA(c), sizeof(state->drops));
+            state->drops_seen = 1;
         } else if (c->cmsg_type == SO_TIMESTAMPNS && !stamp_seen) {
             stamp_seen = 1;
             stamp = data >= sizeof(struct timespec) ? (const struct timespec *)CMSG_DATA(c) : NULL;
@@ -720,14 +753,14 @@ static long long datagram_arrival(struct msghdr *message, long long pair_ns, lon
         return -1;
     }
     long long offset = real - mono;
-    int had = *offset_known;
-    long long previous = *offset_ns;
-    *offset_known = 1;
-    *offset_ns = offset;
+    int had = state->offset_known;
+    long long previous = state->offset_ns;
+    state->offset_known = 1;
+    state->offset_ns = offset;
     if (had) {
         long long change = offset - previous;
         if (change > step_ns || -change > step_ns) {
-            *steps += 1;
+            state->steps += 1;
             return -1;
         }
     }
@@ -746,6 +779,42 @@ static int set_taken(PyObject *owner, PyObject *name, PyObject *value)
     int failed = value == NULL || PyErr_Occurred() != NULL ||
                  PyObject_SetAttr(owner, name, value) != 0;
     Py_XDECREF(value);
+    return failed;
+}
+
+/* The watch's offset into state (the rest zeroed); nonzero with an error. */
+static int watch_read(PyObject *watch, WatchState *state)
+{
+    memset(state, 0, sizeof(*state));
+    PyObject *last = PyObject_GetAttr(watch, str_offset_ns);
+    if (last == NULL) {
+        return -1;
+    }
+    state->offset_known = last != Py_None;
+    state->offset_ns = state->offset_known ? PyLong_AsLongLong(last) : 0;
+    Py_DECREF(last);
+    return state->offset_ns == -1 && PyErr_Occurred() ? -1 : 0;
+}
+
+/* What the reads moved, back into watch (offset, steps added) and drops (the count);
+ * nonzero with an error. With an error pending on entry nothing is written. */
+static int watch_write(PyObject *watch, PyObject *drops, const WatchState *state)
+{
+    int failed = 0;
+    if (state->offset_known) {
+        failed |= set_taken(watch, str_offset_ns, PyLong_FromLongLong(state->offset_ns));
+    }
+    if (state->steps > 0) {
+        PyObject *before = PyObject_GetAttr(watch, str_steps);
+        PyObject *more = PyLong_FromLongLong(state->steps);
+        PyObject *after = before == NULL || more == NULL ? NULL : PyNumber_Add(before, more);
+        failed |= set_taken(watch, str_steps, after);
+        Py_XDECREF(before);
+        Py_XDECREF(more);
+    }
+    if (state->drops_seen) {
+        failed |= set_taken(drops, str_current, PyLong_FromUnsignedLong(state->drops));
+    }
     return failed;
 }
 
@@ -790,67 +859,30 @@ static PyObject *receive_datagram(PyObject *self, PyObject *const *args, Py_ssiz
     } control;
     struct iovec io = {view.buf, (size_t)view.len};
     struct msghdr message;
-    ssize_t size;
-    for (;;) {
-        memset(&message, 0, sizeof(message));
-        message.msg_iov = &io;
-        message.msg_iovlen = 1;
-        message.msg_control = control.bytes;
-        message.msg_controllen = sizeof(control.bytes);
-        Py_BEGIN_ALLOW_THREADS
-        size = recvmsg((int)fd, &message, MSG_DONTWAIT);
-        Py_END_ALLOW_THREADS
-        if (size >= 0) {
-            break;
-        }
-        if (errno == EINTR) {  /* as Python does (PEP 475): signal handlers, then again */
-            if (PyErr_CheckSignals() != 0) {
-                PyBuffer_Release(&view);
-                return NULL;
-            }
-            continue;
-        }
-        int failure = errno;  /* before the release, which may change errno */
-        PyBuffer_Release(&view);
+    ssize_t size = receive_one((int)fd, &io, control.bytes, sizeof(control.bytes), &message);
+    int failure = errno;  /* before the release, which may change errno */
+    PyBuffer_Release(&view);
+    if (size == -2) {
+        return NULL;
+    }
+    if (size < 0) {
         if (failure == EAGAIN || failure == EWOULDBLOCK) {
             Py_RETURN_NONE;
         }
         errno = failure;
         return PyErr_SetFromErrno(PyExc_OSError);
     }
-    PyBuffer_Release(&view);
     if (message.msg_controllen == 0) {
         return Py_BuildValue("(nO)", (Py_ssize_t)size, Py_None);
     }
-    /* the watch's state into C and, as the reads moved it, back */
-    PyObject *last = PyObject_GetAttr(watch, str_offset_ns);
-    if (last == NULL) {
+    /* the watch's state into C and, as the read moved it, back */
+    WatchState state;
+    if (watch_read(watch, &state) != 0) {
         return NULL;
     }
-    int offset_known = last != Py_None;
-    long long offset_ns = offset_known ? PyLong_AsLongLong(last) : 0;
-    Py_DECREF(last);
-    if (offset_ns == -1 && PyErr_Occurred()) {
+    long long arrival = datagram_arrival(&message, pair_ns, step_ns, max_age_ns, &state);
+    if (watch_write(watch, drops, &state) != 0) {
         return NULL;
-    }
-    long long steps = 0;
-    uint32_t drop_count = 0;
-    int drops_seen = 0;
-    long long arrival = datagram_arrival(&message, pair_ns, step_ns, max_age_ns, &offset_known,
-                                         &offset_ns, &steps, &drop_count, &drops_seen);
-    if (drops_seen && set_taken(drops, str_current, PyLong_FromUnsignedLong(drop_count)) != 0) {
-        return NULL;
-    }
-    if (offset_known && set_taken(watch, str_offset_ns, PyLong_FromLongLong(offset_ns)) != 0) {
-        return NULL;
-    }
-    if (steps > 0) {
-        PyObject *before = PyObject_GetAttr(watch, str_steps);
-        PyObject *after = before == NULL ? NULL : PyNumber_Add(before, one);
-        Py_XDECREF(before);
-        if (set_taken(watch, str_steps, after) != 0) {
-            return NULL;
-        }
     }
     if (arrival < 0) {
         return Py_BuildValue("(nO)", (Py_ssize_t)size, Py_None);
@@ -1128,15 +1160,9 @@ static PyObject *rdt_receive_batch(PyObject *self, PyObject *const *args, Py_ssi
     PyObject *stamped = PyTuple_GET_ITEM(builders, 2);
     BatchOrder order;
     batch_order_read(&order, tracker, args[10]);
-    /* the watch's state for the batch (WallClockWatch._offset_ns, steps) */
-    PyObject *last = PyObject_GetAttr(watch, str_offset_ns);
-    if (last == NULL) {
-        return NULL;
-    }
-    int offset_known = last != Py_None;
-    long long offset_ns = offset_known ? PyLong_AsLongLong(last) : 0;
-    Py_DECREF(last);
-    if (offset_ns == -1 && PyErr_Occurred()) {
+    /* the watch's state for the batch (WallClockWatch._offset_ns, steps; the drops) */
+    WatchState state;
+    if (watch_read(watch, &state) != 0) {
         return NULL;
     }
     Py_buffer view;
@@ -1148,10 +1174,8 @@ static PyObject *rdt_receive_batch(PyObject *self, PyObject *const *args, Py_ssi
         PyBuffer_Release(&view);
         return NULL;
     }
-    long long steps = 0;
     Py_ssize_t in_order = 0;
-    uint32_t drop_count = 0;
-    int drops_seen = 0, failure = 0, failed = 0;
+    int failure = 0, failed = 0;
     union {
         char bytes[CMSG_SPACE(sizeof(uint32_t)) + CMSG_SPACE(sizeof(struct timespec))];
         struct cmsghdr align;
@@ -1162,27 +1186,18 @@ static PyObject *rdt_receive_batch(PyObject *self, PyObject *const *args, Py_ssi
         failure = EBADF;
     }
     while (failure == 0 && PyList_GET_SIZE(items) < limit) {
-        memset(&message, 0, sizeof(message));
-        message.msg_iov = &io;
-        message.msg_iovlen = 1;
-        message.msg_control = control.bytes;
-        message.msg_controllen = sizeof(control.bytes);
-        ssize_t size = recvmsg((int)fd, &message, MSG_DONTWAIT);
+        ssize_t size = receive_one((int)fd, &io, control.bytes, sizeof(control.bytes), &message);
+        if (size == -2) {
+            failed = 1;
+            break;
+        }
         if (size < 0) {
-            if (errno == EINTR) { /* as Python does (PEP 475): signal handlers, then again */
-                if (PyErr_CheckSignals() != 0) {
-                    failed = 1;
-                    break;
-                }
-                continue;
-            }
             if (errno != EAGAIN && errno != EWOULDBLOCK) {
                 failure = errno;
             }
             break;
         }
-        long long arrival = datagram_arrival(&message, pair_ns, step_ns, max_age_ns, &offset_known,
-                                          &offset_ns, &steps, &drop_count, &drops_seen);
+        long long arrival = datagram_arrival(&message, pair_ns, step_ns, max_age_ns, &state);
         long long stamp = arrival >= 0 ? arrival : clock_ns(CLOCK_MONOTONIC);
         if (stamp < last_stamp) {
             stamp = last_stamp;
@@ -1226,21 +1241,7 @@ static PyObject *rdt_receive_batch(PyObject *self, PyObject *const *args, Py_ssi
     /* the state the reads moved, written even when a Python error ends them */
     PyObject *type, *value, *traceback;
     PyErr_Fetch(&type, &value, &traceback);
-    int written = 0;
-    if (offset_known) {
-        written |= set_taken(watch, str_offset_ns, PyLong_FromLongLong(offset_ns));
-    }
-    if (steps > 0) {
-        PyObject *before = PyObject_GetAttr(watch, str_steps);
-        PyObject *more = PyLong_FromLongLong(steps);
-        PyObject *after = before == NULL || more == NULL ? NULL : PyNumber_Add(before, more);
-        written |= set_taken(watch, str_steps, after);
-        Py_XDECREF(before);
-        Py_XDECREF(more);
-    }
-    if (drops_seen) {
-        written |= set_taken(drops, str_current, PyLong_FromUnsignedLong(drop_count));
-    }
+    int written = watch_write(watch, drops, &state);
     if (in_order > 0 && !failed) {
         /* not after a failure: its items are dropped, and the tracker, left behind them,
          * counts them as a gap when the next sample comes */
@@ -1492,15 +1493,13 @@ PyMODINIT_FUNC PyInit__sample_core(void)
     str_current = PyUnicode_InternFromString("_current");
     str_offset_ns = PyUnicode_InternFromString("_offset_ns");
     str_steps = PyUnicode_InternFromString("steps");
-    one = PyLong_FromLong(1);
     shape_four_by_four = Py_BuildValue("(ii)", 4, 4);
     str_flags = PyUnicode_InternFromString("flags");
     str_writeable = PyUnicode_InternFromString("writeable");
     if (shape_four_by_four == NULL || str_flags == NULL || str_writeable == NULL) {
         return NULL;
     }
-    if (shape_six == NULL || str_current == NULL || str_offset_ns == NULL || str_steps == NULL ||
-        one == NULL) {
+    if (shape_six == NULL || str_current == NULL || str_offset_ns == NULL || str_steps == NULL) {
         return NULL;
     }
     return PyModule_Create(&module);
