@@ -19,7 +19,13 @@ from pathlib import Path
 from typing import IO, Any
 
 from ftbridge.daemon.config import NetFtSection, TrackerSection
-from ftbridge.daemon.demo.plan import LOOPBACK, SCENARIO, DemoError, DemoOptions
+from ftbridge.daemon.demo.plan import (
+    DEVICES_PRIORITY,
+    LOOPBACK,
+    SCENARIO,
+    DemoError,
+    DemoOptions,
+)
 from ftbridge.daemon.lifeline import child_environment, signal_group
 
 CHILD_READY_TIMEOUT_S = 30.0
@@ -180,6 +186,7 @@ _ORIGIN = re.compile(r"world clock starts at monotonic ([0-9.e+-]+) s")
 _POWER_UP = re.compile(r"ft_sequence 0 at monotonic ([0-9.e+-]+) s")
 _NETFT = re.compile(r"netft rdt udp://([\d.]+):(\d+)\s+http://[\d.]+:(\d+)\s+tcp://[\d.]+:(\d+)")
 _EMSCON = re.compile(r"emscon tcp://([\d.]+):(\d+)")
+_REALTIME_REFUSED = re.compile(r"--realtime-priority \d+ refused \(([^)]*)\)")
 LISTENING = re.compile(r"ftbridge run: cell .* on (tcp/[^\s,;]+)")
 
 
@@ -187,12 +194,14 @@ LISTENING = re.compile(r"ftbridge run: cell .* on (tcp/[^\s,;]+)")
 class SimAddresses:
     """What ``ftbridge sim`` printed: its clock origin, where the devices listen, and when
     the Net F/T's ``ft_sequence`` was 0 (its records' sample times, for judging against the
-    truth)."""
+    truth), and why its devices run under the normal scheduler if it was refused a realtime
+    priority (None: not refused)."""
 
     origin_s: float
     netft: NetFtSection
     tracker: TrackerSection
     netft_power_up_s: float
+    realtime_refused: str | None = None
 
 
 def parse_sim_lines(lines: list[str]) -> SimAddresses:
@@ -214,6 +223,7 @@ def parse_sim_lines(lines: list[str]) -> SimAddresses:
         NetFtSection(host=host, rdt_port=int(rdt), http_port=int(http), tcp_port=int(tcp)),
         TrackerSection(host=emscon.group(1), port=int(emscon.group(2))),
         float(power_up.group(1)),
+        refused.group(1) if (refused := _REALTIME_REFUSED.search(text)) else None,
     )
 
 
@@ -227,7 +237,7 @@ def free_udp_port() -> int:
 
 def sim_arguments(options: DemoOptions, run_s: float, egm_port: int) -> list[str]:
     """``ftbridge sim`` arguments: the paper scenario, OS-chosen ports but the daemon's EGM
-    port, a bounded life."""
+    port, a bounded life, the devices' realtime priority."""
     return [
         "sim",
         "--scenario",
@@ -244,4 +254,6 @@ def sim_arguments(options: DemoOptions, run_s: float, egm_port: int) -> list[str
         repr(options.start_at_s),
         "--duration",
         f"{run_s + SIM_EXTRA_S:.1f}",
+        "--realtime-priority",
+        str(DEVICES_PRIORITY),
     ]

@@ -113,6 +113,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="write the true load (gravity, inertial, external) at each RDT record (.npz)",
     )
     sim.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=0,
+        metavar="P",
+        help="run the devices under SCHED_FIFO at P (1-99; 0: the normal scheduler), so "
+        "that the host's load does not starve them",
+    )
+    sim.add_argument(
         "--commanded",
         action="store_true",
         help="the robot follows EGM guidance from a seeded start (the cell of calibrate --sim)",
@@ -483,6 +491,7 @@ def _sim_options(args: argparse.Namespace) -> SimOptions:
         addresses=addresses,
         send_log=args.send_log,
         truth_log=args.truth_log,
+        realtime_priority=args.realtime_priority,
         commanded=args.commanded,
     )
 

@@ -34,8 +34,9 @@ lies outside its error. Records the daemon never published count as *dropped*.
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -111,6 +112,9 @@ class Verdict:
         Largest ``|error|`` over the unflagged samples.
     worst_excess_Nm, worst_error_Nm : float
         The same for the torque (N*m).
+    warned_by : dict of str to int
+        Samples carrying each warning flag (a sample with two counts under both): why the
+        flagged ones were flagged.
     """
 
     expected: int
@@ -124,6 +128,7 @@ class Verdict:
     worst_error_N: float
     worst_excess_Nm: float = -np.inf
     worst_error_Nm: float = 0.0
+    warned_by: dict[str, int] = field(default_factory=dict)
 
     def shares(self) -> dict[str, float]:
         """Unflagged, flagged, held and dropped as fractions of the expected records."""
@@ -138,8 +143,11 @@ class Verdict:
     def describe(self) -> str:
         """One line: the counts, the shares and the worst case."""
         shares = ", ".join(f"{k} {v:.1%}" for k, v in self.shares().items())
+        reasons = ", ".join(f"{name} {n}" for name, n in sorted(self.warned_by.items()))
         return (
-            f"{self.expected} records: {shares}; {self.outside} unflagged outside their error "
+            f"{self.expected} records: {shares}"
+            + (f" (flagged by {reasons})" if reasons else "")
+            + f"; {self.outside} unflagged outside their error "
             f"(worst error {self.worst_error_N:.3f} N / {self.worst_error_Nm:.4f} N*m, worst "
             f"excess {self.worst_excess_N:+.3f} N / {self.worst_excess_Nm:+.4f} N*m), "
             f"{self.bad_windows} windows with an unflagged sample off by more than the limit"
@@ -207,6 +215,9 @@ def judge(
     stride = int(np.min(steps[steps > 0])) if np.any(steps > 0) else 1
     expected_count = int((unwrapped[-1] - unwrapped[0]) // stride) + 1
     any_plain = bool(np.any(plain))
+    warned_by = Counter(
+        Flag(flag).name.lower() for f in flags for flag in WARNING_FLAGS.intersection(f)
+    )
     return Verdict(
         expected=expected_count,
         unflagged=int(np.sum(plain)),
@@ -219,6 +230,7 @@ def judge(
         worst_error_N=float(np.max(error_F[plain])) if any_plain else 0.0,
         worst_excess_Nm=float(np.max(excess_T[plain])) if any_plain else -np.inf,
         worst_error_Nm=float(np.max(error_T[plain])) if any_plain else 0.0,
+        warned_by=dict(sorted(warned_by.items())),
     )
 
 

@@ -81,6 +81,33 @@ def test_a_held_tracker_stream_is_late_not_wrong() -> None:
     assert all(Flag.TIME_UNCERTAIN not in s.flags for s in published[3000:])
 
 
+def test_pose_records_lost_in_short_runs_flag_their_gaps_and_nothing_after() -> None:
+    """From 3 s on the tracker and the robot lose 40 ms of records every 0.5 s (a device
+    that skips what it could not send in time): the F/T samples in each gap are held and
+    flagged pose_stale. The hold feeds the filter nothing, so once the poses are back the
+    samples go out unflagged (not flagged filter_settling for the filter's settling time,
+    0.6 s, which would flag the whole run) and within their error."""
+    samples = _streams()
+    t0 = min(s.host_ns for _, s in samples)
+
+    def lost(rank: int, stamped: Stamped[Any]) -> bool:
+        elapsed_s = (stamped.host_ns - t0) / 1e9 - 3.0
+        return rank in (0, 1) and elapsed_s >= 0 and elapsed_s % 0.5 < 0.04
+
+    published = _run([(r, s) for r, s in samples if not lost(r, s)])
+
+    world = paper_world(seed=3)
+    verdict = judge(world, START_S - FIRST_SEQUENCE / 1000.0, published, internal_rate_hz=1000.0)
+    assert verdict.outside == 0, verdict.describe()
+    assert verdict.bad_windows == 0, verdict.describe()
+    after = published[3000:]
+    stale = [s for s in after if Flag.POSE_STALE in s.flags]
+    assert len(stale) > 10 * 18, verdict.describe()  # 18 gaps, each longer than the sync's limit
+    assert all(set(s.flags) <= {Flag.POSE_STALE, Flag.POSE_EXTRAPOLATED} for s in after), (
+        verdict.describe()
+    )
+
+
 def test_a_starved_reader_of_the_force_stream_is_late_not_wrong() -> None:
     """From 3 s on the F/T stream is read by a process that wakes 20-300 ms late, a batch at a
     time: every sample late, by amounts that change from read to read."""

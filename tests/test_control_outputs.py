@@ -51,7 +51,13 @@ from ftbridge.daemon.wire.topics import (
 from ftbridge.drivers.base import Stamped
 from ftbridge.drivers.emscon import PoseStatus, TrackerSample
 from ftbridge.estimator.compensator import GravityCompensator
-from ftbridge.estimator.frames import exp_so3, invert, make_transform
+from ftbridge.estimator.frames import (
+    exp_so3,
+    invert,
+    log_so3,
+    make_transform,
+    pose_from_xyz_quat,
+)
 from ftbridge.estimator.kalman import KalmanParams
 from ftbridge.estimator.payload import PayloadParams, gravity_wrench
 from ftbridge.estimator.rest import RestSettings
@@ -474,6 +480,48 @@ def test_a_settling_pose_clock_flags_the_compensated_wrench_not_the_raw_or_filte
     for topic in (TOPIC_WRENCH_RAW, TOPIC_WRENCH_FILTERED):
         late = sink.wrenches(topic)[start:]
         assert not any(Flag.TIME_UNCERTAIN in s.flags for s in late), topic
+
+
+def test_a_pose_timed_before_its_clock_settled_is_flagged_and_the_others_are_true() -> None:
+    # The F/T clock has settled (3 s of records) when the tracker starts turning the sensor
+    # at 30 deg/s, its first 0.4 s of records held up and received in one burst (a backlog
+    # at start); then they come paced. Until the tracker's clock model has settled it maps a
+    # burst onto its receipt, so a pose may be taken for the wrong time: pose/sensor says so
+    # (time_uncertain), and every pose it does not flag is the true one.
+    sink = ListSink({TOPIC_POSE_SENSOR})
+    pipeline = make_pipeline(sink, ControlSettings())
+    start, burst, end = 3000, 400, 7000
+    R = rotations(end - start)
+    t0 = 10_000_000_000
+    for k in range(end):
+        t = t0 + k * PERIOD_NS
+        if k == start + burst:
+            for j in range(burst):
+                pipeline.add_tracker_sample(tracker_stamped(t, j, R[j]))
+        elif k > start + burst:
+            pipeline.add_tracker_sample(tracker_stamped(t, k - start, R[k - start]))
+        w = sensor_reading(R[max(k - start, 0)], np.zeros(3), np.zeros(3))
+        record = make(ForceTorqueInput, t, k, k * PERIOD_NS, tuple(w.tolist()), (), 0, None)
+        pipeline.process_ft_sample(Stamped(t, k, k * PERIOD_NS, RecordedReading(record, w, False)))
+    poses = [p for p in sink.by_topic[TOPIC_POSE_SENSOR] if isinstance(p, SensorPose)]
+    flagged = [p for p in poses if Flag.TIME_UNCERTAIN in p.flags]
+    # the tracker's clock settles 2 s (of device time) after its first record
+    assert {p.seq // 1000 for p in flagged} == {3, 4, 5}
+    trusted = [p for p in poses if not {Flag.TIME_UNCERTAIN, Flag.POSE_STALE} & set(p.flags)]
+    assert len(trusted) > 100
+    for p in trusted:
+        truth = R[p.seq - start]
+        measured = pose_from_xyz_quat(p.position, p.quaternion_wxyz)[:3, :3]
+        turned = np.degrees(np.linalg.norm(log_so3(truth.T @ measured)))
+        assert turned < 0.3, (p.seq, turned)  # 30 deg/s: 10 ms off would be 0.3 deg
+
+
+def tracker_stamped(host_ns: int, j: int, R_LT_S: FloatArray) -> Stamped[TrackerSample]:
+    """Tracker record ``j`` (device time ``j`` ms) of the sensor at ``R_LT_S``, received at
+    ``host_ns``."""
+    A_LT_T = make_transform(R_LT_S, np.array([3.0, 0.5, 1.0])) @ invert(A_T_S)
+    sample = TrackerSample(PoseStatus.OK, A_LT_T, A_LT_T[:3, 3], None)
+    return Stamped(host_ns, j, j * PERIOD_NS, sample)
 
 
 def test_every_sample_flagged_time_uncertain_is_counted_also_uncalibrated() -> None:

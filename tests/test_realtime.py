@@ -1,10 +1,18 @@
-"""``[realtime]``: SCHED_FIFO for the thread that starts the daemon and those it starts."""
+"""``[realtime]``: SCHED_FIFO for the thread that starts the daemon and those it starts; and
+``ftbridge sim --realtime-priority`` for the virtual devices' threads."""
 
 from __future__ import annotations
 
+import io
 import os
+import subprocess
 import threading
+import time
 
+import pytest
+from sim_process import FTBRIDGE
+
+from ftbridge.daemon.demo.sim_command import SimOptions, run_sim
 from ftbridge.daemon.runtime.realtime import enter_fifo
 
 
@@ -51,3 +59,44 @@ def test_a_refusal_is_a_line_for_the_log_that_says_what_to_do() -> None:
     assert "priority 100 refused (Invalid argument)" in refused
     assert "LimitRTPRIO" in refused
     assert policy == os.SCHED_OTHER
+
+
+@pytest.mark.multiprocess
+def test_the_sim_puts_every_device_thread_under_fifo_or_says_why_not() -> None:
+    before = set(threading.enumerate())
+    out = io.StringIO()
+    stop = threading.Event()
+    runner = threading.Thread(
+        target=run_sim, args=(SimOptions(realtime_priority=7),), kwargs={"stop": stop, "out": out}
+    )
+    runner.start()
+    try:
+        while "ready" not in out.getvalue():
+            assert runner.is_alive(), out.getvalue()
+            time.sleep(0.05)
+        started = [t for t in threading.enumerate() if t not in before and t is not runner]
+        policies = {t.name: os.sched_getscheduler(t.native_id or 0) for t in started}
+        runner_policy = os.sched_getscheduler(runner.native_id or 0)
+    finally:
+        stop.set()
+        runner.join(timeout=30)
+    assert len(started) >= 3  # Net F/T, tracker and robot emulators' threads at least
+    if "realtime: SCHED_FIFO priority 7" in out.getvalue():
+        assert runner_policy == os.SCHED_FIFO
+        assert set(policies.values()) == {os.SCHED_FIFO}, policies
+    else:  # no permission here: it says so, and the devices run as they would without
+        assert "--realtime-priority 7 refused" in out.getvalue()
+        assert set(policies.values()) == {os.SCHED_OTHER}, policies
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the caller's thread is untouched
+
+
+def test_a_sim_priority_out_of_range_is_refused_before_anything_starts() -> None:
+    done = subprocess.run(
+        [FTBRIDGE, "sim", "--realtime-priority", "100", "--duration", "1"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode != 0
+    assert "--realtime-priority: expected 0 (off) to 99, got 100" in done.stderr
+    assert "ready" not in done.stdout

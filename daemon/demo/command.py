@@ -380,6 +380,7 @@ class _Story:
                 "judged": {
                     "records": verdict.expected,
                     **verdict.shares(),
+                    "flagged_by": verdict.warned_by,
                     "unflagged_outside_error": verdict.outside,
                     "bad_windows": verdict.bad_windows,
                     "worst_unflagged_error_N": verdict.worst_error_N,
@@ -584,6 +585,12 @@ def _start_children(
         f"  ftbridge sim (pid {sim.process.pid}): netft udp://{where.netft.host}:"
         f"{where.netft.rdt_port}, tracker tcp://{where.tracker.host}:{where.tracker.port}"
     )
+    if where.realtime_refused is not None:
+        console.line(
+            f"  the virtual devices run under the normal scheduler ({where.realtime_refused}): "
+            "on a busy machine their senders fall behind, the tracker loses records, and "
+            "the daemon flags the samples without a pose"
+        )
     state_dir = folder / "state"
     CalibrationStore(state_dir).replace(initial_calibration(plan.truth), expected_version=0)
     config = demo_config(

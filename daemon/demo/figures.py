@@ -45,7 +45,11 @@ def identify_received(raw: Series, poses: Series, origin_s: float) -> Identifica
     the measured ones only: a pose flagged ``pose_stale`` repeats the last measured pose
     while the robot may move, so the motion (the inertia's fit) would hold still and jump.
     (A window that a held pose stretched across a move is refused by the wrench's own
-    stationarity test, :func:`~ftbridge.estimator.dwell.wrench_step`.)
+    stationarity test, :func:`~ftbridge.estimator.dwell.wrench_step`.) Nor does it use a
+    pose or a wrench flagged ``time_uncertain``: timed before its clock model settled, it
+    may lie hundreds of milliseconds off (a start-up burst of backlogged tracker records),
+    which the inertia's fit, on the wrench against the motion, would take for a large
+    inertial load.
 
     Raises
     ------
@@ -56,9 +60,10 @@ def identify_received(raw: Series, poses: Series, origin_s: float) -> Identifica
     windows = find_dwell_windows(
         t_all, pose_from_xyz_quat(poses.values[:, :3], poses.values[:, 3:])
     )
-    measured = poses.where(~poses.stale)
+    measured = poses.where(~poses.stale & ~poses.time_uncertain)
+    timed = raw.where(~raw.time_uncertain)
     dataset = Dataset(
-        ft=ForceTorqueTable(raw.t_s(origin_s), raw.values),
+        ft=ForceTorqueTable(timed.t_s(origin_s), timed.values),
         tracker=PoseTable(measured.t_s(origin_s), measured.values[:, :3], measured.values[:, 3:]),
         meta=Meta(tmac_to_sensor=np.eye(4)),
     )

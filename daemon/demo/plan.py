@@ -20,6 +20,7 @@ from ftbridge.daemon.config import (
     FoxgloveSection,
     NetFtSection,
     OutputConfig,
+    RealtimeSection,
     RecordSection,
     RobotSection,
     Ros2Section,
@@ -43,6 +44,11 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:0"
 #: the rotation.
 QUICK_START_AT_S = 69.0
 QUICK_DURATION_S = 36.0
+#: ``SCHED_FIFO`` priorities where the kernel allows them (README: Demo): the daemon's is
+#: the shipped configuration's (systemd/ftbridge.toml); the virtual devices' is above it, as
+#: hardware with its own processors is beyond the host's load.
+DAEMON_PRIORITY = 30
+DEVICES_PRIORITY = 40
 #: The daemon begins with this payload (1 N at the sensor's origin, no offsets): a
 #: calibration must hold one, and without a calibration the daemon serves no pose.
 PLACEHOLDER_PAYLOAD = PayloadParams(weight_N=1.0, cog_m=np.zeros(3))
@@ -238,6 +244,7 @@ def demo_config(
         robot=RobotSection(host=LOOPBACK, port=egm_port, controller_host=LOOPBACK),
         record=RecordSection(dir=str(record_dir)),
         services=ServicesSection(allow_calibration_set=True),
+        realtime=RealtimeSection(priority=DAEMON_PRIORITY),
         ros2=Ros2Section() if ros2_domain is None else Ros2Section(True, ros2_domain),
         foxglove=FoxgloveSection()
         if foxglove_port is None

@@ -12,6 +12,7 @@ from pathlib import Path
 from types import FrameType
 from typing import TextIO
 
+from ftbridge.daemon.runtime.realtime import enter_fifo
 from ftbridge.errors import ConfigError
 from ftbridge.sim_devices.cell import Address, CellAddresses, VirtualCell
 from ftbridge.sim_devices.commanded import commanded_scenario
@@ -64,6 +65,8 @@ class SimOptions:
     #: program (:func:`~ftbridge.daemon.calibrate.command.commanded_scenario`): the cell
     #: ``ftbridge calibrate --sim`` drives.
     commanded: bool = False
+    #: ``SCHED_FIFO`` priority of the devices' threads (0: the normal scheduler).
+    realtime_priority: int = 0
 
 
 def _parse_faults(options: SimOptions) -> dict[str, FaultRates]:
@@ -122,6 +125,12 @@ def run_sim(
     for flag, path in (("--send-log", options.send_log), ("--truth-log", options.truth_log)):
         if path is not None and not path.parent.is_dir():
             raise ConfigError(f"{flag}: the folder {str(path.parent)!r} does not exist")
+    if not 0 <= options.realtime_priority <= 99:
+        raise ConfigError(
+            f"--realtime-priority: expected 0 (off) to 99, got {options.realtime_priority}"
+        )
+    # Before the cell starts its threads, so that every device's sender inherits it.
+    refused = enter_fifo(options.realtime_priority, "--realtime-priority")
     world = World(scenario, seed=options.seed, start_s=time.monotonic() - options.start_at_s)
     if threading.current_thread() is threading.main_thread():
 
@@ -140,6 +149,10 @@ def run_sim(
         )
         for line in cell.describe():
             print(f"  {line}", file=out)
+        if refused is not None:
+            print(f"  {refused}", file=out)
+        elif options.realtime_priority:
+            print(f"  realtime: SCHED_FIFO priority {options.realtime_priority}", file=out)
         logging = options.send_log is not None or options.truth_log is not None
         send_log = cell.netft.log_sends() if logging else None
         # As in the daemon: what start-up allocated stays out of the collector's scans. A

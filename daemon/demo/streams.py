@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import threading
 from array import array
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,6 +34,14 @@ SERVICE_TIMEOUT_S = 5.0
 
 #: Bits of :attr:`Series.flags`.
 STALE_POSE = 1
+TIME_UNCERTAIN = 2
+
+
+def flag_bits(flags: Collection[int]) -> int:
+    """The :attr:`Series.flags` bits of a message's flags."""
+    return (STALE_POSE if Flag.POSE_STALE in flags else 0) | (
+        TIME_UNCERTAIN if Flag.TIME_UNCERTAIN in flags else 0
+    )
 
 
 @dataclass(frozen=True)
@@ -60,6 +68,11 @@ class Series:
     def stale(self) -> BoolArray:
         """Samples the daemon computed with a stale pose."""
         return np.asarray((self.flags & STALE_POSE) != 0)
+
+    @property
+    def time_uncertain(self) -> BoolArray:
+        """Samples timed by a clock model that had not settled (``t_ns`` may be off)."""
+        return np.asarray((self.flags & TIME_UNCERTAIN) != 0)
 
 
 class Stream:
@@ -153,8 +166,7 @@ class Subscriptions:
             except MessageDecodeError:
                 stream.decode_errors += 1
                 return
-            flags = STALE_POSE if Flag.POSE_STALE in w.flags else 0
-            stream.append(w.seq, w.t_ns, (*w.force, *w.torque), flags)
+            stream.append(w.seq, w.t_ns, (*w.force, *w.torque), flag_bits(w.flags))
             if keep is not None:
                 keep.append(w)  # list.append is atomic: zenoh's threads may call at once
 
@@ -166,8 +178,7 @@ class Subscriptions:
         except MessageDecodeError:
             self.pose.decode_errors += 1
             return
-        flags = STALE_POSE if Flag.POSE_STALE in p.flags else 0
-        self.pose.append(p.seq, p.t_ns, (*p.position, *p.quaternion_wxyz), flags)
+        self.pose.append(p.seq, p.t_ns, (*p.position, *p.quaternion_wxyz), flag_bits(p.flags))
 
     @property
     def decode_errors(self) -> int:

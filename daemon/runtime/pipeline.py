@@ -200,6 +200,10 @@ _UNCALIBRATED = 1 << Flag.UNCALIBRATED
 _GAP = 1 << Flag.INPUT_GAP
 _TIME_UNCERTAIN = 1 << Flag.TIME_UNCERTAIN
 _MOTION_SETTLING = 1 << Flag.MOTION_SETTLING
+#: What ``pose/sensor`` carries of a sample's flags: the pose's own state, and a clock that
+#: has not settled (the pose may have been taken for the wrong time: a burst of backlogged
+#: records maps onto their receipt until the clock model settles).
+_POSE_FLAGS = _STALE | _EXTRAPOLATED | _TIME_UNCERTAIN
 
 
 class _FlagSets(dict[int, frozenset[Flag]]):
@@ -657,17 +661,19 @@ class Pipeline:
         if not served:
             counters.no_pose_yet += 1
         else:
-            if bits & (_STALE | _TIME_UNCERTAIN):
-                # The filter's state carries a suspect input (a held estimate, a pose that
-                # may be timed off) for its settling time: flag its output as long.
-                self._ext_suspect_until = seq + self._settle
             external: np.ndarray | None = None  # None: held (the control outputs hold too)
             if stale and self._filter_ext.initialised:
                 # The pose is not this sample's: hold the last estimate (flagged) rather
                 # than feed the filter a wrench compensated with the wrong gravity, which
-                # would stay in its state for seconds after the pose is back.
+                # would stay in its state for seconds after the pose is back. Nothing
+                # enters the filter, so its output after the hold is not tainted by it.
                 compensated = self._last_compensated
             else:
+                if bits & (_STALE | _TIME_UNCERTAIN):
+                    # The filter is fed a suspect input (a stale pose's wrench before there
+                    # is an estimate to hold, a pose that may be timed off) and carries it
+                    # for its settling time: flag its output as long.
+                    self._ext_suspect_until = seq + self._settle
                 motion_valid = True
                 if self._effects is not None:
                     external = self._effects.compensate(
@@ -738,7 +744,7 @@ class Pipeline:
                     position=tuple(pose.position_m.tolist()),
                     quaternion_wxyz=tuple(pose.quat_wxyz),
                     source=source,
-                    flags=sorted(_FLAG_SETS[bits & (_STALE | _EXTRAPOLATED)]),
+                    flags=sorted(_FLAG_SETS[bits & _POSE_FLAGS]),
                 ),
             )
 

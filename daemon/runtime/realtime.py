@@ -1,4 +1,5 @@
-"""Realtime scheduling of the daemon (``[realtime] priority``).
+"""Realtime scheduling of the daemon (``[realtime] priority``) and of the virtual devices
+(``ftbridge sim --realtime-priority``).
 
 Under ``SCHED_FIFO`` the daemon's threads run as soon as input wakes them, ahead of every
 thread of the normal scheduler, instead of waiting for a turn on a busy machine. The policy
@@ -7,6 +8,11 @@ inherits it: the pipeline thread, and zenoh's, which take each sample on to the 
 (README, Performance, has the measurements). The daemon's threads sleep in ``poll`` and
 ``epoll`` between samples and never spin; the kernel's realtime throttling
 (``/proc/sys/kernel/sched_rt_runtime_us``, 95 % by default) bounds them all the same.
+
+The virtual devices stand for hardware that has processors of its own: under the normal
+scheduler a busy host starves their senders, and the tracker emulator then loses records
+as a real tracker would (the daemon flags the gaps). ``ftbridge demo`` asks for a priority
+above the daemon's for them, so that the host's load reaches the daemon, not the devices.
 """
 
 from __future__ import annotations
@@ -14,9 +20,15 @@ from __future__ import annotations
 import os
 
 
-def enter_fifo(priority: int) -> str | None:
+def enter_fifo(priority: int, setting: str = "[realtime] priority") -> str | None:
     """Put the calling thread under ``SCHED_FIFO`` at ``priority`` (0: leave it as it is);
     threads it starts afterwards inherit the policy.
+
+    Parameters
+    ----------
+    priority : int
+    setting : str
+        What the user set, for the refusal's line.
 
     Returns
     -------
@@ -31,8 +43,7 @@ def enter_fifo(priority: int) -> str | None:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except OSError as err:
         return (
-            f"[realtime] priority {priority} refused ({err.strerror}): running under the "
-            "normal scheduler; allow it with LimitRTPRIO (the systemd units do) or set "
-            "priority = 0"
+            f"{setting} {priority} refused ({err.strerror}): running under the normal "
+            "scheduler; allow it with LimitRTPRIO (the systemd units do) or ask for 0"
         )
     return None
