@@ -264,6 +264,11 @@ def test_the_sims_announcement_is_parsed() -> None:
     )
     assert (parsed.tracker.host, parsed.tracker.port) == ("127.0.0.1", 40004)
     assert parsed.netft_power_up_s == 1234.6
+    assert parsed.realtime_refused is None
+    refused = "  --realtime-priority 40 refused (Operation not permitted): running under ..."
+    assert parse_sim_lines([*lines[:-1], refused, "ready"]).realtime_refused == (
+        "Operation not permitted"
+    )
     with pytest.raises(DemoError, match="did not say where"):
         parse_sim_lines(lines[:1] + lines[2:])
 
