@@ -83,7 +83,12 @@ from ftbridge.drivers.udp_socket import (
     receive_into,
 )
 from ftbridge.errors import ConfigError
-from ftbridge.estimator.frames import check_transform, pose_from_xyz_quat, pose_to_xyz_quat
+from ftbridge.estimator.frames import (
+    check_transform,
+    pose_from_xyz_quat,
+    pose_from_xyz_quat_floats,
+    pose_to_xyz_quat,
+)
 
 FloatArray = NDArray[np.float64]
 Address = tuple[str, int]
@@ -519,7 +524,7 @@ class EgmDriver(DriverBase[bytes, EgmSample]):
         message = decode_robot(raw, self._layout)
         pose = message.flange_pose
         try:
-            A_B_F = pose_from_xyz_quat(pose.position_m, pose.quaternion_wxyz)
+            A_B_F = pose_from_xyz_quat_floats(pose.position_m, pose.quaternion_wxyz)
         except ValueError as err:
             raise EgmCodecError(f"EgmRobot.feedBack.cartesian.orient: {err}") from err
         seqno, tm_ms = message.seqno, message.tm_ms

@@ -150,6 +150,55 @@ def matrix_to_quat_wxyz(rotation: ArrayLike) -> FloatArray:
     return np.asarray(np.roll(xyzw, 1, axis=-1), dtype=np.float64)
 
 
+def canonical_quat_wxyz_floats(R: FloatArray) -> tuple[float, float, float, float]:
+    """:func:`matrix_to_quat_wxyz` of one proper rotation matrix, on floats (about 2 us
+    against scipy's 100): scipy's canonical sign, ``w >= 0``, and the first non-zero of
+    ``x, y, z`` positive when ``w == 0``. For the per-record paths of the emulators; the
+    caller vouches for ``R`` (scipy would also orthogonalise it, or refuse a reflection).
+    """
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    w, x, y, z = quaternion_from_matrix_floats(r00, r01, r02, r10, r11, r12, r20, r21, r22)
+    if (w, x, y, z) < (0.0, 0.0, 0.0, 0.0):  # lexicographic: the first non-zero is < 0
+        return -w, -x, -y, -z
+    return w, x, y, z
+
+
+def quaternion_from_matrix_floats(
+    r00: float,
+    r01: float,
+    r02: float,
+    r10: float,
+    r11: float,
+    r12: float,
+    r20: float,
+    r21: float,
+    r22: float,
+) -> tuple[float, float, float, float]:
+    """Unit quaternion ``(w, x, y, z)`` of a rotation matrix given row by row, on floats.
+
+    Shepperd's method: the square root is taken of the largest of ``4 w^2 = 1 + tr``,
+    ``4 x^2 = 1 + r00 - r11 - r22`` and so on, so it never divides by a small number. The
+    sign is not canonical (either of ``q``, ``-q``): :func:`canonical_quat_wxyz_floats` gives
+    scipy's. For the per-sample paths (the pose synchroniser, the emulators' senders), where
+    a scipy ``Rotation`` costs about 100 us a call.
+    """
+    trace = r00 + r11 + r22
+    if trace > 0.0:
+        s = 2.0 * math.sqrt(1.0 + trace)  # s = 4 w
+        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
+    elif r00 > r11 and r00 > r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)  # s = 4 x
+        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
+    elif r11 > r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)  # s = 4 y
+        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)  # s = 4 z
+        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
+    n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+    return w * n, x * n, y * n, z * n
+
+
 def pose_from_xyz_quat(xyz: ArrayLike, q_wxyz: ArrayLike) -> FloatArray:
     """Transforms from positions (m) and scalar-first unit quaternions.
 

@@ -101,9 +101,9 @@ from ftbridge.drivers.egm_codec import (
     sensor_message_type,
 )
 from ftbridge.estimator.frames import (
+    canonical_quat_wxyz_floats,
     make_transform,
     pose_from_xyz_quat,
-    pose_to_xyz_quat,
     transform_error,
 )
 from ftbridge.sim_devices.egm_kinematics import IRB_6640, SixAxisArm
@@ -247,10 +247,9 @@ class EgmEmulatorStats:
 
 
 def _pose_to_wire(A_B_F: FloatArray) -> CartesianPose:
-    position, quaternion = pose_to_xyz_quat(A_B_F)
-    x, y, z = (float(v) for v in position)
-    w, qx, qy, qz = (float(v) for v in quaternion)
-    return CartesianPose((x, y, z), (w, qx, qy, qz))
+    # on floats: scipy's Rotation took half of this thread's time (114 us a call)
+    x, y, z = A_B_F[:3, 3].tolist()
+    return CartesianPose((x, y, z), canonical_quat_wxyz_floats(A_B_F[:3, :3]))
 
 
 class EgmController:

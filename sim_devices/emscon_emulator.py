@@ -120,7 +120,7 @@ from ftbridge.drivers.emscon_codec import (
     encode_rotation_status,
 )
 from ftbridge.drivers.emscon_commands import COMMANDS, RESULTS, Value, encode_text
-from ftbridge.estimator.frames import matrix_to_quat_wxyz
+from ftbridge.estimator.frames import canonical_quat_wxyz_floats
 from ftbridge.sim_devices.emscon_settings import TrackerSettings
 from ftbridge.sim_devices.lifecycle import EmulatorBase, Worker
 
@@ -834,8 +834,7 @@ class TrackerSession:
         quaternion: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
         angles: tuple[float, float, float] = (0.0, 0.0, 0.0)
         if rotation.pose_usable:
-            w, qx, qy, qz = (float(v) for v in matrix_to_quat_wxyz(A_LT_T[:3, :3]))
-            quaternion = (w, qx, qy, qz)
+            quaternion = canonical_quat_wxyz_floats(A_LT_T[:3, :3])
             rx, ry, rz = rotation_angles_xyz(A_LT_T[:3, :3])
             angles = (rx * per_rad, ry * per_rad, rz * per_rad)
         sigma = c.position_std_dev_m * per_m

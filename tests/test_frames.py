@@ -7,6 +7,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from ftbridge.estimator.frames import (
+    canonical_quat_wxyz_floats,
     check_transform,
     exp_so3,
     invert,
@@ -19,6 +20,7 @@ from ftbridge.estimator.frames import (
     pose_to_xyz_quat,
     project_to_so3,
     quat_wxyz_to_matrix,
+    quaternion_from_matrix_floats,
     random_rotation,
     rotation_angle,
     skew,
@@ -52,6 +54,34 @@ def test_chains_read_left_to_right(seed: int) -> None:
     A_X_Y, A_Y_Z = _random_transform(seed), _random_transform(seed + 1)
     p_Z = np.append(np.random.default_rng(seed).normal(size=3), 1.0)
     np.testing.assert_allclose(A_X_Y @ (A_Y_Z @ p_Z), (A_X_Y @ A_Y_Z) @ p_Z, atol=1e-12)
+
+
+def _scipy_wxyz(R: np.ndarray) -> np.ndarray:
+    return np.roll(Rotation.from_matrix(R).as_quat(canonical=True), 1)
+
+
+def test_the_float_quaternion_of_one_matrix_is_scipys() -> None:
+    rng = np.random.default_rng(1)
+    near_half_turns = [
+        exp_so3((np.pi - 1e-9) * axis / np.linalg.norm(axis)) for axis in rng.normal(size=(5, 3))
+    ]
+    for R in [*random_rotation(rng, 300), np.eye(3), *near_half_turns]:
+        np.testing.assert_allclose(
+            canonical_quat_wxyz_floats(R), _scipy_wxyz(R), rtol=0.0, atol=1e-14
+        )
+        floats = quaternion_from_matrix_floats(*R.ravel().tolist())  # the sign is either
+        np.testing.assert_allclose(quat_wxyz_to_matrix(np.array(floats)), R, rtol=0.0, atol=1e-14)
+    # exact half turns (w = 0): scipy's canonical sign, the first non-zero of x, y, z positive
+    for R in (np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])):
+        q = np.array(canonical_quat_wxyz_floats(R))
+        np.testing.assert_array_equal(q, _scipy_wxyz(R))
+        assert q[0] == 0.0
+        assert q[1:].max() == 1.0
+    # about (0, 1, -1) / sqrt(2): x = 0, y > 0 first
+    R = exp_so3(np.pi * np.array([0.0, 1.0, -1.0]) / np.sqrt(2.0))
+    R = np.round(R, 12)  # exact zeros where the half turn has them
+    np.testing.assert_allclose(canonical_quat_wxyz_floats(R), _scipy_wxyz(R), atol=1e-12)
+    assert canonical_quat_wxyz_floats(R)[2] > 0.0
 
 
 @PROPERTY

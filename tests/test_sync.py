@@ -19,13 +19,11 @@ from ftbridge.daemon.runtime.sync import (
     SyncConfig,
     SyncFrames,
     _pose_floats,
-    quaternion_from_matrix_floats,
 )
 from ftbridge.estimator.frames import (
     exp_so3,
     invert,
     make_transform,
-    matrix_to_quat_wxyz,
     quat_wxyz_to_matrix,
     random_rotation,
     rotation_angle,
@@ -107,21 +105,6 @@ def grid(start_s: float, stop_s: float, step_s: float) -> list[float]:
 
 
 # --- quaternions and SLERP -----------------------------------------------------------------
-
-
-def test_quaternion_from_matrix_floats_matches_frames() -> None:
-    rng = np.random.default_rng(1)
-    half_turns = [exp_so3(np.pi * axis) for axis in np.eye(3)]
-    near_half_turns = [
-        exp_so3((np.pi - 1e-9) * axis / np.linalg.norm(axis)) for axis in rng.normal(size=(5, 3))
-    ]
-    rotations = [*random_rotation(rng, 200), np.eye(3), *half_turns, *near_half_turns]
-    for R in rotations:
-        q = np.array(quaternion_from_matrix_floats(*R.ravel().tolist()))
-        expected = matrix_to_quat_wxyz(R)
-        q = q if np.dot(q, expected) >= 0.0 else -q
-        np.testing.assert_allclose(q, expected, rtol=0.0, atol=1e-14)
-        np.testing.assert_allclose(quat_wxyz_to_matrix(q), R, rtol=0.0, atol=1e-14)
 
 
 @settings(derandomize=True, deadline=None, max_examples=60)

@@ -55,7 +55,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ftbridge import sample_core
-from ftbridge.estimator.frames import check_transform
+from ftbridge.estimator.frames import check_transform, quaternion_from_matrix_floats
 from ftbridge.estimator.global_model import GlobalModelFit
 
 FloatArray = NDArray[np.float64]
@@ -226,42 +226,6 @@ class SyncCounters:
     extrapolated: int
     out_of_order: int
     source: PoseSource
-
-
-def quaternion_from_matrix_floats(
-    r00: float,
-    r01: float,
-    r02: float,
-    r10: float,
-    r11: float,
-    r12: float,
-    r20: float,
-    r21: float,
-    r22: float,
-) -> tuple[float, float, float, float]:
-    """Unit quaternion ``(w, x, y, z)`` of a rotation matrix given row by row, on floats.
-
-    Shepperd's method: the square root is taken of the largest of ``4 w^2 = 1 + tr``,
-    ``4 x^2 = 1 + r00 - r11 - r22`` and so on, so it never divides by a small number. The
-    sign is not canonical (either of ``q``, ``-q``). :func:`ftbridge.estimator.frames.
-    matrix_to_quat_wxyz` is the array form; this one exists for the per-sample path, where a
-    scipy ``Rotation`` costs tens of microseconds.
-    """
-    trace = r00 + r11 + r22
-    if trace > 0.0:
-        s = 2.0 * math.sqrt(1.0 + trace)  # s = 4 w
-        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
-    elif r00 > r11 and r00 > r22:
-        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)  # s = 4 x
-        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
-    elif r11 > r22:
-        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)  # s = 4 y
-        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
-    else:
-        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)  # s = 4 z
-        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
-    n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
-    return w * n, x * n, y * n, z * n
 
 
 def _pose_floats(A_P_S: FloatArray) -> PoseFloats:
