@@ -75,6 +75,11 @@ METADATA_NAME = "ftbridge"
 FILE_SUFFIX = ".mcap"
 
 _NS_PER_S = 1_000_000_000
+#: The writer thread takes what has queued at most this often. Woken for every message
+#: instead (under the daemon's SCHED_FIFO it runs at once for each), the wake-ups cost the
+#: daemon more CPU than the writing: the demo's daemon took 77.5 % of a core against 61.7 %
+#: under the normal scheduler (bench/demo_load.py, one run each).
+BATCH_INTERVAL_S = 0.02
 
 
 class RecorderError(FtBridgeError):
@@ -498,6 +503,7 @@ class Recorder:
         interval_ns = int(self._options.flush_interval_s * _NS_PER_S)
         next_flush_ns = time.monotonic_ns() + interval_ns
         while True:
+            self._stop.wait(BATCH_INTERVAL_S)
             wait_s = max(0, next_flush_ns - time.monotonic_ns()) / _NS_PER_S
             first = self._queue.get(wait_s)
             batch = self._queue.drain()
