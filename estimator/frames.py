@@ -297,7 +297,8 @@ def exp_so3(rotvec: ArrayLike) -> FloatArray:
     Rodrigues: ``R = I + a S(v) + b S(v)^2`` with ``a = sin(theta) / theta`` and
     ``b = (1 - cos(theta)) / theta^2``, ``theta = |v|``; near 0, ``a = 1 - theta^2 / 6``
     and ``b = 1/2 - theta^2 / 24``. Written out rather than through scipy's ``Rotation``,
-    whose set-up costs tens of microseconds a call: one vector takes a float path (~3 us).
+    whose set-up costs tens of microseconds a call: one vector (or one row) takes a float
+    path (~3 us).
 
     Parameters
     ----------
@@ -312,6 +313,8 @@ def exp_so3(rotvec: ArrayLike) -> FloatArray:
         raise ValueError(f"rotation vectors must have 3 components, got shape {v.shape}")
     if v.ndim == 1:
         return _exp_one(*v.tolist())
+    if v.shape[:-1] == (1,):  # one row (the emulators' per-record noise): the same path
+        return _exp_one(*v[0].tolist())[None]
     theta2 = np.einsum("...i,...i->...", v, v)
     theta = np.sqrt(theta2)
     small = theta < _SMALL_ANGLE

@@ -167,6 +167,9 @@ def test_exp_and_log_equal_scipy_including_tiny_and_near_half_turn_angles(seed: 
     np.testing.assert_allclose(exp_so3(v), reference.as_matrix(), atol=1e-14)
     for i in range(v.shape[0]):
         np.testing.assert_allclose(exp_so3(v[i]), reference[i].as_matrix(), atol=1e-14)
+        one_row = exp_so3(v[i : i + 1])  # a batch of one: the single vector's path
+        assert one_row.shape == (1, 3, 3)
+        np.testing.assert_allclose(one_row[0], reference[i].as_matrix(), atol=1e-14)
         np.testing.assert_allclose(log_so3(reference[i].as_matrix()), v[i], atol=1e-9)
 
 
