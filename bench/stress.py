@@ -57,7 +57,7 @@ def main() -> int:
         stresses[name] = {
             "records": verdict.expected,
             **{k: round(v, 4) for k, v in verdict.shares().items()},
-            "flagged_by": verdict.warned_by,
+            "flagged_by": verdict.flagged_by,
             "unflagged_outside_error": verdict.outside,
             "bad_windows": verdict.bad_windows,
             "worst_unflagged_error_N": round(verdict.worst_error_N, 4),

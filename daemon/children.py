@@ -237,7 +237,7 @@ def free_udp_port() -> int:
 
 def sim_arguments(options: DemoOptions, run_s: float, egm_port: int) -> list[str]:
     """``ftbridge sim`` arguments: the paper scenario, OS-chosen ports but the daemon's EGM
-    port, a bounded life, the devices' realtime priority."""
+    port, a bounded life, the devices' realtime priority (unless the options ask for none)."""
     return [
         "sim",
         "--scenario",
@@ -255,5 +255,5 @@ def sim_arguments(options: DemoOptions, run_s: float, egm_port: int) -> list[str
         "--duration",
         f"{run_s + SIM_EXTRA_S:.1f}",
         "--realtime-priority",
-        str(DEVICES_PRIORITY),
+        str(DEVICES_PRIORITY if options.realtime else 0),
     ]

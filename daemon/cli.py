@@ -178,6 +178,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--foxglove-port", type=int, metavar="P", help="serve Foxglove on ws://127.0.0.1:P"
     )
+    demo.add_argument(
+        "--no-realtime",
+        action="store_true",
+        help="run the sim and the daemon under the normal scheduler (default: SCHED_FIFO "
+        "where allowed, the devices above the daemon)",
+    )
     bench = sub.add_parser(
         "bench", help="run the benchmarks (from the repository root): bench/results.json"
     )
@@ -349,6 +355,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             egm_port=args.egm_port,
             ros2_domain=args.ros2_domain,
             foxglove_port=args.foxglove_port,
+            realtime=not args.no_realtime,
         )
         return run_demo(options, out=sys.stdout)
     if args.command == "bench":

@@ -153,8 +153,18 @@ def matrix_to_quat_wxyz(rotation: ArrayLike) -> FloatArray:
 def canonical_quat_wxyz_floats(R: FloatArray) -> tuple[float, float, float, float]:
     """:func:`matrix_to_quat_wxyz` of one proper rotation matrix, on floats (about 2 us
     against scipy's 100): scipy's canonical sign, ``w >= 0``, and the first non-zero of
-    ``x, y, z`` positive when ``w == 0``. For the per-record paths of the emulators; the
-    caller vouches for ``R`` (scipy would also orthogonalise it, or refuse a reflection).
+    ``x, y, z`` positive when ``w == 0``. For the per-record paths of the emulators.
+
+    Parameters
+    ----------
+    R : ndarray, shape (3, 3)
+        A rotation (orthonormal, determinant +1): the caller vouches for it, where scipy
+        would orthogonalise it or refuse a reflection.
+
+    Returns
+    -------
+    tuple of 4 floats
+        ``(w, x, y, z)``, unit norm.
     """
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
     w, x, y, z = quaternion_from_matrix_floats(r00, r01, r02, r10, r11, r12, r20, r21, r22)

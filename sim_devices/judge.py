@@ -112,7 +112,7 @@ class Verdict:
         Largest ``|error|`` over the unflagged samples.
     worst_excess_Nm, worst_error_Nm : float
         The same for the torque (N*m).
-    warned_by : dict of str to int
+    flagged_by : dict of str to int
         Samples carrying each warning flag (a sample with two counts under both): why the
         flagged ones were flagged.
     """
@@ -128,7 +128,7 @@ class Verdict:
     worst_error_N: float
     worst_excess_Nm: float = -np.inf
     worst_error_Nm: float = 0.0
-    warned_by: dict[str, int] = field(default_factory=dict)
+    flagged_by: dict[str, int] = field(default_factory=dict)
 
     def shares(self) -> dict[str, float]:
         """Unflagged, flagged, held and dropped as fractions of the expected records."""
@@ -143,7 +143,7 @@ class Verdict:
     def describe(self) -> str:
         """One line: the counts, the shares and the worst case."""
         shares = ", ".join(f"{k} {v:.1%}" for k, v in self.shares().items())
-        reasons = ", ".join(f"{name} {n}" for name, n in sorted(self.warned_by.items()))
+        reasons = ", ".join(f"{name} {n}" for name, n in sorted(self.flagged_by.items()))
         return (
             f"{self.expected} records: {shares}"
             + (f" (flagged by {reasons})" if reasons else "")
@@ -215,7 +215,7 @@ def judge(
     stride = int(np.min(steps[steps > 0])) if np.any(steps > 0) else 1
     expected_count = int((unwrapped[-1] - unwrapped[0]) // stride) + 1
     any_plain = bool(np.any(plain))
-    warned_by = Counter(
+    flagged_by = Counter(
         Flag(flag).name.lower() for f in flags for flag in WARNING_FLAGS.intersection(f)
     )
     return Verdict(
@@ -230,7 +230,7 @@ def judge(
         worst_error_N=float(np.max(error_F[plain])) if any_plain else 0.0,
         worst_excess_Nm=float(np.max(excess_T[plain])) if any_plain else -np.inf,
         worst_error_Nm=float(np.max(error_T[plain])) if any_plain else 0.0,
-        warned_by=dict(sorted(warned_by.items())),
+        flagged_by=dict(sorted(flagged_by.items())),
     )
 
 

@@ -22,7 +22,7 @@ from ftbridge.daemon.calibration import Calibration, CalibrationStore
 from ftbridge.daemon.config import ServicesSection, parse_config
 from ftbridge.daemon.offline.replay import RecordedReading
 from ftbridge.daemon.runtime.control_outputs import ControlSettings
-from ftbridge.daemon.runtime.pipeline import Pipeline, PipelineSettings
+from ftbridge.daemon.runtime.pipeline import Pipeline, PipelineSettings, _settling_samples
 from ftbridge.daemon.runtime.services import Services
 from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
 from ftbridge.daemon.wire.messages import (
@@ -449,6 +449,36 @@ def test_while_the_pose_is_stale_the_unfiltered_wrench_is_held_and_flagged() -> 
     assert all(Flag.POSE_STALE in s.flags for s in tcp[first:])
 
 
+def test_a_filter_started_in_a_stale_episode_is_flagged_for_its_settling_time() -> None:
+    # The tracker falls silent; a calibration arrives meanwhile (the filter starts again):
+    # there is no estimate to hold, so the first stale sample's wrench starts the new filter
+    # (the ones after it are held). The output is flagged filter_settling from the start
+    # for the filter's settling time, through the hold and the poses' return, and no longer.
+    sink = ListSink({TOPIC_WRENCH_COMPENSATED})
+    pipeline = make_pipeline(sink, ControlSettings())
+    n, silent, reset, back = 6000, 4000, 4100, 4300  # the F/T clock settled by 4000
+    R = rotations(n)
+    t0 = 10_000_000_000
+    for k in range(n):
+        t = t0 + k * PERIOD_NS
+        if k == reset:
+            pipeline.set_calibration(Calibration(PAYLOAD, A_T_S=A_T_S, A_LT_B=A_LT_B))
+        if not silent <= k < back:  # no device clock: no clock model to settle again
+            pipeline.add_tracker_sample(tracker_stamped(t, k, R[k], device=False))
+        w = sensor_reading(R[k], np.zeros(3), np.zeros(3))
+        record = make(ForceTorqueInput, t, k, k * PERIOD_NS, tuple(w.tolist()), (), 0, None)
+        pipeline.process_ft_sample(Stamped(t, k, k * PERIOD_NS, RecordedReading(record, w, False)))
+    out = {s.seq: set(s.flags) for s in sink.wrenches(TOPIC_WRENCH_COMPENSATED)}
+    settle = _settling_samples(KalmanParams(rate_hz=1000.0))
+    assert back - reset < settle  # the hold and its recovery end within it
+    assert {Flag.POSE_STALE, Flag.FILTER_SETTLING} <= out[reset]
+    assert all(Flag.FILTER_SETTLING in out[k] for k in range(reset, reset + settle + 1))
+    assert all(Flag.POSE_STALE not in out[k] for k in range(back, n))
+    assert not out[reset + settle + 1] - {Flag.POSE_EXTRAPOLATED}
+    # before the silence: settled, unflagged
+    assert all(not out[k] - {Flag.POSE_EXTRAPOLATED} for k in range(3500, silent))
+
+
 def test_a_settling_pose_clock_flags_the_compensated_wrench_not_the_raw_or_filtered() -> None:
     # The F/T clock has settled (3 s of records); then the tracker starts, its clock model
     # settling over its first 2 s. The pose's timing touches only what uses the pose: raw
@@ -516,12 +546,14 @@ def test_a_pose_timed_before_its_clock_settled_is_flagged_and_the_others_are_tru
         assert turned < 0.3, (p.seq, turned)  # 30 deg/s: 10 ms off would be 0.3 deg
 
 
-def tracker_stamped(host_ns: int, j: int, R_LT_S: FloatArray) -> Stamped[TrackerSample]:
-    """Tracker record ``j`` (device time ``j`` ms) of the sensor at ``R_LT_S``, received at
-    ``host_ns``."""
+def tracker_stamped(
+    host_ns: int, j: int, R_LT_S: FloatArray, *, device: bool = True
+) -> Stamped[TrackerSample]:
+    """Tracker record ``j`` (device time ``j`` ms, or none) of the sensor at ``R_LT_S``,
+    received at ``host_ns``."""
     A_LT_T = make_transform(R_LT_S, np.array([3.0, 0.5, 1.0])) @ invert(A_T_S)
     sample = TrackerSample(PoseStatus.OK, A_LT_T, A_LT_T[:3, 3], None)
-    return Stamped(host_ns, j, j * PERIOD_NS, sample)
+    return Stamped(host_ns, j, j * PERIOD_NS if device else None, sample)
 
 
 def test_every_sample_flagged_time_uncertain_is_counted_also_uncalibrated() -> None:

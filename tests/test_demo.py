@@ -94,12 +94,15 @@ def test_a_quick_demo_identifies_the_payload_and_compensates_the_free_rotation(
     assert text.count("compensated |F| max") >= 5  # one line a second in the rotation
     # Every compensated sample judged against the sim's truth (what gravity compensation
     # leaves: the inertial load): none wrong without a flag, and the unflagged ones within
-    # the paper's +-0.5 N of it. (The "fresh" figures above leave out only stale poses;
-    # samples flagged filter_settling after a short stale episode are in them.)
+    # the paper's +-0.5 N of it. (The "fresh" figures above leave out the stale poses and
+    # the filter's settling time after each episode.) With the realtime priorities the
+    # machine's load does not reach the devices, and most samples go out unflagged; without
+    # them (not allowed here), a busy machine starves the devices, and the daemon flags
+    # what it then has no pose for (README, The demo: 40-89 % unflagged beside two CPU hogs).
     judged = rotation["judged"]
     assert judged["records"] > 1000, report
     assert (judged["unflagged_outside_error"], judged["bad_windows"]) == (0, 0), report
-    assert judged["unflagged"] > 0.5, report
+    assert judged["unflagged"] > (0.5 if summary["realtime"] else 0.2), report
     assert judged["worst_unflagged_error_N"] < 0.5, report
     # The goal of the free rotation, with the payload's inertia identified from the moves
     # and removed online: the unflagged samples' 50 ms window means within 0.15 N of the

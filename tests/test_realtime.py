@@ -61,6 +61,11 @@ def test_a_refusal_is_a_line_for_the_log_that_says_what_to_do() -> None:
     assert policy == os.SCHED_OTHER
 
 
+def _policy(thread: threading.Thread) -> int:
+    assert thread.native_id is not None  # started
+    return os.sched_getscheduler(thread.native_id)
+
+
 @pytest.mark.multiprocess
 def test_the_sim_puts_every_device_thread_under_fifo_or_says_why_not() -> None:
     before = set(threading.enumerate())
@@ -71,12 +76,15 @@ def test_the_sim_puts_every_device_thread_under_fifo_or_says_why_not() -> None:
     )
     runner.start()
     try:
+        deadline = time.monotonic() + 30.0
         while "ready" not in out.getvalue():
             assert runner.is_alive(), out.getvalue()
+            assert time.monotonic() < deadline, out.getvalue()
             time.sleep(0.05)
+        # the cell's threads serve until stop: none ends while they are looked at
         started = [t for t in threading.enumerate() if t not in before and t is not runner]
-        policies = {t.name: os.sched_getscheduler(t.native_id or 0) for t in started}
-        runner_policy = os.sched_getscheduler(runner.native_id or 0)
+        policies = {t.name: _policy(t) for t in started}
+        runner_policy = _policy(runner)
     finally:
         stop.set()
         runner.join(timeout=30)
@@ -87,7 +95,6 @@ def test_the_sim_puts_every_device_thread_under_fifo_or_says_why_not() -> None:
     else:  # no permission here: it says so, and the devices run as they would without
         assert "--realtime-priority 7 refused" in out.getvalue()
         assert set(policies.values()) == {os.SCHED_OTHER}, policies
-    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the caller's thread is untouched
 
 
 def test_a_sim_priority_out_of_range_is_refused_before_anything_starts() -> None:

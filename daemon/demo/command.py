@@ -77,6 +77,7 @@ from ftbridge.daemon.demo.figures import (
 )
 from ftbridge.daemon.demo.plan import (
     CELL,
+    DAEMON_PRIORITY,
     LOOPBACK,
     SCENARIO,
     DemoError,
@@ -147,9 +148,12 @@ class _Story:
         streams: Subscriptions,
         origin_s: float,
         netft_power_up_s: float,
+        realtime: bool,
     ) -> None:
         self.options = options
         self.netft_power_up_s = netft_power_up_s
+        #: The sim and the daemon run under SCHED_FIFO (the devices above the daemon).
+        self.realtime = realtime
         self.plan = plan
         self.console = console
         self.session = session
@@ -366,6 +370,7 @@ class _Story:
                 "truth": truth.to_dict(),
             },
             "calibration_id": self.calibration.id if self.calibration else None,
+            "realtime": self.realtime,
             "rotation": {
                 "window_s": [float(t[0]), float(t[-1])],
                 "samples": len(steady),
@@ -380,7 +385,7 @@ class _Story:
                 "judged": {
                     "records": verdict.expected,
                     **verdict.shares(),
-                    "flagged_by": verdict.warned_by,
+                    "flagged_by": verdict.flagged_by,
                     "unflagged_outside_error": verdict.outside,
                     "bad_windows": verdict.bad_windows,
                     "worst_unflagged_error_N": verdict.worst_error_N,
@@ -511,12 +516,12 @@ def run_demo(options: DemoOptions, *, out: TextIO) -> int:
         if started is None:
             console.line(INTERRUPTED)
             return 130
-        children, origin_s, power_up_s, endpoint = started
+        children, origin_s, power_up_s, endpoint, realtime = started
         session = open_session({"connect": {"endpoints": [endpoint]}, "listen": {"endpoints": []}})
         stack.callback(session.close)
         streams = Subscriptions(session, CELL, options.encoding)
         stack.callback(streams.close)
-        story = _Story(options, plan, console, session, streams, origin_s, power_up_s)
+        story = _Story(options, plan, console, session, streams, origin_s, power_up_s, realtime)
         if not _wait_for_data(streams, children, stop):
             console.line(INTERRUPTED)
             return 130
@@ -559,14 +564,15 @@ def _start_children(
     console: Console,
     stack: contextlib.ExitStack,
     stop: threading.Event,
-) -> tuple[tuple[ChildProcess, ChildProcess], float, float, str] | None:
+) -> tuple[tuple[ChildProcess, ChildProcess], float, float, str, bool] | None:
     """Start the sim, then the daemon on its devices; both are closed by ``stack``.
 
     Returns
     -------
     tuple or None
         The children, the scenario clock's origin, the Net F/T's power-up (its records'
-        sample times) and the daemon's zenoh endpoint; None when ``stop`` was set meanwhile.
+        sample times), the daemon's zenoh endpoint and whether both run under their
+        realtime priorities; None when ``stop`` was set meanwhile.
     """
     egm_port = options.egm_port or free_udp_port()
     sim = ChildProcess(
@@ -587,10 +593,13 @@ def _start_children(
     )
     if where.realtime_refused is not None:
         console.line(
-            f"  the virtual devices run under the normal scheduler ({where.realtime_refused}): "
-            "on a busy machine their senders fall behind, the tracker loses records, and "
-            "the daemon flags the samples without a pose"
+            f"  the virtual devices run under the normal scheduler ({where.realtime_refused}),"
+            " and so does the daemon (ahead of the devices it would starve them): on a busy "
+            "machine their senders fall behind, the tracker loses records, and the daemon "
+            "flags the samples without a pose"
         )
+    # the daemon's priority only with the devices' above it
+    realtime = options.realtime and where.realtime_refused is None
     state_dir = folder / "state"
     CalibrationStore(state_dir).replace(initial_calibration(plan.truth), expected_version=0)
     config = demo_config(
@@ -602,6 +611,7 @@ def _start_children(
         egm_port=egm_port,
         ros2_domain=options.ros2_domain,
         foxglove_port=options.foxglove_port,
+        realtime_priority=DAEMON_PRIORITY if realtime else 0,
     )
     config_path = state_dir / CONFIG_FILE
     config_path.write_text(config_toml(config), encoding="utf-8")
@@ -627,7 +637,7 @@ def _start_children(
         f"{options.encoding} payloads; recording to "
         f"{options.recording_dir}"
     )
-    return (sim, daemon), where.origin_s, where.netft_power_up_s, listening.group(1)
+    return (sim, daemon), where.origin_s, where.netft_power_up_s, listening.group(1), realtime
 
 
 def _check_running(children: tuple[ChildProcess, ...]) -> None:

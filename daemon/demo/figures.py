@@ -139,10 +139,12 @@ def stale_episodes(t_s: FloatArray, stale: BoolArray) -> FloatArray:
 def after_stale(t_s: FloatArray, stale: BoolArray, *, hold_s: float, min_s: float) -> BoolArray:
     """Samples during or up to ``hold_s`` after a stale-pose episode of ``min_s`` or more.
 
-    While the pose is stale the sensor keeps turning, so the gravity term is computed at
-    an old orientation; the error grows with the episode's length and stays in the
-    filtered wrench for about the filter's settling time (``hold_s``). Episodes shorter
-    than ``min_s`` are left alone: their error is lost in the filter.
+    While the pose is stale the daemon holds its last compensated estimate, which the
+    sensor's turning makes older the longer the episode lasts; after it the filter resumes
+    from that state, predicted over the gap, and takes up to its settling time
+    (``hold_s``) to settle again. These figures leave all of that out (the daemon flags
+    the samples it holds and those of the recovery). Episodes shorter than ``min_s`` are
+    left alone: the hold and the recovery are then a few samples.
     """
     marked = np.zeros(t_s.size, dtype=bool)
     for start, end in stale_episodes(t_s, stale):

@@ -95,6 +95,9 @@ class DemoOptions:
         Publish the wrenches to ROS 2 (rmw_zenoh) on this domain (``[ros2]``); off when None.
     foxglove_port : int, optional
         Serve the live streams to Foxglove on this port of 127.0.0.1 (0: a free one).
+    realtime : bool
+        Ask for the ``SCHED_FIFO`` priorities :data:`DEVICES_PRIORITY` (the sim) and
+        :data:`DAEMON_PRIORITY` (the daemon); False runs both under the normal scheduler.
     """
 
     headless: bool = False
@@ -108,6 +111,7 @@ class DemoOptions:
     egm_port: int = 0
     ros2_domain: int | None = None
     foxglove_port: int | None = None
+    realtime: bool = True
 
     def __post_init__(self) -> None:
         if self.duration_s is not None and not (
@@ -227,13 +231,15 @@ def demo_config(
     egm_port: int,
     ros2_domain: int | None = None,
     foxglove_port: int | None = None,
+    realtime_priority: int = DAEMON_PRIORITY,
 ) -> Config:
     """The daemon's configuration for the demo: the sim's devices, the services it uses.
 
     The daemon binds ``egm_port`` for the robot's EGM stream, from the sim on loopback; the
     tracker gives the pose. The filter is the default (the paper's settings). With
     ``ros2_domain``, the wrenches also go to ROS 2 on that domain (node ``/demo/ftbridge``).
-    ``foxglove_port`` it serves Foxglove on that port of loopback.
+    ``foxglove_port`` it serves Foxglove on that port of loopback. ``realtime_priority``
+    is its ``[realtime] priority`` (0: the normal scheduler).
     """
     return Config(
         cell=CellConfig(CELL),
@@ -244,7 +250,7 @@ def demo_config(
         robot=RobotSection(host=LOOPBACK, port=egm_port, controller_host=LOOPBACK),
         record=RecordSection(dir=str(record_dir)),
         services=ServicesSection(allow_calibration_set=True),
-        realtime=RealtimeSection(priority=DAEMON_PRIORITY),
+        realtime=RealtimeSection(priority=realtime_priority),
         ros2=Ros2Section() if ros2_domain is None else Ros2Section(True, ros2_domain),
         foxglove=FoxgloveSection()
         if foxglove_port is None

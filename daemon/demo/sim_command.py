@@ -12,7 +12,7 @@ from pathlib import Path
 from types import FrameType
 from typing import TextIO
 
-from ftbridge.daemon.runtime.realtime import enter_fifo
+from ftbridge.daemon.runtime.realtime import enter_fifo, leave_fifo
 from ftbridge.errors import ConfigError
 from ftbridge.sim_devices.cell import Address, CellAddresses, VirtualCell
 from ftbridge.sim_devices.commanded import commanded_scenario
@@ -166,6 +166,10 @@ def run_sim(
             if remaining is not None and remaining <= 0:
                 break
             stop.wait(1.0 if remaining is None else min(remaining, 1.0))
+        if options.realtime_priority and refused is None:
+            # what is left (the statistics, the logs) must not pre-empt a daemon still
+            # reading the devices
+            leave_fifo()
         for line in cell.stats_lines():
             print(f"  stats {line}", file=out)
         for stream, injector in injectors.items():

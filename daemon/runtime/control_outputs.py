@@ -75,7 +75,11 @@ FloatArray = NDArray[np.float64]
 TcpAxes = Literal["tool", "sensor", "tracker", "base"]
 
 _NOT_FILTERED = frozenset({Flag.FILTER_SETTLING})
-_POSE_FLAGS = frozenset({Flag.POSE_STALE, Flag.POSE_EXTRAPOLATED})
+#: What a pose message (``pose/sensor``, ``pose/sensor_full``) carries of its sample's
+#: flags: the pose's own state, and a clock that has not settled (the pose may have been
+#: taken for the wrong time: a burst of backlogged records maps onto its receipt until the
+#: clock model settles).
+POSE_FLAGS = frozenset({Flag.POSE_STALE, Flag.POSE_EXTRAPOLATED, Flag.TIME_UNCERTAIN})
 
 #: A one-sigma bound as published: (force, torque), three components each.
 Sigma = tuple[tuple[float, ...], tuple[float, ...]]
@@ -375,7 +379,7 @@ class ControlOutputs:
                 position=tuple(pose.position_m.tolist()),
                 quaternion_wxyz=tuple(pose.quat_wxyz),
                 source=source,
-                flags=sorted(flags & _POSE_FLAGS),
+                flags=sorted(flags & POSE_FLAGS),
             ),
         )
 

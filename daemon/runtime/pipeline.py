@@ -45,7 +45,7 @@ import numpy as np
 from ftbridge import sample_core
 from ftbridge.daemon.calibration import Calibration, payload_unusable
 from ftbridge.daemon.runtime.clock import ClockConfig, StreamClock
-from ftbridge.daemon.runtime.control_outputs import ControlOutputs, ControlSettings
+from ftbridge.daemon.runtime.control_outputs import POSE_FLAGS, ControlOutputs, ControlSettings
 from ftbridge.daemon.runtime.history import HistorySnapshot, SampleHistory
 from ftbridge.daemon.runtime.input_wait import InputWait
 from ftbridge.daemon.runtime.sync import PoseSynchroniser, SyncConfig, SyncedPose, SyncFrames
@@ -200,10 +200,7 @@ _UNCALIBRATED = 1 << Flag.UNCALIBRATED
 _GAP = 1 << Flag.INPUT_GAP
 _TIME_UNCERTAIN = 1 << Flag.TIME_UNCERTAIN
 _MOTION_SETTLING = 1 << Flag.MOTION_SETTLING
-#: What ``pose/sensor`` carries of a sample's flags: the pose's own state, and a clock that
-#: has not settled (the pose may have been taken for the wrong time: a burst of backlogged
-#: records maps onto their receipt until the clock model settles).
-_POSE_FLAGS = _STALE | _EXTRAPOLATED | _TIME_UNCERTAIN
+_POSE_FLAGS = sum(1 << flag for flag in POSE_FLAGS)  # what pose/sensor carries
 
 
 class _FlagSets(dict[int, frozenset[Flag]]):
@@ -295,6 +292,8 @@ class Pipeline:
         #: The compensated output is flagged settling through this sample (its filter was
         #: reset, or fed a suspect input, less than a settling time ago).
         self._ext_suspect_until = -1
+        #: Samples the compensated output has been held for, in a row (0: fed last).
+        self._held = 0
         self._seq = 0
         #: The device counter of the sample being processed, published as ``sensor_seq``.
         self._sensor_seq = 0
@@ -409,6 +408,7 @@ class Pipeline:
             )
             self._filter_ext.reset()
             self._ext_suspect_until = self._seq + self._settle
+            self._held = 0
 
     def _restart_motion(self) -> None:
         self._rest.reset()
@@ -665,15 +665,25 @@ class Pipeline:
             if stale and self._filter_ext.initialised:
                 # The pose is not this sample's: hold the last estimate (flagged) rather
                 # than feed the filter a wrench compensated with the wrong gravity, which
-                # would stay in its state for seconds after the pose is back. Nothing
-                # enters the filter, so its output after the hold is not tainted by it.
+                # would stay in its state for seconds after the pose is back.
                 compensated = self._last_compensated
+                self._held += 1
             else:
                 if bits & (_STALE | _TIME_UNCERTAIN):
                     # The filter is fed a suspect input (a stale pose's wrench before there
                     # is an estimate to hold, a pose that may be timed off) and carries it
                     # for its settling time: flag its output as long.
                     self._ext_suspect_until = seq + self._settle
+                if self._held:
+                    # Nothing entered the filter during the hold, but it resumes from a state
+                    # that old: predicted over the gap (a device clock), its gain is high and
+                    # its output noisier than the filtered noise until it has settled again,
+                    # which takes about as long as the gap, at most its settling time;
+                    # stepped one period (no device clock), it lags whatever changed in the
+                    # gap for its whole settling time.
+                    recovery = self._settle if device is None else min(self._settle, self._held)
+                    self._ext_suspect_until = max(self._ext_suspect_until, seq + recovery)
+                    self._held = 0
                 motion_valid = True
                 if self._effects is not None:
                     external = self._effects.compensate(

@@ -27,6 +27,7 @@ def enter_fifo(priority: int, setting: str = "[realtime] priority") -> str | Non
     Parameters
     ----------
     priority : int
+        ``SCHED_FIFO`` priority, 1 to 99; 0 asks for nothing.
     setting : str
         What the user set, for the refusal's line.
 
@@ -44,6 +45,13 @@ def enter_fifo(priority: int, setting: str = "[realtime] priority") -> str | Non
     except OSError as err:
         return (
             f"{setting} {priority} refused ({err.strerror}): running under the normal "
-            "scheduler; allow it with LimitRTPRIO (the systemd units do) or ask for 0"
+            "scheduler; allow it with RLIMIT_RTPRIO (ulimit -r in a shell, LimitRTPRIO in a "
+            "systemd unit: ftbridge's units set it) or ask for 0"
         )
     return None
+
+
+def leave_fifo() -> None:
+    """Put the calling thread back under the normal scheduler (threads it started keep
+    their policy)."""
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))

@@ -18,7 +18,8 @@ metadata record) and they rotate by size and/or age into numbered files of one s
 
 Crash tolerance: the chunk in progress is closed and everything written is handed to the
 operating system every ``flush_interval_s`` (and whenever a chunk reaches ``chunk_size``),
-so a ``kill -9`` loses at most the last ``flush_interval_s`` plus the queue, and leaves a
+so a ``kill -9`` loses at most the last ``flush_interval_s`` (and the writer's
+:data:`BATCH_INTERVAL_S` before it takes the queue) plus the queue, and leaves a
 file whose earlier chunks are intact (no summary or footer;
 :mod:`ftbridge.daemon.offline.recording_reader` reads and recovers it). A failed write (a full
 disk, a vanished directory: any ``OSError``) stops recording with ``state = "failed"`` and
@@ -76,9 +77,10 @@ FILE_SUFFIX = ".mcap"
 
 _NS_PER_S = 1_000_000_000
 #: The writer thread takes what has queued at most this often. Woken for every message
-#: instead (under the daemon's SCHED_FIFO it runs at once for each), the wake-ups cost the
-#: daemon more CPU than the writing: the demo's daemon took 77.5 % of a core against 61.7 %
-#: under the normal scheduler (bench/demo_load.py, one run each).
+#: instead (under the daemon's SCHED_FIFO it runs at once for each), the wake-ups cost more
+#: than the writing: bench/recorder_wakeups.py, the daemon's messages at 1000 Hz, measured
+#: 223 against 141 us of CPU per sample under SCHED_FIFO, 185 against 149 under the normal
+#: scheduler (medians of three).
 BATCH_INTERVAL_S = 0.02
 
 
