@@ -479,6 +479,45 @@ def test_a_filter_started_in_a_stale_episode_is_flagged_for_its_settling_time() 
     assert all(not out[k] - {Flag.POSE_EXTRAPOLATED} for k in range(3500, silent))
 
 
+@pytest.mark.parametrize(
+    ("ft_device_clock", "ft_lost"), [(True, False), (True, True), (False, False)]
+)
+def test_the_recovery_after_a_hold_is_flagged_as_long_as_the_hold_or_the_settling_time(
+    ft_device_clock: bool, ft_lost: bool
+) -> None:
+    # The tracker falls silent for 100 ms: the compensated output is held, then the filter
+    # resumes. Predicted over the gap (the F/T stream has a device clock), it is flagged
+    # filter_settling for as many periods as the hold lasted, the F/T records lost in it
+    # (every other one) counted; stepped one period (no device clock), for its whole
+    # settling time.
+    sink = ListSink({TOPIC_WRENCH_COMPENSATED})
+    pipeline = make_pipeline(sink, ControlSettings())
+    n, silent, back = 6000, 4000, 4100  # the F/T clock settled by 4000
+    R = rotations(n)
+    t0 = 10_000_000_000
+    for k in range(n):
+        t = t0 + k * PERIOD_NS
+        if not silent <= k < back:
+            pipeline.add_tracker_sample(tracker_stamped(t, k, R[k], device=False))
+        if ft_lost and silent <= k < back and k % 2:
+            continue
+        w = sensor_reading(R[k], np.zeros(3), np.zeros(3))
+        device = k * PERIOD_NS if ft_device_clock else None
+        record = make(ForceTorqueInput, t, k, device, tuple(w.tolist()), (), 0, None)
+        pipeline.process_ft_sample(Stamped(t, k, device, RecordedReading(record, w, False)))
+    # the pipeline numbers what it processed: by sensor_seq, the F/T record's own number
+    out = {s.sensor_seq: set(s.flags) for s in sink.wrenches(TOPIC_WRENCH_COMPENSATED)}
+    held = sorted(k for k, flags in out.items() if Flag.POSE_STALE in flags)
+    assert 50 < held[-1] - held[0] < back - silent
+    assert len(held) == (held[-1] - held[0]) // (2 if ft_lost else 1) + 1  # one run
+    first_fed = min(k for k in out if k > held[-1])
+    settle = _settling_samples(KalmanParams(rate_hz=1000.0))
+    recovery = first_fed - held[0] if ft_device_clock else settle  # periods held
+    flagged = [k for k in sorted(out) if k >= first_fed and Flag.FILTER_SETTLING in out[k]]
+    assert flagged == list(range(first_fed, first_fed + recovery + 1))
+    assert all(not out[k] - {Flag.POSE_EXTRAPOLATED} for k in range(3500, silent))
+
+
 def test_a_settling_pose_clock_flags_the_compensated_wrench_not_the_raw_or_filtered() -> None:
     # The F/T clock has settled (3 s of records); then the tracker starts, its clock model
     # settling over its first 2 s. The pose's timing touches only what uses the pose: raw

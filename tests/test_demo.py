@@ -20,12 +20,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ftbridge.daemon.children import parse_sim_lines
+from ftbridge.daemon.children import parse_sim_lines, sim_arguments
 from ftbridge.daemon.config import FilterConfig, NetFtSection, TrackerSection, parse_config
 from ftbridge.daemon.console import Console
 from ftbridge.daemon.demo.command import run_demo
 from ftbridge.daemon.demo.figures import after_stale, stale_episodes
 from ftbridge.daemon.demo.plan import (
+    DAEMON_PRIORITY,
+    DEVICES_PRIORITY,
     QUICK_DURATION_S,
     QUICK_START_AT_S,
     DemoError,
@@ -98,7 +100,8 @@ def test_a_quick_demo_identifies_the_payload_and_compensates_the_free_rotation(
     # the filter's settling time after each episode.) With the realtime priorities the
     # machine's load does not reach the devices, and most samples go out unflagged; without
     # them (not allowed here), a busy machine starves the devices, and the daemon flags
-    # what it then has no pose for (README, The demo: 40-89 % unflagged beside two CPU hogs).
+    # what it then has no pose for (README, The demo: 89-94 % unflagged beside two CPU hogs,
+    # 40-89 % before the sim's and the recorder's CPU came down).
     judged = rotation["judged"]
     assert judged["records"] > 1000, report
     assert (judged["unflagged_outside_error"], judged["bad_windows"]) == (0, 0), report
@@ -247,6 +250,15 @@ def test_the_written_configuration_reads_back_as_the_one_built(tmp_path: Path) -
     assert (config.robot.host, config.robot.port) == ("127.0.0.1", 40005)
     assert config.robot.controller_host == "127.0.0.1"
     assert config.services.allow_calibration_set
+
+
+@pytest.mark.offline
+def test_the_sim_is_asked_for_its_priority_unless_the_demo_runs_without() -> None:
+    with_priorities = sim_arguments(DemoOptions(), 30.0, 40005)
+    assert with_priorities[-2:] == ["--realtime-priority", str(DEVICES_PRIORITY)]
+    without = sim_arguments(DemoOptions(realtime=False), 30.0, 40005)
+    assert without[-2:] == ["--realtime-priority", "0"]
+    assert DEVICES_PRIORITY > DAEMON_PRIORITY > 0
 
 
 @pytest.mark.offline

@@ -13,7 +13,7 @@ import pytest
 from sim_process import FTBRIDGE
 
 from ftbridge.daemon.demo.sim_command import SimOptions, run_sim
-from ftbridge.daemon.runtime.realtime import enter_fifo
+from ftbridge.daemon.runtime.realtime import enter_fifo, leave_fifo
 
 
 def _in_a_thread(priority: int) -> tuple[str | None, int, int]:
@@ -47,6 +47,23 @@ def test_a_priority_puts_the_thread_and_the_threads_it_starts_under_fifo() -> No
         assert "[realtime] priority 5 refused" in refused
         assert (policy, child) == (os.SCHED_OTHER, os.SCHED_OTHER)
     assert os.sched_getscheduler(0) == os.SCHED_OTHER  # this thread is untouched
+
+
+def test_leaving_fifo_puts_the_thread_back_under_the_normal_scheduler() -> None:
+    found: dict[str, object] = {}
+
+    def body() -> None:
+        found["refused"] = enter_fifo(3)
+        found["entered"] = os.sched_getscheduler(0)
+        leave_fifo()
+        found["left"] = os.sched_getscheduler(0)
+
+    thread = threading.Thread(target=body)
+    thread.start()
+    thread.join()
+    if found["refused"] is not None:
+        pytest.skip(f"SCHED_FIFO not allowed here: {found['refused']}")
+    assert (found["entered"], found["left"]) == (os.SCHED_FIFO, os.SCHED_OTHER)
 
 
 def test_priority_zero_leaves_the_normal_scheduler() -> None:

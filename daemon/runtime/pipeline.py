@@ -292,8 +292,10 @@ class Pipeline:
         #: The compensated output is flagged settling through this sample (its filter was
         #: reset, or fed a suspect input, less than a settling time ago).
         self._ext_suspect_until = -1
-        #: Samples the compensated output has been held for, in a row (0: fed last).
+        #: Samples the compensated output has been held for, in a row (0: fed last), and
+        #: the device time of the first of them (None: no device clock).
         self._held = 0
+        self._held_since_ns: int | None = None
         self._seq = 0
         #: The device counter of the sample being processed, published as ``sensor_seq``.
         self._sensor_seq = 0
@@ -667,6 +669,8 @@ class Pipeline:
                 # than feed the filter a wrench compensated with the wrong gravity, which
                 # would stay in its state for seconds after the pose is back.
                 compensated = self._last_compensated
+                if not self._held:
+                    self._held_since_ns = device
                 self._held += 1
             else:
                 if bits & (_STALE | _TIME_UNCERTAIN):
@@ -678,10 +682,14 @@ class Pipeline:
                     # Nothing entered the filter during the hold, but it resumes from a state
                     # that old: predicted over the gap (a device clock), its gain is high and
                     # its output noisier than the filtered noise until it has settled again,
-                    # which takes about as long as the gap, at most its settling time;
-                    # stepped one period (no device clock), it lags whatever changed in the
-                    # gap for its whole settling time.
-                    recovery = self._settle if device is None else min(self._settle, self._held)
+                    # which takes about as long as the gap (in periods of the device clock:
+                    # F/T records lost meanwhile count), at most its settling time; stepped
+                    # one period (no device clock, or one that went back), it lags whatever
+                    # changed in the gap for its whole settling time.
+                    recovery = self._settle
+                    since, period = self._held_since_ns, self._ft_period_ns
+                    if device is not None and since is not None and period and device > since:
+                        recovery = min(recovery, -(-(device - since) // period))  # ceil
                     self._ext_suspect_until = max(self._ext_suspect_until, seq + recovery)
                     self._held = 0
                 motion_valid = True
