@@ -115,7 +115,7 @@ def _recoveries(published: list[WrenchSample]) -> list[tuple[int, int]]:
             k += 1
         held = k - start
         start = k
-        while k < len(flags) and Flag.FILTER_SETTLING in flags[k] <= _RECOVERING:
+        while k < len(flags) and Flag.FILTER_SETTLING in flags[k] and flags[k] <= _RECOVERING:
             k += 1
         runs.append((held, k - start))
     return runs
