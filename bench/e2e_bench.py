@@ -25,6 +25,9 @@ true calibration) and ``bench/latency_subscriber.py`` (a zenoh subscriber of
   sessions), which the daemon does not use by default (``LOW_LATENCY_TOML``);
 - CPU (share of one core) and RSS of the daemon from ``/proc`` once a second, next to the
   sim's and the whole machine's busy share over the same seconds (the machine is shared);
+  ``cpu_pct`` (and ``floor_cpu_pct``) is the share over the whole sampled run, the
+  per-second shares (``cpu_pct_daemon``, ``floor_cpu_pct_seconds``) their spread: the
+  kernel counts CPU time in ticks of 1 % of a core a second (:class:`proc_stats.CpuSampler`);
 - the floor (the 1000 and 7000 Hz modes): right after the daemon's run, the bare forwarder
   of bench/floor_forwarder.py (receive, unpack, scale, one 56-byte put) against a new sim at
   the same rate and priorities, with a subscriber; ``floor_cpu_pct`` is its CPU and
@@ -384,7 +387,7 @@ def run_mode(mode: Mode, duration_s: float, folder: Path, with_accuracy: bool) -
         "sim_skipped": sim_skipped(sent_log["ft_sequence"][in_window]),
         "realtime": mode.fifo,
         "latency_ms": _percentiles_ms(latency[got]),
-        "cpu_pct": _summary(sampler.cpu_pct.get("daemon", [])).get("median", float("nan")),
+        "cpu_pct": sampler.mean_pct.get("daemon", float("nan")),
         "rss_mb": _summary(sampler.rss.get("daemon", [])).get("max", float("nan")),
         "cpu_pct_daemon": _summary(sampler.cpu_pct.get("daemon", [])),
         "cpu_pct_daemon_threads": sampler.thread_pct(sampled_s),
@@ -441,7 +444,8 @@ def run_floor(mode: Mode, duration_s: float) -> dict[str, Any]:
     received = re.search(r"received (\d+)", out)
     got = int(received.group(1)) if received else 0
     return {
-        "floor_cpu_pct": _summary(sampler.cpu_pct.get("floor", [])).get("median", float("nan")),
+        "floor_cpu_pct": sampler.mean_pct.get("floor", float("nan")),
+        "floor_cpu_pct_seconds": _summary(sampler.cpu_pct.get("floor", [])),
         "floor_received": got,
         # the floor did the daemon's work only if it forwarded (nearly) every record
         "floor_complete": got >= FLOOR_COMPLETE * mode.rate_hz * duration_s,

@@ -65,7 +65,13 @@ class CpuSampler:
     """Samples a set of processes once per ``period_s`` on a thread, between start and stop.
 
     Per process it keeps the CPU share of one core of each interval and the RSS at each
-    sample; for the machine, the busy share of all its cores.
+    sample, and the share over all of them (:attr:`mean_pct`); for the machine, the busy
+    share of all its cores.
+
+    The kernel counts CPU time in whole ticks (``CLK_TCK``, 100 a second here), so a share
+    of one second is a multiple of 1 % of a core: a process at 5 % reads 4, 5 or 6 %, and a
+    median over the seconds moves by a fifth with one tick. Over the whole run the same
+    tick is 0.05 % of a 20 s window: :attr:`mean_pct` is the figure to compare.
     """
 
     pids: dict[str, int]
@@ -73,6 +79,8 @@ class CpuSampler:
     cpu_pct: dict[str, list[float]] = field(default_factory=dict)
     rss: dict[str, list[float]] = field(default_factory=dict)
     machine_pct: list[float] = field(default_factory=list)
+    #: Per process, its share of one core from the first sample to the last (%).
+    mean_pct: dict[str, float] = field(default_factory=dict)
     threads_start: dict[str, int] = field(default_factory=dict)
     threads_end: dict[str, int] = field(default_factory=dict)
     _stop: threading.Event = field(default_factory=threading.Event)
@@ -94,9 +102,9 @@ class CpuSampler:
                 self.threads_end = {}
 
     def _run(self) -> None:
-        last = {name: process_cpu_ticks(pid) for name, pid in self.pids.items()}
+        last = first = {name: process_cpu_ticks(pid) for name, pid in self.pids.items()}
         last_busy, last_total = machine_busy_ticks()
-        last_wall = time.monotonic()
+        last_wall = first_wall = time.monotonic()
         while not self._stop.wait(self.period_s):
             wall = time.monotonic()
             try:
@@ -112,6 +120,10 @@ class CpuSampler:
             if total > last_total:
                 self.machine_pct.append(100.0 * (busy - last_busy) / (total - last_total))
             last, last_busy, last_total, last_wall = now, busy, total, wall
+            self.mean_pct = {
+                name: 100.0 * (now[name] - first[name]) / CLK_TCK / (wall - first_wall)
+                for name in self.pids
+            }
 
     def thread_pct(self, seconds: float) -> dict[str, float]:
         """CPU share of one core per daemon thread over ``seconds`` between start and stop."""

@@ -10,8 +10,9 @@ The pipeline loop runs on the main thread, first unprofiled (its CPU time per sa
 figure the README's before/after tables quote), then as long again under pyinstrument --
 or, with ``--stages``, with the CPU time of each stage of the turn measured on the thread
 (:mod:`stage_timer`: the wait, each driver's read, the pose intake, the sample's
-processing, the pose lookup, the filters, the puts), which is where the time goes once the
-caches are cold after every sleep.
+processing, the clock models, the pose lookup, the filters, the compensation, the control
+outputs, the puts), which is where the time goes once the caches are cold after every
+sleep.
 
 Usage::
 
@@ -41,6 +42,8 @@ from stage_timer import StageTimer
 
 from ftbridge import sample_core
 from ftbridge.daemon.calibration import Calibration
+from ftbridge.daemon.runtime.clock import StreamClock
+from ftbridge.daemon.runtime.control_outputs import ControlOutputs
 from ftbridge.daemon.runtime.input_wait import InputWait
 from ftbridge.daemon.runtime.outputs import ZenohOutputs
 from ftbridge.daemon.runtime.pipeline import Pipeline, PipelineSettings
@@ -48,6 +51,7 @@ from ftbridge.daemon.runtime.sync import PoseSynchroniser
 from ftbridge.daemon.runtime.zenoh_session import listen_locators, open_session
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
+from ftbridge.estimator.compensator import GravityCompensator
 from ftbridge.estimator.kalman import KalmanParams, WrenchKalmanFilter
 
 
@@ -197,8 +201,11 @@ def _stage_timer() -> StageTimer:
     stages.measure(EmsconDriver, "drain", "    emScon read + decode")
     stages.measure(Pipeline, "add_tracker_sample", "    tracker sample into sync")
     stages.measure(Pipeline, "_process", "  F/T sample processing")
+    stages.measure(StreamClock, "update", "    clock models (F/T and pose streams)")
     stages.measure(PoseSynchroniser, "pose_at", "    pose lookup")
     stages.measure(WrenchKalmanFilter, "step", "    Kalman steps (2 per sample)")
+    stages.measure(GravityCompensator, "compensate", "    gravity compensation")
+    stages.measure(ControlOutputs, "publish", "    control outputs (none subscribed)")
     stages.measure(ZenohOutputs, "publish", "    encode + put")
     # the compiled core's bytes (ftbridge.sample_core): its encoding is timed in _process
     stages.measure(ZenohOutputs, "put_protobuf", "    encode + put")

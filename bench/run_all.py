@@ -156,7 +156,7 @@ def markdown(results: dict[str, Any]) -> str:
         "",
         "| mode | scheduler | sent | received | dropped | sim skipped "
         "| latency p50 / p99 / p99.9 / max (ms) "
-        "| daemon CPU (% of a core, median) | bare forwarder CPU (%, x) "
+        "| daemon CPU (% of a core, over the run) | bare forwarder CPU (%, x) "
         "| daemon RSS (MB, max) | sim CPU (%) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]

@@ -77,3 +77,27 @@ def test_this_process_has_cpu_time_memory_and_threads() -> None:
     assert proc_stats.rss_mb(pid) > 1.0
     busy, total = proc_stats.machine_busy_ticks()
     assert 0 <= busy <= total
+
+
+def test_the_share_over_the_run_is_the_cpu_time_between_the_first_and_last_sample() -> None:
+    proc_stats = load_proc_stats()
+    period_s = 0.05
+    sampler = proc_stats.CpuSampler({"me": os.getpid()}, period_s=period_s)
+    wall_0, cpu_0 = time.monotonic(), time.process_time()
+    sampler.start()
+    until = time.process_time() + 0.5  # CPU time, whatever the machine's load
+    while time.process_time() < until:
+        pass
+    sampler.stop()
+    wall_1, cpu_1 = time.monotonic(), time.process_time()
+    share = sampler.mean_pct["me"] / 100.0
+    tick_s = 1.0 / proc_stats.CLK_TCK
+    # The window (first to last sample) lies inside [wall_0, wall_1] and misses about a
+    # period at each end (four allowed: a loaded machine delays the sampler); the kernel's
+    # counts are whole ticks at either end of it. So the CPU time in the window, share *
+    # window, is at most what the process used in all and at least that less what it used
+    # outside the window.
+    cpu_s, outer_s, margin_s = cpu_1 - cpu_0, wall_1 - wall_0, 4 * period_s
+    assert share * (outer_s - margin_s) <= cpu_s + 2 * tick_s
+    assert share * outer_s >= cpu_s - margin_s - 2 * tick_s
+    assert len(sampler.cpu_pct["me"]) >= 2
