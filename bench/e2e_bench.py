@@ -58,6 +58,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -320,8 +321,18 @@ def sim_skipped(ft_sequence: np.ndarray) -> int:
     return int(steps.sum() // stride + 1 - ft_sequence.size)
 
 
-def run_mode(mode: Mode, duration_s: float, folder: Path, with_accuracy: bool) -> dict[str, Any]:
-    """One three-process run; the measurements of :mod:`e2e_bench` for ``mode``."""
+def run_mode(
+    mode: Mode,
+    duration_s: float,
+    folder: Path,
+    with_accuracy: bool,
+    daemon_environment: Mapping[str, str] | None = None,
+) -> dict[str, Any]:
+    """One three-process run; the measurements of :mod:`e2e_bench` for ``mode``.
+
+    ``daemon_environment`` is the daemon's environment (default: this process's); the sim
+    and the subscriber get this process's.
+    """
     send_log = folder / "send.npz"
     received_path = folder / "received.npz"
     sim, world, sim_lines = start_sim(mode.rate_hz, send_log, duration_s + 120, fifo=mode.fifo)
@@ -330,7 +341,8 @@ def run_mode(mode: Mode, duration_s: float, folder: Path, with_accuracy: bool) -
         config = _config(folder, world, sim_lines, mode)
         daemon = subprocess.Popen(
             [FTBRIDGE, "run", "--config", str(config), "--listen", "tcp/127.0.0.1:0"],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_environment(),
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            env=child_environment(daemon_environment),
         )  # fmt: skip
         daemon_lines: list[str] = []
         endpoint = _wait_for(

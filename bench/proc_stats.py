@@ -79,8 +79,11 @@ class CpuSampler:
     cpu_pct: dict[str, list[float]] = field(default_factory=dict)
     rss: dict[str, list[float]] = field(default_factory=dict)
     machine_pct: list[float] = field(default_factory=list)
-    #: Per process, its share of one core from the first sample to the last (%).
+    #: Per process, its share of one core from the first sample to the last (%); empty
+    #: when stopped before the first period ended.
     mean_pct: dict[str, float] = field(default_factory=dict)
+    #: The seconds from the first sample to the last: the window of :attr:`mean_pct`.
+    window_s: float = 0.0
     threads_start: dict[str, int] = field(default_factory=dict)
     threads_end: dict[str, int] = field(default_factory=dict)
     _stop: threading.Event = field(default_factory=threading.Event)
@@ -110,7 +113,8 @@ class CpuSampler:
             try:
                 now = {name: process_cpu_ticks(pid) for name, pid in self.pids.items()}
                 sizes = {name: rss_mb(pid) for name, pid in self.pids.items()}
-            except FileNotFoundError:  # a process ended: the measurement is over
+            # a process ended (a zombie has no VmRSS): the measurement is over
+            except (FileNotFoundError, ProcessLookupError, ValueError):
                 return
             busy, total = machine_busy_ticks()
             for name in self.pids:
@@ -120,8 +124,9 @@ class CpuSampler:
             if total > last_total:
                 self.machine_pct.append(100.0 * (busy - last_busy) / (total - last_total))
             last, last_busy, last_total, last_wall = now, busy, total, wall
+            self.window_s = wall - first_wall
             self.mean_pct = {
-                name: 100.0 * (now[name] - first[name]) / CLK_TCK / (wall - first_wall)
+                name: 100.0 * (now[name] - first[name]) / CLK_TCK / self.window_s
                 for name in self.pids
             }
 

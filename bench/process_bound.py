@@ -13,12 +13,16 @@ the drivers' reads and decoding, the tracker's samples into the synchroniser, th
 status, zenoh. Whatever a compiled ``_process`` did, it would still put one message per
 sample, so the bounded daemon's CPU is the least it could reach. Each pair is followed by
 the bare forwarder (``bench/floor_forwarder.py``) against a new sim, as in
-:mod:`e2e_bench`; CPU is the share of one core over the whole run.
+:mod:`e2e_bench`; CPU is the share of one core over the whole run. The two daemons
+alternate in ABBA order (the daemon first in odd pairs, the bounded one in even pairs).
 
 The bounded daemon is the installed package with that one method replaced when the process
-starts: a ``sitecustomize`` module in a temporary directory put first on ``PYTHONPATH``,
-active only in ``ftbridge run`` and only when ``FTBRIDGE_BENCH_BOUND`` is set. Its
-outputs are not the daemon's (no compensation, no flags); only its CPU is used.
+starts: a ``sitecustomize`` module in a temporary directory put first on the daemon's
+``PYTHONPATH`` (the daemon's only: the sim, the subscriber and the forwarder run as in
+:mod:`e2e_bench`), active only in ``ftbridge run`` with ``FTBRIDGE_BENCH_BOUND`` naming a
+file, which it creates: every bounded run must leave that file, and no other run. A sample
+whose wrench the compiled encoder refuses (NaN) is not put. The bounded daemon's outputs
+are not the daemon's (no compensation, no flags); only its CPU is used.
 
 Usage::
 
@@ -29,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import sys
@@ -36,18 +41,20 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from e2e_bench import FLOOR_COMPLETE, MODES, fifo_refused, run_floor, run_mode
+from e2e_bench import MODES, fifo_refused, run_floor, run_mode
 
-#: The environment variable that makes ``ftbridge run`` the bounded daemon.
+#: The environment variable that makes ``ftbridge run`` the bounded daemon: the file it
+#: creates once the replacement is in place.
 BOUND_ENV = "FTBRIDGE_BENCH_BOUND"
 
-#: The replacement, imported at interpreter start (``sitecustomize``) of every process with
-#: the directory on its path; it acts only in ``ftbridge run`` with BOUND_ENV set.
+#: The replacement, imported at interpreter start (``sitecustomize``) by the daemon.
 SITECUSTOMIZE = f'''
 import os
 import sys
+from pathlib import Path
 
-if os.environ.get("{BOUND_ENV}") and sys.argv[1:2] == ["run"]:
+MARKER = os.environ.get("{BOUND_ENV}")
+if MARKER and sys.argv[1:2] == ["run"]:
     from ftbridge.daemon.runtime import pipeline
     from ftbridge.daemon.wire.messages import PoseSource, WrenchSample
     from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED
@@ -60,51 +67,63 @@ if os.environ.get("{BOUND_ENV}") and sys.argv[1:2] == ["run"]:
         seq = self._seq
         self._seq = seq + 1
         self.counters.processed += 1
-        self.counters.published += 1
         t_ns = stamped.host_ns
         data = self._encode_wrench(
             seq, t_ns, t_ns + self._utc_offset_ns, "sensor", stamped.payload.wrench,
             PoseSource.TRACKER, NO_FLAGS, stamped.sequence, 0, (), (), "",
         )
-        self._encoded_sink.put_protobuf(TOPIC_WRENCH_COMPENSATED, WrenchSample, data)
+        if data is not None:
+            self._encoded_sink.put_protobuf(TOPIC_WRENCH_COMPENSATED, WrenchSample, data)
+            self.counters.published += 1
 
     pipeline.Pipeline._process = bounded_process
-    sys.stderr.write("bounded daemon: Pipeline._process only encodes and puts\\n")
+    Path(MARKER).touch()
 '''
 
 
-def _run(mode_name: str, duration_s: float, bounded: bool) -> dict[str, Any]:
-    """One end-to-end run of the daemon or the bounded daemon."""
-    if bounded:
-        os.environ[BOUND_ENV] = "1"
-    else:
-        os.environ.pop(BOUND_ENV, None)
-    try:
-        with tempfile.TemporaryDirectory(prefix=f"ftbridge-bound-{mode_name}-") as work:
-            return run_mode(MODES[mode_name], duration_s, Path(work), False)
-    finally:
-        os.environ.pop(BOUND_ENV, None)
+def _run(mode_name: str, duration_s: float, site: Path, bounded: bool) -> dict[str, Any]:
+    """One end-to-end run of the daemon or (``bounded``) the bounded daemon, whose
+    ``sitecustomize`` is in ``site``; raises if the replacement did not act as asked."""
+    with tempfile.TemporaryDirectory(prefix=f"ftbridge-bound-{mode_name}-") as work:
+        marker = Path(work, "bounded")
+        environment = dict(os.environ)
+        environment.pop(BOUND_ENV, None)
+        if bounded:
+            environment[BOUND_ENV] = str(marker)
+            environment["PYTHONPATH"] = os.pathsep.join(
+                [str(site), *filter(None, [os.environ.get("PYTHONPATH")])]
+            )
+        got = run_mode(MODES[mode_name], duration_s, Path(work), False, environment)
+        if marker.exists() != bounded:
+            raise RuntimeError(
+                f"{mode_name}: the {'bounded ' if bounded else ''}daemon ran "
+                f"{'without' if bounded else 'with'} the replacement of Pipeline._process"
+            )
+        return got
 
 
 def measure(pairs: int, duration_s: float, modes: list[str]) -> dict[str, Any]:
-    """Per mode, the daemon, the bounded daemon and the floor, ``pairs`` times each."""
+    """Per mode, ``pairs`` pairs of the daemon and the bounded daemon, each pair followed
+    by the bare forwarder: every run's CPU, threads, drops and latency, and the medians."""
     refused = fifo_refused()
     if refused is not None:
         raise SystemExit(f"process_bound: SCHED_FIFO refused ({refused}); the goals are fifo")
     results: dict[str, Any] = {}
-    with tempfile.TemporaryDirectory(prefix="ftbridge-bound-site-") as site:
-        Path(site, "sitecustomize.py").write_text(SITECUSTOMIZE)
-        os.environ["PYTHONPATH"] = os.pathsep.join(
-            [site, *filter(None, [os.environ.get("PYTHONPATH")])]
-        )
+    with tempfile.TemporaryDirectory(prefix="ftbridge-bound-site-") as folder:
+        site = Path(folder)
+        (site / "sitecustomize.py").write_text(SITECUSTOMIZE)
         for name in modes:
             runs: list[dict[str, Any]] = []
             for pair in range(pairs):
                 row: dict[str, Any] = {}
-                for variant, bounded in (("daemon", False), ("bounded", True)):
+                for bounded in (False, True) if pair % 2 == 0 else (True, False):
+                    variant = "bounded" if bounded else "daemon"
                     print(f"{name} pair {pair + 1}: {variant} ...", file=sys.stderr, flush=True)
-                    got = _run(name, duration_s, bounded)
-                    row[variant] = {k: got[k] for k in ("cpu_pct", "dropped", "latency_ms")}
+                    got = _run(name, duration_s, site, bounded)
+                    row[variant] = {
+                        key: got[key]
+                        for key in ("cpu_pct", "cpu_pct_daemon_threads", "dropped", "latency_ms")
+                    }
                 floor = run_floor(MODES[name], duration_s)
                 row["floor_cpu_pct"] = floor["floor_cpu_pct"]
                 row["floor_complete"] = floor["floor_complete"]
@@ -122,27 +141,31 @@ def _brief(row: dict[str, Any]) -> dict[str, float]:
     }
 
 
+def _median(values: list[float]) -> float:
+    """The median of the finite ``values`` (NaN when there is none)."""
+    finite = [v for v in values if math.isfinite(v)]
+    return statistics.median(finite) if finite else math.nan
+
+
 def _medians(runs: list[dict[str, Any]]) -> dict[str, float]:
     """Medians over the pairs: each CPU, and each daemon's CPU over the floor of its pair
-    (pairs whose forwarder fell behind, below ``FLOOR_COMPLETE`` of the records, give none)."""
+    (a pair whose forwarder fell behind, below ``e2e_bench.FLOOR_COMPLETE`` of the records, gives no
+    ratio: ``pairs_with_a_ratio`` counts those that do)."""
     complete = [r for r in runs if r["floor_complete"]]
-    out = {
-        "daemon_cpu_pct": statistics.median(r["daemon"]["cpu_pct"] for r in runs),
-        "bounded_cpu_pct": statistics.median(r["bounded"]["cpu_pct"] for r in runs),
-        "floor_cpu_pct": statistics.median(r["floor_cpu_pct"] for r in runs),
-        "floor_complete_share": FLOOR_COMPLETE,
+    return {
+        "daemon_cpu_pct": _median([r["daemon"]["cpu_pct"] for r in runs]),
+        "bounded_cpu_pct": _median([r["bounded"]["cpu_pct"] for r in runs]),
+        "floor_cpu_pct": _median([r["floor_cpu_pct"] for r in runs]),
+        "pairs_with_a_ratio": len(complete),
+        "daemon_x_floor": _median([r["daemon"]["cpu_pct"] / r["floor_cpu_pct"] for r in complete]),
+        "bounded_x_floor": _median(
+            [r["bounded"]["cpu_pct"] / r["floor_cpu_pct"] for r in complete]
+        ),
     }
-    if complete:
-        out["daemon_x_floor"] = statistics.median(
-            r["daemon"]["cpu_pct"] / r["floor_cpu_pct"] for r in complete
-        )
-        out["bounded_x_floor"] = statistics.median(
-            r["bounded"]["cpu_pct"] / r["floor_cpu_pct"] for r in complete
-        )
-    return out
 
 
 def main() -> int:
+    """Measure, print the medians, and write every run with ``--json``."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
     parser.add_argument("--pairs", type=int, default=3)
     parser.add_argument("--duration", type=float, default=20.0, help="seconds per run")
@@ -158,12 +181,9 @@ def main() -> int:
         m = r["medians"]
         print(
             f"{name} Hz, medians of {args.pairs} pairs: daemon {m['daemon_cpu_pct']:.1f} %, "
-            f"bounded {m['bounded_cpu_pct']:.1f} %, floor {m['floor_cpu_pct']:.1f} %"
-            + (
-                f"; x floor: daemon {m['daemon_x_floor']:.2f}, bounded {m['bounded_x_floor']:.2f}"
-                if "daemon_x_floor" in m
-                else ""
-            )
+            f"bounded {m['bounded_cpu_pct']:.1f} %, floor {m['floor_cpu_pct']:.1f} %; "
+            f"x floor ({m['pairs_with_a_ratio']} pairs): daemon {m['daemon_x_floor']:.2f}, "
+            f"bounded {m['bounded_x_floor']:.2f}"
         )
     if args.json is not None:
         args.json.write_text(json.dumps(results, indent=2))

@@ -201,7 +201,8 @@ def _stage_timer() -> StageTimer:
     stages.measure(EmsconDriver, "drain", "    emScon read + decode")
     stages.measure(Pipeline, "add_tracker_sample", "    tracker sample into sync")
     stages.measure(Pipeline, "_process", "  F/T sample processing")
-    stages.measure(StreamClock, "update", "    clock models (F/T and pose streams)")
+    # also called in the pose intake: its time there counts in both stages
+    stages.measure(StreamClock, "update", "    clock models (F/T, and the poses' in their intake)")
     stages.measure(PoseSynchroniser, "pose_at", "    pose lookup")
     stages.measure(WrenchKalmanFilter, "step", "    Kalman steps (2 per sample)")
     stages.measure(GravityCompensator, "compensate", "    gravity compensation")

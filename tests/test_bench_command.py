@@ -85,19 +85,21 @@ def test_the_share_over_the_run_is_the_cpu_time_between_the_first_and_last_sampl
     sampler = proc_stats.CpuSampler({"me": os.getpid()}, period_s=period_s)
     wall_0, cpu_0 = time.monotonic(), time.process_time()
     sampler.start()
-    until = time.process_time() + 0.5  # CPU time, whatever the machine's load
+    until = time.process_time() + 0.3  # CPU time, whatever the machine's load
     while time.process_time() < until:
         pass
+    # idle for longer than it was busy: the share of the last interval, or a median over
+    # the intervals, would fall below the lower bound
+    time.sleep(12 * period_s)
     sampler.stop()
     wall_1, cpu_1 = time.monotonic(), time.process_time()
-    share = sampler.mean_pct["me"] / 100.0
+    window_s = sampler.window_s
+    in_window_s = sampler.mean_pct["me"] / 100.0 * window_s
     tick_s = 1.0 / proc_stats.CLK_TCK
-    # The window (first to last sample) lies inside [wall_0, wall_1] and misses about a
-    # period at each end (four allowed: a loaded machine delays the sampler); the kernel's
-    # counts are whole ticks at either end of it. So the CPU time in the window, share *
-    # window, is at most what the process used in all and at least that less what it used
-    # outside the window.
-    cpu_s, outer_s, margin_s = cpu_1 - cpu_0, wall_1 - wall_0, 4 * period_s
-    assert share * (outer_s - margin_s) <= cpu_s + 2 * tick_s
-    assert share * outer_s >= cpu_s - margin_s - 2 * tick_s
+    cpu_s, outside_s = cpu_1 - cpu_0, (wall_1 - wall_0) - window_s
+    assert 0.0 < window_s <= wall_1 - wall_0
+    # The CPU time in the window (whole ticks at either end of it) is at most what the
+    # process used in all, and at least that less what its two threads could use outside.
+    assert in_window_s <= cpu_s + 2 * tick_s
+    assert in_window_s >= cpu_s - 2 * outside_s - 2 * tick_s
     assert len(sampler.cpu_pct["me"]) >= 2
