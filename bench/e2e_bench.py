@@ -27,7 +27,8 @@ true calibration) and ``bench/latency_subscriber.py`` (a zenoh subscriber of
   sim's and the whole machine's busy share over the same seconds (the machine is shared);
   ``cpu_pct`` (and ``floor_cpu_pct``) is the share over the whole sampled run, the
   per-second shares (``cpu_pct_daemon``, ``floor_cpu_pct_seconds``) their spread: the
-  kernel counts CPU time in ticks of 1 % of a core a second (:class:`proc_stats.CpuSampler`);
+  kernel counts CPU time in 10 ms ticks, 1 % of a core in a 1 s interval
+  (:class:`proc_stats.CpuSampler`);
 - the floor (the 1000 and 7000 Hz modes): right after the daemon's run, the bare forwarder
   of bench/floor_forwarder.py (receive, unpack, scale, one 56-byte put) against a new sim at
   the same rate and priorities, with a subscriber; ``floor_cpu_pct`` is its CPU and
