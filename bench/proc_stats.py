@@ -6,8 +6,15 @@
 - Memory: ``VmRSS`` of ``/proc/PID/status`` (kB).
 - Threads: the same CPU fields per thread in ``/proc/PID/task/TID/stat``, named by
   ``/proc/PID/task/TID/comm``: which thread of the daemon spends the time.
-- The machine: the busy share of all cores from the first line of ``/proc/stat``, as the
-  reference of how loaded the shared machine was during the same interval.
+- The machine: the busy share of all cores, as the reference of how loaded the shared
+  machine was during the same interval: one less the idle time of all cores (``idle`` and
+  ``iowait`` of ``/proc/stat``'s first line) over the cores times the wall time. Not the
+  other buckets of that line: with ``CONFIG_TICK_CPU_ACCOUNTING`` they are sampled at the
+  scheduler's tick (250 Hz here), and a load that wakes on the millisecond grid, as the
+  benchmarks' 1000 Hz streams do, escapes the samples -- a 1 kHz loop working 0.3 ms each
+  millisecond under ``SCHED_FIFO`` showed 0.0 % of both cores there while it used 16 %
+  (its own CPU time); the idle time, which the idle loop measures on entry and exit,
+  gave 15.9 %.
 """
 
 from __future__ import annotations
@@ -52,11 +59,15 @@ def thread_cpu_ticks(pid: int) -> dict[str, int]:
     return ticks
 
 
-def machine_busy_ticks() -> tuple[int, int]:
-    """(busy, total) ticks of all cores since boot, from ``/proc/stat``."""
-    values = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+def machine_busy_ticks() -> tuple[float, float]:
+    """(busy, total) CPU time of all cores in ticks, whose differences between two calls
+    give the machine's busy share: total is the cores times the monotonic clock, busy that
+    less the cores' idle time from ``/proc/stat`` (see the module's docstring)."""
+    lines = Path("/proc/stat").read_text().splitlines()
+    values = [int(v) for v in lines[0].split()[1:]]
     idle = values[3] + values[4]  # idle + iowait
-    total = sum(values[:8])  # user nice system idle iowait irq softirq steal
+    cores = sum(1 for line in lines[1:] if line.startswith("cpu"))  # those the sums cover
+    total = cores * time.monotonic() * CLK_TCK
     return total - idle, total
 
 

@@ -103,3 +103,24 @@ def test_the_share_over_the_run_is_the_cpu_time_between_the_first_and_last_sampl
     assert in_window_s <= cpu_s + 2 * tick_s
     assert in_window_s >= cpu_s - 2 * outside_s - 2 * tick_s
     assert len(sampler.cpu_pct["me"]) >= 2
+
+
+def test_the_machine_busy_share_sees_a_load_on_the_millisecond_grid() -> None:
+    # The benchmarks' 1000 Hz streams wake on the millisecond: the tick-sampled buckets of
+    # /proc/stat can miss such a load entirely. The busy share may hold other processes'
+    # work too, never less than this process's own.
+    proc_stats = load_proc_stats()
+    busy_0, total_0 = proc_stats.machine_busy_ticks()
+    cpu_0 = time.process_time()
+    next_ns = (time.monotonic_ns() // 1_000_000 + 1) * 1_000_000
+    for _ in range(500):  # 0.3 ms of work each millisecond, for about half a second
+        time.sleep(max(0, next_ns - time.monotonic_ns()) / 1e9)
+        until = time.perf_counter() + 0.0003
+        while time.perf_counter() < until:
+            pass
+        next_ns += 1_000_000
+    busy_1, total_1 = proc_stats.machine_busy_ticks()
+    own_ticks = (time.process_time() - cpu_0) * proc_stats.CLK_TCK
+    # the idle time is read in whole ticks: one at either end
+    assert busy_1 - busy_0 >= own_ticks - 2
+    assert busy_1 - busy_0 <= total_1 - total_0
