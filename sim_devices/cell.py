@@ -168,6 +168,10 @@ class VirtualCell:
 
     def start(self) -> Self:
         """Start every emulator; on a failure the ones already started are closed again."""
+        # A box streams at once on a start request; without this, the first one waits for
+        # the table of every reading before the world's present, longer than a client's
+        # silence timeout on a loaded machine.
+        self.world.prepare_readings(self.world.now())
         try:
             for emulator in (self.netft, self.emscon, self.egm):
                 if emulator is not None:

@@ -141,6 +141,8 @@ class NetFtCanEmulatorStats:
         Replies cut short by a new request.
     frames_sent : int
         Reply frames sent.
+    send_errors : int
+        Reply frames the bus refused (nobody listening, a full queue, a closed bus).
     """
 
     requests: int
@@ -148,6 +150,7 @@ class NetFtCanEmulatorStats:
     replies_started: int
     replies_aborted: int
     frames_sent: int
+    send_errors: int
 
 
 class NetFtCanDevice:
@@ -281,6 +284,7 @@ class NetFtCanEmulator(EmulatorBase):
         self._bus = bus
         self._device = NetFtCanDevice(self.config, source, time.monotonic())
         self._lock = threading.Lock()
+        self._send_errors = 0
 
     def _open(self) -> list[Worker]:
         """The thread that answers requests (the bus is the caller's, open already)."""
@@ -308,6 +312,7 @@ class NetFtCanEmulator(EmulatorBase):
                 replies_started=d.replies_started,
                 replies_aborted=d.replies_aborted,
                 frames_sent=d.frames_sent,
+                send_errors=self._send_errors,
             )
 
     def _serve(self) -> None:
@@ -319,6 +324,8 @@ class NetFtCanEmulator(EmulatorBase):
                 try:
                     self._bus.send(frame_to_message(frame))
                 except can.CanError as err:  # nobody listening, a full queue, a closed bus
+                    with self._lock:
+                        self._send_errors += 1
                     _log.debug("netft can emulator: send failed: %s", err)
             timeout_s = _POLL_S
             if next_due_s is not None:

@@ -20,7 +20,9 @@ Device model
   Records are paced from that schedule: each wake-up sends however many are due, so the
   long-run rate is exact whatever the sleep granularity. A sender that fell further behind
   than ``max_burst_s`` skips the excess (counted in ``late_records``), as a late box loses
-  samples rather than bursting.
+  samples rather than bursting. A start request that arrives while records are due (or
+  buffered but not sent) restarts the stream without them; they count as late too, so the
+  client's ``ft_sequence`` gaps are always what the box says it lost.
 - One client at a time: each start request makes its sender (or the destination an extended
   request names) the client, restarts ``rdt_sequence`` at 1 and starts real-time (one record
   per datagram) or buffered (``comrdtbsiz`` records per datagram) output; ``sample_count`` >
@@ -269,6 +271,7 @@ class EmulatorStats:
     readft_requests: int
     cgi_requests: int
     ignored_cgi_parameters: int
+    send_errors: int
 
 
 _SATURATED = int(RdtStatus.SATURATION | RdtStatus.ERROR)
@@ -378,6 +381,8 @@ class RdtStream:
             if not self._settings.enabled:  # comrdte off: the box does not answer RDT
                 self.ignored_requests += 1
                 return
+            if self.client is not None:
+                self.late_records += self._lost_to_restart(now_s)
             self.client = request.destination or sender
             self.command = command
             self._next_f = self.sample_index(now_s) + 1
@@ -442,12 +447,9 @@ class RdtStream:
         if self.client is None:
             return None, []
         client = self.client
-        latest = self.sample_index(now_s)
-        if latest < self._next_f:
+        count = self._count_due(now_s)
+        if count == 0:
             return client, []
-        count = (latest - self._next_f) // self._stride + 1
-        if self._remaining is not None:
-            count = min(count, self._remaining)
         if count > self._max_burst:
             # Records this late are lost, as on a box that could not send them in time;
             # they still count towards sample_count.
@@ -473,6 +475,25 @@ class RdtStream:
                 self.client = None
                 self.command = RdtCommand.STOP
         return client, datagrams
+
+    def _count_due(self, now_s: float) -> int:
+        """How many records of the stream are due by ``now_s`` and not produced yet."""
+        latest = self.sample_index(now_s)
+        if latest < self._next_f:
+            return 0
+        count = (latest - self._next_f) // self._stride + 1
+        return count if self._remaining is None else min(count, self._remaining)
+
+    def _lost_to_restart(self, now_s: float) -> int:
+        """Records a restart at ``now_s`` loses: those buffered, and those due, counted as
+        the client's ``ft_sequence`` step to the restarted stream's first record shows them
+        (that record is the sample after ``now_s``, off the old stream's grid)."""
+        # step = first - next_f in internal samples, rounded to records
+        step = self.sample_index(now_s) + 1 - self._next_f
+        due = max(0, (step + self._stride // 2) // self._stride)
+        if self._remaining is not None:
+            due = min(due, self._remaining)
+        return due + len(self._pending)
 
     def _flush(self) -> bytes:
         datagram = encode_rdt_datagram(self._pending)
@@ -616,6 +637,7 @@ class NetFtEmulator(EmulatorBase):
         self._tcp: _CommandServer | None = None
         self._requests = 0
         self._malformed_requests = 0
+        self._send_errors = 0  # datagrams the kernel refused (a full buffer, no route)
         self._faults: DatagramFaults | None = None
         self._send_log: RdtSendLog | None = None
         self._web = self.config.web()
@@ -756,6 +778,7 @@ class NetFtEmulator(EmulatorBase):
                 readft_requests=self._readft_requests,
                 cgi_requests=self._web.cgi_requests,
                 ignored_cgi_parameters=self._web.ignored_parameters,
+                send_errors=self._send_errors,
             )
 
     def log_sends(self) -> RdtSendLog:
@@ -806,6 +829,8 @@ class NetFtEmulator(EmulatorBase):
                         try:
                             udp.sendto(out, client)
                         except OSError as err:  # a full socket buffer or a vanished route
+                            with self._lock:
+                                self._send_errors += 1
                             _log.debug("netft emulator: send to %s failed: %s", client, err)
             timeout_s = _POLL_S
             if next_due_s is not None:

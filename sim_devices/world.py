@@ -424,6 +424,16 @@ class World:
                 )
             return chunk
 
+    def prepare_readings(self, t: float) -> None:
+        """Compute the sensor's reading table through world time ``t`` now.
+
+        The table is built in time order from ``t = 0`` (creep, the signal filter and the
+        drift carry state), so the first reading at a late start time pays for all the rows
+        before it: 0.2 s at ``t = 96`` on the reference machine. A device emulator calls
+        this before it serves, so that its first sample is not late.
+        """
+        self._chunk_holding(max(int(t * self._rate_hz), 0))
+
     def measured_wrench(self, t: float) -> tuple[FloatArray, bool]:
         """What the sensor reads at ``t``: the hot path of the F/T emulators.
 

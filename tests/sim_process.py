@@ -60,6 +60,13 @@ class SimProcess:
         return float(match.group(1))
 
 
+def netft_records_lost(counters: Mapping[str, str]) -> int:
+    """Records the Net F/T emulator produced and never delivered, from its final counters
+    (:meth:`SimProcess.stop`): skipped by a fault hook, lost by a starved sender, refused by
+    the kernel. A client's ``ft_sequence`` gaps beyond these were lost on its side."""
+    return sum(int(counters[k]) for k in ("records_skipped", "late_records", "send_errors"))
+
+
 def daemon_config(
     directory: Path,
     sim: SimProcess,

@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 import can
 import numpy as np
 import pytest
-from sim_process import SimLauncher, SimProcess
+from sim_process import SimLauncher, SimProcess, netft_records_lost
 
 from ftbridge.drivers.base import DriverBase, Stamped
 from ftbridge.drivers.canopen_ft import CanOpenFtConfig, CanOpenFtDriver, CanOpenFtReading
@@ -75,10 +75,10 @@ def test_netft_streams_the_world_at_its_rate(
         health = driver.health()
     emulator = sim.stop()["netft"]
     assert rate_hz(samples) == pytest.approx(rate, rel=0.01)
-    # A gap is a record the emulator skipped because the machine starved it (it says so)
+    # A gap is a record the emulator lost because the machine starved it (it says so)
     # or one the kernel dropped while the driver was starved; each is counted, and on a
     # quiet machine there are none.
-    assert health.gaps <= int(emulator["records_skipped"]) + 0.005 * len(samples)
+    assert health.gaps <= netft_records_lost(emulator) + 0.005 * len(samples)
     assert health.dropped == 0
     assert health.malformed == 0
 

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from sim_process import Daemon, SimLauncher, SimProcess, daemon_config
+from sim_process import Daemon, SimLauncher, SimProcess, daemon_config, netft_records_lost
 
 from ftbridge.daemon.calibration import CalibrationStore
 from ftbridge.estimator.frames import FloatArray
@@ -153,11 +153,10 @@ def test_compensated_wrench_in_free_rotation_meets_the_papers_bounds(
     assert 0 <= netft["accepted"] - pipeline["received"] <= netft["queued"] + 50
     assert pipeline["received"] == pipeline["accepted"] + pipeline["dropped"]
     assert pipeline["dropped"] < 200  # the samples before the first tracker pose arrived
-    # Records the emulator skipped or lost (it was starved: records later than its burst
-    # limit are lost, as on a late box, counted in late_records; on this machine 1.4 % and
-    # 1.9 % in two runs, equal to the gaps) or the kernel dropped (the daemon was):
-    # counted as gaps, and rare.
-    lost_by_sim = int(emulator["records_skipped"]) + int(emulator["late_records"])
+    # Records the emulator lost (it was starved: records later than its burst limit, or
+    # owed when a start request came again, are lost as on a late box) or the kernel
+    # dropped (the daemon was): counted as gaps, and rare.
+    lost_by_sim = netft_records_lost(emulator)
     assert netft["gaps"] <= lost_by_sim + 0.02 * netft["accepted"], (netft, emulator)
     assert netft["dropped"] == 0
 

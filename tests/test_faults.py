@@ -13,7 +13,7 @@ import time
 from collections.abc import Callable, Iterator
 
 import pytest
-from sim_process import SimLauncher, SimProcess
+from sim_process import SimLauncher, SimProcess, netft_records_lost
 
 from ftbridge.drivers.netft import NetFtConfig, NetFtDriver
 from ftbridge.sim_devices.faults import DatagramFaults, FaultRates, parse_fault_spec
@@ -117,7 +117,7 @@ def test_netft_faults_from_another_process_are_each_counted_by_the_driver(
     seen = stream_netft(sim, 6.0)
     stats = sim.stop()
     injected = {k: int(v) for k, v in stats["faults-netft"].items()}
-    skipped = int(stats["netft"]["records_skipped"])  # a starved emulator skips records
+    lost_by_box = netft_records_lost(stats["netft"])  # a starved emulator loses records
     assert injected["datagrams"] > 5000
     assert seen["duplicates"] == injected["duplicate"]
     assert seen["malformed"] == injected["truncate"]
@@ -125,7 +125,7 @@ def test_netft_faults_from_another_process_are_each_counted_by_the_driver(
     assert seen["reordered"] == injected["reorder"]
     # What never reached the consumer: lost, truncated, or overtaken; a loss right at the
     # start or end of the stream is invisible to a sequence counter (at most one each).
-    expected_gaps = injected["loss"] + injected["truncate"] + injected["reorder"] + skipped
+    expected_gaps = injected["loss"] + injected["truncate"] + injected["reorder"] + lost_by_box
     assert expected_gaps - 2 <= seen["gaps"] <= expected_gaps + 0.002 * seen["received"]
     assert seen["resyncs"] == 0
 

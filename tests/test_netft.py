@@ -53,12 +53,15 @@ from ftbridge.drivers.netft_codec import (
     si_to_counts,
 )
 from ftbridge.errors import ConfigError
+from ftbridge.sim_devices.cell import VirtualCell
 from ftbridge.sim_devices.netft_emulator import (
     NetFtEmulator,
     NetFtEmulatorConfig,
     RdtStream,
     WrenchSource,
 )
+from ftbridge.sim_devices.scenario import load_scenario
+from ftbridge.sim_devices.world import World
 
 FloatArray = NDArray[np.float64]
 LOOPBACK = "127.0.0.1"
@@ -348,6 +351,33 @@ def test_a_late_sender_skips_records_instead_of_bursting() -> None:
     assert stream.client is None
 
 
+@pytest.mark.parametrize("command", [RdtCommand.START_REALTIME, RdtCommand.START_BUFFERED])
+@pytest.mark.parametrize("stall_s", [0.0, 0.00049, 0.0005, 0.3])
+def test_a_restart_while_records_are_due_counts_them_as_the_clients_gaps(
+    command: RdtCommand, stall_s: float
+) -> None:
+    # A sender starved when the client's start request came again (its silence timeout)
+    # restarts the stream without the records it owed: the client sees an ft_sequence step,
+    # and the box must count as late exactly what that step skips.
+    config = NetFtEmulatorConfig(rdt_rate_hz=1000, rdt_buffer_size=3)
+    stream = RdtStream(config, SineSource(), power_up_s=0.0)
+    client = (LOOPBACK, 5000)
+    stream.handle(RdtRequest(command), client, now_s=1.0)
+    records = []
+    for step in range(1, 101):  # the server loop wakes every millisecond: 100 records
+        records += [r for d in stream.due(1.0 + step * 1e-3)[1] for r in decode_rdt_datagram(d)]
+    # buffered, three to a datagram: one record waits in the buffer, lost with the restart
+    stream.handle(RdtRequest(command), client, now_s=1.1 + stall_s)
+    for step in range(1, 101):
+        now_s = 1.1 + stall_s + step * 1e-3
+        records += [r for d in stream.due(now_s)[1] for r in decode_rdt_datagram(d)]
+    tracker = SequenceTracker(SEQUENCE_MODULUS, stride=7)
+    for record in records:
+        assert tracker.accept(record.ft_sequence) is not None
+    assert stream.late_records == tracker.gaps
+    assert tracker.gaps >= round(stall_s * 1000)
+
+
 def test_multi_unit_requests_are_ignored_and_counted() -> None:
     stream = RdtStream(NetFtEmulatorConfig(), SineSource(), power_up_s=0.0)
     stream.handle(RdtRequest(RdtCommand.START_MULTI_UNIT), (LOOPBACK, 5000), now_s=1.0)
@@ -545,6 +575,31 @@ def test_bias_only_on_request_then_readings_are_relative(stack: ExitStack) -> No
     assert after
     assert all(s.payload.record.counts == zero for s in after)
     assert all(np.all(s.payload.wrench == 0.0) for s in after)
+
+
+def test_a_cell_started_late_in_its_world_streams_at_once(stack: ExitStack) -> None:
+    # The world's reading table is built in time order from t = 0; a cell started 96 s
+    # into its world must have built it before it serves, or the first start request
+    # waits for it (0.2 s here, past a client's silence timeout on a loaded machine).
+    world = World(load_scenario("paper"), seed=7, start_s=time.monotonic() - 96.0)
+    cell = stack.enter_context(VirtualCell(world))
+    client = stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
+    client.settimeout(2.0)
+    client.connect(cell.netft.rdt_address)
+    client.send(encode_rdt_request(RdtRequest(RdtCommand.START_REALTIME, 100)))
+    records = [decode_rdt_datagram(client.recv(2048))[0] for _ in range(100)]
+    assert np.all(np.diff([r.ft_sequence for r in records]) == 7)
+    assert cell.netft.stats().late_records == 0
+
+
+def test_datagrams_the_kernel_refuses_are_counted(stack: ExitStack) -> None:
+    # An extended start request naming port 0: every send fails (EINVAL), none silently.
+    emulator = start_emulator(stack, SineSource())
+    client = stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
+    client.connect(emulator.rdt_address)
+    client.send(encode_rdt_request(RdtRequest(RdtCommand.START_REALTIME, 20, (LOOPBACK, 0))))
+    assert wait_until(lambda: emulator.stats().send_errors == 20)
+    assert emulator.stats().records_sent == 20
 
 
 def test_stop_then_start_streaming(stack: ExitStack) -> None:
