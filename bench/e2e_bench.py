@@ -417,9 +417,12 @@ def run_mode(
     return result
 
 
-def run_floor(mode: Mode, duration_s: float) -> dict[str, Any]:
+def run_floor(mode: Mode, duration_s: float, script: Path = FLOOR) -> dict[str, Any]:
     """The bare forwarder (bench/floor_forwarder.py) against the same sim, scheduled as the
-    daemon is in ``mode``, with a subscriber: its CPU is the floor of the daemon's stack."""
+    daemon is in ``mode``, with a subscriber: its CPU is the floor of the daemon's stack.
+
+    ``script`` is run as ``forward`` and ``count`` (floor_forwarder.py's command line):
+    another per-sample path measured the same way (bench/thin_path.py)."""
     sim, _, sim_lines = start_sim(mode.rate_hz, None, duration_s + 120, fifo=mode.fifo)
     forwarder: subprocess.Popen[str] | None = None
     counter: subprocess.Popen[str] | None = None
@@ -427,7 +430,7 @@ def run_floor(mode: Mode, duration_s: float) -> dict[str, Any]:
         ports = sim_ports(sim_lines)
         forwarder = subprocess.Popen(
             [
-                *_chrt(DAEMON_PRIORITY, mode.fifo), sys.executable, str(FLOOR), "forward",
+                *_chrt(DAEMON_PRIORITY, mode.fifo), sys.executable, str(script), "forward",
                 ports["host"], str(ports["rdt"]), "tcp/127.0.0.1:0", str(duration_s + 60),
             ],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -435,7 +438,7 @@ def run_floor(mode: Mode, duration_s: float) -> dict[str, Any]:
         locator = _wait_for(forwarder.stdout, r"on (tcp/\S+)", "the floor forwarder", []).group(1)
         counter = subprocess.Popen(
             [
-                *_chrt(SUBSCRIBER_PRIORITY, mode.fifo), sys.executable, str(FLOOR), "count",
+                *_chrt(SUBSCRIBER_PRIORITY, mode.fifo), sys.executable, str(script), "count",
                 locator, str(duration_s),
             ],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
