@@ -42,7 +42,7 @@ from stage_timer import StageTimer
 
 from ftbridge import sample_core
 from ftbridge.daemon.calibration import Calibration
-from ftbridge.daemon.runtime.clock import StreamClock
+from ftbridge.daemon.runtime.clock import stream_clock
 from ftbridge.daemon.runtime.control_outputs import ControlOutputs
 from ftbridge.daemon.runtime.input_wait import InputWait
 from ftbridge.daemon.runtime.outputs import ZenohOutputs
@@ -202,7 +202,8 @@ def _stage_timer() -> StageTimer:
     stages.measure(Pipeline, "add_tracker_sample", "    tracker sample into sync")
     stages.measure(Pipeline, "_process", "  F/T sample processing")
     # also called in the pose intake: its time there counts in both stages
-    stages.measure(StreamClock, "update", "    clock models (F/T, and the poses' in their intake)")
+    clock_type = type(stream_clock())  # the compiled model's, or StreamClock
+    stages.measure(clock_type, "update", "    clock models (F/T, and the poses' in their intake)")
     stages.measure(PoseSynchroniser, "pose_at", "    pose lookup")
     stages.measure(WrenchKalmanFilter, "step", "    Kalman steps (2 per sample)")
     stages.measure(GravityCompensator, "compensate", "    gravity compensation")

@@ -26,7 +26,7 @@ import time
 import numpy as np
 
 from ftbridge import sample_core
-from ftbridge.daemon.runtime.clock import ClockConfig, StreamClock
+from ftbridge.daemon.runtime.clock import ClockConfig, stream_clock
 from ftbridge.daemon.runtime.sync import PoseSynchroniser, SyncFrames
 from ftbridge.drivers.base import Stamped
 from ftbridge.drivers.emscon import EmsconConfig, EmsconDriver, TrackerSample
@@ -94,7 +94,7 @@ class Thread:
             A_T_S = np.eye(4)
             A_T_S[:3, 3] = (0.01, 0.02, 0.15)
             self.sync = PoseSynchroniser(SyncFrames(A_T_S=A_T_S))
-            self.clock = StreamClock(ClockConfig())
+            self.clock = stream_clock(ClockConfig())
         self.host_ns = 10**12
 
     def decode(self, chunk: bytes) -> list[Stamped[TrackerSample]]:

@@ -25,6 +25,8 @@
 #include <sys/socket.h>
 #include <time.h>
 
+#include "_stream_clock.h"
+
 static PyObject *numpy_empty;  /* numpy.empty */
 static PyObject *shape_six;    /* (6,) */
 
@@ -1502,5 +1504,10 @@ PyMODINIT_FUNC PyInit__sample_core(void)
     if (shape_six == NULL || str_current == NULL || str_offset_ns == NULL || str_steps == NULL) {
         return NULL;
     }
-    return PyModule_Create(&module);
+    PyObject *created = PyModule_Create(&module);
+    if (created == NULL || add_stream_clock_type(created) != 0) {
+        Py_XDECREF(created);
+        return NULL;
+    }
+    return created;
 }

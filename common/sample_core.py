@@ -1,6 +1,6 @@
 """Which per-sample core runs: the compiled one (``ftbridge._sample_core``) or the Python path.
 
-The compiled core is six C functions, each the twin of a Python reference that stays the
+The compiled core is C functions, each the twin of a Python reference that stays the
 behaviour (``common/_sample_core.c``): one UDP datagram read with the kernel's drop count
 and arrival stamp (``udp_socket.receive_into``, for the Net F/T driver), the real-time RDT
 record's decode and scaling (``NetFtDriver._decode``), the pose between two samples
@@ -10,7 +10,10 @@ the gravity compensation at a pose (``GravityCompensator.compensate``) and a
 tracker samples of a continuous probe result (``EmsconDriver._on_records``) and a tracker
 pose's floats in the synchroniser (``sync._pose_floats``). Each
 returns None for whatever its fast case does not cover, and the caller then runs the
-reference. The tests run both cores on the same inputs and require equal results
+reference. One twin is a whole object: the clock model of a stream whose device time does
+not wrap (``StreamClockCore``, ``common/_stream_clock.c``, which
+:func:`ftbridge.daemon.runtime.clock.stream_clock` builds in place of ``StreamClock``), whose
+state lives in C. The tests run both cores on the same inputs and require equal results
 (``tests/test_sample_core.py``).
 
 ``make install`` compiles the extension when a C compiler and the Python headers are there;

@@ -558,3 +558,97 @@ def test_an_interpolated_pose_is_bit_for_bit_that_of_the_python_path() -> None:
             assert q == r
             assert not B.flags.writeable
             assert B.shape == (4, 4)
+
+
+# --- the clock model -------------------------------------------------------------------------
+
+#: What a stream does at a sample: arrive with a small jitter (``paced``), or one of the
+#: model's edges, each about this many times in a run: a stall after which the samples
+#: arrive in a burst (queued; some longer than the late tolerance), a delay that stays (a
+#: raised floor: backlog, or a device clock that stepped back), the device clock stepping
+#: back or forward, the counter restarting, an explicit restart.
+CLOCK_EDGES = {"stall": 40, "long_stall": 4, "raise": 8, "back": 6, "forward": 6, "reset": 3}
+CLOCK_RESTARTS = 4
+
+
+def _clock_stream(seed: int, period_ns: int, duration_s: float) -> list[tuple[str, int, int]]:
+    """``(event, device_ns, host_ns)`` of a stream at ``period_ns`` for ``duration_s`` with
+    every edge of the model (:data:`CLOCK_EDGES`), from ``seed``."""
+    rng = np.random.default_rng(seed)
+    n = round(duration_s * NS_PER_S / period_ns)
+    names = ["paced", *CLOCK_EDGES, "restart"]
+    counts = [*CLOCK_EDGES.values(), CLOCK_RESTARTS]
+    p = [1.0 - sum(counts) / n, *(c / n for c in counts)]
+    device, host_base = 1_700_000_000 * NS_PER_S, 3_600 * NS_PER_S
+    delay, burst_until_ns = 250_000, -1
+    out = []
+    for k, event in enumerate(rng.choice(names, size=n, p=p)):
+        device += period_ns
+        now_ns = host_base + k * period_ns
+        if event == "stall":
+            burst_until_ns = now_ns + int(rng.exponential(0.1 * NS_PER_S))
+        elif event == "long_stall":
+            burst_until_ns = now_ns + int(rng.uniform(1.2, 2.0) * NS_PER_S)
+        elif event == "raise":
+            delay += int(rng.integers(1, 3_000_000))
+        elif event == "back":
+            device -= int(rng.integers(1, 50 * period_ns))
+        elif event == "forward":
+            device += int(rng.integers(period_ns, 100 * period_ns))
+        elif event == "reset":
+            device = int(rng.integers(0, 10 * NS_PER_S))
+        # a sample read in a burst arrives at its end, with every one before it
+        host = max(now_ns, burst_until_ns) + delay + int(rng.exponential(80_000))
+        out.append((str(event), device, host))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(9))
+def test_the_clock_model_is_bit_for_bit_that_of_the_python_path(seed: int) -> None:
+    # The tracker's (4 ms) and the F/T's (1 ms, 0.14 ms) streams, on the daemon's two
+    # configurations (the poses' latency) and a short window, through every edge.
+    from ftbridge.daemon.runtime.clock import ClockConfig, StreamClock, stream_clock
+
+    period_ns = (4_000_000, 1_000_000, 142_857)[seed % 3]
+    config = (
+        ClockConfig(),
+        ClockConfig(latency_ns=-1_500_000),
+        ClockConfig(block_s=0.05, window_s=0.5, settle_s=0.2, late_tolerance_s=0.1),
+    )[seed // 3]
+    reference = StreamClock(config)
+    with sample_core.using("compiled"):
+        twin = stream_clock(config)
+    assert type(twin) is not StreamClock
+    tracked = 0
+    for k, (event, device, host) in enumerate(_clock_stream(seed, period_ns, 40.0)):
+        if event == "restart":
+            reference.restart()
+            twin.restart()
+        assert twin.update(device, host) == reference.update(device, host), (k, event)
+        assert twin.settled == reference.settled, k
+        tracked += reference.settled
+        if k % 97 == 0:
+            assert twin.state() == reference.state(), k
+    final = reference.state()
+    assert twin.state() == final
+    # the edges happened: re-acquisitions, queued and late samples, a settled model
+    assert final.restarts > CLOCK_RESTARTS
+    assert final.queued > 0
+    assert final.late > 0
+    assert tracked > 0
+    assert twin.config is config
+
+
+def test_the_compiled_clock_model_is_chosen_where_it_applies() -> None:
+    from ftbridge.daemon.runtime.clock import ClockConfig, StreamClock, stream_clock
+
+    with sample_core.using("compiled"):
+        assert type(stream_clock()) is not StreamClock
+        # a wrapping counter: the Python model, which unwraps it
+        assert type(stream_clock(ClockConfig(ticks_per_second=7000.0, modulus=2**32))) is (
+            StreamClock
+        )
+        with pytest.raises(OverflowError):
+            stream_clock().update(2**63, 0)
+    with sample_core.using("python"):
+        assert type(stream_clock()) is StreamClock

@@ -59,7 +59,7 @@ from numpy.typing import NDArray
 from ftbridge import __version__
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.offline.recording_reader import Recording, RecordingError
-from ftbridge.daemon.runtime.clock import ClockConfig, StreamClock
+from ftbridge.daemon.runtime.clock import ClockConfig, stream_clock
 from ftbridge.daemon.runtime.recorder import DAEMON_CHANNELS, METADATA_NAME, Channel, start_writer
 from ftbridge.daemon.wire.messages import (
     ForceTorqueInput,
@@ -299,7 +299,7 @@ class _StreamRows:
         self._width = width
         self._optional = optional
         self._optional_width = optional_width
-        self._clock = StreamClock(ClockConfig())  # as the pipeline times this stream
+        self._clock = stream_clock(ClockConfig())  # as the pipeline times this stream
         self.host_ns = array("q")
         self.values = array("d")
         self.extra = array("d")

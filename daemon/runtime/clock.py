@@ -92,10 +92,13 @@ behind the host is reading this stream.
 from __future__ import annotations
 
 import collections
+import functools
 import math
 from dataclasses import dataclass
 from fractions import Fraction
-from typing import Literal
+from typing import Any, Literal, NamedTuple, Protocol
+
+from ftbridge import sample_core
 
 _NS_PER_S = 1_000_000_000
 
@@ -214,6 +217,63 @@ class ClockState:
     late: int
     queued: int
     restarts: int
+
+
+class _ModelFields(NamedTuple):
+    """What :func:`_clock_state` reads of a model (``StreamClockCore.snapshot``'s order)."""
+
+    has_reference: bool
+    ref_ticks: int
+    ref_host: int
+    a: float
+    b: float
+    x: float
+    span_ns: float
+    jitter_mean: float
+    jitter_max: float
+    lag: float
+    samples: int
+    late: int
+    queued: int
+    restarts: int
+
+
+def _clock_state(config: ClockConfig, m: _ModelFields) -> ClockState:
+    """The :class:`ClockState` of a model's fields, for both implementations."""
+    if not m.has_reference:
+        return ClockState(
+            phase="empty",
+            offset_ns=0.0,
+            ppm=0.0,
+            jitter_mean_ns=0.0,
+            jitter_max_ns=0.0,
+            latency_ns=config.latency_ns,
+            span_s=0.0,
+            lag_ns=0.0,
+            samples=m.samples,
+            late=m.late,
+            queued=m.queued,
+            restarts=m.restarts,
+        )
+    # offset = h_ref + x + a + b x - n * 1e9 / f, with x = (n - n_ref) * 1e9 / f
+    #        = h_ref - n_ref * 1e9 / f + a + b x     (the large terms in exact arithmetic)
+    reference = Fraction(m.ref_host) - m.ref_ticks * (
+        Fraction(_NS_PER_S) / Fraction(config.ticks_per_second)
+    )
+    return ClockState(
+        phase="tracking" if m.span_ns >= config.settle_s * _NS_PER_S else "acquiring",
+        offset_ns=float(reference) + m.a + m.b * m.x,
+        ppm=m.b * 1e6,
+        jitter_mean_ns=m.jitter_mean,
+        jitter_max_ns=m.jitter_max,
+        latency_ns=config.latency_ns,
+        span_s=m.span_ns / _NS_PER_S,
+        lag_ns=m.lag,
+        samples=m.samples,
+        late=m.late,
+        queued=m.queued,
+        restarts=m.restarts,
+    )
 
 
 def lower_envelope_line(points: list[tuple[float, float]]) -> tuple[float, float]:
@@ -398,41 +458,24 @@ class StreamClock:
 
     def state(self) -> ClockState:
         """A snapshot of the model."""
-        c = self._config
-        if self._ref_ticks is None:
-            return ClockState(
-                phase="empty",
-                offset_ns=0.0,
-                ppm=0.0,
-                jitter_mean_ns=0.0,
-                jitter_max_ns=0.0,
-                latency_ns=c.latency_ns,
-                span_s=0.0,
-                lag_ns=0.0,
-                samples=self._samples,
-                late=self._late,
-                queued=self._queued,
-                restarts=self._restarts,
-            )
-        span_ns = self._span_ns()
-        # offset = h_ref + x + a + b x - n * 1e9 / f, with x = (n - n_ref) * 1e9 / f
-        #        = h_ref - n_ref * 1e9 / f + a + b x     (the large terms in exact arithmetic)
-        reference = Fraction(self._ref_host) - self._ref_ticks * (
-            Fraction(_NS_PER_S) / Fraction(c.ticks_per_second)
-        )
-        return ClockState(
-            phase="tracking" if span_ns >= self._settle_ns else "acquiring",
-            offset_ns=float(reference) + self._a + self._b * self._x,
-            ppm=self._b * 1e6,
-            jitter_mean_ns=self._jitter_mean,
-            jitter_max_ns=self._jitter_max,
-            latency_ns=c.latency_ns,
-            span_s=span_ns / _NS_PER_S,
-            lag_ns=self._lag,
-            samples=self._samples,
-            late=self._late,
-            queued=self._queued,
-            restarts=self._restarts,
+        return _clock_state(
+            self._config,
+            _ModelFields(
+                self._ref_ticks is not None,
+                self._ref_ticks or 0,
+                self._ref_host,
+                self._a,
+                self._b,
+                self._x,
+                self._span_ns(),
+                self._jitter_mean,
+                self._jitter_max,
+                self._lag,
+                self._samples,
+                self._late,
+                self._queued,
+                self._restarts,
+            ),
         )
 
     def _take_reference(self, device_ticks: int, host_ns: int) -> int:
@@ -491,3 +534,67 @@ class StreamClock:
             self._jitter_max = self._block_max
         self._open_block(x)
         return True
+
+
+class Clock(Protocol):
+    """A stream's clock model: :class:`StreamClock` or its compiled twin."""
+
+    @property
+    def config(self) -> ClockConfig: ...
+
+    @property
+    def settled(self) -> bool: ...
+
+    def update(self, device_ticks: int, host_ns: int) -> int: ...
+
+    def restart(self) -> None: ...
+
+    def state(self) -> ClockState: ...
+
+
+def stream_clock(config: ClockConfig | None = None) -> Clock:
+    """The clock model of one stream: compiled when the core is (:mod:`ftbridge.sample_core`)
+    and the device time does not wrap (``config.modulus`` None), else :class:`StreamClock`.
+
+    The two give the same estimates and states bit for bit (``tests/test_clock.py`` runs
+    both on the same streams); the compiled one takes device times and host stamps within
+    the int64 range (``OverflowError`` beyond), which every clock of the pipeline is.
+    """
+    config = ClockConfig() if config is None else config
+    core = sample_core.compiled()
+    if core is None or config.modulus is not None:
+        return StreamClock(config)
+    clock: Clock = _compiled_clock_type(core.StreamClockCore)(config)
+    return clock
+
+
+@functools.cache
+def _compiled_clock_type(core_type: type[Any]) -> type[Any]:
+    """:class:`StreamClock`'s interface over the compiled model (built once)."""
+
+    class CompiledStreamClock(core_type):  # type: ignore[misc]
+        """:class:`StreamClock` with the model in the compiled core."""
+
+        def __init__(self, config: ClockConfig) -> None:
+            c = config
+            super().__init__(
+                _NS_PER_S / c.ticks_per_second,
+                c.block_s * _NS_PER_S,
+                c.window_s * _NS_PER_S,
+                c.settle_s * _NS_PER_S,
+                c.step_tolerance_s * _NS_PER_S,
+                c.late_tolerance_s * _NS_PER_S,
+                c.latency_ns,
+            )
+            self._config = config
+
+        @property
+        def config(self) -> ClockConfig:
+            """The configuration this model was built with."""
+            return self._config
+
+        def state(self) -> ClockState:
+            """A snapshot of the model."""
+            return _clock_state(self._config, _ModelFields(*self.snapshot()))
+
+    return CompiledStreamClock

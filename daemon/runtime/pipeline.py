@@ -44,7 +44,7 @@ import numpy as np
 
 from ftbridge import sample_core
 from ftbridge.daemon.calibration import Calibration, payload_unusable
-from ftbridge.daemon.runtime.clock import ClockConfig, StreamClock
+from ftbridge.daemon.runtime.clock import ClockConfig, stream_clock
 from ftbridge.daemon.runtime.control_outputs import POSE_FLAGS, ControlOutputs, ControlSettings
 from ftbridge.daemon.runtime.history import HistorySnapshot, SampleHistory
 from ftbridge.daemon.runtime.input_wait import InputWait
@@ -275,10 +275,10 @@ class Pipeline:
         self._on_turn = on_turn
         self._lock = threading.Lock()
         self.counters = PipelineCounters()
-        self._ft_clock = StreamClock(ClockConfig())
+        self._ft_clock = stream_clock(ClockConfig())
         pose_clock = ClockConfig(latency_ns=self._settings.pose_latency_ns)
-        self._tracker_clock = StreamClock(pose_clock)
-        self._robot_clock = StreamClock(pose_clock)
+        self._tracker_clock = stream_clock(pose_clock)
+        self._robot_clock = stream_clock(pose_clock)
         # Whether the pose streams' clocks had settled at their newest sample (True for a
         # stream without a device clock: its host times are all there is).
         self._tracker_clock_settled = self._robot_clock_settled = True
