@@ -10,17 +10,17 @@ of the daemon's processing called from its one short loop. Per datagram, the *th
 - decodes the record with the compiled RDT decoder (``rdt_record``), scaling the counts;
 - filters the raw wrench (the daemon's steady-state Kalman filter, paper variances, at the
   stream's rate), stepped on the device time from ``ft_sequence``;
-- evaluates the sensor pose on one segment between two orientations 90 degrees apart
-  (the synchroniser's slerp, compiled), stretched over the run;
+- looks the sensor pose up in the synchroniser (compiled), into which a tracker pose goes
+  every 4 ms (the T-Mac turning at 15 deg/s), as the daemon's intake puts them;
 - removes the scenario's true payload's gravity at that pose (the compiled compensator);
 - filters the result (a second filter) and writes its ``WrenchSample`` (the compiled
   encoder, the daemon's fields); one ``put``, as the forwarder's.
 
 Not included, and so not bounded here: the clock models, the flags and their counters, the
-tracker's records and their intake (250 Hz), the pose lookup in a buffer, the accounting,
-the status. The thin path's extra CPU over the forwarder is what these pieces cost when
-nothing but one loop calls them, so it says whether the goals are in reach of a daemon whose
-per-sample Python is that thin.
+tracker's records (their reading and decoding), the accounting, the status. The thin
+path's extra CPU over the forwarder is what these pieces cost when nothing but one loop
+calls them, so it says whether the goals are in reach of a daemon whose per-sample Python
+is that thin.
 
 Each run is one of :func:`e2e_bench.run_floor` (the sim, the forwarder or the thin path at
 the daemon's priority, a subscriber; CPU the share of one core over the run), the two
@@ -56,7 +56,7 @@ from floor_forwarder import (
 )
 
 from ftbridge import sample_core
-from ftbridge.daemon.runtime.sync import _pose_floats, _Segment
+from ftbridge.daemon.runtime.sync import PoseSynchroniser, SyncFrames
 from ftbridge.daemon.runtime.zenoh_session import listen_locators, open_session
 from ftbridge.drivers.netft_codec import COMMAND_HEADER, RDT_REQUEST
 from ftbridge.estimator.compensator import GravityCompensator
@@ -68,6 +68,9 @@ from ftbridge.sim_devices.world import World
 INTERNAL_RATE_HZ = 7000
 #: ``PoseSource.TRACKER`` on the wire.
 TRACKER = 1
+#: The tracker's period, and how far the T-Mac turns in it (15 deg/s).
+TRACKER_PERIOD_NS = 4_000_000
+TURN_PER_PERIOD_RAD = math.radians(15.0) * TRACKER_PERIOD_NS / 1e9
 
 
 def _rotation_z(angle_rad: float) -> np.ndarray:
@@ -96,10 +99,8 @@ def forward(host: str, port: int, listen: str, seconds: float) -> int:
     rate_hz = INTERNAL_RATE_HZ // (second - first)
     filter_raw = WrenchKalmanFilter(KalmanParams(rate_hz), steady_state=True)
     filter_external = WrenchKalmanFilter(KalmanParams(rate_hz), steady_state=True)
-    t0_ns = time.monotonic_ns()
-    t1_ns = t0_ns + round((seconds + 60) * 1e9)
-    a, b = _pose_floats(_rotation_z(0.0)), _pose_floats(_rotation_z(math.pi / 2))
-    segment = _Segment(t0_ns, t1_ns, a, b, t0_ns, t1_ns, core.segment_pose)
+    poses = PoseSynchroniser(SyncFrames(A_T_S=np.eye(4)))
+    next_pose_ns, turned = 0, 0
     print(f"forwarding on {listen_locators(session)[0]}", flush=True)
     end = time.monotonic() + seconds
     forwarded = 0
@@ -110,11 +111,15 @@ def forward(host: str, port: int, listen: str, seconds: float) -> int:
             except TimeoutError:
                 continue
             t_ns = time.monotonic_ns()
+            if t_ns >= next_pose_ns:
+                turned += 1
+                poses.add_tracker(t_ns, _rotation_z(turned * TURN_PER_PERIOD_RAD))
+                next_pose_ns = t_ns + TRACKER_PERIOD_NS
             _, ft_sequence, _, _, raw = decode(datagram, scale)
             device_ns = ft_sequence * 1_000_000_000 // INTERNAL_RATE_HZ
             filter_raw.step(raw, device_ns)
-            A, _ = segment.evaluate(t_ns)
-            external = compensator.compensate(raw, A[:3, :3])
+            pose = poses.pose_at(t_ns)
+            external = compensator.compensate(raw, pose.R_P_S)
             compensated = filter_external.step(external, device_ns)
             publisher.put(
                 encode(

@@ -25,6 +25,7 @@
 #include <sys/socket.h>
 #include <time.h>
 
+#include "_pose_sync.h"
 #include "_stream_clock.h"
 
 static PyObject *numpy_empty;  /* numpy.empty */
@@ -340,98 +341,6 @@ static PyObject *gravity_compensate(PyObject *self, PyObject *const *args, Py_ss
         w[5] - c[11] - (cx * Gy - cy * Gx),
     };
     return new_array6(out);
-}
-
-/* ---- the pose between two samples ---------------------------------------------------- */
-
-static PyObject *shape_four_by_four, *str_flags, *str_writeable;
-
-/* segment_pose(params, t_ns) -> (A, (w, x, y, z)) or None
- *
- * Reference: sync._Segment.evaluate. params = (t0_ns, inv_dt, small, theta, inv_sin, w0,
- * x0, y0, z0, w1, x1, y1, z1, p0x, p0y, p0z, dpx, dpy, dpz), as the segment holds them:
- *     u = (t - t0) / (t1 - t0);  q = SLERP(q0, q1; u)  (normalised lerp below 1 urad);
- *     p = p0 + u (p1 - p0);      A = [[R(q), p], [0, 1]]  (read-only (4, 4) float64)
- * None when t_ns - t0_ns is not an int64 (the reference then runs). */
-static PyObject *segment_pose(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
-{
-    if (nargs != 2) {
-        PyErr_SetString(PyExc_TypeError, "segment_pose(params, t_ns)");
-        return NULL;
-    }
-    PyObject *params = args[0];
-    if (!PyTuple_CheckExact(params) || PyTuple_GET_SIZE(params) != 19) {
-        Py_RETURN_NONE;
-    }
-    int overflow_t = 0, overflow_t0 = 0;
-    long long t = PyLong_AsLongLongAndOverflow(args[1], &overflow_t);
-    long long t0 = PyLong_AsLongLongAndOverflow(PyTuple_GET_ITEM(params, 0), &overflow_t0);
-    long long elapsed;
-    if (PyErr_Occurred()) {
-        PyErr_Clear();
-        Py_RETURN_NONE;
-    }
-    if (overflow_t || overflow_t0 || __builtin_sub_overflow(t, t0, &elapsed)) {
-        Py_RETURN_NONE;
-    }
-    int small = PyObject_IsTrue(PyTuple_GET_ITEM(params, 2));
-    if (small < 0) {
-        PyErr_Clear();
-        Py_RETURN_NONE;
-    }
-    double v[19];
-    for (int i = 1; i < 19; i++) {
-        if (i == 2) {
-            continue;
-        }
-        PyObject *item = PyTuple_GET_ITEM(params, i);
-        if (!PyFloat_CheckExact(item)) {
-            Py_RETURN_NONE;
-        }
-        v[i] = PyFloat_AS_DOUBLE(item);
-    }
-    double u = (double)elapsed * v[1];
-    double s0, s1;
-    if (small) {
-        s0 = 1.0 - u;
-        s1 = u;
-    } else {
-        double theta = v[3];
-        s0 = sin((1.0 - u) * theta) * v[4];
-        s1 = sin(u * theta) * v[4];
-    }
-    double w = s0 * v[5] + s1 * v[9];
-    double x = s0 * v[6] + s1 * v[10];
-    double y = s0 * v[7] + s1 * v[11];
-    double z = s0 * v[8] + s1 * v[12];
-    if (small) {
-        double n = 1.0 / sqrt(w * w + x * x + y * y + z * z);
-        w = w * n;
-        x = x * n;
-        y = y * n;
-        z = z * n;
-    }
-    double xx = x * x, yy = y * y, zz = z * z;
-    double xy = x * y, xz = x * z, yz = y * z;
-    double wx = w * x, wy = w * y, wz = w * z;
-    double A[16] = {
-        1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy), v[13] + u * v[16],
-        2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx), v[14] + u * v[17],
-        2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy), v[15] + u * v[18],
-        0.0, 0.0, 0.0, 1.0,
-    };
-    PyObject *array = new_array(shape_four_by_four, A, 16);
-    if (array == NULL) {
-        return NULL;
-    }
-    PyObject *flags = PyObject_GetAttr(array, str_flags);
-    if (flags == NULL || PyObject_SetAttr(flags, str_writeable, Py_False) != 0) {
-        Py_XDECREF(flags);
-        Py_DECREF(array);
-        return NULL;
-    }
-    Py_DECREF(flags);
-    return Py_BuildValue("(N(dddd))", array, w, x, y, z);
 }
 
 /* ---- WrenchSample's protobuf bytes --------------------------------------------------- */
@@ -1461,8 +1370,6 @@ static PyMethodDef methods[] = {
      "The external wrench at a pose, or None (see the C source)."},
     {"encode_wrench_sample", (PyCFunction)(void (*)(void))encode_wrench_sample, METH_FASTCALL,
      "WrenchSample's protobuf bytes, or None (see the C source)."},
-    {"segment_pose", (PyCFunction)(void (*)(void))segment_pose, METH_FASTCALL,
-     "The interpolated pose of a segment at a time, or None (see the C source)."},
     {"receive_datagram", (PyCFunction)(void (*)(void))receive_datagram, METH_FASTCALL,
      "One UDP datagram, its drop count and arrival stamp, or None (see the C source)."},
     {"rdt_receive_batch", (PyCFunction)(void (*)(void))rdt_receive_batch, METH_FASTCALL,
@@ -1495,17 +1402,12 @@ PyMODINIT_FUNC PyInit__sample_core(void)
     str_current = PyUnicode_InternFromString("_current");
     str_offset_ns = PyUnicode_InternFromString("_offset_ns");
     str_steps = PyUnicode_InternFromString("steps");
-    shape_four_by_four = Py_BuildValue("(ii)", 4, 4);
-    str_flags = PyUnicode_InternFromString("flags");
-    str_writeable = PyUnicode_InternFromString("writeable");
-    if (shape_four_by_four == NULL || str_flags == NULL || str_writeable == NULL) {
-        return NULL;
-    }
     if (shape_six == NULL || str_current == NULL || str_offset_ns == NULL || str_steps == NULL) {
         return NULL;
     }
     PyObject *created = PyModule_Create(&module);
-    if (created == NULL || add_stream_clock_type(created) != 0) {
+    if (created == NULL || add_stream_clock_type(created) != 0 ||
+        add_pose_sync_type(created) != 0) {
         Py_XDECREF(created);
         return NULL;
     }

@@ -533,31 +533,84 @@ def test_a_closed_socket_raises_as_the_python_path() -> None:
 # --- the pose between two samples -------------------------------------------------------
 
 
-def test_an_interpolated_pose_is_bit_for_bit_that_of_the_python_path() -> None:
-    core = _core()
-    rng = np.random.default_rng(9)
-    for k in range(400):
-        q0 = rng.normal(size=4)
-        q0 /= np.linalg.norm(q0)
-        # far apart, close, below the small-angle limit (normalised lerp), and identical
-        spread = [1.0, 1e-3, 1e-8, 0.0][k % 4]
-        q1 = q0 + spread * rng.normal(size=4)
-        q1 /= np.linalg.norm(q1)
-        if k % 8 == 1:
-            q1 = -q1  # the shorter arc
-        a = (*q0.tolist(), *rng.normal(0.0, 2.0, 3).tolist())
-        b = (*q1.tolist(), *rng.normal(0.0, 2.0, 3).tolist())
-        t0 = int(rng.integers(0, 2**50))
-        t1 = t0 + (0 if k % 9 == 0 else int(rng.integers(1, 10**7)))
-        python = sync._Segment(t0, t1, a, b, t0, t1 + 10**7)
-        compiled = sync._Segment(t0, t1, a, b, t0, t1 + 10**7, core.segment_pose)
-        for t in (t0, t1, (t0 + t1) // 2, t1 + 5 * 10**6, int(rng.integers(t0, t1 + 1))):
-            A, q = python.evaluate(t)
-            B, r = compiled.evaluate(t)
-            assert A.tobytes() == B.tobytes()
-            assert q == r
-            assert not B.flags.writeable
-            assert B.shape == (4, 4)
+def _transform(q: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """The rigid transform of the unit quaternion ``q`` (w, x, y, z) and position ``p``."""
+    w, x, y, z = q
+    A = np.eye(4)
+    A[:3, :3] = (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+    )
+    A[:3, 3] = p
+    return A
+
+
+def _unit(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    return np.asarray(q / np.linalg.norm(q))
+
+
+@pytest.mark.parametrize("sources", ["tracker", "robot", "both"])
+def test_the_synchronised_pose_is_bit_for_bit_that_of_the_python_path(sources: str) -> None:
+    # Both sources' streams at 250 Hz with every case of the lookup: rotations far apart,
+    # close, below the small-angle limit, identical, on the longer arc; samples without a
+    # pose, out of order, gaps past the largest interpolated, queries between samples, past
+    # the newest (extrapolated), beyond it (the other source, or stale).
+    rng = np.random.default_rng({"tracker": 1, "robot": 2, "both": 3}[sources])
+    frames = sync.SyncFrames(
+        A_T_S=None if sources == "robot" else _transform(_unit(rng), rng.normal(0, 0.1, 3)),
+        A_F_S=None if sources == "tracker" else _transform(_unit(rng), rng.normal(0, 0.1, 3)),
+        A_LT_B=None if sources != "both" else _transform(_unit(rng), rng.normal(0, 2.0, 3)),
+    )
+    config = sync.SyncConfig(buffer_size=16)
+    reference = _built("python", lambda: sync.PoseSynchroniser(frames, config))
+    twin = _built("compiled", lambda: sync.PoseSynchroniser(frames, config))
+    assert twin._core is not None
+    assert reference._core is None
+    q = {"tracker": _unit(rng), "robot": _unit(rng)}
+    t = {"tracker": 10**12, "robot": 10**12 + 1_000_000}
+    served = set()
+    for k in range(6000):
+        name = rng.choice([n for n in ("tracker", "robot") if sources in (n, "both")])
+        spread = [1.0, 1e-3, 1e-8, 0.0][int(rng.integers(4))]
+        q[name] = q[name] + spread * rng.normal(size=4)
+        q[name] /= np.linalg.norm(q[name])
+        # 20 ms: the longest interval interpolated across, exactly
+        step = int(rng.choice([4_000_000, 4_000_000, 20_000_000, 30_000_000, -1_000_000, 0]))
+        t[name] += step
+        sign = -1.0 if rng.random() < 0.1 else 1.0  # the same rotation, the other sign
+        A = _transform(sign * q[name], rng.normal(0.0, 1.0, 3))
+        hidden = rng.random() < 0.03
+        for synchroniser in (reference, twin):
+            if name == "tracker":
+                synchroniser.add_tracker(t[name], None if hidden else A)
+            else:
+                synchroniser.add_robot(t[name], A)
+        for _ in range(int(rng.integers(0, 5))):
+            # anywhere around the newest samples, or on the edges: a sample's time, the
+            # furthest extrapolated (8 ms)
+            edge = int(rng.choice([0, 8_000_000, 8_000_001, -4_000_000]))
+            offset = int(rng.integers(-20_000_000, 15_000_000))
+            at = max(t.values()) + (edge if rng.random() < 0.2 else offset)
+            want, got = reference.pose_at(at), twin.pose_at(at)
+            assert want.A_P_S.tobytes() == got.A_P_S.tobytes(), k
+            assert want.R_P_S.tobytes() == got.R_P_S.tobytes(), k
+            assert not got.A_P_S.flags.writeable
+            assert not got.R_P_S.flags.writeable
+            assert type(got) is sync.SyncedPose
+            # the fields after the two arrays, and the time
+            assert (got.t_ns, *got[3:]) == (want.t_ns, *want[3:])
+            served.add((got.source, got.stale, got.extrapolated))
+    assert twin.counters() == reference.counters()
+    counters = twin.counters()
+    assert counters.out_of_order > 0
+    assert counters.stale > 0
+    assert counters.extrapolated > 0
+    assert ("none", True, False) in served
+    if sources == "both":
+        assert counters.fallbacks > 0
+        assert {"tracker", "robot"} <= {s for s, _, _ in served}
 
 
 # --- the clock model -------------------------------------------------------------------------

@@ -15,6 +15,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from ftbridge import sample_core
 from ftbridge.daemon.runtime.clock import ClockConfig, StreamClock
 from ftbridge.daemon.runtime.sync import (
+    PoseFloats,
     PoseSynchroniser,
     SyncConfig,
     SyncFrames,
@@ -453,6 +454,15 @@ def test_the_tracker_product_has_the_bits_of_the_matrix_product(
     A_T_S = make_transform(exp_so3(rng.normal(size=3)), rng.normal(size=3))
     with sample_core.using(core):
         sync = PoseSynchroniser(SyncFrames(A_T_S=A_T_S), SyncConfig(buffer_size=3000))
+    kept: list[PoseFloats | None] = []  # what add_tracker hands the buffer, either core's
+    push = sync._push_tracker
+    assert push is not None
+
+    def keep(t_ns: int, pose: PoseFloats | None) -> None:
+        kept.append(pose)
+        push(t_ns, pose)
+
+    sync._push_tracker = keep
     expected = []
     for k in range(3000):
         A = make_transform(exp_so3(rng.normal(size=3) * 2.0), rng.normal(size=3) * 3.0)
@@ -460,7 +470,7 @@ def test_the_tracker_product_has_the_bits_of_the_matrix_product(
         given_A = layouts[k % 4]
         sync.add_tracker(1000 * (k + 1), given_A)
         expected.append(_pose_floats(np.asarray(given_A) @ A_T_S))
-    assert list(sync._tracker._poses) == expected  # type: ignore[union-attr]
+    assert kept == expected
 
 
 @pytest.mark.skipif(not sample_core.available(), reason=sample_core.UNAVAILABLE_REASON)

@@ -48,6 +48,7 @@ from __future__ import annotations
 import bisect
 import collections
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal, NamedTuple
 
@@ -238,8 +239,6 @@ class _Segment:
     """The part of the interpolation between two samples that does not depend on ``t``."""
 
     __slots__ = (
-        "core_params",
-        "core_pose",
         "dpx",
         "dpy",
         "dpz",
@@ -272,7 +271,6 @@ class _Segment:
         b: PoseFloats,
         lo_ns: int,
         hi_ns: int,
-        core_pose: Any = None,
     ) -> None:
         self.lo_ns, self.hi_ns = lo_ns, hi_ns
         self.t0_ns, self.t1_ns = t0_ns, t1_ns
@@ -292,38 +290,9 @@ class _Segment:
         self.w1, self.x1, self.y1, self.z1 = w1, x1, y1, z1
         self.p0x, self.p0y, self.p0z = p0x, p0y, p0z
         self.dpx, self.dpy, self.dpz = p1x - p0x, p1y - p0y, p1z - p0z
-        #: The compiled twin of evaluate (ftbridge.sample_core) and what it reads, in order.
-        self.core_pose = core_pose
-        self.core_params = (
-            t0_ns,
-            self.inv_dt,
-            self.small,
-            self.theta,
-            self.inv_sin,
-            w0,
-            x0,
-            y0,
-            z0,
-            w1,
-            x1,
-            y1,
-            z1,
-            p0x,
-            p0y,
-            p0z,
-            self.dpx,
-            self.dpy,
-            self.dpz,
-        )
 
     def evaluate(self, t_ns: int) -> tuple[FloatArray, tuple[float, float, float, float]]:
         """Pose at ``t_ns``: the (4, 4) transform (read-only) and its quaternion."""
-        if self.core_pose is not None:
-            pose: tuple[FloatArray, tuple[float, float, float, float]] | None = self.core_pose(
-                self.core_params, t_ns
-            )
-            if pose is not None:  # None: a time beyond int64 (computed below)
-                return pose
         u = (t_ns - self.t0_ns) * self.inv_dt
         if self.small:
             s0, s1 = 1.0 - u, u
@@ -380,8 +349,6 @@ class _PoseTrack:
         self._max_extrapolation_ns = round(max_extrapolation_s * _NS_PER_S)
         self._segment: _Segment | None = None
         self.out_of_order = 0
-        core = sample_core.compiled()
-        self._core_pose = None if core is None else core.segment_pose
 
     def push(self, t_ns: int, pose: PoseFloats | None) -> None:
         if self._times and t_ns <= self._times[-1]:
@@ -427,7 +394,7 @@ class _PoseTrack:
         a, b = self._poses[i0], self._poses[i1]
         if a is None or b is None:
             return None
-        return _Segment(self._times[i0], self._times[i1], a, b, lo_ns, hi_ns, self._core_pose)
+        return _Segment(self._times[i0], self._times[i1], a, b, lo_ns, hi_ns)
 
 
 def _nan_pose() -> FloatArray:
@@ -450,16 +417,6 @@ class PoseSynchroniser:
         self._frames = frames
         self._config = SyncConfig() if config is None else config
         c = self._config
-        self._tracker = (
-            None
-            if frames.A_T_S is None
-            else _PoseTrack(c.buffer_size, c.tracker_max_gap_s, c.max_extrapolation_s)
-        )
-        self._robot = (
-            None
-            if frames.A_F_S is None
-            else _PoseTrack(c.buffer_size, c.robot_max_gap_s, c.max_extrapolation_s)
-        )
         self._frame = frames.frame
         self._A_T_S_contiguous = frames.A_T_S is not None and frames.A_T_S.flags.c_contiguous
         core = sample_core.compiled()
@@ -484,6 +441,36 @@ class PoseSynchroniser:
         self._fallbacks = 0
         self._stale = 0
         self._extrapolated = 0
+        # Each source's buffer: _PoseTrack, or with the compiled core its twin, which also
+        # answers pose_at and keeps the counters (ftbridge.sample_core).
+        self._tracker: _PoseTrack | None = None
+        self._robot: _PoseTrack | None = None
+        self._push_tracker: Callable[[int, PoseFloats | None], None] | None
+        self._push_robot: Callable[[int, PoseFloats | None], None] | None
+        self._core: Any = None
+        if core is None:
+            if frames.A_T_S is not None:
+                self._tracker = _PoseTrack(
+                    c.buffer_size, c.tracker_max_gap_s, c.max_extrapolation_s
+                )
+            if frames.A_F_S is not None:
+                self._robot = _PoseTrack(c.buffer_size, c.robot_max_gap_s, c.max_extrapolation_s)
+            self._push_tracker = None if self._tracker is None else self._tracker.push
+            self._push_robot = None if self._robot is None else self._robot.push
+        else:
+            self._core = core.PoseSyncCore(
+                c.buffer_size,
+                None if frames.A_T_S is None else round(c.tracker_max_gap_s * _NS_PER_S),
+                None if frames.A_F_S is None else round(c.robot_max_gap_s * _NS_PER_S),
+                round(c.max_extrapolation_s * _NS_PER_S),
+                SMALL_ANGLE_RAD,
+                self._frame,
+                SyncedPose,
+                self._last,
+            )
+            self._push_tracker = None if frames.A_T_S is None else self._core.push_tracker
+            self._push_robot = None if frames.A_F_S is None else self._core.push_robot
+            self.pose_at = self._core.pose_at  # type: ignore[method-assign]
 
     @property
     def frames(self) -> SyncFrames:
@@ -517,10 +504,11 @@ class PoseSynchroniser:
             invalid, beam-break event), which nothing is interpolated across.
         """
         A_T_S = self._frames.A_T_S
-        if self._tracker is None or A_T_S is None:
+        push = self._push_tracker
+        if push is None or A_T_S is None:
             raise ValueError("the tracker stream is not configured (SyncFrames.A_T_S is None)")
         if A_LT_T is None:
-            self._tracker.push(t_ns, None)
+            push(t_ns, None)
             return
         A = A_LT_T  # a float64 (4, 4) ndarray as is: what _transform would return
         if not (type(A) is np.ndarray and A.dtype is _FLOAT64 and A.shape == (4, 4)):
@@ -532,7 +520,7 @@ class PoseSynchroniser:
         A_LT_S = A.dot(A_T_S) if contiguous else A @ A_T_S
         core = self._core_pose_floats
         pose = None if core is None else core(A_LT_S)
-        self._tracker.push(t_ns, _pose_floats(A_LT_S) if pose is None else pose)
+        push(t_ns, _pose_floats(A_LT_S) if pose is None else pose)
 
     def add_robot(self, t_ns: int, A_B_F: ArrayLike) -> None:
         """Buffer a robot sample.
@@ -545,13 +533,14 @@ class PoseSynchroniser:
             Flange pose in the robot base frame.
         """
         A_F_S, A_LT_B = self._frames.A_F_S, self._frames.A_LT_B
-        if self._robot is None or A_F_S is None:
+        push = self._push_robot
+        if push is None or A_F_S is None:
             raise ValueError("the robot stream is not configured (SyncFrames.A_F_S is None)")
         # A_B_S = A_B_F A_F_S;  A_LT_S = A_LT_B A_B_S
         A_P_S = _transform(A_B_F, "A_B_F") @ A_F_S
         if A_LT_B is not None:
             A_P_S = A_LT_B @ A_P_S
-        self._robot.push(t_ns, _pose_floats(A_P_S))
+        push(t_ns, _pose_floats(A_P_S))
 
     def pose_at(self, t_ns: int) -> SyncedPose:
         """The sensor pose at ``t_ns``: tracker, else robot, else the last pose marked stale.
@@ -594,6 +583,8 @@ class PoseSynchroniser:
 
     def counters(self) -> SyncCounters:
         """A snapshot of the counters."""
+        if self._core is not None:
+            return SyncCounters(*self._core.counters())
         out_of_order = sum(
             track.out_of_order for track in (self._tracker, self._robot) if track is not None
         )
