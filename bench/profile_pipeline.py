@@ -129,7 +129,7 @@ def main() -> int:
             plain_cpu_s = time.thread_time() - plain_cpu0
             plain_wall_s = time.monotonic() - plain_wall0
             threads1 = _thread_ticks()
-            stages = None if profiler is not None else _stage_timer()
+            stages = None if profiler is not None else _stage_timer(pipeline)
             done = 0
             cpu0, wall0 = time.thread_time(), time.monotonic()
             if profiler is not None:
@@ -191,8 +191,8 @@ def _pyinstrument_profiler() -> Any:
     return Profiler(interval=0.0005)
 
 
-def _stage_timer() -> StageTimer:
-    """Timers on the stages of :meth:`Pipeline.turn`, as the daemon runs it."""
+def _stage_timer(pipeline: Pipeline) -> StageTimer:
+    """Timers on the stages of ``pipeline``'s :meth:`Pipeline.turn`, as the daemon runs it."""
     stages = StageTimer()
     stages.measure(Pipeline, "turn", "turn (everything)")
     stages.measure(InputWait, "wait", "  wait for input (poll)")
@@ -204,7 +204,12 @@ def _stage_timer() -> StageTimer:
     # also called in the pose intake: its time there counts in both stages
     clock_type = type(stream_clock())  # the compiled model's, or StreamClock
     stages.measure(clock_type, "update", "    clock models (F/T, and the poses' in their intake)")
-    stages.measure(PoseSynchroniser, "pose_at", "    pose lookup")
+    # the compiled synchroniser's lookup is its instance's own attribute
+    synchroniser = pipeline._sync
+    compiled_lookup = synchroniser is not None and "pose_at" in vars(synchroniser)
+    stages.measure(
+        synchroniser if compiled_lookup else PoseSynchroniser, "pose_at", "    pose lookup"
+    )
     stages.measure(WrenchKalmanFilter, "step", "    Kalman steps (2 per sample)")
     stages.measure(GravityCompensator, "compensate", "    gravity compensation")
     stages.measure(ControlOutputs, "publish", "    control outputs (none subscribed)")

@@ -38,13 +38,16 @@ class StageTimer:
     def __init__(self) -> None:
         self.totals: dict[str, StageTotal] = {}
         self._thread_id = threading.get_ident()
-        self._installed: list[tuple[type, str, Any]] = []
+        self._installed: list[tuple[Any, str, Any]] = []
 
-    def measure(self, owner: type, name: str, label: str | None = None) -> None:
+    def measure(self, owner: Any, name: str, label: str | None = None) -> None:
         """Time ``owner.name`` (looked up through the class's bases; the wrapper goes on
-        ``owner`` itself, so a sibling class that inherits the same method is untouched)."""
+        ``owner`` itself, so a sibling class that inherits the same method is untouched).
+        ``owner`` is a class, or an object whose own attribute ``name`` is (a bound method
+        of the compiled core)."""
         original = getattr(owner, name)
-        total = self.totals.setdefault(label or f"{owner.__name__}.{name}", StageTotal())
+        owner_name = getattr(owner, "__name__", type(owner).__name__)
+        total = self.totals.setdefault(label or f"{owner_name}.{name}", StageTotal())
         thread_id = self._thread_id
 
         @functools.wraps(original)
