@@ -6,7 +6,9 @@
  * segment (the cached one, else the search), the segment's constants (_Segment.__init__)
  * and pose_at operation for operation as the reference, so every SyncedPose is the
  * reference's bit for bit. The poses' floats come from the caller (the matrix products stay
- * numpy's, in sync.py). Times are int64 ns (host monotonic): beyond, OverflowError.
+ * numpy's, in sync.py). Times are int64 ns (host monotonic): beyond, OverflowError;
+ * differences between them are taken exactly (128 bits), as Python's ints are, and an age
+ * beyond int64 raises OverflowError (the Python path would give a big integer).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -30,11 +32,12 @@ typedef struct {
     double p0x, p0y, p0z, dpx, dpy, dpz;
 } PoseSegment;
 
-/* The pose ``elapsed`` ns after t0: the (4, 4) transform row-major in A, (w, x, y, z) in q. */
-static inline void pose_segment_evaluate(const PoseSegment *s, long long elapsed, double A[16],
+/* The pose ``elapsed`` ns after t0 (a float, as Python's int times a float is): the (4, 4)
+ * transform row-major in A, (w, x, y, z) in q. */
+static inline void pose_segment_evaluate(const PoseSegment *s, double elapsed, double A[16],
                                          double q[4])
 {
-    double u = (double)elapsed * s->inv_dt;
+    double u = elapsed * s->inv_dt;
     double s0, s1;
     if (s->small) {
         s0 = 1.0 - u;
@@ -167,7 +170,7 @@ static int between(const Track *track, Py_ssize_t i0, Py_ssize_t i1, long long l
     out->hi_ns = hi_ns;
     out->t1_ns = b->t;
     s->t0_ns = a->t;
-    s->inv_dt = b->t > a->t ? 1.0 / (double)(b->t - a->t) : 0.0;
+    s->inv_dt = b->t > a->t ? 1.0 / (double)((__int128)b->t - a->t) : 0.0;
     double w0 = a->f[0], x0 = a->f[1], y0 = a->f[2], z0 = a->f[3];
     double w1 = b->f[0], x1 = b->f[1], y1 = b->f[2], z1 = b->f[3];
     /* shorter arc: q_1 -> -q_1 when q_0 . q_1 < 0 */
@@ -209,17 +212,19 @@ static int find(const Track *track, long long t, Span *out)
     }
     if (i < n) {
         long long before = sample_at(track, i - 1)->t, after = sample_at(track, i)->t;
-        if (after - before > track->max_gap_ns) {
+        if ((__int128)after - before > track->max_gap_ns) {
             return -1;
         }
         return between(track, i - 1, i, before, after, out);
     }
     long long newest = sample_at(track, n - 1)->t;
-    long long horizon = newest + track->max_extrapolation_ns;
+    /* beyond int64 the horizon is past every time there is */
+    __int128 reach = (__int128)newest + track->max_extrapolation_ns;
+    long long horizon = reach > INT64_MAX ? INT64_MAX : (long long)reach;
     if (t > horizon) {
         return -1;
     }
-    if (n >= 2 && newest - sample_at(track, n - 2)->t <= track->max_gap_ns &&
+    if (n >= 2 && (__int128)newest - sample_at(track, n - 2)->t <= track->max_gap_ns &&
         between(track, n - 2, n - 1, newest, horizon, out) == 0) {
         return 0;
     }
@@ -258,14 +263,18 @@ static PyObject *synced_pose(PoseSyncCore *self, PyObject *items)
 static PyObject *serve(PoseSyncCore *self, const Span *span, long long t, int source)
 {
     double A[16], q[4];
-    pose_segment_evaluate(&span->segment, t - span->segment.t0_ns, A, q);
+    pose_segment_evaluate(&span->segment, (double)((__int128)t - span->segment.t0_ns), A, q);
     int extrapolated = t > span->t1_ns;
+    /* age = t - t_newest past the newest sample, 0 between two samples */
+    long long age = 0;
+    if (extrapolated && __builtin_sub_overflow(t, span->t1_ns, &age)) {
+        PyErr_SetString(PyExc_OverflowError, "a pose's age beyond the int64 range of ns");
+        return NULL;
+    }
     if (extrapolated) {
         self->extrapolated += 1;
     }
     self->source = source;
-    /* age = t - t_newest past the newest sample, 0 between two samples */
-    long long age = extrapolated ? t - span->t1_ns : 0;
     PyObject *array = PyObject_CallFunctionObjArgs(numpy_empty, shape_four_by_four, NULL);
     if (array == NULL) {
         return NULL;
@@ -318,7 +327,17 @@ static PyObject *stale_pose(PoseSyncCore *self, long long t)
         if (PyErr_Occurred()) {
             return NULL;
         }
-        age = PyLong_FromLongLong(a + t - served);
+        long long total;
+        if (__builtin_add_overflow(a, t, &total) || __builtin_sub_overflow(total, served, &total)) {
+            /* a + t - served in 128 bits, as Python's ints, when only the sum overflows */
+            __int128 exact = (__int128)a + t - served;
+            if (exact > INT64_MAX || exact < INT64_MIN) {
+                PyErr_SetString(PyExc_OverflowError, "a pose's age beyond the int64 range of ns");
+                return NULL;
+            }
+            total = (long long)exact;
+        }
+        age = PyLong_FromLongLong(total);
         if (age == NULL) {
             return NULL;
         }
@@ -330,8 +349,20 @@ static PyObject *stale_pose(PoseSyncCore *self, long long t)
     return items == NULL ? NULL : synced_pose(self, items);
 }
 
+static int check_initialised(const PoseSyncCore *self)
+{
+    if (self->last == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "PoseSyncCore.__init__ was not called");
+        return -1;
+    }
+    return 0;
+}
+
 static PyObject *sync_pose_at(PoseSyncCore *self, PyObject *arg)
 {
+    if (check_initialised(self) != 0) {
+        return NULL;
+    }
     long long t = PyLong_AsLongLong(arg);
     if (t == -1 && PyErr_Occurred()) {
         return NULL;
@@ -409,6 +440,7 @@ static int sync_init(PoseSyncCore *self, PyObject *args, PyObject *kwargs)
                    small_angle_rad) != 0 ||
         track_init(&self->tracks[1], robot_gap, capacity, max_extrapolation_ns,
                    small_angle_rad) != 0) {
+        Py_CLEAR(self->last); /* not initialised: every method refuses */
         return -1;
     }
     self->source = SOURCE_NONE;
@@ -466,16 +498,19 @@ static PyObject *push_into(Track *track, PyObject *const *args, Py_ssize_t nargs
 
 static PyObject *sync_push_tracker(PoseSyncCore *self, PyObject *const *args, Py_ssize_t n)
 {
-    return push_into(&self->tracks[0], args, n);
+    return check_initialised(self) != 0 ? NULL : push_into(&self->tracks[0], args, n);
 }
 
 static PyObject *sync_push_robot(PoseSyncCore *self, PyObject *const *args, Py_ssize_t n)
 {
-    return push_into(&self->tracks[1], args, n);
+    return check_initialised(self) != 0 ? NULL : push_into(&self->tracks[1], args, n);
 }
 
 static PyObject *sync_counters(PoseSyncCore *self, PyObject *unused)
 {
+    if (check_initialised(self) != 0) {
+        return NULL;
+    }
     /* (served_tracker, served_robot, fallbacks, stale, extrapolated, out_of_order, source) */
     return Py_BuildValue("(LLLLLLO)", self->served_tracker, self->served_robot, self->fallbacks,
                          self->stale, self->extrapolated,

@@ -5,8 +5,10 @@
  * settled and the block fit (lower_envelope_line) operation for operation in the same order
  * on IEEE doubles, so every estimate is the reference's bit for bit; clock.py's
  * CompiledStreamClock adds the configuration and state() on top of it, from snapshot().
- * Python ints become int64: a device time or host stamp beyond +-9.2e18 ns raises
- * OverflowError, as no clock of ours reaches (ns since boot, or since 1970 for the tracker).
+ * Python ints become int64: a sample whose device time or host stamp, or their difference
+ * from the model's reference, lies beyond +-9.2e18 ns raises OverflowError (where the
+ * Python model would go on with big integers), which no clock of ours reaches (ns since
+ * boot, or since 1970).
  * The mean abscissa of the fit is math.fsum's (called, a few times a second), so that the
  * line is the reference's too. See clock.py for the model and its equations.
  */
@@ -25,6 +27,7 @@ typedef struct {
 
 typedef struct {
     PyObject_HEAD
+    int initialised; /* __init__ succeeded */
     /* configuration (ns) */
     double ns_per_tick, block_ns, window_ns, settle_ns, step_ns, late_ns;
     long long latency_ns;
@@ -92,6 +95,7 @@ static int settled(const StreamClockCore *c) { return span_ns(c) >= c->settle_ns
 
 static long long take_reference(StreamClockCore *c, long long device, long long host)
 {
+    /* the caller checked that host - latency_ns fits */
     c->has_ref = 1;
     c->ref_ticks = device;
     c->ref_host = host;
@@ -120,15 +124,18 @@ static double py_min(double a, double b) { return b < a ? b : a; }
 /* lower_envelope_line over the minima: 0, or -1 with an exception set (fsum failed). */
 static int fit_line(StreamClockCore *c)
 {
-    const Point *points = c->minima + c->head;
     Py_ssize_t n = c->count;
-    /* Andrew's monotone chain, the lower hull: a point where the walk does not turn
-     * counter-clockwise is dropped; cross = (p - o) x (q - o) */
-    Point *hull = PyMem_Malloc((size_t)n * sizeof(Point));
-    if (hull == NULL) {
+    /* a copy of the minima and room for their hull: the fsum call below runs Python,
+     * during which nothing may hold a pointer into the clock's own buffer */
+    Point *points = PyMem_Malloc(2 * (size_t)n * sizeof(Point));
+    if (points == NULL) {
         PyErr_NoMemory();
         return -1;
     }
+    memcpy(points, c->minima + c->head, (size_t)n * sizeof(Point));
+    Point *hull = points + n;
+    /* Andrew's monotone chain, the lower hull: a point where the walk does not turn
+     * counter-clockwise is dropped; cross = (p - o) x (q - o) */
     Py_ssize_t h = 0;
     for (Py_ssize_t i = 0; i < n; i++) {
         Point q = points[i];
@@ -144,20 +151,20 @@ static int fit_line(StreamClockCore *c)
     if (h == 1) {
         c->a = hull[0].y;
         c->b = 0.0;
-        PyMem_Free(hull);
+        PyMem_Free(points);
         return 0;
     }
     /* x_bar = fsum(x_i) / n; the optimum is the hull edge above it */
     PyObject *xs = PyTuple_New(n);
     if (xs == NULL) {
-        PyMem_Free(hull);
+        PyMem_Free(points);
         return -1;
     }
     for (Py_ssize_t i = 0; i < n; i++) {
         PyObject *value = PyFloat_FromDouble(points[i].x);
         if (value == NULL) {
             Py_DECREF(xs);
-            PyMem_Free(hull);
+            PyMem_Free(points);
             return -1;
         }
         PyTuple_SET_ITEM(xs, i, value);
@@ -165,7 +172,7 @@ static int fit_line(StreamClockCore *c)
     PyObject *total = PyObject_CallOneArg(math_fsum, xs);
     Py_DECREF(xs);
     if (total == NULL) {
-        PyMem_Free(hull);
+        PyMem_Free(points);
         return -1;
     }
     double x_bar = PyFloat_AsDouble(total) / (double)n;
@@ -181,7 +188,7 @@ static int fit_line(StreamClockCore *c)
     double b = (p1.y - p0.y) / (p1.x - p0.x);
     c->a = p0.y - b * p0.x;
     c->b = b;
-    PyMem_Free(hull);
+    PyMem_Free(points);
     return 0;
 }
 
@@ -247,26 +254,47 @@ static int close_block(StreamClockCore *c, double x)
     return 1;
 }
 
+static int too_far(void)
+{
+    PyErr_SetString(PyExc_OverflowError,
+                    "a clock sample beyond the int64 range of nanoseconds from the model's");
+    return -1;
+}
+
 /* StreamClock.update without a modulus: 0 and *out, or -1 with an exception set. */
 static int update(StreamClockCore *c, long long device, long long host, long long *out)
 {
     c->samples += 1;
+    long long acquired, step, ticks, since_ref, since_last;
+    /* every difference below as an int64 (a re-acquisition takes the sample as the
+     * reference: host - latency), or OverflowError */
+    if (__builtin_sub_overflow(host, c->latency_ns, &acquired)) {
+        return too_far();
+    }
     if (!c->has_ref) {
         *out = take_reference(c, device, host);
         return 0;
     }
-    double a = c->a, b = c->b;
-    long long step = device - c->unwrapped;
+    if (__builtin_sub_overflow(device, c->unwrapped, &step)) {
+        return too_far();
+    }
     if (step < 0) {
         *out = reacquire(c, device, host);
         return 0;
     }
-    long long unwrapped = c->unwrapped + step;
-    double x = (double)(unwrapped - c->ref_ticks) * c->ns_per_tick;
+    long long unwrapped = device;
+    if (__builtin_sub_overflow(unwrapped, c->ref_ticks, &ticks) ||
+        __builtin_sub_overflow(host, c->ref_host, &since_ref) ||
+        __builtin_sub_overflow(host, c->host, &since_last) ||
+        __builtin_mul_overflow(since_last, 2, &since_last)) {
+        return too_far();
+    }
+    double a = c->a, b = c->b;
+    double x = (double)ticks * c->ns_per_tick;
     /* the previous sample waited in a queue with this one: 2 (h_k - h_(k-1)) < x_k - x_(k-1) */
-    int behind = (double)(2 * (host - c->host)) < x - c->x;
+    int behind = (double)since_last < x - c->x;
     /* y = h - h_ref - x; residual = y - (a + b x) >= 0 for a consistent sample */
-    double y = (double)(host - c->ref_host) - x;
+    double y = (double)since_ref - x;
     if (y - (a + b * x) < -c->step_ns) {
         *out = reacquire(c, device, host);
         return 0;
@@ -315,7 +343,11 @@ static int update(StreamClockCore *c, long long device, long long host, long lon
     c->host = host;
     c->lag = residual;
     /* t_acq = h_ref + x + a + b x - latency; round() is half to even, as Python's */
-    *out = c->ref_host + (long long)nearbyint(x + a + b * x) - c->latency_ns;
+    double offset = nearbyint(x + a + b * x);
+    if (!(fabs(offset) < 9.2e18) || __builtin_add_overflow(c->ref_host, (long long)offset, out) ||
+        __builtin_sub_overflow(*out, c->latency_ns, out)) {
+        return too_far();
+    }
     return 0;
 }
 
@@ -325,13 +357,31 @@ static int core_init(StreamClockCore *self, PyObject *args, PyObject *kwargs)
 {
     static char *names[] = {"ns_per_tick", "block_ns", "window_ns", "settle_ns", "step_ns",
                             "late_ns", "latency_ns", NULL};
-    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "ddddddL", names, &self->ns_per_tick,
-                                     &self->block_ns, &self->window_ns, &self->settle_ns,
-                                     &self->step_ns, &self->late_ns, &self->latency_ns)) {
-        return -1;
+    double ns_per_tick, block_ns, window_ns, settle_ns, step_ns, late_ns;
+    long long latency_ns;
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "ddddddL", names, &ns_per_tick, &block_ns,
+                                     &window_ns, &settle_ns, &step_ns, &late_ns, &latency_ns)) {
+        return -1; /* a model built before is left as it was */
     }
+    self->ns_per_tick = ns_per_tick;
+    self->block_ns = block_ns;
+    self->window_ns = window_ns;
+    self->settle_ns = settle_ns;
+    self->step_ns = step_ns;
+    self->late_ns = late_ns;
+    self->latency_ns = latency_ns;
     self->samples = self->late = self->queued = self->restarts = 0;
     acquire_state(self);
+    self->initialised = 1;
+    return 0;
+}
+
+static int check_initialised(const StreamClockCore *self)
+{
+    if (!self->initialised) {
+        PyErr_SetString(PyExc_RuntimeError, "StreamClockCore.__init__ was not called");
+        return -1;
+    }
     return 0;
 }
 
@@ -345,6 +395,9 @@ static PyObject *core_update(StreamClockCore *self, PyObject *const *args, Py_ss
 {
     if (nargs != 2) {
         PyErr_SetString(PyExc_TypeError, "update(device_ticks, host_ns)");
+        return NULL;
+    }
+    if (check_initialised(self) != 0) {
         return NULL;
     }
     long long device = PyLong_AsLongLong(args[0]);
@@ -364,6 +417,9 @@ static PyObject *core_update(StreamClockCore *self, PyObject *const *args, Py_ss
 
 static PyObject *core_restart(StreamClockCore *self, PyObject *unused)
 {
+    if (check_initialised(self) != 0) {
+        return NULL;
+    }
     if (self->has_ref) {
         self->restarts += 1;
     }
@@ -373,6 +429,9 @@ static PyObject *core_restart(StreamClockCore *self, PyObject *unused)
 
 static PyObject *core_snapshot(StreamClockCore *self, PyObject *unused)
 {
+    if (check_initialised(self) != 0) {
+        return NULL;
+    }
     /* what state() reads: (has_ref, ref_ticks, ref_host, a, b, x, span_ns, jitter_mean,
      * jitter_max, lag, samples, late, queued, restarts) */
     return Py_BuildValue("(OLLddddddd LLLL)", self->has_ref ? Py_True : Py_False,
@@ -383,6 +442,9 @@ static PyObject *core_snapshot(StreamClockCore *self, PyObject *unused)
 
 static PyObject *core_settled(StreamClockCore *self, void *unused)
 {
+    if (check_initialised(self) != 0) {
+        return NULL;
+    }
     return PyBool_FromLong(settled(self));
 }
 

@@ -3,18 +3,19 @@
 The compiled core is C functions, each the twin of a Python reference that stays the
 behaviour (``common/_sample_core.c``): one UDP datagram read with the kernel's drop count
 and arrival stamp (``udp_socket.receive_into``, for the Net F/T driver), the real-time RDT
-record's decode and scaling (``NetFtDriver._decode``), the pose between two samples
-(``sync._Segment.evaluate``), the steady-state Kalman step (``WrenchKalmanFilter.step``),
+record's decode and scaling (``NetFtDriver._decode``), the steady-state Kalman step
+(``WrenchKalmanFilter.step``),
 the gravity compensation at a pose (``GravityCompensator.compensate``) and a
 ``WrenchSample``'s protobuf bytes (as ``Pipeline._publish`` builds the message); and the
 tracker samples of a continuous probe result (``EmsconDriver._on_records``) and a tracker
 pose's floats in the synchroniser (``sync._pose_floats``). Each
 returns None for whatever its fast case does not cover, and the caller then runs the
-reference. One twin is a whole object: the clock model of a stream whose device time does
-not wrap (``StreamClockCore``, ``common/_stream_clock.c``, which
-:func:`ftbridge.daemon.runtime.clock.stream_clock` builds in place of ``StreamClock``), whose
-state lives in C. The tests run both cores on the same inputs and require equal results
-(``tests/test_sample_core.py``).
+reference. Two twins are whole objects whose state lives in C: the clock model of a stream
+whose device time does not wrap (``StreamClockCore``, ``common/_stream_clock.c``, which
+:func:`ftbridge.daemon.runtime.clock.stream_clock` builds in place of ``StreamClock``) and
+the synchroniser's buffers and lookup (``PoseSyncCore``, ``common/_pose_sync.c``, which
+``PoseSynchroniser`` holds with the compiled core). The tests run both cores on the same
+inputs and require equal results (``tests/test_sample_core.py``).
 
 ``make install`` compiles the extension when a C compiler and the Python headers are there;
 without them the package installs and runs the Python path. ``FTBRIDGE_CORE=python`` makes

@@ -20,9 +20,9 @@ Device model
   Records are paced from that schedule: each wake-up sends however many are due, so the
   long-run rate is exact whatever the sleep granularity. A sender that fell further behind
   than ``max_burst_s`` skips the excess (counted in ``late_records``), as a late box loses
-  samples rather than bursting. A start request that arrives while records are due (or
-  buffered but not sent) restarts the stream without them; they count as late too, so the
-  client's ``ft_sequence`` gaps are always what the box says it lost.
+  samples rather than bursting. A start request from the client that arrives while
+  records are due (or buffered but not sent) restarts the stream without them, counted in
+  ``restart_lost_records`` as the client's ``ft_sequence`` step over the restart shows them.
 - One client at a time: each start request makes its sender (or the destination an extended
   request names) the client, restarts ``rdt_sequence`` at 1 and starts real-time (one record
   per datagram) or buffered (``comrdtbsiz`` records per datagram) output; ``sample_count`` >
@@ -66,6 +66,7 @@ from numpy.typing import NDArray
 from ftbridge.drivers.netft_codec import (
     INT32_MAX,
     INT32_MIN,
+    RDT_RECORD,
     SEQUENCE_MODULUS,
     SYS_COMMAND_BIAS,
     SYS_COMMAND_CLEAR_LATCH,
@@ -267,11 +268,12 @@ class EmulatorStats:
     datagrams_sent: int
     records_skipped: int
     late_records: int
+    restart_lost_records: int
     calinfo_requests: int
     readft_requests: int
     cgi_requests: int
     ignored_cgi_parameters: int
-    send_errors: int
+    refused_records: int
 
 
 _SATURATED = int(RdtStatus.SATURATION | RdtStatus.ERROR)
@@ -319,6 +321,7 @@ class RdtStream:
         self.datagrams_sent = 0
         self.records_skipped = 0
         self.late_records = 0
+        self.restart_lost_records = 0
         self.ignored_requests = 0
 
     @property
@@ -377,13 +380,15 @@ class RdtStream:
         """Apply one request from ``sender`` at ``now_s``."""
         command = request.command
         if command in (RdtCommand.START_REALTIME, RdtCommand.START_BUFFERED):
+            client = request.destination or sender
+            # the old stream's records, on its own grid, before the new settings apply
+            lost = self._lost_to_restart(now_s) if client == self.client else 0
             self._settings = self._next_settings
             if not self._settings.enabled:  # comrdte off: the box does not answer RDT
                 self.ignored_requests += 1
                 return
-            if self.client is not None:
-                self.late_records += self._lost_to_restart(now_s)
-            self.client = request.destination or sender
+            self.restart_lost_records += lost
+            self.client = client
             self.command = command
             self._next_f = self.sample_index(now_s) + 1
             self._rdt_sequence = 1
@@ -485,15 +490,15 @@ class RdtStream:
         return count if self._remaining is None else min(count, self._remaining)
 
     def _lost_to_restart(self, now_s: float) -> int:
-        """Records a restart at ``now_s`` loses: those buffered, and those due, counted as
-        the client's ``ft_sequence`` step to the restarted stream's first record shows them
-        (that record is the sample after ``now_s``, off the old stream's grid)."""
-        # step = first - next_f in internal samples, rounded to records
+        """Records a restart at ``now_s`` loses, as its client's sequence check counts them
+        (``SequenceTracker``): the step from the last record sent to the restarted stream's
+        first (the sample after ``now_s``, off the old stream's grid), in records rounded to
+        the nearest, less one, and never below none."""
+        # last sent = next_f - s (p + 1) with p records buffered; first = index(now) + 1:
+        #   lost = round((first - last) / s) - 1 = floor((first - next_f + s/2) / s) + p
+        s = self._stride
         step = self.sample_index(now_s) + 1 - self._next_f
-        due = max(0, (step + self._stride // 2) // self._stride)
-        if self._remaining is not None:
-            due = min(due, self._remaining)
-        return due + len(self._pending)
+        return max(0, (step + s // 2) // s + len(self._pending))
 
     def _flush(self) -> bytes:
         datagram = encode_rdt_datagram(self._pending)
@@ -637,7 +642,7 @@ class NetFtEmulator(EmulatorBase):
         self._tcp: _CommandServer | None = None
         self._requests = 0
         self._malformed_requests = 0
-        self._send_errors = 0  # datagrams the kernel refused (a full buffer, no route)
+        self._refused_records = 0  # in datagrams the kernel refused (a full buffer, no route)
         self._faults: DatagramFaults | None = None
         self._send_log: RdtSendLog | None = None
         self._web = self.config.web()
@@ -774,11 +779,12 @@ class NetFtEmulator(EmulatorBase):
                 datagrams_sent=s.datagrams_sent,
                 records_skipped=s.records_skipped,
                 late_records=s.late_records,
+                restart_lost_records=s.restart_lost_records,
                 calinfo_requests=self._calinfo_requests,
                 readft_requests=self._readft_requests,
                 cgi_requests=self._web.cgi_requests,
                 ignored_cgi_parameters=self._web.ignored_parameters,
-                send_errors=self._send_errors,
+                refused_records=self._refused_records,
             )
 
     def log_sends(self) -> RdtSendLog:
@@ -825,13 +831,16 @@ class NetFtEmulator(EmulatorBase):
                     if send_log is not None:
                         send_log.stamp(datagram)  # what the device sent, before the network
                     wire = [datagram] if faults is None else faults.apply(datagram)
+                    refused = 0
                     for out in wire:
                         try:
                             udp.sendto(out, client)
                         except OSError as err:  # a full socket buffer or a vanished route
-                            with self._lock:
-                                self._send_errors += 1
+                            refused += 1
                             _log.debug("netft emulator: send to %s failed: %s", client, err)
+                    if wire and refused == len(wire):  # no copy left: its records are lost
+                        with self._lock:
+                            self._refused_records += len(datagram) // RDT_RECORD.size
             timeout_s = _POLL_S
             if next_due_s is not None:
                 timeout_s = min(_POLL_S, max(0.0, next_due_s - time.monotonic()))

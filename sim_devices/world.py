@@ -429,10 +429,17 @@ class World:
 
         The table is built in time order from ``t = 0`` (creep, the signal filter and the
         drift carry state), so the first reading at a late start time pays for all the rows
-        before it: 0.2 s at ``t = 96`` on the reference machine. A device emulator calls
-        this before it serves, so that its first sample is not late.
+        before it: 0.2 s at ``t = 96`` on the reference machine.
+        :meth:`~ftbridge.sim_devices.cell.VirtualCell.start` calls this before its emulators
+        serve, so that their first samples are not late. Under commanded motion it commits
+        the motion through the control cycle ``t`` falls in, as that first reading would.
         """
         self._chunk_holding(max(int(t * self._rate_hz), 0))
+
+    @property
+    def readings_ready_s(self) -> float:
+        """The world time through which the reading table is computed (0 before any)."""
+        return max(self._n_rows - 1, 0) / self._rate_hz
 
     def measured_wrench(self, t: float) -> tuple[FloatArray, bool]:
         """What the sensor reads at ``t``: the hot path of the F/T emulators.

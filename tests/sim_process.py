@@ -61,10 +61,12 @@ class SimProcess:
 
 
 def netft_records_lost(counters: Mapping[str, str]) -> int:
-    """Records the Net F/T emulator produced and never delivered, from its final counters
-    (:meth:`SimProcess.stop`): skipped by a fault hook, lost by a starved sender, refused by
-    the kernel. A client's ``ft_sequence`` gaps beyond these were lost on its side."""
-    return sum(int(counters[k]) for k in ("records_skipped", "late_records", "send_errors"))
+    """Records the Net F/T emulator produced or owed and never delivered, from its final
+    counters (:meth:`SimProcess.stop`): skipped by a fault hook, lost by a starved sender or
+    to a restart of the stream, refused by the kernel. A client's ``ft_sequence`` gaps
+    beyond these were lost on its side."""
+    names = ("records_skipped", "late_records", "restart_lost_records", "refused_records")
+    return sum(int(counters[name]) for name in names)
 
 
 def daemon_config(

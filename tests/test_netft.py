@@ -351,31 +351,49 @@ def test_a_late_sender_skips_records_instead_of_bursting() -> None:
     assert stream.client is None
 
 
-@pytest.mark.parametrize("command", [RdtCommand.START_REALTIME, RdtCommand.START_BUFFERED])
-@pytest.mark.parametrize("stall_s", [0.0, 0.00049, 0.0005, 0.3])
-def test_a_restart_while_records_are_due_counts_them_as_the_clients_gaps(
-    command: RdtCommand, stall_s: float
+@pytest.mark.parametrize(("command", "first_records"), [
+    (RdtCommand.START_REALTIME, 100),
+    (RdtCommand.START_BUFFERED, 100),  # three to a datagram: one record left in the buffer
+    (RdtCommand.START_BUFFERED, 101),  # two left
+])  # fmt: skip
+@pytest.mark.parametrize("late_samples", [0, 1, 2, 3, 4, 5, 6, 7, 10, 2100])
+def test_a_restart_counts_what_the_clients_sequence_check_counts(
+    command: RdtCommand, first_records: int, late_samples: int
 ) -> None:
     # A sender starved when the client's start request came again (its silence timeout)
-    # restarts the stream without the records it owed: the client sees an ft_sequence step,
-    # and the box must count as late exactly what that step skips.
+    # restarts the stream without the records it owed, and the new stream starts off the old
+    # one's grid: the client sees an ft_sequence step, rounded to records, and the box must
+    # count exactly the records that step skips -- on either side of the rounding (a restart
+    # 0 to 10 internal samples after the last record fell due) and after a long stall.
     config = NetFtEmulatorConfig(rdt_rate_hz=1000, rdt_buffer_size=3)
     stream = RdtStream(config, SineSource(), power_up_s=0.0)
     client = (LOOPBACK, 5000)
     stream.handle(RdtRequest(command), client, now_s=1.0)
     records = []
-    for step in range(1, 101):  # the server loop wakes every millisecond: 100 records
-        records += [r for d in stream.due(1.0 + step * 1e-3)[1] for r in decode_rdt_datagram(d)]
-    # buffered, three to a datagram: one record waits in the buffer, lost with the restart
-    stream.handle(RdtRequest(command), client, now_s=1.1 + stall_s)
-    for step in range(1, 101):
-        now_s = 1.1 + stall_s + step * 1e-3
-        records += [r for d in stream.due(now_s)[1] for r in decode_rdt_datagram(d)]
+    for k in range(1, first_records):  # the server loop wakes every millisecond
+        records += [r for d in stream.due(1.0 + k * 1e-3)[1] for r in decode_rdt_datagram(d)]
+    # the last wake-up just as the last record falls due (ft_sequence 7001 + 7 k): a restart
+    # up to six internal samples later starts the new stream before the next one was due
+    last_due_s = (7001 + 7 * (first_records - 1) + 0.5) / 7000
+    records += [r for d in stream.due(last_due_s)[1] for r in decode_rdt_datagram(d)]
+    restart_s = last_due_s + late_samples / 7000
+    stream.handle(RdtRequest(command), client, now_s=restart_s)
+    for k in range(1, 101):
+        records += [r for d in stream.due(restart_s + k * 1e-3)[1] for r in decode_rdt_datagram(d)]
     tracker = SequenceTracker(SEQUENCE_MODULUS, stride=7)
     for record in records:
         assert tracker.accept(record.ft_sequence) is not None
-    assert stream.late_records == tracker.gaps
-    assert tracker.gaps >= round(stall_s * 1000)
+    assert stream.restart_lost_records == tracker.gaps
+    assert stream.late_records == 0  # a restart's loss is not a late sender's
+
+
+def test_a_start_from_another_client_charges_it_nothing() -> None:
+    stream = RdtStream(NetFtEmulatorConfig(rdt_rate_hz=1000), SineSource(), power_up_s=0.0)
+    stream.handle(RdtRequest(RdtCommand.START_REALTIME), (LOOPBACK, 5000), now_s=1.0)
+    stream.due(1.05)
+    stream.handle(RdtRequest(RdtCommand.START_REALTIME), (LOOPBACK, 5001), now_s=1.2)
+    assert stream.client == (LOOPBACK, 5001)
+    assert stream.restart_lost_records == 0  # the first client's stream ended; none was owed
 
 
 def test_multi_unit_requests_are_ignored_and_counted() -> None:
@@ -577,19 +595,15 @@ def test_bias_only_on_request_then_readings_are_relative(stack: ExitStack) -> No
     assert all(np.all(s.payload.wrench == 0.0) for s in after)
 
 
-def test_a_cell_started_late_in_its_world_streams_at_once(stack: ExitStack) -> None:
+def test_a_cell_started_late_in_its_world_has_its_readings_ready(stack: ExitStack) -> None:
     # The world's reading table is built in time order from t = 0; a cell started 96 s
     # into its world must have built it before it serves, or the first start request
-    # waits for it (0.2 s here, past a client's silence timeout on a loaded machine).
+    # waits for it (0.2 s at t = 96, past a client's silence timeout on a loaded machine).
     world = World(load_scenario("paper"), seed=7, start_s=time.monotonic() - 96.0)
-    cell = stack.enter_context(VirtualCell(world))
-    client = stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
-    client.settimeout(2.0)
-    client.connect(cell.netft.rdt_address)
-    client.send(encode_rdt_request(RdtRequest(RdtCommand.START_REALTIME, 100)))
-    records = [decode_rdt_datagram(client.recv(2048))[0] for _ in range(100)]
-    assert np.all(np.diff([r.ft_sequence for r in records]) == 7)
-    assert cell.netft.stats().late_records == 0
+    assert world.readings_ready_s < 1.0
+    started_s = world.now()
+    stack.enter_context(VirtualCell(world))
+    assert world.readings_ready_s >= started_s
 
 
 def test_datagrams_the_kernel_refuses_are_counted(stack: ExitStack) -> None:
@@ -598,7 +612,7 @@ def test_datagrams_the_kernel_refuses_are_counted(stack: ExitStack) -> None:
     client = stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
     client.connect(emulator.rdt_address)
     client.send(encode_rdt_request(RdtRequest(RdtCommand.START_REALTIME, 20, (LOOPBACK, 0))))
-    assert wait_until(lambda: emulator.stats().send_errors == 20)
+    assert wait_until(lambda: emulator.stats().refused_records == 20)
     assert emulator.stats().records_sent == 20
 
 

@@ -556,16 +556,21 @@ def test_malformed_frames_are_counted(stack: ExitStack, channel: str) -> None:
     assert driver.stats().unsolicited == 4
 
 
+class RefusingBus(can.interfaces.virtual.VirtualBus):
+    """A virtual bus whose transmit queue is always full: a fault below the device."""
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        raise can.CanOperationError("transmit queue full")
+
+
 def test_frames_the_bus_refuses_are_counted(stack: ExitStack, channel: str) -> None:
-    bus = open_virtual(stack, channel)
-    config = emulator_config(reply_latency_s=0.3)
-    emulator = stack.enter_context(NetFtCanEmulator(SineSource(), bus, config))
+    bus = stack.enter_context(RefusingBus(channel=channel))
+    emulator = stack.enter_context(NetFtCanEmulator(SineSource(), bus, emulator_config()))
     requester = open_virtual(stack, channel)
     requester.send(can.Message(arbitration_id=BASE, data=b"\x01", is_extended_id=False))
-    assert wait_until(lambda: emulator.stats().replies_started == 1)
-    bus.shutdown()  # closed under the emulator before its reply is due
     assert wait_until(lambda: emulator.stats().send_errors == 4)
     assert emulator.stats().frames_sent == 4  # produced: the box tried to send each
+    assert requester.recv(timeout=0.05) is None  # none went out
 
 
 def test_replies_that_come_too_late_time_out(stack: ExitStack, channel: str) -> None:

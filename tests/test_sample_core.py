@@ -29,6 +29,7 @@ from driver_streams import BOOT_NS, driver_samples, truth_calibration
 from ftbridge import sample_core
 from ftbridge.daemon.config import Config
 from ftbridge.daemon.runtime import sync
+from ftbridge.daemon.runtime.clock import ClockConfig, StreamClock, stream_clock
 from ftbridge.daemon.runtime.pipeline import Pipeline
 from ftbridge.daemon.runtime.run_command import pipeline_settings
 from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
@@ -530,7 +531,7 @@ def test_a_closed_socket_raises_as_the_python_path() -> None:
     assert python.value.errno == compiled.value.errno == errno.EBADF
 
 
-# --- the pose between two samples -------------------------------------------------------
+# --- the synchroniser: both sources' poses and the lookup -------------------------------
 
 
 def _transform(q: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -656,24 +657,26 @@ def _clock_stream(seed: int, period_ns: int, duration_s: float) -> list[tuple[st
     return out
 
 
-@pytest.mark.parametrize("seed", range(9))
+@pytest.mark.parametrize("seed", range(12))
 def test_the_clock_model_is_bit_for_bit_that_of_the_python_path(seed: int) -> None:
     # The tracker's (4 ms) and the F/T's (1 ms, 0.14 ms) streams, on the daemon's two
-    # configurations (the poses' latency) and a short window, through every edge.
-    from ftbridge.daemon.runtime.clock import ClockConfig, StreamClock, stream_clock
-
+    # configurations (the poses' latency), a short window and a microsecond counter,
+    # through every edge.
     period_ns = (4_000_000, 1_000_000, 142_857)[seed % 3]
     config = (
         ClockConfig(),
         ClockConfig(latency_ns=-1_500_000),
         ClockConfig(block_s=0.05, window_s=0.5, settle_s=0.2, late_tolerance_s=0.1),
+        ClockConfig(ticks_per_second=1e6),  # a microsecond counter: 1000 ns per tick
     )[seed // 3]
+    ticks_per_ns = config.ticks_per_second / NS_PER_S
     reference = StreamClock(config)
     with sample_core.using("compiled"):
         twin = stream_clock(config)
     assert type(twin) is not StreamClock
     tracked = 0
-    for k, (event, device, host) in enumerate(_clock_stream(seed, period_ns, 40.0)):
+    for k, (event, device_ns, host) in enumerate(_clock_stream(seed, period_ns, 40.0)):
+        device = round(device_ns * ticks_per_ns)
         if event == "restart":
             reference.restart()
             twin.restart()
@@ -693,8 +696,6 @@ def test_the_clock_model_is_bit_for_bit_that_of_the_python_path(seed: int) -> No
 
 
 def test_the_compiled_clock_model_is_chosen_where_it_applies() -> None:
-    from ftbridge.daemon.runtime.clock import ClockConfig, StreamClock, stream_clock
-
     with sample_core.using("compiled"):
         assert type(stream_clock()) is not StreamClock
         # a wrapping counter: the Python model, which unwraps it
@@ -703,5 +704,27 @@ def test_the_compiled_clock_model_is_chosen_where_it_applies() -> None:
         )
         with pytest.raises(OverflowError):
             stream_clock().update(2**63, 0)
+        # within int64 each, but a step between them beyond it: refused, never wrapped
+        clock = stream_clock()
+        clock.update(-(2**63) + 1, 0)
+        with pytest.raises(OverflowError):
+            clock.update(2**63 - 1, 0)
     with sample_core.using("python"):
         assert type(stream_clock()) is StreamClock
+
+
+def test_a_compiled_object_never_initialised_refuses_every_call() -> None:
+    core = _core()
+    clock = core.StreamClockCore.__new__(core.StreamClockCore)
+    synchroniser = core.PoseSyncCore.__new__(core.PoseSyncCore)
+    for call in (
+        lambda: clock.update(0, 0),
+        clock.restart,
+        clock.snapshot,
+        lambda: clock.settled,
+        lambda: synchroniser.pose_at(0),
+        lambda: synchroniser.push_tracker(0, None),
+        synchroniser.counters,
+    ):
+        with pytest.raises(RuntimeError, match="__init__ was not called"):
+            call()

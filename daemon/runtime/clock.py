@@ -545,7 +545,7 @@ class Clock(Protocol):
     @property
     def settled(self) -> bool: ...
 
-    def update(self, device_ticks: int, host_ns: int) -> int: ...
+    def update(self, device_ticks: int, host_ns: int, /) -> int: ...
 
     def restart(self) -> None: ...
 
@@ -556,9 +556,10 @@ def stream_clock(config: ClockConfig | None = None) -> Clock:
     """The clock model of one stream: compiled when the core is (:mod:`ftbridge.sample_core`)
     and the device time does not wrap (``config.modulus`` None), else :class:`StreamClock`.
 
-    The two give the same estimates and states bit for bit (``tests/test_clock.py`` runs
-    both on the same streams); the compiled one takes device times and host stamps within
-    the int64 range (``OverflowError`` beyond), which every clock of the pipeline is.
+    The two give the same estimates and states bit for bit (``tests/test_sample_core.py``
+    runs both on the same streams); the compiled one takes device times and host stamps, and
+    their differences from its reference, within the int64 range of nanoseconds
+    (``OverflowError`` beyond), which every clock of the pipeline is.
     """
     config = ClockConfig() if config is None else config
     core = sample_core.compiled()
