@@ -34,13 +34,26 @@ COUNTS_PER_FORCE, COUNTS_PER_TORQUE = 1_000_000.0, 1_000_000.0
 OUT = struct.Struct("<Q6d")  # 56 bytes
 
 
-def forward(host: str, port: int, listen: str, seconds: float) -> int:
-    session = open_session({"listen": {"endpoints": [listen]}})
-    publisher = session.declare_publisher(KEY)
+def start_rdt(host: str, port: int) -> socket.socket:
+    """A socket the box at ``host:port`` streams real-time RDT records to (reads time out
+    after 0.5 s)."""
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     udp.settimeout(0.5)
     udp.connect((host, port))
     udp.send(RDT_REQUEST.pack(COMMAND_HEADER, START_REALTIME, 0))
+    return udp
+
+
+def stop_rdt(udp: socket.socket) -> None:
+    """Tell the box to stop streaming, and close the socket."""
+    udp.send(RDT_REQUEST.pack(COMMAND_HEADER, STOP_STREAMING, 0))
+    udp.close()
+
+
+def forward(host: str, port: int, listen: str, seconds: float) -> int:
+    session = open_session({"listen": {"endpoints": [listen]}})
+    publisher = session.declare_publisher(KEY)
+    udp = start_rdt(host, port)
     print(f"forwarding on {listen_locators(session)[0]}", flush=True)
     end = time.monotonic() + seconds
     cpf, cpt = 1.0 / COUNTS_PER_FORCE, 1.0 / COUNTS_PER_TORQUE
@@ -57,8 +70,7 @@ def forward(host: str, port: int, listen: str, seconds: float) -> int:
             )
             forwarded += 1
     finally:
-        udp.send(RDT_REQUEST.pack(COMMAND_HEADER, STOP_STREAMING, 0))
-        udp.close()
+        stop_rdt(udp)
         session.close()  # type: ignore[no-untyped-call]
     print(f"forwarded {forwarded}", flush=True)
     return 0

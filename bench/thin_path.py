@@ -37,7 +37,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import socket
 import statistics
 import sys
 import time
@@ -46,19 +45,11 @@ from typing import Any
 
 import numpy as np
 from e2e_bench import FLOOR, MODES, run_floor
-from floor_forwarder import (
-    COUNTS_PER_FORCE,
-    COUNTS_PER_TORQUE,
-    KEY,
-    START_REALTIME,
-    STOP_STREAMING,
-    count,
-)
+from floor_forwarder import COUNTS_PER_FORCE, COUNTS_PER_TORQUE, KEY, count, start_rdt, stop_rdt
 
 from ftbridge import sample_core
 from ftbridge.daemon.runtime.sync import PoseSynchroniser, SyncFrames
 from ftbridge.daemon.runtime.zenoh_session import listen_locators, open_session
-from ftbridge.drivers.netft_codec import COMMAND_HEADER, RDT_REQUEST
 from ftbridge.estimator.compensator import GravityCompensator
 from ftbridge.estimator.kalman import KalmanParams, WrenchKalmanFilter
 from ftbridge.sim_devices.scenario import load_scenario
@@ -90,10 +81,7 @@ def forward(host: str, port: int, listen: str, seconds: float) -> int:
     scale = np.array([1.0 / COUNTS_PER_FORCE] * 3 + [1.0 / COUNTS_PER_TORQUE] * 3)
     session = open_session({"listen": {"endpoints": [listen]}})
     publisher = session.declare_publisher(KEY)
-    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    udp.settimeout(0.5)
-    udp.connect((host, port))
-    udp.send(RDT_REQUEST.pack(COMMAND_HEADER, START_REALTIME, 0))
+    udp = start_rdt(host, port)
     # The stream's rate, for the filters, from its first two records' ft_sequence step.
     first, second = (decode(udp.recv(2048), scale)[1] for _ in range(2))
     rate_hz = INTERNAL_RATE_HZ // (second - first)
@@ -129,8 +117,7 @@ def forward(host: str, port: int, listen: str, seconds: float) -> int:
             )  # fmt: skip
             forwarded += 1
     finally:
-        udp.send(RDT_REQUEST.pack(COMMAND_HEADER, STOP_STREAMING, 0))
-        udp.close()
+        stop_rdt(udp)
         session.close()  # type: ignore[no-untyped-call]
     print(f"forwarded {forwarded}", flush=True)
     return 0
