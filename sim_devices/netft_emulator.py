@@ -452,9 +452,12 @@ class RdtStream:
         if self.client is None:
             return None, []
         client = self.client
-        count = self._count_due(now_s)
-        if count == 0:
+        latest = self.sample_index(now_s)
+        if latest < self._next_f:
             return client, []
+        count = (latest - self._next_f) // self._stride + 1
+        if self._remaining is not None:
+            count = min(count, self._remaining)
         if count > self._max_burst:
             # Records this late are lost, as on a box that could not send them in time;
             # they still count towards sample_count.
@@ -480,14 +483,6 @@ class RdtStream:
                 self.client = None
                 self.command = RdtCommand.STOP
         return client, datagrams
-
-    def _count_due(self, now_s: float) -> int:
-        """How many records of the stream are due by ``now_s`` and not produced yet."""
-        latest = self.sample_index(now_s)
-        if latest < self._next_f:
-            return 0
-        count = (latest - self._next_f) // self._stride + 1
-        return count if self._remaining is None else min(count, self._remaining)
 
     def _lost_to_restart(self, now_s: float) -> int:
         """Records a restart at ``now_s`` loses, as its client's sequence check counts them
