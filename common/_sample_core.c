@@ -25,6 +25,7 @@
 #include <sys/socket.h>
 #include <time.h>
 
+#include "_ft_step.h"
 #include "_pose_sync.h"
 #include "_stream_clock.h"
 
@@ -1407,7 +1408,7 @@ PyMODINIT_FUNC PyInit__sample_core(void)
     }
     PyObject *created = PyModule_Create(&module);
     if (created == NULL || add_stream_clock_type(created) != 0 ||
-        add_pose_sync_type(created) != 0) {
+        add_pose_sync_type(created) != 0 || add_ft_step_type(created) != 0) {
         Py_XDECREF(created);
         return NULL;
     }

@@ -16,7 +16,7 @@ import numpy as np
 
 from ftbridge.daemon.calibration import Calibration
 from ftbridge.daemon.config import Config
-from ftbridge.daemon.runtime.pipeline import Pipeline
+from ftbridge.daemon.runtime.pipeline import OutputSink, Pipeline
 from ftbridge.daemon.runtime.recorder import Recorder
 from ftbridge.daemon.runtime.run_command import pipeline_settings
 from ftbridge.daemon.runtime.transports import build_ft_driver, build_pose_drivers
@@ -155,7 +155,7 @@ def driver_samples(data: Dataset, rng: np.random.Generator) -> list[tuple[int, S
 
 def offline_pipeline(
     calibration: Calibration | None,
-    sink: ListSink,
+    sink: OutputSink,
     config: Config | None = None,
     recorder: Recorder | None = None,
 ) -> Pipeline:

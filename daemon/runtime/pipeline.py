@@ -81,6 +81,7 @@ from ftbridge.estimator.compensator import GravityCompensator
 from ftbridge.estimator.effect_compensator import EffectCompensator, EffectParams
 from ftbridge.estimator.inertial import InertialCompensator
 from ftbridge.estimator.kalman import (
+    PERIOD_TOLERANCE,
     FilterParams,
     KalmanParams,
     WrenchKalmanFilter,
@@ -333,6 +334,8 @@ class Pipeline:
         use_bytes = core is not None and isinstance(sink, ProtobufSink) and sink.protobuf
         self._encoded_sink = sink if use_bytes and isinstance(sink, ProtobufSink) else None
         self._encode_wrench = core.encode_wrench_sample if use_bytes and core is not None else None
+        #: The compiled twin of _process where it covers the configuration (set_calibration).
+        self._step: Callable[[Pipeline, Stamped[Any]], bool] | None = None
         self.set_calibration(calibration)
 
     # --- calibration -------------------------------------------------------------------
@@ -411,6 +414,56 @@ class Pipeline:
             self._filter_ext.reset()
             self._ext_suspect_until = self._seq + self._settle
             self._held = 0
+            self._step = self._compiled_step()
+
+    def _compiled_step(self) -> Callable[[Pipeline, Stamped[Any]], bool] | None:
+        """The compiled twin of :meth:`_process` (``FtStep``, ``common/_ft_step.c``) for
+        the configuration it covers, else None: calibrated, with a synchroniser, the
+        compiled encoder's bytes to the sink, and nothing it leaves to the Python path (a
+        recorder, the identify service's history, effect or inertial compensation, the
+        per-sample bound). It reads and writes this pipeline's state where
+        :meth:`_process` keeps it, so the two may take turns."""
+        core = sample_core.compiled()
+        if (
+            core is None
+            or self._encode_wrench is None
+            or self._encoded_sink is None
+            or self._recorder is not None
+            or self._history is not None
+            or self._sync is None
+            or self._compensator is None
+            or self._effects is not None
+            or self._inertial is not None
+            or self._bound_per_sample
+        ):
+            return None
+        step: Callable[[Pipeline, Stamped[Any]], bool] = core.FtStep(
+            self.counters,
+            self._ft_clock,
+            self._sync.pose_at,
+            self._filter_raw,
+            self._filter_ext,
+            PERIOD_TOLERANCE,
+            self._compensator,
+            self._encode_wrench,
+            self._encoded_sink.put_protobuf,
+            WrenchSample,
+            Pipeline._publish,
+            Pipeline._publish_sensor_pose,
+            Pipeline._restart_motion,
+            self._sink.wants,
+            self._control.publish,
+            _FLAG_SETS,
+            _POSE_SOURCES,
+            (PoseSource.NONE, PoseSource.TRACKER, PoseSource.ROBOT),
+            (_STALE, _EXTRAPOLATED, _SATURATED, _FAULT, _SETTLING, _GAP, _TIME_UNCERTAIN),
+            (TOPIC_WRENCH_RAW, TOPIC_WRENCH_FILTERED, TOPIC_WRENCH_COMPENSATED, TOPIC_POSE_SENSOR),
+            self._settle,
+            self._pose_offset_ns,
+            self._pose_decimation,
+            self._tool,
+        ).step
+        return step
 
     def _restart_motion(self) -> None:
         self._rest.reset()
@@ -558,6 +611,9 @@ class Pipeline:
             self._process(stamped)
 
     def _process(self, stamped: Stamped[Any]) -> None:
+        twin = self._step
+        if twin is not None and twin(self, stamped):
+            return  # the compiled twin did what follows (False: no device clock)
         # the flags are bits (_STALE ...) until published, their set one lookup (_FLAG_SETS)
         recorder = self._recorder
         if recorder is not None:
@@ -753,21 +809,23 @@ class Pipeline:
             and seq % self._pose_decimation == 0
             and (recorder is not None or wants(TOPIC_POSE_SENSOR))
         ):
-            self._publish_pose(
-                SensorPose(
-                    seq=seq,
-                    t_ns=t_ns,
-                    utc_ns=utc_ns,
-                    frame=pose.frame,
-                    position=tuple(pose.position_m.tolist()),
-                    quaternion_wxyz=tuple(pose.quat_wxyz),
-                    source=source,
-                    flags=sorted(_FLAG_SETS[bits & _POSE_FLAGS]),
-                ),
-            )
+            self._publish_sensor_pose(seq, t_ns, utc_ns, pose, source, bits)
 
-    def _publish_pose(self, sample: SensorPose) -> None:
-        """Send ``pose/sensor`` (the caller asked whether anyone wants it)."""
+    def _publish_sensor_pose(
+        self, seq: int, t_ns: int, utc_ns: int, pose: SyncedPose, source: PoseSource, bits: int
+    ) -> None:
+        """Send ``pose/sensor`` for sample ``seq`` with the pose flags of ``bits`` (the
+        caller asked whether anyone wants it)."""
+        sample = SensorPose(
+            seq=seq,
+            t_ns=t_ns,
+            utc_ns=utc_ns,
+            frame=pose.frame,
+            position=tuple(pose.position_m.tolist()),
+            quaternion_wxyz=tuple(pose.quat_wxyz),
+            source=source,
+            flags=sorted(_FLAG_SETS[bits & _POSE_FLAGS]),
+        )
         if not math.isfinite(sum(sample.position) + sum(sample.quaternion_wxyz)):
             self.counters.nonfinite += 1  # a pose stream's NaN: not sent as a number
             return

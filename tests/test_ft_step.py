@@ -1,0 +1,219 @@
+"""``FtStep``, the compiled twin of ``Pipeline._process`` (``common/_ft_step.c``), against
+the Python path on the same streams.
+
+Each case runs the daemon's pipeline over the virtual cell's streams with an edge made to
+happen (lost samples, fault and saturation words, a counter that restarts, stale and
+extrapolated poses, the robot standing in for the tracker, a NaN wrench, a NaN pose, the
+control outputs, a sink that wants some topics only, the robot alone), three ways: the
+Python path alone, the twin wherever it covers the configuration, and the two taking
+seeded random turns sample by sample. The three must publish the same bytes, refuse the
+same samples, count the same, and leave the pipeline and its filters in the same state:
+the twin keeps its state where the Python path does, so either may take the next sample.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pytest
+from driver_streams import FT, ROBOT, TRACKER, offline_pipeline
+from test_pipeline_bytes import (
+    BytesSink,
+    Events,
+    _faults,
+    _nan_pose,
+    _nan_wrench,
+    _no_device_clock,
+    _pose_outage,
+    _streams,
+)
+
+from ftbridge import sample_core
+from ftbridge.daemon.calibration import Calibration
+from ftbridge.daemon.config import Config, ControlSection
+from ftbridge.daemon.runtime.pipeline import Pipeline
+
+pytestmark = [
+    pytest.mark.offline,
+    pytest.mark.skipif(not sample_core.available(), reason=sample_core.UNAVAILABLE_REASON),
+]
+
+
+def _control_outputs() -> Config:
+    """Every control output, without the per-sample bound (which the twin leaves to the
+    Python path)."""
+    return dataclasses.replace(
+        Config(), control=ControlSection(tcp_position_m=(0.01, 0.0, 0.2), tcp_axes="base")
+    )
+
+
+def _robot_only(calibration: Calibration) -> Calibration:
+    return dataclasses.replace(calibration, A_T_S=None)
+
+
+#: name: (stream edit, calibration edit, configuration, the topics the sink wants or None)
+CASES: dict[
+    str,
+    tuple[
+        Callable[[Events], Events],
+        Callable[[Calibration], Calibration],
+        Config | None,
+        frozenset[str] | None,
+    ],
+] = {
+    "plain": (lambda e: e, lambda c: c, None, None),
+    "faults": (_faults, lambda c: c, None, None),
+    "pose_outage": (_pose_outage, lambda c: c, None, None),
+    "no_device_clock": (_no_device_clock, lambda c: c, None, None),
+    "nan_wrench": (_nan_wrench, lambda c: c, None, None),
+    "nan_pose": (_nan_pose, lambda c: c, _control_outputs(), None),
+    "control_outputs": (_pose_outage, lambda c: c, _control_outputs(), None),
+    "some_topics": (
+        _faults,
+        lambda c: c,
+        None,
+        frozenset({"wrench/compensated", "pose/sensor"}),
+    ),
+    "robot_only": (_pose_outage, _robot_only, None, None),
+}
+
+#: The pipeline's per-sample state, where both paths keep it.
+_STATE = (
+    "_seq",
+    "_sensor_seq",
+    "_last_ft_device_ns",
+    "_ft_period_ns",
+    "_held",
+    "_held_since_ns",
+    "_ext_suspect_until",
+    "_motion_source",
+    "_tracker_clock_settled",
+    "_robot_clock_settled",
+)
+_FILTER_STATE = ("_x0", "_x1", "_last_t_ns", "_initialised")
+
+
+def _plain(value: Any) -> Any:
+    """``value`` comparable with ``==`` (arrays as nested lists, NaN as a string)."""
+    if isinstance(value, np.ndarray):
+        return _plain(value.tolist())
+    if isinstance(value, tuple | list):
+        return [_plain(v) for v in value]
+    if isinstance(value, float) and value != value:
+        return "nan"
+    return value
+
+
+def _state(pipeline: Pipeline) -> dict[str, Any]:
+    state = {name: getattr(pipeline, name) for name in _STATE}
+    state["last_raw"] = _plain(pipeline._last_raw)
+    state["last_compensated"] = _plain(pipeline._last_compensated)
+    state["last_pose"] = _plain(pipeline._last_pose)
+    for label, kalman in (("raw", pipeline._filter_raw), ("ext", pipeline._filter_ext)):
+        for name in _FILTER_STATE:
+            state[f"{label}{name}"] = _plain(getattr(kalman, name))
+    state["counters"] = dataclasses.asdict(pipeline.counters)
+    state["control_last_external"] = _plain(pipeline._control._last_external)
+    return state
+
+
+def _run(case: str, turns: str) -> tuple[list[Any], list[int], dict[str, Any], int]:
+    """The case's published bytes, refused samples, final state, and the samples the twin
+    processed; ``turns``: ``python`` (the twin never), ``compiled`` (always, where it
+    covers the configuration) or ``mixed`` (seeded random turns)."""
+    transform, calibrate, config, topics = CASES[case]
+    events, calibration = _streams()
+    sink = BytesSink(True, topics)
+    with sample_core.using("compiled"):
+        pipeline = offline_pipeline(calibrate(calibration), sink, config)
+    pipeline._utc_offset_ns = 1_750_000_000 * 10**9
+    twin = pipeline._step
+    assert twin is not None  # every case is one the twin covers
+    done = 0
+    # the motion estimate's restarts (a change of pose source), which the state does not
+    # show where nothing uses the rest detector
+    restarts: list[int] = []
+    reset_rest = pipeline._rest.reset
+
+    def counted_reset() -> None:
+        restarts.append(pipeline._seq)
+        reset_rest()
+
+    pipeline._rest.reset = counted_reset  # type: ignore[method-assign]
+
+    def counted(p: Pipeline, stamped: Any) -> bool:
+        nonlocal done
+        processed: bool = twin(p, stamped)
+        done += processed
+        return processed
+
+    rng = np.random.default_rng(7)
+    refused: list[int] = []
+    for k, (rank, stamped) in enumerate(transform(events)):
+        if rank == TRACKER:
+            pipeline.add_tracker_sample(stamped)
+        elif rank == ROBOT:
+            pipeline.add_robot_sample(stamped)
+        else:
+            assert rank == FT
+            use_twin = turns == "compiled" or (turns == "mixed" and rng.random() < 0.5)
+            pipeline._step = counted if use_twin else None
+            try:
+                pipeline.process_ft_sample(stamped)
+            except ValueError:
+                refused.append(k)
+    return sink.out, refused, {**_state(pipeline), "motion_restarts": restarts}, done
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_the_twin_publishes_counts_and_leaves_the_state_as_the_python_path(case: str) -> None:
+    reference = _run(case, "python")
+    for turns in ("compiled", "mixed"):
+        out, refused, state, done = _run(case, turns)
+        assert refused == reference[1], turns
+        assert state == reference[2], turns
+        assert out == reference[0], turns
+        if case == "no_device_clock":
+            assert done == 0  # no device clock: the Python path's
+        else:
+            assert done > (1000 if turns == "compiled" else 300), turns
+
+
+def test_the_cases_reach_their_edges() -> None:
+    """What each case is named for happens in it (else the comparison proves little)."""
+    counters = {case: _run(case, "python")[2]["counters"] for case in CASES}
+    assert counters["faults"]["saturated"]
+    assert counters["faults"]["sensor_fault"]
+    assert counters["faults"]["input_gaps"] >= 2
+    assert counters["pose_outage"]["stale_pose"]
+    assert counters["pose_outage"]["robot_pose"]
+    assert counters["plain"]["time_uncertain"] > 0
+    assert counters["nan_pose"]["no_pose_yet"] > counters["plain"]["no_pose_yet"]
+    assert _run("nan_wrench", "python")[1]
+    robot_only = counters["robot_only"]
+    assert robot_only["robot_pose"] == robot_only["processed"] - robot_only["stale_pose"] > 0
+    assert _run("pose_outage", "python")[2]["motion_restarts"]
+
+
+def test_the_twin_is_not_built_where_it_does_not_cover_the_configuration() -> None:
+    _events, calibration = _streams()
+    with sample_core.using("compiled"):
+        covered = offline_pipeline(calibration, BytesSink(True))
+        messages = offline_pipeline(calibration, BytesSink(False))  # the sink takes messages
+        uncalibrated = offline_pipeline(None, BytesSink(True))
+    with sample_core.using("python"):
+        python = offline_pipeline(calibration, BytesSink(True))
+    assert [p._step is not None for p in (covered, messages, uncalibrated, python)] == [
+        True,
+        False,
+        False,
+        False,
+    ]
+    built = []
+    for again in (None, calibration):
+        covered.set_calibration(again)
+        built.append(covered._step is not None)
+    assert built == [False, True]
