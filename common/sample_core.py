@@ -14,8 +14,11 @@ reference. Two twins are whole objects whose state lives in C: the clock model o
 whose device time does not wrap (``StreamClockCore``, ``common/_stream_clock.c``, which
 :func:`ftbridge.daemon.runtime.clock.stream_clock` builds in place of ``StreamClock``) and
 the synchroniser's buffers and lookup (``PoseSyncCore``, ``common/_pose_sync.c``, which
-``PoseSynchroniser`` holds with the compiled core). The tests run both cores on the same
-inputs and require equal results (``tests/test_sample_core.py``).
+``PoseSynchroniser`` holds with the compiled core). The pipeline's per-sample processing on
+its common configuration has one more (``FtStep``, ``common/_ft_step.c``): one call per F/T
+sample doing what ``Pipeline._process`` does, through the same objects and on the state
+where ``_process`` keeps it. The tests run both cores on the same inputs and require equal
+results (``tests/test_sample_core.py``, ``tests/test_ft_step.py``).
 
 ``make install`` compiles the extension when a C compiler and the Python headers are there;
 without them the package installs and runs the Python path. ``FTBRIDGE_CORE=python`` makes

@@ -1,7 +1,8 @@
 """Shared test fixtures: every test must leave no thread and no socket behind.
 
-After each test (and a short grace period for threads that are already on their way out)
-the fixture compares the live threads and the process's open socket descriptors
+After each test (and a short grace period for threads and sockets that are already on their
+way out: a library's own runtime, the Foxglove SDK's, closes a stopped server's connections
+on its threads) the fixture compares the live threads and the process's open socket descriptors
 (``/proc/self/fd``) with what was there before, and fails the test on any difference, as
 python-can's and pymodbus's suites do.
 """
@@ -17,7 +18,8 @@ from collections.abc import Iterator
 
 import pytest
 
-#: How long threads started by a test may take to finish after it returns.
+#: How long threads started by a test may take to finish after it returns, and sockets it
+#: opened to close.
 THREAD_GRACE_S = 2.0
 _FD_DIR = "/proc/self/fd"
 
@@ -52,6 +54,13 @@ def _threads_still_alive(before: set[threading.Thread], grace_s: float) -> list[
     return alive
 
 
+def _sockets_still_open(before: set[tuple[int, str]], grace_s: float) -> list[tuple[int, str]]:
+    deadline = time.monotonic() + grace_s
+    while (opened := open_sockets() - before) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return sorted(opened)
+
+
 @pytest.fixture(autouse=True, scope="module")
 def release_cached_sessions() -> Iterator[None]:
     """After each module, drop the virtual-cell sessions ``analyze_case`` caches for it:
@@ -79,7 +88,7 @@ def no_leaked_threads_or_sockets() -> Iterator[None]:
     yield
     gc.collect()  # objects in reference cycles close their sockets (and warn) now
     threads = _threads_still_alive(threads_before, THREAD_GRACE_S)
-    sockets = sorted(open_sockets() - sockets_before)
+    sockets = _sockets_still_open(sockets_before, THREAD_GRACE_S)
     problems = []
     if threads:
         problems.append(f"threads still running: {[t.name for t in threads]}")

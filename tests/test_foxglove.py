@@ -242,12 +242,17 @@ def test_the_daemon_serves_foxglove_live_and_its_recording_has_the_same_schemas(
         extra=f'[foxglove]\nenabled = true\nport = 0\n[record]\ndir = "{record}"\n',
     )
     daemon = Daemon(config, wait_for=(FOXGLOVE_LINE,))
+    wanted = {TOPIC_WRENCH_RAW, TOPIC_WRENCH_COMPENSATED}
     try:
         client = FoxgloveClient(daemon.found[FOXGLOVE_LINE])
         try:
             client.read_hello(set(FOXGLOVE_TOPICS))
             client.subscribe(TOPIC_WRENCH_RAW, TOPIC_WRENCH_COMPENSATED)
-            received = client.messages(400)
+            # The compensated wrench goes out from the first served pose on, which a loaded
+            # machine may bring after hundreds of raw samples: read until both topics came.
+            received: list[tuple[str, int, dict[str, Any]]] = []
+            while {topic for topic, _, _ in received} != wanted and len(received) < 20_000:
+                received += client.messages(400)
         finally:
             client.close()
     finally:
@@ -256,7 +261,7 @@ def test_the_daemon_serves_foxglove_live_and_its_recording_has_the_same_schemas(
     for topic, log_time, message in received:
         assert log_time == message["t_ns"]
         by_topic.setdefault(topic, []).append(message)
-    assert set(by_topic) == {TOPIC_WRENCH_RAW, TOPIC_WRENCH_COMPENSATED}
+    assert set(by_topic) == wanted
     assert all(m["frame"] for m in by_topic[TOPIC_WRENCH_COMPENSATED])
 
     # The recording: every served topic is a channel with the schema advertised live, and
