@@ -10,8 +10,12 @@
  * compiled step, the compensator's, the encoder, the sink, the control outputs) and the
  * same attributes of the pipeline, its counters and its filters are read and written, so
  * the state stays where the Python path keeps it and either path may process the next
- * sample. What it saves is the interpreter between those calls (tests/test_sample_core.py
- * runs both on the same streams and compares every output, counter and state).
+ * sample. What it saves is the interpreter between those calls (tests/test_ft_step.py runs
+ * both on the same streams and compares every output, counter and state). The sample
+ * numbers it adds to stay within int64 (beyond it OverflowError, raised before anything
+ * changed, where the Python path would go on with big integers; no count comes near). An
+ * FtStep is initialised once: a second __init__ is refused, as a call with the object
+ * half-built would crash.
  *
  * step returns True when it processed the sample, False (nothing changed) for a sample
  * without a device clock: the Python path then processes it. Wherever a called twin
@@ -39,7 +43,6 @@ typedef struct {
 
 typedef struct {
     PyObject_HEAD
-    PyObject *counters;
     PyObject *clock, *clock_update;
     PyObject *pose_at;
     Filter raw, ext;
@@ -64,7 +67,7 @@ static PyObject *s_host_ns, *s_sequence, *s_device_time_ns, *s_payload, *s_wrenc
     *s_ft_period_ns, *s_last_pose, *s_motion_source, *s_robot_clock_settled,
     *s_tracker_clock_settled, *s_held, *s_held_since_ns, *s_ext_suspect_until,
     *s_last_compensated, *s_processed, *s_sensor_fault, *s_input_gaps, *s_stale_pose,
-    *s_robot_pose, *s_time_uncertain, *s_no_pose_yet, *s_published, *s_sensor, *s_empty, *s_blank,
+    *s_robot_pose, *s_time_uncertain, *s_no_pose_yet, *s_published, *s_sensor, *s_empty, *s_blank, *s_counters,
     *s_origin, *py_zero, *py_one, *py_two, *py_three;
 
 /* ---- small helpers (each: 0, or -1 with an exception set) ---------------------------- */
@@ -84,6 +87,16 @@ static int bump(PyObject *counters, PyObject *name)
     int failed = PyObject_SetAttr(counters, name, more);
     Py_DECREF(more);
     return failed;
+}
+
+/* *out = a + b, or -1 with OverflowError beyond int64. */
+static int checked_add(long long a, long long b, long long *out)
+{
+    if (__builtin_add_overflow(a, b, out)) {
+        PyErr_SetString(PyExc_OverflowError, "FtStep: a sample count beyond int64");
+        return -1;
+    }
+    return 0;
 }
 
 /* The truth of obj.<name>: 1, 0, or -1. */
@@ -266,11 +279,14 @@ static int compensate_served(FtStep *self, PyObject *pipeline, long long seq, lo
         if (*compensated == NULL) {
             return -1;
         }
-        if (!held && PyObject_SetAttr(pipeline, s_held_since_ns, device) != 0) {
+        long long more;
+        if (checked_add(held, 1, &more) != 0 ||
+            (!held && PyObject_SetAttr(pipeline, s_held_since_ns, device) != 0)) {
             return -1;
         }
-        return set_long(pipeline, s_held, held + 1);
+        return set_long(pipeline, s_held, more);
     }
+    /* seq + settle fits: checked when the sample's number was read */
     if (*bits & (self->bits[BIT_STALE] | self->bits[BIT_TIME_UNCERTAIN]) &&
         set_long(pipeline, s_ext_suspect_until, seq + self->settle_value) != 0) {
         return -1;
@@ -317,6 +333,7 @@ static int compensate_served(FtStep *self, PyObject *pipeline, long long seq, lo
         if (attribute_long(pipeline, s_ext_suspect_until, &suspect) != 0) {
             return -1;
         }
+        /* recovery <= settle: seq + recovery fits */
         long long until = seq + recovery > suspect ? seq + recovery : suspect;
         if (set_long(pipeline, s_ext_suspect_until, until) != 0 ||
             set_long(pipeline, s_held, 0) != 0) {
@@ -357,13 +374,22 @@ static PyObject *step_call(FtStep *self, PyObject *const *args, Py_ssize_t nargs
     PyObject *host = NULL, *sensor_seq = NULL, *payload = NULL, *t_ns = NULL, *offset = NULL,
              *utc_ns = NULL, *raw = NULL, *seq_obj = NULL, *last = NULL, *period = NULL,
              *step = NULL, *filtered = NULL, *pose_t = NULL, *pose = NULL, *motion = NULL,
-             *own = NULL, *external = NULL, *compensated = NULL, *frozen = NULL, *out = NULL;
-    long long seq;
+             *own = NULL, *external = NULL, *compensated = NULL, *frozen = NULL, *out = NULL,
+             *counters = NULL, *source = NULL;
+    long long seq, next_seq, settle_end;
     long bits = 0;
     int truth;
 
-    host = PyObject_GetAttr(stamped, s_host_ns);
-    if (host == NULL) {
+    /* the sample's number first: one beyond int64 is refused before anything changed */
+    if ((host = PyObject_GetAttr(stamped, s_host_ns)) == NULL ||
+        (counters = PyObject_GetAttr(pipeline, s_counters)) == NULL ||
+        (seq_obj = PyObject_GetAttr(pipeline, s_seq)) == NULL) {
+        goto done;
+    }
+    seq = PyLong_AsLongLong(seq_obj);
+    /* seq + settle: the latest sample a flag of this one may reach (the sums below) */
+    if ((seq == -1 && PyErr_Occurred()) || checked_add(seq, 1, &next_seq) != 0 ||
+        checked_add(seq, self->settle_value, &settle_end) != 0) {
         goto done;
     }
     /* t_ns = clock.update(device, host_ns); utc_ns = t_ns + utc offset */
@@ -376,12 +402,7 @@ static PyObject *step_call(FtStep *self, PyObject *const *args, Py_ssize_t nargs
         PyObject_SetAttr(pipeline, s_last_raw, raw) != 0 ||
         (sensor_seq = PyObject_GetAttr(stamped, s_sequence)) == NULL ||
         PyObject_SetAttr(pipeline, s_sensor_seq, sensor_seq) != 0 ||
-        (seq_obj = PyObject_GetAttr(pipeline, s_seq)) == NULL) {
-        goto done;
-    }
-    seq = PyLong_AsLongLong(seq_obj);
-    if ((seq == -1 && PyErr_Occurred()) || set_long(pipeline, s_seq, seq + 1) != 0 ||
-        bump(self->counters, s_processed) != 0) {
+        set_long(pipeline, s_seq, next_seq) != 0 || bump(counters, s_processed) != 0) {
         goto done;
     }
 
@@ -390,7 +411,7 @@ static PyObject *step_call(FtStep *self, PyObject *const *args, Py_ssize_t nargs
     }
     if (!truth) { /* a non-zero status word */
         bits = self->bits[BIT_FAULT];
-        if (bump(self->counters, s_sensor_fault) != 0) {
+        if (bump(counters, s_sensor_fault) != 0) {
             goto done;
         }
     }
@@ -399,7 +420,7 @@ static PyObject *step_call(FtStep *self, PyObject *const *args, Py_ssize_t nargs
     }
     if (truth) {
         bits |= self->bits[BIT_SATURATED];
-        if (bump(self->counters, s_saturated) != 0) {
+        if (bump(counters, s_saturated) != 0) {
             goto done;
         }
     }
@@ -433,7 +454,7 @@ static PyObject *step_call(FtStep *self, PyObject *const *args, Py_ssize_t nargs
             truth = thrice == NULL ? -1 : compare(twice, thrice, Py_GT);
             Py_XDECREF(twice);
             Py_XDECREF(thrice);
-            if (truth < 0 || (truth && bump(self->counters, s_input_gaps) != 0)) {
+            if (truth < 0 || (truth && bump(counters, s_input_gaps) != 0)) {
                 goto done;
             }
             if (truth) {
@@ -469,14 +490,18 @@ static PyObject *step_call(FtStep *self, PyObject *const *args, Py_ssize_t nargs
     if (PyObject_SetAttr(pipeline, s_last_pose, pose) != 0) {
         goto done;
     }
-    PyObject *source = PyDict_GetItemWithError(self->pose_sources,
-                                               PyTuple_GET_ITEM(pose, POSE_SOURCE));
+    source = PyDict_GetItemWithError(self->pose_sources, PyTuple_GET_ITEM(pose, POSE_SOURCE));
     if (source == NULL) {
-        if (!PyErr_Occurred()) {
-            PyErr_SetObject(PyExc_KeyError, PyTuple_GET_ITEM(pose, POSE_SOURCE));
+        if (!PyErr_Occurred()) { /* KeyError(name), as the dict's own lookup raises it */
+            PyObject *key = PyTuple_Pack(1, PyTuple_GET_ITEM(pose, POSE_SOURCE));
+            if (key != NULL) {
+                PyErr_SetObject(PyExc_KeyError, key);
+                Py_DECREF(key);
+            }
         }
         goto done;
     }
+    Py_INCREF(source); /* held across the calls into Python below */
     if ((motion = PyObject_GetAttr(pipeline, s_motion_source)) == NULL) {
         goto done;
     }
@@ -499,7 +524,7 @@ static PyObject *step_call(FtStep *self, PyObject *const *args, Py_ssize_t nargs
     }
     if (stale) {
         bits |= self->bits[BIT_STALE];
-        if (bump(self->counters, s_stale_pose) != 0) {
+        if (bump(counters, s_stale_pose) != 0) {
             goto done;
         }
     }
@@ -510,7 +535,7 @@ static PyObject *step_call(FtStep *self, PyObject *const *args, Py_ssize_t nargs
         bits |= self->bits[BIT_EXTRAPOLATED];
     }
     if (source == self->sources[SOURCE_ROBOT]) {
-        if (bump(self->counters, s_robot_pose) != 0 ||
+        if (bump(counters, s_robot_pose) != 0 ||
             (truth = attribute_true(pipeline, s_robot_clock_settled)) < 0) {
             goto done;
         }
@@ -525,7 +550,7 @@ static PyObject *step_call(FtStep *self, PyObject *const *args, Py_ssize_t nargs
             bits |= self->bits[BIT_TIME_UNCERTAIN];
         }
     }
-    if (bits & self->bits[BIT_TIME_UNCERTAIN] && bump(self->counters, s_time_uncertain) != 0) {
+    if (bits & self->bits[BIT_TIME_UNCERTAIN] && bump(counters, s_time_uncertain) != 0) {
         goto done;
     }
     PyObject *age = PyTuple_GET_ITEM(pose, POSE_AGE_NS);
@@ -546,7 +571,7 @@ static PyObject *step_call(FtStep *self, PyObject *const *args, Py_ssize_t nargs
         goto done;
     }
     if (!served) {
-        if (bump(self->counters, s_no_pose_yet) != 0) {
+        if (bump(counters, s_no_pose_yet) != 0) {
             goto done;
         }
     } else {
@@ -571,7 +596,7 @@ static PyObject *step_call(FtStep *self, PyObject *const *args, Py_ssize_t nargs
                                       external == NULL ? Py_None : external,
                                       compensated, Py_None};
         out = PyObject_Vectorcall(self->control_publish, control_args, 11, NULL);
-        if (out == NULL || bump(self->counters, s_published) != 0) {
+        if (out == NULL || bump(counters, s_published) != 0) {
             goto done;
         }
     }
@@ -620,13 +645,15 @@ done:
     Py_XDECREF(compensated);
     Py_XDECREF(frozen);
     Py_XDECREF(out);
+    Py_XDECREF(counters);
+    Py_XDECREF(source);
     return result;
 }
 
 /* ---- the type ------------------------------------------------------------------------ */
 
 #define EACH_OBJECT(X)                                                                     \
-    X(counters) X(clock) X(clock_update) X(pose_at) X(raw.filter) X(raw.x0) X(raw.x1)      \
+    X(clock) X(clock_update) X(pose_at) X(raw.filter) X(raw.x0) X(raw.x1)      \
     X(raw.K0) X(raw.K1) X(raw.dt) X(raw.period_ns) X(raw.core_step) X(raw.step)            \
     X(ext.filter) X(ext.x0) X(ext.x1) X(ext.K0) X(ext.K1) X(ext.dt) X(ext.period_ns)       \
     X(ext.core_step) X(ext.step) X(period_tolerance) X(compensator) X(constants)           \
@@ -689,7 +716,7 @@ static int unpack(PyObject *tuple, PyObject **items, Py_ssize_t n, const char *w
     return 0;
 }
 
-/* FtStep(counters, clock, pose_at, raw_filter, ext_filter, period_tolerance, compensator,
+/* FtStep(clock, pose_at, raw_filter, ext_filter, period_tolerance, compensator,
  *        encode, put_protobuf, message_type, publish, publish_pose, restart_motion, wants,
  *        control_publish, flag_sets, pose_sources, sources, bits, topics, settle,
  *        pose_offset_ns, decimation, tool)
@@ -697,7 +724,7 @@ static int unpack(PyObject *tuple, PyObject **items, Py_ssize_t n, const char *w
  * FAULT, SETTLING, GAP, TIME_UNCERTAIN); topics: (raw, filtered, compensated, pose). */
 static int step_init(FtStep *self, PyObject *args, PyObject *kwargs)
 {
-    PyObject *counters, *clock, *pose_at, *raw_filter, *ext_filter, *tolerance, *compensator,
+    PyObject *clock, *pose_at, *raw_filter, *ext_filter, *tolerance, *compensator,
         *encode, *put_protobuf, *message_type, *publish_fn, *publish_pose, *restart_motion,
         *wants, *control_publish, *flag_sets, *pose_sources, *sources, *bits, *topics, *settle,
         *pose_offset_ns, *decimation, *tool;
@@ -705,7 +732,11 @@ static int step_init(FtStep *self, PyObject *args, PyObject *kwargs)
         PyErr_SetString(PyExc_TypeError, "FtStep takes positional arguments only");
         return -1;
     }
-    if (!PyArg_ParseTuple(args, "OOOOOOOOOOOOOOO" "O!" "OOOOO" "O!" "O" "U:FtStep", &counters, &clock,
+    if (self->initialised) {
+        PyErr_SetString(PyExc_RuntimeError, "FtStep is initialised once");
+        return -1;
+    }
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOOOOO" "O!" "OOOOO" "O!" "O" "U:FtStep", &clock,
                           &pose_at, &raw_filter, &ext_filter, &tolerance, &compensator, &encode,
                           &put_protobuf, &message_type, &publish_fn, &publish_pose,
                           &restart_motion, &wants, &control_publish, &PyDict_Type, &flag_sets,
@@ -718,7 +749,6 @@ static int step_init(FtStep *self, PyObject *args, PyObject *kwargs)
         PyErr_SetString(PyExc_TypeError, "FtStep: pose_sources must be a dict");
         return -1;
     }
-    step_clear(self);
     PyObject *bit_items[N_BITS];
     if (unpack(bits, bit_items, N_BITS, "bits") != 0) {
         return -1;
@@ -733,7 +763,6 @@ static int step_init(FtStep *self, PyObject *args, PyObject *kwargs)
     if (bad_bits || (self->settle_value == -1 && PyErr_Occurred())) {
         return -1;
     }
-    self->counters = Py_NewRef(counters);
     self->clock = Py_NewRef(clock);
     self->pose_at = Py_NewRef(pose_at);
     self->period_tolerance = Py_NewRef(tolerance);
@@ -837,6 +866,7 @@ int add_ft_step_type(PyObject *module)
         {&s_time_uncertain, "time_uncertain"},
         {&s_no_pose_yet, "no_pose_yet"},
         {&s_published, "published"},
+        {&s_counters, "counters"},
         {&s_sensor, "sensor"},
         {&s_blank, ""},
     };

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pytest
@@ -54,31 +54,64 @@ def _robot_only(calibration: Calibration) -> Calibration:
     return dataclasses.replace(calibration, A_T_S=None)
 
 
-#: name: (stream edit, calibration edit, configuration, the topics the sink wants or None)
-CASES: dict[
-    str,
-    tuple[
-        Callable[[Events], Events],
-        Callable[[Calibration], Calibration],
-        Config | None,
-        frozenset[str] | None,
-    ],
-] = {
-    "plain": (lambda e: e, lambda c: c, None, None),
-    "faults": (_faults, lambda c: c, None, None),
-    "pose_outage": (_pose_outage, lambda c: c, None, None),
-    "no_device_clock": (_no_device_clock, lambda c: c, None, None),
-    "nan_wrench": (_nan_wrench, lambda c: c, None, None),
-    "nan_pose": (_nan_pose, lambda c: c, _control_outputs(), None),
-    "control_outputs": (_pose_outage, lambda c: c, _control_outputs(), None),
-    "some_topics": (
-        _faults,
-        lambda c: c,
-        None,
-        frozenset({"wrench/compensated", "pose/sensor"}),
-    ),
-    "robot_only": (_pose_outage, _robot_only, None, None),
+def _some_without_device_clock(events: Events) -> Events:
+    """Every 50th F/T sample without a device clock (the Python path takes those)."""
+    out: Events = []
+    for k, (rank, stamped) in enumerate(events):
+        if rank == FT and k % 50 == 0:
+            stamped = dataclasses.replace(stamped, device_time_ns=None)
+        out.append((rank, stamped))
+    return out
+
+
+class Case(NamedTuple):
+    """An edge case: what is done to the streams, the calibration, the configuration and
+    the sink."""
+
+    edit: Callable[[Events], Events] = lambda events: events
+    calibrate: Callable[[Calibration], Calibration] = lambda calibration: calibration
+    config: Config | None = None
+    #: The topics the sink wants (None: every one).
+    topics: frozenset[str] | None = None
+    #: UTC minus the monotonic clock (one beyond uint64 the encoder declines).
+    utc_offset_ns: int = 1_750_000_000 * 10**9
+    #: The stream's event at which the calibration is set again (None: never).
+    recalibrate_at: int | None = None
+    #: The sink's ``wants`` raises from this call on, for 20 calls (None: never).
+    failing_wants: int | None = None
+
+
+CASES: dict[str, Case] = {
+    "plain": Case(),
+    "faults": Case(_faults),
+    "pose_outage": Case(_pose_outage),
+    "no_device_clock": Case(_no_device_clock),
+    "some_without_device_clock": Case(_some_without_device_clock),
+    "nan_wrench": Case(_nan_wrench),
+    "nan_pose": Case(_nan_pose, config=_control_outputs()),
+    "control_outputs": Case(_pose_outage, config=_control_outputs()),
+    "some_topics": Case(_faults, topics=frozenset({"wrench/compensated", "pose/sensor"})),
+    "robot_only": Case(_pose_outage, _robot_only),
+    "recalibrated": Case(_pose_outage, recalibrate_at=4000),
+    "encoder_declines": Case(utc_offset_ns=2**64),
+    "sink_raises": Case(_faults, failing_wants=9000),
 }
+
+
+class FailingSink(BytesSink):
+    """A sink whose ``wants`` raises for a stretch of calls (a failure below the pipeline)."""
+
+    def __init__(self, topics: frozenset[str] | None, fail_from: int | None) -> None:
+        super().__init__(True, topics)
+        self.calls = 0
+        self.fail_from = fail_from
+
+    def wants(self, topic: str) -> bool:
+        self.calls += 1
+        if self.fail_from is not None and self.fail_from <= self.calls < self.fail_from + 20:
+            raise RuntimeError("the sink failed")
+        return super().wants(topic)
+
 
 #: The pipeline's per-sample state, where both paths keep it.
 _STATE = (
@@ -116,20 +149,24 @@ def _state(pipeline: Pipeline) -> dict[str, Any]:
         for name in _FILTER_STATE:
             state[f"{label}{name}"] = _plain(getattr(kalman, name))
     state["counters"] = dataclasses.asdict(pipeline.counters)
-    state["control_last_external"] = _plain(pipeline._control._last_external)
+    control = pipeline._control
+    state["control"] = [_plain(control._last_external), control.nonfinite, control.tcp_unserved]
+    assert pipeline._sync is not None
+    state["sync"] = dataclasses.asdict(pipeline._sync.counters())  # one lookup per sample
+    state["ft_clock"] = _plain(dataclasses.astuple(pipeline._ft_clock.state()))
     return state
 
 
-def _run(case: str, turns: str) -> tuple[list[Any], list[int], dict[str, Any], int]:
+def _run(case: str, turns: str, seed: int = 7) -> tuple[list[Any], list[int], dict[str, Any], int]:
     """The case's published bytes, refused samples, final state, and the samples the twin
     processed; ``turns``: ``python`` (the twin never), ``compiled`` (always, where it
-    covers the configuration) or ``mixed`` (seeded random turns)."""
-    transform, calibrate, config, topics = CASES[case]
+    covers the configuration) or ``mixed`` (random turns of ``seed``)."""
+    edit, calibrate, config, topics, utc_offset_ns, recalibrate_at, failing_wants = CASES[case]
     events, calibration = _streams()
-    sink = BytesSink(True, topics)
+    sink = FailingSink(topics, failing_wants)
     with sample_core.using("compiled"):
         pipeline = offline_pipeline(calibrate(calibration), sink, config)
-    pipeline._utc_offset_ns = 1_750_000_000 * 10**9
+    pipeline._utc_offset_ns = utc_offset_ns
     twin = pipeline._step
     assert twin is not None  # every case is one the twin covers
     done = 0
@@ -146,13 +183,23 @@ def _run(case: str, turns: str) -> tuple[list[Any], list[int], dict[str, Any], i
 
     def counted(p: Pipeline, stamped: Any) -> bool:
         nonlocal done
-        processed: bool = twin(p, stamped)
+        assert twin is not None
+        try:
+            processed: bool = twin(p, stamped)
+        except Exception:
+            done += 1  # it took the sample, and raised where the Python path raises
+            raise
         done += processed
         return processed
 
-    rng = np.random.default_rng(7)
+    rng = np.random.default_rng(seed)
     refused: list[int] = []
-    for k, (rank, stamped) in enumerate(transform(events)):
+    for k, (rank, stamped) in enumerate(edit(events)):
+        if k == recalibrate_at:
+            with sample_core.using("compiled"):
+                pipeline.set_calibration(calibrate(calibration))
+            twin = pipeline._step
+            assert twin is not None
         if rank == TRACKER:
             pipeline.add_tracker_sample(stamped)
         elif rank == ROBOT:
@@ -163,7 +210,7 @@ def _run(case: str, turns: str) -> tuple[list[Any], list[int], dict[str, Any], i
             pipeline._step = counted if use_twin else None
             try:
                 pipeline.process_ft_sample(stamped)
-            except ValueError:
+            except (ValueError, RuntimeError):  # refused, or the sink failed
                 refused.append(k)
     return sink.out, refused, {**_state(pipeline), "motion_restarts": restarts}, done
 
@@ -171,8 +218,8 @@ def _run(case: str, turns: str) -> tuple[list[Any], list[int], dict[str, Any], i
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_the_twin_publishes_counts_and_leaves_the_state_as_the_python_path(case: str) -> None:
     reference = _run(case, "python")
-    for turns in ("compiled", "mixed"):
-        out, refused, state, done = _run(case, turns)
+    for turns, seed in (("compiled", 0), ("mixed", 7), ("mixed", 8), ("mixed", 9)):
+        out, refused, state, done = _run(case, turns, seed)
         assert refused == reference[1], turns
         assert state == reference[2], turns
         assert out == reference[0], turns
@@ -196,6 +243,11 @@ def test_the_cases_reach_their_edges() -> None:
     robot_only = counters["robot_only"]
     assert robot_only["robot_pose"] == robot_only["processed"] - robot_only["stale_pose"] > 0
     assert _run("pose_outage", "python")[2]["motion_restarts"]
+    _, refused, state, _ = _run("encoder_declines", "python")  # the message refuses it then
+    assert len(refused) == state["counters"]["processed"] > 0
+    sink_failed = _run("sink_raises", "python")[1]
+    assert 0 < len(sink_failed) <= 20
+    assert counters["some_without_device_clock"]["processed"] == counters["plain"]["processed"]
 
 
 def test_the_twin_is_not_built_where_it_does_not_cover_the_configuration() -> None:
@@ -217,3 +269,41 @@ def test_the_twin_is_not_built_where_it_does_not_cover_the_configuration() -> No
         covered.set_calibration(again)
         built.append(covered._step is not None)
     assert built == [False, True]
+
+
+def test_a_subclass_of_the_pipeline_gets_no_twin() -> None:
+    # the twin calls Pipeline's own methods: an override would be bypassed
+    class Traced(Pipeline):
+        pass
+
+    _events, calibration = _streams()
+    with sample_core.using("compiled"):
+        plain = offline_pipeline(calibration, BytesSink(True))
+        traced = Traced(
+            ft=plain._ft,
+            tracker=plain._tracker,
+            robot=plain._robot,
+            calibration=calibration,
+            sink=BytesSink(True),
+            settings=plain._settings,
+        )
+    assert plain._step is not None
+    assert traced._step is None
+
+
+def test_the_twin_refuses_a_call_before_and_an_init_after_its_init() -> None:
+    with sample_core.using("compiled"):
+        core = sample_core.compiled()
+    assert core is not None
+    blank = core.FtStep.__new__(core.FtStep)
+    with pytest.raises(RuntimeError, match="was not called"):
+        blank.step(None, None)
+    with pytest.raises(TypeError):
+        core.FtStep(1, 2)
+    _events, calibration = _streams()
+    with sample_core.using("compiled"):
+        pipeline = offline_pipeline(calibration, BytesSink(True))
+    twin = pipeline._step
+    assert twin is not None
+    with pytest.raises(RuntimeError, match="initialised once"):
+        twin.__self__.__init__()  # type: ignore[attr-defined]

@@ -426,6 +426,7 @@ class Pipeline:
         core = sample_core.compiled()
         if (
             core is None
+            or type(self) is not Pipeline  # the twin calls this class's methods, not overrides
             or self._encode_wrench is None
             or self._encoded_sink is None
             or self._recorder is not None
@@ -438,7 +439,6 @@ class Pipeline:
         ):
             return None
         step: Callable[[Pipeline, Stamped[Any]], bool] = core.FtStep(
-            self.counters,
             self._ft_clock,
             self._sync.pose_at,
             self._filter_raw,
