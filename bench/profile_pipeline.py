@@ -200,6 +200,11 @@ def _stage_timer(pipeline: Pipeline) -> StageTimer:
     stages.measure(Pipeline, "_take_poses", "  poses in (read + sync)")
     stages.measure(EmsconDriver, "drain", "    emScon read + decode")
     stages.measure(Pipeline, "add_tracker_sample", "    tracker sample into sync")
+    if pipeline._step is not None:
+        # the compiled step (FtStep) calls the stages below through the objects it took
+        # when it was built, past any timer put on their classes: timed as one
+        stages.measure(Pipeline, "_process", "  F/T sample processing (FtStep, one call)")
+        return stages
     stages.measure(Pipeline, "_process", "  F/T sample processing")
     # also called in the pose intake: its time there counts in both stages
     clock_type = type(stream_clock())  # the compiled model's, or StreamClock
