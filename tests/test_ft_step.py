@@ -4,11 +4,13 @@ the Python path on the same streams.
 Each case runs the daemon's pipeline over the virtual cell's streams with an edge made to
 happen (lost samples, fault and saturation words, a counter that restarts, stale and
 extrapolated poses, the robot standing in for the tracker, a NaN wrench, a NaN pose, the
-control outputs, a sink that wants some topics only, the robot alone), three ways: the
-Python path alone, the twin wherever it covers the configuration, and the two taking
-seeded random turns sample by sample. The three must publish the same bytes, refuse the
-same samples, count the same, and leave the pipeline and its filters in the same state:
-the twin keeps its state where the Python path does, so either may take the next sample.
+control outputs, a sink that wants some topics only, the robot alone, samples without a
+device clock, a calibration set again, a UTC the encoder declines, a sink that fails),
+three ways: the Python path alone, the twin wherever it covers the configuration, and the
+two taking random turns sample by sample (three seeds). The three must publish the same
+bytes, refuse the same samples, count the same, and leave the pipeline, its filters, its
+clock model and its synchroniser in the same state: the twin keeps its state where the
+Python path does, so either may take the next sample.
 """
 
 from __future__ import annotations
