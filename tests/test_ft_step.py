@@ -5,7 +5,8 @@ Each case runs the daemon's pipeline over the virtual cell's streams with an edg
 happen (lost samples, fault and saturation words, a counter that restarts, stale and
 extrapolated poses, the robot standing in for the tracker, a NaN wrench, a NaN pose, the
 control outputs, a sink that wants some topics only, the robot alone, samples without a
-device clock, a calibration set again, a UTC the encoder declines, a sink that fails),
+device clock, a calibration set again, a UTC the encoder declines, a sink that fails, a
+hold longer than the filter's settling time, a hold across a counter restart),
 three ways: the Python path alone, the twin wherever it covers the configuration, and the
 two taking random turns sample by sample (three seeds). The three must publish the same
 bytes, refuse the same samples, count the same, and leave the pipeline, its filters, its
@@ -16,12 +17,21 @@ Python path does, so either may take the next sample.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import numpy as np
 import pytest
-from driver_streams import FT, ROBOT, TRACKER, offline_pipeline
+from driver_streams import (
+    FT,
+    ROBOT,
+    TRACKER,
+    driver_samples,
+    offline_pipeline,
+    paper_world,
+    truth_calibration,
+)
 from test_pipeline_bytes import (
     BytesSink,
     Events,
@@ -66,6 +76,46 @@ def _some_without_device_clock(events: Events) -> Events:
     return out
 
 
+def _outage(start_s: float, end_s: float) -> Callable[[Events], Events]:
+    """Both pose streams silent from ``start_s`` to ``end_s`` after the first event."""
+
+    def edit(events: Events) -> Events:
+        first = events[0][1].host_ns
+        return [
+            (rank, stamped)
+            for rank, stamped in events
+            if rank == FT or not start_s * 1e9 < stamped.host_ns - first < end_s * 1e9
+        ]
+
+    return edit
+
+
+def _held_across_restart(events: Events) -> Events:
+    """The poses out while the F/T counter restarts (the hold ends on a device clock that
+    went back)."""
+    out: Events = []
+    ft = 0
+    for rank, stamped in _outage(7.8, 8.3)(events):
+        if rank == FT:
+            ft += 1
+            if ft >= 8000:
+                device = stamped.device_time_ns
+                assert device is not None
+                stamped = dataclasses.replace(stamped, device_time_ns=device - 7_950_000_000)
+        out.append((rank, stamped))
+    return out
+
+
+@functools.cache
+def _settled_cell_streams() -> tuple[tuple[tuple[int, Any], ...], Calibration]:
+    """Ten seconds of the cell's streams: long enough for every clock model to settle
+    (in the 3.2 s of the other cases most samples are flagged time_uncertain, which
+    would hide how long a hold flags the samples after it)."""
+    world = paper_world(11)
+    data = world.sample_dataset(start_s=2.0, end_s=12.0)
+    return tuple(driver_samples(data, np.random.default_rng(3))), truth_calibration(world)
+
+
 class Case(NamedTuple):
     """An edge case: what is done to the streams, the calibration, the configuration and
     the sink."""
@@ -81,6 +131,8 @@ class Case(NamedTuple):
     recalibrate_at: int | None = None
     #: The sink's ``wants`` raises from this call on, for 20 calls (None: never).
     failing_wants: int | None = None
+    #: Ten seconds of the streams, every clock settled, instead of 3.2.
+    settled: bool = False
 
 
 CASES: dict[str, Case] = {
@@ -97,6 +149,9 @@ CASES: dict[str, Case] = {
     "recalibrated": Case(_pose_outage, recalibrate_at=4000),
     "encoder_declines": Case(utc_offset_ns=2**64),
     "sink_raises": Case(_faults, failing_wants=9000),
+    # held for longer than the filter's settling time: the recovery is the settling time
+    "long_outage": Case(_outage(7.0, 8.4), settled=True),
+    "held_across_restart": Case(_held_across_restart, settled=True),
 }
 
 
@@ -163,8 +218,12 @@ def _run(case: str, turns: str, seed: int = 7) -> tuple[list[Any], list[int], di
     """The case's published bytes, refused samples, final state, and the samples the twin
     processed; ``turns``: ``python`` (the twin never), ``compiled`` (always, where it
     covers the configuration) or ``mixed`` (random turns of ``seed``)."""
-    edit, calibrate, config, topics, utc_offset_ns, recalibrate_at, failing_wants = CASES[case]
-    events, calibration = _streams()
+    edit, calibrate, config, topics, utc_offset_ns, recalibrate_at, failing_wants, settled = CASES[
+        case
+    ]
+    events, calibration = (
+        (list(_settled_cell_streams()[0]), _settled_cell_streams()[1]) if settled else _streams()
+    )
     sink = FailingSink(topics, failing_wants)
     with sample_core.using("compiled"):
         pipeline = offline_pipeline(calibrate(calibration), sink, config)
@@ -250,6 +309,10 @@ def test_the_cases_reach_their_edges() -> None:
     sink_failed = _run("sink_raises", "python")[1]
     assert 0 < len(sink_failed) <= 20
     assert counters["some_without_device_clock"]["processed"] == counters["plain"]["processed"]
+    assert counters["long_outage"]["stale_pose"] > 600  # longer than the settling time (591)
+    assert counters["held_across_restart"]["stale_pose"] > 0
+    # the clocks settled before the hold, so what flags the samples after it is the hold
+    assert counters["long_outage"]["time_uncertain"] < 3000 < counters["long_outage"]["processed"]
 
 
 def test_the_twin_is_not_built_where_it_does_not_cover_the_configuration() -> None:
