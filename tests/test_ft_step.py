@@ -221,9 +221,11 @@ def _run(case: str, turns: str, seed: int = 7) -> tuple[list[Any], list[int], di
     edit, calibrate, config, topics, utc_offset_ns, recalibrate_at, failing_wants, settled = CASES[
         case
     ]
-    events, calibration = (
-        (list(_settled_cell_streams()[0]), _settled_cell_streams()[1]) if settled else _streams()
-    )
+    if settled:
+        cached, calibration = _settled_cell_streams()
+        events = list(cached)
+    else:
+        events, calibration = _streams()
     sink = FailingSink(topics, failing_wants)
     with sample_core.using("compiled"):
         pipeline = offline_pipeline(calibrate(calibration), sink, config)
