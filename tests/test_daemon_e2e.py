@@ -152,7 +152,10 @@ def test_compensated_wrench_in_free_rotation_meets_the_papers_bounds(
     pipeline = next(s for s in status["streams"] if s["name"] == "pipeline")
     assert 0 <= netft["accepted"] - pipeline["received"] <= netft["queued"] + 50
     assert pipeline["received"] == pipeline["accepted"] + pipeline["dropped"]
-    assert pipeline["dropped"] < 200  # the samples before the first tracker pose arrived
+    # Dropped: the samples before the first tracker pose was served, as many as the
+    # tracker's session set-up took on this machine (hundreds on a loaded one), all of them
+    # before the first sample received.
+    assert pipeline["dropped"] <= messages[0]["seq"]
     # Records the emulator lost (it was starved: records later than its burst limit, or
     # owed when a start request came again, are lost as on a late box) or the kernel
     # dropped (the daemon was): counted as gaps, and rare.
