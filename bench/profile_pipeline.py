@@ -202,8 +202,9 @@ def _stage_timer(pipeline: Pipeline) -> StageTimer:
     stages.measure(Pipeline, "add_tracker_sample", "    tracker sample into sync")
     if pipeline._step is not None:
         # the compiled step (FtStep) calls the stages below through the objects it took
-        # when it was built, past any timer put on their classes: timed as one
-        stages.measure(Pipeline, "_process", "  F/T sample processing (FtStep, one call)")
+        # when it was built, past any timer put on their classes: the turn's processing
+        # of its samples (one FtStep call each) timed as one
+        stages.measure(Pipeline, "_process_ready", "  F/T sample processing (FtStep)")
         return stages
     stages.measure(Pipeline, "_process", "  F/T sample processing")
     # also called in the pose intake: its time there counts in both stages

@@ -48,7 +48,8 @@ typedef struct {
     Filter raw, ext;
     PyObject *period_tolerance;
     PyObject *compensator, *constants, *core_compensate, *compensate;
-    PyObject *encode, *put_protobuf, *message_type;
+    PyObject *encode, *sink, *put_protobuf, *message_type;
+    PyObject *puts; /* sink.publisher_puts (a dict, topic -> put), or NULL: none */
     PyObject *publish, *publish_pose, *restart_motion; /* Pipeline's functions, unbound */
     PyObject *wants, *control_publish;
     PyObject *flag_sets, *pose_sources;
@@ -68,7 +69,7 @@ static PyObject *s_host_ns, *s_sequence, *s_device_time_ns, *s_payload, *s_wrenc
     *s_tracker_clock_settled, *s_held, *s_held_since_ns, *s_ext_suspect_until,
     *s_last_compensated, *s_processed, *s_sensor_fault, *s_input_gaps, *s_stale_pose,
     *s_robot_pose, *s_time_uncertain, *s_no_pose_yet, *s_published, *s_sensor, *s_empty, *s_blank, *s_counters,
-    *s_origin, *py_zero, *py_one, *py_two, *py_three;
+    *s_put_protobuf, *s_publisher_puts, *s_publish_errors, *s_origin, *py_zero, *py_one, *py_two, *py_three;
 
 /* ---- small helpers (each: 0, or -1 with an exception set) ---------------------------- */
 
@@ -211,6 +212,40 @@ static int wanted(const FtStep *self, int k)
     return truth;
 }
 
+/* sink.put_protobuf(topic k, WrenchSample, data), or, once the sink has declared the topic's
+ * publisher, that publisher's own put (sink.publisher_puts): the put put_protobuf makes, a put
+ * that raises counted in sink.publish_errors as put_protobuf counts it. put_protobuf would
+ * also ask again whether a subscriber matches; the caller asked just before (wanted), with
+ * no Python code run in between. */
+static int put_bytes(const FtStep *self, int k, PyObject *data)
+{
+    PyObject *out;
+    PyObject *put = self->puts == NULL ? NULL : PyDict_GetItemWithError(self->puts, self->topics[k]);
+    if (put != NULL) {
+        Py_INCREF(put); /* borrowed from a dict the put may change */
+        out = PyObject_CallOneArg(put, data);
+        Py_DECREF(put);
+        if (out == NULL) {
+            if (!PyErr_ExceptionMatches(PyExc_Exception)) {
+                return -1;
+            }
+            PyErr_Clear(); /* the reference's except Exception */
+            return bump(self->sink, s_publish_errors);
+        }
+    } else {
+        if (PyErr_Occurred()) {
+            return -1;
+        }
+        PyObject *put_args[3] = {self->topics[k], self->message_type, data};
+        out = PyObject_Vectorcall(self->put_protobuf, put_args, 3, NULL);
+        if (out == NULL) {
+            return -1;
+        }
+    }
+    Py_DECREF(out);
+    return 0;
+}
+
 /* Pipeline._publish(topic, seq, t_ns, utc_ns, wrench, source, flags, age, None, tool) on
  * the encoder's path: its bytes to the sink, or (the encoder declined) the reference. */
 static int publish(const FtStep *self, PyObject *pipeline, int k, PyObject *seq, PyObject *t_ns,
@@ -223,16 +258,15 @@ static int publish(const FtStep *self, PyObject *pipeline, int k, PyObject *seq,
     if (data == NULL) {
         return -1;
     }
-    PyObject *out;
     if (data != Py_None) {
-        PyObject *put_args[3] = {self->topics[k], self->message_type, data};
-        out = PyObject_Vectorcall(self->put_protobuf, put_args, 3, NULL);
-    } else {
-        PyObject *args[11] = {pipeline, self->topics[k], seq,  t_ns,    utc_ns, wrench,
-                              source,   flags,           age,  Py_None, tool};
-        out = PyObject_Vectorcall(self->publish, args, 11, NULL);
+        int failed = put_bytes(self, k, data);
+        Py_DECREF(data);
+        return failed;
     }
     Py_DECREF(data);
+    PyObject *args[11] = {pipeline, self->topics[k], seq,  t_ns,    utc_ns, wrench,
+                          source,   flags,           age,  Py_None, tool};
+    PyObject *out = PyObject_Vectorcall(self->publish, args, 11, NULL);
     if (out == NULL) {
         return -1;
     }
@@ -657,7 +691,8 @@ done:
     X(raw.K0) X(raw.K1) X(raw.dt) X(raw.period_ns) X(raw.core_step) X(raw.step)            \
     X(ext.filter) X(ext.x0) X(ext.x1) X(ext.K0) X(ext.K1) X(ext.dt) X(ext.period_ns)       \
     X(ext.core_step) X(ext.step) X(period_tolerance) X(compensator) X(constants)           \
-    X(core_compensate) X(compensate) X(encode) X(put_protobuf) X(message_type) X(publish)  \
+    X(core_compensate) X(compensate) X(encode) X(sink) X(put_protobuf) X(puts)            \
+    X(message_type) X(publish)                                                             \
     X(publish_pose) X(restart_motion) X(wants) X(control_publish) X(flag_sets)             \
     X(pose_sources) X(sources[0]) X(sources[1]) X(sources[2]) X(topics[0]) X(topics[1])    \
     X(topics[2]) X(topics[3]) X(settle) X(pose_offset_ns) X(decimation) X(tool)
@@ -693,6 +728,26 @@ static int take(PyObject *obj, PyObject *name, PyObject **out)
     return *out == NULL ? -1 : 0;
 }
 
+/* self->puts: sink.publisher_puts if it is a dict, else NULL (the sink has none). */
+static int take_puts(FtStep *self, PyObject *sink)
+{
+    PyObject *puts = PyObject_GetAttr(sink, s_publisher_puts);
+    if (puts == NULL) {
+        if (!PyErr_ExceptionMatches(PyExc_AttributeError)) {
+            return -1;
+        }
+        PyErr_Clear();
+        return 0;
+    }
+    if (!PyDict_Check(puts)) {
+        Py_DECREF(puts);
+        PyErr_SetString(PyExc_TypeError, "FtStep: the sink's publisher_puts must be a dict");
+        return -1;
+    }
+    self->puts = puts;
+    return 0;
+}
+
 static int filter_init(Filter *f, PyObject *filter)
 {
     Py_INCREF(filter);
@@ -717,15 +772,16 @@ static int unpack(PyObject *tuple, PyObject **items, Py_ssize_t n, const char *w
 }
 
 /* FtStep(clock, pose_at, raw_filter, ext_filter, period_tolerance, compensator,
- *        encode, put_protobuf, message_type, publish, publish_pose, restart_motion, wants,
+ *        encode, sink, message_type, publish, publish_pose, restart_motion, wants,
  *        control_publish, flag_sets, pose_sources, sources, bits, topics, settle,
  *        pose_offset_ns, decimation, tool)
  * sources: (NONE, TRACKER, ROBOT); bits: the flag bits (STALE, EXTRAPOLATED, SATURATED,
- * FAULT, SETTLING, GAP, TIME_UNCERTAIN); topics: (raw, filtered, compensated, pose). */
+ * FAULT, SETTLING, GAP, TIME_UNCERTAIN); topics: (raw, filtered, compensated, pose); sink: its
+ * put_protobuf, and its publisher_puts where it has them. */
 static int step_init(FtStep *self, PyObject *args, PyObject *kwargs)
 {
     PyObject *clock, *pose_at, *raw_filter, *ext_filter, *tolerance, *compensator,
-        *encode, *put_protobuf, *message_type, *publish_fn, *publish_pose, *restart_motion,
+        *encode, *sink, *message_type, *publish_fn, *publish_pose, *restart_motion,
         *wants, *control_publish, *flag_sets, *pose_sources, *sources, *bits, *topics, *settle,
         *pose_offset_ns, *decimation, *tool;
     if (kwargs != NULL && PyDict_GET_SIZE(kwargs) != 0) {
@@ -738,7 +794,7 @@ static int step_init(FtStep *self, PyObject *args, PyObject *kwargs)
     }
     if (!PyArg_ParseTuple(args, "OOOOOOOOOOOOOO" "O!" "OOOOO" "O!" "O" "U:FtStep", &clock,
                           &pose_at, &raw_filter, &ext_filter, &tolerance, &compensator, &encode,
-                          &put_protobuf, &message_type, &publish_fn, &publish_pose,
+                          &sink, &message_type, &publish_fn, &publish_pose,
                           &restart_motion, &wants, &control_publish, &PyDict_Type, &flag_sets,
                           &pose_sources, &sources, &bits, &topics, &settle, &PyLong_Type,
                           &pose_offset_ns, &decimation, &tool)) {
@@ -768,7 +824,7 @@ static int step_init(FtStep *self, PyObject *args, PyObject *kwargs)
     self->period_tolerance = Py_NewRef(tolerance);
     self->compensator = Py_NewRef(compensator);
     self->encode = Py_NewRef(encode);
-    self->put_protobuf = Py_NewRef(put_protobuf);
+    self->sink = Py_NewRef(sink);
     self->message_type = Py_NewRef(message_type);
     self->publish = Py_NewRef(publish_fn);
     self->publish_pose = Py_NewRef(publish_pose);
@@ -786,6 +842,7 @@ static int step_init(FtStep *self, PyObject *args, PyObject *kwargs)
         take(compensator, s_constants, &self->constants) ||
         take(compensator, s_core_compensate, &self->core_compensate) ||
         take(compensator, s_compensate, &self->compensate) ||
+        take(sink, s_put_protobuf, &self->put_protobuf) || take_puts(self, sink) ||
         unpack(sources, self->sources, N_SOURCES, "sources") ||
         unpack(topics, self->topics, N_TOPICS, "topics")) {
         step_clear(self);
@@ -869,6 +926,9 @@ int add_ft_step_type(PyObject *module)
         {&s_counters, "counters"},
         {&s_sensor, "sensor"},
         {&s_blank, ""},
+        {&s_put_protobuf, "put_protobuf"},
+        {&s_publisher_puts, "publisher_puts"},
+        {&s_publish_errors, "publish_errors"},
     };
     for (size_t i = 0; i < sizeof names / sizeof names[0]; i++) {
         *names[i].target = PyUnicode_InternFromString(names[i].text);

@@ -1,8 +1,9 @@
-"""The zenoh outputs put a sample only for keys a subscriber matches (real sessions on
-loopback)."""
+"""The zenoh outputs put a sample only for keys a subscriber matches, and the pipeline's
+compiled step puts through them as its Python path does (real sessions on loopback)."""
 
 from __future__ import annotations
 
+import collections
 import subprocess
 import sys
 import threading
@@ -11,11 +12,19 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
+from driver_streams import ROBOT, TRACKER, offline_pipeline
 from message_builders import make
+from test_pipeline_bytes import _streams
 
+from ftbridge import sample_core
 from ftbridge.daemon.runtime.outputs import ZenohOutputs
 from ftbridge.daemon.runtime.zenoh_session import listen_locators, open_session
 from ftbridge.daemon.wire.messages import PoseSource, WrenchSample, decode_protobuf
+from ftbridge.daemon.wire.topics import (
+    TOPIC_WRENCH_COMPENSATED,
+    TOPIC_WRENCH_FILTERED,
+    TOPIC_WRENCH_RAW,
+)
 
 
 def wrench(seq: int) -> WrenchSample:
@@ -130,3 +139,108 @@ def test_a_subscriber_that_stops_reading_never_blocks_publishing(daemon: Any) ->
         finally:
             subscriber.kill()
             outputs.close()
+
+
+def test_wants_follows_the_subscribers_and_publisher_puts_the_declared_topics(
+    sessions: tuple[Any, Any],
+) -> None:
+    daemon, client = sessions
+    outputs = ZenohOutputs(daemon, "c1", "protobuf")
+    received: list[bytes] = []
+    try:
+        assert outputs.wants("wrench/raw")  # not declared: the first sample declares it
+        assert outputs.publisher_puts == {}
+        outputs.publish("wrench/raw", wrench(0))
+        assert not outputs.wants("wrench/raw")  # declared, nobody listens
+        assert set(outputs.publisher_puts) == {"wrench/raw"}
+        subscriber = client.declare_subscriber(
+            "ftbridge/c1/wrench/raw", lambda sample: received.append(sample.payload.to_bytes())
+        )
+        assert wait_until(lambda: outputs.wants("wrench/raw"))
+        outputs.publisher_puts["wrench/raw"](b"\x08\x07")
+        assert wait_until(lambda: received == [b"\x08\x07"])
+        subscriber.undeclare()
+        assert wait_until(lambda: not outputs.wants("wrench/raw"))
+    finally:
+        outputs.close()
+    assert outputs.publisher_puts == {}
+    assert outputs.wants("wrench/raw")  # undeclared again
+
+
+def _through_zenoh(
+    path: str, daemon: Any, events: list[Any], calibration: Any, fail_from: int, sent: list[bytes]
+) -> tuple[int, dict[str, int]]:
+    """The streams through a pipeline on ``path`` (python, twin) into zenoh outputs of cell
+    ``path``, whose compensated wrench a subscriber appends to ``sent``; the compensated
+    publisher is undeclared under the outputs at event ``fail_from``. The puts that failed,
+    and the calls of ``put_protobuf`` by topic."""
+    outputs = ZenohOutputs(daemon, path, "protobuf")
+    try:
+        outputs.put_protobuf(TOPIC_WRENCH_COMPENSATED, WrenchSample, b"")  # declares it
+        assert wait_until(lambda: outputs.matched(TOPIC_WRENCH_COMPENSATED))
+        calls: collections.Counter[str] = collections.Counter()
+        put_protobuf = outputs.put_protobuf
+
+        def counted(topic: str, message_type: type[Any], data: bytes) -> None:
+            calls[topic] += 1
+            put_protobuf(topic, message_type, data)
+
+        outputs.put_protobuf = counted  # type: ignore[method-assign]
+        with sample_core.using("compiled"):
+            pipeline = offline_pipeline(calibration, outputs)
+        assert pipeline._step is not None
+        pipeline._utc_offset_ns = 0  # the UTC stamps from the same (wall) clock
+        if path == "python":
+            pipeline._step = None
+        for k, (rank, stamped) in enumerate(events):
+            if (k < fail_from and k % 100 == 0) or k == fail_from:
+                # what was put arrives before more is put, and before the publisher goes
+                published = pipeline.counters.published + 1
+                assert wait_until(lambda: len(sent) == published)  # noqa: B023
+            if k == fail_from:
+                outputs._publishers[TOPIC_WRENCH_COMPENSATED].publisher.undeclare()
+            if rank == TRACKER:
+                pipeline.add_tracker_sample(stamped)
+            elif rank == ROBOT:
+                pipeline.add_robot_sample(stamped)
+            else:
+                pipeline.process_ft_sample(stamped)
+        return outputs.publish_errors, dict(calls)
+    finally:
+        # the undeclared publisher took its matching listener with it
+        outputs._publishers.pop(TOPIC_WRENCH_COMPENSATED, None)
+        outputs.close()
+
+
+@pytest.mark.skipif(not sample_core.available(), reason=sample_core.UNAVAILABLE_REASON)
+def test_the_compiled_step_puts_through_the_publishers_as_the_python_path_puts(
+    daemon: Any,
+) -> None:
+    # The pipeline's compiled step (FtStep) puts the compensated wrench through the
+    # publisher's own put, not put_protobuf: the same bytes must arrive, and a put that
+    # fails (the publisher undeclared under it, as at shutdown) is counted the same. The
+    # subscriber is the session's own: its samples do not cross a link, whose transmission
+    # queue drops samples on a loaded machine (congestion control DROP).
+    events, calibration = _streams()
+    events = events[: len(events) // 3]
+    fail_from = 2 * len(events) // 3
+    received: dict[str, list[bytes]] = {"python": [], "twin": []}
+
+    def on_sample(sample: Any) -> None:
+        received[str(sample.key_expr).split("/")[1]].append(sample.payload.to_bytes())
+
+    subscriber = daemon.declare_subscriber(f"ftbridge/*/{TOPIC_WRENCH_COMPENSATED}", on_sample)
+    try:
+        runs = {
+            path: _through_zenoh(path, daemon, events, calibration, fail_from, received[path])
+            for path in ("python", "twin")
+        }
+    finally:
+        subscriber.undeclare()
+    assert len(received["python"]) > 500
+    assert received["twin"] == received["python"]
+    (python_errors, python_calls), (twin_errors, twin_calls) = runs["python"], runs["twin"]
+    assert twin_errors == python_errors > 100
+    # the twin asked put_protobuf only to declare the topics nobody subscribes to
+    assert twin_calls == {TOPIC_WRENCH_RAW: 1, TOPIC_WRENCH_FILTERED: 1}
+    assert python_calls[TOPIC_WRENCH_COMPENSATED] > 500

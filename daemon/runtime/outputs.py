@@ -15,14 +15,18 @@ configuration. A sample for a key no subscriber matches is neither encoded nor p
 (zenoh's matching listener keeps one flag per publisher): at 7000 Hz the wrench topics
 nobody reads would otherwise cost two encodings and two puts per sample, each put a
 release and re-acquisition of the GIL that the receive thread may take in between
-(``bench/profile_pipeline.py``). The recorder is fed by the pipeline, not from here, so a
-recording holds every topic whoever subscribes. Service replies are JSON documents (they
+(``bench/profile_pipeline.py``). ``wants`` is a dictionary lookup and ``publisher_puts``
+the publishers' own ``put``, so that the pipeline's compiled step
+(``Pipeline._compiled_step``) asks and puts without a Python call in between. The recorder
+is fed by the pipeline, not from here, so a recording holds every topic whoever
+subscribes. Service replies are JSON documents (they
 are for people and scripts). Services that change the calibration answer with an error
 unless the configuration enables them (``[services]``).
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import threading
 from collections.abc import Callable
@@ -55,6 +59,15 @@ class ZenohOutputs:
         self._prefix = cell_prefix(cell)
         self._encoding: PayloadEncoding = encoding
         self._publishers: dict[str, MatchedPublisher] = {}
+        self._wanted = _Wanted()
+        #: ``wants(topic)``: whether :meth:`publish` would put a sample on ``topic``: a
+        #: subscriber matches, or the topic's publisher is not declared yet (the first
+        #: sample declares it). A bound ``dict`` lookup, which calls no Python code.
+        self.wants: Callable[[str], bool] = self._wanted.__getitem__
+        #: The ``put`` of each declared topic's publisher, by topic: :meth:`put_protobuf`
+        #: without its own calls once the topic is declared. A caller that puts through
+        #: these counts a put that raises in :attr:`publish_errors`, as ``put_protobuf`` does.
+        self.publisher_puts: dict[str, Callable[[bytes], object]] = {}
         self._queryables: list[Any] = []
         self._lock = threading.Lock()
         self._token = session.liveliness().declare_token(f"{self._prefix}/{TOKEN_ALIVE}")
@@ -87,7 +100,11 @@ class ZenohOutputs:
                 # Not express: see SAFE_DEFAULTS in ftbridge.daemon.runtime.zenoh_session.
                 congestion_control=zenoh.CongestionControl.DROP,
             )
-            publication = self._publishers[topic] = MatchedPublisher(publisher)
+            publication = MatchedPublisher(
+                publisher, functools.partial(self._wanted.__setitem__, topic)
+            )
+            self._publishers[topic] = publication
+            self.publisher_puts[topic] = publisher.put
         return publication
 
     def _put(self, publication: MatchedPublisher, data: bytes) -> None:
@@ -95,12 +112,6 @@ class ZenohOutputs:
             publication.publisher.put(data)
         except Exception:  # a closed session during shutdown: count, never crash the pipeline
             self.publish_errors += 1
-
-    def wants(self, topic: str) -> bool:
-        """Whether :meth:`publish` would put a sample on ``topic``: a subscriber matches, or
-        the topic's publisher is not declared yet (the first sample declares it)."""
-        publication = self._publishers.get(topic)
-        return publication is None or publication.matching
 
     def matched(self, topic: str) -> bool:
         """Whether a subscriber matches ``ftbridge/<cell>/<topic>`` (False before the first
@@ -135,6 +146,16 @@ class ZenohOutputs:
         self._token.undeclare()  # type: ignore[no-untyped-call]
         self._queryables.clear()
         self._publishers.clear()
+        self.publisher_puts.clear()
+        self._wanted.clear()
+
+
+class _Wanted(dict[str, bool]):
+    """Whether a subscriber matches each declared topic (kept by their matching listeners);
+    True for a topic not declared yet."""
+
+    def __missing__(self, topic: str) -> bool:
+        return True
 
 
 class MatchedPublisher:
@@ -145,15 +166,24 @@ class MatchedPublisher:
     ----------
     publisher : zenoh.Publisher
         Undeclared by :meth:`close`.
+    on_change : callable, optional
+        Called with the new state whenever it is set (first here, then by the listener).
     """
 
-    def __init__(self, publisher: Any) -> None:
+    def __init__(self, publisher: Any, on_change: Callable[[bool], object] | None = None) -> None:
         self.publisher = publisher
+        self._on_change = on_change
+        self.matching = False
         self._listener = publisher.declare_matching_listener(self._on_matching)
-        self.matching: bool = publisher.matching_status.matching
+        self._set(bool(publisher.matching_status.matching))
 
     def _on_matching(self, status: Any) -> None:
-        self.matching = bool(status.matching)
+        self._set(bool(status.matching))
+
+    def _set(self, matching: bool) -> None:
+        self.matching = matching
+        if self._on_change is not None:
+            self._on_change(matching)
 
     def close(self) -> None:
         self._listener.undeclare()

@@ -115,7 +115,13 @@ class ProtobufSink(Protocol):
         ...
 
     def put_protobuf(self, topic: str, message_type: type[Message], data: bytes) -> None:
-        """Send a sample of ``message_type`` given as its protobuf bytes."""
+        """Send a sample of ``message_type`` given as its protobuf bytes.
+
+        A sink may also give ``publisher_puts``, a dict from each topic it has declared to
+        the callable that sends that topic's bytes: the compiled step then puts through it
+        (after asking ``wants``) and counts a put that raises in the sink's
+        ``publish_errors`` (the zenoh outputs: their publishers' ``put``).
+        """
         ...
 
 
@@ -446,7 +452,7 @@ class Pipeline:
             PERIOD_TOLERANCE,
             self._compensator,
             self._encode_wrench,
-            self._encoded_sink.put_protobuf,
+            self._encoded_sink,
             WrenchSample,
             Pipeline._publish,
             Pipeline._publish_sensor_pose,
@@ -556,7 +562,10 @@ class Pipeline:
             )
             if waiting:
                 break
-            self._process(self._pending.popleft())
+            stamped = self._pending.popleft()
+            twin = self._step
+            if twin is None or not twin(self, stamped):  # False: no device clock
+                self._process(stamped)
             done += 1
         return done
 
@@ -608,12 +617,13 @@ class Pipeline:
     def process_ft_sample(self, stamped: Stamped[Any]) -> None:
         """Process one F/T sample (the loop does this; replay calls it directly)."""
         with self._lock:
-            self._process(stamped)
+            twin = self._step
+            if twin is None or not twin(self, stamped):
+                self._process(stamped)
 
     def _process(self, stamped: Stamped[Any]) -> None:
-        twin = self._step
-        if twin is not None and twin(self, stamped):
-            return  # the compiled twin did what follows (False: no device clock)
+        """Process one F/T sample in Python: the reference of the compiled twin
+        (``self._step``), which the callers try first."""
         # the flags are bits (_STALE ...) until published, their set one lookup (_FLAG_SETS)
         recorder = self._recorder
         if recorder is not None:
