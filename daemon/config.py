@@ -146,10 +146,20 @@ class StateConfig(Table):
 
 
 @dataclass(frozen=True)
-class OutputConfig(Table):
-    """``[output]``: payload encoding of the zenoh outputs."""
+class OutputConfig(FiniteTable):
+    """``[output]``: payload encoding of the zenoh outputs, and how the samples of a fast
+    stream are gathered (:meth:`ftbridge.daemon.runtime.pipeline.Pipeline.turn`)."""
 
     encoding: Literal["protobuf", "json"] = "protobuf"
+    #: When the F/T datagrams arrive less than this apart (7000 Hz: 0.14 ms), the pipeline
+    #: sleeps this long after each turn and takes what arrived meanwhile together: fewer
+    #: wake-ups of the daemon and of zenoh's transmission, for up to this much more
+    #: latency. Slower streams (1000 Hz) are not held. 0: every datagram as it arrives.
+    batch_window_ms: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.batch_window_ms <= 10.0:
+            raise ValueError(f"batch_window_ms must be 0 to 10, got {self.batch_window_ms}")
 
 
 @dataclass(frozen=True)

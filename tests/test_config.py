@@ -103,6 +103,9 @@ def test_every_fault_is_reported_with_its_key() -> None:
         ("[services]\nidentify_history_s = 0", "services: identify_history_s must be a positive"),
         ("[realtime]\npriority = 100", "realtime: priority must be 0 (off) to 99, got 100"),
         ("[realtime]\npriority = 2.5", "realtime.priority: expected an integer"),
+        ("[output]\nbatch_window_ms = -0.1", "output: batch_window_ms must be 0 to 10, got -0.1"),
+        ("[output]\nbatch_window_ms = 11", "output: batch_window_ms must be 0 to 10, got 11"),
+        ("[output]\nbatch_window_ms = nan", "output.batch_window_ms"),
         ("[cell\n", "not valid TOML"),
     ],
 )

@@ -139,7 +139,8 @@ class SampleRecorder(Protocol):
 
 @dataclass(frozen=True)
 class PipelineSettings:
-    """Tuning of the pipeline (from the ``[filter]`` and ``[sync]`` configuration)."""
+    """Tuning of the pipeline (from the daemon's configuration:
+    :func:`ftbridge.daemon.runtime.run_command.pipeline_settings`)."""
 
     kalman: FilterParams = field(default_factory=KalmanParams)
     steady_state: bool = True
@@ -151,6 +152,9 @@ class PipelineSettings:
     #: Publish ``pose/sensor`` for every n-th F/T sample.
     pose_decimation: int = 10
     status_period_s: float = 1.0
+    #: After a turn whose F/T datagrams came less than this apart, the loop sleeps this
+    #: long (:meth:`Pipeline.turn`), ns; 0: never (``[output] batch_window_ms``).
+    batch_window_ns: int = 0
     #: Remove the payload's inertial wrench when the calibration has its inertia
     #: (``[inertial]``), with the motion estimated over these spans.
     inertial: bool = True
@@ -316,6 +320,14 @@ class Pipeline:
         self._pose_lead_ns = int(self._settings.sync.max_extrapolation_s * 1e9 / 2)
         self._utc_offset_ns = utc_clock_ns() - time.monotonic_ns()
         self._next_status_ns = 0
+        if self._settings.batch_window_ns < 0:
+            raise ValueError(f"batch_window_ns must be >= 0, got {self._settings.batch_window_ns}")
+        self._batch_window_s = self._settings.batch_window_ns / 1e9
+        #: The host stamp of the newest F/T sample a turn received (for batch_holds).
+        self._newest_ft_host_ns = 0
+        #: Turns after which the loop slept the batch window (how it ran, not what it
+        #: published: not in the status).
+        self.batches_held = 0
         self._calibration: Calibration | None = None
         self._unusable = ""  # why the payload is not compensated with (payload_unusable)
         self._compensator: GravityCompensator | None = None
@@ -503,6 +515,12 @@ class Pipeline:
         """One turn: poses into the synchroniser, then the queued F/T samples.
 
         Waits up to ``timeout_s`` for the first F/T sample; returns how many were done.
+        When the F/T datagrams come closer together than the batch window
+        (``batch_window_ns``, :func:`batch_holds`), the turn then sleeps the window, so that
+        the next one takes what arrived meanwhile together: at 7000 Hz each wake-up of this
+        thread, and each wake-up of zenoh's transmission thread by a put, costs more than
+        the sample's processing (``bench/e2e_bench.py``). The samples keep their arrival
+        stamps (the kernel's), so only their latency grows, by at most the window.
         """
         if self._on_turn is not None:
             self._on_turn()
@@ -519,6 +537,13 @@ class Pipeline:
             self._sink.publish(TOPIC_STATUS, status)
             if self._recorder is not None:
                 self._recorder.record(TOPIC_STATUS, status, log_time_ns=status.t_ns)
+        if arrived and self._batch_window_s:
+            newest_ns = arrived[-1].host_ns
+            previous_ns = arrived[-2].host_ns if len(arrived) > 1 else self._newest_ft_host_ns
+            self._newest_ft_host_ns = newest_ns
+            if batch_holds(previous_ns, newest_ns, self._settings.batch_window_ns):
+                self.batches_held += 1
+                time.sleep(self._batch_window_s)
         return done
 
     def _receive_ft(self, wait_s: float) -> list[Stamped[Any]]:
@@ -968,14 +993,43 @@ class Pipeline:
         )
 
 
-def _input_wait(ft: DriverBase[Any, Any], *poses: DriverBase[Any, Any] | None) -> InputWait | None:
+def batch_holds(previous_ns: int, newest_ns: int, window_ns: int) -> bool:
+    """Whether the loop sleeps the batch window after a turn (:meth:`Pipeline.turn`).
+
+    Parameters
+    ----------
+    previous_ns, newest_ns : int
+        The host stamps (arrival) of the turn's newest F/T sample and of the one before
+        it, in this turn or the last one.
+    window_ns : int
+        The batch window; 0 holds never.
+
+    Returns
+    -------
+    bool
+        True when the two arrived in different datagrams less than the window apart:
+        then the window gathers more than one datagram. Not for a slower stream, where
+        the window would gather nothing, nor for two samples of one datagram (the
+        Net F/T's buffered mode: equal stamps), whose datagrams' spacing they do not
+        show.
+    """
+    return 0 < newest_ns - previous_ns < window_ns
+
+
+def _input_wait(
+    ft: DriverBase[Any, Any],
+    tracker: DriverBase[Any, Any] | None,
+    robot: DriverBase[Any, Any] | None,
+) -> InputWait | None:
     """One wait for every driver this thread reads, when the F/T stream is one of them and
     all of them can be polled; None: the F/T driver's own ``recv`` waits (and pose drivers
-    read here, if any, are drained once a turn)."""
-    pulled = [d for d in (ft, *poses) if d is not None and d.pulled]
+    read here, if any, are drained once a turn). The tracker rides the F/T stream's
+    wake-ups (:class:`InputWait`): its records are only needed by the F/T samples after
+    them. The robot does not: the EGM driver may answer each datagram as it arrives."""
+    pulled = [d for d in (ft, tracker, robot) if d is not None and d.pulled]
     if not ft.pulled or not all(d.pollable for d in pulled):
         return None
-    return InputWait(pulled)
+    return InputWait(pulled, riders=[d for d in pulled if d is tracker])
 
 
 def _pose_warning(has_tracker: bool, calibration: Calibration | None) -> str:

@@ -52,7 +52,8 @@ if TYPE_CHECKING:
 
 
 def pipeline_settings(config: Config) -> PipelineSettings:
-    """The pipeline's tuning from ``[filter]`` and ``[sync]``."""
+    """The pipeline's tuning from ``[filter]``, ``[sync]``, ``[inertial]``, ``[control]``
+    and ``[output]``."""
     s = config.sync
     return PipelineSettings(
         kalman=config.filter.kalman_params(),
@@ -64,6 +65,7 @@ def pipeline_settings(config: Config) -> PipelineSettings:
         ),
         pose_latency_ns=int(s.pose_latency_ms * 1e6),
         max_pose_wait_ns=int(s.max_pose_wait_ms * 1e6),
+        batch_window_ns=round(config.output.batch_window_ms * 1e6),
         inertial=config.inertial.enabled,
         motion=MotionSpans(
             rotation_span_s=config.inertial.rotation_span_ms / 1e3,
