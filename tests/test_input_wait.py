@@ -169,53 +169,6 @@ def test_a_driver_without_a_descriptor_is_named_every_time_but_not_waited_on(
         assert wait.wait(5.0) == (second,)
 
 
-def test_a_riders_input_does_not_end_the_wait_but_is_read_at_the_next_wake_up(
-    sender: socket.socket,
-) -> None:
-    options = DriverOptions(silence_timeout_s=60.0, poll_interval_s=60.0)
-    ft, tracker = DatagramDriver(options), DatagramDriver(options)
-    with started(ft, tracker):
-        wait = InputWait([ft, tracker], riders=[tracker])
-        sender.sendto(b"pose", tracker.address)
-        time.sleep(0.05)  # the pose is waiting in the kernel before the wait starts
-        assert wait.wait(0.1) == (tracker,)  # a wait that times out still finds it
-        assert [s.payload for s in tracker.drain()] == [b"pose"]
-        sender.sendto(b"pose", tracker.address)
-        time.sleep(0.05)
-        sender.sendto(b"ft", ft.address)
-        assert wait.wait(5.0) == (ft, tracker)  # the F/T wake-up names the rider too
-        assert [s.payload for s in tracker.drain()] == [b"pose"]
-        assert [s.payload for s in ft.drain()] == [b"ft"]
-
-        # with input for the rider only, the wait sleeps its whole timeout: the wait does
-        # not end on the rider's input (a lower bound: a loaded machine only adds)
-        def send_pose_soon() -> None:
-            time.sleep(0.02)
-            sender.sendto(b"pose", tracker.address)
-
-        wait_for_rider = threading.Thread(target=send_pose_soon)
-        wait_for_rider.start()
-        start = time.monotonic()
-        assert wait.wait(0.3) == (tracker,)
-        assert time.monotonic() - start >= 0.29
-        wait_for_rider.join()
-        # after a reconnect the rider still rides, on its new descriptor
-        tracker.reopen()
-        tracker.drain()
-        sender.sendto(b"pose", tracker.address)
-        sender.sendto(b"ft", ft.address)
-        time.sleep(0.05)
-        assert wait.wait(5.0) == (ft, tracker)
-
-
-def test_riders_must_be_among_the_drivers_and_not_all_of_them() -> None:
-    first, second = DatagramDriver(), DatagramDriver()
-    with pytest.raises(ValueError, match="one of the drivers"):
-        InputWait([first], riders=[second])
-    with pytest.raises(ValueError, match="every driver rides"):
-        InputWait([first, second], riders=[first, second])
-
-
 def test_a_driver_that_cannot_be_polled_is_refused() -> None:
     with pytest.raises(ValueError, match="SilentDriver cannot be waited for"):
         InputWait([SilentDriver()])

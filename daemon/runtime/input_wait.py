@@ -14,14 +14,6 @@ A driver's descriptor changes when it reconnects and is gone while it waits to r
 every time, since reading it is what reconnects it. A driver with no input is still named
 once per its ``poll_interval_s``, as its receive thread would wake: its read checks for
 silence and restarts the stream.
-
-A driver may *ride* the others' wake-ups: its input does not end the wait, and it is named
-when a wake-up finds input waiting for it (a second ``poll``, without waiting) or when it
-falls due. The pipeline lets the tracker ride the F/T stream: a tracker record is only
-needed by the F/T samples after it, which wake the thread anyway, and its own wake-ups
-were a fifth of all at 1000 Hz (``bench/profile_pipeline.py``). Its records then wait in
-the kernel for at most the time to the next F/T sample, or the tracker's
-``poll_interval_s`` while the F/T stream is silent (the TCP stream loses nothing).
 """
 
 from __future__ import annotations
@@ -42,35 +34,20 @@ class InputWait:
     ----------
     drivers : sequence of DriverBase
         Pollable drivers started with ``receive_thread=False``.
-    riders : sequence of DriverBase, optional
-        Those of ``drivers`` whose input does not end the wait (see the module docstring);
-        at least one driver must not ride.
 
     Raises
     ------
     ValueError
-        If a driver is not pollable (its input could arrive without waking the wait), a
-        rider is not one of ``drivers``, or every driver rides.
+        If a driver is not pollable: its input could arrive without waking the wait.
     """
 
-    def __init__(
-        self,
-        drivers: Sequence[DriverBase[Any, Any]],
-        riders: Sequence[DriverBase[Any, Any]] = (),
-    ) -> None:
+    def __init__(self, drivers: Sequence[DriverBase[Any, Any]]) -> None:
         for driver in drivers:
             if not driver.pollable:
                 raise ValueError(f"{type(driver).__name__} cannot be waited for with poll")
-        if any(rider not in drivers for rider in riders):
-            raise ValueError("every rider must be one of the drivers")
-        if drivers and all(driver in riders for driver in drivers):
-            raise ValueError("every driver rides: no input would end the wait")
         self._drivers = tuple(drivers)
-        self._rides = tuple(driver in riders for driver in self._drivers)
         self._filenos = tuple(d.fileno for d in self._drivers)
         self._poll = select.poll()
-        #: The riders' descriptors, polled without waiting once a wake-up happened.
-        self._riders_poll = select.poll() if riders else None
         self._registered: tuple[int | None, ...] = ()
         #: Every driver has a descriptor (none is named for the lack of one).
         self._complete = False
@@ -95,8 +72,6 @@ class InputWait:
         wait_s = min(timeout_s, (self._first_due_ns - now_ns) / 1e9)
         # poll takes milliseconds: round up, so a short timeout still waits
         ready = self._poll.poll(math.ceil(wait_s * 1000) if wait_s > 0 else 0)
-        if self._riders_poll is not None:
-            ready += self._riders_poll.poll(0)
         now_ns = time.monotonic_ns()
         if len(ready) == 1 and self._complete and now_ns < self._first_due_ns:
             # the common case: one driver's input, none without a descriptor, none due
@@ -114,14 +89,10 @@ class InputWait:
         return tuple(named)
 
     def _register(self, descriptors: tuple[int | None, ...]) -> None:
-        self._poll = select.poll()
-        if any(self._rides):
-            self._riders_poll = select.poll()
-        for fd, rides in zip(descriptors, self._rides, strict=True):
-            if fd is not None:
-                poll = self._riders_poll if rides else self._poll
-                assert poll is not None  # a rider has its poll
-                poll.register(fd, select.POLLIN)
+        for fd in {fd for fd in self._registered if fd is not None}:
+            self._poll.unregister(fd)
+        for fd in {fd for fd in descriptors if fd is not None}:
+            self._poll.register(fd, select.POLLIN)
         self._registered = descriptors
         # the shortcut of wait() names one driver per ready descriptor: only when no two
         # drivers share one (each has its own socket; the loop names every driver of it)

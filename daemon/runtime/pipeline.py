@@ -1016,20 +1016,14 @@ def batch_holds(previous_ns: int, newest_ns: int, window_ns: int) -> bool:
     return 0 < newest_ns - previous_ns < window_ns
 
 
-def _input_wait(
-    ft: DriverBase[Any, Any],
-    tracker: DriverBase[Any, Any] | None,
-    robot: DriverBase[Any, Any] | None,
-) -> InputWait | None:
+def _input_wait(ft: DriverBase[Any, Any], *poses: DriverBase[Any, Any] | None) -> InputWait | None:
     """One wait for every driver this thread reads, when the F/T stream is one of them and
     all of them can be polled; None: the F/T driver's own ``recv`` waits (and pose drivers
-    read here, if any, are drained once a turn). The tracker rides the F/T stream's
-    wake-ups (:class:`InputWait`): its records are only needed by the F/T samples after
-    them. The robot does not: the EGM driver may answer each datagram as it arrives."""
-    pulled = [d for d in (ft, tracker, robot) if d is not None and d.pulled]
+    read here, if any, are drained once a turn)."""
+    pulled = [d for d in (ft, *poses) if d is not None and d.pulled]
     if not ft.pulled or not all(d.pollable for d in pulled):
         return None
-    return InputWait(pulled, riders=[d for d in pulled if d is tracker])
+    return InputWait(pulled)
 
 
 def _pose_warning(has_tracker: bool, calibration: Calibration | None) -> str:
