@@ -69,7 +69,8 @@ static PyObject *s_host_ns, *s_sequence, *s_device_time_ns, *s_payload, *s_wrenc
     *s_tracker_clock_settled, *s_held, *s_held_since_ns, *s_ext_suspect_until,
     *s_last_compensated, *s_processed, *s_sensor_fault, *s_input_gaps, *s_stale_pose,
     *s_robot_pose, *s_time_uncertain, *s_no_pose_yet, *s_published, *s_sensor, *s_empty, *s_blank, *s_counters,
-    *s_put_protobuf, *s_publisher_puts, *s_publish_errors, *s_origin, *py_zero, *py_one, *py_two, *py_three;
+    *s_put_protobuf, *s_publisher_puts, *s_publish_errors, *s_origin, *py_zero, *py_one,
+    *py_two, *py_three;
 
 /* ---- small helpers (each: 0, or -1 with an exception set) ---------------------------- */
 
@@ -220,7 +221,8 @@ static int wanted(const FtStep *self, int k)
 static int put_bytes(const FtStep *self, int k, PyObject *data)
 {
     PyObject *out;
-    PyObject *put = self->puts == NULL ? NULL : PyDict_GetItemWithError(self->puts, self->topics[k]);
+    PyObject *put =
+        self->puts == NULL ? NULL : PyDict_GetItemWithError(self->puts, self->topics[k]);
     if (put != NULL) {
         Py_INCREF(put); /* borrowed from a dict the put may change */
         out = PyObject_CallOneArg(put, data);

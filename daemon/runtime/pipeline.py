@@ -998,9 +998,11 @@ def batch_holds(previous_ns: int, newest_ns: int, window_ns: int) -> bool:
 
     Parameters
     ----------
-    previous_ns, newest_ns : int
-        The host stamps (arrival) of the turn's newest F/T sample and of the one before
-        it, in this turn or the last one.
+    previous_ns : int
+        The host stamp (arrival) of the F/T sample before the turn's newest, received in
+        this turn or the last one.
+    newest_ns : int
+        The host stamp of the turn's newest F/T sample.
     window_ns : int
         The batch window; 0 holds never.
 
