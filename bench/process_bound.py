@@ -17,10 +17,12 @@ the bare forwarder (``bench/floor_forwarder.py``) against a new sim, as in
 alternate in ABBA order (the daemon first in odd pairs, the bounded one in even pairs).
 
 The bounded daemon is the installed package with that one method replaced when the process
-starts: a ``sitecustomize`` module in a temporary directory put first on the daemon's
+starts, and its compiled twin (``FtStep``, which the turn calls before ``_process``) not
+built: a ``sitecustomize`` module in a temporary directory put first on the daemon's
 ``PYTHONPATH`` (the daemon's only: the sim, the subscriber and the forwarder run as in
 :mod:`e2e_bench`), active only in ``ftbridge run`` with ``FTBRIDGE_BENCH_BOUND`` naming a
-file, which it creates: every bounded run must leave that file, and no other run. A sample
+file, which the replacement creates when it first processes a sample: every bounded run
+must leave that file, and no other run. A sample
 whose wrench the compiled encoder refuses (NaN) is not put. The bounded daemon's outputs
 are not the daemon's (no compensation, no flags); only its CPU is used.
 
@@ -60,8 +62,12 @@ if MARKER and sys.argv[1:2] == ["run"]:
     from ftbridge.daemon.wire.topics import TOPIC_WRENCH_COMPENSATED
 
     NO_FLAGS = frozenset()
+    ran = []
 
     def bounded_process(self, stamped):
+        if not ran:  # the proof that the replacement, not the daemon's own path, ran
+            Path(MARKER).touch()
+            ran.append(True)
         if self._encode_wrench is None or self._encoded_sink is None:
             raise RuntimeError("the bounded daemon needs the compiled core and protobuf")
         seq = self._seq
@@ -77,7 +83,7 @@ if MARKER and sys.argv[1:2] == ["run"]:
             self.counters.published += 1
 
     pipeline.Pipeline._process = bounded_process
-    Path(MARKER).touch()
+    pipeline.Pipeline._compiled_step = lambda self: None  # else the twin runs, not _process
 '''
 
 

@@ -1,9 +1,10 @@
 """What the per-sample work costs once the Python around the compiled pieces is gone.
 
 Issue 20's goals (1000 Hz at most twice the bare forwarder's CPU, 7000 Hz at most 50 % of a
-core) are not met, and :mod:`process_bound` showed that a faster ``Pipeline._process``
-alone cannot meet the first: the Python around it (the wait, the drivers' reads and
-accounting, the pose intake, the turn) costs about as much as the whole forwarder. This
+core) were not met when this was written (before the batch window), and
+:mod:`process_bound` showed that a faster ``Pipeline._process`` alone cannot meet the
+first: the Python around it (the wait, the drivers' reads and accounting, the pose intake,
+the turn) costs about as much as the whole forwarder. This
 measures the other end: the bare forwarder (:mod:`floor_forwarder`) with the compiled pieces
 of the daemon's processing called from its one short loop. Per datagram, the *thin* path:
 

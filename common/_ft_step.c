@@ -216,8 +216,10 @@ static int wanted(const FtStep *self, int k)
 /* sink.put_protobuf(topic k, WrenchSample, data), or, once the sink has declared the topic's
  * publisher, that publisher's own put (sink.publisher_puts): the put put_protobuf makes, a put
  * that raises counted in sink.publish_errors as put_protobuf counts it. put_protobuf would
- * also ask again whether a subscriber matches; the caller asked just before (wanted), with
- * no Python code run in between. */
+ * also ask again whether a subscriber matches; the caller asked just before (wanted), and in
+ * between only the compiled encoder ran, so the answer can only have changed on zenoh's
+ * thread, as it can between put_protobuf's own question and its put: one sample more or
+ * less around a subscriber's arrival or departure, on either path. */
 static int put_bytes(const FtStep *self, int k, PyObject *data)
 {
     PyObject *out;

@@ -240,6 +240,8 @@ def test_the_compiled_step_puts_through_the_publishers_as_the_python_path_puts(
     assert len(received["python"]) > 500
     assert received["twin"] == received["python"]
     (python_errors, python_calls), (twin_errors, twin_calls) = runs["python"], runs["twin"]
+    # the undeclared publisher's listener never reports it unmatched (zenoh 1.10): both
+    # paths go on putting, and count every failed put
     assert twin_errors == python_errors > 100
     # the twin asked put_protobuf only to declare the topics nobody subscribes to
     assert twin_calls == {TOPIC_WRENCH_RAW: 1, TOPIC_WRENCH_FILTERED: 1}

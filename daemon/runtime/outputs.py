@@ -62,7 +62,8 @@ class ZenohOutputs:
         self._wanted = _Wanted()
         #: ``wants(topic)``: whether :meth:`publish` would put a sample on ``topic``: a
         #: subscriber matches, or the topic's publisher is not declared yet (the first
-        #: sample declares it). A bound ``dict`` lookup, which calls no Python code.
+        #: sample declares it). A bound ``dict`` lookup: no Python frame once the topic is
+        #: declared (before, the dictionary's ``__missing__`` answers).
         self.wants: Callable[[str], bool] = self._wanted.__getitem__
         #: The ``put`` of each declared topic's publisher, by topic: :meth:`put_protobuf`
         #: without its own calls once the topic is declared. A caller that puts through
@@ -174,11 +175,18 @@ class MatchedPublisher:
         self.publisher = publisher
         self._on_change = on_change
         self.matching = False
+        self._lock = threading.Lock()
+        self._heard = False  # the listener has reported: its state is newer than a read
         self._listener = publisher.declare_matching_listener(self._on_matching)
-        self._set(bool(publisher.matching_status.matching))
+        initial = bool(publisher.matching_status.matching)
+        with self._lock:
+            if not self._heard:
+                self._set(initial)
 
     def _on_matching(self, status: Any) -> None:
-        self._set(bool(status.matching))
+        with self._lock:
+            self._heard = True
+            self._set(bool(status.matching))
 
     def _set(self, matching: bool) -> None:
         self.matching = matching

@@ -322,7 +322,6 @@ class Pipeline:
         self._next_status_ns = 0
         if self._settings.batch_window_ns < 0:
             raise ValueError(f"batch_window_ns must be >= 0, got {self._settings.batch_window_ns}")
-        self._batch_window_s = self._settings.batch_window_ns / 1e9
         #: The host stamp of the newest F/T sample a turn received (for batch_holds).
         self._newest_ft_host_ns = 0
         #: Turns after which the loop slept the batch window (how it ran, not what it
@@ -516,11 +515,12 @@ class Pipeline:
 
         Waits up to ``timeout_s`` for the first F/T sample; returns how many were done.
         When the F/T datagrams come closer together than the batch window
-        (``batch_window_ns``, :func:`batch_holds`), the turn then sleeps the window, so that
-        the next one takes what arrived meanwhile together: at 7000 Hz each wake-up of this
-        thread, and each wake-up of zenoh's transmission thread by a put, costs more than
-        the sample's processing (``bench/e2e_bench.py``). The samples keep their arrival
-        stamps (the kernel's), so only their latency grows, by at most the window.
+        (``batch_window_ns``, :func:`batch_holds`), the turn then sleeps the window, so
+        that the next turn takes what arrived meanwhile together: at 7000 Hz each wake-up
+        of this thread, and each wake-up of zenoh's transmission thread by a put, costs
+        more than the sample's processing (``bench/e2e_bench.py``). A sample that arrived
+        during the turn's processing or the sleep waits at most the two; the samples keep
+        their host stamps, so the clock models and the pose lookup see the same times.
         """
         if self._on_turn is not None:
             self._on_turn()
@@ -537,14 +537,24 @@ class Pipeline:
             self._sink.publish(TOPIC_STATUS, status)
             if self._recorder is not None:
                 self._recorder.record(TOPIC_STATUS, status, log_time_ns=status.t_ns)
-        if arrived and self._batch_window_s:
-            newest_ns = arrived[-1].host_ns
-            previous_ns = arrived[-2].host_ns if len(arrived) > 1 else self._newest_ft_host_ns
-            self._newest_ft_host_ns = newest_ns
-            if batch_holds(previous_ns, newest_ns, self._settings.batch_window_ns):
-                self.batches_held += 1
-                time.sleep(self._batch_window_s)
+        if arrived:
+            self._hold_for_a_batch(arrived)
         return done
+
+    def _hold_for_a_batch(self, arrived: list[Stamped[Any]]) -> None:
+        """Sleep the batch window when :func:`batch_holds` says so and no sample waits for
+        a pose (see :meth:`turn`)."""
+        window_ns = self._settings.batch_window_ns
+        newest_ns = arrived[-1].host_ns
+        previous_ns, self._newest_ft_host_ns = self._newest_ft_host_ns, newest_ns
+        if not window_ns or self._pending:
+            return
+        one_datagram = len(arrived) > 1 and arrived[-2].host_ns == newest_ns
+        if batch_holds(previous_ns, newest_ns, len(arrived), one_datagram, window_ns):
+            # the whole window from now: sleeping only its rest after the newest arrival
+            # took 49-52 % of a core at 7000 Hz against 36-41 % (bench/RESULTS.md)
+            self.batches_held += 1
+            time.sleep(window_ns / 1e9)
 
     def _receive_ft(self, wait_s: float) -> list[Stamped[Any]]:
         """The F/T samples that arrived, waiting up to ``wait_s`` for input.
@@ -993,29 +1003,37 @@ class Pipeline:
         )
 
 
-def batch_holds(previous_ns: int, newest_ns: int, window_ns: int) -> bool:
-    """Whether the loop sleeps the batch window after a turn (:meth:`Pipeline.turn`).
+def batch_holds(
+    previous_ns: int, newest_ns: int, count: int, one_datagram: bool, window_ns: int
+) -> bool:
+    """Whether the loop sleeps for a batch after a turn (:meth:`Pipeline.turn`).
 
     Parameters
     ----------
     previous_ns : int
-        The host stamp (arrival) of the F/T sample before the turn's newest, received in
-        this turn or the last one.
+        The host stamp of the newest F/T sample of the turn before.
     newest_ns : int
-        The host stamp of the turn's newest F/T sample.
+        The host stamp of this turn's newest F/T sample.
+    count : int
+        This turn's F/T samples.
+    one_datagram : bool
+        Whether this turn's two newest samples came in one datagram (equal stamps).
     window_ns : int
         The batch window; 0 holds never.
 
     Returns
     -------
     bool
-        True when the two arrived in different datagrams less than the window apart:
-        then the window gathers more than one datagram. Not for a slower stream, where
-        the window would gather nothing, nor for two samples of one datagram (the
-        Net F/T's buffered mode: equal stamps), whose datagrams' spacing they do not
-        show.
+        True when this turn's samples came less than the window apart on average since
+        the turn before, ``(newest_ns - previous_ns) / count < window_ns``, the two newest
+        in different datagrams: then a window gathers more than one datagram. Not for a
+        slower stream, where it would gather nothing; not for a backlog read at once
+        (samples stamped when read, as the CAN drivers stamp them, come microseconds
+        apart, but no faster on average than the stream); not for the records of one
+        datagram (the Net F/T's buffered mode), whose stamps do not show the datagrams'
+        spacing.
     """
-    return 0 < newest_ns - previous_ns < window_ns
+    return not one_datagram and 0 < newest_ns - previous_ns < window_ns * count
 
 
 def _input_wait(ft: DriverBase[Any, Any], *poses: DriverBase[Any, Any] | None) -> InputWait | None:
