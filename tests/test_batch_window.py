@@ -81,8 +81,9 @@ def launcher() -> Iterator[SimLauncher]:
 def test_a_fast_stream_is_taken_in_batches_and_a_slow_one_sample_by_sample(
     launcher: SimLauncher, rate: int
 ) -> None:
-    # At 7000 Hz the window gathers about 0.5 / 0.14 = 3.5 datagrams per turn (more on a
-    # loaded machine, never fewer: a late turn finds more waiting); without it a turn
+    # At 7000 Hz the window gathers at least 0.5 / 0.14 = 3.5 datagrams per turn (4.8
+    # measured, the turn's own time added; more on a loaded machine, never fewer: a late
+    # turn finds more waiting); without it a turn
     # finds one or two. At 1000 Hz the datagrams are 1 ms apart: no turn holds, unless the
     # sim, starved, sent two together and the thread woke for each.
     sim = launcher.start("--netft-rate", str(rate))

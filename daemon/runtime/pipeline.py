@@ -588,6 +588,7 @@ class Pipeline:
         """
         done = 0
         lead_ns = self._pose_lead_ns
+        twin = self._step  # set_calibration changes it under the same lock only
         while self._pending:
             stamped = self._pending[0]
             waiting = (
@@ -598,7 +599,6 @@ class Pipeline:
             if waiting:
                 break
             stamped = self._pending.popleft()
-            twin = self._step
             if twin is None or not twin(self, stamped):  # False: no device clock
                 self._process(stamped)
             done += 1
