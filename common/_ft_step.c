@@ -51,7 +51,8 @@ typedef struct {
     PyObject *encode, *sink, *put_protobuf, *message_type;
     PyObject *puts; /* sink.publisher_puts (a dict, topic -> put), or NULL: none */
     PyObject *publish, *publish_pose, *restart_motion; /* Pipeline's functions, unbound */
-    PyObject *wants, *control_publish;
+    PyObject *wants, *control, *control_publish;
+    PyObject *control_topics; /* ControlOutputs.TOPICS: what control.publish may publish */
     PyObject *flag_sets, *pose_sources;
     PyObject *sources[N_SOURCES];
     PyObject *topics[N_TOPICS];
@@ -69,7 +70,8 @@ static PyObject *s_host_ns, *s_sequence, *s_device_time_ns, *s_payload, *s_wrenc
     *s_tracker_clock_settled, *s_held, *s_held_since_ns, *s_ext_suspect_until,
     *s_last_compensated, *s_processed, *s_sensor_fault, *s_input_gaps, *s_stale_pose,
     *s_robot_pose, *s_time_uncertain, *s_no_pose_yet, *s_published, *s_sensor, *s_empty, *s_blank, *s_counters,
-    *s_put_protobuf, *s_publisher_puts, *s_publish_errors, *s_origin, *py_zero, *py_one,
+    *s_put_protobuf, *s_publisher_puts, *s_publish_errors, *s_publish, *s_TOPICS,
+    *s_last_external, *s_origin, *py_zero, *py_one,
     *py_two, *py_three;
 
 /* ---- small helpers (each: 0, or -1 with an exception set) ---------------------------- */
@@ -211,6 +213,26 @@ static int wanted(const FtStep *self, int k)
     int truth = PyObject_IsTrue(answer);
     Py_DECREF(answer);
     return truth;
+}
+
+/* ControlOutputs.wanted: whether the sink wants any of control.TOPICS, asked in their order
+ * up to the first yes. When it wants none, control.publish would only hold the external
+ * wrench, which the caller then does itself (as _process). */
+static int control_wanted(const FtStep *self)
+{
+    PyObject *topics = self->control_topics;
+    for (Py_ssize_t i = 0; i < PyTuple_GET_SIZE(topics); i++) {
+        PyObject *answer = PyObject_CallOneArg(self->wants, PyTuple_GET_ITEM(topics, i));
+        if (answer == NULL) {
+            return -1;
+        }
+        int truth = PyObject_IsTrue(answer);
+        Py_DECREF(answer);
+        if (truth != 0) {
+            return truth;
+        }
+    }
+    return 0;
 }
 
 /* sink.put_protobuf(topic k, WrenchSample, data), or, once the sink has declared the topic's
@@ -629,11 +651,21 @@ static PyObject *step_call(FtStep *self, PyObject *const *args, Py_ssize_t nargs
                               source, frozen, sensor_seq, age, self->tool) != 0)) {
             goto done;
         }
-        PyObject *control_args[11] = {seq_obj, t_ns,  utc_ns, sensor_seq,
-                                      pose,    source, frozen, age,
-                                      external == NULL ? Py_None : external,
-                                      compensated, Py_None};
-        out = PyObject_Vectorcall(self->control_publish, control_args, 11, NULL);
+        if ((truth = control_wanted(self)) < 0) {
+            goto done;
+        }
+        if (truth) {
+            PyObject *control_args[11] = {seq_obj, t_ns,  utc_ns, sensor_seq,
+                                          pose,    source, frozen, age,
+                                          external == NULL ? Py_None : external,
+                                          compensated, Py_None};
+            out = PyObject_Vectorcall(self->control_publish, control_args, 11, NULL);
+        } else { /* what control.publish does then: hold the external wrench, if any */
+            out = external == NULL || PyObject_SetAttr(self->control, s_last_external,
+                                                       external) == 0
+                      ? Py_NewRef(Py_None)
+                      : NULL;
+        }
         if (out == NULL || bump(counters, s_published) != 0) {
             goto done;
         }
@@ -697,8 +729,8 @@ done:
     X(ext.core_step) X(ext.step) X(period_tolerance) X(compensator) X(constants)           \
     X(core_compensate) X(compensate) X(encode) X(sink) X(put_protobuf) X(puts)            \
     X(message_type) X(publish)                                                             \
-    X(publish_pose) X(restart_motion) X(wants) X(control_publish) X(flag_sets)             \
-    X(pose_sources) X(sources[0]) X(sources[1]) X(sources[2]) X(topics[0]) X(topics[1])    \
+    X(publish_pose) X(restart_motion) X(wants) X(control) X(control_publish)              \
+    X(control_topics) X(flag_sets) X(pose_sources) X(sources[0]) X(sources[1]) X(sources[2]) X(topics[0]) X(topics[1])    \
     X(topics[2]) X(topics[3]) X(settle) X(pose_offset_ns) X(decimation) X(tool)
 
 static int step_traverse(FtStep *self, visitproc visit, void *arg)
@@ -775,9 +807,27 @@ static int unpack(PyObject *tuple, PyObject **items, Py_ssize_t n, const char *w
     return 0;
 }
 
+/* control.TOPICS, stored: a tuple of strings (its items are read unchecked per sample). */
+static int take_control_topics(FtStep *self, PyObject *control)
+{
+    if (take(control, s_TOPICS, &self->control_topics) != 0) {
+        return -1;
+    }
+    PyObject *topics = self->control_topics;
+    int bad = !PyTuple_Check(topics);
+    for (Py_ssize_t i = 0; !bad && i < PyTuple_GET_SIZE(topics); i++) {
+        bad = !PyUnicode_Check(PyTuple_GET_ITEM(topics, i));
+    }
+    if (bad) {
+        PyErr_SetString(PyExc_TypeError, "FtStep: control.TOPICS must be a tuple of str");
+        return -1;
+    }
+    return 0;
+}
+
 /* FtStep(clock, pose_at, raw_filter, ext_filter, period_tolerance, compensator,
  *        encode, sink, message_type, publish, publish_pose, restart_motion, wants,
- *        control_publish, flag_sets, pose_sources, sources, bits, topics, settle,
+ *        control, flag_sets, pose_sources, sources, bits, topics, settle,
  *        pose_offset_ns, decimation, tool)
  * sources: (NONE, TRACKER, ROBOT); bits: the flag bits (STALE, EXTRAPOLATED, SATURATED,
  * FAULT, SETTLING, GAP, TIME_UNCERTAIN); topics: (raw, filtered, compensated, pose); sink: its
@@ -786,7 +836,7 @@ static int step_init(FtStep *self, PyObject *args, PyObject *kwargs)
 {
     PyObject *clock, *pose_at, *raw_filter, *ext_filter, *tolerance, *compensator,
         *encode, *sink, *message_type, *publish_fn, *publish_pose, *restart_motion,
-        *wants, *control_publish, *flag_sets, *pose_sources, *sources, *bits, *topics, *settle,
+        *wants, *control, *flag_sets, *pose_sources, *sources, *bits, *topics, *settle,
         *pose_offset_ns, *decimation, *tool;
     if (kwargs != NULL && PyDict_GET_SIZE(kwargs) != 0) {
         PyErr_SetString(PyExc_TypeError, "FtStep takes positional arguments only");
@@ -799,7 +849,7 @@ static int step_init(FtStep *self, PyObject *args, PyObject *kwargs)
     if (!PyArg_ParseTuple(args, "OOOOOOOOOOOOOO" "O!" "OOOOO" "O!" "O" "U:FtStep", &clock,
                           &pose_at, &raw_filter, &ext_filter, &tolerance, &compensator, &encode,
                           &sink, &message_type, &publish_fn, &publish_pose,
-                          &restart_motion, &wants, &control_publish, &PyDict_Type, &flag_sets,
+                          &restart_motion, &wants, &control, &PyDict_Type, &flag_sets,
                           &pose_sources, &sources, &bits, &topics, &settle, &PyLong_Type,
                           &pose_offset_ns, &decimation, &tool)) {
         return -1;
@@ -834,7 +884,7 @@ static int step_init(FtStep *self, PyObject *args, PyObject *kwargs)
     self->publish_pose = Py_NewRef(publish_pose);
     self->restart_motion = Py_NewRef(restart_motion);
     self->wants = Py_NewRef(wants);
-    self->control_publish = Py_NewRef(control_publish);
+    self->control = Py_NewRef(control);
     self->flag_sets = Py_NewRef(flag_sets);
     self->pose_sources = Py_NewRef(pose_sources);
     self->settle = Py_NewRef(settle);
@@ -847,6 +897,7 @@ static int step_init(FtStep *self, PyObject *args, PyObject *kwargs)
         take(compensator, s_core_compensate, &self->core_compensate) ||
         take(compensator, s_compensate, &self->compensate) ||
         take(sink, s_put_protobuf, &self->put_protobuf) || take_puts(self, sink) ||
+        take(control, s_publish, &self->control_publish) || take_control_topics(self, control) ||
         unpack(sources, self->sources, N_SOURCES, "sources") ||
         unpack(topics, self->topics, N_TOPICS, "topics")) {
         step_clear(self);
@@ -933,6 +984,9 @@ int add_ft_step_type(PyObject *module)
         {&s_put_protobuf, "put_protobuf"},
         {&s_publisher_puts, "publisher_puts"},
         {&s_publish_errors, "publish_errors"},
+        {&s_publish, "publish"},
+        {&s_TOPICS, "TOPICS"},
+        {&s_last_external, "last_external"},
     };
     for (size_t i = 0; i < sizeof names / sizeof names[0]; i++) {
         *names[i].target = PyUnicode_InternFromString(names[i].text);

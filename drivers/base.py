@@ -396,6 +396,7 @@ class SampleQueue(Generic[ItemT]):
         self._closed = False
 
     def __len__(self) -> int:
+        # the driver's per-batch checks read _items directly (a call of this costs more)
         return len(self._items)
 
     def put_many(self, items: Sequence[ItemT]) -> int:
@@ -441,45 +442,71 @@ class Backoff:
         self.initial_s = initial_s
         self.maximum_s = maximum_s
         self._next_s = initial_s
+        #: A delay was taken since the last reset: a success has something to reset (read
+        #: per batch, where a call to :meth:`reset` would cost more than the batch's check).
+        self.raised = False
 
     def next_delay_s(self) -> float:
         """The delay to wait now; the following one doubles (up to the cap)."""
         delay = self._next_s
         self._next_s = min(2.0 * self._next_s, self.maximum_s)
+        self.raised = True
         return delay
 
     def reset(self) -> None:
         """Back to the initial delay (after a success)."""
         self._next_s = self.initial_s
+        self.raised = False
 
 
 class _RateMeter:
-    """Samples per second over a sliding window, from (host_ns, count) batches."""
+    """Samples per second over a sliding window, from (host_ns, count) batches.
+
+    The batches are summed into buckets of 1/64 of the window, each stamped with its first
+    batch's time and expired by it: the rate may leave out up to 1/64 of the window's
+    samples. Recording is then a sum per batch, not an entry to expire per batch.
+    """
 
     def __init__(self, window_s: float) -> None:
         self._window_ns = int(window_s * _NS_PER_S)
-        self._batches: collections.deque[tuple[int, int]] = collections.deque()
-        self._count = 0
+        self._bucket_ns = max(1, self._window_ns // 64)
+        #: The closed buckets, oldest first: (first host_ns, count); their sum.
+        self._buckets: collections.deque[tuple[int, int]] = collections.deque()
+        self._closed_count = 0
+        #: The open bucket: its first host_ns, its end, its count.
+        self._open_ns = 0
+        self._open_end_ns = 0
+        self._open_count = 0
         self._first_ns: int | None = None
 
     def record(self, host_ns: int, count: int) -> None:
-        if self._first_ns is None:
-            self._first_ns = host_ns
-        self._batches.append((host_ns, count))
-        self._count += count
-        self._expire(host_ns)
+        if host_ns >= self._open_end_ns:
+            self._open_bucket(host_ns)
+        self._open_count += count
 
     def rate_hz(self, now_ns: int) -> float:
         self._expire(now_ns)
         if self._first_ns is None:
             return 0.0
+        count = self._closed_count
+        if self._open_ns > now_ns - self._window_ns:
+            count += self._open_count
         # rate = samples in (now - W, now] / min(W, time since the first sample)
         span_ns = min(self._window_ns, now_ns - self._first_ns)
-        return self._count * _NS_PER_S / span_ns if span_ns > 0 else 0.0
+        return count * _NS_PER_S / span_ns if span_ns > 0 else 0.0
+
+    def _open_bucket(self, host_ns: int) -> None:
+        if self._first_ns is None:
+            self._first_ns = host_ns
+        elif self._open_count:
+            self._buckets.append((self._open_ns, self._open_count))
+            self._closed_count += self._open_count
+        self._open_ns, self._open_end_ns, self._open_count = host_ns, host_ns + self._bucket_ns, 0
+        self._expire(host_ns)
 
     def _expire(self, now_ns: int) -> None:
-        while self._batches and self._batches[0][0] <= now_ns - self._window_ns:
-            self._count -= self._batches.popleft()[1]
+        while self._buckets and self._buckets[0][0] <= now_ns - self._window_ns:
+            self._closed_count -= self._buckets.popleft()[1]
 
 
 def _receive_loop(ref: weakref.ReferenceType[DriverBase[Any, Any]], stop: threading.Event) -> None:
@@ -547,6 +574,8 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
         self._next_restart_ns = 0
         self._reopen_at_ns: int | None = None
         self._last_error: str | None = None
+        #: Called after every change of what :meth:`fileno` returns (:meth:`watch_descriptor`).
+        self._descriptor_watchers: list[Callable[[], None]] = []
         self._failure: str | None = None
 
     # --- hooks -------------------------------------------------------------------------
@@ -611,6 +640,8 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
             except BaseException:
                 self._close_transport()
                 raise
+            finally:
+                self._descriptor_changed()
             self._last_progress_ns = time.monotonic_ns()
             if not receive_thread:
                 self._pull = self._started = True
@@ -638,6 +669,7 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
             if thread is not None and thread is not threading.current_thread():
                 thread.join()
         self._close_transport()
+        self._descriptor_changed()
         self._queue.close()
 
     def __enter__(self) -> Self:
@@ -701,8 +733,21 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
         return fd if fd is not None and fd >= 0 else None
 
     def _transport_fileno(self) -> int | None:
-        """The open transport's descriptor (pollable drivers override this)."""
+        """The open transport's descriptor (pollable drivers override this; it may change
+        only in ``_open_transport`` and ``_close_transport``, which the base's callers of
+        them tell the watchers of)."""
         return None
+
+    def watch_descriptor(self, changed: Callable[[], None]) -> None:
+        """Have ``changed`` called after every change of :meth:`fileno` -- the transport
+        opened, closed, or a reconnect starting or done -- from whichever thread made it
+        (a reconnect's own, in pull mode). A waiter then reads :meth:`fileno` only after a
+        change, not before every wait; ``changed`` must be quick and must not raise."""
+        self._descriptor_watchers.append(changed)
+
+    def _descriptor_changed(self) -> None:
+        for changed in self._descriptor_watchers:
+            changed()
 
     def _last_arrival_ns(self) -> int | None:
         """When the raw unit ``_read_raw`` returned last reached the host, on the monotonic
@@ -796,6 +841,7 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
                 self._stop.wait(wait_s)
                 return []
             self._repair = None
+            self._descriptor_changed()
         if self._reopen_at_ns is not None:
             self._try_reopen(wait_s)
             return []
@@ -847,7 +893,7 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
                 received += len(samples)
                 stamp(samples, host_ns, accepted)
             handed = self._account(accepted, received, malformed, queue=queue)
-        if accepted:
+        if accepted and self._backoff.raised:
             self._backoff.reset()
         return bool(accepted), handed
 
@@ -887,7 +933,7 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
             and self._failure is None
             and self._repair is None
             and self._reopen_at_ns is None
-            and not self._queue
+            and not self._queue._items  # not len(): a Python call per batch
         )
 
     def _hand_over(
@@ -920,7 +966,8 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
                     self._queue.put_many(items)
                     items = []
             self._last_stamp_ns = last_stamp_ns
-            self._backoff.reset()
+            if self._backoff.raised:
+                self._backoff.reset()
             return items or self._queue.drain()
         try:
             if items:
@@ -929,7 +976,7 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
                 with self._stats_lock:  # one hold, as _process: health() sees it whole
                     received, malformed = self._take_items(items, in_order, accepted)
                     handed = self._account(accepted, received, malformed, queue=False)
-                if accepted:
+                if accepted and self._backoff.raised:
                     self._backoff.reset()
                 progress = bool(accepted)
             else:
@@ -1003,12 +1050,15 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
         except self.transport_errors as err:
             self._transport_failed(err)
             return
+        finally:
+            self._descriptor_changed()  # the default _restart opens a new transport
         with self._stats_lock:
             self._reconnects += 1
 
     def _transport_failed(self, err: BaseException) -> None:
         self._last_error = f"{type(err).__name__}: {err}"
         self._close_transport()
+        self._descriptor_changed()
         delay_s = self._backoff.next_delay_s()
         self._reopen_at_ns = time.monotonic_ns() + int(delay_s * _NS_PER_S)
 
@@ -1026,6 +1076,8 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
         except self.transport_errors as err:
             self._transport_failed(err)
             return
+        finally:
+            self._descriptor_changed()
         self._reopen_at_ns = None
         self._last_progress_ns = time.monotonic_ns()
         with self._stats_lock:
@@ -1047,4 +1099,5 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
                 self._failure = f"{type(err).__name__}: {err}"
 
         self._repair = threading.Thread(target=run, name=f"{self._name}-reconnect", daemon=True)
+        self._descriptor_changed()  # none while the step runs (fileno)
         self._repair.start()

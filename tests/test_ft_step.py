@@ -207,7 +207,7 @@ def _state(pipeline: Pipeline) -> dict[str, Any]:
             state[f"{label}{name}"] = _plain(getattr(kalman, name))
     state["counters"] = dataclasses.asdict(pipeline.counters)
     control = pipeline._control
-    state["control"] = [_plain(control._last_external), control.nonfinite, control.tcp_unserved]
+    state["control"] = [_plain(control.last_external), control.nonfinite, control.tcp_unserved]
     assert pipeline._sync is not None
     state["sync"] = dataclasses.asdict(pipeline._sync.counters())  # one lookup per sample
     state["ft_clock"] = _plain(dataclasses.astuple(pipeline._ft_clock.state()))

@@ -37,8 +37,9 @@ class DatagramDriver(DriverBase[bytes, bytes]):
     def _transport_fileno(self) -> int | None:
         return None if self.sock is None else self.sock.fileno()
 
-    def reopen(self) -> None:
-        """What a reconnect does: a new socket (a new descriptor) instead of the old one."""
+    def _restart(self) -> None:
+        """A reconnect: a new socket opened before the old one closes, so that its
+        descriptor is another number (a wait still on the old one would never wake)."""
         old = self.sock
         self._open_transport()
         assert old is not None
@@ -132,38 +133,46 @@ def test_a_driver_without_input_is_named_once_per_its_poll_interval(
         assert wait.wait(5.0) == (quiet,)
 
 
-def test_a_reopened_driver_is_waited_for_on_its_new_descriptor(
-    drivers: tuple[DatagramDriver, DatagramDriver], sender: socket.socket
-) -> None:
-    first, second = drivers
-    wait = InputWait([first, second])
-    assert wait.wait(0.0) == ()
-    second.reopen()
-    sender.sendto(b"after the reconnect", second.address)
-    assert wait.wait(5.0) == (second,)
-    assert [s.payload for s in second.drain()] == [b"after the reconnect"]
+def test_a_reopened_driver_is_waited_for_on_its_new_descriptor(sender: socket.socket) -> None:
+    options = DriverOptions(silence_timeout_s=60.0, poll_interval_s=60.0)  # never due here
+    first, second = DatagramDriver(options), DatagramDriver(options)
+    with started(first, second):
+        wait = InputWait([first, second])
+        assert wait.wait(0.0) == ()
+        old_descriptor = second.fileno()
+        second._restart_stream()  # what a silent stream's read does (on this thread here)
+        assert second.fileno() != old_descriptor
+        assert wait.wait(0.05) == ()  # asleep on the new descriptor, not woken by the old
+        sender.sendto(b"after the reconnect", second.address)
+        assert wait.wait(5.0) == (second,)
+        assert [s.payload for s in second.drain()] == [b"after the reconnect"]
 
 
 def test_a_driver_without_a_descriptor_is_named_every_time_but_not_waited_on(
     sender: socket.socket,
 ) -> None:
     options = DriverOptions(silence_timeout_s=60.0, poll_interval_s=60.0)
-    first, second = DatagramDriver(options), DatagramDriver(options)
+    first = DatagramDriver(options)
+    # reconnects after 0.5 s: the wait below sees it without a descriptor until then
+    second = DatagramDriver(
+        DriverOptions(silence_timeout_s=60.0, poll_interval_s=60.0, backoff_initial_s=0.5)
+    )
     with started(first, second):
-        kept = second.sock
         wait = InputWait([first, second])
-        second.sock = None  # reconnecting: no transport
-        try:
-            # named on every call, since reading it is what reconnects it; the wait sleeps
-            # on the others meanwhile
-            start = time.monotonic()
-            assert wait.wait(0.2) == (second,)
-            assert time.monotonic() - start >= 0.19
-            sender.sendto(b"ft", first.address)
-            assert wait.wait(5.0) == (first, second)
-            assert first.drain() != []
-        finally:
-            second.sock = kept
+        assert wait.wait(0.0) == ()
+        second._transport_failed(OSError("the device went away"))  # a failed read does this
+        assert second.fileno() is None
+        # named on every call, since reading it is what reconnects it; the wait sleeps on
+        # the others meanwhile
+        start = time.monotonic()
+        assert wait.wait(0.2) == (second,)
+        assert time.monotonic() - start >= 0.19
+        sender.sendto(b"ft", first.address)
+        assert wait.wait(5.0) == (first, second)
+        assert first.drain() != []
+        while second.fileno() is None:  # the reads reconnect it, on a thread of its own
+            assert wait.wait(0.05) == (second,)
+            second.drain()
         assert wait.wait(0.0) == ()
         sender.sendto(b"back", second.address)
         assert wait.wait(5.0) == (second,)
@@ -179,7 +188,9 @@ class SlowToReopen(DatagramDriver):
     set-up wait for their timeouts)."""
 
     def __init__(self) -> None:
-        super().__init__(DriverOptions(silence_timeout_s=60.0, backoff_initial_s=0.001))
+        super().__init__(
+            DriverOptions(silence_timeout_s=60.0, poll_interval_s=60.0, backoff_initial_s=0.001)
+        )
         self.fail_next = False
         self.opens = 0
         self.reopening = threading.Event()
@@ -203,6 +214,8 @@ def test_a_reconnect_in_pull_mode_runs_off_the_reading_thread(sender: socket.soc
     driver = SlowToReopen()
     driver.start(receive_thread=False)
     try:
+        wait = InputWait([driver])  # before the failure: it follows the reconnect
+        assert wait.wait(0.0) == ()
         driver.fail_next = True
         assert driver.drain() == []  # the failure: the transport is closed
         assert driver.health().state == "reconnecting"
@@ -212,11 +225,14 @@ def test_a_reconnect_in_pull_mode_runs_off_the_reading_thread(sender: socket.soc
         assert driver.drain() == []  # ...and drain returns while it waits
         assert driver.fileno() is None  # nothing to wait on meanwhile
         driver.release.set()
-        while driver.fileno() is None:
-            driver.drain()
+        while driver.health().state == "reconnecting":  # the reopen, on its thread
             driver.release.wait(0.01)
+        assert wait.wait(0.0) == (driver,)  # reopened, not yet taken back: no descriptor
+        while driver.fileno() is None:
+            driver.drain()  # takes the finished reconnect back
+            driver.release.wait(0.01)
+        assert wait.wait(0.05) == ()  # asleep on the new descriptor: no longer named
         sender.sendto(b"back", driver.address)
-        wait = InputWait([driver])
         assert wait.wait(5.0) == (driver,)
         assert [s.payload for s in driver.drain()] == [b"back"]
         assert driver.health().reconnects == 1

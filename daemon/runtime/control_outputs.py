@@ -147,6 +147,14 @@ class ControlOutputs:
     settings : ControlSettings
     """
 
+    #: What :meth:`publish` may publish (:meth:`wanted`).
+    TOPICS = (
+        TOPIC_WRENCH_COMPENSATED_UNFILTERED,
+        TOPIC_WRENCH_TCP,
+        TOPIC_WRENCH_TCP_UNFILTERED,
+        TOPIC_POSE_SENSOR_FULL,
+    )
+
     def __init__(self, sink: _Sink, settings: ControlSettings) -> None:
         self._sink = sink
         self._settings = settings
@@ -154,7 +162,9 @@ class ControlOutputs:
         self._per_pose = False
         self._frame = ""
         self._uncertainty: CompensationUncertainty | None = None
-        self._last_external: FloatArray | None = None
+        #: The last external wrench (unfiltered) published for, held for the samples of a
+        #: stale pose, which have none of their own.
+        self.last_external: FloatArray | None = None
         #: The orientation of the sample in hand, when it gets a per-sample bound.
         self._R_bound: FloatArray | None = None
         #: The bound about the TCP: of ``T w`` with ``T`` the whole transport for axes that
@@ -188,7 +198,7 @@ class ControlOutputs:
             fixed = self._R if self._R is not None and not self._per_pose else np.eye(3)
             T = transport_matrix(fixed, s.tool.position_m)
             self._tcp_uncertainty = CompensationUncertainty(calibration.payload, cov, T)
-        self._last_external = None
+        self.last_external = None
 
     def status_sigma(self, pose: SyncedPose | None) -> Sigma:
         """The bound at ``pose`` (sensor origin, sensor axes); empty without a covariance
@@ -216,6 +226,14 @@ class ControlOutputs:
         self._R_bound = pose.R_P_S
         return tuple(s[:3]), tuple(s[3:])
 
+    def wanted(self) -> bool:
+        """Whether the sink wants any of :attr:`TOPICS`. When it wants none, a call of
+        :meth:`publish` would only hold the sample's external wrench
+        (:attr:`last_external`): the pipeline then holds it without the call, the compiled
+        step as the Python path, asking the sink the same questions in the same order."""
+        wants = self._sink.wants
+        return any(wants(topic) for topic in self.TOPICS)  # up to the first yes, as the C
+
     def publish(
         self,
         seq: int,
@@ -238,9 +256,9 @@ class ControlOutputs:
         compensated sample; ``sigma`` its per-sample bound (:meth:`sample_sigma`).
         """
         if external is None:
-            external = self._last_external
+            external = self.last_external
         else:
-            self._last_external = external
+            self.last_external = external
         wants = self._sink.wants
         want_unfiltered = external is not None and wants(TOPIC_WRENCH_COMPENSATED_UNFILTERED)
         want_tcp = wants(TOPIC_WRENCH_TCP)

@@ -343,6 +343,12 @@ class Pipeline:
         self._input_wait = _input_wait(ft, tracker, robot)
         #: The drivers the last wait named for reading (with :class:`InputWait`).
         self._to_read: tuple[DriverBase[Any, Any], ...] = ()
+        #: The pose drivers drained on every turn: those the wait does not read.
+        self._drained_every_turn = tuple(
+            d
+            for d in (tracker, robot)
+            if d is not None and (self._input_wait is None or not d.pulled)
+        )
         self._control = ControlOutputs(sink, self._settings.control)
         self._bound_per_sample = self._settings.control.uncertainty_per_sample
         self._pose_decimation = self._settings.pose_decimation
@@ -469,7 +475,7 @@ class Pipeline:
             Pipeline._publish_sensor_pose,
             Pipeline._restart_motion,
             self._sink.wants,
-            self._control.publish,
+            self._control,
             _FLAG_SETS,
             _POSE_SOURCES,
             (PoseSource.NONE, PoseSource.TRACKER, PoseSource.ROBOT),
@@ -604,20 +610,19 @@ class Pipeline:
             done += 1
         return done
 
-    def _to_drain(self, driver: DriverBase[Any, Any]) -> bool:
-        """Whether to drain a pose driver this turn: always, unless this thread reads it
-        and the wait did not name it."""
-        return self._input_wait is None or not driver.pulled or driver in self._to_read
-
     def _take_poses(self) -> None:
-        if self._tracker is not None and self._to_drain(self._tracker):
-            for s in self._tracker.drain():
+        """Drain the pose drivers due this turn: those the wait named, and those it does
+        not read."""
+        tracker, robot = self._tracker, self._robot
+        named, every_turn = self._to_read, self._drained_every_turn
+        if tracker is not None and (tracker in named or tracker in every_turn):
+            for s in tracker.drain():
                 self.counters.tracker_samples += 1
                 if self._recorder is not None:
                     self._recorder.record(TOPIC_INPUT_TRACKER, tracker_input(s))
                 self.add_tracker_sample(s)
-        if self._robot is not None and self._to_drain(self._robot):
-            for r in self._robot.drain():
+        if robot is not None and (robot in named or robot in every_turn):
+            for r in robot.drain():
                 self.counters.robot_samples += 1
                 if self._recorder is not None:
                     self._recorder.record(TOPIC_INPUT_ROBOT, robot_input(r))
@@ -835,19 +840,23 @@ class Pipeline:
                     sigma,
                     self._tool,
                 )
-            self._control.publish(
-                seq,
-                t_ns,
-                utc_ns,
-                self._sensor_seq,
-                pose,
-                source,
-                frozen,
-                age,
-                external,
-                compensated,
-                sigma,
-            )
+            control = self._control
+            if control.wanted():
+                control.publish(
+                    seq,
+                    t_ns,
+                    utc_ns,
+                    self._sensor_seq,
+                    pose,
+                    source,
+                    frozen,
+                    age,
+                    external,
+                    compensated,
+                    sigma,
+                )
+            elif external is not None:  # all publish would do
+                control.last_external = external
             counters.published += 1
         if (
             served
