@@ -1208,6 +1208,75 @@ static double read_le_double(const unsigned char *p)
     return d;
 }
 
+enum { PROBE_RECORD_SIZE = 212, PROBE_RECORD_INTS = 5, PROBE_HEADER_SIZE = 68,
+       PROBE_PACKET_TYPE = 5, PROBE_MAX_PACKET_SIZE = 4 * 1024 * 1024 };
+
+/* Whether the record at p is the common one (see probe_samples). */
+static int probe_record_usable(const unsigned char *p, double scale, double tolerance)
+{
+    long status = read_le_int32(p), rotation = read_le_int32(p + 8);
+    const unsigned char *d = p + 4 * PROBE_RECORD_INTS;
+    double px = read_le_double(d) * scale, py = read_le_double(d + 8) * scale;
+    double pz = read_le_double(d + 16) * scale;
+    double w = read_le_double(d + 80), x = read_le_double(d + 88);
+    double y = read_le_double(d + 96), z = read_le_double(d + 104);
+    double norm = sqrt(w * w + x * x + y * y + z * z);
+    return (rotation & 0x7f) == 1 && status != 2 && status != 3 && isfinite(px) &&
+           isfinite(py) && isfinite(pz) && fabs(norm - 1.0) <= tolerance;
+}
+
+/* The sample of a usable record at p (see probe_samples), its device time in *device_ns. */
+static PyObject *probe_record_sample(const unsigned char *p, double scale, PyObject *sample_type,
+                                     PyObject *ok_status, long long *device_ns)
+{
+    double xyz[3] = {read_le_double(p + 4 * PROBE_RECORD_INTS) * scale,
+                     read_le_double(p + 4 * PROBE_RECORD_INTS + 8) * scale,
+                     read_le_double(p + 4 * PROBE_RECORD_INTS + 16) * scale};
+    const unsigned char *q = p + 4 * PROBE_RECORD_INTS + 80;
+    double w = read_le_double(q), x = read_le_double(q + 8);
+    double y = read_le_double(q + 16), z = read_le_double(q + 24);
+    double norm = sqrt(w * w + x * x + y * y + z * z);
+    w = w / norm;
+    x = x / norm;
+    y = y / norm;
+    z = z / norm;
+    double A[16] = {
+        1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y), xyz[0],
+        2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x), xyz[1],
+        2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y), xyz[2],
+        0.0, 0.0, 0.0, 1.0,
+    };
+    /* lTime1, lTime2 are int32: the product fits an int64 */
+    *device_ns =
+        (long long)read_le_int32(p + 12) * 1000000000LL + (long long)read_le_int32(p + 16) * 1000LL;
+    PyObject *raw = PyBytes_FromStringAndSize((const char *)p, PROBE_RECORD_SIZE);
+    PyObject *pose = raw == NULL ? NULL : new_array(tracker_shape_four_by_four, A, 16);
+    PyObject *position = pose == NULL ? NULL : new_array(tracker_shape_three, xyz, 3);
+    PyObject *sample = NULL;
+    if (position != NULL) {
+        PyObject *sample_args[5] = {ok_status, pose, position, Py_None, raw};
+        sample = PyObject_Vectorcall(sample_type, sample_args, 5, NULL);
+    }
+    Py_XDECREF(raw);
+    Py_XDECREF(pose);
+    Py_XDECREF(position);
+    return sample;
+}
+
+static int tracker_shapes(void)
+{
+    if (tracker_shape_three == NULL) {
+        tracker_shape_three = Py_BuildValue("(i)", 3);
+        tracker_shape_four_by_four = Py_BuildValue("(ii)", 4, 4);
+        if (tracker_shape_three == NULL || tracker_shape_four_by_four == NULL) {
+            Py_CLEAR(tracker_shape_three);
+            Py_CLEAR(tracker_shape_four_by_four);
+            return -1;
+        }
+    }
+    return 0;
+}
+
 /* probe_samples(buffer, offset, count, packet_status, length_scale, tolerance, sample_type,
  *               ok_status) -> [(sample, device_ns), ...] or None
  *
@@ -1225,7 +1294,6 @@ static double read_le_double(const unsigned char *p)
  * position and a unit quaternion; also None when buffer is not bytes or too short. */
 static PyObject *probe_samples(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    enum { RECORD_SIZE = 212, INTS = 5 };
     if (nargs != 8) {
         PyErr_SetString(PyExc_TypeError,
                         "probe_samples(buffer, offset, count, packet_status, length_scale, "
@@ -1243,30 +1311,16 @@ static PyObject *probe_samples(PyObject *self, PyObject *const *args, Py_ssize_t
         Py_RETURN_NONE;
     }
     if (!PyBytes_CheckExact(buffer) || packet_status != 0 || offset < 0 || count < 0 ||
-        count > (PyBytes_GET_SIZE(buffer) - offset) / RECORD_SIZE) {
+        count > (PyBytes_GET_SIZE(buffer) - offset) / PROBE_RECORD_SIZE) {
         Py_RETURN_NONE;
     }
-    if (tracker_shape_three == NULL) {
-        tracker_shape_three = Py_BuildValue("(i)", 3);
-        tracker_shape_four_by_four = Py_BuildValue("(ii)", 4, 4);
-        if (tracker_shape_three == NULL || tracker_shape_four_by_four == NULL) {
-            Py_CLEAR(tracker_shape_three);
-            return NULL;
-        }
+    if (tracker_shapes() != 0) {
+        return NULL;
     }
     const unsigned char *base = (const unsigned char *)PyBytes_AS_STRING(buffer) + offset;
     /* every record is checked before any object is built */
     for (Py_ssize_t k = 0; k < count; k++) {
-        const unsigned char *p = base + k * RECORD_SIZE;
-        long status = read_le_int32(p), rotation = read_le_int32(p + 8);
-        const unsigned char *d = p + 4 * INTS;
-        double px = read_le_double(d) * scale, py = read_le_double(d + 8) * scale;
-        double pz = read_le_double(d + 16) * scale;
-        double w = read_le_double(d + 80), x = read_le_double(d + 88);
-        double y = read_le_double(d + 96), z = read_le_double(d + 104);
-        double norm = sqrt(w * w + x * x + y * y + z * z);
-        if ((rotation & 0x7f) != 1 || status == 2 || status == 3 || !isfinite(px) ||
-            !isfinite(py) || !isfinite(pz) || !(fabs(norm - 1.0) <= tolerance)) {
+        if (!probe_record_usable(base + k * PROBE_RECORD_SIZE, scale, tolerance)) {
             Py_RETURN_NONE;
         }
     }
@@ -1275,38 +1329,9 @@ static PyObject *probe_samples(PyObject *self, PyObject *const *args, Py_ssize_t
         return NULL;
     }
     for (Py_ssize_t k = 0; k < count; k++) {
-        const unsigned char *p = base + k * RECORD_SIZE;
-        double xyz[3] = {read_le_double(p + 4 * INTS) * scale,
-                         read_le_double(p + 4 * INTS + 8) * scale,
-                         read_le_double(p + 4 * INTS + 16) * scale};
-        const unsigned char *q = p + 4 * INTS + 80;
-        double w = read_le_double(q), x = read_le_double(q + 8);
-        double y = read_le_double(q + 16), z = read_le_double(q + 24);
-        double norm = sqrt(w * w + x * x + y * y + z * z);
-        w = w / norm;
-        x = x / norm;
-        y = y / norm;
-        z = z / norm;
-        double A[16] = {
-            1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y), xyz[0],
-            2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x), xyz[1],
-            2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y), xyz[2],
-            0.0, 0.0, 0.0, 1.0,
-        };
-        /* lTime1, lTime2 are int32: the product fits an int64 */
-        long long device_ns =
-            (long long)read_le_int32(p + 12) * 1000000000LL + (long long)read_le_int32(p + 16) * 1000LL;
-        PyObject *raw = PyBytes_FromStringAndSize((const char *)p, RECORD_SIZE);
-        PyObject *pose = raw == NULL ? NULL : new_array(tracker_shape_four_by_four, A, 16);
-        PyObject *position = pose == NULL ? NULL : new_array(tracker_shape_three, xyz, 3);
-        PyObject *sample = NULL;
-        if (position != NULL) {
-            PyObject *sample_args[5] = {ok_status, pose, position, Py_None, raw};
-            sample = PyObject_Vectorcall(sample_type, sample_args, 5, NULL);
-        }
-        Py_XDECREF(raw);
-        Py_XDECREF(pose);
-        Py_XDECREF(position);
+        long long device_ns;
+        PyObject *sample = probe_record_sample(base + k * PROBE_RECORD_SIZE, scale, sample_type,
+                                               ok_status, &device_ns);
         PyObject *item = sample == NULL ? NULL : Py_BuildValue("(NL)", sample, device_ns);
         if (item == NULL) {
             Py_DECREF(out);
@@ -1315,6 +1340,159 @@ static PyObject *probe_samples(PyObject *self, PyObject *const *args, Py_ssize_t
         PyList_SET_ITEM(out, k, item);
     }
     return out;
+}
+
+/* The records of chunk when it is whole continuous probe packets of usable records and
+ * nothing else: their number, their offsets in offsets[] (up to room), or -1. A packet is
+ * as emscon_codec.probe_records_at takes it: lPacketSize (int32 at 0) = 68 + 212 N,
+ * packet type (at 4) CONTINUOUS_PROBE_MEAS_RESULT (5), status (at 8) ALL_OK (0), N (at 12),
+ * at most MAX_PACKET_SIZE, whole within the chunk. */
+static Py_ssize_t probe_chunk_records(const unsigned char *chunk, Py_ssize_t length, double scale,
+                                      double tolerance, Py_ssize_t *offsets, Py_ssize_t room)
+{
+    Py_ssize_t at = 0, records = 0;
+    while (at < length) {
+        if (length - at < PROBE_HEADER_SIZE) {
+            return -1;
+        }
+        const unsigned char *p = chunk + at;
+        long size = read_le_int32(p), type = read_le_int32(p + 4);
+        long status = read_le_int32(p + 8), count = read_le_int32(p + 12);
+        if (type != PROBE_PACKET_TYPE || status != 0 || count < 0 ||
+            size != PROBE_HEADER_SIZE + count * (long)PROBE_RECORD_SIZE ||
+            size > PROBE_MAX_PACKET_SIZE || size > length - at || records + count > room) {
+            return -1;
+        }
+        for (long k = 0; k < count; k++) {
+            Py_ssize_t offset = at + PROBE_HEADER_SIZE + k * PROBE_RECORD_SIZE;
+            if (!probe_record_usable(chunk + offset, scale, tolerance)) {
+                return -1;
+            }
+            offsets[records++] = offset;
+        }
+        at += size;
+    }
+    return records;
+}
+
+/* probe_batch(chunk, length_scale, tolerance, sample_type, ok_status, stamped, tracker,
+ *             host_ns, emitted, modulus, last_record_ns, period_ns)
+ *   -> (items, emitted, last_record_ns, gaps, regressions), or None
+ *
+ * Reference: what DriverBase._process does with one chunk the tracker's socket gave, when
+ * nothing is buffered before it: EmsconDriver._decode (ReplyStream.next_probe_packet, then
+ * probe_samples per packet), EmsconDriver._count_record and _emit per record, and
+ * DriverBase._stamp_accepted in its common case. It answers when the chunk is whole
+ * continuous probe packets of usable records (probe_chunk_records) -- the stream while
+ * measuring -- and the driver's sequence check takes each of its numbers as the next in
+ * order; else None, with nothing changed. Per record, k counted from 0:
+ *     sequence = (emitted + k) mod modulus       (EmsconDriver._emit)
+ *     step = t_device - last_record_ns:  step <= 0 a regression (last_record_ns kept),
+ *         else gaps += max(0, (step + period // 2) // period - 1), last_record_ns = t_device
+ * items are Stamped(host_ns, sequence, t_device, sample) (stamped: its builder, as
+ * rdt_receive_batch's), sample as probe_samples builds it; the tracker's state moves on
+ * for them (written once, at the end). The caller counts the records, their status (every
+ * one PoseStatus.OK), the gaps and regressions, and keeps emitted and last_record_ns
+ * (None: no record yet). At most 512 records a chunk (a read of 64 KiB holds 309). */
+static PyObject *probe_batch(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    enum { MAX_RECORDS = 512 }; /* a 64 KiB read holds at most 309 */
+    if (nargs != 12) {
+        PyErr_SetString(PyExc_TypeError,
+                        "probe_batch(chunk, length_scale, tolerance, sample_type, ok_status, "
+                        "stamped, tracker, host_ns, emitted, modulus, last_record_ns, "
+                        "period_ns)");
+        return NULL;
+    }
+    PyObject *chunk = args[0], *sample_type = args[3], *ok_status = args[4];
+    PyObject *stamped = args[5], *tracker = args[6], *host = args[7];
+    double scale = PyFloat_AsDouble(args[1]);
+    double tolerance = PyFloat_AsDouble(args[2]);
+    int overflow = 0, has_last = args[10] != Py_None;
+    long long emitted = PyLong_Check(args[8]) ? PyLong_AsLongLongAndOverflow(args[8], &overflow) : -1;
+    long long modulus = PyLong_Check(args[9]) ? PyLong_AsLongLongAndOverflow(args[9], &overflow) : -1;
+    long long last = !has_last ? 0
+                     : PyLong_Check(args[10]) ? PyLong_AsLongLongAndOverflow(args[10], &overflow)
+                                              : (overflow = 1, 0);
+    long long period = PyLong_Check(args[11]) ? PyLong_AsLongLongAndOverflow(args[11], &overflow) : -1;
+    if (PyErr_Occurred() || overflow) {
+        PyErr_Clear();
+        Py_RETURN_NONE;
+    }
+    /* the sums below stay within int64: a record's time is below 2^31 s (int32 fields) */
+    if (!PyBytes_CheckExact(chunk) || !PyLong_Check(host) || emitted < 0 || modulus < 2 ||
+        emitted > INT64_MAX - MAX_RECORDS || period <= 0 || period > ((long long)1 << 60) ||
+        (has_last && (last < -((long long)1 << 62) || last > ((long long)1 << 62))) ||
+        !batch_builder_ok(stamped, 4) || batch_intern() != 0) {
+        PyErr_Clear();
+        Py_RETURN_NONE;
+    }
+    if (tracker_shapes() != 0) {
+        return NULL;
+    }
+    const unsigned char *bytes = (const unsigned char *)PyBytes_AS_STRING(chunk);
+    Py_ssize_t offsets[MAX_RECORDS];
+    Py_ssize_t count =
+        probe_chunk_records(bytes, PyBytes_GET_SIZE(chunk), scale, tolerance, offsets, MAX_RECORDS);
+    if (count < 0) {
+        Py_RETURN_NONE;
+    }
+    /* every number the sequence check's fast case, before anything is built */
+    BatchOrder order;
+    batch_order_read(&order, tracker, Py_None);
+    long long unused;
+    for (Py_ssize_t k = 0; k < count; k++) {
+        if (!batch_order_next(&order, (emitted + k) % modulus, &unused)) {
+            Py_RETURN_NONE;
+        }
+    }
+    PyObject *items = PyList_New(count);
+    if (items == NULL) {
+        return NULL;
+    }
+    long long gaps = 0, regressions = 0;
+    for (Py_ssize_t k = 0; k < count; k++) {
+        long long device_ns;
+        PyObject *sample = probe_record_sample(bytes + offsets[k], scale, sample_type, ok_status,
+                                               &device_ns);
+        if (has_last && device_ns - last <= 0) {
+            regressions += 1;
+        } else {
+            if (has_last) {
+                long long missing = (device_ns - last + period / 2) / period - 1;
+                gaps += missing > 0 ? missing : 0;
+            }
+            last = device_ns;
+            has_last = 1;
+        }
+        PyObject *fields[4] = {host, PyLong_FromLongLong((emitted + k) % modulus),
+                               PyLong_FromLongLong(device_ns), sample};
+        PyObject *item = sample == NULL || fields[1] == NULL || fields[2] == NULL
+                             ? NULL
+                             : batch_build(stamped, fields);
+        Py_XDECREF(fields[1]);
+        Py_XDECREF(fields[2]);
+        Py_XDECREF(sample);
+        if (item == NULL) {
+            Py_DECREF(items);
+            return NULL;
+        }
+        PyList_SET_ITEM(items, k, item);
+    }
+    if (count > 0 &&
+        (set_taken(tracker, batch_names[BATCH_LAST], PyLong_FromLongLong(order.last)) |
+         set_taken(tracker, batch_names[BATCH_SEEN], PyLong_FromUnsignedLongLong(order.seen)) |
+         set_taken(tracker, batch_names[BATCH_UNWRAPPED], PyLong_FromLongLong(order.unwrapped)) |
+         set_taken(tracker, batch_names[BATCH_LATE], PyLong_FromLong(0)))) {
+        Py_DECREF(items);
+        return NULL;
+    }
+    PyObject *last_obj = has_last ? PyLong_FromLongLong(last) : Py_NewRef(Py_None);
+    if (last_obj == NULL) {
+        Py_DECREF(items);
+        return NULL;
+    }
+    return Py_BuildValue("(NLNLL)", items, emitted + count, last_obj, gaps, regressions);
 }
 
 /* pose_floats(A_P_S) -> (w, x, y, z, px, py, pz) or None
@@ -1377,6 +1555,9 @@ static PyMethodDef methods[] = {
      "Every pending RDT datagram, stamped and decoded, or None (see the C source)."},
     {"probe_samples", (PyCFunction)(void (*)(void))probe_samples, METH_FASTCALL,
      "The tracker samples of a continuous probe result's records, or None (see the C source)."},
+    {"probe_batch", (PyCFunction)(void (*)(void))probe_batch, METH_FASTCALL,
+     "A chunk of continuous probe packets, decoded, numbered and stamped, or None (see the "
+     "C source)."},
     {"pose_floats", (PyCFunction)(void (*)(void))pose_floats, METH_FASTCALL,
      "A pose's quaternion and position as floats, or None (see the C source)."},
     {NULL, NULL, 0, NULL},

@@ -93,7 +93,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ftbridge import sample_core
-from ftbridge.drivers.base import Decoded, DriverBase, DriverError, DriverHealth, DriverOptions
+from ftbridge.drivers.base import (
+    Decoded,
+    DriverBase,
+    DriverError,
+    DriverHealth,
+    DriverOptions,
+    Stamped,
+    slot_builder,
+)
 from ftbridge.drivers.emscon_codec import (
     METRES_PER_LENGTH_UNIT,
     PROBE_CONTINUOUS_RESULT_HEADER,
@@ -250,6 +258,9 @@ class PoseStatus(enum.StrEnum):
 
 
 #: The counter of :class:`EmsconStats` each record's status adds to.
+#: How the compiled chunk decoding builds the samples (``EmsconDriver.drain``).
+_STAMPED = slot_builder(Stamped)
+
 _STATUS_COUNTER = {
     PoseStatus.OK: "pose_ok",
     PoseStatus.NOT_ENOUGH_LEDS: "not_enough_leds",
@@ -544,6 +555,8 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
         core = sample_core.compiled()
         #: The compiled twin of the records' decoding (``_on_records``), or None.
         self._core_samples = None if core is None else core.probe_samples
+        #: The compiled twin of a whole chunk's decoding, counting and stamping (``drain``).
+        self._core_batch = None if core is None else core.probe_batch
         self._counts_lock = threading.Lock()
         #: The integer counters of :class:`EmsconStats`, by field name, updated in place
         #: (a dataclass copied per record cost a quarter of the record's decoding).
@@ -712,6 +725,65 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
         return chunk
 
     # --- DriverBase hooks ------------------------------------------------------------
+
+    def drain(self) -> list[Stamped[TrackerSample]]:
+        """Every unread sample, oldest first, without waiting.
+
+        Pulled, with the compiled core and nothing buffered: what one read of the socket
+        brings is decoded, counted, numbered and stamped in one call (``probe_batch``) when
+        it is whole continuous probe packets of usable records -- the stream while
+        measuring -- and handed over as the receive step would
+        (:meth:`DriverBase._hand_over`); any other chunk is decoded as the receive step
+        decodes it. The same samples and counters either way (tests/test_emscon_records.py).
+        One read per call: what a full read left waiting is read at the next.
+        """
+        if (
+            self._core_batch is None
+            or self._reset_reason is not None
+            or self._stream.pending_bytes
+            or not self._reads_directly()
+        ):
+            return super().drain()
+        try:
+            chunk = self._read_raw(0.0)
+        except self.transport_errors as err:
+            return self._hand_over([], err, 0, self._last_stamp_ns)
+        if chunk is None:
+            return self._hand_over([], None, 0, self._last_stamp_ns)
+        # stamped when read, as the receive step stamps a unit without an arrival stamp
+        host_ns = self._last_stamp_ns = max(time.monotonic_ns(), self._last_stamp_ns)
+        return self._hand_over_chunk(chunk, host_ns)
+
+    def _hand_over_chunk(self, chunk: bytes, host_ns: int) -> list[Stamped[TrackerSample]]:
+        """:meth:`drain`'s samples of one chunk read at ``host_ns``, nothing buffered."""
+        assert self._core_batch is not None
+        got = self._core_batch(
+            chunk,
+            self._length_scale,
+            UNIT_QUATERNION_TOLERANCE,
+            ReceivedTrackerSample,
+            PoseStatus.OK,
+            _STAMPED,
+            self._tracker,
+            host_ns,
+            self._emitted,
+            _SEQUENCE_MODULUS,
+            self._last_record_ns,
+            self._period_ns,
+        )
+        if got is None:  # not the common stream: decoded as the receive step decodes it
+            return self._hand_over([(host_ns, None, chunk)], None, 0, host_ns)
+        items, self._emitted, self._last_record_ns, gaps, regressions = got
+        if items:
+            self._beam_broken = False
+            records = len(items)
+            with self._counts_lock:  # as _count_record, once for the chunk
+                counts = self._counts
+                counts["records"] += records
+                counts[_STATUS_COUNTER[PoseStatus.OK]] += records
+                counts["record_gaps"] += gaps
+                counts["time_regressions"] += regressions
+        return self._hand_over(items, None, len(items), host_ns)
 
     def _transport_fileno(self) -> int | None:
         sock = self._sock

@@ -162,6 +162,28 @@ def stream(seed: int, packets: int = 120) -> bytes:
     return b"".join(out)
 
 
+def common_stream(seed: int, packets: int = 200) -> bytes:
+    """What a measuring tracker sends: packets of one or two usable records, with its clock
+    going back once (two records not after the newest: two regressions) and one gap of
+    two records, and a status change between two packets."""
+    rng = np.random.default_rng(seed)
+    out: list[bytes] = []
+    k = 0
+    for i in range(packets):
+        if i == packets // 3:
+            k -= 2  # the tracker's clock went back
+        if i == packets // 2:
+            k += 2  # two records the tracker never sent
+        n = int(rng.choice((1, 1, 2)))
+        out.append(packet(tuple(record(rng, k + j) for j in range(n))))
+        k += n
+        if i == packets // 4:
+            out.append(
+                encode_reply(SystemStatusChange(SystemStatusChangeCode.TEMPERATURE_RANGE_CHANGED))
+            )
+    return b"".join(out)
+
+
 def cut(data: bytes, seed: int) -> list[bytes]:
     """The bytes in chunks as recv returns them: a record split anywhere, several packets
     in one chunk."""
@@ -295,6 +317,124 @@ def test_the_records_decode_as_the_general_decoder_however_the_stream_is_cut(
     assert stats.record_gaps >= 3
     assert stats.status_changes > 0
     assert stats.unexpected_packets == 0
+
+
+class ChunkFed(EmsconDriver):
+    """The driver, pulled, reading ``chunks`` in turn where its socket would give them (a
+    source below the device: no session is set up)."""
+
+    def __init__(self, chunks: list[bytes], length_unit: LengthUnit) -> None:
+        super().__init__(EmsconConfig("127.0.0.1", length_unit=length_unit))
+        self.chunks = list(chunks)
+        self.whole_chunks = 0  # those the compiled chunk decoding took
+
+    def _open_transport(self) -> None:
+        core_batch = self._core_batch
+        if core_batch is not None:
+
+            def counted(*args: Any) -> Any:
+                got = core_batch(*args)
+                self.whole_chunks += got is not None
+                return got
+
+            self._core_batch = counted
+
+    def _read_raw(self, timeout_s: float) -> bytes | None:
+        return self.chunks.pop(0) if self.chunks else None
+
+    def _close_transport(self) -> None:
+        pass
+
+
+def drained(
+    core: sample_core.CoreName, chunks: list[bytes], length_unit: LengthUnit
+) -> tuple[list[Stamped[TrackerSample]], ChunkFed]:
+    """Every sample ``drain`` gives of the chunks, and the driver."""
+    with sample_core.using(core):
+        driver = ChunkFed(chunks, length_unit)
+    driver.start(receive_thread=False)
+    samples: list[Stamped[TrackerSample]] = []
+    try:
+        while driver.chunks:
+            samples += driver.drain()
+        samples += driver.drain()
+    finally:
+        driver.close()
+    return samples, driver
+
+
+def packets_of(data: bytes) -> list[bytes]:
+    """The stream's packets, one by one."""
+    out = []
+    view = memoryview(data)
+    while view:
+        used = decode_reply(view)[1]
+        out.append(bytes(view[:used]))
+        view = view[used:]
+    return out
+
+
+def grouped(packets: list[bytes], seed: int) -> list[bytes]:
+    """The packets in chunks of one to five whole packets (a reader that fell behind)."""
+    rng = np.random.default_rng(seed)
+    out, at = [], 0
+    while at < len(packets):
+        n = int(rng.integers(1, 6))
+        out.append(b"".join(packets[at : at + n]))
+        at += n
+    return out
+
+
+@pytest.mark.parametrize("core", CORES)
+@pytest.mark.parametrize("chunking", ["packets", "grouped", "cut"])
+@pytest.mark.parametrize(
+    ("kind", "seed", "length_unit"),
+    [
+        ("common", 20, LengthUnit.METRE),
+        ("mixed", 21, LengthUnit.METRE),
+        ("mixed", 22, LengthUnit.MILLIMETRE),
+    ],
+)
+def test_drain_gives_the_general_decoders_samples_and_counters_however_chunks_come(
+    core: sample_core.CoreName, chunking: str, kind: str, seed: int, length_unit: LengthUnit
+) -> None:
+    """What ``drain`` hands over, whole chunks decoded at once by the compiled core or
+    through the receive step, is what the general decoder gives, and the driver's counters
+    and sequence check are as after the receive step's reading of every chunk."""
+    data = common_stream(seed) if kind == "common" else stream(seed, packets=300)
+    expected, counts = reference_run(data, length_unit)
+    chunks = {
+        "packets": packets_of(data),
+        "grouped": grouped(packets_of(data), seed),
+        "cut": cut(data, seed),
+    }[chunking]
+    samples, driver = drained(core, chunks, length_unit)
+    assert [sample_bits(s.payload) for s in samples] == [sample_bits(s) for s, _ in expected]
+    assert [s.device_time_ns for s in samples] == [t for _, t in expected]
+    assert [s.sequence for s in samples] == list(range(len(expected)))
+    stats = driver.stats()
+    assert {name: getattr(stats, name) for name in counts} == counts
+    health = driver.health()
+    assert (health.received, health.accepted) == (len(expected), len(expected))
+    assert (health.duplicates, health.reordered, health.malformed) == (0, 0, 0)
+    assert health.gaps == counts["record_gaps"]  # the tracker's own: none in the numbering
+    hosts = [s.host_ns for s in samples]
+    assert hosts == sorted(hosts)
+    # the stream continues in order after it, whichever path read it
+    assert driver._tracker.accept(len(expected)) is not None
+    assert driver._tracker.gaps == 0
+    if kind == "common":
+        assert stats.record_gaps == 2
+        assert stats.time_regressions == 2
+    if core == "compiled" and kind == "common" and chunking != "cut":
+        # every chunk but the first (its number has no reference yet) and the status change
+        assert driver.whole_chunks >= len(chunks) - 2
+    elif core == "compiled" and chunking != "cut":
+        # the chunks whose packets are all of usable records, after the first (its number
+        # has no reference yet): the compiled decoding took them
+        assert driver.whole_chunks >= 10
+    else:
+        assert driver.whole_chunks <= len(chunks) // 20
 
 
 @pytest.mark.parametrize("core", CORES)
