@@ -1358,9 +1358,10 @@ static Py_ssize_t probe_chunk_records(const unsigned char *chunk, Py_ssize_t len
         const unsigned char *p = chunk + at;
         long size = read_le_int32(p), type = read_le_int32(p + 4);
         long status = read_le_int32(p + 8), count = read_le_int32(p + 12);
-        if (type != PROBE_PACKET_TYPE || status != 0 || count < 0 ||
-            size != PROBE_HEADER_SIZE + count * (long)PROBE_RECORD_SIZE ||
-            size > PROBE_MAX_PACKET_SIZE || size > length - at || records + count > room) {
+        /* the count bounded first: the size it implies is then small */
+        if (type != PROBE_PACKET_TYPE || status != 0 || count < 0 || count > room - records ||
+            size != PROBE_HEADER_SIZE + (long long)count * PROBE_RECORD_SIZE ||
+            size > PROBE_MAX_PACKET_SIZE || size > length - at) {
             return -1;
         }
         for (long k = 0; k < count; k++) {

@@ -455,16 +455,19 @@ class Backoff:
 
     def reset(self) -> None:
         """Back to the initial delay (after a success)."""
-        self._next_s = self.initial_s
+        # raised first: next_delay_s sets it after the delay, so a reset from another
+        # thread never leaves a raised delay marked not raised
         self.raised = False
+        self._next_s = self.initial_s
 
 
 class _RateMeter:
     """Samples per second over a sliding window, from (host_ns, count) batches.
 
     The batches are summed into buckets of 1/64 of the window, each stamped with its first
-    batch's time and expired by it: the rate may leave out up to 1/64 of the window's
-    samples. Recording is then a sum per batch, not an entry to expire per batch.
+    batch's time and expired by it: the rate never counts a sample from before the window
+    and may leave out those of its oldest 1/64 (1/64 of them at a steady rate).
+    Recording is then a sum per batch, not an entry to expire per batch.
     """
 
     def __init__(self, window_s: float) -> None:
@@ -475,7 +478,7 @@ class _RateMeter:
         self._closed_count = 0
         #: The open bucket: its first host_ns, its end, its count.
         self._open_ns = 0
-        self._open_end_ns = 0
+        self._open_end_ns = -(1 << 63)  # before any stamp: the first record opens one
         self._open_count = 0
         self._first_ns: int | None = None
 
@@ -519,7 +522,7 @@ def _receive_loop(ref: weakref.ReferenceType[DriverBase[Any, Any]], stop: thread
         try:
             driver._receive_step()
         except BaseException as err:
-            driver._failure = f"{type(err).__name__}: {err}"
+            driver._fail(err)
             raise
         finally:
             del driver
@@ -725,9 +728,10 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
 
     def fileno(self) -> int | None:
         """The descriptor that turns readable when input waits (:attr:`pollable` drivers);
-        None while the transport is not open or is being reopened, and always for the
+        None while the transport is not open or is being reopened, once the stream failed
+        (nothing reads it then: a wait on it would never sleep), and always for the
         others."""
-        if self._repair is not None:
+        if self._repair is not None or self._failure is not None:
             return None
         fd = self._transport_fileno()
         return fd if fd is not None and fd >= 0 else None
@@ -748,6 +752,11 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
     def _descriptor_changed(self) -> None:
         for changed in self._descriptor_watchers:
             changed()
+
+    def _fail(self, err: BaseException) -> None:
+        """End the stream (state ``failed``), as an error in a receive step does."""
+        self._failure = f"{type(err).__name__}: {err}"
+        self._descriptor_changed()
 
     def _last_arrival_ns(self) -> int | None:
         """When the raw unit ``_read_raw`` returned last reached the host, on the monotonic
@@ -776,7 +785,7 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
         try:
             return self._receive_step(timeout_s, queue=queue)
         except Exception as err:
-            self._failure = f"{type(err).__name__}: {err}"
+            self._fail(err)
             return []
 
     def health(self) -> DriverHealth:
@@ -986,7 +995,7 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
             elif not progress:
                 self._check_silence()
         except Exception as err:  # as _pull_step: the stream failed
-            self._failure = f"{type(err).__name__}: {err}"
+            self._fail(err)
             handed = []
         if handed or not self._queue:
             return handed
@@ -1096,7 +1105,7 @@ class DriverBase(abc.ABC, Generic[RawT, PayloadT]):
             try:
                 step()
             except Exception as err:  # as a dying receive thread would: the stream failed
-                self._failure = f"{type(err).__name__}: {err}"
+                self._fail(err)
 
         self._repair = threading.Thread(target=run, name=f"{self._name}-reconnect", daemon=True)
         self._descriptor_changed()  # none while the step runs (fileno)

@@ -257,10 +257,10 @@ class PoseStatus(enum.StrEnum):
     BEAM_BROKEN = "beam_broken"
 
 
-#: The counter of :class:`EmsconStats` each record's status adds to.
 #: How the compiled chunk decoding builds the samples (``EmsconDriver.drain``).
 _STAMPED = slot_builder(Stamped)
 
+#: The counter of :class:`EmsconStats` each record's status adds to.
 _STATUS_COUNTER = {
     PoseStatus.OK: "pose_ok",
     PoseStatus.NOT_ENOUGH_LEDS: "not_enough_leds",
@@ -748,11 +748,18 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
             chunk = self._read_raw(0.0)
         except self.transport_errors as err:
             return self._hand_over([], err, 0, self._last_stamp_ns)
+        except Exception as err:  # as the receive step in the caller's thread: it failed
+            self._fail(err)
+            return []
         if chunk is None:
             return self._hand_over([], None, 0, self._last_stamp_ns)
         # stamped when read, as the receive step stamps a unit without an arrival stamp
         host_ns = self._last_stamp_ns = max(time.monotonic_ns(), self._last_stamp_ns)
-        return self._hand_over_chunk(chunk, host_ns)
+        try:
+            return self._hand_over_chunk(chunk, host_ns)
+        except Exception as err:  # as above
+            self._fail(err)
+            return []
 
     def _hand_over_chunk(self, chunk: bytes, host_ns: int) -> list[Stamped[TrackerSample]]:
         """:meth:`drain`'s samples of one chunk read at ``host_ns``, nothing buffered."""

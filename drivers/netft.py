@@ -577,7 +577,7 @@ class NetFtDriver(DriverBase[bytes, NetFtReading]):
         try:
             got = read(self._last_stamp_ns, self._options.drain_batch)
         except Exception as err:  # as the receive step in the caller's thread: it failed
-            self._failure = f"{type(err).__name__}: {err}"
+            self._fail(err)
             return []
         if got is None:  # not its fast case (the scaling's type): the receive step reads
             return super().drain()

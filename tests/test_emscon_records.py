@@ -323,7 +323,7 @@ class ChunkFed(EmsconDriver):
     """The driver, pulled, reading ``chunks`` in turn where its socket would give them (a
     source below the device: no session is set up)."""
 
-    def __init__(self, chunks: list[bytes], length_unit: LengthUnit) -> None:
+    def __init__(self, chunks: list[bytes | OSError], length_unit: LengthUnit) -> None:
         super().__init__(EmsconConfig("127.0.0.1", length_unit=length_unit))
         self.chunks = list(chunks)
         self.whole_chunks = 0  # those the compiled chunk decoding took
@@ -340,14 +340,19 @@ class ChunkFed(EmsconDriver):
             self._core_batch = counted
 
     def _read_raw(self, timeout_s: float) -> bytes | None:
-        return self.chunks.pop(0) if self.chunks else None
+        if not self.chunks:
+            return None
+        chunk = self.chunks.pop(0)
+        if isinstance(chunk, OSError):  # the connection failed here
+            raise chunk
+        return chunk
 
     def _close_transport(self) -> None:
         pass
 
 
 def drained(
-    core: sample_core.CoreName, chunks: list[bytes], length_unit: LengthUnit
+    core: sample_core.CoreName, chunks: list[bytes | OSError], length_unit: LengthUnit
 ) -> tuple[list[Stamped[TrackerSample]], ChunkFed]:
     """Every sample ``drain`` gives of the chunks, and the driver."""
     with sample_core.using(core):
@@ -403,11 +408,13 @@ def test_drain_gives_the_general_decoders_samples_and_counters_however_chunks_co
     and sequence check are as after the receive step's reading of every chunk."""
     data = common_stream(seed) if kind == "common" else stream(seed, packets=300)
     expected, counts = reference_run(data, length_unit)
-    chunks = {
-        "packets": packets_of(data),
-        "grouped": grouped(packets_of(data), seed),
-        "cut": cut(data, seed),
-    }[chunking]
+    chunks: list[bytes | OSError] = list(
+        {
+            "packets": packets_of(data),
+            "grouped": grouped(packets_of(data), seed),
+            "cut": cut(data, seed),
+        }[chunking]
+    )
     samples, driver = drained(core, chunks, length_unit)
     assert [sample_bits(s.payload) for s in samples] == [sample_bits(s) for s, _ in expected]
     assert [s.device_time_ns for s in samples] == [t for _, t in expected]
@@ -435,6 +442,58 @@ def test_drain_gives_the_general_decoders_samples_and_counters_however_chunks_co
         assert driver.whole_chunks >= 10
     else:
         assert driver.whole_chunks <= len(chunks) // 20
+
+
+def driver_state(driver: ChunkFed) -> dict[str, Any]:
+    """Everything of the driver a read moves, but its clocks' readings."""
+    health = dataclasses.asdict(driver.health())
+    for name in ("rate_hz", "last_sample_age_s", "state"):
+        health.pop(name)
+    return {
+        "stats": driver.stats(),
+        "health": health,
+        "tracker": dict(vars(driver._tracker)),
+        "driver": (driver._emitted, driver._last_record_ns, driver._beam_broken),
+        "error": (driver._last_error, driver._failure, driver._reopen_at_ns is None),
+    }
+
+
+@pytest.mark.skipif(not sample_core.available(), reason=sample_core.UNAVAILABLE_REASON)
+@pytest.mark.parametrize("chunking", ["packets", "grouped", "cut"])
+def test_drain_leaves_the_driver_as_the_python_core_does_through_beam_breaks_and_a_failure(
+    chunking: str,
+) -> None:
+    """The compiled chunk decoding against the Python core's receive step, both through
+    ``drain``, on a measuring stream with beam breaks (the tracker's not-ready and ready)
+    and a connection that fails before its end: the same samples and the same driver."""
+    rng = np.random.default_rng(30)
+    data, k = [], 0
+    for i in range(150):
+        n = int(rng.choice((1, 1, 2)))
+        data.append(packet(tuple(record(rng, k + j) for j in range(n))))
+        k += n
+        if i % 50 == 20:  # the beam breaks, and comes back a few records later
+            data.append(
+                encode_reply(SystemStatusChange(SystemStatusChangeCode.MEAS_STATUS_NOT_READY))
+            )
+            k += 5
+        if i % 50 == 22:
+            data.append(encode_reply(SystemStatusChange(SystemStatusChangeCode.MEAS_STATUS_READY)))
+    chunks: list[bytes | OSError] = list(
+        {"packets": data, "grouped": grouped(data, 31), "cut": cut(b"".join(data), 31)}[chunking]
+    )
+    chunks.insert(len(chunks) * 4 // 5, OSError("the tracker went away"))
+    runs = {core: drained(core, chunks, LengthUnit.MILLIMETRE) for core in ("python", "compiled")}
+    (python_samples, python_driver), (samples, driver) = runs["python"], runs["compiled"]
+    assert [(s.sequence, s.device_time_ns, sample_bits(s.payload)) for s in samples] == [
+        (s.sequence, s.device_time_ns, sample_bits(s.payload)) for s in python_samples
+    ]
+    assert driver_state(driver) == driver_state(python_driver)
+    assert driver.stats().beam_breaks == 3
+    assert driver._last_error == "OSError: the tracker went away"
+    assert sum(s.payload.status == PoseStatus.BEAM_BROKEN for s in samples) == 3
+    if chunking != "cut":
+        assert driver.whole_chunks > len(chunks) // 2
 
 
 @pytest.mark.parametrize("core", CORES)

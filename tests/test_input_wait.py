@@ -178,6 +178,30 @@ def test_a_driver_without_a_descriptor_is_named_every_time_but_not_waited_on(
         assert wait.wait(5.0) == (second,)
 
 
+class BreaksOnRead(DatagramDriver):
+    """A driver whose read raises what is not a transport error: its stream fails."""
+
+    def _read_raw(self, timeout_s: float) -> bytes | None:
+        raise ValueError("a bug in the driver")
+
+
+def test_a_failed_driver_is_not_waited_on(sender: socket.socket) -> None:
+    options = DriverOptions(silence_timeout_s=60.0, poll_interval_s=60.0)
+    first, broken = DatagramDriver(options), BreaksOnRead(options)
+    with started(first, broken):
+        wait = InputWait([first, broken])
+        sender.sendto(b"input it will never read", broken.address)
+        assert wait.wait(5.0) == (broken,)
+        assert broken.drain() == []
+        assert broken.health().state == "failed"
+        # its socket stays readable, unread: a wait on it would return at once, forever
+        start = time.monotonic()
+        assert wait.wait(0.2) == (broken,)  # named, as a driver without a descriptor
+        assert time.monotonic() - start >= 0.19
+        sender.sendto(b"ft", first.address)
+        assert wait.wait(5.0) == (first, broken)
+
+
 def test_a_driver_that_cannot_be_polled_is_refused() -> None:
     with pytest.raises(ValueError, match="SilentDriver cannot be waited for"):
         InputWait([SilentDriver()])

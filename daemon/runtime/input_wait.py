@@ -75,9 +75,13 @@ class InputWait:
         if self._changed:
             # cleared before the read: a change made meanwhile marks it for the next wait
             self._changed = False
-            descriptors = tuple([driver.fileno() for driver in self._drivers])
-            if descriptors != self._registered:
-                self._register(descriptors)
+            try:
+                descriptors = tuple([driver.fileno() for driver in self._drivers])
+                if descriptors != self._registered:
+                    self._register(descriptors)
+            except BaseException:
+                self._changed = True  # read them again at the next wait
+                raise
         now_ns = time.monotonic_ns()
         wait_s = min(timeout_s, (self._first_due_ns - now_ns) / 1e9)
         # poll takes milliseconds: round up, so a short timeout still waits
@@ -112,8 +116,9 @@ class InputWait:
         self._changed = True
 
     def _register(self, descriptors: tuple[int | None, ...]) -> None:
-        for fd in {fd for fd in self._registered if fd is not None}:
-            self._poll.unregister(fd)
+        # a fresh poll object: nothing of the old registration is left, whatever failed
+        self._poll = select.poll()
+        self._registered, self._alone = (), {}
         for fd in {fd for fd in descriptors if fd is not None}:
             self._poll.register(fd, select.POLLIN)
         self._registered = descriptors
