@@ -197,7 +197,9 @@ def test_netft_can_over_socketcand(start_sim: Callable[..., SimProcess]) -> None
     sim.stop()
     # The box's sample counter runs at its rate: its span is the host's over the samples
     # (the replies are stamped when read, within milliseconds of their sampling).
-    device_s = (samples[-1].device_time_ns - samples[0].device_time_ns) / 1e9
+    first, last = samples[0].device_time_ns, samples[-1].device_time_ns
+    assert first is not None and last is not None
+    device_s = (last - first) / 1e9
     host_s = (samples[-1].host_ns - samples[0].host_ns) / 1e9
     assert device_s == pytest.approx(host_s, rel=0.02)
     # The polls keep their rate only where the machine lets the poll thread run: a loaded
