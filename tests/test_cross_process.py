@@ -198,7 +198,8 @@ def test_netft_can_over_socketcand(start_sim: Callable[..., SimProcess]) -> None
     # The box's sample counter runs at its rate: its span is the host's over the samples
     # (the replies are stamped when read, within milliseconds of their sampling).
     first, last = samples[0].device_time_ns, samples[-1].device_time_ns
-    assert first is not None and last is not None
+    assert first is not None
+    assert last is not None
     device_s = (last - first) / 1e9
     host_s = (samples[-1].host_ns - samples[0].host_ns) / 1e9
     assert device_s == pytest.approx(host_s, rel=0.02)
