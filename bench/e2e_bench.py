@@ -257,7 +257,7 @@ def _summary(values: list[float]) -> dict[str, float]:
     if not values:
         return {}
     p50, p90 = np.percentile(values, [50.0, 90.0]).tolist()
-    return {"median": p50, "p90": p90, "max": max(values)}
+    return {"median": p50, "p90": p90, "max": max(values), "mean": float(np.mean(values))}
 
 
 def _steady_rotation_end_s(world: World) -> float:
@@ -407,6 +407,7 @@ def run_mode(
         "cpu_pct_sim": _summary(sampler.cpu_pct.get("sim", [])),
         "cpu_pct_subscriber": _summary(sampler.cpu_pct.get("subscriber", [])),
         "machine_busy_pct_all_cores": _summary(sampler.machine_pct),
+        "machine_steal_pct_all_cores": _summary(sampler.steal_pct),
         "daemon_netft_counters": {
             k: netft.get(k) for k in ("received", "accepted", "gaps", "dropped", "malformed")
         },

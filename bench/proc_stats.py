@@ -15,6 +15,11 @@
   millisecond under ``SCHED_FIFO`` showed 0.0 % of both cores there while it used 16 %
   (its own CPU time); the idle time, which the idle loop measures on entry and exit,
   gave 15.9 %.
+- The host's steal: ``steal`` of that line, the time a virtual machine's cores were ready
+  but the hypervisor ran something else. The kernel reads it from the hypervisor's steal
+  clock, not by sampling, and adds it up at each tick, so its sum over a run is exact to a
+  tick. It is reported beside the busy share because a guest whose host steals its cores
+  cannot tell the benchmark's own slowness from the host's.
 """
 
 from __future__ import annotations
@@ -71,13 +76,21 @@ def machine_busy_ticks() -> tuple[float, float]:
     return total - idle, total
 
 
+def machine_steal_ticks() -> float:
+    """The host's steal time of all cores in ticks (``/proc/stat``'s eighth field), whose
+    difference between two calls over the cores times the wall time gives the share of the
+    machine the host took (see the module's docstring)."""
+    with open("/proc/stat") as stat:
+        return float(stat.readline().split()[8])
+
+
 @dataclass
 class CpuSampler:
     """Samples a set of processes once per ``period_s`` on a thread, between start and stop.
 
     Per process it keeps the CPU share of one core of each interval and the RSS at each
     sample, and the share over all of them (:attr:`mean_pct`); for the machine, the busy
-    share of all its cores.
+    share of all its cores and the share the host took as steal.
 
     The kernel counts CPU time in whole ticks (``CLK_TCK``, 100 a second here), so a share
     of one second is a multiple of 1 % of a core: a process at 5 % reads 4, 5 or 6 %, and a
@@ -90,6 +103,7 @@ class CpuSampler:
     cpu_pct: dict[str, list[float]] = field(default_factory=dict)
     rss: dict[str, list[float]] = field(default_factory=dict)
     machine_pct: list[float] = field(default_factory=list)
+    steal_pct: list[float] = field(default_factory=list)
     #: Per process, its share of one core from the first sample to the last (%); empty
     #: when stopped before the first period ended.
     mean_pct: dict[str, float] = field(default_factory=dict)
@@ -118,6 +132,7 @@ class CpuSampler:
     def _run(self) -> None:
         last = first = {name: process_cpu_ticks(pid) for name, pid in self.pids.items()}
         last_busy, last_total = machine_busy_ticks()
+        last_steal = machine_steal_ticks()
         last_wall = first_wall = time.monotonic()
         while not self._stop.wait(self.period_s):
             wall = time.monotonic()
@@ -128,13 +143,15 @@ class CpuSampler:
             except (FileNotFoundError, ProcessLookupError, ValueError):
                 return
             busy, total = machine_busy_ticks()
+            steal = machine_steal_ticks()
             for name in self.pids:
                 share = 100.0 * (now[name] - last[name]) / CLK_TCK / (wall - last_wall)
                 self.cpu_pct.setdefault(name, []).append(share)
                 self.rss.setdefault(name, []).append(sizes[name])
             if total > last_total:
                 self.machine_pct.append(100.0 * (busy - last_busy) / (total - last_total))
-            last, last_busy, last_total, last_wall = now, busy, total, wall
+                self.steal_pct.append(100.0 * (steal - last_steal) / (total - last_total))
+            last, last_busy, last_total, last_steal, last_wall = now, busy, total, steal, wall
             self.window_s = wall - first_wall
             self.mean_pct = {
                 name: 100.0 * (now[name] - first[name]) / CLK_TCK / self.window_s

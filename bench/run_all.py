@@ -144,7 +144,9 @@ def markdown(results: dict[str, Any]) -> str:
         f"({s['cpus']} CPUs, Python {s['python']} at {s['python_executable']}), "
         f"in {s['wall_s']:.0f} s. The machine was "
         f"shared with other work: its busy share of all cores during the end-to-end runs was "
-        f"{s['machine_busy_pct']}. End-to-end runs lasted {s['e2e_duration_s']:g} s per mode "
+        f"{s['machine_busy_pct']}, and the host took {s['machine_steal_pct']} of them as steal "
+        f"(the mean over each mode's run). "
+        f"End-to-end runs lasted {s['e2e_duration_s']:g} s per mode "
         f"({'the full setting' if s['e2e_duration_s'] >= 60 else 'the full setting is 60 s'}).",
         "",
         "## Daemon end to end (sim, run and a subscriber: three processes)",
@@ -304,6 +306,7 @@ def main() -> int:
     scaling = scaling_bench.run(1_000_000, 1000, repeats=2)
     accuracy = e2e["1000"].pop("accuracy")
     busy = [r["machine_busy_pct_all_cores"].get("median") for r in e2e.values()]
+    steal = [r["machine_steal_pct_all_cores"].get("mean") for r in e2e.values()]
     results: dict[str, Any] = {
         "e2e": e2e,
         "estimator": estimator,
@@ -326,6 +329,9 @@ def main() -> int:
             "load_average_at_end": os.getloadavg(),
             "machine_busy_pct": ", ".join(
                 f"{name}: {b:.0f} %" for name, b in zip(e2e, busy, strict=True) if b is not None
+            ),
+            "machine_steal_pct": ", ".join(
+                f"{name}: {v:.1f} %" for name, v in zip(e2e, steal, strict=True) if v is not None
             ),
             "shared_machine": True,
         },
