@@ -13,6 +13,11 @@ residuals: with ``R = exp(w) R0``, ``t = t0 + dt`` the model moves by
 ``J_i = [-[R0 s_i]x, I]`` per point, so ``cov(w, dt) = s^2 (J^T J)^-1`` with
 ``s^2 = sum |e_i|^2 / (3 n - 6)``.
 
+Because ``s^2`` is estimated, the normalised error of the fit against a known truth,
+``e^T cov^-1 e``, follows ``6 F(6, 3 n - 6)`` (to first order, for independent noise of one
+size per point and axis), not chi-square(6): for the eight default points its 99.9 % point is
+38.1, where chi-square(6)'s is 22.5.
+
 Reference geometry
 ------------------
 The ATI Omega160 is a cylinder with a tool-side face (the tool adapter plate) and a mounting

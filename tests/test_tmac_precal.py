@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from driver_streams import compensate_world
+from scipy import stats
+from scipy.spatial.transform import Rotation
 
 from ftbridge.daemon.calibrate.tmac import latest_measured, run_tmac_calibration
 from ftbridge.daemon.calibration import Calibration, CalibrationStore
@@ -75,15 +77,61 @@ def test_the_fit_recovers_the_true_tmac_to_sensor_within_the_trackers_noise() ->
 
 @pytest.mark.offline
 def test_the_uncertainty_is_consistent_with_the_actual_error_over_seeds() -> None:
-    # NEES = e^T C^-1 e is chi-square with 6 degrees of freedom when C is right: its mean
-    # over 40 seeds lies within about 6 +- 1.2 (sd sqrt(12/40)~0.55, a bit more for the
-    # residual-estimated C); a covariance off by a factor of 2 moves the mean to 3 or 12.
+    # NEES = e^T C^-1 e follows 6 F(6, 18) when C is right (nees_bound): mean 6.75, sd 4.9
+    # per seed, so its mean over 40 seeds lies within 6.75 +- 2.3 (3 sd); a covariance off
+    # by a factor of 2 moves the mean to 3.4 or 13.5.
     nees = []
     for seed in SEEDS:
         A, covariance, truth = offline_fit(seed)
         e = error_vector(A, truth)
         nees.append(float(e @ np.linalg.solve(covariance, e)))
-    assert 4.0 < float(np.mean(nees)) < 9.0, nees
+    assert 4.4 < float(np.mean(nees)) < 9.1, nees
+
+
+def nees_bound(quantile: float, points: int) -> float:
+    """The ``quantile`` of ``e^T C^-1 e`` for a fit over ``points`` reference points.
+
+    ``C`` scales ``(J^T J)^-1`` by the residuals' variance over ``3 n - 6`` degrees of
+    freedom, an estimate independent of the error to first order: the ratio follows
+    ``6 F(6, 3 n - 6)`` (estimator/housing.py), not chi-square(6).
+    """
+    return 6.0 * float(stats.f.ppf(quantile, 6, 3 * points - 6))
+
+
+@pytest.mark.offline
+def test_the_normalised_error_follows_f_on_a_generator_written_from_the_equations() -> None:
+    """An independent generator, not the world: a random ``A_T_S`` and T-Mac pose, every
+    point and every T-Mac pose measured once with the tracker's noise as the AT960's
+    specification states it (position 10 um + 5 um/m, 0.002 deg orientation), drawn here."""
+    rng = np.random.default_rng(20261221)
+    s = np.stack([point for _label, point in HousingGeometry().points()])
+    nees = []
+    for _ in range(3000):
+        A_T_S = np.eye(4)
+        A_T_S[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+        A_T_S[:3, 3] = rng.uniform(-0.15, 0.15, 3)
+        A_LT_T = np.eye(4)
+        A_LT_T[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+        A_LT_T[:3, 3] = rng.uniform(1.5, 4.0) * Rotation.random(random_state=rng).apply([1, 0, 0])
+        true_points = (A_LT_T @ A_T_S @ np.c_[s, np.ones(len(s))].T).T[:, :3]
+        p, A = [], []
+        for point in true_points:
+            sigma = 10e-6 + 5e-6 * np.linalg.norm(point)
+            p.append(point + sigma * rng.standard_normal(3))
+            turn = Rotation.from_rotvec(math.radians(0.002) * rng.standard_normal(3))
+            measured = np.eye(4)
+            measured[:3, :3] = turn.as_matrix() @ A_LT_T[:3, :3]
+            tmac_sigma = 10e-6 + 5e-6 * np.linalg.norm(A_LT_T[:3, 3])
+            measured[:3, 3] = A_LT_T[:3, 3] + tmac_sigma * rng.standard_normal(3)
+            A.append(measured)
+        fit = fit_tmac_to_sensor(s, points_in_tmac(np.stack(p), np.stack(A)))
+        e = error_vector(fit.A_T_S, A_T_S)
+        nees.append(float(e @ np.linalg.solve(fit.covariance, e)))
+    dof = 3 * len(s) - 6
+    # The whole distribution: a covariance off by 20 % in variance, or the wrong degrees of
+    # freedom, moves the CDF by more than 0.04 somewhere, which 3000 draws see.
+    assert stats.kstest(nees, lambda x: stats.f.cdf(np.asarray(x) / 6.0, 6, dof)).pvalue > 1e-3
+    assert stats.kstest(nees, stats.chi2(6).cdf).pvalue < 1e-6  # the bound used before
 
 
 @pytest.mark.offline
@@ -109,8 +157,11 @@ def test_the_command_measures_over_emscon_and_stores_tmac_to_sensor(tmp_path: Pa
     angle, distance = transform_error(stored.A_T_S, world.truth.A_T_S)
     assert math.degrees(float(angle)) < 0.05, out.getvalue()
     assert float(distance) * 1e3 < 0.1, out.getvalue()
-    assert report["truth_errors"]["nees"] < 22.5  # chi-square(6) 99.9 % point
     assert len(report["fit"]["residuals_mm"]) == 8
+    # One draw per run, whose noise depends on when the tracker measured: the bound a
+    # right covariance exceeds once in 10^4 runs. A gross error (units, blocks swapped)
+    # gives thousands.
+    assert report["truth_errors"]["nees"] < nees_bound(0.9999, 8), out.getvalue()
 
 
 class NoSink:
