@@ -86,6 +86,7 @@ import select
 import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -737,34 +738,32 @@ class EmsconDriver(DriverBase[bytes, TrackerSample]):
         decodes it. The same samples and counters either way (tests/test_emscon_records.py).
         One read per call: what a full read left waiting is read at the next.
         """
+        core = self._core_batch
         if (
-            self._core_batch is None
+            core is None
             or self._reset_reason is not None
             or self._stream.pending_bytes
             or not self._reads_directly()
         ):
             return super().drain()
         try:
-            chunk = self._read_raw(0.0)
-        except self.transport_errors as err:
-            return self._hand_over([], err, 0, self._last_stamp_ns)
+            return self._read_and_hand_over(core)
         except Exception as err:  # as the receive step in the caller's thread: it failed
             self._fail(err)
             return []
+
+    def _read_and_hand_over(self, core: Callable[..., Any]) -> list[Stamped[TrackerSample]]:
+        """:meth:`drain`'s one read of the socket and its samples, nothing buffered;
+        ``core`` is ``probe_batch`` of the compiled core."""
+        try:
+            chunk = self._read_raw(0.0)
+        except self.transport_errors as err:
+            return self._hand_over([], err, 0, self._last_stamp_ns)
         if chunk is None:
             return self._hand_over([], None, 0, self._last_stamp_ns)
         # stamped when read, as the receive step stamps a unit without an arrival stamp
         host_ns = self._last_stamp_ns = max(time.monotonic_ns(), self._last_stamp_ns)
-        try:
-            return self._hand_over_chunk(chunk, host_ns)
-        except Exception as err:  # as above
-            self._fail(err)
-            return []
-
-    def _hand_over_chunk(self, chunk: bytes, host_ns: int) -> list[Stamped[TrackerSample]]:
-        """:meth:`drain`'s samples of one chunk read at ``host_ns``, nothing buffered."""
-        assert self._core_batch is not None
-        got = self._core_batch(
+        got = core(
             chunk,
             self._length_scale,
             UNIT_QUATERNION_TOLERANCE,
