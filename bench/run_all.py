@@ -10,7 +10,9 @@ What ``make bench`` and ``ftbridge bench`` run (from the repository root):
 3. ``scaling_bench``: identification, hand-eye (and ``analyze`` when present) against the
    data size;
 4. ``messages_bench``: building, encoding and decoding a wrench sample with the generated
-   protobuf classes, against the dataclass mirror they replaced when git can show it.
+   protobuf classes, against the dataclass mirror they replaced when git can show it;
+5. ``demo_load``: ``ftbridge demo --headless`` with a subscriber of the three wrench topics,
+   the CPU its processes take (the whole program with ``--full``, its last 90 s without).
 
 The default settings keep the whole run under 5 minutes on a 2-core machine:
 ``--e2e-duration 20`` s per mode (60 s is the issue's full setting: ``--full``). The
@@ -36,6 +38,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import demo_load
 import e2e_bench
 import estimator_bench
 import messages_bench
@@ -52,6 +55,8 @@ TARGETS = {
     "1000 Hz: p99.9 latency < 5 ms": "e2e.1000.latency_ms.p999 < 5",
     "7000 Hz: daemon CPU <= 50 % of a core": "e2e.7000.cpu_pct <= 50",
     "estimator >= 10x cheaper than filterpy + scipy": "estimator.speedup_vs_filterpy >= 10",
+    "demo with a subscriber of the three wrench topics: at most 1.5 cores (half the second "
+    "core idle)": f"demo.tree_pct_of_a_core.mean <= {demo_load.GOAL_TREE_PCT:g}",
 }
 
 
@@ -80,6 +85,11 @@ def _value(results: dict[str, Any], path: str) -> Any:
         value = value[key]
     return value
 
+
+#: The demo's (start, duration, warm-up) in scenario seconds: the whole program, and its
+#: last 90 s (the identification's solve and the free rotation).
+DEMO_FULL = (0.0, 160.0, 8.0)
+DEMO_QUICK = (69.0, 90.0, 8.0)
 
 #: The comparisons a TARGETS clause may use.
 _COMPARISONS = {
@@ -263,6 +273,7 @@ def markdown(results: dict[str, Any]) -> str:
         "",
         f"{analyze}.",
         "",
+        *_demo_lines(results["demo"]),
         "## Targets of the issue",
         "",
         "| target | met |",
@@ -270,6 +281,27 @@ def markdown(results: dict[str, Any]) -> str:
     ]
     lines += [f"| {name} | {'yes' if ok else 'no'} |" for name, ok in results["targets"].items()]
     return "\n".join(lines) + "\n"
+
+
+def _demo_lines(d: dict[str, Any]) -> list[str]:
+    """The section of ``bench/demo_load.py``'s run."""
+    tree = d["tree_pct_of_a_core"]
+    parts = ", ".join(f"{name} {pct:.1f} %" for name, pct in d["pct_of_a_core_by_process"].items())
+    received = ", ".join(f"{topic} {count}" for topic, count in d["received"].items())
+    return [
+        "## The demo's load (`bench/demo_load.py`)",
+        "",
+        f"`ftbridge demo --headless` from scenario second {d['start_at_s']:g} for "
+        f"{d['duration_s']:g} s, a subscriber of the three wrench topics in the benchmark's "
+        f"process decoding each sample; the first {d['warmup_s']:g} s left out. The CPU of the"
+        f" demo's processes together, share of one core over {d['seconds_sampled']} s: mean "
+        f"**{tree['mean']:.1f} %** (goal at most {d['goal_tree_pct']:g} % of a core on "
+        f"{d['cores']} cores), median {tree['median']:.1f} %, p90 {tree['p90']:.1f} %. Each "
+        f"process over the run: {parts}. The machine's busy share: mean "
+        f"{d['machine_busy_pct_of_a_core']['mean']:.1f} % of a core. Received: {received} "
+        f"({d['undecodable']} undecodable).",
+        "",
+    ]
 
 
 def main() -> int:
@@ -304,6 +336,8 @@ def main() -> int:
     messages = _messages(500, 41)
     print("scaling ...", file=sys.stderr, flush=True)
     scaling = scaling_bench.run(1_000_000, 1000, repeats=2)
+    print("demo load ...", file=sys.stderr, flush=True)
+    demo = demo_load.run(*DEMO_FULL if args.full else DEMO_QUICK)
     accuracy = e2e["1000"].pop("accuracy")
     busy = [r["machine_busy_pct_all_cores"].get("median") for r in e2e.values()]
     steal = [r["machine_steal_pct_all_cores"].get("mean") for r in e2e.values()]
@@ -314,6 +348,7 @@ def main() -> int:
         "messages": messages,
         "scaling": scaling,
         "accuracy": accuracy,
+        "demo": demo,
         "settings": {
             "command": " ".join(["python", *sys.argv]),
             "e2e_duration_s": duration,
