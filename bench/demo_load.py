@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from proc_stats import CLK_TCK, machine_busy_ticks
+from proc_stats import CLK_TCK, machine_busy_ticks, machine_steal_ticks
 
 from ftbridge.daemon.lifeline import child_environment
 from ftbridge.daemon.runtime.zenoh_session import open_session
@@ -188,6 +188,7 @@ def run(start_at_s: float, duration_s: float, warmup_s: float) -> dict[str, Any]
         subscriber: Subscriber | None = None
         tree_pct: list[float] = []
         machine_pct: list[float] = []
+        steal_pct: list[float] = []
         cores = os.cpu_count() or 1
         me = os.getpid()
         first: tuple[float, dict[int, int]] | None = None  # per process, after the warm-up
@@ -197,6 +198,7 @@ def run(start_at_s: float, duration_s: float, warmup_s: float) -> dict[str, Any]
             t0 = time.monotonic()
             last = tree_ticks([*descendants(demo.pid), me], me)
             last_busy, last_total = machine_busy_ticks()
+            last_steal = machine_steal_ticks()
             last_wall = t0
             while demo.poll() is None:
                 time.sleep(1.0)
@@ -205,6 +207,7 @@ def run(start_at_s: float, duration_s: float, warmup_s: float) -> dict[str, Any]
                 wall = time.monotonic()
                 now = tree_ticks([*descendants(demo.pid), me], me)
                 busy, total = machine_busy_ticks()
+                steal = machine_steal_ticks()
                 if wall - t0 > warmup_s and subscriber is not None:
                     pids = [*descendants(demo.pid), me]
                     for pid in pids:
@@ -220,7 +223,8 @@ def run(start_at_s: float, duration_s: float, warmup_s: float) -> dict[str, Any]
                         machine_pct.append(
                             100.0 * cores * (busy - last_busy) / (total - last_total)
                         )
-                last, last_busy, last_total, last_wall = now, busy, total, wall
+                        steal_pct.append(100.0 * (steal - last_steal) / (total - last_total))
+                last, last_busy, last_total, last_steal, last_wall = now, busy, total, steal, wall
         finally:
             if demo.poll() is None:
                 os.killpg(demo.pid, signal.SIGINT)
@@ -247,6 +251,7 @@ def run(start_at_s: float, duration_s: float, warmup_s: float) -> dict[str, Any]
         "tree_pct_of_a_core": _summary(tree_pct),
         "pct_of_a_core_by_process": {k: round(v, 1) for k, v in sorted(by_role.items())},
         "machine_busy_pct_of_a_core": _summary(machine_pct),
+        "machine_steal_pct_all_cores": _summary(steal_pct),
         "goal_tree_pct": GOAL_TREE_PCT,
         "goal_met": bool(np.mean(tree_pct) <= GOAL_TREE_PCT),
         "received": counts,

@@ -14,7 +14,7 @@ What ``make bench`` and ``ftbridge bench`` run (from the repository root):
 5. ``demo_load``: ``ftbridge demo --headless`` with a subscriber of the three wrench topics,
    the CPU its processes take (the whole program with ``--full``, its last 90 s without).
 
-The default settings keep the whole run under 5 minutes on a 2-core machine:
+The default settings keep the whole run to about 7 minutes on a 2-core machine:
 ``--e2e-duration 20`` s per mode (60 s is the issue's full setting: ``--full``). The
 settings used are written into ``results.json`` under ``settings``, with the machine's
 load, because the machines this runs on are shared.
@@ -154,7 +154,8 @@ def markdown(results: dict[str, Any]) -> str:
         f"({s['cpus']} CPUs, Python {s['python']} at {s['python_executable']}), "
         f"in {s['wall_s']:.0f} s. The machine was "
         f"shared with other work: its busy share of all cores during the end-to-end runs was "
-        f"{s['machine_busy_pct']}, and the host took {s['machine_steal_pct']} of them as steal "
+        f"{s['machine_busy_pct']}, and the host took "
+        f"{s.get('machine_steal_pct', 'an amount not recorded')} of them as steal "
         f"(the mean over each mode's run). "
         f"End-to-end runs lasted {s['e2e_duration_s']:g} s per mode "
         f"({'the full setting' if s['e2e_duration_s'] >= 60 else 'the full setting is 60 s'}).",
@@ -273,7 +274,7 @@ def markdown(results: dict[str, Any]) -> str:
         "",
         f"{analyze}.",
         "",
-        *_demo_lines(results["demo"]),
+        *_demo_lines(results.get("demo")),
         "## Targets of the issue",
         "",
         "| target | met |",
@@ -283,8 +284,12 @@ def markdown(results: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _demo_lines(d: dict[str, Any]) -> list[str]:
-    """The section of ``bench/demo_load.py``'s run."""
+def _demo_lines(d: dict[str, Any] | None) -> list[str]:
+    """The section of ``bench/demo_load.py``'s run (none in a run from before it was
+    part of ``make bench``)."""
+    if d is None:
+        return []
+    steal = d.get("machine_steal_pct_all_cores", {}).get("mean")
     tree = d["tree_pct_of_a_core"]
     parts = ", ".join(f"{name} {pct:.1f} %" for name, pct in d["pct_of_a_core_by_process"].items())
     received = ", ".join(f"{topic} {count}" for topic, count in d["received"].items())
@@ -298,7 +303,9 @@ def _demo_lines(d: dict[str, Any]) -> list[str]:
         f"**{tree['mean']:.1f} %** (goal at most {d['goal_tree_pct']:g} % of a core on "
         f"{d['cores']} cores), median {tree['median']:.1f} %, p90 {tree['p90']:.1f} %. Each "
         f"process over the run: {parts}. The machine's busy share: mean "
-        f"{d['machine_busy_pct_of_a_core']['mean']:.1f} % of a core. Received: {received} "
+        f"{d['machine_busy_pct_of_a_core']['mean']:.1f} % of a core"
+        + ("" if steal is None else f", the host's steal {steal:.1f} % of the cores")
+        + f". Received: {received} "
         f"({d['undecodable']} undecodable).",
         "",
     ]
