@@ -101,8 +101,8 @@ def nees_bound(quantile: float, points: int) -> float:
 @pytest.mark.offline
 def test_the_normalised_error_follows_f_on_a_generator_written_from_the_equations() -> None:
     """An independent generator, not the world: a random ``A_T_S`` and T-Mac pose, every
-    point and every T-Mac pose measured once with the tracker's noise as the AT960's
-    specification states it (position 10 um + 5 um/m, 0.002 deg orientation), drawn here."""
+    point and every T-Mac pose measured once, as the command measures them, with the paper
+    cell's tracker noise (position 10 um + 5 um/m, 0.002 deg orientation), drawn here."""
     rng = np.random.default_rng(20261221)
     s = np.stack([point for _label, point in HousingGeometry().points()])
     nees = []
@@ -128,8 +128,8 @@ def test_the_normalised_error_follows_f_on_a_generator_written_from_the_equation
         e = error_vector(fit.A_T_S, A_T_S)
         nees.append(float(e @ np.linalg.solve(fit.covariance, e)))
     dof = 3 * len(s) - 6
-    # The whole distribution: a covariance off by 20 % in variance, or the wrong degrees of
-    # freedom, moves the CDF by more than 0.04 somewhere, which 3000 draws see.
+    # The whole distribution, against F at p 1e-3: a covariance 20 % too large or too small
+    # in variance, or scaled over 3 n degrees of freedom, fails it (each tried).
     assert stats.kstest(nees, lambda x: stats.f.cdf(np.asarray(x) / 6.0, 6, dof)).pvalue > 1e-3
     assert stats.kstest(nees, stats.chi2(6).cdf).pvalue < 1e-6  # the bound used before
 
