@@ -61,7 +61,8 @@ def offline_fit(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def error_vector(A: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    return np.concatenate([log_so3(truth[:3, :3] @ A[:3, :3].T), A[:3, 3] - truth[:3, 3]])
+    """``(w, dt)`` as the fit's covariance has them: ``R = exp(w) R_true``, ``t = t_true + dt``."""
+    return np.concatenate([log_so3(A[:3, :3] @ truth[:3, :3].T), A[:3, 3] - truth[:3, 3]])
 
 
 @pytest.mark.offline

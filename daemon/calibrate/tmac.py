@@ -197,7 +197,8 @@ def run_tmac_calibration(
         angle, distance = transform_error(fit.A_T_S, sim_world.truth.A_T_S)
         error = np.concatenate(
             [
-                log_so3(sim_world.truth.A_T_S[:3, :3] @ fit.A_T_S[:3, :3].T),
+                # (w, dt) of the fit's covariance: R = exp(w) R_true, t = t_true + dt
+                log_so3(fit.A_T_S[:3, :3] @ sim_world.truth.A_T_S[:3, :3].T),
                 fit.A_T_S[:3, 3] - sim_world.truth.A_T_S[:3, 3],
             ]
         )
