@@ -496,6 +496,34 @@ def test_drain_leaves_the_driver_as_the_python_core_does_through_beam_breaks_and
         assert driver.whole_chunks > len(chunks) // 2
 
 
+@pytest.mark.skipif(not sample_core.available(), reason=sample_core.UNAVAILABLE_REASON)
+def test_a_failure_in_the_compiled_chunk_decoding_ends_the_stream_as_in_a_receive_step() -> None:
+    """An error raised while a chunk is decoded in the caller's thread fails the stream
+    (state ``failed``, no descriptor to wait on) and reads nothing more, as an error in the
+    receive step does; the caller gets no samples and no exception."""
+
+    class FailingDecoder(ChunkFed):
+        def _open_transport(self) -> None:
+            def broken(*_args: Any) -> Any:
+                raise RuntimeError("the decoder broke")
+
+            self._core_batch = broken
+
+    with sample_core.using("compiled"):
+        driver = FailingDecoder(list(packets_of(common_stream(40, packets=5))), LengthUnit.METRE)
+    driver.start(receive_thread=False)
+    try:
+        assert driver.drain() == []
+        assert driver.health().state == "failed"
+        assert driver._failure == "RuntimeError: the decoder broke"
+        assert driver.fileno() is None
+        left = len(driver.chunks)
+        assert driver.drain() == []
+        assert len(driver.chunks) == left  # nothing read after the failure
+    finally:
+        driver.close()
+
+
 @pytest.mark.parametrize("core", CORES)
 def test_a_malformed_packet_is_counted_and_its_chunk_dropped_with_either_core(
     core: sample_core.CoreName,
