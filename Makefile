@@ -88,7 +88,7 @@ stress: install
 	$(BIN)/python bench/stress.py
 
 # About 7 minutes on a 2-core machine: bench/results.json and bench/RESULTS.md.
-# BENCH_ARGS=--full runs the end-to-end modes 60 s each and the whole demo (about 15).
+# BENCH_ARGS=--full runs the end-to-end modes 60 s each and the whole demo (about 15 minutes).
 BENCH_ARGS ?=
 bench: install
 	$(BIN)/python bench/run_all.py $(BENCH_ARGS)

@@ -166,8 +166,18 @@ def _summary(values: list[float]) -> dict[str, float]:
     }
 
 
+class DemoRunError(RuntimeError):
+    """The demo failed or ended before anything was sampled."""
+
+
 def run(start_at_s: float, duration_s: float, warmup_s: float) -> dict[str, Any]:
-    """Run the demo once with the subscriber; the CPU shares of its tree and the machine."""
+    """Run the demo once with the subscriber; the CPU shares of its tree and the machine.
+
+    Raises
+    ------
+    DemoRunError
+        The demo failed, or ended before the first sample after the warm-up.
+    """
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with tempfile.TemporaryDirectory(prefix="demo-load-") as out:
         demo = subprocess.Popen(
@@ -233,7 +243,7 @@ def run(start_at_s: float, duration_s: float, warmup_s: float) -> dict[str, Any]
             if subscriber is not None:
                 subscriber.close()
     if demo.returncode != 0 or not tree_pct:
-        raise SystemExit(f"the demo ended with {demo.returncode}:\n" + "".join(lines[-30:]))
+        raise DemoRunError(f"the demo ended with {demo.returncode}:\n" + "".join(lines[-30:]))
     counts = {} if subscriber is None else subscriber.counts
     # each part's share of a core between the first and the last look after the warm-up
     # (one that ended before the last: its time until then, over the whole span)
@@ -267,7 +277,10 @@ def main() -> int:
     parser.add_argument("--warmup", type=float, default=8.0, help="seconds left out")
     parser.add_argument("--json", type=Path, help="write the result here")
     args = parser.parse_args()
-    result = run(args.start_at, args.duration, args.warmup)
+    try:
+        result = run(args.start_at, args.duration, args.warmup)
+    except DemoRunError as err:
+        raise SystemExit(str(err)) from None
     text = json.dumps(result, indent=2)
     print(text)
     if args.json is not None:

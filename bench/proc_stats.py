@@ -16,9 +16,10 @@
   (its own CPU time); the idle time, which the idle loop measures on entry and exit,
   gave 15.9 %.
 - The host's steal: ``steal`` of that line, the time a virtual machine's cores were ready
-  but the hypervisor ran something else. The kernel reads it from the hypervisor's steal
-  clock, not by sampling, and adds it up at each tick, so its sum over a run is exact to a
-  tick. It is reported beside the busy share because a guest whose host steals its cores
+  but the hypervisor ran something else; a part of the busy share, not beside it. Where
+  the hypervisor gives the guest a steal clock (KVM, Xen) the kernel reads it from there,
+  not by sampling, and adds it up at each tick, so its sum over a run is exact to a tick;
+  on bare metal it stays 0. It is reported because a guest whose host steals its cores
   cannot tell the benchmark's own slowness from the host's.
 """
 
@@ -76,12 +77,17 @@ def machine_busy_ticks() -> tuple[float, float]:
     return total - idle, total
 
 
-def machine_steal_ticks() -> float:
-    """The host's steal time of all cores in ticks (``/proc/stat``'s eighth field), whose
-    difference between two calls over the cores times the wall time gives the share of the
-    machine the host took (see the module's docstring)."""
+def steal_ticks(stat_line: str) -> int:
+    """``steal`` from the first line of ``/proc/stat`` (all cores): its eighth value."""
+    return int(stat_line.split()[8])
+
+
+def machine_steal_ticks() -> int:
+    """The host's steal time of all cores in ticks. Its difference between two calls, over
+    the difference of :func:`machine_busy_ticks`' total, is the share of the machine the
+    host took (see the module's docstring)."""
     with open("/proc/stat") as stat:
-        return float(stat.readline().split()[8])
+        return steal_ticks(stat.readline())
 
 
 @dataclass

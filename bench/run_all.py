@@ -44,6 +44,7 @@ import estimator_bench
 import messages_bench
 import pipeline_cost
 import scaling_bench
+import zenoh
 
 from ftbridge.daemon.lifeline import die_with_parent
 
@@ -153,9 +154,9 @@ def markdown(results: dict[str, Any]) -> str:
         f"Measured {s['finished_utc']} with `{s['command']}` on {s['machine']} "
         f"({s['cpus']} CPUs, Python {s['python']} at {s['python_executable']}), "
         f"in {s['wall_s']:.0f} s. The machine was "
-        f"shared with other work: its busy share of all cores during the end-to-end runs was "
-        f"{s['machine_busy_pct']}, and the host took "
-        f"{s.get('machine_steal_pct', 'an amount not recorded')} of them as steal "
+        f"shared with other work: its busy share of all cores during the end-to-end runs "
+        f"(median of 1 s) was {s['machine_busy_pct']}; of it the host took "
+        f"{s.get('machine_steal_pct') or 'an amount not recorded'} as steal "
         f"(the mean over each mode's run). "
         f"End-to-end runs lasted {s['e2e_duration_s']:g} s per mode "
         f"({'the full setting' if s['e2e_duration_s'] >= 60 else 'the full setting is 60 s'}).",
@@ -284,11 +285,22 @@ def markdown(results: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _demo_load(start_at_s: float, duration_s: float, warmup_s: float) -> dict[str, Any]:
+    """``bench/demo_load.py``'s run, or what stopped it: it runs last, and a demo that fails
+    must not take the other benchmarks' results with it (its goal is then not met)."""
+    try:
+        return demo_load.run(start_at_s, duration_s, warmup_s)
+    except (demo_load.DemoRunError, OSError, subprocess.SubprocessError, zenoh.ZError) as err:
+        return {"error": f"{type(err).__name__}: {err}"}
+
+
 def _demo_lines(d: dict[str, Any] | None) -> list[str]:
     """The section of ``bench/demo_load.py``'s run (none in a run from before it was
     part of ``make bench``)."""
     if d is None:
         return []
+    if "error" in d:
+        return ["## The demo's load (`bench/demo_load.py`)", "", f"Not measured: {d['error']}", ""]
     steal = d.get("machine_steal_pct_all_cores", {}).get("mean")
     tree = d["tree_pct_of_a_core"]
     parts = ", ".join(f"{name} {pct:.1f} %" for name, pct in d["pct_of_a_core_by_process"].items())
@@ -344,7 +356,7 @@ def main() -> int:
     print("scaling ...", file=sys.stderr, flush=True)
     scaling = scaling_bench.run(1_000_000, 1000, repeats=2)
     print("demo load ...", file=sys.stderr, flush=True)
-    demo = demo_load.run(*DEMO_FULL if args.full else DEMO_QUICK)
+    demo = _demo_load(*DEMO_FULL if args.full else DEMO_QUICK)
     accuracy = e2e["1000"].pop("accuracy")
     busy = [r["machine_busy_pct_all_cores"].get("median") for r in e2e.values()]
     steal = [r["machine_steal_pct_all_cores"].get("mean") for r in e2e.values()]

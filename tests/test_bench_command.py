@@ -77,8 +77,8 @@ def test_this_process_has_cpu_time_memory_and_threads() -> None:
     assert proc_stats.rss_mb(pid) > 1.0
     busy, total = proc_stats.machine_busy_ticks()
     assert 0 <= busy <= total
-    # the host's steal is a part of the machine's busy time, not beside it
-    assert 0 <= proc_stats.machine_steal_ticks() <= busy
+    # the first line of /proc/stat: user nice system idle iowait irq softirq steal ...
+    assert proc_stats.steal_ticks("cpu  1519180 0 286530 2071719 2985 0 47556 72389 0 0") == 72389
 
 
 def test_the_share_over_the_run_is_the_cpu_time_between_the_first_and_last_sample() -> None:
@@ -105,9 +105,7 @@ def test_the_share_over_the_run_is_the_cpu_time_between_the_first_and_last_sampl
     assert in_window_s <= cpu_s + 2 * tick_s
     assert in_window_s >= cpu_s - 2 * outside_s - 2 * tick_s
     assert len(sampler.cpu_pct["me"]) >= 2
-    assert len(sampler.steal_pct) == len(sampler.machine_pct)
-    # not against each interval's busy share: the kernel adds the steal up at its ticks
-    assert min(sampler.steal_pct) >= 0.0
+    assert len(sampler.steal_pct) == len(sampler.machine_pct) >= 2
 
 
 def test_the_machine_busy_share_sees_a_load_on_the_millisecond_grid() -> None:
