@@ -60,6 +60,11 @@ TARGETS = {
     "core idle)": f"demo.tree_pct_of_a_core.mean <= {demo_load.GOAL_TREE_PCT:g}",
 }
 
+#: The demo's (start, duration, warm-up) in scenario seconds: the whole program, and its
+#: last 90 s (the identification's solve and the free rotation).
+DEMO_FULL = (0.0, 160.0, 8.0)
+DEMO_QUICK = (69.0, 90.0, 8.0)
+
 
 def _estimator(samples: int) -> dict[str, Any]:
     config = estimator_bench.BenchConfig(
@@ -86,11 +91,6 @@ def _value(results: dict[str, Any], path: str) -> Any:
         value = value[key]
     return value
 
-
-#: The demo's (start, duration, warm-up) in scenario seconds: the whole program, and its
-#: last 90 s (the identification's solve and the free rotation).
-DEMO_FULL = (0.0, 160.0, 8.0)
-DEMO_QUICK = (69.0, 90.0, 8.0)
 
 #: The comparisons a TARGETS clause may use.
 _COMPARISONS = {
